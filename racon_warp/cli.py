@@ -1,0 +1,125 @@
+"""The ``racon`` command: benchmarks, motion databases (training, play and export come later).
+
+Every subcommand prints one clear line and exits with status 2 on bad input (unknown device,
+malformed file, wrong shape), never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    pass
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def _quiet_warp() -> None:
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.config.verbose = False
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr)
+    return bar, (lambda i: bar.update(1))
+
+
+def cmd_bench_sim(args) -> int:
+    from .sim import WorldConfig
+    from .sim.bench import bench_sim
+    from .sim.world import resolve_device
+
+    _quiet_warp()
+    resolve_device(args.device)
+    config = WorldConfig(num_envs=args.num_envs, device=args.device, substeps=args.substeps, solver=args.solver)
+    bar, tick = _progress(args.frames, f"bench sim N={args.num_envs}", not args.json)
+    result = bench_sim(config, args.frames, seed=args.seed, progress=tick)
+    bar.close()
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"{result['device_name']} ({result['device']}), solver {result['solver']}, N={result['num_envs']}, "
+            f"{result['substeps']} substeps ({result['physics_hz']:.0f} Hz physics), "
+            f"CUDA graph: {'yes' if result['cuda_graph'] else 'no'}\n"
+            f"  env-steps/s : {result['env_steps_per_s']:,.0f}\n"
+            f"  build       : {result['build_s']:.2f} s\n"
+            f"  first step  : {result['first_step_s']:.2f} s (kernel compilation, cached afterwards)\n"
+            f"  fallen      : {result['terminated_at_end']} of {result['num_envs']} at the end"
+        )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .sim.world import SOLVERS
+
+    parser = argparse.ArgumentParser(
+        prog="racon",
+        description=(
+            "racon_warp: physically simulated humanoids that follow gamepad commands in the style of\n"
+            "motion clips retrieved at run time (RACon), on Newton and Warp.\n\n"
+            "Examples:\n"
+            "  racon bench sim --device cpu --num-envs 16 --frames 60\n"
+            "  racon bench sim --device cuda:0 --num-envs 4096 --frames 300 --json\n"
+        ),
+        formatter_class=_Formatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    bench = sub.add_parser("bench", help="measure throughput", formatter_class=_Formatter)
+    bench_sub = bench.add_subparsers(dest="bench", metavar="WHAT", required=True)
+    sim = bench_sub.add_parser(
+        "sim",
+        help="step N simulated characters with random PD targets",
+        description="Build N worlds, step F control frames (30 Hz) with random PD targets and report "
+        "env-steps/s (frames x N / s), build time and first-step (compile) time.",
+        formatter_class=_Formatter,
+    )
+    sim.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
+    sim.add_argument("--num-envs", type=_positive_int, default=16, help="number of characters N")
+    sim.add_argument("--frames", type=_positive_int, default=60, help="control frames F to time")
+    sim.add_argument("--substeps", type=_positive_int, default=4, help="physics steps per control step")
+    sim.add_argument("--solver", choices=SOLVERS, default="mujoco-warp", help="Newton solver")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the random targets")
+    sim.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    sim.set_defaults(func=cmd_bench_sim)
+
+    from .motion.cli import add_db_parser
+
+    add_db_parser(sub, _Formatter)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError, KeyError, TypeError) as e:
+        message = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"racon: error: {message}", file=sys.stderr)
+        if os.environ.get("RACON_DEBUG"):
+            raise
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,354 @@
+"""A batched world of N humanoids on a ground plane, stepped at the control rate.
+
+One :class:`CharacterWorld` holds a Newton model with one character per Newton world, a solver,
+and zero-copy torch views of the state. :meth:`CharacterWorld.step` applies the PD targets in
+:attr:`CharacterWorld.targets` for one control period (``substeps`` physics steps) and updates
+the termination flags; on CUDA the whole period is one captured graph with no host sync.
+
+Views (torch, zero copy, world frame, skeleton order; they stay valid for the world's life):
+
+- ``root_pos`` (N, 3) [m] pelvis origin; ``root_rot`` (N, 4) xyzw
+- ``root_lin_vel`` (N, 3) [m/s] velocity of the pelvis centre of mass (Newton's free-joint
+  convention); ``root_ang_vel`` (N, 3) [rad/s]
+- ``dof_pos`` (N, 28) [rad]; ``dof_vel`` (N, 28) [rad/s]
+- ``body_pos`` (N, 15, 3) [m]; ``body_rot`` (N, 15, 4) xyzw
+- ``body_lin_vel`` (N, 15, 3) [m/s] centre-of-mass velocity; ``body_ang_vel`` (N, 15, 3) [rad/s]
+- ``targets`` (N, 28) [rad] PD position targets, written by the caller
+- ``terminated`` (N,) int32, 1 where a forbidden body touches the ground or the root is too low
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+
+from ..character import FOOT_BODIES, HAND_BODIES
+from ..character.skeleton import ASSET_PATH, load_skeleton
+from . import kernels
+
+log = logging.getLogger(__name__)
+
+SOLVERS = ("mujoco-warp", "featherstone", "xpbd")
+"""Newton solvers a world can use. ``mujoco-warp`` is the default on every device: on CPU it
+was the stable and fastest candidate for this character (README, "CPU solver choice")."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class WorldConfig:
+    """Configuration of a :class:`CharacterWorld`."""
+
+    num_envs: int = 16
+    """Number of characters (one per Newton world)."""
+    device: str = "cpu"
+    """Warp/torch device, e.g. ``"cpu"`` or ``"cuda:0"``."""
+    control_hz: float = 30.0
+    """Control rate [Hz]; one :meth:`CharacterWorld.step` lasts 1 / control_hz."""
+    substeps: int = 4
+    """Physics steps per control step (4 at 30 Hz gives 120 Hz physics)."""
+    solver: str = "mujoco-warp"
+    """One of :data:`SOLVERS`."""
+    asset: str = str(ASSET_PATH)
+    """Character MJCF."""
+    hands_may_touch: bool = False
+    """Whether the hands may touch the ground without terminating (cartwheels need this)."""
+    min_root_height: float = 0.3
+    """Termination when the pelvis origin drops below this height [m]."""
+    ground_tolerance: float = 0.01
+    """A body touches the ground when its collision shape comes within this distance [m]."""
+    pd_gain_scale: float = 1.0
+    """Multiplier of the asset's PD gains (0 makes the character limp)."""
+    capture_graph: bool = True
+    """Capture the control step as a CUDA graph on CUDA devices."""
+
+    def __post_init__(self):
+        if not isinstance(self.num_envs, int) or self.num_envs <= 0:
+            raise ValueError(f"WorldConfig.num_envs must be a positive integer, got {self.num_envs!r}")
+        if self.substeps <= 0:
+            raise ValueError(f"WorldConfig.substeps must be > 0, got {self.substeps}")
+        if self.control_hz <= 0:
+            raise ValueError(f"WorldConfig.control_hz must be > 0, got {self.control_hz}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"WorldConfig.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        if self.pd_gain_scale < 0:
+            raise ValueError(f"WorldConfig.pd_gain_scale must be >= 0, got {self.pd_gain_scale}")
+
+    @property
+    def control_dt(self) -> float:
+        return 1.0 / self.control_hz
+
+    @property
+    def physics_dt(self) -> float:
+        return self.control_dt / self.substeps
+
+
+def resolve_device(name: str) -> wp.context.Device:
+    """The Warp device for ``name``, or ``ValueError`` naming the devices that exist."""
+    try:
+        return wp.get_device(name)
+    except Exception:
+        known = ", ".join(d.alias for d in wp.get_devices())
+        raise ValueError(f"unknown device {name!r}; available: {known}") from None
+
+
+@dataclass
+class BuildTimes:
+    build_s: float = 0.0
+    first_step_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+class CharacterWorld:
+    """N humanoids, PD-controlled, on a ground plane (see the module docstring for the views)."""
+
+    def __init__(self, config: WorldConfig):
+        import newton  # heavy: keep `import racon_warp` light
+
+        self.config = config
+        self.device = resolve_device(config.device)
+        self.skeleton = load_skeleton(config.asset)
+        self.times = BuildTimes()
+        t0 = time.perf_counter()
+        n = config.num_envs
+
+        character = newton.ModelBuilder()
+        character.add_mjcf(config.asset, floating=True, enable_self_collisions=False)
+        self._check_articulation(character)
+        if config.pd_gain_scale != 1.0:
+            character.joint_target_ke = [k * config.pd_gain_scale for k in character.joint_target_ke]
+            character.joint_target_kd = [k * config.pd_gain_scale for k in character.joint_target_kd]
+        self.coords_per_env = character.joint_coord_count
+        self.dofs_per_env = character.joint_dof_count
+        self.bodies_per_env = character.body_count
+        support = self._support_points(character, config.hands_may_touch)
+        pelvis_com = np.array(character.body_com[0], dtype=np.float32)
+
+        scene = newton.ModelBuilder()
+        scene.replicate(character, n)
+        scene.add_ground_plane()
+        self.model = scene.finalize(device=self.device)
+        self.solver = self._make_solver(newton)
+        self.state_0 = self.model.state()
+        self.state_1 = self.model.state()
+        self.control = self.model.control()
+        self.contacts = None
+        if config.solver != "mujoco-warp":
+            self.collision_pipeline = newton.CollisionPipeline(self.model)
+            self.contacts = self.collision_pipeline.contacts()
+        newton.eval_fk(self.model, self.model.joint_q, self.model.joint_qd, self.state_0)
+
+        d = self.device
+        self._point_body = wp.array(support[0], dtype=wp.int32, device=d)
+        self._point_local = wp.array(support[1], dtype=wp.vec3, device=d)
+        self._point_radius = wp.array(support[2], dtype=float, device=d)
+        self._point_forbidden = wp.array(support[3], dtype=wp.int32, device=d)
+        self._pelvis_com = wp.vec3(*pelvis_com)
+        self._terminated = wp.zeros(n, dtype=wp.int32, device=d)
+        self._touch_mask = wp.zeros(n, dtype=wp.int32, device=d)
+        self._reset_mask = wp.zeros(n, dtype=wp.int32, device=d)
+        self._env_mask = wp.zeros(n, dtype=wp.bool, device=d)
+        self._new_q = wp.zeros((n, self.coords_per_env), dtype=float, device=d)
+        self._new_qd = wp.zeros((n, self.dofs_per_env), dtype=float, device=d)
+        self._make_views()
+        self.targets.copy_(self.dof_pos)
+        self._update_termination()
+        self.times.build_s = time.perf_counter() - t0
+
+        self.graph = None
+        t0 = time.perf_counter()
+        self._simulate()  # warm-up: compiles every kernel outside any capture
+        if self.device.is_cuda and config.capture_graph:
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._simulate()
+            self.graph = capture.graph
+        wp.synchronize_device(self.device)
+        self.times.first_step_s = time.perf_counter() - t0
+
+    # -- construction helpers -------------------------------------------------------------
+    def _check_articulation(self, character) -> None:
+        names = tuple(label.rsplit("/", 1)[-1] for label in character.body_label)
+        if names != self.skeleton.body_names:
+            raise ValueError(f"Newton body order {names} differs from the skeleton order {self.skeleton.body_names}")
+        if character.joint_dof_count != 6 + self.skeleton.num_dofs:
+            raise ValueError(f"expected {6 + self.skeleton.num_dofs} DoF, Newton built {character.joint_dof_count}")
+
+    def _support_points(self, character, hands_may_touch: bool):
+        """Points (body, local position, radius) whose swept spheres cover every collision shape."""
+        import newton
+
+        allowed = set(FOOT_BODIES) | (set(HAND_BODIES) if hands_may_touch else set())
+        bodies, points, radii, forbidden = [], [], [], []
+        for s, b in enumerate(character.shape_body):
+            if b < 0:
+                continue
+            tf = character.shape_transform[s]
+            scale = np.array(character.shape_scale[s], dtype=np.float64)
+            kind = character.shape_type[s]
+            if kind == newton.GeoType.SPHERE:
+                local, r = [np.zeros(3)], scale[0]
+            elif kind == newton.GeoType.CAPSULE:
+                local, r = [np.array([0, 0, -scale[1]]), np.array([0, 0, scale[1]])], scale[0]
+            elif kind == newton.GeoType.BOX:
+                local = [np.array([sx, sy, sz]) * scale for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+                r = 0.0
+            else:
+                raise ValueError(f"unsupported collision shape type {kind} on body {b}")
+            for p in local:
+                bodies.append(b)
+                points.append(np.array(wp.transform_point(tf, wp.vec3(*p))))
+                radii.append(r)
+                forbidden.append(int(self.skeleton.body_names[b] not in allowed))
+        return (
+            np.array(bodies, np.int32),
+            np.array(points, np.float32),
+            np.array(radii, np.float32),
+            np.array(forbidden, np.int32),
+        )
+
+    def _make_solver(self, newton):
+        kind = self.config.solver
+        if kind == "mujoco-warp":
+            return newton.solvers.SolverMuJoCo(self.model, use_mujoco_cpu=False)
+        if kind == "featherstone":
+            return newton.solvers.SolverFeatherstone(self.model)
+        return newton.solvers.SolverXPBD(self.model)
+
+    def _make_views(self) -> None:
+        n, nb, nc, nd = self.config.num_envs, self.bodies_per_env, self.coords_per_env, self.dofs_per_env
+        self._joint_q = self.state_0.joint_q.reshape((n, nc))
+        self._joint_qd = self.state_0.joint_qd.reshape((n, nd))
+        self._body_q = self.state_0.body_q.reshape((n, nb))
+        q = wp.to_torch(self._joint_q)
+        qd = wp.to_torch(self._joint_qd)
+        body_q = wp.to_torch(self.state_0.body_q).view(n, nb, 7)
+        body_qd = wp.to_torch(self.state_0.body_qd).view(n, nb, 6)
+        self.root_pos, self.root_rot, self.dof_pos = q[:, 0:3], q[:, 3:7], q[:, 7:]
+        self.root_lin_vel, self.root_ang_vel, self.dof_vel = qd[:, 0:3], qd[:, 3:6], qd[:, 6:]
+        self.body_pos, self.body_rot = body_q[..., 0:3], body_q[..., 3:7]
+        self.body_lin_vel, self.body_ang_vel = body_qd[..., 0:3], body_qd[..., 3:6]
+        self.targets = wp.to_torch(self.control.joint_target_q).view(n, nc)[:, 7:]
+        self.terminated = wp.to_torch(self._terminated)
+        self.touch_mask = wp.to_torch(self._touch_mask)
+        """(N,) int32, bit b set where body b touches the ground."""
+
+    # -- stepping ---------------------------------------------------------------------------
+    def _simulate(self) -> None:
+        dt = self.config.physics_dt
+        for _ in range(self.config.substeps):
+            self.state_0.clear_forces()
+            if self.contacts is not None:
+                self.collision_pipeline.collide(self.state_0, self.contacts)
+            self.solver.step(self.state_0, self.state_1, self.control, self.contacts, dt)
+            self.state_0, self.state_1 = self.state_1, self.state_0
+        if self.config.substeps % 2:
+            # Keep the views valid: the result must live in the buffers they point to.
+            self.state_0, self.state_1 = self.state_1, self.state_0
+            self.state_0.assign(self.state_1)
+        self._update_termination()
+
+    def _update_termination(self) -> None:
+        wp.launch(
+            kernels.ground_touch_kernel,
+            dim=self.config.num_envs,
+            inputs=[
+                self._body_q,
+                self._point_body,
+                self._point_local,
+                self._point_radius,
+                self._point_forbidden,
+                self.config.ground_tolerance,
+                self.config.min_root_height,
+            ],
+            outputs=[self._terminated, self._touch_mask],
+            device=self.device,
+        )
+
+    def step(self) -> None:
+        """Advance one control period with the PD targets in :attr:`targets`."""
+        if self.graph is not None:
+            wp.capture_launch(self.graph)
+        else:
+            self._simulate()
+
+    # -- resets -----------------------------------------------------------------------------
+    def reset(
+        self,
+        env_ids: torch.Tensor,
+        root_pos: torch.Tensor,
+        root_rot: torch.Tensor,
+        dof_pos: torch.Tensor,
+        root_lin_vel: torch.Tensor | None = None,
+        root_ang_vel: torch.Tensor | None = None,
+        dof_vel: torch.Tensor | None = None,
+    ) -> None:
+        """Put worlds ``env_ids`` (K,) into the given state; other worlds are untouched.
+
+        root_pos (K, 3) [m]; root_rot (K, 4) xyzw; dof_pos (K, 28) [rad]; root_lin_vel (K, 3)
+        [m/s] of the pelvis *origin*; root_ang_vel (K, 3) [rad/s]; dof_vel (K, 28) [rad/s]; all
+        world frame, zeros where omitted. The PD targets of the reset worlds are set to dof_pos.
+        No host synchronisation.
+        """
+        k = env_ids.shape[0]
+        nd = self.skeleton.num_dofs
+        for name, value, width in (
+            ("root_pos", root_pos, 3),
+            ("root_rot", root_rot, 4),
+            ("dof_pos", dof_pos, nd),
+            ("root_lin_vel", root_lin_vel, 3),
+            ("root_ang_vel", root_ang_vel, 3),
+            ("dof_vel", dof_vel, nd),
+        ):
+            if value is not None and tuple(value.shape) != (k, width):
+                raise ValueError(f"reset: {name} must have shape ({k}, {width}), got {tuple(value.shape)}")
+        ids = env_ids.to(device=self.targets.device, dtype=torch.long)
+        new_q = wp.to_torch(self._new_q)
+        new_qd = wp.to_torch(self._new_qd)
+        rot = torch.nn.functional.normalize(root_rot.to(new_q), dim=-1)
+        new_q[ids] = torch.cat([root_pos.to(new_q), rot, dof_pos.to(new_q)], dim=-1)
+        zeros3 = torch.zeros(k, 3, device=new_q.device)
+        new_qd[ids] = torch.cat(
+            [
+                zeros3 if root_lin_vel is None else root_lin_vel.to(new_q),
+                zeros3 if root_ang_vel is None else root_ang_vel.to(new_q),
+                torch.zeros(k, nd, device=new_q.device) if dof_vel is None else dof_vel.to(new_q),
+            ],
+            dim=-1,
+        )
+        mask = wp.to_torch(self._reset_mask)
+        mask.zero_()
+        mask[ids] = 1
+        self.targets[ids] = dof_pos.to(new_q)
+        self._apply_reset()
+
+    def _apply_reset(self) -> None:
+        import newton
+
+        wp.launch(
+            kernels.root_origin_to_com_velocity_kernel,
+            dim=self.config.num_envs,
+            inputs=[self._new_q, self._pelvis_com],
+            outputs=[self._new_qd],
+            device=self.device,
+        )
+        wp.launch(
+            kernels.masked_reset_kernel,
+            dim=(self.config.num_envs, max(self.coords_per_env, self.dofs_per_env)),
+            inputs=[self._reset_mask, self._new_q, self._new_qd],
+            outputs=[self._joint_q, self._joint_qd, self._env_mask],
+            device=self.device,
+        )
+        newton.eval_fk(self.model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0, mask=self._env_mask)
+        self._update_termination()
+
+    def rest_pose(self, num: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(root_pos, root_rot, dof_pos) of ``num`` characters standing at the origin, feet on z = 0."""
+        dev = self.targets.device
+        root_pos = torch.zeros(num, 3, device=dev)
+        root_pos[:, 2] = self.skeleton.rest_root_height
+        root_rot = torch.zeros(num, 4, device=dev)
+        root_rot[:, 3] = 1.0
+        return root_pos, root_rot, torch.zeros(num, self.skeleton.num_dofs, device=dev)
