@@ -1,0 +1,98 @@
+"""DeepMimic motion files (``humanoid3d_*.txt``): JSON ``{"Loop": ..., "Frames": [[...44 numbers]]}``.
+
+Each frame: dt [s], root position xyz [m] (y up), root rotation wxyz, then per joint in the
+order chest, neck, right hip, right knee, right ankle, right shoulder, right elbow, left hip,
+left knee, left ankle, left shoulder, left elbow: a wxyz quaternion for spherical joints and an
+angle [rad] for knees and elbows. The skeleton is ours (``humanoid3d``) in a y-up frame, so the
+conversion is the change of basis C = R_x(+90 deg): positions C p, rotations C q C^-1.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ... import quat
+from ...character import load_skeleton
+from ...character.kinematics import local_rotations_to_dofs
+from ..motion import Motion, MotionError, check_motion
+from ..retarget import Z_UP_FROM_Y_UP
+
+# (our body, number of values) in file order after the root.
+JOINTS = (
+    ("torso", 4), ("head", 4),
+    ("right_thigh", 4), ("right_shin", 1), ("right_foot", 4), ("right_upper_arm", 4), ("right_lower_arm", 1),
+    ("left_thigh", 4), ("left_shin", 1), ("left_foot", 4), ("left_upper_arm", 4), ("left_lower_arm", 1),
+)  # fmt: skip
+FRAME_SIZE = 1 + 3 + 4 + sum(n for _, n in JOINTS)
+
+
+def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise MotionError(f"{path}: not valid DeepMimic JSON (truncated?): {e.msg} at line {e.lineno}") from None
+    except UnicodeDecodeError:
+        raise MotionError(f"{path}: not a text file") from None
+    frames = data.get("Frames") if isinstance(data, dict) else None
+    if not isinstance(frames, list) or not frames:
+        raise MotionError(f"{path}: field 'Frames' is missing or empty")
+    for i, f in enumerate(frames):
+        if not isinstance(f, list) or len(f) != FRAME_SIZE:
+            n = len(f) if isinstance(f, list) else type(f).__name__
+            raise MotionError(f"{path}: frame {i}: expected {FRAME_SIZE} numbers, got {n}")
+    try:
+        arr = np.asarray(frames, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise MotionError(f"{path}: 'Frames' holds non-numeric values") from None
+    dt = arr[:-1, 0] if len(arr) > 1 else arr[:, 0]
+    if not (dt > 0).all():
+        i = int(np.argmax(~(dt > 0)))
+        raise MotionError(f"{path}: frame {i}: field dt must be > 0, got {dt[i]}")
+    if np.abs(dt - dt[0]).max() > 1e-3 * dt[0]:
+        raise MotionError(f"{path}: frames have unequal dt ({dt.min():.5f} to {dt.max():.5f} s); resample it first")
+
+    skel = load_skeleton()
+    c = Z_UP_FROM_Y_UP
+    c_inv = quat.conj(c)
+    t = len(arr)
+
+    def convert_rot(q_wxyz: np.ndarray, field: str) -> np.ndarray:
+        norm = np.linalg.norm(q_wxyz, axis=-1)
+        bad = np.abs(norm - 1.0) > 0.05
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise MotionError(f"{path}: frame {i}: field {field} is not a unit quaternion (norm {norm[i]:.3f})")
+        q = quat.normalize(_wxyz_to_xyzw(q_wxyz))
+        return quat.mul(quat.mul(np.broadcast_to(c, q.shape), q), np.broadcast_to(c_inv, q.shape))
+
+    root_pos = quat.rotate(np.broadcast_to(c, (t, 4)), arr[:, 1:4])
+    root_rot = convert_rot(arr[:, 4:8], "root rotation")
+    local = np.zeros((t, skel.num_bodies, 4))
+    local[..., 3] = 1.0
+    col = 8
+    for body, n in JOINTS:
+        b = skel.body_index(body)
+        if n == 4:
+            local[:, b] = convert_rot(arr[:, col : col + 4], f"{body} rotation")
+        else:
+            axis = skel.dof_axis[skel.body_dof_start[b]]
+            local[:, b] = quat.from_axis_angle(np.broadcast_to(axis, (t, 3)), arr[:, col])
+        col += n
+    motion = Motion(
+        fps=float(1.0 / dt[0]),
+        root_pos=root_pos,
+        root_rot=root_rot,
+        dofs=local_rotations_to_dofs(skel, local),
+        label=label or path.stem.replace("humanoid3d_", ""),
+        source=str(path),
+    )
+    check_motion(motion)
+    return motion
