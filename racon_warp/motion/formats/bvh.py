@@ -1,0 +1,177 @@
+"""BVH motions of the CMU 31-joint skeleton, retargeted onto ours.
+
+The CMU conversion is y up with the rest pose facing +z, in units of 1/0.056444 m (pass another
+``scale`` for other BVH sources). Rotations transfer joint by joint with rest-pose alignment
+(:mod:`racon_warp.motion.retarget`); the root follows the Hips joint. Our feet, hands and spine
+take the twist of their source joints; fingers, toes and clavicles have no counterpart.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ... import quat
+from ...character import load_skeleton
+from ..motion import Motion, MotionError, check_motion
+from ..retarget import Z_UP_FROM_Y_UP_FACING_Z, transfer
+
+CMU_SCALE = 0.056444
+"""Metres per CMU BVH unit."""
+
+# our body -> (CMU joint, CMU joint whose offset is the bone direction, or None)
+CMU_MAP = {
+    "pelvis": ("Hips", None),
+    "torso": ("Spine1", "Neck1"),
+    "head": ("Head", None),
+    "right_upper_arm": ("RightArm", "RightForeArm"),
+    "right_lower_arm": ("RightForeArm", "RightHand"),
+    "right_hand": ("RightHand", None),
+    "left_upper_arm": ("LeftArm", "LeftForeArm"),
+    "left_lower_arm": ("LeftForeArm", "LeftHand"),
+    "left_hand": ("LeftHand", None),
+    "right_thigh": ("RightUpLeg", "RightLeg"),
+    "right_shin": ("RightLeg", "RightFoot"),
+    "right_foot": ("RightFoot", "RightToeBase"),
+    "left_thigh": ("LeftUpLeg", "LeftLeg"),
+    "left_shin": ("LeftLeg", "LeftFoot"),
+    "left_foot": ("LeftFoot", "LeftToeBase"),
+}
+# Bodies whose bone continues the parent's (hands, head) reuse the parent's direction.
+_INHERIT = {"right_hand": "right_lower_arm", "left_hand": "left_lower_arm", "head": "torso"}
+
+
+class BvhSkeleton:
+    """Parsed hierarchy: joint names, parents, offsets and channel layout."""
+
+    def __init__(self):
+        self.names: list[str] = []
+        self.parents: list[int] = []
+        self.offsets: list[np.ndarray] = []
+        self.channels: list[list[str]] = []
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
+    tokens = path.read_text(errors="replace").split()
+    skel = BvhSkeleton()
+    stack: list[int] = []
+    i = 0
+    pending_site = False
+
+    def need(n: int) -> list[str]:
+        if i + n > len(tokens):
+            raise MotionError(f"{path}: unexpected end of file in the HIERARCHY section (truncated?)")
+        return tokens[i : i + n]
+
+    if need(1)[0] != "HIERARCHY":
+        raise MotionError(f"{path}: not a BVH file (no HIERARCHY header)")
+    i = 1
+    while i < len(tokens) and tokens[i] != "MOTION":
+        tok = tokens[i]
+        if tok in ("ROOT", "JOINT"):
+            name = need(2)[1]
+            skel.names.append(name)
+            skel.parents.append(stack[-1] if stack else -1)
+            skel.offsets.append(np.zeros(3))
+            skel.channels.append([])
+            i += 2
+        elif tok == "End":
+            pending_site = True
+            i += 2
+        elif tok == "{":
+            stack.append(-2 if pending_site else len(skel.names) - 1)
+            pending_site = False
+            i += 1
+        elif tok == "}":
+            if not stack:
+                raise MotionError(f"{path}: unbalanced braces in HIERARCHY")
+            stack.pop()
+            i += 1
+        elif tok == "OFFSET":
+            vals = need(4)[1:]
+            if stack and stack[-1] >= 0:
+                skel.offsets[stack[-1]] = np.array([float(v) for v in vals])
+            i += 4
+        elif tok == "CHANNELS":
+            n = int(need(2)[1])
+            skel.channels[stack[-1]] = need(2 + n)[2:]
+            i += 2 + n
+        else:
+            raise MotionError(f"{path}: unexpected token {tok!r} in HIERARCHY")
+        # A JOINT inside braces of its parent: fix parents of joints pushed after an End Site.
+        if skel.parents and skel.parents[-1] == -2:
+            raise MotionError(f"{path}: a JOINT inside an End Site")
+    if i >= len(tokens):
+        raise MotionError(f"{path}: no MOTION section (truncated?)")
+    try:
+        num_frames = int(tokens[i + 2])
+        frame_time = float(tokens[i + 5])
+    except (IndexError, ValueError):
+        raise MotionError(f"{path}: malformed MOTION header (Frames:/Frame Time:)") from None
+    width = sum(len(c) for c in skel.channels)
+    values = tokens[i + 6 :]
+    if len(values) < num_frames * width:
+        frame = len(values) // max(width, 1)
+        raise MotionError(f"{path}: frame {frame}: file ends early ({num_frames} frames of {width} channels announced)")
+    try:
+        data = np.array(values[: num_frames * width], dtype=np.float64).reshape(num_frames, width)
+    except ValueError:
+        raise MotionError(f"{path}: non-numeric channel values in MOTION") from None
+    return skel, data, frame_time
+
+
+def _global_rotations(skel: BvhSkeleton, data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Global joint rotations (T, J, 4) xyzw and root position (T, 3), BVH units and frame."""
+    t = len(data)
+    glob = np.zeros((t, len(skel.names), 4))
+    root_pos = np.zeros((t, 3))
+    col = 0
+    axes = {"X": np.array([1.0, 0, 0]), "Y": np.array([0, 1.0, 0]), "Z": np.array([0, 0, 1.0])}
+    for j, chans in enumerate(skel.channels):
+        local = np.zeros((t, 4))
+        local[:, 3] = 1.0
+        for ch in chans:
+            v = data[:, col]
+            col += 1
+            if ch.endswith("position"):
+                if skel.parents[j] == -1:
+                    root_pos[:, "XYZ".index(ch[0])] = v
+            else:
+                local = quat.mul(local, quat.from_axis_angle(np.broadcast_to(axes[ch[0]], (t, 3)), np.radians(v)))
+        p = skel.parents[j]
+        glob[:, j] = local if p < 0 else quat.mul(glob[:, p], local)
+    return glob, root_pos
+
+
+def load_bvh(path: str | Path, *, label: str = "", scale: float = CMU_SCALE) -> Motion:
+    path = Path(path)
+    bvh, data, frame_time = _parse(path)
+    missing = sorted({j for j, c in CMU_MAP.values() for j in (j, c) if j} - set(bvh.names))
+    if missing:
+        raise MotionError(f"{path}: wrong skeleton: CMU joints {missing} are missing (found {len(bvh.names)} joints)")
+    if not frame_time > 0:
+        raise MotionError(f"{path}: Frame Time must be > 0, got {frame_time}")
+    glob, root_pos = _global_rotations(bvh, data)
+    dirs = {}
+    for body, (joint, child) in CMU_MAP.items():
+        if child is not None:
+            dirs[body] = bvh.offsets[bvh.index(child)]
+    for body, parent in _INHERIT.items():
+        dirs[body] = dirs[parent]
+    skel = load_skeleton()
+    c = Z_UP_FROM_Y_UP_FACING_Z
+    root_rot, dofs = transfer(skel, glob, dirs, {b: bvh.index(j) for b, (j, _) in CMU_MAP.items()}, c, c)
+    motion = Motion(
+        fps=1.0 / frame_time,
+        root_pos=quat.rotate(np.broadcast_to(c, (len(data), 4)), root_pos * scale),
+        root_rot=root_rot,
+        dofs=dofs,
+        label=label or path.stem,
+        source=str(path),
+    )
+    check_motion(motion, limit_margin=np.pi)
+    return motion
