@@ -107,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if not os.environ.get("RACON_DEBUG"):
+        _quiet_warp()  # Warp's start-up banner would pollute --json output
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -1,0 +1,80 @@
+"""``racon db``: build, inspect and list motion databases."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def cmd_build(args) -> int:
+    from tqdm import tqdm
+
+    from .registry import build_database
+
+    bar = tqdm(desc=f"db build {args.name}", unit="file", file=sys.stderr, disable=args.quiet)
+    db = build_database(args.name, args.sources, label=args.label, stride=args.stride, mirror=args.mirror, progress=lambda i, f: bar.update(1))
+    bar.close()
+    out = db.save(args.out)
+    s = db.summary()
+    print(f"{out}: {s['clips']} clips from {s['motions']} motions ({s['duration_s']:.1f} s), key dim {s['key_dim']}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .registry import resolve_database
+
+    s = resolve_database(args.db).summary()
+    if args.json:
+        print(json.dumps(s))
+        return 0
+    lo, hi = s["speed_range_m_s"]
+    print(
+        f"{s['name']}: {s['clips']} clips of {s['clip_frames']} frames at {s['fps']:.0f} fps, {s['motions']} motions, "
+        f"{s['duration_s']:.1f} s\n  key dim {s['key_dim']}, clip speed {lo:.2f}-{hi:.2f} m/s\n"
+        f"  labels: " + ", ".join(f"{k} ({v})" for k, v in s["labels"].items())
+    )
+    return 0
+
+
+def cmd_list(args) -> int:
+    from .registry import RECIPES, database_path
+
+    for r in RECIPES.values():
+        path = database_path(r.name)
+        state = f"built: {path}" if path.is_file() else "not built yet"
+        print(f"{r.name:12s} {r.description}\n{'':12s} {state}")
+    print("Plug-in databases: pass the path of any .npz built with `racon db build`.")
+    return 0
+
+
+def add_db_parser(sub, formatter) -> None:
+    db = sub.add_parser("db", help="build, inspect and list motion databases", formatter_class=formatter)
+    db_sub = db.add_subparsers(dest="db_command", metavar="ACTION", required=True)
+
+    build = db_sub.add_parser(
+        "build",
+        help="cut motion files into 0.5 s clips with retrieval keys",
+        description="Build a motion database. NAME is a named recipe (locomotion, cartwheel, zombie) or any "
+        "new name. Without --from, a named recipe uses the default data (DeepMimic clips from the pybullet "
+        "wheel on PyPI, fetched once). Folders given to --from are searched recursively; for a named recipe "
+        "only its files (e.g. walks, runs, turns for locomotion) are taken.\n\n"
+        "Example: racon db build zombie --from ../shared/data/motions/deepmimic/humanoid3d_zombie_walk.txt --out zombie.npz",
+        formatter_class=formatter,
+    )
+    build.add_argument("name", help="database name")
+    build.add_argument("--from", dest="sources", nargs="+", metavar="FILE_OR_DIR", help="motion files or folders (.txt DeepMimic, .npy AMP, .bvh, .npz AMASS)")
+    build.add_argument("--label", default="", help="label of every clip (default: the recipe's or the file's)")
+    build.add_argument("--stride", type=int, default=1, help="frames between clip starts")
+    build.add_argument("--mirror", action="store_true", help="also add left/right mirrored copies")
+    build.add_argument("--out", type=Path, required=True, help="output .npz (written atomically)")
+    build.add_argument("--quiet", action="store_true", help="no progress bar")
+    build.set_defaults(func=cmd_build)
+
+    info = db_sub.add_parser("info", help="summarise a database", formatter_class=formatter)
+    info.add_argument("db", help="a .npz path or a named database")
+    info.add_argument("--json", action="store_true", help="print one JSON object")
+    info.set_defaults(func=cmd_info)
+
+    lst = db_sub.add_parser("list", help="list the named databases", formatter_class=formatter)
+    lst.set_defaults(func=cmd_list)

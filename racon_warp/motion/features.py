@@ -1,0 +1,68 @@
+"""Retrieval features: the one function that builds database keys and run-time queries.
+
+A clip's key and a character's query are the same vector, so that retrieval compares like with
+like (paper section 2.1):
+
+======  =====================  ==========================================================
+index   name                   meaning (heading frame: yaw of the pelvis removed)
+======  =====================  ==========================================================
+0-1     root_vel_{x,y}         pelvis horizontal velocity [m/s] (clip: at its first frame)
+2       root_yaw_rate          pelvis yaw rate [rad/s]
+3-4     mean_vel_{x,y}         clip-average horizontal velocity [m/s] (query: the goal)
+5-19    <key body>_{x,y,z}     hands, feet, head relative to the pelvis [m]
+20      root_height            pelvis height above the ground [m]
+======  =====================  ==========================================================
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..character import KEY_BODIES
+
+FEATURE_NAMES: tuple[str, ...] = (
+    ("root_vel_x", "root_vel_y", "root_yaw_rate", "mean_vel_x", "mean_vel_y")
+    + tuple(f"{b}_{c}" for b in KEY_BODIES for c in "xyz")
+    + ("root_height",)
+)
+FEATURE_DIM = len(FEATURE_NAMES)
+
+
+def heading_inverse(root_rot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos and sin of minus the heading angle, for quaternions (..., 4) xyzw."""
+    x, y, z, w = root_rot.unbind(-1)
+    # heading of the rotated +x axis
+    fx = 1 - 2 * (y * y + z * z)
+    fy = 2 * (x * y + z * w)
+    yaw = torch.atan2(fy, fx)
+    return torch.cos(yaw), -torch.sin(yaw)
+
+
+def _rotate_xy(v: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """Rotate the x, y components of v (..., >=2) by the angle with cos c and sin s (...)."""
+    x, y = v[..., 0], v[..., 1]
+    out = v.clone()
+    out[..., 0] = c * x - s * y
+    out[..., 1] = s * x + c * y
+    return out
+
+
+def retrieval_features(
+    root_pos: torch.Tensor,
+    root_rot: torch.Tensor,
+    root_vel: torch.Tensor,
+    root_ang_vel: torch.Tensor,
+    key_body_pos: torch.Tensor,
+    mean_vel: torch.Tensor,
+) -> torch.Tensor:
+    """Feature vectors (B, FEATURE_DIM) in the layout of :data:`FEATURE_NAMES`.
+
+    root_pos (B, 3) [m], root_rot (B, 4) xyzw, root_vel (B, 3) [m/s], root_ang_vel (B, 3)
+    [rad/s], key_body_pos (B, 5, 3) [m], all world frame; mean_vel (B, 2 or 3) [m/s] world.
+    """
+    c, s = heading_inverse(root_rot)
+    vel = _rotate_xy(root_vel[..., :2], c, s)
+    mean = _rotate_xy(mean_vel[..., :2], c, s)
+    rel = key_body_pos - root_pos[:, None, :]
+    rel = _rotate_xy(rel, c[:, None], s[:, None]).reshape(len(root_pos), -1)
+    return torch.cat([vel, root_ang_vel[..., 2:3], mean, rel, root_pos[..., 2:3]], dim=-1)

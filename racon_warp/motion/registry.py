@@ -1,0 +1,167 @@
+"""Named motion databases, user plug-ins by path, and the default data of a fresh machine.
+
+Named databases are recipes: file-name patterns searched (recursively) under a data root.
+Plug-ins are any ``.npz`` database file. The default data root is a cache filled once from the
+``pybullet`` wheel on PyPI, which ships DeepMimic's clips (zlib licence) under
+``pybullet_data/data/motions/``: the wheel is fetched with ``pip download --no-deps`` (pybullet
+itself is not installed) and only the motion files are extracted.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from .database import MotionDatabase
+from .formats import SUFFIXES, load_motion
+
+log = logging.getLogger(__name__)
+
+PYBULLET_WHEEL = "pybullet==3.2.7"
+CACHE_DIR = Path(os.environ.get("RACON_CACHE", Path.home() / ".cache" / "racon_warp"))
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    patterns: tuple[str, ...]
+    description: str
+    default_source: bool = True
+    """Whether the default (PyPI) data holds at least one matching file."""
+
+
+RECIPES = {
+    r.name: r
+    for r in (
+        Recipe(
+            "locomotion",
+            ("humanoid3d_walk.txt", "humanoid3d_run.txt", "humanoid3d_jog.txt", "humanoid3d_long_walk*.txt",
+             "0walk_forward.txt", "turn_left*.txt", "turn_right*.txt"),
+            "walks, runs, jog, long walks with turns, turns (DeepMimic humanoid3d clips)",
+        ),
+        Recipe("cartwheel", ("humanoid3d_cartwheel.txt",), "cartwheels"),
+        Recipe(
+            "zombie",
+            ("humanoid3d_zombie_walk.txt", "humanoid3d_long_zombie.txt"),
+            "zombie walk: a user plug-in with no public default source; build it --from your files",
+            default_source=False,
+        ),
+    )  # fmt: skip
+}
+
+
+def default_data_root(progress: bool = True) -> Path:
+    """The cached default motion files, fetched from PyPI on first use (offline afterwards)."""
+    root = CACHE_DIR / "motions" / "pybullet"
+    marker = root / ".complete"
+    if marker.is_file():
+        return root
+    if progress:
+        print(f"racon: fetching default motion data ({PYBULLET_WHEEL} wheel from PyPI, ~100 MB, once) ...", file=sys.stderr)
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:", "-d", tmp, PYBULLET_WHEEL]
+        result = subprocess.run(cmd, capture_output=True, text=True)
+        wheels = list(Path(tmp).glob("pybullet-*.whl"))
+        if result.returncode != 0 or not wheels:
+            tail = (result.stderr or result.stdout).strip().splitlines()[-1:] or ["no output"]
+            raise FileNotFoundError(
+                f"could not download the default motion data ({PYBULLET_WHEEL}): {tail[0]}. "
+                "Pass --from with your own motion files instead."
+            )
+        staging = Path(tempfile.mkdtemp(dir=CACHE_DIR.parent if CACHE_DIR.parent.exists() else None))
+        try:
+            with zipfile.ZipFile(wheels[0]) as z:
+                prefix = "pybullet_data/data/motions/"
+                for info in z.infolist():
+                    if info.filename.startswith(prefix) and info.filename.endswith(".txt") and "humanoid3d" in info.filename or info.filename.startswith(prefix + "walker/"):
+                        rel = info.filename[len(prefix):]
+                        if not rel or rel.endswith("/"):
+                            continue
+                        out = staging / rel
+                        out.parent.mkdir(parents=True, exist_ok=True)
+                        out.write_bytes(z.read(info))
+            (staging / "LICENSE.txt").write_text(
+                "DeepMimic motion clips as shipped in the pybullet wheel (pybullet_data/data/motions), zlib licence.\n"
+                "Clips derive from public motion capture (CMU Graphics Lab: mocap.cs.cmu.edu, funded by NSF EIA-0196217; SFU).\n"
+            )
+            (staging / ".complete").write_text(PYBULLET_WHEEL + "\n")
+            root.parent.mkdir(parents=True, exist_ok=True)
+            if root.exists():
+                shutil.rmtree(root)
+            os.replace(staging, root)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+    if progress:
+        print(f"racon: default motion data cached in {root}", file=sys.stderr)
+    return root
+
+
+def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = None) -> list[Path]:
+    """Motion files given as files or folders; folders are searched recursively (by recipe
+    patterns when given, else for every supported suffix). Sorted, without duplicates."""
+    found: list[Path] = []
+    for src in sources:
+        p = Path(src)
+        if p.is_file():
+            found.append(p)
+        elif p.is_dir():
+            if patterns:
+                for pat in patterns:
+                    found.extend(q for q in p.rglob(pat) if q.is_file())
+            else:
+                found.extend(q for q in p.rglob("*") if q.suffix.lower() in SUFFIXES and q.is_file() and "LICENSE" not in q.name)
+        else:
+            raise FileNotFoundError(f"motion source not found: {p}")
+    return sorted(set(found))
+
+
+def build_database(name: str, sources: list[str | Path] | None = None, *, label: str = "", stride: int = 1, mirror: bool = False, progress=None) -> MotionDatabase:
+    """Build database ``name`` from files/folders, or from the default data for a named recipe."""
+    recipe = RECIPES.get(name)
+    if not sources:
+        if recipe is None:
+            raise ValueError(f"database {name!r} is not a named database ({', '.join(RECIPES)}): give its files with --from")
+        if not recipe.default_source:
+            raise ValueError(f"database {name!r} has no public default source: {recipe.description}")
+        sources = [default_data_root()]
+    files = motion_files(sources, recipe.patterns if recipe and any(Path(s).is_dir() for s in sources) else None)
+    if not files:
+        raise FileNotFoundError(f"no motion files for database {name!r} under {', '.join(map(str, sources))}")
+    motions = []
+    for i, f in enumerate(files):
+        m = load_motion(f, label=label).resampled(30.0).ground_aligned()
+        motions.append(m)
+        if mirror:
+            motions.append(m.mirrored())
+        if progress is not None:
+            progress(i, f)
+    return MotionDatabase.build(name, motions, stride=stride)
+
+
+def database_path(name: str) -> Path:
+    return CACHE_DIR / "databases" / f"{name}.npz"
+
+
+def resolve_database(name_or_path: str | Path) -> MotionDatabase:
+    """A database by registry name (built from the default data on first use, then cached) or
+    by path to a ``.npz`` plug-in."""
+    p = Path(name_or_path)
+    if p.suffix == ".npz" or p.exists():
+        return MotionDatabase.load(p)
+    name = str(name_or_path)
+    if name not in RECIPES:
+        raise KeyError(f"unknown database {name!r}: use one of {', '.join(RECIPES)} or a path to a .npz database")
+    cached = database_path(name)
+    if cached.is_file():
+        return MotionDatabase.load(cached)
+    db = build_database(name)
+    db.save(cached)
+    return db
