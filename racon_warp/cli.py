@@ -29,8 +29,7 @@ def _positive_int(text: str) -> int:
 def _quiet_warp() -> None:
     import warp as wp
 
-    wp.config.quiet = True
-    wp.config.verbose = False
+    wp.config.log_level = wp.LOG_WARNING
 
 
 def _progress(total: int, desc: str, enabled: bool):

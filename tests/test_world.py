@@ -1,0 +1,93 @@
+"""The batched character world (CPU; the CUDA variants run where a GPU is present)."""
+
+import numpy as np
+import pytest
+import torch
+
+from racon_warp import quat
+from racon_warp.character.kinematics import forward_kinematics_numpy
+from racon_warp.sim import CharacterWorld, WorldConfig
+
+from .conftest import CUDA, DEVICES
+
+
+@pytest.fixture(scope="module")
+def world4():
+    return CharacterWorld(WorldConfig(num_envs=4))
+
+
+def test_pd_holds_rest_pose_for_4_s(world4):
+    w = world4
+    ids = torch.arange(4)
+    w.reset(ids, *w.rest_pose(4))
+    start = w.root_pos[:, 2].clone()
+    for _ in range(120):  # 4 s at 30 Hz
+        w.step()
+        assert not w.terminated.any()
+    assert torch.all(torch.abs(w.root_pos[:, 2] - start) < 0.05)
+
+
+def test_zero_gains_fall_and_terminate():
+    w = CharacterWorld(WorldConfig(num_envs=2, pd_gain_scale=0.0))
+    w.reset(torch.arange(2), *w.rest_pose(2))
+    fired = False
+    for _ in range(90):
+        w.step()
+        fired = fired or bool(w.terminated.all())
+    assert fired
+    assert float(w.root_pos[:, 2].max()) < 0.6
+
+
+def test_masked_reset_leaves_other_worlds_untouched(world4):
+    w = world4
+    skel = w.skeleton
+    w.reset(torch.arange(4), *w.rest_pose(4))
+    for _ in range(5):
+        w.step()
+    before_q = w.dof_pos.clone()
+    before_body = w.body_pos.clone()
+    rng = np.random.default_rng(4)
+    ids = torch.tensor([1, 3])
+    dofs = rng.uniform(0.5 * skel.dof_lower, 0.5 * skel.dof_upper, size=(2, skel.num_dofs))
+    root_pos = np.array([[1.0, 2.0, 1.0], [-1.0, 0.5, 1.2]])
+    root_rot = quat.normalize(rng.normal(size=(2, 4)))
+    w.reset(ids, torch.tensor(root_pos), torch.tensor(root_rot), torch.tensor(dofs))
+    for i in (0, 2):
+        assert torch.equal(w.dof_pos[i], before_q[i])
+        assert torch.equal(w.body_pos[i], before_body[i])
+    ref_pos, _ = forward_kinematics_numpy(skel, root_pos, root_rot, dofs)
+    np.testing.assert_allclose(w.body_pos[[1, 3]].numpy(), ref_pos, atol=1e-4)
+
+
+def test_views_are_zero_copy(world4):
+    import warp as wp
+
+    w = world4
+    assert w.root_pos.data_ptr() == wp.to_torch(w.state_0.joint_q).data_ptr()
+    w.step()
+    assert w.root_pos.data_ptr() == wp.to_torch(w.state_0.joint_q).data_ptr()
+
+
+@pytest.mark.parametrize("bad", [dict(num_envs=0), dict(num_envs=-3), dict(solver="bullet"), dict(substeps=0)])
+def test_config_rejects_bad_values(bad):
+    with pytest.raises(ValueError, match="WorldConfig"):
+        WorldConfig(**bad)
+
+
+def test_reset_checks_shapes(world4):
+    with pytest.raises(ValueError, match=r"dof_pos must have shape \(2, 28\)"):
+        world4.reset(torch.tensor([0, 1]), torch.zeros(2, 3), torch.zeros(2, 4), torch.zeros(2, 27))
+
+
+@CUDA
+def test_cuda_graph_matches_eager():
+    worlds = [CharacterWorld(WorldConfig(num_envs=8, device="cuda:0", capture_graph=g)) for g in (True, False)]
+    assert worlds[0].graph is not None and worlds[1].graph is None
+    gen = torch.Generator(device="cuda:0").manual_seed(0)
+    targets = [0.3 * torch.randn(8, 28, generator=gen, device="cuda:0") for _ in range(30)]
+    for w in worlds:
+        w.reset(torch.arange(8, device="cuda:0"), *w.rest_pose(8))
+        for t in targets:
+            w.targets.copy_(t)
+            w.step()
+    torch.testing.assert_close(worlds[0].body_pos, worlds[1].body_pos, atol=1e-4, rtol=0)
