@@ -1,0 +1,5 @@
+"""Retrieval: batched exact nearest-clip search over motion-database keys."""
+
+from .knn import METRICS, NearestClip, RetrievalFault, nearest_clip, nearest_clip_numpy, topk_clips
+
+__all__ = ["METRICS", "NearestClip", "RetrievalFault", "nearest_clip", "nearest_clip_numpy", "topk_clips"]
