@@ -65,6 +65,25 @@ def cmd_bench_sim(args) -> int:
     return 0
 
 
+def cmd_bench_knn(args) -> int:
+    from .retrieval.bench import bench_knn
+    from .sim.world import resolve_device
+
+    resolve_device(args.device)
+    r = bench_knn(args.num_queries, args.num_keys, args.dim, device=args.device, seed=args.seed)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    frac = f"{100 * r['fraction_of_fp32_peak']:.1f} % of FP32 peak" if r["fraction_of_fp32_peak"] else "peak unknown"
+    print(
+        f"{r['device_name']} ({r['device']}): N={r['num_queries']} queries, M={r['num_keys']} keys, D={r['dim']}\n"
+        f"  warp  : {r['warp_ms']:.3f} ms/batch, {r['queries_per_s']:,.0f} queries/s, {r['warp_gflops']:.1f} GFLOP/s ({frac})\n"
+        f"  torch : {r['torch_ms']:.3f} ms/batch (matmul + argmin)\n"
+        f"  agreement with the reference argmin: {100 * r['agree']:.2f} %"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .sim.world import SOLVERS
 
@@ -98,6 +117,20 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=0, help="seed of the random targets")
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     sim.set_defaults(func=cmd_bench_sim)
+
+    knn = bench_sub.add_parser(
+        "knn",
+        help="nearest-clip retrieval: our kernel against torch and numpy",
+        description="Exact nearest-neighbour search of N weighted queries over M keys of D features, on random data.",
+        formatter_class=_Formatter,
+    )
+    knn.add_argument("--device", default="cpu", help="Warp device")
+    knn.add_argument("--num-queries", type=_positive_int, default=4096, help="queries N (one per environment)")
+    knn.add_argument("--num-keys", type=_positive_int, default=50_000, help="database keys M")
+    knn.add_argument("--dim", type=_positive_int, default=32, help="features D")
+    knn.add_argument("--seed", type=int, default=0)
+    knn.add_argument("--json", action="store_true", help="print one JSON object")
+    knn.set_defaults(func=cmd_bench_knn)
 
     from .motion.cli import add_db_parser
 
