@@ -3,3 +3,7 @@
 from .knn import METRICS, NearestClip, RetrievalFault, nearest_clip, nearest_clip_numpy, topk_clips
 
 __all__ = ["METRICS", "NearestClip", "RetrievalFault", "nearest_clip", "nearest_clip_numpy", "topk_clips"]
+
+from .env import RetrievalEnv  # noqa: E402
+
+__all__ += ["RetrievalEnv"]

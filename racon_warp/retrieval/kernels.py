@@ -17,6 +17,18 @@ FAULT_EMPTY_DATABASE = wp.constant(1)
 """Flag bit: a query's database range was empty (its result is -1)."""
 
 
+WEIGHT_MIN = wp.constant(1.0e-3)
+WEIGHT_MAX = wp.constant(1.0e3)
+
+
+@wp.func
+def clamp_weight(w: float):
+    """Policy weights are clamped to [1e-3, 1e3]; NaN becomes 1e-3 (never a silent wrong index)."""
+    if wp.isnan(w):
+        return WEIGHT_MIN
+    return wp.clamp(w, WEIGHT_MIN, WEIGHT_MAX)
+
+
 @wp.kernel
 def weight_query_kernel(
     # in
@@ -30,6 +42,27 @@ def weight_query_kernel(
 
 
 @wp.kernel
+def normalize_query_kernel(
+    # in
+    query: wp.array2d[float],  # (num_queries, feat_dim) raw features
+    weights: wp.array2d[float],  # (num_queries, feat_dim) policy weights, clamped here
+    mean: wp.array[float],  # (feat_dim,)
+    inv_std: wp.array[float],  # (feat_dim,)
+    metric: int,
+    # out
+    normalized: wp.array2d[float],  # (num_queries, feat_dim) (q - mean) / std, times w for METRIC_LITERAL
+    clamped: wp.array2d[float],  # (num_queries, feat_dim) clamped weights
+):
+    i, d = wp.tid()
+    w = clamp_weight(weights[i, d])
+    clamped[i, d] = w
+    x = (query[i, d] - mean[d]) * inv_std[d]
+    if metric == METRIC_LITERAL:
+        x = w * x
+    normalized[i, d] = x
+
+
+@wp.kernel
 def nearest_clip_kernel(
     # in
     query: wp.array2d[float],  # (num_queries, feat_dim): Q for METRIC_LITERAL, q for METRIC_WEIGHTED
@@ -39,12 +72,16 @@ def nearest_clip_kernel(
     db_start: wp.array[wp.int32],  # (num_databases,) first key of each database
     db_count: wp.array[wp.int32],  # (num_databases,) keys in each database
     metric: int,
+    active: wp.array[wp.int32],  # (num_queries,) 0 = skip this query (its outputs stay), or empty = all
     # out
     best: wp.array[wp.int32],  # (num_queries,) global key index of the nearest key, -1 if none
     best_dist: wp.array[wp.float64],  # (num_queries,) its squared distance
     faults: wp.array[wp.int32],  # (1,) FAULT_* bits
 ):
     i = wp.tid()
+    if active.shape[0] > 0:
+        if active[i] == 0:
+            return
     db = query_db[i]
     start = db_start[db]
     count = db_count[db]
@@ -110,3 +147,116 @@ def topk_clips_kernel(
                 s -= 1
             top[i, s] = j
             top_dist[i, s] = acc
+
+
+@wp.func
+def yaw_of(q: wp.quat):
+    """Heading angle [rad] about +z of the rotated +x axis."""
+    f = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+    return wp.atan2(f[1], f[0])
+
+
+@wp.kernel
+def stitch_kernel(
+    # in
+    retrieve: wp.array[wp.int32],  # (num_envs,) 1 = a retrieval happened this step
+    best_key: wp.array[wp.int32],  # (num_envs,) global key index found
+    char_root_pos: wp.array[wp.vec3],  # (num_envs,) [m], world
+    char_root_rot: wp.array[wp.quat],  # (num_envs,) xyzw
+    clip_start: wp.array[wp.int32],  # (num_keys,) first frame of each clip (global frame index)
+    frame_root_pos: wp.array[wp.vec3],  # (num_frames,) [m], database frame
+    frame_root_rot: wp.array[wp.quat],  # (num_frames,)
+    # in/out
+    env_clip: wp.array[wp.int32],  # (num_envs,) current clip (global key index)
+    env_phase: wp.array[wp.int32],  # (num_envs,) frame within the clip
+    align_yaw: wp.array[wp.quat],  # (num_envs,) rotation about z, database -> world
+    align_offset: wp.array[wp.vec3],  # (num_envs,) [m]: world = yaw * (p - origin) + offset
+    align_origin: wp.array[wp.vec3],  # (num_envs,) [m]: clip's first-frame root, z zeroed
+):
+    i = wp.tid()
+    if retrieve[i] == 0:
+        return
+    k = best_key[i]
+    f0 = clip_start[k]
+    env_clip[i] = k
+    env_phase[i] = 0
+    dyaw = yaw_of(char_root_rot[i]) - yaw_of(frame_root_rot[f0])
+    align_yaw[i] = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), dyaw)
+    p0 = frame_root_pos[f0]
+    c = char_root_pos[i]
+    align_origin[i] = wp.vec3(p0[0], p0[1], 0.0)
+    align_offset[i] = wp.vec3(c[0], c[1], 0.0)
+
+
+@wp.kernel
+def reference_frames_kernel(
+    # in
+    env_clip: wp.array[wp.int32],  # (num_envs,)
+    env_phase: wp.array[wp.int32],  # (num_envs,)
+    align_yaw: wp.array[wp.quat],  # (num_envs,)
+    align_offset: wp.array[wp.vec3],  # (num_envs,)
+    align_origin: wp.array[wp.vec3],  # (num_envs,)
+    clip_start: wp.array[wp.int32],  # (num_keys,)
+    frame_root_pos: wp.array[wp.vec3],  # (num_frames,)
+    frame_root_rot: wp.array[wp.quat],  # (num_frames,)
+    frame_root_lin_vel: wp.array[wp.vec3],  # (num_frames,)
+    frame_root_ang_vel: wp.array[wp.vec3],  # (num_frames,)
+    frame_dofs: wp.array2d[float],  # (num_frames, num_dofs)
+    frame_body_pos: wp.array2d[wp.vec3],  # (num_frames, num_bodies)
+    frame_body_rot: wp.array2d[wp.quat],  # (num_frames, num_bodies)
+    # out: leading dim 3 = frame offsets 0 (s_retr(t)), 1 (s_retr(t+1)), 2 (s~(t+2))
+    ref_root_pos: wp.array2d[wp.vec3],  # (3, num_envs) [m], world
+    ref_root_rot: wp.array2d[wp.quat],  # (3, num_envs)
+    ref_root_lin_vel: wp.array2d[wp.vec3],  # (3, num_envs) [m/s]
+    ref_root_ang_vel: wp.array2d[wp.vec3],  # (3, num_envs) [rad/s]
+    ref_dofs: wp.array3d[float],  # (3, num_envs, num_dofs)
+    ref_body_pos: wp.array3d[wp.vec3],  # (3, num_envs, num_bodies)
+    ref_body_rot: wp.array3d[wp.quat],  # (3, num_envs, num_bodies)
+):
+    o, i = wp.tid()
+    f = clip_start[env_clip[i]] + env_phase[i] + o
+    q = align_yaw[i]
+    origin = align_origin[i]
+    offset = align_offset[i]
+    ref_root_pos[o, i] = wp.quat_rotate(q, frame_root_pos[f] - origin) + offset
+    ref_root_rot[o, i] = q * frame_root_rot[f]
+    ref_root_lin_vel[o, i] = wp.quat_rotate(q, frame_root_lin_vel[f])
+    ref_root_ang_vel[o, i] = wp.quat_rotate(q, frame_root_ang_vel[f])
+    for d in range(frame_dofs.shape[1]):
+        ref_dofs[o, i, d] = frame_dofs[f, d]
+    for b in range(frame_body_pos.shape[1]):
+        ref_body_pos[o, i, b] = wp.quat_rotate(q, frame_body_pos[f, b] - origin) + offset
+        ref_body_rot[o, i, b] = q * frame_body_rot[f, b]
+
+
+@wp.kernel
+def advance_kernel(
+    # in
+    clip_frames: int,  # frames per clip (the pointer may reach clip_frames - 2)
+    goal_changed: wp.array[wp.int32],  # (num_envs,)
+    flag: wp.array[wp.int32],  # (num_envs,) learned or user retrieval flag
+    # in/out
+    env_phase: wp.array[wp.int32],  # (num_envs,)
+    # out
+    needs_retrieval: wp.array[wp.int32],  # (num_envs,) 1 where the next step must retrieve
+):
+    i = wp.tid()
+    p = env_phase[i] + 1
+    env_phase[i] = wp.min(p, clip_frames - 2)
+    consumed = int(0)
+    if p >= clip_frames - 1:
+        consumed = 1
+    needs_retrieval[i] = wp.max(consumed, wp.max(goal_changed[i], flag[i]))
+
+
+@wp.kernel
+def apply_pending_database_kernel(
+    # in
+    active: wp.array[wp.int32],  # (num_envs,)
+    pending_db: wp.array[wp.int32],  # (num_envs,)
+    # out
+    env_db: wp.array[wp.int32],  # (num_envs,)
+):
+    i = wp.tid()
+    if active[i] != 0:
+        env_db[i] = pending_db[i]

@@ -67,10 +67,13 @@ class NearestClip:
         self.best = wp.empty(num_queries, dtype=wp.int32, device=self.device)
         self.best_dist = wp.empty(num_queries, dtype=wp.float64, device=self.device)
         self.faults = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self._all = wp.empty(0, dtype=wp.int32, device=self.device)
 
-    def search(self, queries, weights, keys, query_db, db_start, db_count) -> wp.array:
-        """Nearest key per query, int32 (num_queries,)."""
+    def search(self, queries, weights, keys, query_db, db_start, db_count, active=None) -> wp.array:
+        """Nearest key per query, int32 (num_queries,); only where ``active`` (int32) is non-zero."""
         validate(queries, weights, keys, query_db, db_start, db_count)
+        if active is None:
+            active = self._all
         query = queries
         if self.metric == METRICS["literal"]:
             wp.launch(kernels.weight_query_kernel, dim=queries.shape, inputs=[queries, weights], outputs=[self.weighted_query], device=self.device)
@@ -78,7 +81,7 @@ class NearestClip:
         wp.launch(
             kernels.nearest_clip_kernel,
             dim=queries.shape[0],
-            inputs=[query, weights, keys, query_db, db_start, db_count, self.metric],
+            inputs=[query, weights, keys, query_db, db_start, db_count, self.metric, active],
             outputs=[self.best, self.best_dist, self.faults],
             device=self.device,
         )

@@ -1,0 +1,217 @@
+"""The retrieval environment of RACon (paper section 2.1, Fig. 3).
+
+Every retrieval event, each of N characters forms a raw query q from its state and goal
+(:func:`racon_warp.motion.features.retrieval_features`, the function that built the keys), the
+retriever's weights reshape it (Q = w * q on normalised features by default), and the nearest key
+in that character's current database selects the next clip. The clip is stitched onto the
+character: rotated about z and shifted horizontally so its first frame has the character's yaw and
+horizontal position (its height is kept). Between events the reference steps along the clip.
+
+Reference views (torch, zero copy, world frame), each with a leading axis of 3 frame offsets:
+index 0 is s_retr(t) (the clip frame aligned with the character), 1 is s_retr(t+1) (what the
+controller tracks) and 2 is s~(t+2) (the discriminator's retrieval-augmented term):
+
+- ``ref_root_pos`` (3, N, 3) [m]; ``ref_root_rot`` (3, N, 4) xyzw
+- ``ref_root_lin_vel`` (3, N, 3) [m/s]; ``ref_root_ang_vel`` (3, N, 3) [rad/s]
+- ``ref_dofs`` (3, N, 28) [rad]; ``ref_body_pos`` (3, N, 15, 3) [m]; ``ref_body_rot`` (3, N, 15, 4)
+- ``clip`` (N,) global clip index, ``database`` (N,) database index, ``needs_retrieval`` (N,)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+import warp as wp
+
+from ..motion.database import MotionDatabase
+from . import kernels
+from .knn import METRICS
+
+log = logging.getLogger(__name__)
+
+
+class RetrievalEnv:
+    """Batched clip retrieval, stitching and stepping for ``num_envs`` characters."""
+
+    def __init__(self, databases: Mapping[str, MotionDatabase], num_envs: int, device: str = "cpu", metric: str = "literal"):
+        if not databases:
+            raise ValueError("RetrievalEnv needs at least one database")
+        if metric not in METRICS:
+            raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
+        if num_envs <= 0:
+            raise ValueError(f"num_envs must be > 0, got {num_envs}")
+        self.num_envs = num_envs
+        self.device = wp.get_device(device)
+        self.metric = METRICS[metric]
+        first = next(iter(databases.values()))
+        for name, db in databases.items():
+            if db.feature_names != first.feature_names or db.clip_frames != first.clip_frames:
+                raise ValueError(f"database {name!r} has feature layout {db.feature_names} / {db.clip_frames}-frame clips, unlike {first.name!r}")
+        self.clip_frames = first.clip_frames
+        self.feat_dim = first.key_dim
+        all_keys = np.concatenate([db.keys for db in databases.values()])
+        # Normalisation is fixed at construction so that weights learned on these databases keep
+        # their meaning when a plug-in database is added later.
+        self.key_mean = all_keys.mean(axis=0).astype(np.float32)
+        self.key_std = np.maximum(all_keys.std(axis=0), 1e-3).astype(np.float32)
+        self._databases: dict[str, MotionDatabase] = {}
+        for name, db in databases.items():
+            self._databases[name] = db
+        self._upload()
+
+        n, d, dev = num_envs, self.feat_dim, self.device
+        z = lambda shape, dtype=wp.int32: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
+        self._env_db = z(n)
+        self._pending_db = z(n)
+        self._env_clip = z(n)
+        self._env_phase = z(n)
+        self._align_yaw = wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)).astype(np.float32), dtype=wp.quat, device=dev)
+        self._align_offset = z(n, wp.vec3)
+        self._align_origin = z(n, wp.vec3)
+        self._active = z(n)
+        self._needs = wp.array(np.ones(n, np.int32), dtype=wp.int32, device=dev)
+        self._no_flag = z(n)
+        self._query_n = z((n, d), float)
+        self._weights_c = z((n, d), float)
+        self._best = z(n)
+        self._best_dist = z(n, wp.float64)
+        self._faults = z(1)
+        nb, nd = first.body_pos.shape[1], first.dofs.shape[1]
+        self._ref_root_pos = z((3, n), wp.vec3)
+        self._ref_root_rot = z((3, n), wp.quat)
+        self._ref_root_lin_vel = z((3, n), wp.vec3)
+        self._ref_root_ang_vel = z((3, n), wp.vec3)
+        self._ref_dofs = z((3, n, nd), float)
+        self._ref_body_pos = z((3, n, nb), wp.vec3)
+        self._ref_body_rot = z((3, n, nb), wp.quat)
+        t = wp.to_torch
+        self.ref_root_pos, self.ref_root_rot = t(self._ref_root_pos), t(self._ref_root_rot)
+        self.ref_root_lin_vel, self.ref_root_ang_vel = t(self._ref_root_lin_vel), t(self._ref_root_ang_vel)
+        self.ref_dofs, self.ref_body_pos, self.ref_body_rot = t(self._ref_dofs), t(self._ref_body_pos), t(self._ref_body_rot)
+        self.clip, self.database, self.needs_retrieval = t(self._env_clip), t(self._env_db), t(self._needs)
+        self.phase = t(self._env_phase)
+
+    # -- database table -------------------------------------------------------------------
+    @property
+    def database_names(self) -> tuple[str, ...]:
+        return tuple(self._databases)
+
+    def _upload(self) -> None:
+        dbs = list(self._databases.values())
+        dev = self.device
+        key_counts = np.array([db.num_clips for db in dbs], np.int32)
+        frame_counts = np.array([db.num_frames for db in dbs])
+        self.db_key_start_np = np.concatenate([[0], np.cumsum(key_counts)[:-1]]).astype(np.int32)
+        frame_start = np.concatenate([[0], np.cumsum(frame_counts)[:-1]])
+        keys = (np.concatenate([db.keys for db in dbs]) - self.key_mean) / self.key_std
+        clip_start = np.concatenate([db.clip_start + s for db, s in zip(dbs, frame_start)]).astype(np.int32)
+        cat = lambda name: np.ascontiguousarray(np.concatenate([getattr(db, name) for db in dbs]).astype(np.float32))  # noqa: E731
+        self._keys = wp.array(keys.astype(np.float32), dtype=float, device=dev)
+        self._db_key_start = wp.array(self.db_key_start_np, dtype=wp.int32, device=dev)
+        self._db_key_count = wp.array(key_counts, dtype=wp.int32, device=dev)
+        self._clip_start = wp.array(clip_start, dtype=wp.int32, device=dev)
+        self._frame_root_pos = wp.array(cat("root_pos"), dtype=wp.vec3, device=dev)
+        self._frame_root_rot = wp.array(cat("root_rot"), dtype=wp.quat, device=dev)
+        self._frame_root_lin_vel = wp.array(cat("root_lin_vel"), dtype=wp.vec3, device=dev)
+        self._frame_root_ang_vel = wp.array(cat("root_ang_vel"), dtype=wp.vec3, device=dev)
+        self._frame_dofs = wp.array(cat("dofs"), dtype=float, device=dev)
+        self._frame_body_pos = wp.array(cat("body_pos"), dtype=wp.vec3, device=dev)
+        self._frame_body_rot = wp.array(cat("body_rot"), dtype=wp.quat, device=dev)
+        self._mean = wp.array(self.key_mean, dtype=float, device=dev)
+        self._inv_std = wp.array((1.0 / self.key_std).astype(np.float32), dtype=float, device=dev)
+        self.clip_labels = np.concatenate([db.clip_labels for db in dbs])
+        """Label of every clip in the table, by global clip index (host, for logging)."""
+        self.clip_database = np.repeat(np.arange(len(dbs)), key_counts)
+
+    def add_database(self, name: str, db: MotionDatabase) -> None:
+        """Load another (plug-in) database into the table. Re-uploads the table: capture graphs
+        again afterwards."""
+        if name in self._databases:
+            raise ValueError(f"database {name!r} is already loaded")
+        if db.feature_names != next(iter(self._databases.values())).feature_names:
+            raise ValueError(f"database {name!r} has another feature layout: {db.feature_names}")
+        self._databases[name] = db
+        self._upload()
+
+    def database_index(self, name_or_path: str | Path) -> int:
+        """Index of a loaded database; a ``.npz`` path not yet loaded is loaded as a plug-in."""
+        key = str(name_or_path)
+        if key in self._databases:
+            return self.database_names.index(key)
+        if key.endswith(".npz") or Path(key).is_file():
+            self.add_database(key, MotionDatabase.load(key))
+            return self.database_names.index(key)
+        raise KeyError(f"database {key!r} is not loaded ({', '.join(self.database_names)}) and is not a .npz path")
+
+    def switch_database(self, env_ids: torch.Tensor, name_or_path: str | Path) -> None:
+        """From their next retrieval on, environments ``env_ids`` search this database."""
+        index = self.database_index(name_or_path)
+        wp.to_torch(self._pending_db)[env_ids.to(device=wp.device_to_torch(self.device), dtype=torch.long)] = index
+
+    # -- events ---------------------------------------------------------------------------
+    def _wp(self, x: torch.Tensor, dtype, name: str, shape: tuple):
+        if tuple(x.shape) != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {tuple(x.shape)}")
+        return wp.from_torch(x.to(device=wp.device_to_torch(self.device), dtype=torch.float32 if dtype is not wp.int32 else torch.int32).contiguous(), dtype=dtype)
+
+    def retrieve(self, query: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor, root_pos: torch.Tensor, root_rot: torch.Tensor) -> None:
+        """Retrieve and stitch where ``mask`` (N,) is set.
+
+        query (N, D) raw features of the characters (same layout as the keys); weights (N, D)
+        from the retriever, clamped to [1e-3, 1e3] (NaN -> 1e-3); root_pos (N, 3) [m] and
+        root_rot (N, 4) xyzw of the characters, world frame. No host synchronisation.
+        """
+        n, d = self.num_envs, self.feat_dim
+        q = self._wp(query, wp.float32, "query", (n, d))
+        w = self._wp(weights, wp.float32, "weights", (n, d))
+        wp.copy(self._active, self._wp(mask, wp.int32, "mask", (n,)))
+        dev = self.device
+        wp.launch(kernels.apply_pending_database_kernel, dim=n, inputs=[self._active, self._pending_db], outputs=[self._env_db], device=dev)
+        wp.launch(kernels.normalize_query_kernel, dim=(n, d), inputs=[q, w, self._mean, self._inv_std, self.metric], outputs=[self._query_n, self._weights_c], device=dev)
+        wp.launch(
+            kernels.nearest_clip_kernel,
+            dim=n,
+            inputs=[self._query_n, self._weights_c, self._keys, self._env_db, self._db_key_start, self._db_key_count, self.metric, self._active],
+            outputs=[self._best, self._best_dist, self._faults],
+            device=dev,
+        )
+        wp.launch(
+            kernels.stitch_kernel,
+            dim=n,
+            inputs=[self._active, self._best, self._wp(root_pos, wp.vec3, "root_pos", (n, 3)), self._wp(root_rot, wp.quat, "root_rot", (n, 4)), self._clip_start, self._frame_root_pos, self._frame_root_rot],
+            outputs=[self._env_clip, self._env_phase, self._align_yaw, self._align_offset, self._align_origin],
+            device=dev,
+        )
+        self._reference_frames()
+
+    def step(self, goal_changed: torch.Tensor | None = None, flag: torch.Tensor | None = None) -> None:
+        """Advance every clip pointer one control step and refresh the reference views;
+        :attr:`needs_retrieval` marks the environments whose clip is consumed, whose goal
+        changed, or whose flag is set."""
+        n = self.num_envs
+        changed = self._no_flag if goal_changed is None else self._wp(goal_changed, wp.int32, "goal_changed", (n,))
+        flagged = self._no_flag if flag is None else self._wp(flag, wp.int32, "flag", (n,))
+        wp.launch(kernels.advance_kernel, dim=n, inputs=[self.clip_frames, changed, flagged], outputs=[self._env_phase, self._needs], device=self.device)
+        self._reference_frames()
+
+    def _reference_frames(self) -> None:
+        wp.launch(
+            kernels.reference_frames_kernel,
+            dim=(3, self.num_envs),
+            inputs=[
+                self._env_clip, self._env_phase, self._align_yaw, self._align_offset, self._align_origin, self._clip_start,
+                self._frame_root_pos, self._frame_root_rot, self._frame_root_lin_vel, self._frame_root_ang_vel,
+                self._frame_dofs, self._frame_body_pos, self._frame_body_rot,
+            ],  # fmt: skip
+            outputs=[self._ref_root_pos, self._ref_root_rot, self._ref_root_lin_vel, self._ref_root_ang_vel, self._ref_dofs, self._ref_body_pos, self._ref_body_rot],
+            device=self.device,
+        )
+
+    def clip_frame_range(self, env: int) -> tuple[int, int]:
+        """Host helper: global frame range [start, start + clip_frames] of env's clip (syncs)."""
+        start = int(self._clip_start.numpy()[int(self.clip[env])])
+        return start, start + self.clip_frames
