@@ -13,7 +13,7 @@ controller tracks) and 2 is s~(t+2) (the discriminator's retrieval-augmented ter
 
 - ``ref_root_pos`` (3, N, 3) [m]; ``ref_root_rot`` (3, N, 4) xyzw
 - ``ref_root_lin_vel`` (3, N, 3) [m/s]; ``ref_root_ang_vel`` (3, N, 3) [rad/s]
-- ``ref_dofs`` (3, N, 28) [rad]; ``ref_body_pos`` (3, N, 15, 3) [m]; ``ref_body_rot`` (3, N, 15, 4)
+- ``ref_dofs`` (3, N, 28) [rad]; ``ref_dof_vel`` (3, N, 28) [rad/s]; ``ref_body_pos`` (3, N, 15, 3) [m]; ``ref_body_rot`` (3, N, 15, 4)
 - ``clip`` (N,) global clip index, ``database`` (N,) database index, ``needs_retrieval`` (N,)
 """
 
@@ -86,12 +86,14 @@ class RetrievalEnv:
         self._ref_root_lin_vel = z((3, n), wp.vec3)
         self._ref_root_ang_vel = z((3, n), wp.vec3)
         self._ref_dofs = z((3, n, nd), float)
+        self._ref_dof_vel = z((3, n, nd), float)
         self._ref_body_pos = z((3, n, nb), wp.vec3)
         self._ref_body_rot = z((3, n, nb), wp.quat)
         t = wp.to_torch
         self.ref_root_pos, self.ref_root_rot = t(self._ref_root_pos), t(self._ref_root_rot)
         self.ref_root_lin_vel, self.ref_root_ang_vel = t(self._ref_root_lin_vel), t(self._ref_root_ang_vel)
-        self.ref_dofs, self.ref_body_pos, self.ref_body_rot = t(self._ref_dofs), t(self._ref_body_pos), t(self._ref_body_rot)
+        self.ref_dofs, self.ref_dof_vel = t(self._ref_dofs), t(self._ref_dof_vel)
+        self.ref_body_pos, self.ref_body_rot = t(self._ref_body_pos), t(self._ref_body_rot)
         self.clip, self.database, self.needs_retrieval = t(self._env_clip), t(self._env_db), t(self._needs)
         self.phase = t(self._env_phase)
 
@@ -119,6 +121,7 @@ class RetrievalEnv:
         self._frame_root_lin_vel = wp.array(cat("root_lin_vel"), dtype=wp.vec3, device=dev)
         self._frame_root_ang_vel = wp.array(cat("root_ang_vel"), dtype=wp.vec3, device=dev)
         self._frame_dofs = wp.array(cat("dofs"), dtype=float, device=dev)
+        self._frame_dof_vel = wp.array(cat("dof_vel"), dtype=float, device=dev)
         self._frame_body_pos = wp.array(cat("body_pos"), dtype=wp.vec3, device=dev)
         self._frame_body_rot = wp.array(cat("body_rot"), dtype=wp.quat, device=dev)
         self._mean = wp.array(self.key_mean, dtype=float, device=dev)
@@ -205,9 +208,12 @@ class RetrievalEnv:
             inputs=[
                 self._env_clip, self._env_phase, self._align_yaw, self._align_offset, self._align_origin, self._clip_start,
                 self._frame_root_pos, self._frame_root_rot, self._frame_root_lin_vel, self._frame_root_ang_vel,
-                self._frame_dofs, self._frame_body_pos, self._frame_body_rot,
+                self._frame_dofs, self._frame_dof_vel, self._frame_body_pos, self._frame_body_rot,
             ],  # fmt: skip
-            outputs=[self._ref_root_pos, self._ref_root_rot, self._ref_root_lin_vel, self._ref_root_ang_vel, self._ref_dofs, self._ref_body_pos, self._ref_body_rot],
+            outputs=[
+                self._ref_root_pos, self._ref_root_rot, self._ref_root_lin_vel, self._ref_root_ang_vel,
+                self._ref_dofs, self._ref_dof_vel, self._ref_body_pos, self._ref_body_rot,
+            ],  # fmt: skip
             device=self.device,
         )
 

@@ -202,6 +202,7 @@ def reference_frames_kernel(
     frame_root_lin_vel: wp.array[wp.vec3],  # (num_frames,)
     frame_root_ang_vel: wp.array[wp.vec3],  # (num_frames,)
     frame_dofs: wp.array2d[float],  # (num_frames, num_dofs)
+    frame_dof_vel: wp.array2d[float],  # (num_frames, num_dofs)
     frame_body_pos: wp.array2d[wp.vec3],  # (num_frames, num_bodies)
     frame_body_rot: wp.array2d[wp.quat],  # (num_frames, num_bodies)
     # out: leading dim 3 = frame offsets 0 (s_retr(t)), 1 (s_retr(t+1)), 2 (s~(t+2))
@@ -210,6 +211,7 @@ def reference_frames_kernel(
     ref_root_lin_vel: wp.array2d[wp.vec3],  # (3, num_envs) [m/s]
     ref_root_ang_vel: wp.array2d[wp.vec3],  # (3, num_envs) [rad/s]
     ref_dofs: wp.array3d[float],  # (3, num_envs, num_dofs)
+    ref_dof_vel: wp.array3d[float],  # (3, num_envs, num_dofs) [rad/s]
     ref_body_pos: wp.array3d[wp.vec3],  # (3, num_envs, num_bodies)
     ref_body_rot: wp.array3d[wp.quat],  # (3, num_envs, num_bodies)
 ):
@@ -224,6 +226,7 @@ def reference_frames_kernel(
     ref_root_ang_vel[o, i] = wp.quat_rotate(q, frame_root_ang_vel[f])
     for d in range(frame_dofs.shape[1]):
         ref_dofs[o, i, d] = frame_dofs[f, d]
+        ref_dof_vel[o, i, d] = frame_dof_vel[f, d]
     for b in range(frame_body_pos.shape[1]):
         ref_body_pos[o, i, b] = wp.quat_rotate(q, frame_body_pos[f, b] - origin) + offset
         ref_body_rot[o, i, b] = q * frame_body_rot[f, b]

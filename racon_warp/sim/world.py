@@ -147,6 +147,8 @@ class CharacterWorld:
         self._point_radius = wp.array(support[2], dtype=float, device=d)
         self._point_forbidden = wp.array(support[3], dtype=wp.int32, device=d)
         self._pelvis_com = wp.vec3(*pelvis_com)
+        self.pelvis_com = tuple(float(x) for x in pelvis_com)
+        """Pelvis centre of mass in the pelvis frame [m]: where :attr:`root_lin_vel` is measured."""
         self._terminated = wp.zeros(n, dtype=wp.int32, device=d)
         self._touch_mask = wp.zeros(n, dtype=wp.int32, device=d)
         self._reset_mask = wp.zeros(n, dtype=wp.int32, device=d)

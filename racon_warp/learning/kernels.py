@@ -1,0 +1,162 @@
+"""Warp kernels of the learning signals: state features, goal and reference rewards, prior.
+
+Every kernel works per environment and has a torch reference in
+:mod:`racon_warp.learning.reference` that the tests compare it with.
+"""
+
+import warp as wp
+
+NUM_KEY_BODIES = wp.constant(5)
+
+
+@wp.func
+def heading_inverse(q: wp.quat):
+    """Rotation about z that removes q's heading (yaw of the rotated +x axis)."""
+    f = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+    return wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), -wp.atan2(f[1], f[0]))
+
+
+@wp.kernel
+def state_features_kernel(
+    # in
+    root_pos: wp.array[wp.vec3],  # (N,) [m], world
+    root_rot: wp.array[wp.quat],  # (N,) xyzw
+    root_lin_vel: wp.array[wp.vec3],  # (N,) [m/s], world; the velocity of root_pos + com_offset
+    root_ang_vel: wp.array[wp.vec3],  # (N,) [rad/s], world
+    dofs: wp.array2d[float],  # (N, num_dofs) [rad]
+    dof_vel: wp.array2d[float],  # (N, num_dofs) [rad/s]
+    body_pos: wp.array2d[wp.vec3],  # (N, num_bodies) [m], world
+    key_bodies: wp.array[wp.int32],  # (5,)
+    com_offset: wp.vec3,  # [m] pelvis frame: where root_lin_vel is measured (zero: the origin)
+    # out
+    features: wp.array2d[float],  # (N, 13 + 2 num_dofs + 15), layout of features.STATE_LAYOUT
+):
+    i = wp.tid()
+    q = root_rot[i]
+    h = heading_inverse(q)
+    local = h * q
+    w = root_ang_vel[i]
+    v = root_lin_vel[i] - wp.cross(w, wp.quat_rotate(q, com_offset))
+    tangent = wp.quat_rotate(local, wp.vec3(1.0, 0.0, 0.0))
+    normal = wp.quat_rotate(local, wp.vec3(0.0, 0.0, 1.0))
+    vh = wp.quat_rotate(h, v)
+    wh = wp.quat_rotate(h, w)
+    features[i, 0] = root_pos[i][2]
+    for k in range(3):
+        features[i, 1 + k] = tangent[k]
+        features[i, 4 + k] = normal[k]
+        features[i, 7 + k] = vh[k]
+        features[i, 10 + k] = wh[k]
+    nd = dofs.shape[1]
+    for d in range(nd):
+        features[i, 13 + d] = dofs[i, d]
+        features[i, 13 + nd + d] = dof_vel[i, d]
+    base = 13 + 2 * nd
+    for k in range(NUM_KEY_BODIES):
+        p = wp.quat_rotate(h, body_pos[i, key_bodies[k]] - root_pos[i])
+        for c in range(3):
+            features[i, base + 3 * k + c] = p[c]
+
+
+@wp.func
+def goal_distance(v: wp.vec3, direction: wp.vec2, speed: float, w_cos: float, w_norm: float):
+    """Cosine dissimilarity of the horizontal velocity to the commanded direction plus the
+    difference of its norm to the commanded speed [m/s]; a near-zero command uses the norm alone."""
+    vx = v[0]
+    vy = v[1]
+    n = wp.sqrt(vx * vx + vy * vy)
+    cos_term = float(0.0)
+    if speed > 1.0e-3:
+        cos_term = 1.0 - (vx * direction[0] + vy * direction[1]) / wp.max(n, 1.0e-6)
+        if n < 1.0e-6:
+            cos_term = 1.0
+    return w_cos * cos_term + w_norm * wp.abs(n - speed)
+
+
+@wp.kernel
+def goal_reward_kernel(
+    # in
+    velocity: wp.array[wp.vec3],  # (N,) [m/s], world: character (r_g) or reference (r~_g)
+    command_dir: wp.array[wp.vec2],  # (N,) unit, world
+    command_speed: wp.array[float],  # (N,) [m/s]
+    w_cos: float,
+    w_norm: float,
+    # out
+    reward: wp.array[float],  # (N,) exp(-d) in (0, 1]
+):
+    i = wp.tid()
+    reward[i] = wp.exp(-goal_distance(velocity[i], command_dir[i], command_speed[i], w_cos, w_norm))
+
+
+@wp.struct
+class ReferenceRewardParams:
+    w_h: float
+    w_rrot: float
+    w_ravel: float
+    w_loc: float
+    k_h: float
+    k_rrot: float
+    k_ravel: float
+    k_loc: float
+
+
+@wp.kernel
+def reference_reward_kernel(
+    # in
+    root_pos: wp.array[wp.vec3],  # (N,) character [m], world
+    root_rot: wp.array[wp.quat],  # (N,)
+    root_ang_vel: wp.array[wp.vec3],  # (N,) [rad/s], world
+    body_pos: wp.array2d[wp.vec3],  # (N, num_bodies) [m], world
+    ref_root_pos: wp.array[wp.vec3],  # (N,) reference s_retr(t+1)
+    ref_root_rot: wp.array[wp.quat],  # (N,)
+    ref_root_ang_vel: wp.array[wp.vec3],  # (N,)
+    ref_body_pos: wp.array2d[wp.vec3],  # (N, num_bodies)
+    key_bodies: wp.array[wp.int32],  # (5,)
+    params: ReferenceRewardParams,
+    # out
+    r_h: wp.array[float],  # (N,) root height term
+    r_rrot: wp.array[float],  # (N,) yaw-independent root rotation term
+    r_ravel: wp.array[float],  # (N,) root angular velocity (root frame) term
+    r_loc: wp.array[float],  # (N,) end effectors relative to the root (root frame) term
+    r_ref: wp.array[float],  # (N,) weighted sum
+):
+    i = wp.tid()
+    q = root_rot[i]
+    qr = ref_root_rot[i]
+    dh = root_pos[i][2] - ref_root_pos[i][2]
+    # tilt without heading: compare heading-free rotations by their relative angle
+    a = heading_inverse(q) * q
+    b = heading_inverse(qr) * qr
+    rel = a * wp.quat_inverse(b)
+    ang = 2.0 * wp.atan2(wp.length(wp.vec3(rel[0], rel[1], rel[2])), wp.abs(rel[3]))
+    wl = wp.quat_rotate_inv(q, root_ang_vel[i]) - wp.quat_rotate_inv(qr, ref_root_ang_vel[i])
+    loc = float(0.0)
+    for k in range(NUM_KEY_BODIES):
+        b_id = key_bodies[k]
+        e = wp.quat_rotate_inv(q, body_pos[i, b_id] - root_pos[i]) - wp.quat_rotate_inv(qr, ref_body_pos[i, b_id] - ref_root_pos[i])
+        loc += wp.dot(e, e)
+    h = wp.exp(-params.k_h * dh * dh)
+    rr = wp.exp(-params.k_rrot * ang * ang)
+    rv = wp.exp(-params.k_ravel * wp.dot(wl, wl))
+    rl = wp.exp(-params.k_loc * loc)
+    r_h[i] = h
+    r_rrot[i] = rr
+    r_ravel[i] = rv
+    r_loc[i] = rl
+    r_ref[i] = params.w_h * h + params.w_rrot * rr + params.w_ravel * rv + params.w_loc * rl
+
+
+@wp.kernel
+def prior_reward_kernel(
+    # in
+    logits: wp.array[float],  # (N,) discriminator logits, D = sigmoid(logit)
+    alpha: float,
+    eps: float,
+    # out
+    reward: wp.array[float],  # (N,) -alpha log max(1 - D, eps)
+):
+    i = wp.tid()
+    x = logits[i]
+    # -log(1 - sigmoid(x)) = softplus(x), computed without the cancellation of 1 - D
+    softplus = wp.max(x, 0.0) + wp.log(1.0 + wp.exp(-wp.abs(x)))
+    reward[i] = alpha * wp.min(softplus, -wp.log(eps))

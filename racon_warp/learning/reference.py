@@ -1,0 +1,71 @@
+"""Torch references of the learning kernels (tests compare the Warp kernels against these)."""
+
+from __future__ import annotations
+
+import torch
+
+
+def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    u, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def quat_conj(q: torch.Tensor) -> torch.Tensor:
+    return torch.cat([-q[..., :3], q[..., 3:]], dim=-1)
+
+
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    ax, ay, az, aw = a.unbind(-1)
+    bx, by, bz, bw = b.unbind(-1)
+    return torch.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], -1)
+
+
+def heading_inverse(q: torch.Tensor) -> torch.Tensor:
+    f = quat_rotate(q, torch.tensor([1.0, 0, 0], dtype=q.dtype).expand(q.shape[:-1] + (3,)))
+    half = -0.5 * torch.atan2(f[..., 1], f[..., 0])
+    z = torch.zeros_like(half)
+    return torch.stack([z, z, torch.sin(half), torch.cos(half)], -1)
+
+
+def state_features(root_pos, root_rot, root_lin_vel, root_ang_vel, dofs, dof_vel, body_pos, key_bodies, com_offset=(0.0, 0.0, 0.0)):
+    h = heading_inverse(root_rot)
+    local = quat_mul(h, root_rot)
+    com = torch.tensor(com_offset, dtype=root_pos.dtype).expand_as(root_pos)
+    v = root_lin_vel - torch.cross(root_ang_vel, quat_rotate(root_rot, com), dim=-1)
+    ex = torch.tensor([1.0, 0, 0], dtype=root_pos.dtype).expand_as(root_pos)
+    ez = torch.tensor([0, 0, 1.0], dtype=root_pos.dtype).expand_as(root_pos)
+    rel = body_pos[:, key_bodies] - root_pos[:, None]
+    keys = quat_rotate(h[:, None].expand(rel.shape[:-1] + (4,)), rel).reshape(len(root_pos), -1)
+    return torch.cat([root_pos[:, 2:3], quat_rotate(local, ex), quat_rotate(local, ez), quat_rotate(h, v), quat_rotate(h, root_ang_vel), dofs, dof_vel, keys], -1)
+
+
+def goal_reward(velocity, command_dir, command_speed, w_cos=1.0, w_norm=1.0):
+    n = torch.linalg.norm(velocity[:, :2], dim=1)
+    cos = (velocity[:, :2] * command_dir).sum(1) / n.clamp_min(1e-6)
+    cos_term = torch.where(n < 1e-6, torch.ones_like(n), 1.0 - cos)
+    cos_term = torch.where(command_speed > 1e-3, cos_term, torch.zeros_like(n))
+    return torch.exp(-(w_cos * cos_term + w_norm * (n - command_speed).abs()))
+
+
+def reference_reward(root_pos, root_rot, root_ang_vel, body_pos, ref_root_pos, ref_root_rot, ref_root_ang_vel, ref_body_pos, key_bodies, c):
+    a = quat_mul(heading_inverse(root_rot), root_rot)
+    b = quat_mul(heading_inverse(ref_root_rot), ref_root_rot)
+    rel = quat_mul(a, quat_conj(b))
+    ang = 2.0 * torch.atan2(torch.linalg.norm(rel[:, :3], dim=1), rel[:, 3].abs())
+    wl = quat_rotate(quat_conj(root_rot), root_ang_vel) - quat_rotate(quat_conj(ref_root_rot), ref_root_ang_vel)
+
+    def local(q, p, bp):
+        rel = bp[:, key_bodies] - p[:, None]
+        return quat_rotate(quat_conj(q)[:, None].expand(rel.shape[:-1] + (4,)), rel)
+
+    loc = ((local(root_rot, root_pos, body_pos) - local(ref_root_rot, ref_root_pos, ref_body_pos)) ** 2).sum((1, 2))
+    h = torch.exp(-c.k_h * (root_pos[:, 2] - ref_root_pos[:, 2]) ** 2)
+    rr = torch.exp(-c.k_rrot * ang**2)
+    rv = torch.exp(-c.k_ravel * (wl**2).sum(1))
+    rl = torch.exp(-c.k_loc * loc)
+    return h, rr, rv, rl, c.w_h * h + c.w_rrot * rr + c.w_ravel * rv + c.w_loc * rl
+
+
+def prior_reward(logits, alpha=1.0, eps=1e-4):
+    return -alpha * torch.log(torch.clamp(1.0 - torch.sigmoid(logits), min=eps))

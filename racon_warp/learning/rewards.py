@@ -1,0 +1,128 @@
+"""Reward terms of RACon (paper section 2), each a Warp kernel over the batch, logged apart.
+
+- goal: r_g = exp(-d(g, q_t)) on the character's horizontal root velocity; r~_g the same on the
+  retrieved reference's velocity. d = w_cos (1 - cos(v, g_dir)) + w_norm | |v| - g_speed | [m/s].
+- reference: r_ref = w_h r_h + w_rrot r_rrot + w_ravel r_ravel + w_loc r_loc, each exp(-k err^2):
+  root height [m], heading-free root rotation angle [rad], root angular velocity in the root
+  frame [rad/s], key bodies relative to the root in the root frame [m] (errors summed).
+- prior: r_prior = -alpha log max(1 - D, eps), D = sigmoid(discriminator logit).
+- controller: r = w_g r_g + w_ref r_ref + w_prior r_prior; retriever: r_retr = w~_g r~_g + w_prior r_prior.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import warp as wp
+
+from ..character import load_skeleton
+from . import kernels
+
+
+@dataclass(frozen=True, kw_only=True)
+class RewardConfig:
+    """Weights and scales of every reward term (the paper gives none; these are ours)."""
+
+    w_g: float = 0.5
+    """Controller goal weight."""
+    w_ref: float = 0.5
+    """Controller reference weight."""
+    w_prior: float = 0.5
+    """Prior weight (both policies)."""
+    w_g_retr: float = 1.0
+    """Retriever goal weight (w~_g)."""
+    goal_w_cos: float = 1.0
+    """Weight of the cosine dissimilarity in d."""
+    goal_w_norm: float = 1.0
+    """Weight of the speed difference [1/(m/s)] in d."""
+    w_h: float = 0.15
+    w_rrot: float = 0.25
+    w_ravel: float = 0.1
+    w_loc: float = 0.5
+    """Reference sub-weights; they sum to 1 so perfect tracking gives r_ref = 1."""
+    k_h: float = 100.0
+    """Root height scale [1/m^2]: 10 cm error gives exp(-1)."""
+    k_rrot: float = 4.0
+    """Root rotation scale [1/rad^2]: 0.5 rad gives exp(-1)."""
+    k_ravel: float = 0.1
+    """Root angular velocity scale [s^2/rad^2]."""
+    k_loc: float = 10.0
+    """Key-body position scale [1/m^2], on the sum over the five key bodies."""
+    prior_alpha: float = 1.0
+    """alpha of r_prior."""
+    prior_eps: float = 1e-4
+    """epsilon of r_prior."""
+
+    def __post_init__(self):
+        for name in ("k_h", "k_rrot", "k_ravel", "k_loc", "prior_alpha", "prior_eps"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"RewardConfig.{name} must be > 0, got {getattr(self, name)}")
+        total = self.w_h + self.w_rrot + self.w_ravel + self.w_loc
+        if abs(total - 1.0) > 1e-6:
+            raise ValueError(f"RewardConfig reference sub-weights must sum to 1, got {total}")
+
+    def reference_params(self) -> kernels.ReferenceRewardParams:
+        p = kernels.ReferenceRewardParams()
+        for name in ("w_h", "w_rrot", "w_ravel", "w_loc", "k_h", "k_rrot", "k_ravel", "k_loc"):
+            setattr(p, name, getattr(self, name))
+        return p
+
+
+class Rewards:
+    """Reusable reward buffers for N environments; every term is a torch view."""
+
+    TERMS = ("r_g", "r_g_retr", "r_h", "r_rrot", "r_ravel", "r_loc", "r_ref", "r_prior")
+
+    def __init__(self, num_envs: int, config: RewardConfig | None = None, device=None):
+        self.config = config or RewardConfig()
+        self.device = wp.get_device(device)
+        self._terms = {t: wp.zeros(num_envs, dtype=float, device=self.device) for t in self.TERMS}
+        self.terms = {t: wp.to_torch(a) for t, a in self._terms.items()}
+        """Per-term rewards (num_envs,) as torch views, for logging."""
+        self._params = self.config.reference_params()
+        self._key_bodies = wp.array(load_skeleton().key_body_ids, dtype=wp.int32, device=self.device)
+
+    def goal(self, velocity: torch.Tensor, command_dir: torch.Tensor, command_speed: torch.Tensor, term: str = "r_g") -> torch.Tensor:
+        """velocity (N, 3) [m/s] world; command_dir (N, 2) unit world; command_speed (N,) [m/s]."""
+        c = self.config
+        wp.launch(
+            kernels.goal_reward_kernel,
+            dim=len(command_speed),
+            inputs=[wp.from_torch(velocity, dtype=wp.vec3), wp.from_torch(command_dir, dtype=wp.vec2), wp.from_torch(command_speed), c.goal_w_cos, c.goal_w_norm],
+            outputs=[self._terms[term]],
+            device=self.device,
+        )
+        return self.terms[term]
+
+    def reference(self, root_pos, root_rot, root_ang_vel, body_pos, ref_root_pos, ref_root_rot, ref_root_ang_vel, ref_body_pos) -> torch.Tensor:
+        """r_ref of the character against the reference s_retr(t+1) (shapes as the world views)."""
+        f = wp.from_torch
+        wp.launch(
+            kernels.reference_reward_kernel,
+            dim=root_pos.shape[0],
+            inputs=[
+                f(root_pos, dtype=wp.vec3), f(root_rot, dtype=wp.quat), f(root_ang_vel, dtype=wp.vec3), f(body_pos, dtype=wp.vec3),
+                f(ref_root_pos, dtype=wp.vec3), f(ref_root_rot, dtype=wp.quat), f(ref_root_ang_vel, dtype=wp.vec3), f(ref_body_pos, dtype=wp.vec3),
+                self._key_bodies, self._params,
+            ],  # fmt: skip
+            outputs=[self._terms[t] for t in ("r_h", "r_rrot", "r_ravel", "r_loc", "r_ref")],
+            device=self.device,
+        )
+        return self.terms["r_ref"]
+
+    def prior(self, logits: torch.Tensor) -> torch.Tensor:
+        """r_prior from discriminator logits (N,)."""
+        c = self.config
+        wp.launch(kernels.prior_reward_kernel, dim=logits.shape[0], inputs=[wp.from_torch(logits.detach().contiguous()), c.prior_alpha, c.prior_eps], outputs=[self._terms["r_prior"]], device=self.device)
+        return self.terms["r_prior"]
+
+    def controller(self) -> torch.Tensor:
+        c = self.config
+        t = self.terms
+        return c.w_g * t["r_g"] + c.w_ref * t["r_ref"] + c.w_prior * t["r_prior"]
+
+    def retriever(self) -> torch.Tensor:
+        c = self.config
+        t = self.terms
+        return c.w_g_retr * t["r_g_retr"] + c.w_prior * t["r_prior"]

@@ -1,0 +1,44 @@
+"""Features through the simulated-character path equal features computed from the clip."""
+
+import numpy as np
+import torch
+
+from racon_warp.learning.features import StateFeatures, database_frames
+from racon_warp.motion import load_motion
+from racon_warp.motion.database import MotionDatabase
+from racon_warp.retrieval import RetrievalEnv
+from racon_warp.sim import CharacterWorld, WorldConfig
+
+from .conftest import motion_file
+
+
+def test_sim_path_equals_clip_path():
+    walk = load_motion(motion_file("deepmimic/humanoid3d_run.txt")).resampled(30).ground_aligned()
+    db = MotionDatabase.build("run", [walk])
+    n = 6
+    frames = np.linspace(0, db.num_frames - 1, n).astype(int)
+    demo = {k: v[frames] for k, v in database_frames(db, "cpu").items()}
+    world = CharacterWorld(WorldConfig(num_envs=n))
+    world.reset(torch.arange(n), demo["root_pos"], demo["root_rot"], demo["dofs"], demo["root_lin_vel"], demo["root_ang_vel"], demo["dof_vel"])
+    sim = StateFeatures(n).from_world(world).clone()
+    direct = StateFeatures(n).from_frames(demo).clone()
+    torch.testing.assert_close(sim, direct, atol=1e-4, rtol=0)
+
+
+def test_reference_path_equals_clip_path():
+    walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()
+    db = MotionDatabase.build("walk", [walk])
+    n = 4
+    env = RetrievalEnv({"walk": db}, n)
+    # characters standing exactly where the clips start: stitching is then the identity
+    clips = np.array([0, 3, 7, 11])
+    start = db.clip_start[clips]
+    root_pos = torch.tensor(db.root_pos[start])
+    root_rot = torch.tensor(db.root_rot[start])
+    env.retrieve(torch.tensor(db.keys[clips]), torch.ones(n, db.key_dim), torch.ones(n, dtype=torch.int32), root_pos, root_rot)
+    assert np.array_equal(env.clip.numpy(), clips)
+    feats = StateFeatures(n)
+    for offset in (1, 2):
+        demo = {k: v[start + offset] for k, v in database_frames(db, "cpu").items()}
+        want = StateFeatures(n).from_frames(demo).clone()
+        torch.testing.assert_close(feats.from_reference(env, offset).clone(), want, atol=1e-4, rtol=0)
