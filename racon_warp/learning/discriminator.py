@@ -1,0 +1,202 @@
+"""The retrieval-augmented discriminator (paper section 2.3) and its plain AMP variant.
+
+A sample is ``history`` consecutive state-feature vectors concatenated: for RACon's
+discriminator (``history=3``) demonstration samples are real (s_t, s_t+1, s_t+2) and policy
+samples are (s_t, s_t+1, s~_t+2) with the retrieved s~_t+2; the AMP variant uses (s_t, s_t+1)
+(``history=2``). Loss: binary cross-entropy on logits (demo -> 1, policy -> 0; eq. 5), or the
+least-squares form; gradient penalty (w_gp / 2) E_demo ||d logit / d x||^2 on normalised demo
+inputs. The prior reward -alpha log max(1 - D, eps) is computed by
+:meth:`racon_warp.learning.rewards.Rewards.prior` from :meth:`Discriminator.forward`'s logits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from rsl_rl.modules import MLP, EmpiricalNormalization
+from torch import nn
+
+from .features import StateFeatures, database_frames
+
+
+@dataclass(frozen=True, kw_only=True)
+class DiscriminatorConfig:
+    hidden_dims: tuple[int, ...] = (1024, 512)
+    """MLP hidden sizes (the paper's [1024, 512])."""
+    activation: str = "relu"
+    history: int = 3
+    """States per sample: 3 = RACon's (s_t, s_t+1, s~_t+2); 2 = AMP's (s_t, s_t+1)."""
+    loss: str = "bce"
+    """``bce`` (eq. 5) or ``lsq`` (least squares on logits, targets +1 / -1)."""
+    w_gp: float = 5.0
+    """Gradient-penalty weight."""
+    learning_rate: float = 5e-5
+    """Adam step size (the paper's 5e-5)."""
+    batch_size: int = 512
+    """Demo and policy samples per update step (each)."""
+    replay_size: int = 200_000
+    """Policy samples kept in the replay buffer."""
+
+    def __post_init__(self):
+        if self.history < 2:
+            raise ValueError(f"DiscriminatorConfig.history must be >= 2, got {self.history}")
+        if self.loss not in ("bce", "lsq"):
+            raise ValueError(f"DiscriminatorConfig.loss must be 'bce' or 'lsq', got {self.loss!r}")
+        if self.w_gp < 0:
+            raise ValueError(f"DiscriminatorConfig.w_gp must be >= 0, got {self.w_gp}")
+
+
+AMP_CONFIG = DiscriminatorConfig(history=2)
+"""The plain AMP discriminator on (s_t, s_t+1), for the AMP baseline and the w/o RA-GAIL ablation."""
+
+
+class Discriminator(nn.Module):
+    """Normalised MLP: (B, history * state_dim) -> logits (B,)."""
+
+    def __init__(self, state_dim: int, config: DiscriminatorConfig = DiscriminatorConfig()):
+        super().__init__()
+        self.config = config
+        self.state_dim = state_dim
+        self.input_dim = state_dim * config.history
+        self.normalizer = EmpiricalNormalization(self.input_dim)
+        self.mlp = MLP(self.input_dim, 1, list(config.hidden_dims), activation=config.activation)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[-1] != self.input_dim:
+            raise ValueError(f"discriminator input must have {self.input_dim} features ({self.config.history} x {self.state_dim}), got {x.shape[-1]}")
+        return self.mlp(self.normalizer(x)).squeeze(-1)
+
+    def logits_normalized(self, x_normalized: torch.Tensor) -> torch.Tensor:
+        return self.mlp(x_normalized).squeeze(-1)
+
+
+class ReplayBuffer:
+    """Ring buffer of policy samples on one device."""
+
+    def __init__(self, capacity: int, dim: int, device):
+        self.data = torch.zeros(capacity, dim, device=device)
+        self.capacity = capacity
+        self.size = 0
+        self.head = 0
+
+    def push(self, x: torch.Tensor) -> None:
+        n = min(len(x), self.capacity)
+        x = x[-n:]
+        idx = (self.head + torch.arange(n, device=x.device)) % self.capacity
+        self.data[idx] = x.detach()
+        self.head = (self.head + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        if self.size == 0:
+            raise RuntimeError("the replay buffer is empty: push policy samples first")
+        idx = torch.randint(0, self.size, (n,), device=self.data.device, generator=generator)
+        return self.data[idx]
+
+
+class DemoSampler:
+    """Uniform over a database's clips and the times within them: (B, history * state_dim)."""
+
+    def __init__(self, db, history: int, device="cpu", seed: int = 0):
+        if history > db.clip_frames + 1:
+            raise ValueError(f"history {history} exceeds the {db.clip_frames + 1} frames a clip holds")
+        self.history = history
+        self.frames = database_frames(db, device)
+        self.clip_start = torch.as_tensor(db.clip_start, dtype=torch.long, device=self.frames["dofs"].device)
+        self.max_offset = db.clip_frames + 1 - history
+        self.generator = torch.Generator(device=self.clip_start.device).manual_seed(seed)
+        self._features: dict[int, StateFeatures] = {}
+        self.device = device
+
+    def frame_indices(self, n: int) -> torch.Tensor:
+        dev = self.clip_start.device
+        clips = torch.randint(0, len(self.clip_start), (n,), device=dev, generator=self.generator)
+        offsets = torch.randint(0, self.max_offset + 1, (n,), device=dev, generator=self.generator)
+        return self.clip_start[clips] + offsets
+
+    def features_at(self, frames: torch.Tensor) -> torch.Tensor:
+        """(n,) frame indices -> (n, history * state_dim) samples starting there."""
+        n = len(frames)
+        feats = self._features.get(n)
+        if feats is None:
+            feats = self._features[n] = StateFeatures(n, self.device)
+        parts = []
+        for h in range(self.history):
+            idx = frames + h
+            parts.append(feats.from_frames({k: v[idx].contiguous() for k, v in self.frames.items()}).clone())
+        return torch.cat(parts, dim=-1)
+
+    def sample(self, n: int) -> torch.Tensor:
+        return self.features_at(self.frame_indices(n))
+
+
+def gradient_penalty(disc: Discriminator, demo_normalized: torch.Tensor) -> torch.Tensor:
+    """E ||d logit / d x||^2 over normalised demo inputs (create_graph for the update)."""
+    x = demo_normalized.detach().requires_grad_(True)
+    logits = disc.logits_normalized(x)
+    (grad,) = torch.autograd.grad(logits.sum(), x, create_graph=True)
+    return grad.square().sum(-1).mean()
+
+
+class DiscriminatorTrainer:
+    """Owns the discriminator's optimiser and replay buffer; one :meth:`update` per call."""
+
+    def __init__(self, disc: Discriminator, demo: DemoSampler, device="cpu", seed: int = 0):
+        self.disc = disc
+        self.demo = demo
+        self.config = disc.config
+        self.optimizer = torch.optim.Adam(disc.parameters(), lr=self.config.learning_rate)
+        self.replay = ReplayBuffer(self.config.replay_size, disc.input_dim, device)
+        self.generator = torch.Generator(device=device).manual_seed(seed)
+
+    def loss_terms(self, demo_x: torch.Tensor, policy_x: torch.Tensor) -> dict[str, torch.Tensor]:
+        disc = self.disc
+        demo_n = disc.normalizer(demo_x)
+        policy_n = disc.normalizer(policy_x)
+        d_demo = disc.logits_normalized(demo_n)
+        d_policy = disc.logits_normalized(policy_n)
+        if self.config.loss == "bce":
+            bce = nn.functional.binary_cross_entropy_with_logits
+            loss = bce(d_demo, torch.ones_like(d_demo)) + bce(d_policy, torch.zeros_like(d_policy))
+        else:
+            loss = (d_demo - 1).square().mean() + (d_policy + 1).square().mean()
+        gp = gradient_penalty(disc, demo_n) if self.config.w_gp > 0 else torch.zeros((), device=demo_x.device)
+        return {"loss": loss + 0.5 * self.config.w_gp * gp, "disc_loss": loss, "grad_penalty": gp, "logit_demo": d_demo, "logit_policy": d_policy}
+
+    def update(self, policy_samples: torch.Tensor | None = None, steps: int = 1) -> dict[str, float]:
+        """Push new policy samples, then ``steps`` optimiser steps; returns health statistics
+        (accuracy and mean D on demo and policy samples, gradient penalty, loss)."""
+        if policy_samples is not None:
+            self.replay.push(policy_samples)
+        stats = {}
+        for _ in range(steps):
+            demo_x = self.demo.sample(self.config.batch_size)
+            policy_x = self.replay.sample(self.config.batch_size, self.generator)
+            self.disc.normalizer.update(torch.cat([demo_x, policy_x]))
+            terms = self.loss_terms(demo_x, policy_x)
+            self.optimizer.zero_grad()
+            terms["loss"].backward()
+            self.optimizer.step()
+        with torch.no_grad():
+            ld, lp = terms["logit_demo"], terms["logit_policy"]
+            stats = {
+                "disc/loss": float(terms["disc_loss"]),
+                "disc/grad_penalty": float(terms["grad_penalty"]),
+                "disc/accuracy_demo": float((ld > 0).float().mean()),
+                "disc/accuracy_policy": float((lp < 0).float().mean()),
+                "disc/mean_D_demo": float(torch.sigmoid(ld).mean()),
+                "disc/mean_D_policy": float(torch.sigmoid(lp).mean()),
+            }
+        return stats
+
+
+def shuffled_triples(samples: torch.Tensor, state_dim: int, generator: torch.Generator) -> torch.Tensor:
+    """The same samples with their states in a random non-identity order (a negative set)."""
+    h = samples.shape[1] // state_dim
+    perms = [p for p in __import__("itertools").permutations(range(h)) if list(p) != list(range(h))]
+    choice = torch.randint(0, len(perms), (len(samples),), generator=generator)
+    parts = samples.view(len(samples), h, state_dim)
+    order = torch.as_tensor(np.array(perms), device=samples.device)[choice.to(samples.device)]
+    return torch.gather(parts, 1, order[..., None].expand(-1, -1, state_dim)).reshape(len(samples), -1)

@@ -1,0 +1,79 @@
+import pytest
+import torch
+
+from racon_warp.learning.discriminator import (
+    AMP_CONFIG,
+    DemoSampler,
+    Discriminator,
+    DiscriminatorConfig,
+    DiscriminatorTrainer,
+    gradient_penalty,
+    shuffled_triples,
+)
+from racon_warp.learning.features import FeatureLayout
+from racon_warp.motion import load_motion
+from racon_warp.motion.database import MotionDatabase
+
+from .conftest import motion_file
+
+
+@pytest.fixture(scope="module")
+def walk_db():
+    return MotionDatabase.build("walk", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in ("deepmimic/humanoid3d_walk.txt", "pybullet_walker/turn_left0.txt", "pybullet_walker/turn_right0.txt")])
+
+
+def test_separates_real_from_shuffled_triples(walk_db):
+    torch.manual_seed(0)
+    dim = FeatureLayout.for_skeleton().dim
+    config = DiscriminatorConfig(hidden_dims=(256, 128), learning_rate=1e-3, batch_size=256, w_gp=1.0)
+    disc = Discriminator(dim, config)
+    demo = DemoSampler(walk_db, history=3, seed=1)
+    trainer = DiscriminatorTrainer(disc, demo, seed=2)
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(300):
+        trainer.update(shuffled_triples(demo.sample(256), dim, gen))
+    with torch.no_grad():
+        real = demo.sample(2000)
+        fake = shuffled_triples(demo.sample(2000), dim, gen)
+        acc = 0.5 * ((disc(real) > 0).float().mean() + (disc(fake) < 0).float().mean())
+    assert acc > 0.9, f"accuracy {acc:.3f}"
+
+
+def test_gradient_penalty_equals_per_sample_autograd(walk_db):
+    torch.manual_seed(1)
+    dim = FeatureLayout.for_skeleton().dim
+    disc = Discriminator(dim, DiscriminatorConfig(hidden_dims=(64, 32)))
+    x = torch.randn(7, disc.input_dim)
+    gp = gradient_penalty(disc, x)
+    norms = []
+    for i in range(len(x)):
+        jac = torch.autograd.functional.jacobian(lambda v: disc.logits_normalized(v[None])[0], x[i])
+        norms.append(jac.square().sum())
+    torch.testing.assert_close(gp, torch.stack(norms).mean(), rtol=1e-5, atol=1e-7)
+
+
+def test_amp_variant_and_validation(walk_db):
+    dim = FeatureLayout.for_skeleton().dim
+    amp = Discriminator(dim, AMP_CONFIG)
+    assert amp.input_dim == 2 * dim
+    sample = DemoSampler(walk_db, history=2).sample(5)
+    assert amp(sample).shape == (5,)
+    with pytest.raises(ValueError, match=f"must have {2 * dim} features"):
+        amp(torch.zeros(3, 3 * dim))
+    with pytest.raises(ValueError, match="history must be >= 2"):
+        DiscriminatorConfig(history=1)
+    with pytest.raises(ValueError, match="'bce' or 'lsq'"):
+        DiscriminatorConfig(loss="wasserstein")
+
+
+def test_lsq_loss_trains(walk_db):
+    dim = FeatureLayout.for_skeleton().dim
+    disc = Discriminator(dim, DiscriminatorConfig(hidden_dims=(64, 64), loss="lsq", learning_rate=1e-3, batch_size=64))
+    demo = DemoSampler(walk_db, history=3)
+    trainer = DiscriminatorTrainer(disc, demo)
+    gen = torch.Generator().manual_seed(0)
+    first = trainer.update(shuffled_triples(demo.sample(64), dim, gen))
+    for _ in range(50):
+        last = trainer.update(shuffled_triples(demo.sample(64), dim, gen))
+    assert last["disc/loss"] < first["disc/loss"]
+    assert all(v == v for v in last.values())  # finite, not NaN
