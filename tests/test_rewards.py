@@ -53,10 +53,12 @@ def test_reward_kernels_match_torch(device):
     a, b = random_state(n, rng, device), random_state(n, rng, device)
     r = Rewards(n, device=device)
     key = torch.as_tensor(load_skeleton().key_body_ids, dtype=torch.long)
-    args = [a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], b["root_pos"], b["root_rot"], b["root_ang_vel"], b["body_pos"]]
+    args = [a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["dofs"], b["root_pos"], b["root_rot"], b["root_ang_vel"], b["body_pos"], b["dofs"]]
+    cfg = RewardConfig(w_loc=0.3, w_pose=0.2, k_pose=0.01)
+    r = Rewards(n, cfg, device=device)
     r.reference(*args)
     want = ref.reference_reward(*[x.cpu().double() for x in args], key, r.config)
-    for name, w in zip(("r_h", "r_rrot", "r_ravel", "r_loc", "r_ref"), want):
+    for name, w in zip(("r_h", "r_rrot", "r_ravel", "r_loc", "r_pose", "r_ref"), want):
         close(r.terms[name], w.float())
     direction = torch.nn.functional.normalize(torch.randn(n, 2, device=device), dim=1)
     speed = torch.rand(n, device=device) * 3
@@ -71,12 +73,12 @@ def test_perfect_tracking_gives_one(device):
     rng = np.random.default_rng(2)
     n = 16
     a = random_state(n, rng, device)
-    r = Rewards(n, device=device)
-    r.reference(a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"])
+    r = Rewards(n, RewardConfig(w_loc=0.3, w_pose=0.2), device=device)
+    r.reference(a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["dofs"], a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["dofs"])
     close(r.terms["r_ref"], torch.ones(n))
     # the same tilt under another heading is still perfect: r_rrot is yaw-independent
     turned = torch.tensor(quat.mul(quat.from_yaw(np.full(n, 1.3)), a["root_rot"].cpu().numpy().astype(np.float64)), dtype=torch.float32, device=device)
-    r.reference(a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["root_pos"], turned, a["root_ang_vel"], a["body_pos"])
+    r.reference(a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["dofs"], a["root_pos"], turned, a["root_ang_vel"], a["body_pos"], a["dofs"])
     close(r.terms["r_rrot"], torch.ones(n))
     v = torch.zeros(n, 3, device=device)
     direction = torch.nn.functional.normalize(torch.randn(n, 2, device=device), dim=1)

@@ -94,10 +94,12 @@ class ReferenceRewardParams:
     w_rrot: float
     w_ravel: float
     w_loc: float
+    w_pose: float
     k_h: float
     k_rrot: float
     k_ravel: float
     k_loc: float
+    k_pose: float
 
 
 @wp.kernel
@@ -107,10 +109,12 @@ def reference_reward_kernel(
     root_rot: wp.array[wp.quat],  # (N,)
     root_ang_vel: wp.array[wp.vec3],  # (N,) [rad/s], world
     body_pos: wp.array2d[wp.vec3],  # (N, num_bodies) [m], world
+    dofs: wp.array2d[float],  # (N, num_dofs) [rad]
     ref_root_pos: wp.array[wp.vec3],  # (N,) reference s_retr(t+1)
     ref_root_rot: wp.array[wp.quat],  # (N,)
     ref_root_ang_vel: wp.array[wp.vec3],  # (N,)
     ref_body_pos: wp.array2d[wp.vec3],  # (N, num_bodies)
+    ref_dofs: wp.array2d[float],  # (N, num_dofs)
     key_bodies: wp.array[wp.int32],  # (5,)
     params: ReferenceRewardParams,
     # out
@@ -118,6 +122,7 @@ def reference_reward_kernel(
     r_rrot: wp.array[float],  # (N,) yaw-independent root rotation term
     r_ravel: wp.array[float],  # (N,) root angular velocity (root frame) term
     r_loc: wp.array[float],  # (N,) end effectors relative to the root (root frame) term
+    r_pose: wp.array[float],  # (N,) full-pose (hinge angle) term, DReCon-style tracking
     r_ref: wp.array[float],  # (N,) weighted sum
 ):
     i = wp.tid()
@@ -135,6 +140,11 @@ def reference_reward_kernel(
         b_id = key_bodies[k]
         e = wp.quat_rotate_inv(q, body_pos[i, b_id] - root_pos[i]) - wp.quat_rotate_inv(qr, ref_body_pos[i, b_id] - ref_root_pos[i])
         loc += wp.dot(e, e)
+    pose = float(0.0)
+    for d in range(dofs.shape[1]):
+        de = dofs[i, d] - ref_dofs[i, d]
+        pose += de * de
+    rp = wp.exp(-params.k_pose * pose)
     h = wp.exp(-params.k_h * dh * dh)
     rr = wp.exp(-params.k_rrot * ang * ang)
     rv = wp.exp(-params.k_ravel * wp.dot(wl, wl))
@@ -143,7 +153,8 @@ def reference_reward_kernel(
     r_rrot[i] = rr
     r_ravel[i] = rv
     r_loc[i] = rl
-    r_ref[i] = params.w_h * h + params.w_rrot * rr + params.w_ravel * rv + params.w_loc * rl
+    r_pose[i] = rp
+    r_ref[i] = params.w_h * h + params.w_rrot * rr + params.w_ravel * rv + params.w_loc * rl + params.w_pose * rp
 
 
 @wp.kernel

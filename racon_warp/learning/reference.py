@@ -48,7 +48,7 @@ def goal_reward(velocity, command_dir, command_speed, w_cos=1.0, w_norm=1.0):
     return torch.exp(-(w_cos * cos_term + w_norm * (n - command_speed).abs()))
 
 
-def reference_reward(root_pos, root_rot, root_ang_vel, body_pos, ref_root_pos, ref_root_rot, ref_root_ang_vel, ref_body_pos, key_bodies, c):
+def reference_reward(root_pos, root_rot, root_ang_vel, body_pos, dofs, ref_root_pos, ref_root_rot, ref_root_ang_vel, ref_body_pos, ref_dofs, key_bodies, c):
     a = quat_mul(heading_inverse(root_rot), root_rot)
     b = quat_mul(heading_inverse(ref_root_rot), ref_root_rot)
     rel = quat_mul(a, quat_conj(b))
@@ -64,7 +64,8 @@ def reference_reward(root_pos, root_rot, root_ang_vel, body_pos, ref_root_pos, r
     rr = torch.exp(-c.k_rrot * ang**2)
     rv = torch.exp(-c.k_ravel * (wl**2).sum(1))
     rl = torch.exp(-c.k_loc * loc)
-    return h, rr, rv, rl, c.w_h * h + c.w_rrot * rr + c.w_ravel * rv + c.w_loc * rl
+    rp = torch.exp(-c.k_pose * ((dofs - ref_dofs) ** 2).sum(1))
+    return h, rr, rv, rl, rp, c.w_h * h + c.w_rrot * rr + c.w_ravel * rv + c.w_loc * rl + c.w_pose * rp
 
 
 def prior_reward(logits, alpha=1.0, eps=1e-4):

@@ -40,7 +40,9 @@ class RewardConfig:
     w_rrot: float = 0.25
     w_ravel: float = 0.1
     w_loc: float = 0.5
-    """Reference sub-weights; they sum to 1 so perfect tracking gives r_ref = 1."""
+    w_pose: float = 0.0
+    """Reference sub-weights; they sum to 1 so perfect tracking gives r_ref = 1. ``w_pose`` weighs
+    full-pose (hinge angle) tracking, used by the DReCon baseline."""
     k_h: float = 100.0
     """Root height scale [1/m^2]: 10 cm error gives exp(-1)."""
     k_rrot: float = 4.0
@@ -49,22 +51,24 @@ class RewardConfig:
     """Root angular velocity scale [s^2/rad^2]."""
     k_loc: float = 10.0
     """Key-body position scale [1/m^2], on the sum over the five key bodies."""
+    k_pose: float = 0.5
+    """Full-pose scale [1/rad^2], on the sum over the 28 hinges."""
     prior_alpha: float = 1.0
     """alpha of r_prior."""
     prior_eps: float = 1e-4
     """epsilon of r_prior."""
 
     def __post_init__(self):
-        for name in ("k_h", "k_rrot", "k_ravel", "k_loc", "prior_alpha", "prior_eps"):
+        for name in ("k_h", "k_rrot", "k_ravel", "k_loc", "k_pose", "prior_alpha", "prior_eps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"RewardConfig.{name} must be > 0, got {getattr(self, name)}")
-        total = self.w_h + self.w_rrot + self.w_ravel + self.w_loc
+        total = self.w_h + self.w_rrot + self.w_ravel + self.w_loc + self.w_pose
         if abs(total - 1.0) > 1e-6:
             raise ValueError(f"RewardConfig reference sub-weights must sum to 1, got {total}")
 
     def reference_params(self) -> kernels.ReferenceRewardParams:
         p = kernels.ReferenceRewardParams()
-        for name in ("w_h", "w_rrot", "w_ravel", "w_loc", "k_h", "k_rrot", "k_ravel", "k_loc"):
+        for name in ("w_h", "w_rrot", "w_ravel", "w_loc", "w_pose", "k_h", "k_rrot", "k_ravel", "k_loc", "k_pose"):
             setattr(p, name, getattr(self, name))
         return p
 
@@ -72,7 +76,7 @@ class RewardConfig:
 class Rewards:
     """Reusable reward buffers for N environments; every term is a torch view."""
 
-    TERMS = ("r_g", "r_g_retr", "r_h", "r_rrot", "r_ravel", "r_loc", "r_ref", "r_prior")
+    TERMS = ("r_g", "r_g_retr", "r_h", "r_rrot", "r_ravel", "r_loc", "r_pose", "r_ref", "r_prior")
 
     def __init__(self, num_envs: int, config: RewardConfig | None = None, device=None):
         self.config = config or RewardConfig()
@@ -95,18 +99,18 @@ class Rewards:
         )
         return self.terms[term]
 
-    def reference(self, root_pos, root_rot, root_ang_vel, body_pos, ref_root_pos, ref_root_rot, ref_root_ang_vel, ref_body_pos) -> torch.Tensor:
+    def reference(self, root_pos, root_rot, root_ang_vel, body_pos, dofs, ref_root_pos, ref_root_rot, ref_root_ang_vel, ref_body_pos, ref_dofs) -> torch.Tensor:
         """r_ref of the character against the reference s_retr(t+1) (shapes as the world views)."""
         f = wp.from_torch
         wp.launch(
             kernels.reference_reward_kernel,
             dim=root_pos.shape[0],
             inputs=[
-                f(root_pos, dtype=wp.vec3), f(root_rot, dtype=wp.quat), f(root_ang_vel, dtype=wp.vec3), f(body_pos, dtype=wp.vec3),
-                f(ref_root_pos, dtype=wp.vec3), f(ref_root_rot, dtype=wp.quat), f(ref_root_ang_vel, dtype=wp.vec3), f(ref_body_pos, dtype=wp.vec3),
+                f(root_pos, dtype=wp.vec3), f(root_rot, dtype=wp.quat), f(root_ang_vel, dtype=wp.vec3), f(body_pos, dtype=wp.vec3), f(dofs, dtype=wp.float32),
+                f(ref_root_pos, dtype=wp.vec3), f(ref_root_rot, dtype=wp.quat), f(ref_root_ang_vel, dtype=wp.vec3), f(ref_body_pos, dtype=wp.vec3), f(ref_dofs, dtype=wp.float32),
                 self._key_bodies, self._params,
             ],  # fmt: skip
-            outputs=[self._terms[t] for t in ("r_h", "r_rrot", "r_ravel", "r_loc", "r_ref")],
+            outputs=[self._terms[t] for t in ("r_h", "r_rrot", "r_ravel", "r_loc", "r_pose", "r_ref")],
             device=self.device,
         )
         return self.terms["r_ref"]
