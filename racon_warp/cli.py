@@ -95,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
             "Examples:\n"
             "  racon bench sim --device cpu --num-envs 16 --frames 60\n"
             "  racon bench sim --device cuda:0 --num-envs 4096 --frames 300 --json\n"
+            "  racon db build zombie --from humanoid3d_zombie_walk.txt --out zombie.npz\n"
+            "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
+            "  racon export policy runs/racon/model_last.pt --out exported/\n"
         ),
         formatter_class=_Formatter,
     )
@@ -132,9 +135,11 @@ def build_parser() -> argparse.ArgumentParser:
     knn.add_argument("--json", action="store_true", help="print one JSON object")
     knn.set_defaults(func=cmd_bench_knn)
 
+    from .learning.cli import add_train_parsers
     from .motion.cli import add_db_parser
 
     add_db_parser(sub, _Formatter)
+    add_train_parsers(sub, _Formatter)
     return parser
 
 
@@ -145,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, KeyError, TypeError) as e:
+    except (ValueError, FileNotFoundError, KeyError, TypeError, FloatingPointError) as e:
         message = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"racon: error: {message}", file=sys.stderr)
         if os.environ.get("RACON_DEBUG"):

@@ -97,15 +97,21 @@ class ReplayBuffer:
 
 
 class DemoSampler:
-    """Uniform over a database's clips and the times within them: (B, history * state_dim)."""
+    """Uniform over the clips of one or more databases and the times within them:
+    samples (B, history * state_dim)."""
 
-    def __init__(self, db, history: int, device="cpu", seed: int = 0):
-        if history > db.clip_frames + 1:
-            raise ValueError(f"history {history} exceeds the {db.clip_frames + 1} frames a clip holds")
+    def __init__(self, databases, history: int, device="cpu", seed: int = 0):
+        dbs = list(databases) if isinstance(databases, (list, tuple)) else [databases]
+        clip_frames = dbs[0].clip_frames
+        if history > clip_frames + 1:
+            raise ValueError(f"history {history} exceeds the {clip_frames + 1} frames a clip holds")
         self.history = history
-        self.frames = database_frames(db, device)
-        self.clip_start = torch.as_tensor(db.clip_start, dtype=torch.long, device=self.frames["dofs"].device)
-        self.max_offset = db.clip_frames + 1 - history
+        parts = [database_frames(db, device) for db in dbs]
+        self.frames = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        offsets = np.cumsum([0] + [db.num_frames for db in dbs[:-1]])
+        starts = np.concatenate([db.clip_start + o for db, o in zip(dbs, offsets)])
+        self.clip_start = torch.as_tensor(starts, dtype=torch.long, device=self.frames["dofs"].device)
+        self.max_offset = clip_frames + 1 - history
         self.generator = torch.Generator(device=self.clip_start.device).manual_seed(seed)
         self._features: dict[int, StateFeatures] = {}
         self.device = device
@@ -143,7 +149,9 @@ def gradient_penalty(disc: Discriminator, demo_normalized: torch.Tensor) -> torc
 class DiscriminatorTrainer:
     """Owns the discriminator's optimiser and replay buffer; one :meth:`update` per call."""
 
-    def __init__(self, disc: Discriminator, demo: DemoSampler, device="cpu", seed: int = 0):
+    def __init__(self, disc: Discriminator, demo: DemoSampler, device="cpu", seed: int = 0, reduce_grads=None):
+        self.reduce_grads = reduce_grads
+        """Called after each backward pass (multi-GPU: all-reduce the gradients)."""
         self.disc = disc
         self.demo = demo
         self.config = disc.config
@@ -178,6 +186,8 @@ class DiscriminatorTrainer:
             terms = self.loss_terms(demo_x, policy_x)
             self.optimizer.zero_grad()
             terms["loss"].backward()
+            if self.reduce_grads is not None:
+                self.reduce_grads()
             self.optimizer.step()
         with torch.no_grad():
             ld, lp = terms["logit_demo"], terms["logit_policy"]

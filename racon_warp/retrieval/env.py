@@ -191,6 +191,32 @@ class RetrievalEnv:
         )
         self._reference_frames()
 
+    def start_clips(self, mask: torch.Tensor, database: torch.Tensor, clip: torch.Tensor, root_pos: torch.Tensor, root_rot: torch.Tensor) -> None:
+        """Start given clips (no search) where ``mask`` is set, e.g. at a reference-state reset.
+
+        database (N,) database index and clip (N,) clip index within it; the clip is stitched to
+        root_pos (N, 3) / root_rot (N, 4) like a retrieved one, and the environment's current and
+        pending database become ``database``.
+        """
+        n = self.num_envs
+        dev = wp.device_to_torch(self.device)
+        on = mask.to(device=dev).bool()
+        db = database.to(device=dev, dtype=torch.int32)
+        env_db, pending = wp.to_torch(self._env_db), wp.to_torch(self._pending_db)
+        env_db.copy_(torch.where(on, db, env_db))
+        pending.copy_(torch.where(on, db, pending))
+        start = torch.as_tensor(self.db_key_start_np, device=dev)[db.long()]
+        wp.to_torch(self._best).copy_(torch.where(on, start + clip.to(device=dev, dtype=torch.int32), wp.to_torch(self._best)))
+        wp.copy(self._active, wp.from_torch(on.to(torch.int32)))
+        wp.launch(
+            kernels.stitch_kernel,
+            dim=n,
+            inputs=[self._active, self._best, self._wp(root_pos, wp.vec3, "root_pos", (n, 3)), self._wp(root_rot, wp.quat, "root_rot", (n, 4)), self._clip_start, self._frame_root_pos, self._frame_root_rot],
+            outputs=[self._env_clip, self._env_phase, self._align_yaw, self._align_offset, self._align_origin],
+            device=self.device,
+        )
+        self._reference_frames()
+
     def step(self, goal_changed: torch.Tensor | None = None, flag: torch.Tensor | None = None) -> None:
         """Advance every clip pointer one control step and refresh the reference views;
         :attr:`needs_retrieval` marks the environments whose clip is consumed, whose goal

@@ -1,0 +1,125 @@
+"""``racon train`` and ``racon export policy``."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def _init_distributed(device: str) -> tuple[int, int, str]:
+    """Under torchrun: join the process group (NCCL on CUDA, gloo on CPU); one GPU per rank."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, device
+    import torch
+
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device.startswith("cuda"):
+        device = f"cuda:{local}"
+        torch.cuda.set_device(local)
+    torch.distributed.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
+    return torch.distributed.get_rank(), world, device
+
+
+def cmd_train(args) -> int:
+    from tqdm import tqdm
+
+    from ..motion.registry import resolve_database
+    from ..sim.world import resolve_device
+    from .configs import get_config
+    from .env import RaconEnv
+    from .runner import HierarchicalRunner, load_checkpoint, parameter_checksum
+
+    # Everything checkable is checked before any simulation starts.
+    config = get_config(args.config)
+    changes = {}
+    if args.steps_per_iteration:
+        changes["steps_per_iteration"] = args.steps_per_iteration
+    if args.databases:
+        changes["train_databases"] = tuple(args.databases)
+    config = config.replace(seed=args.seed, **changes)
+    if args.resume:
+        load_checkpoint(args.resume, expect_config=config.name)
+    for db in config.train_databases:
+        if db.endswith(".npz") and not Path(db).is_file():
+            raise FileNotFoundError(f"training database not found on disk: {db}")
+    resolve_device(args.device)
+    rank, world, device = _init_distributed(args.device)
+    databases = {Path(name).stem if name.endswith(".npz") else name: resolve_database(name) for name in config.train_databases}
+    env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank)
+    torch_device = str(env.torch_device)
+    runner = HierarchicalRunner(config, env, args.out, device=torch_device)
+    if args.resume:
+        runner.load(args.resume)
+    start = runner.iteration
+    bar = tqdm(total=args.iterations, desc=f"train {config.name}", unit="it", file=sys.stderr, disable=rank != 0 or args.quiet)
+
+    def progress(it, stats):
+        bar.update(1)
+        bar.set_postfix(steps_s=f"{stats['perf/env_steps_per_s']:.0f}", r_g=f"{stats.get('reward/r_g', 0):.2f}")
+        if args.log_checksums:
+            sums = {"controller": parameter_checksum(runner.controller.get_policy())}
+            if runner.retriever is not None:
+                sums["retriever"] = parameter_checksum(runner.retriever.get_policy())
+            if runner.discriminator is not None:
+                sums["discriminator"] = parameter_checksum(runner.discriminator)
+            print(json.dumps({"rank": rank, "iteration": it, "checksums": sums}), flush=True)
+
+    runner.learn(args.iterations, progress=progress, checkpoint_every=args.checkpoint_every)
+    bar.close()
+    if rank == 0:
+        s = runner.stats
+        print(
+            f"{config.name}: iterations {start + 1}-{runner.iteration} on {world} process(es), N={args.num_envs} per process; "
+            f"{s['perf/env_steps_per_s']:.0f} env-steps/s end to end, {s['perf/env_only_steps_per_s']:.0f} with learning excluded; "
+            f"checkpoint {Path(args.out) / 'model_last.pt'}"
+        )
+    if world > 1:
+        import torch
+
+        torch.distributed.destroy_process_group()
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .runner import export_policies
+
+    for path in export_policies(args.checkpoint, args.out, onnx=not args.no_onnx):
+        print(path)
+    return 0
+
+
+def add_train_parsers(sub, formatter) -> None:
+    from .configs import CONFIGS
+
+    train = sub.add_parser(
+        "train",
+        help="train the retriever, controller and discriminator (or a baseline)",
+        description="Train with rsl-rl PPO. Configurations: " + ", ".join(CONFIGS) + ". Logs go to OUT/tensorboard, "
+        "checkpoints to OUT/model_*.pt. Under torchrun each process runs its own environments.\n\n"
+        "Example: racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon",
+        formatter_class=formatter,
+    )
+    train.add_argument("--config", default="racon", help="configuration name")
+    train.add_argument("--num-envs", type=int, default=16, help="environments per process")
+    train.add_argument("--device", default="cpu", help="Warp/torch device")
+    train.add_argument("--iterations", type=int, default=10, help="learning iterations to run")
+    train.add_argument("--out", required=True, help="output folder (logs, checkpoints)")
+    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues)")
+    train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
+    train.add_argument("--steps-per-iteration", type=int, default=0, help="rollout length (0: the config's)")
+    train.add_argument("--checkpoint-every", type=int, default=50, help="iterations between checkpoints")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
+    train.add_argument("--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration")
+    train.set_defaults(func=cmd_train)
+
+    export = sub.add_parser("export", help="export trained policies", formatter_class=formatter)
+    export_sub = export.add_subparsers(dest="export_what", metavar="WHAT", required=True)
+    policy = export_sub.add_parser("policy", help="TorchScript and ONNX of the controller and retriever", formatter_class=formatter)
+    policy.add_argument("checkpoint", help="a model_*.pt from racon train")
+    policy.add_argument("--out", required=True, help="output folder")
+    policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
+    policy.set_defaults(func=cmd_export)
