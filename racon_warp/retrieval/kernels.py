@@ -62,6 +62,26 @@ def normalize_query_kernel(
     normalized[i, d] = x
 
 
+@wp.func
+def squared_distance(
+    query: wp.array2d[float],
+    weights: wp.array2d[float],
+    keys: wp.array2d[float],
+    i: int,
+    j: int,
+    metric: int,
+):
+    """Distance of query i to key j: float32 differences, float64 squares summed in order."""
+    acc = wp.float64(0.0)
+    for d in range(keys.shape[1]):
+        diff = wp.float64(query[i, d] - keys[j, d])
+        if metric == METRIC_WEIGHTED:
+            acc += wp.float64(weights[i, d]) * (diff * diff)
+        else:
+            acc += diff * diff
+    return acc
+
+
 @wp.kernel
 def nearest_clip_kernel(
     # in
@@ -85,17 +105,10 @@ def nearest_clip_kernel(
     db = query_db[i]
     start = db_start[db]
     count = db_count[db]
-    feat_dim = keys.shape[1]
     best_j = int(-1)
     best_d = wp.float64(1.0e300)
     for j in range(start, start + count):
-        acc = wp.float64(0.0)
-        for d in range(feat_dim):
-            diff = wp.float64(query[i, d] - keys[j, d])
-            if metric == METRIC_WEIGHTED:
-                acc += wp.float64(weights[i, d]) * (diff * diff)
-            else:
-                acc += diff * diff
+        acc = squared_distance(query, weights, keys, i, j, metric)
         if acc < best_d:
             best_d = acc
             best_j = j
@@ -126,18 +139,11 @@ def topk_clips_kernel(
     i = wp.tid()
     db = query_db[i]
     start = db_start[db]
-    feat_dim = keys.shape[1]
     for s in range(k):
         top[i, s] = -1
         top_dist[i, s] = wp.float64(1.0e300)
     for j in range(start, start + db_count[db]):
-        acc = wp.float64(0.0)
-        for d in range(feat_dim):
-            diff = wp.float64(query[i, d] - keys[j, d])
-            if metric == METRIC_WEIGHTED:
-                acc += wp.float64(weights[i, d]) * (diff * diff)
-            else:
-                acc += diff * diff
+        acc = squared_distance(query, weights, keys, i, j, metric)
         if acc < top_dist[i, k - 1]:
             # insertion from the back keeps the list sorted; equal distances stay in index order
             s = k - 1

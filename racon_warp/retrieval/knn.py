@@ -94,25 +94,31 @@ class NearestClip:
             raise RetrievalFault("a query searched an empty database range (result -1)")
 
 
-def nearest_clip(queries, weights, keys, query_db=None, db_start=None, db_count=None, metric="literal", device=None) -> np.ndarray:
-    """One-shot convenience on numpy inputs; returns global key indices (num_queries,)."""
+def _host_inputs(queries, weights, keys, query_db, db_start, db_count):
+    """numpy inputs -> validated float32/int32 arrays (defaults: one database of all keys)."""
     queries = np.asarray(queries, dtype=np.float32)
     weights = np.asarray(weights, dtype=np.float32)
     keys = np.asarray(keys, dtype=np.float32)
+    if queries.ndim != 2:
+        raise ValueError(f"queries must have shape (num_queries, feat_dim), got {queries.shape}")
     n = len(queries)
     query_db = np.zeros(n, np.int32) if query_db is None else np.asarray(query_db, np.int32)
     db_start = np.zeros(1, np.int32) if db_start is None else np.asarray(db_start, np.int32)
     db_count = np.array([len(keys)], np.int32) if db_count is None else np.asarray(db_count, np.int32)
-    if queries.ndim != 2:
-        raise ValueError(f"queries must have shape (num_queries, feat_dim), got {queries.shape}")
     validate(queries, weights, keys, query_db, db_start, db_count)
     check_weights(weights)
     check_ranges(db_start, db_count, len(keys))
     if (query_db < 0).any() or (query_db >= len(db_start)).any():
         raise ValueError(f"query_db must index one of {len(db_start)} databases")
+    return queries, weights, keys, query_db, db_start, db_count
+
+
+def nearest_clip(queries, weights, keys, query_db=None, db_start=None, db_count=None, metric="literal", device=None) -> np.ndarray:
+    """One-shot convenience on numpy inputs; returns global key indices (num_queries,)."""
+    queries, weights, keys, query_db, db_start, db_count = _host_inputs(queries, weights, keys, query_db, db_start, db_count)
     dev = wp.get_device(device)
     arr = lambda x, t: wp.array(x, dtype=t, device=dev)  # noqa: E731
-    nn = NearestClip(n, queries.shape[1], dev, metric)
+    nn = NearestClip(len(queries), queries.shape[1], dev, metric)
     out = nn.search(arr(queries, float), arr(weights, float), arr(keys, float), arr(query_db, wp.int32), arr(db_start, wp.int32), arr(db_count, wp.int32))
     return out.numpy()
 
@@ -121,16 +127,8 @@ def topk_clips(queries, weights, keys, k: int, query_db=None, db_start=None, db_
     """The k <= 8 nearest keys per query with squared distances, nearest first."""
     if not 1 <= k <= kernels.TOPK_MAX:
         raise ValueError(f"k must be in 1..{kernels.TOPK_MAX}, got {k}")
-    queries = np.asarray(queries, dtype=np.float32)
-    weights = np.asarray(weights, dtype=np.float32)
-    keys = np.asarray(keys, dtype=np.float32)
+    queries, weights, keys, query_db, db_start, db_count = _host_inputs(queries, weights, keys, query_db, db_start, db_count)
     n = len(queries)
-    query_db = np.zeros(n, np.int32) if query_db is None else np.asarray(query_db, np.int32)
-    db_start = np.zeros(1, np.int32) if db_start is None else np.asarray(db_start, np.int32)
-    db_count = np.array([len(keys)], np.int32) if db_count is None else np.asarray(db_count, np.int32)
-    validate(queries, weights, keys, query_db, db_start, db_count)
-    check_weights(weights)
-    check_ranges(db_start, db_count, len(keys))
     dev = wp.get_device(device)
     m = METRICS[metric]
     q = (weights * queries).astype(np.float32) if m == 0 else queries
