@@ -91,3 +91,20 @@ def test_cuda_graph_matches_eager():
             w.targets.copy_(t)
             w.step()
     torch.testing.assert_close(worlds[0].body_pos, worlds[1].body_pos, atol=1e-4, rtol=0)
+
+
+def test_reset_where_equals_indexed_reset(world4):
+    w = world4
+    skel = w.skeleton
+    rng = np.random.default_rng(5)
+    dofs = torch.tensor(rng.uniform(0.3 * skel.dof_lower, 0.3 * skel.dof_upper, size=(4, skel.num_dofs)), dtype=torch.float32)
+    pos = torch.tensor([[0.0, 0.0, 1.0], [1.0, 1.0, 1.1], [2.0, 0.0, 1.0], [0.5, -1.0, 0.95]])
+    rot = torch.tensor(quat.normalize(rng.normal(size=(4, 4))), dtype=torch.float32)
+    w.reset(torch.arange(4), *w.rest_pose(4))
+    w.step()
+    kept = w.body_pos[[0, 2]].clone()
+    w.reset_where(torch.tensor([False, True, False, True]), pos, rot, dofs)
+    assert torch.equal(w.body_pos[[0, 2]], kept)
+    after_where = w.body_pos[[1, 3]].clone()
+    w.reset(torch.tensor([1, 3]), pos[[1, 3]], rot[[1, 3]], dofs[[1, 3]])
+    torch.testing.assert_close(w.body_pos[[1, 3]], after_where)

@@ -108,21 +108,8 @@ class RaconEnv:
             ang = torch.where(sel, f["root_ang_vel"][frame], ang)
             dof_vel = torch.where(sel, f["dof_vel"][frame], dof_vel)
         # keep each character where it is on the ground plane; take the clip's height and heading
-        root_pos[:, :2] = torch.where(mask[:, None], self.world.root_pos[:, :2], root_pos[:, :2])
-        ids = torch.nonzero(mask).squeeze(1) if not self.device.is_cuda else torch.arange(n, device=dev)
-        keep = mask.clone()
-        if self.device.is_cuda:
-            # avoid the host sync of nonzero(): write every world, restoring the unmasked ones
-            cur = (self.world.root_pos.clone(), self.world.root_rot.clone(), self.world.dof_pos.clone())
-            root_pos = torch.where(keep[:, None], root_pos, cur[0])
-            root_rot = torch.where(keep[:, None], root_rot, cur[1])
-            dofs = torch.where(keep[:, None], dofs, cur[2])
-            lin = torch.where(keep[:, None], lin, self._root_origin_velocity())
-            ang = torch.where(keep[:, None], ang, self.world.root_ang_vel.clone())
-            dof_vel = torch.where(keep[:, None], dof_vel, self.world.dof_vel.clone())
-            self.world.reset(ids, root_pos, root_rot, dofs, lin, ang, dof_vel)
-        elif len(ids):
-            self.world.reset(ids, root_pos[ids], root_rot[ids], dofs[ids], lin[ids], ang[ids], dof_vel[ids])
+        root_pos[:, :2] = self.world.root_pos[:, :2]
+        self.world.reset_where(mask, root_pos, root_rot, dofs, lin, ang, dof_vel)
         self.retrieval.start_clips(mask.to(torch.int32), db_choice, clip, root_pos, root_rot)
         self.episode_length = torch.where(mask, torch.zeros_like(self.episode_length), self.episode_length)
 

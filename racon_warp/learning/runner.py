@@ -115,7 +115,7 @@ class HierarchicalRunner:
         ended = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
         timed_out = torch.zeros(env.num_envs, device=self.device)
         samples, sums, steps_done = [], {}, 0
-        clip_counts = np.zeros(len(env.retrieval.clip_labels), np.int64)
+        clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
         terminations = torch.zeros((), device=self.device)
         env_time = 0.0
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
@@ -132,7 +132,7 @@ class HierarchicalRunner:
                         env.decide(retr.act(robs))
                     else:
                         env.decide(None)
-                    clip_counts += np.bincount(env.retrieval.clip.cpu().numpy(), minlength=len(clip_counts))
+                    clip_counts += torch.bincount(env.retrieval.clip.long(), minlength=len(clip_counts))
                     env_time += time.perf_counter() - te
                 actions = ctrl.act(obs)
                 te = time.perf_counter()
@@ -155,6 +155,7 @@ class HierarchicalRunner:
                 retr.process_env_step(robs, acc, ended, {"time_outs": timed_out})
                 retr.compute_returns(robs)
         rollout_s = time.perf_counter() - t0
+        clip_counts = clip_counts.cpu().numpy()
         stats = {}
         for k, v in ctrl.update().items():
             stats[f"controller/{k}"] = v

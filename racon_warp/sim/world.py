@@ -295,6 +295,29 @@ class CharacterWorld:
         No host synchronisation.
         """
         k = env_ids.shape[0]
+        self._check_state_shapes(k, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
+        ids = env_ids.to(device=self.targets.device, dtype=torch.long)
+        mask = torch.zeros(self.config.num_envs, dtype=torch.bool, device=self.targets.device)
+        mask[ids] = True
+        self._stage(ids, mask, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
+
+    def reset_where(
+        self,
+        mask: torch.Tensor,
+        root_pos: torch.Tensor,
+        root_rot: torch.Tensor,
+        dof_pos: torch.Tensor,
+        root_lin_vel: torch.Tensor | None = None,
+        root_ang_vel: torch.Tensor | None = None,
+        dof_vel: torch.Tensor | None = None,
+    ) -> None:
+        """Like :meth:`reset` for the worlds where ``mask`` (N,) bool is set, with full (N, ...)
+        state tensors whose unmasked rows are ignored: no index lists, so no host sync at all."""
+        n = self.config.num_envs
+        self._check_state_shapes(n, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
+        self._stage(slice(None), mask.to(device=self.targets.device, dtype=torch.bool), root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
+
+    def _check_state_shapes(self, k, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel) -> None:
         nd = self.skeleton.num_dofs
         for name, value, width in (
             ("root_pos", root_pos, 3),
@@ -306,13 +329,17 @@ class CharacterWorld:
         ):
             if value is not None and tuple(value.shape) != (k, width):
                 raise ValueError(f"reset: {name} must have shape ({k}, {width}), got {tuple(value.shape)}")
-        ids = env_ids.to(device=self.targets.device, dtype=torch.long)
+
+    def _stage(self, rows, mask, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel) -> None:
+        """Write the new state into the staging rows ``rows``, then apply it where ``mask``."""
         new_q = wp.to_torch(self._new_q)
         new_qd = wp.to_torch(self._new_qd)
+        k = root_pos.shape[0]
+        nd = self.skeleton.num_dofs
         rot = torch.nn.functional.normalize(root_rot.to(new_q), dim=-1)
-        new_q[ids] = torch.cat([root_pos.to(new_q), rot, dof_pos.to(new_q)], dim=-1)
+        new_q[rows] = torch.cat([root_pos.to(new_q), rot, dof_pos.to(new_q)], dim=-1)
         zeros3 = torch.zeros(k, 3, device=new_q.device)
-        new_qd[ids] = torch.cat(
+        new_qd[rows] = torch.cat(
             [
                 zeros3 if root_lin_vel is None else root_lin_vel.to(new_q),
                 zeros3 if root_ang_vel is None else root_ang_vel.to(new_q),
@@ -320,10 +347,8 @@ class CharacterWorld:
             ],
             dim=-1,
         )
-        mask = wp.to_torch(self._reset_mask)
-        mask.zero_()
-        mask[ids] = 1
-        self.targets[ids] = dof_pos.to(new_q)
+        wp.to_torch(self._reset_mask).copy_(mask.to(torch.int32))
+        self.targets.copy_(torch.where(mask[:, None], new_q[:, 7:], self.targets))
         self._apply_reset()
 
     def _apply_reset(self) -> None:
