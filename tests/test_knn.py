@@ -72,3 +72,25 @@ def test_bad_input_is_refused():
         nearest_clip(q, w, np.zeros((3, 8), np.float32), np.zeros(4, np.int32), np.array([0, 3], np.int32), np.array([3, 0], np.int32))
     with pytest.raises(ValueError, match="k must be in 1..8"):
         topk_clips(q, w, np.zeros((3, 8), np.float32), 9)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("noise", [0.0, 1e-7, 1e-6])
+def test_near_ties_are_resolved_exactly(device, noise):
+    # Keys on a sphere around the queries: their distances differ by less than float32 rounding,
+    # so a float32-only scan picks the wrong key for most queries (64, 53 and 11 of 64 here).
+    rng = np.random.default_rng(11)
+    d = 32
+    u = rng.normal(size=(5000, d))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    c = rng.normal(size=d)
+    keys = (c + 2.0 * u).astype(np.float32)
+    q = (np.repeat(c[None], 64, 0) + rng.normal(0, noise, (64, d))).astype(np.float32)
+    w = np.ones((64, d), np.float32)
+    ref, _ = nearest_clip_numpy(q, w, keys)
+    acc = np.zeros((64, len(keys)), np.float32)
+    for k in range(d):
+        diff = (q[:, k, None] - keys[None, :, k]).astype(np.float32)
+        acc = (acc + diff * diff).astype(np.float32)
+    assert (acc.argmin(1) != ref).any(), "the case must defeat a float32-only scan"
+    np.testing.assert_array_equal(nearest_clip(q, w, keys, device=device), ref)

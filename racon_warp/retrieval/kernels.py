@@ -1,9 +1,16 @@
 """Warp kernels of batched exact nearest-neighbour retrieval over motion-database keys.
 
-Exactness: the difference q_d - k_d is formed in float32 and squared and summed in float64. A
-float32 difference squares exactly in float64, so the paper-literal distance is bit-identical to
-a numpy float64 reference that sums in the same order, on every device and whether or not the
+Exactness: the *exact* distance of a key forms q_d - k_d in float32 and squares and sums in
+float64. A float32 difference squares exactly in float64, so that distance is bit-identical to a
+numpy float64 reference summing in the same order, on every device and whether or not the
 compiler fuses multiply-adds; ties go to the lowest key index.
+
+Speed: :func:`nearest_clip_kernel` scans in float32 and computes the exact distance only for
+keys whose float32 distance lies within the float32 rounding bound of the best seen so far.
+The float32 sum of D terms is within a relative delta = (D + 3) * 2^-24 of the exact one, so
+the true nearest key always passes the test d32 <= best32 * (1 + delta) / (1 - delta) and is then
+compared exactly: the result equals the all-float64 search, at float32 cost (on random data only
+O(log M) keys per query are checked exactly).
 """
 
 import warp as wp
@@ -82,6 +89,26 @@ def squared_distance(
     return acc
 
 
+@wp.func
+def squared_distance_f32(
+    query: wp.array2d[float],
+    weights: wp.array2d[float],
+    keys: wp.array2d[float],
+    i: int,
+    j: int,
+    metric: int,
+):
+    """The same distance in float32 (fast, within (D + 3) * 2^-24 relative of the exact one)."""
+    acc = float(0.0)
+    for d in range(keys.shape[1]):
+        diff = query[i, d] - keys[j, d]
+        if metric == METRIC_WEIGHTED:
+            acc += weights[i, d] * (diff * diff)
+        else:
+            acc += diff * diff
+    return acc
+
+
 @wp.kernel
 def nearest_clip_kernel(
     # in
@@ -107,11 +134,17 @@ def nearest_clip_kernel(
     count = db_count[db]
     best_j = int(-1)
     best_d = wp.float64(1.0e300)
+    best32 = float(3.0e38)
+    delta = float(keys.shape[1] + 3) * 5.9604645e-08 * 1.01
+    tau = (1.0 + delta) / (1.0 - delta)
     for j in range(start, start + count):
-        acc = squared_distance(query, weights, keys, i, j, metric)
-        if acc < best_d:
-            best_d = acc
-            best_j = j
+        d32 = squared_distance_f32(query, weights, keys, i, j, metric)
+        if d32 <= tau * best32 + 1.0e-30:
+            acc = squared_distance(query, weights, keys, i, j, metric)
+            if acc < best_d:
+                best_d = acc
+                best_j = j
+        best32 = wp.min(best32, d32)
     if count <= 0:
         wp.atomic_or(faults, 0, FAULT_EMPTY_DATABASE)
     best[i] = best_j
