@@ -1,17 +1,20 @@
 #!/usr/bin/env bash
-# GPU checks in one go (device machine): CUDA test variants, sim bench vs bare Newton, knn bench.
-# Usage: bash kernels/gpu_check.sh [sim|knn|tests|all]; results under $OUT (or ./gpu_out).
+# GPU checks (device machine): CUDA test variants, sim bench vs bare Newton, knn bench, training
+# smoke. Usage: bash kernels/gpu_check.sh [tests] [sim] [knn] [train]; results under $OUT.
+# Motion data for the tests and databases for training come from $RACON_TEST_MOTIONS (default
+# .gpudata/, a copy of a few shared clips and two built databases that the call carries).
 set -uo pipefail
 out=${OUT:-gpu_out}; mkdir -p "$out"
-what=${1:-all}
-export PYTHONUNBUFFERED=1
+data=${RACON_TEST_MOTIONS:-$PWD/.gpudata}
+export RACON_TEST_MOTIONS=$data PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-if [[ $what == tests || $what == all ]]; then
-  python -m pytest -q tests -k "cuda" -p no:cacheprovider 2>&1 | tee "$out/pytest_cuda.txt" | tail -5
-fi
-if [[ $what == sim || $what == all ]]; then
-  python kernels/bench_sim.py --device cuda:0 --num-envs 1024 4096 16384 --frames 300 2>&1 | tee "$out/bench_sim.jsonl"
-fi
-if [[ $what == knn || $what == all ]]; then
-  python kernels/bench_knn.py --device cuda:0 2>&1 | tee "$out/bench_knn.jsonl"
-fi
+for what in "${@:-tests sim knn}"; do
+  case $what in
+    tests) timeout 300 python -m pytest -q tests -k cuda -p no:cacheprovider 2>&1 | tee "$out/pytest_cuda.txt" | tail -3 ;;
+    sim) timeout 300 python kernels/bench_sim.py --device cuda:0 --num-envs 1024 4096 16384 --frames 300 2>&1 | grep '^{' | tee "$out/bench_sim.jsonl" ;;
+    knn) timeout 240 python kernels/bench_knn.py --device cuda:0 2>&1 | grep '^{' | tee "$out/bench_knn.jsonl" ;;
+    train) timeout 400 python -m racon_warp.cli train --config racon --num-envs 4096 --device cuda:0 --iterations 5 \
+             --out /tmp/racon_train --databases "$data/locomotion.npz" "$data/cartwheel.npz" --quiet --checkpoint-every 1000 \
+             --log-checksums 2>&1 | tail -8 | tee "$out/train.txt" ;;
+  esac
+done
