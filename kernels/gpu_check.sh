@@ -8,13 +8,14 @@ out=${OUT:-gpu_out}; mkdir -p "$out"
 data=${RACON_TEST_MOTIONS:-$PWD/.gpudata}
 export RACON_TEST_MOTIONS=$data PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-for what in "${@:-tests sim knn}"; do
+steps=("$@"); [ ${#steps[@]} -gt 0 ] || steps=(tests sim knn)
+for what in "${steps[@]}"; do
   case $what in
     tests) timeout 300 python -m pytest -q tests -k cuda -p no:cacheprovider 2>&1 | tee "$out/pytest_cuda.txt" | tail -3 ;;
     sim) timeout 300 python kernels/bench_sim.py --device cuda:0 --num-envs 1024 4096 16384 --frames 300 2>&1 | grep '^{' | tee "$out/bench_sim.jsonl" ;;
     knn) timeout 240 python kernels/bench_knn.py --device cuda:0 2>&1 | grep '^{' | tee "$out/bench_knn.jsonl" ;;
     train) timeout 400 python -m racon_warp.cli train --config racon --num-envs 4096 --device cuda:0 --iterations 5 \
              --out /tmp/racon_train --databases "$data/locomotion.npz" "$data/cartwheel.npz" --quiet --checkpoint-every 1000 \
-             --log-checksums 2>&1 | tail -8 | tee "$out/train.txt" ;;
+             --time-env 2>&1 | tail -8 | tee "$out/train.txt" ;;
   esac
 done

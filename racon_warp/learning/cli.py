@@ -50,7 +50,7 @@ def cmd_train(args) -> int:
     databases = {Path(name).stem if name.endswith(".npz") else name: resolve_database(name) for name in config.train_databases}
     env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank)
     torch_device = str(env.torch_device)
-    runner = HierarchicalRunner(config, env, args.out, device=torch_device)
+    runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
     if args.resume:
         runner.load(args.resume)
     start = runner.iteration
@@ -113,6 +113,7 @@ def add_train_parsers(sub, formatter) -> None:
     train.add_argument("--checkpoint-every", type=int, default=50, help="iterations between checkpoints")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true", help="no progress bar")
+    train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")
     train.add_argument("--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration")
     train.set_defaults(func=cmd_train)
 

@@ -57,8 +57,11 @@ def _make_ppo(obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: 
 
 
 class HierarchicalRunner:
-    def __init__(self, config: TrainConfig, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu"):
+    def __init__(self, config: TrainConfig, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu", time_env: bool = False):
         self.config = config
+        self.time_env = time_env
+        """Synchronise the device around environment calls so that ``perf/env_only_steps_per_s``
+        measures device time (costs host syncs; for benchmarks only)."""
         self.env = env
         self.device = device
         self.rank, self.world_size, multi_gpu = _distributed()
@@ -118,11 +121,13 @@ class HierarchicalRunner:
         clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
         terminations = torch.zeros((), device=self.device)
         env_time = 0.0
+        sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
         with torch.inference_mode():
             for t in range(cfg.steps_per_iteration):
                 k = t % env.interval
                 if k == 0:
+                    sync()
                     te = time.perf_counter()
                     if retr is not None:
                         robs = env.retriever_obs()
@@ -133,10 +138,13 @@ class HierarchicalRunner:
                     else:
                         env.decide(None)
                     clip_counts += torch.bincount(env.retrieval.clip.long(), minlength=len(clip_counts))
+                    sync()
                     env_time += time.perf_counter() - te
                 actions = ctrl.act(obs)
+                sync()
                 te = time.perf_counter()
                 obs, reward, dones, extras = env.step(actions, self.discriminator)
+                sync()
                 env_time += time.perf_counter() - te
                 ctrl.process_env_step(obs, reward, dones, extras)
                 acc += alive * (gamma**k) * extras["retriever_reward"]
