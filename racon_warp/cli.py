@@ -146,6 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     if not os.environ.get("RACON_DEBUG"):
         _quiet_warp()  # Warp's start-up banner would pollute --json output
+    import logging
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("racon: %(message)s"))
+    library = logging.getLogger("racon_warp")
+    library.addHandler(handler)
+    library.setLevel(logging.DEBUG if os.environ.get("RACON_DEBUG") else logging.INFO)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

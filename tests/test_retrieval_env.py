@@ -65,7 +65,7 @@ def test_stepping_reproduces_the_clip_relative_motion(databases, device):
     env.retrieve(query, torch.ones(n, db.key_dim), torch.ones(n, dtype=torch.int32), pos, rot)
     clips = env.clip.cpu().numpy().copy()
     track = [env.ref_body_pos[0].cpu().numpy().copy()]  # copies: on CPU the view shares memory
-    for step in range(db.clip_frames - 2):
+    for _ in range(db.clip_frames - 2):
         env.step()
         track.append(env.ref_body_pos[0].cpu().numpy().copy())
         assert not env.needs_retrieval.any()

@@ -8,7 +8,7 @@ from racon_warp import quat
 from racon_warp.character.kinematics import forward_kinematics_numpy
 from racon_warp.sim import CharacterWorld, WorldConfig
 
-from .conftest import CUDA, DEVICES
+from .conftest import CUDA
 
 
 @pytest.fixture(scope="module")

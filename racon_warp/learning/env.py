@@ -24,7 +24,7 @@ from ..sim import CharacterWorld, WorldConfig
 from ..sim.commands import Commands
 from .configs import TrainConfig
 from .features import FeatureLayout, StateFeatures
-from .reference import heading_inverse, quat_mul, quat_rotate
+from .reference import heading_inverse, quat_rotate
 from .rewards import Rewards
 
 

@@ -15,7 +15,6 @@ are all-reduced the same way, and rank 0 logs and writes checkpoints.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import tempfile
@@ -243,6 +242,7 @@ class HierarchicalRunner:
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
+        log.info("checkpoint %s (iteration %d)", path, self.iteration)
         return path
 
     def load(self, path: str | Path) -> None:

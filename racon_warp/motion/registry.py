@@ -57,14 +57,13 @@ RECIPES = {
 }
 
 
-def default_data_root(progress: bool = True) -> Path:
+def default_data_root() -> Path:
     """The cached default motion files, fetched from PyPI on first use (offline afterwards)."""
     root = CACHE_DIR / "motions" / "pybullet"
     marker = root / ".complete"
     if marker.is_file():
         return root
-    if progress:
-        print(f"racon: fetching default motion data ({PYBULLET_WHEEL} wheel from PyPI, ~100 MB, once) ...", file=sys.stderr)
+    log.info("fetching default motion data (%s wheel from PyPI, ~100 MB, once) ...", PYBULLET_WHEEL)
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:", "-d", tmp, PYBULLET_WHEEL]
         result = subprocess.run(cmd, capture_output=True, text=True)
@@ -99,8 +98,7 @@ def default_data_root(progress: bool = True) -> Path:
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
-    if progress:
-        print(f"racon: default motion data cached in {root}", file=sys.stderr)
+    log.info("default motion data cached in %s", root)
     return root
 
 

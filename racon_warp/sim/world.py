@@ -169,6 +169,10 @@ class CharacterWorld:
             self.graph = capture.graph
         wp.synchronize_device(self.device)
         self.times.first_step_s = time.perf_counter() - t0
+        log.info(
+            "world of %d characters on %s (%s): built in %.1f s, first step %.1f s, CUDA graph %s",
+            n, self.device, config.solver, self.times.build_s, self.times.first_step_s, self.graph is not None,
+        )
 
     # -- construction helpers -------------------------------------------------------------
     def _check_articulation(self, character) -> None:

@@ -157,7 +157,7 @@ def load_bvh(path: str | Path, *, label: str = "", scale: float = CMU_SCALE) -> 
         raise MotionError(f"{path}: Frame Time must be > 0, got {frame_time}")
     glob, root_pos = _global_rotations(bvh, data)
     dirs = {}
-    for body, (joint, child) in CMU_MAP.items():
+    for body, (_, child) in CMU_MAP.items():
         if child is not None:
             dirs[body] = bvh.offsets[bvh.index(child)]
     for body, parent in _INHERIT.items():
