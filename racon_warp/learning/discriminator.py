@@ -18,7 +18,7 @@ import torch
 from rsl_rl.modules import MLP, EmpiricalNormalization
 from torch import nn
 
-from .features import StateFeatures, database_frames
+from .features import FrameTable, StateFeatures
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -106,11 +106,9 @@ class DemoSampler:
         if history > clip_frames + 1:
             raise ValueError(f"history {history} exceeds the {clip_frames + 1} frames a clip holds")
         self.history = history
-        parts = [database_frames(db, device) for db in dbs]
-        self.frames = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-        offsets = np.cumsum([0] + [db.num_frames for db in dbs[:-1]])
-        starts = np.concatenate([db.clip_start + o for db, o in zip(dbs, offsets)])
-        self.clip_start = torch.as_tensor(starts, dtype=torch.long, device=self.frames["dofs"].device)
+        table = FrameTable.build(dbs, device)
+        self.frames = table.frames
+        self.clip_start = table.clip_start
         self.max_offset = clip_frames + 1 - history
         self.generator = torch.Generator(device=self.clip_start.device).manual_seed(seed)
         self._features: dict[int, StateFeatures] = {}

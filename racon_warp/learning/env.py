@@ -23,7 +23,7 @@ from ..retrieval import RetrievalEnv
 from ..sim import CharacterWorld, WorldConfig
 from ..sim.commands import Commands
 from .configs import TrainConfig
-from .features import FeatureLayout, StateFeatures
+from .features import FeatureLayout, FrameTable, StateFeatures
 from .reference import heading_inverse, quat_rotate
 from .rewards import Rewards
 
@@ -66,7 +66,7 @@ class RaconEnv:
         self.num_retriever_actions = FEATURE_DIM
         self.step_count = 0
         self.disc_history = config.discriminator.history if config.discriminator else 0
-        self._frames = {name: self._frames_of(db) for name, db in databases.items()}
+        self._table = FrameTable.build(databases.values(), self.device)
         fixed = config.fixed_weights or (1.0,) * FEATURE_DIM
         if len(fixed) != FEATURE_DIM:
             raise ValueError(f"TrainConfig.fixed_weights must have {FEATURE_DIM} entries, got {len(fixed)}")
@@ -75,42 +75,20 @@ class RaconEnv:
         self.reset(torch.ones(num_envs, dtype=torch.bool, device=self.torch_device))
         self.commands.resample(torch.ones(num_envs, dtype=torch.bool, device=self.torch_device))
 
-    def _frames_of(self, db: MotionDatabase) -> dict[str, torch.Tensor]:
-        from .features import database_frames
-
-        f = database_frames(db, self.device)
-        f["clip_start"] = torch.as_tensor(db.clip_start, dtype=torch.long, device=self.torch_device)
-        return f
-
     # -- resets ---------------------------------------------------------------------------
     def reset(self, mask: torch.Tensor) -> None:
         """Reference-state initialisation of the masked environments from a random clip of a
         random training database, placed at their current horizontal position."""
         n, dev, g = self.num_envs, self.torch_device, self.generator
-        db_choice = torch.randint(0, len(self.train_db_names), (n,), device=dev, generator=g)
-        root_pos = torch.zeros(n, 3, device=dev)
-        root_rot = torch.zeros(n, 4, device=dev)
-        dofs = torch.zeros(n, self.num_actions, device=dev)
-        lin = torch.zeros(n, 3, device=dev)
-        ang = torch.zeros(n, 3, device=dev)
-        dof_vel = torch.zeros(n, self.num_actions, device=dev)
-        clip = torch.zeros(n, dtype=torch.long, device=dev)
-        for i, name in enumerate(self.train_db_names):
-            f = self._frames[name]
-            pick = torch.randint(0, len(f["clip_start"]), (n,), device=dev, generator=g)
-            frame = f["clip_start"][pick]
-            sel = (db_choice == i)[:, None]
-            clip = torch.where(sel[:, 0], pick, clip)
-            root_pos = torch.where(sel, f["root_pos"][frame], root_pos)
-            root_rot = torch.where(sel, f["root_rot"][frame], root_rot)
-            dofs = torch.where(sel, f["dofs"][frame], dofs)
-            lin = torch.where(sel, f["root_lin_vel"][frame], lin)
-            ang = torch.where(sel, f["root_ang_vel"][frame], ang)
-            dof_vel = torch.where(sel, f["dof_vel"][frame], dof_vel)
+        t = self._table
+        db = torch.randint(0, len(self.train_db_names), (n,), device=dev, generator=g)
+        clip = (torch.rand(n, device=dev, generator=g) * t.db_clip_count[db]).long()
+        f = t.at(t.clip_start[t.db_clip_offset[db] + clip])
         # keep each character where it is on the ground plane; take the clip's height and heading
+        root_pos = f["root_pos"].clone()
         root_pos[:, :2] = self.world.root_pos[:, :2]
-        self.world.reset_where(mask, root_pos, root_rot, dofs, lin, ang, dof_vel)
-        self.retrieval.start_clips(mask.to(torch.int32), db_choice, clip, root_pos, root_rot)
+        self.world.reset_where(mask, root_pos, f["root_rot"], f["dofs"], f["root_lin_vel"], f["root_ang_vel"], f["dof_vel"])
+        self.retrieval.start_clips(mask.to(torch.int32), db, clip, root_pos, f["root_rot"])
         self.episode_length = torch.where(mask, torch.zeros_like(self.episode_length), self.episode_length)
 
     def _root_origin_velocity(self) -> torch.Tensor:
