@@ -118,6 +118,7 @@ class HierarchicalRunner:
         timed_out = torch.zeros(env.num_envs, device=self.device)
         samples, sums, steps_done = [], {}, 0
         clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
+        ones = torch.ones(env.num_envs, dtype=torch.long, device=self.device)
         terminations = torch.zeros((), device=self.device)
         env_time = 0.0
         sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
@@ -136,7 +137,8 @@ class HierarchicalRunner:
                         env.decide(retr.act(robs))
                     else:
                         env.decide(None)
-                    clip_counts += torch.bincount(env.retrieval.clip.long(), minlength=len(clip_counts))
+                    # index_add_, not bincount: bincount reads the maximum back to the host
+                    clip_counts.index_add_(0, env.retrieval.clip.long(), ones)
                     sync()
                     env_time += time.perf_counter() - te
                 actions = ctrl.act(obs)
