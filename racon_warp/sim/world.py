@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -98,8 +98,9 @@ def resolve_device(name: str) -> wp.context.Device:
 @dataclass
 class BuildTimes:
     build_s: float = 0.0
+    """Model, solver and buffers [s]."""
     first_step_s: float = 0.0
-    extra: dict = field(default_factory=dict)
+    """Warm-up step and graph capture, i.e. kernel compilation [s]."""
 
 
 class CharacterWorld:
@@ -146,7 +147,6 @@ class CharacterWorld:
         self._point_local = wp.array(support[1], dtype=wp.vec3, device=d)
         self._point_radius = wp.array(support[2], dtype=float, device=d)
         self._point_forbidden = wp.array(support[3], dtype=wp.int32, device=d)
-        self._pelvis_com = wp.vec3(*pelvis_com)
         self.pelvis_com = tuple(float(x) for x in pelvis_com)
         """Pelvis centre of mass in the pelvis frame [m]: where :attr:`root_lin_vel` is measured."""
         self._terminated = wp.zeros(n, dtype=wp.int32, device=d)
@@ -162,7 +162,9 @@ class CharacterWorld:
 
         self.graph = None
         t0 = time.perf_counter()
-        self._simulate()  # warm-up: compiles every kernel outside any capture
+        # Warm-up compiles every kernel outside any capture; it and the capture advance the
+        # initial state by up to two control steps, so callers reset before use.
+        self._simulate()
         if self.device.is_cuda and config.capture_graph:
             with wp.ScopedCapture(device=self.device) as capture:
                 self._simulate()
@@ -361,7 +363,7 @@ class CharacterWorld:
         wp.launch(
             kernels.root_origin_to_com_velocity_kernel,
             dim=self.config.num_envs,
-            inputs=[self._new_q, self._pelvis_com],
+            inputs=[self._new_q, wp.vec3(*self.pelvis_com)],
             outputs=[self._new_qd],
             device=self.device,
         )
