@@ -2,7 +2,15 @@
 # GPU checks (device machine): CUDA test variants, sim bench vs bare Newton, knn bench, training
 # smoke. Usage: bash kernels/gpu_check.sh [tests] [sim] [knn] [train]; results under $OUT.
 # Motion data for the tests and databases for training come from $RACON_TEST_MOTIONS (default
-# .gpudata/, a copy of a few shared clips and two built databases that the call carries).
+# .gpudata/, which the call carries; never commit it). Prepare it here first:
+#   echo /.gpudata/ >> .git/info/exclude; S=../shared/data/motions
+#   mkdir -p .gpudata/deepmimic/_characters .gpudata/pybullet_walker
+#   cp $S/deepmimic/humanoid3d_{walk,run,cartwheel,zombie_walk,jog}.txt .gpudata/deepmimic/
+#   cp $S/deepmimic/_characters/humanoid3d.txt .gpudata/deepmimic/_characters/
+#   cp $S/pybullet_walker/{turn_left0,turn_right0,0walk_forward}.txt .gpudata/pybullet_walker/
+#   racon db build locomotion --from $S --out .gpudata/locomotion.npz
+#   racon db build cartwheel --from $S/deepmimic/humanoid3d_cartwheel.txt --out .gpudata/cartwheel.npz
+# Wheels: ../shared/device/wheels.sh (all of them; the knn step alone needs only warp-lang).
 set -uo pipefail
 out=${OUT:-gpu_out}; mkdir -p "$out"
 data=${RACON_TEST_MOTIONS:-$PWD/.gpudata}
