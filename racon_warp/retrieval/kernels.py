@@ -13,6 +13,8 @@ compared exactly: the result equals the all-float64 search, at float32 cost (on 
 O(log M) keys per query are checked exactly).
 """
 
+from typing import Any
+
 import warp as wp
 
 METRIC_LITERAL = wp.constant(0)
@@ -77,33 +79,15 @@ def squared_distance(
     i: int,
     j: int,
     metric: int,
+    zero: Any,
 ):
-    """Distance of query i to key j: float32 differences, float64 squares summed in order."""
-    acc = wp.float64(0.0)
+    """Distance of query i to key j: float32 differences, squared and summed in order in the
+    precision of ``zero`` (float64: exact, see the module docstring; float32: the fast scan)."""
+    acc = zero
     for d in range(keys.shape[1]):
-        diff = wp.float64(query[i, d] - keys[j, d])
+        diff = type(zero)(query[i, d] - keys[j, d])
         if metric == METRIC_WEIGHTED:
-            acc += wp.float64(weights[i, d]) * (diff * diff)
-        else:
-            acc += diff * diff
-    return acc
-
-
-@wp.func
-def squared_distance_f32(
-    query: wp.array2d[float],
-    weights: wp.array2d[float],
-    keys: wp.array2d[float],
-    i: int,
-    j: int,
-    metric: int,
-):
-    """The same distance in float32 (fast, within (D + 3) * 2^-24 relative of the exact one)."""
-    acc = float(0.0)
-    for d in range(keys.shape[1]):
-        diff = query[i, d] - keys[j, d]
-        if metric == METRIC_WEIGHTED:
-            acc += weights[i, d] * (diff * diff)
+            acc += type(zero)(weights[i, d]) * (diff * diff)
         else:
             acc += diff * diff
     return acc
@@ -138,9 +122,9 @@ def nearest_clip_kernel(
     delta = float(keys.shape[1] + 3) * 5.9604645e-08 * 1.01
     tau = (1.0 + delta) / (1.0 - delta)
     for j in range(start, start + count):
-        d32 = squared_distance_f32(query, weights, keys, i, j, metric)
+        d32 = squared_distance(query, weights, keys, i, j, metric, float(0.0))
         if d32 <= tau * best32 + 1.0e-30:
-            acc = squared_distance(query, weights, keys, i, j, metric)
+            acc = squared_distance(query, weights, keys, i, j, metric, wp.float64(0.0))
             if acc < best_d:
                 best_d = acc
                 best_j = j
@@ -176,7 +160,7 @@ def topk_clips_kernel(
         top[i, s] = -1
         top_dist[i, s] = wp.float64(1.0e300)
     for j in range(start, start + db_count[db]):
-        acc = squared_distance(query, weights, keys, i, j, metric)
+        acc = squared_distance(query, weights, keys, i, j, metric, wp.float64(0.0))
         if acc < top_dist[i, k - 1]:
             # insertion from the back keeps the list sorted; equal distances stay in index order
             s = k - 1
