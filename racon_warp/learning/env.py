@@ -135,7 +135,8 @@ class RaconEnv:
 
     def step(self, actions: torch.Tensor, discriminator=None) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         """One control step. Returns (controller obs, controller reward, dones, extras); extras
-        holds ``time_outs``, ``retriever_reward``, ``disc_sample`` and per-term ``log`` means."""
+        holds ``time_outs``, ``retriever_reward``, ``disc_sample``, ``terminated``,
+        ``episode_length`` (steps, before resets) and per-term ``log`` means."""
         cfg = self.config
         w, r = self.world, self.retrieval
         s_t = self.features_now.from_world(w).clone()
@@ -164,8 +165,12 @@ class RaconEnv:
         time_outs = (self.episode_length >= self.max_episode_length) & ~terminated
         dones = terminated | time_outs
         log = {k: v.mean() for k, v in rw.terms.items()}
+        lengths = self.episode_length.clone()
         r.step()
         self.reset(dones)
         self.step_count += 1
-        extras = {"time_outs": time_outs.float(), "retriever_reward": retriever_reward, "disc_sample": sample, "log": log, "terminated": terminated}
+        extras = {
+            "time_outs": time_outs.float(), "retriever_reward": retriever_reward, "disc_sample": sample, "log": log,
+            "terminated": terminated, "episode_length": lengths,
+        }  # fmt: skip
         return self.controller_obs(), reward, dones, extras

@@ -120,6 +120,8 @@ class HierarchicalRunner:
         clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
         ones = torch.ones(env.num_envs, dtype=torch.long, device=self.device)
         terminations = torch.zeros((), device=self.device)
+        finished = torch.zeros((), device=self.device)
+        finished_length = torch.zeros((), device=self.device)
         env_time = 0.0
         sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
@@ -148,6 +150,8 @@ class HierarchicalRunner:
                 sync()
                 env_time += time.perf_counter() - te
                 ctrl.process_env_step(obs, reward, dones, extras)
+                finished += dones.sum()
+                finished_length += (extras["episode_length"] * dones).sum()
                 acc += alive * (gamma**k) * extras["retriever_reward"]
                 timed_out = torch.maximum(timed_out, alive * extras["time_outs"])
                 ended |= dones
@@ -185,6 +189,8 @@ class HierarchicalRunner:
                 "retrieval/rate_per_step": 1.0 / env.interval,
                 "retrieval/distinct_clips": int((clip_counts > 0).sum()),
                 "episode/terminations": float(terminations) / env.num_envs,
+                "episode/finished": float(finished),
+                "episode/mean_length_s": float(finished_length / finished.clamp_min(1)) / 30.0,
                 "perf/env_steps_per_s": steps_done * env.num_envs * self.world_size / total_s,
                 "perf/env_only_steps_per_s": steps_done * env.num_envs / max(env_time, 1e-9),
                 "perf/rollout_s": rollout_s,
