@@ -43,7 +43,7 @@ class RaconEnv:
         self.train_db_names = tuple(databases)
         layout = FeatureLayout.for_skeleton()
         for name, db in databases.items():
-            FeatureLayout.for_skeleton().check_compatible(FeatureLayout(layout.names, db.skeleton), f"database {name!r}")
+            layout.check_compatible(FeatureLayout(layout.names, db.skeleton), f"database {name!r}")
         hands = config.hands_may_touch if config.hands_may_touch is not None else any("cartwheel" in n for n in databases)
         self.world = CharacterWorld(WorldConfig(num_envs=num_envs, device=str(self.device), substeps=config.substeps, hands_may_touch=hands))
         self.retrieval = RetrievalEnv(databases, num_envs, str(self.device))
@@ -64,7 +64,6 @@ class RaconEnv:
         self.episode_length = torch.zeros(num_envs, dtype=torch.long, device=self.torch_device)
         self.num_actions = self.world.skeleton.num_dofs
         self.num_retriever_actions = FEATURE_DIM
-        self.step_count = 0
         self.disc_history = config.discriminator.history if config.discriminator else 0
         self._table = FrameTable.build(databases.values(), self.device)
         fixed = config.fixed_weights or (1.0,) * FEATURE_DIM
@@ -168,7 +167,6 @@ class RaconEnv:
         lengths = self.episode_length.clone()
         r.step()
         self.reset(dones)
-        self.step_count += 1
         extras = {
             "time_outs": time_outs.float(), "retriever_reward": retriever_reward, "disc_sample": sample, "log": log,
             "terminated": terminated, "episode_length": lengths,

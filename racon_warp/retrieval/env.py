@@ -58,9 +58,7 @@ class RetrievalEnv:
         # their meaning when a plug-in database is added later.
         self.key_mean = all_keys.mean(axis=0).astype(np.float32)
         self.key_std = np.maximum(all_keys.std(axis=0), 1e-3).astype(np.float32)
-        self._databases: dict[str, MotionDatabase] = {}
-        for name, db in databases.items():
-            self._databases[name] = db
+        self._databases: dict[str, MotionDatabase] = dict(databases)
         self._upload()
 
         n, d, dev = num_envs, self.feat_dim, self.device
@@ -107,13 +105,13 @@ class RetrievalEnv:
         dev = self.device
         key_counts = np.array([db.num_clips for db in dbs], np.int32)
         frame_counts = np.array([db.num_frames for db in dbs])
-        self.db_key_start_np = np.concatenate([[0], np.cumsum(key_counts)[:-1]]).astype(np.int32)
+        db_key_start = np.concatenate([[0], np.cumsum(key_counts)[:-1]]).astype(np.int32)
         frame_start = np.concatenate([[0], np.cumsum(frame_counts)[:-1]])
         keys = (np.concatenate([db.keys for db in dbs]) - self.key_mean) / self.key_std
         clip_start = np.concatenate([db.clip_start + s for db, s in zip(dbs, frame_start)]).astype(np.int32)
         cat = lambda name: np.ascontiguousarray(np.concatenate([getattr(db, name) for db in dbs]).astype(np.float32))  # noqa: E731
         self._keys = wp.array(keys.astype(np.float32), dtype=float, device=dev)
-        self._db_key_start = wp.array(self.db_key_start_np, dtype=wp.int32, device=dev)
+        self._db_key_start = wp.array(db_key_start, dtype=wp.int32, device=dev)
         self._db_key_count = wp.array(key_counts, dtype=wp.int32, device=dev)
         self._clip_start = wp.array(clip_start, dtype=wp.int32, device=dev)
         self._frame_root_pos = wp.array(cat("root_pos"), dtype=wp.vec3, device=dev)
@@ -206,7 +204,7 @@ class RetrievalEnv:
         env_db, pending = wp.to_torch(self._env_db), wp.to_torch(self._pending_db)
         env_db.copy_(torch.where(on, db, env_db))
         pending.copy_(torch.where(on, db, pending))
-        start = torch.as_tensor(self.db_key_start_np, device=dev)[db.long()]
+        start = wp.to_torch(self._db_key_start)[db.long()]
         wp.to_torch(self._best).copy_(torch.where(on, start + clip.to(device=dev, dtype=torch.int32), wp.to_torch(self._best)))
         wp.copy(self._active, wp.from_torch(on.to(torch.int32)))
         wp.launch(
