@@ -1,0 +1,1 @@
+"""Evaluation: scripted command suites, play loops and metrics of trained policies."""

@@ -1,0 +1,46 @@
+"""Colours that say which database a character uses: the same in the viewer, USD and videos."""
+
+from __future__ import annotations
+
+import zlib
+
+NAMED_COLORS: dict[str, tuple[float, float, float]] = {
+    "locomotion": (0.26, 0.52, 0.86),  # blue
+    "cartwheel": (0.93, 0.55, 0.15),  # orange
+    "zombie": (0.35, 0.72, 0.30),  # green
+}
+"""Display colours (sRGB in [0, 1]) of the named databases."""
+
+PALETTE: tuple[tuple[float, float, float], ...] = (
+    (0.80, 0.30, 0.55),  # magenta
+    (0.55, 0.40, 0.80),  # violet
+    (0.20, 0.70, 0.70),  # teal
+    (0.85, 0.75, 0.20),  # yellow
+    (0.60, 0.45, 0.30),  # brown
+    (0.90, 0.35, 0.30),  # red
+)
+"""Colours of other (plug-in) databases, chosen by a stable hash of the name."""
+
+GHOST_OPACITY = 0.35
+"""Opacity of the retrieved-reference ghost."""
+
+
+def database_color(name: str) -> tuple[float, float, float]:
+    """Display colour (sRGB in [0, 1]) of a database by name.
+
+    Named databases have fixed colours; a plug-in path is known by its file stem (``z.npz`` ->
+    ``z``, as ``racon train`` names it), and an unknown stem gets a palette colour chosen by a
+    stable hash, so the same database has the same colour in every tool and run.
+    """
+    stem = str(name).replace("\\", "/").rsplit("/", 1)[-1]
+    if stem.endswith(".npz"):
+        stem = stem[:-4]
+    for key, color in NAMED_COLORS.items():
+        if key in stem.lower():
+            return color
+    return PALETTE[zlib.crc32(stem.encode()) % len(PALETTE)]
+
+
+def ghost_color(name: str) -> tuple[float, float, float]:
+    """The ghost's colour: the database colour blended halfway to white."""
+    return tuple(0.5 * (c + 1.0) for c in database_color(name))

@@ -1,0 +1,156 @@
+"""Time-sampled USD stages of a :class:`~racon_warp.export.rollout.Rollout`.
+
+Stage layout (z up, metres, ``timeCodesPerSecond`` = the rollout's fps, frame k at time code k)::
+
+    /World                                   default prim; customLayerData: fps, databases
+      Ground                                 a 40 m x 40 m quad at z = 0
+      Character_<env>                        custom attributes, one time sample per frame:
+                                               racon:clipId (int), racon:database (string),
+                                               racon:databaseIndex (int), racon:retrieved (bool),
+                                               racon:commandDirection (float2, world, unit),
+                                               racon:commandSpeed (float, m/s), racon:done (bool)
+        <body>                               Xform: translate (double3, m), orient (quatf) samples
+          <geom>                             Sphere / Capsule (axis Z) / Cube, static in the body;
+                                             primvars:displayColor sampled: the database's colour
+      Ghost_<env>                            the retrieved reference s_retr(t+1), same bodies,
+        <body>/<geom>                        lighter colour, primvars:displayOpacity 0.35
+
+Body transforms are the simulated body frames (Newton's ``body_q``), so a body prim's world
+position equals the simulation's body position.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .files import atomic_output, check_output_path
+from .geometry import BodyShape, character_shapes
+from .rollout import Rollout
+from .style import GHOST_OPACITY, database_color, ghost_color
+
+SUFFIXES = (".usd", ".usda", ".usdc")
+
+
+def _add_geom(stage, path: str, shape: BodyShape):
+    from pxr import Gf, UsdGeom
+
+    if shape.kind == "sphere":
+        geom = UsdGeom.Sphere.Define(stage, path)
+        geom.CreateRadiusAttr(shape.radius)
+        extent = shape.radius
+        bounds = [(-extent,) * 3, (extent,) * 3]
+    elif shape.kind == "capsule":
+        geom = UsdGeom.Capsule.Define(stage, path)
+        geom.CreateAxisAttr(UsdGeom.Tokens.z)
+        geom.CreateRadiusAttr(shape.radius)
+        geom.CreateHeightAttr(2.0 * shape.half_height)
+        r, h = shape.radius, shape.half_height + shape.radius
+        bounds = [(-r, -r, -h), (r, r, h)]
+    else:
+        geom = UsdGeom.Cube.Define(stage, path)
+        geom.CreateSizeAttr(2.0)
+        bounds = [(-1.0,) * 3, (1.0,) * 3]
+    geom.CreateExtentAttr([Gf.Vec3f(*bounds[0]), Gf.Vec3f(*bounds[1])])
+    x, y, z, w = shape.rot
+    geom.AddTranslateOp().Set(Gf.Vec3d(*shape.pos))
+    geom.AddOrientOp().Set(Gf.Quatf(w, x, y, z))
+    if shape.kind == "box":
+        geom.AddScaleOp().Set(Gf.Vec3f(*shape.half_extents))
+    return geom
+
+
+def _add_character(stage, root: str, body_names, shapes, opacity: float | None):
+    """Define a character's body Xforms and geoms; returns (translate attrs, orient attrs, colour attrs)."""
+    from pxr import UsdGeom
+
+    UsdGeom.Xform.Define(stage, root)
+    translate, orient, colors = [], [], []
+    for b, name in enumerate(body_names):
+        body = UsdGeom.Xform.Define(stage, f"{root}/{name}")
+        translate.append(body.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble).GetAttr())
+        orient.append(body.AddOrientOp().GetAttr())
+        for shape in (s for s in shapes if s.body == b):
+            geom = _add_geom(stage, f"{root}/{name}/{shape.name}_geom", shape)
+            colors.append(geom.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).GetAttr())
+            if opacity is not None:
+                geom.CreateDisplayOpacityPrimvar(UsdGeom.Tokens.constant).Set([opacity])
+    return translate, orient, colors
+
+
+def build_stage(rollout: Rollout, env_ids=None, shapes: tuple[BodyShape, ...] | None = None):
+    """An in-memory ``Usd.Stage`` of the rollout's characters ``env_ids`` (default: all)."""
+    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+    shapes = character_shapes() if shapes is None else shapes
+    if max(s.body for s in shapes) >= rollout.num_bodies:
+        raise ValueError(f"shapes refer to body {max(s.body for s in shapes)}, the rollout has {rollout.num_bodies} bodies")
+    env_ids = range(rollout.num_envs) if env_ids is None else [int(e) for e in env_ids]
+    for e in env_ids:
+        if not 0 <= e < rollout.num_envs:
+            raise ValueError(f"env id {e} outside the rollout's {rollout.num_envs} characters")
+    frames = rollout.num_frames
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetTimeCodesPerSecond(rollout.fps)
+    stage.SetFramesPerSecond(rollout.fps)
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(max(frames - 1, 0))
+    world = UsdGeom.Xform.Define(stage, "/World")
+    stage.SetDefaultPrim(world.GetPrim())
+    stage.GetRootLayer().customLayerData = {"racon:fps": float(rollout.fps), "racon:databases": Vt.StringArray(list(rollout.database_names))}
+    ground = UsdGeom.Mesh.Define(stage, "/World/Ground")
+    ground.CreatePointsAttr([Gf.Vec3f(-20, -20, 0), Gf.Vec3f(20, -20, 0), Gf.Vec3f(20, 20, 0), Gf.Vec3f(-20, 20, 0)])
+    ground.CreateFaceVertexCountsAttr([4])
+    ground.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    ground.CreateExtentAttr([Gf.Vec3f(-20, -20, 0), Gf.Vec3f(20, 20, 0)])
+    ground.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set([Gf.Vec3f(0.55, 0.55, 0.55)])
+
+    db_colors = [Vt.Vec3fArray([Gf.Vec3f(*database_color(n))]) for n in rollout.database_names]
+    ghost_colors = [Vt.Vec3fArray([Gf.Vec3f(*ghost_color(n))]) for n in rollout.database_names]
+    samples = []  # (attribute path, per-frame values)
+    for e in env_ids:
+        char_root, ghost_root = f"/World/Character_{e}", f"/World/Ghost_{e}"
+        for root, pos, rot, palette, opacity in (
+            (char_root, rollout.body_pos[:, e], rollout.body_rot[:, e], db_colors, None),
+            (ghost_root, rollout.ref_body_pos[:, e], rollout.ref_body_rot[:, e], ghost_colors, GHOST_OPACITY),
+        ):
+            translate, orient, colors = _add_character(stage, root, rollout.body_names, shapes, opacity)
+            pos = pos.astype(np.float64)
+            for b in range(rollout.num_bodies):
+                samples.append((translate[b].GetPath(), [Gf.Vec3d(*p) for p in pos[:, b]]))
+                samples.append((orient[b].GetPath(), [Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])) for q in rot[:, b]]))
+            frame_colors = [palette[int(d)] for d in rollout.database[:, e]]
+            samples.extend((c.GetPath(), frame_colors) for c in colors)
+        prim = stage.GetPrimAtPath(char_root)
+        custom = (
+            ("racon:clipId", Sdf.ValueTypeNames.Int, [int(c) for c in rollout.clip[:, e]]),
+            ("racon:databaseIndex", Sdf.ValueTypeNames.Int, [int(d) for d in rollout.database[:, e]]),
+            ("racon:database", Sdf.ValueTypeNames.String, [rollout.database_names[int(d)] for d in rollout.database[:, e]]),
+            ("racon:retrieved", Sdf.ValueTypeNames.Bool, [bool(r) for r in rollout.retrieved[:, e]]),
+            ("racon:done", Sdf.ValueTypeNames.Bool, [bool(r) for r in rollout.done[:, e]]),
+            ("racon:commandDirection", Sdf.ValueTypeNames.Float2, [Gf.Vec2f(*map(float, d)) for d in rollout.command_direction[:, e]]),
+            ("racon:commandSpeed", Sdf.ValueTypeNames.Float, [float(s) for s in rollout.command_speed[:, e]]),
+        )
+        for name, type_name, values in custom:
+            attr = prim.CreateAttribute(name, type_name, custom=True)
+            samples.append((attr.GetPath(), values))
+    layer = stage.GetRootLayer()
+    with Sdf.ChangeBlock():
+        for path, values in samples:
+            for t, v in enumerate(values):
+                layer.SetTimeSample(path, float(t), v)
+    return stage
+
+
+def write_usd(rollout: Rollout, path: str | Path, env_ids=None, shapes: tuple[BodyShape, ...] | None = None) -> Path:
+    """Write the rollout as a time-sampled stage (``.usda`` text, ``.usd``/``.usdc`` binary),
+    atomically: the file appears complete or not at all."""
+    path = check_output_path(path, SUFFIXES, "USD")
+    stage = build_stage(rollout, env_ids, shapes)
+    with atomic_output(path) as tmp:
+        if not stage.GetRootLayer().Export(str(tmp)):
+            raise ValueError(f"USD could not write {path}")
+    return path
