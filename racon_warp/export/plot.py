@@ -1,0 +1,139 @@
+"""Training curves of a run folder to PNG.
+
+Scalars come from ``RUN_DIR/metrics.jsonl`` (one JSON object of scalar statistics per
+iteration, with key ``"iteration"``) and from the TensorBoard event files under
+``RUN_DIR/tensorboard`` (read with TensorBoard's ``EventAccumulator``). Where both hold a tag,
+the JSONL values are used. Tags are grouped into panels by prefix (:data:`PANELS`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .files import atomic_output, check_output_path
+
+PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("Rewards (mean per step)", ("reward/",)),
+    ("Episodes", ("episode/",)),
+    ("Discriminator", ("disc/accuracy", "disc/mean_D")),
+    ("Losses", ("controller/", "retriever/", "disc/loss", "disc/grad_penalty")),
+    ("Retrieval", ("retrieval/",)),
+    ("Throughput", ("perf/env_steps_per_s", "perf/env_only_steps_per_s")),
+)
+"""Panel title and the tag prefixes it shows, in drawing order."""
+
+Series = dict[str, tuple[np.ndarray, np.ndarray]]
+"""Tag -> (iterations (K,) int64, values (K,) float64), sorted by iteration."""
+
+
+def read_jsonl(path: str | Path) -> Series:
+    """Scalars of a ``metrics.jsonl``; ``ValueError`` names the file and line of a bad record."""
+    path = Path(path)
+    rows: dict[str, list[tuple[int, float]]] = {}
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: line {n}: not valid JSON ({e})") from None
+        if not isinstance(record, dict) or "iteration" not in record:
+            raise ValueError(f"{path}: line {n}: expected an object with an 'iteration' key")
+        it = record["iteration"]
+        if isinstance(it, bool) or not isinstance(it, (int, float)):
+            raise ValueError(f"{path}: line {n}: 'iteration' must be a number, got {it!r}")
+        for key, value in record.items():
+            if key != "iteration" and isinstance(value, (int, float)) and not isinstance(value, bool):
+                rows.setdefault(key, []).append((int(it), float(value)))
+    return _series(rows)
+
+
+def read_tensorboard(folder: str | Path) -> Series:
+    """Scalars of every TensorBoard event file under ``folder``."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    rows: dict[str, list[tuple[int, float]]] = {}
+    files = sorted(Path(folder).rglob("events.out.tfevents.*"))
+    for f in files:
+        acc = EventAccumulator(str(f), size_guidance={"scalars": 0, "histograms": 1, "tensors": 1, "images": 1})
+        acc.Reload()
+        for tag in acc.Tags().get("scalars", []):
+            rows.setdefault(tag, []).extend((e.step, e.value) for e in acc.Scalars(tag))
+    return _series(rows)
+
+
+def _series(rows: dict[str, list[tuple[int, float]]]) -> Series:
+    out = {}
+    for tag, pairs in rows.items():
+        pairs.sort(key=lambda p: p[0])
+        steps = np.array([p[0] for p in pairs], np.int64)
+        values = np.array([p[1] for p in pairs], np.float64)
+        # a resumed run may log an iteration twice: keep the last value
+        last = np.r_[steps[1:] != steps[:-1], True]
+        out[tag] = (steps[last], values[last])
+    return out
+
+
+def load_run_scalars(run_dir: str | Path) -> Series:
+    """All scalars of a run folder (JSONL first, TensorBoard for tags the JSONL lacks)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"run folder not found: {run_dir}")
+    series: Series = {}
+    tb = run_dir / "tensorboard"
+    if tb.is_dir():
+        series.update(read_tensorboard(tb))
+    jsonl = run_dir / "metrics.jsonl"
+    if jsonl.is_file():
+        series.update(read_jsonl(jsonl))
+    if not series:
+        raise ValueError(f"{run_dir}: no training scalars: neither {jsonl.name} nor TensorBoard scalars under {tb}")
+    return series
+
+
+def panel_tags(series: Series) -> list[tuple[str, list[str]]]:
+    """The panels that have data, each with its tags (sorted), in :data:`PANELS` order."""
+    panels = []
+    for title, prefixes in PANELS:
+        tags = sorted(t for t in series if t.startswith(prefixes) and np.isfinite(series[t][1]).any())
+        if tags:
+            panels.append((title, tags))
+    return panels
+
+
+def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | None = None) -> Path:
+    """Draw the run's curves into one PNG (default ``RUN_DIR/curves.png``), written atomically."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    run_dir = Path(run_dir)
+    out = check_output_path(run_dir / "curves.png" if out is None else out, (".png",), "plot")
+    series = load_run_scalars(run_dir)
+    panels = panel_tags(series)
+    if not panels:
+        raise ValueError(f"{run_dir}: none of the scalars ({', '.join(sorted(series)[:8])}, ...) belongs to a known panel")
+    cols = 2 if len(panels) > 1 else 1
+    rows = math.ceil(len(panels) / cols)
+    fig = Figure(figsize=(6.5 * cols, 3.6 * rows), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax, (panel, tags) in zip(axes, panels):
+        for tag in tags:
+            steps, values = series[tag]
+            ax.plot(steps, values, label=tag, marker="." if len(steps) < 30 else None, linewidth=1.2)
+        ax.set_title(panel)
+        ax.set_xlabel("iteration")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+        if panel == "Throughput":
+            ax.set_ylabel("env-steps/s")
+    for ax in axes[len(panels) :]:
+        ax.set_visible(False)
+    fig.suptitle(title or str(run_dir))
+    with atomic_output(out) as tmp:
+        fig.savefig(tmp, format="png")
+    return out
