@@ -10,7 +10,7 @@ from racon_warp.learning.discriminator import (
     gradient_penalty,
     shuffled_triples,
 )
-from racon_warp.learning.features import FeatureLayout
+from racon_warp.learning.features import FeatureLayout, FrameTable
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
@@ -22,16 +22,21 @@ def walk_db():
     return MotionDatabase.build("walk", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in ("deepmimic/humanoid3d_walk.txt", "pybullet_walker/turn_left0.txt", "pybullet_walker/turn_right0.txt")])
 
 
+def sampler(dbs, history, weights=None, seed=0):
+    dbs = dbs if isinstance(dbs, list) else [dbs]
+    return DemoSampler(FrameTable.build(dbs, "cpu"), history, dbs[0].clip_frames, weights, seed=seed)
+
+
 def test_separates_real_from_shuffled_triples(walk_db):
     torch.manual_seed(0)
     dim = FeatureLayout.for_skeleton().dim
     config = DiscriminatorConfig(hidden_dims=(256, 128), learning_rate=1e-3, batch_size=256, w_gp=1.0)
     disc = Discriminator(dim, config)
-    demo = DemoSampler(walk_db, history=3, seed=1)
-    trainer = DiscriminatorTrainer(disc, demo, seed=2)
+    demo = sampler(walk_db, 3, seed=1)
+    trainer = DiscriminatorTrainer(disc, demo, 256, seed=2)
     gen = torch.Generator().manual_seed(3)
     for _ in range(300):
-        trainer.update(shuffled_triples(demo.sample(256), dim, gen))
+        trainer.update(shuffled_triples(demo.sample(256), dim, gen), steps=1)
     with torch.no_grad():
         real = demo.sample(2000)
         fake = shuffled_triples(demo.sample(2000), dim, gen)
@@ -56,7 +61,7 @@ def test_amp_variant_and_validation(walk_db):
     dim = FeatureLayout.for_skeleton().dim
     amp = Discriminator(dim, AMP_CONFIG)
     assert amp.input_dim == 2 * dim
-    sample = DemoSampler(walk_db, history=2).sample(5)
+    sample = sampler(walk_db, 2).sample(5)
     assert amp(sample).shape == (5,)
     with pytest.raises(ValueError, match=f"must have {2 * dim} features"):
         amp(torch.zeros(3, 3 * dim))
@@ -69,11 +74,32 @@ def test_amp_variant_and_validation(walk_db):
 def test_lsq_loss_trains(walk_db):
     dim = FeatureLayout.for_skeleton().dim
     disc = Discriminator(dim, DiscriminatorConfig(hidden_dims=(64, 64), loss="lsq", learning_rate=1e-3, batch_size=64))
-    demo = DemoSampler(walk_db, history=3)
-    trainer = DiscriminatorTrainer(disc, demo)
+    demo = sampler(walk_db, 3)
+    trainer = DiscriminatorTrainer(disc, demo, 64)
     gen = torch.Generator().manual_seed(0)
     first = trainer.update(shuffled_triples(demo.sample(64), dim, gen))
     for _ in range(50):
         last = trainer.update(shuffled_triples(demo.sample(64), dim, gen))
     assert last["disc/loss"] < first["disc/loss"]
     assert all(v == v for v in last.values())  # finite, not NaN
+
+
+def test_demonstrations_follow_the_database_weights(walk_db):
+    """Demo samples cover the databases with the environments' assignment probabilities, not in
+    proportion to their clip counts (a small database would otherwise be almost never shown)."""
+    small = MotionDatabase.build("small", [load_motion(motion_file("deepmimic/humanoid3d_run.txt")).resampled(30).ground_aligned()])
+    assert small.num_clips * 5 < walk_db.num_clips
+    demo = sampler([walk_db, small], 2, weights=[1.0, 1.0], seed=4)
+    frames = demo.frame_indices(20000)
+    share_small = (frames >= walk_db.num_frames).float().mean().item()
+    assert abs(share_small - 0.5) < 0.02, share_small
+    demo = sampler([walk_db, small], 2, weights=[3.0, 1.0], seed=4)
+    share_small = (demo.frame_indices(20000) >= walk_db.num_frames).float().mean().item()
+    assert abs(share_small - 0.25) < 0.02, share_small
+
+
+def test_update_steps_scale_with_the_rollout():
+    c = DiscriminatorConfig(batch_size=4096, epochs=2.0, max_updates=200)
+    assert c.update_steps(8192 * 56) == 200  # capped
+    assert c.update_steps(4096 * 56) == 112
+    assert c.update_steps(100) == 1

@@ -6,7 +6,7 @@ import torch
 
 from racon_warp import quat
 from racon_warp.character import load_skeleton
-from racon_warp.learning import reference as ref
+from . import reference as ref
 from racon_warp.learning.features import FeatureLayout, StateFeatures
 from racon_warp.learning.rewards import RewardConfig, Rewards
 
@@ -65,7 +65,10 @@ def test_reward_kernels_match_torch(device):
     speed[:5] = 0.0
     close(r.goal(a["root_lin_vel"], direction, speed), ref.goal_reward(a["root_lin_vel"].cpu().double(), direction.cpu().double(), speed.cpu().double()).float())
     logits = torch.randn(n, device=device) * 4
-    close(r.prior(logits), ref.prior_reward(logits.cpu().double()).float())
+    for loss in ("bce", "lsq"):
+        close(r.prior(logits, loss), ref.prior_reward(logits.cpu().double(), loss=loss).float())
+    # the least-squares prior is bounded: 1 at d = 1 (looks real), 0 from d <= -1 on (looks fake)
+    close(Rewards(4, device=device).prior(torch.tensor([1.0, -1.0, -5.0, 3.0], device=device), "lsq"), torch.tensor([1.0, 0.0, 0.0, 0.0], device=device))
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -5,8 +5,15 @@ discriminator (``history=3``) demonstration samples are real (s_t, s_t+1, s_t+2)
 samples are (s_t, s_t+1, s~_t+2) with the retrieved s~_t+2; the AMP variant uses (s_t, s_t+1)
 (``history=2``). Loss: binary cross-entropy on logits (demo -> 1, policy -> 0; eq. 5), or the
 least-squares form; gradient penalty (w_gp / 2) E_demo ||d logit / d x||^2 on normalised demo
-inputs. The prior reward -alpha log max(1 - D, eps) is computed by
-:meth:`racon_warp.learning.rewards.Rewards.prior` from :meth:`Discriminator.forward`'s logits.
+inputs; logit regularisation w_logit ||W_out||^2 on the output layer's weights (as AMP does).
+The prior reward is computed by :meth:`racon_warp.learning.rewards.Rewards.prior` from
+:meth:`Discriminator.forward`'s logits, in the form that matches the loss: least squares (the
+default) gives AMP's bounded max(0, 1 - (d - 1)^2 / 4) in [0, 1]; BCE the paper's
+-alpha log max(1 - D, eps), which grows to -log(eps) where the policy fools the discriminator.
+
+Updates scale with the rollout: each iteration runs ``epochs`` passes of ``batch_size``-sample
+mini-batches over as many samples as the rollout produced, drawn from a replay buffer that holds
+the last ``replay_iterations`` rollouts.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import warp as wp
 from rsl_rl.modules import MLP, EmpiricalNormalization
 from torch import nn
 
@@ -28,24 +36,36 @@ class DiscriminatorConfig:
     activation: str = "relu"
     history: int = 3
     """States per sample: 3 = RACon's (s_t, s_t+1, s~_t+2); 2 = AMP's (s_t, s_t+1)."""
-    loss: str = "bce"
-    """``bce`` (eq. 5) or ``lsq`` (least squares on logits, targets +1 / -1)."""
+    loss: str = "lsq"
+    """``lsq`` (least squares on logits, targets +1 / -1; bounded prior reward) or ``bce`` (eq. 5)."""
     w_gp: float = 5.0
     """Gradient-penalty weight."""
+    w_logit: float = 0.05
+    """Weight of the squared output-layer weights (logit regularisation)."""
     learning_rate: float = 5e-5
     """Adam step size (the paper's 5e-5)."""
-    batch_size: int = 512
+    batch_size: int = 4096
     """Demo and policy samples per update step (each)."""
-    replay_size: int = 200_000
-    """Policy samples kept in the replay buffer."""
+    epochs: float = 1.0
+    """Passes per iteration over as many samples as the rollout produced (at least one step)."""
+    max_updates: int = 200
+    """Upper bound on update steps per iteration."""
+    replay_iterations: int = 4
+    """Rollouts of policy samples kept in the replay buffer."""
 
     def __post_init__(self):
         if self.history < 2:
             raise ValueError(f"DiscriminatorConfig.history must be >= 2, got {self.history}")
         if self.loss not in ("bce", "lsq"):
             raise ValueError(f"DiscriminatorConfig.loss must be 'bce' or 'lsq', got {self.loss!r}")
-        if self.w_gp < 0:
-            raise ValueError(f"DiscriminatorConfig.w_gp must be >= 0, got {self.w_gp}")
+        if self.w_gp < 0 or self.w_logit < 0:
+            raise ValueError(f"DiscriminatorConfig.w_gp and w_logit must be >= 0, got {self.w_gp}, {self.w_logit}")
+        if self.batch_size <= 0 or self.epochs <= 0 or self.max_updates <= 0 or self.replay_iterations <= 0:
+            raise ValueError("DiscriminatorConfig.batch_size, epochs, max_updates and replay_iterations must be > 0")
+
+    def update_steps(self, new_samples: int) -> int:
+        """Optimiser steps for an iteration that produced ``new_samples`` policy samples."""
+        return int(min(self.max_updates, max(1, round(self.epochs * new_samples / self.batch_size))))
 
 
 AMP_CONFIG = DiscriminatorConfig(history=2)
@@ -97,39 +117,41 @@ class ReplayBuffer:
 
 
 class DemoSampler:
-    """Uniform over the clips of one or more databases and the times within them:
-    samples (B, history * state_dim)."""
+    """Demonstration samples (B, history * state_dim) from the frames of a :class:`FrameTable`:
+    a database is drawn with probabilities ``database_weights`` (the environments' assignment
+    probabilities, so demonstrations and policy samples cover the databases alike), then a clip
+    of it and a start frame within the clip uniformly."""
 
-    def __init__(self, databases, history: int, device="cpu", seed: int = 0):
-        dbs = list(databases) if isinstance(databases, (list, tuple)) else [databases]
-        clip_frames = dbs[0].clip_frames
+    def __init__(self, table: FrameTable, history: int, clip_frames: int, database_weights=None, seed: int = 0):
         if history > clip_frames + 1:
             raise ValueError(f"history {history} exceeds the {clip_frames + 1} frames a clip holds")
         self.history = history
-        table = FrameTable.build(dbs, device)
-        self.frames = table.frames
-        self.clip_start = table.clip_start
+        self.table = table
         self.max_offset = clip_frames + 1 - history
-        self.generator = torch.Generator(device=self.clip_start.device).manual_seed(seed)
+        dev = table.clip_start.device
+        num_db = len(table.db_clip_count)
+        w = torch.ones(num_db) if database_weights is None else torch.as_tensor(database_weights, dtype=torch.float32)
+        if w.shape != (num_db,) or not bool(torch.all(w >= 0)) or float(w.sum()) <= 0:
+            raise ValueError(f"database_weights must be {num_db} non-negative numbers with a positive sum, got {database_weights}")
+        self.database_probs = (w / w.sum()).to(dev)
+        self.generator = torch.Generator(device=dev).manual_seed(seed)
         self._features: dict[int, StateFeatures] = {}
-        self.device = device
+        self.device = dev
 
     def frame_indices(self, n: int) -> torch.Tensor:
-        dev = self.clip_start.device
-        clips = torch.randint(0, len(self.clip_start), (n,), device=dev, generator=self.generator)
-        offsets = torch.randint(0, self.max_offset + 1, (n,), device=dev, generator=self.generator)
-        return self.clip_start[clips] + offsets
+        t, g = self.table, self.generator
+        db = torch.multinomial(self.database_probs, n, replacement=True, generator=g)
+        clip = t.db_clip_offset[db] + (torch.rand(n, device=self.device, generator=g) * t.db_clip_count[db]).long().clamp_max(t.db_clip_count[db] - 1)
+        offsets = torch.randint(0, self.max_offset + 1, (n,), device=self.device, generator=g)
+        return t.clip_start[clip] + offsets
 
     def features_at(self, frames: torch.Tensor) -> torch.Tensor:
         """(n,) frame indices -> (n, history * state_dim) samples starting there."""
         n = len(frames)
         feats = self._features.get(n)
         if feats is None:
-            feats = self._features[n] = StateFeatures(n, self.device)
-        parts = []
-        for h in range(self.history):
-            idx = frames + h
-            parts.append(feats.from_frames({k: v[idx].contiguous() for k, v in self.frames.items()}).clone())
+            feats = self._features[n] = StateFeatures(n, wp.device_from_torch(self.device))
+        parts = [feats.from_frames({k: v.contiguous() for k, v in self.table.at(frames + h).items()}).clone() for h in range(self.history)]
         return torch.cat(parts, dim=-1)
 
     def sample(self, n: int) -> torch.Tensor:
@@ -147,14 +169,14 @@ def gradient_penalty(disc: Discriminator, demo_normalized: torch.Tensor) -> torc
 class DiscriminatorTrainer:
     """Owns the discriminator's optimiser and replay buffer; one :meth:`update` per call."""
 
-    def __init__(self, disc: Discriminator, demo: DemoSampler, device="cpu", seed: int = 0, reduce_grads=None):
+    def __init__(self, disc: Discriminator, demo: DemoSampler, samples_per_iteration: int, device="cpu", seed: int = 0, reduce_grads=None):
         self.reduce_grads = reduce_grads
         """Called after each backward pass (multi-GPU: all-reduce the gradients)."""
         self.disc = disc
         self.demo = demo
         self.config = disc.config
         self.optimizer = torch.optim.Adam(disc.parameters(), lr=self.config.learning_rate)
-        self.replay = ReplayBuffer(self.config.replay_size, disc.input_dim, device)
+        self.replay = ReplayBuffer(self.config.replay_iterations * samples_per_iteration, disc.input_dim, device)
         self.generator = torch.Generator(device=device).manual_seed(seed)
 
     def loss_terms(self, demo_x: torch.Tensor, policy_x: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -169,14 +191,18 @@ class DiscriminatorTrainer:
         else:
             loss = (d_demo - 1).square().mean() + (d_policy + 1).square().mean()
         gp = gradient_penalty(disc, demo_n) if self.config.w_gp > 0 else torch.zeros((), device=demo_x.device)
-        return {"loss": loss + 0.5 * self.config.w_gp * gp, "disc_loss": loss, "grad_penalty": gp, "logit_demo": d_demo, "logit_policy": d_policy}
+        logit_reg = disc.mlp[-1].weight.square().sum()
+        total = loss + 0.5 * self.config.w_gp * gp + self.config.w_logit * logit_reg
+        return {"loss": total, "disc_loss": loss, "grad_penalty": gp, "logit_reg": logit_reg, "logit_demo": d_demo, "logit_policy": d_policy}
 
-    def update(self, policy_samples: torch.Tensor | None = None, steps: int = 1) -> dict[str, float]:
-        """Push new policy samples, then ``steps`` optimiser steps; returns health statistics
-        (accuracy and mean D on demo and policy samples, gradient penalty, loss)."""
+    def update(self, policy_samples: torch.Tensor | None = None, steps: int | None = None) -> dict[str, float]:
+        """Push new policy samples, then ``steps`` optimiser steps (None: as the config scales
+        them with the number of new samples); returns health statistics (accuracy and mean D
+        on demo and policy samples, gradient penalty, loss, steps)."""
         if policy_samples is not None:
             self.replay.push(policy_samples)
-        stats = {}
+        if steps is None:
+            steps = self.config.update_steps(0 if policy_samples is None else len(policy_samples))
         for _ in range(steps):
             demo_x = self.demo.sample(self.config.batch_size)
             policy_x = self.replay.sample(self.config.batch_size, self.generator)
@@ -192,10 +218,12 @@ class DiscriminatorTrainer:
             stats = {
                 "disc/loss": float(terms["disc_loss"]),
                 "disc/grad_penalty": float(terms["grad_penalty"]),
+                "disc/logit_reg": float(terms["logit_reg"]),
+                "disc/updates": float(steps),
                 "disc/accuracy_demo": float((ld > 0).float().mean()),
                 "disc/accuracy_policy": float((lp < 0).float().mean()),
-                "disc/mean_D_demo": float(torch.sigmoid(ld).mean()),
-                "disc/mean_D_policy": float(torch.sigmoid(lp).mean()),
+                "disc/mean_logit_demo": float(ld.mean()),
+                "disc/mean_logit_policy": float(lp.mean()),
             }
         return stats
 

@@ -1,112 +1,181 @@
-"""The RACon training environment: simulation, retrieval, goals, features and rewards together.
+"""The RACon training environment: simulation, retrieval, commands, features and rewards together.
 
-One control step (30 Hz) of :class:`RaconEnv`: PD targets from the controller's action (residual
-on the reference s_retr(t+1), or absolute for AMP) -> physics -> features of s_t+1 -> rewards
-(r_g, r_ref, r~_g and r_prior from the discriminator on (s_t, s_t+1, s~_t+2)) -> termination and
-time-outs -> reference stepping -> reference-state resets of finished environments.
+The runner drives one control step (30 Hz) in this order, so that every policy acts on what it
+is scored on:
 
-Retriever decisions happen every ``interval`` control steps (the clip length minus one, 14),
-synchronously in all environments; new commands are drawn only at decisions, so a goal change
-always meets a retrieval event. An environment reset between decisions starts on the clip its
-reference-state initialisation came from.
+1. at a retriever decision (every ``interval`` = 14 steps): :meth:`RaconEnv.advance_commands`
+   (expired commands are redrawn), then the retriever observes :meth:`retriever_obs` (the new
+   goal), then :meth:`decide` retrieves and stitches the next clip;
+2. the controller observes :meth:`controller_obs` (the reference s_retr(t+1) of the clip just
+   retrieved) and acts;
+3. :meth:`step`: PD targets (residual on s_retr(t+1), clamped to the joint limits) -> physics ->
+   goal and reference rewards -> termination (per-database contact rules) and time-outs ->
+   reference stepping -> reference-state resets of finished environments (which redraw their
+   command and database). The discriminator sample (s_t, s_t+1, s~_t+2) comes back in
+   ``extras``; the runner owns the discriminator and adds the prior with
+   :meth:`~racon_warp.learning.rewards.Rewards.prior` before reading the reward sums.
+
+Observation layouts (flat float32 vectors, written down once here):
+
+- controller (176 + 1): state features s_t (84, :class:`~racon_warp.learning.features.FeatureLayout`),
+  goal (3: command direction in the heading frame, speed [m/s]), reference features s_retr(t+1)
+  (84), reference root relative to the character (5: position in the heading frame [m], cos and
+  sin of the heading difference), clip phase (1: frame of s_retr(t) in its clip / interval).
+  The AMP baseline (no retrieval) has state and goal only (87).
+- retriever (109): state features (84), goal (3), raw retrieval query (21,
+  :data:`~racon_warp.motion.features.FEATURE_NAMES`), time since the command changed (1) [s].
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import warp as wp
 from tensordict import TensorDict
 
+from .. import quat_torch
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
 from ..retrieval import RetrievalEnv
 from ..sim import CharacterWorld, WorldConfig
-from ..sim.commands import Commands
+from ..sim.commands import CONTROL_HZ, ClipCommandTable, Commands
 from .configs import TrainConfig
 from .features import FeatureLayout, FrameTable, StateFeatures
-from .reference import heading_inverse, quat_rotate
 from .rewards import Rewards
 
-
-def _yaw(q: torch.Tensor) -> torch.Tensor:
-    x, y, z, w = q.unbind(-1)
-    return torch.atan2(2 * (x * y + z * w), 1 - 2 * (y * y + z * z))
+LOG_WEIGHT_BOUND = 6.0
+"""Retriever actions are log-weights, clamped to +-this before exp (weights in [e^-6, e^6])."""
+SEED_OFFSET_COMMANDS = 1
+"""Seed offsets of the environment's independent random streams."""
 
 
 class RaconEnv:
-    def __init__(self, config: TrainConfig, databases: dict[str, MotionDatabase], num_envs: int, device: str = "cpu", seed: int = 0):
+    """N characters with retrieval, commands and rewards on one device (see the module docstring).
+
+    ``databases`` maps names to training databases (assigned to environments at reset with the
+    config's ``database_weights``); ``key_stats`` (mean, std) fixes the retrieval normalisation
+    (a checkpoint's), None computes it from ``databases``.
+    """
+
+    def __init__(
+        self, config: TrainConfig, databases: dict[str, MotionDatabase], num_envs: int, device: str = "cpu", seed: int = 0,
+        key_stats: tuple[np.ndarray, np.ndarray] | None = None,
+    ):  # fmt: skip
         self.config = config
         self.num_envs = num_envs
         self.device = wp.get_device(device)
-        self.torch_device = wp.device_to_torch(self.device)
+        self.torch_device = dev = wp.device_to_torch(self.device)
         self.databases = databases
         self.train_db_names = tuple(databases)
         layout = FeatureLayout.for_skeleton()
         for name, db in databases.items():
             layout.check_compatible(FeatureLayout(layout.names, db.skeleton), f"database {name!r}")
-        hands = config.hands_may_touch if config.hands_may_touch is not None else any("cartwheel" in n for n in databases)
-        self.world = CharacterWorld(WorldConfig(num_envs=num_envs, device=str(self.device), substeps=config.substeps, hands_may_touch=hands))
-        self.retrieval = RetrievalEnv(databases, num_envs, str(self.device))
+        self.world = CharacterWorld(WorldConfig(num_envs=num_envs, device=str(self.device), substeps=config.substeps))
+        self.retrieval = RetrievalEnv(databases, num_envs, str(self.device), metric=config.retrieval_metric, key_stats=key_stats)
         self.interval = self.retrieval.clip_frames - 1
         if config.steps_per_iteration % self.interval:
-            raise ValueError(f"TrainConfig.steps_per_iteration ({config.steps_per_iteration}) must be a multiple of the retrieval interval {self.interval}")
-        self.max_episode_length = int(round(config.episode_s * 30.0))
+            raise ValueError(f"steps_per_iteration ({config.steps_per_iteration}) must be a multiple of the retrieval interval {self.interval}")
+        self.max_episode_length = int(round(config.episode_s * CONTROL_HZ))
         self.features_now = StateFeatures(num_envs, self.device)
         self.features_next = StateFeatures(num_envs, self.device)
-        self.features_ref1 = StateFeatures(num_envs, self.device)
-        self.features_ref2 = StateFeatures(num_envs, self.device)
+        self.features_ref = StateFeatures(num_envs, self.device)
         self.state_dim = layout.dim
         self.rewards = Rewards(num_envs, config.rewards, self.device)
-        self.commands = Commands(num_envs, config.commands, self.torch_device, seed=seed + 1)
-        self.generator = torch.Generator(device=self.torch_device).manual_seed(seed)
-        self.key_ids = torch.as_tensor(self.world.skeleton.key_body_ids, dtype=torch.long, device=self.torch_device)
-        self.pelvis_com = torch.tensor(self.world.pelvis_com, device=self.torch_device)
-        self.episode_length = torch.zeros(num_envs, dtype=torch.long, device=self.torch_device)
-        self.num_actions = self.world.skeleton.num_dofs
+        weights = torch.ones(len(databases)) if config.database_weights is None else torch.tensor(config.database_weights, dtype=torch.float32)
+        self.database_probs = (weights / weights.sum()).to(dev)
+        """(num_train_databases,) probability of each training database at reset (and in the demonstrations)."""
+        self.commands = Commands(num_envs, config.commands, dev, seed=seed + SEED_OFFSET_COMMANDS, table=ClipCommandTable.from_databases(databases.values(), dev))
+        self.generator = torch.Generator(device=dev).manual_seed(seed)
+        self.key_ids = torch.as_tensor(self.world.skeleton.key_body_ids, dtype=torch.long, device=dev)
+        self.pelvis_com = torch.tensor(self.world.pelvis_com, device=dev)
+        skel = self.world.skeleton
+        self.dof_lower = torch.as_tensor(skel.dof_lower, device=dev)
+        self.dof_upper = torch.as_tensor(skel.dof_upper, device=dev)
+        self.episode_length = torch.zeros(num_envs, dtype=torch.long, device=dev)
+        self.num_actions = skel.num_dofs
         self.num_retriever_actions = FEATURE_DIM
         self.disc_history = config.discriminator.history if config.discriminator else 0
-        self._table = FrameTable.build(databases.values(), self.device)
+        self.table = FrameTable.build(databases.values(), self.device)
         fixed = config.fixed_weights or (1.0,) * FEATURE_DIM
         if len(fixed) != FEATURE_DIM:
-            raise ValueError(f"TrainConfig.fixed_weights must have {FEATURE_DIM} entries, got {len(fixed)}")
-        self.fixed_weights = torch.tensor(fixed, device=self.torch_device).expand(num_envs, FEATURE_DIM).contiguous()
+            raise ValueError(f"fixed_weights must have {FEATURE_DIM} entries, got {len(fixed)}")
+        self.fixed_weights = torch.tensor(fixed, device=dev).expand(num_envs, FEATURE_DIM).contiguous()
         self.last_weights = self.fixed_weights.clone()
-        self.reset(torch.ones(num_envs, dtype=torch.bool, device=self.torch_device))
-        self.commands.resample(torch.ones(num_envs, dtype=torch.bool, device=self.torch_device))
+        self.assigned_databases: torch.Tensor | None = None
+        """(N,) fixed database index per environment (evaluation, play), or None: random at reset."""
+        self.record = False
+        """When True, :meth:`step` adds pre-reset snapshots of the state to ``extras`` (evaluation)."""
+        everyone = torch.ones(num_envs, dtype=torch.bool, device=dev)
+        self.reset(everyone)
+        if config.randomize_episode_start:
+            self.episode_length = torch.randint(0, self.max_episode_length, (num_envs,), device=dev, generator=self.generator)
+
+    @property
+    def database_names(self) -> tuple[str, ...]:
+        """Every database the retrieval table holds: the training ones, then plug-ins."""
+        return self.retrieval.database_names
 
     # -- resets ---------------------------------------------------------------------------
     def reset(self, mask: torch.Tensor) -> None:
-        """Reference-state initialisation of the masked environments from a random clip of a
-        random training database, placed at their current horizontal position."""
-        n, dev, g = self.num_envs, self.torch_device, self.generator
-        t = self._table
-        db = torch.randint(0, len(self.train_db_names), (n,), device=dev, generator=g)
-        clip = (torch.rand(n, device=dev, generator=g) * t.db_clip_count[db]).long()
-        f = t.at(t.clip_start[t.db_clip_offset[db] + clip])
+        """Reference-state initialisation of the masked environments from a random clip of their
+        database (random by ``database_probs``, or the assigned one), placed at their current
+        horizontal position, with a new command."""
+        n, dev, g, t = self.num_envs, self.torch_device, self.generator, self.table
+        if self.assigned_databases is None:
+            db = torch.multinomial(self.database_probs, n, replacement=True, generator=g)
+        else:
+            db = self.assigned_databases
+        # training databases own the frame table; an assigned plug-in starts from a training clip
+        start_db = db.clamp_max(len(self.train_db_names) - 1)
+        clip = (torch.rand(n, device=dev, generator=g) * t.db_clip_count[start_db]).long().clamp_max(t.db_clip_count[start_db] - 1)
+        f = t.at(t.clip_start[t.db_clip_offset[start_db] + clip])
         # keep each character where it is on the ground plane; take the clip's height and heading
         root_pos = f["root_pos"].clone()
         root_pos[:, :2] = self.world.root_pos[:, :2]
         self.world.reset_where(mask, root_pos, f["root_rot"], f["dofs"], f["root_lin_vel"], f["root_ang_vel"], f["dof_vel"])
-        self.retrieval.start_clips(mask.to(torch.int32), db, clip, root_pos, f["root_rot"])
+        self.retrieval.start_clips(mask.to(torch.int32), start_db, clip, root_pos, f["root_rot"])
+        if self.assigned_databases is not None:
+            self.retrieval.set_pending_databases(self.assigned_databases)
+        self._apply_contact_rules(self.retrieval.database)
         self.episode_length = torch.where(mask, torch.zeros_like(self.episode_length), self.episode_length)
+        self.commands.resample(mask, self.retrieval.database, quat_torch.yaw(f["root_rot"]))
 
-    def _root_origin_velocity(self) -> torch.Tensor:
-        w = self.world.root_ang_vel
-        return self.world.root_lin_vel - torch.cross(w, quat_rotate(self.world.root_rot, self.pelvis_com.expand_as(w)), dim=-1)
+    def _apply_contact_rules(self, database: torch.Tensor) -> None:
+        self.world.hands_allowed.copy_(self.retrieval.database_hands[database.long()])
+
+    def assign_databases(self, index: torch.Tensor) -> None:
+        """Fix each environment's database ((N,) index into :attr:`database_names`) from its next
+        retrieval or reset on (evaluation, play); resets no longer draw databases."""
+        if index.shape != (self.num_envs,) or int(index.min()) < 0 or int(index.max()) >= len(self.database_names):
+            raise ValueError(f"database index must be ({self.num_envs},) values in [0, {len(self.database_names)})")
+        self.assigned_databases = index.to(device=self.torch_device, dtype=torch.long)
+        self.retrieval.set_pending_databases(self.assigned_databases)
+
+    def set_commands(self, direction: torch.Tensor, speed: torch.Tensor) -> None:
+        """Hold explicit commands: ``direction`` (N, 2) world, ``speed`` (N,) [m/s]; no random
+        commands are drawn afterwards (evaluation, play)."""
+        self.commands.hold(direction, speed)
 
     # -- observations -----------------------------------------------------------------------
+    def root_origin_velocity(self) -> torch.Tensor:
+        """(N, 3) [m/s] world velocity of the pelvis origin, the convention of the motion data
+        (the world's views report the pelvis centre-of-mass velocity)."""
+        w = self.world
+        lever = quat_torch.rotate(w.root_rot, self.pelvis_com.expand_as(w.root_ang_vel))
+        return w.root_lin_vel - torch.cross(w.root_ang_vel, lever, dim=-1)
+
     def raw_query(self) -> torch.Tensor:
-        """Retrieval features of the characters, with the command velocity as the clip mean."""
+        """Retrieval features (N, 21) of the characters, with the command velocity as the clip mean."""
         w = self.world
         mean_vel = self.commands.direction * self.commands.speed[:, None]
-        return retrieval_features(w.root_pos, w.root_rot, self._root_origin_velocity(), w.root_ang_vel, w.body_pos[:, self.key_ids], mean_vel)
+        return retrieval_features(w.root_pos, w.root_rot, self.root_origin_velocity(), w.root_ang_vel, w.body_pos[:, self.key_ids], mean_vel)
 
     def _reference_relative(self) -> torch.Tensor:
-        """Reference s_retr(t+1) root relative to the character: position (3) in the character's
-        heading frame [m] and heading difference (cos, sin)."""
-        h = heading_inverse(self.world.root_rot)
-        rel = quat_rotate(h, self.retrieval.ref_root_pos[1] - self.world.root_pos)
-        d = _yaw(self.retrieval.ref_root_rot[1]) - _yaw(self.world.root_rot)
+        """Reference s_retr(t+1) root relative to the character (N, 5): position in the
+        character's heading frame [m] and heading difference (cos, sin)."""
+        rot = self.world.root_rot
+        rel = quat_torch.rotate(quat_torch.heading_inverse(rot), self.retrieval.ref_root_pos[1] - self.world.root_pos)
+        d = quat_torch.yaw(self.retrieval.ref_root_rot[1]) - quat_torch.yaw(rot)
         return torch.cat([rel, torch.cos(d)[:, None], torch.sin(d)[:, None]], dim=1)
 
     def controller_obs(self) -> TensorDict:
@@ -114,61 +183,88 @@ class RaconEnv:
         goal = self.commands.heading_frame(self.world.root_rot)
         parts = [s, goal]
         if self.config.use_retrieval:
-            parts += [self.features_ref1.from_reference(self.retrieval, 1), self._reference_relative()]
-        return TensorDict({"policy": torch.cat(parts, dim=1).clone()}, batch_size=[self.num_envs])
+            phase = self.retrieval.phase.float()[:, None] / self.interval
+            parts += [self.features_ref.from_reference(self.retrieval, 1), self._reference_relative(), phase]
+        return TensorDict({"policy": torch.cat(parts, dim=1)}, batch_size=[self.num_envs])
 
     def retriever_obs(self) -> TensorDict:
         s = self.features_now.from_world(self.world)
         goal = self.commands.heading_frame(self.world.root_rot)
-        return TensorDict({"policy": torch.cat([s, goal, self.raw_query()], dim=1).clone()}, batch_size=[self.num_envs])
+        since = self.commands.seconds_since_change()[:, None]
+        return TensorDict({"policy": torch.cat([s, goal, self.raw_query(), since], dim=1)}, batch_size=[self.num_envs])
 
     # -- decisions and steps --------------------------------------------------------------------
+    def advance_commands(self) -> None:
+        """At a retriever decision, before the retriever observes: redraw expired commands."""
+        self.commands.on_decision(self.retrieval.database, quat_torch.yaw(self.world.root_rot))
+
     def decide(self, retriever_actions: torch.Tensor | None) -> None:
-        """A retriever decision: new commands where due, then retrieval for every environment.
+        """A retriever decision: retrieval and stitching for every environment.
         ``retriever_actions`` (N, 21) are log-weights (None: the configuration's fixed weights)."""
-        self.commands.on_decision()
-        weights = self.fixed_weights if retriever_actions is None else torch.exp(retriever_actions.clamp(-6.0, 6.0))
+        if retriever_actions is None:
+            weights = self.fixed_weights
+        else:
+            weights = torch.exp(retriever_actions.clamp(-LOG_WEIGHT_BOUND, LOG_WEIGHT_BOUND))
         self.last_weights = weights
         ones = torch.ones(self.num_envs, dtype=torch.int32, device=self.torch_device)
         self.retrieval.retrieve(self.raw_query(), weights, ones, self.world.root_pos, self.world.root_rot)
+        self._apply_contact_rules(self.retrieval.database)
 
-    def step(self, actions: torch.Tensor, discriminator=None) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-        """One control step. Returns (controller obs, controller reward, dones, extras); extras
-        holds ``time_outs``, ``retriever_reward``, ``disc_sample``, ``terminated``,
-        ``episode_length`` (steps, before resets) and per-term ``log`` means."""
+    def pd_targets(self, actions: torch.Tensor) -> torch.Tensor:
+        """PD targets (N, 28) [rad] from controller actions (N, 28): residual on s_retr(t+1) (or
+        absolute for the AMP baseline), times ``action_scale``, clamped to the joint limits."""
         cfg = self.config
+        base = self.retrieval.ref_dofs[1] if (cfg.residual_actions and cfg.use_retrieval) else torch.zeros_like(actions)
+        return torch.clamp(base + cfg.action_scale * actions, self.dof_lower, self.dof_upper)
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, dict]:
+        """One control step. Returns (controller obs, dones, extras). The reward terms of this
+        step are in :attr:`rewards` (the prior is the runner's to add); extras holds
+        ``time_outs`` (N,) float, ``terminated`` (N,) bool, ``episode_length`` (N,) steps before
+        resets, ``disc_sample`` (N, history * 84) or None, ``terminal_retriever_obs`` (the
+        retriever observation of the pre-reset state, for time-out bootstraps) and per-term
+        ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`)."""
         w, r = self.world, self.retrieval
-        s_t = self.features_now.from_world(w).clone()
-        s_ref2 = self.features_ref2.from_reference(r, 2).clone() if self.disc_history == 3 else None
-        if cfg.residual_actions and cfg.use_retrieval:
-            w.targets.copy_(r.ref_dofs[1] + cfg.action_scale * actions)
-        else:
-            w.targets.copy_(cfg.action_scale * actions)
+        s_t = self.features_now.from_world(w).clone() if self.disc_history else None
+        s_ref2 = self.features_ref.from_reference(r, 2).clone() if self.disc_history == 3 else None
+        w.targets.copy_(self.pd_targets(actions))
         w.step()
-        s_next = self.features_next.from_world(w)
-        vel = self._root_origin_velocity()
-        rw = self.rewards
-        rw.goal(vel.contiguous(), self.commands.direction.contiguous(), self.commands.speed.contiguous(), "r_g")
-        rw.goal(r.ref_root_lin_vel[1], self.commands.direction.contiguous(), self.commands.speed.contiguous(), "r_g_retr")
-        if cfg.use_retrieval:
+        self.commands.tick()
+        rw, cmd = self.rewards, self.commands
+        rw.goal(self.root_origin_velocity().contiguous(), cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g")
+        rw.goal(r.ref_root_lin_vel[1], cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g_retr")
+        if self.config.use_retrieval:
             rw.reference(w.root_pos, w.root_rot, w.root_ang_vel, w.body_pos, w.dof_pos, r.ref_root_pos[1], r.ref_root_rot[1], r.ref_root_ang_vel[1], r.ref_body_pos[1], r.ref_dofs[1])
         sample = None
-        if discriminator is not None:
+        if self.disc_history:
+            s_next = self.features_next.from_world(w)
             sample = torch.cat([s_t, s_next] + ([s_ref2] if self.disc_history == 3 else []), dim=1)
-            with torch.no_grad():
-                rw.prior(discriminator(sample))
-        reward = rw.controller().clone()
-        retriever_reward = rw.retriever().clone()
         self.episode_length += 1
         terminated = w.terminated.bool()
         time_outs = (self.episode_length >= self.max_episode_length) & ~terminated
         dones = terminated | time_outs
-        log = {k: v.mean() for k, v in rw.terms.items()}
-        lengths = self.episode_length.clone()
+        extras = {
+            "time_outs": time_outs.float(), "terminated": terminated, "episode_length": self.episode_length.clone(),
+            "disc_sample": sample, "terminal_retriever_obs": self.retriever_obs(),
+            "log": {k: v.mean() for k, v in rw.terms.items()},
+        }  # fmt: skip
+        if self.record:
+            extras.update(self._snapshot())
         r.step()
         self.reset(dones)
-        extras = {
-            "time_outs": time_outs.float(), "retriever_reward": retriever_reward, "disc_sample": sample, "log": log,
-            "terminated": terminated, "episode_length": lengths,
+        extras["dones"] = dones
+        return self.controller_obs(), dones, extras
+
+    def _snapshot(self) -> dict[str, torch.Tensor]:
+        """Copies of the state before resets: ``root_pos`` (N, 3) [m], ``root_rot`` (N, 4) xyzw,
+        ``root_lin_vel`` (N, 3) [m/s] (pelvis origin), ``body_pos`` (N, 15, 3) [m], ``body_rot`` (N, 15, 4),
+        ``dofs`` (N, 28) [rad] (world frame) of the characters; ``ref_root_lin_vel``,
+        ``ref_body_pos``, ``ref_body_rot`` of the reference s_retr(t+1) they tracked; ``clip``
+        and ``database`` (N,) of the retrieval."""
+        w, r = self.world, self.retrieval
+        return {
+            "root_pos": w.root_pos.clone(), "root_rot": w.root_rot.clone(), "root_lin_vel": self.root_origin_velocity(),
+            "body_pos": w.body_pos.clone(), "body_rot": w.body_rot.clone(), "dofs": w.dof_pos.clone(),
+            "ref_root_lin_vel": r.ref_root_lin_vel[1].clone(), "ref_body_pos": r.ref_body_pos[1].clone(),
+            "ref_body_rot": r.ref_body_rot[1].clone(), "clip": r.clip.clone().long(), "database": r.database.clone().long(),
         }  # fmt: skip
-        return self.controller_obs(), reward, dones, extras

@@ -1,7 +1,7 @@
 """Warp kernels of the learning signals: state features, goal and reference rewards, prior.
 
 Every kernel works per environment and has a torch reference in
-:mod:`racon_warp.learning.reference` that the tests compare it with.
+``tests/reference.py`` that the tests compare it with.
 """
 
 import warp as wp
@@ -157,17 +157,27 @@ def reference_reward_kernel(
     r_ref[i] = params.w_h * h + params.w_rrot * rr + params.w_ravel * rv + params.w_loc * rl + params.w_pose * rp
 
 
+PRIOR_LSQ = wp.constant(0)
+"""Prior form of the least-squares discriminator: max(0, 1 - (d - 1)^2 / 4), bounded in [0, 1]."""
+PRIOR_BCE = wp.constant(1)
+"""Prior form of the BCE discriminator (the paper's): -log max(1 - D, eps), D = sigmoid(d)."""
+
+
 @wp.kernel
 def prior_reward_kernel(
     # in
-    logits: wp.array[float],  # (N,) discriminator logits, D = sigmoid(logit)
+    logits: wp.array[float],  # (N,) discriminator outputs d
+    form: int,  # PRIOR_LSQ or PRIOR_BCE
     alpha: float,
     eps: float,
     # out
-    reward: wp.array[float],  # (N,) -alpha log max(1 - D, eps)
+    reward: wp.array[float],  # (N,) alpha * prior(d)
 ):
     i = wp.tid()
     x = logits[i]
-    # -log(1 - sigmoid(x)) = softplus(x), computed without the cancellation of 1 - D
-    softplus = wp.max(x, 0.0) + wp.log(1.0 + wp.exp(-wp.abs(x)))
-    reward[i] = alpha * wp.min(softplus, -wp.log(eps))
+    if form == PRIOR_LSQ:
+        reward[i] = alpha * wp.max(0.0, 1.0 - 0.25 * (x - 1.0) * (x - 1.0))
+    else:
+        # -log(1 - sigmoid(x)) = softplus(x), computed without the cancellation of 1 - D
+        softplus = wp.max(x, 0.0) + wp.log(1.0 + wp.exp(-wp.abs(x)))
+        reward[i] = alpha * wp.min(softplus, -wp.log(eps))

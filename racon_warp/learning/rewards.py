@@ -5,7 +5,9 @@
 - reference: r_ref = w_h r_h + w_rrot r_rrot + w_ravel r_ravel + w_loc r_loc, each exp(-k err^2):
   root height [m], heading-free root rotation angle [rad], root angular velocity in the root
   frame [rad/s], key bodies relative to the root in the root frame [m] (errors summed).
-- prior: r_prior = -alpha log max(1 - D, eps), D = sigmoid(discriminator logit).
+- prior: from the discriminator output d, in the form of its loss: least squares gives
+  r_prior = alpha max(0, 1 - (d - 1)^2 / 4) (bounded, AMP's); BCE r_prior = -alpha log max(1 - D, eps),
+  D = sigmoid(d) (the paper's).
 - controller: r = w_g r_g + w_ref r_ref + w_prior r_prior; retriever: r_retr = w~_g r~_g + w_prior r_prior.
 """
 
@@ -115,10 +117,12 @@ class Rewards:
         )
         return self.terms["r_ref"]
 
-    def prior(self, logits: torch.Tensor) -> torch.Tensor:
-        """r_prior from discriminator logits (N,)."""
+    def prior(self, logits: torch.Tensor, loss: str = "lsq") -> torch.Tensor:
+        """r_prior (N,) from discriminator outputs (N,) of a discriminator trained with ``loss``
+        (``lsq`` or ``bce``)."""
         c = self.config
-        wp.launch(kernels.prior_reward_kernel, dim=logits.shape[0], inputs=[wp.from_torch(logits.detach().contiguous()), c.prior_alpha, c.prior_eps], outputs=[self._terms["r_prior"]], device=self.device)
+        form = {"lsq": kernels.PRIOR_LSQ, "bce": kernels.PRIOR_BCE}[loss]
+        wp.launch(kernels.prior_reward_kernel, dim=logits.shape[0], inputs=[wp.from_torch(logits.detach().contiguous()), form, c.prior_alpha, c.prior_eps], outputs=[self._terms["r_prior"]], device=self.device)
         return self.terms["r_prior"]
 
     def controller(self) -> torch.Tensor:

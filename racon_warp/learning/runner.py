@@ -15,6 +15,7 @@ are all-reduced the same way, and rank 0 logs and writes checkpoints.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import tempfile
@@ -27,16 +28,22 @@ from rsl_rl.algorithms import PPO
 from rsl_rl.models import MLPModel
 from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets
+from tensordict import TensorDict
 
 from ..motion.database import skeleton_fingerprint
 from ..character import load_skeleton
+from ..sim.commands import CONTROL_HZ
 from .configs import TrainConfig
+from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from .env import RaconEnv
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+SEED_OFFSET_DEMO = 7
+"""Seed offsets of the runner's random streams (demonstration sampling, replay sampling)."""
+SEED_OFFSET_REPLAY = 11
 
 
 def _distributed() -> tuple[int, int, dict | None]:
@@ -56,6 +63,13 @@ def _make_ppo(obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: 
 
 
 class HierarchicalRunner:
+    """Trains (or plays) a :class:`RaconEnv`'s policies: controller PPO every control step,
+    retriever PPO every decision, the discriminator after each rollout.
+
+    One iteration (:meth:`run_iteration`) = :meth:`rollout` of ``steps_per_iteration`` steps of
+    N environments, then :meth:`update` of the three learners, then :meth:`log`.
+    """
+
     def __init__(self, config: TrainConfig, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu", time_env: bool = False):
         self.config = config
         self.time_env = time_env
@@ -67,22 +81,45 @@ class HierarchicalRunner:
         self.out_dir = Path(out_dir) if out_dir else None
         self.iteration = 0
         n, t = env.num_envs, config.steps_per_iteration
-        gamma = config.controller.gamma
-        self.controller = _make_ppo(env.controller_obs(), env.num_actions, t, n, config.controller, gamma, device, multi_gpu)
+        self.controller = _make_ppo(env.controller_obs(), env.num_actions, t, n, config.controller, config.controller.gamma, device, multi_gpu)
         self.retriever = None
+        self.decisions = DecisionAccumulator(n, config.retriever.gamma, device)
         if config.learn_retriever:
-            self.retriever = _make_ppo(env.retriever_obs(), env.num_retriever_actions, t // env.interval, n, config.retriever, config.retriever.gamma ** env.interval, device, multi_gpu)
+            self.retriever = _make_ppo(env.retriever_obs(), env.num_retriever_actions, t // env.interval, n, config.retriever, config.retriever.gamma**env.interval, device, multi_gpu)
         self.discriminator = None
         self.disc_trainer = None
         if config.discriminator is not None:
-            self.discriminator = Discriminator(env.state_dim, config.discriminator).to(device)
-            demo = DemoSampler(list(env.databases.values()), config.discriminator.history, device=env.device, seed=config.seed + 7 + self.rank)
+            dcfg = config.discriminator
+            self.discriminator = Discriminator(env.state_dim, dcfg).to(device)
+            demo = DemoSampler(env.table, dcfg.history, env.retrieval.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
             reduce = self._reduce_discriminator_grads if self.world_size > 1 else None
-            self.disc_trainer = DiscriminatorTrainer(self.discriminator, demo, device=device, seed=config.seed + 11 + self.rank, reduce_grads=reduce)
+            self.disc_trainer = DiscriminatorTrainer(self.discriminator, demo, n * t, device=device, seed=config.seed + SEED_OFFSET_REPLAY + self.rank, reduce_grads=reduce)
         if self.world_size > 1:
             self._broadcast()
         self.writer = None
         self.stats: dict[str, float] = {}
+        self._commands_advanced = False
+        self._play_step = 0
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, num_envs: int, device: str = "cpu", databases: list[str] | None = None, seed: int = 0) -> HierarchicalRunner:
+        """A runner whose environment uses the checkpoint's configuration, retrieval statistics
+        and databases (or ``databases``: registry names or .npz paths; plug-ins beyond the
+        checkpoint's training databases are added to the retrieval table), with its weights
+        loaded, for evaluation and play: episodes start at zero, no random episode offsets."""
+        from ..motion.registry import resolve_database
+
+        ckpt = load_checkpoint(path)
+        config = TrainConfig.from_dict(ckpt["config"]).replace(randomize_episode_start=False, seed=seed)
+        names = list(databases) if databases else list(ckpt["databases"])
+        dbs = {Path(n).stem if str(n).endswith(".npz") else str(n): resolve_database(n) for n in names}
+        stats = ckpt["retrieval"]
+        key_stats = (np.asarray(stats["key_mean"], np.float32), np.asarray(stats["key_std"], np.float32))
+        config = config.replace(train_databases=tuple(dbs), database_weights=None)
+        env = RaconEnv(config, dbs, num_envs, device, seed=seed, key_stats=key_stats)
+        runner = cls(config, env, None, device=str(env.torch_device))
+        runner.load_state(ckpt, optimizers=False)
+        return runner
 
     # -- distributed ------------------------------------------------------------------------
     def _broadcast(self) -> None:
@@ -104,111 +141,133 @@ class HierarchicalRunner:
             self.writer = SummaryWriter(log_dir=str(self.out_dir / "tensorboard"), flush_secs=10)
         return self.writer
 
-    def run_iteration(self) -> dict[str, float]:
-        """One rollout of ``steps_per_iteration`` steps, then the three updates; returns stats."""
+    def _decision_obs(self) -> TensorDict:
+        """Advance the commands (once per decision) and return the retriever's observation."""
+        if not self._commands_advanced:
+            self.env.advance_commands()
+        self._commands_advanced = False
+        return self.env.retriever_obs()
+
+    def _add_prior(self, extras: dict) -> None:
+        if self.discriminator is not None:
+            with torch.no_grad():
+                self.env.rewards.prior(self.discriminator(extras["disc_sample"]), self.config.discriminator.loss)
+
+    def rollout(self) -> dict:
+        """``steps_per_iteration`` control steps of every environment, filling both PPO storages
+        and collecting discriminator samples; returns rollout statistics (device tensors)."""
         cfg, env = self.config, self.env
-        t0 = time.perf_counter()
-        ctrl, retr = self.controller, self.retriever
+        ctrl, retr, acc = self.controller, self.retriever, self.decisions
         ctrl.train_mode()
-        obs = env.controller_obs()
-        gamma = cfg.retriever.gamma
-        acc = torch.zeros(env.num_envs, device=self.device)
-        alive = torch.ones(env.num_envs, device=self.device)
-        ended = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
-        timed_out = torch.zeros(env.num_envs, device=self.device)
-        samples, sums, steps_done = [], {}, 0
+        samples, sums = [], {}
         clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
         ones = torch.ones(env.num_envs, dtype=torch.long, device=self.device)
-        terminations = torch.zeros((), device=self.device)
-        finished = torch.zeros((), device=self.device)
-        finished_length = torch.zeros((), device=self.device)
-        env_time = 0.0
+        r = {"terminations": torch.zeros((), device=self.device), "finished": torch.zeros((), device=self.device), "finished_length": torch.zeros((), device=self.device), "env_s": 0.0}
         sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
         with torch.inference_mode():
             for t in range(cfg.steps_per_iteration):
                 k = t % env.interval
+                sync()
+                te = time.perf_counter()
                 if k == 0:
-                    sync()
-                    te = time.perf_counter()
+                    robs = self._decision_obs()
                     if retr is not None:
-                        robs = env.retriever_obs()
-                        if t > 0:
-                            retr.process_env_step(robs, acc, ended, {"time_outs": timed_out})
-                        acc.zero_(), alive.fill_(1.0), ended.zero_(), timed_out.zero_()
                         env.decide(retr.act(robs))
+                        acc.begin()
                     else:
                         env.decide(None)
                     # index_add_, not bincount: bincount reads the maximum back to the host
                     clip_counts.index_add_(0, env.retrieval.clip.long(), ones)
-                    sync()
-                    env_time += time.perf_counter() - te
+                obs = env.controller_obs()
+                sync()
+                r["env_s"] += time.perf_counter() - te
                 actions = ctrl.act(obs)
                 sync()
                 te = time.perf_counter()
-                obs, reward, dones, extras = env.step(actions, self.discriminator)
+                obs, dones, extras = env.step(actions)
+                self._add_prior(extras)
                 sync()
-                env_time += time.perf_counter() - te
-                ctrl.process_env_step(obs, reward, dones, extras)
-                finished += dones.sum()
-                finished_length += (extras["episode_length"] * dones).sum()
-                acc += alive * (gamma**k) * extras["retriever_reward"]
-                timed_out = torch.maximum(timed_out, alive * extras["time_outs"])
-                ended |= dones
-                alive *= (~dones).float()
-                terminations += extras["terminated"].sum()
+                r["env_s"] += time.perf_counter() - te
+                ctrl.process_env_step(obs, env.rewards.controller(), dones, {"time_outs": extras["time_outs"]})
+                if retr is not None:
+                    values = retr.critic(extras["terminal_retriever_obs"]).squeeze(-1)
+                    acc.add(k, env.rewards.retriever(), dones, extras["time_outs"], values)
+                    if k == env.interval - 1:
+                        # the decision's transition ends here (time-outs are bootstrapped in acc)
+                        retr.process_env_step(extras["terminal_retriever_obs"], acc.reward, acc.ended, {})
+                r["finished"] += dones.sum()
+                r["finished_length"] += (extras["episode_length"] * dones).sum()
+                r["terminations"] += extras["terminated"].sum()
                 if extras["disc_sample"] is not None:
                     samples.append(extras["disc_sample"])
                 for name, v in extras["log"].items():
                     sums[name] = sums.get(name, 0.0) + v
-                steps_done += 1
             ctrl.compute_returns(obs)
             if retr is not None:
-                robs = env.retriever_obs()
-                retr.process_env_step(robs, acc, ended, {"time_outs": timed_out})
-                retr.compute_returns(robs)
-        rollout_s = time.perf_counter() - t0
-        clip_counts = clip_counts.cpu().numpy()
-        stats = {}
-        for k, v in ctrl.update().items():
-            stats[f"controller/{k}"] = v
-        if retr is not None:
-            for k, v in retr.update().items():
-                stats[f"retriever/{k}"] = v
+                retr.compute_returns(self._decision_obs())
+                self._commands_advanced = True
+        r.update(samples=torch.cat(samples) if samples else None, sums=sums, clip_counts=clip_counts, steps=cfg.steps_per_iteration)
+        return r
+
+    def update(self, rollout: dict) -> dict[str, float]:
+        """The three learners' updates on a rollout; returns their statistics."""
+        stats = {f"controller/{k}": v for k, v in self.controller.update().items()}
+        if self.retriever is not None:
+            stats.update({f"retriever/{k}": v for k, v in self.retriever.update().items()})
         if self.disc_trainer is not None:
-            policy = torch.cat(samples) if samples else None
-            stats.update(self.disc_trainer.update(policy, steps=cfg.disc_updates_per_iteration))
+            stats.update(self.disc_trainer.update(rollout["samples"]))
+        return stats
+
+    def run_iteration(self) -> dict[str, float]:
+        """One rollout, then the three updates; returns (and logs) the iteration's statistics."""
+        t0 = time.perf_counter()
+        rollout = self.rollout()
+        rollout_s = time.perf_counter() - t0
+        stats = self.update(rollout)
         total_s = time.perf_counter() - t0
-        for name, v in sums.items():
-            stats[f"reward/{name}"] = float(v / steps_done)
+        env, steps = self.env, rollout["steps"]
+        clip_counts = rollout["clip_counts"].cpu().numpy()
+        for name, v in rollout["sums"].items():
+            stats[f"reward/{name}"] = float(v / steps)
         weights = env.last_weights
+        finished = float(rollout["finished"])
         stats.update(
             {
                 "retrieval/weight_mean": float(weights.mean()),
                 "retrieval/weight_std": float(weights.std()),
-                "retrieval/rate_per_step": 1.0 / env.interval,
                 "retrieval/distinct_clips": int((clip_counts > 0).sum()),
-                "episode/terminations": float(terminations) / env.num_envs,
-                "episode/finished": float(finished),
-                "episode/mean_length_s": float(finished_length / finished.clamp_min(1)) / 30.0,
-                "perf/env_steps_per_s": steps_done * env.num_envs * self.world_size / total_s,
-                "perf/env_only_steps_per_s": steps_done * env.num_envs / max(env_time, 1e-9),
+                "episode/terminations_per_env": float(rollout["terminations"]) / env.num_envs,
+                "episode/fall_share": float(rollout["terminations"]) / max(finished, 1.0),
+                "episode/finished": finished,
+                "episode/mean_length_s": float(rollout["finished_length"]) / max(finished, 1.0) / CONTROL_HZ,
+                "perf/env_steps_per_s": steps * env.num_envs * self.world_size / total_s,
+                "perf/env_only_steps_per_s": steps * env.num_envs / max(rollout["env_s"], 1e-9),
                 "perf/rollout_s": rollout_s,
                 "perf/iteration_s": total_s,
+                "learning_rate/controller": float(self.controller.learning_rate),
             }
         )
         self.iteration += 1
         self.stats = stats
-        writer = self._writer()
-        if writer is not None:
-            for k, v in stats.items():
-                writer.add_scalar(k, v, self.iteration)
-            if clip_counts.sum() > 0:
-                writer.add_histogram("retrieval/clip_id", np.repeat(np.arange(len(clip_counts)), clip_counts), self.iteration)
+        self.log(stats, clip_counts)
         for k, v in stats.items():
             if not np.isfinite(v):
                 raise FloatingPointError(f"iteration {self.iteration}: {k} is not finite ({v})")
         return stats
+
+    def log(self, stats: dict[str, float], clip_counts: np.ndarray) -> None:
+        """TensorBoard scalars and the clip histogram, and one JSON line per iteration in
+        ``OUT/metrics.jsonl`` (rank 0)."""
+        writer = self._writer()
+        if writer is None:
+            return
+        for k, v in stats.items():
+            writer.add_scalar(k, v, self.iteration)
+        if clip_counts.sum() > 0:
+            writer.add_histogram("retrieval/clip_id", np.repeat(np.arange(len(clip_counts)), clip_counts), self.iteration)
+        with open(self.out_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps({"iteration": self.iteration, **{k: float(v) for k, v in stats.items()}}) + "\n")
 
     def learn(self, iterations: int, progress=None, checkpoint_every: int = 50) -> None:
         for _ in range(iterations):
@@ -222,30 +281,66 @@ class HierarchicalRunner:
         if self.writer is not None:
             self.writer.flush()
 
+    # -- play ---------------------------------------------------------------------------------
+    def play_step(self) -> dict:
+        """One control step with deterministic policies (the mean actions); the retriever decides
+        first at decision steps (every ``env.interval`` steps counted from the first call).
+        Returns the environment's extras with the pre-reset snapshots (``RaconEnv._snapshot``)
+        and ``retrieved`` (N,) bool, True where a retrieval happened this step."""
+        env = self.env
+        env.record = True
+        with torch.inference_mode():
+            decided = self._play_step % env.interval == 0
+            if decided:
+                env.advance_commands()
+                robs = env.retriever_obs()
+                env.decide(self.retriever.get_policy()(robs) if self.retriever is not None else None)
+            actions = self.controller.get_policy()(env.controller_obs())
+            _, dones, extras = env.step(actions)
+            self._add_prior(extras)
+        self._play_step += 1
+        extras["retrieved"] = torch.full((env.num_envs,), decided, dtype=torch.bool, device=env.torch_device)
+        return extras
+
     # -- checkpoints ------------------------------------------------------------------------
-    def state(self) -> dict:
+    def state(self, optimizers: bool = True) -> dict:
+        """Everything a checkpoint holds: weights and normalisers of the three networks, the
+        configuration, the retrieval statistics and databases with their contact rules, and
+        (``optimizers``) the optimiser states for an exact continuation."""
+        env = self.env
+
+        def ppo(algo):
+            if algo is None:
+                return None
+            d = algo.save()
+            if not optimizers:
+                d.pop("optimizer_state_dict", None)
+            return d
+
         return {
             "version": CHECKPOINT_VERSION,
             "iteration": self.iteration,
             "config": self.config.to_dict(),
             "skeleton": skeleton_fingerprint(load_skeleton()),
-            "state_dim": self.env.state_dim,
-            "obs_dims": {"controller": self.env.controller_obs()["policy"].shape[1], "retriever": self.env.retriever_obs()["policy"].shape[1]},
-            "databases": list(self.env.train_db_names),
-            "controller": self.controller.save(),
-            "retriever": self.retriever.save() if self.retriever is not None else None,
+            "state_dim": env.state_dim,
+            "obs_dims": {"controller": env.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs()["policy"].shape[1]},
+            "databases": {name: {"contacts": db.contacts} for name, db in env.databases.items()},
+            "retrieval": {"key_mean": env.retrieval.key_mean.tolist(), "key_std": env.retrieval.key_std.tolist(), "metric": self.config.retrieval_metric},
+            "controller": ppo(self.controller),
+            "retriever": ppo(self.retriever),
             "discriminator": self.discriminator.state_dict() if self.discriminator is not None else None,
-            "disc_optimizer": self.disc_trainer.optimizer.state_dict() if self.disc_trainer is not None else None,
+            "disc_optimizer": self.disc_trainer.optimizer.state_dict() if (self.disc_trainer is not None and optimizers) else None,
         }
 
-    def save(self, path: str | Path) -> Path:
-        """Write the checkpoint atomically (temporary file, then rename)."""
+    def save(self, path: str | Path, optimizers: bool = True) -> Path:
+        """Write the checkpoint atomically (temporary file, then rename); ``optimizers=False``
+        writes the compact resume checkpoint (weights and normalisers only)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         os.close(fd)
         try:
-            torch.save(self.state(), tmp)
+            torch.save(self.state(optimizers), tmp)
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -254,14 +349,23 @@ class HierarchicalRunner:
         return path
 
     def load(self, path: str | Path) -> None:
-        ckpt = load_checkpoint(path, expect_config=self.config.name)
-        self.controller.load(ckpt["controller"], None, strict=True)
+        self.load_state(load_checkpoint(path, expect_config=self.config.name))
+
+    def load_state(self, ckpt: dict, optimizers: bool = True) -> None:
+        """Load weights (and, where the checkpoint has them and ``optimizers``, optimiser states)."""
+        def ppo(algo, state):
+            with_opt = optimizers and "optimizer_state_dict" in state
+            algo.load(state, {"actor": True, "critic": True, "optimizer": with_opt}, strict=True)
+
+        ppo(self.controller, ckpt["controller"])
         if self.retriever is not None:
-            self.retriever.load(ckpt["retriever"], None, strict=True)
+            ppo(self.retriever, ckpt["retriever"])
         if self.discriminator is not None:
             self.discriminator.load_state_dict(ckpt["discriminator"])
-            self.disc_trainer.optimizer.load_state_dict(ckpt["disc_optimizer"])
+            if optimizers and ckpt.get("disc_optimizer") is not None:
+                self.disc_trainer.optimizer.load_state_dict(ckpt["disc_optimizer"])
         self.iteration = int(ckpt["iteration"])
+
 
 def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
     """Read a checkpoint and check its version, skeleton and (optionally) configuration name."""
@@ -303,7 +407,10 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for name, pcfg, num_actions in (("controller", cfg.controller, 28), ("retriever", cfg.retriever, 21)):
+    from ..motion.features import FEATURE_DIM
+
+    num_dofs = load_skeleton().num_dofs
+    for name, pcfg, num_actions in (("controller", cfg.controller, num_dofs), ("retriever", cfg.retriever, FEATURE_DIM)):
         state = ckpt[name]
         if state is None:
             continue

@@ -13,7 +13,7 @@ def cmd_build(args) -> int:
     from .registry import build_database
 
     bar = tqdm(desc=f"db build {args.name}", unit="file", file=sys.stderr, disable=args.quiet)
-    db = build_database(args.name, args.sources, label=args.label, stride=args.stride, mirror=args.mirror, progress=lambda i, f: bar.update(1))
+    db = build_database(args.name, args.sources, label=args.label, stride=args.stride, mirror=args.mirror, contacts=args.contacts, progress=lambda i, f: bar.update(1))
     bar.close()
     out = db.save(args.out)
     s = db.summary()
@@ -67,6 +67,10 @@ def add_db_parser(sub, formatter) -> None:
     build.add_argument("--label", default="", help="label of every clip (default: the recipe's or the file's)")
     build.add_argument("--stride", type=int, default=1, help="frames between clip starts")
     build.add_argument("--mirror", action="store_true", help="also add left/right mirrored copies")
+    build.add_argument(
+        "--contacts", choices=("feet", "hands"), default=None,
+        help="bodies that may touch the ground without ending an episode (default: the recipe's; feet for new names)",
+    )  # fmt: skip
     build.add_argument("--out", type=Path, required=True, help="output .npz (written atomically)")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
     build.set_defaults(func=cmd_build)

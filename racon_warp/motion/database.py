@@ -25,6 +25,8 @@ SCHEMA_VERSION = 1
 DATABASE_FPS = 30.0
 CLIP_FRAMES = 15
 """Frames per clip: 0.5 s at 30 fps."""
+CONTACT_RULES = ("feet", "hands")
+"""Ground-contact rules of a database: which bodies may touch the ground (see ``contacts``)."""
 
 
 def skeleton_fingerprint(skeleton: Skeleton) -> str:
@@ -61,6 +63,13 @@ class MotionDatabase:
     motion_labels: np.ndarray  # (num_motions,) str label
     feature_names: tuple[str, ...] = FEATURE_NAMES
     skeleton: str = ""
+    contacts: str = "feet"
+    """Which bodies may touch the ground without ending an episode: ``feet``, or ``hands`` (feet
+    and hands, e.g. cartwheels). A property of the motions, applied per environment."""
+
+    def __post_init__(self):
+        if self.contacts not in CONTACT_RULES:
+            raise MotionError(f"database {self.name!r}: contacts must be one of {', '.join(CONTACT_RULES)}, got {self.contacts!r}")
 
     @property
     def num_clips(self) -> int:
@@ -107,12 +116,14 @@ class MotionDatabase:
             "labels": {str(k): int(v) for k, v in zip(labels, counts)},
             "schema_version": SCHEMA_VERSION,
             "skeleton": self.skeleton,
+            "contacts": self.contacts,
         }
 
     # -- building -------------------------------------------------------------------------
     @classmethod
-    def build(cls, name: str, motions: list[Motion], *, stride: int = 1, clip_frames: int = CLIP_FRAMES) -> MotionDatabase:
-        """Cut ``motions`` (any fps; resampled to 30) into clips every ``stride`` frames."""
+    def build(cls, name: str, motions: list[Motion], *, stride: int = 1, clip_frames: int = CLIP_FRAMES, contacts: str = "feet") -> MotionDatabase:
+        """Cut ``motions`` (any fps; resampled to 30) into clips every ``stride`` frames;
+        ``contacts`` is the database's ground-contact rule (:data:`CONTACT_RULES`)."""
         if stride <= 0:
             raise ValueError(f"stride must be > 0, got {stride}")
         if not motions:
@@ -155,6 +166,7 @@ class MotionDatabase:
             motion_sources=np.array([m.source for m in motions]),
             motion_labels=np.array([m.label for m in motions]),
             skeleton=skeleton_fingerprint(skel),
+            contacts=contacts,
             **cat,
         )
 
@@ -199,8 +211,11 @@ class MotionDatabase:
                 )
             kwargs = {}
             for f in fields(cls):
+                if f.name == "contacts" and "contacts" not in z.files:
+                    kwargs["contacts"] = "feet"  # written before contact rules were stored
+                    continue
                 v = z[f.name]
-                if f.name in ("name", "skeleton"):
+                if f.name in ("name", "skeleton", "contacts"):
                     v = str(v)
                 elif f.name in ("fps",):
                     v = float(v)

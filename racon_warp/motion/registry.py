@@ -35,6 +35,8 @@ class Recipe:
     description: str
     default_source: bool = True
     """Whether the default (PyPI) data holds at least one matching file."""
+    contacts: str = "feet"
+    """Ground-contact rule of the database (``MotionDatabase.contacts``): ``hands`` for cartwheels."""
 
 
 RECIPES = {
@@ -46,7 +48,7 @@ RECIPES = {
              "0walk_forward.txt", "turn_left*.txt", "turn_right*.txt"),
             "walks, runs, jog, long walks with turns, turns (DeepMimic humanoid3d clips)",
         ),
-        Recipe("cartwheel", ("humanoid3d_cartwheel.txt",), "cartwheels"),
+        Recipe("cartwheel", ("humanoid3d_cartwheel.txt",), "cartwheels (hands may touch the ground)", contacts="hands"),
         Recipe(
             "zombie",
             ("humanoid3d_zombie_walk.txt", "humanoid3d_long_zombie.txt"),
@@ -121,8 +123,12 @@ def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = N
     return sorted(set(found))
 
 
-def build_database(name: str, sources: list[str | Path] | None = None, *, label: str = "", stride: int = 1, mirror: bool = False, progress=None) -> MotionDatabase:
-    """Build database ``name`` from files/folders, or from the default data for a named recipe."""
+def build_database(
+    name: str, sources: list[str | Path] | None = None, *, label: str = "", stride: int = 1, mirror: bool = False,
+    contacts: str | None = None, progress=None,
+) -> MotionDatabase:
+    """Build database ``name`` from files/folders, or from the default data for a named recipe.
+    ``contacts`` (``feet`` / ``hands``): the ground-contact rule; None: the recipe's, else feet."""
     recipe = RECIPES.get(name)
     if not sources:
         if recipe is None:
@@ -141,7 +147,8 @@ def build_database(name: str, sources: list[str | Path] | None = None, *, label:
             motions.append(m.mirrored())
         if progress is not None:
             progress(i, f)
-    return MotionDatabase.build(name, motions, stride=stride)
+    rule = contacts or (recipe.contacts if recipe else "feet")
+    return MotionDatabase.build(name, motions, stride=stride, contacts=rule)
 
 
 def database_path(name: str) -> Path:

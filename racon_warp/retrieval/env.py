@@ -37,7 +37,12 @@ log = logging.getLogger(__name__)
 class RetrievalEnv:
     """Batched clip retrieval, stitching and stepping for ``num_envs`` characters."""
 
-    def __init__(self, databases: Mapping[str, MotionDatabase], num_envs: int, device: str = "cpu", metric: str = "literal"):
+    def __init__(
+        self, databases: Mapping[str, MotionDatabase], num_envs: int, device: str = "cpu", metric: str = "literal",
+        key_stats: tuple[np.ndarray, np.ndarray] | None = None,
+    ):  # fmt: skip
+        """``key_stats``: (mean, std) (D,) of the feature normalisation; None: computed from these
+        databases. Pass a checkpoint's statistics so that its learned weights keep their meaning."""
         if not databases:
             raise ValueError("RetrievalEnv needs at least one database")
         if metric not in METRICS:
@@ -53,11 +58,16 @@ class RetrievalEnv:
                 raise ValueError(f"database {name!r} has feature layout {db.feature_names} / {db.clip_frames}-frame clips, unlike {first.name!r}")
         self.clip_frames = first.clip_frames
         self.feat_dim = first.key_dim
-        all_keys = np.concatenate([db.keys for db in databases.values()])
         # Normalisation is fixed at construction so that weights learned on these databases keep
         # their meaning when a plug-in database is added later.
-        self.key_mean = all_keys.mean(axis=0).astype(np.float32)
-        self.key_std = np.maximum(all_keys.std(axis=0), 1e-3).astype(np.float32)
+        if key_stats is None:
+            all_keys = np.concatenate([db.keys for db in databases.values()])
+            key_stats = (all_keys.mean(axis=0), all_keys.std(axis=0))
+        mean, std = (np.asarray(x, dtype=np.float32) for x in key_stats)
+        if mean.shape != (self.feat_dim,) or std.shape != (self.feat_dim,) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
+            raise ValueError(f"retrieval statistics must be finite vectors of {self.feat_dim} features, got shapes {mean.shape}, {std.shape}")
+        self.key_mean = mean
+        self.key_std = np.maximum(std, 1e-3)
         self._databases: dict[str, MotionDatabase] = dict(databases)
         self._upload()
 
@@ -127,6 +137,8 @@ class RetrievalEnv:
         self.clip_labels = np.concatenate([db.clip_labels for db in dbs])
         """Label of every clip in the table, by global clip index (host, for logging)."""
         self.clip_database = np.repeat(np.arange(len(dbs)), key_counts)
+        self.database_hands = torch.as_tensor([db.contacts == "hands" for db in dbs], dtype=torch.int32, device=wp.device_to_torch(dev))
+        """(num_databases,) int32, 1 where the database's contact rule lets hands touch the ground."""
 
     def add_database(self, name: str, db: MotionDatabase) -> None:
         """Load another (plug-in) database into the table. Re-uploads the table: capture graphs
@@ -153,6 +165,12 @@ class RetrievalEnv:
         """From their next retrieval on, environments ``env_ids`` search this database."""
         index = self.database_index(name_or_path)
         wp.to_torch(self._pending_db)[env_ids.to(device=wp.device_to_torch(self.device), dtype=torch.long)] = index
+
+    def set_pending_databases(self, index: torch.Tensor) -> None:
+        """From their next retrieval on, environment i searches database ``index[i]`` ((N,) int)."""
+        if index.shape != (self.num_envs,):
+            raise ValueError(f"database index must have shape ({self.num_envs},), got {tuple(index.shape)}")
+        wp.to_torch(self._pending_db).copy_(index.to(dtype=torch.int32))
 
     # -- events ---------------------------------------------------------------------------
     def _wp(self, x: torch.Tensor, dtype, name: str, shape: tuple):

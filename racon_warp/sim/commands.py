@@ -1,8 +1,14 @@
 """Gamepad-style locomotion commands: a direction on the ground plane and a speed.
 
-Commands are resampled per environment at random intervals, counted in retriever decisions so
-that a new goal always meets a retrieval event (``CommandConfig.interval_decisions``). All state
-lives in device tensors; resampling draws from a seeded generator with no host sync.
+Training commands follow the motion data, so that the policies are asked for what the data can
+show: a new command takes the speed of a random clip of the environment's database, and either
+that clip's direction of travel relative to its heading (so cartwheels go sideways) or a turn of
+up to ``max_turn_deg`` from the character's heading; a configurable share of commands is drawn
+out of range (any speed in ``speed_range``, any direction). A command is held for
+``hold_decisions`` retriever decisions, and redrawn at every reset.
+
+Evaluation and play set commands explicitly with :meth:`Commands.hold`. All state lives in
+device tensors; draws come from a seeded generator with no host sync.
 """
 
 from __future__ import annotations
@@ -10,63 +16,148 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+
+CONTROL_HZ = 30.0
+"""Control rate [Hz] of the environment (the paper's clock): commands count steps at this rate."""
 
 
 @dataclass(frozen=True, kw_only=True)
 class CommandConfig:
+    hold_decisions: tuple[int, int] = (4, 12)
+    """A command holds for k retriever decisions (k uniform in this range, inclusive; 14 steps each)."""
+    out_of_range_share: float = 0.1
+    """Share of commands with any speed in ``speed_range`` and any direction."""
+    turn_share: float = 0.35
+    """Share of commands with a clip's speed and a turn uniform in +-``max_turn_deg`` from the heading."""
+    max_turn_deg: float = 120.0
+    """Largest turn of a ``turn_share`` command [deg]."""
     speed_range: tuple[float, float] = (0.0, 3.5)
-    """Commanded speed range [m/s]; the training databases' clip speed range by default."""
-    interval_decisions: tuple[int, int] = (1, 6)
-    """A new command every k retriever decisions, k uniform in this range (inclusive)."""
-    stand_probability: float = 0.05
-    """Probability that a new command is "stand still" (speed 0)."""
+    """Speed range of out-of-range commands [m/s] (and of every command without a clip table)."""
+    speed_jitter: float = 0.1
+    """Relative jitter of clip speeds: speed * (1 + U(-j, j))."""
+    direction_jitter_deg: float = 10.0
+    """Jitter of clip directions [deg]: U(-j, j)."""
 
     def __post_init__(self):
         lo, hi = self.speed_range
         if not 0 <= lo <= hi:
             raise ValueError(f"CommandConfig.speed_range must satisfy 0 <= low <= high, got {self.speed_range}")
-        a, b = self.interval_decisions
+        a, b = self.hold_decisions
         if not 1 <= a <= b:
-            raise ValueError(f"CommandConfig.interval_decisions must satisfy 1 <= low <= high, got {self.interval_decisions}")
+            raise ValueError(f"CommandConfig.hold_decisions must satisfy 1 <= low <= high, got {self.hold_decisions}")
+        if not (0 <= self.out_of_range_share <= 1 and 0 <= self.turn_share <= 1 and self.out_of_range_share + self.turn_share <= 1):
+            raise ValueError(f"CommandConfig: out_of_range_share and turn_share must be in [0, 1] with a sum <= 1, got {self.out_of_range_share}, {self.turn_share}")
+
+
+@dataclass
+class ClipCommandTable:
+    """What the clips of each database do, for drawing commands like them.
+
+    ``speed`` (num_clips,) [m/s] and ``angle`` (num_clips,) [rad] of each clip's mean horizontal
+    velocity in its first frame's heading frame; database d owns clips
+    ``[db_clip_offset[d], db_clip_offset[d] + db_clip_count[d])``.
+    """
+
+    speed: torch.Tensor
+    angle: torch.Tensor
+    db_clip_offset: torch.Tensor
+    db_clip_count: torch.Tensor
+
+    @classmethod
+    def from_databases(cls, databases, device) -> ClipCommandTable:
+        from ..motion.features import FEATURE_NAMES
+
+        i = FEATURE_NAMES.index("mean_vel_x")
+        keys = np.concatenate([db.keys[:, i : i + 2] for db in databases]).astype(np.float32)
+        counts = np.array([db.num_clips for db in databases])
+        t = lambda x, dtype=torch.float32: torch.as_tensor(x, dtype=dtype, device=device)  # noqa: E731
+        return cls(
+            speed=t(np.linalg.norm(keys, axis=1)),
+            angle=t(np.arctan2(keys[:, 1], keys[:, 0])),
+            db_clip_offset=t(np.concatenate([[0], np.cumsum(counts)[:-1]]), torch.long),
+            db_clip_count=t(counts, torch.long),
+        )
 
 
 class Commands:
-    """Per-environment command state: ``direction`` (N, 2) unit, world; ``speed`` (N,) [m/s]."""
+    """Per-environment command state: ``direction`` (N, 2) unit, world; ``speed`` (N,) [m/s];
+    ``steps_since_change`` (N,) control steps since the command last changed."""
 
-    def __init__(self, num_envs: int, config: CommandConfig, device, seed: int = 0):
+    def __init__(self, num_envs: int, config: CommandConfig, device, seed: int = 0, table: ClipCommandTable | None = None):
         self.config = config
+        self.table = table
         self.direction = torch.zeros(num_envs, 2, device=device)
         self.direction[:, 0] = 1.0
         self.speed = torch.zeros(num_envs, device=device)
         self.countdown = torch.zeros(num_envs, dtype=torch.long, device=device)
-        self.changed = torch.zeros(num_envs, dtype=torch.int32, device=device)
+        self.steps_since_change = torch.zeros(num_envs, dtype=torch.long, device=device)
+        self.held = False
+        """True after :meth:`hold`: commands change only when set again."""
         self.generator = torch.Generator(device=device).manual_seed(seed)
 
-    def resample(self, mask: torch.Tensor) -> None:
-        """Draw new commands where ``mask`` (N,) bool is set."""
+    def resample(self, mask: torch.Tensor, database: torch.Tensor | None = None, heading: torch.Tensor | None = None) -> None:
+        """Draw new commands where ``mask`` (N,) bool is set; ``database`` (N,) is each
+        environment's database index into the clip table and ``heading`` (N,) [rad] its yaw."""
+        if self.held:
+            return
+        c, g, dev = self.config, self.generator, self.speed.device
         n = self.speed.shape[0]
-        g, dev = self.generator, self.speed.device
-        lo, hi = self.config.speed_range
-        angle = torch.rand(n, generator=g, device=dev) * (2 * math.pi)
-        speed = lo + (hi - lo) * torch.rand(n, generator=g, device=dev)
-        speed = torch.where(torch.rand(n, generator=g, device=dev) < self.config.stand_probability, torch.zeros_like(speed), speed)
-        a, b = self.config.interval_decisions
+        rand = lambda: torch.rand(n, generator=g, device=dev)  # noqa: E731
+        lo, hi = c.speed_range
+        speed = lo + (hi - lo) * rand()
+        angle = rand() * (2 * math.pi)
+        if self.table is not None and database is not None and heading is not None:
+            t = self.table
+            db = database.long()
+            clip = t.db_clip_offset[db] + (rand() * t.db_clip_count[db]).long().clamp_max(t.db_clip_count[db] - 1)
+            clip_speed = t.speed[clip] * (1 + c.speed_jitter * (2 * rand() - 1))
+            jitter = math.radians(c.direction_jitter_deg) * (2 * rand() - 1)
+            turn = math.radians(c.max_turn_deg) * (2 * rand() - 1)
+            kind = rand()
+            in_range = kind >= c.out_of_range_share
+            turning = in_range & (kind < c.out_of_range_share + c.turn_share)
+            speed = torch.where(in_range, clip_speed, speed)
+            angle = torch.where(in_range, heading + torch.where(turning, turn, t.angle[clip] + jitter), angle)
+        a, b = c.hold_decisions
         count = torch.randint(a, b + 1, (n,), generator=g, device=dev)
         self.direction = torch.where(mask[:, None], torch.stack([torch.cos(angle), torch.sin(angle)], 1), self.direction)
         self.speed = torch.where(mask, speed, self.speed)
         self.countdown = torch.where(mask, count, self.countdown)
-        self.changed = mask.to(torch.int32)
+        self.steps_since_change = torch.where(mask, torch.zeros_like(self.steps_since_change), self.steps_since_change)
 
-    def on_decision(self) -> None:
-        """Called at every retriever decision: counts down and resamples expired commands."""
+    def on_decision(self, database: torch.Tensor | None = None, heading: torch.Tensor | None = None) -> None:
+        """Called at every retriever decision, before the retriever observes: counts down and
+        redraws expired commands (arguments as :meth:`resample`)."""
         self.countdown -= 1
-        self.resample(self.countdown <= 0)
+        self.resample(self.countdown <= 0, database, heading)
+
+    def tick(self) -> None:
+        """Called once per control step."""
+        self.steps_since_change += 1
+
+    def hold(self, direction: torch.Tensor, speed: torch.Tensor) -> None:
+        """Set commands explicitly (evaluation, play): ``direction`` (N, 2) world, normalised
+        here; ``speed`` (N,) [m/s]. No random draws happen afterwards."""
+        d = direction.to(self.direction)
+        norm = d.norm(dim=1, keepdim=True)
+        if not bool(torch.all(norm > 1e-6)) or not bool(torch.all(torch.isfinite(speed))) or bool(torch.any(speed < 0)):
+            raise ValueError("commands need a non-zero direction and a finite speed >= 0 for every character")
+        d = d / norm
+        s = speed.to(self.speed)
+        changed = (d - self.direction).abs().amax(dim=1).gt(1e-6) | (s - self.speed).abs().gt(1e-6)
+        self.held = True
+        self.direction, self.speed = d, s
+        self.steps_since_change = torch.where(changed, torch.zeros_like(self.steps_since_change), self.steps_since_change)
+
+    def seconds_since_change(self) -> torch.Tensor:
+        """(N,) time since the command last changed [s]."""
+        return self.steps_since_change.float() / CONTROL_HZ
 
     def heading_frame(self, root_rot: torch.Tensor) -> torch.Tensor:
         """Goal features (N, 3): command direction in the heading frame and speed [m/s]."""
-        x, y, z, w = root_rot.unbind(-1)
-        yaw = torch.atan2(2 * (x * y + z * w), 1 - 2 * (y * y + z * z))
-        c, s = torch.cos(yaw), torch.sin(yaw)
-        dx, dy = self.direction[:, 0], self.direction[:, 1]
-        return torch.stack([c * dx + s * dy, -s * dx + c * dy, self.speed], dim=1)
+        from ..quat_torch import rotate_xy, yaw
+
+        local = rotate_xy(self.direction, -yaw(root_rot))
+        return torch.cat([local, self.speed[:, None]], dim=1)

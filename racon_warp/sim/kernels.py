@@ -2,6 +2,13 @@
 
 import warp as wp
 
+CONTACT_ALLOWED = wp.constant(0)
+"""Contact class of a support point whose body may always touch the ground (feet)."""
+CONTACT_FORBIDDEN = wp.constant(1)
+"""... whose body may never touch the ground."""
+CONTACT_HAND = wp.constant(2)
+"""... whose body may touch the ground where the world allows hands."""
+
 
 @wp.kernel
 def ground_touch_kernel(
@@ -10,7 +17,8 @@ def ground_touch_kernel(
     point_body: wp.array[wp.int32],  # (num_points,) body of each support point
     point_local: wp.array[wp.vec3],  # (num_points,) [m], body frame
     point_radius: wp.array[float],  # (num_points,) [m] sphere radius around the point
-    point_forbidden: wp.array[wp.int32],  # (num_points,) 1 if its body may not touch the ground
+    point_class: wp.array[wp.int32],  # (num_points,) CONTACT_* class of its body
+    hands_allowed: wp.array[wp.int32],  # (num_envs,) 1 where hands may touch the ground
     ground_tolerance: float,  # [m]
     min_root_height: float,  # [m]
     # out
@@ -25,7 +33,8 @@ def ground_touch_kernel(
         p = wp.transform_point(body_q[env, b], point_local[i])
         if p[2] - point_radius[i] < ground_tolerance:
             mask = mask | (1 << b)
-            if point_forbidden[i] != 0:
+            c = point_class[i]
+            if c == CONTACT_FORBIDDEN or (c == CONTACT_HAND and hands_allowed[env] == 0):
                 fallen = 1
     if wp.transform_get_translation(body_q[env, 0])[2] < min_root_height:
         fallen = 1

@@ -55,7 +55,8 @@ class WorldConfig:
     asset: str = str(ASSET_PATH)
     """Character MJCF."""
     hands_may_touch: bool = False
-    """Whether the hands may touch the ground without terminating (cartwheels need this)."""
+    """Initial value of every world's :attr:`CharacterWorld.hands_allowed` flag: whether the hands
+    may touch the ground without terminating (cartwheels need this). Set per world at run time."""
     min_root_height: float = 0.3
     """Termination when the pelvis origin drops below this height [m]."""
     ground_tolerance: float = 0.01
@@ -125,7 +126,7 @@ class CharacterWorld:
         self.coords_per_env = character.joint_coord_count
         self.dofs_per_env = character.joint_dof_count
         self.bodies_per_env = character.body_count
-        support = self._support_points(character, config.hands_may_touch)
+        support = self._support_points(character)
         pelvis_com = np.array(character.body_com[0], dtype=np.float32)
 
         scene = newton.ModelBuilder()
@@ -146,10 +147,11 @@ class CharacterWorld:
         self._point_body = wp.array(support[0], dtype=wp.int32, device=d)
         self._point_local = wp.array(support[1], dtype=wp.vec3, device=d)
         self._point_radius = wp.array(support[2], dtype=float, device=d)
-        self._point_forbidden = wp.array(support[3], dtype=wp.int32, device=d)
+        self._point_class = wp.array(support[3], dtype=wp.int32, device=d)
         self.pelvis_com = tuple(float(x) for x in pelvis_com)
         """Pelvis centre of mass in the pelvis frame [m]: where :attr:`root_lin_vel` is measured."""
         self._terminated = wp.zeros(n, dtype=wp.int32, device=d)
+        self._hands_allowed = wp.array(np.full(n, int(config.hands_may_touch), np.int32), dtype=wp.int32, device=d)
         self._touch_mask = wp.zeros(n, dtype=wp.int32, device=d)
         self._reset_mask = wp.zeros(n, dtype=wp.int32, device=d)
         self._env_mask = wp.zeros(n, dtype=wp.bool, device=d)
@@ -184,12 +186,17 @@ class CharacterWorld:
         if character.joint_dof_count != 6 + self.skeleton.num_dofs:
             raise ValueError(f"expected {6 + self.skeleton.num_dofs} DoF, Newton built {character.joint_dof_count}")
 
-    def _support_points(self, character, hands_may_touch: bool):
-        """Points (body, local position, radius) whose swept spheres cover every collision shape."""
+    def _support_points(self, character):
+        """Points (body, local position, radius, contact class) whose swept spheres cover every
+        collision shape; the class is a ``kernels.CONTACT_*`` constant."""
         import newton
 
-        allowed = set(FOOT_BODIES) | (set(HAND_BODIES) if hands_may_touch else set())
-        bodies, points, radii, forbidden = [], [], [], []
+        def contact_class(body: str) -> int:
+            if body in FOOT_BODIES:
+                return kernels.CONTACT_ALLOWED
+            return kernels.CONTACT_HAND if body in HAND_BODIES else kernels.CONTACT_FORBIDDEN
+
+        bodies, points, radii, classes = [], [], [], []
         for s, b in enumerate(character.shape_body):
             if b < 0:
                 continue
@@ -209,12 +216,12 @@ class CharacterWorld:
                 bodies.append(b)
                 points.append(np.array(wp.transform_point(tf, wp.vec3(*p))))
                 radii.append(r)
-                forbidden.append(int(self.skeleton.body_names[b] not in allowed))
+                classes.append(contact_class(self.skeleton.body_names[b]))
         return (
             np.array(bodies, np.int32),
             np.array(points, np.float32),
             np.array(radii, np.float32),
-            np.array(forbidden, np.int32),
+            np.array(classes, np.int32),
         )
 
     def _make_solver(self, newton):
@@ -240,6 +247,9 @@ class CharacterWorld:
         self.body_lin_vel, self.body_ang_vel = body_qd[..., 0:3], body_qd[..., 3:6]
         self.targets = wp.to_torch(self.control.joint_target_q).view(n, nc)[:, 7:]
         self.terminated = wp.to_torch(self._terminated)
+        self.hands_allowed = wp.to_torch(self._hands_allowed)
+        """(N,) int32, 1 where the hands may touch the ground without terminating (per world,
+        e.g. from the contact rule of the motion database a character follows); read every step."""
         self.touch_mask = wp.to_torch(self._touch_mask)
         """(N,) int32, bit b set where body b touches the ground."""
 
@@ -267,7 +277,8 @@ class CharacterWorld:
                 self._point_body,
                 self._point_local,
                 self._point_radius,
-                self._point_forbidden,
+                self._point_class,
+                self._hands_allowed,
                 self.config.ground_tolerance,
                 self.config.min_root_height,
             ],

@@ -1,4 +1,5 @@
-"""Torch references of the learning kernels (tests compare the Warp kernels against these)."""
+"""Plain torch references of the learning kernels (feature, goal, reference and prior rewards),
+written independently of the Warp kernels so that the tests can compare the two."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def heading_inverse(q: torch.Tensor) -> torch.Tensor:
-    f = quat_rotate(q, torch.tensor([1.0, 0, 0], dtype=q.dtype).expand(q.shape[:-1] + (3,)))
+    f = quat_rotate(q, torch.tensor([1.0, 0, 0], dtype=q.dtype, device=q.device).expand(q.shape[:-1] + (3,)))
     half = -0.5 * torch.atan2(f[..., 1], f[..., 0])
     z = torch.zeros_like(half)
     return torch.stack([z, z, torch.sin(half), torch.cos(half)], -1)
@@ -31,10 +32,10 @@ def heading_inverse(q: torch.Tensor) -> torch.Tensor:
 def state_features(root_pos, root_rot, root_lin_vel, root_ang_vel, dofs, dof_vel, body_pos, key_bodies, com_offset=(0.0, 0.0, 0.0)):
     h = heading_inverse(root_rot)
     local = quat_mul(h, root_rot)
-    com = torch.tensor(com_offset, dtype=root_pos.dtype).expand_as(root_pos)
+    com = torch.tensor(com_offset, dtype=root_pos.dtype, device=root_pos.device).expand_as(root_pos)
     v = root_lin_vel - torch.cross(root_ang_vel, quat_rotate(root_rot, com), dim=-1)
-    ex = torch.tensor([1.0, 0, 0], dtype=root_pos.dtype).expand_as(root_pos)
-    ez = torch.tensor([0, 0, 1.0], dtype=root_pos.dtype).expand_as(root_pos)
+    ex = torch.tensor([1.0, 0, 0], dtype=root_pos.dtype, device=root_pos.device).expand_as(root_pos)
+    ez = torch.tensor([0, 0, 1.0], dtype=root_pos.dtype, device=root_pos.device).expand_as(root_pos)
     rel = body_pos[:, key_bodies] - root_pos[:, None]
     keys = quat_rotate(h[:, None].expand(rel.shape[:-1] + (4,)), rel).reshape(len(root_pos), -1)
     return torch.cat([root_pos[:, 2:3], quat_rotate(local, ex), quat_rotate(local, ez), quat_rotate(h, v), quat_rotate(h, root_ang_vel), dofs, dof_vel, keys], -1)
@@ -68,5 +69,7 @@ def reference_reward(root_pos, root_rot, root_ang_vel, body_pos, dofs, ref_root_
     return h, rr, rv, rl, rp, c.w_h * h + c.w_rrot * rr + c.w_ravel * rv + c.w_loc * rl + c.w_pose * rp
 
 
-def prior_reward(logits, alpha=1.0, eps=1e-4):
+def prior_reward(logits, alpha=1.0, eps=1e-4, loss="bce"):
+    if loss == "lsq":
+        return alpha * torch.clamp(1.0 - 0.25 * (logits - 1.0) ** 2, min=0.0)
     return -alpha * torch.log(torch.clamp(1.0 - torch.sigmoid(logits), min=eps))
