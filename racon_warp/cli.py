@@ -135,11 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
     knn.add_argument("--json", action="store_true", help="print one JSON object")
     knn.set_defaults(func=cmd_bench_knn)
 
+    from .export.cli import add_play_parsers
     from .learning.cli import add_train_parsers
     from .motion.cli import add_db_parser
 
     add_db_parser(sub, _Formatter)
-    add_train_parsers(sub, _Formatter)
+    export_sub = add_train_parsers(sub, _Formatter)
+    add_play_parsers(sub, _Formatter, export_sub)
     return parser
 
 

@@ -4,8 +4,8 @@ Both modes drive the same :class:`PlaySession` around a runner from
 ``HierarchicalRunner.from_checkpoint``: set the commands, switch databases, take one
 deterministic control step (``runner.play_step()``), record what happened. Every retrieval is
 logged as a :class:`RetrievalEvent` (step, env, clip id, database). A database switch holds
-across episode resets (the environment's reset starts a training clip, the next retrieval
-searches the chosen database again).
+across episode resets (an episode restarts on a training clip; its next retrieval searches the
+chosen database again).
 
 Databases are known by name: the checkpoint's databases by their training names, a registered
 database (``locomotion``, ``cartwheel``, ...) by its name, a ``.npz`` plug-in by its file stem
@@ -96,14 +96,14 @@ _RECORDED = ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot", "clip", "da
 class PlaySession:
     """Commands, database switches, stepping and recording around a play runner.
 
-    ``runner`` follows the play contract: ``runner.env`` (``num_envs``, ``set_commands``,
-    ``retrieval.switch_database``, ``retrieval.add_database``, ``retrieval.database_names``) and
-    ``runner.play_step()`` returning the step's extras (see :meth:`step`).
+    ``runner`` follows the play contract: ``runner.env`` (a ``RaconEnv``: ``num_envs``, ``torch_device``,
+    ``set_commands``, ``assign_databases``, ``retrieval.add_database``,
+    ``retrieval.database_names``) and ``runner.play_step()`` returning the step's extras (see
+    :meth:`step`). ``extra_databases`` {name: MotionDatabase} are added to the retrieval table
+    as plug-ins before the first step.
     """
 
     def __init__(self, runner, extra_databases: dict[str, object] | None = None, record: bool = True, on_retrieval: Callable[[RetrievalEvent], None] | None = None):
-        import torch
-
         self.runner = runner
         self.env = runner.env
         self.num_envs = int(self.env.num_envs)
@@ -119,7 +119,6 @@ class PlaySession:
         """Every retrieval so far, in order."""
         self.active_database: str | None = None
         """The database chosen by the last switch (None: the environment's own choice)."""
-        self._all = torch.arange(self.num_envs)
         self._frames: list[dict[str, np.ndarray]] = []
         self.direction = np.tile(np.array([1.0, 0.0], np.float32), (self.num_envs, 1))
         self.speed = np.zeros(self.num_envs, np.float32)
@@ -147,12 +146,16 @@ class PlaySession:
         self.env.set_commands(torch.as_tensor(self.direction, device=dev), torch.as_tensor(self.speed, device=dev))
 
     def switch_database(self, name_or_path: str) -> None:
-        """From their next retrieval on (and after every reset), all characters search this database."""
+        """From their next retrieval on, and after every episode reset, all characters search
+        this database (``RaconEnv.assign_databases``)."""
+        import torch
+
         key = database_key(name_or_path)
-        if key not in self.database_names:
-            raise KeyError(f"database {name_or_path!r} is not loaded ({', '.join(self.database_names)})")
+        names = self.database_names
+        if key not in names:
+            raise KeyError(f"database {name_or_path!r} is not loaded ({', '.join(names)})")
         self.active_database = key
-        self.env.retrieval.switch_database(self._all, key)
+        self.env.assign_databases(torch.full((self.num_envs,), names.index(key), dtype=torch.long, device=self.env.torch_device))
         log.info("step %d: switching to database %r", self.step_count, key)
 
     def step(self) -> dict:
@@ -169,9 +172,6 @@ class PlaySession:
             self.retrievals.append(event)
             if self.on_retrieval is not None:
                 self.on_retrieval(event)
-        if self.active_database is not None and host["dones"].any():
-            # a reset starts a clip of a training database and resets the pending choice
-            self.env.retrieval.switch_database(self._all, self.active_database)
         if self.record:
             host["command_direction"] = self.direction.copy()
             host["command_speed"] = self.speed.copy()

@@ -91,7 +91,7 @@ def cmd_export(args) -> int:
     return 0
 
 
-def add_train_parsers(sub, formatter) -> None:
+def add_train_parsers(sub, formatter):
     from .configs import CONFIGS
 
     train = sub.add_parser(
@@ -124,3 +124,4 @@ def add_train_parsers(sub, formatter) -> None:
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
     policy.set_defaults(func=cmd_export)
+    return export_sub

@@ -1,0 +1,229 @@
+"""``racon play``, ``racon export usd``, ``racon export video`` and ``racon plot``.
+
+Everything checkable (output path, script, checkpoint, databases) is checked before any
+simulation starts, so bad input ends in one ``racon: error:`` line, exit status 2, and no
+output file.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def _positive_int(text: str) -> int:
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="step", disable=not enabled, file=sys.stderr)
+    return bar, (lambda i: bar.update(1))
+
+
+def _open_session(args, script, record: bool = True, on_retrieval=None):
+    """Checkpoint, databases and runner for a play-like command; raises before building
+    anything when the checkpoint or a database is bad."""
+    from ..evaluation.play import PlaySession, database_key, load_play_databases, script_database_requests
+    from ..learning.runner import HierarchicalRunner, load_checkpoint
+    from ..sim.world import resolve_device
+
+    resolve_device(args.device)
+    ckpt = load_checkpoint(args.checkpoint)
+    requested = list(args.db or [])
+    for value in requested:
+        if str(value).endswith(".npz") and not Path(value).is_file():
+            raise FileNotFoundError(f"--db: database file not found: {value}")
+    loaded = [database_key(v) for v in requested] if requested else list(ckpt["databases"])
+    extra = load_play_databases(script_database_requests(script) if script is not None else [], loaded)
+    runner = HierarchicalRunner.from_checkpoint(args.checkpoint, num_envs=args.num_envs, device=args.device, databases=requested or None, seed=args.seed)
+    session = PlaySession(runner, extra_databases=extra, record=record, on_retrieval=on_retrieval)
+    session.switch_database(session.database_names[0])  # a deterministic start: the first database
+    return session
+
+
+def _load_script(path):
+    from ..evaluation.script import load_script
+
+    return load_script(path) if path is not None else None
+
+
+def _play_rollout(args, script, frames: int | None, what: str):
+    from ..evaluation.play import run_script
+
+    session = _open_session(args, script)
+    steps = frames or script.num_steps()
+    bar, tick = _progress(steps, what, not args.quiet)
+    run_script(session, script, steps, progress=tick)
+    bar.close()
+    return session
+
+
+def cmd_play(args) -> int:
+    from ..evaluation.play import check_viewer_available, retrieval_summary, run_script, run_viewer
+    from .files import atomic_output, check_output_path
+
+    if args.log is not None:
+        check_output_path(args.log, (".jsonl",), "retrieval log")
+    if args.headless and args.script is None:
+        raise ValueError("--headless needs --script FILE (there is nobody to steer)")
+    if not args.headless:
+        check_viewer_available()
+    script = _load_script(args.script)
+    if not args.headless:
+        session = _open_session(args, script, record=False)
+        run_viewer(session, script, max_speed=args.max_speed)
+        return 0
+    session = _open_session(args, script, record=False)
+    steps = args.frames or script.num_steps()
+    bar, tick = _progress(steps, "play", not args.quiet)
+    run_script(session, script, steps, progress=tick)
+    bar.close()
+    if args.log is not None:
+        with atomic_output(args.log) as tmp:
+            tmp.write_text("".join(e.to_json() + "\n" for e in session.retrievals))
+    summary = {
+        "steps": session.step_count,
+        "seconds": session.step_count / 30.0,
+        "num_envs": session.num_envs,
+        "retrievals": retrieval_summary(session.retrievals),
+        "databases": list(session.database_names),
+        "log": str(args.log) if args.log else None,
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        per_db = ", ".join(f"{k} {v}" for k, v in summary["retrievals"].items()) or "none"
+        print(f"played {summary['steps']} steps ({summary['seconds']:.1f} s) x {session.num_envs} characters; retrievals: {per_db}" + (f"; log {args.log}" if args.log else ""))
+    return 0
+
+
+def cmd_export_usd(args) -> int:
+    from .files import check_output_path
+    from .usd import SUFFIXES, write_usd
+
+    check_output_path(args.out, SUFFIXES, "USD")
+    script = _load_script(args.script)
+    session = _play_rollout(args, script, args.frames, "export usd")
+    out = write_usd(session.rollout(), args.out)
+    print(f"{out}: {session.step_count} frames at 30 fps, {session.num_envs} character(s) with ghosts")
+    return 0
+
+
+def cmd_export_video(args) -> int:
+    import time
+
+    from .video import VideoConfig, check_video_path, render_rollout, write_video
+
+    check_video_path(args.out)
+    config = VideoConfig(width=args.width, height=args.height, shadows=not args.no_shadows, max_stick_speed=args.max_speed)
+    script = _load_script(args.script)
+    t0 = time.perf_counter()
+    session = _play_rollout(args, script, args.frames, "simulate")
+    t1 = time.perf_counter()
+    rollout = session.rollout()
+    bar, tick = _progress(rollout.num_frames, "render", not args.quiet)
+    frames = render_rollout(rollout, config, progress=tick)
+    bar.close()
+    out = write_video(frames, args.out, rollout.fps)
+    t2 = time.perf_counter()
+    print(f"{out}: {len(frames)} frames ({len(frames) / rollout.fps:.1f} s) at {args.width}x{args.height}; simulated in {t1 - t0:.1f} s, rendered and written in {t2 - t1:.1f} s")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plot import plot_run
+
+    print(plot_run(args.run_dir, args.out))
+    return 0
+
+
+def _add_session_args(p, need_script: bool) -> None:
+    p.add_argument("checkpoint", help="a model_*.pt from racon train")
+    p.add_argument("--script", required=need_script, type=Path, help="play script (JSON, or YAML with PyYAML): timed commands and database switches")
+    p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to load (default: the checkpoint's); characters start in the first")
+    p.add_argument("--num-envs", type=_positive_int, default=1, help="characters played side by side")
+    p.add_argument("--device", default="cpu", help="Warp/torch device")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-speed", type=float, default=4.0, help="speed of a full stick deflection [m/s]")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+SCRIPT_HELP = (
+    "Script format (JSON): {\"commands\": [{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}, {\"t\": 3.0, \"db\": \"zombie.npz\"},\n"
+    "  {\"t\": 4.0, \"direction_deg\": 90, \"speed\": 1.2}], \"duration_s\": 6.0}\n"
+    "t [s], direction_deg world frame (0 = +x), speed [m/s], db a database name or .npz path; values carry over."
+)
+
+
+def add_play_parsers(sub, formatter, export_sub) -> None:
+    """Register ``play`` and ``plot`` on ``sub`` and ``usd``/``video`` on the ``export`` group."""
+    play = sub.add_parser(
+        "play",
+        help="play a checkpoint: Newton's viewer (keyboard/gamepad) or a headless script",
+        description="Play a trained checkpoint. In the viewer: arrows steer relative to the camera, +/- change the speed, "
+        "0 stops, keys 1-9 switch the database (the loaded ones in order); a gamepad's left stick steers if one is "
+        "attached. The retrieved reference is a translucent ghost; the colour says the database. With --headless a "
+        "script drives the same loop and every retrieval is logged.\n\n" + SCRIPT_HELP + "\n\n"
+        "Example: racon play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl",
+        formatter_class=formatter,
+    )
+    _add_session_args(play, need_script=False)
+    play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
+    play.add_argument("--frames", type=_positive_int, help="control steps to play (default: the script's duration)")
+    play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
+    play.add_argument("--json", action="store_true", help="print one JSON summary")
+    play.set_defaults(func=cmd_play)
+
+    usd = export_sub.add_parser(
+        "usd",
+        help="a time-sampled USD stage of a scripted rollout",
+        description="Play the script and write a USD stage (30 fps, z up, metres): the bodies as the MJCF's spheres, "
+        "capsules and boxes, the retrieved reference as a translucent ghost, the database as display colour, and the "
+        "clip id and database per frame as custom attributes (racon:clipId, racon:database).\n\n" + SCRIPT_HELP + "\n\n"
+        "Example: racon export usd runs/racon/model_last.pt --script demo.json --frames 300 --out demo.usda",
+        formatter_class=formatter,
+    )
+    _add_session_args(usd, need_script=True)
+    usd.add_argument("--frames", type=_positive_int, help="frames (control steps) to export (default: the script's duration)")
+    usd.add_argument("--out", type=Path, required=True, help="output .usd, .usda or .usdc (written atomically)")
+    usd.set_defaults(func=cmd_export_usd)
+
+    video = export_sub.add_parser(
+        "video",
+        help="a headless GIF/MP4 of a scripted rollout (ray-traced on CPU or GPU)",
+        description="Play the script and film the first character with Newton's ray-traced sensor camera, the ghost "
+        "of the retrieved reference, and an overlay of the command stick and the active database. MP4 needs ffmpeg "
+        "(pip install imageio-ffmpeg).\n\n" + SCRIPT_HELP + "\n\n"
+        "Example: racon export video runs/racon/model_last.pt --script demo.json --out demo.gif",
+        formatter_class=formatter,
+    )
+    _add_session_args(video, need_script=True)
+    video.add_argument("--frames", type=_positive_int, help="frames to film (default: the script's duration)")
+    video.add_argument("--out", type=Path, required=True, help="output .gif or .mp4 (written atomically)")
+    video.add_argument("--width", type=_positive_int, default=320, help="image width [px], even")
+    video.add_argument("--height", type=_positive_int, default=240, help="image height [px], even")
+    video.add_argument("--no-shadows", action="store_true", help="skip ray-traced shadows (faster)")
+    video.set_defaults(func=cmd_export_video)
+
+    plot = sub.add_parser(
+        "plot",
+        help="training curves of a run folder to PNG",
+        description="Draw reward terms, episode statistics, discriminator accuracy, losses and throughput of a run from "
+        "RUN_DIR/metrics.jsonl and/or the TensorBoard event files in RUN_DIR/tensorboard.\n\n"
+        "Example: racon plot runs/racon --out runs/racon/curves.png",
+        formatter_class=formatter,
+    )
+    plot.add_argument("run_dir", type=Path, help="output folder of racon train")
+    plot.add_argument("--out", type=Path, help="output .png (default: RUN_DIR/curves.png)")
+    plot.set_defaults(func=cmd_plot)
