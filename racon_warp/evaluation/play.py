@@ -236,10 +236,10 @@ ARROWS = {"up": (0.0, 1.0), "down": (0.0, -1.0), "left": (-1.0, 0.0), "right": (
 
 def _camera_relative(x: float, y: float, camera_yaw: float) -> float:
     """World direction [deg] of a stick (x right, y forward) seen from a camera whose forward
-    on the ground has world yaw ``camera_yaw`` [rad]."""
+    on the ground has world yaw ``camera_yaw`` [rad]; in [0, 360)."""
     fx, fy = math.cos(camera_yaw), math.sin(camera_yaw)
     rx, ry = fy, -fx
-    return math.degrees(math.atan2(x * ry + y * fy, x * rx + y * fx))
+    return round(math.degrees(math.atan2(x * ry + y * fy, x * rx + y * fx)), 9) % 360.0
 
 
 def direction_from_keys(held: Iterable[str], camera_yaw: float) -> float | None:

@@ -111,8 +111,8 @@ def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | No
     from matplotlib.figure import Figure
 
     run_dir = Path(run_dir)
-    out = check_output_path(run_dir / "curves.png" if out is None else out, (".png",), "plot")
     series = load_run_scalars(run_dir)
+    out = check_output_path(run_dir / "curves.png" if out is None else out, (".png",), "plot")
     panels = panel_tags(series)
     if not panels:
         raise ValueError(f"{run_dir}: none of the scalars ({', '.join(sorted(series)[:8])}, ...) belongs to a known panel")
