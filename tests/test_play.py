@@ -224,3 +224,72 @@ def test_steering_keys_and_stick():
     assert d == pytest.approx(90.0) and s == pytest.approx(4.0)
     d, s = command_from_stick(-0.575, 0.0, 0.0, 4.0)
     assert d == pytest.approx(90.0) and s == pytest.approx(2.0)  # camera along +x: left is +y; half deflection past the dead zone
+
+
+class FakeViewer:
+    """The part of Newton's ViewerGL that run_viewer uses, driven by a schedule instead of a
+    window: key presses (names) and held arrows per frame."""
+
+    def __init__(self, frames, presses, held):
+        from types import SimpleNamespace
+
+        self.frames, self.presses, self.held = frames, presses, held
+        self.camera = SimpleNamespace(yaw=90.0, pitch=-10.0, get_front=lambda: (0.0, 1.0, 0.0))
+        self.renderer = SimpleNamespace(register_key_press=self._register)
+        self.frame, self.logged, self.colors, self.closed = 0, [], [], False
+
+    def _register(self, callback):
+        self.callback = callback
+
+    def set_model(self, model):
+        self.model = model
+
+    def is_running(self):
+        for key in self.presses.get(self.frame, ()):
+            self.callback(key, 0)
+        return self.frame < self.frames
+
+    def is_paused(self):
+        return False
+
+    def is_key_down(self, key):
+        return key in self.held(self.frame)
+
+    def set_camera(self, pos, pitch, yaw):
+        self.camera_pos = np.array(pos)
+
+    def begin_frame(self, t):
+        pass
+
+    def log_state(self, state):
+        self.logged.append(state.body_q.numpy().copy())
+        self.colors.append(self.model.shape_color.numpy()[0].copy())
+
+    def end_frame(self):
+        self.frame += 1
+
+    def close(self):
+        self.closed = True
+
+
+def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
+    from racon_warp.evaluation import play
+    from racon_warp.evaluation.play import PlaySession, run_viewer
+    from racon_warp.export.style import database_color
+    from racon_warp.learning.runner import HierarchicalRunner
+
+    monkeypatch.setattr(play, "_key_name", lambda symbol: symbol)  # the fake viewer sends names
+    runner = HierarchicalRunner.from_checkpoint(setup["ckpt"], num_envs=1, databases=[*setup["dbs"], setup["zombie"]])
+    session = PlaySession(runner)
+    viewer = FakeViewer(40, presses={0: ["plus"] * 4, 20: ["_3"]}, held=lambda k: {"up"} if k < 10 else {"up", "right"})
+    run_viewer(session, viewer=viewer, max_speed=4.0)
+    assert viewer.closed and len(viewer.logged) == 40 and session.step_count == 40
+    assert float(runner.env.commands.speed[0]) == pytest.approx(1.0)  # four presses of + (0.25 m/s each)
+    # camera looking along +y: up + right walks diagonally between +y and +x
+    np.testing.assert_allclose(runner.env.commands.direction[0].numpy(), [np.sqrt(0.5), np.sqrt(0.5)], atol=1e-6)
+    assert [(e.step, e.database) for e in session.retrievals if e.step >= 20] == [(28, "zombie")]
+    rollout = session.rollout()
+    np.testing.assert_allclose(viewer.logged[-1][:15, :3], rollout.body_pos[-1, 0], atol=1e-6)  # the character ...
+    np.testing.assert_allclose(viewer.logged[-1][15:30, :3], rollout.ref_body_pos[-1, 0], atol=1e-6)  # ... and its ghost
+    np.testing.assert_allclose(viewer.colors[-1], database_color("zombie"), atol=1e-6)
+    np.testing.assert_allclose(viewer.camera_pos[:2], rollout.body_pos[-1, 0, 0, :2] - [0.0, 4.0], atol=1e-5)  # follows

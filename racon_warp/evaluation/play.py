@@ -318,32 +318,67 @@ def _first_gamepad():
     return pad
 
 
-def run_viewer(session: PlaySession, script: PlayScript | None = None, max_speed: float = 4.0, camera_distance: float = 4.0) -> None:
-    """Newton's GL viewer steered by keyboard or gamepad (see the module docstring); with a
-    script, the script drives the commands (keys still switch databases). Returns when the
-    window closes."""
+class ViewerControls:
+    """What the viewer's input means, without a window: key presses change the speed or the
+    database, held arrows or a stick set the direction (camera-relative). A script, when given,
+    drives direction and speed instead; database keys still work."""
+
+    def __init__(self, database_names: Sequence[str], max_speed: float = 4.0, scripted: bool = False):
+        self.database_names = tuple(database_names)
+        self.max_speed = max_speed
+        self.scripted = scripted
+        self.direction_deg = 0.0
+        """Commanded world direction [deg]."""
+        self.speed = 0.0
+        """Commanded speed [m/s]."""
+        self.requested_database: str | None = None
+        """A database chosen by a key press and not yet applied (see :meth:`take_database`)."""
+
+    def on_key(self, key: str) -> None:
+        """A key press (pyglet's lower-case symbol name: ``plus``, ``minus``, ``_1``, ...)."""
+        if not self.scripted:
+            self.speed = speed_after_key(self.speed, key, self.max_speed)
+        name = database_for_key(key, self.database_names)
+        if name is not None:
+            self.requested_database = name
+
+    def update(self, held: Iterable[str], camera_yaw: float, stick: tuple[float, float] | None = None) -> tuple[float, float]:
+        """(direction [deg], speed [m/s]) for this frame from the held keys or a stick (x, y)."""
+        if not self.scripted:
+            from_stick = command_from_stick(*stick, camera_yaw, self.max_speed) if stick is not None else None
+            if from_stick is not None:
+                self.direction_deg, self.speed = from_stick
+            else:
+                d = direction_from_keys(held, camera_yaw)
+                if d is not None:
+                    self.direction_deg = d
+        return self.direction_deg, self.speed
+
+    def take_database(self) -> str | None:
+        name, self.requested_database = self.requested_database, None
+        return name
+
+
+def run_viewer(session: PlaySession, script: PlayScript | None = None, max_speed: float = 4.0, camera_distance: float = 4.0, viewer=None) -> None:
+    """Newton's GL viewer (or ``viewer``, any object with ViewerGL's methods used here) steered
+    by keyboard or gamepad through :class:`ViewerControls`; with a script, the script drives the
+    commands. Shows the first character and its ghost, coloured by database, the camera
+    following it. Returns when the window closes."""
     import warp as wp
-    from newton.viewer import ViewerGL
 
     from ..export.scene import DisplayScene
 
-    viewer = ViewerGL()
+    if viewer is None:
+        from newton.viewer import ViewerGL
+
+        viewer = ViewerGL()
     scene = DisplayScene(device=str(session.env.device))
     viewer.set_model(scene.model)
     names = session.database_names
+    controls = ViewerControls(names, max_speed, scripted=script is not None)
     track = script.track(10**7) if script is not None else None
     pad = _first_gamepad() if track is None else None
-    state = {"direction": 0.0, "speed": 0.0}
-
-    def on_key(symbol, modifiers):
-        key = _key_name(symbol)
-        if track is None:
-            state["speed"] = speed_after_key(state["speed"], key, max_speed)
-        name = database_for_key(key, names)
-        if name is not None:
-            session.switch_database(name)
-
-    viewer.renderer.register_key_press(on_key)
+    viewer.renderer.register_key_press(lambda symbol, modifiers: controls.on_key(_key_name(symbol)))
     log.info("keys: arrows steer (relative to the camera), +/- speed, 0 stop, %s", ", ".join(f"{i + 1} {n}" for i, n in enumerate(names[:9])))
     target = np.zeros(3)
     while viewer.is_running():
@@ -355,14 +390,13 @@ def run_viewer(session: PlaySession, script: PlayScript | None = None, max_speed
                     session.switch_database(track.switches[k])
                 session.set_commands(track.direction[k], float(track.speed[k]))
             else:
-                stick = command_from_stick(pad.leftx, pad.lefty, camera_yaw, max_speed) if pad is not None else None
-                if stick is not None:
-                    state["direction"], state["speed"] = stick
-                else:
-                    d = direction_from_keys({k for k in ARROWS if viewer.is_key_down(k)}, camera_yaw)
-                    state["direction"] = state["direction"] if d is None else d
-                a = math.radians(state["direction"])
-                session.set_commands((math.cos(a), math.sin(a)), state["speed"])
+                stick = (pad.leftx, pad.lefty) if pad is not None else None
+                direction, speed = controls.update({a for a in ARROWS if viewer.is_key_down(a)}, camera_yaw, stick)
+                a = math.radians(direction)
+                session.set_commands((math.cos(a), math.sin(a)), speed)
+            chosen = controls.take_database()
+            if chosen is not None:
+                session.switch_database(chosen)
             extras = session.step()
             pick = lambda key: extras[key][0].detach().cpu().numpy()  # noqa: E731
             scene.set_pose(pick("body_pos"), pick("body_rot"), pick("ref_body_pos"), pick("ref_body_rot"))

@@ -80,15 +80,14 @@ def cmd_play(args) -> int:
     if not args.headless:
         check_viewer_available()
     script = _load_script(args.script)
-    if not args.headless:
-        session = _open_session(args, script, record=False)
-        run_viewer(session, script, max_speed=args.max_speed)
-        return 0
     session = _open_session(args, script, record=False)
-    steps = args.frames or script.num_steps()
-    bar, tick = _progress(steps, "play", not args.quiet)
-    run_script(session, script, steps, progress=tick)
-    bar.close()
+    if args.headless:
+        steps = args.frames or script.num_steps()
+        bar, tick = _progress(steps, "play", not args.quiet)
+        run_script(session, script, steps, progress=tick)
+        bar.close()
+    else:
+        run_viewer(session, script, max_speed=args.max_speed)
     if args.log is not None:
         with atomic_output(args.log) as tmp:
             tmp.write_text("".join(e.to_json() + "\n" for e in session.retrievals))
