@@ -196,6 +196,8 @@ def test_bad_input_is_one_line_and_no_file(setup, tmp_path, capsys):
         (["play", setup["ckpt"], "--headless", *dbs], "--headless needs --script FILE"),
         (["plot", str(tmp_path / "no_run")], "run folder not found"),
     ]
+    if "DISPLAY" not in __import__("os").environ:
+        cases.append((["play", setup["ckpt"], *dbs], "the interactive viewer needs pyglet" if _no_pyglet() else "no display for the interactive viewer"))
     for argv, needle in cases:
         rc = main(argv)
         err = capsys.readouterr().err
@@ -203,6 +205,14 @@ def test_bad_input_is_one_line_and_no_file(setup, tmp_path, capsys):
         assert rc == 2, (argv, err)
         assert len(lines) == 1 and lines[0].startswith("racon: error: ") and needle in lines[0], (needle, err)
     assert list(out.iterdir()) == []
+
+
+def _no_pyglet():
+    try:
+        import pyglet  # noqa: F401
+    except ImportError:
+        return True
+    return False
 
 
 def test_steering_keys_and_stick():
