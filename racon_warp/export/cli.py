@@ -46,7 +46,11 @@ def _open_session(args, script, record: bool = True, on_retrieval=None):
             raise FileNotFoundError(f"--db: database file not found: {value}")
     loaded = [database_key(v) for v in requested] if requested else list(ckpt["databases"])
     extra = load_play_databases(script_database_requests(script) if script is not None else [], loaded)
-    runner = HierarchicalRunner.from_checkpoint(args.checkpoint, num_envs=args.num_envs, device=args.device, databases=requested or None, seed=args.seed)
+    try:
+        runner = HierarchicalRunner.from_checkpoint(args.checkpoint, num_envs=args.num_envs, device=args.device, databases=requested or None, seed=args.seed)
+    except RuntimeError as e:  # torch's strict state-dict load: networks of another shape
+        first = str(e).strip().splitlines()
+        raise ValueError(f"{args.checkpoint}: does not match this version's networks ({' '.join(first[:3])[:300]})") from None
     session = PlaySession(runner, extra_databases=extra, record=record, on_retrieval=on_retrieval)
     session.switch_database(session.database_names[0])  # a deterministic start: the first database
     return session
