@@ -15,7 +15,7 @@ from racon_warp.learning.runner import HierarchicalRunner, export_policies, load
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
-from .conftest import motion_file
+from .conftest import CUDA, motion_file
 
 STEPS = 28  # two retriever decisions per iteration keeps the CPU test short
 
@@ -25,7 +25,8 @@ def db_files(tmp_path_factory):
     out = tmp_path_factory.mktemp("dbs")
     paths = []
     for name, files in (("locomotion", ("deepmimic/humanoid3d_walk.txt", "deepmimic/humanoid3d_run.txt")), ("cartwheel", ("deepmimic/humanoid3d_cartwheel.txt",))):
-        db = MotionDatabase.build(name, [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files])
+        contacts = "hands" if name == "cartwheel" else "feet"
+        db = MotionDatabase.build(name, [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files], contacts=contacts)
         paths.append(str(db.save(out / f"{name}.npz")))
     return paths
 
@@ -46,6 +47,183 @@ def test_each_config_trains_two_iterations(name, db_files, tmp_path):
     assert (runner.discriminator is not None) == (cfg.discriminator is not None)
     if cfg.discriminator is not None:
         assert runner.discriminator.input_dim == cfg.discriminator.history * runner.env.state_dim
+
+
+@CUDA
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_each_config_trains_on_cuda(name, db_files, tmp_path):
+    """Every tensor the environment and runner create must live on the environment's device."""
+    cfg = get_config(name).replace(steps_per_iteration=STEPS)
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 64, "cuda:0"), tmp_path, device="cuda:0")
+    for _ in range(2):
+        stats = runner.run_iteration()
+    assert all(math.isfinite(v) for v in stats.values())
+
+
+@pytest.fixture(scope="module")
+def shared_runner(db_files):
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS)
+    return HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 8), None)
+
+
+@pytest.fixture
+def racon_runner(shared_runner):
+    """The module's runner with empty rollout storages (tests call ``rollout`` without updates)."""
+    shared_runner.controller.storage.clear()
+    shared_runner.retriever.storage.clear()
+    return shared_runner
+
+
+def test_policies_act_on_what_they_are_scored_on(racon_runner):
+    """At a decision the commands advance first, the retriever observes them, the clip is
+    retrieved, and only then does the controller observe (the reference of the new clip); the
+    command the retriever saw is the one the step is scored on."""
+    runner, env = racon_runner, racon_runner.env
+    seen = {}
+    ctrl_act, retr_act, step = runner.controller.act, runner.retriever.act, env.step
+
+    def record_ctrl(obs):
+        seen["ctrl"] = obs["policy"].clone()
+        return ctrl_act(obs)
+
+    def record_retr(obs):
+        seen["retr"] = obs["policy"].clone()
+        seen["retr_goal"] = (env.commands.direction.clone(), env.commands.speed.clone())
+        return retr_act(obs)
+
+    checked = {"steps": 0, "decisions": 0}
+
+    def checking_step(actions):
+        now = env.controller_obs()["policy"]
+        torch.testing.assert_close(seen["ctrl"], now, msg="the controller acted on a stale observation")
+        if "retr" in seen:
+            direction, speed = seen.pop("retr_goal")
+            assert torch.equal(direction, env.commands.direction) and torch.equal(speed, env.commands.speed), "scored on another goal"
+            goal = seen.pop("retr")[:, env.state_dim : env.state_dim + 3]
+            torch.testing.assert_close(goal, env.commands.heading_frame(env.world.root_rot), msg="the retriever saw another goal")
+            checked["decisions"] += 1
+        checked["steps"] += 1
+        return step(actions)
+
+    runner.controller.act, runner.retriever.act, env.step = record_ctrl, record_retr, checking_step
+    try:
+        runner.rollout()
+    finally:
+        runner.controller.act, runner.retriever.act, env.step = ctrl_act, retr_act, step
+    assert checked == {"steps": STEPS, "decisions": STEPS // env.interval}
+
+
+def test_retriever_transitions_are_interval_sums(racon_runner):
+    """The retriever's stored rewards are the discounted interval sums of r_retr up to the first
+    episode end, plus gamma^(k+1) V(terminal) after a time-out (recomputed here by hand)."""
+    runner, env = racon_runner, racon_runner.env
+    gamma = runner.config.retriever.gamma
+    log = []
+    step, critic = env.step, runner.retriever.critic
+
+    def logging_step(actions):
+        out = step(actions)
+        value = critic(out[2]["terminal_retriever_obs"]).squeeze(-1)  # the critic is fixed during a rollout
+        log.append((out[1].clone(), out[2]["time_outs"].clone(), value.clone()))
+        return out
+
+    rewards = []
+    retriever_reward = env.rewards.retriever
+
+    def logging_reward():
+        r = retriever_reward()
+        rewards.append(r.clone())
+        return r
+
+    env.step, env.rewards.retriever = logging_step, logging_reward
+    try:
+        runner.rollout()
+    finally:
+        env.step, env.rewards.retriever = step, retriever_reward
+    stored = runner.retriever.storage.rewards[:, :, 0]
+    dones_stored = runner.retriever.storage.dones[:, :, 0].bool()
+    n = env.num_envs
+    for d in range(STEPS // env.interval):
+        want = torch.zeros(n)
+        alive = torch.ones(n, dtype=torch.bool)
+        ended = torch.zeros(n, dtype=torch.bool)
+        for k in range(env.interval):
+            t = d * env.interval + k
+            dones, time_outs, value = log[t]
+            want += alive * gamma**k * rewards[t]
+            want += alive * time_outs * gamma ** (k + 1) * value
+            ended |= dones & alive
+            alive &= ~dones
+        torch.testing.assert_close(stored[d], want, rtol=1e-5, atol=1e-5)
+        assert torch.equal(dones_stored[d], ended)
+
+
+def test_contact_rules_follow_each_environment_s_database(db_files):
+    """Hands may touch the ground exactly in the environments that use a database whose rule
+    says so (cartwheel), whatever the databases are called."""
+    dbs = databases(db_files)
+    renamed = {"a": dbs["locomotion"], "b": dbs["cartwheel"]}
+    assert renamed["b"].contacts == "hands" and renamed["a"].contacts == "feet"
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS)
+    env = RaconEnv(cfg, renamed, 16, seed=3)
+    for _ in range(3):
+        env.reset(torch.ones(16, dtype=torch.bool))
+        want = (env.retrieval.database == 1).int()
+        assert 0 < int(want.sum()) < 16
+        assert torch.equal(env.world.hands_allowed, want)
+
+
+def test_reset_assignment_follows_the_database_weights(db_files):
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS, database_weights=(3.0, 1.0))
+    env = RaconEnv(cfg, databases(db_files), 16, seed=4)
+    counts = torch.zeros(2)
+    for _ in range(60):
+        env.reset(torch.ones(16, dtype=torch.bool))
+        counts += torch.bincount(env.retrieval.database.long(), minlength=2)
+    share = counts[1] / counts.sum()
+    assert abs(float(share) - 0.25) < 0.05, share
+    torch.testing.assert_close(env.database_probs, torch.tensor([0.75, 0.25]))
+
+
+def test_observations_targets_and_episode_starts(racon_runner):
+    env = racon_runner.env
+    obs = env.controller_obs()["policy"]
+    torch.testing.assert_close(obs[:, -1], env.retrieval.phase.float() / env.interval)
+    robs = env.retriever_obs()["policy"]
+    torch.testing.assert_close(robs[:, -1], env.commands.seconds_since_change())
+    targets = env.pd_targets(torch.full((env.num_envs, env.num_actions), 100.0))
+    assert torch.all(targets <= env.dof_upper + 1e-6) and torch.equal(targets, env.dof_upper.expand_as(targets))
+    targets = env.pd_targets(torch.full((env.num_envs, env.num_actions), -100.0))
+    assert torch.equal(targets, env.dof_lower.expand_as(targets))
+    cfg = env.config
+    fresh = RaconEnv(cfg, env.databases, 8, seed=9)
+    assert len(set(fresh.episode_length.tolist())) > 1 and int(fresh.episode_length.max()) < fresh.max_episode_length
+    still = RaconEnv(cfg.replace(randomize_episode_start=False), env.databases, 8, seed=9)
+    assert int(still.episode_length.abs().max()) == 0
+
+
+def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
+    """A checkpoint holds the retrieval statistics; played with a plug-in database of other
+    statistics, the environment normalises queries with the checkpoint's."""
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS)
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 4), None)
+    path = runner.save(tmp_path / "ckpt.pt", optimizers=False)
+    ckpt = load_checkpoint(path)
+    assert ckpt["databases"] == {"locomotion": {"contacts": "feet"}, "cartwheel": {"contacts": "hands"}}
+    assert "optimizer_state_dict" not in ckpt["controller"]
+    plug = MotionDatabase.build("zombie", [load_motion(motion_file("deepmimic/humanoid3d_zombie_walk.txt")).resampled(30).ground_aligned()])
+    plug_path = plug.save(tmp_path / "zombie.npz")
+    assert not torch.allclose(torch.as_tensor(plug.key_mean), torch.as_tensor(runner.env.retrieval.key_mean), atol=1e-2)
+    played = HierarchicalRunner.from_checkpoint(path, num_envs=4, databases=[str(plug_path)])
+    assert played.env.database_names == ("zombie",)
+    torch.testing.assert_close(torch.as_tensor(played.env.retrieval.key_mean), torch.as_tensor(runner.env.retrieval.key_mean))
+    torch.testing.assert_close(torch.as_tensor(played.env.retrieval.key_std), torch.as_tensor(runner.env.retrieval.key_std))
+    played.env.set_commands(torch.tensor([[1.0, 0.0]]).expand(4, 2), torch.full((4,), 1.0))
+    for t in range(16):
+        extras = played.play_step()
+        assert bool(extras["retrieved"].all()) == (t % played.env.interval == 0)
+    assert extras["body_pos"].shape == (4, 15, 3) and extras["ref_root_lin_vel"].shape == (4, 3)
+    assert torch.equal(played.env.commands.speed, torch.full((4,), 1.0))  # held: never redrawn
 
 
 def test_checkpoint_save_load_resume_export(db_files, tmp_path):

@@ -24,6 +24,7 @@ def _init_distributed(device: str) -> tuple[int, int, str]:
 
 
 def cmd_train(args) -> int:
+    import numpy as np
     from tqdm import tqdm
 
     from ..motion.registry import resolve_database
@@ -39,16 +40,21 @@ def cmd_train(args) -> int:
         changes["steps_per_iteration"] = args.steps_per_iteration
     if args.databases:
         changes["train_databases"] = tuple(args.databases)
+    if args.database_weights:
+        changes["database_weights"] = tuple(args.database_weights)
     config = config.replace(seed=args.seed, **changes)
+    key_stats = None
     if args.resume:
-        load_checkpoint(args.resume, expect_config=config.name)
+        ckpt = load_checkpoint(args.resume, expect_config=config.name)
+        # continue with the checkpoint's retrieval normalisation: its weights were learned in it
+        key_stats = tuple(np.asarray(ckpt["retrieval"][k], np.float32) for k in ("key_mean", "key_std"))
     for db in config.train_databases:
         if db.endswith(".npz") and not Path(db).is_file():
             raise FileNotFoundError(f"training database not found on disk: {db}")
     resolve_device(args.device)
     rank, world, device = _init_distributed(args.device)
     databases = {Path(name).stem if name.endswith(".npz") else name: resolve_database(name) for name in config.train_databases}
-    env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank)
+    env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank, key_stats=key_stats)
     torch_device = str(env.torch_device)
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
     if args.resume:
@@ -67,7 +73,8 @@ def cmd_train(args) -> int:
                 sums["discriminator"] = parameter_checksum(runner.discriminator)
             print(json.dumps({"rank": rank, "iteration": it, "checksums": sums}), flush=True)
 
-    runner.learn(args.iterations, progress=progress, checkpoint_every=args.checkpoint_every)
+    limit = args.time_limit_min * 60 if args.time_limit_min else None
+    runner.learn(args.iterations, progress=progress, checkpoint_every=args.checkpoint_every, time_limit_s=limit)
     bar.close()
     if rank == 0:
         s = runner.stats
@@ -111,6 +118,8 @@ def add_train_parsers(sub, formatter) -> None:
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
     train.add_argument("--steps-per-iteration", type=int, default=0, help="rollout length (0: the config's)")
     train.add_argument("--checkpoint-every", type=int, default=50, help="iterations between checkpoints")
+    train.add_argument("--time-limit-min", type=float, default=0, help="stop (and save) after this many minutes of training (0: no limit)")
+    train.add_argument("--database-weights", type=float, nargs="+", metavar="W", help="probability weights of the training databases (default: equal)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")

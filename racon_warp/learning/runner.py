@@ -269,8 +269,14 @@ class HierarchicalRunner:
         with open(self.out_dir / "metrics.jsonl", "a") as f:
             f.write(json.dumps({"iteration": self.iteration, **{k: float(v) for k, v in stats.items()}}) + "\n")
 
-    def learn(self, iterations: int, progress=None, checkpoint_every: int = 50) -> None:
+    def learn(self, iterations: int, progress=None, checkpoint_every: int = 50, time_limit_s: float | None = None) -> None:
+        """Run ``iterations`` iterations (fewer if ``time_limit_s`` [s] of wall time runs out
+        first), checkpointing every ``checkpoint_every`` and at the end."""
+        t0 = time.perf_counter()
         for _ in range(iterations):
+            if time_limit_s is not None and time.perf_counter() - t0 > time_limit_s:
+                log.info("time limit of %.0f s reached after iteration %d", time_limit_s, self.iteration)
+                break
             stats = self.run_iteration()
             if progress is not None:
                 progress(self.iteration, stats)
