@@ -3,21 +3,68 @@ import math
 import pytest
 import torch
 
-from racon_warp.sim.commands import CommandConfig, Commands
+from racon_warp.sim.commands import ClipCommandTable, CommandConfig, Commands
 
 
-def test_resampling_respects_ranges_and_masks():
-    c = Commands(256, CommandConfig(speed_range=(0.5, 2.0), interval_decisions=(2, 3), stand_probability=0.0), "cpu", seed=1)
-    c.resample(torch.ones(256, dtype=torch.bool))
-    assert torch.all((c.speed >= 0.5) & (c.speed <= 2.0))
-    torch.testing.assert_close(c.direction.norm(dim=1), torch.ones(256))
+def table(speeds, angles, counts):
+    return ClipCommandTable(
+        speed=torch.tensor(speeds), angle=torch.tensor(angles),
+        db_clip_offset=torch.tensor([sum(counts[:i]) for i in range(len(counts))]), db_clip_count=torch.tensor(counts),
+    )  # fmt: skip
+
+
+def test_commands_follow_each_environment_s_database():
+    """In-range commands take a clip's speed and its direction of travel relative to the
+    character's heading: database 0 walks forward at 1 m/s, database 1 moves sideways at 0.5 m/s."""
+    t = table([1.0, 1.0, 0.5], [0.0, 0.0, math.pi / 2], [2, 1])
+    cfg = CommandConfig(out_of_range_share=0.0, turn_share=0.0, speed_jitter=0.0, direction_jitter_deg=0.0)
+    n = 512
+    c = Commands(n, cfg, "cpu", seed=2, table=t)
+    db = torch.arange(n) % 2
+    heading = torch.rand(n) * 6.0
+    c.resample(torch.ones(n, dtype=torch.bool), db, heading)
+    torch.testing.assert_close(c.speed, torch.where(db == 0, 1.0, 0.5))
+    want = heading + torch.where(db == 0, 0.0, math.pi / 2)
+    torch.testing.assert_close(c.direction, torch.stack([torch.cos(want), torch.sin(want)], 1), atol=1e-5, rtol=0)
+
+
+def test_shares_of_turns_and_out_of_range_commands():
+    t = table([1.0], [0.0], [1])
+    cfg = CommandConfig(out_of_range_share=0.2, turn_share=0.3, max_turn_deg=90.0, speed_range=(2.0, 3.0), speed_jitter=0.0, direction_jitter_deg=0.0)
+    n = 20000
+    c = Commands(n, cfg, "cpu", seed=3, table=t)
+    c.resample(torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.long), torch.zeros(n))
+    out_of_range = c.speed >= 2.0
+    assert abs(out_of_range.float().mean().item() - 0.2) < 0.02
+    angle = torch.atan2(c.direction[:, 1], c.direction[:, 0])
+    in_range = ~out_of_range
+    turning = in_range & (angle.abs() > 1e-4)
+    assert abs(turning.float().mean().item() - 0.3) < 0.02
+    assert angle[in_range].abs().max() <= math.pi / 2 + 1e-5
+
+
+def test_hold_and_countdown():
+    t = table([1.0], [0.0], [1])
+    c = Commands(64, CommandConfig(hold_decisions=(2, 3)), "cpu", seed=1, table=t)
+    db, heading = torch.zeros(64, dtype=torch.long), torch.zeros(64)
+    c.resample(torch.ones(64, dtype=torch.bool), db, heading)
     assert set(c.countdown.tolist()) <= {2, 3}
-    before = (c.direction.clone(), c.speed.clone())
-    c.on_decision()  # countdown 2 -> 1 or 3 -> 2: nothing expires yet
-    assert torch.equal(c.speed, before[1]) and not c.changed.any()
-    c.on_decision()
-    expired = c.changed.bool()
-    assert expired.any() and torch.equal(c.speed[~expired], before[1][~expired])
+    before = c.speed.clone()
+    c.on_decision(db, heading)  # 2 -> 1 or 3 -> 2: nothing expires yet
+    assert torch.equal(c.speed, before)
+    for _ in range(5):
+        c.tick()
+    assert torch.all(c.seconds_since_change() == 5 / 30)
+    c.on_decision(db, heading)
+    expired = c.steps_since_change == 0
+    assert expired.any() and not expired.all()
+    c.hold(torch.tensor([[0.0, 2.0]]).expand(64, 2), torch.full((64,), 1.2))
+    torch.testing.assert_close(c.direction, torch.tensor([[0.0, 1.0]]).expand(64, 2))
+    for _ in range(20):
+        c.on_decision(db, heading)
+    assert torch.all(c.speed == 1.2)  # held commands are never redrawn
+    with pytest.raises(ValueError, match="non-zero direction"):
+        c.hold(torch.zeros(64, 2), torch.ones(64))
 
 
 def test_heading_frame_goal():
@@ -33,5 +80,7 @@ def test_heading_frame_goal():
 def test_bad_config():
     with pytest.raises(ValueError, match="speed_range"):
         CommandConfig(speed_range=(2.0, 1.0))
-    with pytest.raises(ValueError, match="interval_decisions"):
-        CommandConfig(interval_decisions=(0, 2))
+    with pytest.raises(ValueError, match="hold_decisions"):
+        CommandConfig(hold_decisions=(0, 2))
+    with pytest.raises(ValueError, match="sum <= 1"):
+        CommandConfig(out_of_range_share=0.6, turn_share=0.6)

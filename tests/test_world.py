@@ -108,3 +108,29 @@ def test_reset_where_equals_indexed_reset(world4):
     after_where = w.body_pos[[1, 3]].clone()
     w.reset(torch.tensor([1, 3]), pos[[1, 3]], rot[[1, 3]], dofs[[1, 3]])
     torch.testing.assert_close(w.body_pos[[1, 3]], after_where)
+
+
+def test_hands_may_touch_per_world():
+    """A hand on the ground ends the episode only in the worlds whose flag forbids it: two
+    characters in the same cartwheel pose (hand down, nothing else but feet near the ground)."""
+    from racon_warp.character import FOOT_BODIES, HAND_BODIES
+    from racon_warp.motion import load_motion
+
+    from .conftest import motion_file
+
+    m = load_motion(motion_file("deepmimic/humanoid3d_cartwheel.txt")).resampled(30).ground_aligned()
+    w = CharacterWorld(WorldConfig(num_envs=2))
+    names = w.skeleton.body_names
+    hands = [names.index(b) for b in HAND_BODIES]
+    others = [i for i, b in enumerate(names) if b not in HAND_BODIES + FOOT_BODIES]
+    clear = m.body_pos[:, others, 2].min(axis=1) > 0.15
+    frame = int(np.argmin(np.where(clear, m.body_pos[:, hands, 2].min(axis=1), np.inf)))
+    assert m.body_pos[frame, hands, 2].min() < 0.1, "the clip should have a frame with a hand (wrist) near the ground"
+    pose = lambda x: torch.tensor(np.repeat(x[frame : frame + 1], 2, axis=0), dtype=torch.float32)  # noqa: E731
+    root = pose(m.root_pos)
+    root[:, 2] -= m.body_pos[frame, hands, 2].min() - 0.005  # the hand just touches
+    w.hands_allowed.copy_(torch.tensor([1, 0], dtype=torch.int32))
+    w.reset(torch.arange(2), root, pose(m.root_rot), pose(m.dofs))
+    w._update_termination()
+    assert all(int(w.touch_mask[i]) & sum(1 << h for h in hands) for i in range(2)), "a hand should touch in both worlds"
+    assert w.terminated.tolist() == [0, 1]
