@@ -135,6 +135,343 @@ def nearest_clip_kernel(
     best_dist[i] = best_d
 
 
+# -- tiled nearest-clip search -----------------------------------------------------------------
+#
+# The scan uses the expansion ||x - k||^2 = ||x||^2 + ||k||^2 - 2 x.k as a biased inner product
+#     acc_ij = h_i + g_j + sum_e X_ie Y_je              (float32, one FMA chain per pair)
+#     L_ij   = -2 acc_ij                                (exact scaling)
+# with, for METRIC_LITERAL (D features):   X = Q, Y = K, h_i = -rho/2 ||Q_i||^2, g_j = -rho/2 ||K_j||^2;
+# and for METRIC_WEIGHTED (E = 2D columns): X = [-rho/2 w, w*q], Y = [k*k, k], h_i = -rho/2 sum w q^2,
+# g_j = 0.  Every value on the right is rounded to float32 once; rho = RHO_LO(D) < 1.
+#
+# Rounding bound (u = 2^-24, gamma_n = n u / (1 - n u); S = ||Q||^2 + ||K||^2, resp.
+# sum_d w_d (q_d^2 + k_d^2), the real-arithmetic scale of the pair; R = the real distance of the
+# float32 inputs).  A dot product of n terms evaluated in *any* order, fused or not, is within
+# gamma_n * sum |terms| of the real one; here the terms plus the bias sum to at most S (1 + 2u)
+# in magnitude (|ab| <= (a^2 + b^2) / 2), and rounding X, Y, h, g adds 3u S / 2 at most. Hence
+#     |L_ij - (rho S - 2 x.k)| <= (2 gamma_{2D+1} + 3u) S (1 + 2u) <= ((4D + 3) u + O(D^2 u^2)) S,
+# and since R = S - 2 x.k:
+#     L_ij <= R_ij                      when rho <= 1 - (4D + 16) u       (RHO_LO)
+#     R_ij <= L_ij + (8D + 32) u S_ij                                     (C_UPPER)
+# The exact distance E of the contract (float32 differences, float64 squares and sums) is within
+# eta = 3u of R (each difference rounds once, the float64 sum is 2^29 times finer). So for the
+# nearest key j* and any key j0 of the database:
+#     L_{j*} <= R_{j*} <= E_{j*} / (1 - eta) <= E_{j0} / (1 - eta) <= (L_{j0} + C_UPPER S_{j0}) (1 + eta) / (1 - eta)
+# i.e. L_{j*} <= T := U_{j0} (1 + 8u) with U = L + C_UPPER S + 1e-30 (the 1e-30 covers underflow
+# to denormals), evaluated in float64 and rounded up into float32. Every key with L <= T (the
+# keys tied with j* included) is compared exactly; the others cannot be nearest. The O(D^2 u^2)
+# terms are below the 12u of slack left in RHO_LO for D <= MAX_FEAT_DIM.
+#
+# T is per query, shared by all blocks through an atomic min in global memory, so it tightens as
+# the first candidates are compared and on random data only O(log M) keys per query are compared
+# exactly. A key passing the test is compared exactly in float64 in place (a rare, divergent
+# branch); the per-thread result (distance, index) goes to one of S * TILE_THREADS_K slots per
+# query, and merge_slots_kernel takes the lexicographic minimum.
+#
+# Layout: a block of TILE_THREADS_Q x TILE_THREADS_K threads owns a tile of BQ = TQ * 16 queries
+# and walks over key tiles of BK = TK * 16 keys (split s of S takes tiles s, s + S, ...). Each
+# thread keeps a TQ x TK register block of accumulators: rows tq + 16 i, keys tk + 16 j. The key
+# and query tiles sit in shared memory with an odd row stride, so the 16 key rows read by a
+# half-warp fall in distinct banks. Features are consumed in chunks of CHUNK columns.
+#
+# CPU: a CPU launch runs each thread as its own block (unless wp.config.enable_cpu_blocks), so
+# nothing here relies on threads of a block seeing each other's registers: tile_load is the only
+# cooperative call, and every thread's result depends on its own block and lane only.
+
+UNIT_ROUNDOFF = 2.0**-24
+MAX_FEAT_DIM = 1024
+TILE_THREADS_Q = 16
+TILE_THREADS_K = 16
+TILE_BLOCK_DIM = TILE_THREADS_Q * TILE_THREADS_K
+CHUNK = 32
+
+
+def rho_lo(feat_dim: int) -> float:
+    """Scale of the float32 lower bound (see above)."""
+    return 1.0 - (4 * feat_dim + 16) * UNIT_ROUNDOFF
+
+
+def c_upper(feat_dim: int) -> float:
+    """R <= L + c_upper * S (see above)."""
+    return (8 * feat_dim + 32) * UNIT_ROUNDOFF
+
+
+@wp.func
+def pair_scale(query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], i: int, j: int, metric: int):
+    """S of the rounding bound: sum_d w_d (q_d^2 + k_d^2) in float64 (w = 1 for METRIC_LITERAL)."""
+    s = wp.float64(0.0)
+    for d in range(keys.shape[1]):
+        q = wp.float64(query[i, d])
+        k = wp.float64(keys[j, d])
+        t = q * q + k * k
+        if metric == METRIC_WEIGHTED:
+            t = wp.float64(weights[i, d]) * t
+        s += t
+    return s
+
+
+@wp.kernel
+def tile_query_features_kernel(
+    # in
+    query: wp.array2d[float],  # (num_queries, feat_dim): Q for METRIC_LITERAL, q for METRIC_WEIGHTED
+    weights: wp.array2d[float],  # (num_queries, feat_dim)
+    metric: int,
+    rho: wp.float64,  # rho_lo(feat_dim)
+    # out
+    x: wp.array2d[float],  # (num_queries, 2 feat_dim), METRIC_WEIGHTED only: [-rho/2 w, w q]
+    h: wp.array[float],  # (num_queries,) query bias
+    thresh: wp.array[float],  # (num_queries,) reset to +inf
+):
+    i = wp.tid()
+    dim = query.shape[1]
+    s = wp.float64(0.0)
+    for d in range(dim):
+        q = query[i, d]
+        if metric == METRIC_WEIGHTED:
+            w = weights[i, d]
+            s += wp.float64(w) * (wp.float64(q) * wp.float64(q))
+            x[i, d] = float(wp.float64(-0.5) * rho * wp.float64(w))
+            x[i, dim + d] = w * q
+        else:
+            s += wp.float64(q) * wp.float64(q)
+    h[i] = float(wp.float64(-0.5) * rho * s)
+    thresh[i] = wp.inf
+
+
+@wp.kernel
+def tile_key_features_kernel(
+    # in
+    keys: wp.array2d[float],  # (num_keys, feat_dim)
+    metric: int,
+    rho: wp.float64,
+    # out
+    y: wp.array2d[float],  # (num_keys, 2 feat_dim), METRIC_WEIGHTED only: [k * k, k]
+    g: wp.array[float],  # (num_keys,) key bias (0 for METRIC_WEIGHTED)
+):
+    j = wp.tid()
+    dim = keys.shape[1]
+    s = wp.float64(0.0)
+    for d in range(dim):
+        k = keys[j, d]
+        s += wp.float64(k) * wp.float64(k)
+        if metric == METRIC_WEIGHTED:
+            y[j, d] = k * k
+            y[j, dim + d] = k
+    if metric == METRIC_WEIGHTED:
+        g[j] = 0.0
+    else:
+        g[j] = float(wp.float64(-0.5) * rho * s)
+
+
+@wp.kernel
+def query_block_range_kernel(
+    # in
+    query_db: wp.array[wp.int32],  # (num_queries,)
+    db_start: wp.array[wp.int32],  # (num_databases,)
+    db_count: wp.array[wp.int32],  # (num_databases,)
+    active: wp.array[wp.int32],  # (num_queries,) or empty = all
+    block_queries: int,  # queries per block
+    # out
+    block_lo: wp.array[wp.int32],  # (num_blocks,) first key any active query of the block searches
+    block_hi: wp.array[wp.int32],  # (num_blocks,) one past the last
+):
+    b = wp.tid()
+    lo = int(2147483647)
+    hi = int(0)
+    n = query_db.shape[0]
+    for i in range(b * block_queries, wp.min(n, (b + 1) * block_queries)):
+        on = True
+        if active.shape[0] > 0:
+            on = active[i] != 0
+        db = query_db[i]
+        if on and db_count[db] > 0:
+            lo = wp.min(lo, db_start[db])
+            hi = wp.max(hi, db_start[db] + db_count[db])
+    if hi == 0:
+        lo = 0
+    block_lo[b] = lo
+    block_hi[b] = hi
+
+
+_tiled_kernels: dict = {}
+
+
+def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thread: int = 8):
+    """The tiled scan for ``width`` feature columns (feat_dim, or 2 feat_dim for METRIC_WEIGHTED),
+    a register block of ``rows_per_thread`` queries x ``keys_per_thread`` keys per thread."""
+    config = (width, rows_per_thread, keys_per_thread)
+    if config in _tiled_kernels:
+        return _tiled_kernels[config]
+    TQ, TK = rows_per_thread, keys_per_thread
+    TQT, TKT = TILE_THREADS_Q, TILE_THREADS_K
+    BQ, BK = TQ * TQT, TK * TKT
+    DC = min(width, CHUNK)
+    NCHUNK = (width + DC - 1) // DC
+    P = DC | 1  # odd shared-memory row stride: distinct banks for the rows of a half-warp
+    vec_q = wp.types.vector(TQ, float)
+    vec_qd = wp.types.vector(TQ, wp.float64)
+    vec_qi = wp.types.vector(TQ, wp.int32)
+    vec_k = wp.types.vector(TK, float)
+    mat_qk = wp.types.matrix((TQ, TK), float)
+
+    tau = 1.0 + 12.0 * UNIT_ROUNDOFF  # (1 + 8u) and the rounding up into float32
+
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=TILE_BLOCK_DIM)
+    def nearest_clip_tiled(
+        # in
+        x: wp.array2d[float],  # (num_queries, width) query-side features
+        h: wp.array[float],  # (num_queries,) query bias
+        y: wp.array2d[float],  # (num_keys, width) key-side features
+        g: wp.array[float],  # (num_keys,) key bias
+        query: wp.array2d[float],  # (num_queries, feat_dim) for the exact distance
+        weights: wp.array2d[float],  # (num_queries, feat_dim)
+        keys: wp.array2d[float],  # (num_keys, feat_dim)
+        metric: int,
+        query_db: wp.array[wp.int32],  # (num_queries,)
+        db_start: wp.array[wp.int32],  # (num_databases,)
+        db_count: wp.array[wp.int32],  # (num_databases,)
+        active: wp.array[wp.int32],  # (num_queries,) or empty = all
+        block_lo: wp.array[wp.int32],  # (num_query_blocks,)
+        block_hi: wp.array[wp.int32],  # (num_query_blocks,)
+        num_splits: int,
+        c_up: wp.float64,  # c_upper(feat_dim)
+        # in/out
+        thresh: wp.array[float],  # (num_queries,) T, +inf before the search
+        # out
+        slot_dist: wp.array2d[wp.float64],  # (num_queries, num_splits * TILE_THREADS_K)
+        slot_key: wp.array2d[wp.int32],  # (num_queries, num_splits * TILE_THREADS_K)
+    ):
+        blk, lane = wp.tid()
+        qb = blk // num_splits
+        split = blk - qb * num_splits
+        tq = lane // TKT
+        tk = lane - tq * TKT
+        n = x.shape[0]
+        q0 = qb * BQ
+        lo = block_lo[qb]
+        hi = block_hi[qb]
+
+        hq = vec_q()
+        athr = vec_q()
+        row_start = vec_qi()
+        row_end = vec_qi()
+        best_e = vec_qd()
+        best_j = vec_qi()
+        for i in range(TQ):
+            r = q0 + tq + i * TQT
+            best_e[i] = wp.float64(1.0e300)
+            best_j[i] = -1
+            athr[i] = wp.inf  # acc >= +inf never holds: rows without a search take no branch
+            if r < n:
+                on = True
+                if active.shape[0] > 0:
+                    on = active[r] != 0
+                db = query_db[r]
+                if on and db_count[db] > 0:
+                    hq[i] = h[r]
+                    row_start[i] = db_start[db]
+                    row_end[i] = db_start[db] + db_count[db]
+                    athr[i] = -wp.inf
+
+        ntiles = (hi - lo + BK - 1) // BK
+        if wp.static(NCHUNK == 1):
+            xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, 0), storage="shared")
+        for t in range(split, ntiles, num_splits):
+            k0 = lo + t * BK
+            acc = mat_qk()
+            for j in range(TK):
+                kj = k0 + tk + j * TKT
+                gj = -wp.inf
+                if kj < hi:
+                    gj = g[kj]
+                for i in range(TQ):
+                    acc[i, j] = hq[i] + gj
+            for c in range(NCHUNK):
+                if wp.static(NCHUNK > 1):
+                    xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, c * DC), storage="shared")
+                yt = wp.tile_load(y, shape=(BK, P), offset=(k0, c * DC), storage="shared")
+                for d in range(DC):
+                    xv = vec_q()
+                    yv = vec_k()
+                    for i in range(TQ):
+                        xv[i] = xt[tq + i * TQT, d]
+                    for j in range(TK):
+                        yv[j] = yt[tk + j * TKT, d]
+                    acc += wp.outer(xv, yv)
+            # thresholds tightened by other threads since the last tile (T only decreases)
+            for i in range(TQ):
+                r = q0 + tq + i * TQT
+                if athr[i] < wp.inf and r < n:
+                    athr[i] = wp.max(athr[i], -0.5 * thresh[r])
+            for i in range(TQ):
+                m = acc[i, 0]
+                jm = int(0)
+                for j in range(1, TK):
+                    if acc[i, j] > m:
+                        m = acc[i, j]
+                        jm = j
+                if m >= athr[i]:
+                    # rare: a key of this row may be within the rounding bound of the nearest.
+                    # The row's best key of the tile goes first (it sets a tight T), then the rest.
+                    r = q0 + tq + i * TQT
+                    for pass_ in range(TK + 1):
+                        j = jm
+                        if pass_ > 0:
+                            j = pass_ - 1
+                        kj = k0 + tk + j * TKT
+                        if (pass_ == 0 or j != jm) and acc[i, j] >= athr[i] and kj >= row_start[i] and kj < row_end[i]:
+                            e = squared_distance(query, weights, keys, r, kj, metric, wp.float64(0.0))
+                            s = pair_scale(query, weights, keys, r, kj, metric)
+                            upper = wp.float64(-2.0 * acc[i, j]) + c_up * s + wp.float64(1.0e-30)
+                            tr = float(upper * wp.float64(tau))
+                            wp.atomic_min(thresh, r, tr)
+                            athr[i] = wp.max(athr[i], -0.5 * tr)
+                            if e < best_e[i] or (e == best_e[i] and kj < best_j[i]):
+                                best_e[i] = e
+                                best_j[i] = kj
+        slot = split * TKT + tk
+        for i in range(TQ):
+            r = q0 + tq + i * TQT
+            if r < n:
+                slot_dist[r, slot] = best_e[i]
+                slot_key[r, slot] = best_j[i]
+
+    _tiled_kernels[config] = nearest_clip_tiled
+    return nearest_clip_tiled
+
+
+@wp.kernel
+def merge_slots_kernel(
+    # in
+    slot_dist: wp.array2d[wp.float64],  # (num_queries, num_slots)
+    slot_key: wp.array2d[wp.int32],  # (num_queries, num_slots)
+    num_slots: int,
+    query_db: wp.array[wp.int32],  # (num_queries,)
+    db_count: wp.array[wp.int32],  # (num_databases,)
+    active: wp.array[wp.int32],  # (num_queries,) or empty = all
+    # out
+    best: wp.array[wp.int32],  # (num_queries,)
+    best_dist: wp.array[wp.float64],  # (num_queries,)
+    faults: wp.array[wp.int32],  # (1,)
+):
+    i = wp.tid()
+    if active.shape[0] > 0:
+        if active[i] == 0:
+            return
+    e = wp.float64(1.0e300)
+    j = int(-1)
+    for s in range(num_slots):
+        es = slot_dist[i, s]
+        js = slot_key[i, s]
+        if js >= 0 and (j < 0 or es < e or (es == e and js < j)):
+            e = es
+            j = js
+    if db_count[query_db[i]] <= 0:
+        wp.atomic_or(faults, 0, FAULT_EMPTY_DATABASE)
+    best[i] = j
+    best_dist[i] = e
+
+
 TOPK_MAX = 8
 
 

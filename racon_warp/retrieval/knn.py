@@ -51,41 +51,235 @@ def check_ranges(db_start: np.ndarray, db_count: np.ndarray, num_keys: int) -> N
         raise ValueError(f"database ranges exceed the key table of {num_keys} keys")
 
 
+BACKENDS = ("auto", "tiled", "torch", "scan")
+
+
+def _torch_exact(query, weights, keys, rows, cols, metric: int):
+    """The contract's exact distance of pairs (rows[c], cols[c]): float32 differences, float64
+    squares, summed in feature order (bit-identical to :func:`nearest_clip_numpy`)."""
+    import torch  # noqa: PLC0415
+
+    acc = torch.zeros(len(rows), dtype=torch.float64, device=query.device)
+    for d in range(query.shape[1]):
+        diff = (query[rows, d] - keys[cols, d]).double()
+        sq = diff * diff
+        if metric == METRICS["weighted"]:
+            sq = weights[rows, d].double() * sq
+        acc += sq
+    return acc
+
+
+def _torch_scale(query, weights, keys, rows, cols, metric: int):
+    """S of the rounding bound (kernels.pair_scale) for pairs (rows[c], cols[c])."""
+    q = query[rows].double()
+    k = keys[cols].double()
+    t = q * q + k * k
+    if metric == METRICS["weighted"]:
+        t = weights[rows].double() * t
+    return t.sum(1)
+
+
 class NearestClip:
     """Reusable buffers for one batch size; call :meth:`search` every retrieval event.
 
-    ``search`` launches two kernels and no host sync, so it can sit inside a captured graph.
+    Backends: ``"tiled"`` (the tiled Warp kernel, the default on CUDA; no host sync, so
+    :meth:`search` can sit inside a captured graph once :meth:`prepare_keys` has run),
+    ``"torch"`` (the default on CPU, where a Warp launch runs on one thread: blocked float32
+    matmuls on every core with the same float64 re-check; syncs) and ``"scan"`` (the one-thread-
+    per-query reference kernel). All return the exact float64 argmin, ties to the lowest index.
     Call :meth:`check_faults` once per iteration (it syncs) to surface kernel fault flags.
     """
 
-    def __init__(self, num_queries: int, feat_dim: int, device=None, metric: str = "literal"):
+    def __init__(self, num_queries: int, feat_dim: int, device=None, metric: str = "literal", backend: str = "auto", tile: tuple[int, int] = (8, 8)):
         if metric not in METRICS:
             raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if not 1 <= feat_dim <= kernels.MAX_FEAT_DIM:
+            raise ValueError(f"feat_dim must be in 1..{kernels.MAX_FEAT_DIM} (the rounding bound's range), got {feat_dim}")
+        if tile[0] not in (1, 2, 4, 8) or tile[1] not in (1, 2, 4, 8):
+            raise ValueError(f"tile must be (rows, keys) per thread from 1, 2, 4, 8, got {tile}")
         self.metric = METRICS[metric]
         self.device = wp.get_device(device)
+        self.backend = ("tiled" if self.device.is_cuda else "torch") if backend == "auto" else backend
+        self.num_queries, self.feat_dim, self.tile = num_queries, feat_dim, tile
         self.weighted_query = wp.empty((num_queries, feat_dim), dtype=float, device=self.device)
         self.best = wp.empty(num_queries, dtype=wp.int32, device=self.device)
+        """Global key index of each query's nearest key, int32 (num_queries,); -1 if none."""
         self.best_dist = wp.empty(num_queries, dtype=wp.float64, device=self.device)
+        """Its exact squared distance, float64 (num_queries,)."""
         self.faults = wp.zeros(1, dtype=wp.int32, device=self.device)
         self._all = wp.empty(0, dtype=wp.int32, device=self.device)
+        self._prepared = None
+        if self.backend == "tiled":
+            width = feat_dim * (2 if self.metric == METRICS["weighted"] else 1)
+            self._kernel = kernels.nearest_clip_tiled_kernel(width, *tile)
+            self._block_queries = tile[0] * kernels.TILE_THREADS_Q
+            self._num_qblocks = (num_queries + self._block_queries - 1) // self._block_queries
+            self._x = wp.empty((num_queries, width) if self.metric == METRICS["weighted"] else (0, width), dtype=float, device=self.device)
+            self._h = wp.empty(num_queries, dtype=float, device=self.device)
+            self._thresh = wp.empty(num_queries, dtype=float, device=self.device)
+            self._block_lo = wp.empty(self._num_qblocks, dtype=wp.int32, device=self.device)
+            self._block_hi = wp.empty(self._num_qblocks, dtype=wp.int32, device=self.device)
 
+    # -- key table --------------------------------------------------------------------------
+    def prepare_keys(self, keys: wp.array) -> None:
+        """Precompute the key-side features of ``keys`` (allocates: call before graph capture,
+        again after the key table changes)."""
+        if keys.ndim != 2 or keys.shape[1] != self.feat_dim:
+            raise ValueError(f"keys must have shape (num_keys, {self.feat_dim}), got {tuple(keys.shape)}")
+        if self.backend == "tiled":
+            m, dev = keys.shape[0], self.device
+            width = self._kernel_width()
+            y = keys if self.metric == METRICS["literal"] else wp.empty((m, width), dtype=float, device=dev)
+            g = wp.empty(m, dtype=float, device=dev)
+            rho = kernels.rho_lo(self.feat_dim)
+            wp.launch(kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y if y is not keys else wp.empty((0, width), dtype=float, device=dev), g], device=dev)
+            block_keys = self.tile[1] * kernels.TILE_THREADS_K
+            splits = 1
+            if dev.is_cuda:
+                # about four blocks per multiprocessor, no more splits than key tiles
+                splits = max(1, min((4 * dev.sm_count + self._num_qblocks - 1) // self._num_qblocks, (m + block_keys - 1) // block_keys, 256))
+            slots = splits * kernels.TILE_THREADS_K
+            self._prepared = {
+                "keys": keys, "ptr": keys.ptr, "shape": keys.shape, "y": y, "g": g, "splits": splits,
+                "slot_dist": wp.empty((self.num_queries, slots), dtype=wp.float64, device=dev),
+                "slot_key": wp.empty((self.num_queries, slots), dtype=wp.int32, device=dev),
+            }  # fmt: skip
+        else:
+            self._prepared = {"keys": keys, "ptr": keys.ptr, "shape": keys.shape}
+
+    def _kernel_width(self) -> int:
+        return self.feat_dim * (2 if self.metric == METRICS["weighted"] else 1)
+
+    def _ensure_prepared(self, keys) -> dict:
+        p = self._prepared
+        if p is None or p["ptr"] != keys.ptr or p["shape"] != keys.shape:
+            self.prepare_keys(keys)
+        return self._prepared
+
+    # -- search -----------------------------------------------------------------------------
     def search(self, queries, weights, keys, query_db, db_start, db_count, active=None) -> wp.array:
-        """Nearest key per query, int32 (num_queries,); only where ``active`` (int32) is non-zero."""
+        """Nearest key per query, int32 (num_queries,); only where ``active`` (int32) is non-zero.
+        ``queries`` are raw: METRIC_LITERAL searches with Q = weights * queries."""
         validate(queries, weights, keys, query_db, db_start, db_count)
-        if active is None:
-            active = self._all
         query = queries
         if self.metric == METRICS["literal"]:
             wp.launch(kernels.weight_query_kernel, dim=queries.shape, inputs=[queries, weights], outputs=[self.weighted_query], device=self.device)
             query = self.weighted_query
-        wp.launch(
-            kernels.nearest_clip_kernel,
-            dim=queries.shape[0],
-            inputs=[query, weights, keys, query_db, db_start, db_count, self.metric, active],
-            outputs=[self.best, self.best_dist, self.faults],
-            device=self.device,
-        )
+        return self.search_weighted(query, weights, keys, query_db, db_start, db_count, active)
+
+    def search_weighted(self, query, weights, keys, query_db, db_start, db_count, active=None) -> wp.array:
+        """As :meth:`search`, with ``query`` already Q = w * q for METRIC_LITERAL (q for
+        METRIC_WEIGHTED)."""
+        if active is None:
+            active = self._all
+        if self.backend == "scan":
+            wp.launch(
+                kernels.nearest_clip_kernel,
+                dim=query.shape[0],
+                inputs=[query, weights, keys, query_db, db_start, db_count, self.metric, active],
+                outputs=[self.best, self.best_dist, self.faults],
+                device=self.device,
+            )
+        elif self.backend == "torch":
+            self._ensure_prepared(keys)
+            self._search_torch(query, weights, keys, query_db, db_start, db_count, active)
+        else:
+            self._search_tiled(query, weights, keys, query_db, db_start, db_count, active, self._ensure_prepared(keys))
         return self.best
+
+    def _search_tiled(self, query, weights, keys, query_db, db_start, db_count, active, p) -> None:
+        dev, n = self.device, query.shape[0]
+        rho = kernels.rho_lo(self.feat_dim)
+        wp.launch(kernels.tile_query_features_kernel, dim=n, inputs=[query, weights, self.metric, rho], outputs=[self._x if self._x.shape[0] else wp.empty((0, self._kernel_width()), dtype=float, device=dev), self._h, self._thresh], device=dev)
+        x = query if self.metric == METRICS["literal"] else self._x
+        wp.launch(kernels.query_block_range_kernel, dim=self._num_qblocks, inputs=[query_db, db_start, db_count, active, self._block_queries], outputs=[self._block_lo, self._block_hi], device=dev)
+        splits = p["splits"]
+        wp.launch(
+            self._kernel,
+            dim=(self._num_qblocks * splits, kernels.TILE_BLOCK_DIM),
+            inputs=[
+                x, self._h, p["y"], p["g"], query, weights, keys, self.metric, query_db, db_start, db_count, active,
+                self._block_lo, self._block_hi, splits, kernels.c_upper(self.feat_dim),
+            ],  # fmt: skip
+            outputs=[self._thresh, p["slot_dist"], p["slot_key"]],
+            block_dim=kernels.TILE_BLOCK_DIM,
+            device=dev,
+        )
+        wp.launch(
+            kernels.merge_slots_kernel,
+            dim=n,
+            inputs=[p["slot_dist"], p["slot_key"], p["slot_dist"].shape[1], query_db, db_count, active],
+            outputs=[self.best, self.best_dist, self.faults],
+            device=dev,
+        )
+
+    def _search_torch(self, query, weights, keys, query_db, db_start, db_count, active) -> None:
+        """Exact search with torch matmuls (see kernels.py for the bound); host code, syncs."""
+        import torch  # noqa: PLC0415
+
+        t = wp.to_torch
+        q, w, k = t(query), t(weights), t(keys)
+        qdb, start, count = t(query_db).long(), t(db_start).long(), t(db_count).long()
+        best, best_dist = t(self.best), t(self.best_dist)
+        rows_all = torch.arange(q.shape[0], device=q.device) if active.shape[0] == 0 else torch.nonzero(t(active)).flatten()
+        if len(rows_all) == 0:
+            return
+        empty = count[qdb[rows_all]] <= 0
+        if bool(empty.any()):
+            best[rows_all[empty]] = -1
+            best_dist[rows_all[empty]] = 1.0e300
+            t(self.faults)[0] |= int(kernels.FAULT_EMPTY_DATABASE)
+            rows_all = rows_all[~empty]
+        weighted = self.metric == METRICS["weighted"]
+        d = self.feat_dim
+        rho = kernels.rho_lo(d)
+        c_up = kernels.c_upper(d)
+        tau = 1.0 + 12.0 * kernels.UNIT_ROUNDOFF
+        p = self._prepared
+        if "ya" not in p:
+            # key side [K, g, 1] (literal) or [k*k, k, 1] (weighted), rounded to float32 once
+            kk = (k.double() ** 2).sum(1)
+            ones = torch.ones(len(k), 1, dtype=torch.float32)
+            if weighted:
+                p["ya"] = torch.cat([k * k, k, ones], 1).contiguous()
+            else:
+                p["ya"] = torch.cat([k, (-0.5 * rho * kk).float()[:, None], ones], 1).contiguous()
+        ya = p["ya"]
+        precision = torch.get_float32_matmul_precision()
+        torch.set_float32_matmul_precision("highest")  # the bound assumes float32 products
+        try:
+            for db in torch.unique(qdb[rows_all]).tolist():
+                rows = rows_all[qdb[rows_all] == db]
+                s0, c = int(start[db]), int(count[db])
+                yk = ya[s0 : s0 + c]
+                chunk = max(1, (1 << 21) // c)
+                for r0 in range(0, len(rows), chunk):
+                    r = rows[r0 : r0 + chunk]
+                    qr = q[r]
+                    if weighted:
+                        wr = w[r]
+                        h = (-0.5 * rho * (wr.double() * qr.double() ** 2).sum(1)).float()
+                        xa = torch.cat([(-0.5 * rho * wr.double()).float(), wr * qr, h[:, None]], 1)
+                    else:
+                        h = (-0.5 * rho * (qr.double() ** 2).sum(1)).float()
+                        xa = torch.cat([qr, torch.ones(len(r), 1), h[:, None]], 1)
+                    acc = xa @ yk.T  # (chunk, c) = h + g - (rho/2) ... + x.k, float32
+                    m, jm = acc.max(1)
+                    cols = jm + s0
+                    scale = _torch_scale(q, w, k, r, cols, self.metric)
+                    upper = (-2.0 * m).double() + c_up * scale + 1.0e-30
+                    athr = -0.5 * (upper * tau).float()
+                    cand_r, cand_c = torch.nonzero(acc >= athr[:, None], as_tuple=True)
+                    e = _torch_exact(q, w, k, r[cand_r], cand_c + s0, self.metric)
+                    emin = torch.full((len(r),), float("inf"), dtype=torch.float64).scatter_reduce(0, cand_r, e, "amin")
+                    tie = e == emin[cand_r]
+                    jmin = torch.full((len(r),), c, dtype=torch.long).scatter_reduce(0, cand_r[tie], cand_c[tie], "amin")
+                    best[r] = (jmin + s0).to(torch.int32)
+                    best_dist[r] = emin
+        finally:
+            torch.set_float32_matmul_precision(precision)
 
     def check_faults(self) -> None:
         flags = int(self.faults.numpy()[0])
@@ -113,12 +307,12 @@ def _host_inputs(queries, weights, keys, query_db, db_start, db_count):
     return queries, weights, keys, query_db, db_start, db_count
 
 
-def nearest_clip(queries, weights, keys, query_db=None, db_start=None, db_count=None, metric="literal", device=None) -> np.ndarray:
+def nearest_clip(queries, weights, keys, query_db=None, db_start=None, db_count=None, metric="literal", device=None, backend="auto") -> np.ndarray:
     """One-shot convenience on numpy inputs; returns global key indices (num_queries,)."""
     queries, weights, keys, query_db, db_start, db_count = _host_inputs(queries, weights, keys, query_db, db_start, db_count)
     dev = wp.get_device(device)
     arr = lambda x, t: wp.array(x, dtype=t, device=dev)  # noqa: E731
-    nn = NearestClip(len(queries), queries.shape[1], dev, metric)
+    nn = NearestClip(len(queries), queries.shape[1], dev, metric, backend)
     out = nn.search(arr(queries, float), arr(weights, float), arr(keys, float), arr(query_db, wp.int32), arr(db_start, wp.int32), arr(db_count, wp.int32))
     return out.numpy()
 
