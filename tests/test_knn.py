@@ -1,25 +1,62 @@
 import numpy as np
 import pytest
+import warp as wp
 
-from racon_warp.retrieval import nearest_clip, nearest_clip_numpy, topk_clips
+from racon_warp.retrieval import NearestClip, nearest_clip, nearest_clip_numpy, topk_clips
 
 from .conftest import DEVICES
 
+# Every search path must return the float64 argmin of the contract, ties to the lowest index.
+BACKENDS = ["tiled", "torch", "scan"]
+
+
+def float32_scan(q, w, keys, metric="literal"):
+    """What a float32-only scan picks (to show that a case defeats it)."""
+    Q = (w * q).astype(np.float32) if metric == "literal" else q
+    acc = np.zeros((len(q), len(keys)), np.float32)
+    for d in range(q.shape[1]):
+        diff = (Q[:, d, None] - keys[None, :, d]).astype(np.float32)
+        sq = diff * diff if metric == "literal" else w[:, d, None] * diff * diff
+        acc = (acc + sq).astype(np.float32)
+    return acc.argmin(1)
+
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("metric", ["literal", "weighted"])
-@pytest.mark.parametrize("n,m,d", [(1, 1, 1), (37, 500, 21), (256, 3000, 32), (64, 200, 128)])
-def test_nearest_equals_numpy(device, metric, n, m, d):
+@pytest.mark.parametrize("n,m,d", [(1, 1, 1), (37, 500, 21), (300, 2100, 32), (64, 200, 70)])
+def test_nearest_equals_numpy(device, backend, metric, n, m, d):
     rng = np.random.default_rng(n * 1000 + m + d)
     q = rng.normal(size=(n, d)).astype(np.float32)
     w = rng.uniform(0.05, 3.0, size=(n, d)).astype(np.float32)
     k = rng.normal(size=(m, d)).astype(np.float32)
     ref, _ = nearest_clip_numpy(q, w, k, metric=metric)
-    np.testing.assert_array_equal(nearest_clip(q, w, k, metric=metric, device=device), ref)
+    np.testing.assert_array_equal(nearest_clip(q, w, k, metric=metric, device=device, backend=backend), ref)
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_per_env_databases(device):
+@pytest.mark.parametrize("tile", [(1, 1), (2, 8), (4, 4), (8, 2)])
+def test_every_tile_shape_is_exact(device, tile):
+    # the register block shapes the benchmark may pick; 150 queries span two query blocks of (1, 1)
+    rng = np.random.default_rng(sum(tile))
+    n, m, d = 150, 700, 24
+    q = rng.normal(size=(n, d)).astype(np.float32)
+    w = rng.uniform(0.5, 2.0, size=(n, d)).astype(np.float32)
+    k = rng.normal(size=(m, d)).astype(np.float32)
+    dev = wp.get_device(device)
+    for metric in ("literal", "weighted"):
+        nn = NearestClip(n, d, dev, metric, backend="tiled", tile=tile)
+        arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
+        best = nn.search(arr(q), arr(w), arr(k), arr(np.zeros(n, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([m], np.int32), wp.int32))
+        ref, dist = nearest_clip_numpy(q, w, k, metric=metric)
+        np.testing.assert_array_equal(best.numpy(), ref)
+        np.testing.assert_array_equal(nn.best_dist.numpy(), dist)  # the exact distance, bit for bit
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("metric", ["literal", "weighted"])
+def test_per_env_databases(device, backend, metric):
     rng = np.random.default_rng(7)
     sizes = [300, 1, 2000, 57]
     starts = np.cumsum([0] + sizes[:-1]).astype(np.int32)
@@ -29,18 +66,77 @@ def test_per_env_databases(device):
     q = rng.normal(size=(500, d)).astype(np.float32)
     w = rng.uniform(0.1, 2.0, size=(500, d)).astype(np.float32)
     db = rng.integers(0, 4, size=500).astype(np.int32)
-    got = nearest_clip(q, w, k, db, starts, counts, device=device)
-    ref, _ = nearest_clip_numpy(q, w, k, db, starts, counts)
+    got = nearest_clip(q, w, k, db, starts, counts, metric=metric, device=device, backend=backend)
+    ref, _ = nearest_clip_numpy(q, w, k, db, starts, counts, metric=metric)
     np.testing.assert_array_equal(got, ref)
     assert np.all((got >= starts[db]) & (got < starts[db] + counts[db]))
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_ties_go_to_the_lowest_index(device):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_masked_queries_keep_their_result(device, backend):
+    rng = np.random.default_rng(5)
+    n, m, d = 200, 900, 16
+    dev = wp.get_device(device)
+    q = rng.normal(size=(n, d)).astype(np.float32)
+    w = rng.uniform(0.5, 2.0, size=(n, d)).astype(np.float32)
+    k = rng.normal(size=(m, d)).astype(np.float32)
+    starts, counts = np.array([0, 400], np.int32), np.array([400, 500], np.int32)
+    db = rng.integers(0, 2, size=n).astype(np.int32)
+    active = (rng.uniform(size=n) < 0.3).astype(np.int32)
+    arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
+    nn = NearestClip(n, d, dev, backend=backend)
+    nn.best.fill_(-7)
+    nn.search(arr(q), arr(w), arr(k), arr(db, wp.int32), arr(starts, wp.int32), arr(counts, wp.int32), arr(active, wp.int32))
+    ref, _ = nearest_clip_numpy(q, w, k, db, starts, counts)
+    got = nn.best.numpy()
+    np.testing.assert_array_equal(got[active == 1], ref[active == 1])
+    assert np.all(got[active == 0] == -7)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_ties_go_to_the_lowest_index(device, backend):
     k = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 0.0], [0.0, 1.0]], np.float32)
     q = np.array([[1.0, 0.0], [0.0, 1.0]], np.float32)
     w = np.ones_like(q)
-    np.testing.assert_array_equal(nearest_clip(q, w, k, device=device), [0, 1])
+    np.testing.assert_array_equal(nearest_clip(q, w, k, device=device, backend=backend), [0, 1])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("metric", ["literal", "weighted"])
+def test_ties_across_tiles_and_splits(device, backend, metric):
+    # 60 distinct keys, each repeated 40 times in shuffled order: the copies of a query's nearest
+    # key fall in different key tiles, threads and splits, and the lowest index must win.
+    rng = np.random.default_rng(3)
+    d = 12
+    distinct = rng.normal(size=(60, d)).astype(np.float32)
+    k = distinct[rng.permutation(np.repeat(np.arange(60), 40))]
+    q = (distinct[rng.integers(0, 60, 100)] + rng.normal(0, 0.3, (100, d))).astype(np.float32)
+    w = rng.uniform(0.5, 2.0, size=(100, d)).astype(np.float32)
+    ref, _ = nearest_clip_numpy(q, w, k, metric=metric)
+    np.testing.assert_array_equal(nearest_clip(q, w, k, metric=metric, device=device, backend=backend), ref)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("splits", [1, 3, 40])
+def test_key_splits_merge_exactly(device, splits):
+    # several blocks share a query block's keys (split s takes key tiles s, s + S, ...); 40 splits
+    # leave most blocks without a tile. Duplicated keys make the merge decide ties.
+    rng = np.random.default_rng(23)
+    n, d = 90, 10
+    distinct = rng.normal(size=(50, d)).astype(np.float32)
+    k = distinct[rng.permutation(np.repeat(np.arange(50), 30))]
+    q = rng.normal(size=(n, d)).astype(np.float32)
+    w = rng.uniform(0.5, 2.0, size=(n, d)).astype(np.float32)
+    dev = wp.get_device(device)
+    arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
+    for metric in ("literal", "weighted"):
+        nn = NearestClip(n, d, dev, metric, backend="tiled", tile=(4, 4), num_splits=splits)
+        nn.search(arr(q), arr(w), arr(k), arr(np.zeros(n, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([len(k)], np.int32), wp.int32))
+        ref, _ = nearest_clip_numpy(q, w, k, metric=metric)
+        np.testing.assert_array_equal(nn.best.numpy(), ref)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -72,11 +168,18 @@ def test_bad_input_is_refused():
         nearest_clip(q, w, np.zeros((3, 8), np.float32), np.zeros(4, np.int32), np.array([0, 3], np.int32), np.array([3, 0], np.int32))
     with pytest.raises(ValueError, match="k must be in 1..8"):
         topk_clips(q, w, np.zeros((3, 8), np.float32), 9)
+    with pytest.raises(ValueError, match="backend must be one of auto, tiled, torch, scan, got 'gpu'"):
+        NearestClip(4, 8, "cpu", backend="gpu")
+    with pytest.raises(ValueError, match="feat_dim must be in 1..1024"):
+        NearestClip(4, 2000, "cpu")
+    with pytest.raises(ValueError, match=r"tile must be \(rows, keys\) per thread from 1, 2, 4, 8, got \(3, 8\)"):
+        NearestClip(4, 8, "cpu", tile=(3, 8))
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("noise", [0.0, 1e-7, 1e-6])
-def test_near_ties_are_resolved_exactly(device, noise):
+def test_near_ties_are_resolved_exactly(device, backend, noise):
     # Keys on a sphere around the queries: their distances differ by less than float32 rounding,
     # so a float32-only scan picks the wrong key for most queries (64, 53 and 11 of 64 here).
     rng = np.random.default_rng(11)
@@ -88,9 +191,52 @@ def test_near_ties_are_resolved_exactly(device, noise):
     q = (np.repeat(c[None], 64, 0) + rng.normal(0, noise, (64, d))).astype(np.float32)
     w = np.ones((64, d), np.float32)
     ref, _ = nearest_clip_numpy(q, w, keys)
-    acc = np.zeros((64, len(keys)), np.float32)
-    for k in range(d):
-        diff = (q[:, k, None] - keys[None, :, k]).astype(np.float32)
-        acc = (acc + diff * diff).astype(np.float32)
-    assert (acc.argmin(1) != ref).any(), "the case must defeat a float32-only scan"
-    np.testing.assert_array_equal(nearest_clip(q, w, keys, device=device), ref)
+    assert (float32_scan(q, w, keys) != ref).any(), "the case must defeat a float32-only scan"
+    np.testing.assert_array_equal(nearest_clip(q, w, keys, device=device, backend=backend), ref)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", ["tiled", "torch"])
+@pytest.mark.parametrize("metric", ["literal", "weighted"])
+def test_cancellation_in_the_expansion_is_bounded(device, backend, metric):
+    # Everything sits near a far-away centre: ||x||^2 + ||k||^2 - 2 x.k cancels ~9 digits, so the
+    # float32 expansion alone cannot order the keys; the bound must widen and the exact check decide.
+    rng = np.random.default_rng(13)
+    d = 16
+    centre = rng.normal(size=d) * 300.0
+    keys = (centre + rng.normal(0, 1e-2, (1500, d))).astype(np.float32)
+    q = (centre + rng.normal(0, 1e-2, (40, d))).astype(np.float32)
+    w = rng.uniform(0.5, 2.0, size=(40, d)).astype(np.float32) if metric == "weighted" else np.ones((40, d), np.float32)
+    ref, _ = nearest_clip_numpy(q, w, keys, metric=metric)
+    np.testing.assert_array_equal(nearest_clip(q, w, keys, metric=metric, device=device, backend=backend), ref)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_policy_weight_range(device, backend):
+    # weighted metric with weights across the policy clamp range [1e-3, 1e3]
+    rng = np.random.default_rng(17)
+    n, m, d = 80, 1200, 21
+    q = rng.normal(size=(n, d)).astype(np.float32)
+    w = (10.0 ** rng.uniform(-3, 3, size=(n, d))).astype(np.float32)
+    k = rng.normal(size=(m, d)).astype(np.float32)
+    ref, _ = nearest_clip_numpy(q, w, k, metric="weighted")
+    np.testing.assert_array_equal(nearest_clip(q, w, k, metric="weighted", device=device, backend=backend), ref)
+
+
+def test_cooperative_cpu_blocks():
+    # With wp.config.enable_cpu_blocks a CPU block runs all 256 threads (as fibers) and tile_load
+    # is shared among them, as on a GPU: the same kernel must give the same exact answer.
+    rng = np.random.default_rng(19)
+    n, m, d = 140, 900, 20
+    q = rng.normal(size=(n, d)).astype(np.float32)
+    w = rng.uniform(0.5, 2.0, size=(n, d)).astype(np.float32)
+    k = rng.normal(size=(m, d)).astype(np.float32)
+    old = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    try:
+        for metric in ("literal", "weighted"):
+            ref, _ = nearest_clip_numpy(q, w, k, metric=metric)
+            np.testing.assert_array_equal(nearest_clip(q, w, k, metric=metric, device="cpu", backend="tiled"), ref)
+    finally:
+        wp.config.enable_cpu_blocks = old

@@ -29,7 +29,7 @@ import warp as wp
 
 from ..motion.database import MotionDatabase
 from . import kernels
-from .knn import METRICS
+from .knn import METRICS, NearestClip
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,7 @@ class RetrievalEnv:
         self.key_mean = all_keys.mean(axis=0).astype(np.float32)
         self.key_std = np.maximum(all_keys.std(axis=0), 1e-3).astype(np.float32)
         self._databases: dict[str, MotionDatabase] = dict(databases)
+        self._nearest = NearestClip(num_envs, self.feat_dim, self.device, metric)
         self._upload()
 
         n, d, dev = num_envs, self.feat_dim, self.device
@@ -75,9 +76,9 @@ class RetrievalEnv:
         self._no_flag = z(n)
         self._query_n = z((n, d), float)
         self._weights_c = z((n, d), float)
-        self._best = z(n)
-        self._best_dist = z(n, wp.float64)
-        self._faults = z(1)
+        self._best = self._nearest.best
+        self._best.zero_()
+        self._faults = self._nearest.faults
         nb, nd = first.body_pos.shape[1], first.dofs.shape[1]
         self._ref_root_pos = z((3, n), wp.vec3)
         self._ref_root_rot = z((3, n), wp.quat)
@@ -111,6 +112,7 @@ class RetrievalEnv:
         clip_start = np.concatenate([db.clip_start + s for db, s in zip(dbs, frame_start)]).astype(np.int32)
         cat = lambda name: np.ascontiguousarray(np.concatenate([getattr(db, name) for db in dbs]).astype(np.float32))  # noqa: E731
         self._keys = wp.array(keys.astype(np.float32), dtype=float, device=dev)
+        self._nearest.prepare_keys(self._keys)
         self._db_key_start = wp.array(db_key_start, dtype=wp.int32, device=dev)
         self._db_key_count = wp.array(key_counts, dtype=wp.int32, device=dev)
         self._clip_start = wp.array(clip_start, dtype=wp.int32, device=dev)
@@ -174,13 +176,7 @@ class RetrievalEnv:
         dev = self.device
         wp.launch(kernels.apply_pending_database_kernel, dim=n, inputs=[self._active, self._pending_db], outputs=[self._env_db], device=dev)
         wp.launch(kernels.normalize_query_kernel, dim=(n, d), inputs=[q, w, self._mean, self._inv_std, self.metric], outputs=[self._query_n, self._weights_c], device=dev)
-        wp.launch(
-            kernels.nearest_clip_kernel,
-            dim=n,
-            inputs=[self._query_n, self._weights_c, self._keys, self._env_db, self._db_key_start, self._db_key_count, self.metric, self._active],
-            outputs=[self._best, self._best_dist, self._faults],
-            device=dev,
-        )
+        self._nearest.search_weighted(self._query_n, self._weights_c, self._keys, self._env_db, self._db_key_start, self._db_key_count, self._active)
         wp.launch(
             kernels.stitch_kernel,
             dim=n,

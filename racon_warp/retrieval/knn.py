@@ -88,9 +88,13 @@ class NearestClip:
     matmuls on every core with the same float64 re-check; syncs) and ``"scan"`` (the one-thread-
     per-query reference kernel). All return the exact float64 argmin, ties to the lowest index.
     Call :meth:`check_faults` once per iteration (it syncs) to surface kernel fault flags.
+
+    ``tile`` is the tiled kernel's register block (queries, keys) per thread; ``num_splits``
+    the number of blocks sharing one query block's keys (None: about four blocks per
+    multiprocessor on CUDA, 1 on CPU).
     """
 
-    def __init__(self, num_queries: int, feat_dim: int, device=None, metric: str = "literal", backend: str = "auto", tile: tuple[int, int] = (8, 8)):
+    def __init__(self, num_queries: int, feat_dim: int, device=None, metric: str = "literal", backend: str = "auto", tile: tuple[int, int] = (8, 8), num_splits: int | None = None):
         if metric not in METRICS:
             raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
         if backend not in BACKENDS:
@@ -102,7 +106,9 @@ class NearestClip:
         self.metric = METRICS[metric]
         self.device = wp.get_device(device)
         self.backend = ("tiled" if self.device.is_cuda else "torch") if backend == "auto" else backend
-        self.num_queries, self.feat_dim, self.tile = num_queries, feat_dim, tile
+        if num_splits is not None and num_splits < 1:
+            raise ValueError(f"num_splits must be >= 1 or None (automatic), got {num_splits}")
+        self.num_queries, self.feat_dim, self.tile, self.num_splits = num_queries, feat_dim, tile, num_splits
         self.weighted_query = wp.empty((num_queries, feat_dim), dtype=float, device=self.device)
         self.best = wp.empty(num_queries, dtype=wp.int32, device=self.device)
         """Global key index of each query's nearest key, int32 (num_queries,); -1 if none."""
@@ -137,7 +143,9 @@ class NearestClip:
             wp.launch(kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y if y is not keys else wp.empty((0, width), dtype=float, device=dev), g], device=dev)
             block_keys = self.tile[1] * kernels.TILE_THREADS_K
             splits = 1
-            if dev.is_cuda:
+            if self.num_splits is not None:
+                splits = self.num_splits
+            elif dev.is_cuda:
                 # about four blocks per multiprocessor, no more splits than key tiles
                 splits = max(1, min((4 * dev.sm_count + self._num_qblocks - 1) // self._num_qblocks, (m + block_keys - 1) // block_keys, 256))
             slots = splits * kernels.TILE_THREADS_K
@@ -241,7 +249,7 @@ class NearestClip:
         if "ya" not in p:
             # key side [K, g, 1] (literal) or [k*k, k, 1] (weighted), rounded to float32 once
             kk = (k.double() ** 2).sum(1)
-            ones = torch.ones(len(k), 1, dtype=torch.float32)
+            ones = torch.ones(len(k), 1, dtype=torch.float32, device=k.device)
             if weighted:
                 p["ya"] = torch.cat([k * k, k, ones], 1).contiguous()
             else:
@@ -264,7 +272,7 @@ class NearestClip:
                         xa = torch.cat([(-0.5 * rho * wr.double()).float(), wr * qr, h[:, None]], 1)
                     else:
                         h = (-0.5 * rho * (qr.double() ** 2).sum(1)).float()
-                        xa = torch.cat([qr, torch.ones(len(r), 1), h[:, None]], 1)
+                        xa = torch.cat([qr, torch.ones(len(r), 1, device=qr.device), h[:, None]], 1)
                     acc = xa @ yk.T  # (chunk, c) = h + g - (rho/2) ... + x.k, float32
                     m, jm = acc.max(1)
                     cols = jm + s0
@@ -273,9 +281,9 @@ class NearestClip:
                     athr = -0.5 * (upper * tau).float()
                     cand_r, cand_c = torch.nonzero(acc >= athr[:, None], as_tuple=True)
                     e = _torch_exact(q, w, k, r[cand_r], cand_c + s0, self.metric)
-                    emin = torch.full((len(r),), float("inf"), dtype=torch.float64).scatter_reduce(0, cand_r, e, "amin")
+                    emin = torch.full((len(r),), float("inf"), dtype=torch.float64, device=q.device).scatter_reduce(0, cand_r, e, "amin")
                     tie = e == emin[cand_r]
-                    jmin = torch.full((len(r),), c, dtype=torch.long).scatter_reduce(0, cand_r[tie], cand_c[tie], "amin")
+                    jmin = torch.full((len(r),), c, dtype=torch.long, device=q.device).scatter_reduce(0, cand_r[tie], cand_c[tie], "amin")
                     best[r] = (jmin + s0).to(torch.int32)
                     best_dist[r] = emin
         finally:
