@@ -66,6 +66,11 @@ def test_usd_round_trip(walk_db, tmp_path):
     assert ghost.GetDisplayOpacityAttr().Get()[0] == pytest.approx(0.35)
     assert tuple(ghost.GetDisplayColorAttr().Get(0)[0]) == pytest.approx(ghost_color("locomotion"), abs=1e-6)
     assert isinstance(ghost.GetDisplayColorAttr().Get(0)[0], Gf.Vec3f)
+    from pxr import UsdValidation
+
+    registry = UsdValidation.ValidationRegistry()
+    errors = UsdValidation.ValidationContext(registry.GetOrLoadAllValidators()).Validate(stage)
+    assert [e.GetMessage() for e in errors] == []  # USD's own validators (schema types, extents, stage metadata)
 
 
 def test_usd_geometry_matches_the_mjcf(walk_db, tmp_path):

@@ -107,14 +107,10 @@ def test_usd_export_matches_the_simulation(setup, tmp_path, capsys):
     s = load_script(script(tmp_path, [{"t": 0.0, "direction_deg": 45, "speed": 1.5}, {"t": 1.0, "db": "plugins/zombie.npz"}]))
     runner = HierarchicalRunner.from_checkpoint(setup["ckpt"], num_envs=2, databases=setup["dbs"])
     session = PlaySession(runner, extra_databases=load_play_databases(script_database_requests(s), runner.env.database_names))
-    live, dones = [], []
-
-    def step_and_read(k):
-        live.append(runner.env.world.body_pos.clone().numpy())
-        dones.append(session._frames[-1]["dones"].copy())
-
-    run_script(session, s, 60, progress=step_and_read)
+    live = []
+    run_script(session, s, 60, progress=lambda k: live.append(runner.env.world.body_pos.clone().numpy()))
     rollout = session.rollout()
+    dones = rollout.done
     assert rollout.num_frames == 60 and rollout.database_names == ("locomotion", "cartwheel", "zombie")
     np.testing.assert_array_equal(rollout.command_speed, 1.5)
     path = write_usd(rollout, tmp_path / "play.usda")

@@ -90,7 +90,8 @@ class RetrievalEvent:
         return json.dumps({"step": self.step, "t": round(self.step / CONTROL_HZ, 4), "env": self.env, "clip": self.clip, "database": self.database})
 
 
-_RECORDED = ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot", "clip", "database", "retrieved", "dones")
+_LOGGED = ("clip", "database", "retrieved")
+_RECORDED = ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot", "dones", *_LOGGED)
 
 
 class PlaySession:
@@ -165,7 +166,7 @@ class PlaySession:
         ``dones`` (N,), ...)."""
         extras = self.runner.play_step()
         step = self.step_count
-        host = {k: extras[k].detach().cpu().numpy() for k in _RECORDED}
+        host = {k: extras[k].detach().cpu().numpy() for k in (_RECORDED if self.record else _LOGGED)}
         names = self.database_names
         for env in np.flatnonzero(host["retrieved"]):
             event = RetrievalEvent(step, int(env), int(host["clip"][env]), names[int(host["database"][env])])
