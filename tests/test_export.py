@@ -73,6 +73,27 @@ def test_usd_round_trip(walk_db, tmp_path):
     assert [e.GetMessage() for e in errors] == []  # USD's own validators (schema types, extents, stage metadata)
 
 
+def test_usd_colour_samples_and_spacing(walk_db):
+    from pxr import Usd, UsdGeom
+
+    from racon_warp.export.usd import _change_points, build_stage
+
+    np.testing.assert_array_equal(_change_points(np.array([0, 0, 0, 1, 1, 0, 0])), [0, 2, 3, 4, 5, 6])
+    one = two_database_rollout(walk_db, 20)
+    fields = {k: getattr(one, k) for k in one.__dataclass_fields__}
+    for k in ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot", "clip", "database", "retrieved", "command_direction", "command_speed", "done"):
+        fields[k] = np.concatenate([fields[k], fields[k]], axis=1)  # two characters
+    stage = build_stage(Rollout(**fields), spacing=2.0)
+    color = UsdGeom.Gprim(stage.GetPrimAtPath("/World/Character_1/head/head_geom")).GetDisplayColorAttr()
+    assert color.GetTimeSamples() == [0.0, 9.0, 10.0, 19.0]
+    for t, name in ((0, "locomotion"), (9, "locomotion"), (10, "cartwheel"), (19, "cartwheel")):
+        assert tuple(color.Get(t)[0]) == pytest.approx(database_color(name), abs=1e-6)
+    for e in (0, 1):
+        cache = UsdGeom.XformCache(Usd.TimeCode(5))
+        got = np.array(cache.GetLocalToWorldTransform(stage.GetPrimAtPath(f"/World/Ghost_{e}/head")).ExtractTranslation())
+        np.testing.assert_allclose(got, one.ref_body_pos[5, 0, 2] + [0.0, 2.0 * e, 0.0], atol=POS_TOL)
+
+
 def test_usd_geometry_matches_the_mjcf(walk_db, tmp_path):
     """Capsule end points, sphere centres and box corners from the stage equal the MJCF's
     ``fromto``/``pos``/``size``, read independently from the XML and posed by the body frames."""

@@ -118,7 +118,7 @@ def cmd_export_usd(args) -> int:
     check_output_path(args.out, SUFFIXES, "USD")
     script = _load_script(args.script)
     session = _play_rollout(args, script, args.frames, "export usd")
-    out = write_usd(session.rollout(), args.out)
+    out = write_usd(session.rollout(), args.out, spacing=args.spacing)
     print(f"{out}: {session.step_count} frames at 30 fps, {session.num_envs} character(s) with ghosts")
     return 0
 
@@ -200,6 +200,7 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
     _add_session_args(usd, need_script=True)
     usd.add_argument("--frames", type=_positive_int, help="frames (control steps) to export (default: the script's duration)")
     usd.add_argument("--out", type=Path, required=True, help="output .usd, .usda or .usdc (written atomically)")
+    usd.add_argument("--spacing", type=float, default=0.0, help="shift character e by e * SPACING m along y for viewing (0: the simulation's coordinates, where all share the origin)")
     usd.set_defaults(func=cmd_export_usd)
 
     video = export_sub.add_parser(

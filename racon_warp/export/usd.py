@@ -11,7 +11,8 @@ Stage layout (z up, metres, ``timeCodesPerSecond`` = the rollout's fps, frame k 
                                                racon:commandSpeed (float, m/s), racon:done (bool)
         <body>                               Xform: translate (double3, m), orient (quatf) samples
           <geom>                             Sphere / Capsule (axis Z) / Cube, static in the body;
-                                             primvars:displayColor sampled: the database's colour
+                                             primvars:displayColor: the database's colour, sampled
+                                             where it changes (exact at every frame)
       Ghost_<env>                            the retrieved reference s_retr(t+1), same bodies,
         <body>/<geom>                        lighter colour, primvars:displayOpacity 0.35
 
@@ -79,8 +80,20 @@ def _add_character(stage, root: str, body_names, shapes, opacity: float | None):
     return translate, orient, colors
 
 
-def build_stage(rollout: Rollout, env_ids=None, shapes: tuple[BodyShape, ...] | None = None):
-    """An in-memory ``Usd.Stage`` of the rollout's characters ``env_ids`` (default: all)."""
+def _change_points(values: np.ndarray) -> np.ndarray:
+    """Frames where a per-frame value must be sampled so that linear interpolation between
+    samples reproduces it at every integer frame: the first and last frame and, at each change,
+    the frames on both sides of it."""
+    change = np.flatnonzero(values[1:] != values[:-1])
+    return np.unique(np.concatenate([[0, len(values) - 1], change, change + 1]))
+
+
+def build_stage(rollout: Rollout, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0):
+    """An in-memory ``Usd.Stage`` of the rollout's characters ``env_ids`` (default: all).
+
+    ``spacing`` [m] shifts character e (and its ghost) by ``e * spacing`` along y with a
+    translate on its root prim, for viewing several characters that share the simulation's
+    origin; 0 keeps the simulation's coordinates."""
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
     shapes = character_shapes() if shapes is None else shapes
@@ -118,11 +131,14 @@ def build_stage(rollout: Rollout, env_ids=None, shapes: tuple[BodyShape, ...] | 
             (ghost_root, rollout.ref_body_pos[:, e], rollout.ref_body_rot[:, e], ghost_colors, GHOST_OPACITY),
         ):
             translate, orient, colors = _add_character(stage, root, rollout.body_names, shapes, opacity)
+            if spacing:
+                UsdGeom.Xformable(stage.GetPrimAtPath(root)).AddTranslateOp().Set(Gf.Vec3d(0.0, e * spacing, 0.0))
             pos = pos.astype(np.float64)
             for b in range(rollout.num_bodies):
                 samples.append((translate[b].GetPath(), [Gf.Vec3d(*p) for p in pos[:, b]]))
                 samples.append((orient[b].GetPath(), [Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])) for q in rot[:, b]]))
-            frame_colors = [palette[int(d)] for d in rollout.database[:, e]]
+            keep = _change_points(rollout.database[:, e])
+            frame_colors = {int(k): palette[int(rollout.database[k, e])] for k in keep}
             samples.extend((c.GetPath(), frame_colors) for c in colors)
         prim = stage.GetPrimAtPath(char_root)
         custom = (
@@ -140,16 +156,16 @@ def build_stage(rollout: Rollout, env_ids=None, shapes: tuple[BodyShape, ...] | 
     layer = stage.GetRootLayer()
     with Sdf.ChangeBlock():
         for path, values in samples:
-            for t, v in enumerate(values):
+            for t, v in values.items() if isinstance(values, dict) else enumerate(values):
                 layer.SetTimeSample(path, float(t), v)
     return stage
 
 
-def write_usd(rollout: Rollout, path: str | Path, env_ids=None, shapes: tuple[BodyShape, ...] | None = None) -> Path:
+def write_usd(rollout: Rollout, path: str | Path, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0) -> Path:
     """Write the rollout as a time-sampled stage (``.usda`` text, ``.usd``/``.usdc`` binary),
-    atomically: the file appears complete or not at all."""
+    atomically: the file appears complete or not at all. See :func:`build_stage`."""
     path = check_output_path(path, SUFFIXES, "USD")
-    stage = build_stage(rollout, env_ids, shapes)
+    stage = build_stage(rollout, env_ids, shapes, spacing)
     with atomic_output(path) as tmp:
         if not stage.GetRootLayer().Export(str(tmp)):
             raise ValueError(f"USD could not write {path}")
