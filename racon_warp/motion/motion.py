@@ -14,11 +14,16 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .. import quat
+from ..errors import RaconError
 from ..character import FOOT_BODIES, Skeleton, load_skeleton
 from ..character.kinematics import ForwardKinematics, dofs_to_local_rotations, local_rotations_to_dofs
 
 
-class MotionError(ValueError):
+MIN_FPS, MAX_FPS = 1.0, 10_000.0
+"""Frame rates a motion may have [1/s]; others are a corrupt header, not motion capture."""
+
+
+class MotionError(RaconError):
     """A motion file or motion is malformed or implausible; the message names file, frame, field."""
 
 
@@ -53,8 +58,8 @@ class Motion:
         ):
             if value.shape != shape:
                 raise MotionError(f"{self.source or 'motion'}: {name} must have shape {shape}, got {value.shape}")
-        if not self.fps > 0:
-            raise MotionError(f"{self.source or 'motion'}: fps must be > 0, got {self.fps}")
+        if not MIN_FPS <= self.fps <= MAX_FPS:
+            raise MotionError(f"{self.source or 'motion'}: fps must be in [{MIN_FPS:g}, {MAX_FPS:g}], got {self.fps}")
 
     @property
     def skeleton(self) -> Skeleton:
@@ -210,6 +215,16 @@ def _lowest_foot_points(skeleton: Skeleton, body_pos: np.ndarray, body_rot: np.n
         world = body_pos[:, b, None, :] + quat.rotate(rot, np.broadcast_to(corners, (len(body_rot), 8, 3)))
         out.append(world[..., 2].min(axis=1))
     return np.stack(out, axis=1)
+
+
+def check_unit_quaternions(q: np.ndarray, source: str, field: str, tol: float = 0.05) -> None:
+    """Raise :class:`MotionError` naming the frame where ``q`` (T, ..., 4) is not finite or
+    not a unit quaternion (norm off by more than ``tol``)."""
+    norm = np.linalg.norm(q, axis=-1).reshape(len(q), -1)
+    bad = ~(np.abs(norm - 1.0) <= tol)  # NaN counts as bad
+    if bad.any():
+        frame, col = (int(v) for v in np.argwhere(bad)[0])
+        raise MotionError(f"{source}: frame {frame}: field {field} is not a unit quaternion (norm {norm[frame, col]:.3f})")
 
 
 def check_motion(motion: Motion, *, limit_margin: float = 1.0, max_root_speed: float = 12.0) -> None:

@@ -17,7 +17,7 @@ import numpy as np
 from ... import quat
 from ...character import load_skeleton
 from ...character.kinematics import local_rotations_to_dofs
-from ..motion import Motion, MotionError, check_motion
+from ..motion import Motion, MotionError, check_motion, check_unit_quaternions
 from ..retarget import Z_UP_FROM_Y_UP
 
 # (our body, number of values) in file order after the root.
@@ -65,11 +65,7 @@ def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
     t = len(arr)
 
     def convert_rot(q_wxyz: np.ndarray, field: str) -> np.ndarray:
-        norm = np.linalg.norm(q_wxyz, axis=-1)
-        bad = np.abs(norm - 1.0) > 0.05
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise MotionError(f"{path}: frame {i}: field {field} is not a unit quaternion (norm {norm[i]:.3f})")
+        check_unit_quaternions(q_wxyz, str(path), field)
         q = quat.normalize(_wxyz_to_xyzw(q_wxyz))
         return quat.mul(quat.mul(np.broadcast_to(c, q.shape), q), np.broadcast_to(c_inv, q.shape))
 

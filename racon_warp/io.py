@@ -1,0 +1,161 @@
+"""File I/O shared by every writer and numpy reader of the project.
+
+- :func:`atomic_write`: write to a temporary file in the target's folder, flush it to disk,
+  give it the permissions an ordinary ``open()`` would (``0o666 & ~umask``), then rename it over
+  the target; on any failure (or a kill) the target is either the old file or the new one,
+  never a partial one, and no temporary file stays behind on a failure this process sees.
+- :func:`make_temp_dir`: a staging folder that ends with
+  ``0o777 & ~umask`` like ``mkdir`` (``tempfile.mkdtemp`` always makes 0700).
+- :func:`read_npz`: a ``.npz`` read with memory bounded by the declared sizes, which are checked
+  against the archive before anything is allocated; no pickles, no compression bombs.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+import zlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+
+from .errors import RaconError
+
+MAX_ARRAY_FILE_BYTES = 8 << 30
+"""Largest numpy/zip payload any loader accepts [bytes] (8 GiB); larger declared sizes are refused."""
+
+
+def current_umask() -> int:
+    """The process umask, read without changing it where the OS allows."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)  # no way to read it without setting it elsewhere
+    os.umask(mask)
+    return mask
+
+
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
+    """Write ``path`` through ``write(file)``, atomically and with umask-respecting permissions."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+            os.fchmod(f.fileno(), 0o666 & ~current_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def make_temp_dir(parent: str | Path | None = None) -> Path:
+    """A new empty folder under ``parent`` with ``mkdir``'s permissions (``0o777 & ~umask``)."""
+    path = Path(tempfile.mkdtemp(dir=parent, prefix=".staging."))
+    os.chmod(path, 0o777 & ~current_umask())
+    return path
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _npy_header(f: BinaryIO, where: str) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """Shape, Fortran order and dtype from a ``.npy`` header (no data read)."""
+    try:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            return np.lib.format.read_array_header_1_0(f)
+        if version in ((2, 0), (3, 0)):
+            return np.lib.format.read_array_header_2_0(f)
+    except (ValueError, SyntaxError, TypeError, EOFError, OSError, UnicodeDecodeError) as e:
+        raise RaconError(f"{where}: not a numpy array file (bad .npy header: {e})") from None
+    raise RaconError(f"{where}: unsupported .npy format version {version}")
+
+
+def declared_bytes(shape: tuple[int, ...], dtype: np.dtype) -> int:
+    return int(np.prod(shape, dtype=object)) * dtype.itemsize
+
+
+def read_npy(f: BinaryIO, size: int, where: str, *, allow_object: bool = False):
+    """One ``.npy`` array of ``size`` bytes in all from ``f``, its declared size checked first.
+
+    Returns the array, or ``(header, f)`` positioned after the header when the dtype holds
+    Python objects and ``allow_object`` (the caller unpickles it with its own rules).
+    """
+    start = f.tell()
+    shape, fortran, dtype = _npy_header(f, where)
+    if dtype.hasobject:
+        if not allow_object:
+            raise RaconError(f"{where}: holds Python objects (a pickle), which are refused")
+        return (shape, fortran, dtype), f
+    if any(n < 0 for n in shape):
+        raise RaconError(f"{where}: declares a negative array shape {shape}")
+    need = declared_bytes(shape, dtype)
+    have = size - (f.tell() - start)
+    if need > have or need > MAX_ARRAY_FILE_BYTES:
+        raise RaconError(f"{where}: declares an array of shape {shape} ({need} bytes) but holds {max(have, 0)} bytes")
+    try:
+        data = bytearray()  # grows with the bytes really there, never with a declared size
+        while len(data) < need:
+            chunk = f.read(min(1 << 24, need - len(data)))
+            if not chunk:
+                raise ValueError(f"ends after {len(data)} of {need} bytes (truncated?)")
+            data += chunk
+        array = np.frombuffer(data, dtype=dtype)
+        return array.reshape(shape[::-1]).transpose() if fortran else array.reshape(shape)
+    except (ValueError, TypeError) as e:
+        raise RaconError(f"{where}: unreadable array data: {e}") from None
+
+
+def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` at ``path``; ``what`` names the file kind in errors."""
+    path = Path(path)
+    total = 0
+    try:
+        with zipfile.ZipFile(path) as z:
+            members = z.infolist()
+            arrays = {}
+            for info in members:
+                name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                where = f"{path}: field {name!r}"
+                if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+                    raise RaconError(f"{where}: unsupported zip compression {info.compress_type}")
+                total += info.file_size
+                if info.file_size > MAX_ARRAY_FILE_BYTES or total > MAX_ARRAY_FILE_BYTES:
+                    raise RaconError(f"{path}: declares {total} bytes of arrays, more than the {MAX_ARRAY_FILE_BYTES} accepted")
+                if name in arrays:
+                    raise RaconError(f"{where}: appears twice in the archive")
+                with z.open(info) as f:
+                    arrays[name] = read_npy(f, info.file_size, where)
+            return arrays
+    except RaconError:
+        raise
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, OSError, EOFError, ValueError, NotImplementedError, RuntimeError) as e:
+        raise RaconError(f"{path}: not a readable {what} (.npz archive; truncated?): {e}") from None
+
+
+__all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "current_umask", "make_temp_dir", "read_npy", "read_npz"]
