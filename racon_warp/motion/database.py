@@ -9,8 +9,6 @@ of each clip's first frame with the clip's mean velocity.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -18,6 +16,7 @@ import numpy as np
 import torch
 
 from ..character import KEY_BODIES, Skeleton, load_skeleton
+from ..io import atomic_write, read_npz
 from .features import FEATURE_NAMES, retrieval_features
 from .motion import Motion, MotionError
 
@@ -25,6 +24,28 @@ SCHEMA_VERSION = 1
 DATABASE_FPS = 30.0
 CLIP_FRAMES = 15
 """Frames per clip: 0.5 s at 30 fps."""
+MAX_ABS_VALUE = 1e6
+"""Largest magnitude a key or frame value may have; beyond it a file is corrupt, not motion."""
+KEY_STD_FLOOR = 1e-3
+"""Floor of the per-feature key standard deviation used for normalisation (a feature that is
+constant over the database, such as a height on flat ground, would otherwise divide by 0)."""
+
+# field -> (dtype it is stored as, shape after the leading count; "F" frames, "M" clips, "N" motions)
+_ARRAYS = {
+    "root_pos": (np.float32, "F", (3,)),
+    "root_rot": (np.float32, "F", (4,)),
+    "dofs": (np.float32, "F", ("dofs",)),
+    "root_lin_vel": (np.float32, "F", (3,)),
+    "root_ang_vel": (np.float32, "F", (3,)),
+    "dof_vel": (np.float32, "F", ("dofs",)),
+    "body_pos": (np.float32, "F", ("bodies", 3)),
+    "body_rot": (np.float32, "F", ("bodies", 4)),
+    "frame_motion": (np.int32, "F", ()),
+    "clip_start": (np.int32, "M", ()),
+    "keys": (np.float32, "M", (len(FEATURE_NAMES),)),
+    "motion_sources": (np.str_, "N", ()),
+    "motion_labels": (np.str_, "N", ()),
+}
 
 
 def skeleton_fingerprint(skeleton: Skeleton) -> str:
@@ -84,12 +105,52 @@ class MotionDatabase:
 
     @property
     def key_mean(self) -> np.ndarray:
-        return self.keys.mean(axis=0)
+        """Per-feature mean of the keys, float64 (D,)."""
+        return self.keys.mean(axis=0, dtype=np.float64)
 
     @property
     def key_std(self) -> np.ndarray:
-        """Per-feature standard deviation of the keys, floored at 1e-3 for normalisation."""
-        return np.maximum(self.keys.std(axis=0), 1e-3)
+        """Per-feature standard deviation of the keys, float64 (D,), floored at
+        :data:`KEY_STD_FLOOR` so that constant features normalise to 0 instead of NaN."""
+        return np.maximum(self.keys.std(axis=0, dtype=np.float64), KEY_STD_FLOOR)
+
+    def validate(self, where: str) -> None:
+        """Raise :class:`MotionError` naming ``where`` and the field if the database is not
+        consistent: shapes and dtypes, finite values of sane magnitude, clips inside one motion,
+        indices in range. Run on every build and every load, before anything reaches a device."""
+        skel = load_skeleton()
+        dims = {"dofs": skel.num_dofs, "bodies": skel.num_bodies}
+        counts = {"F": self.num_frames, "M": self.num_clips, "N": len(self.motion_sources)}
+        for name, (dtype, lead, rest) in _ARRAYS.items():
+            v = getattr(self, name)
+            shape = (counts[lead], *(dims.get(d, d) for d in rest))
+            if not isinstance(v, np.ndarray) or v.shape != shape or v.dtype.type is not dtype:
+                got = f"{v.dtype} {v.shape}" if isinstance(v, np.ndarray) else type(v).__name__
+                want = f"{np.dtype(dtype).name} ({', '.join(map(str, (lead, *rest)))})"
+                raise MotionError(f"{where}: field {name!r} must be {want} with F={counts['F']}, M={counts['M']}, N={counts['N']}; got {got}")
+            if v.dtype.kind == "f":
+                bad = ~(np.abs(v) <= MAX_ABS_VALUE)  # NaN and inf count as bad
+                if bad.any():
+                    index = tuple(int(i) for i in np.argwhere(bad)[0])
+                    what = {"F": "frame", "M": "clip"}[lead]
+                    raise MotionError(f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}")
+        if counts["M"] == 0 or counts["N"] == 0:
+            raise MotionError(f"{where}: holds no clips (field 'keys' is empty)")
+        if self.fps != DATABASE_FPS:
+            raise MotionError(f"{where}: field 'fps' must be {DATABASE_FPS:g}, got {self.fps}")
+        if not 1 <= self.clip_frames < self.num_frames:
+            raise MotionError(f"{where}: field 'clip_frames' must be in [1, {self.num_frames - 1}], got {self.clip_frames}")
+        if not ((self.frame_motion >= 0) & (self.frame_motion < counts["N"])).all():
+            raise MotionError(f"{where}: field 'frame_motion' holds motion indices outside [0, {counts['N']})")
+        last = self.clip_start.astype(np.int64) + self.clip_frames
+        out = (self.clip_start < 0) | (last >= self.num_frames)
+        if out.any():
+            k = int(np.argmax(out))
+            raise MotionError(f"{where}: field 'clip_start', clip {k}: frames {self.clip_start[k]}..{last[k]} are outside the {self.num_frames} frames")
+        split = self.frame_motion[self.clip_start] != self.frame_motion[last]
+        if split.any():
+            k = int(np.argmax(split))
+            raise MotionError(f"{where}: field 'clip_start', clip {k}: frames {self.clip_start[k]}..{last[k]} span two motions")
 
     def summary(self) -> dict:
         speed = np.linalg.norm(self.keys[:, 3:5], axis=1)
@@ -146,7 +207,7 @@ class MotionDatabase:
             clip_start.append(starts + offset)
             offset += n
         cat = {k: np.concatenate(v).astype(np.int32 if k == "frame_motion" else np.float32) for k, v in parts.items()}
-        return cls(
+        db = cls(
             name=name,
             fps=DATABASE_FPS,
             clip_frames=clip_frames,
@@ -157,56 +218,56 @@ class MotionDatabase:
             skeleton=skeleton_fingerprint(skel),
             **cat,
         )
+        db.validate(f"database {name!r}")
+        return db
 
     # -- files ----------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
         """Write atomically (temporary file, then rename): no partial file on failure."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {f.name: getattr(self, f.name) for f in fields(self)}
         arrays["feature_names"] = np.array(self.feature_names)
         arrays["schema_version"] = np.array(SCHEMA_VERSION)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
     def load(cls, path: str | Path) -> MotionDatabase:
+        """Read and :meth:`validate` a database file; errors name the file and the field."""
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"motion database not found: {path}")
-        try:
-            z = np.load(path, allow_pickle=False)
-        except Exception as e:
-            raise MotionError(f"{path}: not a motion database (.npz): {e}") from None
-        with z:
-            version = int(z["schema_version"]) if "schema_version" in z.files else -1
-            if version != SCHEMA_VERSION:
-                raise MotionError(f"{path}: database schema version {version}, this racon_warp reads {SCHEMA_VERSION}; rebuild it with `racon db build`")
-            skel = skeleton_fingerprint(load_skeleton())
-            if str(z["skeleton"]) != skel:
-                raise MotionError(f"{path}: built for another skeleton ({z['skeleton']}), ours is {skel}; rebuild it with `racon db build`")
-            names = tuple(str(n) for n in z["feature_names"])
-            if names != FEATURE_NAMES:
-                raise MotionError(
-                    f"{path}: feature layout {list(names)} differs from this version's {list(FEATURE_NAMES)}; rebuild it"
-                )
-            kwargs = {}
-            for f in fields(cls):
-                v = z[f.name]
-                if f.name in ("name", "skeleton"):
-                    v = str(v)
-                elif f.name in ("fps",):
-                    v = float(v)
-                elif f.name == "clip_frames":
-                    v = int(v)
-                elif f.name == "feature_names":
-                    v = names
-                kwargs[f.name] = v
-        return cls(**kwargs)
+        z = read_npz(path, "motion database")
+
+        def field(name: str, kind: str, *, scalar: bool = False) -> np.ndarray:
+            if name not in z:
+                raise MotionError(f"{path}: field {name!r} is missing (not a racon motion database?)")
+            v = z[name]
+            if v.dtype.kind not in kind or (scalar and v.shape != ()):
+                raise MotionError(f"{path}: field {name!r} must be {'a scalar' if scalar else 'an array'} of kind {kind!r}, got {v.dtype} {v.shape}")
+            return v
+
+        version = int(field("schema_version", "iu", scalar=True))
+        if version != SCHEMA_VERSION:
+            raise MotionError(f"{path}: database schema version {version}, this racon_warp reads {SCHEMA_VERSION}; rebuild it with `racon db build`")
+        skel = skeleton_fingerprint(load_skeleton())
+        theirs = str(field("skeleton", "U", scalar=True))
+        if theirs != skel:
+            raise MotionError(f"{path}: built for another skeleton ({theirs:.40}), ours is {skel}; rebuild it with `racon db build`")
+        names = tuple(str(n) for n in field("feature_names", "U").reshape(-1))
+        if names != FEATURE_NAMES:
+            raise MotionError(f"{path}: feature layout {list(names)} differs from this version's {list(FEATURE_NAMES)}; rebuild it")
+        kwargs = {
+            "name": str(field("name", "U", scalar=True)),
+            "fps": float(field("fps", "fiu", scalar=True)),
+            "clip_frames": int(field("clip_frames", "iu", scalar=True)),
+            "feature_names": names,
+            "skeleton": theirs,
+        }
+        for name, (dtype, _, _) in _ARRAYS.items():
+            kinds = "U" if dtype is np.str_ else "iu" if dtype is np.int32 else "f"
+            v = field(name, kinds)
+            if kinds == "iu" and v.size and not (np.iinfo(np.int32).min <= v.min() and v.max() <= np.iinfo(np.int32).max):
+                raise MotionError(f"{path}: field {name!r} holds values outside the int32 range")
+            kwargs[name] = v if kinds == "U" else v.astype(dtype)
+        db = cls(**kwargs)
+        db.validate(str(path))
+        return db
