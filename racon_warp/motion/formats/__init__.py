@@ -8,6 +8,8 @@ from pathlib import Path
 from ..motion import Motion, MotionError
 
 SUFFIXES = {".txt": "deepmimic", ".json": "deepmimic", ".npy": "amp_npy", ".bvh": "bvh", ".npz": "amass"}
+MAX_MOTION_FILE_BYTES = 2 << 30
+"""Largest motion file read [bytes] (2 GiB): loaders hold the whole file in memory."""
 
 
 def load_motion(path: str | Path, *, label: str = "") -> Motion:
@@ -18,6 +20,9 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
     kind = SUFFIXES.get(path.suffix.lower())
     if kind is None:
         raise MotionError(f"{path}: unknown motion format {path.suffix!r}; supported: {', '.join(sorted(SUFFIXES))}")
+    size = path.stat().st_size
+    if size > MAX_MOTION_FILE_BYTES:
+        raise MotionError(f"{path}: {size} bytes is more than the {MAX_MOTION_FILE_BYTES} accepted for a motion file")
     if kind == "deepmimic":
         from .deepmimic import load_deepmimic as loader
     elif kind == "amp_npy":
@@ -29,4 +34,4 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
     return loader(path, label=label)
 
 
-__all__ = ["SUFFIXES", "load_motion"]
+__all__ = ["MAX_MOTION_FILE_BYTES", "SUFFIXES", "load_motion"]

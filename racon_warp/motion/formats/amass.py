@@ -14,14 +14,14 @@ not on AMASS itself. ``betas`` are ignored: rest bone directions come from the S
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from ... import quat
 from ...character import load_skeleton
-from ..motion import Motion, MotionError, check_motion
+from ...io import read_npz
+from ..motion import MAX_FPS, MIN_FPS, Motion, MotionError, check_motion
 from ..retarget import Z_UP_FROM_Y_UP_FACING_Z, transfer
 
 SMPL_BODY_JOINTS = (
@@ -55,11 +55,24 @@ SMPL_PELVIS_OFFSET = np.array([0.0, -0.22, 0.03])
 
 
 def _read(path: Path) -> dict:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-        raise MotionError(f"{path}: not a readable .npz file (truncated?): {e}") from None
+    """The arrays of an AMASS ``.npz``, sizes bounded and pickles refused (:func:`racon_warp.io.read_npz`)."""
+    return read_npz(path, "AMASS motion")
+
+
+def _numeric(data: dict, key: str, path: Path, ndim: int) -> np.ndarray:
+    if key not in data:
+        raise MotionError(f"{path}: field {key!r} is missing (not an AMASS SMPL-H file?)")
+    value = data[key]
+    if value.dtype.kind not in "fiu" or value.ndim != ndim:
+        raise MotionError(f"{path}: field {key!r} must be a numeric array of {ndim} dimensions, got {value.dtype} {value.shape}")
+    return value.astype(np.float64)
+
+
+def _framerate(data: dict, path: Path) -> float:
+    fps = float(_numeric(data, "mocap_framerate", path, 0))
+    if not MIN_FPS <= fps <= MAX_FPS:
+        raise MotionError(f"{path}: field 'mocap_framerate' must be in [{MIN_FPS:g}, {MAX_FPS:g}], got {fps}")
+    return fps
 
 
 def smpl_global_rotations(poses: np.ndarray) -> np.ndarray:
@@ -75,11 +88,9 @@ def smpl_global_rotations(poses: np.ndarray) -> np.ndarray:
 def load_amass(path: str | Path, *, label: str = "", start: int = 0, stop: int | None = None) -> Motion:
     path = Path(path)
     data = _read(path)
-    for key in ("poses", "trans", "mocap_framerate"):
-        if key not in data:
-            raise MotionError(f"{path}: field {key!r} is missing (not an AMASS SMPL-H file?)")
-    poses = np.asarray(data["poses"], dtype=np.float64)[start:stop]
-    trans = np.asarray(data["trans"], dtype=np.float64)[start:stop]
+    fps = _framerate(data, path)
+    poses = _numeric(data, "poses", path, 2)[start:stop]
+    trans = _numeric(data, "trans", path, 2)[start:stop]
     t = len(poses)
     if poses.ndim != 2 or poses.shape[1] < 66 or trans.shape != (t, 3):
         raise MotionError(f"{path}: poses must be (T, >=66) and trans (T, 3); got {poses.shape}, {trans.shape}")
@@ -95,7 +106,7 @@ def load_amass(path: str | Path, *, label: str = "", start: int = 0, stop: int |
     root_rot, dofs = transfer(skel, glob, {k: np.array(v) for k, v in SMPL_REST_DIRS.items()}, SMPL_MAP, identity, c)
     root_pos = trans + quat.rotate(glob[:, 0], np.broadcast_to(SMPL_PELVIS_OFFSET, (t, 3)))
     motion = Motion(
-        fps=float(data["mocap_framerate"]),
+        fps=fps,
         root_pos=root_pos,
         root_rot=root_rot,
         dofs=dofs,
@@ -118,15 +129,16 @@ def load_amass_segments(path: str | Path, labels_json: str | Path, categories: s
         labels = json.loads(labels_json.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise MotionError(f"{labels_json}: unreadable labels JSON: {e}") from None
-    fps = float(_read(path).get("mocap_framerate", 0))
-    if not fps > 0:
-        raise MotionError(f"{path}: field 'mocap_framerate' is missing or not positive")
+    fps = _framerate(_read(path), path)
+    segments = labels.get(path.stem, []) if isinstance(labels, dict) else None
+    if not isinstance(segments, list):
+        raise MotionError(f"{labels_json}: expected {{\"<take>\": [segments]}}, got {type(labels if segments is None else segments).__name__}")
     out = []
-    for i, seg in enumerate(labels.get(path.stem, [])):
+    for i, seg in enumerate(segments):
         try:
             cats = [c for c in seg["act_cat"] if c in categories]
             a, b = int(round(seg["start_t"] * fps)), int(round(seg["end_t"] * fps)) + 1
-        except (KeyError, TypeError):
+        except (KeyError, TypeError, ValueError, OverflowError):
             raise MotionError(f"{labels_json}: {path.stem} segment {i}: needs start_t, end_t and act_cat") from None
         if cats:
             out.append(load_amass(path, label=cats[0], start=a, stop=b))

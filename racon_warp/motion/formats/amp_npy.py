@@ -23,7 +23,7 @@ import numpy as np
 from ... import quat
 from ...character import load_skeleton
 from ...character.kinematics import local_rotations_to_dofs
-from ...io import MAX_ARRAY_FILE_BYTES, declared_bytes, read_npy
+from ...io import declared_bytes, read_npy
 from ..motion import Motion, MotionError, check_motion, check_unit_quaternions
 
 _PLAIN_KINDS = "biufcSU"
@@ -121,9 +121,7 @@ class _MotionUnpickler(pickle.Unpickler):
 
 def _read_pickled_dict(path: Path) -> dict:
     """The dict inside an AMP ``.npy`` (an object array of shape ()), through the restricted unpickler."""
-    size = path.stat().st_size
-    if size > MAX_ARRAY_FILE_BYTES:
-        raise MotionError(f"{path}: {size} bytes is more than the {MAX_ARRAY_FILE_BYTES} accepted for a motion file")
+    size = path.stat().st_size  # bounded by load_motion
     with open(path, "rb") as f:
         result = read_npy(f, size, str(path), allow_object=True)
         if not isinstance(result, tuple):

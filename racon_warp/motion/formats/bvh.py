@@ -55,6 +55,21 @@ class BvhSkeleton:
         return self.names.index(name)
 
 
+CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
+MAX_JOINTS = 1024
+"""More joints than any motion-capture skeleton: a larger HIERARCHY is a corrupt file."""
+
+
+def _number(token: str, kind: type, path: Path, what: str):
+    try:
+        value = kind(token)
+    except ValueError:
+        raise MotionError(f"{path}: {what} must be a number, got {token[:40]!r}") from None
+    if kind is float and not np.isfinite(value):
+        raise MotionError(f"{path}: {what} must be finite, got {token[:40]!r}")
+    return value
+
+
 def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
     tokens = path.read_text(errors="replace").split()
     skel = BvhSkeleton()
@@ -74,6 +89,10 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
         tok = tokens[i]
         if tok in ("ROOT", "JOINT"):
             name = need(2)[1]
+            if len(skel.names) >= MAX_JOINTS:
+                raise MotionError(f"{path}: more than {MAX_JOINTS} joints in HIERARCHY")
+            if (tok == "ROOT") != (not stack) or (stack and stack[-1] < 0):
+                raise MotionError(f"{path}: {tok} {name[:40]!r} in the wrong place in HIERARCHY")
             skel.names.append(name)
             skel.parents.append(stack[-1] if stack else -1)
             skel.offsets.append(np.zeros(3))
@@ -93,12 +112,19 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
             i += 1
         elif tok == "OFFSET":
             vals = need(4)[1:]
+            offset = np.array([_number(v, float, path, "OFFSET") for v in vals])
             if stack and stack[-1] >= 0:
-                skel.offsets[stack[-1]] = np.array([float(v) for v in vals])
+                skel.offsets[stack[-1]] = offset
             i += 4
         elif tok == "CHANNELS":
-            n = int(need(2)[1])
-            skel.channels[stack[-1]] = need(2 + n)[2:]
+            n = _number(need(2)[1], int, path, "CHANNELS count")
+            if not stack or stack[-1] < 0 or not 0 <= n <= len(CHANNEL_NAMES):
+                raise MotionError(f"{path}: CHANNELS {n} outside a joint or not in [0, {len(CHANNEL_NAMES)}]")
+            names = need(2 + n)[2:]
+            unknown = [c for c in names if c not in CHANNEL_NAMES]
+            if unknown:
+                raise MotionError(f"{path}: unknown channel {unknown[0][:40]!r} (expected {', '.join(CHANNEL_NAMES)})")
+            skel.channels[stack[-1]] = names
             i += 2 + n
         else:
             raise MotionError(f"{path}: unexpected token {tok!r} in HIERARCHY")
@@ -107,11 +133,19 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
             raise MotionError(f"{path}: a JOINT inside an End Site")
     if i >= len(tokens):
         raise MotionError(f"{path}: no MOTION section (truncated?)")
+    if stack:
+        raise MotionError(f"{path}: unbalanced braces in HIERARCHY")
+    if not skel.names:
+        raise MotionError(f"{path}: no joints in HIERARCHY")
     try:
+        if tokens[i + 1] != "Frames:" or tokens[i + 3 : i + 5] != ["Frame", "Time:"]:
+            raise ValueError
         num_frames = int(tokens[i + 2])
         frame_time = float(tokens[i + 5])
     except (IndexError, ValueError):
         raise MotionError(f"{path}: malformed MOTION header (Frames:/Frame Time:)") from None
+    if num_frames < 1:
+        raise MotionError(f"{path}: Frames must be >= 1, got {num_frames}")
     width = sum(len(c) for c in skel.channels)
     values = tokens[i + 6 :]
     if len(values) < num_frames * width:
@@ -121,6 +155,9 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
         data = np.array(values[: num_frames * width], dtype=np.float64).reshape(num_frames, width)
     except ValueError:
         raise MotionError(f"{path}: non-numeric channel values in MOTION") from None
+    bad = ~np.isfinite(data).all(axis=1)
+    if bad.any():
+        raise MotionError(f"{path}: frame {int(np.argmax(bad))}: channel values are not finite")
     return skel, data, frame_time
 
 

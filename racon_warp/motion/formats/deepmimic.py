@@ -41,6 +41,8 @@ def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
         raise MotionError(f"{path}: not valid DeepMimic JSON (truncated?): {e.msg} at line {e.lineno}") from None
     except UnicodeDecodeError:
         raise MotionError(f"{path}: not a text file") from None
+    except (ValueError, RecursionError) as e:  # numbers beyond int() limits, absurd nesting
+        raise MotionError(f"{path}: not valid DeepMimic JSON: {type(e).__name__}: {str(e)[:200]}") from None
     frames = data.get("Frames") if isinstance(data, dict) else None
     if not isinstance(frames, list) or not frames:
         raise MotionError(f"{path}: field 'Frames' is missing or empty")
@@ -50,7 +52,7 @@ def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
             raise MotionError(f"{path}: frame {i}: expected {FRAME_SIZE} numbers, got {n}")
     try:
         arr = np.asarray(frames, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise MotionError(f"{path}: 'Frames' holds non-numeric values") from None
     dt = arr[:-1, 0] if len(arr) > 1 else arr[:, 0]
     if not (dt > 0).all():
