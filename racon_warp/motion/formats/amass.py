@@ -88,9 +88,9 @@ def smpl_global_rotations(poses: np.ndarray) -> np.ndarray:
 def load_amass(path: str | Path, *, label: str = "", start: int = 0, stop: int | None = None) -> Motion:
     path = Path(path)
     data = _read(path)
-    fps = _framerate(data, path)
     poses = _numeric(data, "poses", path, 2)[start:stop]
     trans = _numeric(data, "trans", path, 2)[start:stop]
+    fps = _framerate(data, path)
     t = len(poses)
     if poses.ndim != 2 or poses.shape[1] < 66 or trans.shape != (t, 3):
         raise MotionError(f"{path}: poses must be (T, >=66) and trans (T, 3); got {poses.shape}, {trans.shape}")
