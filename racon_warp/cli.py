@@ -9,21 +9,48 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
+
+from .errors import RaconError
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     pass
 
 
-def _positive_int(text: str) -> int:
+class UsageError(RaconError):
+    """A bad command line (unknown flag, bad value), reported like every other user error."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error style: one line, no usage dump (``--help`` has it)."""
+
+    def error(self, message: str):
+        what, argument = message, ""
+        if message.startswith("argument ") and ": " in message:
+            argument, what = message[len("argument ") :].split(": ", 1)
+        raise UsageError(f"{what}, argument {argument}" if argument else message)
+
+
+def _whole_number(text: str, minimum: int) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"must be > {minimum - 1}, got {value}" if minimum else f"must be >= 0, got {value}")
     return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number > 0."""
+    return _whole_number(text, 1)
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: a whole number >= 0."""
+    return _whole_number(text, 0)
 
 
 def _quiet_warp() -> None:
@@ -87,7 +114,7 @@ def cmd_bench_knn(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from .sim.world import SOLVERS
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="racon",
         description=(
             "racon_warp: physically simulated humanoids that follow gamepad commands in the style of\n"
@@ -113,9 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=_Formatter,
     )
     sim.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
-    sim.add_argument("--num-envs", type=_positive_int, default=16, help="number of characters N")
-    sim.add_argument("--frames", type=_positive_int, default=60, help="control frames F to time")
-    sim.add_argument("--substeps", type=_positive_int, default=4, help="physics steps per control step")
+    sim.add_argument("--num-envs", type=positive_int, default=16, help="number of characters N")
+    sim.add_argument("--frames", type=positive_int, default=60, help="control frames F to time")
+    sim.add_argument("--substeps", type=positive_int, default=4, help="physics steps per control step")
     sim.add_argument("--solver", choices=SOLVERS, default="mujoco-warp", help="Newton solver")
     sim.add_argument("--seed", type=int, default=0, help="seed of the random targets")
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
@@ -128,9 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=_Formatter,
     )
     knn.add_argument("--device", default="cpu", help="Warp device")
-    knn.add_argument("--num-queries", type=_positive_int, default=4096, help="queries N (one per environment)")
-    knn.add_argument("--num-keys", type=_positive_int, default=50_000, help="database keys M")
-    knn.add_argument("--dim", type=_positive_int, default=32, help="features D")
+    knn.add_argument("--num-queries", type=positive_int, default=4096, help="queries N (one per environment)")
+    knn.add_argument("--num-keys", type=positive_int, default=50_000, help="database keys M")
+    knn.add_argument("--dim", type=positive_int, default=32, help="features D")
     knn.add_argument("--seed", type=int, default=0)
     knn.add_argument("--json", action="store_true", help="print one JSON object")
     knn.set_defaults(func=cmd_bench_knn)
@@ -143,7 +170,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _flags(parser: argparse.ArgumentParser) -> set[str]:
+    """Every option string of ``parser`` and its subcommands."""
+    out = set()
+    for action in parser._actions:
+        out.update(action.option_strings)
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out |= _flags(sub)
+    return out
+
+
+def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
+    """The one line ``racon`` prints for a user error: the message, with internal configuration
+    names (``WorldConfig.num_envs``) turned into the flag that sets them or the plain field name."""
+    if isinstance(error, OSError) and error.strerror:
+        text = f"{error.strerror.lower()}, {error.filename}" if error.filename else error.strerror.lower()
+    else:
+        text = str(error)
+
+    def plain(m: re.Match) -> str:
+        flag = "--" + m[1].replace("_", "-")
+        return flag if flag in flags else f"setting {m[1]!r}"
+
+    return re.sub(r"\b[A-Z]\w*Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The ``racon`` command. Returns the exit status: 0, 2 for any user error (one line on
+    stderr, ``racon: error: <what>, <which file/argument>``), 130 on Ctrl-C."""
     if not os.environ.get("RACON_DEBUG"):
         _quiet_warp()  # Warp's start-up banner would pollute --json output
     import logging
@@ -151,15 +206,23 @@ def main(argv: list[str] | None = None) -> int:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("racon: %(message)s"))
     library = logging.getLogger("racon_warp")
-    library.addHandler(handler)
+    if not any(getattr(h, "_racon", False) for h in library.handlers):  # main() may run many times in one process
+        handler._racon = True
+        library.addHandler(handler)
     library.setLevel(logging.DEBUG if os.environ.get("RACON_DEBUG") else logging.INFO)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help
+        return e.code if isinstance(e.code, int) else 0
+    except UsageError as e:
+        print(f"racon: error: {e}", file=sys.stderr)
+        return 2
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, KeyError, TypeError, FloatingPointError) as e:
-        message = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"racon: error: {message}", file=sys.stderr)
+    except (RaconError, ValueError, OSError, FloatingPointError) as e:
+        # RaconError: our validation; ValueError: configuration checks; OSError: files and folders
+        print(f"racon: error: {user_message(e, _flags(parser))}", file=sys.stderr)
         if os.environ.get("RACON_DEBUG"):
             raise
         return 2

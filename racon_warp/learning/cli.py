@@ -30,7 +30,8 @@ def cmd_train(args) -> int:
     from ..sim.world import resolve_device
     from .configs import get_config
     from .env import RaconEnv
-    from .runner import HierarchicalRunner, load_checkpoint, parameter_checksum
+    from .checkpoint import load_checkpoint
+    from .runner import HierarchicalRunner, parameter_checksum
 
     # Everything checkable is checked before any simulation starts.
     config = get_config(args.config)
@@ -92,6 +93,7 @@ def cmd_export(args) -> int:
 
 
 def add_train_parsers(sub, formatter) -> None:
+    from ..cli import non_negative_int, positive_int
     from .configs import CONFIGS
 
     train = sub.add_parser(
@@ -103,14 +105,14 @@ def add_train_parsers(sub, formatter) -> None:
         formatter_class=formatter,
     )
     train.add_argument("--config", default="racon", help="configuration name")
-    train.add_argument("--num-envs", type=int, default=16, help="environments per process")
+    train.add_argument("--num-envs", type=positive_int, default=16, help="environments per process")
     train.add_argument("--device", default="cpu", help="Warp/torch device")
-    train.add_argument("--iterations", type=int, default=10, help="learning iterations to run")
+    train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
     train.add_argument("--out", required=True, help="output folder (logs, checkpoints)")
     train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues)")
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
-    train.add_argument("--steps-per-iteration", type=int, default=0, help="rollout length (0: the config's)")
-    train.add_argument("--checkpoint-every", type=int, default=50, help="iterations between checkpoints")
+    train.add_argument("--steps-per-iteration", type=non_negative_int, default=0, help="rollout length (0: the config's)")
+    train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from ..errors import UnknownNameError
 from ..sim.commands import CommandConfig
 from .discriminator import DiscriminatorConfig
 from .rewards import RewardConfig
@@ -134,4 +135,4 @@ def get_config(name: str) -> TrainConfig:
     try:
         return CONFIGS[name]
     except KeyError:
-        raise KeyError(f"unknown config {name!r}; choose one of {', '.join(CONFIGS)}") from None
+        raise UnknownNameError(f"unknown config {name!r}; choose one of {', '.join(CONFIGS)}") from None

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -30,13 +29,12 @@ from rsl_rl.utils import reduce_gradients_in_buckets
 
 from ..motion.database import skeleton_fingerprint
 from ..character import load_skeleton
+from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
 from .configs import TrainConfig
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from .env import RaconEnv
 
 log = logging.getLogger(__name__)
-
-CHECKPOINT_VERSION = 1
 
 
 def _distributed() -> tuple[int, int, dict | None]:
@@ -239,17 +237,8 @@ class HierarchicalRunner:
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write the checkpoint atomically (temporary file, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        os.close(fd)
-        try:
-            torch.save(self.state(), tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        """Write the checkpoint atomically, keeping the last few ``model_<it>.pt`` (:mod:`.checkpoint`)."""
+        path = save_checkpoint(self.state(), path)
         log.info("checkpoint %s (iteration %d)", path, self.iteration)
         return path
 
@@ -262,24 +251,6 @@ class HierarchicalRunner:
             self.discriminator.load_state_dict(ckpt["discriminator"])
             self.disc_trainer.optimizer.load_state_dict(ckpt["disc_optimizer"])
         self.iteration = int(ckpt["iteration"])
-
-def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
-    """Read a checkpoint and check its version, skeleton and (optionally) configuration name."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise ValueError(f"{path}: not a racon checkpoint ({e})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: not a racon checkpoint of version {CHECKPOINT_VERSION}")
-    ours = skeleton_fingerprint(load_skeleton())
-    if ckpt["skeleton"] != ours:
-        raise ValueError(f"{path}: trained on another skeleton ({ckpt['skeleton']}), ours is {ours}")
-    if expect_config is not None and ckpt["config"]["name"] != expect_config:
-        raise ValueError(f"{path}: checkpoint of config {ckpt['config']['name']!r}, not {expect_config!r}")
-    return ckpt
 
 
 def parameter_checksum(module: torch.nn.Module) -> float:

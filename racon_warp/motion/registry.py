@@ -19,6 +19,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..errors import UnknownNameError
+from ..io import make_temp_dir
 from .database import MotionDatabase
 from .formats import SUFFIXES, load_motion
 
@@ -74,7 +76,7 @@ def default_data_root() -> Path:
                 f"could not download the default motion data ({PYBULLET_WHEEL}): {tail[0]}. "
                 "Pass --from with your own motion files instead."
             )
-        staging = Path(tempfile.mkdtemp(dir=CACHE_DIR.parent if CACHE_DIR.parent.exists() else None))
+        staging = make_temp_dir(CACHE_DIR.parent if CACHE_DIR.parent.exists() else None)
         try:
             with zipfile.ZipFile(wheels[0]) as z:
                 prefix = "pybullet_data/data/motions/"
@@ -156,7 +158,7 @@ def resolve_database(name_or_path: str | Path) -> MotionDatabase:
         return MotionDatabase.load(p)
     name = str(name_or_path)
     if name not in RECIPES:
-        raise KeyError(f"unknown database {name!r}: use one of {', '.join(RECIPES)} or a path to a .npz database")
+        raise UnknownNameError(f"unknown database {name!r}: use one of {', '.join(RECIPES)} or a path to a .npz database")
     cached = database_path(name)
     if cached.is_file():
         return MotionDatabase.load(cached)

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..errors import UnknownNameError
 from ..motion.database import MotionDatabase
 from . import kernels
 from .knn import METRICS
@@ -147,7 +148,7 @@ class RetrievalEnv:
         if key.endswith(".npz") or Path(key).is_file():
             self.add_database(key, MotionDatabase.load(key))
             return self.database_names.index(key)
-        raise KeyError(f"database {key!r} is not loaded ({', '.join(self.database_names)}) and is not a .npz path")
+        raise UnknownNameError(f"database {key!r} is not loaded ({', '.join(self.database_names)}) and is not a .npz path")
 
     def switch_database(self, env_ids: torch.Tensor, name_or_path: str | Path) -> None:
         """From their next retrieval on, environments ``env_ids`` search this database."""

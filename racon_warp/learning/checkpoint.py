@@ -1,0 +1,206 @@
+"""Checkpoint files: written atomically with the last K kept, read without running any code.
+
+A checkpoint is ``torch.save`` of a dict (:data:`SCHEMA`): tensors, dicts, lists, strings and
+numbers only, so it is read with ``torch.load(weights_only=True)``, whose unpickler refuses every
+other class or function a file may name. On top of that, :func:`load_checkpoint` checks the
+version, every required key and its type, that every weight, normaliser, optimizer moment and
+retrieval statistic is finite, and that the checkpoint was trained on our skeleton — on the host,
+before anything is built from it. :func:`save_checkpoint` applies the same check before writing,
+so no file a run leaves behind fails to load.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import zipfile
+from pathlib import Path
+
+import torch
+
+from ..errors import RaconError
+from ..io import atomic_write
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_VERSION = 1
+KEEP_LAST = 5
+"""Periodic checkpoints ``model_<iteration>.pt`` kept per run folder (``model_last.pt`` besides)."""
+MAX_CHECKPOINT_BYTES = 4 << 30
+"""Largest checkpoint read [bytes] (4 GiB, declared sizes included); beyond it a file is refused."""
+
+_NONE = type(None)
+SCHEMA: dict[str, tuple[type, ...]] = {
+    "version": (int,),
+    "iteration": (int,),
+    "config": (dict,),
+    "skeleton": (str,),
+    "state_dim": (int,),
+    "obs_dims": (dict,),
+    "databases": (list, dict),
+    "controller": (dict,),
+    "retriever": (dict, _NONE),
+    "discriminator": (dict, _NONE),
+    "disc_optimizer": (dict, _NONE),
+}
+"""Required keys and their types. Optional: ``retrieval`` {key_mean, key_std: lists of floats,
+metric: str} and anything else (ignored)."""
+POLICY_KEYS = ("actor_state_dict", "critic_state_dict", "optimizer_state_dict")
+"""Keys of a PPO learner's entry (rsl-rl ``PPO.save``)."""
+CONTACTS = ("feet", "hands")
+_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval")
+_PERIODIC = re.compile(r"model_(\d+)\.pt")
+
+
+class CheckpointError(RaconError):
+    """A checkpoint file that is not one of ours, is damaged, or does not fit this run."""
+
+
+def save_checkpoint(state: dict, path: str | Path, keep_last: int | None = KEEP_LAST) -> Path:
+    """Check ``state`` against the schema, write it to ``path`` atomically (permissions from the
+    umask), then delete all but the newest ``keep_last`` ``model_<iteration>.pt`` in its folder."""
+    path = Path(path)
+    validate_checkpoint(state, f"checkpoint to write ({path})")
+    atomic_write(path, lambda f: torch.save(state, f))
+    if keep_last is not None and keep_last > 0:
+        periodic = sorted((int(m.group(1)), p) for p in path.parent.iterdir() if (m := _PERIODIC.fullmatch(p.name)))
+        for _, old in periodic[:-keep_last]:
+            old.unlink(missing_ok=True)
+    return path
+
+
+def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
+    """Read and check a checkpoint: no code from the file runs; errors name the file and the key."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    _check_archive(path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types on a damaged file; none of them ran its code
+        found = re.search(r"GLOBAL ([\w.]+)[ .]([\w.]+)", str(e))
+        if found:
+            raise CheckpointError(f"{path}: checkpoint refused: pickled object of type {found[1]}.{found[2]}") from None
+        raise CheckpointError(f"{path}: not a readable racon checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})") from None
+    validate_checkpoint(ckpt, str(path))
+    if expect_config is not None and ckpt["config"]["name"] != expect_config:
+        raise CheckpointError(f"{path}: checkpoint of config {ckpt['config']['name']!r}, not {expect_config!r}")
+    return ckpt
+
+
+def latest_checkpoint(folder: str | Path, expect_config: str | None = None) -> Path | None:
+    """The newest checkpoint in ``folder`` that loads (a run killed mid-save leaves the previous
+    one intact), by iteration; ``None`` when there is none."""
+    found = []
+    for p in Path(folder).glob("model_*.pt"):
+        try:
+            found.append((load_checkpoint(p, expect_config)["iteration"], p.name == "model_last.pt", p))
+        except (CheckpointError, OSError) as e:
+            log.warning("skipping %s", e)
+    return max(found)[2] if found else None
+
+
+def _check_archive(path: Path) -> None:
+    """Bound memory before unpickling: a zip of stored records whose sizes fit the limit."""
+    size = path.stat().st_size
+    if size > MAX_CHECKPOINT_BYTES:
+        raise CheckpointError(f"{path}: {size} bytes is more than the {MAX_CHECKPOINT_BYTES} accepted for a checkpoint")
+    try:
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        raise CheckpointError(f"{path}: not a racon checkpoint (not a torch zip archive: {e})") from None
+    declared = sum(i.file_size for i in infos)
+    if declared > MAX_CHECKPOINT_BYTES or any(i.compress_type != zipfile.ZIP_STORED for i in infos):
+        raise CheckpointError(f"{path}: not a racon checkpoint (compressed or {declared}-byte records)")
+
+
+def validate_checkpoint(ckpt, where: str) -> None:
+    """Raise :class:`CheckpointError` naming ``where`` and the key if ``ckpt`` breaks the schema."""
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{where}: not a racon checkpoint (holds a {type(ckpt).__name__}, not a dict)")
+    version = ckpt.get("version")
+    if version != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{where}: checkpoint version {version!r:.40}, this racon_warp reads version {CHECKPOINT_VERSION}")
+    for key, types in SCHEMA.items():
+        if key not in ckpt:
+            raise CheckpointError(f"{where}: key {key!r} is missing")
+        value = ckpt[key]
+        if not isinstance(value, types) or isinstance(value, bool):
+            names = " or ".join("None" if t is _NONE else t.__name__ for t in types)
+            raise CheckpointError(f"{where}: key {key!r} must be {names}, got {type(value).__name__}")
+    from ..character import load_skeleton
+    from ..motion.database import skeleton_fingerprint
+
+    ours = skeleton_fingerprint(load_skeleton())
+    if ckpt["skeleton"] != ours:
+        raise CheckpointError(f"{where}: trained on another skeleton ({ckpt['skeleton']:.40}), ours is {ours}")
+    if ckpt["iteration"] < 0 or ckpt["state_dim"] <= 0:
+        raise CheckpointError(f"{where}: keys 'iteration' and 'state_dim' must be >= 0 and > 0, got {ckpt['iteration']}, {ckpt['state_dim']}")
+    if not isinstance(ckpt["config"].get("name"), str):
+        raise CheckpointError(f"{where}: key 'config.name' is missing or not a string")
+    for name in ("controller", "retriever"):
+        dim = ckpt["obs_dims"].get(name)
+        if not isinstance(dim, int) or isinstance(dim, bool) or dim <= 0:
+            raise CheckpointError(f"{where}: key 'obs_dims.{name}' must be an int > 0, got {dim!r:.40}")
+        learner = ckpt[name]
+        if learner is not None:
+            for key in POLICY_KEYS:
+                if not isinstance(learner.get(key), dict):
+                    raise CheckpointError(f"{where}: key '{name}.{key}' is missing or not a dict")
+    _check_databases(ckpt["databases"], where)
+    if "retrieval" in ckpt:
+        _check_retrieval(ckpt["retrieval"], where)
+    for key in _CHECKED_FINITE:
+        _check_finite(ckpt.get(key), key, where)
+
+
+def _check_databases(dbs, where: str) -> None:
+    if isinstance(dbs, list):
+        if not all(isinstance(n, str) for n in dbs):
+            raise CheckpointError(f"{where}: key 'databases' must list database names (strings)")
+        return
+    for name, entry in dbs.items():
+        if not isinstance(name, str) or not isinstance(entry, dict) or entry.get("contacts") not in CONTACTS:
+            raise CheckpointError(f"{where}: key 'databases.{name!s:.40}' must be {{'contacts': 'feet' or 'hands'}}, got {entry!r:.80}")
+
+
+def _check_retrieval(r, where: str) -> None:
+    if not isinstance(r, dict) or not isinstance(r.get("metric"), str):
+        raise CheckpointError(f"{where}: key 'retrieval' must be a dict with a string 'metric'")
+    lists = {}
+    for key in ("key_mean", "key_std"):
+        v = r.get(key)
+        if not isinstance(v, list | tuple) or not v or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
+            raise CheckpointError(f"{where}: key 'retrieval.{key}' must be a non-empty list of numbers")
+        lists[key] = v
+    if len(lists["key_mean"]) != len(lists["key_std"]):
+        raise CheckpointError(f"{where}: keys 'retrieval.key_mean' and 'retrieval.key_std' differ in length ({len(lists['key_mean'])}, {len(lists['key_std'])})")
+    bad = [i for i, s in enumerate(lists["key_std"]) if not s > 0]
+    if bad:
+        raise CheckpointError(f"{where}: key 'retrieval.key_std[{bad[0]}]' must be > 0, got {lists['key_std'][bad[0]]}")
+
+
+def _check_finite(tree, root: str, where: str) -> None:
+    """Every float and floating tensor under ``tree`` is finite; the error names its key path."""
+    stack = [(root, tree)]
+    seen = 0
+    while stack:
+        name, v = stack.pop()
+        seen += 1
+        if seen > 1_000_000:
+            raise CheckpointError(f"{where}: key {root!r} holds more than a million entries")
+        if isinstance(v, torch.Tensor):
+            if (v.is_floating_point() or v.is_complex()) and not bool(torch.isfinite(v).all()):
+                raise CheckpointError(f"{where}: key {name!r} holds non-finite values (NaN or inf)")
+        elif isinstance(v, float):
+            if not math.isfinite(v):
+                raise CheckpointError(f"{where}: key {name!r} is not finite ({v})")
+        elif isinstance(v, dict):
+            stack.extend((f"{name}.{k}", x) for k, x in v.items())
+        elif isinstance(v, list | tuple):
+            stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
+
+
+__all__ = ["CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "latest_checkpoint", "load_checkpoint", "save_checkpoint", "validate_checkpoint"]
