@@ -79,9 +79,9 @@ def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types on a damaged file; none of them ran its code
-        found = re.search(r"GLOBAL ([\w.]+)[ .]([\w.]+)", str(e))
+        found = re.search(r"GLOBAL ([\w.]+)", str(e))  # torch names it "module.name"
         if found:
-            raise CheckpointError(f"{path}: checkpoint refused: pickled object of type {found[1]}.{found[2]}") from None
+            raise CheckpointError(f"{path}: checkpoint refused: pickled object of type {found[1]}") from None
         raise CheckpointError(f"{path}: not a readable racon checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})") from None
     validate_checkpoint(ckpt, str(path))
     if expect_config is not None and ckpt["config"]["name"] != expect_config:
