@@ -89,8 +89,8 @@ def _npy_header(f: BinaryIO, where: str) -> tuple[tuple[int, ...], bool, np.dtyp
             return np.lib.format.read_array_header_1_0(f)
         if version in ((2, 0), (3, 0)):
             return np.lib.format.read_array_header_2_0(f)
-    except (ValueError, SyntaxError, TypeError, EOFError, OSError, UnicodeDecodeError) as e:
-        raise RaconError(f"{where}: not a numpy array file (bad .npy header: {e})") from None
+    except Exception as e:  # numpy parses the header with ast.literal_eval (no code runs), which raises many types
+        raise RaconError(f"{where}: not a numpy array file (bad .npy header: {type(e).__name__}: {str(e)[:200]})") from None
     raise RaconError(f"{where}: unsupported .npy format version {version}")
 
 

@@ -120,7 +120,8 @@ class MotionDatabase:
         indices in range. Run on every build and every load, before anything reaches a device."""
         skel = load_skeleton()
         dims = {"dofs": skel.num_dofs, "bodies": skel.num_bodies}
-        counts = {"F": self.num_frames, "M": self.num_clips, "N": len(self.motion_sources)}
+        count = lambda v: len(v) if isinstance(v, np.ndarray) and v.ndim >= 1 else -1  # noqa: E731  (-1 never matches a shape)
+        counts = {"F": count(self.dofs), "M": count(self.clip_start), "N": count(self.motion_sources)}
         for name, (dtype, lead, rest) in _ARRAYS.items():
             v = getattr(self, name)
             shape = (counts[lead], *(dims.get(d, d) for d in rest))
