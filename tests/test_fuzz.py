@@ -15,6 +15,7 @@ import collections
 import io
 import json
 import os
+import re
 import signal
 import zipfile
 from contextlib import contextmanager
@@ -39,6 +40,8 @@ SCALE = int(os.environ.get("RACON_FUZZ_SCALE", "1"))
 HANG_S = 20
 """An input that keeps a reader busy longer than this [s] counts as a hang."""
 TRIED: collections.Counter = collections.Counter()
+REFUSALS: collections.Counter = collections.Counter()
+"""(reader, message with the path and numbers removed): how deep the inputs got."""
 
 
 def fuzz(examples: int):
@@ -52,7 +55,9 @@ def fuzz(examples: int):
 def report():
     yield
     if os.environ.get("RACON_FUZZ_REPORT"):
-        print("\nfuzz inputs tried:", dict(TRIED), "total", sum(TRIED.values()))
+        print("\nfuzz inputs tried:", dict(TRIED), "total", sum(v for k, v in TRIED.items() if not k.endswith("accepted")))
+        for (kind, message), n in sorted(REFUSALS.items()):
+            print(f"  {kind:10s} {n:6d}  {message}")
 
 
 @contextmanager
@@ -75,7 +80,10 @@ def accepts_or_refuses(read, path, kind: str):
     with time_limit(HANG_S):
         try:
             result = read(path)
-        except RaconError:
+        except RaconError as e:
+            if os.environ.get("RACON_FUZZ_REPORT"):
+                message = re.sub(r"[-+]?\d[\w.+-]*", "#", str(e).replace(str(path), "FILE"))
+                REFUSALS[kind, message[:70]] += 1
             return None
     TRIED[f"{kind} accepted"] += 1
     return result
@@ -112,6 +120,24 @@ def mutations(seed: bytes, max_ops: int = 4):
     return st.lists(op, min_size=1, max_size=max_ops).map(apply)
 
 
+def token_mutations(seed: bytes, vocabulary: tuple[str, ...], max_ops: int = 4):
+    """Text edits of ``seed`` at the token level: a token replaced by a number (NaN, huge, negative,
+    a float where an int belongs), by a keyword of the format, or removed."""
+    tokens = seed.decode().split(" ")
+    number = st.one_of(FLOATS.map(repr), st.integers(-(10**20), 10**20).map(str), st.sampled_from(["nan", "-inf", "1e999", "0", "-1"]))
+    replacement = st.one_of(number, st.sampled_from(vocabulary), st.just(""))
+    edit = st.tuples(st.integers(0, len(tokens) - 1), replacement)
+
+    def apply(edits):
+        out = list(tokens)
+        for i, new in edits:
+            lead, _, tail = re.fullmatch(r"(\s*[\[{]*)(.*?)([,\]}]*\s*)", out[i], re.S).groups()
+            out[i] = lead + new + tail  # JSON brackets and commas around the token stay
+        return " ".join(out).encode()
+
+    return st.lists(edit, min_size=1, max_size=max_ops).map(apply)
+
+
 def inputs(seed: bytes, structured=None):
     parts = [st.binary(max_size=256), mutations(seed)]
     if structured is not None:
@@ -133,7 +159,7 @@ def arrays():
 def seeds(tmp_path_factory):
     out = {}
     walk = json.loads(motion_file("deepmimic/humanoid3d_walk.txt").read_text())
-    out["deepmimic"] = json.dumps({"Loop": "wrap", "Frames": walk["Frames"][:20]}).encode()
+    out["deepmimic"] = json.dumps({"Loop": "wrap", "Frames": walk["Frames"][:20]}, separators=(", ", ": ")).encode()
     lines = motion_file("bvh_cmu/01_01.bvh").read_text().splitlines()
     m = lines.index("MOTION")
     out["bvh"] = "\n".join([*lines[: m + 1], "Frames: 20", *lines[m + 2 : m + 23]]).encode()
@@ -161,16 +187,24 @@ def valid_motion(m):
 
 
 # -- motion loaders ----------------------------------------------------------------------------
-deepmimic_structured = st.builds(
-    lambda frames, loop: json.dumps({"Loop": loop, "Frames": frames}, allow_nan=True).encode(),
-    st.lists(st.lists(FLOATS, min_size=43, max_size=45), min_size=0, max_size=4),
-    st.sampled_from(["wrap", "none", 3]),
-)
+def deepmimic_structured(seed: bytes):
+    random_frames = st.builds(
+        lambda frames, loop: json.dumps({"Loop": loop, "Frames": frames}, allow_nan=True).encode(),
+        st.lists(st.lists(FLOATS, min_size=43, max_size=45), min_size=0, max_size=4),
+        st.sampled_from(["wrap", "none", 3]),
+    )
+    return st.one_of(random_frames, token_mutations(seed, ("[", "]", ",", "[[", "{}", "null", "true", '"x"')))
+
+
+BVH_WORDS = ("ROOT", "JOINT", "End", "Site", "{", "}", "OFFSET", "CHANNELS", "MOTION", "Frames:", "Frame", "Time:", "Xrotation", "Zposition", "Hips", "LeftUpLeg")
 
 
 @pytest.mark.parametrize("kind, suffix", [("deepmimic", ".txt"), ("bvh", ".bvh"), ("amp_npy", ".npy"), ("amass", ".npz")])
 def test_motion_loaders_refuse_cleanly(seeds, tmp_path, kind, suffix):
-    structured = {"deepmimic": deepmimic_structured, "amp_npy": amp_structured(), "amass": amass_structured()}.get(kind)
+    structured = {
+        "deepmimic": deepmimic_structured(seeds["deepmimic"]), "bvh": token_mutations(seeds["bvh"], BVH_WORDS),
+        "amp_npy": amp_structured(), "amass": amass_structured(),
+    }[kind]  # fmt: skip
 
     @fuzz(120)
     @given(data=inputs(seeds[kind], structured))
@@ -316,7 +350,7 @@ def test_checkpoint_load_refuses_cleanly(seeds, tmp_path):
 # -- racon db build: no partial output ---------------------------------------------------------
 def test_db_build_leaves_a_database_or_nothing(seeds, tmp_path, capsys):
     @fuzz(25)
-    @given(data=inputs(seeds["deepmimic"], deepmimic_structured))
+    @given(data=inputs(seeds["deepmimic"], deepmimic_structured(seeds["deepmimic"])))
     def check(data):
         src = tmp_path / "in" / "motion.txt"
         src.parent.mkdir(exist_ok=True)
