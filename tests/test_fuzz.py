@@ -23,7 +23,7 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -206,8 +206,13 @@ def test_motion_loaders_refuse_cleanly(seeds, tmp_path, kind, suffix):
         "amp_npy": amp_structured(), "amass": amass_structured(),
     }[kind]  # fmt: skip
 
+    regression = {  # inputs that once escaped as another exception
+        "amp_npy": npy_bytes({"skeleton_tree": {"node_names": [np.array([], dtype=np.float16)]}, "is_local": False}),
+    }.get(kind, b"")
+
     @fuzz(120)
     @given(data=inputs(seeds[kind], structured))
+    @example(data=regression)
     def check(data):
         path = tmp_path / f"motion{suffix}"
         path.write_bytes(data)
@@ -335,8 +340,12 @@ def checkpoint_structured():
 
 
 def test_checkpoint_load_refuses_cleanly(seeds, tmp_path):
+    regression = io.BytesIO()
+    torch.save(fake_checkpoint(version=torch.zeros(2)), regression)  # once escaped as RuntimeError
+
     @fuzz(150)
     @given(data=inputs(seeds["checkpoint"], checkpoint_structured()))
+    @example(data=regression.getvalue())
     def check(data):
         path = tmp_path / "model.pt"
         path.write_bytes(data)

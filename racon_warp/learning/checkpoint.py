@@ -121,7 +121,7 @@ def validate_checkpoint(ckpt, where: str) -> None:
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{where}: not a racon checkpoint (holds a {type(ckpt).__name__}, not a dict)")
     version = ckpt.get("version")
-    if version != CHECKPOINT_VERSION:
+    if type(version) is not int or version != CHECKPOINT_VERSION:
         raise CheckpointError(f"{where}: checkpoint version {version!r:.40}, this racon_warp reads version {CHECKPOINT_VERSION}")
     for key, types in SCHEMA.items():
         if key not in ckpt:
@@ -162,7 +162,7 @@ def _check_databases(dbs, where: str) -> None:
             raise CheckpointError(f"{where}: key 'databases' must list database names (strings)")
         return
     for name, entry in dbs.items():
-        if not isinstance(name, str) or not isinstance(entry, dict) or entry.get("contacts") not in CONTACTS:
+        if not isinstance(name, str) or not isinstance(entry, dict) or not isinstance(entry.get("contacts"), str) or entry["contacts"] not in CONTACTS:
             raise CheckpointError(f"{where}: key 'databases.{name!s:.40}' must be {{'contacts': 'feet' or 'hands'}}, got {entry!r:.80}")
 
 

@@ -178,7 +178,7 @@ def load_amp_npy(path: str | Path, *, label: str = "") -> Motion:
     if not isinstance(tree, dict):
         raise MotionError(f"{path}: field 'skeleton_tree' is missing or not a dict")
     names = tree.get("node_names")
-    if not isinstance(names, list | tuple) or tuple(names) != skel.body_names:
+    if not isinstance(names, list | tuple) or not all(isinstance(n, str) for n in names) or tuple(names) != skel.body_names:
         raise MotionError(f"{path}: wrong skeleton: bodies {names!r:.300} differ from ours {skel.body_names}")
     offsets = _arr(tree, "local_translation", path, (skel.num_bodies, 3))
     err = np.abs(offsets[1:] - skel.offsets[1:]).max()
