@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import re
 import sys
@@ -196,18 +197,30 @@ def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
     return re.sub(r"\b[A-Z]\w*Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Log lines to whatever ``sys.stderr`` is at the time (callers and tests may replace it)."""
+
+    def __init__(self):
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """The ``racon`` command. Returns the exit status: 0, 2 for any user error (one line on
     stderr, ``racon: error: <what>, <which file/argument>``), 130 on Ctrl-C."""
     if not os.environ.get("RACON_DEBUG"):
         _quiet_warp()  # Warp's start-up banner would pollute --json output
-    import logging
-
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("racon: %(message)s"))
     library = logging.getLogger("racon_warp")
-    if not any(getattr(h, "_racon", False) for h in library.handlers):  # main() may run many times in one process
-        handler._racon = True
+    if not any(isinstance(h, _StderrHandler) for h in library.handlers):  # main() may run many times in one process
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter("racon: %(message)s"))
         library.addHandler(handler)
     library.setLevel(logging.DEBUG if os.environ.get("RACON_DEBUG") else logging.INFO)
     parser = build_parser()

@@ -371,3 +371,16 @@ def test_kill_mid_save_leaves_the_last_complete_checkpoint(tmp_path):
         if interrupted >= 2:
             break
     assert interrupted >= 1, "no kill landed inside a save: the test proved nothing"
+
+
+def test_resume_from_a_folder_takes_the_newest_complete_checkpoint(capsys, tmp_path):
+    save_checkpoint(fake_checkpoint(iteration=10), tmp_path / "model_10.pt")
+    save_checkpoint(fake_checkpoint(iteration=20), tmp_path / "model_20.pt")
+    cut = (tmp_path / "model_20.pt").read_bytes()
+    (tmp_path / "model_30.pt").write_bytes(cut[: len(cut) // 2])  # as a non-atomic writer would leave it
+    assert latest_checkpoint(tmp_path) == tmp_path / "model_20.pt"
+    (tmp_path / "model_20.pt").write_bytes(cut[:100])
+    assert latest_checkpoint(tmp_path) == tmp_path / "model_10.pt"
+    assert latest_checkpoint(tmp_path, expect_config="amp") is None
+    code, err = run(capsys, "train", "--config", "amp", "--resume", tmp_path, "--out", tmp_path / "run")
+    assert_one_error(code, err, f"no loadable checkpoint of config 'amp' in {tmp_path}")

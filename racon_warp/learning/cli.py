@@ -28,9 +28,9 @@ def cmd_train(args) -> int:
 
     from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
+    from .checkpoint import latest_checkpoint, load_checkpoint
     from .configs import get_config
     from .env import RaconEnv
-    from .checkpoint import load_checkpoint
     from .runner import HierarchicalRunner, parameter_checksum
 
     # Everything checkable is checked before any simulation starts.
@@ -41,6 +41,11 @@ def cmd_train(args) -> int:
     if args.databases:
         changes["train_databases"] = tuple(args.databases)
     config = config.replace(seed=args.seed, **changes)
+    if args.resume and Path(args.resume).is_dir():  # a run folder: its newest complete checkpoint
+        found = latest_checkpoint(args.resume, expect_config=config.name)
+        if found is None:
+            raise FileNotFoundError(f"no loadable checkpoint of config {config.name!r} in {args.resume}")
+        args.resume = str(found)
     if args.resume:
         load_checkpoint(args.resume, expect_config=config.name)
     for db in config.train_databases:
@@ -109,7 +114,7 @@ def add_train_parsers(sub, formatter) -> None:
     train.add_argument("--device", default="cpu", help="Warp/torch device")
     train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
     train.add_argument("--out", required=True, help="output folder (logs, checkpoints)")
-    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues)")
+    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads")
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
     train.add_argument("--steps-per-iteration", type=non_negative_int, default=0, help="rollout length (0: the config's)")
     train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
