@@ -29,9 +29,10 @@ def cmd_train(args) -> int:
 
     from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
+    from .checkpoint import latest_checkpoint, load_checkpoint
     from .configs import get_config
     from .env import RaconEnv
-    from .runner import HierarchicalRunner, load_checkpoint, parameter_checksum
+    from .runner import HierarchicalRunner, parameter_checksum
 
     # Everything checkable is checked before any simulation starts.
     config = get_config(args.config)
@@ -44,6 +45,11 @@ def cmd_train(args) -> int:
         changes["database_weights"] = tuple(args.database_weights)
     config = config.replace(seed=args.seed, **changes)
     key_stats = None
+    if args.resume and Path(args.resume).is_dir():  # a run folder: its newest complete checkpoint
+        found = latest_checkpoint(args.resume, expect_config=config.name)
+        if found is None:
+            raise FileNotFoundError(f"no loadable checkpoint of config {config.name!r} in {args.resume}")
+        args.resume = str(found)
     if args.resume:
         ckpt = load_checkpoint(args.resume, expect_config=config.name)
         # continue with the checkpoint's retrieval normalisation: its weights were learned in it
@@ -99,6 +105,7 @@ def cmd_export(args) -> int:
 
 
 def add_train_parsers(sub, formatter) -> None:
+    from ..cli import non_negative_int, positive_int
     from .configs import CONFIGS
 
     train = sub.add_parser(
@@ -110,14 +117,14 @@ def add_train_parsers(sub, formatter) -> None:
         formatter_class=formatter,
     )
     train.add_argument("--config", default="racon", help="configuration name")
-    train.add_argument("--num-envs", type=int, default=16, help="environments per process")
+    train.add_argument("--num-envs", type=positive_int, default=16, help="environments per process")
     train.add_argument("--device", default="cpu", help="Warp/torch device")
-    train.add_argument("--iterations", type=int, default=10, help="learning iterations to run")
+    train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
     train.add_argument("--out", required=True, help="output folder (logs, checkpoints)")
-    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues)")
+    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads")
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
-    train.add_argument("--steps-per-iteration", type=int, default=0, help="rollout length (0: the config's)")
-    train.add_argument("--checkpoint-every", type=int, default=50, help="iterations between checkpoints")
+    train.add_argument("--steps-per-iteration", type=non_negative_int, default=0, help="rollout length (0: the config's)")
+    train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
     train.add_argument("--time-limit-min", type=float, default=0, help="stop (and save) after this many minutes of training (0: no limit)")
     train.add_argument("--database-weights", type=float, nargs="+", metavar="W", help="probability weights of the training databases (default: equal)")
     train.add_argument("--seed", type=int, default=0)

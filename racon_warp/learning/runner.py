@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -33,6 +32,7 @@ from tensordict import TensorDict
 from ..motion.database import skeleton_fingerprint
 from ..character import load_skeleton
 from ..sim.commands import CONTROL_HZ
+from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
@@ -40,7 +40,6 @@ from .env import RaconEnv
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_VERSION = 2
 SEED_OFFSET_DEMO = 7
 """Seed offsets of the runner's random streams (demonstration sampling, replay sampling)."""
 SEED_OFFSET_REPLAY = 11
@@ -339,18 +338,10 @@ class HierarchicalRunner:
         }
 
     def save(self, path: str | Path, optimizers: bool = True) -> Path:
-        """Write the checkpoint atomically (temporary file, then rename); ``optimizers=False``
-        writes the compact resume checkpoint (weights and normalisers only)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        os.close(fd)
-        try:
-            torch.save(self.state(optimizers), tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        """Write the checkpoint atomically, keeping the last few ``model_<it>.pt``
+        (:mod:`.checkpoint`); ``optimizers=False`` writes the compact resume checkpoint
+        (weights and normalisers only)."""
+        path = save_checkpoint(self.state(optimizers), path)
         log.info("checkpoint %s (iteration %d)", path, self.iteration)
         return path
 
@@ -371,25 +362,6 @@ class HierarchicalRunner:
             if optimizers and ckpt.get("disc_optimizer") is not None:
                 self.disc_trainer.optimizer.load_state_dict(ckpt["disc_optimizer"])
         self.iteration = int(ckpt["iteration"])
-
-
-def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
-    """Read a checkpoint and check its version, skeleton and (optionally) configuration name."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise ValueError(f"{path}: not a racon checkpoint ({e})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: not a racon checkpoint of version {CHECKPOINT_VERSION}")
-    ours = skeleton_fingerprint(load_skeleton())
-    if ckpt["skeleton"] != ours:
-        raise ValueError(f"{path}: trained on another skeleton ({ckpt['skeleton']}), ours is {ours}")
-    if expect_config is not None and ckpt["config"]["name"] != expect_config:
-        raise ValueError(f"{path}: checkpoint of config {ckpt['config']['name']!r}, not {expect_config!r}")
-    return ckpt
 
 
 def parameter_checksum(module: torch.nn.Module) -> float:
