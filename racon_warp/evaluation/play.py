@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import UnknownNameError
 from .script import CONTROL_HZ, MAX_SPEED, PlayScript, ScriptError
 
 log = logging.getLogger(__name__)
@@ -154,7 +155,7 @@ class PlaySession:
         key = database_key(name_or_path)
         names = self.database_names
         if key not in names:
-            raise KeyError(f"database {name_or_path!r} is not loaded ({', '.join(names)})")
+            raise UnknownNameError(f"database {name_or_path!r} is not loaded ({', '.join(names)})")
         self.active_database = key
         self.env.assign_databases(torch.full((self.num_envs,), names.index(key), dtype=torch.long, device=self.env.torch_device))
         log.info("step %d: switching to database %r", self.step_count, key)

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import RaconError
+
 MAX_SPEED = 20.0
 """Largest accepted commanded speed [m/s] (the paper's extreme switch goes to 8 m/s)."""
 DEFAULT_TAIL_S = 2.0
@@ -44,7 +46,7 @@ _ENTRY_KEYS = ("t", "direction_deg", "speed", "db")
 _TOP_KEYS = ("commands", "duration_s")
 
 
-class ScriptError(ValueError):
+class ScriptError(RaconError):
     """A malformed play script; the message starts with the file (and entry) at fault."""
 
 
@@ -205,7 +207,7 @@ def _parse_entry(raw, previous: ScriptEntry | None, folder: Path | None) -> Scri
 def load_script(path: str | Path) -> PlayScript:
     """Read and validate a play script (``.json``; ``.yaml``/``.yml`` with PyYAML installed).
 
-    Raises ``FileNotFoundError`` for a missing file and :class:`ScriptError` (a ``ValueError``)
+    Raises ``FileNotFoundError`` for a missing file and :class:`ScriptError` (a ``RaconError``)
     naming the file and entry for anything malformed.
     """
     path = Path(path)

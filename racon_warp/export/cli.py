@@ -11,17 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-
-def _positive_int(text: str) -> int:
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
+from ..cli import positive_int
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -155,7 +145,7 @@ def _add_session_args(p, need_script: bool) -> None:
     p.add_argument("checkpoint", help="a model_*.pt from racon train")
     p.add_argument("--script", required=need_script, type=Path, help="play script (JSON, or YAML with PyYAML): timed commands and database switches")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to load (default: the checkpoint's); characters start in the first")
-    p.add_argument("--num-envs", type=_positive_int, default=1, help="characters played side by side")
+    p.add_argument("--num-envs", type=positive_int, default=1, help="characters played side by side")
     p.add_argument("--device", default="cpu", help="Warp/torch device")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-speed", type=float, default=4.0, help="speed of a full stick deflection [m/s]")
@@ -183,7 +173,7 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
     )
     _add_session_args(play, need_script=False)
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
-    play.add_argument("--frames", type=_positive_int, help="control steps to play (default: the script's duration)")
+    play.add_argument("--frames", type=positive_int, help="control steps to play (default: the script's duration)")
     play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
     play.add_argument("--json", action="store_true", help="print one JSON summary")
     play.set_defaults(func=cmd_play)
@@ -198,7 +188,7 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
         formatter_class=formatter,
     )
     _add_session_args(usd, need_script=True)
-    usd.add_argument("--frames", type=_positive_int, help="frames (control steps) to export (default: the script's duration)")
+    usd.add_argument("--frames", type=positive_int, help="frames (control steps) to export (default: the script's duration)")
     usd.add_argument("--out", type=Path, required=True, help="output .usd, .usda or .usdc (written atomically)")
     usd.add_argument("--spacing", type=float, default=0.0, help="shift character e by e * SPACING m along y for viewing (0: the simulation's coordinates, where all share the origin)")
     usd.set_defaults(func=cmd_export_usd)
@@ -213,10 +203,10 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
         formatter_class=formatter,
     )
     _add_session_args(video, need_script=True)
-    video.add_argument("--frames", type=_positive_int, help="frames to film (default: the script's duration)")
+    video.add_argument("--frames", type=positive_int, help="frames to film (default: the script's duration)")
     video.add_argument("--out", type=Path, required=True, help="output .gif or .mp4 (written atomically)")
-    video.add_argument("--width", type=_positive_int, default=320, help="image width [px], even")
-    video.add_argument("--height", type=_positive_int, default=240, help="image height [px], even")
+    video.add_argument("--width", type=positive_int, default=320, help="image width [px], even")
+    video.add_argument("--height", type=positive_int, default=240, help="image height [px], even")
     video.add_argument("--no-shadows", action="store_true", help="skip ray-traced shadows (faster)")
     video.set_defaults(func=cmd_export_video)
 
