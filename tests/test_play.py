@@ -190,7 +190,7 @@ def test_bad_input_is_one_line_and_no_file(setup, tmp_path, capsys):
         (["export", "usd", setup["ckpt"], "--script", bad_db, "--out", str(out / "a.usda"), *dbs], f"{bad_db}: entry 1: unknown database 'dancing'"),
         (["export", "usd", setup["ckpt"], "--script", bad_entry, "--out", str(out / "a.usda"), *dbs], f"{bad_entry}: entry 1: unknown key(s) 'direction'"),
         (["play", setup["ckpt"], "--headless", "--script", missing_plugin, *dbs], f"{missing_plugin}: entry 0: database file not found: gone.npz"),
-        (["export", "usd", str(not_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs], "not a racon checkpoint"),
+        (["export", "usd", str(not_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs], f"{not_ckpt}: checkpoint version None"),
         (["export", "video", str(other_ckpt), "--script", good, "--out", str(out / "a.gif"), *dbs], "trained on another skeleton"),
         (["export", "usd", str(wrong_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs], "does not match this version's networks"),
         (["export", "usd", setup["ckpt"], "--script", good, "--out", str(tmp_path / "no" / "a.usda"), *dbs], "folder " + str(tmp_path / "no") + " does not exist"),

@@ -65,7 +65,8 @@ def _play_rollout(args, script, frames: int | None, what: str):
 
 def cmd_play(args) -> int:
     from ..evaluation.play import check_viewer_available, retrieval_summary, run_script, run_viewer
-    from .files import atomic_output, check_output_path
+    from ..io import atomic_write
+    from .files import check_output_path
 
     if args.log is not None:
         check_output_path(args.log, (".jsonl",), "retrieval log")
@@ -83,8 +84,8 @@ def cmd_play(args) -> int:
     else:
         run_viewer(session, script, max_speed=args.max_speed)
     if args.log is not None:
-        with atomic_output(args.log) as tmp:
-            tmp.write_text("".join(e.to_json() + "\n" for e in session.retrievals))
+        text = "".join(e.to_json() + "\n" for e in session.retrievals).encode()
+        atomic_write(args.log, lambda f: f.write(text))
     summary = {
         "steps": session.step_count,
         "seconds": session.step_count / 30.0,

@@ -1,4 +1,10 @@
-"""Output files: checked before any work starts, written atomically (temporary file + rename)."""
+"""Output files of the exporters: checked before any work starts, written atomically.
+
+Writers that can fill a file object use :func:`racon_warp.io.atomic_write`; USD's layer export
+and ffmpeg need a path, so :func:`atomic_output` hands them a temporary path beside the target
+(same suffix, so the format follows it) with the same guarantees: the target is the old file or
+the complete new one, with ordinary (umask) permissions, and nothing stays behind on failure.
+"""
 
 from __future__ import annotations
 
@@ -8,37 +14,40 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from ..errors import RaconError
+from ..io import current_umask
+
 
 def check_output_path(path: str | Path, suffixes: tuple[str, ...], what: str) -> Path:
-    """Validate an output file path before any simulation: known suffix, an existing writable
-    folder. Raises ``ValueError`` naming the path."""
+    """Validate an output file path before any simulation: a known suffix, an existing writable
+    folder, not a folder itself. Raises ``RaconError`` naming the path."""
     path = Path(path)
-    suffix = "".join(path.suffixes[-1:]).lower()
-    if suffix not in suffixes:
-        raise ValueError(f"{what} output {path} must end in {' or '.join(suffixes)}")
-    folder = path.parent if str(path.parent) else Path(".")
+    if path.suffix.lower() not in suffixes:
+        raise RaconError(f"{what} output {path} must end in {' or '.join(suffixes)}")
+    folder = path.parent
     if not folder.is_dir():
-        raise ValueError(f"cannot write {path}: folder {folder} does not exist")
+        raise RaconError(f"cannot write {path}: folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise ValueError(f"cannot write {path}: folder {folder} is not writable")
+        raise RaconError(f"cannot write {path}: folder {folder} is not writable")
     if path.is_dir():
-        raise ValueError(f"cannot write {path}: it is a folder")
+        raise RaconError(f"cannot write {path}: it is a folder")
     return path
 
 
 @contextlib.contextmanager
 def atomic_output(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path`` with the same suffix; on success rename it onto
-    ``path``, on any error remove it, so no partial output is ever left at ``path``."""
+    """Yield a temporary path beside ``path`` with the same suffix; when the block succeeds,
+    flush it to disk, give it umask permissions and rename it onto ``path``; on any error
+    remove it."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.stem}.", suffix=path.suffix)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
     os.close(fd)
     tmp = Path(tmp)
     try:
         yield tmp
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file ordinary permissions
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+            os.fchmod(f.fileno(), 0o666 & ~current_umask())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

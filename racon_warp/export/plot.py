@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import atomic_output, check_output_path
+from ..io import atomic_write
+from .files import check_output_path
 
 PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Rewards (mean per step)", ("reward/",)),
@@ -134,6 +135,4 @@ def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | No
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
     fig.suptitle(title or str(run_dir))
-    with atomic_output(out) as tmp:
-        fig.savefig(tmp, format="png")
-    return out
+    return atomic_write(out, lambda f: fig.savefig(f, format="png"))

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import RaconError
 from .files import atomic_output, check_output_path
 from .geometry import BodyShape, character_shapes
 from .rollout import Rollout
@@ -168,5 +169,5 @@ def write_usd(rollout: Rollout, path: str | Path, env_ids=None, shapes: tuple[Bo
     stage = build_stage(rollout, env_ids, shapes, spacing)
     with atomic_output(path) as tmp:
         if not stage.GetRootLayer().Export(str(tmp)):
-            raise ValueError(f"USD could not write {path}")
+            raise RaconError(f"USD could not write {path}")
     return path

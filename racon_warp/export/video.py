@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import RaconError
+from ..io import atomic_write
 from .files import atomic_output, check_output_path
 from .rollout import Rollout
 from .scene import DisplayScene
@@ -229,7 +231,7 @@ def check_video_path(path: str | Path) -> Path:
     """Validate a video output path before any work (suffix, folder, an encoder for .mp4)."""
     path = check_output_path(path, SUFFIXES, "video")
     if path.suffix.lower() == ".mp4" and ffmpeg_executable() is None:
-        raise ValueError(f"writing {path} needs ffmpeg: pip install imageio-ffmpeg, or put ffmpeg on PATH; .gif works without it")
+        raise RaconError(f"writing {path} needs ffmpeg: pip install imageio-ffmpeg, or put ffmpeg on PATH; .gif works without it")
     return path
 
 
@@ -244,20 +246,20 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> Path:
     """Write frames ((H, W, 3) uint8 each) as a GIF or MP4, atomically."""
     path = check_video_path(path)
     if not frames:
-        raise ValueError(f"no frames to write to {path}")
-    with atomic_output(path) as tmp:
-        if path.suffix.lower() == ".gif":
-            from PIL import Image
+        raise RaconError(f"no frames to write to {path}")
+    if path.suffix.lower() == ".gif":
+        from PIL import Image
 
-            images = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) for f in frames]
-            images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=gif_durations_ms(len(frames), fps), loop=0, disposal=1)
-        else:
-            h, w = frames[0].shape[:2]
-            cmd = [
-                ffmpeg_executable(), "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
-                "-r", f"{fps}", "-i", "-", "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-f", "mp4", str(tmp),
-            ]  # fmt: skip
-            proc = subprocess.run(cmd, input=b"".join(np.ascontiguousarray(f).tobytes() for f in frames), capture_output=True)
-            if proc.returncode != 0:
-                raise ValueError(f"ffmpeg could not write {path}: {proc.stderr.decode(errors='replace').strip()[-300:]}")
+        images = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) for f in frames]
+        durations = gif_durations_ms(len(frames), fps)
+        return atomic_write(path, lambda f: images[0].save(f, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0, disposal=1))
+    h, w = frames[0].shape[:2]
+    with atomic_output(path) as tmp:  # ffmpeg writes to a path
+        cmd = [
+            ffmpeg_executable(), "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
+            "-r", f"{fps}", "-i", "-", "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-f", "mp4", str(tmp),
+        ]  # fmt: skip
+        proc = subprocess.run(cmd, input=b"".join(np.ascontiguousarray(f).tobytes() for f in frames), capture_output=True)
+        if proc.returncode != 0:
+            raise RaconError(f"ffmpeg could not write {path}: {proc.stderr.decode(errors='replace').strip()[-300:]}")
     return path
