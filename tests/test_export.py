@@ -254,7 +254,7 @@ def test_plot_from_jsonl_and_tensorboard(tmp_path):
     np.testing.assert_allclose(series["reward/r_g"][1], [1, 2, 3, 4, 5])  # JSONL wins over TensorBoard
     np.testing.assert_allclose(series["episode/mean_length_s"][1], [3, 4, 5, 6, 7], rtol=1e-6)
     titles = [t for t, _ in panel_tags(series)]
-    assert titles == ["Rewards (mean per step)", "Episodes", "Discriminator", "Throughput"]
+    assert titles == ["Rewards (mean per step)", "Episode length [s]", "Discriminator accuracy", "Throughput [env-steps/s]"]
     out = plot_run(run)
     with Image.open(out) as im:
         assert out == run / "curves.png" and im.size[0] > 600

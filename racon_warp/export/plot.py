@@ -19,13 +19,17 @@ from .files import check_output_path
 
 PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Rewards (mean per step)", ("reward/",)),
+    ("Episode length [s]", ("episode/mean_length_s",)),
     ("Episodes", ("episode/",)),
-    ("Discriminator", ("disc/accuracy", "disc/mean_D")),
-    ("Losses", ("controller/", "retriever/", "disc/loss", "disc/grad_penalty")),
+    ("Discriminator accuracy", ("disc/accuracy",)),
+    ("Discriminator training", ("disc/",)),
+    ("Controller PPO", ("controller/",)),
+    ("Retriever PPO", ("retriever/",)),
     ("Retrieval", ("retrieval/",)),
-    ("Throughput", ("perf/env_steps_per_s", "perf/env_only_steps_per_s")),
+    ("Throughput [env-steps/s]", ("perf/env_steps_per_s", "perf/env_only_steps_per_s")),
 )
-"""Panel title and the tag prefixes it shows, in drawing order."""
+"""Panel title and the tag prefixes it shows, in drawing order; a tag goes to the first panel
+that matches it."""
 
 Series = dict[str, tuple[np.ndarray, np.ndarray]]
 """Tag -> (iterations (K,) int64, values (K,) float64), sorted by iteration."""
@@ -98,9 +102,10 @@ def load_run_scalars(run_dir: str | Path) -> Series:
 
 def panel_tags(series: Series) -> list[tuple[str, list[str]]]:
     """The panels that have data, each with its tags (sorted), in :data:`PANELS` order."""
-    panels = []
+    panels, taken = [], set()
     for title, prefixes in PANELS:
-        tags = sorted(t for t in series if t.startswith(prefixes) and np.isfinite(series[t][1]).any())
+        tags = sorted(t for t in series if t.startswith(prefixes) and t not in taken and np.isfinite(series[t][1]).any())
+        taken.update(tags)
         if tags:
             panels.append((title, tags))
     return panels
@@ -110,6 +115,7 @@ def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | No
     """Draw the run's curves into one PNG (default ``RUN_DIR/curves.png``), written atomically."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     run_dir = Path(run_dir)
     series = load_run_scalars(run_dir)
@@ -129,9 +135,8 @@ def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | No
         ax.set_title(panel)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.legend(fontsize=7, loc="best")
-        if panel == "Throughput":
-            ax.set_ylabel("env-steps/s")
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
     fig.suptitle(title or str(run_dir))
