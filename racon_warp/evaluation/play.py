@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import UnknownNameError
+from ..errors import RaconError, UnknownNameError
 from .script import CONTROL_HZ, MAX_SPEED, PlayScript, ScriptError
 
 log = logging.getLogger(__name__)
@@ -294,9 +294,9 @@ def check_viewer_available() -> None:
     try:
         import pyglet  # noqa: F401  (Newton's ViewerGL draws through pyglet)
     except ImportError:
-        raise ValueError("the interactive viewer needs pyglet (pip install pyglet); use --headless --script FILE here") from None
+        raise RaconError("the interactive viewer needs pyglet: pip install -e '.[viewer]'; or use --headless --script FILE") from None
     if os.name == "posix" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise ValueError("no display for the interactive viewer (DISPLAY is not set); use --headless --script FILE")
+        raise RaconError("no display for the interactive viewer (DISPLAY is not set); use --headless --script FILE")
 
 
 def _key_name(symbol: int) -> str:
