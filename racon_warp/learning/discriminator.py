@@ -141,7 +141,7 @@ class DemoSampler:
     def frame_indices(self, n: int) -> torch.Tensor:
         t, g = self.table, self.generator
         db = torch.multinomial(self.database_probs, n, replacement=True, generator=g)
-        clip = t.db_clip_offset[db] + (torch.rand(n, device=self.device, generator=g) * t.db_clip_count[db]).long().clamp_max(t.db_clip_count[db] - 1)
+        clip = t.db_clip_offset[db] + t.random_clips(db, g)
         offsets = torch.randint(0, self.max_offset + 1, (n,), device=self.device, generator=g)
         return t.clip_start[clip] + offsets
 

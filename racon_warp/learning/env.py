@@ -40,7 +40,7 @@ from ..retrieval import RetrievalEnv
 from ..sim import CharacterWorld, WorldConfig
 from ..sim.commands import CONTROL_HZ, ClipCommandTable, Commands
 from .configs import TrainConfig
-from .features import FeatureLayout, FrameTable, StateFeatures
+from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards
 
 LOG_WEIGHT_BOUND = 6.0
@@ -84,7 +84,7 @@ class RaconEnv:
         weights = torch.ones(len(databases)) if config.database_weights is None else torch.tensor(config.database_weights, dtype=torch.float32)
         self.database_probs = (weights / weights.sum()).to(dev)
         """(num_train_databases,) probability of each training database at reset (and in the demonstrations)."""
-        self.commands = Commands(num_envs, config.commands, dev, seed=seed + SEED_OFFSET_COMMANDS, table=ClipCommandTable.from_databases(databases.values(), dev))
+        self.commands = Commands(num_envs, config.commands, dev, seed=seed + SEED_OFFSET_COMMANDS)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
         self.key_ids = torch.as_tensor(self.world.skeleton.key_body_ids, dtype=torch.long, device=dev)
         self.pelvis_com = torch.tensor(self.world.pelvis_com, device=dev)
@@ -95,7 +95,6 @@ class RaconEnv:
         self.num_actions = skel.num_dofs
         self.num_retriever_actions = FEATURE_DIM
         self.disc_history = config.discriminator.history if config.discriminator else 0
-        self.table = FrameTable.build(databases.values(), self.device)
         fixed = config.fixed_weights or (1.0,) * FEATURE_DIM
         if len(fixed) != FEATURE_DIM:
             raise ValueError(f"fixed_weights must have {FEATURE_DIM} entries, got {len(fixed)}")
@@ -111,6 +110,11 @@ class RaconEnv:
             self.episode_length = torch.randint(0, self.max_episode_length, (num_envs,), device=dev, generator=self.generator)
 
     @property
+    def table(self):
+        """The motion table (:class:`~racon_warp.retrieval.table.FrameTable`) every part shares."""
+        return self.retrieval.table
+
+    @property
     def database_names(self) -> tuple[str, ...]:
         """Every database the retrieval table holds: the training ones, then plug-ins."""
         return self.retrieval.database_names
@@ -120,25 +124,27 @@ class RaconEnv:
         """Reference-state initialisation of the masked environments from a random clip of their
         database (random by ``database_probs``, or the assigned one), placed at their current
         horizontal position, with a new command."""
-        n, dev, g, t = self.num_envs, self.torch_device, self.generator, self.table
+        n, g, t = self.num_envs, self.generator, self.retrieval.table
         if self.assigned_databases is None:
             db = torch.multinomial(self.database_probs, n, replacement=True, generator=g)
         else:
             db = self.assigned_databases
-        # training databases own the frame table; an assigned plug-in starts from a training clip
-        start_db = db.clamp_max(len(self.train_db_names) - 1)
-        clip = (torch.rand(n, device=dev, generator=g) * t.db_clip_count[start_db]).long().clamp_max(t.db_clip_count[start_db] - 1)
-        f = t.at(t.clip_start[t.db_clip_offset[start_db] + clip])
+        clip = t.random_clips(db, g)
+        f = t.at(t.clip_start[t.db_clip_offset[db] + clip])
         # keep each character where it is on the ground plane; take the clip's height and heading
         root_pos = f["root_pos"].clone()
         root_pos[:, :2] = self.world.root_pos[:, :2]
         self.world.reset_where(mask, root_pos, f["root_rot"], f["dofs"], f["root_lin_vel"], f["root_ang_vel"], f["dof_vel"])
-        self.retrieval.start_clips(mask.to(torch.int32), start_db, clip, root_pos, f["root_rot"])
-        if self.assigned_databases is not None:
-            self.retrieval.set_pending_databases(self.assigned_databases)
+        self.retrieval.start_clips(mask.to(torch.int32), db, clip, root_pos, f["root_rot"])
         self._apply_contact_rules(self.retrieval.database)
         self.episode_length = torch.where(mask, torch.zeros_like(self.episode_length), self.episode_length)
+        self._refresh_command_table()
         self.commands.resample(mask, self.retrieval.database, quat_torch.yaw(f["root_rot"]))
+
+    def _refresh_command_table(self) -> None:
+        """Commands draw from every loaded database, plug-ins added at run time included."""
+        if self.commands.table is None or len(self.commands.table.db_clip_count) != len(self.database_names):
+            self.commands.table = ClipCommandTable.from_databases(self.retrieval.databases, self.torch_device)
 
     def _apply_contact_rules(self, database: torch.Tensor) -> None:
         self.world.hands_allowed.copy_(self.retrieval.database_hands[database.long()])
@@ -196,6 +202,7 @@ class RaconEnv:
     # -- decisions and steps --------------------------------------------------------------------
     def advance_commands(self) -> None:
         """At a retriever decision, before the retriever observes: redraw expired commands."""
+        self._refresh_command_table()
         self.commands.on_decision(self.retrieval.database, quat_torch.yaw(self.world.root_rot))
 
     def decide(self, retriever_actions: torch.Tensor | None) -> None:

@@ -113,43 +113,4 @@ class StateFeatures:
         )  # fmt: skip
 
 
-FRAME_FIELDS = ("root_pos", "root_rot", "root_lin_vel", "root_ang_vel", "dofs", "dof_vel", "body_pos")
-
-
-def database_frames(db, device) -> dict[str, torch.Tensor]:
-    """A motion database's frame arrays as float32 torch tensors on ``device``."""
-    dev = wp.device_to_torch(wp.get_device(device))
-    return {n: torch.as_tensor(np.ascontiguousarray(getattr(db, n)), dtype=torch.float32, device=dev) for n in FRAME_FIELDS}
-
-
-@dataclass
-class FrameTable:
-    """The frames of several databases back to back, on one device.
-
-    ``clip_start`` (num_clips,) global first frame of every clip; database d owns clips
-    ``[db_clip_offset[d], db_clip_offset[d] + db_clip_count[d])``.
-    """
-
-    frames: dict[str, torch.Tensor]
-    clip_start: torch.Tensor
-    db_clip_offset: torch.Tensor
-    db_clip_count: torch.Tensor
-
-    @classmethod
-    def build(cls, databases, device) -> FrameTable:
-        dbs = list(databases)
-        parts = [database_frames(db, device) for db in dbs]
-        frames = {k: torch.cat([p[k] for p in parts]) for k in FRAME_FIELDS}
-        frame_offsets = np.cumsum([0] + [db.num_frames for db in dbs[:-1]])
-        counts = np.array([db.num_clips for db in dbs])
-        dev = frames["dofs"].device
-        return cls(
-            frames=frames,
-            clip_start=torch.as_tensor(np.concatenate([db.clip_start + o for db, o in zip(dbs, frame_offsets)]), dtype=torch.long, device=dev),
-            db_clip_offset=torch.as_tensor(np.cumsum(np.concatenate([[0], counts[:-1]])), dtype=torch.long, device=dev),
-            db_clip_count=torch.as_tensor(counts, dtype=torch.long, device=dev),
-        )
-
-    def at(self, frame: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every field at global frame indices (B,)."""
-        return {k: v[frame] for k, v in self.frames.items()}
+from ..retrieval.table import FRAME_FIELDS, FrameTable, database_frames  # noqa: E402  (re-exported)

@@ -30,6 +30,7 @@ import warp as wp
 from ..errors import UnknownNameError
 from ..motion.database import MotionDatabase
 from . import kernels
+from .table import FrameTable
 from .knn import METRICS, NearestClip
 
 log = logging.getLogger(__name__)
@@ -112,6 +113,11 @@ class RetrievalEnv:
     def database_names(self) -> tuple[str, ...]:
         return tuple(self._databases)
 
+    @property
+    def databases(self) -> tuple[MotionDatabase, ...]:
+        """Every loaded database, in table order (training databases, then plug-ins)."""
+        return tuple(self._databases.values())
+
     def _upload(self) -> None:
         dbs = list(self._databases.values())
         dev = self.device
@@ -140,6 +146,16 @@ class RetrievalEnv:
         self.clip_labels = np.concatenate([db.clip_labels for db in dbs])
         """Label of every clip in the table, by global clip index (host, for logging)."""
         self.clip_database = np.repeat(np.arange(len(dbs)), key_counts)
+        t = wp.to_torch
+        self.table = FrameTable(
+            frames={
+                "root_pos": t(self._frame_root_pos), "root_rot": t(self._frame_root_rot), "root_lin_vel": t(self._frame_root_lin_vel),
+                "root_ang_vel": t(self._frame_root_ang_vel), "dofs": t(self._frame_dofs), "dof_vel": t(self._frame_dof_vel),
+                "body_pos": t(self._frame_body_pos),
+            },
+            clip_start=t(self._clip_start).long(), db_clip_offset=t(self._db_key_start).long(), db_clip_count=t(self._db_key_count).long(),
+        )  # fmt: skip
+        """Zero-copy torch views of the motion table (rebuilt when a database is added)."""
         self.database_hands = torch.as_tensor([db.contacts == "hands" for db in dbs], dtype=torch.int32, device=wp.device_to_torch(dev))
         """(num_databases,) int32, 1 where the database's contact rule lets hands touch the ground."""
 
