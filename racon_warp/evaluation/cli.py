@@ -1,0 +1,124 @@
+"""``racon eval``: score checkpoints on a seeded command suite and print the paper's tables."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from ..cli import _positive_int
+
+REPORT_FILES = ("eval.json", "eval.md")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def check_writable_dir(out: Path) -> None:
+    """Fail now, before any simulation, if ``out`` cannot become a folder we can write in."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"--out {out}: cannot write in {parent}")
+
+
+def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
+    """Write every file or none: all to temporary files first, then rename them into place."""
+    out.mkdir(parents=True, exist_ok=True)
+    staged = []
+    try:
+        for name, text in texts.items():
+            fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{name}.", suffix=".tmp")
+            staged.append((Path(tmp), out / name))
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+        for tmp, final in staged:
+            os.replace(tmp, final)
+    except BaseException:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+        raise
+    return [final for _, final in staged]
+
+
+def _database_sources(args) -> list[str]:
+    from ..learning.runner import load_checkpoint
+
+    if args.db:
+        return list(args.db)
+    return list(load_checkpoint(args.checkpoints[0])["config"]["train_databases"])
+
+
+def cmd_eval(args) -> int:
+    from tqdm import tqdm
+
+    from ..learning.runner import load_checkpoint
+    from ..motion.registry import resolve_database
+    from ..sim.world import resolve_device
+    from .evaluate import DatabaseSet, EvalConfig, evaluate
+    from .table import markdown, paper_tables
+
+    # Everything checkable is checked before any simulation starts.
+    config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
+    for path in args.checkpoints:
+        load_checkpoint(path)
+    if args.out is not None:
+        check_writable_dir(args.out)
+    resolve_device(args.device)
+    sources = _database_sources(args)
+    dbset = DatabaseSet(sources=tuple(sources), databases=tuple(resolve_database(s) for s in sources))
+    dbset.env_database(args.num_envs)
+
+    total = len(args.checkpoints) * config.steps
+    bar = tqdm(total=total, desc=f"eval {config.suite}", unit="step", file=sys.stderr, disable=args.quiet or args.json)
+    report = evaluate(args.checkpoints, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
+    bar.close()
+    report["tables"] = paper_tables(report)
+    text = json.dumps(report, indent=1)
+    table = markdown(report)
+    if args.out is not None:
+        write_reports(args.out, {"eval.json": text + "\n", "eval.md": table})
+    print(text if args.json else table, end="\n" if args.json else "")
+    return 0
+
+
+def add_eval_parser(sub, formatter) -> None:
+    from .suites import SUITES
+
+    p = sub.add_parser(
+        "eval",
+        help="score checkpoints: MVE, TRate, Len, FID, MModality per database",
+        description="Run each checkpoint with N characters (split evenly over the databases) on a seeded command "
+        "suite for --seconds, one episode per character, deterministic actions, and print the paper's Table 1/2 "
+        "layout per database and overall (with the Real Motion reference row), then every metric. "
+        "Suites: " + ", ".join(SUITES) + ". Definitions: docs/metrics.md.\n\n"
+        "Examples:\n"
+        "  racon eval runs/racon/model_last.pt --num-envs 64 --device cpu\n"
+        "  racon eval runs/racon/model_last.pt runs/amp/model_last.pt --db locomotion zombie.npz --suite turns "
+        "--num-envs 4096 --device cuda:0 --out results/",
+        formatter_class=formatter,
+    )
+    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train")
+    p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
+    p.add_argument("--suite", choices=SUITES, default="in-range", help="command suite")
+    p.add_argument("--num-envs", type=_positive_int, default=64, help="characters N per checkpoint")
+    p.add_argument("--device", default="cpu", help="Warp/torch device")
+    p.add_argument("--seconds", type=_positive_float, default=10.0, help="horizon [s] (at most the checkpoint's episode length)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the suite and the environments")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.add_argument("--out", type=Path, help="folder for eval.json and eval.md (written atomically)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_eval)

@@ -1,0 +1,320 @@
+"""Evaluation of checkpoints: seeded command suites, recorded rollouts, every metric, a report.
+
+One evaluation runs each checkpoint with N characters split evenly over the evaluated databases
+(character i uses database ``i % D``), for H = ``seconds`` x 30 control steps (at most the
+checkpoint's episode length), under the one-episode protocol of :mod:`.trajectory`, with the
+commands of one suite (:mod:`.suites`). The databases' real motion gives the *Real Motion*
+reference of FID and MultiModality (:mod:`.embedding`, :mod:`.distances`).
+
+The report is a plain dict (JSON-ready): per checkpoint and per database (and ``overall``) every
+metric; the Real Motion row; timings. :mod:`.table` renders it as the paper's tables.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..character import load_skeleton
+from ..motion.database import MotionDatabase
+from .distances import DistanceConfig, Standardiser, fid, multimodality
+from .embedding import Windows, WindowConfig, database_windows, trajectory_windows
+from .metrics import heading_yaw, trajectory_metrics
+from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
+from .trajectory import CONTROL_FPS, Trajectory
+
+log = logging.getLogger(__name__)
+
+OVERALL = "overall"
+
+
+@dataclass(frozen=True, kw_only=True)
+class EvalConfig:
+    suite: str = "in-range"
+    """Command suite, one of :data:`~.suites.SUITES`."""
+    seconds: float = 10.0
+    """Evaluation horizon [s] (capped by the checkpoint's episode length)."""
+    seed: int = 0
+    """Seed of the command suite and of the environments."""
+    min_speed: float = 0.1
+    """[m/s] below which a commanded or actual velocity has no meaningful direction (heading and
+    facing errors skip such samples)."""
+    windows: WindowConfig = field(default_factory=WindowConfig)
+    distances: DistanceConfig = field(default_factory=DistanceConfig)
+    suites: SuiteConfig = field(default_factory=SuiteConfig)
+
+    def __post_init__(self):
+        if self.suite not in SUITES:
+            raise ValueError(f"EvalConfig.suite must be one of {', '.join(SUITES)}, got {self.suite!r}")
+        if not self.seconds > 0:
+            raise ValueError(f"EvalConfig.seconds must be > 0, got {self.seconds}")
+        if self.min_speed < 0:
+            raise ValueError(f"EvalConfig.min_speed must be >= 0, got {self.min_speed}")
+
+    @property
+    def steps(self) -> int:
+        return max(1, int(round(self.seconds * CONTROL_FPS)))
+
+
+def database_name(source: str) -> str:
+    """The name a database source (registry name or ``.npz`` path) goes by: a path's stem."""
+    return Path(source).stem if str(source).endswith(".npz") else str(source)
+
+
+@dataclass(kw_only=True)
+class DatabaseSet:
+    """The evaluated databases, in order, and how the characters are split over them."""
+
+    sources: tuple[str, ...]
+    """As given: registry names or ``.npz`` paths (passed on to the environment)."""
+    databases: tuple[MotionDatabase, ...]
+
+    def __post_init__(self):
+        if not self.sources or len(self.sources) != len(self.databases):
+            raise ValueError(f"DatabaseSet needs one database per source, got {len(self.sources)} sources and {len(self.databases)} databases")
+        names = self.names
+        if len(set(names)) != len(names):
+            raise ValueError(f"database names must be distinct, got {', '.join(names)}")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(database_name(s) for s in self.sources)
+
+    def env_database(self, num_envs: int) -> np.ndarray:
+        """Database index of each character, int64 (num_envs,): i % D."""
+        if num_envs < len(self.sources):
+            raise ValueError(f"--num-envs ({num_envs}) must be at least the number of databases ({len(self.sources)})")
+        return np.arange(num_envs) % len(self.sources)
+
+    def fractions(self, num_envs: int) -> np.ndarray:
+        """Share of the characters on each database, float64 (D,)."""
+        return np.bincount(self.env_database(num_envs), minlength=len(self.sources)) / num_envs
+
+
+class RealReference:
+    """The real windows of every evaluated database; the Real Motion row; FID and MModality of
+    generated windows against them. Overall figures mix the databases in the proportions of the
+    characters (``fractions``)."""
+
+    def __init__(self, dbset: DatabaseSet, fractions: np.ndarray, config: EvalConfig, device: str | torch.device = "cpu"):
+        self.names = dbset.names
+        self.config = config
+        self.fractions = np.asarray(fractions, dtype=np.float64)
+        self.windows = [database_windows(db, config.windows, device) for db in dbset.databases]
+        for name, w in zip(self.names, self.windows):
+            if w.count < 2:
+                raise ValueError(f"database {name!r} has {w.count} windows of {config.windows.window_frames} frames; FID needs at least 2 (its motions are too short)")
+        self.standardisers = [Standardiser.fit(w.embedding, std_floor=config.distances.std_floor) for w in self.windows]
+        self._all = torch.cat([w.embedding for w in self.windows])
+        self._weights = self._mixture_weights(self.windows)
+        self.mixture = Standardiser.fit(self._all, self._weights, config.distances.std_floor)
+
+    def _mixture_weights(self, windows: Sequence[Windows]) -> torch.Tensor:
+        """Per-window weights so that database d weighs fractions[d] in total."""
+        return torch.cat([torch.full((w.count,), f / max(w.count, 1), dtype=torch.float64, device=w.embedding.device) for w, f in zip(windows, self.fractions)])
+
+    def _overall(self, per_db: dict[str, dict], key: str) -> float:
+        values = np.array([per_db[n][key] for n in self.names], dtype=np.float64)
+        ok = np.isfinite(values) & (self.fractions > 0)
+        return float(np.sum(values[ok] * self.fractions[ok]) / np.sum(self.fractions[ok])) if ok.any() else float("nan")
+
+    def real_motion_row(self) -> dict[str, dict]:
+        """FID between the two halves (blocks A, B) of the real windows and MModality of all
+        real windows, per database and overall."""
+        cfg = self.config.distances
+        out, halves_a, halves_b = {}, [], []
+        for name, w, z in zip(self.names, self.windows, self.standardisers):
+            a, b = w.where(w.group == 0), w.where(w.group == 1)
+            halves_a.append(a), halves_b.append(b)
+            out[name] = {
+                "fid": float(fid(a.embedding, b.embedding, config=cfg)),
+                "mmodality": float(multimodality(w.embedding, w.speed, z, seed=self.config.seed, config=cfg)),
+                "windows": w.count, "split_windows": [a.count, b.count],
+            }  # fmt: skip
+        ea, eb = torch.cat([a.embedding for a in halves_a]), torch.cat([b.embedding for b in halves_b])
+        out[OVERALL] = {
+            "fid": float(fid(ea, eb, generated_weights=self._mixture_weights(halves_a), real_weights=self._mixture_weights(halves_b), config=cfg)),
+            "mmodality": self._overall(out, "mmodality"),
+            "windows": int(sum(w.count for w in self.windows)), "split_windows": [int(ea.shape[0]), int(eb.shape[0])],
+        }  # fmt: skip
+        return out
+
+    def generated(self, windows: Sequence[Windows]) -> dict[str, dict]:
+        """FID against each database's real windows and MModality in its standardised space, for
+        the generated windows of the characters on each database; overall: FID of all of them
+        against the real mixture, MModality weighted by ``fractions``."""
+        cfg = self.config.distances
+        out = {}
+        windows = [Windows(embedding=g.embedding.to(self._all.device), speed=g.speed.to(self._all.device), group=g.group.to(self._all.device)) for g in windows]
+        for name, gen, real, z in zip(self.names, windows, self.windows, self.standardisers):
+            out[name] = {
+                "fid": float(fid(gen.embedding, real.embedding, config=cfg)),
+                "mmodality": float(multimodality(gen.embedding, gen.speed, z, seed=self.config.seed, config=cfg)),
+                "windows": gen.count,
+            }
+        everything = torch.cat([g.embedding for g in windows])
+        out[OVERALL] = {
+            "fid": float(fid(everything, self._all, real_weights=self._weights, config=cfg)),
+            "mmodality": self._overall(out, "mmodality"),
+            "windows": int(everything.shape[0]),
+        }
+        return out
+
+
+def rollout(runner, env_database: torch.Tensor, schedule: CommandSchedule, with_reference: bool = True, progress: Callable[[int], None] | None = None) -> Trajectory:
+    """Run ``schedule`` on ``runner``'s environment with deterministic actions and record it.
+
+    runner: a ``HierarchicalRunner`` from ``from_checkpoint``; env_database (N,) long: each
+    character's database index into ``runner.env.database_names``. Commands are set at every
+    retriever decision (they change only there). Returns the (T, N) trajectory, on the env's
+    device; nothing is read back to the host during the loop.
+    """
+    env = runner.env
+    device = env_database.device
+    n, steps = schedule.num_envs, schedule.num_steps
+    if env.num_envs != n:
+        raise ValueError(f"the schedule is for {n} characters, the environment has {env.num_envs}")
+    if schedule.interval != env.interval:
+        raise ValueError(f"the schedule changes commands every {schedule.interval} steps, the environment decides every {env.interval}")
+    key_ids = torch.as_tensor(load_skeleton().key_body_ids, dtype=torch.long, device=device)
+    env.assign_databases(env_database)
+    direction, speed = schedule.commands(heading_yaw(env.world.root_rot.to(device)))
+    traj = Trajectory.allocate(steps, n, device, with_reference=with_reference)
+    with torch.inference_mode():
+        for t in range(steps):
+            if t % env.interval == 0:
+                env.set_commands(direction[t], speed[t])
+            x = runner.play_step()
+            traj.write(
+                t, command_direction=direction[t], command_speed=speed[t], root_pos=x["root_pos"], root_rot=x["root_rot"],
+                root_lin_vel=x["root_lin_vel"], key_body_pos=x["body_pos"][:, key_ids], dones=x["dones"],
+                terminated=x["terminated"], ref_root_lin_vel=x["ref_root_lin_vel"], database=x["database"],
+            )  # fmt: skip
+            if progress is not None:
+                progress(t)
+    return traj
+
+
+def _env_indices(env, dbset: DatabaseSet) -> list[int]:
+    names = tuple(env.database_names)
+    indices = []
+    for source, name in zip(dbset.sources, dbset.names):
+        for key in (name, source):
+            if key in names:
+                indices.append(names.index(key))
+                break
+        else:
+            raise KeyError(f"database {name!r} is not loaded in the checkpoint's environment ({', '.join(names)})")
+    return indices
+
+
+def _floats(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
+    if not metrics:
+        return {}
+    values = torch.stack([v.to(torch.float64).reshape(()) for v in metrics.values()]).cpu().tolist()  # one read-back
+    return dict(zip(metrics, values))
+
+
+def score(traj: Trajectory, env_database: torch.Tensor, env_index: torch.Tensor, reference: RealReference, config: EvalConfig) -> dict[str, dict]:
+    """Every metric of a recorded trajectory, per database and overall.
+
+    env_database (N,) long: each character's index into the evaluated databases (reference
+    order); env_index (N,) long: the same databases' indices in the environment (to check where
+    the references came from).
+    """
+    out, windows = {}, []
+    for d, name in enumerate(reference.names):
+        rows = env_database == d
+        part = traj.select(rows)
+        out[name] = _floats(trajectory_metrics(part, min_speed=config.min_speed, assigned_database=env_index[rows]))
+        windows.append(trajectory_windows(part, config.windows))
+    out[OVERALL] = _floats(trajectory_metrics(traj, min_speed=config.min_speed, assigned_database=env_index))
+    for name, values in reference.generated(windows).items():
+        out[name].update(values)
+    return out
+
+
+def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealReference, *, num_envs: int, device: str, config: EvalConfig, progress: Callable[[int], None] | None = None) -> dict:
+    """Roll out one checkpoint on the suite and score it (a report entry)."""
+    from ..learning.runner import HierarchicalRunner
+
+    t0 = time.perf_counter()
+    runner = HierarchicalRunner.from_checkpoint(str(path), num_envs=num_envs, device=device, databases=list(dbset.sources), seed=config.seed)
+    env = runner.env
+    build_s = time.perf_counter() - t0
+    steps = min(config.steps, int(env.max_episode_length))
+    if steps < config.steps:
+        log.warning("%s: horizon capped at the checkpoint's episode length, %d steps (%.1f s)", path, steps, steps / CONTROL_FPS)
+    local = dbset.env_database(num_envs)
+    tdev = env.torch_device
+    env_index = torch.as_tensor(_env_indices(env, dbset), dtype=torch.long, device=tdev)[torch.as_tensor(local, device=tdev)]
+    schedule = make_schedule(
+        config.suite, num_steps=steps, speed_pools=[clip_speeds(db) for db in dbset.databases], env_database=local,
+        interval=env.interval, seed=config.seed, config=config.suites,
+    )  # fmt: skip
+    with_reference = bool(runner.config.use_retrieval)
+    t1 = time.perf_counter()
+    traj = rollout(runner, env_index, schedule, with_reference=with_reference, progress=progress)
+    if tdev.type == "cuda":
+        torch.cuda.synchronize(tdev)
+    rollout_s = time.perf_counter() - t1
+    metrics = score(traj, torch.as_tensor(local, device=tdev), env_index, reference, config)
+    return {
+        "checkpoint": str(path),
+        "config": runner.config.name,
+        "iteration": int(getattr(runner, "iteration", 0)),
+        "uses_retrieval": with_reference,
+        "steps": steps,
+        "metrics": metrics,
+        "timing": {"build_s": build_s, "rollout_s": rollout_s, "env_steps_per_s": steps * num_envs / max(rollout_s, 1e-9)},
+    }
+
+
+def unique_labels(entries: Sequence[dict]) -> list[str]:
+    """Row labels: the configuration name, with the checkpoint path where names repeat."""
+    names = [e["config"] for e in entries]
+    return [n if names.count(n) == 1 else f"{n} ({e['checkpoint']})" for n, e in zip(names, entries)]
+
+
+def evaluate(
+    checkpoints: Sequence[str | Path],
+    dbset: DatabaseSet,
+    *,
+    num_envs: int,
+    device: str = "cpu",
+    config: EvalConfig = EvalConfig(),
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Evaluate several checkpoints side by side on the same databases, suite and seed.
+
+    progress(checkpoint_index, step) is called after every control step.
+    """
+    if not checkpoints:
+        raise ValueError("give at least one checkpoint")
+    fractions = dbset.fractions(num_envs)
+    reference = RealReference(dbset, fractions, config, "cpu")
+    entries = []
+    for i, path in enumerate(checkpoints):
+        tick = (lambda t, i=i: progress(i, t)) if progress is not None else None
+        entries.append(evaluate_checkpoint(path, dbset, reference, num_envs=num_envs, device=device, config=config, progress=tick))
+    for entry, label in zip(entries, unique_labels(entries)):
+        entry["label"] = label
+    return {
+        "suite": config.suite,
+        "seconds": config.seconds,
+        "seed": config.seed,
+        "num_envs": num_envs,
+        "device": device,
+        "databases": list(dbset.names),
+        "database_sources": list(dbset.sources),
+        "env_fractions": dict(zip(dbset.names, fractions.tolist())),
+        "config": asdict(config),
+        "real_motion": reference.real_motion_row(),
+        "checkpoints": entries,
+    }

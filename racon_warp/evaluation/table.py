@@ -1,0 +1,102 @@
+"""Render an evaluation report (:func:`~.evaluate.evaluate`) as the paper's tables.
+
+Tables 1 and 2 of the paper have one row per method and the columns MVE, TRate, Len, FID and
+MModality, with a *Real Motion* row (FID, MModality only) and an *Ours (s_retr)* row (MVE of the
+retrieved reference only). We print that table for every evaluated database and overall, and a
+second table with every metric. :func:`paper_tables` is the same content as JSON rows.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .evaluate import OVERALL
+
+PAPER_COLUMNS = (
+    ("mve", "MVE(m/s) ↓", 3),
+    ("trate", "TRate(%) ↓", 2),
+    ("len", "Len(%) ↑", 2),
+    ("fid", "FID ↓", 3),
+    ("mmodality", "MModality", 3),
+)
+"""(key, header, decimals) of the paper's columns."""
+
+ALL_COLUMNS = (
+    ("mve", "MVE (m/s)", 3),
+    ("speed_along", "speed along cmd (m/s)", 3),
+    ("command_speed", "cmd speed (m/s)", 3),
+    ("heading_error_deg", "heading err (deg)", 1),
+    ("facing_error_deg", "facing err (deg)", 1),
+    ("trate", "TRate (%)", 2),
+    ("len", "Len (%)", 2),
+    ("falls_per_minute", "falls/char-min", 2),
+    ("fid", "FID", 3),
+    ("mmodality", "MModality", 3),
+    ("retr_mve", "s_retr MVE (m/s)", 3),
+    ("retr_heading_error_deg", "s_retr heading err (deg)", 1),
+    ("assigned_db_fraction", "ref from assigned db (%)", 1),
+    ("windows", "windows", 0),
+)
+
+
+def _cell(value, decimals: int) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float) and not math.isfinite(value):
+        return "n/a"
+    return f"{value:.{decimals}f}"
+
+
+def _markdown(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def paper_tables(report: dict) -> dict[str, list[dict]]:
+    """Per database (and ``overall``): the rows of the paper's table, {column key: value or None}."""
+    tables = {}
+    keys = [k for k, _, _ in PAPER_COLUMNS]
+    for db in [*report["databases"], OVERALL]:
+        real = report["real_motion"][db]
+        rows = [{"method": "Real Motion", **{k: real.get(k) if k in ("fid", "mmodality") else None for k in keys}}]
+        for entry in report["checkpoints"]:
+            m = entry["metrics"][db]
+            rows.append({"method": entry["label"], **{k: m.get(k) for k in keys}})
+            if entry["uses_retrieval"]:
+                rows.append({"method": f"{entry['label']} (s_retr)", **{k: m.get("retr_mve") if k == "mve" else None for k in keys}})
+        tables[db] = rows
+    return tables
+
+
+def _title(report: dict, db: str) -> str:
+    if db != OVERALL:
+        return f"Database `{db}`"
+    mix = ", ".join(f"{n} {100 * f:.0f} %" for n, f in report["env_fractions"].items())
+    return f"Overall ({mix} of the characters)"
+
+
+def markdown(report: dict) -> str:
+    """The paper-layout table per database and overall, then every metric, as markdown."""
+    out = [
+        f"# racon eval: suite `{report['suite']}`, {report['seconds']:g} s, N = {report['num_envs']}, "
+        f"seed {report['seed']}, device {report['device']}",
+        "",
+    ]
+    for db, rows in paper_tables(report).items():
+        out += [f"## {_title(report, db)}", ""]
+        body = [[r["method"]] + [_cell(r[k], d) for k, _, d in PAPER_COLUMNS] for r in rows]
+        out += [_markdown(["Method"] + [h for _, h, _ in PAPER_COLUMNS], body), ""]
+    out += ["## Every metric", ""]
+    body = []
+    for entry in report["checkpoints"]:
+        for db in [*report["databases"], OVERALL]:
+            m = entry["metrics"][db]
+            body.append([entry["label"], db] + [_cell(m.get(k), d) for k, _, d in ALL_COLUMNS])
+    for db in [*report["databases"], OVERALL]:
+        real = report["real_motion"][db]
+        body.append(["Real Motion", db] + [_cell(real.get(k), d) if k in ("fid", "mmodality", "windows") else "-" for k, _, d in ALL_COLUMNS])
+    out += [_markdown(["Method", "Database"] + [h for _, h, _ in ALL_COLUMNS], body), ""]
+    timing = [f"- {e['label']}: {e['steps']} steps, rollout {e['timing']['rollout_s']:.1f} s ({e['timing']['env_steps_per_s']:.0f} env-steps/s), build {e['timing']['build_s']:.1f} s" for e in report["checkpoints"]]
+    out += ["Timing:", *timing, "", "Definitions: docs/metrics.md."]
+    return "\n".join(out) + "\n"
