@@ -135,11 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
     knn.add_argument("--json", action="store_true", help="print one JSON object")
     knn.set_defaults(func=cmd_bench_knn)
 
+    from .evaluation.cli import add_eval_parser
     from .learning.cli import add_train_parsers
     from .motion.cli import add_db_parser
 
     add_db_parser(sub, _Formatter)
     add_train_parsers(sub, _Formatter)
+    add_eval_parser(sub, _Formatter)
     return parser
 
 

@@ -111,18 +111,26 @@ class RealReference:
             if w.count < 2:
                 raise ValueError(f"database {name!r} has {w.count} windows of {config.windows.window_frames} frames; FID needs at least 2 (its motions are too short)")
         self.standardisers = [Standardiser.fit(w.embedding, std_floor=config.distances.std_floor) for w in self.windows]
-        self._all = torch.cat([w.embedding for w in self.windows])
-        self._weights = self._mixture_weights(self.windows)
-        self.mixture = Standardiser.fit(self._all, self._weights, config.distances.std_floor)
+        self.device = torch.device(device)
 
     def _mixture_weights(self, windows: Sequence[Windows]) -> torch.Tensor:
         """Per-window weights so that database d weighs fractions[d] in total."""
         return torch.cat([torch.full((w.count,), f / max(w.count, 1), dtype=torch.float64, device=w.embedding.device) for w, f in zip(windows, self.fractions)])
 
+    def _mixture_fid(self, a: Sequence[Windows], b: Sequence[Windows]) -> float:
+        """FID of the mixture of sets ``a`` against the mixture of sets ``b`` (one set per
+        database, each weighing its share of the characters), in b's standardised space; NaN
+        when a database that has characters has fewer than 2 windows on either side."""
+        if any(f > 0 and min(x.count, y.count) < 2 for x, y, f in zip(a, b, self.fractions)):
+            return float("nan")
+        ea, eb = torch.cat([x.embedding for x in a]), torch.cat([y.embedding for y in b])
+        return float(fid(ea, eb, generated_weights=self._mixture_weights(a), real_weights=self._mixture_weights(b), config=self.config.distances))
+
     def _overall(self, per_db: dict[str, dict], key: str) -> float:
+        """Mean of a per-database value weighted by the characters' shares; NaN if one is NaN."""
         values = np.array([per_db[n][key] for n in self.names], dtype=np.float64)
-        ok = np.isfinite(values) & (self.fractions > 0)
-        return float(np.sum(values[ok] * self.fractions[ok]) / np.sum(self.fractions[ok])) if ok.any() else float("nan")
+        used = self.fractions > 0
+        return float(np.sum(values[used] * self.fractions[used]) / np.sum(self.fractions[used]))
 
     def real_motion_row(self) -> dict[str, dict]:
         """FID between the two halves (blocks A, B) of the real windows and MModality of all
@@ -137,32 +145,31 @@ class RealReference:
                 "mmodality": float(multimodality(w.embedding, w.speed, z, seed=self.config.seed, config=cfg)),
                 "windows": w.count, "split_windows": [a.count, b.count],
             }  # fmt: skip
-        ea, eb = torch.cat([a.embedding for a in halves_a]), torch.cat([b.embedding for b in halves_b])
         out[OVERALL] = {
-            "fid": float(fid(ea, eb, generated_weights=self._mixture_weights(halves_a), real_weights=self._mixture_weights(halves_b), config=cfg)),
+            "fid": self._mixture_fid(halves_a, halves_b),
             "mmodality": self._overall(out, "mmodality"),
-            "windows": int(sum(w.count for w in self.windows)), "split_windows": [int(ea.shape[0]), int(eb.shape[0])],
-        }  # fmt: skip
+            "windows": int(sum(w.count for w in self.windows)),
+            "split_windows": [int(sum(a.count for a in halves_a)), int(sum(b.count for b in halves_b))],
+        }
         return out
 
     def generated(self, windows: Sequence[Windows]) -> dict[str, dict]:
         """FID against each database's real windows and MModality in its standardised space, for
-        the generated windows of the characters on each database; overall: FID of all of them
-        against the real mixture, MModality weighted by ``fractions``."""
+        the generated windows of the characters on each database (``windows``, one set per
+        database); overall, both mixed in the characters' shares."""
         cfg = self.config.distances
         out = {}
-        windows = [Windows(embedding=g.embedding.to(self._all.device), speed=g.speed.to(self._all.device), group=g.group.to(self._all.device)) for g in windows]
+        windows = [Windows(embedding=g.embedding.to(self.device), speed=g.speed.to(self.device), group=g.group.to(self.device)) for g in windows]
         for name, gen, real, z in zip(self.names, windows, self.windows, self.standardisers):
             out[name] = {
                 "fid": float(fid(gen.embedding, real.embedding, config=cfg)),
                 "mmodality": float(multimodality(gen.embedding, gen.speed, z, seed=self.config.seed, config=cfg)),
                 "windows": gen.count,
             }
-        everything = torch.cat([g.embedding for g in windows])
         out[OVERALL] = {
-            "fid": float(fid(everything, self._all, real_weights=self._weights, config=cfg)),
+            "fid": self._mixture_fid(windows, self.windows),
             "mmodality": self._overall(out, "mmodality"),
-            "windows": int(everything.shape[0]),
+            "windows": int(sum(g.count for g in windows)),
         }
         return out
 
@@ -171,8 +178,9 @@ def rollout(runner, env_database: torch.Tensor, schedule: CommandSchedule, with_
     """Run ``schedule`` on ``runner``'s environment with deterministic actions and record it.
 
     runner: a ``HierarchicalRunner`` from ``from_checkpoint``; env_database (N,) long: each
-    character's database index into ``runner.env.database_names``. Commands are set at every
-    retriever decision (they change only there). Returns the (T, N) trajectory, on the env's
+    character's database index into ``runner.env.database_names``. Every character is reset
+    onto a clip of its database first; commands are set at every retriever decision (they
+    change only there), anchored to each character's heading after that reset. Returns the (T, N) trajectory, on the env's
     device; nothing is read back to the host during the loop.
     """
     env = runner.env
@@ -184,6 +192,7 @@ def rollout(runner, env_database: torch.Tensor, schedule: CommandSchedule, with_
         raise ValueError(f"the schedule changes commands every {schedule.interval} steps, the environment decides every {env.interval}")
     key_ids = torch.as_tensor(load_skeleton().key_body_ids, dtype=torch.long, device=device)
     env.assign_databases(env_database)
+    env.reset(torch.ones(n, dtype=torch.bool, device=env.torch_device))  # start every character on its own database
     direction, speed = schedule.commands(heading_yaw(env.world.root_rot.to(device)))
     traj = Trajectory.allocate(steps, n, device, with_reference=with_reference)
     with torch.inference_mode():
@@ -252,7 +261,7 @@ def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealRef
     if steps < config.steps:
         log.warning("%s: horizon capped at the checkpoint's episode length, %d steps (%.1f s)", path, steps, steps / CONTROL_FPS)
     local = dbset.env_database(num_envs)
-    tdev = env.torch_device
+    tdev = torch.device(env.torch_device)
     env_index = torch.as_tensor(_env_indices(env, dbset), dtype=torch.long, device=tdev)[torch.as_tensor(local, device=tdev)]
     schedule = make_schedule(
         config.suite, num_steps=steps, speed_pools=[clip_speeds(db) for db in dbset.databases], env_database=local,
