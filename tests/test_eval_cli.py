@@ -1,0 +1,99 @@
+"""``racon eval`` in-process: an untrained checkpoint on CPU prints every metric; bad input is one
+``racon: error:`` line, exit 2, and no output file."""
+
+import json
+import math
+
+import pytest
+
+from racon_warp.cli import main
+from racon_warp.evaluation.table import ALL_COLUMNS, PAPER_COLUMNS
+from racon_warp.learning.configs import get_config
+from racon_warp.learning.env import RaconEnv
+from racon_warp.learning.runner import HierarchicalRunner
+from racon_warp.motion import load_motion
+from racon_warp.motion.database import MotionDatabase
+
+from .conftest import motion_file
+
+TASK_METRICS = ("mve", "speed_along", "command_speed", "trate", "len", "falls_per_minute", "retr_mve", "assigned_db_fraction")
+EVERY_METRIC = TASK_METRICS + ("heading_error_deg", "facing_error_deg", "retr_heading_error_deg", "fid", "mmodality", "windows", "episodes", "falls")
+
+
+@pytest.fixture(scope="module")
+def untrained(tmp_path_factory):
+    """Two databases and the checkpoint of an untrained RACon policy."""
+    out = tmp_path_factory.mktemp("eval")
+    dbs = {}
+    for name, files in (("locomotion", ("deepmimic/humanoid3d_walk.txt", "deepmimic/long/humanoid3d_long_walk1.txt")), ("cartwheel", ("deepmimic/humanoid3d_cartwheel.txt",))):
+        db = MotionDatabase.build(name, [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files])
+        db.save(out / f"{name}.npz")
+        dbs[name] = db
+    paths = [str(out / f"{n}.npz") for n in dbs]
+    cfg = get_config("racon").replace(train_databases=tuple(paths))
+    ckpt = HierarchicalRunner(cfg, RaconEnv(cfg, dbs, 2), None).save(out / "untrained.pt", optimizers=False)
+    return str(ckpt), paths
+
+
+def run(capsys, *args):
+    code = main(["eval", *args])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_untrained_checkpoint_on_cpu_prints_every_metric(untrained, capsys, tmp_path):
+    ckpt, dbs = untrained
+    out = tmp_path / "results"
+    code, stdout, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--device", "cpu", "--json", "--out", str(out))
+    assert code == 0, stderr
+    report = json.loads(stdout)
+    assert report["databases"] == ["locomotion", "cartwheel"] and report["num_envs"] == 8
+    (entry,) = report["checkpoints"]
+    assert entry["steps"] == 60 and entry["config"] == "racon"
+    for db in ("locomotion", "cartwheel", "overall"):
+        m = entry["metrics"][db]
+        assert set(EVERY_METRIC) <= set(m), (db, set(EVERY_METRIC) - set(m))
+        for k in TASK_METRICS:
+            assert math.isfinite(m[k]), (db, k, m[k])
+        assert 0 <= m["trate"] <= 100 and 0 < m["len"] <= 100
+        assert m["assigned_db_fraction"] == 100.0  # every reference came from the character's database
+        assert m["episodes"] == (8 if db == "overall" else 4)
+    real = report["real_motion"]
+    assert math.isfinite(real["locomotion"]["fid"]) and math.isfinite(real["overall"]["mmodality"])
+    assert [r["method"] for r in report["tables"]["overall"]] == ["Real Motion", "racon", "racon (s_retr)"]
+    assert sorted(p.name for p in out.iterdir()) == ["eval.json", "eval.md"]
+    assert json.loads((out / "eval.json").read_text())["checkpoints"][0]["metrics"] == entry["metrics"]
+    table = (out / "eval.md").read_text()
+    for _, header, _ in PAPER_COLUMNS + ALL_COLUMNS:
+        assert header in table
+    assert "| Real Motion |" in table and "## Database `cartwheel`" in table
+
+
+def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp_path):
+    ckpt, dbs = untrained
+    not_ckpt = tmp_path / "notes.pt"
+    not_ckpt.write_text("hello")
+    a_file = tmp_path / "taken"
+    a_file.write_text("")
+    out = tmp_path / "out"
+    base = ["--num-envs", "8", "--seconds", "1", "--quiet"]
+    cases = [
+        ([str(tmp_path / "missing.pt"), "--db", *dbs, "--out", str(out)], "checkpoint not found"),
+        ([str(not_ckpt), "--db", *dbs, "--out", str(out)], "not a racon checkpoint"),
+        ([ckpt, "--db", "dragons", "--out", str(out)], "unknown database 'dragons'"),
+        ([ckpt, "--db", str(tmp_path / "nowhere.npz"), "--out", str(out)], "motion database not found"),
+        ([ckpt, "--db", *dbs, "--out", str(a_file)], "exists and is not a folder"),
+        ([ckpt, "--db", *dbs, "--out", str(a_file / "sub")], "cannot write in"),
+        ([ckpt, "--db", *dbs, "--device", "tpu", "--out", str(out)], "unknown device 'tpu'"),
+    ]
+    for args, needle in cases:
+        code, stdout, stderr = run(capsys, *args, *base)
+        lines = [line for line in stderr.splitlines() if line.strip()]
+        assert code == 2, (args, stderr)
+        assert len(lines) == 1 and lines[0].startswith("racon: error:") and needle in lines[0], (needle, stderr)
+        assert stdout == "" and not out.exists()
+    code, _, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "1", "--seconds", "1", "--quiet")
+    assert code == 2 and "--num-envs (1) must be at least the number of databases (2)" in stderr
+    with pytest.raises(SystemExit) as e:
+        main(["eval", ckpt, "--suite", "circles"])
+    assert e.value.code == 2 and "invalid choice: 'circles'" in capsys.readouterr().err
