@@ -97,3 +97,15 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
     with pytest.raises(SystemExit) as e:
         main(["eval", ckpt, "--suite", "circles"])
     assert e.value.code == 2 and "invalid choice: 'circles'" in capsys.readouterr().err
+
+
+def test_two_checkpoints_side_by_side_in_one_table_and_repeatable(untrained, capsys):
+    ckpt, dbs = untrained
+    code, stdout, stderr = run(capsys, ckpt, ckpt, "--db", dbs[0], "--num-envs", "4", "--seconds", "1", "--suite", "turns", "--json", "--quiet")
+    assert code == 0, stderr
+    report = json.loads(stdout)
+    first, second = report["checkpoints"]
+    assert first["label"] != second["label"] and ckpt in first["label"]  # same config name: told apart by path
+    assert first["metrics"] == second["metrics"]  # same seed, same suite: the same numbers
+    methods = [r["method"] for r in report["tables"]["locomotion"]]
+    assert methods == ["Real Motion", first["label"], f"{first['label']} (s_retr)", second["label"], f"{second['label']} (s_retr)"]

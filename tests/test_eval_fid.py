@@ -21,6 +21,7 @@ from racon_warp.evaluation import (
     trajectory_windows,
     window_embedding,
 )
+from racon_warp.evaluation import embedding
 from racon_warp.evaluation.embedding import database_windows, motion_segments
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
@@ -129,7 +130,7 @@ def test_real_halves_are_disjoint_blocks():
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_rollout_windows_stop_at_the_first_episode(device):
+def test_rollout_windows_stop_at_the_first_episode(device, monkeypatch):
     t = 100
     angle, speed = np.zeros((t, 2)), np.ones((t, 2))
     v = np.zeros((t, 2, 3))
@@ -140,6 +141,9 @@ def test_rollout_windows_stop_at_the_first_episode(device):
     assert (w.group == 0).sum() == 5  # starts 0, 5, ..., 20 end by step 50
     assert (w.group == 1).sum() == 15  # starts 0, 5, ..., 70
     assert torch.allclose(w.speed, torch.ones_like(w.speed), atol=1e-4)
+    monkeypatch.setattr(embedding, "WINDOW_CHUNK", 3)  # embedded in batches: the same windows
+    chunked = trajectory_windows(traj, WindowConfig(window_frames=30, stride_frames=5))
+    assert torch.equal(chunked.group, w.group) and torch.allclose(chunked.embedding, w.embedding)
 
 
 def test_multimodality_compares_windows_of_the_same_speed_only():

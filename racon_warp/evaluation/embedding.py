@@ -41,6 +41,8 @@ WINDOW_FEATURE_NAMES: tuple[str, ...] = (
 )
 """Names of the embedding's features, in order (45)."""
 WINDOW_DIM = len(WINDOW_FEATURE_NAMES)
+WINDOW_CHUNK = 16384
+"""Windows embedded per batch (bounds the memory of the gathered frames)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -131,10 +133,15 @@ def trajectory_windows(traj: Trajectory, config: WindowConfig = WindowConfig()) 
     length = first_episode_length(traj.dones)
     valid = starts[:, None] + w <= length[None, :]  # (K, N)
     k, env = valid.nonzero(as_tuple=True)
-    frames = starts[k][:, None] + torch.arange(w, device=device)  # (B, W)
-    cols = env[:, None]
-    embedding, speed = window_embedding(traj.root_pos[frames, cols], traj.root_rot[frames, cols], traj.key_body_pos[frames, cols], traj.fps)
-    return Windows(embedding=embedding, speed=speed, group=env)
+    embeddings, speeds = [], []
+    for lo in range(0, len(k), WINDOW_CHUNK):  # bounded memory for thousands of characters
+        frames = starts[k[lo : lo + WINDOW_CHUNK]][:, None] + torch.arange(w, device=device)  # (B, W)
+        cols = env[lo : lo + WINDOW_CHUNK, None]
+        e, v = window_embedding(traj.root_pos[frames, cols], traj.root_rot[frames, cols], traj.key_body_pos[frames, cols], traj.fps)
+        embeddings.append(e), speeds.append(v)
+    if not embeddings:
+        return _empty(device)
+    return Windows(embedding=torch.cat(embeddings), speed=torch.cat(speeds), group=env)
 
 
 def motion_windows(

@@ -286,9 +286,11 @@ def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealRef
 
 
 def unique_labels(entries: Sequence[dict]) -> list[str]:
-    """Row labels: the configuration name, with the checkpoint path where names repeat."""
+    """Row labels: the configuration name; with the checkpoint path where names repeat; with
+    ``#k`` (k-th occurrence) where the same checkpoint is given twice."""
     names = [e["config"] for e in entries]
-    return [n if names.count(n) == 1 else f"{n} ({e['checkpoint']})" for n, e in zip(names, entries)]
+    labels = [n if names.count(n) == 1 else f"{n} ({e['checkpoint']})" for n, e in zip(names, entries)]
+    return [f"{x} #{labels[:i].count(x) + 1}" if labels.count(x) > 1 else x for i, x in enumerate(labels)]
 
 
 def evaluate(
