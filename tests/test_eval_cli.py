@@ -46,7 +46,7 @@ def test_untrained_checkpoint_on_cpu_prints_every_metric(untrained, capsys, tmp_
     out = tmp_path / "results"
     code, stdout, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--device", "cpu", "--json", "--out", str(out))
     assert code == 0, stderr
-    report = json.loads(stdout)
+    report = json.loads(stdout, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))  # undefined metrics are null
     assert report["databases"] == ["locomotion", "cartwheel"] and report["num_envs"] == 8
     (entry,) = report["checkpoints"]
     assert entry["steps"] == 60 and entry["config"] == "racon"

@@ -39,6 +39,18 @@ ALL_COLUMNS = (
 )
 
 
+def json_ready(value):
+    """A copy of a report with every non-finite float (an undefined metric) as None, so that
+    ``json.dumps(..., allow_nan=False)`` writes strict JSON (null, not NaN)."""
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def _cell(value, decimals: int) -> str:
     if value is None:
         return "-"
