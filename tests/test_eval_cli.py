@@ -109,3 +109,35 @@ def test_two_checkpoints_side_by_side_in_one_table_and_repeatable(untrained, cap
     assert first["metrics"] == second["metrics"]  # same seed, same suite: the same numbers
     methods = [r["method"] for r in report["tables"]["locomotion"]]
     assert methods == ["Real Motion", first["label"], f"{first['label']} (s_retr)", second["label"], f"{second['label']} (s_retr)"]
+
+
+def test_reports_are_written_together_or_not_at_all(tmp_path, monkeypatch):
+    import os
+
+    from racon_warp.evaluation.cli import write_reports
+
+    out = tmp_path / "r"
+    paths = write_reports(out, {"eval.json": "{}\n", "eval.md": "# t\n"})
+    assert sorted(p.name for p in out.iterdir()) == ["eval.json", "eval.md"] and paths[0].read_text() == "{}\n"
+    assert oct(paths[0].stat().st_mode & 0o777) == oct(0o666 & ~_umask())
+    real_replace, calls = os.replace, []
+
+    def failing_replace(a, b):
+        calls.append(b)
+        if len(calls) == 2:
+            raise OSError("disk full")
+        real_replace(a, b)
+
+    monkeypatch.setattr(os, "replace", failing_replace)
+    fresh = tmp_path / "fresh"
+    with pytest.raises(OSError, match="disk full"):
+        write_reports(fresh, {"eval.json": "{}\n", "eval.md": "# t\n"})
+    assert list(fresh.iterdir()) == []  # neither the first report nor any temporary file
+
+
+def _umask():
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

@@ -38,18 +38,22 @@ def check_writable_dir(out: Path) -> None:
 def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
     """Write every file or none: all to temporary files first, then rename them into place."""
     out.mkdir(parents=True, exist_ok=True)
-    staged = []
+    umask = os.umask(0)
+    os.umask(umask)
+    staged, placed = [], []
     try:
         for name, text in texts.items():
             fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{name}.", suffix=".tmp")
             staged.append((Path(tmp), out / name))
             with os.fdopen(fd, "w") as f:
                 f.write(text)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 -> what a plain open() would give
         for tmp, final in staged:
             os.replace(tmp, final)
+            placed.append(final)
     except BaseException:
-        for tmp, _ in staged:
-            tmp.unlink(missing_ok=True)
+        for path in [tmp for tmp, _ in staged] + placed:  # a half-written report is worse than none
+            path.unlink(missing_ok=True)
         raise
     return [final for _, final in staged]
 
