@@ -30,7 +30,8 @@ import torch
 from ..character import KEY_BODIES, load_skeleton
 from ..motion.database import MotionDatabase
 from ..motion.features import heading_inverse
-from .trajectory import CONTROL_FPS, Trajectory, first_episode_length
+from ..sim.commands import CONTROL_HZ
+from .trajectory import Trajectory, first_episode_length
 
 _DYNAMIC = ("root_vel_fwd", "root_vel_lat", "root_vel_up", "yaw_rate")
 _POSE = ("root_height",) + tuple(f"{b}_{c}" for b in KEY_BODIES for c in "xyz")
@@ -70,7 +71,7 @@ class WindowConfig:
             raise ValueError(f"WindowConfig.split_block_s must be > 0, got {self.split_block_s}")
 
 
-def window_embedding(root_pos: torch.Tensor, root_rot: torch.Tensor, key_body_pos: torch.Tensor, fps: float = CONTROL_FPS) -> tuple[torch.Tensor, torch.Tensor]:
+def window_embedding(root_pos: torch.Tensor, root_rot: torch.Tensor, key_body_pos: torch.Tensor, fps: float = CONTROL_HZ) -> tuple[torch.Tensor, torch.Tensor]:
     """Embeddings of B windows of W frames.
 
     root_pos (B, W, 3) [m] world; root_rot (B, W, 4) xyzw; key_body_pos (B, W, 5, 3) [m] world;
@@ -150,7 +151,7 @@ def motion_windows(
     key_body_pos: np.ndarray,
     segments: np.ndarray,
     config: WindowConfig = WindowConfig(),
-    fps: float = CONTROL_FPS,
+    fps: float = CONTROL_HZ,
     device: str | torch.device = "cpu",
 ) -> Windows:
     """Windows of motion-capture frames (every ``config.real_stride_frames``), never crossing a

@@ -23,11 +23,12 @@ import torch
 
 from ..character import load_skeleton
 from ..motion.database import MotionDatabase
+from ..sim.commands import CONTROL_HZ
 from .distances import DistanceConfig, Standardiser, fid, multimodality
 from .embedding import Windows, WindowConfig, database_windows, trajectory_windows
 from .metrics import heading_yaw, trajectory_metrics
 from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
-from .trajectory import CONTROL_FPS, Trajectory
+from .trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +60,7 @@ class EvalConfig:
 
     @property
     def steps(self) -> int:
-        return max(1, int(round(self.seconds * CONTROL_FPS)))
+        return max(1, int(round(self.seconds * CONTROL_HZ)))
 
 
 def database_name(source: str) -> str:
@@ -259,7 +260,7 @@ def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealRef
     build_s = time.perf_counter() - t0
     steps = min(config.steps, int(env.max_episode_length))
     if steps < config.steps:
-        log.warning("%s: horizon capped at the checkpoint's episode length, %d steps (%.1f s)", path, steps, steps / CONTROL_FPS)
+        log.warning("%s: horizon capped at the checkpoint's episode length, %d steps (%.1f s)", path, steps, steps / CONTROL_HZ)
     local = dbset.env_database(num_envs)
     tdev = torch.device(env.torch_device)
     env_index = torch.as_tensor(_env_indices(env, dbset), dtype=torch.long, device=tdev)[torch.as_tensor(local, device=tdev)]

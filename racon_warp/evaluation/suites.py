@@ -33,7 +33,7 @@ import torch
 
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_NAMES
-from .trajectory import CONTROL_FPS
+from ..sim.commands import CONTROL_HZ
 
 SUITES = ("in-range", "turns", "speed-changes", "paper")
 
@@ -127,7 +127,7 @@ def make_schedule(
     interval: int,
     seed: int = 0,
     config: SuiteConfig = SuiteConfig(),
-    fps: float = CONTROL_FPS,
+    fps: float = CONTROL_HZ,
 ) -> CommandSchedule:
     """The commands of ``suite`` for ``len(env_database)`` characters over ``num_steps`` steps.
 

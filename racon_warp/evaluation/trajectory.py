@@ -17,8 +17,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-CONTROL_FPS = 30.0
-"""Control (and recording) rate [Hz]."""
+from ..sim.commands import CONTROL_HZ
 
 
 @dataclass(kw_only=True)
@@ -46,7 +45,7 @@ class Trajectory:
     for policies without retrieval (AMP)."""
     database: torch.Tensor | None = None
     """Database index the reference came from, long (T, N); None when not recorded."""
-    fps: float = CONTROL_FPS
+    fps: float = CONTROL_HZ
     """Recording rate [Hz]."""
 
     def __post_init__(self):
@@ -84,7 +83,7 @@ class Trajectory:
         return Trajectory(**kwargs)
 
     @classmethod
-    def allocate(cls, num_steps: int, num_envs: int, device, with_reference: bool = True, fps: float = CONTROL_FPS) -> Trajectory:
+    def allocate(cls, num_steps: int, num_envs: int, device, with_reference: bool = True, fps: float = CONTROL_HZ) -> Trajectory:
         """Zeroed buffers to be filled step by step (see :meth:`write`)."""
         z = lambda *shape, dtype=torch.float32: torch.zeros(num_steps, num_envs, *shape, dtype=dtype, device=device)  # noqa: E731
         return cls(
