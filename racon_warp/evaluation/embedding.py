@@ -29,7 +29,7 @@ import torch
 
 from ..character import KEY_BODIES, load_skeleton
 from ..motion.database import MotionDatabase
-from ..motion.features import heading_inverse
+from ..quat_torch import rotate_xy, yaw
 from ..sim.commands import CONTROL_HZ
 from .trajectory import Trajectory, first_episode_length
 
@@ -84,15 +84,15 @@ def window_embedding(root_pos: torch.Tensor, root_rot: torch.Tensor, key_body_po
     if tuple(root_rot.shape) != (b, w, 4) or tuple(key_body_pos.shape) != (b, w, len(KEY_BODIES), 3):
         raise ValueError(f"root_rot must be {(b, w, 4)} and key_body_pos {(b, w, len(KEY_BODIES), 3)}, got {tuple(root_rot.shape)} and {tuple(key_body_pos.shape)}")
     root_pos, key_body_pos = root_pos.float(), key_body_pos.float()
-    c, s = heading_inverse(root_rot.float())  # rotation by minus the heading, per frame (B, W)
+    heading = yaw(root_rot.float())  # (B, W) [rad]
 
-    def to_heading(v: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        return torch.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]], dim=-1)
+    def to_heading(v: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+        """Vectors (..., 3) in the heading frame: their x, y rotated by minus the heading."""
+        return torch.cat([rotate_xy(v[..., :2], -angle), v[..., 2:]], dim=-1)
 
-    yaw = torch.atan2(-s, c)
-    vel = to_heading(torch.diff(root_pos, dim=1) * fps, c[:, :-1], s[:, :-1])  # (B, W-1, 3)
-    yaw_rate = (torch.remainder(torch.diff(yaw, dim=1) + math.pi, 2 * math.pi) - math.pi) * fps
-    rel = to_heading(key_body_pos - root_pos[:, :, None], c[..., None], s[..., None])  # (B, W, 5, 3)
+    vel = to_heading(torch.diff(root_pos, dim=1) * fps, heading[:, :-1])  # (B, W-1, 3)
+    yaw_rate = (torch.remainder(torch.diff(heading, dim=1) + math.pi, 2 * math.pi) - math.pi) * fps
+    rel = to_heading(key_body_pos - root_pos[:, :, None], heading[..., None])  # (B, W, 5, 3)
     rel_speed = torch.linalg.vector_norm(torch.diff(rel, dim=1), dim=-1) * fps  # (B, W-1, 5)
     dynamic = torch.cat([vel, yaw_rate[..., None]], dim=-1)
     pose = torch.cat([root_pos[..., 2:3], rel.reshape(b, w, -1)], dim=-1)

@@ -23,10 +23,11 @@ import torch
 
 from ..character import load_skeleton
 from ..motion.database import MotionDatabase
+from ..quat_torch import yaw
 from ..sim.commands import CONTROL_HZ
 from .distances import DistanceConfig, Standardiser, fid, multimodality
 from .embedding import Windows, WindowConfig, database_windows, trajectory_windows
-from .metrics import heading_yaw, trajectory_metrics
+from .metrics import trajectory_metrics
 from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
 from .trajectory import Trajectory
 
@@ -194,7 +195,7 @@ def rollout(runner, env_database: torch.Tensor, schedule: CommandSchedule, with_
     key_ids = torch.as_tensor(load_skeleton().key_body_ids, dtype=torch.long, device=device)
     env.assign_databases(env_database)
     env.reset(torch.ones(n, dtype=torch.bool, device=env.torch_device))  # start every character on its own database
-    direction, speed = schedule.commands(heading_yaw(env.world.root_rot.to(device)))
+    direction, speed = schedule.commands(yaw(env.world.root_rot.to(device)))
     traj = Trajectory.allocate(steps, n, device, with_reference=with_reference)
     with torch.inference_mode():
         for t in range(steps):

@@ -12,19 +12,13 @@ import math
 
 import torch
 
-from ..motion.features import heading_inverse
+from .. import quat_torch
 from .trajectory import Trajectory, first_episode_fell, first_episode_length, first_episode_mask
 
 
 def _masked_mean(value: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     mask = mask.to(torch.float64)
     return (value.to(torch.float64) * mask).sum() / mask.sum()  # 0/0 = NaN when nothing qualifies
-
-
-def heading_yaw(root_rot: torch.Tensor) -> torch.Tensor:
-    """Heading [rad] of the pelvis: yaw of its rotated +x axis, for quaternions (..., 4) xyzw."""
-    c, minus_s = heading_inverse(root_rot)  # the project's one heading definition
-    return torch.atan2(-minus_s, c)
 
 
 def velocity_errors(
@@ -64,7 +58,7 @@ def facing_error_deg(command_direction: torch.Tensor, command_speed: torch.Tenso
     command_direction (T, N, 2) unit world; command_speed (T, N) [m/s]; root_rot (T, N, 4) xyzw.
     Large by design for motions that travel sideways (cartwheels); read it with the database.
     """
-    yaw = heading_yaw(root_rot.to(torch.float64))
+    yaw = quat_torch.yaw(root_rot.to(torch.float64))
     target = torch.atan2(command_direction[..., 1].to(torch.float64), command_direction[..., 0].to(torch.float64))
     diff = torch.remainder(target - yaw + math.pi, 2 * math.pi) - math.pi
     return _masked_mean(torch.rad2deg(diff.abs()), mask & (command_speed >= min_speed))
