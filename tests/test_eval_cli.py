@@ -53,6 +53,7 @@ def test_untrained_checkpoint_on_cpu_prints_every_metric(untrained, capsys, tmp_
     for db in ("locomotion", "cartwheel", "overall"):
         m = entry["metrics"][db]
         assert set(EVERY_METRIC) <= set(m), (db, set(EVERY_METRIC) - set(m))
+        assert set(m) <= set(report["units"]), set(m) - set(report["units"])  # every metric says its unit
         for k in TASK_METRICS:
             assert math.isfinite(m[k]), (db, k, m[k])
         assert 0 <= m["trate"] <= 100 and 0 < m["len"] <= 100

@@ -73,7 +73,7 @@ def cmd_eval(args) -> int:
     from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
     from .evaluate import DatabaseSet, EvalConfig, evaluate
-    from .table import json_ready, markdown, paper_tables
+    from .table import UNITS, json_ready, markdown, paper_tables
 
     # Everything checkable is checked before any simulation starts.
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
@@ -91,6 +91,7 @@ def cmd_eval(args) -> int:
     report = evaluate(args.checkpoints, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
     bar.close()
     report["tables"] = paper_tables(report)
+    report["units"] = UNITS
     text = json.dumps(json_ready(report), indent=1, allow_nan=False)  # undefined metrics are null
     table = markdown(report)
     if args.out is not None:

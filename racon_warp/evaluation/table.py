@@ -39,6 +39,15 @@ ALL_COLUMNS = (
 )
 
 
+UNITS = {
+    "mve": "m/s", "speed_along": "m/s", "command_speed": "m/s", "heading_error_deg": "deg", "facing_error_deg": "deg",
+    "trate": "%", "len": "%", "falls_per_minute": "1/min", "fid": "", "mmodality": "", "retr_mve": "m/s",
+    "retr_speed_along": "m/s", "retr_heading_error_deg": "deg", "assigned_db_fraction": "%", "windows": "count",
+    "episodes": "count", "falls": "count",
+}  # fmt: skip
+"""Unit of every metric key of a report (docs/metrics.md defines each)."""
+
+
 def json_ready(value):
     """A copy of a report with every non-finite float (an undefined metric) as None, so that
     ``json.dumps(..., allow_nan=False)`` writes strict JSON (null, not NaN)."""
