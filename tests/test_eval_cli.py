@@ -142,3 +142,32 @@ def _umask():
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def test_rollout_drives_the_environment_with_the_suite(untrained):
+    import numpy as np
+    import torch
+
+    from racon_warp import quat_torch
+    from racon_warp.evaluation import clip_speeds, make_schedule, rollout
+    from racon_warp.learning.runner import HierarchicalRunner
+
+    ckpt, dbs = untrained
+    runner = HierarchicalRunner.from_checkpoint(ckpt, num_envs=4, device="cpu", databases=dbs, seed=0)
+    env = runner.env
+    assigned = torch.tensor([1, 0, 1, 0])
+    pools = [clip_speeds(db) for db in env.databases.values()]
+    schedule = make_schedule("turns", num_steps=2 * env.interval, speed_pools=pools, env_database=assigned.numpy(), interval=env.interval, seed=3)
+    traj = rollout(runner, assigned, schedule)
+    assert traj.num_steps == 2 * env.interval and traj.num_envs == 4
+    # the environment holds the suite's last command; the recording is the command it held
+    torch.testing.assert_close(env.commands.direction, traj.command_direction[-1])
+    torch.testing.assert_close(env.commands.speed, traj.command_speed[-1])
+    # directions are anchored to each character's heading after its reset: the first is straight
+    # ahead (the heading one step later, after 1/30 s of motion, is within a few degrees)
+    heading = quat_torch.yaw(traj.root_rot[0])
+    command = torch.atan2(traj.command_direction[0, :, 1], traj.command_direction[0, :, 0])
+    assert (torch.remainder(command - heading + torch.pi, 2 * torch.pi) - torch.pi).abs().max() < 0.25
+    alive = ~traj.dones.cumsum(0).bool()
+    assert (traj.database[alive] == assigned.expand_as(traj.database)[alive]).all()  # every reference from its database
+    assert np.isfinite(traj.root_pos.numpy()).all() and (traj.root_pos[0, :, 2] > 0.3).all()
