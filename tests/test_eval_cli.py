@@ -44,9 +44,11 @@ def run(capsys, *args):
 def test_untrained_checkpoint_on_cpu_prints_every_metric(untrained, capsys, tmp_path):
     ckpt, dbs = untrained
     out = tmp_path / "results"
-    code, stdout, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--device", "cpu", "--json", "--out", str(out))
+    code, stdout, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--device", "cpu", "--out", str(out))
     assert code == 0, stderr
-    report = json.loads(stdout, parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))  # undefined metrics are null
+    assert sorted(p.name for p in out.iterdir()) == ["eval.json", "eval.md"]
+    assert stdout == (out / "eval.md").read_text()  # the tables printed are the tables written
+    report = json.loads((out / "eval.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))  # undefined metrics are null
     assert report["databases"] == ["locomotion", "cartwheel"] and report["num_envs"] == 8
     (entry,) = report["checkpoints"]
     assert entry["steps"] == 60 and entry["config"] == "racon"
@@ -62,9 +64,7 @@ def test_untrained_checkpoint_on_cpu_prints_every_metric(untrained, capsys, tmp_
     real = report["real_motion"]
     assert math.isfinite(real["locomotion"]["fid"]) and math.isfinite(real["overall"]["mmodality"])
     assert [r["method"] for r in report["tables"]["overall"]] == ["Real Motion", "racon", "racon (s_retr)"]
-    assert sorted(p.name for p in out.iterdir()) == ["eval.json", "eval.md"]
-    assert json.loads((out / "eval.json").read_text())["checkpoints"][0]["metrics"] == entry["metrics"]
-    table = (out / "eval.md").read_text()
+    table = stdout
     for _, header, _ in PAPER_COLUMNS + ALL_COLUMNS:
         assert header in table
     assert "| Real Motion |" in table and "## Database `cartwheel`" in table
