@@ -11,9 +11,6 @@ from pathlib import Path
 
 from ..cli import _positive_int
 
-REPORT_FILES = ("eval.json", "eval.md")
-
-
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -58,14 +55,6 @@ def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
     return [final for _, final in staged]
 
 
-def _database_sources(args) -> list[str]:
-    from ..learning.runner import load_checkpoint
-
-    if args.db:
-        return list(args.db)
-    return list(load_checkpoint(args.checkpoints[0])["config"]["train_databases"])
-
-
 def cmd_eval(args) -> int:
     from tqdm import tqdm
 
@@ -77,12 +66,11 @@ def cmd_eval(args) -> int:
 
     # Everything checkable is checked before any simulation starts.
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
-    for path in args.checkpoints:
-        load_checkpoint(path)
+    trained_on = [load_checkpoint(path)["config"]["train_databases"] for path in args.checkpoints]
     if args.out is not None:
         check_writable_dir(args.out)
     resolve_device(args.device)
-    sources = _database_sources(args)
+    sources = list(args.db) if args.db else list(trained_on[0])
     dbset = DatabaseSet(sources=tuple(sources), databases=tuple(resolve_database(s) for s in sources))
     dbset.env_database(args.num_envs)
 

@@ -256,7 +256,11 @@ def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealRef
     from ..learning.runner import HierarchicalRunner
 
     t0 = time.perf_counter()
-    runner = HierarchicalRunner.from_checkpoint(str(path), num_envs=num_envs, device=device, databases=list(dbset.sources), seed=config.seed)
+    try:
+        runner = HierarchicalRunner.from_checkpoint(str(path), num_envs=num_envs, device=device, databases=list(dbset.sources), seed=config.seed)
+    except RuntimeError as e:  # torch's load_state_dict: networks of another shape than this version builds
+        detail = " ".join(line.strip() for line in str(e).splitlines()[:2])
+        raise ValueError(f"{path}: does not match this version of racon_warp ({detail})") from None
     env = runner.env
     build_s = time.perf_counter() - t0
     steps = min(config.steps, int(env.max_episode_length))
