@@ -183,3 +183,28 @@ def test_rollout_drives_the_environment_with_the_suite(untrained):
     alive = ~traj.dones.cumsum(0).bool()
     assert (traj.database[alive] == assigned.expand_as(traj.database)[alive]).all()  # every reference from its database
     assert np.isfinite(traj.root_pos.numpy()).all() and (traj.root_pos[0, :, 2] > 0.3).all()
+
+
+def test_stopping_once_every_episode_ended_changes_no_metric(untrained):
+    import torch
+
+    from racon_warp.evaluation import clip_speeds, make_schedule, rollout, trajectory_metrics, trajectory_windows
+    from racon_warp.learning.runner import HierarchicalRunner
+
+    ckpt, dbs = untrained
+    results = []
+    for stop in (True, False):
+        runner = HierarchicalRunner.from_checkpoint(ckpt, num_envs=4, device="cpu", databases=dbs, seed=0)
+        env = runner.env
+        env.max_episode_length = 20  # every first episode is over by step 20 (a fall or a time-out)
+        schedule = make_schedule("in-range", num_steps=4 * env.interval, speed_pools=[clip_speeds(db) for db in env.databases.values()],
+                                 env_database=[0, 1, 0, 1], interval=env.interval)  # fmt: skip
+        steps = []
+        traj = rollout(runner, torch.tensor([0, 1, 0, 1]), schedule, progress=steps.append, stop_when_all_ended=stop)
+        results.append((len(steps), trajectory_metrics(traj), trajectory_windows(traj).embedding))
+    (ran_short, short, short_windows), (ran_full, full, full_windows) = results
+    assert ran_short == 2 * 14 and ran_full == 4 * 14  # stopped at the first decision after step 20
+    assert short.keys() == full.keys()
+    for k in short:
+        torch.testing.assert_close(short[k], full[k], equal_nan=True, msg=k)
+    torch.testing.assert_close(short_windows, full_windows)

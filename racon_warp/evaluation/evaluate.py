@@ -176,14 +176,24 @@ class RealReference:
         return out
 
 
-def rollout(runner, env_database: torch.Tensor, schedule: CommandSchedule, with_reference: bool = True, progress: Callable[[int], None] | None = None) -> Trajectory:
+def rollout(
+    runner,
+    env_database: torch.Tensor,
+    schedule: CommandSchedule,
+    with_reference: bool = True,
+    progress: Callable[[int], None] | None = None,
+    stop_when_all_ended: bool = True,
+) -> Trajectory:
     """Run ``schedule`` on ``runner``'s environment with deterministic actions and record it.
 
     runner: a ``HierarchicalRunner`` from ``from_checkpoint``; env_database (N,) long: each
     character's database index into ``runner.env.database_names``. Every character is reset
     onto a clip of its database first; commands are set at every retriever decision (they
-    change only there), anchored to each character's heading after that reset. Returns the (T, N) trajectory, on the env's
-    device; nothing is read back to the host during the loop.
+    change only there), anchored to each character's heading after that reset. Returns the
+    (T, N) trajectory on the env's device. With ``stop_when_all_ended``, the loop stops at the
+    first decision at which every character's first episode is over (the one read-back per
+    decision); the remaining rows stay zero, which no metric reads (they follow every
+    character's first ``done``).
     """
     env = runner.env
     device = env_database.device
@@ -197,9 +207,12 @@ def rollout(runner, env_database: torch.Tensor, schedule: CommandSchedule, with_
     env.reset(torch.ones(n, dtype=torch.bool, device=env.torch_device))  # start every character on its own database
     direction, speed = schedule.commands(yaw(env.world.root_rot.to(device)))
     traj = Trajectory.allocate(steps, n, device, with_reference=with_reference)
+    ended = torch.zeros(n, dtype=torch.bool, device=device)
     with torch.inference_mode():
         for t in range(steps):
             if t % env.interval == 0:
+                if stop_when_all_ended and t > 0 and bool(ended.all()):
+                    break
                 env.set_commands(direction[t], speed[t])
             x = runner.play_step()
             traj.write(
@@ -207,6 +220,7 @@ def rollout(runner, env_database: torch.Tensor, schedule: CommandSchedule, with_
                 root_lin_vel=x["root_lin_vel"], key_body_pos=x["body_pos"][:, key_ids], dones=x["dones"],
                 terminated=x["terminated"], ref_root_lin_vel=x["ref_root_lin_vel"], database=x["database"],
             )  # fmt: skip
+            ended |= x["dones"]
             if progress is not None:
                 progress(t)
     return traj
