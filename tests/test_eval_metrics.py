@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from racon_warp.evaluation import Trajectory, episode_metrics, first_episode_length, trajectory_metrics, velocity_errors
+from racon_warp.evaluation import Trajectory, episode_metrics, first_episode_length, steps_since_command_change, trajectory_metrics, velocity_errors
 from racon_warp.quat import from_yaw
 
 from .conftest import DEVICES
@@ -130,3 +130,15 @@ def test_trajectory_rejects_wrong_shapes():
         Trajectory(**{**traj.__dict__, "root_lin_vel": traj.root_lin_vel[:, :, :2]})
     with pytest.raises(TypeError, match="must be bool tensors"):
         Trajectory(**{**traj.__dict__, "dones": traj.dones.float()})
+
+
+def test_settled_mve_leaves_out_the_response_to_a_command_change():
+    angle, speed = turning_commands()  # a 90 deg turn at step 40
+    lagged = angle.copy()
+    lagged[40:50] = angle[39]  # the character keeps its old direction for 10 steps
+    traj = make_trajectory(angle, speed, at_command(lagged, speed))
+    since = steps_since_command_change(traj.command_direction, traj.command_speed)
+    assert since[[0, 39, 40, 45, 99], 0].tolist() == [0, 39, 0, 5, 59]
+    m = trajectory_metrics(traj, settle_steps=30)
+    assert float(m["mve"]) == pytest.approx(10 / 100 * math.sqrt(2) * 1.0, rel=1e-5)  # 10 of 100 steps at sqrt(2) x speed
+    assert float(m["mve_settled"]) == pytest.approx(0.0, abs=1e-6)

@@ -47,6 +47,8 @@ class EvalConfig:
     min_speed: float = 0.1
     """[m/s] below which a commanded or actual velocity has no meaningful direction (heading and
     facing errors skip such samples)."""
+    settle_s: float = 1.0
+    """``mve_settled`` skips the samples less than this long [s] after a command change."""
     windows: WindowConfig = field(default_factory=WindowConfig)
     distances: DistanceConfig = field(default_factory=DistanceConfig)
     suites: SuiteConfig = field(default_factory=SuiteConfig)
@@ -58,6 +60,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.seconds must be > 0, got {self.seconds}")
         if self.min_speed < 0:
             raise ValueError(f"EvalConfig.min_speed must be >= 0, got {self.min_speed}")
+        if self.settle_s < 0:
+            raise ValueError(f"EvalConfig.settle_s must be >= 0, got {self.settle_s}")
 
     @property
     def steps(self) -> int:
@@ -254,12 +258,13 @@ def score(traj: Trajectory, env_database: torch.Tensor, env_index: torch.Tensor,
     the references came from).
     """
     out, windows = {}, []
+    settle = int(round(config.settle_s * traj.fps))
     for d, name in enumerate(reference.names):
         rows = env_database == d
         part = traj.select(rows)
-        out[name] = _floats(trajectory_metrics(part, min_speed=config.min_speed, assigned_database=env_index[rows]))
+        out[name] = _floats(trajectory_metrics(part, min_speed=config.min_speed, settle_steps=settle, assigned_database=env_index[rows]))
         windows.append(trajectory_windows(part, config.windows))
-    out[OVERALL] = _floats(trajectory_metrics(traj, min_speed=config.min_speed, assigned_database=env_index))
+    out[OVERALL] = _floats(trajectory_metrics(traj, min_speed=config.min_speed, settle_steps=settle, assigned_database=env_index))
     for name, values in reference.generated(windows).items():
         out[name].update(values)
     return out

@@ -64,6 +64,17 @@ def facing_error_deg(command_direction: torch.Tensor, command_speed: torch.Tenso
     return _masked_mean(torch.rad2deg(diff.abs()), mask & (command_speed >= min_speed))
 
 
+def steps_since_command_change(command_direction: torch.Tensor, command_speed: torch.Tensor) -> torch.Tensor:
+    """Control steps since each character's command last changed, long (T, N); 0 at a change
+    and at t = 0. command_direction (T, N, 2), command_speed (T, N)."""
+    t = command_speed.shape[0]
+    changed = torch.ones_like(command_speed, dtype=torch.bool)
+    changed[1:] = (command_direction[1:] != command_direction[:-1]).any(-1) | (command_speed[1:] != command_speed[:-1])
+    step = torch.arange(t, device=command_speed.device)[:, None].expand_as(changed)
+    last_change = torch.cummax(torch.where(changed, step, torch.zeros_like(step)), dim=0).values
+    return step - last_change
+
+
 def episode_metrics(dones: torch.Tensor, terminated: torch.Tensor, *, fps: float) -> dict[str, torch.Tensor]:
     """Falls and episode lengths under the one-episode protocol; dones, terminated bool (T, N).
 
@@ -86,10 +97,14 @@ def episode_metrics(dones: torch.Tensor, terminated: torch.Tensor, *, fps: float
     }
 
 
-def trajectory_metrics(traj: Trajectory, *, min_speed: float = 0.1, assigned_database: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+def trajectory_metrics(
+    traj: Trajectory, *, min_speed: float = 0.1, settle_steps: int = 30, assigned_database: torch.Tensor | None = None
+) -> dict[str, torch.Tensor]:
     """Every task and robustness metric of a trajectory under the one-episode protocol.
 
-    Keys: ``mve``, ``speed_along``, ``heading_error_deg``, ``facing_error_deg``, ``command_speed``
+    Keys: ``mve``, ``mve_settled`` (MVE over the samples at least ``settle_steps`` after the
+    last command change: tracking without the response latency), ``speed_along``,
+    ``heading_error_deg``, ``facing_error_deg``, ``command_speed``
     (mean commanded speed [m/s]), ``trate``, ``len``, ``falls_per_minute``, ``episodes``,
     ``falls``; with a reference, ``retr_mve``, ``retr_speed_along``, ``retr_heading_error_deg``
     (the same measures of s_retr's root velocity); with ``assigned_database`` (N,) long and a
@@ -98,6 +113,8 @@ def trajectory_metrics(traj: Trajectory, *, min_speed: float = 0.1, assigned_dat
     """
     mask = first_episode_mask(traj.dones)
     out = velocity_errors(traj.command_direction, traj.command_speed, traj.root_lin_vel, mask, min_speed=min_speed)
+    settled = mask & (steps_since_command_change(traj.command_direction, traj.command_speed) >= settle_steps)
+    out["mve_settled"] = velocity_errors(traj.command_direction, traj.command_speed, traj.root_lin_vel, settled)["mve"]
     out["facing_error_deg"] = facing_error_deg(traj.command_direction, traj.command_speed, traj.root_rot, mask, min_speed=min_speed)
     out["command_speed"] = _masked_mean(traj.command_speed, mask)
     out.update(episode_metrics(traj.dones, traj.terminated, fps=traj.fps))

@@ -23,6 +23,7 @@ PAPER_COLUMNS = (
 
 ALL_COLUMNS = (
     ("mve", "MVE (m/s)", 3),
+    ("mve_settled", "MVE settled (m/s)", 3),
     ("speed_along", "speed along cmd (m/s)", 3),
     ("command_speed", "cmd speed (m/s)", 3),
     ("heading_error_deg", "heading err (deg)", 1),
@@ -40,7 +41,7 @@ ALL_COLUMNS = (
 
 
 UNITS = {
-    "mve": "m/s", "speed_along": "m/s", "command_speed": "m/s", "heading_error_deg": "deg", "facing_error_deg": "deg",
+    "mve": "m/s", "mve_settled": "m/s", "speed_along": "m/s", "command_speed": "m/s", "heading_error_deg": "deg", "facing_error_deg": "deg",
     "trate": "%", "len": "%", "falls_per_minute": "1/min", "fid": "", "mmodality": "", "retr_mve": "m/s",
     "retr_speed_along": "m/s", "retr_heading_error_deg": "deg", "assigned_db_fraction": "%", "windows": "count",
     "episodes": "count", "falls": "count",
