@@ -18,7 +18,7 @@ from racon_warp.motion.database import MotionDatabase
 from .conftest import motion_file
 
 TASK_METRICS = ("mve", "speed_along", "command_speed", "trate", "len", "falls_per_minute", "retr_mve", "assigned_db_fraction")
-EVERY_METRIC = TASK_METRICS + ("heading_error_deg", "facing_error_deg", "retr_heading_error_deg", "fid", "mmodality", "windows", "episodes", "falls")
+EVERY_METRIC = TASK_METRICS + ("mve_settled", "heading_error_deg", "facing_error_deg", "retr_heading_error_deg", "fid", "mmodality", "windows", "episodes", "falls")
 
 
 @pytest.fixture(autouse=True)
