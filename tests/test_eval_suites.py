@@ -117,3 +117,17 @@ def test_clip_speeds_of_a_real_walk():
     v = clip_speeds(db)
     assert v.shape == (db.num_clips,)
     assert 0.8 < np.median(v) < 1.8  # DeepMimic's walk moves at about 1.3 m/s
+
+
+def test_evaluation_configs_name_the_bad_field_and_value():
+    from racon_warp.evaluation import DatabaseSet, DistanceConfig, EvalConfig, WindowConfig
+
+    for make, message in [
+        (lambda: EvalConfig(suite="zigzag"), "EvalConfig.suite must be one of in-range, turns, speed-changes, paper, got 'zigzag'"),
+        (lambda: EvalConfig(seconds=0.0), r"EvalConfig.seconds must be > 0, got 0.0"),
+        (lambda: WindowConfig(window_frames=2), "WindowConfig.window_frames must be >= 3, got 2"),
+        (lambda: DistanceConfig(speed_bin=-1.0), r"DistanceConfig.speed_bin must be > 0, got -1.0"),
+        (lambda: DatabaseSet(sources=("a.npz", "b/a.npz"), databases=(None, None)), "database names must be distinct, got a, a"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            make()
