@@ -213,7 +213,7 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
     assert "optimizer_state_dict" not in ckpt["controller"]
     plug = MotionDatabase.build("zombie", [load_motion(motion_file("deepmimic/humanoid3d_zombie_walk.txt")).resampled(30).ground_aligned()])
     plug_path = plug.save(tmp_path / "zombie.npz")
-    assert not torch.allclose(torch.as_tensor(plug.key_mean), torch.as_tensor(runner.env.retrieval.key_mean), atol=1e-2)
+    assert not torch.allclose(torch.as_tensor(plug.key_mean).float(), torch.as_tensor(runner.env.retrieval.key_mean).float(), atol=1e-2)
     played = HierarchicalRunner.from_checkpoint(path, num_envs=4, databases=[str(plug_path)])
     assert played.env.database_names == ("zombie",)
     torch.testing.assert_close(torch.as_tensor(played.env.retrieval.key_mean), torch.as_tensor(runner.env.retrieval.key_mean))

@@ -17,7 +17,7 @@ import numpy as np
 from ... import quat
 from ...character import load_skeleton
 from ...character.kinematics import local_rotations_to_dofs
-from ..motion import Motion, MotionError, check_motion
+from ..motion import Motion, MotionError, check_motion, check_unit_quaternions
 from ..retarget import Z_UP_FROM_Y_UP
 
 # (our body, number of values) in file order after the root.
@@ -41,6 +41,8 @@ def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
         raise MotionError(f"{path}: not valid DeepMimic JSON (truncated?): {e.msg} at line {e.lineno}") from None
     except UnicodeDecodeError:
         raise MotionError(f"{path}: not a text file") from None
+    except (ValueError, RecursionError) as e:  # numbers beyond int() limits, absurd nesting
+        raise MotionError(f"{path}: not valid DeepMimic JSON: {type(e).__name__}: {str(e)[:200]}") from None
     frames = data.get("Frames") if isinstance(data, dict) else None
     if not isinstance(frames, list) or not frames:
         raise MotionError(f"{path}: field 'Frames' is missing or empty")
@@ -50,7 +52,7 @@ def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
             raise MotionError(f"{path}: frame {i}: expected {FRAME_SIZE} numbers, got {n}")
     try:
         arr = np.asarray(frames, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise MotionError(f"{path}: 'Frames' holds non-numeric values") from None
     dt = arr[:-1, 0] if len(arr) > 1 else arr[:, 0]
     if not (dt > 0).all():
@@ -65,11 +67,7 @@ def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
     t = len(arr)
 
     def convert_rot(q_wxyz: np.ndarray, field: str) -> np.ndarray:
-        norm = np.linalg.norm(q_wxyz, axis=-1)
-        bad = np.abs(norm - 1.0) > 0.05
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise MotionError(f"{path}: frame {i}: field {field} is not a unit quaternion (norm {norm[i]:.3f})")
+        check_unit_quaternions(q_wxyz, str(path), field)
         q = quat.normalize(_wxyz_to_xyzw(q_wxyz))
         return quat.mul(quat.mul(np.broadcast_to(c, q.shape), q), np.broadcast_to(c_inv, q.shape))
 
