@@ -91,7 +91,7 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
     base = ["--num-envs", "8", "--seconds", "1", "--quiet"]
     cases = [
         ([str(tmp_path / "missing.pt"), "--db", *dbs, "--out", str(out)], "checkpoint not found"),
-        ([str(not_ckpt), "--db", *dbs, "--out", str(out)], "not a racon checkpoint"),
+        ([str(not_ckpt), "--db", *dbs, "--out", str(out)], "racon checkpoint"),
         ([ckpt, "--db", "dragons", "--out", str(out)], "unknown database 'dragons'"),
         ([ckpt, "--db", str(tmp_path / "nowhere.npz"), "--out", str(out)], "motion database not found"),
         ([ckpt, "--db", *dbs, "--out", str(a_file)], "exists and is not a folder"),
@@ -118,9 +118,8 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
     assert "Traceback" not in stderr and stdout == "" and not out.exists()
     code, _, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "1", "--seconds", "1", "--quiet")
     assert code == 2 and "--num-envs (1) must be at least the number of databases (2)" in stderr
-    with pytest.raises(SystemExit) as e:
-        main(["eval", ckpt, "--suite", "circles"])
-    assert e.value.code == 2 and "invalid choice: 'circles'" in capsys.readouterr().err
+    code, _, stderr = run(capsys, ckpt, "--suite", "circles")
+    assert code == 2 and "invalid choice: 'circles'" in stderr and len(stderr.strip().splitlines()) == 1
 
 
 def test_two_checkpoints_side_by_side_in_one_table_and_repeatable(untrained, capsys):

@@ -6,10 +6,11 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
-from ..cli import _positive_int
+from ..cli import positive_int
+from ..errors import RaconError
+from ..io import atomic_write
 
 def _positive_float(text: str) -> float:
     try:
@@ -24,41 +25,32 @@ def _positive_float(text: str) -> float:
 def check_writable_dir(out: Path) -> None:
     """Fail now, before any simulation, if ``out`` cannot become a folder we can write in."""
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a folder")
+        raise RaconError(f"exists and is not a folder, --out {out}")
     parent = out
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"--out {out}: cannot write in {parent}")
+        raise RaconError(f"cannot write in {parent}, --out {out}")
 
 
 def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
-    """Write every file or none: all to temporary files first, then rename them into place."""
-    out.mkdir(parents=True, exist_ok=True)
-    umask = os.umask(0)
-    os.umask(umask)
-    staged, placed = [], []
+    """Write every file or none: each atomically, and the ones already written removed again if
+    a later one fails (a half-written report is worse than none)."""
+    written = []
     try:
         for name, text in texts.items():
-            fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{name}.", suffix=".tmp")
-            staged.append((Path(tmp), out / name))
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-            os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 -> what a plain open() would give
-        for tmp, final in staged:
-            os.replace(tmp, final)
-            placed.append(final)
+            written.append(atomic_write(out / name, lambda f, text=text: f.write(text.encode())))
     except BaseException:
-        for path in [tmp for tmp, _ in staged] + placed:  # a half-written report is worse than none
+        for path in written:
             path.unlink(missing_ok=True)
         raise
-    return [final for _, final in staged]
+    return written
 
 
 def cmd_eval(args) -> int:
     from tqdm import tqdm
 
-    from ..learning.runner import load_checkpoint
+    from ..learning.checkpoint import load_checkpoint
     from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
     from .evaluate import DatabaseSet, EvalConfig, evaluate
@@ -107,7 +99,7 @@ def add_eval_parser(sub, formatter) -> None:
     p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
     p.add_argument("--suite", choices=SUITES, default="in-range", help="command suite")
-    p.add_argument("--num-envs", type=_positive_int, default=64, help="characters N per checkpoint")
+    p.add_argument("--num-envs", type=positive_int, default=64, help="characters N per checkpoint")
     p.add_argument("--device", default="cpu", help="Warp/torch device")
     p.add_argument("--seconds", type=_positive_float, default=10.0, help="horizon [s] (at most the checkpoint's episode length)")
     p.add_argument("--seed", type=int, default=0, help="seed of the suite and the environments")

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ..character import load_skeleton
+from ..errors import RaconError, UnknownNameError
 from ..motion.database import MotionDatabase
 from ..quat_torch import yaw
 from ..sim.commands import CONTROL_HZ
@@ -95,7 +96,7 @@ class DatabaseSet:
     def env_database(self, num_envs: int) -> np.ndarray:
         """Database index of each character, int64 (num_envs,): i % D."""
         if num_envs < len(self.sources):
-            raise ValueError(f"--num-envs ({num_envs}) must be at least the number of databases ({len(self.sources)})")
+            raise RaconError(f"--num-envs ({num_envs}) must be at least the number of databases ({len(self.sources)})")
         return np.arange(num_envs) % len(self.sources)
 
     def fractions(self, num_envs: int) -> np.ndarray:
@@ -115,7 +116,7 @@ class RealReference:
         self.windows = [database_windows(db, config.windows, device) for db in dbset.databases]
         for name, w in zip(self.names, self.windows):
             if w.count < 2:
-                raise ValueError(f"database {name!r} has {w.count} windows of {config.windows.window_frames} frames; FID needs at least 2 (its motions are too short)")
+                raise RaconError(f"database {name!r} has {w.count} windows of {config.windows.window_frames} frames; FID needs at least 2 (its motions are too short)")
         self.standardisers = [Standardiser.fit(w.embedding, std_floor=config.distances.std_floor) for w in self.windows]
         self.device = torch.device(device)
 
@@ -239,7 +240,7 @@ def _env_indices(env, dbset: DatabaseSet) -> list[int]:
                 indices.append(names.index(key))
                 break
         else:
-            raise KeyError(f"database {name!r} is not loaded in the checkpoint's environment ({', '.join(names)})")
+            raise UnknownNameError(f"database {name!r} is not loaded in the checkpoint's environment ({', '.join(names)})")
     return indices
 
 
@@ -272,6 +273,7 @@ def score(traj: Trajectory, env_database: torch.Tensor, env_index: torch.Tensor,
 
 def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealReference, *, num_envs: int, device: str, config: EvalConfig, progress: Callable[[int], None] | None = None) -> dict:
     """Roll out one checkpoint on the suite and score it (a report entry)."""
+    from ..learning.checkpoint import CheckpointError
     from ..learning.runner import HierarchicalRunner
 
     t0 = time.perf_counter()
@@ -279,7 +281,7 @@ def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealRef
         runner = HierarchicalRunner.from_checkpoint(str(path), num_envs=num_envs, device=device, databases=list(dbset.sources), seed=config.seed)
     except RuntimeError as e:  # torch's load_state_dict: networks of another shape than this version builds
         detail = " ".join(line.strip() for line in str(e).splitlines()[:2])
-        raise ValueError(f"{path}: does not match this version of racon_warp ({detail})") from None
+        raise CheckpointError(f"{path}: does not match this version of racon_warp ({detail})") from None
     env = runner.env
     build_s = time.perf_counter() - t0
     steps = min(config.steps, int(env.max_episode_length))
@@ -332,7 +334,7 @@ def evaluate(
     progress(checkpoint_index, step) is called after every control step.
     """
     if not checkpoints:
-        raise ValueError("give at least one checkpoint")
+        raise RaconError("give at least one checkpoint")
     fractions = dbset.fractions(num_envs)
     reference = RealReference(dbset, fractions, config, "cpu")
     entries = []
