@@ -2,7 +2,6 @@
 ``racon: error:`` line, exit 2, and no output file."""
 
 import json
-import logging
 import math
 
 import pytest
@@ -19,16 +18,6 @@ from .conftest import motion_file
 
 TASK_METRICS = ("mve", "speed_along", "command_speed", "trate", "len", "falls_per_minute", "retr_mve", "assigned_db_fraction")
 EVERY_METRIC = TASK_METRICS + ("mve_settled", "heading_error_deg", "facing_error_deg", "retr_heading_error_deg", "fid", "mmodality", "windows", "episodes", "falls")
-
-
-@pytest.fixture(autouse=True)
-def restore_log_handlers():
-    """``racon_warp.cli.main`` adds a stderr handler per call; in-process calls would leave
-    handlers on streams that pytest has closed."""
-    logger = logging.getLogger("racon_warp")
-    before = list(logger.handlers)
-    yield
-    logger.handlers = before
 
 
 @pytest.fixture(scope="module")
