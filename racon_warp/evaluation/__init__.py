@@ -1,4 +1,5 @@
-"""Evaluation: task and robustness metrics, motion-window FID and MultiModality, command suites.
+"""Evaluation: task and robustness metrics, motion-window FID and MultiModality, command suites,
+and the scripted play loop (:mod:`.play`, :mod:`.script`) of trained policies.
 
 Definitions with units: ``docs/metrics.md``. The pieces, bottom up: :class:`Trajectory` (recorded
 arrays) -> :mod:`.metrics` (MVE, TRate, Len, ...) and :mod:`.embedding` + :mod:`.distances` (FID,

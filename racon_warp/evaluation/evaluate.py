@@ -29,6 +29,7 @@ from ..sim.commands import CONTROL_HZ
 from .distances import DistanceConfig, Standardiser, fid, multimodality
 from .embedding import Windows, WindowConfig, database_windows, trajectory_windows
 from .metrics import trajectory_metrics
+from .play import database_key
 from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
 from .trajectory import Trajectory
 
@@ -69,11 +70,6 @@ class EvalConfig:
         return max(1, int(round(self.seconds * CONTROL_HZ)))
 
 
-def database_name(source: str) -> str:
-    """The name a database source (registry name or ``.npz`` path) goes by: a path's stem."""
-    return Path(source).stem if str(source).endswith(".npz") else str(source)
-
-
 @dataclass(kw_only=True)
 class DatabaseSet:
     """The evaluated databases, in order, and how the characters are split over them."""
@@ -91,7 +87,7 @@ class DatabaseSet:
 
     @property
     def names(self) -> tuple[str, ...]:
-        return tuple(database_name(s) for s in self.sources)
+        return tuple(database_key(s) for s in self.sources)
 
     def env_database(self, num_envs: int) -> np.ndarray:
         """Database index of each character, int64 (num_envs,): i % D."""
