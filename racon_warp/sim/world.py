@@ -65,6 +65,11 @@ class WorldConfig:
     """Multiplier of the asset's PD gains (0 makes the character limp)."""
     capture_graph: bool = True
     """Capture the control step as a CUDA graph on CUDA devices."""
+    max_contacts: int = 64
+    """MuJoCo-Warp contact points per world (``nconmax``): a character lying flat makes ~40-60."""
+    max_constraints: int = 320
+    """MuJoCo-Warp constraint rows per world (``njmax``): 4 per pyramidal contact plus joint
+    limits. MuJoCo-Warp's estimate (64) overflowed and dropped contacts once a character fell."""
 
     def __post_init__(self):
         if not isinstance(self.num_envs, int) or self.num_envs <= 0:
@@ -227,7 +232,8 @@ class CharacterWorld:
     def _make_solver(self, newton):
         kind = self.config.solver
         if kind == "mujoco-warp":
-            return newton.solvers.SolverMuJoCo(self.model, use_mujoco_cpu=False)
+            c = self.config
+            return newton.solvers.SolverMuJoCo(self.model, use_mujoco_cpu=False, njmax=c.max_constraints, nconmax=c.max_contacts)
         if kind == "featherstone":
             return newton.solvers.SolverFeatherstone(self.model)
         return newton.solvers.SolverXPBD(self.model)
