@@ -39,8 +39,7 @@ MAX_SPEED = 20.0
 """Largest accepted commanded speed [m/s] (the paper's extreme switch goes to 8 m/s)."""
 DEFAULT_TAIL_S = 2.0
 """Seconds played after the last entry when the script gives no ``duration_s``."""
-CONTROL_HZ = 30.0
-"""Control rate [Hz] at which scripts are sampled."""
+from ..constants import CONTROL_HZ  # noqa: E402  (scripts are sampled at the control rate)
 
 _ENTRY_KEYS = ("t", "direction_deg", "speed", "db")
 _TOP_KEYS = ("commands", "duration_s")

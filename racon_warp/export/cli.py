@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from ..cli import positive_int
+from ..constants import CONTROL_HZ
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -88,7 +89,7 @@ def cmd_play(args) -> int:
         atomic_write(args.log, lambda f: f.write(text))
     summary = {
         "steps": session.step_count,
-        "seconds": session.step_count / 30.0,
+        "seconds": session.step_count / CONTROL_HZ,
         "num_envs": session.num_envs,
         "retrievals": retrieval_summary(session.retrievals),
         "databases": list(session.database_names),

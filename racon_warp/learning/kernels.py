@@ -6,14 +6,11 @@ Every kernel works per environment and has a torch reference in
 
 import warp as wp
 
+from ..math_kernels import heading_inverse
+
 NUM_KEY_BODIES = wp.constant(5)
 
 
-@wp.func
-def heading_inverse(q: wp.quat):
-    """Rotation about z that removes q's heading (yaw of the rotated +x axis)."""
-    f = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
-    return wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), -wp.atan2(f[1], f[0]))
 
 
 @wp.kernel
@@ -29,7 +26,7 @@ def state_features_kernel(
     key_bodies: wp.array[wp.int32],  # (5,)
     com_offset: wp.vec3,  # [m] pelvis frame: where root_lin_vel is measured (zero: the origin)
     # out
-    features: wp.array2d[float],  # (N, 13 + 2 num_dofs + 15), layout of features.STATE_LAYOUT
+    features: wp.array2d[float],  # (N, 13 + 2 num_dofs + 15), layout of features.FeatureLayout
 ):
     i = wp.tid()
     q = root_rot[i]

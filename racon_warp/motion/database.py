@@ -16,12 +16,13 @@ import numpy as np
 import torch
 
 from ..character import KEY_BODIES, Skeleton, load_skeleton
+from ..constants import CONTROL_HZ
 from ..io import atomic_write, read_npz
 from .features import FEATURE_NAMES, retrieval_features
 from .motion import Motion, MotionError
 
 SCHEMA_VERSION = 1
-DATABASE_FPS = 30.0
+DATABASE_FPS = CONTROL_HZ
 CLIP_FRAMES = 15
 """Frames per clip: 0.5 s at 30 fps."""
 CONTACT_RULES = ("feet", "hands")

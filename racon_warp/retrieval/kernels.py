@@ -17,6 +17,8 @@ from typing import Any
 
 import warp as wp
 
+from ..math_kernels import yaw_of
+
 METRIC_LITERAL = wp.constant(0)
 """argmin_j || w * q - K_j ||^2 (the paper's Q = w (.) q)."""
 METRIC_WEIGHTED = wp.constant(1)
@@ -509,11 +511,6 @@ def topk_clips_kernel(
             top_dist[i, s] = acc
 
 
-@wp.func
-def yaw_of(q: wp.quat):
-    """Heading angle [rad] about +z of the rotated +x axis."""
-    f = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
-    return wp.atan2(f[1], f[0])
 
 
 @wp.kernel

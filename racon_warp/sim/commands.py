@@ -19,8 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-CONTROL_HZ = 30.0
-"""Control rate [Hz] of the environment (the paper's clock): commands count steps at this rate."""
+from ..constants import CONTROL_HZ  # noqa: F401  (commands count steps at this rate)
 
 
 @dataclass(frozen=True, kw_only=True)

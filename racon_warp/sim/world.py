@@ -28,6 +28,7 @@ import torch
 import warp as wp
 
 from ..character import FOOT_BODIES, HAND_BODIES
+from ..constants import CONTROL_HZ
 from ..character.skeleton import ASSET_PATH, load_skeleton
 from . import kernels
 
@@ -46,7 +47,7 @@ class WorldConfig:
     """Number of characters (one per Newton world)."""
     device: str = "cpu"
     """Warp/torch device, e.g. ``"cpu"`` or ``"cuda:0"``."""
-    control_hz: float = 30.0
+    control_hz: float = CONTROL_HZ
     """Control rate [Hz]; one :meth:`CharacterWorld.step` lasts 1 / control_hz."""
     substeps: int = 4
     """Physics steps per control step (4 at 30 Hz gives 120 Hz physics)."""
