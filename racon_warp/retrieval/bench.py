@@ -1,4 +1,13 @@
-"""Benchmark of nearest-clip retrieval: our Warp kernel against torch and numpy (and FAISS)."""
+"""Benchmark of nearest-clip retrieval: our exact search against torch (and FAISS on CPU).
+
+``warp_ms`` is our search as :class:`NearestClip` runs it on that device (the tiled Warp kernel on
+CUDA, timed as replays of a captured graph; the blocked torch path on CPU). ``torch_ms`` is the
+usual float32 baseline, matmul + argmin, in the same process on the same device; ``faiss_cpu_ms``
+is ``faiss.IndexFlatL2`` where faiss is installed (CPU only). Neither baseline is exact; ours is,
+and ``agree`` is the fraction of queries whose index equals the numpy float64 reference's
+(on ``agree_queries`` queries where the full reference is too slow). On CUDA, ``agree_scan``
+compares every query against the one-thread-per-query scan kernel (exact by another argument).
+"""
 
 from __future__ import annotations
 
@@ -8,10 +17,14 @@ import numpy as np
 import torch
 import warp as wp
 
+from . import kernels
 from .knn import NearestClip, nearest_clip_numpy
 
-# Nominal dense FP32 (non-tensor-core) peaks, for the roofline column.
-FP32_PEAK_TFLOPS = {"H100 PCIe": 51.2, "H100": 66.9, "H200": 66.9}
+# Nominal dense FP32 (non-tensor-core) peaks [TFLOP/s], for the roofline column; first match wins.
+FP32_PEAK_TFLOPS = {"H100 PCIe": 51.2, "H100 NVL": 60.0, "H100": 66.9, "H200": 66.9}
+
+TILES_CUDA = [(8, 8), (4, 8)]
+"""Register blocks (queries, keys per thread) timed on CUDA; the fastest is reported."""
 
 
 def _peak(name: str) -> float | None:
@@ -22,6 +35,7 @@ def _peak(name: str) -> float | None:
 
 
 def _time(fn, sync, repeats: int) -> float:
+    """Median wall time [ms] of ``fn`` after one warm-up call, synchronised."""
     fn()
     sync()
     samples = []
@@ -44,7 +58,30 @@ def torch_nearest(q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     return torch.cat(out)
 
 
-def bench_knn(num_queries: int, num_keys: int, dim: int, device: str = "cpu", seed: int = 0, repeats: int = 5, numpy_limit: int = 2_000_000_000) -> dict:
+def _timed_search(nn: NearestClip, args, dev, repeats: int) -> float:
+    sync = lambda: wp.synchronize_device(dev)  # noqa: E731
+    nn.search(*args)  # compiles, prepares the key table
+    sync()
+    if dev.is_cuda:
+        with wp.ScopedCapture(device=dev) as capture:
+            nn.search(*args)
+        return _time(lambda: wp.capture_launch(capture.graph), sync, repeats)
+    return _time(lambda: nn.search(*args), sync, repeats)
+
+
+def bench_knn(
+    num_queries: int,
+    num_keys: int,
+    dim: int,
+    device: str = "cpu",
+    seed: int = 0,
+    repeats: int = 10,
+    metric: str = "literal",
+    tiles: list[tuple[int, int]] | None = None,
+    reference_elements: int = 1 << 26,
+) -> dict:
+    """Time one search of ``num_queries`` random queries in one database of ``num_keys`` keys of
+    ``dim`` features; returns one JSON-able dict (see the module docstring)."""
     if min(num_queries, num_keys, dim) <= 0:
         raise ValueError(f"num_queries, num_keys and dim must be > 0, got {num_queries}, {num_keys}, {dim}")
     dev = wp.get_device(device)
@@ -53,48 +90,68 @@ def bench_knn(num_queries: int, num_keys: int, dim: int, device: str = "cpu", se
     w = rng.uniform(0.1, 2.0, size=(num_queries, dim)).astype(np.float32)
     k = rng.normal(size=(num_keys, dim)).astype(np.float32)
     arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
-    wq, ww, wk = arr(q), arr(w), arr(k)
-    qdb, start, count = arr(np.zeros(num_queries, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([num_keys], np.int32), wp.int32)
-    nn = NearestClip(num_queries, dim, dev)
-    sync = lambda: wp.synchronize_device(dev)  # noqa: E731
-    warp_ms = _time(lambda: nn.search(wq, ww, wk, qdb, start, count), sync, repeats)
-    ours = nn.best.numpy()
-
-    tdev = "cuda" if dev.is_cuda else "cpu"
-    tq = torch.as_tensor(w * q, device=tdev)
-    tk = torch.as_tensor(k, device=tdev)
-    tsync = torch.cuda.synchronize if dev.is_cuda else (lambda: None)
-    torch_ms = _time(lambda: torch_nearest(tq, tk), tsync, repeats)
-    theirs = torch_nearest(tq, tk).cpu().numpy()
-
+    args = (arr(q), arr(w), arr(k), arr(np.zeros(num_queries, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([num_keys], np.int32), wp.int32))
     result = {
-        "num_queries": num_queries, "num_keys": num_keys, "dim": dim, "device": str(dev), "device_name": dev.name,
-        "warp_ms": warp_ms, "torch_ms": torch_ms, "queries_per_s": num_queries / warp_ms * 1e3,
-        "warp_gflops": 3.0 * num_queries * num_keys * dim / warp_ms * 1e-6,
-        "torch_agree": float(np.mean(theirs == ours)),
+        "num_queries": num_queries, "num_keys": num_keys, "dim": dim, "metric": metric,
+        "device": str(dev), "device_name": dev.name, "warp_version": wp.config.version, "torch_version": torch.__version__,
     }  # fmt: skip
-    peak = _peak(dev.name)
-    result["fp32_peak_tflops"] = peak
-    result["fraction_of_fp32_peak"] = result["warp_gflops"] / (peak * 1e3) if peak else None
-    if num_queries * num_keys * dim <= numpy_limit:
-        ref, _ = nearest_clip_numpy(q, w, k)
-        result["agree"] = float(np.mean(ref == ours))
-        t0 = time.perf_counter()
-        Q = w * q
-        ((Q[:, None, :] - k[None]) ** 2).sum(-1).argmin(1) if num_queries * num_keys * dim < 2e8 else None
-        result["numpy_ms"] = (time.perf_counter() - t0) * 1e3 if num_queries * num_keys * dim < 2e8 else None
-    else:
-        result["agree"] = result["torch_agree"]
-        result["agree_reference"] = "torch (numpy skipped at this size)"
-    try:
-        import faiss  # noqa: PLC0415
 
-        index = faiss.IndexFlatL2(dim)
-        index.add(k)
-        Q = np.ascontiguousarray(w * q)
-        t0 = time.perf_counter()
-        index.search(Q, 1)
-        result["faiss_cpu_ms"] = (time.perf_counter() - t0) * 1e3
-    except ImportError:
-        result["faiss_cpu_ms"] = None
+    if dev.is_cuda:
+        tiles_ms = {}
+        best = None
+        for tile in tiles or TILES_CUDA:
+            nn = NearestClip(num_queries, dim, dev, metric, backend="tiled", tile=tile)
+            tiles_ms[f"{tile[0]}x{tile[1]}"] = ms = _timed_search(nn, args, dev, repeats)
+            if best is None or ms < best[0]:
+                best = (ms, tile, nn.best.numpy(), nn._prepared["splits"])
+        warp_ms, tile, ours, splits = best
+        result.update(backend="tiled", tile=f"{tile[0]}x{tile[1]}", splits=splits, tiles_ms=tiles_ms)
+    else:
+        nn = NearestClip(num_queries, dim, dev, metric)
+        warp_ms = _timed_search(nn, args, dev, repeats)
+        ours = nn.best.numpy()
+        result.update(backend=nn.backend, torch_threads=torch.get_num_threads())
+
+    flops = 2.0 * num_queries * num_keys * dim * (2 if metric == "weighted" else 1)  # the expansion's FMAs
+    result.update(warp_ms=warp_ms, queries_per_s=num_queries / warp_ms * 1e3, warp_gflops=flops / warp_ms * 1e-6, flops=flops)
+    peak = _peak(dev.name) if dev.is_cuda else None
+    result["fp32_peak_tflops"] = peak
+    result["fraction_of_fp32_peak"] = result["fraction_of_fp32_roofline"] = (result["warp_gflops"] / (peak * 1e3)) if peak else None
+
+    # torch baseline (paper-literal metric only: Q = w * q against the keys)
+    tdev = "cuda" if dev.is_cuda else "cpu"
+    Q = (w * q).astype(np.float32)
+    tq, tk = torch.as_tensor(Q, device=tdev), torch.as_tensor(k, device=tdev)
+    tsync = torch.cuda.synchronize if dev.is_cuda else (lambda: None)
+    if metric == "literal":
+        result["torch_ms"] = _time(lambda: torch_nearest(tq, tk), tsync, repeats)
+        result["torch_agree"] = float(np.mean(torch_nearest(tq, tk).cpu().numpy() == ours))
+    else:
+        result["torch_ms"] = None
+
+    # exact reference: numpy float64 on a subset of the queries where the full one is too slow
+    sub = min(num_queries, max(16, reference_elements // num_keys))
+    rows = np.sort(rng.choice(num_queries, sub, replace=False))
+    ref, _ = nearest_clip_numpy(q[rows], w[rows], k, metric=metric)
+    result["agree"] = float(np.mean(ref == ours[rows]))
+    result["agree_queries"] = int(sub)
+    if dev.is_cuda:
+        scan = NearestClip(num_queries, dim, dev, metric, backend="scan")
+        scan.search(*args)
+        result["agree_scan"] = float(np.mean(scan.best.numpy() == ours))
+
+    result["faiss_cpu_ms"] = None
+    if not dev.is_cuda and metric == "literal":
+        try:
+            import faiss  # noqa: PLC0415
+
+            index = faiss.IndexFlatL2(dim)
+            index.add(k)
+            Qc = np.ascontiguousarray(Q)
+            result["faiss_cpu_ms"] = _time(lambda: index.search(Qc, 1), lambda: None, max(1, repeats // 2))
+            result["faiss_agree"] = float(np.mean(index.search(Qc, 1)[1][:, 0] == ours))
+            result["faiss_threads"] = faiss.omp_get_max_threads()
+        except ImportError:
+            pass
+    result["bound"] = {"rho_lo": kernels.rho_lo(dim), "c_upper": kernels.c_upper(dim)}
     return result

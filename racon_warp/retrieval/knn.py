@@ -52,6 +52,10 @@ def check_ranges(db_start: np.ndarray, db_count: np.ndarray, num_keys: int) -> N
 
 
 BACKENDS = ("auto", "tiled", "torch", "scan")
+TORCH_QUERY_BLOCK = 512
+"""Queries per block of the CPU torch path."""
+TORCH_KEY_BLOCK = 1024
+"""Keys per block of the CPU torch path (512 x 1024 float32 = 2 MiB, cache-resident)."""
 
 
 def _torch_exact(query, weights, keys, rows, cols, metric: int):
@@ -224,7 +228,12 @@ class NearestClip:
         )
 
     def _search_torch(self, query, weights, keys, query_db, db_start, db_count, active) -> None:
-        """Exact search with torch matmuls (see kernels.py for the bound); host code, syncs."""
+        """Exact search with blocked float32 torch matmuls (the bound of kernels.py), host code.
+
+        Queries are split into blocks of TORCH_QUERY_BLOCK, keys into blocks of TORCH_KEY_BLOCK
+        (a 2 MiB float32 product that stays in cache); one worker thread per core takes query
+        blocks, each running torch on one thread (faster than torch's own threading on small
+        blocks, and much faster on a loaded machine)."""
         import torch  # noqa: PLC0415
 
         t = wp.to_torch
@@ -241,53 +250,93 @@ class NearestClip:
             t(self.faults)[0] |= int(kernels.FAULT_EMPTY_DATABASE)
             rows_all = rows_all[~empty]
         weighted = self.metric == METRICS["weighted"]
-        d = self.feat_dim
-        rho = kernels.rho_lo(d)
-        c_up = kernels.c_upper(d)
-        tau = 1.0 + 12.0 * kernels.UNIT_ROUNDOFF
+        rho = kernels.rho_lo(self.feat_dim)
         p = self._prepared
-        if "ya" not in p:
-            # key side [K, g, 1] (literal) or [k*k, k, 1] (weighted), rounded to float32 once
-            kk = (k.double() ** 2).sum(1)
+        if "ya_t" not in p:
+            # key side [K, g, 1] (literal) or [k*k, k, 1] (weighted), rounded to float32 once,
+            # stored transposed (features, keys) for the matmuls
             ones = torch.ones(len(k), 1, dtype=torch.float32, device=k.device)
             if weighted:
-                p["ya"] = torch.cat([k * k, k, ones], 1).contiguous()
+                ya = torch.cat([k * k, k, ones], 1)
             else:
-                p["ya"] = torch.cat([k, (-0.5 * rho * kk).float()[:, None], ones], 1).contiguous()
-        ya = p["ya"]
-        precision = torch.get_float32_matmul_precision()
+                ya = torch.cat([k, (-0.5 * rho * (k.double() ** 2).sum(1)).float()[:, None], ones], 1)
+            p["ya_t"] = ya.T.contiguous()
+        tasks = []
+        for db in torch.unique(qdb[rows_all]).tolist():
+            rows = rows_all[qdb[rows_all] == db]
+            for r0 in range(0, len(rows), TORCH_QUERY_BLOCK):
+                tasks.append((rows[r0 : r0 + TORCH_QUERY_BLOCK], int(start[db]), int(count[db])))
+
+        def run(task):
+            r, s0, c = task
+            qr = q[r]
+            if weighted:
+                wr = w[r]
+                h = (-0.5 * rho * (wr.double() * qr.double() ** 2).sum(1)).float()
+                xa = torch.cat([(-0.5 * rho * wr.double()).float(), wr * qr, h[:, None]], 1)
+            else:
+                h = (-0.5 * rho * (qr.double() ** 2).sum(1)).float()
+                xa = torch.cat([qr, torch.ones(len(r), 1, device=qr.device), h[:, None]], 1)
+            e, j = self._torch_block_scan(q, w, k, r, xa, p["ya_t"], s0, c)
+            best[r] = j.to(torch.int32)
+            best_dist[r] = e
+
+        workers = max(1, min(torch.get_num_threads(), len(tasks)))
+        threads, precision = torch.get_num_threads(), torch.get_float32_matmul_precision()
         torch.set_float32_matmul_precision("highest")  # the bound assumes float32 products
+        torch.set_num_threads(1)
         try:
-            for db in torch.unique(qdb[rows_all]).tolist():
-                rows = rows_all[qdb[rows_all] == db]
-                s0, c = int(start[db]), int(count[db])
-                yk = ya[s0 : s0 + c]
-                chunk = max(1, (1 << 21) // c)
-                for r0 in range(0, len(rows), chunk):
-                    r = rows[r0 : r0 + chunk]
-                    qr = q[r]
-                    if weighted:
-                        wr = w[r]
-                        h = (-0.5 * rho * (wr.double() * qr.double() ** 2).sum(1)).float()
-                        xa = torch.cat([(-0.5 * rho * wr.double()).float(), wr * qr, h[:, None]], 1)
-                    else:
-                        h = (-0.5 * rho * (qr.double() ** 2).sum(1)).float()
-                        xa = torch.cat([qr, torch.ones(len(r), 1, device=qr.device), h[:, None]], 1)
-                    acc = xa @ yk.T  # (chunk, c) = h + g - (rho/2) ... + x.k, float32
-                    m, jm = acc.max(1)
-                    cols = jm + s0
-                    scale = _torch_scale(q, w, k, r, cols, self.metric)
-                    upper = (-2.0 * m).double() + c_up * scale + 1.0e-30
-                    athr = -0.5 * (upper * tau).float()
-                    cand_r, cand_c = torch.nonzero(acc >= athr[:, None], as_tuple=True)
-                    e = _torch_exact(q, w, k, r[cand_r], cand_c + s0, self.metric)
-                    emin = torch.full((len(r),), float("inf"), dtype=torch.float64, device=q.device).scatter_reduce(0, cand_r, e, "amin")
-                    tie = e == emin[cand_r]
-                    jmin = torch.full((len(r),), c, dtype=torch.long, device=q.device).scatter_reduce(0, cand_r[tie], cand_c[tie], "amin")
-                    best[r] = (jmin + s0).to(torch.int32)
-                    best_dist[r] = emin
+            if workers == 1:
+                for task in tasks:
+                    run(task)
+            else:
+                from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+                with ThreadPoolExecutor(workers) as pool:
+                    list(pool.map(run, tasks))
         finally:
+            torch.set_num_threads(threads)
             torch.set_float32_matmul_precision(precision)
+
+    def _torch_block_scan(self, q, w, k, r, xa, ya_t, s0: int, c: int):
+        """Exact nearest key in [s0, s0 + c) for query rows ``r``: (distance f64, global index).
+
+        The float32 scan keeps every key that passes the running threshold; the exact float64
+        check runs once at the end on those still within the final one."""
+        import torch  # noqa: PLC0415
+
+        n = len(r)
+        dev = q.device
+        c_up = kernels.c_upper(self.feat_dim)
+        tau = 1.0 + 12.0 * kernels.UNIT_ROUNDOFF
+        athr = torch.full((n,), float("-inf"), device=dev)
+        buf = torch.empty(n, min(c, TORCH_KEY_BLOCK), device=dev)
+        cand_row, cand_key, cand_acc = [], [], []
+        for k0 in range(s0, s0 + c, TORCH_KEY_BLOCK):
+            kb = min(TORCH_KEY_BLOCK, s0 + c - k0)
+            acc = buf[:, :kb]
+            torch.mm(xa, ya_t[:, k0 : k0 + kb], out=acc)  # h + g + x.y: L = -2 acc
+            flag = torch.nonzero(acc.amax(1) >= athr).flatten()
+            if len(flag) == 0:
+                continue
+            sub = acc[flag]
+            jm = sub.argmax(1)
+            top = sub.gather(1, jm[:, None])[:, 0]
+            # T from the block's best key of each flagged row, then every key with L <= T
+            upper = (-2.0 * top).double() + c_up * _torch_scale(q, w, k, r[flag], jm + k0, self.metric) + 1.0e-30
+            athr[flag] = torch.maximum(athr[flag], -0.5 * (upper * tau).float())
+            cr, cc = torch.nonzero(sub >= athr[flag][:, None], as_tuple=True)
+            cand_row.append(flag[cr])
+            cand_key.append(cc + k0)
+            cand_acc.append(sub[cr, cc])
+        cr, ck, ca = torch.cat(cand_row), torch.cat(cand_key), torch.cat(cand_acc)
+        keep = ca >= athr[cr]  # the final threshold
+        cr, ck = cr[keep], ck[keep]
+        e = _torch_exact(q, w, k, r[cr], ck, self.metric)
+        best_e = torch.full((n,), float("inf"), dtype=torch.float64, device=dev).scatter_reduce(0, cr, e, "amin")
+        tie = e == best_e[cr]
+        best_j = torch.full((n,), s0 + c, dtype=torch.long, device=dev).scatter_reduce(0, cr[tie], ck[tie], "amin")
+        return best_e, best_j
 
     def check_faults(self) -> None:
         flags = int(self.faults.numpy()[0])
