@@ -144,14 +144,26 @@ def bench_knn(
     if not dev.is_cuda and metric == "literal":
         try:
             import faiss  # noqa: PLC0415
-
+        except ImportError:
+            faiss = None
+        if faiss is not None:
             index = faiss.IndexFlatL2(dim)
             index.add(k)
             Qc = np.ascontiguousarray(Q)
-            result["faiss_cpu_ms"] = _time(lambda: index.search(Qc, 1), lambda: None, max(1, repeats // 2))
+            # ours and faiss alternate call by call, so that a shared machine's load hits both alike
+            ours_ms, faiss_ms = [], []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                nn.search(*args)
+                t1 = time.perf_counter()
+                index.search(Qc, 1)
+                t2 = time.perf_counter()
+                ours_ms.append((t1 - t0) * 1e3)
+                faiss_ms.append((t2 - t1) * 1e3)
+            result["faiss_cpu_ms"] = float(np.median(faiss_ms))
+            result["warp_ms_alternating"] = float(np.median(ours_ms))
+            result["ours_over_faiss"] = float(np.median(np.array(ours_ms) / np.array(faiss_ms)))
             result["faiss_agree"] = float(np.mean(index.search(Qc, 1)[1][:, 0] == ours))
             result["faiss_threads"] = faiss.omp_get_max_threads()
-        except ImportError:
-            pass
     result["bound"] = {"rho_lo": kernels.rho_lo(dim), "c_upper": kernels.c_upper(dim)}
     return result

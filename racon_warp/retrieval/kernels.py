@@ -197,17 +197,40 @@ def c_upper(feat_dim: int) -> float:
 
 
 @wp.func
-def pair_scale(query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], i: int, j: int, metric: int):
-    """S of the rounding bound: sum_d w_d (q_d^2 + k_d^2) in float64 (w = 1 for METRIC_LITERAL)."""
+def compare_exactly(
+    query: wp.array2d[float],
+    weights: wp.array2d[float],
+    keys: wp.array2d[float],
+    i: int,
+    j: int,
+    metric: int,
+    acc: float,  # the scan's biased inner product of (i, j): L = -2 acc
+    c_up: wp.float64,
+    tau: float,
+):
+    """Exact distance of (i, j) and the threshold T it proves (rounded up into float32).
+
+    One pass over the features: the distance term by term as in :func:`squared_distance`
+    (same operations, same order), and the scale S = sum_d w_d (q_d^2 + k_d^2) of the bound in
+    float64 (w = 1 for METRIC_LITERAL)."""
+    e = wp.float64(0.0)
     s = wp.float64(0.0)
     for d in range(keys.shape[1]):
-        q = wp.float64(query[i, d])
-        k = wp.float64(keys[j, d])
-        t = q * q + k * k
+        qd = query[i, d]
+        kd = keys[j, d]
+        diff = wp.float64(qd - kd)
+        q64 = wp.float64(qd)
+        k64 = wp.float64(kd)
+        t = q64 * q64 + k64 * k64
         if metric == METRIC_WEIGHTED:
-            t = wp.float64(weights[i, d]) * t
-        s += t
-    return s
+            w = wp.float64(weights[i, d])
+            e += w * (diff * diff)
+            s += w * t
+        else:
+            e += diff * diff
+            s += t
+    upper = wp.float64(-2.0 * acc) + c_up * s + wp.float64(1.0e-30)
+    return e, float(upper * wp.float64(tau))
 
 
 @wp.kernel
@@ -412,18 +435,22 @@ def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thr
                         jm = j
                 if m >= athr[i]:
                     # rare: a key of this row may be within the rounding bound of the nearest.
-                    # The row's best key of the tile goes first (it sets a tight T), then the rest.
+                    # The row's best key of the tile goes first (it sets a tight T), then the
+                    # others. (acc is only ever indexed by unrolled constants: a runtime index
+                    # would move the whole register block to local memory.)
                     r = q0 + tq + i * TQT
-                    for pass_ in range(TK + 1):
-                        j = jm
-                        if pass_ > 0:
-                            j = pass_ - 1
+                    kj = k0 + tk + jm * TKT
+                    if kj >= row_start[i] and kj < row_end[i]:
+                        e, tr = compare_exactly(query, weights, keys, r, kj, metric, m, c_up, tau)
+                        wp.atomic_min(thresh, r, tr)
+                        athr[i] = wp.max(athr[i], -0.5 * tr)
+                        if e < best_e[i] or (e == best_e[i] and kj < best_j[i]):
+                            best_e[i] = e
+                            best_j[i] = kj
+                    for j in range(TK):
                         kj = k0 + tk + j * TKT
-                        if (pass_ == 0 or j != jm) and acc[i, j] >= athr[i] and kj >= row_start[i] and kj < row_end[i]:
-                            e = squared_distance(query, weights, keys, r, kj, metric, wp.float64(0.0))
-                            s = pair_scale(query, weights, keys, r, kj, metric)
-                            upper = wp.float64(-2.0 * acc[i, j]) + c_up * s + wp.float64(1.0e-30)
-                            tr = float(upper * wp.float64(tau))
+                        if j != jm and acc[i, j] >= athr[i] and kj >= row_start[i] and kj < row_end[i]:
+                            e, tr = compare_exactly(query, weights, keys, r, kj, metric, acc[i, j], c_up, tau)
                             wp.atomic_min(thresh, r, tr)
                             athr[i] = wp.max(athr[i], -0.5 * tr)
                             if e < best_e[i] or (e == best_e[i] and kj < best_j[i]):

@@ -74,7 +74,7 @@ def _torch_exact(query, weights, keys, rows, cols, metric: int):
 
 
 def _torch_scale(query, weights, keys, rows, cols, metric: int):
-    """S of the rounding bound (kernels.pair_scale) for pairs (rows[c], cols[c])."""
+    """S of the rounding bound (as in kernels.compare_exactly) for pairs (rows[c], cols[c])."""
     q = query[rows].double()
     k = keys[cols].double()
     t = q * q + k * k
@@ -316,12 +316,12 @@ class NearestClip:
             kb = min(TORCH_KEY_BLOCK, s0 + c - k0)
             acc = buf[:, :kb]
             torch.mm(xa, ya_t[:, k0 : k0 + kb], out=acc)  # h + g + x.y: L = -2 acc
-            flag = torch.nonzero(acc.amax(1) >= athr).flatten()
+            top, jm = acc.max(1)
+            flag = torch.nonzero(top >= athr).flatten()
             if len(flag) == 0:
                 continue
-            sub = acc[flag]
-            jm = sub.argmax(1)
-            top = sub.gather(1, jm[:, None])[:, 0]
+            sub = acc if len(flag) == n else acc[flag]
+            top, jm = top[flag], jm[flag]
             # T from the block's best key of each flagged row, then every key with L <= T
             upper = (-2.0 * top).double() + c_up * _torch_scale(q, w, k, r[flag], jm + k0, self.metric) + 1.0e-30
             athr[flag] = torch.maximum(athr[flag], -0.5 * (upper * tau).float())
