@@ -4,7 +4,7 @@ import warp as wp
 
 from racon_warp.retrieval import NearestClip, nearest_clip, nearest_clip_numpy, topk_clips
 
-from .conftest import DEVICES
+from .conftest import CUDA, DEVICES
 
 # Every search path must return the float64 argmin of the contract, ties to the lowest index.
 BACKENDS = ["tiled", "torch", "scan"]
@@ -240,3 +240,31 @@ def test_cooperative_cpu_blocks():
             np.testing.assert_array_equal(nearest_clip(q, w, k, metric=metric, device="cpu", backend="tiled"), ref)
     finally:
         wp.config.enable_cpu_blocks = old
+
+
+@CUDA
+@pytest.mark.parametrize("metric", ["literal", "weighted"])
+def test_tiled_search_is_capturable(metric):
+    # Only CUDA rejects host syncs and allocations during graph capture: the whole search (query
+    # features, block ranges, scan, merge) must replay from a graph, with new queries each time.
+    rng = np.random.default_rng(29)
+    n, m, d = 300, 5000, 21
+    dev = wp.get_device("cuda:0")
+    k = rng.normal(size=(m, d)).astype(np.float32)
+    starts, counts = np.array([0, 1000], np.int32), np.array([1000, 4000], np.int32)
+    db = rng.integers(0, 2, size=n).astype(np.int32)
+    arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
+    q, w = arr(np.zeros((n, d), np.float32)), arr(np.ones((n, d), np.float32))
+    keys, qdb, st, ct = arr(k), arr(db, wp.int32), arr(starts, wp.int32), arr(counts, wp.int32)
+    nn = NearestClip(n, d, dev, metric, backend="tiled")
+    nn.search(q, w, keys, qdb, st, ct)
+    with wp.ScopedCapture(device=dev) as capture:
+        nn.search(q, w, keys, qdb, st, ct)
+    for _ in range(2):
+        qn = rng.normal(size=(n, d)).astype(np.float32)
+        wn = rng.uniform(0.5, 2.0, size=(n, d)).astype(np.float32)
+        q.assign(qn)
+        w.assign(wn)
+        wp.capture_launch(capture.graph)
+        ref, _ = nearest_clip_numpy(qn, wn, k, db, starts, counts, metric=metric)
+        np.testing.assert_array_equal(nn.best.numpy(), ref)

@@ -11,6 +11,8 @@ compares every query against the one-thread-per-query scan kernel (exact by anot
 
 from __future__ import annotations
 
+import os
+import platform
 import time
 
 import numpy as np
@@ -25,6 +27,17 @@ FP32_PEAK_TFLOPS = {"H100 PCIe": 51.2, "H100 NVL": 60.0, "H100": 66.9, "H200": 6
 
 TILES_CUDA = [(8, 8), (4, 8)]
 """Register blocks (queries, keys per thread) timed on CUDA; the fastest is reported."""
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def _peak(name: str) -> float | None:
@@ -78,7 +91,7 @@ def bench_knn(
     repeats: int = 10,
     metric: str = "literal",
     tiles: list[tuple[int, int]] | None = None,
-    reference_elements: int = 1 << 26,
+    reference_elements: int = 1 << 25,
 ) -> dict:
     """Time one search of ``num_queries`` random queries in one database of ``num_keys`` keys of
     ``dim`` features; returns one JSON-able dict (see the module docstring)."""
@@ -93,7 +106,8 @@ def bench_knn(
     args = (arr(q), arr(w), arr(k), arr(np.zeros(num_queries, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([num_keys], np.int32), wp.int32))
     result = {
         "num_queries": num_queries, "num_keys": num_keys, "dim": dim, "metric": metric,
-        "device": str(dev), "device_name": dev.name, "warp_version": wp.config.version, "torch_version": torch.__version__,
+        "device": str(dev), "device_name": dev.name, "host_cpu": _cpu_name(), "host_cores": os.cpu_count(),
+        "warp_version": wp.config.version, "torch_version": torch.__version__,
     }  # fmt: skip
 
     if dev.is_cuda:

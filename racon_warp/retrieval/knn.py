@@ -141,10 +141,12 @@ class NearestClip:
         if self.backend == "tiled":
             m, dev = keys.shape[0], self.device
             width = self._kernel_width()
-            y = keys if self.metric == METRICS["literal"] else wp.empty((m, width), dtype=float, device=dev)
+            literal = self.metric == METRICS["literal"]
+            y = wp.empty((0 if literal else m, width), dtype=float, device=dev)  # literal: Y = K itself
             g = wp.empty(m, dtype=float, device=dev)
             rho = kernels.rho_lo(self.feat_dim)
-            wp.launch(kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y if y is not keys else wp.empty((0, width), dtype=float, device=dev), g], device=dev)
+            wp.launch(kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y, g], device=dev)
+            y = keys if literal else y
             block_keys = self.tile[1] * kernels.TILE_THREADS_K
             splits = 1
             if self.num_splits is not None:
@@ -204,7 +206,7 @@ class NearestClip:
     def _search_tiled(self, query, weights, keys, query_db, db_start, db_count, active, p) -> None:
         dev, n = self.device, query.shape[0]
         rho = kernels.rho_lo(self.feat_dim)
-        wp.launch(kernels.tile_query_features_kernel, dim=n, inputs=[query, weights, self.metric, rho], outputs=[self._x if self._x.shape[0] else wp.empty((0, self._kernel_width()), dtype=float, device=dev), self._h, self._thresh], device=dev)
+        wp.launch(kernels.tile_query_features_kernel, dim=n, inputs=[query, weights, self.metric, rho], outputs=[self._x, self._h, self._thresh], device=dev)
         x = query if self.metric == METRICS["literal"] else self._x
         wp.launch(kernels.query_block_range_kernel, dim=self._num_qblocks, inputs=[query_db, db_start, db_count, active, self._block_queries], outputs=[self._block_lo, self._block_hi], device=dev)
         splits = p["splits"]
