@@ -319,18 +319,18 @@ def query_block_range_kernel(
 _tiled_kernels: dict = {}
 
 
-def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thread: int = 8):
-    """The tiled scan for ``width`` feature columns (feat_dim, or 2 feat_dim for METRIC_WEIGHTED),
-    a register block of ``rows_per_thread`` queries x ``keys_per_thread`` keys per thread."""
-    config = (width, rows_per_thread, keys_per_thread)
+def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8):
+    """The tiled scan with a register block of ``rows_per_thread`` queries x ``keys_per_thread``
+    keys per thread (one compiled kernel for every feature width: columns come in chunks of
+    CHUNK, the last one zero-padded)."""
+    config = (rows_per_thread, keys_per_thread)
     if config in _tiled_kernels:
         return _tiled_kernels[config]
     TQ, TK = rows_per_thread, keys_per_thread
     TQT, TKT = TILE_THREADS_Q, TILE_THREADS_K
     BQ, BK = TQ * TQT, TK * TKT
-    DC = min(width, CHUNK)
-    NCHUNK = (width + DC - 1) // DC
-    P = DC | 1  # odd shared-memory row stride: distinct banks for the rows of a half-warp
+    DC = CHUNK
+    P = DC + 1  # odd shared-memory row stride: distinct banks for the rows of a half-warp
     vec_q = wp.types.vector(TQ, float)
     vec_qd = wp.types.vector(TQ, wp.float64)
     vec_qi = wp.types.vector(TQ, wp.int32)
@@ -342,7 +342,7 @@ def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thr
     @wp.kernel(module="unique", enable_backward=False, launch_bounds=TILE_BLOCK_DIM)
     def nearest_clip_tiled(
         # in
-        x: wp.array2d[float],  # (num_queries, width) query-side features
+        x: wp.array2d[float],  # (num_queries, width) query-side features, width = D or 2D
         h: wp.array[float],  # (num_queries,) query bias
         y: wp.array2d[float],  # (num_keys, width) key-side features
         g: wp.array[float],  # (num_keys,) key bias
@@ -397,8 +397,7 @@ def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thr
                     athr[i] = -wp.inf
 
         ntiles = (hi - lo + BK - 1) // BK
-        if wp.static(NCHUNK == 1):
-            xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, 0), storage="shared")
+        nchunk = (x.shape[1] + DC - 1) // DC
         for t in range(split, ntiles, num_splits):
             k0 = lo + t * BK
             acc = mat_qk()
@@ -409,9 +408,10 @@ def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thr
                     gj = g[kj]
                 for i in range(TQ):
                     acc[i, j] = hq[i] + gj
-            for c in range(NCHUNK):
-                if wp.static(NCHUNK > 1):
-                    xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, c * DC), storage="shared")
+            for c in range(nchunk):
+                # column DC of a tile (the stride's padding) is loaded but never read; columns
+                # past the width read as zero and add nothing
+                xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, c * DC), storage="shared")
                 yt = wp.tile_load(y, shape=(BK, P), offset=(k0, c * DC), storage="shared")
                 for d in range(DC):
                     xv = vec_q()

@@ -123,7 +123,7 @@ class NearestClip:
         self._prepared = None
         if self.backend == "tiled":
             width = feat_dim * (2 if self.metric == METRICS["weighted"] else 1)
-            self._kernel = kernels.nearest_clip_tiled_kernel(width, *tile)
+            self._kernel = kernels.nearest_clip_tiled_kernel(*tile)
             self._block_queries = tile[0] * kernels.TILE_THREADS_Q
             self._num_qblocks = (num_queries + self._block_queries - 1) // self._block_queries
             self._x = wp.empty((num_queries, width) if self.metric == METRICS["weighted"] else (0, width), dtype=float, device=self.device)
