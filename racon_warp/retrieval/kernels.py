@@ -233,6 +233,42 @@ def compare_exactly(
     return e, float(upper * wp.float64(tau))
 
 
+@wp.func
+def consider_key(
+    query: wp.array2d[float],
+    weights: wp.array2d[float],
+    keys: wp.array2d[float],
+    metric: int,
+    query_db: wp.array[wp.int32],
+    db_start: wp.array[wp.int32],
+    db_count: wp.array[wp.int32],
+    i: int,
+    j: int,
+    acc: float,
+    c_up: wp.float64,
+    tau: float,
+    thresh: wp.array[float],
+    slot_dist: wp.array2d[wp.float64],
+    slot_key: wp.array2d[wp.int32],
+    slot: int,
+):
+    """A key that passed the float32 test: if it is in query i's database, compare it exactly,
+    tighten T (returned; +inf if out of range) and keep the thread's best (distance, index) in
+    its own slot (read and written by this thread only: no race, few registers)."""
+    db = query_db[i]
+    start = db_start[db]
+    if j < start or j >= start + db_count[db]:
+        return wp.inf
+    e, tr = compare_exactly(query, weights, keys, i, j, metric, acc, c_up, tau)
+    wp.atomic_min(thresh, i, tr)
+    be = slot_dist[i, slot]
+    bj = slot_key[i, slot]
+    if bj < 0 or e < be or (e == be and j < bj):
+        slot_dist[i, slot] = e
+        slot_key[i, slot] = j
+    return tr
+
+
 @wp.kernel
 def tile_query_features_kernel(
     # in
@@ -332,8 +368,6 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
     DC = CHUNK
     P = DC + 1  # odd shared-memory row stride: distinct banks for the rows of a half-warp
     vec_q = wp.types.vector(TQ, float)
-    vec_qd = wp.types.vector(TQ, wp.float64)
-    vec_qi = wp.types.vector(TQ, wp.int32)
     vec_k = wp.types.vector(TK, float)
     mat_qk = wp.types.matrix((TQ, TK), float)
 
@@ -374,26 +408,20 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
         lo = block_lo[qb]
         hi = block_hi[qb]
 
+        slot = split * TKT + tk
         hq = vec_q()
         athr = vec_q()
-        row_start = vec_qi()
-        row_end = vec_qi()
-        best_e = vec_qd()
-        best_j = vec_qi()
         for i in range(TQ):
             r = q0 + tq + i * TQT
-            best_e[i] = wp.float64(1.0e300)
-            best_j[i] = -1
             athr[i] = wp.inf  # acc >= +inf never holds: rows without a search take no branch
             if r < n:
+                slot_dist[r, slot] = wp.float64(1.0e300)
+                slot_key[r, slot] = -1
                 on = True
                 if active.shape[0] > 0:
                     on = active[r] != 0
-                db = query_db[r]
-                if on and db_count[db] > 0:
+                if on and db_count[query_db[r]] > 0:
                     hq[i] = h[r]
-                    row_start[i] = db_start[db]
-                    row_end[i] = db_start[db] + db_count[db]
                     athr[i] = -wp.inf
 
         ntiles = (hi - lo + BK - 1) // BK
@@ -439,29 +467,12 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
                     # others. (acc is only ever indexed by unrolled constants: a runtime index
                     # would move the whole register block to local memory.)
                     r = q0 + tq + i * TQT
-                    kj = k0 + tk + jm * TKT
-                    if kj >= row_start[i] and kj < row_end[i]:
-                        e, tr = compare_exactly(query, weights, keys, r, kj, metric, m, c_up, tau)
-                        wp.atomic_min(thresh, r, tr)
-                        athr[i] = wp.max(athr[i], -0.5 * tr)
-                        if e < best_e[i] or (e == best_e[i] and kj < best_j[i]):
-                            best_e[i] = e
-                            best_j[i] = kj
+                    tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, k0 + tk + jm * TKT, m, c_up, tau, thresh, slot_dist, slot_key, slot)
+                    athr[i] = wp.max(athr[i], -0.5 * tr)
                     for j in range(TK):
-                        kj = k0 + tk + j * TKT
-                        if j != jm and acc[i, j] >= athr[i] and kj >= row_start[i] and kj < row_end[i]:
-                            e, tr = compare_exactly(query, weights, keys, r, kj, metric, acc[i, j], c_up, tau)
-                            wp.atomic_min(thresh, r, tr)
+                        if j != jm and acc[i, j] >= athr[i]:
+                            tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, k0 + tk + j * TKT, acc[i, j], c_up, tau, thresh, slot_dist, slot_key, slot)
                             athr[i] = wp.max(athr[i], -0.5 * tr)
-                            if e < best_e[i] or (e == best_e[i] and kj < best_j[i]):
-                                best_e[i] = e
-                                best_j[i] = kj
-        slot = split * TKT + tk
-        for i in range(TQ):
-            r = q0 + tq + i * TQT
-            if r < n:
-                slot_dist[r, slot] = best_e[i]
-                slot_key[r, slot] = best_j[i]
 
     _tiled_kernels[config] = nearest_clip_tiled
     return nearest_clip_tiled
