@@ -437,11 +437,11 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
                 for i in range(TQ):
                     acc[i, j] = hq[i] + gj
             for c in range(nchunk):
-                # column DC of a tile (the stride's padding) is loaded but never read; columns
-                # past the width read as zero and add nothing
+                # column DC of a tile (the stride's padding) is loaded but never read, nor are
+                # the last chunk's columns past the width (zero-filled by tile_load)
                 xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, c * DC), storage="shared")
                 yt = wp.tile_load(y, shape=(BK, P), offset=(k0, c * DC), storage="shared")
-                for d in range(DC):
+                for d in range(wp.min(DC, x.shape[1] - c * DC)):
                     xv = vec_q()
                     yv = vec_k()
                     for i in range(TQ):
