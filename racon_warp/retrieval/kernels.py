@@ -368,6 +368,7 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
     DC = CHUNK
     P = DC + 1  # odd shared-memory row stride: distinct banks for the rows of a half-warp
     vec_q = wp.types.vector(TQ, float)
+    vec_qi = wp.types.vector(TQ, wp.int32)
     vec_k = wp.types.vector(TK, float)
     mat_qk = wp.types.matrix((TQ, TK), float)
 
@@ -454,6 +455,8 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
                 r = q0 + tq + i * TQT
                 if athr[i] < wp.inf and r < n:
                     athr[i] = wp.max(athr[i], -0.5 * thresh[r])
+            flags = int(0)
+            jms = vec_qi()
             for i in range(TQ):
                 m = acc[i, 0]
                 jm = int(0)
@@ -461,18 +464,28 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
                     if acc[i, j] > m:
                         m = acc[i, j]
                         jm = j
+                jms[i] = jm
                 if m >= athr[i]:
-                    # rare: a key of this row may be within the rounding bound of the nearest.
-                    # The row's best key of the tile goes first (it sets a tight T), then the
-                    # others. (acc is only ever indexed by unrolled constants: a runtime index
-                    # would move the whole register block to local memory.)
-                    r = q0 + tq + i * TQT
-                    tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, k0 + tk + jm * TKT, m, c_up, tau, thresh, slot_dist, slot_key, slot)
-                    athr[i] = wp.max(athr[i], -0.5 * tr)
-                    for j in range(TK):
-                        if j != jm and acc[i, j] >= athr[i]:
-                            tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, k0 + tk + j * TKT, acc[i, j], c_up, tau, thresh, slot_dist, slot_key, slot)
-                            athr[i] = wp.max(athr[i], -0.5 * tr)
+                    flags = flags | (1 << i)
+            if flags != 0:
+                # rare: a key of a row may be within the rounding bound of the nearest. Runtime
+                # loops over copies of the register block (they go to local memory; the block
+                # itself is only ever indexed by unrolled constants and stays in registers), so
+                # that the exact comparison is compiled once, not once per (row, key) pair.
+                # The row's best key of the tile goes first (it sets a tight T), then the others.
+                acc_l = mat_qk(acc)
+                athr_l = vec_q(athr)
+                for i in range(wp.min(TQ, n - q0)):
+                    if (flags >> i) & 1:
+                        r = q0 + tq + i * TQT
+                        jm = jms[i]
+                        for s in range(wp.min(TK, hi - k0)):
+                            j = (jm + s) % TK
+                            a = acc_l[i, j]
+                            if a >= athr_l[i]:
+                                tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, k0 + tk + j * TKT, a, c_up, tau, thresh, slot_dist, slot_key, slot)
+                                athr_l[i] = wp.max(athr_l[i], -0.5 * tr)
+                athr = vec_q(athr_l)
 
     _tiled_kernels[config] = nearest_clip_tiled
     return nearest_clip_tiled
