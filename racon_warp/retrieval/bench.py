@@ -25,7 +25,7 @@ from .knn import NearestClip, nearest_clip_numpy
 # Nominal dense FP32 (non-tensor-core) peaks [TFLOP/s], for the roofline column; first match wins.
 FP32_PEAK_TFLOPS = {"H100 PCIe": 51.2, "H100 NVL": 60.0, "H100": 66.9, "H200": 66.9}
 
-TILES_CUDA = [(8, 8), (4, 8), (4, 4)]
+TILES_CUDA = [(8, 8), (8, 4), (4, 8), (4, 4)]
 """Register blocks (queries, keys per thread) timed on CUDA; the fastest is reported."""
 
 

@@ -238,6 +238,9 @@ class NearestClip:
         blocks, and much faster on a loaded machine)."""
         import torch  # noqa: PLC0415
 
+        if self.device.is_cuda:
+            # torch runs on its own stream: let the Warp launches before this one finish
+            wp.synchronize_device(self.device)
         t = wp.to_torch
         q, w, k = t(query), t(weights), t(keys)
         qdb, start, count = t(query_db).long(), t(db_start).long(), t(db_count).long()
@@ -299,6 +302,8 @@ class NearestClip:
         finally:
             torch.set_num_threads(threads)
             torch.set_float32_matmul_precision(precision)
+        if self.device.is_cuda:
+            torch.cuda.synchronize(q.device)  # results visible to Warp's stream
 
     def _torch_block_scan(self, q, w, k, r, xa, ya_t, s0: int, c: int):
         """Exact nearest key in [s0, s0 + c) for query rows ``r``: (distance f64, global index).
