@@ -3,14 +3,16 @@
 Exactness: the *exact* distance of a key forms q_d - k_d in float32 and squares and sums in
 float64. A float32 difference squares exactly in float64, so that distance is bit-identical to a
 numpy float64 reference summing in the same order, on every device and whether or not the
-compiler fuses multiply-adds; ties go to the lowest key index.
+compiler fuses multiply-adds; ties go to the lowest key index. (METRIC_WEIGHTED multiplies by
+w_d first: where the compiler fuses w_d * diff^2 + acc, as CUDA builds do, that product rounds
+once instead of twice, so its distance may differ from numpy's in the last float64 bit.)
 
-Speed: :func:`nearest_clip_kernel` scans in float32 and computes the exact distance only for
-keys whose float32 distance lies within the float32 rounding bound of the best seen so far.
-The float32 sum of D terms is within a relative delta = (D + 3) * 2^-24 of the exact one, so
-the true nearest key always passes the test d32 <= best32 * (1 + delta) / (1 - delta) and is then
-compared exactly: the result equals the all-float64 search, at float32 cost (on random data only
-O(log M) keys per query are checked exactly).
+Speed: both search kernels scan in float32 and compute the exact distance only for keys whose
+float32 value lies within a rigorous rounding bound of the best seen so far, so the result
+equals the all-float64 search. :func:`nearest_clip_kernel` (one thread per query, direct
+differences: the float32 sum of D terms is within (D + 3) 2^-24 of the exact one) is the simple
+reference; :func:`nearest_clip_tiled_kernel` (blocked, expanded distances; bound derived below)
+is the fast one. The CPU torch path of ``knn.NearestClip`` uses the tiled kernel's bound.
 """
 
 from typing import Any
@@ -149,7 +151,7 @@ def nearest_clip_kernel(
 # float32 inputs).  A dot product of n terms evaluated in *any* order, fused or not, is within
 # gamma_n * sum |terms| of the real one; here the terms plus the bias sum to at most S (1 + 2u)
 # in magnitude (|ab| <= (a^2 + b^2) / 2), and rounding X, Y, h, g adds 3u S / 2 at most. Hence
-#     |L_ij - (rho S - 2 x.k)| <= (2 gamma_{2D+1} + 3u) S (1 + 2u) <= ((4D + 3) u + O(D^2 u^2)) S,
+#     |L_ij - (rho S - 2 x.k)| <= 2 gamma_{2D+1} S (1 + 2u) + 3u S <= ((4D + 5) u + O(D^2 u^2)) S,
 # and since R = S - 2 x.k:
 #     L_ij <= R_ij                      when rho <= 1 - (4D + 16) u       (RHO_LO)
 #     R_ij <= L_ij + (8D + 32) u S_ij                                     (C_UPPER)
@@ -160,7 +162,8 @@ def nearest_clip_kernel(
 # i.e. L_{j*} <= T := U_{j0} (1 + 8u) with U = L + C_UPPER S + 1e-30 (the 1e-30 covers underflow
 # to denormals), evaluated in float64 and rounded up into float32. Every key with L <= T (the
 # keys tied with j* included) is compared exactly; the others cannot be nearest. The O(D^2 u^2)
-# terms are below the 12u of slack left in RHO_LO for D <= MAX_FEAT_DIM.
+# terms (< 2^-28 S) are far below the 11u of slack left in RHO_LO and C_UPPER for
+# D <= MAX_FEAT_DIM; T carries 12u instead of 8u to survive its own rounding into float32.
 #
 # T is per query, shared by all blocks through an atomic min in global memory, so it tightens as
 # the first candidates are compared and on random data only O(log M) keys per query are compared
