@@ -24,7 +24,7 @@ def float32_scan(q, w, keys, metric="literal"):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("metric", ["literal", "weighted"])
-@pytest.mark.parametrize("n,m,d", [(1, 1, 1), (37, 500, 21), (300, 2100, 32), (64, 200, 70)])
+@pytest.mark.parametrize("n,m,d", [(1, 1, 1), (37, 500, 21), (256, 3000, 32), (64, 200, 128), (300, 2100, 32), (64, 200, 70)])
 def test_nearest_equals_numpy(device, backend, metric, n, m, d):
     rng = np.random.default_rng(n * 1000 + m + d)
     q = rng.normal(size=(n, d)).astype(np.float32)
