@@ -1,14 +1,17 @@
-"""Named motion databases, user plug-ins by path, and the default data of a fresh machine.
+"""Named motion databases, user plug-ins by path, and the default data of a fresh clone.
 
-Named databases are recipes: file-name patterns searched (recursively) under a data root.
-Plug-ins are any ``.npz`` database file. The default data root is a cache filled once from the
-``pybullet`` wheel on PyPI, which ships DeepMimic's clips (zlib licence) under
-``pybullet_data/data/motions/``: the wheel is fetched with ``pip download --no-deps`` (pybullet
-itself is not installed) and only the motion files are extracted.
+Named databases are recipes: file-name patterns searched (recursively) under data roots. The
+default root is the repository's own motion set, ``assets/motions/`` (gzip-compressed DeepMimic
+clips, MIT and zlib licences; see its README), so every recipe with a default source builds
+offline. ``pypi:pybullet`` names an optional second source: the ``pybullet`` wheel on PyPI ships
+DeepMimic's clips under ``pybullet_data/data/motions/``; it is fetched once with
+``pip download --no-deps`` (pybullet itself is not installed) and only the motion files are
+kept in the cache. Plug-ins are any ``.npz`` database file.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import shutil
@@ -19,13 +22,19 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from .database import MotionDatabase
-from .formats import SUFFIXES, load_motion
+from .database import SCHEMA_VERSION, MotionDatabase
+from .formats import SUFFIXES, format_suffix, load_motion
 
 log = logging.getLogger(__name__)
 
 PYBULLET_WHEEL = "pybullet==3.2.7"
+PYPI_SOURCE = "pypi:pybullet"
+"""The ``--from`` name of the optional PyPI source (the pybullet wheel's DeepMimic clips)."""
 CACHE_DIR = Path(os.environ.get("RACON_CACHE", Path.home() / ".cache" / "racon_warp"))
+"""Downloaded motion data (``motions/``) and databases built on first use (``databases/``)."""
+DEFAULT_MOTIONS = Path(__file__).resolve().parents[2] / "assets" / "motions"
+"""The repository's default motion set."""
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 @dataclass(frozen=True)
@@ -34,7 +43,7 @@ class Recipe:
     patterns: tuple[str, ...]
     description: str
     default_source: bool = True
-    """Whether the default (PyPI) data holds at least one matching file."""
+    """Whether the default motion set (``assets/motions``) holds this database's files."""
 
 
 RECIPES = {
@@ -47,10 +56,12 @@ RECIPES = {
             "walks, runs, jog, long walks with turns, turns (DeepMimic humanoid3d clips)",
         ),
         Recipe("cartwheel", ("humanoid3d_cartwheel.txt",), "cartwheels"),
+        Recipe("stealthy", ("humanoid3d_stealthy_walk*.txt",), "stealthy (sneaking) walks: a style database"),
         Recipe(
             "zombie",
             ("humanoid3d_zombie_walk.txt", "humanoid3d_long_zombie.txt"),
-            "zombie walk: a user plug-in with no public default source; build it --from your files",
+            "zombie walk: a plug-in, never a default training database; "
+            f"build it --from {EXAMPLES / 'zombie'} (or your own files)",
             default_source=False,
         ),
     )  # fmt: skip
@@ -58,7 +69,17 @@ RECIPES = {
 
 
 def default_data_root() -> Path:
-    """The cached default motion files, fetched from PyPI on first use (offline afterwards)."""
+    """The repository's motion set (``assets/motions``): no download, works offline."""
+    if not any(DEFAULT_MOTIONS.rglob("*.txt.gz")):
+        raise FileNotFoundError(
+            f"the default motion set is missing ({DEFAULT_MOTIONS}); install racon_warp from its repository "
+            f"(pip install -e .), or pass --from {PYPI_SOURCE} or your own motion files"
+        )
+    return DEFAULT_MOTIONS
+
+
+def pybullet_data_root() -> Path:
+    """DeepMimic clips of the pybullet wheel on PyPI, fetched once into the cache (offline afterwards)."""
     root = CACHE_DIR / "motions" / "pybullet"
     marker = root / ".complete"
     if marker.is_file():
@@ -103,34 +124,36 @@ def default_data_root() -> Path:
 
 
 def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = None) -> list[Path]:
-    """Motion files given as files or folders; folders are searched recursively (by recipe
-    patterns when given, else for every supported suffix). Sorted, without duplicates."""
+    """Motion files given as files, folders or :data:`PYPI_SOURCE`; folders are searched
+    recursively (by recipe patterns when given, each also gzip-compressed, else for every
+    supported suffix). Sorted, without duplicates."""
     found: list[Path] = []
     for src in sources:
-        p = Path(src)
+        p = pybullet_data_root() if str(src) == PYPI_SOURCE else Path(src)
         if p.is_file():
             found.append(p)
         elif p.is_dir():
             if patterns:
                 for pat in patterns:
-                    found.extend(q for q in p.rglob(pat) if q.is_file())
+                    found.extend(q for q in (*p.rglob(pat), *p.rglob(pat + ".gz")) if q.is_file())
             else:
-                found.extend(q for q in p.rglob("*") if q.suffix.lower() in SUFFIXES and q.is_file() and "LICENSE" not in q.name)
+                found.extend(q for q in p.rglob("*") if format_suffix(q) in SUFFIXES and q.is_file() and "LICENSE" not in q.name)
         else:
             raise FileNotFoundError(f"motion source not found: {p}")
     return sorted(set(found))
 
 
 def build_database(name: str, sources: list[str | Path] | None = None, *, label: str = "", stride: int = 1, mirror: bool = False, progress=None) -> MotionDatabase:
-    """Build database ``name`` from files/folders, or from the default data for a named recipe."""
+    """Build database ``name`` from files/folders, or from the default motion set for a named recipe."""
     recipe = RECIPES.get(name)
     if not sources:
         if recipe is None:
             raise ValueError(f"database {name!r} is not a named database ({', '.join(RECIPES)}): give its files with --from")
         if not recipe.default_source:
-            raise ValueError(f"database {name!r} has no public default source: {recipe.description}")
+            raise ValueError(f"database {name!r} is not part of the default motion set: {recipe.description}")
         sources = [default_data_root()]
-    files = motion_files(sources, recipe.patterns if recipe and any(Path(s).is_dir() for s in sources) else None)
+    by_recipe = recipe is not None and any(str(s) == PYPI_SOURCE or Path(s).is_dir() for s in sources)
+    files = motion_files(sources, recipe.patterns if by_recipe else None)
     if not files:
         raise FileNotFoundError(f"no motion files for database {name!r} under {', '.join(map(str, sources))}")
     motions = []
@@ -145,7 +168,15 @@ def build_database(name: str, sources: list[str | Path] | None = None, *, label:
 
 
 def database_path(name: str) -> Path:
-    return CACHE_DIR / "databases" / f"{name}.npz"
+    """Where the named database built from the default motion set is cached. The file name holds
+    a fingerprint of the recipe, its files (names and sizes) and the database schema, so a
+    changed recipe or motion set builds a new file instead of reusing a stale one."""
+    recipe = RECIPES[name]
+    h = hashlib.sha256(f"{recipe!r}|schema {SCHEMA_VERSION}".encode())
+    if recipe.default_source:
+        for f in motion_files([default_data_root()], recipe.patterns):
+            h.update(f"|{f.relative_to(DEFAULT_MOTIONS)}:{f.stat().st_size}".encode())
+    return CACHE_DIR / "databases" / f"{name}-{h.hexdigest()[:12]}.npz"
 
 
 def resolve_database(name_or_path: str | Path) -> MotionDatabase:

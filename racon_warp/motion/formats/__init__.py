@@ -3,11 +3,39 @@ on the project's skeleton (z up, xyzw, skeleton order)."""
 
 from __future__ import annotations
 
+import gzip
+import zlib
 from pathlib import Path
 
 from ..motion import Motion, MotionError
 
 SUFFIXES = {".txt": "deepmimic", ".json": "deepmimic", ".npy": "amp_npy", ".bvh": "bvh", ".npz": "amass"}
+GZIP_KINDS = {"deepmimic"}
+"""Formats also read gzip-compressed (``walk.txt.gz``): the repository's default motion set."""
+
+
+def format_suffix(path: str | Path) -> str:
+    """The suffix naming a file's format, looking under ``.gz`` (``walk.txt.gz`` -> ``.txt``)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    return Path(path.stem).suffix.lower() if suffix == ".gz" else suffix
+
+
+def motion_stem(path: str | Path) -> str:
+    """The file name without its format and compression suffixes (``walk.txt.gz`` -> ``walk``)."""
+    path = Path(path)
+    return Path(path.stem).stem if path.suffix.lower() == ".gz" else path.stem
+
+
+def read_text(path: str | Path) -> str:
+    """A text file's content, decompressed when its name ends in ``.gz``."""
+    path = Path(path)
+    if path.suffix.lower() != ".gz":
+        return path.read_text()
+    try:
+        return gzip.decompress(path.read_bytes()).decode()
+    except (gzip.BadGzipFile, EOFError, zlib.error) as e:
+        raise MotionError(f"{path}: not a valid gzip file (truncated?): {e}") from None
 
 
 def load_motion(path: str | Path, *, label: str = "") -> Motion:
@@ -15,9 +43,11 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"motion file not found: {path}")
-    kind = SUFFIXES.get(path.suffix.lower())
+    kind = SUFFIXES.get(format_suffix(path))
     if kind is None:
         raise MotionError(f"{path}: unknown motion format {path.suffix!r}; supported: {', '.join(sorted(SUFFIXES))}")
+    if path.suffix.lower() == ".gz" and kind not in GZIP_KINDS:
+        raise MotionError(f"{path}: compressed {kind} files are not read; decompress it first")
     if kind == "deepmimic":
         from .deepmimic import load_deepmimic as loader
     elif kind == "amp_npy":
@@ -29,4 +59,4 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
     return loader(path, label=label)
 
 
-__all__ = ["SUFFIXES", "load_motion"]
+__all__ = ["SUFFIXES", "format_suffix", "load_motion", "motion_stem", "read_text"]

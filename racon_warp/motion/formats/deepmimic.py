@@ -1,4 +1,4 @@
-"""DeepMimic motion files (``humanoid3d_*.txt``): JSON ``{"Loop": ..., "Frames": [[...44 numbers]]}``.
+"""DeepMimic motion files (``humanoid3d_*.txt``, or gzip-compressed ``.txt.gz``): JSON ``{"Loop": ..., "Frames": [[...44 numbers]]}``.
 
 Each frame: dt [s], root position xyz [m] (y up), root rotation wxyz, then per joint in the
 order chest, neck, right hip, right knee, right ankle, right shoulder, right elbow, left hip,
@@ -19,6 +19,7 @@ from ...character import load_skeleton
 from ...character.kinematics import local_rotations_to_dofs
 from ..motion import Motion, MotionError, check_motion
 from ..retarget import Z_UP_FROM_Y_UP
+from . import motion_stem, read_text
 
 # (our body, number of values) in file order after the root.
 JOINTS = (
@@ -36,7 +37,7 @@ def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
 def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(read_text(path))
     except json.JSONDecodeError as e:
         raise MotionError(f"{path}: not valid DeepMimic JSON (truncated?): {e.msg} at line {e.lineno}") from None
     except UnicodeDecodeError:
@@ -91,7 +92,7 @@ def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
         root_pos=root_pos,
         root_rot=root_rot,
         dofs=local_rotations_to_dofs(skel, local),
-        label=label or path.stem.replace("humanoid3d_", ""),
+        label=label or motion_stem(path).replace("humanoid3d_", ""),
         source=str(path),
     )
     check_motion(motion)
