@@ -1,4 +1,4 @@
-"""The ``racon`` command: benchmarks, motion databases (training, play and export come later).
+"""The ``racon`` command: benchmarks, motion databases, training and policy export.
 
 Every subcommand prints one clear line and exits with status 2 on bad input (unknown device,
 malformed file, wrong shape), never a traceback.
@@ -11,32 +11,7 @@ import json
 import os
 import sys
 
-
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return value
-
-
-def _quiet_warp() -> None:
-    import warp as wp
-
-    wp.config.log_level = wp.LOG_WARNING
-
-
-def _progress(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr)
-    return bar, (lambda i: bar.update(1))
+from .console import CompileNotice, Formatter, LazyBar, positive_int, start_warp
 
 
 def cmd_bench_sim(args) -> int:
@@ -44,11 +19,13 @@ def cmd_bench_sim(args) -> int:
     from .sim.bench import bench_sim
     from .sim.world import resolve_device
 
-    _quiet_warp()
+    start_warp()
     resolve_device(args.device)
     config = WorldConfig(num_envs=args.num_envs, device=args.device, substeps=args.substeps, solver=args.solver)
-    bar, tick = _progress(args.frames, f"bench sim N={args.num_envs}", not args.json)
-    result = bench_sim(config, args.frames, seed=args.seed, progress=tick)
+    notice = CompileNotice()
+    bar = LazyBar(args.frames, f"bench sim N={args.num_envs}", "frame", enabled=not args.json, notice=notice)
+    with notice:
+        result = bench_sim(config, args.frames, seed=args.seed, progress=lambda i: bar.update())
     bar.close()
     if args.json:
         print(json.dumps(result))
@@ -69,8 +46,10 @@ def cmd_bench_knn(args) -> int:
     from .retrieval.bench import bench_knn
     from .sim.world import resolve_device
 
+    start_warp()
     resolve_device(args.device)
-    r = bench_knn(args.num_queries, args.num_keys, args.dim, device=args.device, seed=args.seed)
+    with CompileNotice():
+        r = bench_knn(args.num_queries, args.num_keys, args.dim, device=args.device, seed=args.seed)
     if args.json:
         print(json.dumps(r))
         return 0
@@ -84,38 +63,22 @@ def cmd_bench_knn(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .sim.world import SOLVERS
+def add_bench_parser(sub, formatter) -> None:
+    from .sim import SOLVERS
 
-    parser = argparse.ArgumentParser(
-        prog="racon",
-        description=(
-            "racon_warp: physically simulated humanoids that follow gamepad commands in the style of\n"
-            "motion clips retrieved at run time (RACon), on Newton and Warp.\n\n"
-            "Examples:\n"
-            "  racon bench sim --device cpu --num-envs 16 --frames 60\n"
-            "  racon bench sim --device cuda:0 --num-envs 4096 --frames 300 --json\n"
-            "  racon db build zombie --from humanoid3d_zombie_walk.txt --out zombie.npz\n"
-            "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
-            "  racon export policy runs/racon/model_last.pt --out exported/\n"
-        ),
-        formatter_class=_Formatter,
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
-    bench = sub.add_parser("bench", help="measure throughput", formatter_class=_Formatter)
+    bench = sub.add_parser("bench", help="measure throughput", formatter_class=formatter)
     bench_sub = bench.add_subparsers(dest="bench", metavar="WHAT", required=True)
     sim = bench_sub.add_parser(
         "sim",
         help="step N simulated characters with random PD targets",
         description="Build N worlds, step F control frames (30 Hz) with random PD targets and report "
         "env-steps/s (frames x N / s), build time and first-step (compile) time.",
-        formatter_class=_Formatter,
+        formatter_class=formatter,
     )
     sim.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
-    sim.add_argument("--num-envs", type=_positive_int, default=16, help="number of characters N")
-    sim.add_argument("--frames", type=_positive_int, default=60, help="control frames F to time")
-    sim.add_argument("--substeps", type=_positive_int, default=4, help="physics steps per control step")
+    sim.add_argument("--num-envs", type=positive_int, default=16, help="number of characters N")
+    sim.add_argument("--frames", type=positive_int, default=60, help="control frames F to time")
+    sim.add_argument("--substeps", type=positive_int, default=4, help="physics steps per control step")
     sim.add_argument("--solver", choices=SOLVERS, default="mujoco-warp", help="Newton solver")
     sim.add_argument("--seed", type=int, default=0, help="seed of the random targets")
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
@@ -125,33 +88,55 @@ def build_parser() -> argparse.ArgumentParser:
         "knn",
         help="nearest-clip retrieval: our kernel against torch and numpy",
         description="Exact nearest-neighbour search of N weighted queries over M keys of D features, on random data.",
-        formatter_class=_Formatter,
+        formatter_class=formatter,
     )
     knn.add_argument("--device", default="cpu", help="Warp device")
-    knn.add_argument("--num-queries", type=_positive_int, default=4096, help="queries N (one per environment)")
-    knn.add_argument("--num-keys", type=_positive_int, default=50_000, help="database keys M")
-    knn.add_argument("--dim", type=_positive_int, default=32, help="features D")
-    knn.add_argument("--seed", type=int, default=0)
+    knn.add_argument("--num-queries", type=positive_int, default=4096, help="queries N (one per environment)")
+    knn.add_argument("--num-keys", type=positive_int, default=50_000, help="database keys M")
+    knn.add_argument("--dim", type=positive_int, default=32, help="features D")
+    knn.add_argument("--seed", type=int, default=0, help="seed of the random keys and queries")
     knn.add_argument("--json", action="store_true", help="print one JSON object")
     knn.set_defaults(func=cmd_bench_knn)
 
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``racon`` parser. Each subcommand comes from an ``add_*_parser(subparsers, formatter)``
+    hook of its domain's ``cli`` module; those modules import only the standard library at the
+    top, so building the parser (and ``--help``) loads neither Warp nor torch."""
     from .learning.cli import add_train_parsers
     from .motion.cli import add_db_parser
 
-    add_db_parser(sub, _Formatter)
-    add_train_parsers(sub, _Formatter)
+    parser = argparse.ArgumentParser(
+        prog="racon",
+        description=(
+            "racon_warp: physically simulated humanoids that follow gamepad commands in the style of\n"
+            "motion clips retrieved at run time (RACon), on Newton and Warp.\n\n"
+            "Examples:\n"
+            "  racon bench sim --device cpu --num-envs 16 --frames 60\n"
+            "  racon bench sim --device cuda:0 --num-envs 4096 --frames 300 --json\n"
+            "  racon db build locomotion --out loco.npz\n"
+            "  racon db build zombie --from examples/zombie --out zombie.npz\n"
+            "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
+            "  racon export policy runs/racon/model_last.pt --out exported/\n"
+        ),
+        formatter_class=Formatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    for add_parser in (add_bench_parser, add_db_parser, add_train_parsers):
+        add_parser(sub, Formatter)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    if not os.environ.get("RACON_DEBUG"):
-        _quiet_warp()  # Warp's start-up banner would pollute --json output
     import logging
 
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("racon: %(message)s"))
     library = logging.getLogger("racon_warp")
-    library.addHandler(handler)
+    if not any(getattr(h, "racon_cli", False) for h in library.handlers):  # once, though main() may run many times in one process
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("racon: %(message)s"))
+        handler.racon_cli = True
+        library.addHandler(handler)
     library.setLevel(logging.DEBUG if os.environ.get("RACON_DEBUG") else logging.INFO)
     parser = build_parser()
     args = parser.parse_args(argv)

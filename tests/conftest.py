@@ -1,4 +1,6 @@
-"""Shared fixtures: the real motion capture in ../shared/data/motions (skip when absent)."""
+"""Shared fixtures. Motion data is the repository's own: the default motion set in
+``assets/motions`` and the example plug-in in ``examples/``, so the suite needs nothing beside
+the checkout. Only the CUDA variants skip on a machine without a GPU."""
 
 from __future__ import annotations
 
@@ -6,25 +8,33 @@ import os
 from pathlib import Path
 
 import pytest
-import warp as wp
 
-wp.config.log_level = wp.LOG_WARNING
+from racon_warp.warp_setup import init_warp
 
-MOTIONS = Path(os.environ.get("RACON_TEST_MOTIONS", Path(__file__).resolve().parents[2] / "shared" / "data" / "motions"))
+init_warp()  # before anything initialises Warp: no CUDA-driver warning on a CPU-only machine
+import warp as wp  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+REPO_MOTIONS = (ROOT / "assets" / "motions", ROOT / "examples")
+EXTRA_MOTIONS = Path(os.environ.get("RACON_TEST_MOTIONS", ROOT.parent / "shared" / "data" / "motions"))
+"""Third-party files of formats the repository holds none of (AMP .npy, CMU BVH), used when
+present (``$RACON_TEST_MOTIONS``, by default ``shared/data/motions`` beside the checkout)."""
 
 CUDA = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")
 DEVICES = [pytest.param("cpu"), pytest.param("cuda:0", marks=CUDA)]
 
 
 def motion_file(rel: str) -> Path:
-    path = MOTIONS / rel
-    if not path.is_file():
-        pytest.skip(f"real motion data not found at {path} (set RACON_TEST_MOTIONS to the shared motions folder)")
-    return path
+    """A file of the repository's motion data by its original DeepMimic path
+    (``"deepmimic/humanoid3d_walk.txt"``); the repository stores it gzip-compressed."""
+    name = Path(rel).name + ".gz"
+    hits = [p for root in REPO_MOTIONS for p in root.rglob(name)]
+    if len(hits) != 1:
+        raise LookupError(f"{name}: expected one file in the repository's motion data, found {len(hits)}")
+    return hits[0]
 
 
-@pytest.fixture(scope="session")
-def motions_dir() -> Path:
-    if not MOTIONS.is_dir():
-        pytest.skip(f"real motion data not found at {MOTIONS} (set RACON_TEST_MOTIONS)")
-    return MOTIONS
+def extra_motion_file(rel: str) -> Path | None:
+    """A third-party file under :data:`EXTRA_MOTIONS`, or None when it is absent."""
+    path = EXTRA_MOTIONS / rel
+    return path if path.is_file() else None

@@ -1,34 +1,100 @@
+"""The ``racon`` command line, run in-process through :func:`racon_warp.cli.main`."""
+
 import json
 import subprocess
 import sys
 
+import pytest
 
-def run(*args):
-    return subprocess.run([sys.executable, "-m", "racon_warp.cli", *args], capture_output=True, text=True, timeout=900)
-
-
-def test_bench_sim_json_is_finite():
-    r = run("bench", "sim", "--device", "cpu", "--num-envs", "2", "--frames", "5", "--json")
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
-    assert out["num_envs"] == 2 and out["device"] == "cpu" and out["substeps"] == 4
-    assert out["solver"] == "mujoco-warp"
-    assert 0 < out["env_steps_per_s"] < float("inf")
+from racon_warp import cli
 
 
-def test_bad_input_is_one_line_exit_2(tmp_path):
-    for args, needle in [
+def run(capsys, *args):
+    """Exit status, stdout and stderr of ``racon ARGS``; argparse's own errors exit via SystemExit."""
+    try:
+        code = cli.main(list(args))
+    except SystemExit as e:
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_bench_sim_json_is_finite(capsys):
+    code, out, err = run(capsys, "bench", "sim", "--device", "cpu", "--num-envs", "2", "--frames", "5", "--json")
+    assert code == 0, err
+    result = json.loads(out)
+    assert result["num_envs"] == 2 and result["device"] == "cpu" and result["substeps"] == 4
+    assert result["solver"] == "mujoco-warp"
+    assert 0 < result["env_steps_per_s"] < float("inf")
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
         (("bench", "sim", "--device", "tpu"), "unknown device 'tpu'"),
         (("bench", "sim", "--num-envs", "0"), "must be > 0"),
         (("db", "info", "nothing"), "unknown database 'nothing'"),
-        (("db", "info", str(tmp_path / "x.npz")), "not found"),
-    ]:
-        r = run(*args)
-        assert r.returncode == 2, (args, r.stderr)
-        assert needle in r.stderr
-        assert "Traceback" not in r.stderr
+        (("db", "build", "mine", "--from", "no/such/dir", "--out", "x.npz"), "motion source not found: no/such/dir"),
+        (("train", "--config", "nope", "--out", "x"), "invalid choice: 'nope'"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(capsys, args, needle):
+    code, _, err = run(capsys, *args)
+    assert code == 2, err
+    assert needle in err and "Traceback" not in err
 
 
-def test_help_teaches():
-    r = run("--help")
-    assert r.returncode == 0 and "racon bench sim" in r.stdout
+def test_missing_database_file_is_one_line(capsys, tmp_path):
+    code, _, err = run(capsys, "db", "info", str(tmp_path / "x.npz"))
+    assert code == 2 and "not found" in err and err.count("\n") == 1
+
+
+def walk_parsers(parser, path=()):
+    yield path, parser
+    for action in parser._actions:
+        if action.choices and hasattr(action, "_name_parser_map"):
+            for name, sub in action._name_parser_map.items():
+                yield from walk_parsers(sub, (*path, name))
+
+
+def test_help_states_each_default_once():
+    parsers = list(walk_parsers(cli.build_parser()))
+    assert {p for p, _ in parsers} >= {("bench", "sim"), ("db", "build"), ("train",), ("export", "policy")}
+    for path, parser in parsers:
+        for action in parser._actions:
+            text = parser.formatter_class(prog="racon")._expand_help(action) if action.help else ""
+            assert text.count("default") <= 1 and "(default: )" not in text and "(default: None)" not in text, (path, text)
+
+
+def test_help_is_quick_and_imports_nothing_heavy():
+    """``racon --help`` and every subcommand's help build without Warp, torch or Newton (those
+    imports take seconds); checked in a fresh interpreter."""
+    code = (
+        "import sys, contextlib, io\n"
+        "from racon_warp import cli\n"
+        "for args in (['--help'], ['bench', 'sim', '--help'], ['db', 'build', '--help'], ['train', '--help'], ['export', 'policy', '--help']):\n"
+        "    with contextlib.redirect_stdout(io.StringIO()) as out:\n"
+        "        try: cli.main(args)\n"
+        "        except SystemExit: pass\n"
+        "    assert 'usage: racon' in out.getvalue(), args\n"
+        "print(sorted(m for m in ('warp', 'torch', 'newton', 'rsl_rl', 'numpy') if m in sys.modules))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
+
+
+def test_config_names_match_the_configurations():
+    from racon_warp.learning.cli import CONFIG_NAMES
+    from racon_warp.learning.configs import CONFIGS
+
+    assert CONFIG_NAMES == tuple(CONFIGS)
+
+
+def test_warp_starts_without_the_cuda_driver_warning():
+    """On a machine without the NVIDIA driver Warp's native library prints a warning when it
+    initialises; init_warp() keeps it out and passes every other line on."""
+    code = "from racon_warp.warp_setup import init_warp; init_warp(); import newton, warp; print(warp.get_device('cpu'))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "cpu", r.stderr
+    assert "CUDA warning" not in r.stderr and "initialized" not in r.stdout

@@ -1,28 +1,29 @@
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 
+from racon_warp import cli
 from racon_warp.motion import MotionError, load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.motion.features import FEATURE_DIM, retrieval_features
-from racon_warp.motion.registry import build_database, resolve_database
+from racon_warp.motion.registry import DEFAULT_MOTIONS, EXAMPLES, PYPI_SOURCE, RECIPES, build_database, database_path, motion_files, resolve_database
 
 from .conftest import motion_file
 
 
-def test_locomotion_database_from_the_shared_clips(motions_dir, tmp_path):
+def test_locomotion_database_from_the_default_motion_set(tmp_path, capsys):
+    """A fresh clone builds the locomotion database offline from assets/motions alone."""
     out = tmp_path / "loco.npz"
-    r = subprocess.run([sys.executable, "-m", "racon_warp.cli", "db", "build", "locomotion", "--from", str(motions_dir), "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
-    info = subprocess.run([sys.executable, "-m", "racon_warp.cli", "db", "info", str(out), "--json"], capture_output=True, text=True, timeout=600)
-    summary = json.loads(info.stdout)
+    assert cli.main(["db", "build", "locomotion", "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert cli.main(["db", "info", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
     assert summary["clips"] >= 4000 and summary["key_dim"] == FEATURE_DIM
-    assert "run" in summary["labels"] and "long_walk1" in summary["labels"]
-    assert "zombie_walk" not in summary["labels"] and "cartwheel" not in summary["labels"]
+    for label in ("walk", "run", "jog", "long_walk1", "long_walk1_mirror", "long_walk3", "turn_left0", "0walk_forward"):
+        assert label in summary["labels"], label
+    assert not {"zombie_walk", "long_zombie", "cartwheel", "stealthy_walk"} & set(summary["labels"])
     db = MotionDatabase.load(out)
     db.save(tmp_path / "again.npz")
     again = MotionDatabase.load(tmp_path / "again.npz")
@@ -62,17 +63,54 @@ def test_bad_database_files(tmp_path):
         resolve_database("dragons")
 
 
-def test_failed_build_leaves_no_file(tmp_path):
+def test_failed_build_leaves_no_file(tmp_path, capsys):
     bad = tmp_path / "broken.txt"
     bad.write_text('{"Frames": [[0.03, 1, 2]]}')
     out = tmp_path / "db.npz"
-    r = subprocess.run([sys.executable, "-m", "racon_warp.cli", "db", "build", "mine", "--from", str(bad), "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=600)
-    assert r.returncode == 2 and "broken.txt: frame 0: expected 44 numbers" in r.stderr
+    assert cli.main(["db", "build", "mine", "--from", str(bad), "--out", str(out), "--quiet"]) == 2
+    assert "broken.txt: frame 0: expected 44 numbers" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == [bad]
 
 
-def test_zombie_plugin_needs_user_files():
-    with pytest.raises(ValueError, match="no public default source"):
+def test_zombie_is_a_plugin_outside_the_default_set():
+    with pytest.raises(ValueError, match="not part of the default motion set.*examples/zombie"):
         build_database("zombie")
-    db = build_database("zombie", [motion_file("deepmimic/humanoid3d_zombie_walk.txt")])
-    assert set(db.clip_labels) == {"zombie_walk"}
+    assert not motion_files([DEFAULT_MOTIONS], RECIPES["zombie"].patterns)
+    db = build_database("zombie", [EXAMPLES / "zombie"])
+    assert set(db.clip_labels) == {"zombie_walk", "long_zombie"}
+
+
+def test_every_default_recipe_finds_its_files():
+    """Each named database with a default source has files in assets/motions; licence files and
+    the skeleton description (``_characters``) are never taken for motions."""
+    for name, recipe in RECIPES.items():
+        if recipe.default_source:
+            assert motion_files([DEFAULT_MOTIONS], recipe.patterns), name
+    every = motion_files([DEFAULT_MOTIONS])
+    assert len(every) == 18 and not [f for f in every if "LICENSE" in f.name or "_characters" in f.parts]
+
+
+def test_named_database_cache_follows_the_recipe(tmp_path, monkeypatch):
+    """The cache file of a named database changes with its recipe, so a stale build is never reused."""
+    from dataclasses import replace
+
+    from racon_warp.motion import registry
+
+    monkeypatch.setattr(registry, "CACHE_DIR", tmp_path)
+    before = database_path("cartwheel")
+    assert before.parent == tmp_path / "databases" and before.name.startswith("cartwheel-")
+    db = resolve_database("cartwheel")
+    assert before.is_file() and db.num_clips == MotionDatabase.load(before).num_clips
+    monkeypatch.setitem(registry.RECIPES, "cartwheel", replace(RECIPES["cartwheel"], description="changed"))
+    assert database_path("cartwheel") != before
+
+
+def test_pypi_source_is_only_fetched_on_request(tmp_path, monkeypatch):
+    """``pypi:pybullet`` is the one source that downloads; the default build never calls it."""
+    from racon_warp.motion import registry
+
+    calls = []
+    monkeypatch.setattr(registry, "pybullet_data_root", lambda: calls.append(1) or DEFAULT_MOTIONS)
+    build_database("cartwheel")
+    assert calls == []
+    assert build_database("cartwheel", [PYPI_SOURCE]).num_clips > 0 and calls == [1]

@@ -1,5 +1,6 @@
-"""BVH and AMASS loaders. No AMASS data exists here: the AMASS test writes a small file in the
-AMASS SMPL-H layout from the real DeepMimic walk and checks that loading it gives the walk back."""
+"""BVH and AMASS loaders. The repository holds no file of either format: the tests write the real
+DeepMimic walk in each layout (tests/motion_writers.py) and check that loading gives the walk
+back; the BVH test also reads the real CMU take when one is beside the checkout."""
 
 import json
 
@@ -10,16 +11,42 @@ from racon_warp import quat
 from racon_warp.motion import MotionError, load_motion
 from racon_warp.motion.formats import amass
 from racon_warp.motion.formats import bvh as bvh_format
-from racon_warp.motion.retarget import Z_UP_FROM_Y_UP_FACING_Z, align, rest_bone_directions
+from racon_warp.motion.retarget import Z_UP_FROM_Y_UP_FACING_Z
 
-from .conftest import motion_file
+from .conftest import extra_motion_file, motion_file
+from .motion_writers import write_amass_like, write_cmu_bvh
+
+POSE_TOL = 1e-4  # [m] round trip through a text format written with 6 decimals
 
 
-def test_bvh_bone_directions_follow_the_source():
-    path = motion_file("bvh_cmu/01_01.bvh")
+@pytest.fixture(scope="module")
+def walk():
+    return load_motion(motion_file("deepmimic/humanoid3d_walk.txt"))
+
+
+@pytest.fixture(scope="module")
+def bvh_file(walk, tmp_path_factory):
+    """The real CMU take (subject 1, 120 fps) when it is beside the checkout, else the walk written as CMU BVH."""
+    real = extra_motion_file("bvh_cmu/01_01.bvh")
+    if real is not None:
+        return real
+    path = tmp_path_factory.mktemp("bvh") / "walk.bvh"
+    write_cmu_bvh(walk, path)
+    return path
+
+
+def test_bvh_round_trip(walk, tmp_path):
+    path = tmp_path / "walk.bvh"
+    write_cmu_bvh(walk, path)
     m = load_motion(path)
-    assert m.fps == pytest.approx(120.0, rel=1e-3) and m.num_frames == 2752
-    src, data, _ = bvh_format._parse(path)
+    assert m.num_frames == walk.num_frames and m.fps == pytest.approx(walk.fps, rel=1e-6)
+    np.testing.assert_allclose(m.body_pos, walk.body_pos, atol=POSE_TOL)
+
+
+def test_bvh_bone_directions_follow_the_source(bvh_file):
+    m = load_motion(bvh_file)
+    src, data, frame_time = bvh_format._parse(bvh_file)
+    assert m.fps == pytest.approx(1.0 / frame_time) and m.num_frames == len(data)
     glob, root = bvh_format._global_rotations(src, data)
     t = len(data)
     pos = np.zeros((t, len(src.names), 3))
@@ -33,12 +60,12 @@ def test_bvh_bone_directions_follow_the_source():
         got = m.body_pos[:, child] - m.body_pos[:, skel.body_index(body)]
         cos = np.sum(want * got, 1) / np.linalg.norm(want, axis=1) / np.linalg.norm(got, axis=1)
         assert cos.min() > 0.999, body
-    # metres: the subject's hips move a few metres, the pelvis stands about 1 m high
+    # metres: the pelvis stands about 1 m high
     assert 0.7 < np.median(m.root_pos[:, 2]) < 1.2
 
 
-def test_truncated_bvh(tmp_path):
-    text = motion_file("bvh_cmu/01_01.bvh").read_text()
+def test_truncated_bvh(bvh_file, tmp_path):
+    text = bvh_file.read_text()
     cut = tmp_path / "cut.bvh"
     cut.write_text(text[: len(text) // 2])
     with pytest.raises(MotionError, match=r"cut.bvh: frame \d+: file ends early"):
@@ -48,36 +75,7 @@ def test_truncated_bvh(tmp_path):
         load_motion(tmp_path / "nohier.bvh")
 
 
-def write_amass_like(motion, path, fps):
-    """Invert the SMPL transfer: SMPL globals G_j = ours_b * A_b^-1 * C for mapped joints."""
-    skel = motion.skeleton
-    t = motion.num_frames
-    c = Z_UP_FROM_Y_UP_FACING_Z
-    ours = rest_bone_directions(skel)
-    glob = np.zeros((t, len(amass.SMPL_BODY_JOINTS), 4))
-    glob[..., 3] = 1.0
-    body_glob = motion.body_rot
-    for b, name in enumerate(skel.body_names):
-        a = np.array([0.0, 0, 0, 1])
-        if name in amass.SMPL_REST_DIRS:
-            a = align(ours[b], quat.rotate(c, np.array(amass.SMPL_REST_DIRS[name])))
-        g = quat.mul(quat.mul(body_glob[:, b], np.broadcast_to(quat.conj(a), (t, 4))), np.broadcast_to(c, (t, 4)))
-        glob[:, amass.SMPL_MAP[name]] = g
-    # unmapped joints (spine1/2, neck, collars) carry their parent's rotation (identity local)
-    for j, p in enumerate(amass.SMPL_PARENTS):
-        if j not in amass.SMPL_MAP.values() and p >= 0:
-            glob[:, j] = glob[:, p]
-    local = np.zeros_like(glob)
-    for j, p in enumerate(amass.SMPL_PARENTS):
-        local[:, j] = glob[:, j] if p < 0 else quat.mul(quat.conj(glob[:, p]), glob[:, j])
-    poses = np.zeros((t, 156))
-    poses[:, :66] = quat.to_rotvec(local).reshape(t, -1)
-    trans = motion.root_pos - quat.rotate(glob[:, 0], np.broadcast_to(amass.SMPL_PELVIS_OFFSET, (t, 3)))
-    np.savez(path, poses=poses, trans=trans, mocap_framerate=np.array(fps), betas=np.zeros(16), gender="neutral")
-
-
-def test_amass_layout_round_trip(tmp_path):
-    walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt"))
+def test_amass_layout_round_trip(walk, tmp_path):
     path = tmp_path / "walk_poses.npz"
     write_amass_like(walk, path, walk.fps)
     m = load_motion(path)
@@ -85,8 +83,7 @@ def test_amass_layout_round_trip(tmp_path):
     np.testing.assert_allclose(m.body_pos, walk.body_pos, atol=2e-3)
 
 
-def test_amass_babel_segments(tmp_path):
-    walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt"))
+def test_amass_babel_segments(walk, tmp_path):
     path = tmp_path / "take.npz"
     write_amass_like(walk, path, 30.0)
     labels = tmp_path / "babel.json"

@@ -10,6 +10,8 @@ from racon_warp.character.kinematics import (
     local_rotations_to_dofs,
 )
 
+from racon_warp.motion.formats import read_text
+
 from .conftest import DEVICES, motion_file
 
 FK_TOL = 1e-5  # [m]
@@ -22,7 +24,7 @@ def test_skeleton_matches_deepmimic_figures():
     assert skel.num_bodies == 15 and skel.num_dofs == 28
     assert set(KEY_BODIES) <= set(skel.body_names)
     # Bone lengths equal DeepMimic's humanoid3d joint offsets (y up there, z up here).
-    dm = json.loads(motion_file("deepmimic/_characters/humanoid3d.txt").read_text())["Skeleton"]["Joints"]
+    dm = json.loads(read_text(motion_file("deepmimic/_characters/humanoid3d.txt")))["Skeleton"]["Joints"]
     dm_len = {j["Name"]: np.linalg.norm([j["AttachX"], j["AttachY"], j["AttachZ"]]) for j in dm}
     pairs = {"torso": "chest", "head": "neck", "right_thigh": "right_hip", "right_shin": "right_knee", "right_foot": "right_ankle", "right_upper_arm": "right_shoulder", "right_lower_arm": "right_elbow", "right_hand": "right_wrist"}
     for ours, theirs in pairs.items():

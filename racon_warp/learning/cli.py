@@ -7,6 +7,12 @@ import os
 import sys
 from pathlib import Path
 
+from ..console import CompileNotice, LazyBar, positive_int, start_warp
+
+CONFIG_NAMES = ("racon", "racon-fixed-retriever", "racon-no-ragail", "amp", "drecon")
+"""The names of :data:`racon_warp.learning.configs.CONFIGS` (a test keeps the two equal), known
+here without importing torch so that ``racon train --help`` stays quick."""
+
 
 def _init_distributed(device: str) -> tuple[int, int, str]:
     """Under torchrun: join the process group (NCCL on CUDA, gloo on CPU); one GPU per rank."""
@@ -24,8 +30,6 @@ def _init_distributed(device: str) -> tuple[int, int, str]:
 
 
 def cmd_train(args) -> int:
-    from tqdm import tqdm
-
     from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
     from .configs import get_config
@@ -45,8 +49,11 @@ def cmd_train(args) -> int:
     for db in config.train_databases:
         if db.endswith(".npz") and not Path(db).is_file():
             raise FileNotFoundError(f"training database not found on disk: {db}")
+    start_warp()
     resolve_device(args.device)
     rank, world, device = _init_distributed(args.device)
+    notice = CompileNotice(enabled=rank == 0 and not args.quiet)
+    notice.__enter__()
     databases = {Path(name).stem if name.endswith(".npz") else name: resolve_database(name) for name in config.train_databases}
     env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank)
     torch_device = str(env.torch_device)
@@ -54,11 +61,10 @@ def cmd_train(args) -> int:
     if args.resume:
         runner.load(args.resume)
     start = runner.iteration
-    bar = tqdm(total=args.iterations, desc=f"train {config.name}", unit="it", file=sys.stderr, disable=rank != 0 or args.quiet)
+    bar = LazyBar(args.iterations, f"train {config.name}", "it", enabled=rank == 0 and not args.quiet, notice=notice)
 
     def progress(it, stats):
-        bar.update(1)
-        bar.set_postfix(steps_s=f"{stats['perf/env_steps_per_s']:.0f}", r_g=f"{stats.get('reward/r_g', 0):.2f}")
+        bar.update(1, steps_s=f"{stats['perf/env_steps_per_s']:.0f}", r_g=f"{stats.get('reward/r_g', 0):.2f}")
         if args.log_checksums:
             sums = {"controller": parameter_checksum(runner.controller.get_policy())}
             if runner.retriever is not None:
@@ -69,6 +75,7 @@ def cmd_train(args) -> int:
 
     runner.learn(args.iterations, progress=progress, checkpoint_every=args.checkpoint_every)
     bar.close()
+    notice.stop()
     if rank == 0:
         s = runner.stats
         print(
@@ -92,26 +99,24 @@ def cmd_export(args) -> int:
 
 
 def add_train_parsers(sub, formatter) -> None:
-    from .configs import CONFIGS
-
     train = sub.add_parser(
         "train",
         help="train the retriever, controller and discriminator (or a baseline)",
-        description="Train with rsl-rl PPO. Configurations: " + ", ".join(CONFIGS) + ". Logs go to OUT/tensorboard, "
+        description="Train with rsl-rl PPO. Configurations: " + ", ".join(CONFIG_NAMES) + ". Logs go to OUT/tensorboard, "
         "checkpoints to OUT/model_*.pt. Under torchrun each process runs its own environments.\n\n"
         "Example: racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon",
         formatter_class=formatter,
     )
-    train.add_argument("--config", default="racon", help="configuration name")
-    train.add_argument("--num-envs", type=int, default=16, help="environments per process")
+    train.add_argument("--config", default="racon", choices=CONFIG_NAMES, metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES))
+    train.add_argument("--num-envs", type=positive_int, default=16, help="environments per process")
     train.add_argument("--device", default="cpu", help="Warp/torch device")
-    train.add_argument("--iterations", type=int, default=10, help="learning iterations to run")
+    train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
     train.add_argument("--out", required=True, help="output folder (logs, checkpoints)")
     train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues)")
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
-    train.add_argument("--steps-per-iteration", type=int, default=0, help="rollout length (0: the config's)")
+    train.add_argument("--steps-per-iteration", type=int, default=0, help="rollout length; 0 (the default) keeps the config's")
     train.add_argument("--checkpoint-every", type=int, default=50, help="iterations between checkpoints")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=int, default=0, help="seed of the environments and networks (rank r adds 1000 r)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")
     train.add_argument("--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration")

@@ -19,6 +19,7 @@ import logging
 import os
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -313,12 +314,28 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
         actor.load_state_dict(state["actor_state_dict"])
         actor.eval()
         path = out_dir / f"{name}.pt"
-        torch.jit.script(actor.as_jit()).save(str(path))
+        with warnings.catch_warnings():
+            # torch 2.13 marks torch.jit.script deprecated, but TorchScript is still what libtorch
+            # (C++) loads and what rsl-rl's as_jit() model is written for; torch.export has no
+            # drop-in file format for it yet.
+            warnings.filterwarnings("ignore", message=r"`torch\.jit\.script` is deprecated", category=DeprecationWarning)
+            torch.jit.script(actor.as_jit()).save(str(path))
         written.append(path)
         if onnx:
             model = actor.as_onnx(verbose=False)
             model.eval()
             opath = out_dir / f"{name}.onnx"
-            torch.onnx.export(model, model.get_dummy_inputs(), str(opath), input_names=model.input_names, output_names=model.output_names, dynamo=False)
+            onnx_log = logging.getLogger("torch.onnx")
+            level = onnx_log.level
+            # The exporter logs a warning per torchvision operator it cannot register when
+            # torchvision is absent; an MLP uses none of them.
+            onnx_log.setLevel(logging.ERROR)
+            with warnings.catch_warnings():
+                # Raised inside torch's own exporter (its pytree use), not by our call.
+                warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated", category=FutureWarning)
+                try:
+                    torch.onnx.export(model, model.get_dummy_inputs(), str(opath), input_names=model.input_names, output_names=model.output_names, dynamo=True, verbose=False)
+                finally:
+                    onnx_log.setLevel(level)
             written.append(opath)
     return written

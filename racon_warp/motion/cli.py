@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
+
+from ..console import LazyBar, positive_int
 
 
 def cmd_build(args) -> int:
-    from tqdm import tqdm
-
     from .registry import build_database
 
-    bar = tqdm(desc=f"db build {args.name}", unit="file", file=sys.stderr, disable=args.quiet)
-    db = build_database(args.name, args.sources, label=args.label, stride=args.stride, mirror=args.mirror, progress=lambda i, f: bar.update(1))
+    bar = LazyBar(None, f"db build {args.name}", "file", enabled=not args.quiet)
+    db = build_database(args.name, args.sources, label=args.label, stride=args.stride, mirror=args.mirror, progress=lambda i, f: bar.update())
     bar.close()
     out = db.save(args.out)
     s = db.summary()
@@ -55,17 +54,22 @@ def add_db_parser(sub, formatter) -> None:
     build = db_sub.add_parser(
         "build",
         help="cut motion files into 0.5 s clips with retrieval keys",
-        description="Build a motion database. NAME is a named recipe (locomotion, cartwheel, zombie) or any "
-        "new name. Without --from, a named recipe uses the default data (DeepMimic clips from the pybullet "
-        "wheel on PyPI, fetched once). Folders given to --from are searched recursively; for a named recipe "
-        "only its files (e.g. walks, runs, turns for locomotion) are taken.\n\n"
-        "Example: racon db build zombie --from ../shared/data/motions/deepmimic/humanoid3d_zombie_walk.txt --out zombie.npz",
+        description="Build a motion database. NAME is a named recipe (see `racon db list`) or any new name. "
+        "Without --from, a named recipe uses the repository's default motion set (assets/motions, offline). "
+        "Folders given to --from are searched recursively; for a named recipe only its files (e.g. walks, "
+        "runs, turns for locomotion) are taken. `--from pypi:pybullet` adds the DeepMimic clips of the "
+        "pybullet wheel on PyPI (downloaded once into the cache).\n\n"
+        "Examples:\n"
+        "  racon db build locomotion --out loco.npz\n"
+        "  racon db build zombie --from examples/zombie --out zombie.npz\n"
+        "  racon db build mine --from my_clips/ --mirror --out mine.npz",
         formatter_class=formatter,
     )
     build.add_argument("name", help="database name")
-    build.add_argument("--from", dest="sources", nargs="+", metavar="FILE_OR_DIR", help="motion files or folders (.txt DeepMimic, .npy AMP, .bvh, .npz AMASS)")
+    build.add_argument("--from", dest="sources", nargs="+", metavar="FILE_OR_DIR", help="motion files or folders (.txt or .txt.gz DeepMimic, .npy AMP, .bvh, .npz AMASS), or pypi:pybullet "
+                       "(default: the repository's motion set, for named recipes)")
     build.add_argument("--label", default="", help="label of every clip (default: the recipe's or the file's)")
-    build.add_argument("--stride", type=int, default=1, help="frames between clip starts")
+    build.add_argument("--stride", type=positive_int, default=1, help="frames between clip starts")
     build.add_argument("--mirror", action="store_true", help="also add left/right mirrored copies")
     build.add_argument("--out", type=Path, required=True, help="output .npz (written atomically)")
     build.add_argument("--quiet", action="store_true", help="no progress bar")

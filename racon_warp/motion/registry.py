@@ -123,10 +123,15 @@ def pybullet_data_root() -> Path:
     return root
 
 
+def _is_motion_name(rel: Path) -> bool:
+    """Licence files and folders named ``_*`` (DeepMimic's ``_characters``) hold no motions."""
+    return "LICENSE" not in rel.name and not any(part.startswith("_") for part in rel.parts[:-1])
+
+
 def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = None) -> list[Path]:
     """Motion files given as files, folders or :data:`PYPI_SOURCE`; folders are searched
     recursively (by recipe patterns when given, each also gzip-compressed, else for every
-    supported suffix). Sorted, without duplicates."""
+    supported suffix except licences and ``_*`` folders). Sorted, without duplicates."""
     found: list[Path] = []
     for src in sources:
         p = pybullet_data_root() if str(src) == PYPI_SOURCE else Path(src)
@@ -137,7 +142,7 @@ def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = N
                 for pat in patterns:
                     found.extend(q for q in (*p.rglob(pat), *p.rglob(pat + ".gz")) if q.is_file())
             else:
-                found.extend(q for q in p.rglob("*") if format_suffix(q) in SUFFIXES and q.is_file() and "LICENSE" not in q.name)
+                found.extend(q for q in p.rglob("*") if format_suffix(q) in SUFFIXES and q.is_file() and _is_motion_name(q.relative_to(p)))
         else:
             raise FileNotFoundError(f"motion source not found: {p}")
     return sorted(set(found))

@@ -29,14 +29,9 @@ import warp as wp
 
 from ..character import FOOT_BODIES, HAND_BODIES
 from ..character.skeleton import ASSET_PATH, load_skeleton
-from . import kernels
+from . import SOLVERS, kernels
 
 log = logging.getLogger(__name__)
-
-SOLVERS = ("mujoco-warp", "featherstone", "xpbd")
-"""Newton solvers a world can use. ``mujoco-warp`` is the default on every device: on CPU it
-was the stable and fastest candidate for this character (README, "CPU solver choice")."""
-
 
 @dataclass(frozen=True, kw_only=True)
 class WorldConfig:

@@ -1,0 +1,19 @@
+"""Packages whose public names load on first use, so that importing a package for one light
+submodule (a ``cli`` module building the parser) does not import Warp, torch or Newton."""
+
+from __future__ import annotations
+
+import importlib
+
+
+def lazy_exports(package: str, exports: dict[str, str]):
+    """A module ``__getattr__`` (PEP 562) for ``package``: ``exports`` maps each public name to
+    the submodule that defines it, imported when the name is first used."""
+
+    def __getattr__(name: str):
+        module = exports.get(name)
+        if module is None:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        return getattr(importlib.import_module(f"{package}.{module}"), name)
+
+    return __getattr__

@@ -1,0 +1,135 @@
+"""Pieces shared by the ``racon`` subcommands (``cli.py`` and each domain's ``cli.py``).
+
+Only the standard library is imported at the top: building the parser and printing ``--help``
+must not load Warp, torch or Newton (``racon --help`` answers in a fraction of a second).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+
+
+class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows each option's default, except where there is none to show (no value, an empty
+    string, an off flag) or the help text already says what the default is."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is None or action.default is False or action.default == "":
+            return text
+        return super()._get_help_string(action)
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def start_warp() -> None:
+    """Initialise Warp for a command: quiet unless ``RACON_DEBUG`` is set, no CUDA-driver warning
+    on a machine without a GPU."""
+    from .warp_setup import init_warp
+
+    init_warp(verbose=bool(os.environ.get("RACON_DEBUG")))
+
+
+class CompileNotice:
+    """Says on stderr, while it happens, that Warp kernels are being compiled (the first use of a
+    kernel module on a machine takes up to a minute or two on a CPU), with the modules finished so
+    far and the elapsed time; silent when the kernel cache already holds them.
+
+    It watches Warp's kernel cache folder (``wp.config.kernel_cache_dir``): Warp builds a module
+    in ``<module dir>_p<pid>_t<thread>`` and renames it to ``<module dir>`` when done. Start it
+    after :func:`start_warp`; stop it (or leave the ``with`` block) before a progress bar starts.
+    """
+
+    def __init__(self, enabled: bool = True, interval_s: float = 1.0):
+        self.enabled = enabled
+        self.interval_s = interval_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._shown = False
+
+    def __enter__(self) -> CompileNotice:
+        if not self.enabled:
+            return self
+        import warp as wp
+
+        self._dir = wp.config.kernel_cache_dir
+        if not self._dir or not os.path.isdir(self._dir):
+            return self
+        self._before = set(os.listdir(self._dir))
+        self._start = time.perf_counter()
+        self._tty = sys.stderr.isatty()
+        self._thread = threading.Thread(target=self._watch, name="racon-compile-notice", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def _counts(self) -> tuple[int, int]:
+        new = set(os.listdir(self._dir)) - self._before
+        building = sum(1 for n in new if "_p" in n and n.rsplit("_p", 1)[1].split("_t")[0].isdigit())
+        return len(new) - building, building
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            done, building = self._counts()
+            if not (done or building):
+                continue
+            elapsed = time.perf_counter() - self._start
+            line = f"racon: compiling Warp kernels (first use on this machine; cached in {self._dir}): {done} modules done, {elapsed:.0f} s"
+            if self._tty:
+                sys.stderr.write("\r" + line)
+                sys.stderr.flush()
+            elif not self._shown:
+                sys.stderr.write(line + " ...\n")
+                sys.stderr.flush()
+            self._shown = True
+
+    def stop(self) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join()
+        self._thread = None
+        if self._shown:
+            done, _ = self._counts()
+            end = "\n" if self._tty else ""  # finish the line the notice kept rewriting
+            sys.stderr.write(f"{end}racon: compiled {done} Warp kernel modules in {time.perf_counter() - self._start:.0f} s (cached for the next run)\n")
+            sys.stderr.flush()
+
+
+class LazyBar:
+    """A tqdm progress bar on stderr that appears at its first update, ending a running
+    :class:`CompileNotice` first (so the two never share a line)."""
+
+    def __init__(self, total: int | None, desc: str, unit: str, enabled: bool = True, notice: CompileNotice | None = None):
+        self._kwargs = dict(total=total, desc=desc, unit=unit, disable=not enabled, file=sys.stderr)
+        self._notice = notice
+        self.bar = None
+
+    def update(self, n: int = 1, **postfix) -> None:
+        if self.bar is None:
+            if self._notice is not None:
+                self._notice.stop()
+            from tqdm import tqdm
+
+            self.bar = tqdm(**self._kwargs)
+        self.bar.update(n)
+        if postfix:
+            self.bar.set_postfix(**postfix)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
