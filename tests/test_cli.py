@@ -35,7 +35,7 @@ def test_bench_sim_json_is_finite(capsys):
         (("bench", "sim", "--num-envs", "0"), "must be > 0"),
         (("db", "info", "nothing"), "unknown database 'nothing'"),
         (("db", "build", "mine", "--from", "no/such/dir", "--out", "x.npz"), "motion source not found: no/such/dir"),
-        (("train", "--config", "nope", "--out", "x"), "invalid choice: 'nope'"),
+        (("train", "--config", "nope", "--out", "x"), "unknown config 'nope'; choose one of racon, "),
     ],
 )
 def test_bad_input_is_one_line_exit_2(capsys, args, needle):
@@ -94,7 +94,7 @@ def test_config_names_match_the_configurations():
 def test_warp_starts_without_the_cuda_driver_warning():
     """On a machine without the NVIDIA driver Warp's native library prints a warning when it
     initialises; init_warp() keeps it out and passes every other line on."""
-    code = "from racon_warp.warp_setup import init_warp; init_warp(); import newton, warp; print(warp.get_device('cpu'))"
+    code = "from racon_warp.warp_setup import init_warp; init_warp(); import warp; print(warp.get_device('cpu'))"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "cpu", r.stderr
     assert "CUDA warning" not in r.stderr and "initialized" not in r.stdout

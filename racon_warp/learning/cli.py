@@ -107,7 +107,7 @@ def add_train_parsers(sub, formatter) -> None:
         "Example: racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon",
         formatter_class=formatter,
     )
-    train.add_argument("--config", default="racon", choices=CONFIG_NAMES, metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES))
+    train.add_argument("--config", default="racon", metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES))
     train.add_argument("--num-envs", type=positive_int, default=16, help="environments per process")
     train.add_argument("--device", default="cpu", help="Warp/torch device")
     train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
