@@ -52,9 +52,11 @@ class CompileNotice:
     after :func:`start_warp`; stop it (or leave the ``with`` block) before a progress bar starts.
     """
 
-    def __init__(self, enabled: bool = True, interval_s: float = 1.0):
+    def __init__(self, enabled: bool = True, interval_s: float = 1.0, log_every_s: float = 15.0):
         self.enabled = enabled
         self.interval_s = interval_s
+        self.log_every_s = log_every_s
+        self._last_line_s = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._shown = False
@@ -91,10 +93,10 @@ class CompileNotice:
             line = f"racon: compiling Warp kernels (first use on this machine; cached in {self._dir}): {done} modules done, {elapsed:.0f} s"
             if self._tty:
                 sys.stderr.write("\r" + line)
-                sys.stderr.flush()
-            elif not self._shown:
-                sys.stderr.write(line + " ...\n")
-                sys.stderr.flush()
+            elif elapsed - self._last_line_s >= self.log_every_s or not self._shown:
+                sys.stderr.write(line + " ...\n")  # not a terminal (a log file): a line now and then
+                self._last_line_s = elapsed
+            sys.stderr.flush()
             self._shown = True
 
     def stop(self) -> None:

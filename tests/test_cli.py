@@ -98,3 +98,27 @@ def test_warp_starts_without_the_cuda_driver_warning():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "cpu", r.stderr
     assert "CUDA warning" not in r.stderr and "initialized" not in r.stdout
+
+
+def test_compile_notice_reports_new_kernel_modules(tmp_path, monkeypatch, capsys):
+    """While Warp builds modules (``<dir>_p<pid>_t<thread>`` renamed to ``<dir>`` when done) the
+    notice says so with a count; with nothing to build it stays silent."""
+    import time
+
+    import warp as wp
+
+    from racon_warp.console import CompileNotice
+
+    monkeypatch.setattr(wp.config, "kernel_cache_dir", str(tmp_path))
+    (tmp_path / "wp_cached_1234567").mkdir()
+    with CompileNotice(interval_s=0.02):
+        time.sleep(0.1)
+    assert capsys.readouterr().err == ""
+    with CompileNotice(interval_s=0.02):
+        (tmp_path / "wp_new_89abcde_p4242_t1").mkdir()
+        time.sleep(0.1)
+        (tmp_path / "wp_new_89abcde_p4242_t1").rename(tmp_path / "wp_new_89abcde")
+        time.sleep(0.1)
+    err = capsys.readouterr().err
+    assert "compiling Warp kernels" in err and "0 modules done" in err
+    assert err.rstrip().endswith("compiled 1 Warp kernel modules in 0 s (cached for the next run)")
