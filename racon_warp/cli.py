@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 
-from .console import CompileNotice, Formatter, LazyBar, positive_int, start_warp
+from .console import CompileNotice, Formatter, LazyBar, positive_int, start_warp, stop_compile_notices
 
 
 def cmd_bench_sim(args) -> int:
@@ -19,7 +20,6 @@ def cmd_bench_sim(args) -> int:
     from .sim.bench import bench_sim
     from .sim.world import resolve_device
 
-    start_warp()
     resolve_device(args.device)
     config = WorldConfig(num_envs=args.num_envs, device=args.device, substeps=args.substeps, solver=args.solver)
     notice = CompileNotice()
@@ -46,7 +46,6 @@ def cmd_bench_knn(args) -> int:
     from .retrieval.bench import bench_knn
     from .sim.world import resolve_device
 
-    start_warp()
     resolve_device(args.device)
     with CompileNotice():
         r = bench_knn(args.num_queries, args.num_keys, args.dim, device=args.device, seed=args.seed)
@@ -128,19 +127,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    import logging
+class _StderrHandler(logging.StreamHandler):
+    """Log lines to whatever ``sys.stderr`` is when they are written (a test may swap it)."""
 
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
     library = logging.getLogger("racon_warp")
-    if not any(getattr(h, "racon_cli", False) for h in library.handlers):  # once, though main() may run many times in one process
-        handler = logging.StreamHandler(sys.stderr)
+    if not any(isinstance(h, _StderrHandler) for h in library.handlers):  # once, though main() may run many times in one process
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("racon: %(message)s"))
-        handler.racon_cli = True
         library.addHandler(handler)
     library.setLevel(logging.DEBUG if os.environ.get("RACON_DEBUG") else logging.INFO)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        start_warp()  # after parsing: --help and usage errors never load Warp
         return args.func(args)
     except (ValueError, FileNotFoundError, KeyError, TypeError, FloatingPointError) as e:
         message = e.args[0] if isinstance(e, KeyError) and e.args else e
@@ -150,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    finally:
+        stop_compile_notices()
 
 
 if __name__ == "__main__":

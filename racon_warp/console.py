@@ -35,8 +35,8 @@ def positive_int(text: str) -> int:
 
 
 def start_warp() -> None:
-    """Initialise Warp for a command: quiet unless ``RACON_DEBUG`` is set, no CUDA-driver warning
-    on a machine without a GPU."""
+    """Initialise Warp for a command (``racon`` does it before running any): quiet unless
+    ``RACON_DEBUG`` is set, no CUDA-driver warning on a machine without a GPU."""
     from .warp_setup import init_warp
 
     init_warp(verbose=bool(os.environ.get("RACON_DEBUG")))
@@ -52,6 +52,9 @@ class CompileNotice:
     after :func:`start_warp`; stop it (or leave the ``with`` block) before a progress bar starts.
     """
 
+    running: set[CompileNotice] = set()
+    """Notices started and not stopped yet; ``racon`` stops them when a command ends, also by an error."""
+
     def __init__(self, enabled: bool = True, interval_s: float = 1.0, log_every_s: float = 15.0):
         self.enabled = enabled
         self.interval_s = interval_s
@@ -62,6 +65,10 @@ class CompileNotice:
         self._shown = False
 
     def __enter__(self) -> CompileNotice:
+        return self.start()
+
+    def start(self) -> CompileNotice:
+        """Start watching (``with CompileNotice():`` does it)."""
         if not self.enabled:
             return self
         import warp as wp
@@ -74,6 +81,7 @@ class CompileNotice:
         self._tty = sys.stderr.isatty()
         self._thread = threading.Thread(target=self._watch, name="racon-compile-notice", daemon=True)
         self._thread.start()
+        CompileNotice.running.add(self)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -100,6 +108,7 @@ class CompileNotice:
             self._shown = True
 
     def stop(self) -> None:
+        CompileNotice.running.discard(self)
         if self._thread is None:
             return
         self._stop.set()
@@ -110,6 +119,11 @@ class CompileNotice:
             end = "\n" if self._tty else ""  # finish the line the notice kept rewriting
             sys.stderr.write(f"{end}racon: compiled {done} Warp kernel modules in {time.perf_counter() - self._start:.0f} s (cached for the next run)\n")
             sys.stderr.flush()
+
+
+def stop_compile_notices() -> None:
+    for notice in list(CompileNotice.running):
+        notice.stop()
 
 
 class LazyBar:

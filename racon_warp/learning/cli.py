@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..console import CompileNotice, LazyBar, positive_int, start_warp
+from ..console import CompileNotice, LazyBar, positive_int
 
 CONFIG_NAMES = ("racon", "racon-fixed-retriever", "racon-no-ragail", "amp", "drecon")
 """The names of :data:`racon_warp.learning.configs.CONFIGS` (a test keeps the two equal), known
@@ -49,11 +49,9 @@ def cmd_train(args) -> int:
     for db in config.train_databases:
         if db.endswith(".npz") and not Path(db).is_file():
             raise FileNotFoundError(f"training database not found on disk: {db}")
-    start_warp()
     resolve_device(args.device)
     rank, world, device = _init_distributed(args.device)
-    notice = CompileNotice(enabled=rank == 0 and not args.quiet)
-    notice.__enter__()
+    notice = CompileNotice(enabled=rank == 0 and not args.quiet).start()
     databases = {Path(name).stem if name.endswith(".npz") else name: resolve_database(name) for name in config.train_databases}
     env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank)
     torch_device = str(env.torch_device)
