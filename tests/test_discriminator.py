@@ -25,13 +25,13 @@ def walk_db():
 def test_separates_real_from_shuffled_triples(walk_db):
     torch.manual_seed(0)
     dim = FeatureLayout.for_skeleton().dim
-    config = DiscriminatorConfig(hidden_dims=(256, 128), learning_rate=1e-3, batch_size=256, w_gp=1.0)
+    config = DiscriminatorConfig(hidden_dims=(256, 128), learning_rate=1e-3, batch_size=128, w_gp=1.0)
     disc = Discriminator(dim, config)
     demo = DemoSampler(walk_db, history=3, seed=1)
     trainer = DiscriminatorTrainer(disc, demo, seed=2)
     gen = torch.Generator().manual_seed(3)
-    for _ in range(300):
-        trainer.update(shuffled_triples(demo.sample(256), dim, gen))
+    for _ in range(100):  # reaches about 0.96 (300 updates of 256: 0.995, 6x the time)
+        trainer.update(shuffled_triples(demo.sample(128), dim, gen))
     with torch.no_grad():
         real = demo.sample(2000)
         fake = shuffled_triples(demo.sample(2000), dim, gen)

@@ -31,9 +31,11 @@ def test_zero_gains_fall_and_terminate():
     w = CharacterWorld(WorldConfig(num_envs=2, pd_gain_scale=0.0))
     w.reset(torch.arange(2), *w.rest_pose(2))
     fired = False
-    for _ in range(90):
+    for _ in range(90):  # both fall within about 0.6 s; stop stepping once both have
         w.step()
-        fired = fired or bool(w.terminated.all())
+        fired = bool(w.terminated.all())
+        if fired:
+            break
     assert fired
     assert float(w.root_pos[:, 2].max()) < 0.6
 
