@@ -43,7 +43,11 @@ def init_warp(*, verbose: bool = False) -> None:
         wp.init()
         return
     sys.stderr.flush()
-    saved = os.dup(2)
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to filter (a detached process)
+        wp.init()
+        return
     with tempfile.TemporaryFile() as captured:
         os.dup2(captured.fileno(), 2)
         try:
