@@ -39,7 +39,7 @@ def init_warp(*, verbose: bool = False) -> None:
     import warp as wp
 
     wp.config.log_level = wp.LOG_INFO if verbose else wp.LOG_WARNING
-    if not cuda_driver_missing():
+    if not cuda_driver_missing() or sys.stderr is None:
         wp.init()
         return
     sys.stderr.flush()
