@@ -44,8 +44,8 @@ def start_warp() -> None:
 
 class CompileNotice:
     """Says on stderr, while it happens, that Warp kernels are being compiled (the first use of a
-    kernel module on a machine takes up to a minute or two on a CPU), with the modules finished so
-    far and the elapsed time; silent when the kernel cache already holds them.
+    kernel module on a machine; the world's 56 modules took 143 s on a 2-core CPU), with the
+    modules finished so far and the elapsed time; silent when the kernel cache holds them.
 
     It watches Warp's kernel cache folder (``wp.config.kernel_cache_dir``): Warp builds a module
     in ``<module dir>_p<pid>_t<thread>`` and renames it to ``<module dir>`` when done. Start it
