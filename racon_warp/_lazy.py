@@ -4,6 +4,7 @@ submodule (a ``cli`` module building the parser) does not import Warp, torch or 
 from __future__ import annotations
 
 import importlib
+import sys
 
 
 def lazy_exports(package: str, exports: dict[str, str]):
@@ -14,6 +15,10 @@ def lazy_exports(package: str, exports: dict[str, str]):
         module = exports.get(name)
         if module is None:
             raise AttributeError(f"module {package!r} has no attribute {name!r}")
-        return getattr(importlib.import_module(f"{package}.{module}"), name)
+        value = getattr(importlib.import_module(f"{package}.{module}"), name)
+        # cache it: also where the name is its submodule's too (``evaluation.evaluate``), whose
+        # import has just bound the package attribute to the submodule
+        setattr(sys.modules[package], name, value)
+        return value
 
     return __getattr__

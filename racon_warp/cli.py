@@ -10,9 +10,35 @@ import argparse
 import json
 import logging
 import os
+import re
 import sys
 
-from .console import CompileNotice, Formatter, LazyBar, positive_int, start_warp, stop_compile_notices
+from .console import (
+    CompileNotice,
+    Formatter,
+    LazyBar,
+    non_negative_int,
+    positive_int,
+    start_warp,
+    stop_compile_notices,
+)
+from .errors import RaconError
+
+__all__ = ["UsageError", "build_parser", "main", "non_negative_int", "positive_int", "user_message"]
+
+
+class UsageError(RaconError):
+    """A bad command line (unknown flag, bad value), reported like every other user error."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error style: one line, no usage dump (``--help`` has it)."""
+
+    def error(self, message: str):
+        what, argument = message, ""
+        if message.startswith("argument ") and ": " in message:
+            argument, what = message[len("argument ") :].split(": ", 1)
+        raise UsageError(f"{what}, argument {argument}" if argument else message)
 
 
 def cmd_bench_sim(args) -> int:
@@ -101,11 +127,14 @@ def add_bench_parser(sub, formatter) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The ``racon`` parser. Each subcommand comes from an ``add_*_parser(subparsers, formatter)``
     hook of its domain's ``cli`` module; those modules import only the standard library at the
-    top, so building the parser (and ``--help``) loads neither Warp nor torch."""
+    top, so building the parser (and ``--help``) loads neither Warp nor torch. ``racon train``'s
+    hook returns the ``export`` subparsers, to which ``racon_warp.export.cli`` adds usd and video."""
+    from .evaluation.cli import add_eval_parser
+    from .export.cli import add_play_parsers
     from .learning.cli import add_train_parsers
     from .motion.cli import add_db_parser
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="racon",
         description=(
             "racon_warp: physically simulated humanoids that follow gamepad commands in the style of\n"
@@ -117,18 +146,54 @@ def build_parser() -> argparse.ArgumentParser:
             "  racon db build zombie --from examples/zombie --out zombie.npz\n"
             "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
             "  racon export policy runs/racon/model_last.pt --out exported/\n"
+            "  racon play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl\n"
+            "  racon export usd runs/racon/model_last.pt --script demo.json --out demo.usda\n"
+            "  racon export video runs/racon/model_last.pt --script demo.json --out demo.gif\n"
+            "  racon plot runs/racon\n"
         ),
         formatter_class=Formatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    for add_parser in (add_bench_parser, add_db_parser, add_train_parsers):
+    for add_parser in (add_bench_parser, add_db_parser):
         add_parser(sub, Formatter)
+    export_sub = add_train_parsers(sub, Formatter)
+    add_play_parsers(sub, Formatter, export_sub)
+    add_eval_parser(sub, Formatter)
     return parser
 
 
+def _flags(parser: argparse.ArgumentParser) -> set[str]:
+    """Every option string of ``parser`` and its subcommands."""
+    out = set()
+    for action in parser._actions:
+        out.update(action.option_strings)
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out |= _flags(sub)
+    return out
+
+
+def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
+    """The one line ``racon`` prints for a user error: the message, with internal configuration
+    names (``WorldConfig.num_envs``) turned into the flag that sets them or the plain field name."""
+    if isinstance(error, OSError) and error.strerror:
+        text = f"{error.strerror.lower()}, {error.filename}" if error.filename else error.strerror.lower()
+    else:
+        text = str(error)
+
+    def plain(m: re.Match) -> str:
+        flag = "--" + m[1].replace("_", "-")
+        return flag if flag in flags else f"setting {m[1]!r}"
+
+    return re.sub(r"\b[A-Z]\w*Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
+
+
 class _StderrHandler(logging.StreamHandler):
-    """Log lines to whatever ``sys.stderr`` is when they are written (a test may swap it)."""
+    """Log lines to whatever ``sys.stderr`` is when they are written (callers and tests may swap it)."""
+
+    def __init__(self):
+        super().__init__(sys.stderr)
 
     @property
     def stream(self):
@@ -140,6 +205,9 @@ class _StderrHandler(logging.StreamHandler):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``racon`` command. Returns the exit status: 0, 2 for any user error (one line on
+    stderr, ``racon: error: <what>, <which file/argument>``), 130 on Ctrl-C. Warp starts only
+    after the command line parsed (quiet unless ``RACON_DEBUG``; see :func:`console.start_warp`)."""
     library = logging.getLogger("racon_warp")
     if not any(isinstance(h, _StderrHandler) for h in library.handlers):  # once, though main() may run many times in one process
         handler = _StderrHandler()
@@ -147,13 +215,19 @@ def main(argv: list[str] | None = None) -> int:
         library.addHandler(handler)
     library.setLevel(logging.DEBUG if os.environ.get("RACON_DEBUG") else logging.INFO)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help
+        return e.code if isinstance(e.code, int) else 0
+    except UsageError as e:
+        print(f"racon: error: {e}", file=sys.stderr)
+        return 2
     try:
         start_warp()  # after parsing: --help and usage errors never load Warp
         return args.func(args)
-    except (ValueError, FileNotFoundError, KeyError, TypeError, FloatingPointError) as e:
-        message = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"racon: error: {message}", file=sys.stderr)
+    except (RaconError, ValueError, OSError, FloatingPointError) as e:
+        # RaconError: our validation; ValueError: configuration checks; OSError: files and folders
+        print(f"racon: error: {user_message(e, _flags(parser))}", file=sys.stderr)
         if os.environ.get("RACON_DEBUG"):
             raise
         return 2

@@ -59,7 +59,10 @@ def walk_parsers(parser, path=()):
 
 def test_help_states_each_default_once():
     parsers = list(walk_parsers(cli.build_parser()))
-    assert {p for p, _ in parsers} >= {("bench", "sim"), ("db", "build"), ("train",), ("export", "policy")}
+    assert {p for p, _ in parsers} >= {
+        ("bench", "sim"), ("bench", "knn"), ("db", "build"), ("train",), ("export", "policy"), ("export", "usd"), ("export", "video"),
+        ("play",), ("plot",), ("eval",),
+    }  # fmt: skip
     for path, parser in parsers:
         for action in parser._actions:
             text = parser.formatter_class(prog="racon")._expand_help(action) if action.help else ""
@@ -72,7 +75,8 @@ def test_help_is_quick_and_imports_nothing_heavy():
     code = (
         "import sys, contextlib, io\n"
         "from racon_warp import cli\n"
-        "for args in (['--help'], ['bench', 'sim', '--help'], ['db', 'build', '--help'], ['train', '--help'], ['export', 'policy', '--help']):\n"
+        "for args in (['--help'], ['bench', 'sim', '--help'], ['db', 'build', '--help'], ['train', '--help'], ['export', 'policy', '--help'],\n"
+        "             ['export', 'usd', '--help'], ['export', 'video', '--help'], ['play', '--help'], ['plot', '--help'], ['eval', '--help']):\n"
         "    with contextlib.redirect_stdout(io.StringIO()) as out:\n"
         "        try: cli.main(args)\n"
         "        except SystemExit: pass\n"
@@ -89,6 +93,13 @@ def test_config_names_match_the_configurations():
     from racon_warp.learning.configs import CONFIGS
 
     assert CONFIG_NAMES == tuple(CONFIGS)
+
+
+def test_suite_names_match_the_suites():
+    from racon_warp.evaluation.cli import SUITE_NAMES
+    from racon_warp.evaluation.suites import SUITES
+
+    assert SUITE_NAMES == tuple(SUITES)
 
 
 def test_warp_starts_without_the_cuda_driver_warning():

@@ -6,7 +6,7 @@ import json
 import os
 from pathlib import Path
 
-from ..console import CompileNotice, LazyBar, positive_int
+from ..console import CompileNotice, LazyBar, non_negative_int, positive_int
 
 CONFIG_NAMES = ("racon", "racon-fixed-retriever", "racon-no-ragail", "amp", "drecon")
 """The names of :data:`racon_warp.learning.configs.CONFIGS` (a test keeps the two equal), known
@@ -29,11 +29,14 @@ def _init_distributed(device: str) -> tuple[int, int, str]:
 
 
 def cmd_train(args) -> int:
+    import numpy as np
+
     from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
+    from .checkpoint import latest_checkpoint, load_checkpoint
     from .configs import get_config
     from .env import RaconEnv
-    from .runner import HierarchicalRunner, load_checkpoint, parameter_checksum
+    from .runner import HierarchicalRunner, parameter_checksum
 
     # Everything checkable is checked before any simulation starts.
     config = get_config(args.config)
@@ -42,9 +45,19 @@ def cmd_train(args) -> int:
         changes["steps_per_iteration"] = args.steps_per_iteration
     if args.databases:
         changes["train_databases"] = tuple(args.databases)
+    if args.database_weights:
+        changes["database_weights"] = tuple(args.database_weights)
     config = config.replace(seed=args.seed, **changes)
+    key_stats = None
+    if args.resume and Path(args.resume).is_dir():  # a run folder: its newest complete checkpoint
+        found = latest_checkpoint(args.resume, expect_config=config.name)
+        if found is None:
+            raise FileNotFoundError(f"no loadable checkpoint of config {config.name!r} in {args.resume}")
+        args.resume = str(found)
     if args.resume:
-        load_checkpoint(args.resume, expect_config=config.name)
+        ckpt = load_checkpoint(args.resume, expect_config=config.name)
+        # continue with the checkpoint's retrieval normalisation: its weights were learned in it
+        key_stats = tuple(np.asarray(ckpt["retrieval"][k], np.float32) for k in ("key_mean", "key_std"))
     for db in config.train_databases:
         if db.endswith(".npz") and not Path(db).is_file():
             raise FileNotFoundError(f"training database not found on disk: {db}")
@@ -52,7 +65,7 @@ def cmd_train(args) -> int:
     rank, world, device = _init_distributed(args.device)
     notice = CompileNotice(enabled=rank == 0 and not args.quiet).start()
     databases = {Path(name).stem if name.endswith(".npz") else name: resolve_database(name) for name in config.train_databases}
-    env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank)
+    env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank, key_stats=key_stats)
     torch_device = str(env.torch_device)
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
     if args.resume:
@@ -70,7 +83,8 @@ def cmd_train(args) -> int:
                 sums["discriminator"] = parameter_checksum(runner.discriminator)
             print(json.dumps({"rank": rank, "iteration": it, "checksums": sums}), flush=True)
 
-    runner.learn(args.iterations, progress=progress, checkpoint_every=args.checkpoint_every)
+    limit = args.time_limit_min * 60 if args.time_limit_min else None
+    runner.learn(args.iterations, progress=progress, checkpoint_every=args.checkpoint_every, time_limit_s=limit)
     bar.close()
     notice.stop()
     if rank == 0:
@@ -95,7 +109,9 @@ def cmd_export(args) -> int:
     return 0
 
 
-def add_train_parsers(sub, formatter) -> None:
+def add_train_parsers(sub, formatter):
+    """Add ``racon train`` and ``racon export policy``; returns the ``export`` subparsers, to
+    which :func:`racon_warp.export.cli.add_play_parsers` adds ``usd`` and ``video``."""
     train = sub.add_parser(
         "train",
         help="train the retriever, controller and discriminator (or a baseline)",
@@ -109,10 +125,12 @@ def add_train_parsers(sub, formatter) -> None:
     train.add_argument("--device", default="cpu", help="Warp/torch device")
     train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
     train.add_argument("--out", required=True, help="output folder (logs, checkpoints)")
-    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues)")
+    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads")
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
-    train.add_argument("--steps-per-iteration", type=int, default=0, help="rollout length; 0 (the default) keeps the config's")
-    train.add_argument("--checkpoint-every", type=int, default=50, help="iterations between checkpoints")
+    train.add_argument("--steps-per-iteration", type=non_negative_int, default=0, help="rollout length; 0 (the default) keeps the config's")
+    train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
+    train.add_argument("--time-limit-min", type=float, default=0, help="stop (and save) after this many minutes of training; 0 (the default): no limit")
+    train.add_argument("--database-weights", type=float, nargs="+", metavar="W", help="probability weights of the training databases (default: equal)")
     train.add_argument("--seed", type=int, default=0, help="seed of the environments and networks (rank r adds 1000 r)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")
@@ -126,3 +144,4 @@ def add_train_parsers(sub, formatter) -> None:
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
     policy.set_defaults(func=cmd_export)
+    return export_sub

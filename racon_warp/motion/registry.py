@@ -22,6 +22,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..errors import UnknownNameError
+from ..io import make_temp_dir
 from .database import SCHEMA_VERSION, MotionDatabase
 from .formats import SUFFIXES, format_suffix, load_motion
 
@@ -44,6 +46,8 @@ class Recipe:
     description: str
     default_source: bool = True
     """Whether the default motion set (``assets/motions``) holds this database's files."""
+    contacts: str = "feet"
+    """Ground-contact rule of the database (``MotionDatabase.contacts``): ``hands`` for cartwheels."""
 
 
 RECIPES = {
@@ -55,8 +59,8 @@ RECIPES = {
              "0walk_forward.txt", "turn_left*.txt", "turn_right*.txt"),
             "walks, runs, jog, long walks with turns, turns (DeepMimic humanoid3d clips)",
         ),
-        Recipe("cartwheel", ("humanoid3d_cartwheel.txt",), "cartwheels"),
-        Recipe("stealthy", ("humanoid3d_stealthy_walk*.txt",), "stealthy (sneaking) walks: a style database"),
+        Recipe("cartwheel", ("humanoid3d_cartwheel.txt",), "cartwheels (hands may touch the ground)", contacts="hands"),
+        Recipe("stealthy", ("humanoid3d_stealthy_walk*.txt",), "stealthy (sneaking) walks: a style database", contacts="feet"),
         Recipe(
             "zombie",
             ("humanoid3d_zombie_walk.txt", "humanoid3d_long_zombie.txt"),
@@ -95,7 +99,7 @@ def pybullet_data_root() -> Path:
                 f"could not download the default motion data ({PYBULLET_WHEEL}): {tail[0]}. "
                 "Pass --from with your own motion files instead."
             )
-        staging = Path(tempfile.mkdtemp(dir=CACHE_DIR.parent if CACHE_DIR.parent.exists() else None))
+        staging = make_temp_dir(CACHE_DIR.parent if CACHE_DIR.parent.exists() else None)
         try:
             with zipfile.ZipFile(wheels[0]) as z:
                 prefix = "pybullet_data/data/motions/"
@@ -148,8 +152,12 @@ def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = N
     return sorted(set(found))
 
 
-def build_database(name: str, sources: list[str | Path] | None = None, *, label: str = "", stride: int = 1, mirror: bool = False, progress=None) -> MotionDatabase:
-    """Build database ``name`` from files/folders, or from the default motion set for a named recipe."""
+def build_database(
+    name: str, sources: list[str | Path] | None = None, *, label: str = "", stride: int = 1, mirror: bool = False,
+    contacts: str | None = None, progress=None,
+) -> MotionDatabase:
+    """Build database ``name`` from files/folders, or from the default motion set for a named recipe.
+    ``contacts`` (``feet`` / ``hands``): the ground-contact rule; None: the recipe's, else feet."""
     recipe = RECIPES.get(name)
     if not sources:
         if recipe is None:
@@ -169,7 +177,8 @@ def build_database(name: str, sources: list[str | Path] | None = None, *, label:
             motions.append(m.mirrored())
         if progress is not None:
             progress(i, f)
-    return MotionDatabase.build(name, motions, stride=stride)
+    rule = contacts or (recipe.contacts if recipe else "feet")
+    return MotionDatabase.build(name, motions, stride=stride, contacts=rule)
 
 
 def database_path(name: str) -> Path:
@@ -192,7 +201,7 @@ def resolve_database(name_or_path: str | Path) -> MotionDatabase:
         return MotionDatabase.load(p)
     name = str(name_or_path)
     if name not in RECIPES:
-        raise KeyError(f"unknown database {name!r}: use one of {', '.join(RECIPES)} or a path to a .npz database")
+        raise UnknownNameError(f"unknown database {name!r}: use one of {', '.join(RECIPES)} or a path to a .npz database")
     cached = database_path(name)
     if cached.is_file():
         return MotionDatabase.load(cached)

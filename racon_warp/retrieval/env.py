@@ -27,9 +27,11 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..errors import UnknownNameError
 from ..motion.database import MotionDatabase
 from . import kernels
-from .knn import METRICS
+from .table import FrameTable
+from .knn import METRICS, NearestClip
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +39,12 @@ log = logging.getLogger(__name__)
 class RetrievalEnv:
     """Batched clip retrieval, stitching and stepping for ``num_envs`` characters."""
 
-    def __init__(self, databases: Mapping[str, MotionDatabase], num_envs: int, device: str = "cpu", metric: str = "literal"):
+    def __init__(
+        self, databases: Mapping[str, MotionDatabase], num_envs: int, device: str = "cpu", metric: str = "literal",
+        key_stats: tuple[np.ndarray, np.ndarray] | None = None,
+    ):  # fmt: skip
+        """``key_stats``: (mean, std) (D,) of the feature normalisation; None: computed from these
+        databases. Pass a checkpoint's statistics so that its learned weights keep their meaning."""
         if not databases:
             raise ValueError("RetrievalEnv needs at least one database")
         if metric not in METRICS:
@@ -53,12 +60,18 @@ class RetrievalEnv:
                 raise ValueError(f"database {name!r} has feature layout {db.feature_names} / {db.clip_frames}-frame clips, unlike {first.name!r}")
         self.clip_frames = first.clip_frames
         self.feat_dim = first.key_dim
-        all_keys = np.concatenate([db.keys for db in databases.values()])
         # Normalisation is fixed at construction so that weights learned on these databases keep
         # their meaning when a plug-in database is added later.
-        self.key_mean = all_keys.mean(axis=0).astype(np.float32)
-        self.key_std = np.maximum(all_keys.std(axis=0), 1e-3).astype(np.float32)
+        if key_stats is None:
+            all_keys = np.concatenate([db.keys for db in databases.values()])
+            key_stats = (all_keys.mean(axis=0), all_keys.std(axis=0))
+        mean, std = (np.asarray(x, dtype=np.float32) for x in key_stats)
+        if mean.shape != (self.feat_dim,) or std.shape != (self.feat_dim,) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
+            raise ValueError(f"retrieval statistics must be finite vectors of {self.feat_dim} features, got shapes {mean.shape}, {std.shape}")
+        self.key_mean = mean
+        self.key_std = np.maximum(std, 1e-3)
         self._databases: dict[str, MotionDatabase] = dict(databases)
+        self._nearest = NearestClip(num_envs, self.feat_dim, self.device, metric)
         self._upload()
 
         n, d, dev = num_envs, self.feat_dim, self.device
@@ -75,9 +88,9 @@ class RetrievalEnv:
         self._no_flag = z(n)
         self._query_n = z((n, d), float)
         self._weights_c = z((n, d), float)
-        self._best = z(n)
-        self._best_dist = z(n, wp.float64)
-        self._faults = z(1)
+        self._best = self._nearest.best
+        self._best.zero_()
+        self._faults = self._nearest.faults
         nb, nd = first.body_pos.shape[1], first.dofs.shape[1]
         self._ref_root_pos = z((3, n), wp.vec3)
         self._ref_root_rot = z((3, n), wp.quat)
@@ -100,6 +113,11 @@ class RetrievalEnv:
     def database_names(self) -> tuple[str, ...]:
         return tuple(self._databases)
 
+    @property
+    def databases(self) -> tuple[MotionDatabase, ...]:
+        """Every loaded database, in table order (training databases, then plug-ins)."""
+        return tuple(self._databases.values())
+
     def _upload(self) -> None:
         dbs = list(self._databases.values())
         dev = self.device
@@ -111,6 +129,7 @@ class RetrievalEnv:
         clip_start = np.concatenate([db.clip_start + s for db, s in zip(dbs, frame_start)]).astype(np.int32)
         cat = lambda name: np.ascontiguousarray(np.concatenate([getattr(db, name) for db in dbs]).astype(np.float32))  # noqa: E731
         self._keys = wp.array(keys.astype(np.float32), dtype=float, device=dev)
+        self._nearest.prepare_keys(self._keys)
         self._db_key_start = wp.array(db_key_start, dtype=wp.int32, device=dev)
         self._db_key_count = wp.array(key_counts, dtype=wp.int32, device=dev)
         self._clip_start = wp.array(clip_start, dtype=wp.int32, device=dev)
@@ -127,6 +146,18 @@ class RetrievalEnv:
         self.clip_labels = np.concatenate([db.clip_labels for db in dbs])
         """Label of every clip in the table, by global clip index (host, for logging)."""
         self.clip_database = np.repeat(np.arange(len(dbs)), key_counts)
+        t = wp.to_torch
+        self.table = FrameTable(
+            frames={
+                "root_pos": t(self._frame_root_pos), "root_rot": t(self._frame_root_rot), "root_lin_vel": t(self._frame_root_lin_vel),
+                "root_ang_vel": t(self._frame_root_ang_vel), "dofs": t(self._frame_dofs), "dof_vel": t(self._frame_dof_vel),
+                "body_pos": t(self._frame_body_pos),
+            },
+            clip_start=t(self._clip_start).long(), db_clip_offset=t(self._db_key_start).long(), db_clip_count=t(self._db_key_count).long(),
+        )  # fmt: skip
+        """Zero-copy torch views of the motion table (rebuilt when a database is added)."""
+        self.database_hands = torch.as_tensor([db.contacts == "hands" for db in dbs], dtype=torch.int32, device=wp.device_to_torch(dev))
+        """(num_databases,) int32, 1 where the database's contact rule lets hands touch the ground."""
 
     def add_database(self, name: str, db: MotionDatabase) -> None:
         """Load another (plug-in) database into the table. Re-uploads the table: capture graphs
@@ -147,12 +178,18 @@ class RetrievalEnv:
         if key.endswith(".npz") or Path(key).is_file():
             self.add_database(key, MotionDatabase.load(key))
             return self.database_names.index(key)
-        raise KeyError(f"database {key!r} is not loaded ({', '.join(self.database_names)}) and is not a .npz path")
+        raise UnknownNameError(f"database {key!r} is not loaded ({', '.join(self.database_names)}) and is not a .npz path")
 
     def switch_database(self, env_ids: torch.Tensor, name_or_path: str | Path) -> None:
         """From their next retrieval on, environments ``env_ids`` search this database."""
         index = self.database_index(name_or_path)
         wp.to_torch(self._pending_db)[env_ids.to(device=wp.device_to_torch(self.device), dtype=torch.long)] = index
+
+    def set_pending_databases(self, index: torch.Tensor) -> None:
+        """From their next retrieval on, environment i searches database ``index[i]`` ((N,) int)."""
+        if index.shape != (self.num_envs,):
+            raise ValueError(f"database index must have shape ({self.num_envs},), got {tuple(index.shape)}")
+        wp.to_torch(self._pending_db).copy_(index.to(dtype=torch.int32))
 
     # -- events ---------------------------------------------------------------------------
     def _wp(self, x: torch.Tensor, dtype, name: str, shape: tuple):
@@ -174,13 +211,7 @@ class RetrievalEnv:
         dev = self.device
         wp.launch(kernels.apply_pending_database_kernel, dim=n, inputs=[self._active, self._pending_db], outputs=[self._env_db], device=dev)
         wp.launch(kernels.normalize_query_kernel, dim=(n, d), inputs=[q, w, self._mean, self._inv_std, self.metric], outputs=[self._query_n, self._weights_c], device=dev)
-        wp.launch(
-            kernels.nearest_clip_kernel,
-            dim=n,
-            inputs=[self._query_n, self._weights_c, self._keys, self._env_db, self._db_key_start, self._db_key_count, self.metric, self._active],
-            outputs=[self._best, self._best_dist, self._faults],
-            device=dev,
-        )
+        self._nearest.search_weighted(self._query_n, self._weights_c, self._keys, self._env_db, self._db_key_start, self._db_key_count, self._active)
         wp.launch(
             kernels.stitch_kernel,
             dim=n,

@@ -1,0 +1,58 @@
+"""Evaluation: task and robustness metrics, motion-window FID and MultiModality, command suites,
+and the scripted play loop (:mod:`.play`, :mod:`.script`) of trained policies.
+
+Definitions with units: ``docs/metrics.md``. The pieces, bottom up: :class:`Trajectory` (recorded
+arrays) -> :mod:`.metrics` (MVE, TRate, Len, ...) and :mod:`.embedding` + :mod:`.distances` (FID,
+MModality) -> :mod:`.suites` (seeded commands) -> :mod:`.evaluate` (rollouts, reports) ->
+:mod:`.table` (the paper's tables) -> ``racon eval``.
+
+The names load on first use (``racon_warp.evaluation.cli`` builds the parser without torch).
+"""
+
+from .._lazy import lazy_exports
+
+__all__ = [
+    "SUITES", "WINDOW_FEATURE_NAMES", "CommandSchedule", "DatabaseSet", "DistanceConfig", "EvalConfig", "RealReference",
+    "Standardiser", "SuiteConfig", "Trajectory", "WindowConfig", "Windows", "clip_speeds", "database_windows",
+    "episode_metrics", "evaluate", "facing_error_deg", "fid", "first_episode_fell", "first_episode_length",
+    "first_episode_mask", "frechet_distance", "gaussian_stats", "make_schedule", "motion_windows", "multimodality",
+    "rollout", "score", "steps_since_command_change", "trajectory_metrics", "trajectory_windows", "velocity_errors", "window_embedding",
+]  # fmt: skip
+__getattr__ = lazy_exports(
+    __name__,
+    {
+        "CommandSchedule": "suites",
+        "DatabaseSet": "evaluate",
+        "DistanceConfig": "distances",
+        "EvalConfig": "evaluate",
+        "RealReference": "evaluate",
+        "SUITES": "suites",
+        "Standardiser": "distances",
+        "SuiteConfig": "suites",
+        "Trajectory": "trajectory",
+        "WINDOW_FEATURE_NAMES": "embedding",
+        "WindowConfig": "embedding",
+        "Windows": "embedding",
+        "clip_speeds": "suites",
+        "database_windows": "embedding",
+        "episode_metrics": "metrics",
+        "evaluate": "evaluate",
+        "facing_error_deg": "metrics",
+        "fid": "distances",
+        "first_episode_fell": "trajectory",
+        "first_episode_length": "trajectory",
+        "first_episode_mask": "trajectory",
+        "frechet_distance": "distances",
+        "gaussian_stats": "distances",
+        "make_schedule": "suites",
+        "motion_windows": "embedding",
+        "multimodality": "distances",
+        "rollout": "evaluate",
+        "score": "evaluate",
+        "steps_since_command_change": "metrics",
+        "trajectory_metrics": "metrics",
+        "trajectory_windows": "embedding",
+        "velocity_errors": "metrics",
+        "window_embedding": "embedding",
+    },
+)
