@@ -1,4 +1,4 @@
-"""The ``racon`` command: benchmarks, motion databases (training, play and export come later).
+"""The ``racon`` command: benchmarks, motion databases, training and policy export.
 
 Every subcommand prints one clear line and exits with status 2 on bad input (unknown device,
 malformed file, wrong shape), never a traceback.
@@ -13,11 +13,18 @@ import os
 import re
 import sys
 
+from .console import (
+    CompileNotice,
+    Formatter,
+    LazyBar,
+    non_negative_int,
+    positive_int,
+    start_warp,
+    stop_compile_notices,
+)
 from .errors import RaconError
 
-
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    pass
+__all__ = ["UsageError", "build_parser", "main", "non_negative_int", "positive_int", "user_message"]
 
 
 class UsageError(RaconError):
@@ -34,49 +41,17 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{what}, argument {argument}" if argument else message)
 
 
-def _whole_number(text: str, minimum: int) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < minimum:
-        raise argparse.ArgumentTypeError(f"must be > {minimum - 1}, got {value}" if minimum else f"must be >= 0, got {value}")
-    return value
-
-
-def positive_int(text: str) -> int:
-    """argparse type: a whole number > 0."""
-    return _whole_number(text, 1)
-
-
-def non_negative_int(text: str) -> int:
-    """argparse type: a whole number >= 0."""
-    return _whole_number(text, 0)
-
-
-def _quiet_warp() -> None:
-    import warp as wp
-
-    wp.config.log_level = wp.LOG_WARNING
-
-
-def _progress(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr)
-    return bar, (lambda i: bar.update(1))
-
-
 def cmd_bench_sim(args) -> int:
     from .sim import WorldConfig
     from .sim.bench import bench_sim
     from .sim.world import resolve_device
 
-    _quiet_warp()
     resolve_device(args.device)
     config = WorldConfig(num_envs=args.num_envs, device=args.device, substeps=args.substeps, solver=args.solver)
-    bar, tick = _progress(args.frames, f"bench sim N={args.num_envs}", not args.json)
-    result = bench_sim(config, args.frames, seed=args.seed, progress=tick)
+    notice = CompileNotice()
+    bar = LazyBar(args.frames, f"bench sim N={args.num_envs}", "frame", enabled=not args.json, notice=notice)
+    with notice:
+        result = bench_sim(config, args.frames, seed=args.seed, progress=lambda i: bar.update())
     bar.close()
     if args.json:
         print(json.dumps(result))
@@ -98,7 +73,8 @@ def cmd_bench_knn(args) -> int:
     from .sim.world import resolve_device
 
     resolve_device(args.device)
-    r = bench_knn(args.num_queries, args.num_keys, args.dim, device=args.device, seed=args.seed)
+    with CompileNotice():
+        r = bench_knn(args.num_queries, args.num_keys, args.dim, device=args.device, seed=args.seed)
     if args.json:
         print(json.dumps(r))
         return 0
@@ -112,37 +88,17 @@ def cmd_bench_knn(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .sim.world import SOLVERS
+def add_bench_parser(sub, formatter) -> None:
+    from .sim import SOLVERS
 
-    parser = _Parser(
-        prog="racon",
-        description=(
-            "racon_warp: physically simulated humanoids that follow gamepad commands in the style of\n"
-            "motion clips retrieved at run time (RACon), on Newton and Warp.\n\n"
-            "Examples:\n"
-            "  racon bench sim --device cpu --num-envs 16 --frames 60\n"
-            "  racon bench sim --device cuda:0 --num-envs 4096 --frames 300 --json\n"
-            "  racon db build zombie --from humanoid3d_zombie_walk.txt --out zombie.npz\n"
-            "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
-            "  racon export policy runs/racon/model_last.pt --out exported/\n"
-            "  racon play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl\n"
-            "  racon export usd runs/racon/model_last.pt --script demo.json --out demo.usda\n"
-            "  racon export video runs/racon/model_last.pt --script demo.json --out demo.gif\n"
-            "  racon plot runs/racon\n"
-        ),
-        formatter_class=_Formatter,
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
-    bench = sub.add_parser("bench", help="measure throughput", formatter_class=_Formatter)
+    bench = sub.add_parser("bench", help="measure throughput", formatter_class=formatter)
     bench_sub = bench.add_subparsers(dest="bench", metavar="WHAT", required=True)
     sim = bench_sub.add_parser(
         "sim",
         help="step N simulated characters with random PD targets",
         description="Build N worlds, step F control frames (30 Hz) with random PD targets and report "
         "env-steps/s (frames x N / s), build time and first-step (compile) time.",
-        formatter_class=_Formatter,
+        formatter_class=formatter,
     )
     sim.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
     sim.add_argument("--num-envs", type=positive_int, default=16, help="number of characters N")
@@ -157,25 +113,53 @@ def build_parser() -> argparse.ArgumentParser:
         "knn",
         help="nearest-clip retrieval: our kernel against torch and numpy",
         description="Exact nearest-neighbour search of N weighted queries over M keys of D features, on random data.",
-        formatter_class=_Formatter,
+        formatter_class=formatter,
     )
     knn.add_argument("--device", default="cpu", help="Warp device")
     knn.add_argument("--num-queries", type=positive_int, default=4096, help="queries N (one per environment)")
     knn.add_argument("--num-keys", type=positive_int, default=50_000, help="database keys M")
     knn.add_argument("--dim", type=positive_int, default=32, help="features D")
-    knn.add_argument("--seed", type=int, default=0)
+    knn.add_argument("--seed", type=int, default=0, help="seed of the random keys and queries")
     knn.add_argument("--json", action="store_true", help="print one JSON object")
     knn.set_defaults(func=cmd_bench_knn)
 
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``racon`` parser. Each subcommand comes from an ``add_*_parser(subparsers, formatter)``
+    hook of its domain's ``cli`` module; those modules import only the standard library at the
+    top, so building the parser (and ``--help``) loads neither Warp nor torch. ``racon train``'s
+    hook returns the ``export`` subparsers, to which ``racon_warp.export.cli`` adds usd and video."""
     from .evaluation.cli import add_eval_parser
     from .export.cli import add_play_parsers
     from .learning.cli import add_train_parsers
     from .motion.cli import add_db_parser
 
-    add_db_parser(sub, _Formatter)
-    export_sub = add_train_parsers(sub, _Formatter)
-    add_play_parsers(sub, _Formatter, export_sub)
-    add_eval_parser(sub, _Formatter)
+    parser = _Parser(
+        prog="racon",
+        description=(
+            "racon_warp: physically simulated humanoids that follow gamepad commands in the style of\n"
+            "motion clips retrieved at run time (RACon), on Newton and Warp.\n\n"
+            "Examples:\n"
+            "  racon bench sim --device cpu --num-envs 16 --frames 60\n"
+            "  racon bench sim --device cuda:0 --num-envs 4096 --frames 300 --json\n"
+            "  racon db build locomotion --out loco.npz\n"
+            "  racon db build zombie --from examples/zombie --out zombie.npz\n"
+            "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
+            "  racon export policy runs/racon/model_last.pt --out exported/\n"
+            "  racon play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl\n"
+            "  racon export usd runs/racon/model_last.pt --script demo.json --out demo.usda\n"
+            "  racon export video runs/racon/model_last.pt --script demo.json --out demo.gif\n"
+            "  racon plot runs/racon\n"
+        ),
+        formatter_class=Formatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    for add_parser in (add_bench_parser, add_db_parser):
+        add_parser(sub, Formatter)
+    export_sub = add_train_parsers(sub, Formatter)
+    add_play_parsers(sub, Formatter, export_sub)
+    add_eval_parser(sub, Formatter)
     return parser
 
 
@@ -206,7 +190,7 @@ def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
 
 
 class _StderrHandler(logging.StreamHandler):
-    """Log lines to whatever ``sys.stderr`` is at the time (callers and tests may replace it)."""
+    """Log lines to whatever ``sys.stderr`` is when they are written (callers and tests may swap it)."""
 
     def __init__(self):
         super().__init__(sys.stderr)
@@ -216,17 +200,16 @@ class _StderrHandler(logging.StreamHandler):
         return sys.stderr
 
     @stream.setter
-    def stream(self, value):
+    def stream(self, _value) -> None:
         pass
 
 
 def main(argv: list[str] | None = None) -> int:
     """The ``racon`` command. Returns the exit status: 0, 2 for any user error (one line on
-    stderr, ``racon: error: <what>, <which file/argument>``), 130 on Ctrl-C."""
-    if not os.environ.get("RACON_DEBUG"):
-        _quiet_warp()  # Warp's start-up banner would pollute --json output
+    stderr, ``racon: error: <what>, <which file/argument>``), 130 on Ctrl-C. Warp starts only
+    after the command line parsed (quiet unless ``RACON_DEBUG``; see :func:`console.start_warp`)."""
     library = logging.getLogger("racon_warp")
-    if not any(isinstance(h, _StderrHandler) for h in library.handlers):  # main() may run many times in one process
+    if not any(isinstance(h, _StderrHandler) for h in library.handlers):  # once, though main() may run many times in one process
         handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("racon: %(message)s"))
         library.addHandler(handler)
@@ -240,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"racon: error: {e}", file=sys.stderr)
         return 2
     try:
+        start_warp()  # after parsing: --help and usage errors never load Warp
         return args.func(args)
     except (RaconError, ValueError, OSError, FloatingPointError) as e:
         # RaconError: our validation; ValueError: configuration checks; OSError: files and folders
@@ -249,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    finally:
+        stop_compile_notices()
 
 
 if __name__ == "__main__":

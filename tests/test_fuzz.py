@@ -29,11 +29,13 @@ from hypothesis.extra import numpy as hnp
 
 from racon_warp.cli import main
 from racon_warp.errors import RaconError
-from racon_warp.learning.checkpoint import load_checkpoint
+from racon_warp.learning.checkpoint import CHECKPOINT_VERSION, load_checkpoint
 from racon_warp.motion import Motion, load_motion
 from racon_warp.motion.database import MotionDatabase
+from racon_warp.motion.formats import read_text
 
 from .conftest import motion_file
+from .motion_writers import write_amp_npy, write_cmu_bvh
 from .test_security import fake_checkpoint
 
 SCALE = int(os.environ.get("RACON_FUZZ_SCALE", "1"))
@@ -158,12 +160,14 @@ def arrays():
 @pytest.fixture(scope="module")
 def seeds(tmp_path_factory):
     out = {}
-    walk = json.loads(motion_file("deepmimic/humanoid3d_walk.txt").read_text())
+    walk = json.loads(read_text(motion_file("deepmimic/humanoid3d_walk.txt")))
     out["deepmimic"] = json.dumps({"Loop": "wrap", "Frames": walk["Frames"][:20]}, separators=(", ", ": ")).encode()
-    lines = motion_file("bvh_cmu/01_01.bvh").read_text().splitlines()
-    m = lines.index("MOTION")
-    out["bvh"] = "\n".join([*lines[: m + 1], "Frames: 20", *lines[m + 2 : m + 23]]).encode()
-    out["amp_npy"] = motion_file("amp_npy/amp_humanoid_run.npy").read_bytes()
+    # no third-party BVH or AMP files are in the repository: written from its own clips
+    written = tmp_path_factory.mktemp("written")
+    write_cmu_bvh(load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned().slice(0, 20), written / "walk.bvh")
+    out["bvh"] = (written / "walk.bvh").read_bytes()
+    write_amp_npy(load_motion(motion_file("deepmimic/humanoid3d_run.txt")).resampled(30).ground_aligned(), written / "run.npy")
+    out["amp_npy"] = (written / "run.npy").read_bytes()
     buf = io.BytesIO()
     rng = np.random.default_rng(0)
     np.savez(buf, poses=rng.normal(0, 0.2, (20, 156)), trans=np.zeros((20, 3)) + [0, 0, 0.9], mocap_framerate=np.array(30.0), gender=np.array("neutral"))
@@ -351,7 +355,7 @@ def test_checkpoint_load_refuses_cleanly(seeds, tmp_path):
         path.write_bytes(data)
         ckpt = accepts_or_refuses(load_checkpoint, path, "checkpoint")
         if ckpt is not None:
-            assert isinstance(ckpt, dict) and ckpt["version"] == 1
+            assert isinstance(ckpt, dict) and ckpt["version"] == CHECKPOINT_VERSION
 
     check()
 

@@ -19,11 +19,12 @@ import torch
 from racon_warp.cli import main, user_message
 from racon_warp.errors import RaconError
 from racon_warp.io import atomic_write, make_temp_dir
-from racon_warp.learning.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
+from racon_warp.learning.checkpoint import CHECKPOINT_VERSION, CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
 from racon_warp.motion import MotionError, load_motion
 from racon_warp.motion.database import MotionDatabase
 
 from .conftest import motion_file
+from .motion_writers import write_amp_npy
 
 
 def run(capsys, *argv) -> tuple[int, list[str]]:
@@ -75,7 +76,7 @@ def listing(folder) -> set[str]:
 def test_amp_npy_payload_is_refused_as_a_file_and_in_a_folder(capsys, tmp_path, marker):
     evil = tmp_path / "motions" / "evil.npy"
     evil.parent.mkdir()
-    shutil.copy(motion_file("deepmimic/humanoid3d_walk.txt"), evil.parent / "walk.txt")
+    shutil.copy(motion_file("deepmimic/humanoid3d_walk.txt"), evil.parent / "walk.txt.gz")
     np.save(evil, np.array({"rotation": Payload(marker), "fps": 30}, dtype=object), allow_pickle=True)
     with pytest.raises(MotionError, match="evil.npy: AMP motion file refused: pickled object of type posix.system"):
         load_motion(evil)
@@ -95,8 +96,16 @@ def test_amp_npy_payload_inside_an_array_is_refused(tmp_path, marker):
         load_motion(tmp_path / "matrix.npy")
 
 
-def test_real_amp_files_still_load_identically():
-    path = motion_file("amp_npy/amp_humanoid_walk.npy")
+@pytest.fixture(scope="module")
+def amp_path(walk, tmp_path_factory):
+    """An AMP ``.npy`` of the repository's walk (no third-party AMP files are in the repository)."""
+    path = tmp_path_factory.mktemp("amp") / "amp_humanoid_walk.npy"
+    write_amp_npy(walk, path)
+    return path
+
+
+def test_real_amp_files_still_load_identically(amp_path):
+    path = amp_path
     m = load_motion(path)
     reference = np.load(path, allow_pickle=True).item()  # trusted file: the reference reader
     np.testing.assert_allclose(m.root_pos, reference["root_translation"]["arr"], atol=1e-6)
@@ -191,7 +200,7 @@ def fake_checkpoint(**changes) -> dict:
         }
 
     state = {
-        "version": 1, "iteration": 4, "config": {"name": "racon"}, "skeleton": skeleton_fingerprint(load_skeleton()),
+        "version": CHECKPOINT_VERSION, "iteration": 4, "config": {"name": "racon"}, "skeleton": skeleton_fingerprint(load_skeleton()),
         "state_dim": 10, "obs_dims": {"controller": 3, "retriever": 3}, "databases": {"locomotion": {"contacts": "feet"}},
         "controller": learner(), "retriever": learner(), "discriminator": {"net.0.weight": torch.ones(2, 2)}, "disc_optimizer": {"state": {}, "param_groups": [{"lr": 1e-4}]},
         "retrieval": {"key_mean": [0.0, 1.0], "key_std": [1.0, 0.5], "metric": "weighted_l2"},
@@ -237,8 +246,8 @@ def test_checkpoint_schema_and_finite_weights(capsys, tmp_path):
 
 
 # -- tracebacks and the error style -----------------------------------------------------------
-def test_garbled_and_truncated_files_are_one_line(capsys, tmp_path, db_path):
-    amp = motion_file("amp_npy/amp_humanoid_walk.npy").read_bytes()
+def test_garbled_and_truncated_files_are_one_line(capsys, tmp_path, db_path, amp_path):
+    amp = amp_path.read_bytes()
     (tmp_path / "cut.npy").write_bytes(amp[: len(amp) // 2])
     garbled = bytearray(amp)
     garbled[200:260] = bytes(range(60))

@@ -5,14 +5,11 @@ Definitions with units: ``docs/metrics.md``. The pieces, bottom up: :class:`Traj
 arrays) -> :mod:`.metrics` (MVE, TRate, Len, ...) and :mod:`.embedding` + :mod:`.distances` (FID,
 MModality) -> :mod:`.suites` (seeded commands) -> :mod:`.evaluate` (rollouts, reports) ->
 :mod:`.table` (the paper's tables) -> ``racon eval``.
+
+The names load on first use (``racon_warp.evaluation.cli`` builds the parser without torch).
 """
 
-from .distances import DistanceConfig, Standardiser, fid, frechet_distance, gaussian_stats, multimodality
-from .embedding import WINDOW_FEATURE_NAMES, WindowConfig, Windows, database_windows, motion_windows, trajectory_windows, window_embedding
-from .evaluate import DatabaseSet, EvalConfig, RealReference, evaluate, rollout, score
-from .metrics import episode_metrics, facing_error_deg, steps_since_command_change, trajectory_metrics, velocity_errors
-from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
-from .trajectory import Trajectory, first_episode_fell, first_episode_length, first_episode_mask
+from .._lazy import lazy_exports
 
 __all__ = [
     "SUITES", "WINDOW_FEATURE_NAMES", "CommandSchedule", "DatabaseSet", "DistanceConfig", "EvalConfig", "RealReference",
@@ -21,3 +18,41 @@ __all__ = [
     "first_episode_mask", "frechet_distance", "gaussian_stats", "make_schedule", "motion_windows", "multimodality",
     "rollout", "score", "steps_since_command_change", "trajectory_metrics", "trajectory_windows", "velocity_errors", "window_embedding",
 ]  # fmt: skip
+__getattr__ = lazy_exports(
+    __name__,
+    {
+        "CommandSchedule": "suites",
+        "DatabaseSet": "evaluate",
+        "DistanceConfig": "distances",
+        "EvalConfig": "evaluate",
+        "RealReference": "evaluate",
+        "SUITES": "suites",
+        "Standardiser": "distances",
+        "SuiteConfig": "suites",
+        "Trajectory": "trajectory",
+        "WINDOW_FEATURE_NAMES": "embedding",
+        "WindowConfig": "embedding",
+        "Windows": "embedding",
+        "clip_speeds": "suites",
+        "database_windows": "embedding",
+        "episode_metrics": "metrics",
+        "evaluate": "evaluate",
+        "facing_error_deg": "metrics",
+        "fid": "distances",
+        "first_episode_fell": "trajectory",
+        "first_episode_length": "trajectory",
+        "first_episode_mask": "trajectory",
+        "frechet_distance": "distances",
+        "gaussian_stats": "distances",
+        "make_schedule": "suites",
+        "motion_windows": "embedding",
+        "multimodality": "distances",
+        "rollout": "evaluate",
+        "score": "evaluate",
+        "steps_since_command_change": "metrics",
+        "trajectory_metrics": "metrics",
+        "trajectory_windows": "embedding",
+        "velocity_errors": "metrics",
+        "window_embedding": "embedding",
+    },
+)

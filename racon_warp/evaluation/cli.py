@@ -8,9 +8,13 @@ import os
 import sys
 from pathlib import Path
 
-from ..cli import positive_int
+from ..console import positive_int
 from ..errors import RaconError
-from ..io import atomic_write
+
+SUITE_NAMES = ("in-range", "turns", "speed-changes", "paper")
+"""The names of :data:`racon_warp.evaluation.suites.SUITES` (a test keeps the two equal), known
+here without importing torch so that ``racon eval --help`` stays quick."""
+
 
 def _positive_float(text: str) -> float:
     try:
@@ -36,6 +40,8 @@ def check_writable_dir(out: Path) -> None:
 def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
     """Write every file or none: each atomically, and the ones already written removed again if
     a later one fails (a half-written report is worse than none)."""
+    from ..io import atomic_write
+
     written = []
     try:
         for name, text in texts.items():
@@ -81,15 +87,13 @@ def cmd_eval(args) -> int:
 
 
 def add_eval_parser(sub, formatter) -> None:
-    from .suites import SUITES
-
     p = sub.add_parser(
         "eval",
         help="score checkpoints: MVE, TRate, Len, FID, MModality per database",
         description="Run each checkpoint with N characters (split evenly over the databases) on a seeded command "
         "suite for --seconds, one episode per character, deterministic actions, and print the paper's Table 1/2 "
         "layout per database and overall (with the Real Motion reference row), then every metric. "
-        "Suites: " + ", ".join(SUITES) + ". Definitions: docs/metrics.md.\n\n"
+        "Suites: " + ", ".join(SUITE_NAMES) + ". Definitions: docs/metrics.md.\n\n"
         "Examples:\n"
         "  racon eval runs/racon/model_last.pt --num-envs 64 --device cpu\n"
         "  racon eval runs/racon/model_last.pt runs/amp/model_last.pt --db locomotion zombie.npz --suite turns "
@@ -98,7 +102,7 @@ def add_eval_parser(sub, formatter) -> None:
     )
     p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
-    p.add_argument("--suite", choices=SUITES, default="in-range", help="command suite")
+    p.add_argument("--suite", choices=SUITE_NAMES, default="in-range", help="command suite")
     p.add_argument("--num-envs", type=positive_int, default=64, help="characters N per checkpoint")
     p.add_argument("--device", default="cpu", help="Warp/torch device")
     p.add_argument("--seconds", type=_positive_float, default=10.0, help="horizon [s] (at most the checkpoint's episode length)")

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from ..cli import positive_int
+from ..console import positive_int
 from ..constants import CONTROL_HZ
 
 
