@@ -112,8 +112,9 @@ def _check_archive(path: Path) -> None:
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
         raise CheckpointError(f"{path}: not a racon checkpoint (not a torch zip archive: {e})") from None
     declared = sum(i.file_size for i in infos)
-    if declared > MAX_CHECKPOINT_BYTES or any(i.compress_type != zipfile.ZIP_STORED for i in infos):
-        raise CheckpointError(f"{path}: not a racon checkpoint (compressed or {declared}-byte records)")
+    if declared > size or any(i.compress_type != zipfile.ZIP_STORED for i in infos):
+        # torch writes stored (uncompressed) records: their sizes must fit in the file itself
+        raise CheckpointError(f"{path}: not a racon checkpoint (compressed records, or {declared} bytes of records in a {size}-byte file)")
 
 
 def validate_checkpoint(ckpt, where: str) -> None:
