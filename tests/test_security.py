@@ -146,6 +146,7 @@ def test_database_with_nan_keys_is_refused_before_training(capsys, db_path, tmp_
     [
         ("root_pos", lambda v: v.__setitem__((7, 2), np.inf), "field 'root_pos', frame 7: value inf"),
         ("body_rot", lambda v: v.__setitem__((3, 1, 0), 1e30), "field 'body_rot', frame 3"),
+        ("root_rot", lambda v: v.__setitem__((4, 3), 3.0), "frame 4: field 'root_rot' is not a unit quaternion"),
         ("clip_start", lambda v: v.__setitem__(-1, 10_000), "field 'clip_start', clip"),
         ("frame_motion", lambda v: v.__setitem__(0, 5), "field 'frame_motion' holds motion indices"),
         ("keys", lambda v: None, None),  # control: unchanged loads

@@ -18,7 +18,7 @@ import torch
 from ..character import KEY_BODIES, Skeleton, load_skeleton
 from ..io import atomic_write, read_npz
 from .features import FEATURE_NAMES, retrieval_features
-from .motion import Motion, MotionError
+from .motion import Motion, MotionError, check_unit_quaternions
 
 SCHEMA_VERSION = 1
 DATABASE_FPS = 30.0
@@ -135,6 +135,8 @@ class MotionDatabase:
                     index = tuple(int(i) for i in np.argwhere(bad)[0])
                     what = {"F": "frame", "M": "clip"}[lead]
                     raise MotionError(f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}")
+        for name in ("root_rot", "body_rot"):
+            check_unit_quaternions(getattr(self, name), where, repr(name))
         if counts["M"] == 0 or counts["N"] == 0:
             raise MotionError(f"{where}: holds no clips (field 'keys' is empty)")
         if self.fps != DATABASE_FPS:
