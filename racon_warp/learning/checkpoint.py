@@ -45,11 +45,12 @@ SCHEMA: dict[str, tuple[type, ...]] = {
     "disc_optimizer": (dict, _NONE),
 }
 """Required keys and their types. Optional: ``retrieval`` {key_mean, key_std: lists of floats,
-metric: str} and anything else (ignored)."""
+metric: str}; ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors); anything else is
+ignored."""
 POLICY_KEYS = ("actor_state_dict", "critic_state_dict", "optimizer_state_dict")
 """Keys of a PPO learner's entry (rsl-rl ``PPO.save``)."""
 CONTACTS = ("feet", "hands")
-_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval")
+_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env")
 _PERIODIC = re.compile(r"model_(\d+)\.pt")
 
 
@@ -153,6 +154,8 @@ def validate_checkpoint(ckpt, where: str) -> None:
     _check_databases(ckpt["databases"], where)
     if "retrieval" in ckpt:
         _check_retrieval(ckpt["retrieval"], where)
+    if "rng" in ckpt:
+        _check_rng(ckpt["rng"], where)
     for key in _CHECKED_FINITE:
         _check_finite(ckpt.get(key), key, where)
 
@@ -183,6 +186,40 @@ def _check_retrieval(r, where: str) -> None:
         raise CheckpointError(f"{where}: key 'retrieval.key_std[{bad[0]}]' must be > 0, got {lists['key_std'][bad[0]]}")
 
 
+def rng_state(generators: dict[str, torch.Generator]) -> dict:
+    """The state of torch's global generators (CPU and every CUDA device; rsl-rl samples actions
+    from them) and of the named ``generators``, for a checkpoint's ``rng`` entry."""
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": list(torch.cuda.get_rng_state_all()) if torch.cuda.is_available() else [],
+        "generators": {name: g.get_state() for name, g in generators.items()},
+    }
+
+
+def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where: str) -> None:
+    """Put back what :func:`rng_state` saved; the checkpoint must hold every generator named."""
+    _check_rng(state, where)
+    missing = sorted(set(generators) - set(state["generators"]))
+    if missing:
+        raise CheckpointError(f"{where}: key 'rng.generators' lacks {', '.join(missing)}")
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        if len(state["cuda"]) != torch.cuda.device_count():
+            raise CheckpointError(f"{where}: key 'rng.cuda' holds {len(state['cuda'])} devices, this machine has {torch.cuda.device_count()}")
+        torch.cuda.set_rng_state_all(state["cuda"])
+    for name, g in generators.items():
+        g.set_state(state["generators"][name])
+
+
+def _check_rng(r, where: str) -> None:
+    def byte_tensor(t) -> bool:
+        return isinstance(t, torch.Tensor) and t.dtype == torch.uint8 and t.dim() == 1
+
+    ok = isinstance(r, dict) and byte_tensor(r.get("torch")) and isinstance(r.get("cuda"), list) and isinstance(r.get("generators"), dict)
+    if not ok or not all(byte_tensor(t) for t in r["cuda"]) or not all(isinstance(k, str) and byte_tensor(t) for k, t in r["generators"].items()):
+        raise CheckpointError(f"{where}: key 'rng' must be {{'torch': bytes, 'cuda': [bytes], 'generators': {{name: bytes}}}} of uint8 tensors")
+
+
 def _check_finite(tree, root: str, where: str) -> None:
     """Every float and floating tensor under ``tree`` is finite; the error names its key path."""
     stack = [(root, tree)]
@@ -204,4 +241,7 @@ def _check_finite(tree, root: str, where: str) -> None:
             stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
 
 
-__all__ = ["CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "latest_checkpoint", "load_checkpoint", "save_checkpoint", "validate_checkpoint"]
+__all__ = [
+    "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
+    "rng_state", "save_checkpoint", "validate_checkpoint",
+]  # fmt: skip
