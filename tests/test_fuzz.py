@@ -29,7 +29,7 @@ from hypothesis.extra import numpy as hnp
 
 from racon_warp.cli import main
 from racon_warp.errors import RaconError
-from racon_warp.learning.checkpoint import load_checkpoint
+from racon_warp.learning.checkpoint import CHECKPOINT_VERSION, load_checkpoint
 from racon_warp.motion import Motion, load_motion
 from racon_warp.motion.database import MotionDatabase
 
@@ -351,7 +351,7 @@ def test_checkpoint_load_refuses_cleanly(seeds, tmp_path):
         path.write_bytes(data)
         ckpt = accepts_or_refuses(load_checkpoint, path, "checkpoint")
         if ckpt is not None:
-            assert isinstance(ckpt, dict) and ckpt["version"] == 1
+            assert isinstance(ckpt, dict) and ckpt["version"] == CHECKPOINT_VERSION
 
     check()
 

@@ -19,7 +19,7 @@ import torch
 from racon_warp.cli import main, user_message
 from racon_warp.errors import RaconError
 from racon_warp.io import atomic_write, make_temp_dir
-from racon_warp.learning.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
+from racon_warp.learning.checkpoint import CHECKPOINT_VERSION, CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
 from racon_warp.motion import MotionError, load_motion
 from racon_warp.motion.database import MotionDatabase
 
@@ -192,7 +192,7 @@ def fake_checkpoint(**changes) -> dict:
         }
 
     state = {
-        "version": 1, "iteration": 4, "config": {"name": "racon"}, "skeleton": skeleton_fingerprint(load_skeleton()),
+        "version": CHECKPOINT_VERSION, "iteration": 4, "config": {"name": "racon"}, "skeleton": skeleton_fingerprint(load_skeleton()),
         "state_dim": 10, "obs_dims": {"controller": 3, "retriever": 3}, "databases": {"locomotion": {"contacts": "feet"}},
         "controller": learner(), "retriever": learner(), "discriminator": {"net.0.weight": torch.ones(2, 2)}, "disc_optimizer": {"state": {}, "param_groups": [{"lr": 1e-4}]},
         "retrieval": {"key_mean": [0.0, 1.0], "key_std": [1.0, 0.5], "metric": "weighted_l2"},

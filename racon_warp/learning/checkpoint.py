@@ -24,7 +24,8 @@ from ..io import atomic_write
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+"""2: retrieval statistics and per-database contact rules; optimizer states optional."""
 KEEP_LAST = 5
 """Periodic checkpoints ``model_<iteration>.pt`` kept per run folder (``model_last.pt`` besides)."""
 MAX_CHECKPOINT_BYTES = 4 << 30
@@ -43,12 +44,14 @@ SCHEMA: dict[str, tuple[type, ...]] = {
     "retriever": (dict, _NONE),
     "discriminator": (dict, _NONE),
     "disc_optimizer": (dict, _NONE),
+    "retrieval": (dict,),
 }
-"""Required keys and their types. Optional: ``retrieval`` {key_mean, key_std: lists of floats,
-metric: str}; ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors); anything else is
-ignored."""
-POLICY_KEYS = ("actor_state_dict", "critic_state_dict", "optimizer_state_dict")
-"""Keys of a PPO learner's entry (rsl-rl ``PPO.save``)."""
+"""Required keys and their types: ``retrieval`` is {key_mean, key_std: lists of floats, metric:
+str}. Optional: ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors); anything else
+is ignored."""
+POLICY_KEYS = ("actor_state_dict", "critic_state_dict")
+"""Required keys of a PPO learner's entry (rsl-rl ``PPO.save``); ``optimizer_state_dict`` is
+optional (the compact resume checkpoint has none)."""
 CONTACTS = ("feet", "hands")
 _CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env")
 _PERIODIC = re.compile(r"model_(\d+)\.pt")
@@ -152,8 +155,11 @@ def validate_checkpoint(ckpt, where: str) -> None:
                 if not isinstance(learner.get(key), dict):
                     raise CheckpointError(f"{where}: key '{name}.{key}' is missing or not a dict")
     _check_databases(ckpt["databases"], where)
-    if "retrieval" in ckpt:
-        _check_retrieval(ckpt["retrieval"], where)
+    _check_retrieval(ckpt["retrieval"], where)
+    for name in ("controller", "retriever"):
+        opt = (ckpt[name] or {}).get("optimizer_state_dict")
+        if opt is not None and not isinstance(opt, dict):
+            raise CheckpointError(f"{where}: key '{name}.optimizer_state_dict' must be a dict")
     if "rng" in ckpt:
         _check_rng(ckpt["rng"], where)
     for key in _CHECKED_FINITE:

@@ -24,6 +24,8 @@ SCHEMA_VERSION = 1
 DATABASE_FPS = 30.0
 CLIP_FRAMES = 15
 """Frames per clip: 0.5 s at 30 fps."""
+CONTACT_RULES = ("feet", "hands")
+"""Ground-contact rules of a database: which bodies may touch the ground (see ``contacts``)."""
 MAX_ABS_VALUE = 1e6
 """Largest magnitude a key or frame value may have; beyond it a file is corrupt, not motion."""
 KEY_STD_FLOOR = 1e-3
@@ -82,6 +84,9 @@ class MotionDatabase:
     motion_labels: np.ndarray  # (num_motions,) str label
     feature_names: tuple[str, ...] = FEATURE_NAMES
     skeleton: str = ""
+    contacts: str = "feet"
+    """Which bodies may touch the ground without ending an episode: ``feet``, or ``hands`` (feet
+    and hands, e.g. cartwheels). A property of the motions, applied per environment."""
 
     @property
     def num_clips(self) -> int:
@@ -137,6 +142,8 @@ class MotionDatabase:
                     raise MotionError(f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}")
         for name in ("root_rot", "body_rot"):
             check_unit_quaternions(getattr(self, name), where, repr(name))
+        if self.contacts not in CONTACT_RULES:
+            raise MotionError(f"{where}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {self.contacts!r}")
         if counts["M"] == 0 or counts["N"] == 0:
             raise MotionError(f"{where}: holds no clips (field 'keys' is empty)")
         if self.fps != DATABASE_FPS:
@@ -171,12 +178,14 @@ class MotionDatabase:
             "labels": {str(k): int(v) for k, v in zip(labels, counts)},
             "schema_version": SCHEMA_VERSION,
             "skeleton": self.skeleton,
+            "contacts": self.contacts,
         }
 
     # -- building -------------------------------------------------------------------------
     @classmethod
-    def build(cls, name: str, motions: list[Motion], *, stride: int = 1, clip_frames: int = CLIP_FRAMES) -> MotionDatabase:
-        """Cut ``motions`` (any fps; resampled to 30) into clips every ``stride`` frames."""
+    def build(cls, name: str, motions: list[Motion], *, stride: int = 1, clip_frames: int = CLIP_FRAMES, contacts: str = "feet") -> MotionDatabase:
+        """Cut ``motions`` (any fps; resampled to 30) into clips every ``stride`` frames;
+        ``contacts`` is the database's ground-contact rule (:data:`CONTACT_RULES`)."""
         if stride <= 0:
             raise ValueError(f"stride must be > 0, got {stride}")
         if not motions:
@@ -219,6 +228,7 @@ class MotionDatabase:
             motion_sources=np.array([m.source for m in motions]),
             motion_labels=np.array([m.label for m in motions]),
             skeleton=skeleton_fingerprint(skel),
+            contacts=contacts,
             **cat,
         )
         db.validate(f"database {name!r}")
@@ -264,6 +274,8 @@ class MotionDatabase:
             "clip_frames": int(field("clip_frames", "iu", scalar=True)),
             "feature_names": names,
             "skeleton": theirs,
+            # files written before contact rules were stored follow the default rule
+            "contacts": str(field("contacts", "U", scalar=True)) if "contacts" in z else "feet",
         }
         for name, (dtype, _, _) in _ARRAYS.items():
             kinds = "U" if dtype is np.str_ else "iu" if dtype is np.int32 else "f"
