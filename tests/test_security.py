@@ -264,6 +264,8 @@ def test_bad_flags_are_one_line_without_usage(capsys, tmp_path):
         (("train", "--iterations", "0", "--out", tmp_path / "run"), "must be > 0, got 0, argument --iterations"),
         (("train", "--num-envs", "many", "--out", tmp_path / "run"), "expected a whole number, got 'many', argument --num-envs"),
         (("train", "--checkpoint-every", "-1", "--out", tmp_path / "run"), "argument --checkpoint-every"),
+        (("train", "--time-limit-min", "nan", "--out", tmp_path / "run"), "must be a finite number >= 0, got nan, argument --time-limit-min"),
+        (("train", "--database-weights", "1", "-1", "--out", tmp_path / "run"), "must be a finite number >= 0, got -1, argument --database-weights"),
         (("bench", "sim", "--solver", "magic"), "invalid choice: 'magic'"),
         (("db", "frobnicate"), "invalid choice: 'frobnicate'"),
         (("train", "--config", "nope", "--out", tmp_path / "run"), "unknown config 'nope'"),

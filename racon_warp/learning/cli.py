@@ -105,7 +105,7 @@ def cmd_export(args) -> int:
 
 
 def add_train_parsers(sub, formatter) -> None:
-    from ..cli import non_negative_int, positive_int
+    from ..cli import non_negative_float, non_negative_int, positive_int
     from .configs import CONFIGS
 
     train = sub.add_parser(
@@ -125,8 +125,8 @@ def add_train_parsers(sub, formatter) -> None:
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
     train.add_argument("--steps-per-iteration", type=non_negative_int, default=0, help="rollout length (0: the config's)")
     train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
-    train.add_argument("--time-limit-min", type=float, default=0, help="stop (and save) after this many minutes of training (0: no limit)")
-    train.add_argument("--database-weights", type=float, nargs="+", metavar="W", help="probability weights of the training databases (default: equal)")
+    train.add_argument("--time-limit-min", type=non_negative_float, default=0, help="stop (and save) after this many minutes of training (0: no limit)")
+    train.add_argument("--database-weights", type=non_negative_float, nargs="+", metavar="W", help="probability weights of the training databases (default: equal)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")
