@@ -3,7 +3,8 @@
 - :func:`atomic_write`: write to a temporary file in the target's folder, flush it to disk,
   give it the permissions an ordinary ``open()`` would (``0o666 & ~umask``), then rename it over
   the target; on any failure (or a kill) the target is either the old file or the new one,
-  never a partial one, and no temporary file stays behind on a failure this process sees.
+  never a partial one; no temporary file stays behind on a failure this process sees, and those
+  of killed writers are removed by the next write of the same file.
 - :func:`make_temp_dir`: a staging folder that ends with
   ``0o777 & ~umask`` like ``mkdir`` (``tempfile.mkdtemp`` always makes 0700).
 - :func:`read_npz`: a ``.npz`` read with memory bounded by the declared sizes, which are checked
@@ -12,8 +13,10 @@
 
 from __future__ import annotations
 
+import glob
 import os
 import tempfile
+import time
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -58,7 +61,24 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     _fsync_dir(path.parent)
+    _remove_stale_temps(path)
     return path
+
+
+STALE_TEMP_S = 600.0
+"""Age [s] after which a temporary file of :func:`atomic_write` counts as left by a killed writer."""
+
+
+def _remove_stale_temps(path: Path) -> None:
+    """Delete temporaries of ``path`` that a killed writer left (older than :data:`STALE_TEMP_S`;
+    a live writer's temporary is younger)."""
+    now = time.time()
+    for old in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        try:
+            if now - old.stat().st_mtime > STALE_TEMP_S:
+                old.unlink()
+        except OSError:
+            pass
 
 
 def make_temp_dir(parent: str | Path | None = None) -> Path:

@@ -325,6 +325,15 @@ def test_failed_atomic_write_leaves_nothing(tmp_path):
     assert listing(tmp_path) == {"keep.bin"} and (tmp_path / "keep.bin").read_bytes() == b"old"
 
 
+def test_temporaries_of_killed_writers_are_removed_by_the_next_write(tmp_path):
+    stale, live = tmp_path / ".db.npz.abc123.tmp", tmp_path / ".db.npz.def456.tmp"
+    for p in (stale, live):
+        p.write_bytes(b"partial")
+    os.utime(stale, (time.time() - 3600, time.time() - 3600))
+    atomic_write(tmp_path / "db.npz", lambda f: f.write(b"complete"))
+    assert listing(tmp_path) == {"db.npz", live.name}
+
+
 # -- durability -------------------------------------------------------------------------------
 def test_only_the_last_k_periodic_checkpoints_are_kept(tmp_path):
     for it in (1, 2, 3, 10, 20, 30, 40):
