@@ -19,8 +19,10 @@ from pathlib import Path
 
 import torch
 
+from ..character import load_skeleton
 from ..errors import RaconError
 from ..io import atomic_write
+from ..motion.database import CONTACT_RULES, skeleton_fingerprint
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +54,6 @@ is ignored."""
 POLICY_KEYS = ("actor_state_dict", "critic_state_dict")
 """Required keys of a PPO learner's entry (rsl-rl ``PPO.save``); ``optimizer_state_dict`` is
 optional (the compact resume checkpoint has none)."""
-CONTACTS = ("feet", "hands")
 _CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env")
 _PERIODIC = re.compile(r"model_(\d+)\.pt")
 
@@ -135,9 +136,6 @@ def validate_checkpoint(ckpt, where: str) -> None:
         if not isinstance(value, types) or isinstance(value, bool):
             names = " or ".join("None" if t is _NONE else t.__name__ for t in types)
             raise CheckpointError(f"{where}: key {key!r} must be {names}, got {type(value).__name__}")
-    from ..character import load_skeleton
-    from ..motion.database import skeleton_fingerprint
-
     ours = skeleton_fingerprint(load_skeleton())
     if ckpt["skeleton"] != ours:
         raise CheckpointError(f"{where}: trained on another skeleton ({ckpt['skeleton']:.40}), ours is {ours}")
@@ -172,7 +170,7 @@ def _check_databases(dbs, where: str) -> None:
             raise CheckpointError(f"{where}: key 'databases' must list database names (strings)")
         return
     for name, entry in dbs.items():
-        if not isinstance(name, str) or not isinstance(entry, dict) or not isinstance(entry.get("contacts"), str) or entry["contacts"] not in CONTACTS:
+        if not isinstance(name, str) or not isinstance(entry, dict) or not isinstance(entry.get("contacts"), str) or entry["contacts"] not in CONTACT_RULES:
             raise CheckpointError(f"{where}: key 'databases.{name!s:.40}' must be {{'contacts': 'feet' or 'hands'}}, got {entry!r:.80}")
 
 
