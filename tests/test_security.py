@@ -149,12 +149,13 @@ def test_database_with_nan_keys_is_refused_before_training(capsys, db_path, tmp_
         ("root_rot", lambda v: v.__setitem__((4, 3), 3.0), "frame 4: field 'root_rot' is not a unit quaternion"),
         ("clip_start", lambda v: v.__setitem__(-1, 10_000), "field 'clip_start', clip"),
         ("frame_motion", lambda v: v.__setitem__(0, 5), "field 'frame_motion' holds motion indices"),
+        ("contacts", lambda v: None, "field 'contacts' must be one of feet, hands, got 'tail'"),
         ("keys", lambda v: None, None),  # control: unchanged loads
     ],
 )
 def test_database_fields_are_validated(db_path, tmp_path, field, change, needle):
     z = dict(np.load(db_path))
-    z[field] = z[field].copy()
+    z[field] = np.array("tail") if field == "contacts" else z[field].copy()
     change(z[field])
     np.savez(tmp_path / "x.npz", **z)
     if needle is None:

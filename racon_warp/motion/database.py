@@ -277,6 +277,8 @@ class MotionDatabase:
             # files written before contact rules were stored follow the default rule
             "contacts": str(field("contacts", "U", scalar=True)) if "contacts" in z else "feet",
         }
+        if kwargs["contacts"] not in CONTACT_RULES:
+            raise MotionError(f"{path}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {kwargs['contacts']!r:.40}")
         for name, (dtype, _, _) in _ARRAYS.items():
             kinds = "U" if dtype is np.str_ else "iu" if dtype is np.int32 else "f"
             v = field(name, kinds)
