@@ -104,7 +104,7 @@ def cmd_export(args) -> int:
     return 0
 
 
-def add_train_parsers(sub, formatter) -> None:
+def add_train_parsers(sub, formatter):
     from ..cli import non_negative_float, non_negative_int, positive_int
     from .configs import CONFIGS
 
@@ -140,3 +140,4 @@ def add_train_parsers(sub, formatter) -> None:
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
     policy.set_defaults(func=cmd_export)
+    return export_sub
