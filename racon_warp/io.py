@@ -7,6 +7,7 @@
   of killed writers are removed by the next write of the same file.
 - :func:`make_temp_dir`: a staging folder that ends with
   ``0o777 & ~umask`` like ``mkdir`` (``tempfile.mkdtemp`` always makes 0700).
+- :func:`read_json`: JSON text whose decoding and parsing errors are all our error type.
 - :func:`read_npz`: a ``.npz`` read with memory bounded by the declared sizes, which are checked
   against the archive before anything is allocated; no pickles, no compression bombs.
 """
@@ -14,6 +15,7 @@
 from __future__ import annotations
 
 import glob
+import json
 import os
 import tempfile
 import time
@@ -101,6 +103,23 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def read_json(path: str | Path, what: str, error: type[RaconError] = RaconError):
+    """The JSON value in the text file ``path``; any undecodable, malformed, absurdly nested or
+    absurdly long-numbered text raises ``error`` (a :class:`RaconError`) naming the file
+    (``what``: the kind of file, for the message)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise error(f"{path}: not a text file ({what} expected; byte {e.start} is not UTF-8)") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise error(f"{path}: not valid {what} JSON (truncated?): {e.msg} at line {e.lineno}") from None
+    except (ValueError, RecursionError) as e:  # numbers beyond int()'s digit limit, nesting beyond the stack
+        raise error(f"{path}: not valid {what} JSON: {type(e).__name__}: {str(e)[:200]}") from None
+
+
 def _npy_header(f: BinaryIO, where: str) -> tuple[tuple[int, ...], bool, np.dtype]:
     """Shape, Fortran order and dtype from a ``.npy`` header (no data read)."""
     try:
@@ -178,4 +197,4 @@ def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
         raise RaconError(f"{path}: not a readable {what} (.npz archive; truncated?): {e}") from None
 
 
-__all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "current_umask", "make_temp_dir", "read_npy", "read_npz"]
+__all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "current_umask", "make_temp_dir", "read_json", "read_npy", "read_npz"]

@@ -260,6 +260,16 @@ def test_garbled_and_truncated_files_are_one_line(capsys, tmp_path, db_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize(
+    "text, needle",
+    [(b"[" * 100_000, "RecursionError"), (b"1" * 5000, "digits"), (b'{"Frames": [\xff]}', "not a text file"), (b'{"Frames": [[0.03', "truncated")],
+)
+def test_json_beyond_the_parser_s_limits_is_our_error(tmp_path, text, needle):
+    (tmp_path / "m.txt").write_bytes(text)
+    with pytest.raises(MotionError, match=needle):
+        load_motion(tmp_path / "m.txt")
+
+
 def test_bad_flags_are_one_line_without_usage(capsys, tmp_path):
     for argv, needle in [
         (("train", "--iterations", "0", "--out", tmp_path / "run"), "must be > 0, got 0, argument --iterations"),

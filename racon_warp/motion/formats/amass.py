@@ -13,14 +13,13 @@ not on AMASS itself. ``betas`` are ignored: rest bone directions come from the S
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from ... import quat
 from ...character import load_skeleton
-from ...io import read_npz
+from ...io import read_json, read_npz
 from ..motion import MAX_FPS, MIN_FPS, Motion, MotionError, check_motion
 from ..retarget import Z_UP_FROM_Y_UP_FACING_Z, transfer
 
@@ -125,10 +124,7 @@ def load_amass_segments(path: str | Path, labels_json: str | Path, categories: s
     Each kept segment is labelled with its first matching category.
     """
     path, labels_json = Path(path), Path(labels_json)
-    try:
-        labels = json.loads(labels_json.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise MotionError(f"{labels_json}: unreadable labels JSON: {e}") from None
+    labels = read_json(labels_json, "BABEL labels", MotionError)
     fps = _framerate(_read(path), path)
     segments = labels.get(path.stem, []) if isinstance(labels, dict) else None
     if not isinstance(segments, list):

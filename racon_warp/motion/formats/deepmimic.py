@@ -9,13 +9,13 @@ conversion is the change of basis C = R_x(+90 deg): positions C p, rotations C q
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from ... import quat
 from ...character import load_skeleton
+from ...io import read_json
 from ...character.kinematics import local_rotations_to_dofs
 from ..motion import Motion, MotionError, check_motion, check_unit_quaternions
 from ..retarget import Z_UP_FROM_Y_UP
@@ -35,14 +35,7 @@ def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
 
 def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise MotionError(f"{path}: not valid DeepMimic JSON (truncated?): {e.msg} at line {e.lineno}") from None
-    except UnicodeDecodeError:
-        raise MotionError(f"{path}: not a text file") from None
-    except (ValueError, RecursionError) as e:  # numbers beyond int() limits, absurd nesting
-        raise MotionError(f"{path}: not valid DeepMimic JSON: {type(e).__name__}: {str(e)[:200]}") from None
+    data = read_json(path, "DeepMimic", MotionError)
     frames = data.get("Frames") if isinstance(data, dict) else None
     if not isinstance(frames, list) or not frames:
         raise MotionError(f"{path}: field 'Frames' is missing or empty")
