@@ -3,19 +3,23 @@
 Exactness: the *exact* distance of a key forms q_d - k_d in float32 and squares and sums in
 float64. A float32 difference squares exactly in float64, so that distance is bit-identical to a
 numpy float64 reference summing in the same order, on every device and whether or not the
-compiler fuses multiply-adds; ties go to the lowest key index.
+compiler fuses multiply-adds; ties go to the lowest key index. (METRIC_WEIGHTED multiplies by
+w_d first: where the compiler fuses w_d * diff^2 + acc, as CUDA builds do, that product rounds
+once instead of twice, so its distance may differ from numpy's in the last float64 bit.)
 
-Speed: :func:`nearest_clip_kernel` scans in float32 and computes the exact distance only for
-keys whose float32 distance lies within the float32 rounding bound of the best seen so far.
-The float32 sum of D terms is within a relative delta = (D + 3) * 2^-24 of the exact one, so
-the true nearest key always passes the test d32 <= best32 * (1 + delta) / (1 - delta) and is then
-compared exactly: the result equals the all-float64 search, at float32 cost (on random data only
-O(log M) keys per query are checked exactly).
+Speed: both search kernels scan in float32 and compute the exact distance only for keys whose
+float32 value lies within a rigorous rounding bound of the best seen so far, so the result
+equals the all-float64 search. :func:`nearest_clip_kernel` (one thread per query, direct
+differences: the float32 sum of D terms is within (D + 3) 2^-24 of the exact one) is the simple
+reference; :func:`nearest_clip_tiled_kernel` (blocked, expanded distances; bound derived below)
+is the fast one. The CPU torch path of ``knn.NearestClip`` uses the tiled kernel's bound.
 """
 
 from typing import Any
 
 import warp as wp
+
+from ..math_kernels import yaw_of
 
 METRIC_LITERAL = wp.constant(0)
 """argmin_j || w * q - K_j ||^2 (the paper's Q = w (.) q)."""
@@ -149,7 +153,7 @@ def nearest_clip_kernel(
 # float32 inputs).  A dot product of n terms evaluated in *any* order, fused or not, is within
 # gamma_n * sum |terms| of the real one; here the terms plus the bias sum to at most S (1 + 2u)
 # in magnitude (|ab| <= (a^2 + b^2) / 2), and rounding X, Y, h, g adds 3u S / 2 at most. Hence
-#     |L_ij - (rho S - 2 x.k)| <= (2 gamma_{2D+1} + 3u) S (1 + 2u) <= ((4D + 3) u + O(D^2 u^2)) S,
+#     |L_ij - (rho S - 2 x.k)| <= 2 gamma_{2D+1} S (1 + 2u) + 3u S <= ((4D + 5) u + O(D^2 u^2)) S,
 # and since R = S - 2 x.k:
 #     L_ij <= R_ij                      when rho <= 1 - (4D + 16) u       (RHO_LO)
 #     R_ij <= L_ij + (8D + 32) u S_ij                                     (C_UPPER)
@@ -160,7 +164,8 @@ def nearest_clip_kernel(
 # i.e. L_{j*} <= T := U_{j0} (1 + 8u) with U = L + C_UPPER S + 1e-30 (the 1e-30 covers underflow
 # to denormals), evaluated in float64 and rounded up into float32. Every key with L <= T (the
 # keys tied with j* included) is compared exactly; the others cannot be nearest. The O(D^2 u^2)
-# terms are below the 12u of slack left in RHO_LO for D <= MAX_FEAT_DIM.
+# terms (< 2^-28 S) are far below the 11u of slack left in RHO_LO and C_UPPER for
+# D <= MAX_FEAT_DIM; T carries 12u instead of 8u to survive its own rounding into float32.
 #
 # T is per query, shared by all blocks through an atomic min in global memory, so it tightens as
 # the first candidates are compared and on random data only O(log M) keys per query are compared
@@ -197,17 +202,76 @@ def c_upper(feat_dim: int) -> float:
 
 
 @wp.func
-def pair_scale(query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], i: int, j: int, metric: int):
-    """S of the rounding bound: sum_d w_d (q_d^2 + k_d^2) in float64 (w = 1 for METRIC_LITERAL)."""
+def compare_exactly(
+    query: wp.array2d[float],
+    weights: wp.array2d[float],
+    keys: wp.array2d[float],
+    i: int,
+    j: int,
+    metric: int,
+    acc: float,  # the scan's biased inner product of (i, j): L = -2 acc
+    c_up: wp.float64,
+    tau: float,
+):
+    """Exact distance of (i, j) and the threshold T it proves (rounded up into float32).
+
+    One pass over the features: the distance term by term as in :func:`squared_distance`
+    (same operations, same order), and the scale S = sum_d w_d (q_d^2 + k_d^2) of the bound in
+    float64 (w = 1 for METRIC_LITERAL)."""
+    e = wp.float64(0.0)
     s = wp.float64(0.0)
     for d in range(keys.shape[1]):
-        q = wp.float64(query[i, d])
-        k = wp.float64(keys[j, d])
-        t = q * q + k * k
+        qd = query[i, d]
+        kd = keys[j, d]
+        diff = wp.float64(qd - kd)
+        q64 = wp.float64(qd)
+        k64 = wp.float64(kd)
+        t = q64 * q64 + k64 * k64
         if metric == METRIC_WEIGHTED:
-            t = wp.float64(weights[i, d]) * t
-        s += t
-    return s
+            w = wp.float64(weights[i, d])
+            e += w * (diff * diff)
+            s += w * t
+        else:
+            e += diff * diff
+            s += t
+    upper = wp.float64(-2.0 * acc) + c_up * s + wp.float64(1.0e-30)
+    return e, float(upper * wp.float64(tau))
+
+
+@wp.func
+def consider_key(
+    query: wp.array2d[float],
+    weights: wp.array2d[float],
+    keys: wp.array2d[float],
+    metric: int,
+    query_db: wp.array[wp.int32],
+    db_start: wp.array[wp.int32],
+    db_count: wp.array[wp.int32],
+    i: int,
+    j: int,
+    acc: float,
+    c_up: wp.float64,
+    tau: float,
+    thresh: wp.array[float],
+    slot_dist: wp.array2d[wp.float64],
+    slot_key: wp.array2d[wp.int32],
+    slot: int,
+):
+    """A key that passed the float32 test: if it is in query i's database, compare it exactly,
+    tighten T (returned; +inf if out of range) and keep the thread's best (distance, index) in
+    its own slot (read and written by this thread only: no race, few registers)."""
+    db = query_db[i]
+    start = db_start[db]
+    if j < start or j >= start + db_count[db]:
+        return wp.inf
+    e, tr = compare_exactly(query, weights, keys, i, j, metric, acc, c_up, tau)
+    wp.atomic_min(thresh, i, tr)
+    be = slot_dist[i, slot]
+    bj = slot_key[i, slot]
+    if bj < 0 or e < be or (e == be and j < bj):
+        slot_dist[i, slot] = e
+        slot_key[i, slot] = j
+    return tr
 
 
 @wp.kernel
@@ -296,20 +360,19 @@ def query_block_range_kernel(
 _tiled_kernels: dict = {}
 
 
-def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thread: int = 8):
-    """The tiled scan for ``width`` feature columns (feat_dim, or 2 feat_dim for METRIC_WEIGHTED),
-    a register block of ``rows_per_thread`` queries x ``keys_per_thread`` keys per thread."""
-    config = (width, rows_per_thread, keys_per_thread)
+def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8):
+    """The tiled scan with a register block of ``rows_per_thread`` queries x ``keys_per_thread``
+    keys per thread (one compiled kernel for every feature width: columns come in chunks of
+    CHUNK, the last one zero-padded)."""
+    config = (rows_per_thread, keys_per_thread)
     if config in _tiled_kernels:
         return _tiled_kernels[config]
     TQ, TK = rows_per_thread, keys_per_thread
     TQT, TKT = TILE_THREADS_Q, TILE_THREADS_K
     BQ, BK = TQ * TQT, TK * TKT
-    DC = min(width, CHUNK)
-    NCHUNK = (width + DC - 1) // DC
-    P = DC | 1  # odd shared-memory row stride: distinct banks for the rows of a half-warp
+    DC = CHUNK
+    P = DC + 1  # odd shared-memory row stride: distinct banks for the rows of a half-warp
     vec_q = wp.types.vector(TQ, float)
-    vec_qd = wp.types.vector(TQ, wp.float64)
     vec_qi = wp.types.vector(TQ, wp.int32)
     vec_k = wp.types.vector(TK, float)
     mat_qk = wp.types.matrix((TQ, TK), float)
@@ -319,7 +382,7 @@ def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thr
     @wp.kernel(module="unique", enable_backward=False, launch_bounds=TILE_BLOCK_DIM)
     def nearest_clip_tiled(
         # in
-        x: wp.array2d[float],  # (num_queries, width) query-side features
+        x: wp.array2d[float],  # (num_queries, width) query-side features, width = D or 2D
         h: wp.array[float],  # (num_queries,) query bias
         y: wp.array2d[float],  # (num_keys, width) key-side features
         g: wp.array[float],  # (num_keys,) key bias
@@ -351,31 +414,24 @@ def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thr
         lo = block_lo[qb]
         hi = block_hi[qb]
 
+        slot = split * TKT + tk
         hq = vec_q()
         athr = vec_q()
-        row_start = vec_qi()
-        row_end = vec_qi()
-        best_e = vec_qd()
-        best_j = vec_qi()
         for i in range(TQ):
             r = q0 + tq + i * TQT
-            best_e[i] = wp.float64(1.0e300)
-            best_j[i] = -1
             athr[i] = wp.inf  # acc >= +inf never holds: rows without a search take no branch
             if r < n:
+                slot_dist[r, slot] = wp.float64(1.0e300)
+                slot_key[r, slot] = -1
                 on = True
                 if active.shape[0] > 0:
                     on = active[r] != 0
-                db = query_db[r]
-                if on and db_count[db] > 0:
+                if on and db_count[query_db[r]] > 0:
                     hq[i] = h[r]
-                    row_start[i] = db_start[db]
-                    row_end[i] = db_start[db] + db_count[db]
                     athr[i] = -wp.inf
 
         ntiles = (hi - lo + BK - 1) // BK
-        if wp.static(NCHUNK == 1):
-            xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, 0), storage="shared")
+        nchunk = (x.shape[1] + DC - 1) // DC
         for t in range(split, ntiles, num_splits):
             k0 = lo + t * BK
             acc = mat_qk()
@@ -386,11 +442,12 @@ def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thr
                     gj = g[kj]
                 for i in range(TQ):
                     acc[i, j] = hq[i] + gj
-            for c in range(NCHUNK):
-                if wp.static(NCHUNK > 1):
-                    xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, c * DC), storage="shared")
+            for c in range(nchunk):
+                # column DC of a tile (the stride's padding) is loaded but never read, nor are
+                # the last chunk's columns past the width (zero-filled by tile_load)
+                xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, c * DC), storage="shared")
                 yt = wp.tile_load(y, shape=(BK, P), offset=(k0, c * DC), storage="shared")
-                for d in range(DC):
+                for d in range(wp.min(DC, x.shape[1] - c * DC)):
                     xv = vec_q()
                     yv = vec_k()
                     for i in range(TQ):
@@ -403,6 +460,8 @@ def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thr
                 r = q0 + tq + i * TQT
                 if athr[i] < wp.inf and r < n:
                     athr[i] = wp.max(athr[i], -0.5 * thresh[r])
+            flags = int(0)
+            jms = vec_qi()
             for i in range(TQ):
                 m = acc[i, 0]
                 jm = int(0)
@@ -410,31 +469,28 @@ def nearest_clip_tiled_kernel(width: int, rows_per_thread: int = 8, keys_per_thr
                     if acc[i, j] > m:
                         m = acc[i, j]
                         jm = j
+                jms[i] = jm
                 if m >= athr[i]:
-                    # rare: a key of this row may be within the rounding bound of the nearest.
-                    # The row's best key of the tile goes first (it sets a tight T), then the rest.
-                    r = q0 + tq + i * TQT
-                    for pass_ in range(TK + 1):
-                        j = jm
-                        if pass_ > 0:
-                            j = pass_ - 1
-                        kj = k0 + tk + j * TKT
-                        if (pass_ == 0 or j != jm) and acc[i, j] >= athr[i] and kj >= row_start[i] and kj < row_end[i]:
-                            e = squared_distance(query, weights, keys, r, kj, metric, wp.float64(0.0))
-                            s = pair_scale(query, weights, keys, r, kj, metric)
-                            upper = wp.float64(-2.0 * acc[i, j]) + c_up * s + wp.float64(1.0e-30)
-                            tr = float(upper * wp.float64(tau))
-                            wp.atomic_min(thresh, r, tr)
-                            athr[i] = wp.max(athr[i], -0.5 * tr)
-                            if e < best_e[i] or (e == best_e[i] and kj < best_j[i]):
-                                best_e[i] = e
-                                best_j[i] = kj
-        slot = split * TKT + tk
-        for i in range(TQ):
-            r = q0 + tq + i * TQT
-            if r < n:
-                slot_dist[r, slot] = best_e[i]
-                slot_key[r, slot] = best_j[i]
+                    flags = flags | (1 << i)
+            if flags != 0:
+                # rare: a key of a row may be within the rounding bound of the nearest. Runtime
+                # loops over copies of the register block (they go to local memory; the block
+                # itself is only ever indexed by unrolled constants and stays in registers), so
+                # that the exact comparison is compiled once, not once per (row, key) pair.
+                # The row's best key of the tile goes first (it sets a tight T), then the others.
+                acc_l = mat_qk(acc)
+                athr_l = vec_q(athr)
+                for i in range(wp.min(TQ, n - q0)):
+                    if (flags >> i) & 1:
+                        r = q0 + tq + i * TQT
+                        jm = jms[i]
+                        for s in range(wp.min(TK, hi - k0)):
+                            j = (jm + s) % TK
+                            a = acc_l[i, j]
+                            if a >= athr_l[i]:
+                                tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, k0 + tk + j * TKT, a, c_up, tau, thresh, slot_dist, slot_key, slot)
+                                athr_l[i] = wp.max(athr_l[i], -0.5 * tr)
+                athr = vec_q(athr_l)
 
     _tiled_kernels[config] = nearest_clip_tiled
     return nearest_clip_tiled
@@ -509,11 +565,6 @@ def topk_clips_kernel(
             top_dist[i, s] = acc
 
 
-@wp.func
-def yaw_of(q: wp.quat):
-    """Heading angle [rad] about +z of the rotated +x axis."""
-    f = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
-    return wp.atan2(f[1], f[0])
 
 
 @wp.kernel

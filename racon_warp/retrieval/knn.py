@@ -52,6 +52,10 @@ def check_ranges(db_start: np.ndarray, db_count: np.ndarray, num_keys: int) -> N
 
 
 BACKENDS = ("auto", "tiled", "torch", "scan")
+TORCH_QUERY_BLOCK = 512
+"""Queries per block of the CPU torch path."""
+TORCH_KEY_BLOCK = 1024
+"""Keys per block of the CPU torch path (512 x 1024 float32 = 2 MiB, cache-resident)."""
 
 
 def _torch_exact(query, weights, keys, rows, cols, metric: int):
@@ -70,7 +74,7 @@ def _torch_exact(query, weights, keys, rows, cols, metric: int):
 
 
 def _torch_scale(query, weights, keys, rows, cols, metric: int):
-    """S of the rounding bound (kernels.pair_scale) for pairs (rows[c], cols[c])."""
+    """S of the rounding bound (as in kernels.compare_exactly) for pairs (rows[c], cols[c])."""
     q = query[rows].double()
     k = keys[cols].double()
     t = q * q + k * k
@@ -119,7 +123,7 @@ class NearestClip:
         self._prepared = None
         if self.backend == "tiled":
             width = feat_dim * (2 if self.metric == METRICS["weighted"] else 1)
-            self._kernel = kernels.nearest_clip_tiled_kernel(width, *tile)
+            self._kernel = kernels.nearest_clip_tiled_kernel(*tile)
             self._block_queries = tile[0] * kernels.TILE_THREADS_Q
             self._num_qblocks = (num_queries + self._block_queries - 1) // self._block_queries
             self._x = wp.empty((num_queries, width) if self.metric == METRICS["weighted"] else (0, width), dtype=float, device=self.device)
@@ -137,10 +141,12 @@ class NearestClip:
         if self.backend == "tiled":
             m, dev = keys.shape[0], self.device
             width = self._kernel_width()
-            y = keys if self.metric == METRICS["literal"] else wp.empty((m, width), dtype=float, device=dev)
+            literal = self.metric == METRICS["literal"]
+            y = wp.empty((0 if literal else m, width), dtype=float, device=dev)  # literal: Y = K itself
             g = wp.empty(m, dtype=float, device=dev)
             rho = kernels.rho_lo(self.feat_dim)
-            wp.launch(kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y if y is not keys else wp.empty((0, width), dtype=float, device=dev), g], device=dev)
+            wp.launch(kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y, g], device=dev)
+            y = keys if literal else y
             block_keys = self.tile[1] * kernels.TILE_THREADS_K
             splits = 1
             if self.num_splits is not None:
@@ -200,7 +206,7 @@ class NearestClip:
     def _search_tiled(self, query, weights, keys, query_db, db_start, db_count, active, p) -> None:
         dev, n = self.device, query.shape[0]
         rho = kernels.rho_lo(self.feat_dim)
-        wp.launch(kernels.tile_query_features_kernel, dim=n, inputs=[query, weights, self.metric, rho], outputs=[self._x if self._x.shape[0] else wp.empty((0, self._kernel_width()), dtype=float, device=dev), self._h, self._thresh], device=dev)
+        wp.launch(kernels.tile_query_features_kernel, dim=n, inputs=[query, weights, self.metric, rho], outputs=[self._x, self._h, self._thresh], device=dev)
         x = query if self.metric == METRICS["literal"] else self._x
         wp.launch(kernels.query_block_range_kernel, dim=self._num_qblocks, inputs=[query_db, db_start, db_count, active, self._block_queries], outputs=[self._block_lo, self._block_hi], device=dev)
         splits = p["splits"]
@@ -224,9 +230,17 @@ class NearestClip:
         )
 
     def _search_torch(self, query, weights, keys, query_db, db_start, db_count, active) -> None:
-        """Exact search with torch matmuls (see kernels.py for the bound); host code, syncs."""
+        """Exact search with blocked float32 torch matmuls (the bound of kernels.py), host code.
+
+        Queries are split into blocks of TORCH_QUERY_BLOCK, keys into blocks of TORCH_KEY_BLOCK
+        (a 2 MiB float32 product that stays in cache); one worker thread per core takes query
+        blocks, each running torch on one thread (faster than torch's own threading on small
+        blocks, and much faster on a loaded machine)."""
         import torch  # noqa: PLC0415
 
+        if self.device.is_cuda:
+            # torch runs on its own stream: let the Warp launches before this one finish
+            wp.synchronize_device(self.device)
         t = wp.to_torch
         q, w, k = t(query), t(weights), t(keys)
         qdb, start, count = t(query_db).long(), t(db_start).long(), t(db_count).long()
@@ -241,53 +255,95 @@ class NearestClip:
             t(self.faults)[0] |= int(kernels.FAULT_EMPTY_DATABASE)
             rows_all = rows_all[~empty]
         weighted = self.metric == METRICS["weighted"]
-        d = self.feat_dim
-        rho = kernels.rho_lo(d)
-        c_up = kernels.c_upper(d)
-        tau = 1.0 + 12.0 * kernels.UNIT_ROUNDOFF
+        rho = kernels.rho_lo(self.feat_dim)
         p = self._prepared
-        if "ya" not in p:
-            # key side [K, g, 1] (literal) or [k*k, k, 1] (weighted), rounded to float32 once
-            kk = (k.double() ** 2).sum(1)
+        if "ya_t" not in p:
+            # key side [K, g, 1] (literal) or [k*k, k, 1] (weighted), rounded to float32 once,
+            # stored transposed (features, keys) for the matmuls
             ones = torch.ones(len(k), 1, dtype=torch.float32, device=k.device)
             if weighted:
-                p["ya"] = torch.cat([k * k, k, ones], 1).contiguous()
+                ya = torch.cat([k * k, k, ones], 1)
             else:
-                p["ya"] = torch.cat([k, (-0.5 * rho * kk).float()[:, None], ones], 1).contiguous()
-        ya = p["ya"]
-        precision = torch.get_float32_matmul_precision()
+                ya = torch.cat([k, (-0.5 * rho * (k.double() ** 2).sum(1)).float()[:, None], ones], 1)
+            p["ya_t"] = ya.T.contiguous()
+        tasks = []
+        for db in torch.unique(qdb[rows_all]).tolist():
+            rows = rows_all[qdb[rows_all] == db]
+            for r0 in range(0, len(rows), TORCH_QUERY_BLOCK):
+                tasks.append((rows[r0 : r0 + TORCH_QUERY_BLOCK], int(start[db]), int(count[db])))
+
+        def run(task):
+            r, s0, c = task
+            qr = q[r]
+            if weighted:
+                wr = w[r]
+                h = (-0.5 * rho * (wr.double() * qr.double() ** 2).sum(1)).float()
+                xa = torch.cat([(-0.5 * rho * wr.double()).float(), wr * qr, h[:, None]], 1)
+            else:
+                h = (-0.5 * rho * (qr.double() ** 2).sum(1)).float()
+                xa = torch.cat([qr, torch.ones(len(r), 1, device=qr.device), h[:, None]], 1)
+            e, j = self._torch_block_scan(q, w, k, r, xa, p["ya_t"], s0, c)
+            best[r] = j.to(torch.int32)
+            best_dist[r] = e
+
+        workers = max(1, min(torch.get_num_threads(), len(tasks)))
+        threads, precision = torch.get_num_threads(), torch.get_float32_matmul_precision()
         torch.set_float32_matmul_precision("highest")  # the bound assumes float32 products
+        torch.set_num_threads(1)
         try:
-            for db in torch.unique(qdb[rows_all]).tolist():
-                rows = rows_all[qdb[rows_all] == db]
-                s0, c = int(start[db]), int(count[db])
-                yk = ya[s0 : s0 + c]
-                chunk = max(1, (1 << 21) // c)
-                for r0 in range(0, len(rows), chunk):
-                    r = rows[r0 : r0 + chunk]
-                    qr = q[r]
-                    if weighted:
-                        wr = w[r]
-                        h = (-0.5 * rho * (wr.double() * qr.double() ** 2).sum(1)).float()
-                        xa = torch.cat([(-0.5 * rho * wr.double()).float(), wr * qr, h[:, None]], 1)
-                    else:
-                        h = (-0.5 * rho * (qr.double() ** 2).sum(1)).float()
-                        xa = torch.cat([qr, torch.ones(len(r), 1, device=qr.device), h[:, None]], 1)
-                    acc = xa @ yk.T  # (chunk, c) = h + g - (rho/2) ... + x.k, float32
-                    m, jm = acc.max(1)
-                    cols = jm + s0
-                    scale = _torch_scale(q, w, k, r, cols, self.metric)
-                    upper = (-2.0 * m).double() + c_up * scale + 1.0e-30
-                    athr = -0.5 * (upper * tau).float()
-                    cand_r, cand_c = torch.nonzero(acc >= athr[:, None], as_tuple=True)
-                    e = _torch_exact(q, w, k, r[cand_r], cand_c + s0, self.metric)
-                    emin = torch.full((len(r),), float("inf"), dtype=torch.float64, device=q.device).scatter_reduce(0, cand_r, e, "amin")
-                    tie = e == emin[cand_r]
-                    jmin = torch.full((len(r),), c, dtype=torch.long, device=q.device).scatter_reduce(0, cand_r[tie], cand_c[tie], "amin")
-                    best[r] = (jmin + s0).to(torch.int32)
-                    best_dist[r] = emin
+            if workers == 1:
+                for task in tasks:
+                    run(task)
+            else:
+                from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+                with ThreadPoolExecutor(workers) as pool:
+                    list(pool.map(run, tasks))
         finally:
+            torch.set_num_threads(threads)
             torch.set_float32_matmul_precision(precision)
+        if self.device.is_cuda:
+            torch.cuda.synchronize(q.device)  # results visible to Warp's stream
+
+    def _torch_block_scan(self, q, w, k, r, xa, ya_t, s0: int, c: int):
+        """Exact nearest key in [s0, s0 + c) for query rows ``r``: (distance f64, global index).
+
+        The float32 scan keeps every key that passes the running threshold; the exact float64
+        check runs once at the end on those still within the final one."""
+        import torch  # noqa: PLC0415
+
+        n = len(r)
+        dev = q.device
+        c_up = kernels.c_upper(self.feat_dim)
+        tau = 1.0 + 12.0 * kernels.UNIT_ROUNDOFF
+        athr = torch.full((n,), float("-inf"), device=dev)
+        buf = torch.empty(n, min(c, TORCH_KEY_BLOCK), device=dev)
+        cand_row, cand_key, cand_acc = [], [], []
+        for k0 in range(s0, s0 + c, TORCH_KEY_BLOCK):
+            kb = min(TORCH_KEY_BLOCK, s0 + c - k0)
+            acc = buf[:, :kb]
+            torch.mm(xa, ya_t[:, k0 : k0 + kb], out=acc)  # h + g + x.y: L = -2 acc
+            top, jm = acc.max(1)
+            flag = torch.nonzero(top >= athr).flatten()
+            if len(flag) == 0:
+                continue
+            sub = acc if len(flag) == n else acc[flag]
+            top, jm = top[flag], jm[flag]
+            # T from the block's best key of each flagged row, then every key with L <= T
+            upper = (-2.0 * top).double() + c_up * _torch_scale(q, w, k, r[flag], jm + k0, self.metric) + 1.0e-30
+            athr[flag] = torch.maximum(athr[flag], -0.5 * (upper * tau).float())
+            cr, cc = torch.nonzero(sub >= athr[flag][:, None], as_tuple=True)
+            cand_row.append(flag[cr])
+            cand_key.append(cc + k0)
+            cand_acc.append(sub[cr, cc])
+        cr, ck, ca = torch.cat(cand_row), torch.cat(cand_key), torch.cat(cand_acc)
+        keep = ca >= athr[cr]  # the final threshold
+        cr, ck = cr[keep], ck[keep]
+        e = _torch_exact(q, w, k, r[cr], ck, self.metric)
+        best_e = torch.full((n,), float("inf"), dtype=torch.float64, device=dev).scatter_reduce(0, cr, e, "amin")
+        tie = e == best_e[cr]
+        best_j = torch.full((n,), s0 + c, dtype=torch.long, device=dev).scatter_reduce(0, cr[tie], ck[tie], "amin")
+        return best_e, best_j
 
     def check_faults(self) -> None:
         flags = int(self.faults.numpy()[0])
