@@ -1,4 +1,4 @@
-"""File I/O shared by every writer and numpy reader of the project.
+"""File I/O shared by the project: atomic writes, and readers of files made by others.
 
 - :func:`atomic_write`: write to a temporary file in the target's folder, flush it to disk,
   give it the permissions an ordinary ``open()`` would (``0o666 & ~umask``), then rename it over
