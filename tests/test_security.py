@@ -277,6 +277,7 @@ def test_bad_flags_are_one_line_without_usage(capsys, tmp_path):
         (("train", "--checkpoint-every", "-1", "--out", tmp_path / "run"), "argument --checkpoint-every"),
         (("train", "--time-limit-min", "nan", "--out", tmp_path / "run"), "must be a finite number >= 0, got nan, argument --time-limit-min"),
         (("train", "--database-weights", "1", "-1", "--out", tmp_path / "run"), "must be a finite number >= 0, got -1, argument --database-weights"),
+        (("train", "--database-weights", "1", "2", "3", "4", "5", "--out", tmp_path / "run"), "racon: error: --database-weights needs one weight"),
         (("bench", "sim", "--solver", "magic"), "invalid choice: 'magic'"),
         (("db", "frobnicate"), "invalid choice: 'frobnicate'"),
         (("train", "--config", "nope", "--out", tmp_path / "run"), "unknown config 'nope'"),
@@ -285,6 +286,7 @@ def test_bad_flags_are_one_line_without_usage(capsys, tmp_path):
         code, err = run(capsys, *argv)
         assert_one_error(code, err, needle)
         assert err == [e for e in err if e.startswith("racon: error:")], err
+        assert "Config." not in err[0], err  # no internal class names
     assert not (tmp_path / "run").exists()
     assert main(["--help"]) == 0
 
