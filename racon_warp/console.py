@@ -7,6 +7,7 @@ must not load Warp, torch or Newton (``racon --help`` answers in a fraction of a
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import threading
@@ -42,6 +43,17 @@ def positive_int(text: str) -> int:
 def non_negative_int(text: str) -> int:
     """argparse type: a whole number >= 0."""
     return _whole_number(text, 0)
+
+
+def non_negative_float(text: str) -> float:
+    """argparse type: a finite number >= 0 (``nan``, ``inf`` and negatives are refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
 
 
 def start_warp() -> None:

@@ -1,19 +1,24 @@
-"""File I/O shared by every writer and numpy reader of the project.
+"""File I/O shared by the project: atomic writes, and readers of files made by others.
 
 - :func:`atomic_write`: write to a temporary file in the target's folder, flush it to disk,
   give it the permissions an ordinary ``open()`` would (``0o666 & ~umask``), then rename it over
   the target; on any failure (or a kill) the target is either the old file or the new one,
-  never a partial one, and no temporary file stays behind on a failure this process sees.
+  never a partial one; no temporary file stays behind on a failure this process sees, and those
+  of killed writers are removed by the next write of the same file.
 - :func:`make_temp_dir`: a staging folder that ends with
   ``0o777 & ~umask`` like ``mkdir`` (``tempfile.mkdtemp`` always makes 0700).
+- :func:`read_json`: JSON text whose decoding and parsing errors are all our error type.
 - :func:`read_npz`: a ``.npz`` read with memory bounded by the declared sizes, which are checked
   against the archive before anything is allocated; no pickles, no compression bombs.
 """
 
 from __future__ import annotations
 
+import glob
+import json
 import os
 import tempfile
+import time
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -58,7 +63,24 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     _fsync_dir(path.parent)
+    _remove_stale_temps(path)
     return path
+
+
+STALE_TEMP_S = 600.0
+"""Age [s] after which a temporary file of :func:`atomic_write` counts as left by a killed writer."""
+
+
+def _remove_stale_temps(path: Path) -> None:
+    """Delete temporaries of ``path`` that a killed writer left (older than :data:`STALE_TEMP_S`;
+    a live writer's temporary is younger)."""
+    now = time.time()
+    for old in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        try:
+            if now - old.stat().st_mtime > STALE_TEMP_S:
+                old.unlink()
+        except OSError:
+            pass
 
 
 def make_temp_dir(parent: str | Path | None = None) -> Path:
@@ -79,6 +101,24 @@ def _fsync_dir(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def read_json(path: str | Path, what: str, error: type[RaconError] = RaconError, read=None):
+    """The JSON value in the text file ``path``; any undecodable, malformed, absurdly nested or
+    absurdly long-numbered text raises ``error`` (a :class:`RaconError`) naming the file
+    (``what``: the kind of file, for the message). ``read(path) -> str`` reads the text (default:
+    UTF-8; the motion loaders pass one that also decompresses ``.gz``)."""
+    path = Path(path)
+    try:
+        text = read(path) if read is not None else path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise error(f"{path}: not a text file ({what} expected; byte {e.start} is not UTF-8)") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise error(f"{path}: not valid {what} JSON (truncated?): {e.msg} at line {e.lineno}") from None
+    except (ValueError, RecursionError) as e:  # numbers beyond int()'s digit limit, nesting beyond the stack
+        raise error(f"{path}: not valid {what} JSON: {type(e).__name__}: {str(e)[:200]}") from None
 
 
 def _npy_header(f: BinaryIO, where: str) -> tuple[tuple[int, ...], bool, np.dtype]:
@@ -158,4 +198,4 @@ def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
         raise RaconError(f"{path}: not a readable {what} (.npz archive; truncated?): {e}") from None
 
 
-__all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "current_umask", "make_temp_dir", "read_npy", "read_npz"]
+__all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "current_umask", "make_temp_dir", "read_json", "read_npy", "read_npz"]

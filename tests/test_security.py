@@ -155,14 +155,16 @@ def test_database_with_nan_keys_is_refused_before_training(capsys, db_path, tmp_
     [
         ("root_pos", lambda v: v.__setitem__((7, 2), np.inf), "field 'root_pos', frame 7: value inf"),
         ("body_rot", lambda v: v.__setitem__((3, 1, 0), 1e30), "field 'body_rot', frame 3"),
+        ("root_rot", lambda v: v.__setitem__((4, 3), 3.0), "frame 4: field 'root_rot' is not a unit quaternion"),
         ("clip_start", lambda v: v.__setitem__(-1, 10_000), "field 'clip_start', clip"),
         ("frame_motion", lambda v: v.__setitem__(0, 5), "field 'frame_motion' holds motion indices"),
+        ("contacts", lambda v: None, "field 'contacts' must be one of feet, hands, got 'tail'"),
         ("keys", lambda v: None, None),  # control: unchanged loads
     ],
 )
 def test_database_fields_are_validated(db_path, tmp_path, field, change, needle):
     z = dict(np.load(db_path))
-    z[field] = z[field].copy()
+    z[field] = np.array("tail") if field == "contacts" else z[field].copy()
     change(z[field])
     np.savez(tmp_path / "x.npz", **z)
     if needle is None:
@@ -267,11 +269,24 @@ def test_garbled_and_truncated_files_are_one_line(capsys, tmp_path, db_path, amp
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize(
+    "text, needle",
+    [(b"[" * 100_000, "RecursionError"), (b"1" * 5000, "digits"), (b'{"Frames": [\xff]}', "not a text file"), (b'{"Frames": [[0.03', "truncated")],
+)
+def test_json_beyond_the_parser_s_limits_is_our_error(tmp_path, text, needle):
+    (tmp_path / "m.txt").write_bytes(text)
+    with pytest.raises(MotionError, match=needle):
+        load_motion(tmp_path / "m.txt")
+
+
 def test_bad_flags_are_one_line_without_usage(capsys, tmp_path):
     for argv, needle in [
         (("train", "--iterations", "0", "--out", tmp_path / "run"), "must be > 0, got 0, argument --iterations"),
         (("train", "--num-envs", "many", "--out", tmp_path / "run"), "expected a whole number, got 'many', argument --num-envs"),
         (("train", "--checkpoint-every", "-1", "--out", tmp_path / "run"), "argument --checkpoint-every"),
+        (("train", "--time-limit-min", "nan", "--out", tmp_path / "run"), "must be a finite number >= 0, got nan, argument --time-limit-min"),
+        (("train", "--database-weights", "1", "-1", "--out", tmp_path / "run"), "must be a finite number >= 0, got -1, argument --database-weights"),
+        (("train", "--database-weights", "1", "2", "3", "4", "5", "--out", tmp_path / "run"), "racon: error: --database-weights needs one weight"),
         (("bench", "sim", "--solver", "magic"), "invalid choice: 'magic'"),
         (("db", "frobnicate"), "invalid choice: 'frobnicate'"),
         (("train", "--config", "nope", "--out", tmp_path / "run"), "unknown config 'nope'"),
@@ -280,6 +295,7 @@ def test_bad_flags_are_one_line_without_usage(capsys, tmp_path):
         code, err = run(capsys, *argv)
         assert_one_error(code, err, needle)
         assert err == [e for e in err if e.startswith("racon: error:")], err
+        assert "Config." not in err[0], err  # no internal class names
     assert not (tmp_path / "run").exists()
     assert main(["--help"]) == 0
 
@@ -329,6 +345,15 @@ def test_failed_atomic_write_leaves_nothing(tmp_path):
         with pytest.raises(RuntimeError):
             atomic_write(tmp_path / name, fail)
     assert listing(tmp_path) == {"keep.bin"} and (tmp_path / "keep.bin").read_bytes() == b"old"
+
+
+def test_temporaries_of_killed_writers_are_removed_by_the_next_write(tmp_path):
+    stale, live = tmp_path / ".db.npz.abc123.tmp", tmp_path / ".db.npz.def456.tmp"
+    for p in (stale, live):
+        p.write_bytes(b"partial")
+    os.utime(stale, (time.time() - 3600, time.time() - 3600))
+    atomic_write(tmp_path / "db.npz", lambda f: f.write(b"complete"))
+    assert listing(tmp_path) == {"db.npz", live.name}
 
 
 # -- durability -------------------------------------------------------------------------------

@@ -19,8 +19,10 @@ from pathlib import Path
 
 import torch
 
+from ..character import load_skeleton
 from ..errors import RaconError
 from ..io import atomic_write
+from ..motion.database import CONTACT_RULES, skeleton_fingerprint
 
 log = logging.getLogger(__name__)
 
@@ -47,12 +49,12 @@ SCHEMA: dict[str, tuple[type, ...]] = {
     "retrieval": (dict,),
 }
 """Required keys and their types: ``retrieval`` is {key_mean, key_std: lists of floats, metric:
-str}; anything else is ignored."""
+str}. Optional: ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors); anything else
+is ignored."""
 POLICY_KEYS = ("actor_state_dict", "critic_state_dict")
 """Required keys of a PPO learner's entry (rsl-rl ``PPO.save``); ``optimizer_state_dict`` is
 optional (the compact resume checkpoint has none)."""
-CONTACTS = ("feet", "hands")
-_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval")
+_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env")
 _PERIODIC = re.compile(r"model_(\d+)\.pt")
 
 
@@ -115,8 +117,9 @@ def _check_archive(path: Path) -> None:
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
         raise CheckpointError(f"{path}: not a racon checkpoint (not a torch zip archive: {e})") from None
     declared = sum(i.file_size for i in infos)
-    if declared > MAX_CHECKPOINT_BYTES or any(i.compress_type != zipfile.ZIP_STORED for i in infos):
-        raise CheckpointError(f"{path}: not a racon checkpoint (compressed or {declared}-byte records)")
+    if declared > size or any(i.compress_type != zipfile.ZIP_STORED for i in infos):
+        # torch writes stored (uncompressed) records: their sizes must fit in the file itself
+        raise CheckpointError(f"{path}: not a racon checkpoint (compressed records, or {declared} bytes of records in a {size}-byte file)")
 
 
 def validate_checkpoint(ckpt, where: str) -> None:
@@ -133,9 +136,6 @@ def validate_checkpoint(ckpt, where: str) -> None:
         if not isinstance(value, types) or isinstance(value, bool):
             names = " or ".join("None" if t is _NONE else t.__name__ for t in types)
             raise CheckpointError(f"{where}: key {key!r} must be {names}, got {type(value).__name__}")
-    from ..character import load_skeleton
-    from ..motion.database import skeleton_fingerprint
-
     ours = skeleton_fingerprint(load_skeleton())
     if ckpt["skeleton"] != ours:
         raise CheckpointError(f"{where}: trained on another skeleton ({ckpt['skeleton']:.40}), ours is {ours}")
@@ -158,6 +158,8 @@ def validate_checkpoint(ckpt, where: str) -> None:
         opt = (ckpt[name] or {}).get("optimizer_state_dict")
         if opt is not None and not isinstance(opt, dict):
             raise CheckpointError(f"{where}: key '{name}.optimizer_state_dict' must be a dict")
+    if "rng" in ckpt:
+        _check_rng(ckpt["rng"], where)
     for key in _CHECKED_FINITE:
         _check_finite(ckpt.get(key), key, where)
 
@@ -168,7 +170,7 @@ def _check_databases(dbs, where: str) -> None:
             raise CheckpointError(f"{where}: key 'databases' must list database names (strings)")
         return
     for name, entry in dbs.items():
-        if not isinstance(name, str) or not isinstance(entry, dict) or not isinstance(entry.get("contacts"), str) or entry["contacts"] not in CONTACTS:
+        if not isinstance(name, str) or not isinstance(entry, dict) or not isinstance(entry.get("contacts"), str) or entry["contacts"] not in CONTACT_RULES:
             raise CheckpointError(f"{where}: key 'databases.{name!s:.40}' must be {{'contacts': 'feet' or 'hands'}}, got {entry!r:.80}")
 
 
@@ -186,6 +188,40 @@ def _check_retrieval(r, where: str) -> None:
     bad = [i for i, s in enumerate(lists["key_std"]) if not s > 0]
     if bad:
         raise CheckpointError(f"{where}: key 'retrieval.key_std[{bad[0]}]' must be > 0, got {lists['key_std'][bad[0]]}")
+
+
+def rng_state(generators: dict[str, torch.Generator]) -> dict:
+    """The state of torch's global generators (CPU and every CUDA device; rsl-rl samples actions
+    from them) and of the named ``generators``, for a checkpoint's ``rng`` entry."""
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": list(torch.cuda.get_rng_state_all()) if torch.cuda.is_available() else [],
+        "generators": {name: g.get_state() for name, g in generators.items()},
+    }
+
+
+def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where: str) -> None:
+    """Put back what :func:`rng_state` saved; the checkpoint must hold every generator named."""
+    _check_rng(state, where)
+    missing = sorted(set(generators) - set(state["generators"]))
+    if missing:
+        raise CheckpointError(f"{where}: key 'rng.generators' lacks {', '.join(missing)}")
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        if len(state["cuda"]) != torch.cuda.device_count():
+            raise CheckpointError(f"{where}: key 'rng.cuda' holds {len(state['cuda'])} devices, this machine has {torch.cuda.device_count()}")
+        torch.cuda.set_rng_state_all(state["cuda"])
+    for name, g in generators.items():
+        g.set_state(state["generators"][name])
+
+
+def _check_rng(r, where: str) -> None:
+    def byte_tensor(t) -> bool:
+        return isinstance(t, torch.Tensor) and t.dtype == torch.uint8 and t.dim() == 1
+
+    ok = isinstance(r, dict) and byte_tensor(r.get("torch")) and isinstance(r.get("cuda"), list) and isinstance(r.get("generators"), dict)
+    if not ok or not all(byte_tensor(t) for t in r["cuda"]) or not all(isinstance(k, str) and byte_tensor(t) for k, t in r["generators"].items()):
+        raise CheckpointError(f"{where}: key 'rng' must be {{'torch': bytes, 'cuda': [bytes], 'generators': {{name: bytes}}}} of uint8 tensors")
 
 
 def _check_finite(tree, root: str, where: str) -> None:
@@ -209,4 +245,7 @@ def _check_finite(tree, root: str, where: str) -> None:
             stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
 
 
-__all__ = ["CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "latest_checkpoint", "load_checkpoint", "save_checkpoint", "validate_checkpoint"]
+__all__ = [
+    "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
+    "rng_state", "save_checkpoint", "validate_checkpoint",
+]  # fmt: skip

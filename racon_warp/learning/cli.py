@@ -6,7 +6,7 @@ import json
 import os
 from pathlib import Path
 
-from ..console import CompileNotice, LazyBar, non_negative_int, positive_int
+from ..console import CompileNotice, LazyBar, non_negative_float, non_negative_int, positive_int
 
 CONFIG_NAMES = ("racon", "racon-fixed-retriever", "racon-no-ragail", "amp", "drecon")
 """The names of :data:`racon_warp.learning.configs.CONFIGS` (a test keeps the two equal), known
@@ -129,8 +129,8 @@ def add_train_parsers(sub, formatter):
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
     train.add_argument("--steps-per-iteration", type=non_negative_int, default=0, help="rollout length; 0 (the default) keeps the config's")
     train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
-    train.add_argument("--time-limit-min", type=float, default=0, help="stop (and save) after this many minutes of training; 0 (the default): no limit")
-    train.add_argument("--database-weights", type=float, nargs="+", metavar="W", help="probability weights of the training databases (default: equal)")
+    train.add_argument("--time-limit-min", type=non_negative_float, default=0, help="stop (and save) after this many minutes of training; 0 (the default): no limit")
+    train.add_argument("--database-weights", type=non_negative_float, nargs="+", metavar="W", help="probability weights of the training databases (default: equal)")
     train.add_argument("--seed", type=int, default=0, help="seed of the environments and networks (rank r adds 1000 r)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")

@@ -19,7 +19,7 @@ from ..character import KEY_BODIES, Skeleton, load_skeleton
 from ..constants import CONTROL_HZ
 from ..io import atomic_write, read_npz
 from .features import FEATURE_NAMES, retrieval_features
-from .motion import Motion, MotionError
+from .motion import Motion, MotionError, check_unit_quaternions
 
 SCHEMA_VERSION = 1
 DATABASE_FPS = CONTROL_HZ
@@ -141,6 +141,8 @@ class MotionDatabase:
                     index = tuple(int(i) for i in np.argwhere(bad)[0])
                     what = {"F": "frame", "M": "clip"}[lead]
                     raise MotionError(f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}")
+        for name in ("root_rot", "body_rot"):
+            check_unit_quaternions(getattr(self, name), where, repr(name))
         if self.contacts not in CONTACT_RULES:
             raise MotionError(f"{where}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {self.contacts!r}")
         if counts["M"] == 0 or counts["N"] == 0:
@@ -276,6 +278,8 @@ class MotionDatabase:
             # files written before contact rules were stored follow the default rule
             "contacts": str(field("contacts", "U", scalar=True)) if "contacts" in z else "feet",
         }
+        if kwargs["contacts"] not in CONTACT_RULES:
+            raise MotionError(f"{path}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {kwargs['contacts']!r:.40}")
         for name, (dtype, _, _) in _ARRAYS.items():
             kinds = "U" if dtype is np.str_ else "iu" if dtype is np.int32 else "f"
             v = field(name, kinds)
