@@ -272,7 +272,14 @@ class NearestClip:
             for r0 in range(0, len(rows), TORCH_QUERY_BLOCK):
                 tasks.append((rows[r0 : r0 + TORCH_QUERY_BLOCK], int(start[db]), int(count[db])))
 
+        # inference mode is thread-local: the workers take the caller's (a rollout runs in it)
+        inference = torch.is_inference_mode_enabled()
+
         def run(task):
+            with torch.inference_mode(inference):
+                scan(task)
+
+        def scan(task):
             r, s0, c = task
             qr = q[r]
             if weighted:
