@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 
 from ..console import CompileNotice, LazyBar, non_negative_float, non_negative_int, positive_int
@@ -81,7 +82,9 @@ def cmd_train(args) -> int:
                 sums["retriever"] = parameter_checksum(runner.retriever.get_policy())
             if runner.discriminator is not None:
                 sums["discriminator"] = parameter_checksum(runner.discriminator)
-            print(json.dumps({"rank": rank, "iteration": it, "checksums": sums}), flush=True)
+            # one write per line: ranks share stdout, and print() writes the newline separately
+            sys.stdout.write(json.dumps({"rank": rank, "iteration": it, "checksums": sums}) + "\n")
+            sys.stdout.flush()
 
     limit = args.time_limit_min * 60 if args.time_limit_min else None
     runner.learn(args.iterations, progress=progress, checkpoint_every=args.checkpoint_every, time_limit_s=limit)
