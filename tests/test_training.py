@@ -93,7 +93,7 @@ def test_policies_act_on_what_they_are_scored_on(racon_runner):
 
     checked = {"steps": 0, "decisions": 0}
 
-    def checking_step(actions):
+    def checking_step(actions, invalid=None):
         now = env.controller_obs()["policy"]
         torch.testing.assert_close(seen["ctrl"], now, msg="the controller acted on a stale observation")
         if "retr" in seen:
@@ -103,7 +103,7 @@ def test_policies_act_on_what_they_are_scored_on(racon_runner):
             torch.testing.assert_close(goal, env.commands.heading_frame(env.world.root_rot), msg="the retriever saw another goal")
             checked["decisions"] += 1
         checked["steps"] += 1
-        return step(actions)
+        return step(actions, invalid)
 
     runner.controller.act, runner.retriever.act, env.step = record_ctrl, record_retr, checking_step
     try:
@@ -121,8 +121,8 @@ def test_retriever_transitions_are_interval_sums(racon_runner):
     log = []
     step, critic = env.step, runner.retriever.critic
 
-    def logging_step(actions):
-        out = step(actions)
+    def logging_step(actions, invalid=None):
+        out = step(actions, invalid)
         value = critic(out[2]["terminal_retriever_obs"]).squeeze(-1)  # the critic is fixed during a rollout
         log.append((out[1].clone(), out[2]["time_outs"].clone(), value.clone()))
         return out
@@ -283,3 +283,59 @@ def test_two_gloo_processes_stay_identical(db_files, tmp_path):
     for ranks in by_iter.values():
         assert ranks[0] == ranks[1]
     assert "on 2 process(es)" in r.stdout
+
+
+def test_planted_nan_is_reset_counted_and_training_continues(racon_runner):
+    """A non-finite observation in one environment faults it: reset, counted, zero reward, and
+    no NaN reaches the learners."""
+    runner, env = racon_runner, racon_runner.env
+    controller_obs = env.controller_obs
+    calls = {"n": 0}
+
+    def poisoned():
+        obs = controller_obs()
+        calls["n"] += 1
+        if calls["n"] == 3:
+            obs["policy"][1, 5] = float("nan")
+            env.world.root_lin_vel[1, 0] = float("nan")  # the state too: physics must not spread it
+        return obs
+
+    env.controller_obs = poisoned
+    try:
+        stats = runner.run_iteration()
+    finally:
+        env.controller_obs = controller_obs
+    assert stats["faults/envs_reset"] >= 1
+    assert all(math.isfinite(v) for v in stats.values())
+    assert torch.isfinite(env.world.root_lin_vel).all() and torch.isfinite(env.world.body_pos).all()
+    for p in runner.controller.get_policy().parameters():
+        assert torch.isfinite(p).all()
+
+
+def test_non_finite_loss_rolls_back_with_lower_learning_rate(racon_runner, monkeypatch):
+    runner = racon_runner
+    before = [p.detach().clone() for p in runner.controller.get_policy().parameters()]
+    lr = runner.controller.learning_rate
+    update = runner.controller.update
+    state = {"poisoned": False}
+
+    def bad_update():
+        out = update()
+        if not state["poisoned"]:
+            state["poisoned"] = True
+            with torch.no_grad():
+                for p in runner.controller.get_policy().parameters():
+                    p.fill_(float("nan"))
+            out["surrogate"] = float("nan")
+        return out
+
+    monkeypatch.setattr(runner.controller, "update", bad_update)
+    start = runner.iteration
+    runner.learn(1, checkpoint_every=1000)
+    # the poisoned iteration was undone: parameters as before it, learning rate halved
+    assert runner.iteration == start
+    for a, b in zip(before, runner.controller.get_policy().parameters()):
+        assert torch.equal(a, b.detach())
+    assert runner.controller.learning_rate == pytest.approx(lr * 0.5)
+    runner.learn(1, checkpoint_every=1000)  # and training goes on
+    assert runner.iteration == start + 1

@@ -133,7 +133,8 @@ class RaconEnv:
         f = t.at(t.clip_start[t.db_clip_offset[db] + clip])
         # keep each character where it is on the ground plane; take the clip's height and heading
         root_pos = f["root_pos"].clone()
-        root_pos[:, :2] = self.world.root_pos[:, :2]
+        # (a faulted character's position is not finite: it restarts at the origin)
+        root_pos[:, :2] = torch.nan_to_num(self.world.root_pos[:, :2], nan=0.0, posinf=0.0, neginf=0.0)
         self.world.reset_where(mask, root_pos, f["root_rot"], f["dofs"], f["root_lin_vel"], f["root_ang_vel"], f["dof_vel"])
         self.retrieval.start_clips(mask.to(torch.int32), db, clip, root_pos, f["root_rot"])
         self._apply_contact_rules(self.retrieval.database)
@@ -214,7 +215,10 @@ class RaconEnv:
             weights = torch.exp(retriever_actions.clamp(-LOG_WEIGHT_BOUND, LOG_WEIGHT_BOUND))
         self.last_weights = weights
         ones = torch.ones(self.num_envs, dtype=torch.int32, device=self.torch_device)
-        self.retrieval.retrieve(self.raw_query(), weights, ones, self.world.root_pos, self.world.root_rot)
+        # a faulted character's query is not finite until its reset: search with zeros instead
+        query = torch.nan_to_num(self.raw_query(), nan=0.0, posinf=0.0, neginf=0.0)
+        weights = torch.nan_to_num(weights, nan=1.0)
+        self.retrieval.retrieve(query, weights, ones, self.world.root_pos, self.world.root_rot)
         self._apply_contact_rules(self.retrieval.database)
 
     def pd_targets(self, actions: torch.Tensor) -> torch.Tensor:
@@ -224,13 +228,15 @@ class RaconEnv:
         base = self.retrieval.ref_dofs[1] if (cfg.residual_actions and cfg.use_retrieval) else torch.zeros_like(actions)
         return torch.clamp(base + cfg.action_scale * actions, self.dof_lower, self.dof_upper)
 
-    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, dict]:
+    def step(self, actions: torch.Tensor, invalid: torch.Tensor | None = None) -> tuple[TensorDict, torch.Tensor, dict]:
         """One control step. Returns (controller obs, dones, extras). The reward terms of this
         step are in :attr:`rewards` (the prior is the runner's to add); extras holds
         ``time_outs`` (N,) float, ``terminated`` (N,) bool, ``episode_length`` (N,) steps before
-        resets, ``disc_sample`` (N, history * 84) or None, ``terminal_retriever_obs`` (the
+        resets, ``faulted`` (N,) bool (a non-finite action, state or reward: the episode ended and
+        was reset), ``disc_sample`` (N, history * 84) or None, ``terminal_retriever_obs`` (the
         retriever observation of the pre-reset state, for time-out bootstraps) and per-term
-        ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`)."""
+        ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`).
+        ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too."""
         w, r = self.world, self.retrieval
         s_t = self.features_now.from_world(w).clone() if self.disc_history else None
         s_ref2 = self.features_ref.from_reference(r, 2).clone() if self.disc_history == 3 else None
@@ -242,18 +248,23 @@ class RaconEnv:
         rw.goal(r.ref_root_lin_vel[1], cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g_retr")
         if self.config.use_retrieval:
             rw.reference(w.root_pos, w.root_rot, w.root_ang_vel, w.body_pos, w.dof_pos, r.ref_root_pos[1], r.ref_root_rot[1], r.ref_root_ang_vel[1], r.ref_body_pos[1], r.ref_dofs[1])
+        s_next = self.features_next.from_world(w)
         sample = None
         if self.disc_history:
-            s_next = self.features_next.from_world(w)
             sample = torch.cat([s_t, s_next] + ([s_ref2] if self.disc_history == 3 else []), dim=1)
+        # fault flags, on the device: a non-finite action, state or reward ends the episode (no
+        # bootstrap), the environment is reset, and the runner zeroes its rewards and counts it
+        faulted = ~(torch.isfinite(actions).all(1) & torch.isfinite(s_next).all(1) & torch.isfinite(rw.controller(prior=False)))
+        if invalid is not None:
+            faulted |= invalid
         self.episode_length += 1
-        terminated = w.terminated.bool()
+        terminated = w.terminated.bool() | faulted
         time_outs = (self.episode_length >= self.max_episode_length) & ~terminated
         dones = terminated | time_outs
         extras = {
-            "time_outs": time_outs.float(), "terminated": terminated, "episode_length": self.episode_length.clone(),
+            "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "episode_length": self.episode_length.clone(),
             "disc_sample": sample, "terminal_retriever_obs": self.retriever_obs(),
-            "log": {k: v.mean() for k, v in rw.terms.items()},
+            "log": self._term_means(faulted),
         }  # fmt: skip
         if self.record:
             extras.update(self._snapshot())
@@ -261,6 +272,12 @@ class RaconEnv:
         self.reset(dones)
         extras["dones"] = dones
         return self.controller_obs(), dones, extras
+
+    def _term_means(self, faulted: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Mean of every reward term over the environments that did not fault (device scalars)."""
+        ok = (~faulted).float()
+        count = ok.sum().clamp_min(1.0)
+        return {k: torch.where(faulted, 0.0, v).mul(ok).sum() / count for k, v in self.rewards.terms.items()}
 
     def _snapshot(self) -> dict[str, torch.Tensor]:
         """Copies of the state before resets: ``root_pos`` (N, 3) [m], ``root_rot`` (N, 4) xyzw,

@@ -125,10 +125,12 @@ class Rewards:
         wp.launch(kernels.prior_reward_kernel, dim=logits.shape[0], inputs=[wp.from_torch(logits.detach().contiguous()), form, c.prior_alpha, c.prior_eps], outputs=[self._terms["r_prior"]], device=self.device)
         return self.terms["r_prior"]
 
-    def controller(self) -> torch.Tensor:
+    def controller(self, prior: bool = True) -> torch.Tensor:
+        """(N,) w_g r_g + w_ref r_ref (+ w_prior r_prior)."""
         c = self.config
         t = self.terms
-        return c.w_g * t["r_g"] + c.w_ref * t["r_ref"] + c.w_prior * t["r_prior"]
+        r = c.w_g * t["r_g"] + c.w_ref * t["r_ref"]
+        return r + c.w_prior * t["r_prior"] if prior else r
 
     def retriever(self) -> torch.Tensor:
         c = self.config

@@ -15,6 +15,7 @@ are all-reduced the same way, and rank 0 logs and writes checkpoints.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import os
@@ -44,6 +45,10 @@ log = logging.getLogger(__name__)
 SEED_OFFSET_DEMO = 7
 """Seed offsets of the runner's random streams (demonstration sampling, replay sampling)."""
 SEED_OFFSET_REPLAY = 11
+MAX_ROLLBACKS = 3
+"""Consecutive non-finite iterations rolled back before training gives up."""
+LR_BACKOFF = 0.5
+"""Learning-rate factor applied at each rollback."""
 
 
 def _distributed() -> tuple[int, int, dict | None]:
@@ -148,6 +153,14 @@ class HierarchicalRunner:
         self._commands_advanced = False
         return self.env.retriever_obs()
 
+    @staticmethod
+    def _finite(obs: TensorDict) -> tuple[TensorDict, torch.Tensor]:
+        """The observation with non-finite entries zeroed, and (N,) bool where any was."""
+        x = obs["policy"]
+        bad = ~torch.isfinite(x).all(1)
+        obs["policy"] = torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+        return obs, bad
+
     def _add_prior(self, extras: dict) -> None:
         if self.discriminator is not None:
             with torch.no_grad():
@@ -162,7 +175,9 @@ class HierarchicalRunner:
         samples, sums = [], {}
         clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
         ones = torch.ones(env.num_envs, dtype=torch.long, device=self.device)
-        r = {"terminations": torch.zeros((), device=self.device), "finished": torch.zeros((), device=self.device), "finished_length": torch.zeros((), device=self.device), "env_s": 0.0}
+        zero = lambda: torch.zeros((), device=self.device)  # noqa: E731
+        r = {"terminations": zero(), "finished": zero(), "finished_length": zero(), "faults": zero(), "env_s": 0.0}
+        invalid = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
         sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
         with torch.inference_mode():
@@ -171,7 +186,8 @@ class HierarchicalRunner:
                 sync()
                 te = time.perf_counter()
                 if k == 0:
-                    robs = self._decision_obs()
+                    robs, bad = self._finite(self._decision_obs())
+                    invalid |= bad
                     if retr is not None:
                         env.decide(retr.act(robs))
                         acc.begin()
@@ -179,23 +195,30 @@ class HierarchicalRunner:
                         env.decide(None)
                     # index_add_, not bincount: bincount reads the maximum back to the host
                     clip_counts.index_add_(0, env.retrieval.clip.long(), ones)
-                obs = env.controller_obs()
+                obs, bad = self._finite(env.controller_obs())
+                invalid |= bad
                 sync()
                 r["env_s"] += time.perf_counter() - te
                 actions = ctrl.act(obs)
                 sync()
                 te = time.perf_counter()
-                obs, dones, extras = env.step(actions)
+                obs, dones, extras = env.step(actions, invalid)
+                invalid = torch.zeros_like(invalid)
                 self._add_prior(extras)
                 sync()
                 r["env_s"] += time.perf_counter() - te
-                ctrl.process_env_step(obs, env.rewards.controller(), dones, {"time_outs": extras["time_outs"]})
+                # faulted environments (non-finite action, state, reward or observation) were
+                # reset by the step; their transition ends with zero reward and no bootstrap
+                faulted = extras["faulted"]
+                r["faults"] += faulted.sum()
+                ctrl.process_env_step(obs, torch.where(faulted, 0.0, env.rewards.controller()), dones, {"time_outs": extras["time_outs"]})
                 if retr is not None:
-                    values = retr.critic(extras["terminal_retriever_obs"]).squeeze(-1)
-                    acc.add(k, env.rewards.retriever(), dones, extras["time_outs"], values)
+                    tobs, _ = self._finite(extras["terminal_retriever_obs"])
+                    values = torch.where(faulted, 0.0, retr.critic(tobs).squeeze(-1))
+                    acc.add(k, torch.where(faulted, 0.0, env.rewards.retriever()), dones, extras["time_outs"], values)
                     if k == env.interval - 1:
                         # the decision's transition ends here (time-outs are bootstrapped in acc)
-                        retr.process_env_step(extras["terminal_retriever_obs"], acc.reward, acc.ended, {})
+                        retr.process_env_step(tobs, acc.reward, acc.ended, {})
                 r["finished"] += dones.sum()
                 r["finished_length"] += (extras["episode_length"] * dones).sum()
                 r["terminations"] += extras["terminated"].sum()
@@ -207,7 +230,11 @@ class HierarchicalRunner:
             if retr is not None:
                 retr.compute_returns(self._decision_obs())
                 self._commands_advanced = True
-        r.update(samples=torch.cat(samples) if samples else None, sums=sums, clip_counts=clip_counts, steps=cfg.steps_per_iteration)
+        policy_samples = None
+        if samples:
+            policy_samples = torch.cat(samples)
+            policy_samples = policy_samples[torch.isfinite(policy_samples).all(1)]  # faulted steps' samples stay out
+        r.update(samples=policy_samples, sums=sums, clip_counts=clip_counts, steps=cfg.steps_per_iteration)
         return r
 
     def update(self, rollout: dict) -> dict[str, float]:
@@ -240,6 +267,7 @@ class HierarchicalRunner:
                 "episode/terminations_per_env": float(rollout["terminations"]) / env.num_envs,
                 "episode/fall_share": float(rollout["terminations"]) / max(finished, 1.0),
                 "episode/finished": finished,
+                "faults/envs_reset": float(rollout["faults"]),
                 "episode/mean_length_s": float(rollout["finished_length"]) / max(finished, 1.0) / CONTROL_HZ,
                 "perf/env_steps_per_s": steps * env.num_envs * self.world_size / total_s,
                 "perf/env_only_steps_per_s": steps * env.num_envs / max(rollout["env_s"], 1e-9),
@@ -273,19 +301,47 @@ class HierarchicalRunner:
         """Run ``iterations`` iterations (fewer if ``time_limit_s`` [s] of wall time runs out
         first), checkpointing every ``checkpoint_every`` and at the end."""
         t0 = time.perf_counter()
+        good, rollbacks = self._copy_state(), 0
         for _ in range(iterations):
             if time_limit_s is not None and time.perf_counter() - t0 > time_limit_s:
                 log.info("time limit of %.0f s reached after iteration %d", time_limit_s, self.iteration)
                 break
-            stats = self.run_iteration()
+            try:
+                stats = self.run_iteration()
+            except FloatingPointError as e:
+                if rollbacks >= MAX_ROLLBACKS:
+                    raise FloatingPointError(f"{e}; still not finite after {rollbacks} rollbacks with lowered learning rates") from None
+                rollbacks += 1
+                self._roll_back(good, str(e))
+                continue
+            rollbacks = 0
             if progress is not None:
                 progress(self.iteration, stats)
-            if self.out_dir is not None and self.rank == 0 and (self.iteration % checkpoint_every == 0):
-                self.save(self.out_dir / f"model_{self.iteration}.pt")
+            if self.iteration % checkpoint_every == 0:
+                good = self._copy_state()
+                if self.out_dir is not None and self.rank == 0:
+                    self.save(self.out_dir / f"model_{self.iteration}.pt")
         if self.out_dir is not None and self.rank == 0:
             self.save(self.out_dir / "model_last.pt")
         if self.writer is not None:
             self.writer.flush()
+
+    def _copy_state(self) -> dict:
+        """A deep copy of the full state (weights, normalisers, optimisers): the rollback point."""
+        return copy.deepcopy(self.state(optimizers=True))
+
+    def _roll_back(self, good: dict, reason: str) -> None:
+        """Return to ``good`` and scale every learning rate by :data:`LR_BACKOFF` (a non-finite loss)."""
+        self.load_state(good, optimizers=True)
+        learners = [a for a in (self.controller, self.retriever) if a is not None]
+        for algo in learners:
+            algo.learning_rate *= LR_BACKOFF
+            for group in algo.optimizer.param_groups:
+                group["lr"] = algo.learning_rate
+        if self.disc_trainer is not None:
+            for group in self.disc_trainer.optimizer.param_groups:
+                group["lr"] *= LR_BACKOFF
+        log.warning("%s: rolled back to iteration %d with learning rates x%g", reason, self.iteration, LR_BACKOFF)
 
     # -- play ---------------------------------------------------------------------------------
     def play_step(self) -> dict:

@@ -368,6 +368,11 @@ class CharacterWorld:
         )
         wp.to_torch(self._reset_mask).copy_(mask.to(torch.int32))
         self.targets.copy_(torch.where(mask[:, None], new_q[:, 7:], self.targets))
+        if self.config.solver == "mujoco-warp":
+            # the solver warm-starts from its last accelerations: a reset world starts cold, so
+            # that a world that went non-finite recovers at its reset
+            warm = wp.to_torch(self.solver.mjw_data.qacc_warmstart)
+            warm.masked_fill_(mask[:, None], 0.0)
         self._apply_reset()
 
     def _apply_reset(self) -> None:
