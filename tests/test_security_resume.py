@@ -28,16 +28,9 @@ def test_rng_state_round_trips_through_a_checkpoint(tmp_path):
         save_checkpoint(bad, tmp_path / "model_2.pt")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="issue 13: the checkpoint lacks the environment state. Measured on CPU: whole runs are "
-    "bit-identical; restoring also the world state (joint/body q, qd, MuJoCo-Warp qacc_warmstart, "
-    "solver step count, PD targets), retrieval state (clip, phase, alignment, reference), commands, "
-    "episode lengths, last weights, feature buffers, the discriminator replay buffer (data, size, "
-    "head) and every generator (env, commands, demo, trainer, torch global) makes split == whole",
-)
 def test_split_run_with_resume_equals_one_run(tmp_path):
+    """Two iterations in one run and 1 + resume + 1 give bit-identical networks on CPU: the full
+    checkpoint holds the environment's state, every generator and the discriminator's replay."""
     from racon_warp.learning.configs import get_config
     from racon_warp.learning.env import RaconEnv
     from racon_warp.learning.runner import HierarchicalRunner

@@ -163,6 +163,26 @@ class RaconEnv:
         commands are drawn afterwards (evaluation, play)."""
         self.commands.hold(direction, speed)
 
+    # -- state for exact resumption -----------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The environment's full state (world, retrieval, commands, episode clocks, last
+        weights): with the generators (:meth:`generators`), a resumed run continues exactly."""
+        return {
+            "world": self.world.state_dict(), "retrieval": self.retrieval.state_dict(), "commands": self.commands.state_dict(),
+            "episode_length": self.episode_length.clone(), "last_weights": self.last_weights.clone(),
+        }  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        self.world.load_state_dict(state["world"])
+        self.retrieval.load_state_dict(state["retrieval"])
+        self.commands.load_state_dict(state["commands"])
+        self.episode_length = state["episode_length"].to(self.torch_device)
+        self.last_weights = state["last_weights"].to(self.torch_device)
+
+    def generators(self) -> dict[str, torch.Generator]:
+        """The environment's named random generators."""
+        return {"env": self.generator, "commands": self.commands.generator}
+
     # -- observations -----------------------------------------------------------------------
     def root_origin_velocity(self) -> torch.Tensor:
         """(N, 3) [m/s] world velocity of the pelvis origin, the convention of the motion data

@@ -34,7 +34,7 @@ from tensordict import TensorDict
 from ..motion.database import skeleton_fingerprint
 from ..character import load_skeleton
 from ..sim.commands import CONTROL_HZ
-from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, save_checkpoint
+from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
@@ -49,6 +49,9 @@ MAX_ROLLBACKS = 3
 """Consecutive non-finite iterations rolled back before training gives up."""
 LR_BACKOFF = 0.5
 """Learning-rate factor applied at each rollback."""
+MAX_REPLAY_BYTES_IN_CHECKPOINT = 64 << 20
+"""A full checkpoint stores the discriminator's replay up to this size [bytes] (exact resume);
+a larger replay (thousands of environments) is refilled after a resume instead."""
 
 
 def _distributed() -> tuple[int, int, dict | None]:
@@ -392,7 +395,25 @@ class HierarchicalRunner:
             "retriever": ppo(self.retriever),
             "discriminator": self.discriminator.state_dict() if self.discriminator is not None else None,
             "disc_optimizer": self.disc_trainer.optimizer.state_dict() if (self.disc_trainer is not None and optimizers) else None,
+            **(self._resume_state() if optimizers else {}),
         }
+
+    def _generators(self) -> dict[str, torch.Generator]:
+        gens = self.env.generators()
+        if self.disc_trainer is not None:
+            gens.update(demo=self.disc_trainer.demo.generator, replay=self.disc_trainer.generator)
+        return gens
+
+    def _resume_state(self) -> dict:
+        """What an exact continuation needs beyond the weights and optimisers: the environment's
+        state, every random generator and the discriminator's replay (when it is small enough
+        to store; a run resumed without it refills it, the one documented difference)."""
+        out = {"env": self.env.state_dict(), "rng": rng_state(self._generators()), "commands_advanced": self._commands_advanced}
+        if self.disc_trainer is not None:
+            replay = self.disc_trainer.replay
+            if replay.data.numel() * replay.data.element_size() <= MAX_REPLAY_BYTES_IN_CHECKPOINT:
+                out["replay"] = {"data": replay.data.clone(), "size": replay.size, "head": replay.head}
+        return out
 
     def save(self, path: str | Path, optimizers: bool = True) -> Path:
         """Write the checkpoint atomically, keeping the last few ``model_<it>.pt``
@@ -419,6 +440,15 @@ class HierarchicalRunner:
             if optimizers and ckpt.get("disc_optimizer") is not None:
                 self.disc_trainer.optimizer.load_state_dict(ckpt["disc_optimizer"])
         self.iteration = int(ckpt["iteration"])
+        if optimizers and "env" in ckpt:
+            self.env.load_state_dict(ckpt["env"])
+            restore_rng_state(ckpt["rng"], self._generators(), "checkpoint")
+            self._commands_advanced = bool(ckpt.get("commands_advanced", False))
+            replay = ckpt.get("replay")
+            if replay is not None and self.disc_trainer is not None and replay["data"].shape == self.disc_trainer.replay.data.shape:
+                r = self.disc_trainer.replay
+                r.data.copy_(replay["data"])
+                r.size, r.head = int(replay["size"]), int(replay["head"])
 
 
 def parameter_checksum(module: torch.nn.Module) -> float:

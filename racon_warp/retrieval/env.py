@@ -273,6 +273,24 @@ class RetrievalEnv:
             device=self.device,
         )
 
+    def _state_arrays(self) -> dict:
+        return {
+            "env_db": self._env_db, "pending_db": self._pending_db, "env_clip": self._env_clip, "env_phase": self._env_phase,
+            "align_yaw": self._align_yaw, "align_offset": self._align_offset, "align_origin": self._align_origin, "needs": self._needs,
+        }  # fmt: skip
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Each environment's database, clip, phase and alignment (the reference follows from them)."""
+        return {k: wp.to_torch(a).clone() for k, a in self._state_arrays().items()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        for k, a in self._state_arrays().items():
+            t = wp.to_torch(a)
+            if k not in state or tuple(state[k].shape) != tuple(t.shape):
+                raise ValueError(f"retrieval state {k!r} missing or of another shape (a checkpoint of another N?)")
+            t.copy_(state[k])
+        self._reference_frames()
+
     def clip_frame_range(self, env: int) -> tuple[int, int]:
         """Host helper: global frame range [start, start + clip_frames] of env's clip (syncs)."""
         start = int(self._clip_start.numpy()[int(self.clip[env])])

@@ -150,6 +150,16 @@ class Commands:
         self.direction, self.speed = d, s
         self.steps_since_change = torch.where(changed, torch.zeros_like(self.steps_since_change), self.steps_since_change)
 
+    def state_dict(self) -> dict:
+        return {"direction": self.direction.clone(), "speed": self.speed.clone(), "countdown": self.countdown.clone(),
+                "steps_since_change": self.steps_since_change.clone(), "held": self.held}  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        dev = self.speed.device
+        self.direction, self.speed = state["direction"].to(dev), state["speed"].to(dev)
+        self.countdown, self.steps_since_change = state["countdown"].to(dev), state["steps_since_change"].to(dev)
+        self.held = bool(state["held"])
+
     def seconds_since_change(self) -> torch.Tensor:
         """(N,) time since the command last changed [s]."""
         return self.steps_since_change.float() / CONTROL_HZ

@@ -295,6 +295,30 @@ class CharacterWorld:
         else:
             self._simulate()
 
+    # -- state for exact resumption -----------------------------------------------------------
+    def _state_arrays(self) -> dict:
+        arrays = {
+            "joint_q": self.state_0.joint_q, "joint_qd": self.state_0.joint_qd, "body_q": self.state_0.body_q,
+            "body_qd": self.state_0.body_qd, "targets": self.control.joint_target_q, "hands_allowed": self._hands_allowed,
+            "terminated": self._terminated, "touch_mask": self._touch_mask,
+        }  # fmt: skip
+        if self.config.solver == "mujoco-warp":
+            arrays["qacc_warmstart"] = self.solver.mjw_data.qacc_warmstart
+        return arrays
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Copies of everything that determines the next steps (state, PD targets, contact rules,
+        the solver's warm start), for a checkpoint that resumes exactly."""
+        return {k: wp.to_torch(a).clone() for k, a in self._state_arrays().items()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Put back :meth:`state_dict` in place (views and captured graphs stay valid)."""
+        for k, a in self._state_arrays().items():
+            t = wp.to_torch(a)
+            if k not in state or tuple(state[k].shape) != tuple(t.shape):
+                raise ValueError(f"world state {k!r} missing or of another shape (a checkpoint of another N?)")
+            t.copy_(state[k])
+
     # -- resets -----------------------------------------------------------------------------
     def reset(
         self,
