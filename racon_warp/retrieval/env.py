@@ -27,6 +27,8 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..snapshot import arrays_state, load_arrays_state
+
 from ..errors import UnknownNameError
 from ..motion.database import MotionDatabase
 from . import kernels
@@ -281,14 +283,10 @@ class RetrievalEnv:
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Each environment's database, clip, phase and alignment (the reference follows from them)."""
-        return {k: wp.to_torch(a).clone() for k, a in self._state_arrays().items()}
+        return arrays_state(self._state_arrays())
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        for k, a in self._state_arrays().items():
-            t = wp.to_torch(a)
-            if k not in state or tuple(state[k].shape) != tuple(t.shape):
-                raise ValueError(f"retrieval state {k!r} missing or of another shape (a checkpoint of another N?)")
-            t.copy_(state[k])
+        load_arrays_state(self._state_arrays(), state, "retrieval")
         self._reference_frames()
 
     def clip_frame_range(self, env: int) -> tuple[int, int]:

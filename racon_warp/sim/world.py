@@ -28,8 +28,9 @@ import torch
 import warp as wp
 
 from ..character import FOOT_BODIES, HAND_BODIES
-from ..constants import CONTROL_HZ
 from ..character.skeleton import ASSET_PATH, load_skeleton
+from ..constants import CONTROL_HZ
+from ..snapshot import arrays_state, load_arrays_state
 from . import SOLVERS, kernels
 
 log = logging.getLogger(__name__)
@@ -309,15 +310,11 @@ class CharacterWorld:
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Copies of everything that determines the next steps (state, PD targets, contact rules,
         the solver's warm start), for a checkpoint that resumes exactly."""
-        return {k: wp.to_torch(a).clone() for k, a in self._state_arrays().items()}
+        return arrays_state(self._state_arrays())
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Put back :meth:`state_dict` in place (views and captured graphs stay valid)."""
-        for k, a in self._state_arrays().items():
-            t = wp.to_torch(a)
-            if k not in state or tuple(state[k].shape) != tuple(t.shape):
-                raise ValueError(f"world state {k!r} missing or of another shape (a checkpoint of another N?)")
-            t.copy_(state[k])
+        load_arrays_state(self._state_arrays(), state, "world")
 
     # -- resets -----------------------------------------------------------------------------
     def reset(
