@@ -253,6 +253,7 @@ class HierarchicalRunner:
         """One rollout, then the three updates; returns (and logs) the iteration's statistics."""
         t0 = time.perf_counter()
         rollout = self.rollout()
+        self.env.retrieval.check_faults()
         rollout_s = time.perf_counter() - t0
         stats = self.update(rollout)
         total_s = time.perf_counter() - t0

@@ -194,7 +194,9 @@ def _gradient(x: np.ndarray, dt: float) -> np.ndarray:
     return np.gradient(x, dt, axis=0)
 
 
-def _foot_box(skeleton: Skeleton):
+@functools.cache
+def _foot_box():
+    """Centre and half extents [m] of the foot's box geometry (the MJCF is parsed once)."""
     import xml.etree.ElementTree as ET
 
     from ..character.skeleton import ASSET_PATH
@@ -206,7 +208,7 @@ def _foot_box(skeleton: Skeleton):
 
 
 def _lowest_foot_points(skeleton: Skeleton, body_pos: np.ndarray, body_rot: np.ndarray) -> np.ndarray:
-    center, half = _foot_box(skeleton)
+    center, half = _foot_box()
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half + center
     out = []
     for name in FOOT_BODIES:

@@ -275,6 +275,11 @@ class RetrievalEnv:
             device=self.device,
         )
 
+    def check_faults(self) -> None:
+        """Raise :class:`~racon_warp.retrieval.knn.RetrievalFault` if a search since the last
+        call hit an empty database range (reads one device flag: call once per iteration)."""
+        self._nearest.check_faults()
+
     def _state_arrays(self) -> dict:
         return {
             "env_db": self._env_db, "pending_db": self._pending_db, "env_clip": self._env_clip, "env_phase": self._env_phase,
