@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import torch
 
+from .. import quat_torch
 from ..character import KEY_BODIES
 
 FEATURE_NAMES: tuple[str, ...] = (
@@ -26,25 +27,6 @@ FEATURE_NAMES: tuple[str, ...] = (
     + ("root_height",)
 )
 FEATURE_DIM = len(FEATURE_NAMES)
-
-
-def heading_inverse(root_rot: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """cos and sin of minus the heading angle, for quaternions (..., 4) xyzw."""
-    x, y, z, w = root_rot.unbind(-1)
-    # heading of the rotated +x axis
-    fx = 1 - 2 * (y * y + z * z)
-    fy = 2 * (x * y + z * w)
-    yaw = torch.atan2(fy, fx)
-    return torch.cos(yaw), -torch.sin(yaw)
-
-
-def _rotate_xy(v: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """Rotate the x, y components of v (..., >=2) by the angle with cos c and sin s (...)."""
-    x, y = v[..., 0], v[..., 1]
-    out = v.clone()
-    out[..., 0] = c * x - s * y
-    out[..., 1] = s * x + c * y
-    return out
 
 
 def retrieval_features(
@@ -60,9 +42,10 @@ def retrieval_features(
     root_pos (B, 3) [m], root_rot (B, 4) xyzw, root_vel (B, 3) [m/s], root_ang_vel (B, 3)
     [rad/s], key_body_pos (B, 5, 3) [m], all world frame; mean_vel (B, 2 or 3) [m/s] world.
     """
-    c, s = heading_inverse(root_rot)
-    vel = _rotate_xy(root_vel[..., :2], c, s)
-    mean = _rotate_xy(mean_vel[..., :2], c, s)
+    to_heading = -quat_torch.yaw(root_rot)  # (B,) rotation that removes the pelvis heading
+    vel = quat_torch.rotate_xy(root_vel[..., :2], to_heading)
+    mean = quat_torch.rotate_xy(mean_vel[..., :2], to_heading)
     rel = key_body_pos - root_pos[:, None, :]
-    rel = _rotate_xy(rel, c[:, None], s[:, None]).reshape(len(root_pos), -1)
+    rel_xy = quat_torch.rotate_xy(rel[..., :2], to_heading[:, None])
+    rel = torch.cat([rel_xy, rel[..., 2:]], dim=-1).reshape(len(root_pos), -1)
     return torch.cat([vel, root_ang_vel[..., 2:3], mean, rel, root_pos[..., 2:3]], dim=-1)
