@@ -192,7 +192,7 @@ def test_constant_features_normalise_to_finite_values(walk):
 def fake_checkpoint(**changes) -> dict:
     """A checkpoint that meets the schema, with tiny networks (no environment needed)."""
     from racon_warp.character import load_skeleton
-    from racon_warp.motion.database import skeleton_fingerprint
+    from racon_warp.character import skeleton_fingerprint
 
     def learner():
         return {

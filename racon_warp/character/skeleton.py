@@ -15,6 +15,8 @@ local rotation is the product of its hinge rotations, ``R = R(a0, q0) R(a1, q1) 
 
 from __future__ import annotations
 
+import hashlib
+
 import functools
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -197,3 +199,14 @@ def load_skeleton(path: str | Path = ASSET_PATH) -> Skeleton:
         body_mass=f32(masses),
         rest_root_height=float(-(drop + foot_bottom)),
     )
+
+
+def skeleton_fingerprint(skeleton: Skeleton) -> str:
+    """16 hex digits naming the skeleton (names, tree, offsets, axes): databases and checkpoints
+    carry it and are refused on another skeleton."""
+    h = hashlib.sha256()
+    h.update("|".join(skeleton.body_names + skeleton.dof_names).encode())
+    h.update(skeleton.parents.tobytes())
+    h.update(np.round(skeleton.offsets, 4).astype(np.float32).tobytes())
+    h.update(np.round(skeleton.dof_axis, 4).astype(np.float32).tobytes())
+    return h.hexdigest()[:16]

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import torch
 
-from ..character import load_skeleton
+from ..character import load_skeleton, skeleton_fingerprint
 from ..errors import RaconError
 from ..io import atomic_write
-from ..motion.database import CONTACT_RULES, skeleton_fingerprint
+from ..motion.database import CONTACT_RULES
 
 log = logging.getLogger(__name__)
 

@@ -46,7 +46,7 @@ class FeatureLayout:
 
     @classmethod
     def for_skeleton(cls, skeleton=None) -> FeatureLayout:
-        from ..motion.database import skeleton_fingerprint
+        from ..character import skeleton_fingerprint
 
         skel = skeleton or load_skeleton()
         names = ["root_height"] + [f"root_tangent_{c}" for c in "xyz"] + [f"root_normal_{c}" for c in "xyz"]

@@ -31,8 +31,7 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
-from ..motion.database import skeleton_fingerprint
-from ..character import load_skeleton
+from ..character import load_skeleton, skeleton_fingerprint
 from ..sim.commands import CONTROL_HZ
 from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .configs import TrainConfig

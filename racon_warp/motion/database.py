@@ -8,14 +8,13 @@ of each clip's first frame with the clip's mean velocity.
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..character import KEY_BODIES, Skeleton, load_skeleton
+from ..character import KEY_BODIES, Skeleton, load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ
 from ..io import atomic_write, read_npz
 from .features import FEATURE_NAMES, retrieval_features
@@ -49,15 +48,6 @@ _ARRAYS = {
     "motion_sources": (np.str_, "N", ()),
     "motion_labels": (np.str_, "N", ()),
 }
-
-
-def skeleton_fingerprint(skeleton: Skeleton) -> str:
-    h = hashlib.sha256()
-    h.update("|".join(skeleton.body_names + skeleton.dof_names).encode())
-    h.update(skeleton.parents.tobytes())
-    h.update(np.round(skeleton.offsets, 4).astype(np.float32).tobytes())
-    h.update(np.round(skeleton.dof_axis, 4).astype(np.float32).tobytes())
-    return h.hexdigest()[:16]
 
 
 @dataclass(eq=False)
