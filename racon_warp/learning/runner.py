@@ -60,11 +60,20 @@ def _distributed() -> tuple[int, int, dict | None]:
     return 0, 1, None
 
 
-def _make_ppo(obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str, multi_gpu) -> PPO:
-    groups = {"actor": ["policy"], "critic": ["policy"]}
+OBS_GROUPS = {"actor": ["policy"], "critic": ["policy"]}
+"""rsl-rl observation groups: both networks read the flat ``policy`` observation."""
+
+
+def make_actor(obs, num_actions: int, cfg) -> MLPModel:
+    """The Gaussian policy network of a :class:`~racon_warp.learning.configs.PPOConfig` (one
+    definition for training and export)."""
     dist = {"class_name": "GaussianDistribution", "init_std": cfg.init_std, "std_type": "log"}
-    actor = MLPModel(obs, groups, "actor", num_actions, list(cfg.hidden_dims), cfg.activation, obs_normalization=True, distribution_cfg=dist)
-    critic = MLPModel(obs, groups, "critic", 1, list(cfg.hidden_dims), cfg.activation, obs_normalization=True)
+    return MLPModel(obs, OBS_GROUPS, "actor", num_actions, list(cfg.hidden_dims), cfg.activation, obs_normalization=True, distribution_cfg=dist)
+
+
+def _make_ppo(obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str, multi_gpu) -> PPO:
+    actor = make_actor(obs, num_actions, cfg)
+    critic = MLPModel(obs, OBS_GROUPS, "critic", 1, list(cfg.hidden_dims), cfg.activation, obs_normalization=True)
     storage = RolloutStorage("rl", num_envs, num_steps, obs, [num_actions], device)
     return PPO(actor, critic, storage, device=device, multi_gpu_cfg=multi_gpu, **cfg.algorithm_kwargs(gamma))
 
@@ -480,8 +489,7 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
         if state is None:
             continue
         obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
-        dist = {"class_name": "GaussianDistribution", "init_std": pcfg.init_std, "std_type": "log"}
-        actor = MLPModel(obs, {"actor": ["policy"]}, "actor", num_actions, list(pcfg.hidden_dims), pcfg.activation, obs_normalization=True, distribution_cfg=dist)
+        actor = make_actor(obs, num_actions, pcfg)
         actor.load_state_dict(state["actor_state_dict"])
         actor.eval()
         path = out_dir / f"{name}.pt"
