@@ -17,7 +17,7 @@ is scored on:
 
 Observation layouts (flat float32 vectors, written down once here):
 
-- controller (176 + 1): state features s_t (84, :class:`~racon_warp.learning.features.FeatureLayout`),
+- controller (177): state features s_t (84, :class:`~racon_warp.learning.features.FeatureLayout`),
   goal (3: command direction in the heading frame, speed [m/s]), reference features s_retr(t+1)
   (84), reference root relative to the character (5: position in the heading frame [m], cos and
   sin of the heading difference), clip phase (1: frame of s_retr(t) in its clip / interval).
