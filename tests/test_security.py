@@ -86,6 +86,7 @@ def test_amp_npy_payload_is_refused_as_a_file_and_in_a_folder(capsys, tmp_path, 
         assert not (tmp_path / "out").exists() or not listing(tmp_path / "out")
 
 
+@pytest.mark.filterwarnings("ignore:the matrix subclass:PendingDeprecationWarning")  # the crafted fixture is an np.matrix on purpose
 def test_amp_npy_payload_inside_an_array_is_refused(tmp_path, marker):
     # the payload as an element of a nested object array, and as an ndarray subclass
     np.save(tmp_path / "nested.npy", np.array({"x": np.array([Payload(marker)], dtype=object)}, dtype=object), allow_pickle=True)
