@@ -3,7 +3,8 @@
 import numpy as np
 import torch
 
-from racon_warp.learning.features import StateFeatures, database_frames
+from racon_warp.learning.features import StateFeatures
+from racon_warp.retrieval.table import database_frames
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.retrieval import RetrievalEnv

@@ -29,7 +29,7 @@ from ..sim.commands import CONTROL_HZ
 from .distances import DistanceConfig, Standardiser, fid, multimodality
 from .embedding import Windows, WindowConfig, database_windows, trajectory_windows
 from .metrics import trajectory_metrics
-from .play import database_key
+from ..motion.registry import database_key
 from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
 from .trajectory import Trajectory
 

@@ -23,23 +23,17 @@ import logging
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import RaconError, UnknownNameError
+from ..motion.registry import database_key
 from .script import CONTROL_HZ, MAX_SPEED, PlayScript, ScriptError
 
 log = logging.getLogger(__name__)
 
 
 # -- databases --------------------------------------------------------------------------------
-def database_key(name_or_path: str) -> str:
-    """The name a database is known by: a ``.npz`` path's file stem, else the name itself."""
-    s = str(name_or_path)
-    return Path(s).stem if s.endswith(".npz") else s
-
-
 def load_play_databases(requested: Iterable[tuple[str, str]], loaded: Sequence[str]) -> dict[str, object]:
     """Load, before any simulation, every database that play needs and the runner does not hold.
 

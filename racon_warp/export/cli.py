@@ -25,7 +25,8 @@ def _progress(total: int, desc: str, enabled: bool):
 def _open_session(args, script, record: bool = True, on_retrieval=None):
     """Checkpoint, databases and runner for a play-like command; raises before building
     anything when the checkpoint or a database is bad."""
-    from ..evaluation.play import PlaySession, database_key, load_play_databases, script_database_requests
+    from ..evaluation.play import PlaySession, load_play_databases, script_database_requests
+    from ..motion.registry import database_key
     from ..learning.runner import HierarchicalRunner, load_checkpoint
     from ..sim.world import resolve_device
 

@@ -17,6 +17,7 @@ import re
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from ..character import load_skeleton, skeleton_fingerprint
@@ -92,6 +93,11 @@ def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
     if expect_config is not None and ckpt["config"]["name"] != expect_config:
         raise CheckpointError(f"{path}: checkpoint of config {ckpt['config']['name']!r}, not {expect_config!r}")
     return ckpt
+
+
+def retrieval_stats(ckpt: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The (mean, std) (D,) float32 retrieval normalisation a checkpoint's weights were learned in."""
+    return tuple(np.asarray(ckpt["retrieval"][k], np.float32) for k in ("key_mean", "key_std"))
 
 
 def latest_checkpoint(folder: str | Path, expect_config: str | None = None) -> Path | None:

@@ -30,11 +30,10 @@ def _init_distributed(device: str) -> tuple[int, int, str]:
 
 
 def cmd_train(args) -> int:
-    import numpy as np
 
-    from ..motion.registry import resolve_database
+    from ..motion.registry import resolve_databases
     from ..sim.world import resolve_device
-    from .checkpoint import latest_checkpoint, load_checkpoint
+    from .checkpoint import latest_checkpoint, load_checkpoint, retrieval_stats
     from .configs import get_config
     from .env import RaconEnv
     from .runner import HierarchicalRunner, parameter_checksum
@@ -58,14 +57,14 @@ def cmd_train(args) -> int:
     if args.resume:
         ckpt = load_checkpoint(args.resume, expect_config=config.name)
         # continue with the checkpoint's retrieval normalisation: its weights were learned in it
-        key_stats = tuple(np.asarray(ckpt["retrieval"][k], np.float32) for k in ("key_mean", "key_std"))
+        key_stats = retrieval_stats(ckpt)
     for db in config.train_databases:
         if db.endswith(".npz") and not Path(db).is_file():
             raise FileNotFoundError(f"training database not found on disk: {db}")
     resolve_device(args.device)
     rank, world, device = _init_distributed(args.device)
     notice = CompileNotice(enabled=rank == 0 and not args.quiet).start()
-    databases = {Path(name).stem if name.endswith(".npz") else name: resolve_database(name) for name in config.train_databases}
+    databases = resolve_databases(config.train_databases)
     env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank, key_stats=key_stats)
     torch_device = str(env.torch_device)
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)

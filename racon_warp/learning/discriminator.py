@@ -26,7 +26,8 @@ import warp as wp
 from rsl_rl.modules import MLP, EmpiricalNormalization
 from torch import nn
 
-from .features import FrameTable, StateFeatures
+from ..retrieval.table import FrameTable
+from .features import StateFeatures
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -254,7 +254,8 @@ class RaconEnv:
         ``time_outs`` (N,) float, ``terminated`` (N,) bool, ``episode_length`` (N,) steps before
         resets, ``faulted`` (N,) bool (a non-finite action, state or reward: the episode ended and
         was reset), ``disc_sample`` (N, history * 84) or None, ``terminal_retriever_obs`` (the
-        retriever observation of the pre-reset state, for time-out bootstraps) and per-term
+        retriever observation of the pre-reset state, for time-out bootstraps; None without a
+        learned retriever) and per-term
         ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`).
         ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too."""
         w, r = self.world, self.retrieval
@@ -283,7 +284,9 @@ class RaconEnv:
         dones = terminated | time_outs
         extras = {
             "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "episode_length": self.episode_length.clone(),
-            "disc_sample": sample, "terminal_retriever_obs": self.retriever_obs(),
+            "disc_sample": sample,
+            # only a learned retriever bootstraps from it (one more feature pass per step)
+            "terminal_retriever_obs": self.retriever_obs() if self.config.learn_retriever else None,
             "log": self._term_means(faulted),
         }  # fmt: skip
         if self.record:
@@ -295,9 +298,8 @@ class RaconEnv:
 
     def _term_means(self, faulted: torch.Tensor) -> dict[str, torch.Tensor]:
         """Mean of every reward term over the environments that did not fault (device scalars)."""
-        ok = (~faulted).float()
-        count = ok.sum().clamp_min(1.0)
-        return {k: torch.where(faulted, 0.0, v).mul(ok).sum() / count for k, v in self.rewards.terms.items()}
+        count = (~faulted).sum().clamp_min(1)
+        return {k: torch.where(faulted, 0.0, v).sum() / count for k, v in self.rewards.terms.items()}
 
     def _snapshot(self) -> dict[str, torch.Tensor]:
         """Copies of the state before resets: ``root_pos`` (N, 3) [m], ``root_rot`` (N, 4) xyzw,

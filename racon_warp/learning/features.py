@@ -25,7 +25,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import warp as wp
 
@@ -111,6 +110,3 @@ class StateFeatures:
             frames["root_pos"], frames["root_rot"], frames["root_lin_vel"], frames["root_ang_vel"], frames["dofs"],
             frames["dof_vel"], frames["body_pos"], (0.0, 0.0, 0.0),
         )  # fmt: skip
-
-
-from ..retrieval.table import FRAME_FIELDS, FrameTable, database_frames  # noqa: E402  (re-exported)

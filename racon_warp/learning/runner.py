@@ -33,7 +33,7 @@ from tensordict import TensorDict
 
 from ..character import load_skeleton, skeleton_fingerprint
 from ..sim.commands import CONTROL_HZ
-from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
+from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, retrieval_stats, rng_state, save_checkpoint
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
@@ -123,16 +123,14 @@ class HierarchicalRunner:
         and databases (or ``databases``: registry names or .npz paths; plug-ins beyond the
         checkpoint's training databases are added to the retrieval table), with its weights
         loaded, for evaluation and play: episodes start at zero, no random episode offsets."""
-        from ..motion.registry import resolve_database
+        from ..motion.registry import resolve_databases
 
         ckpt = load_checkpoint(path)
         config = TrainConfig.from_dict(ckpt["config"]).replace(randomize_episode_start=False, seed=seed)
         names = list(databases) if databases else list(ckpt["databases"])
-        dbs = {Path(n).stem if str(n).endswith(".npz") else str(n): resolve_database(n) for n in names}
-        stats = ckpt["retrieval"]
-        key_stats = (np.asarray(stats["key_mean"], np.float32), np.asarray(stats["key_std"], np.float32))
+        dbs = resolve_databases(names)
         config = config.replace(train_databases=tuple(dbs), database_weights=None)
-        env = RaconEnv(config, dbs, num_envs, device, seed=seed, key_stats=key_stats)
+        env = RaconEnv(config, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(ckpt))
         runner = cls(config, env, None, device=str(env.torch_device))
         runner.load_state(ckpt, optimizers=False)
         return runner
@@ -197,12 +195,13 @@ class HierarchicalRunner:
                 sync()
                 te = time.perf_counter()
                 if k == 0:
-                    robs, bad = self._finite(self._decision_obs())
-                    invalid |= bad
                     if retr is not None:
+                        robs, bad = self._finite(self._decision_obs())
+                        invalid |= bad
                         env.decide(retr.act(robs))
                         acc.begin()
                     else:
+                        env.advance_commands()
                         env.decide(None)
                     # index_add_, not bincount: bincount reads the maximum back to the host
                     clip_counts.index_add_(0, env.retrieval.clip.long(), ones)
@@ -367,8 +366,7 @@ class HierarchicalRunner:
             decided = self._play_step % env.interval == 0
             if decided:
                 env.advance_commands()
-                robs = env.retriever_obs()
-                env.decide(self.retriever.get_policy()(robs) if self.retriever is not None else None)
+                env.decide(self.retriever.get_policy()(env.retriever_obs()) if self.retriever is not None else None)
             actions = self.controller.get_policy()(env.controller_obs())
             _, dones, extras = env.step(actions)
             self._add_prior(extras)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..character import KEY_BODIES, Skeleton, load_skeleton, skeleton_fingerprint
+from ..character import KEY_BODIES, load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ
 from ..io import atomic_write, read_npz
 from .features import FEATURE_NAMES, retrieval_features

@@ -193,6 +193,17 @@ def database_path(name: str) -> Path:
     return CACHE_DIR / "databases" / f"{name}-{h.hexdigest()[:12]}.npz"
 
 
+def database_key(name_or_path: str | Path) -> str:
+    """The name a database is known by: a ``.npz`` path's file stem, else the name itself."""
+    s = str(name_or_path)
+    return Path(s).stem if s.endswith(".npz") else s
+
+
+def resolve_databases(names_or_paths) -> dict[str, MotionDatabase]:
+    """{:func:`database_key`: database} of registry names and ``.npz`` paths, in order."""
+    return {database_key(n): resolve_database(n) for n in names_or_paths}
+
+
 def resolve_database(name_or_path: str | Path) -> MotionDatabase:
     """A database by registry name (built from the default data on first use, then cached) or
     by path to a ``.npz`` plug-in."""

@@ -27,13 +27,12 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..snapshot import arrays_state, load_arrays_state
-
 from ..errors import UnknownNameError
-from ..motion.database import MotionDatabase
+from ..motion.database import KEY_STD_FLOOR, MotionDatabase
+from ..snapshot import arrays_state, load_arrays_state
 from . import kernels
-from .table import FrameTable
 from .knn import METRICS, NearestClip
+from .table import FrameTable
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +70,7 @@ class RetrievalEnv:
         if mean.shape != (self.feat_dim,) or std.shape != (self.feat_dim,) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
             raise ValueError(f"retrieval statistics must be finite vectors of {self.feat_dim} features, got shapes {mean.shape}, {std.shape}")
         self.key_mean = mean
-        self.key_std = np.maximum(std, 1e-3)
+        self.key_std = np.maximum(std, KEY_STD_FLOOR)
         self._databases: dict[str, MotionDatabase] = dict(databases)
         self._nearest = NearestClip(num_envs, self.feat_dim, self.device, metric)
         self._upload()
@@ -92,7 +91,6 @@ class RetrievalEnv:
         self._weights_c = z((n, d), float)
         self._best = self._nearest.best
         self._best.zero_()
-        self._faults = self._nearest.faults
         nb, nd = first.body_pos.shape[1], first.dofs.shape[1]
         self._ref_root_pos = z((3, n), wp.vec3)
         self._ref_root_rot = z((3, n), wp.quat)
