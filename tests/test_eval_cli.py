@@ -9,7 +9,7 @@ import pytest
 from racon_warp.cli import main
 from racon_warp.evaluation.table import ALL_COLUMNS, PAPER_COLUMNS
 from racon_warp.learning.configs import get_config
-from racon_warp.learning.env import RaconEnv
+from racon_warp.sim.env import RaconEnv
 from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from racon_warp.learning.features import StateFeatures
+from racon_warp.sim.features import StateFeatures
 from racon_warp.retrieval.table import database_frames
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase

@@ -36,7 +36,7 @@ def setup(tmp_path_factory):
     """Training databases, an untrained checkpoint on them, and the zombie plug-in built with
     ``racon db build`` from the real DeepMimic zombie walk."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.learning.env import RaconEnv
+    from racon_warp.sim.env import RaconEnv
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase

@@ -7,8 +7,8 @@ import torch
 from racon_warp import quat
 from racon_warp.character import load_skeleton
 from . import reference as ref
-from racon_warp.learning.features import FeatureLayout, StateFeatures
-from racon_warp.learning.rewards import RewardConfig, Rewards
+from racon_warp.sim.features import FeatureLayout, StateFeatures
+from racon_warp.sim.rewards import RewardConfig, Rewards
 
 from .conftest import DEVICES
 

@@ -32,7 +32,7 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
     """Two iterations in one run and 1 + resume + 1 give bit-identical networks on CPU: the full
     checkpoint holds the environment's state, every generator and the discriminator's replay."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.learning.env import RaconEnv
+    from racon_warp.sim.env import RaconEnv
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase

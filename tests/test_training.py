@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from racon_warp.learning.configs import CONFIGS, get_config
-from racon_warp.learning.env import RaconEnv
+from racon_warp.sim.env import RaconEnv
 from racon_warp.learning.runner import HierarchicalRunner, export_policies, load_checkpoint
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase

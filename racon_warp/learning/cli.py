@@ -35,7 +35,7 @@ def cmd_train(args) -> int:
     from ..sim.world import resolve_device
     from .checkpoint import latest_checkpoint, load_checkpoint, retrieval_stats
     from .configs import get_config
-    from .env import RaconEnv
+    from ..sim.env import RaconEnv
     from .runner import HierarchicalRunner, parameter_checksum
 
     # Everything checkable is checked before any simulation starts.

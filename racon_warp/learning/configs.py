@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from ..errors import UnknownNameError
 from ..sim.commands import CommandConfig
 from .discriminator import DiscriminatorConfig
-from .rewards import RewardConfig
+from ..sim.rewards import RewardConfig
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -37,7 +37,7 @@ from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, 
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
-from .env import RaconEnv
+from ..sim.env import RaconEnv
 
 log = logging.getLogger(__name__)
 
@@ -466,7 +466,7 @@ def parameter_checksum(module: torch.nn.Module) -> float:
 def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = True) -> list[Path]:
     """TorchScript (and ONNX) of the deterministic controller and retriever of a checkpoint.
 
-    Inputs are the flat observation vectors of :class:`~racon_warp.learning.env.RaconEnv`
+    Inputs are the flat observation vectors of :class:`~racon_warp.sim.env.RaconEnv`
     (``controller_obs`` / ``retriever_obs``); outputs are actions (controller: 28 PD-target
     actions; retriever: 21 log-weights).
     """

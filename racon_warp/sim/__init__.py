@@ -1,7 +1,11 @@
-"""Batched Newton simulation of N humanoids on a ground plane, PD control at 30 Hz.
+"""The simulated task: batched Newton simulation of N humanoids on a ground plane (PD control at
+30 Hz), gamepad-style commands, state features, reward terms and the RACon environment that
+composes them with retrieval.
 
-``CharacterWorld`` and ``WorldConfig`` load on first use, so that the command line's parser can
-read :data:`SOLVERS` without importing Warp, torch and Newton.
+The environment lives here, above :mod:`racon_warp.retrieval` (which it composes) and below
+:mod:`racon_warp.learning` (whose runner drives it and owns the discriminator). Everything loads on
+first use, so that the command line's parser can read :data:`SOLVERS` without importing Warp,
+torch and Newton.
 """
 
 from .._lazy import lazy_exports
@@ -10,5 +14,11 @@ SOLVERS = ("mujoco-warp", "featherstone", "xpbd")
 """Newton solvers a world can use. ``mujoco-warp`` is the default on every device: on CPU it
 was the stable and fastest candidate for this character (README, "CPU solver choice")."""
 
-__all__ = ["SOLVERS", "CharacterWorld", "WorldConfig"]
-__getattr__ = lazy_exports(__name__, {"CharacterWorld": "world", "WorldConfig": "world"})
+__all__ = ["SOLVERS", "CharacterWorld", "FeatureLayout", "RaconEnv", "RewardConfig", "Rewards", "StateFeatures", "WorldConfig"]
+__getattr__ = lazy_exports(
+    __name__,
+    {
+        "CharacterWorld": "world", "WorldConfig": "world", "RaconEnv": "env", "FeatureLayout": "features",
+        "StateFeatures": "features", "RewardConfig": "rewards", "Rewards": "rewards",
+    },
+)  # fmt: skip

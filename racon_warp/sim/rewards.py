@@ -19,7 +19,7 @@ import torch
 import warp as wp
 
 from ..character import load_skeleton
-from . import kernels
+from . import env_kernels as kernels
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,4 +1,4 @@
-"""Warp kernels of the learning signals: state features, goal and reference rewards, prior.
+"""Warp kernels of the environment's learning signals: state features, goal and reference rewards, prior.
 
 Every kernel works per environment and has a torch reference in
 ``tests/reference.py`` that the tests compare it with.

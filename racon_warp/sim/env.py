@@ -13,11 +13,11 @@ is scored on:
    reference stepping -> reference-state resets of finished environments (which redraw their
    command and database). The discriminator sample (s_t, s_t+1, s~_t+2) comes back in
    ``extras``; the runner owns the discriminator and adds the prior with
-   :meth:`~racon_warp.learning.rewards.Rewards.prior` before reading the reward sums.
+   :meth:`~racon_warp.sim.rewards.Rewards.prior` before reading the reward sums.
 
 Observation layouts (flat float32 vectors, written down once here):
 
-- controller (177): state features s_t (84, :class:`~racon_warp.learning.features.FeatureLayout`),
+- controller (177): state features s_t (84, :class:`~racon_warp.sim.features.FeatureLayout`),
   goal (3: command direction in the heading frame, speed [m/s]), reference features s_retr(t+1)
   (84), reference root relative to the character (5: position in the heading frame [m], cos and
   sin of the heading difference), clip phase (1: frame of s_retr(t) in its clip / interval).
@@ -28,6 +28,8 @@ Observation layouts (flat float32 vectors, written down once here):
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 import warp as wp
@@ -37,11 +39,13 @@ from .. import quat_torch
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
 from ..retrieval import RetrievalEnv
-from ..sim import CharacterWorld, WorldConfig
-from ..sim.commands import CONTROL_HZ, ClipCommandTable, Commands
-from .configs import TrainConfig
+from .commands import CONTROL_HZ, ClipCommandTable, Commands
 from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards
+from .world import CharacterWorld, WorldConfig
+
+if TYPE_CHECKING:  # the environment reads the training configuration; learning imports sim, not back
+    from ..learning.configs import TrainConfig
 
 LOG_WEIGHT_BOUND = 6.0
 """Retriever actions are log-weights, clamped to +-this before exp (weights in [e^-6, e^6])."""

@@ -1,6 +1,6 @@
 """State features shared by the policies' observations and the discriminator.
 
-One layout, one kernel (:func:`~racon_warp.learning.kernels.state_features_kernel`), three
+One layout, one kernel (:func:`~racon_warp.sim.env_kernels.state_features_kernel`), three
 sources: the simulated character (:meth:`StateFeatures.from_world`), the retrieved reference
 (:meth:`StateFeatures.from_reference`) and demonstration frames of a motion database
 (:meth:`StateFeatures.from_frames`), so the three can never drift apart.
@@ -29,7 +29,7 @@ import torch
 import warp as wp
 
 from ..character import KEY_BODIES, load_skeleton
-from . import kernels
+from . import env_kernels as kernels
 
 
 @dataclass(frozen=True)
