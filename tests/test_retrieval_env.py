@@ -68,9 +68,10 @@ def test_stepping_reproduces_the_clip_relative_motion(databases, device):
     for _ in range(db.clip_frames - 2):
         env.step()
         track.append(env.ref_body_pos[0].cpu().numpy().copy())
-        assert not env.needs_retrieval.any()
-    env.step()
-    assert env.needs_retrieval.all()
+    assert (env.phase == db.clip_frames - 2).all()
+    env.step()  # a consumed clip holds its last frames (s~(t+2) stays inside the clip)
+    assert (env.phase == db.clip_frames - 2).all()
+    np.testing.assert_array_equal(env.ref_body_pos[0].cpu().numpy(), track[-1])
     track = np.stack(track)  # (14, n, 15, 3)
     for e in range(n):
         f = db.clip_start[clips[e]]

@@ -14,7 +14,9 @@ controller tracks) and 2 is s~(t+2) (the discriminator's retrieval-augmented ter
 - ``ref_root_pos`` (3, N, 3) [m]; ``ref_root_rot`` (3, N, 4) xyzw
 - ``ref_root_lin_vel`` (3, N, 3) [m/s]; ``ref_root_ang_vel`` (3, N, 3) [rad/s]
 - ``ref_dofs`` (3, N, 28) [rad]; ``ref_dof_vel`` (3, N, 28) [rad/s]; ``ref_body_pos`` (3, N, 15, 3) [m]; ``ref_body_rot`` (3, N, 15, 4)
-- ``clip`` (N,) global clip index, ``database`` (N,) database index, ``needs_retrieval`` (N,)
+- ``clip`` (N,) global clip index, ``database`` (N,) database index, ``phase`` (N,) frame of
+  s_retr(t) within the clip (it stops at ``clip_frames - 2``: a consumed clip holds its last frames
+  until the next retrieval, which the caller schedules)
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import warp as wp
 from ..errors import UnknownNameError
 from ..motion.database import KEY_STD_FLOOR, MotionDatabase
 from ..snapshot import arrays_state, load_arrays_state
-from . import kernels
+from . import clip_kernels, kernels
 from .knn import METRICS, NearestClip
 from .table import FrameTable
 
@@ -79,34 +81,27 @@ class RetrievalEnv:
         z = lambda shape, dtype=wp.int32: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
         self._env_db = z(n)
         self._pending_db = z(n)
-        self._env_clip = z(n)
-        self._env_phase = z(n)
-        self._align_yaw = wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)).astype(np.float32), dtype=wp.quat, device=dev)
-        self._align_offset = z(n, wp.vec3)
-        self._align_origin = z(n, wp.vec3)
+        align = self._align = clip_kernels.ClipAlignment()
+        align.clip, align.phase = z(n), z(n)
+        align.yaw = wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)).astype(np.float32), dtype=wp.quat, device=dev)
+        align.offset, align.origin = z(n, wp.vec3), z(n, wp.vec3)
         self._active = z(n)
-        self._needs = wp.array(np.ones(n, np.int32), dtype=wp.int32, device=dev)
-        self._no_flag = z(n)
         self._query_n = z((n, d), float)
         self._weights_c = z((n, d), float)
         self._best = self._nearest.best
         self._best.zero_()
         nb, nd = first.body_pos.shape[1], first.dofs.shape[1]
-        self._ref_root_pos = z((3, n), wp.vec3)
-        self._ref_root_rot = z((3, n), wp.quat)
-        self._ref_root_lin_vel = z((3, n), wp.vec3)
-        self._ref_root_ang_vel = z((3, n), wp.vec3)
-        self._ref_dofs = z((3, n, nd), float)
-        self._ref_dof_vel = z((3, n, nd), float)
-        self._ref_body_pos = z((3, n, nb), wp.vec3)
-        self._ref_body_rot = z((3, n, nb), wp.quat)
+        ref = self._ref = clip_kernels.ReferenceFrames()
+        ref.root_pos, ref.root_rot = z((3, n), wp.vec3), z((3, n), wp.quat)
+        ref.root_lin_vel, ref.root_ang_vel = z((3, n), wp.vec3), z((3, n), wp.vec3)
+        ref.dofs, ref.dof_vel = z((3, n, nd), float), z((3, n, nd), float)
+        ref.body_pos, ref.body_rot = z((3, n, nb), wp.vec3), z((3, n, nb), wp.quat)
         t = wp.to_torch
-        self.ref_root_pos, self.ref_root_rot = t(self._ref_root_pos), t(self._ref_root_rot)
-        self.ref_root_lin_vel, self.ref_root_ang_vel = t(self._ref_root_lin_vel), t(self._ref_root_ang_vel)
-        self.ref_dofs, self.ref_dof_vel = t(self._ref_dofs), t(self._ref_dof_vel)
-        self.ref_body_pos, self.ref_body_rot = t(self._ref_body_pos), t(self._ref_body_rot)
-        self.clip, self.database, self.needs_retrieval = t(self._env_clip), t(self._env_db), t(self._needs)
-        self.phase = t(self._env_phase)
+        self.ref_root_pos, self.ref_root_rot = t(ref.root_pos), t(ref.root_rot)
+        self.ref_root_lin_vel, self.ref_root_ang_vel = t(ref.root_lin_vel), t(ref.root_ang_vel)
+        self.ref_dofs, self.ref_dof_vel = t(ref.dofs), t(ref.dof_vel)
+        self.ref_body_pos, self.ref_body_rot = t(ref.body_pos), t(ref.body_rot)
+        self.clip, self.database, self.phase = t(align.clip), t(self._env_db), t(align.phase)
 
     # -- database table -------------------------------------------------------------------
     @property
@@ -132,15 +127,16 @@ class RetrievalEnv:
         self._nearest.prepare_keys(self._keys)
         self._db_key_start = wp.array(db_key_start, dtype=wp.int32, device=dev)
         self._db_key_count = wp.array(key_counts, dtype=wp.int32, device=dev)
-        self._clip_start = wp.array(clip_start, dtype=wp.int32, device=dev)
-        self._frame_root_pos = wp.array(cat("root_pos"), dtype=wp.vec3, device=dev)
-        self._frame_root_rot = wp.array(cat("root_rot"), dtype=wp.quat, device=dev)
-        self._frame_root_lin_vel = wp.array(cat("root_lin_vel"), dtype=wp.vec3, device=dev)
-        self._frame_root_ang_vel = wp.array(cat("root_ang_vel"), dtype=wp.vec3, device=dev)
-        self._frame_dofs = wp.array(cat("dofs"), dtype=float, device=dev)
-        self._frame_dof_vel = wp.array(cat("dof_vel"), dtype=float, device=dev)
-        self._frame_body_pos = wp.array(cat("body_pos"), dtype=wp.vec3, device=dev)
-        self._frame_body_rot = wp.array(cat("body_rot"), dtype=wp.quat, device=dev)
+        table = self._frames = clip_kernels.MotionFrames()
+        table.clip_start = wp.array(clip_start, dtype=wp.int32, device=dev)
+        table.root_pos = wp.array(cat("root_pos"), dtype=wp.vec3, device=dev)
+        table.root_rot = wp.array(cat("root_rot"), dtype=wp.quat, device=dev)
+        table.root_lin_vel = wp.array(cat("root_lin_vel"), dtype=wp.vec3, device=dev)
+        table.root_ang_vel = wp.array(cat("root_ang_vel"), dtype=wp.vec3, device=dev)
+        table.dofs = wp.array(cat("dofs"), dtype=float, device=dev)
+        table.dof_vel = wp.array(cat("dof_vel"), dtype=float, device=dev)
+        table.body_pos = wp.array(cat("body_pos"), dtype=wp.vec3, device=dev)
+        table.body_rot = wp.array(cat("body_rot"), dtype=wp.quat, device=dev)
         self._mean = wp.array(self.key_mean, dtype=float, device=dev)
         self._inv_std = wp.array((1.0 / self.key_std).astype(np.float32), dtype=float, device=dev)
         self.clip_labels = np.concatenate([db.clip_labels for db in dbs])
@@ -149,11 +145,10 @@ class RetrievalEnv:
         t = wp.to_torch
         self.table = FrameTable(
             frames={
-                "root_pos": t(self._frame_root_pos), "root_rot": t(self._frame_root_rot), "root_lin_vel": t(self._frame_root_lin_vel),
-                "root_ang_vel": t(self._frame_root_ang_vel), "dofs": t(self._frame_dofs), "dof_vel": t(self._frame_dof_vel),
-                "body_pos": t(self._frame_body_pos),
+                "root_pos": t(table.root_pos), "root_rot": t(table.root_rot), "root_lin_vel": t(table.root_lin_vel),
+                "root_ang_vel": t(table.root_ang_vel), "dofs": t(table.dofs), "dof_vel": t(table.dof_vel), "body_pos": t(table.body_pos),
             },
-            clip_start=t(self._clip_start).long(), db_clip_offset=t(self._db_key_start).long(), db_clip_count=t(self._db_key_count).long(),
+            clip_start=t(table.clip_start).long(), db_clip_offset=t(self._db_key_start).long(), db_clip_count=t(self._db_key_count).long(),
         )  # fmt: skip
         """Zero-copy torch views of the motion table (rebuilt when a database is added)."""
         self.database_hands = torch.as_tensor([db.contacts == "hands" for db in dbs], dtype=torch.int32, device=wp.device_to_torch(dev))
@@ -209,24 +204,27 @@ class RetrievalEnv:
         w = self._wp(weights, wp.float32, "weights", (n, d))
         wp.copy(self._active, self._wp(mask, wp.int32, "mask", (n,)))
         dev = self.device
-        wp.launch(kernels.apply_pending_database_kernel, dim=n, inputs=[self._active, self._pending_db], outputs=[self._env_db], device=dev)
+        wp.launch(clip_kernels.apply_pending_database_kernel, dim=n, inputs=[self._active, self._pending_db, self._env_db], device=dev)
         wp.launch(kernels.normalize_query_kernel, dim=(n, d), inputs=[q, w, self._mean, self._inv_std, self.metric], outputs=[self._query_n, self._weights_c], device=dev)
         self._nearest.search_weighted(self._query_n, self._weights_c, self._keys, self._env_db, self._db_key_start, self._db_key_count, self._active)
-        wp.launch(
-            kernels.stitch_kernel,
-            dim=n,
-            inputs=[self._active, self._best, self._wp(root_pos, wp.vec3, "root_pos", (n, 3)), self._wp(root_rot, wp.quat, "root_rot", (n, 4)), self._clip_start, self._frame_root_pos, self._frame_root_rot],
-            outputs=[self._env_clip, self._env_phase, self._align_yaw, self._align_offset, self._align_origin],
-            device=dev,
-        )
+        self._stitch(root_pos, root_rot)
         self._reference_frames()
 
-    def start_clips(self, mask: torch.Tensor, database: torch.Tensor, clip: torch.Tensor, root_pos: torch.Tensor, root_rot: torch.Tensor) -> None:
+    def _stitch(self, root_pos: torch.Tensor, root_rot: torch.Tensor) -> None:
+        """Start clip ``_best`` where ``_active``, aligned to the characters."""
+        n = self.num_envs
+        pos, rot = self._wp(root_pos, wp.vec3, "root_pos", (n, 3)), self._wp(root_rot, wp.quat, "root_rot", (n, 4))
+        wp.launch(clip_kernels.stitch_kernel, dim=n, inputs=[self._active, self._best, pos, rot, self._frames, self._align], device=self.device)
+
+    def start_clips(
+        self, mask: torch.Tensor, database: torch.Tensor, clip: torch.Tensor, root_pos: torch.Tensor, root_rot: torch.Tensor, refresh: bool = True,
+    ) -> None:  # fmt: skip
         """Start given clips (no search) where ``mask`` is set, e.g. at a reference-state reset.
 
         database (N,) database index and clip (N,) clip index within it; the clip is stitched to
         root_pos (N, 3) / root_rot (N, 4) like a retrieved one, and the environment's current and
-        pending database become ``database``.
+        pending database become ``database``. ``refresh=False`` leaves the reference views to a
+        later :meth:`refresh` (one pass per control step instead of two).
         """
         n = self.num_envs
         dev = wp.device_to_torch(self.device)
@@ -238,40 +236,24 @@ class RetrievalEnv:
         start = wp.to_torch(self._db_key_start)[db.long()]
         wp.to_torch(self._best).copy_(torch.where(on, start + clip.to(device=dev, dtype=torch.int32), wp.to_torch(self._best)))
         wp.copy(self._active, wp.from_torch(on.to(torch.int32)))
-        wp.launch(
-            kernels.stitch_kernel,
-            dim=n,
-            inputs=[self._active, self._best, self._wp(root_pos, wp.vec3, "root_pos", (n, 3)), self._wp(root_rot, wp.quat, "root_rot", (n, 4)), self._clip_start, self._frame_root_pos, self._frame_root_rot],
-            outputs=[self._env_clip, self._env_phase, self._align_yaw, self._align_offset, self._align_origin],
-            device=self.device,
-        )
-        self._reference_frames()
+        self._stitch(root_pos, root_rot)
+        if refresh:
+            self._reference_frames()
 
-    def step(self, goal_changed: torch.Tensor | None = None, flag: torch.Tensor | None = None) -> None:
-        """Advance every clip pointer one control step and refresh the reference views;
-        :attr:`needs_retrieval` marks the environments whose clip is consumed, whose goal
-        changed, or whose flag is set."""
-        n = self.num_envs
-        changed = self._no_flag if goal_changed is None else self._wp(goal_changed, wp.int32, "goal_changed", (n,))
-        flagged = self._no_flag if flag is None else self._wp(flag, wp.int32, "flag", (n,))
-        wp.launch(kernels.advance_kernel, dim=n, inputs=[self.clip_frames, changed, flagged], outputs=[self._env_phase, self._needs], device=self.device)
+    def step(self, refresh: bool = True) -> None:
+        """Advance every clip one control step (a consumed clip holds its last frames: the caller
+        schedules retrievals, every ``clip_frames - 1`` steps in training) and refresh the
+        reference views (``refresh=False``: leave that to a later :meth:`refresh`)."""
+        wp.launch(clip_kernels.advance_kernel, dim=self.num_envs, inputs=[self.clip_frames - 2, self._align.phase], device=self.device)
+        if refresh:
+            self._reference_frames()
+
+    def refresh(self) -> None:
+        """Recompute the reference views from each environment's clip, phase and alignment."""
         self._reference_frames()
 
     def _reference_frames(self) -> None:
-        wp.launch(
-            kernels.reference_frames_kernel,
-            dim=(3, self.num_envs),
-            inputs=[
-                self._env_clip, self._env_phase, self._align_yaw, self._align_offset, self._align_origin, self._clip_start,
-                self._frame_root_pos, self._frame_root_rot, self._frame_root_lin_vel, self._frame_root_ang_vel,
-                self._frame_dofs, self._frame_dof_vel, self._frame_body_pos, self._frame_body_rot,
-            ],  # fmt: skip
-            outputs=[
-                self._ref_root_pos, self._ref_root_rot, self._ref_root_lin_vel, self._ref_root_ang_vel,
-                self._ref_dofs, self._ref_dof_vel, self._ref_body_pos, self._ref_body_rot,
-            ],  # fmt: skip
-            device=self.device,
-        )
+        wp.launch(clip_kernels.reference_frames_kernel, dim=(3, self.num_envs), inputs=[self._frames, self._align, self._ref], device=self.device)
 
     def check_faults(self) -> None:
         """Raise :class:`~racon_warp.retrieval.knn.RetrievalFault` if a search since the last
@@ -280,8 +262,8 @@ class RetrievalEnv:
 
     def _state_arrays(self) -> dict:
         return {
-            "env_db": self._env_db, "pending_db": self._pending_db, "env_clip": self._env_clip, "env_phase": self._env_phase,
-            "align_yaw": self._align_yaw, "align_offset": self._align_offset, "align_origin": self._align_origin, "needs": self._needs,
+            "env_db": self._env_db, "pending_db": self._pending_db, "env_clip": self._align.clip, "env_phase": self._align.phase,
+            "align_yaw": self._align.yaw, "align_offset": self._align.offset, "align_origin": self._align.origin,
         }  # fmt: skip
 
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -294,5 +276,5 @@ class RetrievalEnv:
 
     def clip_frame_range(self, env: int) -> tuple[int, int]:
         """Host helper: global frame range [start, start + clip_frames] of env's clip (syncs)."""
-        start = int(self._clip_start.numpy()[int(self.clip[env])])
+        start = int(self._frames.clip_start.numpy()[int(self.clip[env])])
         return start, start + self.clip_frames

@@ -295,7 +295,7 @@ class RaconEnv:
         }  # fmt: skip
         if self.record:
             extras.update(self._snapshot())
-        r.step()
+        r.step(refresh=False)  # the reset below refreshes the reference views once for everyone
         self.reset(dones)
         extras["dones"] = dones
         return self.controller_obs(), dones, extras
