@@ -226,7 +226,6 @@ class RetrievalEnv:
         pending database become ``database``. ``refresh=False`` leaves the reference views to a
         later :meth:`refresh` (one pass per control step instead of two).
         """
-        n = self.num_envs
         dev = wp.device_to_torch(self.device)
         on = mask.to(device=dev).bool()
         db = database.to(device=dev, dtype=torch.int32)
