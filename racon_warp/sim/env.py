@@ -80,9 +80,13 @@ class RaconEnv:
         if config.steps_per_iteration % self.interval:
             raise ValueError(f"steps_per_iteration ({config.steps_per_iteration}) must be a multiple of the retrieval interval {self.interval}")
         self.max_episode_length = int(round(config.episode_s * CONTROL_HZ))
-        self.features_now = StateFeatures(num_envs, self.device)
-        self.features_next = StateFeatures(num_envs, self.device)
+        # two buffers for the character's state features, so that s_t stays valid while s_t+1 is
+        # computed; the reference has its own
+        self._state_buffers = (StateFeatures(num_envs, self.device), StateFeatures(num_envs, self.device))
+        self._state_buffer = 0
         self.features_ref = StateFeatures(num_envs, self.device)
+        self._state_features: torch.Tensor | None = None
+        self._query: torch.Tensor | None = None
         self.state_dim = layout.dim
         self.rewards = Rewards(num_envs, config.rewards, self.device)
         weights = torch.ones(len(databases)) if config.database_weights is None else torch.tensor(config.database_weights, dtype=torch.float32)
@@ -145,6 +149,21 @@ class RaconEnv:
         self.episode_length = torch.where(mask, torch.zeros_like(self.episode_length), self.episode_length)
         self._refresh_command_table()
         self.commands.resample(mask, self.retrieval.database, quat_torch.yaw(f["root_rot"]))
+        self._state_changed()
+
+    def _state_changed(self) -> None:
+        """The world or the commands changed: what observations share is computed anew."""
+        self._state_features = None
+        self._query = None
+
+    def state_features(self) -> torch.Tensor:
+        """(N, 84) state features s of the characters now (:class:`~racon_warp.sim.features.FeatureLayout`),
+        computed once per state and shared by the observations, the discriminator sample and the
+        fault check. The tensor is a buffer that the next state's features do not overwrite."""
+        if self._state_features is None:
+            self._state_buffer ^= 1
+            self._state_features = self._state_buffers[self._state_buffer].from_world(self.world)
+        return self._state_features
 
     def _refresh_command_table(self) -> None:
         """Commands draw from every loaded database, plug-ins added at run time included."""
@@ -166,6 +185,7 @@ class RaconEnv:
         """Hold explicit commands: ``direction`` (N, 2) world, ``speed`` (N,) [m/s]; no random
         commands are drawn afterwards (evaluation, play)."""
         self.commands.hold(direction, speed)
+        self._state_changed()
 
     # -- state for exact resumption -----------------------------------------------------------
     def state_dict(self) -> dict:
@@ -182,6 +202,7 @@ class RaconEnv:
         self.commands.load_state_dict(state["commands"])
         self.episode_length = state["episode_length"].to(self.torch_device)
         self.last_weights = state["last_weights"].to(self.torch_device)
+        self._state_changed()
 
     def generators(self) -> dict[str, torch.Generator]:
         """The environment's named random generators."""
@@ -196,10 +217,13 @@ class RaconEnv:
         return w.root_lin_vel - torch.cross(w.root_ang_vel, lever, dim=-1)
 
     def raw_query(self) -> torch.Tensor:
-        """Retrieval features (N, 21) of the characters, with the command velocity as the clip mean."""
-        w = self.world
-        mean_vel = self.commands.direction * self.commands.speed[:, None]
-        return retrieval_features(w.root_pos, w.root_rot, self.root_origin_velocity(), w.root_ang_vel, w.body_pos[:, self.key_ids], mean_vel)
+        """Retrieval features (N, 21) of the characters, with the command velocity as the clip mean
+        (computed once per state and command)."""
+        if self._query is None:
+            w = self.world
+            mean_vel = self.commands.direction * self.commands.speed[:, None]
+            self._query = retrieval_features(w.root_pos, w.root_rot, self.root_origin_velocity(), w.root_ang_vel, w.body_pos[:, self.key_ids], mean_vel)
+        return self._query
 
     def _reference_relative(self) -> torch.Tensor:
         """Reference s_retr(t+1) root relative to the character (N, 5): position in the
@@ -210,7 +234,7 @@ class RaconEnv:
         return torch.cat([rel, torch.cos(d)[:, None], torch.sin(d)[:, None]], dim=1)
 
     def controller_obs(self) -> TensorDict:
-        s = self.features_now.from_world(self.world)
+        s = self.state_features()
         goal = self.commands.heading_frame(self.world.root_rot)
         parts = [s, goal]
         if self.config.use_retrieval:
@@ -219,7 +243,7 @@ class RaconEnv:
         return TensorDict({"policy": torch.cat(parts, dim=1)}, batch_size=[self.num_envs])
 
     def retriever_obs(self) -> TensorDict:
-        s = self.features_now.from_world(self.world)
+        s = self.state_features()
         goal = self.commands.heading_frame(self.world.root_rot)
         since = self.commands.seconds_since_change()[:, None]
         return TensorDict({"policy": torch.cat([s, goal, self.raw_query(), since], dim=1)}, batch_size=[self.num_envs])
@@ -229,6 +253,7 @@ class RaconEnv:
         """At a retriever decision, before the retriever observes: redraw expired commands."""
         self._refresh_command_table()
         self.commands.on_decision(self.retrieval.database, quat_torch.yaw(self.world.root_rot))
+        self._query = None
 
     def decide(self, retriever_actions: torch.Tensor | None) -> None:
         """A retriever decision: retrieval and stitching for every environment.
@@ -263,17 +288,18 @@ class RaconEnv:
         ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`).
         ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too."""
         w, r = self.world, self.retrieval
-        s_t = self.features_now.from_world(w).clone() if self.disc_history else None
-        s_ref2 = self.features_ref.from_reference(r, 2).clone() if self.disc_history == 3 else None
+        s_t = self.state_features() if self.disc_history else None
+        s_ref2 = self.features_ref.from_reference(r, 2) if self.disc_history == 3 else None
         w.targets.copy_(self.pd_targets(actions))
         w.step()
+        self._state_changed()
         self.commands.tick()
         rw, cmd = self.rewards, self.commands
         rw.goal(self.root_origin_velocity().contiguous(), cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g")
         rw.goal(r.ref_root_lin_vel[1], cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g_retr")
         if self.config.use_retrieval:
             rw.reference(w.root_pos, w.root_rot, w.root_ang_vel, w.body_pos, w.dof_pos, r.ref_root_pos[1], r.ref_root_rot[1], r.ref_root_ang_vel[1], r.ref_body_pos[1], r.ref_dofs[1])
-        s_next = self.features_next.from_world(w)
+        s_next = self.state_features()
         sample = None
         if self.disc_history:
             sample = torch.cat([s_t, s_next] + ([s_ref2] if self.disc_history == 3 else []), dim=1)
@@ -289,7 +315,7 @@ class RaconEnv:
         extras = {
             "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "episode_length": self.episode_length.clone(),
             "disc_sample": sample,
-            # only a learned retriever bootstraps from it (one more feature pass per step)
+            # only a learned retriever bootstraps from it (a query pass per step)
             "terminal_retriever_obs": self.retriever_obs() if self.config.learn_retriever else None,
             "log": self._term_means(faulted),
         }  # fmt: skip
@@ -303,7 +329,8 @@ class RaconEnv:
     def _term_means(self, faulted: torch.Tensor) -> dict[str, torch.Tensor]:
         """Mean of every reward term over the environments that did not fault (device scalars)."""
         count = (~faulted).sum().clamp_min(1)
-        return {k: torch.where(faulted, 0.0, v).sum() / count for k, v in self.rewards.terms.items()}
+        means = torch.where(faulted, 0.0, torch.stack(tuple(self.rewards.terms.values()))).sum(1) / count
+        return dict(zip(self.rewards.terms, means.unbind()))
 
     def _snapshot(self) -> dict[str, torch.Tensor]:
         """Copies of the state before resets: ``root_pos`` (N, 3) [m], ``root_rot`` (N, 4) xyzw,
