@@ -54,13 +54,13 @@ def _step(env, actions: torch.Tensor, t: int) -> None:
     env.step(actions)
 
 
-def bench_env(num_envs: int, device: str, steps: int, databases: list[str]) -> dict:
+def bench_env(num_envs: int, device: str, steps: int, databases: list[str], capture_step: bool = False) -> dict:
     from racon_warp.learning.configs import get_config
     from racon_warp.motion.registry import resolve_databases
     from racon_warp.sim.env import RaconEnv
 
     t0 = time.perf_counter()
-    env = RaconEnv(get_config("racon"), resolve_databases(databases), num_envs, device=device, seed=0)
+    env = RaconEnv(get_config("racon"), resolve_databases(databases), num_envs, device=device, seed=0, capture_step=capture_step)
     build_s = time.perf_counter() - t0
     dev = torch.device(env.torch_device)
     actions = 0.3 * torch.randn(num_envs, env.num_actions, device=dev)
@@ -83,7 +83,7 @@ def bench_env(num_envs: int, device: str, steps: int, databases: list[str]) -> d
     return {
         "num_envs": num_envs, "device": str(dev), "device_name": env.world.device.name, "steps": steps,
         "env_steps_per_s": steps * num_envs / env_s, "world_steps_per_s": steps * num_envs / world_s,
-        "env_over_world": world_s / env_s, "build_s": build_s, **launches,
+        "env_over_world": world_s / env_s, "build_s": build_s, "capture_step": env.capture_step, **launches,
     }  # fmt: skip
 
 
@@ -93,18 +93,23 @@ def main() -> None:
     p.add_argument("--num-envs", type=int, nargs="+", default=[16], help="environment counts to measure")
     p.add_argument("--steps", type=int, default=140, help="timed control steps per count (a multiple of 14 keeps decisions even)")
     p.add_argument("--databases", nargs="+", default=["locomotion", "cartwheel"], help="training databases (names or .npz)")
+    p.add_argument("--capture-step", action="store_true", help="also measure the whole step captured as one CUDA graph (CUDA only)")
     args = p.parse_args()
     from racon_warp.warp_setup import init_warp
 
     init_warp()
     rows = []
     for n in args.num_envs:
-        row = bench_env(n, args.device, args.steps, args.databases)
-        rows.append(row)
-        print(json.dumps(row), flush=True)
-    print(f"{'N':>7} {'env steps/s':>12} {'world steps/s':>14} {'env/world':>9} {'warp launches':>13} {'torch ops':>9}  ({rows[0]['device_name']})")
+        for capture in (False, True) if args.capture_step else (False,):
+            row = bench_env(n, args.device, args.steps, args.databases, capture)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    print(f"{'N':>7} {'graph':>5} {'env steps/s':>12} {'world steps/s':>14} {'env/world':>9} {'warp launches':>13} {'torch ops':>9}  ({rows[0]['device_name']})")
     for r in rows:
-        print(f"{r['num_envs']:>7} {r['env_steps_per_s']:>12,.0f} {r['world_steps_per_s']:>14,.0f} {r['env_over_world']:>9.2f} {r['warp_launches_per_step']:>13.1f} {r['torch_ops_per_step']:>9.1f}")
+        print(
+            f"{r['num_envs']:>7} {'yes' if r['capture_step'] else 'no':>5} {r['env_steps_per_s']:>12,.0f} {r['world_steps_per_s']:>14,.0f} "
+            f"{r['env_over_world']:>9.2f} {r['warp_launches_per_step']:>13.1f} {r['torch_ops_per_step']:>9.1f}"
+        )
 
 
 if __name__ == "__main__":

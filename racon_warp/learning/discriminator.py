@@ -142,7 +142,7 @@ class DemoSampler:
     def frame_indices(self, n: int) -> torch.Tensor:
         t, g = self.table, self.generator
         db = torch.multinomial(self.database_probs, n, replacement=True, generator=g)
-        clip = t.db_clip_offset[db] + t.random_clips(db, g)
+        clip = t.db_clip_offset[db] + t.random_clips(db, torch.rand(db.shape, device=db.device, generator=g))
         offsets = torch.randint(0, self.max_offset + 1, (n,), device=self.device, generator=g)
         return t.clip_start[clip] + offsets
 

@@ -59,8 +59,8 @@ class FrameTable:
         """Every field at global frame indices (B,)."""
         return {k: v[frame] for k, v in self.frames.items()}
 
-    def random_clips(self, database: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """(B,) clip index within its database, uniform, for database indices ``database`` (B,)."""
+    def random_clips(self, database: torch.Tensor, uniform: torch.Tensor) -> torch.Tensor:
+        """(B,) clip index within its database, uniform, for database indices ``database`` (B,)
+        from draws ``uniform`` (B,) in [0, 1)."""
         count = self.db_clip_count[database]
-        u = torch.rand(database.shape, device=count.device, generator=generator)
-        return (u * count).long().clamp_max(count - 1)
+        return (uniform * count).long().clamp_max(count - 1)

@@ -96,35 +96,43 @@ class Commands:
         """True after :meth:`hold`: commands change only when set again."""
         self.generator = torch.Generator(device=device).manual_seed(seed)
 
-    def resample(self, mask: torch.Tensor, database: torch.Tensor | None = None, heading: torch.Tensor | None = None) -> None:
+    NUM_UNIFORMS = 8
+    """Uniform draws one command takes (see :meth:`resample`)."""
+
+    def resample(
+        self, mask: torch.Tensor, database: torch.Tensor | None = None, heading: torch.Tensor | None = None, uniform: torch.Tensor | None = None,
+    ) -> None:  # fmt: skip
         """Draw new commands where ``mask`` (N,) bool is set; ``database`` (N,) is each
-        environment's database index into the clip table and ``heading`` (N,) [rad] its yaw."""
+        environment's database index into the clip table and ``heading`` (N,) [rad] its yaw.
+        ``uniform`` (N, :attr:`NUM_UNIFORMS`) in [0, 1) supplies the randomness (None: drawn from
+        :attr:`generator`), so that a caller can draw it outside a captured CUDA graph. State is
+        updated in place (a captured graph keeps reading the same tensors)."""
         if self.held:
             return
-        c, g, dev = self.config, self.generator, self.speed.device
+        c, dev = self.config, self.speed.device
         n = self.speed.shape[0]
-        rand = lambda: torch.rand(n, generator=g, device=dev)  # noqa: E731
+        u = torch.rand((n, self.NUM_UNIFORMS), generator=self.generator, device=dev) if uniform is None else uniform
         lo, hi = c.speed_range
-        speed = lo + (hi - lo) * rand()
-        angle = rand() * (2 * math.pi)
+        speed = lo + (hi - lo) * u[:, 0]
+        angle = u[:, 1] * (2 * math.pi)
         if self.table is not None and database is not None and heading is not None:
             t = self.table
             db = database.long()
-            clip = t.db_clip_offset[db] + (rand() * t.db_clip_count[db]).long().clamp_max(t.db_clip_count[db] - 1)
-            clip_speed = t.speed[clip] * (1 + c.speed_jitter * (2 * rand() - 1))
-            jitter = math.radians(c.direction_jitter_deg) * (2 * rand() - 1)
-            turn = math.radians(c.max_turn_deg) * (2 * rand() - 1)
-            kind = rand()
+            clip = t.db_clip_offset[db] + (u[:, 2] * t.db_clip_count[db]).long().clamp_max(t.db_clip_count[db] - 1)
+            clip_speed = t.speed[clip] * (1 + c.speed_jitter * (2 * u[:, 3] - 1))
+            jitter = math.radians(c.direction_jitter_deg) * (2 * u[:, 4] - 1)
+            turn = math.radians(c.max_turn_deg) * (2 * u[:, 5] - 1)
+            kind = u[:, 6]
             in_range = kind >= c.out_of_range_share
             turning = in_range & (kind < c.out_of_range_share + c.turn_share)
             speed = torch.where(in_range, clip_speed, speed)
             angle = torch.where(in_range, heading + torch.where(turning, turn, t.angle[clip] + jitter), angle)
         a, b = c.hold_decisions
-        count = torch.randint(a, b + 1, (n,), generator=g, device=dev)
-        self.direction = torch.where(mask[:, None], torch.stack([torch.cos(angle), torch.sin(angle)], 1), self.direction)
-        self.speed = torch.where(mask, speed, self.speed)
-        self.countdown = torch.where(mask, count, self.countdown)
-        self.steps_since_change = torch.where(mask, torch.zeros_like(self.steps_since_change), self.steps_since_change)
+        count = (a + (u[:, 7] * (b - a + 1)).long()).clamp_max(b)
+        self.direction.copy_(torch.where(mask[:, None], torch.stack([torch.cos(angle), torch.sin(angle)], 1), self.direction))
+        self.speed.copy_(torch.where(mask, speed, self.speed))
+        self.countdown.copy_(torch.where(mask, count, self.countdown))
+        self.steps_since_change.masked_fill_(mask, 0)
 
     def on_decision(self, database: torch.Tensor | None = None, heading: torch.Tensor | None = None) -> None:
         """Called at every retriever decision, before the retriever observes: counts down and
@@ -147,17 +155,17 @@ class Commands:
         s = speed.to(self.speed)
         changed = (d - self.direction).abs().amax(dim=1).gt(1e-6) | (s - self.speed).abs().gt(1e-6)
         self.held = True
-        self.direction, self.speed = d, s
-        self.steps_since_change = torch.where(changed, torch.zeros_like(self.steps_since_change), self.steps_since_change)
+        self.direction.copy_(d)
+        self.speed.copy_(s)
+        self.steps_since_change.masked_fill_(changed, 0)
 
     def state_dict(self) -> dict:
         return {"direction": self.direction.clone(), "speed": self.speed.clone(), "countdown": self.countdown.clone(),
                 "steps_since_change": self.steps_since_change.clone(), "held": self.held}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
-        dev = self.speed.device
-        self.direction, self.speed = state["direction"].to(dev), state["speed"].to(dev)
-        self.countdown, self.steps_since_change = state["countdown"].to(dev), state["steps_since_change"].to(dev)
+        for name in ("direction", "speed", "countdown", "steps_since_change"):
+            getattr(self, name).copy_(state[name])
         self.held = bool(state["held"])
 
     def seconds_since_change(self) -> torch.Tensor:

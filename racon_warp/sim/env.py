@@ -30,6 +30,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import logging
+
 import numpy as np
 import torch
 import warp as wp
@@ -47,10 +49,14 @@ from .world import CharacterWorld, WorldConfig
 if TYPE_CHECKING:  # the environment reads the training configuration; learning imports sim, not back
     from ..learning.configs import TrainConfig
 
+log = logging.getLogger(__name__)
+
 LOG_WEIGHT_BOUND = 6.0
 """Retriever actions are log-weights, clamped to +-this before exp (weights in [e^-6, e^6])."""
 SEED_OFFSET_COMMANDS = 1
 """Seed offsets of the environment's independent random streams."""
+RESET_UNIFORMS = 2 + Commands.NUM_UNIFORMS
+"""Uniform draws per environment and reset: database, clip, then the new command's."""
 
 
 class RaconEnv:
@@ -63,7 +69,7 @@ class RaconEnv:
 
     def __init__(
         self, config: TrainConfig, databases: dict[str, MotionDatabase], num_envs: int, device: str = "cpu", seed: int = 0,
-        key_stats: tuple[np.ndarray, np.ndarray] | None = None,
+        key_stats: tuple[np.ndarray, np.ndarray] | None = None, capture_step: bool = False,
     ):  # fmt: skip
         self.config = config
         self.num_envs = num_envs
@@ -80,10 +86,10 @@ class RaconEnv:
         if config.steps_per_iteration % self.interval:
             raise ValueError(f"steps_per_iteration ({config.steps_per_iteration}) must be a multiple of the retrieval interval {self.interval}")
         self.max_episode_length = int(round(config.episode_s * CONTROL_HZ))
-        # two buffers for the character's state features, so that s_t stays valid while s_t+1 is
-        # computed; the reference has its own
-        self._state_buffers = (StateFeatures(num_envs, self.device), StateFeatures(num_envs, self.device))
-        self._state_buffer = 0
+        # s_t (the observed state) and s_t+1 (after the physics, before resets) in buffers of
+        # their own, so that both are valid for the discriminator sample; the reference has a third
+        self.features_now = StateFeatures(num_envs, self.device)
+        self.features_next = StateFeatures(num_envs, self.device)
         self.features_ref = StateFeatures(num_envs, self.device)
         self._state_features: torch.Tensor | None = None
         self._query: torch.Tensor | None = None
@@ -92,6 +98,15 @@ class RaconEnv:
         weights = torch.ones(len(databases)) if config.database_weights is None else torch.tensor(config.database_weights, dtype=torch.float32)
         self.database_probs = (weights / weights.sum()).to(dev)
         """(num_train_databases,) probability of each training database at reset (and in the demonstrations)."""
+        self._database_cdf = torch.cumsum(self.database_probs, 0)
+        self._reset_uniform = torch.zeros(num_envs, RESET_UNIFORMS, device=dev)
+        """The draws of one step's resets (database, clip, command), made before the step so that
+        a captured step graph reads them like any input."""
+        self.capture_step = bool(capture_step) and self.device.is_cuda
+        """Capture the whole control step (physics, rewards, resets, observation) as one CUDA graph
+        (CUDA only). Off by default until its CUDA equality test (tests/test_step_graph.py) has run
+        on a card; the physics substeps are a graph either way."""
+        self._graph: _StepGraph | None = None
         self.commands = Commands(num_envs, config.commands, dev, seed=seed + SEED_OFFSET_COMMANDS)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
         self.key_ids = torch.as_tensor(self.world.skeleton.key_body_ids, dtype=torch.long, device=dev)
@@ -115,7 +130,7 @@ class RaconEnv:
         everyone = torch.ones(num_envs, dtype=torch.bool, device=dev)
         self.reset(everyone)
         if config.randomize_episode_start:
-            self.episode_length = torch.randint(0, self.max_episode_length, (num_envs,), device=dev, generator=self.generator)
+            self.episode_length.copy_(torch.randint(0, self.max_episode_length, (num_envs,), device=dev, generator=self.generator))
 
     @property
     def table(self):
@@ -128,16 +143,18 @@ class RaconEnv:
         return self.retrieval.database_names
 
     # -- resets ---------------------------------------------------------------------------
-    def reset(self, mask: torch.Tensor) -> None:
+    def reset(self, mask: torch.Tensor, uniform: torch.Tensor | None = None) -> None:
         """Reference-state initialisation of the masked environments from a random clip of their
         database (random by ``database_probs``, or the assigned one), placed at their current
-        horizontal position, with a new command."""
-        n, g, t = self.num_envs, self.generator, self.retrieval.table
+        horizontal position, with a new command. ``uniform`` (N, RESET_UNIFORMS) in [0, 1) are the
+        draws (None: drawn from :attr:`generator`). Every state tensor is updated in place."""
+        n, t = self.num_envs, self.retrieval.table
+        u = torch.rand((n, RESET_UNIFORMS), generator=self.generator, device=self.torch_device) if uniform is None else uniform
         if self.assigned_databases is None:
-            db = torch.multinomial(self.database_probs, n, replacement=True, generator=g)
+            db = torch.searchsorted(self._database_cdf, u[:, 0].contiguous(), right=True).clamp_max(len(self._database_cdf) - 1)
         else:
             db = self.assigned_databases
-        clip = t.random_clips(db, g)
+        clip = t.random_clips(db, u[:, 1])
         f = t.at(t.clip_start[t.db_clip_offset[db] + clip])
         # keep each character where it is on the ground plane; take the clip's height and heading
         root_pos = f["root_pos"].clone()
@@ -146,9 +163,9 @@ class RaconEnv:
         self.world.reset_where(mask, root_pos, f["root_rot"], f["dofs"], f["root_lin_vel"], f["root_ang_vel"], f["dof_vel"])
         self.retrieval.start_clips(mask.to(torch.int32), db, clip, root_pos, f["root_rot"])
         self._apply_contact_rules(self.retrieval.database)
-        self.episode_length = torch.where(mask, torch.zeros_like(self.episode_length), self.episode_length)
+        self.episode_length.masked_fill_(mask, 0)
         self._refresh_command_table()
-        self.commands.resample(mask, self.retrieval.database, quat_torch.yaw(f["root_rot"]))
+        self.commands.resample(mask, self.retrieval.database, quat_torch.yaw(f["root_rot"]), u[:, 2:])
         self._state_changed()
 
     def _state_changed(self) -> None:
@@ -161,8 +178,7 @@ class RaconEnv:
         computed once per state and shared by the observations, the discriminator sample and the
         fault check. The tensor is a buffer that the next state's features do not overwrite."""
         if self._state_features is None:
-            self._state_buffer ^= 1
-            self._state_features = self._state_buffers[self._state_buffer].from_world(self.world)
+            self._state_features = self.features_now.from_world(self.world)
         return self._state_features
 
     def _refresh_command_table(self) -> None:
@@ -200,7 +216,7 @@ class RaconEnv:
         self.world.load_state_dict(state["world"])
         self.retrieval.load_state_dict(state["retrieval"])
         self.commands.load_state_dict(state["commands"])
-        self.episode_length = state["episode_length"].to(self.torch_device)
+        self.episode_length.copy_(state["episode_length"])
         self.last_weights = state["last_weights"].to(self.torch_device)
         self._state_changed()
 
@@ -287,6 +303,25 @@ class RaconEnv:
         learned retriever) and per-term
         ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`).
         ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too."""
+        self._reset_uniform.uniform_(generator=self.generator)
+        if not self.capture_step or self.record:
+            return self._step(actions, invalid)
+        graph = self._graph
+        if graph is None or not graph.valid_for(self):
+            # one eager step on a new configuration first: kernels load, buffers settle
+            self._graph = _StepGraph(self)
+            return self._step(actions, invalid)
+        if graph.graph is None:
+            try:
+                graph.capture(self)
+            except RuntimeError as e:  # an operation that cannot be captured: stay eager, say so once
+                log.warning("the control step could not be captured as a CUDA graph (%s); stepping eagerly", e)
+                self.capture_step, self._graph = False, None
+                return self._step(actions, invalid)
+        return graph.replay(self, actions, invalid)
+
+    def _step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, torch.Tensor, dict]:
+        """The control step (eager, or recorded once into the step graph)."""
         w, r = self.world, self.retrieval
         s_t = self.state_features() if self.disc_history else None
         s_ref2 = self.features_ref.from_reference(r, 2) if self.disc_history == 3 else None
@@ -299,7 +334,7 @@ class RaconEnv:
         rw.goal(r.ref_root_lin_vel[1], cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g_retr")
         if self.config.use_retrieval:
             rw.reference(w.root_pos, w.root_rot, w.root_ang_vel, w.body_pos, w.dof_pos, r.ref_root_pos[1], r.ref_root_rot[1], r.ref_root_ang_vel[1], r.ref_body_pos[1], r.ref_dofs[1])
-        s_next = self.state_features()
+        s_next = self._state_features = self.features_next.from_world(w)
         sample = None
         if self.disc_history:
             sample = torch.cat([s_t, s_next] + ([s_ref2] if self.disc_history == 3 else []), dim=1)
@@ -322,7 +357,7 @@ class RaconEnv:
         if self.record:
             extras.update(self._snapshot())
         r.step(refresh=False)  # the reset below refreshes the reference views once for everyone
-        self.reset(dones)
+        self.reset(dones, self._reset_uniform)
         extras["dones"] = dones
         return self.controller_obs(), dones, extras
 
@@ -345,3 +380,69 @@ class RaconEnv:
             "ref_root_lin_vel": r.ref_root_lin_vel[1].clone(), "ref_body_pos": r.ref_body_pos[1].clone(),
             "ref_body_rot": r.ref_body_rot[1].clone(), "clip": r.clip.clone().long(), "database": r.database.clone().long(),
         }  # fmt: skip
+
+
+class _StepGraph:
+    """The environment's control step (:meth:`RaconEnv._step`) captured as one CUDA graph: torch
+    and Warp work recorded on one stream, replayed with the step's inputs copied into static
+    buffers. The step draws nothing at random inside (the resets' draws are an input) and
+    updates every state tensor in place, so a replay does what the eager step does.
+
+    A capture bakes in the tensors and host decisions of its moment; :meth:`valid_for` checks
+    that they still hold (the same state tensors, motion table, command mode and database
+    assignment), else the environment warms up and captures again.
+    """
+
+    def __init__(self, env: RaconEnv):
+        self.key = self.key_of(env)
+        self.graph: torch.cuda.CUDAGraph | None = None
+
+    @staticmethod
+    def key_of(env: RaconEnv) -> tuple:
+        c = env.commands
+        state = (env.episode_length, env._reset_uniform, c.direction, c.speed, c.countdown, c.steps_since_change)
+        assigned = None if env.assigned_databases is None else env.assigned_databases.data_ptr()
+        return (c.held, id(c.table), id(env.retrieval.table), assigned, *(t.data_ptr() for t in state))
+
+    def valid_for(self, env: RaconEnv) -> bool:
+        return self.key == self.key_of(env)
+
+    def capture(self, env: RaconEnv) -> None:
+        dev = torch.device(env.torch_device)
+        self.actions = torch.zeros(env.num_envs, env.num_actions, device=dev)
+        self.invalid = torch.zeros(env.num_envs, dtype=torch.bool, device=dev)
+        env.state_features()  # s_t is read from features_now inside the graph
+        graph = torch.cuda.CUDAGraph()
+        stream = torch.cuda.Stream(device=dev)
+        stream.wait_stream(torch.cuda.current_stream(dev))
+        with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+            warp_stream = wp.stream_from_torch(stream)
+            with wp.ScopedStream(warp_stream, sync_enter=False, sync_exit=False):
+                wp.capture_begin(stream=warp_stream, external=True)
+                try:
+                    self.outputs = env._step(self.actions, self.invalid)
+                finally:
+                    wp.capture_end(stream=warp_stream)
+        torch.cuda.current_stream(dev).wait_stream(stream)
+        self.graph = graph
+
+    def replay(self, env: RaconEnv, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, torch.Tensor, dict]:
+        env.state_features()  # the graph reads s_t from features_now
+        self.actions.copy_(actions)
+        if invalid is None:
+            self.invalid.zero_()
+        else:
+            self.invalid.copy_(invalid)
+        self.graph.replay()
+        # the host side of the step's end, as after the eager step: the observation computed s
+        env._state_features, env._query = env.features_now.features, None
+        obs, dones, extras = self.outputs
+        return obs.clone(), dones.clone(), _cloned(extras)
+
+
+def _cloned(x):
+    """Copies of the tensors in a (nested) dict of step outputs, so that the next replay cannot
+    overwrite what a caller keeps."""
+    if isinstance(x, dict):
+        return {k: _cloned(v) for k, v in x.items()}
+    return x if x is None else x.clone()

@@ -290,8 +290,10 @@ class CharacterWorld:
         )
 
     def step(self) -> None:
-        """Advance one control period with the PD targets in :attr:`targets`."""
-        if self.graph is not None:
+        """Advance one control period with the PD targets in :attr:`targets`. Inside a caller's
+        graph capture (the environment's whole-step graph) the substeps are captured there,
+        since a graph cannot be launched into a capturing stream."""
+        if self.graph is not None and not wp.get_stream(self.device).is_capturing:
             wp.capture_launch(self.graph)
         else:
             self._simulate()

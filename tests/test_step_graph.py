@@ -1,0 +1,76 @@
+"""The environment's whole control step as one CUDA graph.
+
+A captured graph keeps reading and writing the tensors it saw at capture, so the step must update
+every state tensor in place and draw nothing at random inside (the resets' draws are an input).
+The CPU test guards those preconditions; the CUDA test compares a graph-stepped environment with
+an eager twin, step by step.
+"""
+
+import torch
+
+from racon_warp.learning.configs import get_config
+from racon_warp.motion.registry import resolve_databases
+from racon_warp.sim.env import RaconEnv
+
+from .conftest import CUDA
+
+
+def _state_tensors(env: RaconEnv) -> dict[str, torch.Tensor]:
+    c = env.commands
+    return {
+        "episode_length": env.episode_length, "reset_uniform": env._reset_uniform, "direction": c.direction, "speed": c.speed,
+        "countdown": c.countdown, "steps_since_change": c.steps_since_change,
+    }  # fmt: skip
+
+
+def _drive(env: RaconEnv, steps: int, seed: int) -> list[tuple]:
+    """Step with seeded random actions and retrieval decisions; what each step returned."""
+    g = torch.Generator(device=env.torch_device).manual_seed(seed)
+    out = []
+    for t in range(steps):
+        if t % env.interval == 0:
+            env.advance_commands()
+            env.retriever_obs()
+            env.decide(torch.randn(env.num_envs, env.num_retriever_actions, generator=g, device=env.torch_device))
+        env.controller_obs()
+        actions = 0.3 * torch.randn(env.num_envs, env.num_actions, generator=g, device=env.torch_device)
+        obs, dones, extras = env.step(actions)
+        out.append((obs["policy"], dones, extras["disc_sample"], env.rewards.controller().clone(), env.retrieval.clip.clone()))
+    return out
+
+
+def test_step_updates_state_in_place_and_draws_outside():
+    env = RaconEnv(get_config("racon"), resolve_databases(["locomotion", "cartwheel"]), 8, seed=0)
+    before = {k: v.data_ptr() for k, v in _state_tensors(env).items()}
+    _drive(env, 2 * env.interval, seed=1)
+    env.load_state_dict(env.state_dict())
+    after = {k: v.data_ptr() for k, v in _state_tensors(env).items()}
+    assert after == before, "a state tensor was replaced instead of updated in place"
+    # the resets of a step take their draws from the step's uniform buffer: the same draws give
+    # the same resets
+    state, u = env.state_dict(), env._reset_uniform.clone()
+    everyone = torch.ones(env.num_envs, dtype=torch.bool)
+    env.reset(everyone, u)
+    first = (env.retrieval.clip.clone(), env.commands.speed.clone())
+    env.load_state_dict(state)
+    env.reset(everyone, u)
+    assert torch.equal(first[0], env.retrieval.clip) and torch.equal(first[1], env.commands.speed)
+
+
+@CUDA
+def test_graph_step_equals_eager_step_on_cuda():
+    dbs = resolve_databases(["locomotion", "cartwheel"])
+    cfg = get_config("racon")
+    graphed = RaconEnv(cfg, dbs, 64, "cuda:0", seed=3, capture_step=True)
+    eager = RaconEnv(cfg, dbs, 64, "cuda:0", seed=3, capture_step=False)
+    steps = 3 * graphed.interval
+    a, b = _drive(graphed, steps, seed=4), _drive(eager, steps, seed=4)
+    assert graphed._graph is not None and graphed._graph.graph is not None, "the step was not captured"
+    assert int(torch.stack([x[1] for x in b]).sum()) > 0, "no reset happened: the test would not cover the reset path"
+    for t, (x, y) in enumerate(zip(a, b)):
+        for name, u, v in zip(("obs", "dones", "disc_sample", "reward", "clip"), x, y):
+            assert torch.allclose(u.float(), v.float(), atol=1e-5, rtol=1e-5), f"step {t}: {name} differs"
+    # a changed command mode invalidates the capture: the graph is captured again
+    graphed.set_commands(torch.tensor([[0.0, 1.0]], device="cuda:0").expand(64, 2), torch.full((64,), 1.0, device="cuda:0"))
+    _drive(graphed, 2, seed=5)
+    assert graphed._graph.graph is not None and graphed._graph.valid_for(graphed)
