@@ -17,6 +17,8 @@ from .console import (
     CompileNotice,
     Formatter,
     LazyBar,
+    add_command,
+    add_group,
     non_negative_int,
     positive_int,
     start_warp,
@@ -91,15 +93,12 @@ def cmd_bench_knn(args) -> int:
 def add_bench_parser(sub, formatter) -> None:
     from .sim import SOLVERS
 
-    bench = sub.add_parser("bench", help="measure throughput", formatter_class=formatter)
-    bench_sub = bench.add_subparsers(dest="bench", metavar="WHAT", required=True)
-    sim = bench_sub.add_parser(
-        "sim",
-        help="step N simulated characters with random PD targets",
+    bench_sub = add_group(sub, "bench", formatter, help="measure throughput", dest="bench", metavar="WHAT")
+    sim = add_command(
+        bench_sub, "sim", cmd_bench_sim, formatter, help="step N simulated characters with random PD targets",
         description="Build N worlds, step F control frames (30 Hz) with random PD targets and report "
         "env-steps/s (frames x N / s), build time and first-step (compile) time.",
-        formatter_class=formatter,
-    )
+    )  # fmt: skip
     sim.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
     sim.add_argument("--num-envs", type=positive_int, default=16, help="number of characters N")
     sim.add_argument("--frames", type=positive_int, default=60, help="control frames F to time")
@@ -107,21 +106,17 @@ def add_bench_parser(sub, formatter) -> None:
     sim.add_argument("--solver", choices=SOLVERS, default="mujoco-warp", help="Newton solver")
     sim.add_argument("--seed", type=int, default=0, help="seed of the random targets")
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    sim.set_defaults(func=cmd_bench_sim)
 
-    knn = bench_sub.add_parser(
-        "knn",
-        help="nearest-clip retrieval: our kernel against torch and numpy",
+    knn = add_command(
+        bench_sub, "knn", cmd_bench_knn, formatter, help="nearest-clip retrieval: our kernel against torch and numpy",
         description="Exact nearest-neighbour search of N weighted queries over M keys of D features, on random data.",
-        formatter_class=formatter,
-    )
+    )  # fmt: skip
     knn.add_argument("--device", default="cpu", help="Warp device")
     knn.add_argument("--num-queries", type=positive_int, default=4096, help="queries N (one per environment)")
     knn.add_argument("--num-keys", type=positive_int, default=50_000, help="database keys M")
     knn.add_argument("--dim", type=positive_int, default=32, help="features D")
     knn.add_argument("--seed", type=int, default=0, help="seed of the random keys and queries")
     knn.add_argument("--json", action="store_true", help="print one JSON object")
-    knn.set_defaults(func=cmd_bench_knn)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -25,6 +25,21 @@ class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionH
         return super()._get_help_string(action)
 
 
+def add_command(sub, name: str, func, formatter, help: str, description: str | None = None) -> argparse.ArgumentParser:
+    """Register subcommand ``name`` on ``sub`` (an ``add_subparsers`` result), run as
+    ``func(args) -> int`` (the exit status); returns its parser for the arguments."""
+    parser = sub.add_parser(name, help=help, description=description, formatter_class=formatter)
+    parser.set_defaults(func=func)
+    return parser
+
+
+def add_group(sub, name: str, formatter, help: str, dest: str, metavar: str):
+    """Register ``name`` on ``sub`` as a group of subcommands (``racon bench sim``); returns the
+    group's ``add_subparsers``, which requires one of them (``dest`` holds which, ``metavar``
+    names it in ``--help``)."""
+    return sub.add_parser(name, help=help, formatter_class=formatter).add_subparsers(dest=dest, metavar=metavar, required=True)
+
+
 def _whole_number(text: str, minimum: int) -> int:
     try:
         value = int(text)

@@ -3,12 +3,16 @@ import math
 import pytest
 import torch
 
-from racon_warp.sim.commands import ClipCommandTable, CommandConfig, Commands
+from racon_warp.retrieval.table import FrameTable
+from racon_warp.sim.commands import CommandConfig, Commands
 
 
 def table(speeds, angles, counts):
-    return ClipCommandTable(
-        speed=torch.tensor(speeds), angle=torch.tensor(angles),
+    """A motion table that holds only clips moving at ``speeds`` [m/s] towards ``angles`` [rad]
+    (heading frame), ``counts`` clips per database."""
+    speed, angle = torch.tensor(speeds), torch.tensor(angles)
+    return FrameTable(
+        frames={}, clip_start=torch.zeros(len(speeds), dtype=torch.long), clip_velocity=torch.stack([speed * torch.cos(angle), speed * torch.sin(angle)], 1),
         db_clip_offset=torch.tensor([sum(counts[:i]) for i in range(len(counts))]), db_clip_count=torch.tensor(counts),
     )  # fmt: skip
 
@@ -84,3 +88,31 @@ def test_bad_config():
         CommandConfig(hold_decisions=(0, 2))
     with pytest.raises(ValueError, match="sum <= 1"):
         CommandConfig(out_of_range_share=0.6, turn_share=0.6)
+
+
+def test_commands_imitate_the_clips_of_a_built_motion_table():
+    """Without jitter, every in-range command drawn through a motion table built from a real
+    database moves at the speed of one of its clips (the keys' mean-velocity columns), and two
+    commanders with one seed draw the same commands."""
+    import numpy as np
+
+    from racon_warp.motion import load_motion
+    from racon_warp.motion.database import MotionDatabase
+    from racon_warp.motion.features import FEATURE_NAMES
+
+    from .conftest import motion_file
+
+    db = MotionDatabase.build("walk", [load_motion(motion_file("deepmimic/long/humanoid3d_long_walk1.txt")).resampled(30).ground_aligned()])
+    t = FrameTable.build([db], "cpu")
+    cfg = CommandConfig(out_of_range_share=0.0, turn_share=0.0, speed_jitter=0.0, direction_jitter_deg=0.0)
+    n = 256
+    drawn = []
+    for _ in range(2):
+        c = Commands(n, cfg, "cpu", seed=5, table=t)
+        c.resample(torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.long), torch.zeros(n))
+        drawn.append((c.speed, c.direction))
+    torch.testing.assert_close(drawn[0], drawn[1], rtol=0, atol=0)
+    i = FEATURE_NAMES.index("mean_vel_x")
+    clip_speeds = np.hypot(db.keys[:, i], db.keys[:, i + 1])
+    assert np.abs(drawn[0][0].numpy()[:, None] - clip_speeds[None, :]).min(axis=1).max() < 1e-6
+    assert len(np.unique(drawn[0][0].numpy())) > 10  # many clips, not one

@@ -128,7 +128,7 @@ def test_trajectory_rejects_wrong_shapes():
     traj = make_trajectory(angle, speed, at_command(angle, speed))
     with pytest.raises(ValueError, match=r"Trajectory.root_lin_vel must have shape \(100, 3, 3\)"):
         Trajectory(**{**traj.__dict__, "root_lin_vel": traj.root_lin_vel[:, :, :2]})
-    with pytest.raises(TypeError, match="must be bool tensors"):
+    with pytest.raises(TypeError, match="Trajectory.dones must be bool, got torch.float32"):
         Trajectory(**{**traj.__dict__, "dones": traj.dones.float()})
 
 
@@ -142,3 +142,60 @@ def test_settled_mve_leaves_out_the_response_to_a_command_change():
     m = trajectory_metrics(traj, settle_steps=30)
     assert float(m["mve"]) == pytest.approx(10 / 100 * math.sqrt(2) * 1.0, rel=1e-5)  # 10 of 100 steps at sqrt(2) x speed
     assert float(m["mve_settled"]) == pytest.approx(0.0, abs=1e-6)
+
+
+# -- the recorder -------------------------------------------------------------------------------
+def fake_extras(step, n, num_bodies=15):
+    """What ``HierarchicalRunner.play_step`` returns, with values that say their step, env and body."""
+    body = torch.arange(num_bodies, dtype=torch.float32)[None, :, None].expand(n, num_bodies, 3)
+    env = torch.arange(n, dtype=torch.float32)[:, None, None]
+    body_pos = 1000.0 * step + 10.0 * env + body
+    return {
+        "root_pos": body_pos[:, 0].clone(), "root_rot": torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(n, 4).clone(),
+        "root_lin_vel": torch.full((n, 3), float(step)), "body_pos": body_pos.clone(), "dones": torch.arange(n) == step % n,
+        "terminated": torch.zeros(n, dtype=torch.bool), "ref_root_lin_vel": torch.zeros(n, 3), "database": torch.full((n,), step % 2),
+        "clip": torch.full((n,), step), "retrieved": torch.full((n,), step % 14 == 0),
+        "body_rot": torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(n, num_bodies, 4).clone(), "ref_body_pos": body_pos + 1.0,
+        "ref_body_rot": torch.tensor([0.0, 0.0, 0.0, 1.0]).expand(n, num_bodies, 4).clone(),
+    }  # fmt: skip
+
+
+def test_recorder_keeps_every_step_past_its_capacity():
+    """A recording longer than the buffers (as the viewer's) keeps every step in order; key
+    bodies are the skeleton's key bodies of body_pos; commands come with each step."""
+    from racon_warp.character import load_skeleton
+    from racon_warp.evaluation import EVAL_FIELDS, TrajectoryRecorder
+
+    n, steps = 3, 11
+    rec = TrajectoryRecorder(n, "cpu", EVAL_FIELDS, capacity=4)
+    for k in range(steps):
+        rec.record(fake_extras(k, n), torch.tensor([[1.0, 0.0]]).expand(n, 2), torch.full((n,), 0.1 * k))
+    traj = rec.trajectory()
+    assert traj.num_steps == steps and traj.num_envs == n and traj.body_pos is None
+    np.testing.assert_allclose(traj.root_lin_vel[:, 0, 0].numpy(), np.arange(steps))
+    np.testing.assert_allclose(traj.command_speed[:, 2].numpy(), 0.1 * np.arange(steps), rtol=1e-6)
+    key = load_skeleton().key_body_ids
+    np.testing.assert_array_equal(traj.key_body_pos[7, 2, :, 0].numpy(), 7000.0 + 20.0 + np.asarray(key))
+    assert traj.dones.dtype == torch.bool and traj.database.tolist()[:3] == [[0] * n, [1] * n, [0] * n]
+    # a horizon longer than the recording (the evaluation's early stop): zero rows after it
+    padded = rec.trajectory(num_steps=20)
+    assert padded.num_steps == 20 and not padded.dones[steps:].any() and torch.equal(padded.root_pos[:steps], traj.root_pos)
+
+
+def test_recorded_fields_are_checked():
+    from racon_warp.evaluation import EXPORT_FIELDS, TrajectoryRecorder
+
+    with pytest.raises(ValueError, match=r"not recorded per step: \['fps'\]"):
+        TrajectoryRecorder(2, "cpu", ("dones", "fps"))
+    rec = TrajectoryRecorder(2, "cpu", ("dones",))
+    with pytest.raises(ValueError, match="nothing recorded yet"):
+        rec.trajectory()
+    rec.record(fake_extras(0, 2), torch.tensor([[0.0, 1.0]]).expand(2, 2), torch.ones(2))
+    with pytest.raises(ValueError, match="Trajectory.body_pos was not recorded"):
+        rec.trajectory().require(*EXPORT_FIELDS)
+    full = TrajectoryRecorder(2, "cpu", EXPORT_FIELDS)
+    full.record(fake_extras(0, 2), torch.tensor([[0.0, 1.0]]).expand(2, 2), torch.ones(2))
+    host = full.trajectory(database_names=("a", "b")).numpy()
+    assert isinstance(host.body_pos, np.ndarray) and host.body_pos.shape == (1, 2, 15, 3) and host.database_name(0, 1) == "a"
+    with pytest.raises(ValueError, match="Trajectory.body_names"):
+        host.require("body_names")

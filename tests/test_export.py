@@ -1,5 +1,6 @@
 """Exporters on recorded arrays (no policy): USD stages, rendered frames, GIF/MP4, plots."""
 
+import dataclasses
 import json
 import xml.etree.ElementTree as ET
 
@@ -8,7 +9,7 @@ import pytest
 
 from racon_warp import quat
 from racon_warp.character.skeleton import ASSET_PATH
-from racon_warp.export.rollout import Rollout
+from racon_warp.evaluation.trajectory import Trajectory
 from racon_warp.export.style import database_color, ghost_color
 
 from .conftest import motion_file
@@ -26,12 +27,10 @@ def walk_db():
 
 def two_database_rollout(db, frames=60):
     """A replay whose second half uses database 1 (cartwheel)."""
-    r = Rollout.from_database(db, frames, ghost_offset=(0.2, -0.5, 0.0), database_names=("locomotion", "cartwheel"))
+    r = Trajectory.from_database(db, frames, ghost_offset=(0.2, -0.5, 0.0), database_names=("locomotion", "cartwheel"))
     database = r.database.copy()
     database[frames // 2 :] = 1
-    fields = {k: getattr(r, k) for k in r.__dataclass_fields__}
-    fields["database"] = database
-    return Rollout(**fields)
+    return dataclasses.replace(r, database=database)
 
 
 # -- USD ----------------------------------------------------------------------------------------
@@ -80,10 +79,7 @@ def test_usd_colour_samples_and_spacing(walk_db):
 
     np.testing.assert_array_equal(_change_points(np.array([0, 0, 0, 1, 1, 0, 0])), [0, 2, 3, 4, 5, 6])
     one = two_database_rollout(walk_db, 20)
-    fields = {k: getattr(one, k) for k in one.__dataclass_fields__}
-    for k in ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot", "clip", "database", "retrieved", "command_direction", "command_speed", "done"):
-        fields[k] = np.concatenate([fields[k], fields[k]], axis=1)  # two characters
-    stage = build_stage(Rollout(**fields), spacing=2.0)
+    stage = build_stage(one.select([0, 0]), spacing=2.0)  # two copies of the character
     color = UsdGeom.Gprim(stage.GetPrimAtPath("/World/Character_1/head/head_geom")).GetDisplayColorAttr()
     assert color.GetTimeSamples() == [0.0, 9.0, 10.0, 19.0]
     for t, name in ((0, "locomotion"), (9, "locomotion"), (10, "cartwheel"), (19, "cartwheel")):
@@ -101,7 +97,7 @@ def test_usd_geometry_matches_the_mjcf(walk_db, tmp_path):
 
     from racon_warp.export.usd import write_usd
 
-    r = Rollout.from_database(walk_db, 3)
+    r = Trajectory.from_database(walk_db, 3)
     stage = Usd.Stage.Open(str(write_usd(r, tmp_path / "g.usdc")))
     frame = 2
     cache = UsdGeom.XformCache(Usd.TimeCode(frame))
@@ -137,7 +133,7 @@ def test_usd_bad_output_leaves_nothing(walk_db, tmp_path, monkeypatch):
 
     from racon_warp.export.usd import write_usd
 
-    r = Rollout.from_database(walk_db, 2)
+    r = Trajectory.from_database(walk_db, 2)
     with pytest.raises(ValueError, match="does not exist"):
         write_usd(r, tmp_path / "nope" / "a.usda")
     with pytest.raises(ValueError, match="must end in .usd or .usda or .usdc"):
@@ -148,13 +144,12 @@ def test_usd_bad_output_leaves_nothing(walk_db, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []  # neither the output nor its temporary file
 
 
-def test_rollout_shapes_are_checked(walk_db):
-    r = Rollout.from_database(walk_db, 4)
-    fields = {k: getattr(r, k) for k in r.__dataclass_fields__}
-    with pytest.raises(ValueError, match=r"Rollout.clip must have shape \(4, 1\), got \(4, 2\)"):
-        Rollout(**{**fields, "clip": np.zeros((4, 2), np.int32)})
+def test_trajectory_shapes_are_checked(walk_db):
+    r = Trajectory.from_database(walk_db, 4)
+    with pytest.raises(ValueError, match=r"Trajectory.clip must have shape \(4, 1\) \(T=4, N=1\), got \(4, 2\)"):
+        dataclasses.replace(r, clip=np.zeros((4, 2), np.int32))
     with pytest.raises(ValueError, match="database indices must lie in"):
-        Rollout(**{**fields, "database": np.full((4, 1), 3, np.int32)})
+        dataclasses.replace(r, database=np.full((4, 1), 3, np.int32))
 
 
 # -- video --------------------------------------------------------------------------------------
@@ -179,11 +174,11 @@ def test_camera_and_stick_geometry():
 
 
 def test_rendered_frames_show_character_colour_and_ghost(walk_db):
-    from racon_warp.export.video import RolloutRenderer, VideoConfig, follow_camera
+    from racon_warp.export.video import TrajectoryRenderer, VideoConfig, follow_camera
 
     cfg = VideoConfig(width=96, height=72, shadows=False)
-    renderer = RolloutRenderer(cfg)
-    r = Rollout.from_database(walk_db, 1)
+    renderer = TrajectoryRenderer(cfg)
+    r = Trajectory.from_database(walk_db, 1)
     eye, target = follow_camera(r.body_pos[:, 0, 0], 30.0, cfg)
     pos, rot = r.body_pos[0, 0], r.body_rot[0, 0]
     away = pos + np.array([0.0, 100.0, 0.0], np.float32)  # ghost far behind: invisible

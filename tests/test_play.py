@@ -109,9 +109,9 @@ def test_usd_export_matches_the_simulation(setup, tmp_path, capsys):
     session = PlaySession(runner, extra_databases=load_play_databases(script_database_requests(s), runner.env.database_names))
     live = []
     run_script(session, s, 60, progress=lambda k: live.append(runner.env.world.body_pos.clone().numpy()))
-    rollout = session.rollout()
-    dones = rollout.done
-    assert rollout.num_frames == 60 and rollout.database_names == ("locomotion", "cartwheel", "zombie")
+    rollout = session.trajectory().numpy()
+    dones = rollout.dones
+    assert rollout.num_steps == 60 and rollout.database_names == ("locomotion", "cartwheel", "zombie")
     np.testing.assert_array_equal(rollout.command_speed, 1.5)
     path = write_usd(rollout, tmp_path / "play.usda")
     stage = Usd.Stage.Open(str(path))
@@ -302,7 +302,7 @@ def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
     # camera looking along +y: up + right walks diagonally between +y and +x
     np.testing.assert_allclose(runner.env.commands.direction[0].numpy(), [np.sqrt(0.5), np.sqrt(0.5)], atol=1e-6)
     assert [(e.step, e.database) for e in session.retrievals if e.step >= 20] == [(28, "zombie")]
-    rollout = session.rollout()
+    rollout = session.trajectory().numpy()
     np.testing.assert_allclose(viewer.logged[-1][:15, :3], rollout.body_pos[-1, 0], atol=1e-6)  # the character ...
     np.testing.assert_allclose(viewer.logged[-1][15:30, :3], rollout.ref_body_pos[-1, 0], atol=1e-6)  # ... and its ghost
     np.testing.assert_allclose(viewer.colors[-1], database_color("zombie"), atol=1e-6)

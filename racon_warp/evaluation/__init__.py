@@ -2,7 +2,7 @@
 and the scripted play loop (:mod:`.play`, :mod:`.script`) of trained policies.
 
 Definitions with units: ``docs/metrics.md``. The pieces, bottom up: :class:`Trajectory` (recorded
-arrays) -> :mod:`.metrics` (MVE, TRate, Len, ...) and :mod:`.embedding` + :mod:`.distances` (FID,
+arrays, written by the one :class:`TrajectoryRecorder` that play and the exporters use too) -> :mod:`.metrics` (MVE, TRate, Len, ...) and :mod:`.embedding` + :mod:`.distances` (FID,
 MModality) -> :mod:`.suites` (seeded commands) -> :mod:`.evaluate` (rollouts, reports) ->
 :mod:`.table` (the paper's tables) -> ``racon eval``.
 
@@ -12,8 +12,8 @@ The names load on first use (``racon_warp.evaluation.cli`` builds the parser wit
 from .._lazy import lazy_exports
 
 __all__ = [
-    "SUITES", "WINDOW_FEATURE_NAMES", "CommandSchedule", "DatabaseSet", "DistanceConfig", "EvalConfig", "RealReference",
-    "Standardiser", "SuiteConfig", "Trajectory", "WindowConfig", "Windows", "clip_speeds", "database_windows",
+    "EVAL_FIELDS", "EXPORT_FIELDS", "SUITES", "WINDOW_FEATURE_NAMES", "CommandSchedule", "DatabaseSet", "DistanceConfig", "EvalConfig", "RealReference",
+    "Standardiser", "SuiteConfig", "Trajectory", "TrajectoryRecorder", "WindowConfig", "Windows", "clip_speeds", "database_windows",
     "episode_metrics", "evaluate", "facing_error_deg", "fid", "first_episode_fell", "first_episode_length",
     "first_episode_mask", "frechet_distance", "gaussian_stats", "make_schedule", "motion_windows", "multimodality",
     "rollout", "score", "steps_since_command_change", "trajectory_metrics", "trajectory_windows", "velocity_errors", "window_embedding",
@@ -30,6 +30,9 @@ __getattr__ = lazy_exports(
         "Standardiser": "distances",
         "SuiteConfig": "suites",
         "Trajectory": "trajectory",
+        "TrajectoryRecorder": "trajectory",
+        "EVAL_FIELDS": "trajectory",
+        "EXPORT_FIELDS": "trajectory",
         "WINDOW_FEATURE_NAMES": "embedding",
         "WindowConfig": "embedding",
         "Windows": "embedding",

@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..console import positive_int
+from ..console import add_command, positive_int
 from ..errors import RaconError
 
 SUITE_NAMES = ("in-range", "turns", "speed-changes", "paper")
@@ -87,9 +87,8 @@ def cmd_eval(args) -> int:
 
 
 def add_eval_parser(sub, formatter) -> None:
-    p = sub.add_parser(
-        "eval",
-        help="score checkpoints: MVE, TRate, Len, FID, MModality per database",
+    p = add_command(
+        sub, "eval", cmd_eval, formatter, help="score checkpoints: MVE, TRate, Len, FID, MModality per database",
         description="Run each checkpoint with N characters (split evenly over the databases) on a seeded command "
         "suite for --seconds, one episode per character, deterministic actions, and print the paper's Table 1/2 "
         "layout per database and overall (with the Real Motion reference row), then every metric. "
@@ -98,7 +97,6 @@ def add_eval_parser(sub, formatter) -> None:
         "  racon eval runs/racon/model_last.pt --num-envs 64 --device cpu\n"
         "  racon eval runs/racon/model_last.pt runs/amp/model_last.pt --db locomotion zombie.npz --suite turns "
         "--num-envs 4096 --device cuda:0 --out results/",
-        formatter_class=formatter,
     )
     p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
@@ -110,4 +108,3 @@ def add_eval_parser(sub, formatter) -> None:
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--out", type=Path, help="folder for eval.json and eval.md (written atomically)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_eval)

@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..character import load_skeleton
 from ..errors import RaconError, UnknownNameError
 from ..motion.database import MotionDatabase
 from ..quat_torch import yaw
@@ -31,7 +30,7 @@ from .embedding import Windows, WindowConfig, database_windows, trajectory_windo
 from .metrics import trajectory_metrics
 from ..motion.registry import database_key
 from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
-from .trajectory import Trajectory
+from .trajectory import EVAL_FIELDS, Trajectory, TrajectoryRecorder
 
 log = logging.getLogger(__name__)
 
@@ -203,11 +202,11 @@ def rollout(
         raise ValueError(f"the schedule is for {n} characters, the environment has {env.num_envs}")
     if schedule.interval != env.interval:
         raise ValueError(f"the schedule changes commands every {schedule.interval} steps, the environment decides every {env.interval}")
-    key_ids = torch.as_tensor(load_skeleton().key_body_ids, dtype=torch.long, device=device)
     env.assign_databases(env_database)
     env.reset(torch.ones(n, dtype=torch.bool, device=env.torch_device))  # start every character on its own database
     direction, speed = schedule.commands(yaw(env.world.root_rot.to(device)))
-    traj = Trajectory.allocate(steps, n, device, with_reference=with_reference)
+    recorded = EVAL_FIELDS if with_reference else tuple(f for f in EVAL_FIELDS if f != "ref_root_lin_vel")
+    recorder = TrajectoryRecorder(n, device, recorded, capacity=steps)
     ended = torch.zeros(n, dtype=torch.bool, device=device)
     with torch.inference_mode():
         for t in range(steps):
@@ -216,15 +215,11 @@ def rollout(
                     break
                 env.set_commands(direction[t], speed[t])
             x = runner.play_step()
-            traj.write(
-                t, command_direction=direction[t], command_speed=speed[t], root_pos=x["root_pos"], root_rot=x["root_rot"],
-                root_lin_vel=x["root_lin_vel"], key_body_pos=x["body_pos"][:, key_ids], dones=x["dones"],
-                terminated=x["terminated"], ref_root_lin_vel=x["ref_root_lin_vel"], database=x["database"],
-            )  # fmt: skip
+            recorder.record(x, direction[t], speed[t])
             ended |= x["dones"]
             if progress is not None:
                 progress(t)
-    return traj
+    return recorder.trajectory(num_steps=steps)
 
 
 def _env_indices(env, dbset: DatabaseSet) -> list[int]:

@@ -86,7 +86,7 @@ class RetrievalEvent:
 
 
 _LOGGED = ("clip", "database", "retrieved")
-_RECORDED = ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot", "dones", *_LOGGED)
+"""What every step copies to the host, for the retrieval log."""
 
 
 class PlaySession:
@@ -107,7 +107,6 @@ class PlaySession:
         for name, db in (extra_databases or {}).items():
             if name not in retrieval.database_names:
                 retrieval.add_database(name, db)
-        self.record = record
         self.on_retrieval = on_retrieval
         self.step_count = 0
         """Control steps taken."""
@@ -115,7 +114,10 @@ class PlaySession:
         """Every retrieval so far, in order."""
         self.active_database: str | None = None
         """The database chosen by the last switch (None: the environment's own choice)."""
-        self._frames: list[dict[str, np.ndarray]] = []
+        from .trajectory import EXPORT_FIELDS, TrajectoryRecorder
+
+        self.recorder = TrajectoryRecorder(self.num_envs, self.env.torch_device, EXPORT_FIELDS) if record else None
+        """Records every step on the device (None when ``record`` is off)."""
         self.direction = np.tile(np.array([1.0, 0.0], np.float32), (self.num_envs, 1))
         self.speed = np.zeros(self.num_envs, np.float32)
         self.set_commands(self.direction[0], 0.0)
@@ -139,7 +141,8 @@ class PlaySession:
         self.direction = (d / norm).astype(np.float32)
         self.speed = s.astype(np.float32)
         dev = self.env.torch_device
-        self.env.set_commands(torch.as_tensor(self.direction, device=dev), torch.as_tensor(self.speed, device=dev))
+        self._command = torch.as_tensor(self.direction, device=dev), torch.as_tensor(self.speed, device=dev)
+        self.env.set_commands(*self._command)
 
     def switch_database(self, name_or_path: str) -> None:
         """From their next retrieval on, and after every episode reset, all characters search
@@ -161,43 +164,26 @@ class PlaySession:
         ``dones`` (N,), ...)."""
         extras = self.runner.play_step()
         step = self.step_count
-        host = {k: extras[k].detach().cpu().numpy() for k in (_RECORDED if self.record else _LOGGED)}
+        host = {k: extras[k].detach().cpu().numpy() for k in _LOGGED}
         names = self.database_names
         for env in np.flatnonzero(host["retrieved"]):
             event = RetrievalEvent(step, int(env), int(host["clip"][env]), names[int(host["database"][env])])
             self.retrievals.append(event)
             if self.on_retrieval is not None:
                 self.on_retrieval(event)
-        if self.record:
-            host["command_direction"] = self.direction.copy()
-            host["command_speed"] = self.speed.copy()
-            self._frames.append(host)
+        if self.recorder is not None:
+            self.recorder.record(extras, *self._command)
         self.step_count += 1
         return extras
 
-    def rollout(self):
-        """The recorded frames as a :class:`~racon_warp.export.rollout.Rollout`."""
+    def trajectory(self):
+        """The recorded steps as a :class:`~racon_warp.evaluation.trajectory.Trajectory` on the
+        environment's device, with the database and body names (``.numpy()`` for the host)."""
         from ..character import load_skeleton
-        from ..export.rollout import Rollout
 
-        if not self._frames:
-            raise ValueError("nothing recorded yet")
-        stack = lambda k, dtype: np.stack([f[k] for f in self._frames]).astype(dtype)  # noqa: E731
-        return Rollout(
-            fps=CONTROL_HZ,
-            body_pos=stack("body_pos", np.float32),
-            body_rot=stack("body_rot", np.float32),
-            ref_body_pos=stack("ref_body_pos", np.float32),
-            ref_body_rot=stack("ref_body_rot", np.float32),
-            clip=stack("clip", np.int32),
-            database=stack("database", np.int32),
-            retrieved=stack("retrieved", bool),
-            command_direction=stack("command_direction", np.float32),
-            command_speed=stack("command_speed", np.float32),
-            done=stack("dones", bool),
-            database_names=self.database_names,
-            body_names=load_skeleton().body_names,
-        )
+        if self.recorder is None:
+            raise ValueError("this session does not record (record=False)")
+        return self.recorder.trajectory(database_names=self.database_names, body_names=load_skeleton().body_names)
 
 
 def run_script(session: PlaySession, script: PlayScript, num_steps: int | None = None, progress: Callable[[int], None] | None = None) -> PlaySession:

@@ -32,7 +32,6 @@ import numpy as np
 import torch
 
 from ..motion.database import MotionDatabase
-from ..motion.features import FEATURE_NAMES
 from ..sim.commands import CONTROL_HZ
 
 SUITES = ("in-range", "turns", "speed-changes", "paper")
@@ -114,8 +113,8 @@ class CommandSchedule:
 
 def clip_speeds(db: MotionDatabase) -> np.ndarray:
     """Clip-mean horizontal speed [m/s] of every clip of ``db``, float64 (num_clips,)."""
-    ix, iy = FEATURE_NAMES.index("mean_vel_x"), FEATURE_NAMES.index("mean_vel_y")
-    return np.hypot(db.keys[:, ix].astype(np.float64), db.keys[:, iy].astype(np.float64))
+    v = db.clip_velocity.astype(np.float64)
+    return np.hypot(v[:, 0], v[:, 1])
 
 
 def make_schedule(

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from ..console import positive_int
+from ..console import add_command, positive_int
 from ..constants import CONTROL_HZ
 
 
@@ -111,7 +111,7 @@ def cmd_export_usd(args) -> int:
     check_output_path(args.out, SUFFIXES, "USD")
     script = _load_script(args.script)
     session = _play_rollout(args, script, args.frames, "export usd")
-    out = write_usd(session.rollout(), args.out, spacing=args.spacing)
+    out = write_usd(session.trajectory(), args.out, spacing=args.spacing)
     print(f"{out}: {session.step_count} frames at 30 fps, {session.num_envs} character(s) with ghosts")
     return 0
 
@@ -119,7 +119,7 @@ def cmd_export_usd(args) -> int:
 def cmd_export_video(args) -> int:
     import time
 
-    from .video import VideoConfig, check_video_path, render_rollout, write_video
+    from .video import VideoConfig, check_video_path, render_trajectory, write_video
 
     check_video_path(args.out)
     config = VideoConfig(width=args.width, height=args.height, shadows=not args.no_shadows, max_stick_speed=args.max_speed)
@@ -127,13 +127,13 @@ def cmd_export_video(args) -> int:
     t0 = time.perf_counter()
     session = _play_rollout(args, script, args.frames, "simulate")
     t1 = time.perf_counter()
-    rollout = session.rollout()
-    bar, tick = _progress(rollout.num_frames, "render", not args.quiet)
-    frames = render_rollout(rollout, config, progress=tick)
+    trajectory = session.trajectory()
+    bar, tick = _progress(trajectory.num_steps, "render", not args.quiet)
+    frames = render_trajectory(trajectory, config, progress=tick)
     bar.close()
-    out = write_video(frames, args.out, rollout.fps)
+    out = write_video(frames, args.out, trajectory.fps)
     t2 = time.perf_counter()
-    print(f"{out}: {len(frames)} frames ({len(frames) / rollout.fps:.1f} s) at {args.width}x{args.height}; simulated in {t1 - t0:.1f} s, rendered and written in {t2 - t1:.1f} s")
+    print(f"{out}: {len(frames)} frames ({len(frames) / trajectory.fps:.1f} s) at {args.width}x{args.height}; simulated in {t1 - t0:.1f} s, rendered and written in {t2 - t1:.1f} s")
     return 0
 
 
@@ -144,7 +144,18 @@ def cmd_plot(args) -> int:
     return 0
 
 
-def _add_session_args(p, need_script: bool) -> None:
+SCRIPT_HELP = (
+    "Script format (JSON): {\"commands\": [{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}, {\"t\": 3.0, \"db\": \"zombie.npz\"},\n"
+    "  {\"t\": 4.0, \"direction_deg\": 90, \"speed\": 1.2}], \"duration_s\": 6.0}\n"
+    "t [s], direction_deg world frame (0 = +x), speed [m/s], db a database name or .npz path; values carry over."
+)
+
+
+def _add_play_command(sub, name: str, func, formatter, *, help: str, what: str, example: str, frames: str, out: str | None = None, need_script: bool = True):
+    """Register a play-like command: its description is ``what``, the script format and
+    ``racon EXAMPLE``; its arguments those every play-like command takes, ``--frames`` (counting
+    ``frames``) and, for a kind of output file ``out``, ``--out``. Returns its parser."""
+    p = add_command(sub, name, func, formatter, help=help, description=f"{what}\n\n{SCRIPT_HELP}\n\nExample: racon {example}")
     p.add_argument("checkpoint", help="a model_*.pt from racon train")
     p.add_argument("--script", required=need_script, type=Path, help="play script (JSON, or YAML with PyYAML): timed commands and database switches")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to load (default: the checkpoint's); characters start in the first")
@@ -153,74 +164,54 @@ def _add_session_args(p, need_script: bool) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-speed", type=float, default=4.0, help="speed of a full stick deflection [m/s]")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-SCRIPT_HELP = (
-    "Script format (JSON): {\"commands\": [{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}, {\"t\": 3.0, \"db\": \"zombie.npz\"},\n"
-    "  {\"t\": 4.0, \"direction_deg\": 90, \"speed\": 1.2}], \"duration_s\": 6.0}\n"
-    "t [s], direction_deg world frame (0 = +x), speed [m/s], db a database name or .npz path; values carry over."
-)
+    p.add_argument("--frames", type=positive_int, help=f"{frames} (default: the script's duration)")
+    if out is not None:
+        p.add_argument("--out", type=Path, required=True, help=f"output {out} (written atomically)")
+    return p
 
 
 def add_play_parsers(sub, formatter, export_sub) -> None:
     """Register ``play`` and ``plot`` on ``sub`` and ``usd``/``video`` on the ``export`` group."""
-    play = sub.add_parser(
-        "play",
+    play = _add_play_command(
+        sub, "play", cmd_play, formatter, need_script=False, frames="control steps to play",
         help="play a checkpoint: Newton's viewer (keyboard/gamepad) or a headless script",
-        description="Play a trained checkpoint. In the viewer: arrows steer relative to the camera, +/- change the speed, "
+        what="Play a trained checkpoint. In the viewer: arrows steer relative to the camera, +/- change the speed, "
         "0 stops, keys 1-9 switch the database (the loaded ones in order); a gamepad's left stick steers if one is "
         "attached. The retrieved reference is a translucent ghost; the colour says the database. With --headless a "
-        "script drives the same loop and every retrieval is logged.\n\n" + SCRIPT_HELP + "\n\n"
-        "Example: racon play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl",
-        formatter_class=formatter,
-    )
-    _add_session_args(play, need_script=False)
+        "script drives the same loop and every retrieval is logged.",
+        example="play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl",
+    )  # fmt: skip
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
-    play.add_argument("--frames", type=positive_int, help="control steps to play (default: the script's duration)")
     play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
     play.add_argument("--json", action="store_true", help="print one JSON summary")
-    play.set_defaults(func=cmd_play)
 
-    usd = export_sub.add_parser(
-        "usd",
+    usd = _add_play_command(
+        export_sub, "usd", cmd_export_usd, formatter, frames="frames (control steps) to export", out=".usd, .usda or .usdc",
         help="a time-sampled USD stage of a scripted rollout",
-        description="Play the script and write a USD stage (30 fps, z up, metres): the bodies as the MJCF's spheres, "
-        "capsules and boxes, the retrieved reference as a translucent ghost, the database as display colour, and the "
-        "clip id and database per frame as custom attributes (racon:clipId, racon:database).\n\n" + SCRIPT_HELP + "\n\n"
-        "Example: racon export usd runs/racon/model_last.pt --script demo.json --frames 300 --out demo.usda",
-        formatter_class=formatter,
-    )
-    _add_session_args(usd, need_script=True)
-    usd.add_argument("--frames", type=positive_int, help="frames (control steps) to export (default: the script's duration)")
-    usd.add_argument("--out", type=Path, required=True, help="output .usd, .usda or .usdc (written atomically)")
+        what="Play the script and write a USD stage (30 fps, z up, metres): the bodies as the MJCF's spheres, capsules "
+        "and boxes, the retrieved reference as a translucent ghost, the database as display colour, and the clip id "
+        "and database per frame as custom attributes (racon:clipId, racon:database).",
+        example="export usd runs/racon/model_last.pt --script demo.json --frames 300 --out demo.usda",
+    )  # fmt: skip
     usd.add_argument("--spacing", type=float, default=0.0, help="shift character e by e * SPACING m along y for viewing (0: the simulation's coordinates, where all share the origin)")
-    usd.set_defaults(func=cmd_export_usd)
 
-    video = export_sub.add_parser(
-        "video",
+    video = _add_play_command(
+        export_sub, "video", cmd_export_video, formatter, frames="frames to film", out=".gif or .mp4",
         help="a headless GIF/MP4 of a scripted rollout (ray-traced on CPU or GPU)",
-        description="Play the script and film the first character with Newton's ray-traced sensor camera, the ghost "
-        "of the retrieved reference, and an overlay of the command stick and the active database. MP4 needs ffmpeg "
-        "(pip install imageio-ffmpeg).\n\n" + SCRIPT_HELP + "\n\n"
-        "Example: racon export video runs/racon/model_last.pt --script demo.json --out demo.gif",
-        formatter_class=formatter,
-    )
-    _add_session_args(video, need_script=True)
-    video.add_argument("--frames", type=positive_int, help="frames to film (default: the script's duration)")
-    video.add_argument("--out", type=Path, required=True, help="output .gif or .mp4 (written atomically)")
+        what="Play the script and film the first character with Newton's ray-traced sensor camera, the ghost of the "
+        "retrieved reference, and an overlay of the command stick and the active database. MP4 needs ffmpeg "
+        "(pip install imageio-ffmpeg).",
+        example="export video runs/racon/model_last.pt --script demo.json --out demo.gif",
+    )  # fmt: skip
     video.add_argument("--width", type=positive_int, default=320, help="image width [px], even")
     video.add_argument("--height", type=positive_int, default=240, help="image height [px], even")
     video.add_argument("--no-shadows", action="store_true", help="skip ray-traced shadows (faster)")
-    video.set_defaults(func=cmd_export_video)
 
-    plot = sub.add_parser(
-        "plot",
-        help="training curves of a run folder to PNG",
+    plot = add_command(
+        sub, "plot", cmd_plot, formatter, help="training curves of a run folder to PNG",
         description="Draw reward terms, episode statistics, discriminator accuracy, losses and throughput of a run from "
         "RUN_DIR/metrics.jsonl and/or the TensorBoard event files in RUN_DIR/tensorboard.\n\n"
         "Example: racon plot runs/racon --out runs/racon/curves.png",
-        formatter_class=formatter,
-    )
+    )  # fmt: skip
     plot.add_argument("run_dir", type=Path, help="output folder of racon train")
     plot.add_argument("--out", type=Path, help="output .png (default: RUN_DIR/curves.png)")
-    plot.set_defaults(func=cmd_plot)

@@ -1,6 +1,6 @@
-"""Time-sampled USD stages of a :class:`~racon_warp.export.rollout.Rollout`.
+"""Time-sampled USD stages of a recorded :class:`~racon_warp.evaluation.trajectory.Trajectory`.
 
-Stage layout (z up, metres, ``timeCodesPerSecond`` = the rollout's fps, frame k at time code k)::
+Stage layout (z up, metres, ``timeCodesPerSecond`` = the trajectory's fps, frame k at time code k)::
 
     /World                                   default prim; customLayerData: fps, databases
       Ground                                 a 40 m x 40 m quad at z = 0
@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RaconError
+from ..evaluation.trajectory import EXPORT_FIELDS, Trajectory
 from .files import atomic_output, check_output_path
 from .geometry import BodyShape, character_shapes
-from .rollout import Rollout
 from .style import GHOST_OPACITY, database_color, ghost_color
 
 SUFFIXES = (".usd", ".usda", ".usdc")
@@ -89,8 +89,8 @@ def _change_points(values: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate([[0, len(values) - 1], change, change + 1]))
 
 
-def build_stage(rollout: Rollout, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0):
-    """An in-memory ``Usd.Stage`` of the rollout's characters ``env_ids`` (default: all).
+def build_stage(trajectory: Trajectory, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0):
+    """An in-memory ``Usd.Stage`` of the trajectory's characters ``env_ids`` (default: all).
 
     ``spacing`` [m] shifts character e (and its ghost) by ``e * spacing`` along y with a
     translate on its root prim, for viewing several characters that share the simulation's
@@ -98,23 +98,25 @@ def build_stage(rollout: Rollout, env_ids=None, shapes: tuple[BodyShape, ...] | 
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
     shapes = character_shapes() if shapes is None else shapes
-    if max(s.body for s in shapes) >= rollout.num_bodies:
-        raise ValueError(f"shapes refer to body {max(s.body for s in shapes)}, the rollout has {rollout.num_bodies} bodies")
-    env_ids = range(rollout.num_envs) if env_ids is None else [int(e) for e in env_ids]
+    traj = trajectory.require(*EXPORT_FIELDS, "database_names", "body_names").numpy()
+    num_bodies = traj.body_pos.shape[2]
+    if max(s.body for s in shapes) >= num_bodies:
+        raise ValueError(f"shapes refer to body {max(s.body for s in shapes)}, the trajectory has {num_bodies} bodies")
+    env_ids = range(traj.num_envs) if env_ids is None else [int(e) for e in env_ids]
     for e in env_ids:
-        if not 0 <= e < rollout.num_envs:
-            raise ValueError(f"env id {e} outside the rollout's {rollout.num_envs} characters")
-    frames = rollout.num_frames
+        if not 0 <= e < traj.num_envs:
+            raise ValueError(f"env id {e} outside the trajectory's {traj.num_envs} characters")
+    frames = traj.num_steps
     stage = Usd.Stage.CreateInMemory()
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    stage.SetTimeCodesPerSecond(rollout.fps)
-    stage.SetFramesPerSecond(rollout.fps)
+    stage.SetTimeCodesPerSecond(traj.fps)
+    stage.SetFramesPerSecond(traj.fps)
     stage.SetStartTimeCode(0)
     stage.SetEndTimeCode(max(frames - 1, 0))
     world = UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(world.GetPrim())
-    stage.GetRootLayer().customLayerData = {"racon:fps": float(rollout.fps), "racon:databases": Vt.StringArray(list(rollout.database_names))}
+    stage.GetRootLayer().customLayerData = {"racon:fps": float(traj.fps), "racon:databases": Vt.StringArray(list(traj.database_names))}
     ground = UsdGeom.Mesh.Define(stage, "/World/Ground")
     ground.CreatePointsAttr([Gf.Vec3f(-20, -20, 0), Gf.Vec3f(20, -20, 0), Gf.Vec3f(20, 20, 0), Gf.Vec3f(-20, 20, 0)])
     ground.CreateFaceVertexCountsAttr([4])
@@ -122,34 +124,34 @@ def build_stage(rollout: Rollout, env_ids=None, shapes: tuple[BodyShape, ...] | 
     ground.CreateExtentAttr([Gf.Vec3f(-20, -20, 0), Gf.Vec3f(20, 20, 0)])
     ground.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set([Gf.Vec3f(0.55, 0.55, 0.55)])
 
-    db_colors = [Vt.Vec3fArray([Gf.Vec3f(*database_color(n))]) for n in rollout.database_names]
-    ghost_colors = [Vt.Vec3fArray([Gf.Vec3f(*ghost_color(n))]) for n in rollout.database_names]
+    db_colors = [Vt.Vec3fArray([Gf.Vec3f(*database_color(n))]) for n in traj.database_names]
+    ghost_colors = [Vt.Vec3fArray([Gf.Vec3f(*ghost_color(n))]) for n in traj.database_names]
     samples = []  # (attribute path, per-frame values)
     for e in env_ids:
         char_root, ghost_root = f"/World/Character_{e}", f"/World/Ghost_{e}"
         for root, pos, rot, palette, opacity in (
-            (char_root, rollout.body_pos[:, e], rollout.body_rot[:, e], db_colors, None),
-            (ghost_root, rollout.ref_body_pos[:, e], rollout.ref_body_rot[:, e], ghost_colors, GHOST_OPACITY),
+            (char_root, traj.body_pos[:, e], traj.body_rot[:, e], db_colors, None),
+            (ghost_root, traj.ref_body_pos[:, e], traj.ref_body_rot[:, e], ghost_colors, GHOST_OPACITY),
         ):
-            translate, orient, colors = _add_character(stage, root, rollout.body_names, shapes, opacity)
+            translate, orient, colors = _add_character(stage, root, traj.body_names, shapes, opacity)
             if spacing:
                 UsdGeom.Xformable(stage.GetPrimAtPath(root)).AddTranslateOp().Set(Gf.Vec3d(0.0, e * spacing, 0.0))
             pos = pos.astype(np.float64)
-            for b in range(rollout.num_bodies):
+            for b in range(num_bodies):
                 samples.append((translate[b].GetPath(), [Gf.Vec3d(*p) for p in pos[:, b]]))
                 samples.append((orient[b].GetPath(), [Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])) for q in rot[:, b]]))
-            keep = _change_points(rollout.database[:, e])
-            frame_colors = {int(k): palette[int(rollout.database[k, e])] for k in keep}
+            keep = _change_points(traj.database[:, e])
+            frame_colors = {int(k): palette[int(traj.database[k, e])] for k in keep}
             samples.extend((c.GetPath(), frame_colors) for c in colors)
         prim = stage.GetPrimAtPath(char_root)
         custom = (
-            ("racon:clipId", Sdf.ValueTypeNames.Int, [int(c) for c in rollout.clip[:, e]]),
-            ("racon:databaseIndex", Sdf.ValueTypeNames.Int, [int(d) for d in rollout.database[:, e]]),
-            ("racon:database", Sdf.ValueTypeNames.String, [rollout.database_names[int(d)] for d in rollout.database[:, e]]),
-            ("racon:retrieved", Sdf.ValueTypeNames.Bool, [bool(r) for r in rollout.retrieved[:, e]]),
-            ("racon:done", Sdf.ValueTypeNames.Bool, [bool(r) for r in rollout.done[:, e]]),
-            ("racon:commandDirection", Sdf.ValueTypeNames.Float2, [Gf.Vec2f(*map(float, d)) for d in rollout.command_direction[:, e]]),
-            ("racon:commandSpeed", Sdf.ValueTypeNames.Float, [float(s) for s in rollout.command_speed[:, e]]),
+            ("racon:clipId", Sdf.ValueTypeNames.Int, [int(c) for c in traj.clip[:, e]]),
+            ("racon:databaseIndex", Sdf.ValueTypeNames.Int, [int(d) for d in traj.database[:, e]]),
+            ("racon:database", Sdf.ValueTypeNames.String, [traj.database_names[int(d)] for d in traj.database[:, e]]),
+            ("racon:retrieved", Sdf.ValueTypeNames.Bool, [bool(r) for r in traj.retrieved[:, e]]),
+            ("racon:done", Sdf.ValueTypeNames.Bool, [bool(r) for r in traj.dones[:, e]]),
+            ("racon:commandDirection", Sdf.ValueTypeNames.Float2, [Gf.Vec2f(*map(float, d)) for d in traj.command_direction[:, e]]),
+            ("racon:commandSpeed", Sdf.ValueTypeNames.Float, [float(s) for s in traj.command_speed[:, e]]),
         )
         for name, type_name, values in custom:
             attr = prim.CreateAttribute(name, type_name, custom=True)
@@ -162,11 +164,11 @@ def build_stage(rollout: Rollout, env_ids=None, shapes: tuple[BodyShape, ...] | 
     return stage
 
 
-def write_usd(rollout: Rollout, path: str | Path, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0) -> Path:
-    """Write the rollout as a time-sampled stage (``.usda`` text, ``.usd``/``.usdc`` binary),
+def write_usd(trajectory: Trajectory, path: str | Path, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0) -> Path:
+    """Write the trajectory as a time-sampled stage (``.usda`` text, ``.usd``/``.usdc`` binary),
     atomically: the file appears complete or not at all. See :func:`build_stage`."""
     path = check_output_path(path, SUFFIXES, "USD")
-    stage = build_stage(rollout, env_ids, shapes, spacing)
+    stage = build_stage(trajectory, env_ids, shapes, spacing)
     with atomic_output(path) as tmp:
         if not stage.GetRootLayer().Export(str(tmp)):
             raise RaconError(f"USD could not write {path}")

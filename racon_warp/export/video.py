@@ -1,5 +1,5 @@
-"""Headless video of a :class:`~racon_warp.export.rollout.Rollout`: Newton's ray-traced sensor
-camera (``newton.sensors.SensorCamera``, runs on CPU), a translucent ghost of the retrieved
+"""Headless video of a recorded :class:`~racon_warp.evaluation.trajectory.Trajectory`: Newton's
+ray-traced sensor camera (``newton.sensors.SensorCamera``, runs on CPU), a translucent ghost of the retrieved
 reference, and an overlay with the command stick and the active database. GIF through Pillow;
 MP4 through an ``ffmpeg`` executable (``imageio-ffmpeg``'s bundled one, or ``ffmpeg`` on PATH).
 
@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RaconError
+from ..evaluation.trajectory import EXPORT_FIELDS, Trajectory
 from ..io import atomic_write
 from .files import atomic_output, check_output_path
-from .rollout import Rollout
 from .scene import DisplayScene
 from .style import GHOST_OPACITY, database_color
 
@@ -152,7 +152,7 @@ def draw_overlay(image: np.ndarray, *, database: str, speed: float, stick: tuple
     return np.asarray(img)
 
 
-class RolloutRenderer:
+class TrajectoryRenderer:
     """Ray-traced frames of one character and its ghost (see the module docstring)."""
 
     def __init__(self, config: VideoConfig = VideoConfig(), device: str = "cpu", asset=None):
@@ -199,19 +199,21 @@ class RolloutRenderer:
         return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
-def render_rollout(rollout: Rollout, config: VideoConfig = VideoConfig(), progress=None, renderer: RolloutRenderer | None = None) -> list[np.ndarray]:
+def render_trajectory(trajectory: Trajectory, config: VideoConfig = VideoConfig(), progress=None, renderer: TrajectoryRenderer | None = None) -> list[np.ndarray]:
     """Every frame of character ``config.env`` with overlay, each (height, width, 3) uint8."""
     e = config.env
-    if not 0 <= e < rollout.num_envs:
-        raise ValueError(f"VideoConfig.env {e} outside the rollout's {rollout.num_envs} characters")
-    renderer = renderer or RolloutRenderer(config)
-    eye, target = follow_camera(rollout.body_pos[:, e, 0], rollout.fps, config)
+    if not 0 <= e < trajectory.num_envs:
+        raise ValueError(f"VideoConfig.env {e} outside the trajectory's {trajectory.num_envs} characters")
+    traj = trajectory.require(*EXPORT_FIELDS, "database_names").select([e]).numpy()  # only the filmed character to the host
+    renderer = renderer or TrajectoryRenderer(config)
+    eye, target = follow_camera(traj.body_pos[:, 0, 0], traj.fps, config)
     frames = []
-    for k in range(rollout.num_frames):
-        name = rollout.database_name(k, e)
-        image = renderer.render(rollout.body_pos[k, e], rollout.body_rot[k, e], rollout.ref_body_pos[k, e], rollout.ref_body_rot[k, e], name, eye[k], target[k])
-        stick = stick_position(rollout.command_direction[k, e], rollout.command_speed[k, e], eye[k], target[k], config.max_stick_speed)
-        frames.append(draw_overlay(image, database=name, speed=float(rollout.command_speed[k, e]), stick=stick, time_s=k / rollout.fps, clip=int(rollout.clip[k, e])))
+    for k in range(traj.num_steps):
+        name = traj.database_name(k)
+        image = renderer.render(traj.body_pos[k, 0], traj.body_rot[k, 0], traj.ref_body_pos[k, 0], traj.ref_body_rot[k, 0], name, eye[k], target[k])
+        speed = float(traj.command_speed[k, 0])
+        stick = stick_position(traj.command_direction[k, 0], speed, eye[k], target[k], config.max_stick_speed)
+        frames.append(draw_overlay(image, database=name, speed=speed, stick=stick, time_s=k / traj.fps, clip=int(traj.clip[k, 0])))
         if progress is not None:
             progress(k)
     return frames

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..console import LazyBar, positive_int
+from ..console import LazyBar, add_command, add_group, positive_int
 
 
 def cmd_build(args) -> int:
@@ -50,12 +50,9 @@ def cmd_list(args) -> int:
 
 
 def add_db_parser(sub, formatter) -> None:
-    db = sub.add_parser("db", help="build, inspect and list motion databases", formatter_class=formatter)
-    db_sub = db.add_subparsers(dest="db_command", metavar="ACTION", required=True)
-
-    build = db_sub.add_parser(
-        "build",
-        help="cut motion files into 0.5 s clips with retrieval keys",
+    db_sub = add_group(sub, "db", formatter, help="build, inspect and list motion databases", dest="db_command", metavar="ACTION")
+    build = add_command(
+        db_sub, "build", cmd_build, formatter, help="cut motion files into 0.5 s clips with retrieval keys",
         description="Build a motion database. NAME is a named recipe (see `racon db list`) or any new name. "
         "Without --from, a named recipe uses the repository's default motion set (assets/motions, offline). "
         "Folders given to --from are searched recursively; for a named recipe only its files (e.g. walks, "
@@ -65,7 +62,6 @@ def add_db_parser(sub, formatter) -> None:
         "  racon db build locomotion --out loco.npz\n"
         "  racon db build zombie --from examples/zombie --out zombie.npz\n"
         "  racon db build mine --from my_clips/ --mirror --out mine.npz",
-        formatter_class=formatter,
     )
     build.add_argument("name", help="database name")
     build.add_argument("--from", dest="sources", nargs="+", metavar="FILE_OR_DIR", help="motion files or folders (.txt or .txt.gz DeepMimic, .npy AMP, .bvh, .npz AMASS), or pypi:pybullet "
@@ -79,12 +75,9 @@ def add_db_parser(sub, formatter) -> None:
     )  # fmt: skip
     build.add_argument("--out", type=Path, required=True, help="output .npz (written atomically)")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
-    build.set_defaults(func=cmd_build)
 
-    info = db_sub.add_parser("info", help="summarise a database", formatter_class=formatter)
+    info = add_command(db_sub, "info", cmd_info, formatter, help="summarise a database")
     info.add_argument("db", help="a .npz path or a named database")
     info.add_argument("--json", action="store_true", help="print one JSON object")
-    info.set_defaults(func=cmd_info)
 
-    lst = db_sub.add_parser("list", help="list the named databases", formatter_class=formatter)
-    lst.set_defaults(func=cmd_list)
+    add_command(db_sub, "list", cmd_list, formatter, help="list the named databases")

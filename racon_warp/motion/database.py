@@ -52,51 +52,86 @@ _ARRAYS = {
 
 @dataclass(eq=False)
 class MotionDatabase:
-    """Frames, clips, keys and provenance of one database (numpy arrays, float32)."""
+    """Frames, clips, keys and provenance of one database (numpy arrays, float32 unless said).
+
+    F is the total number of frames of all motions (back to back), M the number of clips, D the
+    key dimension (``len(feature_names)``). Positions and velocities are in the world frame of
+    the motion capture (z up); quaternions are xyzw; bodies and hinges in skeleton order.
+    """
 
     name: str
+    """Database name (``locomotion``, or a plug-in's file stem)."""
     fps: float
+    """Frame rate [Hz], always :data:`DATABASE_FPS` (the control rate)."""
     clip_frames: int
-    # frames (F = total frames of all motions)
-    root_pos: np.ndarray  # (F, 3) [m], world
-    root_rot: np.ndarray  # (F, 4) xyzw
-    dofs: np.ndarray  # (F, 28) [rad]
-    root_lin_vel: np.ndarray  # (F, 3) [m/s], world
-    root_ang_vel: np.ndarray  # (F, 3) [rad/s], world
-    dof_vel: np.ndarray  # (F, 28) [rad/s]
-    body_pos: np.ndarray  # (F, 15, 3) [m], world
-    body_rot: np.ndarray  # (F, 15, 4) xyzw
-    frame_motion: np.ndarray  # (F,) int32 motion index of each frame
-    # clips (M)
-    clip_start: np.ndarray  # (M,) int32 first frame
-    keys: np.ndarray  # (M, D) raw retrieval features
-    # motions
-    motion_sources: np.ndarray  # (num_motions,) str file
-    motion_labels: np.ndarray  # (num_motions,) str label
+    """Frames per clip (:data:`CLIP_FRAMES`); clip k also reads the look-ahead frame after them."""
+    root_pos: np.ndarray
+    """Pelvis origin [m], world frame, float32 (F, 3)."""
+    root_rot: np.ndarray
+    """Pelvis orientation, xyzw, world frame, float32 (F, 4)."""
+    dofs: np.ndarray
+    """Hinge angles [rad], skeleton order, float32 (F, 28)."""
+    root_lin_vel: np.ndarray
+    """Pelvis origin linear velocity [m/s], world frame, float32 (F, 3) (central differences)."""
+    root_ang_vel: np.ndarray
+    """Pelvis angular velocity [rad/s], world frame, float32 (F, 3)."""
+    dof_vel: np.ndarray
+    """Hinge velocities [rad/s], float32 (F, 28)."""
+    body_pos: np.ndarray
+    """Body origins [m], world frame, float32 (F, 15, 3) (forward kinematics)."""
+    body_rot: np.ndarray
+    """Body orientations, xyzw, world frame, float32 (F, 15, 4)."""
+    frame_motion: np.ndarray
+    """Index of the motion (into :attr:`motion_sources`) each frame comes from, int32 (F,)."""
+    clip_start: np.ndarray
+    """First frame of each clip (into the F frames), int32 (M,); clip k covers
+    ``clip_start[k] .. clip_start[k] + clip_frames`` inside one motion."""
+    keys: np.ndarray
+    """Raw (not normalised) retrieval features of each clip, float32 (M, D), in the layout of
+    :data:`~racon_warp.motion.features.FEATURE_NAMES` (units and frames there), from each clip's
+    first frame and its mean velocity."""
+    motion_sources: np.ndarray
+    """File each motion came from, str (num_motions,)."""
+    motion_labels: np.ndarray
+    """Label of each motion (``walk``, ``cartwheel``, ...), str (num_motions,)."""
     feature_names: tuple[str, ...] = FEATURE_NAMES
+    """Names of the D key columns (checked against this version's on load)."""
     skeleton: str = ""
+    """Fingerprint of the skeleton the database was built for (``skeleton_fingerprint``)."""
     contacts: str = "feet"
     """Which bodies may touch the ground without ending an episode: ``feet``, or ``hands`` (feet
     and hands, e.g. cartwheels). A property of the motions, applied per environment."""
 
     @property
     def num_clips(self) -> int:
+        """M, the number of clips."""
         return len(self.clip_start)
 
     @property
     def num_frames(self) -> int:
+        """F, the number of frames."""
         return len(self.dofs)
 
     @property
+    def clip_velocity(self) -> np.ndarray:
+        """Clip-mean horizontal pelvis velocity [m/s] in the heading frame of the clip's first
+        frame, float32 (M, 2): the keys' ``mean_vel_x``, ``mean_vel_y`` columns."""
+        i = FEATURE_NAMES.index("mean_vel_x")
+        return self.keys[:, i : i + 2]
+
+    @property
     def key_dim(self) -> int:
+        """D, the number of key features."""
         return self.keys.shape[1]
 
     @property
     def clip_motion(self) -> np.ndarray:
+        """Index of the motion each clip comes from, int32 (M,)."""
         return self.frame_motion[self.clip_start]
 
     @property
     def clip_labels(self) -> np.ndarray:
+        """Label of each clip (its motion's), str (M,)."""
         return self.motion_labels[self.clip_motion]
 
     @property
@@ -154,7 +189,7 @@ class MotionDatabase:
             raise MotionError(f"{where}: field 'clip_start', clip {k}: frames {self.clip_start[k]}..{last[k]} span two motions")
 
     def summary(self) -> dict:
-        speed = np.linalg.norm(self.keys[:, 3:5], axis=1)
+        speed = np.linalg.norm(self.clip_velocity, axis=1)
         labels, counts = np.unique(self.clip_labels, return_counts=True)
         return {
             "name": self.name,

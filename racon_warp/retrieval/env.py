@@ -32,7 +32,7 @@ from ..motion.database import KEY_STD_FLOOR, MotionDatabase
 from ..snapshot import arrays_state, load_arrays_state
 from . import kernels
 from .knn import METRICS, NearestClip
-from .table import FrameTable
+from .table import FrameTable, clip_velocities
 
 log = logging.getLogger(__name__)
 
@@ -154,6 +154,7 @@ class RetrievalEnv:
                 "body_pos": t(self._frame_body_pos),
             },
             clip_start=t(self._clip_start).long(), db_clip_offset=t(self._db_key_start).long(), db_clip_count=t(self._db_key_count).long(),
+            clip_velocity=clip_velocities(dbs, wp.device_to_torch(dev)),
         )  # fmt: skip
         """Zero-copy torch views of the motion table (rebuilt when a database is added)."""
         self.database_hands = torch.as_tensor([db.contacts == "hands" for db in dbs], dtype=torch.int32, device=wp.device_to_torch(dev))

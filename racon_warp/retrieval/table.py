@@ -24,20 +24,31 @@ def database_frames(db, device) -> dict[str, torch.Tensor]:
     return {n: torch.as_tensor(np.ascontiguousarray(getattr(db, n)), dtype=torch.float32, device=dev) for n in FRAME_FIELDS}
 
 
+def clip_velocities(databases, device) -> torch.Tensor:
+    """``MotionDatabase.clip_velocity`` of ``databases`` back to back, float32 (num_clips, 2) [m/s]
+    on ``device`` (a torch device)."""
+    return torch.as_tensor(np.concatenate([db.clip_velocity for db in databases]), dtype=torch.float32, device=device)
+
+
 @dataclass
 class FrameTable:
     """Frames of several databases back to back, on one device.
 
-    ``frames[field]`` (num_frames, ...) float32 (root_pos (F, 3) [m] world, root_rot (F, 4) xyzw,
-    velocities [m/s], [rad/s], dofs (F, 28) [rad], body_pos (F, 15, 3) [m]); ``clip_start``
-    (num_clips,) long, global first frame of every clip; database d owns clips
-    ``[db_clip_offset[d], db_clip_offset[d] + db_clip_count[d])``.
+    Database d owns the global clips ``[db_clip_offset[d], db_clip_offset[d] + db_clip_count[d])``.
     """
 
     frames: dict[str, torch.Tensor]
+    """Per-frame fields (:data:`FRAME_FIELDS`), float32 (num_frames, ...), as the
+    :class:`~racon_warp.motion.MotionDatabase` fields of the same names (world frame, xyzw)."""
     clip_start: torch.Tensor
+    """Global first frame of every clip, long (num_clips,)."""
     db_clip_offset: torch.Tensor
+    """First global clip of each database, long (num_databases,)."""
     db_clip_count: torch.Tensor
+    """Clips of each database, long (num_databases,)."""
+    clip_velocity: torch.Tensor
+    """Clip-mean horizontal velocity [m/s] in the heading frame of each clip's first frame,
+    float32 (num_clips, 2) (``MotionDatabase.clip_velocity``; what commands imitate)."""
 
     @classmethod
     def build(cls, databases, device) -> FrameTable:
@@ -53,6 +64,7 @@ class FrameTable:
             clip_start=torch.as_tensor(np.concatenate([db.clip_start + o for db, o in zip(dbs, frame_offsets)]), dtype=torch.long, device=dev),
             db_clip_offset=torch.as_tensor(np.cumsum(np.concatenate([[0], counts[:-1]])), dtype=torch.long, device=dev),
             db_clip_count=torch.as_tensor(counts, dtype=torch.long, device=dev),
+            clip_velocity=clip_velocities(dbs, dev),
         )
 
     def at(self, frame: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -15,11 +15,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import numpy as np
 import torch
 
 from ..constants import CONTROL_HZ  # noqa: F401  (commands count steps at this rate)
+
+if TYPE_CHECKING:
+    from ..retrieval.table import FrameTable
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,41 +53,11 @@ class CommandConfig:
             raise ValueError(f"CommandConfig: out_of_range_share and turn_share must be in [0, 1] with a sum <= 1, got {self.out_of_range_share}, {self.turn_share}")
 
 
-@dataclass
-class ClipCommandTable:
-    """What the clips of each database do, for drawing commands like them.
-
-    ``speed`` (num_clips,) [m/s] and ``angle`` (num_clips,) [rad] of each clip's mean horizontal
-    velocity in its first frame's heading frame; database d owns clips
-    ``[db_clip_offset[d], db_clip_offset[d] + db_clip_count[d])``.
-    """
-
-    speed: torch.Tensor
-    angle: torch.Tensor
-    db_clip_offset: torch.Tensor
-    db_clip_count: torch.Tensor
-
-    @classmethod
-    def from_databases(cls, databases, device) -> ClipCommandTable:
-        from ..motion.features import FEATURE_NAMES
-
-        i = FEATURE_NAMES.index("mean_vel_x")
-        keys = np.concatenate([db.keys[:, i : i + 2] for db in databases]).astype(np.float32)
-        counts = np.array([db.num_clips for db in databases])
-        t = lambda x, dtype=torch.float32: torch.as_tensor(x, dtype=dtype, device=device)  # noqa: E731
-        return cls(
-            speed=t(np.linalg.norm(keys, axis=1)),
-            angle=t(np.arctan2(keys[:, 1], keys[:, 0])),
-            db_clip_offset=t(np.concatenate([[0], np.cumsum(counts)[:-1]]), torch.long),
-            db_clip_count=t(counts, torch.long),
-        )
-
-
 class Commands:
     """Per-environment command state: ``direction`` (N, 2) unit, world; ``speed`` (N,) [m/s];
     ``steps_since_change`` (N,) control steps since the command last changed."""
 
-    def __init__(self, num_envs: int, config: CommandConfig, device, seed: int = 0, table: ClipCommandTable | None = None):
+    def __init__(self, num_envs: int, config: CommandConfig, device, seed: int = 0, table: FrameTable | None = None):
         self.config = config
         self.table = table
         self.direction = torch.zeros(num_envs, 2, device=device)
@@ -96,9 +69,24 @@ class Commands:
         """True after :meth:`hold`: commands change only when set again."""
         self.generator = torch.Generator(device=device).manual_seed(seed)
 
+    @property
+    def table(self) -> FrameTable | None:
+        """The motion table whose clips in-range commands imitate (None: every command is drawn
+        from ``speed_range`` in any direction). Setting it derives each clip's speed [m/s] and
+        direction of travel [rad] from ``FrameTable.clip_velocity`` once, on the table's device."""
+        return self._table
+
+    @table.setter
+    def table(self, table: FrameTable | None) -> None:
+        self._table = table
+        if table is not None:
+            v = table.clip_velocity
+            self._clip_speed = torch.linalg.vector_norm(v, dim=1)
+            self._clip_angle = torch.atan2(v[:, 1], v[:, 0])
+
     def resample(self, mask: torch.Tensor, database: torch.Tensor | None = None, heading: torch.Tensor | None = None) -> None:
         """Draw new commands where ``mask`` (N,) bool is set; ``database`` (N,) is each
-        environment's database index into the clip table and ``heading`` (N,) [rad] its yaw."""
+        environment's database index into the motion table and ``heading`` (N,) [rad] its yaw."""
         if self.held:
             return
         c, g, dev = self.config, self.generator, self.speed.device
@@ -108,17 +96,16 @@ class Commands:
         speed = lo + (hi - lo) * rand()
         angle = rand() * (2 * math.pi)
         if self.table is not None and database is not None and heading is not None:
-            t = self.table
             db = database.long()
-            clip = t.db_clip_offset[db] + (rand() * t.db_clip_count[db]).long().clamp_max(t.db_clip_count[db] - 1)
-            clip_speed = t.speed[clip] * (1 + c.speed_jitter * (2 * rand() - 1))
+            clip = self.table.db_clip_offset[db] + self.table.random_clips(db, g)
+            clip_speed = self._clip_speed[clip] * (1 + c.speed_jitter * (2 * rand() - 1))
             jitter = math.radians(c.direction_jitter_deg) * (2 * rand() - 1)
             turn = math.radians(c.max_turn_deg) * (2 * rand() - 1)
             kind = rand()
             in_range = kind >= c.out_of_range_share
             turning = in_range & (kind < c.out_of_range_share + c.turn_share)
             speed = torch.where(in_range, clip_speed, speed)
-            angle = torch.where(in_range, heading + torch.where(turning, turn, t.angle[clip] + jitter), angle)
+            angle = torch.where(in_range, heading + torch.where(turning, turn, self._clip_angle[clip] + jitter), angle)
         a, b = c.hold_decisions
         count = torch.randint(a, b + 1, (n,), generator=g, device=dev)
         self.direction = torch.where(mask[:, None], torch.stack([torch.cos(angle), torch.sin(angle)], 1), self.direction)

@@ -39,7 +39,7 @@ from .. import quat_torch
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
 from ..retrieval import RetrievalEnv
-from .commands import CONTROL_HZ, ClipCommandTable, Commands
+from .commands import CONTROL_HZ, Commands
 from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards
 from .world import CharacterWorld, WorldConfig
@@ -147,9 +147,9 @@ class RaconEnv:
         self.commands.resample(mask, self.retrieval.database, quat_torch.yaw(f["root_rot"]))
 
     def _refresh_command_table(self) -> None:
-        """Commands draw from every loaded database, plug-ins added at run time included."""
-        if self.commands.table is None or len(self.commands.table.db_clip_count) != len(self.database_names):
-            self.commands.table = ClipCommandTable.from_databases(self.retrieval.databases, self.torch_device)
+        """Commands draw from the motion table, which a plug-in added at run time replaces."""
+        if self.commands.table is not self.retrieval.table:
+            self.commands.table = self.retrieval.table
 
     def _apply_contact_rules(self, database: torch.Tensor) -> None:
         self.world.hands_allowed.copy_(self.retrieval.database_hands[database.long()])
