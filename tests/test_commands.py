@@ -10,9 +10,8 @@ from racon_warp.sim.commands import CommandConfig, Commands
 def table(speeds, angles, counts):
     """A motion table that holds only clips moving at ``speeds`` [m/s] towards ``angles`` [rad]
     (heading frame), ``counts`` clips per database."""
-    speed, angle = torch.tensor(speeds), torch.tensor(angles)
     return FrameTable(
-        frames={}, clip_start=torch.zeros(len(speeds), dtype=torch.long), clip_velocity=torch.stack([speed * torch.cos(angle), speed * torch.sin(angle)], 1),
+        frames={}, clip_start=torch.zeros(len(speeds), dtype=torch.long), clip_speed=torch.tensor(speeds), clip_angle=torch.tensor(angles),
         db_clip_offset=torch.tensor([sum(counts[:i]) for i in range(len(counts))]), db_clip_count=torch.tensor(counts),
     )  # fmt: skip
 

@@ -32,7 +32,7 @@ from ..motion.database import KEY_STD_FLOOR, MotionDatabase
 from ..snapshot import arrays_state, load_arrays_state
 from . import kernels
 from .knn import METRICS, NearestClip
-from .table import FrameTable, clip_velocities
+from .table import FrameTable, clip_travel
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +147,7 @@ class RetrievalEnv:
         """Label of every clip in the table, by global clip index (host, for logging)."""
         self.clip_database = np.repeat(np.arange(len(dbs)), key_counts)
         t = wp.to_torch
+        clip_speed, clip_angle = clip_travel(dbs, wp.device_to_torch(dev))
         self.table = FrameTable(
             frames={
                 "root_pos": t(self._frame_root_pos), "root_rot": t(self._frame_root_rot), "root_lin_vel": t(self._frame_root_lin_vel),
@@ -154,7 +155,7 @@ class RetrievalEnv:
                 "body_pos": t(self._frame_body_pos),
             },
             clip_start=t(self._clip_start).long(), db_clip_offset=t(self._db_key_start).long(), db_clip_count=t(self._db_key_count).long(),
-            clip_velocity=clip_velocities(dbs, wp.device_to_torch(dev)),
+            clip_speed=clip_speed, clip_angle=clip_angle,
         )  # fmt: skip
         """Zero-copy torch views of the motion table (rebuilt when a database is added)."""
         self.database_hands = torch.as_tensor([db.contacts == "hands" for db in dbs], dtype=torch.int32, device=wp.device_to_torch(dev))

@@ -24,10 +24,16 @@ def database_frames(db, device) -> dict[str, torch.Tensor]:
     return {n: torch.as_tensor(np.ascontiguousarray(getattr(db, n)), dtype=torch.float32, device=dev) for n in FRAME_FIELDS}
 
 
-def clip_velocities(databases, device) -> torch.Tensor:
-    """``MotionDatabase.clip_velocity`` of ``databases`` back to back, float32 (num_clips, 2) [m/s]
-    on ``device`` (a torch device)."""
-    return torch.as_tensor(np.concatenate([db.clip_velocity for db in databases]), dtype=torch.float32, device=device)
+def clip_travel(databases, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Speed [m/s] and direction of travel [rad] (heading frame of the first frame) of every clip
+    of ``databases`` back to back, each float32 (num_clips,) on ``device`` (a torch device): the
+    polar form of ``MotionDatabase.clip_velocity``, computed on the host once per upload so that
+    every device draws the same commands."""
+    v = np.concatenate([db.clip_velocity for db in databases])
+    return (
+        torch.as_tensor(np.linalg.norm(v, axis=1), dtype=torch.float32, device=device),
+        torch.as_tensor(np.arctan2(v[:, 1], v[:, 0]), dtype=torch.float32, device=device),
+    )
 
 
 @dataclass
@@ -46,9 +52,11 @@ class FrameTable:
     """First global clip of each database, long (num_databases,)."""
     db_clip_count: torch.Tensor
     """Clips of each database, long (num_databases,)."""
-    clip_velocity: torch.Tensor
-    """Clip-mean horizontal velocity [m/s] in the heading frame of each clip's first frame,
-    float32 (num_clips, 2) (``MotionDatabase.clip_velocity``; what commands imitate)."""
+    clip_speed: torch.Tensor
+    """Clip-mean horizontal speed of every clip [m/s], float32 (num_clips,) (:func:`clip_travel`)."""
+    clip_angle: torch.Tensor
+    """Direction of the clip-mean horizontal velocity [rad] in the heading frame of the clip's
+    first frame, float32 (num_clips,): what training commands imitate (``sim.commands``)."""
 
     @classmethod
     def build(cls, databases, device) -> FrameTable:
@@ -59,12 +67,14 @@ class FrameTable:
         frame_offsets = np.cumsum([0] + [db.num_frames for db in dbs[:-1]])
         counts = np.array([db.num_clips for db in dbs])
         dev = frames["dofs"].device
+        speed, angle = clip_travel(dbs, dev)
         return cls(
             frames=frames,
             clip_start=torch.as_tensor(np.concatenate([db.clip_start + o for db, o in zip(dbs, frame_offsets)]), dtype=torch.long, device=dev),
             db_clip_offset=torch.as_tensor(np.cumsum(np.concatenate([[0], counts[:-1]])), dtype=torch.long, device=dev),
             db_clip_count=torch.as_tensor(counts, dtype=torch.long, device=dev),
-            clip_velocity=clip_velocities(dbs, dev),
+            clip_speed=speed,
+            clip_angle=angle,
         )
 
     def at(self, frame: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -60,6 +60,8 @@ class Commands:
     def __init__(self, num_envs: int, config: CommandConfig, device, seed: int = 0, table: FrameTable | None = None):
         self.config = config
         self.table = table
+        """The motion table whose clips in-range commands imitate (``FrameTable.clip_speed``,
+        ``clip_angle``); None: every command is drawn from ``speed_range`` in any direction."""
         self.direction = torch.zeros(num_envs, 2, device=device)
         self.direction[:, 0] = 1.0
         self.speed = torch.zeros(num_envs, device=device)
@@ -68,21 +70,6 @@ class Commands:
         self.held = False
         """True after :meth:`hold`: commands change only when set again."""
         self.generator = torch.Generator(device=device).manual_seed(seed)
-
-    @property
-    def table(self) -> FrameTable | None:
-        """The motion table whose clips in-range commands imitate (None: every command is drawn
-        from ``speed_range`` in any direction). Setting it derives each clip's speed [m/s] and
-        direction of travel [rad] from ``FrameTable.clip_velocity`` once, on the table's device."""
-        return self._table
-
-    @table.setter
-    def table(self, table: FrameTable | None) -> None:
-        self._table = table
-        if table is not None:
-            v = table.clip_velocity
-            self._clip_speed = torch.linalg.vector_norm(v, dim=1)
-            self._clip_angle = torch.atan2(v[:, 1], v[:, 0])
 
     def resample(self, mask: torch.Tensor, database: torch.Tensor | None = None, heading: torch.Tensor | None = None) -> None:
         """Draw new commands where ``mask`` (N,) bool is set; ``database`` (N,) is each
@@ -96,16 +83,16 @@ class Commands:
         speed = lo + (hi - lo) * rand()
         angle = rand() * (2 * math.pi)
         if self.table is not None and database is not None and heading is not None:
-            db = database.long()
-            clip = self.table.db_clip_offset[db] + self.table.random_clips(db, g)
-            clip_speed = self._clip_speed[clip] * (1 + c.speed_jitter * (2 * rand() - 1))
+            t, db = self.table, database.long()
+            clip = t.db_clip_offset[db] + t.random_clips(db, g)
+            clip_speed = t.clip_speed[clip] * (1 + c.speed_jitter * (2 * rand() - 1))
             jitter = math.radians(c.direction_jitter_deg) * (2 * rand() - 1)
             turn = math.radians(c.max_turn_deg) * (2 * rand() - 1)
             kind = rand()
             in_range = kind >= c.out_of_range_share
             turning = in_range & (kind < c.out_of_range_share + c.turn_share)
             speed = torch.where(in_range, clip_speed, speed)
-            angle = torch.where(in_range, heading + torch.where(turning, turn, self._clip_angle[clip] + jitter), angle)
+            angle = torch.where(in_range, heading + torch.where(turning, turn, t.clip_angle[clip] + jitter), angle)
         a, b = c.hold_decisions
         count = torch.randint(a, b + 1, (n,), generator=g, device=dev)
         self.direction = torch.where(mask[:, None], torch.stack([torch.cos(angle), torch.sin(angle)], 1), self.direction)
