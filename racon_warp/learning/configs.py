@@ -32,23 +32,37 @@ from ..sim.rewards import RewardConfig
 
 @dataclass(frozen=True, kw_only=True)
 class PPOConfig:
+    """One policy's network and PPO settings (rsl-rl ``PPO``); ``TrainConfig.controller`` and
+    ``TrainConfig.retriever``."""
+
     hidden_dims: tuple[int, ...] = (1024, 512)
+    """Hidden layer widths of the actor and the critic MLPs (the paper's [1024, 512])."""
     activation: str = "elu"
+    """Activation of the hidden layers (an rsl-rl activation name)."""
     gamma: float = 0.97
     """Discount per control step (the retriever's per-decision discount is gamma ** interval)."""
     lam: float = 0.95
+    """GAE lambda."""
     learning_rate: float = 3e-4
     """Initial Adam step size; ``schedule="adaptive"`` adapts it to keep the KL near ``desired_kl``."""
     num_learning_epochs: int = 5
+    """Passes over each rollout per update."""
     num_mini_batches: int = 4
+    """Mini-batches per pass (each a 1/num_mini_batches share of the rollout's samples)."""
     clip_param: float = 0.2
+    """PPO ratio clip epsilon."""
     entropy_coef: float = 0.0
+    """Weight of the entropy bonus in the loss."""
     value_loss_coef: float = 1.0
+    """Weight of the value loss in the loss."""
     use_clipped_value_loss: bool = False
     """rsl-rl's clipped value loss (off: it slowed the critic with returns of 15-25)."""
     max_grad_norm: float = 1.0
+    """Gradient norm clip per step."""
     desired_kl: float = 0.01
+    """Target KL divergence per update of the adaptive schedule."""
     schedule: str = "adaptive"
+    """Step-size schedule: ``adaptive`` (KL-driven) or ``fixed``."""
     init_std: float = 0.4
     """Initial action noise std in action units (controller: x action_scale 0.5 = 0.2 rad)."""
 

@@ -84,6 +84,17 @@ class HierarchicalRunner:
 
     One iteration (:meth:`run_iteration`) = :meth:`rollout` of ``steps_per_iteration`` steps of
     N environments, then :meth:`update` of the three learners, then :meth:`log`.
+
+    The policies (rsl-rl ``PPO`` with MLP actor and critic, on ``device``): ``controller`` reads
+    the controller observation (N, 177), or (N, 87) without retrieval, and outputs 28 PD-target
+    actions (x ``action_scale`` [rad]); ``retriever`` (None where the weights are fixed) reads
+    the retriever observation (N, 109) every ``env.interval`` steps and outputs 21 log-weights
+    of the retrieval query. The layouts are in the module docstring of :mod:`racon_warp.sim.env`.
+    ``discriminator`` (None without a prior) scores the environment's samples
+    (``extras["disc_sample"]``) against demonstrations from the motion table (``env.table``).
+    Rollout buffers hold ``steps_per_iteration`` steps x N (controller) and
+    ``steps_per_iteration // interval`` decisions x N (retriever). ``play_step`` runs one
+    deterministic step for evaluation and play; checkpoints: :meth:`state`, :meth:`from_checkpoint`.
     """
 
     def __init__(self, config: TrainConfig, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu", time_env: bool = False):
