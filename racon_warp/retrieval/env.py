@@ -34,7 +34,7 @@ from ..motion.database import KEY_STD_FLOOR, MotionDatabase
 from ..snapshot import arrays_state, load_arrays_state
 from . import clip_kernels, kernels
 from .knn import METRICS, NearestClip
-from .table import FrameTable
+from .table import FrameTable, clip_travel
 
 log = logging.getLogger(__name__)
 
@@ -143,12 +143,14 @@ class RetrievalEnv:
         """Label of every clip in the table, by global clip index (host, for logging)."""
         self.clip_database = np.repeat(np.arange(len(dbs)), key_counts)
         t = wp.to_torch
+        clip_speed, clip_angle = clip_travel(dbs, wp.device_to_torch(dev))
         self.table = FrameTable(
             frames={
                 "root_pos": t(table.root_pos), "root_rot": t(table.root_rot), "root_lin_vel": t(table.root_lin_vel),
                 "root_ang_vel": t(table.root_ang_vel), "dofs": t(table.dofs), "dof_vel": t(table.dof_vel), "body_pos": t(table.body_pos),
             },
             clip_start=t(table.clip_start).long(), db_clip_offset=t(self._db_key_start).long(), db_clip_count=t(self._db_key_count).long(),
+            clip_speed=clip_speed, clip_angle=clip_angle,
         )  # fmt: skip
         """Zero-copy torch views of the motion table (rebuilt when a database is added)."""
         self.database_hands = torch.as_tensor([db.contacts == "hands" for db in dbs], dtype=torch.int32, device=wp.device_to_torch(dev))

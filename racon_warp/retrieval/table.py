@@ -24,20 +24,39 @@ def database_frames(db, device) -> dict[str, torch.Tensor]:
     return {n: torch.as_tensor(np.ascontiguousarray(getattr(db, n)), dtype=torch.float32, device=dev) for n in FRAME_FIELDS}
 
 
+def clip_travel(databases, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Speed [m/s] and direction of travel [rad] (heading frame of the first frame) of every clip
+    of ``databases`` back to back, each float32 (num_clips,) on ``device`` (a torch device): the
+    polar form of ``MotionDatabase.clip_velocity``, computed on the host once per upload so that
+    every device draws the same commands."""
+    v = np.concatenate([db.clip_velocity for db in databases])
+    return (
+        torch.as_tensor(np.linalg.norm(v, axis=1), dtype=torch.float32, device=device),
+        torch.as_tensor(np.arctan2(v[:, 1], v[:, 0]), dtype=torch.float32, device=device),
+    )
+
+
 @dataclass
 class FrameTable:
     """Frames of several databases back to back, on one device.
 
-    ``frames[field]`` (num_frames, ...) float32 (root_pos (F, 3) [m] world, root_rot (F, 4) xyzw,
-    velocities [m/s], [rad/s], dofs (F, 28) [rad], body_pos (F, 15, 3) [m]); ``clip_start``
-    (num_clips,) long, global first frame of every clip; database d owns clips
-    ``[db_clip_offset[d], db_clip_offset[d] + db_clip_count[d])``.
+    Database d owns the global clips ``[db_clip_offset[d], db_clip_offset[d] + db_clip_count[d])``.
     """
 
     frames: dict[str, torch.Tensor]
+    """Per-frame fields (:data:`FRAME_FIELDS`), float32 (num_frames, ...), as the
+    :class:`~racon_warp.motion.MotionDatabase` fields of the same names (world frame, xyzw)."""
     clip_start: torch.Tensor
+    """Global first frame of every clip, long (num_clips,)."""
     db_clip_offset: torch.Tensor
+    """First global clip of each database, long (num_databases,)."""
     db_clip_count: torch.Tensor
+    """Clips of each database, long (num_databases,)."""
+    clip_speed: torch.Tensor
+    """Clip-mean horizontal speed of every clip [m/s], float32 (num_clips,) (:func:`clip_travel`)."""
+    clip_angle: torch.Tensor
+    """Direction of the clip-mean horizontal velocity [rad] in the heading frame of the clip's
+    first frame, float32 (num_clips,): what training commands imitate (``sim.commands``)."""
 
     @classmethod
     def build(cls, databases, device) -> FrameTable:
@@ -48,11 +67,14 @@ class FrameTable:
         frame_offsets = np.cumsum([0] + [db.num_frames for db in dbs[:-1]])
         counts = np.array([db.num_clips for db in dbs])
         dev = frames["dofs"].device
+        speed, angle = clip_travel(dbs, dev)
         return cls(
             frames=frames,
             clip_start=torch.as_tensor(np.concatenate([db.clip_start + o for db, o in zip(dbs, frame_offsets)]), dtype=torch.long, device=dev),
             db_clip_offset=torch.as_tensor(np.cumsum(np.concatenate([[0], counts[:-1]])), dtype=torch.long, device=dev),
             db_clip_count=torch.as_tensor(counts, dtype=torch.long, device=dev),
+            clip_speed=speed,
+            clip_angle=angle,
         )
 
     def at(self, frame: torch.Tensor) -> dict[str, torch.Tensor]:
