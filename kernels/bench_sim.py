@@ -12,6 +12,7 @@ import time
 import warp as wp
 
 from racon_warp.character import ASSET_PATH
+from racon_warp.constants import CONTROL_HZ
 from racon_warp.sim import WorldConfig
 from racon_warp.sim.bench import bench_sim
 
@@ -28,7 +29,7 @@ def bare_newton(num_envs: int, device: str, frames: int, substeps: int = 4) -> d
     solver = newton.solvers.SolverMuJoCo(model)
     s0, s1, control = model.state(), model.state(), model.control()
     newton.eval_fk(model, model.joint_q, model.joint_qd, s0)
-    dt = 1.0 / 30.0 / substeps
+    dt = 1.0 / CONTROL_HZ / substeps
 
     def simulate():
         nonlocal s0, s1
@@ -59,6 +60,6 @@ if __name__ == "__main__":
     args = p.parse_args()
     wp.config.log_level = wp.LOG_WARNING
     for n in args.num_envs:
-        r = bench_sim(WorldConfig(num_envs=n, device=args.device), args.frames)
+        r = bench_sim(WorldConfig(), n, args.device, args.frames)
         print(json.dumps({"kind": "world", **r}), flush=True)
         print(json.dumps(bare_newton(n, args.device, args.frames)), flush=True)

@@ -47,11 +47,11 @@ def cmd_bench_sim(args) -> int:
     from .sim.world import resolve_device
 
     resolve_device(args.device)
-    config = WorldConfig(num_envs=args.num_envs, device=args.device, substeps=args.substeps, solver=args.solver)
+    config = WorldConfig(substeps=args.substeps, solver=args.solver)
     notice = CompileNotice()
     bar = LazyBar(args.frames, f"bench sim N={args.num_envs}", "frame", enabled=not args.json, notice=notice)
     with notice:
-        result = bench_sim(config, args.frames, seed=args.seed, progress=lambda i: bar.update())
+        result = bench_sim(config, args.num_envs, args.device, args.frames, seed=args.seed, progress=lambda i: bar.update())
     bar.close()
     if args.json:
         print(json.dumps(result))
@@ -176,17 +176,21 @@ def _flags(parser: argparse.ArgumentParser) -> set[str]:
 
 def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
     """The one line ``racon`` prints for a user error: the message, with internal configuration
-    names (``WorldConfig.num_envs``) turned into the flag that sets them or the plain field name."""
+    names (``WorldConfig.substeps``, ``RetrievalConfig.metric``) turned into the flag that sets
+    them (``--substeps``, ``--retrieval-metric``) or the plain field name."""
     if isinstance(error, OSError) and error.strerror:
         text = f"{error.strerror.lower()}, {error.filename}" if error.filename else error.strerror.lower()
     else:
         text = str(error)
 
     def plain(m: re.Match) -> str:
-        flag = "--" + m[1].replace("_", "-")
-        return flag if flag in flags else f"setting {m[1]!r}"
+        field = m[2].replace("_", "-")
+        for flag in (f"--{field}", f"--{m[1].lower()}-{field}"):
+            if flag in flags:
+                return flag
+        return f"setting {m[2]!r}"
 
-    return re.sub(r"\b[A-Z]\w*Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
+    return re.sub(r"\b([A-Z]\w*)Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
 
 
 class _StderrHandler(logging.StreamHandler):

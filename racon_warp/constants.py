@@ -3,3 +3,13 @@
 CONTROL_HZ = 30.0
 """Control rate [Hz] of the environment and of motion databases (the paper's clock): one control
 step, one database frame, 1/30 s."""
+
+SEED_OFFSET_COMMANDS = 1
+"""Offsets from a run's seed of its independent random streams: the environment's commands
+(the environment's own generator takes the seed itself), ..."""
+SEED_OFFSET_DEMO = 7
+"""... the discriminator's demonstration sampling, ..."""
+SEED_OFFSET_REPLAY = 11
+"""... and its replay sampling (the runner adds the rank to the last two)."""
+SEED_STRIDE_PER_RANK = 1000
+"""Under torchrun, rank r's environments take seed + r * this, so ranks draw distinct streams."""

@@ -19,7 +19,7 @@ def test_sim_path_equals_clip_path():
     n = 6
     frames = np.linspace(0, db.num_frames - 1, n).astype(int)
     demo = {k: v[frames] for k, v in database_frames(db, "cpu").items()}
-    world = CharacterWorld(WorldConfig(num_envs=n))
+    world = CharacterWorld(WorldConfig(), num_envs=n)
     world.reset(torch.arange(n), demo["root_pos"], demo["root_rot"], demo["dofs"], demo["root_lin_vel"], demo["root_ang_vel"], demo["dof_vel"])
     sim = StateFeatures(n).from_world(world).clone()
     direct = StateFeatures(n).from_frames(demo).clone()

@@ -204,7 +204,7 @@ def fake_checkpoint(**changes) -> dict:
 
     state = {
         "version": CHECKPOINT_VERSION, "iteration": 4, "config": {"name": "racon"}, "skeleton": skeleton_fingerprint(load_skeleton()),
-        "state_dim": 10, "obs_dims": {"controller": 3, "retriever": 3}, "databases": {"locomotion": {"contacts": "feet"}},
+        "state_dim": 10, "obs_dims": {"controller": 3, "retriever": 3}, "action_dims": {"controller": 28, "retriever": 21}, "databases": {"locomotion": {"contacts": "feet"}},
         "controller": learner(), "retriever": learner(), "discriminator": {"net.0.weight": torch.ones(2, 2)}, "disc_optimizer": {"state": {}, "param_groups": [{"lr": 1e-4}]},
         "retrieval": {"key_mean": [0.0, 1.0], "key_std": [1.0, 0.5], "metric": "weighted_l2"},
     }  # fmt: skip

@@ -9,7 +9,7 @@ import sys
 import pytest
 import torch
 
-from racon_warp.learning.configs import CONFIGS, get_config
+from racon_warp.learning.configs import CONFIGS, DatabaseConfig, get_config
 from racon_warp.sim.env import RaconEnv
 from racon_warp.learning.runner import HierarchicalRunner, export_policies, load_checkpoint
 from racon_warp.motion import load_motion
@@ -174,7 +174,7 @@ def test_contact_rules_follow_each_environment_s_database(db_files):
 
 
 def test_reset_assignment_follows_the_database_weights(db_files):
-    cfg = get_config("racon").replace(steps_per_iteration=STEPS, database_weights=(3.0, 1.0))
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS, databases=DatabaseConfig(weights=(3.0, 1.0)))
     env = RaconEnv(cfg, databases(db_files), 16, seed=4)
     counts = torch.zeros(2)
     for _ in range(60):

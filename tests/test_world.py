@@ -13,7 +13,7 @@ from .conftest import CUDA
 
 @pytest.fixture(scope="module")
 def world4():
-    return CharacterWorld(WorldConfig(num_envs=4))
+    return CharacterWorld(WorldConfig(), num_envs=4)
 
 
 def test_pd_holds_rest_pose_for_4_s(world4):
@@ -28,7 +28,7 @@ def test_pd_holds_rest_pose_for_4_s(world4):
 
 
 def test_zero_gains_fall_and_terminate():
-    w = CharacterWorld(WorldConfig(num_envs=2, pd_gain_scale=0.0))
+    w = CharacterWorld(WorldConfig(pd_gain_scale=0.0), num_envs=2)
     w.reset(torch.arange(2), *w.rest_pose(2))
     fired = False
     for _ in range(90):  # both fall within about 0.6 s; stop stepping once both have
@@ -70,10 +70,16 @@ def test_views_are_zero_copy(world4):
     assert w.root_pos.data_ptr() == wp.to_torch(w.state_0.joint_q).data_ptr()
 
 
-@pytest.mark.parametrize("bad", [dict(num_envs=0), dict(num_envs=-3), dict(solver="bullet"), dict(substeps=0)])
+@pytest.mark.parametrize("bad", [dict(solver="bullet"), dict(substeps=0), dict(pd_gain_scale=-1.0)])
 def test_config_rejects_bad_values(bad):
     with pytest.raises(ValueError, match="WorldConfig"):
         WorldConfig(**bad)
+
+
+@pytest.mark.parametrize("num_envs", [0, -3, 2.0, True])
+def test_world_rejects_bad_num_envs(num_envs):
+    with pytest.raises(ValueError, match="num_envs must be a positive integer"):
+        CharacterWorld(WorldConfig(), num_envs=num_envs)
 
 
 def test_reset_checks_shapes(world4):
@@ -83,7 +89,7 @@ def test_reset_checks_shapes(world4):
 
 @CUDA
 def test_cuda_graph_matches_eager():
-    worlds = [CharacterWorld(WorldConfig(num_envs=8, device="cuda:0", capture_graph=g)) for g in (True, False)]
+    worlds = [CharacterWorld(WorldConfig(capture_graph=g), num_envs=8, device="cuda:0") for g in (True, False)]
     assert worlds[0].graph is not None and worlds[1].graph is None
     gen = torch.Generator(device="cuda:0").manual_seed(0)
     targets = [0.3 * torch.randn(8, 28, generator=gen, device="cuda:0") for _ in range(30)]
@@ -121,7 +127,7 @@ def test_hands_may_touch_per_world():
     from .conftest import motion_file
 
     m = load_motion(motion_file("deepmimic/humanoid3d_cartwheel.txt")).resampled(30).ground_aligned()
-    w = CharacterWorld(WorldConfig(num_envs=2))
+    w = CharacterWorld(WorldConfig(), num_envs=2)
     names = w.skeleton.body_names
     hands = [names.index(b) for b in HAND_BODIES]
     others = [i for i, b in enumerate(names) if b not in HAND_BODIES + FOOT_BODIES]

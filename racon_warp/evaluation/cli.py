@@ -64,7 +64,7 @@ def cmd_eval(args) -> int:
 
     # Everything checkable is checked before any simulation starts.
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
-    trained_on = [load_checkpoint(path)["config"]["train_databases"] for path in args.checkpoints]
+    trained_on = [load_checkpoint(path)["config"]["databases"]["names"] for path in args.checkpoints]
     if args.out is not None:
         check_writable_dir(args.out)
     resolve_device(args.device)

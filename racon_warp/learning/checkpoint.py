@@ -3,7 +3,8 @@
 A checkpoint is ``torch.save`` of a dict (:data:`SCHEMA`): tensors, dicts, lists, strings and
 numbers only, so it is read with ``torch.load(weights_only=True)``, whose unpickler refuses every
 other class or function a file may name. On top of that, :func:`load_checkpoint` checks the
-version, every required key and its type, that every weight, normaliser, optimizer moment and
+version (version 2 is first brought to the current layout by :func:`upgrade_v2`), every
+required key and its type, that every weight, normaliser, optimizer moment and
 retrieval statistic is finite, and that the checkpoint was trained on our skeleton — on the host,
 before anything is built from it. :func:`save_checkpoint` applies the same check before writing,
 so no file a run leaves behind fails to load.
@@ -24,11 +25,14 @@ from ..character import load_skeleton, skeleton_fingerprint
 from ..errors import RaconError
 from ..io import atomic_write
 from ..motion.database import CONTACT_RULES
+from ..motion.features import FEATURE_DIM, FEATURE_NAMES
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_VERSION = 2
-"""2: retrieval statistics and per-database contact rules; optimizer states optional."""
+CHECKPOINT_VERSION = 3
+"""3: the configuration as one tree (:class:`~racon_warp.learning.configs.TrainConfig`) and the
+policies' action sizes. 2: retrieval statistics and per-database contact rules; optimizer
+states optional. :func:`load_checkpoint` reads both."""
 KEEP_LAST = 5
 """Periodic checkpoints ``model_<iteration>.pt`` kept per run folder (``model_last.pt`` besides)."""
 MAX_CHECKPOINT_BYTES = 4 << 30
@@ -42,6 +46,7 @@ SCHEMA: dict[str, tuple[type, ...]] = {
     "skeleton": (str,),
     "state_dim": (int,),
     "obs_dims": (dict,),
+    "action_dims": (dict,),
     "databases": (list, dict),
     "controller": (dict,),
     "retriever": (dict, _NONE),
@@ -89,10 +94,43 @@ def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
         if found:
             raise CheckpointError(f"{path}: checkpoint refused: pickled object of type {found[1]}") from None
         raise CheckpointError(f"{path}: not a readable racon checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})") from None
+    if isinstance(ckpt, dict) and type(ckpt.get("version")) is int and ckpt["version"] == 2:
+        ckpt = upgrade_v2(ckpt, str(path))
     validate_checkpoint(ckpt, str(path))
     if expect_config is not None and ckpt["config"]["name"] != expect_config:
         raise CheckpointError(f"{path}: checkpoint of config {ckpt['config']['name']!r}, not {expect_config!r}")
     return ckpt
+
+
+_V2_MOVED_CONFIG_KEYS = {
+    "substeps": ("world", "substeps"), "retrieval_metric": ("retrieval", "metric"),
+    "train_databases": ("databases", "names"), "database_weights": ("databases", "weights"),
+}  # fmt: skip
+"""Flat configuration keys of version 2 and their place in the version-3 tree (``fixed_weights``,
+a positional tuple then, becomes ``retrieval.fixed_weights`` by feature name)."""
+
+
+def upgrade_v2(ckpt: dict, where: str) -> dict:
+    """A version-2 checkpoint in the current layout: its flat configuration keys moved into the
+    tree (:data:`_V2_MOVED_CONFIG_KEYS`), fixed retrieval weights named by feature, and the action
+    sizes every version-2 policy had (one per DoF of our skeleton, which the fingerprint check
+    enforces; one per retrieval feature). The whole file is validated afterwards."""
+    out = dict(ckpt, version=CHECKPOINT_VERSION)
+    out.setdefault("action_dims", {"controller": load_skeleton().num_dofs, "retriever": FEATURE_DIM})
+    config = ckpt.get("config")
+    if not isinstance(config, dict):
+        return out  # validation reports it
+    tree = {k: v for k, v in config.items() if k not in _V2_MOVED_CONFIG_KEYS and k != "fixed_weights"}
+    for old, (group, key) in _V2_MOVED_CONFIG_KEYS.items():
+        if old in config:
+            tree.setdefault(group, {})[key] = config[old]
+    weights = config.get("fixed_weights")
+    if weights is not None:
+        if not isinstance(weights, list | tuple) or len(weights) != FEATURE_DIM:
+            raise CheckpointError(f"{where}: key 'config.fixed_weights' must list {FEATURE_DIM} weights, got {weights!r:.80}")
+        tree.setdefault("retrieval", {})["fixed_weights"] = dict(zip(FEATURE_NAMES, weights))
+    out["config"] = tree
+    return out
 
 
 def retrieval_stats(ckpt: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -134,7 +172,7 @@ def validate_checkpoint(ckpt, where: str) -> None:
         raise CheckpointError(f"{where}: not a racon checkpoint (holds a {type(ckpt).__name__}, not a dict)")
     version = ckpt.get("version")
     if type(version) is not int or version != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{where}: checkpoint version {version!r:.40}, this racon_warp reads version {CHECKPOINT_VERSION}")
+        raise CheckpointError(f"{where}: checkpoint version {version!r:.40}, this racon_warp reads versions 2 and {CHECKPOINT_VERSION}")
     for key, types in SCHEMA.items():
         if key not in ckpt:
             raise CheckpointError(f"{where}: key {key!r} is missing")
@@ -150,9 +188,10 @@ def validate_checkpoint(ckpt, where: str) -> None:
     if not isinstance(ckpt["config"].get("name"), str):
         raise CheckpointError(f"{where}: key 'config.name' is missing or not a string")
     for name in ("controller", "retriever"):
-        dim = ckpt["obs_dims"].get(name)
-        if not isinstance(dim, int) or isinstance(dim, bool) or dim <= 0:
-            raise CheckpointError(f"{where}: key 'obs_dims.{name}' must be an int > 0, got {dim!r:.40}")
+        for sizes in ("obs_dims", "action_dims"):
+            dim = ckpt[sizes].get(name)
+            if not isinstance(dim, int) or isinstance(dim, bool) or dim <= 0:
+                raise CheckpointError(f"{where}: key '{sizes}.{name}' must be an int > 0, got {dim!r:.40}")
         learner = ckpt[name]
         if learner is not None:
             for key in POLICY_KEYS:
@@ -253,5 +292,5 @@ def _check_finite(tree, root: str, where: str) -> None:
 
 __all__ = [
     "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
-    "rng_state", "save_checkpoint", "validate_checkpoint",
+    "rng_state", "save_checkpoint", "upgrade_v2", "validate_checkpoint",
 ]  # fmt: skip

@@ -7,11 +7,15 @@ import os
 import sys
 from pathlib import Path
 
-from ..console import CompileNotice, LazyBar, non_negative_float, non_negative_int, positive_int
+from ..console import CompileNotice, LazyBar, non_negative_float, positive_int
+from ..constants import SEED_STRIDE_PER_RANK
+from ..sim import SOLVERS
 
 CONFIG_NAMES = ("racon", "racon-fixed-retriever", "racon-no-ragail", "amp", "drecon")
 """The names of :data:`racon_warp.learning.configs.CONFIGS` (a test keeps the two equal), known
 here without importing torch so that ``racon train --help`` stays quick."""
+RETRIEVAL_METRICS = ("literal", "weighted")
+"""The keys of :data:`racon_warp.retrieval.METRICS` (a test keeps the two equal), for the same reason."""
 
 
 def _init_distributed(device: str) -> tuple[int, int, str]:
@@ -29,25 +33,45 @@ def _init_distributed(device: str) -> tuple[int, int, str]:
     return torch.distributed.get_rank(), world, device
 
 
+def config_from_args(args):
+    """The :class:`~racon_warp.learning.configs.TrainConfig` of a ``racon train`` command line:
+    the named configuration, then the dedicated flags, then every ``--set KEY=VALUE`` in order
+    (the last word wins)."""
+    from .configs import TrainConfig, apply_overrides, from_dict, get_config
+
+    tree = get_config(args.config).to_dict()
+    tree["seed"] = args.seed
+    flags = {
+        ("databases", "names"): args.databases, ("databases", "weights"): args.database_weights,
+        ("world", "substeps"): args.substeps, ("world", "solver"): args.solver,
+        ("retrieval", "metric"): args.retrieval_metric, ("steps_per_iteration",): args.steps_per_iteration,
+    }  # fmt: skip
+    for path, value in flags.items():
+        if value is not None:
+            node = tree
+            for key in path[:-1]:
+                node = node[key]
+            node[path[-1]] = value
+    if args.databases and not args.database_weights:
+        tree["databases"]["weights"] = None  # the config's weights were for its own databases
+    return apply_overrides(from_dict(TrainConfig, tree), args.set or ())
+
+
 def cmd_train(args) -> int:
+    # Everything checkable is checked before any simulation starts.
+    config = config_from_args(args)
+    if args.show_config:
+        print(json.dumps(config.to_dict(), indent=2))
+        return 0
+    if not args.out:
+        raise ValueError("the following arguments are required: --out (the folder of logs and checkpoints)")
 
     from ..motion.registry import resolve_databases
+    from ..sim.env import RaconEnv
     from ..sim.world import resolve_device
     from .checkpoint import latest_checkpoint, load_checkpoint, retrieval_stats
-    from .configs import get_config
-    from ..sim.env import RaconEnv
     from .runner import HierarchicalRunner, parameter_checksum
 
-    # Everything checkable is checked before any simulation starts.
-    config = get_config(args.config)
-    changes = {}
-    if args.steps_per_iteration:
-        changes["steps_per_iteration"] = args.steps_per_iteration
-    if args.databases:
-        changes["train_databases"] = tuple(args.databases)
-    if args.database_weights:
-        changes["database_weights"] = tuple(args.database_weights)
-    config = config.replace(seed=args.seed, **changes)
     key_stats = None
     if args.resume and Path(args.resume).is_dir():  # a run folder: its newest complete checkpoint
         found = latest_checkpoint(args.resume, expect_config=config.name)
@@ -58,14 +82,14 @@ def cmd_train(args) -> int:
         ckpt = load_checkpoint(args.resume, expect_config=config.name)
         # continue with the checkpoint's retrieval normalisation: its weights were learned in it
         key_stats = retrieval_stats(ckpt)
-    for db in config.train_databases:
+    for db in config.databases.names:
         if db.endswith(".npz") and not Path(db).is_file():
             raise FileNotFoundError(f"training database not found on disk: {db}")
     resolve_device(args.device)
     rank, world, device = _init_distributed(args.device)
     notice = CompileNotice(enabled=rank == 0 and not args.quiet).start()
-    databases = resolve_databases(config.train_databases)
-    env = RaconEnv(config, databases, args.num_envs, device, seed=args.seed + 1000 * rank, key_stats=key_stats)
+    databases = resolve_databases(config.databases.names)
+    env = RaconEnv(config, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats)
     torch_device = str(env.torch_device)
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
     if args.resume:
@@ -119,21 +143,36 @@ def add_train_parsers(sub, formatter):
         help="train the retriever, controller and discriminator (or a baseline)",
         description="Train with rsl-rl PPO. Configurations: " + ", ".join(CONFIG_NAMES) + ". Logs go to OUT/tensorboard, "
         "checkpoints to OUT/model_*.pt. Under torchrun each process runs its own environments.\n\n"
-        "Example: racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon",
+        "The run's configuration is the named one, then the flags below, then each --set in order.\n"
+        "--show-config prints the result (every key --set can reach) and exits.\n\n"
+        "Examples:\n"
+        "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
+        "  racon train --config drecon --retrieval-metric weighted --substeps 8 --out runs/drecon-w\n"
+        "  racon train --set controller.learning_rate=1e-4 --set controller.hidden_dims=[512,256] --out runs/small\n"
+        "  racon train --config racon-fixed-retriever --set retrieval.fixed_weights='{\"head_z\": 2}' --show-config",
         formatter_class=formatter,
     )
     train.add_argument("--config", default="racon", metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES))
     train.add_argument("--num-envs", type=positive_int, default=16, help="environments per process")
     train.add_argument("--device", default="cpu", help="Warp/torch device")
     train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
-    train.add_argument("--out", required=True, help="output folder (logs, checkpoints)")
+    train.add_argument("--out", help="output folder (logs, checkpoints); required unless --show-config")
     train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads")
-    train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (default: the config's)")
-    train.add_argument("--steps-per-iteration", type=non_negative_int, default=0, help="rollout length; 0 (the default) keeps the config's")
+    train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases, databases.names (default: the config's)")
+    train.add_argument("--steps-per-iteration", type=positive_int, help="rollout length in control steps, a multiple of 14 (default: the config's)")
     train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
     train.add_argument("--time-limit-min", type=non_negative_float, default=0, help="stop (and save) after this many minutes of training; 0 (the default): no limit")
-    train.add_argument("--database-weights", type=non_negative_float, nargs="+", metavar="W", help="probability weights of the training databases (default: equal)")
-    train.add_argument("--seed", type=int, default=0, help="seed of the environments and networks (rank r adds 1000 r)")
+    train.add_argument("--database-weights", type=non_negative_float, nargs="+", metavar="W", help="probability weights of the training databases, databases.weights (default: the config's, equal)")
+    train.add_argument("--substeps", type=positive_int, help="physics steps per 30 Hz control step, world.substeps (default: the config's, 4)")
+    train.add_argument("--solver", choices=SOLVERS, help="Newton solver, world.solver (default: the config's, mujoco-warp)")
+    train.add_argument("--retrieval-metric", choices=RETRIEVAL_METRICS, help="retrieval.metric: literal compares w*q with the keys (the paper's), weighted sums w(q-k)^2 (default: the config's, literal)")
+    train.add_argument(
+        "--set", action="append", metavar="KEY=VALUE",
+        help="set any configuration key by its dotted path; VALUE is JSON or a plain string (e.g. controller.learning_rate=1e-4, "
+        "world.pd_gain_scale=0.8, discriminator.loss=bce); repeatable, applied after the other flags",
+    )  # fmt: skip
+    train.add_argument("--show-config", action="store_true", help="print the resulting configuration as JSON and exit")
+    train.add_argument("--seed", type=int, default=0, help=f"seed of the environments and networks (rank r adds {SEED_STRIDE_PER_RANK} r)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")
     train.add_argument("--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration")

@@ -16,18 +16,39 @@ gamma 0.97, Adam, 30 Hz control. Where training needs more than the paper says, 
 ours and documented at the field: an adaptive PPO step size from 3e-4 (the paper's fixed 5e-5
 learned too slowly at thousands of environments), no value clipping (returns of 15-25 made the
 clipped critic learn half as fast), exploration noise of 0.2 rad on the PD targets.
+
+One tree describes a run, and a checkpoint stores it (:meth:`TrainConfig.to_dict`)::
+
+    TrainConfig(name, databases=DatabaseConfig, world=WorldConfig, retrieval=RetrievalConfig,
+                commands=CommandConfig, rewards=RewardConfig, discriminator=DiscriminatorConfig | None,
+                controller=PPOConfig, retriever=PPOConfig, ...)
+
+The number of environments and the device are the run's, not the configuration's: they are
+arguments of :class:`~racon_warp.sim.env.RaconEnv`. :func:`from_dict` rebuilds any of these
+dataclasses from plain data by their field types, and :func:`apply_overrides` sets dotted keys
+(``controller.learning_rate=1e-4``), as ``racon train --set`` does.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
+import types
 import typing
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from ..errors import UnknownNameError
+from ..motion.features import FEATURE_NAMES
+from ..retrieval.knn import METRICS
 from ..sim.commands import CommandConfig
-from .discriminator import DiscriminatorConfig
 from ..sim.rewards import RewardConfig
+from ..sim.world import WorldConfig
+from .discriminator import DiscriminatorConfig
+
+SCHEDULES = ("adaptive", "fixed")
+"""rsl-rl PPO learning-rate schedules."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,8 +70,20 @@ class PPOConfig:
     max_grad_norm: float = 1.0
     desired_kl: float = 0.01
     schedule: str = "adaptive"
+    """One of :data:`SCHEDULES`."""
     init_std: float = 0.4
     """Initial action noise std in action units (controller: x action_scale 0.5 = 0.2 rad)."""
+
+    def __post_init__(self):
+        if not self.hidden_dims or any(d <= 0 for d in self.hidden_dims):
+            raise ValueError(f"PPOConfig.hidden_dims must be one or more sizes > 0, got {self.hidden_dims}")
+        if not 0 < self.gamma <= 1 or not 0 <= self.lam <= 1:
+            raise ValueError(f"PPOConfig.gamma must be in (0, 1] and lam in [0, 1], got {self.gamma}, {self.lam}")
+        for name in ("learning_rate", "init_std", "num_learning_epochs", "num_mini_batches", "clip_param", "desired_kl"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"PPOConfig.schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
 
     def algorithm_kwargs(self, gamma: float) -> dict:
         return dict(
@@ -62,18 +95,59 @@ class PPOConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class RetrievalConfig:
+    """How the query meets the keys, and the weights when no retriever is learned."""
+
+    metric: str = "literal"
+    """``literal`` (Q = w * q against the keys, the paper's) or ``weighted`` (sum w (q - k)^2);
+    see :data:`racon_warp.retrieval.METRICS`."""
+    fixed_weights: dict[str, float] = field(default_factory=dict)
+    """Weight (> 0) per retrieval feature, by the names of
+    :data:`~racon_warp.motion.features.FEATURE_NAMES`, used when the retriever is not learned;
+    features not named weigh 1 (the fixed-retriever ablation names none)."""
+
+    def __post_init__(self):
+        if self.metric not in METRICS:
+            raise ValueError(f"RetrievalConfig.metric must be one of {', '.join(METRICS)}, got {self.metric!r}")
+        unknown = [name for name in self.fixed_weights if name not in FEATURE_NAMES]
+        if unknown:
+            raise ValueError(f"RetrievalConfig.fixed_weights names unknown features {unknown}; the features are {', '.join(FEATURE_NAMES)}")
+        bad = {name: w for name, w in self.fixed_weights.items() if not (isinstance(w, int | float) and math.isfinite(w) and w > 0)}
+        if bad:
+            raise ValueError(f"RetrievalConfig.fixed_weights must be finite numbers > 0, got {bad}")
+
+    def weight_vector(self) -> tuple[float, ...]:
+        """The fixed weights in feature order, (FEATURE_DIM,) = (21,)."""
+        return tuple(float(self.fixed_weights.get(name, 1.0)) for name in FEATURE_NAMES)
+
+
+@dataclass(frozen=True, kw_only=True)
+class DatabaseConfig:
+    """The environment's training databases."""
+
+    names: tuple[str, ...] = ("locomotion", "cartwheel")
+    """Databases assigned at random to environments at reset (registry names or .npz paths)."""
+    weights: tuple[float, ...] | None = None
+    """Probability weights of the databases at reset, also used for the demonstrations (None: equal)."""
+
+    def __post_init__(self):
+        if not self.names:
+            raise ValueError("DatabaseConfig.names must name at least one database")
+        if self.weights is not None and (len(self.weights) != len(self.names) or min(self.weights) < 0 or sum(self.weights) <= 0):
+            raise ValueError(f"DatabaseConfig.weights needs one weight >= 0 per database ({len(self.names)}) with a positive sum, got {self.weights}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     name: str = "racon"
-    train_databases: tuple[str, ...] = ("locomotion", "cartwheel")
-    """Databases assigned at random to environments at reset (names or .npz paths)."""
-    database_weights: tuple[float, ...] | None = None
-    """Probability weights of the databases at reset, also used for the demonstrations (None: equal)."""
+    databases: DatabaseConfig = field(default_factory=DatabaseConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    """Physics: substeps, solver, PD gain scale, termination, contact capacity."""
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     use_retrieval: bool = True
     """False for the AMP baseline: no reference, the controller sees state and goal only."""
     learn_retriever: bool = True
-    """False: fixed weights ``fixed_weights`` (1 for the ablation, hand-set for DReCon)."""
-    fixed_weights: tuple[float, ...] | None = None
-    """Weights per retrieval feature when the retriever is not learned (None: all ones)."""
+    """False: the fixed weights ``retrieval.fixed_weights`` (1 for the ablation, hand-set for DReCon)."""
     residual_actions: bool = True
     """PD targets = reference hinge angles + action_scale * action (else action_scale * action)."""
     action_scale: float = 0.5
@@ -91,10 +165,6 @@ class TrainConfig:
     controller: PPOConfig = field(default_factory=PPOConfig)
     retriever: PPOConfig = field(default_factory=PPOConfig)
     commands: CommandConfig = field(default_factory=CommandConfig)
-    substeps: int = 4
-    """Physics steps per 30 Hz control step."""
-    retrieval_metric: str = "literal"
-    """``literal`` (Q = w * q against the keys, the paper's) or ``weighted`` (sum w (q - k)^2)."""
     seed: int = 0
 
     def __post_init__(self):
@@ -102,61 +172,109 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.steps_per_iteration must be > 0, got {self.steps_per_iteration}")
         if self.episode_s <= 0:
             raise ValueError(f"TrainConfig.episode_s must be > 0, got {self.episode_s}")
-        if not self.train_databases:
-            raise ValueError("TrainConfig.train_databases must name at least one database")
-        if self.database_weights is not None and len(self.database_weights) != len(self.train_databases):
-            raise ValueError(f"TrainConfig.database_weights needs one weight per training database, got {self.database_weights}")
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
+        """Plain data (dicts, lists, strings, numbers, None): what a checkpoint stores."""
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> TrainConfig:
-        """The inverse of :meth:`to_dict`; unknown keys are an error naming them."""
-        return _from_dict(cls, d)
+    def from_dict(cls, d: Mapping) -> TrainConfig:
+        """The inverse of :meth:`to_dict` (see :func:`from_dict`)."""
+        return from_dict(cls, d)
 
 
-def _from_dict(cls, d: dict):
-    """Build dataclass ``cls`` from a plain dict, recursing into nested dataclass fields (also
-    optional ones) and turning lists back into tuples."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
-    kwargs = {}
-    for name, value in d.items():
-        kinds = [t for t in (typing.get_args(hints[name]) or (hints[name],)) if dataclasses.is_dataclass(t)]
-        if kinds and isinstance(value, dict):
-            value = _from_dict(kinds[0], value)
-        elif isinstance(value, list):
-            value = tuple(value)
-        kwargs[name] = value
-    return cls(**kwargs)
+def from_dict(cls: type, data: Mapping, path: str = ""):
+    """Build the dataclass ``cls`` from plain data, recursing by its fields' types
+    (:func:`typing.get_type_hints`): nested and optional (``X | None``) dataclasses, tuples
+    (from lists), dicts, and scalars (an int is accepted for a float). Missing keys take the
+    field's default. Unknown keys are a ``ValueError`` and wrong types a ``TypeError``, both
+    naming the key's dotted path from the root (``controller.lr``); ``path`` prefixes it."""
+    return _build(cls, data, path)
 
 
-def feature_weights(**by_group: float) -> tuple[float, ...]:
-    """Retrieval weights in the feature order, from weights per feature name or name prefix
-    (``root_vel``, ``mean_vel``, ``right_foot``, ...); features not named weigh 1."""
-    from ..motion.features import FEATURE_NAMES
+def _join(path: str, key) -> str:
+    return f"{path}.{key}" if path else str(key)
 
-    out = []
-    for name in FEATURE_NAMES:
-        match = [w for prefix, w in by_group.items() if name == prefix or name.startswith(prefix + "_")]
-        out.append(match[0] if match else 1.0)
-    unused = [p for p in by_group if not any(n == p or n.startswith(p + "_") for n in FEATURE_NAMES)]
-    if unused:
-        raise ValueError(f"feature_weights: no retrieval feature named {unused}")
-    return tuple(out)
+
+def _build(tp, value, path: str):
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        arms = [a for a in args if a is not type(None)]
+        if len(arms) != 1:
+            raise TypeError(f"configuration key {path!r}: unions of several types are not supported ({tp})")
+        return _build(arms[0], value, path)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise TypeError(f"configuration key {path or tp.__name__!r} must be a mapping of {tp.__name__} fields, got {value!r:.60}")
+        hints = typing.get_type_hints(tp)
+        names = [f.name for f in dataclasses.fields(tp) if f.init]
+        unknown = [_join(path, k) for k in value if k not in names]
+        if unknown:
+            raise ValueError(f"unknown configuration key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; {tp.__name__} has {', '.join(names)}")
+        return tp(**{k: _build(hints[k], v, _join(path, k)) for k, v in value.items()})
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise TypeError(f"configuration key {path!r} must be a list, got {value!r:.60}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            args = (args[0],) * len(value)
+        elif len(args) != len(value):
+            raise TypeError(f"configuration key {path!r} must have {len(args)} entries, got {len(value)}")
+        return tuple(_build(t, v, f"{path}[{i}]") for i, (t, v) in enumerate(zip(args, value)))
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise TypeError(f"configuration key {path!r} must be a mapping, got {value!r:.60}")
+        key_type, value_type = args
+        return {_build(key_type, k, _join(path, k)): _build(value_type, v, _join(path, k)) for k, v in value.items()}
+    accepted = {float: (int, float), int: (int,), bool: (bool,), str: (str,)}.get(tp)
+    if accepted is None:
+        raise TypeError(f"configuration key {path!r}: unsupported field type {tp}")
+    if not isinstance(value, accepted) or (tp is not bool and isinstance(value, bool)):
+        raise TypeError(f"configuration key {path!r} must be {tp.__name__}, got {value!r:.60} ({type(value).__name__})")
+    return float(value) if tp is float else value
+
+
+def apply_overrides(config: TrainConfig, overrides: Iterable[str]) -> TrainConfig:
+    """``config`` with ``KEY=VALUE`` overrides applied, in order: KEY is a dotted path into the
+    tree (``controller.learning_rate``, ``world.substeps``, ``retrieval.fixed_weights.head_z``),
+    VALUE is JSON (``1e-4``, ``[512, 256]``, ``true``, ``null``) or else a plain string
+    (``weighted``). The result is rebuilt with :func:`from_dict`, so unknown keys and wrong
+    types fail as they would in a checkpoint; a key below a disabled (None) part is an error."""
+    tree = config.to_dict()
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override {item!r} must be KEY=VALUE, e.g. controller.learning_rate=1e-4")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        *parents, leaf = key.split(".")
+        node = tree
+        for i, part in enumerate(parents):
+            child = node.get(part)
+            if not isinstance(child, dict):
+                what = f"is None in configuration {config.name!r}" if part in node and child is None else "is not a configuration group"
+                raise ValueError(f"override {key!r}: {'.'.join(parents[: i + 1])!r} {what}")
+            node = child
+        node[leaf] = value
+        try:  # rebuilt after each override, so that an error names the one that caused it
+            config = from_dict(TrainConfig, tree)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"override {item!r}: {e}") from None
+    return config
 
 
 # DReCon's motion matching weighs velocities and feet most (hand-set, as motion matching does).
-DRECON_WEIGHTS = feature_weights(
-    root_vel=2.0, root_yaw_rate=1.0, mean_vel=3.0, right_hand=0.5, left_hand=0.5, right_foot=1.5, left_foot=1.5, head=0.5, root_height=1.0,
-)
+DRECON_WEIGHTS: dict[str, float] = {
+    "root_vel_x": 2.0, "root_vel_y": 2.0, "root_yaw_rate": 1.0, "mean_vel_x": 3.0, "mean_vel_y": 3.0,
+    **{f"{body}_{axis}": w for body, w in (("right_hand", 0.5), ("left_hand", 0.5), ("right_foot", 1.5), ("left_foot", 1.5), ("head", 0.5)) for axis in "xyz"},
+    "root_height": 1.0,
+}  # fmt: skip
 CONFIGS: dict[str, TrainConfig] = {
     "racon": TrainConfig(),
     "racon-fixed-retriever": TrainConfig(name="racon-fixed-retriever", learn_retriever=False),
@@ -166,7 +284,7 @@ CONFIGS: dict[str, TrainConfig] = {
         rewards=RewardConfig(w_g=0.5, w_ref=0.0, w_prior=0.5),
     ),
     "drecon": TrainConfig(
-        name="drecon", learn_retriever=False, fixed_weights=DRECON_WEIGHTS, discriminator=None,
+        name="drecon", learn_retriever=False, retrieval=RetrievalConfig(fixed_weights=DRECON_WEIGHTS), discriminator=None,
         rewards=RewardConfig(w_g=0.0, w_ref=1.0, w_prior=0.0, w_h=0.1, w_rrot=0.2, w_ravel=0.1, w_loc=0.3, w_pose=0.3),
     ),
 }  # fmt: skip

@@ -32,18 +32,16 @@ from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
 from ..character import load_skeleton, skeleton_fingerprint
+from ..constants import SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
 from ..sim.commands import CONTROL_HZ
 from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, retrieval_stats, rng_state, save_checkpoint
-from .configs import TrainConfig
+from .configs import DatabaseConfig, TrainConfig
 from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from ..sim.env import RaconEnv
 
 log = logging.getLogger(__name__)
 
-SEED_OFFSET_DEMO = 7
-"""Seed offsets of the runner's random streams (demonstration sampling, replay sampling)."""
-SEED_OFFSET_REPLAY = 11
 MAX_ROLLBACKS = 3
 """Consecutive non-finite iterations rolled back before training gives up."""
 LR_BACKOFF = 0.5
@@ -129,7 +127,7 @@ class HierarchicalRunner:
         config = TrainConfig.from_dict(ckpt["config"]).replace(randomize_episode_start=False, seed=seed)
         names = list(databases) if databases else list(ckpt["databases"])
         dbs = resolve_databases(names)
-        config = config.replace(train_databases=tuple(dbs), database_weights=None)
+        config = config.replace(databases=DatabaseConfig(names=tuple(dbs)))
         env = RaconEnv(config, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(ckpt))
         runner = cls(config, env, None, device=str(env.torch_device))
         runner.load_state(ckpt, optimizers=False)
@@ -396,8 +394,9 @@ class HierarchicalRunner:
             "skeleton": skeleton_fingerprint(load_skeleton()),
             "state_dim": env.state_dim,
             "obs_dims": {"controller": env.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs()["policy"].shape[1]},
+            "action_dims": {"controller": env.num_actions, "retriever": env.num_retriever_actions},
             "databases": {name: {"contacts": db.contacts} for name, db in env.databases.items()},
-            "retrieval": {"key_mean": env.retrieval.key_mean.tolist(), "key_std": env.retrieval.key_std.tolist(), "metric": self.config.retrieval_metric},
+            "retrieval": {"key_mean": env.retrieval.key_mean.tolist(), "key_std": env.retrieval.key_std.tolist(), "metric": self.config.retrieval.metric},
             "controller": ppo(self.controller),
             "retriever": ppo(self.retriever),
             "discriminator": self.discriminator.state_dict() if self.discriminator is not None else None,
@@ -467,8 +466,9 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
     """TorchScript (and ONNX) of the deterministic controller and retriever of a checkpoint.
 
     Inputs are the flat observation vectors of :class:`~racon_warp.sim.env.RaconEnv`
-    (``controller_obs`` / ``retriever_obs``); outputs are actions (controller: 28 PD-target
-    actions; retriever: 21 log-weights).
+    (``controller_obs`` / ``retriever_obs``); outputs are actions of the checkpoint's
+    ``action_dims`` (controller: one PD-target action per DoF; retriever: one log-weight per
+    retrieval feature).
     """
     from tensordict import TensorDict
 
@@ -479,15 +479,12 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    from ..motion.features import FEATURE_DIM
-
-    num_dofs = load_skeleton().num_dofs
-    for name, pcfg, num_actions in (("controller", cfg.controller, num_dofs), ("retriever", cfg.retriever, FEATURE_DIM)):
+    for name, pcfg in (("controller", cfg.controller), ("retriever", cfg.retriever)):
         state = ckpt[name]
         if state is None:
             continue
         obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
-        actor = make_actor(obs, num_actions, pcfg)
+        actor = make_actor(obs, ckpt["action_dims"][name], pcfg)
         actor.load_state_dict(state["actor_state_dict"])
         actor.eval()
         path = out_dir / f"{name}.pt"

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .. import quat
+from ..constants import CONTROL_HZ
 from ..errors import RaconError
 from ..character import FOOT_BODIES, Skeleton, load_skeleton
 from ..character.kinematics import ForwardKinematics, dofs_to_local_rotations, local_rotations_to_dofs
@@ -132,7 +133,7 @@ class Motion:
     def slice(self, start: int, stop: int) -> Motion:
         return self.with_(root_pos=self.root_pos[start:stop], root_rot=self.root_rot[start:stop], dofs=self.dofs[start:stop])
 
-    def resampled(self, fps: float = 30.0) -> Motion:
+    def resampled(self, fps: float = CONTROL_HZ) -> Motion:
         """The motion at ``fps``: positions linearly, rotations (root and every joint) by slerp."""
         if abs(fps - self.fps) < 1e-3 * fps:
             # Files store dt rounded (0.033332 s): relabel instead of dropping a frame.

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from ..errors import UnknownNameError
 from ..io import make_temp_dir
-from .database import SCHEMA_VERSION, MotionDatabase
+from .database import DATABASE_FPS, SCHEMA_VERSION, MotionDatabase
 from .formats import SUFFIXES, format_suffix, load_motion
 
 log = logging.getLogger(__name__)
@@ -171,7 +171,7 @@ def build_database(
         raise FileNotFoundError(f"no motion files for database {name!r} under {', '.join(map(str, sources))}")
     motions = []
     for i, f in enumerate(files):
-        m = load_motion(f, label=label).resampled(30.0).ground_aligned()
+        m = load_motion(f, label=label).resampled(DATABASE_FPS).ground_aligned()
         motions.append(m)
         if mirror:
             motions.append(m.mirrored())

@@ -7,11 +7,13 @@ import time
 import torch
 import warp as wp
 
+from ..constants import CONTROL_HZ
 from .world import CharacterWorld, WorldConfig
 
 
-def bench_sim(config: WorldConfig, frames: int, seed: int = 0, progress=None) -> dict:
-    """Build a world, step ``frames`` control frames with random targets, return the figures.
+def bench_sim(config: WorldConfig, num_envs: int, device: str, frames: int, seed: int = 0, progress=None) -> dict:
+    """Build a world of ``num_envs`` characters on ``device``, step ``frames`` control frames with
+    random targets, return the figures.
 
     Random targets are drawn inside the joint limits once per frame on the device, so the
     timing covers what training pays per step apart from the policy. Timing excludes the
@@ -19,19 +21,19 @@ def bench_sim(config: WorldConfig, frames: int, seed: int = 0, progress=None) ->
     """
     if frames <= 0:
         raise ValueError(f"frames must be > 0, got {frames}")
-    world = CharacterWorld(config)
+    world = CharacterWorld(config, num_envs, device)
     skel = world.skeleton
     dev = world.targets.device
     gen = torch.Generator(device=dev).manual_seed(seed)
     lower = torch.as_tensor(skel.dof_lower, device=dev)
     upper = torch.as_tensor(skel.dof_upper, device=dev)
-    ids = torch.arange(config.num_envs, device=dev)
-    world.reset(ids, *world.rest_pose(config.num_envs))
+    ids = torch.arange(num_envs, device=dev)
+    world.reset(ids, *world.rest_pose(num_envs))
     fallen = 0
     wp.synchronize_device(world.device)
     t0 = time.perf_counter()
     for i in range(frames):
-        u = torch.rand(config.num_envs, skel.num_dofs, generator=gen, device=dev)
+        u = torch.rand(num_envs, skel.num_dofs, generator=gen, device=dev)
         # Small excursions around the rest pose keep the characters standing for a while.
         world.targets.copy_(0.25 * (lower + u * (upper - lower)))
         world.step()
@@ -41,13 +43,13 @@ def bench_sim(config: WorldConfig, frames: int, seed: int = 0, progress=None) ->
     elapsed = time.perf_counter() - t0
     fallen = int(world.terminated.sum().item())
     return {
-        "env_steps_per_s": frames * config.num_envs / elapsed,
-        "num_envs": config.num_envs,
+        "env_steps_per_s": frames * num_envs / elapsed,
+        "num_envs": num_envs,
         "frames": frames,
         "device": str(world.device),
         "device_name": world.device.name,
         "substeps": config.substeps,
-        "physics_hz": config.control_hz * config.substeps,
+        "physics_hz": CONTROL_HZ * config.substeps,
         "solver": config.solver,
         "cuda_graph": world.graph is not None,
         "build_s": world.times.build_s,

@@ -39,25 +39,24 @@ from .. import quat_torch
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
 from ..retrieval import RetrievalEnv
-from .commands import CONTROL_HZ, ClipCommandTable, Commands
+from ..constants import CONTROL_HZ, SEED_OFFSET_COMMANDS
+from .commands import ClipCommandTable, Commands
 from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards
-from .world import CharacterWorld, WorldConfig
+from .world import CharacterWorld
 
 if TYPE_CHECKING:  # the environment reads the training configuration; learning imports sim, not back
     from ..learning.configs import TrainConfig
 
 LOG_WEIGHT_BOUND = 6.0
 """Retriever actions are log-weights, clamped to +-this before exp (weights in [e^-6, e^6])."""
-SEED_OFFSET_COMMANDS = 1
-"""Seed offsets of the environment's independent random streams."""
 
 
 class RaconEnv:
     """N characters with retrieval, commands and rewards on one device (see the module docstring).
 
     ``databases`` maps names to training databases (assigned to environments at reset with the
-    config's ``database_weights``); ``key_stats`` (mean, std) fixes the retrieval normalisation
+    config's ``databases.weights``); ``key_stats`` (mean, std) fixes the retrieval normalisation
     (a checkpoint's), None computes it from ``databases``.
     """
 
@@ -74,8 +73,8 @@ class RaconEnv:
         layout = FeatureLayout.for_skeleton()
         for name, db in databases.items():
             layout.check_compatible(FeatureLayout(layout.names, db.skeleton), f"database {name!r}")
-        self.world = CharacterWorld(WorldConfig(num_envs=num_envs, device=str(self.device), substeps=config.substeps))
-        self.retrieval = RetrievalEnv(databases, num_envs, str(self.device), metric=config.retrieval_metric, key_stats=key_stats)
+        self.world = CharacterWorld(config.world, num_envs, str(self.device))
+        self.retrieval = RetrievalEnv(databases, num_envs, str(self.device), metric=config.retrieval.metric, key_stats=key_stats)
         self.interval = self.retrieval.clip_frames - 1
         if config.steps_per_iteration % self.interval:
             raise ValueError(f"steps_per_iteration ({config.steps_per_iteration}) must be a multiple of the retrieval interval {self.interval}")
@@ -89,7 +88,7 @@ class RaconEnv:
         self._query: torch.Tensor | None = None
         self.state_dim = layout.dim
         self.rewards = Rewards(num_envs, config.rewards, self.device)
-        weights = torch.ones(len(databases)) if config.database_weights is None else torch.tensor(config.database_weights, dtype=torch.float32)
+        weights = torch.ones(len(databases)) if config.databases.weights is None else torch.tensor(config.databases.weights, dtype=torch.float32)
         self.database_probs = (weights / weights.sum()).to(dev)
         """(num_train_databases,) probability of each training database at reset (and in the demonstrations)."""
         self.commands = Commands(num_envs, config.commands, dev, seed=seed + SEED_OFFSET_COMMANDS)
@@ -103,10 +102,7 @@ class RaconEnv:
         self.num_actions = skel.num_dofs
         self.num_retriever_actions = FEATURE_DIM
         self.disc_history = config.discriminator.history if config.discriminator else 0
-        fixed = config.fixed_weights or (1.0,) * FEATURE_DIM
-        if len(fixed) != FEATURE_DIM:
-            raise ValueError(f"fixed_weights must have {FEATURE_DIM} entries, got {len(fixed)}")
-        self.fixed_weights = torch.tensor(fixed, device=dev).expand(num_envs, FEATURE_DIM).contiguous()
+        self.fixed_weights = torch.tensor(config.retrieval.weight_vector(), device=dev).expand(num_envs, FEATURE_DIM).contiguous()
         self.last_weights = self.fixed_weights.clone()
         self.assigned_databases: torch.Tensor | None = None
         """(N,) fixed database index per environment (evaluation, play), or None: random at reset."""

@@ -37,20 +37,19 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, kw_only=True)
 class WorldConfig:
-    """Configuration of a :class:`CharacterWorld`."""
+    """Physics of a :class:`CharacterWorld`, stepped at :data:`~racon_warp.constants.CONTROL_HZ`.
 
-    num_envs: int = 16
-    """Number of characters (one per Newton world)."""
-    device: str = "cpu"
-    """Warp/torch device, e.g. ``"cpu"`` or ``"cuda:0"``."""
-    control_hz: float = CONTROL_HZ
-    """Control rate [Hz]; one :meth:`CharacterWorld.step` lasts 1 / control_hz."""
+    What a training configuration (and its checkpoint) fixes; the number of characters and the
+    device are the run's, arguments of :class:`CharacterWorld`.
+    """
+
     substeps: int = 4
     """Physics steps per control step (4 at 30 Hz gives 120 Hz physics)."""
     solver: str = "mujoco-warp"
     """One of :data:`SOLVERS`."""
-    asset: str = str(ASSET_PATH)
-    """Character MJCF."""
+    asset: str | None = None
+    """Character MJCF; None: the project's humanoid (``assets/humanoid.xml`` of the installed
+    package, so that a checkpoint does not carry the path of the machine that trained it)."""
     hands_may_touch: bool = False
     """Initial value of every world's :attr:`CharacterWorld.hands_allowed` flag: whether the hands
     may touch the ground without terminating (cartwheels need this). Set per world at run time."""
@@ -69,24 +68,17 @@ class WorldConfig:
     limits. MuJoCo-Warp's estimate (64) overflowed and dropped contacts once a character fell."""
 
     def __post_init__(self):
-        if not isinstance(self.num_envs, int) or self.num_envs <= 0:
-            raise ValueError(f"WorldConfig.num_envs must be a positive integer, got {self.num_envs!r}")
         if self.substeps <= 0:
             raise ValueError(f"WorldConfig.substeps must be > 0, got {self.substeps}")
-        if self.control_hz <= 0:
-            raise ValueError(f"WorldConfig.control_hz must be > 0, got {self.control_hz}")
         if self.solver not in SOLVERS:
             raise ValueError(f"WorldConfig.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if self.pd_gain_scale < 0:
             raise ValueError(f"WorldConfig.pd_gain_scale must be >= 0, got {self.pd_gain_scale}")
 
     @property
-    def control_dt(self) -> float:
-        return 1.0 / self.control_hz
-
-    @property
     def physics_dt(self) -> float:
-        return self.control_dt / self.substeps
+        """Physics step [s]: one control period (1 / CONTROL_HZ) over ``substeps``."""
+        return (1.0 / CONTROL_HZ) / self.substeps
 
 
 def resolve_device(name: str) -> wp.context.Device:
@@ -107,20 +99,26 @@ class BuildTimes:
 
 
 class CharacterWorld:
-    """N humanoids, PD-controlled, on a ground plane (see the module docstring for the views)."""
+    """``num_envs`` humanoids (one per Newton world), PD-controlled, on a ground plane, on
+    ``device`` (a Warp device such as ``"cpu"`` or ``"cuda:0"``); see the module docstring for
+    the views."""
 
-    def __init__(self, config: WorldConfig):
+    def __init__(self, config: WorldConfig, num_envs: int = 16, device: str = "cpu"):
         import newton  # heavy: keep `import racon_warp` light
 
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs <= 0:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.config = config
-        self.device = resolve_device(config.device)
-        self.skeleton = load_skeleton(config.asset)
+        self.num_envs = n = num_envs
+        """Number of characters N."""
+        self.device = resolve_device(device)
+        asset = str(ASSET_PATH) if config.asset is None else config.asset
+        self.skeleton = load_skeleton(asset)
         self.times = BuildTimes()
         t0 = time.perf_counter()
-        n = config.num_envs
 
         character = newton.ModelBuilder()
-        character.add_mjcf(config.asset, floating=True, enable_self_collisions=False)
+        character.add_mjcf(asset, floating=True, enable_self_collisions=False)
         self._check_articulation(character)
         if config.pd_gain_scale != 1.0:
             character.joint_target_ke = [k * config.pd_gain_scale for k in character.joint_target_ke]
@@ -236,7 +234,7 @@ class CharacterWorld:
         return newton.solvers.SolverXPBD(self.model)
 
     def _make_views(self) -> None:
-        n, nb, nc, nd = self.config.num_envs, self.bodies_per_env, self.coords_per_env, self.dofs_per_env
+        n, nb, nc, nd = self.num_envs, self.bodies_per_env, self.coords_per_env, self.dofs_per_env
         self._joint_q = self.state_0.joint_q.reshape((n, nc))
         self._joint_qd = self.state_0.joint_qd.reshape((n, nd))
         self._body_q = self.state_0.body_q.reshape((n, nb))
@@ -274,7 +272,7 @@ class CharacterWorld:
     def _update_termination(self) -> None:
         wp.launch(
             kernels.ground_touch_kernel,
-            dim=self.config.num_envs,
+            dim=self.num_envs,
             inputs=[
                 self._body_q,
                 self._point_body,
@@ -337,7 +335,7 @@ class CharacterWorld:
         k = env_ids.shape[0]
         self._check_state_shapes(k, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
         ids = env_ids.to(device=self.targets.device, dtype=torch.long)
-        mask = torch.zeros(self.config.num_envs, dtype=torch.bool, device=self.targets.device)
+        mask = torch.zeros(self.num_envs, dtype=torch.bool, device=self.targets.device)
         mask[ids] = True
         self._stage(ids, mask, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
 
@@ -353,7 +351,7 @@ class CharacterWorld:
     ) -> None:
         """Like :meth:`reset` for the worlds where ``mask`` (N,) bool is set, with full (N, ...)
         state tensors whose unmasked rows are ignored: no index lists, so no host sync at all."""
-        n = self.config.num_envs
+        n = self.num_envs
         self._check_state_shapes(n, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
         self._stage(slice(None), mask.to(device=self.targets.device, dtype=torch.bool), root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
 
@@ -401,14 +399,14 @@ class CharacterWorld:
 
         wp.launch(
             kernels.root_origin_to_com_velocity_kernel,
-            dim=self.config.num_envs,
+            dim=self.num_envs,
             inputs=[self._new_q, wp.vec3(*self.pelvis_com)],
             outputs=[self._new_qd],
             device=self.device,
         )
         wp.launch(
             kernels.masked_reset_kernel,
-            dim=(self.config.num_envs, max(self.coords_per_env, self.dofs_per_env)),
+            dim=(self.num_envs, max(self.coords_per_env, self.dofs_per_env)),
             inputs=[self._reset_mask, self._new_q, self._new_qd],
             outputs=[self._joint_q, self._joint_qd, self._env_mask],
             device=self.device,
