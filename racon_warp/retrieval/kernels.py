@@ -75,15 +75,7 @@ def normalize_query_kernel(
 
 
 @wp.func
-def squared_distance(
-    query: wp.array2d[float],
-    weights: wp.array2d[float],
-    keys: wp.array2d[float],
-    i: int,
-    j: int,
-    metric: int,
-    zero: Any,
-):
+def squared_distance(query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], i: int, j: int, metric: int, zero: Any):
     """Distance of query i to key j: float32 differences, squared and summed in order in the
     precision of ``zero`` (float64: exact, see the module docstring; float32: the fast scan)."""
     acc = zero
@@ -202,16 +194,11 @@ def c_upper(feat_dim: int) -> float:
 
 @wp.func
 def compare_exactly(
-    query: wp.array2d[float],
-    weights: wp.array2d[float],
-    keys: wp.array2d[float],
-    i: int,
-    j: int,
-    metric: int,
+    query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], i: int, j: int, metric: int,
     acc: float,  # the scan's biased inner product of (i, j): L = -2 acc
     c_up: wp.float64,
     tau: float,
-):
+):  # fmt: skip
     """Exact distance of (i, j) and the threshold T it proves (rounded up into float32).
 
     One pass over the features: the distance term by term as in :func:`squared_distance`
@@ -239,13 +226,8 @@ def compare_exactly(
 
 @wp.func
 def consider_key(
-    query: wp.array2d[float],
-    weights: wp.array2d[float],
-    keys: wp.array2d[float],
-    metric: int,
-    query_db: wp.array[wp.int32],
-    db_start: wp.array[wp.int32],
-    db_count: wp.array[wp.int32],
+    query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], metric: int,
+    query_db: wp.array[wp.int32], db_start: wp.array[wp.int32], db_count: wp.array[wp.int32],
     i: int,
     j: int,
     acc: float,
@@ -255,7 +237,7 @@ def consider_key(
     slot_dist: wp.array2d[wp.float64],
     slot_key: wp.array2d[wp.int32],
     slot: int,
-):
+):  # fmt: skip
     """A key that passed the float32 test: if it is in query i's database, compare it exactly,
     tighten T (returned; +inf if out of range) and keep the thread's best (distance, index) in
     its own slot (read and written by this thread only: no race, few registers)."""
