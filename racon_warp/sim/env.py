@@ -62,8 +62,18 @@ class RaconEnv:
     """N characters with retrieval, commands and rewards on one device (see the module docstring).
 
     ``databases`` maps names to training databases (assigned to environments at reset with the
-    config's ``databases.weights``); ``key_stats`` (mean, std) fixes the retrieval normalisation
-    (a checkpoint's), None computes it from ``databases``.
+    config's ``databases.weights``); ``key_stats`` (mean, std) (21,) fixes the retrieval
+    normalisation (a checkpoint's), None computes it from ``databases``; ``capture_step`` replays
+    the whole control step as one CUDA graph (CUDA only, see :class:`_StepGraph`).
+
+    The contract with a runner (as rsl-rl's ``VecEnv``): :meth:`controller_obs` and
+    :meth:`retriever_obs` (TensorDicts with ``"policy"`` (N, 177) and (N, 109)), :meth:`decide`
+    (N, 21) log-weights, :meth:`step` (N, 28) actions -> (obs, dones (N,) bool, extras); the reward
+    terms are in :attr:`rewards`, each (N,). Parts: :attr:`world` (:class:`CharacterWorld`,
+    state views in the world frame), :attr:`retrieval` (:class:`RetrievalEnv`, reference views),
+    :attr:`commands` (:class:`Commands`). Clocks: :attr:`interval` control steps between
+    retriever decisions (14), :attr:`max_episode_length` steps (300 at 10 s), :attr:`episode_length`
+    (N,) steps so far.
     """
 
     def __init__(
