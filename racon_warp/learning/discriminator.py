@@ -28,6 +28,7 @@ from torch import nn
 
 from ..retrieval.table import FrameTable
 from ..sim.features import StateFeatures
+from .speed import SpeedConfig, make_adam
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -73,6 +74,29 @@ AMP_CONFIG = DiscriminatorConfig(history=2)
 """The plain AMP discriminator on (s_t, s_t+1), for the AMP baseline and the w/o RA-GAIL ablation."""
 
 
+class DeviceCountNormalization(EmpiricalNormalization):
+    """rsl-rl's :class:`EmpiricalNormalization` whose :meth:`update` makes no host-to-device copy
+    (rsl-rl builds the batch count with ``torch.tensor(n, device=...)``, a synchronising copy on
+    CUDA, once per discriminator step). Same buffers, same arithmetic."""
+
+    @torch.jit.unused
+    def update(self, x: torch.Tensor) -> None:
+        if not self.training or (self.until is not None and self.count >= self.until):
+            return
+        if torch.distributed.is_initialized():
+            super().update(x)  # the all-reduced statistics need the count tensor anyway
+            return
+        count_x = torch.full((), x.shape[0], dtype=self.count.dtype, device=self.count.device)
+        var_x = torch.var(x, dim=0, unbiased=False, keepdim=True)
+        mean_x = torch.mean(x, dim=0, keepdim=True)
+        self.count += count_x
+        rate = count_x / self.count
+        delta_mean = mean_x - self._mean
+        self._mean += rate * delta_mean
+        self._var += rate * (var_x - self._var + delta_mean * (mean_x - self._mean))
+        self._std = torch.sqrt(self._var)
+
+
 class Discriminator(nn.Module):
     """Normalised MLP: (B, history * state_dim) -> logits (B,)."""
 
@@ -81,7 +105,7 @@ class Discriminator(nn.Module):
         self.config = config
         self.state_dim = state_dim
         self.input_dim = state_dim * config.history
-        self.normalizer = EmpiricalNormalization(self.input_dim)
+        self.normalizer = DeviceCountNormalization(self.input_dim)
         self.mlp = MLP(self.input_dim, 1, list(config.hidden_dims), activation=config.activation)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -168,15 +192,19 @@ def gradient_penalty(disc: Discriminator, demo_normalized: torch.Tensor) -> torc
 
 
 class DiscriminatorTrainer:
-    """Owns the discriminator's optimiser and replay buffer; one :meth:`update` per call."""
+    """Owns the discriminator's optimiser and replay buffer; one :meth:`update` per call, which
+    reads its statistics back to the host once."""
 
-    def __init__(self, disc: Discriminator, demo: DemoSampler, samples_per_iteration: int, device="cpu", seed: int = 0, reduce_grads=None):
+    def __init__(
+        self, disc: Discriminator, demo: DemoSampler, samples_per_iteration: int, device="cpu", seed: int = 0, reduce_grads=None,
+        speed: SpeedConfig = SpeedConfig(),
+    ):
         self.reduce_grads = reduce_grads
         """Called after each backward pass (multi-GPU: all-reduce the gradients)."""
         self.disc = disc
         self.demo = demo
         self.config = disc.config
-        self.optimizer = torch.optim.Adam(disc.parameters(), lr=self.config.learning_rate)
+        self.optimizer = make_adam(disc.parameters(), self.config.learning_rate, device, speed)
         self.replay = ReplayBuffer(self.config.replay_iterations * samples_per_iteration, disc.input_dim, device)
         self.generator = torch.Generator(device=device).manual_seed(seed)
 
@@ -216,16 +244,12 @@ class DiscriminatorTrainer:
             self.optimizer.step()
         with torch.no_grad():
             ld, lp = terms["logit_demo"], terms["logit_policy"]
-            stats = {
-                "disc/loss": float(terms["disc_loss"]),
-                "disc/grad_penalty": float(terms["grad_penalty"]),
-                "disc/logit_reg": float(terms["logit_reg"]),
-                "disc/updates": float(steps),
-                "disc/accuracy_demo": float((ld > 0).float().mean()),
-                "disc/accuracy_policy": float((lp < 0).float().mean()),
-                "disc/mean_logit_demo": float(ld.mean()),
-                "disc/mean_logit_policy": float(lp.mean()),
-            }
+            health = torch.stack([
+                terms["disc_loss"], terms["grad_penalty"], terms["logit_reg"], (ld > 0).float().mean(), (lp < 0).float().mean(), ld.mean(), lp.mean(),
+            ])  # fmt: skip
+        names = ("loss", "grad_penalty", "logit_reg", "accuracy_demo", "accuracy_policy", "mean_logit_demo", "mean_logit_policy")
+        stats = {f"disc/{k}": v for k, v in zip(names, health.tolist())}
+        stats["disc/updates"] = float(steps)
         return stats
 
 

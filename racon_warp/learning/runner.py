@@ -37,6 +37,8 @@ from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, 
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
+from .ppo import SyncFreePPO
+from .speed import SpeedConfig, load_optimizer_state, make_adam, update_precision
 from ..sim.env import RaconEnv
 
 log = logging.getLogger(__name__)
@@ -71,11 +73,24 @@ def make_actor(obs, num_actions: int, cfg) -> MLPModel:
     return MLPModel(obs, OBS_GROUPS, "actor", num_actions, list(cfg.hidden_dims), cfg.activation, obs_normalization=True, distribution_cfg=dist)
 
 
-def _make_ppo(obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str, multi_gpu) -> PPO:
+def _make_ppo(obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str, multi_gpu, speed: SpeedConfig) -> PPO:
     actor = make_actor(obs, num_actions, cfg)
     critic = MLPModel(obs, OBS_GROUPS, "critic", 1, list(cfg.hidden_dims), cfg.activation, obs_normalization=True)
     storage = RolloutStorage("rl", num_envs, num_steps, obs, [num_actions], device)
-    return PPO(actor, critic, storage, device=device, multi_gpu_cfg=multi_gpu, **cfg.algorithm_kwargs(gamma))
+    kwargs = dict(device=device, multi_gpu_cfg=multi_gpu, **cfg.algorithm_kwargs(gamma))
+    if speed.sync_free:
+        return SyncFreePPO(actor, critic, storage, speed=speed, **kwargs)
+    algo = PPO(actor, critic, storage, **kwargs)
+    algo.optimizer = make_adam(algo.optimizer.param_groups[0]["params"], algo.learning_rate, device, speed)
+    return algo
+
+
+def _set_learning_rate(algo: PPO, lr: float) -> None:
+    """Set a PPO's step size where its update reads it (rsl-rl's: the optimiser's groups)."""
+    algo.learning_rate = lr
+    if not isinstance(algo, SyncFreePPO):  # its optimiser reads the device step size itself
+        for group in algo.optimizer.param_groups:
+            group["lr"] = lr
 
 
 class HierarchicalRunner:
@@ -86,8 +101,13 @@ class HierarchicalRunner:
     N environments, then :meth:`update` of the three learners, then :meth:`log`.
     """
 
-    def __init__(self, config: TrainConfig, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu", time_env: bool = False):
+    def __init__(
+        self, config: TrainConfig, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu", time_env: bool = False,
+        speed: SpeedConfig | None = None,
+    ):
         self.config = config
+        self.speed = speed if speed is not None else SpeedConfig()
+        """How the updates run (:mod:`.speed`); the baseline is rsl-rl's PPO and torch's defaults."""
         self.time_env = time_env
         """Synchronise the device around environment calls so that ``perf/env_only_steps_per_s``
         measures device time (costs host syncs; for benchmarks only)."""
@@ -97,11 +117,11 @@ class HierarchicalRunner:
         self.out_dir = Path(out_dir) if out_dir else None
         self.iteration = 0
         n, t = env.num_envs, config.steps_per_iteration
-        self.controller = _make_ppo(env.controller_obs(), env.num_actions, t, n, config.controller, config.controller.gamma, device, multi_gpu)
+        self.controller = _make_ppo(env.controller_obs(), env.num_actions, t, n, config.controller, config.controller.gamma, device, multi_gpu, self.speed)
         self.retriever = None
         self.decisions = DecisionAccumulator(n, config.retriever.gamma, device)
         if config.learn_retriever:
-            self.retriever = _make_ppo(env.retriever_obs(), env.num_retriever_actions, t // env.interval, n, config.retriever, config.retriever.gamma**env.interval, device, multi_gpu)
+            self.retriever = _make_ppo(env.retriever_obs(), env.num_retriever_actions, t // env.interval, n, config.retriever, config.retriever.gamma**env.interval, device, multi_gpu, self.speed)
         self.discriminator = None
         self.disc_trainer = None
         if config.discriminator is not None:
@@ -109,7 +129,9 @@ class HierarchicalRunner:
             self.discriminator = Discriminator(env.state_dim, dcfg).to(device)
             demo = DemoSampler(env.table, dcfg.history, env.retrieval.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
             reduce = self._reduce_discriminator_grads if self.world_size > 1 else None
-            self.disc_trainer = DiscriminatorTrainer(self.discriminator, demo, n * t, device=device, seed=config.seed + SEED_OFFSET_REPLAY + self.rank, reduce_grads=reduce)
+            self.disc_trainer = DiscriminatorTrainer(
+                self.discriminator, demo, n * t, device=device, seed=config.seed + SEED_OFFSET_REPLAY + self.rank, reduce_grads=reduce, speed=self.speed,
+            )
         if self.world_size > 1:
             self._broadcast()
         self.writer = None
@@ -249,12 +271,23 @@ class HierarchicalRunner:
 
     def update(self, rollout: dict) -> dict[str, float]:
         """The three learners' updates on a rollout; returns their statistics."""
-        stats = {f"controller/{k}": v for k, v in self.controller.update().items()}
-        if self.retriever is not None:
-            stats.update({f"retriever/{k}": v for k, v in self.retriever.update().items()})
-        if self.disc_trainer is not None:
-            stats.update(self.disc_trainer.update(rollout["samples"]))
+        with update_precision(self.device, self.speed):
+            stats = self.update_controller()
+            stats.update(self.update_retriever())
+            stats.update(self.update_discriminator(rollout["samples"]))
         return stats
+
+    def update_controller(self) -> dict[str, float]:
+        """The controller's PPO update on its filled storage (mean losses, one host read when sync-free)."""
+        return {f"controller/{k}": v for k, v in self.controller.update().items()}
+
+    def update_retriever(self) -> dict[str, float]:
+        """The retriever's PPO update on its filled storage (none without a learned retriever)."""
+        return {} if self.retriever is None else {f"retriever/{k}": v for k, v in self.retriever.update().items()}
+
+    def update_discriminator(self, samples: torch.Tensor | None) -> dict[str, float]:
+        """Discriminator steps on the rollout's policy samples (B, history * state_dim) and the replay."""
+        return {} if self.disc_trainer is None else self.disc_trainer.update(samples)
 
     def run_iteration(self) -> dict[str, float]:
         """One rollout, then the three updates; returns (and logs) the iteration's statistics."""
@@ -346,9 +379,7 @@ class HierarchicalRunner:
         self.load_state(good, optimizers=True)
         learners = [a for a in (self.controller, self.retriever) if a is not None]
         for algo in learners:
-            algo.learning_rate *= LR_BACKOFF
-            for group in algo.optimizer.param_groups:
-                group["lr"] = algo.learning_rate
+            _set_learning_rate(algo, algo.learning_rate * LR_BACKOFF)
         if self.disc_trainer is not None:
             for group in self.disc_trainer.optimizer.param_groups:
                 group["lr"] *= LR_BACKOFF
@@ -445,7 +476,7 @@ class HierarchicalRunner:
         if self.discriminator is not None:
             self.discriminator.load_state_dict(ckpt["discriminator"])
             if optimizers and ckpt.get("disc_optimizer") is not None:
-                self.disc_trainer.optimizer.load_state_dict(ckpt["disc_optimizer"])
+                load_optimizer_state(self.disc_trainer.optimizer, ckpt["disc_optimizer"])
         self.iteration = int(ckpt["iteration"])
         if optimizers and "env" in ckpt:
             self.env.load_state_dict(ckpt["env"])

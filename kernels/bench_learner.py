@@ -1,0 +1,173 @@
+"""Learner benchmark: a `racon` training iteration split into its four regions, for the baseline
+update path (rsl-rl's PPO, torch's default Adam and matmul precision) and the optimised one
+(:class:`racon_warp.learning.speed.SpeedConfig` defaults), in the same run on the same device.
+
+`python kernels/bench_learner.py --device cuda:0 --num-envs 4096 16384 --iterations 3 --json`
+prints one JSON line per (N, path): the median over the timed iterations (warm-up excluded) of
+the rollout, the controller, retriever and discriminator updates [s] (the device synchronised
+around each region), end-to-end env-steps/s, and the host syncs each update made in one extra,
+untimed iteration (CUDA: torch's sync debug mode; CPU: Python-level tensor reads); then a table.
+The training databases are built from the repository's motion set (as `racon train` does).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import statistics
+import sys
+import time
+import warnings
+
+import torch
+
+from racon_warp.warp_setup import init_warp
+
+REGIONS = ("rollout", "controller", "retriever", "discriminator")
+PATHS = ("baseline", "optimised")
+
+
+@contextlib.contextmanager
+def count_syncs(device: torch.device):
+    """Yields a dict whose "count" is the host syncs made in the block."""
+    from racon_warp.learning.speed import HostSyncCounter
+
+    out = {"count": 0}
+    if device.type == "cuda":
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            torch.cuda.set_sync_debug_mode("warn")
+            try:
+                yield out
+            finally:
+                torch.cuda.set_sync_debug_mode("default")
+        out["count"] = sum("synchronizing" in str(w.message) for w in caught)
+    else:
+        with HostSyncCounter() as counter:
+            yield out
+        out["count"] = counter.count
+
+
+def iteration(runner, sync) -> dict[str, float]:
+    """One training iteration as ``HierarchicalRunner.run_iteration`` runs it, timed per region."""
+    from racon_warp.learning.speed import update_precision
+
+    times = {}
+    sync()
+    t0 = time.perf_counter()
+    rollout = runner.rollout()
+    runner.env.retrieval.check_faults()
+    sync()
+    times["rollout"] = time.perf_counter() - t0
+    with update_precision(runner.device, runner.speed):
+        for name, fn in (("controller", runner.update_controller), ("retriever", runner.update_retriever), ("discriminator", lambda: runner.update_discriminator(rollout["samples"]))):
+            t0 = time.perf_counter()
+            fn()
+            sync()
+            times[name] = time.perf_counter() - t0
+    return times
+
+
+def sync_counts(runner) -> dict[str, int]:
+    """Host syncs per update region in one iteration (the rollout's are not counted)."""
+    from racon_warp.learning.speed import update_precision
+
+    rollout = runner.rollout()
+    device = torch.device(runner.device)
+    counts = {}
+    with update_precision(runner.device, runner.speed):
+        for name, fn in (("controller", runner.update_controller), ("retriever", runner.update_retriever), ("discriminator", lambda: runner.update_discriminator(rollout["samples"]))):
+            with count_syncs(device) as c:
+                fn()
+            counts[name] = c["count"]
+    return counts
+
+
+def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int | None, databases) -> list[dict]:
+    from racon_warp.learning.configs import get_config
+    from racon_warp.learning.runner import HierarchicalRunner
+    from racon_warp.learning.speed import SpeedConfig
+    from racon_warp.sim.env import RaconEnv
+
+    cfg = get_config("racon")
+    if steps:
+        cfg = cfg.replace(steps_per_iteration=steps)
+    env = RaconEnv(cfg, databases, num_envs, device, seed=0)
+    dev = torch.device(env.torch_device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    rows = []
+    for path in PATHS:
+        torch.manual_seed(cfg.seed)
+        speed = SpeedConfig.baseline() if path == "baseline" else SpeedConfig()
+        runner = HierarchicalRunner(cfg, env, None, device=str(dev), speed=speed)
+        for _ in range(warmup):
+            iteration(runner, sync)
+        timed = [iteration(runner, sync) for _ in range(iterations)]
+        syncs = sync_counts(runner)
+        med = {k: statistics.median(t[k] for t in timed) for k in REGIONS}
+        total = statistics.median(sum(t.values()) for t in timed)
+        row = {
+            "num_envs": num_envs, "path": path, "device": str(dev),
+            "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu",
+            "steps_per_iteration": cfg.steps_per_iteration, "iterations": iterations, "warmup": warmup,
+            **{f"{k}_s": v for k, v in med.items()},
+            "update_s": sum(med[k] for k in REGIONS[1:]), "iteration_s": total,
+            "env_steps_per_s": num_envs * cfg.steps_per_iteration / total,
+            "syncs": syncs, "speed": vars(speed),
+        }  # fmt: skip
+        rows.append(row)
+        del runner
+        if dev.type == "cuda":
+            torch.cuda.empty_cache()
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    head = f"{'N':>6} {'path':>9} {'rollout':>8} {'ctrl':>7} {'retr':>7} {'disc':>7} {'iter s':>7} {'steps/s':>9} {'syncs c/r/d':>12}"
+    lines = [head]
+    for r in rows:
+        s = r["syncs"]
+        lines.append(
+            f"{r['num_envs']:>6} {r['path']:>9} {r['rollout_s']:8.3f} {r['controller_s']:7.3f} {r['retriever_s']:7.3f} "
+            f"{r['discriminator_s']:7.3f} {r['iteration_s']:7.3f} {r['env_steps_per_s']:9.0f} {s['controller']:>4}/{s['retriever']}/{s['discriminator']}"
+        )
+    by_n = {}
+    for r in rows:
+        by_n.setdefault(r["num_envs"], {})[r["path"]] = r
+    for n, p in by_n.items():
+        b, o = p["baseline"], p["optimised"]
+        lines.append(f"N={n}: updates x{b['update_s'] / o['update_s']:.2f} faster, end to end x{b['iteration_s'] / o['iteration_s']:.2f} (same device, same run)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--num-envs", type=int, nargs="+", default=[8])
+    p.add_argument("--iterations", type=int, default=3, help="timed iterations per (N, path)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed iterations first")
+    p.add_argument("--steps-per-iteration", type=int, default=None, help="default: the racon config's")
+    p.add_argument("--json", action="store_true", help="JSON lines only (no table)")
+    args = p.parse_args(argv)
+    init_warp()
+    import warp as wp
+
+    from racon_warp.learning.configs import get_config
+    from racon_warp.motion.registry import resolve_databases
+
+    wp.config.log_level = wp.LOG_WARNING
+    print(f"# torch {torch.__version__}, warp {wp.__version__}, device {args.device}", file=sys.stderr)
+    databases = resolve_databases(get_config("racon").train_databases)
+    rows = []
+    for n in args.num_envs:
+        for row in bench(n, args.device, args.iterations, args.warmup, args.steps_per_iteration, databases):
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+    if not args.json:
+        print(table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""rsl-rl's PPO without host syncs in its update.
+
+rsl-rl 5.5's ``PPO.update`` reads back, after every mini-batch, the KL mean (the adaptive step
+size is a Python float compared with it) and three losses (``.item()``): 4 x 20 device syncs per
+update at 5 epochs x 4 mini-batches, each stalling the host until the GPU has drained its queue.
+:class:`SyncFreePPO` runs the same mathematics with the step size as a 0-d float64 tensor on the
+device (the optimiser reads it there) and the losses summed on the device, read once at the end.
+"""
+
+from __future__ import annotations
+
+import torch
+from rsl_rl.algorithms import PPO
+from torch import nn
+
+from .speed import SpeedConfig, float_learning_rates, load_optimizer_state, make_adam
+
+
+class SyncFreePPO(PPO):
+    """:class:`rsl_rl.algorithms.PPO` (feed-forward models, no RND or symmetry extensions) whose
+    :meth:`update` makes one host read instead of four per mini-batch.
+
+    ``learning_rate`` stays a float property for callers (reading it is one sync); the update
+    uses ``lr_tensor``, float64 so that the schedule's x1.5 / /1.5 steps round as Python's floats
+    do, and on CPU training is bit-identical to rsl-rl's PPO.
+    """
+
+    def __init__(self, *args, speed: SpeedConfig = SpeedConfig(), **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.rnd is not None or self.symmetry is not None or self.actor.is_recurrent or self.critic.is_recurrent:
+            raise ValueError("SyncFreePPO supports feed-forward actor and critic without RND or symmetry extensions")
+        # same parameters in the same order as rsl-rl's optimiser, stepped with the device step size
+        self.optimizer = make_adam([p for g in self.optimizer.param_groups for p in g["params"]], self.lr_tensor, self.device, speed)
+
+    @property
+    def learning_rate(self) -> float:
+        return float(self.lr_tensor)
+
+    @learning_rate.setter
+    def learning_rate(self, value: float) -> None:
+        # PPO.__init__ sets it before the optimiser exists; PPO.load after loading optimiser state
+        if not hasattr(self, "lr_tensor"):
+            self.lr_tensor = torch.tensor(float(value), dtype=torch.float64, device=self.device)
+        else:
+            self.lr_tensor.fill_(float(value))
+
+    def _adapt_learning_rate(self, old_params: tuple[torch.Tensor, ...], new_params: tuple[torch.Tensor, ...]) -> None:
+        """rsl-rl's adaptive schedule on the device: /1.5 (floor 1e-5) where the mini-batch's KL
+        exceeds 2 x desired, x1.5 (cap 1e-2) where it is in (0, desired / 2)."""
+        with torch.inference_mode():
+            kl_mean = torch.mean(self.actor.get_kl_divergence(old_params, new_params))
+            if self.is_multi_gpu:
+                torch.distributed.all_reduce(kl_mean, op=torch.distributed.ReduceOp.SUM)
+                kl_mean /= self.gpu_world_size
+            if self.gpu_global_rank == 0:
+                lr = self.lr_tensor
+                down = (lr / 1.5).clamp_min(1e-5)
+                up = (lr * 1.5).clamp_max(1e-2)
+                grow = (kl_mean < self.desired_kl / 2.0) & (kl_mean > 0.0)
+                lr.copy_(torch.where(kl_mean > self.desired_kl * 2.0, down, torch.where(grow, up, lr)))
+            if self.is_multi_gpu:
+                torch.distributed.broadcast(self.lr_tensor, src=0)
+
+    def update(self) -> dict[str, float]:
+        """rsl-rl's ``PPO.update`` (same mini-batches, losses, clipping and schedule); returns the
+        mean value loss, surrogate loss and entropy over the mini-batches (one host read)."""
+        sums = torch.zeros(3, device=self.device)
+        for batch in self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs):
+            if self.normalize_advantage_per_mini_batch:
+                with torch.no_grad():
+                    batch.advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
+            with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision, dtype=torch.bfloat16):
+                self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0], stochastic_output=True)
+                actions_log_prob = self.actor.get_output_log_prob(batch.actions)
+                values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+                distribution_params = self.actor.output_distribution_params
+                entropy = self.actor.output_entropy
+                if self.desired_kl is not None and self.schedule == "adaptive":
+                    self._adapt_learning_rate(batch.old_distribution_params, distribution_params)
+                ratio = torch.exp(actions_log_prob - torch.squeeze(batch.old_actions_log_prob))
+                advantages = torch.squeeze(batch.advantages)
+                surrogate = -advantages * ratio
+                surrogate_clipped = -advantages * torch.clamp(ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)
+                surrogate_loss = torch.max(surrogate, surrogate_clipped).mean()
+                if self.use_clipped_value_loss:
+                    value_clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
+                    value_loss = torch.max((values - batch.returns).pow(2), (value_clipped - batch.returns).pow(2)).mean()
+                else:
+                    value_loss = (batch.returns - values).pow(2).mean()
+                entropy_mean = entropy.mean()
+                loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy_mean
+            self.optimizer.zero_grad()
+            loss.backward()
+            if self.is_multi_gpu:
+                self.reduce_parameters()
+            nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
+            nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
+            self.optimizer.step()
+            sums += torch.stack([value_loss, surrogate_loss, entropy_mean]).detach()
+        obs = self.storage.observations.flatten(0, 1)
+        self.actor.update_normalization(obs)
+        self.critic.update_normalization(obs)
+        value, surrogate, entropy = (sums / (self.num_learning_epochs * self.num_mini_batches)).tolist()
+        self.storage.clear()
+        return {"value": value, "surrogate": surrogate, "entropy": entropy}
+
+    def save(self) -> dict:
+        """As rsl-rl's, with the step size written as a float (loadable by rsl-rl's PPO)."""
+        saved = super().save()
+        saved["optimizer_state_dict"] = float_learning_rates(saved["optimizer_state_dict"])
+        return saved
+
+    def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
+        """As rsl-rl's; the optimiser keeps its implementation and device step size."""
+        optimizer = load_cfg is None or load_cfg.get("optimizer")
+        cfg = {**(load_cfg or {"actor": True, "critic": True, "iteration": True}), "optimizer": False}
+        out = super().load(loaded_dict, cfg, strict)
+        if optimizer:
+            load_optimizer_state(self.optimizer, loaded_dict["optimizer_state_dict"])
+        return out

@@ -1,0 +1,116 @@
+"""The optimised update path (racon_warp.learning.speed) learns what the baseline learns, with a
+bounded number of host syncs per update."""
+
+import pytest
+import torch
+
+from racon_warp.learning.configs import get_config
+from racon_warp.learning.discriminator import DeviceCountNormalization
+from racon_warp.learning.runner import HierarchicalRunner
+from racon_warp.learning.speed import HostSyncCounter, SpeedConfig
+from racon_warp.sim.env import RaconEnv
+from rsl_rl.modules import EmpiricalNormalization
+
+from .conftest import CUDA, DEVICES
+from .test_training import STEPS, databases, db_files  # noqa: F401  (db_files is a fixture)
+
+LOSS_RTOL = 1e-6
+"""On CPU the optimised path runs the baseline's arithmetic in the same order (the step size in
+float64 on the device): the losses agree to rounding, in practice exactly."""
+
+
+def _runner(paths, speed: SpeedConfig, device: str = "cpu", num_envs: int = 8) -> HierarchicalRunner:
+    torch.manual_seed(0)  # network initialisation and rsl-rl's sampling and mini-batch shuffles
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS)
+    env = RaconEnv(cfg, databases(paths), num_envs, device, seed=0)
+    return HierarchicalRunner(cfg, env, None, device=str(env.torch_device), speed=speed)
+
+
+def _learned(stats: dict) -> dict:
+    return {k: v for k, v in stats.items() if k.split("/")[0] in ("controller", "retriever", "disc", "learning_rate")}
+
+
+def test_optimised_updates_learn_what_the_baseline_learns(db_files):  # noqa: F811
+    """Two seeded iterations of the racon config: every loss, discriminator statistic and step
+    size of the sync-free path matches rsl-rl's PPO path, and so do the trained weights."""
+    runs = {}
+    for name, speed in (("baseline", SpeedConfig.baseline()), ("optimised", SpeedConfig())):
+        runner = _runner(db_files, speed)
+        runs[name] = ([_learned(runner.run_iteration()) for _ in range(2)], runner)
+    (base, rb), (fast, rf) = runs["baseline"], runs["optimised"]
+    for it, (b, f) in enumerate(zip(base, fast)):
+        assert b.keys() == f.keys()
+        for k in b:
+            assert f[k] == pytest.approx(b[k], rel=LOSS_RTOL, abs=1e-12), f"iteration {it + 1}: {k}"
+    for pb, pf in zip(rb.controller.get_policy().parameters(), rf.controller.get_policy().parameters()):
+        torch.testing.assert_close(pf, pb, rtol=LOSS_RTOL, atol=1e-9)
+
+
+def test_ppo_update_reads_the_host_once(db_files):  # noqa: F811
+    """One sync-free PPO update (5 epochs x 4 mini-batches) reads the device once (its losses),
+    the discriminator's once (its statistics); rsl-rl's PPO reads four values per mini-batch."""
+    runner = _runner(db_files, SpeedConfig())
+    rollout = runner.rollout()
+    counts = {}
+    for name, fn in (("controller", runner.update_controller), ("retriever", runner.update_retriever), ("disc", lambda: runner.update_discriminator(rollout["samples"]))):
+        with HostSyncCounter() as c:
+            fn()
+        counts[name] = c.by_name
+    assert counts == {"controller": {"tolist": 1}, "retriever": {"tolist": 1}, "disc": {"tolist": 1}}
+    base = _runner(db_files, SpeedConfig.baseline())
+    base.rollout()
+    with HostSyncCounter() as c:
+        base.update_controller()
+    mini_batches = base.controller.num_learning_epochs * base.controller.num_mini_batches
+    assert c.count >= 4 * mini_batches  # the counter sees rsl-rl's per-mini-batch reads
+
+
+def test_learning_rate_schedule_and_checkpoint_round_trip(db_files, tmp_path):  # noqa: F811
+    """The device step size is what ``learning_rate`` reports, survives a checkpoint into a
+    baseline runner as a float, and a rollback's back-off reaches the optimiser."""
+    runner = _runner(db_files, SpeedConfig())
+    runner.run_iteration()
+    lr = runner.controller.learning_rate
+    assert runner.controller.optimizer.param_groups[0]["lr"] is runner.controller.lr_tensor
+    path = runner.save(tmp_path / "model.pt")
+    base = _runner(db_files, SpeedConfig.baseline())
+    base.load(path)
+    assert base.controller.learning_rate == lr and base.controller.optimizer.param_groups[0]["lr"] == lr
+    again = _runner(db_files, SpeedConfig())
+    again.load(path)
+    assert again.controller.optimizer.param_groups[0]["lr"] is again.controller.lr_tensor
+    assert again.controller.learning_rate == lr
+    again._roll_back(again._copy_state(), "test")
+    assert float(again.controller.optimizer.param_groups[0]["lr"]) == pytest.approx(lr * 0.5)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_count_normalization_matches_rsl_rl(device):
+    """The discriminator's normaliser updates its statistics as rsl-rl's does, bit for bit."""
+    g = torch.Generator().manual_seed(0)
+    ours, theirs = DeviceCountNormalization(5).to(device), EmpiricalNormalization(5).to(device)
+    for n in (7, 300, 1):
+        x = (torch.randn(n, 5, generator=g) * 3 + 1).to(device)
+        ours.update(x)
+        theirs.update(x)
+    for k, v in theirs.state_dict().items():
+        torch.testing.assert_close(ours.state_dict()[k], v, rtol=0, atol=0)
+
+
+@CUDA
+def test_optimised_updates_make_no_syncs_on_cuda(db_files):  # noqa: F811
+    """On CUDA torch's sync debug mode sees one sync per update (the statistics read)."""
+    import warnings
+
+    runner = _runner(db_files, SpeedConfig(), "cuda:0", 64)
+    rollout = runner.rollout()
+    for fn in (runner.update_controller, runner.update_retriever, lambda: runner.update_discriminator(rollout["samples"])):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            torch.cuda.set_sync_debug_mode("warn")
+            try:
+                fn()
+            finally:
+                torch.cuda.set_sync_debug_mode("default")
+        syncs = [w for w in caught if "synchroniz" in str(w.message)]
+        assert len(syncs) <= 2, [str(w.message) for w in syncs]
