@@ -84,7 +84,8 @@ def sync_counts(runner) -> dict[str, int]:
     return counts
 
 
-def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int | None, databases) -> list[dict]:
+def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int | None, databases):
+    """Yields the result row of each path at ``num_envs`` environments (one environment for both)."""
     from racon_warp.learning.configs import get_config
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.learning.speed import SpeedConfig
@@ -96,7 +97,6 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
     env = RaconEnv(cfg, databases, num_envs, device, seed=0)
     dev = torch.device(env.torch_device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
-    rows = []
     for path in PATHS:
         torch.manual_seed(cfg.seed)
         speed = SpeedConfig.baseline() if path == "baseline" else SpeedConfig()
@@ -116,11 +116,10 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
             "env_steps_per_s": num_envs * cfg.steps_per_iteration / total,
             "syncs": syncs, "speed": vars(speed),
         }  # fmt: skip
-        rows.append(row)
         del runner
         if dev.type == "cuda":
             torch.cuda.empty_cache()
-    return rows
+        yield row
 
 
 def table(rows: list[dict]) -> str:

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # GPU checks (device machine): CUDA test variants, sim bench vs bare Newton, knn bench, training
-# smoke. Usage: bash kernels/gpu_check.sh [tests] [sim] [knn] [train]; results under $OUT.
+# smoke, learner bench (baseline vs optimised updates). Usage: bash kernels/gpu_check.sh [tests]
+# [sim] [knn] [train] [learner]; results under $OUT.
 # The tests and the training databases use the repository's motion set (assets/motions).
 # Wheels: ../shared/device/wheels.sh (all of them; the knn step alone needs only warp-lang).
 set -uo pipefail
@@ -18,5 +19,7 @@ for what in "${steps[@]}"; do
            timeout 400 python -m racon_warp.cli train --config racon --num-envs 4096 --device cuda:0 --iterations 5 \
              --out /tmp/racon_train --databases /tmp/racon_locomotion.npz /tmp/racon_cartwheel.npz --quiet --checkpoint-every 1000 \
              --time-env 2>&1 | tail -8 | tee "$out/train.txt" ;;
+    learner) timeout 300 python kernels/bench_learner.py --device cuda:0 --num-envs 4096 16384 --iterations 3 2>&1 |
+             tee "$out/bench_learner.txt" | grep -v '^{' ;;
   esac
 done

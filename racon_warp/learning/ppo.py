@@ -1,8 +1,10 @@
 """rsl-rl's PPO without host syncs in its update.
 
 rsl-rl 5.5's ``PPO.update`` reads back, after every mini-batch, the KL mean (the adaptive step
-size is a Python float compared with it) and three losses (``.item()``): 4 x 20 device syncs per
-update at 5 epochs x 4 mini-batches, each stalling the host until the GPU has drained its queue.
+size is a Python float compared with it), three losses (``.item()``) and, in ``torch.normal``'s
+argument check, the action std: 7 x 20 device syncs per update at 5 epochs x 4 mini-batches
+(measured on an H200: 144 per controller update), each stalling the host until the GPU has
+drained its queue.
 :class:`SyncFreePPO` runs the same mathematics with the step size as a 0-d float64 tensor on the
 device (the optimiser reads it there) and the losses summed on the device, read once at the end.
 """
@@ -22,15 +24,18 @@ class SyncFreePPO(PPO):
 
     ``learning_rate`` stays a float property for callers (reading it is one sync); the update
     uses ``lr_tensor``, float64 so that the schedule's x1.5 / /1.5 steps round as Python's floats
-    do, and on CPU training is bit-identical to rsl-rl's PPO.
+    do, and on CPU training is bit-identical to rsl-rl's PPO. On CUDA the optimiser reads a
+    float32 copy (the fused and capturable kernels take the parameters' dtype).
     """
 
     def __init__(self, *args, speed: SpeedConfig = SpeedConfig(), **kwargs):
         super().__init__(*args, **kwargs)
         if self.rnd is not None or self.symmetry is not None or self.actor.is_recurrent or self.critic.is_recurrent:
             raise ValueError("SyncFreePPO supports feed-forward actor and critic without RND or symmetry extensions")
+        cuda = torch.device(self.device).type == "cuda"
+        self._adam_lr = self.lr_tensor.float() if cuda else self.lr_tensor
         # same parameters in the same order as rsl-rl's optimiser, stepped with the device step size
-        self.optimizer = make_adam([p for g in self.optimizer.param_groups for p in g["params"]], self.lr_tensor, self.device, speed)
+        self.optimizer = make_adam([p for g in self.optimizer.param_groups for p in g["params"]], self._adam_lr, self.device, speed)
 
     @property
     def learning_rate(self) -> float:
@@ -41,8 +46,13 @@ class SyncFreePPO(PPO):
         # PPO.__init__ sets it before the optimiser exists; PPO.load after loading optimiser state
         if not hasattr(self, "lr_tensor"):
             self.lr_tensor = torch.tensor(float(value), dtype=torch.float64, device=self.device)
-        else:
-            self.lr_tensor.fill_(float(value))
+            return
+        self.lr_tensor.fill_(float(value))
+        self._sync_adam_lr()
+
+    def _sync_adam_lr(self) -> None:
+        if self._adam_lr is not self.lr_tensor:
+            self._adam_lr.copy_(self.lr_tensor)
 
     def _adapt_learning_rate(self, old_params: tuple[torch.Tensor, ...], new_params: tuple[torch.Tensor, ...]) -> None:
         """rsl-rl's adaptive schedule on the device: /1.5 (floor 1e-5) where the mini-batch's KL
@@ -60,6 +70,7 @@ class SyncFreePPO(PPO):
                 lr.copy_(torch.where(kl_mean > self.desired_kl * 2.0, down, torch.where(grow, up, lr)))
             if self.is_multi_gpu:
                 torch.distributed.broadcast(self.lr_tensor, src=0)
+            self._sync_adam_lr()
 
     def update(self) -> dict[str, float]:
         """rsl-rl's ``PPO.update`` (same mini-batches, losses, clipping and schedule); returns the
@@ -70,7 +81,12 @@ class SyncFreePPO(PPO):
                 with torch.no_grad():
                     batch.advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
             with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision, dtype=torch.bfloat16):
-                self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0], stochastic_output=True)
+                actor = self.actor
+                actor.distribution.update(actor.mlp(actor.get_latent(batch.observations, batch.masks, batch.hidden_states[0])))
+                # rsl-rl samples (and discards) actions here with torch.normal, whose std >= 0 check
+                # reads the device; drawing the same standard normals keeps the random stream, and
+                # so the training, identical
+                torch.empty_like(actor.distribution.mean).normal_()
                 actions_log_prob = self.actor.get_output_log_prob(batch.actions)
                 values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
                 distribution_params = self.actor.output_distribution_params
@@ -117,4 +133,5 @@ class SyncFreePPO(PPO):
         out = super().load(loaded_dict, cfg, strict)
         if optimizer:
             load_optimizer_state(self.optimizer, loaded_dict["optimizer_state_dict"])
+            self.learning_rate = float(loaded_dict["optimizer_state_dict"]["param_groups"][0]["lr"])
         return out
