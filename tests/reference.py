@@ -29,16 +29,14 @@ def heading_inverse(q: torch.Tensor) -> torch.Tensor:
     return torch.stack([z, z, torch.sin(half), torch.cos(half)], -1)
 
 
-def state_features(root_pos, root_rot, root_lin_vel, root_ang_vel, dofs, dof_vel, body_pos, key_bodies, com_offset=(0.0, 0.0, 0.0)):
+def state_features(root_pos, root_rot, root_lin_vel, root_ang_vel, dofs, dof_vel, body_pos, key_bodies):
     h = heading_inverse(root_rot)
     local = quat_mul(h, root_rot)
-    com = torch.tensor(com_offset, dtype=root_pos.dtype, device=root_pos.device).expand_as(root_pos)
-    v = root_lin_vel - torch.cross(root_ang_vel, quat_rotate(root_rot, com), dim=-1)
     ex = torch.tensor([1.0, 0, 0], dtype=root_pos.dtype, device=root_pos.device).expand_as(root_pos)
     ez = torch.tensor([0, 0, 1.0], dtype=root_pos.dtype, device=root_pos.device).expand_as(root_pos)
     rel = body_pos[:, key_bodies] - root_pos[:, None]
     keys = quat_rotate(h[:, None].expand(rel.shape[:-1] + (4,)), rel).reshape(len(root_pos), -1)
-    return torch.cat([root_pos[:, 2:3], quat_rotate(local, ex), quat_rotate(local, ez), quat_rotate(h, v), quat_rotate(h, root_ang_vel), dofs, dof_vel, keys], -1)
+    return torch.cat([root_pos[:, 2:3], quat_rotate(local, ex), quat_rotate(local, ez), quat_rotate(h, root_lin_vel), quat_rotate(h, root_ang_vel), dofs, dof_vel, keys], -1)
 
 
 def goal_reward(velocity, command_dir, command_speed, w_cos=1.0, w_norm=1.0):

@@ -39,9 +39,8 @@ def test_state_features_match_torch(device):
     s = random_state(33, rng, device)
     feats = StateFeatures(33, device)
     key = torch.as_tensor(load_skeleton().key_body_ids, dtype=torch.long)
-    com = (0.0, 0.0, 0.07)
-    got = feats._launch(*s.values(), com)
-    want = ref.state_features(*[v.cpu().double() for v in s.values()], key, com)
+    got = feats._launch(*s.values())
+    want = ref.state_features(*[v.cpu().double() for v in s.values()], key)
     assert got.shape == (33, feats.layout.dim)
     close(got, want.float())
 

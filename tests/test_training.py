@@ -297,7 +297,7 @@ def test_planted_nan_is_reset_counted_and_training_continues(racon_runner):
         calls["n"] += 1
         if calls["n"] == 3:
             obs["policy"][1, 5] = float("nan")
-            env.world.root_lin_vel[1, 0] = float("nan")  # the state too: physics must not spread it
+            env.world.dof_vel[1, 0] = float("nan")  # the state too: physics must not spread it
         return obs
 
     env.controller_obs = poisoned

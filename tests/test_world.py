@@ -133,6 +133,84 @@ def test_hands_may_touch_per_world():
     root[:, 2] -= m.body_pos[frame, hands, 2].min() - 0.005  # the hand just touches
     w.hands_allowed.copy_(torch.tensor([1, 0], dtype=torch.int32))
     w.reset(torch.arange(2), root, pose(m.root_rot), pose(m.dofs))
-    w._update_termination()
+    w._observe()
     assert all(int(w.touch_mask[i]) & sum(1 << h for h in hands) for i in range(2)), "a hand should touch in both worlds"
     assert w.terminated.tolist() == [0, 1]
+
+
+def test_velocities_are_those_of_the_body_origins():
+    """Every linear velocity view equals the central difference of the positions the views
+    report (the body origins). The centre-of-mass velocities Newton holds differ from it by
+    omega x (R com), here up to ~1 m/s: the test tells the two conventions apart."""
+    import warp as wp
+
+    w = CharacterWorld(WorldConfig(num_envs=2, control_hz=960.0, substeps=1))
+    root_pos, root_rot, dofs = w.rest_pose(2)
+    root_pos[:, 2] = 3.0  # clear of the ground
+    ang = torch.tensor([[6.0, -3.0, 0.0], [0.0, 4.0, 5.0]])
+    w.reset(torch.arange(2), root_pos, root_rot, dofs, root_lin_vel=torch.zeros(2, 3), root_ang_vel=ang)
+    positions, velocities, com_velocities = [], [], []
+    for _ in range(3):
+        w.step()
+        positions.append(w.body_pos.clone())
+        velocities.append(w.body_lin_vel.clone())
+        com_velocities.append(wp.to_torch(w.state_0.body_qd).view(2, -1, 6)[..., :3].clone())
+    central = (positions[2] - positions[0]) / (2 * w.config.control_dt)
+    torch.testing.assert_close(velocities[1], central, atol=0.03, rtol=0)  # O(dt) integrator error: 0.01
+    torch.testing.assert_close(w.root_lin_vel, w.body_lin_vel[:, 0])
+    assert (com_velocities[1] - central).abs().max() > 0.5
+
+
+def test_reset_velocities_round_trip(world4):
+    """reset takes the same convention the views report: what goes in comes back out."""
+    w = world4
+    rng = np.random.default_rng(7)
+    root_pos, root_rot, dofs = w.rest_pose(4)
+    root_pos[:, 2] = 2.0
+    root_rot = torch.tensor(quat.normalize(rng.normal(size=(4, 4))), dtype=torch.float32)
+    lin, ang, dof_vel = (torch.tensor(rng.normal(size=s), dtype=torch.float32) for s in ((4, 3), (4, 3), (4, 28)))
+    w.reset(torch.arange(4), root_pos, root_rot, dofs, lin, 3.0 * ang, dof_vel)
+    torch.testing.assert_close(w.root_lin_vel, lin, atol=1e-5, rtol=0)
+    torch.testing.assert_close(w.root_ang_vel, 3.0 * ang, atol=1e-6, rtol=0)
+    torch.testing.assert_close(w.dof_vel, dof_vel, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("substeps", [2, 3])
+def test_substeps_end_in_the_viewed_state(substeps):
+    """One control step of k substeps equals k steps of one substep at the same physics rate,
+    read through the same views (odd counts route through a third state, no copy)."""
+    many = CharacterWorld(WorldConfig(num_envs=2, substeps=substeps))
+    single = CharacterWorld(WorldConfig(num_envs=2, substeps=1, control_hz=many.config.control_hz * substeps))
+    gen = torch.Generator().manual_seed(substeps)
+    for w in (many, single):
+        w.reset(torch.arange(2), *w.rest_pose(2))
+    for _ in range(4):
+        targets = 0.3 * torch.randn(2, 28, generator=gen)
+        many.targets.copy_(targets)
+        single.targets.copy_(targets)
+        many.step()
+        for _ in range(substeps):
+            single.step()
+    assert many.root_pos.data_ptr() == wp_ptr(many.state_0.joint_q)
+    torch.testing.assert_close(many.body_pos, single.body_pos, atol=1e-5, rtol=0)
+    torch.testing.assert_close(many.body_lin_vel, single.body_lin_vel, atol=1e-4, rtol=0)
+
+
+def wp_ptr(array) -> int:
+    import warp as wp
+
+    return wp.to_torch(array).data_ptr()
+
+
+def test_load_state_dict_restores_the_velocity_views(world4):
+    w = world4
+    w.reset(torch.arange(4), *w.rest_pose(4))
+    w.targets.copy_(0.3 * torch.randn(4, 28, generator=torch.Generator().manual_seed(3)))
+    for _ in range(3):
+        w.step()
+    saved, lin, body = w.state_dict(), w.root_lin_vel.clone(), w.body_lin_vel.clone()
+    for _ in range(3):
+        w.step()
+    assert not torch.equal(w.body_lin_vel, body)
+    w.load_state_dict(saved)
+    assert torch.equal(w.root_lin_vel, lin) and torch.equal(w.body_lin_vel, body)

@@ -91,7 +91,6 @@ class RaconEnv:
         self.commands = Commands(num_envs, config.commands, dev, seed=seed + SEED_OFFSET_COMMANDS)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
         self.key_ids = torch.as_tensor(self.world.skeleton.key_body_ids, dtype=torch.long, device=dev)
-        self.pelvis_com = torch.tensor(self.world.pelvis_com, device=dev)
         skel = self.world.skeleton
         self.dof_lower = torch.as_tensor(skel.dof_lower, device=dev)
         self.dof_upper = torch.as_tensor(skel.dof_upper, device=dev)
@@ -188,18 +187,11 @@ class RaconEnv:
         return {"env": self.generator, "commands": self.commands.generator}
 
     # -- observations -----------------------------------------------------------------------
-    def root_origin_velocity(self) -> torch.Tensor:
-        """(N, 3) [m/s] world velocity of the pelvis origin, the convention of the motion data
-        (the world's views report the pelvis centre-of-mass velocity)."""
-        w = self.world
-        lever = quat_torch.rotate(w.root_rot, self.pelvis_com.expand_as(w.root_ang_vel))
-        return w.root_lin_vel - torch.cross(w.root_ang_vel, lever, dim=-1)
-
     def raw_query(self) -> torch.Tensor:
         """Retrieval features (N, 21) of the characters, with the command velocity as the clip mean."""
         w = self.world
         mean_vel = self.commands.direction * self.commands.speed[:, None]
-        return retrieval_features(w.root_pos, w.root_rot, self.root_origin_velocity(), w.root_ang_vel, w.body_pos[:, self.key_ids], mean_vel)
+        return retrieval_features(w.root_pos, w.root_rot, w.root_lin_vel, w.root_ang_vel, w.body_pos[:, self.key_ids], mean_vel)
 
     def _reference_relative(self) -> torch.Tensor:
         """Reference s_retr(t+1) root relative to the character (N, 5): position in the
@@ -269,7 +261,7 @@ class RaconEnv:
         w.step()
         self.commands.tick()
         rw, cmd = self.rewards, self.commands
-        rw.goal(self.root_origin_velocity().contiguous(), cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g")
+        rw.goal(self.world.root_lin_vel.contiguous(), cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g")
         rw.goal(r.ref_root_lin_vel[1], cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g_retr")
         if self.config.use_retrieval:
             rw.reference(w.root_pos, w.root_rot, w.root_ang_vel, w.body_pos, w.dof_pos, r.ref_root_pos[1], r.ref_root_rot[1], r.ref_root_ang_vel[1], r.ref_body_pos[1], r.ref_dofs[1])
@@ -313,7 +305,7 @@ class RaconEnv:
         and ``database`` (N,) of the retrieval."""
         w, r = self.world, self.retrieval
         return {
-            "root_pos": w.root_pos.clone(), "root_rot": w.root_rot.clone(), "root_lin_vel": self.root_origin_velocity(),
+            "root_pos": w.root_pos.clone(), "root_rot": w.root_rot.clone(), "root_lin_vel": w.root_lin_vel.clone(),
             "body_pos": w.body_pos.clone(), "body_rot": w.body_rot.clone(), "dofs": w.dof_pos.clone(),
             "ref_root_lin_vel": r.ref_root_lin_vel[1].clone(), "ref_body_pos": r.ref_body_pos[1].clone(),
             "ref_body_rot": r.ref_body_rot[1].clone(), "clip": r.clip.clone().long(), "database": r.database.clone().long(),

@@ -18,13 +18,12 @@ def state_features_kernel(
     # in
     root_pos: wp.array[wp.vec3],  # (N,) [m], world
     root_rot: wp.array[wp.quat],  # (N,) xyzw
-    root_lin_vel: wp.array[wp.vec3],  # (N,) [m/s], world; the velocity of root_pos + com_offset
+    root_lin_vel: wp.array[wp.vec3],  # (N,) [m/s], world; the velocity of the pelvis origin
     root_ang_vel: wp.array[wp.vec3],  # (N,) [rad/s], world
     dofs: wp.array2d[float],  # (N, num_dofs) [rad]
     dof_vel: wp.array2d[float],  # (N, num_dofs) [rad/s]
     body_pos: wp.array2d[wp.vec3],  # (N, num_bodies) [m], world
     key_bodies: wp.array[wp.int32],  # (5,)
-    com_offset: wp.vec3,  # [m] pelvis frame: where root_lin_vel is measured (zero: the origin)
     # out
     features: wp.array2d[float],  # (N, 13 + 2 num_dofs + 15), layout of features.FeatureLayout
 ):
@@ -33,10 +32,9 @@ def state_features_kernel(
     h = heading_inverse(q)
     local = h * q
     w = root_ang_vel[i]
-    v = root_lin_vel[i] - wp.cross(w, wp.quat_rotate(q, com_offset))
     tangent = wp.quat_rotate(local, wp.vec3(1.0, 0.0, 0.0))
     normal = wp.quat_rotate(local, wp.vec3(0.0, 0.0, 1.0))
-    vh = wp.quat_rotate(h, v)
+    vh = wp.quat_rotate(h, root_lin_vel[i])
     wh = wp.quat_rotate(h, w)
     features[i, 0] = root_pos[i][2]
     for k in range(3):

@@ -75,14 +75,14 @@ class StateFeatures:
         self.features = wp.to_torch(self.out)
         """(num, dim) torch view of the last result."""
 
-    def _launch(self, root_pos, root_rot, root_lin_vel, root_ang_vel, dofs, dof_vel, body_pos, com_offset) -> torch.Tensor:
+    def _launch(self, root_pos, root_rot, root_lin_vel, root_ang_vel, dofs, dof_vel, body_pos) -> torch.Tensor:
         f = lambda t, dtype: wp.from_torch(t, dtype=dtype)  # noqa: E731
         wp.launch(
             kernels.state_features_kernel,
             dim=self.out.shape[0],
             inputs=[
                 f(root_pos, wp.vec3), f(root_rot, wp.quat), f(root_lin_vel, wp.vec3), f(root_ang_vel, wp.vec3),
-                f(dofs, wp.float32), f(dof_vel, wp.float32), f(body_pos, wp.vec3), self.key_bodies, wp.vec3(*com_offset),
+                f(dofs, wp.float32), f(dof_vel, wp.float32), f(body_pos, wp.vec3), self.key_bodies,
             ],  # fmt: skip
             outputs=[self.out],
             device=self.device,
@@ -93,7 +93,7 @@ class StateFeatures:
         """Features of the simulated characters of a :class:`~racon_warp.sim.CharacterWorld`."""
         return self._launch(
             world.root_pos, world.root_rot, world.root_lin_vel, world.root_ang_vel, world.dof_pos, world.dof_vel,
-            world.body_pos, world.pelvis_com,
+            world.body_pos,
         )  # fmt: skip
 
     def from_reference(self, env, offset: int) -> torch.Tensor:
@@ -101,12 +101,12 @@ class StateFeatures:
         (offset 1: s_retr(t+1), 2: s~(t+2))."""
         return self._launch(
             env.ref_root_pos[offset], env.ref_root_rot[offset], env.ref_root_lin_vel[offset], env.ref_root_ang_vel[offset],
-            env.ref_dofs[offset], env.ref_dof_vel[offset], env.ref_body_pos[offset], (0.0, 0.0, 0.0),
+            env.ref_dofs[offset], env.ref_dof_vel[offset], env.ref_body_pos[offset],
         )  # fmt: skip
 
     def from_frames(self, frames: dict[str, torch.Tensor]) -> torch.Tensor:
         """Features of database frames: a dict of (num, ...) tensors named as MotionDatabase fields."""
         return self._launch(
             frames["root_pos"], frames["root_rot"], frames["root_lin_vel"], frames["root_ang_vel"], frames["dofs"],
-            frames["dof_vel"], frames["body_pos"], (0.0, 0.0, 0.0),
+            frames["dof_vel"], frames["body_pos"],
         )  # fmt: skip

@@ -5,16 +5,23 @@ and zero-copy torch views of the state. :meth:`CharacterWorld.step` applies the 
 :attr:`CharacterWorld.targets` for one control period (``substeps`` physics steps) and updates
 the termination flags; on CUDA the whole period is one captured graph with no host sync.
 
-Views (torch, zero copy, world frame, skeleton order; they stay valid for the world's life):
+Views (torch, world frame, skeleton order; zero copy but for the linear velocities, see below;
+they stay valid for the world's life):
 
 - ``root_pos`` (N, 3) [m] pelvis origin; ``root_rot`` (N, 4) xyzw
-- ``root_lin_vel`` (N, 3) [m/s] velocity of the pelvis centre of mass (Newton's free-joint
-  convention); ``root_ang_vel`` (N, 3) [rad/s]
+- ``root_lin_vel`` (N, 3) [m/s] velocity of the pelvis *origin*; ``root_ang_vel`` (N, 3) [rad/s]
 - ``dof_pos`` (N, 28) [rad]; ``dof_vel`` (N, 28) [rad/s]
 - ``body_pos`` (N, 15, 3) [m]; ``body_rot`` (N, 15, 4) xyzw
-- ``body_lin_vel`` (N, 15, 3) [m/s] centre-of-mass velocity; ``body_ang_vel`` (N, 15, 3) [rad/s]
+- ``body_lin_vel`` (N, 15, 3) [m/s] velocity of each body's origin; ``body_ang_vel`` (N, 15, 3) [rad/s]
 - ``targets`` (N, 28) [rad] PD position targets, written by the caller
 - ``terminated`` (N,) int32, 1 where a forbidden body touches the ground or the root is too low
+
+Velocity convention: linear velocities are those of the body *origins* (the frames whose
+positions the views report), in the views and in :meth:`CharacterWorld.reset` alike, as in the
+motion data. Newton's own state holds centre-of-mass velocities; the world converts once at its
+boundary: the reset kernel on the way in, the observation kernel at the end of every step (inside
+the captured graph) on the way out. ``root_lin_vel`` and ``body_lin_vel`` are therefore copies
+written by the world, not views of Newton's state: writing them changes nothing.
 """
 
 from __future__ import annotations
@@ -129,7 +136,6 @@ class CharacterWorld:
         self.dofs_per_env = character.joint_dof_count
         self.bodies_per_env = character.body_count
         support = self._support_points(character)
-        pelvis_com = np.array(character.body_com[0], dtype=np.float32)
 
         scene = newton.ModelBuilder()
         scene.replicate(character, n)
@@ -146,12 +152,14 @@ class CharacterWorld:
         newton.eval_fk(self.model, self.model.joint_q, self.model.joint_qd, self.state_0)
 
         d = self.device
-        self._point_body = wp.array(support[0], dtype=wp.int32, device=d)
-        self._point_local = wp.array(support[1], dtype=wp.vec3, device=d)
-        self._point_radius = wp.array(support[2], dtype=float, device=d)
-        self._point_class = wp.array(support[3], dtype=wp.int32, device=d)
-        self.pelvis_com = tuple(float(x) for x in pelvis_com)
-        """Pelvis centre of mass in the pelvis frame [m]: where :attr:`root_lin_vel` is measured."""
+        self._points = kernels.SupportPoints()
+        self._points.body = wp.array(support[0], dtype=wp.int32, device=d)
+        self._points.local = wp.array(support[1], dtype=wp.vec3, device=d)
+        self._points.radius = wp.array(support[2], dtype=float, device=d)
+        self._points.contact_class = wp.array(support[3], dtype=wp.int32, device=d)
+        self._body_com = self.model.body_com.reshape((n, self.bodies_per_env))
+        self._pelvis_com = wp.vec3(character.body_com[0])
+        self._body_lin_vel = wp.zeros((n, self.bodies_per_env), dtype=wp.vec3, device=d)
         self._terminated = wp.zeros(n, dtype=wp.int32, device=d)
         self._hands_allowed = wp.array(np.full(n, int(config.hands_may_touch), np.int32), dtype=wp.int32, device=d)
         self._touch_mask = wp.zeros(n, dtype=wp.int32, device=d)
@@ -159,9 +167,10 @@ class CharacterWorld:
         self._env_mask = wp.zeros(n, dtype=wp.bool, device=d)
         self._new_q = wp.zeros((n, self.coords_per_env), dtype=float, device=d)
         self._new_qd = wp.zeros((n, self.dofs_per_env), dtype=float, device=d)
+        self._substeps = self._substep_states()
         self._make_views()
         self.targets.copy_(self.dof_pos)
-        self._update_termination()
+        self._observe()
         self.times.build_s = time.perf_counter() - t0
 
         self.graph = None
@@ -240,14 +249,16 @@ class CharacterWorld:
         self._joint_q = self.state_0.joint_q.reshape((n, nc))
         self._joint_qd = self.state_0.joint_qd.reshape((n, nd))
         self._body_q = self.state_0.body_q.reshape((n, nb))
+        self._body_qd = self.state_0.body_qd.reshape((n, nb))
         q = wp.to_torch(self._joint_q)
         qd = wp.to_torch(self._joint_qd)
         body_q = wp.to_torch(self.state_0.body_q).view(n, nb, 7)
         body_qd = wp.to_torch(self.state_0.body_qd).view(n, nb, 6)
         self.root_pos, self.root_rot, self.dof_pos = q[:, 0:3], q[:, 3:7], q[:, 7:]
-        self.root_lin_vel, self.root_ang_vel, self.dof_vel = qd[:, 0:3], qd[:, 3:6], qd[:, 6:]
+        self.root_ang_vel, self.dof_vel = qd[:, 3:6], qd[:, 6:]
         self.body_pos, self.body_rot = body_q[..., 0:3], body_q[..., 3:7]
-        self.body_lin_vel, self.body_ang_vel = body_qd[..., 0:3], body_qd[..., 3:6]
+        self.body_lin_vel, self.body_ang_vel = wp.to_torch(self._body_lin_vel), body_qd[..., 3:6]
+        self.root_lin_vel = self.body_lin_vel[:, 0]  # the pelvis is body 0 and the root joint's child
         self.targets = wp.to_torch(self.control.joint_target_q).view(n, nc)[:, 7:]
         self.terminated = wp.to_torch(self._terminated)
         self.hands_allowed = wp.to_torch(self._hands_allowed)
@@ -257,35 +268,40 @@ class CharacterWorld:
         """(N,) int32, bit b set where body b touches the ground."""
 
     # -- stepping ---------------------------------------------------------------------------
+    def _substep_states(self) -> list:
+        """(in, out) states of each substep. The last one writes ``state_0``, the buffers the views
+        point to, without a copy: two states alternate for an even count, an odd count >= 3 runs
+        through a third; a single substep copies its result back."""
+        k = self.config.substeps
+        states = [self.state_0, self.state_1]
+        if k % 2 == 0:
+            order = [0, 1] * (k // 2) + [0]
+        elif k == 1:
+            order = [0, 1]
+        else:
+            states.append(self.model.state())
+            order = [0] + [1, 2] * (k // 2) + [0]
+        return [(states[a], states[b]) for a, b in zip(order[:-1], order[1:])]
+
     def _simulate(self) -> None:
         dt = self.config.physics_dt
-        for _ in range(self.config.substeps):
-            self.state_0.clear_forces()
+        for state_in, state_out in self._substeps:
+            state_in.clear_forces()
             if self.contacts is not None:
-                self.collision_pipeline.collide(self.state_0, self.contacts)
-            self.solver.step(self.state_0, self.state_1, self.control, self.contacts, dt)
-            self.state_0, self.state_1 = self.state_1, self.state_0
-        if self.config.substeps % 2:
-            # Keep the views valid: the result must live in the buffers they point to.
-            self.state_0, self.state_1 = self.state_1, self.state_0
+                self.collision_pipeline.collide(state_in, self.contacts)
+            self.solver.step(state_in, state_out, self.control, self.contacts, dt)
+        if self._substeps[-1][1] is not self.state_0:
             self.state_0.assign(self.state_1)
-        self._update_termination()
+        self._observe()
 
-    def _update_termination(self) -> None:
+    def _observe(self) -> None:
+        """Termination flags, ground contacts and origin velocities of the current state."""
+        c = self.config
         wp.launch(
-            kernels.ground_touch_kernel,
-            dim=self.config.num_envs,
-            inputs=[
-                self._body_q,
-                self._point_body,
-                self._point_local,
-                self._point_radius,
-                self._point_class,
-                self._hands_allowed,
-                self.config.ground_tolerance,
-                self.config.min_root_height,
-            ],
-            outputs=[self._terminated, self._touch_mask],
+            kernels.observe_kernel,
+            dim=c.num_envs,
+            inputs=[self._body_q, self._body_qd, self._body_com, self._points, self._hands_allowed, c.ground_tolerance, c.min_root_height],
+            outputs=[self._terminated, self._touch_mask, self._body_lin_vel],
             device=self.device,
         )
 
@@ -315,6 +331,13 @@ class CharacterWorld:
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Put back :meth:`state_dict` in place (views and captured graphs stay valid)."""
         load_arrays_state(self._state_arrays(), state, "world")
+        wp.launch(
+            kernels.origin_velocity_kernel,
+            dim=(self.config.num_envs, self.bodies_per_env),
+            inputs=[self._body_q, self._body_qd, self._body_com],
+            outputs=[self._body_lin_vel],
+            device=self.device,
+        )
 
     # -- resets -----------------------------------------------------------------------------
     def reset(
@@ -400,21 +423,14 @@ class CharacterWorld:
         import newton
 
         wp.launch(
-            kernels.root_origin_to_com_velocity_kernel,
-            dim=self.config.num_envs,
-            inputs=[self._new_q, wp.vec3(*self.pelvis_com)],
-            outputs=[self._new_qd],
-            device=self.device,
-        )
-        wp.launch(
             kernels.masked_reset_kernel,
             dim=(self.config.num_envs, max(self.coords_per_env, self.dofs_per_env)),
-            inputs=[self._reset_mask, self._new_q, self._new_qd],
+            inputs=[self._reset_mask, self._new_q, self._new_qd, self._pelvis_com],
             outputs=[self._joint_q, self._joint_qd, self._env_mask],
             device=self.device,
         )
         newton.eval_fk(self.model, self.state_0.joint_q, self.state_0.joint_qd, self.state_0, mask=self._env_mask)
-        self._update_termination()
+        self._observe()
 
     def rest_pose(self, num: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(root_pos, root_rot, dof_pos) of ``num`` characters standing at the origin, feet on z = 0."""
