@@ -10,35 +10,48 @@ import warp as wp
 from .world import CharacterWorld, WorldConfig
 
 
+class RandomTargets:
+    """Random PD targets (num_envs, num_dofs) [rad] drawn on the device once per frame: small
+    excursions (a quarter of the joint range) around the rest pose keep the characters standing
+    for a while. The bare-Newton baseline of ``kernels/bench_sim.py`` draws the same sequence."""
+
+    def __init__(self, skeleton, num_envs: int, device, seed: int = 0):
+        self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.lower = torch.as_tensor(skeleton.dof_lower, device=device)
+        self.range = torch.as_tensor(skeleton.dof_upper, device=device) - self.lower
+        self.shape = (num_envs, skeleton.num_dofs)
+
+    def write(self, targets: torch.Tensor) -> None:
+        """Draw the next frame's targets into ``targets`` (num_envs, num_dofs)."""
+        u = torch.rand(self.shape, generator=self.generator, device=targets.device)
+        targets.copy_(0.25 * (self.lower + u * self.range))
+
+
+def timed_frames(step, targets: torch.Tensor, draw: RandomTargets, frames: int, device, progress=None) -> float:
+    """Seconds for ``frames`` control frames of (draw targets, ``step()``), synchronised at both ends."""
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    for i in range(frames):
+        draw.write(targets)
+        step()
+        if progress is not None:
+            progress(i)
+    wp.synchronize_device(device)
+    return time.perf_counter() - t0
+
+
 def bench_sim(config: WorldConfig, frames: int, seed: int = 0, progress=None) -> dict:
     """Build a world, step ``frames`` control frames with random targets, return the figures.
 
-    Random targets are drawn inside the joint limits once per frame on the device, so the
-    timing covers what training pays per step apart from the policy. Timing excludes the
-    build and the first (compiling) step.
+    The timing covers what training pays per step apart from the policy; it excludes the build
+    and the first (compiling) step.
     """
     if frames <= 0:
         raise ValueError(f"frames must be > 0, got {frames}")
     world = CharacterWorld(config)
-    skel = world.skeleton
-    dev = world.targets.device
-    gen = torch.Generator(device=dev).manual_seed(seed)
-    lower = torch.as_tensor(skel.dof_lower, device=dev)
-    upper = torch.as_tensor(skel.dof_upper, device=dev)
-    ids = torch.arange(config.num_envs, device=dev)
-    world.reset(ids, *world.rest_pose(config.num_envs))
-    fallen = 0
-    wp.synchronize_device(world.device)
-    t0 = time.perf_counter()
-    for i in range(frames):
-        u = torch.rand(config.num_envs, skel.num_dofs, generator=gen, device=dev)
-        # Small excursions around the rest pose keep the characters standing for a while.
-        world.targets.copy_(0.25 * (lower + u * (upper - lower)))
-        world.step()
-        if progress is not None:
-            progress(i)
-    wp.synchronize_device(world.device)
-    elapsed = time.perf_counter() - t0
+    world.reset(torch.arange(config.num_envs, device=world.targets.device), *world.rest_pose(config.num_envs))
+    draw = RandomTargets(world.skeleton, config.num_envs, world.targets.device, seed)
+    elapsed = timed_frames(world.step, world.targets, draw, frames, world.device, progress)
     fallen = int(world.terminated.sum().item())
     return {
         "env_steps_per_s": frames * config.num_envs / elapsed,
