@@ -35,10 +35,15 @@ def cuda_driver_missing() -> bool:
 
 def init_warp(*, verbose: bool = False) -> None:
     """Initialise Warp once: log level WARNING unless ``verbose`` (no start-up banner on stdout,
-    which would spoil ``--json`` output), without the driver warning where no driver exists."""
+    which would spoil ``--json`` output), forward-only kernels (``wp.config.enable_backward``
+    off), without the driver warning where no driver exists. Call it before importing Newton."""
     import warp as wp
 
     wp.config.log_level = wp.LOG_INFO if verbose else wp.LOG_WARNING
+    # Nothing here differentiates through Warp: modules created from now on (Newton's, imported
+    # later) generate no adjoint code, which shortens their first compilation; MuJoCo-Warp's and
+    # ours say so themselves.
+    wp.config.enable_backward = False
     if not cuda_driver_missing() or sys.stderr is None:
         wp.init()
         return

@@ -12,6 +12,8 @@ import warp as wp
 from .. import quat
 from .skeleton import Skeleton
 
+wp.set_module_options({"enable_backward": False})  # never differentiated: no adjoint code to compile
+
 
 def local_rotations_to_dofs(skeleton: Skeleton, local_rot: np.ndarray) -> np.ndarray:
     """Per-body local rotations (T, num_bodies, 4) xyzw -> hinge angles (T, num_dofs) [rad].

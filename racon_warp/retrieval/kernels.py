@@ -21,6 +21,8 @@ import warp as wp
 
 from ..math_kernels import yaw_of
 
+wp.set_module_options({"enable_backward": False})  # never differentiated: no adjoint code to compile
+
 METRIC_LITERAL = wp.constant(0)
 """argmin_j || w * q - K_j ||^2 (the paper's Q = w (.) q)."""
 METRIC_WEIGHTED = wp.constant(1)

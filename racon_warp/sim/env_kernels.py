@@ -8,6 +8,8 @@ import warp as wp
 
 from ..math_kernels import heading_inverse
 
+wp.set_module_options({"enable_backward": False})  # never differentiated: no adjoint code to compile
+
 NUM_KEY_BODIES = wp.constant(5)
 
 

@@ -2,6 +2,8 @@
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # never differentiated: no adjoint code to compile
+
 CONTACT_ALLOWED = wp.constant(0)
 """Contact class of a support point whose body may always touch the ground (feet)."""
 CONTACT_FORBIDDEN = wp.constant(1)
