@@ -20,6 +20,7 @@ import warp as wp
 from racon_warp.character import ASSET_PATH
 from racon_warp.sim import WorldConfig
 from racon_warp.sim.bench import RandomTargets, bench_sim, timed_frames
+from racon_warp.warp_setup import init_warp
 
 
 def bare_newton(config: WorldConfig, frames: int, seed: int = 0, solver_sizes: bool = True) -> dict:
@@ -81,8 +82,7 @@ if __name__ == "__main__":
     p.add_argument("--num-envs", type=int, nargs="+", default=[16])
     p.add_argument("--frames", type=int, default=300)
     args = p.parse_args()
-    wp.config.log_level = wp.LOG_WARNING
-    wp.init()
+    init_warp()  # quiet, forward-only kernels (shorter first compilation), as the CLI
     print(json.dumps({"kind": "versions", "warp": wp.config.version, "torch": torch.__version__, "device_name": wp.get_device(args.device).name}), flush=True)
     for n in args.num_envs:
         config = WorldConfig(num_envs=n, device=args.device)
