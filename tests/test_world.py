@@ -79,6 +79,8 @@ def test_config_rejects_bad_values(bad):
 def test_reset_checks_shapes(world4):
     with pytest.raises(ValueError, match=r"dof_pos must have shape \(2, 28\)"):
         world4.reset(torch.tensor([0, 1]), torch.zeros(2, 3), torch.zeros(2, 4), torch.zeros(2, 27))
+    with pytest.raises(ValueError, match=r"a mask must have shape \(4,\), got \(3,\)"):
+        world4.reset(torch.ones(3, dtype=torch.bool), torch.zeros(4, 3), torch.zeros(4, 4), torch.zeros(4, 28))
 
 
 @CUDA
@@ -95,7 +97,7 @@ def test_cuda_graph_matches_eager():
     torch.testing.assert_close(worlds[0].body_pos, worlds[1].body_pos, atol=1e-4, rtol=0)
 
 
-def test_reset_where_equals_indexed_reset(world4):
+def test_masked_reset_equals_indexed_reset(world4):
     w = world4
     skel = w.skeleton
     rng = np.random.default_rng(5)
@@ -105,7 +107,7 @@ def test_reset_where_equals_indexed_reset(world4):
     w.reset(torch.arange(4), *w.rest_pose(4))
     w.step()
     kept = w.body_pos[[0, 2]].clone()
-    w.reset_where(torch.tensor([False, True, False, True]), pos, rot, dofs)
+    w.reset(torch.tensor([False, True, False, True]), pos, rot, dofs)
     assert torch.equal(w.body_pos[[0, 2]], kept)
     after_where = w.body_pos[[1, 3]].clone()
     w.reset(torch.tensor([1, 3]), pos[[1, 3]], rot[[1, 3]], dofs[[1, 3]])

@@ -342,7 +342,7 @@ class CharacterWorld:
     # -- resets -----------------------------------------------------------------------------
     def reset(
         self,
-        env_ids: torch.Tensor,
+        envs: torch.Tensor,
         root_pos: torch.Tensor,
         root_rot: torch.Tensor,
         dof_pos: torch.Tensor,
@@ -350,35 +350,30 @@ class CharacterWorld:
         root_ang_vel: torch.Tensor | None = None,
         dof_vel: torch.Tensor | None = None,
     ) -> None:
-        """Put worlds ``env_ids`` (K,) into the given state; other worlds are untouched.
+        """Put some worlds into the given state; the others are untouched.
 
-        root_pos (K, 3) [m]; root_rot (K, 4) xyzw; dof_pos (K, 28) [rad]; root_lin_vel (K, 3)
-        [m/s] of the pelvis *origin*; root_ang_vel (K, 3) [rad/s]; dof_vel (K, 28) [rad/s]; all
-        world frame, zeros where omitted. The PD targets of the reset worlds are set to dof_pos.
-        No host synchronisation.
+        ``envs`` is either (K,) integer world ids, with (K, ...) state tensors, or an (N,) bool
+        mask, with full (N, ...) state tensors whose unmasked rows are ignored (no index list, so
+        no host synchronisation at all). root_pos (K, 3) [m]; root_rot (K, 4) xyzw; dof_pos
+        (K, 28) [rad]; root_lin_vel (K, 3) [m/s] of the pelvis *origin*, the convention of the
+        views; root_ang_vel (K, 3) [rad/s]; dof_vel (K, 28) [rad/s]; all world frame, zeros where
+        omitted. The PD targets of the reset worlds are set to dof_pos.
         """
-        k = env_ids.shape[0]
+        dev, n = self.targets.device, self.config.num_envs
+        if envs.dtype == torch.bool:
+            if tuple(envs.shape) != (n,):
+                raise ValueError(f"reset: a mask must have shape ({n},), got {tuple(envs.shape)}")
+            k, rows, mask = n, slice(None), envs.to(device=dev)
+        else:
+            rows = envs.to(device=dev, dtype=torch.long)
+            k = rows.shape[0]
+            mask = torch.zeros(n, dtype=torch.bool, device=dev)
+            mask[rows] = True
         self._check_state_shapes(k, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
-        ids = env_ids.to(device=self.targets.device, dtype=torch.long)
-        mask = torch.zeros(self.config.num_envs, dtype=torch.bool, device=self.targets.device)
-        mask[ids] = True
-        self._stage(ids, mask, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
+        self._stage(rows, mask, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
 
-    def reset_where(
-        self,
-        mask: torch.Tensor,
-        root_pos: torch.Tensor,
-        root_rot: torch.Tensor,
-        dof_pos: torch.Tensor,
-        root_lin_vel: torch.Tensor | None = None,
-        root_ang_vel: torch.Tensor | None = None,
-        dof_vel: torch.Tensor | None = None,
-    ) -> None:
-        """Like :meth:`reset` for the worlds where ``mask`` (N,) bool is set, with full (N, ...)
-        state tensors whose unmasked rows are ignored: no index lists, so no host sync at all."""
-        n = self.config.num_envs
-        self._check_state_shapes(n, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
-        self._stage(slice(None), mask.to(device=self.targets.device, dtype=torch.bool), root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
+    reset_where = reset
+    """:meth:`reset` by the name :class:`~racon_warp.sim.RaconEnv` calls it with a mask."""
 
     def _check_state_shapes(self, k, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel) -> None:
         nd = self.skeleton.num_dofs
