@@ -23,14 +23,13 @@ from racon_warp.sim.bench import RandomTargets, bench_sim, timed_frames
 from racon_warp.warp_setup import init_warp
 
 
-def bare_newton(config: WorldConfig, frames: int, seed: int = 0, solver_sizes: bool = True) -> dict:
-    """Bare Newton + MuJoCo-Warp on ``config``'s humanoid, N and rates; ``solver_sizes``: the
-    world's njmax / nconmax (else Newton's defaults)."""
+def bare_newton(config: WorldConfig, n: int, device: str, frames: int, seed: int = 0, solver_sizes: bool = True) -> dict:
+    """Bare Newton + MuJoCo-Warp: ``n`` of ``config``'s humanoids at its rates on ``device``;
+    ``solver_sizes``: the world's njmax / nconmax (else Newton's defaults)."""
     import newton
 
     from racon_warp.character import load_skeleton
 
-    n, device = config.num_envs, config.device
     character = newton.ModelBuilder()
     character.add_mjcf(str(ASSET_PATH), floating=True, enable_self_collisions=False)
     scene = newton.ModelBuilder()
@@ -85,12 +84,12 @@ if __name__ == "__main__":
     init_warp()  # quiet, forward-only kernels (shorter first compilation), as the CLI
     print(json.dumps({"kind": "versions", "warp": wp.config.version, "torch": torch.__version__, "device_name": wp.get_device(args.device).name}), flush=True)
     for n in args.num_envs:
-        config = WorldConfig(num_envs=n, device=args.device)
-        world = {"kind": "world", **bench_sim(config, args.frames)}
+        config = WorldConfig()
+        world = {"kind": "world", **bench_sim(config, n, args.device, args.frames)}
         print(json.dumps(world), flush=True)
-        bare = bare_newton(config, args.frames)
+        bare = bare_newton(config, n, args.device, args.frames)
         print(json.dumps(bare), flush=True)
-        default = bare_newton(config, args.frames, solver_sizes=False)
+        default = bare_newton(config, n, args.device, args.frames, solver_sizes=False)
         print(json.dumps(default), flush=True)
         ratio = {
             "kind": "ratio", "num_envs": n, "device_name": bare["device_name"],

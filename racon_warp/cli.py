@@ -17,6 +17,8 @@ from .console import (
     CompileNotice,
     Formatter,
     LazyBar,
+    add_command,
+    add_group,
     non_negative_int,
     positive_int,
     start_warp,
@@ -47,11 +49,11 @@ def cmd_bench_sim(args) -> int:
     from .sim.world import resolve_device
 
     resolve_device(args.device)
-    config = WorldConfig(num_envs=args.num_envs, device=args.device, substeps=args.substeps, solver=args.solver)
+    config = WorldConfig(substeps=args.substeps, solver=args.solver)
     notice = CompileNotice()
     bar = LazyBar(args.frames, f"bench sim N={args.num_envs}", "frame", enabled=not args.json, notice=notice)
     with notice:
-        result = bench_sim(config, args.frames, seed=args.seed, progress=lambda i: bar.update())
+        result = bench_sim(config, args.num_envs, args.device, args.frames, seed=args.seed, progress=lambda i: bar.update())
     bar.close()
     if args.json:
         print(json.dumps(result))
@@ -91,15 +93,12 @@ def cmd_bench_knn(args) -> int:
 def add_bench_parser(sub, formatter) -> None:
     from .sim import SOLVERS
 
-    bench = sub.add_parser("bench", help="measure throughput", formatter_class=formatter)
-    bench_sub = bench.add_subparsers(dest="bench", metavar="WHAT", required=True)
-    sim = bench_sub.add_parser(
-        "sim",
-        help="step N simulated characters with random PD targets",
+    bench_sub = add_group(sub, "bench", formatter, help="measure throughput", dest="bench", metavar="WHAT")
+    sim = add_command(
+        bench_sub, "sim", cmd_bench_sim, formatter, help="step N simulated characters with random PD targets",
         description="Build N worlds, step F control frames (30 Hz) with random PD targets and report "
         "env-steps/s (frames x N / s), build time and first-step (compile) time.",
-        formatter_class=formatter,
-    )
+    )  # fmt: skip
     sim.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
     sim.add_argument("--num-envs", type=positive_int, default=16, help="number of characters N")
     sim.add_argument("--frames", type=positive_int, default=60, help="control frames F to time")
@@ -107,21 +106,17 @@ def add_bench_parser(sub, formatter) -> None:
     sim.add_argument("--solver", choices=SOLVERS, default="mujoco-warp", help="Newton solver")
     sim.add_argument("--seed", type=int, default=0, help="seed of the random targets")
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    sim.set_defaults(func=cmd_bench_sim)
 
-    knn = bench_sub.add_parser(
-        "knn",
-        help="nearest-clip retrieval: our kernel against torch and numpy",
+    knn = add_command(
+        bench_sub, "knn", cmd_bench_knn, formatter, help="nearest-clip retrieval: our kernel against torch and numpy",
         description="Exact nearest-neighbour search of N weighted queries over M keys of D features, on random data.",
-        formatter_class=formatter,
-    )
+    )  # fmt: skip
     knn.add_argument("--device", default="cpu", help="Warp device")
     knn.add_argument("--num-queries", type=positive_int, default=4096, help="queries N (one per environment)")
     knn.add_argument("--num-keys", type=positive_int, default=50_000, help="database keys M")
     knn.add_argument("--dim", type=positive_int, default=32, help="features D")
     knn.add_argument("--seed", type=int, default=0, help="seed of the random keys and queries")
     knn.add_argument("--json", action="store_true", help="print one JSON object")
-    knn.set_defaults(func=cmd_bench_knn)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -176,17 +171,21 @@ def _flags(parser: argparse.ArgumentParser) -> set[str]:
 
 def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
     """The one line ``racon`` prints for a user error: the message, with internal configuration
-    names (``WorldConfig.num_envs``) turned into the flag that sets them or the plain field name."""
+    names (``WorldConfig.substeps``, ``RetrievalConfig.metric``) turned into the flag that sets
+    them (``--substeps``, ``--retrieval-metric``) or the plain field name."""
     if isinstance(error, OSError) and error.strerror:
         text = f"{error.strerror.lower()}, {error.filename}" if error.filename else error.strerror.lower()
     else:
         text = str(error)
 
     def plain(m: re.Match) -> str:
-        flag = "--" + m[1].replace("_", "-")
-        return flag if flag in flags else f"setting {m[1]!r}"
+        field = m[2].replace("_", "-")
+        for flag in (f"--{field}", f"--{m[1].lower()}-{field}"):
+            if flag in flags:
+                return flag
+        return f"setting {m[2]!r}"
 
-    return re.sub(r"\b[A-Z]\w*Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
+    return re.sub(r"\b([A-Z]\w*)Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
 
 
 class _StderrHandler(logging.StreamHandler):

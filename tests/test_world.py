@@ -7,13 +7,14 @@ import torch
 from racon_warp import quat
 from racon_warp.character.kinematics import forward_kinematics_numpy
 from racon_warp.sim import CharacterWorld, WorldConfig
+from racon_warp.sim import world as world_module
 
 from .conftest import CUDA
 
 
 @pytest.fixture(scope="module")
 def world4():
-    return CharacterWorld(WorldConfig(num_envs=4))
+    return CharacterWorld(WorldConfig(), num_envs=4)
 
 
 def test_pd_holds_rest_pose_for_4_s(world4):
@@ -28,7 +29,7 @@ def test_pd_holds_rest_pose_for_4_s(world4):
 
 
 def test_zero_gains_fall_and_terminate():
-    w = CharacterWorld(WorldConfig(num_envs=2, pd_gain_scale=0.0))
+    w = CharacterWorld(WorldConfig(pd_gain_scale=0.0), num_envs=2)
     w.reset(torch.arange(2), *w.rest_pose(2))
     fired = False
     for _ in range(90):  # both fall within about 0.6 s; stop stepping once both have
@@ -70,10 +71,16 @@ def test_views_are_zero_copy(world4):
     assert w.root_pos.data_ptr() == wp.to_torch(w.state_0.joint_q).data_ptr()
 
 
-@pytest.mark.parametrize("bad", [dict(num_envs=0), dict(num_envs=-3), dict(solver="bullet"), dict(substeps=0)])
+@pytest.mark.parametrize("bad", [dict(solver="bullet"), dict(substeps=0), dict(pd_gain_scale=-1.0)])
 def test_config_rejects_bad_values(bad):
     with pytest.raises(ValueError, match="WorldConfig"):
         WorldConfig(**bad)
+
+
+@pytest.mark.parametrize("num_envs", [0, -3, 2.0, True])
+def test_world_rejects_bad_num_envs(num_envs):
+    with pytest.raises(ValueError, match="num_envs must be a positive integer"):
+        CharacterWorld(WorldConfig(), num_envs=num_envs)
 
 
 def test_reset_checks_shapes(world4):
@@ -85,7 +92,7 @@ def test_reset_checks_shapes(world4):
 
 @CUDA
 def test_cuda_graph_matches_eager():
-    worlds = [CharacterWorld(WorldConfig(num_envs=8, device="cuda:0", capture_graph=g)) for g in (True, False)]
+    worlds = [CharacterWorld(WorldConfig(capture_graph=g), num_envs=8, device="cuda:0") for g in (True, False)]
     assert worlds[0].graph is not None and worlds[1].graph is None
     gen = torch.Generator(device="cuda:0").manual_seed(0)
     targets = [0.3 * torch.randn(8, 28, generator=gen, device="cuda:0") for _ in range(30)]
@@ -123,7 +130,7 @@ def test_hands_may_touch_per_world():
     from .conftest import motion_file
 
     m = load_motion(motion_file("deepmimic/humanoid3d_cartwheel.txt")).resampled(30).ground_aligned()
-    w = CharacterWorld(WorldConfig(num_envs=2))
+    w = CharacterWorld(WorldConfig(), num_envs=2)
     names = w.skeleton.body_names
     hands = [names.index(b) for b in HAND_BODIES]
     others = [i for i, b in enumerate(names) if b not in HAND_BODIES + FOOT_BODIES]
@@ -140,13 +147,14 @@ def test_hands_may_touch_per_world():
     assert w.terminated.tolist() == [0, 1]
 
 
-def test_velocities_are_those_of_the_body_origins():
+def test_velocities_are_those_of_the_body_origins(monkeypatch):
     """Every linear velocity view equals the central difference of the positions the views
     report (the body origins). The centre-of-mass velocities Newton holds differ from it by
     omega x (R com), here up to ~1 m/s: the test tells the two conventions apart."""
     import warp as wp
 
-    w = CharacterWorld(WorldConfig(num_envs=2, control_hz=960.0, substeps=1))
+    monkeypatch.setattr(world_module, "CONTROL_HZ", 960.0)  # short steps: differences approach derivatives
+    w = CharacterWorld(WorldConfig(substeps=1), num_envs=2)
     root_pos, root_rot, dofs = w.rest_pose(2)
     root_pos[:, 2] = 3.0  # clear of the ground
     ang = torch.tensor([[6.0, -3.0, 0.0], [0.0, 4.0, 5.0]])
@@ -157,7 +165,7 @@ def test_velocities_are_those_of_the_body_origins():
         positions.append(w.body_pos.clone())
         velocities.append(w.body_lin_vel.clone())
         com_velocities.append(wp.to_torch(w.state_0.body_qd).view(2, -1, 6)[..., :3].clone())
-    central = (positions[2] - positions[0]) / (2 * w.config.control_dt)
+    central = (positions[2] - positions[0]) / (2 * w.config.physics_dt)
     torch.testing.assert_close(velocities[1], central, atol=0.03, rtol=0)  # O(dt) integrator error: 0.01
     torch.testing.assert_close(w.root_lin_vel, w.body_lin_vel[:, 0])
     assert (com_velocities[1] - central).abs().max() > 0.5
@@ -178,11 +186,11 @@ def test_reset_velocities_round_trip(world4):
 
 
 @pytest.mark.parametrize("substeps", [2, 3])
-def test_substeps_end_in_the_viewed_state(substeps):
+def test_substeps_end_in_the_viewed_state(substeps, monkeypatch):
     """One control step of k substeps equals k steps of one substep at the same physics rate,
     read through the same views (odd counts route through a third state, no copy)."""
-    many = CharacterWorld(WorldConfig(num_envs=2, substeps=substeps))
-    single = CharacterWorld(WorldConfig(num_envs=2, substeps=1, control_hz=many.config.control_hz * substeps))
+    many = CharacterWorld(WorldConfig(substeps=substeps), num_envs=2)
+    single = CharacterWorld(WorldConfig(substeps=1), num_envs=2)
     gen = torch.Generator().manual_seed(substeps)
     for w in (many, single):
         w.reset(torch.arange(2), *w.rest_pose(2))
@@ -191,8 +199,10 @@ def test_substeps_end_in_the_viewed_state(substeps):
         many.targets.copy_(targets)
         single.targets.copy_(targets)
         many.step()
-        for _ in range(substeps):
-            single.step()
+        with monkeypatch.context() as m:  # the single-substep world at k times the control rate
+            m.setattr(world_module, "CONTROL_HZ", world_module.CONTROL_HZ * substeps)
+            for _ in range(substeps):
+                single.step()
     assert many.root_pos.data_ptr() == wp_ptr(many.state_0.joint_q)
     torch.testing.assert_close(many.body_pos, single.body_pos, atol=1e-5, rtol=0)
     torch.testing.assert_close(many.body_lin_vel, single.body_lin_vel, atol=1e-4, rtol=0)

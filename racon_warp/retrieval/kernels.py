@@ -19,7 +19,6 @@ from typing import Any
 
 import warp as wp
 
-from ..math_kernels import yaw_of
 
 wp.set_module_options({"enable_backward": False})  # never differentiated: no adjoint code to compile
 
@@ -78,15 +77,7 @@ def normalize_query_kernel(
 
 
 @wp.func
-def squared_distance(
-    query: wp.array2d[float],
-    weights: wp.array2d[float],
-    keys: wp.array2d[float],
-    i: int,
-    j: int,
-    metric: int,
-    zero: Any,
-):
+def squared_distance(query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], i: int, j: int, metric: int, zero: Any):
     """Distance of query i to key j: float32 differences, squared and summed in order in the
     precision of ``zero`` (float64: exact, see the module docstring; float32: the fast scan)."""
     acc = zero
@@ -205,16 +196,11 @@ def c_upper(feat_dim: int) -> float:
 
 @wp.func
 def compare_exactly(
-    query: wp.array2d[float],
-    weights: wp.array2d[float],
-    keys: wp.array2d[float],
-    i: int,
-    j: int,
-    metric: int,
+    query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], i: int, j: int, metric: int,
     acc: float,  # the scan's biased inner product of (i, j): L = -2 acc
     c_up: wp.float64,
     tau: float,
-):
+):  # fmt: skip
     """Exact distance of (i, j) and the threshold T it proves (rounded up into float32).
 
     One pass over the features: the distance term by term as in :func:`squared_distance`
@@ -242,13 +228,8 @@ def compare_exactly(
 
 @wp.func
 def consider_key(
-    query: wp.array2d[float],
-    weights: wp.array2d[float],
-    keys: wp.array2d[float],
-    metric: int,
-    query_db: wp.array[wp.int32],
-    db_start: wp.array[wp.int32],
-    db_count: wp.array[wp.int32],
+    query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], metric: int,
+    query_db: wp.array[wp.int32], db_start: wp.array[wp.int32], db_count: wp.array[wp.int32],
     i: int,
     j: int,
     acc: float,
@@ -258,7 +239,7 @@ def consider_key(
     slot_dist: wp.array2d[wp.float64],
     slot_key: wp.array2d[wp.int32],
     slot: int,
-):
+):  # fmt: skip
     """A key that passed the float32 test: if it is in query i's database, compare it exactly,
     tighten T (returned; +inf if out of range) and keep the thread's best (distance, index) in
     its own slot (read and written by this thread only: no race, few registers)."""
@@ -565,114 +546,3 @@ def topk_clips_kernel(
                 s -= 1
             top[i, s] = j
             top_dist[i, s] = acc
-
-
-
-
-@wp.kernel
-def stitch_kernel(
-    # in
-    retrieve: wp.array[wp.int32],  # (num_envs,) 1 = a retrieval happened this step
-    best_key: wp.array[wp.int32],  # (num_envs,) global key index found
-    char_root_pos: wp.array[wp.vec3],  # (num_envs,) [m], world
-    char_root_rot: wp.array[wp.quat],  # (num_envs,) xyzw
-    clip_start: wp.array[wp.int32],  # (num_keys,) first frame of each clip (global frame index)
-    frame_root_pos: wp.array[wp.vec3],  # (num_frames,) [m], database frame
-    frame_root_rot: wp.array[wp.quat],  # (num_frames,)
-    # in/out
-    env_clip: wp.array[wp.int32],  # (num_envs,) current clip (global key index)
-    env_phase: wp.array[wp.int32],  # (num_envs,) frame within the clip
-    align_yaw: wp.array[wp.quat],  # (num_envs,) rotation about z, database -> world
-    align_offset: wp.array[wp.vec3],  # (num_envs,) [m]: world = yaw * (p - origin) + offset
-    align_origin: wp.array[wp.vec3],  # (num_envs,) [m]: clip's first-frame root, z zeroed
-):
-    i = wp.tid()
-    if retrieve[i] == 0:
-        return
-    k = best_key[i]
-    f0 = clip_start[k]
-    env_clip[i] = k
-    env_phase[i] = 0
-    dyaw = yaw_of(char_root_rot[i]) - yaw_of(frame_root_rot[f0])
-    align_yaw[i] = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), dyaw)
-    p0 = frame_root_pos[f0]
-    c = char_root_pos[i]
-    align_origin[i] = wp.vec3(p0[0], p0[1], 0.0)
-    align_offset[i] = wp.vec3(c[0], c[1], 0.0)
-
-
-@wp.kernel
-def reference_frames_kernel(
-    # in
-    env_clip: wp.array[wp.int32],  # (num_envs,)
-    env_phase: wp.array[wp.int32],  # (num_envs,)
-    align_yaw: wp.array[wp.quat],  # (num_envs,)
-    align_offset: wp.array[wp.vec3],  # (num_envs,)
-    align_origin: wp.array[wp.vec3],  # (num_envs,)
-    clip_start: wp.array[wp.int32],  # (num_keys,)
-    frame_root_pos: wp.array[wp.vec3],  # (num_frames,)
-    frame_root_rot: wp.array[wp.quat],  # (num_frames,)
-    frame_root_lin_vel: wp.array[wp.vec3],  # (num_frames,)
-    frame_root_ang_vel: wp.array[wp.vec3],  # (num_frames,)
-    frame_dofs: wp.array2d[float],  # (num_frames, num_dofs)
-    frame_dof_vel: wp.array2d[float],  # (num_frames, num_dofs)
-    frame_body_pos: wp.array2d[wp.vec3],  # (num_frames, num_bodies)
-    frame_body_rot: wp.array2d[wp.quat],  # (num_frames, num_bodies)
-    # out: leading dim 3 = frame offsets 0 (s_retr(t)), 1 (s_retr(t+1)), 2 (s~(t+2))
-    ref_root_pos: wp.array2d[wp.vec3],  # (3, num_envs) [m], world
-    ref_root_rot: wp.array2d[wp.quat],  # (3, num_envs)
-    ref_root_lin_vel: wp.array2d[wp.vec3],  # (3, num_envs) [m/s]
-    ref_root_ang_vel: wp.array2d[wp.vec3],  # (3, num_envs) [rad/s]
-    ref_dofs: wp.array3d[float],  # (3, num_envs, num_dofs)
-    ref_dof_vel: wp.array3d[float],  # (3, num_envs, num_dofs) [rad/s]
-    ref_body_pos: wp.array3d[wp.vec3],  # (3, num_envs, num_bodies)
-    ref_body_rot: wp.array3d[wp.quat],  # (3, num_envs, num_bodies)
-):
-    o, i = wp.tid()
-    f = clip_start[env_clip[i]] + env_phase[i] + o
-    q = align_yaw[i]
-    origin = align_origin[i]
-    offset = align_offset[i]
-    ref_root_pos[o, i] = wp.quat_rotate(q, frame_root_pos[f] - origin) + offset
-    ref_root_rot[o, i] = q * frame_root_rot[f]
-    ref_root_lin_vel[o, i] = wp.quat_rotate(q, frame_root_lin_vel[f])
-    ref_root_ang_vel[o, i] = wp.quat_rotate(q, frame_root_ang_vel[f])
-    for d in range(frame_dofs.shape[1]):
-        ref_dofs[o, i, d] = frame_dofs[f, d]
-        ref_dof_vel[o, i, d] = frame_dof_vel[f, d]
-    for b in range(frame_body_pos.shape[1]):
-        ref_body_pos[o, i, b] = wp.quat_rotate(q, frame_body_pos[f, b] - origin) + offset
-        ref_body_rot[o, i, b] = q * frame_body_rot[f, b]
-
-
-@wp.kernel
-def advance_kernel(
-    # in
-    clip_frames: int,  # frames per clip (the pointer may reach clip_frames - 2)
-    goal_changed: wp.array[wp.int32],  # (num_envs,)
-    flag: wp.array[wp.int32],  # (num_envs,) learned or user retrieval flag
-    # in/out
-    env_phase: wp.array[wp.int32],  # (num_envs,)
-    # out
-    needs_retrieval: wp.array[wp.int32],  # (num_envs,) 1 where the next step must retrieve
-):
-    i = wp.tid()
-    p = env_phase[i] + 1
-    env_phase[i] = wp.min(p, clip_frames - 2)
-    consumed = int(0)
-    if p >= clip_frames - 1:
-        consumed = 1
-    needs_retrieval[i] = wp.max(consumed, wp.max(goal_changed[i], flag[i]))
-
-
-@wp.kernel
-def apply_pending_database_kernel(
-    # in
-    active: wp.array[wp.int32],  # (num_envs,)
-    pending_db: wp.array[wp.int32],  # (num_envs,)
-    # out
-    env_db: wp.array[wp.int32],  # (num_envs,)
-):
-    i = wp.tid()
-    if active[i] != 0:
-        env_db[i] = pending_db[i]

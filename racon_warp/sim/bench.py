@@ -7,6 +7,7 @@ import time
 import torch
 import warp as wp
 
+from ..constants import CONTROL_HZ
 from .world import CharacterWorld, WorldConfig
 
 
@@ -40,27 +41,28 @@ def timed_frames(step, targets: torch.Tensor, draw: RandomTargets, frames: int, 
     return time.perf_counter() - t0
 
 
-def bench_sim(config: WorldConfig, frames: int, seed: int = 0, progress=None) -> dict:
-    """Build a world, step ``frames`` control frames with random targets, return the figures.
+def bench_sim(config: WorldConfig, num_envs: int, device: str, frames: int, seed: int = 0, progress=None) -> dict:
+    """Build a world of ``num_envs`` characters on ``device``, step ``frames`` control frames with
+    random targets, return the figures.
 
     The timing covers what training pays per step apart from the policy; it excludes the build
     and the first (compiling) step.
     """
     if frames <= 0:
         raise ValueError(f"frames must be > 0, got {frames}")
-    world = CharacterWorld(config)
-    world.reset(torch.arange(config.num_envs, device=world.targets.device), *world.rest_pose(config.num_envs))
-    draw = RandomTargets(world.skeleton, config.num_envs, world.targets.device, seed)
+    world = CharacterWorld(config, num_envs, device)
+    world.reset(torch.arange(num_envs, device=world.targets.device), *world.rest_pose(num_envs))
+    draw = RandomTargets(world.skeleton, num_envs, world.targets.device, seed)
     elapsed = timed_frames(world.step, world.targets, draw, frames, world.device, progress)
     fallen = int(world.terminated.sum().item())
     return {
-        "env_steps_per_s": frames * config.num_envs / elapsed,
-        "num_envs": config.num_envs,
+        "env_steps_per_s": frames * num_envs / elapsed,
+        "num_envs": num_envs,
         "frames": frames,
         "device": str(world.device),
         "device_name": world.device.name,
         "substeps": config.substeps,
-        "physics_hz": config.control_hz * config.substeps,
+        "physics_hz": CONTROL_HZ * config.substeps,
         "solver": config.solver,
         "cuda_graph": world.graph is not None,
         "build_s": world.times.build_s,

@@ -44,20 +44,19 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, kw_only=True)
 class WorldConfig:
-    """Configuration of a :class:`CharacterWorld`."""
+    """Physics of a :class:`CharacterWorld`, stepped at :data:`~racon_warp.constants.CONTROL_HZ`.
 
-    num_envs: int = 16
-    """Number of characters (one per Newton world)."""
-    device: str = "cpu"
-    """Warp/torch device, e.g. ``"cpu"`` or ``"cuda:0"``."""
-    control_hz: float = CONTROL_HZ
-    """Control rate [Hz]; one :meth:`CharacterWorld.step` lasts 1 / control_hz."""
+    What a training configuration (and its checkpoint) fixes; the number of characters and the
+    device are the run's, arguments of :class:`CharacterWorld`.
+    """
+
     substeps: int = 4
     """Physics steps per control step (4 at 30 Hz gives 120 Hz physics)."""
     solver: str = "mujoco-warp"
     """One of :data:`SOLVERS`."""
-    asset: str = str(ASSET_PATH)
-    """Character MJCF."""
+    asset: str | None = None
+    """Character MJCF; None: the project's humanoid (``assets/humanoid.xml`` of the installed
+    package, so that a checkpoint does not carry the path of the machine that trained it)."""
     hands_may_touch: bool = False
     """Initial value of every world's :attr:`CharacterWorld.hands_allowed` flag: whether the hands
     may touch the ground without terminating (cartwheels need this). Set per world at run time."""
@@ -76,24 +75,17 @@ class WorldConfig:
     limits. MuJoCo-Warp's estimate (64) overflowed and dropped contacts once a character fell."""
 
     def __post_init__(self):
-        if not isinstance(self.num_envs, int) or self.num_envs <= 0:
-            raise ValueError(f"WorldConfig.num_envs must be a positive integer, got {self.num_envs!r}")
         if self.substeps <= 0:
             raise ValueError(f"WorldConfig.substeps must be > 0, got {self.substeps}")
-        if self.control_hz <= 0:
-            raise ValueError(f"WorldConfig.control_hz must be > 0, got {self.control_hz}")
         if self.solver not in SOLVERS:
             raise ValueError(f"WorldConfig.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         if self.pd_gain_scale < 0:
             raise ValueError(f"WorldConfig.pd_gain_scale must be >= 0, got {self.pd_gain_scale}")
 
     @property
-    def control_dt(self) -> float:
-        return 1.0 / self.control_hz
-
-    @property
     def physics_dt(self) -> float:
-        return self.control_dt / self.substeps
+        """Physics step [s]: one control period (1 / CONTROL_HZ) over ``substeps``."""
+        return (1.0 / CONTROL_HZ) / self.substeps
 
 
 def resolve_device(name: str) -> wp.context.Device:
@@ -114,20 +106,26 @@ class BuildTimes:
 
 
 class CharacterWorld:
-    """N humanoids, PD-controlled, on a ground plane (see the module docstring for the views)."""
+    """``num_envs`` humanoids (one per Newton world), PD-controlled, on a ground plane, on
+    ``device`` (a Warp device such as ``"cpu"`` or ``"cuda:0"``); see the module docstring for
+    the views."""
 
-    def __init__(self, config: WorldConfig):
+    def __init__(self, config: WorldConfig, num_envs: int = 16, device: str = "cpu"):
         import newton  # heavy: keep `import racon_warp` light
 
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs <= 0:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.config = config
-        self.device = resolve_device(config.device)
-        self.skeleton = load_skeleton(config.asset)
+        self.num_envs = n = num_envs
+        """Number of characters N."""
+        self.device = resolve_device(device)
+        asset = str(ASSET_PATH) if config.asset is None else config.asset
+        self.skeleton = load_skeleton(asset)
         self.times = BuildTimes()
         t0 = time.perf_counter()
-        n = config.num_envs
 
         character = newton.ModelBuilder()
-        character.add_mjcf(config.asset, floating=True, enable_self_collisions=False)
+        character.add_mjcf(asset, floating=True, enable_self_collisions=False)
         self._check_articulation(character)
         if config.pd_gain_scale != 1.0:
             character.joint_target_ke = [k * config.pd_gain_scale for k in character.joint_target_ke]
@@ -245,7 +243,7 @@ class CharacterWorld:
         return newton.solvers.SolverXPBD(self.model)
 
     def _make_views(self) -> None:
-        n, nb, nc, nd = self.config.num_envs, self.bodies_per_env, self.coords_per_env, self.dofs_per_env
+        n, nb, nc, nd = self.num_envs, self.bodies_per_env, self.coords_per_env, self.dofs_per_env
         self._joint_q = self.state_0.joint_q.reshape((n, nc))
         self._joint_qd = self.state_0.joint_qd.reshape((n, nd))
         self._body_q = self.state_0.body_q.reshape((n, nb))
@@ -299,15 +297,17 @@ class CharacterWorld:
         c = self.config
         wp.launch(
             kernels.observe_kernel,
-            dim=c.num_envs,
+            dim=self.num_envs,
             inputs=[self._body_q, self._body_qd, self._body_com, self._points, self._hands_allowed, c.ground_tolerance, c.min_root_height],
             outputs=[self._terminated, self._touch_mask, self._body_lin_vel],
             device=self.device,
         )
 
     def step(self) -> None:
-        """Advance one control period with the PD targets in :attr:`targets`."""
-        if self.graph is not None:
+        """Advance one control period with the PD targets in :attr:`targets`. Inside a caller's
+        graph capture (the environment's whole-step graph) the substeps are captured there,
+        since a graph cannot be launched into a capturing stream."""
+        if self.graph is not None and not wp.get_stream(self.device).is_capturing:
             wp.capture_launch(self.graph)
         else:
             self._simulate()
@@ -333,7 +333,7 @@ class CharacterWorld:
         load_arrays_state(self._state_arrays(), state, "world")
         wp.launch(
             kernels.origin_velocity_kernel,
-            dim=(self.config.num_envs, self.bodies_per_env),
+            dim=(self.num_envs, self.bodies_per_env),
             inputs=[self._body_q, self._body_qd, self._body_com],
             outputs=[self._body_lin_vel],
             device=self.device,
@@ -359,7 +359,7 @@ class CharacterWorld:
         views; root_ang_vel (K, 3) [rad/s]; dof_vel (K, 28) [rad/s]; all world frame, zeros where
         omitted. The PD targets of the reset worlds are set to dof_pos.
         """
-        dev, n = self.targets.device, self.config.num_envs
+        dev, n = self.targets.device, self.num_envs
         if envs.dtype == torch.bool:
             if tuple(envs.shape) != (n,):
                 raise ValueError(f"reset: a mask must have shape ({n},), got {tuple(envs.shape)}")
@@ -419,7 +419,7 @@ class CharacterWorld:
 
         wp.launch(
             kernels.masked_reset_kernel,
-            dim=(self.config.num_envs, max(self.coords_per_env, self.dofs_per_env)),
+            dim=(self.num_envs, max(self.coords_per_env, self.dofs_per_env)),
             inputs=[self._reset_mask, self._new_q, self._new_qd, self._pelvis_com],
             outputs=[self._joint_q, self._joint_qd, self._env_mask],
             device=self.device,
