@@ -268,6 +268,20 @@ def test_cli_train_resume_and_bad_input(db_files, tmp_path):
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
+def test_same_seed_same_run_in_another_process(db_files, tmp_path):
+    """--seed fixes everything random, the networks' initial weights and the action noise too."""
+    def metrics(out, seed):
+        r = run_cli("racon_warp.cli", "train", "--config", "racon", "--num-envs", "4", "--out", str(out), "--databases", *db_files,
+                    "--steps-per-iteration", str(STEPS), "--iterations", "1", "--quiet", "--seed", str(seed))  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        line = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+        return {k: v for k, v in line.items() if not k.startswith("perf/")}
+
+    first = metrics(tmp_path / "a", 5)
+    assert metrics(tmp_path / "b", 5) == first
+    assert metrics(tmp_path / "c", 6) != first
+
+
 def test_two_gloo_processes_stay_identical(db_files, tmp_path):
     r = run_cli(
         "torch.distributed.run", "--nproc_per_node=2", "--master_port=29533", "-m", "racon_warp.cli", "train", "--config", "racon",

@@ -66,6 +66,8 @@ def cmd_train(args) -> int:
     if not args.out:
         raise ValueError("the following arguments are required: --out (the folder of logs and checkpoints)")
 
+    import torch
+
     from ..motion.registry import resolve_databases
     from ..sim.env import RaconEnv
     from ..sim.world import resolve_device
@@ -89,6 +91,8 @@ def cmd_train(args) -> int:
     rank, world, device = _init_distributed(args.device)
     notice = CompileNotice(enabled=rank == 0 and not args.quiet).start()
     databases = resolve_databases(config.databases.names)
+    # torch's global generator draws the networks' initial weights and rsl-rl's action noise
+    torch.manual_seed(config.seed + SEED_STRIDE_PER_RANK * rank)
     env = RaconEnv(config, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats)
     torch_device = str(env.torch_device)
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
@@ -121,8 +125,6 @@ def cmd_train(args) -> int:
             f"checkpoint {Path(args.out) / 'model_last.pt'}"
         )
     if world > 1:
-        import torch
-
         torch.distributed.destroy_process_group()
     return 0
 
