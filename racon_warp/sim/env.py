@@ -165,7 +165,7 @@ class RaconEnv:
         root_pos = f["root_pos"].clone()
         # (a faulted character's position is not finite: it restarts at the origin)
         root_pos[:, :2] = torch.nan_to_num(self.world.root_pos[:, :2], nan=0.0, posinf=0.0, neginf=0.0)
-        self.world.reset_where(mask, root_pos, f["root_rot"], f["dofs"], f["root_lin_vel"], f["root_ang_vel"], f["dof_vel"])
+        self.world.reset(mask, root_pos, f["root_rot"], f["dofs"], f["root_lin_vel"], f["root_ang_vel"], f["dof_vel"])
         self.retrieval.start_clips(mask.to(torch.int32), db, clip, root_pos, f["root_rot"])
         self._apply_contact_rules(self.retrieval.database)
         self.episode_length.masked_fill_(mask, 0)

@@ -372,9 +372,6 @@ class CharacterWorld:
         self._check_state_shapes(k, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
         self._stage(rows, mask, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel)
 
-    reset_where = reset
-    """:meth:`reset` by the name :class:`~racon_warp.sim.RaconEnv` calls it with a mask."""
-
     def _check_state_shapes(self, k, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel) -> None:
         nd = self.skeleton.num_dofs
         for name, value, width in (
