@@ -6,8 +6,9 @@ table last. "env" is :meth:`RaconEnv.step` plus what the runner calls around it 
 log-weights), with random controller actions: everything a training step costs apart from the
 policies and the discriminator. "world" is :meth:`CharacterWorld.step` alone on the
 environment's own world, so the ratio env / world is what the environment adds. Launches per step
-count Warp launches and torch operator calls (each one is a CUDA kernel launch or more on a GPU),
-measured on a few steps with the profiler off the timed loop.
+count Warp launches outside the physics substeps and the torch operators that compute (each
+one or more CUDA kernel launches on a GPU), measured on 14 steps with the profiler, off the timed
+loop.
 """
 
 from __future__ import annotations
@@ -20,29 +21,51 @@ import torch
 import warp as wp
 
 
+VIEW_OPS = frozenset(
+    "aten::" + name for name in (
+        "select", "slice", "unsqueeze", "squeeze", "unbind", "view", "expand", "expand_as", "alias", "as_strided", "reshape",
+        "lift_fresh", "detach", "t", "transpose", "permute", "contiguous", "as_tensor", "empty", "to", "_to_copy",
+    )
+)  # fmt: skip
+"""torch operators that make no kernel when no copy is needed (views, no-op conversions)."""
+
+
 def _count_launches(env, actions: torch.Tensor, steps: int) -> dict:
-    """Warp launches and torch operator calls per environment step (averaged over ``steps``
-    steps, one of them a retrieval decision)."""
+    """Per environment step (averaged over ``steps`` steps, one of them a retrieval decision):
+    Warp launches outside the physics substeps (on CUDA the substeps are one graph launch; on CPU
+    MuJoCo-Warp launches a few hundred kernels a step, counted apart), and top-level torch
+    operators that compute (views and no-op conversions excluded)."""
     from torch.profiler import ProfilerActivity, profile
 
-    counts = {"warp": 0}
-    launch = wp.launch
+    counts = {"warp": 0, "physics": 0}
+    launch, world_step = wp.launch, env.world.step
+    in_physics = [False]
 
     def counting_launch(*args, **kwargs):
-        counts["warp"] += 1
+        counts["physics" if in_physics[0] else "warp"] += 1
         return launch(*args, **kwargs)
 
-    wp.launch = counting_launch
+    def counting_world_step():
+        in_physics[0] = True
+        try:
+            world_step()
+        finally:
+            in_physics[0] = False
+
+    wp.launch, env.world.step = counting_launch, counting_world_step
     try:
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             for t in range(steps):
                 _step(env, actions, t)
     finally:
-        wp.launch = launch
+        wp.launch, env.world.step = launch, world_step
     # top-level aten calls only: a composite op (e.g. aten::where -> aten::where.self) counts once
     events = [e for e in prof.events() if e.name.startswith("aten::") and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))]
-    torch_ops = len(events)
-    return {"warp_launches_per_step": counts["warp"] / steps, "torch_ops_per_step": torch_ops / steps}
+    torch_ops = sum(e.name not in VIEW_OPS for e in events)
+    return {
+        "warp_launches_per_step": counts["warp"] / steps, "physics_launches_per_step": counts["physics"] / steps,
+        "torch_ops_per_step": torch_ops / steps,
+    }  # fmt: skip
 
 
 def _step(env, actions: torch.Tensor, t: int) -> None:

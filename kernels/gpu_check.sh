@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# GPU checks (device machine): CUDA test variants, sim bench vs bare Newton, knn bench, training
-# smoke, learner bench (baseline vs optimised updates). Usage: bash kernels/gpu_check.sh [tests]
-# [sim] [knn] [train] [learner]; results under $OUT.
+# GPU checks (device machine): CUDA test variants, sim bench vs bare Newton, environment step vs
+# world step (eager and captured), knn bench, training smoke, learner bench (baseline vs optimised
+# updates), cold vs warm start. Usage: bash kernels/gpu_check.sh [tests] [sim] [env] [knn] [train]
+# [learner] [cold]; results under $OUT.
 # The tests and the training databases use the repository's motion set (assets/motions).
 # Wheels: ../shared/device/wheels.sh (all of them; the knn step alone needs only warp-lang).
 set -uo pipefail
@@ -19,6 +20,9 @@ for what in "${steps[@]}"; do
            timeout 400 python -m racon_warp.cli train --config racon --num-envs 4096 --device cuda:0 --iterations 5 \
              --out /tmp/racon_train --databases /tmp/racon_locomotion.npz /tmp/racon_cartwheel.npz --quiet --checkpoint-every 1000 \
              --time-env 2>&1 | tail -8 | tee "$out/train.txt" ;;
+    env) timeout 300 python kernels/bench_env.py --device cuda:0 --num-envs 4096 16384 --capture-step 2>&1 |
+         tee "$out/bench_env.txt" | grep -v '^{' ;;
+    cold) bash kernels/cold_start.sh cuda:0 4096 ;;
     learner) timeout 300 python kernels/bench_learner.py --device cuda:0 --num-envs 4096 16384 --iterations 3 2>&1 |
              tee "$out/bench_learner.txt" | grep -v '^{' ;;
   esac

@@ -71,3 +71,14 @@ def prior_reward(logits, alpha=1.0, eps=1e-4, loss="bce"):
     if loss == "lsq":
         return alpha * torch.clamp(1.0 - 0.25 * (logits - 1.0) ** 2, min=0.0)
     return -alpha * torch.log(torch.clamp(1.0 - torch.sigmoid(logits), min=eps))
+
+
+def goal_reference_obs(root_pos, root_rot, direction, speed, ref_root_pos, ref_root_rot, phase, interval):
+    """Goal (N, 3) and reference-relative (N, 6) observation parts, in torch quaternion algebra."""
+    from racon_warp import quat_torch
+
+    yaw = quat_torch.yaw(root_rot)
+    goal = torch.cat([quat_torch.rotate_xy(direction, -yaw), speed[:, None]], dim=1)
+    rel = quat_torch.rotate(quat_torch.heading_inverse(root_rot), ref_root_pos - root_pos)
+    d = quat_torch.yaw(ref_root_rot) - yaw
+    return goal, torch.cat([rel, torch.cos(d)[:, None], torch.sin(d)[:, None], phase.float()[:, None] / interval], dim=1)

@@ -1,6 +1,7 @@
 """Features through the simulated-character path equal features computed from the clip."""
 
 import numpy as np
+import pytest
 import torch
 
 from racon_warp.sim.features import StateFeatures
@@ -10,7 +11,8 @@ from racon_warp.motion.database import MotionDatabase
 from racon_warp.retrieval import RetrievalEnv
 from racon_warp.sim import CharacterWorld, WorldConfig
 
-from .conftest import motion_file
+from .conftest import DEVICES, motion_file
+from .reference import goal_reference_obs
 
 
 def test_sim_path_equals_clip_path():
@@ -43,3 +45,30 @@ def test_reference_path_equals_clip_path():
         demo = {k: v[start + offset] for k, v in database_frames(db, "cpu").items()}
         want = StateFeatures(n).from_frames(demo).clone()
         torch.testing.assert_close(feats.from_reference(env, offset).clone(), want, atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_goal_and_reference_kernel_equals_torch_reference(device):
+    import warp as wp
+
+    from racon_warp.sim import env_kernels
+
+    g = torch.Generator().manual_seed(7)
+    n = 257
+    rnd = lambda *shape: torch.randn(*shape, generator=g)  # noqa: E731
+    unit = lambda x: x / x.norm(dim=-1, keepdim=True)  # noqa: E731
+    pos, ref_pos = rnd(n, 3), rnd(n, 3)
+    rot, ref_rot = unit(rnd(n, 4)), unit(rnd(n, 4))
+    direction, speed = unit(rnd(n, 2)), rnd(n).abs() * 3
+    phase = torch.randint(0, 14, (n,), generator=g, dtype=torch.int32)
+    inputs = [t.to(device) for t in (pos, rot, direction, speed, ref_pos, ref_rot, phase)]
+    goal = wp.zeros((n, 3), dtype=float, device=device)
+    reference = wp.zeros((n, 6), dtype=float, device=device)
+    dtypes = (wp.vec3, wp.quat, wp.vec2, wp.float32, wp.vec3, wp.quat, wp.int32)
+    wp.launch(
+        env_kernels.goal_reference_obs_kernel, dim=n,
+        inputs=[*(wp.from_torch(t, dtype=d) for t, d in zip(inputs, dtypes)), 14.0], outputs=[goal, reference], device=device,
+    )  # fmt: skip
+    want_goal, want_reference = goal_reference_obs(pos, rot, direction, speed, ref_pos, ref_rot, phase, 14.0)
+    torch.testing.assert_close(wp.to_torch(goal).cpu(), want_goal, atol=2e-5, rtol=1e-5)
+    torch.testing.assert_close(wp.to_torch(reference).cpu(), want_reference, atol=2e-5, rtol=1e-5)

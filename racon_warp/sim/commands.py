@@ -145,10 +145,3 @@ class Commands:
     def seconds_since_change(self) -> torch.Tensor:
         """(N,) time since the command last changed [s]."""
         return self.steps_since_change.float() / CONTROL_HZ
-
-    def heading_frame(self, root_rot: torch.Tensor) -> torch.Tensor:
-        """Goal features (N, 3): command direction in the heading frame and speed [m/s]."""
-        from ..quat_torch import rotate_xy, yaw
-
-        local = rotate_xy(self.direction, -yaw(root_rot))
-        return torch.cat([local, self.speed[:, None]], dim=1)

@@ -43,6 +43,7 @@ from ..motion.features import FEATURE_DIM, retrieval_features
 from ..retrieval import RetrievalEnv
 from ..constants import CONTROL_HZ, SEED_OFFSET_COMMANDS
 from .commands import Commands
+from . import env_kernels
 from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards
 from .world import CharacterWorld
@@ -100,6 +101,9 @@ class RaconEnv:
         self.features_now = StateFeatures(num_envs, self.device)
         self.features_next = StateFeatures(num_envs, self.device)
         self.features_ref = StateFeatures(num_envs, self.device)
+        self._goal = wp.zeros((num_envs, 3), dtype=float, device=self.device)
+        self._reference = wp.zeros((num_envs, 6), dtype=float, device=self.device)
+        self._goal_view, self._reference_view = wp.to_torch(self._goal), wp.to_torch(self._reference)
         self._state_features: torch.Tensor | None = None
         self._query: torch.Tensor | None = None
         self.state_dim = layout.dim
@@ -239,26 +243,36 @@ class RaconEnv:
             self._query = retrieval_features(w.root_pos, w.root_rot, w.root_lin_vel, w.root_ang_vel, w.body_pos[:, self.key_ids], mean_vel)
         return self._query
 
-    def _reference_relative(self) -> torch.Tensor:
-        """Reference s_retr(t+1) root relative to the character (N, 5): position in the
-        character's heading frame [m] and heading difference (cos, sin)."""
-        rot = self.world.root_rot
-        rel = quat_torch.rotate(quat_torch.heading_inverse(rot), self.retrieval.ref_root_pos[1] - self.world.root_pos)
-        d = quat_torch.yaw(self.retrieval.ref_root_rot[1]) - quat_torch.yaw(rot)
-        return torch.cat([rel, torch.cos(d)[:, None], torch.sin(d)[:, None]], dim=1)
+    def goal_and_reference(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The goal (N, 3): command direction in the character's heading frame and speed [m/s];
+        and the reference s_retr(t+1) relative to the character (N, 6): root position in the
+        heading frame [m], cos and sin of the heading difference, clip phase (frame of s_retr(t) /
+        interval). Buffers, overwritten by the next call."""
+        w, r, c = self.world, self.retrieval, self.commands
+        f = wp.from_torch
+        wp.launch(
+            env_kernels.goal_reference_obs_kernel,
+            dim=self.num_envs,
+            inputs=[
+                f(w.root_pos, dtype=wp.vec3), f(w.root_rot, dtype=wp.quat), f(c.direction, dtype=wp.vec2), f(c.speed),
+                f(r.ref_root_pos[1], dtype=wp.vec3), f(r.ref_root_rot[1], dtype=wp.quat), f(r.phase), float(self.interval),
+            ],  # fmt: skip
+            outputs=[self._goal, self._reference],
+            device=self.device,
+        )
+        return self._goal_view, self._reference_view
 
     def controller_obs(self) -> TensorDict:
         s = self.state_features()
-        goal = self.commands.heading_frame(self.world.root_rot)
+        goal, reference = self.goal_and_reference()
         parts = [s, goal]
         if self.config.use_retrieval:
-            phase = self.retrieval.phase.float()[:, None] / self.interval
-            parts += [self.features_ref.from_reference(self.retrieval, 1), self._reference_relative(), phase]
+            parts += [self.features_ref.from_reference(self.retrieval, 1), reference]
         return TensorDict({"policy": torch.cat(parts, dim=1)}, batch_size=[self.num_envs])
 
     def retriever_obs(self) -> TensorDict:
         s = self.state_features()
-        goal = self.commands.heading_frame(self.world.root_rot)
+        goal, _ = self.goal_and_reference()
         since = self.commands.seconds_since_change()[:, None]
         return TensorDict({"policy": torch.cat([s, goal, self.raw_query(), since], dim=1)}, batch_size=[self.num_envs])
 

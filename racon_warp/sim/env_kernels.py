@@ -1,4 +1,5 @@
-"""Warp kernels of the environment's learning signals: state features, goal and reference rewards, prior.
+"""Warp kernels of the environment's learning signals: state features, the goal and reference
+observations, goal and reference rewards, prior.
 
 Every kernel works per environment and has a torch reference in
 ``tests/reference.py`` that the tests compare it with.
@@ -6,7 +7,7 @@ Every kernel works per environment and has a torch reference in
 
 import warp as wp
 
-from ..math_kernels import heading_inverse
+from ..math_kernels import heading_inverse, yaw_of
 
 wp.set_module_options({"enable_backward": False})  # never differentiated: no adjoint code to compile
 
@@ -53,6 +54,43 @@ def state_features_kernel(
         p = wp.quat_rotate(h, body_pos[i, key_bodies[k]] - root_pos[i])
         for c in range(3):
             features[i, base + 3 * k + c] = p[c]
+
+
+@wp.kernel
+def goal_reference_obs_kernel(
+    # in
+    root_pos: wp.array[wp.vec3],  # (N,) [m], world
+    root_rot: wp.array[wp.quat],  # (N,) xyzw
+    direction: wp.array[wp.vec2],  # (N,) commanded direction, unit, world
+    speed: wp.array[float],  # (N,) commanded speed [m/s]
+    ref_root_pos: wp.array[wp.vec3],  # (N,) [m], world: s_retr(t+1)
+    ref_root_rot: wp.array[wp.quat],  # (N,) xyzw
+    phase: wp.array[wp.int32],  # (N,) frame of s_retr(t) in its clip
+    interval: float,  # control steps between retrievals
+    # out
+    goal: wp.array2d[float],  # (N, 3): direction in the heading frame, speed [m/s]
+    reference: wp.array2d[float],  # (N, 6): reference root in the heading frame [m], cos and sin of
+    # the heading difference, phase / interval
+):
+    """The goal and reference-relative parts of the observations (the module docstring of
+    :mod:`racon_warp.sim.env` lists the layouts): one launch instead of a few dozen torch ops."""
+    i = wp.tid()
+    yaw = yaw_of(root_rot[i])
+    c = wp.cos(yaw)
+    s = wp.sin(yaw)
+    d = direction[i]
+    # rotate by -yaw about z
+    goal[i, 0] = c * d[0] + s * d[1]
+    goal[i, 1] = c * d[1] - s * d[0]
+    goal[i, 2] = speed[i]
+    rel = ref_root_pos[i] - root_pos[i]
+    reference[i, 0] = c * rel[0] + s * rel[1]
+    reference[i, 1] = c * rel[1] - s * rel[0]
+    reference[i, 2] = rel[2]
+    dyaw = yaw_of(ref_root_rot[i]) - yaw
+    reference[i, 3] = wp.cos(dyaw)
+    reference[i, 4] = wp.sin(dyaw)
+    reference[i, 5] = float(phase[i]) / interval
 
 
 @wp.func
