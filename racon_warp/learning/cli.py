@@ -93,7 +93,9 @@ def cmd_train(args) -> int:
     databases = resolve_databases(config.databases.names)
     # torch's global generator draws the networks' initial weights and rsl-rl's action noise
     torch.manual_seed(config.seed + SEED_STRIDE_PER_RANK * rank)
-    env = RaconEnv(config, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats)
+    env = RaconEnv(
+        config, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats, capture_step=args.capture_step,
+    )  # fmt: skip
     torch_device = str(env.torch_device)
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
     if args.resume:
@@ -176,6 +178,10 @@ def add_train_parsers(sub, formatter):
     train.add_argument("--show-config", action="store_true", help="print the resulting configuration as JSON and exit")
     train.add_argument("--seed", type=int, default=0, help=f"seed of the environments and networks (rank r adds {SEED_STRIDE_PER_RANK} r)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
+    train.add_argument(
+        "--capture-step", action="store_true",
+        help="replay the whole environment step as one CUDA graph (CUDA only; experimental until its CUDA test has run on a card)",
+    )  # fmt: skip
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")
     train.add_argument("--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration")
     train.set_defaults(func=cmd_train)
