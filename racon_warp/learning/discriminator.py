@@ -171,13 +171,14 @@ class DemoSampler:
         return t.clip_start[clip] + offsets
 
     def features_at(self, frames: torch.Tensor) -> torch.Tensor:
-        """(n,) frame indices -> (n, history * state_dim) samples starting there."""
-        n = len(frames)
-        feats = self._features.get(n)
+        """(n,) frame indices -> (n, history * state_dim) samples starting there: the features of
+        frames f, f + 1, ... side by side, from one gather and one kernel launch for all of them."""
+        n, h = len(frames), self.history
+        feats = self._features.get(n * h)
         if feats is None:
-            feats = self._features[n] = StateFeatures(n, wp.device_from_torch(self.device))
-        parts = [feats.from_frames({k: v.contiguous() for k, v in self.table.at(frames + h).items()}).clone() for h in range(self.history)]
-        return torch.cat(parts, dim=-1)
+            feats = self._features[n * h] = StateFeatures(n * h, wp.device_from_torch(self.device))
+        window = (frames[:, None] + torch.arange(h, device=frames.device)).reshape(-1)  # (n h,) row-major: sample, then frame
+        return feats.from_frames(self.table.at(window)).clone().view(n, h * feats.layout.dim)
 
     def sample(self, n: int) -> torch.Tensor:
         return self.features_at(self.frame_indices(n))
