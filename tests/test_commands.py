@@ -70,14 +70,26 @@ def test_hold_and_countdown():
         c.hold(torch.zeros(64, 2), torch.ones(64))
 
 
-def test_heading_frame_goal():
-    c = Commands(2, CommandConfig(), "cpu")
-    c.direction = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
-    c.speed = torch.tensor([1.5, 0.0])
+def test_goal_is_the_command_in_the_heading_frame():
+    """Hand-computed: a character facing +y sees a +y command straight ahead (+x)."""
+    import warp as wp
+
+    from racon_warp.sim import env_kernels
+
+    direction = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
+    speed = torch.tensor([1.5, 0.0])
     yaw = torch.tensor([math.pi / 2, 0.0])
     rot = torch.stack([torch.zeros(2), torch.zeros(2), torch.sin(yaw / 2), torch.cos(yaw / 2)], 1)
-    goal = c.heading_frame(rot)
-    torch.testing.assert_close(goal, torch.tensor([[1.0, 0.0, 1.5], [1.0, 0.0, 0.0]]), atol=1e-6, rtol=0)
+    pos = torch.zeros(2, 3)
+    goal, reference = wp.zeros((2, 3), dtype=float), wp.zeros((2, 6), dtype=float)
+    f = wp.from_torch
+    wp.launch(
+        env_kernels.goal_reference_obs_kernel, dim=2,
+        inputs=[f(pos, dtype=wp.vec3), f(rot, dtype=wp.quat), f(direction, dtype=wp.vec2), f(speed), f(pos, dtype=wp.vec3),
+                f(rot, dtype=wp.quat), f(torch.zeros(2, dtype=torch.int32)), 14.0],
+        outputs=[goal, reference],
+    )  # fmt: skip
+    torch.testing.assert_close(wp.to_torch(goal), torch.tensor([[1.0, 0.0, 1.5], [1.0, 0.0, 0.0]]), atol=1e-6, rtol=0)
 
 
 def test_bad_config():

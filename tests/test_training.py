@@ -100,7 +100,7 @@ def test_policies_act_on_what_they_are_scored_on(racon_runner):
             direction, speed = seen.pop("retr_goal")
             assert torch.equal(direction, env.commands.direction) and torch.equal(speed, env.commands.speed), "scored on another goal"
             goal = seen.pop("retr")[:, env.state_dim : env.state_dim + 3]
-            torch.testing.assert_close(goal, env.commands.heading_frame(env.world.root_rot), msg="the retriever saw another goal")
+            torch.testing.assert_close(goal, env.goal_and_reference()[0], msg="the retriever saw another goal")
             checked["decisions"] += 1
         checked["steps"] += 1
         return step(actions, invalid)
