@@ -74,3 +74,19 @@ def test_graph_step_equals_eager_step_on_cuda():
     graphed.set_commands(torch.tensor([[0.0, 1.0]], device="cuda:0").expand(64, 2), torch.full((64,), 1.0, device="cuda:0"))
     _drive(graphed, 2, seed=5)
     assert graphed._graph.graph is not None and graphed._graph.valid_for(graphed)
+
+
+def test_reset_never_draws_a_zero_weight_database():
+    # weights whose float32 CDF ends just below 1 (0.99999994): the largest uniform draw
+    # (1 - 2**-24) lies past the last entry, where the search must not fall on the trailing
+    # zero-weight database
+    from racon_warp.learning.configs import DatabaseConfig
+
+    loco, cart = resolve_databases(["locomotion", "cartwheel"]).values()
+    cfg = get_config("racon").replace(databases=DatabaseConfig(names=("a", "b", "c"), weights=(0.2, 0.1, 0.0)))
+    env = RaconEnv(cfg, {"a": loco, "b": cart, "c": loco}, 4, seed=0)
+    assert float(env._database_cdf[-1]) < 1.0, "the weights no longer give the rounding this test needs"
+    u = torch.full((env.num_envs, env._reset_uniform.shape[1]), 0.5)
+    u[:, 0] = torch.tensor([0.0, 0.8, 0.99999994, 1.0 - 2.0**-24])  # the CDF is (2/3, 1 - 2**-24, 1 - 2**-24)
+    env.reset(torch.ones(env.num_envs, dtype=torch.bool), u)
+    assert env.retrieval.database.tolist()[:2] == [0, 1] and 2 not in env.retrieval.database.tolist()

@@ -112,6 +112,9 @@ class RaconEnv:
         self.database_probs = (weights / weights.sum()).to(dev)
         """(num_train_databases,) probability of each training database at reset (and in the demonstrations)."""
         self._database_cdf = torch.cumsum(self.database_probs, 0)
+        # the float32 CDF may end just below 1: a draw past it takes the last database that has
+        # a weight, never a trailing zero-weight one
+        self._last_database = int(torch.nonzero(weights > 0).max())
         self._reset_uniform = torch.zeros(num_envs, RESET_UNIFORMS, device=dev)
         """The draws of one step's resets (database, clip, command), made before the step so that
         a captured step graph reads them like any input."""
@@ -160,7 +163,7 @@ class RaconEnv:
         n, t = self.num_envs, self.retrieval.table
         u = torch.rand((n, RESET_UNIFORMS), generator=self.generator, device=self.torch_device) if uniform is None else uniform
         if self.assigned_databases is None:
-            db = torch.searchsorted(self._database_cdf, u[:, 0].contiguous(), right=True).clamp_max(len(self._database_cdf) - 1)
+            db = torch.searchsorted(self._database_cdf, u[:, 0].contiguous(), right=True).clamp_max(self._last_database)
         else:
             db = self.assigned_databases
         clip = t.random_clips(db, u[:, 1])
