@@ -118,3 +118,20 @@ def test_optimised_updates_make_no_syncs_on_cuda(db_files):  # noqa: F811
             finally:
                 torch.cuda.set_sync_debug_mode("default")
         assert sum("synchroniz" in str(w.message) for w in caught) <= bound
+
+
+def test_optimizer_state_load_restores_a_float_step_size():
+    # a checkpoint's step size (e.g. the discriminator's after a rollback's back-off) comes back
+    # on resumption; only a tensor step size keeps its object (filled with the saved value)
+    from racon_warp.learning.speed import load_optimizer_state, make_adam
+
+    w = torch.nn.Parameter(torch.ones(3))
+    saved = make_adam([w], 2.5e-5, "cpu", SpeedConfig())
+    saved.param_groups[0]["lr"] *= 0.5
+    fresh = make_adam([w], 2.5e-5, "cpu", SpeedConfig())
+    load_optimizer_state(fresh, saved.state_dict())
+    assert fresh.param_groups[0]["lr"] == 1.25e-5
+    lr = torch.tensor(2.5e-5, dtype=torch.float64)
+    with_tensor = make_adam([w], lr, "cpu", SpeedConfig())
+    load_optimizer_state(with_tensor, saved.state_dict())
+    assert with_tensor.param_groups[0]["lr"] is lr and float(lr) == 1.25e-5
