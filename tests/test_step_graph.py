@@ -90,3 +90,22 @@ def test_reset_never_draws_a_zero_weight_database():
     u[:, 0] = torch.tensor([0.0, 0.8, 0.99999994, 1.0 - 2.0**-24])  # the CDF is (2/3, 1 - 2**-24, 1 - 2**-24)
     env.reset(torch.ones(env.num_envs, dtype=torch.bool), u)
     assert env.retrieval.database.tolist()[:2] == [0, 1] and 2 not in env.retrieval.database.tolist()
+
+
+def test_step_graph_key_keeps_its_motion_tables_alive():
+    # the key names the motion tables by id(): a table freed while its graph is kept could hand
+    # its id to a later table (two plug-ins added between steps), and the stale graph, whose
+    # table pointers are baked in, would pass valid_for
+    import gc
+    import weakref
+
+    from racon_warp.sim.env import _StepGraph
+
+    dbs = resolve_databases(["locomotion", "cartwheel"])
+    env = RaconEnv(get_config("racon"), dbs, 4, seed=0)
+    graph = _StepGraph(env)
+    first = weakref.ref(env.retrieval.table)
+    env.retrieval.add_database("plug-in", dbs["locomotion"])
+    env.advance_commands()  # the commands follow the new table
+    gc.collect()
+    assert first() is not None and not graph.valid_for(env)

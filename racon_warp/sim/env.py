@@ -410,6 +410,9 @@ class _StepGraph:
 
     def __init__(self, env: RaconEnv):
         self.key = self.key_of(env)
+        # the key names the motion tables by id(): holding them keeps their ids from passing to
+        # later tables while this graph (and its baked-in table pointers) can still be replayed
+        self.tables = (env.commands.table, env.retrieval.table)
         self.graph: torch.cuda.CUDAGraph | None = None
 
     @staticmethod
