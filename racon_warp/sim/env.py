@@ -332,6 +332,7 @@ class RaconEnv:
             except RuntimeError as e:  # an operation that cannot be captured: stay eager, say so once
                 log.warning("the control step could not be captured as a CUDA graph (%s); stepping eagerly", e)
                 self.capture_step, self._graph = False, None
+                self._state_changed()  # the failed recording may have left caches it never computed
                 return self._step(actions, invalid)
         return graph.replay(self, actions, invalid)
 
