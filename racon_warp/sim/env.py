@@ -428,8 +428,9 @@ class _StepGraph:
 
     def capture(self, env: RaconEnv) -> None:
         dev = torch.device(env.torch_device)
-        self.actions = torch.zeros(env.num_envs, env.num_actions, device=dev)
-        self.invalid = torch.zeros(env.num_envs, dtype=torch.bool, device=dev)
+        with torch.inference_mode(False):  # the inputs take copies in and out of inference mode alike
+            self.actions = torch.zeros(env.num_envs, env.num_actions, device=dev)
+            self.invalid = torch.zeros(env.num_envs, dtype=torch.bool, device=dev)
         env.state_features()  # s_t is read from features_now inside the graph
         graph = torch.cuda.CUDAGraph()
         stream = torch.cuda.Stream(device=dev)
