@@ -317,7 +317,9 @@ class RaconEnv:
         retriever observation of the pre-reset state, for time-out bootstraps; None without a
         learned retriever) and per-term
         ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`).
-        ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too."""
+        ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too.
+        The step's random draws (its resets') are made first, here; with :attr:`capture_step` the
+        rest replays as one CUDA graph (:class:`_StepGraph`), returning copies as the eager step does."""
         self._reset_uniform.uniform_(generator=self.generator)
         if not self.capture_step or self.record:
             return self._step(actions, invalid)
