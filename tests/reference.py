@@ -82,3 +82,28 @@ def goal_reference_obs(root_pos, root_rot, direction, speed, ref_root_pos, ref_r
     rel = quat_torch.rotate(quat_torch.heading_inverse(root_rot), ref_root_pos - root_pos)
     d = quat_torch.yaw(ref_root_rot) - yaw
     return goal, torch.cat([rel, torch.cos(d)[:, None], torch.sin(d)[:, None], phase.float()[:, None] / interval], dim=1)
+
+
+def draw_commands(direction, speed, countdown, steps_since_change, mask, u, config, clip_speed=None, clip_angle=None, heading=None):
+    """The command draw of ``Commands.resample`` from uniforms u (N, 8), in torch; with a table,
+    clip_speed / clip_angle (N,) are those of the clip each environment drew. Returns new copies
+    of (direction, speed, countdown, steps_since_change)."""
+    import math
+
+    lo, hi = config.speed_range
+    new_speed = lo + (hi - lo) * u[:, 0]
+    angle = u[:, 1] * (2 * math.pi)
+    if clip_speed is not None:
+        jittered = clip_speed * (1 + config.speed_jitter * (2 * u[:, 3] - 1))
+        jitter = math.radians(config.direction_jitter_deg) * (2 * u[:, 4] - 1)
+        turn = math.radians(config.max_turn_deg) * (2 * u[:, 5] - 1)
+        kind = u[:, 6]
+        in_range = kind >= config.out_of_range_share
+        turning = in_range & (kind < config.out_of_range_share + config.turn_share)
+        new_speed = torch.where(in_range, jittered, new_speed)
+        angle = torch.where(in_range, heading + torch.where(turning, turn, clip_angle + jitter), angle)
+    a, b = config.hold_decisions
+    count = (a + (u[:, 7] * (b - a + 1)).long()).clamp_max(b)
+    new_direction = torch.where(mask[:, None], torch.stack([torch.cos(angle), torch.sin(angle)], 1), direction)
+    return (new_direction, torch.where(mask, new_speed, speed), torch.where(mask, count, countdown),
+            torch.where(mask, torch.zeros_like(steps_since_change), steps_since_change))  # fmt: skip

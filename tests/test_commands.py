@@ -6,6 +6,9 @@ import torch
 from racon_warp.retrieval.table import FrameTable
 from racon_warp.sim.commands import CommandConfig, Commands
 
+from .conftest import DEVICES
+from .reference import draw_commands
+
 
 def table(speeds, angles, counts):
     """A motion table that holds only clips moving at ``speeds`` [m/s] towards ``angles`` [rad]
@@ -127,3 +130,34 @@ def test_commands_imitate_the_clips_of_a_built_motion_table():
     clip_speeds = np.hypot(db.keys[:, i], db.keys[:, i + 1])
     assert np.abs(drawn[0][0].numpy()[:, None] - clip_speeds[None, :]).min(axis=1).max() < 1e-6
     assert len(np.unique(drawn[0][0].numpy())) > 10  # many clips, not one
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("with_table", [True, False])
+def test_draw_kernel_equals_torch_reference(device, with_table):
+    """The command draw kernel against the torch reference, on random states, draws and masks."""
+    g = torch.Generator().manual_seed(11)
+    n = 300
+    cfg = CommandConfig()
+    speeds, angles = torch.rand(7, generator=g) * 3, (torch.rand(7, generator=g) - 0.5) * 6
+    c = Commands(n, cfg, device, table=table(speeds.tolist(), angles.tolist(), [4, 3]) if with_table else None)
+    if with_table:
+        c.table = FrameTable(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in vars(c.table).items()})
+    c.direction.copy_(torch.nn.functional.normalize(torch.randn(n, 2, generator=g), dim=1))
+    c.speed.copy_(torch.rand(n, generator=g))
+    c.countdown.copy_(torch.randint(0, 9, (n,), generator=g))
+    c.steps_since_change.copy_(torch.randint(0, 99, (n,), generator=g))
+    before = [t.clone().cpu() for t in (c.direction, c.speed, c.countdown, c.steps_since_change)]
+    mask, u = torch.rand(n, generator=g) < 0.6, torch.rand(n, Commands.NUM_UNIFORMS, generator=g)
+    u[0, :] = 0.0  # the ends of the draws' range
+    u[1, :] = 1.0 - 2**-24
+    db, heading = torch.randint(0, 2, (n,), generator=g), (torch.rand(n, generator=g) - 0.5) * 6
+    c.resample(mask.to(device), db.to(device), heading.to(device), u.to(device))
+    clip = None
+    if with_table:
+        offset, count = torch.tensor([0, 4]), torch.tensor([4, 3])
+        clip = offset[db] + (u[:, 2] * count[db]).long().clamp_max(count[db] - 1)
+    want = draw_commands(*before, mask, u, cfg, speeds[clip] if with_table else None, angles[clip] if with_table else None, heading)
+    got = (c.direction.cpu(), c.speed.cpu(), c.countdown.cpu(), c.steps_since_change.cpu())
+    for name, x, y in zip(("direction", "speed", "countdown", "steps_since_change"), got, want):
+        torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5, msg=name)

@@ -18,7 +18,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
+import warp as wp
 
+from . import env_kernels
 from ..constants import CONTROL_HZ  # noqa: F401  (commands count steps at this rate)
 
 if TYPE_CHECKING:
@@ -87,26 +89,26 @@ class Commands:
         c, dev = self.config, self.speed.device
         n = self.speed.shape[0]
         u = torch.rand((n, self.NUM_UNIFORMS), generator=self.generator, device=dev) if uniform is None else uniform
-        lo, hi = c.speed_range
-        speed = lo + (hi - lo) * u[:, 0]
-        angle = u[:, 1] * (2 * math.pi)
-        if self.table is not None and database is not None and heading is not None:
+        use_clips = self.table is not None and database is not None and heading is not None
+        if use_clips:
             t, db = self.table, database.long()
             clip = t.db_clip_offset[db] + t.random_clips(db, u[:, 2])
-            clip_speed = t.clip_speed[clip] * (1 + c.speed_jitter * (2 * u[:, 3] - 1))
-            jitter = math.radians(c.direction_jitter_deg) * (2 * u[:, 4] - 1)
-            turn = math.radians(c.max_turn_deg) * (2 * u[:, 5] - 1)
-            kind = u[:, 6]
-            in_range = kind >= c.out_of_range_share
-            turning = in_range & (kind < c.out_of_range_share + c.turn_share)
-            speed = torch.where(in_range, clip_speed, speed)
-            angle = torch.where(in_range, heading + torch.where(turning, turn, t.clip_angle[clip] + jitter), angle)
-        a, b = c.hold_decisions
-        count = (a + (u[:, 7] * (b - a + 1)).long()).clamp_max(b)
-        self.direction.copy_(torch.where(mask[:, None], torch.stack([torch.cos(angle), torch.sin(angle)], 1), self.direction))
-        self.speed.copy_(torch.where(mask, speed, self.speed))
-        self.countdown.copy_(torch.where(mask, count, self.countdown))
-        self.steps_since_change.masked_fill_(mask, 0)
+            clip_speed, clip_angle, heading = t.clip_speed[clip], t.clip_angle[clip], heading.to(torch.float32).contiguous()
+        else:
+            clip_speed = clip_angle = heading = self.speed  # not read
+        f = wp.from_torch
+        lo, hi = c.speed_range
+        wp.launch(
+            env_kernels.draw_commands_kernel,
+            dim=n,
+            inputs=[
+                f(mask.contiguous(), dtype=wp.bool), f(u.contiguous()), int(use_clips), f(clip_speed), f(clip_angle), f(heading),
+                float(lo), float(hi), float(c.speed_jitter), math.radians(c.direction_jitter_deg), math.radians(c.max_turn_deg),
+                float(c.out_of_range_share), float(c.turn_share), *c.hold_decisions,
+            ],  # fmt: skip
+            outputs=[f(self.direction, dtype=wp.vec2), f(self.speed), f(self.countdown, dtype=wp.int64), f(self.steps_since_change, dtype=wp.int64)],
+            device=wp.device_from_torch(dev),
+        )
 
     def on_decision(self, database: torch.Tensor | None = None, heading: torch.Tensor | None = None) -> None:
         """Called at every retriever decision, before the retriever observes: counts down and

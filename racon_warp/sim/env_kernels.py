@@ -1,5 +1,5 @@
-"""Warp kernels of the environment's learning signals: state features, the goal and reference
-observations, goal and reference rewards, prior.
+"""Warp kernels of the environment: state features, the goal and reference observations, the
+command draw, goal and reference rewards, prior.
 
 Every kernel works per environment and has a torch reference in
 ``tests/reference.py`` that the tests compare it with.
@@ -91,6 +91,47 @@ def goal_reference_obs_kernel(
     reference[i, 3] = wp.cos(dyaw)
     reference[i, 4] = wp.sin(dyaw)
     reference[i, 5] = float(phase[i]) / interval
+
+
+@wp.kernel
+def draw_commands_kernel(
+    # in
+    mask: wp.array[wp.bool],  # (N,) where to draw
+    u: wp.array2d[float],  # (N, 8) uniforms in [0, 1): speed, angle, (clip: drawn by the caller), speed
+    # jitter, direction jitter, turn, kind, hold count
+    use_clips: int,  # 1: in-range commands imitate the clip of clip_speed / clip_angle
+    clip_speed: wp.array[float],  # (N,) [m/s] of the clip each environment drew
+    clip_angle: wp.array[float],  # (N,) [rad] its direction of travel relative to its heading
+    heading: wp.array[float],  # (N,) [rad] the character's yaw
+    speed_lo: float, speed_hi: float,  # out-of-range speeds [m/s]
+    speed_jitter: float,  # relative
+    direction_jitter: float, max_turn: float,  # [rad]
+    out_of_range_share: float, turn_share: float,
+    hold_lo: int, hold_hi: int,  # decisions a command holds, inclusive
+    # in/out, where mask
+    direction: wp.array[wp.vec2],  # (N,) unit, world
+    speed: wp.array[float],  # (N,) [m/s]
+    countdown: wp.array[wp.int64],  # (N,) decisions left
+    steps_since_change: wp.array[wp.int64],  # (N,)
+):
+    """New commands where ``mask`` (:meth:`racon_warp.sim.commands.Commands.resample`)."""
+    i = wp.tid()
+    if not mask[i]:
+        return
+    s = speed_lo + (speed_hi - speed_lo) * u[i, 0]
+    a = u[i, 1] * (2.0 * wp.pi)
+    if use_clips != 0:
+        kind = u[i, 6]
+        if kind >= out_of_range_share:
+            s = clip_speed[i] * (1.0 + speed_jitter * (2.0 * u[i, 3] - 1.0))
+            if kind < out_of_range_share + turn_share:
+                a = heading[i] + max_turn * (2.0 * u[i, 5] - 1.0)
+            else:
+                a = heading[i] + (clip_angle[i] + direction_jitter * (2.0 * u[i, 4] - 1.0))
+    direction[i] = wp.vec2(wp.cos(a), wp.sin(a))
+    speed[i] = s
+    countdown[i] = wp.int64(wp.min(hold_lo + int(u[i, 7] * float(hold_hi - hold_lo + 1)), hold_hi))
+    steps_since_change[i] = wp.int64(0)
 
 
 @wp.func
