@@ -93,9 +93,8 @@ def test_reset_never_draws_a_zero_weight_database():
 
 
 def test_step_graph_key_keeps_its_motion_tables_alive():
-    # the key names the motion tables by id(): a table freed while its graph is kept could hand
-    # its id to a later table (two plug-ins added between steps), and the stale graph, whose
-    # table pointers are baked in, would pass valid_for
+    # a graph bakes in its motion tables' pointers: it holds the tables (so that their memory
+    # is not reused while the graph can replay) and is invalid once the environment's differ
     import gc
     import weakref
 

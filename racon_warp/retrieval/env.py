@@ -218,15 +218,12 @@ class RetrievalEnv:
         pos, rot = self._wp(root_pos, wp.vec3, "root_pos", (n, 3)), self._wp(root_rot, wp.quat, "root_rot", (n, 4))
         wp.launch(clip_kernels.stitch_kernel, dim=n, inputs=[self._active, self._best, pos, rot, self._frames, self._align], device=self.device)
 
-    def start_clips(
-        self, mask: torch.Tensor, database: torch.Tensor, clip: torch.Tensor, root_pos: torch.Tensor, root_rot: torch.Tensor, refresh: bool = True,
-    ) -> None:  # fmt: skip
+    def start_clips(self, mask: torch.Tensor, database: torch.Tensor, clip: torch.Tensor, root_pos: torch.Tensor, root_rot: torch.Tensor) -> None:
         """Start given clips (no search) where ``mask`` is set, e.g. at a reference-state reset.
 
         database (N,) database index and clip (N,) clip index within it; the clip is stitched to
         root_pos (N, 3) / root_rot (N, 4) like a retrieved one, and the environment's current and
-        pending database become ``database``. ``refresh=False`` leaves the reference views to a
-        later :meth:`refresh` (one pass per control step instead of two).
+        pending database become ``database``. The reference views are refreshed for everyone.
         """
         dev = wp.device_to_torch(self.device)
         on = mask.to(device=dev).bool()
@@ -238,20 +235,16 @@ class RetrievalEnv:
         wp.to_torch(self._best).copy_(torch.where(on, start + clip.to(device=dev, dtype=torch.int32), wp.to_torch(self._best)))
         wp.copy(self._active, wp.from_torch(on.to(torch.int32)))
         self._stitch(root_pos, root_rot)
-        if refresh:
-            self._reference_frames()
+        self._reference_frames()
 
     def step(self, refresh: bool = True) -> None:
         """Advance every clip one control step (a consumed clip holds its last frames: the caller
         schedules retrievals, every ``clip_frames - 1`` steps in training) and refresh the
-        reference views (``refresh=False``: leave that to a later :meth:`refresh`)."""
+        reference views (``refresh=False``: leave that to a :meth:`start_clips` or
+        :meth:`retrieve` that follows in the same step, which refresh them for everyone)."""
         wp.launch(clip_kernels.advance_kernel, dim=self.num_envs, inputs=[self.clip_frames - 2, self._align.phase], device=self.device)
         if refresh:
             self._reference_frames()
-
-    def refresh(self) -> None:
-        """Recompute the reference views from each environment's clip, phase and alignment."""
-        self._reference_frames()
 
     def _reference_frames(self) -> None:
         wp.launch(clip_kernels.reference_frames_kernel, dim=(3, self.num_envs), inputs=[self._frames, self._align, self._ref], device=self.device)

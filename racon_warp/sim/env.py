@@ -28,9 +28,8 @@ Observation layouts (flat float32 vectors, written down once here):
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import logging
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -40,10 +39,10 @@ from tensordict import TensorDict
 from .. import quat_torch
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
-from ..retrieval import RetrievalEnv
 from ..constants import CONTROL_HZ, SEED_OFFSET_COMMANDS
-from .commands import Commands
+from ..retrieval import RetrievalEnv
 from . import env_kernels
+from .commands import Commands
 from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards
 from .world import CharacterWorld
@@ -413,9 +412,9 @@ class _StepGraph:
 
     def __init__(self, env: RaconEnv):
         self.key = self.key_of(env)
-        # the key names the motion tables by id(): holding them keeps their ids from passing to
-        # later tables while this graph (and its baked-in table pointers) can still be replayed
-        self.tables = (env.commands.table, env.retrieval.table)
+        # the motion tables whose pointers the graph bakes in, held (so that they stay alive) and
+        # compared by identity
+        self.tables = self.tables_of(env)
         self.graph: torch.cuda.CUDAGraph | None = None
 
     @staticmethod
@@ -423,10 +422,14 @@ class _StepGraph:
         c = env.commands
         state = (env.episode_length, env._reset_uniform, c.direction, c.speed, c.countdown, c.steps_since_change)
         assigned = None if env.assigned_databases is None else env.assigned_databases.data_ptr()
-        return (c.held, id(c.table), id(env.retrieval.table), assigned, *(t.data_ptr() for t in state))
+        return (c.held, assigned, *(t.data_ptr() for t in state))
+
+    @staticmethod
+    def tables_of(env: RaconEnv) -> tuple:
+        return env.commands.table, env.retrieval.table
 
     def valid_for(self, env: RaconEnv) -> bool:
-        return self.key == self.key_of(env)
+        return self.key == self.key_of(env) and all(a is b for a, b in zip(self.tables, self.tables_of(env)))
 
     def capture(self, env: RaconEnv) -> None:
         dev = torch.device(env.torch_device)
