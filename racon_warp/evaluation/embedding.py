@@ -28,9 +28,9 @@ import numpy as np
 import torch
 
 from ..character import KEY_BODIES, load_skeleton
+from ..constants import CONTROL_HZ
 from ..motion.database import MotionDatabase
 from ..quat_torch import rotate_xy, yaw
-from ..sim.commands import CONTROL_HZ
 from .trajectory import Trajectory, first_episode_length
 
 _DYNAMIC = ("root_vel_fwd", "root_vel_lat", "root_vel_up", "yaw_rate")

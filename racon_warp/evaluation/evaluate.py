@@ -21,14 +21,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..constants import CONTROL_HZ
 from ..errors import RaconError, UnknownNameError
 from ..motion.database import MotionDatabase
-from ..quat_torch import yaw
-from ..sim.commands import CONTROL_HZ
-from .distances import DistanceConfig, Standardiser, fid, multimodality
-from .embedding import Windows, WindowConfig, database_windows, trajectory_windows
-from .metrics import trajectory_metrics
 from ..motion.registry import database_key
+from ..quat_torch import yaw
+from .distances import DistanceConfig, Standardiser, fid, multimodality
+from .embedding import WindowConfig, Windows, database_windows, trajectory_windows
+from .metrics import trajectory_metrics
 from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
 from .trajectory import EVAL_FIELDS, Trajectory, TrajectoryRecorder
 

@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..constants import CONTROL_HZ
 from ..motion.database import MotionDatabase
-from ..sim.commands import CONTROL_HZ
 
 SUITES = ("in-range", "turns", "speed-changes", "paper")
 

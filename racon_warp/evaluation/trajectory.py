@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from ..sim.commands import CONTROL_HZ
+from ..constants import CONTROL_HZ
 
 EVAL_FIELDS = ("root_pos", "root_rot", "root_lin_vel", "key_body_pos", "dones", "terminated", "ref_root_lin_vel", "database")
 """What the metrics read (:func:`~.metrics.trajectory_metrics`, :func:`~.embedding.trajectory_windows`)."""

@@ -32,15 +32,14 @@ from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
 from ..character import load_skeleton, skeleton_fingerprint
-from ..constants import SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
-from ..sim.commands import CONTROL_HZ
+from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
+from ..sim.env import RaconEnv
 from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, retrieval_stats, rng_state, save_checkpoint
 from .configs import DatabaseConfig, TrainConfig
 from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from .ppo import SyncFreePPO
 from .speed import SpeedConfig, load_optimizer_state, make_adam, update_precision
-from ..sim.env import RaconEnv
 
 log = logging.getLogger(__name__)
 

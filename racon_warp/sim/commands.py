@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING
 import torch
 import warp as wp
 
+from ..constants import CONTROL_HZ
 from . import env_kernels
-from ..constants import CONTROL_HZ  # noqa: F401  (commands count steps at this rate)
 
 if TYPE_CHECKING:
     from ..retrieval.table import FrameTable

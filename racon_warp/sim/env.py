@@ -37,9 +37,9 @@ import warp as wp
 from tensordict import TensorDict
 
 from .. import quat_torch
+from ..constants import CONTROL_HZ, SEED_OFFSET_COMMANDS
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
-from ..constants import CONTROL_HZ, SEED_OFFSET_COMMANDS
 from ..retrieval import RetrievalEnv
 from . import env_kernels
 from .commands import Commands
