@@ -140,9 +140,10 @@ def test_draw_kernel_equals_torch_reference(device, with_table):
     n = 300
     cfg = CommandConfig()
     speeds, angles = torch.rand(7, generator=g) * 3, (torch.rand(7, generator=g) - 0.5) * 6
-    c = Commands(n, cfg, device, table=table(speeds.tolist(), angles.tolist(), [4, 3]) if with_table else None)
+    host_table = table(speeds.tolist(), angles.tolist(), [4, 3])
+    c = Commands(n, cfg, device)
     if with_table:
-        c.table = FrameTable(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in vars(c.table).items()})
+        c.table = FrameTable(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in vars(host_table).items()})
     c.direction.copy_(torch.nn.functional.normalize(torch.randn(n, 2, generator=g), dim=1))
     c.speed.copy_(torch.rand(n, generator=g))
     c.countdown.copy_(torch.randint(0, 9, (n,), generator=g))
@@ -153,10 +154,8 @@ def test_draw_kernel_equals_torch_reference(device, with_table):
     u[1, :] = 1.0 - 2**-24
     db, heading = torch.randint(0, 2, (n,), generator=g), (torch.rand(n, generator=g) - 0.5) * 6
     c.resample(mask.to(device), db.to(device), heading.to(device), u.to(device))
-    clip = None
-    if with_table:
-        offset, count = torch.tensor([0, 4]), torch.tensor([4, 3])
-        clip = offset[db] + (u[:, 2] * count[db]).long().clamp_max(count[db] - 1)
+    # the clip draw is the motion table's own (FrameTable.random_clips); the kernel does the rest
+    clip = host_table.db_clip_offset[db] + host_table.random_clips(db, u[:, 2]) if with_table else None
     want = draw_commands(*before, mask, u, cfg, speeds[clip] if with_table else None, angles[clip] if with_table else None, heading)
     got = (c.direction.cpu(), c.speed.cpu(), c.countdown.cpu(), c.steps_since_change.cpu())
     for name, x, y in zip(("direction", "speed", "countdown", "steps_since_change"), got, want):
