@@ -75,19 +75,16 @@ def goal_reference_obs_kernel(
     """The goal and reference-relative parts of the observations (the module docstring of
     :mod:`racon_warp.sim.env` lists the layouts): one launch instead of a few dozen torch ops."""
     i = wp.tid()
-    yaw = yaw_of(root_rot[i])
-    c = wp.cos(yaw)
-    s = wp.sin(yaw)
-    d = direction[i]
-    # rotate by -yaw about z
-    goal[i, 0] = c * d[0] + s * d[1]
-    goal[i, 1] = c * d[1] - s * d[0]
+    q = root_rot[i]
+    h = heading_inverse(q)
+    d = wp.quat_rotate(h, wp.vec3(direction[i][0], direction[i][1], 0.0))
+    goal[i, 0] = d[0]
+    goal[i, 1] = d[1]
     goal[i, 2] = speed[i]
-    rel = ref_root_pos[i] - root_pos[i]
-    reference[i, 0] = c * rel[0] + s * rel[1]
-    reference[i, 1] = c * rel[1] - s * rel[0]
-    reference[i, 2] = rel[2]
-    dyaw = yaw_of(ref_root_rot[i]) - yaw
+    rel = wp.quat_rotate(h, ref_root_pos[i] - root_pos[i])
+    for k in range(3):
+        reference[i, k] = rel[k]
+    dyaw = yaw_of(ref_root_rot[i]) - yaw_of(q)
     reference[i, 3] = wp.cos(dyaw)
     reference[i, 4] = wp.sin(dyaw)
     reference[i, 5] = float(phase[i]) / interval
