@@ -3,7 +3,7 @@
 # world step (eager and captured), knn bench, training smoke, learner bench (baseline vs optimised
 # updates), cold vs warm start. Usage: bash kernels/gpu_check.sh [tests] [sim] [env] [knn] [train]
 # [learner] [cold]; results under $OUT.
-# The tests and the training databases use the repository's motion set (assets/motions).
+# The tests and the training databases use the repository's motion set (racon_warp/assets/motions).
 # Wheels: ../shared/device/wheels.sh (all of them; the knn step alone needs only warp-lang).
 set -uo pipefail
 out=${OUT:-gpu_out}; mkdir -p "$out"

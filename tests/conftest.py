@@ -1,5 +1,5 @@
 """Shared fixtures. Motion data is the repository's own: the default motion set in
-``assets/motions`` and the example plug-in in ``examples/``, so the suite needs nothing beside
+``racon_warp/assets/motions`` and the example plug-in in ``examples/``, so the suite needs nothing beside
 the checkout. Only the CUDA variants skip on a machine without a GPU."""
 
 from __future__ import annotations
@@ -14,8 +14,10 @@ from racon_warp.warp_setup import init_warp
 init_warp()  # before anything initialises Warp: no CUDA-driver warning on a CPU-only machine
 import warp as wp  # noqa: E402
 
+from racon_warp.motion.registry import DEFAULT_MOTIONS  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-REPO_MOTIONS = (ROOT / "assets" / "motions", ROOT / "examples")
+REPO_MOTIONS = (DEFAULT_MOTIONS, ROOT / "examples")
 EXTRA_MOTIONS = Path(os.environ.get("RACON_TEST_MOTIONS", ROOT.parent / "shared" / "data" / "motions"))
 """Third-party files of formats the repository holds none of (AMP .npy, CMU BVH), used when
 present (``$RACON_TEST_MOTIONS``, by default ``shared/data/motions`` beside the checkout)."""

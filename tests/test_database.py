@@ -14,7 +14,7 @@ from .conftest import motion_file
 
 
 def test_locomotion_database_from_the_default_motion_set(tmp_path, capsys):
-    """A fresh clone builds the locomotion database offline from assets/motions alone."""
+    """A fresh clone builds the locomotion database offline from racon_warp/assets/motions alone."""
     out = tmp_path / "loco.npz"
     assert cli.main(["db", "build", "locomotion", "--out", str(out), "--quiet"]) == 0
     capsys.readouterr()
@@ -81,7 +81,7 @@ def test_zombie_is_a_plugin_outside_the_default_set():
 
 
 def test_every_default_recipe_finds_its_files():
-    """Each named database with a default source has files in assets/motions; licence files and
+    """Each named database with a default source has files in racon_warp/assets/motions; licence files and
     the skeleton description (``_characters``) are never taken for motions."""
     for name, recipe in RECIPES.items():
         if recipe.default_source:

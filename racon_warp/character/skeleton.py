@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-ASSET_PATH = Path(__file__).resolve().parents[2] / "assets" / "humanoid.xml"
+ASSET_PATH = Path(__file__).resolve().parents[1] / "assets" / "humanoid.xml"
 """The project's humanoid MJCF."""
 
 KEY_BODIES = ("right_hand", "left_hand", "right_foot", "left_foot", "head")

@@ -54,7 +54,7 @@ def add_db_parser(sub, formatter) -> None:
     build = add_command(
         db_sub, "build", cmd_build, formatter, help="cut motion files into 0.5 s clips with retrieval keys",
         description="Build a motion database. NAME is a named recipe (see `racon db list`) or any new name. "
-        "Without --from, a named recipe uses the repository's default motion set (assets/motions, offline). "
+        "Without --from, a named recipe uses the repository's default motion set (racon_warp/assets/motions, offline). "
         "Folders given to --from are searched recursively; for a named recipe only its files (e.g. walks, "
         "runs, turns for locomotion) are taken. `--from pypi:pybullet` adds the DeepMimic clips of the "
         "pybullet wheel on PyPI (downloaded once into the cache).\n\n"

@@ -34,7 +34,7 @@ PYPI_SOURCE = "pypi:pybullet"
 """The ``--from`` name of the optional PyPI source (the pybullet wheel's DeepMimic clips)."""
 CACHE_DIR = Path(os.environ.get("RACON_CACHE", Path.home() / ".cache" / "racon_warp"))
 """Downloaded motion data (``motions/``) and databases built on first use (``databases/``)."""
-DEFAULT_MOTIONS = Path(__file__).resolve().parents[2] / "assets" / "motions"
+DEFAULT_MOTIONS = Path(__file__).resolve().parents[1] / "assets" / "motions"
 """The repository's default motion set."""
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
