@@ -206,7 +206,7 @@ def fake_checkpoint(**changes) -> dict:
         "version": CHECKPOINT_VERSION, "iteration": 4, "config": {"name": "racon"}, "skeleton": skeleton_fingerprint(load_skeleton()),
         "state_dim": 10, "obs_dims": {"controller": 3, "retriever": 3}, "action_dims": {"controller": 28, "retriever": 21}, "databases": {"locomotion": {"contacts": "feet"}},
         "controller": learner(), "retriever": learner(), "discriminator": {"net.0.weight": torch.ones(2, 2)}, "disc_optimizer": {"state": {}, "param_groups": [{"lr": 1e-4}]},
-        "retrieval": {"key_mean": [0.0, 1.0], "key_std": [1.0, 0.5], "metric": "weighted_l2"},
+        "retrieval": {"key_mean": [0.0, 1.0], "key_std": [1.0, 0.5], "metric": "weighted"},
     }  # fmt: skip
     state.update(changes)
     return state
@@ -225,7 +225,8 @@ def test_checkpoint_schema_and_finite_weights(capsys, tmp_path):
         (nan_weights, "key 'controller.actor_state_dict.mlp.0.weight' holds non-finite values"),
         (nan_norm, "key 'retriever.actor_state_dict.obs_normalizer._std' holds non-finite values"),
         (no_skeleton, "key 'skeleton' is missing"),
-        (fake_checkpoint(retrieval={"key_mean": [0.0], "key_std": [float("nan")], "metric": "l2"}), "key 'retrieval.key_std[0]' must be > 0"),
+        (fake_checkpoint(retrieval={"key_mean": [0.0], "key_std": [float("nan")], "metric": "literal"}), "key 'retrieval.key_std[0]' must be > 0"),
+        (fake_checkpoint(retrieval={"key_mean": [0.0], "key_std": [1.0], "metric": "cosine"}), "key 'retrieval.metric' must be one of literal, weighted, got 'cosine'"),
         (fake_checkpoint(databases={"loco": {"contacts": "tail"}}), "key 'databases.loco' must be {'contacts': 'feet' or 'hands'}"),
         (fake_checkpoint(iteration="4"), "key 'iteration' must be int, got str"),
         (fake_checkpoint(version=0), "checkpoint version 0"),

@@ -26,6 +26,7 @@ from ..errors import RaconError
 from ..io import atomic_write
 from ..motion.database import CONTACT_RULES
 from ..motion.features import FEATURE_DIM, FEATURE_NAMES
+from ..retrieval.knn import METRICS
 
 log = logging.getLogger(__name__)
 
@@ -222,6 +223,8 @@ def _check_databases(dbs, where: str) -> None:
 def _check_retrieval(r, where: str) -> None:
     if not isinstance(r, dict) or not isinstance(r.get("metric"), str):
         raise CheckpointError(f"{where}: key 'retrieval' must be a dict with a string 'metric'")
+    if r["metric"] not in METRICS:
+        raise CheckpointError(f"{where}: key 'retrieval.metric' must be one of {', '.join(METRICS)}, got {r['metric']!r:.40}")
     lists = {}
     for key in ("key_mean", "key_std"):
         v = r.get(key)
