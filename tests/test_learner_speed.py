@@ -188,3 +188,77 @@ def test_sync_free_gaussian_samples_what_rsl_rl_samples(device):
             torch.cuda.set_sync_debug_mode("default")
     assert torch.equal(got, expected)
     assert not torch.equal(got, ours.sample())  # the stream moves on: a fresh draw differs
+
+
+def _filled_ppo(speed: SpeedConfig, device: str, obs_seed: int, ppo=None):
+    """A sync-free PPO of the controller's config (a new one built from seed 0 unless ``ppo``),
+    its storage filled with 16 steps of 256 environments: seeded random observations, rewards,
+    dones and time-outs, actions drawn by the policy from torch's global stream."""
+    from tensordict import TensorDict
+
+    from racon_warp.learning.runner import _make_ppo
+
+    n, steps, dim = 256, 16, 12
+    g = torch.Generator().manual_seed(obs_seed)
+    obs = [TensorDict({"policy": torch.randn(n, dim, generator=g).to(device)}, batch_size=[n]) for _ in range(steps + 1)]
+    if ppo is None:
+        torch.manual_seed(0)
+        ppo = _make_ppo(obs[0], 5, steps, n, get_config("racon").controller, 0.99, device, None, speed)
+    torch.manual_seed(obs_seed)
+    with torch.inference_mode():
+        for t in range(steps):
+            ppo.act(obs[t])
+            done = (torch.rand(n, generator=g) < 0.05).to(device)
+            ppo.process_env_step(obs[t + 1], torch.randn(n, generator=g).to(device), done, {"time_outs": done & (torch.rand(n, generator=g) < 0.5).to(device)})
+        ppo.compute_returns(obs[steps])
+    return ppo
+
+
+def test_normaliser_update_keeps_its_buffers():
+    """The PPO update's normaliser step updates rsl-rl's statistics in place (a captured step
+    keeps reading the buffers it saw) and computes what rsl-rl's does."""
+    from racon_warp.learning.ppo import update_normalization_in_place
+
+    ppo = _filled_ppo(SpeedConfig(), "cpu", obs_seed=1)
+    obs = ppo.storage.observations.flatten(0, 1)
+    theirs = copy.deepcopy(ppo.actor)
+    before = [b for b in ppo.actor.buffers()]
+    update_normalization_in_place(ppo.actor, obs)
+    theirs.update_normalization(obs)
+    assert all(a is b for a, b in zip(ppo.actor.buffers(), before))
+    for (name, a), b in zip(theirs.state_dict().items(), ppo.actor.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert not torch.equal(before[2], torch.ones_like(before[2])), "the std buffer did not change"
+
+
+@CUDA
+def test_graphed_ppo_updates_equal_eager_updates_on_cuda():
+    """PPO mini-batch steps replayed as a CUDA graph train what eager steps train: the same
+    weights, statistics and step size after an update of warm-up, capture and replays; after a
+    second update replayed by the same graph (the normalisers updated in place in between); and
+    the global random stream stays in step (the second rollout's actions, drawn after the first
+    update, are the same). A loaded optimiser state (new storage) is captured again."""
+    speeds = {"eager": SpeedConfig(tf32=False, graph_ppo=False), "graphed": SpeedConfig(tf32=False)}
+    ppo = {k: _filled_ppo(s, "cuda:0", obs_seed=1) for k, s in speeds.items()}
+    assert ppo["eager"]._graphed is False and ppo["graphed"]._graphed is True
+
+    def same(stats):
+        assert stats["graphed"] == pytest.approx(stats["eager"], rel=1e-4, abs=1e-6)
+        for (name, a), b in zip(ppo["eager"].actor.state_dict().items(), ppo["graphed"].actor.state_dict().values()):
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6, msg=lambda m: f"actor {name}: {m}")
+        assert ppo["graphed"].learning_rate == pytest.approx(ppo["eager"].learning_rate, rel=1e-6)
+
+    same({k: p.update() for k, p in ppo.items()})
+    graph = ppo["graphed"]._graph.graph
+    assert graph is not None, "the mini-batch step was not captured"
+    for k, p in ppo.items():
+        _filled_ppo(speeds[k], "cuda:0", obs_seed=2, ppo=p)
+    torch.testing.assert_close(ppo["graphed"].storage.actions, ppo["eager"].storage.actions, rtol=1e-4, atol=1e-5)
+    same({k: p.update() for k, p in ppo.items()})
+    assert ppo["graphed"]._graph.graph is graph, "the second update captured again: an input changed"
+    state = copy.deepcopy(ppo["eager"].optimizer.state_dict())
+    for k, p in ppo.items():
+        p.optimizer.load_state_dict(copy.deepcopy(state))
+        _filled_ppo(speeds[k], "cuda:0", obs_seed=3, ppo=p)
+    same({k: p.update() for k, p in ppo.items()})
+    assert ppo["graphed"]._graph.graph is not None and ppo["graphed"]._graph.graph is not graph

@@ -28,6 +28,7 @@ from torch import nn
 
 from ..retrieval.table import FrameTable
 from ..sim.features import StateFeatures
+from .graphs import CapturedStep, optimizer_inputs
 from .speed import SpeedConfig, make_adam
 
 
@@ -192,85 +193,12 @@ def gradient_penalty(disc: Discriminator, demo_normalized: torch.Tensor) -> torc
     return grad.square().sum(-1).mean()
 
 
-class _OptimizerStepGraph:
-    """One optimiser step of a :class:`DiscriminatorTrainer` recorded as a CUDA graph and replayed.
-
-    The step reads its two batches from static input buffers. The first :data:`WARMUP_STEPS`
-    steps run eagerly on a side stream (as torch asks before a capture: lazy initialisation,
-    cuBLAS workspaces, the optimiser's state), the next is captured and replayed, so every step
-    of the sequence is a real one. The graph holds the parameters', the optimiser state's and
-    the normaliser's storage; :meth:`valid` compares them (and the settings baked in at capture),
-    and a load that replaces the optimiser's state (resume, rollback) sends the trainer through
-    warm-up and capture again.
-    The step size is a device tensor that the graph reads, so a changed learning rate applies.
-    """
-
-    WARMUP_STEPS = 3
-
-    def __init__(self, trainer: DiscriminatorTrainer):
-        self.trainer = trainer
-        self.device = trainer.device
-        b, dim = trainer.config.batch_size, trainer.disc.input_dim
-        self.demo_x = torch.zeros(b, dim, device=self.device)
-        self.policy_x = torch.zeros(b, dim, device=self.device)
-        self.graph: torch.cuda.CUDAGraph | None = None
-        self.terms: dict[str, torch.Tensor] = {}
-        self.warm_steps = 0
-        self._inputs: list = []
-
-    def _inputs_now(self) -> list:
-        """What the captured step reads or bakes in: the tensors it addresses (parameters, step
-        sizes, optimiser state, normaliser buffers), compared by identity (held, so that no other
-        tensor can take a freed one's address), and the values fixed at capture (Adam's
-        hyperparameters, train mode, the matmul precision, e.g. TF32 inside the updates)."""
-        opt, disc = self.trainer.optimizer, self.trainer.disc
-        inputs = [p for g in opt.param_groups for p in g["params"]] + [g["lr"] for g in opt.param_groups]
-        inputs += [v for state in opt.state.values() for v in state.values() if isinstance(v, torch.Tensor)]
-        inputs += list(disc.buffers())
-        inputs += [tuple(tuple(g.get(k) for k in ("betas", "eps", "weight_decay", "amsgrad", "maximize")) for g in opt.param_groups)]
-        inputs += [disc.training, torch.get_float32_matmul_precision()]
-        return inputs
-
-    def valid(self) -> bool:
-        """Whether the captured graph still steps this trainer's current tensors and settings."""
-        now = self._inputs_now()
-        return (
-            self.graph is not None and len(now) == len(self._inputs)
-            and all((a is b) if isinstance(a, torch.Tensor) else (a == b) for a, b in zip(now, self._inputs))
-        )  # fmt: skip
-
-    def step(self, demo_x: torch.Tensor, policy_x: torch.Tensor) -> dict[str, torch.Tensor]:
-        self.demo_x.copy_(demo_x)
-        self.policy_x.copy_(policy_x)
-        if self.graph is None:
-            # warm-up and capture on a stream of the trainer's device (torch's shared capture
-            # stream belongs to whichever device is current: on another card the graph would be
-            # empty and every replay a no-op)
-            current = torch.cuda.current_stream(self.device)
-            side = torch.cuda.Stream(device=self.device)
-            side.wait_stream(current)
-            if self.warm_steps < self.WARMUP_STEPS:
-                self.warm_steps += 1
-                with torch.cuda.device(self.device), torch.cuda.stream(side):
-                    terms = self.trainer.eager_step(self.demo_x, self.policy_x)
-                current.wait_stream(side)
-                return terms
-            graph = torch.cuda.CUDAGraph()
-            with torch.cuda.device(self.device), torch.cuda.graph(graph, stream=side):
-                self.terms = self.trainer.eager_step(self.demo_x, self.policy_x)
-            current.wait_stream(side)
-            self.graph, self._inputs = graph, self._inputs_now()
-        self.graph.replay()
-        return self.terms
-
-    def reset(self) -> None:
-        self.graph, self.terms, self.warm_steps = None, {}, 0
-
-
 class DiscriminatorTrainer:
     """Owns the discriminator's optimiser and replay buffer; one :meth:`update` per call, which
     reads its statistics back to the host once. On CUDA in one process (no ``reduce_grads``) with
-    ``speed.graph_discriminator``, each optimiser step replays as a CUDA graph (:class:`_OptimizerStepGraph`)."""
+    ``speed.graph_discriminator``, each optimiser step replays as a CUDA graph
+    (:class:`~.graphs.CapturedStep`), reading its two batches from static buffers; the batches
+    are drawn outside the graph, on their own random streams."""
 
     def __init__(
         self, disc: Discriminator, demo: DemoSampler, samples_per_iteration: int, device="cpu", seed: int = 0, reduce_grads=None,
@@ -289,7 +217,21 @@ class DiscriminatorTrainer:
         self.optimizer = make_adam(disc.parameters(), lr, device, speed, capturable=graphed)
         self.replay = ReplayBuffer(self.config.replay_iterations * samples_per_iteration, disc.input_dim, device)
         self.generator = torch.Generator(device=device).manual_seed(seed)
-        self._graph = _OptimizerStepGraph(self) if graphed else None
+        self._graph: CapturedStep | None = None
+        if graphed:
+            b, dim = self.config.batch_size, disc.input_dim
+            self._demo_x, self._policy_x = (torch.zeros(b, dim, device=self.device) for _ in range(2))
+            self._graph = CapturedStep(self.device, lambda: self.eager_step(self._demo_x, self._policy_x), self._graph_inputs)
+
+    def _graph_inputs(self) -> list:
+        """What the captured step reads or bakes in besides the optimiser's (normaliser buffers,
+        train mode): for :class:`~.graphs.CapturedStep`."""
+        return optimizer_inputs(self.optimizer) + list(self.disc.buffers()) + [self.disc.training]
+
+    def _graphed_step(self, demo_x: torch.Tensor, policy_x: torch.Tensor) -> dict[str, torch.Tensor]:
+        self._demo_x.copy_(demo_x)
+        self._policy_x.copy_(policy_x)
+        return self._graph()
 
     def eager_step(self, demo_x: torch.Tensor, policy_x: torch.Tensor) -> dict[str, torch.Tensor]:
         """One optimiser step on a demo and a policy batch (B, input_dim); returns the loss terms."""
@@ -326,9 +268,9 @@ class DiscriminatorTrainer:
             self.replay.push(policy_samples)
         if steps is None:
             steps = self.config.update_steps(0 if policy_samples is None else len(policy_samples))
-        if self._graph is not None and self._graph.graph is not None and not self._graph.valid():
-            self._graph.reset()
-        step = self.eager_step if self._graph is None else self._graph.step
+        if self._graph is not None:
+            self._graph.check()
+        step = self.eager_step if self._graph is None else self._graphed_step
         for _ in range(steps):
             terms = step(self.demo.sample(self.config.batch_size), self.replay.sample(self.config.batch_size, self.generator))
         with torch.no_grad():

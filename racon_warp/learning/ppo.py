@@ -13,9 +13,12 @@ from __future__ import annotations
 
 import torch
 from rsl_rl.algorithms import PPO
+from rsl_rl.modules import EmpiricalNormalization
 from rsl_rl.modules.distribution import GaussianDistribution
+from rsl_rl.storage import RolloutStorage
 from torch import nn
 
+from .graphs import CapturedStep, optimizer_inputs
 from .speed import SpeedConfig, float_learning_rates, load_optimizer_state, make_adam
 
 
@@ -51,8 +54,15 @@ class SyncFreePPO(PPO):
             raise ValueError("SyncFreePPO supports feed-forward actor and critic without RND or symmetry extensions")
         cuda = torch.device(self.device).type == "cuda"
         self._adam_lr = self.lr_tensor.float() if cuda else self.lr_tensor
+        # one process only: the all-reduced gradients cannot be captured
+        self._graphed = speed.graph_ppo and cuda and not self.is_multi_gpu
         # same parameters in the same order as rsl-rl's optimiser, stepped with the device step size
-        self.optimizer = make_adam([p for g in self.optimizer.param_groups for p in g["params"]], self._adam_lr, self.device, speed)
+        self.optimizer = make_adam([p for g in self.optimizer.param_groups for p in g["params"]], self._adam_lr, self.device, speed, capturable=self._graphed)
+        self._graph: CapturedStep | None = None
+        self._batch: RolloutStorage.Batch | None = None
+        """The captured mini-batch step's static input buffers (built from the first mini-batch)."""
+        self._sums = torch.zeros(3, device=self.device)
+        """Value loss, surrogate loss and entropy summed over an update's mini-batches."""
 
     @property
     def learning_rate(self) -> float:
@@ -91,50 +101,77 @@ class SyncFreePPO(PPO):
 
     def update(self) -> dict[str, float]:
         """rsl-rl's ``PPO.update`` (same mini-batches, losses, clipping and schedule); returns the
-        mean value loss, surrogate loss and entropy over the mini-batches (one host read)."""
-        sums = torch.zeros(3, device=self.device)
+        mean value loss, surrogate loss and entropy over the mini-batches (one host read).
+        On CUDA in one process with ``speed.graph_ppo``, each mini-batch step replays as a CUDA
+        graph (:class:`~.graphs.CapturedStep`) that reads the mini-batch from static buffers."""
+        self._sums.zero_()
+        if self._graph is not None:
+            self._graph.check()
         for batch in self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs):
-            if self.normalize_advantage_per_mini_batch:
-                with torch.no_grad():
-                    batch.advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
-            with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision, dtype=torch.bfloat16):
-                actor = self.actor
-                actor.distribution.update(actor.mlp(actor.get_latent(batch.observations, batch.masks, batch.hidden_states[0])))
-                # rsl-rl samples (and discards) actions here; the same draw keeps the random
-                # stream, and so the training, identical (SyncFreeGaussian: no device read)
-                actor.distribution.sample()
-                actions_log_prob = self.actor.get_output_log_prob(batch.actions)
-                values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
-                distribution_params = self.actor.output_distribution_params
-                entropy = self.actor.output_entropy
-                if self.desired_kl is not None and self.schedule == "adaptive":
-                    self._adapt_learning_rate(batch.old_distribution_params, distribution_params)
-                ratio = torch.exp(actions_log_prob - torch.squeeze(batch.old_actions_log_prob))
-                advantages = torch.squeeze(batch.advantages)
-                surrogate = -advantages * ratio
-                surrogate_clipped = -advantages * torch.clamp(ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)
-                surrogate_loss = torch.max(surrogate, surrogate_clipped).mean()
-                if self.use_clipped_value_loss:
-                    value_clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
-                    value_loss = torch.max((values - batch.returns).pow(2), (value_clipped - batch.returns).pow(2)).mean()
-                else:
-                    value_loss = (batch.returns - values).pow(2).mean()
-                entropy_mean = entropy.mean()
-                loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy_mean
-            self.optimizer.zero_grad()
-            loss.backward()
-            if self.is_multi_gpu:
-                self.reduce_parameters()
-            nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
-            nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
-            self.optimizer.step()
-            sums += torch.stack([value_loss, surrogate_loss, entropy_mean]).detach()
+            if not self._graphed:
+                self._mini_batch_step(batch)
+                continue
+            if self._graph is None or self._batch.actions.shape != batch.actions.shape:
+                self._batch = _clone_batch(batch)
+                self._graph = CapturedStep(self.device, lambda: self._mini_batch_step(self._batch), self._graph_inputs)
+            _copy_batch(self._batch, batch)
+            self._graph()
         obs = self.storage.observations.flatten(0, 1)
-        self.actor.update_normalization(obs)
-        self.critic.update_normalization(obs)
-        value, surrogate, entropy = (sums / (self.num_learning_epochs * self.num_mini_batches)).tolist()
+        # in place, so that the captured step keeps reading the normalisers' current statistics
+        update_normalization_in_place(self.actor, obs)
+        update_normalization_in_place(self.critic, obs)
+        value, surrogate, entropy = (self._sums / (self.num_learning_epochs * self.num_mini_batches)).tolist()
         self.storage.clear()
         return {"value": value, "surrogate": surrogate, "entropy": entropy}
+
+    def _mini_batch_step(self, batch: RolloutStorage.Batch) -> None:
+        """One optimiser step on a mini-batch, its losses added to ``_sums``. It reads ``batch``
+        and changes nothing in it (the captured step's input buffers stay the ones it reads)."""
+        advantages = batch.advantages
+        if self.normalize_advantage_per_mini_batch:
+            with torch.no_grad():
+                advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision, dtype=torch.bfloat16):
+            actor = self.actor
+            actor.distribution.update(actor.mlp(actor.get_latent(batch.observations, batch.masks, batch.hidden_states[0])))
+            # rsl-rl samples (and discards) actions here; the same draw keeps the random
+            # stream, and so the training, identical (SyncFreeGaussian: no device read)
+            actor.distribution.sample()
+            actions_log_prob = self.actor.get_output_log_prob(batch.actions)
+            values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+            distribution_params = self.actor.output_distribution_params
+            entropy = self.actor.output_entropy
+            if self.desired_kl is not None and self.schedule == "adaptive":
+                self._adapt_learning_rate(batch.old_distribution_params, distribution_params)
+            ratio = torch.exp(actions_log_prob - torch.squeeze(batch.old_actions_log_prob))
+            advantages = torch.squeeze(advantages)
+            surrogate = -advantages * ratio
+            surrogate_clipped = -advantages * torch.clamp(ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)
+            surrogate_loss = torch.max(surrogate, surrogate_clipped).mean()
+            if self.use_clipped_value_loss:
+                value_clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
+                value_loss = torch.max((values - batch.returns).pow(2), (value_clipped - batch.returns).pow(2)).mean()
+            else:
+                value_loss = (batch.returns - values).pow(2).mean()
+            entropy_mean = entropy.mean()
+            loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy_mean
+        self.optimizer.zero_grad()
+        loss.backward()
+        if self.is_multi_gpu:
+            self.reduce_parameters()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
+        nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
+        self.optimizer.step()
+        self._sums += torch.stack([value_loss, surrogate_loss, entropy_mean]).detach()
+
+    def _graph_inputs(self) -> list:
+        """What the captured mini-batch step reads or bakes in besides the optimiser's: the
+        schedule's step size, the normalisers' buffers, train modes and the loss settings."""
+        settings = (
+            self.desired_kl, self.schedule, self.clip_param, self.value_loss_coef, self.entropy_coef, self.max_grad_norm,
+            self.use_clipped_value_loss, self.normalize_advantage_per_mini_batch, self.use_mixed_precision,
+        )  # fmt: skip
+        return optimizer_inputs(self.optimizer) + [self.lr_tensor, *self.actor.buffers(), *self.critic.buffers(), self.actor.training, self.critic.training, settings]
 
     def save(self) -> dict:
         """As rsl-rl's, with the step size written as a float (loadable by rsl-rl's PPO)."""
@@ -151,3 +188,37 @@ class SyncFreePPO(PPO):
             load_optimizer_state(self.optimizer, loaded_dict["optimizer_state_dict"])
             self.learning_rate = float(loaded_dict["optimizer_state_dict"]["param_groups"][0]["lr"])
         return out
+
+
+def update_normalization_in_place(model: nn.Module, obs) -> None:
+    """``model.update_normalization(obs)`` that keeps the normaliser's std buffer: rsl-rl's
+    :class:`EmpiricalNormalization` assigns a new tensor to it, which a captured step that read
+    the old one would never see (mean, variance and count it updates in place)."""
+    normalizer = getattr(model, "obs_normalizer", None)
+    if not isinstance(normalizer, EmpiricalNormalization):
+        model.update_normalization(obs)
+        return
+    std = normalizer._std
+    model.update_normalization(obs)
+    if normalizer._std is not std:
+        std.copy_(normalizer._std)
+        normalizer._std = std
+
+
+def _clone_batch(batch: RolloutStorage.Batch) -> RolloutStorage.Batch:
+    """Static buffers shaped as a feed-forward mini-batch, holding a copy of it."""
+    return RolloutStorage.Batch(
+        observations=batch.observations.clone(), actions=batch.actions.clone(), values=batch.values.clone(),
+        advantages=batch.advantages.clone(), returns=batch.returns.clone(), old_actions_log_prob=batch.old_actions_log_prob.clone(),
+        old_distribution_params=tuple(p.clone() for p in batch.old_distribution_params),
+    )  # fmt: skip
+
+
+def _copy_batch(static: RolloutStorage.Batch, batch: RolloutStorage.Batch) -> None:
+    """Copy a feed-forward mini-batch into static buffers of :func:`_clone_batch`."""
+    for key, value in batch.observations.items():
+        static.observations[key].copy_(value)
+    for name in ("actions", "values", "advantages", "returns", "old_actions_log_prob"):
+        getattr(static, name).copy_(getattr(batch, name))
+    for s, b in zip(static.old_distribution_params, batch.old_distribution_params):
+        s.copy_(b)

@@ -42,11 +42,15 @@ class SpeedConfig:
     """On CUDA in a single process, each discriminator optimiser step (normaliser update, losses
     with the gradient penalty's double backward, Adam) replays as one CUDA graph: the step is ~150
     small kernels whose launches, not their arithmetic, bound it. Same kernels, same order."""
+    graph_ppo: bool = True
+    """On CUDA in a single process, with ``sync_free``, each PPO mini-batch step (forward,
+    backward, gradient clipping, the adaptive step size, Adam) replays as one CUDA graph; the
+    mini-batch is gathered outside it and copied into the graph's input buffers."""
 
     @classmethod
     def baseline(cls) -> SpeedConfig:
         """Everything off: rsl-rl's PPO and torch's default Adam and matmul precision."""
-        return cls(sync_free=False, fused_adam=False, tf32=False, graph_discriminator=False)
+        return cls(sync_free=False, fused_adam=False, tf32=False, graph_discriminator=False, graph_ppo=False)
 
 
 def make_adam(

@@ -1,0 +1,101 @@
+"""One optimiser step of a learner recorded as a CUDA graph and replayed.
+
+A learner's optimiser step (forward, backward, gradient clipping, Adam) is a few hundred small
+kernels; at the batch sizes of our updates the host issuing them, not the GPU running them,
+bounds the step. Replayed as one CUDA graph, the same kernels run in the same order from one
+launch. The discriminator's steps (:mod:`.discriminator`) and the PPO mini-batch steps
+(:mod:`.ppo`) use :class:`CapturedStep`.
+
+A captured graph keeps reading and writing the memory it saw at capture, so:
+
+- the step reads its batch from static input buffers that the caller fills before each call;
+- everything else it reads (parameters, optimiser state, step sizes, normaliser buffers) must be
+  updated in place between calls; ``inputs_now`` lists those tensors, and the values a capture
+  bakes in (Adam's hyperparameters, train mode, matmul precision), so that :meth:`CapturedStep.check`
+  can drop a graph whose inputs changed (a resume or a rollback loads new optimiser state);
+- random draws inside the step use torch's default CUDA generator, which torch's graph support
+  advances on each replay as an eager step would.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Generic, TypeVar
+
+import torch
+
+Outputs = TypeVar("Outputs")
+
+
+class CapturedStep(Generic[Outputs]):
+    """``step()`` (a closure over static input buffers; returns device tensors) run eagerly for
+    the first :attr:`WARMUP_STEPS` calls, captured on the next and replayed after that.
+
+    Every call is a real step: the warm-up steps (which torch asks for before a capture: lazy
+    initialisation, cuBLAS workspaces, the optimiser's state) and the captured one change the
+    state exactly as an eager step does. Warm-up and capture run on a side stream of ``device``
+    (torch's shared capture stream belongs to whichever device is current: on another card the
+    graph would be empty and every replay a no-op). A replay returns the tensors the capture
+    returned, overwritten in place.
+
+    ``inputs_now()`` lists what a capture bakes in: tensors, compared by identity (and held, so
+    that no other tensor can take a freed one's address), and plain values, compared with ``==``.
+    """
+
+    WARMUP_STEPS = 3
+
+    def __init__(self, device: torch.device, step: Callable[[], Outputs], inputs_now: Callable[[], list]):
+        self.device = torch.device(device)
+        self._step = step
+        self._inputs_now = inputs_now
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self.warm_steps = 0
+        self._outputs: Outputs | None = None
+        self._inputs: list = []
+
+    def valid(self) -> bool:
+        """Whether the captured graph still steps the current tensors and settings."""
+        now = self._inputs_now()
+        return (
+            self.graph is not None and len(now) == len(self._inputs)
+            and all((a is b) if isinstance(a, torch.Tensor) else (a == b) for a, b in zip(now, self._inputs))
+        )  # fmt: skip
+
+    def check(self) -> None:
+        """Drop a captured graph whose inputs changed: the next calls warm up and capture again
+        (once per update, not per step: listing the inputs costs host time)."""
+        if self.graph is not None and not self.valid():
+            self.reset()
+
+    def reset(self) -> None:
+        self.graph, self._outputs, self._inputs, self.warm_steps = None, None, [], 0
+
+    def __call__(self) -> Outputs:
+        if self.graph is not None:
+            self.graph.replay()
+            return self._outputs
+        current = torch.cuda.current_stream(self.device)
+        side = torch.cuda.Stream(device=self.device)
+        side.wait_stream(current)
+        if self.warm_steps < self.WARMUP_STEPS:
+            self.warm_steps += 1
+            with torch.cuda.device(self.device), torch.cuda.stream(side):
+                outputs = self._step()
+            current.wait_stream(side)
+            return outputs
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.device(self.device), torch.cuda.graph(graph, stream=side):
+            self._outputs = self._step()
+        current.wait_stream(side)
+        self.graph, self._inputs = graph, self._inputs_now()
+        return self._outputs
+
+
+def optimizer_inputs(optimizer: torch.optim.Optimizer) -> list:
+    """What a captured Adam step reads or bakes in: parameters, step sizes, optimiser state, and
+    the hyperparameters fixed at capture (for :class:`CapturedStep`'s ``inputs_now``)."""
+    inputs = [p for g in optimizer.param_groups for p in g["params"]] + [g["lr"] for g in optimizer.param_groups]
+    inputs += [v for state in optimizer.state.values() for v in state.values() if isinstance(v, torch.Tensor)]
+    inputs += [tuple(tuple(g.get(k) for k in ("betas", "eps", "weight_decay", "amsgrad", "maximize")) for g in optimizer.param_groups)]
+    inputs += [torch.get_float32_matmul_precision()]
+    return inputs
