@@ -1,8 +1,13 @@
-"""Learner benchmark: a `racon` training iteration split into its four regions, for the baseline
-update path (rsl-rl's PPO, torch's default Adam and matmul precision) and the optimised one
-(:class:`racon_warp.learning.speed.SpeedConfig` defaults, the discriminator's steps graphed on
-CUDA), in the same run on the same device; with ``--capture-step`` a third path, ``graphed``, runs
-the optimised updates on a second environment whose whole step replays as a CUDA graph.
+"""Learner benchmark: a `racon` training iteration split into its four regions, for three paths
+in the same run on the same device:
+
+- ``baseline``: rsl-rl's PPO, torch's default Adam and matmul precision;
+- ``optimised``: sync-free PPO, fused Adam, TF32 inside the updates, every step eager;
+- ``graphed`` (with ``--capture-step``; CUDA): :class:`racon_warp.learning.speed.SpeedConfig`'s
+  defaults, i.e. also the PPO mini-batch and discriminator steps as CUDA graphs, on a second
+  environment whose whole step replays as a CUDA graph (``racon train --capture-step``).
+
+A path that fails prints its error (a JSON row with ``error``) and the others still run.
 
 `python kernels/bench_learner.py --device cuda:0 --num-envs 4096 16384 --iterations 3 --json`
 prints one JSON line per (N, path): the median over the timed iterations (warm-up excluded) of
@@ -20,6 +25,7 @@ import json
 import statistics
 import sys
 import time
+import traceback
 import warnings
 
 import torch
@@ -28,6 +34,15 @@ from racon_warp.warp_setup import init_warp
 
 REGIONS = ("rollout", "controller", "retriever", "discriminator")
 PATHS = ("baseline", "optimised", "graphed")
+
+
+def path_speed(path: str):
+    """The update switches of a benchmark path."""
+    from racon_warp.learning.speed import SpeedConfig
+
+    if path == "baseline":
+        return SpeedConfig.baseline()
+    return SpeedConfig() if path == "graphed" else SpeedConfig(graph_discriminator=False, graph_ppo=False)
 
 
 @contextlib.contextmanager
@@ -92,7 +107,6 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
     the first two, a captured one for ``graphed``)."""
     from racon_warp.learning.configs import get_config
     from racon_warp.learning.runner import HierarchicalRunner
-    from racon_warp.learning.speed import SpeedConfig
     from racon_warp.sim.env import RaconEnv
 
     cfg = get_config("racon")
@@ -103,15 +117,20 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     for path in PATHS if capture_step else PATHS[:2]:
         torch.manual_seed(cfg.seed)
-        speed = SpeedConfig.baseline() if path == "baseline" else SpeedConfig()
+        speed = path_speed(path)
         if path == "graphed":
             del env
             env = RaconEnv(cfg, databases, num_envs, device, seed=0, capture_step=True)
-        runner = HierarchicalRunner(cfg, env, None, device=str(dev), speed=speed)
-        for _ in range(warmup):
-            iteration(runner, sync)
-        timed = [iteration(runner, sync) for _ in range(iterations)]
-        syncs = sync_counts(runner)
+        try:
+            runner = HierarchicalRunner(cfg, env, None, device=str(dev), speed=speed)
+            for _ in range(warmup):
+                iteration(runner, sync)
+            timed = [iteration(runner, sync) for _ in range(iterations)]
+            syncs = sync_counts(runner)
+        except Exception as e:  # a benchmark reports a failed path and goes on with the others
+            traceback.print_exc()
+            yield {"num_envs": num_envs, "path": path, "device": str(dev), "error": f"{type(e).__name__}: {e}"[:500]}
+            continue
         med = {k: statistics.median(t[k] for t in timed) for k in REGIONS}
         total = statistics.median(sum(t.values()) for t in timed)
         row = {
@@ -133,6 +152,9 @@ def table(rows: list[dict]) -> str:
     head = f"{'N':>6} {'path':>9} {'rollout':>8} {'ctrl':>7} {'retr':>7} {'disc':>7} {'iter s':>7} {'steps/s':>9} {'syncs roll/c/r/d':>16}"
     lines = [head]
     for r in rows:
+        if "error" in r:
+            lines.append(f"{r['num_envs']:>6} {r['path']:>9} failed: {r['error']}")
+            continue
         s = r["syncs"]
         lines.append(
             f"{r['num_envs']:>6} {r['path']:>9} {r['rollout_s']:8.3f} {r['controller_s']:7.3f} {r['retriever_s']:7.3f} "
@@ -140,10 +162,11 @@ def table(rows: list[dict]) -> str:
         )
     by_n = {}
     for r in rows:
-        by_n.setdefault(r["num_envs"], {})[r["path"]] = r
+        if "error" not in r:
+            by_n.setdefault(r["num_envs"], {})[r["path"]] = r
     for n, p in by_n.items():
-        b = p["baseline"]
-        for name in ("optimised", "graphed"):
+        b = p.get("baseline")
+        for name in ("optimised", "graphed") if b else ():
             if name in p:
                 o = p[name]
                 lines.append(f"N={n} {name}: updates x{b['update_s'] / o['update_s']:.2f} faster, end to end x{b['iteration_s'] / o['iteration_s']:.2f} (same device, same run)")
@@ -157,7 +180,7 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=3, help="timed iterations per (N, path)")
     p.add_argument("--warmup", type=int, default=1, help="untimed iterations first")
     p.add_argument("--steps-per-iteration", type=int, default=None, help="default: the racon config's")
-    p.add_argument("--capture-step", action="store_true", help="add the 'graphed' path: the environment step as one CUDA graph")
+    p.add_argument("--capture-step", action="store_true", help="add the 'graphed' path: the environment step and the update steps as CUDA graphs")
     p.add_argument("--json", action="store_true", help="JSON lines only (no table)")
     args = p.parse_args(argv)
     init_warp()
