@@ -1,5 +1,6 @@
-"""Warp start-up for the command line and the tests: quiet, and without the CUDA-driver warning
-on a machine that has no NVIDIA driver.
+"""Warp start-up for the command line and the tests: quiet, without the CUDA-driver warning on a
+machine that has no NVIDIA driver, and with the kernel modules every simulation needs compiled
+in parallel (:func:`preload_modules`).
 
 Warp's native library looks for the driver when Warp initialises (``dlopen("libcuda.so")``, then
 ``libcuda.so.1``; ``nvcuda.dll`` on Windows) and, failing that, prints ``Warp CUDA warning:
@@ -11,6 +12,7 @@ with stderr captured and passes on every line except that warning.
 from __future__ import annotations
 
 import ctypes
+import importlib
 import os
 import sys
 import tempfile
@@ -64,3 +66,40 @@ def init_warp(*, verbose: bool = False) -> None:
         captured.seek(0)
         lines = captured.read().decode(errors="replace").splitlines(keepends=True)
     sys.stderr.write("".join(line for line in lines if not line.startswith(DRIVER_WARNING)))
+
+
+PRELOAD_MODULES = (
+    "newton._src.geometry.bvh", "newton._src.solvers.mujoco.kernels", "newton._src.sim.articulation",
+    "mujoco_warp._src.constraint", "mujoco_warp._src.derivative", "mujoco_warp._src.forward", "mujoco_warp._src.passive",
+    "mujoco_warp._src.set_const", "mujoco_warp._src.smooth", "mujoco_warp._src.solver", "mujoco_warp._src.support",
+    "racon_warp.retrieval.clip_kernels", "racon_warp.retrieval.kernels", "racon_warp.sim.env_kernels", "racon_warp.sim.kernels",
+)  # fmt: skip
+"""The Warp modules of module-level kernels that building and stepping a :class:`RaconEnv` on the
+mujoco-warp solver loads (``tests/test_warp_setup.py`` keeps the list exact on CPU). They are
+two thirds of a cold start's compilation (24 of 35 s on a 2-core CPU); the rest are MuJoCo-Warp's
+per-model kernels, which exist only once the first step creates them."""
+
+_preloaded: set[str] = set()
+
+
+def preload_modules(device) -> float:
+    """Compile :data:`PRELOAD_MODULES` for ``device`` (or load them from Warp's kernel cache), in
+    parallel threads, one per core (at most 16); returns the seconds it took.
+
+    First use would compile them one after another as the world's build and first step reach
+    them; Warp compiles a module's native code outside the GIL, so threads run those compilations
+    side by side (on a 2-core CPU the 15 modules take 15 s instead of 24 s; a cold start, 50 s
+    instead of 59 s). Once per device and process; ``RACON_PRELOAD=0`` turns it off."""
+    import time
+
+    import warp as wp
+
+    key = str(device)
+    if key in _preloaded or os.environ.get("RACON_PRELOAD", "1") == "0":
+        return 0.0
+    _preloaded.add(key)
+    t0 = time.perf_counter()
+    for name in PRELOAD_MODULES:
+        importlib.import_module(name)
+    wp.force_load(device, modules=[wp.get_module(name) for name in PRELOAD_MODULES], max_workers=min(os.cpu_count() or 1, 16))
+    return time.perf_counter() - t0

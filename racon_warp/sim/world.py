@@ -38,6 +38,7 @@ from ..character import FOOT_BODIES, HAND_BODIES
 from ..character.skeleton import ASSET_PATH, load_skeleton
 from ..constants import CONTROL_HZ
 from ..snapshot import arrays_state, load_arrays_state
+from ..warp_setup import preload_modules
 from . import SOLVERS, kernels
 
 log = logging.getLogger(__name__)
@@ -106,7 +107,9 @@ def resolve_device(name: str) -> wp.context.Device:
 @dataclass
 class BuildTimes:
     build_s: float = 0.0
-    """Model, solver and buffers [s]."""
+    """Model, solver and buffers [s], ``preload_s`` included."""
+    preload_s: float = 0.0
+    """The common kernel modules compiled in parallel (:func:`~racon_warp.warp_setup.preload_modules`) [s]."""
     first_step_s: float = 0.0
     """Warm-up step and graph capture, i.e. kernel compilation [s]."""
 
@@ -129,6 +132,8 @@ class CharacterWorld:
         self.skeleton = load_skeleton(asset)
         self.times = BuildTimes()
         t0 = time.perf_counter()
+        if config.solver == "mujoco-warp":
+            self.times.preload_s = preload_modules(self.device)
 
         character = newton.ModelBuilder()
         character.add_mjcf(asset, floating=True, enable_self_collisions=False)

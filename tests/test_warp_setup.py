@@ -1,0 +1,56 @@
+"""Warp start-up: the kernel modules compiled in parallel before first use
+(:func:`racon_warp.warp_setup.preload_modules`) are exactly the module-level ones a simulation
+loads, so that the preload neither compiles a module no run needs nor leaves one for first use."""
+
+import importlib.util
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from racon_warp.warp_setup import PRELOAD_MODULES
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Build an environment and step it through two retrieval decisions and a forced reset of every
+# character (the paths a training iteration takes), with the preload off and Warp logging each
+# module it loads.
+_STEPS = """
+import torch
+from racon_warp.console import start_warp
+start_warp()
+from racon_warp.learning.configs import get_config
+from racon_warp.motion.registry import resolve_databases
+from racon_warp.sim.env import RaconEnv
+env = RaconEnv(get_config("racon"), resolve_databases(["locomotion", "cartwheel"]), 4, "cpu", seed=0)
+g = torch.Generator().manual_seed(0)
+for t in range(2 * env.interval):
+    if t % env.interval == 0:
+        env.advance_commands()
+        env.retriever_obs()
+        env.decide(torch.randn(env.num_envs, env.num_retriever_actions, generator=g))
+    env.controller_obs()
+    env.step(0.3 * torch.randn(env.num_envs, env.num_actions, generator=g))
+env.reset(torch.ones(env.num_envs, dtype=torch.bool), env._reset_uniform)
+"""
+
+
+def _is_python_module(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def test_preloaded_modules_are_the_ones_a_simulation_loads():
+    env = {**os.environ, "RACON_PRELOAD": "0", "RACON_DEBUG": "1", "PYTHONPATH": str(ROOT)}
+    run = subprocess.run([sys.executable, "-c", _STEPS], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    loaded = set(re.findall(r"Module (\S+) (?:[0-9a-f]{7} )?load on device 'cpu'", run.stdout + run.stderr))
+    assert loaded, "Warp logged no module load: the log format changed"
+    # module-level kernels live in the Warp module named after their Python module; per-model
+    # closures and "unique" kernels in modules of their own
+    module_level = {name for name in loaded if _is_python_module(name)}
+    assert module_level - set(PRELOAD_MODULES) == set(), "loaded at first use, not preloaded"
+    assert set(PRELOAD_MODULES) - module_level == set(), "preloaded, but no simulation step loads them"
