@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib
+import logging
 import os
 import sys
 import tempfile
@@ -99,7 +100,11 @@ def preload_modules(device) -> float:
         return 0.0
     _preloaded.add(key)
     t0 = time.perf_counter()
-    for name in PRELOAD_MODULES:
-        importlib.import_module(name)
-    wp.force_load(device, modules=[wp.get_module(name) for name in PRELOAD_MODULES], max_workers=min(os.cpu_count() or 1, 16))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    try:
+        for name in PRELOAD_MODULES:
+            importlib.import_module(name)
+        wp.force_load(device, modules=[wp.get_module(name) for name in PRELOAD_MODULES], max_workers=min(cores, 16))
+    except Exception as e:  # noqa: BLE001 (a speed-up only: first use loads, and reports, what is needed)
+        logging.getLogger(__name__).warning("preloading Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
     return time.perf_counter() - t0

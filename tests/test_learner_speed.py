@@ -234,31 +234,107 @@ def test_normaliser_update_keeps_its_buffers():
 @CUDA
 def test_graphed_ppo_updates_equal_eager_updates_on_cuda():
     """PPO mini-batch steps replayed as a CUDA graph train what eager steps train: the same
-    weights, statistics and step size after an update of warm-up, capture and replays; after a
-    second update replayed by the same graph (the normalisers updated in place in between); and
-    the global random stream stays in step (the second rollout's actions, drawn after the first
-    update, are the same). A loaded optimiser state (new storage) is captured again."""
+    weights, statistics and step size after an update of warm-up, capture (whose call replays
+    once: a capture runs nothing) and replays; after a second update replayed by the same graph
+    (the normalisers updated in place in between); and after a checkpoint's optimiser state is
+    loaded (new storage: captured again). Each update starts from the same seed, and the global
+    random stream ends where the eager update leaves it (the graph's draws advance it alike)."""
+    from racon_warp.learning.speed import load_optimizer_state
+
     speeds = {"eager": SpeedConfig(tf32=False, graph_ppo=False), "graphed": SpeedConfig(tf32=False)}
     ppo = {k: _filled_ppo(s, "cuda:0", obs_seed=1) for k, s in speeds.items()}
     assert ppo["eager"]._graphed is False and ppo["graphed"]._graphed is True
 
-    def same(stats):
+    def update(seed: int) -> None:
+        stats, rng = {}, {}
+        for k, p in ppo.items():
+            torch.manual_seed(seed)  # mini-batch shuffle and the discarded draws
+            stats[k] = p.update()
+            rng[k] = torch.cuda.get_rng_state()
+        assert not ppo["graphed"]._graph.failed, "the capture failed: the step ran eagerly"
         assert stats["graphed"] == pytest.approx(stats["eager"], rel=1e-4, abs=1e-6)
-        for (name, a), b in zip(ppo["eager"].actor.state_dict().items(), ppo["graphed"].actor.state_dict().values()):
-            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-6, msg=lambda m: f"actor {name}: {m}")
+        assert torch.equal(rng["graphed"], rng["eager"]), "the graphed update left the CUDA random stream elsewhere"
+        for part in ("actor", "critic"):
+            eager, graphed = getattr(ppo["eager"], part).state_dict(), getattr(ppo["graphed"], part).state_dict()
+            for name, a in eager.items():
+                torch.testing.assert_close(graphed[name], a, rtol=1e-4, atol=1e-6, msg=lambda m: f"{part} {name}: {m}")
         assert ppo["graphed"].learning_rate == pytest.approx(ppo["eager"].learning_rate, rel=1e-6)
 
-    same({k: p.update() for k, p in ppo.items()})
+    update(10)
     graph = ppo["graphed"]._graph.graph
     assert graph is not None, "the mini-batch step was not captured"
     for k, p in ppo.items():
         _filled_ppo(speeds[k], "cuda:0", obs_seed=2, ppo=p)
-    torch.testing.assert_close(ppo["graphed"].storage.actions, ppo["eager"].storage.actions, rtol=1e-4, atol=1e-5)
-    same({k: p.update() for k, p in ppo.items()})
+    update(11)
     assert ppo["graphed"]._graph.graph is graph, "the second update captured again: an input changed"
+    # a resume's path (SyncFreePPO.load): the optimiser state is replaced, the step size kept
     state = copy.deepcopy(ppo["eager"].optimizer.state_dict())
     for k, p in ppo.items():
-        p.optimizer.load_state_dict(copy.deepcopy(state))
+        load_optimizer_state(p.optimizer, copy.deepcopy(state))
+        p.learning_rate = 5e-4
         _filled_ppo(speeds[k], "cuda:0", obs_seed=3, ppo=p)
-    same({k: p.update() for k, p in ppo.items()})
+    update(12)
     assert ppo["graphed"]._graph.graph is not None and ppo["graphed"]._graph.graph is not graph
+
+
+def test_captured_step_runs_every_call_once(monkeypatch):
+    """CapturedStep's bookkeeping, on CPU with torch's CUDA graph calls replaced by a recorder
+    that, as a real capture does, runs nothing while capturing: every call is one real step
+    (warm-up calls eagerly, the capturing call by a replay, later calls by replays), a changed
+    input sends it through warm-up and capture again, and a failed capture falls back to eager."""
+    import contextlib
+
+    from racon_warp.learning import graphs
+
+    recorder = {"graph": None, "fail": False}
+
+    class Graph:  # what a capture recorded: ``work``, run by each replay
+        def __init__(self):
+            self.work = None
+            recorder["graph"] = self
+
+        def replay(self):
+            self.work()
+
+    class Stream:
+        def wait_stream(self, other):
+            pass
+
+    @contextlib.contextmanager
+    def capture(graph, stream=None, capture_error_mode="global"):
+        recorder["capturing"] = True
+        try:
+            yield
+        finally:
+            recorder["capturing"] = False
+
+    fakes = {"CUDAGraph": Graph, "graph": capture, "Stream": lambda device=None: Stream(), "current_stream": lambda device=None: Stream(),
+             "stream": lambda s: contextlib.nullcontext(), "device": lambda d: contextlib.nullcontext()}  # fmt: skip
+    for name, fake in fakes.items():
+        monkeypatch.setattr(graphs.torch.cuda, name, fake)
+    recorder["capturing"] = False
+    steps, weight = torch.zeros(()), [torch.ones(())]
+
+    def step():
+        work = lambda: steps.add_(1)  # noqa: E731
+        if not recorder["capturing"]:
+            return work()
+        if recorder["fail"]:
+            raise RuntimeError("operation not permitted when stream is capturing")
+        recorder["graph"].work = work
+        return steps
+
+    captured = graphs.CapturedStep(torch.device("cpu"), step, lambda: [weight[0], "high"])
+    for _ in range(6):
+        captured()
+    assert float(steps) == 6, "a call did not step once"
+    assert captured.graph is not None and captured.warm_steps == graphs.CapturedStep.WARMUP_STEPS
+    captured.check()
+    assert captured.graph is not None, "unchanged inputs dropped the graph"
+    weight[0] = torch.ones(())  # a new tensor in its place, as a loaded optimiser state is
+    captured.check()
+    assert captured.graph is None
+    recorder["fail"] = True
+    for _ in range(5):
+        captured()
+    assert float(steps) == 11 and captured.failed and captured.graph is None

@@ -15,15 +15,20 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Build an environment and step it through two retrieval decisions and a forced reset of every
 # character (the paths a training iteration takes), with the preload off and Warp logging each
-# module it loads.
-_STEPS = """
+# module it loads. What resolving the databases loads first (building them on a cold cache runs
+# forward kinematics) is not the simulation's: the log is read from MARK on.
+MARK = "-- simulation starts --"
+_STEPS = f"""
+MARK = {MARK!r}
 import torch
 from racon_warp.console import start_warp
 start_warp()
 from racon_warp.learning.configs import get_config
 from racon_warp.motion.registry import resolve_databases
 from racon_warp.sim.env import RaconEnv
-env = RaconEnv(get_config("racon"), resolve_databases(["locomotion", "cartwheel"]), 4, "cpu", seed=0)
+databases = resolve_databases(["locomotion", "cartwheel"])  # builds them (and loads FK) on a cold cache
+print(MARK, flush=True)
+env = RaconEnv(get_config("racon"), databases, 4, "cpu", seed=0)
 g = torch.Generator().manual_seed(0)
 for t in range(2 * env.interval):
     if t % env.interval == 0:
@@ -47,7 +52,9 @@ def test_preloaded_modules_are_the_ones_a_simulation_loads():
     env = {**os.environ, "RACON_PRELOAD": "0", "RACON_DEBUG": "1", "PYTHONPATH": str(ROOT)}
     run = subprocess.run([sys.executable, "-c", _STEPS], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
-    loaded = set(re.findall(r"Module (\S+) (?:[0-9a-f]{7} )?load on device 'cpu'", run.stdout + run.stderr))
+    assert MARK in run.stdout, run.stdout[-2000:]
+    log = run.stdout.split(MARK, 1)[1]
+    loaded = set(re.findall(r"Module (\S+) (?:[0-9a-f]{7} )?load on device 'cpu'", log))
     assert loaded, "Warp logged no module load: the log format changed"
     # module-level kernels live in the Warp module named after their Python module; per-model
     # closures and "unique" kernels in modules of their own

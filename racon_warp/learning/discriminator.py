@@ -221,7 +221,7 @@ class DiscriminatorTrainer:
         if graphed:
             b, dim = self.config.batch_size, disc.input_dim
             self._demo_x, self._policy_x = (torch.zeros(b, dim, device=self.device) for _ in range(2))
-            self._graph = CapturedStep(self.device, lambda: self.eager_step(self._demo_x, self._policy_x), self._graph_inputs)
+            self._graph = CapturedStep(self.device, lambda: self.eager_step(self._demo_x, self._policy_x), self._graph_inputs, "the discriminator step")
 
     def _graph_inputs(self) -> list:
         """What the captured step reads or bakes in besides the optimiser's (normaliser buffers,

@@ -19,10 +19,13 @@ A captured graph keeps reading and writing the memory it saw at capture, so:
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
 import torch
+
+log = logging.getLogger(__name__)
 
 Outputs = TypeVar("Outputs")
 
@@ -32,11 +35,12 @@ class CapturedStep(Generic[Outputs]):
     the first :attr:`WARMUP_STEPS` calls, captured on the next and replayed after that.
 
     Every call is a real step: the warm-up steps (which torch asks for before a capture: lazy
-    initialisation, cuBLAS workspaces, the optimiser's state) and the captured one change the
-    state exactly as an eager step does. Warm-up and capture run on a side stream of ``device``
-    (torch's shared capture stream belongs to whichever device is current: on another card the
-    graph would be empty and every replay a no-op). A replay returns the tensors the capture
-    returned, overwritten in place.
+    initialisation, cuBLAS workspaces, the optimiser's state) run eagerly, and the call that
+    captures replays the graph once (a capture records kernels without running them). If the
+    capture fails, the step runs eagerly from then on, with a warning. Warm-up and capture run on
+    a side stream of ``device`` (torch's shared capture stream belongs to whichever device is
+    current: on another card the graph would be empty and every replay a no-op). A replay
+    returns the tensors the capture returned, overwritten in place.
 
     ``inputs_now()`` lists what a capture bakes in: tensors, compared by identity (and held, so
     that no other tensor can take a freed one's address), and plain values, compared with ``==``.
@@ -44,11 +48,15 @@ class CapturedStep(Generic[Outputs]):
 
     WARMUP_STEPS = 3
 
-    def __init__(self, device: torch.device, step: Callable[[], Outputs], inputs_now: Callable[[], list]):
+    def __init__(self, device: torch.device, step: Callable[[], Outputs], inputs_now: Callable[[], list], name: str = "a step"):
         self.device = torch.device(device)
         self._step = step
         self._inputs_now = inputs_now
+        self.name = name
+        """What the step is, for the warning if its capture fails."""
         self.graph: torch.cuda.CUDAGraph | None = None
+        self.failed = False
+        """A capture failed: every call runs the step eagerly."""
         self.warm_steps = 0
         self._outputs: Outputs | None = None
         self._inputs: list = []
@@ -58,7 +66,7 @@ class CapturedStep(Generic[Outputs]):
         now = self._inputs_now()
         return (
             self.graph is not None and len(now) == len(self._inputs)
-            and all((a is b) if isinstance(a, torch.Tensor) else (a == b) for a, b in zip(now, self._inputs))
+            and all(type(a) is type(b) and ((a is b) if isinstance(a, torch.Tensor) else (a == b)) for a, b in zip(now, self._inputs))
         )  # fmt: skip
 
     def check(self) -> None:
@@ -74,6 +82,8 @@ class CapturedStep(Generic[Outputs]):
         if self.graph is not None:
             self.graph.replay()
             return self._outputs
+        if self.failed:
+            return self._step()
         current = torch.cuda.current_stream(self.device)
         side = torch.cuda.Stream(device=self.device)
         side.wait_stream(current)
@@ -84,11 +94,22 @@ class CapturedStep(Generic[Outputs]):
             current.wait_stream(side)
             return outputs
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.device(self.device), torch.cuda.graph(graph, stream=side):
-            self._outputs = self._step()
+        try:
+            # thread-local: CUDA work of another thread (none of ours) cannot invalidate it
+            with torch.cuda.device(self.device), torch.cuda.graph(graph, stream=side, capture_error_mode="thread_local"):
+                outputs = self._step()
+        except RuntimeError as e:
+            # something in the step cannot be captured (a host read, say): nothing recorded ran,
+            # so the step runs eagerly, now and from here on
+            log.warning("CUDA graph capture of %s failed, running it eagerly: %s", self.name, str(e).splitlines()[0][:300])
+            self.failed = True
+            current.wait_stream(side)
+            return self._step()
         current.wait_stream(side)
-        self.graph, self._inputs = graph, self._inputs_now()
-        return self._outputs
+        self.graph, self._outputs, self._inputs = graph, outputs, self._inputs_now()
+        # a capture records the step without running it: this call's step is the first replay
+        graph.replay()
+        return outputs
 
 
 def optimizer_inputs(optimizer: torch.optim.Optimizer) -> list:

@@ -113,7 +113,7 @@ class SyncFreePPO(PPO):
                 continue
             if self._graph is None or self._batch.actions.shape != batch.actions.shape:
                 self._batch = _clone_batch(batch)
-                self._graph = CapturedStep(self.device, lambda: self._mini_batch_step(self._batch), self._graph_inputs)
+                self._graph = CapturedStep(self.device, lambda: self._mini_batch_step(self._batch), self._graph_inputs, "the PPO mini-batch step")
             _copy_batch(self._batch, batch)
             self._graph()
         obs = self.storage.observations.flatten(0, 1)
@@ -220,5 +220,5 @@ def _copy_batch(static: RolloutStorage.Batch, batch: RolloutStorage.Batch) -> No
         static.observations[key].copy_(value)
     for name in ("actions", "values", "advantages", "returns", "old_actions_log_prob"):
         getattr(static, name).copy_(getattr(batch, name))
-    for s, b in zip(static.old_distribution_params, batch.old_distribution_params):
+    for s, b in zip(static.old_distribution_params, batch.old_distribution_params, strict=True):
         s.copy_(b)
