@@ -92,16 +92,24 @@ def test_reset_checks_shapes(world4):
 
 @CUDA
 def test_cuda_graph_matches_eager():
-    worlds = [CharacterWorld(WorldConfig(capture_graph=g), num_envs=8, device="cuda:0") for g in (True, False)]
-    assert worlds[0].graph is not None and worlds[1].graph is None
+    """Each control step replayed from the world's CUDA graph equals an eager twin's step from
+    the same state. The twin is put into the graphed world's state before every step, because
+    two GPU worlds stepped apart drift: MuJoCo-Warp accumulates with float atomics whose order
+    varies, so two *eager* worlds differ by ~1e-6 after one step (H100, 2026-12-14), and falling
+    characters' contacts amplify that (0.12 m after 30 steps of random targets, same card)."""
+    graphed, eager = (CharacterWorld(WorldConfig(capture_graph=g), num_envs=8, device="cuda:0") for g in (True, False))
+    assert graphed.graph is not None and eager.graph is None
     gen = torch.Generator(device="cuda:0").manual_seed(0)
-    targets = [0.3 * torch.randn(8, 28, generator=gen, device="cuda:0") for _ in range(30)]
-    for w in worlds:
-        w.reset(torch.arange(8, device="cuda:0"), *w.rest_pose(8))
-        for t in targets:
-            w.targets.copy_(t)
+    graphed.reset(torch.arange(8, device="cuda:0"), *graphed.rest_pose(8))
+    for t in range(30):
+        eager.load_state_dict(graphed.state_dict())
+        targets = 0.3 * torch.randn(8, 28, generator=gen, device="cuda:0")
+        for w in (graphed, eager):
+            w.targets.copy_(targets)
             w.step()
-    torch.testing.assert_close(worlds[0].body_pos, worlds[1].body_pos, atol=1e-4, rtol=0)
+        for name in ("body_pos", "body_lin_vel", "terminated"):
+            a, b = getattr(graphed, name), getattr(eager, name)
+            torch.testing.assert_close(a.float(), b.float(), atol=1e-4, rtol=1e-4, msg=lambda m: f"step {t}, {name}: {m}")
 
 
 def test_masked_reset_equals_indexed_reset(world4):
