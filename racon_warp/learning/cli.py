@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -179,8 +180,9 @@ def add_train_parsers(sub, formatter):
     train.add_argument("--seed", type=int, default=0, help=f"seed of the environments and networks (rank r adds {SEED_STRIDE_PER_RANK} r)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument(
-        "--capture-step", action="store_true",
-        help="replay the whole environment step as one CUDA graph (CUDA only; experimental until its CUDA test has run on a card)",
+        "--capture-step", action=argparse.BooleanOptionalAction, default=True,
+        help="replay the whole environment step (physics, rewards, resets, observations) as one CUDA graph; CUDA only, "
+        "checked equal to eager stepping on an H100",
     )  # fmt: skip
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")
     train.add_argument("--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration")
