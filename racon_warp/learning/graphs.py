@@ -58,6 +58,7 @@ class CapturedStep(Generic[Outputs]):
         self.failed = False
         """A capture failed: every call runs the step eagerly."""
         self.warm_steps = 0
+        self._side: torch.cuda.Stream | None = None
         self._outputs: Outputs | None = None
         self._inputs: list = []
 
@@ -85,7 +86,12 @@ class CapturedStep(Generic[Outputs]):
         if self.failed:
             return self._step()
         current = torch.cuda.current_stream(self.device)
-        side = torch.cuda.Stream(device=self.device)
+        if self._side is None:
+            # one side stream for every warm-up and capture: autograd keeps each parameter's
+            # gradient accumulator on the stream of its first backward, and a later backward on
+            # another stream warns of (and syncs for) the mismatch
+            self._side = torch.cuda.Stream(device=self.device)
+        side = self._side
         side.wait_stream(current)
         if self.warm_steps < self.WARMUP_STEPS:
             self.warm_steps += 1
