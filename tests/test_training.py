@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 
@@ -255,6 +256,11 @@ def test_cli_train_resume_and_bad_input(db_files, tmp_path):
     base = ("racon_warp.cli", "train", "--config", "racon-fixed-retriever", "--num-envs", "4", "--out", str(out), "--databases", *db_files, "--steps-per-iteration", str(STEPS), "--quiet")
     r = run_cli(*base, "--iterations", "1")
     assert r.returncode == 0, r.stderr
+    # where the start-up time went, in parts that add up to the whole
+    setup = re.search(r"set up in ([\d.]+) s: imports and devices ([\d.]+) s, databases ([\d.]+) s, environment ([\d.]+) s .*learners ([\d.]+) s", r.stderr)
+    assert setup, r.stderr
+    total, *parts = map(float, setup.groups())
+    assert sum(parts) == pytest.approx(total, abs=0.25)
     r = run_cli(*base, "--iterations", "1", "--resume", str(out / "model_last.pt"))
     assert r.returncode == 0 and "iterations 2-2" in r.stdout, r.stderr
     assert load_checkpoint(out / "model_last.pt")["iteration"] == 2

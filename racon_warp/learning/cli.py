@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
+import time
 from pathlib import Path
 
 from ..console import CompileNotice, LazyBar, non_negative_float, positive_int
 from ..constants import SEED_STRIDE_PER_RANK
 from ..sim import SOLVERS
+
+log = logging.getLogger(__name__)
 
 CONFIG_NAMES = ("racon", "racon-fixed-retriever", "racon-no-ragail", "amp", "drecon")
 """The names of :data:`racon_warp.learning.configs.CONFIGS` (a test keeps the two equal), known
@@ -66,7 +70,9 @@ def cmd_train(args) -> int:
         return 0
     if not args.out:
         raise ValueError("the following arguments are required: --out (the folder of logs and checkpoints)")
+    t0 = time.perf_counter()
 
+    import newton  # noqa: F401 (the world imports it; here its import time counts with the others)
     import torch
 
     from ..motion.registry import resolve_databases
@@ -91,16 +97,25 @@ def cmd_train(args) -> int:
     resolve_device(args.device)
     rank, world, device = _init_distributed(args.device)
     notice = CompileNotice(enabled=rank == 0 and not args.quiet).start()
+    t_imports = time.perf_counter()
     databases = resolve_databases(config.databases.names)
+    t_databases = time.perf_counter()
     # torch's global generator draws the networks' initial weights and rsl-rl's action noise
     torch.manual_seed(config.seed + SEED_STRIDE_PER_RANK * rank)
     env = RaconEnv(
         config, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats, capture_step=args.capture_step,
     )  # fmt: skip
     torch_device = str(env.torch_device)
+    t_env = time.perf_counter()
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
     if args.resume:
         runner.load(args.resume)
+    if rank == 0:
+        w = env.world.times
+        log.info(
+            "set up in %.1f s: imports and devices %.1f s, databases %.1f s, environment %.1f s (world build %.1f s, first step %.1f s), learners %.1f s",
+            time.perf_counter() - t0, t_imports - t0, t_databases - t_imports, t_env - t_databases, w.build_s, w.first_step_s, time.perf_counter() - t_env,
+        )  # fmt: skip
     start = runner.iteration
     bar = LazyBar(args.iterations, f"train {config.name}", "it", enabled=rank == 0 and not args.quiet, notice=notice)
 
