@@ -123,18 +123,24 @@ def test_device_count_normalization_matches_rsl_rl(device):
 
 @CUDA
 def test_optimised_updates_make_no_syncs_on_cuda(db_files):  # noqa: F811
-    """On CUDA torch's sync debug mode sees one sync per discriminator update (its statistics)
-    and, per PPO update, the losses' read and the two normalisers' count copies, plus at most one
-    per mini-batch: an H200 run before the torch.normal fix counted 2 per mini-batch + 3 (rsl-rl's
-    path: 7 + 4); the source of the second per-mini-batch sync is not identified yet."""
+    """On CUDA torch's sync debug mode sees, once the update graphs are captured, three syncs per
+    PPO update (the losses' read and the two normalisers' count copies) and one per
+    discriminator update (its statistics), none per mini-batch or step: so the H100 counted on
+    2026-12-14 (`kernels/bench_learner.py`, both the eager and the graphed updates; rsl-rl's path
+    144 and 140). The first iteration's updates, which capture the graphs, are not counted (a
+    capture synchronises the device)."""
     import warnings
+
+    from racon_warp.learning.speed import update_precision
 
     runner = _runner(db_files, SpeedConfig(), "cuda:0", 64)
     rollout = runner.rollout()
-    mini_batches = runner.controller.num_learning_epochs * runner.controller.num_mini_batches
-    bounds = ((runner.update_controller, mini_batches + 3), (runner.update_retriever, mini_batches + 3), (lambda: runner.update_discriminator(rollout["samples"]), 1))
+    runner.update(rollout)
+    rollout = runner.rollout()
+    bounds = ((runner.update_controller, 3), (runner.update_retriever, 3), (lambda: runner.update_discriminator(rollout["samples"]), 1))
     for fn, bound in bounds:
-        with warnings.catch_warnings(record=True) as caught:
+        # the precision the graphs were captured with (a different one would recapture them)
+        with update_precision(runner.device, runner.speed), warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             torch.cuda.set_sync_debug_mode("warn")
             try:
