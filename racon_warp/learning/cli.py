@@ -113,8 +113,10 @@ def cmd_train(args) -> int:
     if rank == 0:
         w = env.world.times
         log.info(
-            "set up in %.1f s: imports and devices %.1f s, databases %.1f s, environment %.1f s (world build %.1f s, first step %.1f s), learners %.1f s",
-            time.perf_counter() - t0, t_imports - t0, t_databases - t_imports, t_env - t_databases, w.build_s, w.first_step_s, time.perf_counter() - t_env,
+            "set up in %.1f s: imports and devices %.1f s, databases %.1f s, environment %.1f s (world build %.1f s with %.1f s of kernel preload, "
+            "first step %.1f s), learners %.1f s",
+            time.perf_counter() - t0, t_imports - t0, t_databases - t_imports, t_env - t_databases, w.build_s, w.preload_s, w.first_step_s,
+            time.perf_counter() - t_env,
         )  # fmt: skip
     start = runner.iteration
     bar = LazyBar(args.iterations, f"train {config.name}", "it", enabled=rank == 0 and not args.quiet, notice=notice)
