@@ -17,6 +17,9 @@ import logging
 import os
 import sys
 import tempfile
+import time
+
+log = logging.getLogger(__name__)
 
 DRIVER_WARNING = "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver"
 _DRIVER_NAMES = {"linux": ("libcuda.so", "libcuda.so.1"), "win32": ("nvcuda.dll",)}
@@ -91,8 +94,6 @@ def preload_modules(device) -> float:
     them; Warp compiles a module's native code outside the GIL, so threads run those compilations
     side by side (on a 2-core CPU the 15 modules take 15 s instead of 24 s; a cold start, 50 s
     instead of 59 s). Once per device and process; ``RACON_PRELOAD=0`` turns it off."""
-    import time
-
     import warp as wp
 
     key = str(device)
@@ -106,5 +107,5 @@ def preload_modules(device) -> float:
             importlib.import_module(name)
         wp.force_load(device, modules=[wp.get_module(name) for name in PRELOAD_MODULES], max_workers=min(cores, 16))
     except Exception as e:  # noqa: BLE001 (a speed-up only: first use loads, and reports, what is needed)
-        logging.getLogger(__name__).warning("preloading Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
+        log.warning("preloading Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
     return time.perf_counter() - t0
