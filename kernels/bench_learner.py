@@ -102,9 +102,41 @@ def sync_counts(runner) -> dict[str, int]:
     return counts
 
 
-def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int | None, databases, capture_step: bool = False):
+def profile(runner, sync, out_path: str, rows: int = 45) -> dict[str, float]:
+    """One more iteration under torch's profiler (CUPTI: torch's and Warp's kernels alike, graph
+    replays included); writes the kernels by GPU time to ``out_path`` and returns each region's
+    GPU kernel time [s] (the sum of its kernels' durations, overlap not removed)."""
+    from torch.profiler import ProfilerActivity, profile as torch_profile, record_function
+
+    from racon_warp.learning.speed import update_precision
+
+    sync()
+    with torch_profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        with record_function("region:rollout"):
+            rollout = runner.rollout()
+            sync()
+        with update_precision(runner.device, runner.speed):
+            for name, fn in (("controller", runner.update_controller), ("retriever", runner.update_retriever), ("discriminator", lambda: runner.update_discriminator(rollout["samples"]))):
+                with record_function(f"region:{name}"):
+                    fn()
+                    sync()
+    events = prof.key_averages()
+    with open(out_path, "w") as f:
+        f.write(events.table(sort_by="self_device_time_total", row_limit=rows, max_name_column_width=90))
+    # a kernel's time goes to the region whose wall interval holds its start
+    kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+    regions = [e for e in prof.events() if e.name.startswith("region:")]
+    gpu = {}
+    for r in regions:
+        lo, hi = r.time_range.start, r.time_range.end
+        gpu[r.name[7:]] = sum(k.time_range.elapsed_us() for k in kernels if lo <= k.time_range.start < hi) * 1e-6
+    return gpu
+
+
+def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int | None, databases, capture_step: bool = False, profile_dir: str | None = None):
     """Yields the result row of each path at ``num_envs`` environments (one eager environment for
-    the first two, a captured one for ``graphed``)."""
+    the first two, a captured one for ``graphed``); with ``profile_dir``, each row also holds its
+    regions' GPU kernel time from one profiled iteration, and the kernel table is written there."""
     from racon_warp.learning.configs import get_config
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.sim.env import RaconEnv
@@ -127,6 +159,7 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
                 iteration(runner, sync)
             timed = [iteration(runner, sync) for _ in range(iterations)]
             syncs = sync_counts(runner)
+            gpu = profile(runner, sync, f"{profile_dir}/profile_{num_envs}_{path}.txt") if profile_dir else None
         except Exception as e:  # a benchmark reports a failed path and goes on with the others
             traceback.print_exc()
             yield {"num_envs": num_envs, "path": path, "device": str(dev), "error": f"{type(e).__name__}: {e}"[:500]}
@@ -140,7 +173,7 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
             **{f"{k}_s": v for k, v in med.items()},
             "update_s": sum(med[k] for k in REGIONS[1:]), "iteration_s": total,
             "env_steps_per_s": num_envs * cfg.steps_per_iteration / total,
-            "syncs": syncs, "speed": vars(speed), "capture_step": env.capture_step,
+            "syncs": syncs, "gpu_kernel_s": gpu, "speed": vars(speed), "capture_step": env.capture_step,
         }  # fmt: skip
         del runner
         if dev.type == "cuda":
@@ -160,6 +193,10 @@ def table(rows: list[dict]) -> str:
             f"{r['num_envs']:>6} {r['path']:>9} {r['rollout_s']:8.3f} {r['controller_s']:7.3f} {r['retriever_s']:7.3f} "
             f"{r['discriminator_s']:7.3f} {r['iteration_s']:7.3f} {r['env_steps_per_s']:9.0f} {s['rollout']:>5}/{s['controller']}/{s['retriever']}/{s['discriminator']}"
         )
+    for r in rows:
+        if r.get("gpu_kernel_s"):
+            g = r["gpu_kernel_s"]
+            lines.append(f"N={r['num_envs']} {r['path']}: GPU kernel time of the profiled iteration [s]: " + ", ".join(f"{k} {v:.3f}" for k, v in g.items()))
     by_n = {}
     for r in rows:
         if "error" not in r:
@@ -182,6 +219,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps-per-iteration", type=int, default=None, help="default: the racon config's")
     p.add_argument("--capture-step", action="store_true", help="add the 'graphed' path: the environment step and the update steps as CUDA graphs")
     p.add_argument("--json", action="store_true", help="JSON lines only (no table)")
+    p.add_argument("--profile", metavar="DIR", default=None, help="profile one more iteration per (N, path): kernels by GPU time to DIR/profile_N_PATH.txt, regions' GPU time in the row")
     args = p.parse_args(argv)
     init_warp()
     import warp as wp
@@ -194,7 +232,7 @@ def main(argv=None) -> int:
     databases = resolve_databases(get_config("racon").databases.names)
     rows = []
     for n in args.num_envs:
-        for row in bench(n, args.device, args.iterations, args.warmup, args.steps_per_iteration, databases, args.capture_step):
+        for row in bench(n, args.device, args.iterations, args.warmup, args.steps_per_iteration, databases, args.capture_step, args.profile):
             print(json.dumps(row), flush=True)
             rows.append(row)
     if not args.json:

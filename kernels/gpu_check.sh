@@ -23,7 +23,7 @@ for what in "${steps[@]}"; do
     env) timeout 300 python kernels/bench_env.py --device cuda:0 --num-envs 4096 16384 --capture-step 2>&1 |
          tee "$out/bench_env.txt" | grep -v '^{' ;;
     cold) bash kernels/cold_start.sh cuda:0 4096 ;;
-    learner) timeout 420 python kernels/bench_learner.py --device cuda:0 --num-envs 4096 16384 --iterations 2 --capture-step 2>&1 |
+    learner) timeout 420 python kernels/bench_learner.py --device cuda:0 --num-envs 4096 16384 --iterations 2 --capture-step --profile "$out" 2>&1 |
              tee "$out/bench_learner.txt" | grep -v '^{' ;;
   esac
 done
