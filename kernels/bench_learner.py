@@ -102,9 +102,9 @@ def sync_counts(runner) -> dict[str, int]:
     return counts
 
 
-def profile(runner, sync, out_path: str, rows: int = 45) -> dict[str, float]:
+def profile(runner, sync, out_path: str, title: str, rows: int = 45) -> dict[str, float]:
     """One more iteration under torch's profiler (CUPTI: torch's and Warp's kernels alike, graph
-    replays included); writes the kernels by GPU time to ``out_path`` and returns each region's
+    replays included); appends the kernels by GPU time to ``out_path`` under ``title`` and returns each region's
     GPU kernel time [s] (the sum of its kernels' durations, overlap not removed)."""
     from torch.profiler import ProfilerActivity, profile as torch_profile, record_function
 
@@ -121,7 +121,8 @@ def profile(runner, sync, out_path: str, rows: int = 45) -> dict[str, float]:
                     fn()
                     sync()
     events = prof.key_averages()
-    with open(out_path, "w") as f:
+    with open(out_path, "a") as f:
+        f.write(f"\n# {title}\n")
         f.write(events.table(sort_by="self_device_time_total", row_limit=rows, max_name_column_width=90))
     # a kernel's time goes to the region whose wall interval holds its start
     kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
@@ -136,7 +137,8 @@ def profile(runner, sync, out_path: str, rows: int = 45) -> dict[str, float]:
 def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int | None, databases, capture_step: bool = False, profile_dir: str | None = None):
     """Yields the result row of each path at ``num_envs`` environments (one eager environment for
     the first two, a captured one for ``graphed``); with ``profile_dir``, each row also holds its
-    regions' GPU kernel time from one profiled iteration, and the kernel table is written there."""
+    regions' GPU kernel time from one profiled iteration, and its kernel table is appended to
+    ``profile_dir/profile.txt``."""
     from racon_warp.learning.configs import get_config
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.sim.env import RaconEnv
@@ -159,7 +161,7 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
                 iteration(runner, sync)
             timed = [iteration(runner, sync) for _ in range(iterations)]
             syncs = sync_counts(runner)
-            gpu = profile(runner, sync, f"{profile_dir}/profile_{num_envs}_{path}.txt") if profile_dir else None
+            gpu = profile(runner, sync, f"{profile_dir}/profile.txt", f"N={num_envs} {path}") if profile_dir else None
         except Exception as e:  # a benchmark reports a failed path and goes on with the others
             traceback.print_exc()
             yield {"num_envs": num_envs, "path": path, "device": str(dev), "error": f"{type(e).__name__}: {e}"[:500]}
@@ -219,7 +221,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps-per-iteration", type=int, default=None, help="default: the racon config's")
     p.add_argument("--capture-step", action="store_true", help="add the 'graphed' path: the environment step and the update steps as CUDA graphs")
     p.add_argument("--json", action="store_true", help="JSON lines only (no table)")
-    p.add_argument("--profile", metavar="DIR", default=None, help="profile one more iteration per (N, path): kernels by GPU time to DIR/profile_N_PATH.txt, regions' GPU time in the row")
+    p.add_argument("--profile", metavar="DIR", default=None, help="profile one more iteration per (N, path): kernels by GPU time appended to DIR/profile.txt, regions' GPU time in the row")
     args = p.parse_args(argv)
     init_warp()
     import warp as wp
