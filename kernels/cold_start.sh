@@ -22,7 +22,7 @@ for run in cold warm; do
     --checkpoint-every 1000 > "$out/cold_start_$run.log" 2>&1
   rc=$?; t1=$(date +%s.%N)
   echo "$run (rc $rc): first training iteration done after $(python -c "print(f'{$t1 - $t0:.1f}')") s in all" | tee -a "$out/cold_start.txt"
-  grep -E "world of|set up in|compiled [0-9]+ Warp" "$out/cold_start_$run.log" | sed 's/^/  /' | tee -a "$out/cold_start.txt"
+  grep -E "world of|set up in|first iteration done|compiled [0-9]+ Warp" "$out/cold_start_$run.log" | sed 's/^/  /' | tee -a "$out/cold_start.txt"
 done
 grep "(compiled)" "$out/cold_start_cold.log" | sed -E 's/.*Module (.*) load on device .* took ([0-9.]+) ms.*/\2 \1/' |
   sort -rn > "$out/cold_modules.txt"

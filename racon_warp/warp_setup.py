@@ -11,6 +11,7 @@ with stderr captured and passes on every line except that warning.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import importlib
 import logging
@@ -18,6 +19,8 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +40,12 @@ def cuda_driver_missing() -> bool:
         except OSError:
             pass
     return True
+
+
+def _load_workers() -> int:
+    """Threads for parallel module loads: one per core this process may use, at most 16."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cores, 16))
 
 
 def init_warp(*, verbose: bool = False) -> None:
@@ -101,11 +110,79 @@ def preload_modules(device) -> float:
         return 0.0
     _preloaded.add(key)
     t0 = time.perf_counter()
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     try:
         for name in PRELOAD_MODULES:
             importlib.import_module(name)
-        wp.force_load(device, modules=[wp.get_module(name) for name in PRELOAD_MODULES], max_workers=min(cores, 16))
+        wp.force_load(device, modules=[wp.get_module(name) for name in PRELOAD_MODULES], max_workers=_load_workers())
     except Exception as e:  # noqa: BLE001 (a speed-up only: first use loads, and reports, what is needed)
         log.warning("preloading Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
     return time.perf_counter() - t0
+
+
+@contextlib.contextmanager
+def _launches_recorded():
+    """Within the block, a Warp kernel launch records ``(module, device, block_dim)`` in the
+    yielded dict's values (keyed by the same with the device's name) instead of loading and running its kernel, and a conditional graph node
+    (``wp.capture_while`` / ``wp.capture_if``) runs its body once, since no kernel computes its
+    condition. Every other Warp operation (copies, fills, allocations) still runs."""
+    import warp as wp
+    from warp._src import context
+
+    launched: dict = {}
+
+    def record(kernel, dim, inputs=(), outputs=(), adj_inputs=(), adj_outputs=(), device=None, stream=None, adjoint=False,
+               record_tape=True, record_cmd=False, max_blocks=0, block_dim=None):  # fmt: skip
+        # what wp.launch resolves before it loads the kernel's module (warp/_src/context.py)
+        device = stream.device if stream is not None else wp.get_device(device)
+        if kernel.is_generic:
+            kernel = kernel._add_normalized_overload(kernel.infer_argument_types([*inputs, *outputs]))
+        block_dim = context._resolve_launch_block_dim(device, block_dim)
+        launched[(kernel.module.name, str(device), block_dim)] = (kernel.module, device, block_dim)
+
+    def run_while_once(condition, while_body, stream=None, **kwargs):
+        if callable(while_body):
+            while_body(**kwargs)
+
+    def run_if_both(condition, on_true=None, on_false=None, stream=None, **kwargs):
+        for body in (on_true, on_false):
+            if callable(body):
+                body(**kwargs)
+
+    # wp.launch for the callers, context.launch for wp.launch_tiled, which calls it by its global name
+    patches = [(wp, "launch", record), (context, "launch", record), (wp, "capture_while", run_while_once), (wp, "capture_if", run_if_both)]
+    saved = [(owner, name, getattr(owner, name)) for owner, name, _ in patches]
+    for owner, name, fn in patches:
+        setattr(owner, name, fn)
+    try:
+        yield launched
+    finally:
+        for owner, name, fn in saved:
+            setattr(owner, name, fn)
+
+
+def preload_step_modules(step: Callable[[], None]) -> tuple[int, float]:
+    """Compile, in parallel, the kernel modules that ``step`` would load one after another on
+    first use; returns (modules loaded, seconds).
+
+    MuJoCo-Warp creates most of its kernels (per-model closures, e.g. the solver's tile Cholesky
+    factorisations) in factory functions that its first step calls, so :func:`preload_modules`
+    cannot name them beforehand: they were half a cold start's compilation on the GPU (59 of 128
+    s, run one after another). Here ``step`` runs once with every launch recorded instead of
+    performed (:func:`_launches_recorded`), which creates those kernels, and the recorded modules
+    are then loaded by one thread per core (at most 16). The dry run writes no kernel result; its
+    copies and fills may move buffers, so call it where the next step's input is set anew (the
+    world's build, before its warm-up step). ``RACON_PRELOAD=0`` turns it off. A failure only
+    warns: the modules then load at first use, as without it."""
+    if os.environ.get("RACON_PRELOAD", "1") == "0":
+        return 0, 0.0
+    t0 = time.perf_counter()
+    try:
+        with _launches_recorded() as launched:
+            step()
+        with ThreadPoolExecutor(max_workers=_load_workers()) as pool:
+            for done in [pool.submit(module.load, device, block_dim) for module, device, block_dim in launched.values()]:
+                done.result()
+    except Exception as e:  # noqa: BLE001 (a speed-up only, like preload_modules)
+        log.warning("preloading the step's Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
+        return 0, time.perf_counter() - t0
+    return len(launched), time.perf_counter() - t0

@@ -9,9 +9,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import warp as wp
+
 from racon_warp.warp_setup import PRELOAD_MODULES
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@wp.kernel
+def _fill_kernel(value: float, out: wp.array[float]):
+    out[wp.tid()] = value
 
 # Build an environment and step it through two retrieval decisions and a forced reset of every
 # character (the paths a training iteration takes), with the preload off and Warp logging each
@@ -61,3 +68,24 @@ def test_preloaded_modules_are_the_ones_a_simulation_loads():
     module_level = {name for name in loaded if _is_python_module(name)}
     assert module_level - set(PRELOAD_MODULES) == set(), "loaded at first use, not preloaded"
     assert set(PRELOAD_MODULES) - module_level == set(), "preloaded, but no simulation step loads them"
+
+
+def test_recorded_launches_run_nothing_and_name_their_modules():
+    """Inside `_launches_recorded`, a launch (plain or tiled) records its kernel's module, device
+    and block size and writes nothing; a conditional loop runs its body once (no kernel sets its
+    condition); outside, launches run again."""
+    from racon_warp.warp_setup import _launches_recorded, init_warp
+
+    init_warp()
+    out = wp.zeros(4, dtype=float, device="cpu")
+    flag = wp.ones(1, dtype=int, device="cpu")
+    bodies = []
+    with _launches_recorded() as launched:
+        wp.launch(_fill_kernel, dim=4, inputs=[2.0], outputs=[out], device="cpu")
+        wp.launch_tiled(_fill_kernel, dim=[4], inputs=[3.0], outputs=[out], device="cpu", block_dim=1)
+        wp.capture_while(flag, while_body=lambda: bodies.append("body"))
+    assert out.numpy().tolist() == [0.0] * 4, "a recorded launch ran"
+    assert bodies == ["body"]
+    assert {(name, device, dim) for name, device, dim in launched} == {(_fill_kernel.module.name, "cpu", 1)}
+    wp.launch(_fill_kernel, dim=4, inputs=[2.0], outputs=[out], device="cpu")
+    assert out.numpy().tolist() == [2.0] * 4, "launches stay recorded after the block"

@@ -3,13 +3,14 @@
 import numpy as np
 import pytest
 import torch
+import warp as wp
 
 from racon_warp import quat
 from racon_warp.character.kinematics import forward_kinematics_numpy
 from racon_warp.sim import CharacterWorld, WorldConfig
 from racon_warp.sim import world as world_module
 
-from .conftest import CUDA
+from .conftest import CUDA, DEVICES
 
 
 @pytest.fixture(scope="module")
@@ -255,3 +256,51 @@ def test_constraint_capacity_overflow_is_counted():
     assert int(roomy.overflowed_worlds()) == 0
     _, pos_larger = lie_down(2 * WorldConfig().max_constraints)
     assert torch.equal(pos, pos_larger)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_step_preload_leaves_nothing_for_the_first_step(device, monkeypatch):
+    """The step preload before the warm-up step (a dry run of the step that records its launches
+    instead of running them, then the recorded modules loaded in parallel) loads every module the
+    warm-up step and the graph capture need, so that none compiles alone there."""
+    from warp._src.context import Module
+
+    real_preload, real_load = world_module.preload_step_modules, Module.load
+    left_for_first_use = []
+
+    def load_spy(self, device, block_dim=None, *args, **kwargs):
+        variant = (wp.get_device(device).context, block_dim if block_dim is not None else self.options["block_dim"])
+        if variant not in self.execs:
+            left_for_first_use.append(self.name)
+        return real_load(self, device, block_dim, *args, **kwargs)
+
+    def preload_then_spy(step):
+        result = real_preload(step)
+        monkeypatch.setattr(Module, "load", load_spy)
+        return result
+
+    monkeypatch.setattr(world_module, "preload_step_modules", preload_then_spy)
+    world = CharacterWorld(WorldConfig(), num_envs=4, device=device)
+    monkeypatch.setattr(Module, "load", real_load)
+    assert world.times.step_modules > 10  # MuJoCo-Warp's closures, Newton's and ours
+    assert left_for_first_use == []
+
+
+def test_step_preload_leaves_every_step_unchanged(monkeypatch):
+    """The step preload's dry run runs no kernel and leaves no trace: a world built with it
+    equals one built without, bit for bit, after the build and through 20 steps of random
+    targets (falls and contacts included)."""
+    preloaded = CharacterWorld(WorldConfig(), num_envs=4)
+    assert preloaded.times.step_modules > 10
+    monkeypatch.setattr(world_module, "preload_step_modules", lambda step: (0, 0.0))
+    plain = CharacterWorld(WorldConfig(), num_envs=4)
+    assert plain.times.step_modules == 0
+    gen = torch.Generator().manual_seed(0)
+    for t in range(21):
+        a, b = preloaded.state_dict(), plain.state_dict()
+        for name in a:
+            assert torch.equal(a[name], b[name]), f"after {t} steps: {name} differs"
+        targets = 0.5 * torch.randn(4, 28, generator=gen)
+        for w in (preloaded, plain):
+            w.targets.copy_(targets)
+            w.step()

@@ -23,6 +23,19 @@ RETRIEVAL_METRICS = ("literal", "weighted")
 """The keys of :data:`racon_warp.retrieval.METRICS` (a test keeps the two equal), for the same reason."""
 
 
+def _seconds_since_process_start() -> float | None:
+    """Wall time since this process started [s] (Linux: from /proc), None where unknown; the
+    interpreter's start and the imports count, which a timer started in ``main`` would miss."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
 def _init_distributed(device: str) -> tuple[int, int, str]:
     """Under torchrun: join the process group (NCCL on CUDA, gloo on CPU); one GPU per rank."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -114,14 +127,20 @@ def cmd_train(args) -> int:
         w = env.world.times
         log.info(
             "set up in %.1f s: imports and devices %.1f s, databases %.1f s, environment %.1f s (world build %.1f s with %.1f s of kernel preload, "
-            "first step %.1f s), learners %.1f s",
+            "first step %.1f s with %.1f s of step-kernel preload), learners %.1f s",
             time.perf_counter() - t0, t_imports - t0, t_databases - t_imports, t_env - t_databases, w.build_s, w.preload_s, w.first_step_s,
-            time.perf_counter() - t_env,
+            w.step_preload_s, time.perf_counter() - t_env,
         )  # fmt: skip
     start = runner.iteration
     bar = LazyBar(args.iterations, f"train {config.name}", "it", enabled=rank == 0 and not args.quiet, notice=notice)
 
     def progress(it, stats):
+        if it == start + 1 and rank == 0:
+            since_start = _seconds_since_process_start()
+            log.info(
+                "first iteration done %s after the process started (%.1f s since the set-up began)",
+                "?" if since_start is None else f"{since_start:.1f} s", time.perf_counter() - t0,
+            )  # fmt: skip
         bar.update(1, steps_s=f"{stats['perf/env_steps_per_s']:.0f}", r_g=f"{stats.get('reward/r_g', 0):.2f}")
         if args.log_checksums:
             sums = {"controller": parameter_checksum(runner.controller.get_policy())}

@@ -38,7 +38,7 @@ from ..character import FOOT_BODIES, HAND_BODIES
 from ..character.skeleton import ASSET_PATH, load_skeleton
 from ..constants import CONTROL_HZ
 from ..snapshot import arrays_state, load_arrays_state
-from ..warp_setup import preload_modules
+from ..warp_setup import preload_modules, preload_step_modules
 from . import SOLVERS, kernels
 
 log = logging.getLogger(__name__)
@@ -111,7 +111,12 @@ class BuildTimes:
     preload_s: float = 0.0
     """The common kernel modules compiled in parallel (:func:`~racon_warp.warp_setup.preload_modules`) [s]."""
     first_step_s: float = 0.0
-    """Warm-up step and graph capture, i.e. kernel compilation [s]."""
+    """Warm-up step and graph capture, i.e. kernel compilation [s], ``step_preload_s`` included."""
+    step_preload_s: float = 0.0
+    """The step's remaining kernel modules compiled in parallel before the warm-up step
+    (:func:`~racon_warp.warp_setup.preload_step_modules`) [s]."""
+    step_modules: int = 0
+    """How many modules that step preload loaded (compiled, or read from Warp's kernel cache)."""
 
 
 class CharacterWorld:
@@ -188,6 +193,9 @@ class CharacterWorld:
 
         self.graph = None
         t0 = time.perf_counter()
+        if config.solver == "mujoco-warp":
+            # MuJoCo-Warp's per-model kernels exist only once a step has created them
+            self.times.step_modules, self.times.step_preload_s = preload_step_modules(self._simulate)
         # Warm-up compiles every kernel outside any capture; it and the capture advance the
         # initial state by up to two control steps, so callers reset before use.
         self._simulate()
@@ -198,8 +206,9 @@ class CharacterWorld:
         wp.synchronize_device(self.device)
         self.times.first_step_s = time.perf_counter() - t0
         log.info(
-            "world of %d characters on %s (%s): built in %.1f s, first step %.1f s, CUDA graph %s",
-            n, self.device, config.solver, self.times.build_s, self.times.first_step_s, self.graph is not None,
+            "world of %d characters on %s (%s): built in %.1f s, first step %.1f s (%d step modules preloaded in %.1f s), CUDA graph %s",
+            n, self.device, config.solver, self.times.build_s, self.times.first_step_s, self.times.step_modules, self.times.step_preload_s,
+            self.graph is not None,
         )
 
     # -- construction helpers -------------------------------------------------------------
