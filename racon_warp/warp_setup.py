@@ -1,6 +1,7 @@
 """Warp start-up for the command line and the tests: quiet, without the CUDA-driver warning on a
 machine that has no NVIDIA driver, and with the kernel modules every simulation needs compiled
-in parallel (:func:`preload_modules`).
+in parallel (:func:`preload_modules` before the world is built, :func:`preload_step_modules`
+before its first step).
 
 Warp's native library looks for the driver when Warp initialises (``dlopen("libcuda.so")``, then
 ``libcuda.so.1``; ``nvcuda.dll`` on Windows) and, failing that, prints ``Warp CUDA warning:
@@ -90,7 +91,7 @@ PRELOAD_MODULES = (
 """The Warp modules of module-level kernels that building and stepping a :class:`RaconEnv` on the
 mujoco-warp solver loads (``tests/test_warp_setup.py`` keeps the list exact on CPU). They are
 two thirds of a cold start's compilation (24 of 35 s on a 2-core CPU); the rest are MuJoCo-Warp's
-per-model kernels, which exist only once the first step creates them."""
+per-model kernels, which exist only once a step creates them (:func:`preload_step_modules`)."""
 
 _preloaded: set[str] = set()
 
