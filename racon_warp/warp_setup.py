@@ -123,7 +123,9 @@ def preload_modules(device) -> float:
 @contextlib.contextmanager
 def _launches_recorded():
     """Within the block, a Warp kernel launch records ``(module, device, block_dim)`` in the
-    yielded dict's values (keyed by the same with the device's name) instead of loading and running its kernel, and a conditional graph node
+    yielded dict's values (keyed by the same with the device's name) instead of loading and
+    running its kernel (a launch of no threads, which loads nothing, records nothing), and a
+    conditional graph node
     (``wp.capture_while`` / ``wp.capture_if``) runs its body once, since no kernel computes its
     condition. Every other Warp operation (copies, fills, allocations) still runs."""
     import warp as wp
@@ -133,7 +135,10 @@ def _launches_recorded():
 
     def record(kernel, dim, inputs=(), outputs=(), adj_inputs=(), adj_outputs=(), device=None, stream=None, adjoint=False,
                record_tape=True, record_cmd=False, max_blocks=0, block_dim=None):  # fmt: skip
-        # what wp.launch resolves before it loads the kernel's module (warp/_src/context.py)
+        # what wp.launch resolves before it loads the kernel's module (warp/_src/context.py);
+        # a launch of no threads (e.g. over a model's zero equality constraints) loads nothing
+        if context._normalize_launch_dim(dim)[1] == 0:
+            return
         device = stream.device if stream is not None else wp.get_device(device)
         if kernel.is_generic:
             kernel = kernel._add_normalized_overload(kernel.infer_argument_types([*inputs, *outputs]))

@@ -20,6 +20,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def _fill_kernel(value: float, out: wp.array[float]):
     out[wp.tid()] = value
 
+
+@wp.kernel(module="unique")
+def _empty_kernel(value: float, out: wp.array[float]):
+    out[wp.tid()] = value
+
 # Build an environment and step it through two retrieval decisions and a forced reset of every
 # character (the paths a training iteration takes), with the preload off and Warp logging each
 # module it loads. What resolving the databases loads first (building them on a cold cache runs
@@ -72,7 +77,7 @@ def test_preloaded_modules_are_the_ones_a_simulation_loads():
 
 def test_recorded_launches_run_nothing_and_name_their_modules():
     """Inside `_launches_recorded`, a launch (plain or tiled) records its kernel's module, device
-    and block size and writes nothing; a conditional loop runs its body once (no kernel sets its
+    and block size and writes nothing, unless it has no threads (then Warp loads nothing either); a conditional loop runs its body once (no kernel sets its
     condition); outside, launches run again."""
     from racon_warp.warp_setup import _launches_recorded, init_warp
 
@@ -82,6 +87,7 @@ def test_recorded_launches_run_nothing_and_name_their_modules():
     bodies = []
     with _launches_recorded() as launched:
         wp.launch(_fill_kernel, dim=4, inputs=[2.0], outputs=[out], device="cpu")
+        wp.launch(_empty_kernel, dim=0, inputs=[2.0], outputs=[out], device="cpu")  # no threads: loads nothing
         wp.launch_tiled(_fill_kernel, dim=[4], inputs=[3.0], outputs=[out], device="cpu", block_dim=1)
         wp.capture_while(flag, while_body=lambda: bodies.append("body"))
     assert out.numpy().tolist() == [0.0] * 4, "a recorded launch ran"

@@ -259,31 +259,38 @@ def test_constraint_capacity_overflow_is_counted():
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_step_preload_leaves_nothing_for_the_first_step(device, monkeypatch):
+def test_step_preload_loads_exactly_what_the_first_step_uses(device, monkeypatch):
     """The step preload before the warm-up step (a dry run of the step that records its launches
     instead of running them, then the recorded modules loaded in parallel) loads every module the
-    warm-up step and the graph capture need, so that none compiles alone there."""
+    warm-up step and the graph capture use, so that none compiles alone there, and no other
+    (a kernel the step never runs would only lengthen the cold start)."""
     from warp._src.context import Module
 
     real_preload, real_load = world_module.preload_step_modules, Module.load
+    phase = {"now": "build"}
+    seen = {"build": set(), "preload": set(), "first step": set()}
     left_for_first_use = []
 
     def load_spy(self, device, block_dim=None, *args, **kwargs):
+        seen[phase["now"]].add(self.name)
         variant = (wp.get_device(device).context, block_dim if block_dim is not None else self.options["block_dim"])
-        if variant not in self.execs:
+        if phase["now"] == "first step" and variant not in self.execs:
             left_for_first_use.append(self.name)
         return real_load(self, device, block_dim, *args, **kwargs)
 
-    def preload_then_spy(step):
+    def preload_then_step(step):
+        phase["now"] = "preload"
         result = real_preload(step)
-        monkeypatch.setattr(Module, "load", load_spy)
+        phase["now"] = "first step"
         return result
 
-    monkeypatch.setattr(world_module, "preload_step_modules", preload_then_spy)
+    monkeypatch.setattr(Module, "load", load_spy)
+    monkeypatch.setattr(world_module, "preload_step_modules", preload_then_step)
     world = CharacterWorld(WorldConfig(), num_envs=4, device=device)
     monkeypatch.setattr(Module, "load", real_load)
-    assert world.times.step_modules > 10  # MuJoCo-Warp's closures, Newton's and ours
+    assert world.times.step_modules == len(seen["preload"]) > 10  # MuJoCo-Warp's closures, Newton's and ours
     assert left_for_first_use == []
+    assert seen["preload"] == seen["first step"], "preloaded but unused: " + str(sorted(seen["preload"] - seen["first step"]))
 
 
 def test_step_preload_leaves_every_step_unchanged(monkeypatch):
