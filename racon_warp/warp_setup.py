@@ -125,9 +125,9 @@ def _launches_recorded():
     """Within the block, a Warp kernel launch records ``(module, device, block_dim)`` in the
     yielded dict's values (keyed by the same with the device's name) instead of loading and
     running its kernel (a launch of no threads, which loads nothing, records nothing), and a
-    conditional graph node
-    (``wp.capture_while`` / ``wp.capture_if``) runs its body once, since no kernel computes its
-    condition. Every other Warp operation (copies, fills, allocations) still runs."""
+    conditional graph node (``wp.capture_while`` / ``wp.capture_if``) runs its body once, since
+    no kernel computes its condition. Every other Warp operation (copies, fills, allocations)
+    still runs."""
     import warp as wp
     from warp._src import context
 
