@@ -311,3 +311,26 @@ def test_step_preload_leaves_every_step_unchanged(monkeypatch):
         for w in (preloaded, plain):
             w.targets.copy_(targets)
             w.step()
+
+
+def test_an_overflow_in_an_early_substep_is_counted(monkeypatch):
+    """MuJoCo-Warp clears its overflow flags at the start of every substep, so an overflow of
+    any substep but the last must be collected before the next one: here the solver's flags of
+    world 1 are set after the first of the four substeps of one control step only, and that
+    world is counted."""
+    world = CharacterWorld(WorldConfig(), num_envs=4)
+    assert world.config.substeps == 4
+    assert int(world.overflowed_worlds()) == 0
+    real_step, calls = world.solver.step, []
+
+    def step_then_overflow_world_1(*args, **kwargs):
+        real_step(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:
+            flags = world.solver.mjw_data.overflow
+            flags.assign(np.array([0, 1, 0, 0], np.int32))
+
+    monkeypatch.setattr(world.solver, "step", step_then_overflow_world_1)
+    world.step()
+    assert len(calls) == 4
+    assert int(world.overflowed_worlds()) == 1

@@ -72,6 +72,17 @@ def observe_kernel(
 
 
 @wp.kernel
+def collect_overflow_kernel(
+    solver_overflow: wp.array[wp.int32],  # (num_envs,) MuJoCo-Warp's overflow bits of the substep just run
+    overflow: wp.array[wp.int32],  # (num_envs,) in/out: the bits collected since the last read
+):
+    """A substep's capacity overflows, kept before the next substep clears MuJoCo-Warp's flags
+    (the last substep's are collected by :func:`observe_kernel`)."""
+    env = wp.tid()
+    overflow[env] = overflow[env] | solver_overflow[env]
+
+
+@wp.kernel
 def origin_velocity_kernel(
     # in
     body_q: wp.array2d[wp.transform],  # (num_envs, num_bodies), world

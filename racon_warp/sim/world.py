@@ -307,11 +307,15 @@ class CharacterWorld:
 
     def _simulate(self) -> None:
         dt = self.config.physics_dt
-        for state_in, state_out in self._substeps:
+        last = len(self._substeps) - 1
+        for k, (state_in, state_out) in enumerate(self._substeps):
             state_in.clear_forces()
             if self.contacts is not None:
                 self.collision_pipeline.collide(state_in, self.contacts)
             self.solver.step(state_in, state_out, self.control, self.contacts, dt)
+            if k < last and self.config.solver == "mujoco-warp":
+                # MuJoCo-Warp clears its overflow flags at the start of every substep
+                wp.launch(kernels.collect_overflow_kernel, dim=self.num_envs, inputs=[self._solver_overflow], outputs=[self._overflow], device=self.device)
         if self._substeps[-1][1] is not self.state_0:
             self.state_0.assign(self.state_1)
         self._observe()
@@ -329,9 +333,9 @@ class CharacterWorld:
 
     def overflowed_worlds(self) -> torch.Tensor:
         """() int64 on the device: worlds whose solver capacity overflowed (MuJoCo-Warp's ``njmax``
-        constraint rows, ``nconmax`` contacts and the like) in the last substep of any control step
-        since the last call, i.e. whose physics dropped constraints or contacts; the call starts
-        the next count. No host read: the caller reads it with its other statistics."""
+        constraint rows, ``nconmax`` contacts and the like) in any substep since the last call,
+        i.e. whose physics dropped constraints or contacts; the call starts the next count. No
+        host read: the caller reads it with its other statistics."""
         flags = wp.to_torch(self._overflow)
         count = (flags != 0).sum()
         flags.zero_()
