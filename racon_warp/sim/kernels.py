@@ -40,19 +40,14 @@ def observe_kernel(
     hands_allowed: wp.array[wp.int32],  # (num_envs,) 1 where hands may touch the ground
     ground_tolerance: float,  # [m]
     min_root_height: float,  # [m]
-    solver_overflow: wp.array[wp.int32],  # (num_envs,) MuJoCo-Warp's overflow bits of the last substep (zeros otherwise)
     # out
     terminated: wp.array[wp.int32],  # (num_envs,) 1 if fallen
     touch_mask: wp.array[wp.int32],  # (num_envs,) bit b set if body b touches the ground
     body_lin_vel: wp.array2d[wp.vec3],  # (num_envs, num_bodies) [m/s] body origin velocity, world
-    # in/out
-    overflow: wp.array[wp.int32],  # (num_envs,) the overflow bits collected since the last read
 ):
-    """Everything the world reports after a step, in one launch: ground contacts, termination,
-    the body-origin velocities of the views, and the solver's capacity overflows (MuJoCo-Warp
-    clears its own flags every step, so they are collected here)."""
+    """Everything the world reports after a step, in one launch: ground contacts, termination
+    and the body-origin velocities of the views."""
     env = wp.tid()
-    overflow[env] = overflow[env] | solver_overflow[env]
     mask = int(0)
     fallen = int(0)
     for i in range(points.body.shape[0]):
@@ -76,8 +71,7 @@ def collect_overflow_kernel(
     solver_overflow: wp.array[wp.int32],  # (num_envs,) MuJoCo-Warp's overflow bits of the substep just run
     overflow: wp.array[wp.int32],  # (num_envs,) in/out: the bits collected since the last read
 ):
-    """A substep's capacity overflows, kept before the next substep clears MuJoCo-Warp's flags
-    (the last substep's are collected by :func:`observe_kernel`)."""
+    """A substep's capacity overflows, kept before the next substep clears MuJoCo-Warp's flags."""
     env = wp.tid()
     overflow[env] = overflow[env] | solver_overflow[env]
 

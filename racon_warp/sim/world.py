@@ -180,7 +180,7 @@ class CharacterWorld:
         self._overflow = wp.zeros(n, dtype=wp.int32, device=d)
         data = getattr(self.solver, "mjw_data", None)
         # the other solvers have fixed capacities of their own: nothing to collect
-        self._solver_overflow = data.overflow if data is not None else wp.zeros(n, dtype=wp.int32, device=d)
+        self._solver_overflow = data.overflow if data is not None else None
         self._reset_mask = wp.zeros(n, dtype=wp.int32, device=d)
         self._env_mask = wp.zeros(n, dtype=wp.bool, device=d)
         self._new_q = wp.zeros((n, self.coords_per_env), dtype=float, device=d)
@@ -307,13 +307,12 @@ class CharacterWorld:
 
     def _simulate(self) -> None:
         dt = self.config.physics_dt
-        last = len(self._substeps) - 1
-        for k, (state_in, state_out) in enumerate(self._substeps):
+        for state_in, state_out in self._substeps:
             state_in.clear_forces()
             if self.contacts is not None:
                 self.collision_pipeline.collide(state_in, self.contacts)
             self.solver.step(state_in, state_out, self.control, self.contacts, dt)
-            if k < last and self.config.solver == "mujoco-warp":
+            if self._solver_overflow is not None:
                 # MuJoCo-Warp clears its overflow flags at the start of every substep
                 wp.launch(kernels.collect_overflow_kernel, dim=self.num_envs, inputs=[self._solver_overflow], outputs=[self._overflow], device=self.device)
         if self._substeps[-1][1] is not self.state_0:
@@ -326,8 +325,8 @@ class CharacterWorld:
         wp.launch(
             kernels.observe_kernel,
             dim=self.num_envs,
-            inputs=[self._body_q, self._body_qd, self._body_com, self._points, self._hands_allowed, c.ground_tolerance, c.min_root_height, self._solver_overflow],
-            outputs=[self._terminated, self._touch_mask, self._body_lin_vel, self._overflow],
+            inputs=[self._body_q, self._body_qd, self._body_com, self._points, self._hands_allowed, c.ground_tolerance, c.min_root_height],
+            outputs=[self._terminated, self._touch_mask, self._body_lin_vel],
             device=self.device,
         )
 
