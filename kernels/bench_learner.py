@@ -120,13 +120,14 @@ def profile(runner, sync, out_path: str, title: str, rows: int = 45) -> dict[str
                 with record_function(f"region:{name}"):
                     fn()
                     sync()
-    events = prof.key_averages()
     with open(out_path, "a") as f:
         f.write(f"\n# {title}\n")
-        f.write(events.table(sort_by="self_device_time_total", row_limit=rows, max_name_column_width=90))
-    # a kernel's time goes to the region whose wall interval holds its start
-    kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
-    regions = [e for e in prof.events() if e.name.startswith("region:")]
+        f.write(prof.key_averages().table(sort_by="self_device_time_total", row_limit=rows, max_name_column_width=90))
+    # a kernel's time goes to the region whose wall interval holds its start; the regions' own
+    # record_function spans appear on the device timeline too (as GPU annotations): not kernels
+    events = prof.events()
+    regions = [e for e in events if e.name.startswith("region:") and e.device_type != torch.autograd.DeviceType.CUDA]
+    kernels = [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA and not e.name.startswith("region:")]
     gpu = {}
     for r in regions:
         lo, hi = r.time_range.start, r.time_range.end
