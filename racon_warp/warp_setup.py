@@ -102,8 +102,9 @@ def preload_modules(device) -> float:
 
     First use would compile them one after another as the world's build and first step reach
     them; Warp compiles a module's native code outside the GIL, so threads run those compilations
-    side by side (on a 2-core CPU the 15 modules take 15 s instead of 24 s; a cold start, 50 s
-    instead of 59 s). Once per device and process; ``RACON_PRELOAD=0`` turns it off."""
+    side by side, though its Python code generation does not overlap (on a 2-core CPU a cold start
+    took 50 s instead of 60 s in one session and no less in another: kernels/README.md). Once per
+    device and process; ``RACON_PRELOAD=0`` turns it off."""
     import warp as wp
 
     key = str(device)

@@ -77,8 +77,9 @@ def test_preloaded_modules_are_the_ones_a_simulation_loads():
 
 def test_recorded_launches_run_nothing_and_name_their_modules():
     """Inside `_launches_recorded`, a launch (plain or tiled) records its kernel's module, device
-    and block size and writes nothing, unless it has no threads (then Warp loads nothing either); a conditional loop runs its body once (no kernel sets its
-    condition); outside, launches run again."""
+    and block size and writes nothing, unless it has no threads (then Warp loads nothing either);
+    a conditional loop runs its body once (no kernel sets its condition); outside, launches run
+    again."""
     from racon_warp.warp_setup import _launches_recorded, init_warp
 
     init_warp()
