@@ -37,18 +37,22 @@ def test_nearest_equals_numpy(device, backend, metric, n, m, d):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("tile", [(1, 1), (2, 8), (4, 4), (8, 2)])
 def test_every_tile_shape_is_exact(device, tile):
-    # the register block shapes the benchmark may pick; 150 queries span two query blocks of (1, 1)
+    # the register block shapes the benchmark may pick (packed by 1, 2 and 4 items); 150 queries
+    # span two query blocks of (1, 1). Two databases, the second starting at key 301, which no
+    # packed vector begins at: the key tiles of a query block searching it alone (the last
+    # queries) start at the vector holding key 301.
     rng = np.random.default_rng(sum(tile))
     n, m, d = 150, 700, 24
     q = rng.normal(size=(n, d)).astype(np.float32)
     w = rng.uniform(0.5, 2.0, size=(n, d)).astype(np.float32)
     k = rng.normal(size=(m, d)).astype(np.float32)
+    db, starts, counts = (np.arange(n) >= 20).astype(np.int32), np.array([0, 301], np.int32), np.array([301, m - 301], np.int32)
     dev = wp.get_device(device)
     for metric in ("literal", "weighted"):
         nn = NearestClip(n, d, dev, metric, backend="tiled", tile=tile)
         arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
-        best = nn.search(arr(q), arr(w), arr(k), arr(np.zeros(n, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([m], np.int32), wp.int32))
-        ref, dist = nearest_clip_numpy(q, w, k, metric=metric)
+        best = nn.search(arr(q), arr(w), arr(k), arr(db, wp.int32), arr(starts, wp.int32), arr(counts, wp.int32))
+        ref, dist = nearest_clip_numpy(q, w, k, db, starts, counts, metric=metric)
         np.testing.assert_array_equal(best.numpy(), ref)
         np.testing.assert_array_equal(nn.best_dist.numpy(), dist)  # the exact distance, bit for bit
 

@@ -2,6 +2,7 @@
 bounded number of host syncs per update."""
 
 import copy
+import logging
 
 import pytest
 import torch
@@ -122,7 +123,7 @@ def test_device_count_normalization_matches_rsl_rl(device):
 
 
 @CUDA
-def test_optimised_updates_make_no_syncs_on_cuda(db_files):  # noqa: F811
+def test_optimised_updates_make_no_syncs_on_cuda(db_files, caplog):  # noqa: F811
     """On CUDA torch's sync debug mode sees, once the update graphs are captured, three syncs per
     PPO update (the losses' read and the two normalisers' count copies) and one per
     discriminator update (its statistics), none per mini-batch or step: so the H100 counted on
@@ -137,8 +138,12 @@ def test_optimised_updates_make_no_syncs_on_cuda(db_files):  # noqa: F811
     from racon_warp.learning.speed import update_precision
 
     runner = _runner(db_files, SpeedConfig(), "cuda:0", 64)
-    for _ in range(2):
-        runner.update(runner.rollout())
+    with caplog.at_level(logging.INFO, logger="racon_warp.learning.graphs"):
+        for _ in range(2):
+            runner.update(runner.rollout())
+    # why a graph was captured again (printed with -s; the H100's extra sync in the second
+    # iteration's controller update is thought to be one)
+    print("graph drops:", [r.getMessage() for r in caplog.records] or "none")
     rollout = runner.rollout()
     bounds = ((runner.update_controller, 3), (runner.update_retriever, 3), (lambda: runner.update_discriminator(rollout["samples"]), 1))
     for fn, bound in bounds:
@@ -340,9 +345,11 @@ def test_captured_step_runs_every_call_once(monkeypatch):
     assert captured.graph is not None and captured.warm_steps == graphs.CapturedStep.WARMUP_STEPS
     captured.check()
     assert captured.graph is not None, "unchanged inputs dropped the graph"
+    assert captured.drops == []
     weight[0] = torch.ones(())  # a new tensor in its place, as a loaded optimiser state is
     captured.check()
     assert captured.graph is None
+    assert captured.drops == ["input 0: another tensor (() at capture, () now)"], "the drop does not name the input that changed"
     recorder["fail"] = True
     for _ in range(5):
         captured()

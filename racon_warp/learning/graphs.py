@@ -61,19 +61,37 @@ class CapturedStep(Generic[Outputs]):
         self._side: torch.cuda.Stream | None = None
         self._outputs: Outputs | None = None
         self._inputs: list = []
+        self.drops: list[str] = []
+        """Why each captured graph was dropped (the first input that changed), oldest first."""
 
     def valid(self) -> bool:
         """Whether the captured graph still steps the current tensors and settings."""
-        now = self._inputs_now()
-        return (
-            self.graph is not None and len(now) == len(self._inputs)
-            and all(type(a) is type(b) and ((a is b) if isinstance(a, torch.Tensor) else (a == b)) for a, b in zip(now, self._inputs))
-        )  # fmt: skip
+        return self.graph is not None and self._change(self._inputs_now()) is None
+
+    def _change(self, now: list) -> str | None:
+        """The first input of ``now`` that differs from the captured one, described; None if none."""
+        if len(now) != len(self._inputs):
+            return f"{len(self._inputs)} inputs at capture, {len(now)} now"
+        for k, (a, b) in enumerate(zip(now, self._inputs)):
+            if type(a) is not type(b):
+                return f"input {k}: {type(b).__name__} at capture, {type(a).__name__} now"
+            if isinstance(a, torch.Tensor):
+                if a is not b:
+                    return f"input {k}: another tensor ({tuple(b.shape)} at capture, {tuple(a.shape)} now)"
+            elif a != b:
+                return f"input {k}: {b!r} at capture, {a!r} now"
+        return None
 
     def check(self) -> None:
         """Drop a captured graph whose inputs changed: the next calls warm up and capture again
-        (once per update, not per step: listing the inputs costs host time)."""
-        if self.graph is not None and not self.valid():
+        (once per update, not per step: listing the inputs costs host time). Each drop is logged
+        and kept in :attr:`drops` with the input that changed."""
+        if self.graph is None:
+            return
+        change = self._change(self._inputs_now())
+        if change is not None:
+            log.info("captured graph of %s dropped, it is captured again: %s", self.name, change)
+            self.drops.append(change)
             self.reset()
 
     def reset(self) -> None:

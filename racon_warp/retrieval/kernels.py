@@ -189,9 +189,16 @@ def nearest_clip_kernel(
 #
 # Layout: a block of TILE_THREADS_Q x TILE_THREADS_K threads owns a tile of BQ = TQ * 16 queries
 # and walks over key tiles of BK = TK * 16 keys (split s of S takes tiles s, s + S, ...). Each
-# thread keeps a TQ x TK register block of accumulators: rows tq + 16 i, keys tk + 16 j. The key
-# and query tiles sit in shared memory with an odd row stride, so the 16 key rows read by a
-# half-warp fall in distinct banks. Features are consumed in chunks of CHUNK columns.
+# thread keeps a TQ x TK register block of accumulators. The features are stored transposed
+# (feature, item) and packed in vectors of V = min(T, 4) consecutive items (queries or keys), so
+# one shared-memory load of a (CHUNK, B / V) tile of vectors fetches V of a thread's items at
+# once (a 128-bit load for V = 4: TQ / 4 + TK / 4 loads per feature for TQ x TK FMAs, instead of
+# TQ + TK scalar ones). Thread (tq, tk) owns the vectors tq + 16 g of the query tile and tk + 16 g
+# of the key tile: register i is query V (tq + 16 (i // V)) + i % V of the tile, register j key
+# V (tk + 16 (j // V)) + j % V. The 16 lanes of a half-warp read 16 consecutive vectors of one
+# feature row (no bank conflict), the two halves the same ones (a broadcast). A query block's key
+# range starts at a multiple of V (keys below the range take a bias of -inf and never pass).
+# Features are consumed in chunks of CHUNK rows.
 #
 # CPU: a CPU launch runs each thread as its own block (unless wp.config.enable_cpu_blocks), so
 # nothing here relies on threads of a block seeing each other's registers: tile_load is the only
@@ -287,22 +294,27 @@ def tile_query_features_kernel(
     metric: int,
     rho: wp.float64,  # rho_lo(feat_dim)
     # out
-    x: wp.array2d[float],  # (num_queries, 2 feat_dim), METRIC_WEIGHTED only: [-rho/2 w, w q]
+    x: wp.array3d[float],  # (width, ceil(num_queries / V), V) transposed, packed by V queries:
+    #                        Q (METRIC_LITERAL, width D) or [-rho/2 w, w q] (METRIC_WEIGHTED, 2D)
     h: wp.array[float],  # (num_queries,) query bias
     thresh: wp.array[float],  # (num_queries,) reset to +inf
 ):
     i = wp.tid()
     dim = query.shape[1]
+    v = x.shape[2]
+    col = i // v
+    c = i - col * v
     s = wp.float64(0.0)
     for d in range(dim):
         q = query[i, d]
         if metric == METRIC_WEIGHTED:
             w = weights[i, d]
             s += wp.float64(w) * (wp.float64(q) * wp.float64(q))
-            x[i, d] = float(wp.float64(-0.5) * rho * wp.float64(w))
-            x[i, dim + d] = w * q
+            x[d, col, c] = float(wp.float64(-0.5) * rho * wp.float64(w))
+            x[dim + d, col, c] = w * q
         else:
             s += wp.float64(q) * wp.float64(q)
+            x[d, col, c] = q
     h[i] = float(wp.float64(-0.5) * rho * s)
     thresh[i] = wp.inf
 
@@ -314,18 +326,24 @@ def tile_key_features_kernel(
     metric: int,
     rho: wp.float64,
     # out
-    y: wp.array2d[float],  # (num_keys, 2 feat_dim), METRIC_WEIGHTED only: [k * k, k]
+    y: wp.array3d[float],  # (width, ceil(num_keys / V), V) transposed, packed by V keys:
+    #                        K (METRIC_LITERAL, width D) or [k * k, k] (METRIC_WEIGHTED, 2D)
     g: wp.array[float],  # (num_keys,) key bias (0 for METRIC_WEIGHTED)
 ):
     j = wp.tid()
     dim = keys.shape[1]
+    v = y.shape[2]
+    col = j // v
+    c = j - col * v
     s = wp.float64(0.0)
     for d in range(dim):
         k = keys[j, d]
         s += wp.float64(k) * wp.float64(k)
         if metric == METRIC_WEIGHTED:
-            y[j, d] = k * k
-            y[j, dim + d] = k
+            y[d, col, c] = k * k
+            y[dim + d, col, c] = k
+        else:
+            y[d, col, c] = k
     if metric == METRIC_WEIGHTED:
         g[j] = 0.0
     else:
@@ -365,19 +383,28 @@ def query_block_range_kernel(
 _tiled_kernels: dict = {}
 
 
+def pack_width(per_thread: int) -> int:
+    """Items (queries or keys) per packed feature vector for a register block of ``per_thread``."""
+    return min(per_thread, 4)
+
+
 def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8):
     """The tiled scan with a register block of ``rows_per_thread`` queries x ``keys_per_thread``
-    keys per thread (one compiled kernel for every feature width: columns come in chunks of
-    CHUNK, the last one zero-padded)."""
+    keys per thread, each 1, 2, 4 or 8 (one compiled kernel for every feature width: feature rows
+    come in chunks of CHUNK, the last one zero-padded)."""
     config = (rows_per_thread, keys_per_thread)
     if config in _tiled_kernels:
         return _tiled_kernels[config]
     TQ, TK = rows_per_thread, keys_per_thread
     TQT, TKT = TILE_THREADS_Q, TILE_THREADS_K
+    VQ, VK = pack_width(TQ), pack_width(TK)
+    GQ, GK = TQ // VQ, TK // VK  # packed vectors per thread
     BQ, BK = TQ * TQT, TK * TKT
+    BQV, BKV = BQ // VQ, BK // VK  # vectors per tile row
     DC = CHUNK
     DG = CHUNK_GROUP
-    P = DC + 1  # odd shared-memory row stride: distinct banks for the rows of a half-warp
+    pack_q = wp.types.vector(VQ, float)
+    pack_k = wp.types.vector(VK, float)
     vec_q = wp.types.vector(TQ, float)
     vec_qi = wp.types.vector(TQ, wp.int32)
     vec_k = wp.types.vector(TK, float)
@@ -385,12 +412,18 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
 
     tau = 1.0 + 12.0 * UNIT_ROUNDOFF  # (1 + 8u) and the rounding up into float32
 
+    @wp.func
+    def tile_item(first: int, lane: int, index: int, pack: int, lanes: int):
+        """Item (query or key) of register ``index`` of ``lane`` in a tile starting at ``first``."""
+        group = index // pack
+        return first + pack * (lane + lanes * group) + index - group * pack
+
     @wp.kernel(module="unique", enable_backward=False, launch_bounds=TILE_BLOCK_DIM)
     def nearest_clip_tiled(
         # in
-        x: wp.array2d[float],  # (num_queries, width) query-side features, width = D or 2D
+        x: wp.array2d[pack_q],  # (width, ceil(num_queries / VQ)) query-side features, width = D or 2D
         h: wp.array[float],  # (num_queries,) query bias
-        y: wp.array2d[float],  # (num_keys, width) key-side features
+        y: wp.array2d[pack_k],  # (width, ceil(num_keys / VK)) key-side features
         g: wp.array[float],  # (num_keys,) key bias
         query: wp.array2d[float],  # (num_queries, feat_dim) for the exact distance
         weights: wp.array2d[float],  # (num_queries, feat_dim)
@@ -415,16 +448,17 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
         split = blk - qb * num_splits
         tq = lane // TKT
         tk = lane - tq * TKT
-        n = x.shape[0]
+        n = h.shape[0]
         q0 = qb * BQ
         lo = block_lo[qb]
         hi = block_hi[qb]
+        first = lo - lo % VK  # tiles start on a packed vector
 
         slot = split * TKT + tk
         hq = vec_q()
         athr = vec_q()
         for i in range(TQ):
-            r = q0 + tq + i * TQT
+            r = tile_item(q0, tq, i, VQ, TQT)
             athr[i] = wp.inf  # acc >= +inf never holds: rows without a search take no branch
             if r < n:
                 slot_dist[r, slot] = wp.float64(1.0e300)
@@ -436,39 +470,46 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
                     hq[i] = h[r]
                     athr[i] = -wp.inf
 
-        ntiles = (hi - lo + BK - 1) // BK
-        nchunk = (x.shape[1] + DC - 1) // DC
+        ntiles = (hi - first + BK - 1) // BK
+        nchunk = (x.shape[0] + DC - 1) // DC
+        # one chunk (width <= CHUNK): the query tile is the same for every key tile, load it once
+        xt = wp.tile_load(x, shape=(DC, BQV), offset=(0, q0 // VQ), storage="shared")
         for t in range(split, ntiles, num_splits):
-            k0 = lo + t * BK
+            k0 = first + t * BK
             acc = mat_qk()
             for j in range(TK):
-                kj = k0 + tk + j * TKT
+                kj = tile_item(k0, tk, j, VK, TKT)
                 gj = -wp.inf
-                if kj < hi:
+                if kj >= lo and kj < hi:
                     gj = g[kj]
                 for i in range(TQ):
                     acc[i, j] = hq[i] + gj
             for c in range(nchunk):
-                # column DC of a tile (the stride's padding) is loaded but never read; the last
-                # chunk's columns past the width are zero-filled by tile_load
-                xt = wp.tile_load(x, shape=(BQ, P), offset=(q0, c * DC), storage="shared")
-                yt = wp.tile_load(y, shape=(BK, P), offset=(k0, c * DC), storage="shared")
-                # columns in unrolled groups of DG: each shared-memory read is a constant offset
-                # from its row's address (a runtime column index costs integer work per read);
-                # a group reaching past the width reads the zero fill, which adds exact zeros
-                for dg in range((wp.min(DC, x.shape[1] - c * DC) + DG - 1) // DG):
+                # the last chunk's feature rows past the width are zero-filled by tile_load, and so
+                # are the vectors past the last query or key
+                if nchunk > 1:
+                    xt = wp.tile_load(x, shape=(DC, BQV), offset=(c * DC, q0 // VQ), storage="shared")
+                yt = wp.tile_load(y, shape=(DC, BKV), offset=(c * DC, k0 // VK), storage="shared")
+                # features in unrolled groups of DG: each shared-memory read is a constant offset
+                # from the thread's column (a runtime row index costs integer work per read); a
+                # group reaching past the width reads the zero fill, which adds exact zeros
+                for dg in range((wp.min(DC, x.shape[0] - c * DC) + DG - 1) // DG):
                     for dd in range(DG):
                         d = dg * DG + dd
                         xv = vec_q()
                         yv = vec_k()
-                        for i in range(TQ):
-                            xv[i] = xt[tq + i * TQT, d]
-                        for j in range(TK):
-                            yv[j] = yt[tk + j * TKT, d]
+                        for gi in range(GQ):
+                            xp = xt[d, tq + gi * TQT]
+                            for e in range(VQ):
+                                xv[gi * VQ + e] = xp[e]
+                        for gk in range(GK):
+                            yp = yt[d, tk + gk * TKT]
+                            for e in range(VK):
+                                yv[gk * VK + e] = yp[e]
                         acc += wp.outer(xv, yv)
             # thresholds tightened by other threads since the last tile (T only decreases)
             for i in range(TQ):
-                r = q0 + tq + i * TQT
+                r = tile_item(q0, tq, i, VQ, TQT)
                 if athr[i] < wp.inf and r < n:
                     athr[i] = wp.max(athr[i], -0.5 * thresh[r])
             flags = int(0)
@@ -488,18 +529,24 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
                 # loops over copies of the register block (they go to local memory; the block
                 # itself is only ever indexed by unrolled constants and stays in registers), so
                 # that the exact comparison is compiled once, not once per (row, key) pair.
-                # The row's best key of the tile goes first (it sets a tight T), then the others.
+                # The row's best key of the tile goes first (it sets a tight T), then the others;
+                # keys outside the row's database are skipped by consider_key. Register i holds
+                # item >= first + i (see tile_item), so rows i >= n - q0 and keys j >= hi - k0
+                # are past the end: the loops stop there (and run to a bound known only at run
+                # time, which keeps them from being unrolled).
                 acc_l = mat_qk(acc)
                 athr_l = vec_q(athr)
+                nk = wp.min(TK, hi - k0)  # the best key jm < nk: it is a valid key or, if none is, 0
                 for i in range(wp.min(TQ, n - q0)):
                     if (flags >> i) & 1:
-                        r = q0 + tq + i * TQT
+                        r = tile_item(q0, tq, i, VQ, TQT)
                         jm = jms[i]
-                        for s in range(wp.min(TK, hi - k0)):
-                            j = (jm + s) % TK
+                        for s in range(nk):
+                            j = (jm + s) % nk
                             a = acc_l[i, j]
                             if a >= athr_l[i]:
-                                tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, k0 + tk + j * TKT, a, c_up, tau, thresh, slot_dist, slot_key, slot)
+                                kj = tile_item(k0, tk, j, VK, TKT)
+                                tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, kj, a, c_up, tau, thresh, slot_dist, slot_key, slot)
                                 athr_l[i] = wp.max(athr_l[i], -0.5 * tr)
                 athr = vec_q(athr_l)
 

@@ -83,6 +83,12 @@ def _torch_scale(query, weights, keys, rows, cols, metric: int):
     return t.sum(1)
 
 
+def _packed(a: wp.array) -> wp.array:
+    """The (width, vectors, V) float array ``a`` seen as (width, vectors) vectors of V floats (an
+    alias: keep ``a`` alive; ``array.view`` keeps a third dimension for V = 1)."""
+    return wp.array(ptr=a.ptr, dtype=wp.types.vector(a.shape[2], float), shape=a.shape[:2], device=a.device)
+
+
 class NearestClip:
     """Reusable buffers for one batch size; call :meth:`search` every retrieval event.
 
@@ -126,7 +132,12 @@ class NearestClip:
             self._kernel = kernels.nearest_clip_tiled_kernel(*tile)
             self._block_queries = tile[0] * kernels.TILE_THREADS_Q
             self._num_qblocks = (num_queries + self._block_queries - 1) // self._block_queries
-            self._x = wp.empty((num_queries, width) if self.metric == METRICS["weighted"] else (0, width), dtype=float, device=self.device)
+            # query-side features, transposed and packed (see kernels.py): written as floats
+            # (width, vectors, V), read by the scan as vectors (width, vectors); zeros past the
+            # last query
+            vq = kernels.pack_width(tile[0])
+            self._x = wp.zeros((width, (num_queries + vq - 1) // vq, vq), dtype=float, device=self.device)
+            self._x_packed = _packed(self._x)
             self._h = wp.empty(num_queries, dtype=float, device=self.device)
             self._thresh = wp.empty(num_queries, dtype=float, device=self.device)
             self._block_lo = wp.empty(self._num_qblocks, dtype=wp.int32, device=self.device)
@@ -140,13 +151,11 @@ class NearestClip:
             raise ValueError(f"keys must have shape (num_keys, {self.feat_dim}), got {tuple(keys.shape)}")
         if self.backend == "tiled":
             m, dev = keys.shape[0], self.device
-            width = self._kernel_width()
-            literal = self.metric == METRICS["literal"]
-            y = wp.empty((0 if literal else m, width), dtype=float, device=dev)  # literal: Y = K itself
+            vk = kernels.pack_width(self.tile[1])
+            y = wp.zeros((self._kernel_width(), (m + vk - 1) // vk, vk), dtype=float, device=dev)  # zeros past the last key
             g = wp.empty(m, dtype=float, device=dev)
             rho = kernels.rho_lo(self.feat_dim)
             wp.launch(kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y, g], device=dev)
-            y = keys if literal else y
             block_keys = self.tile[1] * kernels.TILE_THREADS_K
             splits = 1
             if self.num_splits is not None:
@@ -156,7 +165,7 @@ class NearestClip:
                 splits = max(1, min((4 * dev.sm_count + self._num_qblocks - 1) // self._num_qblocks, (m + block_keys - 1) // block_keys, 256))
             slots = splits * kernels.TILE_THREADS_K
             self._prepared = {
-                "keys": keys, "ptr": keys.ptr, "shape": keys.shape, "y": y, "g": g, "splits": splits,
+                "keys": keys, "ptr": keys.ptr, "shape": keys.shape, "y": y, "y_packed": _packed(y), "g": g, "splits": splits,
                 "slot_dist": wp.empty((self.num_queries, slots), dtype=wp.float64, device=dev),
                 "slot_key": wp.empty((self.num_queries, slots), dtype=wp.int32, device=dev),
             }  # fmt: skip
@@ -207,14 +216,13 @@ class NearestClip:
         dev, n = self.device, query.shape[0]
         rho = kernels.rho_lo(self.feat_dim)
         wp.launch(kernels.tile_query_features_kernel, dim=n, inputs=[query, weights, self.metric, rho], outputs=[self._x, self._h, self._thresh], device=dev)
-        x = query if self.metric == METRICS["literal"] else self._x
         wp.launch(kernels.query_block_range_kernel, dim=self._num_qblocks, inputs=[query_db, db_start, db_count, active, self._block_queries], outputs=[self._block_lo, self._block_hi], device=dev)
         splits = p["splits"]
         wp.launch(
             self._kernel,
             dim=(self._num_qblocks * splits, kernels.TILE_BLOCK_DIM),
             inputs=[
-                x, self._h, p["y"], p["g"], query, weights, keys, self.metric, query_db, db_start, db_count, active,
+                self._x_packed, self._h, p["y_packed"], p["g"], query, weights, keys, self.metric, query_db, db_start, db_count, active,
                 self._block_lo, self._block_hi, splits, kernels.c_upper(self.feat_dim),
             ],  # fmt: skip
             outputs=[self._thresh, p["slot_dist"], p["slot_key"]],
