@@ -20,16 +20,15 @@ The training databases are built from the repository's motion set (as `racon tra
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import statistics
 import sys
 import time
 import traceback
-import warnings
 
 import torch
 
+from racon_warp.learning.speed import count_syncs
 from racon_warp.warp_setup import init_warp
 
 REGIONS = ("rollout", "controller", "retriever", "discriminator")
@@ -43,27 +42,6 @@ def path_speed(path: str):
     if path == "baseline":
         return SpeedConfig.baseline()
     return SpeedConfig() if path == "graphed" else SpeedConfig(graph_discriminator=False, graph_ppo=False)
-
-
-@contextlib.contextmanager
-def count_syncs(device: torch.device):
-    """Yields a dict whose "count" is the host syncs made in the block."""
-    from racon_warp.learning.speed import HostSyncCounter
-
-    out = {"count": 0}
-    if device.type == "cuda":
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            torch.cuda.set_sync_debug_mode("warn")
-            try:
-                yield out
-            finally:
-                torch.cuda.set_sync_debug_mode("default")
-        out["count"] = sum("synchronizing" in str(w.message) for w in caught)
-    else:
-        with HostSyncCounter() as counter:
-            yield out
-        out["count"] = counter.count
 
 
 def iteration(runner, sync) -> dict[str, float]:

@@ -126,36 +126,26 @@ def test_device_count_normalization_matches_rsl_rl(device):
 def test_optimised_updates_make_no_syncs_on_cuda(db_files, caplog):  # noqa: F811
     """On CUDA torch's sync debug mode sees, once the update graphs are captured, three syncs per
     PPO update (the losses' read and the two normalisers' count copies) and one per
-    discriminator update (its statistics), none per mini-batch or step: so the H100 counted on
-    2026-12-14 (`kernels/bench_learner.py`, both the eager and the graphed updates; rsl-rl's path
-    144 and 140). The first two iterations' updates are not counted: the first captures the
-    graphs (a capture synchronises the device), and in the second the controller's update made
-    one more sync on an H100 (torch 2.11, from torch/cuda/__init__.py:1270, most likely the
-    synchronize that opens a graph capture: a one-time recapture not yet explained; the third
-    and later updates made 3, 3 and 1)."""
-    import warnings
-
-    from racon_warp.learning.speed import update_precision
+    discriminator update (its statistics), none per mini-batch or step (rsl-rl's path: 144 and
+    140 per PPO update on an H100, `kernels/bench_learner.py`), and no captured graph is dropped
+    and captured again. The first iteration's updates are not counted: they capture the graphs
+    (a capture synchronises the device). Only the sync checker's per-sync warnings count
+    (``speed.count_syncs``): enabling the checker also warns, once per process, that it "does not
+    yet detect all synchronizing operations", which an H100 run at b5a4e50 traced (torch 2.11,
+    torch/cuda/__init__.py:1270) after it had been taken for a graph recapture."""
+    from racon_warp.learning.speed import count_syncs, update_precision
 
     runner = _runner(db_files, SpeedConfig(), "cuda:0", 64)
     with caplog.at_level(logging.INFO, logger="racon_warp.learning.graphs"):
-        for _ in range(2):
-            runner.update(runner.rollout())
-    # why a graph was captured again (printed with -s; the H100's extra sync in the second
-    # iteration's controller update is thought to be one)
-    print("graph drops:", [r.getMessage() for r in caplog.records] or "none")
-    rollout = runner.rollout()
-    bounds = ((runner.update_controller, 3), (runner.update_retriever, 3), (lambda: runner.update_discriminator(rollout["samples"]), 1))
-    for fn, bound in bounds:
-        # the precision the graphs were captured with (a different one would recapture them)
-        with update_precision(runner.device, runner.speed), warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            torch.cuda.set_sync_debug_mode("warn")
-            try:
+        runner.update(runner.rollout())
+        rollout = runner.rollout()
+        bounds = ((runner.update_controller, 3), (runner.update_retriever, 3), (lambda: runner.update_discriminator(rollout["samples"]), 1))
+        for fn, bound in bounds:
+            # the precision the graphs were captured with (a different one would recapture them)
+            with update_precision(runner.device, runner.speed), count_syncs(runner.device) as syncs:
                 fn()
-            finally:
-                torch.cuda.set_sync_debug_mode("default")
-        assert sum("synchroniz" in str(w.message) for w in caught) <= bound
+            assert syncs["count"] <= bound, syncs["sites"]
+    assert [r.getMessage() for r in caplog.records] == [], "a captured graph was dropped"
 
 
 def test_optimizer_state_load_restores_a_float_step_size():

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -172,3 +173,29 @@ class HostSyncCounter:
         for name, fn in self._saved.items():
             setattr(torch.Tensor, name, fn)
         self._saved.clear()
+
+
+CUDA_SYNC_WARNING = "called a synchronizing CUDA operation"
+"""The text of the warning torch's sync checker gives per sync. (Enabling the checker warns once
+per process too, that it "does not yet detect all synchronizing operations": not a sync.)"""
+
+
+@contextlib.contextmanager
+def count_syncs(device: torch.device):
+    """Yields a dict whose "count" is the host syncs made in the block: on CUDA those torch's sync
+    checker reports ("sites" lists their ``file:line``), on CPU :class:`HostSyncCounter`'s."""
+    out = {"count": 0, "sites": []}
+    if torch.device(device).type == "cuda":
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            torch.cuda.set_sync_debug_mode("warn")
+            try:
+                yield out
+            finally:
+                torch.cuda.set_sync_debug_mode("default")
+        out["sites"] = [f"{w.filename}:{w.lineno}" for w in caught if CUDA_SYNC_WARNING in str(w.message)]
+        out["count"] = len(out["sites"])
+    else:
+        with HostSyncCounter() as counter:
+            yield out
+        out["count"] = counter.count
