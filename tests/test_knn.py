@@ -176,6 +176,10 @@ def test_bad_input_is_refused():
         NearestClip(4, 8, "cpu", backend="gpu")
     with pytest.raises(ValueError, match="feat_dim must be in 1..1024"):
         NearestClip(4, 2000, "cpu")
+    nn = NearestClip(4, 8, "cpu")
+    with pytest.raises(ValueError, match=r"queries must have shape \(4, 8\) \(this NearestClip's batch\), got \(5, 8\)"):
+        five = wp.zeros((5, 8), dtype=float)
+        nn.search(five, five, wp.zeros((3, 8), dtype=float), wp.zeros(5, dtype=wp.int32), wp.zeros(1, dtype=wp.int32), wp.full(1, 3, dtype=wp.int32))
     with pytest.raises(ValueError, match=r"tile must be \(rows, keys\) per thread from 1, 2, 4, 8, got \(3, 8\)"):
         NearestClip(4, 8, "cpu", tile=(3, 8))
 

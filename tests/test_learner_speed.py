@@ -8,9 +8,8 @@ import pytest
 import torch
 
 from racon_warp.learning.configs import get_config
-from racon_warp.learning.discriminator import DeviceCountNormalization
 from racon_warp.learning.runner import HierarchicalRunner
-from racon_warp.learning.speed import HostSyncCounter, SpeedConfig
+from racon_warp.learning.speed import DeviceCountNormalization, HostSyncCounter, SpeedConfig
 from racon_warp.sim.env import RaconEnv
 from rsl_rl.modules import EmpiricalNormalization
 
@@ -124,10 +123,11 @@ def test_device_count_normalization_matches_rsl_rl(device):
 
 @CUDA
 def test_optimised_updates_make_no_syncs_on_cuda(db_files, caplog):  # noqa: F811
-    """On CUDA torch's sync debug mode sees, once the update graphs are captured, three syncs per
-    PPO update (the losses' read and the two normalisers' count copies) and one per
-    discriminator update (its statistics), none per mini-batch or step (rsl-rl's path: 144 and
-    140 per PPO update on an H100, `kernels/bench_learner.py`), and no captured graph is dropped
+    """On CUDA torch's sync debug mode sees, once the update graphs are captured, one sync per
+    PPO update (the losses' read) and one per discriminator update (its statistics), none per
+    mini-batch or step (rsl-rl's path: 144 and 140 per PPO update on an H100,
+    `kernels/bench_learner.py`; 3 per PPO update on an H100 at b5a4e50, before the actor's and
+    critic's normalisers made their batch count on the device), and no captured graph is dropped
     and captured again. The first iteration's updates are not counted: they capture the graphs
     (a capture synchronises the device). Only the sync checker's per-sync warnings count
     (``speed.count_syncs``): enabling the checker also warns, once per process, that it "does not
@@ -139,7 +139,7 @@ def test_optimised_updates_make_no_syncs_on_cuda(db_files, caplog):  # noqa: F81
     with caplog.at_level(logging.INFO, logger="racon_warp.learning.graphs"):
         runner.update(runner.rollout())
         rollout = runner.rollout()
-        bounds = ((runner.update_controller, 3), (runner.update_retriever, 3), (lambda: runner.update_discriminator(rollout["samples"]), 1))
+        bounds = ((runner.update_controller, 1), (runner.update_retriever, 1), (lambda: runner.update_discriminator(rollout["samples"]), 1))
         for fn, bound in bounds:
             # the precision the graphs were captured with (a different one would recapture them)
             with update_precision(runner.device, runner.speed), count_syncs(runner.device) as syncs:
@@ -219,20 +219,34 @@ def _filled_ppo(speed: SpeedConfig, device: str, obs_seed: int, ppo=None):
 
 
 def test_normaliser_update_keeps_its_buffers():
-    """The PPO update's normaliser step updates rsl-rl's statistics in place (a captured step
-    keeps reading the buffers it saw) and computes what rsl-rl's does."""
-    from racon_warp.learning.ppo import update_normalization_in_place
-
+    """The PPO update's normaliser steps (SyncFreePPO's DeviceCountNormalization) update the
+    statistics in place (a captured step keeps reading the buffers it saw) and compute what
+    rsl-rl's EmpiricalNormalization computes, bit for bit."""
     ppo = _filled_ppo(SpeedConfig(), "cpu", obs_seed=1)
+    assert all(isinstance(m.obs_normalizer, DeviceCountNormalization) for m in (ppo.actor, ppo.critic))
     obs = ppo.storage.observations.flatten(0, 1)
     theirs = copy.deepcopy(ppo.actor)
+    theirs.obs_normalizer = EmpiricalNormalization(ppo.actor.obs_normalizer._mean.shape[1])
+    theirs.obs_normalizer.load_state_dict(ppo.actor.obs_normalizer.state_dict())
     before = [b for b in ppo.actor.buffers()]
-    update_normalization_in_place(ppo.actor, obs)
+    ppo.actor.update_normalization(obs)
     theirs.update_normalization(obs)
     assert all(a is b for a, b in zip(ppo.actor.buffers(), before))
     for (name, a), b in zip(theirs.state_dict().items(), ppo.actor.state_dict().values()):
         assert torch.equal(a, b), name
     assert not torch.equal(before[2], torch.ones_like(before[2])), "the std buffer did not change"
+
+
+def test_device_count_normalization_like_copies_settings_and_statistics():
+    """SyncFreePPO swaps rsl-rl's normalisers for DeviceCountNormalization.like(them): same
+    settings, statistics and mode, own buffers."""
+    theirs = EmpiricalNormalization(4, eps=1e-3, until=50)
+    theirs.update(torch.randn(9, 4, generator=torch.Generator().manual_seed(2)))
+    theirs.eval()
+    ours = DeviceCountNormalization.like(theirs)
+    assert (ours.eps, ours.until, ours.training) == (1e-3, 50, False)
+    for (name, a), b in zip(theirs.state_dict().items(), ours.state_dict().values()):
+        assert torch.equal(a, b) and a is not b, name
 
 
 @CUDA

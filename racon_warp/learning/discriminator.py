@@ -23,13 +23,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import warp as wp
-from rsl_rl.modules import MLP, EmpiricalNormalization
+from rsl_rl.modules import MLP
 from torch import nn
 
 from ..retrieval.table import FrameTable
 from ..sim.features import StateFeatures
 from .graphs import CapturedStep, optimizer_inputs
-from .speed import SpeedConfig, make_adam
+from .speed import DeviceCountNormalization, SpeedConfig, make_adam
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -73,29 +73,6 @@ class DiscriminatorConfig:
 
 AMP_CONFIG = DiscriminatorConfig(history=2)
 """The plain AMP discriminator on (s_t, s_t+1), for the AMP baseline and the w/o RA-GAIL ablation."""
-
-
-class DeviceCountNormalization(EmpiricalNormalization):
-    """rsl-rl's :class:`EmpiricalNormalization` whose :meth:`update` makes no host-to-device copy
-    (rsl-rl builds the batch count with ``torch.tensor(n, device=...)``, a synchronising copy on
-    CUDA, once per discriminator step). Same buffers, same arithmetic."""
-
-    @torch.jit.unused
-    def update(self, x: torch.Tensor) -> None:
-        if not self.training or (self.until is not None and self.count >= self.until):
-            return
-        if torch.distributed.is_initialized():
-            super().update(x)  # the all-reduced statistics need the count tensor anyway
-            return
-        count_x = torch.full((), x.shape[0], dtype=self.count.dtype, device=self.count.device)
-        var_x = torch.var(x, dim=0, unbiased=False, keepdim=True)
-        mean_x = torch.mean(x, dim=0, keepdim=True)
-        self.count += count_x
-        rate = count_x / self.count
-        delta_mean = mean_x - self._mean
-        self._mean += rate * delta_mean
-        self._var += rate * (var_x - self._var + delta_mean * (mean_x - self._mean))
-        torch.sqrt(self._var, out=self._std)  # in place: a captured update step keeps its buffers
 
 
 class Discriminator(nn.Module):

@@ -19,7 +19,7 @@ from rsl_rl.storage import RolloutStorage
 from torch import nn
 
 from .graphs import CapturedStep, optimizer_inputs
-from .speed import SpeedConfig, float_learning_rates, load_optimizer_state, make_adam
+from .speed import DeviceCountNormalization, SpeedConfig, float_learning_rates, load_optimizer_state, make_adam
 
 
 class SyncFreeGaussian(GaussianDistribution):
@@ -52,6 +52,10 @@ class SyncFreePPO(PPO):
         super().__init__(*args, **kwargs)
         if self.rnd is not None or self.symmetry is not None or self.actor.is_recurrent or self.critic.is_recurrent:
             raise ValueError("SyncFreePPO supports feed-forward actor and critic without RND or symmetry extensions")
+        for model in (self.actor, self.critic):
+            # the observation normaliser's update without its host copy, in place (see there)
+            if type(model.obs_normalizer) is EmpiricalNormalization:
+                model.obs_normalizer = DeviceCountNormalization.like(model.obs_normalizer)
         cuda = torch.device(self.device).type == "cuda"
         self._adam_lr = self.lr_tensor.float() if cuda else self.lr_tensor
         # one process only: the all-reduced gradients cannot be captured
@@ -117,9 +121,9 @@ class SyncFreePPO(PPO):
             _copy_batch(self._batch, batch)
             self._graph()
         obs = self.storage.observations.flatten(0, 1)
-        # in place, so that the captured step keeps reading the normalisers' current statistics
-        update_normalization_in_place(self.actor, obs)
-        update_normalization_in_place(self.critic, obs)
+        # in place (DeviceCountNormalization), so the captured step reads the current statistics
+        self.actor.update_normalization(obs)
+        self.critic.update_normalization(obs)
         value, surrogate, entropy = (self._sums / (self.num_learning_epochs * self.num_mini_batches)).tolist()
         self.storage.clear()
         return {"value": value, "surrogate": surrogate, "entropy": entropy}
@@ -188,21 +192,6 @@ class SyncFreePPO(PPO):
             load_optimizer_state(self.optimizer, loaded_dict["optimizer_state_dict"])
             self.learning_rate = float(loaded_dict["optimizer_state_dict"]["param_groups"][0]["lr"])
         return out
-
-
-def update_normalization_in_place(model: nn.Module, obs) -> None:
-    """``model.update_normalization(obs)`` that keeps the normaliser's std buffer: rsl-rl's
-    :class:`EmpiricalNormalization` assigns a new tensor to it, which a captured step that read
-    the old one would never see (mean, variance and count it updates in place)."""
-    normalizer = getattr(model, "obs_normalizer", None)
-    if not isinstance(normalizer, EmpiricalNormalization):
-        model.update_normalization(obs)
-        return
-    std = normalizer._std
-    model.update_normalization(obs)
-    if normalizer._std is not std:
-        std.copy_(normalizer._std)
-        normalizer._std = std
 
 
 def _clone_batch(batch: RolloutStorage.Batch) -> RolloutStorage.Batch:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from rsl_rl.modules import EmpiricalNormalization
 
 _TORCH_DIR = str(Path(torch.__file__).parent)
 
@@ -120,6 +121,43 @@ def float_learning_rates(optimizer_state: dict) -> dict:
     """An optimiser state dict whose tensor step sizes are written as floats (portable)."""
     groups = [{**g, "lr": float(g["lr"])} for g in optimizer_state["param_groups"]]
     return {**optimizer_state, "param_groups": groups}
+
+
+class DeviceCountNormalization(EmpiricalNormalization):
+    """rsl-rl's :class:`EmpiricalNormalization` whose :meth:`update` makes no host-to-device copy
+    (rsl-rl builds the batch count with ``torch.tensor(n, device=...)``, a synchronising copy on
+    CUDA, once per discriminator step and once per PPO update and network) and writes the std
+    into its buffer instead of assigning a new tensor (a captured step that read the old one
+    would never see it). Same buffers, same arithmetic: bit-identical statistics (test). The
+    discriminator's normaliser and :class:`~.ppo.SyncFreePPO`'s actor and critic normalisers."""
+
+    @classmethod
+    def like(cls, other: EmpiricalNormalization) -> DeviceCountNormalization:
+        """One with ``other``'s settings and statistics (its buffers copied, on its device)."""
+        new = cls(other._mean.shape[1:], eps=other.eps, until=other.until).to(other._mean.device)
+        new.load_state_dict(other.state_dict())
+        new.train(other.training)
+        return new
+
+    @torch.jit.unused
+    def update(self, x: torch.Tensor) -> None:
+        if not self.training or (self.until is not None and self.count >= self.until):
+            return
+        if torch.distributed.is_initialized():
+            std = self._std
+            super().update(x)  # the all-reduced statistics need the count tensor anyway
+            std.copy_(self._std)
+            self._std = std
+            return
+        count_x = torch.full((), x.shape[0], dtype=self.count.dtype, device=self.count.device)
+        var_x = torch.var(x, dim=0, unbiased=False, keepdim=True)
+        mean_x = torch.mean(x, dim=0, keepdim=True)
+        self.count += count_x
+        rate = count_x / self.count
+        delta_mean = mean_x - self._mean
+        self._mean += rate * delta_mean
+        self._var += rate * (var_x - self._var + delta_mean * (mean_x - self._mean))
+        torch.sqrt(self._var, out=self._std)
 
 
 class HostSyncCounter:

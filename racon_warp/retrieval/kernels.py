@@ -197,7 +197,8 @@ def nearest_clip_kernel(
 # of the key tile: register i is query V (tq + 16 (i // V)) + i % V of the tile, register j key
 # V (tk + 16 (j // V)) + j % V. The 16 lanes of a half-warp read 16 consecutive vectors of one
 # feature row (no bank conflict), the two halves the same ones (a broadcast). A query block's key
-# range starts at a multiple of V (keys below the range take a bias of -inf and never pass).
+# range starts at a multiple of V (keys below the range take a bias of -inf: they can pass the
+# float32 test only while T is still +inf, and the exact comparison then skips them).
 # Features are consumed in chunks of CHUNK rows.
 #
 # CPU: a CPU launch runs each thread as its own block (unless wp.config.enable_cpu_blocks), so
@@ -472,8 +473,6 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
 
         ntiles = (hi - first + BK - 1) // BK
         nchunk = (x.shape[0] + DC - 1) // DC
-        # one chunk (width <= CHUNK): the query tile is the same for every key tile, load it once
-        xt = wp.tile_load(x, shape=(DC, BQV), offset=(0, q0 // VQ), storage="shared")
         for t in range(split, ntiles, num_splits):
             k0 = first + t * BK
             acc = mat_qk()
@@ -487,8 +486,10 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
             for c in range(nchunk):
                 # the last chunk's feature rows past the width are zero-filled by tile_load, and so
                 # are the vectors past the last query or key
-                if nchunk > 1:
-                    xt = wp.tile_load(x, shape=(DC, BQV), offset=(c * DC, q0 // VQ), storage="shared")
+                # (with one chunk the query tile is the same for every key tile, but a tile loaded
+                # before the loop and reloaded in it only for more chunks compiles into two copies
+                # of it per key tile in shared memory: loading it each time costs less)
+                xt = wp.tile_load(x, shape=(DC, BQV), offset=(c * DC, q0 // VQ), storage="shared")
                 yt = wp.tile_load(y, shape=(DC, BKV), offset=(c * DC, k0 // VK), storage="shared")
                 # features in unrolled groups of DG: each shared-memory read is a constant offset
                 # from the thread's column (a runtime row index costs integer work per read); a

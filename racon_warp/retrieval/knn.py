@@ -85,8 +85,10 @@ def _torch_scale(query, weights, keys, rows, cols, metric: int):
 
 def _packed(a: wp.array) -> wp.array:
     """The (width, vectors, V) float array ``a`` seen as (width, vectors) vectors of V floats (an
-    alias: keep ``a`` alive; ``array.view`` keeps a third dimension for V = 1)."""
-    return wp.array(ptr=a.ptr, dtype=wp.types.vector(a.shape[2], float), shape=a.shape[:2], device=a.device)
+    alias; ``array.view`` keeps a third dimension for V = 1)."""
+    view = wp.array(ptr=a.ptr, dtype=wp.types.vector(a.shape[2], float), shape=a.shape[:2], device=a.device)
+    view._ref = a  # the view keeps its memory alive, as Warp's own views do
+    return view
 
 
 class NearestClip:
@@ -182,10 +184,16 @@ class NearestClip:
         return self._prepared
 
     # -- search -----------------------------------------------------------------------------
+    def _check_batch(self, queries) -> None:
+        """The buffers are sized for one batch: a search of another shape would read past them."""
+        if tuple(queries.shape) != (self.num_queries, self.feat_dim):
+            raise ValueError(f"queries must have shape ({self.num_queries}, {self.feat_dim}) (this NearestClip's batch), got {tuple(queries.shape)}")
+
     def search(self, queries, weights, keys, query_db, db_start, db_count, active=None) -> wp.array:
         """Nearest key per query, int32 (num_queries,); only where ``active`` (int32) is non-zero.
         ``queries`` are raw: METRIC_LITERAL searches with Q = weights * queries."""
         validate(queries, weights, keys, query_db, db_start, db_count)
+        self._check_batch(queries)
         query = queries
         if self.metric == METRICS["literal"]:
             wp.launch(kernels.weight_query_kernel, dim=queries.shape, inputs=[queries, weights], outputs=[self.weighted_query], device=self.device)
@@ -195,6 +203,7 @@ class NearestClip:
     def search_weighted(self, query, weights, keys, query_db, db_start, db_count, active=None) -> wp.array:
         """As :meth:`search`, with ``query`` already Q = w * q for METRIC_LITERAL (q for
         METRIC_WEIGHTED)."""
+        self._check_batch(query)
         if active is None:
             active = self._all
         if self.backend == "scan":
