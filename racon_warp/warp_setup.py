@@ -1,6 +1,6 @@
 """Warp start-up for the command line and the tests: quiet, without the CUDA-driver warning on a
 machine that has no NVIDIA driver, and with the kernel modules every simulation needs compiled
-in parallel (:func:`preload_modules` before the world is built, :func:`preload_step_modules`
+in parallel (:func:`preload_world_modules` before the world is built, :func:`preload_step_modules`
 before its first step).
 
 Warp's native library looks for the driver when Warp initialises (``dlopen("libcuda.so")``, then
@@ -89,36 +89,62 @@ PRELOAD_MODULES = (
     "racon_warp.retrieval.clip_kernels", "racon_warp.retrieval.kernels", "racon_warp.sim.env_kernels", "racon_warp.sim.kernels",
 )  # fmt: skip
 """The Warp modules of module-level kernels that building and stepping a :class:`RaconEnv` on the
-mujoco-warp solver loads (``tests/test_warp_setup.py`` keeps the list exact on CPU). They are
-two thirds of a cold start's compilation (24 of 35 s on a 2-core CPU); the rest are MuJoCo-Warp's
-per-model kernels, which exist only once a step creates them (:func:`preload_step_modules`)."""
+mujoco-warp solver loads (``tests/test_warp_setup.py`` keeps the list exact on CPU), the
+environment's included, which a world alone does not launch. The other modules a world loads
+are per-model kernels that exist only once their factories have run (:func:`preload_world_modules`)."""
 
 _preloaded: set[str] = set()
 
 
-def preload_modules(device) -> float:
-    """Compile :data:`PRELOAD_MODULES` for ``device`` (or load them from Warp's kernel cache), in
-    parallel threads, one per core (at most 16); returns the seconds it took.
+def preload_world_modules(device, dry_build: Callable[[], None]) -> tuple[int, float]:
+    """Compile (or read from Warp's kernel cache), in parallel threads, one per core (at most
+    16), every kernel module that building and stepping a world on ``device`` loads, before it is
+    built; returns (modules loaded, seconds). Once per device and process; ``RACON_PRELOAD=0``
+    turns it off.
 
-    First use would compile them one after another as the world's build and first step reach
-    them; Warp compiles a module's native code outside the GIL, so threads run those compilations
-    side by side, though its Python code generation does not overlap (on a 2-core CPU a cold start
-    took 50 s instead of 60 s in one session and no less in another: kernels/README.md). Once per
-    device and process; ``RACON_PRELOAD=0`` turns it off."""
+    First use would compile them one after another as the build and the first step reach them.
+    Two kinds: :data:`PRELOAD_MODULES` (module-level kernels, the environment's included), and the
+    per-model kernels that MuJoCo-Warp and Newton create in factory functions which only the
+    build (MuJoCo-Warp's model conversion, e.g. its tile Cholesky factorisation of the mass
+    matrix) and the first step (the solver's) call, so they cannot be named beforehand. For
+    those, ``dry_build`` builds and steps a throwaway world with every launch recorded instead of
+    performed (:func:`_launches_recorded`): that runs the factories, and the recorded modules are
+    the ones the real world will load (a per-model kernel is keyed by the model's sizes, which a
+    throwaway world of two characters shares with a larger one, except where a size counts the
+    worlds: :func:`preload_step_modules` catches those before the real first step). All go to
+    one pool, so the largest compile beside the others. A failure only warns: the modules then
+    load at first use. Warp compiles native code outside the GIL, but its code generation is
+    Python, so the threads overlap only partly (kernels/README.md)."""
     import warp as wp
+    from warp._src import context
 
     key = str(device)
     if key in _preloaded or os.environ.get("RACON_PRELOAD", "1") == "0":
-        return 0.0
+        return 0, 0.0
     _preloaded.add(key)
     t0 = time.perf_counter()
     try:
+        device = wp.get_device(device)
+        block_dim = context._resolve_launch_block_dim(device, None)  # what a plain launch uses
+        modules = {}
         for name in PRELOAD_MODULES:
             importlib.import_module(name)
-        wp.force_load(device, modules=[wp.get_module(name) for name in PRELOAD_MODULES], max_workers=_load_workers())
+            modules[(name, key, block_dim)] = (wp.get_module(name), device, block_dim)
+        with _launches_recorded() as launched:
+            dry_build()
+        modules.update(launched)
+        _load_in_parallel(modules.values())
     except Exception as e:  # noqa: BLE001 (a speed-up only: first use loads, and reports, what is needed)
         log.warning("preloading Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
-    return time.perf_counter() - t0
+        return 0, time.perf_counter() - t0
+    return len(modules), time.perf_counter() - t0
+
+
+def _load_in_parallel(modules) -> None:
+    """Load ``(module, device, block_dim)`` triples, one thread per core (at most 16)."""
+    with ThreadPoolExecutor(max_workers=_load_workers()) as pool:
+        for done in [pool.submit(module.load, device, block_dim) for module, device, block_dim in modules]:
+            done.result()
 
 
 @contextlib.contextmanager
@@ -172,9 +198,10 @@ def preload_step_modules(step: Callable[[], None]) -> tuple[int, float]:
     first use; returns (modules loaded, seconds).
 
     MuJoCo-Warp creates most of its kernels (per-model closures, e.g. the solver's tile Cholesky
-    factorisations) in factory functions that its first step calls, so :func:`preload_modules`
-    cannot name them beforehand: they were half a cold start's compilation on the GPU (59 of 128
-    s, run one after another). Here ``step`` runs once with every launch recorded instead of
+    factorisations) in factory functions that its first step calls: they were half a cold
+    start's compilation on the GPU (59 of 128 s, run one after another). Since
+    :func:`preload_world_modules` names them with a throwaway world, this catches only those
+    whose sizes count the worlds, and otherwise finds every module loaded. Here ``step`` runs once with every launch recorded instead of
     performed (:func:`_launches_recorded`), which creates those kernels, and the recorded modules
     are then loaded by one thread per core (at most 16). The dry run writes no kernel result; its
     copies and fills may move buffers, so call it where the next step's input is set anew (the
@@ -186,10 +213,8 @@ def preload_step_modules(step: Callable[[], None]) -> tuple[int, float]:
     try:
         with _launches_recorded() as launched:
             step()
-        with ThreadPoolExecutor(max_workers=_load_workers()) as pool:
-            for done in [pool.submit(module.load, device, block_dim) for module, device, block_dim in launched.values()]:
-                done.result()
-    except Exception as e:  # noqa: BLE001 (a speed-up only, like preload_modules)
+        _load_in_parallel(launched.values())
+    except Exception as e:  # noqa: BLE001 (a speed-up only, like preload_world_modules)
         log.warning("preloading the step's Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
         return 0, time.perf_counter() - t0
     return len(launched), time.perf_counter() - t0

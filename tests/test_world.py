@@ -259,49 +259,71 @@ def test_constraint_capacity_overflow_is_counted():
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_step_preload_loads_exactly_what_the_first_step_uses(device, monkeypatch):
-    """The step preload before the warm-up step (a dry run of the step that records its launches
-    instead of running them, then the recorded modules loaded in parallel) loads every module the
-    warm-up step and the graph capture use, so that none compiles alone there, and no other
-    (a kernel the step never runs would only lengthen the cold start)."""
+def test_preloads_load_exactly_what_the_build_and_first_step_use(device, monkeypatch):
+    """The world preload before the build (a throwaway two-character world built and stepped
+    with its launches recorded instead of run, then the recorded modules and the module-level
+    list loaded in parallel) loads every module the real build uses, so that none compiles alone
+    there; the step preload before the warm-up step finds all but the few whose kernels depend
+    on the number of worlds (MuJoCo-Warp's broadphase), and leaves none for the warm-up step and
+    the graph capture; and nothing is preloaded that neither the world nor the environment
+    (PRELOAD_MODULES) uses, but the throwaway world's variants of those few (a module no one runs
+    only lengthens the cold start)."""
     from warp._src.context import Module
 
-    real_preload, real_load = world_module.preload_step_modules, Module.load
-    phase = {"now": "build"}
-    seen = {"build": set(), "preload": set(), "first step": set()}
-    left_for_first_use = []
+    from racon_warp import warp_setup
+
+    monkeypatch.setattr(warp_setup, "_preloaded", set())  # this process's first world, again
+    real_world_preload, real_step_preload, real_load = world_module.preload_world_modules, world_module.preload_step_modules, Module.load
+    phase = {"now": "before"}
+    used = {"preload": set(), "build": set(), "step preload": set(), "first step": set()}
+    fresh = {"preload": [], "build": [], "step preload": [], "first step": []}  # loaded where first used
 
     def load_spy(self, device, block_dim=None, *args, **kwargs):
-        seen[phase["now"]].add(self.name)
+        used[phase["now"]].add(self.name)
         variant = (wp.get_device(device).context, block_dim if block_dim is not None else self.options["block_dim"])
-        if phase["now"] == "first step" and variant not in self.execs:
-            left_for_first_use.append(self.name)
+        if variant not in self.execs:
+            fresh[phase["now"]].append(self.name)
         return real_load(self, device, block_dim, *args, **kwargs)
 
-    def preload_then_step(step):
-        phase["now"] = "preload"
-        result = real_preload(step)
-        phase["now"] = "first step"
-        return result
+    def in_phase(name, then, real):
+        def run(*args):
+            phase["now"] = name
+            result = real(*args)
+            phase["now"] = then
+            return result
+
+        return run
 
     monkeypatch.setattr(Module, "load", load_spy)
-    monkeypatch.setattr(world_module, "preload_step_modules", preload_then_step)
+    monkeypatch.setattr(world_module, "preload_world_modules", in_phase("preload", "build", real_world_preload))
+    monkeypatch.setattr(world_module, "preload_step_modules", in_phase("step preload", "first step", real_step_preload))
     world = CharacterWorld(WorldConfig(), num_envs=4, device=device)
     monkeypatch.setattr(Module, "load", real_load)
-    assert world.times.step_modules == len(seen["preload"]) > 10  # MuJoCo-Warp's closures, Newton's and ours
-    assert left_for_first_use == []
-    assert seen["preload"] == seen["first step"], "preloaded but unused: " + str(sorted(seen["preload"] - seen["first step"]))
+    assert world.times.preload_modules == len(used["preload"]) > 40  # MuJoCo-Warp's closures, Newton's and ours
+    assert fresh["build"] == [], "compiled alone in the build"
+    assert len(fresh["step preload"]) <= 2, "the throwaway world named too few of the step's modules: " + str(fresh["step preload"])
+    assert fresh["first step"] == [], "compiled alone in the warm-up step or the capture"
+    # the throwaway world's variants of the kernels that depend on the number of worlds are the
+    # only ones allowed to go unused (a per-model module is named <factory>_<hash>)
+    family = lambda name: name.rsplit("_", 1)[0]  # noqa: E731
+    in_vain = used["preload"] - used["build"] - used["step preload"] - set(warp_setup.PRELOAD_MODULES)
+    in_vain = {name for name in in_vain if family(name) not in {family(m) for m in used["build"] | used["step preload"]}}
+    assert in_vain == set(), "preloaded but unused: " + str(sorted(in_vain))
 
 
-def test_step_preload_leaves_every_step_unchanged(monkeypatch):
-    """The step preload's dry run runs no kernel and leaves no trace: a world built with it
-    equals one built without, bit for bit, after the build and through 20 steps of random
-    targets (falls and contacts included)."""
+def test_preloads_leave_every_step_unchanged(monkeypatch):
+    """The preloads' dry runs run no kernel of the real world and leave no trace: a world built
+    with both (the throwaway world's included) equals one built without, bit for bit, after the
+    build and through 20 steps of random targets (falls and contacts included)."""
+    from racon_warp import warp_setup
+
+    monkeypatch.setattr(warp_setup, "_preloaded", set())
     preloaded = CharacterWorld(WorldConfig(), num_envs=4)
-    assert preloaded.times.step_modules > 10
+    assert preloaded.times.preload_modules > 40 and preloaded.times.step_modules > 10
+    monkeypatch.setattr(world_module, "preload_world_modules", lambda device, dry_build: (0, 0.0))
     monkeypatch.setattr(world_module, "preload_step_modules", lambda step: (0, 0.0))
     plain = CharacterWorld(WorldConfig(), num_envs=4)
-    assert plain.times.step_modules == 0
+    assert plain.times.preload_modules == plain.times.step_modules == 0
     gen = torch.Generator().manual_seed(0)
     for t in range(21):
         a, b = preloaded.state_dict(), plain.state_dict()

@@ -38,7 +38,7 @@ from ..character import FOOT_BODIES, HAND_BODIES
 from ..character.skeleton import ASSET_PATH, load_skeleton
 from ..constants import CONTROL_HZ
 from ..snapshot import arrays_state, load_arrays_state
-from ..warp_setup import preload_modules, preload_step_modules
+from ..warp_setup import preload_step_modules, preload_world_modules
 from . import SOLVERS, kernels
 
 log = logging.getLogger(__name__)
@@ -109,14 +109,18 @@ class BuildTimes:
     build_s: float = 0.0
     """Model, solver and buffers [s], ``preload_s`` included."""
     preload_s: float = 0.0
-    """The common kernel modules compiled in parallel (:func:`~racon_warp.warp_setup.preload_modules`) [s]."""
+    """The kernel modules of the build and the step compiled in parallel before the build
+    (:func:`~racon_warp.warp_setup.preload_world_modules`, its throwaway world included) [s]."""
+    preload_modules: int = 0
+    """How many modules that preload loaded (compiled, or read from Warp's kernel cache)."""
     first_step_s: float = 0.0
     """Warm-up step and graph capture, i.e. kernel compilation [s], ``step_preload_s`` included."""
     step_preload_s: float = 0.0
-    """The step's remaining kernel modules compiled in parallel before the warm-up step
-    (:func:`~racon_warp.warp_setup.preload_step_modules`) [s]."""
+    """The step's kernel modules loaded in parallel before the warm-up step
+    (:func:`~racon_warp.warp_setup.preload_step_modules`): those the first preload could not name
+    compile there [s]."""
     step_modules: int = 0
-    """How many modules that step preload loaded (compiled, or read from Warp's kernel cache)."""
+    """How many modules that step preload loaded (already loaded ones included)."""
 
 
 class CharacterWorld:
@@ -125,20 +129,38 @@ class CharacterWorld:
     the views."""
 
     def __init__(self, config: WorldConfig, num_envs: int = 16, device: str = "cpu"):
-        import newton  # heavy: keep `import racon_warp` light
-
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs <= 0:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        dev = resolve_device(device)
+        times = BuildTimes()
+        t0 = time.perf_counter()
+        if config.solver == "mujoco-warp":
+            times.preload_modules, times.preload_s = preload_world_modules(dev, lambda: CharacterWorld._dry_build(config, dev))
+        self._build(config, num_envs, dev, times)
+        self.times.build_s = time.perf_counter() - t0
+        self._first_step()
+
+    @staticmethod
+    def _dry_build(config: WorldConfig, device) -> None:
+        """Build and step a throwaway world of two characters: run inside
+        ``warp_setup._launches_recorded``, it names the kernel modules a world's build and steps
+        load (two, not one: some of MuJoCo-Warp's per-model kernels depend on whether the model's
+        arrays are per world)."""
+        world = CharacterWorld.__new__(CharacterWorld)
+        world._build(config, 2, device, BuildTimes())
+        world._simulate()
+
+    def _build(self, config: WorldConfig, num_envs: int, device, times: BuildTimes) -> None:
+        """Model, solver, state and buffers of ``num_envs`` characters, observed once."""
+        import newton  # heavy: keep `import racon_warp` light
+
         self.config = config
         self.num_envs = n = num_envs
         """Number of characters N."""
-        self.device = resolve_device(device)
+        self.device = device
         asset = str(ASSET_PATH) if config.asset is None else config.asset
         self.skeleton = load_skeleton(asset)
-        self.times = BuildTimes()
-        t0 = time.perf_counter()
-        if config.solver == "mujoco-warp":
-            self.times.preload_s = preload_modules(self.device)
+        self.times = times
 
         character = newton.ModelBuilder()
         character.add_mjcf(asset, floating=True, enable_self_collisions=False)
@@ -189,12 +211,14 @@ class CharacterWorld:
         self._make_views()
         self.targets.copy_(self.dof_pos)
         self._observe()
-        self.times.build_s = time.perf_counter() - t0
 
+    def _first_step(self) -> None:
+        """Warm-up step (and graph capture): compiles or loads what the preloads left."""
+        config, n = self.config, self.num_envs
         self.graph = None
         t0 = time.perf_counter()
         if config.solver == "mujoco-warp":
-            # MuJoCo-Warp's per-model kernels exist only once a step has created them
+            # the per-model kernels that the throwaway world of the preload could not name
             self.times.step_modules, self.times.step_preload_s = preload_step_modules(self._simulate)
         # Warm-up compiles every kernel outside any capture; it and the capture advance the
         # initial state by up to two control steps, so callers reset before use.
@@ -206,10 +230,11 @@ class CharacterWorld:
         wp.synchronize_device(self.device)
         self.times.first_step_s = time.perf_counter() - t0
         log.info(
-            "world of %d characters on %s (%s): built in %.1f s, first step %.1f s (%d step modules preloaded in %.1f s), CUDA graph %s",
-            n, self.device, config.solver, self.times.build_s, self.times.first_step_s, self.times.step_modules, self.times.step_preload_s,
-            self.graph is not None,
-        )
+            "world of %d characters on %s (%s): built in %.1f s (%d modules preloaded in %.1f s), first step %.1f s (%d step modules "
+            "preloaded in %.1f s), CUDA graph %s",
+            n, self.device, config.solver, self.times.build_s, self.times.preload_modules, self.times.preload_s, self.times.first_step_s,
+            self.times.step_modules, self.times.step_preload_s, self.graph is not None,
+        )  # fmt: skip
 
     # -- construction helpers -------------------------------------------------------------
     def _check_articulation(self, character) -> None:
