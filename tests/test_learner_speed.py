@@ -148,6 +148,22 @@ def test_optimised_updates_make_no_syncs_on_cuda(db_files, caplog):  # noqa: F81
     assert [r.getMessage() for r in caplog.records] == [], "a captured graph was dropped"
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_count_syncs_counts_one_host_read(device):
+    """The sync counter behind the no-sync bounds sees a host read: one ``.item()`` counts 1
+    (on CUDA through torch's sync checker, whose warning text it matches; were that text to
+    change, every bound would hold with a count of 0), and device-only work counts 0."""
+    from racon_warp.learning.speed import count_syncs
+
+    x = torch.ones(8, device=device)
+    with count_syncs(torch.device(device)) as syncs:
+        (x * 2).sum()
+    assert syncs["count"] == 0
+    with count_syncs(torch.device(device)) as syncs:
+        (x * 2).sum().item()
+    assert syncs["count"] == 1
+
+
 def test_optimizer_state_load_restores_a_float_step_size():
     # a checkpoint's step size (e.g. the discriminator's after a rollback's back-off) comes back
     # on resumption; only a tensor step size keeps its object (filled with the saved value)
