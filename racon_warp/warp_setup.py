@@ -20,6 +20,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
@@ -118,21 +119,27 @@ def preload_world_modules(device, dry_build: Callable[[], None]) -> tuple[int, f
     import warp as wp
     from warp._src import context
 
+    device = wp.get_device(device)
     key = str(device)
     if key in _preloaded or os.environ.get("RACON_PRELOAD", "1") == "0":
         return 0, 0.0
     _preloaded.add(key)
     t0 = time.perf_counter()
+    modules = {}
     try:
-        device = wp.get_device(device)
         block_dim = context._resolve_launch_block_dim(device, None)  # what a plain launch uses
-        modules = {}
         for name in PRELOAD_MODULES:
             importlib.import_module(name)
             modules[(name, key, block_dim)] = (wp.get_module(name), device, block_dim)
-        with _launches_recorded() as launched:
-            dry_build()
-        modules.update(launched)
+        try:
+            # the throwaway world's warnings (e.g. a solver capacity raised for its unrun,
+            # zero-filled state) concern a world nobody uses
+            with warnings.catch_warnings(), _launches_recorded() as launched:
+                warnings.simplefilter("ignore")
+                dry_build()
+            modules.update(launched)
+        except Exception as e:  # noqa: BLE001 (the list above still loads; the rest at first use)
+            log.warning("naming the world's per-model Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
         _load_in_parallel(modules.values())
     except Exception as e:  # noqa: BLE001 (a speed-up only: first use loads, and reports, what is needed)
         log.warning("preloading Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
@@ -151,10 +158,10 @@ def _load_in_parallel(modules) -> None:
 def _launches_recorded():
     """Within the block, a Warp kernel launch records ``(module, device, block_dim)`` in the
     yielded dict's values (keyed by the same with the device's name) instead of loading and
-    running its kernel (a launch of no threads, which loads nothing, records nothing), and a
+    running its kernel (a launch of no threads, which loads nothing, records nothing), a
     conditional graph node (``wp.capture_while`` / ``wp.capture_if``) runs its body once, since
-    no kernel computes its condition. Every other Warp operation (copies, fills, allocations)
-    still runs."""
+    no kernel computes its condition, and ``wp.empty`` allocates zeros. Every other Warp
+    operation (copies, fills, allocations) still runs."""
     import warp as wp
     from warp._src import context
 
@@ -182,7 +189,10 @@ def _launches_recorded():
                 body(**kwargs)
 
     # wp.launch for the callers, context.launch for wp.launch_tiled, which calls it by its global name
-    patches = [(wp, "launch", record), (context, "launch", record), (wp, "capture_while", run_while_once), (wp, "capture_if", run_if_both)]
+    # no kernel writes what wp.empty allocates: zeros, so that host code reading it back (a
+    # solver sizing its buffers from a state no kernel set) sees no garbage
+    patches = [(wp, "launch", record), (context, "launch", record), (wp, "capture_while", run_while_once), (wp, "capture_if", run_if_both),
+               (wp, "empty", wp.zeros)]  # fmt: skip
     saved = [(owner, name, getattr(owner, name)) for owner, name, _ in patches]
     for owner, name, fn in patches:
         setattr(owner, name, fn)

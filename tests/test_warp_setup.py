@@ -1,6 +1,7 @@
-"""Warp start-up: the kernel modules compiled in parallel before first use
-(:func:`racon_warp.warp_setup.preload_modules`) are exactly the module-level ones a simulation
-loads, so that the preload neither compiles a module no run needs nor leaves one for first use."""
+"""Warp start-up: the module-level kernel modules compiled in parallel before first use
+(``PRELOAD_MODULES``, loaded by :func:`racon_warp.warp_setup.preload_world_modules`) are exactly
+the module-level ones a simulation loads, so that the preload neither compiles a module no run
+needs nor leaves one for first use."""
 
 import importlib.util
 import os

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 import torch
-import warp as wp
 
 from racon_warp import quat
 from racon_warp.character.kinematics import forward_kinematics_numpy
@@ -262,27 +261,26 @@ def test_constraint_capacity_overflow_is_counted():
 def test_preloads_load_exactly_what_the_build_and_first_step_use(device, monkeypatch):
     """The world preload before the build (a throwaway two-character world built and stepped
     with its launches recorded instead of run, then the recorded modules and the module-level
-    list loaded in parallel) loads every module the real build uses, so that none compiles alone
-    there; the step preload before the warm-up step finds all but the few whose kernels depend
-    on the number of worlds (MuJoCo-Warp's broadphase), and leaves none for the warm-up step and
-    the graph capture; and nothing is preloaded that neither the world nor the environment
-    (PRELOAD_MODULES) uses, but the throwaway world's variants of those few (a module no one runs
-    only lengthens the cold start)."""
+    list loaded in parallel) loads every module variant the real build uses, so that none
+    compiles alone there; the step preload before the warm-up step adds at most the few whose
+    kernels depend on the number of worlds (MuJoCo-Warp's broadphase), and the warm-up step and
+    the graph capture use nothing that neither loaded; and nothing is preloaded that neither the
+    world nor the environment (PRELOAD_MODULES) uses, but the throwaway world's variants of
+    those few (a module no one runs only lengthens the cold start). Compared as the variants
+    (module, block size) each phase asks for, so that modules other tests of this process have
+    loaded do not hide a gap."""
     from warp._src.context import Module
 
     from racon_warp import warp_setup
 
+    monkeypatch.delenv("RACON_PRELOAD", raising=False)
     monkeypatch.setattr(warp_setup, "_preloaded", set())  # this process's first world, again
     real_world_preload, real_step_preload, real_load = world_module.preload_world_modules, world_module.preload_step_modules, Module.load
     phase = {"now": "before"}
-    used = {"preload": set(), "build": set(), "step preload": set(), "first step": set()}
-    fresh = {"preload": [], "build": [], "step preload": [], "first step": []}  # loaded where first used
+    used = {"before": set(), "preload": set(), "build": set(), "step preload": set(), "first step": set()}
 
     def load_spy(self, device, block_dim=None, *args, **kwargs):
-        used[phase["now"]].add(self.name)
-        variant = (wp.get_device(device).context, block_dim if block_dim is not None else self.options["block_dim"])
-        if variant not in self.execs:
-            fresh[phase["now"]].append(self.name)
+        used[phase["now"]].add((self.name, block_dim if block_dim is not None else self.options["block_dim"]))
         return real_load(self, device, block_dim, *args, **kwargs)
 
     def in_phase(name, then, real):
@@ -299,15 +297,17 @@ def test_preloads_load_exactly_what_the_build_and_first_step_use(device, monkeyp
     monkeypatch.setattr(world_module, "preload_step_modules", in_phase("step preload", "first step", real_step_preload))
     world = CharacterWorld(WorldConfig(), num_envs=4, device=device)
     monkeypatch.setattr(Module, "load", real_load)
-    assert world.times.preload_modules == len(used["preload"]) > 40  # MuJoCo-Warp's closures, Newton's and ours
-    assert fresh["build"] == [], "compiled alone in the build"
-    assert len(fresh["step preload"]) <= 2, "the throwaway world named too few of the step's modules: " + str(fresh["step preload"])
-    assert fresh["first step"] == [], "compiled alone in the warm-up step or the capture"
+    preloaded, step_preloaded = used["preload"], used["step preload"]
+    assert world.times.preload_modules == len(preloaded) > 40  # MuJoCo-Warp's closures, Newton's and ours
+    assert used["build"] - preloaded == set(), "compiled alone in the build"
+    assert len(step_preloaded - preloaded) <= 2, "the throwaway world named too few of the step's modules: " + str(sorted(step_preloaded - preloaded))
+    assert used["first step"] - preloaded - step_preloaded == set(), "compiled alone in the warm-up step or the capture"
     # the throwaway world's variants of the kernels that depend on the number of worlds are the
     # only ones allowed to go unused (a per-model module is named <factory>_<hash>)
     family = lambda name: name.rsplit("_", 1)[0]  # noqa: E731
-    in_vain = used["preload"] - used["build"] - used["step preload"] - set(warp_setup.PRELOAD_MODULES)
-    in_vain = {name for name in in_vain if family(name) not in {family(m) for m in used["build"] | used["step preload"]}}
+    names = lambda variants: {name for name, _ in variants}  # noqa: E731
+    in_vain = names(preloaded) - names(used["build"]) - names(step_preloaded) - set(warp_setup.PRELOAD_MODULES)
+    in_vain = {name for name in in_vain if family(name) not in {family(m) for m in names(step_preloaded - preloaded)}}
     assert in_vain == set(), "preloaded but unused: " + str(sorted(in_vain))
 
 
@@ -317,6 +317,7 @@ def test_preloads_leave_every_step_unchanged(monkeypatch):
     build and through 20 steps of random targets (falls and contacts included)."""
     from racon_warp import warp_setup
 
+    monkeypatch.delenv("RACON_PRELOAD", raising=False)
     monkeypatch.setattr(warp_setup, "_preloaded", set())
     preloaded = CharacterWorld(WorldConfig(), num_envs=4)
     assert preloaded.times.preload_modules > 40 and preloaded.times.step_modules > 10
