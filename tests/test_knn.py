@@ -276,3 +276,21 @@ def test_tiled_search_is_capturable(metric):
         wp.capture_launch(capture.graph)
         ref, _ = nearest_clip_numpy(qn, wn, k, db, starts, counts, metric=metric)
         np.testing.assert_array_equal(nn.best.numpy(), ref)
+
+
+def test_bench_knn_reports_an_exact_search_on_cpu():
+    """`racon bench knn`'s record on CPU: the torch path, exact on every query, timed, with the
+    torch baseline beside it (the per-kernel GPU times exist on CUDA only)."""
+    from racon_warp.retrieval.bench import bench_knn
+
+    r = bench_knn(64, 500, 8, device="cpu", repeats=1)
+    assert r["backend"] == "torch" and r["agree"] == 1.0 and r["warp_ms"] > 0 and r["torch_ms"] > 0
+    assert "kernels_ms" not in r
+
+
+def test_kernel_names_lose_warp_hash_and_suffix():
+    from racon_warp.retrieval.bench import kernel_name
+
+    assert kernel_name("merge_slots_kernel_1a2b3c4d_cuda_kernel_forward") == "merge_slots_kernel"
+    assert kernel_name("nearest_clip_tiled_kernel__locals__nearest_clip_tiled_543fa75_cuda_kernel_forward") == "nearest_clip_tiled_kernel__locals__nearest_clip_tiled"
+    assert kernel_name("tile_query_features_kernel") == "tile_query_features_kernel"

@@ -6,13 +6,17 @@ usual float32 baseline, matmul + argmin, in the same process on the same device;
 is ``faiss.IndexFlatL2`` where faiss is installed (CPU only). Neither baseline is exact; ours is,
 and ``agree`` is the fraction of queries whose index equals the numpy float64 reference's
 (on ``agree_queries`` queries where the full reference is too slow). On CUDA, ``agree_scan``
-compares every query against the one-thread-per-query scan kernel (exact by another argument).
+compares every query against the one-thread-per-query scan kernel (exact by another argument),
+and ``kernels_ms`` splits one eager search of the fastest register block into its kernels' GPU
+times (Warp's CUDA activity timing: the query features, the block ranges, the scan, the merge),
+so that the fixed cost beside the scan shows without a profiler.
 """
 
 from __future__ import annotations
 
 import os
 import platform
+import re
 import time
 
 import numpy as np
@@ -82,6 +86,26 @@ def _timed_search(nn: NearestClip, args, dev, repeats: int) -> float:
     return _time(lambda: nn.search(*args), sync, repeats)
 
 
+def _kernel_times(nn: NearestClip, args, dev) -> dict[str, float]:
+    """GPU time [ms] of each kernel of one eager search (after one that prepares the keys),
+    keyed by kernel name without Warp's hash and suffix."""
+    nn.search(*args)
+    wp.synchronize_device(dev)
+    with wp.ScopedTimer("knn", print=False, synchronize=True, cuda_filter=wp.TIMING_KERNEL) as timer:
+        nn.search(*args)
+    times: dict[str, float] = {}
+    for r in timer.timing_results:
+        name = kernel_name(r.name)
+        times[name] = times.get(name, 0.0) + r.elapsed
+    return times
+
+
+def kernel_name(cuda_name: str) -> str:
+    """A Warp kernel's CUDA function name without the module hash and the forward suffix:
+    ``merge_slots_kernel_1a2b3c4d_cuda_kernel_forward`` -> ``merge_slots_kernel``."""
+    return re.sub(r"_[0-9a-f]{7,8}$", "", cuda_name.removesuffix("_cuda_kernel_forward"))
+
+
 def bench_knn(
     num_queries: int,
     num_keys: int,
@@ -119,7 +143,7 @@ def bench_knn(
             if best is None or ms < best[0]:
                 best = (ms, tile, nn.best.numpy(), nn._prepared["splits"])
         warp_ms, tile, ours, splits = best
-        result.update(backend="tiled", tile=f"{tile[0]}x{tile[1]}", splits=splits, tiles_ms=tiles_ms)
+        result.update(backend="tiled", tile=f"{tile[0]}x{tile[1]}", splits=splits, tiles_ms=tiles_ms, kernels_ms=_kernel_times(NearestClip(num_queries, dim, dev, metric, backend="tiled", tile=tile), args, dev))
     else:
         nn = NearestClip(num_queries, dim, dev, metric)
         warp_ms = _timed_search(nn, args, dev, repeats)
