@@ -97,3 +97,38 @@ def test_recorded_launches_run_nothing_and_name_their_modules():
     assert {(name, device, dim) for name, device, dim in launched} == {(_fill_kernel.module.name, "cpu", 1)}
     wp.launch(_fill_kernel, dim=4, inputs=[2.0], outputs=[out], device="cpu")
     assert out.numpy().tolist() == [2.0] * 4, "launches stay recorded after the block"
+    dirty = wp.full(4096, 7.0, dtype=float, device="cpu")
+    del dirty  # its memory, 7s, is what a plain wp.empty of that size may hand out next
+    with _launches_recorded():
+        assert not wp.empty(4096, dtype=float, device="cpu").numpy().any(), "a dry pass must read zeros, not garbage"
+
+
+def test_world_preload_survives_a_failing_throwaway_build(monkeypatch, caplog):
+    """If the throwaway world cannot be built (the preload is only a speed-up), the preload
+    warns, still loads the listed module-level modules, and leaves launching restored."""
+    import logging
+
+    from warp._src.context import Module
+
+    from racon_warp import warp_setup
+
+    warp_setup.init_warp()
+    monkeypatch.delenv("RACON_PRELOAD", raising=False)
+    monkeypatch.setattr(warp_setup, "_preloaded", set())
+    loaded, real_load = [], Module.load
+
+    def load_spy(self, device, block_dim=None, *args, **kwargs):
+        loaded.append(self.name)
+        return real_load(self, device, block_dim, *args, **kwargs)
+
+    def broken_build():
+        raise RuntimeError("no such asset")
+
+    monkeypatch.setattr(Module, "load", load_spy)
+    with caplog.at_level(logging.WARNING, logger="racon_warp.warp_setup"):
+        count, _ = warp_setup.preload_world_modules("cpu", broken_build)
+    assert count == len(PRELOAD_MODULES) and sorted(loaded) == sorted(PRELOAD_MODULES)
+    assert any("no such asset" in r.getMessage() for r in caplog.records)
+    out = wp.zeros(2, dtype=float, device="cpu")
+    wp.launch(_fill_kernel, dim=2, inputs=[1.0], outputs=[out], device="cpu")
+    assert out.numpy().tolist() == [1.0, 1.0], "launching was left recorded"
