@@ -211,9 +211,10 @@ def preload_step_modules(step: Callable[[], None]) -> tuple[int, float]:
     factorisations) in factory functions that its first step calls: they were half a cold
     start's compilation on the GPU (59 of 128 s, run one after another). Since
     :func:`preload_world_modules` names them with a throwaway world, this catches only those
-    whose sizes count the worlds, and otherwise finds every module loaded. Here ``step`` runs once with every launch recorded instead of
-    performed (:func:`_launches_recorded`), which creates those kernels, and the recorded modules
-    are then loaded by one thread per core (at most 16). The dry run writes no kernel result; its
+    whose sizes count the worlds, and otherwise finds every module loaded. Here ``step`` runs
+    once with every launch recorded instead of performed (:func:`_launches_recorded`), which
+    creates those kernels, and the recorded modules are then loaded by one thread per core (at
+    most 16). The dry run writes no kernel result; its
     copies and fills may move buffers, so call it where the next step's input is set anew (the
     world's build, before its warm-up step). ``RACON_PRELOAD=0`` turns it off. A failure only
     warns: the modules then load at first use, as without it."""

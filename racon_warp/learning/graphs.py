@@ -64,10 +64,6 @@ class CapturedStep(Generic[Outputs]):
         self.drops: list[str] = []
         """Why each captured graph was dropped (the first input that changed), oldest first."""
 
-    def valid(self) -> bool:
-        """Whether the captured graph still steps the current tensors and settings."""
-        return self.graph is not None and self._change(self._inputs_now()) is None
-
     def _change(self, now: list) -> str | None:
         """The first input of ``now`` that differs from the captured one, described; None if none."""
         if len(now) != len(self._inputs):

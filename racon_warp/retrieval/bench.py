@@ -86,11 +86,9 @@ def _timed_search(nn: NearestClip, args, dev, repeats: int) -> float:
     return _time(lambda: nn.search(*args), sync, repeats)
 
 
-def _kernel_times(nn: NearestClip, args, dev) -> dict[str, float]:
-    """GPU time [ms] of each kernel of one eager search (after one that prepares the keys),
+def _kernel_times(nn: NearestClip, args) -> dict[str, float]:
+    """GPU time [ms] of each kernel of one eager search by ``nn`` (its keys already prepared),
     keyed by kernel name without Warp's hash and suffix."""
-    nn.search(*args)
-    wp.synchronize_device(dev)
     with wp.ScopedTimer("knn", print=False, synchronize=True, cuda_filter=wp.TIMING_KERNEL) as timer:
         nn.search(*args)
     times: dict[str, float] = {}
@@ -141,9 +139,9 @@ def bench_knn(
             nn = NearestClip(num_queries, dim, dev, metric, backend="tiled", tile=tile)
             tiles_ms[f"{tile[0]}x{tile[1]}"] = ms = _timed_search(nn, args, dev, repeats)
             if best is None or ms < best[0]:
-                best = (ms, tile, nn.best.numpy(), nn._prepared["splits"])
-        warp_ms, tile, ours, splits = best
-        result.update(backend="tiled", tile=f"{tile[0]}x{tile[1]}", splits=splits, tiles_ms=tiles_ms, kernels_ms=_kernel_times(NearestClip(num_queries, dim, dev, metric, backend="tiled", tile=tile), args, dev))
+                best = (ms, tile, nn.best.numpy(), nn)
+        warp_ms, tile, ours, fastest = best
+        result.update(backend="tiled", tile=f"{tile[0]}x{tile[1]}", splits=fastest._prepared["splits"], tiles_ms=tiles_ms, kernels_ms=_kernel_times(fastest, args))
     else:
         nn = NearestClip(num_queries, dim, dev, metric)
         warp_ms = _timed_search(nn, args, dev, repeats)
