@@ -35,13 +35,15 @@ def test_nearest_equals_numpy(device, backend, metric, n, m, d):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("tile", [(1, 1), (2, 8), (4, 4), (8, 2)])
-def test_every_tile_shape_is_exact(device, tile):
-    # the register block shapes the benchmark may pick (packed by 1, 2 and 4 items); 150 queries
-    # span two query blocks of (1, 1). Two databases, the second starting at key 301, which no
-    # packed vector begins at: the key tiles of a query block searching it alone (the last
-    # queries) start at the vector holding key 301.
-    rng = np.random.default_rng(sum(tile))
+@pytest.mark.parametrize("tile,threads", [((1, 1), (16, 16)), ((2, 8), (8, 16)), ((4, 4), (16, 8)), ((8, 2), (16, 16)), ((8, 8), (8, 16))])
+def test_every_tile_shape_is_exact(device, tile, threads):
+    # register blocks packed by 1, 2 and 4 items, on each block of threads the benchmark may
+    # pick; the literal metric's 24 features keep the query tile resident, the weighted metric's
+    # 48 columns reload it per chunk. 150 queries span several query blocks but for (8, x) on 16
+    # query threads. Two databases, the second starting at key 301, which no packed vector
+    # begins at: the key tiles of a query block searching it alone (the last queries) start at
+    # the vector holding key 301.
+    rng = np.random.default_rng(sum(tile) + threads[0])
     n, m, d = 150, 700, 24
     q = rng.normal(size=(n, d)).astype(np.float32)
     w = rng.uniform(0.5, 2.0, size=(n, d)).astype(np.float32)
@@ -49,7 +51,7 @@ def test_every_tile_shape_is_exact(device, tile):
     db, starts, counts = (np.arange(n) >= 20).astype(np.int32), np.array([0, 301], np.int32), np.array([301, m - 301], np.int32)
     dev = wp.get_device(device)
     for metric in ("literal", "weighted"):
-        nn = NearestClip(n, d, dev, metric, backend="tiled", tile=tile)
+        nn = NearestClip(n, d, dev, metric, backend="tiled", tile=tile, threads=threads)
         arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
         best = nn.search(arr(q), arr(w), arr(k), arr(db, wp.int32), arr(starts, wp.int32), arr(counts, wp.int32))
         ref, dist = nearest_clip_numpy(q, w, k, db, starts, counts, metric=metric)
@@ -182,6 +184,8 @@ def test_bad_input_is_refused():
         nn.search(five, five, wp.zeros((3, 8), dtype=float), wp.zeros(5, dtype=wp.int32), wp.zeros(1, dtype=wp.int32), wp.full(1, 3, dtype=wp.int32))
     with pytest.raises(ValueError, match=r"tile must be \(rows, keys\) per thread from 1, 2, 4, 8, got \(3, 8\)"):
         NearestClip(4, 8, "cpu", tile=(3, 8))
+    with pytest.raises(ValueError, match=r"threads must be \(queries, keys\) threads per block from .*\(16, 16\).*, got \(32, 8\)"):
+        NearestClip(4, 8, "cpu", threads=(32, 8))
 
 
 @pytest.mark.parametrize("device", DEVICES)

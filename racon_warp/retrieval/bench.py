@@ -29,8 +29,26 @@ from .knn import NearestClip, nearest_clip_numpy
 # Nominal dense FP32 (non-tensor-core) peaks [TFLOP/s], for the roofline column; first match wins.
 FP32_PEAK_TFLOPS = {"H100 PCIe": 51.2, "H100 NVL": 60.0, "H100": 66.9, "H200": 66.9}
 
-TILES_CUDA = [(8, 8), (8, 4), (4, 8), (4, 4)]
-"""Register blocks (queries, keys per thread) timed on CUDA; the fastest is reported."""
+TILES_CUDA = [((8, 8), (16, 16)), ((8, 8), (8, 16)), ((8, 8), (16, 8)), ((4, 8), (16, 16)), ((4, 4), (16, 16))]
+"""Shapes of the tiled kernel timed on CUDA, (register block, threads) as (queries, keys) each;
+the fastest is reported."""
+
+
+def shape_name(tile: tuple[int, int], threads: tuple[int, int]) -> str:
+    """``8x8/16x16``: register block / threads of a block."""
+    return f"{tile[0]}x{tile[1]}/{threads[0]}x{threads[1]}"
+
+
+def parse_shape(text: str) -> tuple[tuple[int, int], tuple[int, int]]:
+    """``8x8`` (16 x 16 threads) or ``8x8/8x16`` -> ((8, 8), (8, 16))."""
+    parts = text.split("/")
+    try:
+        dims = [tuple(int(v) for v in p.split("x")) for p in parts]
+    except ValueError:
+        dims = []
+    if len(parts) > 2 or any(len(t) != 2 for t in dims) or not dims:
+        raise ValueError(f"a kernel shape is QxK or QxK/TQxTK (register block / threads), got {text!r}")
+    return dims[0], dims[1] if len(dims) == 2 else (16, 16)
 
 
 def _cpu_name() -> str:
@@ -112,7 +130,7 @@ def bench_knn(
     seed: int = 0,
     repeats: int = 10,
     metric: str = "literal",
-    tiles: list[tuple[int, int]] | None = None,
+    tiles: list[tuple[tuple[int, int], tuple[int, int]]] | None = None,
     reference_elements: int = 1 << 25,
 ) -> dict:
     """Time one search of ``num_queries`` random queries in one database of ``num_keys`` keys of
@@ -135,13 +153,13 @@ def bench_knn(
     if dev.is_cuda:
         tiles_ms = {}
         best = None
-        for tile in tiles or TILES_CUDA:
-            nn = NearestClip(num_queries, dim, dev, metric, backend="tiled", tile=tile)
-            tiles_ms[f"{tile[0]}x{tile[1]}"] = ms = _timed_search(nn, args, dev, repeats)
+        for tile, threads in tiles or TILES_CUDA:
+            nn = NearestClip(num_queries, dim, dev, metric, backend="tiled", tile=tile, threads=threads)
+            tiles_ms[shape_name(tile, threads)] = ms = _timed_search(nn, args, dev, repeats)
             if best is None or ms < best[0]:
-                best = (ms, tile, nn.best.numpy(), nn)
-        warp_ms, tile, ours, fastest = best
-        result.update(backend="tiled", tile=f"{tile[0]}x{tile[1]}", splits=fastest._prepared["splits"], tiles_ms=tiles_ms, kernels_ms=_kernel_times(fastest, args))
+                best = (ms, shape_name(tile, threads), nn.best.numpy(), nn)
+        warp_ms, shape, ours, fastest = best
+        result.update(backend="tiled", tile=shape, splits=fastest._prepared["splits"], tiles_ms=tiles_ms, kernels_ms=_kernel_times(fastest, args))
     else:
         nn = NearestClip(num_queries, dim, dev, metric)
         warp_ms = _timed_search(nn, args, dev, repeats)

@@ -184,19 +184,20 @@ def nearest_clip_kernel(
 # T is per query, shared by all blocks through an atomic min in global memory, so it tightens as
 # the first candidates are compared and on random data only O(log M) keys per query are compared
 # exactly. A key passing the test is compared exactly in float64 in place (a rare, divergent
-# branch); the per-thread result (distance, index) goes to one of S * TILE_THREADS_K slots per
-# query, and merge_slots_kernel takes the lexicographic minimum.
+# branch); the per-thread result (distance, index) goes to one of S * TKT slots per query, and
+# merge_slots_kernel takes the lexicographic minimum.
 #
-# Layout: a block of TILE_THREADS_Q x TILE_THREADS_K threads owns a tile of BQ = TQ * 16 queries
-# and walks over key tiles of BK = TK * 16 keys (split s of S takes tiles s, s + S, ...). Each
+# Layout: a block of TQT x TKT threads (THREAD_GRIDS) owns a tile of BQ = TQ * TQT queries and
+# walks over key tiles of BK = TK * TKT keys (split s of S takes tiles s, s + S, ...). Each
 # thread keeps a TQ x TK register block of accumulators. The features are stored transposed
 # (feature, item) and packed in vectors of V = min(T, 4) consecutive items (queries or keys), so
 # one shared-memory load of a (CHUNK, B / V) tile of vectors fetches V of a thread's items at
 # once (a 128-bit load for V = 4: TQ / 4 + TK / 4 loads per feature for TQ x TK FMAs, instead of
-# TQ + TK scalar ones). Thread (tq, tk) owns the vectors tq + 16 g of the query tile and tk + 16 g
-# of the key tile: register i is query V (tq + 16 (i // V)) + i % V of the tile, register j key
-# V (tk + 16 (j // V)) + j % V. The 16 lanes of a half-warp read 16 consecutive vectors of one
-# feature row (no bank conflict), the two halves the same ones (a broadcast). A query block's key
+# TQ + TK scalar ones). Thread (tq, tk) owns the vectors tq + TQT g of the query tile and
+# tk + TKT g of the key tile: register i is query V (tq + TQT (i // V)) + i % V of the tile,
+# register j key V (tk + TKT (j // V)) + j % V. The TKT consecutive lanes of one tq read TKT
+# consecutive vectors of one feature row (no bank conflict), the other lanes of the warp the
+# same ones (a broadcast). A query block's key
 # range starts at a multiple of V (keys below the range take a bias of -inf: they can pass the
 # float32 test only while T is still +inf, and the exact comparison then skips them).
 # Features are consumed in chunks of CHUNK rows.
@@ -207,9 +208,6 @@ def nearest_clip_kernel(
 
 UNIT_ROUNDOFF = 2.0**-24
 MAX_FEAT_DIM = 1024
-TILE_THREADS_Q = 16
-TILE_THREADS_K = 16
-TILE_BLOCK_DIM = TILE_THREADS_Q * TILE_THREADS_K
 CHUNK = 32
 CHUNK_GROUP = 8  # feature columns per unrolled group of the tiled scan (divides CHUNK)
 
@@ -389,15 +387,27 @@ def pack_width(per_thread: int) -> int:
     return min(per_thread, 4)
 
 
-def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8):
+THREAD_GRIDS = ((16, 16), (8, 16), (16, 8))
+"""Threads of a block, (along queries, along keys): 256, or 128 so that a register block too
+large for two blocks of 256 on one multiprocessor (65,536 registers) still runs two of them."""
+
+
+def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8, threads: tuple[int, int] = (16, 16), resident: bool = False):
     """The tiled scan with a register block of ``rows_per_thread`` queries x ``keys_per_thread``
-    keys per thread, each 1, 2, 4 or 8 (one compiled kernel for every feature width: feature rows
-    come in chunks of CHUNK, the last one zero-padded)."""
-    config = (rows_per_thread, keys_per_thread)
+    keys per thread, each 1, 2, 4 or 8, on a block of ``threads`` (one of THREAD_GRIDS).
+
+    ``resident=False``: one compiled kernel for every feature width; feature rows come in chunks
+    of CHUNK, the last one zero-padded, and the query tile is loaded with every key tile.
+    ``resident=True``: for widths <= CHUNK only; the query tile is loaded once per block and
+    stays in shared memory while the key tiles stream past it (half the loads per key tile)."""
+    config = (rows_per_thread, keys_per_thread, tuple(threads), bool(resident))
     if config in _tiled_kernels:
         return _tiled_kernels[config]
+    if tuple(threads) not in THREAD_GRIDS:
+        raise ValueError(f"threads must be one of {THREAD_GRIDS}, got {threads}")
     TQ, TK = rows_per_thread, keys_per_thread
-    TQT, TKT = TILE_THREADS_Q, TILE_THREADS_K
+    TQT, TKT = threads
+    RESIDENT = bool(resident)
     VQ, VK = pack_width(TQ), pack_width(TK)
     GQ, GK = TQ // VQ, TK // VK  # packed vectors per thread
     BQ, BK = TQ * TQT, TK * TKT
@@ -419,7 +429,7 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
         group = index // pack
         return first + pack * (lane + lanes * group) + index - group * pack
 
-    @wp.kernel(module="unique", enable_backward=False, launch_bounds=TILE_BLOCK_DIM)
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=TQT * TKT)
     def nearest_clip_tiled(
         # in
         x: wp.array2d[pack_q],  # (width, ceil(num_queries / VQ)) query-side features, width = D or 2D
@@ -441,8 +451,8 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
         # in/out
         thresh: wp.array[float],  # (num_queries,) T, +inf before the search
         # out
-        slot_dist: wp.array2d[wp.float64],  # (num_queries, num_splits * TILE_THREADS_K)
-        slot_key: wp.array2d[wp.int32],  # (num_queries, num_splits * TILE_THREADS_K)
+        slot_dist: wp.array2d[wp.float64],  # (num_queries, num_splits * TKT)
+        slot_key: wp.array2d[wp.int32],  # (num_queries, num_splits * TKT)
     ):
         blk, lane = wp.tid()
         qb = blk // num_splits
@@ -473,23 +483,37 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
 
         ntiles = (hi - first + BK - 1) // BK
         nchunk = (x.shape[0] + DC - 1) // DC
+        if wp.static(RESIDENT):
+            xt = wp.tile_load(x, shape=(DC, BQV), offset=(0, q0 // VQ), storage="shared")
         for t in range(split, ntiles, num_splits):
             k0 = first + t * BK
-            acc = mat_qk()
+            # the key biases and the thresholds tightened by other threads since the last tile
+            # (T only decreases) are read from global memory before the features and used after
+            # them, so that their latency hides behind the tile's FMAs; the bias joins the sum
+            # last (the bound holds for any order of its terms)
+            kbias = vec_k()
             for j in range(TK):
                 kj = tile_item(k0, tk, j, VK, TKT)
-                gj = -wp.inf
+                kbias[j] = -wp.inf
                 if kj >= lo and kj < hi:
-                    gj = g[kj]
-                for i in range(TQ):
-                    acc[i, j] = hq[i] + gj
+                    kbias[j] = g[kj]
+            fresh = vec_q()
+            for i in range(TQ):
+                r = tile_item(q0, tq, i, VQ, TQT)
+                fresh[i] = wp.inf
+                if athr[i] < wp.inf and r < n:
+                    fresh[i] = thresh[r]
+            acc = mat_qk()
+            for i in range(TQ):
+                for j in range(TK):
+                    acc[i, j] = hq[i]
             for c in range(nchunk):
                 # the last chunk's feature rows past the width are zero-filled by tile_load, and so
                 # are the vectors past the last query or key
-                # (with one chunk the query tile is the same for every key tile, but a tile loaded
-                # before the loop and reloaded in it only for more chunks compiles into two copies
-                # of it per key tile in shared memory: loading it each time costs less)
-                xt = wp.tile_load(x, shape=(DC, BQV), offset=(c * DC, q0 // VQ), storage="shared")
+                # (a tile loaded before the loop and reloaded in it compiles into two copies of it
+                # in shared memory: hence the resident variant for one chunk, which never reloads)
+                if wp.static(not RESIDENT):
+                    xt = wp.tile_load(x, shape=(DC, BQV), offset=(c * DC, q0 // VQ), storage="shared")
                 yt = wp.tile_load(y, shape=(DC, BKV), offset=(c * DC, k0 // VK), storage="shared")
                 # features in unrolled groups of DG: each shared-memory read is a constant offset
                 # from the thread's column (a runtime row index costs integer work per read); a
@@ -508,11 +532,10 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
                             for e in range(VK):
                                 yv[gk * VK + e] = yp[e]
                         acc += wp.outer(xv, yv)
-            # thresholds tightened by other threads since the last tile (T only decreases)
             for i in range(TQ):
-                r = tile_item(q0, tq, i, VQ, TQT)
-                if athr[i] < wp.inf and r < n:
-                    athr[i] = wp.max(athr[i], -0.5 * thresh[r])
+                athr[i] = wp.max(athr[i], -0.5 * fresh[i])  # rows without a search keep +inf
+                for j in range(TK):
+                    acc[i, j] = acc[i, j] + kbias[j]
             flags = int(0)
             jms = vec_qi()
             for i in range(TQ):

@@ -101,12 +101,14 @@ class NearestClip:
     per-query reference kernel). All return the exact float64 argmin, ties to the lowest index.
     Call :meth:`check_faults` once per iteration (it syncs) to surface kernel fault flags.
 
-    ``tile`` is the tiled kernel's register block (queries, keys) per thread; ``num_splits``
-    the number of blocks sharing one query block's keys (None: about four blocks per
-    multiprocessor on CUDA, 1 on CPU).
+    ``tile`` is the tiled kernel's register block (queries, keys) per thread, ``threads`` its
+    block of threads (queries, keys; one of ``kernels.THREAD_GRIDS``); ``num_splits`` the number
+    of blocks sharing one query block's keys (None: about four blocks per multiprocessor on
+    CUDA, 1 on CPU). Feature widths up to ``kernels.CHUNK`` (D <= 32 for the literal metric)
+    keep each block's query tile in shared memory for the whole scan.
     """
 
-    def __init__(self, num_queries: int, feat_dim: int, device=None, metric: str = "literal", backend: str = "auto", tile: tuple[int, int] = (8, 8), num_splits: int | None = None):
+    def __init__(self, num_queries: int, feat_dim: int, device=None, metric: str = "literal", backend: str = "auto", tile: tuple[int, int] = (8, 8), threads: tuple[int, int] = (16, 16), num_splits: int | None = None):
         if metric not in METRICS:
             raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
         if backend not in BACKENDS:
@@ -115,12 +117,14 @@ class NearestClip:
             raise ValueError(f"feat_dim must be in 1..{kernels.MAX_FEAT_DIM} (the rounding bound's range), got {feat_dim}")
         if tile[0] not in (1, 2, 4, 8) or tile[1] not in (1, 2, 4, 8):
             raise ValueError(f"tile must be (rows, keys) per thread from 1, 2, 4, 8, got {tile}")
+        if tuple(threads) not in kernels.THREAD_GRIDS:
+            raise ValueError(f"threads must be (queries, keys) threads per block from {kernels.THREAD_GRIDS}, got {threads}")
         self.metric = METRICS[metric]
         self.device = wp.get_device(device)
         self.backend = ("tiled" if self.device.is_cuda else "torch") if backend == "auto" else backend
         if num_splits is not None and num_splits < 1:
             raise ValueError(f"num_splits must be >= 1 or None (automatic), got {num_splits}")
-        self.num_queries, self.feat_dim, self.tile, self.num_splits = num_queries, feat_dim, tile, num_splits
+        self.num_queries, self.feat_dim, self.tile, self.threads, self.num_splits = num_queries, feat_dim, tile, tuple(threads), num_splits
         self.weighted_query = wp.empty((num_queries, feat_dim), dtype=float, device=self.device)
         self.best = wp.empty(num_queries, dtype=wp.int32, device=self.device)
         """Global key index of each query's nearest key, int32 (num_queries,); -1 if none."""
@@ -131,8 +135,8 @@ class NearestClip:
         self._prepared = None
         if self.backend == "tiled":
             width = feat_dim * (2 if self.metric == METRICS["weighted"] else 1)
-            self._kernel = kernels.nearest_clip_tiled_kernel(*tile)
-            self._block_queries = tile[0] * kernels.TILE_THREADS_Q
+            self._kernel = kernels.nearest_clip_tiled_kernel(*tile, threads=self.threads, resident=width <= kernels.CHUNK)
+            self._block_queries = tile[0] * self.threads[0]
             self._num_qblocks = (num_queries + self._block_queries - 1) // self._block_queries
             # query-side features, transposed and packed (see kernels.py): written as floats
             # (width, vectors, V), read by the scan as vectors (width, vectors); zeros past the
@@ -158,14 +162,14 @@ class NearestClip:
             g = wp.empty(m, dtype=float, device=dev)
             rho = kernels.rho_lo(self.feat_dim)
             wp.launch(kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y, g], device=dev)
-            block_keys = self.tile[1] * kernels.TILE_THREADS_K
+            block_keys = self.tile[1] * self.threads[1]
             splits = 1
             if self.num_splits is not None:
                 splits = self.num_splits
             elif dev.is_cuda:
                 # about four blocks per multiprocessor, no more splits than key tiles
                 splits = max(1, min((4 * dev.sm_count + self._num_qblocks - 1) // self._num_qblocks, (m + block_keys - 1) // block_keys, 256))
-            slots = splits * kernels.TILE_THREADS_K
+            slots = splits * self.threads[1]
             self._prepared = {
                 "keys": keys, "ptr": keys.ptr, "shape": keys.shape, "y": y, "y_packed": _packed(y), "g": g, "splits": splits,
                 "slot_dist": wp.empty((self.num_queries, slots), dtype=wp.float64, device=dev),
@@ -229,13 +233,13 @@ class NearestClip:
         splits = p["splits"]
         wp.launch(
             self._kernel,
-            dim=(self._num_qblocks * splits, kernels.TILE_BLOCK_DIM),
+            dim=(self._num_qblocks * splits, self.threads[0] * self.threads[1]),
             inputs=[
                 self._x_packed, self._h, p["y_packed"], p["g"], query, weights, keys, self.metric, query_db, db_start, db_count, active,
                 self._block_lo, self._block_hi, splits, kernels.c_upper(self.feat_dim),
             ],  # fmt: skip
             outputs=[self._thresh, p["slot_dist"], p["slot_key"]],
-            block_dim=kernels.TILE_BLOCK_DIM,
+            block_dim=self.threads[0] * self.threads[1],
             device=dev,
         )
         wp.launch(
