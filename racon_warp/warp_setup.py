@@ -97,54 +97,152 @@ are per-model kernels that exist only once their factories have run (:func:`prel
 _preloaded: set[str] = set()
 
 
-def preload_world_modules(device, dry_build: Callable[[], None]) -> tuple[int, float]:
-    """Compile (or read from Warp's kernel cache), in parallel threads, one per core (at most
-    16), every kernel module that building and stepping a world on ``device`` loads, before it is
-    built; returns (modules loaded, seconds). Once per device and process; ``RACON_PRELOAD=0``
-    turns it off.
+def preload_world_modules(device, dry_build: Callable[[], None], modules: tuple[str, ...] = PRELOAD_MODULES) -> tuple[int, float]:
+    """Compile (or read from Warp's kernel cache), in parallel, every kernel module that
+    building and stepping a world on ``device`` loads, before it is built; returns (modules
+    loaded, seconds). Once per device and process.
 
     First use would compile them one after another as the build and the first step reach them.
-    Two kinds: :data:`PRELOAD_MODULES` (module-level kernels, the environment's included), and the
-    per-model kernels that MuJoCo-Warp and Newton create in factory functions which only the
-    build (MuJoCo-Warp's model conversion, e.g. its tile Cholesky factorisation of the mass
-    matrix) and the first step (the solver's) call, so they cannot be named beforehand. For
-    those, ``dry_build`` builds and steps a throwaway world with every launch recorded instead of
-    performed (:func:`_launches_recorded`): that runs the factories, and the recorded modules are
-    the ones the real world will load (a per-model kernel is keyed by the model's sizes, which a
-    throwaway world of two characters shares with a larger one, except where a size counts the
-    worlds: :func:`preload_step_modules` catches those before the real first step). All go to
-    one pool, so the largest compile beside the others. A failure only warns: the modules then
-    load at first use. Warp compiles native code outside the GIL, but its code generation is
-    Python, so the threads overlap only partly (kernels/README.md)."""
+    Two kinds: ``modules`` (:data:`PRELOAD_MODULES`: module-level kernels, the environment's
+    included), and the per-model kernels that MuJoCo-Warp and Newton create in factory
+    functions which only the build (MuJoCo-Warp's model conversion, e.g. its tile Cholesky
+    factorisation of the mass matrix) and the first step (the solver's) call, so they cannot be
+    named beforehand. For those, ``dry_build`` builds and steps a throwaway world with every
+    launch recorded instead of performed (:func:`_launches_recorded`): that runs the factories,
+    and the recorded modules are the ones the real world will load (a per-model kernel is keyed
+    by the model's sizes, which a throwaway world of two characters shares with a larger one,
+    except where a size counts the worlds: :func:`preload_step_modules` catches those before the
+    real first step). All go to one pool, so the largest compile beside the others.
+
+    How (``RACON_PRELOAD``): ``processes`` (the default on CUDA) compiles the modules missing
+    from Warp's kernel cache in worker processes (:func:`_compile_in_processes`, one per core,
+    at most 16; ``dry_build`` must pickle), then loads them all from the cache in threads of this
+    process; ``threads`` (the default on the CPU)
+    compiles in threads of this process, one per core, which Warp's code generation, Python
+    under the GIL, lets overlap only partly (kernels/README.md); ``0`` turns the preload off. A
+    failure only warns: the modules then load at first use."""
     import warp as wp
-    from warp._src import context
 
     device = wp.get_device(device)
     key = str(device)
-    if key in _preloaded or os.environ.get("RACON_PRELOAD", "1") == "0":
+    mode = os.environ.get("RACON_PRELOAD", "1")
+    if mode not in ("0", "1", "threads", "processes"):
+        log.warning("RACON_PRELOAD=%s: expected 0, 1, threads or processes; using 1 (processes on CUDA, threads on the CPU)", mode)
+        mode = "1"
+    if key in _preloaded or mode == "0":
         return 0, 0.0
     _preloaded.add(key)
     t0 = time.perf_counter()
-    modules = {}
     try:
-        block_dim = context._resolve_launch_block_dim(device, None)  # what a plain launch uses
-        for name in PRELOAD_MODULES:
-            importlib.import_module(name)
-            modules[(name, key, block_dim)] = (wp.get_module(name), device, block_dim)
-        try:
-            # the throwaway world's warnings (e.g. a solver capacity raised for its unrun,
-            # zero-filled state) concern a world nobody uses
-            with warnings.catch_warnings(), _launches_recorded() as launched:
-                warnings.simplefilter("ignore")
-                dry_build()
-            modules.update(launched)
-        except Exception as e:  # noqa: BLE001 (the list above still loads; the rest at first use)
-            log.warning("naming the world's per-model Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
-        _load_in_parallel(modules.values())
+        listed = _world_modules(device, dry_build, modules)
+        missing = [key for key, (module, dev, block_dim) in listed.items() if not _cached(module, dev, block_dim)]
+        if len(missing) > 1 and (mode == "processes" or (mode == "1" and device.is_cuda)):
+            try:
+                _compile_in_processes(device, dry_build, modules, missing)
+            except Exception as e:  # noqa: BLE001 (the threads below compile what is missing)
+                log.warning("compiling Warp modules in worker processes failed (%s: %s); compiling them here", type(e).__name__, str(e)[:300])
+        _load_in_parallel(listed.values())
     except Exception as e:  # noqa: BLE001 (a speed-up only: first use loads, and reports, what is needed)
         log.warning("preloading Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
         return 0, time.perf_counter() - t0
-    return len(modules), time.perf_counter() - t0
+    return len(listed), time.perf_counter() - t0
+
+
+def _world_modules(device, dry_build: Callable[[], None], modules: tuple[str, ...]) -> dict:
+    """``{(module name, device name, block_dim): (module, device, block_dim)}`` of ``modules``
+    and of what ``dry_build`` launches (recorded, not run; if it fails, a warning and the list
+    alone)."""
+    import warp as wp
+    from warp._src import context
+
+    block_dim = context._resolve_launch_block_dim(device, None)  # what a plain launch uses
+    listed = {}
+    for name in modules:
+        importlib.import_module(name)
+        listed[(name, str(device), block_dim)] = (wp.get_module(name), device, block_dim)
+    try:
+        # the throwaway world's warnings (e.g. a solver capacity raised for its unrun,
+        # zero-filled state) concern a world nobody uses
+        with warnings.catch_warnings(), _launches_recorded() as launched:
+            warnings.simplefilter("ignore")
+            dry_build()
+        listed.update(launched)
+    except Exception as e:  # noqa: BLE001 (the list above still loads; the rest at first use)
+        log.warning("naming the world's per-model Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
+    return listed
+
+
+def _cached(module, device, block_dim: int) -> bool:
+    """Whether Warp's kernel cache holds ``module`` built for ``device`` and ``block_dim``
+    (where Warp's private naming cannot be read: False, i.e. worth compiling)."""
+    import warp as wp
+
+    try:
+        folder = os.path.join(wp.config.kernel_cache_dir, module.get_module_identifier(block_dim))
+        return os.path.exists(os.path.join(folder, module._get_compile_output_name(device, block_dim=block_dim)))
+    except Exception:  # noqa: BLE001
+        return False
+
+
+def _compile_in_processes(device, dry_build: Callable[[], None], modules: tuple[str, ...], keys: list, workers: int | None = None) -> None:
+    """Fill Warp's kernel cache with the modules of ``keys`` (keys of :func:`_world_modules`),
+    compiled by ``workers`` worker processes (default one per core, at most 16, at most one per
+    module), which share no GIL. Each worker imports, lists the modules as this process did
+    (the same ``dry_build`` names the same per-model kernels: their hashes depend on their code
+    and sizes only) and takes the next key no worker has claimed yet (a claim is a file created
+    exclusively), until none is left, so that the long ones spread by themselves. Writing the cache is safe across processes: Warp builds in a
+    folder of its own per process and renames it into place.
+
+    The workers are fresh interpreters (``python -c``), not ``multiprocessing`` children:
+    those re-import the caller's ``__main__``, which in a script without a ``__main__`` guard
+    would build a world of its own in every worker."""
+    import pickle
+    import shutil
+    import subprocess
+
+    import warp as wp
+
+    workers = min(workers or _load_workers(), len(keys))
+    claims = tempfile.mkdtemp(prefix="racon_claims_")
+    job = pickle.dumps((str(device), dry_build, modules, list(keys), wp.config.kernel_cache_dir, claims))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+    code = "import racon_warp.warp_setup as s; s._compile_share()"
+    try:
+        procs = [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, env=env) for _ in range(workers)]
+        for proc in procs:
+            proc.stdin.write(job)
+            proc.stdin.close()
+        failed = [code for code in (proc.wait() for proc in procs) if code != 0]
+    finally:
+        shutil.rmtree(claims, ignore_errors=True)
+    if failed:
+        log.warning("%d of %d kernel-compiling processes failed (exit codes %s); this process compiles what they left", len(failed), workers, failed)
+
+
+def _compile_share() -> None:
+    """A worker of :func:`_compile_in_processes` (its job pickled on stdin): compile modules
+    until every one is claimed."""
+    import pickle
+
+    device, dry_build, modules, keys, cache_dir, claims = pickle.loads(sys.stdin.buffer.read())
+    import warp as wp
+
+    # Warp appends its version to a cache folder set before it initialises
+    if os.path.basename(cache_dir) == wp.config.version:
+        wp.config.kernel_cache_dir = os.path.dirname(cache_dir)
+    init_warp()
+    if os.path.realpath(wp.config.kernel_cache_dir) != os.path.realpath(cache_dir):
+        raise SystemExit(f"racon: a kernel-compiling worker found the cache {wp.config.kernel_cache_dir}, not {cache_dir}")
+    listed = _world_modules(wp.get_device(device), dry_build, modules)
+    for i, key in enumerate(keys):
+        if key not in listed:
+            continue  # named by the caller only: it compiles that one itself
+        try:
+            os.close(os.open(os.path.join(claims, str(i)), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            continue  # another worker has it
+        module, dev, block_dim = listed[key]
+        module.load(dev, block_dim)
 
 
 def _load_in_parallel(modules) -> None:

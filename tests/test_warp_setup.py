@@ -8,6 +8,7 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import warp as wp
@@ -132,3 +133,48 @@ def test_world_preload_survives_a_failing_throwaway_build(monkeypatch, caplog):
     out = wp.zeros(2, dtype=float, device="cpu")
     wp.launch(_fill_kernel, dim=2, inputs=[1.0], outputs=[out], device="cpu")
     assert out.numpy().tolist() == [1.0, 1.0], "launching was left recorded"
+
+
+def _closure_dry_build() -> None:
+    """A stand-in for a world's throwaway build: runs a kernel factory (a per-model closure,
+    as MuJoCo-Warp's are) and launches what it made. Module level: worker processes unpickle it."""
+    from racon_warp.retrieval import kernels
+
+    wp.launch(kernels.merge_slots_kernel, dim=0)  # a launch of no threads records nothing
+    out = wp.zeros(3, dtype=float, device="cpu")
+    wp.launch(_closure(2.5), dim=3, inputs=[out], device="cpu")
+
+
+def _closure(value: float):
+    @wp.kernel(module="unique")
+    def fill_value(out: wp.array[float]):
+        out[wp.tid()] = value
+
+    return fill_value
+
+
+def test_worker_processes_fill_the_kernel_cache(tmp_path):
+    """The workers that compile on CUDA by default (``RACON_PRELOAD=processes`` anywhere) fill
+    *this* process's kernel cache with every module it lists, the per-model closures a dry
+    build creates included: afterwards each is cached, none was before. Fails when a worker
+    writes to another cache (Warp appends its version to a folder set before it starts) or
+    lists other modules than this process."""
+    from warp._src import build
+
+    from racon_warp import warp_setup
+
+    warp_setup.init_warp()
+    saved = wp.config.kernel_cache_dir
+    build.init_kernel_cache(str(tmp_path))  # an empty cache, for this test only
+    try:
+        modules = ("racon_warp.retrieval.clip_kernels",)
+        listed = warp_setup._world_modules(wp.get_device("cpu"), _closure_dry_build, modules)
+        assert len(listed) == 2 and any("fill_value" in name for name, _, _ in listed)
+        assert not any(warp_setup._cached(*entry) for entry in listed.values())
+        claims = lambda: {n for n in os.listdir(tempfile.gettempdir()) if n.startswith("racon_claims_")}  # noqa: E731
+        before = claims()
+        warp_setup._compile_in_processes("cpu", _closure_dry_build, modules, list(listed), workers=2)
+        assert all(warp_setup._cached(*entry) for entry in listed.values()), "a worker compiled into another cache"
+        assert claims() == before, "the claim files were left behind"
+    finally:
+        build.init_kernel_cache(saved)

@@ -26,6 +26,7 @@ written by the world, not views of Newton's state: writing them changes nothing.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass
@@ -135,7 +136,9 @@ class CharacterWorld:
         times = BuildTimes()
         t0 = time.perf_counter()
         if config.solver == "mujoco-warp":
-            times.preload_modules, times.preload_s = preload_world_modules(dev, lambda: CharacterWorld._dry_build(config, dev))
+            # a partial of module-level names, not a lambda: worker processes unpickle it
+            dry_build = functools.partial(CharacterWorld._dry_build, config, str(dev))
+            times.preload_modules, times.preload_s = preload_world_modules(dev, dry_build)
         self._build(config, num_envs, dev, times)
         self.times.build_s = time.perf_counter() - t0
         self._first_step()
@@ -147,7 +150,7 @@ class CharacterWorld:
         load (two, not one: some of MuJoCo-Warp's per-model kernels depend on whether the model's
         arrays are per world)."""
         world = CharacterWorld.__new__(CharacterWorld)
-        world._build(config, 2, device, BuildTimes())
+        world._build(config, 2, wp.get_device(device), BuildTimes())
         world._simulate()
 
     def _build(self, config: WorldConfig, num_envs: int, device, times: BuildTimes) -> None:
