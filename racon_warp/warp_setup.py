@@ -230,7 +230,7 @@ def _compile_share() -> None:
     # Warp appends its version to a cache folder set before it initialises
     if os.path.basename(cache_dir) == wp.config.version:
         wp.config.kernel_cache_dir = os.path.dirname(cache_dir)
-    init_warp()
+    init_warp(verbose=bool(os.environ.get("RACON_DEBUG")))  # as racon's own: each load logged
     if os.path.realpath(wp.config.kernel_cache_dir) != os.path.realpath(cache_dir):
         raise SystemExit(f"racon: a kernel-compiling worker found the cache {wp.config.kernel_cache_dir}, not {cache_dir}")
     listed = _world_modules(wp.get_device(device), dry_build, modules)
