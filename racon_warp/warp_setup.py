@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import importlib
 import logging
 import os
@@ -138,7 +139,7 @@ def preload_world_modules(device, dry_build: Callable[[], None], modules: tuple[
         missing = [key for key, (module, dev, block_dim) in listed.items() if not _cached(module, dev, block_dim)]
         if len(missing) > 1 and (mode == "processes" or (mode == "1" and device.is_cuda)):
             try:
-                _compile_in_processes(device, dry_build, modules, missing)
+                _compile_in_processes(device, dry_build, modules, listed, missing)
             except Exception as e:  # noqa: BLE001 (the threads below compile what is missing)
                 log.warning("compiling Warp modules in worker processes failed (%s: %s); compiling them here", type(e).__name__, str(e)[:300])
         _load_in_parallel(listed.values())
@@ -184,64 +185,119 @@ def _cached(module, device, block_dim: int) -> bool:
         return False
 
 
-def _compile_in_processes(device, dry_build: Callable[[], None], modules: tuple[str, ...], keys: list, workers: int | None = None) -> None:
-    """Fill Warp's kernel cache with the modules of ``keys`` (keys of :func:`_world_modules`),
-    compiled by ``workers`` worker processes (default one per core, at most 16, at most one per
-    module), which share no GIL. Each worker imports, lists the modules as this process did
-    (the same ``dry_build`` names the same per-model kernels: their hashes depend on their code
-    and sizes only) and takes the next key no worker has claimed yet (a claim is a file created
-    exclusively), until none is left, so that the long ones spread by themselves. Writing the cache is safe across processes: Warp builds in a
-    folder of its own per process and renames it into place.
+WORKER_TIMEOUT_S = 900.0
+"""How long :func:`_compile_in_processes` waits for its workers before it stops them (a cold
+compilation of every module took 30-50 s on the machines measured)."""
+_WORKER_MEMORY = 2 << 30  # bytes a worker may take (torch, Newton and a CUDA context imported)
+_UNSHARED_CONFIG = {"kernel_cache_dir", "log_level", "quiet", "verbose", "verbose_warnings", "version"}
 
-    The workers are fresh interpreters (``python -c``), not ``multiprocessing`` children:
-    those re-import the caller's ``__main__``, which in a script without a ``__main__`` guard
-    would build a world of its own in every worker."""
+
+def _shared_config() -> dict:
+    """This process's ``wp.config`` settings that a worker must share, since they enter the
+    modules' hashes or code (``enable_backward``, ``mode``, ``lineinfo``, ...): every plain
+    value but the cache folder, the logging and the version."""
+    import warp as wp
+
+    return {
+        name: value for name, value in vars(wp.config).items()
+        if not name.startswith("_") and name not in _UNSHARED_CONFIG and (value is None or isinstance(value, (bool, int, float, str)))
+    }  # fmt: skip
+
+
+def _compile_in_processes(device, dry_build: Callable[[], None], modules: tuple[str, ...], listed: dict, keys: list, workers: int | None = None) -> None:
+    """Fill Warp's kernel cache with the modules of ``keys`` (keys of ``listed``, which
+    :func:`_world_modules` made), compiled by ``workers`` worker processes (default one per
+    core, at most 16, at most one per module and per 2 GiB of free memory), which share no GIL.
+    Each worker takes this process's Warp settings, imports, lists the modules as this process
+    did (the same ``dry_build`` names the same per-model kernels: their hashes depend on their
+    code and sizes only) and takes the next key no worker has claimed yet (a claim is a file
+    created exclusively), until none is left, so that the long ones spread by themselves; a key
+    whose module hashes otherwise there is left to this process. Writing the cache is safe
+    across processes: Warp builds in a folder of its own per process and renames it into place.
+
+    The workers are fresh interpreters (``python -P -c``, so that the working directory cannot
+    shadow the installed package), not ``multiprocessing`` children: those re-import the
+    caller's ``__main__``, which in a script without a ``__main__`` guard would build a world of
+    its own in every worker. Their output goes to this process's stderr, never its stdout
+    (``--json``). Raises ValueError for a ``dry_build`` defined in ``__main__`` (a worker cannot
+    import it); stops workers still running after :data:`WORKER_TIMEOUT_S`."""
     import pickle
     import shutil
     import subprocess
 
     import warp as wp
 
-    workers = min(workers or _load_workers(), len(keys))
+    func = dry_build.func if isinstance(dry_build, functools.partial) else dry_build
+    if getattr(func, "__module__", None) == "__main__":
+        raise ValueError("the dry build is defined in __main__, which a worker process cannot import")
+    header = pickle.dumps((wp.config.kernel_cache_dir, _shared_config()))
+    todo = [(key, listed[key][0].get_module_identifier(listed[key][2])) for key in keys]
+    job = pickle.dumps((str(device), dry_build, modules, todo))  # raises for what cannot pickle (a lambda)
+    free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES") if hasattr(os, "sysconf") else _WORKER_MEMORY
+    workers = max(1, min(workers or _load_workers(), len(keys), free // _WORKER_MEMORY))
     claims = tempfile.mkdtemp(prefix="racon_claims_")
-    job = pickle.dumps((str(device), dry_build, modules, list(keys), wp.config.kernel_cache_dir, claims))
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
-    code = "import racon_warp.warp_setup as s; s._compile_share()"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p), "RACON_CLAIMS": claims}
+    command = [sys.executable, "-P", "-c", "import racon_warp.warp_setup as s; s._compile_share()"]
+    procs, failed = [], []
     try:
-        procs = [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, env=env) for _ in range(workers)]
+        for _ in range(workers):
+            proc = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=sys.__stderr__.fileno() if sys.__stderr__ else subprocess.DEVNULL, env=env)
+            procs.append(proc)
+            try:
+                proc.stdin.write(header + job)
+                proc.stdin.close()
+            except BrokenPipeError:  # it died at its start: wait() tells how
+                pass
+        deadline = time.monotonic() + WORKER_TIMEOUT_S
         for proc in procs:
-            proc.stdin.write(job)
-            proc.stdin.close()
-        failed = [code for code in (proc.wait() for proc in procs) if code != 0]
+            try:
+                code = proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                code = "timed out"
+            if code != 0:
+                failed.append(code)
     finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
         shutil.rmtree(claims, ignore_errors=True)
     if failed:
-        log.warning("%d of %d kernel-compiling processes failed (exit codes %s); this process compiles what they left", len(failed), workers, failed)
+        log.warning("%d of %d kernel-compiling processes failed (%s); this process compiles what they left", len(failed), workers, failed)
+    left = [key for key in keys if not _cached(*listed[key])]
+    if left and not failed:
+        log.warning("%d of the %d modules given to the kernel-compiling processes are not in the cache; this process compiles them", len(left), len(keys))
 
 
 def _compile_share() -> None:
-    """A worker of :func:`_compile_in_processes` (its job pickled on stdin): compile modules
-    until every one is claimed."""
+    """A worker of :func:`_compile_in_processes` (its settings, then its job, pickled on
+    stdin): compile modules until every one is claimed."""
     import pickle
 
-    device, dry_build, modules, keys, cache_dir, claims = pickle.loads(sys.stdin.buffer.read())
     import warp as wp
 
-    # Warp appends its version to a cache folder set before it initialises
+    cache_dir, config = pickle.load(sys.stdin.buffer)
+    # set before the job unpickles, which may initialise Warp; Warp appends its version to a
+    # cache folder set before it initialises
     if os.path.basename(cache_dir) == wp.config.version:
         wp.config.kernel_cache_dir = os.path.dirname(cache_dir)
     init_warp(verbose=bool(os.environ.get("RACON_DEBUG")))  # as racon's own: each load logged
+    for name, value in config.items():
+        setattr(wp.config, name, value)
     if os.path.realpath(wp.config.kernel_cache_dir) != os.path.realpath(cache_dir):
         raise SystemExit(f"racon: a kernel-compiling worker found the cache {wp.config.kernel_cache_dir}, not {cache_dir}")
+    device, dry_build, modules, todo = pickle.load(sys.stdin.buffer)
+    claims = os.environ["RACON_CLAIMS"]
     listed = _world_modules(wp.get_device(device), dry_build, modules)
-    for i, key in enumerate(keys):
-        if key not in listed:
-            continue  # named by the caller only: it compiles that one itself
+    for i, (key, identifier) in enumerate(todo):
+        entry = listed.get(key)
+        if entry is None or entry[0].get_module_identifier(entry[2]) != identifier:
+            continue  # not this variant here: the caller compiles it itself
         try:
             os.close(os.open(os.path.join(claims, str(i)), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
         except FileExistsError:
             continue  # another worker has it
-        module, dev, block_dim = listed[key]
+        module, dev, block_dim = entry
         module.load(dev, block_dim)
 
 

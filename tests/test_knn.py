@@ -40,7 +40,7 @@ def test_every_tile_shape_is_exact(device, tile, threads):
     # register blocks packed by 1, 2 and 4 items, on each block of threads the benchmark may
     # pick; the literal metric's 24 features keep the query tile resident, the weighted metric's
     # 48 columns reload it per chunk. 150 queries span several query blocks but for (8, x) on 16
-    # query threads. Two databases, the second starting at key 301, which no packed vector
+    # query threads; three blocks share each query block's keys (a slot per split and key thread). Two databases, the second starting at key 301, which no packed vector
     # begins at: the key tiles of a query block searching it alone (the last queries) start at
     # the vector holding key 301.
     rng = np.random.default_rng(sum(tile) + threads[0])
@@ -51,7 +51,7 @@ def test_every_tile_shape_is_exact(device, tile, threads):
     db, starts, counts = (np.arange(n) >= 20).astype(np.int32), np.array([0, 301], np.int32), np.array([301, m - 301], np.int32)
     dev = wp.get_device(device)
     for metric in ("literal", "weighted"):
-        nn = NearestClip(n, d, dev, metric, backend="tiled", tile=tile, threads=threads)
+        nn = NearestClip(n, d, dev, metric, backend="tiled", tile=tile, threads=threads, num_splits=3)
         arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
         best = nn.search(arr(q), arr(w), arr(k), arr(db, wp.int32), arr(starts, wp.int32), arr(counts, wp.int32))
         ref, dist = nearest_clip_numpy(q, w, k, db, starts, counts, metric=metric)

@@ -173,8 +173,9 @@ def test_worker_processes_fill_the_kernel_cache(tmp_path):
         assert not any(warp_setup._cached(*entry) for entry in listed.values())
         claims = lambda: {n for n in os.listdir(tempfile.gettempdir()) if n.startswith("racon_claims_")}  # noqa: E731
         before = claims()
-        warp_setup._compile_in_processes("cpu", _closure_dry_build, modules, list(listed), workers=2)
+        warp_setup._compile_in_processes("cpu", _closure_dry_build, modules, listed, list(listed), workers=2)
         assert all(warp_setup._cached(*entry) for entry in listed.values()), "a worker compiled into another cache"
         assert claims() == before, "the claim files were left behind"
     finally:
-        build.init_kernel_cache(saved)
+        build.init_kernel_cache(os.path.dirname(saved))  # Warp appends its version again
+        assert wp.config.kernel_cache_dir == saved
