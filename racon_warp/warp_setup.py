@@ -115,20 +115,21 @@ def preload_world_modules(device, dry_build: Callable[[], None], modules: tuple[
     except where a size counts the worlds: :func:`preload_step_modules` catches those before the
     real first step). All go to one pool, so the largest compile beside the others.
 
-    How (``RACON_PRELOAD``): ``processes`` (the default on CUDA) compiles the modules missing
-    from Warp's kernel cache in worker processes (:func:`_compile_in_processes`, one per core,
-    at most 16; ``dry_build`` must pickle), then loads them all from the cache in threads of this
-    process; ``threads`` (the default on the CPU)
-    compiles in threads of this process, one per core, which Warp's code generation, Python
-    under the GIL, lets overlap only partly (kernels/README.md); ``0`` turns the preload off. A
-    failure only warns: the modules then load at first use."""
+    How (``RACON_PRELOAD``): ``1`` or ``threads`` (the default) compiles in threads of this
+    process, one per core (at most 16), which Warp's code generation, Python under the GIL, lets
+    overlap only partly (kernels/README.md); ``processes`` compiles the modules missing from
+    Warp's kernel cache in worker processes (:func:`_compile_in_processes`, one per core, at
+    most 16; ``dry_build`` must pickle), then loads them all from the cache in threads of this
+    process (slower on a 2-core CPU; not yet measured on a GPU, where it is meant to become the
+    default); ``0`` turns the preload off. A failure only warns: the modules then load at first
+    use."""
     import warp as wp
 
     device = wp.get_device(device)
     key = str(device)
     mode = os.environ.get("RACON_PRELOAD", "1")
     if mode not in ("0", "1", "threads", "processes"):
-        log.warning("RACON_PRELOAD=%s: expected 0, 1, threads or processes; using 1 (processes on CUDA, threads on the CPU)", mode)
+        log.warning("RACON_PRELOAD=%s: expected 0, 1, threads or processes; using 1 (threads)", mode)
         mode = "1"
     if key in _preloaded or mode == "0":
         return 0, 0.0
@@ -137,7 +138,7 @@ def preload_world_modules(device, dry_build: Callable[[], None], modules: tuple[
     try:
         listed = _world_modules(device, dry_build, modules)
         missing = [key for key, (module, dev, block_dim) in listed.items() if not _cached(module, dev, block_dim)]
-        if len(missing) > 1 and (mode == "processes" or (mode == "1" and device.is_cuda)):
+        if len(missing) > 1 and mode == "processes":
             try:
                 _compile_in_processes(device, dry_build, modules, listed, missing)
             except Exception as e:  # noqa: BLE001 (the threads below compile what is missing)
@@ -187,7 +188,7 @@ def _cached(module, device, block_dim: int) -> bool:
 
 WORKER_TIMEOUT_S = 900.0
 """How long :func:`_compile_in_processes` waits for its workers before it stops them (a cold
-compilation of every module took 30-50 s on the machines measured)."""
+preload of every module took 38-52 s on the machines measured)."""
 _WORKER_MEMORY = 2 << 30  # bytes a worker may take (torch, Newton and a CUDA context imported)
 _UNSHARED_CONFIG = {"kernel_cache_dir", "log_level", "quiet", "verbose", "verbose_warnings", "version"}
 

@@ -154,7 +154,7 @@ def _closure(value: float):
 
 
 def test_worker_processes_fill_the_kernel_cache(tmp_path):
-    """The workers that compile on CUDA by default (``RACON_PRELOAD=processes`` anywhere) fill
+    """The workers that compile with ``RACON_PRELOAD=processes`` fill
     *this* process's kernel cache with every module it lists, the per-model closures a dry
     build creates included: afterwards each is cached, none was before. Fails when a worker
     writes to another cache (Warp appends its version to a folder set before it starts) or
