@@ -388,8 +388,9 @@ def pack_width(per_thread: int) -> int:
 
 
 THREAD_GRIDS = ((16, 16), (8, 16), (16, 8))
-"""Threads of a block, (along queries, along keys): 256, or 128 so that a register block too
-large for two blocks of 256 on one multiprocessor (65,536 registers) still runs two of them."""
+"""Threads of a block, (along queries, along keys): 256, or 128, so that a register block too
+large for two blocks of 256 on one multiprocessor (65,536 registers) still shares it with
+others (8 x 8: 225 registers on 256 threads, one block per SM; 168 on 128, three; ptxas, sm_90)."""
 
 
 def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8, threads: tuple[int, int] = (16, 16), resident: bool = False):
