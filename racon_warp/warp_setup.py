@@ -137,8 +137,8 @@ def preload_world_modules(device, dry_build: Callable[[], None], modules: tuple[
     t0 = time.perf_counter()
     try:
         listed = _world_modules(device, dry_build, modules)
-        missing = [key for key, (module, dev, block_dim) in listed.items() if not _cached(module, dev, block_dim)]
-        if len(missing) > 1 and mode == "processes":
+        missing = [name for name, entry in listed.items() if not _cached(*entry)] if mode == "processes" else []
+        if len(missing) > 1:  # one module compiles as fast here
             try:
                 _compile_in_processes(device, dry_build, modules, listed, missing)
             except Exception as e:  # noqa: BLE001 (the threads below compile what is missing)
