@@ -2,7 +2,7 @@
 
 Prints one JSON line per size (see racon_warp/retrieval/bench.py for the fields); the tables in
 kernels/README.md come from these lines. Unattended on a GPU: about 3-5 minutes, most of it
-compiling (four register blocks of the tiled kernel, the reference scan) and the numpy reference.
+compiling (five shapes of the tiled kernel, the reference scan) and the numpy reference.
 """
 
 import argparse
