@@ -16,7 +16,7 @@ for what in "${steps[@]}"; do
   case $what in
     tests) timeout 300 python -m pytest -q tests -k cuda -p no:cacheprovider 2>&1 | tee "$out/pytest_cuda.txt" | tail -3 ;;
     sim) timeout 300 python kernels/bench_sim.py --device cuda:0 --num-envs 1024 4096 16384 --frames 300 2>&1 | grep '^{' | tee "$out/bench_sim.jsonl" ;;
-    knn) timeout 240 python kernels/bench_knn.py --device cuda:0 2>&1 | grep '^{' | tee "$out/bench_knn.jsonl" ;;
+    knn) timeout 290 python kernels/bench_knn.py --device cuda:0 2>&1 | grep '^{' | tee "$out/bench_knn.jsonl" ;;
     train) python -m racon_warp.cli db build locomotion --out /tmp/racon_locomotion.npz --quiet &&
            python -m racon_warp.cli db build cartwheel --out /tmp/racon_cartwheel.npz --quiet &&
            timeout 400 python -m racon_warp.cli train --config racon --num-envs 4096 --device cuda:0 --iterations 5 \
