@@ -298,3 +298,15 @@ def test_kernel_names_lose_warp_hash_and_suffix():
     assert kernel_name("merge_slots_kernel_1a2b3c4d_cuda_kernel_forward") == "merge_slots_kernel"
     assert kernel_name("nearest_clip_tiled_kernel__locals__nearest_clip_tiled_543fa75_cuda_kernel_forward") == "nearest_clip_tiled_kernel__locals__nearest_clip_tiled"
     assert kernel_name("tile_query_features_kernel") == "tile_query_features_kernel"
+
+
+def test_kernel_shapes_parse_and_print_alike():
+    # `bench_knn.py --tiles` and `profile_knn.py --tile` read shapes as the records print them
+    from racon_warp.retrieval.bench import TILES_CUDA, parse_shape, shape_name
+
+    assert parse_shape("8x8") == ((8, 8), (16, 16))
+    assert parse_shape("4x8/8x16") == ((4, 8), (8, 16))
+    assert all(parse_shape(shape_name(*shape)) == shape for shape in TILES_CUDA)
+    for bad in ("8x8/8", "8x8/8x16/2", "axb", "8"):
+        with pytest.raises(ValueError, match=r"a kernel shape is QxK or QxK/TQxTK"):
+            parse_shape(bad)
