@@ -16,7 +16,7 @@ import time
 import numpy as np
 import warp as wp
 
-from racon_warp.retrieval.bench import parse_shape
+from racon_warp.retrieval.bench import parse_shape, random_search
 from racon_warp.retrieval.knn import NearestClip
 
 
@@ -33,16 +33,7 @@ def main(argv=None) -> int:
     dev = wp.get_device(args.device)
     n, m, d = args.size
     tile, threads = parse_shape(args.tile)
-    rng = np.random.default_rng(0)
-    arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
-    search_args = (
-        arr(rng.normal(size=(n, d)).astype(np.float32)),
-        arr(rng.uniform(0.1, 2.0, size=(n, d)).astype(np.float32)),
-        arr(rng.normal(size=(m, d)).astype(np.float32)),
-        arr(np.zeros(n, np.int32), wp.int32),
-        arr(np.zeros(1, np.int32), wp.int32),
-        arr(np.array([m], np.int32), wp.int32),
-    )
+    _, _, _, search_args = random_search(np.random.default_rng(0), n, m, d, dev)
     nn = NearestClip(n, d, dev, args.metric, backend="tiled", tile=tile, threads=threads)
     times = []
     for _ in range(args.searches):

@@ -265,8 +265,9 @@ def _compile_in_processes(device, dry_build: Callable[[], None], modules: tuple[
         shutil.rmtree(claims, ignore_errors=True)
     if failed:
         log.warning("%d of %d kernel-compiling processes failed (%s); this process compiles what they left", len(failed), workers, failed)
+        return
     left = [key for key in keys if not _cached(*listed[key])]
-    if left and not failed:
+    if left:
         log.warning("%d of the %d modules given to the kernel-compiling processes are not in the cache; this process compiles them", len(left), len(keys))
 
 

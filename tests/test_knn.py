@@ -40,9 +40,10 @@ def test_every_tile_shape_is_exact(device, tile, threads):
     # register blocks packed by 1, 2 and 4 items, on each block of threads the benchmark may
     # pick; the literal metric's 24 features keep the query tile resident, the weighted metric's
     # 48 columns reload it per chunk. 150 queries span several query blocks but for (8, x) on 16
-    # query threads; three blocks share each query block's keys (a slot per split and key thread). Two databases, the second starting at key 301, which no packed vector
-    # begins at: the key tiles of a query block searching it alone (the last queries) start at
-    # the vector holding key 301.
+    # query threads; three blocks share each query block's keys (a slot per split and key
+    # thread). Two databases, the second starting at key 301, which no packed vector begins at:
+    # the key tiles of a query block searching it alone (the last queries) start at the vector
+    # holding key 301.
     rng = np.random.default_rng(sum(tile) + threads[0])
     n, m, d = 150, 700, 24
     q = rng.normal(size=(n, d)).astype(np.float32)

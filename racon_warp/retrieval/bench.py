@@ -122,6 +122,18 @@ def kernel_name(cuda_name: str) -> str:
     return re.sub(r"_[0-9a-f]{7,8}$", "", cuda_name.removesuffix("_cuda_kernel_forward"))
 
 
+def random_search(rng: np.random.Generator, num_queries: int, num_keys: int, dim: int, device):
+    """The benchmark's search: normal queries q and keys k, weights w in [0.1, 2), float32
+    (num_queries, dim) / (num_keys, dim), all in one database; returns (q, w, k, the arguments
+    of :meth:`NearestClip.search` on ``device``)."""
+    q = rng.normal(size=(num_queries, dim)).astype(np.float32)
+    w = rng.uniform(0.1, 2.0, size=(num_queries, dim)).astype(np.float32)
+    k = rng.normal(size=(num_keys, dim)).astype(np.float32)
+    arr = lambda x, t=float: wp.array(x, dtype=t, device=device)  # noqa: E731
+    args = (arr(q), arr(w), arr(k), arr(np.zeros(num_queries, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([num_keys], np.int32), wp.int32))
+    return q, w, k, args
+
+
 def bench_knn(
     num_queries: int,
     num_keys: int,
@@ -139,11 +151,7 @@ def bench_knn(
         raise ValueError(f"num_queries, num_keys and dim must be > 0, got {num_queries}, {num_keys}, {dim}")
     dev = wp.get_device(device)
     rng = np.random.default_rng(seed)
-    q = rng.normal(size=(num_queries, dim)).astype(np.float32)
-    w = rng.uniform(0.1, 2.0, size=(num_queries, dim)).astype(np.float32)
-    k = rng.normal(size=(num_keys, dim)).astype(np.float32)
-    arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
-    args = (arr(q), arr(w), arr(k), arr(np.zeros(num_queries, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([num_keys], np.int32), wp.int32))
+    q, w, k, args = random_search(rng, num_queries, num_keys, dim, dev)
     result = {
         "num_queries": num_queries, "num_keys": num_keys, "dim": dim, "metric": metric,
         "device": str(dev), "device_name": dev.name, "host_cpu": _cpu_name(), "host_cores": os.cpu_count(),
