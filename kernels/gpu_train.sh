@@ -1,36 +1,57 @@
 #!/usr/bin/env bash
-# A long training run on a GPU machine that may be taken back at any time: start it detached,
-# then poll with short calls that each bring the newest checkpoint back, so that a lost machine
-# loses at most one checkpoint interval. Results go under $OUT (default gpu_out/).
+# Training on a GPU machine that may be taken back at any time: start runs detached, then poll
+# with short calls that each bring the newest checkpoint back, so that a lost machine loses at
+# most one poll interval. Results go under $OUT (default gpu_out/); a call returns at most 8 files.
 #
-#   bash kernels/gpu_train.sh start [MINUTES] [extra racon train flags...]   # detached run in /tmp/run
-#   bash kernels/gpu_train.sh poll [SECONDS]   # wait up to SECONDS (default 480), then copy back
-#                                               # metrics.jsonl, the log and the newest checkpoint
-#                                               # split into 15 MiB parts: join with cat PARTS > model.pt
-# Databases come from $RACON_DATA (default /tmp/gd: copy the carried .npz files there first).
+#   bash kernels/gpu_train.sh start NAME MINUTES [racon train flags...]
+#       detached `racon train` in /tmp/runs/NAME (log /tmp/runs/NAME.log) for MINUTES of training,
+#       on --databases locomotion unless the flags say otherwise. It resumes from /tmp/runs/NAME
+#       when that holds checkpoints, else from $RESUME when set (a checkpoint file or run folder,
+#       e.g. the campaign's checkpoints/locomotion/resume.pt carried with the checkout).
+#   bash kernels/gpu_train.sh poll SECONDS [NAME]
+#       wait SECONDS (or until no run is left), then copy back every run's metrics.jsonl and log
+#       tail, and NAME's newest checkpoint (default: the first run started) in 15 MiB parts:
+#       join them with `cat NAME.model_*.pt.part.* > model.pt`.
+#   bash kernels/gpu_train.sh stop NAME      # end a run now (its last periodic checkpoint stays)
 set -uo pipefail
 out=${OUT:-gpu_out}; mkdir -p "$out"
-run=/tmp/run
-data=${RACON_DATA:-/tmp/gd}
+runs=/tmp/runs; mkdir -p "$runs"
 export PYTHONUNBUFFERED=1
+running() { [ -f "$runs/$1.pid" ] && kill -0 "$(cat "$runs/$1.pid")" 2>/dev/null; }
 case ${1:-} in
   start)
-    minutes=${2:-25}; shift $(( $# >= 2 ? 2 : $# ))
-    resume=(); [ -d "$run" ] && ls "$run"/model_*.pt >/dev/null 2>&1 && resume=(--resume "$run")
+    [ $# -ge 3 ] || { echo "usage: $0 start NAME MINUTES [racon train flags]" >&2; exit 2; }
+    name=$2; minutes=$3; shift 3
+    dir=$runs/$name
+    resume=()
+    if ls "$dir"/model_*.pt >/dev/null 2>&1; then resume=(--resume "$dir")
+    elif [ -n "${RESUME:-}" ]; then resume=(--resume "$RESUME"); fi
     setsid nohup python -m racon_warp.cli train --config racon --num-envs 4096 --device cuda:0 --iterations 1000000 \
-      --time-limit-min "$minutes" --out "$run" --databases "$data/locomotion.npz" --checkpoint-every 50 --quiet \
-      "${resume[@]}" "$@" > /tmp/train.log 2>&1 &
-    echo "started: $minutes min, log /tmp/train.log, checkpoints $run" ;;
+      --databases locomotion --time-limit-min "$minutes" --out "$dir" --checkpoint-every 50 --quiet \
+      "${resume[@]}" "$@" > "$runs/$name.log" 2>&1 &
+    echo $! > "$runs/$name.pid"; echo "$name" >> "$runs/names"
+    echo "started $name: $minutes min ${resume[*]:-from scratch}, log $runs/$name.log" ;;
   poll)
-    wait_s=${2:-480}
-    for _ in $(seq 1 $(( wait_s / 5 ))); do [ -f "$run/model_last.pt" ] && break; sleep 5; done
-    tail -c 400 /tmp/train.log
-    newest=$(ls -t "$run"/model_*.pt 2>/dev/null | head -1)
-    cp "$run/metrics.jsonl" /tmp/train.log "$out/" 2>/dev/null
+    wait_s=${2:-240}; first=$(head -n 1 "$runs/names" 2>/dev/null); name=${3:-$first}
+    for _ in $(seq 1 $(( wait_s / 5 ))); do
+      alive=0; while read -r n; do running "$n" && alive=1; done < "$runs/names"
+      [ $alive = 1 ] || break; sleep 5
+    done
+    while read -r n; do
+      cp "$runs/$n/metrics.jsonl" "$out/$n.metrics.jsonl" 2>/dev/null
+      echo "== $n: $(running "$n" && echo running || echo exited)"; tail -c 300 "$runs/$n.log"; echo
+      tail -n 1 "$runs/$n/metrics.jsonl" 2>/dev/null | python3 -c 'import json,sys
+for l in sys.stdin:
+    d=json.loads(l); print({k: round(v, 4) if isinstance(v, float) else v for k, v in d.items() if k.split("/")[0] in ("iteration", "env_steps", "reward", "episode", "disc", "perf") or k in ("iteration", "env_steps", "time_s")})' 2>/dev/null
+    done < "$runs/names"
+    cat "$runs"/*.log > "$out/logs.txt" 2>/dev/null
+    newest=$(ls -t "$runs/$name"/model_[0-9]*.pt 2>/dev/null | head -1)
+    [ -f "$runs/$name/model_last.pt" ] && [ "$runs/$name/model_last.pt" -nt "${newest:-/}" ] && newest=$runs/$name/model_last.pt
     if [ -n "$newest" ]; then
-      mkdir -p "$out/ck"; split -b 15m "$newest" "$out/ck/$(basename "$newest").part."
-      echo "brought back $(basename "$newest") ($(md5sum < "$newest" | cut -c1-32))"
-    fi
-    tail -n 1 "$run/metrics.jsonl" 2>/dev/null | head -c 1500; echo ;;
-  *) echo "usage: $0 start [MINUTES] [racon train flags] | poll [SECONDS]" >&2; exit 2 ;;
+      split -b 15m "$newest" "$out/$name.$(basename "$newest").part."
+      echo "brought back $name/$(basename "$newest") ($(stat -c %s "$newest") B, md5 $(md5sum < "$newest" | cut -c1-32))"
+    fi ;;
+  stop)
+    running "$2" && kill -INT -- -"$(cat "$runs/$2.pid")" && echo "stopping $2" ;;
+  *) echo "usage: $0 start NAME MINUTES [flags] | poll SECONDS [NAME] | stop NAME" >&2; exit 2 ;;
 esac

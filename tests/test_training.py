@@ -217,6 +217,7 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
     assert not torch.allclose(torch.as_tensor(plug.key_mean).float(), torch.as_tensor(runner.env.retrieval.key_mean).float(), atol=1e-2)
     played = HierarchicalRunner.from_checkpoint(path, num_envs=4, databases=[str(plug_path)])
     assert played.env.database_names == ("zombie",)
+    assert runner.env.config.reference_termination_m > 0 and played.env.config.reference_termination_m == 0  # TRate counts falls only
     torch.testing.assert_close(torch.as_tensor(played.env.retrieval.key_mean), torch.as_tensor(runner.env.retrieval.key_mean))
     torch.testing.assert_close(torch.as_tensor(played.env.retrieval.key_std), torch.as_tensor(runner.env.retrieval.key_std))
     played.env.set_commands(torch.tensor([[1.0, 0.0]]).expand(4, 2), torch.full((4,), 1.0))
@@ -359,3 +360,28 @@ def test_non_finite_loss_rolls_back_with_lower_learning_rate(racon_runner, monke
     assert runner.controller.learning_rate == pytest.approx(lr * 0.5)
     runner.learn(1, checkpoint_every=1000)  # and training goes on
     assert runner.iteration == start + 1
+
+
+def test_a_character_far_from_its_reference_terminates(db_files):
+    """Early termination on the reference: a character moved 1 m from the reference it tracks
+    ends its episode at the next step (counted as reference_far), one moved 5 cm does not, and
+    with the limit at 0 neither does; evaluation's runner turns it off."""
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS, randomize_episode_start=False)
+    dbs = databases(db_files)
+    for limit, want in ((0.5, [True, False]), (0.0, [False, False])):
+        env = RaconEnv(cfg.replace(reference_termination_m=limit), {"locomotion": dbs["locomotion"]}, 2, seed=1)
+        # reference-state initialisation: the reference s_retr(t+1) is one frame ahead
+        assert float(env.reference_distance().max()) < 0.05
+        w, everyone = env.world, torch.ones(2, dtype=torch.bool)
+        pos = w.root_pos.clone()
+        pos[0, 0] += 1.0
+        pos[1, 1] += 0.05
+        w.reset(everyone, pos, w.root_rot.clone(), w.dof_pos.clone(), w.root_lin_vel.clone(), w.root_ang_vel.clone(), w.dof_vel.clone())
+        env._state_changed()
+        distance = env.reference_distance()
+        assert 0.95 < float(distance[0]) < 1.05 and float(distance[1]) < 0.1
+        # no retrieval in between: the reference stays where it was
+        _, dones, extras = env.step(torch.zeros(2, env.num_actions))
+        assert extras["reference_far"].tolist() == want
+        assert extras["terminated"].tolist() == want and dones.tolist() == want
+

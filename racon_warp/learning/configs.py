@@ -170,6 +170,12 @@ class TrainConfig:
     randomize_episode_start: bool = True
     """Start the environments at random points of their first episode, so that time-outs spread
     over the iterations instead of arriving all at once (training only)."""
+    reference_termination_m: float = 0.5
+    """End a training episode when the key bodies (hands, feet, head) are farther than this from
+    those of the reference s_retr(t+1) they track, on average [m, world frame] (DeepMimic/PHC-style
+    early termination: a character that has lost its reference stops collecting samples of
+    states it cannot recover from). 0 turns it off; evaluation and play always run without it, so
+    that their TRate counts falls only. Counted apart as ``episode/reference_far_share``."""
     steps_per_iteration: int = 56
     """Control steps per environment per iteration (a multiple of the retrieval interval, 14)."""
     discriminator: DiscriminatorConfig | None = field(default_factory=DiscriminatorConfig)
@@ -185,6 +191,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.steps_per_iteration must be > 0, got {self.steps_per_iteration}")
         if self.episode_s <= 0:
             raise ValueError(f"TrainConfig.episode_s must be > 0, got {self.episode_s}")
+        if not self.reference_termination_m >= 0:
+            raise ValueError(f"TrainConfig.reference_termination_m must be >= 0 (0: off), got {self.reference_termination_m}")
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)

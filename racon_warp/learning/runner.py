@@ -157,7 +157,7 @@ class HierarchicalRunner:
         from ..motion.registry import resolve_databases
 
         ckpt = load_checkpoint(path)
-        config = TrainConfig.from_dict(ckpt["config"]).replace(randomize_episode_start=False, seed=seed)
+        config = TrainConfig.from_dict(ckpt["config"]).replace(randomize_episode_start=False, reference_termination_m=0.0, seed=seed)
         names = list(databases) if databases else list(ckpt["databases"])
         dbs = resolve_databases(names)
         config = config.replace(databases=DatabaseConfig(names=tuple(dbs)))
@@ -216,7 +216,7 @@ class HierarchicalRunner:
         clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
         ones = torch.ones(env.num_envs, dtype=torch.long, device=self.device)
         zero = lambda: torch.zeros((), device=self.device)  # noqa: E731
-        r = {"terminations": zero(), "finished": zero(), "finished_length": zero(), "faults": zero(), "env_s": 0.0}
+        r = {"terminations": zero(), "reference_far": zero(), "finished": zero(), "finished_length": zero(), "faults": zero(), "env_s": 0.0}
         invalid = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
         sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
@@ -263,6 +263,7 @@ class HierarchicalRunner:
                 r["finished"] += dones.sum()
                 r["finished_length"] += (extras["episode_length"] * dones).sum()
                 r["terminations"] += extras["terminated"].sum()
+                r["reference_far"] += extras["reference_far"].sum()
                 if extras["disc_sample"] is not None:
                     samples.append(extras["disc_sample"])
                 for name, v in extras["log"].items():
@@ -320,6 +321,7 @@ class HierarchicalRunner:
                 "retrieval/distinct_clips": int((clip_counts > 0).sum()),
                 "episode/terminations_per_env": float(rollout["terminations"]) / env.num_envs,
                 "episode/fall_share": float(rollout["terminations"]) / max(finished, 1.0),
+                "episode/reference_far_share": float(rollout["reference_far"]) / max(finished, 1.0),
                 "episode/finished": finished,
                 "faults/envs_reset": float(rollout["faults"]),
                 "faults/physics_overflow_worlds": float(overflowed),

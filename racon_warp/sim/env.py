@@ -310,7 +310,8 @@ class RaconEnv:
     def step(self, actions: torch.Tensor, invalid: torch.Tensor | None = None) -> tuple[TensorDict, torch.Tensor, dict]:
         """One control step. Returns (controller obs, dones, extras). The reward terms of this
         step are in :attr:`rewards` (the prior is the runner's to add); extras holds
-        ``time_outs`` (N,) float, ``terminated`` (N,) bool, ``episode_length`` (N,) steps before
+        ``time_outs`` (N,) float, ``terminated`` (N,) bool (a fall, a fault, or the reference lost:
+        ``reference_far`` (N,) bool, see :attr:`TrainConfig.reference_termination_m`), ``episode_length`` (N,) steps before
         resets, ``faulted`` (N,) bool (a non-finite action, state or reward: the episode ended and
         was reset), ``disc_sample`` (N, history * 84) or None, ``terminal_retriever_obs`` (the
         retriever observation of the pre-reset state, for time-out bootstraps; None without a
@@ -361,11 +362,12 @@ class RaconEnv:
         if invalid is not None:
             faulted |= invalid
         self.episode_length += 1
-        terminated = w.terminated.bool() | faulted
+        far = self.reference_far()
+        terminated = w.terminated.bool() | faulted | far
         time_outs = (self.episode_length >= self.max_episode_length) & ~terminated
         dones = terminated | time_outs
         extras = {
-            "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "episode_length": self.episode_length.clone(),
+            "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "reference_far": far, "episode_length": self.episode_length.clone(),
             "disc_sample": sample,
             # only a learned retriever bootstraps from it (a query pass per step)
             "terminal_retriever_obs": self.retriever_obs() if self.config.learn_retriever else None,
@@ -377,6 +379,22 @@ class RaconEnv:
         self.reset(dones, self._reset_uniform)
         extras["dones"] = dones
         return self.controller_obs(), dones, extras
+
+    def reference_distance(self) -> torch.Tensor:
+        """(N,) mean distance [m] of the characters' key bodies (hands, feet, head) to those of the
+        reference s_retr(t+1), both in the world frame (the reference is stitched to the character
+        at each retrieval, so this grows as the character drifts from it)."""
+        ids = self.key_ids
+        return torch.linalg.vector_norm(self.world.body_pos[:, ids] - self.retrieval.ref_body_pos[1][:, ids], dim=-1).mean(1)
+
+    def reference_far(self) -> torch.Tensor:
+        """(N,) bool: the character is farther from its reference than ``reference_termination_m``
+        (all False when it is 0 or there is no reference, as for the AMP baseline)."""
+        limit = self.config.reference_termination_m
+        if limit <= 0 or not self.config.use_retrieval:
+            return torch.zeros(self.num_envs, dtype=torch.bool, device=self.torch_device)
+        # a NaN distance (a faulted character) is not "far": the fault flag ends that episode
+        return self.reference_distance() > limit
 
     def _term_means(self, faulted: torch.Tensor) -> dict[str, torch.Tensor]:
         """Mean of every reward term over the environments that did not fault (device scalars)."""
