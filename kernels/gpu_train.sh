@@ -10,8 +10,9 @@
 #       e.g. the campaign's checkpoints/locomotion/resume.pt carried with the checkout).
 #   bash kernels/gpu_train.sh poll SECONDS [NAME]
 #       wait SECONDS (or until no run is left), then copy back every run's metrics.jsonl and log
-#       tail, and NAME's newest checkpoint (default: the first run started) in 15 MiB parts:
-#       join them with `cat NAME.model_*.pt.part.* > model.pt`.
+#       tail, and NAME's newest checkpoint (default: the first run started) in its compact form
+#       (`racon export checkpoint`: weights and normalisers, 14 MB, under the 16 MiB a file may
+#       have) as $OUT/NAME.model.pt.
 #   bash kernels/gpu_train.sh stop NAME      # end a run now (its last periodic checkpoint stays)
 set -uo pipefail
 out=${OUT:-gpu_out}; mkdir -p "$out"
@@ -42,14 +43,13 @@ case ${1:-} in
       echo "== $n: $(running "$n" && echo running || echo exited)"; tail -c 300 "$runs/$n.log"; echo
       tail -n 1 "$runs/$n/metrics.jsonl" 2>/dev/null | python3 -c 'import json,sys
 for l in sys.stdin:
-    d=json.loads(l); print({k: round(v, 4) if isinstance(v, float) else v for k, v in d.items() if k.split("/")[0] in ("iteration", "env_steps", "reward", "episode", "disc", "perf") or k in ("iteration", "env_steps", "time_s")})' 2>/dev/null
+    d=json.loads(l); print({k: round(v, 4) if isinstance(v, float) else v for k, v in d.items() if k in ("iteration", "reward/r_g", "reward/r_ref", "reward/r_prior", "episode/mean_length_s", "episode/fall_share", "episode/reference_far_share", "disc/accuracy_demo", "disc/accuracy_policy", "perf/env_steps_per_s", "perf/iteration_s", "learning_rate/controller")})' 2>/dev/null
     done < "$runs/names"
     cat "$runs"/*.log > "$out/logs.txt" 2>/dev/null
     newest=$(ls -t "$runs/$name"/model_[0-9]*.pt 2>/dev/null | head -1)
     [ -f "$runs/$name/model_last.pt" ] && [ "$runs/$name/model_last.pt" -nt "${newest:-/}" ] && newest=$runs/$name/model_last.pt
     if [ -n "$newest" ]; then
-      split -b 15m "$newest" "$out/$name.$(basename "$newest").part."
-      echo "brought back $name/$(basename "$newest") ($(stat -c %s "$newest") B, md5 $(md5sum < "$newest" | cut -c1-32))"
+      python -m racon_warp.cli export checkpoint "$newest" --out "$out/$name.model.pt" --overwrite 2>&1 | tail -n 1
     fi ;;
   stop)
     running "$2" && kill -INT -- -"$(cat "$runs/$2.pid")" && echo "stopping $2" ;;

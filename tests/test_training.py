@@ -248,6 +248,32 @@ def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     torch.testing.assert_close(policy(obs), expected)
 
 
+def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):
+    """The campaign's committed form: no optimiser moments, environment state, generators or
+    replay; the same networks and normalisers (bit for bit); a run resumes from it."""
+    from racon_warp.learning.checkpoint import RESUME_ONLY_KEYS, compact_checkpoint, save_checkpoint
+
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS)
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 8), None)
+    runner.run_iteration()
+    full = load_checkpoint(runner.save(tmp_path / "full.pt"))
+    assert all(k in full for k in ("env", "rng")) and "optimizer_state_dict" in full["controller"]
+    path = save_checkpoint(compact_checkpoint(full), tmp_path / "compact.pt", keep_last=None)
+    small = load_checkpoint(path)
+    assert not any(k in small for k in RESUME_ONLY_KEYS) and small["disc_optimizer"] is None
+    assert "optimizer_state_dict" not in small["controller"] and "optimizer_state_dict" not in small["retriever"]
+    assert path.stat().st_size < 0.5 * (tmp_path / "full.pt").stat().st_size
+    for name in ("controller", "retriever"):
+        for key in ("actor_state_dict", "critic_state_dict"):
+            for k, v in full[name][key].items():
+                assert torch.equal(v, small[name][key][k]), (name, key, k)
+    again = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 8, seed=5), None)
+    again.load(path)
+    assert again.iteration == 1
+    stats = again.run_iteration()
+    assert again.iteration == 2 and math.isfinite(stats["controller/surrogate"]) and math.isfinite(stats["disc/loss"])
+
+
 def run_cli(*args, env=None, timeout=900):
     return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=timeout, env=env)
 

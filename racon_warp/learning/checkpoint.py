@@ -134,6 +134,25 @@ def upgrade_v2(ckpt: dict, where: str) -> dict:
     return out
 
 
+RESUME_ONLY_KEYS = ("env", "rng", "replay", "commands_advanced")
+"""What only an exact continuation reads (the environment's state, the generators, the
+discriminator replay); a compact checkpoint drops them with the optimiser moments."""
+
+
+def compact_checkpoint(ckpt: dict) -> dict:
+    """The compact form of a checkpoint: the networks, normalisers, configuration and retrieval
+    statistics (what play, evaluation, export and a resume need), without optimiser moments,
+    environment state, generators or replay. A run resumed from it starts new Adam moments at the
+    configured learning rate, fresh environments and an empty replay; the rest continues (weights,
+    action noise, iteration count). The campaign commits this form (``checkpoints/``)."""
+    out = {k: v for k, v in ckpt.items() if k not in RESUME_ONLY_KEYS}
+    for name in ("controller", "retriever"):
+        if out.get(name) is not None:
+            out[name] = {k: v for k, v in out[name].items() if k != "optimizer_state_dict"}
+    out["disc_optimizer"] = None
+    return out
+
+
 def retrieval_stats(ckpt: dict) -> tuple[np.ndarray, np.ndarray]:
     """The (mean, std) (D,) float32 retrieval normalisation a checkpoint's weights were learned in."""
     return tuple(np.asarray(ckpt["retrieval"][k], np.float32) for k in ("key_mean", "key_std"))

@@ -1,4 +1,4 @@
-"""``racon train`` and ``racon export policy``."""
+"""``racon train``, ``racon export policy`` and ``racon export checkpoint``."""
 
 from __future__ import annotations
 
@@ -176,6 +176,23 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_export_checkpoint(args) -> int:
+    from ..errors import RaconError
+    from .checkpoint import compact_checkpoint, load_checkpoint, save_checkpoint
+
+    out = Path(args.out)
+    if out.suffix != ".pt":
+        raise RaconError(f"checkpoint output {out} must end in .pt")
+    if not out.parent.is_dir():
+        raise RaconError(f"cannot write {out}: folder {out.parent} does not exist")
+    if out.exists() and not (args.overwrite and out.is_file()):
+        raise RaconError(f"{out} exists; pass --overwrite to replace it" if out.is_file() else f"cannot write {out}: not a regular file")
+    ckpt = load_checkpoint(args.checkpoint)
+    path = save_checkpoint(compact_checkpoint(ckpt), out, keep_last=None)
+    print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, iteration {ckpt['iteration']}, config {ckpt['config']['name']!r})")
+    return 0
+
+
 def add_train_parsers(sub, formatter):
     """Add ``racon train`` and ``racon export policy``; returns the ``export`` subparsers, to
     which :func:`racon_warp.export.cli.add_play_parsers` adds ``usd`` and ``video``."""
@@ -231,4 +248,17 @@ def add_train_parsers(sub, formatter):
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
     policy.set_defaults(func=cmd_export)
+    compact = export_sub.add_parser(
+        "checkpoint", help="the compact checkpoint: weights and normalisers only (play, eval, export, resume)",
+        description="Write the compact form of a checkpoint: the networks, normalisers, configuration and retrieval statistics, "
+        "without optimiser moments, environment state, random generators or discriminator replay (about a third of the size). "
+        "Everything that reads a checkpoint reads it; `racon train --resume` continues from it with new optimiser moments, "
+        "fresh environments and an empty replay.\n\n"
+        "Example:\n  racon export checkpoint runs/loco/model_last.pt --out checkpoints/locomotion/model.pt --overwrite",
+        formatter_class=formatter,
+    )  # fmt: skip
+    compact.add_argument("checkpoint", help="a model_*.pt from racon train")
+    compact.add_argument("--out", required=True, help="the compact checkpoint file to write")
+    compact.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    compact.set_defaults(func=cmd_export_checkpoint)
     return export_sub
