@@ -291,6 +291,10 @@ def test_cli_train_resume_and_bad_input(db_files, tmp_path):
     r = run_cli(*base, "--iterations", "1", "--resume", str(out / "model_last.pt"))
     assert r.returncode == 0 and "iterations 2-2" in r.stdout, r.stderr
     assert load_checkpoint(out / "model_last.pt")["iteration"] == 2
+    # a new run into that folder is refused (it would replace model_last.pt and prune model_*.pt)
+    r = run_cli(*base, "--iterations", "1")
+    assert r.returncode == 2 and "holds another run" in r.stderr and "--resume" in r.stderr, r.stderr
+    assert load_checkpoint(out / "model_last.pt")["iteration"] == 2
     for args, needle in [
         (("--config", "nope"), "unknown config 'nope'"),
         (("--resume", str(out / "model_last.pt"), "--config", "amp"), "checkpoint of config 'racon-fixed-retriever', not 'amp'"),
@@ -299,6 +303,40 @@ def test_cli_train_resume_and_bad_input(db_files, tmp_path):
         cmd = ["racon_warp.cli", "train", "--num-envs", "2", "--iterations", "1", "--out", str(tmp_path / "bad"), "--quiet", *args]
         r = run_cli(*cmd)
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
+    """Another run's checkpoints are never pruned or replaced: --out into their folder is refused
+    unless --resume continues that run; --overwrite deletes exactly the run's files."""
+    from racon_warp.learning.checkpoint import checkpoint_file, run_files
+    from racon_warp.learning.cli import _claim_run_folder
+
+    out = tmp_path / "run"
+    out.mkdir()
+    _claim_run_folder(out, None, False)  # an empty folder is free
+    theirs = [out / f"model_{i}.pt" for i in range(100, 1000, 100)] + [out / "model_last.pt", out / "metrics.jsonl"]
+    for p in theirs:
+        p.write_bytes(b"x")
+    notes, events = out / "notes.txt", out / "tensorboard" / "events.out.tfevents.1"
+    notes.write_text("mine")
+    events.parent.mkdir()
+    events.write_bytes(b"e")
+    assert run_files(out) == sorted(theirs)
+    with pytest.raises(ValueError, match=r"holds another run \(metrics.jsonl, model_100.pt, model_200.pt, model_300.pt, ...\); pass --resume"):
+        _claim_run_folder(out, None, False)
+    with pytest.raises(ValueError, match="holds another run"):
+        _claim_run_folder(out, str(tmp_path / "elsewhere.pt"), False)
+    _claim_run_folder(out, str(out), False)  # continuing it
+    _claim_run_folder(out, str(out / "model_900.pt"), False)
+    assert all(p.exists() for p in theirs)
+    _claim_run_folder(out, None, True)
+    assert run_files(out) == [] and not events.exists() and notes.read_text() == "mine"
+    with pytest.raises(ValueError, match="not a folder"):
+        _claim_run_folder(notes, None, True)
+    assert notes.read_text() == "mine"
+    with pytest.raises(Exception, match="no loadable checkpoint"):
+        checkpoint_file(out)
+    assert checkpoint_file(notes) == notes
 
 
 def test_same_seed_same_run_in_another_process(db_files, tmp_path):

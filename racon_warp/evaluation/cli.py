@@ -56,7 +56,7 @@ def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
 def cmd_eval(args) -> int:
     from tqdm import tqdm
 
-    from ..learning.checkpoint import load_checkpoint
+    from ..learning.checkpoint import checkpoint_file, load_checkpoint
     from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
     from .evaluate import DatabaseSet, EvalConfig, evaluate
@@ -64,6 +64,7 @@ def cmd_eval(args) -> int:
 
     # Everything checkable is checked before any simulation starts.
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
+    args.checkpoints = [str(checkpoint_file(path)) for path in args.checkpoints]  # run folders: their newest
     trained_on = [load_checkpoint(path)["config"]["databases"]["names"] for path in args.checkpoints]
     if args.out is not None:
         check_writable_dir(args.out)
@@ -98,7 +99,7 @@ def add_eval_parser(sub, formatter) -> None:
         "  racon eval runs/racon/model_last.pt runs/amp/model_last.pt --db locomotion zombie.npz --suite turns "
         "--num-envs 4096 --device cuda:0 --out results/",
     )
-    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train")
+    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train, or run folders (each its newest)")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
     p.add_argument("--suite", choices=SUITE_NAMES, default="in-range", help="command suite")
     p.add_argument("--num-envs", type=positive_int, default=64, help="characters N per checkpoint")

@@ -27,10 +27,12 @@ def _open_session(args, script, record: bool = True, on_retrieval=None):
     anything when the checkpoint or a database is bad."""
     from ..evaluation.play import PlaySession, load_play_databases, script_database_requests
     from ..motion.registry import database_key
+    from ..learning.checkpoint import checkpoint_file
     from ..learning.runner import HierarchicalRunner, load_checkpoint
     from ..sim.world import resolve_device
 
     resolve_device(args.device)
+    args.checkpoint = str(checkpoint_file(args.checkpoint))  # a run folder: its newest
     ckpt = load_checkpoint(args.checkpoint)
     requested = list(args.db or [])
     for value in requested:
@@ -156,7 +158,7 @@ def _add_play_command(sub, name: str, func, formatter, *, help: str, what: str, 
     ``racon EXAMPLE``; its arguments those every play-like command takes, ``--frames`` (counting
     ``frames``) and, for a kind of output file ``out``, ``--out``. Returns its parser."""
     p = add_command(sub, name, func, formatter, help=help, description=f"{what}\n\n{SCRIPT_HELP}\n\nExample: racon {example}")
-    p.add_argument("checkpoint", help="a model_*.pt from racon train")
+    p.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     p.add_argument("--script", required=need_script, type=Path, help="play script (JSON, or YAML with PyYAML): timed commands and database switches")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to load (default: the checkpoint's); characters start in the first")
     p.add_argument("--num-envs", type=positive_int, default=1, help="characters played side by side")

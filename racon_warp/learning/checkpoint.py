@@ -170,6 +170,32 @@ def latest_checkpoint(folder: str | Path, expect_config: str | None = None) -> P
     return max(found)[2] if found else None
 
 
+RUN_LOG = "metrics.jsonl"
+"""A run folder's per-iteration log (one JSON line per iteration), beside its checkpoints."""
+
+
+def run_files(folder: str | Path) -> list[Path]:
+    """What a training run leaves in its folder and a new run there would replace or prune:
+    ``model_<iteration>.pt``, ``model_last.pt`` and ``metrics.jsonl`` (sorted; [] for no folder)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if p.is_file() and (_PERIODIC.fullmatch(p.name) or p.name in ("model_last.pt", RUN_LOG)))
+
+
+def checkpoint_file(path: str | Path, expect_config: str | None = None) -> Path:
+    """``path`` itself when it is not a folder; for a run folder, its newest checkpoint that
+    loads (what ``racon train --out`` wrote). Every command that takes a checkpoint takes either."""
+    path = Path(path)
+    if not path.is_dir():
+        return path
+    found = latest_checkpoint(path, expect_config)
+    if found is None:
+        what = f" of config {expect_config!r}" if expect_config else ""
+        raise CheckpointError(f"{path}: no loadable checkpoint{what} (model_*.pt) in this folder")
+    return found
+
+
 def _check_archive(path: Path) -> None:
     """Bound memory before unpickling: a zip of stored records whose sizes fit the limit."""
     size = path.stat().st_size

@@ -75,6 +75,34 @@ def config_from_args(args):
     return apply_overrides(from_dict(TrainConfig, tree), args.set or ())
 
 
+def _claim_run_folder(out: Path, resume: str | None, overwrite: bool) -> None:
+    """Refuse to write a run into a folder that holds another run's checkpoints or log, unless
+    this run continues that one (``--resume OUT`` or a checkpoint inside it) or ``--overwrite``
+    says to replace it (its checkpoints, log and TensorBoard events are deleted here, nothing
+    else). Checkpoint pruning then only ever touches this run's files."""
+    from .checkpoint import run_files
+
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    previous = run_files(out)
+    if not previous:
+        return
+    if resume is not None:
+        r = Path(resume).resolve()
+        if r == out.resolve() or r.parent == out.resolve():
+            return  # continuing the run that is there
+    if not overwrite:
+        names = ", ".join(p.name for p in previous[:4]) + (", ..." if len(previous) > 4 else "")
+        raise ValueError(f"--out {out} holds another run ({names}); pass --resume {out} to continue it, or --overwrite to replace it")
+    for p in previous:
+        p.unlink()
+    events = out / "tensorboard"
+    if events.is_dir():
+        for p in events.glob("events.out.tfevents.*"):
+            p.unlink()
+    log.info("--overwrite: removed the previous run's %d files from %s", len(previous), out)
+
+
 def cmd_train(args) -> int:
     # Everything checkable is checked before any simulation starts.
     config = config_from_args(args)
@@ -83,6 +111,7 @@ def cmd_train(args) -> int:
         return 0
     if not args.out:
         raise ValueError("the following arguments are required: --out (the folder of logs and checkpoints)")
+    _claim_run_folder(Path(args.out), args.resume, args.overwrite)
     t0 = time.perf_counter()
 
     import newton  # noqa: F401 (the world imports it; here its import time counts with the others)
@@ -91,16 +120,12 @@ def cmd_train(args) -> int:
     from ..motion.registry import resolve_databases
     from ..sim.env import RaconEnv
     from ..sim.world import resolve_device
-    from .checkpoint import latest_checkpoint, load_checkpoint, retrieval_stats
+    from .checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
     from .runner import HierarchicalRunner, parameter_checksum
 
     key_stats = None
-    if args.resume and Path(args.resume).is_dir():  # a run folder: its newest complete checkpoint
-        found = latest_checkpoint(args.resume, expect_config=config.name)
-        if found is None:
-            raise FileNotFoundError(f"no loadable checkpoint of config {config.name!r} in {args.resume}")
-        args.resume = str(found)
     if args.resume:
+        args.resume = str(checkpoint_file(args.resume, expect_config=config.name))  # a run folder: its newest
         ckpt = load_checkpoint(args.resume, expect_config=config.name)
         # continue with the checkpoint's retrieval normalisation: its weights were learned in it
         key_stats = retrieval_stats(ckpt)
@@ -169,16 +194,17 @@ def cmd_train(args) -> int:
 
 
 def cmd_export(args) -> int:
+    from .checkpoint import checkpoint_file
     from .runner import export_policies
 
-    for path in export_policies(args.checkpoint, args.out, onnx=not args.no_onnx):
+    for path in export_policies(checkpoint_file(args.checkpoint), args.out, onnx=not args.no_onnx):
         print(path)
     return 0
 
 
 def cmd_export_checkpoint(args) -> int:
     from ..errors import RaconError
-    from .checkpoint import compact_checkpoint, load_checkpoint, save_checkpoint
+    from .checkpoint import checkpoint_file, compact_checkpoint, load_checkpoint, save_checkpoint
 
     out = Path(args.out)
     if out.suffix != ".pt":
@@ -187,7 +213,7 @@ def cmd_export_checkpoint(args) -> int:
         raise RaconError(f"cannot write {out}: folder {out.parent} does not exist")
     if out.exists() and not (args.overwrite and out.is_file()):
         raise RaconError(f"{out} exists; pass --overwrite to replace it" if out.is_file() else f"cannot write {out}: not a regular file")
-    ckpt = load_checkpoint(args.checkpoint)
+    ckpt = load_checkpoint(checkpoint_file(args.checkpoint))
     path = save_checkpoint(compact_checkpoint(ckpt), out, keep_last=None)
     print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, iteration {ckpt['iteration']}, config {ckpt['config']['name']!r})")
     return 0
@@ -215,6 +241,7 @@ def add_train_parsers(sub, formatter):
     train.add_argument("--device", default="cpu", help="Warp/torch device")
     train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
     train.add_argument("--out", help="output folder (logs, checkpoints); required unless --show-config")
+    train.add_argument("--overwrite", action="store_true", help="start anew in an --out folder that holds another run (its checkpoints, metrics.jsonl and TensorBoard events are deleted); without it such a folder is refused unless --resume continues that run")
     train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads")
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases, databases.names (default: the config's)")
     train.add_argument("--steps-per-iteration", type=positive_int, help="rollout length in control steps, a multiple of 14 (default: the config's)")
@@ -244,7 +271,7 @@ def add_train_parsers(sub, formatter):
     export = sub.add_parser("export", help="export trained policies", formatter_class=formatter)
     export_sub = export.add_subparsers(dest="export_what", metavar="WHAT", required=True)
     policy = export_sub.add_parser("policy", help="TorchScript and ONNX of the controller and retriever", formatter_class=formatter)
-    policy.add_argument("checkpoint", help="a model_*.pt from racon train")
+    policy.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
     policy.set_defaults(func=cmd_export)
@@ -257,7 +284,7 @@ def add_train_parsers(sub, formatter):
         "Example:\n  racon export checkpoint runs/loco/model_last.pt --out checkpoints/locomotion/model.pt --overwrite",
         formatter_class=formatter,
     )  # fmt: skip
-    compact.add_argument("checkpoint", help="a model_*.pt from racon train")
+    compact.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     compact.add_argument("--out", required=True, help="the compact checkpoint file to write")
     compact.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     compact.set_defaults(func=cmd_export_checkpoint)
