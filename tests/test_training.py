@@ -242,10 +242,17 @@ def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     assert again.iteration == 2
     files = export_policies(path, tmp_path / "exported")
     assert {f.name for f in files} == {"controller.pt", "controller.onnx", "retriever.pt", "retriever.onnx"}
+    assert sorted(p.name for p in (tmp_path / "exported").iterdir()) == sorted(f.name for f in files)  # no .onnx.data beside
     policy = torch.jit.load(str(tmp_path / "exported" / "controller.pt"))
     obs = runner.env.controller_obs()["policy"]
     expected = runner.controller.get_policy()(runner.env.controller_obs())
     torch.testing.assert_close(policy(obs), expected)
+    # the ONNX file alone, at another batch size than the export's: same actions
+    from onnx.reference import ReferenceEvaluator
+
+    onnx_policy = ReferenceEvaluator(str(tmp_path / "exported" / "controller.onnx"))
+    (actions,) = onnx_policy.run(None, {"obs": obs[:3].numpy()})
+    torch.testing.assert_close(torch.as_tensor(actions), expected[:3], rtol=1e-4, atol=1e-5)
 
 
 def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):

@@ -568,7 +568,11 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
                 # Raised inside torch's own exporter (its pytree use), not by our call.
                 warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated", category=FutureWarning)
                 try:
-                    torch.onnx.export(model, model.get_dummy_inputs(), str(opath), input_names=model.input_names, output_names=model.output_names, dynamo=True, verbose=False)
+                    # one self-contained file (no .onnx.data beside it) with a free batch size
+                    torch.onnx.export(
+                        model, model.get_dummy_inputs(), str(opath), input_names=model.input_names, output_names=model.output_names,
+                        dynamo=True, external_data=False, dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False,
+                    )  # fmt: skip
                 finally:
                     onnx_log.setLevel(level)
             written.append(opath)
