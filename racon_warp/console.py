@@ -178,8 +178,11 @@ class LazyBar:
                 self._notice.stop()
             from tqdm import tqdm
 
-            self.bar = tqdm(**self._kwargs)
-        self.bar.update(n)
+            # the first update starts the clock: counted as done before it (initial), not as
+            # done in the microsecond since the bar appeared (a 5,000 it/s first reading)
+            self.bar = tqdm(initial=n, **self._kwargs)
+        else:
+            self.bar.update(n)
         if postfix:
             self.bar.set_postfix(**postfix)
 

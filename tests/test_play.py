@@ -86,9 +86,10 @@ def test_headless_play_switches_to_the_zombie_plugin(setup, tmp_path, capsys):
     after = [e for e in events if e["step"] >= switch]
     assert after and all(e["database"] == "zombie" for e in after)
     assert before and all(e["database"] == "locomotion" for e in before)  # the start database: the first --db
-    # global clip ids of the zombie retrievals lie in the zombie part of the retrieval table
-    lo = setup["train_clips"]
-    assert all(lo <= e["clip"] < lo + setup["zombie_clips"] for e in after)
+    # clip ids count within their database, not across every loaded one (the zombie clips come
+    # after the training databases' in the retrieval table: global ids would all be >= train_clips)
+    assert setup["zombie_clips"] <= setup["train_clips"]
+    assert all(0 <= e["clip"] < setup["zombie_clips"] for e in after)
     assert summary["retrievals"] == {"locomotion": len(before), "zombie": len(after)}
 
 

@@ -74,7 +74,7 @@ def script_database_requests(script: PlayScript) -> list[tuple[str, str]]:
 # -- the session ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RetrievalEvent:
-    """One retrieval: at control ``step``, character ``env`` started global clip ``clip`` of ``database``."""
+    """One retrieval: at control ``step``, character ``env`` started clip ``clip`` (its index within ``database``) of ``database``."""
 
     step: int
     env: int

@@ -64,7 +64,7 @@ class Trajectory:
     ref_body_rot: torch.Tensor | np.ndarray | None = None
     """Body orientations of the retrieved reference, xyzw, world, float (T, N, num_bodies, 4)."""
     clip: torch.Tensor | np.ndarray | None = None
-    """Global clip id of the reference being followed, integer (T, N)."""
+    """Index of the followed reference's clip within its database (``database``), integer (T, N)."""
     database: torch.Tensor | np.ndarray | None = None
     """Index of the database the reference came from (into :attr:`database_names` where
     given), integer (T, N)."""

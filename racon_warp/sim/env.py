@@ -406,14 +406,14 @@ class RaconEnv:
         """Copies of the state before resets: ``root_pos`` (N, 3) [m], ``root_rot`` (N, 4) xyzw,
         ``root_lin_vel`` (N, 3) [m/s] (pelvis origin), ``body_pos`` (N, 15, 3) [m], ``body_rot`` (N, 15, 4),
         ``dofs`` (N, 28) [rad] (world frame) of the characters; ``ref_root_lin_vel``,
-        ``ref_body_pos``, ``ref_body_rot`` of the reference s_retr(t+1) they tracked; ``clip``
-        and ``database`` (N,) of the retrieval."""
+        ``ref_body_pos``, ``ref_body_rot`` of the reference s_retr(t+1) they tracked; ``database``
+        (N,) of the retrieval and ``clip`` (N,), the clip's index within that database."""
         w, r = self.world, self.retrieval
         return {
             "root_pos": w.root_pos.clone(), "root_rot": w.root_rot.clone(), "root_lin_vel": w.root_lin_vel.clone(),
             "body_pos": w.body_pos.clone(), "body_rot": w.body_rot.clone(), "dofs": w.dof_pos.clone(),
             "ref_root_lin_vel": r.ref_root_lin_vel[1].clone(), "ref_body_pos": r.ref_body_pos[1].clone(),
-            "ref_body_rot": r.ref_body_rot[1].clone(), "clip": r.clip.clone().long(), "database": r.database.clone().long(),
+            "ref_body_rot": r.ref_body_rot[1].clone(), "clip": r.clip.long() - self.table.db_clip_offset[r.database.long()], "database": r.database.clone().long(),
         }  # fmt: skip
 
 

@@ -233,9 +233,9 @@ class CharacterWorld:
         wp.synchronize_device(self.device)
         self.times.first_step_s = time.perf_counter() - t0
         log.info(
-            "world of %d characters on %s (%s): built in %.1f s (%d modules preloaded in %.1f s), first step %.1f s (%d step modules "
+            "world of %d character%s on %s (%s): built in %.1f s (%d modules preloaded in %.1f s), first step %.1f s (%d step modules "
             "preloaded in %.1f s), CUDA graph %s",
-            n, self.device, config.solver, self.times.build_s, self.times.preload_modules, self.times.preload_s, self.times.first_step_s,
+            n, "" if n == 1 else "s", self.device, config.solver, self.times.build_s, self.times.preload_modules, self.times.preload_s, self.times.first_step_s,
             self.times.step_modules, self.times.step_preload_s, self.graph is not None,
         )  # fmt: skip
 
