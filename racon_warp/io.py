@@ -199,3 +199,29 @@ def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
 
 
 __all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "current_umask", "make_temp_dir", "read_json", "read_npy", "read_npz"]
+
+
+def check_output_file(
+    path: str | Path, what: str, *, suffixes: tuple[str, ...] = (), overwrite: bool = True, ours: Callable[[Path], bool] | None = None,
+) -> Path:  # fmt: skip
+    """Validate an output file before any work starts: a known suffix (when ``suffixes`` are
+    given), an existing writable folder, not a folder, and never a non-regular file (a device
+    node or pipe that the atomic rename would replace). An existing regular file is replaced only
+    with ``overwrite`` or when ``ours(path)`` recognises it as one of our own files of this kind
+    (a database being rebuilt). Raises :class:`RaconError` naming the path."""
+    path = Path(path)
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise RaconError(f"{what} output {path} must end in {' or '.join(suffixes)}")
+    folder = path.parent
+    if not folder.is_dir():
+        raise RaconError(f"cannot write {path}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise RaconError(f"cannot write {path}: folder {folder} is not writable")
+    if path.is_dir():
+        raise RaconError(f"cannot write {path}: it is a folder")
+    if path.exists() or path.is_symlink():
+        if not path.is_file() or path.is_symlink():
+            raise RaconError(f"cannot write {path}: it exists and is not a regular file")
+        if not overwrite and not (ours is not None and ours(path)):
+            raise RaconError(f"{path} exists and is not a {what} written by racon; pass --overwrite to replace it")
+    return path

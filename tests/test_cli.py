@@ -133,3 +133,42 @@ def test_compile_notice_reports_new_kernel_modules(tmp_path, monkeypatch, capsys
     err = capsys.readouterr().err
     assert "compiling Warp kernels" in err and "0 modules done" in err
     assert err.rstrip().endswith("compiled 1 Warp kernel modules in 0 s (cached for the next run)")
+
+
+def test_outputs_never_clobber_what_racon_did_not_write(capsys, tmp_path):
+    """db build --out refuses somebody else's file, a folder and a device node or pipe before
+    any work, and leaves them as they were; a racon database is rebuilt in place; --overwrite
+    replaces a regular file but never a non-regular one. The exporters' outputs the same way."""
+    import os
+
+    from racon_warp.io import check_output_file
+    from racon_warp.motion.database import is_database_file
+
+    from .conftest import motion_file
+
+    src = motion_file("deepmimic/humanoid3d_walk.txt")
+    notes = tmp_path / "notes.npz"
+    notes.write_text("my notes")
+    build = ("db", "build", "mine", "--from", str(src), "--quiet", "--out")
+    code, _, err = run(capsys, *build, str(notes))
+    assert code == 2 and "is not a motion database written by racon; pass --overwrite" in err and err.count("\n") == 1, err
+    assert notes.read_text() == "my notes"
+    code, _, err = run(capsys, *build, str(tmp_path))
+    assert code == 2 and "must end in .npz" in err, err
+    folder = tmp_path / "dir.npz"
+    folder.mkdir()
+    code, _, err = run(capsys, *build, str(folder))
+    assert code == 2 and "it is a folder" in err, err
+    fifo = tmp_path / "pipe.npz"
+    os.mkfifo(fifo)
+    code, _, err = run(capsys, *build, str(fifo), "--overwrite")
+    assert code == 2 and "not a regular file" in err and fifo.exists() and not fifo.is_file(), err
+    db = tmp_path / "db.npz"
+    assert run(capsys, *build, str(db))[0] == 0 and is_database_file(db)
+    assert run(capsys, *build, str(db))[0] == 0  # our own database: rebuilt without --overwrite
+    assert run(capsys, *build, str(notes), "--overwrite")[0] == 0 and is_database_file(notes)
+    gif = tmp_path / "clip.gif"
+    gif.write_bytes(b"GIF89a someone's")
+    with pytest.raises(Exception, match="pass --overwrite"):
+        check_output_file(gif, "video", suffixes=(".gif",), overwrite=False)
+    assert check_output_file(gif, "video", suffixes=(".gif",), overwrite=True) == gif

@@ -69,11 +69,10 @@ def _play_rollout(args, script, frames: int | None, what: str):
 
 def cmd_play(args) -> int:
     from ..evaluation.play import check_viewer_available, retrieval_summary, run_script, run_viewer
-    from ..io import atomic_write
-    from .files import check_output_path
+    from ..io import atomic_write, check_output_file
 
     if args.log is not None:
-        check_output_path(args.log, (".jsonl",), "retrieval log")
+        check_output_file(args.log, "retrieval log", suffixes=(".jsonl",), overwrite=args.overwrite)
     if args.headless and args.script is None:
         raise ValueError("--headless needs --script FILE (there is nobody to steer)")
     if not args.headless:
@@ -107,10 +106,10 @@ def cmd_play(args) -> int:
 
 
 def cmd_export_usd(args) -> int:
-    from .files import check_output_path
+    from ..io import check_output_file
     from .usd import SUFFIXES, write_usd
 
-    check_output_path(args.out, SUFFIXES, "USD")
+    check_output_file(args.out, "USD", suffixes=SUFFIXES, overwrite=args.overwrite)
     script = _load_script(args.script)
     session = _play_rollout(args, script, args.frames, "export usd")
     out = write_usd(session.trajectory(), args.out, spacing=args.spacing)
@@ -123,7 +122,7 @@ def cmd_export_video(args) -> int:
 
     from .video import VideoConfig, check_video_path, render_trajectory, write_video
 
-    check_video_path(args.out)
+    check_video_path(args.out, overwrite=args.overwrite)
     config = VideoConfig(width=args.width, height=args.height, shadows=not args.no_shadows, max_stick_speed=args.max_speed)
     script = _load_script(args.script)
     t0 = time.perf_counter()
@@ -142,7 +141,7 @@ def cmd_export_video(args) -> int:
 def cmd_plot(args) -> int:
     from .plot import plot_run
 
-    print(plot_run(args.run_dir, args.out))
+    print(plot_run(args.run_dir, args.out, overwrite=args.overwrite))
     return 0
 
 
@@ -169,6 +168,7 @@ def _add_play_command(sub, name: str, func, formatter, *, help: str, what: str, 
     p.add_argument("--frames", type=positive_int, help=f"{frames} (default: the script's duration)")
     if out is not None:
         p.add_argument("--out", type=Path, required=True, help=f"output {out} (written atomically)")
+        p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     return p
 
 
@@ -185,6 +185,7 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
     )  # fmt: skip
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
     play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
+    play.add_argument("--overwrite", action="store_true", help="replace the --log file if it exists")
     play.add_argument("--json", action="store_true", help="print one JSON summary")
 
     usd = _add_play_command(
@@ -217,3 +218,4 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
     )  # fmt: skip
     plot.add_argument("run_dir", type=Path, help="output folder of racon train")
     plot.add_argument("--out", type=Path, help="output .png (default: RUN_DIR/curves.png)")
+    plot.add_argument("--overwrite", action="store_true", help="replace the output .png if it exists")

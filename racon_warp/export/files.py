@@ -1,6 +1,7 @@
 """Output files of the exporters: checked before any work starts, written atomically.
 
-Writers that can fill a file object use :func:`racon_warp.io.atomic_write`; USD's layer export
+Output paths are checked with :func:`racon_warp.io.check_output_file`. Writers that can fill a
+file object use :func:`racon_warp.io.atomic_write`; USD's layer export
 and ffmpeg need a path, so :func:`atomic_output` hands them a temporary path beside the target
 (same suffix, so the format follows it) with the same guarantees: the target is the old file or
 the complete new one, with ordinary (umask) permissions, and nothing stays behind on failure.
@@ -14,24 +15,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from ..errors import RaconError
 from ..io import current_umask
-
-
-def check_output_path(path: str | Path, suffixes: tuple[str, ...], what: str) -> Path:
-    """Validate an output file path before any simulation: a known suffix, an existing writable
-    folder, not a folder itself. Raises ``RaconError`` naming the path."""
-    path = Path(path)
-    if path.suffix.lower() not in suffixes:
-        raise RaconError(f"{what} output {path} must end in {' or '.join(suffixes)}")
-    folder = path.parent
-    if not folder.is_dir():
-        raise RaconError(f"cannot write {path}: folder {folder} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise RaconError(f"cannot write {path}: folder {folder} is not writable")
-    if path.is_dir():
-        raise RaconError(f"cannot write {path}: it is a folder")
-    return path
 
 
 @contextlib.contextmanager

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_write
-from .files import check_output_path
+from ..io import check_output_file
 
 PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Rewards (mean per step)", ("reward/",)),
@@ -111,15 +111,16 @@ def panel_tags(series: Series) -> list[tuple[str, list[str]]]:
     return panels
 
 
-def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | None = None) -> Path:
-    """Draw the run's curves into one PNG (default ``RUN_DIR/curves.png``), written atomically."""
+def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | None = None, overwrite: bool = True) -> Path:
+    """Draw the run's curves into one PNG (default ``RUN_DIR/curves.png``), written atomically;
+    an existing file is replaced only with ``overwrite``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
     run_dir = Path(run_dir)
     series = load_run_scalars(run_dir)
-    out = check_output_path(run_dir / "curves.png" if out is None else out, (".png",), "plot")
+    out = check_output_file(run_dir / "curves.png" if out is None else out, "plot", suffixes=(".png",), overwrite=overwrite)
     panels = panel_tags(series)
     if not panels:
         raise ValueError(f"{run_dir}: none of the scalars ({', '.join(sorted(series)[:8])}, ...) belongs to a known panel")

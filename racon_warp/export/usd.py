@@ -28,7 +28,8 @@ import numpy as np
 
 from ..errors import RaconError
 from ..evaluation.trajectory import EXPORT_FIELDS, Trajectory
-from .files import atomic_output, check_output_path
+from ..io import check_output_file
+from .files import atomic_output
 from .geometry import BodyShape, character_shapes
 from .style import GHOST_OPACITY, database_color, ghost_color
 
@@ -167,7 +168,7 @@ def build_stage(trajectory: Trajectory, env_ids=None, shapes: tuple[BodyShape, .
 def write_usd(trajectory: Trajectory, path: str | Path, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0) -> Path:
     """Write the trajectory as a time-sampled stage (``.usda`` text, ``.usd``/``.usdc`` binary),
     atomically: the file appears complete or not at all. See :func:`build_stage`."""
-    path = check_output_path(path, SUFFIXES, "USD")
+    path = check_output_file(path, "USD", suffixes=SUFFIXES)
     stage = build_stage(trajectory, env_ids, shapes, spacing)
     with atomic_output(path) as tmp:
         if not stage.GetRootLayer().Export(str(tmp)):

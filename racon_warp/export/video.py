@@ -23,7 +23,8 @@ import numpy as np
 from ..errors import RaconError
 from ..evaluation.trajectory import EXPORT_FIELDS, Trajectory
 from ..io import atomic_write
-from .files import atomic_output, check_output_path
+from ..io import check_output_file
+from .files import atomic_output
 from .scene import DisplayScene
 from .style import GHOST_OPACITY, database_color
 
@@ -229,9 +230,10 @@ def ffmpeg_executable() -> str | None:
         return shutil.which("ffmpeg")
 
 
-def check_video_path(path: str | Path) -> Path:
-    """Validate a video output path before any work (suffix, folder, an encoder for .mp4)."""
-    path = check_output_path(path, SUFFIXES, "video")
+def check_video_path(path: str | Path, overwrite: bool = True) -> Path:
+    """Validate a video output path before any work (suffix, folder, an encoder for .mp4; an
+    existing file only with ``overwrite``)."""
+    path = check_output_file(path, "video", suffixes=SUFFIXES, overwrite=overwrite)
     if path.suffix.lower() == ".mp4" and ffmpeg_executable() is None:
         raise RaconError(f"writing {path} needs ffmpeg: pip install imageio-ffmpeg, or put ffmpeg on PATH; .gif works without it")
     return path

@@ -9,8 +9,12 @@ from ..console import LazyBar, add_command, add_group, positive_int
 
 
 def cmd_build(args) -> int:
+    from ..io import check_output_file
+    from .database import is_database_file
     from .registry import build_database
 
+    # before the build: a folder, a device node or somebody else's file is refused, not replaced
+    check_output_file(args.out, "motion database", suffixes=(".npz",), overwrite=args.overwrite, ours=is_database_file)
     bar = LazyBar(None, f"db build {args.name}", "file", enabled=not args.quiet)
     db = build_database(
         args.name, args.sources, label=args.label, stride=args.stride, mirror=args.mirror, contacts=args.contacts, progress=lambda i, f: bar.update()
@@ -73,7 +77,8 @@ def add_db_parser(sub, formatter) -> None:
         "--contacts", choices=("feet", "hands"), default=None,
         help="bodies that may touch the ground without ending an episode (default: the recipe's; feet for new names)",
     )  # fmt: skip
-    build.add_argument("--out", type=Path, required=True, help="output .npz (written atomically)")
+    build.add_argument("--out", type=Path, required=True, help="output .npz (written atomically; an existing racon database is replaced)")
+    build.add_argument("--overwrite", action="store_true", help="replace OUT even if it is not a racon database")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
 
     info = add_command(db_sub, "info", cmd_info, formatter, help="summarise a database")

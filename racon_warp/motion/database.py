@@ -50,6 +50,19 @@ _ARRAYS = {
 }
 
 
+def is_database_file(path: str | Path) -> bool:
+    """Whether ``path`` looks like a racon motion database (a zip holding our schema and feature
+    fields), so that ``racon db build --out`` may replace it without ``--overwrite``."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+    return {"schema_version.npy", "feature_names.npy", "keys.npy"} <= names
+
+
 @dataclass(eq=False)
 class MotionDatabase:
     """Frames, clips, keys and provenance of one database (numpy arrays, float32 unless said).
