@@ -203,18 +203,23 @@ __all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "current_umask", "make_temp_d
 
 def check_output_file(
     path: str | Path, what: str, *, suffixes: tuple[str, ...] = (), overwrite: bool = True, ours: Callable[[Path], bool] | None = None,
+    make_folder: bool = False,
 ) -> Path:  # fmt: skip
     """Validate an output file before any work starts: a known suffix (when ``suffixes`` are
     given), an existing writable folder, not a folder, and never a non-regular file (a device
     node or pipe that the atomic rename would replace). An existing regular file is replaced only
     with ``overwrite`` or when ``ours(path)`` recognises it as one of our own files of this kind
-    (a database being rebuilt). Raises :class:`RaconError` naming the path."""
+    (a database being rebuilt). With ``make_folder`` a missing folder is fine when the writer
+    creates it (:func:`atomic_write` does) below an existing one. Raises :class:`RaconError`
+    naming the path."""
     path = Path(path)
     if suffixes and path.suffix.lower() not in suffixes:
         raise RaconError(f"{what} output {path} must end in {' or '.join(suffixes)}")
     folder = path.parent
+    while make_folder and not folder.exists() and folder != folder.parent:
+        folder = folder.parent
     if not folder.is_dir():
-        raise RaconError(f"cannot write {path}: folder {folder} does not exist")
+        raise RaconError(f"cannot write {path}: folder {folder} does not exist" if not folder.exists() else f"cannot write {path}: {folder} is not a folder")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise RaconError(f"cannot write {path}: folder {folder} is not writable")
     if path.is_dir():

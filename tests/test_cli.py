@@ -89,14 +89,14 @@ def test_help_is_quick_and_imports_nothing_heavy():
 
 
 def test_config_names_match_the_configurations():
-    from racon_warp.learning.cli import CONFIG_NAMES
+    from racon_warp.cli.train import CONFIG_NAMES
     from racon_warp.learning.configs import CONFIGS
 
     assert CONFIG_NAMES == tuple(CONFIGS)
 
 
 def test_suite_names_match_the_suites():
-    from racon_warp.evaluation.cli import SUITE_NAMES
+    from racon_warp.cli.eval import SUITE_NAMES
     from racon_warp.evaluation.suites import SUITES
 
     assert SUITE_NAMES == tuple(SUITES)
@@ -118,7 +118,7 @@ def test_compile_notice_reports_new_kernel_modules(tmp_path, monkeypatch, capsys
 
     import warp as wp
 
-    from racon_warp.console import CompileNotice
+    from racon_warp.cli.console import CompileNotice
 
     monkeypatch.setattr(wp.config, "kernel_cache_dir", str(tmp_path))
     (tmp_path / "wp_cached_1234567").mkdir()

@@ -168,7 +168,7 @@ def train_args(*argv: str) -> argparse.Namespace:
 
 
 def test_train_flags_parse_into_the_tree():
-    from racon_warp.learning.cli import config_from_args
+    from racon_warp.cli.train import config_from_args
 
     args = train_args(
         "--config", "drecon", "--substeps", "8", "--solver", "xpbd", "--retrieval-metric", "weighted", "--databases", "a.npz", "b.npz",
@@ -183,7 +183,7 @@ def test_train_flags_parse_into_the_tree():
 
 
 def test_metric_names_match_the_retrieval():
-    from racon_warp.learning.cli import RETRIEVAL_METRICS
+    from racon_warp.cli.train import RETRIEVAL_METRICS
     from racon_warp.retrieval import METRICS
 
     assert RETRIEVAL_METRICS == tuple(METRICS)
@@ -205,7 +205,7 @@ def test_train_errors_name_the_flag(capsys):
 def test_weighted_metric_reaches_the_retrieval_in_training(tmp_path):
     """``--retrieval-metric weighted`` is the metric the training environment's retrieval runs
     and the one its checkpoint records."""
-    from racon_warp.learning.cli import config_from_args
+    from racon_warp.cli.train import config_from_args
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase

@@ -126,7 +126,7 @@ def test_two_checkpoints_side_by_side_in_one_table_and_repeatable(untrained, cap
 def test_reports_are_written_together_or_not_at_all(tmp_path, monkeypatch):
     import os
 
-    from racon_warp.evaluation.cli import write_reports
+    from racon_warp.cli.eval import write_reports
 
     out = tmp_path / "r"
     paths = write_reports(out, {"eval.json": "{}\n", "eval.md": "# t\n"})

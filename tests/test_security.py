@@ -310,7 +310,7 @@ def test_user_messages_use_flags_not_class_names():
 
 
 def test_programming_errors_keep_their_traceback(monkeypatch):
-    import racon_warp.motion.cli as db_cli
+    import racon_warp.cli.db as db_cli
 
     def broken(args):
         raise TypeError("a bug")

@@ -316,7 +316,7 @@ def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
     """Another run's checkpoints are never pruned or replaced: --out into their folder is refused
     unless --resume continues that run; --overwrite deletes exactly the run's files."""
     from racon_warp.learning.checkpoint import checkpoint_file, run_files
-    from racon_warp.learning.cli import _claim_run_folder
+    from racon_warp.cli.train import _claim_run_folder
 
     out = tmp_path / "run"
     out.mkdir()
@@ -341,7 +341,7 @@ def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
     with pytest.raises(ValueError, match="not a folder"):
         _claim_run_folder(notes, None, True)
     assert notes.read_text() == "mine"
-    with pytest.raises(Exception, match="no loadable checkpoint"):
+    with pytest.raises(Exception, match="no loadable checkpoint in"):
         checkpoint_file(out)
     assert checkpoint_file(notes) == notes
 

@@ -35,7 +35,7 @@ MARK = "-- simulation starts --"
 _STEPS = f"""
 MARK = {MARK!r}
 import torch
-from racon_warp.console import start_warp
+from racon_warp.cli.console import start_warp
 start_warp()
 from racon_warp.learning.configs import get_config
 from racon_warp.motion.registry import resolve_databases

@@ -6,7 +6,7 @@ arrays, written by the one :class:`TrajectoryRecorder` that play and the exporte
 MModality) -> :mod:`.suites` (seeded commands) -> :mod:`.evaluate` (rollouts, reports) ->
 :mod:`.table` (the paper's tables) -> ``racon eval``.
 
-The names load on first use (``racon_warp.evaluation.cli`` builds the parser without torch).
+The names load on first use (``racon eval --help`` imports no torch).
 """
 
 from .._lazy import lazy_exports

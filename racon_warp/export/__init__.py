@@ -2,8 +2,7 @@
 
 They read a :class:`~racon_warp.evaluation.trajectory.Trajectory` (the one recording, made by
 ``racon play``'s session). Heavy dependencies (``pxr``, ``newton``, ``matplotlib``, ``PIL``) are
-imported inside the modules that need them, so importing this package
-(``racon_warp.export.cli`` building the parser) is cheap.
+imported inside the modules that need them, so importing this package is cheap.
 """
 
 __all__: list[str] = []

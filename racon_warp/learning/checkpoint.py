@@ -192,7 +192,7 @@ def checkpoint_file(path: str | Path, expect_config: str | None = None) -> Path:
     found = latest_checkpoint(path, expect_config)
     if found is None:
         what = f" of config {expect_config!r}" if expect_config else ""
-        raise CheckpointError(f"{path}: no loadable checkpoint{what} (model_*.pt) in this folder")
+        raise CheckpointError(f"no loadable checkpoint{what} in {path} (model_*.pt)")
     return found
 
 

@@ -11,8 +11,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..console import add_command, positive_int
 from ..constants import CONTROL_HZ
+from .console import add_command, positive_int
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -25,10 +25,14 @@ def _progress(total: int, desc: str, enabled: bool):
 def _open_session(args, script, record: bool = True, on_retrieval=None):
     """Checkpoint, databases and runner for a play-like command; raises before building
     anything when the checkpoint or a database is bad."""
-    from ..evaluation.play import PlaySession, load_play_databases, script_database_requests
-    from ..motion.registry import database_key
+    from ..evaluation.play import (
+        PlaySession,
+        load_play_databases,
+        script_database_requests,
+    )
     from ..learning.checkpoint import checkpoint_file
     from ..learning.runner import HierarchicalRunner, load_checkpoint
+    from ..motion.registry import database_key
     from ..sim.world import resolve_device
 
     resolve_device(args.device)
@@ -68,7 +72,12 @@ def _play_rollout(args, script, frames: int | None, what: str):
 
 
 def cmd_play(args) -> int:
-    from ..evaluation.play import check_viewer_available, retrieval_summary, run_script, run_viewer
+    from ..evaluation.play import (
+        check_viewer_available,
+        retrieval_summary,
+        run_script,
+        run_viewer,
+    )
     from ..io import atomic_write, check_output_file
 
     if args.log is not None:
@@ -105,46 +114,6 @@ def cmd_play(args) -> int:
     return 0
 
 
-def cmd_export_usd(args) -> int:
-    from ..io import check_output_file
-    from .usd import SUFFIXES, write_usd
-
-    check_output_file(args.out, "USD", suffixes=SUFFIXES, overwrite=args.overwrite)
-    script = _load_script(args.script)
-    session = _play_rollout(args, script, args.frames, "export usd")
-    out = write_usd(session.trajectory(), args.out, spacing=args.spacing)
-    print(f"{out}: {session.step_count} frames at 30 fps, {session.num_envs} character(s) with ghosts")
-    return 0
-
-
-def cmd_export_video(args) -> int:
-    import time
-
-    from .video import VideoConfig, check_video_path, render_trajectory, write_video
-
-    check_video_path(args.out, overwrite=args.overwrite)
-    config = VideoConfig(width=args.width, height=args.height, shadows=not args.no_shadows, max_stick_speed=args.max_speed)
-    script = _load_script(args.script)
-    t0 = time.perf_counter()
-    session = _play_rollout(args, script, args.frames, "simulate")
-    t1 = time.perf_counter()
-    trajectory = session.trajectory()
-    bar, tick = _progress(trajectory.num_steps, "render", not args.quiet)
-    frames = render_trajectory(trajectory, config, progress=tick)
-    bar.close()
-    out = write_video(frames, args.out, trajectory.fps)
-    t2 = time.perf_counter()
-    print(f"{out}: {len(frames)} frames ({len(frames) / trajectory.fps:.1f} s) at {args.width}x{args.height}; simulated in {t1 - t0:.1f} s, rendered and written in {t2 - t1:.1f} s")
-    return 0
-
-
-def cmd_plot(args) -> int:
-    from .plot import plot_run
-
-    print(plot_run(args.run_dir, args.out, overwrite=args.overwrite))
-    return 0
-
-
 SCRIPT_HELP = (
     "Script format (JSON): {\"commands\": [{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}, {\"t\": 3.0, \"db\": \"zombie.npz\"},\n"
     "  {\"t\": 4.0, \"direction_deg\": 90, \"speed\": 1.2}], \"duration_s\": 6.0}\n"
@@ -172,8 +141,7 @@ def _add_play_command(sub, name: str, func, formatter, *, help: str, what: str, 
     return p
 
 
-def add_play_parsers(sub, formatter, export_sub) -> None:
-    """Register ``play`` and ``plot`` on ``sub`` and ``usd``/``video`` on the ``export`` group."""
+def add_play_parser(sub, formatter) -> None:
     play = _add_play_command(
         sub, "play", cmd_play, formatter, need_script=False, frames="control steps to play",
         help="play a checkpoint: Newton's viewer (keyboard/gamepad) or a headless script",
@@ -187,35 +155,3 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
     play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
     play.add_argument("--overwrite", action="store_true", help="replace the --log file if it exists")
     play.add_argument("--json", action="store_true", help="print one JSON summary")
-
-    usd = _add_play_command(
-        export_sub, "usd", cmd_export_usd, formatter, frames="frames (control steps) to export", out=".usd, .usda or .usdc",
-        help="a time-sampled USD stage of a scripted rollout",
-        what="Play the script and write a USD stage (30 fps, z up, metres): the bodies as the MJCF's spheres, capsules "
-        "and boxes, the retrieved reference as a translucent ghost, the database as display colour, and the clip id "
-        "and database per frame as custom attributes (racon:clipId, racon:database).",
-        example="export usd runs/racon/model_last.pt --script demo.json --frames 300 --out demo.usda",
-    )  # fmt: skip
-    usd.add_argument("--spacing", type=float, default=0.0, help="shift character e by e * SPACING m along y for viewing (0: the simulation's coordinates, where all share the origin)")
-
-    video = _add_play_command(
-        export_sub, "video", cmd_export_video, formatter, frames="frames to film", out=".gif or .mp4",
-        help="a headless GIF/MP4 of a scripted rollout (ray-traced on CPU or GPU)",
-        what="Play the script and film the first character with Newton's ray-traced sensor camera, the ghost of the "
-        "retrieved reference, and an overlay of the command stick and the active database. MP4 needs ffmpeg "
-        "(pip install imageio-ffmpeg).",
-        example="export video runs/racon/model_last.pt --script demo.json --out demo.gif",
-    )  # fmt: skip
-    video.add_argument("--width", type=positive_int, default=320, help="image width [px], even")
-    video.add_argument("--height", type=positive_int, default=240, help="image height [px], even")
-    video.add_argument("--no-shadows", action="store_true", help="skip ray-traced shadows (faster)")
-
-    plot = add_command(
-        sub, "plot", cmd_plot, formatter, help="training curves of a run folder to PNG",
-        description="Draw reward terms, episode statistics, discriminator accuracy, losses and throughput of a run from "
-        "RUN_DIR/metrics.jsonl and/or the TensorBoard event files in RUN_DIR/tensorboard.\n\n"
-        "Example: racon plot runs/racon --out runs/racon/curves.png",
-    )  # fmt: skip
-    plot.add_argument("run_dir", type=Path, help="output folder of racon train")
-    plot.add_argument("--out", type=Path, help="output .png (default: RUN_DIR/curves.png)")
-    plot.add_argument("--overwrite", action="store_true", help="replace the output .png if it exists")

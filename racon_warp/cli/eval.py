@@ -8,8 +8,8 @@ import os
 import sys
 from pathlib import Path
 
-from ..console import add_command, positive_int
 from ..errors import RaconError
+from .console import add_command, positive_int
 
 SUITE_NAMES = ("in-range", "turns", "speed-changes", "paper")
 """The names of :data:`racon_warp.evaluation.suites.SUITES` (a test keeps the two equal), known
@@ -56,11 +56,11 @@ def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
 def cmd_eval(args) -> int:
     from tqdm import tqdm
 
+    from ..evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
+    from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
     from ..learning.checkpoint import checkpoint_file, load_checkpoint
     from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
-    from .evaluate import DatabaseSet, EvalConfig, evaluate
-    from .table import UNITS, json_ready, markdown, paper_tables
 
     # Everything checkable is checked before any simulation starts.
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)

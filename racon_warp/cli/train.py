@@ -1,4 +1,4 @@
-"""``racon train``, ``racon export policy`` and ``racon export checkpoint``."""
+"""``racon train``: one run of a configuration, from scratch or resumed."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import sys
 import time
 from pathlib import Path
 
-from ..console import CompileNotice, LazyBar, non_negative_float, positive_int
 from ..constants import SEED_STRIDE_PER_RANK
 from ..sim import SOLVERS
+from .console import CompileNotice, LazyBar, non_negative_float, positive_int
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def config_from_args(args):
     """The :class:`~racon_warp.learning.configs.TrainConfig` of a ``racon train`` command line:
     the named configuration, then the dedicated flags, then every ``--set KEY=VALUE`` in order
     (the last word wins)."""
-    from .configs import TrainConfig, apply_overrides, from_dict, get_config
+    from ..learning.configs import TrainConfig, apply_overrides, from_dict, get_config
 
     tree = get_config(args.config).to_dict()
     tree["seed"] = args.seed
@@ -80,7 +80,7 @@ def _claim_run_folder(out: Path, resume: str | None, overwrite: bool) -> None:
     this run continues that one (``--resume OUT`` or a checkpoint inside it) or ``--overwrite``
     says to replace it (its checkpoints, log and TensorBoard events are deleted here, nothing
     else). Checkpoint pruning then only ever touches this run's files."""
-    from .checkpoint import run_files
+    from ..learning.checkpoint import run_files
 
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
@@ -117,11 +117,11 @@ def cmd_train(args) -> int:
     import newton  # noqa: F401 (the world imports it; here its import time counts with the others)
     import torch
 
+    from ..learning.checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
+    from ..learning.runner import HierarchicalRunner, parameter_checksum
     from ..motion.registry import resolve_databases
     from ..sim.env import RaconEnv
     from ..sim.world import resolve_device
-    from .checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
-    from .runner import HierarchicalRunner, parameter_checksum
 
     key_stats = None
     if args.resume:
@@ -193,35 +193,7 @@ def cmd_train(args) -> int:
     return 0
 
 
-def cmd_export(args) -> int:
-    from .checkpoint import checkpoint_file
-    from .runner import export_policies
-
-    for path in export_policies(checkpoint_file(args.checkpoint), args.out, onnx=not args.no_onnx):
-        print(path)
-    return 0
-
-
-def cmd_export_checkpoint(args) -> int:
-    from ..errors import RaconError
-    from .checkpoint import checkpoint_file, compact_checkpoint, load_checkpoint, save_checkpoint
-
-    out = Path(args.out)
-    if out.suffix != ".pt":
-        raise RaconError(f"checkpoint output {out} must end in .pt")
-    if not out.parent.is_dir():
-        raise RaconError(f"cannot write {out}: folder {out.parent} does not exist")
-    if out.exists() and not (args.overwrite and out.is_file()):
-        raise RaconError(f"{out} exists; pass --overwrite to replace it" if out.is_file() else f"cannot write {out}: not a regular file")
-    ckpt = load_checkpoint(checkpoint_file(args.checkpoint))
-    path = save_checkpoint(compact_checkpoint(ckpt), out, keep_last=None)
-    print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, iteration {ckpt['iteration']}, config {ckpt['config']['name']!r})")
-    return 0
-
-
-def add_train_parsers(sub, formatter):
-    """Add ``racon train`` and ``racon export policy``; returns the ``export`` subparsers, to
-    which :func:`racon_warp.export.cli.add_play_parsers` adds ``usd`` and ``video``."""
+def add_train_parser(sub, formatter) -> None:
     train = sub.add_parser(
         "train",
         help="train the retriever, controller and discriminator (or a baseline)",
@@ -268,24 +240,3 @@ def add_train_parsers(sub, formatter):
     train.add_argument("--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration")
     train.set_defaults(func=cmd_train)
 
-    export = sub.add_parser("export", help="export trained policies", formatter_class=formatter)
-    export_sub = export.add_subparsers(dest="export_what", metavar="WHAT", required=True)
-    policy = export_sub.add_parser("policy", help="TorchScript and ONNX of the controller and retriever", formatter_class=formatter)
-    policy.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
-    policy.add_argument("--out", required=True, help="output folder")
-    policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
-    policy.set_defaults(func=cmd_export)
-    compact = export_sub.add_parser(
-        "checkpoint", help="the compact checkpoint: weights and normalisers only (play, eval, export, resume)",
-        description="Write the compact form of a checkpoint: the networks, normalisers, configuration and retrieval statistics, "
-        "without optimiser moments, environment state, random generators or discriminator replay (about a third of the size). "
-        "Everything that reads a checkpoint reads it; `racon train --resume` continues from it with new optimiser moments, "
-        "fresh environments and an empty replay.\n\n"
-        "Example:\n  racon export checkpoint runs/loco/model_last.pt --out checkpoints/locomotion/model.pt --overwrite",
-        formatter_class=formatter,
-    )  # fmt: skip
-    compact.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
-    compact.add_argument("--out", required=True, help="the compact checkpoint file to write")
-    compact.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    compact.set_defaults(func=cmd_export_checkpoint)
-    return export_sub

@@ -74,7 +74,7 @@ def non_negative_float(text: str) -> float:
 def start_warp() -> None:
     """Initialise Warp for a command (``racon`` does it before running any): quiet unless
     ``RACON_DEBUG`` is set, no CUDA-driver warning on a machine without a GPU."""
-    from .warp_setup import init_warp
+    from ..warp_setup import init_warp
 
     init_warp(verbose=bool(os.environ.get("RACON_DEBUG")))
 

@@ -5,16 +5,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..console import LazyBar, add_command, add_group, positive_int
+from .console import LazyBar, add_command, add_group, positive_int
 
 
 def cmd_build(args) -> int:
     from ..io import check_output_file
-    from .database import is_database_file
-    from .registry import build_database
+    from ..motion.database import is_database_file
+    from ..motion.registry import build_database
 
     # before the build: a folder, a device node or somebody else's file is refused, not replaced
-    check_output_file(args.out, "motion database", suffixes=(".npz",), overwrite=args.overwrite, ours=is_database_file)
+    check_output_file(args.out, "motion database", suffixes=(".npz",), overwrite=args.overwrite, ours=is_database_file, make_folder=True)
     bar = LazyBar(None, f"db build {args.name}", "file", enabled=not args.quiet)
     db = build_database(
         args.name, args.sources, label=args.label, stride=args.stride, mirror=args.mirror, contacts=args.contacts, progress=lambda i, f: bar.update()
@@ -27,7 +27,7 @@ def cmd_build(args) -> int:
 
 
 def cmd_info(args) -> int:
-    from .registry import resolve_database
+    from ..motion.registry import resolve_database
 
     s = resolve_database(args.db).summary()
     if args.json:
@@ -43,7 +43,7 @@ def cmd_info(args) -> int:
 
 
 def cmd_list(args) -> int:
-    from .registry import RECIPES, database_path
+    from ..motion.registry import RECIPES, database_path
 
     for r in RECIPES.values():
         path = database_path(r.name)

@@ -1,0 +1,149 @@
+"""The ``racon`` command: the parser of every subcommand, the error style and the exit status.
+
+Every subcommand prints one clear line and exits with status 2 on bad input (unknown device,
+malformed file, wrong shape), never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import re
+import sys
+
+from ..errors import RaconError
+from .console import Formatter, start_warp, stop_compile_notices
+
+__all__ = ["UsageError", "build_parser", "main", "user_message"]
+
+
+class UsageError(RaconError):
+    """A bad command line (unknown flag, bad value), reported like every other user error."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error style: one line, no usage dump (``--help`` has it)."""
+
+    def error(self, message: str):
+        what, argument = message, ""
+        if message.startswith("argument ") and ": " in message:
+            argument, what = message[len("argument ") :].split(": ", 1)
+        raise UsageError(f"{what}, argument {argument}" if argument else message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``racon`` parser. Each command group comes from an ``add_*_parser(subparsers, formatter)``
+    hook of its module in this package; those import only the standard library at the top, so
+    building the parser (and ``--help``) loads neither Warp nor torch."""
+    from .bench import add_bench_parser
+    from .db import add_db_parser
+    from .eval import add_eval_parser
+    from .export import add_export_parser
+    from .play import add_play_parser
+    from .plot import add_plot_parser
+    from .train import add_train_parser
+
+    parser = _Parser(
+        prog="racon",
+        description=(
+            "racon_warp: physically simulated humanoids that follow gamepad commands in the style of\n"
+            "motion clips retrieved at run time (RACon), on Newton and Warp.\n\n"
+            "Examples:\n"
+            "  racon bench sim --device cpu --num-envs 16 --frames 60\n"
+            "  racon bench sim --device cuda:0 --num-envs 4096 --frames 300 --json\n"
+            "  racon db build locomotion --out loco.npz\n"
+            "  racon db build zombie --from examples/zombie --out zombie.npz\n"
+            "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
+            "  racon export policy runs/racon/model_last.pt --out exported/\n"
+            "  racon play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl\n"
+            "  racon export usd runs/racon/model_last.pt --script demo.json --out demo.usda\n"
+            "  racon export video runs/racon/model_last.pt --script demo.json --out demo.gif\n"
+            "  racon plot runs/racon\n"
+        ),
+        formatter_class=Formatter,
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    for add_parser in (add_bench_parser, add_db_parser, add_train_parser, add_export_parser, add_play_parser, add_eval_parser, add_plot_parser):
+        add_parser(sub, Formatter)
+    return parser
+
+
+def _flags(parser: argparse.ArgumentParser) -> set[str]:
+    """Every option string of ``parser`` and its subcommands."""
+    out = set()
+    for action in parser._actions:
+        out.update(action.option_strings)
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out |= _flags(sub)
+    return out
+
+
+def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
+    """The one line ``racon`` prints for a user error: the message, with internal configuration
+    names (``WorldConfig.substeps``, ``RetrievalConfig.metric``) turned into the flag that sets
+    them (``--substeps``, ``--retrieval-metric``) or the plain field name."""
+    if isinstance(error, OSError) and error.strerror:
+        text = f"{error.strerror.lower()}, {error.filename}" if error.filename else error.strerror.lower()
+    else:
+        text = str(error)
+
+    def plain(m: re.Match) -> str:
+        field = m[2].replace("_", "-")
+        for flag in (f"--{field}", f"--{m[1].lower()}-{field}"):
+            if flag in flags:
+                return flag
+        return f"setting {m[2]!r}"
+
+    return re.sub(r"\b([A-Z]\w*)Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Log lines to whatever ``sys.stderr`` is when they are written (callers and tests may swap it)."""
+
+    def __init__(self):
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The ``racon`` command. Returns the exit status: 0, 2 for any user error (one line on
+    stderr, ``racon: error: <what>, <which file/argument>``), 130 on Ctrl-C. Warp starts only
+    after the command line parsed (quiet unless ``RACON_DEBUG``; see :func:`console.start_warp`)."""
+    library = logging.getLogger("racon_warp")
+    if not any(isinstance(h, _StderrHandler) for h in library.handlers):  # once, though main() may run many times in one process
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter("racon: %(message)s"))
+        library.addHandler(handler)
+    library.setLevel(logging.DEBUG if os.environ.get("RACON_DEBUG") else logging.INFO)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help
+        return e.code if isinstance(e.code, int) else 0
+    except UsageError as e:
+        print(f"racon: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        start_warp()  # after parsing: --help and usage errors never load Warp
+        return args.func(args)
+    except (RaconError, ValueError, OSError, FloatingPointError) as e:
+        # RaconError: our validation; ValueError: configuration checks; OSError: files and folders
+        print(f"racon: error: {user_message(e, _flags(parser))}", file=sys.stderr)
+        if os.environ.get("RACON_DEBUG"):
+            raise
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        stop_compile_notices()
+
