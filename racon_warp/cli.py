@@ -141,9 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
             "  racon db build zombie --from examples/zombie --out zombie.npz\n"
             "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
             "  racon export policy runs/racon/model_last.pt --out exported/\n"
-            "  racon play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl\n"
-            "  racon export usd runs/racon/model_last.pt --script demo.json --out demo.usda\n"
-            "  racon export video runs/racon/model_last.pt --script demo.json --out demo.gif\n"
+            "  racon play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl\n"
+            "  racon export usd runs/racon/model_last.pt --script examples/demo.json --out demo.usda\n"
+            "  racon export video runs/racon/model_last.pt --script examples/demo.json --out demo.gif\n"
             "  racon plot runs/racon\n"
         ),
         formatter_class=Formatter,

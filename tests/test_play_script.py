@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,3 +88,21 @@ def test_bad_files(tmp_path):
     except ImportError:
         with pytest.raises(ScriptError, match="YAML scripts need PyYAML"):
             load_script(write(tmp_path, "commands: []", name="s.yaml"))
+
+
+def test_the_shipped_demo_script_parses(tmp_path, monkeypatch):
+    """``examples/demo.json``, which the ``--help`` examples name, is a valid script: walk, turn,
+    speed up, then switch to the zombie plug-in (``zombie.npz``, built in the working directory
+    as the README's tour does; only its existence is checked here)."""
+    demo = Path(__file__).resolve().parents[1] / "examples" / "demo.json"
+    (tmp_path / "zombie.npz").write_bytes(b"")
+    monkeypatch.chdir(tmp_path)
+    script = load_script(demo)
+    assert script.duration_s == 10.0
+    assert script.databases == ("zombie.npz",)
+    track = script.track()
+    assert track.num_steps == 300
+    assert list(track.switches.values()) == ["zombie.npz"]
+    np.testing.assert_allclose(track.direction[0], [1.0, 0.0], atol=1e-7)
+    np.testing.assert_allclose(track.direction[-1], [0.0, 1.0], atol=1e-7)
+    assert track.speed[0] > 0 and track.speed.max() > track.speed[0]

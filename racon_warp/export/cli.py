@@ -179,7 +179,7 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
         "0 stops, keys 1-9 switch the database (the loaded ones in order); a gamepad's left stick steers if one is "
         "attached. The retrieved reference is a translucent ghost; the colour says the database. With --headless a "
         "script drives the same loop and every retrieval is logged.",
-        example="play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl",
+        example="play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl",
     )  # fmt: skip
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
     play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
@@ -191,7 +191,7 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
         what="Play the script and write a USD stage (30 fps, z up, metres): the bodies as the MJCF's spheres, capsules "
         "and boxes, the retrieved reference as a translucent ghost, the database as display colour, and the clip id "
         "and database per frame as custom attributes (racon:clipId, racon:database).",
-        example="export usd runs/racon/model_last.pt --script demo.json --frames 300 --out demo.usda",
+        example="export usd runs/racon/model_last.pt --script examples/demo.json --frames 300 --out demo.usda",
     )  # fmt: skip
     usd.add_argument("--spacing", type=float, default=0.0, help="shift character e by e * SPACING m along y for viewing (0: the simulation's coordinates, where all share the origin)")
 
@@ -201,7 +201,7 @@ def add_play_parsers(sub, formatter, export_sub) -> None:
         what="Play the script and film the first character with Newton's ray-traced sensor camera, the ghost of the "
         "retrieved reference, and an overlay of the command stick and the active database. MP4 needs ffmpeg "
         "(pip install imageio-ffmpeg).",
-        example="export video runs/racon/model_last.pt --script demo.json --out demo.gif",
+        example="export video runs/racon/model_last.pt --script examples/demo.json --out demo.gif",
     )  # fmt: skip
     video.add_argument("--width", type=positive_int, default=320, help="image width [px], even")
     video.add_argument("--height", type=positive_int, default=240, help="image height [px], even")
