@@ -1,7 +1,7 @@
 """Nearest-clip retrieval benchmark over a grid of sizes: `python kernels/bench_knn.py --device cuda:0`.
 
 Prints one JSON line per size (see racon_warp/retrieval/bench.py for the fields); the tables in
-kernels/README.md come from these lines. Unattended on a GPU: about 3-5 minutes, most of it
+docs/benchmarks.md come from these lines. Unattended on a GPU: about 3-5 minutes, most of it
 compiling (five shapes of the tiled kernel, the reference scan) and the numpy reference.
 """
 

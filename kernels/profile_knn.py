@@ -4,7 +4,7 @@
         --section Occupancy --section LaunchStats --section WarpStateStats \\
         python kernels/profile_knn.py --size 4096 1000000 32 --tile 8x8
 
-(`kernels/gpu_check.sh profile` runs it like this for the sizes of the README's table.) Eager
+(`kernels/gpu_check.sh profile` runs it like this for the sizes of the retrieval tables in docs/benchmarks.md.) Eager
 searches on random normal data, as `bench_knn.py` draws them; without a profiler it prints the
 median wall time of the searches, so that a run shows what the profiled launches cost.
 """

@@ -81,7 +81,7 @@ def start_warp() -> None:
 
 class CompileNotice:
     """Says on stderr, while it happens, that Warp kernels are being compiled (the first use of a
-    kernel module on a machine; the world's 56 modules took 143 s on a 2-core CPU), with the
+    kernel module on a machine, minutes on a small CPU), with the
     modules finished so far and the elapsed time; silent when the kernel cache holds them.
 
     It watches Warp's kernel cache folder (``wp.config.kernel_cache_dir``): Warp builds a module

@@ -117,11 +117,11 @@ def preload_world_modules(device, dry_build: Callable[[], None], modules: tuple[
 
     How (``RACON_PRELOAD``): ``1`` or ``threads`` (the default) compiles in threads of this
     process, one per core (at most 16), which Warp's code generation, Python under the GIL, lets
-    overlap only partly (kernels/README.md); ``processes`` compiles the modules missing from
+    overlap only partly (docs/benchmarks.md, "Cold start"); ``processes`` compiles the modules missing from
     Warp's kernel cache in worker processes (:func:`_compile_in_processes`, one per core, at
     most 16; ``dry_build`` must pickle), then loads them all from the cache in threads of this
-    process (slower on a 2-core CPU; not yet measured on a GPU, where it is meant to become the
-    default); ``0`` turns the preload off. A failure only warns: the modules then load at first
+    process (meant to become the default where it is faster than threads: docs/benchmarks.md);
+    ``0`` turns the preload off. A failure only warns: the modules then load at first
     use."""
     import warp as wp
 
@@ -187,8 +187,8 @@ def _cached(module, device, block_dim: int) -> bool:
 
 
 WORKER_TIMEOUT_S = 900.0
-"""How long :func:`_compile_in_processes` waits for its workers before it stops them (a cold
-preload of every module took 38-52 s on the machines measured)."""
+"""How long :func:`_compile_in_processes` waits for its workers before it stops them (many
+times a cold preload of every module: docs/benchmarks.md, "Cold start")."""
 _WORKER_MEMORY = 2 << 30  # bytes a worker may take (torch, Newton and a CUDA context imported)
 _UNSHARED_CONFIG = {"kernel_cache_dir", "log_level", "quiet", "verbose", "verbose_warnings", "version"}
 
@@ -364,8 +364,8 @@ def preload_step_modules(step: Callable[[], None]) -> tuple[int, float]:
     first use; returns (modules loaded, seconds).
 
     MuJoCo-Warp creates most of its kernels (per-model closures, e.g. the solver's tile Cholesky
-    factorisations) in factory functions that its first step calls: they were half a cold
-    start's compilation on the GPU (59 of 128 s, run one after another). Since
+    factorisations) in factory functions that its first step calls: about half a cold start's
+    compilation on the GPU (docs/benchmarks.md, "Cold start"). Since
     :func:`preload_world_modules` names them with a throwaway world, this catches only those
     whose sizes count the worlds, and otherwise finds every module loaded. Here ``step`` runs
     once with every launch recorded instead of performed (:func:`_launches_recorded`), which

@@ -43,7 +43,7 @@ V2_DRECON_CONFIG = json.loads("""{
  "substeps": 6, "retrieval_metric": "weighted", "seed": 0
 }""")
 """What racon_warp wrote as a version-2 checkpoint's ``config`` (``TrainConfig.to_dict()`` of
-the flat layout at 5764c7c) for DReCon with 6 substeps, the weighted metric, database weights 3:1
+the flat layout, before the nested configuration tree) for DReCon with 6 substeps, the weighted metric, database weights 3:1
 and head_z weighing 0.7."""
 
 

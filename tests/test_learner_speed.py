@@ -126,12 +126,12 @@ def test_optimised_updates_make_no_syncs_on_cuda(db_files, caplog):  # noqa: F81
     """On CUDA torch's sync debug mode sees, once the update graphs are captured, one sync per
     PPO update (the losses' read) and one per discriminator update (its statistics), none per
     mini-batch or step (rsl-rl's path: 144 and 140 per PPO update on an H100,
-    `kernels/bench_learner.py`; 3 per PPO update on an H100 at b5a4e50, before the actor's and
-    critic's normalisers made their batch count on the device), and no captured graph is dropped
+    `kernels/bench_learner.py`; 3 per PPO update on an H100 before the actor's and critic's
+    normalisers made their batch count on the device: docs/benchmarks.md), and no captured graph is dropped
     and captured again. The first iteration's updates are not counted: they capture the graphs
     (a capture synchronises the device). Only the sync checker's per-sync warnings count
     (``speed.count_syncs``): enabling the checker also warns, once per process, that it "does not
-    yet detect all synchronizing operations", which an H100 run at b5a4e50 traced (torch 2.11,
+    yet detect all synchronizing operations", which an H100 run traced (torch 2.11,
     torch/cuda/__init__.py:1270) after it had been taken for a graph recapture."""
     from racon_warp.learning.speed import count_syncs, update_precision
 

@@ -95,7 +95,7 @@ def test_cuda_graph_matches_eager():
     """Each control step replayed from the world's CUDA graph equals an eager twin's step from
     the same state. The twin is put into the graphed world's state before every step, because
     two GPU worlds stepped apart drift: MuJoCo-Warp accumulates with float atomics whose order
-    varies, so two *eager* worlds differ by ~1e-6 after one step (H100, 2026-12-14), and falling
+    varies, so two *eager* worlds differ by ~1e-6 after one step (on an H100; docs/benchmarks.md), and falling
     characters' contacts amplify that (0.12 m after 30 steps of random targets, same card)."""
     graphed, eager = (CharacterWorld(WorldConfig(capture_graph=g), num_envs=8, device="cuda:0") for g in (True, False))
     assert graphed.graph is not None and eager.graph is None

@@ -3,8 +3,8 @@
 rsl-rl 5.5's ``PPO.update`` reads back, after every mini-batch, the KL mean (the adaptive step
 size is a Python float compared with it), three losses (``.item()``) and, in ``torch.normal``'s
 argument check, the action std: 7 x 20 device syncs per update at 5 epochs x 4 mini-batches
-(measured on an H200: 144 per controller update), each stalling the host until the GPU has
-drained its queue.
+(the counts measured: docs/benchmarks.md, "Learner throughput"), each stalling the host until
+the GPU has drained its queue.
 :class:`SyncFreePPO` runs the same mathematics with the step size as a 0-d float64 tensor on the
 device (the optimiser reads it there) and the losses summed on the device, read once at the end.
 """

@@ -6,7 +6,7 @@ numpy float64 reference summing in the same order, on every device and whether o
 compiler fuses multiply-adds; ties go to the lowest key index. METRIC_WEIGHTED multiplies by
 w_d first, a product that rounds: :func:`product_rounded` rounds it before the sum on every
 device (a fused w_d * diff^2 + acc, which CUDA builds make of a plain product, rounds once instead
-of twice and differed from numpy in the last float64 bit on an H200), so it is bit-identical too.
+of twice and differed from numpy in the last float64 bit on CUDA), so it is bit-identical too.
 
 Speed: both search kernels scan in float32 and compute the exact distance only for keys whose
 float32 value lies within a rigorous rounding bound of the best seen so far, so the result
@@ -390,7 +390,7 @@ def pack_width(per_thread: int) -> int:
 THREAD_GRIDS = ((16, 16), (8, 16), (16, 8))
 """Threads of a block, (along queries, along keys): 256, or 128, so that a register block too
 large for two blocks of 256 on one multiprocessor (65,536 registers) still shares it with
-others (8 x 8: 225 registers on 256 threads, one block per SM; 168 on 128, three; ptxas, sm_90)."""
+others (the register counts per shape: docs/benchmarks.md, "Registers and spills")."""
 
 
 def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8, threads: tuple[int, int] = (16, 16), resident: bool = False):

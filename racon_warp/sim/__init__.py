@@ -12,7 +12,7 @@ from .._lazy import lazy_exports
 
 SOLVERS = ("mujoco-warp", "featherstone", "xpbd")
 """Newton solvers a world can use. ``mujoco-warp`` is the default on every device: on CPU it
-was the stable and fastest candidate for this character (README, "CPU solver choice")."""
+was the only stable candidate for this character (docs/benchmarks.md, "CPU solver choice")."""
 
 __all__ = ["SOLVERS", "CharacterWorld", "FeatureLayout", "RaconEnv", "RewardConfig", "Rewards", "StateFeatures", "WorldConfig"]
 __getattr__ = lazy_exports(

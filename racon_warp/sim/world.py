@@ -74,12 +74,11 @@ class WorldConfig:
     """MuJoCo-Warp contact points per world (``nconmax``): a character lying flat makes ~40-60."""
     max_constraints: int = 320
     """MuJoCo-Warp constraint rows per world (``njmax``): 4 per pyramidal contact plus joint
-    limits. MuJoCo-Warp's estimate (64) overflowed and dropped contacts once a character fell.
-    Measured on CPU (2026-12-13): at most 32 rows in training rollouts (64 worlds, 280 steps, 648
-    falls: a fall ends the episode), 42 for characters lying on the ground under random targets,
-    134 for limp ones (zero PD gains) lying there. Capacity only: steps are bit-identical with 64,
-    128 or 320 rows where none overflows; larger buffers cost GPU time (64 ran 7-12 % faster than
-    320 at N >= 4,096 on an H100). An overflow drops rows: MuJoCo-Warp prints a warning, and
+    limits. MuJoCo-Warp's estimate (64) overflowed and dropped contacts once a character fell;
+    320 leaves room for limp characters lying on the ground, the most rows measured. Capacity
+    only: a step is the same with fewer rows where none overflows, and larger buffers cost GPU
+    time (the rows used and the cost: docs/benchmarks.md, "World against bare Newton"). An
+    overflow drops rows: MuJoCo-Warp prints a warning, and
     :meth:`CharacterWorld.overflowed_worlds` counts the worlds (training logs it per iteration)."""
 
     def __post_init__(self):
