@@ -149,7 +149,7 @@ def add_play_parser(sub, formatter) -> None:
         "0 stops, keys 1-9 switch the database (the loaded ones in order); a gamepad's left stick steers if one is "
         "attached. The retrieved reference is a translucent ghost; the colour says the database. With --headless a "
         "script drives the same loop and every retrieval is logged.",
-        example="play runs/racon/model_last.pt --headless --script demo.json --log retrievals.jsonl",
+        example="play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl",
     )  # fmt: skip
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
     play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
