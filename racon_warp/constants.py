@@ -4,6 +4,11 @@ CONTROL_HZ = 30.0
 """Control rate [Hz] of the environment and of motion databases (the paper's clock): one control
 step, one database frame, 1/30 s."""
 
+DATABASE_SCHEMA_VERSION = 1
+"""Layout version of motion database files (``racon db build``); a file of another version is
+refused with a request to rebuild it. Here so that the database cache's file names can be known
+without importing the database code (torch)."""
+
 SEED_OFFSET_COMMANDS = 1
 """Offsets from a run's seed of its independent random streams: the environment's commands
 (the environment's own generator takes the seed itself), ..."""

@@ -114,3 +114,31 @@ def test_pypi_source_is_only_fetched_on_request(tmp_path, monkeypatch):
     build_database("cartwheel")
     assert calls == []
     assert build_database("cartwheel", [PYPI_SOURCE]).num_clips > 0 and calls == [1]
+
+
+def test_database_refs_are_told_apart_once(tmp_path, monkeypatch):
+    """A registry name, a .npz file and a folder of motion files are told apart in one place,
+    known by one key each; a missing file fails its check before anything loads; a checkpoint's
+    training databases from another machine fall back to the registry database of their name."""
+    from racon_warp.errors import UnknownNameError
+    from racon_warp.motion.registry import DatabaseRef, resolve_databases, training_database_refs
+
+    from .conftest import motion_file
+
+    folder = tmp_path / "zombie_clips"
+    folder.mkdir()
+    (folder / "humanoid3d_zombie_walk.txt.gz").write_bytes(motion_file("deepmimic/humanoid3d_zombie_walk.txt").read_bytes())
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "locomotion").mkdir()  # a folder named like a recipe: the name still wins
+    refs = [DatabaseRef.parse(t) for t in ("locomotion", "runs/mine.npz", str(folder), "./locomotion")]
+    assert [(r.kind, r.key) for r in refs] == [("name", "locomotion"), ("file", "mine"), ("folder", "zombie_clips"), ("folder", "locomotion")]
+    with pytest.raises(UnknownNameError, match="unknown database 'nosuch': use one of locomotion"):
+        DatabaseRef.parse("nosuch")
+    with pytest.raises(FileNotFoundError, match="--db: database file not found: runs/mine.npz"):
+        refs[1].check("--db: ")
+    dbs = resolve_databases([str(folder)])
+    assert list(dbs) == ["zombie_clips"] and dbs["zombie_clips"].num_clips > 0
+    here = training_database_refs(["/elsewhere/locomotion.npz", str(folder)], "ckpt.pt")
+    assert [(r.kind, r.key) for r in here] == [("name", "locomotion"), ("folder", "zombie_clips")]
+    with pytest.raises(FileNotFoundError, match="ckpt.pt: its training database '/elsewhere/loco.npz' is not here; name the databases with --db"):
+        training_database_refs(["/elsewhere/loco.npz"], "ckpt.pt")

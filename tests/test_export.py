@@ -269,6 +269,10 @@ def test_plot_bad_runs(tmp_path):
 
 
 def test_database_colours_are_stable():
-    assert database_color("zombie") == database_color("/data/plugins/zombie.npz")
-    assert database_color("my_dance.npz") == database_color("my_dance") != database_color("locomotion")
+    from racon_warp.motion.registry import DatabaseRef
+
+    # by the key a database is known by: a plug-in file is its stem wherever it lies
+    assert database_color("zombie") == database_color(DatabaseRef.parse("/data/plugins/zombie.npz").key)
+    assert database_color("my_dance") == database_color("my_dance") != database_color("locomotion")
+    assert database_color("my_dance") != database_color("my_walk")
     assert all(0 <= c <= 1 for c in ghost_color("my_dance"))

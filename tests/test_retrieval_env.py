@@ -99,7 +99,7 @@ def test_switching_to_a_plugin_database(databases, tmp_path, device):
     env.retrieve(torch.tensor(loco.keys[:n]), weights, torch.ones(n, dtype=torch.int32), pos, rot)
     switched = torch.arange(0, n, 2)
     env.switch_database(switched, str(path))
-    zombie_index = env.database_names.index(str(path))
+    zombie_index = env.database_names.index("zombie")  # known by its stem
     # before the next retrieval nothing changes
     assert not (env.database.cpu() == zombie_index).any()
     for _ in range(3):

@@ -305,7 +305,7 @@ def test_cli_train_resume_and_bad_input(db_files, tmp_path):
     for args, needle in [
         (("--config", "nope"), "unknown config 'nope'"),
         (("--resume", str(out / "model_last.pt"), "--config", "amp"), "checkpoint of config 'racon-fixed-retriever', not 'amp'"),
-        (("--databases", str(tmp_path / "missing.npz")), "training database not found on disk"),
+        (("--databases", str(tmp_path / "missing.npz")), "--databases: database file not found"),
     ]:
         cmd = ["racon_warp.cli", "train", "--num-envs", "2", "--iterations", "1", "--out", str(tmp_path / "bad"), "--quiet", *args]
         r = run_cli(*cmd)

@@ -32,17 +32,14 @@ def _open_session(args, script, record: bool = True, on_retrieval=None):
     )
     from ..learning.checkpoint import checkpoint_file
     from ..learning.runner import HierarchicalRunner, load_checkpoint
-    from ..motion.registry import database_key
+    from ..motion.registry import DatabaseRef
     from ..sim.world import resolve_device
 
     resolve_device(args.device)
     args.checkpoint = str(checkpoint_file(args.checkpoint))  # a run folder: its newest
     ckpt = load_checkpoint(args.checkpoint)
-    requested = list(args.db or [])
-    for value in requested:
-        if str(value).endswith(".npz") and not Path(value).is_file():
-            raise FileNotFoundError(f"--db: database file not found: {value}")
-    loaded = [database_key(v) for v in requested] if requested else list(ckpt["databases"])
+    requested = [DatabaseRef.parse(v).check("--db: ") for v in args.db or []]
+    loaded = [r.key for r in requested] if requested else list(ckpt["databases"])
     extra = load_play_databases(script_database_requests(script) if script is not None else [], loaded)
     try:
         runner = HierarchicalRunner.from_checkpoint(args.checkpoint, num_envs=args.num_envs, device=args.device, databases=requested or None, seed=args.seed)

@@ -112,6 +112,10 @@ def cmd_train(args) -> int:
     if not args.out:
         raise ValueError("the following arguments are required: --out (the folder of logs and checkpoints)")
     _claim_run_folder(Path(args.out), args.resume, args.overwrite)
+    from ..motion.registry import DatabaseRef
+
+    for name in config.databases.names:
+        DatabaseRef.parse(name).check("--databases: ")
     t0 = time.perf_counter()
 
     import newton  # noqa: F401 (the world imports it; here its import time counts with the others)
@@ -129,9 +133,6 @@ def cmd_train(args) -> int:
         ckpt = load_checkpoint(args.resume, expect_config=config.name)
         # continue with the checkpoint's retrieval normalisation: its weights were learned in it
         key_stats = retrieval_stats(ckpt)
-    for db in config.databases.names:
-        if db.endswith(".npz") and not Path(db).is_file():
-            raise FileNotFoundError(f"training database not found on disk: {db}")
     resolve_device(args.device)
     rank, world, device = _init_distributed(args.device)
     notice = CompileNotice(enabled=rank == 0 and not args.quiet).start()

@@ -24,7 +24,7 @@ import torch
 from ..constants import CONTROL_HZ
 from ..errors import RaconError, UnknownNameError
 from ..motion.database import MotionDatabase
-from ..motion.registry import database_key
+from ..motion.registry import DatabaseRef
 from ..quat_torch import yaw
 from .distances import DistanceConfig, Standardiser, fid, multimodality
 from .embedding import WindowConfig, Windows, database_windows, trajectory_windows
@@ -86,7 +86,7 @@ class DatabaseSet:
 
     @property
     def names(self) -> tuple[str, ...]:
-        return tuple(database_key(s) for s in self.sources)
+        return tuple(DatabaseRef.parse(s).key for s in self.sources)
 
     def env_database(self, num_envs: int) -> np.ndarray:
         """Database index of each character, int64 (num_envs,): i % D."""

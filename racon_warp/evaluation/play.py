@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import RaconError, UnknownNameError
-from ..motion.registry import database_key
+from ..motion.registry import DatabaseRef
 from .script import CONTROL_HZ, MAX_SPEED, PlayScript, ScriptError
 
 log = logging.getLogger(__name__)
@@ -42,24 +42,15 @@ def load_play_databases(requested: Iterable[tuple[str, str]], loaded: Sequence[s
     environment already holds. Returns {name: MotionDatabase} of the others. Raises
     ``ValueError`` naming ``where`` for an unknown name or an unreadable file.
     """
-    from ..motion.database import MotionDatabase
-    from ..motion.registry import RECIPES, resolve_database
-
     out: dict[str, object] = {}
     for where, value in requested:
-        key = database_key(value)
-        if key in loaded or key in out:
-            continue
         try:
-            if str(value).endswith(".npz"):
-                out[key] = MotionDatabase.load(value)
-            elif value in RECIPES:
-                out[key] = resolve_database(value)
-            else:
-                raise ValueError(
-                    f"unknown database {value!r}: not loaded ({', '.join(loaded)}), not a registered name "
-                    f"({', '.join(RECIPES)}) and not a .npz path"
-                )
+            if str(value) in loaded:
+                continue
+            ref = DatabaseRef.parse(value)
+            if ref.key in loaded or ref.key in out:
+                continue
+            out[ref.key] = ref.load()
         except (ValueError, KeyError, FileNotFoundError) as e:
             message = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
             raise ScriptError(f"{where}: {message}") from None
@@ -149,8 +140,8 @@ class PlaySession:
         this database (``RaconEnv.assign_databases``)."""
         import torch
 
-        key = database_key(name_or_path)
         names = self.database_names
+        key = str(name_or_path) if str(name_or_path) in names else DatabaseRef.parse(name_or_path).key
         if key not in names:
             raise UnknownNameError(f"database {name_or_path!r} is not loaded ({', '.join(names)})")
         self.active_database = key

@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import RaconError
+from ..errors import RaconError, UnknownNameError
+from ..motion.registry import DatabaseRef
 
 MAX_SPEED = 20.0
 """Largest accepted commanded speed [m/s] (the paper's extreme switch goes to 8 m/s)."""
@@ -134,16 +135,21 @@ def _number(value, what: str) -> float:
 
 
 def _resolve_db(value, folder: Path | None) -> str:
+    """A script's ``db``: a database name as it is, or a path (a .npz file, a folder of motion
+    files) found beside the script first: a script and its databases move together, wherever it
+    is run from. Names are checked when the databases load (they may be loaded ones)."""
     if not isinstance(value, str) or not value.strip():
-        raise ValueError(f"'db' must be a database name or a .npz path, got {value!r}")
-    if not value.endswith(".npz"):
-        return value
+        raise ValueError(f"'db' must be a database name, a .npz file or a folder of motion files, got {value!r}")
     path = Path(value).expanduser()
-    # the script's folder first: a script and its databases move together, wherever it is run from
     candidates = [path] if path.is_absolute() or folder is None else [folder / path, path]
     for c in candidates:
-        if c.is_file():
+        if c.is_file() or c.is_dir():
             return str(c)
+    try:
+        if DatabaseRef.parse(value).kind == "name":
+            return value
+    except UnknownNameError:
+        return value  # maybe a loaded database's name: checked when the databases load
     raise ValueError(f"database file not found: {value}" + (f" (looked in {folder} and the working directory)" if folder is not None and not path.is_absolute() else ""))
 
 

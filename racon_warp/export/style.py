@@ -26,19 +26,16 @@ GHOST_OPACITY = 0.35
 
 
 def database_color(name: str) -> tuple[float, float, float]:
-    """Display colour (sRGB in [0, 1]) of a database by name.
+    """Display colour (sRGB in [0, 1]) of a database by the name it is known by (its
+    :attr:`~racon_warp.motion.registry.DatabaseRef.key`: ``z.npz`` is ``z``).
 
-    Named databases have fixed colours; a plug-in path is known by its file stem (``z.npz`` ->
-    ``z``, as ``racon train`` names it), and an unknown stem gets a palette colour chosen by a
-    stable hash, so the same database has the same colour in every tool and run.
+    Named databases have fixed colours; any other name gets a palette colour chosen by a stable
+    hash, so the same database has the same colour in every tool and run.
     """
-    stem = str(name).replace("\\", "/").rsplit("/", 1)[-1]
-    if stem.endswith(".npz"):
-        stem = stem[:-4]
     for key, color in NAMED_COLORS.items():
-        if key in stem.lower():
+        if key in name.lower():
             return color
-    return PALETTE[zlib.crc32(stem.encode()) % len(PALETTE)]
+    return PALETTE[zlib.crc32(name.encode()) % len(PALETTE)]
 
 
 def ghost_color(name: str) -> tuple[float, float, float]:

@@ -154,12 +154,11 @@ class HierarchicalRunner:
         and databases (or ``databases``: registry names or .npz paths; plug-ins beyond the
         checkpoint's training databases are added to the retrieval table), with its weights
         loaded, for evaluation and play: episodes start at zero, no random episode offsets."""
-        from ..motion.registry import resolve_databases
+        from ..motion.registry import resolve_databases, training_database_refs
 
         ckpt = load_checkpoint(path)
         config = TrainConfig.from_dict(ckpt["config"]).replace(randomize_episode_start=False, reference_termination_m=0.0, seed=seed)
-        names = list(databases) if databases else list(ckpt["databases"])
-        dbs = resolve_databases(names)
+        dbs = resolve_databases(list(databases) if databases else training_database_refs(config.databases.names, str(path)))
         config = config.replace(databases=DatabaseConfig(names=tuple(dbs)))
         env = RaconEnv(config, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(ckpt))
         runner = cls(config, env, None, device=str(env.torch_device))

@@ -15,12 +15,12 @@ import numpy as np
 import torch
 
 from ..character import KEY_BODIES, load_skeleton, skeleton_fingerprint
-from ..constants import CONTROL_HZ
+from ..constants import CONTROL_HZ, DATABASE_SCHEMA_VERSION
 from ..io import atomic_write, read_npz
 from .features import FEATURE_NAMES, retrieval_features
 from .motion import Motion, MotionError, check_unit_quaternions
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = DATABASE_SCHEMA_VERSION
 DATABASE_FPS = CONTROL_HZ
 CLIP_FRAMES = 15
 """Frames per clip: 0.5 s at 30 fps."""

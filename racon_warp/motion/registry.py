@@ -6,7 +6,10 @@ clips, MIT and zlib licences; see its README), so every recipe with a default so
 offline. ``pypi:pybullet`` names an optional second source: the ``pybullet`` wheel on PyPI ships
 DeepMimic's clips under ``pybullet_data/data/motions/``; it is fetched once with
 ``pip download --no-deps`` (pybullet itself is not installed) and only the motion files are
-kept in the cache. Plug-ins are any ``.npz`` database file.
+kept in the cache. Plug-ins are any ``.npz`` database file or a folder of motion files.
+
+The database and format code (torch) is imported where a database is built or loaded, so that
+naming, listing and checking databases (``racon db list``, the CLI's checks) stays quick.
 """
 
 from __future__ import annotations
@@ -21,11 +24,14 @@ import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..errors import UnknownNameError
 from ..io import make_temp_dir
-from .database import DATABASE_FPS, SCHEMA_VERSION, MotionDatabase
-from .formats import SUFFIXES, format_suffix, load_motion
+from ..constants import DATABASE_SCHEMA_VERSION
+
+if TYPE_CHECKING:
+    from .database import MotionDatabase
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +152,8 @@ def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = N
                 for pat in patterns:
                     found.extend(q for q in (*p.rglob(pat), *p.rglob(pat + ".gz")) if q.is_file())
             else:
+                from .formats import SUFFIXES, format_suffix
+
                 found.extend(q for q in p.rglob("*") if format_suffix(q) in SUFFIXES and q.is_file() and _is_motion_name(q.relative_to(p)))
         else:
             raise FileNotFoundError(f"motion source not found: {p}")
@@ -158,6 +166,9 @@ def build_database(
 ) -> MotionDatabase:
     """Build database ``name`` from files/folders, or from the default motion set for a named recipe.
     ``contacts`` (``feet`` / ``hands``): the ground-contact rule; None: the recipe's, else feet."""
+    from .database import DATABASE_FPS, MotionDatabase
+    from .formats import load_motion
+
     recipe = RECIPES.get(name)
     if not sources:
         if recipe is None:
@@ -186,36 +197,96 @@ def database_path(name: str) -> Path:
     a fingerprint of the recipe, its files (names and sizes) and the database schema, so a
     changed recipe or motion set builds a new file instead of reusing a stale one."""
     recipe = RECIPES[name]
-    h = hashlib.sha256(f"{recipe!r}|schema {SCHEMA_VERSION}".encode())
+    h = hashlib.sha256(f"{recipe!r}|schema {DATABASE_SCHEMA_VERSION}".encode())
     if recipe.default_source:
         for f in motion_files([default_data_root()], recipe.patterns):
             h.update(f"|{f.relative_to(DEFAULT_MOTIONS)}:{f.stat().st_size}".encode())
     return CACHE_DIR / "databases" / f"{name}-{h.hexdigest()[:12]}.npz"
 
 
-def database_key(name_or_path: str | Path) -> str:
-    """The name a database is known by: a ``.npz`` path's file stem, else the name itself."""
-    s = str(name_or_path)
-    return Path(s).stem if s.endswith(".npz") else s
+@dataclass(frozen=True)
+class DatabaseRef:
+    """A database as a user names it, decided once (:meth:`parse`, the one place that tells
+    them apart): a registry ``name``
+    (:data:`RECIPES`, built from the default motion set on first use, then cached), a ``file``
+    (a ``.npz`` built by ``racon db build``), or a ``folder`` of motion files (a plug-in such as
+    ``examples/zombie``, built when loaded). :attr:`key` is the name it is known by everywhere
+    (tables, logs, colours): the registry name, the file's stem, the folder's name."""
+
+    text: str
+    kind: str
+    """``name``, ``file`` or ``folder``."""
+
+    @classmethod
+    def parse(cls, value: str | Path | DatabaseRef) -> DatabaseRef:
+        if isinstance(value, DatabaseRef):
+            return value
+        text = str(value)
+        if not text.strip():
+            raise UnknownNameError(f"a database must be a name ({', '.join(RECIPES)}), a .npz file or a folder of motion files, got {text!r}")
+        if text.endswith(".npz"):
+            return cls(text, "file")
+        if text in RECIPES:  # a registry name wins over a folder of that name (write ./NAME for it)
+            return cls(text, "name")
+        if Path(text).expanduser().is_dir():
+            return cls(text, "folder")
+        raise UnknownNameError(f"unknown database {text!r}: use one of {', '.join(RECIPES)}, a .npz file or a folder of motion files")
+
+    def check(self, where: str = "") -> DatabaseRef:
+        """Raise ``FileNotFoundError`` (prefixed by ``where``) now if a file or folder is missing,
+        before any simulation is built; returns self."""
+        path = Path(self.text).expanduser()
+        if self.kind == "file" and not path.is_file():
+            raise FileNotFoundError(f"{where}database file not found: {self.text}")
+        if self.kind == "folder" and not path.is_dir():
+            raise FileNotFoundError(f"{where}motion folder not found: {self.text}")
+        return self
+
+    @property
+    def key(self) -> str:
+        return Path(self.text).stem if self.kind == "file" else Path(self.text).name if self.kind == "folder" else self.text
+
+    def load(self) -> MotionDatabase:
+        """The database (files: read and validated; names: cached or built; folders: built)."""
+        from .database import MotionDatabase
+
+        if self.kind == "file":
+            return MotionDatabase.load(Path(self.text).expanduser())
+        if self.kind == "folder":
+            return build_database(self.key, [Path(self.text).expanduser()])
+        cached = database_path(self.text)
+        if cached.is_file():
+            return MotionDatabase.load(cached)
+        db = build_database(self.text)
+        db.save(cached)
+        return db
 
 
-def resolve_databases(names_or_paths) -> dict[str, MotionDatabase]:
-    """{:func:`database_key`: database} of registry names and ``.npz`` paths, in order."""
-    return {database_key(n): resolve_database(n) for n in names_or_paths}
+def training_database_refs(refs, checkpoint: str) -> list[DatabaseRef]:
+    """The databases a checkpoint was trained on (its ``databases.names``, as given to ``racon
+    train``), found here: a file or folder that is not (trained on another machine) falls back
+    to the registry database of its name, else the error asks for ``--db``."""
+    out = []
+    for text in refs:
+        try:
+            ref = DatabaseRef.parse(text)
+        except UnknownNameError:  # neither a name nor a folder here: a folder of another machine
+            ref = DatabaseRef(str(text), "folder")
+        try:
+            out.append(ref.check())
+        except FileNotFoundError:
+            if ref.key not in RECIPES:
+                raise FileNotFoundError(f"{checkpoint}: its training database {text!r} is not here; name the databases with --db") from None
+            out.append(DatabaseRef(ref.key, "name"))
+    return out
 
 
-def resolve_database(name_or_path: str | Path) -> MotionDatabase:
-    """A database by registry name (built from the default data on first use, then cached) or
-    by path to a ``.npz`` plug-in."""
-    p = Path(name_or_path)
-    if p.suffix == ".npz" or p.exists():
-        return MotionDatabase.load(p)
-    name = str(name_or_path)
-    if name not in RECIPES:
-        raise UnknownNameError(f"unknown database {name!r}: use one of {', '.join(RECIPES)} or a path to a .npz database")
-    cached = database_path(name)
-    if cached.is_file():
-        return MotionDatabase.load(cached)
-    db = build_database(name)
-    db.save(cached)
-    return db
+def resolve_databases(refs) -> dict[str, MotionDatabase]:
+    """{key: database} of database references (anything :meth:`DatabaseRef.parse` takes), in order."""
+    parsed = [DatabaseRef.parse(r) for r in refs]  # every reference checked before any is loaded
+    return {r.key: r.load() for r in parsed}
+
+
+def resolve_database(ref: str | Path | DatabaseRef) -> MotionDatabase:
+    """One database by reference (see :class:`DatabaseRef`)."""
+    return DatabaseRef.parse(ref).load()

@@ -164,14 +164,19 @@ class RetrievalEnv:
         log.info("added database %r (%d clips); capture graphs again", name, db.num_clips)
 
     def database_index(self, name_or_path: str | Path) -> int:
-        """Index of a loaded database; a ``.npz`` path not yet loaded is loaded as a plug-in."""
-        key = str(name_or_path)
-        if key in self._databases:
-            return self.database_names.index(key)
-        if key.endswith(".npz") or Path(key).is_file():
-            self.add_database(key, MotionDatabase.load(key))
-            return self.database_names.index(key)
-        raise UnknownNameError(f"database {key!r} is not loaded ({', '.join(self.database_names)}) and is not a .npz path")
+        """Index of a loaded database (by its name, or by a reference whose key is loaded); any
+        other reference (:class:`~racon_warp.motion.registry.DatabaseRef`) is loaded as a plug-in."""
+        from ..motion.registry import DatabaseRef
+
+        if str(name_or_path) in self._databases:
+            return self.database_names.index(str(name_or_path))
+        try:
+            ref = DatabaseRef.parse(name_or_path)
+        except UnknownNameError:
+            raise UnknownNameError(f"database {str(name_or_path)!r} is not loaded ({', '.join(self.database_names)}) and is not a name, .npz file or folder") from None
+        if ref.key not in self._databases:
+            self.add_database(ref.key, ref.load())
+        return self.database_names.index(ref.key)
 
     def switch_database(self, env_ids: torch.Tensor, name_or_path: str | Path) -> None:
         """From their next retrieval on, environments ``env_ids`` search this database."""
