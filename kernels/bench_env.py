@@ -83,7 +83,7 @@ def bench_env(num_envs: int, device: str, steps: int, databases: list[str], capt
     from racon_warp.sim.env import RaconEnv
 
     t0 = time.perf_counter()
-    env = RaconEnv(get_config("racon"), resolve_databases(databases), num_envs, device=device, seed=0, capture_step=capture_step)
+    env = RaconEnv(get_config("racon").env, resolve_databases(databases), num_envs, device=device, seed=0, capture_step=capture_step)
     build_s = time.perf_counter() - t0
     dev = torch.device(env.torch_device)
     actions = 0.3 * torch.randn(num_envs, env.num_actions, device=dev)

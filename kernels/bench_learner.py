@@ -125,7 +125,7 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
     cfg = get_config("racon")
     if steps:
         cfg = cfg.replace(steps_per_iteration=steps)
-    env = RaconEnv(cfg, databases, num_envs, device, seed=0)
+    env = RaconEnv(cfg.env, databases, num_envs, device, seed=0)
     dev = torch.device(env.torch_device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     for path in PATHS if capture_step else PATHS[:2]:
@@ -133,7 +133,7 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
         speed = path_speed(path)
         if path == "graphed":
             del env
-            env = RaconEnv(cfg, databases, num_envs, device, seed=0, capture_step=True)
+            env = RaconEnv(cfg.env, databases, num_envs, device, seed=0, capture_step=True)
         try:
             runner = HierarchicalRunner(cfg, env, None, device=str(dev), speed=speed)
             for _ in range(warmup):

@@ -10,15 +10,14 @@ import torch
 from racon_warp.learning.checkpoint import CHECKPOINT_VERSION, CheckpointError, load_checkpoint
 from racon_warp.learning.configs import (
     CONFIGS,
-    DatabaseConfig,
     PPOConfig,
-    RetrievalConfig,
     TrainConfig,
     apply_overrides,
     from_dict,
     get_config,
 )
 from racon_warp.motion.features import FEATURE_NAMES
+from racon_warp.sim.config import DatabaseConfig, RetrievalConfig
 from racon_warp.sim.world import WorldConfig
 
 from .test_security import fake_checkpoint
@@ -54,13 +53,13 @@ def test_every_named_config_round_trips(name):
     config = CONFIGS[name]
     assert TrainConfig.from_dict(config.to_dict()) == config
     again = TrainConfig.from_dict(json.loads(json.dumps(config.to_dict())))
-    assert again == config and isinstance(again.controller.hidden_dims, tuple) and isinstance(again.commands.speed_range, tuple)
-    assert config.to_dict()["world"]["asset"] is None
+    assert again == config and isinstance(again.controller.hidden_dims, tuple) and isinstance(again.env.commands.speed_range, tuple)
+    assert config.to_dict()["env"]["world"]["asset"] is None
 
 
 def test_from_dict_fills_defaults_and_keeps_optional_parts_off():
-    config = TrainConfig.from_dict({"name": "x", "discriminator": None, "world": {"substeps": 8}})
-    assert config.discriminator is None and config.world == WorldConfig(substeps=8) and config.controller == PPOConfig()
+    config = TrainConfig.from_dict({"name": "x", "discriminator": None, "env": {"world": {"substeps": 8}}})
+    assert config.discriminator is None and config.env.world == WorldConfig(substeps=8) and config.controller == PPOConfig()
     assert TrainConfig.from_dict({"discriminator": {"history": 2}}).discriminator.history == 2
 
 
@@ -68,14 +67,14 @@ def test_from_dict_fills_defaults_and_keeps_optional_parts_off():
     "data, error, match",
     [
         ({"controller": {"lr": 1e-4}}, ValueError, r"unknown configuration key 'controller\.lr'; PPOConfig has hidden_dims, "),
-        ({"world": {"substeps": 4, "num_envs": 8}}, ValueError, r"'world\.num_envs'"),
+        ({"env": {"world": {"substeps": 4, "num_envs": 8}}}, ValueError, r"'env\.world\.num_envs'"),
         ({"batch": 1, "epochs": 2}, ValueError, r"unknown configuration keys 'batch', 'epochs'"),
-        ({"world": {"substeps": "4"}}, TypeError, r"'world\.substeps' must be int, got '4' \(str\)"),
-        ({"world": {"substeps": True}}, TypeError, r"'world\.substeps' must be int, got True"),
+        ({"env": {"world": {"substeps": "4"}}}, TypeError, r"'env\.world\.substeps' must be int, got '4' \(str\)"),
+        ({"env": {"world": {"substeps": True}}}, TypeError, r"'env\.world\.substeps' must be int, got True"),
         ({"retriever": {"hidden_dims": [512, "x"]}}, TypeError, r"'retriever\.hidden_dims\[1\]' must be int"),
-        ({"commands": {"speed_range": [0.0, 1.0, 2.0]}}, TypeError, r"'commands\.speed_range' must have 2 entries, got 3"),
-        ({"retrieval": {"fixed_weights": {"head_z": "2"}}}, TypeError, r"'retrieval\.fixed_weights\.head_z' must be float"),
-        ({"rewards": 3}, TypeError, r"'rewards' must be a mapping of RewardConfig fields"),
+        ({"env": {"commands": {"speed_range": [0.0, 1.0, 2.0]}}}, TypeError, r"'env\.commands\.speed_range' must have 2 entries, got 3"),
+        ({"env": {"retrieval": {"fixed_weights": {"head_z": "2"}}}}, TypeError, r"'env\.retrieval\.fixed_weights\.head_z' must be float"),
+        ({"env": {"rewards": 3}}, TypeError, r"'env\.rewards' must be a mapping of RewardConfig fields"),
     ],
 )
 def test_from_dict_errors_name_the_full_key_path(data, error, match):
@@ -91,7 +90,7 @@ def test_fixed_weights_by_feature_name():
     assert w[FEATURE_NAMES.index("head_z")] == 2.0 and w[FEATURE_NAMES.index("root_vel_x")] == 0.5 and sum(w) == 19 + 2.5
     assert RetrievalConfig().weight_vector() == (1.0,) * 21
     drecon = (2.0, 2.0, 1.0, 3.0, 3.0) + (0.5,) * 6 + (1.5,) * 6 + (0.5,) * 3 + (1.0,)
-    assert get_config("drecon").retrieval.weight_vector() == drecon
+    assert get_config("drecon").env.retrieval.weight_vector() == drecon
 
 
 @pytest.mark.parametrize(
@@ -120,18 +119,18 @@ def test_database_config_rejects_bad_values(kwargs, match):
 def test_overrides_apply_in_order_and_name_the_culprit():
     config = apply_overrides(
         get_config("racon"),
-        ["controller.learning_rate=1e-4", "controller.hidden_dims=[512, 256]", "retrieval.metric=weighted",
-         "retrieval.fixed_weights.head_z=2", "world.substeps=8", "world.substeps=6", "discriminator=null"],
+        ["controller.learning_rate=1e-4", "controller.hidden_dims=[512, 256]", "env.retrieval.metric=weighted",
+         "env.retrieval.fixed_weights.head_z=2", "env.world.substeps=8", "env.world.substeps=6", "discriminator=null"],
     )  # fmt: skip
     assert config.controller.learning_rate == 1e-4 and config.controller.hidden_dims == (512, 256)
-    assert config.retriever == PPOConfig() and config.retrieval == RetrievalConfig(metric="weighted", fixed_weights={"head_z": 2.0})
-    assert config.world.substeps == 6 and config.discriminator is None
+    assert config.retriever == PPOConfig() and config.env.retrieval == RetrievalConfig(metric="weighted", fixed_weights={"head_z": 2.0})
+    assert config.env.world.substeps == 6 and config.discriminator is None
     with pytest.raises(ValueError, match=r"override 'controller\.lr=1': unknown configuration key 'controller\.lr'"):
-        apply_overrides(config, ["world.substeps=4", "controller.lr=1"])
+        apply_overrides(config, ["env.world.substeps=4", "controller.lr=1"])
     with pytest.raises(ValueError, match=r"override 'discriminator\.history': 'discriminator' is None in configuration 'drecon'"):
         apply_overrides(get_config("drecon"), ["discriminator.history=2"])
-    with pytest.raises(ValueError, match=r"override 'world\.substeps=0': WorldConfig\.substeps must be > 0, got 0"):
-        apply_overrides(config, ["world.substeps=0"])
+    with pytest.raises(ValueError, match=r"override 'env\.world\.substeps=0': WorldConfig\.substeps must be > 0, got 0"):
+        apply_overrides(config, ["env.world.substeps=0"])
     with pytest.raises(ValueError, match=r"override 'substeps' must be KEY=VALUE"):
         apply_overrides(config, ["substeps"])
     with pytest.raises(ValueError, match=r"override 'name\.x': 'name' is not a configuration group"):
@@ -140,19 +139,19 @@ def test_overrides_apply_in_order_and_name_the_culprit():
 
 def test_version_2_checkpoint_config_maps_into_the_tree(tmp_path):
     """A version-2 file (flat substeps, retrieval_metric, positional fixed_weights, database keys;
-    no action sizes) loads as version 3 with every value in its new place."""
+    no action sizes) loads in the current layout with every value in its new place."""
     state = fake_checkpoint(version=2, config=V2_DRECON_CONFIG)
     del state["action_dims"]
     torch.save(state, tmp_path / "v2.pt")
     ckpt = load_checkpoint(tmp_path / "v2.pt", expect_config="drecon")
     assert ckpt["version"] == CHECKPOINT_VERSION and ckpt["action_dims"] == {"controller": 28, "retriever": 21}
     config = TrainConfig.from_dict(ckpt["config"])
-    assert config.world == WorldConfig(substeps=6)
-    assert config.retrieval.metric == "weighted"
-    assert config.retrieval.weight_vector() == tuple(V2_DRECON_CONFIG["fixed_weights"])
-    assert config.retrieval.fixed_weights["head_z"] == 0.7
-    assert config.databases == DatabaseConfig(names=("locomotion", "cartwheel"), weights=(3.0, 1.0))
-    assert config.replace(world=WorldConfig(), retrieval=get_config("drecon").retrieval, databases=DatabaseConfig()) == get_config("drecon")
+    assert config.env.world == WorldConfig(substeps=6)
+    assert config.env.retrieval.metric == "weighted"
+    assert config.env.retrieval.weight_vector() == tuple(V2_DRECON_CONFIG["fixed_weights"])
+    assert config.env.retrieval.fixed_weights["head_z"] == 0.7
+    assert config.env.databases == DatabaseConfig(names=("locomotion", "cartwheel"), weights=(3.0, 1.0))
+    assert config.with_env(world=WorldConfig(), retrieval=get_config("drecon").env.retrieval, databases=DatabaseConfig()) == get_config("drecon")
 
 
 def test_version_2_fixed_weights_of_the_wrong_length_are_refused(tmp_path):
@@ -172,12 +171,12 @@ def test_train_flags_parse_into_the_tree():
 
     args = train_args(
         "--config", "drecon", "--substeps", "8", "--solver", "xpbd", "--retrieval-metric", "weighted", "--databases", "a.npz", "b.npz",
-        "--database-weights", "1", "3", "--steps-per-iteration", "28", "--seed", "5", "--set", "world.substeps=6", "--show-config",
+        "--database-weights", "1", "3", "--steps-per-iteration", "28", "--seed", "5", "--set", "env.world.substeps=6", "--show-config",
     )  # fmt: skip
     config = config_from_args(args)
-    assert config.world == WorldConfig(substeps=6, solver="xpbd")  # --set comes last
-    assert config.retrieval == RetrievalConfig(metric="weighted", fixed_weights=get_config("drecon").retrieval.fixed_weights)
-    assert config.databases == DatabaseConfig(names=("a.npz", "b.npz"), weights=(1.0, 3.0))
+    assert config.env.world == WorldConfig(substeps=6, solver="xpbd")  # --set comes last
+    assert config.env.retrieval == RetrievalConfig(metric="weighted", fixed_weights=get_config("drecon").env.retrieval.fixed_weights)
+    assert config.env.databases == DatabaseConfig(names=("a.npz", "b.npz"), weights=(1.0, 3.0))
     assert config.steps_per_iteration == 28 and config.seed == 5 and config.name == "drecon"
     assert config_from_args(train_args("--config", "amp")) == get_config("amp")
 
@@ -194,8 +193,8 @@ def test_train_errors_name_the_flag(capsys):
 
     assert main(["train", "--database-weights", "1", "--show-config"]) == 2
     assert "racon: error: --database-weights needs one weight >= 0 per database (2)" in capsys.readouterr().err
-    assert main(["train", "--set", "retrieval.metric=cosine", "--show-config"]) == 2
-    assert "override 'retrieval.metric=cosine': --retrieval-metric must be one of literal, weighted" in capsys.readouterr().err
+    assert main(["train", "--set", "env.retrieval.metric=cosine", "--show-config"]) == 2
+    assert "override 'env.retrieval.metric=cosine': --retrieval-metric must be one of literal, weighted" in capsys.readouterr().err
     assert main(["train", "--iterations", "1"]) == 2
     assert "required: --out" in capsys.readouterr().err
     assert main(["train", "--config", "amp", "--show-config"]) == 0
@@ -216,7 +215,7 @@ def test_weighted_metric_reaches_the_retrieval_in_training(tmp_path):
 
     config = config_from_args(train_args("--config", "racon-fixed-retriever", "--retrieval-metric", "weighted", "--steps-per-iteration", "14"))
     walk = MotionDatabase.build("walk", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()])
-    env = RaconEnv(config, {"walk": walk}, 2)
+    env = RaconEnv(config.env, {"walk": walk}, 2)
     assert env.retrieval.metric == METRICS["weighted"] != METRICS["literal"]
     runner = HierarchicalRunner(config, env, None)
     assert runner.state(optimizers=False)["retrieval"]["metric"] == "weighted"

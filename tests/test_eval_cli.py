@@ -8,7 +8,8 @@ import pytest
 
 from racon_warp.cli import main
 from racon_warp.evaluation.table import ALL_COLUMNS, PAPER_COLUMNS
-from racon_warp.learning.configs import DatabaseConfig, get_config
+from racon_warp.learning.configs import get_config
+from racon_warp.sim.config import DatabaseConfig
 from racon_warp.sim.env import RaconEnv
 from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.motion import load_motion
@@ -30,8 +31,8 @@ def untrained(tmp_path_factory):
         db.save(out / f"{name}.npz")
         dbs[name] = db
     paths = [str(out / f"{n}.npz") for n in dbs]
-    cfg = get_config("racon").replace(databases=DatabaseConfig(names=tuple(paths)))
-    ckpt = HierarchicalRunner(cfg, RaconEnv(cfg, dbs, 2), None).save(out / "untrained.pt", optimizers=False)
+    cfg = get_config("racon").with_env(databases=DatabaseConfig(names=tuple(paths)))
+    ckpt = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None).save(out / "untrained.pt", optimizers=False)
     return str(ckpt), paths
 
 

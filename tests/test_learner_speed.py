@@ -24,7 +24,7 @@ float64 on the device): the losses agree to rounding, in practice exactly."""
 def _runner(paths, speed: SpeedConfig, device: str = "cpu", num_envs: int = 8) -> HierarchicalRunner:
     torch.manual_seed(0)  # network initialisation and rsl-rl's sampling and mini-batch shuffles
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    env = RaconEnv(cfg, databases(paths), num_envs, device, seed=0)
+    env = RaconEnv(cfg.env, databases(paths), num_envs, device, seed=0)
     return HierarchicalRunner(cfg, env, None, device=str(env.torch_device), speed=speed)
 
 

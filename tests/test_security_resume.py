@@ -43,7 +43,7 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
 
     def runner(out, seed=0):
         torch.manual_seed(seed)
-        return HierarchicalRunner(cfg, RaconEnv(cfg, dbs, 4, seed=0), tmp_path / out)
+        return HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 4, seed=0), tmp_path / out)
 
     def parameters(r):
         return [p.detach() for m in (r.controller.get_policy(), r.retriever.get_policy(), r.discriminator) for p in m.parameters()]

@@ -43,7 +43,7 @@ def _drive(env: RaconEnv, steps: int, seed: int) -> list[tuple]:
 
 
 def test_step_updates_state_in_place_and_draws_outside():
-    env = RaconEnv(get_config("racon"), resolve_databases(["locomotion", "cartwheel"]), 8, seed=0)
+    env = RaconEnv(get_config("racon").env, resolve_databases(["locomotion", "cartwheel"]), 8, seed=0)
     before = {k: v.data_ptr() for k, v in _state_tensors(env).items()}
     _drive(env, 2 * env.interval, seed=1)
     env.load_state_dict(env.state_dict())
@@ -73,8 +73,8 @@ def test_graph_step_equals_eager_step_on_cuda():
     and retrievals match."""
     dbs = resolve_databases(["locomotion", "cartwheel"])
     cfg = get_config("racon")
-    graphed = RaconEnv(cfg, dbs, 64, "cuda:0", seed=3, capture_step=True)
-    eager = RaconEnv(cfg, dbs, 64, "cuda:0", seed=3, capture_step=False)
+    graphed = RaconEnv(cfg.env, dbs, 64, "cuda:0", seed=3, capture_step=True)
+    eager = RaconEnv(cfg.env, dbs, 64, "cuda:0", seed=3, capture_step=False)
     ga, gb = (torch.Generator(device="cuda:0").manual_seed(4) for _ in range(2))
     resets = 0
     for t in range(3 * graphed.interval):
@@ -101,11 +101,11 @@ def test_reset_never_draws_a_zero_weight_database():
     # weights whose float32 CDF ends just below 1 (0.99999994): the largest uniform draw
     # (1 - 2**-24) lies past the last entry, where the search must not fall on the trailing
     # zero-weight database
-    from racon_warp.learning.configs import DatabaseConfig
+    from racon_warp.sim.config import DatabaseConfig
 
     loco, cart = resolve_databases(["locomotion", "cartwheel"]).values()
-    cfg = get_config("racon").replace(databases=DatabaseConfig(names=("a", "b", "c"), weights=(0.2, 0.1, 0.0)))
-    env = RaconEnv(cfg, {"a": loco, "b": cart, "c": loco}, 4, seed=0)
+    cfg = get_config("racon").with_env(databases=DatabaseConfig(names=("a", "b", "c"), weights=(0.2, 0.1, 0.0)))
+    env = RaconEnv(cfg.env, {"a": loco, "b": cart, "c": loco}, 4, seed=0)
     assert float(env._database_cdf[-1]) < 1.0, "the weights no longer give the rounding this test needs"
     u = torch.full((env.num_envs, env._reset_uniform.shape[1]), 0.5)
     u[:, 0] = torch.tensor([0.0, 0.8, 0.99999994, 1.0 - 2.0**-24])  # the CDF is (2/3, 1 - 2**-24, 1 - 2**-24)
@@ -122,7 +122,7 @@ def test_step_graph_key_keeps_its_motion_tables_alive():
     from racon_warp.sim.env import _StepGraph
 
     dbs = resolve_databases(["locomotion", "cartwheel"])
-    env = RaconEnv(get_config("racon"), dbs, 4, seed=0)
+    env = RaconEnv(get_config("racon").env, dbs, 4, seed=0)
     graph = _StepGraph(env)
     first = weakref.ref(env.retrieval.table)
     env.retrieval.add_database("plug-in", dbs["locomotion"])

@@ -10,7 +10,8 @@ import sys
 import pytest
 import torch
 
-from racon_warp.learning.configs import CONFIGS, DatabaseConfig, get_config
+from racon_warp.learning.configs import CONFIGS, get_config
+from racon_warp.sim.config import DatabaseConfig
 from racon_warp.sim.env import RaconEnv
 from racon_warp.learning.runner import HierarchicalRunner, export_policies, load_checkpoint
 from racon_warp.motion import load_motion
@@ -39,7 +40,7 @@ def databases(paths):
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_each_config_trains_two_iterations(name, db_files, tmp_path):
     cfg = get_config(name).replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 8), tmp_path)
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path)
     for _ in range(2):
         stats = runner.run_iteration()
     assert all(math.isfinite(v) for v in stats.values())
@@ -55,7 +56,7 @@ def test_each_config_trains_two_iterations(name, db_files, tmp_path):
 def test_each_config_trains_on_cuda(name, db_files, tmp_path):
     """Every tensor the environment and runner create must live on the environment's device."""
     cfg = get_config(name).replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 64, "cuda:0"), tmp_path, device="cuda:0")
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 64, "cuda:0"), tmp_path, device="cuda:0")
     for _ in range(2):
         stats = runner.run_iteration()
     assert all(math.isfinite(v) for v in stats.values())
@@ -64,7 +65,7 @@ def test_each_config_trains_on_cuda(name, db_files, tmp_path):
 @pytest.fixture(scope="module")
 def shared_runner(db_files):
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    return HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 8), None)
+    return HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), None)
 
 
 @pytest.fixture
@@ -166,7 +167,7 @@ def test_contact_rules_follow_each_environment_s_database(db_files):
     renamed = {"a": dbs["locomotion"], "b": dbs["cartwheel"]}
     assert renamed["b"].contacts == "hands" and renamed["a"].contacts == "feet"
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    env = RaconEnv(cfg, renamed, 16, seed=3)
+    env = RaconEnv(cfg.env, renamed, 16, seed=3)
     for _ in range(3):
         env.reset(torch.ones(16, dtype=torch.bool))
         want = (env.retrieval.database == 1).int()
@@ -175,8 +176,8 @@ def test_contact_rules_follow_each_environment_s_database(db_files):
 
 
 def test_reset_assignment_follows_the_database_weights(db_files):
-    cfg = get_config("racon").replace(steps_per_iteration=STEPS, databases=DatabaseConfig(weights=(3.0, 1.0)))
-    env = RaconEnv(cfg, databases(db_files), 16, seed=4)
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS).with_env(databases=DatabaseConfig(weights=(3.0, 1.0)))
+    env = RaconEnv(cfg.env, databases(db_files), 16, seed=4)
     counts = torch.zeros(2)
     for _ in range(60):
         env.reset(torch.ones(16, dtype=torch.bool))
@@ -197,9 +198,9 @@ def test_observations_targets_and_episode_starts(racon_runner):
     targets = env.pd_targets(torch.full((env.num_envs, env.num_actions), -100.0))
     assert torch.equal(targets, env.dof_lower.expand_as(targets))
     cfg = env.config
-    fresh = RaconEnv(cfg, env.databases, 8, seed=9)
+    fresh = RaconEnv(cfg.env, env.databases, 8, seed=9)
     assert len(set(fresh.episode_length.tolist())) > 1 and int(fresh.episode_length.max()) < fresh.max_episode_length
-    still = RaconEnv(cfg.replace(randomize_episode_start=False), env.databases, 8, seed=9)
+    still = RaconEnv(cfg.with_env(randomize_episode_start=False).env, env.databases, 8, seed=9)
     assert int(still.episode_length.abs().max()) == 0
 
 
@@ -207,7 +208,7 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
     """A checkpoint holds the retrieval statistics; played with a plug-in database of other
     statistics, the environment normalises queries with the checkpoint's."""
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 4), None)
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 4), None)
     path = runner.save(tmp_path / "ckpt.pt", optimizers=False)
     ckpt = load_checkpoint(path)
     assert ckpt["databases"] == {"locomotion": {"contacts": "feet"}, "cartwheel": {"contacts": "hands"}}
@@ -230,10 +231,10 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
 
 def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 8), tmp_path / "run")
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path / "run")
     runner.run_iteration()
     path = runner.save(tmp_path / "ckpt.pt")
-    again = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 8, seed=5), tmp_path / "run2")
+    again = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), tmp_path / "run2")
     again.load(path)
     assert again.iteration == 1
     for a, b in zip(runner.controller.get_policy().state_dict().values(), again.controller.get_policy().state_dict().values()):
@@ -261,7 +262,7 @@ def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):
     from racon_warp.learning.checkpoint import RESUME_ONLY_KEYS, compact_checkpoint, save_checkpoint
 
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 8), None)
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), None)
     runner.run_iteration()
     full = load_checkpoint(runner.save(tmp_path / "full.pt"))
     assert all(k in full for k in ("env", "rng")) and "optimizer_state_dict" in full["controller"]
@@ -274,7 +275,7 @@ def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):
         for key in ("actor_state_dict", "critic_state_dict"):
             for k, v in full[name][key].items():
                 assert torch.equal(v, small[name][key][k]), (name, key, k)
-    again = HierarchicalRunner(cfg, RaconEnv(cfg, databases(db_files), 8, seed=5), None)
+    again = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), None)
     again.load(path)
     assert again.iteration == 1
     stats = again.run_iteration()
@@ -437,10 +438,10 @@ def test_a_character_far_from_its_reference_terminates(db_files):
     """Early termination on the reference: a character moved 1 m from the reference it tracks
     ends its episode at the next step (counted as reference_far), one moved 5 cm does not, and
     with the limit at 0 neither does; evaluation's runner turns it off."""
-    cfg = get_config("racon").replace(steps_per_iteration=STEPS, randomize_episode_start=False)
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS).with_env(randomize_episode_start=False)
     dbs = databases(db_files)
     for limit, want in ((0.5, [True, False]), (0.0, [False, False])):
-        env = RaconEnv(cfg.replace(reference_termination_m=limit), {"locomotion": dbs["locomotion"]}, 2, seed=1)
+        env = RaconEnv(cfg.with_env(reference_termination_m=limit).env, {"locomotion": dbs["locomotion"]}, 2, seed=1)
         # reference-state initialisation: the reference s_retr(t+1) is one frame ahead
         assert float(env.reference_distance().max()) < 0.05
         w, everyone = env.world, torch.ones(2, dtype=torch.bool)

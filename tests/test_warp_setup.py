@@ -42,7 +42,7 @@ from racon_warp.motion.registry import resolve_databases
 from racon_warp.sim.env import RaconEnv
 databases = resolve_databases(["locomotion", "cartwheel"])  # builds them (and loads FK) on a cold cache
 print(MARK, flush=True)
-env = RaconEnv(get_config("racon"), databases, 4, "cpu", seed=0)
+env = RaconEnv(get_config("racon").env, databases, 4, "cpu", seed=0)
 g = torch.Generator().manual_seed(0)
 for t in range(2 * env.interval):
     if t % env.interval == 0:

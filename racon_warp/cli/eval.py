@@ -59,17 +59,25 @@ def cmd_eval(args) -> int:
     from ..evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
     from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
     from ..learning.checkpoint import checkpoint_file, load_checkpoint
-    from ..motion.registry import resolve_database
+    from ..learning.configs import TrainConfig
+    from ..motion.registry import resolve_database, training_database_refs
     from ..sim.world import resolve_device
 
     # Everything checkable is checked before any simulation starts.
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
     args.checkpoints = [str(checkpoint_file(path)) for path in args.checkpoints]  # run folders: their newest
-    trained_on = [load_checkpoint(path)["config"]["databases"]["names"] for path in args.checkpoints]
+    first = args.checkpoints[0]
     if args.out is not None:
         check_writable_dir(args.out)
     resolve_device(args.device)
-    sources = list(args.db) if args.db else list(trained_on[0])
+    if args.db:
+        sources = list(args.db)
+    else:  # the first checkpoint's training databases, found here
+        try:
+            trained_on = TrainConfig.from_dict(load_checkpoint(first)["config"]).env.databases.names
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{first}: its configuration does not load ({e}); name the databases with --db") from None
+        sources = [r.text for r in training_database_refs(trained_on, first)]
     dbset = DatabaseSet(sources=tuple(sources), databases=tuple(resolve_database(s) for s in sources))
     dbset.env_database(args.num_envs)
 

@@ -60,9 +60,9 @@ def config_from_args(args):
     tree = get_config(args.config).to_dict()
     tree["seed"] = args.seed
     flags = {
-        ("databases", "names"): args.databases, ("databases", "weights"): args.database_weights,
-        ("world", "substeps"): args.substeps, ("world", "solver"): args.solver,
-        ("retrieval", "metric"): args.retrieval_metric, ("steps_per_iteration",): args.steps_per_iteration,
+        ("env", "databases", "names"): args.databases, ("env", "databases", "weights"): args.database_weights,
+        ("env", "world", "substeps"): args.substeps, ("env", "world", "solver"): args.solver,
+        ("env", "retrieval", "metric"): args.retrieval_metric, ("steps_per_iteration",): args.steps_per_iteration,
     }  # fmt: skip
     for path, value in flags.items():
         if value is not None:
@@ -71,7 +71,7 @@ def config_from_args(args):
                 node = node[key]
             node[path[-1]] = value
     if args.databases and not args.database_weights:
-        tree["databases"]["weights"] = None  # the config's weights were for its own databases
+        tree["env"]["databases"]["weights"] = None  # the config's weights were for its own databases
     return apply_overrides(from_dict(TrainConfig, tree), args.set or ())
 
 
@@ -114,7 +114,7 @@ def cmd_train(args) -> int:
     _claim_run_folder(Path(args.out), args.resume, args.overwrite)
     from ..motion.registry import DatabaseRef
 
-    for name in config.databases.names:
+    for name in config.env.databases.names:
         DatabaseRef.parse(name).check("--databases: ")
     t0 = time.perf_counter()
 
@@ -137,12 +137,12 @@ def cmd_train(args) -> int:
     rank, world, device = _init_distributed(args.device)
     notice = CompileNotice(enabled=rank == 0 and not args.quiet).start()
     t_imports = time.perf_counter()
-    databases = resolve_databases(config.databases.names)
+    databases = resolve_databases(config.env.databases.names)
     t_databases = time.perf_counter()
     # torch's global generator draws the networks' initial weights and rsl-rl's action noise
     torch.manual_seed(config.seed + SEED_STRIDE_PER_RANK * rank)
     env = RaconEnv(
-        config, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats, capture_step=args.capture_step,
+        config.env, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats, capture_step=args.capture_step,
     )  # fmt: skip
     torch_device = str(env.torch_device)
     t_env = time.perf_counter()
@@ -206,7 +206,7 @@ def add_train_parser(sub, formatter) -> None:
         "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
         "  racon train --config drecon --retrieval-metric weighted --substeps 8 --out runs/drecon-w\n"
         "  racon train --set controller.learning_rate=1e-4 --set controller.hidden_dims=[512,256] --out runs/small\n"
-        "  racon train --config racon-fixed-retriever --set retrieval.fixed_weights='{\"head_z\": 2}' --show-config",
+        "  racon train --config racon-fixed-retriever --set env.retrieval.fixed_weights='{\"head_z\": 2}' --show-config",
         formatter_class=formatter,
     )
     train.add_argument("--config", default="racon", metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES))
@@ -216,18 +216,18 @@ def add_train_parser(sub, formatter) -> None:
     train.add_argument("--out", help="output folder (logs, checkpoints); required unless --show-config")
     train.add_argument("--overwrite", action="store_true", help="start anew in an --out folder that holds another run (its checkpoints, metrics.jsonl and TensorBoard events are deleted); without it such a folder is refused unless --resume continues that run")
     train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads")
-    train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases, databases.names (default: the config's)")
+    train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (a name, a .npz file or a folder of motion files), env.databases.names (default: the config's)")
     train.add_argument("--steps-per-iteration", type=positive_int, help="rollout length in control steps, a multiple of 14 (default: the config's)")
     train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
     train.add_argument("--time-limit-min", type=non_negative_float, default=0, help="stop (and save) after this many minutes of training; 0 (the default): no limit")
-    train.add_argument("--database-weights", type=non_negative_float, nargs="+", metavar="W", help="probability weights of the training databases, databases.weights (default: the config's, equal)")
-    train.add_argument("--substeps", type=positive_int, help="physics steps per 30 Hz control step, world.substeps (default: the config's, 4)")
-    train.add_argument("--solver", choices=SOLVERS, help="Newton solver, world.solver (default: the config's, mujoco-warp)")
-    train.add_argument("--retrieval-metric", choices=RETRIEVAL_METRICS, help="retrieval.metric: literal compares w*q with the keys (the paper's), weighted sums w(q-k)^2 (default: the config's, literal)")
+    train.add_argument("--database-weights", type=non_negative_float, nargs="+", metavar="W", help="probability weights of the training databases, env.databases.weights (default: the config's, equal)")
+    train.add_argument("--substeps", type=positive_int, help="physics steps per 30 Hz control step, env.world.substeps (default: the config's, 4)")
+    train.add_argument("--solver", choices=SOLVERS, help="Newton solver, env.world.solver (default: the config's, mujoco-warp)")
+    train.add_argument("--retrieval-metric", choices=RETRIEVAL_METRICS, help="env.retrieval.metric: literal compares w*q with the keys (the paper's), weighted sums w(q-k)^2 (default: the config's, literal)")
     train.add_argument(
         "--set", action="append", metavar="KEY=VALUE",
         help="set any configuration key by its dotted path; VALUE is JSON or a plain string (e.g. controller.learning_rate=1e-4, "
-        "world.pd_gain_scale=0.8, discriminator.loss=bce); repeatable, applied after the other flags",
+        "env.world.pd_gain_scale=0.8, discriminator.loss=bce); repeatable, applied after the other flags",
     )  # fmt: skip
     train.add_argument("--show-config", action="store_true", help="print the resulting configuration as JSON and exit")
     train.add_argument("--seed", type=int, default=0, help=f"seed of the environments and networks (rank r adds {SEED_STRIDE_PER_RANK} r)")

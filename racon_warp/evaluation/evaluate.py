@@ -285,7 +285,7 @@ def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealRef
         config.suite, num_steps=steps, speed_pools=[clip_speeds(db) for db in dbset.databases], env_database=local,
         interval=env.interval, seed=config.seed, config=config.suites,
     )  # fmt: skip
-    with_reference = bool(runner.config.use_retrieval)
+    with_reference = bool(runner.config.env.use_retrieval)
     t1 = time.perf_counter()
     traj = rollout(runner, env_index, schedule, with_reference=with_reference, progress=progress)
     if tdev.type == "cuda":

@@ -12,6 +12,7 @@ so no file a run leaves behind fails to load.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import re
@@ -27,13 +28,14 @@ from ..io import atomic_write
 from ..motion.database import CONTACT_RULES
 from ..motion.features import FEATURE_DIM, FEATURE_NAMES
 from ..retrieval.knn import METRICS
+from ..sim.config import EnvConfig
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_VERSION = 3
-"""3: the configuration as one tree (:class:`~racon_warp.learning.configs.TrainConfig`) and the
+CHECKPOINT_VERSION = 4
+"""4: the environment's configuration nested as ``config.env``. 3: the configuration as one tree (:class:`~racon_warp.learning.configs.TrainConfig`) and the
 policies' action sizes. 2: retrieval statistics and per-database contact rules; optimizer
-states optional. :func:`load_checkpoint` reads both."""
+states optional. :func:`load_checkpoint` reads all three (:func:`upgrade_v2`, :func:`upgrade_v3`)."""
 KEEP_LAST = 5
 """Periodic checkpoints ``model_<iteration>.pt`` kept per run folder (``model_last.pt`` besides)."""
 MAX_CHECKPOINT_BYTES = 4 << 30
@@ -97,6 +99,8 @@ def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
         raise CheckpointError(f"{path}: not a readable racon checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})") from None
     if isinstance(ckpt, dict) and type(ckpt.get("version")) is int and ckpt["version"] == 2:
         ckpt = upgrade_v2(ckpt, str(path))
+    if isinstance(ckpt, dict) and type(ckpt.get("version")) is int and ckpt["version"] == 3:
+        ckpt = upgrade_v3(ckpt)
     validate_checkpoint(ckpt, str(path))
     if expect_config is not None and ckpt["config"]["name"] != expect_config:
         raise CheckpointError(f"{path}: checkpoint of config {ckpt['config']['name']!r}, not {expect_config!r}")
@@ -112,11 +116,11 @@ a positional tuple then, becomes ``retrieval.fixed_weights`` by feature name).""
 
 
 def upgrade_v2(ckpt: dict, where: str) -> dict:
-    """A version-2 checkpoint in the current layout: its flat configuration keys moved into the
+    """A version-2 checkpoint in the version-3 layout: its flat configuration keys moved into the
     tree (:data:`_V2_MOVED_CONFIG_KEYS`), fixed retrieval weights named by feature, and the action
     sizes every version-2 policy had (one per DoF of our skeleton, which the fingerprint check
     enforces; one per retrieval feature). The whole file is validated afterwards."""
-    out = dict(ckpt, version=CHECKPOINT_VERSION)
+    out = dict(ckpt, version=3)
     out.setdefault("action_dims", {"controller": load_skeleton().num_dofs, "retriever": FEATURE_DIM})
     config = ckpt.get("config")
     if not isinstance(config, dict):
@@ -131,6 +135,21 @@ def upgrade_v2(ckpt: dict, where: str) -> dict:
             raise CheckpointError(f"{where}: key 'config.fixed_weights' must list {FEATURE_DIM} weights, got {weights!r:.80}")
         tree.setdefault("retrieval", {})["fixed_weights"] = dict(zip(FEATURE_NAMES, weights))
     out["config"] = tree
+    return out
+
+
+_ENV_KEYS = tuple(f.name for f in dataclasses.fields(EnvConfig))
+"""The environment's configuration keys, which version 3 held at the configuration's top level."""
+
+
+def upgrade_v3(ckpt: dict) -> dict:
+    """A version-3 checkpoint in the current layout: the environment's keys of its configuration
+    (:data:`_ENV_KEYS`) moved under ``env``; nothing else changed. Validated afterwards."""
+    out = dict(ckpt, version=CHECKPOINT_VERSION)
+    config = ckpt.get("config")
+    if isinstance(config, dict) and "env" not in config:
+        out["config"] = {k: v for k, v in config.items() if k not in _ENV_KEYS}
+        out["config"]["env"] = {k: config[k] for k in _ENV_KEYS if k in config}
     return out
 
 
@@ -218,7 +237,7 @@ def validate_checkpoint(ckpt, where: str) -> None:
         raise CheckpointError(f"{where}: not a racon checkpoint (holds a {type(ckpt).__name__}, not a dict)")
     version = ckpt.get("version")
     if type(version) is not int or version != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{where}: checkpoint version {version!r:.40}, this racon_warp reads versions 2 and {CHECKPOINT_VERSION}")
+        raise CheckpointError(f"{where}: checkpoint version {version!r:.40}, this racon_warp reads versions 2 to {CHECKPOINT_VERSION}")
     for key, types in SCHEMA.items():
         if key not in ckpt:
             raise CheckpointError(f"{where}: key {key!r} is missing")

@@ -19,32 +19,27 @@ clipped critic learn half as fast), exploration noise of 0.2 rad on the PD targe
 
 One tree describes a run, and a checkpoint stores it (:meth:`TrainConfig.to_dict`)::
 
-    TrainConfig(name, databases=DatabaseConfig, world=WorldConfig, retrieval=RetrievalConfig,
-                commands=CommandConfig, rewards=RewardConfig, discriminator=DiscriminatorConfig | None,
-                controller=PPOConfig, retriever=PPOConfig, ...)
+    TrainConfig(name, env=EnvConfig(databases, world, retrieval, commands, rewards, ...),
+                discriminator=DiscriminatorConfig | None, controller=PPOConfig, retriever=PPOConfig, ...)
 
 The number of environments and the device are the run's, not the configuration's: they are
 arguments of :class:`~racon_warp.sim.env.RaconEnv`. :func:`from_dict` rebuilds any of these
 dataclasses from plain data by their field types, and :func:`apply_overrides` sets dotted keys
-(``controller.learning_rate=1e-4``), as ``racon train --set`` does.
+(``controller.learning_rate=1e-4``, ``env.world.substeps=8``), as ``racon train --set`` does.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import types
 import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from ..errors import UnknownNameError
-from ..motion.features import FEATURE_NAMES
-from ..retrieval.knn import METRICS
-from ..sim.commands import CommandConfig
+from ..sim.config import EnvConfig, RetrievalConfig
 from ..sim.rewards import RewardConfig
-from ..sim.world import WorldConfig
 from .discriminator import DiscriminatorConfig
 
 SCHEDULES = ("adaptive", "fixed")
@@ -108,91 +103,30 @@ class PPOConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class RetrievalConfig:
-    """How the query meets the keys, and the weights when no retriever is learned."""
-
-    metric: str = "literal"
-    """``literal`` (Q = w * q against the keys, the paper's) or ``weighted`` (sum w (q - k)^2);
-    see :data:`racon_warp.retrieval.METRICS`."""
-    fixed_weights: dict[str, float] = field(default_factory=dict)
-    """Weight (> 0) per retrieval feature, by the names of
-    :data:`~racon_warp.motion.features.FEATURE_NAMES`, used when the retriever is not learned;
-    features not named weigh 1 (the fixed-retriever ablation names none)."""
-
-    def __post_init__(self):
-        if self.metric not in METRICS:
-            raise ValueError(f"RetrievalConfig.metric must be one of {', '.join(METRICS)}, got {self.metric!r}")
-        unknown = [name for name in self.fixed_weights if name not in FEATURE_NAMES]
-        if unknown:
-            raise ValueError(f"RetrievalConfig.fixed_weights names unknown features {unknown}; the features are {', '.join(FEATURE_NAMES)}")
-        bad = {name: w for name, w in self.fixed_weights.items() if not (isinstance(w, int | float) and math.isfinite(w) and w > 0)}
-        if bad:
-            raise ValueError(f"RetrievalConfig.fixed_weights must be finite numbers > 0, got {bad}")
-
-    def weight_vector(self) -> tuple[float, ...]:
-        """The fixed weights in feature order, (FEATURE_DIM,) = (21,)."""
-        return tuple(float(self.fixed_weights.get(name, 1.0)) for name in FEATURE_NAMES)
-
-
-@dataclass(frozen=True, kw_only=True)
-class DatabaseConfig:
-    """The environment's training databases."""
-
-    names: tuple[str, ...] = ("locomotion", "cartwheel")
-    """Databases assigned at random to environments at reset (registry names or .npz paths)."""
-    weights: tuple[float, ...] | None = None
-    """Probability weights of the databases at reset, also used for the demonstrations (None: equal)."""
-
-    def __post_init__(self):
-        if not self.names:
-            raise ValueError("DatabaseConfig.names must name at least one database")
-        if self.weights is not None and (len(self.weights) != len(self.names) or min(self.weights) < 0 or sum(self.weights) <= 0):
-            raise ValueError(f"DatabaseConfig.weights needs one weight >= 0 per database ({len(self.names)}) with a positive sum, got {self.weights}")
-
-
-@dataclass(frozen=True, kw_only=True)
 class TrainConfig:
+    """One run: the environment (``env``) and the learners that train in it."""
+
     name: str = "racon"
-    databases: DatabaseConfig = field(default_factory=DatabaseConfig)
-    world: WorldConfig = field(default_factory=WorldConfig)
-    """Physics: substeps, solver, PD gain scale, termination, contact capacity."""
-    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
-    use_retrieval: bool = True
-    """False for the AMP baseline: no reference, the controller sees state and goal only."""
+    env: EnvConfig = field(default_factory=EnvConfig)
     learn_retriever: bool = True
-    """False: the fixed weights ``retrieval.fixed_weights`` (1 for the ablation, hand-set for DReCon)."""
-    residual_actions: bool = True
-    """PD targets = reference hinge angles + action_scale * action (else action_scale * action)."""
-    action_scale: float = 0.5
-    """[rad] per unit action."""
-    episode_s: float = 10.0
-    """Episode length [s]; time-outs bootstrap."""
-    randomize_episode_start: bool = True
-    """Start the environments at random points of their first episode, so that time-outs spread
-    over the iterations instead of arriving all at once (training only)."""
-    reference_termination_m: float = 0.5
-    """End a training episode when the key bodies (hands, feet, head) are farther than this from
-    those of the reference s_retr(t+1) they track, on average [m, world frame] (DeepMimic/PHC-style
-    early termination: a character that has lost its reference stops collecting samples of
-    states it cannot recover from). 0 turns it off; evaluation and play always run without it, so
-    that their TRate counts falls only. Counted apart as ``episode/reference_far_share``."""
+    """False: the fixed weights ``env.retrieval.fixed_weights`` (1 for the ablation, hand-set for DReCon)."""
     steps_per_iteration: int = 56
     """Control steps per environment per iteration (a multiple of the retrieval interval, 14)."""
     discriminator: DiscriminatorConfig | None = field(default_factory=DiscriminatorConfig)
     """None: no motion prior (DReCon)."""
-    rewards: RewardConfig = field(default_factory=RewardConfig)
     controller: PPOConfig = field(default_factory=PPOConfig)
     retriever: PPOConfig = field(default_factory=PPOConfig)
-    commands: CommandConfig = field(default_factory=CommandConfig)
     seed: int = 0
 
     def __post_init__(self):
         if self.steps_per_iteration <= 0:
             raise ValueError(f"TrainConfig.steps_per_iteration must be > 0, got {self.steps_per_iteration}")
-        if self.episode_s <= 0:
-            raise ValueError(f"TrainConfig.episode_s must be > 0, got {self.episode_s}")
-        if not self.reference_termination_m >= 0:
-            raise ValueError(f"TrainConfig.reference_termination_m must be >= 0 (0: off), got {self.reference_termination_m}")
+        if self.discriminator is not None and self.discriminator.history == 3 and not self.env.use_retrieval:
+            raise ValueError("TrainConfig.discriminator.history 3 needs the retrieved reference (env.use_retrieval)")
+
+    def with_env(self, **changes) -> TrainConfig:
+        """This configuration with ``env`` fields changed (``cfg.with_env(episode_s=5.0)``)."""
+        return dataclasses.replace(self, env=dataclasses.replace(self.env, **changes))
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
@@ -301,12 +235,15 @@ CONFIGS: dict[str, TrainConfig] = {
     "racon-fixed-retriever": TrainConfig(name="racon-fixed-retriever", learn_retriever=False),
     "racon-no-ragail": TrainConfig(name="racon-no-ragail", discriminator=DiscriminatorConfig(history=2)),
     "amp": TrainConfig(
-        name="amp", use_retrieval=False, learn_retriever=False, residual_actions=False, discriminator=DiscriminatorConfig(history=2),
-        rewards=RewardConfig(w_g=0.5, w_ref=0.0, w_prior=0.5),
+        name="amp", learn_retriever=False, discriminator=DiscriminatorConfig(history=2),
+        env=EnvConfig(use_retrieval=False, residual_actions=False, rewards=RewardConfig(w_g=0.5, w_ref=0.0, w_prior=0.5)),
     ),
     "drecon": TrainConfig(
-        name="drecon", learn_retriever=False, retrieval=RetrievalConfig(fixed_weights=DRECON_WEIGHTS), discriminator=None,
-        rewards=RewardConfig(w_g=0.0, w_ref=1.0, w_prior=0.0, w_h=0.1, w_rrot=0.2, w_ravel=0.1, w_loc=0.3, w_pose=0.3),
+        name="drecon", learn_retriever=False, discriminator=None,
+        env=EnvConfig(
+            retrieval=RetrievalConfig(fixed_weights=DRECON_WEIGHTS),
+            rewards=RewardConfig(w_g=0.0, w_ref=1.0, w_prior=0.0, w_h=0.1, w_rrot=0.2, w_ravel=0.1, w_loc=0.3, w_pose=0.3),
+        ),
     ),
 }  # fmt: skip
 

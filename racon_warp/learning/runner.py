@@ -35,7 +35,8 @@ from ..character import load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
 from ..sim.env import RaconEnv
 from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, retrieval_stats, rng_state, save_checkpoint
-from .configs import DatabaseConfig, TrainConfig
+from ..sim.config import DatabaseConfig
+from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from .ppo import SyncFreeGaussian, SyncFreePPO
@@ -126,6 +127,10 @@ class HierarchicalRunner:
         self.out_dir = Path(out_dir) if out_dir else None
         self.iteration = 0
         n, t = env.num_envs, config.steps_per_iteration
+        if t % env.interval:
+            raise ValueError(f"steps_per_iteration ({t}) must be a multiple of the retrieval interval {env.interval}")
+        if config.discriminator is not None and config.discriminator.history > env.disc_history:
+            raise ValueError(f"the discriminator's history {config.discriminator.history} needs more than the environment's samples of {env.disc_history} states")
         self.controller = _make_ppo(env.controller_obs(), env.num_actions, t, n, config.controller, config.controller.gamma, device, multi_gpu, self.speed)
         self.retriever = None
         self.decisions = DecisionAccumulator(n, config.retriever.gamma, device)
@@ -157,10 +162,10 @@ class HierarchicalRunner:
         from ..motion.registry import resolve_databases, training_database_refs
 
         ckpt = load_checkpoint(path)
-        config = TrainConfig.from_dict(ckpt["config"]).replace(randomize_episode_start=False, reference_termination_m=0.0, seed=seed)
-        dbs = resolve_databases(list(databases) if databases else training_database_refs(config.databases.names, str(path)))
-        config = config.replace(databases=DatabaseConfig(names=tuple(dbs)))
-        env = RaconEnv(config, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(ckpt))
+        config = TrainConfig.from_dict(ckpt["config"]).with_env(randomize_episode_start=False, reference_termination_m=0.0).replace(seed=seed)
+        dbs = resolve_databases(list(databases) if databases else training_database_refs(config.env.databases.names, str(path)))
+        config = config.with_env(databases=DatabaseConfig(names=tuple(dbs)))
+        env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(ckpt))
         runner = cls(config, env, None, device=str(env.torch_device))
         runner.load_state(ckpt, optimizers=False)
         return runner
@@ -200,10 +205,17 @@ class HierarchicalRunner:
         obs["policy"] = torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
         return obs, bad
 
+    def _disc_sample(self, extras: dict) -> torch.Tensor | None:
+        """The step's discriminator sample at this discriminator's history (the environment's
+        holds up to three states; the first ``history`` are read), None without a discriminator."""
+        if self.discriminator is None:
+            return None
+        return extras["disc_sample"][:, : self.config.discriminator.history * self.env.state_dim]
+
     def _add_prior(self, extras: dict) -> None:
         if self.discriminator is not None:
             with torch.no_grad():
-                self.env.rewards.prior(self.discriminator(extras["disc_sample"]), self.config.discriminator.loss)
+                self.env.rewards.prior(self.discriminator(self._disc_sample(extras)), self.config.discriminator.loss)
 
     def rollout(self) -> dict:
         """``steps_per_iteration`` control steps of every environment, filling both PPO storages
@@ -263,8 +275,8 @@ class HierarchicalRunner:
                 r["finished_length"] += (extras["episode_length"] * dones).sum()
                 r["terminations"] += extras["terminated"].sum()
                 r["reference_far"] += extras["reference_far"].sum()
-                if extras["disc_sample"] is not None:
-                    samples.append(extras["disc_sample"])
+                if self.discriminator is not None:
+                    samples.append(self._disc_sample(extras))
                 for name, v in extras["log"].items():
                     sums[name] = sums.get(name, 0.0) + v
             ctrl.compute_returns(obs)
@@ -336,7 +348,7 @@ class HierarchicalRunner:
             c = self.env.world.config
             log.warning(
                 "iteration %d: the physics of %d worlds dropped constraints or contacts (solver capacity overflow); "
-                "raise world.max_constraints (now %d) or world.max_contacts (now %d)",
+                "raise env.world.max_constraints (now %d) or env.world.max_contacts (now %d)",
                 self.iteration, int(stats["faults/physics_overflow_worlds"]), c.max_constraints, c.max_contacts,
             )  # fmt: skip
         self.iteration += 1
@@ -455,7 +467,7 @@ class HierarchicalRunner:
             "obs_dims": {"controller": env.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs()["policy"].shape[1]},
             "action_dims": {"controller": env.num_actions, "retriever": env.num_retriever_actions},
             "databases": {name: {"contacts": db.contacts} for name, db in env.databases.items()},
-            "retrieval": {"key_mean": env.retrieval.key_mean.tolist(), "key_std": env.retrieval.key_std.tolist(), "metric": self.config.retrieval.metric},
+            "retrieval": {"key_mean": env.retrieval.key_mean.tolist(), "key_std": env.retrieval.key_std.tolist(), "metric": self.config.env.retrieval.metric},
             "controller": ppo(self.controller),
             "retriever": ppo(self.retriever),
             "discriminator": self.discriminator.state_dict() if self.discriminator is not None else None,

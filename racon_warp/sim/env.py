@@ -29,7 +29,6 @@ Observation layouts (flat float32 vectors, written down once here):
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -43,12 +42,10 @@ from ..motion.features import FEATURE_DIM, retrieval_features
 from ..retrieval import RetrievalEnv
 from . import env_kernels
 from .commands import Commands
+from .config import EnvConfig
 from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards
 from .world import CharacterWorld
-
-if TYPE_CHECKING:  # the environment reads the training configuration; learning imports sim, not back
-    from ..learning.configs import TrainConfig
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +74,7 @@ class RaconEnv:
     """
 
     def __init__(
-        self, config: TrainConfig, databases: dict[str, MotionDatabase], num_envs: int, device: str = "cpu", seed: int = 0,
+        self, config: EnvConfig, databases: dict[str, MotionDatabase], num_envs: int, device: str = "cpu", seed: int = 0,
         key_stats: tuple[np.ndarray, np.ndarray] | None = None, capture_step: bool = False,
     ):  # fmt: skip
         self.config = config
@@ -92,8 +89,6 @@ class RaconEnv:
         self.world = CharacterWorld(config.world, num_envs, str(self.device))
         self.retrieval = RetrievalEnv(databases, num_envs, str(self.device), metric=config.retrieval.metric, key_stats=key_stats)
         self.interval = self.retrieval.clip_frames - 1
-        if config.steps_per_iteration % self.interval:
-            raise ValueError(f"steps_per_iteration ({config.steps_per_iteration}) must be a multiple of the retrieval interval {self.interval}")
         self.max_episode_length = int(round(config.episode_s * CONTROL_HZ))
         # s_t (the observed state) and s_t+1 (after the physics, before resets) in buffers of
         # their own, so that both are valid for the discriminator sample; the reference has a third
@@ -131,7 +126,9 @@ class RaconEnv:
         self.episode_length = torch.zeros(num_envs, dtype=torch.long, device=dev)
         self.num_actions = skel.num_dofs
         self.num_retriever_actions = FEATURE_DIM
-        self.disc_history = config.discriminator.history if config.discriminator else 0
+        self.disc_history = 3 if config.use_retrieval else 2
+        """States per discriminator sample in ``extras["disc_sample"]``: (s_t, s_t+1, s~_t+2), or
+        (s_t, s_t+1) without a reference; a discriminator of history 2 reads the first two."""
         self.fixed_weights = torch.tensor(config.retrieval.weight_vector(), device=dev).expand(num_envs, FEATURE_DIM).contiguous()
         self.last_weights = self.fixed_weights.clone()
         self.assigned_databases: torch.Tensor | None = None
@@ -311,11 +308,11 @@ class RaconEnv:
         """One control step. Returns (controller obs, dones, extras). The reward terms of this
         step are in :attr:`rewards` (the prior is the runner's to add); extras holds
         ``time_outs`` (N,) float, ``terminated`` (N,) bool (a fall, a fault, or the reference lost:
-        ``reference_far`` (N,) bool, see :attr:`TrainConfig.reference_termination_m`), ``episode_length`` (N,) steps before
+        ``reference_far`` (N,) bool, see :attr:`EnvConfig.reference_termination_m`), ``episode_length`` (N,) steps before
         resets, ``faulted`` (N,) bool (a non-finite action, state or reward: the episode ended and
-        was reset), ``disc_sample`` (N, history * 84) or None, ``terminal_retriever_obs`` (the
-        retriever observation of the pre-reset state, for time-out bootstraps; None without a
-        learned retriever) and per-term
+        was reset), ``disc_sample`` (N, :attr:`disc_history` * 84), ``terminal_retriever_obs`` (the
+        retriever observation of the pre-reset state, for time-out bootstraps; None without
+        retrieval) and per-term
         ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`).
         ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too.
         The step's random draws (its resets') are made first, here; with :attr:`capture_step` the
@@ -341,7 +338,7 @@ class RaconEnv:
     def _step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, torch.Tensor, dict]:
         """The control step (eager, or recorded once into the step graph)."""
         w, r = self.world, self.retrieval
-        s_t = self.state_features() if self.disc_history else None
+        s_t = self.state_features()
         s_ref2 = self.features_ref.from_reference(r, 2) if self.disc_history == 3 else None
         w.targets.copy_(self.pd_targets(actions))
         w.step()
@@ -353,9 +350,7 @@ class RaconEnv:
         if self.config.use_retrieval:
             rw.reference(w.root_pos, w.root_rot, w.root_ang_vel, w.body_pos, w.dof_pos, r.ref_root_pos[1], r.ref_root_rot[1], r.ref_root_ang_vel[1], r.ref_body_pos[1], r.ref_dofs[1])
         s_next = self._state_features = self.features_next.from_world(w)
-        sample = None
-        if self.disc_history:
-            sample = torch.cat([s_t, s_next] + ([s_ref2] if self.disc_history == 3 else []), dim=1)
+        sample = torch.cat([s_t, s_next] + ([s_ref2] if self.disc_history == 3 else []), dim=1)
         # fault flags, on the device: a non-finite action, state or reward ends the episode (no
         # bootstrap), the environment is reset, and the runner zeroes its rewards and counts it
         faulted = ~(torch.isfinite(actions).all(1) & torch.isfinite(s_next).all(1) & torch.isfinite(rw.controller(prior=False)))
@@ -369,8 +364,8 @@ class RaconEnv:
         extras = {
             "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "reference_far": far, "episode_length": self.episode_length.clone(),
             "disc_sample": sample,
-            # only a learned retriever bootstraps from it (a query pass per step)
-            "terminal_retriever_obs": self.retriever_obs() if self.config.learn_retriever else None,
+            # a learned retriever bootstraps its time-outs from it (a query pass per step)
+            "terminal_retriever_obs": self.retriever_obs() if self.config.use_retrieval else None,
             "log": self._term_means(faulted),
         }  # fmt: skip
         if self.record:
