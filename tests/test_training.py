@@ -197,10 +197,10 @@ def test_observations_targets_and_episode_starts(racon_runner):
     assert torch.all(targets <= env.dof_upper + 1e-6) and torch.equal(targets, env.dof_upper.expand_as(targets))
     targets = env.pd_targets(torch.full((env.num_envs, env.num_actions), -100.0))
     assert torch.equal(targets, env.dof_lower.expand_as(targets))
-    cfg = env.config
-    fresh = RaconEnv(cfg.env, env.databases, 8, seed=9)
+    cfg = env.config  # the environment's own (EnvConfig)
+    fresh = RaconEnv(cfg, env.databases, 8, seed=9)
     assert len(set(fresh.episode_length.tolist())) > 1 and int(fresh.episode_length.max()) < fresh.max_episode_length
-    still = RaconEnv(cfg.with_env(randomize_episode_start=False).env, env.databases, 8, seed=9)
+    still = RaconEnv(cfg.replace(randomize_episode_start=False), env.databases, 8, seed=9)
     assert int(still.episode_length.abs().max()) == 0
 
 
