@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 
@@ -59,3 +61,113 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
     assert second.iteration == whole.iteration == 2
     for a, b in zip(parameters(whole), parameters(second), strict=True):
         assert torch.equal(a, b)
+
+
+# -- what a checkpoint's environment state and replay may hold (issue 27, item 2) ---------------
+@pytest.fixture(scope="module")
+def resumable(tmp_path_factory):
+    """A runner of 4 environments on one walk database, and its full checkpoint at iteration 0
+    (no training: the state at construction is what any full checkpoint holds)."""
+    from racon_warp.learning.configs import DatabaseConfig, get_config
+    from racon_warp.learning.runner import HierarchicalRunner
+    from racon_warp.motion import load_motion
+    from racon_warp.motion.database import MotionDatabase
+    from racon_warp.motion.registry import resolve_databases
+    from racon_warp.sim.env import RaconEnv
+
+    tmp = tmp_path_factory.mktemp("resume")
+    walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()
+    db = MotionDatabase.build("walk", [walk]).save(tmp / "walk.npz")
+    cfg = get_config("racon").replace(databases=DatabaseConfig(names=(str(db),)))
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg, resolve_databases(cfg.databases.names), 4, seed=0), tmp / "run")
+    return runner, runner.save(tmp / "run" / "model_0.pt"), db
+
+
+def edited(path, tmp_path, edit, name="bad.pt"):
+    """The checkpoint at ``path`` with ``edit(ckpt)`` applied, written around save_checkpoint."""
+    ckpt = torch.load(path, weights_only=True)
+    edit(ckpt)
+    out = tmp_path / name
+    torch.save(ckpt, out)
+    return out
+
+
+def set_entry(*keys_and_value):
+    *keys, index, value = keys_and_value
+
+    def edit(ckpt):
+        t = ckpt
+        for k in keys:
+            t = t[k]
+        t[index] = value
+
+    return edit
+
+
+def state_copy(runner):
+    env = runner.env.state_dict()
+    return [t.clone() for part in ("world", "retrieval", "commands") for t in env[part].values() if isinstance(t, torch.Tensor)]
+
+
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        (set_entry("env", "retrieval", "env_clip", 2, 10**6), r"key 'env.retrieval.env_clip': environment 2 holds clip 1000000, outside its database 0 \(walk: clips 0 to \d+\)"),
+        (set_entry("env", "retrieval", "env_db", 1, 1), r"key 'env.retrieval.env_db': environment 1 holds database 1; this run has 1 \(walk\)"),
+        (set_entry("env", "retrieval", "pending_db", 0, -1), r"key 'env.retrieval.pending_db': environment 0 holds database -1"),
+        (set_entry("env", "retrieval", "env_phase", 3, 29), r"key 'env.retrieval.env_phase': environment 3 holds frame 29, outside its clip's 0 to \d+"),
+        (set_entry("env", "commands", "steps_since_change", 0, -5), r"key 'env.commands.steps_since_change': environment 0 holds -5, a count of steps must be >= 0"),
+        (set_entry("env", "episode_length", 1, -1), r"key 'env.episode_length': environment 1 holds -1"),
+        (set_entry("env", "retrieval", "env_clip", torch.zeros(4)), r"key 'env.retrieval.env_clip' is torch.float32 of shape \(4,\); this run's is torch.int32 of shape \(4,\)"),
+        (set_entry("env", "world", "body_q", torch.zeros(3, 7)), r"key 'env.world.body_q' is torch.float32 of shape \(3, 7\); this run's is torch.float32 of shape \(60, 7\)"),
+        (set_entry("env", "commands", "held", torch.tensor(1)), r"key 'env.commands.held' must be True or False"),
+        (set_entry("env", "episode_length", torch.zeros(8, dtype=torch.long)), r"key 'env' holds the state of 8 environments, this run has 4: resume with --num-envs 8, or from the compact checkpoint"),
+        (set_entry("rng", "generators", "env", torch.zeros(3, dtype=torch.uint8)), r"key 'rng.generators.env' holds 3 bytes, a generator state of this torch has \d+"),
+    ],
+)
+def test_environment_state_is_checked_against_the_run_before_anything_loads(resumable, tmp_path, edit, needle):
+    runner, path, _ = resumable
+    bad = edited(path, tmp_path, edit)
+    before = state_copy(runner)
+    with pytest.raises(CheckpointError, match=f"^{re.escape(str(bad))}: {needle}"):
+        runner.load(bad)
+    assert all(torch.equal(a, b) for a, b in zip(before, state_copy(runner), strict=True))  # refused before any copy
+
+
+def test_replay_must_be_finite_and_its_counters_inside_it(resumable, tmp_path):
+    """NaN in the replay once resumed into NaN losses and endless rollbacks, and was written back."""
+    _, path, _ = resumable
+    for edit, needle in [
+        (set_entry("replay", "data", (5, 7), float("nan")), "key 'replay.data' holds non-finite values"),
+        (set_entry("replay", "size", 10**6), r"key 'replay.size' must be an int in \[0, 896\] for 896 rows, got 1000000"),
+        (set_entry("replay", "head", -1), r"key 'replay.head' must be an int in \[0, 895\]"),
+        (set_entry("replay", "data", torch.zeros(3, 2, 2)), "key 'replay' must be"),
+        (set_entry("commands_advanced", "yes"), "key 'commands_advanced' must be True or False, got str"),
+    ]:
+        bad = edited(path, tmp_path, edit)
+        with pytest.raises(CheckpointError, match=f"^{re.escape(str(bad))}: {needle}"):
+            load_checkpoint(bad)
+        state = torch.load(bad, weights_only=True)
+        with pytest.raises(CheckpointError, match="replay|commands_advanced"):
+            save_checkpoint(state, tmp_path / "model_9.pt")  # nor is such a state ever written
+    assert not (tmp_path / "model_9.pt").exists()
+
+
+def test_resume_with_an_out_of_range_clip_is_one_error_line_not_a_crash(resumable, tmp_path):
+    """``racon train --resume``, in a child process: before the checks, the reference kernel read
+    the motion table at clip 10^6 (SIGSEGV)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    _, path, db = resumable
+    bad = edited(path, tmp_path, set_entry("env", "retrieval", "env_clip", 0, 10**6))
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, *sys.path]))
+    argv = ["train", "--resume", bad, "--databases", db, "--num-envs", "4", "--iterations", "1", "--out", tmp_path / "run", "--quiet"]
+    done = subprocess.run([sys.executable, "-m", "racon_warp.cli", *map(str, argv)], capture_output=True, text=True, env=env, timeout=600)
+    errors = [line for line in done.stderr.splitlines() if line.startswith("racon: error:")]
+    assert done.returncode == 2 and len(errors) == 1, (done.returncode, done.stderr[-3000:])
+    assert errors[0].startswith(f"racon: error: {bad}: key 'env.retrieval.env_clip': environment 0 holds clip 1000000"), errors
+    assert "Traceback" not in done.stderr

@@ -56,12 +56,13 @@ SCHEMA: dict[str, tuple[type, ...]] = {
     "retrieval": (dict,),
 }
 """Required keys and their types: ``retrieval`` is {key_mean, key_std: lists of floats, metric:
-str}. Optional: ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors); anything else
-is ignored."""
+str}. Optional: ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors, checked against
+the run by ``RaconEnv.check_state_dict`` when it is loaded); ``replay`` ({data: (rows, dim) float
+tensor, size, head: ints}); ``commands_advanced`` (bool); anything else is ignored."""
 POLICY_KEYS = ("actor_state_dict", "critic_state_dict")
 """Required keys of a PPO learner's entry (rsl-rl ``PPO.save``); ``optimizer_state_dict`` is
 optional (the compact resume checkpoint has none)."""
-_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env")
+_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env", "replay")
 _PERIODIC = re.compile(r"model_(\d+)\.pt")
 
 
@@ -225,6 +226,10 @@ def validate_checkpoint(ckpt, where: str) -> None:
             raise CheckpointError(f"{where}: key '{name}.optimizer_state_dict' must be a dict")
     if "rng" in ckpt:
         _check_rng(ckpt["rng"], where)
+    if "replay" in ckpt:
+        _check_replay(ckpt["replay"], where)
+    if not isinstance(ckpt.get("commands_advanced", False), bool):
+        raise CheckpointError(f"{where}: key 'commands_advanced' must be True or False, got {type(ckpt['commands_advanced']).__name__}")
     for key in _CHECKED_FINITE:
         _check_finite(ckpt.get(key), key, where)
 
@@ -257,6 +262,18 @@ def _check_retrieval(r, where: str) -> None:
         raise CheckpointError(f"{where}: key 'retrieval.key_std[{bad[0]}]' must be > 0, got {lists['key_std'][bad[0]]}")
 
 
+def _check_replay(r, where: str) -> None:
+    """The replay's ring-buffer counters index its rows: they must lie within them."""
+    data = r.get("data") if isinstance(r, dict) else None
+    if not (isinstance(data, torch.Tensor) and data.is_floating_point() and data.dim() == 2):
+        raise CheckpointError(f"{where}: key 'replay' must be {{'data': (rows, dim) float tensor, 'size': int, 'head': int}}")
+    rows = data.shape[0]
+    for key, hi in (("size", rows), ("head", max(rows - 1, 0))):
+        v = r.get(key)
+        if type(v) is not int or not 0 <= v <= hi:
+            raise CheckpointError(f"{where}: key 'replay.{key}' must be an int in [0, {hi}] for {rows} rows, got {v!r:.40}")
+
+
 def rng_state(generators: dict[str, torch.Generator]) -> dict:
     """The state of torch's global generators (CPU and every CUDA device; rsl-rl samples actions
     from them) and of the named ``generators``, for a checkpoint's ``rng`` entry."""
@@ -267,12 +284,23 @@ def rng_state(generators: dict[str, torch.Generator]) -> dict:
     }
 
 
-def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where: str) -> None:
-    """Put back what :func:`rng_state` saved; the checkpoint must hold every generator named."""
+def check_rng_state(state, generators: dict[str, torch.Generator], where: str) -> None:
+    """:class:`CheckpointError` unless ``state`` (:func:`rng_state` of a file) holds every
+    generator named, each of the size this torch's generators have."""
     _check_rng(state, where)
     missing = sorted(set(generators) - set(state["generators"]))
     if missing:
         raise CheckpointError(f"{where}: key 'rng.generators' lacks {', '.join(missing)}")
+    sizes = {"rng.torch": (state["torch"], torch.get_rng_state())}
+    sizes |= {f"rng.generators.{name}": (state["generators"][name], g.get_state()) for name, g in generators.items()}
+    for key, (saved, ours) in sizes.items():  # torch's own check raises a RuntimeError
+        if saved.numel() != ours.numel():
+            raise CheckpointError(f"{where}: key {key!r} holds {saved.numel()} bytes, a generator state of this torch has {ours.numel()}")
+
+
+def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where: str) -> None:
+    """Put back what :func:`rng_state` saved, after :func:`check_rng_state`."""
+    check_rng_state(state, generators, where)
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available():
         if len(state["cuda"]) != torch.cuda.device_count():
@@ -313,6 +341,6 @@ def _check_finite(tree, root: str, where: str) -> None:
 
 
 __all__ = [
-    "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
+    "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "check_rng_state", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
     "rng_state", "save_checkpoint", "upgrade_v2", "validate_checkpoint",
 ]  # fmt: skip

@@ -34,7 +34,7 @@ from tensordict import TensorDict
 from ..character import load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
 from ..sim.env import RaconEnv
-from .checkpoint import CHECKPOINT_VERSION, load_checkpoint, restore_rng_state, retrieval_stats, rng_state, save_checkpoint
+from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, load_checkpoint, restore_rng_state, retrieval_stats, rng_state, save_checkpoint
 from .configs import DatabaseConfig, TrainConfig
 from .decisions import DecisionAccumulator
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
@@ -490,10 +490,25 @@ class HierarchicalRunner:
         return path
 
     def load(self, path: str | Path) -> None:
-        self.load_state(load_checkpoint(path, expect_config=self.config.name))
+        self.load_state(load_checkpoint(path, expect_config=self.config.name), where=str(path))
 
-    def load_state(self, ckpt: dict, optimizers: bool = True) -> None:
-        """Load weights (and, where the checkpoint has them and ``optimizers``, optimiser states)."""
+    def load_state(self, ckpt: dict, optimizers: bool = True, where: str = "checkpoint") -> None:
+        """Load weights (and, where the checkpoint has them and ``optimizers``, optimiser states,
+        the environment's state, the generators and the replay). The environment's state is
+        checked against this run first (:meth:`RaconEnv.check_state_dict`: its N, shapes, and
+        indices within the databases in force) before anything is loaded: nothing from a state that does
+        not fit, nor are generator states of another size; :class:`CheckpointError` names ``where``
+        (the file) and the key."""
+        resume = optimizers and "env" in ckpt
+        if resume:
+            try:
+                self.env.check_state_dict(ckpt["env"])
+            except ValueError as e:
+                raise CheckpointError(f"{where}: {e}") from None
+            if "rng" not in ckpt:
+                raise CheckpointError(f"{where}: key 'rng' is missing (a checkpoint with an environment state holds its generators)")
+            check_rng_state(ckpt["rng"], self._generators(), where)
+
         def ppo(algo, state):
             with_opt = optimizers and "optimizer_state_dict" in state
             algo.load(state, {"actor": True, "critic": True, "optimizer": with_opt}, strict=True)
@@ -506,9 +521,9 @@ class HierarchicalRunner:
             if optimizers and ckpt.get("disc_optimizer") is not None:
                 load_optimizer_state(self.disc_trainer.optimizer, ckpt["disc_optimizer"])
         self.iteration = int(ckpt["iteration"])
-        if optimizers and "env" in ckpt:
+        if resume:
             self.env.load_state_dict(ckpt["env"])
-            restore_rng_state(ckpt["rng"], self._generators(), "checkpoint")
+            restore_rng_state(ckpt["rng"], self._generators(), where)
             self._commands_advanced = bool(ckpt.get("commands_advanced", False))
             replay = ckpt.get("replay")
             if replay is not None and self.disc_trainer is not None and replay["data"].shape == self.disc_trainer.replay.data.shape:

@@ -31,7 +31,7 @@ import warp as wp
 
 from ..errors import UnknownNameError
 from ..motion.database import KEY_STD_FLOOR, MotionDatabase
-from ..snapshot import arrays_state, load_arrays_state
+from ..snapshot import arrays_state, check_arrays_state, first_out_of_range, load_arrays_state
 from . import clip_kernels, kernels
 from .knn import METRICS, NearestClip
 from .table import FrameTable, clip_travel, table_layout
@@ -260,7 +260,32 @@ class RetrievalEnv:
         """Each environment's database, clip, phase and alignment (the reference follows from them)."""
         return arrays_state(self._state_arrays())
 
+    def check_state_dict(self, state, what: str = "retrieval") -> None:
+        """``ValueError`` naming the key unless ``state`` (of a file) fits the databases in force
+        now: every array in this environment's shape and dtype, every database index one of
+        theirs, every clip inside its environment's database, every phase inside its clip (the
+        kernels index the motion table with them)."""
+        check_arrays_state(self._state_arrays(), state, what)
+        names = self.database_names
+        for key in ("env_db", "pending_db"):
+            i = first_out_of_range(state[key], 0, len(names))
+            if i is not None:
+                raise ValueError(f"key '{what}.{key}': environment {i} holds database {int(state[key][i])}; this run has {len(names)} ({', '.join(names)})")
+        db = state["env_db"].long().cpu()
+        start, count = self.table.db_clip_offset.cpu()[db], self.table.db_clip_count.cpu()[db]
+        i = first_out_of_range(state["env_clip"], start, start + count)
+        if i is not None:
+            d = int(db[i])
+            raise ValueError(
+                f"key '{what}.env_clip': environment {i} holds clip {int(state['env_clip'][i])}, outside its database {d} "
+                f"({names[d]}: clips {int(start[i])} to {int(start[i] + count[i]) - 1})"
+            )
+        i = first_out_of_range(state["env_phase"], 0, self.clip_frames - 1)
+        if i is not None:
+            raise ValueError(f"key '{what}.env_phase': environment {i} holds frame {int(state['env_phase'][i])}, outside its clip's 0 to {self.clip_frames - 2}")
+
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.check_state_dict(state)
         load_arrays_state(self._state_arrays(), state, "retrieval")
         self._reference_frames()
 

@@ -21,6 +21,7 @@ import torch
 import warp as wp
 
 from ..constants import CONTROL_HZ
+from ..snapshot import check_tensors_state, first_out_of_range
 from . import env_kernels
 
 if TYPE_CHECKING:
@@ -139,10 +140,23 @@ class Commands:
         return {"direction": self.direction.clone(), "speed": self.speed.clone(), "countdown": self.countdown.clone(),
                 "steps_since_change": self.steps_since_change.clone(), "held": self.held}  # fmt: skip
 
+    def check_state_dict(self, state, what: str = "commands") -> None:
+        """``ValueError`` naming the key unless ``state`` (of a file) fits: every tensor in this
+        state's shape and dtype, the counters >= 0, ``held`` a bool."""
+        names = ("direction", "speed", "countdown", "steps_since_change")
+        check_tensors_state({name: getattr(self, name) for name in names}, state, what)
+        for name in ("countdown", "steps_since_change"):
+            i = first_out_of_range(state[name], 0, None)
+            if i is not None:
+                raise ValueError(f"key '{what}.{name}': environment {i} holds {int(state[name][i])}, a count of steps must be >= 0")
+        if not isinstance(state.get("held"), bool):
+            raise ValueError(f"key '{what}.held' must be True or False, got {state.get('held')!r:.40}")
+
     def load_state_dict(self, state: dict) -> None:
+        self.check_state_dict(state)
         for name in ("direction", "speed", "countdown", "steps_since_change"):
             getattr(self, name).copy_(state[name])
-        self.held = bool(state["held"])
+        self.held = state["held"]
 
     def seconds_since_change(self) -> torch.Tensor:
         """(N,) time since the command last changed [s]."""

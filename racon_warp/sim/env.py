@@ -41,6 +41,7 @@ from ..constants import CONTROL_HZ, SEED_OFFSET_COMMANDS
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
 from ..retrieval import RetrievalEnv
+from ..snapshot import check_tensors_state, first_out_of_range
 from . import env_kernels
 from .commands import Commands
 from .features import FeatureLayout, StateFeatures
@@ -223,7 +224,32 @@ class RaconEnv:
             "episode_length": self.episode_length.clone(), "last_weights": self.last_weights.clone(),
         }  # fmt: skip
 
+    def check_state_dict(self, state) -> None:
+        """``ValueError`` naming the key (``env.<part>.<name>``, as a checkpoint holds it) unless
+        ``state`` fits this environment; nothing is loaded. An exact continuation needs the same
+        environments: a state of another N is refused (resume with the checkpoint's
+        ``--num-envs``, or from its compact form, which holds no environment state); so is any
+        tensor of another shape or dtype, and any index or counter out of range of the databases
+        and sizes in force now (:meth:`RetrievalEnv.check_state_dict`)."""
+        if not isinstance(state, dict):
+            raise ValueError(f"key 'env' must be a dict, got {type(state).__name__}")
+        lengths = state.get("episode_length")
+        if isinstance(lengths, torch.Tensor) and lengths.dim() == 1 and len(lengths) != self.num_envs:
+            raise ValueError(
+                f"key 'env' holds the state of {len(lengths)} environments, this run has {self.num_envs}: resume with --num-envs "
+                f"{len(lengths)}, or from the compact checkpoint (`racon export checkpoint`), which holds no environment state"
+            )
+        self.world.check_state_dict(state.get("world"), "env.world")
+        self.retrieval.check_state_dict(state.get("retrieval"), "env.retrieval")
+        self.commands.check_state_dict(state.get("commands"), "env.commands")
+        check_tensors_state({"episode_length": self.episode_length, "last_weights": self.last_weights}, state, "env")
+        i = first_out_of_range(lengths, 0, None)
+        if i is not None:
+            raise ValueError(f"key 'env.episode_length': environment {i} holds {int(lengths[i])}, a count of steps must be >= 0")
+
     def load_state_dict(self, state: dict) -> None:
+        """Put back :meth:`state_dict` (of a checkpoint) after :meth:`check_state_dict`."""
+        self.check_state_dict(state)
         self.world.load_state_dict(state["world"])
         self.retrieval.load_state_dict(state["retrieval"])
         self.commands.load_state_dict(state["commands"])

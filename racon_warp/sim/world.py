@@ -38,7 +38,7 @@ import warp as wp
 from ..character import FOOT_BODIES, HAND_BODIES
 from ..character.skeleton import ASSET_PATH, load_skeleton
 from ..constants import CONTROL_HZ
-from ..snapshot import arrays_state, load_arrays_state
+from ..snapshot import arrays_state, check_arrays_state, load_arrays_state
 from ..warp_setup import preload_step_modules, preload_world_modules
 from . import SOLVERS, kernels
 
@@ -392,6 +392,11 @@ class CharacterWorld:
         """Copies of everything that determines the next steps (state, PD targets, contact rules,
         the solver's warm start), for a checkpoint that resumes exactly."""
         return arrays_state(self._state_arrays())
+
+    def check_state_dict(self, state, what: str = "world") -> None:
+        """``ValueError`` naming the key ``what.<name>`` unless ``state`` holds every array of
+        :meth:`state_dict` in this world's shape and dtype (values are the caller's to check)."""
+        check_arrays_state(self._state_arrays(), state, what)
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Put back :meth:`state_dict` in place (views and captured graphs stay valid)."""
