@@ -38,6 +38,11 @@ KEEP_LAST = 5
 """Periodic checkpoints ``model_<iteration>.pt`` kept per run folder (``model_last.pt`` besides)."""
 MAX_CHECKPOINT_BYTES = 4 << 30
 """Largest checkpoint read [bytes] (4 GiB, declared sizes included); beyond it a file is refused."""
+MAX_CHECKPOINT_TENSOR_BYTES = 1 << 30
+"""Most bytes a checkpoint's tensors may take in all once copied [bytes] (1 GiB; a full
+checkpoint of 16k environments holds ~150 MB, its replay at most 64 MB). Each tensor counts its
+elements, not its storage: a view that repeats its storage (stride 0, overlapping strides) takes
+its full size when checked or copied, so a small file cannot ask for gigabytes."""
 
 _NONE = type(None)
 SCHEMA: dict[str, tuple[type, ...]] = {
@@ -230,6 +235,7 @@ def validate_checkpoint(ckpt, where: str) -> None:
         _check_replay(ckpt["replay"], where)
     if not isinstance(ckpt.get("commands_advanced", False), bool):
         raise CheckpointError(f"{where}: key 'commands_advanced' must be True or False, got {type(ckpt['commands_advanced']).__name__}")
+    _check_tensor_bytes(ckpt, where)
     for key in _CHECKED_FINITE:
         _check_finite(ckpt.get(key), key, where)
 
@@ -319,25 +325,45 @@ def _check_rng(r, where: str) -> None:
         raise CheckpointError(f"{where}: key 'rng' must be {{'torch': bytes, 'cuda': [bytes], 'generators': {{name: bytes}}}} of uint8 tensors")
 
 
-def _check_finite(tree, root: str, where: str) -> None:
-    """Every float and floating tensor under ``tree`` is finite; the error names its key path."""
+def _walk(tree, root: str, where: str):
+    """(key path, value) of every entry under ``tree``, at most a million."""
     stack = [(root, tree)]
     seen = 0
     while stack:
         name, v = stack.pop()
         seen += 1
         if seen > 1_000_000:
-            raise CheckpointError(f"{where}: key {root!r} holds more than a million entries")
+            raise CheckpointError(f"{where}: {f'key {root!r}' if root else 'the checkpoint'} holds more than a million entries")
+        yield name, v
+        if isinstance(v, dict):
+            stack.extend((f"{name}.{k}" if name else str(k), x) for k, x in v.items())
+        elif isinstance(v, list | tuple):
+            stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
+
+
+def _check_tensor_bytes(ckpt: dict, where: str) -> None:
+    """Every tensor counted by what a copy of it takes, before any is checked or copied."""
+    total = 0
+    for name, v in _walk(ckpt, "", where):
+        if isinstance(v, torch.Tensor):
+            total += v.numel() * v.element_size()
+            if total > MAX_CHECKPOINT_TENSOR_BYTES:
+                stored = v.untyped_storage().nbytes()
+                raise CheckpointError(
+                    f"{where}: tensors take more than the {MAX_CHECKPOINT_TENSOR_BYTES} bytes accepted (MAX_CHECKPOINT_TENSOR_BYTES) "
+                    f"once copied; key {name!r} alone is {v.numel() * v.element_size()} bytes over {stored} stored"
+                )
+
+
+def _check_finite(tree, root: str, where: str) -> None:
+    """Every float and floating tensor under ``tree`` is finite; the error names its key path."""
+    for name, v in _walk(tree, root, where):
         if isinstance(v, torch.Tensor):
             if (v.is_floating_point() or v.is_complex()) and not bool(torch.isfinite(v).all()):
                 raise CheckpointError(f"{where}: key {name!r} holds non-finite values (NaN or inf)")
         elif isinstance(v, float):
             if not math.isfinite(v):
                 raise CheckpointError(f"{where}: key {name!r} is not finite ({v})")
-        elif isinstance(v, dict):
-            stack.extend((f"{name}.{k}", x) for k, x in v.items())
-        elif isinstance(v, list | tuple):
-            stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
 
 
 __all__ = [

@@ -22,6 +22,16 @@ from ..character.kinematics import ForwardKinematics, dofs_to_local_rotations, l
 
 MIN_FPS, MAX_FPS = 1.0, 10_000.0
 """Frame rates a motion may have [1/s]; others are a corrupt header, not motion capture."""
+MAX_MOTION_FRAMES = 500_000
+"""Most frames one motion may have (4.6 h at 30 fps, 69 min at 120 fps; capture takes last
+minutes). Loaders check the count a file declares before converting its frames (each frame takes
+a few kB on the way to a database), so a file cannot ask for more memory than that."""
+
+
+def check_frame_count(num_frames: int, source: str) -> None:
+    """Raise :class:`MotionError` naming ``source`` if ``num_frames`` exceeds :data:`MAX_MOTION_FRAMES`."""
+    if num_frames > MAX_MOTION_FRAMES:
+        raise MotionError(f"{source}: {num_frames} frames is more than the {MAX_MOTION_FRAMES} accepted for one motion (MAX_MOTION_FRAMES)")
 
 
 class MotionError(RaconError):
@@ -51,6 +61,7 @@ class Motion:
 
     def __post_init__(self):
         t = len(self.dofs)
+        check_frame_count(t, self.source or "motion")
         nd = self.skeleton.num_dofs
         for name, value, shape in (
             ("root_pos", self.root_pos, (t, 3)),
@@ -139,6 +150,7 @@ class Motion:
             # Files store dt rounded (0.033332 s): relabel instead of dropping a frame.
             return self.with_(fps=float(fps))
         n = int(np.floor(self.duration * fps + 1e-6)) + 1
+        check_frame_count(n, f"{self.source or 'motion'} at {fps:g} fps")  # before the frames are made
         t = np.arange(n) / fps * self.fps
         i0 = np.clip(np.floor(t).astype(int), 0, self.num_frames - 1)
         i1 = np.clip(i0 + 1, 0, self.num_frames - 1)

@@ -15,6 +15,12 @@ GZIP_KINDS = {"deepmimic"}
 MAX_MOTION_FILE_BYTES = 2 << 30
 """Largest motion file read [bytes] (2 GiB), compressed or, for ``.gz``, decompressed: loaders
 hold the whole file in memory."""
+TEXT_KINDS = {"deepmimic", "bvh"}
+"""Formats read as text, parsed into Python numbers first."""
+MAX_TEXT_MOTION_BYTES = 256 << 20
+"""Largest text motion read [bytes] (256 MiB; for ``.gz``, decompressed): parsing takes about
+seven times the text's size in Python objects, and 256 MiB is over an hour of DeepMimic frames
+at 60 fps. A gzip file is decompressed only up to this size, so a small bomb is refused early."""
 
 
 def format_suffix(path: str | Path) -> str:
@@ -32,17 +38,17 @@ def motion_stem(path: str | Path) -> str:
 
 def read_text(path: str | Path) -> str:
     """A text file's content, decompressed when its name ends in ``.gz`` (at most
-    :data:`MAX_MOTION_FILE_BYTES` decompressed: a small gzip bomb is refused, not expanded)."""
+    :data:`MAX_TEXT_MOTION_BYTES` decompressed: a small gzip bomb is refused, not expanded)."""
     path = Path(path)
     if path.suffix.lower() != ".gz":
         return path.read_text()
     try:
         with gzip.open(path, "rb") as f:
-            data = f.read(MAX_MOTION_FILE_BYTES + 1)
+            data = f.read(MAX_TEXT_MOTION_BYTES + 1)
     except (gzip.BadGzipFile, EOFError, zlib.error) as e:
         raise MotionError(f"{path}: not a valid gzip file (truncated?): {e}") from None
-    if len(data) > MAX_MOTION_FILE_BYTES:
-        raise MotionError(f"{path}: decompresses to more than the {MAX_MOTION_FILE_BYTES} bytes accepted for a motion file")
+    if len(data) > MAX_TEXT_MOTION_BYTES:
+        raise MotionError(f"{path}: decompresses to more than the {MAX_TEXT_MOTION_BYTES} bytes accepted for a text motion file (MAX_TEXT_MOTION_BYTES)")
     return data.decode()
 
 
@@ -59,6 +65,8 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
     size = path.stat().st_size
     if size > MAX_MOTION_FILE_BYTES:
         raise MotionError(f"{path}: {size} bytes is more than the {MAX_MOTION_FILE_BYTES} accepted for a motion file")
+    if kind in TEXT_KINDS and size > MAX_TEXT_MOTION_BYTES:  # a .gz is bounded as it decompresses (read_text)
+        raise MotionError(f"{path}: {size} bytes is more than the {MAX_TEXT_MOTION_BYTES} accepted for a text motion file (MAX_TEXT_MOTION_BYTES)")
     if kind == "deepmimic":
         from .deepmimic import load_deepmimic as loader
     elif kind == "amp_npy":
@@ -70,4 +78,4 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
     return loader(path, label=label)
 
 
-__all__ = ["MAX_MOTION_FILE_BYTES", "SUFFIXES", "format_suffix", "load_motion", "motion_stem", "read_text"]
+__all__ = ["MAX_MOTION_FILE_BYTES", "MAX_TEXT_MOTION_BYTES", "SUFFIXES", "format_suffix", "load_motion", "motion_stem", "read_text"]

@@ -20,7 +20,7 @@ import numpy as np
 from ... import quat
 from ...character import load_skeleton
 from ...io import read_json, read_npz
-from ..motion import MAX_FPS, MIN_FPS, Motion, MotionError, check_motion
+from ..motion import MAX_FPS, MIN_FPS, Motion, MotionError, check_frame_count, check_motion
 from ..retarget import Z_UP_FROM_Y_UP_FACING_Z, transfer
 
 SMPL_BODY_JOINTS = (
@@ -91,6 +91,7 @@ def load_amass(path: str | Path, *, label: str = "", start: int = 0, stop: int |
     trans = _numeric(data, "trans", path, 2)[start:stop]
     fps = _framerate(data, path)
     t = len(poses)
+    check_frame_count(t, str(path))
     if poses.ndim != 2 or poses.shape[1] < 66 or trans.shape != (t, 3):
         raise MotionError(f"{path}: poses must be (T, >=66) and trans (T, 3); got {poses.shape}, {trans.shape}")
     if t == 0:

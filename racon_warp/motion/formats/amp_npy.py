@@ -24,7 +24,7 @@ from ... import quat
 from ...character import load_skeleton
 from ...character.kinematics import local_rotations_to_dofs
 from ...io import declared_bytes, read_npy
-from ..motion import Motion, MotionError, check_motion, check_unit_quaternions
+from ..motion import Motion, MotionError, check_frame_count, check_motion, check_unit_quaternions
 
 MAX_PICKLE_DEPTH = 32
 """Deepest nesting of lists, dicts and tuples accepted in an AMP pickle (poselib writes 4: the
@@ -370,6 +370,8 @@ def _arr(data: dict, key: str, path: Path, shape: tuple) -> np.ndarray:
         value = value.get("arr")
     if value is None:
         raise MotionError(f"{path}: field {key!r} is missing")
+    if shape[0] is None and isinstance(value, np.ndarray | list) and len(value) > 0:
+        check_frame_count(len(value), str(path))  # before the float64 copy
     try:
         with np.errstate(invalid="ignore"):  # a signalling NaN in float32 data warns; NaN is refused below
             out = np.asarray(value, dtype=np.float64)

@@ -14,7 +14,7 @@ import numpy as np
 
 from ... import quat
 from ...character import load_skeleton
-from ..motion import Motion, MotionError, check_motion
+from ..motion import Motion, MotionError, check_frame_count, check_motion
 from ..retarget import Z_UP_FROM_Y_UP_FACING_Z, transfer
 
 CMU_SCALE = 0.056444
@@ -146,6 +146,7 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
         raise MotionError(f"{path}: malformed MOTION header (Frames:/Frame Time:)") from None
     if num_frames < 1:
         raise MotionError(f"{path}: Frames must be >= 1, got {num_frames}")
+    check_frame_count(num_frames, str(path))
     width = sum(len(c) for c in skel.channels)
     values = tokens[i + 6 :]
     if len(values) < num_frames * width:

@@ -17,7 +17,7 @@ from ... import quat
 from ...character import load_skeleton
 from ...io import read_json
 from ...character.kinematics import local_rotations_to_dofs
-from ..motion import Motion, MotionError, check_motion, check_unit_quaternions
+from ..motion import Motion, MotionError, check_frame_count, check_motion, check_unit_quaternions
 from ..retarget import Z_UP_FROM_Y_UP
 from . import motion_stem, read_text
 
@@ -40,6 +40,7 @@ def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
     frames = data.get("Frames") if isinstance(data, dict) else None
     if not isinstance(frames, list) or not frames:
         raise MotionError(f"{path}: field 'Frames' is missing or empty")
+    check_frame_count(len(frames), str(path))
     for i, f in enumerate(frames):
         if not isinstance(f, list) or len(f) != FRAME_SIZE:
             n = len(f) if isinstance(f, list) else type(f).__name__
