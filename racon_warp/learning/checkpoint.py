@@ -40,6 +40,11 @@ KEEP_LAST = 5
 """Periodic checkpoints ``model_<iteration>.pt`` kept per run folder (``model_last.pt`` besides)."""
 MAX_CHECKPOINT_BYTES = 4 << 30
 """Largest checkpoint read [bytes] (4 GiB, declared sizes included); beyond it a file is refused."""
+MAX_CHECKPOINT_TENSOR_BYTES = 1 << 30
+"""Most bytes a checkpoint's tensors may take in all once copied [bytes] (1 GiB; a full
+checkpoint of 16k environments holds ~150 MB, its replay at most 64 MB). Each tensor counts its
+elements, not its storage: a view that repeats its storage (stride 0, overlapping strides) takes
+its full size when checked or copied, so a small file cannot ask for gigabytes."""
 
 _NONE = type(None)
 SCHEMA: dict[str, tuple[type, ...]] = {
@@ -58,12 +63,13 @@ SCHEMA: dict[str, tuple[type, ...]] = {
     "retrieval": (dict,),
 }
 """Required keys and their types: ``retrieval`` is {key_mean, key_std: lists of floats, metric:
-str}. Optional: ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors); anything else
-is ignored."""
+str}. Optional: ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors, checked against
+the run by ``RaconEnv.check_state_dict`` when it is loaded); ``replay`` ({data: (rows, dim) float
+tensor, size, head: ints}); ``commands_advanced`` (bool); anything else is ignored."""
 POLICY_KEYS = ("actor_state_dict", "critic_state_dict")
 """Required keys of a PPO learner's entry (rsl-rl ``PPO.save``); ``optimizer_state_dict`` is
 optional (the compact resume checkpoint has none)."""
-_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env")
+_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env", "replay")
 _PERIODIC = re.compile(r"model_(\d+)\.pt")
 
 
@@ -270,6 +276,11 @@ def validate_checkpoint(ckpt, where: str) -> None:
             raise CheckpointError(f"{where}: key '{name}.optimizer_state_dict' must be a dict")
     if "rng" in ckpt:
         _check_rng(ckpt["rng"], where)
+    if "replay" in ckpt:
+        _check_replay(ckpt["replay"], where)
+    if not isinstance(ckpt.get("commands_advanced", False), bool):
+        raise CheckpointError(f"{where}: key 'commands_advanced' must be True or False, got {type(ckpt['commands_advanced']).__name__}")
+    _check_tensor_bytes(ckpt, where)
     for key in _CHECKED_FINITE:
         _check_finite(ckpt.get(key), key, where)
 
@@ -302,6 +313,18 @@ def _check_retrieval(r, where: str) -> None:
         raise CheckpointError(f"{where}: key 'retrieval.key_std[{bad[0]}]' must be > 0, got {lists['key_std'][bad[0]]}")
 
 
+def _check_replay(r, where: str) -> None:
+    """The replay's ring-buffer counters index its rows: they must lie within them."""
+    data = r.get("data") if isinstance(r, dict) else None
+    if not (isinstance(data, torch.Tensor) and data.is_floating_point() and data.dim() == 2):
+        raise CheckpointError(f"{where}: key 'replay' must be {{'data': (rows, dim) float tensor, 'size': int, 'head': int}}")
+    rows = data.shape[0]
+    for key, hi in (("size", rows), ("head", max(rows - 1, 0))):
+        v = r.get(key)
+        if type(v) is not int or not 0 <= v <= hi:
+            raise CheckpointError(f"{where}: key 'replay.{key}' must be an int in [0, {hi}] for {rows} rows, got {v!r:.40}")
+
+
 def rng_state(generators: dict[str, torch.Generator]) -> dict:
     """The state of torch's global generators (CPU and every CUDA device; rsl-rl samples actions
     from them) and of the named ``generators``, for a checkpoint's ``rng`` entry."""
@@ -312,12 +335,23 @@ def rng_state(generators: dict[str, torch.Generator]) -> dict:
     }
 
 
-def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where: str) -> None:
-    """Put back what :func:`rng_state` saved; the checkpoint must hold every generator named."""
+def check_rng_state(state, generators: dict[str, torch.Generator], where: str) -> None:
+    """:class:`CheckpointError` unless ``state`` (:func:`rng_state` of a file) holds every
+    generator named, each of the size this torch's generators have."""
     _check_rng(state, where)
     missing = sorted(set(generators) - set(state["generators"]))
     if missing:
         raise CheckpointError(f"{where}: key 'rng.generators' lacks {', '.join(missing)}")
+    sizes = {"rng.torch": (state["torch"], torch.get_rng_state())}
+    sizes |= {f"rng.generators.{name}": (state["generators"][name], g.get_state()) for name, g in generators.items()}
+    for key, (saved, ours) in sizes.items():  # torch's own check raises a RuntimeError
+        if saved.numel() != ours.numel():
+            raise CheckpointError(f"{where}: key {key!r} holds {saved.numel()} bytes, a generator state of this torch has {ours.numel()}")
+
+
+def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where: str) -> None:
+    """Put back what :func:`rng_state` saved, after :func:`check_rng_state`."""
+    check_rng_state(state, generators, where)
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available():
         if len(state["cuda"]) != torch.cuda.device_count():
@@ -336,28 +370,48 @@ def _check_rng(r, where: str) -> None:
         raise CheckpointError(f"{where}: key 'rng' must be {{'torch': bytes, 'cuda': [bytes], 'generators': {{name: bytes}}}} of uint8 tensors")
 
 
-def _check_finite(tree, root: str, where: str) -> None:
-    """Every float and floating tensor under ``tree`` is finite; the error names its key path."""
+def _walk(tree, root: str, where: str):
+    """(key path, value) of every entry under ``tree``, at most a million."""
     stack = [(root, tree)]
     seen = 0
     while stack:
         name, v = stack.pop()
         seen += 1
         if seen > 1_000_000:
-            raise CheckpointError(f"{where}: key {root!r} holds more than a million entries")
+            raise CheckpointError(f"{where}: {f'key {root!r}' if root else 'the checkpoint'} holds more than a million entries")
+        yield name, v
+        if isinstance(v, dict):
+            stack.extend((f"{name}.{k}" if name else str(k), x) for k, x in v.items())
+        elif isinstance(v, list | tuple):
+            stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
+
+
+def _check_tensor_bytes(ckpt: dict, where: str) -> None:
+    """Every tensor counted by what a copy of it takes, before any is checked or copied."""
+    total = 0
+    for name, v in _walk(ckpt, "", where):
+        if isinstance(v, torch.Tensor):
+            total += v.numel() * v.element_size()
+            if total > MAX_CHECKPOINT_TENSOR_BYTES:
+                stored = v.untyped_storage().nbytes()
+                raise CheckpointError(
+                    f"{where}: tensors take more than the {MAX_CHECKPOINT_TENSOR_BYTES} bytes accepted (MAX_CHECKPOINT_TENSOR_BYTES) "
+                    f"once copied; key {name!r} alone is {v.numel() * v.element_size()} bytes over {stored} stored"
+                )
+
+
+def _check_finite(tree, root: str, where: str) -> None:
+    """Every float and floating tensor under ``tree`` is finite; the error names its key path."""
+    for name, v in _walk(tree, root, where):
         if isinstance(v, torch.Tensor):
             if (v.is_floating_point() or v.is_complex()) and not bool(torch.isfinite(v).all()):
                 raise CheckpointError(f"{where}: key {name!r} holds non-finite values (NaN or inf)")
         elif isinstance(v, float):
             if not math.isfinite(v):
                 raise CheckpointError(f"{where}: key {name!r} is not finite ({v})")
-        elif isinstance(v, dict):
-            stack.extend((f"{name}.{k}", x) for k, x in v.items())
-        elif isinstance(v, list | tuple):
-            stack.extend((f"{name}[{i}]", x) for i, x in enumerate(v))
 
 
 __all__ = [
-    "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
+    "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "check_rng_state", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
     "rng_state", "save_checkpoint", "upgrade_v2", "validate_checkpoint",
 ]  # fmt: skip
