@@ -113,12 +113,18 @@ def read_json(path: str | Path, what: str, error: type[RaconError] = RaconError,
         text = read(path) if read is not None else path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
         raise error(f"{path}: not a text file ({what} expected; byte {e.start} is not UTF-8)") from None
+    return parse_json(text, str(path), what, error)
+
+
+def parse_json(text: str, where: str, what: str, error: type[RaconError] = RaconError):
+    """The JSON value of ``text``; malformed, absurdly nested or absurdly long-numbered text
+    raises ``error`` prefixed by ``where`` (a file, or a file and line)."""
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
-        raise error(f"{path}: not valid {what} JSON (truncated?): {e.msg} at line {e.lineno}") from None
+        raise error(f"{where}: not valid {what} JSON (truncated?): {e.msg} at line {e.lineno}") from None
     except (ValueError, RecursionError) as e:  # numbers beyond int()'s digit limit, nesting beyond the stack
-        raise error(f"{path}: not valid {what} JSON: {type(e).__name__}: {str(e)[:200]}") from None
+        raise error(f"{where}: not valid {what} JSON: {type(e).__name__}: {str(e)[:200]}") from None
 
 
 def _npy_header(f: BinaryIO, where: str) -> tuple[tuple[int, ...], bool, np.dtype]:
@@ -198,9 +204,6 @@ def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
         raise RaconError(f"{path}: not a readable {what} (.npz archive; truncated?): {e}") from None
 
 
-__all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "current_umask", "make_temp_dir", "read_json", "read_npy", "read_npz"]
-
-
 def check_output_file(
     path: str | Path, what: str, *, suffixes: tuple[str, ...] = (), overwrite: bool = True, ours: Callable[[Path], bool] | None = None,
     make_folder: bool = False,
@@ -228,5 +231,9 @@ def check_output_file(
         if not path.is_file() or path.is_symlink():
             raise RaconError(f"cannot write {path}: it exists and is not a regular file")
         if not overwrite and not (ours is not None and ours(path)):
-            raise RaconError(f"{path} exists and is not a {what} written by racon; pass --overwrite to replace it")
+            mine = f" and is not a {what} written by racon" if ours is not None else ""
+            raise RaconError(f"{path} exists{mine}; pass --overwrite to replace it")
     return path
+
+
+__all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "check_output_file", "current_umask", "make_temp_dir", "parse_json", "read_json", "read_npy", "read_npz"]

@@ -172,3 +172,18 @@ def test_outputs_never_clobber_what_racon_did_not_write(capsys, tmp_path):
     with pytest.raises(Exception, match="pass --overwrite"):
         check_output_file(gif, "video", suffixes=(".gif",), overwrite=False)
     assert check_output_file(gif, "video", suffixes=(".gif",), overwrite=True) == gif
+
+
+def test_deeply_nested_json_is_one_error_line(capsys, tmp_path):
+    """A play script or metrics.jsonl nested beyond Python's stack is refused like any malformed
+    file (one line, exit 2), not a RecursionError traceback."""
+    deep = "[" * 100_000 + "]" * 100_000
+    script = tmp_path / "deep.json"
+    script.write_text(deep)
+    code, _, err = run(capsys, "export", "usd", str(tmp_path / "none.pt"), "--script", str(script), "--out", str(tmp_path / "x.usda"))
+    assert code == 2 and "deep.json: not valid play script JSON: RecursionError" in err and err.count("\n") == 1, err
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "metrics.jsonl").write_text('{"iteration": 1, "x": 1.0}\n' + deep + "\n")
+    code, _, err = run(capsys, "plot", str(run_dir))
+    assert code == 2 and "line 2: not valid metrics JSON: RecursionError" in err and err.count("\n") == 1, err

@@ -219,3 +219,15 @@ def test_weighted_metric_reaches_the_retrieval_in_training(tmp_path):
     assert env.retrieval.metric == METRICS["weighted"] != METRICS["literal"]
     runner = HierarchicalRunner(config, env, None)
     assert runner.state(optimizers=False)["retrieval"]["metric"] == "weighted"
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_version_3_checkpoint_config_nests_its_environment(name, tmp_path):
+    """A version-3 file (the environment's keys at the configuration's top level) loads in the
+    current layout, equal to the named configuration it was saved from."""
+    tree = CONFIGS[name].to_dict()
+    flat = {k: v for k, v in tree.items() if k != "env"} | tree["env"]
+    torch.save(fake_checkpoint(version=3, config=flat), tmp_path / "v3.pt")
+    ckpt = load_checkpoint(tmp_path / "v3.pt")
+    assert ckpt["version"] == CHECKPOINT_VERSION and set(ckpt["config"]["env"]) == set(tree["env"])
+    assert TrainConfig.from_dict(ckpt["config"]) == CONFIGS[name]

@@ -193,11 +193,13 @@ def test_bad_input_is_one_line_and_no_file(setup, tmp_path, capsys):
         (["play", setup["ckpt"], "--headless", "--script", missing_plugin, *dbs], f"{missing_plugin}: entry 0: database file not found: gone.npz"),
         (["export", "usd", str(not_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs], f"{not_ckpt}: checkpoint version None"),
         (["export", "video", str(other_ckpt), "--script", good, "--out", str(out / "a.gif"), *dbs], "trained on another skeleton"),
-        (["export", "usd", str(wrong_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs], "does not match this version's networks"),
+        (["export", "usd", str(wrong_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs], "does not match this configuration's networks"),
         (["export", "usd", setup["ckpt"], "--script", good, "--out", str(tmp_path / "no" / "a.usda"), *dbs], "folder " + str(tmp_path / "no") + " does not exist"),
         (["export", "video", setup["ckpt"], "--script", good, "--out", str(out / "a.webm"), *dbs], "must end in .gif or .mp4"),
         (["export", "usd", setup["ckpt"], "--script", good, "--out", str(out / "a.usda"), "--db", str(tmp_path / "none.npz")], "--db: database file not found"),
         (["play", setup["ckpt"], "--headless", *dbs], "--headless needs --script FILE"),
+        (["export", "policy", str(wrong_ckpt), "--out", str(out / "policy")], "the controller in it does not match this configuration's networks"),
+        (["train", "--resume", str(wrong_ckpt), "--num-envs", "2", "--iterations", "1", "--out", str(tmp_path / "resumed"), *(["--databases", *setup["dbs"]])], "the controller in it does not match this configuration's networks"),
         (["plot", str(tmp_path / "no_run")], "run folder not found"),
     ]
     if "DISPLAY" not in __import__("os").environ:

@@ -302,6 +302,9 @@ def test_cli_train_resume_and_bad_input(db_files, tmp_path):
     # a new run into that folder is refused (it would replace model_last.pt and prune model_*.pt)
     r = run_cli(*base, "--iterations", "1")
     assert r.returncode == 2 and "holds another run" in r.stderr and "--resume" in r.stderr, r.stderr
+    # --overwrite with a mistake elsewhere on the line: refused, and the old run is still there
+    r = run_cli(*base, "--iterations", "1", "--overwrite", "--databases", str(tmp_path / "missing.npz"))
+    assert r.returncode == 2 and "database file not found" in r.stderr, r.stderr
     assert load_checkpoint(out / "model_last.pt")["iteration"] == 2
     for args, needle in [
         (("--config", "nope"), "unknown config 'nope'"),
@@ -317,11 +320,11 @@ def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
     """Another run's checkpoints are never pruned or replaced: --out into their folder is refused
     unless --resume continues that run; --overwrite deletes exactly the run's files."""
     from racon_warp.learning.checkpoint import checkpoint_file, run_files
-    from racon_warp.cli.train import _claim_run_folder
+    from racon_warp.cli.train import _claim_run_folder, _clear_run_folder
 
     out = tmp_path / "run"
     out.mkdir()
-    _claim_run_folder(out, None, False)  # an empty folder is free
+    assert _claim_run_folder(out, None, False) == []  # an empty folder is free
     theirs = [out / f"model_{i}.pt" for i in range(100, 1000, 100)] + [out / "model_last.pt", out / "metrics.jsonl"]
     for p in theirs:
         p.write_bytes(b"x")
@@ -334,10 +337,15 @@ def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
         _claim_run_folder(out, None, False)
     with pytest.raises(ValueError, match="holds another run"):
         _claim_run_folder(out, str(tmp_path / "elsewhere.pt"), False)
-    _claim_run_folder(out, str(out), False)  # continuing it
-    _claim_run_folder(out, str(out / "model_900.pt"), False)
+    assert _claim_run_folder(out, str(out), False) == []  # continuing it
+    assert _claim_run_folder(out, str(out / "model_900.pt"), False) == []
     assert all(p.exists() for p in theirs)
-    _claim_run_folder(out, None, True)
+    replaced = _claim_run_folder(out, None, True)
+    assert all(p.exists() for p in theirs) and events.exists()  # nothing is deleted before every check passed
+    assert replaced == sorted(theirs) + [events]
+    _clear_run_folder(out, replaced, rank=1, world=1)  # only rank 0 deletes
+    assert all(p.exists() for p in theirs)
+    _clear_run_folder(out, replaced, rank=0, world=1)
     assert run_files(out) == [] and not events.exists() and notes.read_text() == "mine"
     with pytest.raises(ValueError, match="not a folder"):
         _claim_run_folder(notes, None, True)
@@ -456,4 +464,5 @@ def test_a_character_far_from_its_reference_terminates(db_files):
         _, dones, extras = env.step(torch.zeros(2, env.num_actions))
         assert extras["reference_far"].tolist() == want
         assert extras["terminated"].tolist() == want and dones.tolist() == want
+        assert not extras["fell"].any()  # a lost reference is not counted as a fall
 

@@ -1,4 +1,5 @@
-"""Pieces shared by the ``racon`` subcommands (``cli.py`` and each domain's ``cli.py``).
+"""Pieces shared by the ``racon`` subcommands: the help formatter, argument types, progress
+bars and the Warp start-up notices.
 
 Only the standard library is imported at the top: building the parser and printing ``--help``
 must not load Warp, torch or Newton (``racon --help`` answers in a fraction of a second).
@@ -53,11 +54,6 @@ def _whole_number(text: str, minimum: int) -> int:
 def positive_int(text: str) -> int:
     """argparse type: a whole number > 0."""
     return _whole_number(text, 1)
-
-
-def non_negative_int(text: str) -> int:
-    """argparse type: a whole number >= 0."""
-    return _whole_number(text, 0)
 
 
 def non_negative_float(text: str) -> float:

@@ -49,7 +49,7 @@ def cmd_list(args) -> int:
         path = database_path(r.name)
         state = f"built: {path}" if path.is_file() else "not built yet"
         print(f"{r.name:12s} {r.description}\n{'':12s} {state}")
-    print("Plug-in databases: pass the path of any .npz built with `racon db build`.")
+    print("Plug-in databases: pass the path of any .npz built with `racon db build`, or a folder of motion files (built when loaded).")
     return 0
 
 

@@ -7,7 +7,6 @@ output file.
 
 from __future__ import annotations
 
-from pathlib import Path
 
 from .console import add_group, positive_int
 from .play import _add_play_command, _load_script, _play_rollout, _progress
@@ -24,21 +23,14 @@ def cmd_export(args) -> int:
 
 def cmd_export_checkpoint(args) -> int:
     from ..errors import RaconError
-    from ..learning.checkpoint import (
-        checkpoint_file,
-        compact_checkpoint,
-        load_checkpoint,
-        save_checkpoint,
-    )
+    from ..io import check_output_file
+    from ..learning.checkpoint import checkpoint_file, compact_checkpoint, load_checkpoint, save_checkpoint
 
-    out = Path(args.out)
-    if out.suffix != ".pt":
-        raise RaconError(f"checkpoint output {out} must end in .pt")
-    if not out.parent.is_dir():
-        raise RaconError(f"cannot write {out}: folder {out.parent} does not exist")
-    if out.exists() and not (args.overwrite and out.is_file()):
-        raise RaconError(f"{out} exists; pass --overwrite to replace it" if out.is_file() else f"cannot write {out}: not a regular file")
-    ckpt = load_checkpoint(checkpoint_file(args.checkpoint))
+    out = check_output_file(args.out, "checkpoint", suffixes=(".pt",), overwrite=args.overwrite)
+    source = checkpoint_file(args.checkpoint)
+    if out.resolve() == source.resolve():
+        raise RaconError(f"--out {out} is the checkpoint being compacted: write the compact form to another file")
+    ckpt = load_checkpoint(source)
     path = save_checkpoint(compact_checkpoint(ckpt), out, keep_last=None)
     print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, iteration {ckpt['iteration']}, config {ckpt['config']['name']!r})")
     return 0

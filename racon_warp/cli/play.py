@@ -1,4 +1,5 @@
-"""``racon play``, ``racon export usd``, ``racon export video`` and ``racon plot``.
+"""``racon play``, and what every play-like command shares (``racon export usd`` and ``video``
+play a script too): the session set-up, the script, the progress bar and the common arguments.
 
 Everything checkable (output path, script, checkpoint, databases) is checked before any
 simulation starts, so bad input ends in one ``racon: error:`` line, exit status 2, and no
@@ -41,11 +42,7 @@ def _open_session(args, script, record: bool = True, on_retrieval=None):
     requested = [DatabaseRef.parse(v).check("--db: ") for v in args.db or []]
     loaded = [r.key for r in requested] if requested else list(ckpt["databases"])
     extra = load_play_databases(script_database_requests(script) if script is not None else [], loaded)
-    try:
-        runner = HierarchicalRunner.from_checkpoint(args.checkpoint, num_envs=args.num_envs, device=args.device, databases=requested or None, seed=args.seed)
-    except RuntimeError as e:  # torch's strict state-dict load: networks of another shape
-        first = str(e).strip().splitlines()
-        raise ValueError(f"{args.checkpoint}: does not match this version's networks ({' '.join(first[:3])[:300]})") from None
+    runner = HierarchicalRunner.from_checkpoint(args.checkpoint, num_envs=args.num_envs, device=args.device, databases=requested or None, seed=args.seed)
     session = PlaySession(runner, extra_databases=extra, record=record, on_retrieval=on_retrieval)
     session.switch_database(session.database_names[0])  # a deterministic start: the first database
     return session

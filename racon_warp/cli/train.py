@@ -75,32 +75,41 @@ def config_from_args(args):
     return apply_overrides(from_dict(TrainConfig, tree), args.set or ())
 
 
-def _claim_run_folder(out: Path, resume: str | None, overwrite: bool) -> None:
+def _claim_run_folder(out: Path, resume: str | None, overwrite: bool) -> list[Path]:
     """Refuse to write a run into a folder that holds another run's checkpoints or log, unless
     this run continues that one (``--resume OUT`` or a checkpoint inside it) or ``--overwrite``
-    says to replace it (its checkpoints, log and TensorBoard events are deleted here, nothing
-    else). Checkpoint pruning then only ever touches this run's files."""
+    says to replace it. Returns the files the new run replaces (its checkpoints, log and
+    TensorBoard events; [] when there are none or the run continues): they are deleted by
+    :func:`_clear_run_folder` once every other check has passed, so that a mistyped command
+    leaves them intact. Checkpoint pruning then only ever touches this run's files."""
     from ..learning.checkpoint import run_files
 
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
     previous = run_files(out)
     if not previous:
-        return
+        return []
     if resume is not None:
         r = Path(resume).resolve()
         if r == out.resolve() or r.parent == out.resolve():
-            return  # continuing the run that is there
+            return []  # continuing the run that is there
     if not overwrite:
         names = ", ".join(p.name for p in previous[:4]) + (", ..." if len(previous) > 4 else "")
         raise ValueError(f"--out {out} holds another run ({names}); pass --resume {out} to continue it, or --overwrite to replace it")
-    for p in previous:
-        p.unlink()
     events = out / "tensorboard"
-    if events.is_dir():
-        for p in events.glob("events.out.tfevents.*"):
-            p.unlink()
-    log.info("--overwrite: removed the previous run's %d files from %s", len(previous), out)
+    return previous + (sorted(events.glob("events.out.tfevents.*")) if events.is_dir() else [])
+
+
+def _clear_run_folder(out: Path, files: list[Path], rank: int, world: int) -> None:
+    """Delete what :func:`_claim_run_folder` returned: on rank 0 only, the other ranks waiting."""
+    if files and rank == 0:
+        for p in files:
+            p.unlink(missing_ok=True)
+        log.info("--overwrite: removed the previous run's %d files from %s", len(files), out)
+    if files and world > 1:
+        import torch
+
+        torch.distributed.barrier()
 
 
 def cmd_train(args) -> int:
@@ -111,7 +120,7 @@ def cmd_train(args) -> int:
         return 0
     if not args.out:
         raise ValueError("the following arguments are required: --out (the folder of logs and checkpoints)")
-    _claim_run_folder(Path(args.out), args.resume, args.overwrite)
+    replaced = _claim_run_folder(Path(args.out), args.resume, args.overwrite)
     from ..motion.registry import DatabaseRef
 
     for name in config.env.databases.names:
@@ -122,7 +131,7 @@ def cmd_train(args) -> int:
     import torch
 
     from ..learning.checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
-    from ..learning.runner import HierarchicalRunner, parameter_checksum
+    from ..learning.runner import HierarchicalRunner, env_needs, parameter_checksum
     from ..motion.registry import resolve_databases
     from ..sim.env import RaconEnv
     from ..sim.world import resolve_device
@@ -143,12 +152,14 @@ def cmd_train(args) -> int:
     torch.manual_seed(config.seed + SEED_STRIDE_PER_RANK * rank)
     env = RaconEnv(
         config.env, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats, capture_step=args.capture_step,
+        **env_needs(config),
     )  # fmt: skip
     torch_device = str(env.torch_device)
     t_env = time.perf_counter()
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
     if args.resume:
         runner.load(args.resume)
+    _clear_run_folder(Path(args.out), replaced, rank, world)  # everything checked and loaded: the old run goes now
     if rank == 0:
         w = env.world.times
         log.info(

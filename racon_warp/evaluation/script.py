@@ -26,7 +26,6 @@ speed 0 m/s (standing). Entries are numbered from 0 in error messages
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RaconError, UnknownNameError
+from ..io import parse_json
 from ..motion.registry import DatabaseRef
 
 MAX_SPEED = 20.0
@@ -229,9 +229,8 @@ def load_script(path: str | Path) -> PlayScript:
             data = yaml.safe_load(text)
         except yaml.YAMLError as e:
             raise ScriptError(f"{path}: not valid YAML ({e})") from None
+        except RecursionError:
+            raise ScriptError(f"{path}: not valid YAML (nested too deeply)") from None
     else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ScriptError(f"{path}: not valid JSON ({e})") from None
+        data = parse_json(text, str(path), "play script", ScriptError)
     return parse_script(data, source=str(path), folder=path.parent)

@@ -8,14 +8,12 @@ the JSONL values are used. Tags are grouped into panels by prefix (:data:`PANELS
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write
-from ..io import check_output_file
+from ..io import atomic_write, check_output_file, parse_json
 
 PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Rewards (mean per step)", ("reward/",)),
@@ -42,10 +40,7 @@ def read_jsonl(path: str | Path) -> Series:
     for n, line in enumerate(path.read_text().splitlines(), start=1):
         if not line.strip():
             continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: line {n}: not valid JSON ({e})") from None
+        record = parse_json(line, f"{path}: line {n}", "metrics")
         if not isinstance(record, dict) or "iteration" not in record:
             raise ValueError(f"{path}: line {n}: expected an object with an 'iteration' key")
         it = record["iteration"]

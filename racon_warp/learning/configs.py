@@ -38,10 +38,13 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from ..errors import UnknownNameError
+from ..motion.database import CLIP_FRAMES
 from ..sim.config import EnvConfig, RetrievalConfig
 from ..sim.rewards import RewardConfig
 from .discriminator import DiscriminatorConfig
 
+RETRIEVAL_INTERVAL = CLIP_FRAMES - 1
+"""Control steps between retriever decisions (one clip: s_retr(t) to s_retr(t+14))."""
 SCHEDULES = ("adaptive", "fixed")
 """rsl-rl PPO learning-rate schedules."""
 
@@ -121,8 +124,10 @@ class TrainConfig:
     def __post_init__(self):
         if self.steps_per_iteration <= 0:
             raise ValueError(f"TrainConfig.steps_per_iteration must be > 0, got {self.steps_per_iteration}")
+        if self.steps_per_iteration % RETRIEVAL_INTERVAL:
+            raise ValueError(f"TrainConfig.steps_per_iteration must be a multiple of the retrieval interval {RETRIEVAL_INTERVAL}, got {self.steps_per_iteration}")
         if self.discriminator is not None and self.discriminator.history == 3 and not self.env.use_retrieval:
-            raise ValueError("TrainConfig.discriminator.history 3 needs the retrieved reference (env.use_retrieval)")
+            raise ValueError("discriminator.history 3 needs the retrieved reference (env.use_retrieval): use history 2 without retrieval")
 
     def with_env(self, **changes) -> TrainConfig:
         """This configuration with ``env`` fields changed (``cfg.with_env(episode_s=5.0)``)."""

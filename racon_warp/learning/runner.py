@@ -92,6 +92,23 @@ def _set_learning_rate(algo: PPO, lr: float) -> None:
             set_step_size(group, lr)
 
 
+def _strict(load, where: str, what: str) -> None:
+    """Run ``load()`` (a strict state-dict load); networks of another shape or layout than this
+    configuration's are a :class:`CheckpointError` naming the file, not torch's traceback."""
+    try:
+        load()
+    except (RuntimeError, KeyError, ValueError) as e:
+        first = " ".join(str(e).strip().splitlines()[:3])[:300]
+        raise CheckpointError(f"{where}: the {what} in it does not match this configuration's networks ({first})") from None
+
+
+def env_needs(config: TrainConfig) -> dict[str, bool]:
+    """The :class:`RaconEnv` keywords that give this configuration's learners what they read:
+    terminal retriever observations for a learned retriever, discriminator samples for a
+    discriminator (``RaconEnv(config.env, ..., **env_needs(config))``)."""
+    return {"bootstrap_retriever": config.learn_retriever, "disc_sample": config.discriminator is not None}
+
+
 class HierarchicalRunner:
     """Trains (or plays) a :class:`RaconEnv`'s policies: controller PPO every control step,
     retriever PPO every decision, the discriminator after each rollout.
@@ -127,8 +144,10 @@ class HierarchicalRunner:
         self.out_dir = Path(out_dir) if out_dir else None
         self.iteration = 0
         n, t = env.num_envs, config.steps_per_iteration
-        if t % env.interval:
-            raise ValueError(f"steps_per_iteration ({t}) must be a multiple of the retrieval interval {env.interval}")
+        if config.learn_retriever and not env.bootstrap_retriever:
+            raise ValueError("a learned retriever needs the environment's terminal retriever observations (RaconEnv(bootstrap_retriever=True))")
+        if config.discriminator is not None and not env.disc_sample:
+            raise ValueError("a discriminator needs the environment's samples (RaconEnv(disc_sample=True))")
         if config.discriminator is not None and config.discriminator.history > env.disc_history:
             raise ValueError(f"the discriminator's history {config.discriminator.history} needs more than the environment's samples of {env.disc_history} states")
         self.controller = _make_ppo(env.controller_obs(), env.num_actions, t, n, config.controller, config.controller.gamma, device, multi_gpu, self.speed)
@@ -165,9 +184,9 @@ class HierarchicalRunner:
         config = TrainConfig.from_dict(ckpt["config"]).with_env(randomize_episode_start=False, reference_termination_m=0.0).replace(seed=seed)
         dbs = resolve_databases(list(databases) if databases else training_database_refs(config.env.databases.names, str(path)))
         config = config.with_env(databases=DatabaseConfig(names=tuple(dbs)))
-        env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(ckpt))
+        env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(ckpt), **env_needs(config))
         runner = cls(config, env, None, device=str(env.torch_device))
-        runner.load_state(ckpt, optimizers=False)
+        runner.load_state(ckpt, optimizers=False, where=str(path))
         return runner
 
     # -- distributed ------------------------------------------------------------------------
@@ -227,7 +246,7 @@ class HierarchicalRunner:
         clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
         ones = torch.ones(env.num_envs, dtype=torch.long, device=self.device)
         zero = lambda: torch.zeros((), device=self.device)  # noqa: E731
-        r = {"terminations": zero(), "reference_far": zero(), "finished": zero(), "finished_length": zero(), "faults": zero(), "env_s": 0.0}
+        r = {"terminations": zero(), "falls": zero(), "reference_far": zero(), "finished": zero(), "finished_length": zero(), "faults": zero(), "env_s": 0.0}
         invalid = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
         sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
@@ -274,6 +293,7 @@ class HierarchicalRunner:
                 r["finished"] += dones.sum()
                 r["finished_length"] += (extras["episode_length"] * dones).sum()
                 r["terminations"] += extras["terminated"].sum()
+                r["falls"] += extras["fell"].sum()
                 r["reference_far"] += extras["reference_far"].sum()
                 if self.discriminator is not None:
                     samples.append(self._disc_sample(extras))
@@ -331,7 +351,7 @@ class HierarchicalRunner:
                 "retrieval/weight_std": float(weights.std()),
                 "retrieval/distinct_clips": int((clip_counts > 0).sum()),
                 "episode/terminations_per_env": float(rollout["terminations"]) / env.num_envs,
-                "episode/fall_share": float(rollout["terminations"]) / max(finished, 1.0),
+                "episode/fall_share": float(rollout["falls"]) / max(finished, 1.0),
                 "episode/reference_far_share": float(rollout["reference_far"]) / max(finished, 1.0),
                 "episode/finished": finished,
                 "faults/envs_reset": float(rollout["faults"]),
@@ -520,15 +540,15 @@ class HierarchicalRunner:
                 raise CheckpointError(f"{where}: key 'rng' is missing (a checkpoint with an environment state holds its generators)")
             check_rng_state(ckpt["rng"], self._generators(), where)
 
-        def ppo(algo, state):
+        def ppo(algo, state, what):
             with_opt = optimizers and "optimizer_state_dict" in state
-            algo.load(state, {"actor": True, "critic": True, "optimizer": with_opt}, strict=True)
+            _strict(lambda: algo.load(state, {"actor": True, "critic": True, "optimizer": with_opt}, strict=True), where, what)
 
-        ppo(self.controller, ckpt["controller"])
+        ppo(self.controller, ckpt["controller"], "controller")
         if self.retriever is not None:
-            ppo(self.retriever, ckpt["retriever"])
+            ppo(self.retriever, ckpt["retriever"], "retriever")
         if self.discriminator is not None:
-            self.discriminator.load_state_dict(ckpt["discriminator"])
+            _strict(lambda: self.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
             if optimizers and ckpt.get("disc_optimizer") is not None:
                 load_optimizer_state(self.disc_trainer.optimizer, ckpt["disc_optimizer"])
         self.iteration = int(ckpt["iteration"])
@@ -562,17 +582,19 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
 
     ckpt = load_checkpoint(checkpoint)
     cfg = TrainConfig.from_dict(ckpt["config"])
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
+    actors = {}
     for name, pcfg in (("controller", cfg.controller), ("retriever", cfg.retriever)):
         state = ckpt[name]
         if state is None:
             continue
         obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
-        actor = make_actor(obs, ckpt["action_dims"][name], pcfg)
-        actor.load_state_dict(state["actor_state_dict"])
+        actor = actors[name] = make_actor(obs, ckpt["action_dims"][name], pcfg)
+        _strict(lambda: actor.load_state_dict(state["actor_state_dict"]), str(checkpoint), name)
         actor.eval()
+    out_dir = Path(out_dir)  # made once every network has loaded: a bad checkpoint leaves nothing behind
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, actor in actors.items():
         path = out_dir / f"{name}.pt"
         with warnings.catch_warnings():
             # torch 2.13 marks torch.jit.script deprecated, but TorchScript is still what libtorch

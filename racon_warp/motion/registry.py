@@ -224,7 +224,7 @@ class DatabaseRef:
         text = str(value)
         if not text.strip():
             raise UnknownNameError(f"a database must be a name ({', '.join(RECIPES)}), a .npz file or a folder of motion files, got {text!r}")
-        if text.endswith(".npz"):
+        if Path(text).suffix.lower() == ".npz":
             return cls(text, "file")
         if text in RECIPES:  # a registry name wins over a folder of that name (write ./NAME for it)
             return cls(text, "name")
@@ -244,7 +244,10 @@ class DatabaseRef:
 
     @property
     def key(self) -> str:
-        return Path(self.text).stem if self.kind == "file" else Path(self.text).name if self.kind == "folder" else self.text
+        if self.kind == "name":
+            return self.text
+        path = Path(self.text).expanduser().resolve()  # "." and "dir/" name their folder too
+        return path.stem if self.kind == "file" else path.name
 
     def load(self) -> MotionDatabase:
         """The database (files: read and validated; names: cached or built; folders: built)."""
@@ -277,6 +280,7 @@ def training_database_refs(refs, checkpoint: str) -> list[DatabaseRef]:
         except FileNotFoundError:
             if ref.key not in RECIPES:
                 raise FileNotFoundError(f"{checkpoint}: its training database {text!r} is not here; name the databases with --db") from None
+            log.warning("%s: its training database %r is not here; using the %r database of this installation (--db names others)", checkpoint, text, ref.key)
             out.append(DatabaseRef(ref.key, "name"))
     return out
 
@@ -284,6 +288,11 @@ def training_database_refs(refs, checkpoint: str) -> list[DatabaseRef]:
 def resolve_databases(refs) -> dict[str, MotionDatabase]:
     """{key: database} of database references (anything :meth:`DatabaseRef.parse` takes), in order."""
     parsed = [DatabaseRef.parse(r) for r in refs]  # every reference checked before any is loaded
+    seen: dict[str, DatabaseRef] = {}
+    for r in parsed:
+        if r.key in seen:
+            raise UnknownNameError(f"databases {seen[r.key].text!r} and {r.text!r} are both known as {r.key!r}; rename one (a database is known by its name, file stem or folder name)")
+        seen[r.key] = r
     return {r.key: r.load() for r in parsed}
 
 

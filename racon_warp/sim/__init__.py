@@ -14,11 +14,12 @@ SOLVERS = ("mujoco-warp", "featherstone", "xpbd")
 """Newton solvers a world can use. ``mujoco-warp`` is the default on every device: on CPU it
 was the only stable candidate for this character (docs/benchmarks.md, "CPU solver choice")."""
 
-__all__ = ["SOLVERS", "CharacterWorld", "FeatureLayout", "RaconEnv", "RewardConfig", "Rewards", "StateFeatures", "WorldConfig"]
+__all__ = ["SOLVERS", "CharacterWorld", "DatabaseConfig", "EnvConfig", "FeatureLayout", "RaconEnv", "RetrievalConfig", "RewardConfig", "Rewards", "StateFeatures", "WorldConfig"]
 __getattr__ = lazy_exports(
     __name__,
     {
         "CharacterWorld": "world", "WorldConfig": "world", "RaconEnv": "env", "FeatureLayout": "features",
-        "StateFeatures": "features", "RewardConfig": "rewards", "Rewards": "rewards",
+        "StateFeatures": "features", "RewardConfig": "rewards", "Rewards": "rewards", "EnvConfig": "config", "DatabaseConfig": "config",
+        "RetrievalConfig": "config",
     },
 )  # fmt: skip

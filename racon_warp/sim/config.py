@@ -51,7 +51,7 @@ class DatabaseConfig:
     """The environment's training databases."""
 
     names: tuple[str, ...] = ("locomotion", "cartwheel")
-    """Databases assigned at random to environments at reset (registry names or .npz paths)."""
+    """Databases assigned at random to environments at reset (registry names, .npz files or folders of motion files: :class:`~racon_warp.motion.registry.DatabaseRef`)."""
     weights: tuple[float, ...] | None = None
     """Probability weights of the databases at reset, also used for the demonstrations (None: equal)."""
 

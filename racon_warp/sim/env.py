@@ -77,6 +77,7 @@ class RaconEnv:
     def __init__(
         self, config: EnvConfig, databases: dict[str, MotionDatabase], num_envs: int, device: str = "cpu", seed: int = 0,
         key_stats: tuple[np.ndarray, np.ndarray] | None = None, capture_step: bool = False,
+        bootstrap_retriever: bool = True, disc_sample: bool = True,
     ):  # fmt: skip
         self.config = config
         self.num_envs = num_envs
@@ -130,6 +131,12 @@ class RaconEnv:
         self.disc_history = 3 if config.use_retrieval else 2
         """States per discriminator sample in ``extras["disc_sample"]``: (s_t, s_t+1, s~_t+2), or
         (s_t, s_t+1) without a reference; a discriminator of history 2 reads the first two."""
+        self.disc_sample = bool(disc_sample)
+        """Whether :meth:`step` builds the discriminator sample (what the learner asks for: a run
+        without a discriminator needs none)."""
+        self.bootstrap_retriever = bool(bootstrap_retriever) and config.use_retrieval
+        """Whether :meth:`step` gives the pre-reset retriever observation (a learned retriever
+        bootstraps its time-outs from it; a query pass per step)."""
         self.fixed_weights = torch.tensor(config.retrieval.weight_vector(), device=dev).expand(num_envs, FEATURE_DIM).contiguous()
         self.last_weights = self.fixed_weights.clone()
         self.assigned_databases: torch.Tensor | None = None
@@ -333,12 +340,12 @@ class RaconEnv:
     def step(self, actions: torch.Tensor, invalid: torch.Tensor | None = None) -> tuple[TensorDict, torch.Tensor, dict]:
         """One control step. Returns (controller obs, dones, extras). The reward terms of this
         step are in :attr:`rewards` (the prior is the runner's to add); extras holds
-        ``time_outs`` (N,) float, ``terminated`` (N,) bool (a fall, a fault, or the reference lost:
-        ``reference_far`` (N,) bool, see :attr:`EnvConfig.reference_termination_m`), ``episode_length`` (N,) steps before
+        ``time_outs`` (N,) float, ``terminated`` (N,) bool (a fall, ``fell``; a fault; or the reference
+        lost, ``reference_far``, see :attr:`EnvConfig.reference_termination_m`; each (N,) bool), ``episode_length`` (N,) steps before
         resets, ``faulted`` (N,) bool (a non-finite action, state or reward: the episode ended and
-        was reset), ``disc_sample`` (N, :attr:`disc_history` * 84), ``terminal_retriever_obs`` (the
-        retriever observation of the pre-reset state, for time-out bootstraps; None without
-        retrieval) and per-term
+        was reset), ``disc_sample`` (N, :attr:`disc_history` * 84; None unless :attr:`disc_sample`),
+        ``terminal_retriever_obs`` (the retriever observation of the pre-reset state, for time-out
+        bootstraps; None unless :attr:`bootstrap_retriever`) and per-term
         ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`).
         ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too.
         The step's random draws (its resets') are made first, here; with :attr:`capture_step` the
@@ -364,8 +371,8 @@ class RaconEnv:
     def _step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, torch.Tensor, dict]:
         """The control step (eager, or recorded once into the step graph)."""
         w, r = self.world, self.retrieval
-        s_t = self.state_features()
-        s_ref2 = self.features_ref.from_reference(r, 2) if self.disc_history == 3 else None
+        s_t = self.state_features() if self.disc_sample else None
+        s_ref2 = self.features_ref.from_reference(r, 2) if self.disc_sample and self.disc_history == 3 else None
         w.targets.copy_(self.pd_targets(actions))
         w.step()
         self._state_changed()
@@ -376,7 +383,7 @@ class RaconEnv:
         if self.config.use_retrieval:
             rw.reference(w.root_pos, w.root_rot, w.root_ang_vel, w.body_pos, w.dof_pos, r.ref_root_pos[1], r.ref_root_rot[1], r.ref_root_ang_vel[1], r.ref_body_pos[1], r.ref_dofs[1])
         s_next = self._state_features = self.features_next.from_world(w)
-        sample = torch.cat([s_t, s_next] + ([s_ref2] if self.disc_history == 3 else []), dim=1)
+        sample = torch.cat([s_t, s_next] + ([s_ref2] if s_ref2 is not None else []), dim=1) if self.disc_sample else None
         # fault flags, on the device: a non-finite action, state or reward ends the episode (no
         # bootstrap), the environment is reset, and the runner zeroes its rewards and counts it
         faulted = ~(torch.isfinite(actions).all(1) & torch.isfinite(s_next).all(1) & torch.isfinite(rw.controller(prior=False)))
@@ -384,14 +391,14 @@ class RaconEnv:
             faulted |= invalid
         self.episode_length += 1
         far = self.reference_far()
-        terminated = w.terminated.bool() | faulted | far
+        fell = w.terminated.bool() & ~faulted
+        terminated = fell | faulted | far
         time_outs = (self.episode_length >= self.max_episode_length) & ~terminated
         dones = terminated | time_outs
         extras = {
-            "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "reference_far": far, "episode_length": self.episode_length.clone(),
+            "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "fell": fell, "reference_far": far, "episode_length": self.episode_length.clone(),
             "disc_sample": sample,
-            # a learned retriever bootstraps its time-outs from it (a query pass per step)
-            "terminal_retriever_obs": self.retriever_obs() if self.config.use_retrieval else None,
+            "terminal_retriever_obs": self.retriever_obs() if self.bootstrap_retriever else None,
             "log": self._term_means(faulted),
         }  # fmt: skip
         if self.record:
