@@ -104,7 +104,7 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
     torch.save(state, tmp_path / "other.pt")
     code, stdout, stderr = run(capsys, str(tmp_path / "other.pt"), "--db", dbs[0], "--num-envs", "2", "--seconds", "1", "--quiet", "--out", str(out))
     errors = [line for line in stderr.splitlines() if line.startswith("racon: error:")]
-    assert code == 2 and len(errors) == 1 and "does not match this version" in errors[0] and "size mismatch" in errors[0], stderr
+    assert code == 2 and len(errors) == 1 and "does not match this configuration's networks" in errors[0] and "size mismatch" in errors[0], stderr
     assert "Traceback" not in stderr and stdout == "" and not out.exists()
     code, _, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "1", "--seconds", "1", "--quiet")
     assert code == 2 and "--num-envs (1) must be at least the number of databases (2)" in stderr

@@ -81,7 +81,7 @@ def test_malformed_scripts_name_file_and_entry(tmp_path, data, needle):
 def test_bad_files(tmp_path):
     with pytest.raises(FileNotFoundError, match="play script not found"):
         load_script(tmp_path / "none.json")
-    with pytest.raises(ScriptError, match="not valid JSON"):
+    with pytest.raises(ScriptError, match="not valid play script JSON"):
         load_script(write(tmp_path, "{commands: ["))
     try:
         import yaml  # noqa: F401

@@ -264,15 +264,10 @@ def score(traj: Trajectory, env_database: torch.Tensor, env_index: torch.Tensor,
 
 def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealReference, *, num_envs: int, device: str, config: EvalConfig, progress: Callable[[int], None] | None = None) -> dict:
     """Roll out one checkpoint on the suite and score it (a report entry)."""
-    from ..learning.checkpoint import CheckpointError
     from ..learning.runner import HierarchicalRunner
 
     t0 = time.perf_counter()
-    try:
-        runner = HierarchicalRunner.from_checkpoint(str(path), num_envs=num_envs, device=device, databases=list(dbset.sources), seed=config.seed)
-    except RuntimeError as e:  # torch's load_state_dict: networks of another shape than this version builds
-        detail = " ".join(line.strip() for line in str(e).splitlines()[:2])
-        raise CheckpointError(f"{path}: does not match this version of racon_warp ({detail})") from None
+    runner = HierarchicalRunner.from_checkpoint(str(path), num_envs=num_envs, device=device, databases=list(dbset.sources), seed=config.seed)
     env = runner.env
     build_s = time.perf_counter() - t0
     steps = min(config.steps, int(env.max_episode_length))
