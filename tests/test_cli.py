@@ -187,3 +187,28 @@ def test_deeply_nested_json_is_one_error_line(capsys, tmp_path):
     (run_dir / "metrics.jsonl").write_text('{"iteration": 1, "x": 1.0}\n' + deep + "\n")
     code, _, err = run(capsys, "plot", str(run_dir))
     assert code == 2 and "line 2: not valid metrics JSON: RecursionError" in err and err.count("\n") == 1, err
+
+
+def test_device_is_checked_before_warp_loads(monkeypatch):
+    """--device is refused at parse time (no Warp or torch import): a malformed name always; a
+    CUDA device only where the machine shows no NVIDIA driver, or an index beyond its GPUs."""
+    import argparse
+    from pathlib import Path
+
+    from racon_warp.cli.console import device_name
+
+    assert device_name("cpu") == "cpu"
+    for bad in ("tpu", "cuda:x", "gpu:0", "cuda:-1"):
+        with pytest.raises(argparse.ArgumentTypeError, match="use cpu, cuda or cuda:N"):
+            device_name(bad)
+    present = {"/proc/driver/nvidia", "/proc/driver/nvidia/gpus"}
+    monkeypatch.setattr(Path, "exists", lambda p: str(p) in present)
+    monkeypatch.setattr(Path, "is_dir", lambda p: str(p) in present)
+    monkeypatch.setattr(Path, "iterdir", lambda p: iter([p / "0000:01:00.0", p / "0000:02:00.0"]))
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert device_name("cuda:1") == "cuda:1" and device_name("cuda") == "cuda"
+    with pytest.raises(argparse.ArgumentTypeError, match="has 2 CUDA device"):
+        device_name("cuda:2")
+    present.clear()
+    with pytest.raises(argparse.ArgumentTypeError, match="no CUDA device"):
+        device_name("cuda:0")

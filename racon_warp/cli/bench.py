@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import json
 
-from .console import CompileNotice, LazyBar, add_command, add_group, positive_int
+from .console import (
+    CompileNotice,
+    LazyBar,
+    add_command,
+    add_group,
+    device_name,
+    positive_int,
+)
 
 
 def cmd_bench_sim(args) -> int:
@@ -63,7 +70,7 @@ def add_bench_parser(sub, formatter) -> None:
         description="Build N worlds, step F control frames (30 Hz) with random PD targets and report "
         "env-steps/s (frames x N / s), build time and first-step (compile) time.",
     )  # fmt: skip
-    sim.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
+    sim.add_argument("--device", type=device_name, default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
     sim.add_argument("--num-envs", type=positive_int, default=16, help="number of characters N")
     sim.add_argument("--frames", type=positive_int, default=60, help="control frames F to time")
     sim.add_argument("--substeps", type=positive_int, default=4, help="physics steps per control step")
@@ -75,7 +82,7 @@ def add_bench_parser(sub, formatter) -> None:
         bench_sub, "knn", cmd_bench_knn, formatter, help="nearest-clip retrieval: our kernel against torch and numpy",
         description="Exact nearest-neighbour search of N weighted queries over M keys of D features, on random data.",
     )  # fmt: skip
-    knn.add_argument("--device", default="cpu", help="Warp device")
+    knn.add_argument("--device", type=device_name, default="cpu", help="Warp device")
     knn.add_argument("--num-queries", type=positive_int, default=4096, help="queries N (one per environment)")
     knn.add_argument("--num-keys", type=positive_int, default=50_000, help="database keys M")
     knn.add_argument("--dim", type=positive_int, default=32, help="features D")

@@ -10,9 +10,11 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import re
 import sys
 import threading
 import time
+from pathlib import Path
 
 
 class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -65,6 +67,25 @@ def non_negative_float(text: str) -> float:
     if not (math.isfinite(value) and value >= 0):
         raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
     return value
+
+
+def device_name(text: str) -> str:
+    """argparse type of ``--device``: ``cpu``, ``cuda`` or ``cuda:N``, checked at parse time,
+    before Warp or torch load (seconds): a CUDA device on a Linux machine without any trace of an
+    NVIDIA driver (``/proc/driver/nvidia``, ``/dev/nvidiactl``), or an index beyond the GPUs the
+    driver lists (``/proc/driver/nvidia/gpus``), is refused here. Anything less certain is left to
+    Warp, which checks again when the device is opened."""
+    m = re.fullmatch(r"cpu|cuda(?::(\d+))?", text)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"unknown device {text!r}; use cpu, cuda or cuda:N")
+    if text.startswith("cuda") and sys.platform.startswith("linux"):
+        if not Path("/proc/driver/nvidia").exists() and not Path("/dev/nvidiactl").exists():
+            raise argparse.ArgumentTypeError(f"unknown device {text!r}: this machine has no CUDA device (no NVIDIA driver); use cpu")
+        gpus = Path("/proc/driver/nvidia/gpus")
+        count = len(list(gpus.iterdir())) if gpus.is_dir() else 0
+        if count and m[1] is not None and int(m[1]) >= count:
+            raise argparse.ArgumentTypeError(f"unknown device {text!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+    return text
 
 
 def start_warp() -> None:

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from ..errors import RaconError
-from .console import add_command, positive_int
+from .console import add_command, device_name, positive_int
 
 SUITE_NAMES = ("in-range", "turns", "speed-changes", "paper")
 """The names of :data:`racon_warp.evaluation.suites.SUITES` (a test keeps the two equal), known
@@ -111,7 +111,7 @@ def add_eval_parser(sub, formatter) -> None:
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
     p.add_argument("--suite", choices=SUITE_NAMES, default="in-range", help="command suite")
     p.add_argument("--num-envs", type=positive_int, default=64, help="characters N per checkpoint")
-    p.add_argument("--device", default="cpu", help="Warp/torch device")
+    p.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device")
     p.add_argument("--seconds", type=_positive_float, default=10.0, help="horizon [s] (at most the checkpoint's episode length)")
     p.add_argument("--seed", type=int, default=0, help="seed of the suite and the environments")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")

@@ -7,7 +7,6 @@ output file.
 
 from __future__ import annotations
 
-
 from .console import add_group, positive_int
 from .play import _add_play_command, _load_script, _play_rollout, _progress
 
@@ -24,7 +23,12 @@ def cmd_export(args) -> int:
 def cmd_export_checkpoint(args) -> int:
     from ..errors import RaconError
     from ..io import check_output_file
-    from ..learning.checkpoint import checkpoint_file, compact_checkpoint, load_checkpoint, save_checkpoint
+    from ..learning.checkpoint import (
+        checkpoint_file,
+        compact_checkpoint,
+        load_checkpoint,
+        save_checkpoint,
+    )
 
     out = check_output_file(args.out, "checkpoint", suffixes=(".pt",), overwrite=args.overwrite)
     source = checkpoint_file(args.checkpoint)

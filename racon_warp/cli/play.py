@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from ..constants import CONTROL_HZ
-from .console import add_command, positive_int
+from .console import add_command, device_name, positive_int
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -124,7 +124,7 @@ def _add_play_command(sub, name: str, func, formatter, *, help: str, what: str, 
     p.add_argument("--script", required=need_script, type=Path, help="play script (JSON, or YAML with PyYAML): timed commands and database switches")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to load (default: the checkpoint's); characters start in the first")
     p.add_argument("--num-envs", type=positive_int, default=1, help="characters played side by side")
-    p.add_argument("--device", default="cpu", help="Warp/torch device")
+    p.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-speed", type=float, default=4.0, help="speed of a full stick deflection [m/s]")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -12,7 +12,13 @@ from pathlib import Path
 
 from ..constants import SEED_STRIDE_PER_RANK
 from ..sim import SOLVERS
-from .console import CompileNotice, LazyBar, non_negative_float, positive_int
+from .console import (
+    CompileNotice,
+    LazyBar,
+    device_name,
+    non_negative_float,
+    positive_int,
+)
 
 log = logging.getLogger(__name__)
 
@@ -112,8 +118,20 @@ def _clear_run_folder(out: Path, files: list[Path], rank: int, world: int) -> No
         torch.distributed.barrier()
 
 
+def _config_name(text: str) -> str:
+    """argparse type of ``--config``: one of :data:`CONFIG_NAMES`, checked before torch loads."""
+    if text not in CONFIG_NAMES:
+        raise argparse.ArgumentTypeError(f"unknown config {text!r}; choose one of {', '.join(CONFIG_NAMES)}")
+    return text
+
+
 def cmd_train(args) -> int:
-    # Everything checkable is checked before any simulation starts.
+    # Everything checkable is checked before any simulation starts; what needs no torch, before
+    # torch loads (the configurations import it)
+    from ..motion.registry import DatabaseRef
+
+    for name in args.databases or ():
+        DatabaseRef.parse(name).check("--databases: ")
     config = config_from_args(args)
     if args.show_config:
         print(json.dumps(config.to_dict(), indent=2))
@@ -121,8 +139,6 @@ def cmd_train(args) -> int:
     if not args.out:
         raise ValueError("the following arguments are required: --out (the folder of logs and checkpoints)")
     replaced = _claim_run_folder(Path(args.out), args.resume, args.overwrite)
-    from ..motion.registry import DatabaseRef
-
     for name in config.env.databases.names:
         DatabaseRef.parse(name).check("--databases: ")
     t0 = time.perf_counter()
@@ -220,9 +236,9 @@ def add_train_parser(sub, formatter) -> None:
         "  racon train --config racon-fixed-retriever --set env.retrieval.fixed_weights='{\"head_z\": 2}' --show-config",
         formatter_class=formatter,
     )
-    train.add_argument("--config", default="racon", metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES))
+    train.add_argument("--config", type=_config_name, default="racon", metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES))
     train.add_argument("--num-envs", type=positive_int, default=16, help="environments per process")
-    train.add_argument("--device", default="cpu", help="Warp/torch device")
+    train.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device")
     train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
     train.add_argument("--out", help="output folder (logs, checkpoints); required unless --show-config")
     train.add_argument("--overwrite", action="store_true", help="start anew in an --out folder that holds another run (its checkpoints, metrics.jsonl and TensorBoard events are deleted); without it such a folder is refused unless --resume continues that run")
