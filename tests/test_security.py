@@ -420,3 +420,15 @@ def test_resume_from_a_folder_takes_the_newest_complete_checkpoint(capsys, tmp_p
     assert latest_checkpoint(tmp_path, expect_config="amp") is None
     code, err = run(capsys, "train", "--config", "amp", "--resume", tmp_path, "--out", tmp_path / "run")
     assert_one_error(code, err, f"no loadable checkpoint of config 'amp' in {tmp_path}")
+
+
+def test_ctrl_c_is_one_line_and_exit_130(monkeypatch, capsys):
+    """SIGINT (KeyboardInterrupt) anywhere in a command: one line, status 130, no traceback."""
+    import racon_warp.cli.db as db_cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(db_cli, "cmd_list", interrupted)
+    assert main(["db", "list"]) == 130
+    assert capsys.readouterr().err == "racon: interrupted\n"

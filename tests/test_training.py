@@ -466,3 +466,30 @@ def test_a_character_far_from_its_reference_terminates(db_files):
         assert extras["terminated"].tolist() == want and dones.tolist() == want
         assert not extras["fell"].any()  # a lost reference is not counted as a fall
 
+
+
+def test_a_run_starts_from_another_configuration_s_networks(db_files, tmp_path):
+    """The staged recipe: racon from a racon-fixed-retriever checkpoint takes its controller and
+    discriminator bit for bit (the retriever, which that run has none of, stays new), counts
+    iterations from 0 and trains; networks of another shape (amp's controller) are refused."""
+    from racon_warp.learning.checkpoint import CheckpointError
+
+    dbs = databases(db_files)
+    fixed = get_config("racon-fixed-retriever").replace(steps_per_iteration=STEPS)
+    first = HierarchicalRunner(fixed, RaconEnv(fixed.env, dbs, 4), None)
+    first.run_iteration()
+    path = first.save(tmp_path / "fixed.pt", optimizers=False)
+    cfg = get_config("racon").replace(steps_per_iteration=STEPS)
+    second = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 4, seed=3), None)
+    retriever_before = {k: v.clone() for k, v in second.retriever.get_policy().state_dict().items()}
+    assert second.init_from(path) == ["controller", "discriminator"] and second.iteration == 0
+    for a, b in zip(first.controller.get_policy().state_dict().values(), second.controller.get_policy().state_dict().values()):
+        assert torch.equal(a, b)
+    for a, b in zip(first.discriminator.state_dict().values(), second.discriminator.state_dict().values()):
+        assert torch.equal(a, b)
+    assert all(torch.equal(v, second.retriever.get_policy().state_dict()[k]) for k, v in retriever_before.items())
+    assert math.isfinite(second.run_iteration()["controller/surrogate"]) and second.iteration == 1
+    amp = get_config("amp").replace(steps_per_iteration=STEPS)
+    amp_path = HierarchicalRunner(amp, RaconEnv(amp.env, dbs, 4), None).save(tmp_path / "amp.pt", optimizers=False)
+    with pytest.raises(CheckpointError, match="the controller in it does not match this configuration's networks"):
+        second.init_from(amp_path)

@@ -142,7 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("RACON_DEBUG"):
             raise
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # Ctrl-C: files being written were left as they were (atomic writes)
+        print("racon: interrupted", file=sys.stderr)
         return 130
     finally:
         stop_compile_notices()

@@ -153,6 +153,11 @@ def cmd_train(args) -> int:
     from ..sim.world import resolve_device
 
     key_stats = None
+    if args.resume and args.init_from:
+        raise ValueError("--resume continues a run, --init-from starts one from another run's networks: give one of them")
+    if args.init_from:
+        args.init_from = str(checkpoint_file(args.init_from))
+        key_stats = retrieval_stats(load_checkpoint(args.init_from))
     if args.resume:
         args.resume = str(checkpoint_file(args.resume, expect_config=config.name))  # a run folder: its newest
         ckpt = load_checkpoint(args.resume, expect_config=config.name)
@@ -175,6 +180,10 @@ def cmd_train(args) -> int:
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
     if args.resume:
         runner.load(args.resume)
+    if args.init_from:
+        taken = runner.init_from(args.init_from)
+        if rank == 0:
+            log.info("networks from %s: %s; iteration count from 0", args.init_from, ", ".join(taken))
     _clear_run_folder(Path(args.out), replaced, rank, world)  # everything checked and loaded: the old run goes now
     if rank == 0:
         w = env.world.times
@@ -241,6 +250,12 @@ def add_train_parser(sub, formatter) -> None:
     train.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device")
     train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
     train.add_argument("--out", help="output folder (logs, checkpoints); required unless --show-config")
+    train.add_argument(
+        "--init-from", metavar="CKPT_OR_DIR",
+        help="start from another run's networks (any configuration: e.g. racon-fixed-retriever before racon): the controller, "
+        "the discriminator and the retriever where both configurations have them, with their normalisers, and its retrieval "
+        "statistics; new optimisers, environments and iteration count",
+    )  # fmt: skip
     train.add_argument("--overwrite", action="store_true", help="start anew in an --out folder that holds another run (its checkpoints, metrics.jsonl and TensorBoard events are deleted); without it such a folder is refused unless --resume continues that run")
     train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads")
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (a name, a .npz file or a folder of motion files), env.databases.names (default: the config's)")

@@ -16,7 +16,6 @@ are all-reduced the same way, and rank 0 logs and writes checkpoints.
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import os
 import time
@@ -38,6 +37,7 @@ from ..sim.config import DatabaseConfig
 from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, load_checkpoint, restore_rng_state, retrieval_stats, rng_state, save_checkpoint
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
+from .logger import RunLogger
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from .ppo import SyncFreeGaussian, SyncFreePPO
 from .speed import SpeedConfig, float_learning_rates, load_optimizer_state, make_adam, set_step_size, update_precision
@@ -167,7 +167,8 @@ class HierarchicalRunner:
             )
         if self.world_size > 1:
             self._broadcast()
-        self.writer = None
+        self.logger = RunLogger(self.out_dir, self.rank)
+        """TensorBoard and ``metrics.jsonl`` (:mod:`.logger`)."""
         self.stats: dict[str, float] = {}
         self._commands_advanced = False
         self._play_step = 0
@@ -202,13 +203,6 @@ class HierarchicalRunner:
         reduce_gradients_in_buckets(self.discriminator.parameters(), self.world_size, 25)
 
     # -- training ---------------------------------------------------------------------------
-    def _writer(self):
-        if self.writer is None and self.out_dir is not None and self.rank == 0:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(log_dir=str(self.out_dir / "tensorboard"), flush_secs=10)
-        return self.writer
-
     def _decision_obs(self) -> TensorDict:
         """Advance the commands (once per decision) and return the retriever's observation."""
         if not self._commands_advanced:
@@ -373,24 +367,11 @@ class HierarchicalRunner:
             )  # fmt: skip
         self.iteration += 1
         self.stats = stats
-        self.log(stats, clip_counts)
+        self.logger.log(self.iteration, stats, clip_counts)
         for k, v in stats.items():
             if not np.isfinite(v):
                 raise FloatingPointError(f"iteration {self.iteration}: {k} is not finite ({v})")
         return stats
-
-    def log(self, stats: dict[str, float], clip_counts: np.ndarray) -> None:
-        """TensorBoard scalars and the clip histogram, and one JSON line per iteration in
-        ``OUT/metrics.jsonl`` (rank 0)."""
-        writer = self._writer()
-        if writer is None:
-            return
-        for k, v in stats.items():
-            writer.add_scalar(k, v, self.iteration)
-        if clip_counts.sum() > 0:
-            writer.add_histogram("retrieval/clip_id", np.repeat(np.arange(len(clip_counts)), clip_counts), self.iteration)
-        with open(self.out_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps({"iteration": self.iteration, **{k: float(v) for k, v in stats.items()}}) + "\n")
 
     def learn(self, iterations: int, progress=None, checkpoint_every: int = 50, time_limit_s: float | None = None) -> None:
         """Run ``iterations`` iterations (fewer if ``time_limit_s`` [s] of wall time runs out
@@ -418,8 +399,7 @@ class HierarchicalRunner:
                     self.save(self.out_dir / f"model_{self.iteration}.pt")
         if self.out_dir is not None and self.rank == 0:
             self.save(self.out_dir / "model_last.pt")
-        if self.writer is not None:
-            self.writer.flush()
+        self.logger.flush()
 
     def _copy_state(self) -> dict:
         """A deep copy of the full state (weights, normalisers, optimisers): the rollback point."""
@@ -519,6 +499,23 @@ class HierarchicalRunner:
         path = save_checkpoint(self.state(optimizers), path)
         log.info("checkpoint %s (iteration %d)", path, self.iteration)
         return path
+
+    def init_from(self, path: str | Path) -> list[str]:
+        """Start from the networks of another run's checkpoint, of any configuration (the staged
+        recipe: ``racon-fixed-retriever``, then ``racon`` from it): the controller, and the
+        retriever and the discriminator where both runs have them, with their normalisers and
+        action noise; optimisers, environment state and iteration count stay new. Networks of
+        another shape are a :class:`CheckpointError`. Returns the names of the networks taken."""
+        ckpt = load_checkpoint(path)
+        where, taken = str(path), ["controller"]
+        _strict(lambda: self.controller.load(ckpt["controller"], {"actor": True, "critic": True, "optimizer": False}, strict=True), where, "controller")
+        if self.retriever is not None and ckpt.get("retriever") is not None:
+            _strict(lambda: self.retriever.load(ckpt["retriever"], {"actor": True, "critic": True, "optimizer": False}, strict=True), where, "retriever")
+            taken.append("retriever")
+        if self.discriminator is not None and ckpt.get("discriminator") is not None:
+            _strict(lambda: self.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
+            taken.append("discriminator")
+        return taken
 
     def load(self, path: str | Path) -> None:
         self.load_state(load_checkpoint(path, expect_config=self.config.name), where=str(path))
