@@ -31,6 +31,10 @@ from .errors import RaconError
 
 MAX_ARRAY_FILE_BYTES = 8 << 30
 """Largest numpy/zip payload any loader accepts [bytes] (8 GiB); larger declared sizes are refused."""
+MAX_NPZ_EXPANSION = 50
+"""Largest ratio of a compressed ``.npz`` member's size to its stored size (members over 1 MiB):
+motion arrays compress a few times at most, so a member that expands 1,000-fold (gigabytes of
+zeros in a small file) is a compression bomb, refused before it is inflated."""
 
 
 def current_umask() -> int:
@@ -191,6 +195,11 @@ def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
                 total += info.file_size
                 if info.file_size > MAX_ARRAY_FILE_BYTES or total > MAX_ARRAY_FILE_BYTES:
                     raise RaconError(f"{path}: declares {total} bytes of arrays, more than the {MAX_ARRAY_FILE_BYTES} accepted")
+                if info.file_size > 1 << 20 and info.file_size > MAX_NPZ_EXPANSION * max(info.compress_size, 1):
+                    raise RaconError(
+                        f"{where}: {info.compress_size} compressed bytes declare {info.file_size}, more than the {MAX_NPZ_EXPANSION}-fold "
+                        "expansion accepted (MAX_NPZ_EXPANSION; a compression bomb?)"
+                    )  # fmt: skip
                 if name in arrays:
                     raise RaconError(f"{where}: appears twice in the archive")
                 with z.open(info) as f:

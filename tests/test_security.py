@@ -432,3 +432,14 @@ def test_ctrl_c_is_one_line_and_exit_130(monkeypatch, capsys):
     monkeypatch.setattr(db_cli, "cmd_list", interrupted)
     assert main(["db", "list"]) == 130
     assert capsys.readouterr().err == "racon: interrupted\n"
+
+
+def test_a_mistyped_configuration_is_one_error_line(capsys, tmp_path):
+    """A checkpoint whose configuration tree does not build (a mistyped databases entry) is
+    refused when it is read, for every command, naming the file and the key."""
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(fake_checkpoint(config={"name": "racon", "env": {"databases": {"names": "locomotion"}}}), bad)
+    for argv in (["eval", str(bad), "--num-envs", "2"], ["eval", str(bad), "--db", "locomotion", "--num-envs", "2"], ["export", "policy", str(bad), "--out", str(tmp_path / "p")]):
+        code, err = run(capsys, *argv)
+        assert_one_error(code, err, f"{bad}: key 'config': configuration key 'env.databases.names' must be a list")
+    assert not (tmp_path / "p").exists()

@@ -83,3 +83,29 @@ def test_a_stride_0_checkpoint_tensor_counts_what_a_copy_takes(tmp_path):
         load_checkpoint(path)
     torch.save(fake_checkpoint(), tmp_path / "good.pt")
     assert load_checkpoint(tmp_path / "good.pt")["iteration"] == 4  # an ordinary checkpoint loads
+
+
+def test_npz_compression_bomb_is_refused_before_it_inflates(tmp_path):
+    """A small .npz whose deflated member declares gigabytes (zeros compress ~1000-fold) is
+    refused by its expansion ratio before anything is inflated; a compressed real database loads."""
+    import zipfile
+
+    import numpy as np
+
+    from racon_warp.errors import RaconError
+    from racon_warp.io import MAX_NPZ_EXPANSION, read_npz
+
+    bomb = tmp_path / "bomb.npz"
+    header = np.lib.format.header_data_from_array_1_0(np.zeros(0, np.float32)) | {"shape": (64 << 20,)}
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
+        with z.open("keys.npy", "w", force_zip64=True) as f:
+            np.lib.format.write_array_header_1_0(f, header)
+            chunk = bytes(1 << 20)
+            for _ in range(256):  # 256 MiB of zeros, about 0.25 MiB on disk
+                f.write(chunk)
+    assert bomb.stat().st_size < 2 << 20
+    with pytest.raises(RaconError, match=rf"field 'keys': .* more than the {MAX_NPZ_EXPANSION}-fold expansion"):
+        read_npz(bomb, "motion database")
+    real = tmp_path / "real.npz"
+    np.savez_compressed(real, keys=np.random.default_rng(0).standard_normal((300_000, 4)).astype(np.float32))
+    assert read_npz(real, "motion database")["keys"].shape == (300_000, 4)

@@ -67,16 +67,14 @@ def cmd_eval(args) -> int:
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
     args.checkpoints = [str(checkpoint_file(path)) for path in args.checkpoints]  # run folders: their newest
     first = args.checkpoints[0]
+    configs = [TrainConfig.from_dict(load_checkpoint(path)["config"]) for path in args.checkpoints]  # each refused now, before the bar
     if args.out is not None:
         check_writable_dir(args.out)
     resolve_device(args.device)
     if args.db:
         sources = list(args.db)
     else:  # the first checkpoint's training databases, found here
-        try:
-            trained_on = TrainConfig.from_dict(load_checkpoint(first)["config"]).env.databases.names
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{first}: its configuration does not load ({e}); name the databases with --db") from None
+        trained_on = configs[0].env.databases.names
         sources = [r.text for r in training_database_refs(trained_on, first)]
     dbset = DatabaseSet(sources=tuple(sources), databases=tuple(resolve_database(s) for s in sources))
     dbset.env_database(args.num_envs)

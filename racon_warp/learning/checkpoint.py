@@ -108,6 +108,12 @@ def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
     if isinstance(ckpt, dict) and type(ckpt.get("version")) is int and ckpt["version"] == 3:
         ckpt = upgrade_v3(ckpt)
     validate_checkpoint(ckpt, str(path))
+    from .configs import TrainConfig  # here: configs import the environment's modules (torch)
+
+    try:  # every reader builds the configuration from it: a mistyped tree fails here, once
+        TrainConfig.from_dict(ckpt["config"])
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: key 'config': {e}") from None
     if expect_config is not None and ckpt["config"]["name"] != expect_config:
         raise CheckpointError(f"{path}: checkpoint of config {ckpt['config']['name']!r}, not {expect_config!r}")
     return ckpt
