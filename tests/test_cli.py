@@ -95,13 +95,6 @@ def test_config_names_match_the_configurations():
     assert CONFIG_NAMES == tuple(CONFIGS)
 
 
-def test_suite_names_match_the_suites():
-    from racon_warp.cli.eval import SUITE_NAMES
-    from racon_warp.evaluation.suites import SUITES
-
-    assert SUITE_NAMES == tuple(SUITES)
-
-
 def test_warp_starts_without_the_cuda_driver_warning():
     """On a machine without the NVIDIA driver Warp's native library prints a warning when it
     initialises; init_warp() keeps it out and passes every other line on."""

@@ -181,11 +181,20 @@ def test_train_flags_parse_into_the_tree():
     assert config_from_args(train_args("--config", "amp")) == get_config("amp")
 
 
-def test_metric_names_match_the_retrieval():
-    from racon_warp.cli.train import RETRIEVAL_METRICS
+def test_options_are_checked_by_their_type():
+    """An enumerated option (racon_warp.options) is refused by the configuration reader, naming
+    the key's path and the allowed values, and by the dataclass itself when built directly."""
+    from racon_warp.learning.discriminator import DiscriminatorConfig
+    from racon_warp.options import Metric, choices
     from racon_warp.retrieval import METRICS
 
-    assert RETRIEVAL_METRICS == tuple(METRICS)
+    assert tuple(METRICS) == choices(Metric)
+    with pytest.raises(ValueError, match=r"configuration key 'env\.world\.solver' must be one of mujoco-warp, featherstone, xpbd, got 'physx'"):
+        TrainConfig.from_dict({"env": {"world": {"solver": "physx"}}})
+    with pytest.raises(ValueError, match=r"configuration key 'controller\.schedule' must be one of adaptive, fixed"):
+        TrainConfig.from_dict({"controller": {"schedule": "cosine"}})
+    with pytest.raises(ValueError, match=r"DiscriminatorConfig\.loss must be one of lsq, bce, got 'hinge'"):
+        DiscriminatorConfig(loss="hinge")
 
 
 def test_train_errors_name_the_flag(capsys):
@@ -194,7 +203,7 @@ def test_train_errors_name_the_flag(capsys):
     assert main(["train", "--database-weights", "1", "--show-config"]) == 2
     assert "racon: error: --database-weights needs one weight >= 0 per database (2)" in capsys.readouterr().err
     assert main(["train", "--set", "env.retrieval.metric=cosine", "--show-config"]) == 2
-    assert "override 'env.retrieval.metric=cosine': --retrieval-metric must be one of literal, weighted" in capsys.readouterr().err
+    assert "override 'env.retrieval.metric=cosine': configuration key 'env.retrieval.metric' must be one of literal, weighted" in capsys.readouterr().err
     assert main(["train", "--iterations", "1"]) == 2
     assert "required: --out" in capsys.readouterr().err
     assert main(["train", "--config", "amp", "--show-config"]) == 0

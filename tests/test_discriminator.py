@@ -68,7 +68,7 @@ def test_amp_variant_and_validation(walk_db):
         amp(torch.zeros(3, 3 * dim))
     with pytest.raises(ValueError, match="history must be >= 2"):
         DiscriminatorConfig(history=1)
-    with pytest.raises(ValueError, match="'bce' or 'lsq'"):
+    with pytest.raises(ValueError, match="DiscriminatorConfig.loss must be one of lsq, bce"):
         DiscriminatorConfig(loss="wasserstein")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from ..options import Solver, choices
 from .console import (
     CompileNotice,
     LazyBar,
@@ -62,7 +63,6 @@ def cmd_bench_knn(args) -> int:
 
 
 def add_bench_parser(sub, formatter) -> None:
-    from ..sim import SOLVERS
 
     bench_sub = add_group(sub, "bench", formatter, help="measure throughput", dest="bench", metavar="WHAT")
     sim = add_command(
@@ -74,7 +74,7 @@ def add_bench_parser(sub, formatter) -> None:
     sim.add_argument("--num-envs", type=positive_int, default=16, help="number of characters N")
     sim.add_argument("--frames", type=positive_int, default=60, help="control frames F to time")
     sim.add_argument("--substeps", type=positive_int, default=4, help="physics steps per control step")
-    sim.add_argument("--solver", choices=SOLVERS, default="mujoco-warp", help="Newton solver")
+    sim.add_argument("--solver", choices=choices(Solver), default="mujoco-warp", help="Newton solver")
     sim.add_argument("--seed", type=int, default=0, help="seed of the random targets")
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..options import ContactRule, choices
 from .console import LazyBar, add_command, add_group, positive_int
 
 
@@ -74,7 +75,7 @@ def add_db_parser(sub, formatter) -> None:
     build.add_argument("--stride", type=positive_int, default=1, help="frames between clip starts")
     build.add_argument("--mirror", action="store_true", help="also add left/right mirrored copies")
     build.add_argument(
-        "--contacts", choices=("feet", "hands"), default=None,
+        "--contacts", choices=choices(ContactRule), default=None,
         help="bodies that may touch the ground without ending an episode (default: the recipe's; feet for new names)",
     )  # fmt: skip
     build.add_argument("--out", type=Path, required=True, help="output .npz (written atomically; an existing racon database is replaced)")

@@ -9,11 +9,10 @@ import sys
 from pathlib import Path
 
 from ..errors import RaconError
+from ..options import Suite, choices
 from .console import add_command, device_name, positive_int
 
-SUITE_NAMES = ("in-range", "turns", "speed-changes", "paper")
-"""The names of :data:`racon_warp.evaluation.suites.SUITES` (a test keeps the two equal), known
-here without importing torch so that ``racon eval --help`` stays quick."""
+SUITE_NAMES = choices(Suite)
 
 
 def _positive_float(text: str) -> float:

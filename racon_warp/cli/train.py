@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from ..constants import SEED_STRIDE_PER_RANK
-from ..sim import SOLVERS
+from ..options import Metric, Solver, choices
 from .console import (
     CompileNotice,
     LazyBar,
@@ -25,8 +25,6 @@ log = logging.getLogger(__name__)
 CONFIG_NAMES = ("racon", "racon-fixed-retriever", "racon-no-ragail", "amp", "drecon")
 """The names of :data:`racon_warp.learning.configs.CONFIGS` (a test keeps the two equal), known
 here without importing torch so that ``racon train --help`` stays quick."""
-RETRIEVAL_METRICS = ("literal", "weighted")
-"""The keys of :data:`racon_warp.retrieval.METRICS` (a test keeps the two equal), for the same reason."""
 
 
 def _seconds_since_process_start() -> float | None:
@@ -264,8 +262,8 @@ def add_train_parser(sub, formatter) -> None:
     train.add_argument("--time-limit-min", type=non_negative_float, default=0, help="stop (and save) after this many minutes of training; 0 (the default): no limit")
     train.add_argument("--database-weights", type=non_negative_float, nargs="+", metavar="W", help="probability weights of the training databases, env.databases.weights (default: the config's, equal)")
     train.add_argument("--substeps", type=positive_int, help="physics steps per 30 Hz control step, env.world.substeps (default: the config's, 4)")
-    train.add_argument("--solver", choices=SOLVERS, help="Newton solver, env.world.solver (default: the config's, mujoco-warp)")
-    train.add_argument("--retrieval-metric", choices=RETRIEVAL_METRICS, help="env.retrieval.metric: literal compares w*q with the keys (the paper's), weighted sums w(q-k)^2 (default: the config's, literal)")
+    train.add_argument("--solver", choices=choices(Solver), help="Newton solver, env.world.solver (default: the config's, mujoco-warp)")
+    train.add_argument("--retrieval-metric", choices=choices(Metric), help="env.retrieval.metric: literal compares w*q with the keys (the paper's), weighted sums w(q-k)^2 (default: the config's, literal)")
     train.add_argument(
         "--set", action="append", metavar="KEY=VALUE",
         help="set any configuration key by its dotted path; VALUE is JSON or a plain string (e.g. controller.learning_rate=1e-4, "

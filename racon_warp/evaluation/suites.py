@@ -33,8 +33,9 @@ import torch
 
 from ..constants import CONTROL_HZ
 from ..motion.database import MotionDatabase
+from ..options import Suite, choices
 
-SUITES = ("in-range", "turns", "speed-changes", "paper")
+SUITES = choices(Suite)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -38,6 +38,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from ..errors import UnknownNameError
+from ..options import Schedule, check_choice
 from ..motion.database import CLIP_FRAMES
 from ..sim.config import EnvConfig, RetrievalConfig
 from ..sim.rewards import RewardConfig
@@ -45,8 +46,6 @@ from .discriminator import DiscriminatorConfig
 
 RETRIEVAL_INTERVAL = CLIP_FRAMES - 1
 """Control steps between retriever decisions (one clip: s_retr(t) to s_retr(t+14))."""
-SCHEDULES = ("adaptive", "fixed")
-"""rsl-rl PPO learning-rate schedules."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -80,8 +79,8 @@ class PPOConfig:
     """Gradient norm clip per step."""
     desired_kl: float = 0.01
     """Target KL divergence per update of the adaptive schedule."""
-    schedule: str = "adaptive"
-    """Step-size schedule, one of :data:`SCHEDULES`: ``adaptive`` (KL-driven) or ``fixed``."""
+    schedule: Schedule = "adaptive"
+    """Step-size schedule (:data:`~racon_warp.options.Schedule`): ``adaptive`` (KL-driven) or ``fixed``."""
     init_std: float = 0.4
     """Initial action noise std in action units (controller: x action_scale 0.5 = 0.2 rad)."""
 
@@ -93,8 +92,7 @@ class PPOConfig:
         for name in ("learning_rate", "init_std", "num_learning_epochs", "num_mini_batches", "clip_param", "desired_kl"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"PPOConfig.schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}")
+        check_choice(self.schedule, Schedule, "PPOConfig.schedule")
 
     def algorithm_kwargs(self, gamma: float) -> dict:
         return dict(
@@ -161,6 +159,10 @@ def _join(path: str, key) -> str:
 
 def _build(tp, value, path: str):
     origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is typing.Literal:  # an option (racon_warp.options): one of its values
+        if value not in args:
+            raise ValueError(f"configuration key {path!r} must be one of {', '.join(map(str, args))}, got {value!r:.60}")
+        return value
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None

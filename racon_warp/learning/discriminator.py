@@ -26,6 +26,7 @@ import warp as wp
 from rsl_rl.modules import MLP
 from torch import nn
 
+from ..options import DiscriminatorLoss, check_choice
 from ..retrieval.table import FrameTable
 from ..sim.features import StateFeatures
 from .graphs import CapturedStep, optimizer_inputs
@@ -39,7 +40,7 @@ class DiscriminatorConfig:
     activation: str = "relu"
     history: int = 3
     """States per sample: 3 = RACon's (s_t, s_t+1, s~_t+2); 2 = AMP's (s_t, s_t+1)."""
-    loss: str = "lsq"
+    loss: DiscriminatorLoss = "lsq"
     """``lsq`` (least squares on logits, targets +1 / -1; bounded prior reward) or ``bce`` (eq. 5)."""
     w_gp: float = 5.0
     """Gradient-penalty weight."""
@@ -59,8 +60,7 @@ class DiscriminatorConfig:
     def __post_init__(self):
         if self.history < 2:
             raise ValueError(f"DiscriminatorConfig.history must be >= 2, got {self.history}")
-        if self.loss not in ("bce", "lsq"):
-            raise ValueError(f"DiscriminatorConfig.loss must be 'bce' or 'lsq', got {self.loss!r}")
+        check_choice(self.loss, DiscriminatorLoss, "DiscriminatorConfig.loss")
         if self.w_gp < 0 or self.w_logit < 0:
             raise ValueError(f"DiscriminatorConfig.w_gp and w_logit must be >= 0, got {self.w_gp}, {self.w_logit}")
         if self.batch_size <= 0 or self.epochs <= 0 or self.max_updates <= 0 or self.replay_iterations <= 0:

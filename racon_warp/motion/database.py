@@ -17,6 +17,7 @@ import torch
 from ..character import KEY_BODIES, load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, DATABASE_SCHEMA_VERSION
 from ..io import atomic_write, read_npz
+from ..options import ContactRule, choices
 from .features import FEATURE_NAMES, retrieval_features
 from .motion import Motion, MotionError, check_unit_quaternions
 
@@ -24,7 +25,7 @@ SCHEMA_VERSION = DATABASE_SCHEMA_VERSION
 DATABASE_FPS = CONTROL_HZ
 CLIP_FRAMES = 15
 """Frames per clip: 0.5 s at 30 fps."""
-CONTACT_RULES = ("feet", "hands")
+CONTACT_RULES = choices(ContactRule)
 """Ground-contact rules of a database: which bodies may touch the ground (see ``contacts``)."""
 MAX_ABS_VALUE = 1e6
 """Largest magnitude a key or frame value may have; beyond it a file is corrupt, not motion."""

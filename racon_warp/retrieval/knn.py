@@ -11,9 +11,11 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..options import Metric, choices
+
 from . import kernels
 
-METRICS = {"literal": 0, "weighted": 1}
+METRICS = {name: code for code, name in enumerate(choices(Metric))}
 
 
 class RetrievalFault(RuntimeError):

@@ -9,10 +9,12 @@ torch and Newton.
 """
 
 from .._lazy import lazy_exports
+from ..options import Solver, choices
 
-SOLVERS = ("mujoco-warp", "featherstone", "xpbd")
-"""Newton solvers a world can use. ``mujoco-warp`` is the default on every device: on CPU it
-was the only stable candidate for this character (docs/benchmarks.md, "CPU solver choice")."""
+SOLVERS = choices(Solver)
+"""Newton solvers a world can use (:data:`racon_warp.options.Solver`). ``mujoco-warp`` is the
+default on every device: on CPU it was the only stable candidate for this character
+(docs/benchmarks.md, "CPU solver choice")."""
 
 __all__ = ["SOLVERS", "CharacterWorld", "DatabaseConfig", "EnvConfig", "FeatureLayout", "RaconEnv", "RetrievalConfig", "RewardConfig", "Rewards", "StateFeatures", "WorldConfig"]
 __getattr__ = lazy_exports(

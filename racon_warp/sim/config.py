@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 from ..motion.features import FEATURE_NAMES
-from ..retrieval.knn import METRICS
+from ..options import Metric, check_choice
 from .commands import CommandConfig
 from .rewards import RewardConfig
 from .world import WorldConfig
@@ -23,17 +23,16 @@ from .world import WorldConfig
 class RetrievalConfig:
     """How the query meets the keys, and the weights when no retriever is learned."""
 
-    metric: str = "literal"
+    metric: Metric = "literal"
     """``literal`` (Q = w * q against the keys, the paper's) or ``weighted`` (sum w (q - k)^2);
-    see :data:`racon_warp.retrieval.METRICS`."""
+    :data:`racon_warp.options.Metric`."""
     fixed_weights: dict[str, float] = field(default_factory=dict)
     """Weight (> 0) per retrieval feature, by the names of
     :data:`~racon_warp.motion.features.FEATURE_NAMES`, used when the retriever is not learned;
     features not named weigh 1 (the fixed-retriever ablation names none)."""
 
     def __post_init__(self):
-        if self.metric not in METRICS:
-            raise ValueError(f"RetrievalConfig.metric must be one of {', '.join(METRICS)}, got {self.metric!r}")
+        check_choice(self.metric, Metric, "RetrievalConfig.metric")
         unknown = [name for name in self.fixed_weights if name not in FEATURE_NAMES]
         if unknown:
             raise ValueError(f"RetrievalConfig.fixed_weights names unknown features {unknown}; the features are {', '.join(FEATURE_NAMES)}")

@@ -38,9 +38,10 @@ import warp as wp
 from ..character import FOOT_BODIES, HAND_BODIES
 from ..character.skeleton import ASSET_PATH, load_skeleton
 from ..constants import CONTROL_HZ
+from ..options import Solver, check_choice
 from ..snapshot import arrays_state, check_arrays_state, load_arrays_state
 from ..warp_setup import preload_step_modules, preload_world_modules
-from . import SOLVERS, kernels
+from . import kernels
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +55,8 @@ class WorldConfig:
 
     substeps: int = 4
     """Physics steps per control step (4 at 30 Hz gives 120 Hz physics)."""
-    solver: str = "mujoco-warp"
-    """One of :data:`SOLVERS`."""
+    solver: Solver = "mujoco-warp"
+    """One of :data:`~racon_warp.options.Solver`."""
     asset: str | None = None
     """Character MJCF; None: the project's humanoid (``assets/humanoid.xml`` of the installed
     package, so that a checkpoint does not carry the path of the machine that trained it)."""
@@ -84,8 +85,7 @@ class WorldConfig:
     def __post_init__(self):
         if self.substeps <= 0:
             raise ValueError(f"WorldConfig.substeps must be > 0, got {self.substeps}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"WorldConfig.solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        check_choice(self.solver, Solver, "WorldConfig.solver")
         if self.pd_gain_scale < 0:
             raise ValueError(f"WorldConfig.pd_gain_scale must be >= 0, got {self.pd_gain_scale}")
 
