@@ -77,12 +77,23 @@ def test_a_stride_0_checkpoint_tensor_counts_what_a_copy_takes(tmp_path):
     assert path.stat().st_size < 100_000
     with pytest.raises(
         CheckpointError,
-        match=rf"expanded.pt: tensors take more than the {MAX_CHECKPOINT_TENSOR_BYTES} bytes accepted \(MAX_CHECKPOINT_TENSOR_BYTES\) once copied; "
+        match=rf"expanded.pt: tensors take more than the {MAX_CHECKPOINT_TENSOR_BYTES} bytes accepted \(MAX_CHECKPOINT_TENSOR_BYTES, or twice what they store\) once copied; "
         rf"key 'discriminator.net.0.weight' alone is {4 * elements} bytes over 4 stored",
     ):
         load_checkpoint(path)
     torch.save(fake_checkpoint(), tmp_path / "good.pt")
     assert load_checkpoint(tmp_path / "good.pt")["iteration"] == 4  # an ordinary checkpoint loads
+    # a large run's honest tensors (as many bytes stored as a copy takes) pass beyond the 1 GiB
+    from racon_warp.learning import checkpoint as ckpt_module
+
+    big = fake_checkpoint(discriminator={"net.0.weight": torch.zeros(1 << 10)})
+    ckpt_module.MAX_CHECKPOINT_TENSOR_BYTES, saved = 1024, ckpt_module.MAX_CHECKPOINT_TENSOR_BYTES
+    try:
+        ckpt_module._check_tensor_bytes(big, "big")  # 4 KiB stored and copied, over a 1 KiB limit
+        with pytest.raises(CheckpointError, match="more than the 1024 bytes"):
+            ckpt_module._check_tensor_bytes(fake_checkpoint(discriminator={"net.0.weight": torch.zeros(1).expand(1 << 10)}), "views")
+    finally:
+        ckpt_module.MAX_CHECKPOINT_TENSOR_BYTES = saved
 
 
 def test_npz_compression_bomb_is_refused_before_it_inflates(tmp_path):

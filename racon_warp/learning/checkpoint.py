@@ -41,8 +41,8 @@ KEEP_LAST = 5
 MAX_CHECKPOINT_BYTES = 4 << 30
 """Largest checkpoint read [bytes] (4 GiB, declared sizes included); beyond it a file is refused."""
 MAX_CHECKPOINT_TENSOR_BYTES = 1 << 30
-"""Most bytes a checkpoint's tensors may take in all once copied [bytes] (1 GiB; a full
-checkpoint of 16k environments holds ~150 MB, its replay at most 64 MB). Each tensor counts its
+"""Most bytes a checkpoint's tensors may take in all once copied [bytes] (1 GiB, or twice what
+their storages hold where that is more: a full checkpoint of 16k environments holds ~150 MB). Each tensor counts its
 elements, not its storage: a view that repeats its storage (stride 0, overlapping strides) takes
 its full size when checked or copied, so a small file cannot ask for gigabytes."""
 
@@ -393,17 +393,25 @@ def _walk(tree, root: str, where: str):
 
 
 def _check_tensor_bytes(ckpt: dict, where: str) -> None:
-    """Every tensor counted by what a copy of it takes, before any is checked or copied."""
+    """Every tensor counted by what a copy of it takes, before any is checked or copied. The
+    limit is :data:`MAX_CHECKPOINT_TENSOR_BYTES` or twice the bytes the tensors' storages really
+    hold, whichever is larger: a large run's honest checkpoint (copies as large as its storage)
+    always passes, a small file whose views repeat their storage (stride 0) cannot ask for more."""
+    tensors = [(name, v) for name, v in _walk(ckpt, "", where) if isinstance(v, torch.Tensor)]
+    storages = {}
+    for _, v in tensors:
+        storage = v.untyped_storage()
+        storages[storage.data_ptr()] = max(storages.get(storage.data_ptr(), 0), storage.nbytes())
+    limit = max(MAX_CHECKPOINT_TENSOR_BYTES, 2 * sum(storages.values()))
     total = 0
-    for name, v in _walk(ckpt, "", where):
-        if isinstance(v, torch.Tensor):
-            total += v.numel() * v.element_size()
-            if total > MAX_CHECKPOINT_TENSOR_BYTES:
-                stored = v.untyped_storage().nbytes()
-                raise CheckpointError(
-                    f"{where}: tensors take more than the {MAX_CHECKPOINT_TENSOR_BYTES} bytes accepted (MAX_CHECKPOINT_TENSOR_BYTES) "
-                    f"once copied; key {name!r} alone is {v.numel() * v.element_size()} bytes over {stored} stored"
-                )
+    for name, v in tensors:
+        total += v.numel() * v.element_size()
+        if total > limit:
+            stored = v.untyped_storage().nbytes()
+            raise CheckpointError(
+                f"{where}: tensors take more than the {limit} bytes accepted (MAX_CHECKPOINT_TENSOR_BYTES, or twice what they store) "
+                f"once copied; key {name!r} alone is {v.numel() * v.element_size()} bytes over {stored} stored"
+            )
 
 
 def _check_finite(tree, root: str, where: str) -> None:
