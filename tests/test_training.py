@@ -339,6 +339,10 @@ def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
         _claim_run_folder(out, str(tmp_path / "elsewhere.pt"), False)
     assert _claim_run_folder(out, str(out), False) == []  # continuing it
     assert _claim_run_folder(out, str(out / "model_900.pt"), False) == []
+    assert _claim_run_folder(out, str(out / "model_last.pt"), False) == []
+    with pytest.raises(ValueError, match=r"--resume .*model_100.pt is older than model_200.pt, model_300.pt"):
+        _claim_run_folder(out, str(out / "model_100.pt"), False)  # its later checkpoints would be pruned
+    assert _claim_run_folder(out, str(out / "model_100.pt"), True) == []
     assert all(p.exists() for p in theirs)
     replaced = _claim_run_folder(out, None, True)
     assert all(p.exists() for p in theirs) and events.exists()  # nothing is deleted before every check passed

@@ -86,7 +86,7 @@ def _claim_run_folder(out: Path, resume: str | None, overwrite: bool) -> list[Pa
     TensorBoard events; [] when there are none or the run continues): they are deleted by
     :func:`_clear_run_folder` once every other check has passed, so that a mistyped command
     leaves them intact. Checkpoint pruning then only ever touches this run's files."""
-    from ..learning.checkpoint import run_files
+    from ..learning.checkpoint import checkpoint_iteration, run_files
 
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
@@ -95,8 +95,17 @@ def _claim_run_folder(out: Path, resume: str | None, overwrite: bool) -> list[Pa
         return []
     if resume is not None:
         r = Path(resume).resolve()
-        if r == out.resolve() or r.parent == out.resolve():
-            return []  # continuing the run that is there
+        if r == out.resolve():
+            return []  # continuing the run that is there, from its newest checkpoint
+        if r.parent == out.resolve():
+            at = checkpoint_iteration(r)  # model_last.pt (-1) is the run's newest by definition
+            newer = [p.name for p in previous if at >= 0 and checkpoint_iteration(p) > at]
+            if not newer or overwrite:
+                return []  # continuing it (with --overwrite: from an earlier point, its later checkpoints pruned as the run goes)
+            raise ValueError(
+                f"--resume {resume} is older than {', '.join(newer[:3])} in the same run, which pruning would remove as the run goes on; "
+                f"pass --resume {out} for its newest, or --overwrite to continue from this point anyway"
+            )  # fmt: skip
     if not overwrite:
         names = ", ".join(p.name for p in previous[:4]) + (", ..." if len(previous) > 4 else "")
         raise ValueError(f"--out {out} holds another run ({names}); pass --resume {out} to continue it, or --overwrite to replace it")

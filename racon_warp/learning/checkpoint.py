@@ -214,6 +214,13 @@ def run_files(folder: str | Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_file() and (_PERIODIC.fullmatch(p.name) or p.name in ("model_last.pt", RUN_LOG)))
 
 
+def checkpoint_iteration(path: str | Path) -> int:
+    """The iteration a periodic checkpoint's name holds (``model_150.pt``: 150); -1 for any other
+    name (``model_last.pt``, ``metrics.jsonl``)."""
+    m = _PERIODIC.fullmatch(Path(path).name)
+    return int(m.group(1)) if m else -1
+
+
 def checkpoint_file(path: str | Path, expect_config: str | None = None) -> Path:
     """``path`` itself when it is not a folder; for a run folder, its newest checkpoint that
     loads (what ``racon train --out`` wrote). Every command that takes a checkpoint takes either."""
