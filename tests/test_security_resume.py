@@ -172,3 +172,48 @@ def test_resume_with_an_out_of_range_clip_is_one_error_line_not_a_crash(resumabl
     assert done.returncode == 2 and len(errors) == 1, (done.returncode, done.stderr[-3000:])
     assert errors[0].startswith(f"racon: error: {bad}: key 'env.retrieval.env_clip': environment 0 holds clip 1000000"), errors
     assert "Traceback" not in done.stderr
+
+
+def _integer_entries(tree, prefix=()):
+    """(key path, tensor) of every integer or bool tensor in an environment state."""
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            yield from _integer_entries(v, (*prefix, k))
+        elif isinstance(v, torch.Tensor) and not v.is_floating_point() and v.numel():
+            yield (*prefix, k), v
+
+
+def test_any_index_in_the_environment_state_is_refused_or_safe(resumable):
+    """Property (hypothesis): whatever value any single integer entry of a checkpoint's
+    environment state holds, resuming either refuses it with a CheckpointError (nothing loaded)
+    or loads a state that steps without a fault."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    runner, path, _ = resumable
+    base = torch.load(path, weights_only=True)
+    entries = list(_integer_entries(base["env"]))
+    assert len(entries) >= 8
+    actions = torch.zeros(runner.env.num_envs, runner.env.num_actions)
+
+    @settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+    @given(which=st.integers(0, len(entries) - 1), flat=st.integers(0, 1 << 20), value=st.integers(-(1 << 31), (1 << 31) - 1))
+    def check(which, flat, value):
+        keys, tensor = entries[which]
+        state = {k: v for k, v in base.items()}
+        state["env"] = torch.load(path, weights_only=True)["env"]
+        node = state["env"]
+        for k in keys[:-1]:
+            node = node[k]
+        t = node[keys[-1]].clone()
+        t.view(-1)[flat % t.numel()] = bool(value & 1) if t.dtype == torch.bool else value
+        node[keys[-1]] = t
+        try:
+            runner.load_state(state, where="mutated.pt")
+        except CheckpointError:
+            return
+        _, _, extras = runner.env.step(actions)
+        assert not extras["faulted"].any(), (keys, value)
+
+    check()
+    runner.load_state(base, where=str(path))  # the module's fixture back as it was
