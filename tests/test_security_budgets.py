@@ -120,3 +120,15 @@ def test_npz_compression_bomb_is_refused_before_it_inflates(tmp_path):
     real = tmp_path / "real.npz"
     np.savez_compressed(real, keys=np.random.default_rng(0).standard_normal((300_000, 4)).astype(np.float32))
     assert read_npz(real, "motion database")["keys"].shape == (300_000, 4)
+
+
+def test_a_database_over_its_frame_budget_is_refused_naming_the_motion(monkeypatch):
+    """Many motions, each within its own frame limit, cannot add up past MAX_DATABASE_FRAMES."""
+    from racon_warp.motion import database as database_module
+    from racon_warp.motion.database import MotionDatabase
+
+    walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30)
+    monkeypatch.setattr(database_module, "MAX_DATABASE_FRAMES", int(2.5 * walk.num_frames))
+    MotionDatabase.build("two", [walk, walk])
+    with pytest.raises(MotionError, match=r"database 'three': .*humanoid3d_walk.* brings it to \d+ frames at 30 fps, more than the \d+ accepted \(MAX_DATABASE_FRAMES\)"):
+        MotionDatabase.build("three", [walk, walk, walk])

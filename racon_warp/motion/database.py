@@ -26,6 +26,10 @@ DATABASE_FPS = CONTROL_HZ
 CLIP_FRAMES = 15
 """Frames per clip: 0.5 s at 30 fps."""
 CONTACT_RULES = choices(ContactRule)
+MAX_DATABASE_FRAMES = 20_000_000
+"""Most frames a database may hold over all its motions (185 hours at 30 fps, several times
+AMASS; a database frame takes about 700 bytes, so 14 GB): a build beyond it is refused, naming
+the motion that crossed it, before that motion's arrays are added."""
 """Ground-contact rules of a database: which bodies may touch the ground (see ``contacts``)."""
 MAX_ABS_VALUE = 1e6
 """Largest magnitude a key or frame value may have; beyond it a file is corrupt, not motion."""
@@ -238,6 +242,11 @@ class MotionDatabase:
         for i, m in enumerate(motions):
             m = m.resampled(DATABASE_FPS)
             n = m.num_frames
+            if offset + n > MAX_DATABASE_FRAMES:
+                raise MotionError(
+                    f"database {name!r}: {m.source} brings it to {offset + n} frames at 30 fps, more than the {MAX_DATABASE_FRAMES} "
+                    "accepted (MAX_DATABASE_FRAMES); build several databases instead"
+                )  # fmt: skip
             starts = np.arange(0, n - clip_frames, stride)  # the last frame is look-ahead only
             if len(starts) == 0:
                 raise MotionError(f"{m.source}: {n} frames at 30 fps is shorter than one clip ({clip_frames + 1} frames)")
