@@ -305,7 +305,8 @@ def test_compression_bomb_is_refused_before_it_is_inflated(tmp_path):
             zeros = bytes(1 << 24)
             for _ in range(1):  # 16 MB of zeros, compressed to 16 KB; the header claims 16 GiB
                 f.write(zeros)
-    with pytest.raises(RaconError, match="declares an array of shape"):
+    # refused by its 1000-fold expansion (MAX_NPZ_EXPANSION) before the header's shape is read
+    with pytest.raises(RaconError, match="expansion accepted"):
         MotionDatabase.load(path)
 
 
