@@ -241,6 +241,13 @@ def test_checkpoint_save_load_resume_export(db_files, tmp_path):
         assert torch.equal(a, b)
     again.run_iteration()
     assert again.iteration == 2
+    (tmp_path / "exported").mkdir()
+    (tmp_path / "exported" / "controller.pt").write_text("mine")
+    from racon_warp.cli import main
+
+    assert main(["export", "policy", str(path), "--out", str(tmp_path / "exported")]) == 2  # refused, nothing written
+    assert (tmp_path / "exported" / "controller.pt").read_text() == "mine"
+    assert main(["export", "policy", str(path), "--out", str(tmp_path / "exported"), "--overwrite", "--no-onnx"]) == 0
     files = export_policies(path, tmp_path / "exported")
     assert {f.name for f in files} == {"controller.pt", "controller.onnx", "retriever.pt", "retriever.onnx"}
     assert sorted(p.name for p in (tmp_path / "exported").iterdir()) == sorted(f.name for f in files)  # no .onnx.data beside

@@ -57,6 +57,7 @@ def cmd_eval(args) -> int:
 
     from ..evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
     from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
+    from ..io import check_output_file
     from ..learning.checkpoint import checkpoint_file, load_checkpoint
     from ..learning.configs import TrainConfig
     from ..motion.registry import resolve_database, training_database_refs
@@ -69,6 +70,8 @@ def cmd_eval(args) -> int:
     configs = [TrainConfig.from_dict(load_checkpoint(path)["config"]) for path in args.checkpoints]  # each refused now, before the bar
     if args.out is not None:
         check_writable_dir(args.out)
+        for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
+            check_output_file(args.out / name, "report", overwrite=args.overwrite, make_folder=True)
     resolve_device(args.device)
     if args.db:
         sources = list(args.db)
@@ -113,4 +116,5 @@ def add_eval_parser(sub, formatter) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the suite and the environments")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--out", type=Path, help="folder for eval.json and eval.md (written atomically)")
+    p.add_argument("--overwrite", action="store_true", help="replace eval.json and eval.md already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -7,14 +7,26 @@ output file.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from .console import add_group, positive_int
 from .play import _add_play_command, _load_script, _play_rollout, _progress
 
+POLICY_FILES = ("controller.pt", "controller.onnx", "retriever.pt", "retriever.onnx")
+"""What ``racon export policy`` may write into its folder."""
+
 
 def cmd_export(args) -> int:
+    from ..errors import RaconError
+    from ..io import check_output_file
     from ..learning.checkpoint import checkpoint_file
     from ..learning.runner import export_policies
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise RaconError(f"--out {out} exists and is not a folder")
+    for name in POLICY_FILES:  # before anything is written: none of them replaced unasked
+        check_output_file(out / name, "policy", overwrite=args.overwrite, make_folder=True)
     for path in export_policies(checkpoint_file(args.checkpoint), args.out, onnx=not args.no_onnx):
         print(path)
     return 0
@@ -84,6 +96,7 @@ def add_export_parser(sub, formatter) -> None:
     policy.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
+    policy.add_argument("--overwrite", action="store_true", help="replace policy files already in OUT")
     policy.set_defaults(func=cmd_export)
     compact = export_sub.add_parser(
         "checkpoint", help="the compact checkpoint: weights and normalisers only (play, eval, export, resume)",
