@@ -102,6 +102,12 @@ def _strict(load, where: str, what: str) -> None:
         raise CheckpointError(f"{where}: the {what} in it does not match this configuration's networks ({first})") from None
 
 
+def _load_ppo(algo, state: dict, where: str, what: str, optimizer: bool) -> None:
+    """A PPO learner's actor and critic (and optimiser, when ``optimizer``) from its checkpoint
+    entry (rsl-rl ``PPO.save``), strictly (:func:`_strict`)."""
+    _strict(lambda: algo.load(state, {"actor": True, "critic": True, "optimizer": optimizer}, strict=True), where, what)
+
+
 def env_needs(config: TrainConfig) -> dict[str, bool]:
     """The :class:`RaconEnv` keywords that give this configuration's learners what they read:
     terminal retriever observations for a learned retriever, discriminator samples for a
@@ -508,9 +514,9 @@ class HierarchicalRunner:
         another shape are a :class:`CheckpointError`. Returns the names of the networks taken."""
         ckpt = load_checkpoint(path)
         where, taken = str(path), ["controller"]
-        _strict(lambda: self.controller.load(ckpt["controller"], {"actor": True, "critic": True, "optimizer": False}, strict=True), where, "controller")
+        _load_ppo(self.controller, ckpt["controller"], where, "controller", optimizer=False)
         if self.retriever is not None and ckpt.get("retriever") is not None:
-            _strict(lambda: self.retriever.load(ckpt["retriever"], {"actor": True, "critic": True, "optimizer": False}, strict=True), where, "retriever")
+            _load_ppo(self.retriever, ckpt["retriever"], where, "retriever", optimizer=False)
             taken.append("retriever")
         if self.discriminator is not None and ckpt.get("discriminator") is not None:
             _strict(lambda: self.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
@@ -538,8 +544,7 @@ class HierarchicalRunner:
             check_rng_state(ckpt["rng"], self._generators(), where)
 
         def ppo(algo, state, what):
-            with_opt = optimizers and "optimizer_state_dict" in state
-            _strict(lambda: algo.load(state, {"actor": True, "critic": True, "optimizer": with_opt}, strict=True), where, what)
+            _load_ppo(algo, state, where, what, optimizer=optimizers and "optimizer_state_dict" in state)
 
         ppo(self.controller, ckpt["controller"], "controller")
         if self.retriever is not None:
