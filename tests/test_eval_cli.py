@@ -5,6 +5,7 @@ import json
 import math
 
 import pytest
+import torch
 
 from racon_warp.cli import main
 from racon_warp.evaluation.table import ALL_COLUMNS, PAPER_COLUMNS
@@ -12,6 +13,7 @@ from racon_warp.learning.configs import get_config
 from racon_warp.sim.config import DatabaseConfig
 from racon_warp.sim.env import RaconEnv
 from racon_warp.learning.runner import HierarchicalRunner
+from racon_warp.learning.policy import load_policy
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
@@ -114,10 +116,19 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
     assert code == 2 and "invalid choice: 'circles'" in stderr and len(stderr.strip().splitlines()) == 1
 
 
-def test_two_checkpoints_side_by_side_in_one_table_and_repeatable(untrained, capsys):
+def count_reads(monkeypatch) -> list[str]:
+    """The files torch.load reads from now on (each checkpoint read is one torch.load)."""
+    reads, load = [], torch.load
+    monkeypatch.setattr(torch, "load", lambda f, *a, **k: reads.append(str(f)) or load(f, *a, **k))
+    return reads
+
+
+def test_two_checkpoints_side_by_side_in_one_table_and_repeatable(untrained, capsys, monkeypatch):
     ckpt, dbs = untrained
+    reads = count_reads(monkeypatch)
     code, stdout, stderr = run(capsys, ckpt, ckpt, "--db", dbs[0], "--num-envs", "4", "--seconds", "1", "--suite", "turns", "--json", "--quiet")
     assert code == 0, stderr
+    assert reads == [ckpt, ckpt]  # each checkpoint given is read once: checked, then evaluated from what was read
     report = json.loads(stdout)
     first, second = report["checkpoints"]
     assert first["label"] != second["label"] and ckpt in first["label"]  # same config name: told apart by path
@@ -164,10 +175,9 @@ def test_rollout_drives_the_environment_with_the_suite(untrained):
 
     from racon_warp import quat_torch
     from racon_warp.evaluation import clip_speeds, make_schedule, rollout
-    from racon_warp.learning.runner import HierarchicalRunner
 
     ckpt, dbs = untrained
-    runner = HierarchicalRunner.from_checkpoint(ckpt, num_envs=4, device="cpu", databases=dbs, seed=0)
+    runner = load_policy(ckpt).open(4, device="cpu", databases=dbs, seed=0)
     env = runner.env
     assigned = torch.tensor([1, 0, 1, 0])
     pools = [clip_speeds(db) for db in env.databases.values()]
@@ -191,12 +201,11 @@ def test_stopping_once_every_episode_ended_changes_no_metric(untrained):
     import torch
 
     from racon_warp.evaluation import clip_speeds, make_schedule, rollout, trajectory_metrics, trajectory_windows
-    from racon_warp.learning.runner import HierarchicalRunner
 
     ckpt, dbs = untrained
     results = []
     for stop in (True, False):
-        runner = HierarchicalRunner.from_checkpoint(ckpt, num_envs=4, device="cpu", databases=dbs, seed=0)
+        runner = load_policy(ckpt).open(4, device="cpu", databases=dbs, seed=0)
         env = runner.env
         env.max_episode_length = 20  # every first episode is over by step 20 (a fall or a time-out)
         schedule = make_schedule("in-range", num_steps=4 * env.interval, speed_pools=[clip_speeds(db) for db in env.databases.values()],

@@ -71,12 +71,15 @@ def script(folder, commands, name="script.json", **top):
 ISSUE_SCRIPT = [{"t": 0.0, "direction_deg": 0, "speed": 1.0}, {"t": 3.0, "db": "zombie"}, {"t": 4.0, "direction_deg": 90, "speed": 1.2}]
 
 
-def test_headless_play_switches_to_the_zombie_plugin(setup, tmp_path, capsys):
+def test_headless_play_switches_to_the_zombie_plugin(setup, tmp_path, capsys, monkeypatch):
     path = script(tmp_path, ISSUE_SCRIPT, duration_s=5.0)
     log = tmp_path / "retrievals.jsonl"
+    reads, load = [], torch.load
+    monkeypatch.setattr(torch, "load", lambda f, *a, **k: reads.append(str(f)) or load(f, *a, **k))
     rc = main(["play", setup["ckpt"], "--headless", "--script", path, "--db", *setup["dbs"], setup["zombie"], "--log", str(log), "--quiet", "--json"])
     out = capsys.readouterr()
     assert rc == 0, out.err
+    assert reads.count(str(setup["ckpt"])) == 1  # the checkpoint is read once: checked, then played from what was read
     summary = json.loads(out.out.strip().splitlines()[-1])
     assert summary["steps"] == 150 and summary["databases"] == ["locomotion", "cartwheel", "zombie"]
     events = [json.loads(line) for line in log.read_text().splitlines()]
@@ -101,12 +104,12 @@ def test_usd_export_matches_the_simulation(setup, tmp_path, capsys):
     from racon_warp.evaluation.play import PlaySession, load_play_databases, run_script, script_database_requests
     from racon_warp.evaluation.script import load_script
     from racon_warp.export.usd import write_usd
-    from racon_warp.learning.runner import HierarchicalRunner
+    from racon_warp.learning.policy import load_policy
 
     (tmp_path / "plugins").mkdir()
     (tmp_path / "plugins" / "zombie.npz").write_bytes(open(setup["zombie"], "rb").read())
     s = load_script(script(tmp_path, [{"t": 0.0, "direction_deg": 45, "speed": 1.5}, {"t": 1.0, "db": "plugins/zombie.npz"}]))
-    runner = HierarchicalRunner.from_checkpoint(setup["ckpt"], num_envs=2, databases=setup["dbs"])
+    runner = load_policy(setup["ckpt"]).open(2, databases=setup["dbs"])
     session = PlaySession(runner, extra_databases=load_play_databases(script_database_requests(s), runner.env.database_names))
     live = []
     run_script(session, s, 60, progress=lambda k: live.append(runner.env.world.body_pos.clone().numpy()))
@@ -293,10 +296,10 @@ def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
     from racon_warp.evaluation import play
     from racon_warp.evaluation.play import PlaySession, run_viewer
     from racon_warp.export.style import database_color
-    from racon_warp.learning.runner import HierarchicalRunner
+    from racon_warp.learning.policy import load_policy
 
     monkeypatch.setattr(play, "_key_name", lambda symbol: symbol)  # the fake viewer sends names
-    runner = HierarchicalRunner.from_checkpoint(setup["ckpt"], num_envs=1, databases=[*setup["dbs"], setup["zombie"]])
+    runner = load_policy(setup["ckpt"]).open(1, databases=[*setup["dbs"], setup["zombie"]])
     session = PlaySession(runner)
     viewer = FakeViewer(40, presses={0: ["plus"] * 4, 20: ["_3"]}, held=lambda k: {"up"} if k < 10 else {"up", "right"})
     run_viewer(session, viewer=viewer, max_speed=4.0)

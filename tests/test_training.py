@@ -13,7 +13,8 @@ import torch
 from racon_warp.learning.configs import CONFIGS, get_config
 from racon_warp.sim.config import DatabaseConfig
 from racon_warp.sim.env import RaconEnv
-from racon_warp.learning.runner import HierarchicalRunner, export_policies, load_checkpoint
+from racon_warp.learning.policy import export_policies, load_policy
+from racon_warp.learning.runner import HierarchicalRunner, load_checkpoint
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
@@ -216,7 +217,7 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
     plug = MotionDatabase.build("zombie", [load_motion(motion_file("deepmimic/humanoid3d_zombie_walk.txt")).resampled(30).ground_aligned()])
     plug_path = plug.save(tmp_path / "zombie.npz")
     assert not torch.allclose(torch.as_tensor(plug.key_mean).float(), torch.as_tensor(runner.env.retrieval.key_mean).float(), atol=1e-2)
-    played = HierarchicalRunner.from_checkpoint(path, num_envs=4, databases=[str(plug_path)])
+    played = load_policy(path).open(4, databases=[str(plug_path)])
     assert played.env.database_names == ("zombie",)
     assert runner.env.config.reference_termination_m > 0 and played.env.config.reference_termination_m == 0  # TRate counts falls only
     torch.testing.assert_close(torch.as_tensor(played.env.retrieval.key_mean), torch.as_tensor(runner.env.retrieval.key_mean))
@@ -248,7 +249,7 @@ def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     assert main(["export", "policy", str(path), "--out", str(tmp_path / "exported")]) == 2  # refused, nothing written
     assert (tmp_path / "exported" / "controller.pt").read_text() == "mine"
     assert main(["export", "policy", str(path), "--out", str(tmp_path / "exported"), "--overwrite", "--no-onnx"]) == 0
-    files = export_policies(path, tmp_path / "exported")
+    files = export_policies(load_policy(path), tmp_path / "exported")
     assert {f.name for f in files} == {"controller.pt", "controller.onnx", "retriever.pt", "retriever.onnx"}
     assert sorted(p.name for p in (tmp_path / "exported").iterdir()) == sorted(f.name for f in files)  # no .onnx.data beside
     policy = torch.jit.load(str(tmp_path / "exported" / "controller.pt"))

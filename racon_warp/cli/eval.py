@@ -58,16 +58,13 @@ def cmd_eval(args) -> int:
     from ..evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
     from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
     from ..io import check_output_file
-    from ..learning.checkpoint import checkpoint_file, load_checkpoint
-    from ..learning.configs import TrainConfig
-    from ..motion.registry import resolve_database, training_database_refs
+    from ..learning.policy import load_policy
+    from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
 
     # Everything checkable is checked before any simulation starts.
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
-    args.checkpoints = [str(checkpoint_file(path)) for path in args.checkpoints]  # run folders: their newest
-    first = args.checkpoints[0]
-    configs = [TrainConfig.from_dict(load_checkpoint(path)["config"]) for path in args.checkpoints]  # each refused now, before the bar
+    policies = [load_policy(path) for path in args.checkpoints]  # each read once and refused now, before the bar (a run folder: its newest)
     if args.out is not None:
         check_writable_dir(args.out)
         for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
@@ -76,14 +73,13 @@ def cmd_eval(args) -> int:
     if args.db:
         sources = list(args.db)
     else:  # the first checkpoint's training databases, found here
-        trained_on = configs[0].env.databases.names
-        sources = [r.text for r in training_database_refs(trained_on, first)]
+        sources = [r.text for r in policies[0].training_databases()]
     dbset = DatabaseSet(sources=tuple(sources), databases=tuple(resolve_database(s) for s in sources))
     dbset.env_database(args.num_envs)
 
-    total = len(args.checkpoints) * config.steps
+    total = len(policies) * config.steps
     bar = tqdm(total=total, desc=f"eval {config.suite}", unit="step", file=sys.stderr, disable=args.quiet or args.json)
-    report = evaluate(args.checkpoints, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
+    report = evaluate(policies, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
     bar.close()
     report["tables"] = paper_tables(report)
     report["units"] = UNITS

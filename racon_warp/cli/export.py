@@ -12,22 +12,18 @@ from pathlib import Path
 from .console import add_group, positive_int
 from .play import _add_play_command, _load_script, _play_rollout, _progress
 
-POLICY_FILES = ("controller.pt", "controller.onnx", "retriever.pt", "retriever.onnx")
-"""What ``racon export policy`` may write into its folder."""
-
-
 def cmd_export(args) -> int:
     from ..errors import RaconError
     from ..io import check_output_file
-    from ..learning.checkpoint import checkpoint_file
-    from ..learning.runner import export_policies
+    from ..learning.policy import export_policies, load_policy, policy_files
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise RaconError(f"--out {out} exists and is not a folder")
-    for name in POLICY_FILES:  # before anything is written: none of them replaced unasked
+    policy = load_policy(args.checkpoint)
+    for name in policy_files(policy, onnx=not args.no_onnx):  # before anything is written: none of them replaced unasked
         check_output_file(out / name, "policy", overwrite=args.overwrite, make_folder=True)
-    for path in export_policies(checkpoint_file(args.checkpoint), args.out, onnx=not args.no_onnx):
+    for path in export_policies(policy, args.out, onnx=not args.no_onnx):
         print(path)
     return 0
 

@@ -31,18 +31,16 @@ def _open_session(args, script, record: bool = True, on_retrieval=None):
         load_play_databases,
         script_database_requests,
     )
-    from ..learning.checkpoint import checkpoint_file
-    from ..learning.runner import HierarchicalRunner, load_checkpoint
+    from ..learning.policy import load_policy
     from ..motion.registry import DatabaseRef
     from ..sim.world import resolve_device
 
     resolve_device(args.device)
-    args.checkpoint = str(checkpoint_file(args.checkpoint))  # a run folder: its newest
-    ckpt = load_checkpoint(args.checkpoint)
+    policy = load_policy(args.checkpoint)  # read once; a run folder: its newest
     requested = [DatabaseRef.parse(v).check("--db: ") for v in args.db or []]
-    loaded = [r.key for r in requested] if requested else list(ckpt["databases"])
+    loaded = [r.key for r in requested] if requested else policy.database_keys
     extra = load_play_databases(script_database_requests(script) if script is not None else [], loaded)
-    runner = HierarchicalRunner.from_checkpoint(args.checkpoint, num_envs=args.num_envs, device=args.device, databases=requested or None, seed=args.seed)
+    runner = policy.open(args.num_envs, device=args.device, databases=requested or None, seed=args.seed)
     session = PlaySession(runner, extra_databases=extra, record=record, on_retrieval=on_retrieval)
     session.switch_database(session.database_names[0])  # a deterministic start: the first database
     return session

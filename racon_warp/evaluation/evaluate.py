@@ -23,6 +23,7 @@ import torch
 
 from ..constants import CONTROL_HZ
 from ..errors import RaconError, UnknownNameError
+from ..learning.policy import TrainedPolicy, load_policy
 from ..motion.database import MotionDatabase
 from ..motion.registry import DatabaseRef
 from ..quat_torch import yaw
@@ -186,7 +187,7 @@ def rollout(
 ) -> Trajectory:
     """Run ``schedule`` on ``runner``'s environment with deterministic actions and record it.
 
-    runner: a ``HierarchicalRunner`` from ``from_checkpoint``; env_database (N,) long: each
+    runner: a ``HierarchicalRunner`` from ``TrainedPolicy.open``; env_database (N,) long: each
     character's database index into ``runner.env.database_names``. Every character is reset
     onto a clip of its database first; commands are set at every retriever decision (they
     change only there), anchored to each character's heading after that reset. Returns the
@@ -262,12 +263,12 @@ def score(traj: Trajectory, env_database: torch.Tensor, env_index: torch.Tensor,
     return out
 
 
-def evaluate_checkpoint(path: str | Path, dbset: DatabaseSet, reference: RealReference, *, num_envs: int, device: str, config: EvalConfig, progress: Callable[[int], None] | None = None) -> dict:
-    """Roll out one checkpoint on the suite and score it (a report entry)."""
-    from ..learning.runner import HierarchicalRunner
-
+def evaluate_checkpoint(policy: TrainedPolicy, dbset: DatabaseSet, reference: RealReference, *, num_envs: int, device: str, config: EvalConfig, progress: Callable[[int], None] | None = None) -> dict:
+    """Roll out one trained policy (:func:`~racon_warp.learning.policy.load_policy`) on the
+    suite and score it (a report entry)."""
+    path = policy.path
     t0 = time.perf_counter()
-    runner = HierarchicalRunner.from_checkpoint(str(path), num_envs=num_envs, device=device, databases=list(dbset.sources), seed=config.seed)
+    runner = policy.open(num_envs, device=device, databases=list(dbset.sources), seed=config.seed)
     env = runner.env
     build_s = time.perf_counter() - t0
     steps = min(config.steps, int(env.max_episode_length))
@@ -307,7 +308,7 @@ def unique_labels(entries: Sequence[dict]) -> list[str]:
 
 
 def evaluate(
-    checkpoints: Sequence[str | Path],
+    checkpoints: Sequence[str | Path | TrainedPolicy],
     dbset: DatabaseSet,
     *,
     num_envs: int,
@@ -317,16 +318,19 @@ def evaluate(
 ) -> dict:
     """Evaluate several checkpoints side by side on the same databases, suite and seed.
 
-    progress(checkpoint_index, step) is called after every control step.
+    checkpoints: files, run folders (each its newest) or policies already read
+    (:func:`~racon_warp.learning.policy.load_policy`). progress(checkpoint_index, step) is
+    called after every control step.
     """
     if not checkpoints:
         raise RaconError("give at least one checkpoint")
+    policies = [c if isinstance(c, TrainedPolicy) else load_policy(c) for c in checkpoints]  # every one checked before any rollout
     fractions = dbset.fractions(num_envs)
     reference = RealReference(dbset, fractions, config, "cpu")
     entries = []
-    for i, path in enumerate(checkpoints):
+    for i, policy in enumerate(policies):
         tick = (lambda t, i=i: progress(i, t)) if progress is not None else None
-        entries.append(evaluate_checkpoint(path, dbset, reference, num_envs=num_envs, device=device, config=config, progress=tick))
+        entries.append(evaluate_checkpoint(policy, dbset, reference, num_envs=num_envs, device=device, config=config, progress=tick))
     for entry, label in zip(entries, unique_labels(entries)):
         entry["label"] = label
     return {

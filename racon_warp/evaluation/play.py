@@ -1,7 +1,7 @@
 """Playing a trained policy: scripted (headless) or steered in Newton's viewer.
 
 Both modes drive the same :class:`PlaySession` around a runner from
-``HierarchicalRunner.from_checkpoint``: set the commands, switch databases, take one
+``TrainedPolicy.open`` (:mod:`racon_warp.learning.policy`): set the commands, switch databases, take one
 deterministic control step (``runner.play_step()``), record what happened. Every retrieval is
 logged as a :class:`RetrievalEvent` (step, env, clip id, database). A database switch holds
 across episode resets (an episode restarts on a training clip; its next retrieval searches the

@@ -19,7 +19,6 @@ import copy
 import logging
 import os
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -33,8 +32,7 @@ from tensordict import TensorDict
 from ..character import load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
 from ..sim.env import RaconEnv
-from ..sim.config import DatabaseConfig
-from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, load_checkpoint, restore_rng_state, retrieval_stats, rng_state, save_checkpoint
+from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .logger import RunLogger
@@ -131,7 +129,8 @@ class HierarchicalRunner:
     (``extras["disc_sample"]``) against demonstrations from the motion table (``env.table``).
     Rollout buffers hold ``steps_per_iteration`` steps x N (controller) and
     ``steps_per_iteration // interval`` decisions x N (retriever). ``play_step`` runs one
-    deterministic step for evaluation and play; checkpoints: :meth:`state`, :meth:`from_checkpoint`.
+    deterministic step for evaluation and play; checkpoints: :meth:`state`, :meth:`load_state`
+    (a trained policy opens through :func:`~.policy.load_policy`).
     """
 
     def __init__(
@@ -178,23 +177,6 @@ class HierarchicalRunner:
         self.stats: dict[str, float] = {}
         self._commands_advanced = False
         self._play_step = 0
-
-    @classmethod
-    def from_checkpoint(cls, path: str | Path, num_envs: int, device: str = "cpu", databases: list[str] | None = None, seed: int = 0) -> HierarchicalRunner:
-        """A runner whose environment uses the checkpoint's configuration, retrieval statistics
-        and databases (or ``databases``: registry names or .npz paths; plug-ins beyond the
-        checkpoint's training databases are added to the retrieval table), with its weights
-        loaded, for evaluation and play: episodes start at zero, no random episode offsets."""
-        from ..motion.registry import resolve_databases, training_database_refs
-
-        ckpt = load_checkpoint(path)
-        config = TrainConfig.from_dict(ckpt["config"]).with_env(randomize_episode_start=False, reference_termination_m=0.0).replace(seed=seed)
-        dbs = resolve_databases(list(databases) if databases else training_database_refs(config.env.databases.names, str(path)))
-        config = config.with_env(databases=DatabaseConfig(names=tuple(dbs)))
-        env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(ckpt), **env_needs(config))
-        runner = cls(config, env, None, device=str(env.torch_device))
-        runner.load_state(ckpt, optimizers=False, where=str(path))
-        return runner
 
     # -- distributed ------------------------------------------------------------------------
     def _broadcast(self) -> None:
@@ -568,62 +550,3 @@ class HierarchicalRunner:
 def parameter_checksum(module: torch.nn.Module) -> float:
     """Sum of all parameters in float64: equal on every rank after a synchronised update."""
     return float(sum(p.detach().double().sum() for p in module.parameters()))
-
-
-def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = True) -> list[Path]:
-    """TorchScript (and ONNX) of the deterministic controller and retriever of a checkpoint.
-
-    Inputs are the flat observation vectors of :class:`~racon_warp.sim.env.RaconEnv`
-    (``controller_obs`` / ``retriever_obs``); outputs are actions of the checkpoint's
-    ``action_dims`` (controller: one PD-target action per DoF; retriever: one log-weight per
-    retrieval feature).
-    """
-    from tensordict import TensorDict
-
-    from .configs import TrainConfig
-
-    ckpt = load_checkpoint(checkpoint)
-    cfg = TrainConfig.from_dict(ckpt["config"])
-    actors = {}
-    for name, pcfg in (("controller", cfg.controller), ("retriever", cfg.retriever)):
-        state = ckpt[name]
-        if state is None:
-            continue
-        obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
-        actor = actors[name] = make_actor(obs, ckpt["action_dims"][name], pcfg)
-        _strict(lambda: actor.load_state_dict(state["actor_state_dict"]), str(checkpoint), name)
-        actor.eval()
-    out_dir = Path(out_dir)  # made once every network has loaded: a bad checkpoint leaves nothing behind
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, actor in actors.items():
-        path = out_dir / f"{name}.pt"
-        with warnings.catch_warnings():
-            # torch 2.13 marks torch.jit.script deprecated, but TorchScript is still what libtorch
-            # (C++) loads and what rsl-rl's as_jit() model is written for; torch.export has no
-            # drop-in file format for it yet.
-            warnings.filterwarnings("ignore", message=r"`torch\.jit\.script` is deprecated", category=DeprecationWarning)
-            torch.jit.script(actor.as_jit()).save(str(path))
-        written.append(path)
-        if onnx:
-            model = actor.as_onnx(verbose=False)
-            model.eval()
-            opath = out_dir / f"{name}.onnx"
-            onnx_log = logging.getLogger("torch.onnx")
-            level = onnx_log.level
-            # The exporter logs a warning per torchvision operator it cannot register when
-            # torchvision is absent; an MLP uses none of them.
-            onnx_log.setLevel(logging.ERROR)
-            with warnings.catch_warnings():
-                # Raised inside torch's own exporter (its pytree use), not by our call.
-                warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated", category=FutureWarning)
-                try:
-                    # one self-contained file (no .onnx.data beside it) with a free batch size
-                    torch.onnx.export(
-                        model, model.get_dummy_inputs(), str(opath), input_names=model.input_names, output_names=model.output_names,
-                        dynamo=True, external_data=False, dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False,
-                    )  # fmt: skip
-                finally:
-                    onnx_log.setLevel(level)
-            written.append(opath)
-    return written

@@ -1,0 +1,150 @@
+"""A trained policy, opened once: the one way eval, play, export and ``export policy`` read a
+checkpoint.
+
+:func:`load_policy` takes a checkpoint file or a run folder (its newest checkpoint), reads it
+once and checks it (:func:`~.checkpoint.load_checkpoint`: version, keys, types, finiteness,
+skeleton) and its configuration; :meth:`TrainedPolicy.open` then builds the environment and
+runner from what was read, on the databases asked for (:class:`~racon_warp.motion.registry.DatabaseRef`:
+a registry name, a database ``.npz`` or a folder of motion files) or the ones it was trained on.
+Every check happens in :func:`load_policy` and at the start of :meth:`~TrainedPolicy.open`,
+before any world is built.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from ..motion.registry import DatabaseRef, resolve_databases, training_database_refs
+from ..sim.config import DatabaseConfig
+from .checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
+from .configs import TrainConfig
+
+POLICY_NETWORKS = ("controller", "retriever")
+"""The networks :func:`export_policies` writes, where a checkpoint has them."""
+
+
+@dataclass(frozen=True)
+class TrainedPolicy:
+    """A checkpoint read and checked (:func:`load_policy`); nothing built yet."""
+
+    path: Path
+    """The checkpoint file (a run folder's newest, where a folder was given)."""
+    checkpoint: dict
+    """What :func:`~.checkpoint.load_checkpoint` returned (the current layout, checked)."""
+    config: TrainConfig
+    """The run's configuration, as trained."""
+
+    @property
+    def iteration(self) -> int:
+        return int(self.checkpoint["iteration"])
+
+    @property
+    def database_keys(self) -> list[str]:
+        """The names the training databases are known by (the checkpoint's ``databases``)."""
+        return list(self.checkpoint["databases"])
+
+    def training_databases(self) -> list[DatabaseRef]:
+        """The databases it was trained on, found on this machine (see
+        :func:`~racon_warp.motion.registry.training_database_refs`)."""
+        return training_database_refs(self.config.env.databases.names, str(self.path))
+
+    def networks(self) -> list[str]:
+        """The policy networks this checkpoint holds, of :data:`POLICY_NETWORKS`."""
+        return [name for name in POLICY_NETWORKS if self.checkpoint.get(name) is not None]
+
+    def open(self, num_envs: int, device: str = "cpu", databases: Sequence[str | Path | DatabaseRef] | None = None, seed: int = 0):
+        """A :class:`~.runner.HierarchicalRunner` ready to step deterministically (``play_step``)
+        with ``num_envs`` characters on ``device``: the checkpoint's configuration, retrieval
+        statistics and weights; episodes start at zero, without random offsets or early
+        termination on the reference (falls and time-outs only). ``databases``: what to load
+        (default: :meth:`training_databases`); plug-ins beyond the training databases join the
+        retrieval table."""
+        from ..sim.env import RaconEnv
+        from .runner import HierarchicalRunner, env_needs
+
+        refs = list(databases) if databases else self.training_databases()
+        dbs = resolve_databases(refs)
+        config = self.config.with_env(randomize_episode_start=False, reference_termination_m=0.0, databases=DatabaseConfig(names=tuple(dbs))).replace(seed=seed)
+        env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(self.checkpoint), **env_needs(config))
+        runner = HierarchicalRunner(config, env, None, device=str(env.torch_device))
+        runner.load_state(self.checkpoint, optimizers=False, where=str(self.path))
+        return runner
+
+
+def load_policy(path: str | Path) -> TrainedPolicy:
+    """Read and check the checkpoint ``path`` (a file, or a run folder: its newest that loads)
+    once. Raises :class:`~.checkpoint.CheckpointError` (or ``FileNotFoundError``) naming the
+    file for anything that is not a loadable checkpoint of ours."""
+    path = checkpoint_file(path)
+    ckpt = load_checkpoint(path)
+    return TrainedPolicy(path=path, checkpoint=ckpt, config=TrainConfig.from_dict(ckpt["config"]))
+
+
+def policy_files(policy: TrainedPolicy, onnx: bool = True) -> list[str]:
+    """The file names :func:`export_policies` writes for ``policy`` (checked before writing)."""
+    return [f"{name}{suffix}" for name in policy.networks() for suffix in (".pt", ".onnx")[: 2 if onnx else 1]]
+
+
+def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = True) -> list[Path]:
+    """TorchScript (and ONNX) of the deterministic controller and retriever of a trained policy.
+
+    Inputs are the flat observation vectors of :class:`~racon_warp.sim.env.RaconEnv`
+    (``controller_obs`` / ``retriever_obs``); outputs are actions of the checkpoint's
+    ``action_dims`` (controller: one PD-target action per DoF; retriever: one log-weight per
+    retrieval feature). Writes :func:`policy_files` into ``out_dir``.
+    """
+    from tensordict import TensorDict
+
+    from .runner import _strict, make_actor
+
+    ckpt, cfg = policy.checkpoint, policy.config
+    actors = {}
+    for name in policy.networks():
+        obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
+        actor = actors[name] = make_actor(obs, ckpt["action_dims"][name], getattr(cfg, name))
+        state = ckpt[name]["actor_state_dict"]
+        _strict(lambda actor=actor, state=state: actor.load_state_dict(state), str(policy.path), name)
+        actor.eval()
+    out_dir = Path(out_dir)  # made once every network has loaded: a bad checkpoint leaves nothing behind
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, actor in actors.items():
+        path = out_dir / f"{name}.pt"
+        with warnings.catch_warnings():
+            # torch 2.13 marks torch.jit.script deprecated, but TorchScript is still what libtorch
+            # (C++) loads and what rsl-rl's as_jit() model is written for; torch.export has no
+            # drop-in file format for it yet.
+            warnings.filterwarnings("ignore", message=r"`torch\.jit\.script` is deprecated", category=DeprecationWarning)
+            torch.jit.script(actor.as_jit()).save(str(path))
+        written.append(path)
+        if onnx:
+            written.append(_export_onnx(actor, out_dir / f"{name}.onnx"))
+    return written
+
+
+def _export_onnx(actor, path: Path) -> Path:
+    """One self-contained ONNX file (no ``.onnx.data`` beside it) with a free batch size."""
+    model = actor.as_onnx(verbose=False)
+    model.eval()
+    onnx_log = logging.getLogger("torch.onnx")
+    level = onnx_log.level
+    # The exporter logs a warning per torchvision operator it cannot register when torchvision
+    # is absent; an MLP uses none of them.
+    onnx_log.setLevel(logging.ERROR)
+    with warnings.catch_warnings():
+        # Raised inside torch's own exporter (its pytree use), not by our call.
+        warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated", category=FutureWarning)
+        try:
+            torch.onnx.export(
+                model, model.get_dummy_inputs(), str(path), input_names=model.input_names, output_names=model.output_names,
+                dynamo=True, external_data=False, dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False,
+            )  # fmt: skip
+        finally:
+            onnx_log.setLevel(level)
+    return path
