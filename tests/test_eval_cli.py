@@ -88,8 +88,8 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
         ([str(not_ckpt), "--db", *dbs, "--out", str(out)], "racon checkpoint"),
         ([ckpt, "--db", "dragons", "--out", str(out)], "unknown database 'dragons'"),
         ([ckpt, "--db", str(tmp_path / "nowhere.npz"), "--out", str(out)], "motion database not found"),
-        ([ckpt, "--db", *dbs, "--out", str(a_file)], "exists and is not a folder"),
-        ([ckpt, "--db", *dbs, "--out", str(a_file / "sub")], "cannot write in"),
+        ([ckpt, "--db", *dbs, "--out", str(a_file)], "taken is not a folder"),
+        ([ckpt, "--db", *dbs, "--out", str(a_file / "sub")], "taken is not a folder"),
         ([ckpt, "--db", *dbs, "--device", "tpu", "--out", str(out)], "unknown device 'tpu'"),
     ]
     for args, needle in cases:

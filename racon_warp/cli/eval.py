@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
-from ..errors import RaconError
 from ..options import Suite, choices
 from .console import add_command, device_name, positive_int
 
@@ -23,17 +21,6 @@ def _positive_float(text: str) -> float:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
     return value
-
-
-def check_writable_dir(out: Path) -> None:
-    """Fail now, before any simulation, if ``out`` cannot become a folder we can write in."""
-    if out.exists() and not out.is_dir():
-        raise RaconError(f"exists and is not a folder, --out {out}")
-    parent = out
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise RaconError(f"cannot write in {parent}, --out {out}")
 
 
 def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
@@ -66,7 +53,6 @@ def cmd_eval(args) -> int:
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
     policies = [load_policy(path) for path in args.checkpoints]  # each read once and refused now, before the bar (a run folder: its newest)
     if args.out is not None:
-        check_writable_dir(args.out)
         for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
             check_output_file(args.out / name, "report", overwrite=args.overwrite, make_folder=True)
     resolve_device(args.device)

@@ -367,9 +367,11 @@ def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where
     check_rng_state(state, generators, where)
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available():
-        if len(state["cuda"]) != torch.cuda.device_count():
-            raise CheckpointError(f"{where}: key 'rng.cuda' holds {len(state['cuda'])} devices, this machine has {torch.cuda.device_count()}")
-        torch.cuda.set_rng_state_all(state["cuda"])
+        count = torch.cuda.device_count()
+        if len(state["cuda"]) != count:  # a run moved to a host of another size: it continues, not bit for bit
+            log.warning("%s: the checkpoint holds the random state of %d CUDA devices, this machine has %d: the first %d are restored, so the continuation is not exact", where, len(state["cuda"]), count, min(count, len(state["cuda"])))
+        for device, cuda_state in enumerate(state["cuda"][:count]):
+            torch.cuda.set_rng_state(cuda_state, device)
     for name, g in generators.items():
         g.set_state(state["generators"][name])
 
