@@ -10,11 +10,13 @@ from racon_warp.character import load_skeleton
 from racon_warp.evaluation import (
     WINDOW_FEATURE_NAMES,
     DatabaseSet,
+    DistanceConfig,
     EvalConfig,
     RealReference,
     Standardiser,
     WindowConfig,
     fid,
+    fid_floor,
     frechet_distance,
     motion_windows,
     multimodality,
@@ -97,11 +99,53 @@ def test_frechet_distance_matches_the_closed_form_for_diagonal_gaussians():
     assert float(same) == pytest.approx(0.0, abs=1e-9)
 
 
+def numpy_frechet(a: np.ndarray, b: np.ndarray) -> float:
+    """Fréchet distance of Gaussians fitted to samples a (n, D), b (m, D), covariances over n."""
+    ma, mb = a.mean(0), b.mean(0)
+    ca, cb = np.cov(a.T, bias=True), np.cov(b.T, bias=True)
+
+    def sqrtm(c):
+        evals, evecs = np.linalg.eigh(c)
+        return (evecs * np.sqrt(np.clip(evals, 0, None))) @ evecs.T
+
+    root_a = sqrtm(ca)
+    return float(np.sum((ma - mb) ** 2) + np.trace(ca) + np.trace(cb) - 2 * np.trace(sqrtm(root_a @ cb @ root_a)))
+
+
+def test_fid_in_a_given_space_matches_numpy():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(30, 5)), rng.normal(0.5, 2.0, size=(40, 5))
+    scale = rng.uniform(0.5, 3.0, 5)
+    space = Standardiser(mean=torch.zeros(5, dtype=torch.float64), std=torch.as_tensor(scale))
+    got = fid(torch.as_tensor(a), torch.as_tensor(b), standardiser=space)
+    assert float(got) == pytest.approx(numpy_frechet(a / scale, b / scale), rel=1e-9)
+    own = fid(torch.as_tensor(a), torch.as_tensor(b))  # default: b's own space
+    assert float(own) == pytest.approx(numpy_frechet((a - b.mean(0)) / b.std(0), (b - b.mean(0)) / b.std(0)), rel=1e-9)
+
+
+def test_fid_floor_is_the_fid_of_stratified_bootstrap_resamples():
+    """Each draw resamples every stratum with replacement to its own size; the FID of the drawn
+    samples (materialised here, weights there) against the whole set, in the whole set's space."""
+    rng = np.random.default_rng(2)
+    x = np.concatenate([rng.normal(size=(25, 4)), rng.normal(3.0, 0.5, size=(15, 4))])
+    strata = np.repeat([0, 1], [25, 15])
+    config = DistanceConfig(floor_draws=6)
+    got = fid_floor(torch.as_tensor(x), strata=torch.as_tensor(strata), seed=7, config=config).numpy()
+    generator = torch.Generator().manual_seed(7)  # the documented draws: torch.randint per stratum, in order
+    z = (x - x.mean(0)) / x.std(0)
+    expected = []
+    for _ in range(config.floor_draws):
+        picks = [np.flatnonzero(strata == s)[torch.randint(int((strata == s).sum()), (int((strata == s).sum()),), generator=generator).numpy()] for s in (0, 1)]
+        expected.append(numpy_frechet(z[np.concatenate(picks)], z))
+    np.testing.assert_allclose(got, expected, rtol=1e-9)
+    assert (got > 0).all() and len(set(got.round(9))) == config.floor_draws  # distinct draws, all above 0
+
+
 def test_fid_of_real_halves_is_at_least_10x_below_fid_of_time_shuffled_frames(locomotion):
     """The acceptance test: the embedding must see motion, not just poses."""
     db = locomotion
     reference = RealReference(DatabaseSet(sources=("locomotion",), databases=(db,)), np.ones(1), EvalConfig())
-    real_split = reference.real_motion_row()["locomotion"]["fid"]
+    real_split = reference.real_motion_row()["locomotion"]["fid_held_out"]
     rng = np.random.default_rng(0)
     seg = motion_segments(db.frame_motion)
     perm = np.concatenate([first + rng.permutation(end - first) for first, end in seg])  # frames shuffled within each motion

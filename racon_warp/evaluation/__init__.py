@@ -14,7 +14,7 @@ from .._lazy import lazy_exports
 __all__ = [
     "EVAL_FIELDS", "EXPORT_FIELDS", "SUITES", "WINDOW_FEATURE_NAMES", "CommandSchedule", "DatabaseSet", "DistanceConfig", "EvalConfig", "RealReference",
     "Standardiser", "SuiteConfig", "Trajectory", "TrajectoryRecorder", "WindowConfig", "Windows", "clip_speeds", "database_windows",
-    "episode_metrics", "evaluate", "facing_error_deg", "fid", "first_episode_fell", "first_episode_length",
+    "episode_metrics", "evaluate", "facing_error_deg", "fid", "fid_floor", "first_episode_fell", "first_episode_length",
     "first_episode_mask", "frechet_distance", "gaussian_stats", "make_schedule", "motion_windows", "multimodality",
     "rollout", "score", "steps_since_command_change", "trajectory_metrics", "trajectory_windows", "velocity_errors", "window_embedding",
 ]  # fmt: skip
@@ -42,6 +42,7 @@ __getattr__ = lazy_exports(
         "evaluate": "evaluate",
         "facing_error_deg": "metrics",
         "fid": "distances",
+        "fid_floor": "distances",
         "first_episode_fell": "trajectory",
         "first_episode_length": "trajectory",
         "first_episode_mask": "trajectory",

@@ -7,6 +7,8 @@ features in m, m/s and rad/s weigh alike.
 
 - FID: the Fréchet distance between Gaussians fitted to two sets,
   ``|mu_a - mu_b|^2 + tr(S_a + S_b - 2 (S_a^1/2 S_b S_a^1/2)^1/2)``.
+- FID floor (the Real Motion row): the FID of bootstrap resamples of a real set against the set
+  itself, the estimator's finite-sample floor at the set's size (:func:`fid_floor`).
 - MultiModality: the mean Euclidean distance between two windows that share a condition. Motion
   windows carry no command in the data, so the condition is the window's own mean horizontal
   root speed, binned (``speed_bin`` m/s): "how different are two motions at the same speed".
@@ -29,6 +31,8 @@ class DistanceConfig:
     """MultiModality condition: width of the window-speed bins [m/s]."""
     max_per_bin: int = 256
     """MultiModality: windows drawn per speed bin (all pairs of them are compared)."""
+    floor_draws: int = 100
+    """FID floor: bootstrap resamples of the real windows (their mean FID and 5-95 % interval)."""
 
     def __post_init__(self):
         if not self.std_floor > 0:
@@ -37,6 +41,8 @@ class DistanceConfig:
             raise ValueError(f"DistanceConfig.speed_bin must be > 0, got {self.speed_bin}")
         if self.max_per_bin < 2:
             raise ValueError(f"DistanceConfig.max_per_bin must be >= 2, got {self.max_per_bin}")
+        if self.floor_draws < 2:
+            raise ValueError(f"DistanceConfig.floor_draws must be >= 2, got {self.floor_draws}")
 
 
 @dataclass(kw_only=True)
@@ -91,17 +97,56 @@ def fid(
     *,
     generated_weights: torch.Tensor | None = None,
     real_weights: torch.Tensor | None = None,
+    standardiser: Standardiser | None = None,
     config: DistanceConfig = DistanceConfig(),
 ) -> torch.Tensor:
-    """FID of ``generated`` (n, D) against ``real`` (m, D) in the real set's standardised space.
-    Optional weights (n,), (m,) weigh the samples (a mixture of databases in given proportions).
-    NaN when either set has fewer than 2 samples. 0-d float64."""
+    """FID of ``generated`` (n, D) against ``real`` (m, D) in ``standardiser``'s space (None: the
+    real set's own). Optional weights (n,), (m,) weigh the samples (a mixture of databases in
+    given proportions). NaN when either set has fewer than 2 samples. 0-d float64."""
     if generated.shape[0] < 2 or real.shape[0] < 2:
         return torch.tensor(float("nan"), dtype=torch.float64, device=real.device)
-    z = Standardiser.fit(real, real_weights, config.std_floor)
+    z = standardiser if standardiser is not None else Standardiser.fit(real, real_weights, config.std_floor)
     mean_r, cov_r = gaussian_stats(z(real), real_weights)
     mean_g, cov_g = gaussian_stats(z(generated), generated_weights)
     return frechet_distance(mean_g, cov_g, mean_r, cov_r)
+
+
+FLOOR_PERCENTILES = (5.0, 95.0)
+"""Percentiles of the bootstrap draws reported as the FID floor's interval."""
+
+
+def fid_floor(
+    real: torch.Tensor,
+    *,
+    weights: torch.Tensor | None = None,
+    strata: torch.Tensor | None = None,
+    seed: int = 0,
+    config: DistanceConfig = DistanceConfig(),
+) -> torch.Tensor:
+    """FID of ``config.floor_draws`` bootstrap resamples of ``real`` (m, D) against ``real``
+    itself, in its standardised space: what a sample of real motion of the same size scores, the
+    estimator's finite-sample floor. Each draw takes, within each stratum (``strata`` (m,) long,
+    e.g. the database of each window; None: one), as many samples as the stratum holds,
+    uniformly with replacement; a drawn sample keeps its weight (``weights`` (m,), a mixture's
+    proportions, which every draw therefore keeps). Float64 (floor_draws,), NaN when m < 2."""
+    m = real.shape[0]
+    base = torch.ones(m, dtype=torch.float64) if weights is None else weights.detach().to("cpu", torch.float64)
+    strata = torch.zeros(m, dtype=torch.long) if strata is None else strata.detach().to("cpu", torch.long)
+    if tuple(base.shape) != (m,) or tuple(strata.shape) != (m,):
+        raise ValueError(f"weights and strata must have shape ({m},), got {tuple(base.shape)} and {tuple(strata.shape)}")
+    if m < 2:
+        return torch.full((config.floor_draws,), float("nan"), dtype=torch.float64, device=real.device)
+    members = [torch.nonzero(strata == s).flatten() for s in torch.unique(strata).tolist()]
+    z = Standardiser.fit(real, base.to(real.device), config.std_floor)(real)
+    mean_r, cov_r = gaussian_stats(z, base)
+    generator = torch.Generator().manual_seed(seed)  # CPU: the same draws on every device
+    draws = []
+    for _ in range(config.floor_draws):
+        counts = torch.zeros(m, dtype=torch.float64)
+        for idx in members:
+            counts[idx] = torch.bincount(torch.randint(len(idx), (len(idx),), generator=generator), minlength=len(idx)).to(torch.float64)
+        draws.append(frechet_distance(*gaussian_stats(z, base * counts), mean_r, cov_r))
+    return torch.stack(draws)
 
 
 def multimodality(embedding: torch.Tensor, speed: torch.Tensor, standardiser: Standardiser, *, seed: int = 0, config: DistanceConfig = DistanceConfig()) -> torch.Tensor:

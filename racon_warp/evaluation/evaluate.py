@@ -26,7 +26,14 @@ from ..errors import RaconError, UnknownNameError
 from ..motion.database import MotionDatabase
 from ..motion.registry import DatabaseRef
 from ..quat_torch import yaw
-from .distances import DistanceConfig, Standardiser, fid, multimodality
+from .distances import (
+    FLOOR_PERCENTILES,
+    DistanceConfig,
+    Standardiser,
+    fid,
+    fid_floor,
+    multimodality,
+)
 from .embedding import WindowConfig, Windows, database_windows, trajectory_windows
 from .metrics import trajectory_metrics
 from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
@@ -113,6 +120,14 @@ class RealReference:
             if w.count < 2:
                 raise RaconError(f"database {name!r} has {w.count} windows of {config.windows.window_frames} frames; FID needs at least 2 (its motions are too short)")
         self.standardisers = [Standardiser.fit(w.embedding, std_floor=config.distances.std_floor) for w in self.windows]
+        """Each database's standardised space: every FID and MModality of that database is
+        measured in it, the Real Motion row's included."""
+        self.real_embedding = torch.cat([w.embedding for w in self.windows])
+        """Every real window of every database, in order, float32 (m, 45)."""
+        self.real_weights = self._mixture_weights(self.windows)
+        """Mixture weight of each real window (database d weighs fractions[d]), float64 (m,)."""
+        self.overall_standardiser = Standardiser.fit(self.real_embedding, self.real_weights, config.distances.std_floor)
+        """The space of every overall FID: the mixture of the databases' windows."""
         self.device = torch.device(device)
 
     def _mixture_weights(self, windows: Sequence[Windows]) -> torch.Tensor:
@@ -121,12 +136,14 @@ class RealReference:
 
     def _mixture_fid(self, a: Sequence[Windows], b: Sequence[Windows]) -> float:
         """FID of the mixture of sets ``a`` against the mixture of sets ``b`` (one set per
-        database, each weighing its share of the characters), in b's standardised space; NaN
-        when a database that has characters has fewer than 2 windows on either side."""
+        database, each weighing its share of the characters), in the space of the mixture of the
+        real windows; NaN when a database that has characters has fewer than 2 windows on
+        either side."""
         if any(f > 0 and min(x.count, y.count) < 2 for x, y, f in zip(a, b, self.fractions)):
             return float("nan")
         ea, eb = torch.cat([x.embedding for x in a]), torch.cat([y.embedding for y in b])
-        return float(fid(ea, eb, generated_weights=self._mixture_weights(a), real_weights=self._mixture_weights(b), config=self.config.distances))
+        weights = {"generated_weights": self._mixture_weights(a), "real_weights": self._mixture_weights(b)}
+        return float(fid(ea, eb, **weights, standardiser=self.overall_standardiser, config=self.config.distances))
 
     def _overall(self, per_db: dict[str, dict], key: str) -> float:
         """Mean of a per-database value weighted by the characters' shares; NaN if one is NaN."""
@@ -135,20 +152,25 @@ class RealReference:
         return float(np.sum(values[used] * self.fractions[used]) / np.sum(self.fractions[used]))
 
     def real_motion_row(self) -> dict[str, dict]:
-        """FID between the two halves (blocks A, B) of the real windows and MModality of all
-        real windows, per database and overall."""
+        """Per database and overall: the FID floor (mean FID of bootstrap resamples of the real
+        windows against them, and its 5-95 % interval), the held-out FID between the two halves
+        (blocks A, B) of the real windows, and MModality of all real windows; every FID in the
+        space the checkpoints' FIDs of that database are measured in."""
         cfg = self.config.distances
         out, halves_a, halves_b = {}, [], []
         for name, w, z in zip(self.names, self.windows, self.standardisers):
             a, b = w.where(w.group == 0), w.where(w.group == 1)
             halves_a.append(a), halves_b.append(b)
             out[name] = {
-                "fid": float(fid(a.embedding, b.embedding, config=cfg)),
+                **_floor(fid_floor(w.embedding, seed=self.config.seed, config=cfg)),
+                "fid_held_out": float(fid(a.embedding, b.embedding, standardiser=z, config=cfg)),
                 "mmodality": float(multimodality(w.embedding, w.speed, z, seed=self.config.seed, config=cfg)),
                 "windows": w.count, "split_windows": [a.count, b.count],
             }  # fmt: skip
+        database = torch.cat([torch.full((w.count,), d, dtype=torch.long) for d, w in enumerate(self.windows)])
         out[OVERALL] = {
-            "fid": self._mixture_fid(halves_a, halves_b),
+            **_floor(fid_floor(self.real_embedding, weights=self.real_weights, strata=database, seed=self.config.seed, config=cfg)),
+            "fid_held_out": self._mixture_fid(halves_a, halves_b),
             "mmodality": self._overall(out, "mmodality"),
             "windows": int(sum(w.count for w in self.windows)),
             "split_windows": [int(sum(a.count for a in halves_a)), int(sum(b.count for b in halves_b))],
@@ -174,6 +196,12 @@ class RealReference:
             "windows": int(sum(g.count for g in windows)),
         }
         return out
+
+
+def _floor(draws: torch.Tensor) -> dict:
+    """The FID floor's entries of a Real Motion row from its bootstrap draws (k,)."""
+    lo, hi = np.percentile(draws.cpu().numpy(), FLOOR_PERCENTILES)
+    return {"fid": float(draws.mean()), "fid_interval": [float(lo), float(hi)]}
 
 
 def rollout(

@@ -2,8 +2,10 @@
 
 Tables 1 and 2 of the paper have one row per method and the columns MVE, TRate, Len, FID and
 MModality, with a *Real Motion* row (FID, MModality only) and an *Ours (s_retr)* row (MVE of the
-retrieved reference only). We print that table for every evaluated database and overall, and a
-second table with every metric. :func:`paper_tables` is the same content as JSON rows.
+retrieved reference only). We print that table for every evaluated database and overall (the
+Real Motion FID, a bootstrap floor, with its 5-95 % interval), and a second table with every
+metric. :func:`paper_tables` is the same content as JSON rows; :func:`paper_sections` the
+markdown of the first, which ``racon results`` reuses.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ ALL_COLUMNS = (
     ("len", "Len (%)", 2),
     ("falls_per_minute", "falls/char-min", 2),
     ("fid", "FID", 3),
+    ("fid_held_out", "FID held-out halves", 3),
     ("mmodality", "MModality", 3),
     ("retr_mve", "s_retr MVE (m/s)", 3),
     ("retr_heading_error_deg", "s_retr heading err (deg)", 1),
@@ -42,7 +45,7 @@ ALL_COLUMNS = (
 
 UNITS = {
     "mve": "m/s", "mve_settled": "m/s", "speed_along": "m/s", "command_speed": "m/s", "heading_error_deg": "deg", "facing_error_deg": "deg",
-    "trate": "%", "len": "%", "falls_per_minute": "1/min", "fid": "", "mmodality": "", "retr_mve": "m/s",
+    "trate": "%", "len": "%", "falls_per_minute": "1/min", "fid": "", "fid_interval": "", "fid_held_out": "", "mmodality": "", "retr_mve": "m/s",
     "retr_speed_along": "m/s", "retr_heading_error_deg": "deg", "assigned_db_fraction": "%", "windows": "count",
     "episodes": "count", "falls": "count",
 }  # fmt: skip
@@ -69,6 +72,14 @@ def _cell(value, decimals: int) -> str:
     return f"{value:.{decimals}f}"
 
 
+def _paper_cell(row: dict, key: str, decimals: int) -> str:
+    """A paper-table cell; the Real Motion FID with its interval, ``1.688 (0.543-3.772)``."""
+    interval = row.get("fid_interval") if key == "fid" else None
+    if interval is None:
+        return _cell(row[key], decimals)
+    return f"{_cell(row[key], decimals)} ({_cell(interval[0], decimals)}–{_cell(interval[1], decimals)})"
+
+
 def _markdown(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -81,7 +92,7 @@ def paper_tables(report: dict) -> dict[str, list[dict]]:
     keys = [k for k, _, _ in PAPER_COLUMNS]
     for db in [*report["databases"], OVERALL]:
         real = report["real_motion"][db]
-        rows = [{"method": "Real Motion", **{k: real.get(k) if k in ("fid", "mmodality") else None for k in keys}}]
+        rows = [{"method": "Real Motion", **{k: real.get(k) if k in ("fid", "mmodality") else None for k in keys}, "fid_interval": real.get("fid_interval")}]
         for entry in report["checkpoints"]:
             m = entry["metrics"][db]
             rows.append({"method": entry["label"], **{k: m.get(k) for k in keys}})
@@ -98,18 +109,26 @@ def _title(report: dict, db: str) -> str:
     return f"Overall ({mix} of the characters)"
 
 
+def paper_sections(report: dict, level: str = "##") -> list[str]:
+    """Markdown lines: per database and overall, a ``level`` heading and the paper's table."""
+    out = []
+    for db, rows in paper_tables(report).items():
+        out += [f"{level} {_title(report, db)}", ""]
+        body = [[r["method"]] + [_paper_cell(r, k, d) for k, _, d in PAPER_COLUMNS] for r in rows]
+        out += [_markdown(["Method"] + [h for _, h, _ in PAPER_COLUMNS], body), ""]
+    return out
+
+
 def markdown(report: dict) -> str:
     """The paper-layout table per database and overall, then every metric, as markdown."""
     out = [
         f"# racon eval: suite `{report['suite']}`, {report['seconds']:g} s, N = {report['num_envs']}, "
         f"seed {report['seed']}, device {report['device']}",
         "",
+        *paper_sections(report),
+        "## Every metric",
+        "",
     ]
-    for db, rows in paper_tables(report).items():
-        out += [f"## {_title(report, db)}", ""]
-        body = [[r["method"]] + [_cell(r[k], d) for k, _, d in PAPER_COLUMNS] for r in rows]
-        out += [_markdown(["Method"] + [h for _, h, _ in PAPER_COLUMNS], body), ""]
-    out += ["## Every metric", ""]
     body = []
     for entry in report["checkpoints"]:
         for db in [*report["databases"], OVERALL]:
@@ -117,7 +136,7 @@ def markdown(report: dict) -> str:
             body.append([entry["label"], db] + [_cell(m.get(k), d) for k, _, d in ALL_COLUMNS])
     for db in [*report["databases"], OVERALL]:
         real = report["real_motion"][db]
-        body.append(["Real Motion", db] + [_cell(real.get(k), d) if k in ("fid", "mmodality", "windows") else "-" for k, _, d in ALL_COLUMNS])
+        body.append(["Real Motion", db] + [_cell(real.get(k), d) if k in ("fid", "fid_held_out", "mmodality", "windows") else "-" for k, _, d in ALL_COLUMNS])
     out += [_markdown(["Method", "Database"] + [h for _, h, _ in ALL_COLUMNS], body), ""]
     timing = [f"- {e['label']}: {e['steps']} steps, rollout {e['timing']['rollout_s']:.1f} s ({e['timing']['env_steps_per_s']:.0f} env-steps/s), build {e['timing']['build_s']:.1f} s" for e in report["checkpoints"]]
     out += ["Timing:", *timing, "", "Definitions: docs/metrics.md."]
