@@ -131,12 +131,10 @@ def test_fid_floor_is_the_fid_of_stratified_bootstrap_resamples():
     strata = np.repeat([0, 1], [25, 15])
     config = DistanceConfig(floor_draws=6)
     got = fid_floor(torch.as_tensor(x), strata=torch.as_tensor(strata), seed=7, config=config).numpy()
-    generator = torch.Generator().manual_seed(7)  # the documented draws: torch.randint per stratum, in order
+    generator = torch.Generator().manual_seed(7)  # the documented draws: one torch.randint per stratum, in order
+    picks = [np.flatnonzero(strata == s)[torch.randint(int((strata == s).sum()), (config.floor_draws, int((strata == s).sum())), generator=generator).numpy()] for s in (0, 1)]
     z = (x - x.mean(0)) / x.std(0)
-    expected = []
-    for _ in range(config.floor_draws):
-        picks = [np.flatnonzero(strata == s)[torch.randint(int((strata == s).sum()), (int((strata == s).sum()),), generator=generator).numpy()] for s in (0, 1)]
-        expected.append(numpy_frechet(z[np.concatenate(picks)], z))
+    expected = [numpy_frechet(z[np.concatenate([p[k] for p in picks])], z) for k in range(config.floor_draws)]
     np.testing.assert_allclose(got, expected, rtol=1e-9)
     assert (got > 0).all() and len(set(got.round(9))) == config.floor_draws  # distinct draws, all above 0
 

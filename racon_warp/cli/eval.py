@@ -52,34 +52,42 @@ def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
     return written
 
 
-def cmd_eval(args) -> int:
-    from tqdm import tqdm
-
-    from ..evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
-    from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
-    from ..io import check_output_file
+def checked_inputs(args):
+    """The checkpoints (run folders: their newest) and the evaluated databases of ``racon eval``
+    and ``racon results``, every one checked (readable checkpoint, known database, device, N
+    at least the number of databases) before any simulation. Returns (paths, DatabaseSet)."""
+    from ..evaluation.evaluate import DatabaseSet
     from ..learning.checkpoint import checkpoint_file, load_checkpoint
     from ..learning.configs import TrainConfig
     from ..motion.registry import resolve_database, training_database_refs
     from ..sim.world import resolve_device
 
-    # Everything checkable is checked before any simulation starts.
-    config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
-    args.checkpoints = [str(checkpoint_file(path)) for path in args.checkpoints]  # run folders: their newest
-    first = args.checkpoints[0]
-    configs = [TrainConfig.from_dict(load_checkpoint(path)["config"]) for path in args.checkpoints]  # each refused now, before the bar
-    if args.out is not None:
-        check_writable_dir(args.out)
-        for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
-            check_output_file(args.out / name, "report", overwrite=args.overwrite, make_folder=True)
+    checkpoints = [str(checkpoint_file(path)) for path in args.checkpoints]
+    configs = [TrainConfig.from_dict(load_checkpoint(path)["config"]) for path in checkpoints]  # each refused now, before the bar
     resolve_device(args.device)
     if args.db:
         sources = list(args.db)
     else:  # the first checkpoint's training databases, found here
-        trained_on = configs[0].env.databases.names
-        sources = [r.text for r in training_database_refs(trained_on, first)]
+        sources = [r.text for r in training_database_refs(configs[0].env.databases.names, checkpoints[0])]
     dbset = DatabaseSet(sources=tuple(sources), databases=tuple(resolve_database(s) for s in sources))
     dbset.env_database(args.num_envs)
+    return checkpoints, dbset
+
+
+def cmd_eval(args) -> int:
+    from tqdm import tqdm
+
+    from ..evaluation.evaluate import EvalConfig, evaluate
+    from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
+    from ..io import check_output_file
+
+    # Everything checkable is checked before any simulation starts.
+    config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
+    if args.out is not None:
+        check_writable_dir(args.out)
+        for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
+            check_output_file(args.out / name, "report", overwrite=args.overwrite, make_folder=True)
+    args.checkpoints, dbset = checked_inputs(args)
 
     total = len(args.checkpoints) * config.steps
     bar = tqdm(total=total, desc=f"eval {config.suite}", unit="step", file=sys.stderr, disable=args.quiet or args.json)

@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .export import add_export_parser
     from .play import add_play_parser
     from .plot import add_plot_parser
+    from .results import add_results_parser
     from .train import add_train_parser
 
     parser = _Parser(
@@ -59,13 +60,14 @@ def build_parser() -> argparse.ArgumentParser:
             "  racon play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl\n"
             "  racon export usd runs/racon/model_last.pt --script examples/demo.json --out demo.usda\n"
             "  racon export video runs/racon/model_last.pt --script examples/demo.json --out demo.gif\n"
+            "  racon results runs/racon runs/amp runs/drecon --num-envs 64 --out docs/results.md\n"
             "  racon plot runs/racon\n"
         ),
         formatter_class=Formatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    for add_parser in (add_bench_parser, add_db_parser, add_train_parser, add_export_parser, add_play_parser, add_eval_parser, add_plot_parser):
+    for add_parser in (add_bench_parser, add_db_parser, add_train_parser, add_export_parser, add_play_parser, add_eval_parser, add_results_parser, add_plot_parser):
         add_parser(sub, Formatter)
     return parser
 

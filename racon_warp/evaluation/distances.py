@@ -80,14 +80,16 @@ def gaussian_stats(x: torch.Tensor, weights: torch.Tensor | None = None) -> tupl
 
 
 def frechet_distance(mean_a: torch.Tensor, cov_a: torch.Tensor, mean_b: torch.Tensor, cov_b: torch.Tensor) -> torch.Tensor:
-    """Fréchet distance between N(mean_a, cov_a) and N(mean_b, cov_b); means (D,), covariances
-    (D, D) symmetric PSD (rank-deficient ones are fine). 0-d float64."""
+    """Fréchet distance between N(mean_a, cov_a) and N(mean_b, cov_b); means (..., D), covariances
+    (..., D, D) symmetric PSD (rank-deficient ones are fine), leading dimensions broadcast (a batch
+    of b against one a). Float64 of the broadcast leading shape (0-d for single Gaussians)."""
     evals, evecs = torch.linalg.eigh(cov_a)
-    sqrt_a = (evecs * evals.clamp_min(0).sqrt()) @ evecs.T
+    sqrt_a = (evecs * evals.clamp_min(0).sqrt()[..., None, :]) @ evecs.mT
     middle = sqrt_a @ cov_b @ sqrt_a
-    middle = 0.5 * (middle + middle.T)
-    trace_sqrt = torch.linalg.eigvalsh(middle).clamp_min(0).sqrt().sum()
-    distance = ((mean_a - mean_b) ** 2).sum() + torch.trace(cov_a) + torch.trace(cov_b) - 2 * trace_sqrt
+    middle = 0.5 * (middle + middle.mT)
+    trace_sqrt = torch.linalg.eigvalsh(middle).clamp_min(0).sqrt().sum(-1)
+    trace = lambda c: torch.diagonal(c, dim1=-2, dim2=-1).sum(-1)  # noqa: E731
+    distance = ((mean_a - mean_b) ** 2).sum(-1) + trace(cov_a) + trace(cov_b) - 2 * trace_sqrt
     return distance.clamp_min(0.0)  # >= 0 exactly; round-off makes equal sets come out at -1e-13
 
 
@@ -113,6 +115,8 @@ def fid(
 
 FLOOR_PERCENTILES = (5.0, 95.0)
 """Percentiles of the bootstrap draws reported as the FID floor's interval."""
+FLOOR_CHUNK_ELEMENTS = 1 << 24
+"""Bound on the intermediate of the floor's covariances [elements] (128 MB in float64)."""
 
 
 def fid_floor(
@@ -127,8 +131,10 @@ def fid_floor(
     itself, in its standardised space: what a sample of real motion of the same size scores, the
     estimator's finite-sample floor. Each draw takes, within each stratum (``strata`` (m,) long,
     e.g. the database of each window; None: one), as many samples as the stratum holds,
-    uniformly with replacement; a drawn sample keeps its weight (``weights`` (m,), a mixture's
-    proportions, which every draw therefore keeps). Float64 (floor_draws,), NaN when m < 2."""
+    uniformly with replacement (``torch.randint`` of a generator seeded with ``seed``, stratum
+    by stratum in increasing order, one (floor_draws, stratum size) draw each); a drawn sample
+    keeps its weight (``weights`` (m,), a mixture's proportions, which every draw therefore
+    keeps). Float64 (floor_draws,), NaN when m < 2."""
     m = real.shape[0]
     base = torch.ones(m, dtype=torch.float64) if weights is None else weights.detach().to("cpu", torch.float64)
     strata = torch.zeros(m, dtype=torch.long) if strata is None else strata.detach().to("cpu", torch.long)
@@ -136,17 +142,20 @@ def fid_floor(
         raise ValueError(f"weights and strata must have shape ({m},), got {tuple(base.shape)} and {tuple(strata.shape)}")
     if m < 2:
         return torch.full((config.floor_draws,), float("nan"), dtype=torch.float64, device=real.device)
-    members = [torch.nonzero(strata == s).flatten() for s in torch.unique(strata).tolist()]
     z = Standardiser.fit(real, base.to(real.device), config.std_floor)(real)
     mean_r, cov_r = gaussian_stats(z, base)
     generator = torch.Generator().manual_seed(seed)  # CPU: the same draws on every device
-    draws = []
-    for _ in range(config.floor_draws):
-        counts = torch.zeros(m, dtype=torch.float64)
-        for idx in members:
-            counts[idx] = torch.bincount(torch.randint(len(idx), (len(idx),), generator=generator), minlength=len(idx)).to(torch.float64)
-        draws.append(frechet_distance(*gaussian_stats(z, base * counts), mean_r, cov_r))
-    return torch.stack(draws)
+    counts = torch.zeros(config.floor_draws, m, dtype=torch.float64)  # times each sample is drawn, per draw
+    for s in torch.unique(strata).tolist():
+        idx = torch.nonzero(strata == s).flatten()
+        picks = idx[torch.randint(len(idx), (config.floor_draws, len(idx)), generator=generator)]
+        counts.scatter_add_(1, picks, torch.ones(picks.shape, dtype=torch.float64))
+    w = base * counts
+    w = (w / w.sum(1, keepdim=True)).to(z.device)  # (draws, m)
+    mean = w @ z  # (draws, D)
+    chunk = max(1, FLOOR_CHUNK_ELEMENTS // z.numel())  # draws per einsum, which holds (chunk, m, D)
+    second = torch.cat([torch.einsum("km,md,me->kde", w[k : k + chunk], z, z) for k in range(0, len(w), chunk)])
+    return frechet_distance(mean_r, cov_r, mean, second - mean[:, :, None] * mean[:, None, :])
 
 
 def multimodality(embedding: torch.Tensor, speed: torch.Tensor, standardiser: Standardiser, *, seed: int = 0, config: DistanceConfig = DistanceConfig()) -> torch.Tensor:

@@ -80,7 +80,7 @@ def _paper_cell(row: dict, key: str, decimals: int) -> str:
     return f"{_cell(row[key], decimals)} ({_cell(interval[0], decimals)}–{_cell(interval[1], decimals)})"
 
 
-def _markdown(header: list[str], rows: list[list[str]]) -> str:
+def markdown_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines)
@@ -115,7 +115,7 @@ def paper_sections(report: dict, level: str = "##") -> list[str]:
     for db, rows in paper_tables(report).items():
         out += [f"{level} {_title(report, db)}", ""]
         body = [[r["method"]] + [_paper_cell(r, k, d) for k, _, d in PAPER_COLUMNS] for r in rows]
-        out += [_markdown(["Method"] + [h for _, h, _ in PAPER_COLUMNS], body), ""]
+        out += [markdown_table(["Method"] + [h for _, h, _ in PAPER_COLUMNS], body), ""]
     return out
 
 
@@ -137,7 +137,7 @@ def markdown(report: dict) -> str:
     for db in [*report["databases"], OVERALL]:
         real = report["real_motion"][db]
         body.append(["Real Motion", db] + [_cell(real.get(k), d) if k in ("fid", "fid_held_out", "mmodality", "windows") else "-" for k, _, d in ALL_COLUMNS])
-    out += [_markdown(["Method", "Database"] + [h for _, h, _ in ALL_COLUMNS], body), ""]
+    out += [markdown_table(["Method", "Database"] + [h for _, h, _ in ALL_COLUMNS], body), ""]
     timing = [f"- {e['label']}: {e['steps']} steps, rollout {e['timing']['rollout_s']:.1f} s ({e['timing']['env_steps_per_s']:.0f} env-steps/s), build {e['timing']['build_s']:.1f} s" for e in report["checkpoints"]]
     out += ["Timing:", *timing, "", "Definitions: docs/metrics.md."]
     return "\n".join(out) + "\n"
