@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from .console import add_command, device_name, positive_int
@@ -16,7 +16,7 @@ DEFAULT_OUT = Path("docs/results.md")
 def _commit() -> str:
     """The short commit of the checkout racon_warp runs from, or ``unknown`` (an installed copy)."""
     try:
-        found = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10)
+        found = subprocess.run(["git", "rev-parse", "--short", "HEAD"], check=False, cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return found.stdout.strip() if found.returncode == 0 and found.stdout.strip() else "unknown"
@@ -45,7 +45,7 @@ def cmd_results(args) -> int:
     report = evaluate(checkpoints, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
     bar.close()
     records = [training_record(e["checkpoint"], e["iteration"]) for e in report["checkpoints"]]
-    date = datetime.now(timezone.utc).strftime("%Y-%m-%d")
+    date = datetime.now(UTC).strftime("%Y-%m-%d")
     page = results_markdown(report, records, date=date, commit=_commit())
     atomic_write(args.out, lambda f: f.write(page.encode()))
     if not args.quiet:

@@ -88,8 +88,8 @@ def frechet_distance(mean_a: torch.Tensor, cov_a: torch.Tensor, mean_b: torch.Te
     middle = sqrt_a @ cov_b @ sqrt_a
     middle = 0.5 * (middle + middle.mT)
     trace_sqrt = torch.linalg.eigvalsh(middle).clamp_min(0).sqrt().sum(-1)
-    trace = lambda c: torch.diagonal(c, dim1=-2, dim2=-1).sum(-1)  # noqa: E731
-    distance = ((mean_a - mean_b) ** 2).sum(-1) + trace(cov_a) + trace(cov_b) - 2 * trace_sqrt
+    traces = torch.diagonal(cov_a, dim1=-2, dim2=-1).sum(-1) + torch.diagonal(cov_b, dim1=-2, dim2=-1).sum(-1)
+    distance = ((mean_a - mean_b) ** 2).sum(-1) + traces - 2 * trace_sqrt
     return distance.clamp_min(0.0)  # >= 0 exactly; round-off makes equal sets come out at -1e-13
 
 

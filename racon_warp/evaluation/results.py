@@ -84,11 +84,13 @@ def results_markdown(report: dict, records: Sequence[TrainingRecord], *, date: s
         RESULTS_MARKER,
         "# Results",
         "",
-        f"Written by `racon results` on {date} at commit `{commit}`. Every row below comes from one evaluation: "
-        f"suite `{report['suite']}`, seed {report['seed']}, {report['seconds']:g} s horizon, N = {report['num_envs']} "
-        f"characters per checkpoint on {', '.join(f'`{d}`' for d in report['databases'])}, device `{report['device']}`. "
-        "Columns and the Real Motion row (the FID floor, with its 5-95 % bootstrap interval) as in the paper's "
-        "Tables 1 and 2; definitions in [metrics.md](metrics.md).",
+        (
+            f"Written by `racon results` on {date} at commit `{commit}`. Every row below comes from one evaluation: "
+            f"suite `{report['suite']}`, seed {report['seed']}, {report['seconds']:g} s horizon, N = {report['num_envs']} "
+            f"characters per checkpoint on {', '.join(f'`{d}`' for d in report['databases'])}, device `{report['device']}`. "
+            "Columns and the Real Motion row (the FID floor, with its 5-95 % bootstrap interval) as in the paper's "
+            "Tables 1 and 2; definitions in [metrics.md](metrics.md)."
+        ),
         "",
         *paper_sections(report, "##"),
         "## Checkpoints",
@@ -103,9 +105,11 @@ def results_markdown(report: dict, records: Sequence[TrainingRecord], *, date: s
         ])  # fmt: skip
     out += [markdown_table(["Method", "config", "checkpoint", "iteration", "env-steps", "training wall time", "card", "note"], body), ""]
     out += [
-        "Env-steps and wall time: the sum over the checkpoint's training iterations in its run folder's "
-        f"`{RUN_LOG}` (a stage it was initialised from, `--init-from`, is not included); `racon train` does not "
-        "record the card it ran on.",
+        (
+            "Env-steps and wall time: the sum over the checkpoint's training iterations in its run folder's "
+            f"`{RUN_LOG}` (a stage it was initialised from, `--init-from`, is not included); `racon train` does not "
+            "record the card it ran on."
+        ),
         "",
     ]
     return "\n".join(out)
