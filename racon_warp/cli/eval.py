@@ -39,22 +39,17 @@ def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
     return written
 
 
-def cmd_eval(args) -> int:
-    from tqdm import tqdm
-
-    from ..evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
-    from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
-    from ..io import check_output_file
+def checked_inputs(args):
+    """The checkpoints and the evaluated databases of ``racon eval`` and ``racon results``,
+    every one checked (readable checkpoint, known database, device, N at least the number of
+    databases) before any simulation. Returns (policies, DatabaseSet): each checkpoint read once
+    (:func:`~racon_warp.learning.policy.load_policy`; a run folder: its newest)."""
+    from ..evaluation.evaluate import DatabaseSet
     from ..learning.policy import load_policy
     from ..motion.registry import resolve_database
     from ..sim.world import resolve_device
 
-    # Everything checkable is checked before any simulation starts.
-    config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
-    policies = [load_policy(path) for path in args.checkpoints]  # each read once and refused now, before the bar (a run folder: its newest)
-    if args.out is not None:
-        for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
-            check_output_file(args.out / name, "report", overwrite=args.overwrite, make_folder=True)
+    policies = [load_policy(path) for path in args.checkpoints]  # each refused now, before the bar
     resolve_device(args.device)
     if args.db:
         sources = list(args.db)
@@ -62,6 +57,22 @@ def cmd_eval(args) -> int:
         sources = [r.text for r in policies[0].training_databases()]
     dbset = DatabaseSet(sources=tuple(sources), databases=tuple(resolve_database(s) for s in sources))
     dbset.env_database(args.num_envs)
+    return policies, dbset
+
+
+def cmd_eval(args) -> int:
+    from tqdm import tqdm
+
+    from ..evaluation.evaluate import EvalConfig, evaluate
+    from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
+    from ..io import check_output_file
+
+    # Everything checkable is checked before any simulation starts.
+    config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
+    if args.out is not None:
+        for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
+            check_output_file(args.out / name, "report", overwrite=args.overwrite, make_folder=True)
+    policies, dbset = checked_inputs(args)
 
     total = len(policies) * config.steps
     bar = tqdm(total=total, desc=f"eval {config.suite}", unit="step", file=sys.stderr, disable=args.quiet or args.json)
