@@ -15,6 +15,8 @@ SEED_OFFSET_COMMANDS = 1
 SEED_OFFSET_DEMO = 7
 """... the discriminator's demonstration sampling, ..."""
 SEED_OFFSET_REPLAY = 11
-"""... and its replay sampling (the runner adds the rank to the last two)."""
+"""... its replay sampling (the runner adds the rank to these two) ..."""
+SEED_OFFSET_LATENTS = 13
+"""... and ASE's skill-latent draws (:class:`racon_warp.learning.skills.SkillLatents`; the rank added too)."""
 SEED_STRIDE_PER_RANK = 1000
 """Under torchrun, rank r's environments take seed + r * this, so ranks draw distinct streams."""

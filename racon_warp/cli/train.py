@@ -22,7 +22,7 @@ from .console import (
 
 log = logging.getLogger(__name__)
 
-CONFIG_NAMES = ("racon", "racon-fixed-retriever", "racon-no-ragail", "amp", "drecon")
+CONFIG_NAMES = ("racon", "racon-fixed-retriever", "racon-no-ragail", "amp", "drecon", "ase-llc", "ase")
 """The names of :data:`racon_warp.learning.configs.CONFIGS` (a test keeps the two equal), known
 here without importing torch so that ``racon train --help`` stays quick."""
 
@@ -145,6 +145,9 @@ def cmd_train(args) -> int:
         return 0
     if not args.out:
         raise ValueError("the following arguments are required: --out (the folder of logs and checkpoints)")
+    if not config.learn_controller and not (args.init_from or args.resume):
+        source = "an ase-llc run (racon train --config ase-llc)" if config.skills is not None else "another run"
+        raise ValueError(f"config {config.name!r} keeps its controller frozen: pass --init-from the checkpoint of {source} whose controller it drives")
     replaced = _claim_run_folder(Path(args.out), args.resume, args.overwrite)
     for name in config.env.databases.names:
         DatabaseRef.parse(name).check("--databases: ")
@@ -249,7 +252,8 @@ def add_train_parser(sub, formatter) -> None:
         "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
         "  racon train --config drecon --retrieval-metric weighted --substeps 8 --out runs/drecon-w\n"
         "  racon train --set controller.learning_rate=1e-4 --set controller.hidden_dims=[512,256] --out runs/small\n"
-        "  racon train --config racon-fixed-retriever --set env.retrieval.fixed_weights='{\"head_z\": 2}' --show-config",
+        "  racon train --config racon-fixed-retriever --set env.retrieval.fixed_weights='{\"head_z\": 2}' --show-config\n"
+        "  racon train --config ase-llc --out runs/ase-llc, then racon train --config ase --init-from runs/ase-llc --out runs/ase",
         formatter_class=formatter,
     )
     train.add_argument("--config", type=_config_name, default="racon", metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES))
@@ -259,9 +263,9 @@ def add_train_parser(sub, formatter) -> None:
     train.add_argument("--out", help="output folder (logs, checkpoints); required unless --show-config")
     train.add_argument(
         "--init-from", metavar="CKPT_OR_DIR",
-        help="start from another run's networks (any configuration: e.g. racon-fixed-retriever before racon): the controller, "
-        "the discriminator and the retriever where both configurations have them, with their normalisers, and its retrieval "
-        "statistics; new optimisers, environments and iteration count",
+        help="start from another run's networks (any configuration: e.g. racon-fixed-retriever before racon, ase-llc before ase): "
+        "the controller, the discriminator and the retriever where both configurations have them, with their normalisers, and its "
+        "retrieval statistics; new optimisers, environments and iteration count",
     )  # fmt: skip
     train.add_argument("--overwrite", action="store_true", help="start anew in an --out folder that holds another run (its checkpoints, metrics.jsonl and TensorBoard events are deleted); without it such a folder is refused unless --resume continues that run")
     train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads")

@@ -65,11 +65,13 @@ SCHEMA: dict[str, tuple[type, ...]] = {
 """Required keys and their types: ``retrieval`` is {key_mean, key_std: lists of floats, metric:
 str}. Optional: ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors, checked against
 the run by ``RaconEnv.check_state_dict`` when it is loaded); ``replay`` ({data: (rows, dim) float
-tensor, size, head: ints}); ``commands_advanced`` (bool); anything else is ignored."""
+tensor, size, head: ints}); ``commands_advanced`` (bool); ``latents`` (ASE's skill latents, {z:
+(N, latent_dim) float, steps_left: (N,) int64}, checked against the run when loaded); anything
+else is ignored."""
 POLICY_KEYS = ("actor_state_dict", "critic_state_dict")
 """Required keys of a PPO learner's entry (rsl-rl ``PPO.save``); ``optimizer_state_dict`` is
 optional (the compact resume checkpoint has none)."""
-_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env", "replay")
+_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env", "replay", "latents")
 _PERIODIC = re.compile(r"model_(\d+)\.pt")
 
 
@@ -165,7 +167,7 @@ def upgrade_v3(ckpt: dict) -> dict:
     return out
 
 
-RESUME_ONLY_KEYS = ("env", "rng", "replay", "commands_advanced")
+RESUME_ONLY_KEYS = ("env", "rng", "replay", "commands_advanced", "latents")
 """What only an exact continuation reads (the environment's state, the generators, the
 discriminator replay); a compact checkpoint drops them with the optimiser moments."""
 

@@ -9,6 +9,13 @@ name                          what it is
 ``amp``                       baseline: no retrieval; controller sees state and goal; AMP prior
 ``drecon``                    baseline: motion matching with hand-set weights, full-pose tracking
                               controller, no discriminator
+``ase-llc``                   baseline, ASE stage 1: a skill-latent-conditioned controller
+                              pi(a | s, z) pre-trained with the AMP prior, the encoder's
+                              mutual-information reward and the diversity objective; random
+                              latents, no task reward
+``ase``                       baseline, ASE stage 2: a steering policy in the retriever's place
+                              picks latents for the frozen ``ase-llc`` controller every decision,
+                              on the gamepad-command task (``--init-from`` an ``ase-llc`` run)
 ============================  =============================================================
 
 The paper's hyper-parameters are the defaults where it gives them: MLPs [1024, 512], PPO,
@@ -20,7 +27,8 @@ clipped critic learn half as fast), exploration noise of 0.2 rad on the PD targe
 One tree describes a run, and a checkpoint stores it (:meth:`TrainConfig.to_dict`)::
 
     TrainConfig(name, env=EnvConfig(databases, world, retrieval, commands, rewards, ...),
-                discriminator=DiscriminatorConfig | None, controller=PPOConfig, retriever=PPOConfig, ...)
+                discriminator=DiscriminatorConfig | None, controller=PPOConfig, retriever=PPOConfig,
+                skills=SkillConfig | None, ...)
 
 The number of environments and the device are the run's, not the configuration's: they are
 arguments of :class:`~racon_warp.sim.env.RaconEnv`. :func:`from_dict` rebuilds any of these
@@ -40,9 +48,10 @@ from dataclasses import dataclass, field
 from ..errors import UnknownNameError
 from ..options import Schedule, check_choice
 from ..motion.database import CLIP_FRAMES
-from ..sim.config import EnvConfig, RetrievalConfig
+from ..sim.config import DatabaseConfig, EnvConfig, RetrievalConfig
 from ..sim.rewards import RewardConfig
 from .discriminator import DiscriminatorConfig
+from .skills import SkillConfig
 
 RETRIEVAL_INTERVAL = CLIP_FRAMES - 1
 """Control steps between retriever decisions (one clip: s_retr(t) to s_retr(t+14))."""
@@ -110,13 +119,21 @@ class TrainConfig:
     name: str = "racon"
     env: EnvConfig = field(default_factory=EnvConfig)
     learn_retriever: bool = True
-    """False: the fixed weights ``env.retrieval.fixed_weights`` (1 for the ablation, hand-set for DReCon)."""
+    """False: the fixed weights ``env.retrieval.fixed_weights`` (1 for the ablation, hand-set for
+    DReCon). With ``skills``, the learned policy in the retriever's place is ASE's steering policy:
+    it picks the controller's latent instead of retrieval weights (retrieval keeps the fixed ones)."""
+    learn_controller: bool = True
+    """False: the controller and the discriminator stay as loaded (``--init-from``) and only the
+    retriever (or steering) policy learns; the controller acts with its mean action."""
     steps_per_iteration: int = 56
     """Control steps per environment per iteration (a multiple of the retrieval interval, 14)."""
     discriminator: DiscriminatorConfig | None = field(default_factory=DiscriminatorConfig)
     """None: no motion prior (DReCon)."""
     controller: PPOConfig = field(default_factory=PPOConfig)
     retriever: PPOConfig = field(default_factory=PPOConfig)
+    skills: SkillConfig | None = None
+    """ASE's skill latents (:mod:`.skills`): the controller reads a latent z after its observation
+    and the discriminator carries an encoder head; None: no latents (every other configuration)."""
     seed: int = 0
 
     def __post_init__(self):
@@ -126,6 +143,18 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.steps_per_iteration must be a multiple of the retrieval interval {RETRIEVAL_INTERVAL}, got {self.steps_per_iteration}")
         if self.discriminator is not None and self.discriminator.history == 3 and not self.env.use_retrieval:
             raise ValueError("discriminator.history 3 needs the retrieved reference (env.use_retrieval): use history 2 without retrieval")
+        if not self.learn_controller and not self.learn_retriever:
+            raise ValueError("TrainConfig.learn_controller and learn_retriever are both false: nothing would learn")
+        if self.skills is not None:
+            if self.discriminator is None:
+                raise ValueError("TrainConfig.skills needs a discriminator: the skill encoder is a head of it")
+            if self.env.use_retrieval:
+                raise ValueError("TrainConfig.skills replace the retrieved reference: set env.use_retrieval false")
+            if self.learn_retriever and self.learn_controller:
+                raise ValueError(
+                    "TrainConfig.skills with learn_retriever steers a frozen, pre-trained controller: set learn_controller false "
+                    "(ASE's two stages are the configurations ase-llc, then ase)"
+                )
 
     def with_env(self, **changes) -> TrainConfig:
         """This configuration with ``env`` fields changed (``cfg.with_env(episode_s=5.0)``)."""
@@ -237,6 +266,9 @@ DRECON_WEIGHTS: dict[str, float] = {
     **{f"{body}_{axis}": w for body, w in (("right_hand", 0.5), ("left_hand", 0.5), ("right_foot", 1.5), ("left_foot", 1.5), ("head", 0.5)) for axis in "xyz"},
     "root_height": 1.0,
 }  # fmt: skip
+ASE_ENV = EnvConfig(databases=DatabaseConfig(names=("locomotion",)), use_retrieval=False, residual_actions=False, controller_goal=False)
+"""The environment of both ASE stages (the steering stage acts through the controller as it was
+pre-trained): no retrieval, absolute PD targets, a controller that sees its state and latent."""
 CONFIGS: dict[str, TrainConfig] = {
     "racon": TrainConfig(),
     "racon-fixed-retriever": TrainConfig(name="racon-fixed-retriever", learn_retriever=False),
@@ -252,7 +284,18 @@ CONFIGS: dict[str, TrainConfig] = {
             rewards=RewardConfig(w_g=0.0, w_ref=1.0, w_prior=0.0, w_h=0.1, w_rrot=0.2, w_ravel=0.1, w_loc=0.3, w_pose=0.3),
         ),
     ),
+    # ASE's pre-training: the style and the mutual-information rewards weigh 0.5 each, no task reward
+    "ase-llc": TrainConfig(
+        name="ase-llc", learn_retriever=False, skills=SkillConfig(), discriminator=DiscriminatorConfig(history=2),
+        env=ASE_ENV.replace(rewards=RewardConfig(w_g=0.0, w_ref=0.0, w_prior=0.5, w_mi=0.5)),
+    ),
+    # ASE's steering: task 0.9, style 0.1 from the frozen discriminator; latent noise 0.1 (ASE's exp(-2.3))
+    "ase": TrainConfig(
+        name="ase", learn_controller=False, skills=SkillConfig(), discriminator=DiscriminatorConfig(history=2),
+        retriever=PPOConfig(init_std=0.1), env=ASE_ENV.replace(rewards=RewardConfig(w_g=0.9, w_ref=0.0, w_prior=0.1)),
+    ),
 }  # fmt: skip
+
 
 
 def get_config(name: str) -> TrainConfig:

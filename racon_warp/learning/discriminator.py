@@ -30,6 +30,7 @@ from ..options import DiscriminatorLoss, check_choice
 from ..retrieval.table import FrameTable
 from ..sim.features import StateFeatures
 from .graphs import CapturedStep, optimizer_inputs
+from .skills import unit_latents
 from .speed import DeviceCountNormalization, SpeedConfig, make_adam
 
 
@@ -76,23 +77,48 @@ AMP_CONFIG = DiscriminatorConfig(history=2)
 
 
 class Discriminator(nn.Module):
-    """Normalised MLP: (B, history * state_dim) -> logits (B,)."""
+    """Normalised MLP: (B, history * state_dim) -> logits (B,).
 
-    def __init__(self, state_dim: int, config: DiscriminatorConfig = DiscriminatorConfig()):
+    With ``latent_dim`` > 0 it also carries ASE's encoder (:mod:`.skills`): a linear head on the
+    MLP's last hidden layer (shared with the logit, as ASE's default network shares them) whose
+    output, scaled to unit length, is the mean direction mu (B, latent_dim) of q(z | sample)."""
+
+    def __init__(self, state_dim: int, config: DiscriminatorConfig = DiscriminatorConfig(), latent_dim: int = 0):
         super().__init__()
+        if latent_dim < 0:
+            raise ValueError(f"the encoder's latent_dim must be >= 0 (0: none), got {latent_dim}")
         self.config = config
         self.state_dim = state_dim
         self.input_dim = state_dim * config.history
+        self.latent_dim = latent_dim
         self.normalizer = DeviceCountNormalization(self.input_dim)
         self.mlp = MLP(self.input_dim, 1, list(config.hidden_dims), activation=config.activation)
+        self.encoder = nn.Linear(config.hidden_dims[-1], latent_dim) if latent_dim else None
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def _check(self, x: torch.Tensor) -> None:
         if x.shape[-1] != self.input_dim:
             raise ValueError(f"discriminator input must have {self.input_dim} features ({self.config.history} x {self.state_dim}), got {x.shape[-1]}")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self._check(x)
         return self.mlp(self.normalizer(x)).squeeze(-1)
 
     def logits_normalized(self, x_normalized: torch.Tensor) -> torch.Tensor:
         return self.mlp(x_normalized).squeeze(-1)
+
+    def logits_and_latents(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Logits (B,) and the encoder's unit mean directions mu (B, latent_dim) of samples (B, input_dim)."""
+        self._check(x)
+        return self.logits_and_latents_normalized(self.normalizer(x))
+
+    def logits_and_latents_normalized(self, x_normalized: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.encoder is None:
+            raise ValueError("this discriminator has no encoder (latent_dim 0)")
+        *hidden_layers, output = self.mlp
+        hidden = x_normalized
+        for layer in hidden_layers:
+            hidden = layer(hidden)
+        return output(hidden).squeeze(-1), unit_latents(self.encoder(hidden))
 
 
 class ReplayBuffer:
@@ -172,15 +198,21 @@ def gradient_penalty(disc: Discriminator, demo_normalized: torch.Tensor) -> torc
 
 class DiscriminatorTrainer:
     """Owns the discriminator's optimiser and replay buffer; one :meth:`update` per call, which
-    reads its statistics back to the host once. On CUDA in one process (no ``reduce_grads``) with
+    reads its statistics back to the host once. With an encoder (``disc.latent_dim`` > 0), a
+    replay row is a policy sample followed by the latent z it was produced under (B,
+    input_dim + latent_dim), and each step adds ``encoder_weight`` times the encoder loss
+    -E[mu(sample) . z] over the policy batch (ASE's) to the discriminator's. On CUDA in one process (no ``reduce_grads``) with
     ``speed.graph_discriminator``, each optimiser step replays as a CUDA graph
     (:class:`~.graphs.CapturedStep`), reading its two batches from static buffers; the batches
     are drawn outside the graph, on their own random streams."""
 
     def __init__(
         self, disc: Discriminator, demo: DemoSampler, samples_per_iteration: int, device="cpu", seed: int = 0, reduce_grads=None,
-        speed: SpeedConfig = SpeedConfig(),
+        speed: SpeedConfig = SpeedConfig(), encoder_weight: float | None = None,
     ):
+        if disc.latent_dim and encoder_weight is None:
+            raise ValueError("a discriminator with an encoder needs the encoder loss's weight (encoder_weight)")
+        self.encoder_weight = encoder_weight
         self.reduce_grads = reduce_grads
         """Called after each backward pass (multi-GPU: all-reduce the gradients)."""
         self.disc = disc
@@ -192,12 +224,13 @@ class DiscriminatorTrainer:
         # a captured step reads the step size from device memory, so that a rollback's smaller one applies
         lr = torch.tensor(self.config.learning_rate, device=self.device) if graphed else self.config.learning_rate
         self.optimizer = make_adam(disc.parameters(), lr, device, speed, capturable=graphed)
-        self.replay = ReplayBuffer(self.config.replay_iterations * samples_per_iteration, disc.input_dim, device)
+        self.replay = ReplayBuffer(self.config.replay_iterations * samples_per_iteration, disc.input_dim + disc.latent_dim, device)
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self._graph: CapturedStep | None = None
         if graphed:
-            b, dim = self.config.batch_size, disc.input_dim
-            self._demo_x, self._policy_x = (torch.zeros(b, dim, device=self.device) for _ in range(2))
+            b = self.config.batch_size
+            self._demo_x = torch.zeros(b, disc.input_dim, device=self.device)
+            self._policy_x = torch.zeros(b, self.replay.data.shape[1], device=self.device)
             self._graph = CapturedStep(self.device, lambda: self.eager_step(self._demo_x, self._policy_x), self._graph_inputs, "the discriminator step")
 
     def _graph_inputs(self) -> list:
@@ -211,8 +244,9 @@ class DiscriminatorTrainer:
         return self._graph()
 
     def eager_step(self, demo_x: torch.Tensor, policy_x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """One optimiser step on a demo and a policy batch (B, input_dim); returns the loss terms."""
-        self.disc.normalizer.update(torch.cat([demo_x, policy_x]))
+        """One optimiser step on a demo batch (B, input_dim) and a policy batch of replay rows;
+        returns the loss terms."""
+        self.disc.normalizer.update(torch.cat([demo_x, policy_x[:, : self.disc.input_dim]]))
         terms = self.loss_terms(demo_x, policy_x)
         self.optimizer.zero_grad()
         terms["loss"].backward()
@@ -222,11 +256,16 @@ class DiscriminatorTrainer:
         return terms
 
     def loss_terms(self, demo_x: torch.Tensor, policy_x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The loss and its terms on a demo batch (B, input_dim) and a policy batch of replay rows."""
         disc = self.disc
         demo_n = disc.normalizer(demo_x)
-        policy_n = disc.normalizer(policy_x)
+        policy_n = disc.normalizer(policy_x[:, : disc.input_dim])
         d_demo = disc.logits_normalized(demo_n)
-        d_policy = disc.logits_normalized(policy_n)
+        if disc.latent_dim:
+            d_policy, mu = disc.logits_and_latents_normalized(policy_n)
+            encoder_loss = encoder_loss_of(mu, policy_x[:, disc.input_dim :])
+        else:
+            d_policy = disc.logits_normalized(policy_n)
         if self.config.loss == "bce":
             bce = nn.functional.binary_cross_entropy_with_logits
             loss = bce(d_demo, torch.ones_like(d_demo)) + bce(d_policy, torch.zeros_like(d_policy))
@@ -235,7 +274,11 @@ class DiscriminatorTrainer:
         gp = gradient_penalty(disc, demo_n) if self.config.w_gp > 0 else torch.zeros((), device=demo_x.device)
         logit_reg = disc.mlp[-1].weight.square().sum()
         total = loss + 0.5 * self.config.w_gp * gp + self.config.w_logit * logit_reg
-        return {"loss": total, "disc_loss": loss, "grad_penalty": gp, "logit_reg": logit_reg, "logit_demo": d_demo, "logit_policy": d_policy}
+        terms = {"disc_loss": loss, "grad_penalty": gp, "logit_reg": logit_reg, "logit_demo": d_demo, "logit_policy": d_policy}
+        if disc.latent_dim:
+            total = total + self.encoder_weight * encoder_loss
+            terms["encoder_loss"] = encoder_loss
+        return {"loss": total, **terms}
 
     def update(self, policy_samples: torch.Tensor | None = None, steps: int | None = None) -> dict[str, float]:
         """Push new policy samples, then ``steps`` optimiser steps (None: as the config scales
@@ -252,13 +295,18 @@ class DiscriminatorTrainer:
             terms = step(self.demo.sample(self.config.batch_size), self.replay.sample(self.config.batch_size, self.generator))
         with torch.no_grad():
             ld, lp = terms["logit_demo"], terms["logit_policy"]
-            health = torch.stack([
-                terms["disc_loss"], terms["grad_penalty"], terms["logit_reg"], (ld > 0).float().mean(), (lp < 0).float().mean(), ld.mean(), lp.mean(),
-            ])  # fmt: skip
-        names = ("loss", "grad_penalty", "logit_reg", "accuracy_demo", "accuracy_policy", "mean_logit_demo", "mean_logit_policy")
+            health = [terms["disc_loss"], terms["grad_penalty"], terms["logit_reg"], (ld > 0).float().mean(), (lp < 0).float().mean(), ld.mean(), lp.mean()]
+            health = torch.stack(health + ([terms["encoder_loss"]] if "encoder_loss" in terms else []))
+        names = ("loss", "grad_penalty", "logit_reg", "accuracy_demo", "accuracy_policy", "mean_logit_demo", "mean_logit_policy", "encoder_loss")
         stats = {f"disc/{k}": v for k, v in zip(names, health.tolist())}
         stats["disc/updates"] = float(steps)
         return stats
+
+
+def encoder_loss_of(mu: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """ASE's encoder loss: -E[mu . z] of unit mean directions mu (B, D) and the latents z (B, D)
+    the samples were produced under (the negative vMF log-likelihood over kappa, up to its constant)."""
+    return -(mu * z).sum(-1).mean()
 
 
 def shuffled_triples(samples: torch.Tensor, state_dim: int, generator: torch.Generator) -> torch.Tensor:

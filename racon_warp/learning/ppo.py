@@ -11,11 +11,14 @@ device (the optimiser reads it there) and the losses summed on the device, read 
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import torch
 from rsl_rl.algorithms import PPO
 from rsl_rl.modules import EmpiricalNormalization
 from rsl_rl.modules.distribution import GaussianDistribution
 from rsl_rl.storage import RolloutStorage
+from tensordict import TensorDict
 from torch import nn
 
 from .graphs import CapturedStep, optimizer_inputs
@@ -37,6 +40,18 @@ class SyncFreeGaussian(GaussianDistribution):
             return torch.empty(normal.batch_shape, dtype=normal.loc.dtype, device=normal.loc.device).normal_().mul_(normal.scale).add_(normal.loc)
 
 
+class AuxiliaryLoss(Protocol):
+    """A further actor loss of :class:`SyncFreePPO` (e.g. :class:`~.skills.DiversityLoss`)."""
+
+    name: str
+    """Its key in the update's statistics."""
+
+    def __call__(self, actor, observations: TensorDict, mean: torch.Tensor) -> torch.Tensor:
+        """The weighted loss (scalar) of ``actor`` on a mini-batch's ``observations``, whose
+        mean actions are ``mean`` (B, num_actions) (with their gradient)."""
+        ...
+
+
 class SyncFreePPO(PPO):
     """:class:`rsl_rl.algorithms.PPO` (feed-forward models, no RND or symmetry extensions) whose
     :meth:`update` makes one host read instead of four per mini-batch (with an actor whose
@@ -46,9 +61,12 @@ class SyncFreePPO(PPO):
     uses ``lr_tensor``, float64 so that the schedule's x1.5 / /1.5 steps round as Python's floats
     do, and on CPU training is bit-identical to rsl-rl's PPO. On CUDA the optimiser reads a
     float32 copy (the fused and capturable kernels take the parameters' dtype).
+
+    ``auxiliary_loss`` (optional, :class:`AuxiliaryLoss`) is added to PPO's loss in every
+    mini-batch (ASE's diversity objective); :meth:`update` reports its mean under its name.
     """
 
-    def __init__(self, *args, speed: SpeedConfig = SpeedConfig(), **kwargs):
+    def __init__(self, *args, speed: SpeedConfig = SpeedConfig(), auxiliary_loss: AuxiliaryLoss | None = None, **kwargs):
         super().__init__(*args, **kwargs)
         if self.rnd is not None or self.symmetry is not None or self.actor.is_recurrent or self.critic.is_recurrent:
             raise ValueError("SyncFreePPO supports feed-forward actor and critic without RND or symmetry extensions")
@@ -65,8 +83,10 @@ class SyncFreePPO(PPO):
         self._graph: CapturedStep | None = None
         self._batch: RolloutStorage.Batch | None = None
         """The captured mini-batch step's static input buffers (built from the first mini-batch)."""
-        self._sums = torch.zeros(3, device=self.device)
-        """Value loss, surrogate loss and entropy summed over an update's mini-batches."""
+        self.auxiliary_loss = auxiliary_loss
+        """A further actor loss added to PPO's in every mini-batch (ASE's diversity objective), or None."""
+        self._sums = torch.zeros(3 if auxiliary_loss is None else 4, device=self.device)
+        """Value loss, surrogate loss, entropy (and the auxiliary loss) summed over an update's mini-batches."""
 
     @property
     def learning_rate(self) -> float:
@@ -124,9 +144,10 @@ class SyncFreePPO(PPO):
         # in place (DeviceCountNormalization), so the captured step reads the current statistics
         self.actor.update_normalization(obs)
         self.critic.update_normalization(obs)
-        value, surrogate, entropy = (self._sums / (self.num_learning_epochs * self.num_mini_batches)).tolist()
+        means = (self._sums / (self.num_learning_epochs * self.num_mini_batches)).tolist()
         self.storage.clear()
-        return {"value": value, "surrogate": surrogate, "entropy": entropy}
+        names = ("value", "surrogate", "entropy") + (() if self.auxiliary_loss is None else (self.auxiliary_loss.name,))
+        return dict(zip(names, means))
 
     def _mini_batch_step(self, batch: RolloutStorage.Batch) -> None:
         """One optimiser step on a mini-batch, its losses added to ``_sums``. It reads ``batch``
@@ -159,6 +180,10 @@ class SyncFreePPO(PPO):
                 value_loss = (batch.returns - values).pow(2).mean()
             entropy_mean = entropy.mean()
             loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy_mean
+            terms = [value_loss, surrogate_loss, entropy_mean]
+            if self.auxiliary_loss is not None:
+                terms.append(self.auxiliary_loss(actor, batch.observations, actor.output_mean))
+                loss = loss + terms[-1]
         self.optimizer.zero_grad()
         loss.backward()
         if self.is_multi_gpu:
@@ -166,14 +191,14 @@ class SyncFreePPO(PPO):
         nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
         nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
         self.optimizer.step()
-        self._sums += torch.stack([value_loss, surrogate_loss, entropy_mean]).detach()
+        self._sums += torch.stack(terms).detach()
 
     def _graph_inputs(self) -> list:
         """What the captured mini-batch step reads or bakes in besides the optimiser's: the
         schedule's step size, the normalisers' buffers, train modes and the loss settings."""
         settings = (
             self.desired_kl, self.schedule, self.clip_param, self.value_loss_coef, self.entropy_coef, self.max_grad_norm,
-            self.use_clipped_value_loss, self.normalize_advantage_per_mini_batch, self.use_mixed_precision,
+            self.use_clipped_value_loss, self.normalize_advantage_per_mini_batch, self.use_mixed_precision, self.auxiliary_loss,
         )  # fmt: skip
         return optimizer_inputs(self.optimizer) + [self.lr_tensor, *self.actor.buffers(), *self.critic.buffers(), self.actor.training, self.critic.training, settings]
 

@@ -8,6 +8,12 @@
 - discriminator: updated after each rollout from the replay buffer of policy samples and demo
   samples of the training databases.
 
+ASE (``config.skills``, :mod:`.skills`) runs in the same loop: the controller reads a skill
+latent after its observation, the discriminator's encoder head adds the mutual-information
+reward, and the latents are drawn on ASE's schedule (pre-training, ``ase-llc``) or picked by the
+learned policy in the retriever's place at its decisions (steering, ``ase``, with the controller
+and the discriminator frozen: ``learn_controller`` off).
+
 Distributed: with torch.distributed initialised (``torchrun``), each rank runs its own
 environments and seeds; rsl-rl all-reduces both PPOs' gradients, the discriminator's gradients
 are all-reduced the same way, and rank 0 logs and writes checkpoints.
@@ -31,7 +37,7 @@ from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
 from ..character import load_skeleton, skeleton_fingerprint
-from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
+from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_LATENTS, SEED_OFFSET_REPLAY
 from ..sim.env import RaconEnv
 from ..sim.config import DatabaseConfig
 from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, load_checkpoint, restore_rng_state, retrieval_stats, rng_state, save_checkpoint
@@ -39,7 +45,8 @@ from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .logger import RunLogger
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
-from .ppo import SyncFreeGaussian, SyncFreePPO
+from .ppo import AuxiliaryLoss, SyncFreeGaussian, SyncFreePPO
+from .skills import DiversityLoss, SkillLatents
 from .speed import SpeedConfig, float_learning_rates, load_optimizer_state, make_adam, set_step_size, update_precision
 
 log = logging.getLogger(__name__)
@@ -72,13 +79,18 @@ def make_actor(obs, num_actions: int, cfg, sync_free: bool = False) -> MLPModel:
     return MLPModel(obs, OBS_GROUPS, "actor", num_actions, list(cfg.hidden_dims), cfg.activation, obs_normalization=True, distribution_cfg=dist)
 
 
-def _make_ppo(obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str, multi_gpu, speed: SpeedConfig) -> PPO:
+def _make_ppo(
+    obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str, multi_gpu, speed: SpeedConfig,
+    auxiliary_loss: AuxiliaryLoss | None = None,
+) -> PPO:  # fmt: skip
+    if auxiliary_loss is not None and not speed.sync_free:
+        raise ValueError(f"the {auxiliary_loss.name} loss needs the sync-free PPO (SpeedConfig.sync_free)")
     actor = make_actor(obs, num_actions, cfg, sync_free=speed.sync_free)
     critic = MLPModel(obs, OBS_GROUPS, "critic", 1, list(cfg.hidden_dims), cfg.activation, obs_normalization=True)
     storage = RolloutStorage("rl", num_envs, num_steps, obs, [num_actions], device)
     kwargs = dict(device=device, multi_gpu_cfg=multi_gpu, **cfg.algorithm_kwargs(gamma))
     if speed.sync_free:
-        return SyncFreePPO(actor, critic, storage, speed=speed, **kwargs)
+        return SyncFreePPO(actor, critic, storage, speed=speed, auxiliary_loss=auxiliary_loss, **kwargs)
     algo = PPO(actor, critic, storage, **kwargs)
     algo.optimizer = make_adam(algo.optimizer.param_groups[0]["params"], algo.learning_rate, device, speed)
     return algo
@@ -132,6 +144,14 @@ class HierarchicalRunner:
     Rollout buffers hold ``steps_per_iteration`` steps x N (controller) and
     ``steps_per_iteration // interval`` decisions x N (retriever). ``play_step`` runs one
     deterministic step for evaluation and play; checkpoints: :meth:`state`, :meth:`from_checkpoint`.
+
+    With ``config.skills`` (ASE): ``latents`` (:class:`~.skills.SkillLatents`) holds each
+    environment's latent z (N, latent_dim), which :meth:`controller_obs` appends to the
+    environment's controller observation (state only, 84: (N, 84 + latent_dim)); the
+    discriminator has an encoder head and its replay rows carry z. Pre-training draws z on ASE's
+    schedule; steering (a learned retriever slot) sets z from its actions, (N, latent_dim), at
+    each decision, while retrieval keeps the fixed weights and the policy is rewarded with the
+    controller's reward (``env.rewards.controller()``: the task and the frozen prior).
     """
 
     def __init__(
@@ -156,21 +176,32 @@ class HierarchicalRunner:
             raise ValueError("a discriminator needs the environment's samples (RaconEnv(disc_sample=True))")
         if config.discriminator is not None and config.discriminator.history > env.disc_history:
             raise ValueError(f"the discriminator's history {config.discriminator.history} needs more than the environment's samples of {env.disc_history} states")
-        self.controller = _make_ppo(env.controller_obs(), env.num_actions, t, n, config.controller, config.controller.gamma, device, multi_gpu, self.speed)
+        skills = config.skills
+        self.latents = None if skills is None else SkillLatents(n, skills, device, seed=config.seed + SEED_OFFSET_LATENTS + self.rank)
+        """The skill latents (ASE), None without ``config.skills``."""
+        self._latents_scheduled = skills is not None and not config.learn_retriever
+        """Pre-training: the latents follow ASE's schedule (else a steering policy sets them)."""
+        diversity = None
+        if skills is not None and config.learn_controller and skills.diversity_weight > 0:
+            diversity = DiversityLoss(skills.latent_dim, skills.diversity_weight, skills.diversity_target)
+        self.controller = _make_ppo(self.controller_obs(), env.num_actions, t, n, config.controller, config.controller.gamma, device, multi_gpu, self.speed, diversity)
         self.retriever = None
         self.decisions = DecisionAccumulator(n, config.retriever.gamma, device)
         if config.learn_retriever:
-            self.retriever = _make_ppo(env.retriever_obs(), env.num_retriever_actions, t // env.interval, n, config.retriever, config.retriever.gamma**env.interval, device, multi_gpu, self.speed)
+            high_level_actions = env.num_retriever_actions if skills is None else skills.latent_dim
+            self.retriever = _make_ppo(env.retriever_obs(), high_level_actions, t // env.interval, n, config.retriever, config.retriever.gamma**env.interval, device, multi_gpu, self.speed)
         self.discriminator = None
         self.disc_trainer = None
         if config.discriminator is not None:
             dcfg = config.discriminator
-            self.discriminator = Discriminator(env.state_dim, dcfg).to(device)
+            self.discriminator = Discriminator(env.state_dim, dcfg, latent_dim=0 if skills is None else skills.latent_dim).to(device)
+        if config.discriminator is not None and config.learn_controller:  # a frozen controller keeps its prior frozen too
             demo = DemoSampler(env.table, dcfg.history, env.retrieval.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
             reduce = self._reduce_discriminator_grads if self.world_size > 1 else None
             self.disc_trainer = DiscriminatorTrainer(
                 self.discriminator, demo, n * t, device=device, seed=config.seed + SEED_OFFSET_REPLAY + self.rank, reduce_grads=reduce, speed=self.speed,
-            )
+                encoder_weight=None if skills is None else skills.encoder_weight,
+            )  # fmt: skip
         if self.world_size > 1:
             self._broadcast()
         self.logger = RunLogger(self.out_dir, self.rank)
@@ -216,6 +247,34 @@ class HierarchicalRunner:
         self._commands_advanced = False
         return self.env.retriever_obs()
 
+    def controller_obs(self) -> TensorDict:
+        """The controller's observation: the environment's (module docstring of
+        :mod:`racon_warp.sim.env`) and, with skills, the latents z (N, latent_dim) after it."""
+        return self._with_latents(self.env.controller_obs())
+
+    def _with_latents(self, obs: TensorDict) -> TensorDict:
+        if self.latents is not None:
+            obs["policy"] = torch.cat([obs["policy"], self.latents.z], dim=1)
+        return obs
+
+    def _decide(self, high_level_actions: torch.Tensor | None) -> None:
+        """A decision from the retriever slot's actions (None: no learned policy). Without skills
+        they are the retrieval log-weights (N, 21); with skills they are the steering policy's
+        latents (N, latent_dim), set as the controller's (unit length), and retrieval (whose
+        reference such a controller does not read) keeps the fixed weights."""
+        if self.latents is None:
+            self.env.decide(high_level_actions)
+            return
+        if high_level_actions is not None:
+            self.latents.steer(high_level_actions)
+        self.env.decide(None)
+
+    def _high_level_reward(self) -> torch.Tensor:
+        """(N,) the retriever slot's per-step reward: r_retr, or for a steering policy (skills)
+        the controller's reward (the task and the prior the frozen controller would have had)."""
+        rewards = self.env.rewards
+        return rewards.retriever() if self.latents is None else rewards.controller()
+
     @staticmethod
     def _finite(obs: TensorDict) -> tuple[TensorDict, torch.Tensor]:
         """The observation with non-finite entries zeroed, and (N,) bool where any was."""
@@ -232,9 +291,23 @@ class HierarchicalRunner:
         return extras["disc_sample"][:, : self.config.discriminator.history * self.env.state_dim]
 
     def _add_prior(self, extras: dict) -> None:
-        if self.discriminator is not None:
-            with torch.no_grad():
-                self.env.rewards.prior(self.discriminator(self._disc_sample(extras)), self.config.discriminator.loss)
+        """The step's discriminator rewards: r_prior, and with skills r_mi of the latents the step
+        was taken under (:attr:`latents` before :meth:`SkillLatents.redraw`)."""
+        if self.discriminator is None:
+            return
+        rewards, sample = self.env.rewards, self._disc_sample(extras)
+        with torch.no_grad():
+            if self.latents is None:
+                rewards.prior(self.discriminator(sample), self.config.discriminator.loss)
+                return
+            logits, mean_direction = self.discriminator.logits_and_latents(sample)
+            rewards.prior(logits, self.config.discriminator.loss)
+            rewards.mutual_information(mean_direction, self.latents.z, self.config.skills.kappa)
+
+    def _replay_rows(self, extras: dict) -> torch.Tensor:
+        """The step's rows for the discriminator's replay: samples, with skills followed by their latents."""
+        sample = self._disc_sample(extras)
+        return sample if self.latents is None else torch.cat([sample, self.latents.z], dim=1)
 
     def rollout(self) -> dict:
         """``steps_per_iteration`` control steps of every environment, filling both PPO storages
@@ -259,18 +332,20 @@ class HierarchicalRunner:
                     if retr is not None:
                         robs, bad = self._finite(self._decision_obs())
                         invalid |= bad
-                        env.decide(retr.act(robs))
+                        self._decide(retr.act(robs))
                         acc.begin()
                     else:
                         env.advance_commands()
-                        env.decide(None)
+                        self._decide(None)
                     # index_add_, not bincount: bincount reads the maximum back to the host
                     clip_counts.index_add_(0, env.retrieval.clip.long(), ones)
-                obs, bad = self._finite(env.controller_obs())
+                if self._latents_scheduled:
+                    self.latents.tick()
+                obs, bad = self._finite(self.controller_obs())
                 invalid |= bad
                 sync()
                 r["env_s"] += time.perf_counter() - te
-                actions = ctrl.act(obs)
+                actions = ctrl.act(obs) if cfg.learn_controller else ctrl.get_policy()(obs)
                 sync()
                 te = time.perf_counter()
                 obs, dones, extras = env.step(actions, invalid)
@@ -282,11 +357,12 @@ class HierarchicalRunner:
                 # reset by the step; their transition ends with zero reward and no bootstrap
                 faulted = extras["faulted"]
                 r["faults"] += faulted.sum()
-                ctrl.process_env_step(obs, torch.where(faulted, 0.0, env.rewards.controller()), dones, {"time_outs": extras["time_outs"]})
+                if cfg.learn_controller:
+                    ctrl.process_env_step(obs, torch.where(faulted, 0.0, env.rewards.controller()), dones, {"time_outs": extras["time_outs"]})
                 if retr is not None:
                     tobs, _ = self._finite(extras["terminal_retriever_obs"])
                     values = torch.where(faulted, 0.0, retr.critic(tobs).squeeze(-1))
-                    acc.add(k, torch.where(faulted, 0.0, env.rewards.retriever()), dones, extras["time_outs"], values)
+                    acc.add(k, torch.where(faulted, 0.0, self._high_level_reward()), dones, extras["time_outs"], values)
                     if k == env.interval - 1:
                         # the decision's transition ends here (time-outs are bootstrapped in acc)
                         retr.process_env_step(tobs, acc.reward, acc.ended, {})
@@ -295,11 +371,14 @@ class HierarchicalRunner:
                 r["terminations"] += extras["terminated"].sum()
                 r["falls"] += extras["fell"].sum()
                 r["reference_far"] += extras["reference_far"].sum()
-                if self.discriminator is not None:
-                    samples.append(self._disc_sample(extras))
+                if self.disc_trainer is not None:
+                    samples.append(self._replay_rows(extras))
+                if self._latents_scheduled:
+                    self.latents.redraw(dones)
                 for name, v in extras["log"].items():
                     sums[name] = sums.get(name, 0.0) + v
-            ctrl.compute_returns(obs)
+            if cfg.learn_controller:
+                ctrl.compute_returns(self._with_latents(obs))
             if retr is not None:
                 retr.compute_returns(self._decision_obs())
                 self._commands_advanced = True
@@ -319,15 +398,17 @@ class HierarchicalRunner:
         return stats
 
     def update_controller(self) -> dict[str, float]:
-        """The controller's PPO update on its filled storage (mean losses, one host read when sync-free)."""
-        return {f"controller/{k}": v for k, v in self.controller.update().items()}
+        """The controller's PPO update on its filled storage (mean losses, one host read when
+        sync-free); none for a frozen controller (``learn_controller`` off)."""
+        return {f"controller/{k}": v for k, v in self.controller.update().items()} if self.config.learn_controller else {}
 
     def update_retriever(self) -> dict[str, float]:
         """The retriever's PPO update on its filled storage (none without a learned retriever)."""
         return {} if self.retriever is None else {f"retriever/{k}": v for k, v in self.retriever.update().items()}
 
     def update_discriminator(self, samples: torch.Tensor | None) -> dict[str, float]:
-        """Discriminator steps on the rollout's policy samples (B, history * state_dim) and the replay."""
+        """Discriminator steps on the rollout's replay rows (B, history * state_dim, + latent_dim
+        with skills) and the replay; none for a frozen discriminator."""
         return {} if self.disc_trainer is None else self.disc_trainer.update(samples)
 
     def run_iteration(self) -> dict[str, float]:
@@ -441,10 +522,14 @@ class HierarchicalRunner:
             decided = self._play_step % env.interval == 0
             if decided:
                 env.advance_commands()
-                env.decide(self.retriever.get_policy()(env.retriever_obs()) if self.retriever is not None else None)
-            actions = self.controller.get_policy()(env.controller_obs())
+                self._decide(self.retriever.get_policy()(env.retriever_obs()) if self.retriever is not None else None)
+            if self._latents_scheduled:
+                self.latents.tick()
+            actions = self.controller.get_policy()(self.controller_obs())
             _, dones, extras = env.step(actions)
             self._add_prior(extras)
+            if self._latents_scheduled:
+                self.latents.redraw(dones)
         self._play_step += 1
         extras["retrieved"] = torch.full((env.num_envs,), decided, dtype=torch.bool, device=env.torch_device)
         return extras
@@ -470,8 +555,8 @@ class HierarchicalRunner:
             "config": self.config.to_dict(),
             "skeleton": skeleton_fingerprint(load_skeleton()),
             "state_dim": env.state_dim,
-            "obs_dims": {"controller": env.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs()["policy"].shape[1]},
-            "action_dims": {"controller": env.num_actions, "retriever": env.num_retriever_actions},
+            "obs_dims": {"controller": self.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs()["policy"].shape[1]},
+            "action_dims": {"controller": env.num_actions, "retriever": env.num_retriever_actions if self.latents is None else self.latents.z.shape[1]},
             "databases": {name: {"contacts": db.contacts} for name, db in env.databases.items()},
             "retrieval": {"key_mean": env.retrieval.key_mean.tolist(), "key_std": env.retrieval.key_std.tolist(), "metric": self.config.env.retrieval.metric},
             "controller": ppo(self.controller),
@@ -485,13 +570,18 @@ class HierarchicalRunner:
         gens = self.env.generators()
         if self.disc_trainer is not None:
             gens.update(demo=self.disc_trainer.demo.generator, replay=self.disc_trainer.generator)
+        if self.latents is not None:
+            gens["latents"] = self.latents.generator
         return gens
 
     def _resume_state(self) -> dict:
         """What an exact continuation needs beyond the weights and optimisers: the environment's
-        state, every random generator and the discriminator's replay (when it is small enough
-        to store; a run resumed without it refills it, the one documented difference)."""
+        state, every random generator, the skill latents (ASE) and the discriminator's replay
+        (when it is small enough to store; a run resumed without it refills it, the one
+        documented difference)."""
         out = {"env": self.env.state_dict(), "rng": rng_state(self._generators()), "commands_advanced": self._commands_advanced}
+        if self.latents is not None:
+            out["latents"] = self.latents.state_dict()
         if self.disc_trainer is not None:
             replay = self.disc_trainer.replay
             if replay.data.numel() * replay.data.element_size() <= MAX_REPLAY_BYTES_IN_CHECKPOINT:
@@ -511,9 +601,15 @@ class HierarchicalRunner:
         recipe: ``racon-fixed-retriever``, then ``racon`` from it): the controller, and the
         retriever and the discriminator where both runs have them, with their normalisers and
         action noise; optimisers, environment state and iteration count stay new. Networks of
-        another shape are a :class:`CheckpointError`. Returns the names of the networks taken."""
+        another shape are a :class:`CheckpointError`. Returns the names of the networks taken.
+
+        With skills (ASE's steering stage from its pre-training), the checkpoint's controller must
+        read latents of this run's dimension and act as this run's environment applies actions
+        (:meth:`_check_skill_source`)."""
         ckpt = load_checkpoint(path)
         where, taken = str(path), ["controller"]
+        if self.latents is not None:
+            self._check_skill_source(TrainConfig.from_dict(ckpt["config"]), where)
         _load_ppo(self.controller, ckpt["controller"], where, "controller", optimizer=False)
         if self.retriever is not None and ckpt.get("retriever") is not None:
             _load_ppo(self.retriever, ckpt["retriever"], where, "retriever", optimizer=False)
@@ -522,6 +618,22 @@ class HierarchicalRunner:
             _strict(lambda: self.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
             taken.append("discriminator")
         return taken
+
+    SKILL_ENV_KEYS = ("action_scale", "residual_actions", "controller_goal", "use_retrieval")
+    """The environment's settings that a latent-conditioned controller was trained under and a
+    run that starts from it must share (what it observes and how its actions become PD targets)."""
+
+    def _check_skill_source(self, source: TrainConfig, where: str) -> None:
+        """:class:`CheckpointError` unless ``source`` (the configuration of an ``init_from``
+        checkpoint) trained a controller on this run's skill latents and action settings."""
+        dim = self.config.skills.latent_dim
+        if source.skills is None or source.skills.latent_dim != dim:
+            has = "no skill latents" if source.skills is None else f"{source.skills.latent_dim}-d skill latents"
+            raise CheckpointError(f"{where}: config {source.name!r} has {has}; {self.config.name!r} needs a controller of {dim}-d latents (an ase-llc checkpoint)")
+        for key in self.SKILL_ENV_KEYS:
+            theirs, ours = getattr(source.env, key), getattr(self.config.env, key)
+            if theirs != ours:
+                raise CheckpointError(f"{where}: its controller was trained with env.{key} = {theirs!r}, this run has {ours!r}")
 
     def load(self, path: str | Path) -> None:
         self.load_state(load_checkpoint(path, expect_config=self.config.name), where=str(path))
@@ -542,6 +654,11 @@ class HierarchicalRunner:
             if "rng" not in ckpt:
                 raise CheckpointError(f"{where}: key 'rng' is missing (a checkpoint with an environment state holds its generators)")
             check_rng_state(ckpt["rng"], self._generators(), where)
+            if self.latents is not None:
+                try:
+                    self.latents.check_state_dict(ckpt.get("latents"))
+                except ValueError as e:
+                    raise CheckpointError(f"{where}: {e}") from None
 
         def ppo(algo, state, what):
             _load_ppo(algo, state, where, what, optimizer=optimizers and "optimizer_state_dict" in state)
@@ -551,13 +668,15 @@ class HierarchicalRunner:
             ppo(self.retriever, ckpt["retriever"], "retriever")
         if self.discriminator is not None:
             _strict(lambda: self.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
-            if optimizers and ckpt.get("disc_optimizer") is not None:
+            if optimizers and self.disc_trainer is not None and ckpt.get("disc_optimizer") is not None:
                 load_optimizer_state(self.disc_trainer.optimizer, ckpt["disc_optimizer"])
         self.iteration = int(ckpt["iteration"])
         if resume:
             self.env.load_state_dict(ckpt["env"])
             restore_rng_state(ckpt["rng"], self._generators(), where)
             self._commands_advanced = bool(ckpt.get("commands_advanced", False))
+            if self.latents is not None:
+                self.latents.load_state_dict(ckpt["latents"])
             replay = ckpt.get("replay")
             if replay is not None and self.disc_trainer is not None and replay["data"].shape == self.disc_trainer.replay.data.shape:
                 r = self.disc_trainer.replay

@@ -73,6 +73,10 @@ class EnvConfig:
     rewards: RewardConfig = field(default_factory=RewardConfig)
     use_retrieval: bool = True
     """False for the AMP baseline: no reference, the controller sees state and goal only."""
+    controller_goal: bool = True
+    """The controller observes the goal. False for ASE's latent-conditioned controller, which
+    observes its state (and, after it, the runner's skill latent) only: the goal reaches it
+    through the high-level policy that picks the latent."""
     residual_actions: bool = True
     """PD targets = reference hinge angles + action_scale * action (else action_scale * action)."""
     action_scale: float = 0.5

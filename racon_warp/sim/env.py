@@ -21,7 +21,9 @@ Observation layouts (flat float32 vectors, written down once here):
   goal (3: command direction in the heading frame, speed [m/s]), reference features s_retr(t+1)
   (84), reference root relative to the character (5: position in the heading frame [m], cos and
   sin of the heading difference), clip phase (1: frame of s_retr(t) in its clip / interval).
-  The AMP baseline (no retrieval) has state and goal only (87).
+  The AMP baseline (no retrieval) has state and goal only (87); ASE's latent-conditioned
+  controller (``controller_goal`` off, no retrieval) the state only (84), to which the runner
+  appends the skill latent.
 - retriever (109): state features (84), goal (3), raw retrieval query (21,
   :data:`~racon_warp.motion.features.FEATURE_NAMES`), time since the command changed (1) [s].
 """
@@ -134,9 +136,9 @@ class RaconEnv:
         self.disc_sample = bool(disc_sample)
         """Whether :meth:`step` builds the discriminator sample (what the learner asks for: a run
         without a discriminator needs none)."""
-        self.bootstrap_retriever = bool(bootstrap_retriever) and config.use_retrieval
-        """Whether :meth:`step` gives the pre-reset retriever observation (a learned retriever
-        bootstraps its time-outs from it; a query pass per step)."""
+        self.bootstrap_retriever = bool(bootstrap_retriever)
+        """Whether :meth:`step` gives the pre-reset retriever observation (a learned retriever, or
+        ASE's steering policy in its place, bootstraps its time-outs from it; a query pass per step)."""
         self.fixed_weights = torch.tensor(config.retrieval.weight_vector(), device=dev).expand(num_envs, FEATURE_DIM).contiguous()
         self.last_weights = self.fixed_weights.clone()
         self.assigned_databases: torch.Tensor | None = None
@@ -297,7 +299,7 @@ class RaconEnv:
     def controller_obs(self) -> TensorDict:
         s = self.state_features()
         goal, reference = self.goal_and_reference()
-        parts = [s, goal]
+        parts = [s, goal] if self.config.controller_goal else [s]
         if self.config.use_retrieval:
             parts += [self.features_ref.from_reference(self.retrieval, 1), reference]
         return TensorDict({"policy": torch.cat(parts, dim=1)}, batch_size=[self.num_envs])

@@ -254,3 +254,19 @@ def prior_reward_kernel(
         # -log(1 - sigmoid(x)) = softplus(x), computed without the cancellation of 1 - D
         softplus = wp.max(x, 0.0) + wp.log(1.0 + wp.exp(-wp.abs(x)))
         reward[i] = alpha * wp.min(softplus, -wp.log(eps))
+
+
+@wp.kernel
+def mutual_information_reward_kernel(
+    # in
+    mean_direction: wp.array2d[float],  # (N, D) the encoder's unit mean direction mu(s_t, s_t+1)
+    latent: wp.array2d[float],  # (N, D) the unit latent z the step was taken under
+    kappa: float,  # von Mises-Fisher concentration
+    # out
+    reward: wp.array[float],  # (N,) kappa * max(0, mu . z)
+):
+    i = wp.tid()
+    dot = float(0.0)
+    for j in range(latent.shape[1]):
+        dot += mean_direction[i, j] * latent[i, j]
+    reward[i] = kappa * wp.max(dot, 0.0)

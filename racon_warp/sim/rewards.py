@@ -8,7 +8,10 @@
 - prior: from the discriminator output d, in the form of its loss: least squares gives
   r_prior = alpha max(0, 1 - (d - 1)^2 / 4) (bounded, AMP's); BCE r_prior = -alpha log max(1 - D, eps),
   D = sigmoid(d) (the paper's).
-- controller: r = w_g r_g + w_ref r_ref + w_prior r_prior; retriever: r_retr = w~_g r~_g + w_prior r_prior.
+- mutual information (ASE's skill pre-training, :mod:`racon_warp.learning.skills`): from the
+  encoder's unit mean direction mu(s_t, s_t+1) and the step's unit latent z,
+  r_mi = kappa max(0, mu . z), the von Mises-Fisher log-likelihood up to its constant, clipped at 0.
+- controller: r = w_g r_g + w_ref r_ref + w_prior r_prior + w_mi r_mi; retriever: r_retr = w~_g r~_g + w_prior r_prior.
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ class RewardConfig:
     """Prior weight (both policies)."""
     w_g_retr: float = 1.0
     """Retriever goal weight (w~_g)."""
+    w_mi: float = 0.0
+    """Controller weight of the mutual-information reward r_mi (ASE's skill pre-training; 0 elsewhere)."""
     goal_w_cos: float = 1.0
     """Weight of the cosine dissimilarity in d."""
     goal_w_norm: float = 1.0
@@ -78,7 +83,7 @@ class RewardConfig:
 class Rewards:
     """Reusable reward buffers for N environments; every term is a torch view."""
 
-    TERMS = ("r_g", "r_g_retr", "r_h", "r_rrot", "r_ravel", "r_loc", "r_pose", "r_ref", "r_prior")
+    TERMS = ("r_g", "r_g_retr", "r_h", "r_rrot", "r_ravel", "r_loc", "r_pose", "r_ref", "r_prior", "r_mi")
 
     def __init__(self, num_envs: int, config: RewardConfig | None = None, device=None):
         self.config = config or RewardConfig()
@@ -125,12 +130,28 @@ class Rewards:
         wp.launch(kernels.prior_reward_kernel, dim=logits.shape[0], inputs=[wp.from_torch(logits.detach().contiguous()), form, c.prior_alpha, c.prior_eps], outputs=[self._terms["r_prior"]], device=self.device)
         return self.terms["r_prior"]
 
+    def mutual_information(self, mean_direction: torch.Tensor, latent: torch.Tensor, kappa: float) -> torch.Tensor:
+        """r_mi (N,) = kappa max(0, mu . z) from the encoder's unit mean directions mu (N, D) and
+        the unit latents z (N, D) the step was taken under."""
+        if mean_direction.shape != latent.shape or latent.dim() != 2 or latent.shape[0] != self.terms["r_mi"].shape[0]:
+            raise ValueError(f"mean_direction and latent must both be (num_envs, D) = ({self.terms['r_mi'].shape[0]}, D), got {tuple(mean_direction.shape)} and {tuple(latent.shape)}")
+        f = wp.from_torch
+        wp.launch(
+            kernels.mutual_information_reward_kernel, dim=latent.shape[0], inputs=[f(mean_direction.detach().contiguous()), f(latent.detach().contiguous()), float(kappa)],
+            outputs=[self._terms["r_mi"]], device=self.device,
+        )  # fmt: skip
+        return self.terms["r_mi"]
+
     def controller(self, prior: bool = True) -> torch.Tensor:
-        """(N,) w_g r_g + w_ref r_ref (+ w_prior r_prior)."""
+        """(N,) w_g r_g + w_ref r_ref (+ w_prior r_prior + w_mi r_mi with ``prior``: the terms the
+        runner adds from the discriminator and its encoder)."""
         c = self.config
         t = self.terms
         r = c.w_g * t["r_g"] + c.w_ref * t["r_ref"]
-        return r + c.w_prior * t["r_prior"] if prior else r
+        if not prior:
+            return r
+        r = r + c.w_prior * t["r_prior"]
+        return r + c.w_mi * t["r_mi"] if c.w_mi else r
 
     def retriever(self) -> torch.Tensor:
         c = self.config
