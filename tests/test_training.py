@@ -40,11 +40,11 @@ def databases(paths):
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_each_config_trains_two_iterations(name, db_files, tmp_path):
     cfg = get_config(name).replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path)
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, bootstrap_retriever=cfg.learn_retriever), tmp_path)
     for _ in range(2):
         stats = runner.run_iteration()
     assert all(math.isfinite(v) for v in stats.values())
-    assert any(k.startswith("controller/") for k in stats)
+    assert any(k.startswith("controller/") for k in stats) == cfg.learn_controller  # ase steers a frozen controller
     assert (runner.retriever is not None) == cfg.learn_retriever
     assert (runner.discriminator is not None) == (cfg.discriminator is not None)
     if cfg.discriminator is not None:
