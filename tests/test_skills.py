@@ -329,3 +329,34 @@ def test_a_resume_checks_the_latents_before_loading(walk_db, tmp_path):
     path = save_checkpoint(state, tmp_path / "model_0.pt")
     with pytest.raises(CheckpointError, match=r"key 'latents.z' must be \(4, 64\) torch.float32 for this run, got \(3, 64\)"):
         runner_of(small("ase-llc"), dbs, num_envs=4).load(path)
+
+
+# -- the command line: train both stages, then eval, play and export the steering checkpoint ------
+def test_both_stages_on_the_command_line(walk_db, tmp_path, capsys):
+    import json
+
+    from racon_warp.cli import main
+
+    _, db = walk_db
+    small_nets = ["--set", "controller.hidden_dims=[64,64]", "--set", "retriever.hidden_dims=[64,64]", "--set", "discriminator.hidden_dims=[64,64]"]
+    common = ["--num-envs", "4", "--iterations", "1", "--databases", db, "--steps-per-iteration", "14", "--quiet", *small_nets]
+    assert main(["train", "--config", "ase-llc", "--out", str(tmp_path / "llc"), *common]) == 0
+    assert main(["train", "--config", "ase", "--out", str(tmp_path / "ase"), *common]) == 2
+    assert "racon: error: config 'ase' keeps its controller frozen: pass --init-from the checkpoint of an ase-llc run" in capsys.readouterr().err
+    assert main(["train", "--config", "ase", "--init-from", str(tmp_path / "llc"), "--out", str(tmp_path / "ase"), *common]) == 0
+    ckpt = str(tmp_path / "ase" / "model_last.pt")
+    stored = load_checkpoint(ckpt)
+    assert stored["config"]["name"] == "ase" and stored["obs_dims"]["controller"] == 84 + 64 and stored["action_dims"]["retriever"] == 64
+    capsys.readouterr()
+    # the steering checkpoint alone evaluates, plays and exports: the controller travels inside it
+    assert main(["eval", ckpt, "--db", db, "--num-envs", "2", "--seconds", "1", "--json", "--quiet"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["checkpoints"][0]["config"] == "ase" and math.isfinite(report["checkpoints"][0]["metrics"]["overall"]["mve"])
+    script = tmp_path / "script.json"
+    script.write_text(json.dumps({"commands": [{"t": 0.0, "direction_deg": 90, "speed": 1.0}], "duration_s": 1.0}))
+    assert main(["play", ckpt, "--headless", "--script", str(script), "--db", db, "--quiet"]) == 0
+    assert main(["export", "usd", ckpt, "--script", str(script), "--db", db, "--out", str(tmp_path / "ase.usda"), "--quiet"]) == 0
+    written = export_policies(ckpt, tmp_path / "policies")
+    assert sorted(p.name for p in written) == ["controller.onnx", "controller.pt", "steering.onnx", "steering.pt"]
+    controller, steering = (torch.jit.load(str(tmp_path / "policies" / f"{n}.pt")) for n in ("controller", "steering"))
+    assert controller(torch.zeros(3, 84 + 64)).shape == (3, 28) and steering(torch.zeros(3, stored["obs_dims"]["retriever"])).shape == (3, 64)

@@ -12,7 +12,7 @@ from pathlib import Path
 from .console import add_group, positive_int
 from .play import _add_play_command, _load_script, _play_rollout, _progress
 
-POLICY_FILES = ("controller.pt", "controller.onnx", "retriever.pt", "retriever.onnx")
+POLICY_FILES = ("controller.pt", "controller.onnx", "retriever.pt", "retriever.onnx", "steering.pt", "steering.onnx")
 """What ``racon export policy`` may write into its folder."""
 
 
@@ -92,7 +92,9 @@ def cmd_export_video(args) -> int:
 
 def add_export_parser(sub, formatter) -> None:
     export_sub = add_group(sub, "export", formatter, help="export trained policies, checkpoints, USD stages and videos", dest="export_what", metavar="WHAT")
-    policy = export_sub.add_parser("policy", help="TorchScript and ONNX of the controller and retriever", formatter_class=formatter)
+    policy = export_sub.add_parser(
+        "policy", help="TorchScript and ONNX of the controller and retriever (ase: the steering policy, steering.*)", formatter_class=formatter,
+    )  # fmt: skip
     policy.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")

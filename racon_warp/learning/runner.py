@@ -695,7 +695,9 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
     Inputs are the flat observation vectors of :class:`~racon_warp.sim.env.RaconEnv`
     (``controller_obs`` / ``retriever_obs``); outputs are actions of the checkpoint's
     ``action_dims`` (controller: one PD-target action per DoF; retriever: one log-weight per
-    retrieval feature).
+    retrieval feature). With skills (ASE) the controller's last ``latent_dim`` inputs are the
+    latent z, and the retriever slot's network is written as ``steering.pt`` / ``.onnx``: its
+    actions, scaled to unit length, are that latent.
     """
     from tensordict import TensorDict
 
@@ -716,7 +718,8 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for name, actor in actors.items():
-        path = out_dir / f"{name}.pt"
+        stem = "steering" if (name == "retriever" and cfg.skills is not None) else name
+        path = out_dir / f"{stem}.pt"
         with warnings.catch_warnings():
             # torch 2.13 marks torch.jit.script deprecated, but TorchScript is still what libtorch
             # (C++) loads and what rsl-rl's as_jit() model is written for; torch.export has no
@@ -727,7 +730,7 @@ def export_policies(checkpoint: str | Path, out_dir: str | Path, onnx: bool = Tr
         if onnx:
             model = actor.as_onnx(verbose=False)
             model.eval()
-            opath = out_dir / f"{name}.onnx"
+            opath = out_dir / f"{stem}.onnx"
             onnx_log = logging.getLogger("torch.onnx")
             level = onnx_log.level
             # The exporter logs a warning per torchvision operator it cannot register when
