@@ -12,9 +12,15 @@ from tensordict import TensorDict
 
 from racon_warp.learning.checkpoint import CheckpointError, load_checkpoint
 from racon_warp.learning.configs import PPOConfig, TrainConfig, get_config
-from racon_warp.learning.discriminator import Discriminator, DiscriminatorConfig, DiscriminatorTrainer, encoder_loss_of
+from racon_warp.learning.discriminator import DiscriminatorConfig, encoder_loss_of
 from racon_warp.learning.runner import HierarchicalRunner, export_policies
-from racon_warp.learning.skills import DiversityLoss, SkillConfig, SkillLatents, sample_unit_latents, unit_latents
+from racon_warp.learning.skills import (
+    DiversityLoss,
+    SkillConfig,
+    SkillLatents,
+    sample_unit_latents,
+    unit_latents,
+)
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.sim.config import DatabaseConfig
@@ -160,7 +166,7 @@ def test_config_validation_names_the_field():
         get_config("ase").replace(learn_controller=True)
     with pytest.raises(ValueError, match="nothing would learn"):
         get_config("ase").replace(learn_retriever=False)
-    with pytest.raises(ValueError, match="skills need a discriminator|skills needs a discriminator"):
+    with pytest.raises(ValueError, match="TrainConfig.skills needs a discriminator: the skill encoder is a head of it"):
         get_config("ase-llc").replace(discriminator=None)
     with pytest.raises(ValueError, match="set env.use_retrieval false"):
         get_config("ase-llc").with_env(use_retrieval=True).replace(discriminator=DiscriminatorConfig(history=3))
@@ -231,7 +237,7 @@ def test_pretraining_trains_two_iterations_with_finite_losses(llc_checkpoint):
 
 def test_steering_trains_two_iterations_over_the_frozen_controller(walk_db, llc_checkpoint):
     dbs, _ = walk_db
-    llc, _, path = llc_checkpoint
+    _, _, path = llc_checkpoint
     cfg = small("ase")
     runner = runner_of(cfg, dbs, seed=2)
     assert runner.init_from(path) == ["controller", "discriminator"]

@@ -281,9 +281,10 @@ class DiscriminatorTrainer:
         return {"loss": total, **terms}
 
     def update(self, policy_samples: torch.Tensor | None = None, steps: int | None = None) -> dict[str, float]:
-        """Push new policy samples, then ``steps`` optimiser steps (None: as the config scales
-        them with the number of new samples); returns health statistics (accuracy and mean D
-        on demo and policy samples, gradient penalty, loss, steps)."""
+        """Push new policy samples (replay rows), then ``steps`` optimiser steps (None: as the
+        config scales them with the number of new samples); returns health statistics (accuracy
+        and mean D on demo and policy samples, gradient penalty, loss, steps; with an encoder,
+        its loss)."""
         if policy_samples is not None:
             self.replay.push(policy_samples)
         if steps is None:
