@@ -54,9 +54,12 @@ class TrainedPolicy:
         :func:`~racon_warp.motion.registry.training_database_refs`)."""
         return training_database_refs(self.config.env.databases.names, str(self.path))
 
-    def networks(self) -> list[str]:
-        """The policy networks this checkpoint holds, of :data:`POLICY_NETWORKS`."""
-        return [name for name in POLICY_NETWORKS if self.checkpoint.get(name) is not None]
+    def networks(self) -> dict[str, str]:
+        """{network: the name it is exported as} of the policy networks this checkpoint holds
+        (of :data:`POLICY_NETWORKS`): with skills (ASE) the retriever slot holds the steering
+        policy, exported as ``steering``."""
+        stems = {"controller": "controller", "retriever": "steering" if self.config.skills is not None else "retriever"}
+        return {name: stems[name] for name in POLICY_NETWORKS if self.checkpoint.get(name) is not None}
 
     def open(self, num_envs: int, device: str = "cpu", databases: Sequence[str | Path | DatabaseRef] | None = None, seed: int = 0):
         """A :class:`~.runner.HierarchicalRunner` ready to step deterministically (``play_step``)
@@ -88,7 +91,7 @@ def load_policy(path: str | Path) -> TrainedPolicy:
 
 def policy_files(policy: TrainedPolicy, onnx: bool = True) -> list[str]:
     """The file names :func:`export_policies` writes for ``policy`` (checked before writing)."""
-    return [f"{name}{suffix}" for name in policy.networks() for suffix in (".pt", ".onnx")[: 2 if onnx else 1]]
+    return [f"{stem}{suffix}" for stem in policy.networks().values() for suffix in (".pt", ".onnx")[: 2 if onnx else 1]]
 
 
 def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = True) -> list[Path]:
@@ -97,7 +100,9 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
     Inputs are the flat observation vectors of :class:`~racon_warp.sim.env.RaconEnv`
     (``controller_obs`` / ``retriever_obs``); outputs are actions of the checkpoint's
     ``action_dims`` (controller: one PD-target action per DoF; retriever: one log-weight per
-    retrieval feature). Writes :func:`policy_files` into ``out_dir``.
+    retrieval feature). With skills (ASE) the controller's last ``latent_dim`` inputs are the
+    latent z, and the retriever slot's network is written as ``steering.pt`` / ``.onnx``: its
+    actions, scaled to unit length, are that latent. Writes :func:`policy_files` into ``out_dir``.
     """
     from tensordict import TensorDict
 
@@ -105,7 +110,8 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
 
     ckpt, cfg = policy.checkpoint, policy.config
     actors = {}
-    for name in policy.networks():
+    stems = policy.networks()
+    for name in stems:
         obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
         actor = actors[name] = make_actor(obs, ckpt["action_dims"][name], getattr(cfg, name))
         state = ckpt[name]["actor_state_dict"]
@@ -115,7 +121,7 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for name, actor in actors.items():
-        path = out_dir / f"{name}.pt"
+        path = out_dir / f"{stems[name]}.pt"
         with warnings.catch_warnings():
             # torch 2.13 marks torch.jit.script deprecated, but TorchScript is still what libtorch
             # (C++) loads and what rsl-rl's as_jit() model is written for; torch.export has no
@@ -124,7 +130,7 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
             torch.jit.script(actor.as_jit()).save(str(path))
         written.append(path)
         if onnx:
-            written.append(_export_onnx(actor, out_dir / f"{name}.onnx"))
+            written.append(_export_onnx(actor, out_dir / f"{stems[name]}.onnx"))
     return written
 
 
