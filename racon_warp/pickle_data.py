@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import pickletools
+import reprlib
 from typing import ClassVar
 
 from .errors import RaconError
@@ -30,6 +31,22 @@ _VALUE_OPS = {
 """Opcodes that push their argument: None, bools, numbers, strings and bytes."""
 _CONSTANTS = {"NONE": None, "NEWTRUE": True, "NEWFALSE": False}
 _TUPLE_SIZES = {"EMPTY_TUPLE": 0, "TUPLE1": 1, "TUPLE2": 2, "TUPLE3": 3}
+
+
+class _Brief(reprlib.Repr):
+    """:func:`repr` cut short before it is built: a file's values are quoted in error messages,
+    and the full repr of a gigabyte string would take gigabytes."""
+
+    def __init__(self):
+        super().__init__()  # Python 3.11's takes no limits
+        self.maxlevel, self.maxtuple, self.maxlist, self.maxdict, self.maxstring, self.maxother, self.maxlong = 4, 8, 8, 6, 60, 60, 40
+
+    def repr_bytes(self, x: bytes, level: int) -> str:  # reprlib would repr the whole of it
+        return repr(x[: self.maxstring]) + ("..." if len(x) > self.maxstring else "")
+
+
+brief = _Brief().repr
+"""A short repr of a value read from a file, for error messages."""
 
 
 def same(value, expected) -> bool:
@@ -99,11 +116,11 @@ class PickleReader:
 
     def call(self, func: Name, args: tuple):
         """REDUCE: ``func(*args)`` for an admitted name, interpreted by the format."""
-        raise self.refuse(f"{func.name} called with {args!r:.100}")
+        raise NotImplementedError
 
     def build(self, obj, state):
         """BUILD: ``obj`` given ``state``, interpreted by the format."""
-        raise self.refuse(f"BUILD of a {obj.what if isinstance(obj, Pseudo) else type(obj).__name__}")
+        raise NotImplementedError
 
     def persistent(self, pid):
         """BINPERSID: the object a persistent id stands for."""
@@ -288,4 +305,4 @@ class PickleReader:
         return Name(name)
 
 
-__all__ = ["Name", "PickleReader", "Pseudo", "flag", "same"]
+__all__ = ["Name", "PickleReader", "Pseudo", "brief", "flag", "same"]

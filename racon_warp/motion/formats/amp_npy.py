@@ -23,7 +23,7 @@ from ... import quat
 from ...character import load_skeleton
 from ...character.kinematics import local_rotations_to_dofs
 from ...io import declared_bytes, read_npy
-from ...pickle_data import Name, PickleReader, Pseudo, flag, same
+from ...pickle_data import Name, PickleReader, Pseudo, brief, flag, same
 from ..motion import Motion, MotionError, check_frame_count, check_motion, check_unit_quaternions
 
 MAX_PICKLE_DEPTH = 32
@@ -111,7 +111,7 @@ class _PickleReader(PickleReader):
             return self.array(args[1], args[0], ())[()]
         if func.name == "frombuffer" and len(args) == 4 and isinstance(args[0], bytes) and isinstance(args[3], str) and args[3] in ("C", "F"):
             return self.array(args[0], args[1], args[2], fortran=args[3] == "F")
-        raise self.refuse(f"numpy {func.name} called with {args!r:.100}")
+        raise self.refuse(f"numpy {func.name} called with {brief(args)}")
 
     def build(self, obj, state):
         """BUILD: the state numpy writes for a dtype (its byte order) or an array (its shape,
@@ -120,16 +120,16 @@ class _PickleReader(PickleReader):
             base = np.dtype(_DTYPES[obj.name])
             orders = ("|",) if base.itemsize == 1 or base.hasobject else ("<", ">", "=")
             if not (isinstance(state, tuple) and len(state) == 8 and isinstance(state[1], str) and state[1] in orders and same(state[:1] + state[2:], (3, None, None, None, -1, -1, base.flags))):
-                raise self.refuse(f"numpy dtype {obj.name} with state {state!r:.100}")
+                raise self.refuse(f"numpy dtype {obj.name} with state {brief(state)}")
             obj.dtype = base.newbyteorder(state[1])
             return obj
         if isinstance(obj, _Array):
             if not (isinstance(state, tuple) and len(state) == 5 and same(state[0], 1) and flag(state[3])):
-                raise self.refuse(f"numpy array state {state!r:.100}")
+                raise self.refuse(f"numpy array state {brief(state)}")
             _, shape, dtype, fortran, raw = state
             if isinstance(dtype, _Dtype) and dtype.name == "O8":
                 if not same(shape, ()) or not isinstance(raw, list) or len(raw) != 1:
-                    raise self.refuse(f"numpy object array of shape {shape!r:.50} (only the outer container holds objects)")
+                    raise self.refuse(f"numpy object array of shape {brief(shape)} (only the outer container holds objects)")
                 return _ObjectArray(raw[0])
             if not isinstance(raw, bytes):
                 raise self.refuse(f"numpy array data of type {type(raw).__name__}")
@@ -142,7 +142,7 @@ class _PickleReader(PickleReader):
         if not isinstance(dtype, _Dtype) or dtype.dtype is None or dtype.name == "O8":
             raise self.refuse(f"numpy data with a dtype of type {getattr(dtype, 'name', type(dtype).__name__)!r:.50} (one of {', '.join(list(_DTYPES)[:-1])} is read)")
         if not (isinstance(shape, tuple) and len(shape) <= 32 and all(type(n) is int and n >= 0 for n in shape)):
-            raise self.refuse(f"numpy array of shape {shape!r:.100}")
+            raise self.refuse(f"numpy array of shape {brief(shape)}")
         need = declared_bytes(shape, dtype.dtype)
         if need != len(raw):
             raise MotionError(f"{self.path}: pickled numpy array of shape {shape} does not match its {len(raw)} data bytes")
@@ -210,7 +210,7 @@ def load_amp_npy(path: str | Path, *, label: str = "") -> Motion:
         raise MotionError(f"{path}: field 'skeleton_tree' is missing or not a dict")
     names = tree.get("node_names")
     if not isinstance(names, list | tuple) or not all(isinstance(n, str) for n in names) or tuple(names) != skel.body_names:
-        raise MotionError(f"{path}: wrong skeleton: bodies {names!r:.300} differ from ours {skel.body_names}")
+        raise MotionError(f"{path}: wrong skeleton: bodies {brief(names)} differ from ours {skel.body_names}")
     offsets = _arr(tree, "local_translation", path, (skel.num_bodies, 3))
     err = np.abs(offsets[1:] - skel.offsets[1:]).max()
     if not err <= 0.01:
