@@ -395,19 +395,19 @@ def read_archive(path: Path):
         raise CheckpointError(f"{path}: not a racon checkpoint ({what})") from None
     with archive:
         infos = archive.infolist()
+        names = [i.filename for i in infos]
+        pickles = [n for n in names if n.endswith("/data.pkl") and n.count("/") == 1]
+        if len(pickles) == 1 and pickles[0].replace("data.pkl", "constants.pkl") in names:
+            raise CheckpointError(f"{path}: not a racon checkpoint (a TorchScript archive, not a torch.save file)")
         declared = sum(i.file_size for i in infos)
         if declared > size or any(i.compress_type != zipfile.ZIP_STORED for i in infos):
             # torch writes stored (uncompressed) records: their sizes must fit in the file itself
             raise CheckpointError(f"{path}: not a racon checkpoint (compressed records, or {declared} bytes of records in a {size}-byte file)")
-        names = [i.filename for i in infos]
         if len(set(names)) != len(names):
             raise CheckpointError(f"{path}: not a racon checkpoint (a zip entry appears twice)")
-        pickles = [n for n in names if n.endswith("/data.pkl") and n.count("/") == 1]
         if len(pickles) != 1:
             raise CheckpointError(f"{path}: not a racon checkpoint (a torch archive holds one <name>/data.pkl, this one {len(pickles)})")
         prefix = pickles[0][: -len("data.pkl")]
-        if prefix + "constants.pkl" in names:
-            raise CheckpointError(f"{path}: not a racon checkpoint (a TorchScript archive, not a torch.save file)")
         try:
             byteorder = archive.read(prefix + "byteorder") if prefix + "byteorder" in names else b"little"
             body = archive.read(pickles[0])
@@ -552,14 +552,21 @@ def _check_rng(r, where: str) -> None:
 
 
 def _walk(tree, root: str, where: str):
-    """(key path, value) of every entry under ``tree``, at most a million."""
+    """(key path, value) of every entry under ``tree``, at most a million. A dict or list met
+    twice is refused: the reader refuses one referenced twice (:mod:`racon_warp.pickle_data`), so
+    a state that shares one must not be written either."""
     stack = [(root, tree)]
     seen = 0
+    containers: dict[int, str] = {}
     while stack:
         name, v = stack.pop()
         seen += 1
         if seen > 1_000_000:
             raise CheckpointError(f"{where}: {f'key {root!r}' if root else 'the checkpoint'} holds more than a million entries")
+        if isinstance(v, dict | list):
+            if id(v) in containers:
+                raise CheckpointError(f"{where}: keys {containers[id(v)]!r} and {name!r} hold the same {type(v).__name__} (a checkpoint holds each dict and list once)")
+            containers[id(v)] = name
         yield name, v
         if isinstance(v, dict):
             stack.extend((f"{name}.{k}" if name else str(k), x) for k, x in v.items())
