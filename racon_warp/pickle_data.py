@@ -69,6 +69,9 @@ class Pseudo:
 
     what = "object"
 
+    def __repr__(self) -> str:  # error messages quote them
+        return f"<{self.what}>"
+
 
 class Name(Pseudo):
     """An admitted global, by the reader's own name for it (``"OrderedDict"``, ``"dtype"``): only
