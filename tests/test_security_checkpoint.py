@@ -294,3 +294,53 @@ def test_a_state_sharing_a_dict_is_not_written(tmp_path):
     torch.save(state, tmp_path / "shared.pt")
     with pytest.raises(CheckpointError, match="shared.pt: checkpoint refused: a dict referenced twice"):
         load_checkpoint(tmp_path / "shared.pt")
+
+
+# -- configuration values read from a checkpoint or --set --------------------------------------
+@pytest.mark.parametrize(
+    "world, needle",
+    [
+        ({"capture_graph": 1}, "configuration key 'env.world.capture_graph' must be bool, got 1 (int)"),
+        ({"hands_may_touch": "yes"}, "configuration key 'env.world.hands_may_touch' must be bool, got 'yes'"),
+        ({"max_contacts": 10**9}, "WorldConfig.max_contacts must be <= 1024 (MAX_WORLD_CONTACTS), got 1000000000"),
+        ({"max_constraints": 0}, "WorldConfig.max_constraints must be > 0, got 0"),
+        ({"substeps": 10**6}, "WorldConfig.substeps must be <= 64 (MAX_SUBSTEPS), got 1000000"),
+        ({"pd_gain_scale": float("nan")}, "WorldConfig.pd_gain_scale must be finite and >= 0, got nan"),
+        ({"min_root_height": float("inf")}, "WorldConfig.min_root_height must be finite, got inf"),
+        ({"ground_tolerance": -0.5}, "WorldConfig.ground_tolerance must be finite and >= 0, got -0.5"),
+    ],
+)
+def test_a_checkpoint_s_world_settings_are_checked_before_anything_is_built(tmp_path, world, needle):
+    path = tmp_path / "bad.pt"
+    torch.save(fake_checkpoint(config={"name": "racon", "env": {"world": world}}), path)
+    with pytest.raises(CheckpointError, match=f"^{re.escape(str(path))}: key 'config': {re.escape(needle)}"):
+        load_checkpoint(path)
+
+
+def test_set_values_out_of_range_are_one_line_before_any_world_is_built(capsys, tmp_path, monkeypatch):
+    from racon_warp.sim import world as world_module
+    from racon_warp.sim.config import EnvConfig
+    from racon_warp.sim.world import WorldConfig
+
+    from .test_security import assert_one_error, run
+
+    monkeypatch.setattr(world_module.CharacterWorld, "__init__", lambda *a, **k: pytest.fail("a world was built"))
+    for setting, needle in [
+        ("env.world.substeps=1000000", "override 'env.world.substeps=1000000': --substeps must be <= 64 (MAX_SUBSTEPS), got 1000000"),
+        ("env.world.max_contacts=-1", "override 'env.world.max_contacts=-1': setting 'max_contacts' must be > 0, got -1"),
+        ("env.world.pd_gain_scale=NaN", "setting 'pd_gain_scale' must be finite and >= 0, got nan"),
+        ("env.episode_s=Infinity", "setting 'episode_s' must be finite and > 0, got inf"),
+        ("env.world.capture_graph=1", "configuration key 'env.world.capture_graph' must be bool, got 1 (int)"),
+    ]:
+        code, err = run(capsys, "train", "--set", setting, "--num-envs", "2", "--iterations", "1", "--out", tmp_path / "run")
+        assert_one_error(code, err, needle)
+    assert not (tmp_path / "run").exists()
+    # the dataclasses themselves, as Python code builds them
+    with pytest.raises(TypeError, match=r"WorldConfig.capture_graph must be True or False, got 1 \(int\)"):
+        WorldConfig(capture_graph=1)
+    with pytest.raises(TypeError, match=r"WorldConfig.max_contacts must be a whole number, got 64.0 \(float\)"):
+        WorldConfig(max_contacts=64.0)
+    with pytest.raises(TypeError, match=r"EnvConfig.use_retrieval must be True or False, got 'no' \(str\)"):
+        EnvConfig(use_retrieval="no")
+    with pytest.raises(ValueError, match="EnvConfig.action_scale must be finite, got nan"):
+        EnvConfig(action_scale=float("nan"))

@@ -90,10 +90,15 @@ class EnvConfig:
     that their TRate counts falls only. Counted apart as ``episode/reference_far_share``."""
 
     def __post_init__(self):
-        if self.episode_s <= 0:
-            raise ValueError(f"EnvConfig.episode_s must be > 0, got {self.episode_s}")
-        if not self.reference_termination_m >= 0:
-            raise ValueError(f"EnvConfig.reference_termination_m must be >= 0 (0: off), got {self.reference_termination_m}")
+        for name in ("use_retrieval", "residual_actions", "randomize_episode_start"):
+            if type(getattr(self, name)) is not bool:
+                raise TypeError(f"EnvConfig.{name} must be True or False, got {getattr(self, name)!r:.40} ({type(getattr(self, name)).__name__})")
+        if not (math.isfinite(self.episode_s) and self.episode_s > 0):  # the episode length in steps is made from it
+            raise ValueError(f"EnvConfig.episode_s must be finite and > 0, got {self.episode_s}")
+        if not math.isfinite(self.action_scale):
+            raise ValueError(f"EnvConfig.action_scale must be finite, got {self.action_scale}")
+        if not (math.isfinite(self.reference_termination_m) and self.reference_termination_m >= 0):
+            raise ValueError(f"EnvConfig.reference_termination_m must be finite and >= 0 (0: off), got {self.reference_termination_m}")
 
     def replace(self, **changes) -> EnvConfig:
         return dataclasses.replace(self, **changes)

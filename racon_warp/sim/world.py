@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -44,6 +45,16 @@ from ..warp_setup import preload_step_modules, preload_world_modules
 from . import kernels
 
 log = logging.getLogger(__name__)
+
+MAX_SUBSTEPS = 64
+"""Most physics steps per control step (1.9 kHz physics at 30 Hz; the default is 4): more only
+multiplies a step's cost, and a configuration that asked for millions would never step."""
+MAX_WORLD_CONTACTS = 1024
+"""Most contact points per world (:attr:`WorldConfig.max_contacts`, default 64): a character
+lying flat makes ~40-60; the buffers scale with the number of worlds."""
+MAX_WORLD_CONSTRAINTS = 8192
+"""Most constraint rows per world (:attr:`WorldConfig.max_constraints`, default 320)."""
+
 
 @dataclass(frozen=True, kw_only=True)
 class WorldConfig:
@@ -83,11 +94,32 @@ class WorldConfig:
     :meth:`CharacterWorld.overflowed_worlds` counts the worlds (training logs it per iteration)."""
 
     def __post_init__(self):
-        if self.substeps <= 0:
-            raise ValueError(f"WorldConfig.substeps must be > 0, got {self.substeps}")
+        # A checkpoint's configuration and --set reach here (from_dict checks the types of
+        # those); the world's buffers and kernel launches are sized by these values, so each is
+        # checked in type and range before anything is allocated.
+        for name in ("hands_may_touch", "capture_graph"):
+            if type(getattr(self, name)) is not bool:
+                raise TypeError(f"WorldConfig.{name} must be True or False, got {getattr(self, name)!r:.40} ({type(getattr(self, name)).__name__})")
+        if self.asset is not None and not isinstance(self.asset, str):
+            raise TypeError(f"WorldConfig.asset must be a path (str) or None, got {type(self.asset).__name__}")
+        for name, high, limit in (
+            ("substeps", MAX_SUBSTEPS, "MAX_SUBSTEPS"),
+            ("max_contacts", MAX_WORLD_CONTACTS, "MAX_WORLD_CONTACTS"),
+            ("max_constraints", MAX_WORLD_CONSTRAINTS, "MAX_WORLD_CONSTRAINTS"),
+        ):
+            value = getattr(self, name)
+            if type(value) is not int:
+                raise TypeError(f"WorldConfig.{name} must be a whole number, got {value!r:.40} ({type(value).__name__})")
+            if value <= 0:
+                raise ValueError(f"WorldConfig.{name} must be > 0, got {value}")
+            if value > high:
+                raise ValueError(f"WorldConfig.{name} must be <= {high} ({limit}), got {value}")
         check_choice(self.solver, Solver, "WorldConfig.solver")
-        if self.pd_gain_scale < 0:
-            raise ValueError(f"WorldConfig.pd_gain_scale must be >= 0, got {self.pd_gain_scale}")
+        for name, low in (("pd_gain_scale", 0.0), ("ground_tolerance", 0.0), ("min_root_height", -math.inf)):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value >= low):
+                bound = "finite" if low == -math.inf else f"finite and >= {low:g}"
+                raise ValueError(f"WorldConfig.{name} must be {bound}, got {value!r:.40}")
 
     @property
     def physics_dt(self) -> float:
