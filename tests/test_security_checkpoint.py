@@ -71,7 +71,7 @@ def assert_same(ours, ref, path="") -> None:
     if isinstance(ref, torch.Tensor):
         assert (ours.dtype, ours.shape, ours.stride(), ours.storage_offset(), ours.requires_grad) == (ref.dtype, ref.shape, ref.stride(), ref.storage_offset(), ref.requires_grad), path
         assert ours.untyped_storage().nbytes() == ref.untyped_storage().nbytes(), path
-        assert bytes(ours.untyped_storage()) == bytes(ref.untyped_storage()), path
+        assert torch.equal(_storage_bytes(ours), _storage_bytes(ref)), path
     elif isinstance(ref, dict):
         assert list(ours) == list(ref) and getattr(ours, "_metadata", None) == getattr(ref, "_metadata", None), path
         for k in ref:
@@ -82,6 +82,11 @@ def assert_same(ours, ref, path="") -> None:
             assert_same(a, b, f"{path}[{i}]")
     else:
         assert ours == ref or (isinstance(ref, float) and math.isnan(ref) and math.isnan(ours)), (path, ours, ref)
+
+
+def _storage_bytes(t: torch.Tensor) -> torch.Tensor:
+    """The whole storage under ``t`` as a uint8 tensor (``bytes(storage)`` goes byte by byte in Python)."""
+    return torch.empty(0, dtype=torch.uint8).set_(t.untyped_storage())
 
 
 def storages_shared(tree) -> set[tuple[str, str]]:
