@@ -5,7 +5,6 @@ import json
 import math
 
 import pytest
-import torch
 
 from racon_warp.cli import main
 from racon_warp.evaluation.table import ALL_COLUMNS, PAPER_COLUMNS
@@ -117,9 +116,11 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
 
 
 def count_reads(monkeypatch) -> list[str]:
-    """The files torch.load reads from now on (each checkpoint read is one torch.load)."""
-    reads, load = [], torch.load
-    monkeypatch.setattr(torch, "load", lambda f, *a, **k: reads.append(str(f)) or load(f, *a, **k))
+    """The checkpoint files read from now on (each read is one ``read_archive``)."""
+    from racon_warp.learning import checkpoint
+
+    reads, read = [], checkpoint.read_archive
+    monkeypatch.setattr(checkpoint, "read_archive", lambda path, *a, **k: reads.append(str(path)) or read(path, *a, **k))
     return reads
 
 

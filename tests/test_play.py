@@ -74,8 +74,10 @@ ISSUE_SCRIPT = [{"t": 0.0, "direction_deg": 0, "speed": 1.0}, {"t": 3.0, "db": "
 def test_headless_play_switches_to_the_zombie_plugin(setup, tmp_path, capsys, monkeypatch):
     path = script(tmp_path, ISSUE_SCRIPT, duration_s=5.0)
     log = tmp_path / "retrievals.jsonl"
-    reads, load = [], torch.load
-    monkeypatch.setattr(torch, "load", lambda f, *a, **k: reads.append(str(f)) or load(f, *a, **k))
+    from racon_warp.learning import checkpoint
+
+    reads, read = [], checkpoint.read_archive
+    monkeypatch.setattr(checkpoint, "read_archive", lambda path, *a, **k: reads.append(str(path)) or read(path, *a, **k))
     rc = main(["play", setup["ckpt"], "--headless", "--script", path, "--db", *setup["dbs"], setup["zombie"], "--log", str(log), "--quiet", "--json"])
     out = capsys.readouterr()
     assert rc == 0, out.err

@@ -5,12 +5,14 @@ database (CPU)."""
 import json
 import math
 
+import numpy as np
 import pytest
 
 from racon_warp.cli import main
 from racon_warp.evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
 from racon_warp.evaluation.results import RESULTS_MARKER, training_record
 from racon_warp.learning.configs import CONFIGS
+from racon_warp.learning.logger import RunLogger
 from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.motion.registry import RECIPES, build_database
 from racon_warp.sim.config import DatabaseConfig
@@ -37,8 +39,9 @@ def untrained(tmp_path_factory):
         if name == "racon":
             runner.iteration = LOGGED_ITERATIONS
         checkpoints[name] = str(runner.save(out / name / "model_last.pt", optimizers=False))
-    logged = [(1, 1000.0, 2.0), (2, 9999.0, 7.0), (2, 500.0, 2.0)]  # iteration 2 logged twice (a continued run): the last counts
-    log = [{"iteration": i, "perf/env_steps_per_s": rate, "perf/iteration_s": s} for i, rate, s in logged]
+    # iteration 2 logged twice (a continued run, on another machine): the last counts
+    logged = [(1, 1000.0, 2.0, "NVIDIA H100"), (2, 9999.0, 7.0, "cpu"), (2, 500.0, 2.0, "NVIDIA H200")]
+    log = [{"iteration": i, "perf/env_steps_per_s": rate, "perf/iteration_s": s, "device": card} for i, rate, s, card in logged]
     (out / "racon" / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in log))
     return checkpoints, paths, dbs
 
@@ -49,9 +52,12 @@ def test_training_record_sums_the_logged_iterations(tmp_path):
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + "not json\n")
     record = training_record(ckpt, 2)
     assert record.env_steps == 100 * 1.5 + 50 * 4 and record.wall_s == 5.5 and record.note == ""
+    assert record.cards == ()  # a log written before racon train recorded its device
     missing = training_record(ckpt, 3)
     assert missing.env_steps is None and missing.wall_s is None and "lacks 1 of its 3 iterations" in missing.note
     assert "no metrics.jsonl" in training_record(tmp_path / "elsewhere" / "model_last.pt", 2).note
+    RunLogger(tmp_path, device="cpu").log(3, {"perf/env_steps_per_s": 10.0, "perf/iteration_s": 1.0}, np.zeros(0, np.int64))
+    assert training_record(ckpt, 3).cards == ("cpu",)  # what racon train writes now
 
 
 def test_results_page_has_the_real_motion_row_and_one_row_per_configuration(untrained, capsys, tmp_path):
@@ -69,7 +75,9 @@ def test_results_page_has_the_real_motion_row_and_one_row_per_configuration(untr
         assert f"## Database `{name}`" in page
     listed = page.split("## Checkpoints")[1]
     racon = next(line for line in listed.splitlines() if line.startswith("| racon |"))
-    assert f"| {LOGGED_ITERATIONS} | 3,000 | 0 min 04 s | not recorded |" in racon  # 1000/s * 2 s + 500/s * 2 s
+    assert f"| {LOGGED_ITERATIONS} | 3,000 | 0 min 04 s | NVIDIA H100, NVIDIA H200 |" in racon  # 1000/s * 2 s + 500/s * 2 s
+    amp = next(line for line in listed.splitlines() if line.startswith("| amp |"))
+    assert "| n/a | n/a | not recorded |" in amp  # no log beside it
     assert sum(line.startswith("| ") for line in listed.splitlines()) == len(CONFIGS) + 1
     stderr = capsys.readouterr().err
     assert f"wrote {out}" in stderr

@@ -6,7 +6,7 @@ for every row) rendered by :func:`~.table.paper_sections`; this module adds only
 record of each checkpoint, read from its run folder's ``metrics.jsonl``
 (:data:`~racon_warp.learning.checkpoint.RUN_LOG`): per iteration, ``perf/env_steps_per_s`` x
 ``perf/iteration_s`` is the env-steps of that iteration (all ranks), ``perf/iteration_s`` its
-wall time [s]. The training device is not recorded by ``racon train``.
+wall time [s], ``device`` the card it ran on (several where a campaign moved between machines).
 """
 
 from __future__ import annotations
@@ -37,6 +37,9 @@ class TrainingRecord:
     wall_s: float | None
     """Wall time of those iterations [s] (rollouts and updates; no set-up, no checkpoint
     writing); None when the log lacks any."""
+    cards: tuple[str, ...] = ()
+    """The devices those iterations ran on (the log's ``device``), in order of first use; empty
+    for a log written before ``racon train`` recorded it."""
     note: str = ""
     """Why a figure is missing (no log, iterations absent from it), else empty."""
 
@@ -48,13 +51,14 @@ def training_record(checkpoint: str | Path, iteration: int) -> TrainingRecord:
     path = Path(checkpoint).parent / RUN_LOG
     if not path.is_file():
         return TrainingRecord(iteration=iteration, env_steps=None, wall_s=None, note=f"no {RUN_LOG} beside the checkpoint")
-    lines: dict[int, tuple[float, float]] = {}
+    lines: dict[int, tuple[float, float, str]] = {}
     bad = 0
     for text in path.read_text(errors="replace").splitlines():
         try:
             row = json.loads(text)
-            lines[int(row["iteration"])] = (float(row["perf/env_steps_per_s"]) * float(row["perf/iteration_s"]), float(row["perf/iteration_s"]))
-        except (ValueError, KeyError, TypeError):
+            device = row.get("device", "")
+            lines[int(row["iteration"])] = (float(row["perf/env_steps_per_s"]) * float(row["perf/iteration_s"]), float(row["perf/iteration_s"]), device if isinstance(device, str) else "")
+        except (ValueError, KeyError, TypeError, AttributeError):
             bad += 1
     if bad:
         log.warning("%s: %d unreadable lines skipped", path, bad)
@@ -64,7 +68,8 @@ def training_record(checkpoint: str | Path, iteration: int) -> TrainingRecord:
         return TrainingRecord(iteration=iteration, env_steps=None, wall_s=None, note=note)
     steps = sum(lines[i][0] for i in range(1, iteration + 1))
     wall = sum(lines[i][1] for i in range(1, iteration + 1))
-    return TrainingRecord(iteration=iteration, env_steps=round(steps), wall_s=wall)
+    cards = tuple(dict.fromkeys(lines[i][2] for i in range(1, iteration + 1) if lines[i][2]))
+    return TrainingRecord(iteration=iteration, env_steps=round(steps), wall_s=wall, cards=cards)
 
 
 def _duration(seconds: float | None) -> str:
@@ -101,14 +106,14 @@ def results_markdown(report: dict, records: Sequence[TrainingRecord], *, date: s
         steps = f"{record.env_steps:,}" if record.env_steps is not None else "n/a"
         body.append([
             entry["label"], f"`{entry['config']}`", f"`{entry['checkpoint']}`", str(record.iteration), steps, _duration(record.wall_s),
-            "not recorded", record.note or "-",
+            ", ".join(record.cards) or "not recorded", record.note or "-",
         ])  # fmt: skip
     out += [markdown_table(["Method", "config", "checkpoint", "iteration", "env-steps", "training wall time", "card", "note"], body), ""]
     out += [
         (
             "Env-steps and wall time: the sum over the checkpoint's training iterations in its run folder's "
-            f"`{RUN_LOG}` (a stage it was initialised from, `--init-from`, is not included); `racon train` does not "
-            "record the card it ran on."
+            f"`{RUN_LOG}` (a stage it was initialised from, `--init-from`, is not included); card: the devices those "
+            "iterations ran on, as the log records them."
         ),
         "",
     ]

@@ -41,7 +41,7 @@ from ..sim.env import RaconEnv
 from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
-from .logger import RunLogger
+from .logger import RunLogger, device_description
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from .ppo import AuxiliaryLoss, SyncFreeGaussian, SyncFreePPO
 from .skills import DiversityLoss, SkillLatents
@@ -203,7 +203,7 @@ class HierarchicalRunner:
             )  # fmt: skip
         if self.world_size > 1:
             self._broadcast()
-        self.logger = RunLogger(self.out_dir, self.rank)
+        self.logger = RunLogger(self.out_dir, self.rank, device=device_description(env.torch_device, self.world_size) if self.out_dir else "")
         """TensorBoard and ``metrics.jsonl`` (:mod:`.logger`)."""
         self.stats: dict[str, float] = {}
         self._commands_advanced = False
