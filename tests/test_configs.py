@@ -195,6 +195,16 @@ def test_options_are_checked_by_their_type():
         TrainConfig.from_dict({"controller": {"schedule": "cosine"}})
     with pytest.raises(ValueError, match=r"DiscriminatorConfig\.loss must be one of lsq, bce, got 'hinge'"):
         DiscriminatorConfig(loss="hinge")
+    # activations: every name is one rsl-rl builds, and a name it does not know is refused before any network
+    from rsl_rl.utils import resolve_nn_activation
+
+    from racon_warp.options import Activation
+
+    assert all(isinstance(resolve_nn_activation(name), torch.nn.Module) for name in choices(Activation))
+    with pytest.raises(ValueError, match=r"configuration key 'retriever\.activation' must be one of elu, selu"):
+        TrainConfig.from_dict({"retriever": {"activation": "softsign"}})
+    with pytest.raises(ValueError, match=r"DiscriminatorConfig\.activation must be one of elu"):
+        DiscriminatorConfig(activation="ReLU6")
 
 
 def test_train_errors_name_the_flag(capsys):

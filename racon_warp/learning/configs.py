@@ -46,7 +46,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from ..errors import UnknownNameError
-from ..options import Schedule, check_choice
+from ..options import Activation, Schedule, check_choice
 from ..motion.database import CLIP_FRAMES
 from ..sim.config import DatabaseConfig, EnvConfig, RetrievalConfig
 from ..sim.rewards import RewardConfig
@@ -64,8 +64,8 @@ class PPOConfig:
 
     hidden_dims: tuple[int, ...] = (1024, 512)
     """Hidden layer widths of the actor and the critic MLPs (the paper's [1024, 512])."""
-    activation: str = "elu"
-    """Activation of the hidden layers (an rsl-rl activation name)."""
+    activation: Activation = "elu"
+    """Activation of the hidden layers (:data:`~racon_warp.options.Activation`)."""
     gamma: float = 0.97
     """Discount per control step (the retriever's per-decision discount is gamma ** interval)."""
     lam: float = 0.95
@@ -102,6 +102,7 @@ class PPOConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
         check_choice(self.schedule, Schedule, "PPOConfig.schedule")
+        check_choice(self.activation, Activation, "PPOConfig.activation")
 
     def algorithm_kwargs(self, gamma: float) -> dict:
         return dict(

@@ -26,7 +26,7 @@ import warp as wp
 from rsl_rl.modules import MLP
 from torch import nn
 
-from ..options import DiscriminatorLoss, check_choice
+from ..options import Activation, DiscriminatorLoss, check_choice
 from ..retrieval.table import FrameTable
 from ..sim.features import StateFeatures
 from .graphs import CapturedStep, optimizer_inputs
@@ -38,7 +38,8 @@ from .speed import DeviceCountNormalization, SpeedConfig, make_adam
 class DiscriminatorConfig:
     hidden_dims: tuple[int, ...] = (1024, 512)
     """MLP hidden sizes (the paper's [1024, 512])."""
-    activation: str = "relu"
+    activation: Activation = "relu"
+    """Hidden-layer activation (:data:`~racon_warp.options.Activation`)."""
     history: int = 3
     """States per sample: 3 = RACon's (s_t, s_t+1, s~_t+2); 2 = AMP's (s_t, s_t+1)."""
     loss: DiscriminatorLoss = "lsq"
@@ -62,6 +63,7 @@ class DiscriminatorConfig:
         if self.history < 2:
             raise ValueError(f"DiscriminatorConfig.history must be >= 2, got {self.history}")
         check_choice(self.loss, DiscriminatorLoss, "DiscriminatorConfig.loss")
+        check_choice(self.activation, Activation, "DiscriminatorConfig.activation")
         if self.w_gp < 0 or self.w_logit < 0:
             raise ValueError(f"DiscriminatorConfig.w_gp and w_logit must be >= 0, got {self.w_gp}, {self.w_logit}")
         if self.batch_size <= 0 or self.epochs <= 0 or self.max_updates <= 0 or self.replay_iterations <= 0:
