@@ -227,7 +227,7 @@ def test_weighted_metric_reaches_the_retrieval_in_training(tmp_path):
     env = RaconEnv(config.env, {"walk": walk}, 2)
     assert env.retrieval.metric == METRICS["weighted"] != METRICS["literal"]
     runner = HierarchicalRunner(config, env, None)
-    assert runner.state(optimizers=False)["retrieval"]["metric"] == "weighted"
+    assert runner.checkpoints.state(optimizers=False)["retrieval"]["metric"] == "weighted"
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))

@@ -74,15 +74,15 @@ def test_learning_rate_schedule_and_checkpoint_round_trip(db_files, tmp_path):  
     runner.run_iteration()
     lr = runner.controller.learning_rate
     assert isinstance(runner.controller.optimizer.param_groups[0]["lr"], torch.Tensor)
-    path = runner.save(tmp_path / "model.pt")
+    path = runner.checkpoints.save(tmp_path / "model.pt")
     base = _runner(db_files, SpeedConfig.baseline())
-    base.load(path)
+    base.checkpoints.load(path)
     assert base.controller.learning_rate == lr and base.controller.optimizer.param_groups[0]["lr"] == lr
     again = _runner(db_files, SpeedConfig())
-    again.load(path)
+    again.checkpoints.load(path)
     group = again.controller.optimizer.param_groups[0]
     assert isinstance(group["lr"], torch.Tensor) and float(group["lr"]) == again.controller.learning_rate == lr
-    again._roll_back(again._copy_state(), "test")
+    again.checkpoints.roll_back(again.checkpoints.rollback_point(), "test")
     assert float(again.controller.optimizer.param_groups[0]["lr"]) == pytest.approx(lr * 0.5)
 
 
@@ -92,10 +92,10 @@ def test_rollback_point_survives_training_and_back_offs_compound(db_files):  # n
     into it), and a second rollback to the same point halves the step sizes again."""
     runner = _runner(db_files, SpeedConfig())
     runner.run_iteration()
-    good = runner._copy_state()
+    good = runner.checkpoints.rollback_point()
     before = copy.deepcopy(good)
     disc_lr = float(runner.disc_trainer.optimizer.param_groups[0]["lr"])
-    runner._roll_back(good, "test")
+    runner.checkpoints.roll_back(good, "test")
     runner.run_iteration()
     for key, state in good["disc_optimizer"]["state"].items():
         for field, value in state.items():
@@ -103,7 +103,7 @@ def test_rollback_point_survives_training_and_back_offs_compound(db_files):  # n
     exp_avg = good["controller"]["optimizer_state_dict"]["state"][0]["exp_avg"]
     assert torch.equal(exp_avg, before["controller"]["optimizer_state_dict"]["state"][0]["exp_avg"])
     in_force = runner.controller.learning_rate
-    runner._roll_back(good, "test")
+    runner.checkpoints.roll_back(good, "test")
     assert float(runner.disc_trainer.optimizer.param_groups[0]["lr"]) == pytest.approx(disc_lr * 0.25)
     assert runner.controller.learning_rate == pytest.approx(in_force * 0.5)
 

@@ -36,7 +36,7 @@ def untrained(tmp_path_factory):
         runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None)
         if name == "racon":
             runner.iteration = LOGGED_ITERATIONS
-        checkpoints[name] = str(runner.save(out / name / "model_last.pt", optimizers=False))
+        checkpoints[name] = str(runner.checkpoints.save(out / name / "model_last.pt", optimizers=False))
     logged = [(1, 1000.0, 2.0), (2, 9999.0, 7.0), (2, 500.0, 2.0)]  # iteration 2 logged twice (a continued run): the last counts
     log = [{"iteration": i, "perf/env_steps_per_s": rate, "perf/iteration_s": s} for i, rate, s in logged]
     (out / "racon" / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in log))

@@ -126,7 +126,7 @@ def real_checkpoints(tmp_path_factory):
     cfg = get_config("racon").replace(steps_per_iteration=14)
     runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 4, seed=0), None)
     runner.run_iteration()
-    full = runner.save(tmp / "full.pt")
+    full = runner.checkpoints.save(tmp / "full.pt")
     return [full, save_checkpoint(compact_checkpoint(load_checkpoint(full)), tmp / "compact.pt", keep_last=None)]
 
 

@@ -54,9 +54,9 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
     whole.run_iteration(), whole.run_iteration()
     first = runner("first")
     first.run_iteration()
-    path = first.save(tmp_path / "first" / "model_1.pt")
+    path = first.checkpoints.save(tmp_path / "first" / "model_1.pt")
     second = runner("second", seed=5)  # a new process: its generators are anywhere
-    second.load(path)
+    second.checkpoints.load(path)
     second.run_iteration()
     assert second.iteration == whole.iteration == 2
     for a, b in zip(parameters(whole), parameters(second), strict=True):
@@ -81,7 +81,7 @@ def resumable(tmp_path_factory):
     db = MotionDatabase.build("walk", [walk]).save(tmp / "walk.npz")
     cfg = get_config("racon").with_env(databases=DatabaseConfig(names=(str(db),)))
     runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, resolve_databases(cfg.env.databases.names), 4, seed=0), tmp / "run")
-    return runner, runner.save(tmp / "run" / "model_0.pt"), db
+    return runner, runner.checkpoints.save(tmp / "run" / "model_0.pt"), db
 
 
 def edited(path, tmp_path, edit, name="bad.pt"):
@@ -131,7 +131,7 @@ def test_environment_state_is_checked_against_the_run_before_anything_loads(resu
     bad = edited(path, tmp_path, edit)
     before = state_copy(runner)
     with pytest.raises(CheckpointError, match=f"^{re.escape(str(bad))}: {needle}"):
-        runner.load(bad)
+        runner.checkpoints.load(bad)
     assert all(torch.equal(a, b) for a, b in zip(before, state_copy(runner), strict=True))  # refused before any copy
 
 
@@ -209,11 +209,11 @@ def test_any_index_in_the_environment_state_is_refused_or_safe(resumable):
         t.view(-1)[flat % t.numel()] = bool(value & 1) if t.dtype == torch.bool else value
         node[keys[-1]] = t
         try:
-            runner.load_state(state, where="mutated.pt")
+            runner.checkpoints.load_state(state, where="mutated.pt")
         except CheckpointError:
             return
         _, _, extras = runner.env.step(actions)
         assert not extras["faulted"].any(), (keys, value)
 
     check()
-    runner.load_state(base, where=str(path))  # the module's fixture back as it was
+    runner.checkpoints.load_state(base, where=str(path))  # the module's fixture back as it was

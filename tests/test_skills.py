@@ -221,7 +221,7 @@ def llc_checkpoint(walk_db, tmp_path_factory):
     runner = runner_of(cfg, dbs)
     for _ in range(2):
         stats = runner.run_iteration()
-    return runner, stats, runner.save(tmp_path_factory.mktemp("llc") / "model_2.pt", optimizers=False)
+    return runner, stats, runner.checkpoints.save(tmp_path_factory.mktemp("llc") / "model_2.pt", optimizers=False)
 
 
 def test_pretraining_trains_two_iterations_with_finite_losses(llc_checkpoint):
@@ -241,7 +241,7 @@ def test_steering_trains_two_iterations_over_the_frozen_controller(walk_db, llc_
     _, _, path = llc_checkpoint
     cfg = small("ase")
     runner = runner_of(cfg, dbs, seed=2)
-    assert runner.init_from(path) == ["controller", "discriminator"]
+    assert runner.checkpoints.init_from(path) == ["controller", "discriminator"]
     frozen = [p.clone() for m in (runner.controller.get_policy(), runner.discriminator) for p in m.state_dict().values()]
     for _ in range(2):
         stats = runner.run_iteration()
@@ -283,14 +283,14 @@ def test_steering_latents_reach_the_controller_normalised(walk_db):
 
 def test_a_steering_run_refuses_a_controller_without_latents(walk_db, tmp_path):
     dbs, _ = walk_db
-    amp = HierarchicalRunner(get_config("amp"), RaconEnv(get_config("amp").env, dbs, 2), None).save(tmp_path / "amp.pt", optimizers=False)
+    amp = HierarchicalRunner(get_config("amp"), RaconEnv(get_config("amp").env, dbs, 2), None).checkpoints.save(tmp_path / "amp.pt", optimizers=False)
     runner = runner_of(small("ase"), dbs, num_envs=2)
     with pytest.raises(CheckpointError, match="config 'amp' has no skill latents; 'ase' needs a controller of 64-d latents"):
-        runner.init_from(amp)
+        runner.checkpoints.init_from(amp)
     other = small("ase-llc").with_env(action_scale=0.3)
-    llc = runner_of(other, dbs, num_envs=2).save(tmp_path / "llc.pt", optimizers=False)
+    llc = runner_of(other, dbs, num_envs=2).checkpoints.save(tmp_path / "llc.pt", optimizers=False)
     with pytest.raises(CheckpointError, match=r"its controller was trained with env.action_scale = 0.3, this run has 0.5"):
-        runner.init_from(llc)
+        runner.checkpoints.init_from(llc)
 
 
 @pytest.mark.parametrize("name", ["ase-llc", "ase"])
@@ -304,7 +304,7 @@ def test_split_run_with_resume_equals_one_run(name, walk_db, llc_checkpoint, tmp
     def runner(seed=0):
         r = runner_of(cfg, dbs, num_envs=4, seed=seed)
         if name == "ase":
-            r.init_from(llc)
+            r.checkpoints.init_from(llc)
         return r
 
     def parameters(r):
@@ -315,10 +315,10 @@ def test_split_run_with_resume_equals_one_run(name, walk_db, llc_checkpoint, tmp
     whole.run_iteration(), whole.run_iteration()
     first = runner()
     first.run_iteration()
-    path = first.save(tmp_path / "model_1.pt")
+    path = first.checkpoints.save(tmp_path / "model_1.pt")
     assert "latents" in load_checkpoint(path)
     second = runner(seed=5)
-    second.load(path)
+    second.checkpoints.load(path)
     second.run_iteration()
     assert second.iteration == whole.iteration == 2
     torch.testing.assert_close(second.latents.z, whole.latents.z, rtol=0, atol=0)
@@ -331,11 +331,11 @@ def test_a_resume_checks_the_latents_before_loading(walk_db, tmp_path):
 
     dbs, _ = walk_db
     runner = runner_of(small("ase-llc"), dbs, num_envs=4)
-    state = runner.state()
+    state = runner.checkpoints.state()
     state["latents"]["z"] = torch.zeros(3, 64)
     path = save_checkpoint(state, tmp_path / "model_0.pt")
     with pytest.raises(CheckpointError, match=r"key 'latents.z' must be \(4, 64\) torch.float32 for this run, got \(3, 64\)"):
-        runner_of(small("ase-llc"), dbs, num_envs=4).load(path)
+        runner_of(small("ase-llc"), dbs, num_envs=4).checkpoints.load(path)
 
 
 # -- the command line: train both stages, then eval, play and export the steering checkpoint ------

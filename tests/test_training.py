@@ -14,7 +14,8 @@ from racon_warp.learning.configs import CONFIGS, get_config
 from racon_warp.sim.config import DatabaseConfig
 from racon_warp.sim.env import RaconEnv
 from racon_warp.learning.policy import export_policies, load_policy
-from racon_warp.learning.runner import HierarchicalRunner, load_checkpoint
+from racon_warp.learning.checkpoint import load_checkpoint
+from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
@@ -210,7 +211,7 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
     statistics, the environment normalises queries with the checkpoint's."""
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
     runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 4), None)
-    path = runner.save(tmp_path / "ckpt.pt", optimizers=False)
+    path = runner.checkpoints.save(tmp_path / "ckpt.pt", optimizers=False)
     ckpt = load_checkpoint(path)
     assert ckpt["databases"] == {"locomotion": {"contacts": "feet"}, "cartwheel": {"contacts": "hands"}}
     assert "optimizer_state_dict" not in ckpt["controller"]
@@ -234,9 +235,9 @@ def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
     runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path / "run")
     runner.run_iteration()
-    path = runner.save(tmp_path / "ckpt.pt")
+    path = runner.checkpoints.save(tmp_path / "ckpt.pt")
     again = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), tmp_path / "run2")
-    again.load(path)
+    again.checkpoints.load(path)
     assert again.iteration == 1
     for a, b in zip(runner.controller.get_policy().state_dict().values(), again.controller.get_policy().state_dict().values()):
         assert torch.equal(a, b)
@@ -272,7 +273,7 @@ def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
     runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), None)
     runner.run_iteration()
-    full = load_checkpoint(runner.save(tmp_path / "full.pt"))
+    full = load_checkpoint(runner.checkpoints.save(tmp_path / "full.pt"))
     assert all(k in full for k in ("env", "rng")) and "optimizer_state_dict" in full["controller"]
     path = save_checkpoint(compact_checkpoint(full), tmp_path / "compact.pt", keep_last=None)
     small = load_checkpoint(path)
@@ -284,7 +285,7 @@ def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):
             for k, v in full[name][key].items():
                 assert torch.equal(v, small[name][key][k]), (name, key, k)
     again = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), None)
-    again.load(path)
+    again.checkpoints.load(path)
     assert again.iteration == 1
     stats = again.run_iteration()
     assert again.iteration == 2 and math.isfinite(stats["controller/surrogate"]) and math.isfinite(stats["disc/loss"])
@@ -490,11 +491,11 @@ def test_a_run_starts_from_another_configuration_s_networks(db_files, tmp_path):
     fixed = get_config("racon-fixed-retriever").replace(steps_per_iteration=STEPS)
     first = HierarchicalRunner(fixed, RaconEnv(fixed.env, dbs, 4), None)
     first.run_iteration()
-    path = first.save(tmp_path / "fixed.pt", optimizers=False)
+    path = first.checkpoints.save(tmp_path / "fixed.pt", optimizers=False)
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
     second = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 4, seed=3), None)
     retriever_before = {k: v.clone() for k, v in second.retriever.get_policy().state_dict().items()}
-    assert second.init_from(path) == ["controller", "discriminator"] and second.iteration == 0
+    assert second.checkpoints.init_from(path) == ["controller", "discriminator"] and second.iteration == 0
     for a, b in zip(first.controller.get_policy().state_dict().values(), second.controller.get_policy().state_dict().values()):
         assert torch.equal(a, b)
     for a, b in zip(first.discriminator.state_dict().values(), second.discriminator.state_dict().values()):
@@ -502,6 +503,6 @@ def test_a_run_starts_from_another_configuration_s_networks(db_files, tmp_path):
     assert all(torch.equal(v, second.retriever.get_policy().state_dict()[k]) for k, v in retriever_before.items())
     assert math.isfinite(second.run_iteration()["controller/surrogate"]) and second.iteration == 1
     amp = get_config("amp").replace(steps_per_iteration=STEPS)
-    amp_path = HierarchicalRunner(amp, RaconEnv(amp.env, dbs, 4), None).save(tmp_path / "amp.pt", optimizers=False)
+    amp_path = HierarchicalRunner(amp, RaconEnv(amp.env, dbs, 4), None).checkpoints.save(tmp_path / "amp.pt", optimizers=False)
     with pytest.raises(CheckpointError, match="the controller in it does not match this configuration's networks"):
-        second.init_from(amp_path)
+        second.checkpoints.init_from(amp_path)

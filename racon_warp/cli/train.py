@@ -189,9 +189,9 @@ def cmd_train(args) -> int:
     t_env = time.perf_counter()
     runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
     if args.resume:
-        runner.load(args.resume)
+        runner.checkpoints.load(args.resume)
     if args.init_from:
-        taken = runner.init_from(args.init_from)
+        taken = runner.checkpoints.init_from(args.init_from)
         if rank == 0:
             log.info("networks from %s: %s; iteration count from 0", args.init_from, ", ".join(taken))
     _clear_run_folder(Path(args.out), replaced, rank, world)  # everything checked and loaded: the old run goes now

@@ -76,7 +76,7 @@ class TrainedPolicy:
         config = self.config.with_env(randomize_episode_start=False, reference_termination_m=0.0, databases=DatabaseConfig(names=tuple(dbs))).replace(seed=seed)
         env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(self.checkpoint), **env_needs(config))
         runner = HierarchicalRunner(config, env, None, device=str(env.torch_device))
-        runner.load_state(self.checkpoint, optimizers=False, where=str(self.path))
+        runner.checkpoints.load_state(self.checkpoint, optimizers=False, where=str(self.path))
         return runner
 
 
@@ -106,7 +106,8 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
     """
     from tensordict import TensorDict
 
-    from .runner import _strict, make_actor
+    from .checkpointer import load_strictly
+    from .runner import make_actor
 
     ckpt, cfg = policy.checkpoint, policy.config
     actors = {}
@@ -115,7 +116,7 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
         obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
         actor = actors[name] = make_actor(obs, ckpt["action_dims"][name], getattr(cfg, name))
         state = ckpt[name]["actor_state_dict"]
-        _strict(lambda actor=actor, state=state: actor.load_state_dict(state), str(policy.path), name)
+        load_strictly(lambda actor=actor, state=state: actor.load_state_dict(state), str(policy.path), name)
         actor.eval()
     out_dir = Path(out_dir)  # made once every network has loaded: a bad checkpoint leaves nothing behind
     out_dir.mkdir(parents=True, exist_ok=True)

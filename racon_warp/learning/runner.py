@@ -21,7 +21,6 @@ are all-reduced the same way, and rank 0 logs and writes checkpoints.
 
 from __future__ import annotations
 
-import copy
 import logging
 import os
 import time
@@ -35,29 +34,21 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
-from ..character import load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_LATENTS, SEED_OFFSET_REPLAY
 from ..sim.env import RaconEnv
-from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
+from .checkpointer import Checkpointer
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .logger import RunLogger
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from .ppo import AuxiliaryLoss, SyncFreeGaussian, SyncFreePPO
 from .skills import DiversityLoss, SkillLatents
-from .speed import SpeedConfig, float_learning_rates, load_optimizer_state, make_adam, set_step_size, update_precision
+from .speed import SpeedConfig, make_adam, update_precision
 
 log = logging.getLogger(__name__)
 
 MAX_ROLLBACKS = 3
 """Consecutive non-finite iterations rolled back before training gives up."""
-LR_BACKOFF = 0.5
-"""Learning-rate factor applied at each rollback."""
-MAX_REPLAY_BYTES_IN_CHECKPOINT = 64 << 20
-"""A full checkpoint stores the discriminator's replay up to this size [bytes] (exact resume);
-a larger replay (thousands of environments) is refilled after a resume instead."""
-
-
 def _distributed() -> tuple[int, int, dict | None]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
@@ -94,30 +85,6 @@ def _make_ppo(
     return algo
 
 
-def _set_learning_rate(algo: PPO, lr: float) -> None:
-    """Set a PPO's step size where its update reads it (rsl-rl's: the optimiser's groups)."""
-    algo.learning_rate = lr
-    if not isinstance(algo, SyncFreePPO):  # its optimiser reads the device step size itself
-        for group in algo.optimizer.param_groups:
-            set_step_size(group, lr)
-
-
-def _strict(load, where: str, what: str) -> None:
-    """Run ``load()`` (a strict state-dict load); networks of another shape or layout than this
-    configuration's are a :class:`CheckpointError` naming the file, not torch's traceback."""
-    try:
-        load()
-    except (RuntimeError, KeyError, ValueError) as e:
-        first = " ".join(str(e).strip().splitlines()[:3])[:300]
-        raise CheckpointError(f"{where}: the {what} in it does not match this configuration's networks ({first})") from None
-
-
-def _load_ppo(algo, state: dict, where: str, what: str, optimizer: bool) -> None:
-    """A PPO learner's actor and critic (and optimiser, when ``optimizer``) from its checkpoint
-    entry (rsl-rl ``PPO.save``), strictly (:func:`_strict`)."""
-    _strict(lambda: algo.load(state, {"actor": True, "critic": True, "optimizer": optimizer}, strict=True), where, what)
-
-
 def env_needs(config: TrainConfig) -> dict[str, bool]:
     """The :class:`RaconEnv` keywords that give this configuration's learners what they read:
     terminal retriever observations for a learned retriever, discriminator samples for a
@@ -141,7 +108,7 @@ class HierarchicalRunner:
     (``extras["disc_sample"]``) against demonstrations from the motion table (``env.table``).
     Rollout buffers hold ``steps_per_iteration`` steps x N (controller) and
     ``steps_per_iteration // interval`` decisions x N (retriever). ``play_step`` runs one
-    deterministic step for evaluation and play; checkpoints: :meth:`state`, :meth:`load_state`
+    deterministic step for evaluation and play; checkpoints: :attr:`checkpoints` (:class:`~.checkpointer.Checkpointer`)
     (a trained policy opens through :func:`~.policy.load_policy`).
 
     With ``config.skills`` (ASE): ``latents`` (:class:`~.skills.SkillLatents`) holds each
@@ -205,6 +172,8 @@ class HierarchicalRunner:
             self._broadcast()
         self.logger = RunLogger(self.out_dir, self.rank)
         """TensorBoard and ``metrics.jsonl`` (:mod:`.logger`)."""
+        self.checkpoints = Checkpointer(self)
+        """Checkpoint state, files and the rollback point (:mod:`.checkpointer`)."""
         self.stats: dict[str, float] = {}
         self._commands_advanced = False
         self._play_step = 0
@@ -446,7 +415,7 @@ class HierarchicalRunner:
         """Run ``iterations`` iterations (fewer if ``time_limit_s`` [s] of wall time runs out
         first), checkpointing every ``checkpoint_every`` and at the end."""
         t0 = time.perf_counter()
-        good, rollbacks = self._copy_state(), 0
+        good, rollbacks = self.checkpoints.rollback_point(), 0
         for _ in range(iterations):
             if time_limit_s is not None and time.perf_counter() - t0 > time_limit_s:
                 log.info("time limit of %.0f s reached after iteration %d", time_limit_s, self.iteration)
@@ -457,40 +426,18 @@ class HierarchicalRunner:
                 if rollbacks >= MAX_ROLLBACKS:
                     raise FloatingPointError(f"{e}; still not finite after {rollbacks} rollbacks with lowered learning rates") from None
                 rollbacks += 1
-                self._roll_back(good, str(e))
+                self.checkpoints.roll_back(good, str(e))
                 continue
             rollbacks = 0
             if progress is not None:
                 progress(self.iteration, stats)
             if self.iteration % checkpoint_every == 0:
-                good = self._copy_state()
+                good = self.checkpoints.rollback_point()
                 if self.out_dir is not None and self.rank == 0:
-                    self.save(self.out_dir / f"model_{self.iteration}.pt")
+                    self.checkpoints.save(self.out_dir / f"model_{self.iteration}.pt")
         if self.out_dir is not None and self.rank == 0:
-            self.save(self.out_dir / "model_last.pt")
+            self.checkpoints.save(self.out_dir / "model_last.pt")
         self.logger.flush()
-
-    def _copy_state(self) -> dict:
-        """A deep copy of the full state (weights, normalisers, optimisers): the rollback point."""
-        return copy.deepcopy(self.state(optimizers=True))
-
-    def _roll_back(self, good: dict, reason: str) -> None:
-        """Return to ``good`` with every learning rate at :data:`LR_BACKOFF` times the one in
-        force now (a non-finite loss): a second rollback to the same point halves again.
-
-        ``good`` is loaded from a copy: ``load_state_dict`` keeps the tensors it is given where
-        their device and dtype already fit, so loading ``good`` itself would make the optimisers'
-        moments *be* its tensors, and training would then overwrite the rollback point."""
-        learners = [a for a in (self.controller, self.retriever) if a is not None]
-        rates = [algo.learning_rate for algo in learners]
-        disc_rates = [] if self.disc_trainer is None else [float(g["lr"]) for g in self.disc_trainer.optimizer.param_groups]
-        self.load_state(copy.deepcopy(good), optimizers=True)
-        for algo, lr in zip(learners, rates):
-            _set_learning_rate(algo, lr * LR_BACKOFF)
-        if self.disc_trainer is not None:
-            for group, lr in zip(self.disc_trainer.optimizer.param_groups, disc_rates):
-                set_step_size(group, lr * LR_BACKOFF)
-        log.warning("%s: rolled back to iteration %d with learning rates x%g", reason, self.iteration, LR_BACKOFF)
 
     # -- play ---------------------------------------------------------------------------------
     def play_step(self) -> dict:
@@ -516,154 +463,6 @@ class HierarchicalRunner:
         extras["retrieved"] = torch.full((env.num_envs,), decided, dtype=torch.bool, device=env.torch_device)
         return extras
 
-    # -- checkpoints ------------------------------------------------------------------------
-    def state(self, optimizers: bool = True) -> dict:
-        """Everything a checkpoint holds: weights and normalisers of the three networks, the
-        configuration, the retrieval statistics and databases with their contact rules, and
-        (``optimizers``) the optimiser states for an exact continuation."""
-        env = self.env
-
-        def ppo(algo):
-            if algo is None:
-                return None
-            d = algo.save()
-            if not optimizers:
-                d.pop("optimizer_state_dict", None)
-            return d
-
-        return {
-            "version": CHECKPOINT_VERSION,
-            "iteration": self.iteration,
-            "config": self.config.to_dict(),
-            "skeleton": skeleton_fingerprint(load_skeleton()),
-            "state_dim": env.state_dim,
-            "obs_dims": {"controller": self.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs()["policy"].shape[1]},
-            "action_dims": {"controller": env.num_actions, "retriever": env.num_retriever_actions if self.latents is None else self.latents.z.shape[1]},
-            "databases": {name: {"contacts": db.contacts} for name, db in env.databases.items()},
-            "retrieval": {"key_mean": env.retrieval.key_mean.tolist(), "key_std": env.retrieval.key_std.tolist(), "metric": self.config.env.retrieval.metric},
-            "controller": ppo(self.controller),
-            "retriever": ppo(self.retriever),
-            "discriminator": self.discriminator.state_dict() if self.discriminator is not None else None,
-            "disc_optimizer": float_learning_rates(self.disc_trainer.optimizer.state_dict()) if (self.disc_trainer is not None and optimizers) else None,
-            **(self._resume_state() if optimizers else {}),
-        }
-
-    def _generators(self) -> dict[str, torch.Generator]:
-        gens = self.env.generators()
-        if self.disc_trainer is not None:
-            gens.update(demo=self.disc_trainer.demo.generator, replay=self.disc_trainer.generator)
-        if self.latents is not None:
-            gens["latents"] = self.latents.generator
-        return gens
-
-    def _resume_state(self) -> dict:
-        """What an exact continuation needs beyond the weights and optimisers: the environment's
-        state, every random generator, the skill latents (ASE) and the discriminator's replay
-        (when it is small enough to store; a run resumed without it refills it, the one
-        documented difference)."""
-        out = {"env": self.env.state_dict(), "rng": rng_state(self._generators()), "commands_advanced": self._commands_advanced}
-        if self.latents is not None:
-            out["latents"] = self.latents.state_dict()
-        if self.disc_trainer is not None:
-            replay = self.disc_trainer.replay
-            if replay.data.numel() * replay.data.element_size() <= MAX_REPLAY_BYTES_IN_CHECKPOINT:
-                out["replay"] = {"data": replay.data.clone(), "size": replay.size, "head": replay.head}
-        return out
-
-    def save(self, path: str | Path, optimizers: bool = True) -> Path:
-        """Write the checkpoint atomically, keeping the last few ``model_<it>.pt``
-        (:mod:`.checkpoint`); ``optimizers=False`` writes the compact resume checkpoint
-        (weights and normalisers only)."""
-        path = save_checkpoint(self.state(optimizers), path)
-        log.info("checkpoint %s (iteration %d)", path, self.iteration)
-        return path
-
-    def init_from(self, path: str | Path) -> list[str]:
-        """Start from the networks of another run's checkpoint, of any configuration (the staged
-        recipe: ``racon-fixed-retriever``, then ``racon`` from it): the controller, and the
-        retriever and the discriminator where both runs have them, with their normalisers and
-        action noise; optimisers, environment state and iteration count stay new. Networks of
-        another shape are a :class:`CheckpointError`. Returns the names of the networks taken.
-
-        With skills (ASE's steering stage from its pre-training), the checkpoint's controller must
-        read latents of this run's dimension and act as this run's environment applies actions
-        (:meth:`_check_skill_source`)."""
-        ckpt = load_checkpoint(path)
-        where, taken = str(path), ["controller"]
-        if self.latents is not None:
-            self._check_skill_source(TrainConfig.from_dict(ckpt["config"]), where)
-        _load_ppo(self.controller, ckpt["controller"], where, "controller", optimizer=False)
-        if self.retriever is not None and ckpt.get("retriever") is not None:
-            _load_ppo(self.retriever, ckpt["retriever"], where, "retriever", optimizer=False)
-            taken.append("retriever")
-        if self.discriminator is not None and ckpt.get("discriminator") is not None:
-            _strict(lambda: self.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
-            taken.append("discriminator")
-        return taken
-
-    SKILL_ENV_KEYS = ("action_scale", "residual_actions", "controller_goal", "use_retrieval")
-    """The environment's settings that a latent-conditioned controller was trained under and a
-    run that starts from it must share (what it observes and how its actions become PD targets)."""
-
-    def _check_skill_source(self, source: TrainConfig, where: str) -> None:
-        """:class:`CheckpointError` unless ``source`` (the configuration of an ``init_from``
-        checkpoint) trained a controller on this run's skill latents and action settings."""
-        dim = self.config.skills.latent_dim
-        if source.skills is None or source.skills.latent_dim != dim:
-            has = "no skill latents" if source.skills is None else f"{source.skills.latent_dim}-d skill latents"
-            raise CheckpointError(f"{where}: config {source.name!r} has {has}; {self.config.name!r} needs a controller of {dim}-d latents (an ase-llc checkpoint)")
-        for key in self.SKILL_ENV_KEYS:
-            theirs, ours = getattr(source.env, key), getattr(self.config.env, key)
-            if theirs != ours:
-                raise CheckpointError(f"{where}: its controller was trained with env.{key} = {theirs!r}, this run has {ours!r}")
-
-    def load(self, path: str | Path) -> None:
-        self.load_state(load_checkpoint(path, expect_config=self.config.name), where=str(path))
-
-    def load_state(self, ckpt: dict, optimizers: bool = True, where: str = "checkpoint") -> None:
-        """Load weights (and, where the checkpoint has them and ``optimizers``, optimiser states,
-        the environment's state, the generators and the replay). The environment's state is
-        checked against this run first (:meth:`RaconEnv.check_state_dict`: its N, shapes, and
-        indices within the databases in force) before anything is loaded: nothing from a state that does
-        not fit, nor are generator states of another size; :class:`CheckpointError` names ``where``
-        (the file) and the key."""
-        resume = optimizers and "env" in ckpt
-        if resume:
-            try:
-                self.env.check_state_dict(ckpt["env"])
-            except ValueError as e:
-                raise CheckpointError(f"{where}: {e}") from None
-            if "rng" not in ckpt:
-                raise CheckpointError(f"{where}: key 'rng' is missing (a checkpoint with an environment state holds its generators)")
-            check_rng_state(ckpt["rng"], self._generators(), where)
-            if self.latents is not None:
-                try:
-                    self.latents.check_state_dict(ckpt.get("latents"))
-                except ValueError as e:
-                    raise CheckpointError(f"{where}: {e}") from None
-
-        def ppo(algo, state, what):
-            _load_ppo(algo, state, where, what, optimizer=optimizers and "optimizer_state_dict" in state)
-
-        ppo(self.controller, ckpt["controller"], "controller")
-        if self.retriever is not None:
-            ppo(self.retriever, ckpt["retriever"], "retriever")
-        if self.discriminator is not None:
-            _strict(lambda: self.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
-            if optimizers and self.disc_trainer is not None and ckpt.get("disc_optimizer") is not None:
-                load_optimizer_state(self.disc_trainer.optimizer, ckpt["disc_optimizer"])
-        self.iteration = int(ckpt["iteration"])
-        if resume:
-            self.env.load_state_dict(ckpt["env"])
-            restore_rng_state(ckpt["rng"], self._generators(), where)
-            self._commands_advanced = bool(ckpt.get("commands_advanced", False))
-            if self.latents is not None:
-                self.latents.load_state_dict(ckpt["latents"])
-            replay = ckpt.get("replay")
-            if replay is not None and self.disc_trainer is not None and replay["data"].shape == self.disc_trainer.replay.data.shape:
-                r = self.disc_trainer.replay
-                r.data.copy_(replay["data"])
-                r.size, r.head = int(replay["size"]), int(replay["head"])
 
 
 def parameter_checksum(module: torch.nn.Module) -> float:
