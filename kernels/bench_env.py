@@ -70,9 +70,7 @@ def _count_launches(env, actions: torch.Tensor, steps: int) -> dict:
 
 def _step(env, actions: torch.Tensor, t: int) -> None:
     if t % env.interval == 0:
-        env.advance_commands()
-        env.retriever_obs()
-        env.decide(torch.randn(env.num_envs, env.num_retriever_actions, device=actions.device))
+        env.decide(lambda obs: torch.randn(env.num_envs, env.num_retriever_actions, device=actions.device))
     env.controller_obs()
     env.step(actions)
 

@@ -40,10 +40,9 @@ def main() -> None:
     distances, fall_lengths = [], []
     for t in range(args.steps):
         if t % env.interval == 0:
-            env.advance_commands()
             env.decide(None)
         noise = torch.randn(args.num_envs, env.num_actions, generator=gen, device=env.torch_device)
-        _, dones, extras = env.step(noise * (args.noise / cfg.action_scale))
+        _, _, dones, extras = env.step(noise * (args.noise / cfg.action_scale))
         fall_lengths += extras["episode_length"][extras["fell"]].tolist()
         distances.append(env.reference_distance().cpu())
     d = torch.stack(distances).flatten().numpy()

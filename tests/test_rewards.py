@@ -8,7 +8,7 @@ from racon_warp import quat
 from racon_warp.character import load_skeleton
 from . import reference as ref
 from racon_warp.sim.features import FeatureLayout, StateFeatures
-from racon_warp.sim.rewards import RewardConfig, Rewards
+from racon_warp.sim.rewards import RewardConfig, Rewards, prior_reward
 
 from .conftest import DEVICES
 
@@ -65,9 +65,9 @@ def test_reward_kernels_match_torch(device):
     close(r.goal(a["root_lin_vel"], direction, speed), ref.goal_reward(a["root_lin_vel"].cpu().double(), direction.cpu().double(), speed.cpu().double()).float())
     logits = torch.randn(n, device=device) * 4
     for loss in ("bce", "lsq"):
-        close(r.prior(logits, loss), ref.prior_reward(logits.cpu().double(), loss=loss).float())
+        close(prior_reward(logits, loss, r.config), ref.prior_reward(logits.cpu().double(), loss=loss).float())
     # the least-squares prior is bounded: 1 at d = 1 (looks real), 0 from d <= -1 on (looks fake)
-    close(Rewards(4, device=device).prior(torch.tensor([1.0, -1.0, -5.0, 3.0], device=device), "lsq"), torch.tensor([1.0, 0.0, 0.0, 0.0], device=device))
+    close(prior_reward(torch.tensor([1.0, -1.0, -5.0, 3.0], device=device), "lsq", RewardConfig()), torch.tensor([1.0, 0.0, 0.0, 0.0], device=device))
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -100,3 +100,15 @@ def test_layout_mismatch_names_both():
     other = FeatureLayout(ours.names[:-3], ours.skeleton)
     with pytest.raises(ValueError, match=r"database has 81 features .* character config has 84 features"):
         ours.check_compatible(other)
+
+
+def test_learned_terms_are_named_and_shaped():
+    r = Rewards(3, RewardConfig(w_g=0.0, w_ref=0.0, w_prior=0.5, w_g_retr=0.0))
+    r.set_learned({"r_prior": torch.tensor([1.0, 0.0, 0.5])})
+    assert r.controller().tolist() == [0.5, 0.0, 0.25] and r.retriever().tolist() == [0.5, 0.0, 0.25]
+    paid = r.for_policies(torch.tensor([False, False, True]))
+    assert paid.controller.tolist() == [0.5, 0.0, 0.0] and paid.retriever.tolist() == [0.5, 0.0, 0.0]  # a faulted step pays nothing
+    with pytest.raises(ValueError, match="a learned reward term must be one of r_prior, r_mi, got 'r_g'"):
+        r.set_learned({"r_g": torch.zeros(3)})
+    with pytest.raises(ValueError, match=r"learned reward term 'r_prior' must be \(3,\), got \(2,\)"):
+        r.set_learned({"r_prior": torch.zeros(2)})

@@ -212,7 +212,7 @@ def test_any_index_in_the_environment_state_is_refused_or_safe(resumable):
             runner.checkpoints.load_state(state, where="mutated.pt")
         except CheckpointError:
             return
-        _, _, extras = runner.env.step(actions)
+        _, _, _, extras = runner.env.step(actions)
         assert not extras["faulted"].any(), (keys, value)
 
     check()

@@ -26,7 +26,7 @@ from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.sim.config import DatabaseConfig
 from racon_warp.sim.env import RaconEnv
-from racon_warp.sim.rewards import Rewards
+from racon_warp.sim.rewards import Rewards, mutual_information_reward
 
 from .conftest import DEVICES, motion_file
 
@@ -99,24 +99,23 @@ def test_hold_times_cover_the_configured_range():
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_mutual_information_reward_matches_the_formula(device):
-    r = Rewards(4, device=device)
     mu = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.6, 0.8]], device=device)
     z = torch.tensor([[0.6, 0.8], [0.6, 0.8], [0.6, 0.8], [0.6, 0.8]], device=device)
     # kappa max(0, mu . z): 0.6, 0.8, clipped -0.6, 1.0 (the same direction)
-    torch.testing.assert_close(r.mutual_information(mu, z, kappa=2.0).cpu(), torch.tensor([1.2, 1.6, 0.0, 2.0]))
+    torch.testing.assert_close(mutual_information_reward(mu, z, kappa=2.0).cpu(), torch.tensor([1.2, 1.6, 0.0, 2.0]))
     gen = torch.Generator().manual_seed(0)
     mu, z = (unit_latents(torch.randn(4, 64, generator=gen)) for _ in range(2))
-    torch.testing.assert_close(r.mutual_information(mu.to(device), z.to(device), 0.5).cpu(), 0.5 * (mu * z).sum(1).clamp_min(0))
-    with pytest.raises(ValueError, match=r"mean_direction and latent must both be \(num_envs, D\) = \(4, D\)"):
-        r.mutual_information(mu[:3], z[:3], 1.0)
+    torch.testing.assert_close(mutual_information_reward(mu.to(device), z.to(device), 0.5).cpu(), 0.5 * (mu * z).sum(1).clamp_min(0))
+    with pytest.raises(ValueError, match=r"mean_direction and latent must both be \(num_envs, D\), got \(3, 64\) and \(4, 64\)"):
+        mutual_information_reward(mu[:3], z, 1.0)
 
 
 def test_controller_reward_adds_the_weighted_mutual_information():
     from racon_warp.sim.rewards import RewardConfig
 
     r = Rewards(2, RewardConfig(w_g=0.0, w_ref=0.0, w_prior=0.5, w_mi=0.25))
-    r.terms["r_prior"].copy_(torch.tensor([1.0, 0.4]))
-    r.mutual_information(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), kappa=1.0)
+    r_mi = mutual_information_reward(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), kappa=1.0)
+    r.set_learned({"r_prior": torch.tensor([1.0, 0.4]), "r_mi": r_mi})
     torch.testing.assert_close(r.controller(), torch.tensor([0.5 + 0.25, 0.2]))
     torch.testing.assert_close(r.controller(prior=False), torch.zeros(2))
 

@@ -27,13 +27,11 @@ def _step(env: RaconEnv, t: int, g: torch.Generator) -> tuple:
     """Control step ``t`` with seeded random actions (a retrieval decision every interval);
     what it returned."""
     if t % env.interval == 0:
-        env.advance_commands()
-        env.retriever_obs()
-        env.decide(torch.randn(env.num_envs, env.num_retriever_actions, generator=g, device=env.torch_device))
+        env.decide(lambda obs: torch.randn(env.num_envs, env.num_retriever_actions, generator=g, device=env.torch_device))
     env.controller_obs()
     actions = 0.3 * torch.randn(env.num_envs, env.num_actions, generator=g, device=env.torch_device)
-    obs, dones, extras = env.step(actions)
-    return obs["policy"].clone(), dones.clone(), extras["disc_sample"].clone(), env.rewards.controller().clone(), env.retrieval.clip.clone()
+    obs, rewards, dones, extras = env.step(actions)
+    return obs["policy"].clone(), dones.clone(), extras["disc_sample"].clone(), rewards.controller.clone(), env.retrieval.clip.clone()
 
 
 def _drive(env: RaconEnv, steps: int, seed: int) -> list[tuple]:
@@ -126,6 +124,6 @@ def test_step_graph_key_keeps_its_motion_tables_alive():
     graph = _StepGraph(env)
     first = weakref.ref(env.retrieval.table)
     env.retrieval.add_database("plug-in", dbs["locomotion"])
-    env.advance_commands()  # the commands follow the new table
+    env.decision_obs()  # the commands follow the new table
     gc.collect()
     assert first() is not None and not graph.valid_for(env)

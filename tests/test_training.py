@@ -19,6 +19,7 @@ from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
+from . import reference as ref
 from .conftest import CUDA, motion_file
 
 STEPS = 28  # two retriever decisions per iteration keeps the CPU test short
@@ -125,25 +126,20 @@ def test_retriever_transitions_are_interval_sums(racon_runner):
     log = []
     step, critic = env.step, runner.retriever.critic
 
+    rewards = []
+
     def logging_step(actions, invalid=None):
-        out = step(actions, invalid)
-        value = critic(out[2]["terminal_retriever_obs"]).squeeze(-1)  # the critic is fixed during a rollout
-        log.append((out[1].clone(), out[2]["time_outs"].clone(), value.clone()))
+        obs, reward, dones, extras = out = step(actions, invalid)
+        value = critic(extras["terminal_retriever_obs"]).squeeze(-1)  # the critic is fixed during a rollout
+        log.append((dones.clone(), extras["time_outs"].clone(), value.clone()))
+        rewards.append(reward.retriever.clone())
         return out
 
-    rewards = []
-    retriever_reward = env.rewards.retriever
-
-    def logging_reward():
-        r = retriever_reward()
-        rewards.append(r.clone())
-        return r
-
-    env.step, env.rewards.retriever = logging_step, logging_reward
+    env.step = logging_step
     try:
         runner.rollout()
     finally:
-        env.step, env.rewards.retriever = step, retriever_reward
+        env.step = step
     stored = runner.retriever.storage.rewards[:, :, 0]
     dones_stored = runner.retriever.storage.dones[:, :, 0].bool()
     n = env.num_envs
@@ -160,6 +156,33 @@ def test_retriever_transitions_are_interval_sums(racon_runner):
             alive &= ~dones
         torch.testing.assert_close(stored[d], want, rtol=1e-5, atol=1e-5)
         assert torch.equal(dones_stored[d], ended)
+
+
+def test_logged_and_paid_prior_are_this_step_s(racon_runner):
+    """The prior the step pays and logs (``extras["log"]["r_prior"]``, the mean over environments
+    that did not fault) is the discriminator's on this step's sample, not the previous step's."""
+    runner, env = racon_runner, racon_runner.env
+    cfg, disc = runner.config, runner.discriminator
+    w = cfg.env.rewards
+    step, checked = env.step, []
+
+    def checking_step(actions, invalid=None):
+        out = obs, rewards, dones, extras = step(actions, invalid)
+        sample = extras["disc_sample"][:, : cfg.discriminator.history * env.state_dim]
+        prior = ref.prior_reward(disc(sample).double(), w.prior_alpha, w.prior_eps, cfg.discriminator.loss).float()
+        kept = ~extras["faulted"]
+        torch.testing.assert_close(extras["log"]["r_prior"], prior[kept].mean(), rtol=1e-5, atol=1e-6)
+        task = w.w_g * env.rewards.terms["r_g"] + w.w_ref * env.rewards.terms["r_ref"]
+        torch.testing.assert_close(rewards.controller[kept], (task + w.w_prior * prior)[kept], rtol=1e-5, atol=1e-6)
+        checked.append(float(prior.std()))
+        return out
+
+    env.step = checking_step
+    try:
+        runner.rollout()
+    finally:
+        env.step = step
+    assert len(checked) == STEPS and max(checked) > 0  # the prior differs between environments: a lagged one would not match
 
 
 def test_contact_rules_follow_each_environment_s_database(db_files):
@@ -474,7 +497,7 @@ def test_a_character_far_from_its_reference_terminates(db_files):
         distance = env.reference_distance()
         assert 0.95 < float(distance[0]) < 1.05 and float(distance[1]) < 0.1
         # no retrieval in between: the reference stays where it was
-        _, dones, extras = env.step(torch.zeros(2, env.num_actions))
+        _, _, dones, extras = env.step(torch.zeros(2, env.num_actions))
         assert extras["reference_far"].tolist() == want
         assert extras["terminated"].tolist() == want and dones.tolist() == want
         assert not extras["fell"].any()  # a lost reference is not counted as a fall

@@ -26,7 +26,6 @@ from ..errors import RaconError, UnknownNameError
 from ..learning.policy import TrainedPolicy, load_policy
 from ..motion.database import MotionDatabase
 from ..motion.registry import DatabaseRef
-from ..quat_torch import yaw
 from .distances import (
     FLOOR_PERCENTILES,
     DistanceConfig,
@@ -233,7 +232,7 @@ def rollout(
         raise ValueError(f"the schedule changes commands every {schedule.interval} steps, the environment decides every {env.interval}")
     env.assign_databases(env_database)
     env.reset(torch.ones(n, dtype=torch.bool, device=env.torch_device))  # start every character on its own database
-    direction, speed = schedule.commands(yaw(env.world.root_rot.to(device)))
+    direction, speed = schedule.commands(env.heading().to(device))
     recorded = EVAL_FIELDS if with_reference else tuple(f for f in EVAL_FIELDS if f != "ref_root_lin_vel")
     recorder = TrajectoryRecorder(n, device, recorded, capacity=steps)
     ended = torch.zeros(n, dtype=torch.bool, device=device)

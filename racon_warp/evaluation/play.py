@@ -84,8 +84,8 @@ class PlaySession:
     """Commands, database switches, stepping and recording around a play runner.
 
     ``runner`` follows the play contract: ``runner.env`` (a ``RaconEnv``: ``num_envs``, ``torch_device``,
-    ``set_commands``, ``assign_databases``, ``retrieval.add_database``,
-    ``retrieval.database_names``) and ``runner.play_step()`` returning the step's extras (see
+    ``set_commands``, ``assign_databases``, ``add_database``,
+    ``database_names``) and ``runner.play_step()`` returning the step's extras (see
     :meth:`step`). ``extra_databases`` {name: MotionDatabase} are added to the retrieval table
     as plug-ins before the first step.
     """
@@ -94,10 +94,9 @@ class PlaySession:
         self.runner = runner
         self.env = runner.env
         self.num_envs = int(self.env.num_envs)
-        retrieval = self.env.retrieval
         for name, db in (extra_databases or {}).items():
-            if name not in retrieval.database_names:
-                retrieval.add_database(name, db)
+            if name not in self.env.database_names:
+                self.env.add_database(name, db)
         self.on_retrieval = on_retrieval
         self.step_count = 0
         """Control steps taken."""
@@ -115,7 +114,7 @@ class PlaySession:
 
     @property
     def database_names(self) -> tuple[str, ...]:
-        return tuple(self.env.retrieval.database_names)
+        return tuple(self.env.database_names)
 
     def set_commands(self, direction, speed) -> None:
         """Command every character: ``direction`` (2,) or (N, 2) world frame (normalised here),

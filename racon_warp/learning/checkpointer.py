@@ -100,7 +100,7 @@ class Checkpointer:
             "obs_dims": {"controller": run.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs()["policy"].shape[1]},
             "action_dims": {"controller": env.num_actions, "retriever": env.num_retriever_actions if run.latents is None else run.latents.z.shape[1]},
             "databases": {name: {"contacts": db.contacts} for name, db in env.databases.items()},
-            "retrieval": {"key_mean": env.retrieval.key_mean.tolist(), "key_std": env.retrieval.key_std.tolist(), "metric": run.config.env.retrieval.metric},
+            "retrieval": {"key_mean": env.key_stats[0].tolist(), "key_std": env.key_stats[1].tolist(), "metric": run.config.env.retrieval.metric},
             "controller": ppo(run.controller),
             "retriever": ppo(run.retriever),
             "discriminator": run.discriminator.state_dict() if run.discriminator is not None else None,
@@ -123,7 +123,7 @@ class Checkpointer:
         (when it is small enough to store; a run resumed without it refills it, the one
         documented difference)."""
         run = self.runner
-        out = {"env": run.env.state_dict(), "rng": rng_state(self._generators()), "commands_advanced": run._commands_advanced}
+        out = {"env": run.env.state_dict(), "rng": rng_state(self._generators()), "commands_advanced": run.env.commands_advanced}
         if run.latents is not None:
             out["latents"] = run.latents.state_dict()
         if run.disc_trainer is not None:
@@ -169,7 +169,7 @@ class Checkpointer:
         if resume:
             run.env.load_state_dict(ckpt["env"])
             restore_rng_state(ckpt["rng"], self._generators(), where)
-            run._commands_advanced = bool(ckpt.get("commands_advanced", False))
+            run.env.commands_advanced = bool(ckpt.get("commands_advanced", False))
             if run.latents is not None:
                 run.latents.load_state_dict(ckpt["latents"])
             replay = ckpt.get("replay")

@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,8 @@ from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_LATENTS, SEED_OFFSET_REPLAY
-from ..sim.env import RaconEnv
+from ..sim.env import HighLevelPolicy, RaconEnv
+from ..sim.rewards import StepRewards, mutual_information_reward, prior_reward
 from .checkpointer import Checkpointer
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
@@ -117,7 +119,7 @@ class HierarchicalRunner:
     discriminator has an encoder head and its replay rows carry z. Pre-training draws z on ASE's
     schedule; steering (a learned retriever slot) sets z from its actions, (N, latent_dim), at
     each decision, while retrieval keeps the fixed weights and the policy is rewarded with the
-    controller's reward (``env.rewards.controller()``: the task and the frozen prior).
+    controller's reward (:attr:`StepRewards.controller <racon_warp.sim.rewards.StepRewards.controller>`: the task and the frozen prior).
     """
 
     def __init__(
@@ -162,7 +164,7 @@ class HierarchicalRunner:
             dcfg = config.discriminator
             self.discriminator = Discriminator(env.state_dim, dcfg, latent_dim=0 if skills is None else skills.latent_dim).to(device)
         if config.discriminator is not None and config.learn_controller:  # a frozen controller keeps its prior frozen too
-            demo = DemoSampler(env.table, dcfg.history, env.retrieval.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
+            demo = DemoSampler(env.table, dcfg.history, env.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
             reduce = self._reduce_discriminator_grads if self.world_size > 1 else None
             self.disc_trainer = DiscriminatorTrainer(
                 self.discriminator, demo, n * t, device=device, seed=config.seed + SEED_OFFSET_REPLAY + self.rank, reduce_grads=reduce, speed=self.speed,
@@ -175,8 +177,8 @@ class HierarchicalRunner:
         self.checkpoints = Checkpointer(self)
         """Checkpoint state, files and the rollback point (:mod:`.checkpointer`)."""
         self.stats: dict[str, float] = {}
-        self._commands_advanced = False
         self._play_step = 0
+        env.set_learned_reward(None if self.discriminator is None else self._learned_rewards)
 
     # -- distributed ------------------------------------------------------------------------
     def _broadcast(self) -> None:
@@ -191,13 +193,6 @@ class HierarchicalRunner:
         reduce_gradients_in_buckets(self.discriminator.parameters(), self.world_size, 25)
 
     # -- training ---------------------------------------------------------------------------
-    def _decision_obs(self) -> TensorDict:
-        """Advance the commands (once per decision) and return the retriever's observation."""
-        if not self._commands_advanced:
-            self.env.advance_commands()
-        self._commands_advanced = False
-        return self.env.retriever_obs()
-
     def controller_obs(self) -> TensorDict:
         """The controller's observation: the environment's (module docstring of
         :mod:`racon_warp.sim.env`) and, with skills, the latents z (N, latent_dim) after it."""
@@ -208,23 +203,24 @@ class HierarchicalRunner:
             obs["policy"] = torch.cat([obs["policy"], self.latents.z], dim=1)
         return obs
 
-    def _decide(self, high_level_actions: torch.Tensor | None) -> None:
-        """A decision from the retriever slot's actions (None: no learned policy). Without skills
-        they are the retrieval log-weights (N, 21); with skills they are the steering policy's
-        latents (N, latent_dim), set as the controller's (unit length), and retrieval (whose
-        reference such a controller does not read) keeps the fixed weights."""
+    def _high_level_policy(self, act: Callable[[TensorDict], torch.Tensor]) -> HighLevelPolicy:
+        """The retriever slot's policy ``act`` (retriever observation -> actions) as the
+        environment's decision asks for it (:meth:`RaconEnv.decide`). Without skills its actions
+        are the retrieval log-weights (N, 21); with skills they are the steering policy's latents
+        (N, latent_dim), set as the controller's (unit length), and retrieval (whose reference
+        such a controller does not read) keeps the fixed weights."""
         if self.latents is None:
-            self.env.decide(high_level_actions)
-            return
-        if high_level_actions is not None:
-            self.latents.steer(high_level_actions)
-        self.env.decide(None)
+            return act
 
-    def _high_level_reward(self) -> torch.Tensor:
+        def steer(obs: TensorDict) -> None:
+            self.latents.steer(act(obs))
+
+        return steer
+
+    def _high_level_reward(self, rewards: StepRewards) -> torch.Tensor:
         """(N,) the retriever slot's per-step reward: r_retr, or for a steering policy (skills)
         the controller's reward (the task and the prior the frozen controller would have had)."""
-        rewards = self.env.rewards
-        return rewards.retriever() if self.latents is None else rewards.controller()
+        return rewards.retriever if self.latents is None else rewards.controller
 
     @staticmethod
     def _finite(obs: TensorDict) -> tuple[TensorDict, torch.Tensor]:
@@ -234,30 +230,26 @@ class HierarchicalRunner:
         obs["policy"] = torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
         return obs, bad
 
-    def _disc_sample(self, extras: dict) -> torch.Tensor | None:
-        """The step's discriminator sample at this discriminator's history (the environment's
-        holds up to three states; the first ``history`` are read), None without a discriminator."""
-        if self.discriminator is None:
-            return None
-        return extras["disc_sample"][:, : self.config.discriminator.history * self.env.state_dim]
+    def _disc_sample(self, disc_sample: torch.Tensor) -> torch.Tensor:
+        """The step's discriminator sample (N, env.disc_history * 84) at this discriminator's
+        history: the first ``history`` states of it."""
+        return disc_sample[:, : self.config.discriminator.history * self.env.state_dim]
 
-    def _add_prior(self, extras: dict) -> None:
-        """The step's discriminator rewards: r_prior, and with skills r_mi of the latents the step
-        was taken under (:attr:`latents` before :meth:`SkillLatents.redraw`)."""
-        if self.discriminator is None:
-            return
-        rewards, sample = self.env.rewards, self._disc_sample(extras)
+    def _learned_rewards(self, disc_sample: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The environment's learned-reward hook (:meth:`RaconEnv.set_learned_reward`): r_prior
+        (N,) of the step's discriminator sample, and with skills r_mi (N,) of the latents the step
+        was taken under (:attr:`latents`, redrawn only after the step)."""
+        sample = self._disc_sample(disc_sample)
+        loss, reward_config = self.config.discriminator.loss, self.config.env.rewards
         with torch.no_grad():
             if self.latents is None:
-                rewards.prior(self.discriminator(sample), self.config.discriminator.loss)
-                return
+                return {"r_prior": prior_reward(self.discriminator(sample), loss, reward_config)}
             logits, mean_direction = self.discriminator.logits_and_latents(sample)
-            rewards.prior(logits, self.config.discriminator.loss)
-            rewards.mutual_information(mean_direction, self.latents.z, self.config.skills.kappa)
+            return {"r_prior": prior_reward(logits, loss, reward_config), "r_mi": mutual_information_reward(mean_direction, self.latents.z, self.config.skills.kappa)}
 
     def _replay_rows(self, extras: dict) -> torch.Tensor:
         """The step's rows for the discriminator's replay: samples, with skills followed by their latents."""
-        sample = self._disc_sample(extras)
+        sample = self._disc_sample(extras["disc_sample"])
         return sample if self.latents is None else torch.cat([sample, self.latents.z], dim=1)
 
     def rollout(self) -> dict:
@@ -267,12 +259,19 @@ class HierarchicalRunner:
         ctrl, retr, acc = self.controller, self.retriever, self.decisions
         ctrl.train_mode()
         samples, sums = [], {}
-        clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
+        clip_counts = torch.zeros(env.num_clips, dtype=torch.long, device=self.device)
         ones = torch.ones(env.num_envs, dtype=torch.long, device=self.device)
         zero = lambda: torch.zeros((), device=self.device)  # noqa: E731
         r = {"terminations": zero(), "falls": zero(), "reference_far": zero(), "finished": zero(), "finished_length": zero(), "faults": zero(), "env_s": 0.0}
         invalid = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
         sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
+
+        def act_finite(robs: TensorDict) -> torch.Tensor:
+            robs, bad = self._finite(robs)
+            invalid.logical_or_(bad)  # the step's invalid (rebound after each step): it faults those
+            return retr.act(robs)
+
+        high_level = None if retr is None else self._high_level_policy(act_finite)
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
         with torch.inference_mode():
             for t in range(cfg.steps_per_iteration):
@@ -280,16 +279,11 @@ class HierarchicalRunner:
                 sync()
                 te = time.perf_counter()
                 if k == 0:
+                    clips = env.decide(high_level)
                     if retr is not None:
-                        robs, bad = self._finite(self._decision_obs())
-                        invalid |= bad
-                        self._decide(retr.act(robs))
                         acc.begin()
-                    else:
-                        env.advance_commands()
-                        self._decide(None)
                     # index_add_, not bincount: bincount reads the maximum back to the host
-                    clip_counts.index_add_(0, env.retrieval.clip.long(), ones)
+                    clip_counts.index_add_(0, clips.long(), ones)
                 if self._latents_scheduled:
                     self.latents.tick()
                 obs, bad = self._finite(self.controller_obs())
@@ -299,21 +293,20 @@ class HierarchicalRunner:
                 actions = ctrl.act(obs) if cfg.learn_controller else ctrl.get_policy()(obs)
                 sync()
                 te = time.perf_counter()
-                obs, dones, extras = env.step(actions, invalid)
+                obs, rewards, dones, extras = env.step(actions, invalid)
                 invalid = torch.zeros_like(invalid)
-                self._add_prior(extras)
                 sync()
                 r["env_s"] += time.perf_counter() - te
                 # faulted environments (non-finite action, state, reward or observation) were
-                # reset by the step; their transition ends with zero reward and no bootstrap
+                # reset by the step; their transition ends with zero reward (the step's) and no bootstrap
                 faulted = extras["faulted"]
                 r["faults"] += faulted.sum()
                 if cfg.learn_controller:
-                    ctrl.process_env_step(obs, torch.where(faulted, 0.0, env.rewards.controller()), dones, {"time_outs": extras["time_outs"]})
+                    ctrl.process_env_step(obs, rewards.controller, dones, {"time_outs": extras["time_outs"]})
                 if retr is not None:
                     tobs, _ = self._finite(extras["terminal_retriever_obs"])
                     values = torch.where(faulted, 0.0, retr.critic(tobs).squeeze(-1))
-                    acc.add(k, torch.where(faulted, 0.0, self._high_level_reward()), dones, extras["time_outs"], values)
+                    acc.add(k, self._high_level_reward(rewards), dones, extras["time_outs"], values)
                     if k == env.interval - 1:
                         # the decision's transition ends here (time-outs are bootstrapped in acc)
                         retr.process_env_step(tobs, acc.reward, acc.ended, {})
@@ -331,8 +324,8 @@ class HierarchicalRunner:
             if cfg.learn_controller:
                 ctrl.compute_returns(self._with_latents(obs))
             if retr is not None:
-                retr.compute_returns(self._decision_obs())
-                self._commands_advanced = True
+                # the next decision's observation (its commands drawn now, once: the next rollout's first decision sees them)
+                retr.compute_returns(env.decision_obs())
         policy_samples = None
         if samples:
             policy_samples = torch.cat(samples)
@@ -366,8 +359,7 @@ class HierarchicalRunner:
         """One rollout, then the three updates; returns (and logs) the iteration's statistics."""
         t0 = time.perf_counter()
         rollout = self.rollout()
-        self.env.retrieval.check_faults()
-        overflowed = self.env.world.overflowed_worlds()  # read with the statistics below
+        overflowed = self.env.check_faults()
         rollout_s = time.perf_counter() - t0
         stats = self.update(rollout)
         total_s = time.perf_counter() - t0
@@ -396,13 +388,6 @@ class HierarchicalRunner:
                 "learning_rate/controller": float(self.controller.learning_rate),
             }
         )
-        if stats["faults/physics_overflow_worlds"] > 0:
-            c = self.env.world.config
-            log.warning(
-                "iteration %d: the physics of %d worlds dropped constraints or contacts (solver capacity overflow); "
-                "raise env.world.max_constraints (now %d) or env.world.max_contacts (now %d)",
-                self.iteration, int(stats["faults/physics_overflow_worlds"]), c.max_constraints, c.max_contacts,
-            )  # fmt: skip
         self.iteration += 1
         self.stats = stats
         self.logger.log(self.iteration, stats, clip_counts)
@@ -450,13 +435,11 @@ class HierarchicalRunner:
         with torch.inference_mode():
             decided = self._play_step % env.interval == 0
             if decided:
-                env.advance_commands()
-                self._decide(self.retriever.get_policy()(env.retriever_obs()) if self.retriever is not None else None)
+                env.decide(None if self.retriever is None else self._high_level_policy(self.retriever.get_policy()))
             if self._latents_scheduled:
                 self.latents.tick()
             actions = self.controller.get_policy()(self.controller_obs())
-            _, dones, extras = env.step(actions)
-            self._add_prior(extras)
+            _, _, dones, extras = env.step(actions)
             if self._latents_scheduled:
                 self.latents.redraw(dones)
         self._play_step += 1

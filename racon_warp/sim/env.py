@@ -1,19 +1,20 @@
 """The RACon training environment: simulation, retrieval, commands, features and rewards together.
 
-The runner drives one control step (30 Hz) in this order, so that every policy acts on what it
+A runner drives one control step (30 Hz) in this order, so that every policy acts on what it
 is scored on:
 
-1. at a retriever decision (every ``interval`` = 14 steps): :meth:`RaconEnv.advance_commands`
-   (expired commands are redrawn), then the retriever observes :meth:`retriever_obs` (the new
-   goal), then :meth:`decide` retrieves and stitches the next clip;
+1. at a retriever decision (every ``interval`` = 14 steps), one call, :meth:`RaconEnv.decide`,
+   ordered inside: expired commands are redrawn, the high-level policy observes
+   :meth:`retriever_obs` (the new goal) and returns the retrieval weights, the next clip is
+   retrieved and stitched;
 2. the controller observes :meth:`controller_obs` (the reference s_retr(t+1) of the clip just
    retrieved) and acts;
 3. :meth:`step`: PD targets (residual on s_retr(t+1), clamped to the joint limits) -> physics ->
    goal and reference rewards -> termination (per-database contact rules) and time-outs ->
    reference stepping -> reference-state resets of finished environments (which redraw their
-   command and database). The discriminator sample (s_t, s_t+1, s~_t+2) comes back in
-   ``extras``; the runner owns the discriminator and adds the prior with
-   :meth:`~racon_warp.sim.rewards.Rewards.prior` before reading the reward sums.
+   command and database) -> the learned reward terms from the runner's hook
+   (:meth:`set_learned_reward`: the discriminator's prior on the step's sample (s_t, s_t+1,
+   s~_t+2)) -> the rewards of both policies (:class:`~racon_warp.sim.rewards.StepRewards`).
 
 Observation layouts (flat float32 vectors, written down once here):
 
@@ -31,6 +32,7 @@ Observation layouts (flat float32 vectors, written down once here):
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
@@ -47,7 +49,7 @@ from . import env_kernels
 from .commands import Commands
 from .config import EnvConfig
 from .features import FeatureLayout, StateFeatures
-from .rewards import Rewards
+from .rewards import Rewards, StepRewards
 from .world import CharacterWorld
 
 log = logging.getLogger(__name__)
@@ -56,6 +58,11 @@ LOG_WEIGHT_BOUND = 6.0
 """Retriever actions are log-weights, clamped to +-this before exp (weights in [e^-6, e^6])."""
 RESET_UNIFORMS = 2 + Commands.NUM_UNIFORMS
 """Uniform draws per environment and reset: database, clip, then the new command's."""
+
+HighLevelPolicy = Callable[[TensorDict], "torch.Tensor | None"]
+"""What :meth:`RaconEnv.decide` asks at a decision: the retriever observation -> log-weights (N, 21), or None for the fixed weights."""
+LearnedReward = Callable[[torch.Tensor], Mapping[str, torch.Tensor]]
+"""A learner's reward terms (:meth:`RaconEnv.set_learned_reward`): the discriminator sample -> {term: (N,)}."""
 
 
 class RaconEnv:
@@ -67,9 +74,12 @@ class RaconEnv:
     the whole control step as one CUDA graph (CUDA only, see :class:`_StepGraph`).
 
     The contract with a runner (as rsl-rl's ``VecEnv``): :meth:`controller_obs` and
-    :meth:`retriever_obs` (TensorDicts with ``"policy"`` (N, 177) and (N, 109)), :meth:`decide`
-    (N, 21) log-weights, :meth:`step` (N, 28) actions -> (obs, dones (N,) bool, extras); the reward
-    terms are in :attr:`rewards`, each (N,). Parts: :attr:`world` (:class:`CharacterWorld`,
+    :meth:`retriever_obs` (TensorDicts with ``"policy"`` (N, 177) and (N, 109)); :meth:`decide`
+    (a high-level policy: retriever observation -> (N, 21) log-weights) at each decision;
+    :meth:`step` (N, 28) actions -> (obs, rewards (:class:`~racon_warp.sim.rewards.StepRewards`,
+    (N,) each), dones (N,) bool, extras); the learned reward terms enter through
+    :meth:`set_learned_reward`. Per-term rewards are in :attr:`rewards` (logged means in
+    ``extras["log"]``). Parts: :attr:`world` (:class:`CharacterWorld`,
     state views in the world frame), :attr:`retrieval` (:class:`RetrievalEnv`, reference views),
     :attr:`commands` (:class:`Commands`). Clocks: :attr:`interval` control steps between
     retriever decisions (14), :attr:`max_episode_length` steps (300 at 10 s), :attr:`episode_length`
@@ -121,6 +131,10 @@ class RaconEnv:
         (CUDA only). Off by default until its CUDA equality test (tests/test_step_graph.py) has run
         on a card; the physics substeps are a graph either way."""
         self._graph: _StepGraph | None = None
+        self._learned_reward: LearnedReward | None = None
+        self.commands_advanced = False
+        """The coming decision's commands are drawn (:meth:`decision_obs` ran, :meth:`decide` has
+        not yet): a checkpoint keeps it (``commands_advanced``), so that a resumed run draws them once."""
         self.commands = Commands(num_envs, config.commands, dev, seed=seed + SEED_OFFSET_COMMANDS)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
         self.key_ids = torch.as_tensor(self.world.skeleton.key_body_ids, dtype=torch.long, device=dev)
@@ -159,6 +173,43 @@ class RaconEnv:
     def database_names(self) -> tuple[str, ...]:
         """Every database the retrieval table holds: the training ones, then plug-ins."""
         return self.retrieval.database_names
+
+    @property
+    def num_clips(self) -> int:
+        """Clips in the retrieval table, of every database (global clip ids are 0..num_clips-1)."""
+        return len(self.retrieval.clip_labels)
+
+    @property
+    def clip_frames(self) -> int:
+        """Frames per retrieved clip (``interval + 1``)."""
+        return self.retrieval.clip_frames
+
+    @property
+    def key_stats(self) -> tuple[np.ndarray, np.ndarray]:
+        """The retrieval normalisation: mean and std (21,) of the query features (a checkpoint keeps them)."""
+        return self.retrieval.key_mean, self.retrieval.key_std
+
+    def add_database(self, name: str, db: MotionDatabase) -> None:
+        """Add ``db`` to the retrieval table as a plug-in (play): retrievals may pick it from now on."""
+        self.retrieval.add_database(name, db)
+
+    def heading(self) -> torch.Tensor:
+        """(N,) the characters' heading [rad]: yaw of the root about the world's up axis."""
+        return quat_torch.yaw(self.world.root_rot)
+
+    def check_faults(self) -> int:
+        """Once per iteration (host reads): raise :class:`~racon_warp.retrieval.knn.RetrievalFault`
+        if a search hit an empty database range; return the number of worlds whose physics
+        dropped constraints or contacts since the last call (solver capacity overflow)."""
+        self.retrieval.check_faults()
+        overflowed = int(self.world.overflowed_worlds())
+        if overflowed:
+            c = self.world.config
+            log.warning(
+                "the physics of %d worlds dropped constraints or contacts (solver capacity overflow); "
+                "raise env.world.max_constraints (now %d) or env.world.max_contacts (now %d)", overflowed, c.max_constraints, c.max_contacts,
+            )  # fmt: skip
+        return overflowed
 
     # -- resets ---------------------------------------------------------------------------
     def reset(self, mask: torch.Tensor, uniform: torch.Tensor | None = None) -> None:
@@ -311,15 +362,31 @@ class RaconEnv:
         return TensorDict({"policy": torch.cat([s, goal, self.raw_query(), since], dim=1)}, batch_size=[self.num_envs])
 
     # -- decisions and steps --------------------------------------------------------------------
-    def advance_commands(self) -> None:
-        """At a retriever decision, before the retriever observes: redraw expired commands."""
+    def _advance_commands(self) -> None:
+        """Once per decision, before the high-level policy observes: redraw expired commands."""
+        if self.commands_advanced:
+            return
         self._refresh_command_table()
-        self.commands.on_decision(self.retrieval.database, quat_torch.yaw(self.world.root_rot))
+        self.commands.on_decision(self.retrieval.database, self.heading())
         self._query = None
+        self.commands_advanced = True
 
-    def decide(self, retriever_actions: torch.Tensor | None) -> None:
-        """A retriever decision: retrieval and stitching for every environment.
-        ``retriever_actions`` (N, 21) are log-weights (None: the configuration's fixed weights)."""
+    def decision_obs(self) -> TensorDict:
+        """The retriever observation (N, 109) of the coming decision, with its commands drawn:
+        asked again before :meth:`decide`, it shows the same goal (a learner's bootstrap at the end
+        of a rollout, then that decision in the next)."""
+        self._advance_commands()
+        return self.retriever_obs()
+
+    def decide(self, high_level_policy: HighLevelPolicy | None = None) -> torch.Tensor:
+        """A retriever decision for every environment, in its order: the commands advance, then
+        ``high_level_policy`` observes :meth:`decision_obs` and returns log-weights (N, 21) of the
+        query (None, or no policy: the configuration's fixed weights), then the next clip is
+        retrieved and stitched. Returns (N,) int32 the global id of each environment's new clip
+        (a view of the retrieval state: read it before the next decision)."""
+        retriever_actions = None if high_level_policy is None else high_level_policy(self.decision_obs())
+        self._advance_commands()
+        self.commands_advanced = False
         if retriever_actions is None:
             weights = self.fixed_weights
         else:
@@ -331,6 +398,7 @@ class RaconEnv:
         weights = torch.nan_to_num(weights, nan=1.0)
         self.retrieval.retrieve(query, weights, ones, self.world.root_pos, self.world.root_rot)
         self._apply_contact_rules(self.retrieval.database)
+        return self.retrieval.clip
 
     def pd_targets(self, actions: torch.Tensor) -> torch.Tensor:
         """PD targets (N, 28) [rad] from controller actions (N, 28): residual on s_retr(t+1) (or
@@ -339,9 +407,21 @@ class RaconEnv:
         base = self.retrieval.ref_dofs[1] if (cfg.residual_actions and cfg.use_retrieval) else torch.zeros_like(actions)
         return torch.clamp(base + cfg.action_scale * actions, self.dof_lower, self.dof_upper)
 
-    def step(self, actions: torch.Tensor, invalid: torch.Tensor | None = None) -> tuple[TensorDict, torch.Tensor, dict]:
-        """One control step. Returns (controller obs, dones, extras). The reward terms of this
-        step are in :attr:`rewards` (the prior is the runner's to add); extras holds
+    def set_learned_reward(self, hook: LearnedReward | None) -> None:
+        """Register the learner's reward terms (None: none; r_prior and r_mi stay as they are).
+        ``hook(disc_sample)`` gets each step's discriminator sample (N, :attr:`disc_history` * 84,
+        ``extras["disc_sample"]``: the pre-reset states) and returns {term: (N,)} of
+        :data:`~racon_warp.sim.rewards.LEARNED_TERMS` (the prior r_prior, ASE's r_mi), which
+        :meth:`step` takes into the step's rewards and logged means. It runs after the step's
+        physics and resets, outside a captured step graph."""
+        if hook is not None and not self.disc_sample:
+            raise ValueError("learned reward terms read the discriminator sample: RaconEnv(disc_sample=True)")
+        self._learned_reward = hook
+
+    def step(self, actions: torch.Tensor, invalid: torch.Tensor | None = None) -> tuple[TensorDict, StepRewards, torch.Tensor, dict]:
+        """One control step. Returns (controller obs, rewards, dones, extras): the controller's
+        and the retriever's rewards (:class:`~racon_warp.sim.rewards.StepRewards`, (N,) each, with
+        the learned terms of :meth:`set_learned_reward`; per-term buffers in :attr:`rewards`); extras holds
         ``time_outs`` (N,) float, ``terminated`` (N,) bool (a fall, ``fell``; a fault; or the reference
         lost, ``reference_far``, see :attr:`EnvConfig.reference_termination_m`; each (N,) bool), ``episode_length`` (N,) steps before
         resets, ``faulted`` (N,) bool (a non-finite action, state or reward: the episode ended and
@@ -351,8 +431,19 @@ class RaconEnv:
         ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`).
         ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too.
         The step's random draws (its resets') are made first, here; with :attr:`capture_step` the
-        rest replays as one CUDA graph (:class:`_StepGraph`), returning copies as the eager step does."""
+        rest up to the learned terms replays as one CUDA graph (:class:`_StepGraph`), returning
+        copies as the eager step does; the learned terms (the runner's networks) and the rewards
+        that add them run after it, eagerly."""
         self._reset_uniform.uniform_(generator=self.generator)
+        obs, dones, extras = self._physics_step(actions, invalid)
+        if self._learned_reward is not None:
+            self.rewards.set_learned(self._learned_reward(extras["disc_sample"]))
+        faulted = extras["faulted"]
+        extras["log"] = self._term_means(faulted)  # after the learned terms: this step's, not the last one's
+        return obs, self.rewards.for_policies(faulted), dones, extras
+
+    def _physics_step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, torch.Tensor, dict]:
+        """:meth:`_step`, eager or replayed from the step graph."""
         if not self.capture_step or self.record:
             return self._step(actions, invalid)
         graph = self._graph
@@ -371,7 +462,8 @@ class RaconEnv:
         return graph.replay(self, actions, invalid)
 
     def _step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, torch.Tensor, dict]:
-        """The control step (eager, or recorded once into the step graph)."""
+        """The control step up to its task rewards, terminations and resets (eager, or recorded once
+        into the step graph)."""
         w, r = self.world, self.retrieval
         s_t = self.state_features() if self.disc_sample else None
         s_ref2 = self.features_ref.from_reference(r, 2) if self.disc_sample and self.disc_history == 3 else None
@@ -401,7 +493,6 @@ class RaconEnv:
             "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "fell": fell, "reference_far": far, "episode_length": self.episode_length.clone(),
             "disc_sample": sample,
             "terminal_retriever_obs": self.retriever_obs() if self.bootstrap_retriever else None,
-            "log": self._term_means(faulted),
         }  # fmt: skip
         if self.record:
             extras.update(self._snapshot())

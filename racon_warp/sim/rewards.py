@@ -12,10 +12,15 @@
   encoder's unit mean direction mu(s_t, s_t+1) and the step's unit latent z,
   r_mi = kappa max(0, mu . z), the von Mises-Fisher log-likelihood up to its constant, clipped at 0.
 - controller: r = w_g r_g + w_ref r_ref + w_prior r_prior + w_mi r_mi; retriever: r_retr = w~_g r~_g + w_prior r_prior.
+
+The environment computes the task terms; the learned ones (r_prior, r_mi: :data:`LEARNED_TERMS`) come
+from the runner's networks through the step's hook, computed with :func:`prior_reward` and
+:func:`mutual_information_reward`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -122,29 +127,20 @@ class Rewards:
         )
         return self.terms["r_ref"]
 
-    def prior(self, logits: torch.Tensor, loss: str = "lsq") -> torch.Tensor:
-        """r_prior (N,) from discriminator outputs (N,) of a discriminator trained with ``loss``
-        (``lsq`` or ``bce``)."""
-        c = self.config
-        form = {"lsq": kernels.PRIOR_LSQ, "bce": kernels.PRIOR_BCE}[loss]
-        wp.launch(kernels.prior_reward_kernel, dim=logits.shape[0], inputs=[wp.from_torch(logits.detach().contiguous()), form, c.prior_alpha, c.prior_eps], outputs=[self._terms["r_prior"]], device=self.device)
-        return self.terms["r_prior"]
-
-    def mutual_information(self, mean_direction: torch.Tensor, latent: torch.Tensor, kappa: float) -> torch.Tensor:
-        """r_mi (N,) = kappa max(0, mu . z) from the encoder's unit mean directions mu (N, D) and
-        the unit latents z (N, D) the step was taken under."""
-        if mean_direction.shape != latent.shape or latent.dim() != 2 or latent.shape[0] != self.terms["r_mi"].shape[0]:
-            raise ValueError(f"mean_direction and latent must both be (num_envs, D) = ({self.terms['r_mi'].shape[0]}, D), got {tuple(mean_direction.shape)} and {tuple(latent.shape)}")
-        f = wp.from_torch
-        wp.launch(
-            kernels.mutual_information_reward_kernel, dim=latent.shape[0], inputs=[f(mean_direction.detach().contiguous()), f(latent.detach().contiguous()), float(kappa)],
-            outputs=[self._terms["r_mi"]], device=self.device,
-        )  # fmt: skip
-        return self.terms["r_mi"]
+    def set_learned(self, terms: Mapping[str, torch.Tensor]) -> None:
+        """Take this step's learned terms ({name: (N,)} of :data:`LEARNED_TERMS`, from the runner's
+        hook, :meth:`~racon_warp.sim.env.RaconEnv.set_learned_reward`) into their buffers."""
+        n = self.terms["r_prior"].shape[0]
+        for name, value in terms.items():
+            if name not in LEARNED_TERMS:
+                raise ValueError(f"a learned reward term must be one of {', '.join(LEARNED_TERMS)}, got {name!r}")
+            if value.shape != (n,):
+                raise ValueError(f"learned reward term {name!r} must be ({n},), got {tuple(value.shape)}")
+            self.terms[name].copy_(value)
 
     def controller(self, prior: bool = True) -> torch.Tensor:
-        """(N,) w_g r_g + w_ref r_ref (+ w_prior r_prior + w_mi r_mi with ``prior``: the terms the
-        runner adds from the discriminator and its encoder)."""
+        """(N,) w_g r_g + w_ref r_ref (+ w_prior r_prior + w_mi r_mi with ``prior``: the learned
+        terms, :meth:`set_learned`)."""
         c = self.config
         t = self.terms
         r = c.w_g * t["r_g"] + c.w_ref * t["r_ref"]
@@ -154,6 +150,51 @@ class Rewards:
         return r + c.w_mi * t["r_mi"] if c.w_mi else r
 
     def retriever(self) -> torch.Tensor:
+        """(N,) r_retr = w~_g r~_g + w_prior r_prior."""
         c = self.config
         t = self.terms
         return c.w_g_retr * t["r_g_retr"] + c.w_prior * t["r_prior"]
+
+    def for_policies(self, faulted: torch.Tensor) -> StepRewards:
+        """This step's rewards of both policies, zero where ``faulted`` (N,) bool."""
+        return StepRewards(controller=torch.where(faulted, 0.0, self.controller()), retriever=torch.where(faulted, 0.0, self.retriever()))
+
+
+@dataclass(frozen=True)
+class StepRewards:
+    """What one control step pays each policy (:meth:`RaconEnv.step <racon_warp.sim.env.RaconEnv.step>`):
+    (N,) float32, unitless weighted sums of the terms of the module docstring, 0 where the step
+    faulted (its transition ends without reward)."""
+
+    controller: torch.Tensor
+    """(N,) r = w_g r_g + w_ref r_ref + w_prior r_prior + w_mi r_mi."""
+    retriever: torch.Tensor
+    """(N,) r_retr = w~_g r~_g + w_prior r_prior."""
+
+
+LEARNED_TERMS = ("r_prior", "r_mi")
+"""The terms a learner computes from its networks and hands to the step (:meth:`Rewards.set_learned`)."""
+
+
+def prior_reward(logits: torch.Tensor, loss: str, config: RewardConfig) -> torch.Tensor:
+    """r_prior (N,) from discriminator outputs d (N,) of a discriminator trained with ``loss``
+    (``lsq`` or ``bce``), with ``config``'s alpha and eps."""
+    form = {"lsq": kernels.PRIOR_LSQ, "bce": kernels.PRIOR_BCE}[loss]
+    logits = logits.detach().contiguous()
+    out = torch.empty_like(logits)
+    wp.launch(kernels.prior_reward_kernel, dim=logits.shape[0], inputs=[wp.from_torch(logits), form, config.prior_alpha, config.prior_eps], outputs=[wp.from_torch(out)], device=wp.device_from_torch(logits.device))
+    return out
+
+
+def mutual_information_reward(mean_direction: torch.Tensor, latent: torch.Tensor, kappa: float) -> torch.Tensor:
+    """r_mi (N,) = kappa max(0, mu . z) from the encoder's unit mean directions mu (N, D) and
+    the unit latents z (N, D) the step was taken under."""
+    if mean_direction.shape != latent.shape or latent.dim() != 2:
+        raise ValueError(f"mean_direction and latent must both be (num_envs, D), got {tuple(mean_direction.shape)} and {tuple(latent.shape)}")
+    f = wp.from_torch
+    out = torch.empty(latent.shape[0], dtype=torch.float32, device=latent.device)
+    wp.launch(
+        kernels.mutual_information_reward_kernel, dim=latent.shape[0], inputs=[f(mean_direction.detach().contiguous()), f(latent.detach().contiguous()), float(kappa)],
+        outputs=[f(out)], device=wp.device_from_torch(latent.device),
+    )  # fmt: skip
+    return out
