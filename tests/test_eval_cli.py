@@ -34,7 +34,7 @@ def untrained(tmp_path_factory):
         dbs[name] = db
     paths = [str(out / f"{n}.npz") for n in dbs]
     cfg = get_config("racon").with_env(databases=DatabaseConfig(names=tuple(paths)))
-    ckpt = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None).save(out / "untrained.pt", optimizers=False)
+    ckpt = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None).checkpoints.save(out / "untrained.pt", optimizers=False)
     return str(ckpt), paths
 
 

@@ -51,7 +51,7 @@ def setup(tmp_path_factory):
     zombie.parent.mkdir()
     assert main(["db", "build", "zombie", "--from", str(motion_file("deepmimic/humanoid3d_zombie_walk.txt")), "--out", str(zombie), "--quiet"]) == 0
     cfg = get_config("racon")
-    HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None).save(out / "ckpt.pt")
+    HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None).checkpoints.save(out / "ckpt.pt")
     return {
         "dir": out,
         "ckpt": str(out / "ckpt.pt"),
