@@ -38,7 +38,7 @@ def untrained(tmp_path_factory):
         runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None)
         if name == "racon":
             runner.iteration = LOGGED_ITERATIONS
-        checkpoints[name] = str(runner.save(out / name / "model_last.pt", optimizers=False))
+        checkpoints[name] = str(runner.checkpoints.save(out / name / "model_last.pt", optimizers=False))
     # iteration 2 logged twice (a continued run, on another machine): the last counts
     logged = [(1, 1000.0, 2.0, "NVIDIA H100"), (2, 9999.0, 7.0, "cpu"), (2, 500.0, 2.0, "NVIDIA H200")]
     log = [{"iteration": i, "perf/env_steps_per_s": rate, "perf/iteration_s": s, "device": card} for i, rate, s, card in logged]

@@ -14,10 +14,12 @@ from racon_warp.learning.configs import CONFIGS, get_config
 from racon_warp.sim.config import DatabaseConfig
 from racon_warp.sim.env import RaconEnv
 from racon_warp.learning.policy import export_policies, load_policy
-from racon_warp.learning.runner import HierarchicalRunner, load_checkpoint
+from racon_warp.learning.checkpoint import load_checkpoint
+from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
+from . import reference as ref
 from .conftest import CUDA, motion_file
 
 STEPS = 28  # two retriever decisions per iteration keeps the CPU test short
@@ -124,25 +126,20 @@ def test_retriever_transitions_are_interval_sums(racon_runner):
     log = []
     step, critic = env.step, runner.retriever.critic
 
+    rewards = []
+
     def logging_step(actions, invalid=None):
-        out = step(actions, invalid)
-        value = critic(out[2]["terminal_retriever_obs"]).squeeze(-1)  # the critic is fixed during a rollout
-        log.append((out[1].clone(), out[2]["time_outs"].clone(), value.clone()))
+        obs, reward, dones, extras = out = step(actions, invalid)
+        value = critic(extras["terminal_retriever_obs"]).squeeze(-1)  # the critic is fixed during a rollout
+        log.append((dones.clone(), extras["time_outs"].clone(), value.clone()))
+        rewards.append(reward.retriever.clone())
         return out
 
-    rewards = []
-    retriever_reward = env.rewards.retriever
-
-    def logging_reward():
-        r = retriever_reward()
-        rewards.append(r.clone())
-        return r
-
-    env.step, env.rewards.retriever = logging_step, logging_reward
+    env.step = logging_step
     try:
         runner.rollout()
     finally:
-        env.step, env.rewards.retriever = step, retriever_reward
+        env.step = step
     stored = runner.retriever.storage.rewards[:, :, 0]
     dones_stored = runner.retriever.storage.dones[:, :, 0].bool()
     n = env.num_envs
@@ -159,6 +156,33 @@ def test_retriever_transitions_are_interval_sums(racon_runner):
             alive &= ~dones
         torch.testing.assert_close(stored[d], want, rtol=1e-5, atol=1e-5)
         assert torch.equal(dones_stored[d], ended)
+
+
+def test_logged_and_paid_prior_are_this_step_s(racon_runner):
+    """The prior the step pays and logs (``extras["log"]["r_prior"]``, the mean over environments
+    that did not fault) is the discriminator's on this step's sample, not the previous step's."""
+    runner, env = racon_runner, racon_runner.env
+    cfg, disc = runner.config, runner.discriminator
+    w = cfg.env.rewards
+    step, checked = env.step, []
+
+    def checking_step(actions, invalid=None):
+        out = obs, rewards, dones, extras = step(actions, invalid)
+        sample = extras["disc_sample"][:, : cfg.discriminator.history * env.state_dim]
+        prior = ref.prior_reward(disc(sample).double(), w.prior_alpha, w.prior_eps, cfg.discriminator.loss).float()
+        kept = ~extras["faulted"]
+        torch.testing.assert_close(extras["log"]["r_prior"], prior[kept].mean(), rtol=1e-5, atol=1e-6)
+        task = w.w_g * env.rewards.terms["r_g"] + w.w_ref * env.rewards.terms["r_ref"]
+        torch.testing.assert_close(rewards.controller[kept], (task + w.w_prior * prior)[kept], rtol=1e-5, atol=1e-6)
+        checked.append(float(prior.std()))
+        return out
+
+    env.step = checking_step
+    try:
+        runner.rollout()
+    finally:
+        env.step = step
+    assert len(checked) == STEPS and max(checked) > 0  # the prior differs between environments: a lagged one would not match
 
 
 def test_contact_rules_follow_each_environment_s_database(db_files):
@@ -210,7 +234,7 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
     statistics, the environment normalises queries with the checkpoint's."""
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
     runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 4), None)
-    path = runner.save(tmp_path / "ckpt.pt", optimizers=False)
+    path = runner.checkpoints.save(tmp_path / "ckpt.pt", optimizers=False)
     ckpt = load_checkpoint(path)
     assert ckpt["databases"] == {"locomotion": {"contacts": "feet"}, "cartwheel": {"contacts": "hands"}}
     assert "optimizer_state_dict" not in ckpt["controller"]
@@ -234,9 +258,9 @@ def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
     runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path / "run")
     runner.run_iteration()
-    path = runner.save(tmp_path / "ckpt.pt")
+    path = runner.checkpoints.save(tmp_path / "ckpt.pt")
     again = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), tmp_path / "run2")
-    again.load(path)
+    again.checkpoints.load(path)
     assert again.iteration == 1
     for a, b in zip(runner.controller.get_policy().state_dict().values(), again.controller.get_policy().state_dict().values()):
         assert torch.equal(a, b)
@@ -272,7 +296,7 @@ def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
     runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), None)
     runner.run_iteration()
-    full = load_checkpoint(runner.save(tmp_path / "full.pt"))
+    full = load_checkpoint(runner.checkpoints.save(tmp_path / "full.pt"))
     assert all(k in full for k in ("env", "rng")) and "optimizer_state_dict" in full["controller"]
     path = save_checkpoint(compact_checkpoint(full), tmp_path / "compact.pt", keep_last=None)
     small = load_checkpoint(path)
@@ -284,7 +308,7 @@ def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):
             for k, v in full[name][key].items():
                 assert torch.equal(v, small[name][key][k]), (name, key, k)
     again = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), None)
-    again.load(path)
+    again.checkpoints.load(path)
     assert again.iteration == 1
     stats = again.run_iteration()
     assert again.iteration == 2 and math.isfinite(stats["controller/surrogate"]) and math.isfinite(stats["disc/loss"])
@@ -473,7 +497,7 @@ def test_a_character_far_from_its_reference_terminates(db_files):
         distance = env.reference_distance()
         assert 0.95 < float(distance[0]) < 1.05 and float(distance[1]) < 0.1
         # no retrieval in between: the reference stays where it was
-        _, dones, extras = env.step(torch.zeros(2, env.num_actions))
+        _, _, dones, extras = env.step(torch.zeros(2, env.num_actions))
         assert extras["reference_far"].tolist() == want
         assert extras["terminated"].tolist() == want and dones.tolist() == want
         assert not extras["fell"].any()  # a lost reference is not counted as a fall
@@ -490,11 +514,11 @@ def test_a_run_starts_from_another_configuration_s_networks(db_files, tmp_path):
     fixed = get_config("racon-fixed-retriever").replace(steps_per_iteration=STEPS)
     first = HierarchicalRunner(fixed, RaconEnv(fixed.env, dbs, 4), None)
     first.run_iteration()
-    path = first.save(tmp_path / "fixed.pt", optimizers=False)
+    path = first.checkpoints.save(tmp_path / "fixed.pt", optimizers=False)
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
     second = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 4, seed=3), None)
     retriever_before = {k: v.clone() for k, v in second.retriever.get_policy().state_dict().items()}
-    assert second.init_from(path) == ["controller", "discriminator"] and second.iteration == 0
+    assert second.checkpoints.init_from(path) == ["controller", "discriminator"] and second.iteration == 0
     for a, b in zip(first.controller.get_policy().state_dict().values(), second.controller.get_policy().state_dict().values()):
         assert torch.equal(a, b)
     for a, b in zip(first.discriminator.state_dict().values(), second.discriminator.state_dict().values()):
@@ -502,6 +526,6 @@ def test_a_run_starts_from_another_configuration_s_networks(db_files, tmp_path):
     assert all(torch.equal(v, second.retriever.get_policy().state_dict()[k]) for k, v in retriever_before.items())
     assert math.isfinite(second.run_iteration()["controller/surrogate"]) and second.iteration == 1
     amp = get_config("amp").replace(steps_per_iteration=STEPS)
-    amp_path = HierarchicalRunner(amp, RaconEnv(amp.env, dbs, 4), None).save(tmp_path / "amp.pt", optimizers=False)
+    amp_path = HierarchicalRunner(amp, RaconEnv(amp.env, dbs, 4), None).checkpoints.save(tmp_path / "amp.pt", optimizers=False)
     with pytest.raises(CheckpointError, match="the controller in it does not match this configuration's networks"):
-        second.init_from(amp_path)
+        second.checkpoints.init_from(amp_path)

@@ -78,7 +78,7 @@ SCHEMA: dict[str, tuple[type, ...]] = {
 """Required keys and their types: ``retrieval`` is {key_mean, key_std: lists of floats, metric:
 str}. Optional: ``rng`` (:func:`rng_state`); ``env`` (environment state, tensors, checked against
 the run by ``RaconEnv.check_state_dict`` when it is loaded); ``replay`` ({data: (rows, dim) float
-tensor, size, head: ints}); ``commands_advanced`` (bool); ``latents`` (ASE's skill latents, {z:
+tensor, size, head: ints}); ``commands_advanced`` (bool: the environment drew the next decision's commands already); ``latents`` (ASE's skill latents, {z:
 (N, latent_dim) float, steps_left: (N,) int64}, checked against the run when loaded); anything
 else is ignored."""
 POLICY_KEYS = ("actor_state_dict", "critic_state_dict")

@@ -21,10 +21,10 @@ are all-reduced the same way, and rank 0 logs and writes checkpoints.
 
 from __future__ import annotations
 
-import copy
 import logging
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,29 +35,22 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
-from ..character import load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_LATENTS, SEED_OFFSET_REPLAY
-from ..sim.env import RaconEnv
-from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
+from ..sim.env import HighLevelPolicy, RaconEnv
+from ..sim.rewards import StepRewards, mutual_information_reward, prior_reward
+from .checkpointer import Checkpointer
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .logger import RunLogger, device_description
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from .ppo import AuxiliaryLoss, SyncFreeGaussian, SyncFreePPO
 from .skills import DiversityLoss, SkillLatents
-from .speed import SpeedConfig, float_learning_rates, load_optimizer_state, make_adam, set_step_size, update_precision
+from .speed import SpeedConfig, make_adam, update_precision
 
 log = logging.getLogger(__name__)
 
 MAX_ROLLBACKS = 3
 """Consecutive non-finite iterations rolled back before training gives up."""
-LR_BACKOFF = 0.5
-"""Learning-rate factor applied at each rollback."""
-MAX_REPLAY_BYTES_IN_CHECKPOINT = 64 << 20
-"""A full checkpoint stores the discriminator's replay up to this size [bytes] (exact resume);
-a larger replay (thousands of environments) is refilled after a resume instead."""
-
-
 def _distributed() -> tuple[int, int, dict | None]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
@@ -94,30 +87,6 @@ def _make_ppo(
     return algo
 
 
-def _set_learning_rate(algo: PPO, lr: float) -> None:
-    """Set a PPO's step size where its update reads it (rsl-rl's: the optimiser's groups)."""
-    algo.learning_rate = lr
-    if not isinstance(algo, SyncFreePPO):  # its optimiser reads the device step size itself
-        for group in algo.optimizer.param_groups:
-            set_step_size(group, lr)
-
-
-def _strict(load, where: str, what: str) -> None:
-    """Run ``load()`` (a strict state-dict load); networks of another shape or layout than this
-    configuration's are a :class:`CheckpointError` naming the file, not torch's traceback."""
-    try:
-        load()
-    except (RuntimeError, KeyError, ValueError) as e:
-        first = " ".join(str(e).strip().splitlines()[:3])[:300]
-        raise CheckpointError(f"{where}: the {what} in it does not match this configuration's networks ({first})") from None
-
-
-def _load_ppo(algo, state: dict, where: str, what: str, optimizer: bool) -> None:
-    """A PPO learner's actor and critic (and optimiser, when ``optimizer``) from its checkpoint
-    entry (rsl-rl ``PPO.save``), strictly (:func:`_strict`)."""
-    _strict(lambda: algo.load(state, {"actor": True, "critic": True, "optimizer": optimizer}, strict=True), where, what)
-
-
 def env_needs(config: TrainConfig) -> dict[str, bool]:
     """The :class:`RaconEnv` keywords that give this configuration's learners what they read:
     terminal retriever observations for a learned retriever, discriminator samples for a
@@ -141,7 +110,7 @@ class HierarchicalRunner:
     (``extras["disc_sample"]``) against demonstrations from the motion table (``env.table``).
     Rollout buffers hold ``steps_per_iteration`` steps x N (controller) and
     ``steps_per_iteration // interval`` decisions x N (retriever). ``play_step`` runs one
-    deterministic step for evaluation and play; checkpoints: :meth:`state`, :meth:`load_state`
+    deterministic step for evaluation and play; checkpoints: :attr:`checkpoints` (:class:`~.checkpointer.Checkpointer`)
     (a trained policy opens through :func:`~.policy.load_policy`).
 
     With ``config.skills`` (ASE): ``latents`` (:class:`~.skills.SkillLatents`) holds each
@@ -150,7 +119,7 @@ class HierarchicalRunner:
     discriminator has an encoder head and its replay rows carry z. Pre-training draws z on ASE's
     schedule; steering (a learned retriever slot) sets z from its actions, (N, latent_dim), at
     each decision, while retrieval keeps the fixed weights and the policy is rewarded with the
-    controller's reward (``env.rewards.controller()``: the task and the frozen prior).
+    controller's reward (:attr:`StepRewards.controller <racon_warp.sim.rewards.StepRewards.controller>`: the task and the frozen prior).
     """
 
     def __init__(
@@ -195,7 +164,7 @@ class HierarchicalRunner:
             dcfg = config.discriminator
             self.discriminator = Discriminator(env.state_dim, dcfg, latent_dim=0 if skills is None else skills.latent_dim).to(device)
         if config.discriminator is not None and config.learn_controller:  # a frozen controller keeps its prior frozen too
-            demo = DemoSampler(env.table, dcfg.history, env.retrieval.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
+            demo = DemoSampler(env.table, dcfg.history, env.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
             reduce = self._reduce_discriminator_grads if self.world_size > 1 else None
             self.disc_trainer = DiscriminatorTrainer(
                 self.discriminator, demo, n * t, device=device, seed=config.seed + SEED_OFFSET_REPLAY + self.rank, reduce_grads=reduce, speed=self.speed,
@@ -205,9 +174,11 @@ class HierarchicalRunner:
             self._broadcast()
         self.logger = RunLogger(self.out_dir, self.rank, device=device_description(env.torch_device, self.world_size) if self.out_dir else "")
         """TensorBoard and ``metrics.jsonl`` (:mod:`.logger`)."""
+        self.checkpoints = Checkpointer(self)
+        """Checkpoint state, files and the rollback point (:mod:`.checkpointer`)."""
         self.stats: dict[str, float] = {}
-        self._commands_advanced = False
         self._play_step = 0
+        env.set_learned_reward(None if self.discriminator is None else self._learned_rewards)
 
     # -- distributed ------------------------------------------------------------------------
     def _broadcast(self) -> None:
@@ -222,13 +193,6 @@ class HierarchicalRunner:
         reduce_gradients_in_buckets(self.discriminator.parameters(), self.world_size, 25)
 
     # -- training ---------------------------------------------------------------------------
-    def _decision_obs(self) -> TensorDict:
-        """Advance the commands (once per decision) and return the retriever's observation."""
-        if not self._commands_advanced:
-            self.env.advance_commands()
-        self._commands_advanced = False
-        return self.env.retriever_obs()
-
     def controller_obs(self) -> TensorDict:
         """The controller's observation: the environment's (module docstring of
         :mod:`racon_warp.sim.env`) and, with skills, the latents z (N, latent_dim) after it."""
@@ -239,23 +203,24 @@ class HierarchicalRunner:
             obs["policy"] = torch.cat([obs["policy"], self.latents.z], dim=1)
         return obs
 
-    def _decide(self, high_level_actions: torch.Tensor | None) -> None:
-        """A decision from the retriever slot's actions (None: no learned policy). Without skills
-        they are the retrieval log-weights (N, 21); with skills they are the steering policy's
-        latents (N, latent_dim), set as the controller's (unit length), and retrieval (whose
-        reference such a controller does not read) keeps the fixed weights."""
+    def _high_level_policy(self, act: Callable[[TensorDict], torch.Tensor]) -> HighLevelPolicy:
+        """The retriever slot's policy ``act`` (retriever observation -> actions) as the
+        environment's decision asks for it (:meth:`RaconEnv.decide`). Without skills its actions
+        are the retrieval log-weights (N, 21); with skills they are the steering policy's latents
+        (N, latent_dim), set as the controller's (unit length), and retrieval (whose reference
+        such a controller does not read) keeps the fixed weights."""
         if self.latents is None:
-            self.env.decide(high_level_actions)
-            return
-        if high_level_actions is not None:
-            self.latents.steer(high_level_actions)
-        self.env.decide(None)
+            return act
 
-    def _high_level_reward(self) -> torch.Tensor:
+        def steer(obs: TensorDict) -> None:
+            self.latents.steer(act(obs))
+
+        return steer
+
+    def _high_level_reward(self, rewards: StepRewards) -> torch.Tensor:
         """(N,) the retriever slot's per-step reward: r_retr, or for a steering policy (skills)
         the controller's reward (the task and the prior the frozen controller would have had)."""
-        rewards = self.env.rewards
-        return rewards.retriever() if self.latents is None else rewards.controller()
+        return rewards.retriever if self.latents is None else rewards.controller
 
     @staticmethod
     def _finite(obs: TensorDict) -> tuple[TensorDict, torch.Tensor]:
@@ -265,30 +230,26 @@ class HierarchicalRunner:
         obs["policy"] = torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
         return obs, bad
 
-    def _disc_sample(self, extras: dict) -> torch.Tensor | None:
-        """The step's discriminator sample at this discriminator's history (the environment's
-        holds up to three states; the first ``history`` are read), None without a discriminator."""
-        if self.discriminator is None:
-            return None
-        return extras["disc_sample"][:, : self.config.discriminator.history * self.env.state_dim]
+    def _disc_sample(self, disc_sample: torch.Tensor) -> torch.Tensor:
+        """The step's discriminator sample (N, env.disc_history * 84) at this discriminator's
+        history: the first ``history`` states of it."""
+        return disc_sample[:, : self.config.discriminator.history * self.env.state_dim]
 
-    def _add_prior(self, extras: dict) -> None:
-        """The step's discriminator rewards: r_prior, and with skills r_mi of the latents the step
-        was taken under (:attr:`latents` before :meth:`SkillLatents.redraw`)."""
-        if self.discriminator is None:
-            return
-        rewards, sample = self.env.rewards, self._disc_sample(extras)
+    def _learned_rewards(self, disc_sample: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The environment's learned-reward hook (:meth:`RaconEnv.set_learned_reward`): r_prior
+        (N,) of the step's discriminator sample, and with skills r_mi (N,) of the latents the step
+        was taken under (:attr:`latents`, redrawn only after the step)."""
+        sample = self._disc_sample(disc_sample)
+        loss, reward_config = self.config.discriminator.loss, self.config.env.rewards
         with torch.no_grad():
             if self.latents is None:
-                rewards.prior(self.discriminator(sample), self.config.discriminator.loss)
-                return
+                return {"r_prior": prior_reward(self.discriminator(sample), loss, reward_config)}
             logits, mean_direction = self.discriminator.logits_and_latents(sample)
-            rewards.prior(logits, self.config.discriminator.loss)
-            rewards.mutual_information(mean_direction, self.latents.z, self.config.skills.kappa)
+            return {"r_prior": prior_reward(logits, loss, reward_config), "r_mi": mutual_information_reward(mean_direction, self.latents.z, self.config.skills.kappa)}
 
     def _replay_rows(self, extras: dict) -> torch.Tensor:
         """The step's rows for the discriminator's replay: samples, with skills followed by their latents."""
-        sample = self._disc_sample(extras)
+        sample = self._disc_sample(extras["disc_sample"])
         return sample if self.latents is None else torch.cat([sample, self.latents.z], dim=1)
 
     def rollout(self) -> dict:
@@ -298,12 +259,19 @@ class HierarchicalRunner:
         ctrl, retr, acc = self.controller, self.retriever, self.decisions
         ctrl.train_mode()
         samples, sums = [], {}
-        clip_counts = torch.zeros(len(env.retrieval.clip_labels), dtype=torch.long, device=self.device)
+        clip_counts = torch.zeros(env.num_clips, dtype=torch.long, device=self.device)
         ones = torch.ones(env.num_envs, dtype=torch.long, device=self.device)
         zero = lambda: torch.zeros((), device=self.device)  # noqa: E731
         r = {"terminations": zero(), "falls": zero(), "reference_far": zero(), "finished": zero(), "finished_length": zero(), "faults": zero(), "env_s": 0.0}
         invalid = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
         sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
+
+        def act_finite(robs: TensorDict) -> torch.Tensor:
+            robs, bad = self._finite(robs)
+            invalid.logical_or_(bad)  # the step's invalid (rebound after each step): it faults those
+            return retr.act(robs)
+
+        high_level = None if retr is None else self._high_level_policy(act_finite)
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
         with torch.inference_mode():
             for t in range(cfg.steps_per_iteration):
@@ -311,16 +279,11 @@ class HierarchicalRunner:
                 sync()
                 te = time.perf_counter()
                 if k == 0:
+                    clips = env.decide(high_level)
                     if retr is not None:
-                        robs, bad = self._finite(self._decision_obs())
-                        invalid |= bad
-                        self._decide(retr.act(robs))
                         acc.begin()
-                    else:
-                        env.advance_commands()
-                        self._decide(None)
                     # index_add_, not bincount: bincount reads the maximum back to the host
-                    clip_counts.index_add_(0, env.retrieval.clip.long(), ones)
+                    clip_counts.index_add_(0, clips.long(), ones)
                 if self._latents_scheduled:
                     self.latents.tick()
                 obs, bad = self._finite(self.controller_obs())
@@ -330,21 +293,20 @@ class HierarchicalRunner:
                 actions = ctrl.act(obs) if cfg.learn_controller else ctrl.get_policy()(obs)
                 sync()
                 te = time.perf_counter()
-                obs, dones, extras = env.step(actions, invalid)
+                obs, rewards, dones, extras = env.step(actions, invalid)
                 invalid = torch.zeros_like(invalid)
-                self._add_prior(extras)
                 sync()
                 r["env_s"] += time.perf_counter() - te
                 # faulted environments (non-finite action, state, reward or observation) were
-                # reset by the step; their transition ends with zero reward and no bootstrap
+                # reset by the step; their transition ends with zero reward (the step's) and no bootstrap
                 faulted = extras["faulted"]
                 r["faults"] += faulted.sum()
                 if cfg.learn_controller:
-                    ctrl.process_env_step(obs, torch.where(faulted, 0.0, env.rewards.controller()), dones, {"time_outs": extras["time_outs"]})
+                    ctrl.process_env_step(obs, rewards.controller, dones, {"time_outs": extras["time_outs"]})
                 if retr is not None:
                     tobs, _ = self._finite(extras["terminal_retriever_obs"])
                     values = torch.where(faulted, 0.0, retr.critic(tobs).squeeze(-1))
-                    acc.add(k, torch.where(faulted, 0.0, self._high_level_reward()), dones, extras["time_outs"], values)
+                    acc.add(k, self._high_level_reward(rewards), dones, extras["time_outs"], values)
                     if k == env.interval - 1:
                         # the decision's transition ends here (time-outs are bootstrapped in acc)
                         retr.process_env_step(tobs, acc.reward, acc.ended, {})
@@ -362,8 +324,8 @@ class HierarchicalRunner:
             if cfg.learn_controller:
                 ctrl.compute_returns(self._with_latents(obs))
             if retr is not None:
-                retr.compute_returns(self._decision_obs())
-                self._commands_advanced = True
+                # the next decision's observation (its commands drawn now, once: the next rollout's first decision sees them)
+                retr.compute_returns(env.decision_obs())
         policy_samples = None
         if samples:
             policy_samples = torch.cat(samples)
@@ -397,8 +359,7 @@ class HierarchicalRunner:
         """One rollout, then the three updates; returns (and logs) the iteration's statistics."""
         t0 = time.perf_counter()
         rollout = self.rollout()
-        self.env.retrieval.check_faults()
-        overflowed = self.env.world.overflowed_worlds()  # read with the statistics below
+        overflowed = self.env.check_faults()
         rollout_s = time.perf_counter() - t0
         stats = self.update(rollout)
         total_s = time.perf_counter() - t0
@@ -427,13 +388,6 @@ class HierarchicalRunner:
                 "learning_rate/controller": float(self.controller.learning_rate),
             }
         )
-        if stats["faults/physics_overflow_worlds"] > 0:
-            c = self.env.world.config
-            log.warning(
-                "iteration %d: the physics of %d worlds dropped constraints or contacts (solver capacity overflow); "
-                "raise env.world.max_constraints (now %d) or env.world.max_contacts (now %d)",
-                self.iteration, int(stats["faults/physics_overflow_worlds"]), c.max_constraints, c.max_contacts,
-            )  # fmt: skip
         self.iteration += 1
         self.stats = stats
         self.logger.log(self.iteration, stats, clip_counts)
@@ -446,7 +400,7 @@ class HierarchicalRunner:
         """Run ``iterations`` iterations (fewer if ``time_limit_s`` [s] of wall time runs out
         first), checkpointing every ``checkpoint_every`` and at the end."""
         t0 = time.perf_counter()
-        good, rollbacks = self._copy_state(), 0
+        good, rollbacks = self.checkpoints.rollback_point(), 0
         for _ in range(iterations):
             if time_limit_s is not None and time.perf_counter() - t0 > time_limit_s:
                 log.info("time limit of %.0f s reached after iteration %d", time_limit_s, self.iteration)
@@ -457,40 +411,18 @@ class HierarchicalRunner:
                 if rollbacks >= MAX_ROLLBACKS:
                     raise FloatingPointError(f"{e}; still not finite after {rollbacks} rollbacks with lowered learning rates") from None
                 rollbacks += 1
-                self._roll_back(good, str(e))
+                self.checkpoints.roll_back(good, str(e))
                 continue
             rollbacks = 0
             if progress is not None:
                 progress(self.iteration, stats)
             if self.iteration % checkpoint_every == 0:
-                good = self._copy_state()
+                good = self.checkpoints.rollback_point()
                 if self.out_dir is not None and self.rank == 0:
-                    self.save(self.out_dir / f"model_{self.iteration}.pt")
+                    self.checkpoints.save(self.out_dir / f"model_{self.iteration}.pt")
         if self.out_dir is not None and self.rank == 0:
-            self.save(self.out_dir / "model_last.pt")
+            self.checkpoints.save(self.out_dir / "model_last.pt")
         self.logger.flush()
-
-    def _copy_state(self) -> dict:
-        """A deep copy of the full state (weights, normalisers, optimisers): the rollback point."""
-        return copy.deepcopy(self.state(optimizers=True))
-
-    def _roll_back(self, good: dict, reason: str) -> None:
-        """Return to ``good`` with every learning rate at :data:`LR_BACKOFF` times the one in
-        force now (a non-finite loss): a second rollback to the same point halves again.
-
-        ``good`` is loaded from a copy: ``load_state_dict`` keeps the tensors it is given where
-        their device and dtype already fit, so loading ``good`` itself would make the optimisers'
-        moments *be* its tensors, and training would then overwrite the rollback point."""
-        learners = [a for a in (self.controller, self.retriever) if a is not None]
-        rates = [algo.learning_rate for algo in learners]
-        disc_rates = [] if self.disc_trainer is None else [float(g["lr"]) for g in self.disc_trainer.optimizer.param_groups]
-        self.load_state(copy.deepcopy(good), optimizers=True)
-        for algo, lr in zip(learners, rates):
-            _set_learning_rate(algo, lr * LR_BACKOFF)
-        if self.disc_trainer is not None:
-            for group, lr in zip(self.disc_trainer.optimizer.param_groups, disc_rates):
-                set_step_size(group, lr * LR_BACKOFF)
-        log.warning("%s: rolled back to iteration %d with learning rates x%g", reason, self.iteration, LR_BACKOFF)
 
     # -- play ---------------------------------------------------------------------------------
     def play_step(self) -> dict:
@@ -503,167 +435,17 @@ class HierarchicalRunner:
         with torch.inference_mode():
             decided = self._play_step % env.interval == 0
             if decided:
-                env.advance_commands()
-                self._decide(self.retriever.get_policy()(env.retriever_obs()) if self.retriever is not None else None)
+                env.decide(None if self.retriever is None else self._high_level_policy(self.retriever.get_policy()))
             if self._latents_scheduled:
                 self.latents.tick()
             actions = self.controller.get_policy()(self.controller_obs())
-            _, dones, extras = env.step(actions)
-            self._add_prior(extras)
+            _, _, dones, extras = env.step(actions)
             if self._latents_scheduled:
                 self.latents.redraw(dones)
         self._play_step += 1
         extras["retrieved"] = torch.full((env.num_envs,), decided, dtype=torch.bool, device=env.torch_device)
         return extras
 
-    # -- checkpoints ------------------------------------------------------------------------
-    def state(self, optimizers: bool = True) -> dict:
-        """Everything a checkpoint holds: weights and normalisers of the three networks, the
-        configuration, the retrieval statistics and databases with their contact rules, and
-        (``optimizers``) the optimiser states for an exact continuation."""
-        env = self.env
-
-        def ppo(algo):
-            if algo is None:
-                return None
-            d = algo.save()
-            if not optimizers:
-                d.pop("optimizer_state_dict", None)
-            return d
-
-        return {
-            "version": CHECKPOINT_VERSION,
-            "iteration": self.iteration,
-            "config": self.config.to_dict(),
-            "skeleton": skeleton_fingerprint(load_skeleton()),
-            "state_dim": env.state_dim,
-            "obs_dims": {"controller": self.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs()["policy"].shape[1]},
-            "action_dims": {"controller": env.num_actions, "retriever": env.num_retriever_actions if self.latents is None else self.latents.z.shape[1]},
-            "databases": {name: {"contacts": db.contacts} for name, db in env.databases.items()},
-            "retrieval": {"key_mean": env.retrieval.key_mean.tolist(), "key_std": env.retrieval.key_std.tolist(), "metric": self.config.env.retrieval.metric},
-            "controller": ppo(self.controller),
-            "retriever": ppo(self.retriever),
-            "discriminator": self.discriminator.state_dict() if self.discriminator is not None else None,
-            "disc_optimizer": float_learning_rates(self.disc_trainer.optimizer.state_dict()) if (self.disc_trainer is not None and optimizers) else None,
-            **(self._resume_state() if optimizers else {}),
-        }
-
-    def _generators(self) -> dict[str, torch.Generator]:
-        gens = self.env.generators()
-        if self.disc_trainer is not None:
-            gens.update(demo=self.disc_trainer.demo.generator, replay=self.disc_trainer.generator)
-        if self.latents is not None:
-            gens["latents"] = self.latents.generator
-        return gens
-
-    def _resume_state(self) -> dict:
-        """What an exact continuation needs beyond the weights and optimisers: the environment's
-        state, every random generator, the skill latents (ASE) and the discriminator's replay
-        (when it is small enough to store; a run resumed without it refills it, the one
-        documented difference)."""
-        out = {"env": self.env.state_dict(), "rng": rng_state(self._generators()), "commands_advanced": self._commands_advanced}
-        if self.latents is not None:
-            out["latents"] = self.latents.state_dict()
-        if self.disc_trainer is not None:
-            replay = self.disc_trainer.replay
-            if replay.data.numel() * replay.data.element_size() <= MAX_REPLAY_BYTES_IN_CHECKPOINT:
-                out["replay"] = {"data": replay.data.clone(), "size": replay.size, "head": replay.head}
-        return out
-
-    def save(self, path: str | Path, optimizers: bool = True) -> Path:
-        """Write the checkpoint atomically, keeping the last few ``model_<it>.pt``
-        (:mod:`.checkpoint`); ``optimizers=False`` writes the compact resume checkpoint
-        (weights and normalisers only)."""
-        path = save_checkpoint(self.state(optimizers), path)
-        log.info("checkpoint %s (iteration %d)", path, self.iteration)
-        return path
-
-    def init_from(self, path: str | Path) -> list[str]:
-        """Start from the networks of another run's checkpoint, of any configuration (the staged
-        recipe: ``racon-fixed-retriever``, then ``racon`` from it): the controller, and the
-        retriever and the discriminator where both runs have them, with their normalisers and
-        action noise; optimisers, environment state and iteration count stay new. Networks of
-        another shape are a :class:`CheckpointError`. Returns the names of the networks taken.
-
-        With skills (ASE's steering stage from its pre-training), the checkpoint's controller must
-        read latents of this run's dimension and act as this run's environment applies actions
-        (:meth:`_check_skill_source`)."""
-        ckpt = load_checkpoint(path)
-        where, taken = str(path), ["controller"]
-        if self.latents is not None:
-            self._check_skill_source(TrainConfig.from_dict(ckpt["config"]), where)
-        _load_ppo(self.controller, ckpt["controller"], where, "controller", optimizer=False)
-        if self.retriever is not None and ckpt.get("retriever") is not None:
-            _load_ppo(self.retriever, ckpt["retriever"], where, "retriever", optimizer=False)
-            taken.append("retriever")
-        if self.discriminator is not None and ckpt.get("discriminator") is not None:
-            _strict(lambda: self.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
-            taken.append("discriminator")
-        return taken
-
-    SKILL_ENV_KEYS = ("action_scale", "residual_actions", "controller_goal", "use_retrieval")
-    """The environment's settings that a latent-conditioned controller was trained under and a
-    run that starts from it must share (what it observes and how its actions become PD targets)."""
-
-    def _check_skill_source(self, source: TrainConfig, where: str) -> None:
-        """:class:`CheckpointError` unless ``source`` (the configuration of an ``init_from``
-        checkpoint) trained a controller on this run's skill latents and action settings."""
-        dim = self.config.skills.latent_dim
-        if source.skills is None or source.skills.latent_dim != dim:
-            has = "no skill latents" if source.skills is None else f"{source.skills.latent_dim}-d skill latents"
-            raise CheckpointError(f"{where}: config {source.name!r} has {has}; {self.config.name!r} needs a controller of {dim}-d latents (an ase-llc checkpoint)")
-        for key in self.SKILL_ENV_KEYS:
-            theirs, ours = getattr(source.env, key), getattr(self.config.env, key)
-            if theirs != ours:
-                raise CheckpointError(f"{where}: its controller was trained with env.{key} = {theirs!r}, this run has {ours!r}")
-
-    def load(self, path: str | Path) -> None:
-        self.load_state(load_checkpoint(path, expect_config=self.config.name), where=str(path))
-
-    def load_state(self, ckpt: dict, optimizers: bool = True, where: str = "checkpoint") -> None:
-        """Load weights (and, where the checkpoint has them and ``optimizers``, optimiser states,
-        the environment's state, the generators and the replay). The environment's state is
-        checked against this run first (:meth:`RaconEnv.check_state_dict`: its N, shapes, and
-        indices within the databases in force) before anything is loaded: nothing from a state that does
-        not fit, nor are generator states of another size; :class:`CheckpointError` names ``where``
-        (the file) and the key."""
-        resume = optimizers and "env" in ckpt
-        if resume:
-            try:
-                self.env.check_state_dict(ckpt["env"])
-            except ValueError as e:
-                raise CheckpointError(f"{where}: {e}") from None
-            if "rng" not in ckpt:
-                raise CheckpointError(f"{where}: key 'rng' is missing (a checkpoint with an environment state holds its generators)")
-            check_rng_state(ckpt["rng"], self._generators(), where)
-            if self.latents is not None:
-                try:
-                    self.latents.check_state_dict(ckpt.get("latents"))
-                except ValueError as e:
-                    raise CheckpointError(f"{where}: {e}") from None
-
-        def ppo(algo, state, what):
-            _load_ppo(algo, state, where, what, optimizer=optimizers and "optimizer_state_dict" in state)
-
-        ppo(self.controller, ckpt["controller"], "controller")
-        if self.retriever is not None:
-            ppo(self.retriever, ckpt["retriever"], "retriever")
-        if self.discriminator is not None:
-            _strict(lambda: self.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
-            if optimizers and self.disc_trainer is not None and ckpt.get("disc_optimizer") is not None:
-                load_optimizer_state(self.disc_trainer.optimizer, ckpt["disc_optimizer"])
-        self.iteration = int(ckpt["iteration"])
-        if resume:
-            self.env.load_state_dict(ckpt["env"])
-            restore_rng_state(ckpt["rng"], self._generators(), where)
-            self._commands_advanced = bool(ckpt.get("commands_advanced", False))
-            if self.latents is not None:
-                self.latents.load_state_dict(ckpt["latents"])
-            replay = ckpt.get("replay")
-            if replay is not None and self.disc_trainer is not None and replay["data"].shape == self.disc_trainer.replay.data.shape:
-                r = self.disc_trainer.replay
-                r.data.copy_(replay["data"])
-                r.size, r.head = int(replay["size"]), int(replay["head"])
 
 
 def parameter_checksum(module: torch.nn.Module) -> float:
