@@ -26,7 +26,12 @@ case ${1:-} in
     dir=$runs/$name
     resume=()
     if ls "$dir"/model_*.pt >/dev/null 2>&1; then resume=(--resume "$dir")
-    elif [ -n "${RESUME:-}" ]; then resume=(--resume "$RESUME"); fi
+    else
+      # a run that died before its first checkpoint left only logs: the new one replaces them
+      [ -d "$dir" ] && resume=(--overwrite)
+      if [ -n "${RESUME:-}" ] && [ -e "$RESUME" ]; then resume+=(--resume "$RESUME")
+      elif [ -n "${RESUME:-}" ]; then echo "RESUME=$RESUME does not exist: $name starts from scratch"; fi
+    fi
     setsid nohup python -m racon_warp.cli train --config racon --num-envs 4096 --device cuda:0 --iterations 1000000 \
       --databases locomotion --time-limit-min "$minutes" --out "$dir" --checkpoint-every 50 --quiet \
       "${resume[@]}" "$@" > "$runs/$name.log" 2>&1 &

@@ -128,8 +128,8 @@ class RaconEnv:
         a captured step graph reads them like any input."""
         self.capture_step = bool(capture_step) and self.device.is_cuda
         """Capture the whole control step (physics, rewards, resets, observation) as one CUDA graph
-        (CUDA only). Off by default until its CUDA equality test (tests/test_step_graph.py) has run
-        on a card; the physics substeps are a graph either way."""
+        (CUDA only). Off by default here, on in ``racon train`` (``--capture-step``); its CUDA
+        equality test is tests/test_step_graph.py. The physics substeps are a graph either way."""
         self._graph: _StepGraph | None = None
         self._learned_reward: LearnedReward | None = None
         self.commands_advanced = False
