@@ -315,3 +315,18 @@ def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
     np.testing.assert_allclose(viewer.logged[-1][15:30, :3], rollout.ref_body_pos[-1, 0], atol=1e-6)  # ... and its ghost
     np.testing.assert_allclose(viewer.colors[-1], database_color("zombie"), atol=1e-6)
     np.testing.assert_allclose(viewer.camera_pos[:2], rollout.body_pos[-1, 0, 0, :2] - [0.0, 4.0], atol=1e-5)  # follows
+
+
+def test_a_play_runner_scores_with_the_prior_but_keeps_no_trainer(setup):
+    """A trained policy opened to play (eval, play, export) builds no discriminator trainer (its
+    replay is ~0.9 GB at N = 4,096) yet still pays the prior from the loaded discriminator, and
+    refuses to train."""
+    from racon_warp.learning.policy import load_policy
+
+    runner = load_policy(setup["ckpt"]).open(2, databases=setup["dbs"])
+    assert runner.disc_trainer is None and runner.discriminator is not None
+    runner.play_step()
+    prior = runner.env.rewards.terms["r_prior"]
+    assert torch.isfinite(prior).all() and bool((prior > 0).any())  # the discriminator's reward reached the step
+    with pytest.raises(RuntimeError, match="built to play"):
+        runner.run_iteration()

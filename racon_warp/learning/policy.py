@@ -75,7 +75,7 @@ class TrainedPolicy:
         dbs = resolve_databases(refs)
         config = self.config.with_env(randomize_episode_start=False, reference_termination_m=0.0, databases=DatabaseConfig(names=tuple(dbs))).replace(seed=seed)
         env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(self.checkpoint), **env_needs(config))
-        runner = HierarchicalRunner(config, env, None, device=str(env.torch_device))
+        runner = HierarchicalRunner(config, env, None, device=str(env.torch_device), trains=False)
         runner.checkpoints.load_state(self.checkpoint, optimizers=False, where=str(self.path))
         return runner
 

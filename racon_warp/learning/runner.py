@@ -124,9 +124,13 @@ class HierarchicalRunner:
 
     def __init__(
         self, config: TrainConfig, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu", time_env: bool = False,
-        speed: SpeedConfig | None = None,
+        speed: SpeedConfig | None = None, trains: bool = True,
     ):
         self.config = config
+        self.trains = trains
+        """False: a runner that only plays (``play_step``; evaluation, play): no discriminator
+        trainer, whose replay holds steps_per_iteration x N samples per kept rollout (about
+        0.9 GB at N = 4,096)."""
         self.speed = speed if speed is not None else SpeedConfig()
         """How the updates run (:mod:`.speed`); the baseline is rsl-rl's PPO and torch's defaults."""
         self.time_env = time_env
@@ -163,7 +167,7 @@ class HierarchicalRunner:
         if config.discriminator is not None:
             dcfg = config.discriminator
             self.discriminator = Discriminator(env.state_dim, dcfg, latent_dim=0 if skills is None else skills.latent_dim).to(device)
-        if config.discriminator is not None and config.learn_controller:  # a frozen controller keeps its prior frozen too
+        if config.discriminator is not None and config.learn_controller and trains:  # a frozen controller keeps its prior frozen too
             demo = DemoSampler(env.table, dcfg.history, env.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
             reduce = self._reduce_discriminator_grads if self.world_size > 1 else None
             self.disc_trainer = DiscriminatorTrainer(
@@ -357,6 +361,8 @@ class HierarchicalRunner:
 
     def run_iteration(self) -> dict[str, float]:
         """One rollout, then the three updates; returns (and logs) the iteration's statistics."""
+        if not self.trains:
+            raise RuntimeError("this runner was built to play (trains=False): it has no discriminator trainer")
         t0 = time.perf_counter()
         rollout = self.rollout()
         overflowed = self.env.check_faults()
