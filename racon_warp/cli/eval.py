@@ -60,24 +60,44 @@ def checked_inputs(args):
     return policies, dbset
 
 
-def cmd_eval(args) -> int:
+def evaluate_with_progress(args, what: str, show: bool) -> dict:
+    """What ``racon eval`` and ``racon results`` share: the suite of ``args``, every input
+    checked (:func:`checked_inputs`) before any simulation, then one evaluation of them all with
+    a progress bar on stderr (``show``) named ``what``. Returns the report."""
     from tqdm import tqdm
 
     from ..evaluation.evaluate import EvalConfig, evaluate
+
+    config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
+    policies, dbset = checked_inputs(args)
+    bar = tqdm(total=len(policies) * config.steps, desc=f"{what} {config.suite}", unit="step", file=sys.stderr, disable=not show)
+    report = evaluate(policies, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
+    bar.close()
+    return report
+
+
+def add_evaluation_arguments(p, suite: str) -> None:
+    """The arguments of ``racon eval`` and ``racon results`` that say what is evaluated and how
+    (checkpoints, databases, the suite, default ``suite``, N, device, horizon, seed, --quiet)."""
+    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train, or run folders (each its newest)")
+    p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
+    p.add_argument("--suite", choices=SUITE_NAMES, default=suite, help="command suite")
+    p.add_argument("--num-envs", type=positive_int, default=64, help="characters N per checkpoint")
+    p.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device of the evaluation")
+    p.add_argument("--seconds", type=_positive_float, default=10.0, help="horizon [s] (at most each checkpoint's episode length)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the suite and the environments")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def cmd_eval(args) -> int:
     from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
     from ..io import check_output_file
 
     # Everything checkable is checked before any simulation starts.
-    config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
     if args.out is not None:
         for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
             check_output_file(args.out / name, "report", overwrite=args.overwrite, make_folder=True)
-    policies, dbset = checked_inputs(args)
-
-    total = len(policies) * config.steps
-    bar = tqdm(total=total, desc=f"eval {config.suite}", unit="step", file=sys.stderr, disable=args.quiet or args.json)
-    report = evaluate(policies, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
-    bar.close()
+    report = evaluate_with_progress(args, "eval", show=not (args.quiet or args.json))
     report["tables"] = paper_tables(report)
     report["units"] = UNITS
     text = json.dumps(json_ready(report), indent=1, allow_nan=False)  # undefined metrics are null
@@ -100,14 +120,7 @@ def add_eval_parser(sub, formatter) -> None:
         "  racon eval runs/racon/model_last.pt runs/amp/model_last.pt --db locomotion zombie.npz --suite turns "
         "--num-envs 4096 --device cuda:0 --out results/",
     )
-    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train, or run folders (each its newest)")
-    p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
-    p.add_argument("--suite", choices=SUITE_NAMES, default="in-range", help="command suite")
-    p.add_argument("--num-envs", type=positive_int, default=64, help="characters N per checkpoint")
-    p.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device")
-    p.add_argument("--seconds", type=_positive_float, default=10.0, help="horizon [s] (at most the checkpoint's episode length)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the suite and the environments")
+    add_evaluation_arguments(p, suite="in-range")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--out", type=Path, help="folder for eval.json and eval.md (written atomically)")
     p.add_argument("--overwrite", action="store_true", help="replace eval.json and eval.md already in --out")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")

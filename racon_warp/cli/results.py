@@ -7,8 +7,8 @@ import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
-from .console import add_command, device_name, positive_int
-from .eval import SUITE_NAMES, _positive_float, checked_inputs
+from .console import add_command
+from .eval import add_evaluation_arguments, evaluate_with_progress
 
 DEFAULT_OUT = Path("docs/results.md")
 
@@ -30,26 +30,18 @@ def _written_by_racon(path: Path) -> bool:
 
 
 def cmd_results(args) -> int:
-    from tqdm import tqdm
-
-    from ..evaluation.evaluate import EvalConfig, evaluate
     from ..evaluation.results import results_markdown, training_record
     from ..io import atomic_write, check_output_file
 
     # Everything checkable is checked before any simulation starts.
-    config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
     check_output_file(args.out, "results page", suffixes=(".md",), overwrite=args.overwrite, ours=_written_by_racon, make_folder=True)
-    policies, dbset = checked_inputs(args)
-
-    bar = tqdm(total=len(policies) * config.steps, desc=f"results {config.suite}", unit="step", file=sys.stderr, disable=args.quiet)
-    report = evaluate(policies, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
-    bar.close()
+    report = evaluate_with_progress(args, "results", show=not args.quiet)
     records = [training_record(e["checkpoint"], e["iteration"]) for e in report["checkpoints"]]
     date = datetime.now(UTC).strftime("%Y-%m-%d")
     page = results_markdown(report, records, date=date, commit=_commit())
     atomic_write(args.out, lambda f: f.write(page.encode()))
     if not args.quiet:
-        print(f"racon: wrote {args.out} ({len(policies)} checkpoints, suite {config.suite}, seed {config.seed})", file=sys.stderr)
+        print(f"racon: wrote {args.out} ({len(report['checkpoints'])} checkpoints, suite {report['suite']}, seed {report['seed']})", file=sys.stderr)
     return 0
 
 
@@ -67,13 +59,6 @@ def add_results_parser(sub, formatter) -> None:
         "  racon results runs/racon runs/amp runs/drecon --num-envs 64 --device cpu --out /tmp/results.md\n"
         "  racon results runs/*/model_last.pt --db locomotion --num-envs 4096 --device cuda:0 --seconds 20",
     )
-    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train, or run folders (each its newest)")
+    add_evaluation_arguments(p, suite="paper")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="the results page (.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an --out file that racon results did not write")
-    p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
-    p.add_argument("--suite", choices=SUITE_NAMES, default="paper", help="command suite")
-    p.add_argument("--num-envs", type=positive_int, default=64, help="characters N per checkpoint")
-    p.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device of the evaluation")
-    p.add_argument("--seconds", type=_positive_float, default=10.0, help="horizon [s] (at most each checkpoint's episode length)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the suite and the environments")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
