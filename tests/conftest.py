@@ -40,3 +40,16 @@ def extra_motion_file(rel: str) -> Path | None:
     """A third-party file under :data:`EXTRA_MOTIONS`, or None when it is absent."""
     path = EXTRA_MOTIONS / rel
     return path if path.is_file() else None
+
+
+def tree_leaves(tree):
+    """Every leaf of nested dicts (their values), lists and tuples, depth first: what a checkpoint
+    or a pickled AMP file holds below its containers."""
+    if isinstance(tree, dict):
+        for v in tree.values():
+            yield from tree_leaves(v)
+    elif isinstance(tree, list | tuple):
+        for v in tree:
+            yield from tree_leaves(v)
+    else:
+        yield tree

@@ -37,7 +37,7 @@ from racon_warp.motion import Motion, load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.motion.formats import read_text
 
-from .conftest import motion_file
+from .conftest import motion_file, tree_leaves
 from .motion_writers import write_amp_npy, write_cmu_bvh
 from .test_security import fake_checkpoint
 
@@ -617,7 +617,7 @@ def test_checkpoint_opcode_and_record_mutations_are_data_or_our_error(full_check
         ckpt, peak = traced_peak(lambda: accepts_or_refuses(load_checkpoint, path, "checkpoint"))
         assert peak < MEMORY_BASE + MEMORY_PER_INPUT_BYTE * len(data), peak
         if ckpt is not None:
-            tensors = [v for v in _leaves(ckpt) if isinstance(v, torch.Tensor)]
+            tensors = [v for v in tree_leaves(ckpt) if isinstance(v, torch.Tensor)]
             assert sum({t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}.values()) <= len(data)
             assert all(bool(torch.isfinite(t).all()) for t in tensors if t.is_floating_point())
 
@@ -628,17 +628,6 @@ def test_checkpoint_opcode_and_record_mutations_are_data_or_our_error(full_check
 def _write(path, data: bytes):
     path.write_bytes(data)
     return path
-
-
-def _leaves(tree):
-    if isinstance(tree, dict):
-        for v in tree.values():
-            yield from _leaves(v)
-    elif isinstance(tree, list | tuple):
-        for v in tree:
-            yield from _leaves(v)
-    else:
-        yield tree
 
 
 def test_mutated_files_on_the_command_line_are_one_error_line(seeds, full_checkpoint, tmp_path):

@@ -20,7 +20,7 @@ import torch
 from racon_warp.learning import checkpoint as ckpt_module
 from racon_warp.learning.checkpoint import CheckpointError, compact_checkpoint, load_checkpoint, read_archive, save_checkpoint
 
-from .conftest import motion_file
+from .conftest import motion_file, tree_leaves
 from .test_security import fake_checkpoint
 
 
@@ -151,14 +151,7 @@ def test_real_checkpoints_read_exactly_as_torch_load_reads_them(real_checkpoints
 
 
 def _tensors(tree):
-    if isinstance(tree, torch.Tensor):
-        yield tree
-    elif isinstance(tree, dict):
-        for v in tree.values():
-            yield from _tensors(v)
-    elif isinstance(tree, list | tuple):
-        for v in tree:
-            yield from _tensors(v)
+    return (leaf for leaf in tree_leaves(tree) if isinstance(leaf, torch.Tensor))
 
 
 def test_every_admitted_dtype_and_view_reads_as_torch_load_reads_it(tmp_path):
