@@ -78,7 +78,7 @@ def _step(env, actions: torch.Tensor, t: int) -> None:
 def bench_env(num_envs: int, device: str, steps: int, databases: list[str], capture_step: bool = False) -> dict:
     from racon_warp.learning.configs import get_config
     from racon_warp.motion.registry import resolve_databases
-    from racon_warp.sim.env import RaconEnv
+    from racon_warp.task.env import RaconEnv
 
     t0 = time.perf_counter()
     env = RaconEnv(get_config("racon").env, resolve_databases(databases), num_envs, device=device, seed=0, capture_step=capture_step)

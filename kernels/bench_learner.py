@@ -120,7 +120,7 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
     ``profile_dir/profile.txt``."""
     from racon_warp.learning.configs import get_config
     from racon_warp.learning.runner import HierarchicalRunner
-    from racon_warp.sim.env import RaconEnv
+    from racon_warp.task.env import RaconEnv
 
     cfg = get_config("racon")
     if steps:

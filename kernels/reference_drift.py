@@ -32,7 +32,7 @@ def main() -> None:
     init_warp()
     from racon_warp.learning.configs import get_config
     from racon_warp.motion.registry import resolve_databases
-    from racon_warp.sim.env import RaconEnv
+    from racon_warp.task.env import RaconEnv
 
     cfg = get_config("racon").with_env(reference_termination_m=0.0, randomize_episode_start=False).env
     env = RaconEnv(cfg, resolve_databases(["locomotion"]), args.num_envs, args.device, seed=args.seed)

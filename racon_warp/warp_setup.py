@@ -88,7 +88,7 @@ PRELOAD_MODULES = (
     "newton._src.geometry.bvh", "newton._src.solvers.mujoco.kernels", "newton._src.sim.articulation",
     "mujoco_warp._src.constraint", "mujoco_warp._src.derivative", "mujoco_warp._src.forward", "mujoco_warp._src.passive",
     "mujoco_warp._src.set_const", "mujoco_warp._src.smooth", "mujoco_warp._src.solver", "mujoco_warp._src.support",
-    "racon_warp.retrieval.clip_kernels", "racon_warp.retrieval.kernels", "racon_warp.sim.env_kernels", "racon_warp.sim.kernels",
+    "racon_warp.retrieval.clip_kernels", "racon_warp.retrieval.kernels", "racon_warp.task.kernels", "racon_warp.sim.kernels",
 )  # fmt: skip
 """The Warp modules of module-level kernels that building and stepping a :class:`RaconEnv` on the
 mujoco-warp solver loads (``tests/test_warp_setup.py`` keeps the list exact on CPU), the

@@ -134,7 +134,7 @@ def test_outputs_never_clobber_what_racon_did_not_write(capsys, tmp_path):
     replaces a regular file but never a non-regular one. The exporters' outputs the same way."""
     import os
 
-    from racon_warp.io import check_output_file
+    from racon_warp.fileio.files import check_output_file
     from racon_warp.motion.database import is_database_file
 
     from .conftest import motion_file

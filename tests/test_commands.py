@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from racon_warp.retrieval.table import FrameTable
-from racon_warp.sim.commands import CommandConfig, Commands
+from racon_warp.task.commands import CommandConfig, Commands
 
 from .conftest import DEVICES
 from .reference import draw_commands
@@ -77,7 +77,7 @@ def test_goal_is_the_command_in_the_heading_frame():
     """Hand-computed: a character facing +y sees a +y command straight ahead (+x)."""
     import warp as wp
 
-    from racon_warp.sim import env_kernels
+    from racon_warp.task import kernels as env_kernels
 
     direction = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
     speed = torch.tensor([1.5, 0.0])

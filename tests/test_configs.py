@@ -17,7 +17,7 @@ from racon_warp.learning.configs import (
     get_config,
 )
 from racon_warp.motion.features import FEATURE_NAMES
-from racon_warp.sim.config import DatabaseConfig, RetrievalConfig
+from racon_warp.task.config import DatabaseConfig, RetrievalConfig
 from racon_warp.sim.world import WorldConfig
 
 from .test_security import fake_checkpoint
@@ -228,7 +228,7 @@ def test_weighted_metric_reaches_the_retrieval_in_training(tmp_path):
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
     from racon_warp.retrieval import METRICS
-    from racon_warp.sim.env import RaconEnv
+    from racon_warp.task.env import RaconEnv
 
     from .conftest import motion_file
 

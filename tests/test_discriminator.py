@@ -10,7 +10,7 @@ from racon_warp.learning.discriminator import (
     gradient_penalty,
     shuffled_triples,
 )
-from racon_warp.sim.features import FeatureLayout
+from racon_warp.task.features import FeatureLayout
 from racon_warp.retrieval.table import FrameTable
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase

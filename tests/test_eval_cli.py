@@ -9,8 +9,8 @@ import pytest
 from racon_warp.cli import main
 from racon_warp.evaluation.table import ALL_COLUMNS, PAPER_COLUMNS
 from racon_warp.learning.configs import get_config
-from racon_warp.sim.config import DatabaseConfig
-from racon_warp.sim.env import RaconEnv
+from racon_warp.task.config import DatabaseConfig
+from racon_warp.task.env import RaconEnv
 from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.learning.policy import load_policy
 from racon_warp.motion import load_motion

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from racon_warp.evaluation import Trajectory, episode_metrics, first_episode_length, steps_since_command_change, trajectory_metrics, velocity_errors
+from racon_warp.evaluation import episode_metrics, steps_since_command_change, trajectory_metrics, velocity_errors
+from racon_warp.rollout import Trajectory, first_episode_length
 from racon_warp.quat import from_yaw
 
 from .conftest import DEVICES
@@ -164,7 +165,7 @@ def test_recorder_keeps_every_step_past_its_capacity():
     """A recording longer than the buffers (as the viewer's) keeps every step in order; key
     bodies are the skeleton's key bodies of body_pos; commands come with each step."""
     from racon_warp.character import load_skeleton
-    from racon_warp.evaluation import EVAL_FIELDS, TrajectoryRecorder
+    from racon_warp.rollout import EVAL_FIELDS, TrajectoryRecorder
 
     n, steps = 3, 11
     rec = TrajectoryRecorder(n, "cpu", EVAL_FIELDS, capacity=4)
@@ -183,7 +184,7 @@ def test_recorder_keeps_every_step_past_its_capacity():
 
 
 def test_recorded_fields_are_checked():
-    from racon_warp.evaluation import EXPORT_FIELDS, TrajectoryRecorder
+    from racon_warp.rollout import EXPORT_FIELDS, TrajectoryRecorder
 
     with pytest.raises(ValueError, match=r"not recorded per step: \['fps'\]"):
         TrajectoryRecorder(2, "cpu", ("dones", "fps"))

@@ -9,7 +9,7 @@ import pytest
 
 from racon_warp import quat
 from racon_warp.character.skeleton import ASSET_PATH
-from racon_warp.evaluation.trajectory import Trajectory
+from racon_warp.rollout.trajectory import Trajectory
 from racon_warp.export.style import database_color, ghost_color
 
 from .conftest import motion_file

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from racon_warp.sim.features import StateFeatures
+from racon_warp.task.features import StateFeatures
 from racon_warp.retrieval.table import database_frames
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
@@ -51,7 +51,7 @@ def test_reference_path_equals_clip_path():
 def test_goal_and_reference_kernel_equals_torch_reference(device):
     import warp as wp
 
-    from racon_warp.sim import env_kernels
+    from racon_warp.task import kernels as env_kernels
 
     g = torch.Generator().manual_seed(7)
     n = 257

@@ -10,7 +10,7 @@ import torch
 from racon_warp.learning.configs import get_config
 from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.learning.speed import DeviceCountNormalization, HostSyncCounter, SpeedConfig
-from racon_warp.sim.env import RaconEnv
+from racon_warp.task.env import RaconEnv
 from rsl_rl.modules import EmpiricalNormalization
 
 from .conftest import CUDA, DEVICES

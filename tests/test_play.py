@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from racon_warp.cli import main
-from racon_warp.evaluation.play import (
+from racon_warp.rollout.play import (
     command_from_stick,
     database_for_key,
     direction_from_keys,
@@ -36,7 +36,7 @@ def setup(tmp_path_factory):
     """Training databases, an untrained checkpoint on them, and the zombie plug-in built with
     ``racon db build`` from the real DeepMimic zombie walk."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.sim.env import RaconEnv
+    from racon_warp.task.env import RaconEnv
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
@@ -103,8 +103,8 @@ def test_usd_export_matches_the_simulation(setup, tmp_path, capsys):
     simulation state read after every step."""
     from pxr import Usd, UsdGeom
 
-    from racon_warp.evaluation.play import PlaySession, load_play_databases, run_script, script_database_requests
-    from racon_warp.evaluation.script import load_script
+    from racon_warp.rollout.play import PlaySession, load_play_databases, run_script, script_database_requests
+    from racon_warp.rollout.script import load_script
     from racon_warp.export.usd import write_usd
     from racon_warp.learning.policy import load_policy
 
@@ -295,8 +295,8 @@ class FakeViewer:
 
 
 def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
-    from racon_warp.evaluation import play
-    from racon_warp.evaluation.play import PlaySession, run_viewer
+    from racon_warp.rollout import play
+    from racon_warp.rollout.play import PlaySession, run_viewer
     from racon_warp.export.style import database_color
     from racon_warp.learning.policy import load_policy
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from racon_warp.evaluation.script import DEFAULT_TAIL_S, ScriptError, entry_step, load_script, parse_script
+from racon_warp.rollout.script import DEFAULT_TAIL_S, ScriptError, entry_step, load_script, parse_script
 
 
 def write(tmp_path, data, name="s.json"):

@@ -15,8 +15,8 @@ from racon_warp.learning.configs import CONFIGS
 from racon_warp.learning.logger import RunLogger
 from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.motion.registry import RECIPES, build_database
-from racon_warp.sim.config import DatabaseConfig
-from racon_warp.sim.env import RaconEnv
+from racon_warp.task.config import DatabaseConfig
+from racon_warp.task.env import RaconEnv
 
 DEFAULT_DATABASES = tuple(name for name, recipe in RECIPES.items() if recipe.default_source)
 LOGGED_ITERATIONS = 2

@@ -7,8 +7,8 @@ import torch
 from racon_warp import quat
 from racon_warp.character import load_skeleton
 from . import reference as ref
-from racon_warp.sim.features import FeatureLayout, StateFeatures
-from racon_warp.sim.rewards import RewardConfig, Rewards, prior_reward
+from racon_warp.task.features import FeatureLayout, StateFeatures
+from racon_warp.task.rewards import RewardConfig, Rewards, prior_reward
 
 from .conftest import DEVICES
 

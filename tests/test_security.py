@@ -18,7 +18,7 @@ import torch
 
 from racon_warp.cli import main, user_message
 from racon_warp.errors import RaconError
-from racon_warp.io import atomic_write, make_temp_dir
+from racon_warp.fileio.files import atomic_write, make_temp_dir
 from racon_warp.learning.checkpoint import CHECKPOINT_VERSION, CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
 from racon_warp.motion import MotionError, load_motion
 from racon_warp.motion.database import MotionDatabase

@@ -104,7 +104,7 @@ def test_npz_compression_bomb_is_refused_before_it_inflates(tmp_path):
     import numpy as np
 
     from racon_warp.errors import RaconError
-    from racon_warp.io import MAX_NPZ_EXPANSION, read_npz
+    from racon_warp.fileio.files import MAX_NPZ_EXPANSION, read_npz
 
     bomb = tmp_path / "bomb.npz"
     header = np.lib.format.header_data_from_array_1_0(np.zeros(0, np.float32)) | {"shape": (64 << 20,)}

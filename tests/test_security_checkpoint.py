@@ -118,7 +118,7 @@ def real_checkpoints(tmp_path_factory):
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
-    from racon_warp.sim.env import RaconEnv
+    from racon_warp.task.env import RaconEnv
 
     tmp = tmp_path_factory.mktemp("real")
     files = ("deepmimic/humanoid3d_walk.txt", "deepmimic/humanoid3d_run.txt")
@@ -317,7 +317,7 @@ def test_a_checkpoint_s_world_settings_are_checked_before_anything_is_built(tmp_
 
 def test_set_values_out_of_range_are_one_line_before_any_world_is_built(capsys, tmp_path, monkeypatch):
     from racon_warp.sim import world as world_module
-    from racon_warp.sim.config import EnvConfig
+    from racon_warp.task.config import EnvConfig
     from racon_warp.sim.world import WorldConfig
 
     from .test_security import assert_one_error, run

@@ -34,7 +34,7 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
     """Two iterations in one run and 1 + resume + 1 give bit-identical networks on CPU: the full
     checkpoint holds the environment's state, every generator and the discriminator's replay."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.sim.env import RaconEnv
+    from racon_warp.task.env import RaconEnv
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
@@ -69,12 +69,12 @@ def resumable(tmp_path_factory):
     """A runner of 4 environments on one walk database, and its full checkpoint at iteration 0
     (no training: the state at construction is what any full checkpoint holds)."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.sim.config import DatabaseConfig
+    from racon_warp.task.config import DatabaseConfig
     from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
     from racon_warp.motion.registry import resolve_databases
-    from racon_warp.sim.env import RaconEnv
+    from racon_warp.task.env import RaconEnv
 
     tmp = tmp_path_factory.mktemp("resume")
     walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()

@@ -24,9 +24,9 @@ from racon_warp.learning.skills import (
 )
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
-from racon_warp.sim.config import DatabaseConfig
-from racon_warp.sim.env import RaconEnv
-from racon_warp.sim.rewards import Rewards, mutual_information_reward
+from racon_warp.task.config import DatabaseConfig
+from racon_warp.task.env import RaconEnv
+from racon_warp.task.rewards import Rewards, mutual_information_reward
 
 from .conftest import DEVICES, motion_file
 
@@ -111,7 +111,7 @@ def test_mutual_information_reward_matches_the_formula(device):
 
 
 def test_controller_reward_adds_the_weighted_mutual_information():
-    from racon_warp.sim.rewards import RewardConfig
+    from racon_warp.task.rewards import RewardConfig
 
     r = Rewards(2, RewardConfig(w_g=0.0, w_ref=0.0, w_prior=0.5, w_mi=0.25))
     r_mi = mutual_information_reward(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), kappa=1.0)

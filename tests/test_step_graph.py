@@ -10,7 +10,7 @@ import torch
 
 from racon_warp.learning.configs import get_config
 from racon_warp.motion.registry import resolve_databases
-from racon_warp.sim.env import RaconEnv
+from racon_warp.task.env import RaconEnv
 
 from .conftest import CUDA
 
@@ -99,7 +99,7 @@ def test_reset_never_draws_a_zero_weight_database():
     # weights whose float32 CDF ends just below 1 (0.99999994): the largest uniform draw
     # (1 - 2**-24) lies past the last entry, where the search must not fall on the trailing
     # zero-weight database
-    from racon_warp.sim.config import DatabaseConfig
+    from racon_warp.task.config import DatabaseConfig
 
     loco, cart = resolve_databases(["locomotion", "cartwheel"]).values()
     cfg = get_config("racon").with_env(databases=DatabaseConfig(names=("a", "b", "c"), weights=(0.2, 0.1, 0.0)))
@@ -117,7 +117,7 @@ def test_step_graph_key_keeps_its_motion_tables_alive():
     import gc
     import weakref
 
-    from racon_warp.sim.env import _StepGraph
+    from racon_warp.task.env import _StepGraph
 
     dbs = resolve_databases(["locomotion", "cartwheel"])
     env = RaconEnv(get_config("racon").env, dbs, 4, seed=0)

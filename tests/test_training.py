@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from racon_warp.learning.configs import CONFIGS, get_config
-from racon_warp.sim.config import DatabaseConfig
-from racon_warp.sim.env import RaconEnv
+from racon_warp.task.config import DatabaseConfig
+from racon_warp.task.env import RaconEnv
 from racon_warp.learning.policy import export_policies, load_policy
 from racon_warp.learning.checkpoint import load_checkpoint
 from racon_warp.learning.runner import HierarchicalRunner

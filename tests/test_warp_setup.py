@@ -39,7 +39,7 @@ from racon_warp.cli.console import start_warp
 start_warp()
 from racon_warp.learning.configs import get_config
 from racon_warp.motion.registry import resolve_databases
-from racon_warp.sim.env import RaconEnv
+from racon_warp.task.env import RaconEnv
 databases = resolve_databases(["locomotion", "cartwheel"])  # builds them (and loads FK) on a cold cache
 print(MARK, flush=True)
 env = RaconEnv(get_config("racon").env, databases, 4, "cpu", seed=0)

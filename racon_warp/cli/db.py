@@ -10,7 +10,7 @@ from .console import LazyBar, add_command, add_group, positive_int
 
 
 def cmd_build(args) -> int:
-    from ..io import check_output_file
+    from ..fileio.files import check_output_file
     from ..motion.database import is_database_file
     from ..motion.registry import build_database
 

@@ -26,7 +26,7 @@ def _positive_float(text: str) -> float:
 def write_reports(out: Path, texts: dict[str, str]) -> list[Path]:
     """Write every file or none: each atomically, and the ones already written removed again if
     a later one fails (a half-written report is worse than none)."""
-    from ..io import atomic_write
+    from ..fileio.files import atomic_write
 
     written = []
     try:
@@ -91,7 +91,7 @@ def add_evaluation_arguments(p, suite: str) -> None:
 
 def cmd_eval(args) -> int:
     from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
-    from ..io import check_output_file
+    from ..fileio.files import check_output_file
 
     # Everything checkable is checked before any simulation starts.
     if args.out is not None:

@@ -14,7 +14,7 @@ from .play import _add_play_command, _load_script, _play_rollout, _progress
 
 def cmd_export(args) -> int:
     from ..errors import RaconError
-    from ..io import check_output_file
+    from ..fileio.files import check_output_file
     from ..learning.policy import export_policies, load_policy, policy_files
 
     out = Path(args.out)
@@ -30,7 +30,7 @@ def cmd_export(args) -> int:
 
 def cmd_export_checkpoint(args) -> int:
     from ..errors import RaconError
-    from ..io import check_output_file
+    from ..fileio.files import check_output_file
     from ..learning.checkpoint import (
         checkpoint_file,
         compact_checkpoint,
@@ -50,7 +50,7 @@ def cmd_export_checkpoint(args) -> int:
 
 def cmd_export_usd(args) -> int:
     from ..export.usd import SUFFIXES, write_usd
-    from ..io import check_output_file
+    from ..fileio.files import check_output_file
 
     check_output_file(args.out, "USD", suffixes=SUFFIXES, overwrite=args.overwrite)
     script = _load_script(args.script)

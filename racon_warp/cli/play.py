@@ -26,7 +26,7 @@ def _progress(total: int, desc: str, enabled: bool):
 def _open_session(args, script, record: bool = True, on_retrieval=None):
     """Checkpoint, databases and runner for a play-like command; raises before building
     anything when the checkpoint or a database is bad."""
-    from ..evaluation.play import (
+    from ..rollout.play import (
         PlaySession,
         load_play_databases,
         script_database_requests,
@@ -47,13 +47,13 @@ def _open_session(args, script, record: bool = True, on_retrieval=None):
 
 
 def _load_script(path):
-    from ..evaluation.script import load_script
+    from ..rollout.script import load_script
 
     return load_script(path) if path is not None else None
 
 
 def _play_rollout(args, script, frames: int | None, what: str):
-    from ..evaluation.play import run_script
+    from ..rollout.play import run_script
 
     session = _open_session(args, script)
     steps = frames or script.num_steps()
@@ -64,13 +64,13 @@ def _play_rollout(args, script, frames: int | None, what: str):
 
 
 def cmd_play(args) -> int:
-    from ..evaluation.play import (
+    from ..rollout.play import (
         check_viewer_available,
         retrieval_summary,
         run_script,
         run_viewer,
     )
-    from ..io import atomic_write, check_output_file
+    from ..fileio.files import atomic_write, check_output_file
 
     if args.log is not None:
         check_output_file(args.log, "retrieval log", suffixes=(".jsonl",), overwrite=args.overwrite)

@@ -31,7 +31,7 @@ def _written_by_racon(path: Path) -> bool:
 
 def cmd_results(args) -> int:
     from ..evaluation.results import results_markdown, training_record
-    from ..io import atomic_write, check_output_file
+    from ..fileio.files import atomic_write, check_output_file
 
     # Everything checkable is checked before any simulation starts.
     check_output_file(args.out, "results page", suffixes=(".md",), overwrite=args.overwrite, ours=_written_by_racon, make_folder=True)

@@ -159,7 +159,7 @@ def cmd_train(args) -> int:
     from ..learning.checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
     from ..learning.runner import HierarchicalRunner, env_needs, parameter_checksum
     from ..motion.registry import resolve_databases
-    from ..sim.env import RaconEnv
+    from ..task.env import RaconEnv
     from ..sim.world import resolve_device
 
     key_stats = None

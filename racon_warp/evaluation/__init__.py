@@ -1,8 +1,8 @@
-"""Evaluation: task and robustness metrics, motion-window FID and MultiModality, command suites,
-and the scripted play loop (:mod:`.play`, :mod:`.script`) of trained policies.
+"""Evaluation: task and robustness metrics, motion-window FID and MultiModality, command suites.
 
-Definitions with units: ``docs/metrics.md``. The pieces, bottom up: :class:`Trajectory` (recorded
-arrays, written by the one :class:`TrajectoryRecorder` that play and the exporters use too) -> :mod:`.metrics` (MVE, TRate, Len, ...) and :mod:`.embedding` + :mod:`.distances` (FID,
+Definitions with units: ``docs/metrics.md``. The pieces, bottom up: a recorded
+:class:`~racon_warp.rollout.trajectory.Trajectory` (:mod:`racon_warp.rollout`, the one recording
+that play and the exporters use too) -> :mod:`.metrics` (MVE, TRate, Len, ...) and :mod:`.embedding` + :mod:`.distances` (FID,
 MModality) -> :mod:`.suites` (seeded commands) -> :mod:`.evaluate` (rollouts, reports) ->
 :mod:`.table` (the paper's tables) -> ``racon eval``.
 
@@ -12,10 +12,10 @@ The names load on first use (``racon eval --help`` imports no torch).
 from .._lazy import lazy_exports
 
 __all__ = [
-    "EVAL_FIELDS", "EXPORT_FIELDS", "SUITES", "WINDOW_FEATURE_NAMES", "CommandSchedule", "DatabaseSet", "DistanceConfig", "EvalConfig", "RealReference",
-    "Standardiser", "SuiteConfig", "Trajectory", "TrajectoryRecorder", "WindowConfig", "Windows", "clip_speeds", "database_windows",
-    "episode_metrics", "evaluate", "facing_error_deg", "fid", "fid_floor", "first_episode_fell", "first_episode_length",
-    "first_episode_mask", "frechet_distance", "gaussian_stats", "make_schedule", "motion_windows", "multimodality",
+    "SUITES", "WINDOW_FEATURE_NAMES", "CommandSchedule", "DatabaseSet", "DistanceConfig", "EvalConfig", "RealReference",
+    "Standardiser", "SuiteConfig", "WindowConfig", "Windows", "clip_speeds", "database_windows",
+    "episode_metrics", "evaluate", "facing_error_deg", "fid", "fid_floor",
+    "frechet_distance", "gaussian_stats", "make_schedule", "motion_windows", "multimodality",
     "rollout", "score", "steps_since_command_change", "trajectory_metrics", "trajectory_windows", "velocity_errors", "window_embedding",
 ]  # fmt: skip
 __getattr__ = lazy_exports(
@@ -29,10 +29,6 @@ __getattr__ = lazy_exports(
         "SUITES": "suites",
         "Standardiser": "distances",
         "SuiteConfig": "suites",
-        "Trajectory": "trajectory",
-        "TrajectoryRecorder": "trajectory",
-        "EVAL_FIELDS": "trajectory",
-        "EXPORT_FIELDS": "trajectory",
         "WINDOW_FEATURE_NAMES": "embedding",
         "WindowConfig": "embedding",
         "Windows": "embedding",
@@ -43,9 +39,6 @@ __getattr__ = lazy_exports(
         "facing_error_deg": "metrics",
         "fid": "distances",
         "fid_floor": "distances",
-        "first_episode_fell": "trajectory",
-        "first_episode_length": "trajectory",
-        "first_episode_mask": "trajectory",
         "frechet_distance": "distances",
         "gaussian_stats": "distances",
         "make_schedule": "suites",

@@ -31,7 +31,7 @@ from ..character import KEY_BODIES, load_skeleton
 from ..constants import CONTROL_HZ
 from ..motion.database import MotionDatabase
 from ..quat_torch import rotate_xy, yaw
-from .trajectory import Trajectory, first_episode_length
+from ..rollout.trajectory import Trajectory, first_episode_length
 
 _DYNAMIC = ("root_vel_fwd", "root_vel_lat", "root_vel_up", "yaw_rate")
 _POSE = ("root_height",) + tuple(f"{b}_{c}" for b in KEY_BODIES for c in "xyz")

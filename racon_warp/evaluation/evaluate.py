@@ -37,7 +37,7 @@ from .distances import (
 from .embedding import WindowConfig, Windows, database_windows, trajectory_windows
 from .metrics import trajectory_metrics
 from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
-from .trajectory import EVAL_FIELDS, Trajectory, TrajectoryRecorder
+from ..rollout.trajectory import EVAL_FIELDS, Trajectory, TrajectoryRecorder
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ import math
 import torch
 
 from .. import quat_torch
-from .trajectory import Trajectory, first_episode_fell, first_episode_length, first_episode_mask
+from ..rollout.trajectory import Trajectory, first_episode_fell, first_episode_length, first_episode_mask
 
 
 def _masked_mean(value: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -1,7 +1,7 @@
 """Output files of the exporters: checked before any work starts, written atomically.
 
-Output paths are checked with :func:`racon_warp.io.check_output_file`. Writers that can fill a
-file object use :func:`racon_warp.io.atomic_write`; USD's layer export
+Output paths are checked with :func:`racon_warp.fileio.files.check_output_file`. Writers that can fill a
+file object use :func:`racon_warp.fileio.files.atomic_write`; USD's layer export
 and ffmpeg need a path, so :func:`atomic_output` hands them a temporary path beside the target
 (same suffix, so the format follows it) with the same guarantees: the target is the old file or
 the complete new one, with ordinary (umask) permissions, and nothing stays behind on failure.
@@ -15,7 +15,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from ..io import current_umask
+from ..fileio.files import current_umask
 
 
 @contextlib.contextmanager

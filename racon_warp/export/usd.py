@@ -1,4 +1,4 @@
-"""Time-sampled USD stages of a recorded :class:`~racon_warp.evaluation.trajectory.Trajectory`.
+"""Time-sampled USD stages of a recorded :class:`~racon_warp.rollout.trajectory.Trajectory`.
 
 Stage layout (z up, metres, ``timeCodesPerSecond`` = the trajectory's fps, frame k at time code k)::
 
@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RaconError
-from ..evaluation.trajectory import EXPORT_FIELDS, Trajectory
-from ..io import check_output_file
+from ..rollout.trajectory import EXPORT_FIELDS, Trajectory
+from ..fileio.files import check_output_file
 from .files import atomic_output
 from .geometry import BodyShape, character_shapes
 from .style import GHOST_OPACITY, database_color, ghost_color

@@ -1,4 +1,4 @@
-"""Headless video of a recorded :class:`~racon_warp.evaluation.trajectory.Trajectory`: Newton's
+"""Headless video of a recorded :class:`~racon_warp.rollout.trajectory.Trajectory`: Newton's
 ray-traced sensor camera (``newton.sensors.SensorCamera``, runs on CPU), a translucent ghost of the retrieved
 reference, and an overlay with the command stick and the active database. GIF through Pillow;
 MP4 through an ``ffmpeg`` executable (``imageio-ffmpeg``'s bundled one, or ``ffmpeg`` on PATH).
@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RaconError
-from ..evaluation.trajectory import EXPORT_FIELDS, Trajectory
-from ..io import atomic_write
-from ..io import check_output_file
+from ..rollout.trajectory import EXPORT_FIELDS, Trajectory
+from ..fileio.files import atomic_write
+from ..fileio.files import check_output_file
 from .files import atomic_output
 from .scene import DisplayScene
 from .style import GHOST_OPACITY, database_color

@@ -4,7 +4,7 @@ A checkpoint is ``torch.save`` of a dict (:data:`SCHEMA`): tensors, dicts, lists
 numbers only. It is never unpickled, not even by ``torch.load(weights_only=True)``, whose
 restricted unpickler still hands file-chosen storage offsets, sizes, strides and dtypes to
 torch's rebuild functions: :func:`load_checkpoint` walks the opcodes of the archive's
-``data.pkl`` itself (:class:`~racon_warp.pickle_data.PickleReader`, as the AMP motion reader
+``data.pkl`` itself (:class:`~racon_warp.fileio.pickle_data.PickleReader`, as the AMP motion reader
 does) and makes every tensor here from its storage record's raw bytes, with a dtype of
 :data:`_STORAGE_DTYPES` and its extent checked against the record before torch sees it. On top
 of that, :func:`load_checkpoint` checks the
@@ -30,12 +30,12 @@ import torch
 
 from ..character import load_skeleton, skeleton_fingerprint
 from ..errors import RaconError
-from ..io import atomic_write
+from ..fileio.files import atomic_write
 from ..motion.database import CONTACT_RULES
 from ..motion.features import FEATURE_DIM, FEATURE_NAMES
-from ..pickle_data import Name, PickleReader, Pseudo, brief, same
+from ..fileio.pickle_data import Name, PickleReader, Pseudo, brief, same
 from ..retrieval.knn import METRICS
-from ..sim.config import EnvConfig
+from ..task.config import EnvConfig
 
 log = logging.getLogger(__name__)
 
@@ -277,7 +277,7 @@ def _module_metadata(value) -> bool:
 
 
 class _CheckpointReader(PickleReader):
-    """The value of a checkpoint's ``data.pkl``, by :class:`~racon_warp.pickle_data.PickleReader`.
+    """The value of a checkpoint's ``data.pkl``, by :class:`~racon_warp.fileio.pickle_data.PickleReader`.
 
     Admitted besides plain data, as ``torch.save`` writes them: ``OrderedDict`` (state dicts,
     with the ``_metadata`` their BUILD sets), storages as persistent references
@@ -557,7 +557,7 @@ def _check_rng(r, where: str) -> None:
 
 def _walk(tree, root: str, where: str):
     """(key path, value) of every entry under ``tree``, at most a million. A dict or list met
-    twice is refused: the reader refuses one referenced twice (:mod:`racon_warp.pickle_data`), so
+    twice is refused: the reader refuses one referenced twice (:mod:`racon_warp.fileio.pickle_data`), so
     a state that shares one must not be written either."""
     stack = [(root, tree)]
     seen = 0

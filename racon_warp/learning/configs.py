@@ -31,7 +31,7 @@ One tree describes a run, and a checkpoint stores it (:meth:`TrainConfig.to_dict
                 skills=SkillConfig | None, ...)
 
 The number of environments and the device are the run's, not the configuration's: they are
-arguments of :class:`~racon_warp.sim.env.RaconEnv`. :func:`from_dict` rebuilds any of these
+arguments of :class:`~racon_warp.task.env.RaconEnv`. :func:`from_dict` rebuilds any of these
 dataclasses from plain data by their field types, and :func:`apply_overrides` sets dotted keys
 (``controller.learning_rate=1e-4``, ``env.world.substeps=8``), as ``racon train --set`` does.
 """
@@ -48,8 +48,8 @@ from dataclasses import dataclass, field
 from ..errors import UnknownNameError
 from ..options import Activation, Schedule, check_choice
 from ..motion.database import CLIP_FRAMES
-from ..sim.config import DatabaseConfig, EnvConfig, RetrievalConfig
-from ..sim.rewards import RewardConfig
+from ..task.config import DatabaseConfig, EnvConfig, RetrievalConfig
+from ..task.rewards import RewardConfig
 from .discriminator import DiscriminatorConfig
 from .skills import SkillConfig
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from ..motion.registry import DatabaseRef, resolve_databases, training_database_refs
-from ..sim.config import DatabaseConfig
+from ..task.config import DatabaseConfig
 from .checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
 from .configs import TrainConfig
 
@@ -68,7 +68,7 @@ class TrainedPolicy:
         termination on the reference (falls and time-outs only). ``databases``: what to load
         (default: :meth:`training_databases`); plug-ins beyond the training databases join the
         retrieval table."""
-        from ..sim.env import RaconEnv
+        from ..task.env import RaconEnv
         from .runner import HierarchicalRunner, env_needs
 
         refs = list(databases) if databases else self.training_databases()
@@ -97,7 +97,7 @@ def policy_files(policy: TrainedPolicy, onnx: bool = True) -> list[str]:
 def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = True) -> list[Path]:
     """TorchScript (and ONNX) of the deterministic controller and retriever of a trained policy.
 
-    Inputs are the flat observation vectors of :class:`~racon_warp.sim.env.RaconEnv`
+    Inputs are the flat observation vectors of :class:`~racon_warp.task.env.RaconEnv`
     (``controller_obs`` / ``retriever_obs``); outputs are actions of the checkpoint's
     ``action_dims`` (controller: one PD-target action per DoF; retriever: one log-weight per
     retrieval feature). With skills (ASE) the controller's last ``latent_dim`` inputs are the

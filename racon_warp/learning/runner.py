@@ -36,8 +36,8 @@ from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_LATENTS, SEED_OFFSET_REPLAY
-from ..sim.env import HighLevelPolicy, RaconEnv
-from ..sim.rewards import StepRewards, mutual_information_reward, prior_reward
+from ..task.env import HighLevelPolicy, RaconEnv
+from ..task.rewards import StepRewards, mutual_information_reward, prior_reward
 from .checkpointer import Checkpointer
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
@@ -105,7 +105,7 @@ class HierarchicalRunner:
     the controller observation (N, 177), or (N, 87) without retrieval, and outputs 28 PD-target
     actions (x ``action_scale`` [rad]); ``retriever`` (None where the weights are fixed) reads
     the retriever observation (N, 109) every ``env.interval`` steps and outputs 21 log-weights
-    of the retrieval query. The layouts are in the module docstring of :mod:`racon_warp.sim.env`.
+    of the retrieval query. The layouts are in the module docstring of :mod:`racon_warp.task.env`.
     ``discriminator`` (None without a prior) scores the environment's samples
     (``extras["disc_sample"]``) against demonstrations from the motion table (``env.table``).
     Rollout buffers hold ``steps_per_iteration`` steps x N (controller) and
@@ -119,7 +119,7 @@ class HierarchicalRunner:
     discriminator has an encoder head and its replay rows carry z. Pre-training draws z on ASE's
     schedule; steering (a learned retriever slot) sets z from its actions, (N, latent_dim), at
     each decision, while retrieval keeps the fixed weights and the policy is rewarded with the
-    controller's reward (:attr:`StepRewards.controller <racon_warp.sim.rewards.StepRewards.controller>`: the task and the frozen prior).
+    controller's reward (:attr:`StepRewards.controller <racon_warp.task.rewards.StepRewards.controller>`: the task and the frozen prior).
     """
 
     def __init__(
@@ -199,7 +199,7 @@ class HierarchicalRunner:
     # -- training ---------------------------------------------------------------------------
     def controller_obs(self) -> TensorDict:
         """The controller's observation: the environment's (module docstring of
-        :mod:`racon_warp.sim.env`) and, with skills, the latents z (N, latent_dim) after it."""
+        :mod:`racon_warp.task.env`) and, with skills, the latents z (N, latent_dim) after it."""
         return self._with_latents(self.env.controller_obs())
 
     def _with_latents(self, obs: TensorDict) -> TensorDict:

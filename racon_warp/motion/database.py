@@ -16,7 +16,7 @@ import torch
 
 from ..character import KEY_BODIES, load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, DATABASE_SCHEMA_VERSION
-from ..io import atomic_write, read_npz
+from ..fileio.files import atomic_write, read_npz
 from ..options import ContactRule, choices
 from .features import FEATURE_NAMES, retrieval_features
 from .motion import Motion, MotionError, check_unit_quaternions

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..errors import UnknownNameError
-from ..io import make_temp_dir
+from ..fileio.files import make_temp_dir
 from ..constants import DATABASE_SCHEMA_VERSION
 
 if TYPE_CHECKING:

@@ -1,11 +1,9 @@
-"""The simulated task: batched Newton simulation of N humanoids on a ground plane (PD control at
-30 Hz), gamepad-style commands, state features, reward terms and the RACon environment that
-composes them with retrieval.
+"""The Newton world only: batched simulation of N humanoids on a ground plane (PD control at
+30 Hz), its build, step and fault flags (:mod:`.world`, :mod:`.kernels`) and its benchmark.
 
-The environment lives here, above :mod:`racon_warp.retrieval` (which it composes) and below
-:mod:`racon_warp.learning` (whose runner drives it and owns the discriminator). Everything loads on
-first use, so that the command line's parser can read :data:`SOLVERS` without importing Warp,
-torch and Newton.
+The task that composes it with retrieval (environment, commands, features, rewards) is
+:mod:`racon_warp.task`, one floor up. Everything loads on first use, so that the command line's
+parser can read :data:`SOLVERS` without importing Warp, torch and Newton.
 """
 
 from .._lazy import lazy_exports
@@ -16,12 +14,5 @@ SOLVERS = choices(Solver)
 default on every device: on CPU it was the only stable candidate for this character
 (docs/benchmarks.md, "CPU solver choice")."""
 
-__all__ = ["SOLVERS", "CharacterWorld", "DatabaseConfig", "EnvConfig", "FeatureLayout", "RaconEnv", "RetrievalConfig", "RewardConfig", "Rewards", "StateFeatures", "WorldConfig"]
-__getattr__ = lazy_exports(
-    __name__,
-    {
-        "CharacterWorld": "world", "WorldConfig": "world", "RaconEnv": "env", "FeatureLayout": "features",
-        "StateFeatures": "features", "RewardConfig": "rewards", "Rewards": "rewards", "EnvConfig": "config", "DatabaseConfig": "config",
-        "RetrievalConfig": "config",
-    },
-)  # fmt: skip
+__all__ = ["SOLVERS", "CharacterWorld", "WorldConfig"]
+__getattr__ = lazy_exports(__name__, {"CharacterWorld": "world", "WorldConfig": "world"})

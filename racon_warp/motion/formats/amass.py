@@ -19,7 +19,7 @@ import numpy as np
 
 from ... import quat
 from ...character import load_skeleton
-from ...io import read_json, read_npz
+from ...fileio.files import read_json, read_npz
 from ..motion import MAX_FPS, MIN_FPS, Motion, MotionError, check_frame_count, check_motion
 from ..retarget import Z_UP_FROM_Y_UP_FACING_Z, transfer
 
@@ -54,7 +54,7 @@ SMPL_PELVIS_OFFSET = np.array([0.0, -0.22, 0.03])
 
 
 def _read(path: Path) -> dict:
-    """The arrays of an AMASS ``.npz``, sizes bounded and pickles refused (:func:`racon_warp.io.read_npz`)."""
+    """The arrays of an AMASS ``.npz``, sizes bounded and pickles refused (:func:`racon_warp.fileio.files.read_npz`)."""
     return read_npz(path, "AMASS motion")
 
 

@@ -7,7 +7,7 @@ body order, which is checked (names and bone offsets to 1 cm).
 
 The dict is a pickle, and a pickle can run any code it names or hand numpy any state it likes.
 These files are never unpickled: :class:`_PickleReader` (on the opcode walker that checkpoints
-use too, :class:`~racon_warp.pickle_data.PickleReader`) builds the values itself, admitting only
+use too, :class:`~racon_warp.fileio.pickle_data.PickleReader`) builds the values itself, admitting only
 what poselib writes (dicts, lists, tuples, strings, numbers, and numeric arrays made here from
 their raw bytes), within the budgets :data:`MAX_PICKLE_DEPTH`,
 :data:`MAX_PICKLE_ITEMS` and :data:`MAX_PICKLE_ARRAY_BYTES`.
@@ -22,8 +22,8 @@ import numpy as np
 from ... import quat
 from ...character import load_skeleton
 from ...character.kinematics import local_rotations_to_dofs
-from ...io import declared_bytes, read_npy
-from ...pickle_data import Name, PickleReader, Pseudo, brief, flag, same
+from ...fileio.files import declared_bytes, read_npy
+from ...fileio.pickle_data import Name, PickleReader, Pseudo, brief, flag, same
 from ..motion import Motion, MotionError, check_frame_count, check_motion, check_unit_quaternions
 
 MAX_PICKLE_DEPTH = 32
@@ -67,7 +67,7 @@ class _ObjectArray(Pseudo):
 
 
 class _PickleReader(PickleReader):
-    """The poselib dict of an AMP file, by :class:`~racon_warp.pickle_data.PickleReader`.
+    """The poselib dict of an AMP file, by :class:`~racon_warp.fileio.pickle_data.PickleReader`.
 
     Admitted besides plain data: ``OrderedDict`` (which becomes ``dict``), and numpy arrays and
     scalars as numpy pickles them, made here with :func:`numpy.frombuffer` from their raw bytes

@@ -15,7 +15,7 @@ import numpy as np
 
 from ... import quat
 from ...character import load_skeleton
-from ...io import read_json
+from ...fileio.files import read_json
 from ...character.kinematics import local_rotations_to_dofs
 from ..motion import Motion, MotionError, check_frame_count, check_motion, check_unit_quaternions
 from ..retarget import Z_UP_FROM_Y_UP

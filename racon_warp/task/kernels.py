@@ -73,7 +73,7 @@ def goal_reference_obs_kernel(
     # the heading difference, phase / interval
 ):
     """The goal and reference-relative parts of the observations (the module docstring of
-    :mod:`racon_warp.sim.env` lists the layouts): one launch instead of a few dozen torch ops."""
+    :mod:`racon_warp.task.env` lists the layouts): one launch instead of a few dozen torch ops."""
     i = wp.tid()
     q = root_rot[i]
     h = heading_inverse(q)
@@ -111,7 +111,7 @@ def draw_commands_kernel(
     countdown: wp.array[wp.int64],  # (N,) decisions left
     steps_since_change: wp.array[wp.int64],  # (N,)
 ):
-    """New commands where ``mask`` (:meth:`racon_warp.sim.commands.Commands.resample`)."""
+    """New commands where ``mask`` (:meth:`racon_warp.task.commands.Commands.resample`)."""
     i = wp.tid()
     if not mask[i]:
         return

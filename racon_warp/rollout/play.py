@@ -167,7 +167,7 @@ class PlaySession:
         return extras
 
     def trajectory(self):
-        """The recorded steps as a :class:`~racon_warp.evaluation.trajectory.Trajectory` on the
+        """The recorded steps as a :class:`~racon_warp.rollout.trajectory.Trajectory` on the
         environment's device, with the database and body names (``.numpy()`` for the host)."""
         from ..character import load_skeleton
 

@@ -14,11 +14,11 @@ is scored on:
    reference stepping -> reference-state resets of finished environments (which redraw their
    command and database) -> the learned reward terms from the runner's hook
    (:meth:`set_learned_reward`: the discriminator's prior on the step's sample (s_t, s_t+1,
-   s~_t+2)) -> the rewards of both policies (:class:`~racon_warp.sim.rewards.StepRewards`).
+   s~_t+2)) -> the rewards of both policies (:class:`~racon_warp.task.rewards.StepRewards`).
 
 Observation layouts (flat float32 vectors, written down once here):
 
-- controller (177): state features s_t (84, :class:`~racon_warp.sim.features.FeatureLayout`),
+- controller (177): state features s_t (84, :class:`~racon_warp.task.features.FeatureLayout`),
   goal (3: command direction in the heading frame, speed [m/s]), reference features s_retr(t+1)
   (84), reference root relative to the character (5: position in the heading frame [m], cos and
   sin of the heading difference), clip phase (1: frame of s_retr(t) in its clip / interval).
@@ -45,12 +45,12 @@ from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
 from ..retrieval import RetrievalEnv
 from ..snapshot import check_tensors_state, first_out_of_range
-from . import env_kernels
+from . import kernels as env_kernels
 from .commands import Commands
 from .config import EnvConfig
 from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards, StepRewards
-from .world import CharacterWorld
+from ..sim.world import CharacterWorld
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +76,7 @@ class RaconEnv:
     The contract with a runner (as rsl-rl's ``VecEnv``): :meth:`controller_obs` and
     :meth:`retriever_obs` (TensorDicts with ``"policy"`` (N, 177) and (N, 109)); :meth:`decide`
     (a high-level policy: retriever observation -> (N, 21) log-weights) at each decision;
-    :meth:`step` (N, 28) actions -> (obs, rewards (:class:`~racon_warp.sim.rewards.StepRewards`,
+    :meth:`step` (N, 28) actions -> (obs, rewards (:class:`~racon_warp.task.rewards.StepRewards`,
     (N,) each), dones (N,) bool, extras); the learned reward terms enter through
     :meth:`set_learned_reward`. Per-term rewards are in :attr:`rewards` (logged means in
     ``extras["log"]``). Parts: :attr:`world` (:class:`CharacterWorld`,
@@ -243,7 +243,7 @@ class RaconEnv:
         self._query = None
 
     def state_features(self) -> torch.Tensor:
-        """(N, 84) state features s of the characters now (:class:`~racon_warp.sim.features.FeatureLayout`),
+        """(N, 84) state features s of the characters now (:class:`~racon_warp.task.features.FeatureLayout`),
         computed once per state and shared by the observations, the discriminator sample and the
         fault check. The tensor is a buffer that the next state's features do not overwrite."""
         if self._state_features is None:
@@ -411,7 +411,7 @@ class RaconEnv:
         """Register the learner's reward terms (None: none; r_prior and r_mi stay as they are).
         ``hook(disc_sample)`` gets each step's discriminator sample (N, :attr:`disc_history` * 84,
         ``extras["disc_sample"]``: the pre-reset states) and returns {term: (N,)} of
-        :data:`~racon_warp.sim.rewards.LEARNED_TERMS` (the prior r_prior, ASE's r_mi), which
+        :data:`~racon_warp.task.rewards.LEARNED_TERMS` (the prior r_prior, ASE's r_mi), which
         :meth:`step` takes into the step's rewards and logged means. It runs after the step's
         physics and resets, outside a captured step graph."""
         if hook is not None and not self.disc_sample:
@@ -420,7 +420,7 @@ class RaconEnv:
 
     def step(self, actions: torch.Tensor, invalid: torch.Tensor | None = None) -> tuple[TensorDict, StepRewards, torch.Tensor, dict]:
         """One control step. Returns (controller obs, rewards, dones, extras): the controller's
-        and the retriever's rewards (:class:`~racon_warp.sim.rewards.StepRewards`, (N,) each, with
+        and the retriever's rewards (:class:`~racon_warp.task.rewards.StepRewards`, (N,) each, with
         the learned terms of :meth:`set_learned_reward`; per-term buffers in :attr:`rewards`); extras holds
         ``time_outs`` (N,) float, ``terminated`` (N,) bool (a fall, ``fell``; a fault; or the reference
         lost, ``reference_far``, see :attr:`EnvConfig.reference_termination_m`; each (N,) bool), ``episode_length`` (N,) steps before

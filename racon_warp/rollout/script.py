@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RaconError, UnknownNameError
-from ..io import parse_json
+from ..fileio.files import parse_json
 from ..motion.registry import DatabaseRef
 
 MAX_SPEED = 20.0

@@ -27,7 +27,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from .errors import RaconError
+from ..errors import RaconError
 
 MAX_ARRAY_FILE_BYTES = 8 << 30
 """Largest numpy/zip payload any loader accepts [bytes] (8 GiB); larger declared sizes are refused."""

@@ -1,6 +1,6 @@
 """State features shared by the policies' observations and the discriminator.
 
-One layout, one kernel (:func:`~racon_warp.sim.env_kernels.state_features_kernel`), three
+One layout, one kernel (:func:`~racon_warp.task.kernels.state_features_kernel`), three
 sources: the simulated character (:meth:`StateFeatures.from_world`), the retrieved reference
 (:meth:`StateFeatures.from_reference`) and demonstration frames of a motion database
 (:meth:`StateFeatures.from_frames`), so the three can never drift apart.
@@ -29,7 +29,7 @@ import torch
 import warp as wp
 
 from ..character import KEY_BODIES, load_skeleton
-from . import env_kernels as kernels
+from . import kernels
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,7 @@ class StateFeatures:
         return self.features
 
     def from_world(self, world) -> torch.Tensor:
-        """Features of the simulated characters of a :class:`~racon_warp.sim.CharacterWorld`."""
+        """Features of the simulated characters of a :class:`~racon_warp.sim.world.CharacterWorld`."""
         return self._launch(
             world.root_pos, world.root_rot, world.root_lin_vel, world.root_ang_vel, world.dof_pos, world.dof_vel,
             world.body_pos,

@@ -27,7 +27,7 @@ import torch
 import warp as wp
 
 from ..character import load_skeleton
-from . import env_kernels as kernels
+from . import kernels
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -129,7 +129,7 @@ class Rewards:
 
     def set_learned(self, terms: Mapping[str, torch.Tensor]) -> None:
         """Take this step's learned terms ({name: (N,)} of :data:`LEARNED_TERMS`, from the runner's
-        hook, :meth:`~racon_warp.sim.env.RaconEnv.set_learned_reward`) into their buffers."""
+        hook, :meth:`~racon_warp.task.env.RaconEnv.set_learned_reward`) into their buffers."""
         n = self.terms["r_prior"].shape[0]
         for name, value in terms.items():
             if name not in LEARNED_TERMS:
@@ -162,7 +162,7 @@ class Rewards:
 
 @dataclass(frozen=True)
 class StepRewards:
-    """What one control step pays each policy (:meth:`RaconEnv.step <racon_warp.sim.env.RaconEnv.step>`):
+    """What one control step pays each policy (:meth:`RaconEnv.step <racon_warp.task.env.RaconEnv.step>`):
     (N,) float32, unitless weighted sums of the terms of the module docstring, 0 where the step
     faulted (its transition ends without reward)."""
 

@@ -22,7 +22,7 @@ import warp as wp
 
 from ..constants import CONTROL_HZ
 from ..snapshot import check_tensors_state, first_out_of_range
-from . import env_kernels
+from . import kernels as env_kernels
 
 if TYPE_CHECKING:
     from ..retrieval.table import FrameTable

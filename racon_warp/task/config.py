@@ -1,6 +1,6 @@
 """The environment's configuration: what a character's world, task and rewards are.
 
-:class:`EnvConfig` is everything :class:`~racon_warp.sim.env.RaconEnv` reads; the learners'
+:class:`EnvConfig` is everything :class:`~racon_warp.task.env.RaconEnv` reads; the learners'
 settings (PPO, discriminator, rollout length) live beside it in
 :class:`~racon_warp.learning.configs.TrainConfig`, which nests it as ``env`` (an environment
 configuration apart from the agent's, as rsl-rl and mjlab keep them).
@@ -16,7 +16,7 @@ from ..motion.features import FEATURE_NAMES
 from ..options import Metric, check_choice
 from .commands import CommandConfig
 from .rewards import RewardConfig
-from .world import WorldConfig
+from ..sim.world import WorldConfig
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -22,7 +22,7 @@ import pickletools
 import reprlib
 from typing import ClassVar
 
-from .errors import RaconError
+from ..errors import RaconError
 
 _VALUE_OPS = {
     "NONE", "NEWTRUE", "NEWFALSE", "INT", "BININT", "BININT1", "BININT2", "LONG", "LONG1", "LONG4", "FLOAT", "BINFLOAT",
