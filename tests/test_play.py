@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from racon_warp.cli import main
-from racon_warp.rollout.play import (
+from racon_warp.export.viewer import (
     command_from_stick,
     database_for_key,
     direction_from_keys,
@@ -295,12 +295,13 @@ class FakeViewer:
 
 
 def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
-    from racon_warp.rollout import play
-    from racon_warp.rollout.play import PlaySession, run_viewer
+    from racon_warp.export import viewer as viewer_module
+    from racon_warp.export.viewer import run_viewer
+    from racon_warp.rollout.play import PlaySession
     from racon_warp.export.style import database_color
     from racon_warp.learning.policy import load_policy
 
-    monkeypatch.setattr(play, "_key_name", lambda symbol: symbol)  # the fake viewer sends names
+    monkeypatch.setattr(viewer_module, "_key_name", lambda symbol: symbol)  # the fake viewer sends names
     runner = load_policy(setup["ckpt"]).open(1, databases=[*setup["dbs"], setup["zombie"]])
     session = PlaySession(runner)
     viewer = FakeViewer(40, presses={0: ["plus"] * 4, 20: ["_3"]}, held=lambda k: {"up"} if k < 10 else {"up", "right"})

@@ -64,12 +64,8 @@ def _play_rollout(args, script, frames: int | None, what: str):
 
 
 def cmd_play(args) -> int:
-    from ..rollout.play import (
-        check_viewer_available,
-        retrieval_summary,
-        run_script,
-        run_viewer,
-    )
+    from ..export.viewer import check_viewer_available, run_viewer
+    from ..rollout.play import retrieval_summary, run_script
     from ..fileio.files import atomic_write, check_output_file
 
     if args.log is not None:
