@@ -8,7 +8,7 @@ from racon_warp.task.features import StateFeatures
 from racon_warp.retrieval.table import database_frames
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
-from racon_warp.retrieval import RetrievalEnv
+from racon_warp.retrieval import ReferenceClips
 from racon_warp.sim import CharacterWorld, WorldConfig
 
 from .conftest import DEVICES, motion_file
@@ -32,7 +32,7 @@ def test_reference_path_equals_clip_path():
     walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()
     db = MotionDatabase.build("walk", [walk])
     n = 4
-    env = RetrievalEnv({"walk": db}, n)
+    env = ReferenceClips({"walk": db}, n)
     # characters standing exactly where the clips start: stitching is then the identity
     clips = np.array([0, 3, 7, 11])
     start = db.clip_start[clips]

@@ -4,6 +4,6 @@ from .knn import METRICS, NearestClip, RetrievalFault, nearest_clip, nearest_cli
 
 __all__ = ["METRICS", "NearestClip", "RetrievalFault", "nearest_clip", "nearest_clip_numpy", "topk_clips"]
 
-from .clips import RetrievalEnv  # noqa: E402
+from .clips import ReferenceClips  # noqa: E402
 
-__all__ += ["RetrievalEnv"]
+__all__ += ["ReferenceClips"]

@@ -1,4 +1,4 @@
-"""The retrieval environment of RACon (paper section 2.1, Fig. 3).
+"""The characters' reference clips in RACon (paper section 2.1, Fig. 3): retrieval events and stepping.
 
 Every retrieval event, each of N characters forms a raw query q from its state and goal
 (:func:`racon_warp.motion.features.retrieval_features`, the function that built the keys), the
@@ -39,7 +39,7 @@ from .table import FrameTable, clip_travel, table_layout
 log = logging.getLogger(__name__)
 
 
-class RetrievalEnv:
+class ReferenceClips:
     """Batched clip retrieval, stitching and stepping for ``num_envs`` characters."""
 
     def __init__(
@@ -49,7 +49,7 @@ class RetrievalEnv:
         """``key_stats``: (mean, std) (D,) of the feature normalisation; None: computed from these
         databases. Pass a checkpoint's statistics so that its learned weights keep their meaning."""
         if not databases:
-            raise ValueError("RetrievalEnv needs at least one database")
+            raise ValueError("ReferenceClips needs at least one database")
         if metric not in METRICS:
             raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
         if num_envs <= 0:

@@ -1,8 +1,8 @@
 """The motion table: the frames of every loaded database back to back on one device.
 
-One upload serves retrieval (Warp arrays in :class:`~racon_warp.retrieval.RetrievalEnv`),
+One upload serves retrieval (Warp arrays in :class:`~racon_warp.retrieval.ReferenceClips`),
 reference-state resets and the discriminator's demonstrations: :class:`FrameTable` holds zero-copy
-torch views of the retrieval table's arrays (``RetrievalEnv.table``), or, for standalone use
+torch views of the retrieval table's arrays (``ReferenceClips.table``), or, for standalone use
 and tests, copies of databases (:meth:`FrameTable.build`).
 """
 
@@ -71,7 +71,7 @@ class FrameTable:
 
     @classmethod
     def build(cls, databases, device) -> FrameTable:
-        """A table of copies of ``databases`` (standalone use; environments use ``RetrievalEnv.table``)."""
+        """A table of copies of ``databases`` (standalone use; environments use ``ReferenceClips.table``)."""
         dbs = list(databases)
         parts = [database_frames(db, device) for db in dbs]
         frames = {k: torch.cat([p[k] for p in parts]) for k in FRAME_FIELDS}

@@ -43,7 +43,7 @@ from .. import quat_torch
 from ..constants import CONTROL_HZ, SEED_OFFSET_COMMANDS
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
-from ..retrieval import RetrievalEnv
+from ..retrieval import ReferenceClips
 from ..snapshot import check_tensors_state, first_out_of_range
 from . import kernels as env_kernels
 from .commands import Commands
@@ -80,7 +80,7 @@ class RaconEnv:
     (N,) each), dones (N,) bool, extras); the learned reward terms enter through
     :meth:`set_learned_reward`. Per-term rewards are in :attr:`rewards` (logged means in
     ``extras["log"]``). Parts: :attr:`world` (:class:`CharacterWorld`,
-    state views in the world frame), :attr:`retrieval` (:class:`RetrievalEnv`, reference views),
+    state views in the world frame), :attr:`retrieval` (:class:`ReferenceClips`, reference views),
     :attr:`commands` (:class:`Commands`). Clocks: :attr:`interval` control steps between
     retriever decisions (14), :attr:`max_episode_length` steps (300 at 10 s), :attr:`episode_length`
     (N,) steps so far.
@@ -101,7 +101,7 @@ class RaconEnv:
         for name, db in databases.items():
             layout.check_compatible(FeatureLayout(layout.names, db.skeleton), f"database {name!r}")
         self.world = CharacterWorld(config.world, num_envs, str(self.device))
-        self.retrieval = RetrievalEnv(databases, num_envs, str(self.device), metric=config.retrieval.metric, key_stats=key_stats)
+        self.retrieval = ReferenceClips(databases, num_envs, str(self.device), metric=config.retrieval.metric, key_stats=key_stats)
         self.interval = self.retrieval.clip_frames - 1
         self.max_episode_length = int(round(config.episode_s * CONTROL_HZ))
         # s_t (the observed state) and s_t+1 (after the physics, before resets) in buffers of
@@ -287,7 +287,7 @@ class RaconEnv:
         environments: a state of another N is refused (resume with the checkpoint's
         ``--num-envs``, or from its compact form, which holds no environment state); so is any
         tensor of another shape or dtype, and any index or counter out of range of the databases
-        and sizes in force now (:meth:`RetrievalEnv.check_state_dict`)."""
+        and sizes in force now (:meth:`ReferenceClips.check_state_dict`)."""
         if not isinstance(state, dict):
             raise ValueError(f"key 'env' must be a dict, got {type(state).__name__}")
         lengths = state.get("episode_length")

@@ -97,7 +97,7 @@ class StateFeatures:
         )  # fmt: skip
 
     def from_reference(self, env, offset: int) -> torch.Tensor:
-        """Features of a :class:`~racon_warp.retrieval.RetrievalEnv` reference frame
+        """Features of a :class:`~racon_warp.retrieval.ReferenceClips` reference frame
         (offset 1: s_retr(t+1), 2: s~(t+2))."""
         return self._launch(
             env.ref_root_pos[offset], env.ref_root_rot[offset], env.ref_root_lin_vel[offset], env.ref_root_ang_vel[offset],

@@ -5,7 +5,7 @@ import torch
 from racon_warp import quat
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
-from racon_warp.retrieval import RetrievalEnv, nearest_clip_numpy
+from racon_warp.retrieval import ReferenceClips, nearest_clip_numpy
 
 from .conftest import DEVICES, motion_file
 
@@ -33,7 +33,7 @@ def random_characters(n, rng):
 def test_retrieval_matches_reference_and_stitches(databases, device):
     rng = np.random.default_rng(0)
     n = 32
-    env = RetrievalEnv(databases, n, device)
+    env = ReferenceClips(databases, n, device)
     db = databases["locomotion"]
     query = torch.tensor(db.keys[rng.integers(0, db.num_clips, n)] + rng.normal(0, 0.1, (n, db.key_dim)), dtype=torch.float32)
     weights = torch.tensor(rng.uniform(0.2, 2.0, (n, db.key_dim)), dtype=torch.float32)
@@ -58,7 +58,7 @@ def test_retrieval_matches_reference_and_stitches(databases, device):
 def test_stepping_reproduces_the_clip_relative_motion(databases, device):
     rng = np.random.default_rng(1)
     n = 8
-    env = RetrievalEnv(databases, n, device)
+    env = ReferenceClips(databases, n, device)
     db = databases["locomotion"]
     pos, rot = random_characters(n, rng)
     query = torch.tensor(db.keys[rng.integers(0, db.num_clips, n)], dtype=torch.float32)
@@ -91,7 +91,7 @@ def test_switching_to_a_plugin_database(databases, tmp_path, device):
     zombie = MotionDatabase.build("zombie", [load_motion(motion_file("deepmimic/humanoid3d_zombie_walk.txt")).resampled(30).ground_aligned()])
     path = zombie.save(tmp_path / "zombie.npz")
     n = 16
-    env = RetrievalEnv(databases, n, device)
+    env = ReferenceClips(databases, n, device)
     rng = np.random.default_rng(2)
     loco = databases["locomotion"]
     pos, rot = random_characters(n, rng)
@@ -112,7 +112,7 @@ def test_switching_to_a_plugin_database(databases, tmp_path, device):
 
 def test_masked_retrieval_keeps_other_envs(databases):
     n = 6
-    env = RetrievalEnv(databases, n)
+    env = ReferenceClips(databases, n)
     db = databases["locomotion"]
     pos, rot = random_characters(n, np.random.default_rng(3))
     env.retrieve(torch.tensor(db.keys[:n]), torch.ones(n, db.key_dim), torch.ones(n, dtype=torch.int32), pos, rot)
@@ -124,7 +124,7 @@ def test_masked_retrieval_keeps_other_envs(databases):
 
 def test_policy_weights_are_clamped_not_trusted(databases):
     n = 4
-    env = RetrievalEnv(databases, n)
+    env = ReferenceClips(databases, n)
     db = databases["locomotion"]
     pos, rot = random_characters(n, np.random.default_rng(4))
     w = torch.full((n, db.key_dim), float("nan"))
