@@ -70,7 +70,8 @@ def _count_launches(env, actions: torch.Tensor, steps: int) -> dict:
 
 def _step(env, actions: torch.Tensor, t: int) -> None:
     if t % env.interval == 0:
-        env.decide(lambda obs: torch.randn(env.num_envs, env.num_retriever_actions, device=actions.device))
+        env.decision_obs()
+        env.retrieve(torch.randn(env.num_envs, env.num_retriever_actions, device=actions.device))
     env.controller_obs()
     env.step(actions)
 

@@ -40,7 +40,7 @@ def main() -> None:
     distances, fall_lengths = [], []
     for t in range(args.steps):
         if t % env.interval == 0:
-            env.decide(None)
+            env.retrieve(None)
         noise = torch.randn(args.num_envs, env.num_actions, generator=gen, device=env.torch_device)
         _, _, dones, extras = env.step(noise * (args.noise / cfg.action_scale))
         fall_lengths += extras["episode_length"][extras["fell"]].tolist()

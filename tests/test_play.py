@@ -318,16 +318,14 @@ def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
     np.testing.assert_allclose(viewer.camera_pos[:2], rollout.body_pos[-1, 0, 0, :2] - [0.0, 4.0], atol=1e-5)  # follows
 
 
-def test_a_play_runner_scores_with_the_prior_but_keeps_no_trainer(setup):
+def test_a_play_runner_keeps_no_trainer(setup):
     """A trained policy opened to play (eval, play, export) builds no discriminator trainer (its
-    replay is ~0.9 GB at N = 4,096) yet still pays the prior from the loaded discriminator, and
-    refuses to train."""
+    replay is ~0.9 GB at N = 4,096) and refuses to train; it steps without computing rewards."""
     from racon_warp.learning.policy import load_policy
 
     runner = load_policy(setup["ckpt"]).open(2, databases=setup["dbs"])
     assert runner.disc_trainer is None and runner.discriminator is not None
-    runner.play_step()
-    prior = runner.env.rewards.terms["r_prior"]
-    assert torch.isfinite(prior).all() and bool((prior > 0).any())  # the discriminator's reward reached the step
+    extras = runner.play_step()
+    assert torch.isfinite(extras["body_pos"]).all()
     with pytest.raises(RuntimeError, match="built to play"):
         runner.run_iteration()

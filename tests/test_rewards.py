@@ -8,7 +8,8 @@ from racon_warp import quat
 from racon_warp.character import load_skeleton
 from . import reference as ref
 from racon_warp.task.features import FeatureLayout, StateFeatures
-from racon_warp.task.rewards import RewardConfig, Rewards, prior_reward
+from racon_warp.learning.rewards import prior_reward
+from racon_warp.task.rewards import RewardConfig, Rewards
 
 from .conftest import DEVICES
 
@@ -102,13 +103,13 @@ def test_layout_mismatch_names_both():
         ours.check_compatible(other)
 
 
-def test_learned_terms_are_named_and_shaped():
-    r = Rewards(3, RewardConfig(w_g=0.0, w_ref=0.0, w_prior=0.5, w_g_retr=0.0))
-    r.set_learned({"r_prior": torch.tensor([1.0, 0.0, 0.5])})
-    assert r.controller().tolist() == [0.5, 0.0, 0.25] and r.retriever().tolist() == [0.5, 0.0, 0.25]
-    paid = r.for_policies(torch.tensor([False, False, True]))
-    assert paid.controller.tolist() == [0.5, 0.0, 0.0] and paid.retriever.tolist() == [0.5, 0.0, 0.0]  # a faulted step pays nothing
-    with pytest.raises(ValueError, match="a learned reward term must be one of r_prior, r_mi, got 'r_g'"):
-        r.set_learned({"r_g": torch.zeros(3)})
-    with pytest.raises(ValueError, match=r"learned reward term 'r_prior' must be \(3,\), got \(2,\)"):
-        r.set_learned({"r_prior": torch.zeros(2)})
+def test_policies_are_paid_the_weighted_task_and_learned_terms_and_nothing_on_a_fault():
+    """The learner's sums (learning/rewards.py), by hand: controller w_g r_g + w_ref r_ref + w_prior
+    r_prior, retriever w~_g r~_g + w_prior r_prior; a faulted step pays neither policy."""
+    from racon_warp.learning.rewards import policy_rewards
+
+    task = {"r_g": torch.tensor([1.0, 0.0, 1.0]), "r_ref": torch.tensor([0.5, 0.5, 0.5]), "r_g_retr": torch.tensor([0.25, 0.5, 1.0])}
+    learned = {"r_prior": torch.tensor([1.0, 0.0, 0.5]), "r_mi": torch.tensor([9.0, 9.0, 9.0])}  # r_mi weighs 0 here
+    paid = policy_rewards(task, learned, RewardConfig(w_g=0.5, w_ref=0.5, w_prior=0.5, w_g_retr=1.0), torch.tensor([False, False, True]))
+    assert paid.controller.tolist() == [1.25, 0.25, 0.0]
+    assert paid.retriever.tolist() == [0.75, 0.5, 0.0]

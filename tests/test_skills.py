@@ -26,7 +26,8 @@ from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.task.config import DatabaseConfig
 from racon_warp.task.env import RaconEnv
-from racon_warp.task.rewards import Rewards, mutual_information_reward
+from racon_warp.learning.rewards import mutual_information_reward
+from racon_warp.task.rewards import Rewards
 
 from .conftest import DEVICES, motion_file
 
@@ -53,7 +54,7 @@ def walk_db(tmp_path_factory):
 
 def runner_of(cfg: TrainConfig, dbs, num_envs: int = 8, seed: int = 0, out=None) -> HierarchicalRunner:
     torch.manual_seed(seed)
-    return HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, num_envs, seed=seed, bootstrap_retriever=cfg.learn_retriever), out)
+    return HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, num_envs, seed=seed), out)
 
 
 # -- the mechanisms, by hand ----------------------------------------------------------------------
@@ -111,14 +112,14 @@ def test_mutual_information_reward_matches_the_formula(device):
 
 
 def test_controller_reward_adds_the_weighted_mutual_information():
+    from racon_warp.learning.rewards import policy_rewards
     from racon_warp.task.rewards import RewardConfig
 
-    r = Rewards(2, RewardConfig(w_g=0.0, w_ref=0.0, w_prior=0.5, w_mi=0.25))
     r_mi = mutual_information_reward(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), kappa=1.0)
-    r.set_learned({"r_prior": torch.tensor([1.0, 0.4]), "r_mi": r_mi})
-    torch.testing.assert_close(r.controller(), torch.tensor([0.5 + 0.25, 0.2]))
-    torch.testing.assert_close(r.controller(prior=False), torch.zeros(2))
-
+    zero = torch.zeros(2)
+    paid = policy_rewards({"r_g": zero, "r_ref": zero, "r_g_retr": zero}, {"r_prior": torch.tensor([1.0, 0.4]), "r_mi": r_mi},
+                          RewardConfig(w_g=0.0, w_ref=0.0, w_prior=0.5, w_mi=0.25), torch.zeros(2, dtype=torch.bool))  # fmt: skip
+    torch.testing.assert_close(paid.controller, torch.tensor([0.5 + 0.25, 0.2]))
 
 def test_diversity_ratio_and_loss_by_hand():
     """Opposite unit actions for orthogonal latents: action change mean((1, -1)^2) = 1 over a

@@ -27,11 +27,15 @@ def _step(env: RaconEnv, t: int, g: torch.Generator) -> tuple:
     """Control step ``t`` with seeded random actions (a retrieval decision every interval);
     what it returned."""
     if t % env.interval == 0:
-        env.decide(lambda obs: torch.randn(env.num_envs, env.num_retriever_actions, generator=g, device=env.torch_device))
+        env.decision_obs()
+        env.retrieve(torch.randn(env.num_envs, env.num_retriever_actions, generator=g, device=env.torch_device))
     env.controller_obs()
     actions = 0.3 * torch.randn(env.num_envs, env.num_actions, generator=g, device=env.torch_device)
-    obs, rewards, dones, extras = env.step(actions)
-    return obs["policy"].clone(), dones.clone(), extras["disc_sample"].clone(), rewards.controller.clone(), env.retrieval.clip.clone()
+    obs, task, dones, extras = env.step(actions)
+    return (
+        obs["controller"].clone(), obs["retriever"].clone(), dones.clone(), obs["discriminator"].clone(), task["r_ref"].clone(),
+        extras["body_pos"].clone(), env.retrieval.clip.clone(),
+    )  # fmt: skip
 
 
 def _drive(env: RaconEnv, steps: int, seed: int) -> list[tuple]:
@@ -79,7 +83,7 @@ def test_graph_step_equals_eager_step_on_cuda():
         eager.load_state_dict(graphed.state_dict())
         x, y = _step(graphed, t, ga), _step(eager, t, gb)
         resets += int(y[1].sum())
-        for name, u, v in zip(("obs", "dones", "disc_sample", "reward", "clip"), x, y):
+        for name, u, v in zip(("obs", "retriever_obs", "dones", "disc_sample", "r_ref", "body_pos", "clip"), x, y):
             err = (u.float() - v.float()).abs()
             bad = err > 1e-4 + 1e-4 * v.float().abs()
             assert not bool(bad.any()), (

@@ -15,7 +15,7 @@ from racon_warp.task.config import DatabaseConfig
 from racon_warp.task.env import RaconEnv
 from racon_warp.learning.policy import export_policies, load_policy
 from racon_warp.learning.checkpoint import load_checkpoint
-from racon_warp.learning.runner import HierarchicalRunner
+from racon_warp.learning.runner import HierarchicalRunner, policy_obs
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
@@ -43,7 +43,7 @@ def databases(paths):
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_each_config_trains_two_iterations(name, db_files, tmp_path):
     cfg = get_config(name).replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, bootstrap_retriever=cfg.learn_retriever), tmp_path)
+    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path)
     for _ in range(2):
         stats = runner.run_iteration()
     assert all(math.isfinite(v) for v in stats.values())
@@ -99,7 +99,7 @@ def test_policies_act_on_what_they_are_scored_on(racon_runner):
     checked = {"steps": 0, "decisions": 0}
 
     def checking_step(actions, invalid=None):
-        now = env.controller_obs()["policy"]
+        now = env.controller_obs()
         torch.testing.assert_close(seen["ctrl"], now, msg="the controller acted on a stale observation")
         if "retr" in seen:
             direction, speed = seen.pop("retr_goal")
@@ -129,10 +129,13 @@ def test_retriever_transitions_are_interval_sums(racon_runner):
     rewards = []
 
     def logging_step(actions, invalid=None):
-        obs, reward, dones, extras = out = step(actions, invalid)
-        value = critic(extras["terminal_retriever_obs"]).squeeze(-1)  # the critic is fixed during a rollout
+        obs, task, dones, extras = out = step(actions, invalid)
+        value = critic(policy_obs(obs["retriever"])).squeeze(-1)  # the critic is fixed during a rollout
         log.append((dones.clone(), extras["time_outs"].clone(), value.clone()))
-        rewards.append(reward.retriever.clone())
+        # r_retr = w~_g r~_g + w_prior r_prior, by hand from the step's terms (a faulted step pays 0)
+        w = runner.config.env.rewards
+        r_retr = w.w_g_retr * task["r_g_retr"] + w.w_prior * runner.learned_terms(obs)["r_prior"]
+        rewards.append(torch.where(extras["faulted"], 0.0, r_retr))
         return out
 
     env.step = logging_step
@@ -159,30 +162,38 @@ def test_retriever_transitions_are_interval_sums(racon_runner):
 
 
 def test_logged_and_paid_prior_are_this_step_s(racon_runner):
-    """The prior the step pays and logs (``extras["log"]["r_prior"]``, the mean over environments
-    that did not fault) is the discriminator's on this step's sample, not the previous step's."""
+    """The prior the controller is paid, and the one logged (the mean over environments that did
+    not fault), is the discriminator's on the sample of the step just taken (the observation group
+    ``discriminator``), not the previous step's."""
     runner, env = racon_runner, racon_runner.env
     cfg, disc = runner.config, runner.discriminator
     w = cfg.env.rewards
-    step, checked = env.step, []
+    step, process = env.step, runner.controller.process_env_step
+    last, checked, logged = {}, [], torch.zeros(())
 
-    def checking_step(actions, invalid=None):
-        out = obs, rewards, dones, extras = step(actions, invalid)
-        sample = extras["disc_sample"][:, : cfg.discriminator.history * env.state_dim]
-        prior = ref.prior_reward(disc(sample).double(), w.prior_alpha, w.prior_eps, cfg.discriminator.loss).float()
-        kept = ~extras["faulted"]
-        torch.testing.assert_close(extras["log"]["r_prior"], prior[kept].mean(), rtol=1e-5, atol=1e-6)
-        task = w.w_g * env.rewards.terms["r_g"] + w.w_ref * env.rewards.terms["r_ref"]
-        torch.testing.assert_close(rewards.controller[kept], (task + w.w_prior * prior)[kept], rtol=1e-5, atol=1e-6)
-        checked.append(float(prior.std()))
+    def spying_step(actions, invalid=None):
+        last["out"] = out = step(actions, invalid)
         return out
 
-    env.step = checking_step
+    def checking_process(obs, rewards, dones, extras):
+        nonlocal logged
+        o, task, _, ex = last["out"]
+        sample = o["discriminator"][:, : cfg.discriminator.history * env.state_dim]
+        prior = ref.prior_reward(disc(sample).double(), w.prior_alpha, w.prior_eps, cfg.discriminator.loss).float()
+        kept = ~ex["faulted"]
+        want = w.w_g * task["r_g"] + w.w_ref * task["r_ref"] + w.w_prior * prior
+        torch.testing.assert_close(rewards[kept], want[kept], rtol=1e-5, atol=1e-6)
+        logged = logged + prior[kept].mean()
+        checked.append(float(prior.std()))
+        return process(obs, rewards, dones, extras)
+
+    env.step, runner.controller.process_env_step = spying_step, checking_process
     try:
-        runner.rollout()
+        rollout = runner.rollout()
     finally:
-        env.step = step
+        env.step, runner.controller.process_env_step = step, process
     assert len(checked) == STEPS and max(checked) > 0  # the prior differs between environments: a lagged one would not match
+    torch.testing.assert_close(rollout["sums"]["r_prior"], logged, rtol=1e-5, atol=1e-5)
 
 
 def test_contact_rules_follow_each_environment_s_database(db_files):
@@ -214,9 +225,9 @@ def test_reset_assignment_follows_the_database_weights(db_files):
 
 def test_observations_targets_and_episode_starts(racon_runner):
     env = racon_runner.env
-    obs = env.controller_obs()["policy"]
+    obs = env.controller_obs()
     torch.testing.assert_close(obs[:, -1], env.retrieval.phase.float() / env.interval)
-    robs = env.retriever_obs()["policy"]
+    robs = env.retriever_obs()
     torch.testing.assert_close(robs[:, -1], env.commands.seconds_since_change())
     targets = env.pd_targets(torch.full((env.num_envs, env.num_actions), 100.0))
     assert torch.all(targets <= env.dof_upper + 1e-6) and torch.equal(targets, env.dof_upper.expand_as(targets))
@@ -277,8 +288,8 @@ def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     assert {f.name for f in files} == {"controller.pt", "controller.onnx", "retriever.pt", "retriever.onnx"}
     assert sorted(p.name for p in (tmp_path / "exported").iterdir()) == sorted(f.name for f in files)  # no .onnx.data beside
     policy = torch.jit.load(str(tmp_path / "exported" / "controller.pt"))
-    obs = runner.env.controller_obs()["policy"]
-    expected = runner.controller.get_policy()(runner.env.controller_obs())
+    obs = runner.env.controller_obs()
+    expected = runner.controller.get_policy()(runner.controller_obs())
     torch.testing.assert_close(policy(obs), expected)
     # the ONNX file alone, at another batch size than the export's: same actions
     from onnx.reference import ReferenceEvaluator
@@ -433,7 +444,7 @@ def test_planted_nan_is_reset_counted_and_training_continues(racon_runner):
         obs = controller_obs()
         calls["n"] += 1
         if calls["n"] == 3:
-            obs["policy"][1, 5] = float("nan")
+            obs[1, 5] = float("nan")
             env.world.dof_vel[1, 0] = float("nan")  # the state too: physics must not spread it
         return obs
 

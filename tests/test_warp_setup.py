@@ -46,7 +46,8 @@ env = RaconEnv(get_config("racon").env, databases, 4, "cpu", seed=0)
 g = torch.Generator().manual_seed(0)
 for t in range(2 * env.interval):
     if t % env.interval == 0:
-        env.decide(lambda obs: torch.randn(env.num_envs, env.num_retriever_actions, generator=g))
+        env.decision_obs()
+        env.retrieve(torch.randn(env.num_envs, env.num_retriever_actions, generator=g))
     env.controller_obs()
     env.step(0.3 * torch.randn(env.num_envs, env.num_actions, generator=g))
 env.reset(torch.ones(env.num_envs, dtype=torch.bool), env._reset_uniform)

@@ -157,7 +157,7 @@ def cmd_train(args) -> int:
     import torch
 
     from ..learning.checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
-    from ..learning.runner import HierarchicalRunner, env_needs, parameter_checksum
+    from ..learning.runner import HierarchicalRunner, parameter_checksum
     from ..motion.registry import resolve_databases
     from ..task.env import RaconEnv
     from ..sim.world import resolve_device
@@ -183,7 +183,6 @@ def cmd_train(args) -> int:
     torch.manual_seed(config.seed + SEED_STRIDE_PER_RANK * rank)
     env = RaconEnv(
         config.env, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats, capture_step=args.capture_step,
-        **env_needs(config),
     )  # fmt: skip
     torch_device = str(env.torch_device)
     t_env = time.perf_counter()

@@ -97,7 +97,7 @@ class Checkpointer:
             "config": run.config.to_dict(),
             "skeleton": skeleton_fingerprint(load_skeleton()),
             "state_dim": env.state_dim,
-            "obs_dims": {"controller": run.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs()["policy"].shape[1]},
+            "obs_dims": {"controller": run.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs().shape[1]},
             "action_dims": {"controller": env.num_actions, "retriever": env.num_retriever_actions if run.latents is None else run.latents.z.shape[1]},
             "databases": {name: {"contacts": db.contacts} for name, db in env.databases.items()},
             "retrieval": {"key_mean": env.key_stats[0].tolist(), "key_std": env.key_stats[1].tolist(), "metric": run.config.env.retrieval.metric},

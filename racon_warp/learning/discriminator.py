@@ -6,7 +6,7 @@ samples are (s_t, s_t+1, s~_t+2) with the retrieved s~_t+2; the AMP variant uses
 (``history=2``). Loss: binary cross-entropy on logits (demo -> 1, policy -> 0; eq. 5), or the
 least-squares form; gradient penalty (w_gp / 2) E_demo ||d logit / d x||^2 on normalised demo
 inputs; logit regularisation w_logit ||W_out||^2 on the output layer's weights (as AMP does).
-The prior reward is computed by :func:`racon_warp.task.rewards.prior_reward` from
+The prior reward is computed by :func:`racon_warp.learning.rewards.prior_reward` from
 :meth:`Discriminator.forward`'s logits, in the form that matches the loss: least squares (the
 default) gives AMP's bounded max(0, 1 - (d - 1)^2 / 4) in [0, 1]; BCE the paper's
 -alpha log max(1 - D, eps), which grows to -log(eps) where the policy fools the discriminator.

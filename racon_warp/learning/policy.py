@@ -69,12 +69,12 @@ class TrainedPolicy:
         (default: :meth:`training_databases`); plug-ins beyond the training databases join the
         retrieval table."""
         from ..task.env import RaconEnv
-        from .runner import HierarchicalRunner, env_needs
+        from .runner import HierarchicalRunner
 
         refs = list(databases) if databases else self.training_databases()
         dbs = resolve_databases(refs)
         config = self.config.with_env(randomize_episode_start=False, reference_termination_m=0.0, databases=DatabaseConfig(names=tuple(dbs))).replace(seed=seed)
-        env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(self.checkpoint), **env_needs(config))
+        env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(self.checkpoint))
         runner = HierarchicalRunner(config, env, None, device=str(env.torch_device), trains=False)
         runner.checkpoints.load_state(self.checkpoint, optimizers=False, where=str(self.path))
         return runner

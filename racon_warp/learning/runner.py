@@ -36,14 +36,15 @@ from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_LATENTS, SEED_OFFSET_REPLAY
-from ..task.env import HighLevelPolicy, RaconEnv
-from ..task.rewards import StepRewards, mutual_information_reward, prior_reward
+from ..task.env import RaconEnv
+from ..task.rewards import term_means
 from .checkpointer import Checkpointer
 from .configs import TrainConfig
 from .decisions import DecisionAccumulator
 from .logger import RunLogger, device_description
 from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
 from .ppo import AuxiliaryLoss, SyncFreeGaussian, SyncFreePPO
+from .rewards import LEARNED_TERMS, StepRewards, mutual_information_reward, policy_rewards, prior_reward
 from .skills import DiversityLoss, SkillLatents
 from .speed import SpeedConfig, make_adam, update_precision
 
@@ -87,11 +88,9 @@ def _make_ppo(
     return algo
 
 
-def env_needs(config: TrainConfig) -> dict[str, bool]:
-    """The :class:`RaconEnv` keywords that give this configuration's learners what they read:
-    terminal retriever observations for a learned retriever, discriminator samples for a
-    discriminator (``RaconEnv(config.env, ..., **env_needs(config))``)."""
-    return {"bootstrap_retriever": config.learn_retriever, "disc_sample": config.discriminator is not None}
+def policy_obs(x: torch.Tensor) -> TensorDict:
+    """An observation (N, D) as rsl-rl's networks read it (the group ``policy``, :data:`OBS_GROUPS`)."""
+    return TensorDict({"policy": x}, batch_size=[x.shape[0]])
 
 
 class HierarchicalRunner:
@@ -107,7 +106,7 @@ class HierarchicalRunner:
     the retriever observation (N, 109) every ``env.interval`` steps and outputs 21 log-weights
     of the retrieval query. The layouts are in the module docstring of :mod:`racon_warp.task.env`.
     ``discriminator`` (None without a prior) scores the environment's samples
-    (``extras["disc_sample"]``) against demonstrations from the motion table (``env.table``).
+    (the observation group ``discriminator``) against demonstrations from the motion table (``env.table``).
     Rollout buffers hold ``steps_per_iteration`` steps x N (controller) and
     ``steps_per_iteration // interval`` decisions x N (retriever). ``play_step`` runs one
     deterministic step for evaluation and play; checkpoints: :attr:`checkpoints` (:class:`~.checkpointer.Checkpointer`)
@@ -119,7 +118,7 @@ class HierarchicalRunner:
     discriminator has an encoder head and its replay rows carry z. Pre-training draws z on ASE's
     schedule; steering (a learned retriever slot) sets z from its actions, (N, latent_dim), at
     each decision, while retrieval keeps the fixed weights and the policy is rewarded with the
-    controller's reward (:attr:`StepRewards.controller <racon_warp.task.rewards.StepRewards.controller>`: the task and the frozen prior).
+    controller's reward (:attr:`StepRewards.controller <racon_warp.learning.rewards.StepRewards.controller>`: the task and the frozen prior).
     """
 
     def __init__(
@@ -142,10 +141,6 @@ class HierarchicalRunner:
         self.out_dir = Path(out_dir) if out_dir else None
         self.iteration = 0
         n, t = env.num_envs, config.steps_per_iteration
-        if config.learn_retriever and not env.bootstrap_retriever:
-            raise ValueError("a learned retriever needs the environment's terminal retriever observations (RaconEnv(bootstrap_retriever=True))")
-        if config.discriminator is not None and not env.disc_sample:
-            raise ValueError("a discriminator needs the environment's samples (RaconEnv(disc_sample=True))")
         if config.discriminator is not None and config.discriminator.history > env.disc_history:
             raise ValueError(f"the discriminator's history {config.discriminator.history} needs more than the environment's samples of {env.disc_history} states")
         skills = config.skills
@@ -161,7 +156,7 @@ class HierarchicalRunner:
         self.decisions = DecisionAccumulator(n, config.retriever.gamma, device)
         if config.learn_retriever:
             high_level_actions = env.num_retriever_actions if skills is None else skills.latent_dim
-            self.retriever = _make_ppo(env.retriever_obs(), high_level_actions, t // env.interval, n, config.retriever, config.retriever.gamma**env.interval, device, multi_gpu, self.speed)
+            self.retriever = _make_ppo(policy_obs(env.retriever_obs()), high_level_actions, t // env.interval, n, config.retriever, config.retriever.gamma**env.interval, device, multi_gpu, self.speed)
         self.discriminator = None
         self.disc_trainer = None
         if config.discriminator is not None:
@@ -182,7 +177,8 @@ class HierarchicalRunner:
         """Checkpoint state, files and the rollback point (:mod:`.checkpointer`)."""
         self.stats: dict[str, float] = {}
         self._play_step = 0
-        env.set_learned_reward(None if self.discriminator is None else self._learned_rewards)
+        self._no_learned_terms = {name: torch.zeros(n, device=device) for name in LEARNED_TERMS}
+        """The learned terms of a run without a discriminator: zero."""
 
     # -- distributed ------------------------------------------------------------------------
     def _broadcast(self) -> None:
@@ -200,26 +196,28 @@ class HierarchicalRunner:
     def controller_obs(self) -> TensorDict:
         """The controller's observation: the environment's (module docstring of
         :mod:`racon_warp.task.env`) and, with skills, the latents z (N, latent_dim) after it."""
-        return self._with_latents(self.env.controller_obs())
+        return self._with_latents(policy_obs(self.env.controller_obs()))
 
     def _with_latents(self, obs: TensorDict) -> TensorDict:
         if self.latents is not None:
             obs["policy"] = torch.cat([obs["policy"], self.latents.z], dim=1)
         return obs
 
-    def _high_level_policy(self, act: Callable[[TensorDict], torch.Tensor]) -> HighLevelPolicy:
-        """The retriever slot's policy ``act`` (retriever observation -> actions) as the
-        environment's decision asks for it (:meth:`RaconEnv.decide`). Without skills its actions
-        are the retrieval log-weights (N, 21); with skills they are the steering policy's latents
-        (N, latent_dim), set as the controller's (unit length), and retrieval (whose reference
-        such a controller does not read) keeps the fixed weights."""
+    def _retrieval_decision(self, act: Callable[[TensorDict], torch.Tensor] | None) -> torch.Tensor:
+        """One retriever decision: the retriever slot's policy ``act`` (observation -> actions;
+        None: the fixed weights) observes :meth:`RaconEnv.decision_obs`, and the environment
+        retrieves. Without skills its actions are the retrieval log-weights (N, 21); with skills
+        they are the steering policy's latents (N, latent_dim), set as the controller's (unit
+        length), and retrieval (whose reference such a controller does not read) keeps the fixed
+        weights. Returns (N,) the new clips (:meth:`RaconEnv.retrieve`)."""
+        env = self.env
+        if act is None:
+            return env.retrieve(None)
+        actions = act(policy_obs(env.decision_obs()))
         if self.latents is None:
-            return act
-
-        def steer(obs: TensorDict) -> None:
-            self.latents.steer(act(obs))
-
-        return steer
+            return env.retrieve(actions)
+        self.latents.steer(actions)
+        return env.retrieve(None)
 
     def _high_level_reward(self, rewards: StepRewards) -> torch.Tensor:
         """(N,) the retriever slot's per-step reward: r_retr, or for a steering policy (skills)
@@ -239,21 +237,24 @@ class HierarchicalRunner:
         history: the first ``history`` states of it."""
         return disc_sample[:, : self.config.discriminator.history * self.env.state_dim]
 
-    def _learned_rewards(self, disc_sample: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The environment's learned-reward hook (:meth:`RaconEnv.set_learned_reward`): r_prior
-        (N,) of the step's discriminator sample, and with skills r_mi (N,) of the latents the step
-        was taken under (:attr:`latents`, redrawn only after the step)."""
-        sample = self._disc_sample(disc_sample)
+    def learned_terms(self, obs: TensorDict) -> dict[str, torch.Tensor]:
+        """The step's learned reward terms from its observation groups (:meth:`RaconEnv.step`):
+        r_prior (N,) of the discriminator sample, and with skills r_mi (N,) of the latents the
+        step was taken under (:attr:`latents`, redrawn only after the step); zeros where there is
+        no such network."""
+        if self.discriminator is None:
+            return self._no_learned_terms
+        sample = self._disc_sample(obs["discriminator"])
         loss, reward_config = self.config.discriminator.loss, self.config.env.rewards
         with torch.no_grad():
             if self.latents is None:
-                return {"r_prior": prior_reward(self.discriminator(sample), loss, reward_config)}
+                return {"r_prior": prior_reward(self.discriminator(sample), loss, reward_config), "r_mi": self._no_learned_terms["r_mi"]}
             logits, mean_direction = self.discriminator.logits_and_latents(sample)
             return {"r_prior": prior_reward(logits, loss, reward_config), "r_mi": mutual_information_reward(mean_direction, self.latents.z, self.config.skills.kappa)}
 
-    def _replay_rows(self, extras: dict) -> torch.Tensor:
+    def _replay_rows(self, obs: TensorDict) -> torch.Tensor:
         """The step's rows for the discriminator's replay: samples, with skills followed by their latents."""
-        sample = self._disc_sample(extras["disc_sample"])
+        sample = self._disc_sample(obs["discriminator"])
         return sample if self.latents is None else torch.cat([sample, self.latents.z], dim=1)
 
     def rollout(self) -> dict:
@@ -275,7 +276,7 @@ class HierarchicalRunner:
             invalid.logical_or_(bad)  # the step's invalid (rebound after each step): it faults those
             return retr.act(robs)
 
-        high_level = None if retr is None else self._high_level_policy(act_finite)
+        high_level = None if retr is None else act_finite
         # rsl-rl's runner rolls out in inference mode too; updates run outside it
         with torch.inference_mode():
             for t in range(cfg.steps_per_iteration):
@@ -283,7 +284,7 @@ class HierarchicalRunner:
                 sync()
                 te = time.perf_counter()
                 if k == 0:
-                    clips = env.decide(high_level)
+                    clips = self._retrieval_decision(high_level)
                     if retr is not None:
                         acc.begin()
                     # index_add_, not bincount: bincount reads the maximum back to the host
@@ -297,18 +298,20 @@ class HierarchicalRunner:
                 actions = ctrl.act(obs) if cfg.learn_controller else ctrl.get_policy()(obs)
                 sync()
                 te = time.perf_counter()
-                obs, rewards, dones, extras = env.step(actions, invalid)
+                obs, task, dones, extras = env.step(actions, invalid)
                 invalid = torch.zeros_like(invalid)
                 sync()
                 r["env_s"] += time.perf_counter() - te
                 # faulted environments (non-finite action, state, reward or observation) were
-                # reset by the step; their transition ends with zero reward (the step's) and no bootstrap
+                # reset by the step; their transition ends with zero reward and no bootstrap
                 faulted = extras["faulted"]
+                learned = self.learned_terms(obs)
+                rewards = policy_rewards(task, learned, cfg.env.rewards, faulted)
                 r["faults"] += faulted.sum()
                 if cfg.learn_controller:
-                    ctrl.process_env_step(obs, rewards.controller, dones, {"time_outs": extras["time_outs"]})
+                    ctrl.process_env_step(policy_obs(obs["controller"]), rewards.controller, dones, {"time_outs": extras["time_outs"]})
                 if retr is not None:
-                    tobs, _ = self._finite(extras["terminal_retriever_obs"])
+                    tobs, _ = self._finite(policy_obs(obs["retriever"]))
                     values = torch.where(faulted, 0.0, retr.critic(tobs).squeeze(-1))
                     acc.add(k, self._high_level_reward(rewards), dones, extras["time_outs"], values)
                     if k == env.interval - 1:
@@ -320,16 +323,16 @@ class HierarchicalRunner:
                 r["falls"] += extras["fell"].sum()
                 r["reference_far"] += extras["reference_far"].sum()
                 if self.disc_trainer is not None:
-                    samples.append(self._replay_rows(extras))
+                    samples.append(self._replay_rows(obs))
                 if self._latents_scheduled:
                     self.latents.redraw(dones)
-                for name, v in extras["log"].items():
+                for name, v in {**extras["log"], **term_means(learned, faulted)}.items():
                     sums[name] = sums.get(name, 0.0) + v
             if cfg.learn_controller:
-                ctrl.compute_returns(self._with_latents(obs))
+                ctrl.compute_returns(self._with_latents(policy_obs(obs["controller"])))
             if retr is not None:
                 # the next decision's observation (its commands drawn now, once: the next rollout's first decision sees them)
-                retr.compute_returns(env.decision_obs())
+                retr.compute_returns(policy_obs(env.decision_obs()))
         policy_samples = None
         if samples:
             policy_samples = torch.cat(samples)
@@ -432,16 +435,15 @@ class HierarchicalRunner:
 
     # -- play ---------------------------------------------------------------------------------
     def play_step(self) -> dict:
-        """One control step with deterministic policies (the mean actions); the retriever decides
+        """One control step with deterministic policies (the mean actions); the retriever acts
         first at decision steps (every ``env.interval`` steps counted from the first call).
         Returns the environment's extras with the pre-reset snapshots (``RaconEnv._snapshot``)
         and ``retrieved`` (N,) bool, True where a retrieval happened this step."""
         env = self.env
-        env.record = True
         with torch.inference_mode():
-            decided = self._play_step % env.interval == 0
-            if decided:
-                env.decide(None if self.retriever is None else self._high_level_policy(self.retriever.get_policy()))
+            at_decision = self._play_step % env.interval == 0
+            if at_decision:
+                self._retrieval_decision(None if self.retriever is None else self.retriever.get_policy())
             if self._latents_scheduled:
                 self.latents.tick()
             actions = self.controller.get_policy()(self.controller_obs())
@@ -449,7 +451,7 @@ class HierarchicalRunner:
             if self._latents_scheduled:
                 self.latents.redraw(dones)
         self._play_step += 1
-        extras["retrieved"] = torch.full((env.num_envs,), decided, dtype=torch.bool, device=env.torch_device)
+        extras["retrieved"] = torch.full((env.num_envs,), at_decision, dtype=torch.bool, device=env.torch_device)
         return extras
 
 

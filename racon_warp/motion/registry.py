@@ -206,7 +206,7 @@ def database_path(name: str) -> Path:
 
 @dataclass(frozen=True)
 class DatabaseRef:
-    """A database as a user names it, decided once (:meth:`parse`, the one place that tells
+    """A database as a user names it, resolved once (:meth:`parse`, the one place that tells
     them apart): a registry ``name``
     (:data:`RECIPES`, built from the default motion set on first use, then cached), a ``file``
     (a ``.npz`` built by ``racon db build``), or a ``folder`` of motion files (a plug-in such as

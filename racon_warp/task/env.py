@@ -1,20 +1,21 @@
 """The RACon training environment: simulation, retrieval, commands, features and rewards together.
 
-A runner drives one control step (30 Hz) in this order, so that every policy acts on what it
-is scored on:
+The environment is stepped and never calls out (rsl-rl's ``VecEnv``): a learner drives one
+control step (30 Hz) in this order, so that every policy acts on what it is scored on:
 
-1. at a retriever decision (every ``interval`` = 14 steps), one call, :meth:`RaconEnv.decide`,
-   ordered inside: expired commands are redrawn, the high-level policy observes
-   :meth:`retriever_obs` (the new goal) and returns the retrieval weights, the next clip is
-   retrieved and stitched;
+1. at a retriever decision (every ``interval`` = 14 steps): :meth:`RaconEnv.decision_obs` redraws
+   expired commands and returns the retriever observation of the new goal; the learner's
+   retriever turns it into log-weights, and one call, :meth:`RaconEnv.retrieve`, retrieves and
+   stitches the next clip with them (None: the configuration's fixed weights);
 2. the controller observes :meth:`controller_obs` (the reference s_retr(t+1) of the clip just
    retrieved) and acts;
 3. :meth:`step`: PD targets (residual on s_retr(t+1), clamped to the joint limits) -> physics ->
-   goal and reference rewards -> termination (per-database contact rules) and time-outs ->
-   reference stepping -> reference-state resets of finished environments (which redraw their
-   command and database) -> the learned reward terms from the runner's hook
-   (:meth:`set_learned_reward`: the discriminator's prior on the step's sample (s_t, s_t+1,
-   s~_t+2)) -> the rewards of both policies (:class:`~racon_warp.task.rewards.StepRewards`).
+   goal and reference rewards (the task terms) -> termination (per-database contact rules) and
+   time-outs -> reference stepping -> reference-state resets of finished environments (which
+   redraw their command and database). It returns the observation groups the learners read
+   (controller, retriever, discriminator) and the task terms; the learned rewards (the
+   discriminator's prior, ASE's mutual information) and the sums paid to each policy are the
+   learner's (:mod:`racon_warp.learning.rewards`).
 
 Observation layouts (flat float32 vectors, written down once here):
 
@@ -32,7 +33,6 @@ Observation layouts (flat float32 vectors, written down once here):
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
@@ -49,7 +49,7 @@ from . import kernels as env_kernels
 from .commands import Commands
 from .config import EnvConfig
 from .features import FeatureLayout, StateFeatures
-from .rewards import Rewards, StepRewards
+from .rewards import Rewards, term_means
 from ..sim.world import CharacterWorld
 
 log = logging.getLogger(__name__)
@@ -59,10 +59,8 @@ LOG_WEIGHT_BOUND = 6.0
 RESET_UNIFORMS = 2 + Commands.NUM_UNIFORMS
 """Uniform draws per environment and reset: database, clip, then the new command's."""
 
-HighLevelPolicy = Callable[[TensorDict], "torch.Tensor | None"]
-"""What :meth:`RaconEnv.decide` asks at a decision: the retriever observation -> log-weights (N, 21), or None for the fixed weights."""
-LearnedReward = Callable[[torch.Tensor], Mapping[str, torch.Tensor]]
-"""A learner's reward terms (:meth:`RaconEnv.set_learned_reward`): the discriminator sample -> {term: (N,)}."""
+OBS_GROUPS = ("controller", "retriever", "discriminator")
+"""The observation groups of :meth:`RaconEnv.step`'s TensorDict (their layouts: the module docstring)."""
 
 
 class RaconEnv:
@@ -73,13 +71,12 @@ class RaconEnv:
     normalisation (a checkpoint's), None computes it from ``databases``; ``capture_step`` replays
     the whole control step as one CUDA graph (CUDA only, see :class:`_StepGraph`).
 
-    The contract with a runner (as rsl-rl's ``VecEnv``): :meth:`controller_obs` and
-    :meth:`retriever_obs` (TensorDicts with ``"policy"`` (N, 177) and (N, 109)); :meth:`decide`
-    (a high-level policy: retriever observation -> (N, 21) log-weights) at each decision;
-    :meth:`step` (N, 28) actions -> (obs, rewards (:class:`~racon_warp.task.rewards.StepRewards`,
-    (N,) each), dones (N,) bool, extras); the learned reward terms enter through
-    :meth:`set_learned_reward`. Per-term rewards are in :attr:`rewards` (logged means in
-    ``extras["log"]``). Parts: :attr:`world` (:class:`CharacterWorld`,
+    The contract with a learner (as rsl-rl's ``VecEnv``; the environment never calls out):
+    :meth:`controller_obs` (N, 177) and :meth:`decision_obs` (N, 109); :meth:`retrieve` with the
+    retriever's (N, 21) log-weights at each decision; :meth:`step` (N, 28) actions -> (obs, task
+    rewards, dones (N,) bool, extras), where obs holds the groups :data:`OBS_GROUPS` and the
+    task rewards are the task terms {name: (N,)} of :class:`~racon_warp.task.rewards.Rewards`
+    (logged means in ``extras["log"]``). Parts: :attr:`world` (:class:`CharacterWorld`,
     state views in the world frame), :attr:`retrieval` (:class:`ReferenceClips`, reference views),
     :attr:`commands` (:class:`Commands`). Clocks: :attr:`interval` control steps between
     retriever decisions (14), :attr:`max_episode_length` steps (300 at 10 s), :attr:`episode_length`
@@ -89,7 +86,6 @@ class RaconEnv:
     def __init__(
         self, config: EnvConfig, databases: dict[str, MotionDatabase], num_envs: int, device: str = "cpu", seed: int = 0,
         key_stats: tuple[np.ndarray, np.ndarray] | None = None, capture_step: bool = False,
-        bootstrap_retriever: bool = True, disc_sample: bool = True,
     ):  # fmt: skip
         self.config = config
         self.num_envs = num_envs
@@ -131,9 +127,8 @@ class RaconEnv:
         (CUDA only). Off by default here, on in ``racon train`` (``--capture-step``); its CUDA
         equality test is tests/test_step_graph.py. The physics substeps are a graph either way."""
         self._graph: _StepGraph | None = None
-        self._learned_reward: LearnedReward | None = None
         self.commands_advanced = False
-        """The coming decision's commands are drawn (:meth:`decision_obs` ran, :meth:`decide` has
+        """The coming decision's commands are drawn (:meth:`decision_obs` ran, :meth:`retrieve` has
         not yet): a checkpoint keeps it (``commands_advanced``), so that a resumed run draws them once."""
         self.commands = Commands(num_envs, config.commands, dev, seed=seed + SEED_OFFSET_COMMANDS)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
@@ -145,20 +140,12 @@ class RaconEnv:
         self.num_actions = skel.num_dofs
         self.num_retriever_actions = FEATURE_DIM
         self.disc_history = 3 if config.use_retrieval else 2
-        """States per discriminator sample in ``extras["disc_sample"]``: (s_t, s_t+1, s~_t+2), or
-        (s_t, s_t+1) without a reference; a discriminator of history 2 reads the first two."""
-        self.disc_sample = bool(disc_sample)
-        """Whether :meth:`step` builds the discriminator sample (what the learner asks for: a run
-        without a discriminator needs none)."""
-        self.bootstrap_retriever = bool(bootstrap_retriever)
-        """Whether :meth:`step` gives the pre-reset retriever observation (a learned retriever, or
-        ASE's steering policy in its place, bootstraps its time-outs from it; a query pass per step)."""
+        """States per discriminator sample (the observation group ``discriminator``): (s_t, s_t+1,
+        s~_t+2), or (s_t, s_t+1) without a reference; a discriminator of history 2 reads the first two."""
         self.fixed_weights = torch.tensor(config.retrieval.weight_vector(), device=dev).expand(num_envs, FEATURE_DIM).contiguous()
         self.last_weights = self.fixed_weights.clone()
         self.assigned_databases: torch.Tensor | None = None
         """(N,) fixed database index per environment (evaluation, play), or None: random at reset."""
-        self.record = False
-        """When True, :meth:`step` adds pre-reset snapshots of the state to ``extras`` (evaluation)."""
         everyone = torch.ones(num_envs, dtype=torch.bool, device=dev)
         self.reset(everyone)
         if config.randomize_episode_start:
@@ -347,19 +334,22 @@ class RaconEnv:
         )
         return self._goal_view, self._reference_view
 
-    def controller_obs(self) -> TensorDict:
+    def controller_obs(self) -> torch.Tensor:
+        """(N, 177) the controller observation now ((N, 87) without retrieval, (N, 84) without
+        the goal: the module docstring's layout)."""
         s = self.state_features()
         goal, reference = self.goal_and_reference()
         parts = [s, goal] if self.config.controller_goal else [s]
         if self.config.use_retrieval:
             parts += [self.features_ref.from_reference(self.retrieval, 1), reference]
-        return TensorDict({"policy": torch.cat(parts, dim=1)}, batch_size=[self.num_envs])
+        return torch.cat(parts, dim=1)
 
-    def retriever_obs(self) -> TensorDict:
+    def retriever_obs(self) -> torch.Tensor:
+        """(N, 109) the retriever observation now, with the commands as they are (see :meth:`decision_obs`)."""
         s = self.state_features()
         goal, _ = self.goal_and_reference()
         since = self.commands.seconds_since_change()[:, None]
-        return TensorDict({"policy": torch.cat([s, goal, self.raw_query(), since], dim=1)}, batch_size=[self.num_envs])
+        return torch.cat([s, goal, self.raw_query(), since], dim=1)
 
     # -- decisions and steps --------------------------------------------------------------------
     def _advance_commands(self) -> None:
@@ -371,20 +361,19 @@ class RaconEnv:
         self._query = None
         self.commands_advanced = True
 
-    def decision_obs(self) -> TensorDict:
+    def decision_obs(self) -> torch.Tensor:
         """The retriever observation (N, 109) of the coming decision, with its commands drawn:
-        asked again before :meth:`decide`, it shows the same goal (a learner's bootstrap at the end
-        of a rollout, then that decision in the next)."""
+        asked again before :meth:`retrieve`, it shows the same goal (a learner's bootstrap at the
+        end of a rollout, then that decision in the next)."""
         self._advance_commands()
         return self.retriever_obs()
 
-    def decide(self, high_level_policy: HighLevelPolicy | None = None) -> torch.Tensor:
-        """A retriever decision for every environment, in its order: the commands advance, then
-        ``high_level_policy`` observes :meth:`decision_obs` and returns log-weights (N, 21) of the
-        query (None, or no policy: the configuration's fixed weights), then the next clip is
-        retrieved and stitched. Returns (N,) int32 the global id of each environment's new clip
-        (a view of the retrieval state: read it before the next decision)."""
-        retriever_actions = None if high_level_policy is None else high_level_policy(self.decision_obs())
+    def retrieve(self, retriever_actions: torch.Tensor | None = None) -> torch.Tensor:
+        """A retriever decision for every environment: the commands advance (unless
+        :meth:`decision_obs` already drew them), then the next clip is retrieved with the weights
+        exp(``retriever_actions``) (N, 21) log-weights, clamped to +-:data:`LOG_WEIGHT_BOUND`;
+        None: the configuration's fixed weights) and stitched. Returns (N,) int32 the global id of
+        each environment's new clip (a view of the retrieval state: read it before the next decision)."""
         self._advance_commands()
         self.commands_advanced = False
         if retriever_actions is None:
@@ -407,44 +396,36 @@ class RaconEnv:
         base = self.retrieval.ref_dofs[1] if (cfg.residual_actions and cfg.use_retrieval) else torch.zeros_like(actions)
         return torch.clamp(base + cfg.action_scale * actions, self.dof_lower, self.dof_upper)
 
-    def set_learned_reward(self, hook: LearnedReward | None) -> None:
-        """Register the learner's reward terms (None: none; r_prior and r_mi stay as they are).
-        ``hook(disc_sample)`` gets each step's discriminator sample (N, :attr:`disc_history` * 84,
-        ``extras["disc_sample"]``: the pre-reset states) and returns {term: (N,)} of
-        :data:`~racon_warp.task.rewards.LEARNED_TERMS` (the prior r_prior, ASE's r_mi), which
-        :meth:`step` takes into the step's rewards and logged means. It runs after the step's
-        physics and resets, outside a captured step graph."""
-        if hook is not None and not self.disc_sample:
-            raise ValueError("learned reward terms read the discriminator sample: RaconEnv(disc_sample=True)")
-        self._learned_reward = hook
+    def step(self, actions: torch.Tensor, invalid: torch.Tensor | None = None) -> tuple[TensorDict, dict[str, torch.Tensor], torch.Tensor, dict]:
+        """One control step of (N, 28) controller actions. Returns (obs, task rewards, dones, extras):
 
-    def step(self, actions: torch.Tensor, invalid: torch.Tensor | None = None) -> tuple[TensorDict, StepRewards, torch.Tensor, dict]:
-        """One control step. Returns (controller obs, rewards, dones, extras): the controller's
-        and the retriever's rewards (:class:`~racon_warp.task.rewards.StepRewards`, (N,) each, with
-        the learned terms of :meth:`set_learned_reward`; per-term buffers in :attr:`rewards`); extras holds
-        ``time_outs`` (N,) float, ``terminated`` (N,) bool (a fall, ``fell``; a fault; or the reference
-        lost, ``reference_far``, see :attr:`EnvConfig.reference_termination_m`; each (N,) bool), ``episode_length`` (N,) steps before
-        resets, ``faulted`` (N,) bool (a non-finite action, state or reward: the episode ended and
-        was reset), ``disc_sample`` (N, :attr:`disc_history` * 84; None unless :attr:`disc_sample`),
-        ``terminal_retriever_obs`` (the retriever observation of the pre-reset state, for time-out
-        bootstraps; None unless :attr:`bootstrap_retriever`) and per-term
-        ``log`` means; with :attr:`record`, pre-reset snapshots (see :meth:`_snapshot`).
+        - obs, a TensorDict of the groups :data:`OBS_GROUPS`: ``controller`` (N, 177) after the
+          resets, what the controller acts on next; ``retriever`` (N, 109) of the state the step
+          reached, before resets (what a retriever bootstraps a time-out from); ``discriminator``
+          (N, :attr:`disc_history` * 84) the step's sample (s_t, s_t+1[, s~_t+2]), before resets;
+        - task rewards, {term: (N,)} of :attr:`Rewards.TERMS <racon_warp.task.rewards.Rewards.TERMS>`
+          (unitless, as computed: the learner zeroes faulted steps when it pays them);
+        - dones (N,) bool;
+        - extras: ``time_outs`` (N,) float, ``terminated`` (N,) bool (a fall, ``fell``; a fault; or
+          the reference lost, ``reference_far``, see :attr:`EnvConfig.reference_termination_m`;
+          each (N,) bool), ``episode_length`` (N,) steps before resets, ``faulted`` (N,) bool (a
+          non-finite action, state or reward, or ``invalid``: the episode ended and was reset),
+          the pre-reset snapshots of :meth:`_snapshot`, and ``log``, the task terms' means over
+          the environments that did not fault.
+
         ``invalid`` (N,) bool marks environments whose observation was not finite: they fault too.
         The step's random draws (its resets') are made first, here; with :attr:`capture_step` the
-        rest up to the learned terms replays as one CUDA graph (:class:`_StepGraph`), returning
-        copies as the eager step does; the learned terms (the runner's networks) and the rewards
-        that add them run after it, eagerly."""
+        rest replays as one CUDA graph (:class:`_StepGraph`), returning copies as the eager step
+        does. Tensors of the eager step may be buffers that the next step overwrites: read them
+        before it."""
         self._reset_uniform.uniform_(generator=self.generator)
-        obs, dones, extras = self._physics_step(actions, invalid)
-        if self._learned_reward is not None:
-            self.rewards.set_learned(self._learned_reward(extras["disc_sample"]))
-        faulted = extras["faulted"]
-        extras["log"] = self._term_means(faulted)  # after the learned terms: this step's, not the last one's
-        return obs, self.rewards.for_policies(faulted), dones, extras
+        obs, task, dones, extras = self._physics_step(actions, invalid)
+        extras["log"] = term_means(task, extras["faulted"])
+        return obs, task, dones, extras
 
-    def _physics_step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, torch.Tensor, dict]:
+    def _physics_step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, dict, torch.Tensor, dict]:
         """:meth:`_step`, eager or replayed from the step graph."""
-        if not self.capture_step or self.record:
+        if not self.capture_step:
             return self._step(actions, invalid)
         graph = self._graph
         if graph is None or not graph.valid_for(self):
@@ -461,12 +442,12 @@ class RaconEnv:
                 return self._step(actions, invalid)
         return graph.replay(self, actions, invalid)
 
-    def _step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, torch.Tensor, dict]:
-        """The control step up to its task rewards, terminations and resets (eager, or recorded once
+    def _step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, dict, torch.Tensor, dict]:
+        """The control step with its task rewards, terminations and resets (eager, or recorded once
         into the step graph)."""
         w, r = self.world, self.retrieval
-        s_t = self.state_features() if self.disc_sample else None
-        s_ref2 = self.features_ref.from_reference(r, 2) if self.disc_sample and self.disc_history == 3 else None
+        s_t = self.state_features()
+        s_ref2 = self.features_ref.from_reference(r, 2) if self.disc_history == 3 else None
         w.targets.copy_(self.pd_targets(actions))
         w.step()
         self._state_changed()
@@ -477,10 +458,10 @@ class RaconEnv:
         if self.config.use_retrieval:
             rw.reference(w.root_pos, w.root_rot, w.root_ang_vel, w.body_pos, w.dof_pos, r.ref_root_pos[1], r.ref_root_rot[1], r.ref_root_ang_vel[1], r.ref_body_pos[1], r.ref_dofs[1])
         s_next = self._state_features = self.features_next.from_world(w)
-        sample = torch.cat([s_t, s_next] + ([s_ref2] if s_ref2 is not None else []), dim=1) if self.disc_sample else None
+        sample = torch.cat([s_t, s_next] + ([s_ref2] if s_ref2 is not None else []), dim=1)
         # fault flags, on the device: a non-finite action, state or reward ends the episode (no
         # bootstrap), the environment is reset, and the runner zeroes its rewards and counts it
-        faulted = ~(torch.isfinite(actions).all(1) & torch.isfinite(s_next).all(1) & torch.isfinite(rw.controller(prior=False)))
+        faulted = ~(torch.isfinite(actions).all(1) & torch.isfinite(s_next).all(1) & torch.isfinite(rw.controller_task()))
         if invalid is not None:
             faulted |= invalid
         self.episode_length += 1
@@ -490,16 +471,15 @@ class RaconEnv:
         time_outs = (self.episode_length >= self.max_episode_length) & ~terminated
         dones = terminated | time_outs
         extras = {
-            "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "fell": fell, "reference_far": far, "episode_length": self.episode_length.clone(),
-            "disc_sample": sample,
-            "terminal_retriever_obs": self.retriever_obs() if self.bootstrap_retriever else None,
+            "time_outs": time_outs.float(), "terminated": terminated, "faulted": faulted, "fell": fell, "reference_far": far,
+            "episode_length": self.episode_length.clone(), **self._snapshot(),
         }  # fmt: skip
-        if self.record:
-            extras.update(self._snapshot())
+        terminal_retriever_obs = self.retriever_obs()
         r.step(refresh=False)  # the reset below refreshes the reference views once for everyone
         self.reset(dones, self._reset_uniform)
         extras["dones"] = dones
-        return self.controller_obs(), dones, extras
+        obs = TensorDict({"controller": self.controller_obs(), "retriever": terminal_retriever_obs, "discriminator": sample}, batch_size=[self.num_envs])
+        return obs, dict(self.rewards.terms), dones, extras
 
     def reference_distance(self) -> torch.Tensor:
         """(N,) mean distance [m] of the characters' key bodies (hands, feet, head) to those of the
@@ -516,12 +496,6 @@ class RaconEnv:
             return torch.zeros(self.num_envs, dtype=torch.bool, device=self.torch_device)
         # a NaN distance (a faulted character) is not "far": the fault flag ends that episode
         return self.reference_distance() > limit
-
-    def _term_means(self, faulted: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Mean of every reward term over the environments that did not fault (device scalars)."""
-        count = (~faulted).sum().clamp_min(1)
-        means = torch.where(faulted, 0.0, torch.stack(tuple(self.rewards.terms.values()))).sum(1) / count
-        return dict(zip(self.rewards.terms, means.unbind()))
 
     def _snapshot(self) -> dict[str, torch.Tensor]:
         """Copies of the state before resets: ``root_pos`` (N, 3) [m], ``root_rot`` (N, 4) xyzw,
@@ -590,7 +564,7 @@ class _StepGraph:
         torch.cuda.current_stream(dev).wait_stream(stream)
         self.graph = graph
 
-    def replay(self, env: RaconEnv, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, torch.Tensor, dict]:
+    def replay(self, env: RaconEnv, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, dict, torch.Tensor, dict]:
         env.state_features()  # the graph reads s_t from features_now
         self.actions.copy_(actions)
         if invalid is None:
@@ -600,8 +574,8 @@ class _StepGraph:
         self.graph.replay()
         # the host side of the step's end, as after the eager step: the observation computed s
         env._state_features, env._query = env.features_now.features, None
-        obs, dones, extras = self.outputs
-        return obs.clone(), dones.clone(), _cloned(extras)
+        obs, task, dones, extras = self.outputs
+        return obs.clone(), _cloned(task), dones.clone(), _cloned(extras)
 
 
 def _cloned(x):

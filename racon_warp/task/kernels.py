@@ -1,5 +1,6 @@
 """Warp kernels of the environment: state features, the goal and reference observations, the
-command draw, goal and reference rewards, prior.
+command draw, goal and reference rewards (the learned rewards' kernels are in
+:mod:`racon_warp.learning.rewards`).
 
 Every kernel works per environment and has a torch reference in
 ``tests/reference.py`` that the tests compare it with.
@@ -228,45 +229,3 @@ def reference_reward_kernel(
     r_loc[i] = rl
     r_pose[i] = rp
     r_ref[i] = params.w_h * h + params.w_rrot * rr + params.w_ravel * rv + params.w_loc * rl + params.w_pose * rp
-
-
-PRIOR_LSQ = wp.constant(0)
-"""Prior form of the least-squares discriminator: max(0, 1 - (d - 1)^2 / 4), bounded in [0, 1]."""
-PRIOR_BCE = wp.constant(1)
-"""Prior form of the BCE discriminator (the paper's): -log max(1 - D, eps), D = sigmoid(d)."""
-
-
-@wp.kernel
-def prior_reward_kernel(
-    # in
-    logits: wp.array[float],  # (N,) discriminator outputs d
-    form: int,  # PRIOR_LSQ or PRIOR_BCE
-    alpha: float,
-    eps: float,
-    # out
-    reward: wp.array[float],  # (N,) alpha * prior(d)
-):
-    i = wp.tid()
-    x = logits[i]
-    if form == PRIOR_LSQ:
-        reward[i] = alpha * wp.max(0.0, 1.0 - 0.25 * (x - 1.0) * (x - 1.0))
-    else:
-        # -log(1 - sigmoid(x)) = softplus(x), computed without the cancellation of 1 - D
-        softplus = wp.max(x, 0.0) + wp.log(1.0 + wp.exp(-wp.abs(x)))
-        reward[i] = alpha * wp.min(softplus, -wp.log(eps))
-
-
-@wp.kernel
-def mutual_information_reward_kernel(
-    # in
-    mean_direction: wp.array2d[float],  # (N, D) the encoder's unit mean direction mu(s_t, s_t+1)
-    latent: wp.array2d[float],  # (N, D) the unit latent z the step was taken under
-    kappa: float,  # von Mises-Fisher concentration
-    # out
-    reward: wp.array[float],  # (N,) kappa * max(0, mu . z)
-):
-    i = wp.tid()
-    dot = float(0.0)
-    for j in range(latent.shape[1]):
-        dot += mean_direction[i, j] * latent[i, j]
-    reward[i] = kappa * wp.max(dot, 0.0)

@@ -5,17 +5,11 @@
 - reference: r_ref = w_h r_h + w_rrot r_rrot + w_ravel r_ravel + w_loc r_loc, each exp(-k err^2):
   root height [m], heading-free root rotation angle [rad], root angular velocity in the root
   frame [rad/s], key bodies relative to the root in the root frame [m] (errors summed).
-- prior: from the discriminator output d, in the form of its loss: least squares gives
-  r_prior = alpha max(0, 1 - (d - 1)^2 / 4) (bounded, AMP's); BCE r_prior = -alpha log max(1 - D, eps),
-  D = sigmoid(d) (the paper's).
-- mutual information (ASE's skill pre-training, :mod:`racon_warp.learning.skills`): from the
-  encoder's unit mean direction mu(s_t, s_t+1) and the step's unit latent z,
-  r_mi = kappa max(0, mu . z), the von Mises-Fisher log-likelihood up to its constant, clipped at 0.
-- controller: r = w_g r_g + w_ref r_ref + w_prior r_prior + w_mi r_mi; retriever: r_retr = w~_g r~_g + w_prior r_prior.
 
-The environment computes the task terms; the learned ones (r_prior, r_mi: :data:`LEARNED_TERMS`) come
-from the runner's networks through the step's hook, computed with :func:`prior_reward` and
-:func:`mutual_information_reward`.
+These are the task terms: the environment computes them and returns them from each step. The
+learned terms (the discriminator's prior r_prior, ASE's mutual information r_mi) and the sums
+that pay each policy are the learner's (:mod:`racon_warp.learning.rewards`), which reads the
+weights of :class:`RewardConfig` (the run's reward definition, kept in one place).
 """
 
 from __future__ import annotations
@@ -39,11 +33,11 @@ class RewardConfig:
     w_ref: float = 0.5
     """Controller reference weight."""
     w_prior: float = 0.5
-    """Prior weight (both policies)."""
+    """Prior weight (both policies; the learner pays it, :mod:`racon_warp.learning.rewards`)."""
     w_g_retr: float = 1.0
     """Retriever goal weight (w~_g)."""
     w_mi: float = 0.0
-    """Controller weight of the mutual-information reward r_mi (ASE's skill pre-training; 0 elsewhere)."""
+    """Controller weight of the mutual-information reward r_mi (ASE's skill pre-training; 0 elsewhere; the learner pays it)."""
     goal_w_cos: float = 1.0
     """Weight of the cosine dissimilarity in d."""
     goal_w_norm: float = 1.0
@@ -88,7 +82,7 @@ class RewardConfig:
 class Rewards:
     """Reusable reward buffers for N environments; every term is a torch view."""
 
-    TERMS = ("r_g", "r_g_retr", "r_h", "r_rrot", "r_ravel", "r_loc", "r_pose", "r_ref", "r_prior", "r_mi")
+    TERMS = ("r_g", "r_g_retr", "r_h", "r_rrot", "r_ravel", "r_loc", "r_pose", "r_ref")
 
     def __init__(self, num_envs: int, config: RewardConfig | None = None, device=None):
         self.config = config or RewardConfig()
@@ -127,74 +121,15 @@ class Rewards:
         )
         return self.terms["r_ref"]
 
-    def set_learned(self, terms: Mapping[str, torch.Tensor]) -> None:
-        """Take this step's learned terms ({name: (N,)} of :data:`LEARNED_TERMS`, from the runner's
-        hook, :meth:`~racon_warp.task.env.RaconEnv.set_learned_reward`) into their buffers."""
-        n = self.terms["r_prior"].shape[0]
-        for name, value in terms.items():
-            if name not in LEARNED_TERMS:
-                raise ValueError(f"a learned reward term must be one of {', '.join(LEARNED_TERMS)}, got {name!r}")
-            if value.shape != (n,):
-                raise ValueError(f"learned reward term {name!r} must be ({n},), got {tuple(value.shape)}")
-            self.terms[name].copy_(value)
-
-    def controller(self, prior: bool = True) -> torch.Tensor:
-        """(N,) w_g r_g + w_ref r_ref (+ w_prior r_prior + w_mi r_mi with ``prior``: the learned
-        terms, :meth:`set_learned`)."""
+    def controller_task(self) -> torch.Tensor:
+        """(N,) the controller's task reward w_g r_g + w_ref r_ref (the fault check reads it)."""
         c = self.config
-        t = self.terms
-        r = c.w_g * t["r_g"] + c.w_ref * t["r_ref"]
-        if not prior:
-            return r
-        r = r + c.w_prior * t["r_prior"]
-        return r + c.w_mi * t["r_mi"] if c.w_mi else r
-
-    def retriever(self) -> torch.Tensor:
-        """(N,) r_retr = w~_g r~_g + w_prior r_prior."""
-        c = self.config
-        t = self.terms
-        return c.w_g_retr * t["r_g_retr"] + c.w_prior * t["r_prior"]
-
-    def for_policies(self, faulted: torch.Tensor) -> StepRewards:
-        """This step's rewards of both policies, zero where ``faulted`` (N,) bool."""
-        return StepRewards(controller=torch.where(faulted, 0.0, self.controller()), retriever=torch.where(faulted, 0.0, self.retriever()))
+        return c.w_g * self.terms["r_g"] + c.w_ref * self.terms["r_ref"]
 
 
-@dataclass(frozen=True)
-class StepRewards:
-    """What one control step pays each policy (:meth:`RaconEnv.step <racon_warp.task.env.RaconEnv.step>`):
-    (N,) float32, unitless weighted sums of the terms of the module docstring, 0 where the step
-    faulted (its transition ends without reward)."""
-
-    controller: torch.Tensor
-    """(N,) r = w_g r_g + w_ref r_ref + w_prior r_prior + w_mi r_mi."""
-    retriever: torch.Tensor
-    """(N,) r_retr = w~_g r~_g + w_prior r_prior."""
-
-
-LEARNED_TERMS = ("r_prior", "r_mi")
-"""The terms a learner computes from its networks and hands to the step (:meth:`Rewards.set_learned`)."""
-
-
-def prior_reward(logits: torch.Tensor, loss: str, config: RewardConfig) -> torch.Tensor:
-    """r_prior (N,) from discriminator outputs d (N,) of a discriminator trained with ``loss``
-    (``lsq`` or ``bce``), with ``config``'s alpha and eps."""
-    form = {"lsq": kernels.PRIOR_LSQ, "bce": kernels.PRIOR_BCE}[loss]
-    logits = logits.detach().contiguous()
-    out = torch.empty_like(logits)
-    wp.launch(kernels.prior_reward_kernel, dim=logits.shape[0], inputs=[wp.from_torch(logits), form, config.prior_alpha, config.prior_eps], outputs=[wp.from_torch(out)], device=wp.device_from_torch(logits.device))
-    return out
-
-
-def mutual_information_reward(mean_direction: torch.Tensor, latent: torch.Tensor, kappa: float) -> torch.Tensor:
-    """r_mi (N,) = kappa max(0, mu . z) from the encoder's unit mean directions mu (N, D) and
-    the unit latents z (N, D) the step was taken under."""
-    if mean_direction.shape != latent.shape or latent.dim() != 2:
-        raise ValueError(f"mean_direction and latent must both be (num_envs, D), got {tuple(mean_direction.shape)} and {tuple(latent.shape)}")
-    f = wp.from_torch
-    out = torch.empty(latent.shape[0], dtype=torch.float32, device=latent.device)
-    wp.launch(
-        kernels.mutual_information_reward_kernel, dim=latent.shape[0], inputs=[f(mean_direction.detach().contiguous()), f(latent.detach().contiguous()), float(kappa)],
-        outputs=[f(out)], device=wp.device_from_torch(latent.device),
-    )  # fmt: skip
-    return out
+def term_means(terms: Mapping[str, torch.Tensor], faulted: torch.Tensor) -> dict[str, torch.Tensor]:
+    """{name: mean over the environments that did not fault} of reward terms {name: (N,)}
+    (device scalars, for the logs)."""
+    count = (~faulted).sum().clamp_min(1)
+    means = torch.where(faulted, 0.0, torch.stack(tuple(terms.values()))).sum(1) / count
+    return dict(zip(terms, means.unbind()))
