@@ -3,11 +3,11 @@ on the project's skeleton (z up, xyzw, skeleton order)."""
 
 from __future__ import annotations
 
-import gzip
-import zlib
 from pathlib import Path
 
 from ..motion import Motion, MotionError
+# the text helpers the loaders share live in .text, so that no loader imports this package back
+from .text import MAX_TEXT_MOTION_BYTES, motion_stem, read_text
 
 SUFFIXES = {".txt": "deepmimic", ".json": "deepmimic", ".npy": "amp_npy", ".bvh": "bvh", ".npz": "amass"}
 GZIP_KINDS = {"deepmimic"}
@@ -16,11 +16,7 @@ MAX_MOTION_FILE_BYTES = 2 << 30
 """Largest motion file read [bytes] (2 GiB), compressed or, for ``.gz``, decompressed: loaders
 hold the whole file in memory."""
 TEXT_KINDS = {"deepmimic", "bvh"}
-"""Formats read as text, parsed into Python numbers first."""
-MAX_TEXT_MOTION_BYTES = 256 << 20
-"""Largest text motion read [bytes] (256 MiB; for ``.gz``, decompressed): parsing takes about
-seven times the text's size in Python objects, and 256 MiB is over an hour of DeepMimic frames
-at 60 fps. A gzip file is decompressed only up to this size, so a small bomb is refused early."""
+"""Formats read as text, parsed into Python numbers first (:mod:`.text`)."""
 
 
 def format_suffix(path: str | Path) -> str:
@@ -28,28 +24,6 @@ def format_suffix(path: str | Path) -> str:
     path = Path(path)
     suffix = path.suffix.lower()
     return Path(path.stem).suffix.lower() if suffix == ".gz" else suffix
-
-
-def motion_stem(path: str | Path) -> str:
-    """The file name without its format and compression suffixes (``walk.txt.gz`` -> ``walk``)."""
-    path = Path(path)
-    return Path(path.stem).stem if path.suffix.lower() == ".gz" else path.stem
-
-
-def read_text(path: str | Path) -> str:
-    """A text file's content, decompressed when its name ends in ``.gz`` (at most
-    :data:`MAX_TEXT_MOTION_BYTES` decompressed: a small gzip bomb is refused, not expanded)."""
-    path = Path(path)
-    if path.suffix.lower() != ".gz":
-        return path.read_text()
-    try:
-        with gzip.open(path, "rb") as f:
-            data = f.read(MAX_TEXT_MOTION_BYTES + 1)
-    except (gzip.BadGzipFile, EOFError, zlib.error) as e:
-        raise MotionError(f"{path}: not a valid gzip file (truncated?): {e}") from None
-    if len(data) > MAX_TEXT_MOTION_BYTES:
-        raise MotionError(f"{path}: decompresses to more than the {MAX_TEXT_MOTION_BYTES} bytes accepted for a text motion file (MAX_TEXT_MOTION_BYTES)")
-    return data.decode()
 
 
 def load_motion(path: str | Path, *, label: str = "") -> Motion:

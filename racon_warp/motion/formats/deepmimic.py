@@ -19,7 +19,7 @@ from ...fileio.files import read_json
 from ...character.kinematics import local_rotations_to_dofs
 from ..motion import Motion, MotionError, check_frame_count, check_motion, check_unit_quaternions
 from ..retarget import Z_UP_FROM_Y_UP
-from . import motion_stem, read_text
+from .text import motion_stem, read_text
 
 # (our body, number of values) in file order after the root.
 JOINTS = (
