@@ -45,7 +45,7 @@ def path_speed(path: str):
 
 
 def iteration(runner, sync) -> dict[str, float]:
-    """One training iteration as ``HierarchicalRunner.run_iteration`` runs it, timed per region."""
+    """One training iteration as ``Trainer.run_iteration`` runs it, timed per region."""
     from racon_warp.learning.speed import update_precision
 
     times = {}
@@ -119,7 +119,8 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
     regions' GPU kernel time from one profiled iteration, and its kernel table is appended to
     ``profile_dir/profile.txt``."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.learning.runner import HierarchicalRunner
+    from racon_warp.learning.learners import build_learners
+    from racon_warp.learning.trainer import Trainer
     from racon_warp.task.env import RaconEnv
 
     cfg = get_config("racon")
@@ -135,7 +136,7 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
             del env
             env = RaconEnv(cfg.env, databases, num_envs, device, seed=0, capture_step=True)
         try:
-            runner = HierarchicalRunner(cfg, env, None, device=str(dev), speed=speed)
+            runner = Trainer(build_learners(cfg, env, str(dev), sync_free=speed.sync_free), env, None, device=str(dev), speed=speed)
             for _ in range(warmup):
                 iteration(runner, sync)
             timed = [iteration(runner, sync) for _ in range(iterations)]

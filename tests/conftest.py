@@ -53,3 +53,33 @@ def tree_leaves(tree):
             yield from tree_leaves(v)
     else:
         yield tree
+
+
+def trainer_of(config, env, out_dir=None, **kwargs):
+    """A :class:`~racon_warp.learning.trainer.Trainer` of ``config`` on ``env``, its learners built
+    as ``racon train`` builds them (:func:`~racon_warp.learning.learners.build_learners`) on the
+    environment's device, from torch's global generator as it stands."""
+    from racon_warp.learning.learners import build_learners
+    from racon_warp.learning.trainer import Trainer
+
+    kwargs.setdefault("device", str(env.torch_device))
+    speed = kwargs.get("speed")
+    learners = build_learners(config, env, kwargs["device"], sync_free=speed is None or speed.sync_free)
+    return Trainer(learners, env, out_dir, **kwargs)
+
+
+def resume_from(trainer, path) -> None:
+    """Continue ``trainer`` from the checkpoint ``path`` (a file or a run folder), as ``racon
+    train --resume`` does: opened once, of the trainer's configuration."""
+    from racon_warp.learning.policy import open_checkpoint
+
+    opened = open_checkpoint(path, expect_config=trainer.config.name)
+    trainer.checkpoints.load_state(opened.checkpoint, where=str(opened.path))
+
+
+def init_from(trainer, path) -> list[str]:
+    """Start ``trainer`` from another run's networks in ``path``, as ``racon train --init-from`` does."""
+    from racon_warp.learning.policy import open_checkpoint
+
+    opened = open_checkpoint(path)
+    return trainer.checkpoints.init_from(opened.checkpoint, str(opened.path))

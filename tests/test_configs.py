@@ -20,6 +20,8 @@ from racon_warp.motion.features import FEATURE_NAMES
 from racon_warp.task.config import DatabaseConfig, RetrievalConfig
 from racon_warp.sim.world import WorldConfig
 
+from .conftest import trainer_of
+
 from .test_security import fake_checkpoint
 
 V2_DRECON_CONFIG = json.loads("""{
@@ -224,7 +226,6 @@ def test_weighted_metric_reaches_the_retrieval_in_training(tmp_path):
     """``--retrieval-metric weighted`` is the metric the training environment's retrieval runs
     and the one its checkpoint records."""
     from racon_warp.cli.train import config_from_args
-    from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
     from racon_warp.retrieval import METRICS
@@ -236,7 +237,7 @@ def test_weighted_metric_reaches_the_retrieval_in_training(tmp_path):
     walk = MotionDatabase.build("walk", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()])
     env = RaconEnv(config.env, {"walk": walk}, 2)
     assert env.retrieval.metric == METRICS["weighted"] != METRICS["literal"]
-    runner = HierarchicalRunner(config, env, None)
+    runner = trainer_of(config, env, None)
     assert runner.checkpoints.state(optimizers=False)["retrieval"]["metric"] == "weighted"
 
 

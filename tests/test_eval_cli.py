@@ -11,12 +11,11 @@ from racon_warp.evaluation.table import ALL_COLUMNS, PAPER_COLUMNS
 from racon_warp.learning.configs import get_config
 from racon_warp.task.config import DatabaseConfig
 from racon_warp.task.env import RaconEnv
-from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.learning.policy import load_policy
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
-from .conftest import motion_file
+from .conftest import motion_file, trainer_of
 
 TASK_METRICS = ("mve", "speed_along", "command_speed", "trate", "len", "falls_per_minute", "retr_mve", "assigned_db_fraction")
 EVERY_METRIC = TASK_METRICS + ("mve_settled", "heading_error_deg", "facing_error_deg", "retr_heading_error_deg", "fid", "mmodality", "windows", "episodes", "falls")
@@ -33,7 +32,7 @@ def untrained(tmp_path_factory):
         dbs[name] = db
     paths = [str(out / f"{n}.npz") for n in dbs]
     cfg = get_config("racon").with_env(databases=DatabaseConfig(names=tuple(paths)))
-    ckpt = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None).checkpoints.save(out / "untrained.pt", optimizers=False)
+    ckpt = trainer_of(cfg, RaconEnv(cfg.env, dbs, 2), None).checkpoints.save(out / "untrained.pt", optimizers=False)
     return str(ckpt), paths
 
 

@@ -147,7 +147,7 @@ def test_settled_mve_leaves_out_the_response_to_a_command_change():
 
 # -- the recorder -------------------------------------------------------------------------------
 def fake_extras(step, n, num_bodies=15):
-    """What ``HierarchicalRunner.play_step`` returns, with values that say their step, env and body."""
+    """What ``Player.play_step`` returns, with values that say their step, env and body."""
     body = torch.arange(num_bodies, dtype=torch.float32)[None, :, None].expand(n, num_bodies, 3)
     env = torch.arange(n, dtype=torch.float32)[:, None, None]
     body_pos = 1000.0 * step + 10.0 * env + body

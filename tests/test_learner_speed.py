@@ -7,13 +7,13 @@ import logging
 import pytest
 import torch
 
+from racon_warp.learning.trainer import Trainer
 from racon_warp.learning.configs import get_config
-from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.learning.speed import DeviceCountNormalization, HostSyncCounter, SpeedConfig
 from racon_warp.task.env import RaconEnv
 from rsl_rl.modules import EmpiricalNormalization
 
-from .conftest import CUDA, DEVICES
+from .conftest import CUDA, DEVICES, resume_from, trainer_of
 from .test_training import STEPS, databases, db_files  # noqa: F401  (db_files is a fixture)
 
 LOSS_RTOL = 1e-6
@@ -21,11 +21,11 @@ LOSS_RTOL = 1e-6
 float64 on the device): the losses agree to rounding, in practice exactly."""
 
 
-def _runner(paths, speed: SpeedConfig, device: str = "cpu", num_envs: int = 8) -> HierarchicalRunner:
+def _runner(paths, speed: SpeedConfig, device: str = "cpu", num_envs: int = 8) -> Trainer:
     torch.manual_seed(0)  # network initialisation and rsl-rl's sampling and mini-batch shuffles
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
     env = RaconEnv(cfg.env, databases(paths), num_envs, device, seed=0)
-    return HierarchicalRunner(cfg, env, None, device=str(env.torch_device), speed=speed)
+    return trainer_of(cfg, env, None, device=str(env.torch_device), speed=speed)
 
 
 def _learned(stats: dict) -> dict:
@@ -76,10 +76,10 @@ def test_learning_rate_schedule_and_checkpoint_round_trip(db_files, tmp_path):  
     assert isinstance(runner.controller.optimizer.param_groups[0]["lr"], torch.Tensor)
     path = runner.checkpoints.save(tmp_path / "model.pt")
     base = _runner(db_files, SpeedConfig.baseline())
-    base.checkpoints.load(path)
+    resume_from(base, path)
     assert base.controller.learning_rate == lr and base.controller.optimizer.param_groups[0]["lr"] == lr
     again = _runner(db_files, SpeedConfig())
-    again.checkpoints.load(path)
+    resume_from(again, path)
     group = again.controller.optimizer.param_groups[0]
     assert isinstance(group["lr"], torch.Tensor) and float(group["lr"]) == again.controller.learning_rate == lr
     again.checkpoints.roll_back(again.checkpoints.rollback_point(), "test")
@@ -216,14 +216,17 @@ def _filled_ppo(speed: SpeedConfig, device: str, obs_seed: int, ppo=None):
     dones and time-outs, actions drawn by the policy from torch's global stream."""
     from tensordict import TensorDict
 
-    from racon_warp.learning.runner import _make_ppo
+    from racon_warp.learning.learners import make_actor, make_critic
+    from racon_warp.learning.trainer import _make_ppo
 
     n, steps, dim = 256, 16, 12
     g = torch.Generator().manual_seed(obs_seed)
     obs = [TensorDict({"policy": torch.randn(n, dim, generator=g).to(device)}, batch_size=[n]) for _ in range(steps + 1)]
     if ppo is None:
         torch.manual_seed(0)
-        ppo = _make_ppo(obs[0], 5, steps, n, get_config("racon").controller, 0.99, device, None, speed)
+        cfg = get_config("racon").controller
+        actor, critic = make_actor(obs[0], 5, cfg, sync_free=speed.sync_free), make_critic(obs[0], cfg)
+        ppo = _make_ppo(actor, critic, obs[0], 5, steps, n, cfg, 0.99, device, None, speed)
     torch.manual_seed(obs_seed)
     with torch.inference_mode():
         for t in range(steps):

@@ -17,7 +17,7 @@ from racon_warp.export.viewer import (
     speed_after_key,
 )
 
-from .conftest import motion_file
+from .conftest import motion_file, trainer_of
 
 POS_TOL = 1e-4  # [m]
 
@@ -37,7 +37,6 @@ def setup(tmp_path_factory):
     ``racon db build`` from the real DeepMimic zombie walk."""
     from racon_warp.learning.configs import get_config
     from racon_warp.task.env import RaconEnv
-    from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
 
@@ -51,7 +50,7 @@ def setup(tmp_path_factory):
     zombie.parent.mkdir()
     assert main(["db", "build", "zombie", "--from", str(motion_file("deepmimic/humanoid3d_zombie_walk.txt")), "--out", str(zombie), "--quiet"]) == 0
     cfg = get_config("racon")
-    HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None).checkpoints.save(out / "ckpt.pt")
+    trainer_of(cfg, RaconEnv(cfg.env, dbs, 2), None).checkpoints.save(out / "ckpt.pt")
     return {
         "dir": out,
         "ckpt": str(out / "ckpt.pt"),
@@ -318,14 +317,18 @@ def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
     np.testing.assert_allclose(viewer.camera_pos[:2], rollout.body_pos[-1, 0, 0, :2] - [0.0, 4.0], atol=1e-5)  # follows
 
 
-def test_a_play_runner_keeps_no_trainer(setup):
-    """A trained policy opened to play (eval, play, export) builds no discriminator trainer (its
-    replay is ~0.9 GB at N = 4,096) and refuses to train; it steps without computing rewards."""
+def test_a_played_policy_builds_no_training_machinery(setup):
+    """A trained policy opened to play (eval, play, export) is a Player: its learners carry the
+    checkpoint's weights, and it holds no PPO, rollout storage, optimiser or discriminator
+    trainer (whose replay is ~0.9 GB at N = 4,096)."""
+    from racon_warp.learning.checkpoint import load_checkpoint
+    from racon_warp.learning.player import Player
     from racon_warp.learning.policy import load_policy
 
-    runner = load_policy(setup["ckpt"]).open(2, databases=setup["dbs"])
-    assert runner.disc_trainer is None and runner.discriminator is not None
-    extras = runner.play_step()
-    assert torch.isfinite(extras["body_pos"]).all()
-    with pytest.raises(RuntimeError, match="built to play"):
-        runner.run_iteration()
+    player = load_policy(setup["ckpt"]).open(2, databases=setup["dbs"])
+    assert type(player) is Player and not any(hasattr(player, name) for name in ("controller", "disc_trainer", "run_iteration"))
+    saved = load_checkpoint(setup["ckpt"])["controller"]["actor_state_dict"]
+    ours = player.learners.controller_actor.state_dict()
+    assert saved.keys() == ours.keys() and all(torch.equal(saved[k], ours[k]) for k in saved)
+    extras = player.play_step()
+    assert torch.isfinite(extras["body_pos"]).all() and bool(extras["retrieved"].all())

@@ -13,10 +13,11 @@ from racon_warp.evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
 from racon_warp.evaluation.results import RESULTS_MARKER, training_record
 from racon_warp.learning.configs import CONFIGS
 from racon_warp.learning.logger import RunLogger
-from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.motion.registry import RECIPES, build_database
 from racon_warp.task.config import DatabaseConfig
 from racon_warp.task.env import RaconEnv
+
+from .conftest import trainer_of
 
 DEFAULT_DATABASES = tuple(name for name, recipe in RECIPES.items() if recipe.default_source)
 LOGGED_ITERATIONS = 2
@@ -35,7 +36,7 @@ def untrained(tmp_path_factory):
     checkpoints = {}
     for name, config in CONFIGS.items():
         cfg = config.with_env(databases=DatabaseConfig(names=paths))
-        runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 2), None)
+        runner = trainer_of(cfg, RaconEnv(cfg.env, dbs, 2), None)
         if name == "racon":
             runner.iteration = LOGGED_ITERATIONS
         checkpoints[name] = str(runner.checkpoints.save(out / name / "model_last.pt", optimizers=False))

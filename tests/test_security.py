@@ -409,17 +409,27 @@ def test_kill_mid_save_leaves_the_last_complete_checkpoint(tmp_path):
     assert interrupted >= 1, "no kill landed inside a save: the test proved nothing"
 
 
-def test_resume_from_a_folder_takes_the_newest_complete_checkpoint(capsys, tmp_path):
-    save_checkpoint(fake_checkpoint(iteration=10), tmp_path / "model_10.pt")
-    save_checkpoint(fake_checkpoint(iteration=20), tmp_path / "model_20.pt")
-    cut = (tmp_path / "model_20.pt").read_bytes()
+def test_a_run_folder_s_newest_checkpoint_is_chosen_by_name_and_only_it_is_read(capsys, tmp_path, monkeypatch):
+    """The highest model_<it>.pt, or model_last.pt unless a periodic one was written after it;
+    nothing is read to choose, and a damaged newest file is refused by name (no silent fallback
+    to an older one: atomic writes leave no partial file behind)."""
+    from racon_warp.learning import checkpoint as checkpoint_module
+
+    reads = []
+    read_archive = checkpoint_module.read_archive
+    monkeypatch.setattr(checkpoint_module, "read_archive", lambda path: reads.append(path.name) or read_archive(path))
+    for it in (10, 20):
+        save_checkpoint(fake_checkpoint(iteration=it), tmp_path / f"model_{it}.pt")
+    assert latest_checkpoint(tmp_path) == tmp_path / "model_20.pt" and reads == []
+    save_checkpoint(fake_checkpoint(iteration=20), tmp_path / "model_last.pt")
+    assert latest_checkpoint(tmp_path) == tmp_path / "model_last.pt"
+    save_checkpoint(fake_checkpoint(iteration=30), tmp_path / "model_30.pt")  # a resumed run, stopped before its end
+    assert latest_checkpoint(tmp_path) == tmp_path / "model_30.pt" and reads == []
+    cut = (tmp_path / "model_30.pt").read_bytes()
     (tmp_path / "model_30.pt").write_bytes(cut[: len(cut) // 2])  # as a non-atomic writer would leave it
-    assert latest_checkpoint(tmp_path) == tmp_path / "model_20.pt"
-    (tmp_path / "model_20.pt").write_bytes(cut[:100])
-    assert latest_checkpoint(tmp_path) == tmp_path / "model_10.pt"
-    assert latest_checkpoint(tmp_path, expect_config="amp") is None
     code, err = run(capsys, "train", "--config", "amp", "--resume", tmp_path, "--out", tmp_path / "run")
-    assert_one_error(code, err, f"no loadable checkpoint of config 'amp' in {tmp_path}")
+    assert_one_error(code, err, str(tmp_path / "model_30.pt"))
+    assert reads == ["model_30.pt"]
 
 
 def test_ctrl_c_is_one_line_and_exit_130(monkeypatch, capsys):

@@ -20,7 +20,7 @@ import torch
 from racon_warp.learning import checkpoint as ckpt_module
 from racon_warp.learning.checkpoint import CheckpointError, compact_checkpoint, load_checkpoint, read_archive, save_checkpoint
 
-from .conftest import motion_file, tree_leaves
+from .conftest import motion_file, trainer_of, tree_leaves
 from .test_security import fake_checkpoint
 
 
@@ -115,7 +115,6 @@ def real_checkpoints(tmp_path_factory):
     iteration takes long on a shared CPU, and every kind of value another one holds (the
     retriever's, the discriminator's networks) is in this one."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
     from racon_warp.task.env import RaconEnv
@@ -124,7 +123,7 @@ def real_checkpoints(tmp_path_factory):
     files = ("deepmimic/humanoid3d_walk.txt", "deepmimic/humanoid3d_run.txt")
     dbs = {"locomotion": MotionDatabase.build("locomotion", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files])}
     cfg = get_config("racon").replace(steps_per_iteration=14)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 4, seed=0), None)
+    runner = trainer_of(cfg, RaconEnv(cfg.env, dbs, 4, seed=0), None)
     runner.run_iteration()
     full = runner.checkpoints.save(tmp / "full.pt")
     return [full, save_checkpoint(compact_checkpoint(load_checkpoint(full)), tmp / "compact.pt", keep_last=None)]

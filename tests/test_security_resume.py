@@ -9,7 +9,7 @@ import torch
 
 from racon_warp.learning.checkpoint import CheckpointError, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
 
-from .conftest import motion_file
+from .conftest import motion_file, resume_from, trainer_of
 from .test_security import fake_checkpoint
 
 
@@ -35,7 +35,6 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
     checkpoint holds the environment's state, every generator and the discriminator's replay."""
     from racon_warp.learning.configs import get_config
     from racon_warp.task.env import RaconEnv
-    from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
 
@@ -45,7 +44,7 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
 
     def runner(out, seed=0):
         torch.manual_seed(seed)
-        return HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 4, seed=0), tmp_path / out)
+        return trainer_of(cfg, RaconEnv(cfg.env, dbs, 4, seed=0), tmp_path / out)
 
     def parameters(r):
         return [p.detach() for m in (r.controller.get_policy(), r.retriever.get_policy(), r.discriminator) for p in m.parameters()]
@@ -56,7 +55,7 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
     first.run_iteration()
     path = first.checkpoints.save(tmp_path / "first" / "model_1.pt")
     second = runner("second", seed=5)  # a new process: its generators are anywhere
-    second.checkpoints.load(path)
+    resume_from(second, path)
     second.run_iteration()
     assert second.iteration == whole.iteration == 2
     for a, b in zip(parameters(whole), parameters(second), strict=True):
@@ -70,7 +69,6 @@ def resumable(tmp_path_factory):
     (no training: the state at construction is what any full checkpoint holds)."""
     from racon_warp.learning.configs import get_config
     from racon_warp.task.config import DatabaseConfig
-    from racon_warp.learning.runner import HierarchicalRunner
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
     from racon_warp.motion.registry import resolve_databases
@@ -80,7 +78,7 @@ def resumable(tmp_path_factory):
     walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()
     db = MotionDatabase.build("walk", [walk]).save(tmp / "walk.npz")
     cfg = get_config("racon").with_env(databases=DatabaseConfig(names=(str(db),)))
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, resolve_databases(cfg.env.databases.names), 4, seed=0), tmp / "run")
+    runner = trainer_of(cfg, RaconEnv(cfg.env, resolve_databases(cfg.env.databases.names), 4, seed=0), tmp / "run")
     return runner, runner.checkpoints.save(tmp / "run" / "model_0.pt"), db
 
 
@@ -131,7 +129,7 @@ def test_environment_state_is_checked_against_the_run_before_anything_loads(resu
     bad = edited(path, tmp_path, edit)
     before = state_copy(runner)
     with pytest.raises(CheckpointError, match=f"^{re.escape(str(bad))}: {needle}"):
-        runner.checkpoints.load(bad)
+        resume_from(runner, bad)
     assert all(torch.equal(a, b) for a, b in zip(before, state_copy(runner), strict=True))  # refused before any copy
 
 

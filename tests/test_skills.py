@@ -11,10 +11,10 @@ import torch
 from tensordict import TensorDict
 
 from racon_warp.learning.checkpoint import CheckpointError, load_checkpoint
+from racon_warp.learning.trainer import Trainer
 from racon_warp.learning.configs import PPOConfig, TrainConfig, get_config
 from racon_warp.learning.discriminator import DiscriminatorConfig, encoder_loss_of
 from racon_warp.learning.policy import export_policies, load_policy
-from racon_warp.learning.runner import HierarchicalRunner
 from racon_warp.learning.skills import (
     DiversityLoss,
     SkillConfig,
@@ -27,9 +27,8 @@ from racon_warp.motion.database import MotionDatabase
 from racon_warp.task.config import DatabaseConfig
 from racon_warp.task.env import RaconEnv
 from racon_warp.learning.rewards import mutual_information_reward
-from racon_warp.task.rewards import Rewards
 
-from .conftest import DEVICES, motion_file
+from .conftest import DEVICES, init_from, motion_file, resume_from, trainer_of
 
 STEPS = 28
 SMALL = PPOConfig(hidden_dims=(64, 64))
@@ -52,9 +51,9 @@ def walk_db(tmp_path_factory):
     return {"locomotion": db}, str(path)
 
 
-def runner_of(cfg: TrainConfig, dbs, num_envs: int = 8, seed: int = 0, out=None) -> HierarchicalRunner:
+def runner_of(cfg: TrainConfig, dbs, num_envs: int = 8, seed: int = 0, out=None) -> Trainer:
     torch.manual_seed(seed)
-    return HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, num_envs, seed=seed), out)
+    return trainer_of(cfg, RaconEnv(cfg.env, dbs, num_envs, seed=seed), out)
 
 
 # -- the mechanisms, by hand ----------------------------------------------------------------------
@@ -241,7 +240,7 @@ def test_steering_trains_two_iterations_over_the_frozen_controller(walk_db, llc_
     _, _, path = llc_checkpoint
     cfg = small("ase")
     runner = runner_of(cfg, dbs, seed=2)
-    assert runner.checkpoints.init_from(path) == ["controller", "discriminator"]
+    assert init_from(runner, path) == ["controller", "discriminator"]
     frozen = [p.clone() for m in (runner.controller.get_policy(), runner.discriminator) for p in m.state_dict().values()]
     for _ in range(2):
         stats = runner.run_iteration()
@@ -276,21 +275,24 @@ def test_steering_latents_reach_the_controller_normalised(walk_db):
         want = decided[t // runner.env.interval]
         torch.testing.assert_close(latent, want / want.norm(dim=1, keepdim=True))
     seen.clear()
-    runner.retriever.get_policy = lambda: lambda obs: torch.full((4, 64), 3.0)
-    runner.play_step()
+    from racon_warp.learning.player import Player
+
+    learners = runner.learners
+    learners.retriever_actor, learners.controller_actor = (lambda obs: torch.full((4, 64), 3.0)), frozen_controller
+    Player(learners, runner.env).play_step()
     torch.testing.assert_close(seen[0], torch.full((4, 64), 1 / 8))  # (3, ..., 3) / (3 * 8)
 
 
 def test_a_steering_run_refuses_a_controller_without_latents(walk_db, tmp_path):
     dbs, _ = walk_db
-    amp = HierarchicalRunner(get_config("amp"), RaconEnv(get_config("amp").env, dbs, 2), None).checkpoints.save(tmp_path / "amp.pt", optimizers=False)
+    amp = trainer_of(get_config("amp"), RaconEnv(get_config("amp").env, dbs, 2), None).checkpoints.save(tmp_path / "amp.pt", optimizers=False)
     runner = runner_of(small("ase"), dbs, num_envs=2)
     with pytest.raises(CheckpointError, match="config 'amp' has no skill latents; 'ase' needs a controller of 64-d latents"):
-        runner.checkpoints.init_from(amp)
+        init_from(runner, amp)
     other = small("ase-llc").with_env(action_scale=0.3)
     llc = runner_of(other, dbs, num_envs=2).checkpoints.save(tmp_path / "llc.pt", optimizers=False)
     with pytest.raises(CheckpointError, match=r"its controller was trained with env.action_scale = 0.3, this run has 0.5"):
-        runner.checkpoints.init_from(llc)
+        init_from(runner, llc)
 
 
 @pytest.mark.parametrize("name", ["ase-llc", "ase"])
@@ -304,7 +306,7 @@ def test_split_run_with_resume_equals_one_run(name, walk_db, llc_checkpoint, tmp
     def runner(seed=0):
         r = runner_of(cfg, dbs, num_envs=4, seed=seed)
         if name == "ase":
-            r.checkpoints.init_from(llc)
+            init_from(r, llc)
         return r
 
     def parameters(r):
@@ -318,7 +320,7 @@ def test_split_run_with_resume_equals_one_run(name, walk_db, llc_checkpoint, tmp
     path = first.checkpoints.save(tmp_path / "model_1.pt")
     assert "latents" in load_checkpoint(path)
     second = runner(seed=5)
-    second.checkpoints.load(path)
+    resume_from(second, path)
     second.run_iteration()
     assert second.iteration == whole.iteration == 2
     torch.testing.assert_close(second.latents.z, whole.latents.z, rtol=0, atol=0)
@@ -335,7 +337,7 @@ def test_a_resume_checks_the_latents_before_loading(walk_db, tmp_path):
     state["latents"]["z"] = torch.zeros(3, 64)
     path = save_checkpoint(state, tmp_path / "model_0.pt")
     with pytest.raises(CheckpointError, match=r"key 'latents.z' must be \(4, 64\) torch.float32 for this run, got \(3, 64\)"):
-        runner_of(small("ase-llc"), dbs, num_envs=4).checkpoints.load(path)
+        resume_from(runner_of(small("ase-llc"), dbs, num_envs=4), path)
 
 
 # -- the command line: train both stages, then eval, play and export the steering checkpoint ------

@@ -15,12 +15,12 @@ from racon_warp.task.config import DatabaseConfig
 from racon_warp.task.env import RaconEnv
 from racon_warp.learning.policy import export_policies, load_policy
 from racon_warp.learning.checkpoint import load_checkpoint
-from racon_warp.learning.runner import HierarchicalRunner, policy_obs
+from racon_warp.learning.learners import policy_obs
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 
 from . import reference as ref
-from .conftest import CUDA, motion_file
+from .conftest import CUDA, init_from, motion_file, resume_from, trainer_of
 
 STEPS = 28  # two retriever decisions per iteration keeps the CPU test short
 
@@ -43,7 +43,7 @@ def databases(paths):
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_each_config_trains_two_iterations(name, db_files, tmp_path):
     cfg = get_config(name).replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path)
+    runner = trainer_of(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path)
     for _ in range(2):
         stats = runner.run_iteration()
     assert all(math.isfinite(v) for v in stats.values())
@@ -59,7 +59,7 @@ def test_each_config_trains_two_iterations(name, db_files, tmp_path):
 def test_each_config_trains_on_cuda(name, db_files, tmp_path):
     """Every tensor the environment and runner create must live on the environment's device."""
     cfg = get_config(name).replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 64, "cuda:0"), tmp_path, device="cuda:0")
+    runner = trainer_of(cfg, RaconEnv(cfg.env, databases(db_files), 64, "cuda:0"), tmp_path, device="cuda:0")
     for _ in range(2):
         stats = runner.run_iteration()
     assert all(math.isfinite(v) for v in stats.values())
@@ -68,7 +68,7 @@ def test_each_config_trains_on_cuda(name, db_files, tmp_path):
 @pytest.fixture(scope="module")
 def shared_runner(db_files):
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    return HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), None)
+    return trainer_of(cfg, RaconEnv(cfg.env, databases(db_files), 8), None)
 
 
 @pytest.fixture
@@ -244,7 +244,7 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
     """A checkpoint holds the retrieval statistics; played with a plug-in database of other
     statistics, the environment normalises queries with the checkpoint's."""
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 4), None)
+    runner = trainer_of(cfg, RaconEnv(cfg.env, databases(db_files), 4), None)
     path = runner.checkpoints.save(tmp_path / "ckpt.pt", optimizers=False)
     ckpt = load_checkpoint(path)
     assert ckpt["databases"] == {"locomotion": {"contacts": "feet"}, "cartwheel": {"contacts": "hands"}}
@@ -267,11 +267,11 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
 
 def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path / "run")
+    runner = trainer_of(cfg, RaconEnv(cfg.env, databases(db_files), 8), tmp_path / "run")
     runner.run_iteration()
     path = runner.checkpoints.save(tmp_path / "ckpt.pt")
-    again = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), tmp_path / "run2")
-    again.checkpoints.load(path)
+    again = trainer_of(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), tmp_path / "run2")
+    resume_from(again, path)
     assert again.iteration == 1
     for a, b in zip(runner.controller.get_policy().state_dict().values(), again.controller.get_policy().state_dict().values()):
         assert torch.equal(a, b)
@@ -305,7 +305,7 @@ def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):
     from racon_warp.learning.checkpoint import RESUME_ONLY_KEYS, compact_checkpoint, save_checkpoint
 
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    runner = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8), None)
+    runner = trainer_of(cfg, RaconEnv(cfg.env, databases(db_files), 8), None)
     runner.run_iteration()
     full = load_checkpoint(runner.checkpoints.save(tmp_path / "full.pt"))
     assert all(k in full for k in ("env", "rng")) and "optimizer_state_dict" in full["controller"]
@@ -318,8 +318,8 @@ def test_compact_checkpoint_keeps_the_policies_and_resumes(db_files, tmp_path):
         for key in ("actor_state_dict", "critic_state_dict"):
             for k, v in full[name][key].items():
                 assert torch.equal(v, small[name][key][k]), (name, key, k)
-    again = HierarchicalRunner(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), None)
-    again.checkpoints.load(path)
+    again = trainer_of(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), None)
+    resume_from(again, path)
     assert again.iteration == 1
     stats = again.run_iteration()
     assert again.iteration == 2 and math.isfinite(stats["controller/surrogate"]) and math.isfinite(stats["disc/loss"])
@@ -397,7 +397,7 @@ def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
     with pytest.raises(ValueError, match="not a folder"):
         _claim_run_folder(notes, None, True)
     assert notes.read_text() == "mine"
-    with pytest.raises(Exception, match="no loadable checkpoint in"):
+    with pytest.raises(Exception, match="no checkpoint in"):
         checkpoint_file(out)
     assert checkpoint_file(notes) == notes
 
@@ -523,13 +523,13 @@ def test_a_run_starts_from_another_configuration_s_networks(db_files, tmp_path):
 
     dbs = databases(db_files)
     fixed = get_config("racon-fixed-retriever").replace(steps_per_iteration=STEPS)
-    first = HierarchicalRunner(fixed, RaconEnv(fixed.env, dbs, 4), None)
+    first = trainer_of(fixed, RaconEnv(fixed.env, dbs, 4), None)
     first.run_iteration()
     path = first.checkpoints.save(tmp_path / "fixed.pt", optimizers=False)
     cfg = get_config("racon").replace(steps_per_iteration=STEPS)
-    second = HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 4, seed=3), None)
+    second = trainer_of(cfg, RaconEnv(cfg.env, dbs, 4, seed=3), None)
     retriever_before = {k: v.clone() for k, v in second.retriever.get_policy().state_dict().items()}
-    assert second.checkpoints.init_from(path) == ["controller", "discriminator"] and second.iteration == 0
+    assert init_from(second, path) == ["controller", "discriminator"] and second.iteration == 0
     for a, b in zip(first.controller.get_policy().state_dict().values(), second.controller.get_policy().state_dict().values()):
         assert torch.equal(a, b)
     for a, b in zip(first.discriminator.state_dict().values(), second.discriminator.state_dict().values()):
@@ -537,6 +537,6 @@ def test_a_run_starts_from_another_configuration_s_networks(db_files, tmp_path):
     assert all(torch.equal(v, second.retriever.get_policy().state_dict()[k]) for k, v in retriever_before.items())
     assert math.isfinite(second.run_iteration()["controller/surrogate"]) and second.iteration == 1
     amp = get_config("amp").replace(steps_per_iteration=STEPS)
-    amp_path = HierarchicalRunner(amp, RaconEnv(amp.env, dbs, 4), None).checkpoints.save(tmp_path / "amp.pt", optimizers=False)
+    amp_path = trainer_of(amp, RaconEnv(amp.env, dbs, 4), None).checkpoints.save(tmp_path / "amp.pt", optimizers=False)
     with pytest.raises(CheckpointError, match="the controller in it does not match this configuration's networks"):
-        second.checkpoints.init_from(amp_path)
+        init_from(second, amp_path)

@@ -156,43 +156,38 @@ def cmd_train(args) -> int:
     import newton  # noqa: F401 (the world imports it; here its import time counts with the others)
     import torch
 
-    from ..learning.checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
-    from ..learning.runner import HierarchicalRunner, parameter_checksum
+    from ..learning.checkpoint import retrieval_stats
+    from ..learning.learners import open_run
+    from ..learning.policy import open_checkpoint
+    from ..learning.trainer import Trainer, parameter_checksum
     from ..motion.registry import resolve_databases
-    from ..task.env import RaconEnv
     from ..sim.world import resolve_device
 
-    key_stats = None
     if args.resume and args.init_from:
         raise ValueError("--resume continues a run, --init-from starts one from another run's networks: give one of them")
+    # the checkpoint is read once (a run folder: its newest), and everything below takes what was read
+    source = None
     if args.init_from:
-        args.init_from = str(checkpoint_file(args.init_from))
-        key_stats = retrieval_stats(load_checkpoint(args.init_from))
+        source = open_checkpoint(args.init_from)
     if args.resume:
-        args.resume = str(checkpoint_file(args.resume, expect_config=config.name))  # a run folder: its newest
-        ckpt = load_checkpoint(args.resume, expect_config=config.name)
-        # continue with the checkpoint's retrieval normalisation: its weights were learned in it
-        key_stats = retrieval_stats(ckpt)
+        source = open_checkpoint(args.resume, expect_config=config.name)
+    # a run from a checkpoint keeps its retrieval normalisation: its weights were learned in it
+    key_stats = None if source is None else retrieval_stats(source.checkpoint)
     resolve_device(args.device)
     rank, world, device = _init_distributed(args.device)
     notice = CompileNotice(enabled=rank == 0 and not args.quiet).start()
     t_imports = time.perf_counter()
     databases = resolve_databases(config.env.databases.names)
     t_databases = time.perf_counter()
-    # torch's global generator draws the networks' initial weights and rsl-rl's action noise
-    torch.manual_seed(config.seed + SEED_STRIDE_PER_RANK * rank)
-    env = RaconEnv(
-        config.env, databases, args.num_envs, device, seed=config.seed + SEED_STRIDE_PER_RANK * rank, key_stats=key_stats, capture_step=args.capture_step,
-    )  # fmt: skip
-    torch_device = str(env.torch_device)
+    env, learners = open_run(config, args.num_envs, device, databases=databases, key_stats=key_stats, capture_step=args.capture_step, rank=rank)
     t_env = time.perf_counter()
-    runner = HierarchicalRunner(config, env, args.out, device=torch_device, time_env=args.time_env)
+    runner = Trainer(learners, env, args.out, device=str(env.torch_device), time_env=args.time_env)
     if args.resume:
-        runner.checkpoints.load(args.resume)
+        runner.checkpoints.load_state(source.checkpoint, where=str(source.path))
     if args.init_from:
-        taken = runner.checkpoints.init_from(args.init_from)
+        taken = runner.checkpoints.init_from(source.checkpoint, str(source.path))
         if rank == 0:
-            log.info("networks from %s: %s; iteration count from 0", args.init_from, ", ".join(taken))
+            log.info("networks from %s: %s; iteration count from 0", source.path, ", ".join(taken))
     _clear_run_folder(Path(args.out), replaced, rank, world)  # everything checked and loaded: the old run goes now
     if rank == 0:
         w = env.world.times

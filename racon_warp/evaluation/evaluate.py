@@ -214,7 +214,7 @@ def rollout(
 ) -> Trajectory:
     """Run ``schedule`` on ``runner``'s environment with deterministic actions and record it.
 
-    runner: a ``HierarchicalRunner`` from ``TrainedPolicy.open``; env_database (N,) long: each
+    runner: a ``Player`` from ``TrainedPolicy.open``; env_database (N,) long: each
     character's database index into ``runner.env.database_names``. Every character is reset
     onto a clip of its database first; commands are set at every retriever decision (they
     change only there), anchored to each character's heading after that reset. Returns the

@@ -197,16 +197,21 @@ def retrieval_stats(ckpt: dict) -> tuple[np.ndarray, np.ndarray]:
     return tuple(np.asarray(ckpt["retrieval"][k], np.float32) for k in ("key_mean", "key_std"))
 
 
-def latest_checkpoint(folder: str | Path, expect_config: str | None = None) -> Path | None:
-    """The newest checkpoint in ``folder`` that loads (a run killed mid-save leaves the previous
-    one intact), by iteration; ``None`` when there is none."""
-    found = []
-    for p in Path(folder).glob("model_*.pt"):
-        try:
-            found.append((load_checkpoint(p, expect_config)["iteration"], p.name == "model_last.pt", p))
-        except (CheckpointError, OSError) as e:
-            log.warning("skipping %s", e)
-    return max(found)[2] if found else None
+def latest_checkpoint(folder: str | Path) -> Path | None:
+    """The newest checkpoint in ``folder``, chosen by its name without reading any: the
+    ``model_<iteration>.pt`` of the highest iteration, or ``model_last.pt`` (what a run writes at
+    its end) unless that periodic one was written after it (a run resumed in the folder and
+    stopped before its end); ``None`` when there is none. Writes are atomic
+    (:func:`save_checkpoint`), so a killed run leaves no partial file to skip."""
+    folder = Path(folder)
+    periodic = sorted((int(m.group(1)), p) for p in folder.glob("model_*.pt") if (m := _PERIODIC.fullmatch(p.name)))
+    newest = periodic[-1][1] if periodic else None
+    last = folder / "model_last.pt"
+    if not last.is_file():
+        return newest
+    if newest is not None and newest.stat().st_mtime_ns > last.stat().st_mtime_ns:
+        return newest
+    return last
 
 
 RUN_LOG = "metrics.jsonl"
@@ -229,16 +234,16 @@ def checkpoint_iteration(path: str | Path) -> int:
     return int(m.group(1)) if m else -1
 
 
-def checkpoint_file(path: str | Path, expect_config: str | None = None) -> Path:
-    """``path`` itself when it is not a folder; for a run folder, its newest checkpoint that
-    loads (what ``racon train --out`` wrote). Every command that takes a checkpoint takes either."""
+def checkpoint_file(path: str | Path) -> Path:
+    """``path`` itself when it is not a folder; for a run folder, its newest checkpoint by name
+    (:func:`latest_checkpoint`; what ``racon train --out`` wrote), which alone is then read and
+    checked. Every command that takes a checkpoint takes either."""
     path = Path(path)
     if not path.is_dir():
         return path
-    found = latest_checkpoint(path, expect_config)
+    found = latest_checkpoint(path)
     if found is None:
-        what = f" of config {expect_config!r}" if expect_config else ""
-        raise CheckpointError(f"no loadable checkpoint{what} in {path} (model_*.pt)")
+        raise CheckpointError(f"no checkpoint in {path} (model_*.pt)")
     return found
 
 

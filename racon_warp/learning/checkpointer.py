@@ -1,12 +1,14 @@
-"""A runner's checkpoints: what one holds of the learners and the environment, and putting it back.
+"""A trainer's checkpoints: what one holds of the learners and the environment, and putting it back.
 
-:class:`Checkpointer` works on a :class:`~.runner.HierarchicalRunner`'s learners (controller and
-retriever PPO, discriminator and its trainer, skill latents) and environment: :meth:`~Checkpointer.state`
+:class:`Checkpointer` works on the parts of a training run (:class:`TrainingRun`, what
+:class:`~.trainer.Trainer` is: controller and retriever PPO, discriminator and its trainer, skill
+latents, environment): :meth:`~Checkpointer.state`
 is the checkpoint dict (:data:`~.checkpoint.SCHEMA`), :meth:`~Checkpointer.load_state` puts one back
 after checking it against the run, :meth:`~Checkpointer.save` / :meth:`~Checkpointer.load` go through
 the file format of :mod:`.checkpoint`, :meth:`~Checkpointer.init_from` takes another run's networks,
 and :meth:`~Checkpointer.rollback_point` / :meth:`~Checkpointer.roll_back` keep and restore an
-in-memory copy when an iteration goes non-finite. The runner keeps the rollout and the updates.
+in-memory copy when an iteration goes non-finite. The trainer keeps the rollout and the updates;
+a player loads weights with :func:`~.learners.load_networks` alone.
 """
 
 from __future__ import annotations
@@ -14,20 +16,21 @@ from __future__ import annotations
 import copy
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
+import torch
 from rsl_rl.algorithms import PPO
+from tensordict import TensorDict
 
 from ..character import load_skeleton, skeleton_fingerprint
-from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
+from ..task.env import RaconEnv
+from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, restore_rng_state, rng_state, save_checkpoint
 from .configs import TrainConfig
+from .discriminator import Discriminator, DiscriminatorTrainer
+from .learners import Learners, load_networks, load_strictly
 from .ppo import SyncFreePPO
+from .skills import SkillLatents
 from .speed import float_learning_rates, load_optimizer_state, set_step_size
-
-if TYPE_CHECKING:
-    import torch
-
-    from .runner import HierarchicalRunner
 
 log = logging.getLogger(__name__)
 
@@ -41,14 +44,20 @@ SKILL_ENV_KEYS = ("action_scale", "residual_actions", "controller_goal", "use_re
 run that starts from it must share (what it observes and how its actions become PD targets)."""
 
 
-def load_strictly(load, where: str, what: str) -> None:
-    """Run ``load()`` (a strict state-dict load); networks of another shape or layout than this
-    configuration's are a :class:`CheckpointError` naming the file, not torch's traceback."""
-    try:
-        load()
-    except (RuntimeError, KeyError, ValueError) as e:
-        first = " ".join(str(e).strip().splitlines()[:3])[:300]
-        raise CheckpointError(f"{where}: the {what} in it does not match this configuration's networks ({first})") from None
+class TrainingRun(Protocol):
+    """What a checkpoint holds and puts back (:class:`~.trainer.Trainer` is one)."""
+
+    config: TrainConfig
+    env: RaconEnv
+    learners: Learners
+    iteration: int
+    controller: PPO
+    retriever: PPO | None
+    discriminator: Discriminator | None
+    disc_trainer: DiscriminatorTrainer | None
+    latents: SkillLatents | None
+
+    def controller_obs(self) -> TensorDict: ...
 
 
 def _load_ppo(algo, state: dict, where: str, what: str, optimizer: bool) -> None:
@@ -72,7 +81,7 @@ class Checkpointer:
     holds nothing of its own.
     """
 
-    def __init__(self, runner: HierarchicalRunner):
+    def __init__(self, runner: TrainingRun):
         self.runner = runner
 
     # -- the checkpoint dict --------------------------------------------------------------------
@@ -187,11 +196,7 @@ class Checkpointer:
         log.info("checkpoint %s (iteration %d)", path, self.runner.iteration)
         return path
 
-    def load(self, path: str | Path) -> None:
-        """Resume from the checkpoint file ``path`` of this run's configuration (:meth:`load_state`)."""
-        self.load_state(load_checkpoint(path, expect_config=self.runner.config.name), where=str(path))
-
-    def init_from(self, path: str | Path) -> list[str]:
+    def init_from(self, ckpt: dict, where: str) -> list[str]:
         """Start from the networks of another run's checkpoint, of any configuration (the staged
         recipe: ``racon-fixed-retriever``, then ``racon`` from it): the controller, and the
         retriever and the discriminator where both runs have them, with their normalisers and
@@ -200,20 +205,12 @@ class Checkpointer:
 
         With skills (ASE's steering stage from its pre-training), the checkpoint's controller must
         read latents of this run's dimension and act as this run's environment applies actions
-        (:meth:`_check_skill_source`)."""
+        (:meth:`_check_skill_source`). ``ckpt`` is the checkpoint as read and checked once
+        (:func:`~.policy.open_checkpoint`), ``where`` its file."""
         run = self.runner
-        ckpt = load_checkpoint(path)
-        where, taken = str(path), ["controller"]
         if run.latents is not None:
             self._check_skill_source(TrainConfig.from_dict(ckpt["config"]), where)
-        _load_ppo(run.controller, ckpt["controller"], where, "controller", optimizer=False)
-        if run.retriever is not None and ckpt.get("retriever") is not None:
-            _load_ppo(run.retriever, ckpt["retriever"], where, "retriever", optimizer=False)
-            taken.append("retriever")
-        if run.discriminator is not None and ckpt.get("discriminator") is not None:
-            load_strictly(lambda: run.discriminator.load_state_dict(ckpt["discriminator"]), where, "discriminator")
-            taken.append("discriminator")
-        return taken
+        return load_networks(run.learners, ckpt, where)
 
     def _check_skill_source(self, source: TrainConfig, where: str) -> None:
         """:class:`CheckpointError` unless ``source`` (the configuration of an ``init_from``

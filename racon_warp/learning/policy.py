@@ -1,10 +1,12 @@
-"""A trained policy, opened once: the one way eval, play, export and ``export policy`` read a
-checkpoint.
+"""A checkpoint, opened once: the one way train (``--resume``, ``--init-from``), eval, play,
+export and ``export policy`` read one.
 
-:func:`load_policy` takes a checkpoint file or a run folder (its newest checkpoint), reads it
-once and checks it (:func:`~.checkpoint.load_checkpoint`: version, keys, types, finiteness,
-skeleton) and its configuration; :meth:`TrainedPolicy.open` then builds the environment and
-runner from what was read, on the databases asked for (:class:`~racon_warp.motion.registry.DatabaseRef`:
+:func:`open_checkpoint` takes a checkpoint file or a run folder (its newest checkpoint by name),
+reads it once and checks it (:func:`~.checkpoint.load_checkpoint`: version, keys, types,
+finiteness, skeleton) and its configuration; everything after takes the
+:class:`TrainedPolicy` it returns. :func:`load_policy` opens one to play, and
+:meth:`TrainedPolicy.open` builds the environment and the learners from what was read
+(:func:`~.learners.open_run`) and returns a :class:`~.player.Player`, on the databases asked for (:class:`~racon_warp.motion.registry.DatabaseRef`:
 a registry name, a database ``.npz`` or a folder of motion files) or the ones it was trained on.
 Every check happens in :func:`load_policy` and at the start of :meth:`~TrainedPolicy.open`,
 before any world is built.
@@ -24,6 +26,7 @@ from ..motion.registry import DatabaseRef, resolve_databases, training_database_
 from ..task.config import DatabaseConfig
 from .checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
 from .configs import TrainConfig
+from .learners import load_networks, load_strictly, make_actor
 
 POLICY_NETWORKS = ("controller", "retriever")
 """The networks :func:`export_policies` writes, where a checkpoint has them."""
@@ -31,7 +34,7 @@ POLICY_NETWORKS = ("controller", "retriever")
 
 @dataclass(frozen=True)
 class TrainedPolicy:
-    """A checkpoint read and checked (:func:`load_policy`); nothing built yet."""
+    """A checkpoint read and checked (:func:`open_checkpoint`); nothing built yet."""
 
     path: Path
     """The checkpoint file (a run folder's newest, where a folder was given)."""
@@ -62,31 +65,35 @@ class TrainedPolicy:
         return {name: stems[name] for name in POLICY_NETWORKS if self.checkpoint.get(name) is not None}
 
     def open(self, num_envs: int, device: str = "cpu", databases: Sequence[str | Path | DatabaseRef] | None = None, seed: int = 0):
-        """A :class:`~.runner.HierarchicalRunner` ready to step deterministically (``play_step``)
-        with ``num_envs`` characters on ``device``: the checkpoint's configuration, retrieval
+        """A :class:`~.player.Player` ready to step deterministically (``play_step``) with ``num_envs`` characters on ``device``: the checkpoint's configuration, retrieval
         statistics and weights; episodes start at zero, without random offsets or early
         termination on the reference (falls and time-outs only). ``databases``: what to load
         (default: :meth:`training_databases`); plug-ins beyond the training databases join the
         retrieval table."""
-        from ..task.env import RaconEnv
-        from .runner import HierarchicalRunner
+        from .learners import open_run
+        from .player import Player
 
         refs = list(databases) if databases else self.training_databases()
         dbs = resolve_databases(refs)
         config = self.config.with_env(randomize_episode_start=False, reference_termination_m=0.0, databases=DatabaseConfig(names=tuple(dbs))).replace(seed=seed)
-        env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(self.checkpoint))
-        runner = HierarchicalRunner(config, env, None, device=str(env.torch_device), trains=False)
-        runner.checkpoints.load_state(self.checkpoint, optimizers=False, where=str(self.path))
-        return runner
+        env, learners = open_run(config, num_envs, device, databases=dbs, key_stats=retrieval_stats(self.checkpoint))
+        load_networks(learners, self.checkpoint, str(self.path))
+        return Player(learners, env, iteration=self.iteration)
+
+
+def open_checkpoint(path: str | Path, expect_config: str | None = None) -> TrainedPolicy:
+    """Read and check the checkpoint ``path`` (a file, or a run folder: its newest by name,
+    :func:`~.checkpoint.checkpoint_file`) once; with ``expect_config``, a checkpoint of another
+    configuration is refused. Raises :class:`~.checkpoint.CheckpointError` (or
+    ``FileNotFoundError``) naming the file for anything that is not a loadable checkpoint of ours."""
+    path = checkpoint_file(path)
+    ckpt = load_checkpoint(path, expect_config)
+    return TrainedPolicy(path=path, checkpoint=ckpt, config=TrainConfig.from_dict(ckpt["config"]))
 
 
 def load_policy(path: str | Path) -> TrainedPolicy:
-    """Read and check the checkpoint ``path`` (a file, or a run folder: its newest that loads)
-    once. Raises :class:`~.checkpoint.CheckpointError` (or ``FileNotFoundError``) naming the
-    file for anything that is not a loadable checkpoint of ours."""
-    path = checkpoint_file(path)
-    ckpt = load_checkpoint(path)
-    return TrainedPolicy(path=path, checkpoint=ckpt, config=TrainConfig.from_dict(ckpt["config"]))
+    """A trained policy to play, evaluate or export: :func:`open_checkpoint` of ``path``."""
+    return open_checkpoint(path)
 
 
 def policy_files(policy: TrainedPolicy, onnx: bool = True) -> list[str]:
@@ -105,9 +112,6 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
     actions, scaled to unit length, are that latent. Writes :func:`policy_files` into ``out_dir``.
     """
     from tensordict import TensorDict
-
-    from .checkpointer import load_strictly
-    from .runner import make_actor
 
     ckpt, cfg = policy.checkpoint, policy.config
     actors = {}

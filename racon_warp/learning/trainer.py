@@ -1,4 +1,8 @@
-"""The hierarchical RACon runner on rsl-rl: two PPO learners and a discriminator, one rollout loop.
+"""The hierarchical RACon trainer on rsl-rl: two PPO learners and a discriminator, one rollout loop.
+
+It trains the networks of :class:`~.learners.Learners` (built by :func:`~.learners.build_learners`),
+wrapping them in PPO algorithms with rollout storage and optimisers; playing them is
+:class:`~.player.Player`'s.
 
 - controller PPO (rsl-rl ``PPO``, ``MLPModel``, ``RolloutStorage``): a transition every control
   step, discount gamma (0.97), time-outs bootstrapped by rsl-rl;
@@ -24,7 +28,6 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,17 +38,17 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
-from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_LATENTS, SEED_OFFSET_REPLAY
+from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
 from ..task.env import RaconEnv
 from ..task.rewards import term_means
 from .checkpointer import Checkpointer
-from .configs import TrainConfig
 from .decisions import DecisionAccumulator
+from .discriminator import DemoSampler, DiscriminatorTrainer
+from .learners import Learners, policy_obs
 from .logger import RunLogger, device_description
-from .discriminator import DemoSampler, Discriminator, DiscriminatorTrainer
-from .ppo import AuxiliaryLoss, SyncFreeGaussian, SyncFreePPO
+from .ppo import AuxiliaryLoss, SyncFreePPO
 from .rewards import LEARNED_TERMS, StepRewards, mutual_information_reward, policy_rewards, prior_reward
-from .skills import DiversityLoss, SkillLatents
+from .skills import DiversityLoss
 from .speed import SpeedConfig, make_adam, update_precision
 
 log = logging.getLogger(__name__)
@@ -59,26 +62,14 @@ def _distributed() -> tuple[int, int, dict | None]:
     return 0, 1, None
 
 
-OBS_GROUPS = {"actor": ["policy"], "critic": ["policy"]}
-"""rsl-rl observation groups: both networks read the flat ``policy`` observation."""
-
-
-def make_actor(obs, num_actions: int, cfg, sync_free: bool = False) -> MLPModel:
-    """The Gaussian policy network of a :class:`~racon_warp.learning.configs.PPOConfig` (one
-    definition for training and export); ``sync_free`` samples actions without a host read
-    (:class:`~.ppo.SyncFreeGaussian`, same samples)."""
-    dist = {"class_name": SyncFreeGaussian if sync_free else "GaussianDistribution", "init_std": cfg.init_std, "std_type": "log"}
-    return MLPModel(obs, OBS_GROUPS, "actor", num_actions, list(cfg.hidden_dims), cfg.activation, obs_normalization=True, distribution_cfg=dist)
-
-
 def _make_ppo(
-    obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str, multi_gpu, speed: SpeedConfig,
-    auxiliary_loss: AuxiliaryLoss | None = None,
+    actor: MLPModel, critic: MLPModel, obs: TensorDict, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str,
+    multi_gpu, speed: SpeedConfig, auxiliary_loss: AuxiliaryLoss | None = None,
 ) -> PPO:  # fmt: skip
+    """rsl-rl's PPO (or the sync-free one) around a learner's actor and critic, with its rollout
+    storage of ``num_steps`` x ``num_envs`` transitions and its optimiser."""
     if auxiliary_loss is not None and not speed.sync_free:
         raise ValueError(f"the {auxiliary_loss.name} loss needs the sync-free PPO (SpeedConfig.sync_free)")
-    actor = make_actor(obs, num_actions, cfg, sync_free=speed.sync_free)
-    critic = MLPModel(obs, OBS_GROUPS, "critic", 1, list(cfg.hidden_dims), cfg.activation, obs_normalization=True)
     storage = RolloutStorage("rl", num_envs, num_steps, obs, [num_actions], device)
     kwargs = dict(device=device, multi_gpu_cfg=multi_gpu, **cfg.algorithm_kwargs(gamma))
     if speed.sync_free:
@@ -88,14 +79,9 @@ def _make_ppo(
     return algo
 
 
-def policy_obs(x: torch.Tensor) -> TensorDict:
-    """An observation (N, D) as rsl-rl's networks read it (the group ``policy``, :data:`OBS_GROUPS`)."""
-    return TensorDict({"policy": x}, batch_size=[x.shape[0]])
-
-
-class HierarchicalRunner:
-    """Trains (or plays) a :class:`RaconEnv`'s policies: controller PPO every control step,
-    retriever PPO every decision, the discriminator after each rollout.
+class Trainer:
+    """Trains a :class:`RaconEnv`'s policies: controller PPO every control step, retriever PPO
+    every decision, the discriminator after each rollout.
 
     One iteration (:meth:`run_iteration`) = :meth:`rollout` of ``steps_per_iteration`` steps of
     N environments, then :meth:`update` of the three learners, then :meth:`log`.
@@ -108,9 +94,8 @@ class HierarchicalRunner:
     ``discriminator`` (None without a prior) scores the environment's samples
     (the observation group ``discriminator``) against demonstrations from the motion table (``env.table``).
     Rollout buffers hold ``steps_per_iteration`` steps x N (controller) and
-    ``steps_per_iteration // interval`` decisions x N (retriever). ``play_step`` runs one
-    deterministic step for evaluation and play; checkpoints: :attr:`checkpoints` (:class:`~.checkpointer.Checkpointer`)
-    (a trained policy opens through :func:`~.policy.load_policy`).
+    ``steps_per_iteration // interval`` decisions x N (retriever). Checkpoints: :attr:`checkpoints`
+    (:class:`~.checkpointer.Checkpointer`); a trained policy plays through :func:`~.policy.load_policy`.
 
     With ``config.skills`` (ASE): ``latents`` (:class:`~.skills.SkillLatents`) holds each
     environment's latent z (N, latent_dim), which :meth:`controller_obs` appends to the
@@ -122,14 +107,11 @@ class HierarchicalRunner:
     """
 
     def __init__(
-        self, config: TrainConfig, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu", time_env: bool = False,
-        speed: SpeedConfig | None = None, trains: bool = True,
+        self, learners: Learners, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu", time_env: bool = False,
+        speed: SpeedConfig | None = None,
     ):
-        self.config = config
-        self.trains = trains
-        """False: a runner that only plays (``play_step``; evaluation, play): no discriminator
-        trainer, whose replay holds steps_per_iteration x N samples per kept rollout (about
-        0.9 GB at N = 4,096)."""
+        config = self.config = learners.config
+        self.learners = learners
         self.speed = speed if speed is not None else SpeedConfig()
         """How the updates run (:mod:`.speed`); the baseline is rsl-rl's PPO and torch's defaults."""
         self.time_env = time_env
@@ -141,28 +123,28 @@ class HierarchicalRunner:
         self.out_dir = Path(out_dir) if out_dir else None
         self.iteration = 0
         n, t = env.num_envs, config.steps_per_iteration
-        if config.discriminator is not None and config.discriminator.history > env.disc_history:
-            raise ValueError(f"the discriminator's history {config.discriminator.history} needs more than the environment's samples of {env.disc_history} states")
         skills = config.skills
-        self.latents = None if skills is None else SkillLatents(n, skills, device, seed=config.seed + SEED_OFFSET_LATENTS + self.rank)
+        self.latents = learners.latents
         """The skill latents (ASE), None without ``config.skills``."""
-        self._latents_scheduled = skills is not None and not config.learn_retriever
-        """Pre-training: the latents follow ASE's schedule (else a steering policy sets them)."""
         diversity = None
         if skills is not None and config.learn_controller and skills.diversity_weight > 0:
             diversity = DiversityLoss(skills.latent_dim, skills.diversity_weight, skills.diversity_target)
-        self.controller = _make_ppo(self.controller_obs(), env.num_actions, t, n, config.controller, config.controller.gamma, device, multi_gpu, self.speed, diversity)
+        self.controller = _make_ppo(
+            learners.controller_actor, learners.controller_critic, self.controller_obs(), env.num_actions, t, n, config.controller,
+            config.controller.gamma, device, multi_gpu, self.speed, diversity,
+        )  # fmt: skip
         self.retriever = None
         self.decisions = DecisionAccumulator(n, config.retriever.gamma, device)
-        if config.learn_retriever:
+        if learners.retriever_actor is not None:
             high_level_actions = env.num_retriever_actions if skills is None else skills.latent_dim
-            self.retriever = _make_ppo(policy_obs(env.retriever_obs()), high_level_actions, t // env.interval, n, config.retriever, config.retriever.gamma**env.interval, device, multi_gpu, self.speed)
-        self.discriminator = None
+            self.retriever = _make_ppo(
+                learners.retriever_actor, learners.retriever_critic, policy_obs(env.retriever_obs()), high_level_actions, t // env.interval, n,
+                config.retriever, config.retriever.gamma**env.interval, device, multi_gpu, self.speed,
+            )  # fmt: skip
+        self.discriminator = learners.discriminator
         self.disc_trainer = None
-        if config.discriminator is not None:
+        if self.discriminator is not None and config.learn_controller:  # a frozen controller keeps its prior frozen too
             dcfg = config.discriminator
-            self.discriminator = Discriminator(env.state_dim, dcfg, latent_dim=0 if skills is None else skills.latent_dim).to(device)
-        if config.discriminator is not None and config.learn_controller and trains:  # a frozen controller keeps its prior frozen too
             demo = DemoSampler(env.table, dcfg.history, env.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
             reduce = self._reduce_discriminator_grads if self.world_size > 1 else None
             self.disc_trainer = DiscriminatorTrainer(
@@ -176,7 +158,6 @@ class HierarchicalRunner:
         self.checkpoints = Checkpointer(self)
         """Checkpoint state, files and the rollback point (:mod:`.checkpointer`)."""
         self.stats: dict[str, float] = {}
-        self._play_step = 0
         self._no_learned_terms = {name: torch.zeros(n, device=device) for name in LEARNED_TERMS}
         """The learned terms of a run without a discriminator: zero."""
 
@@ -196,28 +177,7 @@ class HierarchicalRunner:
     def controller_obs(self) -> TensorDict:
         """The controller's observation: the environment's (module docstring of
         :mod:`racon_warp.task.env`) and, with skills, the latents z (N, latent_dim) after it."""
-        return self._with_latents(policy_obs(self.env.controller_obs()))
-
-    def _with_latents(self, obs: TensorDict) -> TensorDict:
-        if self.latents is not None:
-            obs["policy"] = torch.cat([obs["policy"], self.latents.z], dim=1)
-        return obs
-
-    def _retrieval_decision(self, act: Callable[[TensorDict], torch.Tensor] | None) -> torch.Tensor:
-        """One retriever decision: the retriever slot's policy ``act`` (observation -> actions;
-        None: the fixed weights) observes :meth:`RaconEnv.decision_obs`, and the environment
-        retrieves. Without skills its actions are the retrieval log-weights (N, 21); with skills
-        they are the steering policy's latents (N, latent_dim), set as the controller's (unit
-        length), and retrieval (whose reference such a controller does not read) keeps the fixed
-        weights. Returns (N,) the new clips (:meth:`RaconEnv.retrieve`)."""
-        env = self.env
-        if act is None:
-            return env.retrieve(None)
-        actions = act(policy_obs(env.decision_obs()))
-        if self.latents is None:
-            return env.retrieve(actions)
-        self.latents.steer(actions)
-        return env.retrieve(None)
+        return self.learners.controller_obs(self.env)
 
     def _high_level_reward(self, rewards: StepRewards) -> torch.Tensor:
         """(N,) the retriever slot's per-step reward: r_retr, or for a steering policy (skills)
@@ -284,12 +244,12 @@ class HierarchicalRunner:
                 sync()
                 te = time.perf_counter()
                 if k == 0:
-                    clips = self._retrieval_decision(high_level)
+                    clips = self.learners.retrieval_decision(env, high_level)
                     if retr is not None:
                         acc.begin()
                     # index_add_, not bincount: bincount reads the maximum back to the host
                     clip_counts.index_add_(0, clips.long(), ones)
-                if self._latents_scheduled:
+                if self.learners.latents_scheduled:
                     self.latents.tick()
                 obs, bad = self._finite(self.controller_obs())
                 invalid |= bad
@@ -324,12 +284,12 @@ class HierarchicalRunner:
                 r["reference_far"] += extras["reference_far"].sum()
                 if self.disc_trainer is not None:
                     samples.append(self._replay_rows(obs))
-                if self._latents_scheduled:
+                if self.learners.latents_scheduled:
                     self.latents.redraw(dones)
                 for name, v in {**extras["log"], **term_means(learned, faulted)}.items():
                     sums[name] = sums.get(name, 0.0) + v
             if cfg.learn_controller:
-                ctrl.compute_returns(self._with_latents(policy_obs(obs["controller"])))
+                ctrl.compute_returns(self.learners.with_latents(policy_obs(obs["controller"])))
             if retr is not None:
                 # the next decision's observation (its commands drawn now, once: the next rollout's first decision sees them)
                 retr.compute_returns(policy_obs(env.decision_obs()))
@@ -364,8 +324,6 @@ class HierarchicalRunner:
 
     def run_iteration(self) -> dict[str, float]:
         """One rollout, then the three updates; returns (and logs) the iteration's statistics."""
-        if not self.trains:
-            raise RuntimeError("this runner was built to play (trains=False): it has no discriminator trainer")
         t0 = time.perf_counter()
         rollout = self.rollout()
         overflowed = self.env.check_faults()
@@ -432,28 +390,6 @@ class HierarchicalRunner:
         if self.out_dir is not None and self.rank == 0:
             self.checkpoints.save(self.out_dir / "model_last.pt")
         self.logger.flush()
-
-    # -- play ---------------------------------------------------------------------------------
-    def play_step(self) -> dict:
-        """One control step with deterministic policies (the mean actions); the retriever acts
-        first at decision steps (every ``env.interval`` steps counted from the first call).
-        Returns the environment's extras with the pre-reset snapshots (``RaconEnv._snapshot``)
-        and ``retrieved`` (N,) bool, True where a retrieval happened this step."""
-        env = self.env
-        with torch.inference_mode():
-            at_decision = self._play_step % env.interval == 0
-            if at_decision:
-                self._retrieval_decision(None if self.retriever is None else self.retriever.get_policy())
-            if self._latents_scheduled:
-                self.latents.tick()
-            actions = self.controller.get_policy()(self.controller_obs())
-            _, _, dones, extras = env.step(actions)
-            if self._latents_scheduled:
-                self.latents.redraw(dones)
-        self._play_step += 1
-        extras["retrieved"] = torch.full((env.num_envs,), at_decision, dtype=torch.bool, device=env.torch_device)
-        return extras
-
 
 
 def parameter_checksum(module: torch.nn.Module) -> float:

@@ -187,7 +187,7 @@ class TrajectoryRecorder:
     """Records the runner's per-step extras into a :class:`Trajectory`, on their device.
 
     ``fields`` names what to keep (:data:`EVAL_FIELDS`, :data:`EXPORT_FIELDS`, or any names of
-    Trajectory fields); each is copied from the extras of ``HierarchicalRunner.play_step``
+    Trajectory fields); each is copied from the extras of ``Player.play_step``
     (``RaconEnv._snapshot``), except ``key_body_pos``, taken from ``body_pos`` at the skeleton's
     key bodies. The commands are recorded always. Buffers hold ``capacity`` steps and double
     when full, so a recording of unknown length (the viewer) costs no host synchronisation.
