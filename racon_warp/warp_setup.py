@@ -91,7 +91,7 @@ PRELOAD_MODULES = (
     "racon_warp.retrieval.clip_kernels", "racon_warp.retrieval.kernels", "racon_warp.task.kernels", "racon_warp.sim.kernels",
 )  # fmt: skip
 """The Warp modules of module-level kernels that building and stepping a :class:`RaconEnv` on the
-mujoco-warp solver loads (``tests/test_warp_setup.py`` keeps the list exact on CPU), the
+mujoco-warp solver loads (``tests/world/test_warp_setup.py`` keeps the list exact on CPU), the
 environment's included, which a world alone does not launch. The other modules a world loads
 are per-model kernels that exist only once their factories have run (:func:`preload_world_modules`)."""
 

@@ -125,7 +125,7 @@ class RaconEnv:
         self.capture_step = bool(capture_step) and self.device.is_cuda
         """Capture the whole control step (physics, rewards, resets, observation) as one CUDA graph
         (CUDA only). Off by default here, on in ``racon train`` (``--capture-step``); its CUDA
-        equality test is tests/test_step_graph.py. The physics substeps are a graph either way."""
+        equality test is tests/task/test_step_graph.py. The physics substeps are a graph either way."""
         self._graph: _StepGraph | None = None
         self.commands_advanced = False
         """The coming decision's commands are drawn (:meth:`decision_obs` ran, :meth:`retrieve` has

@@ -6,7 +6,7 @@ joints are read, hands ignored), ``trans`` (T, 3) [m] in AMASS's z-up world, and
 categories match (``load_amass_segments``).
 
 No AMASS data is available to this project's developers: the loader is tested on small files
-generated in the AMASS layout from real DeepMimic motion capture (``tests/test_formats.py``),
+generated in the AMASS layout from real DeepMimic motion capture (``tests/motion/test_formats.py``),
 not on AMASS itself. ``betas`` are ignored: rest bone directions come from the SMPL mean shape
 (values below, rounded), which sets directions only; our own bone lengths are kept.
 """

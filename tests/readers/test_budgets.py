@@ -1,0 +1,134 @@
+"""Readers are bounded by what a file expands to, not by its size on disk (issue 27, item 3):
+decompressed text, frames per motion, checkpoint tensors counted by what a copy would take.
+Every hostile file is made here; each limit's error names the limit and the file."""
+
+from __future__ import annotations
+
+import gzip
+import json
+
+import pytest
+import torch
+
+from racon_warp.learning.checkpoint import MAX_CHECKPOINT_TENSOR_BYTES, CheckpointError, load_checkpoint
+from racon_warp.motion import MotionError, load_motion
+from racon_warp.motion import motion as motion_module
+from racon_warp.motion.formats import MAX_TEXT_MOTION_BYTES, read_text
+
+from ..conftest import motion_file
+from ..motion_writers import write_amass_like, write_amp_npy, write_cmu_bvh
+from ..cli.test_user_errors import fake_checkpoint
+
+
+def test_gzip_text_is_refused_at_its_decompressed_budget(tmp_path):
+    """The issue's 11 MB .txt.gz of 1 GB of valid JSON took 7.2 GB before a MemoryError traceback:
+    now decompression stops at MAX_TEXT_MOTION_BYTES, before any parsing."""
+    frames = json.loads(read_text(motion_file("deepmimic/humanoid3d_walk.txt")))["Frames"]
+    row = (json.dumps(frames[0]) + ", ").encode()
+    path = tmp_path / "long.txt.gz"
+    with gzip.open(path, "wb", compresslevel=1) as f:
+        f.write(b'{"Loop": "wrap", "Frames": [')
+        chunk = row * ((1 << 20) // len(row) + 1)
+        for _ in range(MAX_TEXT_MOTION_BYTES // len(chunk) + 2):
+            f.write(chunk)
+        f.write(row[:-2] + b"]}")
+    assert path.stat().st_size < MAX_TEXT_MOTION_BYTES // 20
+    with pytest.raises(MotionError, match=rf"long.txt.gz: decompresses to more than the {MAX_TEXT_MOTION_BYTES} bytes accepted for a text motion file \(MAX_TEXT_MOTION_BYTES\)"):
+        load_motion(path)
+
+
+def test_plain_text_beyond_the_budget_is_refused_before_reading(tmp_path):
+    path = tmp_path / "big.bvh"
+    with open(path, "wb") as f:
+        f.truncate(MAX_TEXT_MOTION_BYTES + 1)  # sparse: nothing is written, and nothing read
+    with pytest.raises(MotionError, match=rf"big.bvh: {MAX_TEXT_MOTION_BYTES + 1} bytes is more than the {MAX_TEXT_MOTION_BYTES} accepted for a text motion file \(MAX_TEXT_MOTION_BYTES\)"):
+        load_motion(path)
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()
+
+
+def test_every_loader_checks_the_frame_count_it_is_given(walk, tmp_path, monkeypatch):
+    """The count a file declares is checked before its frames are converted (the bound itself,
+    MAX_MOTION_FRAMES, is lowered here to the walk's size so that small files exceed it)."""
+    frames = json.loads(read_text(motion_file("deepmimic/humanoid3d_walk.txt")))["Frames"]
+    (tmp_path / "walk.txt").write_text(json.dumps({"Loop": "wrap", "Frames": frames}))
+    write_cmu_bvh(walk, tmp_path / "walk.bvh")
+    write_amp_npy(walk, tmp_path / "walk.npy")
+    write_amass_like(walk, tmp_path / "walk.npz", walk.fps)
+    limit = walk.num_frames - 1
+    monkeypatch.setattr(motion_module, "MAX_MOTION_FRAMES", limit)
+    for name in ("walk.txt", "walk.bvh", "walk.npy", "walk.npz"):
+        with pytest.raises(MotionError, match=rf"{name}: \d+ frames is more than the {limit} accepted for one motion \(MAX_MOTION_FRAMES\)"):
+            load_motion(tmp_path / name)
+    monkeypatch.setattr(motion_module, "MAX_MOTION_FRAMES", 2 * walk.num_frames)
+    with pytest.raises(MotionError, match=rf"at 120 fps: \d+ frames is more than the {2 * walk.num_frames} accepted"):
+        walk.resampled(120)  # refused before the frames are interpolated
+
+
+def test_a_stride_0_checkpoint_tensor_counts_what_a_copy_takes(tmp_path):
+    """The issue's 5.6 KB checkpoint whose stride-0 tensor asked for 6-12 GB when checked."""
+    elements = MAX_CHECKPOINT_TENSOR_BYTES // 4 + 1
+    state = fake_checkpoint(discriminator={"net.0.weight": torch.zeros(1).expand(elements)})
+    path = tmp_path / "expanded.pt"
+    torch.save(state, path)
+    assert path.stat().st_size < 100_000
+    with pytest.raises(
+        CheckpointError,
+        match=rf"expanded.pt: tensors take more than the {MAX_CHECKPOINT_TENSOR_BYTES} bytes accepted \(MAX_CHECKPOINT_TENSOR_BYTES, or twice what they store\) once copied; "
+        rf"key 'discriminator.net.0.weight' alone is {4 * elements} bytes over 4 stored",
+    ):
+        load_checkpoint(path)
+    torch.save(fake_checkpoint(), tmp_path / "good.pt")
+    assert load_checkpoint(tmp_path / "good.pt")["iteration"] == 4  # an ordinary checkpoint loads
+    # a large run's honest tensors (as many bytes stored as a copy takes) pass beyond the 1 GiB
+    from racon_warp.learning import checkpoint as ckpt_module
+
+    big = fake_checkpoint(discriminator={"net.0.weight": torch.zeros(1 << 10)})
+    ckpt_module.MAX_CHECKPOINT_TENSOR_BYTES, saved = 1024, ckpt_module.MAX_CHECKPOINT_TENSOR_BYTES
+    try:
+        ckpt_module._check_tensor_bytes(big, "big")  # 4 KiB stored and copied, over a 1 KiB limit
+        with pytest.raises(CheckpointError, match="more than the 1024 bytes"):
+            ckpt_module._check_tensor_bytes(fake_checkpoint(discriminator={"net.0.weight": torch.zeros(1).expand(1 << 10)}), "views")
+    finally:
+        ckpt_module.MAX_CHECKPOINT_TENSOR_BYTES = saved
+
+
+def test_npz_compression_bomb_is_refused_before_it_inflates(tmp_path):
+    """A small .npz whose deflated member declares gigabytes (zeros compress ~1000-fold) is
+    refused by its expansion ratio before anything is inflated; a compressed real database loads."""
+    import zipfile
+
+    import numpy as np
+
+    from racon_warp.errors import RaconError
+    from racon_warp.fileio.files import MAX_NPZ_EXPANSION, read_npz
+
+    bomb = tmp_path / "bomb.npz"
+    header = np.lib.format.header_data_from_array_1_0(np.zeros(0, np.float32)) | {"shape": (64 << 20,)}
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
+        with z.open("keys.npy", "w", force_zip64=True) as f:
+            np.lib.format.write_array_header_1_0(f, header)
+            chunk = bytes(1 << 20)
+            for _ in range(256):  # 256 MiB of zeros, about 0.25 MiB on disk
+                f.write(chunk)
+    assert bomb.stat().st_size < 2 << 20
+    with pytest.raises(RaconError, match=rf"field 'keys': .* more than the {MAX_NPZ_EXPANSION}-fold expansion"):
+        read_npz(bomb, "motion database")
+    real = tmp_path / "real.npz"
+    np.savez_compressed(real, keys=np.random.default_rng(0).standard_normal((300_000, 4)).astype(np.float32))
+    assert read_npz(real, "motion database")["keys"].shape == (300_000, 4)
+
+
+def test_a_database_over_its_frame_budget_is_refused_naming_the_motion(monkeypatch):
+    """Many motions, each within its own frame limit, cannot add up past MAX_DATABASE_FRAMES."""
+    from racon_warp.motion import database as database_module
+    from racon_warp.motion.database import MotionDatabase
+
+    walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30)
+    monkeypatch.setattr(database_module, "MAX_DATABASE_FRAMES", int(2.5 * walk.num_frames))
+    MotionDatabase.build("two", [walk, walk])
+    with pytest.raises(MotionError, match=r"database 'three': .*humanoid3d_walk.* brings it to \d+ frames at 30 fps, more than the \d+ accepted \(MAX_DATABASE_FRAMES\)"):
+        MotionDatabase.build("three", [walk, walk, walk])
