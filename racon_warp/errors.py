@@ -1,7 +1,10 @@
 """The project's one error type for problems the user can fix (a bad file, flag or name).
 
-``racon`` prints these as one line, ``racon: error: <what>, <which file/argument>``, and exits
-with status 2. Anything else that escapes a command is a bug and keeps its traceback.
+``racon`` prints these (and ``OSError``) as one line, ``racon: error: <what>, <which
+file/argument>``, and exits with status 2. Anything else that escapes a command is a bug and keeps
+its traceback: validation of what a user gives (flags, configuration keys, files, databases)
+raises these, while checks of our own callers' arguments (a shape passed between modules) raise
+``ValueError``.
 """
 
 from __future__ import annotations
@@ -11,6 +14,14 @@ class RaconError(ValueError):
     """A user-facing problem; the message names the file, argument, frame or field at fault."""
 
 
+class RaconTypeError(RaconError, TypeError):
+    """A user-given value of the wrong type (a configuration key, a file's field); also a ``TypeError``."""
+
+
+class TrainingDivergedError(RaconError, FloatingPointError):
+    """Training stayed non-finite after its rollbacks with lowered learning rates."""
+
+
 class UnknownNameError(RaconError, KeyError):
     """An unknown configuration, database or other name (also a ``KeyError`` for lookups)."""
 
@@ -18,4 +29,4 @@ class UnknownNameError(RaconError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
-__all__ = ["RaconError", "UnknownNameError"]
+__all__ = ["RaconError", "RaconTypeError", "TrainingDivergedError", "UnknownNameError"]

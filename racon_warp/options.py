@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import typing
 from typing import Literal
+from .errors import RaconError
 
 Solver = Literal["mujoco-warp", "featherstone", "xpbd"]
 """Newton solvers a world can use (``mujoco-warp``, the default, is the stable one)."""
@@ -37,7 +38,7 @@ def choices(option) -> tuple[str, ...]:
 def check_choice(value, option, what: str) -> None:
     """``ValueError`` naming ``what`` unless ``value`` is one of the option's values."""
     if value not in choices(option):
-        raise ValueError(f"{what} must be one of {', '.join(choices(option))}, got {value!r}")
+        raise RaconError(f"{what} must be one of {', '.join(choices(option))}, got {value!r}")
 
 
 __all__ = ["Activation", "ContactRule", "DiscriminatorLoss", "Metric", "Schedule", "Solver", "Suite", "check_choice", "choices"]

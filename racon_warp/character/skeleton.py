@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from ..errors import RaconError
 
 ASSET_PATH = Path(__file__).resolve().parents[1] / "assets" / "humanoid.xml"
 """The project's humanoid MJCF."""
@@ -102,7 +103,7 @@ class Skeleton:
 def _vec(text: str | None, n: int) -> np.ndarray:
     values = np.array([float(v) for v in (text or "").split()], dtype=np.float64)
     if values.shape != (n,):
-        raise ValueError(f"expected {n} numbers, got {text!r}")
+        raise RaconError(f"expected {n} numbers, got {text!r}")
     return values
 
 
@@ -119,10 +120,10 @@ def load_skeleton(path: str | Path = ASSET_PATH) -> Skeleton:
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
-        raise ValueError(f"{path}: not valid XML ({e})") from None
+        raise RaconError(f"{path}: not valid XML ({e})") from None
     world = root.find("worldbody")
     if world is None or world.find("body") is None:
-        raise ValueError(f"{path}: no <worldbody><body> found")
+        raise RaconError(f"{path}: no <worldbody><body> found")
 
     gains = {}
     for act in root.iterfind("actuator/position"):
@@ -137,7 +138,7 @@ def load_skeleton(path: str | Path = ASSET_PATH) -> Skeleton:
         index = len(names)
         name = elem.get("name")
         if not name:
-            raise ValueError(f"{path}: a <body> has no name")
+            raise RaconError(f"{path}: a <body> has no name")
         names.append(name)
         parents.append(parent)
         offsets.append(_vec(elem.get("pos", "0 0 0"), 3) if parent >= 0 else np.zeros(3))
@@ -146,12 +147,12 @@ def load_skeleton(path: str | Path = ASSET_PATH) -> Skeleton:
         for joint in elem.findall("joint"):
             jname = joint.get("name")
             if joint.get("type", "hinge") != "hinge":
-                raise ValueError(f"{path}: joint {jname!r} must be a hinge")
+                raise RaconError(f"{path}: joint {jname!r} must be a hinge")
             axis = _vec(joint.get("axis"), 3)
             rng = _vec(joint.get("range"), 2)
             frc = _vec(joint.get("actuatorfrcrange", "-1e6 1e6"), 2)
             if jname not in gains:
-                raise ValueError(f"{path}: joint {jname!r} has no <position> actuator (PD gains)")
+                raise RaconError(f"{path}: joint {jname!r} has no <position> actuator (PD gains)")
             dof_names.append(jname)
             dof_body.append(index)
             axes.append(axis / np.linalg.norm(axis))
@@ -166,12 +167,12 @@ def load_skeleton(path: str | Path = ASSET_PATH) -> Skeleton:
     visit(world.find("body"), -1)
     body_dof_start.append(len(dof_names))
     if len(names) != NUM_BODIES or len(dof_names) != NUM_DOFS:
-        raise ValueError(
+        raise RaconError(
             f"{path}: expected {NUM_BODIES} bodies and {NUM_DOFS} DoF, got {len(names)} and {len(dof_names)}"
         )
     missing = [b for b in KEY_BODIES if b not in names]
     if missing:
-        raise ValueError(f"{path}: key bodies {missing} are missing")
+        raise RaconError(f"{path}: key bodies {missing} are missing")
 
     f32 = lambda x: np.asarray(x, dtype=np.float32)  # noqa: E731
     i32 = lambda x: np.asarray(x, dtype=np.int32)  # noqa: E731

@@ -1,7 +1,8 @@
 """The ``racon`` command: the parser of every subcommand, the error style and the exit status.
 
 Every subcommand prints one clear line and exits with status 2 on bad input (unknown device,
-malformed file, wrong shape), never a traceback.
+malformed file, wrong shape: a :class:`~racon_warp.errors.RaconError` or an ``OSError``), never a
+traceback; any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -138,8 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         start_warp()  # after parsing: --help and usage errors never load Warp
         return args.func(args)
-    except (RaconError, ValueError, OSError, FloatingPointError) as e:
-        # RaconError: our validation; ValueError: configuration checks; OSError: files and folders
+    except (RaconError, OSError) as e:
+        # RaconError: our validation of what the user gave; OSError: files and folders. Anything
+        # else is a bug and keeps its traceback (racon_warp.errors)
         print(f"racon: error: {user_message(e, _flags(parser))}", file=sys.stderr)
         if os.environ.get("RACON_DEBUG"):
             raise

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from ..constants import CONTROL_HZ
 from .console import add_command, device_name, positive_int
+from ..errors import RaconError
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -71,7 +72,7 @@ def cmd_play(args) -> int:
     if args.log is not None:
         check_output_file(args.log, "retrieval log", suffixes=(".jsonl",), overwrite=args.overwrite)
     if args.headless and args.script is None:
-        raise ValueError("--headless needs --script FILE (there is nobody to steer)")
+        raise RaconError("--headless needs --script FILE (there is nobody to steer)")
     if not args.headless:
         check_viewer_available()
     script = _load_script(args.script)

@@ -19,6 +19,7 @@ from .console import (
     non_negative_float,
     positive_int,
 )
+from ..errors import RaconError
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +90,7 @@ def _claim_run_folder(out: Path, resume: str | None, overwrite: bool) -> list[Pa
     from ..learning.checkpoint import checkpoint_iteration, run_files
 
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
+        raise RaconError(f"--out {out} exists and is not a folder")
     previous = run_files(out)
     if not previous:
         return []
@@ -102,13 +103,13 @@ def _claim_run_folder(out: Path, resume: str | None, overwrite: bool) -> list[Pa
             newer = [p.name for p in previous if at >= 0 and checkpoint_iteration(p) > at]
             if not newer or overwrite:
                 return []  # continuing it (with --overwrite: from an earlier point, its later checkpoints pruned as the run goes)
-            raise ValueError(
+            raise RaconError(
                 f"--resume {resume} is older than {', '.join(newer[:3])} in the same run, which pruning would remove as the run goes on; "
                 f"pass --resume {out} for its newest, or --overwrite to continue from this point anyway"
             )  # fmt: skip
     if not overwrite:
         names = ", ".join(p.name for p in previous[:4]) + (", ..." if len(previous) > 4 else "")
-        raise ValueError(f"--out {out} holds another run ({names}); pass --resume {out} to continue it, or --overwrite to replace it")
+        raise RaconError(f"--out {out} holds another run ({names}); pass --resume {out} to continue it, or --overwrite to replace it")
     events = out / "tensorboard"
     return previous + (sorted(events.glob("events.out.tfevents.*")) if events.is_dir() else [])
 
@@ -144,10 +145,10 @@ def cmd_train(args) -> int:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
     if not args.out:
-        raise ValueError("the following arguments are required: --out (the folder of logs and checkpoints)")
+        raise RaconError("the following arguments are required: --out (the folder of logs and checkpoints)")
     if not config.learn_controller and not (args.init_from or args.resume):
         source = "an ase-llc run (racon train --config ase-llc)" if config.skills is not None else "another run"
-        raise ValueError(f"config {config.name!r} keeps its controller frozen: pass --init-from the checkpoint of {source} whose controller it drives")
+        raise RaconError(f"config {config.name!r} keeps its controller frozen: pass --init-from the checkpoint of {source} whose controller it drives")
     replaced = _claim_run_folder(Path(args.out), args.resume, args.overwrite)
     for name in config.env.databases.names:
         DatabaseRef.parse(name).check("--databases: ")
@@ -164,7 +165,7 @@ def cmd_train(args) -> int:
     from ..sim.world import resolve_device
 
     if args.resume and args.init_from:
-        raise ValueError("--resume continues a run, --init-from starts one from another run's networks: give one of them")
+        raise RaconError("--resume continues a run, --init-from starts one from another run's networks: give one of them")
     # the checkpoint is read once (a run folder: its newest), and everything below takes what was read
     source = None
     if args.init_from:

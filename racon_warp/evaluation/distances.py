@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from ..errors import RaconError
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,13 +37,13 @@ class DistanceConfig:
 
     def __post_init__(self):
         if not self.std_floor > 0:
-            raise ValueError(f"DistanceConfig.std_floor must be > 0, got {self.std_floor}")
+            raise RaconError(f"DistanceConfig.std_floor must be > 0, got {self.std_floor}")
         if not self.speed_bin > 0:
-            raise ValueError(f"DistanceConfig.speed_bin must be > 0, got {self.speed_bin}")
+            raise RaconError(f"DistanceConfig.speed_bin must be > 0, got {self.speed_bin}")
         if self.max_per_bin < 2:
-            raise ValueError(f"DistanceConfig.max_per_bin must be >= 2, got {self.max_per_bin}")
+            raise RaconError(f"DistanceConfig.max_per_bin must be >= 2, got {self.max_per_bin}")
         if self.floor_draws < 2:
-            raise ValueError(f"DistanceConfig.floor_draws must be >= 2, got {self.floor_draws}")
+            raise RaconError(f"DistanceConfig.floor_draws must be >= 2, got {self.floor_draws}")
 
 
 @dataclass(kw_only=True)
@@ -69,10 +70,10 @@ def gaussian_stats(x: torch.Tensor, weights: torch.Tensor | None = None) -> tupl
     x (n, D), each weighted by ``weights`` (n,) >= 0 (None: equally), float64."""
     x = x.to(torch.float64)
     if x.dim() != 2 or x.shape[0] == 0:
-        raise ValueError(f"gaussian_stats needs samples of shape (n >= 1, D), got {tuple(x.shape)}")
+        raise RaconError(f"gaussian_stats needs samples of shape (n >= 1, D), got {tuple(x.shape)}")
     w = torch.ones(x.shape[0], dtype=torch.float64, device=x.device) if weights is None else weights.to(x)
     if tuple(w.shape) != (x.shape[0],):
-        raise ValueError(f"weights must have shape ({x.shape[0]},), got {tuple(w.shape)}")
+        raise RaconError(f"weights must have shape ({x.shape[0]},), got {tuple(w.shape)}")
     w = w / w.sum()
     mean = w @ x
     centred = x - mean
@@ -139,7 +140,7 @@ def fid_floor(
     base = torch.ones(m, dtype=torch.float64) if weights is None else weights.detach().to("cpu", torch.float64)
     strata = torch.zeros(m, dtype=torch.long) if strata is None else strata.detach().to("cpu", torch.long)
     if tuple(base.shape) != (m,) or tuple(strata.shape) != (m,):
-        raise ValueError(f"weights and strata must have shape ({m},), got {tuple(base.shape)} and {tuple(strata.shape)}")
+        raise RaconError(f"weights and strata must have shape ({m},), got {tuple(base.shape)} and {tuple(strata.shape)}")
     if m < 2:
         return torch.full((config.floor_draws,), float("nan"), dtype=torch.float64, device=real.device)
     z = Standardiser.fit(real, base.to(real.device), config.std_floor)(real)
@@ -165,7 +166,7 @@ def multimodality(embedding: torch.Tensor, speed: torch.Tensor, standardiser: St
     holds two windows. 0-d float64.
     """
     if embedding.shape[0] != speed.shape[0]:
-        raise ValueError(f"embedding ({embedding.shape[0]}) and speed ({speed.shape[0]}) must have one entry per window")
+        raise RaconError(f"embedding ({embedding.shape[0]}) and speed ({speed.shape[0]}) must have one entry per window")
     z = standardiser(embedding)
     bins = torch.floor(speed.to(torch.float64) / config.speed_bin).long()
     generator = torch.Generator().manual_seed(seed)  # CPU: the same draws on every device

@@ -32,6 +32,7 @@ from ..constants import CONTROL_HZ
 from ..motion.database import MotionDatabase
 from ..quat_torch import rotate_xy, yaw
 from ..rollout.trajectory import Trajectory, first_episode_length
+from ..errors import RaconError
 
 _DYNAMIC = ("root_vel_fwd", "root_vel_lat", "root_vel_up", "yaw_rate")
 _POSE = ("root_height",) + tuple(f"{b}_{c}" for b in KEY_BODIES for c in "xyz")
@@ -64,11 +65,11 @@ class WindowConfig:
 
     def __post_init__(self):
         if self.window_frames < 3:
-            raise ValueError(f"WindowConfig.window_frames must be >= 3, got {self.window_frames}")
+            raise RaconError(f"WindowConfig.window_frames must be >= 3, got {self.window_frames}")
         if self.stride_frames < 1 or self.real_stride_frames < 1:
-            raise ValueError(f"WindowConfig strides must be >= 1, got {self.stride_frames} and {self.real_stride_frames}")
+            raise RaconError(f"WindowConfig strides must be >= 1, got {self.stride_frames} and {self.real_stride_frames}")
         if not self.split_block_s > 0:
-            raise ValueError(f"WindowConfig.split_block_s must be > 0, got {self.split_block_s}")
+            raise RaconError(f"WindowConfig.split_block_s must be > 0, got {self.split_block_s}")
 
 
 def window_embedding(root_pos: torch.Tensor, root_rot: torch.Tensor, key_body_pos: torch.Tensor, fps: float = CONTROL_HZ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -79,10 +80,10 @@ def window_embedding(root_pos: torch.Tensor, root_rot: torch.Tensor, key_body_po
     mean horizontal root speed of each window (B,) [m/s]).
     """
     if root_pos.dim() != 3 or root_pos.shape[-1] != 3 or root_pos.shape[1] < 2:
-        raise ValueError(f"root_pos must have shape (B, W >= 2, 3), got {tuple(root_pos.shape)}")
+        raise RaconError(f"root_pos must have shape (B, W >= 2, 3), got {tuple(root_pos.shape)}")
     b, w = root_pos.shape[:2]
     if tuple(root_rot.shape) != (b, w, 4) or tuple(key_body_pos.shape) != (b, w, len(KEY_BODIES), 3):
-        raise ValueError(f"root_rot must be {(b, w, 4)} and key_body_pos {(b, w, len(KEY_BODIES), 3)}, got {tuple(root_rot.shape)} and {tuple(key_body_pos.shape)}")
+        raise RaconError(f"root_rot must be {(b, w, 4)} and key_body_pos {(b, w, len(KEY_BODIES), 3)}, got {tuple(root_rot.shape)} and {tuple(key_body_pos.shape)}")
     root_pos, key_body_pos = root_pos.float(), key_body_pos.float()
     heading = yaw(root_rot.float())  # (B, W) [rad]
 

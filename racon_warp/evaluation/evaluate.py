@@ -63,13 +63,13 @@ class EvalConfig:
 
     def __post_init__(self):
         if self.suite not in SUITES:
-            raise ValueError(f"EvalConfig.suite must be one of {', '.join(SUITES)}, got {self.suite!r}")
+            raise RaconError(f"EvalConfig.suite must be one of {', '.join(SUITES)}, got {self.suite!r}")
         if not self.seconds > 0:
-            raise ValueError(f"EvalConfig.seconds must be > 0, got {self.seconds}")
+            raise RaconError(f"EvalConfig.seconds must be > 0, got {self.seconds}")
         if self.min_speed < 0:
-            raise ValueError(f"EvalConfig.min_speed must be >= 0, got {self.min_speed}")
+            raise RaconError(f"EvalConfig.min_speed must be >= 0, got {self.min_speed}")
         if self.settle_s < 0:
-            raise ValueError(f"EvalConfig.settle_s must be >= 0, got {self.settle_s}")
+            raise RaconError(f"EvalConfig.settle_s must be >= 0, got {self.settle_s}")
 
     @property
     def steps(self) -> int:
@@ -86,10 +86,10 @@ class DatabaseSet:
 
     def __post_init__(self):
         if not self.sources or len(self.sources) != len(self.databases):
-            raise ValueError(f"DatabaseSet needs one database per source, got {len(self.sources)} sources and {len(self.databases)} databases")
+            raise RaconError(f"DatabaseSet needs one database per source, got {len(self.sources)} sources and {len(self.databases)} databases")
         names = self.names
         if len(set(names)) != len(names):
-            raise ValueError(f"database names must be distinct, got {', '.join(names)}")
+            raise RaconError(f"database names must be distinct, got {', '.join(names)}")
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -227,9 +227,9 @@ def rollout(
     device = env_database.device
     n, steps = schedule.num_envs, schedule.num_steps
     if env.num_envs != n:
-        raise ValueError(f"the schedule is for {n} characters, the environment has {env.num_envs}")
+        raise RaconError(f"the schedule is for {n} characters, the environment has {env.num_envs}")
     if schedule.interval != env.interval:
-        raise ValueError(f"the schedule changes commands every {schedule.interval} steps, the environment decides every {env.interval}")
+        raise RaconError(f"the schedule changes commands every {schedule.interval} steps, the environment decides every {env.interval}")
     env.assign_databases(env_database)
     env.reset(torch.ones(n, dtype=torch.bool, device=env.torch_device))  # start every character on its own database
     direction, speed = schedule.commands(env.heading().to(device))

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from ..learning.checkpoint import RUN_LOG
 from .table import markdown_table, paper_sections
+from ..errors import RaconError
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +85,7 @@ def results_markdown(report: dict, records: Sequence[TrainingRecord], *, date: s
     row per checkpoint with its training record. ``records`` in the report's checkpoint order."""
     entries = report["checkpoints"]
     if len(records) != len(entries):
-        raise ValueError(f"results_markdown needs one training record per checkpoint, got {len(records)} for {len(entries)}")
+        raise RaconError(f"results_markdown needs one training record per checkpoint, got {len(records)} for {len(entries)}")
     out = [
         RESULTS_MARKER,
         "# Results",

@@ -34,6 +34,7 @@ import torch
 from ..constants import CONTROL_HZ
 from ..motion.database import MotionDatabase
 from ..options import Suite, choices
+from ..errors import RaconError
 
 SUITES = choices(Suite)
 
@@ -62,23 +63,23 @@ class SuiteConfig:
     def __post_init__(self):
         lo, hi = self.hold_s
         if not 0 < lo <= hi:
-            raise ValueError(f"SuiteConfig.hold_s must satisfy 0 < low <= high, got {self.hold_s}")
+            raise RaconError(f"SuiteConfig.hold_s must satisfy 0 < low <= high, got {self.hold_s}")
         if not 0 <= self.max_turn_deg <= 180:
-            raise ValueError(f"SuiteConfig.max_turn_deg must be in [0, 180], got {self.max_turn_deg}")
+            raise RaconError(f"SuiteConfig.max_turn_deg must be in [0, 180], got {self.max_turn_deg}")
         if not 0 <= self.straight_fraction <= 1:
-            raise ValueError(f"SuiteConfig.straight_fraction must be in [0, 1], got {self.straight_fraction}")
+            raise RaconError(f"SuiteConfig.straight_fraction must be in [0, 1], got {self.straight_fraction}")
         a, b = self.reversal_deg
         if not 0 <= a <= b <= 180:
-            raise ValueError(f"SuiteConfig.reversal_deg must satisfy 0 <= low <= high <= 180, got {self.reversal_deg}")
+            raise RaconError(f"SuiteConfig.reversal_deg must satisfy 0 <= low <= high <= 180, got {self.reversal_deg}")
         for name in ("speed_quantiles", "slow_quantiles", "fast_quantiles"):
             a, b = getattr(self, name)
             if not 0 <= a <= b <= 1:
-                raise ValueError(f"SuiteConfig.{name} must satisfy 0 <= low <= high <= 1, got {(a, b)}")
+                raise RaconError(f"SuiteConfig.{name} must satisfy 0 <= low <= high <= 1, got {(a, b)}")
         a, b = self.paper_speed_range
         if not 0 <= a <= b:
-            raise ValueError(f"SuiteConfig.paper_speed_range must satisfy 0 <= low <= high, got {self.paper_speed_range}")
+            raise RaconError(f"SuiteConfig.paper_speed_range must satisfy 0 <= low <= high, got {self.paper_speed_range}")
         if not self.paper_switch or min(self.paper_switch) < 0:
-            raise ValueError(f"SuiteConfig.paper_switch must be non-empty speeds >= 0, got {self.paper_switch}")
+            raise RaconError(f"SuiteConfig.paper_switch must be non-empty speeds >= 0, got {self.paper_switch}")
 
 
 @dataclass(kw_only=True)
@@ -105,7 +106,7 @@ class CommandSchedule:
         """World-frame commands for characters whose headings at t = 0 are ``initial_yaw`` (N,)
         [rad]: direction (T, N, 2) unit and speed (T, N) [m/s], float32 on its device."""
         if tuple(initial_yaw.shape) != (self.num_envs,):
-            raise ValueError(f"initial_yaw must have shape ({self.num_envs},), got {tuple(initial_yaw.shape)}")
+            raise RaconError(f"initial_yaw must have shape ({self.num_envs},), got {tuple(initial_yaw.shape)}")
         device = initial_yaw.device
         world = torch.as_tensor(self.angle, dtype=torch.float64, device=device) + initial_yaw.to(torch.float64)[None, :]
         direction = torch.stack([torch.cos(world), torch.sin(world)], dim=-1).float()
@@ -136,17 +137,17 @@ def make_schedule(
     retriever decisions. The same arguments and seed give the same schedule.
     """
     if suite not in SUITES:
-        raise ValueError(f"unknown suite {suite!r}; choose one of {', '.join(SUITES)}")
+        raise RaconError(f"unknown suite {suite!r}; choose one of {', '.join(SUITES)}")
     if num_steps <= 0 or interval <= 0:
-        raise ValueError(f"num_steps and interval must be > 0, got {num_steps} and {interval}")
+        raise RaconError(f"num_steps and interval must be > 0, got {num_steps} and {interval}")
     env_database = np.asarray(env_database, dtype=np.int64)
     if env_database.ndim != 1 or len(env_database) == 0:
-        raise ValueError(f"env_database must have shape (N >= 1,), got {env_database.shape}")
+        raise RaconError(f"env_database must have shape (N >= 1,), got {env_database.shape}")
     if env_database.min() < 0 or env_database.max() >= len(speed_pools):
-        raise ValueError(f"env_database indexes {len(speed_pools)} speed pools, got indices {env_database.min()}..{env_database.max()}")
+        raise RaconError(f"env_database indexes {len(speed_pools)} speed pools, got indices {env_database.min()}..{env_database.max()}")
     for i, pool in enumerate(speed_pools):
         if len(pool) == 0:
-            raise ValueError(f"speed pool {i} is empty (a database without clips)")
+            raise RaconError(f"speed pool {i} is empty (a database without clips)")
     n = len(env_database)
     rng = np.random.default_rng(seed)
     lo = max(1, round(config.hold_s[0] * fps / interval))

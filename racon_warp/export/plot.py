@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..fileio.files import atomic_write, check_output_file, parse_json
+from ..errors import RaconError
 
 PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Rewards (mean per step)", ("reward/",)),
@@ -42,10 +43,10 @@ def read_jsonl(path: str | Path) -> Series:
             continue
         record = parse_json(line, f"{path}: line {n}", "metrics")
         if not isinstance(record, dict) or "iteration" not in record:
-            raise ValueError(f"{path}: line {n}: expected an object with an 'iteration' key")
+            raise RaconError(f"{path}: line {n}: expected an object with an 'iteration' key")
         it = record["iteration"]
         if isinstance(it, bool) or not isinstance(it, (int, float)):
-            raise ValueError(f"{path}: line {n}: 'iteration' must be a number, got {it!r}")
+            raise RaconError(f"{path}: line {n}: 'iteration' must be a number, got {it!r}")
         for key, value in record.items():
             if key != "iteration" and isinstance(value, (int, float)) and not isinstance(value, bool):
                 rows.setdefault(key, []).append((int(it), float(value)))
@@ -91,7 +92,7 @@ def load_run_scalars(run_dir: str | Path) -> Series:
     if jsonl.is_file():
         series.update(read_jsonl(jsonl))
     if not series:
-        raise ValueError(f"{run_dir}: no training scalars: neither {jsonl.name} nor TensorBoard scalars under {tb}")
+        raise RaconError(f"{run_dir}: no training scalars: neither {jsonl.name} nor TensorBoard scalars under {tb}")
     return series
 
 
@@ -118,7 +119,7 @@ def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | No
     out = check_output_file(run_dir / "curves.png" if out is None else out, "plot", suffixes=(".png",), overwrite=overwrite)
     panels = panel_tags(series)
     if not panels:
-        raise ValueError(f"{run_dir}: none of the scalars ({', '.join(sorted(series)[:8])}, ...) belongs to a known panel")
+        raise RaconError(f"{run_dir}: none of the scalars ({', '.join(sorted(series)[:8])}, ...) belongs to a known panel")
     cols = 2 if len(panels) > 1 else 1
     rows = math.ceil(len(panels) / cols)
     fig = Figure(figsize=(6.5 * cols, 3.6 * rows), dpi=100, layout="constrained")

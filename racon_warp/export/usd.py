@@ -102,11 +102,11 @@ def build_stage(trajectory: Trajectory, env_ids=None, shapes: tuple[BodyShape, .
     traj = trajectory.require(*EXPORT_FIELDS, "database_names", "body_names").numpy()
     num_bodies = traj.body_pos.shape[2]
     if max(s.body for s in shapes) >= num_bodies:
-        raise ValueError(f"shapes refer to body {max(s.body for s in shapes)}, the trajectory has {num_bodies} bodies")
+        raise RaconError(f"shapes refer to body {max(s.body for s in shapes)}, the trajectory has {num_bodies} bodies")
     env_ids = range(traj.num_envs) if env_ids is None else [int(e) for e in env_ids]
     for e in env_ids:
         if not 0 <= e < traj.num_envs:
-            raise ValueError(f"env id {e} outside the trajectory's {traj.num_envs} characters")
+            raise RaconError(f"env id {e} outside the trajectory's {traj.num_envs} characters")
     frames = traj.num_steps
     stage = Usd.Stage.CreateInMemory()
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)

@@ -61,11 +61,11 @@ class VideoConfig:
         for name in ("width", "height"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 16 or v % 2:
-                raise ValueError(f"VideoConfig.{name} must be an even whole number >= 16, got {v!r}")
+                raise RaconError(f"VideoConfig.{name} must be an even whole number >= 16, got {v!r}")
         if not 1.0 <= self.fov_deg <= 170.0:
-            raise ValueError(f"VideoConfig.fov_deg must be in [1, 170], got {self.fov_deg}")
+            raise RaconError(f"VideoConfig.fov_deg must be in [1, 170], got {self.fov_deg}")
         if self.distance <= 0 or self.smoothing_s < 0 or self.max_stick_speed <= 0:
-            raise ValueError(
+            raise RaconError(
                 f"VideoConfig.distance and max_stick_speed must be > 0 and smoothing_s >= 0, got {self.distance}, {self.max_stick_speed}, {self.smoothing_s}"
             )
 
@@ -204,7 +204,7 @@ def render_trajectory(trajectory: Trajectory, config: VideoConfig = VideoConfig(
     """Every frame of character ``config.env`` with overlay, each (height, width, 3) uint8."""
     e = config.env
     if not 0 <= e < trajectory.num_envs:
-        raise ValueError(f"VideoConfig.env {e} outside the trajectory's {trajectory.num_envs} characters")
+        raise RaconError(f"VideoConfig.env {e} outside the trajectory's {trajectory.num_envs} characters")
     traj = trajectory.require(*EXPORT_FIELDS, "database_names").select([e]).numpy()  # only the filmed character to the host
     renderer = renderer or TrajectoryRenderer(config)
     eye, target = follow_camera(traj.body_pos[:, 0, 0], traj.fps, config)

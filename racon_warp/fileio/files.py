@@ -171,7 +171,7 @@ def read_npy(f: BinaryIO, size: int, where: str, *, allow_object: bool = False):
         while len(data) < need:
             chunk = f.read(min(1 << 24, need - len(data)))
             if not chunk:
-                raise ValueError(f"ends after {len(data)} of {need} bytes (truncated?)")
+                raise RaconError(f"ends after {len(data)} of {need} bytes (truncated?)")
             data += chunk
         array = np.frombuffer(data, dtype=dtype)
         return array.reshape(shape[::-1]).transpose() if fortran else array.reshape(shape)

@@ -45,7 +45,7 @@ import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
-from ..errors import UnknownNameError
+from ..errors import RaconError, RaconTypeError, UnknownNameError
 from ..options import Activation, Schedule, check_choice
 from ..motion.database import CLIP_FRAMES
 from ..task.config import DatabaseConfig, EnvConfig, RetrievalConfig
@@ -95,12 +95,12 @@ class PPOConfig:
 
     def __post_init__(self):
         if not self.hidden_dims or any(d <= 0 for d in self.hidden_dims):
-            raise ValueError(f"PPOConfig.hidden_dims must be one or more sizes > 0, got {self.hidden_dims}")
+            raise RaconError(f"PPOConfig.hidden_dims must be one or more sizes > 0, got {self.hidden_dims}")
         if not 0 < self.gamma <= 1 or not 0 <= self.lam <= 1:
-            raise ValueError(f"PPOConfig.gamma must be in (0, 1] and lam in [0, 1], got {self.gamma}, {self.lam}")
+            raise RaconError(f"PPOConfig.gamma must be in (0, 1] and lam in [0, 1], got {self.gamma}, {self.lam}")
         for name in ("learning_rate", "init_std", "num_learning_epochs", "num_mini_batches", "clip_param", "desired_kl"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
+                raise RaconError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
         check_choice(self.schedule, Schedule, "PPOConfig.schedule")
         check_choice(self.activation, Activation, "PPOConfig.activation")
 
@@ -139,20 +139,20 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.steps_per_iteration <= 0:
-            raise ValueError(f"TrainConfig.steps_per_iteration must be > 0, got {self.steps_per_iteration}")
+            raise RaconError(f"TrainConfig.steps_per_iteration must be > 0, got {self.steps_per_iteration}")
         if self.steps_per_iteration % RETRIEVAL_INTERVAL:
-            raise ValueError(f"TrainConfig.steps_per_iteration must be a multiple of the retrieval interval {RETRIEVAL_INTERVAL}, got {self.steps_per_iteration}")
+            raise RaconError(f"TrainConfig.steps_per_iteration must be a multiple of the retrieval interval {RETRIEVAL_INTERVAL}, got {self.steps_per_iteration}")
         if self.discriminator is not None and self.discriminator.history == 3 and not self.env.use_retrieval:
-            raise ValueError("discriminator.history 3 needs the retrieved reference (env.use_retrieval): use history 2 without retrieval")
+            raise RaconError("discriminator.history 3 needs the retrieved reference (env.use_retrieval): use history 2 without retrieval")
         if not self.learn_controller and not self.learn_retriever:
-            raise ValueError("TrainConfig.learn_controller and learn_retriever are both false: nothing would learn")
+            raise RaconError("TrainConfig.learn_controller and learn_retriever are both false: nothing would learn")
         if self.skills is not None:
             if self.discriminator is None:
-                raise ValueError("TrainConfig.skills needs a discriminator: the skill encoder is a head of it")
+                raise RaconError("TrainConfig.skills needs a discriminator: the skill encoder is a head of it")
             if self.env.use_retrieval:
-                raise ValueError("TrainConfig.skills replace the retrieved reference: set env.use_retrieval false")
+                raise RaconError("TrainConfig.skills replace the retrieved reference: set env.use_retrieval false")
             if self.learn_retriever and self.learn_controller:
-                raise ValueError(
+                raise RaconError(
                     "TrainConfig.skills with learn_retriever steers a frozen, pre-trained controller: set learn_controller false "
                     "(ASE's two stages are the configurations ase-llc, then ase)"
                 )
@@ -191,42 +191,42 @@ def _build(tp, value, path: str):
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is typing.Literal:  # an option (racon_warp.options): one of its values
         if value not in args:
-            raise ValueError(f"configuration key {path!r} must be one of {', '.join(map(str, args))}, got {value!r:.60}")
+            raise RaconError(f"configuration key {path!r} must be one of {', '.join(map(str, args))}, got {value!r:.60}")
         return value
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
         arms = [a for a in args if a is not type(None)]
         if len(arms) != 1:
-            raise TypeError(f"configuration key {path!r}: unions of several types are not supported ({tp})")
+            raise RaconTypeError(f"configuration key {path!r}: unions of several types are not supported ({tp})")
         return _build(arms[0], value, path)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
-            raise TypeError(f"configuration key {path or tp.__name__!r} must be a mapping of {tp.__name__} fields, got {value!r:.60}")
+            raise RaconTypeError(f"configuration key {path or tp.__name__!r} must be a mapping of {tp.__name__} fields, got {value!r:.60}")
         hints = typing.get_type_hints(tp)
         names = [f.name for f in dataclasses.fields(tp) if f.init]
         unknown = [_join(path, k) for k in value if k not in names]
         if unknown:
-            raise ValueError(f"unknown configuration key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; {tp.__name__} has {', '.join(names)}")
+            raise RaconError(f"unknown configuration key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; {tp.__name__} has {', '.join(names)}")
         return tp(**{k: _build(hints[k], v, _join(path, k)) for k, v in value.items()})
     if origin is tuple:
         if not isinstance(value, list | tuple):
-            raise TypeError(f"configuration key {path!r} must be a list, got {value!r:.60}")
+            raise RaconTypeError(f"configuration key {path!r} must be a list, got {value!r:.60}")
         if len(args) == 2 and args[1] is Ellipsis:
             args = (args[0],) * len(value)
         elif len(args) != len(value):
-            raise TypeError(f"configuration key {path!r} must have {len(args)} entries, got {len(value)}")
+            raise RaconTypeError(f"configuration key {path!r} must have {len(args)} entries, got {len(value)}")
         return tuple(_build(t, v, f"{path}[{i}]") for i, (t, v) in enumerate(zip(args, value)))
     if origin is dict:
         if not isinstance(value, Mapping):
-            raise TypeError(f"configuration key {path!r} must be a mapping, got {value!r:.60}")
+            raise RaconTypeError(f"configuration key {path!r} must be a mapping, got {value!r:.60}")
         key_type, value_type = args
         return {_build(key_type, k, _join(path, k)): _build(value_type, v, _join(path, k)) for k, v in value.items()}
     accepted = {float: (int, float), int: (int,), bool: (bool,), str: (str,)}.get(tp)
     if accepted is None:
-        raise TypeError(f"configuration key {path!r}: unsupported field type {tp}")
+        raise RaconTypeError(f"configuration key {path!r}: unsupported field type {tp}")
     if not isinstance(value, accepted) or (tp is not bool and isinstance(value, bool)):
-        raise TypeError(f"configuration key {path!r} must be {tp.__name__}, got {value!r:.60} ({type(value).__name__})")
+        raise RaconTypeError(f"configuration key {path!r} must be {tp.__name__}, got {value!r:.60} ({type(value).__name__})")
     return float(value) if tp is float else value
 
 
@@ -240,7 +240,7 @@ def apply_overrides(config: TrainConfig, overrides: Iterable[str]) -> TrainConfi
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep or not key:
-            raise ValueError(f"override {item!r} must be KEY=VALUE, e.g. controller.learning_rate=1e-4")
+            raise RaconError(f"override {item!r} must be KEY=VALUE, e.g. controller.learning_rate=1e-4")
         try:
             value = json.loads(text)
         except json.JSONDecodeError:
@@ -251,13 +251,13 @@ def apply_overrides(config: TrainConfig, overrides: Iterable[str]) -> TrainConfi
             child = node.get(part)
             if not isinstance(child, dict):
                 what = f"is None in configuration {config.name!r}" if part in node and child is None else "is not a configuration group"
-                raise ValueError(f"override {key!r}: {'.'.join(parents[: i + 1])!r} {what}")
+                raise RaconError(f"override {key!r}: {'.'.join(parents[: i + 1])!r} {what}")
             node = child
         node[leaf] = value
         try:  # rebuilt after each override, so that an error names the one that caused it
             config = from_dict(TrainConfig, tree)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"override {item!r}: {e}") from None
+            raise RaconError(f"override {item!r}: {e}") from None
     return config
 
 

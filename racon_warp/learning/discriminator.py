@@ -32,6 +32,7 @@ from ..task.features import StateFeatures
 from .graphs import CapturedStep, optimizer_inputs
 from .skills import unit_latents
 from .speed import DeviceCountNormalization, SpeedConfig, make_adam
+from ..errors import RaconError
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,13 +62,13 @@ class DiscriminatorConfig:
 
     def __post_init__(self):
         if self.history < 2:
-            raise ValueError(f"DiscriminatorConfig.history must be >= 2, got {self.history}")
+            raise RaconError(f"DiscriminatorConfig.history must be >= 2, got {self.history}")
         check_choice(self.loss, DiscriminatorLoss, "DiscriminatorConfig.loss")
         check_choice(self.activation, Activation, "DiscriminatorConfig.activation")
         if self.w_gp < 0 or self.w_logit < 0:
-            raise ValueError(f"DiscriminatorConfig.w_gp and w_logit must be >= 0, got {self.w_gp}, {self.w_logit}")
+            raise RaconError(f"DiscriminatorConfig.w_gp and w_logit must be >= 0, got {self.w_gp}, {self.w_logit}")
         if self.batch_size <= 0 or self.epochs <= 0 or self.max_updates <= 0 or self.replay_iterations <= 0:
-            raise ValueError("DiscriminatorConfig.batch_size, epochs, max_updates and replay_iterations must be > 0")
+            raise RaconError("DiscriminatorConfig.batch_size, epochs, max_updates and replay_iterations must be > 0")
 
     def update_steps(self, new_samples: int) -> int:
         """Optimiser steps for an iteration that produced ``new_samples`` policy samples."""
@@ -88,7 +89,7 @@ class Discriminator(nn.Module):
     def __init__(self, state_dim: int, config: DiscriminatorConfig = DiscriminatorConfig(), latent_dim: int = 0):
         super().__init__()
         if latent_dim < 0:
-            raise ValueError(f"the encoder's latent_dim must be >= 0 (0: none), got {latent_dim}")
+            raise RaconError(f"the encoder's latent_dim must be >= 0 (0: none), got {latent_dim}")
         self.config = config
         self.state_dim = state_dim
         self.input_dim = state_dim * config.history
@@ -99,7 +100,7 @@ class Discriminator(nn.Module):
 
     def _check(self, x: torch.Tensor) -> None:
         if x.shape[-1] != self.input_dim:
-            raise ValueError(f"discriminator input must have {self.input_dim} features ({self.config.history} x {self.state_dim}), got {x.shape[-1]}")
+            raise RaconError(f"discriminator input must have {self.input_dim} features ({self.config.history} x {self.state_dim}), got {x.shape[-1]}")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         self._check(x)
@@ -115,7 +116,7 @@ class Discriminator(nn.Module):
 
     def logits_and_latents_normalized(self, x_normalized: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.encoder is None:
-            raise ValueError("this discriminator has no encoder (latent_dim 0)")
+            raise RaconError("this discriminator has no encoder (latent_dim 0)")
         *hidden_layers, output = self.mlp
         hidden = x_normalized
         for layer in hidden_layers:
@@ -155,7 +156,7 @@ class DemoSampler:
 
     def __init__(self, table: FrameTable, history: int, clip_frames: int, database_weights=None, seed: int = 0):
         if history > clip_frames + 1:
-            raise ValueError(f"history {history} exceeds the {clip_frames + 1} frames a clip holds")
+            raise RaconError(f"history {history} exceeds the {clip_frames + 1} frames a clip holds")
         self.history = history
         self.table = table
         self.max_offset = clip_frames + 1 - history
@@ -163,7 +164,7 @@ class DemoSampler:
         num_db = len(table.db_clip_count)
         w = torch.ones(num_db) if database_weights is None else torch.as_tensor(database_weights, dtype=torch.float32)
         if w.shape != (num_db,) or not bool(torch.all(w >= 0)) or float(w.sum()) <= 0:
-            raise ValueError(f"database_weights must be {num_db} non-negative numbers with a positive sum, got {database_weights}")
+            raise RaconError(f"database_weights must be {num_db} non-negative numbers with a positive sum, got {database_weights}")
         self.database_probs = (w / w.sum()).to(dev)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
         self._features: dict[int, StateFeatures] = {}
@@ -213,7 +214,7 @@ class DiscriminatorTrainer:
         speed: SpeedConfig = SpeedConfig(), encoder_weight: float | None = None,
     ):
         if disc.latent_dim and encoder_weight is None:
-            raise ValueError("a discriminator with an encoder needs the encoder loss's weight (encoder_weight)")
+            raise RaconError("a discriminator with an encoder needs the encoder loss's weight (encoder_weight)")
         self.encoder_weight = encoder_weight
         self.reduce_grads = reduce_grads
         """Called after each backward pass (multi-GPU: all-reduce the gradients)."""

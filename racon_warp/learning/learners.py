@@ -25,6 +25,7 @@ from .configs import PPOConfig, TrainConfig
 from .discriminator import Discriminator
 from .ppo import SyncFreeGaussian
 from .skills import SkillLatents
+from ..errors import RaconError
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["policy"]}
 """rsl-rl observation groups: both networks read the flat ``policy`` observation."""
@@ -114,7 +115,7 @@ def build_learners(config: TrainConfig, env: RaconEnv, device: str, *, sync_free
         learners.retriever_critic = make_critic(robs, config.retriever)
     if config.discriminator is not None:
         if config.discriminator.history > env.disc_history:
-            raise ValueError(f"the discriminator's history {config.discriminator.history} needs more than the environment's samples of {env.disc_history} states")
+            raise RaconError(f"the discriminator's history {config.discriminator.history} needs more than the environment's samples of {env.disc_history} states")
         learners.discriminator = Discriminator(env.state_dim, config.discriminator, latent_dim=0 if skills is None else skills.latent_dim).to(device)
     return learners
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
+from ..errors import RaconError
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -48,16 +49,16 @@ class SkillConfig:
 
     def __post_init__(self):
         if self.latent_dim < 2:
-            raise ValueError(f"SkillConfig.latent_dim must be >= 2, got {self.latent_dim}")
+            raise RaconError(f"SkillConfig.latent_dim must be >= 2, got {self.latent_dim}")
         if not 1 <= self.resample_min_steps <= self.resample_max_steps:
-            raise ValueError(
+            raise RaconError(
                 f"SkillConfig.resample_min_steps and resample_max_steps must satisfy 1 <= min <= max, got {self.resample_min_steps}, {self.resample_max_steps}"
             )
         for name in ("kappa", "encoder_weight"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"SkillConfig.{name} must be > 0, got {getattr(self, name)}")
+                raise RaconError(f"SkillConfig.{name} must be > 0, got {getattr(self, name)}")
         if not self.diversity_weight >= 0 or not self.diversity_target > 0:
-            raise ValueError(f"SkillConfig.diversity_weight must be >= 0 and diversity_target > 0, got {self.diversity_weight}, {self.diversity_target}")
+            raise RaconError(f"SkillConfig.diversity_weight must be >= 0 and diversity_target > 0, got {self.diversity_weight}, {self.diversity_target}")
 
 
 UNIT_EPS = 1e-6
@@ -120,12 +121,12 @@ class SkillLatents:
         """``ValueError`` unless ``state`` holds this schedule's tensors, of its shapes and dtypes."""
         want = self.state_dict()
         if not isinstance(state, dict) or set(state) != set(want):
-            raise ValueError(f"key 'latents' must hold {', '.join(sorted(want))}")
+            raise RaconError(f"key 'latents' must hold {', '.join(sorted(want))}")
         for key, ours in want.items():
             theirs = state[key]
             if not isinstance(theirs, torch.Tensor) or theirs.shape != ours.shape or theirs.dtype != ours.dtype:
                 got = f"{tuple(theirs.shape)} {theirs.dtype}" if isinstance(theirs, torch.Tensor) else type(theirs).__name__
-                raise ValueError(f"key 'latents.{key}' must be {tuple(ours.shape)} {ours.dtype} for this run, got {got}")
+                raise RaconError(f"key 'latents.{key}' must be {tuple(ours.shape)} {ours.dtype} for this run, got {got}")
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         self.check_state_dict(state)

@@ -50,6 +50,7 @@ from .ppo import AuxiliaryLoss, SyncFreePPO
 from .rewards import LEARNED_TERMS, StepRewards, mutual_information_reward, policy_rewards, prior_reward
 from .skills import DiversityLoss
 from .speed import SpeedConfig, make_adam, update_precision
+from ..errors import RaconError, TrainingDivergedError
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +70,7 @@ def _make_ppo(
     """rsl-rl's PPO (or the sync-free one) around a learner's actor and critic, with its rollout
     storage of ``num_steps`` x ``num_envs`` transitions and its optimiser."""
     if auxiliary_loss is not None and not speed.sync_free:
-        raise ValueError(f"the {auxiliary_loss.name} loss needs the sync-free PPO (SpeedConfig.sync_free)")
+        raise RaconError(f"the {auxiliary_loss.name} loss needs the sync-free PPO (SpeedConfig.sync_free)")
     storage = RolloutStorage("rl", num_envs, num_steps, obs, [num_actions], device)
     kwargs = dict(device=device, multi_gpu_cfg=multi_gpu, **cfg.algorithm_kwargs(gamma))
     if speed.sync_free:
@@ -376,7 +377,7 @@ class Trainer:
                 stats = self.run_iteration()
             except FloatingPointError as e:
                 if rollbacks >= MAX_ROLLBACKS:
-                    raise FloatingPointError(f"{e}; still not finite after {rollbacks} rollbacks with lowered learning rates") from None
+                    raise TrainingDivergedError(f"{e}; still not finite after {rollbacks} rollbacks with lowered learning rates") from None
                 rollbacks += 1
                 self.checkpoints.roll_back(good, str(e))
                 continue

@@ -20,6 +20,7 @@ from ..fileio.files import atomic_write, read_npz
 from ..options import ContactRule, choices
 from .features import FEATURE_NAMES, retrieval_features
 from .motion import Motion, MotionError, check_unit_quaternions
+from ..errors import RaconError
 
 SCHEMA_VERSION = DATABASE_SCHEMA_VERSION
 DATABASE_FPS = CONTROL_HZ
@@ -231,9 +232,9 @@ class MotionDatabase:
         """Cut ``motions`` (any fps; resampled to 30) into clips every ``stride`` frames;
         ``contacts`` is the database's ground-contact rule (:data:`CONTACT_RULES`)."""
         if stride <= 0:
-            raise ValueError(f"stride must be > 0, got {stride}")
+            raise RaconError(f"stride must be > 0, got {stride}")
         if not motions:
-            raise ValueError(f"database {name!r}: no motions given")
+            raise RaconError(f"database {name!r}: no motions given")
         skel = load_skeleton()
         key_ids = skel.body_indices(KEY_BODIES)
         parts: dict[str, list] = {k: [] for k in ("root_pos", "root_rot", "dofs", "root_lin_vel", "root_ang_vel", "dof_vel", "body_pos", "body_rot", "frame_motion")}

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..errors import UnknownNameError
+from ..errors import RaconError, UnknownNameError
 from ..fileio.files import make_temp_dir
 from ..constants import DATABASE_SCHEMA_VERSION
 
@@ -172,9 +172,9 @@ def build_database(
     recipe = RECIPES.get(name)
     if not sources:
         if recipe is None:
-            raise ValueError(f"database {name!r} is not a named database ({', '.join(RECIPES)}): give its files with --from")
+            raise RaconError(f"database {name!r} is not a named database ({', '.join(RECIPES)}): give its files with --from")
         if not recipe.default_source:
-            raise ValueError(f"database {name!r} is not part of the default motion set: {recipe.description}")
+            raise RaconError(f"database {name!r} is not part of the default motion set: {recipe.description}")
         sources = [default_data_root()]
     by_recipe = recipe is not None and any(str(s) == PYPI_SOURCE or Path(s).is_dir() for s in sources)
     files = motion_files(sources, recipe.patterns if by_recipe else None)

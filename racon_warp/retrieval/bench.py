@@ -25,6 +25,7 @@ import warp as wp
 
 from . import kernels
 from .knn import NearestClip, nearest_clip_numpy
+from ..errors import RaconError
 
 # Nominal dense FP32 (non-tensor-core) peaks [TFLOP/s], for the roofline column; first match wins.
 FP32_PEAK_TFLOPS = {"H100 PCIe": 51.2, "H100 NVL": 60.0, "H100": 66.9, "H200": 66.9}
@@ -47,7 +48,7 @@ def parse_shape(text: str) -> tuple[tuple[int, int], tuple[int, int]]:
     except ValueError:
         dims = []
     if len(parts) > 2 or any(len(t) != 2 for t in dims) or not dims:
-        raise ValueError(f"a kernel shape is QxK or QxK/TQxTK (register block / threads), got {text!r}")
+        raise RaconError(f"a kernel shape is QxK or QxK/TQxTK (register block / threads), got {text!r}")
     return dims[0], dims[1] if len(dims) == 2 else (16, 16)
 
 
@@ -148,7 +149,7 @@ def bench_knn(
     """Time one search of ``num_queries`` random queries in one database of ``num_keys`` keys of
     ``dim`` features; returns one JSON-able dict (see the module docstring)."""
     if min(num_queries, num_keys, dim) <= 0:
-        raise ValueError(f"num_queries, num_keys and dim must be > 0, got {num_queries}, {num_keys}, {dim}")
+        raise RaconError(f"num_queries, num_keys and dim must be > 0, got {num_queries}, {num_keys}, {dim}")
     dev = wp.get_device(device)
     rng = np.random.default_rng(seed)
     q, w, k, args = random_search(rng, num_queries, num_keys, dim, dev)

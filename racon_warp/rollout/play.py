@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import UnknownNameError
+from ..errors import RaconError, UnknownNameError
 from ..motion.registry import DatabaseRef
 from .script import CONTROL_HZ, PlayScript, ScriptError
 
@@ -120,10 +120,10 @@ class PlaySession:
         d = np.broadcast_to(np.asarray(direction, np.float64), (self.num_envs, 2))
         norm = np.linalg.norm(d, axis=1, keepdims=True)
         if not np.all(norm > 1e-9):
-            raise ValueError("command direction must be a non-zero vector")
+            raise RaconError("command direction must be a non-zero vector")
         s = np.broadcast_to(np.asarray(speed, np.float64), (self.num_envs,))
         if not np.all(np.isfinite(s)) or np.any(s < 0):
-            raise ValueError(f"command speed must be finite and >= 0 m/s, got {s}")
+            raise RaconError(f"command speed must be finite and >= 0 m/s, got {s}")
         self.direction = (d / norm).astype(np.float32)
         self.speed = s.astype(np.float32)
         dev = self.env.torch_device
@@ -168,7 +168,7 @@ class PlaySession:
         from ..character import load_skeleton
 
         if self.recorder is None:
-            raise ValueError("this session does not record (record=False)")
+            raise RaconError("this session does not record (record=False)")
         return self.recorder.trajectory(database_names=self.database_names, body_names=load_skeleton().body_names)
 
 

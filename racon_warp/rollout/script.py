@@ -103,7 +103,7 @@ class PlayScript:
         """Sample the script at ``fps`` for ``num_steps`` steps (default: its duration)."""
         n = self.num_steps(fps) if num_steps is None else num_steps
         if n <= 0:
-            raise ValueError(f"num_steps must be > 0, got {n}")
+            raise RaconError(f"num_steps must be > 0, got {n}")
         angle = np.zeros(n, np.float64)
         speed = np.zeros(n, np.float32)
         switches: dict[int, str] = {}
@@ -128,9 +128,9 @@ def entry_step(t: float, fps: float = CONTROL_HZ) -> int:
 
 def _number(value, what: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{what} must be a number, got {value!r}")
+        raise RaconError(f"{what} must be a number, got {value!r}")
     if not math.isfinite(value):
-        raise ValueError(f"{what} must be finite, got {value!r}")
+        raise RaconError(f"{what} must be finite, got {value!r}")
     return float(value)
 
 
@@ -139,7 +139,7 @@ def _resolve_db(value, folder: Path | None) -> str:
     files) found beside the script first: a script and its databases move together, wherever it
     is run from. Names are checked when the databases load (they may be loaded ones)."""
     if not isinstance(value, str) or not value.strip():
-        raise ValueError(f"'db' must be a database name, a .npz file or a folder of motion files, got {value!r}")
+        raise RaconError(f"'db' must be a database name, a .npz file or a folder of motion files, got {value!r}")
     path = Path(value).expanduser()
     candidates = [path] if path.is_absolute() or folder is None else [folder / path, path]
     for c in candidates:
@@ -150,7 +150,7 @@ def _resolve_db(value, folder: Path | None) -> str:
             return value
     except UnknownNameError:
         return value  # maybe a loaded database's name: checked when the databases load
-    raise ValueError(f"database file not found: {value}" + (f" (looked in {folder} and the working directory)" if folder is not None and not path.is_absolute() else ""))
+    raise RaconError(f"database file not found: {value}" + (f" (looked in {folder} and the working directory)" if folder is not None and not path.is_absolute() else ""))
 
 
 def parse_script(data, source: str = "<script>", folder: Path | None = None) -> PlayScript:
@@ -184,28 +184,28 @@ def parse_script(data, source: str = "<script>", folder: Path | None = None) -> 
 
 def _parse_entry(raw, previous: ScriptEntry | None, folder: Path | None) -> ScriptEntry:
     if not isinstance(raw, dict):
-        raise ValueError(f"must be an object like {{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}}, got {raw!r}")
+        raise RaconError(f"must be an object like {{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}}, got {raw!r}")
     unknown = sorted(set(raw) - set(_ENTRY_KEYS))
     if unknown:
-        raise ValueError(f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: {', '.join(_ENTRY_KEYS)}")
+        raise RaconError(f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: {', '.join(_ENTRY_KEYS)}")
     if "t" not in raw:
-        raise ValueError("missing 't' (seconds)")
+        raise RaconError("missing 't' (seconds)")
     t = _number(raw["t"], "'t'")
     if t < 0:
-        raise ValueError(f"'t' must be >= 0 s, got {t}")
+        raise RaconError(f"'t' must be >= 0 s, got {t}")
     if previous is not None:
         if t <= previous.t:
-            raise ValueError(f"'t' must increase: {t} s is not after the previous entry's {previous.t} s")
+            raise RaconError(f"'t' must increase: {t} s is not after the previous entry's {previous.t} s")
         if entry_step(t) == entry_step(previous.t):
-            raise ValueError(f"'t' = {t} s falls on the same control step (1/{CONTROL_HZ:.0f} s) as the previous entry's {previous.t} s")
+            raise RaconError(f"'t' = {t} s falls on the same control step (1/{CONTROL_HZ:.0f} s) as the previous entry's {previous.t} s")
     if not any(k in raw for k in ("direction_deg", "speed", "db")):
-        raise ValueError("sets nothing: give at least one of 'direction_deg', 'speed', 'db'")
+        raise RaconError("sets nothing: give at least one of 'direction_deg', 'speed', 'db'")
     direction = _number(raw["direction_deg"], "'direction_deg'") if "direction_deg" in raw else None
     speed = None
     if "speed" in raw:
         speed = _number(raw["speed"], "'speed'")
         if not 0.0 <= speed <= MAX_SPEED:
-            raise ValueError(f"'speed' must be in [0, {MAX_SPEED}] m/s, got {speed}")
+            raise RaconError(f"'speed' must be in [0, {MAX_SPEED}] m/s, got {speed}")
     db = _resolve_db(raw["db"], folder) if "db" in raw else None
     return ScriptEntry(t=t, direction_deg=direction, speed=speed, db=db)
 

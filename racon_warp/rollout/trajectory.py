@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from ..constants import CONTROL_HZ
+from ..errors import RaconError, RaconTypeError
 
 EVAL_FIELDS = ("root_pos", "root_rot", "root_lin_vel", "key_body_pos", "dones", "terminated", "ref_root_lin_vel", "database")
 """What the metrics read (:func:`~.metrics.trajectory_metrics`, :func:`~.embedding.trajectory_windows`)."""
@@ -79,7 +80,7 @@ class Trajectory:
 
     def __post_init__(self):
         if self.command_direction.ndim != 3 or self.command_direction.shape[-1] != 2:
-            raise ValueError(f"Trajectory.command_direction must have shape (T, N, 2), got {tuple(self.command_direction.shape)}")
+            raise RaconError(f"Trajectory.command_direction must have shape (T, N, 2), got {tuple(self.command_direction.shape)}")
         t, n = self.command_direction.shape[:2]
         b = self.body_pos.shape[2] if self.body_pos is not None else None
         expected = {
@@ -91,20 +92,20 @@ class Trajectory:
         for name, shape in expected.items():
             value = getattr(self, name)
             if value is not None and tuple(value.shape) != shape:
-                raise ValueError(f"Trajectory.{name} must have shape {shape} (T={t}, N={n}), got {tuple(value.shape)}")
+                raise RaconError(f"Trajectory.{name} must have shape {shape} (T={t}, N={n}), got {tuple(value.shape)}")
         for name in ("dones", "terminated", "retrieved"):
             value = getattr(self, name)
             if value is not None and value.dtype not in (torch.bool, np.bool_):
-                raise TypeError(f"Trajectory.{name} must be bool, got {value.dtype}")
+                raise RaconTypeError(f"Trajectory.{name} must be bool, got {value.dtype}")
         if self.body_names and len(self.body_names) != b:
-            raise ValueError(f"Trajectory.body_names has {len(self.body_names)} names for {b} bodies")
+            raise RaconError(f"Trajectory.body_names has {len(self.body_names)} names for {b} bodies")
         # checked on the host only: on a device it would cost a synchronisation
         if self.database_names and isinstance(self.database, np.ndarray) and t and n:
             lo, hi = self.database.min(), self.database.max()
             if lo < 0 or hi >= len(self.database_names):
-                raise ValueError(f"Trajectory.database indices must lie in [0, {len(self.database_names)}), got {lo}..{hi}")
+                raise RaconError(f"Trajectory.database indices must lie in [0, {len(self.database_names)}), got {lo}..{hi}")
         if self.fps <= 0:
-            raise ValueError(f"Trajectory.fps must be > 0, got {self.fps}")
+            raise RaconError(f"Trajectory.fps must be > 0, got {self.fps}")
 
     @property
     def num_steps(self) -> int:
@@ -122,7 +123,7 @@ class Trajectory:
         for name in names:
             value = getattr(self, name)
             if value is None or (isinstance(value, tuple) and not value):
-                raise ValueError(f"Trajectory.{name} was not recorded (record it with TrajectoryRecorder(fields=...))")
+                raise RaconError(f"Trajectory.{name} was not recorded (record it with TrajectoryRecorder(fields=...))")
         return self
 
     def database_name(self, step: int, env: int = 0) -> str:
@@ -149,7 +150,7 @@ class Trajectory:
         from ..character import load_skeleton
 
         if frames <= 0 or start < 0 or start + frames > db.num_frames:
-            raise ValueError(f"frames {start}..{start + frames} outside the database's {db.num_frames} frames")
+            raise RaconError(f"frames {start}..{start + frames} outside the database's {db.num_frames} frames")
         sl = slice(start, start + frames)
         pos = db.body_pos[sl, None].astype(np.float32)
         rot = db.body_rot[sl, None].astype(np.float32)
@@ -196,9 +197,9 @@ class TrajectoryRecorder:
     def __init__(self, num_envs: int, device, fields: tuple[str, ...] = EVAL_FIELDS, capacity: int = 64, fps: float = CONTROL_HZ):
         unknown = set(fields) - set(_PER_STEP)
         if unknown:
-            raise ValueError(f"TrajectoryRecorder.fields has names that are not recorded per step: {sorted(unknown)}")
+            raise RaconError(f"TrajectoryRecorder.fields has names that are not recorded per step: {sorted(unknown)}")
         if capacity <= 0:
-            raise ValueError(f"TrajectoryRecorder.capacity must be > 0, got {capacity}")
+            raise RaconError(f"TrajectoryRecorder.capacity must be > 0, got {capacity}")
         self.num_envs, self.device, self.fields, self.fps = num_envs, torch.device(device), tuple(fields), fps
         self.num_steps = 0
         """Steps recorded so far."""
@@ -238,10 +239,10 @@ class TrajectoryRecorder:
         ``num_steps``, exactly that many rows: the steps not recorded are zero (a horizon longer
         than the recording, as the evaluation's early stop leaves it)."""
         if not self._buffers:
-            raise ValueError("nothing recorded yet")
+            raise RaconError("nothing recorded yet")
         rows = self.num_steps if num_steps is None else num_steps
         if rows < self.num_steps:
-            raise ValueError(f"num_steps {rows} is shorter than the {self.num_steps} steps recorded")
+            raise RaconError(f"num_steps {rows} is shorter than the {self.num_steps} steps recorded")
         self._reserve(rows)
         arrays = {name: buf[:rows] for name, buf in self._buffers.items()}
         return Trajectory(**arrays, fps=self.fps, database_names=tuple(database_names), body_names=tuple(body_names))

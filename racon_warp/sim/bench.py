@@ -9,6 +9,7 @@ import warp as wp
 
 from ..constants import CONTROL_HZ
 from .world import CharacterWorld, WorldConfig
+from ..errors import RaconError
 
 
 class RandomTargets:
@@ -49,7 +50,7 @@ def bench_sim(config: WorldConfig, num_envs: int, device: str, frames: int, seed
     and the first (compiling) step.
     """
     if frames <= 0:
-        raise ValueError(f"frames must be > 0, got {frames}")
+        raise RaconError(f"frames must be > 0, got {frames}")
     world = CharacterWorld(config, num_envs, device)
     world.reset(torch.arange(num_envs, device=world.targets.device), *world.rest_pose(num_envs))
     draw = RandomTargets(world.skeleton, num_envs, world.targets.device, seed)

@@ -23,6 +23,7 @@ import warp as wp
 from ..constants import CONTROL_HZ
 from ..snapshot import check_tensors_state, first_out_of_range
 from . import kernels as env_kernels
+from ..errors import RaconError
 
 if TYPE_CHECKING:
     from ..retrieval.table import FrameTable
@@ -48,12 +49,12 @@ class CommandConfig:
     def __post_init__(self):
         lo, hi = self.speed_range
         if not 0 <= lo <= hi:
-            raise ValueError(f"CommandConfig.speed_range must satisfy 0 <= low <= high, got {self.speed_range}")
+            raise RaconError(f"CommandConfig.speed_range must satisfy 0 <= low <= high, got {self.speed_range}")
         a, b = self.hold_decisions
         if not 1 <= a <= b:
-            raise ValueError(f"CommandConfig.hold_decisions must satisfy 1 <= low <= high, got {self.hold_decisions}")
+            raise RaconError(f"CommandConfig.hold_decisions must satisfy 1 <= low <= high, got {self.hold_decisions}")
         if not (0 <= self.out_of_range_share <= 1 and 0 <= self.turn_share <= 1 and self.out_of_range_share + self.turn_share <= 1):
-            raise ValueError(f"CommandConfig: out_of_range_share and turn_share must be in [0, 1] with a sum <= 1, got {self.out_of_range_share}, {self.turn_share}")
+            raise RaconError(f"CommandConfig: out_of_range_share and turn_share must be in [0, 1] with a sum <= 1, got {self.out_of_range_share}, {self.turn_share}")
 
 
 class Commands:
@@ -127,7 +128,7 @@ class Commands:
         d = direction.to(self.direction)
         norm = d.norm(dim=1, keepdim=True)
         if not bool(torch.all(norm > 1e-6)) or not bool(torch.all(torch.isfinite(speed))) or bool(torch.any(speed < 0)):
-            raise ValueError("commands need a non-zero direction and a finite speed >= 0 for every character")
+            raise RaconError("commands need a non-zero direction and a finite speed >= 0 for every character")
         d = d / norm
         s = speed.to(self.speed)
         changed = (d - self.direction).abs().amax(dim=1).gt(1e-6) | (s - self.speed).abs().gt(1e-6)
@@ -148,9 +149,9 @@ class Commands:
         for name in ("countdown", "steps_since_change"):
             i = first_out_of_range(state[name], 0, None)
             if i is not None:
-                raise ValueError(f"key '{what}.{name}': environment {i} holds {int(state[name][i])}, a count of steps must be >= 0")
+                raise RaconError(f"key '{what}.{name}': environment {i} holds {int(state[name][i])}, a count of steps must be >= 0")
         if not isinstance(state.get("held"), bool):
-            raise ValueError(f"key '{what}.held' must be True or False, got {state.get('held')!r:.40}")
+            raise RaconError(f"key '{what}.held' must be True or False, got {state.get('held')!r:.40}")
 
     def load_state_dict(self, state: dict) -> None:
         self.check_state_dict(state)

@@ -51,6 +51,7 @@ from .config import EnvConfig
 from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards, term_means
 from ..sim.world import CharacterWorld
+from ..errors import RaconError
 
 log = logging.getLogger(__name__)
 
@@ -249,7 +250,7 @@ class RaconEnv:
         """Fix each environment's database ((N,) index into :attr:`database_names`) from its next
         retrieval or reset on (evaluation, play); resets no longer draw databases."""
         if index.shape != (self.num_envs,) or int(index.min()) < 0 or int(index.max()) >= len(self.database_names):
-            raise ValueError(f"database index must be ({self.num_envs},) values in [0, {len(self.database_names)})")
+            raise RaconError(f"database index must be ({self.num_envs},) values in [0, {len(self.database_names)})")
         self.assigned_databases = index.to(device=self.torch_device, dtype=torch.long)
         self.retrieval.set_pending_databases(self.assigned_databases)
 
@@ -276,10 +277,10 @@ class RaconEnv:
         tensor of another shape or dtype, and any index or counter out of range of the databases
         and sizes in force now (:meth:`ReferenceClips.check_state_dict`)."""
         if not isinstance(state, dict):
-            raise ValueError(f"key 'env' must be a dict, got {type(state).__name__}")
+            raise RaconError(f"key 'env' must be a dict, got {type(state).__name__}")
         lengths = state.get("episode_length")
         if isinstance(lengths, torch.Tensor) and lengths.dim() == 1 and len(lengths) != self.num_envs:
-            raise ValueError(
+            raise RaconError(
                 f"key 'env' holds the state of {len(lengths)} environments, this run has {self.num_envs}: resume with --num-envs "
                 f"{len(lengths)}, or from the compact checkpoint (`racon export checkpoint`), which holds no environment state"
             )
@@ -289,7 +290,7 @@ class RaconEnv:
         check_tensors_state({"episode_length": self.episode_length, "last_weights": self.last_weights}, state, "env")
         i = first_out_of_range(lengths, 0, None)
         if i is not None:
-            raise ValueError(f"key 'env.episode_length': environment {i} holds {int(lengths[i])}, a count of steps must be >= 0")
+            raise RaconError(f"key 'env.episode_length': environment {i} holds {int(lengths[i])}, a count of steps must be >= 0")
 
     def load_state_dict(self, state: dict) -> None:
         """Put back :meth:`state_dict` (of a checkpoint) after :meth:`check_state_dict`."""

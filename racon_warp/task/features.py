@@ -30,6 +30,7 @@ import warp as wp
 
 from ..character import KEY_BODIES, load_skeleton
 from . import kernels
+from ..errors import RaconError
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,7 @@ class FeatureLayout:
     def check_compatible(self, other: FeatureLayout, what: str = "database") -> None:
         """``ValueError`` naming both layouts when ``other`` (e.g. a database's) differs."""
         if other != self:
-            raise ValueError(
+            raise RaconError(
                 f"feature layout mismatch: the {what} has {other.dim} features {other.names[:4]}... on skeleton "
                 f"{other.skeleton}, the character config has {self.dim} features {self.names[:4]}... on skeleton {self.skeleton}"
             )

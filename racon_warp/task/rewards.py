@@ -22,6 +22,7 @@ import warp as wp
 
 from ..character import load_skeleton
 from . import kernels
+from ..errors import RaconError
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -67,10 +68,10 @@ class RewardConfig:
     def __post_init__(self):
         for name in ("k_h", "k_rrot", "k_ravel", "k_loc", "k_pose", "prior_alpha", "prior_eps"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"RewardConfig.{name} must be > 0, got {getattr(self, name)}")
+                raise RaconError(f"RewardConfig.{name} must be > 0, got {getattr(self, name)}")
         total = self.w_h + self.w_rrot + self.w_ravel + self.w_loc + self.w_pose
         if abs(total - 1.0) > 1e-6:
-            raise ValueError(f"RewardConfig reference sub-weights must sum to 1, got {total}")
+            raise RaconError(f"RewardConfig reference sub-weights must sum to 1, got {total}")
 
     def reference_params(self) -> kernels.ReferenceRewardParams:
         p = kernels.ReferenceRewardParams()
