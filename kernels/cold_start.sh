@@ -4,7 +4,7 @@
 # Usage: bash kernels/cold_start.sh [DEVICE] [NUM_ENVS]  (defaults cuda:0 4096); about 3-5 min
 # on an H100. Results under $OUT: cold_start.txt (summary), cold_start_{cold,warm}.log, and
 # cold_modules.txt (the slowest modules compiled in the cold run, from Warp's own log). With
-# RACON_PRELOAD set (threads, processes, 0) the files are named after it: cold_start_processes.txt.
+# RACON_PRELOAD set (0: no preload) the files are named after it: cold_start_0.txt.
 set -uo pipefail
 out=${OUT:-gpu_out}; mkdir -p "$out"
 dev=${1:-cuda:0}; n=${2:-4096}

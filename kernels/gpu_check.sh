@@ -24,8 +24,8 @@ for what in "${steps[@]}"; do
              --time-env 2>&1 | tail -8 | tee "$out/train.txt" ;;
     env) timeout 300 python kernels/bench_env.py --device cuda:0 --num-envs 4096 16384 --capture-step 2>&1 |
          tee "$out/bench_env.txt" | grep -v '^{' ;;
-    cold) RACON_PRELOAD=threads bash kernels/cold_start.sh cuda:0 4096
-          RACON_PRELOAD=processes bash kernels/cold_start.sh cuda:0 4096
+    cold) bash kernels/cold_start.sh cuda:0 4096
+          RACON_PRELOAD=0 bash kernels/cold_start.sh cuda:0 4096
           # at most 8 files come back from a call: the four run logs travel as one archive
           tar -czf "$out/cold_logs.tgz" -C "$out" $(cd "$out" && ls cold_start_*_*.log) && rm -f "$out"/cold_start_*_*.log ;;
     profile) for run in "4096 1000000 32 8x8/16x16" "4096 1000000 32 8x8/8x16" "4096 50000 32 4x4/16x16" "1024 50000 128 4x4/16x16"; do

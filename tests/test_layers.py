@@ -26,7 +26,7 @@ LAYERS = (
     ("sim",),
     ("motion",),
     ("character",),
-    ("fileio", "constants", "errors", "options", "_lazy", "quat", "quat_torch", "math_kernels", "snapshot", "warp_setup"),
+    ("fileio", "constants", "errors", "options", "_lazy", "quat", "quat_torch", "math_kernels", "snapshot", "warp_setup", "warp_preload"),
 )
 """Top to bottom: a package imports only packages of a lower row (or its own); the last row is
 the ground floor of shared modules, which may import one another."""

@@ -8,7 +8,7 @@ torch's rebuild functions: :func:`load_checkpoint` walks the opcodes of the arch
 does) and makes every tensor here from its storage record's raw bytes, with a dtype of
 :data:`_STORAGE_DTYPES` and its extent checked against the record before torch sees it. On top
 of that, :func:`load_checkpoint` checks the
-version (version 2 is first brought to the current layout by :func:`upgrade_v2`), every
+version (:data:`CHECKPOINT_VERSION` only: no checkpoint of an older layout exists), every
 required key and its type, that every weight, normaliser, optimizer moment and
 retrieval statistic is finite, and that the checkpoint was trained on our skeleton — on the host,
 before anything is built from it. :func:`save_checkpoint` applies the same check before writing,
@@ -17,7 +17,6 @@ so no file a run leaves behind fails to load.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import re
@@ -32,17 +31,15 @@ from ..character import load_skeleton, skeleton_fingerprint
 from ..errors import RaconError
 from ..fileio.files import atomic_write
 from ..motion.database import CONTACT_RULES
-from ..motion.features import FEATURE_DIM, FEATURE_NAMES
 from ..fileio.pickle_data import Name, PickleReader, Pseudo, brief, same
 from ..retrieval.knn import METRICS
-from ..task.config import EnvConfig
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_VERSION = 4
-"""4: the environment's configuration nested as ``config.env``. 3: the configuration as one tree (:class:`~racon_warp.learning.configs.TrainConfig`) and the
-policies' action sizes. 2: retrieval statistics and per-database contact rules; optimizer
-states optional. :func:`load_checkpoint` reads all three (:func:`upgrade_v2`, :func:`upgrade_v3`)."""
+"""The layout of :data:`SCHEMA`, the configuration one tree with the environment's nested as
+``config.env``. Versions 2 and 3 had converters until no file of either remained; any other
+version is refused with one line."""
 KEEP_LAST = 5
 """Periodic checkpoints ``model_<iteration>.pt`` kept per run folder (``model_last.pt`` besides)."""
 MAX_CHECKPOINT_BYTES = 4 << 30
@@ -111,10 +108,6 @@ def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     ckpt = read_archive(path)
-    if isinstance(ckpt, dict) and type(ckpt.get("version")) is int and ckpt["version"] == 2:
-        ckpt = upgrade_v2(ckpt, str(path))
-    if isinstance(ckpt, dict) and type(ckpt.get("version")) is int and ckpt["version"] == 3:
-        ckpt = upgrade_v3(ckpt)
     validate_checkpoint(ckpt, str(path))
     from .configs import TrainConfig  # here: configs import the environment's modules (torch)
 
@@ -125,52 +118,6 @@ def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
     if expect_config is not None and ckpt["config"]["name"] != expect_config:
         raise CheckpointError(f"{path}: checkpoint of config {ckpt['config']['name']!r}, not {expect_config!r}")
     return ckpt
-
-
-_V2_MOVED_CONFIG_KEYS = {
-    "substeps": ("world", "substeps"), "retrieval_metric": ("retrieval", "metric"),
-    "train_databases": ("databases", "names"), "database_weights": ("databases", "weights"),
-}  # fmt: skip
-"""Flat configuration keys of version 2 and their place in the version-3 tree (``fixed_weights``,
-a positional tuple then, becomes ``retrieval.fixed_weights`` by feature name)."""
-
-
-def upgrade_v2(ckpt: dict, where: str) -> dict:
-    """A version-2 checkpoint in the version-3 layout: its flat configuration keys moved into the
-    tree (:data:`_V2_MOVED_CONFIG_KEYS`), fixed retrieval weights named by feature, and the action
-    sizes every version-2 policy had (one per DoF of our skeleton, which the fingerprint check
-    enforces; one per retrieval feature). The whole file is validated afterwards."""
-    out = dict(ckpt, version=3)
-    out.setdefault("action_dims", {"controller": load_skeleton().num_dofs, "retriever": FEATURE_DIM})
-    config = ckpt.get("config")
-    if not isinstance(config, dict):
-        return out  # validation reports it
-    tree = {k: v for k, v in config.items() if k not in _V2_MOVED_CONFIG_KEYS and k != "fixed_weights"}
-    for old, (group, key) in _V2_MOVED_CONFIG_KEYS.items():
-        if old in config:
-            tree.setdefault(group, {})[key] = config[old]
-    weights = config.get("fixed_weights")
-    if weights is not None:
-        if not isinstance(weights, list | tuple) or len(weights) != FEATURE_DIM:
-            raise CheckpointError(f"{where}: key 'config.fixed_weights' must list {FEATURE_DIM} weights, got {weights!r:.80}")
-        tree.setdefault("retrieval", {})["fixed_weights"] = dict(zip(FEATURE_NAMES, weights))
-    out["config"] = tree
-    return out
-
-
-_ENV_KEYS = tuple(f.name for f in dataclasses.fields(EnvConfig))
-"""The environment's configuration keys, which version 3 held at the configuration's top level."""
-
-
-def upgrade_v3(ckpt: dict) -> dict:
-    """A version-3 checkpoint in the current layout: the environment's keys of its configuration
-    (:data:`_ENV_KEYS`) moved under ``env``; nothing else changed. Validated afterwards."""
-    out = dict(ckpt, version=CHECKPOINT_VERSION)
-    config = ckpt.get("config")
-    if isinstance(config, dict) and "env" not in config:
-        out["config"] = {k: v for k, v in config.items() if k not in _ENV_KEYS}
-        out["config"]["env"] = {k: config[k] for k in _ENV_KEYS if k in config}
-    return out
 
 
 RESUME_ONLY_KEYS = ("env", "rng", "replay", "commands_advanced", "latents")
@@ -431,7 +378,7 @@ def validate_checkpoint(ckpt, where: str) -> None:
         raise CheckpointError(f"{where}: not a racon checkpoint (holds a {type(ckpt).__name__}, not a dict)")
     version = ckpt.get("version")
     if type(version) is not int or version != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{where}: checkpoint version {version!r:.40}, this racon_warp reads versions 2 to {CHECKPOINT_VERSION}")
+        raise CheckpointError(f"{where}: checkpoint version {version!r:.40}, this racon_warp reads version {CHECKPOINT_VERSION}")
     for key, types in SCHEMA.items():
         if key not in ckpt:
             raise CheckpointError(f"{where}: key {key!r} is missing")
@@ -618,5 +565,5 @@ def _check_finite(tree, root: str, where: str) -> None:
 
 __all__ = [
     "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "check_rng_state", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
-    "rng_state", "save_checkpoint", "upgrade_v2", "validate_checkpoint",
+    "rng_state", "save_checkpoint", "validate_checkpoint",
 ]  # fmt: skip

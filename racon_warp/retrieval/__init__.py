@@ -1,8 +1,8 @@
 """Retrieval: batched exact nearest-clip search over motion-database keys."""
 
-from .knn import METRICS, NearestClip, RetrievalFault, nearest_clip, nearest_clip_numpy, topk_clips
+from .knn import METRICS, NearestClip, RetrievalFault, nearest_clip, nearest_clip_numpy
 
-__all__ = ["METRICS", "NearestClip", "RetrievalFault", "nearest_clip", "nearest_clip_numpy", "topk_clips"]
+__all__ = ["METRICS", "NearestClip", "RetrievalFault", "nearest_clip", "nearest_clip_numpy"]
 
 from .clips import ReferenceClips  # noqa: E402
 

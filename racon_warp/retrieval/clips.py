@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from ..errors import UnknownNameError
+from ..errors import RaconError, UnknownNameError
 from ..motion.database import KEY_STD_FLOOR, MotionDatabase
 from ..snapshot import arrays_state, check_arrays_state, first_out_of_range, load_arrays_state
 from . import clip_kernels, kernels
@@ -49,18 +49,18 @@ class ReferenceClips:
         """``key_stats``: (mean, std) (D,) of the feature normalisation; None: computed from these
         databases. Pass a checkpoint's statistics so that its learned weights keep their meaning."""
         if not databases:
-            raise ValueError("ReferenceClips needs at least one database")
+            raise RaconError("ReferenceClips needs at least one database")
         if metric not in METRICS:
-            raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
+            raise RaconError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
         if num_envs <= 0:
-            raise ValueError(f"num_envs must be > 0, got {num_envs}")
+            raise RaconError(f"num_envs must be > 0, got {num_envs}")
         self.num_envs = num_envs
         self.device = wp.get_device(device)
         self.metric = METRICS[metric]
         first = next(iter(databases.values()))
         for name, db in databases.items():
             if db.feature_names != first.feature_names or db.clip_frames != first.clip_frames:
-                raise ValueError(f"database {name!r} has feature layout {db.feature_names} / {db.clip_frames}-frame clips, unlike {first.name!r}")
+                raise RaconError(f"database {name!r} has feature layout {db.feature_names} / {db.clip_frames}-frame clips, unlike {first.name!r}")
         self.clip_frames = first.clip_frames
         self.feat_dim = first.key_dim
         # Normalisation is fixed at construction so that weights learned on these databases keep
@@ -70,7 +70,7 @@ class ReferenceClips:
             key_stats = (all_keys.mean(axis=0), all_keys.std(axis=0))
         mean, std = (np.asarray(x, dtype=np.float32) for x in key_stats)
         if mean.shape != (self.feat_dim,) or std.shape != (self.feat_dim,) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
-            raise ValueError(f"retrieval statistics must be finite vectors of {self.feat_dim} features, got shapes {mean.shape}, {std.shape}")
+            raise RaconError(f"retrieval statistics must be finite vectors of {self.feat_dim} features, got shapes {mean.shape}, {std.shape}")
         self.key_mean = mean
         self.key_std = np.maximum(std, KEY_STD_FLOOR)
         self._databases: dict[str, MotionDatabase] = dict(databases)
@@ -156,9 +156,9 @@ class ReferenceClips:
         """Load another (plug-in) database into the table. Re-uploads the table: capture graphs
         again afterwards."""
         if name in self._databases:
-            raise ValueError(f"database {name!r} is already loaded")
+            raise RaconError(f"database {name!r} is already loaded")
         if db.feature_names != next(iter(self._databases.values())).feature_names:
-            raise ValueError(f"database {name!r} has another feature layout: {db.feature_names}")
+            raise RaconError(f"database {name!r} has another feature layout: {db.feature_names}")
         self._databases[name] = db
         self._upload()
         log.info("added database %r (%d clips); capture graphs again", name, db.num_clips)
@@ -177,11 +177,6 @@ class ReferenceClips:
         if ref.key not in self._databases:
             self.add_database(ref.key, ref.load())
         return self.database_names.index(ref.key)
-
-    def switch_database(self, env_ids: torch.Tensor, name_or_path: str | Path) -> None:
-        """From their next retrieval on, environments ``env_ids`` search this database."""
-        index = self.database_index(name_or_path)
-        wp.to_torch(self._pending_db)[env_ids.to(device=wp.device_to_torch(self.device), dtype=torch.long)] = index
 
     def set_pending_databases(self, index: torch.Tensor) -> None:
         """From their next retrieval on, environment i searches database ``index[i]`` ((N,) int)."""
@@ -275,26 +270,21 @@ class ReferenceClips:
         for key in ("env_db", "pending_db"):
             i = first_out_of_range(state[key], 0, len(names))
             if i is not None:
-                raise ValueError(f"key '{what}.{key}': environment {i} holds database {int(state[key][i])}; this run has {len(names)} ({', '.join(names)})")
+                raise RaconError(f"key '{what}.{key}': environment {i} holds database {int(state[key][i])}; this run has {len(names)} ({', '.join(names)})")
         db = state["env_db"].long().cpu()
         start, count = self.table.db_clip_offset.cpu()[db], self.table.db_clip_count.cpu()[db]
         i = first_out_of_range(state["env_clip"], start, start + count)
         if i is not None:
             d = int(db[i])
-            raise ValueError(
+            raise RaconError(
                 f"key '{what}.env_clip': environment {i} holds clip {int(state['env_clip'][i])}, outside its database {d} "
                 f"({names[d]}: clips {int(start[i])} to {int(start[i] + count[i]) - 1})"
             )
         i = first_out_of_range(state["env_phase"], 0, self.clip_frames - 1)
         if i is not None:
-            raise ValueError(f"key '{what}.env_phase': environment {i} holds frame {int(state['env_phase'][i])}, outside its clip's 0 to {self.clip_frames - 2}")
+            raise RaconError(f"key '{what}.env_phase': environment {i} holds frame {int(state['env_phase'][i])}, outside its clip's 0 to {self.clip_frames - 2}")
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         self.check_state_dict(state)
         load_arrays_state(self._state_arrays(), state, "retrieval")
         self._reference_frames()
-
-    def clip_frame_range(self, env: int) -> tuple[int, int]:
-        """Host helper: global frame range [start, start + clip_frames] of env's clip (syncs)."""
-        start = int(self._frames.clip_start.numpy()[int(self.clip[env])])
-        return start, start + self.clip_frames

@@ -14,6 +14,7 @@ import warp as wp
 from ..options import Metric, choices
 
 from . import kernels
+from ..errors import RaconError
 
 METRICS = {name: code for code, name in enumerate(choices(Metric))}
 
@@ -112,20 +113,20 @@ class NearestClip:
 
     def __init__(self, num_queries: int, feat_dim: int, device=None, metric: str = "literal", backend: str = "auto", tile: tuple[int, int] = (8, 8), threads: tuple[int, int] = (16, 16), num_splits: int | None = None):
         if metric not in METRICS:
-            raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
+            raise RaconError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
         if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+            raise RaconError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         if not 1 <= feat_dim <= kernels.MAX_FEAT_DIM:
-            raise ValueError(f"feat_dim must be in 1..{kernels.MAX_FEAT_DIM} (the rounding bound's range), got {feat_dim}")
+            raise RaconError(f"feat_dim must be in 1..{kernels.MAX_FEAT_DIM} (the rounding bound's range), got {feat_dim}")
         if tile[0] not in (1, 2, 4, 8) or tile[1] not in (1, 2, 4, 8):
-            raise ValueError(f"tile must be (rows, keys) per thread from 1, 2, 4, 8, got {tile}")
+            raise RaconError(f"tile must be (rows, keys) per thread from 1, 2, 4, 8, got {tile}")
         if tuple(threads) not in kernels.THREAD_GRIDS:
-            raise ValueError(f"threads must be (queries, keys) threads per block from {kernels.THREAD_GRIDS}, got {threads}")
+            raise RaconError(f"threads must be (queries, keys) threads per block from {kernels.THREAD_GRIDS}, got {threads}")
         self.metric = METRICS[metric]
         self.device = wp.get_device(device)
         self.backend = ("tiled" if self.device.is_cuda else "torch") if backend == "auto" else backend
         if num_splits is not None and num_splits < 1:
-            raise ValueError(f"num_splits must be >= 1 or None (automatic), got {num_splits}")
+            raise RaconError(f"num_splits must be >= 1 or None (automatic), got {num_splits}")
         self.num_queries, self.feat_dim, self.tile, self.threads, self.num_splits = num_queries, feat_dim, tile, tuple(threads), num_splits
         self.weighted_query = wp.empty((num_queries, feat_dim), dtype=float, device=self.device)
         self.best = wp.empty(num_queries, dtype=wp.int32, device=self.device)
@@ -409,28 +410,6 @@ def nearest_clip(queries, weights, keys, query_db=None, db_start=None, db_count=
     nn = NearestClip(len(queries), queries.shape[1], dev, metric, backend)
     out = nn.search(arr(queries, float), arr(weights, float), arr(keys, float), arr(query_db, wp.int32), arr(db_start, wp.int32), arr(db_count, wp.int32))
     return out.numpy()
-
-
-def topk_clips(queries, weights, keys, k: int, query_db=None, db_start=None, db_count=None, metric="literal", device=None):
-    """The k <= 8 nearest keys per query with squared distances, nearest first."""
-    if not 1 <= k <= kernels.TOPK_MAX:
-        raise ValueError(f"k must be in 1..{kernels.TOPK_MAX}, got {k}")
-    queries, weights, keys, query_db, db_start, db_count = _host_inputs(queries, weights, keys, query_db, db_start, db_count)
-    n = len(queries)
-    dev = wp.get_device(device)
-    m = METRICS[metric]
-    q = (weights * queries).astype(np.float32) if m == 0 else queries
-    top = wp.empty((n, k), dtype=wp.int32, device=dev)
-    dist = wp.empty((n, k), dtype=wp.float64, device=dev)
-    arr = lambda x, t: wp.array(x, dtype=t, device=dev)  # noqa: E731
-    wp.launch(
-        kernels.topk_clips_kernel,
-        dim=n,
-        inputs=[arr(q, float), arr(weights, float), arr(keys, float), arr(query_db, wp.int32), arr(db_start, wp.int32), arr(db_count, wp.int32), m, k],
-        outputs=[top, dist],
-        device=dev,
-    )
-    return top.numpy(), dist.numpy()
 
 
 def nearest_clip_numpy(queries, weights, keys, query_db=None, db_start=None, db_count=None, metric="literal"):

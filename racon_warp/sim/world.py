@@ -41,8 +41,9 @@ from ..character.skeleton import ASSET_PATH, load_skeleton
 from ..constants import CONTROL_HZ
 from ..options import Solver, check_choice
 from ..snapshot import arrays_state, check_arrays_state, load_arrays_state
-from ..warp_setup import preload_step_modules, preload_world_modules
+from ..warp_preload import preload_step_modules, preload_world_modules
 from . import kernels
+from ..errors import RaconError, RaconTypeError
 
 log = logging.getLogger(__name__)
 
@@ -99,9 +100,9 @@ class WorldConfig:
         # checked in type and range before anything is allocated.
         for name in ("hands_may_touch", "capture_graph"):
             if type(getattr(self, name)) is not bool:
-                raise TypeError(f"WorldConfig.{name} must be True or False, got {getattr(self, name)!r:.40} ({type(getattr(self, name)).__name__})")
+                raise RaconTypeError(f"WorldConfig.{name} must be True or False, got {getattr(self, name)!r:.40} ({type(getattr(self, name)).__name__})")
         if self.asset is not None and not isinstance(self.asset, str):
-            raise TypeError(f"WorldConfig.asset must be a path (str) or None, got {type(self.asset).__name__}")
+            raise RaconTypeError(f"WorldConfig.asset must be a path (str) or None, got {type(self.asset).__name__}")
         for name, high, limit in (
             ("substeps", MAX_SUBSTEPS, "MAX_SUBSTEPS"),
             ("max_contacts", MAX_WORLD_CONTACTS, "MAX_WORLD_CONTACTS"),
@@ -109,17 +110,17 @@ class WorldConfig:
         ):
             value = getattr(self, name)
             if type(value) is not int:
-                raise TypeError(f"WorldConfig.{name} must be a whole number, got {value!r:.40} ({type(value).__name__})")
+                raise RaconTypeError(f"WorldConfig.{name} must be a whole number, got {value!r:.40} ({type(value).__name__})")
             if value <= 0:
-                raise ValueError(f"WorldConfig.{name} must be > 0, got {value}")
+                raise RaconError(f"WorldConfig.{name} must be > 0, got {value}")
             if value > high:
-                raise ValueError(f"WorldConfig.{name} must be <= {high} ({limit}), got {value}")
+                raise RaconError(f"WorldConfig.{name} must be <= {high} ({limit}), got {value}")
         check_choice(self.solver, Solver, "WorldConfig.solver")
         for name, low in (("pd_gain_scale", 0.0), ("ground_tolerance", 0.0), ("min_root_height", -math.inf)):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value >= low):
                 bound = "finite" if low == -math.inf else f"finite and >= {low:g}"
-                raise ValueError(f"WorldConfig.{name} must be {bound}, got {value!r:.40}")
+                raise RaconError(f"WorldConfig.{name} must be {bound}, got {value!r:.40}")
 
     @property
     def physics_dt(self) -> float:
@@ -133,7 +134,7 @@ def resolve_device(name: str) -> wp.context.Device:
         return wp.get_device(name)
     except Exception:
         known = ", ".join(d.alias for d in wp.get_devices())
-        raise ValueError(f"unknown device {name!r}; available: {known}") from None
+        raise RaconError(f"unknown device {name!r}; available: {known}") from None
 
 
 @dataclass
@@ -142,14 +143,14 @@ class BuildTimes:
     """Model, solver and buffers [s], ``preload_s`` included."""
     preload_s: float = 0.0
     """The kernel modules of the build and the step compiled in parallel before the build
-    (:func:`~racon_warp.warp_setup.preload_world_modules`, its throwaway world included) [s]."""
+    (:func:`~racon_warp.warp_preload.preload_world_modules`, its throwaway world included) [s]."""
     preload_modules: int = 0
     """How many modules that preload loaded (compiled, or read from Warp's kernel cache)."""
     first_step_s: float = 0.0
     """Warm-up step and graph capture, i.e. kernel compilation [s], ``step_preload_s`` included."""
     step_preload_s: float = 0.0
     """The step's kernel modules loaded in parallel before the warm-up step
-    (:func:`~racon_warp.warp_setup.preload_step_modules`): those the first preload could not name
+    (:func:`~racon_warp.warp_preload.preload_step_modules`): those the first preload could not name
     compile there [s]."""
     step_modules: int = 0
     """How many modules that step preload loaded (already loaded ones included)."""
@@ -162,7 +163,7 @@ class CharacterWorld:
 
     def __init__(self, config: WorldConfig, num_envs: int = 16, device: str = "cpu"):
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs <= 0:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+            raise RaconError(f"num_envs must be a positive integer, got {num_envs!r}")
         dev = resolve_device(device)
         times = BuildTimes()
         t0 = time.perf_counter()
@@ -177,7 +178,7 @@ class CharacterWorld:
     @staticmethod
     def _dry_build(config: WorldConfig, device) -> None:
         """Build and step a throwaway world of two characters: run inside
-        ``warp_setup._launches_recorded``, it names the kernel modules a world's build and steps
+        ``warp_preload._launches_recorded``, it names the kernel modules a world's build and steps
         load (two, not one: some of MuJoCo-Warp's per-model kernels depend on whether the model's
         arrays are per world)."""
         world = CharacterWorld.__new__(CharacterWorld)
@@ -274,9 +275,9 @@ class CharacterWorld:
     def _check_articulation(self, character) -> None:
         names = tuple(label.rsplit("/", 1)[-1] for label in character.body_label)
         if names != self.skeleton.body_names:
-            raise ValueError(f"Newton body order {names} differs from the skeleton order {self.skeleton.body_names}")
+            raise RaconError(f"Newton body order {names} differs from the skeleton order {self.skeleton.body_names}")
         if character.joint_dof_count != 6 + self.skeleton.num_dofs:
-            raise ValueError(f"expected {6 + self.skeleton.num_dofs} DoF, Newton built {character.joint_dof_count}")
+            raise RaconError(f"expected {6 + self.skeleton.num_dofs} DoF, Newton built {character.joint_dof_count}")
 
     def _support_points(self, character):
         """Points (body, local position, radius, contact class) whose swept spheres cover every
@@ -303,7 +304,7 @@ class CharacterWorld:
                 local = [np.array([sx, sy, sz]) * scale for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
                 r = 0.0
             else:
-                raise ValueError(f"unsupported collision shape type {kind} on body {b}")
+                raise RaconError(f"unsupported collision shape type {kind} on body {b}")
             for p in local:
                 bodies.append(b)
                 points.append(np.array(wp.transform_point(tf, wp.vec3(*p))))
@@ -463,7 +464,7 @@ class CharacterWorld:
         dev, n = self.targets.device, self.num_envs
         if envs.dtype == torch.bool:
             if tuple(envs.shape) != (n,):
-                raise ValueError(f"reset: a mask must have shape ({n},), got {tuple(envs.shape)}")
+                raise RaconError(f"reset: a mask must have shape ({n},), got {tuple(envs.shape)}")
             k, rows, mask = n, slice(None), envs.to(device=dev)
         else:
             rows = envs.to(device=dev, dtype=torch.long)
@@ -484,7 +485,7 @@ class CharacterWorld:
             ("dof_vel", dof_vel, nd),
         ):
             if value is not None and tuple(value.shape) != (k, width):
-                raise ValueError(f"reset: {name} must have shape ({k}, {width}), got {tuple(value.shape)}")
+                raise RaconError(f"reset: {name} must have shape ({k}, {width}), got {tuple(value.shape)}")
 
     def _stage(self, rows, mask, root_pos, root_rot, dof_pos, root_lin_vel, root_ang_vel, dof_vel) -> None:
         """Write the new state into the staging rows ``rows``, then apply it where ``mask``."""

@@ -1,5 +1,5 @@
 """The configuration tree: round trips, error paths, named retrieval weights, CLI flags, and the
-reading of version-2 checkpoints (flat configuration keys)."""
+refusal of checkpoints of other versions."""
 
 import argparse
 import json
@@ -23,30 +23,6 @@ from racon_warp.sim.world import WorldConfig
 from ..conftest import trainer_of
 
 from ..cli.test_user_errors import fake_checkpoint
-
-V2_DRECON_CONFIG = json.loads("""{
- "name": "drecon", "train_databases": ["locomotion", "cartwheel"], "database_weights": [3.0, 1.0], "use_retrieval": true,
- "learn_retriever": false,
- "fixed_weights": [2.0, 2.0, 1.0, 3.0, 3.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 1.5, 1.5, 1.5, 1.5, 1.5, 1.5, 0.5, 0.5, 0.7, 1.0],
- "residual_actions": true, "action_scale": 0.5, "episode_s": 10.0, "randomize_episode_start": true, "steps_per_iteration": 56,
- "discriminator": null,
- "rewards": {"w_g": 0.0, "w_ref": 1.0, "w_prior": 0.0, "w_g_retr": 1.0, "goal_w_cos": 1.0, "goal_w_norm": 1.0, "w_h": 0.1,
-             "w_rrot": 0.2, "w_ravel": 0.1, "w_loc": 0.3, "w_pose": 0.3, "k_h": 100.0, "k_rrot": 4.0, "k_ravel": 0.1, "k_loc": 10.0,
-             "k_pose": 0.5, "prior_alpha": 1.0, "prior_eps": 0.0001},
- "controller": {"hidden_dims": [1024, 512], "activation": "elu", "gamma": 0.97, "lam": 0.95, "learning_rate": 0.0003,
-                "num_learning_epochs": 5, "num_mini_batches": 4, "clip_param": 0.2, "entropy_coef": 0.0, "value_loss_coef": 1.0,
-                "use_clipped_value_loss": false, "max_grad_norm": 1.0, "desired_kl": 0.01, "schedule": "adaptive", "init_std": 0.4},
- "retriever": {"hidden_dims": [1024, 512], "activation": "elu", "gamma": 0.97, "lam": 0.95, "learning_rate": 0.0003,
-               "num_learning_epochs": 5, "num_mini_batches": 4, "clip_param": 0.2, "entropy_coef": 0.0, "value_loss_coef": 1.0,
-               "use_clipped_value_loss": false, "max_grad_norm": 1.0, "desired_kl": 0.01, "schedule": "adaptive", "init_std": 0.4},
- "commands": {"hold_decisions": [4, 12], "out_of_range_share": 0.1, "turn_share": 0.35, "max_turn_deg": 120.0,
-              "speed_range": [0.0, 3.5], "speed_jitter": 0.1, "direction_jitter_deg": 10.0},
- "substeps": 6, "retrieval_metric": "weighted", "seed": 0
-}""")
-"""What racon_warp wrote as a version-2 checkpoint's ``config`` (``TrainConfig.to_dict()`` of
-the flat layout, before the nested configuration tree) for DReCon with 6 substeps, the weighted metric, database weights 3:1
-and head_z weighing 0.7."""
-
 
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_every_named_config_round_trips(name):
@@ -139,27 +115,13 @@ def test_overrides_apply_in_order_and_name_the_culprit():
         apply_overrides(config, ["name.x=1"])
 
 
-def test_version_2_checkpoint_config_maps_into_the_tree(tmp_path):
-    """A version-2 file (flat substeps, retrieval_metric, positional fixed_weights, database keys;
-    no action sizes) loads in the current layout with every value in its new place."""
-    state = fake_checkpoint(version=2, config=V2_DRECON_CONFIG)
-    del state["action_dims"]
-    torch.save(state, tmp_path / "v2.pt")
-    ckpt = load_checkpoint(tmp_path / "v2.pt", expect_config="drecon")
-    assert ckpt["version"] == CHECKPOINT_VERSION and ckpt["action_dims"] == {"controller": 28, "retriever": 21}
-    config = TrainConfig.from_dict(ckpt["config"])
-    assert config.env.world == WorldConfig(substeps=6)
-    assert config.env.retrieval.metric == "weighted"
-    assert config.env.retrieval.weight_vector() == tuple(V2_DRECON_CONFIG["fixed_weights"])
-    assert config.env.retrieval.fixed_weights["head_z"] == 0.7
-    assert config.env.databases == DatabaseConfig(names=("locomotion", "cartwheel"), weights=(3.0, 1.0))
-    assert config.with_env(world=WorldConfig(), retrieval=get_config("drecon").env.retrieval, databases=DatabaseConfig()) == get_config("drecon")
-
-
-def test_version_2_fixed_weights_of_the_wrong_length_are_refused(tmp_path):
-    torch.save(fake_checkpoint(version=2, config={**V2_DRECON_CONFIG, "fixed_weights": [1.0] * 20}), tmp_path / "v2.pt")
-    with pytest.raises(CheckpointError, match=r"key 'config\.fixed_weights' must list 21 weights"):
-        load_checkpoint(tmp_path / "v2.pt")
+@pytest.mark.parametrize("version", [2, 3, CHECKPOINT_VERSION + 1])
+def test_a_checkpoint_of_another_version_is_refused_in_one_line(version, tmp_path):
+    """Only the current layout is read (the converters of versions 2 and 3 are gone with the last
+    files of those versions); any other version is one error naming the file and both versions."""
+    torch.save(fake_checkpoint(version=version), tmp_path / "old.pt")
+    with pytest.raises(CheckpointError, match=rf"old\.pt: checkpoint version {version}, this racon_warp reads version {CHECKPOINT_VERSION}$"):
+        load_checkpoint(tmp_path / "old.pt")
 
 
 def train_args(*argv: str) -> argparse.Namespace:
@@ -239,15 +201,3 @@ def test_weighted_metric_reaches_the_retrieval_in_training(tmp_path):
     assert env.retrieval.metric == METRICS["weighted"] != METRICS["literal"]
     runner = trainer_of(config, env, None)
     assert runner.checkpoints.state(optimizers=False)["retrieval"]["metric"] == "weighted"
-
-
-@pytest.mark.parametrize("name", list(CONFIGS))
-def test_version_3_checkpoint_config_nests_its_environment(name, tmp_path):
-    """A version-3 file (the environment's keys at the configuration's top level) loads in the
-    current layout, equal to the named configuration it was saved from."""
-    tree = CONFIGS[name].to_dict()
-    flat = {k: v for k, v in tree.items() if k != "env"} | tree["env"]
-    torch.save(fake_checkpoint(version=3, config=flat), tmp_path / "v3.pt")
-    ckpt = load_checkpoint(tmp_path / "v3.pt")
-    assert ckpt["version"] == CHECKPOINT_VERSION and set(ckpt["config"]["env"]) == set(tree["env"])
-    assert TrainConfig.from_dict(ckpt["config"]) == CONFIGS[name]

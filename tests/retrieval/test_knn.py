@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from racon_warp.retrieval import NearestClip, nearest_clip, nearest_clip_numpy, topk_clips
+from racon_warp.retrieval import NearestClip, nearest_clip, nearest_clip_numpy
 
 from ..conftest import CUDA, DEVICES
 
@@ -146,20 +146,6 @@ def test_key_splits_merge_exactly(device, splits):
         np.testing.assert_array_equal(nn.best.numpy(), ref)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_topk_sorted_and_matching_numpy(device):
-    rng = np.random.default_rng(9)
-    q = rng.normal(size=(50, 16)).astype(np.float32)
-    w = rng.uniform(0.5, 1.5, size=(50, 16)).astype(np.float32)
-    k = rng.normal(size=(400, 16)).astype(np.float32)
-    top, dist = topk_clips(q, w, k, 8, device=device)
-    Q = (w * q).astype(np.float32).astype(np.float64)
-    full = ((Q[:, None, :] - k[None].astype(np.float64)) ** 2).sum(-1)
-    np.testing.assert_array_equal(top, np.argsort(full, axis=1, kind="stable")[:, :8])
-    assert np.all(np.diff(dist, axis=1) >= 0)
-    np.testing.assert_array_equal(top[:, 0], nearest_clip(q, w, k, device=device))
-
-
 def test_bad_input_is_refused():
     q = np.zeros((4, 8), np.float32)
     w = np.ones((4, 8), np.float32)
@@ -173,8 +159,6 @@ def test_bad_input_is_refused():
         nearest_clip(q, np.zeros((4, 8), np.float32), np.zeros((3, 8), np.float32))
     with pytest.raises(ValueError, match="database 1 is empty"):
         nearest_clip(q, w, np.zeros((3, 8), np.float32), np.zeros(4, np.int32), np.array([0, 3], np.int32), np.array([3, 0], np.int32))
-    with pytest.raises(ValueError, match="k must be in 1..8"):
-        topk_clips(q, w, np.zeros((3, 8), np.float32), 9)
     with pytest.raises(ValueError, match="backend must be one of auto, tiled, torch, scan, got 'gpu'"):
         NearestClip(4, 8, "cpu", backend="gpu")
     with pytest.raises(ValueError, match="feat_dim must be in 1..1024"):

@@ -97,9 +97,11 @@ def test_switching_to_a_plugin_database(databases, tmp_path, device):
     pos, rot = random_characters(n, rng)
     weights = torch.ones(n, loco.key_dim)
     env.retrieve(torch.tensor(loco.keys[:n]), weights, torch.ones(n, dtype=torch.int32), pos, rot)
-    switched = torch.arange(0, n, 2)
-    env.switch_database(switched, str(path))
-    zombie_index = env.database_names.index("zombie")  # known by its stem
+    zombie_index = env.database_index(str(path))  # a plug-in joins the table, known by its stem
+    assert env.database_names[zombie_index] == "zombie"
+    pending = torch.zeros(n, dtype=torch.long)
+    pending[::2] = zombie_index
+    env.set_pending_databases(pending)
     # before the next retrieval nothing changes
     assert not (env.database.cpu() == zombie_index).any()
     for _ in range(3):
@@ -133,4 +135,4 @@ def test_policy_weights_are_clamped_not_trusted(databases):
     with pytest.raises(ValueError, match=r"query must have shape \(4, 21\)"):
         env.retrieve(torch.zeros(4, 20), w, torch.ones(n, dtype=torch.int32), pos, rot)
     with pytest.raises(KeyError, match="not loaded"):
-        env.switch_database(torch.tensor([0]), "dragons")
+        env.database_index("dragons")

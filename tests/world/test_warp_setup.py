@@ -1,5 +1,5 @@
 """Warp start-up: the module-level kernel modules compiled in parallel before first use
-(``PRELOAD_MODULES``, loaded by :func:`racon_warp.warp_setup.preload_world_modules`) are exactly
+(``PRELOAD_MODULES``, loaded by :func:`racon_warp.warp_preload.preload_world_modules`) are exactly
 the module-level ones a simulation loads, so that the preload neither compiles a module no run
 needs nor leaves one for first use."""
 
@@ -8,12 +8,12 @@ import os
 import re
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
+import pytest
 import warp as wp
 
-from racon_warp.warp_setup import PRELOAD_MODULES
+from racon_warp.warp_preload import PRELOAD_MODULES
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -61,6 +61,7 @@ def _is_python_module(name: str) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_preloaded_modules_are_the_ones_a_simulation_loads():
     env = {**os.environ, "RACON_PRELOAD": "0", "RACON_DEBUG": "1", "PYTHONPATH": str(ROOT)}
     run = subprocess.run([sys.executable, "-c", _STEPS], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
@@ -81,7 +82,8 @@ def test_recorded_launches_run_nothing_and_name_their_modules():
     and block size and writes nothing, unless it has no threads (then Warp loads nothing either);
     a conditional loop runs its body once (no kernel sets its condition); outside, launches run
     again."""
-    from racon_warp.warp_setup import _launches_recorded, init_warp
+    from racon_warp.warp_preload import _launches_recorded
+    from racon_warp.warp_setup import init_warp
 
     init_warp()
     out = wp.zeros(4, dtype=float, device="cpu")
@@ -110,11 +112,11 @@ def test_world_preload_survives_a_failing_throwaway_build(monkeypatch, caplog):
 
     from warp._src.context import Module
 
-    from racon_warp import warp_setup
+    from racon_warp import warp_preload, warp_setup
 
     warp_setup.init_warp()
     monkeypatch.delenv("RACON_PRELOAD", raising=False)
-    monkeypatch.setattr(warp_setup, "_preloaded", set())
+    monkeypatch.setattr(warp_preload, "_preloaded", set())
     loaded, real_load = [], Module.load
 
     def load_spy(self, device, block_dim=None, *args, **kwargs):
@@ -125,56 +127,10 @@ def test_world_preload_survives_a_failing_throwaway_build(monkeypatch, caplog):
         raise RuntimeError("no such asset")
 
     monkeypatch.setattr(Module, "load", load_spy)
-    with caplog.at_level(logging.WARNING, logger="racon_warp.warp_setup"):
-        count, _ = warp_setup.preload_world_modules("cpu", broken_build)
+    with caplog.at_level(logging.WARNING, logger="racon_warp.warp_preload"):
+        count, _ = warp_preload.preload_world_modules("cpu", broken_build)
     assert count == len(PRELOAD_MODULES) and sorted(loaded) == sorted(PRELOAD_MODULES)
     assert any("no such asset" in r.getMessage() for r in caplog.records)
     out = wp.zeros(2, dtype=float, device="cpu")
     wp.launch(_fill_kernel, dim=2, inputs=[1.0], outputs=[out], device="cpu")
     assert out.numpy().tolist() == [1.0, 1.0], "launching was left recorded"
-
-
-def _closure_dry_build() -> None:
-    """A stand-in for a world's throwaway build: runs a kernel factory (a per-model closure,
-    as MuJoCo-Warp's are) and launches what it made. Module level: worker processes unpickle it."""
-    from racon_warp.retrieval import kernels
-
-    wp.launch(kernels.merge_slots_kernel, dim=0)  # a launch of no threads records nothing
-    out = wp.zeros(3, dtype=float, device="cpu")
-    wp.launch(_closure(2.5), dim=3, inputs=[out], device="cpu")
-
-
-def _closure(value: float):
-    @wp.kernel(module="unique")
-    def fill_value(out: wp.array[float]):
-        out[wp.tid()] = value
-
-    return fill_value
-
-
-def test_worker_processes_fill_the_kernel_cache(tmp_path):
-    """The workers that compile with ``RACON_PRELOAD=processes`` fill
-    *this* process's kernel cache with every module it lists, the per-model closures a dry
-    build creates included: afterwards each is cached, none was before. Fails when a worker
-    writes to another cache (Warp appends its version to a folder set before it starts) or
-    lists other modules than this process."""
-    from warp._src import build
-
-    from racon_warp import warp_setup
-
-    warp_setup.init_warp()
-    saved = wp.config.kernel_cache_dir
-    build.init_kernel_cache(str(tmp_path))  # an empty cache, for this test only
-    try:
-        modules = ("racon_warp.retrieval.clip_kernels",)
-        listed = warp_setup._world_modules(wp.get_device("cpu"), _closure_dry_build, modules)
-        assert len(listed) == 2 and any("fill_value" in name for name, _, _ in listed)
-        assert not any(warp_setup._cached(*entry) for entry in listed.values())
-        claims = lambda: {n for n in os.listdir(tempfile.gettempdir()) if n.startswith("racon_claims_")}  # noqa: E731
-        before = claims()
-        warp_setup._compile_in_processes("cpu", _closure_dry_build, modules, listed, list(listed), workers=2)
-        assert all(warp_setup._cached(*entry) for entry in listed.values()), "a worker compiled into another cache"
-        assert claims() == before, "the claim files were left behind"
-    finally:
-        build.init_kernel_cache(os.path.dirname(saved))  # Warp appends its version again
-        assert wp.config.kernel_cache_dir == saved

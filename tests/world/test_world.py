@@ -271,10 +271,10 @@ def test_preloads_load_exactly_what_the_build_and_first_step_use(device, monkeyp
     loaded do not hide a gap."""
     from warp._src.context import Module
 
-    from racon_warp import warp_setup
+    from racon_warp import warp_preload
 
     monkeypatch.delenv("RACON_PRELOAD", raising=False)
-    monkeypatch.setattr(warp_setup, "_preloaded", set())  # this process's first world, again
+    monkeypatch.setattr(warp_preload, "_preloaded", set())  # this process's first world, again
     real_world_preload, real_step_preload, real_load = world_module.preload_world_modules, world_module.preload_step_modules, Module.load
     phase = {"now": "before"}
     used = {"before": set(), "preload": set(), "build": set(), "step preload": set(), "first step": set()}
@@ -306,7 +306,7 @@ def test_preloads_load_exactly_what_the_build_and_first_step_use(device, monkeyp
     # only ones allowed to go unused (a per-model module is named <factory>_<hash>)
     family = lambda name: name.rsplit("_", 1)[0]  # noqa: E731
     names = lambda variants: {name for name, _ in variants}  # noqa: E731
-    in_vain = names(preloaded) - names(used["build"]) - names(step_preloaded) - set(warp_setup.PRELOAD_MODULES)
+    in_vain = names(preloaded) - names(used["build"]) - names(step_preloaded) - set(warp_preload.PRELOAD_MODULES)
     in_vain = {name for name in in_vain if family(name) not in {family(m) for m in names(step_preloaded - preloaded)}}
     assert in_vain == set(), "preloaded but unused: " + str(sorted(in_vain))
 
@@ -315,10 +315,10 @@ def test_preloads_leave_every_step_unchanged(monkeypatch):
     """The preloads' dry runs run no kernel of the real world and leave no trace: a world built
     with both (the throwaway world's included) equals one built without, bit for bit, after the
     build and through 20 steps of random targets (falls and contacts included)."""
-    from racon_warp import warp_setup
+    from racon_warp import warp_preload
 
     monkeypatch.delenv("RACON_PRELOAD", raising=False)
-    monkeypatch.setattr(warp_setup, "_preloaded", set())
+    monkeypatch.setattr(warp_preload, "_preloaded", set())
     preloaded = CharacterWorld(WorldConfig(), num_envs=4)
     assert preloaded.times.preload_modules > 40 and preloaded.times.step_modules > 10
     monkeypatch.setattr(world_module, "preload_world_modules", lambda device, dry_build: (0, 0.0))
