@@ -129,6 +129,7 @@ def real_checkpoints(tmp_path_factory):
     return [full, save_checkpoint(compact_checkpoint(load_checkpoint(full)), tmp / "compact.pt", keep_last=None)]
 
 
+@pytest.mark.slow
 def test_real_checkpoints_read_exactly_as_torch_load_reads_them(real_checkpoints, monkeypatch):
     full = real_checkpoints[0]
     reference = [torch.load(p, map_location="cpu", weights_only=True) for p in real_checkpoints]

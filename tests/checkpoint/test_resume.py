@@ -12,6 +12,8 @@ from racon_warp.learning.checkpoint import CheckpointError, load_checkpoint, res
 from ..conftest import motion_file, resume_from, trainer_of
 from ..cli.test_user_errors import fake_checkpoint
 
+pytestmark = pytest.mark.slow  # builds worlds and trains, plays or evaluates through them
+
 
 def test_rng_state_round_trips_through_a_checkpoint(tmp_path):
     env_gen = torch.Generator().manual_seed(3)

@@ -370,7 +370,7 @@ WRITER = textwrap.dedent(
     """
     import sys, torch
     from racon_warp.learning.checkpoint import save_checkpoint
-    from tests.test_security import fake_checkpoint
+    from tests.cli.test_user_errors import fake_checkpoint
     out = sys.argv[1]
     big = torch.randn(4_000_000)  # 16 MB: a save takes long enough to be killed in the middle
     it = 1
@@ -385,6 +385,7 @@ WRITER = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_kill_mid_save_leaves_the_last_complete_checkpoint(tmp_path):
     root = str(Path(__file__).resolve().parents[2])
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, *sys.path]))

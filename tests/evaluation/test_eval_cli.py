@@ -17,6 +17,8 @@ from racon_warp.motion.database import MotionDatabase
 
 from ..conftest import motion_file, trainer_of
 
+pytestmark = pytest.mark.slow  # builds worlds and trains, plays or evaluates through them
+
 TASK_METRICS = ("mve", "speed_along", "command_speed", "trate", "len", "falls_per_minute", "retr_mve", "assigned_db_fraction")
 EVERY_METRIC = TASK_METRICS + ("mve_settled", "heading_error_deg", "facing_error_deg", "retr_heading_error_deg", "fid", "mmodality", "windows", "episodes", "falls")
 

@@ -19,6 +19,8 @@ from racon_warp.task.env import RaconEnv
 
 from ..conftest import trainer_of
 
+pytestmark = pytest.mark.slow  # builds worlds and trains, plays or evaluates through them
+
 DEFAULT_DATABASES = tuple(name for name, recipe in RECIPES.items() if recipe.default_source)
 LOGGED_ITERATIONS = 2
 

@@ -28,6 +28,7 @@ def sampler(dbs, history, weights=None, seed=0):
     return DemoSampler(FrameTable.build(dbs, "cpu"), history, dbs[0].clip_frames, weights, seed=seed)
 
 
+@pytest.mark.slow
 def test_separates_real_from_shuffled_triples(walk_db):
     torch.manual_seed(0)
     dim = FeatureLayout.for_skeleton().dim
@@ -72,6 +73,7 @@ def test_amp_variant_and_validation(walk_db):
         DiscriminatorConfig(loss="wasserstein")
 
 
+@pytest.mark.slow
 def test_lsq_loss_trains(walk_db):
     dim = FeatureLayout.for_skeleton().dim
     disc = Discriminator(dim, DiscriminatorConfig(hidden_dims=(64, 64), loss="lsq", learning_rate=1e-3, batch_size=64))

@@ -32,6 +32,7 @@ def _learned(stats: dict) -> dict:
     return {k: v for k, v in stats.items() if k.split("/")[0] in ("controller", "retriever", "disc", "learning_rate")}
 
 
+@pytest.mark.slow
 def test_optimised_updates_learn_what_the_baseline_learns(db_files):  # noqa: F811
     """Two seeded iterations of the racon config: every loss, discriminator statistic and step
     size of the sync-free path matches rsl-rl's PPO path, and so do the trained weights."""
@@ -48,6 +49,7 @@ def test_optimised_updates_learn_what_the_baseline_learns(db_files):  # noqa: F8
         torch.testing.assert_close(pf, pb, rtol=LOSS_RTOL, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_ppo_update_reads_the_host_once(db_files):  # noqa: F811
     """One sync-free PPO update (5 epochs x 4 mini-batches) reads the device once (its losses),
     the discriminator's once (its statistics); rsl-rl's PPO reads four values per mini-batch."""
@@ -67,6 +69,7 @@ def test_ppo_update_reads_the_host_once(db_files):  # noqa: F811
     assert c.count >= 4 * mini_batches  # the counter sees rsl-rl's per-mini-batch reads
 
 
+@pytest.mark.slow
 def test_learning_rate_schedule_and_checkpoint_round_trip(db_files, tmp_path):  # noqa: F811
     """The device step size is what ``learning_rate`` reports, survives a checkpoint into a
     baseline runner as a float, and a rollback's back-off reaches the optimiser."""
@@ -86,6 +89,7 @@ def test_learning_rate_schedule_and_checkpoint_round_trip(db_files, tmp_path):  
     assert float(again.controller.optimizer.param_groups[0]["lr"]) == pytest.approx(lr * 0.5)
 
 
+@pytest.mark.slow
 def test_rollback_point_survives_training_and_back_offs_compound(db_files):  # noqa: F811
     """A rollback loads a copy of the rollback point: training after it leaves the point as it
     was (loading the point itself made the optimisers' moments its tensors, so training wrote
@@ -121,6 +125,7 @@ def test_device_count_normalization_matches_rsl_rl(device):
         torch.testing.assert_close(ours.state_dict()[k], v, rtol=0, atol=0)
 
 
+@pytest.mark.slow
 @CUDA
 def test_optimised_updates_make_no_syncs_on_cuda(db_files, caplog):  # noqa: F811
     """On CUDA torch's sync debug mode sees, once the update graphs are captured, one sync per
@@ -237,6 +242,7 @@ def _filled_ppo(speed: SpeedConfig, device: str, obs_seed: int, ppo=None):
     return ppo
 
 
+@pytest.mark.slow
 def test_normaliser_update_keeps_its_buffers():
     """The PPO update's normaliser steps (SyncFreePPO's DeviceCountNormalization) update the
     statistics in place (a captured step keeps reading the buffers it saw) and compute what
@@ -268,6 +274,7 @@ def test_device_count_normalization_like_copies_settings_and_statistics():
         assert torch.equal(a, b) and a is not b, name
 
 
+@pytest.mark.slow
 @CUDA
 def test_graphed_ppo_updates_equal_eager_updates_on_cuda():
     """PPO mini-batch steps replayed as a CUDA graph train what eager steps train: the same

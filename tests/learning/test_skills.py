@@ -173,6 +173,7 @@ def test_config_validation_names_the_field():
 
 
 # -- the encoder learns the latents from transitions ---------------------------------------------
+@pytest.mark.slow
 def test_encoder_mutual_information_rises_on_transitions_of_a_fixed_policy(walk_db):
     """A fixed policy, a = W z (PD targets that depend on the latent only), rolls out under
     fixed latents (each environment holds one until its episode ends); the discriminator and its
@@ -223,6 +224,7 @@ def llc_checkpoint(walk_db, tmp_path_factory):
     return runner, stats, runner.checkpoints.save(tmp_path_factory.mktemp("llc") / "model_2.pt", optimizers=False)
 
 
+@pytest.mark.slow
 def test_pretraining_trains_two_iterations_with_finite_losses(llc_checkpoint):
     runner, stats, _ = llc_checkpoint
     assert all(math.isfinite(v) for v in stats.values())
@@ -235,6 +237,7 @@ def test_pretraining_trains_two_iterations_with_finite_losses(llc_checkpoint):
     torch.testing.assert_close(runner.controller_obs()["policy"][:, 84:], runner.latents.z)
 
 
+@pytest.mark.slow
 def test_steering_trains_two_iterations_over_the_frozen_controller(walk_db, llc_checkpoint):
     dbs, _ = walk_db
     _, _, path = llc_checkpoint
@@ -251,6 +254,7 @@ def test_steering_trains_two_iterations_over_the_frozen_controller(walk_db, llc_
     assert runner.disc_trainer is None
 
 
+@pytest.mark.slow
 def test_steering_latents_reach_the_controller_normalised(walk_db):
     """In the rollout and in play, the controller's last 64 inputs are the steering policy's
     latest actions scaled to unit length, from each decision to the next (14 steps)."""
@@ -283,6 +287,7 @@ def test_steering_latents_reach_the_controller_normalised(walk_db):
     torch.testing.assert_close(seen[0], torch.full((4, 64), 1 / 8))  # (3, ..., 3) / (3 * 8)
 
 
+@pytest.mark.slow
 def test_a_steering_run_refuses_a_controller_without_latents(walk_db, tmp_path):
     dbs, _ = walk_db
     amp = trainer_of(get_config("amp"), RaconEnv(get_config("amp").env, dbs, 2), None).checkpoints.save(tmp_path / "amp.pt", optimizers=False)
@@ -295,6 +300,7 @@ def test_a_steering_run_refuses_a_controller_without_latents(walk_db, tmp_path):
         init_from(runner, llc)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ase-llc", "ase"])
 def test_split_run_with_resume_equals_one_run(name, walk_db, llc_checkpoint, tmp_path):
     """1 + resume + 1 iterations equal 2 in one run, bit for bit on CPU: the full checkpoint
@@ -328,6 +334,7 @@ def test_split_run_with_resume_equals_one_run(name, walk_db, llc_checkpoint, tmp
         assert torch.equal(a, b)
 
 
+@pytest.mark.slow
 def test_a_resume_checks_the_latents_before_loading(walk_db, tmp_path):
     from racon_warp.learning.checkpoint import save_checkpoint
 
@@ -341,6 +348,7 @@ def test_a_resume_checks_the_latents_before_loading(walk_db, tmp_path):
 
 
 # -- the command line: train both stages, then eval, play and export the steering checkpoint ------
+@pytest.mark.slow
 def test_both_stages_on_the_command_line(walk_db, tmp_path, capsys):
     import json
 

@@ -22,6 +22,8 @@ from racon_warp.motion.database import MotionDatabase
 from .. import reference as ref
 from ..conftest import CUDA, init_from, motion_file, resume_from, trainer_of
 
+pytestmark = pytest.mark.slow  # builds worlds and trains, plays or evaluates through them
+
 STEPS = 28  # two retriever decisions per iteration keeps the CPU test short
 
 

@@ -630,6 +630,7 @@ def _write(path, data: bytes):
     return path
 
 
+@pytest.mark.slow
 def test_mutated_files_on_the_command_line_are_one_error_line(seeds, full_checkpoint, tmp_path):
     """Four mutated files through ``racon db build`` and ``racon eval``, each in a child process
     (a crash shows as a signal): exit 2, one ``racon: error:`` line naming the file, no traceback,

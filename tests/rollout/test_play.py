@@ -19,6 +19,8 @@ from racon_warp.export.viewer import (
 
 from ..conftest import motion_file, trainer_of
 
+pytestmark = pytest.mark.slow  # builds worlds and trains, plays or evaluates through them
+
 POS_TOL = 1e-4  # [m]
 
 
