@@ -156,6 +156,11 @@ class ViewerControls:
         return name
 
 
+def _first(extras: dict, key: str) -> np.ndarray:
+    """The first character's ``key`` of a step's extras, on the host."""
+    return extras[key][0].detach().cpu().numpy()
+
+
 def run_viewer(session: PlaySession, script: PlayScript | None = None, max_speed: float = 4.0, camera_distance: float = 4.0, viewer=None) -> None:
     """Newton's GL viewer (or ``viewer``, any object with ViewerGL's methods used here) steered
     by keyboard or gamepad through :class:`ViewerControls`; with a script, the script drives the
@@ -195,10 +200,10 @@ def run_viewer(session: PlaySession, script: PlayScript | None = None, max_speed
             if chosen is not None:
                 session.switch_database(chosen)
             extras = session.step()
-            pick = lambda key: extras[key][0].detach().cpu().numpy()  # noqa: E731
-            scene.set_pose(pick("body_pos"), pick("body_rot"), pick("ref_body_pos"), pick("ref_body_rot"))
-            scene.set_database(names[int(pick("database"))])
-            target = pick("body_pos")[0].astype(np.float64)
+            pose = [_first(extras, key) for key in ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot")]
+            scene.set_pose(*pose)
+            scene.set_database(names[int(_first(extras, "database"))])
+            target = pose[0][0].astype(np.float64)
         # the camera follows the character, keeping the user's orbit (yaw, pitch)
         front = np.asarray(viewer.camera.get_front(), np.float64)
         viewer.set_camera(wp.vec3(*(target - camera_distance * front)), viewer.camera.pitch, viewer.camera.yaw)

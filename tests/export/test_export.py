@@ -107,7 +107,9 @@ def test_usd_geometry_matches_the_mjcf(walk_db, tmp_path):
         geom_xml = body.find("geom")
         prim = stage.GetPrimAtPath(f"/World/Character_0/{body.get('name')}/{geom_xml.get('name')}_geom")
         m = np.array(cache.GetLocalToWorldTransform(prim)).T  # USD matrices are row-vector
-        to_world = lambda p: quat.rotate(r.body_rot[frame, 0, b].astype(np.float64), np.asarray(p, float)) + r.body_pos[frame, 0, b]  # noqa: E731
+        def to_world(p, b=b):
+            return quat.rotate(r.body_rot[frame, 0, b].astype(np.float64), np.asarray(p, float)) + r.body_pos[frame, 0, b]
+
         kind = geom_xml.get("type")
         if kind == "capsule":
             a, c = np.array(geom_xml.get("fromto").split(), float).reshape(2, 3)

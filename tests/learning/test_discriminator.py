@@ -134,7 +134,7 @@ def test_graphed_steps_equal_eager_steps_on_cuda(walk_db):
 
     def same_state():
         for (name, a), b in zip(eager.disc.state_dict().items(), graphed.disc.state_dict().values()):
-            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6, msg=lambda m: f"{name}: {m}")
+            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6, msg=lambda m, name=name: f"{name}: {m}")
 
     stats = [t.update(policy, steps=6) for t in (eager, graphed)]  # 3 warm-up steps, a capture, 2 replays
     first_graph = graphed._graph.graph

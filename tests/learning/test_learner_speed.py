@@ -301,7 +301,7 @@ def test_graphed_ppo_updates_equal_eager_updates_on_cuda():
         for part in ("actor", "critic"):
             eager, graphed = getattr(ppo["eager"], part).state_dict(), getattr(ppo["graphed"], part).state_dict()
             for name, a in eager.items():
-                torch.testing.assert_close(graphed[name], a, rtol=1e-4, atol=1e-6, msg=lambda m: f"{part} {name}: {m}")
+                torch.testing.assert_close(graphed[name], a, rtol=1e-4, atol=1e-6, msg=lambda m, part=part, name=name: f"{part} {name}: {m}")
         assert ppo["graphed"].learning_rate == pytest.approx(ppo["eager"].learning_rate, rel=1e-6)
 
     update(10)

@@ -109,7 +109,7 @@ def test_cuda_graph_matches_eager():
             w.step()
         for name in ("body_pos", "body_lin_vel", "terminated"):
             a, b = getattr(graphed, name), getattr(eager, name)
-            torch.testing.assert_close(a.float(), b.float(), atol=1e-4, rtol=1e-4, msg=lambda m: f"step {t}, {name}: {m}")
+            torch.testing.assert_close(a.float(), b.float(), atol=1e-4, rtol=1e-4, msg=lambda m, t=t, name=name: f"step {t}, {name}: {m}")
 
 
 def test_masked_reset_equals_indexed_reset(world4):
