@@ -3,6 +3,11 @@
 # with short calls that each bring the newest checkpoint back, so that a lost machine loses at
 # most one poll interval. Results go under $OUT (default gpu_out/); a call returns at most 8 files.
 #
+#   bash kernels/gpu_train.sh install
+#       join the parts of kernels/stage_device.sh that earlier calls copied to /tmp/ds (and the
+#       one this call carries), unpack them into /tmp/site, and snapshot this checkout's code into
+#       /tmp/racon, where the later verbs run: a later call re-sends the checkout, which must not
+#       change the code under a detached run.
 #   bash kernels/gpu_train.sh start NAME MINUTES [racon train flags...]
 #       detached `racon train` in /tmp/runs/NAME (log /tmp/runs/NAME.log) for MINUTES of training,
 #       on --databases locomotion unless the flags say otherwise. It resumes from /tmp/runs/NAME
@@ -18,8 +23,18 @@ set -uo pipefail
 out=${OUT:-gpu_out}; mkdir -p "$out"
 runs=/tmp/runs; mkdir -p "$runs"
 export PYTHONUNBUFFERED=1
+[ -d /tmp/site ] && export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
 running() { [ -f "$runs/$1.pid" ] && kill -0 "$(cat "$runs/$1.pid")" 2>/dev/null; }
 case ${1:-} in
+  install)
+    t0=$(date +%s.%N)
+    ls /tmp/ds/part.* >/dev/null 2>&1 || { echo "no parts in /tmp/ds: copy them there first (kernels/stage_device.sh)" >&2; exit 2; }
+    rm -rf /tmp/site.new && mkdir -p /tmp/site.new
+    cat /tmp/ds/part.* | xz -d | tar -x -C /tmp/site.new || { echo "the parts in /tmp/ds do not make a whole archive" >&2; exit 1; }
+    rm -rf /tmp/site /tmp/ds && mv /tmp/site.new /tmp/site
+    rm -rf /tmp/racon && mkdir -p /tmp/racon && cp -r racon_warp kernels pyproject.toml /tmp/racon/
+    cd /tmp/racon && PYTHONPATH=/tmp/site:/tmp/racon python -c "import warp, newton, mujoco_warp, rsl_rl, tensordict, torch.utils.tensorboard, racon_warp.cli" || exit 1
+    echo "installed into /tmp/site and /tmp/racon in $(python3 -c "import time; print(round(time.time() - $t0, 1))") s; $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null)" ;;
   start)
     [ $# -ge 3 ] || { echo "usage: $0 start NAME MINUTES [racon train flags]" >&2; exit 2; }
     name=$2; minutes=$3; shift 3
@@ -58,5 +73,5 @@ for l in sys.stdin:
     fi ;;
   stop)
     running "$2" && kill -INT -- -"$(cat "$runs/$2.pid")" && echo "stopping $2" ;;
-  *) echo "usage: $0 start NAME MINUTES [flags] | poll SECONDS [NAME] | stop NAME" >&2; exit 2 ;;
+  *) echo "usage: $0 install | start NAME MINUTES [flags] | poll SECONDS [NAME] | stop NAME" >&2; exit 2 ;;
 esac
