@@ -11,9 +11,10 @@ import pytest
 
 from racon_warp.cli import main
 
-CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "locomotion" / "model.pt"
+CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion" / "model.pt"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not CHECKPOINT.exists(), reason="no campaign checkpoint committed yet")
 def test_committed_checkpoint_walks_where_it_is_told(capsys):
     code = main(["eval", str(CHECKPOINT), "--db", "locomotion", "--suite", "in-range", "--num-envs", "8", "--seconds", "4", "--device", "cpu", "--quiet", "--json"])
