@@ -18,10 +18,13 @@ import os
 import pickletools
 import re
 import signal
+import subprocess
+import sys
 import tracemalloc
 import warnings
 import zipfile
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -635,10 +638,6 @@ def test_mutated_files_on_the_command_line_are_one_error_line(seeds, full_checkp
     """Four mutated files through ``racon db build`` and ``racon eval``, each in a child process
     (a crash shows as a signal): exit 2, one ``racon: error:`` line naming the file, no traceback,
     and the children's peak memory that of the program, not of the files."""
-    import resource
-
-    from ..readers.test_amp_reader import run_racon
-
     header_end = seeds["amp_npy"].index(b"\n") + 1
     header, amp = seeds["amp_npy"][:header_end], pickle_ops(seeds["amp_npy"][header_end:])
     f8 = next(i for i, (name, arg, _) in enumerate(amp) if arg == "f8")
@@ -652,15 +651,34 @@ def test_mutated_files_on_the_command_line_are_one_error_line(seeds, full_checkp
         ("eval", "numel.pt", rezip(full_checkpoint, apply_edits(ckpt, [("int", numel, 1 << 33)])), "declares"),
         ("eval", "cut.pt", rezip(full_checkpoint, record_edits=[("cut", 0, 3)]), "declares"),
     ]
+    peaks = {}
     for command, name, data, needle in cases:
         path = _write(tmp_path / name, data)
         if command == "db":
-            done = run_racon("db", "build", "x", "--from", path, "--out", tmp_path / "out" / "db.npz", "--quiet")
+            done, peaks[name] = _racon_with_peak(tmp_path, "db", "build", "x", "--from", path, "--out", tmp_path / "out" / "db.npz", "--quiet")
         else:
-            done = run_racon("eval", path, "--num-envs", "2")
+            done, peaks[name] = _racon_with_peak(tmp_path, "eval", path, "--num-envs", "2")
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1, (name, done.returncode, done.stderr[-2000:])
         assert lines[0].startswith(f"racon: error: {path}: ") and needle in lines[0], lines
     assert not (tmp_path / "out").exists()
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss << 10  # KiB on Linux
-    assert peak < 2 << 30, f"a child took {peak >> 20} MiB"
+    assert all(0 < peak < 2 << 30 for peak in peaks.values()), {name: f"{peak >> 20} MiB" for name, peak in peaks.items()}
+
+
+_PEAK_LAUNCHER = (
+    "import atexit, os, resource, sys\n"
+    "atexit.register(lambda: open(os.environ['RACON_TEST_PEAK'], 'w').write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)))\n"
+    "from racon_warp.cli import main\n"
+    "sys.exit(main(sys.argv[1:]))"
+)
+"""``racon`` that writes its own peak resident memory [KiB] to the file RACON_TEST_PEAK names at
+exit: the peak of that one child, which RUSAGE_CHILDREN (the largest child this test process
+ever waited for, other tests' training runs included) cannot give."""
+
+
+def _racon_with_peak(tmp_path, *argv) -> tuple[subprocess.CompletedProcess, int]:
+    """``racon ARGV`` in a child process; its outcome and its peak resident memory [bytes]."""
+    peak_file = tmp_path / "peak.txt"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2]), *sys.path]), RACON_TEST_PEAK=str(peak_file))
+    done = subprocess.run([sys.executable, "-c", _PEAK_LAUNCHER, *map(str, argv)], capture_output=True, text=True, env=env, timeout=300)
+    return done, int(peak_file.read_text()) << 10  # KiB on Linux
