@@ -229,7 +229,7 @@ def rollout(
     if env.num_envs != n:
         raise RaconError(f"the schedule is for {n} characters, the environment has {env.num_envs}")
     if schedule.interval != env.interval:
-        raise RaconError(f"the schedule changes commands every {schedule.interval} steps, the environment decides every {env.interval}")
+        raise RaconError(f"the schedule changes commands every {schedule.interval} steps, the retriever acts every {env.interval}")
     env.assign_databases(env_database)
     env.reset(torch.ones(n, dtype=torch.bool, device=env.torch_device))  # start every character on its own database
     direction, speed = schedule.commands(env.heading().to(device))
