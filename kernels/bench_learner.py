@@ -211,7 +211,7 @@ def main(argv=None) -> int:
 
     wp.config.log_level = wp.LOG_WARNING
     print(f"# torch {torch.__version__}, warp {wp.__version__}, device {args.device}", file=sys.stderr)
-    databases = resolve_databases(get_config("racon").databases.names)
+    databases = resolve_databases(get_config("racon").env.databases.names)
     rows = []
     for n in args.num_envs:
         for row in bench(n, args.device, args.iterations, args.warmup, args.steps_per_iteration, databases, args.capture_step, args.profile):
