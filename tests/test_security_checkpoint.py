@@ -256,7 +256,7 @@ def test_archives_that_are_not_torch_save_files_are_one_line(tmp_path, capsys):
     cases = [
         (legacy, "not a racon checkpoint (a legacy (non-zip) torch file: load it with torch and save it again)"),
         (script, "not a racon checkpoint (a TorchScript archive, not a torch.save file)"),
-        (two, "not a racon checkpoint (a torch archive holds one <name>/data.pkl, this one 2)"),
+        (two, "not a racon checkpoint (a zip file, but not one written by torch.save)"),
         (twice, "not a racon checkpoint (a zip entry appears twice)"),
         (big_endian, "checkpoint refused: storages of byte order b'big' (racon reads little-endian checkpoints)"),
     ]

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..options import ContactRule, choices
 from .console import LazyBar, add_command, add_group, positive_int
+from .inputs import check_databases
 
 
 def cmd_build(args) -> int:
@@ -84,6 +85,7 @@ def add_db_parser(sub, formatter) -> None:
 
     info = add_command(db_sub, "info", cmd_info, formatter, help="summarise a database")
     info.add_argument("db", help="a .npz path or a named database")
+    info.set_defaults(precheck=lambda args: check_databases([args.db], "db info"))
     info.add_argument("--json", action="store_true", help="print one JSON object")
 
     add_command(db_sub, "list", cmd_list, formatter, help="list the named databases")

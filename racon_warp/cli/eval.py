@@ -9,6 +9,7 @@ from pathlib import Path
 
 from ..options import Suite, choices
 from .console import add_command, device_name, positive_int
+from .inputs import check_evaluated
 
 SUITE_NAMES = choices(Suite)
 
@@ -79,6 +80,7 @@ def evaluate_with_progress(args, what: str, show: bool) -> dict:
 def add_evaluation_arguments(p, suite: str) -> None:
     """The arguments of ``racon eval`` and ``racon results`` that say what is evaluated and how
     (checkpoints, databases, the suite, default ``suite``, N, device, horizon, seed, --quiet)."""
+    p.set_defaults(precheck=check_evaluated)
     p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train, or run folders (each its newest)")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
     p.add_argument("--suite", choices=SUITE_NAMES, default=suite, help="command suite")

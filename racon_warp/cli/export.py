@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .console import add_group, positive_int
+from .inputs import check_exported
 from .play import _add_play_command, _load_script, _play_rollout, _progress
 
 def cmd_export(args) -> int:
@@ -95,7 +96,7 @@ def add_export_parser(sub, formatter) -> None:
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
     policy.add_argument("--overwrite", action="store_true", help="replace policy files already in OUT")
-    policy.set_defaults(func=cmd_export)
+    policy.set_defaults(func=cmd_export, precheck=check_exported)
     compact = export_sub.add_parser(
         "checkpoint", help="the compact checkpoint: weights and normalisers only (play, eval, export, resume)",
         description="Write the compact form of a checkpoint: the networks, normalisers, configuration and retrieval statistics, "
@@ -108,7 +109,7 @@ def add_export_parser(sub, formatter) -> None:
     compact.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     compact.add_argument("--out", required=True, help="the compact checkpoint file to write")
     compact.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    compact.set_defaults(func=cmd_export_checkpoint)
+    compact.set_defaults(func=cmd_export_checkpoint, precheck=check_exported)
 
     usd = _add_play_command(
         export_sub, "usd", cmd_export_usd, formatter, frames="frames (control steps) to export", out=".usd, .usda or .usdc",

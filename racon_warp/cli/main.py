@@ -136,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"racon: error: {e}", file=sys.stderr)
         return 2
     try:
+        precheck = getattr(args, "precheck", None)
+        if precheck is not None:  # typos and missing files answered before Warp and torch load (seconds)
+            precheck(args)
         start_warp()  # after parsing: --help and usage errors never load Warp
         return args.func(args)
     except (RaconError, ValueError, OSError, FloatingPointError) as e:

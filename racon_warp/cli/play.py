@@ -14,6 +14,7 @@ from pathlib import Path
 
 from ..constants import CONTROL_HZ
 from .console import add_command, device_name, positive_int
+from .inputs import check_played
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -118,6 +119,7 @@ def _add_play_command(sub, name: str, func, formatter, *, help: str, what: str, 
     ``racon EXAMPLE``; its arguments those every play-like command takes, ``--frames`` (counting
     ``frames``) and, for a kind of output file ``out``, ``--out``. Returns its parser."""
     p = add_command(sub, name, func, formatter, help=help, description=f"{what}\n\n{SCRIPT_HELP}\n\nExample: racon {example}")
+    p.set_defaults(precheck=check_played)
     p.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     p.add_argument("--script", required=need_script, type=Path, help="play script (JSON, or YAML with PyYAML): timed commands and database switches")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to load (default: the checkpoint's); characters start in the first")

@@ -19,6 +19,7 @@ from .console import (
     non_negative_float,
     positive_int,
 )
+from .inputs import check_checkpoint_path, check_databases
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +131,14 @@ def _config_name(text: str) -> str:
     if text not in CONFIG_NAMES:
         raise argparse.ArgumentTypeError(f"unknown config {text!r}; choose one of {', '.join(CONFIG_NAMES)}")
     return text
+
+
+def _check_train_inputs(args) -> None:
+    """Before Warp and torch start: the checkpoints to resume or start from, and --databases."""
+    for source in (args.resume, args.init_from):
+        if source is not None:
+            check_checkpoint_path(source)
+    check_databases(args.databases, "--databases")
 
 
 def cmd_train(args) -> int:
@@ -292,5 +301,5 @@ def add_train_parser(sub, formatter) -> None:
     )  # fmt: skip
     train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")
     train.add_argument("--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration")
-    train.set_defaults(func=cmd_train)
+    train.set_defaults(func=cmd_train, precheck=_check_train_inputs)
 

@@ -408,7 +408,7 @@ def read_archive(path: Path):
         if len(set(names)) != len(names):
             raise CheckpointError(f"{path}: not a racon checkpoint (a zip entry appears twice)")
         if len(pickles) != 1:
-            raise CheckpointError(f"{path}: not a racon checkpoint (a torch archive holds one <name>/data.pkl, this one {len(pickles)})")
+            raise CheckpointError(f"{path}: not a racon checkpoint (a zip file, but not one written by torch.save)")
         prefix = pickles[0][: -len("data.pkl")]
         try:
             byteorder = archive.read(prefix + "byteorder") if prefix + "byteorder" in names else b"little"

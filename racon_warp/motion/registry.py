@@ -230,6 +230,12 @@ class DatabaseRef:
             return cls(text, "name")
         if Path(text).expanduser().is_dir():
             return cls(text, "folder")
+        path = Path(text).expanduser()
+        kinds = f"a name ({', '.join(RECIPES)}), a .npz file or a folder of motion files"
+        if path.is_file():
+            raise UnknownNameError(f"{text} is not a motion database: a database is {kinds}")
+        if path.suffix or len(path.parts) > 1:  # written as a path: a file that is not there
+            raise FileNotFoundError(f"database file not found: {text} (a database is {kinds})")
         raise UnknownNameError(f"unknown database {text!r}: use one of {', '.join(RECIPES)}, a .npz file or a folder of motion files")
 
     def check(self, where: str = "") -> DatabaseRef:
