@@ -15,7 +15,7 @@ import sys
 from ..errors import RaconError
 from .console import Formatter, start_warp, stop_compile_notices
 
-__all__ = ["UsageError", "build_parser", "main", "user_message"]
+__all__ = ["UsageError", "build_parser", "main", "say", "user_message"]
 
 
 class UsageError(RaconError):
@@ -102,8 +102,26 @@ def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
     return re.sub(r"\b([A-Z]\w*)Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
 
 
+def say(line: str) -> None:
+    """Write one line to ``sys.stderr`` above any progress bar on screen: tqdm clears its bar,
+    the line is written, the bar is drawn again below it (written plainly, the line would be
+    glued to the end of the bar)."""
+    tqdm = sys.modules.get("tqdm")  # a bar can only be on screen once tqdm was imported
+    if tqdm is not None and getattr(tqdm.tqdm, "_instances", None):
+        tqdm.tqdm.write(line, file=sys.stderr)
+    else:
+        print(line, file=sys.stderr)
+
+
 class _StderrHandler(logging.StreamHandler):
-    """Log lines to whatever ``sys.stderr`` is when they are written (callers and tests may swap it)."""
+    """Log lines to whatever ``sys.stderr`` is when they are written (callers and tests may swap
+    it), above any progress bar (:func:`say`)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            say(self.format(record))
+        except Exception:
+            self.handleError(record)
 
     def __init__(self):
         super().__init__(sys.stderr)
@@ -143,12 +161,12 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except (RaconError, ValueError, OSError, FloatingPointError) as e:
         # RaconError: our validation; ValueError: configuration checks; OSError: files and folders
-        print(f"racon: error: {user_message(e, _flags(parser))}", file=sys.stderr)
+        say(f"racon: error: {user_message(e, _flags(parser))}")
         if os.environ.get("RACON_DEBUG"):
             raise
         return 2
     except KeyboardInterrupt:  # Ctrl-C: files being written were left as they were (atomic writes)
-        print("racon: interrupted", file=sys.stderr)
+        say("racon: interrupted")
         return 130
     finally:
         stop_compile_notices()
