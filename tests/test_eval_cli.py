@@ -220,3 +220,27 @@ def test_stopping_once_every_episode_ended_changes_no_metric(untrained):
     for k in short:
         torch.testing.assert_close(short[k], full[k], equal_nan=True, msg=k)
     torch.testing.assert_close(short_windows, full_windows)
+
+
+def test_the_report_says_how_many_steps_ran_and_measures_the_rate(untrained):
+    """Untrained characters all fall long before 10 s, so the rollout stops early: the report
+    says how many of the planned steps ran and why, and its env-steps/s are steps run x N over
+    the rollout's own wall time (not the planned 300 steps, a rate about 5x too high)."""
+    import time
+
+    from racon_warp.evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
+    from racon_warp.evaluation.table import markdown
+    from racon_warp.motion.registry import resolve_database
+
+    ckpt, dbs = untrained
+    n, calls = 4, []
+    dbset = DatabaseSet(sources=tuple(dbs), databases=tuple(resolve_database(s) for s in dbs))
+    report = evaluate([ckpt], dbset, num_envs=n, config=EvalConfig(seconds=10.0), progress=lambda i, t: calls.append((t, time.perf_counter())))
+    (entry,) = report["checkpoints"]
+    assert entry["steps"] == 300 and entry["steps_run"] == len(calls) < 300, (entry["steps_run"], len(calls))
+    assert "first episode had ended" in entry["stopped_early"]
+    timing = entry["timing"]
+    assert timing["env_steps_per_s"] == pytest.approx(entry["steps_run"] * n / timing["rollout_s"])
+    stepping_s = calls[-1][1] - calls[0][1]  # wall time from the first step's end to the last's
+    assert stepping_s <= timing["rollout_s"] <= 1.1 * stepping_s * len(calls) / (len(calls) - 1) + 0.05
+    assert f"{entry['steps_run']} of 300 steps (stopped early: every character's first episode had ended" in markdown(report)

@@ -27,6 +27,7 @@ def cmd_bench_sim(args) -> int:
     with notice:
         result = bench_sim(config, args.num_envs, args.device, args.frames, seed=args.seed, progress=lambda i: bar.update())
     bar.close()
+    first_step = f"{notice.compiled} kernel modules compiled, cached afterwards" if notice.compiled else "warm-up; kernels from Warp's cache"
     if args.json:
         print(json.dumps(result))
     else:
@@ -36,8 +37,8 @@ def cmd_bench_sim(args) -> int:
             f"CUDA graph: {'yes' if result['cuda_graph'] else 'no'}\n"
             f"  env-steps/s : {result['env_steps_per_s']:,.0f}\n"
             f"  build       : {result['build_s']:.2f} s\n"
-            f"  first step  : {result['first_step_s']:.2f} s (kernel compilation, cached afterwards)\n"
-            f"  fallen      : {result['terminated_at_end']} of {result['num_envs']} at the end"
+            f"  first step  : {result['first_step_s']:.2f} s ({first_step})\n"
+            f"  fallen      : {result['terminated_at_end']} of {result['num_envs']} at the end (expected: random joint targets, no policy)"
         )
     return 0
 

@@ -117,6 +117,8 @@ class CompileNotice:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._shown = False
+        self.compiled = 0
+        """Kernel modules Warp compiled (not found in its cache) while the notice ran; set by :meth:`stop`."""
 
     def __enter__(self) -> CompileNotice:
         return self.start()
@@ -168,8 +170,8 @@ class CompileNotice:
         self._stop.set()
         self._thread.join()
         self._thread = None
+        self.compiled = done = self._counts()[0]
         if self._shown:
-            done, _ = self._counts()
             end = "\n" if self._tty else ""  # finish the line the notice kept rewriting
             sys.stderr.write(f"{end}racon: compiled {done} Warp kernel modules in {time.perf_counter() - self._start:.0f} s (cached for the next run)\n")
             sys.stderr.flush()

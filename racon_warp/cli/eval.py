@@ -94,14 +94,16 @@ def add_evaluation_arguments(p, suite: str) -> None:
 def cmd_eval(args) -> int:
     from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
     from ..io import check_output_file
+    from ..marks import MARK, written_by_racon
 
     # Everything checkable is checked before any simulation starts.
     if args.out is not None:
-        for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
-            check_output_file(args.out / name, "report", overwrite=args.overwrite, make_folder=True)
+        for name in ("eval.json", "eval.md"):  # an earlier racon eval's reports are replaced, other files only when asked
+            check_output_file(args.out / name, "report", overwrite=args.overwrite, ours=written_by_racon, make_folder=True)
     report = evaluate_with_progress(args, "eval", show=not (args.quiet or args.json))
     report["tables"] = paper_tables(report)
     report["units"] = UNITS
+    report["written_by"] = MARK
     text = json.dumps(json_ready(report), indent=1, allow_nan=False)  # undefined metrics are null
     table = markdown(report)
     if args.out is not None:
@@ -125,4 +127,4 @@ def add_eval_parser(sub, formatter) -> None:
     add_evaluation_arguments(p, suite="in-range")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--out", type=Path, help="folder for eval.json and eval.md (written atomically)")
-    p.add_argument("--overwrite", action="store_true", help="replace eval.json and eval.md already in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace eval.json and eval.md in --out even if racon did not write them")

@@ -52,8 +52,9 @@ def cmd_export_checkpoint(args) -> int:
 def cmd_export_usd(args) -> int:
     from ..export.usd import SUFFIXES, write_usd
     from ..io import check_output_file
+    from ..marks import written_by_racon
 
-    check_output_file(args.out, "USD", suffixes=SUFFIXES, overwrite=args.overwrite)
+    check_output_file(args.out, "USD", suffixes=SUFFIXES, overwrite=args.overwrite, ours=written_by_racon)
     script = _load_script(args.script)
     session = _play_rollout(args, script, args.frames, "export usd")
     out = write_usd(session.trajectory(), args.out, spacing=args.spacing)

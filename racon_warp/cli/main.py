@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
             "  racon db build locomotion --out loco.npz\n"
             "  racon db build zombie --from examples/zombie --out zombie.npz\n"
             "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
+            "  racon eval runs/racon/model_last.pt --num-envs 64\n"
+            "  racon eval runs/racon/model_last.pt --db loco.npz zombie.npz --suite turns --out results/\n"
             "  racon export policy runs/racon/model_last.pt --out exported/\n"
             "  racon play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl\n"
             "  racon export usd runs/racon/model_last.pt --script examples/demo.json --out demo.usda\n"

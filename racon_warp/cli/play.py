@@ -43,7 +43,7 @@ def _open_session(args, script, record: bool = True, on_retrieval=None):
     extra = load_play_databases(script_database_requests(script) if script is not None else [], loaded)
     runner = policy.open(args.num_envs, device=args.device, databases=requested or None, seed=args.seed)
     session = PlaySession(runner, extra_databases=extra, record=record, on_retrieval=on_retrieval)
-    session.switch_database(session.database_names[0])  # a deterministic start: the first database
+    session.switch_database(session.database_names[0], announce=False)  # a deterministic start: the first database
     return session
 
 
@@ -72,9 +72,10 @@ def cmd_play(args) -> int:
         run_viewer,
     )
     from ..io import atomic_write, check_output_file
+    from ..marks import written_by_racon
 
     if args.log is not None:
-        check_output_file(args.log, "retrieval log", suffixes=(".jsonl",), overwrite=args.overwrite)
+        check_output_file(args.log, "retrieval log", suffixes=(".jsonl",), overwrite=args.overwrite, ours=written_by_racon)
     if args.headless and args.script is None:
         raise ValueError("--headless needs --script FILE (there is nobody to steer)")
     if not args.headless:
@@ -103,7 +104,8 @@ def cmd_play(args) -> int:
         print(json.dumps(summary))
     else:
         per_db = ", ".join(f"{k} {v}" for k, v in summary["retrievals"].items()) or "none"
-        print(f"played {summary['steps']} steps ({summary['seconds']:.1f} s) x {session.num_envs} characters; retrievals: {per_db}" + (f"; log {args.log}" if args.log else ""))
+        characters = "1 character" if session.num_envs == 1 else f"{session.num_envs} characters"
+        print(f"played {summary['steps']} steps ({summary['seconds']:.1f} s) x {characters}; retrievals: {per_db}" + (f"; log {args.log}" if args.log else ""))
     return 0
 
 
@@ -125,13 +127,13 @@ def _add_play_command(sub, name: str, func, formatter, *, help: str, what: str, 
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to load (default: the checkpoint's); characters start in the first")
     p.add_argument("--num-envs", type=positive_int, default=1, help="characters played side by side")
     p.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the environments (the characters' start poses and clips)")
     p.add_argument("--max-speed", type=float, default=4.0, help="speed of a full stick deflection [m/s]")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--frames", type=positive_int, help=f"{frames} (default: the script's duration)")
     if out is not None:
         p.add_argument("--out", type=Path, required=True, help=f"output {out} (written atomically)")
-        p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+        p.add_argument("--overwrite", action="store_true", help="replace OUT even if racon did not write it (racon's own earlier output is replaced anyway)")
     return p
 
 
@@ -147,5 +149,5 @@ def add_play_parser(sub, formatter) -> None:
     )  # fmt: skip
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
     play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
-    play.add_argument("--overwrite", action="store_true", help="replace the --log file if it exists")
+    play.add_argument("--overwrite", action="store_true", help="replace the --log file even if racon did not write it")
     play.add_argument("--json", action="store_true", help="print one JSON summary")

@@ -23,4 +23,4 @@ def add_plot_parser(sub, formatter) -> None:
     )  # fmt: skip
     plot.add_argument("run_dir", type=Path, help="output folder of racon train")
     plot.add_argument("--out", type=Path, help="output .png (default: RUN_DIR/curves.png)")
-    plot.add_argument("--overwrite", action="store_true", help="replace the output .png if it exists")
+    plot.add_argument("--overwrite", action="store_true", help="replace the output .png even if racon did not write it")

@@ -309,11 +309,23 @@ def evaluate_checkpoint(policy: TrainedPolicy, dbset: DatabaseSet, reference: Re
         interval=env.interval, seed=config.seed, config=config.suites,
     )  # fmt: skip
     with_reference = bool(runner.config.env.use_retrieval)
+    ran = 0
+
+    def tick(t: int) -> None:  # counts the steps that ran: the rollout stops early once every episode ended
+        nonlocal ran
+        ran = t + 1
+        if progress is not None:
+            progress(t)
+
     t1 = time.perf_counter()
-    traj = rollout(runner, env_index, schedule, with_reference=with_reference, progress=progress)
+    traj = rollout(runner, env_index, schedule, with_reference=with_reference, progress=tick)
     if tdev.type == "cuda":
         torch.cuda.synchronize(tdev)
     rollout_s = time.perf_counter() - t1
+    stopped = None
+    if ran < steps:
+        stopped = "every character's first episode had ended (a fall or the episode length); the metrics read no later step"
+        log.info("%s: stopped after %d of %d steps: %s", path, ran, steps, stopped)
     metrics = score(traj, torch.as_tensor(local, device=tdev), env_index, reference, config)
     return {
         "checkpoint": str(path),
@@ -321,8 +333,10 @@ def evaluate_checkpoint(policy: TrainedPolicy, dbset: DatabaseSet, reference: Re
         "iteration": int(getattr(runner, "iteration", 0)),
         "uses_retrieval": with_reference,
         "steps": steps,
+        "steps_run": ran,
+        "stopped_early": stopped,
         "metrics": metrics,
-        "timing": {"build_s": build_s, "rollout_s": rollout_s, "env_steps_per_s": steps * num_envs / max(rollout_s, 1e-9)},
+        "timing": {"build_s": build_s, "rollout_s": rollout_s, "env_steps_per_s": ran * num_envs / max(rollout_s, 1e-9)},
     }
 
 

@@ -134,9 +134,10 @@ class PlaySession:
         self._command = torch.as_tensor(self.direction, device=dev), torch.as_tensor(self.speed, device=dev)
         self.env.set_commands(*self._command)
 
-    def switch_database(self, name_or_path: str) -> None:
+    def switch_database(self, name_or_path: str, announce: bool = True) -> None:
         """From their next retrieval on, and after every episode reset, all characters search
-        this database (``RaconEnv.assign_databases``)."""
+        this database (``RaconEnv.assign_databases``); logged unless ``announce`` is off (the
+        session's start, which nobody asked for)."""
         import torch
 
         names = self.database_names
@@ -145,7 +146,8 @@ class PlaySession:
             raise UnknownNameError(f"database {name_or_path!r} is not loaded ({', '.join(names)})")
         self.active_database = key
         self.env.assign_databases(torch.full((self.num_envs,), names.index(key), dtype=torch.long, device=self.env.torch_device))
-        log.info("step %d: switching to database %r", self.step_count, key)
+        if announce:
+            log.info("step %d: switching to database %r", self.step_count, key)
 
     def step(self) -> dict:
         """One control step; returns the runner's extras (pre-reset snapshots: ``body_pos``

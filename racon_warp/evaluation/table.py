@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+from ..marks import EVAL_MD_HEADING
 from .evaluate import OVERALL
 
 PAPER_COLUMNS = (
@@ -119,10 +120,18 @@ def paper_sections(report: dict, level: str = "##") -> list[str]:
     return out
 
 
+def _steps_run(entry: dict) -> str:
+    """``300 steps`` or, for a rollout that stopped early, ``56 of 300 steps (stopped: why)``."""
+    run, planned = entry.get("steps_run", entry["steps"]), entry["steps"]
+    if run >= planned:
+        return f"{planned} steps"
+    return f"{run} of {planned} steps (stopped early: {entry['stopped_early']})"
+
+
 def markdown(report: dict) -> str:
     """The paper-layout table per database and overall, then every metric, as markdown."""
     out = [
-        f"# racon eval: suite `{report['suite']}`, {report['seconds']:g} s, N = {report['num_envs']}, "
+        f"{EVAL_MD_HEADING}suite `{report['suite']}`, {report['seconds']:g} s, N = {report['num_envs']}, "
         f"seed {report['seed']}, device {report['device']}",
         "",
         *paper_sections(report),
@@ -138,6 +147,6 @@ def markdown(report: dict) -> str:
         real = report["real_motion"][db]
         body.append(["Real Motion", db] + [_cell(real.get(k), d) if k in ("fid", "fid_held_out", "mmodality", "windows") else "-" for k, _, d in ALL_COLUMNS])
     out += [markdown_table(["Method", "Database"] + [h for _, h, _ in ALL_COLUMNS], body), ""]
-    timing = [f"- {e['label']}: {e['steps']} steps, rollout {e['timing']['rollout_s']:.1f} s ({e['timing']['env_steps_per_s']:.0f} env-steps/s), build {e['timing']['build_s']:.1f} s" for e in report["checkpoints"]]
+    timing = [f"- {e['label']}: {_steps_run(e)}, rollout {e['timing']['rollout_s']:.1f} s ({e['timing']['env_steps_per_s']:.0f} env-steps/s), build {e['timing']['build_s']:.1f} s" for e in report["checkpoints"]]
     out += ["Timing:", *timing, "", "Definitions: docs/metrics.md."]
     return "\n".join(out) + "\n"

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_write, check_output_file, parse_json
+from ..marks import MARK, written_by_racon
 
 PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Rewards (mean per step)", ("reward/",)),
@@ -115,7 +116,7 @@ def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | No
 
     run_dir = Path(run_dir)
     series = load_run_scalars(run_dir)
-    out = check_output_file(run_dir / "curves.png" if out is None else out, "plot", suffixes=(".png",), overwrite=overwrite)
+    out = check_output_file(run_dir / "curves.png" if out is None else out, "plot", suffixes=(".png",), overwrite=overwrite, ours=written_by_racon)
     panels = panel_tags(series)
     if not panels:
         raise ValueError(f"{run_dir}: none of the scalars ({', '.join(sorted(series)[:8])}, ...) belongs to a known panel")
@@ -136,4 +137,4 @@ def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | No
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
     fig.suptitle(title or str(run_dir))
-    return atomic_write(out, lambda f: fig.savefig(f, format="png"))
+    return atomic_write(out, lambda f: fig.savefig(f, format="png", metadata={"Comment": MARK}))

@@ -29,6 +29,7 @@ import numpy as np
 from ..errors import RaconError
 from ..evaluation.trajectory import EXPORT_FIELDS, Trajectory
 from ..io import check_output_file
+from ..marks import MARK
 from .files import atomic_output
 from .geometry import BodyShape, character_shapes
 from .style import GHOST_OPACITY, database_color, ghost_color
@@ -170,6 +171,7 @@ def write_usd(trajectory: Trajectory, path: str | Path, env_ids=None, shapes: tu
     atomically: the file appears complete or not at all. See :func:`build_stage`."""
     path = check_output_file(path, "USD", suffixes=SUFFIXES)
     stage = build_stage(trajectory, env_ids, shapes, spacing)
+    stage.GetRootLayer().comment = MARK  # racon's own stage: replaced when exported again
     with atomic_output(path) as tmp:
         if not stage.GetRootLayer().Export(str(tmp)):
             raise RaconError(f"USD could not write {path}")

@@ -22,8 +22,8 @@ import numpy as np
 
 from ..errors import RaconError
 from ..evaluation.trajectory import EXPORT_FIELDS, Trajectory
-from ..io import atomic_write
-from ..io import check_output_file
+from ..io import atomic_write, check_output_file
+from ..marks import MARK, written_by_racon
 from .files import atomic_output
 from .scene import DisplayScene
 from .style import GHOST_OPACITY, database_color
@@ -232,8 +232,8 @@ def ffmpeg_executable() -> str | None:
 
 def check_video_path(path: str | Path, overwrite: bool = True) -> Path:
     """Validate a video output path before any work (suffix, folder, an encoder for .mp4; an
-    existing file only with ``overwrite``)."""
-    path = check_output_file(path, "video", suffixes=SUFFIXES, overwrite=overwrite)
+    existing file only with ``overwrite`` or when racon wrote it)."""
+    path = check_output_file(path, "video", suffixes=SUFFIXES, overwrite=overwrite, ours=written_by_racon)
     if path.suffix.lower() == ".mp4" and ffmpeg_executable() is None:
         raise RaconError(f"writing {path} needs ffmpeg: pip install imageio-ffmpeg, or put ffmpeg on PATH; .gif works without it")
     return path
@@ -256,12 +256,12 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> Path:
 
         images = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) for f in frames]
         durations = gif_durations_ms(len(frames), fps)
-        return atomic_write(path, lambda f: images[0].save(f, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0, disposal=1))
+        return atomic_write(path, lambda f: images[0].save(f, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0, disposal=1, comment=MARK))
     h, w = frames[0].shape[:2]
     with atomic_output(path) as tmp:  # ffmpeg writes to a path
         cmd = [
             ffmpeg_executable(), "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
-            "-r", f"{fps}", "-i", "-", "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-f", "mp4", str(tmp),
+            "-r", f"{fps}", "-i", "-", "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-metadata", f"comment={MARK}", "-f", "mp4", str(tmp),
         ]  # fmt: skip
         proc = subprocess.run(cmd, input=b"".join(np.ascontiguousarray(f).tobytes() for f in frames), capture_output=True)
         if proc.returncode != 0:

@@ -161,7 +161,7 @@ class RetrievalEnv:
             raise ValueError(f"database {name!r} has another feature layout: {db.feature_names}")
         self._databases[name] = db
         self._upload()
-        log.info("added database %r (%d clips); capture graphs again", name, db.num_clips)
+        log.info("added database %r (%d clips)", name, db.num_clips)
 
     def database_index(self, name_or_path: str | Path) -> int:
         """Index of a loaded database (by its name, or by a reference whose key is loaded); any

@@ -1,0 +1,102 @@
+"""Racon's mark on the files it writes, and how it recognises them again.
+
+A command replaces an existing output without ``--overwrite`` only when the file carries this
+mark (its own output of an earlier run: rerunning a command or the README's tour just works); any
+other file is refused (:func:`racon_warp.io.check_output_file` with ``ours=written_by_racon``).
+Where each kind of file carries it:
+
+- PNG (``racon plot``): a ``tEXt`` chunk ``Comment`` = :data:`MARK` before the image data;
+- GIF (``racon export video``): a comment extension :data:`MARK`;
+- MP4: the container's ``comment`` metadata :data:`MARK`;
+- USD (``racon export usd``): the root layer's ``comment`` :data:`MARK`;
+- a retrieval log (``racon play --log``, ``.jsonl``): every line is a retrieval event as racon
+  writes it (the mark is the format itself, so that each line stays one plain event);
+- ``eval.json``: the top-level key ``"written_by": MARK``; ``eval.md``: its first line, the
+  heading ``# racon eval: ...``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+MARK = "written by racon_warp"
+"""The text of the mark."""
+_MARK_BYTES = MARK.encode()
+RETRIEVAL_LOG_KEYS = frozenset(("step", "t", "env", "clip", "database"))
+"""The keys of one line of a retrieval log."""
+EVAL_MD_HEADING = "# racon eval: "
+"""How the first line of ``eval.md`` starts."""
+_SCAN_CHUNK = 1 << 20
+"""Bytes read at a time while looking for the mark in a binary file [bytes]."""
+
+
+def _contains_mark(path: Path) -> bool:
+    """Whether the bytes of :data:`MARK` occur in the file (read in chunks, overlapping by the
+    mark's length, so that a mark across a chunk border is found)."""
+    tail = b""
+    with open(path, "rb") as f:
+        while chunk := f.read(_SCAN_CHUNK):
+            if _MARK_BYTES in tail + chunk:
+                return True
+            tail = chunk[-len(_MARK_BYTES) :]
+    return False
+
+
+def _png_marked(path: Path) -> bool:
+    """Whether the PNG's text chunks before its image data hold ``Comment`` = :data:`MARK`."""
+    with open(path, "rb") as f:
+        if f.read(8) != b"\x89PNG\r\n\x1a\n":
+            return False
+        while header := f.read(8):
+            if len(header) < 8:
+                return False
+            size, kind = int.from_bytes(header[:4], "big"), header[4:]
+            if kind in (b"IDAT", b"IEND") or size > 1 << 20:
+                return False
+            data = f.read(size)
+            f.read(4)  # CRC
+            if kind == b"tEXt" and data == b"Comment\x00" + _MARK_BYTES:
+                return True
+    return False
+
+
+def _retrieval_log(path: Path) -> bool:
+    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    try:
+        return bool(lines) and all(set(json.loads(line)) == RETRIEVAL_LOG_KEYS for line in lines)
+    except (ValueError, TypeError):  # not JSON, or a line that is not an object
+        return False
+
+
+def _eval_json(path: Path) -> bool:
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(value, dict) and value.get("written_by") == MARK
+
+
+def _eval_md(path: Path) -> bool:
+    with open(path, encoding="utf-8", errors="replace") as f:
+        return f.readline().startswith(EVAL_MD_HEADING)
+
+
+_BY_SUFFIX = {
+    ".png": _png_marked, ".gif": _contains_mark, ".mp4": _contains_mark, ".usd": _contains_mark, ".usda": _contains_mark,
+    ".usdc": _contains_mark, ".jsonl": _retrieval_log, ".json": _eval_json, ".md": _eval_md,
+}  # fmt: skip
+
+
+def written_by_racon(path: str | Path) -> bool:
+    """Whether the existing file ``path`` carries racon's mark for its kind (by suffix; a kind
+    without a mark: False). Unreadable files are not racon's."""
+    path = Path(path)
+    check = _BY_SUFFIX.get(path.suffix.lower())
+    try:
+        return check is not None and check(path)
+    except OSError:
+        return False
+
+
+__all__ = ["EVAL_MD_HEADING", "MARK", "RETRIEVAL_LOG_KEYS", "written_by_racon"]
