@@ -37,9 +37,10 @@ def _contains_mark(path: Path) -> bool:
     tail = b""
     with open(path, "rb") as f:
         while chunk := f.read(_SCAN_CHUNK):
-            if _MARK_BYTES in tail + chunk:
+            window = tail + chunk
+            if _MARK_BYTES in window:
                 return True
-            tail = chunk[-len(_MARK_BYTES) :]
+            tail = window[-(len(_MARK_BYTES) - 1) :]
     return False
 
 

@@ -4,6 +4,7 @@ import io
 import logging
 import re
 import sys
+from pathlib import Path
 
 from tqdm import tqdm
 
@@ -32,3 +33,30 @@ def test_log_lines_go_above_a_running_progress_bar(monkeypatch):
     text = err.getvalue()
     assert "racon: checkpoint runs/tour/model_last.pt (iteration 5)" in re.split(r"[\r\n]", text), text
     assert text.count("5/5") > drawn_before  # redrawn below the line
+
+
+def test_compiler_warnings_never_reach_the_user(tmp_path):
+    """What Warp's in-process C++ compiler writes to file descriptor 2 (a clang warning with its
+    source excerpt, as Newton's render kernel gives on the first video export) is dropped; other
+    native output and Python's own stderr lines still arrive, in a real process on a real fd 2."""
+    import os
+    import subprocess
+
+    import racon_warp
+
+    code = r'''
+import os, sys
+from racon_warp.cli.console import compiler_output_hidden
+with compiler_output_hidden():
+    print("racon: compiling Warp kernels ...", file=sys.stderr)
+    os.write(2, b"/root/.cache/warp/wp_render.cpp:9897:30: warning: implicit conversion from 'long' to 'const wp::int32' changes value from 4293450445 to -1516851 [-Wconstant-conversion]\n")
+    os.write(2, b" 9897 |     const wp::int32 var_68 = 4293450445;\n      |                     ~~~~~~   ^~~~~~~~~~\n")
+    os.write(2, b"/root/.cache/warp/wp_render.cpp:10127:9: note: in instantiation of function template specialization requested here\n")
+    os.write(2, b"2 warnings generated.\n")
+    os.write(2, b"native library: something else\n")
+print("racon: done", file=sys.stderr)
+'''
+    env = {**os.environ, "PYTHONPATH": str(Path(racon_warp.__file__).parents[1])}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.splitlines() == ["racon: compiling Warp kernels ...", "native library: something else", "racon: done"], r.stderr

@@ -50,8 +50,13 @@ def test_untrained_checkpoint_on_cpu_prints_every_metric(untrained, capsys, tmp_
     assert code == 0, stderr
     assert sorted(p.name for p in out.iterdir()) == ["eval.json", "eval.md"]
     assert stdout == (out / "eval.md").read_text()  # the tables printed are the tables written
+    first = (out / "eval.json").read_text()
     code, _, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--out", str(out))
-    assert code == 2 and "eval.json exists; pass --overwrite to replace it" in stderr  # an earlier report is kept
+    assert code == 0, stderr  # racon's own earlier reports are replaced without --overwrite
+    (out / "eval.json").write_text("{}")  # ... a file racon did not write is not
+    code, _, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--out", str(out))
+    assert code == 2 and "eval.json exists and is not a report written by racon; pass --overwrite" in stderr, stderr
+    (out / "eval.json").write_text(first)
     report = json.loads((out / "eval.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))  # undefined metrics are null
     assert report["databases"] == ["locomotion", "cartwheel"] and report["num_envs"] == 8
     (entry,) = report["checkpoints"]

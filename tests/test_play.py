@@ -17,6 +17,8 @@ from racon_warp.evaluation.play import (
     speed_after_key,
 )
 
+from racon_warp.marks import MARK, written_by_racon
+
 from .conftest import motion_file
 
 POS_TOL = 1e-4  # [m]
@@ -86,6 +88,9 @@ def test_headless_play_switches_to_the_zombie_plugin(setup, tmp_path, capsys, mo
     assert summary["steps"] == 150 and summary["databases"] == ["locomotion", "cartwheel", "zombie"]
     events = [json.loads(line) for line in log.read_text().splitlines()]
     assert [e["step"] for e in events] == list(range(0, 150, 14))  # one retrieval per decision, every 14 steps
+    assert written_by_racon(log)  # the next play --log replaces it without --overwrite
+    # the script's one switch is announced; the start on the first database, which nobody asked for, is not
+    assert "step 90: switching to database 'zombie'" in out.err and "step 0: switching" not in out.err, out.err
     switch = 90  # t = 3 s at 30 Hz
     before = [e for e in events if e["step"] < switch]
     after = [e for e in events if e["step"] >= switch]
@@ -154,6 +159,7 @@ def test_cli_exports_usd_and_a_3_s_gif_quickly(setup, tmp_path, capsys):
     assert main(["export", "usd", setup["ckpt"], "--script", path, "--frames", "60", "--out", str(usd), "--db", *setup["dbs"], setup["zombie"], "--quiet"]) == 0
     stage = Usd.Stage.Open(str(usd))
     assert stage.GetPrimAtPath("/World/Character_0").GetAttribute("racon:clipId").GetNumTimeSamples() == 60
+    assert stage.GetRootLayer().comment == MARK  # racon's mark: exported again without --overwrite
     assert stage.GetPrimAtPath("/World/Ghost_0/pelvis").GetAttribute("xformOp:translate").GetNumTimeSamples() == 60
 
     gif = tmp_path / "demo.gif"
@@ -330,3 +336,22 @@ def test_a_play_runner_scores_with_the_prior_but_keeps_no_trainer(setup):
     assert torch.isfinite(prior).all() and bool((prior > 0).any())  # the discriminator's reward reached the step
     with pytest.raises(RuntimeError, match="built to play"):
         runner.run_iteration()
+
+
+def test_recording_for_export_steps_as_fast_as_play(setup):
+    """``racon export video/usd`` step the script with a recording session, ``racon play`` without:
+    the recording (device copies of each step) costs next to nothing, so export simulates as
+    fast as play (the issue measured 39.7 s against 20 s for the same script)."""
+    from racon_warp.evaluation.play import PlaySession, run_script
+    from racon_warp.evaluation.script import parse_script
+    from racon_warp.learning.policy import load_policy
+
+    policy = load_policy(setup["ckpt"])
+    play_script = parse_script({"commands": [{"t": 0.0, "direction_deg": 0, "speed": 1.0}, {"t": 1.0, "direction_deg": 90}], "duration_s": 2.0}, source="test")
+    best = {}
+    for record in (False, True, False, True):  # interleaved: a busy machine slows both alike
+        session = PlaySession(policy.open(1, databases=setup["dbs"]), record=record)
+        t0 = time.perf_counter()
+        run_script(session, play_script)
+        best[record] = min(best.get(record, float("inf")), time.perf_counter() - t0)
+    assert best[True] <= 1.25 * best[False] + 0.05, best

@@ -8,12 +8,15 @@ must not load Warp, torch or Newton (``racon --help`` answers in a fraction of a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import re
 import sys
+import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 
@@ -175,6 +178,67 @@ class CompileNotice:
             end = "\n" if self._tty else ""  # finish the line the notice kept rewriting
             sys.stderr.write(f"{end}racon: compiled {done} Warp kernel modules in {time.perf_counter() - self._start:.0f} s (cached for the next run)\n")
             sys.stderr.flush()
+
+
+_DIAGNOSTIC = re.compile(r"^\S+\.(?:cpp|cu|cc|c|h|hpp)(?::\d+)+: (?:warning|note|error|fatal error): ")
+"""The first line of a C++ compiler's diagnostic (``file.cpp:9897:30: warning: ...``)."""
+_DIAGNOSTIC_MORE = re.compile(r"^\s*\d*\s*\|.*$|^\s*\d+ (?:warnings?|errors?)(?: and \d+ (?:warnings?|errors?))? generated\.$")
+"""Lines that belong to the diagnostic above them: source excerpts (``9897 |  ...``, ``     |  ^~~``) and clang's ``N warnings generated.``"""
+
+
+def without_compiler_diagnostics(text: str) -> str:
+    """``text`` without the C++ compiler's diagnostics and their source excerpts."""
+    kept, inside = [], False
+    for line in text.splitlines(keepends=True):
+        if _DIAGNOSTIC.match(line):
+            inside = True
+        elif not (inside and _DIAGNOSTIC_MORE.match(line.rstrip("\n"))):
+            inside = False
+            kept.append(line)
+    return "".join(kept)
+
+
+def _writes_to_fd2(stream) -> bool:
+    try:
+        return stream.fileno() == 2
+    except (AttributeError, OSError, ValueError):  # a test's capture, a closed stream
+        return False
+
+
+@contextlib.contextmanager
+def compiler_output_hidden() -> Iterator[None]:
+    """Keep the warnings of the C++ compiler that Warp runs on kernel sources on the CPU (clang, in
+    this process, writing to file descriptor 2: ``-Wconstant-conversion`` warnings of Newton's
+    render kernel with source excerpts) from the user, with nothing else lost.
+
+    File descriptor 2 is redirected to a temporary file for the block; Python's own ``sys.stderr``
+    (log lines, progress bars, the compile notice) keeps writing to the terminal through a copy of
+    the original descriptor. When the block ends, whatever native code wrote there other than
+    compiler diagnostics is passed on."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (AttributeError, OSError, ValueError):  # no stderr (a detached process)
+        yield
+        return
+    python_stderr = sys.stderr if _writes_to_fd2(sys.stderr) else None
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        if python_stderr is not None:
+            sys.stderr = open(os.dup(saved), "w", buffering=1, encoding=python_stderr.encoding, errors=python_stderr.errors)
+        try:
+            yield
+        finally:
+            if python_stderr is not None:
+                sys.stderr.close()
+                sys.stderr = python_stderr
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            rest = without_compiler_diagnostics(captured.read().decode(errors="replace"))
+            if rest:
+                sys.stderr.write(rest)
+                sys.stderr.flush()
 
 
 def stop_compile_notices() -> None:

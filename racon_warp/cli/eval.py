@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from ..options import Suite, choices
-from .console import add_command, device_name, positive_int
+from .console import CompileNotice, LazyBar, add_command, device_name, positive_int
 from .inputs import check_evaluated
 
 SUITE_NAMES = choices(Suite)
@@ -65,13 +64,11 @@ def evaluate_with_progress(args, what: str, show: bool) -> dict:
     """What ``racon eval`` and ``racon results`` share: the suite of ``args``, every input
     checked (:func:`checked_inputs`) before any simulation, then one evaluation of them all with
     a progress bar on stderr (``show``) named ``what``. Returns the report."""
-    from tqdm import tqdm
-
     from ..evaluation.evaluate import EvalConfig, evaluate
 
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
     policies, dbset = checked_inputs(args)
-    bar = tqdm(total=len(policies) * config.steps, desc=f"{what} {config.suite}", unit="step", file=sys.stderr, disable=not show)
+    bar = LazyBar(len(policies) * config.steps, f"{what} {config.suite}", "step", enabled=show, notice=CompileNotice(enabled=show).start())
     report = evaluate(policies, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
     bar.close()
     return report

@@ -56,7 +56,7 @@ def cmd_export_usd(args) -> int:
 
     check_output_file(args.out, "USD", suffixes=SUFFIXES, overwrite=args.overwrite, ours=written_by_racon)
     script = _load_script(args.script)
-    session = _play_rollout(args, script, args.frames, "export usd")
+    session, _ = _play_rollout(args, script, args.frames, "export usd")
     out = write_usd(session.trajectory(), args.out, spacing=args.spacing)
     print(f"{out}: {session.step_count} frames at 30 fps, {session.num_envs} character(s) with ghosts")
     return 0
@@ -75,8 +75,7 @@ def cmd_export_video(args) -> int:
     check_video_path(args.out, overwrite=args.overwrite)
     config = VideoConfig(width=args.width, height=args.height, shadows=not args.no_shadows, max_stick_speed=args.max_speed)
     script = _load_script(args.script)
-    t0 = time.perf_counter()
-    session = _play_rollout(args, script, args.frames, "simulate")
+    session, stepped_s = _play_rollout(args, script, args.frames, "simulate")
     t1 = time.perf_counter()
     trajectory = session.trajectory()
     bar, tick = _progress(trajectory.num_steps, "render", not args.quiet)
@@ -84,7 +83,7 @@ def cmd_export_video(args) -> int:
     bar.close()
     out = write_video(frames, args.out, trajectory.fps)
     t2 = time.perf_counter()
-    print(f"{out}: {len(frames)} frames ({len(frames) / trajectory.fps:.1f} s) at {args.width}x{args.height}; simulated in {t1 - t0:.1f} s, rendered and written in {t2 - t1:.1f} s")
+    print(f"{out}: {len(frames)} frames ({len(frames) / trajectory.fps:.1f} s) at {args.width}x{args.height}; {session.step_count} steps simulated in {stepped_s:.1f} s, rendered and written in {t2 - t1:.1f} s")
     return 0
 
 

@@ -13,7 +13,7 @@ import re
 import sys
 
 from ..errors import RaconError
-from .console import Formatter, start_warp, stop_compile_notices
+from .console import Formatter, compiler_output_hidden, start_warp, stop_compile_notices
 
 __all__ = ["UsageError", "build_parser", "main", "say", "user_message"]
 
@@ -160,7 +160,13 @@ def main(argv: list[str] | None = None) -> int:
         if precheck is not None:  # typos and missing files answered before Warp and torch load (seconds)
             precheck(args)
         start_warp()  # after parsing: --help and usage errors never load Warp
-        return args.func(args)
+        if os.environ.get("RACON_DEBUG"):
+            return args.func(args)
+        with compiler_output_hidden():
+            try:
+                return args.func(args)
+            finally:
+                stop_compile_notices()  # its last line goes to the terminal, not the redirected stderr
     except (RaconError, ValueError, OSError, FloatingPointError) as e:
         # RaconError: our validation; ValueError: configuration checks; OSError: files and folders
         say(f"racon: error: {user_message(e, _flags(parser))}")

@@ -9,18 +9,18 @@ output file.
 from __future__ import annotations
 
 import json
-import sys
+import time
 from pathlib import Path
 
 from ..constants import CONTROL_HZ
-from .console import add_command, device_name, positive_int
+from .console import CompileNotice, LazyBar, add_command, device_name, positive_int
 from .inputs import check_played
 
 
 def _progress(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit="step", disable=not enabled, file=sys.stderr)
+    """A progress bar of ``total`` steps and its ``tick(i)``: started before the work it counts,
+    it says while Warp compiles kernels (a :class:`CompileNotice`) until its first step shows it."""
+    bar = LazyBar(total, desc, "step", enabled=enabled, notice=CompileNotice(enabled=enabled).start())
     return bar, (lambda i: bar.update(1))
 
 
@@ -54,14 +54,20 @@ def _load_script(path):
 
 
 def _play_rollout(args, script, frames: int | None, what: str):
+    """Play the script into a recording session, as ``racon play --headless`` does. Returns the
+    session and the seconds the steps took (the world's build apart, as play reports it)."""
+    import time
+
     from ..evaluation.play import run_script
 
-    session = _open_session(args, script)
     steps = frames or script.num_steps()
     bar, tick = _progress(steps, what, not args.quiet)
+    session = _open_session(args, script)
+    t0 = time.perf_counter()
     run_script(session, script, steps, progress=tick)
+    stepped_s = time.perf_counter() - t0
     bar.close()
-    return session
+    return session, stepped_s
 
 
 def cmd_play(args) -> int:
@@ -81,20 +87,27 @@ def cmd_play(args) -> int:
     if not args.headless:
         check_viewer_available()
     script = _load_script(args.script)
-    session = _open_session(args, script, record=False)
     if args.headless:
         steps = args.frames or script.num_steps()
         bar, tick = _progress(steps, "play", not args.quiet)
+        session = _open_session(args, script, record=False)
+        t0 = time.perf_counter()
         run_script(session, script, steps, progress=tick)
+        stepped_s = time.perf_counter() - t0
         bar.close()
     else:
+        with CompileNotice(enabled=not args.quiet):
+            session = _open_session(args, script, record=False)
+        t0 = time.perf_counter()
         run_viewer(session, script, max_speed=args.max_speed)
+        stepped_s = time.perf_counter() - t0
     if args.log is not None:
         text = "".join(e.to_json() + "\n" for e in session.retrievals).encode()
         atomic_write(args.log, lambda f: f.write(text))
     summary = {
         "steps": session.step_count,
         "seconds": session.step_count / CONTROL_HZ,
+        "wall_s": stepped_s,
         "num_envs": session.num_envs,
         "retrievals": retrieval_summary(session.retrievals),
         "databases": list(session.database_names),
@@ -105,7 +118,7 @@ def cmd_play(args) -> int:
     else:
         per_db = ", ".join(f"{k} {v}" for k, v in summary["retrievals"].items()) or "none"
         characters = "1 character" if session.num_envs == 1 else f"{session.num_envs} characters"
-        print(f"played {summary['steps']} steps ({summary['seconds']:.1f} s) x {characters}; retrievals: {per_db}" + (f"; log {args.log}" if args.log else ""))
+        print(f"played {summary['steps']} steps ({summary['seconds']:.1f} s) x {characters} in {stepped_s:.1f} s; retrievals: {per_db}" + (f"; log {args.log}" if args.log else ""))
     return 0
 
 
