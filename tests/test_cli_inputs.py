@@ -2,11 +2,9 @@
 takes seconds): one line, exit 2, within a second."""
 
 import json
+import os
 import subprocess
 import sys
-import time
-
-import os
 from pathlib import Path
 
 import pytest

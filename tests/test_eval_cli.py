@@ -91,7 +91,7 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
         ([str(tmp_path / "missing.pt"), "--db", *dbs, "--out", str(out)], "checkpoint not found"),
         ([str(not_ckpt), "--db", *dbs, "--out", str(out)], "racon checkpoint"),
         ([ckpt, "--db", "dragons", "--out", str(out)], "unknown database 'dragons'"),
-        ([ckpt, "--db", str(tmp_path / "nowhere.npz"), "--out", str(out)], "motion database not found"),
+        ([ckpt, "--db", str(tmp_path / "nowhere.npz"), "--out", str(out)], "--db: database file not found"),
         ([ckpt, "--db", *dbs, "--out", str(a_file)], "taken is not a folder"),
         ([ckpt, "--db", *dbs, "--out", str(a_file / "sub")], "taken is not a folder"),
         ([ckpt, "--db", *dbs, "--device", "tpu", "--out", str(out)], "unknown device 'tpu'"),

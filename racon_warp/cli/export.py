@@ -13,6 +13,7 @@ from .console import add_group, positive_int
 from .inputs import check_exported
 from .play import _add_play_command, _load_script, _play_rollout, _progress
 
+
 def cmd_export(args) -> int:
     from ..errors import RaconError
     from ..io import check_output_file

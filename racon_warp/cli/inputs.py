@@ -57,10 +57,14 @@ def check_script(path: Path | None) -> None:
 
 
 def check_played(args) -> None:
-    """``racon play`` and ``racon export usd/video``: checkpoint, --db and --script."""
+    """``racon play`` and ``racon export usd/video``: --script, the checkpoint and --db."""
+    if getattr(args, "web", False):
+        from ..export.web import check_web_available
+
+        check_web_available()
+    check_script(args.script)
     check_checkpoint_path(args.checkpoint)
     check_databases(args.db, "--db")
-    check_script(args.script)
 
 
 def check_evaluated(args) -> None:

@@ -84,7 +84,9 @@ def cmd_play(args) -> int:
         check_output_file(args.log, "retrieval log", suffixes=(".jsonl",), overwrite=args.overwrite, ours=written_by_racon)
     if args.headless and args.script is None:
         raise ValueError("--headless needs --script FILE (there is nobody to steer)")
-    if not args.headless:
+    if args.headless and args.web:
+        raise ValueError("--headless and --web exclude each other: --web serves the play in a browser")
+    if not (args.headless or args.web):
         check_viewer_available()
     script = _load_script(args.script)
     if args.headless:
@@ -99,7 +101,15 @@ def cmd_play(args) -> int:
         with CompileNotice(enabled=not args.quiet):
             session = _open_session(args, script, record=False)
         t0 = time.perf_counter()
-        run_viewer(session, script, max_speed=args.max_speed)
+        if args.web:
+            from ..export.web import run_web_viewer
+
+            try:
+                run_web_viewer(session, script, max_speed=args.max_speed, host=args.host, port=args.port, num_steps=args.frames)
+            except KeyboardInterrupt:  # how a served play ends: the log and summary are still written
+                pass
+        else:
+            run_viewer(session, script, max_speed=args.max_speed)
         stepped_s = time.perf_counter() - t0
     if args.log is not None:
         text = "".join(e.to_json() + "\n" for e in session.retrievals).encode()
@@ -161,6 +171,9 @@ def add_play_parser(sub, formatter) -> None:
         example="play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl",
     )  # fmt: skip
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
+    play.add_argument("--web", action="store_true", help="serve the play as a web page instead of a window (pip install -e '.[web]'): drag the command, pick the database, steer with the keys")
+    play.add_argument("--host", default="127.0.0.1", help="--web: address to serve on (0.0.0.0: every interface; or keep it local and forward the port with ssh -L)")
+    play.add_argument("--port", type=positive_int, default=8080, help="--web: port to serve on")
     play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
     play.add_argument("--overwrite", action="store_true", help="replace the --log file even if racon did not write it")
     play.add_argument("--json", action="store_true", help="print one JSON summary")
