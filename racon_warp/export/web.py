@@ -49,6 +49,13 @@ LOG_EVERY_S = 0.5
 """Shortest interval [s] between two command log lines while the command keeps changing."""
 CAMERA_OFFSET_M = np.array([0.0, -4.0, 0.6])
 """A new page's camera position relative to what it looks at [m], world frame: from -y, as the videos film."""
+CAMERA_PITCH_DEG = math.degrees(math.atan2(-CAMERA_OFFSET_M[2], -CAMERA_OFFSET_M[1]))
+"""Its pitch [deg] (looking down at the character)."""
+CAMERA_YAW_DEG = 90.0
+"""Its yaw [deg]: looking along +y (Newton's convention, z up: 0 looks along +x)."""
+CAMERA_SETTLE_STEPS = 30
+"""Control steps after a camera is placed before it follows the character: following moves each
+page's camera from what the page last reported, which is the placed view only once it arrived."""
 CAMERA_TARGET_HEIGHT_M = 0.9
 """Height [m] of the point the camera looks at, above the character's ground position."""
 KEYS = {"arrowup": "up", "arrowdown": "down", "arrowleft": "left", "arrowright": "right"}
@@ -165,8 +172,10 @@ class CommandPage:
     """The page's controls (stick, sliders, selector, keys, status) on a viser server, feeding
     ``controls``; :meth:`show` moves them with the character once per step."""
 
-    def __init__(self, server, controls: WebControls, max_speed: float):
-        self.server, self.controls = server, controls
+    def __init__(self, server, controls: WebControls, max_speed: float, place_camera):
+        """``place_camera(position (3,) [m], pitch [deg], yaw [deg])`` sets every page's camera
+        (``ViewerViser.set_camera``)."""
+        self.server, self.controls, self.place_camera = server, controls, place_camera
         names = controls.database_names
         self._showing = False  # True while the page shows a command set here: the callbacks it fires are not the user's
         gui = server.gui
@@ -201,6 +210,8 @@ class CommandPage:
         self.handle.on_update(self._on_handle)
         self._target: np.ndarray | None = None
         self._placed: set[int] = set()  # the browsers whose camera was placed at the character
+        self._follow_from_step = 0
+        self._orbit: np.ndarray | None = None
 
     def _from_user(self, event) -> bool:
         return event.client is not None and not self._showing
@@ -234,15 +245,24 @@ class CommandPage:
         finally:
             self._showing = False
         target = np.array([float(root[0]), float(root[1]), CAMERA_TARGET_HEIGHT_M])
-        moved = target - (self._target if self._target is not None else target)
-        for client_id, client in self.server.get_clients().items():
-            with client.atomic():
-                if client_id not in self._placed:  # a new page: the videos' view of the character
-                    client.camera.look_at, client.camera.position = target, target + CAMERA_OFFSET_M
-                    self._placed.add(client_id)
-                else:  # then the camera follows the character, keeping the user's orbit
-                    client.camera.look_at = np.asarray(client.camera.look_at) + moved
-                    client.camera.position = np.asarray(client.camera.position) + moved
+        clients = self.server.get_clients()
+        if self._target is None or set(clients) - self._placed:
+            # the first step, or a new page: the videos' view of the character, through the viewer, which
+            # also gives it to a page that connects later and holds it until the page has reported its own
+            self.place_camera(target + CAMERA_OFFSET_M, CAMERA_PITCH_DEG, CAMERA_YAW_DEG)
+            self._placed = set(clients)
+            self._follow_from_step = step + CAMERA_SETTLE_STEPS
+            self._orbit = CAMERA_OFFSET_M  # the first follow puts the camera exactly there (the viewer keeps its own orbit distance)
+        elif step >= self._follow_from_step:
+            # the camera looks at the character from where the user orbited or zoomed it: the offset
+            # of the camera from what it looks at, as the page last reported it (a report that lags
+            # behind the last move still has the same offset)
+            for client in clients.values():
+                orbit = self._orbit if self._orbit is not None else np.asarray(client.camera.position, np.float64) - np.asarray(client.camera.look_at, np.float64)
+                with client.atomic():
+                    client.camera.look_at = target
+                    client.camera.position = target + orbit
+            self._orbit = None
         self._target = target
 
 
@@ -256,6 +276,8 @@ def run_web_viewer(
     """Serve the play session on ``host:port`` (or drive ``viewer``, a ``ViewerViser``) until
     ``num_steps`` control steps ran (None: until Ctrl-C, which ends it cleanly), paced to real
     time. With ``script``, the script drives the commands. Shows the first character."""
+    import warp as wp
+
     from .scene import DisplayScene
 
     if viewer is None:
@@ -269,7 +291,7 @@ def run_web_viewer(
     viewer.set_world_offsets((0.0, 0.0, 0.0))  # the ghost where the character is, not beside it
     names = session.database_names
     controls = WebControls(names, max_speed, scripted=script is not None)
-    page = CommandPage(viewer.server, controls, max_speed)
+    page = CommandPage(viewer.server, controls, max_speed, place_camera=lambda position, pitch, yaw: viewer.set_camera(wp.vec3(*position), pitch, yaw))
     track = script.track(num_steps or 10**7) if script is not None else None
     command_log = CommandLog()
     log.info("play in a browser: %s (on a remote machine: ssh -L %d:localhost:%d HOST, then http://localhost:%d); Ctrl-C ends",

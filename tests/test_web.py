@@ -1,0 +1,199 @@
+"""``racon play --web``: what the page's inputs mean (without a browser), and the page itself in
+a real headless Chromium (Debian's ``chromium`` package; skipped where it is not installed):
+the character on screen, steered and switched through the page, as the play log shows."""
+
+import io
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import racon_warp
+from racon_warp.cli import main
+from racon_warp.export.web import STICK_RADIUS_M, CommandLog, WebControls
+
+from .browser import Browser, chromium_executable
+from .conftest import motion_file
+
+LEFT_TOL_DEG = 30
+"""How far [deg] the direction ArrowLeft commands may lie from the camera's left (-x): viser's
+camera turns with the arrow keys too, before the page reads the camera's yaw."""
+
+
+# -- the page's inputs, without a browser -------------------------------------------------------
+def test_the_stick_sets_direction_and_speed():
+    """The handle's direction from the character is the command's direction, its distance the
+    speed (STICK_RADIUS_M away: the maximum; beyond it the speed stays at the maximum)."""
+    c = WebControls(["loco", "zombie"], max_speed=4.0)
+    c.on_stick(0.0, 0.5 * STICK_RADIUS_M)
+    assert c.command() == pytest.approx((90.0, 2.0))
+    c.on_stick(-3.0, -3.0)
+    assert c.command() == pytest.approx((225.0, 4.0))
+    c.on_stick(0.01, 0.0)  # inside the dead zone: stop, keep the direction
+    assert c.command() == pytest.approx((225.0, 0.0))
+    c.on_sliders(direction_deg=-30.0, speed=9.0)
+    assert c.command() == pytest.approx((330.0, 4.0))  # the speed clamped to --max-speed
+    assert c.stick_offset() == pytest.approx((STICK_RADIUS_M * math.cos(math.radians(330)), STICK_RADIUS_M * math.sin(math.radians(330))))
+
+
+def test_the_page_keys_mean_what_the_local_viewers_keys_mean():
+    """Arrows steer relative to the camera (here looking along +y: left is -x), PageUp/PageDown
+    change the speed by 0.25 m/s, 0 stops, digits choose the database."""
+    c = WebControls(["loco", "zombie"], max_speed=4.0)
+    c.on_page_key("arrowleft", camera_yaw=math.pi / 2)
+    for _ in range(3):
+        c.on_page_key("pageup", camera_yaw=0.0)
+    c.on_page_key("pagedown", camera_yaw=0.0)
+    assert c.command() == pytest.approx((180.0, 0.5))
+    c.on_page_key("0", camera_yaw=0.0)
+    assert c.command()[1] == 0.0
+    c.on_page_key("2", camera_yaw=0.0)
+    assert c.take_database() == "zombie" and c.take_database() is None
+    c.on_database("nowhere")
+    assert c.take_database() is None
+
+
+def test_a_script_drives_and_the_page_only_switches_databases():
+    c = WebControls(["loco", "zombie"], scripted=True)
+    c.drive(90.0, 1.5)
+    c.on_stick(1.0, 0.0)
+    c.on_sliders(direction_deg=10.0, speed=0.5)
+    c.on_page_key("arrowleft", camera_yaw=0.0)
+    assert c.command() == pytest.approx((90.0, 1.5))
+    c.on_database("zombie")
+    assert c.take_database() == "zombie"
+
+
+def test_command_log_throttles_a_drag_and_logs_where_it_settles(caplog):
+    now = [0.0]
+    log_command = CommandLog(every_s=0.5, clock=lambda: now[0])
+    with caplog.at_level("INFO", logger="racon_warp.export.web"):
+        assert log_command(0, 0.0, 0.0)
+        assert not log_command(1, 0.0, 0.0)  # unchanged
+        now[0] = 1.0
+        assert log_command(30, 10.0, 1.0)  # a change after a quiet spell: at once
+        now[0] = 1.1
+        assert not log_command(33, 20.0, 1.0)  # dragged on: not yet
+        now[0] = 1.6
+        assert log_command(45, 25.0, 1.0)  # where it settled
+    assert [r.getMessage() for r in caplog.records] == ["step 0: command 0 deg at 0.00 m/s", "step 30: command 10 deg at 1.00 m/s", "step 45: command 25 deg at 1.00 m/s"]
+
+
+def test_missing_extra_is_one_line(capsys, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "viser" else real(name, *a))
+    assert main(["play", "ckpt.pt", "--web"]) == 2
+    assert capsys.readouterr().err == "racon: error: racon play --web needs the viser package: pip install -e '.[web]'\n"
+
+
+# -- the page in a real browser --------------------------------------------------------------------
+CHROMIUM = pytest.mark.skipif(chromium_executable() is None, reason="no chromium (apt-get install -y chromium; .ci/run installs it)")
+VISER = pytest.mark.skipif(__import__("importlib").util.find_spec("viser") is None, reason="the web extra is not installed (pip install -e '.[web]')")
+PAGE_TIMEOUT_S = 120.0
+"""Longest wait [s] for the page to show the character (software WebGL on a busy CPU)."""
+MIN_CHARACTER_PIXELS = 400
+"""Pixels of the database's colour that count as the character being on screen (it covers thousands at 960x540)."""
+
+
+def colour_pixels(png: bytes, rgb: tuple[float, float, float], width_share: float = 0.6) -> int:
+    """Pixels of the left ``width_share`` of the screenshot (the GUI panel is on the right) whose
+    colour has the hue of ``rgb`` (0-1) under any lighting: the same direction away from grey."""
+    from PIL import Image
+
+    image = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), np.float64)
+    image = image[:, : int(width_share * image.shape[1])]
+    chroma = image - image.mean(axis=2, keepdims=True)
+    target = np.asarray(rgb) * 255.0
+    target = target - target.mean()
+    strength = np.linalg.norm(chroma, axis=2)
+    cosine = (chroma @ target) / np.maximum(strength * np.linalg.norm(target), 1e-9)
+    return int(np.sum((cosine > 0.97) & (strength > 0.35 * np.linalg.norm(target))))
+
+
+def wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.5):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """An untrained checkpoint on two databases (blue locomotion, orange cartwheel)."""
+    from racon_warp.learning.configs import get_config
+    from racon_warp.learning.runner import HierarchicalRunner
+    from racon_warp.motion import load_motion
+    from racon_warp.motion.database import MotionDatabase
+    from racon_warp.sim.env import RaconEnv
+
+    out = tmp_path_factory.mktemp("web")
+    dbs = {}
+    for name, file, contacts in (("locomotion", "humanoid3d_walk.txt", "feet"), ("cartwheel", "humanoid3d_cartwheel.txt", "hands")):
+        dbs[name] = MotionDatabase.build(name, [load_motion(motion_file(f"deepmimic/{file}")).resampled(30).ground_aligned()], contacts=contacts)
+        dbs[name].save(out / f"{name}.npz")
+    cfg = get_config("racon")
+    HierarchicalRunner(cfg, RaconEnv(cfg.env, dbs, 1), None).checkpoints.save(out / "ckpt.pt")
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@CHROMIUM
+@VISER
+def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
+    """``racon play --web`` in a subprocess, its page in headless Chromium: a screenshot shows the
+    character in its database's colour; ArrowLeft pressed in the page turns the command to the
+    camera's left (the page looks along +y: -x, 180 deg), as the play log says; key 2 switches to
+    the second database, and the character turns its colour. Ctrl-C ends the play, exit 0."""
+    from racon_warp.export.style import database_color
+
+    err_path = tmp_path / "play.err"
+    env = {**os.environ, "PYTHONPATH": str(Path(racon_warp.__file__).parents[1])}
+    argv = [sys.executable, "-m", "racon_warp.cli", "play", str(checkpoint / "ckpt.pt"), "--web", "--port", str(free_port()),
+            "--db", str(checkpoint / "locomotion.npz"), str(checkpoint / "cartwheel.npz"), "--log", str(tmp_path / "retrievals.jsonl")]  # fmt: skip
+    with open(err_path, "w") as err:
+        play = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True, env=env, cwd=tmp_path)
+    try:
+        log = lambda: err_path.read_text()  # noqa: E731
+        url = wait_for(lambda: (m := re.search(r"play in a browser: (http://\S+)", log())) and m[1], PAGE_TIMEOUT_S, "the play's URL in its log")
+        with Browser() as page:
+            page.open(url)
+            blue = wait_for(lambda: colour_pixels(page.screenshot(), database_color("locomotion")) > MIN_CHARACTER_PIXELS, PAGE_TIMEOUT_S, "the character on the page")
+            assert blue
+            page.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")  # software-WebGL notice
+            if os.environ.get("RACON_WEB_SCREENSHOT"):  # how docs/play_web.png is made
+                Path(os.environ["RACON_WEB_SCREENSHOT"]).write_bytes(page.screenshot())
+            assert re.findall(r"command (\d+) deg", log()) == ["0"]
+            page.press("ArrowLeft")
+            turned = wait_for(lambda: re.findall(r"step \d+: command (\d+) deg at 0.00 m/s", log())[1:], 30.0, "the new direction in the play log")
+            # the camera's left, -x; viser's own arrow-key camera control turns the view a little with the press
+            assert abs(int(turned[0]) - 180) <= LEFT_TOL_DEG, turned
+            page.press("2")
+            wait_for(lambda: "switching to database 'cartwheel'" in log(), 30.0, "the database switch in the play log")
+            wait_for(lambda: colour_pixels(page.screenshot(), database_color("cartwheel")) > MIN_CHARACTER_PIXELS, 30.0, "the character in the second database's colour")
+        play.send_signal(signal.SIGINT)
+        out, _ = play.communicate(timeout=60)
+    finally:
+        if play.poll() is None:
+            play.kill()
+            play.wait()
+    assert play.returncode == 0, log()
+    assert out.startswith("played ") and "retrievals: locomotion" in out and "cartwheel" in out, out
+    assert "Traceback" not in log() and "viser" not in out  # viser's banner kept off stdout
