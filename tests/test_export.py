@@ -248,7 +248,7 @@ def test_plot_from_jsonl_and_tensorboard(tmp_path):
     series = load_run_scalars(run)
     np.testing.assert_allclose(series["reward/r_g"][1], [1, 2, 3, 4, 5])  # JSONL wins over TensorBoard
     np.testing.assert_allclose(series["episode/mean_length_s"][1], [3, 4, 5, 6, 7], rtol=1e-6)
-    titles = [t for t, _ in panel_tags(series)]
+    titles = [p.title for p, _ in panel_tags(series)]
     assert titles == ["Rewards (mean per step)", "Episode length [s]", "Discriminator accuracy", "Throughput [env-steps/s]"]
     out = plot_run(run)
     with Image.open(out) as im:
@@ -276,3 +276,32 @@ def test_database_colours_are_stable():
     assert database_color("my_dance") == database_color("my_dance") != database_color("locomotion")
     assert database_color("my_dance") != database_color("my_walk")
     assert all(0 <= c <= 1 for c in ghost_color("my_dance"))
+
+
+def test_plot_panels_are_readable():
+    """Counts and shares never share an axis (the 'Episodes' panel drew ~40 episodes and 0-1
+    shares together, the shares flat on the floor); every y axis names its unit; share panels
+    span [0, 1]; no legend lies over its curves."""
+    from racon_warp.export.plot import draw_run, panel_tags
+
+    its = np.arange(1, 6)
+    series = {
+        "episode/finished": (its, 40.0 + its), "episode/fall_share": (its, 0.1 * its), "episode/reference_far_share": (its, 0.9 - 0.1 * its),
+        "episode/terminations_per_env": (its, 2.0 + 0 * its), "controller/value": (its, 35.0 - its), "controller/entropy": (its, 14.0 + 0 * its),
+        "controller/surrogate": (its, 0.01 * its), "retrieval/distinct_clips": (its, 50.0 + its), "retrieval/weight_mean": (its, 1.0 + 0 * its),
+        "disc/accuracy_demo": (its, 0.9 - 0.1 * its),
+    }  # fmt: skip
+    panels = {tag: panel for panel, tags in panel_tags(series) for tag in tags}
+    assert set(panels) == set(series)
+    for a, b in (("episode/finished", "episode/fall_share"), ("controller/value", "controller/entropy"), ("controller/value", "controller/surrogate"),
+                 ("retrieval/distinct_clips", "retrieval/weight_mean"), ("episode/finished", "episode/terminations_per_env")):  # fmt: skip
+        assert panels[a] is not panels[b], (a, b)
+    fig = draw_run(series, "run")
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    for ax in (ax for ax in fig.axes if ax.get_visible()):
+        assert ax.get_ylabel(), ax.get_title()
+        if "share" in ax.get_ylabel():
+            assert ax.get_ylim()[0] <= 0.0 and ax.get_ylim()[1] >= 1.0, ax.get_title()
+        legend = ax.get_legend().get_window_extent(renderer)
+        assert not legend.overlaps(ax.get_window_extent(renderer)), ax.get_title()

@@ -3,12 +3,16 @@
 Scalars come from ``RUN_DIR/metrics.jsonl`` (one JSON object of scalar statistics per
 iteration, with key ``"iteration"``) and from the TensorBoard event files under
 ``RUN_DIR/tensorboard`` (read with TensorBoard's ``EventAccumulator``). Where both hold a tag,
-the JSONL values are used. Tags are grouped into panels by prefix (:data:`PANELS`).
+the JSONL values are used. Tags are grouped into panels (:data:`PANELS`) so that each panel
+holds quantities of one unit and scale, named on its y axis; legends sit beside the axes, never
+over the curves.
 """
 
 from __future__ import annotations
 
+import fnmatch
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,19 +20,35 @@ import numpy as np
 from ..io import atomic_write, check_output_file, parse_json
 from ..marks import MARK, written_by_racon
 
-PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("Rewards (mean per step)", ("reward/",)),
-    ("Episode length [s]", ("episode/mean_length_s",)),
-    ("Episodes", ("episode/",)),
-    ("Discriminator accuracy", ("disc/accuracy",)),
-    ("Discriminator training", ("disc/",)),
-    ("Controller PPO", ("controller/",)),
-    ("Retriever PPO", ("retriever/",)),
-    ("Retrieval", ("retrieval/",)),
-    ("Throughput [env-steps/s]", ("perf/env_steps_per_s", "perf/env_only_steps_per_s")),
+@dataclass(frozen=True)
+class Panel:
+    title: str
+    tags: tuple[str, ...]
+    """Tag patterns it shows (``fnmatch``: ``reward/*``)."""
+    ylabel: str
+    """What its y axis measures, with the unit."""
+    share: bool = False
+    """Values are shares in [0, 1]: the y axis always spans [0, 1]."""
+
+
+PANELS: tuple[Panel, ...] = (
+    Panel("Rewards (mean per step)", ("reward/*",), "reward per step"),
+    Panel("Episode length [s]", ("episode/mean_length_s",), "mean episode length [s]"),
+    Panel("Episodes ended", ("episode/finished",), "episodes per iteration"),
+    Panel("Episode ends per character", ("episode/terminations_per_env",), "per character and iteration"),
+    Panel("Why episodes ended", ("episode/*_share",), "share of ended episodes", share=True),
+    Panel("Discriminator accuracy", ("disc/accuracy*",), "share classified right", share=True),
+    Panel("Discriminator losses", ("disc/loss", "disc/grad_penalty", "disc/logit_reg"), "loss"),
+    Panel("Discriminator logits", ("disc/mean_logit*",), "mean logit"),
+    Panel("PPO value loss", ("controller/value", "retriever/value"), "value loss"),
+    Panel("PPO surrogate loss", ("controller/surrogate", "retriever/surrogate"), "surrogate loss"),
+    Panel("Policy entropy", ("controller/entropy", "retriever/entropy"), "entropy [nats]"),
+    Panel("Distinct clips retrieved", ("retrieval/distinct_clips",), "clips per iteration"),
+    Panel("Retrieval weights", ("retrieval/weight_*",), "feature weight"),
+    Panel("Throughput [env-steps/s]", ("perf/env_steps_per_s", "perf/env_only_steps_per_s"), "env-steps/s"),
 )
-"""Panel title and the tag prefixes it shows, in drawing order; a tag goes to the first panel
-that matches it."""
+"""The panels in drawing order; a tag goes to the first panel with a pattern that matches it
+(tags no panel matches, such as learning rates and fault counters, are not drawn)."""
 
 Series = dict[str, tuple[np.ndarray, np.ndarray]]
 """Tag -> (iterations (K,) int64, values (K,) float64), sorted by iteration."""
@@ -96,45 +116,57 @@ def load_run_scalars(run_dir: str | Path) -> Series:
     return series
 
 
-def panel_tags(series: Series) -> list[tuple[str, list[str]]]:
+def panel_tags(series: Series) -> list[tuple[Panel, list[str]]]:
     """The panels that have data, each with its tags (sorted), in :data:`PANELS` order."""
     panels, taken = [], set()
-    for title, prefixes in PANELS:
-        tags = sorted(t for t in series if t.startswith(prefixes) and t not in taken and np.isfinite(series[t][1]).any())
+    for panel in PANELS:
+        tags = sorted(t for t in series if t not in taken and np.isfinite(series[t][1]).any() and any(fnmatch.fnmatchcase(t, p) for p in panel.tags))
         taken.update(tags)
         if tags:
-            panels.append((title, tags))
+            panels.append((panel, tags))
     return panels
 
 
-def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | None = None, overwrite: bool = True) -> Path:
-    """Draw the run's curves into one PNG (default ``RUN_DIR/curves.png``), written atomically;
-    an existing file is replaced only with ``overwrite``."""
+def draw_run(series: Series, title: str):
+    """A matplotlib ``Figure`` of the panels that have data (:func:`panel_tags`), three a row."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
-    run_dir = Path(run_dir)
-    series = load_run_scalars(run_dir)
-    out = check_output_file(run_dir / "curves.png" if out is None else out, "plot", suffixes=(".png",), overwrite=overwrite, ours=written_by_racon)
     panels = panel_tags(series)
     if not panels:
-        raise ValueError(f"{run_dir}: none of the scalars ({', '.join(sorted(series)[:8])}, ...) belongs to a known panel")
-    cols = 2 if len(panels) > 1 else 1
+        raise ValueError(f"none of the scalars ({', '.join(sorted(series)[:8])}, ...) belongs to a known panel")
+    cols = min(3, len(panels))
     rows = math.ceil(len(panels) / cols)
-    fig = Figure(figsize=(6.5 * cols, 3.6 * rows), dpi=100, layout="constrained")
+    fig = Figure(figsize=(6.0 * cols, 3.2 * rows), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax, (panel, tags) in zip(axes, panels):
         for tag in tags:
             steps, values = series[tag]
             ax.plot(steps, values, label=tag, marker="." if len(steps) < 30 else None, linewidth=1.2)
-        ax.set_title(panel)
+        ax.set_title(panel.title)
         ax.set_xlabel("iteration")
+        ax.set_ylabel(panel.ylabel)
+        if panel.share:
+            ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.legend(fontsize=7, loc="best")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False)  # beside the curves
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
-    fig.suptitle(title or str(run_dir))
+    fig.suptitle(title)
+    return fig
+
+
+def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | None = None, overwrite: bool = True) -> Path:
+    """Draw the run's curves into one PNG (default ``RUN_DIR/curves.png``), written atomically;
+    an existing file is replaced only with ``overwrite`` or when racon wrote it."""
+    run_dir = Path(run_dir)
+    series = load_run_scalars(run_dir)
+    out = check_output_file(run_dir / "curves.png" if out is None else out, "plot", suffixes=(".png",), overwrite=overwrite, ours=written_by_racon)
+    try:
+        fig = draw_run(series, title or str(run_dir))
+    except ValueError as e:
+        raise ValueError(f"{run_dir}: {e}") from None
     return atomic_write(out, lambda f: fig.savefig(f, format="png", metadata={"Comment": MARK}))
