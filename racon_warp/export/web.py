@@ -47,15 +47,17 @@ STICK_DEAD_ZONE_M = 0.05
 """Handle distance [m] below which the stick commands speed 0 (the direction is kept)."""
 LOG_EVERY_S = 0.5
 """Shortest interval [s] between two command log lines while the command keeps changing."""
-CAMERA_OFFSET_M = np.array([0.0, -4.0, 0.6])
+CAMERA_OFFSET_M = np.array([0.0, -4.5, 0.9])
 """A new page's camera position relative to what it looks at [m], world frame: from -y, as the videos film."""
 CAMERA_PITCH_DEG = math.degrees(math.atan2(-CAMERA_OFFSET_M[2], -CAMERA_OFFSET_M[1]))
 """Its pitch [deg] (looking down at the character)."""
 CAMERA_YAW_DEG = 90.0
 """Its yaw [deg]: looking along +y (Newton's convention, z up: 0 looks along +x)."""
-CAMERA_SETTLE_STEPS = 30
-"""Control steps after a camera is placed before it follows the character: following moves each
-page's camera from what the page last reported, which is the placed view only once it arrived."""
+CAMERA_SETTLE_STEPS = 15
+"""Control steps between two moves of the pages' cameras (0.5 s): a page eases its camera to a new
+pose, and the next move starts from the pose the page reports, which must have settled."""
+CAMERA_RECENTER_M = 0.2
+"""How far [m] the character may be from where a camera looks before the camera follows it."""
 CAMERA_TARGET_HEIGHT_M = 0.9
 """Height [m] of the point the camera looks at, above the character's ground position."""
 KEYS = {"arrowup": "up", "arrowdown": "down", "arrowleft": "left", "arrowright": "right"}
@@ -254,15 +256,19 @@ class CommandPage:
             self._follow_from_step = step + CAMERA_SETTLE_STEPS
             self._orbit = CAMERA_OFFSET_M  # the first follow puts the camera exactly there (the viewer keeps its own orbit distance)
         elif step >= self._follow_from_step:
-            # the camera looks at the character from where the user orbited or zoomed it: the offset
-            # of the camera from what it looks at, as the page last reported it (a report that lags
-            # behind the last move still has the same offset)
+            # every CAMERA_SETTLE_STEPS, each page's camera is moved to look at the character from where
+            # the user orbited or zoomed it: its offset from what it looks at, as the page reported it
+            # once the last move had settled (a page eases its camera to a new pose: read in between,
+            # the offset would shrink with every move)
             for client in clients.values():
-                orbit = self._orbit if self._orbit is not None else np.asarray(client.camera.position, np.float64) - np.asarray(client.camera.look_at, np.float64)
-                with client.atomic():
-                    client.camera.look_at = target
-                    client.camera.position = target + orbit
+                look_at = np.asarray(client.camera.look_at, np.float64)
+                orbit = self._orbit if self._orbit is not None else np.asarray(client.camera.position, np.float64) - look_at
+                if self._orbit is not None or np.linalg.norm(target - look_at) > CAMERA_RECENTER_M:
+                    with client.atomic():  # position first: viser moves look_at along with it
+                        client.camera.position = target + orbit
+                        client.camera.look_at = target
             self._orbit = None
+            self._follow_from_step = step + CAMERA_SETTLE_STEPS
         self._target = target
 
 
