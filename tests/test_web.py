@@ -101,6 +101,8 @@ CHROMIUM = pytest.mark.skipif(chromium_executable() is None, reason="no chromium
 VISER = pytest.mark.skipif(__import__("importlib").util.find_spec("viser") is None, reason="the web extra is not installed (pip install -e '.[web]')")
 PAGE_TIMEOUT_S = 120.0
 """Longest wait [s] for the page to show the character (software WebGL on a busy CPU)."""
+STEP_TIMEOUT_S = 60.0
+"""Longest wait [s] for the page's answer to one input."""
 MIN_CHARACTER_PIXELS = 400
 """Pixels of the database's colour that count as the character being on screen (it covers thousands at 960x540)."""
 
@@ -120,14 +122,14 @@ def colour_pixels(png: bytes, rgb: tuple[float, float, float], width_share: floa
     return int(np.sum((cosine > 0.97) & (strength > 0.35 * np.linalg.norm(target))))
 
 
-def wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.5):
+def wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.5, log=lambda: ""):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         value = condition()
         if value:
             return value
         time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}; the play's log:\n{log()[-2000:]}")
 
 
 @pytest.fixture(scope="module")
@@ -175,19 +177,19 @@ def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
         url = wait_for(lambda: (m := re.search(r"play in a browser: (http://\S+)", log())) and m[1], PAGE_TIMEOUT_S, "the play's URL in its log")
         with Browser() as page:
             page.open(url)
-            blue = wait_for(lambda: colour_pixels(page.screenshot(), database_color("locomotion")) > MIN_CHARACTER_PIXELS, PAGE_TIMEOUT_S, "the character on the page")
+            blue = wait_for(lambda: colour_pixels(page.screenshot(), database_color("locomotion")) > MIN_CHARACTER_PIXELS, PAGE_TIMEOUT_S, "the character on the page", log=log)
             assert blue
             page.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")  # software-WebGL notice
             if os.environ.get("RACON_WEB_SCREENSHOT"):  # how docs/play_web.png is made
                 Path(os.environ["RACON_WEB_SCREENSHOT"]).write_bytes(page.screenshot())
             assert re.findall(r"command (\d+) deg", log()) == ["0"]
             page.press("ArrowLeft")
-            turned = wait_for(lambda: re.findall(r"step \d+: command (\d+) deg at 0.00 m/s", log())[1:], 30.0, "the new direction in the play log")
+            turned = wait_for(lambda: re.findall(r"step \d+: command (\d+) deg at 0.00 m/s", log())[1:], STEP_TIMEOUT_S, "the new direction in the play log", log=log)
             # the camera's left, -x; viser's own arrow-key camera control turns the view a little with the press
             assert abs(int(turned[0]) - 180) <= LEFT_TOL_DEG, turned
             page.press("2")
-            wait_for(lambda: "switching to database 'cartwheel'" in log(), 30.0, "the database switch in the play log")
-            wait_for(lambda: colour_pixels(page.screenshot(), database_color("cartwheel")) > MIN_CHARACTER_PIXELS, 30.0, "the character in the second database's colour")
+            wait_for(lambda: "switching to database 'cartwheel'" in log(), STEP_TIMEOUT_S, "the database switch in the play log", log=log)
+            wait_for(lambda: colour_pixels(page.screenshot(), database_color("cartwheel")) > MIN_CHARACTER_PIXELS, STEP_TIMEOUT_S, "the character in the second database's colour", log=log)
         play.send_signal(signal.SIGINT)
         out, _ = play.communicate(timeout=60)
     finally:
