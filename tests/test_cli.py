@@ -125,7 +125,7 @@ def test_compile_notice_reports_new_kernel_modules(tmp_path, monkeypatch, capsys
         time.sleep(0.1)
     err = capsys.readouterr().err
     assert "compiling Warp kernels" in err and "0 modules done" in err
-    assert err.rstrip().endswith("compiled 1 Warp kernel modules in 0 s (cached for the next run)")
+    assert err.rstrip().endswith("compiled 1 Warp kernel module in 0 s (cached for the next run)")
 
 
 def test_outputs_never_clobber_what_racon_did_not_write(capsys, tmp_path):

@@ -60,3 +60,31 @@ print("racon: done", file=sys.stderr)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stderr.splitlines() == ["racon: compiling Warp kernels ...", "native library: something else", "racon: done"], r.stderr
+
+
+def test_log_lines_start_a_line_of_their_own_after_a_compile_notice(tmp_path, monkeypatch):
+    """On a terminal the compile notice rewrites one line without ending it; a log line written
+    meanwhile starts on a line of its own (it was glued to the notice: ``... 5 sracon: world of
+    64 characters ...``), and the notice goes on below it."""
+    import time
+
+    import warp as wp
+
+    from racon_warp.cli.console import CompileNotice
+    from racon_warp.cli.main import say
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    err = Terminal()
+    monkeypatch.setattr(sys, "stderr", err)
+    monkeypatch.setattr(wp.config, "kernel_cache_dir", str(tmp_path))
+    with CompileNotice(interval_s=0.02):
+        (tmp_path / "wp_new_89abcde_p4242_t1").mkdir()
+        time.sleep(0.1)
+        say("racon: world of 64 characters on cpu")
+        time.sleep(0.1)
+    lines = err.getvalue().split("\n")
+    assert "racon: world of 64 characters on cpu" in lines, lines
+    assert lines[-1] == "" and lines[-2].startswith("racon: compiled 0 Warp kernel modules"), lines

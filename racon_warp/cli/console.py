@@ -121,6 +121,7 @@ class CompileNotice:
         self._thread: threading.Thread | None = None
         self._shown = False
         self.compiled = 0
+        self._line_open = False  # on a terminal: the notice's line has no newline yet
         """Kernel modules Warp compiled (not found in its cache) while the notice ran; set by :meth:`stop`."""
 
     def __enter__(self) -> CompileNotice:
@@ -160,6 +161,7 @@ class CompileNotice:
             line = f"racon: compiling Warp kernels (first use on this machine; cached in {self._dir}): {done} modules done, {elapsed:.0f} s"
             if self._tty:
                 sys.stderr.write("\r" + line)
+                self._line_open = True
             elif elapsed - self._last_line_s >= self.log_every_s or not self._shown:
                 sys.stderr.write(line + " ...\n")  # not a terminal (a log file): a line now and then
                 self._last_line_s = elapsed
@@ -175,9 +177,17 @@ class CompileNotice:
         self._thread = None
         self.compiled = done = self._counts()[0]
         if self._shown:
-            end = "\n" if self._tty else ""  # finish the line the notice kept rewriting
-            sys.stderr.write(f"{end}racon: compiled {done} Warp kernel modules in {time.perf_counter() - self._start:.0f} s (cached for the next run)\n")
+            self.end_line()  # finish the line the notice kept rewriting
+            modules = "1 Warp kernel module" if done == 1 else f"{done} Warp kernel modules"
+            sys.stderr.write(f"racon: compiled {modules} in {time.perf_counter() - self._start:.0f} s (cached for the next run)\n")
             sys.stderr.flush()
+
+    def end_line(self) -> None:
+        """End the notice's terminal line, so that the next line written starts on its own (the
+        notice writes its next update on a line below)."""
+        if self._line_open:
+            sys.stderr.write("\n")
+            self._line_open = False
 
 
 _DIAGNOSTIC = re.compile(r"^\S+\.(?:cpp|cu|cc|c|h|hpp)(?::\d+)+: (?:warning|note|error|fatal error): ")
@@ -239,6 +249,12 @@ def compiler_output_hidden() -> Iterator[None]:
             if rest:
                 sys.stderr.write(rest)
                 sys.stderr.flush()
+
+
+def end_compile_notice_lines() -> None:
+    """Before writing a line to stderr: end the line of every running compile notice."""
+    for notice in list(CompileNotice.running):
+        notice.end_line()
 
 
 def stop_compile_notices() -> None:

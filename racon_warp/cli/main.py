@@ -13,7 +13,13 @@ import re
 import sys
 
 from ..errors import RaconError
-from .console import Formatter, compiler_output_hidden, start_warp, stop_compile_notices
+from .console import (
+    Formatter,
+    compiler_output_hidden,
+    end_compile_notice_lines,
+    start_warp,
+    stop_compile_notices,
+)
 
 __all__ = ["UsageError", "build_parser", "main", "say", "user_message"]
 
@@ -108,6 +114,7 @@ def say(line: str) -> None:
     """Write one line to ``sys.stderr`` above any progress bar on screen: tqdm clears its bar,
     the line is written, the bar is drawn again below it (written plainly, the line would be
     glued to the end of the bar)."""
+    end_compile_notice_lines()  # the same for a compile notice's line
     tqdm = sys.modules.get("tqdm")  # a bar can only be on screen once tqdm was imported
     if tqdm is not None and getattr(tqdm.tqdm, "_instances", None):
         tqdm.tqdm.write(line, file=sys.stderr)

@@ -324,8 +324,8 @@ def evaluate_checkpoint(policy: TrainedPolicy, dbset: DatabaseSet, reference: Re
     rollout_s = time.perf_counter() - t1
     stopped = None
     if ran < steps:
-        stopped = "every character's first episode had ended (a fall or the episode length); the metrics read no later step"
-        log.info("%s: stopped after %d of %d steps: %s", path, ran, steps, stopped)
+        stopped = "every character's first episode had ended"
+        log.info("%s: stopped after %d of %d steps: %s (a fall or a time-out), and no metric reads a later step", path, ran, steps, stopped)
     metrics = score(traj, torch.as_tensor(local, device=tdev), env_index, reference, config)
     return {
         "checkpoint": str(path),
