@@ -321,8 +321,8 @@ def run_cli(*args, env=None, timeout=900):
 def test_cli_train_resume_and_bad_input(db_files, tmp_path):
     out = tmp_path / "run"
     base = ("racon_warp.cli", "train", "--config", "racon-fixed-retriever", "--num-envs", "4", "--out", str(out), "--databases", *db_files, "--steps-per-iteration", str(STEPS), "--quiet")
-    r = run_cli(*base, "--iterations", "1")
-    assert r.returncode == 0, r.stderr
+    r = run_cli(*base, "--iterations", "1", "--resume", str(out))  # --resume OUT with no run in OUT yet: it starts (the README tour, run twice)
+    assert r.returncode == 0 and f"--resume {out}: no run there yet, starting one" in r.stderr, r.stderr
     # where the start-up time went, in parts that add up to the whole
     setup = re.search(r"set up in ([\d.]+) s: imports and devices ([\d.]+) s, databases ([\d.]+) s, environment ([\d.]+) s .*learners ([\d.]+) s", r.stderr)
     assert setup, r.stderr

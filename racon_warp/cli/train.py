@@ -133,9 +133,15 @@ def _config_name(text: str) -> str:
     return text
 
 
+def _starts_a_run(resume: str | None, out: str | None) -> bool:
+    """``--resume OUT`` where OUT holds no checkpoint yet: the run starts there (so that one
+    command, run again, continues its run; any other --resume must name a checkpoint)."""
+    return resume is not None and out is not None and Path(resume).resolve() == Path(out).resolve() and not any(Path(out).glob("model_*.pt"))
+
+
 def _check_train_inputs(args) -> None:
     """Before Warp and torch start: the checkpoints to resume or start from, and --databases."""
-    for source in (args.resume, args.init_from):
+    for source in (args.init_from, None if _starts_a_run(args.resume, args.out) else args.resume):
         if source is not None:
             check_checkpoint_path(source)
     check_databases(args.databases, "--databases")
@@ -157,6 +163,9 @@ def cmd_train(args) -> int:
     if not config.learn_controller and not (args.init_from or args.resume):
         source = "an ase-llc run (racon train --config ase-llc)" if config.skills is not None else "another run"
         raise ValueError(f"config {config.name!r} keeps its controller frozen: pass --init-from the checkpoint of {source} whose controller it drives")
+    if _starts_a_run(args.resume, args.out):
+        log.info("--resume %s: no run there yet, starting one", args.out)
+        args.resume = None
     replaced = _claim_run_folder(Path(args.out), args.resume, args.overwrite)
     for name in config.env.databases.names:
         DatabaseRef.parse(name).check("--databases: ")
@@ -277,7 +286,7 @@ def add_train_parser(sub, formatter) -> None:
         "retrieval statistics; new optimisers, environments and iteration count",
     )  # fmt: skip
     train.add_argument("--overwrite", action="store_true", help="start anew in an --out folder that holds another run (its checkpoints, metrics.jsonl and TensorBoard events are deleted); without it such a folder is refused unless --resume continues that run")
-    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads")
+    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads; --resume OUT continues the run in OUT, or starts it there if OUT holds none")
     train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (a name, a .npz file or a folder of motion files), env.databases.names (default: the config's)")
     train.add_argument("--steps-per-iteration", type=positive_int, help="rollout length in control steps, a multiple of 14 (default: the config's)")
     train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
