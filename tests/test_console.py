@@ -88,3 +88,37 @@ def test_log_lines_start_a_line_of_their_own_after_a_compile_notice(tmp_path, mo
     lines = err.getvalue().split("\n")
     assert "racon: world of 64 characters on cpu" in lines, lines
     assert lines[-1] == "" and lines[-2].startswith("racon: compiled 0 Warp kernel modules"), lines
+
+
+def test_every_option_of_every_command_says_what_it_does():
+    """``--help`` explains every option (``racon play --help`` showed ``--seed SEED`` bare), and
+    ``racon --help`` shows an example of every command a newcomer runs first."""
+    import argparse
+
+    from racon_warp.cli import build_parser
+
+    def parsers(parser, path=("racon",)):
+        yield path, parser
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    yield from parsers(sub, (*path, name))
+
+    bare = [f"{' '.join(path)} {a.option_strings[-1]}" for path, p in parsers(build_parser()) for a in p._actions
+            if a.option_strings and a.help in (None, "") and not isinstance(a, argparse._HelpAction)]  # fmt: skip
+    assert not bare, bare
+    top = build_parser().format_help()
+    for command in ("db build", "train", "eval", "play", "export video", "plot"):
+        assert f"  racon {command} " in top, command
+
+
+def test_bench_says_what_its_first_step_and_its_falls_mean(capsys):
+    """The benchmark's first step is 'kernel compilation' only when kernels were compiled, and
+    its falls are said to be expected (random joint targets, no policy), not a failure."""
+    from racon_warp.cli import main
+
+    assert main(["bench", "sim", "--num-envs", "2", "--frames", "3"]) == 0
+    out = capsys.readouterr().out
+    first = next(line for line in out.splitlines() if "first step" in line)
+    assert "kernel modules compiled" in first or "warm-up; kernels from Warp's cache" in first, first
+    assert "(expected: random joint targets, no policy)" in next(line for line in out.splitlines() if "fallen" in line), out

@@ -2,6 +2,7 @@
 USD and video export of the rollout, and bad input. CLI calls run in-process."""
 
 import json
+import re
 import logging
 import time
 
@@ -355,3 +356,15 @@ def test_recording_for_export_steps_as_fast_as_play(setup):
         run_script(session, play_script)
         best[record] = min(best.get(record, float("inf")), time.perf_counter() - t0)
     assert best[True] <= 1.25 * best[False] + 0.05, best
+
+
+def test_the_play_summary_reads_as_a_newcomer_expects(setup, capsys):
+    """'1 character' (not '1 characters'), the time the steps took, no note for developers
+    ('capture graphs again') when a plug-in database is added, and no database switch logged at
+    step 0 that the script did not ask for."""
+    path = script(setup["dir"], [ISSUE_SCRIPT[0], {"t": 0.1, "db": setup["zombie"]}], name="one.json", duration_s=0.2)
+    assert main(["play", setup["ckpt"], "--headless", "--script", path, "--db", *setup["dbs"], "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    assert re.fullmatch(r"played 6 steps \(0\.2 s\) x 1 character in \d+\.\d s; retrievals: locomotion 1\n", out), out
+    assert f"added database 'zombie' ({setup['zombie_clips']} clips)\n" in err and "capture graphs" not in err, err
+    assert "step 3: switching to database 'zombie'" in err and "step 0: switching" not in err, err
