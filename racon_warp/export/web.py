@@ -179,7 +179,6 @@ class CommandPage:
         (``ViewerViser.set_camera``)."""
         self.server, self.controls, self.place_camera = server, controls, place_camera
         names = controls.database_names
-        self._showing = False  # True while the page shows a command set here: the callbacks it fires are not the user's
         gui = server.gui
         with gui.add_folder("Command", order=-1.0):
             self.direction = gui.add_slider("direction [deg]", min=0.0, max=359.0, step=1.0, initial_value=0.0, hint="world frame, 0 = +x, 90 = +y")
@@ -191,9 +190,10 @@ class CommandPage:
                 f"(the ring: {max_speed:g} m/s). Keys: arrows steer (relative to the camera), PageUp/PageDown speed, "
                 "0 stop, " + ", ".join(f"{i + 1} {n}" for i, n in enumerate(names[:9])) + "."
             )
-        self.direction.on_update(lambda e: self._from_user(e) and controls.on_sliders(direction_deg=self.direction.value))
-        self.speed.on_update(lambda e: self._from_user(e) and controls.on_sliders(speed=self.speed.value))
-        self.database.on_update(lambda e: self._from_user(e) and controls.on_database(self.database.value))
+        # a value set here (show) fires these too, with no client: only a page's own change counts
+        self.direction.on_update(lambda e: e.client is None or controls.on_sliders(direction_deg=self.direction.value))
+        self.speed.on_update(lambda e: e.client is None or controls.on_sliders(speed=self.speed.value))
+        self.database.on_update(lambda e: e.client is None or controls.on_database(self.database.value))
         for key in (*KEYS, *SPEED_KEYS, *(str(i + 1) for i in range(min(len(names), 9)))):
             command = gui.add_command(f"key {key}", hotkey=key)
             command.on_trigger(lambda e, key=key: controls.on_page_key(key, _camera_yaw(e.client)) if e.client is not None else None)
@@ -215,37 +215,31 @@ class CommandPage:
         self._follow_from_step = 0
         self._orbit: np.ndarray | None = None
 
-    def _from_user(self, event) -> bool:
-        return event.client is not None and not self._showing
-
     def _on_handle(self, event) -> None:
         """The user drags the stick's handle (phases start, update, end)."""
         self._dragging = event.phase != "end"
         position = self.handle.position
         self.controls.on_stick(float(position[0]), float(position[1]))
 
-    def show(self, root: np.ndarray, database: str, step: int, clip: int) -> None:
+    def show(self, root: np.ndarray, database: str, selected: str, step: int, clip: int) -> None:
         """Once per step: follow the character's root (3,) [m] with the stick and every
-        browser's camera (keeping each user's orbit), and show the command and database."""
+        browser's camera (keeping each user's orbit), and show the command, the ``selected``
+        database (it takes over at the next retrieval) and the one the reference ``clip`` is from."""
         direction, speed = self.controls.command()
         x, y = self.controls.stick_offset()
-        self._showing = True
-        try:
-            with self.server.atomic():
-                self.frame.position = (float(root[0]), float(root[1]), 0.0)
-                if not self._dragging:  # a handle being dragged is where the user holds it
-                    self.handle.position = (x, y, 0.0)
-                self.arrow.points = np.array([[[0.0, 0.0, 0.02], [x, y, 0.02]]])
-                if abs(self.direction.value - direction) > 0.5:
-                    self.direction.value = round(direction) % 360
-                if abs(self.speed.value - speed) > 0.025:
-                    self.speed.value = round(speed / 0.05) * 0.05
-                if self.database.value != database:
-                    self.database.value = database
-                if step % 8 == 0:
-                    self.status.content = f"**{database}** · {direction:.0f}° at {speed:.2f} m/s · clip {clip} · t {step / CONTROL_HZ:.1f} s"
-        finally:
-            self._showing = False
+        with self.server.atomic():
+            self.frame.position = (float(root[0]), float(root[1]), 0.0)
+            if not self._dragging:  # a handle being dragged is where the user holds it
+                self.handle.position = (x, y, 0.0)
+            self.arrow.points = np.array([[[0.0, 0.0, 0.02], [x, y, 0.02]]])
+            if abs(self.direction.value - direction) > 0.5:
+                self.direction.value = round(direction) % 360
+            if abs(self.speed.value - speed) > 0.025:
+                self.speed.value = round(speed / 0.05) * 0.05
+            if self.database.value != selected:
+                self.database.value = selected
+            if step % 8 == 0:
+                self.status.content = f"**{database}** · {direction:.0f}° at {speed:.2f} m/s · clip {clip} · t {step / CONTROL_HZ:.1f} s"
         target = np.array([float(root[0]), float(root[1]), CAMERA_TARGET_HEIGHT_M])
         clients = self.server.get_clients()
         if self._target is None or set(clients) - self._placed:
@@ -324,7 +318,7 @@ def run_web_viewer(
                 scene.set_pose(first["body_pos"], first["body_rot"], first["ref_body_pos"], first["ref_body_rot"])
                 database = names[int(first["database"])]
                 scene.set_database(database)
-                page.show(first["body_pos"][0], database, k, int(first["clip"]))
+                page.show(first["body_pos"][0], database, session.active_database or database, k, int(first["clip"]))
             viewer.begin_frame(session.step_count / CONTROL_HZ)
             viewer.log_state(scene.state)
             viewer.end_frame()
