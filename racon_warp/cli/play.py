@@ -162,12 +162,14 @@ def _add_play_command(sub, name: str, func, formatter, *, help: str, what: str, 
 
 def add_play_parser(sub, formatter) -> None:
     play = _add_play_command(
-        sub, "play", cmd_play, formatter, need_script=False, frames="control steps to play",
+        sub, "play", cmd_play, formatter, need_script=False, frames="control steps to play (--web: then it ends; without a script it runs until Ctrl-C)",
         help="play a checkpoint: Newton's viewer (keyboard/gamepad) or a headless script",
         what="Play a trained checkpoint. In the viewer: arrows steer relative to the camera, +/- change the speed, "
         "0 stops, keys 1-9 switch the database (the loaded ones in order); a gamepad's left stick steers if one is "
         "attached. The retrieved reference is a translucent ghost; the colour says the database. With --headless a "
-        "script drives the same loop and every retrieval is logged.",
+        "script drives the same loop and every retrieval is logged. With --web the same play is a web page (for a machine "
+        "without a display: forward the port with ssh -L): drag the handle on the ground or the sliders to command, "
+        "pick the database, arrows steer, PageUp/PageDown change the speed, 0 stops, 1-9 switch the database.",
         example="play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl",
     )  # fmt: skip
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
