@@ -35,6 +35,7 @@ def folder(tmp_path):
     (tmp_path / "loco.npz").write_bytes(b"PK\x05\x06" + bytes(18))  # an empty zip: not a checkpoint
     (tmp_path / "notes.pt").write_text("my notes")
     (tmp_path / "run").mkdir()
+    (tmp_path / "demo.json").write_text('{"commands": [{"t": 0.0, "direction_deg": 0, "speed": 1.0}]}')
     return tmp_path
 
 
