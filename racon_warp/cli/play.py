@@ -56,8 +56,6 @@ def _load_script(path):
 def _play_rollout(args, script, frames: int | None, what: str):
     """Play the script into a recording session, as ``racon play --headless`` does. Returns the
     session and the seconds the steps took (the world's build apart, as play reports it)."""
-    import time
-
     from ..evaluation.play import run_script
 
     steps = frames or script.num_steps()
