@@ -96,6 +96,30 @@ def test_missing_extra_is_one_line(capsys, monkeypatch):
     assert capsys.readouterr().err == "racon: error: racon play --web needs the viser package: pip install -e '.[web]'\n"
 
 
+def test_the_display_scene_holds_every_character_and_its_ghost():
+    """Character k is world 2k, its ghost world 2k + 1: poses land in those worlds' bodies,
+    colours follow each character's database, only ghost shapes count as ghosts."""
+    from racon_warp.export.scene import DisplayScene
+    from racon_warp.export.style import database_color, ghost_color
+
+    scene = DisplayScene(num_characters=3)
+    nb, ns = scene.num_bodies, scene.shapes_per_world
+    pos = np.arange(3 * nb * 3, dtype=np.float32).reshape(3, nb, 3)
+    rot = np.tile(np.array([0.0, 0.0, 0.0, 1.0], np.float32), (3, nb, 1))
+    scene.set_pose(pos, rot, -pos, rot)
+    q = scene.state.body_q.numpy().reshape(3, 2, nb, 7)
+    np.testing.assert_array_equal(q[:, 0, :, :3], pos)
+    np.testing.assert_array_equal(q[:, 1, :, :3], -pos)
+    scene.set_database("zombie")
+    scene.set_database("cartwheel", 1)
+    colors = scene.model.shape_color.numpy()
+    np.testing.assert_allclose(colors[2 * ns], database_color("cartwheel"), atol=1e-6)  # character 1's first shape
+    np.testing.assert_allclose(colors[3 * ns], ghost_color("cartwheel"), atol=1e-6)  # its ghost's
+    np.testing.assert_allclose(colors[4 * ns], database_color("zombie"), atol=1e-6)  # character 2 kept zombie
+    ghost = scene.is_ghost_shape(np.array([-1, 0, ns, 2 * ns, 3 * ns + 1, 5 * ns, 6 * ns]))
+    assert ghost.tolist() == [False, False, True, False, True, True, False]  # no shape, char 0, ghost 0, char 1, ghost 1, ghost 2, ground
+
+
 # -- the page in a real browser --------------------------------------------------------------------
 CHROMIUM = pytest.mark.skipif(chromium_executable() is None, reason="no chromium (apt-get install -y chromium; .ci/run installs it)")
 VISER = pytest.mark.skipif(__import__("importlib").util.find_spec("viser") is None, reason="the web extra is not installed (pip install -e '.[web]')")
@@ -169,7 +193,7 @@ def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
     err_path = tmp_path / "play.err"
     env = {**os.environ, "PYTHONPATH": str(Path(racon_warp.__file__).parents[1])}
     argv = [sys.executable, "-m", "racon_warp.cli", "play", str(checkpoint / "ckpt.pt"), "--web", "--port", str(free_port()),
-            "--db", str(checkpoint / "locomotion.npz"), str(checkpoint / "cartwheel.npz"), "--log", str(tmp_path / "retrievals.jsonl")]  # fmt: skip
+            "--db", str(checkpoint / "locomotion.npz"), str(checkpoint / "cartwheel.npz"), "--log", str(tmp_path / "retrievals.jsonl"), "--num-envs", "2"]  # fmt: skip
     with open(err_path, "w") as err:
         play = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True, env=env, cwd=tmp_path)
     try:
@@ -197,5 +221,5 @@ def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
             play.kill()
             play.wait()
     assert play.returncode == 0, log()
-    assert out.startswith("played ") and "retrievals: locomotion" in out and "cartwheel" in out, out
+    assert out.startswith("played ") and "x 2 characters" in out and "retrievals: locomotion" in out and "cartwheel" in out, out
     assert "Traceback" not in log() and "viser" not in out  # viser's banner kept off stdout

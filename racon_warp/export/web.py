@@ -2,9 +2,10 @@
 
 Newton's browser viewer (``newton.viewer.ViewerViser``, on the ``viser`` package: ``pip install
 -e '.[web]'``) serves a page on a port; on a remote GPU machine, forward it with ``ssh -L
-8080:localhost:8080 HOST`` and open ``http://localhost:8080``. The page shows the first
-character and the translucent ghost of its retrieved clip, coloured by database as in the local
-viewer and the videos, the camera following the character, and steers it:
+8080:localhost:8080 HOST`` and open ``http://localhost:8080``. The page shows the characters
+(:data:`MAX_SHOWN` at most, side by side) and the translucent ghosts of their retrieved clips,
+coloured by database as in the local viewer and the videos, the camera following the first
+character, and steers them (every character gets the same command):
 
 - **the command stick**: a handle on the ground beside the character; drag it, and the direction
   from the character to the handle is the commanded direction, its distance the speed
@@ -43,6 +44,10 @@ log = logging.getLogger(__name__)
 
 STICK_RADIUS_M = 1.0
 """Distance [m] of the command stick's handle from the character at full speed (``--max-speed``)."""
+MAX_SHOWN = 16
+"""Most characters the page shows (the first ones of ``--num-envs``)."""
+CHARACTER_SPACING_M = 2.0
+"""Distance [m] along y between two characters on the page."""
 STICK_DEAD_ZONE_M = 0.05
 """Handle distance [m] below which the stick commands speed 0 (the direction is kept)."""
 LOG_EVERY_S = 0.5
@@ -275,7 +280,9 @@ def run_web_viewer(
 ) -> None:  # fmt: skip
     """Serve the play session on ``host:port`` (or drive ``viewer``, a ``ViewerViser``) until
     ``num_steps`` control steps ran (None: until Ctrl-C, which ends it cleanly), paced to real
-    time. With ``script``, the script drives the commands. Shows the first character."""
+    time. With ``script``, the script drives the commands. Shows the first
+    :data:`MAX_SHOWN` characters, character k shifted by k x :data:`CHARACTER_SPACING_M` along
+    y (they share the simulation's origin); the camera and the stick follow the first."""
     import warp as wp
 
     from .scene import DisplayScene
@@ -286,7 +293,12 @@ def run_web_viewer(
 
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner on stdout (which --json keeps for its line)
             viewer = ViewerViser(host=host, port=port, label="racon play", verbose=False)
-    scene = DisplayScene(device=str(session.env.device))
+    shown = min(session.num_envs, MAX_SHOWN)
+    if shown < session.num_envs:
+        log.info("showing the first %d of %d characters", shown, session.num_envs)
+    scene = DisplayScene(device=str(session.env.device), num_characters=shown)
+    spacing = np.zeros((shown, 1, 3), np.float32)
+    spacing[:, 0, 1] = CHARACTER_SPACING_M * np.arange(shown)
     viewer.set_model(scene.model)
     viewer.set_world_offsets((0.0, 0.0, 0.0))  # the ghost where the character is, not beside it
     names = session.database_names
@@ -314,11 +326,12 @@ def run_web_viewer(
                 if chosen is not None:
                     session.switch_database(chosen)
                 extras = session.step()
-                first = {key: extras[key][0].detach().cpu().numpy() for key in _SHOWN}  # the first character, to the host
-                scene.set_pose(first["body_pos"], first["body_rot"], first["ref_body_pos"], first["ref_body_rot"])
-                database = names[int(first["database"])]
-                scene.set_database(database)
-                page.show(first["body_pos"][0], database, session.active_database or database, k, int(first["clip"]))
+                seen = {key: extras[key][:shown].detach().cpu().numpy() for key in _SHOWN}  # the characters shown, to the host
+                scene.set_pose(seen["body_pos"] + spacing, seen["body_rot"], seen["ref_body_pos"] + spacing, seen["ref_body_rot"])
+                for character, index in enumerate(seen["database"]):
+                    scene.set_database(names[int(index)], character)
+                database = names[int(seen["database"][0])]
+                page.show(seen["body_pos"][0, 0], database, session.active_database or database, k, int(seen["clip"][0]))
             viewer.begin_frame(session.step_count / CONTROL_HZ)
             viewer.log_state(scene.state)
             viewer.end_frame()
