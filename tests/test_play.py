@@ -368,3 +368,31 @@ def test_the_play_summary_reads_as_a_newcomer_expects(setup, capsys):
     assert re.fullmatch(r"played 6 steps \(0\.2 s\) x 1 character in \d+\.\d s; retrievals: locomotion 1\n", out), out
     assert f"added database 'zombie' ({setup['zombie_clips']} clips)\n" in err and "capture graphs" not in err, err
     assert "step 3: switching to database 'zombie'" in err and "step 0: switching" not in err, err
+
+
+def test_every_play_like_command_watches_for_kernel_compiles(setup, tmp_path, capsys, monkeypatch):
+    """play, export usd/video (each phase: simulate, render) and eval start a compile notice
+    before the work that may compile kernels, so a first run says it is compiling (the first
+    video export compiled Newton's render kernel for 15 s without a word)."""
+    from racon_warp.cli import console, eval as eval_cli, play as play_cli
+
+    started = []
+
+    class Watched(console.CompileNotice):
+        def start(self):
+            started.append(self)
+            return super().start()
+
+    for module in (play_cli, eval_cli):
+        monkeypatch.setattr(module, "CompileNotice", Watched)
+    path = script(tmp_path, ISSUE_SCRIPT[:1], duration_s=0.1)
+    dbs = ["--db", *setup["dbs"]]
+    for argv, phases in (
+        (["play", setup["ckpt"], "--headless", "--script", path, *dbs], 1),
+        (["export", "video", setup["ckpt"], "--script", path, "--out", str(tmp_path / "a.gif"), *dbs], 2),
+        (["eval", setup["ckpt"], *dbs, "--num-envs", "2", "--seconds", "0.1"], 1),
+    ):
+        started.clear()
+        assert main(argv) == 0, capsys.readouterr().err
+        assert len(started) == phases and all(n.enabled for n in started), argv
+        capsys.readouterr()

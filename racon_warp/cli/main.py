@@ -66,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
             "  racon eval runs/racon/model_last.pt --db loco.npz zombie.npz --suite turns --out results/\n"
             "  racon export policy runs/racon/model_last.pt --out exported/\n"
             "  racon play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl\n"
+            "  racon play runs/racon/model_last.pt --web --port 8080   (then ssh -L 8080:localhost:8080 HOST)\n"
             "  racon export usd runs/racon/model_last.pt --script examples/demo.json --out demo.usda\n"
             "  racon export video runs/racon/model_last.pt --script examples/demo.json --out demo.gif\n"
             "  racon results runs/racon runs/amp runs/drecon --num-envs 64 --out docs/results.md\n"
