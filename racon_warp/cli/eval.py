@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from ..options import Suite, choices
-from .console import add_command, device_name, positive_int
+from .console import CompileNotice, LazyBar, add_command, device_name, positive_int
+from .inputs import check_evaluated
 
 SUITE_NAMES = choices(Suite)
 
@@ -64,13 +64,11 @@ def evaluate_with_progress(args, what: str, show: bool) -> dict:
     """What ``racon eval`` and ``racon results`` share: the suite of ``args``, every input
     checked (:func:`checked_inputs`) before any simulation, then one evaluation of them all with
     a progress bar on stderr (``show``) named ``what``. Returns the report."""
-    from tqdm import tqdm
-
     from ..evaluation.evaluate import EvalConfig, evaluate
 
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
     policies, dbset = checked_inputs(args)
-    bar = tqdm(total=len(policies) * config.steps, desc=f"{what} {config.suite}", unit="step", file=sys.stderr, disable=not show)
+    bar = LazyBar(len(policies) * config.steps, f"{what} {config.suite}", "step", enabled=show, notice=CompileNotice(enabled=show).start())
     report = evaluate(policies, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
     bar.close()
     return report
@@ -79,6 +77,7 @@ def evaluate_with_progress(args, what: str, show: bool) -> dict:
 def add_evaluation_arguments(p, suite: str) -> None:
     """The arguments of ``racon eval`` and ``racon results`` that say what is evaluated and how
     (checkpoints, databases, the suite, default ``suite``, N, device, horizon, seed, --quiet)."""
+    p.set_defaults(precheck=check_evaluated)
     p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train, or run folders (each its newest)")
     p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
     p.add_argument("--suite", choices=SUITE_NAMES, default=suite, help="command suite")
@@ -92,14 +91,16 @@ def add_evaluation_arguments(p, suite: str) -> None:
 def cmd_eval(args) -> int:
     from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
     from ..fileio.files import check_output_file
+    from ..fileio.marks import MARK, written_by_racon
 
     # Everything checkable is checked before any simulation starts.
     if args.out is not None:
-        for name in ("eval.json", "eval.md"):  # reports of an earlier evaluation are replaced only when asked
-            check_output_file(args.out / name, "report", overwrite=args.overwrite, make_folder=True)
+        for name in ("eval.json", "eval.md"):  # an earlier racon eval's reports are replaced, other files only when asked
+            check_output_file(args.out / name, "report", overwrite=args.overwrite, ours=written_by_racon, make_folder=True)
     report = evaluate_with_progress(args, "eval", show=not (args.quiet or args.json))
     report["tables"] = paper_tables(report)
     report["units"] = UNITS
+    report["written_by"] = MARK
     text = json.dumps(json_ready(report), indent=1, allow_nan=False)  # undefined metrics are null
     table = markdown(report)
     if args.out is not None:
@@ -123,4 +124,4 @@ def add_eval_parser(sub, formatter) -> None:
     add_evaluation_arguments(p, suite="in-range")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--out", type=Path, help="folder for eval.json and eval.md (written atomically)")
-    p.add_argument("--overwrite", action="store_true", help="replace eval.json and eval.md already in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace eval.json and eval.md in --out even if racon did not write them")

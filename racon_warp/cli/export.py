@@ -10,7 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from .console import add_group, positive_int
+from .inputs import check_exported
 from .play import _add_play_command, _load_script, _play_rollout, _progress
+
 
 def cmd_export(args) -> int:
     from ..errors import RaconError
@@ -51,10 +53,11 @@ def cmd_export_checkpoint(args) -> int:
 def cmd_export_usd(args) -> int:
     from ..export.usd import SUFFIXES, write_usd
     from ..fileio.files import check_output_file
+    from ..fileio.marks import written_by_racon
 
-    check_output_file(args.out, "USD", suffixes=SUFFIXES, overwrite=args.overwrite)
+    check_output_file(args.out, "USD", suffixes=SUFFIXES, overwrite=args.overwrite, ours=written_by_racon)
     script = _load_script(args.script)
-    session = _play_rollout(args, script, args.frames, "export usd")
+    session, _ = _play_rollout(args, script, args.frames, "export usd")
     out = write_usd(session.trajectory(), args.out, spacing=args.spacing)
     print(f"{out}: {session.step_count} frames at 30 fps, {session.num_envs} character(s) with ghosts")
     return 0
@@ -73,8 +76,7 @@ def cmd_export_video(args) -> int:
     check_video_path(args.out, overwrite=args.overwrite)
     config = VideoConfig(width=args.width, height=args.height, shadows=not args.no_shadows, max_stick_speed=args.max_speed)
     script = _load_script(args.script)
-    t0 = time.perf_counter()
-    session = _play_rollout(args, script, args.frames, "simulate")
+    session, stepped_s = _play_rollout(args, script, args.frames, "simulate")
     t1 = time.perf_counter()
     trajectory = session.trajectory()
     bar, tick = _progress(trajectory.num_steps, "render", not args.quiet)
@@ -82,7 +84,7 @@ def cmd_export_video(args) -> int:
     bar.close()
     out = write_video(frames, args.out, trajectory.fps)
     t2 = time.perf_counter()
-    print(f"{out}: {len(frames)} frames ({len(frames) / trajectory.fps:.1f} s) at {args.width}x{args.height}; simulated in {t1 - t0:.1f} s, rendered and written in {t2 - t1:.1f} s")
+    print(f"{out}: {len(frames)} frames ({len(frames) / trajectory.fps:.1f} s) at {args.width}x{args.height}; {session.step_count} steps simulated in {stepped_s:.1f} s, rendered and written in {t2 - t1:.1f} s")
     return 0
 
 
@@ -95,7 +97,7 @@ def add_export_parser(sub, formatter) -> None:
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
     policy.add_argument("--overwrite", action="store_true", help="replace policy files already in OUT")
-    policy.set_defaults(func=cmd_export)
+    policy.set_defaults(func=cmd_export, precheck=check_exported)
     compact = export_sub.add_parser(
         "checkpoint", help="the compact checkpoint: weights and normalisers only (play, eval, export, resume)",
         description="Write the compact form of a checkpoint: the networks, normalisers, configuration and retrieval statistics, "
@@ -108,7 +110,7 @@ def add_export_parser(sub, formatter) -> None:
     compact.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     compact.add_argument("--out", required=True, help="the compact checkpoint file to write")
     compact.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    compact.set_defaults(func=cmd_export_checkpoint)
+    compact.set_defaults(func=cmd_export_checkpoint, precheck=check_exported)
 
     usd = _add_play_command(
         export_sub, "usd", cmd_export_usd, formatter, frames="frames (control steps) to export", out=".usd, .usda or .usdc",

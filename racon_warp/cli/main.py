@@ -14,9 +14,15 @@ import re
 import sys
 
 from ..errors import RaconError
-from .console import Formatter, start_warp, stop_compile_notices
+from .console import (
+    Formatter,
+    compiler_output_hidden,
+    end_compile_notice_lines,
+    start_warp,
+    stop_compile_notices,
+)
 
-__all__ = ["UsageError", "build_parser", "main", "user_message"]
+__all__ = ["UsageError", "build_parser", "main", "say", "user_message"]
 
 
 class UsageError(RaconError):
@@ -57,8 +63,11 @@ def build_parser() -> argparse.ArgumentParser:
             "  racon db build locomotion --out loco.npz\n"
             "  racon db build zombie --from examples/zombie --out zombie.npz\n"
             "  racon train --config racon --num-envs 4096 --device cuda:0 --iterations 1000 --out runs/racon\n"
+            "  racon eval runs/racon/model_last.pt --num-envs 64\n"
+            "  racon eval runs/racon/model_last.pt --db loco.npz zombie.npz --suite turns --out results/\n"
             "  racon export policy runs/racon/model_last.pt --out exported/\n"
             "  racon play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl\n"
+            "  racon play runs/racon/model_last.pt --web --port 8080   (then ssh -L 8080:localhost:8080 HOST)\n"
             "  racon export usd runs/racon/model_last.pt --script examples/demo.json --out demo.usda\n"
             "  racon export video runs/racon/model_last.pt --script examples/demo.json --out demo.gif\n"
             "  racon results runs/racon runs/amp runs/drecon --num-envs 64 --out docs/results.md\n"
@@ -103,8 +112,27 @@ def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
     return re.sub(r"\b([A-Z]\w*)Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
 
 
+def say(line: str) -> None:
+    """Write one line to ``sys.stderr`` above any progress bar on screen: tqdm clears its bar,
+    the line is written, the bar is drawn again below it (written plainly, the line would be
+    glued to the end of the bar)."""
+    end_compile_notice_lines()  # the same for a compile notice's line
+    tqdm = sys.modules.get("tqdm")  # a bar can only be on screen once tqdm was imported
+    if tqdm is not None and getattr(tqdm.tqdm, "_instances", None):
+        tqdm.tqdm.write(line, file=sys.stderr)
+    else:
+        print(line, file=sys.stderr)
+
+
 class _StderrHandler(logging.StreamHandler):
-    """Log lines to whatever ``sys.stderr`` is when they are written (callers and tests may swap it)."""
+    """Log lines to whatever ``sys.stderr`` is when they are written (callers and tests may swap
+    it), above any progress bar (:func:`say`)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            say(self.format(record))
+        except Exception:
+            self.handleError(record)
 
     def __init__(self):
         super().__init__(sys.stderr)
@@ -137,17 +165,26 @@ def main(argv: list[str] | None = None) -> int:
         print(f"racon: error: {e}", file=sys.stderr)
         return 2
     try:
+        precheck = getattr(args, "precheck", None)
+        if precheck is not None:  # typos and missing files answered before Warp and torch load (seconds)
+            precheck(args)
         start_warp()  # after parsing: --help and usage errors never load Warp
-        return args.func(args)
+        if os.environ.get("RACON_DEBUG"):
+            return args.func(args)
+        with compiler_output_hidden():
+            try:
+                return args.func(args)
+            finally:
+                stop_compile_notices()  # its last line goes to the terminal, not the redirected stderr
     except (RaconError, OSError) as e:
         # RaconError: our validation of what the user gave; OSError: files and folders. Anything
         # else is a bug and keeps its traceback (racon_warp.errors)
-        print(f"racon: error: {user_message(e, _flags(parser))}", file=sys.stderr)
+        say(f"racon: error: {user_message(e, _flags(parser))}")
         if os.environ.get("RACON_DEBUG"):
             raise
         return 2
     except KeyboardInterrupt:  # Ctrl-C: files being written were left as they were (atomic writes)
-        print("racon: interrupted", file=sys.stderr)
+        say("racon: interrupted")
         return 130
     finally:
         stop_compile_notices()

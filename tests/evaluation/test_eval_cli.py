@@ -51,8 +51,13 @@ def test_untrained_checkpoint_on_cpu_prints_every_metric(untrained, capsys, tmp_
     assert code == 0, stderr
     assert sorted(p.name for p in out.iterdir()) == ["eval.json", "eval.md"]
     assert stdout == (out / "eval.md").read_text()  # the tables printed are the tables written
+    first = (out / "eval.json").read_text()
     code, _, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--out", str(out))
-    assert code == 2 and "eval.json exists; pass --overwrite to replace it" in stderr  # an earlier report is kept
+    assert code == 0, stderr  # racon's own earlier reports are replaced without --overwrite
+    (out / "eval.json").write_text("{}")  # ... a file racon did not write is not
+    code, _, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--out", str(out))
+    assert code == 2 and "eval.json exists and is not a report written by racon; pass --overwrite" in stderr, stderr
+    (out / "eval.json").write_text(first)
     report = json.loads((out / "eval.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))  # undefined metrics are null
     assert report["databases"] == ["locomotion", "cartwheel"] and report["num_envs"] == 8
     (entry,) = report["checkpoints"]
@@ -87,7 +92,7 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
         ([str(tmp_path / "missing.pt"), "--db", *dbs, "--out", str(out)], "checkpoint not found"),
         ([str(not_ckpt), "--db", *dbs, "--out", str(out)], "racon checkpoint"),
         ([ckpt, "--db", "dragons", "--out", str(out)], "unknown database 'dragons'"),
-        ([ckpt, "--db", str(tmp_path / "nowhere.npz"), "--out", str(out)], "motion database not found"),
+        ([ckpt, "--db", str(tmp_path / "nowhere.npz"), "--out", str(out)], "--db: database file not found"),
         ([ckpt, "--db", *dbs, "--out", str(a_file)], "taken is not a folder"),
         ([ckpt, "--db", *dbs, "--out", str(a_file / "sub")], "taken is not a folder"),
         ([ckpt, "--db", *dbs, "--device", "tpu", "--out", str(out)], "unknown device 'tpu'"),
@@ -221,3 +226,27 @@ def test_stopping_once_every_episode_ended_changes_no_metric(untrained):
     for k in short:
         torch.testing.assert_close(short[k], full[k], equal_nan=True, msg=k)
     torch.testing.assert_close(short_windows, full_windows)
+
+
+def test_the_report_says_how_many_steps_ran_and_measures_the_rate(untrained):
+    """Untrained characters all fall long before 10 s, so the rollout stops early: the report
+    says how many of the planned steps ran and why, and its env-steps/s are steps run x N over
+    the rollout's own wall time (not the planned 300 steps, a rate about 5x too high)."""
+    import time
+
+    from racon_warp.evaluation.evaluate import DatabaseSet, EvalConfig, evaluate
+    from racon_warp.evaluation.table import markdown
+    from racon_warp.motion.registry import resolve_database
+
+    ckpt, dbs = untrained
+    n, calls = 4, []
+    dbset = DatabaseSet(sources=tuple(dbs), databases=tuple(resolve_database(s) for s in dbs))
+    report = evaluate([ckpt], dbset, num_envs=n, config=EvalConfig(seconds=10.0), progress=lambda i, t: calls.append((t, time.perf_counter())))
+    (entry,) = report["checkpoints"]
+    assert entry["steps"] == 300 and entry["steps_run"] == len(calls) < 300, (entry["steps_run"], len(calls))
+    assert "first episode had ended" in entry["stopped_early"]
+    timing = entry["timing"]
+    assert timing["env_steps_per_s"] == pytest.approx(entry["steps_run"] * n / timing["rollout_s"])
+    stepping_s = calls[-1][1] - calls[0][1]  # wall time from the first step's end to the last's
+    assert stepping_s <= timing["rollout_s"] <= 1.1 * stepping_s * len(calls) / (len(calls) - 1) + 0.05
+    assert f"{entry['steps_run']} of 300 steps (stopped early: every character's first episode had ended" in markdown(report)

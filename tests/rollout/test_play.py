@@ -2,6 +2,7 @@
 USD and video export of the rollout, and bad input. CLI calls run in-process."""
 
 import json
+import re
 import logging
 import time
 
@@ -16,6 +17,8 @@ from racon_warp.export.viewer import (
     direction_from_keys,
     speed_after_key,
 )
+
+from racon_warp.fileio.marks import MARK, written_by_racon
 
 from ..conftest import motion_file, trainer_of
 
@@ -87,6 +90,9 @@ def test_headless_play_switches_to_the_zombie_plugin(setup, tmp_path, capsys, mo
     assert summary["steps"] == 150 and summary["databases"] == ["locomotion", "cartwheel", "zombie"]
     events = [json.loads(line) for line in log.read_text().splitlines()]
     assert [e["step"] for e in events] == list(range(0, 150, 14))  # one retrieval per decision, every 14 steps
+    assert written_by_racon(log)  # the next play --log replaces it without --overwrite
+    # the script's one switch is announced; the start on the first database, which nobody asked for, is not
+    assert "step 90: switching to database 'zombie'" in out.err and "step 0: switching" not in out.err, out.err
     switch = 90  # t = 3 s at 30 Hz
     before = [e for e in events if e["step"] < switch]
     after = [e for e in events if e["step"] >= switch]
@@ -155,6 +161,7 @@ def test_cli_exports_usd_and_a_3_s_gif_quickly(setup, tmp_path, capsys):
     assert main(["export", "usd", setup["ckpt"], "--script", path, "--frames", "60", "--out", str(usd), "--db", *setup["dbs"], setup["zombie"], "--quiet"]) == 0
     stage = Usd.Stage.Open(str(usd))
     assert stage.GetPrimAtPath("/World/Character_0").GetAttribute("racon:clipId").GetNumTimeSamples() == 60
+    assert stage.GetRootLayer().comment == MARK  # racon's mark: exported again without --overwrite
     assert stage.GetPrimAtPath("/World/Ghost_0/pelvis").GetAttribute("xformOp:translate").GetNumTimeSamples() == 60
 
     gif = tmp_path / "demo.gif"
@@ -334,3 +341,43 @@ def test_a_played_policy_builds_no_training_machinery(setup):
     assert saved.keys() == ours.keys() and all(torch.equal(saved[k], ours[k]) for k in saved)
     extras = player.play_step()
     assert torch.isfinite(extras["body_pos"]).all() and bool(extras["retrieved"].all())
+
+
+def test_the_play_summary_reads_as_a_newcomer_expects(setup, capsys):
+    """'1 character' (not '1 characters'), the time the steps took, no note for developers
+    ('capture graphs again') when a plug-in database is added, and no database switch logged at
+    step 0 that the script did not ask for."""
+    path = script(setup["dir"], [ISSUE_SCRIPT[0], {"t": 0.1, "db": setup["zombie"]}], name="one.json", duration_s=0.2)
+    assert main(["play", setup["ckpt"], "--headless", "--script", path, "--db", *setup["dbs"], "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    assert re.fullmatch(r"played 6 steps \(0\.2 s\) x 1 character in \d+\.\d s; retrievals: locomotion 1\n", out), out
+    assert f"added database 'zombie' ({setup['zombie_clips']} clips)\n" in err and "capture graphs" not in err, err
+    assert "step 3: switching to database 'zombie'" in err and "step 0: switching" not in err, err
+
+
+def test_every_play_like_command_watches_for_kernel_compiles(setup, tmp_path, capsys, monkeypatch):
+    """play, export usd/video (each phase: simulate, render) and eval start a compile notice
+    before the work that may compile kernels, so a first run says it is compiling (the first
+    video export compiled Newton's render kernel for 15 s without a word)."""
+    from racon_warp.cli import console, eval as eval_cli, play as play_cli
+
+    started = []
+
+    class Watched(console.CompileNotice):
+        def start(self):
+            started.append(self)
+            return super().start()
+
+    for module in (play_cli, eval_cli):
+        monkeypatch.setattr(module, "CompileNotice", Watched)
+    path = script(tmp_path, ISSUE_SCRIPT[:1], duration_s=0.1)
+    dbs = ["--db", *setup["dbs"]]
+    for argv, phases in (
+        (["play", setup["ckpt"], "--headless", "--script", path, *dbs], 1),
+        (["export", "video", setup["ckpt"], "--script", path, "--out", str(tmp_path / "a.gif"), *dbs], 2),
+        (["eval", setup["ckpt"], *dbs, "--num-envs", "2", "--seconds", "0.1"], 1),
+    ):
+        started.clear()
+        assert main(argv) == 0, capsys.readouterr().err
+        assert len(started) == phases and all(n.enabled for n in started), argv
+        capsys.readouterr()
