@@ -181,7 +181,10 @@ def _cases():
     yield "negative offset", {"w": Rebuild(good, -1)}, "whole numbers >= 0"
     yield "float size", {"w": Rebuild(good, 0, (2.0,), (1,))}, "whole numbers >= 0"
     yield "fewer strides than sizes", {"w": Rebuild(good, 0, (2, 2), (1,))}, "a stride per size"
-    yield "2^62 elements at stride 0", {"w": Rebuild(good, 0, (1 << 62,), (0,))}, r"a tensor of size \(4611686018427387904,\): 4611686018427387904 elements, more than torch can count in bytes"
+    yield "2^62 elements at stride 0", {"w": Rebuild(good, 0, (1 << 31, 1 << 31), (0, 0))}, r"a tensor of size \(2147483648, 2147483648\): 4611686018427387904 elements, more than torch can count in bytes"
+    # each beyond torch's int64 (its set_ raised a TypeError), refused by MAX_TENSOR_EXTENT first
+    for what, size, stride in [("stride 2^63", (1,), (1 << 63,)), ("stride 2^64-1", (1,), ((1 << 64) - 1,)), ("size (0, 2^63)", (0, 1 << 63), (1, 1))]:
+        yield what, {"w": Rebuild(good, 0, size, stride)}, r"at most MAX_TENSOR_EXTENT = 4294967296"
     yield "storage larger than its record", {"w": Rebuild(Storage(numel=1 << 33))}, "storage 0 declares 34359738368 bytes, its record holds 16"
     yield "storage smaller than its record", {"w": Rebuild(Storage(numel=2), 0, (2,))}, "storage 0 declares 8 bytes, its record holds 16"
     yield "missing record", {"w": Rebuild(Storage(key="7"))}, "storage record archive/data/7 is missing"
@@ -223,7 +226,7 @@ def test_what_torch_load_accepted_and_the_reader_refuses(tmp_path):
     the one its reference names (the second tensor silently became float32)."""
     bools = archive(tmp_path / "bools.pt", {"w": Rebuild(Storage(kind=torch.BoolStorage, numel=3), 0, (3,))}, {"0": bytes([0, 1, 7])})
     assert torch.load(bools, weights_only=True)["w"].view(torch.uint8).tolist() == [0, 1, 7]
-    wraps = archive(tmp_path / "wraps.pt", {"w": Rebuild(Storage(), 0, (1 << 62,), (0,))}, {"0": FOUR_FLOATS})
+    wraps = archive(tmp_path / "wraps.pt", {"w": Rebuild(Storage(), 0, (1 << 31, 1 << 31), (0, 0))}, {"0": FOUR_FLOATS})
     assert torch.load(wraps, weights_only=True)["w"].nbytes == 0
     retyped = archive(tmp_path / "retyped.pt", {"a": Rebuild(Storage()), "b": Rebuild(Storage(kind=torch.LongStorage, numel=2), 0, (2,))}, {"0": FOUR_FLOATS})
     assert torch.load(retyped, weights_only=True)["b"].dtype == torch.float32
@@ -327,7 +330,10 @@ def test_set_values_out_of_range_are_one_line_before_any_world_is_built(capsys, 
         ("env.world.substeps=1000000", "override 'env.world.substeps=1000000': --substeps must be <= 64 (MAX_SUBSTEPS), got 1000000"),
         ("env.world.max_contacts=-1", "override 'env.world.max_contacts=-1': setting 'max_contacts' must be > 0, got -1"),
         ("env.world.pd_gain_scale=NaN", "setting 'pd_gain_scale' must be finite and >= 0, got nan"),
-        ("env.episode_s=Infinity", "setting 'episode_s' must be finite and > 0, got inf"),
+        ("env.episode_s=Infinity", "setting 'episode_s' must be in (0, 3600.0] s (MAX_EPISODE_S), got inf"),
+        ("env.episode_s=1e300", "setting 'episode_s' must be in (0, 3600.0] s (MAX_EPISODE_S), got 1e+300"),
+        ("controller.hidden_dims=[200000,200000]", "setting 'hidden_dims'[0] must be a size in [1, 8192] units (MAX_NETWORK_WIDTH), got 200000"),
+        ("steps_per_iteration=14000000000", "setting 'steps_per_iteration' must be in [1, 3584] control steps (MAX_STEPS_PER_ITERATION), got 14000000000"),
         ("env.world.capture_graph=1", "configuration key 'env.world.capture_graph' must be bool, got 1 (int)"),
     ]:
         code, err = run(capsys, "train", "--set", setting, "--num-envs", "2", "--iterations", "1", "--out", tmp_path / "run")

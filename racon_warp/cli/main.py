@@ -13,6 +13,7 @@ import re
 import sys
 
 from ..errors import RaconError
+from ..limits import file_being_read, shorten
 from .console import Formatter, start_warp, stop_compile_notices
 
 __all__ = ["UsageError", "build_parser", "main", "user_message"]
@@ -99,7 +100,8 @@ def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
                 return flag
         return f"setting {m[2]!r}"
 
-    return re.sub(r"\b([A-Z]\w*)Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
+    line = re.sub(r"\b([A-Z]\w*)Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
+    return shorten(line)
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -133,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # --help
         return e.code if isinstance(e.code, int) else 0
     except UsageError as e:
-        print(f"racon: error: {e}", file=sys.stderr)
+        print(f"racon: error: {shorten(str(e))}", file=sys.stderr)
         return 2
     try:
         start_warp()  # after parsing: --help and usage errors never load Warp
@@ -141,6 +143,12 @@ def main(argv: list[str] | None = None) -> int:
     except (RaconError, ValueError, OSError, FloatingPointError) as e:
         # RaconError: our validation; ValueError: configuration checks; OSError: files and folders
         print(f"racon: error: {user_message(e, _flags(parser))}", file=sys.stderr)
+        if os.environ.get("RACON_DEBUG"):
+            raise
+        return 2
+    except MemoryError as e:  # a value that passed every limit still asked for more than the machine had
+        where = file_being_read(e)
+        print(f"racon: error: {where + ': ' if where else ''}out of memory (the machine could not allocate what {'this file asks for' if where else 'this command needs'})", file=sys.stderr)
         if os.environ.get("RACON_DEBUG"):
             raise
         return 2

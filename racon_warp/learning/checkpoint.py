@@ -31,6 +31,7 @@ import torch
 from ..character import load_skeleton, skeleton_fingerprint
 from ..errors import RaconError
 from ..io import atomic_write
+from ..limits import MAX_ACTION_DIM, MAX_ITERATION, MAX_OBS_DIM, reading
 from ..motion.database import CONTACT_RULES
 from ..motion.features import FEATURE_DIM, FEATURE_NAMES
 from ..pickle_data import Name, PickleReader, Pseudo, brief, same
@@ -52,6 +53,9 @@ MAX_CHECKPOINT_TENSOR_BYTES = 1 << 30
 their storages hold where that is more: a full checkpoint of 16k environments holds ~150 MB). Each tensor counts its
 elements, not its storage: a view that repeats its storage (stride 0, overlapping strides) takes
 its full size when checked or copied, so a small file cannot ask for gigabytes."""
+MAX_TENSOR_EXTENT = MAX_CHECKPOINT_BYTES
+"""Largest size, stride or storage offset of a checkpoint tensor [elements]: no element of a
+checkpoint lies beyond its bytes, and torch keeps these as int64 (2^63 raises a TypeError)."""
 MAX_CHECKPOINT_DEPTH = 32
 """Deepest nesting of dicts, lists and tuples accepted in a checkpoint (ours nest 7 deep: the
 optimiser state of a learner, one parameter's moments, a tensor's arguments)."""
@@ -110,6 +114,11 @@ def load_checkpoint(path: str | Path, expect_config: str | None = None) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    with reading(path):
+        return _load_checkpoint(path, expect_config)
+
+
+def _load_checkpoint(path: Path, expect_config: str | None) -> dict:
     ckpt = read_archive(path)
     if isinstance(ckpt, dict) and type(ckpt.get("version")) is int and ckpt["version"] == 2:
         ckpt = upgrade_v2(ckpt, str(path))
@@ -363,8 +372,11 @@ class _CheckpointReader(PickleReader):
         if not isinstance(storage, _Storage):
             raise self.refuse(f"a tensor whose storage is a {self.describe(storage)}")
         dims_ok = isinstance(size, tuple) and isinstance(stride, tuple) and len(size) == len(stride) <= 64
-        if not (dims_ok and all(type(n) is int and n >= 0 for n in (offset, *size, *stride))):
-            raise self.refuse(f"a tensor of size {brief(size)}, stride {brief(stride)} at offset {brief(offset)} (whole numbers >= 0, a stride per size)")
+        if not (dims_ok and all(type(n) is int and 0 <= n <= MAX_TENSOR_EXTENT for n in (offset, *size, *stride))):
+            raise self.refuse(
+                f"a tensor of size {brief(size)}, stride {brief(stride)} at offset {brief(offset)} "
+                f"(whole numbers >= 0, at most MAX_TENSOR_EXTENT = {MAX_TENSOR_EXTENT}; a stride per size)"
+            )
         if type(requires_grad) is not bool or (requires_grad and not storage.dtype.is_floating_point):
             raise self.refuse(f"a {storage.dtype} tensor with requires_grad {brief(requires_grad)}")
         if not (type(hooks) is OrderedDict and not hooks and not vars(hooks)):
@@ -437,15 +449,16 @@ def validate_checkpoint(ckpt, where: str) -> None:
     ours = skeleton_fingerprint(load_skeleton())
     if ckpt["skeleton"] != ours:
         raise CheckpointError(f"{where}: trained on another skeleton ({ckpt['skeleton']:.40}), ours is {ours}")
-    if ckpt["iteration"] < 0 or ckpt["state_dim"] <= 0:
-        raise CheckpointError(f"{where}: keys 'iteration' and 'state_dim' must be >= 0 and > 0, got {ckpt['iteration']}, {ckpt['state_dim']}")
+    MAX_ITERATION.check(ckpt["iteration"], where, "key 'iteration'", CheckpointError)
+    MAX_OBS_DIM.check(ckpt["state_dim"], where, "key 'state_dim'", CheckpointError, low=1)
     if not isinstance(ckpt["config"].get("name"), str):
         raise CheckpointError(f"{where}: key 'config.name' is missing or not a string")
     for name in ("controller", "retriever"):
         for sizes in ("obs_dims", "action_dims"):
             dim = ckpt[sizes].get(name)
-            if not isinstance(dim, int) or isinstance(dim, bool) or dim <= 0:
-                raise CheckpointError(f"{where}: key '{sizes}.{name}' must be an int > 0, got {dim!r:.40}")
+            if not isinstance(dim, int):
+                raise CheckpointError(f"{where}: key '{sizes}.{name}' must be an int > 0, got {brief(dim)}")
+            (MAX_OBS_DIM if sizes == "obs_dims" else MAX_ACTION_DIM).check(dim, where, f"key '{sizes}.{name}'", CheckpointError, low=1)
         learner = ckpt[name]
         if learner is not None:
             for key in POLICY_KEYS:
@@ -466,6 +479,8 @@ def validate_checkpoint(ckpt, where: str) -> None:
     _check_tensor_bytes(ckpt, where)
     for key in _CHECKED_FINITE:
         _check_finite(ckpt.get(key), key, where)
+    for name in ("controller", "retriever"):
+        _check_normalizers(ckpt[name], name, where)
 
 
 def _check_databases(dbs, where: str) -> None:
@@ -527,9 +542,14 @@ def check_rng_state(state, generators: dict[str, torch.Generator], where: str) -
         raise CheckpointError(f"{where}: key 'rng.generators' lacks {', '.join(missing)}")
     sizes = {"rng.torch": (state["torch"], torch.get_rng_state())}
     sizes |= {f"rng.generators.{name}": (state["generators"][name], g.get_state()) for name, g in generators.items()}
+    devices = {"rng.torch": "cpu"} | {f"rng.generators.{name}": g.device for name, g in generators.items()}
     for key, (saved, ours) in sizes.items():  # torch's own check raises a RuntimeError
         if saved.numel() != ours.numel():
             raise CheckpointError(f"{where}: key {key!r} holds {saved.numel()} bytes, a generator state of this torch has {ours.numel()}")
+        try:  # a state of the right size may still be no state (an mt19937 state holds an index < 624): try it on a scratch generator
+            torch.Generator(device=devices[key]).set_state(saved.clone())
+        except RuntimeError as e:
+            raise CheckpointError(f"{where}: key {key!r} is not a generator state of this torch ({str(e).splitlines()[0][:120]})") from None
 
 
 def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where: str) -> None:
@@ -600,6 +620,37 @@ def _check_tensor_bytes(ckpt: dict, where: str) -> None:
             )
 
 
+def _check_normalizers(learner, root: str, where: str) -> None:
+    """Every observation normaliser of a learner divides by a spread > 0: rsl-rl normalises by
+    ``(x - mean) / (std + 0.01)``, so its std and variance must be >= 0 (0 is an observation
+    that never varied in training; a std of -0.01 divides by 0, any std < 0 flips the input)."""
+    for name, v in _walk(learner, root, where):
+        leaf = name.rsplit(".", 1)[-1]
+        if isinstance(v, torch.Tensor) and leaf in ("_std", "_var") and "normalizer" in name and v.is_floating_point():
+            bad = v < 0
+            if bool(bad.any()):
+                raise CheckpointError(f"{where}: key {name!r} must be >= 0 everywhere (a spread), got {float(v[bad].flatten()[0])}")
+
+
+def check_network_sizes(ckpt: dict, config, where: str) -> None:
+    """The policy networks the configuration declares are no larger than the weights the file
+    stores for them, before any is built: an actor of ``obs_dims`` inputs, the configured
+    hidden widths and ``action_dims`` outputs holds at least its layers' weights and biases, so
+    a small file cannot make ``racon eval``, ``play`` or ``export policy`` build gigabytes."""
+    for name in ("controller", "retriever"):
+        learner = ckpt[name]
+        if learner is None:
+            continue
+        widths = [ckpt["obs_dims"][name], *getattr(config, name).hidden_dims, ckpt["action_dims"][name]]
+        declared = sum(a * b + b for a, b in zip(widths, widths[1:]))
+        stored = sum(v.numel() for _, v in _walk(learner["actor_state_dict"], "", where) if isinstance(v, torch.Tensor) and v.is_floating_point())
+        if declared > stored:
+            raise CheckpointError(
+                f"{where}: key 'config.{name}.hidden_dims' {brief(list(getattr(config, name).hidden_dims))} with {ckpt['obs_dims'][name]} inputs "
+                f"and {ckpt['action_dims'][name]} actions declares an actor of {declared} weights; '{name}.actor_state_dict' stores {stored}"
+            )
+
+
 def _check_finite(tree, root: str, where: str) -> None:
     """Every float and floating tensor under ``tree`` is finite; the error names its key path."""
     for name, v in _walk(tree, root, where):
@@ -612,6 +663,6 @@ def _check_finite(tree, root: str, where: str) -> None:
 
 
 __all__ = [
-    "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "check_rng_state", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
+    "CHECKPOINT_VERSION", "KEEP_LAST", "CheckpointError", "check_network_sizes", "check_rng_state", "latest_checkpoint", "load_checkpoint", "restore_rng_state",
     "rng_state", "save_checkpoint", "upgrade_v2", "validate_checkpoint",
 ]  # fmt: skip

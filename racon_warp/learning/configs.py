@@ -46,11 +46,12 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from ..errors import UnknownNameError
+from ..limits import MAX_STEPS_PER_ITERATION, brief_value
 from ..options import Activation, Schedule, check_choice
 from ..motion.database import CLIP_FRAMES
 from ..sim.config import DatabaseConfig, EnvConfig, RetrievalConfig
 from ..sim.rewards import RewardConfig
-from .discriminator import DiscriminatorConfig
+from .discriminator import DiscriminatorConfig, check_network
 from .skills import SkillConfig
 
 RETRIEVAL_INTERVAL = CLIP_FRAMES - 1
@@ -94,8 +95,7 @@ class PPOConfig:
     """Initial action noise std in action units (controller: x action_scale 0.5 = 0.2 rad)."""
 
     def __post_init__(self):
-        if not self.hidden_dims or any(d <= 0 for d in self.hidden_dims):
-            raise ValueError(f"PPOConfig.hidden_dims must be one or more sizes > 0, got {self.hidden_dims}")
+        check_network(self.hidden_dims, "PPOConfig.hidden_dims")
         if not 0 < self.gamma <= 1 or not 0 <= self.lam <= 1:
             raise ValueError(f"PPOConfig.gamma must be in (0, 1] and lam in [0, 1], got {self.gamma}, {self.lam}")
         for name in ("learning_rate", "init_std", "num_learning_epochs", "num_mini_batches", "clip_param", "desired_kl"):
@@ -138,8 +138,8 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.steps_per_iteration <= 0:
-            raise ValueError(f"TrainConfig.steps_per_iteration must be > 0, got {self.steps_per_iteration}")
+        if not MAX_STEPS_PER_ITERATION.ok(self.steps_per_iteration, 1):
+            raise ValueError(f"TrainConfig.steps_per_iteration must be {MAX_STEPS_PER_ITERATION.span(1)}, got {brief_value(self.steps_per_iteration)}")
         if self.steps_per_iteration % RETRIEVAL_INTERVAL:
             raise ValueError(f"TrainConfig.steps_per_iteration must be a multiple of the retrieval interval {RETRIEVAL_INTERVAL}, got {self.steps_per_iteration}")
         if self.discriminator is not None and self.discriminator.history == 3 and not self.env.use_retrieval:

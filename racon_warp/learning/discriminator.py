@@ -31,7 +31,30 @@ from ..retrieval.table import FrameTable
 from ..sim.features import StateFeatures
 from .graphs import CapturedStep, optimizer_inputs
 from .skills import unit_latents
+from ..limits import MAX_NETWORK_DEPTH, MAX_NETWORK_WIDTH, Limit, brief_value
 from .speed import DeviceCountNormalization, SpeedConfig, make_adam
+
+
+MAX_DISC_BATCH = Limit("MAX_DISC_BATCH", 1 << 20, "samples")
+"""Largest discriminator batch (the default is 4,096; a million samples of a few hundred values
+is about a GiB with the gradient penalty's graph)."""
+MAX_REPLAY_ITERATIONS = Limit("MAX_REPLAY_ITERATIONS", 256, "rollouts")
+"""Most rollouts the discriminator's replay keeps (the default is 4): the buffer holds that many
+times the environments times the steps per iteration."""
+MAX_DISC_UPDATES = Limit("MAX_DISC_UPDATES", 100_000, "steps")
+"""Most discriminator update steps per iteration (the default is 200)."""
+MAX_DISC_EPOCHS = Limit("MAX_DISC_EPOCHS", 1000.0, "passes")
+"""Most passes over the rollout's samples per iteration (the default is 1)."""
+
+
+def check_network(hidden_dims, field: str) -> None:
+    """``ValueError`` naming ``field`` unless ``hidden_dims`` is 1 to :data:`MAX_NETWORK_DEPTH`
+    widths, each in [1, :data:`MAX_NETWORK_WIDTH`]: checked before any layer is made."""
+    if not isinstance(hidden_dims, tuple | list) or not MAX_NETWORK_DEPTH.ok(len(hidden_dims), 1):
+        raise ValueError(f"{field} must be one or more sizes, at most {MAX_NETWORK_DEPTH.value} (MAX_NETWORK_DEPTH), got {brief_value(hidden_dims)}")
+    for i, d in enumerate(hidden_dims):
+        if not MAX_NETWORK_WIDTH.ok(d, 1) or not isinstance(d, int):
+            raise ValueError(f"{field}[{i}] must be a size {MAX_NETWORK_WIDTH.span(1)}, got {brief_value(d)}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -60,14 +83,18 @@ class DiscriminatorConfig:
     """Rollouts of policy samples kept in the replay buffer."""
 
     def __post_init__(self):
-        if self.history < 2:
-            raise ValueError(f"DiscriminatorConfig.history must be >= 2, got {self.history}")
+        check_network(self.hidden_dims, "DiscriminatorConfig.hidden_dims")
+        if self.history not in (2, 3):
+            raise ValueError(f"DiscriminatorConfig.history must be 2 or 3, got {brief_value(self.history)}")
         check_choice(self.loss, DiscriminatorLoss, "DiscriminatorConfig.loss")
         check_choice(self.activation, Activation, "DiscriminatorConfig.activation")
         if self.w_gp < 0 or self.w_logit < 0:
             raise ValueError(f"DiscriminatorConfig.w_gp and w_logit must be >= 0, got {self.w_gp}, {self.w_logit}")
         if self.batch_size <= 0 or self.epochs <= 0 or self.max_updates <= 0 or self.replay_iterations <= 0:
             raise ValueError("DiscriminatorConfig.batch_size, epochs, max_updates and replay_iterations must be > 0")
+        for name, limit in (("batch_size", MAX_DISC_BATCH), ("replay_iterations", MAX_REPLAY_ITERATIONS), ("max_updates", MAX_DISC_UPDATES), ("epochs", MAX_DISC_EPOCHS)):
+            if not limit.ok(getattr(self, name), 0):
+                raise ValueError(f"DiscriminatorConfig.{name} must be {limit.span(0)}, got {brief_value(getattr(self, name))}")
 
     def update_steps(self, new_samples: int) -> int:
         """Optimiser steps for an iteration that produced ``new_samples`` policy samples."""

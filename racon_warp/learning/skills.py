@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict
 
+from ..limits import MAX_ACTION_DIM, brief_value
+
 
 @dataclass(frozen=True, kw_only=True)
 class SkillConfig:
@@ -47,8 +49,8 @@ class SkillConfig:
     """Target of the ratio of action change to latent change in the diversity objective (ASE's 1)."""
 
     def __post_init__(self):
-        if self.latent_dim < 2:
-            raise ValueError(f"SkillConfig.latent_dim must be >= 2, got {self.latent_dim}")
+        if not MAX_ACTION_DIM.ok(self.latent_dim, 2):  # the steering policy's actions are the latent
+            raise ValueError(f"SkillConfig.latent_dim must be {MAX_ACTION_DIM.span(2)}, got {brief_value(self.latent_dim)}")
         if not 1 <= self.resample_min_steps <= self.resample_max_steps:
             raise ValueError(
                 f"SkillConfig.resample_min_steps and resample_max_steps must satisfy 1 <= min <= max, got {self.resample_min_steps}, {self.resample_max_steps}"

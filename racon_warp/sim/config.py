@@ -12,6 +12,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from ..limits import MAX_EPISODE_S, brief_value
 from ..motion.features import FEATURE_NAMES
 from ..options import Metric, check_choice
 from .commands import CommandConfig
@@ -97,8 +98,8 @@ class EnvConfig:
         for name in ("use_retrieval", "residual_actions", "randomize_episode_start"):
             if type(getattr(self, name)) is not bool:
                 raise TypeError(f"EnvConfig.{name} must be True or False, got {getattr(self, name)!r:.40} ({type(getattr(self, name)).__name__})")
-        if not (math.isfinite(self.episode_s) and self.episode_s > 0):  # the episode length in steps is made from it
-            raise ValueError(f"EnvConfig.episode_s must be finite and > 0, got {self.episode_s}")
+        if not (MAX_EPISODE_S.ok(self.episode_s) and self.episode_s > 0):  # the episode length in steps is made from it
+            raise ValueError(f"EnvConfig.episode_s must be in (0, {MAX_EPISODE_S.value}] s ({MAX_EPISODE_S.name}), got {brief_value(self.episode_s)}")
         if not math.isfinite(self.action_scale):
             raise ValueError(f"EnvConfig.action_scale must be finite, got {self.action_scale}")
         if not (math.isfinite(self.reference_termination_m) and self.reference_termination_m >= 0):
