@@ -333,7 +333,7 @@ def test_set_values_out_of_range_are_one_line_before_any_world_is_built(capsys, 
         ("env.episode_s=Infinity", "setting 'episode_s' must be in (0, 3600.0] s (MAX_EPISODE_S), got inf"),
         ("env.episode_s=1e300", "setting 'episode_s' must be in (0, 3600.0] s (MAX_EPISODE_S), got 1e+300"),
         ("controller.hidden_dims=[200000,200000]", "setting 'hidden_dims'[0] must be a size in [1, 8192] units (MAX_NETWORK_WIDTH), got 200000"),
-        ("steps_per_iteration=14000000000", "setting 'steps_per_iteration' must be in [1, 3584] control steps (MAX_STEPS_PER_ITERATION), got 14000000000"),
+        ("steps_per_iteration=14000000000", "--steps-per-iteration must be in [1, 3584] control steps (MAX_STEPS_PER_ITERATION), got 14000000000"),
         ("env.world.capture_graph=1", "configuration key 'env.world.capture_graph' must be bool, got 1 (int)"),
     ]:
         code, err = run(capsys, "train", "--set", setting, "--num-envs", "2", "--iterations", "1", "--out", tmp_path / "run")
