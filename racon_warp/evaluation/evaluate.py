@@ -247,6 +247,7 @@ def rollout(
             ended |= x["dones"]
             if progress is not None:
                 progress(t)
+    runner.check_actions_finite()  # play_step checks once per decision; this covers the last one
     return recorder.trajectory(num_steps=steps)
 
 

@@ -153,6 +153,7 @@ class PlaySession:
         retrieved reference s_retr(t+1), ``clip`` (N,), ``database`` (N,), ``retrieved`` (N,),
         ``dones`` (N,), ...)."""
         extras = self.runner.play_step()
+        self.runner.check_actions_finite()  # the host reads this step's extras anyway: no step plays on NaN
         step = self.step_count
         host = {k: extras[k].detach().cpu().numpy() for k in _LOGGED}
         names = self.database_names

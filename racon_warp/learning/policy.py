@@ -22,7 +22,7 @@ import torch
 
 from ..motion.registry import DatabaseRef, resolve_databases, training_database_refs
 from ..sim.config import DatabaseConfig
-from .checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
+from .checkpoint import CheckpointError, check_network_sizes, checkpoint_file, load_checkpoint, retrieval_stats
 from .configs import TrainConfig
 
 POLICY_NETWORKS = ("controller", "retriever")
@@ -77,6 +77,7 @@ class TrainedPolicy:
         env = RaconEnv(config.env, dbs, num_envs, device, seed=seed, key_stats=retrieval_stats(self.checkpoint), **env_needs(config))
         runner = HierarchicalRunner(config, env, None, device=str(env.torch_device), trains=False)
         runner.checkpoints.load_state(self.checkpoint, optimizers=False, where=str(self.path))
+        runner.policy_source = str(self.path)
         return runner
 
 
@@ -86,7 +87,51 @@ def load_policy(path: str | Path) -> TrainedPolicy:
     file for anything that is not a loadable checkpoint of ours."""
     path = checkpoint_file(path)
     ckpt = load_checkpoint(path)
-    return TrainedPolicy(path=path, checkpoint=ckpt, config=TrainConfig.from_dict(ckpt["config"]))
+    policy = TrainedPolicy(path=path, checkpoint=ckpt, config=TrainConfig.from_dict(ckpt["config"]))
+    check_network_sizes(ckpt, policy.config, str(path))
+    check_actions_finite(policy_actors(policy), ckpt, str(path))
+    return policy
+
+
+PROBE_SPREADS = (0.0, 1.0, -1.0, 3.0, -3.0)
+"""Observations a loaded policy is tried on, in its normaliser's standard deviations from the
+mean it saw in training: the typical observation and the edges of what it met."""
+
+
+def check_actions_finite(actors: dict, ckpt: dict, where: str) -> None:
+    """:class:`~.checkpoint.CheckpointError` naming ``where`` when an actor's mean action is
+    NaN or infinite for an observation of :data:`PROBE_SPREADS`: weights that are each finite
+    in float32 (3e38) can still overflow in a layer's sum, so the checkpoint's checks of its
+    values do not prove its actions finite."""
+    for name, actor in actors.items():
+        dim = ckpt["obs_dims"][name]
+        state = ckpt[name]["actor_state_dict"]
+        mean, std = (state.get(f"obs_normalizer.{k}") for k in ("_mean", "_std"))
+        mean = mean.reshape(-1) if isinstance(mean, torch.Tensor) and mean.numel() == dim else torch.zeros(dim)
+        std = std.reshape(-1) if isinstance(std, torch.Tensor) and std.numel() == dim else torch.ones(dim)
+        obs = torch.stack([mean + k * std for k in PROBE_SPREADS]).float()
+        with torch.inference_mode():
+            actions = actor.as_jit()(obs)
+        if not bool(torch.isfinite(actions).all()):
+            raise CheckpointError(f"{where}: the {name}'s actions are not finite (NaN or inf) on observations near its normaliser's mean; the policy is refused")
+
+
+def policy_actors(policy: TrainedPolicy) -> dict:
+    """{network: its deterministic actor, weights loaded, in eval mode} of :meth:`TrainedPolicy.networks`."""
+    from tensordict import TensorDict
+
+    from .checkpointer import load_strictly
+    from .runner import make_actor
+
+    ckpt, cfg = policy.checkpoint, policy.config
+    actors = {}
+    for name in policy.networks():
+        obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
+        actor = actors[name] = make_actor(obs, ckpt["action_dims"][name], getattr(cfg, name))
+        state = ckpt[name]["actor_state_dict"]
+        load_strictly(lambda actor=actor, state=state: actor.load_state_dict(state), str(policy.path), name)
+        actor.eval()
+    return actors
 
 
 def policy_files(policy: TrainedPolicy, onnx: bool = True) -> list[str]:
@@ -104,20 +149,8 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
     latent z, and the retriever slot's network is written as ``steering.pt`` / ``.onnx``: its
     actions, scaled to unit length, are that latent. Writes :func:`policy_files` into ``out_dir``.
     """
-    from tensordict import TensorDict
-
-    from .checkpointer import load_strictly
-    from .runner import make_actor
-
-    ckpt, cfg = policy.checkpoint, policy.config
-    actors = {}
+    actors = policy_actors(policy)
     stems = policy.networks()
-    for name in stems:
-        obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
-        actor = actors[name] = make_actor(obs, ckpt["action_dims"][name], getattr(cfg, name))
-        state = ckpt[name]["actor_state_dict"]
-        load_strictly(lambda actor=actor, state=state: actor.load_state_dict(state), str(policy.path), name)
-        actor.eval()
     out_dir = Path(out_dir)  # made once every network has loaded: a bad checkpoint leaves nothing behind
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []

@@ -182,6 +182,11 @@ class HierarchicalRunner:
         """Checkpoint state, files and the rollback point (:mod:`.checkpointer`)."""
         self.stats: dict[str, float] = {}
         self._play_step = 0
+        self.policy_source = "the policy"
+        """What ``play_step`` names when the controller's actions stop being finite (the
+        checkpoint, set by :meth:`TrainedPolicy.open <racon_warp.learning.policy.TrainedPolicy.open>`)."""
+        self._actions_finite = torch.ones((), dtype=torch.bool, device=device)
+        """Whether every action ``play_step`` took so far was finite, kept on the device."""
         env.set_learned_reward(None if self.discriminator is None else self._learned_rewards)
 
     # -- distributed ------------------------------------------------------------------------
@@ -444,7 +449,10 @@ class HierarchicalRunner:
                 env.decide(None if self.retriever is None else self._high_level_policy(self.retriever.get_policy()))
             if self._latents_scheduled:
                 self.latents.tick()
+            if decided and self._play_step:  # one host read per decision interval, never per step
+                self.check_actions_finite()
             actions = self.controller.get_policy()(self.controller_obs())
+            self._actions_finite &= torch.isfinite(actions).all()
             _, _, dones, extras = env.step(actions)
             if self._latents_scheduled:
                 self.latents.redraw(dones)
@@ -452,6 +460,15 @@ class HierarchicalRunner:
         extras["retrieved"] = torch.full((env.num_envs,), decided, dtype=torch.bool, device=env.torch_device)
         return extras
 
+    def check_actions_finite(self) -> None:
+        """:class:`~.checkpoint.CheckpointError` naming :attr:`policy_source` once an action of
+        ``play_step`` was NaN or infinite (weights finite in float32 whose products are not):
+        an evaluation, play or export must stop rather than record a character driven by NaN.
+        ``play_step`` calls it once per decision interval; a caller calls it after the last step."""
+        if not bool(self._actions_finite):
+            from .checkpoint import CheckpointError
+
+            raise CheckpointError(f"{self.policy_source}: the controller's actions are not finite (NaN or inf) before play step {self._play_step}; the policy is refused")
 
 
 def parameter_checksum(module: torch.nn.Module) -> float:
