@@ -158,7 +158,7 @@ def test_encoder_loss_is_the_negative_mean_cosine():
 
 
 def test_config_validation_names_the_field():
-    with pytest.raises(ValueError, match="SkillConfig.latent_dim must be >= 2, got 1"):
+    with pytest.raises(ValueError, match=r"SkillConfig.latent_dim must be in \[2, 1024\] values \(MAX_ACTION_DIM\), got 1"):
         SkillConfig(latent_dim=1)
     with pytest.raises(ValueError, match="1 <= min <= max, got 5, 2"):
         SkillConfig(resample_min_steps=5, resample_max_steps=2)
