@@ -17,6 +17,8 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
+import stat
 import tempfile
 import time
 import zipfile
@@ -55,7 +57,7 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
     """Write ``path`` through ``write(file)``, atomically and with umask-respecting permissions."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{TEMP_MARK}", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -73,15 +75,22 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
 
 STALE_TEMP_S = 600.0
 """Age [s] after which a temporary file of :func:`atomic_write` counts as left by a killed writer."""
+TEMP_MARK = ".racon-tmp-"
+"""What the name of every temporary file of :func:`atomic_write` carries between the target's
+name and ``tempfile``'s 8 random characters (``.db.npz.racon-tmp-k3j_9x2a.tmp``): the only
+names :func:`_remove_stale_temps` ever deletes, so a user's ``.db.npz.old.tmp`` is left alone."""
 
 
 def _remove_stale_temps(path: Path) -> None:
-    """Delete temporaries of ``path`` that a killed writer left (older than :data:`STALE_TEMP_S`;
-    a live writer's temporary is younger)."""
+    """Delete temporaries of ``path`` that a killed writer of this user left: names of exactly
+    the form :func:`atomic_write` makes (:data:`TEMP_MARK`), regular files (never a link)
+    owned by this user and older than :data:`STALE_TEMP_S` (a live writer's is younger)."""
+    ours = re.compile(rf"\.{re.escape(path.name)}{re.escape(TEMP_MARK)}[a-z0-9_]{{8}}\.tmp")
     now = time.time()
-    for old in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+    for old in path.parent.glob(f".{glob.escape(path.name)}{TEMP_MARK}*.tmp"):
         try:
-            if now - old.stat().st_mtime > STALE_TEMP_S:
+            st = old.lstat()
+            if ours.fullmatch(old.name) and stat.S_ISREG(st.st_mode) and st.st_uid == os.getuid() and now - st.st_mtime > STALE_TEMP_S:
                 old.unlink()
         except OSError:
             pass

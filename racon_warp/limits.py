@@ -34,6 +34,11 @@ def brief_value(value, width: int = 60) -> str:
     return text if len(text) <= width else text[: width - 3] + "..."
 
 
+def cut(text: str, width: int = 120) -> str:
+    """``text`` at most ``width`` characters, its end elided (a list of names from a file)."""
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
 def shorten(message: str, limit: int = MAX_MESSAGE_CHARS) -> str:
     """``message`` at most ``limit`` characters: its head (the file and field) and its tail
     (the limit broken) kept, the middle elided."""
@@ -169,6 +174,6 @@ def file_being_read(error: BaseException) -> str | None:
 
 __all__ = [
     "Limit", "MAX_ACTION_DIM", "MAX_DIRECTION_DEG", "MAX_EPISODE_S", "MAX_ITERATION", "MAX_MESSAGE_CHARS", "MAX_NETWORK_DEPTH",
-    "MAX_NETWORK_WIDTH", "MAX_OBS_DIM", "MAX_SCRIPT_S", "MAX_STEPS_PER_ITERATION", "MEMORY_SHARE", "available_memory", "brief_value",
+    "MAX_NETWORK_WIDTH", "MAX_OBS_DIM", "MAX_SCRIPT_S", "MAX_STEPS_PER_ITERATION", "MEMORY_SHARE", "available_memory", "brief_value", "cut",
     "check_memory", "file_being_read", "reading", "shorten",
 ]  # fmt: skip

@@ -350,12 +350,17 @@ def test_failed_atomic_write_leaves_nothing(tmp_path):
 
 
 def test_temporaries_of_killed_writers_are_removed_by_the_next_write(tmp_path):
-    stale, live = tmp_path / ".db.npz.abc123.tmp", tmp_path / ".db.npz.def456.tmp"
-    for p in (stale, live):
+    """Only names atomic_write makes (``.racon-tmp-`` and 8 random characters) are ever
+    removed: a user's old file that merely looks like a temporary stays byte for byte."""
+    stale, live = tmp_path / ".db.npz.racon-tmp-abc123xy.tmp", tmp_path / ".db.npz.racon-tmp-def456xy.tmp"
+    users = [tmp_path / ".db.npz.abc123.tmp", tmp_path / ".db.npz.racon-tmp-mine.tmp", tmp_path / ".db.npz.racon-tmp-ABCDEFGH.tmp"]
+    for p in (stale, live, *users):
         p.write_bytes(b"partial")
-    os.utime(stale, (time.time() - 3600, time.time() - 3600))
+    for p in (stale, *users):
+        os.utime(p, (time.time() - 3600, time.time() - 3600))
     atomic_write(tmp_path / "db.npz", lambda f: f.write(b"complete"))
-    assert listing(tmp_path) == {"db.npz", live.name}
+    assert listing(tmp_path) == {"db.npz", live.name, *(p.name for p in users)}
+    assert all(p.read_bytes() == b"partial" for p in users)
 
 
 # -- durability -------------------------------------------------------------------------------

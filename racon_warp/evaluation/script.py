@@ -9,14 +9,17 @@ A script is a JSON (or, with PyYAML installed, YAML) object::
      "duration_s": 6.0}
 
 - ``t`` [s] when the entry takes effect (>= 0, strictly increasing, at most one entry per
-  control step of 1/30 s); an entry at time t applies from control step ``ceil(t * 30)`` on.
-- ``direction_deg`` [deg] commanded direction in the world frame (0 = +x, 90 = +y).
+  control step of 1/30 s, at most :data:`~racon_warp.limits.MAX_SCRIPT_S`, an hour); an entry
+  at time t applies from control step ``ceil(t * 30)`` on.
+- ``direction_deg`` [deg] commanded direction in the world frame (0 = +x, 90 = +y), within
+  +-:data:`~racon_warp.limits.MAX_DIRECTION_DEG`.
 - ``speed`` [m/s] commanded speed, 0 <= speed <= :data:`MAX_SPEED`.
 - ``db`` a database: a registered name (``locomotion``, ``cartwheel``, ...) or a path to a
   ``.npz`` plug-in (relative paths are tried from the working directory, then from the script's
   folder); from their next retrieval on, the characters search it.
-- ``duration_s`` (optional, top level) [s] how long the script plays; default: the last
-  entry's ``t`` plus :data:`DEFAULT_TAIL_S`.
+- ``duration_s`` (optional, top level) [s] how long the script plays, at most
+  :data:`~racon_warp.limits.MAX_SCRIPT_S`; default: the last entry's ``t`` plus
+  :data:`DEFAULT_TAIL_S`.
 
 Every entry sets at least one of ``direction_deg``, ``speed``, ``db``; values not set carry over
 from earlier entries. Before the first entry that sets them the command is direction 0 deg,
@@ -33,11 +36,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RaconError, UnknownNameError
-from ..io import parse_json
+from ..io import read_json
+from ..limits import MAX_DIRECTION_DEG, MAX_SCRIPT_S, Limit, brief_value, cut, reading
 from ..motion.registry import DatabaseRef
 
 MAX_SPEED = 20.0
 """Largest accepted commanded speed [m/s] (the paper's extreme switch goes to 8 m/s)."""
+_MAX_SPEED = Limit("MAX_SPEED", MAX_SPEED, "m/s")
 DEFAULT_TAIL_S = 2.0
 """Seconds played after the last entry when the script gives no ``duration_s``."""
 from ..constants import CONTROL_HZ  # noqa: E402  (scripts are sampled at the control rate)
@@ -126,11 +131,13 @@ def entry_step(t: float, fps: float = CONTROL_HZ) -> int:
     return int(math.ceil(t * fps - 1e-6))
 
 
-def _number(value, what: str) -> float:
+def _number(value, what: str, limit: Limit, low: float) -> float:
+    """``value`` as a float when it is a number in [``low``, ``limit``]: checked before any
+    arithmetic (an integer of 400 digits overflows a float, 1e308 s overflows a step count)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{what} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ValueError(f"{what} must be finite, got {value!r}")
+        raise ValueError(f"{what} must be a number, got {brief_value(value)}")
+    if not limit.ok(value, low):
+        raise ValueError(f"{what} must be {limit.span(low)}, got {brief_value(value)}")
     return float(value)
 
 
@@ -139,7 +146,7 @@ def _resolve_db(value, folder: Path | None) -> str:
     files) found beside the script first: a script and its databases move together, wherever it
     is run from. Names are checked when the databases load (they may be loaded ones)."""
     if not isinstance(value, str) or not value.strip():
-        raise ValueError(f"'db' must be a database name, a .npz file or a folder of motion files, got {value!r}")
+        raise ValueError(f"'db' must be a database name, a .npz file or a folder of motion files, got {brief_value(value)}")
     path = Path(value).expanduser()
     candidates = [path] if path.is_absolute() or folder is None else [folder / path, path]
     for c in candidates:
@@ -157,12 +164,17 @@ def parse_script(data, source: str = "<script>", folder: Path | None = None) -> 
     """Validate a script already decoded from JSON/YAML. Raises :class:`ScriptError`."""
     if not isinstance(data, dict):
         raise ScriptError(f"{source}: a play script must be an object with a 'commands' list, got {type(data).__name__}")
+    if len(data) > len(_TOP_KEYS) * 4:
+        raise ScriptError(f"{source}: {len(data)} top-level keys; allowed: {', '.join(_TOP_KEYS)}")
     unknown = sorted(set(data) - set(_TOP_KEYS))
     if unknown:
-        raise ScriptError(f"{source}: unknown top-level key(s) {', '.join(map(repr, unknown))}; allowed: {', '.join(_TOP_KEYS)}")
+        raise ScriptError(f"{source}: unknown top-level key(s) {cut(', '.join(map(repr, unknown)))}; allowed: {', '.join(_TOP_KEYS)}")
     commands = data.get("commands")
     if not isinstance(commands, list) or not commands:
-        raise ScriptError(f"{source}: 'commands' must be a non-empty list, got {commands!r}")
+        raise ScriptError(f"{source}: 'commands' must be a non-empty list, got {brief_value(commands)}")
+    most = int(MAX_SCRIPT_S.value * CONTROL_HZ) + 1  # one entry per control step at most
+    if len(commands) > most:
+        raise ScriptError(f"{source}: 'commands' holds {len(commands)} entries, more than one per control step of {MAX_SCRIPT_S.value} s ({most}, {MAX_SCRIPT_S.name})")
     entries: list[ScriptEntry] = []
     for k, raw in enumerate(commands):
         try:
@@ -172,7 +184,7 @@ def parse_script(data, source: str = "<script>", folder: Path | None = None) -> 
     last_t = entries[-1].t
     if "duration_s" in data:
         try:
-            duration = _number(data["duration_s"], "'duration_s'")
+            duration = _number(data["duration_s"], "'duration_s'", MAX_SCRIPT_S, 0)
         except ValueError as e:
             raise ScriptError(f"{source}: {e}") from None
         if duration <= last_t:
@@ -184,15 +196,13 @@ def parse_script(data, source: str = "<script>", folder: Path | None = None) -> 
 
 def _parse_entry(raw, previous: ScriptEntry | None, folder: Path | None) -> ScriptEntry:
     if not isinstance(raw, dict):
-        raise ValueError(f"must be an object like {{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}}, got {raw!r}")
+        raise ValueError(f"must be an object like {{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}}, got {brief_value(raw)}")
     unknown = sorted(set(raw) - set(_ENTRY_KEYS))
     if unknown:
-        raise ValueError(f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: {', '.join(_ENTRY_KEYS)}")
+        raise ValueError(f"unknown key(s) {cut(', '.join(map(repr, unknown)))}; allowed: {', '.join(_ENTRY_KEYS)}")
     if "t" not in raw:
         raise ValueError("missing 't' (seconds)")
-    t = _number(raw["t"], "'t'")
-    if t < 0:
-        raise ValueError(f"'t' must be >= 0 s, got {t}")
+    t = _number(raw["t"], "'t'", MAX_SCRIPT_S, 0)
     if previous is not None:
         if t <= previous.t:
             raise ValueError(f"'t' must increase: {t} s is not after the previous entry's {previous.t} s")
@@ -200,12 +210,8 @@ def _parse_entry(raw, previous: ScriptEntry | None, folder: Path | None) -> Scri
             raise ValueError(f"'t' = {t} s falls on the same control step (1/{CONTROL_HZ:.0f} s) as the previous entry's {previous.t} s")
     if not any(k in raw for k in ("direction_deg", "speed", "db")):
         raise ValueError("sets nothing: give at least one of 'direction_deg', 'speed', 'db'")
-    direction = _number(raw["direction_deg"], "'direction_deg'") if "direction_deg" in raw else None
-    speed = None
-    if "speed" in raw:
-        speed = _number(raw["speed"], "'speed'")
-        if not 0.0 <= speed <= MAX_SPEED:
-            raise ValueError(f"'speed' must be in [0, {MAX_SPEED}] m/s, got {speed}")
+    direction = _number(raw["direction_deg"], "'direction_deg'", MAX_DIRECTION_DEG, -MAX_DIRECTION_DEG.value) if "direction_deg" in raw else None
+    speed = _number(raw["speed"], "'speed'", _MAX_SPEED, 0) if "speed" in raw else None
     db = _resolve_db(raw["db"], folder) if "db" in raw else None
     return ScriptEntry(t=t, direction_deg=direction, speed=speed, db=db)
 
@@ -219,18 +225,23 @@ def load_script(path: str | Path) -> PlayScript:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"play script not found: {path}")
-    text = path.read_text()
-    if path.suffix.lower() in (".yaml", ".yml"):
-        try:
-            import yaml
-        except ImportError:
-            raise ScriptError(f"{path}: YAML scripts need PyYAML (pip install pyyaml); JSON works without it") from None
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise ScriptError(f"{path}: not valid YAML ({e})") from None
-        except RecursionError:
-            raise ScriptError(f"{path}: not valid YAML (nested too deeply)") from None
-    else:
-        data = parse_json(text, str(path), "play script", ScriptError)
+    with reading(path):
+        return _load_script(path)
+
+
+def _load_script(path: Path) -> PlayScript:
+    if path.suffix.lower() not in (".yaml", ".yml"):
+        return parse_script(read_json(path, "play script", ScriptError), source=str(path), folder=path.parent)
+    try:
+        import yaml
+    except ImportError:
+        raise ScriptError(f"{path}: YAML scripts need PyYAML (pip install pyyaml); JSON works without it") from None
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ScriptError(f"{path}: not a text file (a play script expected; byte {e.start} is not UTF-8)") from None
+    except yaml.YAMLError as e:
+        raise ScriptError(f"{path}: not valid YAML ({str(e)[:200]})") from None
+    except RecursionError:
+        raise ScriptError(f"{path}: not valid YAML (nested too deeply)") from None
     return parse_script(data, source=str(path), folder=path.parent)

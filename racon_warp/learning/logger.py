@@ -11,11 +11,13 @@ on several machines says which card trained which iterations (``racon results`` 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..errors import RaconError
 from .checkpoint import RUN_LOG
 
 
@@ -27,6 +29,38 @@ def device_description(device: str | torch.device, world_size: int = 1) -> str:
     return f"{world_size} x {name}" if world_size > 1 else name
 
 
+RUN_ENTRIES = (RUN_LOG, "tensorboard", "model_last.pt")
+"""What a run writes inside its folder besides ``model_<iteration>.pt``."""
+
+
+def check_run_entries(folder: Path) -> None:
+    """:class:`~racon_warp.errors.RaconError` when a name a run writes inside ``folder`` is a
+    symbolic link, or its log has other hard links: appending through either would change a
+    file outside the run folder (``--resume DIR --out DIR`` appended to wherever
+    ``DIR/metrics.jsonl`` pointed). Checked when the run starts, before any iteration."""
+    if not folder.is_dir():
+        return
+    for entry in folder.iterdir():
+        if entry.is_symlink() and (entry.name in RUN_ENTRIES or (entry.name.startswith("model_") and entry.name.endswith(".pt"))):
+            raise RaconError(f"{entry} is a symbolic link: racon writes its own files inside a run folder, never through a link (remove it, or choose another --out)")
+    log_file = folder / RUN_LOG
+    if log_file.is_file() and log_file.stat().st_nlink > 1:
+        raise RaconError(f"{log_file} has other hard links: appending to it would change them too (copy it, or choose another --out)")
+
+
+def open_log(path: Path):
+    """``path`` opened to append, never through a symbolic link (``O_NOFOLLOW``), created with
+    the umask's permissions."""
+    flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(path, flags, 0o666)
+    except OSError as e:
+        if path.is_symlink():
+            raise RaconError(f"{path} is a symbolic link: racon writes its own files inside a run folder, never through a link") from None
+        raise e
+    return os.fdopen(fd, "a")
+
+
 class RunLogger:
     """Per-iteration statistics of one run into ``out_dir`` (None: nothing is written);
     ``device`` (:func:`device_description`) goes into every JSON line where given."""
@@ -35,6 +69,8 @@ class RunLogger:
         self.out_dir = Path(out_dir) if out_dir is not None and rank == 0 else None
         self.device = device
         self._writer = None
+        if self.out_dir is not None:
+            check_run_entries(self.out_dir)
 
     @property
     def writer(self):
@@ -56,7 +92,7 @@ class RunLogger:
             writer.add_scalar(k, v, iteration)
         if clip_counts.sum() > 0:
             writer.add_histogram("retrieval/clip_id", np.repeat(np.arange(len(clip_counts)), clip_counts), iteration)
-        with open(self.out_dir / RUN_LOG, "a") as f:
+        with open_log(self.out_dir / RUN_LOG) as f:
             row = {"iteration": iteration, **{k: float(v) for k, v in stats.items()}}
             if self.device:
                 row["device"] = self.device

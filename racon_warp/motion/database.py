@@ -8,6 +8,7 @@ of each clip's first frame with the clip's mean velocity.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -16,7 +17,8 @@ import torch
 
 from ..character import KEY_BODIES, load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, DATABASE_SCHEMA_VERSION
-from ..io import atomic_write, read_npz
+from ..errors import RaconError
+from ..io import atomic_write, read_npy, read_npz
 from ..options import ContactRule, choices
 from .features import FEATURE_NAMES, retrieval_features
 from .motion import Motion, MotionError, check_unit_quaternions
@@ -55,17 +57,29 @@ _ARRAYS = {
 }
 
 
+DATABASE_MARK = "racon_warp motion database"
+"""The value of the member ``racon_warp_database`` that every database racon writes holds, and
+no other file: what :func:`is_database_file` recognises (member names such as ``keys`` are
+common to many ``.npz`` files, so they prove nothing)."""
+
+
 def is_database_file(path: str | Path) -> bool:
-    """Whether ``path`` looks like a racon motion database (a zip holding our schema and feature
-    fields), so that ``racon db build --out`` may replace it without ``--overwrite``."""
+    """Whether ``path`` is a motion database racon wrote (its member ``racon_warp_database``
+    holds :data:`DATABASE_MARK`), so that ``racon db build --out`` may replace it without
+    ``--overwrite``. A database written before the mark existed is not recognised: it still
+    loads, and is replaced only with ``--overwrite``."""
     import zipfile
 
     try:
         with zipfile.ZipFile(path) as z:
-            names = set(z.namelist())
-    except (OSError, zipfile.BadZipFile):
+            info = z.getinfo("racon_warp_database.npy")
+            if info.file_size > 4096:
+                return False
+            with z.open(info) as f:
+                mark = read_npy(f, info.file_size, str(path))
+    except (OSError, KeyError, zipfile.BadZipFile, RaconError, zlib.error, EOFError):
         return False
-    return {"schema_version.npy", "feature_names.npy", "keys.npy"} <= names
+    return mark.shape == () and mark.dtype.kind == "U" and str(mark) == DATABASE_MARK
 
 
 @dataclass(eq=False)
@@ -289,6 +303,7 @@ class MotionDatabase:
         arrays = {f.name: getattr(self, f.name) for f in fields(self)}
         arrays["feature_names"] = np.array(self.feature_names)
         arrays["schema_version"] = np.array(SCHEMA_VERSION)
+        arrays["racon_warp_database"] = np.array(DATABASE_MARK)
         return atomic_write(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
