@@ -9,7 +9,8 @@
   ``0o777 & ~umask`` like ``mkdir`` (``tempfile.mkdtemp`` always makes 0700).
 - :func:`read_json`: JSON text whose decoding and parsing errors are all our error type.
 - :func:`read_npz`: a ``.npz`` read with memory bounded by the declared sizes, which are checked
-  against the archive before anything is allocated; no pickles, no compression bombs.
+  against a budget and the machine's memory before anything is inflated; no pickles, no
+  compression bombs.
 """
 
 from __future__ import annotations
@@ -30,13 +31,10 @@ from typing import BinaryIO
 import numpy as np
 
 from .errors import RaconError
+from .limits import check_memory, cut
 
 MAX_ARRAY_FILE_BYTES = 8 << 30
 """Largest numpy/zip payload any loader accepts [bytes] (8 GiB); larger declared sizes are refused."""
-MAX_NPZ_EXPANSION = 50
-"""Largest ratio of a compressed ``.npz`` member's size to its stored size (members over 1 MiB):
-motion arrays compress a few times at most, so a member that expands 1,000-fold (gigabytes of
-zeros in a small file) is a compression bomb, refused before it is inflated."""
 
 
 def current_umask() -> int:
@@ -188,27 +186,35 @@ def read_npy(f: BinaryIO, size: int, where: str, *, allow_object: bool = False):
         raise RaconError(f"{where}: unreadable array data: {e}") from None
 
 
-def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
-    """Every array of the ``.npz`` at ``path``; ``what`` names the file kind in errors."""
+MAX_NPZ_MEMBERS = 4096
+"""Most members of a ``.npz`` read (a database has 18, an AMASS file about 8)."""
+
+
+def read_npz(path: str | Path, what: str, max_bytes: int = MAX_ARRAY_FILE_BYTES, limit_name: str = "MAX_ARRAY_FILE_BYTES") -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` at ``path``; ``what`` names the file kind in errors.
+
+    What the archive declares its members expand to is checked before any is inflated: at most
+    ``max_bytes`` (named ``limit_name`` in the message) and at most what this machine can hold
+    (:func:`~racon_warp.limits.check_memory`). The budget is on the expanded size, not on how
+    well a file compresses: a legitimate file of zeros loads, a small file that expands past
+    the budget or the memory is refused before its bulk is allocated; each member is then read
+    with no more bytes than it declares (:func:`read_npy`)."""
     path = Path(path)
-    total = 0
     try:
         with zipfile.ZipFile(path) as z:
             members = z.infolist()
+            if len(members) > MAX_NPZ_MEMBERS:
+                raise RaconError(f"{path}: {len(members)} archive members, more than the {MAX_NPZ_MEMBERS} of a {what} (MAX_NPZ_MEMBERS)")
+            total = sum(info.file_size for info in members)
+            if total > max_bytes:
+                raise RaconError(f"{path}: declares {total} bytes of arrays, more than the {max_bytes} accepted for a {what} ({limit_name})")
+            check_memory(total, str(path), f"its {len(members)} arrays")
             arrays = {}
             for info in members:
                 name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
-                where = f"{path}: field {name!r}"
+                where = f"{path}: field {cut(name, 60)!r}"
                 if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
                     raise RaconError(f"{where}: unsupported zip compression {info.compress_type}")
-                total += info.file_size
-                if info.file_size > MAX_ARRAY_FILE_BYTES or total > MAX_ARRAY_FILE_BYTES:
-                    raise RaconError(f"{path}: declares {total} bytes of arrays, more than the {MAX_ARRAY_FILE_BYTES} accepted")
-                if info.file_size > 1 << 20 and info.file_size > MAX_NPZ_EXPANSION * max(info.compress_size, 1):
-                    raise RaconError(
-                        f"{where}: {info.compress_size} compressed bytes declare {info.file_size}, more than the {MAX_NPZ_EXPANSION}-fold "
-                        "expansion accepted (MAX_NPZ_EXPANSION; a compression bomb?)"
-                    )  # fmt: skip
                 if name in arrays:
                     raise RaconError(f"{where}: appears twice in the archive")
                 with z.open(info) as f:

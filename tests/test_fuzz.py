@@ -324,8 +324,8 @@ def test_compression_bomb_is_refused_before_it_is_inflated(tmp_path):
             zeros = bytes(1 << 24)
             for _ in range(1):  # 16 MB of zeros, compressed to 16 KB; the header claims 16 GiB
                 f.write(zeros)
-    # refused by its 1000-fold expansion (MAX_NPZ_EXPANSION) before the header's shape is read
-    with pytest.raises(RaconError, match="expansion accepted"):
+    # refused by the 16 GiB its header declares against the 16 MB its member holds, before the data is read
+    with pytest.raises(RaconError, match=r"declares an array of shape \(4294967296,\) \(17179869184 bytes\) but holds 16777216 bytes"):
         MotionDatabase.load(path)
 
 

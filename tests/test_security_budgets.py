@@ -96,30 +96,37 @@ def test_a_stride_0_checkpoint_tensor_counts_what_a_copy_takes(tmp_path):
         ckpt_module.MAX_CHECKPOINT_TENSOR_BYTES = saved
 
 
-def test_npz_compression_bomb_is_refused_before_it_inflates(tmp_path):
-    """A small .npz whose deflated member declares gigabytes (zeros compress ~1000-fold) is
-    refused by its expansion ratio before anything is inflated; a compressed real database loads."""
+def test_npz_budgets_are_on_the_expanded_size_checked_before_inflating(tmp_path, monkeypatch):
+    """A small .npz whose deflated member declares 256 MiB of zeros (about 0.25 MiB on disk):
+    refused before anything is inflated where that is more than the file kind's budget or the
+    machine's memory, and read where it fits both (zeros compressing well is no offence)."""
     import zipfile
 
     import numpy as np
 
+    from racon_warp import io as io_module
+    from racon_warp import limits
     from racon_warp.errors import RaconError
-    from racon_warp.io import MAX_NPZ_EXPANSION, read_npz
+    from racon_warp.io import read_npz
 
-    bomb = tmp_path / "bomb.npz"
+    zeros = tmp_path / "zeros.npz"
     header = np.lib.format.header_data_from_array_1_0(np.zeros(0, np.float32)) | {"shape": (64 << 20,)}
-    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
+    with zipfile.ZipFile(zeros, "w", zipfile.ZIP_DEFLATED) as z:
         with z.open("keys.npy", "w", force_zip64=True) as f:
             np.lib.format.write_array_header_1_0(f, header)
             chunk = bytes(1 << 20)
-            for _ in range(256):  # 256 MiB of zeros, about 0.25 MiB on disk
+            for _ in range(256):
                 f.write(chunk)
-    assert bomb.stat().st_size < 2 << 20
-    with pytest.raises(RaconError, match=rf"field 'keys': .* more than the {MAX_NPZ_EXPANSION}-fold expansion"):
-        read_npz(bomb, "motion database")
-    real = tmp_path / "real.npz"
-    np.savez_compressed(real, keys=np.random.default_rng(0).standard_normal((300_000, 4)).astype(np.float32))
-    assert read_npz(real, "motion database")["keys"].shape == (300_000, 4)
+    assert zeros.stat().st_size < 2 << 20
+    inflated = []
+    with monkeypatch.context() as m:
+        m.setattr(io_module, "read_npy", lambda *a: inflated.append(a) or pytest.fail("a member was inflated"))
+        with pytest.raises(RaconError, match=r"zeros.npz: declares 268435584 bytes of arrays, more than the 134217728 accepted for a AMASS motion \(MAX_AMASS_BYTES\)"):
+            read_npz(zeros, "AMASS motion", 128 << 20, "MAX_AMASS_BYTES")
+        m.setattr(limits, "available_memory", lambda: 256 << 20)
+        with pytest.raises(RaconError, match=r"zeros.npz: its 1 arrays would take 0.3 GiB, more than the 0.1 GiB this machine can give it"):
+            read_npz(zeros, "motion database")
+    assert read_npz(zeros, "motion database")["keys"].shape == (64 << 20,)
 
 
 def test_a_database_over_its_frame_budget_is_refused_naming_the_motion(monkeypatch):

@@ -19,6 +19,7 @@ from ..character import KEY_BODIES, load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, DATABASE_SCHEMA_VERSION
 from ..errors import RaconError
 from ..io import atomic_write, read_npy, read_npz
+from ..limits import reading
 from ..options import ContactRule, choices
 from .features import FEATURE_NAMES, retrieval_features
 from .motion import Motion, MotionError, check_unit_quaternions
@@ -312,7 +313,12 @@ class MotionDatabase:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"motion database not found: {path}")
-        z = read_npz(path, "motion database")
+        with reading(path):
+            z = read_npz(path, "motion database")
+            return cls._from_arrays(path, z)
+
+    @classmethod
+    def _from_arrays(cls, path: Path, z: dict) -> MotionDatabase:
 
         def field(name: str, kind: str, *, scalar: bool = False) -> np.ndarray:
             if name not in z:
@@ -348,7 +354,7 @@ class MotionDatabase:
             v = field(name, kinds)
             if kinds == "iu" and v.size and not (np.iinfo(np.int32).min <= v.min() and v.max() <= np.iinfo(np.int32).max):
                 raise MotionError(f"{path}: field {name!r} holds values outside the int32 range")
-            kwargs[name] = v if kinds == "U" else v.astype(dtype)
+            kwargs[name] = v if kinds == "U" else v.astype(dtype, copy=False)  # no second copy of a database in memory
         db = cls(**kwargs)
         db.validate(str(path))
         return db

@@ -14,6 +14,7 @@ naming, listing and checking databases (``racon db list``, the CLI's checks) sta
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 import logging
 import os
@@ -138,26 +139,74 @@ def _is_motion_name(rel: Path) -> bool:
     return "LICENSE" not in rel.name and not any(part.startswith("_") for part in rel.parts[:-1])
 
 
+MAX_WALK_DEPTH = 8
+"""Deepest folder searched below a folder of motion files (the default set nests 2 deep)."""
+MAX_WALK_ENTRIES = 100_000
+"""Most folder entries (files and folders) looked at below one folder of motion files; a
+folder with more is refused, not searched on (``/usr`` holds millions)."""
+SYSTEM_FOLDERS = ("/", "/bin", "/boot", "/dev", "/etc", "/lib", "/lib32", "/lib64", "/opt", "/proc", "/run", "/sbin", "/srv", "/sys", "/tmp", "/usr", "/var")
+"""Folders never searched for motion files (nor is the home folder itself): given as a database
+by mistake, each would be walked for minutes and whatever JSON it holds parsed."""
+
+
+def _check_motion_folder(folder: Path) -> None:
+    real = folder.resolve()
+    if str(real) in SYSTEM_FOLDERS or real == Path.home().resolve() or real.parent == real:
+        raise ValueError(f"{folder} is a system or home folder, not a folder of motion files: give the folder that holds them")
+
+
+def _walk_motion_folder(folder: Path, wanted) -> list[Path]:
+    """Files below ``folder`` for which ``wanted(relative path)`` holds, without following
+    links to folders, at most :data:`MAX_WALK_DEPTH` deep and :data:`MAX_WALK_ENTRIES` entries."""
+    _check_motion_folder(folder)
+    found, seen, stack = [], 0, [(folder, 0)]
+    while stack:
+        current, depth = stack.pop()
+        try:
+            entries = list(os.scandir(current))
+        except OSError as e:
+            raise OSError(e.errno, f"cannot search {current} for motion files: {e.strerror}") from None
+        seen += len(entries)
+        if seen > MAX_WALK_ENTRIES:
+            raise ValueError(f"{folder} holds more than {MAX_WALK_ENTRIES} files and folders (MAX_WALK_ENTRIES): give the folder of the motion files themselves")
+        for entry in entries:
+            path = Path(entry.path)
+            if entry.is_dir(follow_symlinks=False):
+                if depth + 1 > MAX_WALK_DEPTH:
+                    raise ValueError(f"{path} is more than {MAX_WALK_DEPTH} folders below {folder} (MAX_WALK_DEPTH): give a folder nearer the motion files")
+                stack.append((path, depth + 1))
+            elif entry.is_file() and wanted(path.relative_to(folder)):
+                found.append(path)
+    return found
+
+
 def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = None) -> list[Path]:
     """Motion files given as files, folders or :data:`PYPI_SOURCE`; folders are searched
     recursively (by recipe patterns when given, each also gzip-compressed, else for every
-    supported suffix except licences and ``_*`` folders). Sorted, without duplicates."""
+    supported suffix except licences and ``_*`` folders), within :data:`MAX_WALK_DEPTH` and
+    :data:`MAX_WALK_ENTRIES`; system folders are refused before any search. Sorted, each file
+    once (links to one file count once: a database of six links to one file is that file)."""
+    from .formats import SUFFIXES, format_suffix
+
+    def wanted(rel: Path) -> bool:
+        if patterns:
+            return any(fnmatch.fnmatchcase(rel.name, pat) or fnmatch.fnmatchcase(rel.name, pat + ".gz") for pat in patterns)
+        return format_suffix(rel) in SUFFIXES and _is_motion_name(rel)
+
     found: list[Path] = []
     for src in sources:
         p = pybullet_data_root() if str(src) == PYPI_SOURCE else Path(src)
         if p.is_file():
             found.append(p)
         elif p.is_dir():
-            if patterns:
-                for pat in patterns:
-                    found.extend(q for q in (*p.rglob(pat), *p.rglob(pat + ".gz")) if q.is_file())
-            else:
-                from .formats import SUFFIXES, format_suffix
-
-                found.extend(q for q in p.rglob("*") if format_suffix(q) in SUFFIXES and q.is_file() and _is_motion_name(q.relative_to(p)))
+            found.extend(_walk_motion_folder(p, wanted))
         else:
             raise FileNotFoundError(f"motion source not found: {p}")
-    return sorted(set(found))
+    unique = {}
+    for f in sorted(set(found)):
+        st = f.stat()
+        unique.setdefault((st.st_dev, st.st_ino), f)
+    return sorted(unique.values())
 
 
 def build_database(

@@ -7,6 +7,7 @@ import gzip
 import zlib
 from pathlib import Path
 
+from ...limits import reading
 from ..motion import Motion, MotionError
 
 SUFFIXES = {".txt": "deepmimic", ".json": "deepmimic", ".npy": "amp_npy", ".bvh": "bvh", ".npz": "amass"}
@@ -75,7 +76,8 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
         from .bvh import load_bvh as loader
     else:
         from .amass import load_amass as loader
-    return loader(path, label=label)
+    with reading(path):
+        return loader(path, label=label)
 
 
 __all__ = ["MAX_MOTION_FILE_BYTES", "MAX_TEXT_MOTION_BYTES", "SUFFIXES", "format_suffix", "load_motion", "motion_stem", "read_text"]

@@ -20,7 +20,7 @@ import numpy as np
 from ... import quat
 from ...character import load_skeleton
 from ...io import read_json, read_npz
-from ..motion import MAX_FPS, MIN_FPS, Motion, MotionError, check_frame_count, check_motion
+from ..motion import MAX_FPS, MAX_MOTION_FRAMES, MIN_FPS, Motion, MotionError, check_frame_count, check_motion
 from ..retarget import Z_UP_FROM_Y_UP_FACING_Z, transfer
 
 SMPL_BODY_JOINTS = (
@@ -53,9 +53,15 @@ SMPL_PELVIS_OFFSET = np.array([0.0, -0.22, 0.03])
 """Pelvis joint relative to the SMPL origin that ``trans`` moves [m], SMPL body frame."""
 
 
+MAX_AMASS_BYTES = MAX_MOTION_FRAMES * 2048
+"""Most bytes an AMASS file's arrays may expand to (1 GiB): :data:`MAX_MOTION_FRAMES` frames of
+``poses`` (156 float64), ``trans`` and ``dmpls`` take under 1.4 kB each; budgeted on what the
+arrays expand to, so a file that compresses well (zeros, a still pose) is not refused for it."""
+
+
 def _read(path: Path) -> dict:
     """The arrays of an AMASS ``.npz``, sizes bounded and pickles refused (:func:`racon_warp.io.read_npz`)."""
-    return read_npz(path, "AMASS motion")
+    return read_npz(path, "AMASS motion", MAX_AMASS_BYTES, "MAX_AMASS_BYTES")
 
 
 def _numeric(data: dict, key: str, path: Path, ndim: int) -> np.ndarray:

@@ -8,12 +8,14 @@ take the twist of their source joints; fingers, toes and clavicles have no count
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 
 from ... import quat
 from ...character import load_skeleton
+from ...limits import check_memory
 from ..motion import Motion, MotionError, check_frame_count, check_motion
 from ..retarget import Z_UP_FROM_Y_UP_FACING_Z, transfer
 
@@ -70,8 +72,22 @@ def _number(token: str, kind: type, path: Path, what: str):
     return value
 
 
+MAX_HIERARCHY_CHARS = 1 << 20
+"""Longest HIERARCHY section [characters] (1 MiB; a 31-joint CMU hierarchy is about 5 kB): the
+section is split into words, the frames after it never are."""
+_MOTION = re.compile(r"(?<!\S)MOTION(?!\S)")
+_MOTION_HEADER = re.compile(r"\s+Frames:\s+(\S+)\s+Frame\s+Time:\s+(\S+)")
+
+
 def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
-    tokens = path.read_text(errors="replace").split()
+    """The hierarchy (split into words), then the frames parsed by numpy straight from the
+    text: memory is the text plus one float64 per value, never a Python object per value (a
+    224 MB file took 6.8 GB as words)."""
+    text = path.read_text(errors="replace")
+    motion = _MOTION.search(text, 0, MAX_HIERARCHY_CHARS + 1)
+    if motion is None and len(text) > MAX_HIERARCHY_CHARS:
+        raise MotionError(f"{path}: no MOTION section in the first {MAX_HIERARCHY_CHARS} characters (MAX_HIERARCHY_CHARS; not a BVH file?)")
+    tokens = text[: motion.start()].split() + ["MOTION"] if motion else text.split()
     skel = BvhSkeleton()
     stack: list[int] = []
     i = 0
@@ -137,25 +153,29 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
         raise MotionError(f"{path}: unbalanced braces in HIERARCHY")
     if not skel.names:
         raise MotionError(f"{path}: no joints in HIERARCHY")
+    header = _MOTION_HEADER.match(text, motion.end())
     try:
-        if tokens[i + 1] != "Frames:" or tokens[i + 3 : i + 5] != ["Frame", "Time:"]:
+        if header is None:
             raise ValueError
-        num_frames = int(tokens[i + 2])
-        frame_time = float(tokens[i + 5])
-    except (IndexError, ValueError):
+        num_frames = int(header[1])
+        frame_time = float(header[2])
+    except ValueError:
         raise MotionError(f"{path}: malformed MOTION header (Frames:/Frame Time:)") from None
     if num_frames < 1:
         raise MotionError(f"{path}: Frames must be >= 1, got {num_frames}")
     check_frame_count(num_frames, str(path))
     width = sum(len(c) for c in skel.channels)
-    values = tokens[i + 6 :]
+    frames = text[header.end() :]
+    del text  # the frames' text is all that is parsed from here on
+    check_memory(8 * (len(frames) // 2 + 1), str(path), "its MOTION values as float64", MotionError)  # at most one value per 2 characters
+    try:
+        values = np.fromstring(frames, dtype=np.float64, sep=" ")
+    except ValueError:
+        raise MotionError(f"{path}: non-numeric channel values in MOTION") from None
     if len(values) < num_frames * width:
         frame = len(values) // max(width, 1)
         raise MotionError(f"{path}: frame {frame}: file ends early ({num_frames} frames of {width} channels announced)")
-    try:
-        data = np.array(values[: num_frames * width], dtype=np.float64).reshape(num_frames, width)
-    except ValueError:
-        raise MotionError(f"{path}: non-numeric channel values in MOTION") from None
+    data = values[: num_frames * width].reshape(num_frames, width)
     bad = ~np.isfinite(data).all(axis=1)
     if bad.any():
         raise MotionError(f"{path}: frame {int(np.argmax(bad))}: channel values are not finite")

@@ -17,7 +17,8 @@ from ... import quat
 from ...character import load_skeleton
 from ...io import read_json
 from ...character.kinematics import local_rotations_to_dofs
-from ..motion import Motion, MotionError, check_frame_count, check_motion, check_unit_quaternions
+from ...limits import brief_value, check_memory
+from ..motion import MAX_MOTION_FRAMES, Motion, MotionError, check_frame_count, check_motion, check_unit_quaternions
 from ..retarget import Z_UP_FROM_Y_UP
 from . import motion_stem, read_text
 
@@ -34,9 +35,29 @@ def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
 
 
+JSON_BYTES_PER_VALUE = 40
+"""What the JSON parser builds per value [bytes]: a Python float (24) and its list slot (8),
+with the lists' slack; the parse is checked against memory before it starts."""
+
+
+def _counted_text(path: Path) -> str:
+    """The file's text, refused before it is parsed when it holds more lists than
+    :data:`MAX_MOTION_FRAMES` frames or more values than that many frames of
+    :data:`FRAME_SIZE` numbers: a 233 KB gzip of empty frames ``[],[],...`` parsed into
+    millions of lists (6 GB). Counting brackets and commas bounds what the parse builds."""
+    text = read_text(path)
+    lists, commas = text.count("["), text.count(",")
+    check_frame_count(lists - 1, str(path))  # the outer 'Frames' list holds them
+    most = (MAX_MOTION_FRAMES + 1) * (FRAME_SIZE + 1) + 64  # the commas of that many full frames, and of the top-level object
+    if commas > most:
+        raise MotionError(f"{path}: {commas} values or more, beyond {MAX_MOTION_FRAMES} frames of {FRAME_SIZE} numbers (MAX_MOTION_FRAMES)")
+    check_memory(JSON_BYTES_PER_VALUE * (commas + lists), str(path), "parsing its JSON", MotionError)
+    return text
+
+
 def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
     path = Path(path)
-    data = read_json(path, "DeepMimic", MotionError, read=read_text)
+    data = read_json(path, "DeepMimic", MotionError, read=_counted_text)
     frames = data.get("Frames") if isinstance(data, dict) else None
     if not isinstance(frames, list) or not frames:
         raise MotionError(f"{path}: field 'Frames' is missing or empty")
@@ -45,6 +66,9 @@ def load_deepmimic(path: str | Path, *, label: str = "") -> Motion:
         if not isinstance(f, list) or len(f) != FRAME_SIZE:
             n = len(f) if isinstance(f, list) else type(f).__name__
             raise MotionError(f"{path}: frame {i}: expected {FRAME_SIZE} numbers, got {n}")
+        if not all(type(v) is float or type(v) is int for v in f):  # numpy would take true and "1" for 1.0
+            j = next(j for j, v in enumerate(f) if not (type(v) is float or type(v) is int))
+            raise MotionError(f"{path}: frame {i}: value {j} must be a number, got {brief_value(f[j])}")
     try:
         arr = np.asarray(frames, dtype=np.float64)
     except (TypeError, ValueError, OverflowError):
