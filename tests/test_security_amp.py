@@ -140,7 +140,7 @@ def pickled(fields, protocol: int = 4) -> bytes:
     return pickle.dumps(np.array(fields, dtype=object), protocol=protocol)
 
 
-@pytest.mark.parametrize("layout", ["protocol 3", "protocol 3, numpy 1 names", "protocol 4", "protocol 5", "big-endian, Fortran order, float32"])
+@pytest.mark.parametrize("layout", ["protocol 2", "protocol 2, numpy 1 names", "protocol 3", "protocol 3, numpy 1 names", "protocol 4", "protocol 5", "big-endian, Fortran order, float32"])
 def test_every_numpy_layout_of_a_poselib_file_reads_the_same(walk, walk_fields, tmp_path, layout):
     fields = {**walk_fields, "skeleton_tree": dict(walk_fields["skeleton_tree"])}
     if layout.startswith("big-endian"):
@@ -150,6 +150,8 @@ def test_every_numpy_layout_of_a_poselib_file_reads_the_same(walk, walk_fields, 
         fields["skeleton_tree"]["parent_indices"] = {"arr": fields["skeleton_tree"]["parent_indices"]["arr"].astype(">i4")}
         fields["fps"] = np.float64(fields["fps"])  # a numpy scalar
     body = pickled(fields, protocol=int(layout.split()[1].rstrip(",")) if layout.startswith("protocol") else 4)
+    if layout.startswith("protocol 2"):  # bytes as _codecs.encode(text, 'latin1'): plain data, read (issue 34)
+        assert b"_codecs\nencode" in body
     if "numpy 1" in layout:
         assert b"numpy._core.multiarray\n_reconstruct" in body  # GLOBAL, as numpy 1 wrote it
         body = body.replace(b"numpy._core.", b"numpy.core.")
@@ -158,6 +160,25 @@ def test_every_numpy_layout_of_a_poselib_file_reads_the_same(walk, walk_fields, 
     np.testing.assert_allclose(m.root_pos, walk.root_pos, atol=tol)
     np.testing.assert_allclose(m.body_pos, walk.body_pos, atol=1e-5)
     assert m.fps == walk.fps and m.num_frames == walk.num_frames
+
+
+def test_protocol_2_bytes_are_only_latin1_text_encoded(tmp_path):
+    """_codecs.encode is interpreted, never called: only (text, 'latin1') makes bytes; another
+    codec, or text beyond latin-1, is refused with one line."""
+
+    class Encode:
+        def __init__(self, *args):
+            self.args = args
+
+        def __reduce__(self):
+            import _codecs
+
+            return _codecs.encode, self.args
+
+    for args, needle in [(("abc", "utf-8"), r"numpy encode called with \('abc', 'utf-8'\)"), (("\u0394", "latin1"), "beyond latin-1")]:
+        path = npy_file(tmp_path / "x.npy", pickle.dumps(np.array({"x": Encode(*args)}, dtype=object), protocol=2))
+        with pytest.raises(MotionError, match=needle):
+            amp_npy._read_pickled_dict(path)
 
 
 def test_arrays_are_new_writable_and_of_the_file_s_bytes(tmp_path):

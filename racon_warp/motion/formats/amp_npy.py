@@ -39,6 +39,9 @@ frame, so about 8 h of motion at 60 fps)."""
 _DTYPES = {"f4": np.float32, "f8": np.float64, "i4": np.int32, "i8": np.int64, "b1": np.bool_, "O8": np.object_}
 """Dtypes an AMP array may have, by the name numpy pickles (``O8`` only for the outer container)."""
 _ADMITTED = {("collections", "OrderedDict"): "OrderedDict", ("numpy", "ndarray"): "ndarray", ("numpy", "dtype"): "dtype"}
+# Pickle protocol 2 has no bytes opcode: it writes bytes as _codecs.encode(text, 'latin1'), and
+# b'' as bytes(); both are interpreted here (text to bytes), never called.
+_ADMITTED |= {("_codecs", "encode"): "encode", ("builtins", "bytes"): "bytes", ("__builtin__", "bytes"): "bytes"}
 for _core in ("numpy.core", "numpy._core"):  # numpy 1 and 2 names
     _ADMITTED |= {(f"{_core}.multiarray", "_reconstruct"): "reconstruct", (f"{_core}.multiarray", "scalar"): "scalar", (f"{_core}.numeric", "_frombuffer"): "frombuffer"}
 
@@ -103,6 +106,15 @@ class _PickleReader(PickleReader):
         """REDUCE: ``func(*args)`` for the admitted names, interpreted here."""
         if func.name == "OrderedDict" and same(args, ()):
             return self.new({})
+        if func.name == "encode" and len(args) == 2 and isinstance(args[0], str) and same(args[1], "latin1"):
+            if self.array_bytes + len(args[0]) > MAX_PICKLE_ARRAY_BYTES:
+                raise self.refuse(f"holds more than the {MAX_PICKLE_ARRAY_BYTES} bytes of arrays accepted (MAX_PICKLE_ARRAY_BYTES)")
+            try:
+                return args[0].encode("latin1")
+            except UnicodeEncodeError:
+                raise self.refuse("protocol-2 bytes holding characters beyond latin-1") from None
+        if func.name == "bytes" and same(args, ()):
+            return b""
         if func.name == "reconstruct" and len(args) == 3 and isinstance(args[0], Name) and args[0].name == "ndarray" and same(args[1:], ((0,), b"b")):
             return _Array()
         if func.name == "dtype" and len(args) == 3 and isinstance(args[0], str) and args[0] in _DTYPES and flag(args[1]) and flag(args[2]):
