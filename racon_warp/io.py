@@ -190,16 +190,17 @@ MAX_NPZ_MEMBERS = 4096
 """Most members of a ``.npz`` read (a database has 18, an AMASS file about 8)."""
 
 
-def read_npz(path: str | Path, what: str, max_bytes: int = MAX_ARRAY_FILE_BYTES, limit_name: str = "MAX_ARRAY_FILE_BYTES") -> dict[str, np.ndarray]:
+def read_npz(path: str | Path, what: str, max_bytes: int | None = None, limit_name: str = "MAX_ARRAY_FILE_BYTES") -> dict[str, np.ndarray]:
     """Every array of the ``.npz`` at ``path``; ``what`` names the file kind in errors.
 
     What the archive declares its members expand to is checked before any is inflated: at most
-    ``max_bytes`` (named ``limit_name`` in the message) and at most what this machine can hold
+    ``max_bytes`` (default :data:`MAX_ARRAY_FILE_BYTES`; named ``limit_name`` in the message) and at most what this machine can hold
     (:func:`~racon_warp.limits.check_memory`). The budget is on the expanded size, not on how
     well a file compresses: a legitimate file of zeros loads, a small file that expands past
     the budget or the memory is refused before its bulk is allocated; each member is then read
     with no more bytes than it declares (:func:`read_npy`)."""
     path = Path(path)
+    max_bytes = MAX_ARRAY_FILE_BYTES if max_bytes is None else max_bytes
     try:
         with zipfile.ZipFile(path) as z:
             members = z.infolist()

@@ -233,13 +233,15 @@ def _load_script(path: Path) -> PlayScript:
     if path.suffix.lower() not in (".yaml", ".yml"):
         return parse_script(read_json(path, "play script", ScriptError), source=str(path), folder=path.parent)
     try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ScriptError(f"{path}: not a text file (play script expected; byte {e.start} is not UTF-8)") from None
+    try:
         import yaml
     except ImportError:
         raise ScriptError(f"{path}: YAML scripts need PyYAML (pip install pyyaml); JSON works without it") from None
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as e:
-        raise ScriptError(f"{path}: not a text file (a play script expected; byte {e.start} is not UTF-8)") from None
+        data = yaml.safe_load(text)
     except yaml.YAMLError as e:
         raise ScriptError(f"{path}: not valid YAML ({str(e)[:200]})") from None
     except RecursionError:

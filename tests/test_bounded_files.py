@@ -1,0 +1,315 @@
+"""Issue 34, files other than checkpoints: motion files, databases, play scripts and outputs.
+
+Each hostile input is generated here (none is committed) in the shape the issue found it, at a
+size that keeps the suite fast; each ends in one ``racon: error:`` line naming the file, exit
+status 2, no traceback, and a traced peak of Python and numpy memory under
+:data:`PEAK_BYTES`. Legitimate inputs that were refused (protocol-2 pickles are in
+``test_security_amp.py``; a compressed AMASS file of zeros here) load. The issue's own sizes
+(an 80 MB DeepMimic file, a 224 MB BVH, six links to a 500k-frame AMP file) are run with
+``RACON_SLOW=1``, each in its own process, measuring its peak resident memory.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+import tracemalloc
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from racon_warp.cli import main
+from racon_warp.limits import MAX_MESSAGE_CHARS, MAX_SCRIPT_S
+
+from .conftest import motion_file
+from .test_security import assert_one_error
+
+PEAK_BYTES = 512 << 20
+"""Most memory [bytes] any fast hostile case may trace (Python objects and numpy arrays)."""
+ROOT = Path(__file__).resolve().parents[1]
+SLOW = pytest.mark.skipif(not os.environ.get("RACON_SLOW"), reason="the issue's full-size files: set RACON_SLOW=1")
+
+
+@pytest.fixture(autouse=True)
+def _fresh_log_handlers():
+    logger = logging.getLogger("racon_warp")
+    before = list(logger.handlers)
+    yield
+    logger.handlers[:] = before
+
+
+def refused(capsys, needle: str, *argv) -> int:
+    """Run ``racon ARGV`` traced; assert one short error line holding ``needle``; the peak."""
+    capsys.readouterr()
+    tracemalloc.start()
+    try:
+        code = main([str(a) for a in argv])
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert_one_error(code, err, needle)
+    assert len(err[-1]) <= len("racon: error: ") + MAX_MESSAGE_CHARS, err[-1][:200]
+    assert peak < PEAK_BYTES, peak
+    return peak
+
+
+# -- motion files -------------------------------------------------------------------------------
+def test_a_gzip_of_empty_deepmimic_frames_is_refused_before_parsing(tmp_path, capsys):
+    """The issue's 233 KB gzip parsed into millions of empty lists (6.25 GB); the brackets are
+    counted first, so it is refused holding only its text."""
+    path = tmp_path / "empty.txt.gz"
+    path.write_bytes(gzip.compress(b'{"Loop": "none", "Frames": [' + b"[]," * 10_000_000 + b"[]]}", 9))
+    assert path.stat().st_size < 300_000
+    refused(capsys, f"{path}: 10000001 frames is more than the 500000 accepted for one motion (MAX_MOTION_FRAMES)", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+
+
+def test_deepmimic_rows_of_few_characters_are_refused_before_parsing(tmp_path, capsys):
+    """Values beyond what the frame budget can hold (the issue's 80 MB of ``[0,0,...]`` rows)."""
+    path = tmp_path / "zeros.txt"
+    path.write_text('{"Frames": [[' + "0," * 30_000_000 + "0]]}")
+    refused(capsys, f"{path}: 30000000 values or more, beyond 500000 frames of 44 numbers (MAX_MOTION_FRAMES)", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+
+
+@pytest.mark.parametrize("value, shown", [(True, "True"), ("1", "'1'"), (None, "None")])
+def test_deepmimic_values_are_numbers(tmp_path, capsys, value, shown):
+    """numpy took ``true`` and ``"1"`` for 1.0; a frame's values are JSON numbers only."""
+    from racon_warp.motion.formats import read_text
+
+    frames = json.loads(read_text(motion_file("deepmimic/humanoid3d_walk.txt")))
+    frames["Frames"][3][7] = value
+    path = tmp_path / "walk.txt"
+    path.write_text(json.dumps(frames))
+    refused(capsys, f"{path}: frame 3: value 7 must be a number, got {shown}", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+
+
+def _bvh_hierarchy() -> str:
+    return "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n End Site\n {\n  OFFSET 0 1 0\n }\n}\n"
+
+
+def test_a_bvh_is_parsed_without_a_python_object_per_value(tmp_path, capsys):
+    """A BVH's frames are parsed by numpy from the text: 3 M values traced as 24 MB of floats
+    and the text, not 3 M Python strings (a 224 MB file took 6.8 GB as words)."""
+    path = tmp_path / "short.bvh"
+    path.write_text(_bvh_hierarchy() + "MOTION\nFrames: 500000\nFrame Time: 0.01\n" + "0 0 0 0 0 0\n" * 499_000)
+    peak = refused(capsys, f"{path}: frame 499000: file ends early (500000 frames of 6 channels announced)", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+    assert peak < 120 << 20, peak
+    path.write_text(_bvh_hierarchy() + "MOTION\nFrames: 100000000\nFrame Time: 0.01\n0 0 0 0 0 0\n")
+    refused(capsys, f"{path}: 100000000 frames is more than the 500000 accepted", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+
+
+def test_a_compressed_amass_file_of_zeros_loads(tmp_path):
+    """A still pose at the origin compresses a thousand-fold: legitimate, and read (it was
+    refused as a compression bomb); the budget is on what it expands to."""
+    from racon_warp.motion import load_motion
+
+    path = tmp_path / "still.npz"
+    np.savez_compressed(path, poses=np.zeros((20_000, 156)), trans=np.zeros((20_000, 3)), mocap_framerate=np.array(60.0), betas=np.zeros(16))
+    assert path.stat().st_size * 100 < 20_000 * 159 * 8
+    m = load_motion(path)
+    assert m.num_frames == 20_000 and m.fps == 60.0
+
+
+def test_a_small_npz_declaring_gigabytes_is_refused_before_inflating(tmp_path, capsys, monkeypatch):
+    from racon_warp import io as io_module
+
+    path = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z, z.open("keys.npy", "w", force_zip64=True) as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "<f4", "fortran_order": False, "shape": (9 << 22,)})
+        for _ in range(9 << 4):  # 144 MiB of zeros declared, about 150 kB on disk
+            f.write(bytes(1 << 20))
+    assert path.stat().st_size < 1 << 20
+    monkeypatch.setattr(io_module, "MAX_ARRAY_FILE_BYTES", 128 << 20)  # 8 GiB in the product: the case at 1/64 scale
+    monkeypatch.setattr(io_module, "read_npy", lambda *a: pytest.fail("a member was inflated"))
+    refused(capsys, f"{path}: declares 150995072 bytes of arrays, more than the 134217728 accepted for a motion database (MAX_ARRAY_FILE_BYTES)", "db", "info", path)
+
+
+def test_links_to_one_motion_file_count_once(tmp_path, monkeypatch):
+    """Six links to one file (the issue's six links to a 500k-frame AMP file took 7.2 GB) are one
+    motion of the database: each file is read once, whatever names it has."""
+    from racon_warp.motion import formats
+    from racon_warp.motion.registry import build_database
+
+    src = motion_file("deepmimic/humanoid3d_walk.txt")
+    folder = tmp_path / "motions"
+    folder.mkdir()
+    walk = folder / f"walk{''.join(src.suffixes)}"
+    walk.write_bytes(src.read_bytes())
+    for i in range(3):
+        (folder / f"soft{i}{''.join(src.suffixes)}").symlink_to(walk)
+        os.link(walk, folder / f"hard{i}{''.join(src.suffixes)}")
+    loads, load = [], formats.load_motion
+    monkeypatch.setattr(formats, "load_motion", lambda p, **k: loads.append(p) or load(p, **k))
+    db = build_database("walks", [folder])
+    assert len(loads) == 1 and db.motion_sources.shape == (1,)
+
+
+@pytest.mark.parametrize("folder", ["/", "/usr", "/etc", "~"])
+def test_system_folders_are_refused_before_any_walk(capsys, folder):
+    """A database of ``/`` walked the filesystem for 39 s, parsing whatever JSON it met."""
+    start = time.perf_counter()
+    refused(capsys, "is a system or home folder, not a folder of motion files", "db", "info", os.path.expanduser(folder))
+    assert time.perf_counter() - start < 5.0
+
+
+def test_walks_are_bounded_in_depth_and_count(tmp_path, monkeypatch, capsys):
+    from racon_warp.motion import registry
+
+    deep = tmp_path / "deep"
+    (deep / "/".join("abcdefghij")).mkdir(parents=True)
+    refused(capsys, "is more than 8 folders below", "db", "info", deep)
+    wide = tmp_path / "wide"
+    wide.mkdir()
+    for i in range(60):
+        (wide / f"note{i}.json").write_text("{}")
+    monkeypatch.setattr(registry, "MAX_WALK_ENTRIES", 50)
+    refused(capsys, f"{wide} holds more than 50 files and folders (MAX_WALK_ENTRIES)", "db", "info", wide)
+
+
+# -- play scripts -------------------------------------------------------------------------------
+SCRIPTS = [
+    ('{"commands": [{"t": 1%s, "speed": 1}]}' % ("0" * 400), "entry 0: 't' must be in [0, 3600.0] s (MAX_SCRIPT_S), got a 401-digit integer"),
+    ('{"commands": [{"t": 1e308, "speed": 1}]}', "entry 0: 't' must be in [0, 3600.0] s (MAX_SCRIPT_S), got 1e+308"),
+    ('{"commands": [{"t": 0, "speed": 1e308}]}', "entry 0: 'speed' must be in [0, 20.0] m/s (MAX_SPEED), got 1e+308"),
+    ('{"commands": [{"t": 0, "direction_deg": 1e308}]}', "entry 0: 'direction_deg' must be in [-3600.0, 3600.0] deg (MAX_DIRECTION_DEG), got 1e+308"),
+    ('{"commands": [{"t": 0, "speed": 1}], "duration_s": 1e12}', "'duration_s' must be in [0, 3600.0] s (MAX_SCRIPT_S), got 1000000000000.0"),
+    ('{"commands": [{"t": 0, "speed": 1}], "duration_s": 1e5}', "'duration_s' must be in [0, 3600.0] s (MAX_SCRIPT_S), got 100000.0"),
+    ('{"commands": {"t": "%s"}}' % ("x" * 10_000_000), "'commands' must be a non-empty list, got {'t': 'xxxxxxx"),
+]
+
+
+@pytest.mark.parametrize("text, needle", SCRIPTS, ids=["int 10^400", "t 1e308", "speed 1e308", "direction 1e308", "duration 1e12", "duration 1e5", "10 MB echoed"])
+def test_play_script_values_are_checked_against_named_limits(tmp_path, text, needle):
+    from racon_warp.evaluation.script import ScriptError, load_script
+
+    path = tmp_path / "s.json"
+    path.write_text(text)
+    with pytest.raises(ScriptError) as e:
+        load_script(path)
+    message = str(e.value)
+    assert message.startswith(f"{path}: ") and needle in message and len(message) <= MAX_MESSAGE_CHARS, message[:300]
+
+
+def test_a_script_of_an_hour_plays_and_one_beyond_is_refused(tmp_path):
+    from racon_warp.evaluation.script import ScriptError, load_script
+
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps({"commands": [{"t": 0, "speed": 1}], "duration_s": MAX_SCRIPT_S.value}))
+    assert load_script(path).track().num_steps == 108_000
+    path.write_text(json.dumps({"commands": [{"t": 0, "speed": 1}], "duration_s": MAX_SCRIPT_S.value + 1}))
+    with pytest.raises(ScriptError, match="MAX_SCRIPT_S"):
+        load_script(path)
+
+
+def test_a_non_utf8_script_names_its_file(tmp_path, capsys):
+    from racon_warp.evaluation.script import ScriptError, load_script
+
+    for name in ("s.json", "s.yaml"):
+        path = tmp_path / name
+        path.write_bytes(b'{"commands": [{"t": 0, "speed": 1}]}\xff')
+        with pytest.raises(ScriptError, match=rf"^{path}: not a text file \(play script expected; byte 36 is not UTF-8\)"):
+            load_script(path)
+
+
+# -- messages and memory errors -----------------------------------------------------------------
+def test_a_memory_error_while_reading_is_one_line_naming_the_file(tmp_path, capsys, monkeypatch):
+    from racon_warp.motion.formats import deepmimic
+
+    def exhausted(*a, **k):
+        raise MemoryError
+
+    monkeypatch.setattr(deepmimic, "local_rotations_to_dofs", exhausted)
+    path = motion_file("deepmimic/humanoid3d_walk.txt")
+    refused(capsys, f"{path}: out of memory (the machine could not allocate what this file asks for)", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+
+
+def test_long_messages_are_cut_keeping_the_file_and_the_end():
+    from racon_warp.cli.main import user_message
+
+    line = user_message(ValueError("/data/a.npz: field " + "x" * 100_000 + " must be finite"))
+    assert len(line) <= MAX_MESSAGE_CHARS and line.startswith("/data/a.npz: field xxx") and line.endswith("must be finite")
+
+
+# -- outputs: the user's files stay byte for byte -------------------------------------------------
+def test_a_user_npz_with_database_member_names_is_not_replaced(tmp_path, capsys):
+    """Member names are not a mark: an ``.npz`` of the user's holding ``schema_version``,
+    ``feature_names`` and ``keys`` was taken for a database and replaced without --overwrite."""
+    user = tmp_path / "mine.npz"
+    np.savez(user, schema_version=np.array(3), feature_names=np.array(["a"]), keys=np.zeros((2, 2)))
+    before = user.read_bytes()
+    src = motion_file("deepmimic/humanoid3d_walk.txt")
+    refused(capsys, f"{user} exists and is not a motion database written by racon; pass --overwrite to replace it", "db", "build", "walk", "--from", src, "--out", user)
+    assert user.read_bytes() == before
+    ours = tmp_path / "ours.npz"
+    assert main(["db", "build", "walk", "--from", str(src), "--out", str(ours), "--quiet"]) == 0
+    assert main(["db", "build", "walk", "--from", str(src), "--out", str(ours), "--quiet"]) == 0  # racon's own is rebuilt in place
+
+
+def test_a_user_file_that_looks_like_a_temporary_is_kept(tmp_path):
+    from racon_warp.motion.database import MotionDatabase
+    from racon_warp.motion.registry import build_database
+
+    user = tmp_path / ".walk.npz.backup.tmp"
+    user.write_bytes(b"the user's")
+    os.utime(user, (time.time() - 3600, time.time() - 3600))
+    db = build_database("walk", [motion_file("deepmimic/humanoid3d_walk.txt")])
+    db.save(tmp_path / "walk.npz")
+    assert user.read_bytes() == b"the user's"
+    assert MotionDatabase.load(tmp_path / "walk.npz").num_clips == db.num_clips
+
+
+def test_a_run_folder_log_that_is_a_link_is_refused_before_the_run(tmp_path):
+    """``racon train --resume DIR --out DIR`` appended to wherever DIR/metrics.jsonl pointed."""
+    from racon_warp.errors import RaconError
+    from racon_warp.learning.logger import RunLogger, open_log
+
+    outside = tmp_path / "outside.txt"
+    outside.write_text("the user's\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.jsonl").symlink_to(outside)
+    with pytest.raises(RaconError, match=rf"{run / 'metrics.jsonl'} is a symbolic link"):
+        RunLogger(run)
+    with pytest.raises(RaconError, match="is a symbolic link"):
+        open_log(run / "metrics.jsonl")  # and the append itself never follows one
+    (run / "metrics.jsonl").unlink()
+    os.link(outside, run / "metrics.jsonl")
+    with pytest.raises(RaconError, match="has other hard links"):
+        RunLogger(run)
+    assert outside.read_text() == "the user's\n"
+
+
+# -- the issue's sizes, each in its own process ---------------------------------------------------
+def _peak_rss(tmp_path, code: str) -> tuple[int, str]:
+    """Run ``code`` in a fresh Python; its exit status and stderr, and its peak RSS [bytes]."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env, cwd=tmp_path, text=True)
+    _, status, usage = os.wait4(proc.pid, 0)
+    err = proc.stderr.read()
+    return os.waitstatus_to_exitcode(status), err, usage.ru_maxrss * 1024
+
+
+@SLOW
+def test_the_issue_s_full_size_files_stay_under_3_gb(tmp_path):
+    big_dm = tmp_path / "rows.txt"
+    big_dm.write_text('{"Frames": [' + "[]," * 26_000_000 + "[]]}")  # 80 MB of empty rows
+    big_bvh = tmp_path / "big.bvh"
+    with open(big_bvh, "w") as f:
+        f.write(_bvh_hierarchy() + "MOTION\nFrames: 500000\nFrame Time: 0.0083333\n")
+        row = "0.1 0.2 0.3 0.4 0.5 0.6 " * 6 + "\n"
+        for _ in range((224 << 20) // len(row)):
+            f.write(row)
+    peaks = {}
+    for name, path in (("80 MB DeepMimic of empty rows", big_dm), ("224 MB BVH", big_bvh)):
+        code, err, peak = _peak_rss(tmp_path, f"import sys; from racon_warp.cli import main; sys.exit(main(['db', 'build', 'x', '--from', {str(path)!r}, '--out', 'x.npz', '--quiet']))")
+        peaks[name] = peak
+        assert code == 2 and err.count("racon: error:") == 1 and "Traceback" not in err, err[-2000:]
+        assert peak < 3 << 30, (name, peak)
+    print({k: f"{v / 2**20:.0f} MiB" for k, v in peaks.items()})
