@@ -306,10 +306,23 @@ def test_the_issue_s_full_size_files_stay_under_3_gb(tmp_path):
         row = "0.1 0.2 0.3 0.4 0.5 0.6 " * 6 + "\n"
         for _ in range((224 << 20) // len(row)):
             f.write(row)
+    from racon_warp.motion import Motion, load_motion
+
+    from .motion_writers import write_amp_npy
+
+    walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt"))
+    reps = -(-500_000 // walk.num_frames)
+    tiled = Motion(fps=walk.fps, root_pos=np.tile(walk.root_pos, (reps, 1))[:500_000], root_rot=np.tile(walk.root_rot, (reps, 1))[:500_000], dofs=np.tile(walk.dofs, (reps, 1))[:500_000])
+    links = tmp_path / "amp"
+    links.mkdir()
+    write_amp_npy(tiled, links / "long.npy")  # 500k frames: the most one motion may hold
+    del tiled
+    for i in range(5):
+        (links / f"link{i}.npy").symlink_to(links / "long.npy")
     peaks = {}
-    for name, path in (("80 MB DeepMimic of empty rows", big_dm), ("224 MB BVH", big_bvh)):
-        code, err, peak = _peak_rss(tmp_path, f"import sys; from racon_warp.cli import main; sys.exit(main(['db', 'build', 'x', '--from', {str(path)!r}, '--out', 'x.npz', '--quiet']))")
+    for name, path, status in (("80 MB DeepMimic of empty rows", big_dm, 2), ("224 MB BVH", big_bvh, 2), ("six links to a 500k-frame AMP file", links, 0)):
+        code, err, peak = _peak_rss(tmp_path, f"import sys; from racon_warp.cli import main; sys.exit(main(['db', 'build', 'x', '--from', {str(path)!r}, '--out', 'x.npz', '--quiet', '--overwrite']))")
         peaks[name] = peak
-        assert code == 2 and err.count("racon: error:") == 1 and "Traceback" not in err, err[-2000:]
+        assert code == status and err.count("racon: error:") == (status == 2) and "Traceback" not in err, err[-2000:]
         assert peak < 3 << 30, (name, peak)
     print({k: f"{v / 2**20:.0f} MiB" for k, v in peaks.items()})

@@ -31,6 +31,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from racon_warp.cli import main
+from racon_warp.cli.main import user_message
+from racon_warp.limits import MAX_MESSAGE_CHARS
 from racon_warp.errors import RaconError
 from racon_warp.learning.checkpoint import CHECKPOINT_VERSION, load_checkpoint
 from racon_warp.motion import Motion, load_motion
@@ -79,17 +81,40 @@ def time_limit(seconds: int):
         signal.signal(signal.SIGALRM, old)
 
 
+def traced_peak(read):
+    """``read()`` and the most memory Python and numpy held meanwhile [bytes] (the readers' arrays
+    and storages are made from Python buffers, so tracemalloc sees them)."""
+    tracemalloc.start()
+    try:
+        result = read()
+        return result, tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+MEMORY_PER_INPUT_BYTE = 16
+"""What a reader may hold per byte of its input, beyond :data:`MEMORY_BASE` [bytes]."""
+MEMORY_BASE = 16 << 20
+
+
 def accepts_or_refuses(read, path, kind: str):
-    """``read(path)``: our error or a result; anything else propagates and fails the test."""
+    """``read(path)``: our error or a result; anything else propagates and fails the test. A
+    refusal is one line naming the file, at most :data:`MAX_MESSAGE_CHARS` as ``racon`` prints
+    it; either way the reader held at most :data:`MEMORY_BASE` plus
+    :data:`MEMORY_PER_INPUT_BYTE` per byte of the file (issue 34)."""
     TRIED[kind] += 1
+    size = path.stat().st_size
     with time_limit(HANG_S):
         try:
-            result = read(path)
+            result, peak = traced_peak(lambda: read(path))
         except RaconError as e:
+            line = user_message(e)
+            assert str(path) in line and len(line) <= MAX_MESSAGE_CHARS, line[:300]
             if os.environ.get("RACON_FUZZ_REPORT"):
                 message = re.sub(r"[-+]?\d[\w.+-]*", "#", str(e).replace(str(path), "FILE"))
                 REFUSALS[kind, message[:70]] += 1
             return None
+    assert peak <= MEMORY_BASE + MEMORY_PER_INPUT_BYTE * size, (kind, peak, size)
     TRIED[f"{kind} accepted"] += 1
     return result
 
@@ -184,6 +209,14 @@ def seeds(tmp_path_factory):
     buf = io.BytesIO()
     torch.save(fake_checkpoint(), buf)
     out["checkpoint"] = buf.getvalue()
+    # each reader once, before any input is traced: what its first call imports is not the input's memory
+    warm = tmp_path_factory.mktemp("warm")
+    for kind, suffix, read in (("deepmimic", ".txt", load_motion), ("bvh", ".bvh", load_motion), ("amp_npy", ".npy", load_motion), ("amass", ".npz", load_motion), ("db", ".npz", MotionDatabase.load), ("checkpoint", ".pt", load_checkpoint)):
+        (warm / f"{kind}{suffix}").write_bytes(out[kind])
+        try:
+            read(warm / f"{kind}{suffix}")
+        except RaconError:
+            pass
     return out
 
 
@@ -380,6 +413,84 @@ def test_checkpoint_load_refuses_cleanly(seeds, tmp_path):
     check()
 
 
+# -- the limits of a configuration and a play script (issue 34) ----------------------------------
+EXTREMES = st.one_of(
+    st.integers(-(2**70), 2**70), st.sampled_from([2**63 - 1, 2**64, 10**400, 14 * 10**9, 200_000, 0, -1]),
+    FLOATS, st.sampled_from([1e300, 1e308, -1e308, 1e12, 1e5]), st.booleans(), st.lists(st.integers(-(2**40), 2**40), max_size=3),
+)  # fmt: skip
+"""Values the issue put where a size, count or duration belongs."""
+
+
+def _config_leaves(tree, prefix=()):
+    out = []
+    for k, v in tree.items():
+        out += _config_leaves(v, prefix + (k,)) if isinstance(v, dict) else [prefix + (k,)]
+    return out
+
+
+def test_a_configuration_is_refused_or_within_every_limit():
+    """Any leaf of a checkpoint's configuration replaced by an absurd value: ``from_dict``
+    refuses it (a ValueError or TypeError naming the key, what a checkpoint load turns into one
+    line), or what it builds asks for no more than the limits allow."""
+    from racon_warp.learning.configs import TrainConfig, get_config
+    from racon_warp.limits import MAX_EPISODE_S, MAX_NETWORK_WIDTH, MAX_STEPS_PER_ITERATION
+
+    base = get_config("racon").to_dict()
+    leaves = _config_leaves(base)
+
+    @fuzz(150)
+    @given(edits=st.lists(st.tuples(st.sampled_from(leaves), EXTREMES), min_size=1, max_size=3))
+    def check(edits):
+        tree = json.loads(json.dumps(base))
+        for where, value in edits:
+            node = tree
+            for k in where[:-1]:
+                node = node[k]
+            node[where[-1]] = value
+        try:
+            cfg = TrainConfig.from_dict(tree)
+        except (ValueError, TypeError) as e:
+            assert len(str(e)) <= MAX_MESSAGE_CHARS, str(e)[:300]
+            return
+        widths = [*cfg.controller.hidden_dims, *cfg.retriever.hidden_dims, *(cfg.discriminator.hidden_dims if cfg.discriminator else ())]
+        assert max(widths) <= MAX_NETWORK_WIDTH.value and cfg.steps_per_iteration <= MAX_STEPS_PER_ITERATION.value
+        assert 0 < cfg.env.episode_s <= MAX_EPISODE_S.value
+
+    check()
+
+
+SCRIPT_SEED = json.dumps({"commands": [{"t": 0.0, "direction_deg": 0, "speed": 1.0}, {"t": 3.0, "db": "locomotion"}, {"t": 4.0, "direction_deg": 90, "speed": 1.2}], "duration_s": 6.0}).encode()
+
+
+def script_structured():
+    """Scripts whose entries take absurd times, speeds, directions and durations."""
+    entry = st.fixed_dictionaries({"t": EXTREMES}, optional={"speed": EXTREMES, "direction_deg": EXTREMES})
+    return st.builds(
+        lambda commands, duration: json.dumps({"commands": commands, **({} if duration is None else {"duration_s": duration})}).encode(),
+        st.lists(entry, min_size=1, max_size=4), st.one_of(st.none(), EXTREMES),
+    )  # fmt: skip
+
+
+def test_play_scripts_refuse_cleanly(tmp_path):
+    """Any script: refused with one line, or one whose samples are at most an hour of steps and
+    whose commands are finite (what the environment is then given)."""
+    from racon_warp.evaluation.script import load_script
+    from racon_warp.limits import MAX_SCRIPT_S
+
+    @fuzz(150)
+    @given(data=st.one_of(inputs(SCRIPT_SEED, token_mutations(SCRIPT_SEED, ("[", "]", "{}", "null", "true", '"x"', "1" + "0" * 400))), script_structured()))
+    def check(data):
+        path = tmp_path / "script.json"
+        path.write_bytes(data)
+        script = accepts_or_refuses(load_script, path, "script")
+        if script is not None:
+            assert script.duration_s <= MAX_SCRIPT_S.value
+            track = script.track()
+            assert track.num_steps <= MAX_SCRIPT_S.value * 30 + 1 and np.isfinite(track.direction).all() and np.isfinite(track.speed).all()
+
+    check()
+
+
 # -- racon db build: no partial output ---------------------------------------------------------
 def test_db_build_leaves_a_database_or_nothing(seeds, tmp_path, capsys):
     @fuzz(25)
@@ -502,22 +613,6 @@ def opcode_mutations(body: bytes, max_edits: int = 3):
     )
 
     return st.lists(edit, min_size=1, max_size=max_edits).map(lambda edits: apply_edits(ops, edits))
-
-
-def traced_peak(read):
-    """``read()`` and the most memory Python and numpy held meanwhile [bytes] (the readers' arrays
-    and storages are made from Python buffers, so tracemalloc sees them)."""
-    tracemalloc.start()
-    try:
-        result = read()
-        return result, tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
-
-
-MEMORY_PER_INPUT_BYTE = 16
-"""What a reader may hold per byte of its input, beyond :data:`MEMORY_BASE` [bytes]."""
-MEMORY_BASE = 16 << 20
 
 
 def test_amp_opcode_mutations_are_data_or_our_error(seeds, tmp_path):
