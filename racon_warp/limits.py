@@ -82,6 +82,10 @@ MAX_NETWORK_WIDTH = Limit("MAX_NETWORK_WIDTH", 8192, "units")
 8192-square float32 layer is 256 MiB, 1 GiB with its gradient and Adam moments."""
 MAX_NETWORK_DEPTH = Limit("MAX_NETWORK_DEPTH", 16, "layers")
 """Most hidden layers of a network (the paper's have 2)."""
+MAX_NETWORK_WEIGHTS = Limit("MAX_NETWORK_WEIGHTS", 8192 * 8192, "weights")
+"""Most weights between a network's hidden layers (one 8192-square layer, 256 MiB in float32;
+the paper's [1024, 512] has 0.5 M): width and depth each within their limits can still ask for
+sixteen such layers."""
 MAX_OBS_DIM = Limit("MAX_OBS_DIM", 8192, "values")
 """Largest observation vector of a policy (ours: a few hundred values)."""
 MAX_ACTION_DIM = Limit("MAX_ACTION_DIM", 1024, "values")
@@ -174,6 +178,6 @@ def file_being_read(error: BaseException) -> str | None:
 
 __all__ = [
     "Limit", "MAX_ACTION_DIM", "MAX_DIRECTION_DEG", "MAX_EPISODE_S", "MAX_ITERATION", "MAX_MESSAGE_CHARS", "MAX_NETWORK_DEPTH",
-    "MAX_NETWORK_WIDTH", "MAX_OBS_DIM", "MAX_SCRIPT_S", "MAX_STEPS_PER_ITERATION", "MEMORY_SHARE", "available_memory", "brief_value", "cut",
+    "MAX_NETWORK_WEIGHTS", "MAX_NETWORK_WIDTH", "MAX_OBS_DIM", "MAX_SCRIPT_S", "MAX_STEPS_PER_ITERATION", "MEMORY_SHARE", "available_memory", "brief_value", "cut",
     "check_memory", "file_being_read", "reading", "shorten",
 ]  # fmt: skip

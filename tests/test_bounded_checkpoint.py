@@ -73,6 +73,7 @@ def _set(key, value):
 ABSURD = [
     # (case, edit, the limit the error line must name)
     ("160 GB of hidden layers", _config("controller.hidden_dims", [200000, 200000]), "MAX_NETWORK_WIDTH"),
+    ("sixteen layers of 8192", _config("controller.hidden_dims", [8192] * 16), "MAX_NETWORK_WEIGHTS"),
     ("14e9 steps per iteration", _config("steps_per_iteration", 14 * 10**9), "MAX_STEPS_PER_ITERATION"),
     ("an episode of 1e300 s", _config("env.episode_s", 1e300), "MAX_EPISODE_S"),
     ("2^40 observations", _set(("obs_dims", "controller"), 2**40), "MAX_OBS_DIM"),

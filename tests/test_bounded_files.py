@@ -151,6 +151,18 @@ def test_links_to_one_motion_file_count_once(tmp_path, monkeypatch):
     assert len(loads) == 1 and db.motion_sources.shape == (1,)
 
 
+def test_a_database_build_is_checked_against_memory_as_its_motions_load(tmp_path, capsys, monkeypatch):
+    """Each file within its own budget, the database as a whole beyond what the machine has
+    left: refused naming the file that crossed it, before the database's arrays are made."""
+    from racon_warp.motion import database
+    from racon_warp.motion.database import MotionDatabase
+
+    monkeypatch.setattr(database, "BUILD_BYTES_PER_FRAME", 1 << 40)  # a machine far too small for this database
+    monkeypatch.setattr(MotionDatabase, "build", lambda *a, **k: pytest.fail("the database was built"))
+    path = motion_file("deepmimic/humanoid3d_run.txt")
+    refused(capsys, f"{path}: a database of", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+
+
 @pytest.mark.parametrize("folder", ["/", "/usr", "/etc", "~"])
 def test_system_folders_are_refused_before_any_walk(capsys, folder):
     """A database of ``/`` walked the filesystem for 39 s, parsing whatever JSON it met."""
@@ -311,8 +323,8 @@ def test_the_issue_s_full_size_files_stay_under_3_gb(tmp_path):
     from .motion_writers import write_amp_npy
 
     walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt"))
-    reps = -(-500_000 // walk.num_frames)
-    tiled = Motion(fps=walk.fps, root_pos=np.tile(walk.root_pos, (reps, 1))[:500_000], root_rot=np.tile(walk.root_rot, (reps, 1))[:500_000], dofs=np.tile(walk.dofs, (reps, 1))[:500_000])
+    still = [np.repeat(a[:1], 500_000, axis=0) for a in (walk.root_pos, walk.root_rot, walk.dofs)]  # its first pose held: no seam to teleport over
+    tiled = Motion(fps=walk.fps, root_pos=still[0], root_rot=still[1], dofs=still[2])
     links = tmp_path / "amp"
     links.mkdir()
     write_amp_npy(tiled, links / "long.npy")  # 500k frames: the most one motion may hold
@@ -323,6 +335,7 @@ def test_the_issue_s_full_size_files_stay_under_3_gb(tmp_path):
     for name, path, status in (("80 MB DeepMimic of empty rows", big_dm, 2), ("224 MB BVH", big_bvh, 2), ("six links to a 500k-frame AMP file", links, 0)):
         code, err, peak = _peak_rss(tmp_path, f"import sys; from racon_warp.cli import main; sys.exit(main(['db', 'build', 'x', '--from', {str(path)!r}, '--out', 'x.npz', '--quiet', '--overwrite']))")
         peaks[name] = peak
+        print(name, f"peak RSS {peak / 2**20:.0f} MiB", err.strip().splitlines()[-1:] if err.strip() else "")
         assert code == status and err.count("racon: error:") == (status == 2) and "Traceback" not in err, err[-2000:]
         assert peak < 3 << 30, (name, peak)
     print({k: f"{v / 2**20:.0f} MiB" for k, v in peaks.items()})

@@ -32,7 +32,11 @@ CONTACT_RULES = choices(ContactRule)
 MAX_DATABASE_FRAMES = 20_000_000
 """Most frames a database may hold over all its motions (185 hours at 30 fps, several times
 AMASS; a database frame takes about 700 bytes, so 14 GB): a build beyond it is refused, naming
-the motion that crossed it, before that motion's arrays are added."""
+the motion that crossed it, before that motion's arrays are added. Below it, a build is also
+checked against the machine's memory as its motions load (:data:`BUILD_BYTES_PER_FRAME`)."""
+BUILD_BYTES_PER_FRAME = 2 * 700
+"""Memory a database build takes per frame at 30 fps beyond its loaded motions [bytes]: the
+database's own arrays (about 700 bytes a frame) and the copy concatenating them."""
 """Ground-contact rules of a database: which bodies may touch the ground (see ``contacts``)."""
 MAX_ABS_VALUE = 1e6
 """Largest magnitude a key or frame value may have; beyond it a file is corrupt, not motion."""

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 
 from ..errors import UnknownNameError
 from ..io import make_temp_dir
+from ..limits import check_memory
 from ..constants import DATABASE_SCHEMA_VERSION
 
 if TYPE_CHECKING:
@@ -215,7 +216,7 @@ def build_database(
 ) -> MotionDatabase:
     """Build database ``name`` from files/folders, or from the default motion set for a named recipe.
     ``contacts`` (``feet`` / ``hands``): the ground-contact rule; None: the recipe's, else feet."""
-    from .database import DATABASE_FPS, MotionDatabase
+    from .database import BUILD_BYTES_PER_FRAME, DATABASE_FPS, MotionDatabase
     from .formats import load_motion
 
     recipe = RECIPES.get(name)
@@ -230,11 +231,15 @@ def build_database(
     if not files:
         raise FileNotFoundError(f"no motion files for database {name!r} under {', '.join(map(str, sources))}")
     motions = []
+    frames = 0
     for i, f in enumerate(files):
         m = load_motion(f, label=label).resampled(DATABASE_FPS).ground_aligned()
         motions.append(m)
         if mirror:
             motions.append(m.mirrored())
+        frames += m.num_frames * (2 if mirror else 1)
+        # what the build will still take, against what this machine has left once these motions are held
+        check_memory(frames * BUILD_BYTES_PER_FRAME, str(f), f"a database of {frames} frames (with the motions before it)", ValueError)
         if progress is not None:
             progress(i, f)
     rule = contacts or (recipe.contacts if recipe else "feet")
