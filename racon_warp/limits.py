@@ -149,25 +149,23 @@ def check_memory(nbytes: int | float, where: str, what: str, error: type[RaconEr
         raise error(f"{where}: {what} would take {need}, more than the {have / 2**30:.1f} GiB this machine can give it (MEMORY_SHARE of the available memory)")
 
 
-_READING: list[str] = []
-"""Files being read now, innermost last: the file an out-of-memory error is reported for."""
-
-
 class reading:
-    """``with reading(path):`` marks ``path`` as the file being read, so that a
-    :class:`MemoryError` anywhere inside is reported naming it (:func:`file_being_read`)."""
+    """``with reading(path):`` marks ``path`` as the file being read: a :class:`MemoryError`
+    leaving the block carries it (:func:`file_being_read`), so that ``racon`` reports the
+    innermost file whose reading ran out of memory."""
 
     def __init__(self, path) -> None:
         self.path = str(path)
 
     def __enter__(self):
-        _READING.append(self.path)
         return self
 
     def __exit__(self, kind, error, tb) -> bool:
-        _READING.pop()
         if kind is MemoryError and not getattr(error, "racon_file", None):
-            error.racon_file = self.path  # the innermost file, kept as the stack unwinds
+            try:
+                error.racon_file = self.path  # the innermost file, kept as the stack unwinds
+            except MemoryError:  # nothing left even for that: the error stays, unnamed
+                pass
         return False
 
 

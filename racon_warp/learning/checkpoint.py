@@ -632,11 +632,18 @@ def _check_normalizers(learner, root: str, where: str) -> None:
                 raise CheckpointError(f"{where}: key {name!r} must be >= 0 everywhere (a spread), got {float(v[bad].flatten()[0])}")
 
 
+NETWORK_SIZE_SLACK = 1 << 20
+"""Weights an actor may declare beyond twice what its state dict stores before it is refused
+unbuilt (4 MiB of float32)."""
+
+
 def check_network_sizes(ckpt: dict, config, where: str) -> None:
-    """The policy networks the configuration declares are no larger than the weights the file
-    stores for them, before any is built: an actor of ``obs_dims`` inputs, the configured
+    """The policy networks the configuration declares are not far larger than the weights the
+    file stores for them, before any is built: an actor of ``obs_dims`` inputs, the configured
     hidden widths and ``action_dims`` outputs holds at least its layers' weights and biases, so
-    a small file cannot make ``racon eval``, ``play`` or ``export policy`` build gigabytes."""
+    a small file cannot make ``racon eval``, ``play`` or ``export policy`` build gigabytes. The
+    margin (twice the stored weights and :data:`NETWORK_SIZE_SLACK`) leaves a near miss to the
+    state dict's own check, whose message names the layer that differs."""
     for name in ("controller", "retriever"):
         learner = ckpt[name]
         if learner is None:
@@ -644,7 +651,7 @@ def check_network_sizes(ckpt: dict, config, where: str) -> None:
         widths = [ckpt["obs_dims"][name], *getattr(config, name).hidden_dims, ckpt["action_dims"][name]]
         declared = sum(a * b + b for a, b in zip(widths, widths[1:]))
         stored = sum(v.numel() for _, v in _walk(learner["actor_state_dict"], "", where) if isinstance(v, torch.Tensor) and v.is_floating_point())
-        if declared > stored:
+        if declared > 2 * stored + NETWORK_SIZE_SLACK:
             raise CheckpointError(
                 f"{where}: key 'config.{name}.hidden_dims' {brief(list(getattr(config, name).hidden_dims))} with {ckpt['obs_dims'][name]} inputs "
                 f"and {ckpt['action_dims'][name]} actions declares an actor of {declared} weights; '{name}.actor_state_dict' stores {stored}"
