@@ -174,3 +174,14 @@ def test_non_finite_actions_during_play_stop_the_command(real, tmp_path, capsys)
         code, err = run(capsys, *command)
         assert_one_error(code, err, f"{path}: the controller's actions are not finite (NaN or inf) before play step")
     assert not log.exists()
+
+
+def test_the_load_time_probe_leaves_the_generators_as_they_were(real):
+    """Opening a policy builds networks to probe its actions; a fixed-seed evaluation after it
+    draws what it drew before the probe existed."""
+    from racon_warp.learning.policy import load_policy
+
+    torch.manual_seed(7)
+    before = torch.get_rng_state()
+    load_policy(real["ckpt"])
+    assert torch.equal(torch.get_rng_state(), before)

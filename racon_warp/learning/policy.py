@@ -89,7 +89,8 @@ def load_policy(path: str | Path) -> TrainedPolicy:
     ckpt = load_checkpoint(path)
     policy = TrainedPolicy(path=path, checkpoint=ckpt, config=TrainConfig.from_dict(ckpt["config"]))
     check_network_sizes(ckpt, policy.config, str(path))
-    check_actions_finite(policy_actors(policy), ckpt, str(path))
+    with torch.random.fork_rng(devices=[]):  # the probe's networks draw their initial weights: the caller's generator stays as it was
+        check_actions_finite(policy_actors(policy), ckpt, str(path))
     return policy
 
 
