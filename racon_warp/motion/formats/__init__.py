@@ -45,7 +45,9 @@ def read_text(path: str | Path) -> str:
         return path.read_text()
     try:
         with gzip.open(path, "rb") as f:
-            data = f.read(MAX_TEXT_MOTION_BYTES + 1)
+            data = bytearray()  # grows with what the stream holds: read(MAX + 1) would allocate the whole budget first
+            while len(data) <= MAX_TEXT_MOTION_BYTES and (chunk := f.read(1 << 20)):
+                data += chunk
     except (gzip.BadGzipFile, EOFError, zlib.error) as e:
         raise MotionError(f"{path}: not a valid gzip file (truncated?): {e}") from None
     if len(data) > MAX_TEXT_MOTION_BYTES:
