@@ -59,7 +59,8 @@ def refused(capsys, needle: str, *argv) -> int:
     assert len(err[-1]) <= len("racon: error: ") + MAX_MESSAGE_CHARS, err[-1][:200]
     assert peak < PEAK_BYTES, peak
     if os.environ.get("RACON_FUZZ_REPORT"):
-        print(f"\n  traced peak {peak / 2**20:.1f} MiB: {err[-1][:110]}")
+        with capsys.disabled():
+            print(f"\n  traced peak {peak / 2**20:.1f} MiB: {err[-1][:110]}")
     return peak
 
 
