@@ -190,7 +190,10 @@ MAX_NPZ_MEMBERS = 4096
 """Most members of a ``.npz`` read (a database has 18, an AMASS file about 8)."""
 
 
-def read_npz(path: str | Path, what: str, max_bytes: int | None = None, limit_name: str = "MAX_ARRAY_FILE_BYTES") -> dict[str, np.ndarray]:
+def read_npz(
+    path: str | Path, what: str, max_bytes: int | None = None, limit_name: str = "MAX_ARRAY_FILE_BYTES",
+    check: Callable[[str, np.ndarray], None] | None = None,
+) -> dict[str, np.ndarray]:  # fmt: skip
     """Every array of the ``.npz`` at ``path``; ``what`` names the file kind in errors.
 
     What the archive declares its members expand to is checked before any is inflated: at most
@@ -198,7 +201,9 @@ def read_npz(path: str | Path, what: str, max_bytes: int | None = None, limit_na
     (:func:`~racon_warp.limits.check_memory`). The budget is on the expanded size, not on how
     well a file compresses: a legitimate file of zeros loads, a small file that expands past
     the budget or the memory is refused before its bulk is allocated; each member is then read
-    with no more bytes than it declares (:func:`read_npy`)."""
+    with no more bytes than it declares (:func:`read_npy`), smallest first, and handed to
+    ``check(name, array)`` as it is read: a format's own checks of its small members refuse a
+    file before its largest members are inflated."""
     path = Path(path)
     max_bytes = MAX_ARRAY_FILE_BYTES if max_bytes is None else max_bytes
     try:
@@ -211,7 +216,7 @@ def read_npz(path: str | Path, what: str, max_bytes: int | None = None, limit_na
                 raise RaconError(f"{path}: declares {total} bytes of arrays, more than the {max_bytes} accepted for a {what} ({limit_name})")
             check_memory(total, str(path), f"its {len(members)} arrays")
             arrays = {}
-            for info in members:
+            for info in sorted(members, key=lambda i: i.file_size):
                 name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
                 where = f"{path}: field {cut(name, 60)!r}"
                 if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
@@ -220,6 +225,8 @@ def read_npz(path: str | Path, what: str, max_bytes: int | None = None, limit_na
                     raise RaconError(f"{where}: appears twice in the archive")
                 with z.open(info) as f:
                     arrays[name] = read_npy(f, info.file_size, where)
+                if check is not None:
+                    check(name, arrays[name])
             return arrays
     except RaconError:
         raise

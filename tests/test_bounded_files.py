@@ -134,6 +134,38 @@ def test_a_small_npz_declaring_gigabytes_is_refused_before_inflating(tmp_path, c
     refused(capsys, f"{path}: declares 150995072 bytes of arrays, more than the 134217728 accepted for a motion database (MAX_ARRAY_FILE_BYTES)", "db", "info", path)
 
 
+def _zero_database(path: Path, frames: int, clips: int) -> Path:
+    """A database file in racon's layout whose arrays are all zeros (its rotations are no
+    rotations), compressed: what a small file expanding many-fold looks like."""
+    from racon_warp.motion.database import _ARRAYS, DATABASE_MARK, SCHEMA_VERSION
+    from racon_warp.character import load_skeleton, skeleton_fingerprint
+    from racon_warp.motion.features import FEATURE_NAMES
+
+    skel = load_skeleton()
+    dims = {"dofs": skel.num_dofs, "bodies": skel.num_bodies}
+    counts = {"F": frames, "M": clips, "N": 1}
+    arrays = {name: np.zeros((counts[lead], *(dims.get(d, d) for d in rest)), dtype) for name, (dtype, lead, rest) in _ARRAYS.items() if dtype is not np.str_}
+    scalars = dict(name=np.array("zeros"), fps=np.array(30.0), clip_frames=np.array(15), skeleton=np.array(skeleton_fingerprint(skel)), contacts=np.array("feet"))
+    np.savez_compressed(
+        path, **arrays, **scalars, motion_sources=np.array(["z"]), motion_labels=np.array(["z"]), feature_names=np.array(FEATURE_NAMES),
+        schema_version=np.array(SCHEMA_VERSION), racon_warp_database=np.array(DATABASE_MARK),
+    )  # fmt: skip
+    return path
+
+
+def test_a_database_is_refused_by_its_small_fields_before_its_bulk_is_inflated(tmp_path, capsys, monkeypatch):
+    """Fields are read smallest first and checked as they are read: a database of zeros (the
+    issue's 92 MB file expanded 47-fold, to 4.6 GB) is refused at its root rotations, before the
+    body positions and rotations (four fifths of its bytes) are inflated."""
+    from racon_warp import io as io_module
+
+    path = _zero_database(tmp_path / "zeros.npz", 200_000, 1000)
+    read, inflated = io_module.read_npy, []
+    monkeypatch.setattr(io_module, "read_npy", lambda f, size, where, **k: inflated.append(where.rsplit("'", 2)[1]) or read(f, size, where, **k))
+    refused(capsys, f"{path}: frame 0: field 'root_rot' is not a unit quaternion (norm 0.000)", "db", "info", path)
+    assert "root_rot" in inflated and not {"body_pos", "body_rot", "dofs", "dof_vel"} & set(inflated), inflated
+
+
 def test_links_to_one_motion_file_count_once(tmp_path, monkeypatch):
     """Six links to one file (the issue's six links to a 500k-frame AMP file took 7.2 GB) are one
     motion of the database: each file is read once, whatever names it has."""
@@ -334,9 +366,18 @@ def test_the_issue_s_full_size_files_stay_under_3_gb(tmp_path):
     del tiled
     for i in range(5):
         (links / f"link{i}.npy").symlink_to(links / "long.npy")
+    small_gzip = tmp_path / "empty.txt.gz"
+    small_gzip.write_bytes(gzip.compress(b'{"Frames": [' + b"[]," * 85_000_000 + b"[]]}", 9))  # the issue's 233 KB gzip: 255 MB of empty frames
+    zeros = _zero_database(tmp_path / "zeros.npz", 6_000_000, 10_000)  # about 4.2 GB of zeros in a small file
     peaks = {}
-    for name, path, status in (("80 MB DeepMimic of empty rows", big_dm, 2), ("224 MB BVH", big_bvh, 2), ("six links to a 500k-frame AMP file", links, 0)):
-        code, err, peak = _peak_rss(tmp_path, f"import sys; from racon_warp.cli import main; sys.exit(main(['db', 'build', 'x', '--from', {str(path)!r}, '--out', 'x.npz', '--quiet', '--overwrite']))")
+    cases = [
+        ("233 KB gzip of empty DeepMimic frames", ["db", "build", "x", "--from", small_gzip], 2), ("80 MB DeepMimic of empty rows", ["db", "build", "x", "--from", big_dm], 2),
+        ("224 MB BVH", ["db", "build", "x", "--from", big_bvh], 2), ("six links to a 500k-frame AMP file", ["db", "build", "x", "--from", links], 0),
+        (f"{zeros.stat().st_size >> 20} MB npz of a 4.2 GB database of zeros", ["db", "info", zeros], 2),
+    ]  # fmt: skip
+    for name, argv, status in cases:
+        argv = [str(a) for a in argv] + (["--out", "x.npz", "--quiet", "--overwrite"] if argv[1] == "build" else [])
+        code, err, peak = _peak_rss(tmp_path, f"import sys; from racon_warp.cli import main; sys.exit(main({argv!r}))")
         peaks[name] = peak
         print(name, f"peak RSS {peak / 2**20:.0f} MiB", err.strip().splitlines()[-1:] if err.strip() else "")
         assert code == status and err.count("racon: error:") == (status == 2) and "Traceback" not in err, err[-2000:]

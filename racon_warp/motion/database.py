@@ -87,6 +87,22 @@ def is_database_file(path: str | Path) -> bool:
     return mark.shape == () and mark.dtype.kind == "U" and str(mark) == DATABASE_MARK
 
 
+def _check_values(name: str, v: np.ndarray, where: str) -> None:
+    """The values of array field ``name`` (of :data:`_ARRAYS`): finite and of sane magnitude,
+    rotations unit quaternions. Checked on every build and load, on a file as each field is
+    read (before its larger fields are inflated), and again by :meth:`MotionDatabase.validate`."""
+    if name not in _ARRAYS or v.dtype.kind != "f" or v.ndim == 0:  # a scalar where an array belongs: the shape checks name it
+        return
+    with np.errstate(over="ignore"):  # a float16 field (refused by dtype later) cannot hold the bound, and never exceeds it
+        bad = ~(np.abs(v) <= MAX_ABS_VALUE)  # NaN and inf count as bad
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0])
+        what = {"F": "frame", "M": "clip", "N": "motion"}[_ARRAYS[name][1]]
+        raise MotionError(f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}")
+    if name in ("root_rot", "body_rot") and v.ndim >= 1 and v.shape[-1] == 4:
+        check_unit_quaternions(v, where, repr(name))
+
+
 @dataclass(eq=False)
 class MotionDatabase:
     """Frames, clips, keys and provenance of one database (numpy arrays, float32 unless said).
@@ -197,14 +213,7 @@ class MotionDatabase:
                 got = f"{v.dtype} {v.shape}" if isinstance(v, np.ndarray) else type(v).__name__
                 want = f"{np.dtype(dtype).name} ({', '.join(map(str, (lead, *rest)))})"
                 raise MotionError(f"{where}: field {name!r} must be {want} with F={counts['F']}, M={counts['M']}, N={counts['N']}; got {got}")
-            if v.dtype.kind == "f":
-                bad = ~(np.abs(v) <= MAX_ABS_VALUE)  # NaN and inf count as bad
-                if bad.any():
-                    index = tuple(int(i) for i in np.argwhere(bad)[0])
-                    what = {"F": "frame", "M": "clip"}[lead]
-                    raise MotionError(f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}")
-        for name in ("root_rot", "body_rot"):
-            check_unit_quaternions(getattr(self, name), where, repr(name))
+            _check_values(name, v, where)
         if self.contacts not in CONTACT_RULES:
             raise MotionError(f"{where}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {self.contacts!r}")
         if counts["M"] == 0 or counts["N"] == 0:
@@ -318,7 +327,7 @@ class MotionDatabase:
         if not path.is_file():
             raise FileNotFoundError(f"motion database not found: {path}")
         with reading(path):
-            z = read_npz(path, "motion database")
+            z = read_npz(path, "motion database", check=lambda name, v: _check_values(name, v, str(path)))
             return cls._from_arrays(path, z)
 
     @classmethod
