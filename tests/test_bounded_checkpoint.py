@@ -185,3 +185,15 @@ def test_the_load_time_probe_leaves_the_generators_as_they_were(real):
     before = torch.get_rng_state()
     load_policy(real["ckpt"])
     assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_eval_and_play_refuse_an_absurd_checkpoint_before_building_a_world(real, tmp_path, capsys, monkeypatch):
+    """The same single load guards every command: eval and play refuse the 160 GB network in one
+    line before any world exists."""
+    from racon_warp.sim import world as world_module
+
+    path = edited(real, tmp_path, _config("controller.hidden_dims", [200000, 200000]))
+    monkeypatch.setattr(world_module.CharacterWorld, "__init__", lambda *a, **k: pytest.fail("a world was built"))
+    for command in (["eval", path, "--num-envs", "2", "--seconds", "0.5", "--db", real["db"], "--quiet"], ["play", path, "--headless", "--script", real["script"], "--db", real["db"]]):
+        code, err = run(capsys, *command)
+        assert_one_error(code, err, f"{path}: key 'config': setting 'hidden_dims'[0] must be a size in [1, 8192] units (MAX_NETWORK_WIDTH), got 200000")
