@@ -175,7 +175,7 @@ def file_being_read(error: BaseException) -> str | None:
 
 
 __all__ = [
-    "Limit", "MAX_ACTION_DIM", "MAX_DIRECTION_DEG", "MAX_EPISODE_S", "MAX_ITERATION", "MAX_MESSAGE_CHARS", "MAX_NETWORK_DEPTH",
-    "MAX_NETWORK_WEIGHTS", "MAX_NETWORK_WIDTH", "MAX_OBS_DIM", "MAX_SCRIPT_S", "MAX_STEPS_PER_ITERATION", "MEMORY_SHARE", "available_memory", "brief_value", "cut",
-    "check_memory", "file_being_read", "reading", "shorten",
+    "MAX_ACTION_DIM", "MAX_DIRECTION_DEG", "MAX_EPISODE_S", "MAX_ITERATION", "MAX_MESSAGE_CHARS", "MAX_NETWORK_DEPTH", "MAX_NETWORK_WEIGHTS",
+    "MAX_NETWORK_WIDTH", "MAX_OBS_DIM", "MAX_SCRIPT_S", "MAX_STEPS_PER_ITERATION", "MEMORY_SHARE", "Limit", "available_memory", "brief_value",
+    "check_memory", "cut", "file_being_read", "reading", "shorten",
 ]  # fmt: skip

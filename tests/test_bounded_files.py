@@ -137,8 +137,8 @@ def test_a_small_npz_declaring_gigabytes_is_refused_before_inflating(tmp_path, c
 def _zero_database(path: Path, frames: int, clips: int) -> Path:
     """A database file in racon's layout whose arrays are all zeros (its rotations are no
     rotations), compressed: what a small file expanding many-fold looks like."""
-    from racon_warp.motion.database import _ARRAYS, DATABASE_MARK, SCHEMA_VERSION
     from racon_warp.character import load_skeleton, skeleton_fingerprint
+    from racon_warp.motion.database import _ARRAYS, DATABASE_MARK, SCHEMA_VERSION
     from racon_warp.motion.features import FEATURE_NAMES
 
     skel = load_skeleton()
@@ -334,13 +334,16 @@ def test_a_run_folder_log_that_is_a_link_is_refused_before_the_run(tmp_path):
 
 
 # -- the issue's sizes, each in its own process ---------------------------------------------------
-def _peak_rss(tmp_path, code: str) -> tuple[int, str]:
-    """Run ``code`` in a fresh Python; its exit status and stderr, and its peak RSS [bytes]."""
+def _peak_rss(tmp_path, code: str) -> tuple[int, str, int]:
+    """Run ``code`` in a fresh Python: its exit status, its stderr and its peak resident memory
+    [bytes], read by the child itself (``VmHWM``) as it exits: the ``ru_maxrss`` that ``wait4``
+    reports starts from the parent's resident size at the fork."""
+    report = tmp_path / "vmhwm"
+    probe = f"import atexit; atexit.register(lambda: open({str(report)!r}, 'w').write(open('/proc/self/status').read())); "
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env, cwd=tmp_path, text=True)
-    _, status, usage = os.wait4(proc.pid, 0)
-    err = proc.stderr.read()
-    return os.waitstatus_to_exitcode(status), err, usage.ru_maxrss * 1024
+    proc = subprocess.run([sys.executable, "-c", probe + code], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env, cwd=tmp_path, text=True)
+    hwm = next(int(line.split()[1]) for line in report.read_text().splitlines() if line.startswith("VmHWM:"))
+    return proc.returncode, proc.stderr, hwm * 1024
 
 
 @SLOW

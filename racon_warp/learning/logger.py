@@ -57,7 +57,7 @@ def open_log(path: Path):
     except OSError as e:
         if path.is_symlink():
             raise RaconError(f"{path} is a symbolic link: racon writes its own files inside a run folder, never through a link") from None
-        raise e
+        raise
     return os.fdopen(fd, "a")
 
 
