@@ -145,8 +145,13 @@ def check_memory(nbytes: int | float, where: str, what: str, error: type[RaconEr
     :data:`MEMORY_SHARE` of the memory this machine has now: checked before the allocation."""
     have = int(MEMORY_SHARE * available_memory())
     if not (math.isfinite(nbytes) and nbytes <= have):
-        need = f"{nbytes / 2**30:.1f} GiB" if math.isfinite(nbytes) and nbytes < 2**80 else "more memory than any machine has"
-        raise error(f"{where}: {what} would take {need}, more than the {have / 2**30:.1f} GiB this machine can give it (MEMORY_SHARE of the available memory)")
+        need = format_bytes(nbytes) if math.isfinite(nbytes) and nbytes < 2**80 else "more memory than any machine has"
+        raise error(f"{where}: {what} would take {need}, more than the {format_bytes(have)} this machine can give it (MEMORY_SHARE of the available memory)")
+
+
+def format_bytes(n: float) -> str:
+    """``n`` bytes as messages give them: ``4.2 GiB``, ``17 MiB``."""
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.0f} MiB"
 
 
 class reading:
@@ -177,5 +182,5 @@ def file_being_read(error: BaseException) -> str | None:
 __all__ = [
     "MAX_ACTION_DIM", "MAX_DIRECTION_DEG", "MAX_EPISODE_S", "MAX_ITERATION", "MAX_MESSAGE_CHARS", "MAX_NETWORK_DEPTH", "MAX_NETWORK_WEIGHTS",
     "MAX_NETWORK_WIDTH", "MAX_OBS_DIM", "MAX_SCRIPT_S", "MAX_STEPS_PER_ITERATION", "MEMORY_SHARE", "Limit", "available_memory", "brief_value",
-    "check_memory", "cut", "file_being_read", "reading", "shorten",
+    "check_memory", "cut", "file_being_read", "format_bytes", "reading", "shorten",
 ]  # fmt: skip

@@ -197,3 +197,20 @@ def test_eval_and_play_refuse_an_absurd_checkpoint_before_building_a_world(real,
     for command in (["eval", path, "--num-envs", "2", "--seconds", "0.5", "--db", real["db"], "--quiet"], ["play", path, "--headless", "--script", real["script"], "--db", real["db"]]):
         code, err = run(capsys, *command)
         assert_one_error(code, err, f"{path}: key 'config': setting 'hidden_dims'[0] must be a size in [1, 8192] units (MAX_NETWORK_WIDTH), got 200000")
+
+
+def test_a_rollout_that_would_not_fit_is_refused_before_its_storage_is_made(real, monkeypatch):
+    """Steps within MAX_STEPS_PER_ITERATION times the environments can still exceed the
+    machine: refused naming the setting, before rsl-rl's storage allocates it."""
+    from racon_warp import limits
+    from racon_warp.learning import runner as runner_module
+    from racon_warp.learning.configs import get_config
+    from racon_warp.motion.database import MotionDatabase
+    from racon_warp.sim.env import RaconEnv
+
+    cfg = get_config("racon").replace(steps_per_iteration=14 * 256)
+    env = RaconEnv(cfg.env, {"locomotion": MotionDatabase.load(real["db"])}, 2)
+    monkeypatch.setattr(limits, "available_memory", lambda: 8 << 20)  # 8 MiB left
+    monkeypatch.setattr(runner_module, "RolloutStorage", lambda *a, **k: pytest.fail("the storage was made"))
+    with pytest.raises(ValueError, match=r"TrainConfig.steps_per_iteration 3584 x 2 environments: the rollout storage would take \d+ MiB, more than the 4 MiB this machine can give it"):
+        runner_module.HierarchicalRunner(cfg, env, None)

@@ -124,7 +124,7 @@ def test_npz_budgets_are_on_the_expanded_size_checked_before_inflating(tmp_path,
         with pytest.raises(RaconError, match=r"zeros.npz: declares 268435584 bytes of arrays, more than the 134217728 accepted for a AMASS motion \(MAX_AMASS_BYTES\)"):
             read_npz(zeros, "AMASS motion", 128 << 20, "MAX_AMASS_BYTES")
         m.setattr(limits, "available_memory", lambda: 256 << 20)
-        with pytest.raises(RaconError, match=r"zeros.npz: its 1 arrays would take 0.3 GiB, more than the 0.1 GiB this machine can give it"):
+        with pytest.raises(RaconError, match=r"zeros.npz: its 1 arrays would take 256 MiB, more than the 128 MiB this machine can give it"):
             read_npz(zeros, "motion database")
     assert read_npz(zeros, "motion database")["keys"].shape == (64 << 20,)
 

@@ -88,8 +88,8 @@ class DiscriminatorConfig:
 
     def __post_init__(self):
         check_network(self.hidden_dims, "DiscriminatorConfig.hidden_dims")
-        if self.history not in (2, 3):
-            raise ValueError(f"DiscriminatorConfig.history must be 2 or 3, got {brief_value(self.history)}")
+        if self.history not in (2, 3):  # the states a sample holds: AMP's (s_t, s_t+1) or RACon's triple
+            raise ValueError(f"DiscriminatorConfig.history must be >= 2 and at most 3, got {brief_value(self.history)}")
         check_choice(self.loss, DiscriminatorLoss, "DiscriminatorConfig.loss")
         check_choice(self.activation, Activation, "DiscriminatorConfig.activation")
         if self.w_gp < 0 or self.w_logit < 0:

@@ -35,6 +35,7 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
+from ..limits import MEMORY_SHARE, check_memory, format_bytes
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_LATENTS, SEED_OFFSET_REPLAY
 from ..sim.env import HighLevelPolicy, RaconEnv
 from ..sim.rewards import StepRewards, mutual_information_reward, prior_reward
@@ -70,12 +71,29 @@ def make_actor(obs, num_actions: int, cfg, sync_free: bool = False) -> MLPModel:
     return MLPModel(obs, OBS_GROUPS, "actor", num_actions, list(cfg.hidden_dims), cfg.activation, obs_normalization=True, distribution_cfg=dist)
 
 
+def check_rollout_memory(obs, num_actions: int, num_steps: int, num_envs: int, device: str) -> None:
+    """``ValueError`` before rsl-rl's ``RolloutStorage`` is made when it would not fit the
+    device: one row per step and environment of every observation group, the actions with
+    their mean, std and log-probability, values, returns, advantages, rewards and dones
+    (float32). Steps within ``MAX_STEPS_PER_ITERATION`` can still ask too much at large N."""
+    per_row = sum(v.shape[-1] for v in obs.values()) + 3 * num_actions + 6
+    need = 4 * per_row * num_steps * num_envs
+    where = f"TrainConfig.steps_per_iteration {num_steps} x {num_envs} environments"
+    if str(device).startswith("cuda") and torch.cuda.is_available():
+        free = torch.cuda.mem_get_info(torch.device(device))[0]
+        if need > MEMORY_SHARE * free:
+            raise ValueError(f"{where}: the rollout storage would take {format_bytes(need)}, more than the {format_bytes(MEMORY_SHARE * free)} {device} can give it")
+    else:
+        check_memory(need, where, "the rollout storage", ValueError)
+
+
 def _make_ppo(
     obs, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str, multi_gpu, speed: SpeedConfig,
     auxiliary_loss: AuxiliaryLoss | None = None,
 ) -> PPO:  # fmt: skip
     if auxiliary_loss is not None and not speed.sync_free:
         raise ValueError(f"the {auxiliary_loss.name} loss needs the sync-free PPO (SpeedConfig.sync_free)")
+    check_rollout_memory(obs, num_actions, num_steps, num_envs, device)
     actor = make_actor(obs, num_actions, cfg, sync_free=speed.sync_free)
     critic = MLPModel(obs, OBS_GROUPS, "critic", 1, list(cfg.hidden_dims), cfg.activation, obs_normalization=True)
     storage = RolloutStorage("rl", num_envs, num_steps, obs, [num_actions], device)
