@@ -106,6 +106,20 @@ MAX_ITERATION = Limit("MAX_ITERATION", 10**9, "iterations")
 and far inside the int64 counters it is added to and logged as."""
 
 
+def check_network(hidden_dims, field: str) -> None:
+    """``ValueError`` naming ``field`` unless ``hidden_dims`` is 1 to :data:`MAX_NETWORK_DEPTH`
+    widths, each in [1, :data:`MAX_NETWORK_WIDTH`], joined by at most
+    :data:`MAX_NETWORK_WEIGHTS` weights: checked before any layer is made."""
+    if not isinstance(hidden_dims, tuple | list) or not MAX_NETWORK_DEPTH.ok(len(hidden_dims), 1):
+        raise ValueError(f"{field} must be one or more sizes, at most {MAX_NETWORK_DEPTH.value} (MAX_NETWORK_DEPTH), got {brief_value(hidden_dims)}")
+    for i, d in enumerate(hidden_dims):
+        if not MAX_NETWORK_WIDTH.ok(d, 1) or not isinstance(d, int):
+            raise ValueError(f"{field}[{i}] must be a size {MAX_NETWORK_WIDTH.span(1)}, got {brief_value(d)}")
+    weights = sum(a * b for a, b in zip(hidden_dims, hidden_dims[1:]))
+    if not MAX_NETWORK_WEIGHTS.ok(weights):
+        raise ValueError(f"{field} {brief_value(list(hidden_dims))} joins its layers by {weights} weights, more than {MAX_NETWORK_WEIGHTS.value} ({MAX_NETWORK_WEIGHTS.name})")
+
+
 def available_memory() -> int:
     """Memory this process may still take [bytes]: the kernel's ``MemAvailable`` (or the
     physical memory, where ``/proc`` is absent), lowered to the address-space limit
@@ -182,5 +196,5 @@ def file_being_read(error: BaseException) -> str | None:
 __all__ = [
     "MAX_ACTION_DIM", "MAX_DIRECTION_DEG", "MAX_EPISODE_S", "MAX_ITERATION", "MAX_MESSAGE_CHARS", "MAX_NETWORK_DEPTH", "MAX_NETWORK_WEIGHTS",
     "MAX_NETWORK_WIDTH", "MAX_OBS_DIM", "MAX_SCRIPT_S", "MAX_STEPS_PER_ITERATION", "MEMORY_SHARE", "Limit", "available_memory", "brief_value",
-    "check_memory", "cut", "file_being_read", "format_bytes", "reading", "shorten",
+    "check_memory", "check_network", "cut", "file_being_read", "format_bytes", "reading", "shorten",
 ]  # fmt: skip

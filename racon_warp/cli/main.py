@@ -12,8 +12,8 @@ import os
 import re
 import sys
 
-from ..errors import RaconError
 from ..limits import file_being_read, shorten
+from ..errors import RaconError
 from .console import Formatter, start_warp, stop_compile_notices
 
 __all__ = ["UsageError", "build_parser", "main", "user_message"]

@@ -29,9 +29,9 @@ import numpy as np
 import torch
 
 from ..character import load_skeleton, skeleton_fingerprint
+from ..limits import MAX_ACTION_DIM, MAX_ITERATION, MAX_OBS_DIM, reading
 from ..errors import RaconError
 from ..io import atomic_write
-from ..limits import MAX_ACTION_DIM, MAX_ITERATION, MAX_OBS_DIM, reading
 from ..motion.database import CONTACT_RULES
 from ..motion.features import FEATURE_DIM, FEATURE_NAMES
 from ..pickle_data import Name, PickleReader, Pseudo, brief, same

@@ -46,12 +46,12 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from ..errors import UnknownNameError
-from ..limits import MAX_STEPS_PER_ITERATION, brief_value
+from ..limits import MAX_STEPS_PER_ITERATION, brief_value, check_network
 from ..options import Activation, Schedule, check_choice
 from ..motion.database import CLIP_FRAMES
 from ..sim.config import DatabaseConfig, EnvConfig, RetrievalConfig
 from ..sim.rewards import RewardConfig
-from .discriminator import DiscriminatorConfig, check_network
+from .discriminator import DiscriminatorConfig
 from .skills import SkillConfig
 
 RETRIEVAL_INTERVAL = CLIP_FRAMES - 1

@@ -31,7 +31,7 @@ from ..retrieval.table import FrameTable
 from ..sim.features import StateFeatures
 from .graphs import CapturedStep, optimizer_inputs
 from .skills import unit_latents
-from ..limits import MAX_NETWORK_DEPTH, MAX_NETWORK_WEIGHTS, MAX_NETWORK_WIDTH, Limit, brief_value
+from ..limits import Limit, brief_value, check_network
 from .speed import DeviceCountNormalization, SpeedConfig, make_adam
 
 
@@ -45,20 +45,6 @@ MAX_DISC_UPDATES = Limit("MAX_DISC_UPDATES", 100_000, "steps")
 """Most discriminator update steps per iteration (the default is 200)."""
 MAX_DISC_EPOCHS = Limit("MAX_DISC_EPOCHS", 1000.0, "passes")
 """Most passes over the rollout's samples per iteration (the default is 1)."""
-
-
-def check_network(hidden_dims, field: str) -> None:
-    """``ValueError`` naming ``field`` unless ``hidden_dims`` is 1 to :data:`MAX_NETWORK_DEPTH`
-    widths, each in [1, :data:`MAX_NETWORK_WIDTH`], joined by at most
-    :data:`MAX_NETWORK_WEIGHTS` weights: checked before any layer is made."""
-    if not isinstance(hidden_dims, tuple | list) or not MAX_NETWORK_DEPTH.ok(len(hidden_dims), 1):
-        raise ValueError(f"{field} must be one or more sizes, at most {MAX_NETWORK_DEPTH.value} (MAX_NETWORK_DEPTH), got {brief_value(hidden_dims)}")
-    for i, d in enumerate(hidden_dims):
-        if not MAX_NETWORK_WIDTH.ok(d, 1) or not isinstance(d, int):
-            raise ValueError(f"{field}[{i}] must be a size {MAX_NETWORK_WIDTH.span(1)}, got {brief_value(d)}")
-    weights = sum(a * b for a, b in zip(hidden_dims, hidden_dims[1:]))
-    if not MAX_NETWORK_WEIGHTS.ok(weights):
-        raise ValueError(f"{field} {brief_value(list(hidden_dims))} joins its layers by {weights} weights, more than {MAX_NETWORK_WEIGHTS.value} ({MAX_NETWORK_WEIGHTS.name})")
 
 
 @dataclass(frozen=True, kw_only=True)

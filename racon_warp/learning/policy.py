@@ -22,8 +22,9 @@ import torch
 
 from ..motion.registry import DatabaseRef, resolve_databases, training_database_refs
 from ..sim.config import DatabaseConfig
-from .checkpoint import CheckpointError, check_network_sizes, checkpoint_file, load_checkpoint, retrieval_stats
+from .checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
 from .configs import TrainConfig
+from .checkpoint import CheckpointError, check_network_sizes
 
 POLICY_NETWORKS = ("controller", "retriever")
 """The networks :func:`export_policies` writes, where a checkpoint has them."""

@@ -198,13 +198,13 @@ class HierarchicalRunner:
         """TensorBoard and ``metrics.jsonl`` (:mod:`.logger`)."""
         self.checkpoints = Checkpointer(self)
         """Checkpoint state, files and the rollback point (:mod:`.checkpointer`)."""
-        self.stats: dict[str, float] = {}
-        self._play_step = 0
         self.policy_source = "the policy"
         """What ``play_step`` names when the controller's actions stop being finite (the
         checkpoint, set by :meth:`TrainedPolicy.open <racon_warp.learning.policy.TrainedPolicy.open>`)."""
         self._actions_finite = torch.ones((), dtype=torch.bool, device=device)
         """Whether every action ``play_step`` took so far was finite, kept on the device."""
+        self.stats: dict[str, float] = {}
+        self._play_step = 0
         env.set_learned_reward(None if self.discriminator is None else self._learned_rewards)
 
     # -- distributed ------------------------------------------------------------------------

@@ -27,9 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..limits import check_memory
 from ..errors import UnknownNameError
 from ..io import make_temp_dir
-from ..limits import check_memory
 from ..constants import DATABASE_SCHEMA_VERSION
 
 if TYPE_CHECKING:
