@@ -24,7 +24,7 @@ import torch
 
 from ..motion.registry import DatabaseRef, resolve_databases, training_database_refs
 from ..task.config import DatabaseConfig
-from .checkpoint import checkpoint_file, load_checkpoint, retrieval_stats
+from .checkpoint import CheckpointError, check_network_sizes, checkpoint_file, load_checkpoint, retrieval_stats
 from .configs import TrainConfig
 from .learners import load_networks, load_strictly, make_actor
 
@@ -78,7 +78,7 @@ class TrainedPolicy:
         config = self.config.with_env(randomize_episode_start=False, reference_termination_m=0.0, databases=DatabaseConfig(names=tuple(dbs))).replace(seed=seed)
         env, learners = open_run(config, num_envs, device, databases=dbs, key_stats=retrieval_stats(self.checkpoint))
         load_networks(learners, self.checkpoint, str(self.path))
-        return Player(learners, env, iteration=self.iteration)
+        return Player(learners, env, iteration=self.iteration, source=str(self.path))
 
 
 def open_checkpoint(path: str | Path, expect_config: str | None = None) -> TrainedPolicy:
@@ -88,12 +88,57 @@ def open_checkpoint(path: str | Path, expect_config: str | None = None) -> Train
     ``FileNotFoundError``) naming the file for anything that is not a loadable checkpoint of ours."""
     path = checkpoint_file(path)
     ckpt = load_checkpoint(path, expect_config)
-    return TrainedPolicy(path=path, checkpoint=ckpt, config=TrainConfig.from_dict(ckpt["config"]))
+    policy = TrainedPolicy(path=path, checkpoint=ckpt, config=TrainConfig.from_dict(ckpt["config"]))
+    check_network_sizes(ckpt, policy.config, str(path))
+    return policy
 
 
 def load_policy(path: str | Path) -> TrainedPolicy:
-    """A trained policy to play, evaluate or export: :func:`open_checkpoint` of ``path``."""
-    return open_checkpoint(path)
+    """A trained policy to play, evaluate or export: :func:`open_checkpoint` of ``path``, whose
+    actors are then tried (:func:`check_actions_finite`): a policy that acts NaN is refused here,
+    naming the file, before any world is built."""
+    policy = open_checkpoint(path)
+    with torch.random.fork_rng(devices=[]):  # the probe's networks draw their initial weights: the caller's generator stays as it was
+        check_actions_finite(policy_actors(policy), policy.checkpoint, str(policy.path))
+    return policy
+
+
+PROBE_SPREADS = (0.0, 1.0, -1.0, 3.0, -3.0)
+"""Observations a loaded policy is tried on, in its normaliser's standard deviations from the
+mean it saw in training: the typical observation and the edges of what it met."""
+
+
+def check_actions_finite(actors: dict, ckpt: dict, where: str) -> None:
+    """:class:`~.checkpoint.CheckpointError` naming ``where`` when an actor's mean action is
+    NaN or infinite for an observation of :data:`PROBE_SPREADS`: weights that are each finite
+    in float32 (3e38) can still overflow in a layer's sum, so the checkpoint's checks of its
+    values do not prove its actions finite."""
+    for name, actor in actors.items():
+        dim = ckpt["obs_dims"][name]
+        state = ckpt[name]["actor_state_dict"]
+        mean, std = (state.get(f"obs_normalizer.{k}") for k in ("_mean", "_std"))
+        mean = mean.reshape(-1) if isinstance(mean, torch.Tensor) and mean.numel() == dim else torch.zeros(dim)
+        std = std.reshape(-1) if isinstance(std, torch.Tensor) and std.numel() == dim else torch.ones(dim)
+        obs = torch.stack([mean + k * std for k in PROBE_SPREADS]).float()
+        with torch.inference_mode():
+            actions = actor.as_jit()(obs)
+        if not bool(torch.isfinite(actions).all()):
+            raise CheckpointError(f"{where}: the {name}'s actions are not finite (NaN or inf) on observations near its normaliser's mean; the policy is refused")
+
+
+def policy_actors(policy: TrainedPolicy) -> dict:
+    """{network: its deterministic actor, weights loaded, in eval mode} of :meth:`TrainedPolicy.networks`."""
+    from tensordict import TensorDict
+
+    ckpt, cfg = policy.checkpoint, policy.config
+    actors = {}
+    for name in policy.networks():
+        obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
+        actor = actors[name] = make_actor(obs, ckpt["action_dims"][name], getattr(cfg, name))
+        state = ckpt[name]["actor_state_dict"]
+        load_strictly(lambda actor=actor, state=state: actor.load_state_dict(state), str(policy.path), name)
+        actor.eval()
+    return actors
 
 
 def policy_files(policy: TrainedPolicy, onnx: bool = True) -> list[str]:
@@ -111,17 +156,8 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
     latent z, and the retriever slot's network is written as ``steering.pt`` / ``.onnx``: its
     actions, scaled to unit length, are that latent. Writes :func:`policy_files` into ``out_dir``.
     """
-    from tensordict import TensorDict
-
-    ckpt, cfg = policy.checkpoint, policy.config
-    actors = {}
+    actors = policy_actors(policy)
     stems = policy.networks()
-    for name in stems:
-        obs = TensorDict({"policy": torch.zeros(1, ckpt["obs_dims"][name])}, batch_size=[1])
-        actor = actors[name] = make_actor(obs, ckpt["action_dims"][name], getattr(cfg, name))
-        state = ckpt[name]["actor_state_dict"]
-        load_strictly(lambda actor=actor, state=state: actor.load_state_dict(state), str(policy.path), name)
-        actor.eval()
     out_dir = Path(out_dir)  # made once every network has loaded: a bad checkpoint leaves nothing behind
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []

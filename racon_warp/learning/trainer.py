@@ -39,6 +39,7 @@ from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
+from ..limits import MEMORY_SHARE, check_memory, format_bytes
 from ..task.env import RaconEnv
 from ..task.rewards import term_means
 from .checkpointer import Checkpointer
@@ -63,6 +64,22 @@ def _distributed() -> tuple[int, int, dict | None]:
     return 0, 1, None
 
 
+def check_rollout_memory(obs, num_actions: int, num_steps: int, num_envs: int, device: str) -> None:
+    """:class:`~racon_warp.errors.RaconError` before rsl-rl's ``RolloutStorage`` is made when it would not fit the
+    device: one row per step and environment of every observation group, the actions with
+    their mean, std and log-probability, values, returns, advantages, rewards and dones
+    (float32). Steps within ``MAX_STEPS_PER_ITERATION`` can still ask too much at large N."""
+    per_row = sum(v.shape[-1] for v in obs.values()) + 3 * num_actions + 6
+    need = 4 * per_row * num_steps * num_envs
+    where = f"TrainConfig.steps_per_iteration {num_steps} x {num_envs} environments"
+    if str(device).startswith("cuda") and torch.cuda.is_available():
+        free = torch.cuda.mem_get_info(torch.device(device))[0]
+        if need > MEMORY_SHARE * free:
+            raise RaconError(f"{where}: the rollout storage would take {format_bytes(need)}, more than the {format_bytes(MEMORY_SHARE * free)} {device} can give it")
+    else:
+        check_memory(need, where, "the rollout storage")
+
+
 def _make_ppo(
     actor: MLPModel, critic: MLPModel, obs: TensorDict, num_actions: int, num_steps: int, num_envs: int, cfg, gamma: float, device: str,
     multi_gpu, speed: SpeedConfig, auxiliary_loss: AuxiliaryLoss | None = None,
@@ -71,6 +88,7 @@ def _make_ppo(
     storage of ``num_steps`` x ``num_envs`` transitions and its optimiser."""
     if auxiliary_loss is not None and not speed.sync_free:
         raise RaconError(f"the {auxiliary_loss.name} loss needs the sync-free PPO (SpeedConfig.sync_free)")
+    check_rollout_memory(obs, num_actions, num_steps, num_envs, device)
     storage = RolloutStorage("rl", num_envs, num_steps, obs, [num_actions], device)
     kwargs = dict(device=device, multi_gpu_cfg=multi_gpu, **cfg.algorithm_kwargs(gamma))
     if speed.sync_free:

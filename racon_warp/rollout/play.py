@@ -81,8 +81,8 @@ class PlaySession:
 
     ``runner`` follows the play contract: ``runner.env`` (a ``RaconEnv``: ``num_envs``, ``torch_device``,
     ``set_commands``, ``assign_databases``, ``add_database``,
-    ``database_names``) and ``runner.play_step()`` returning the step's extras (see
-    :meth:`step`). ``extra_databases`` {name: MotionDatabase} are added to the retrieval table
+    ``database_names``), ``runner.play_step()`` returning the step's extras (see
+    :meth:`step`) and ``runner.check_actions_finite()`` raising once an action was not finite. ``extra_databases`` {name: MotionDatabase} are added to the retrieval table
     as plug-ins before the first step.
     """
 
@@ -149,6 +149,7 @@ class PlaySession:
         retrieved reference s_retr(t+1), ``clip`` (N,), ``database`` (N,), ``retrieved`` (N,),
         ``dones`` (N,), ...)."""
         extras = self.runner.play_step()
+        self.runner.check_actions_finite()  # the host reads this step's extras anyway: no step plays on NaN
         step = self.step_count
         host = {k: extras[k].detach().cpu().numpy() for k in _LOGGED}
         names = self.database_names

@@ -1,5 +1,6 @@
 """The CLI's error boundary: our validation (RaconError) and OSError are one ``racon: error:``
-line with exit status 2; any other exception is a bug and keeps its traceback."""
+line with exit status 2 (and a MemoryError, a machine too small rather than a bug:
+``tests/readers/test_hostile_files.py``); any other exception is a bug and keeps its traceback."""
 
 import pytest
 
@@ -42,6 +43,8 @@ def test_validation_raises_the_project_s_error_type():
 
     with pytest.raises(RaconError, match=r"PPOConfig.gamma must be in \(0, 1\]"):
         PPOConfig(gamma=2.0)
+    with pytest.raises(RaconError, match=r"PPOConfig.hidden_dims\[0\] must be a size in \[1, 8192\] units \(MAX_NETWORK_WIDTH\)"):
+        PPOConfig(hidden_dims=(200_000,))  # the limits of issue 34 are validation too
     with pytest.raises(RaconError, match="override 'controller.lr=1'"):
         apply_overrides(get_config("racon"), ["controller.lr=1"])
     with pytest.raises(RaconTypeError, match="configuration key 'seed' must be int") as info:
