@@ -84,8 +84,10 @@ class TrainedPolicy:
 def open_checkpoint(path: str | Path, expect_config: str | None = None) -> TrainedPolicy:
     """Read and check the checkpoint ``path`` (a file, or a run folder: its newest by name,
     :func:`~.checkpoint.checkpoint_file`) once; with ``expect_config``, a checkpoint of another
-    configuration is refused. Raises :class:`~.checkpoint.CheckpointError` (or
-    ``FileNotFoundError``) naming the file for anything that is not a loadable checkpoint of ours."""
+    configuration is refused, and so is one whose configuration declares networks far larger
+    than the weights it stores (:func:`~.checkpoint.check_network_sizes`, before any is built).
+    Raises :class:`~.checkpoint.CheckpointError` (or ``FileNotFoundError``) naming the file for
+    anything that is not a loadable checkpoint of ours."""
     path = checkpoint_file(path)
     ckpt = load_checkpoint(path, expect_config)
     policy = TrainedPolicy(path=path, checkpoint=ckpt, config=TrainConfig.from_dict(ckpt["config"]))
