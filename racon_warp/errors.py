@@ -1,7 +1,9 @@
 """The project's one error type for problems the user can fix (a bad file, flag or name).
 
 ``racon`` prints these (and ``OSError``) as one line, ``racon: error: <what>, <which
-file/argument>``, and exits with status 2. Anything else that escapes a command is a bug and keeps
+file/argument>``, and exits with status 2; a ``MemoryError`` too, naming the file being read
+(:class:`racon_warp.limits.reading`): every value a file gives is checked against a limit and
+the machine's memory first, so one that still runs out is a machine too small, not a bug. Anything else that escapes a command is a bug and keeps
 its traceback: validation of what a user gives (flags, configuration keys, files, databases)
 raises these, while checks of our own callers' arguments (a shape passed between modules) raise
 ``ValueError``.

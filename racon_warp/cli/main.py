@@ -13,6 +13,7 @@ import os
 import re
 import sys
 
+from ..limits import file_being_read, shorten
 from ..errors import RaconError
 from .console import (
     Formatter,
@@ -109,7 +110,8 @@ def user_message(error: BaseException, flags: set[str] = frozenset()) -> str:
                 return flag
         return f"setting {m[2]!r}"
 
-    return re.sub(r"\b([A-Z]\w*)Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
+    line = re.sub(r"\b([A-Z]\w*)Config\.(\w+)", plain, text.splitlines()[0] if text else type(error).__name__)
+    return shorten(line)
 
 
 def say(line: str) -> None:
@@ -162,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # --help
         return e.code if isinstance(e.code, int) else 0
     except UsageError as e:
-        print(f"racon: error: {e}", file=sys.stderr)
+        print(f"racon: error: {shorten(str(e))}", file=sys.stderr)
         return 2
     try:
         precheck = getattr(args, "precheck", None)
@@ -180,6 +182,12 @@ def main(argv: list[str] | None = None) -> int:
         # RaconError: our validation of what the user gave; OSError: files and folders. Anything
         # else is a bug and keeps its traceback (racon_warp.errors)
         say(f"racon: error: {user_message(e, _flags(parser))}")
+        if os.environ.get("RACON_DEBUG"):
+            raise
+        return 2
+    except MemoryError as e:  # a value that passed every limit still asked for more than the machine had
+        where = file_being_read(e)
+        print(f"racon: error: {where + ': ' if where else ''}out of memory (the machine could not allocate what {'this file asks for' if where else 'this command needs'})", file=sys.stderr)
         if os.environ.get("RACON_DEBUG"):
             raise
         return 2

@@ -9,7 +9,8 @@
   ``0o777 & ~umask`` like ``mkdir`` (``tempfile.mkdtemp`` always makes 0700).
 - :func:`read_json`: JSON text whose decoding and parsing errors are all our error type.
 - :func:`read_npz`: a ``.npz`` read with memory bounded by the declared sizes, which are checked
-  against the archive before anything is allocated; no pickles, no compression bombs.
+  against a budget and the machine's memory before anything is inflated; no pickles, no
+  compression bombs.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
+import stat
 import tempfile
 import time
 import zipfile
@@ -28,13 +31,10 @@ from typing import BinaryIO
 import numpy as np
 
 from ..errors import RaconError
+from ..limits import check_memory, cut
 
 MAX_ARRAY_FILE_BYTES = 8 << 30
 """Largest numpy/zip payload any loader accepts [bytes] (8 GiB); larger declared sizes are refused."""
-MAX_NPZ_EXPANSION = 50
-"""Largest ratio of a compressed ``.npz`` member's size to its stored size (members over 1 MiB):
-motion arrays compress a few times at most, so a member that expands 1,000-fold (gigabytes of
-zeros in a small file) is a compression bomb, refused before it is inflated."""
 
 
 def current_umask() -> int:
@@ -55,7 +55,7 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
     """Write ``path`` through ``write(file)``, atomically and with umask-respecting permissions."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{TEMP_MARK}", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -73,15 +73,22 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
 
 STALE_TEMP_S = 600.0
 """Age [s] after which a temporary file of :func:`atomic_write` counts as left by a killed writer."""
+TEMP_MARK = ".racon-tmp-"
+"""What the name of every temporary file of :func:`atomic_write` carries between the target's
+name and ``tempfile``'s 8 random characters (``.db.npz.racon-tmp-k3j_9x2a.tmp``): the only
+names :func:`_remove_stale_temps` ever deletes, so a user's ``.db.npz.old.tmp`` is left alone."""
 
 
 def _remove_stale_temps(path: Path) -> None:
-    """Delete temporaries of ``path`` that a killed writer left (older than :data:`STALE_TEMP_S`;
-    a live writer's temporary is younger)."""
+    """Delete temporaries of ``path`` that a killed writer of this user left: names of exactly
+    the form :func:`atomic_write` makes (:data:`TEMP_MARK`), regular files (never a link)
+    owned by this user and older than :data:`STALE_TEMP_S` (a live writer's is younger)."""
+    ours = re.compile(rf"\.{re.escape(path.name)}{re.escape(TEMP_MARK)}[a-z0-9_]{{8}}\.tmp")
     now = time.time()
-    for old in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+    for old in path.parent.glob(f".{glob.escape(path.name)}{TEMP_MARK}*.tmp"):
         try:
-            if now - old.stat().st_mtime > STALE_TEMP_S:
+            st = old.lstat()
+            if ours.fullmatch(old.name) and stat.S_ISREG(st.st_mode) and st.st_uid == os.getuid() and now - st.st_mtime > STALE_TEMP_S:
                 old.unlink()
         except OSError:
             pass
@@ -179,31 +186,47 @@ def read_npy(f: BinaryIO, size: int, where: str, *, allow_object: bool = False):
         raise RaconError(f"{where}: unreadable array data: {e}") from None
 
 
-def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
-    """Every array of the ``.npz`` at ``path``; ``what`` names the file kind in errors."""
+MAX_NPZ_MEMBERS = 4096
+"""Most members of a ``.npz`` read (a database has 18, an AMASS file about 8)."""
+
+
+def read_npz(
+    path: str | Path, what: str, max_bytes: int | None = None, limit_name: str = "MAX_ARRAY_FILE_BYTES",
+    check: Callable[[str, np.ndarray], None] | None = None,
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """Every array of the ``.npz`` at ``path``; ``what`` names the file kind in errors.
+
+    What the archive declares its members expand to is checked before any is inflated: at most
+    ``max_bytes`` (default :data:`MAX_ARRAY_FILE_BYTES`; named ``limit_name`` in the message) and at most what this machine can hold
+    (:func:`~racon_warp.limits.check_memory`). The budget is on the expanded size, not on how
+    well a file compresses: a legitimate file of zeros loads, a small file that expands past
+    the budget or the memory is refused before its bulk is allocated; each member is then read
+    with no more bytes than it declares (:func:`read_npy`), smallest first, and handed to
+    ``check(name, array)`` as it is read: a format's own checks of its small members refuse a
+    file before its largest members are inflated."""
     path = Path(path)
-    total = 0
+    max_bytes = MAX_ARRAY_FILE_BYTES if max_bytes is None else max_bytes
     try:
         with zipfile.ZipFile(path) as z:
             members = z.infolist()
+            if len(members) > MAX_NPZ_MEMBERS:
+                raise RaconError(f"{path}: {len(members)} archive members, more than the {MAX_NPZ_MEMBERS} of a {what} (MAX_NPZ_MEMBERS)")
+            total = sum(info.file_size for info in members)
+            if total > max_bytes:
+                raise RaconError(f"{path}: declares {total} bytes of arrays, more than the {max_bytes} accepted for a {what} ({limit_name})")
+            check_memory(total, str(path), f"its {len(members)} arrays")
             arrays = {}
-            for info in members:
+            for info in sorted(members, key=lambda i: i.file_size):
                 name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
-                where = f"{path}: field {name!r}"
+                where = f"{path}: field {cut(name, 60)!r}"
                 if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
                     raise RaconError(f"{where}: unsupported zip compression {info.compress_type}")
-                total += info.file_size
-                if info.file_size > MAX_ARRAY_FILE_BYTES or total > MAX_ARRAY_FILE_BYTES:
-                    raise RaconError(f"{path}: declares {total} bytes of arrays, more than the {MAX_ARRAY_FILE_BYTES} accepted")
-                if info.file_size > 1 << 20 and info.file_size > MAX_NPZ_EXPANSION * max(info.compress_size, 1):
-                    raise RaconError(
-                        f"{where}: {info.compress_size} compressed bytes declare {info.file_size}, more than the {MAX_NPZ_EXPANSION}-fold "
-                        "expansion accepted (MAX_NPZ_EXPANSION; a compression bomb?)"
-                    )  # fmt: skip
                 if name in arrays:
                     raise RaconError(f"{where}: appears twice in the archive")
                 with z.open(info) as f:
                     arrays[name] = read_npy(f, info.file_size, where)
+                if check is not None:
+                    check(name, arrays[name])
             return arrays
     except RaconError:
         raise

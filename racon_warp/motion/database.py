@@ -8,6 +8,7 @@ of each clip's first frame with the clip's mean velocity.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -16,11 +17,12 @@ import torch
 
 from ..character import KEY_BODIES, load_skeleton, skeleton_fingerprint
 from ..constants import CONTROL_HZ, DATABASE_SCHEMA_VERSION
-from ..fileio.files import atomic_write, read_npz
+from ..errors import RaconError
+from ..fileio.files import atomic_write, read_npy, read_npz
+from ..limits import reading
 from ..options import ContactRule, choices
 from .features import FEATURE_NAMES, retrieval_features
 from .motion import Motion, MotionError, check_unit_quaternions
-from ..errors import RaconError
 
 SCHEMA_VERSION = DATABASE_SCHEMA_VERSION
 DATABASE_FPS = CONTROL_HZ
@@ -30,7 +32,11 @@ CONTACT_RULES = choices(ContactRule)
 MAX_DATABASE_FRAMES = 20_000_000
 """Most frames a database may hold over all its motions (185 hours at 30 fps, several times
 AMASS; a database frame takes about 700 bytes, so 14 GB): a build beyond it is refused, naming
-the motion that crossed it, before that motion's arrays are added."""
+the motion that crossed it, before that motion's arrays are added. Below it, a build is also
+checked against the machine's memory as its motions load (:data:`BUILD_BYTES_PER_FRAME`)."""
+BUILD_BYTES_PER_FRAME = 2 * 700
+"""Memory a database build takes per frame at 30 fps beyond its loaded motions [bytes]: the
+database's own arrays (about 700 bytes a frame) and the copy concatenating them."""
 """Ground-contact rules of a database: which bodies may touch the ground (see ``contacts``)."""
 MAX_ABS_VALUE = 1e6
 """Largest magnitude a key or frame value may have; beyond it a file is corrupt, not motion."""
@@ -56,17 +62,45 @@ _ARRAYS = {
 }
 
 
+DATABASE_MARK = "racon_warp motion database"
+"""The value of the member ``racon_warp_database`` that every database racon writes holds, and
+no other file: what :func:`is_database_file` recognises (member names such as ``keys`` are
+common to many ``.npz`` files, so they prove nothing)."""
+
+
 def is_database_file(path: str | Path) -> bool:
-    """Whether ``path`` looks like a racon motion database (a zip holding our schema and feature
-    fields), so that ``racon db build --out`` may replace it without ``--overwrite``."""
+    """Whether ``path`` is a motion database racon wrote (its member ``racon_warp_database``
+    holds :data:`DATABASE_MARK`), so that ``racon db build --out`` may replace it without
+    ``--overwrite``. A database written before the mark existed is not recognised: it still
+    loads, and is replaced only with ``--overwrite``."""
     import zipfile
 
     try:
         with zipfile.ZipFile(path) as z:
-            names = set(z.namelist())
-    except (OSError, zipfile.BadZipFile):
+            info = z.getinfo("racon_warp_database.npy")
+            if info.file_size > 4096:
+                return False
+            with z.open(info) as f:
+                mark = read_npy(f, info.file_size, str(path))
+    except (OSError, KeyError, zipfile.BadZipFile, RaconError, zlib.error, EOFError):
         return False
-    return {"schema_version.npy", "feature_names.npy", "keys.npy"} <= names
+    return mark.shape == () and mark.dtype.kind == "U" and str(mark) == DATABASE_MARK
+
+
+def _check_values(name: str, v: np.ndarray, where: str) -> None:
+    """The values of array field ``name`` (of :data:`_ARRAYS`): finite and of sane magnitude,
+    rotations unit quaternions. Checked on every build and load, on a file as each field is
+    read (before its larger fields are inflated), and again by :meth:`MotionDatabase.validate`."""
+    if name not in _ARRAYS or v.dtype.kind != "f" or v.ndim == 0:  # a scalar where an array belongs: the shape checks name it
+        return
+    with np.errstate(over="ignore"):  # a float16 field (refused by dtype later) cannot hold the bound, and never exceeds it
+        bad = ~(np.abs(v) <= MAX_ABS_VALUE)  # NaN and inf count as bad
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0])
+        what = {"F": "frame", "M": "clip", "N": "motion"}[_ARRAYS[name][1]]
+        raise MotionError(f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}")
+    if name in ("root_rot", "body_rot") and v.ndim >= 1 and v.shape[-1] == 4:
+        check_unit_quaternions(v, where, repr(name))
 
 
 @dataclass(eq=False)
@@ -179,14 +213,7 @@ class MotionDatabase:
                 got = f"{v.dtype} {v.shape}" if isinstance(v, np.ndarray) else type(v).__name__
                 want = f"{np.dtype(dtype).name} ({', '.join(map(str, (lead, *rest)))})"
                 raise MotionError(f"{where}: field {name!r} must be {want} with F={counts['F']}, M={counts['M']}, N={counts['N']}; got {got}")
-            if v.dtype.kind == "f":
-                bad = ~(np.abs(v) <= MAX_ABS_VALUE)  # NaN and inf count as bad
-                if bad.any():
-                    index = tuple(int(i) for i in np.argwhere(bad)[0])
-                    what = {"F": "frame", "M": "clip"}[lead]
-                    raise MotionError(f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}")
-        for name in ("root_rot", "body_rot"):
-            check_unit_quaternions(getattr(self, name), where, repr(name))
+            _check_values(name, v, where)
         if self.contacts not in CONTACT_RULES:
             raise MotionError(f"{where}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {self.contacts!r}")
         if counts["M"] == 0 or counts["N"] == 0:
@@ -290,6 +317,7 @@ class MotionDatabase:
         arrays = {f.name: getattr(self, f.name) for f in fields(self)}
         arrays["feature_names"] = np.array(self.feature_names)
         arrays["schema_version"] = np.array(SCHEMA_VERSION)
+        arrays["racon_warp_database"] = np.array(DATABASE_MARK)
         return atomic_write(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
@@ -298,7 +326,12 @@ class MotionDatabase:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"motion database not found: {path}")
-        z = read_npz(path, "motion database")
+        with reading(path):
+            z = read_npz(path, "motion database", check=lambda name, v: _check_values(name, v, str(path)))
+            return cls._from_arrays(path, z)
+
+    @classmethod
+    def _from_arrays(cls, path: Path, z: dict) -> MotionDatabase:
 
         def field(name: str, kind: str, *, scalar: bool = False) -> np.ndarray:
             if name not in z:
@@ -334,7 +367,7 @@ class MotionDatabase:
             v = field(name, kinds)
             if kinds == "iu" and v.size and not (np.iinfo(np.int32).min <= v.min() and v.max() <= np.iinfo(np.int32).max):
                 raise MotionError(f"{path}: field {name!r} holds values outside the int32 range")
-            kwargs[name] = v if kinds == "U" else v.astype(dtype)
+            kwargs[name] = v if kinds == "U" else v.astype(dtype, copy=False)  # no second copy of a database in memory
         db = cls(**kwargs)
         db.validate(str(path))
         return db

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ...limits import reading
 from ..motion import Motion, MotionError
 # the text helpers the loaders share live in .text, so that no loader imports this package back
 from .text import MAX_TEXT_MOTION_BYTES, motion_stem, read_text
@@ -49,7 +50,8 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
         from .bvh import load_bvh as loader
     else:
         from .amass import load_amass as loader
-    return loader(path, label=label)
+    with reading(path):
+        return loader(path, label=label)
 
 
 __all__ = ["MAX_MOTION_FILE_BYTES", "MAX_TEXT_MOTION_BYTES", "SUFFIXES", "format_suffix", "load_motion", "motion_stem", "read_text"]
