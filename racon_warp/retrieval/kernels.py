@@ -20,6 +20,7 @@ from typing import Any
 
 import warp as wp
 
+
 wp.set_module_options({"enable_backward": False})  # never differentiated: no adjoint code to compile
 
 METRIC_LITERAL = wp.constant(0)
@@ -97,15 +98,7 @@ def product_rounded(a: float, b: float) -> float:  # noqa: F811 (a Warp overload
 
 
 @wp.func
-def squared_distance(
-    query: wp.array2d[float],
-    weights: wp.array2d[float],
-    keys: wp.array2d[float],
-    i: int,
-    j: int,
-    metric: int,
-    zero: Any,
-):
+def squared_distance(query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], i: int, j: int, metric: int, zero: Any):
     """Distance of query i to key j: float32 differences, squared and summed in order in the
     precision of ``zero`` (float64: exact, see the module docstring; float32: the fast scan)."""
     acc = zero
@@ -141,13 +134,13 @@ def nearest_clip_kernel(
     db = query_db[i]
     start = db_start[db]
     count = db_count[db]
-    best_j = -1
+    best_j = int(-1)
     best_d = wp.float64(1.0e300)
-    best32 = 3.0e38
+    best32 = float(3.0e38)
     delta = float(keys.shape[1] + 3) * 5.9604645e-08 * 1.01
     tau = (1.0 + delta) / (1.0 - delta)
     for j in range(start, start + count):
-        d32 = squared_distance(query, weights, keys, i, j, metric, 0.0)
+        d32 = squared_distance(query, weights, keys, i, j, metric, float(0.0))
         if d32 <= tau * best32 + 1.0e-30:
             acc = squared_distance(query, weights, keys, i, j, metric, wp.float64(0.0))
             if acc < best_d:
@@ -369,8 +362,8 @@ def query_block_range_kernel(
     block_hi: wp.array[wp.int32],  # (num_blocks,) one past the last
 ):
     b = wp.tid()
-    lo = 2147483647
-    hi = 0
+    lo = int(2147483647)
+    hi = int(0)
     n = query_db.shape[0]
     for i in range(b * block_queries, wp.min(n, (b + 1) * block_queries)):
         on = True
@@ -400,9 +393,7 @@ large for two blocks of 256 on one multiprocessor (65,536 registers) still share
 others (the register counts per shape: docs/benchmarks.md, "Registers and spills")."""
 
 
-def nearest_clip_tiled_kernel(
-    rows_per_thread: int = 8, keys_per_thread: int = 8, threads: tuple[int, int] = (16, 16), resident: bool = False
-):
+def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8, threads: tuple[int, int] = (16, 16), resident: bool = False):
     """The tiled scan with a register block of ``rows_per_thread`` queries x ``keys_per_thread``
     keys per thread, each 1, 2, 4 or 8, on a block of ``threads`` (one of THREAD_GRIDS).
 
@@ -546,11 +537,11 @@ def nearest_clip_tiled_kernel(
                 athr[i] = wp.max(athr[i], -0.5 * fresh[i])  # rows without a search keep +inf
                 for j in range(TK):
                     acc[i, j] = acc[i, j] + kbias[j]
-            flags = 0
+            flags = int(0)
             jms = vec_qi()
             for i in range(TQ):
                 m = acc[i, 0]
-                jm = 0
+                jm = int(0)
                 for j in range(1, TK):
                     if acc[i, j] > m:
                         m = acc[i, j]
@@ -580,24 +571,7 @@ def nearest_clip_tiled_kernel(
                             a = acc_l[i, j]
                             if a >= athr_l[i]:
                                 kj = tile_item(k0, tk, j, VK, TKT)
-                                tr = consider_key(
-                                    query,
-                                    weights,
-                                    keys,
-                                    metric,
-                                    query_db,
-                                    db_start,
-                                    db_count,
-                                    r,
-                                    kj,
-                                    a,
-                                    c_up,
-                                    tau,
-                                    thresh,
-                                    slot_dist,
-                                    slot_key,
-                                    slot,
-                                )
+                                tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, kj, a, c_up, tau, thresh, slot_dist, slot_key, slot)
                                 athr_l[i] = wp.max(athr_l[i], -0.5 * tr)
                 athr = vec_q(athr_l)
 
@@ -624,7 +598,7 @@ def merge_slots_kernel(
         if active[i] == 0:
             return
     e = wp.float64(1.0e300)
-    j = -1
+    j = int(-1)
     for s in range(num_slots):
         es = slot_dist[i, s]
         js = slot_key[i, s]

@@ -48,8 +48,8 @@ def observe_kernel(
     """Everything the world reports after a step, in one launch: ground contacts, termination
     and the body-origin velocities of the views."""
     env = wp.tid()
-    mask = 0
-    fallen = 0
+    mask = int(0)
+    fallen = int(0)
     for i in range(points.body.shape[0]):
         b = points.body[i]
         p = wp.transform_point(body_q[env, b], points.local[i])

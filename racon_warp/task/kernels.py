@@ -15,6 +15,8 @@ wp.set_module_options({"enable_backward": False})  # never differentiated: no ad
 NUM_KEY_BODIES = wp.constant(5)
 
 
+
+
 @wp.kernel
 def state_features_kernel(
     # in
@@ -99,15 +101,11 @@ def draw_commands_kernel(
     clip_speed: wp.array[float],  # (N,) [m/s] of the clip each environment drew
     clip_angle: wp.array[float],  # (N,) [rad] its direction of travel relative to its heading
     heading: wp.array[float],  # (N,) [rad] the character's yaw
-    speed_lo: float,
-    speed_hi: float,  # out-of-range speeds [m/s]
+    speed_lo: float, speed_hi: float,  # out-of-range speeds [m/s]
     speed_jitter: float,  # relative
-    direction_jitter: float,
-    max_turn: float,  # [rad]
-    out_of_range_share: float,
-    turn_share: float,
-    hold_lo: int,
-    hold_hi: int,  # decisions a command holds, inclusive
+    direction_jitter: float, max_turn: float,  # [rad]
+    out_of_range_share: float, turn_share: float,
+    hold_lo: int, hold_hi: int,  # decisions a command holds, inclusive
     # in/out, where mask
     direction: wp.array[wp.vec2],  # (N,) unit, world
     speed: wp.array[float],  # (N,) [m/s]
@@ -141,7 +139,7 @@ def goal_distance(v: wp.vec3, direction: wp.vec2, speed: float, w_cos: float, w_
     vx = v[0]
     vy = v[1]
     n = wp.sqrt(vx * vx + vy * vy)
-    cos_term = 0.0
+    cos_term = float(0.0)
     if speed > 1.0e-3:
         cos_term = 1.0 - (vx * direction[0] + vy * direction[1]) / wp.max(n, 1.0e-6)
         if n < 1.0e-6:
@@ -211,14 +209,12 @@ def reference_reward_kernel(
     rel = a * wp.quat_inverse(b)
     ang = 2.0 * wp.atan2(wp.length(wp.vec3(rel[0], rel[1], rel[2])), wp.abs(rel[3]))
     wl = wp.quat_rotate_inv(q, root_ang_vel[i]) - wp.quat_rotate_inv(qr, ref_root_ang_vel[i])
-    loc = 0.0
+    loc = float(0.0)
     for k in range(NUM_KEY_BODIES):
         b_id = key_bodies[k]
-        e = wp.quat_rotate_inv(q, body_pos[i, b_id] - root_pos[i]) - wp.quat_rotate_inv(
-            qr, ref_body_pos[i, b_id] - ref_root_pos[i]
-        )
+        e = wp.quat_rotate_inv(q, body_pos[i, b_id] - root_pos[i]) - wp.quat_rotate_inv(qr, ref_body_pos[i, b_id] - ref_root_pos[i])
         loc += wp.dot(e, e)
-    pose = 0.0
+    pose = float(0.0)
     for d in range(dofs.shape[1]):
         de = dofs[i, d] - ref_dofs[i, d]
         pose += de * de
