@@ -20,7 +20,6 @@ import time
 import torch
 import warp as wp
 
-
 VIEW_OPS = frozenset(
     "aten::" + name for name in (
         "select", "slice", "unsqueeze", "squeeze", "unbind", "view", "expand", "expand_as", "alias", "as_strided", "reshape",
@@ -60,7 +59,11 @@ def _count_launches(env, actions: torch.Tensor, steps: int) -> dict:
     finally:
         wp.launch, env.world.step = launch, world_step
     # top-level aten calls only: a composite op (e.g. aten::where -> aten::where.self) counts once
-    events = [e for e in prof.events() if e.name.startswith("aten::") and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))]
+    events = [
+        e
+        for e in prof.events()
+        if e.name.startswith("aten::") and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))
+    ]
     torch_ops = sum(e.name not in VIEW_OPS for e in events)
     return {
         "warp_launches_per_step": counts["warp"] / steps, "physics_launches_per_step": counts["physics"] / steps,
@@ -82,7 +85,14 @@ def bench_env(num_envs: int, device: str, steps: int, databases: list[str], capt
     from racon_warp.task.env import RaconEnv
 
     t0 = time.perf_counter()
-    env = RaconEnv(get_config("racon").env, resolve_databases(databases), num_envs, device=device, seed=0, capture_step=capture_step)
+    env = RaconEnv(
+        get_config("racon").env,
+        resolve_databases(databases),
+        num_envs,
+        device=device,
+        seed=0,
+        capture_step=capture_step,
+    )
     build_s = time.perf_counter() - t0
     dev = torch.device(env.torch_device)
     actions = 0.3 * torch.randn(num_envs, env.num_actions, device=dev)
@@ -113,9 +123,15 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cpu", help="cpu or cuda:N")
     p.add_argument("--num-envs", type=int, nargs="+", default=[16], help="environment counts to measure")
-    p.add_argument("--steps", type=int, default=140, help="timed control steps per count (a multiple of 14 keeps decisions even)")
-    p.add_argument("--databases", nargs="+", default=["locomotion", "cartwheel"], help="training databases (names or .npz)")
-    p.add_argument("--capture-step", action="store_true", help="also measure the whole step captured as one CUDA graph (CUDA only)")
+    p.add_argument(
+        "--steps", type=int, default=140, help="timed control steps per count (a multiple of 14 keeps decisions even)"
+    )
+    p.add_argument(
+        "--databases", nargs="+", default=["locomotion", "cartwheel"], help="training databases (names or .npz)"
+    )
+    p.add_argument(
+        "--capture-step", action="store_true", help="also measure the whole step captured as one CUDA graph (CUDA only)"
+    )
     args = p.parse_args()
     from racon_warp.warp_setup import init_warp
 
@@ -126,7 +142,9 @@ def main() -> None:
             row = bench_env(n, args.device, args.steps, args.databases, capture)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print(f"{'N':>7} {'graph':>5} {'env steps/s':>12} {'world steps/s':>14} {'env/world':>9} {'warp launches':>13} {'torch ops':>9}  ({rows[0]['device_name']})")
+    print(
+        f"{'N':>7} {'graph':>5} {'env steps/s':>12} {'world steps/s':>14} {'env/world':>9} {'warp launches':>13} {'torch ops':>9}  ({rows[0]['device_name']})"
+    )
     for r in rows:
         print(
             f"{r['num_envs']:>7} {'yes' if r['capture_step'] else 'no':>5} {r['env_steps_per_s']:>12,.0f} {r['world_steps_per_s']:>14,.0f} "

@@ -56,7 +56,11 @@ def iteration(runner, sync) -> dict[str, float]:
     sync()
     times["rollout"] = time.perf_counter() - t0
     with update_precision(runner.device, runner.speed):
-        for name, fn in (("controller", runner.update_controller), ("retriever", runner.update_retriever), ("discriminator", lambda: runner.update_discriminator(rollout["samples"]))):
+        for name, fn in (
+            ("controller", runner.update_controller),
+            ("retriever", runner.update_retriever),
+            ("discriminator", lambda: runner.update_discriminator(rollout["samples"])),
+        ):
             t0 = time.perf_counter()
             fn()
             sync()
@@ -73,7 +77,11 @@ def sync_counts(runner) -> dict[str, int]:
         rollout = runner.rollout()
     counts = {"rollout": c["count"]}
     with update_precision(runner.device, runner.speed):
-        for name, fn in (("controller", runner.update_controller), ("retriever", runner.update_retriever), ("discriminator", lambda: runner.update_discriminator(rollout["samples"]))):
+        for name, fn in (
+            ("controller", runner.update_controller),
+            ("retriever", runner.update_retriever),
+            ("discriminator", lambda: runner.update_discriminator(rollout["samples"])),
+        ):
             with count_syncs(device) as c:
                 fn()
             counts[name] = c["count"]
@@ -84,7 +92,8 @@ def profile(runner, sync, out_path: str, title: str, rows: int = 45) -> dict[str
     """One more iteration under torch's profiler (CUPTI: torch's and Warp's kernels alike, graph
     replays included); appends the kernels by GPU time to ``out_path`` under ``title`` and returns each region's
     GPU kernel time [s] (the sum of its kernels' durations, overlap not removed)."""
-    from torch.profiler import ProfilerActivity, profile as torch_profile, record_function
+    from torch.profiler import ProfilerActivity, record_function
+    from torch.profiler import profile as torch_profile
 
     from racon_warp.learning.speed import update_precision
 
@@ -94,7 +103,11 @@ def profile(runner, sync, out_path: str, title: str, rows: int = 45) -> dict[str
             rollout = runner.rollout()
             sync()
         with update_precision(runner.device, runner.speed):
-            for name, fn in (("controller", runner.update_controller), ("retriever", runner.update_retriever), ("discriminator", lambda: runner.update_discriminator(rollout["samples"]))):
+            for name, fn in (
+                ("controller", runner.update_controller),
+                ("retriever", runner.update_retriever),
+                ("discriminator", lambda: runner.update_discriminator(rollout["samples"])),
+            ):
                 with record_function(f"region:{name}"):
                     fn()
                     sync()
@@ -105,7 +118,9 @@ def profile(runner, sync, out_path: str, title: str, rows: int = 45) -> dict[str
     # record_function spans appear on the device timeline too (as GPU annotations): not kernels
     events = prof.events()
     regions = [e for e in events if e.name.startswith("region:") and e.device_type != torch.autograd.DeviceType.CUDA]
-    kernels = [e for e in events if e.device_type == torch.autograd.DeviceType.CUDA and not e.name.startswith("region:")]
+    kernels = [
+        e for e in events if e.device_type == torch.autograd.DeviceType.CUDA and not e.name.startswith("region:")
+    ]
     gpu = {}
     for r in regions:
         lo, hi = r.time_range.start, r.time_range.end
@@ -113,7 +128,16 @@ def profile(runner, sync, out_path: str, title: str, rows: int = 45) -> dict[str
     return gpu
 
 
-def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int | None, databases, capture_step: bool = False, profile_dir: str | None = None):
+def bench(
+    num_envs: int,
+    device: str,
+    iterations: int,
+    warmup: int,
+    steps: int | None,
+    databases,
+    capture_step: bool = False,
+    profile_dir: str | None = None,
+):
     """Yields the result row of each path at ``num_envs`` environments (one eager environment for
     the first two, a captured one for ``graphed``); with ``profile_dir``, each row also holds its
     regions' GPU kernel time from one profiled iteration, and its kernel table is appended to
@@ -136,7 +160,9 @@ def bench(num_envs: int, device: str, iterations: int, warmup: int, steps: int |
             del env
             env = RaconEnv(cfg.env, databases, num_envs, device, seed=0, capture_step=True)
         try:
-            runner = Trainer(build_learners(cfg, env, str(dev), sync_free=speed.sync_free), env, None, device=str(dev), speed=speed)
+            runner = Trainer(
+                build_learners(cfg, env, str(dev), sync_free=speed.sync_free), env, None, device=str(dev), speed=speed
+            )
             for _ in range(warmup):
                 iteration(runner, sync)
             timed = [iteration(runner, sync) for _ in range(iterations)]
@@ -178,7 +204,10 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         if r.get("gpu_kernel_s"):
             g = r["gpu_kernel_s"]
-            lines.append(f"N={r['num_envs']} {r['path']}: GPU kernel time of the profiled iteration [s]: " + ", ".join(f"{k} {v:.3f}" for k, v in g.items()))
+            lines.append(
+                f"N={r['num_envs']} {r['path']}: GPU kernel time of the profiled iteration [s]: "
+                + ", ".join(f"{k} {v:.3f}" for k, v in g.items())
+            )
     by_n = {}
     for r in rows:
         if "error" not in r:
@@ -188,7 +217,9 @@ def table(rows: list[dict]) -> str:
         for name in ("optimised", "graphed") if b else ():
             if name in p:
                 o = p[name]
-                lines.append(f"N={n} {name}: updates x{b['update_s'] / o['update_s']:.2f} faster, end to end x{b['iteration_s'] / o['iteration_s']:.2f} (same device, same run)")
+                lines.append(
+                    f"N={n} {name}: updates x{b['update_s'] / o['update_s']:.2f} faster, end to end x{b['iteration_s'] / o['iteration_s']:.2f} (same device, same run)"
+                )
     return "\n".join(lines)
 
 
@@ -199,9 +230,18 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=3, help="timed iterations per (N, path)")
     p.add_argument("--warmup", type=int, default=1, help="untimed iterations first")
     p.add_argument("--steps-per-iteration", type=int, default=None, help="default: the racon config's")
-    p.add_argument("--capture-step", action="store_true", help="add the 'graphed' path: the environment step and the update steps as CUDA graphs")
+    p.add_argument(
+        "--capture-step",
+        action="store_true",
+        help="add the 'graphed' path: the environment step and the update steps as CUDA graphs",
+    )
     p.add_argument("--json", action="store_true", help="JSON lines only (no table)")
-    p.add_argument("--profile", metavar="DIR", default=None, help="profile one more iteration per (N, path): kernels by GPU time appended to DIR/profile.txt, regions' GPU time in the row")
+    p.add_argument(
+        "--profile",
+        metavar="DIR",
+        default=None,
+        help="profile one more iteration per (N, path): kernels by GPU time appended to DIR/profile.txt, regions' GPU time in the row",
+    )
     args = p.parse_args(argv)
     init_warp()
     import warp as wp
@@ -214,7 +254,16 @@ def main(argv=None) -> int:
     databases = resolve_databases(get_config("racon").env.databases.names)
     rows = []
     for n in args.num_envs:
-        for row in bench(n, args.device, args.iterations, args.warmup, args.steps_per_iteration, databases, args.capture_step, args.profile):
+        for row in bench(
+            n,
+            args.device,
+            args.iterations,
+            args.warmup,
+            args.steps_per_iteration,
+            databases,
+            args.capture_step,
+            args.profile,
+        ):
             print(json.dumps(row), flush=True)
             rows.append(row)
     if not args.json:

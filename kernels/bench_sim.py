@@ -23,7 +23,9 @@ from racon_warp.sim.bench import RandomTargets, bench_sim, timed_frames
 from racon_warp.warp_setup import init_warp
 
 
-def bare_newton(config: WorldConfig, n: int, device: str, frames: int, seed: int = 0, solver_sizes: bool = True) -> dict:
+def bare_newton(
+    config: WorldConfig, n: int, device: str, frames: int, seed: int = 0, solver_sizes: bool = True
+) -> dict:
     """Bare Newton + MuJoCo-Warp: ``n`` of ``config``'s humanoids at its rates on ``device``;
     ``solver_sizes``: the world's njmax / nconmax (else Newton's defaults)."""
     import newton
@@ -82,7 +84,17 @@ if __name__ == "__main__":
     p.add_argument("--frames", type=int, default=300)
     args = p.parse_args()
     init_warp()  # quiet, forward-only kernels (shorter first compilation), as the CLI
-    print(json.dumps({"kind": "versions", "warp": wp.config.version, "torch": torch.__version__, "device_name": wp.get_device(args.device).name}), flush=True)
+    print(
+        json.dumps(
+            {
+                "kind": "versions",
+                "warp": wp.config.version,
+                "torch": torch.__version__,
+                "device_name": wp.get_device(args.device).name,
+            }
+        ),
+        flush=True,
+    )
     for n in args.num_envs:
         config = WorldConfig()
         world = {"kind": "world", **bench_sim(config, n, args.device, args.frames)}

@@ -6,7 +6,8 @@
 # scan's hardware counters with Nsight Compute (kernels/profile_knn.py); `imports` times the
 # imports that precede `racon train`'s set-up (python -X importtime).
 # The tests and the training databases use the repository's motion set (racon_warp/assets/motions).
-# Wheels: ../shared/device/wheels.sh (all of them; the knn step alone needs only warp-lang).
+# Packages: kernels/stage_device.sh (what training imports, two calls) and its .devsite/t (pytest,
+# hypothesis) for `tests`; ../shared/device/wheels.sh for everything, USD included.
 set -uo pipefail
 out=${OUT:-gpu_out}; mkdir -p "$out"
 export PYTHONUNBUFFERED=1

@@ -23,8 +23,17 @@ from racon_warp.retrieval.knn import NearestClip
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda:0", help="Warp device")
-    p.add_argument("--size", nargs=3, type=int, default=[4096, 1_000_000, 32], metavar=("N", "M", "D"), help="queries, keys, features")
-    p.add_argument("--tile", default="8x8", help="kernel shape: register block QxK, optionally /threads TQxTK (16x16 if left out)")
+    p.add_argument(
+        "--size",
+        nargs=3,
+        type=int,
+        default=[4096, 1_000_000, 32],
+        metavar=("N", "M", "D"),
+        help="queries, keys, features",
+    )
+    p.add_argument(
+        "--tile", default="8x8", help="kernel shape: register block QxK, optionally /threads TQxTK (16x16 if left out)"
+    )
     p.add_argument("--metric", default="literal", choices=["literal", "weighted"])
     p.add_argument("--searches", type=int, default=4, help="eager searches (the first compiles and prepares the keys)")
     args = p.parse_args(argv)

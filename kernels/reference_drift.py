@@ -47,8 +47,15 @@ def main() -> None:
         distances.append(env.reference_distance().cpu())
     d = torch.stack(distances).flatten().numpy()
     print(f"{args.num_envs} characters x {args.steps} steps on {args.device}, PD-target noise {args.noise} rad")
-    print(f"falls: {len(fall_lengths)}, mean episode length at a fall {np.mean(fall_lengths) / 30:.2f} s" if fall_lengths else "falls: 0")
-    print("mean key-body distance to the reference [m]: " + ", ".join(f"p{q} {np.percentile(d, q):.3f}" for q in (50, 90, 99)))
+    print(
+        f"falls: {len(fall_lengths)}, mean episode length at a fall {np.mean(fall_lengths) / 30:.2f} s"
+        if fall_lengths
+        else "falls: 0"
+    )
+    print(
+        "mean key-body distance to the reference [m]: "
+        + ", ".join(f"p{q} {np.percentile(d, q):.3f}" for q in (50, 90, 99))
+    )
     print("share of steps beyond: " + ", ".join(f"{x} m {np.mean(d > x):.3f}" for x in (0.3, 0.5, 0.8)))
 
 

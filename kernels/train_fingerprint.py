@@ -83,10 +83,34 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.configs:
             run = Path(tmp) / name
-            argv = ["train", "--config", name, "--num-envs", str(args.num_envs), "--iterations", str(args.iterations), "--out", str(run), "--quiet"]
+            argv = [
+                "train",
+                "--config",
+                name,
+                "--num-envs",
+                str(args.num_envs),
+                "--iterations",
+                str(args.iterations),
+                "--out",
+                str(run),
+                "--quiet",
+            ]
             if name == "ase":
                 if not (Path(tmp) / "ase-llc" / "model_last.pt").exists():
-                    racon(["train", "--config", "ase-llc", "--num-envs", str(args.num_envs), "--iterations", str(args.iterations), "--out", str(Path(tmp) / "ase-llc"), "--quiet"])
+                    racon(
+                        [
+                            "train",
+                            "--config",
+                            "ase-llc",
+                            "--num-envs",
+                            str(args.num_envs),
+                            "--iterations",
+                            str(args.iterations),
+                            "--out",
+                            str(Path(tmp) / "ase-llc"),
+                            "--quiet",
+                        ]
+                    )
                 argv += ["--init-from", str(Path(tmp) / "ase-llc")]
             t0 = time.perf_counter()
             if racon(argv) != 0:

@@ -45,7 +45,7 @@ def shorten(message: str, limit: int = MAX_MESSAGE_CHARS) -> str:
     if len(message) <= limit:
         return message
     head = limit * 2 // 3
-    return f"{message[:head]} ... {message[-(limit - head - 5):]}"
+    return f"{message[:head]} ... {message[-(limit - head - 5) :]}"
 
 
 @dataclass(frozen=True)
@@ -111,13 +111,17 @@ def check_network(hidden_dims, field: str) -> None:
     widths, each in [1, :data:`MAX_NETWORK_WIDTH`], joined by at most
     :data:`MAX_NETWORK_WEIGHTS` weights: checked before any layer is made."""
     if not isinstance(hidden_dims, tuple | list) or not MAX_NETWORK_DEPTH.ok(len(hidden_dims), 1):
-        raise RaconError(f"{field} must be one or more sizes, at most {MAX_NETWORK_DEPTH.value} (MAX_NETWORK_DEPTH), got {brief_value(hidden_dims)}")
+        raise RaconError(
+            f"{field} must be one or more sizes, at most {MAX_NETWORK_DEPTH.value} (MAX_NETWORK_DEPTH), got {brief_value(hidden_dims)}"
+        )
     for i, d in enumerate(hidden_dims):
         if not MAX_NETWORK_WIDTH.ok(d, 1) or not isinstance(d, int):
             raise RaconError(f"{field}[{i}] must be a size {MAX_NETWORK_WIDTH.span(1)}, got {brief_value(d)}")
     weights = sum(a * b for a, b in zip(hidden_dims, hidden_dims[1:]))
     if not MAX_NETWORK_WEIGHTS.ok(weights):
-        raise RaconError(f"{field} {brief_value(list(hidden_dims))} joins its layers by {weights} weights, more than {MAX_NETWORK_WEIGHTS.value} ({MAX_NETWORK_WEIGHTS.name})")
+        raise RaconError(
+            f"{field} {brief_value(list(hidden_dims))} joins its layers by {weights} weights, more than {MAX_NETWORK_WEIGHTS.value} ({MAX_NETWORK_WEIGHTS.name})"
+        )
 
 
 def available_memory() -> int:
@@ -160,7 +164,9 @@ def check_memory(nbytes: int | float, where: str, what: str, error: type[RaconEr
     have = int(MEMORY_SHARE * available_memory())
     if not (math.isfinite(nbytes) and nbytes <= have):
         need = format_bytes(nbytes) if math.isfinite(nbytes) and nbytes < 2**80 else "more memory than any machine has"
-        raise error(f"{where}: {what} would take {need}, more than the {format_bytes(have)} this machine can give it (MEMORY_SHARE of the available memory)")
+        raise error(
+            f"{where}: {what} would take {need}, more than the {format_bytes(have)} this machine can give it (MEMORY_SHARE of the available memory)"
+        )
 
 
 def format_bytes(n: float) -> str:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import typing
 from typing import Literal
+
 from .errors import RaconError
 
 Solver = Literal["mujoco-warp", "featherstone", "xpbd"]
@@ -26,7 +27,9 @@ Suite = Literal["in-range", "turns", "speed-changes", "paper"]
 """Command suites of ``racon eval`` (:mod:`racon_warp.evaluation.suites`)."""
 DiscriminatorLoss = Literal["lsq", "bce"]
 """The discriminator's loss: least squares (AMP's, the default) or binary cross-entropy (the paper's)."""
-Activation = Literal["elu", "selu", "relu", "crelu", "lrelu", "tanh", "sigmoid", "softplus", "gelu", "swish", "mish", "identity"]
+Activation = Literal[
+    "elu", "selu", "relu", "crelu", "lrelu", "tanh", "sigmoid", "softplus", "gelu", "swish", "mish", "identity"
+]
 """Hidden-layer activations of the MLPs (rsl-rl's ``resolve_nn_activation`` names)."""
 
 
@@ -41,4 +44,14 @@ def check_choice(value, option, what: str) -> None:
         raise RaconError(f"{what} must be one of {', '.join(choices(option))}, got {value!r}")
 
 
-__all__ = ["Activation", "ContactRule", "DiscriminatorLoss", "Metric", "Schedule", "Solver", "Suite", "check_choice", "choices"]
+__all__ = [
+    "Activation",
+    "ContactRule",
+    "DiscriminatorLoss",
+    "Metric",
+    "Schedule",
+    "Solver",
+    "Suite",
+    "check_choice",
+    "choices",
+]

@@ -24,7 +24,9 @@ def check_tensors_state(tensors: dict[str, torch.Tensor], state, what: str) -> N
         if not isinstance(v, torch.Tensor):
             raise ValueError(f"key '{what}.{k}' is missing or not a tensor")
         if tuple(v.shape) != tuple(t.shape) or v.dtype != t.dtype:
-            raise ValueError(f"key '{what}.{k}' is {v.dtype} of shape {tuple(v.shape)}; this run's is {t.dtype} of shape {tuple(t.shape)}")
+            raise ValueError(
+                f"key '{what}.{k}' is {v.dtype} of shape {tuple(v.shape)}; this run's is {t.dtype} of shape {tuple(t.shape)}"
+            )
 
 
 def check_arrays_state(arrays: dict[str, wp.array], state, what: str) -> None:

@@ -43,7 +43,11 @@ def _preload_on() -> bool:
         if not _said_off:
             import warp as wp
 
-            log.info("Warp %s: the kernel preload records launches the way Warp %sx does, so it is off; kernels compile at first use", wp.config.version, RECORDING_WARP)
+            log.info(
+                "Warp %s: the kernel preload records launches the way Warp %sx does, so it is off; kernels compile at first use",
+                wp.config.version,
+                RECORDING_WARP,
+            )
             _said_off.append(True)
         return False
     return True
@@ -73,7 +77,9 @@ are per-model kernels that exist only once their factories have run (:func:`prel
 _preloaded: set[str] = set()
 
 
-def preload_world_modules(device, dry_build: Callable[[], None], modules: tuple[str, ...] = PRELOAD_MODULES) -> tuple[int, float]:
+def preload_world_modules(
+    device, dry_build: Callable[[], None], modules: tuple[str, ...] = PRELOAD_MODULES
+) -> tuple[int, float]:
     """Compile (or read from Warp's kernel cache), in parallel, every kernel module that
     building and stepping a world on ``device`` loads, before it is built; returns (modules
     loaded, seconds). Once per device and process.
@@ -132,7 +138,11 @@ def _world_modules(device, dry_build: Callable[[], None], modules: tuple[str, ..
             dry_build()
         listed.update(launched)
     except Exception as e:  # noqa: BLE001 (the list above still loads; the rest at first use)
-        log.warning("naming the world's per-model Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
+        log.warning(
+            "naming the world's per-model Warp modules failed (%s: %s); they load at first use",
+            type(e).__name__,
+            str(e)[:300],
+        )
     return listed
 
 
@@ -215,6 +225,8 @@ def preload_step_modules(step: Callable[[], None]) -> tuple[int, float]:
             step()
         _load_in_parallel(launched.values())
     except Exception as e:  # noqa: BLE001 (a speed-up only, like preload_world_modules)
-        log.warning("preloading the step's Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300])
+        log.warning(
+            "preloading the step's Warp modules failed (%s: %s); they load at first use", type(e).__name__, str(e)[:300]
+        )
         return 0, time.perf_counter() - t0
     return len(launched), time.perf_counter() - t0

@@ -20,8 +20,18 @@ def write_amp_npy(motion, path, *, is_local: bool = True) -> None:
     if is_local:
         for b in range(1, skel.num_bodies):
             rot[:, b] = quat.mul(quat.conj(glob[:, skel.parents[b]]), glob[:, b])
-    tree = {"node_names": list(skel.body_names), "parent_indices": {"arr": skel.parents.copy()}, "local_translation": {"arr": skel.offsets.copy()}}
-    data = {"rotation": {"arr": rot}, "root_translation": {"arr": motion.root_pos.copy()}, "skeleton_tree": tree, "fps": motion.fps, "is_local": is_local}
+    tree = {
+        "node_names": list(skel.body_names),
+        "parent_indices": {"arr": skel.parents.copy()},
+        "local_translation": {"arr": skel.offsets.copy()},
+    }
+    data = {
+        "rotation": {"arr": rot},
+        "root_translation": {"arr": motion.root_pos.copy()},
+        "skeleton_tree": tree,
+        "fps": motion.fps,
+        "is_local": is_local,
+    }
     np.save(path, data, allow_pickle=True)
 
 
@@ -74,7 +84,10 @@ def write_cmu_bvh(motion, path, *, scale: float = bvh_format.CMU_SCALE) -> None:
         if src is not None and body != "pelvis":
             a = align(ours_dirs[b], quat.rotate(c, offsets[child_of[src]]))
         g = motion.body_rot[:, b]
-        glob[j] = quat.mul(quat.mul(quat.mul(np.broadcast_to(c_inv, g.shape), g), np.broadcast_to(quat.conj(a), g.shape)), np.broadcast_to(c, g.shape))
+        glob[j] = quat.mul(
+            quat.mul(quat.mul(np.broadcast_to(c_inv, g.shape), g), np.broadcast_to(quat.conj(a), g.shape)),
+            np.broadcast_to(c, g.shape),
+        )
     columns = [quat.rotate(np.broadcast_to(c_inv, (t, 4)), motion.root_pos) / scale]
     orders = {}
     for j, (parent, _) in _BVH_JOINTS.items():
@@ -90,7 +103,14 @@ def write_cmu_bvh(motion, path, *, scale: float = bvh_format.CMU_SCALE) -> None:
         chans = " ".join(f"{a.upper()}rotation" for a in orders[j])
         if head == "ROOT":
             chans = "Xposition Yposition Zposition " + chans
-        lines.extend([f"{pad}{head} {j}", f"{pad}{{", f"{pad}  OFFSET {' '.join(f'{v:.6f}' for v in offsets[j])}", f"{pad}  CHANNELS {len(chans.split())} {chans}"])
+        lines.extend(
+            [
+                f"{pad}{head} {j}",
+                f"{pad}{{",
+                f"{pad}  OFFSET {' '.join(f'{v:.6f}' for v in offsets[j])}",
+                f"{pad}  CHANNELS {len(chans.split())} {chans}",
+            ]
+        )
         children = [k for k, (p, _) in _BVH_JOINTS.items() if p == j]
         for k in children:
             emit(k, depth + 1)

@@ -19,7 +19,15 @@ def quat_conj(q: torch.Tensor) -> torch.Tensor:
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     ax, ay, az, aw = a.unbind(-1)
     bx, by, bz, bw = b.unbind(-1)
-    return torch.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], -1)
+    return torch.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        -1,
+    )
 
 
 def heading_inverse(q: torch.Tensor) -> torch.Tensor:
@@ -36,7 +44,19 @@ def state_features(root_pos, root_rot, root_lin_vel, root_ang_vel, dofs, dof_vel
     ez = torch.tensor([0, 0, 1.0], dtype=root_pos.dtype, device=root_pos.device).expand_as(root_pos)
     rel = body_pos[:, key_bodies] - root_pos[:, None]
     keys = quat_rotate(h[:, None].expand(rel.shape[:-1] + (4,)), rel).reshape(len(root_pos), -1)
-    return torch.cat([root_pos[:, 2:3], quat_rotate(local, ex), quat_rotate(local, ez), quat_rotate(h, root_lin_vel), quat_rotate(h, root_ang_vel), dofs, dof_vel, keys], -1)
+    return torch.cat(
+        [
+            root_pos[:, 2:3],
+            quat_rotate(local, ex),
+            quat_rotate(local, ez),
+            quat_rotate(h, root_lin_vel),
+            quat_rotate(h, root_ang_vel),
+            dofs,
+            dof_vel,
+            keys,
+        ],
+        -1,
+    )
 
 
 def goal_reward(velocity, command_dir, command_speed, w_cos=1.0, w_norm=1.0):
@@ -47,7 +67,20 @@ def goal_reward(velocity, command_dir, command_speed, w_cos=1.0, w_norm=1.0):
     return torch.exp(-(w_cos * cos_term + w_norm * (n - command_speed).abs()))
 
 
-def reference_reward(root_pos, root_rot, root_ang_vel, body_pos, dofs, ref_root_pos, ref_root_rot, ref_root_ang_vel, ref_body_pos, ref_dofs, key_bodies, c):
+def reference_reward(
+    root_pos,
+    root_rot,
+    root_ang_vel,
+    body_pos,
+    dofs,
+    ref_root_pos,
+    ref_root_rot,
+    ref_root_ang_vel,
+    ref_body_pos,
+    ref_dofs,
+    key_bodies,
+    c,
+):
     a = quat_mul(heading_inverse(root_rot), root_rot)
     b = quat_mul(heading_inverse(ref_root_rot), ref_root_rot)
     rel = quat_mul(a, quat_conj(b))
@@ -81,10 +114,14 @@ def goal_reference_obs(root_pos, root_rot, direction, speed, ref_root_pos, ref_r
     goal = torch.cat([quat_torch.rotate_xy(direction, -yaw), speed[:, None]], dim=1)
     rel = quat_torch.rotate(quat_torch.heading_inverse(root_rot), ref_root_pos - root_pos)
     d = quat_torch.yaw(ref_root_rot) - yaw
-    return goal, torch.cat([rel, torch.cos(d)[:, None], torch.sin(d)[:, None], phase.float()[:, None] / interval], dim=1)
+    return goal, torch.cat(
+        [rel, torch.cos(d)[:, None], torch.sin(d)[:, None], phase.float()[:, None] / interval], dim=1
+    )
 
 
-def draw_commands(direction, speed, countdown, steps_since_change, mask, u, config, clip_speed=None, clip_angle=None, heading=None):
+def draw_commands(
+    direction, speed, countdown, steps_since_change, mask, u, config, clip_speed=None, clip_angle=None, heading=None
+):
     """The command draw of ``Commands.resample`` from uniforms u (N, 8), in torch; with a table,
     clip_speed / clip_angle (N,) are those of the clip each environment drew. Returns new copies
     of (direction, speed, countdown, steps_since_change)."""

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import ast
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "racon_warp"
@@ -26,7 +25,20 @@ LAYERS = (
     ("sim",),
     ("motion",),
     ("character",),
-    ("fileio", "constants", "errors", "limits", "options", "_lazy", "quat", "quat_torch", "math_kernels", "snapshot", "warp_setup", "warp_preload"),
+    (
+        "fileio",
+        "constants",
+        "errors",
+        "limits",
+        "options",
+        "_lazy",
+        "quat",
+        "quat_torch",
+        "math_kernels",
+        "snapshot",
+        "warp_setup",
+        "warp_preload",
+    ),
 )
 """Top to bottom: a package imports only packages of a lower row (or its own); the last row is
 the ground floor of shared modules, which may import one another."""
@@ -138,5 +150,12 @@ def test_the_checks_see_a_cycle_and_an_upward_import():
 
 
 if __name__ == "__main__":
-    pairs = sorted({(floor(m), floor(t)) for m, ts in graph().items() for t in ts if floor(m) != floor(t) and floor(m) and floor(t)})
+    pairs = sorted(
+        {
+            (floor(m), floor(t))
+            for m, ts in graph().items()
+            for t in ts
+            if floor(m) != floor(t) and floor(m) and floor(t)
+        }
+    )
     print("\n".join(f"{a} -> {b}" for a, b in pairs))

@@ -2,4 +2,12 @@
 
 from .skeleton import ASSET_PATH, FOOT_BODIES, HAND_BODIES, KEY_BODIES, Skeleton, load_skeleton, skeleton_fingerprint
 
-__all__ = ["ASSET_PATH", "FOOT_BODIES", "HAND_BODIES", "KEY_BODIES", "Skeleton", "load_skeleton", "skeleton_fingerprint"]
+__all__ = [
+    "ASSET_PATH",
+    "FOOT_BODIES",
+    "HAND_BODIES",
+    "KEY_BODIES",
+    "Skeleton",
+    "load_skeleton",
+    "skeleton_fingerprint",
+]

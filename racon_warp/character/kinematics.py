@@ -57,7 +57,9 @@ def forward_kinematics_numpy(
     rot[..., 0, :] = root_rot
     for b in range(1, skeleton.num_bodies):
         p = skeleton.parents[b]
-        pos[..., b, :] = pos[..., p, :] + quat.rotate(rot[..., p, :], np.broadcast_to(skeleton.offsets[b], pos[..., p, :].shape))
+        pos[..., b, :] = pos[..., p, :] + quat.rotate(
+            rot[..., p, :], np.broadcast_to(skeleton.offsets[b], pos[..., p, :].shape)
+        )
         rot[..., b, :] = quat.mul(rot[..., p, :], local[..., b, :])
     return pos, rot
 

@@ -15,14 +15,14 @@ local rotation is the product of its hinge rotations, ``R = R(a0, q0) R(a1, q1) 
 
 from __future__ import annotations
 
-import hashlib
-
 import functools
+import hashlib
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from ..errors import RaconError
 
 ASSET_PATH = Path(__file__).resolve().parents[1] / "assets" / "humanoid.xml"

@@ -25,9 +25,15 @@ def cmd_bench_sim(args) -> int:
     notice = CompileNotice()
     bar = LazyBar(args.frames, f"bench sim N={args.num_envs}", "frame", enabled=not args.json, notice=notice)
     with notice:
-        result = bench_sim(config, args.num_envs, args.device, args.frames, seed=args.seed, progress=lambda i: bar.update())
+        result = bench_sim(
+            config, args.num_envs, args.device, args.frames, seed=args.seed, progress=lambda i: bar.update()
+        )
     bar.close()
-    first_step = f"{notice.compiled} kernel modules compiled, cached afterwards" if notice.compiled else "warm-up; kernels from Warp's cache"
+    first_step = (
+        f"{notice.compiled} kernel modules compiled, cached afterwards"
+        if notice.compiled
+        else "warm-up; kernels from Warp's cache"
+    )
     if args.json:
         print(json.dumps(result))
     else:

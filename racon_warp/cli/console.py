@@ -43,7 +43,9 @@ def add_group(sub, name: str, formatter, help: str, dest: str, metavar: str):
     """Register ``name`` on ``sub`` as a group of subcommands (``racon bench sim``); returns the
     group's ``add_subparsers``, which requires one of them (``dest`` holds which, ``metavar``
     names it in ``--help``)."""
-    return sub.add_parser(name, help=help, formatter_class=formatter).add_subparsers(dest=dest, metavar=metavar, required=True)
+    return sub.add_parser(name, help=help, formatter_class=formatter).add_subparsers(
+        dest=dest, metavar=metavar, required=True
+    )
 
 
 def _whole_number(text: str, minimum: int) -> int:
@@ -52,7 +54,9 @@ def _whole_number(text: str, minimum: int) -> int:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if value < minimum:
-        raise argparse.ArgumentTypeError(f"must be > {minimum - 1}, got {value}" if minimum else f"must be >= 0, got {value}")
+        raise argparse.ArgumentTypeError(
+            f"must be > {minimum - 1}, got {value}" if minimum else f"must be >= 0, got {value}"
+        )
     return value
 
 
@@ -83,11 +87,15 @@ def device_name(text: str) -> str:
         raise argparse.ArgumentTypeError(f"unknown device {text!r}; use cpu, cuda or cuda:N")
     if text.startswith("cuda") and sys.platform.startswith("linux"):
         if not Path("/proc/driver/nvidia").exists() and not Path("/dev/nvidiactl").exists():
-            raise argparse.ArgumentTypeError(f"unknown device {text!r}: this machine has no CUDA device (no NVIDIA driver); use cpu")
+            raise argparse.ArgumentTypeError(
+                f"unknown device {text!r}: this machine has no CUDA device (no NVIDIA driver); use cpu"
+            )
         gpus = Path("/proc/driver/nvidia/gpus")
         count = len(list(gpus.iterdir())) if gpus.is_dir() else 0
         if count and m[1] is not None and int(m[1]) >= count:
-            raise argparse.ArgumentTypeError(f"unknown device {text!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+            raise argparse.ArgumentTypeError(
+                f"unknown device {text!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}"
+            )
     return text
 
 
@@ -179,7 +187,9 @@ class CompileNotice:
         if self._shown:
             self.end_line()  # finish the line the notice kept rewriting
             modules = "1 Warp kernel module" if done == 1 else f"{done} Warp kernel modules"
-            sys.stderr.write(f"racon: compiled {modules} in {time.perf_counter() - self._start:.0f} s (cached for the next run)\n")
+            sys.stderr.write(
+                f"racon: compiled {modules} in {time.perf_counter() - self._start:.0f} s (cached for the next run)\n"
+            )
             sys.stderr.flush()
 
     def end_line(self) -> None:
@@ -192,7 +202,9 @@ class CompileNotice:
 
 _DIAGNOSTIC = re.compile(r"^\S+\.(?:cpp|cu|cc|c|h|hpp)(?::\d+)+: (?:warning|note|error|fatal error): ")
 """The first line of a C++ compiler's diagnostic (``file.cpp:9897:30: warning: ...``)."""
-_DIAGNOSTIC_MORE = re.compile(r"^\s*\d*\s*\|.*$|^\s*\d+ (?:warnings?|errors?)(?: and \d+ (?:warnings?|errors?))? generated\.$")
+_DIAGNOSTIC_MORE = re.compile(
+    r"^\s*\d*\s*\|.*$|^\s*\d+ (?:warnings?|errors?)(?: and \d+ (?:warnings?|errors?))? generated\.$"
+)
 """Lines that belong to the diagnostic above them: source excerpts (``9897 |  ...``, ``     |  ^~~``) and clang's ``N warnings generated.``"""
 
 
@@ -235,7 +247,9 @@ def compiler_output_hidden() -> Iterator[None]:
     with tempfile.TemporaryFile() as captured:
         os.dup2(captured.fileno(), 2)
         if python_stderr is not None:
-            sys.stderr = open(os.dup(saved), "w", buffering=1, encoding=python_stderr.encoding, errors=python_stderr.errors)
+            sys.stderr = open(
+                os.dup(saved), "w", buffering=1, encoding=python_stderr.encoding, errors=python_stderr.errors
+            )
         try:
             yield
         finally:
@@ -266,7 +280,9 @@ class LazyBar:
     """A tqdm progress bar on stderr that appears at its first update, ending a running
     :class:`CompileNotice` first (so the two never share a line)."""
 
-    def __init__(self, total: int | None, desc: str, unit: str, enabled: bool = True, notice: CompileNotice | None = None):
+    def __init__(
+        self, total: int | None, desc: str, unit: str, enabled: bool = True, notice: CompileNotice | None = None
+    ):
         self._kwargs = dict(total=total, desc=desc, unit=unit, disable=not enabled, file=sys.stderr)
         self._notice = notice
         self.bar = None

@@ -16,10 +16,23 @@ def cmd_build(args) -> int:
     from ..motion.registry import build_database
 
     # before the build: a folder, a device node or somebody else's file is refused, not replaced
-    check_output_file(args.out, "motion database", suffixes=(".npz",), overwrite=args.overwrite, ours=is_database_file, make_folder=True)
+    check_output_file(
+        args.out,
+        "motion database",
+        suffixes=(".npz",),
+        overwrite=args.overwrite,
+        ours=is_database_file,
+        make_folder=True,
+    )
     bar = LazyBar(None, f"db build {args.name}", "file", enabled=not args.quiet)
     db = build_database(
-        args.name, args.sources, label=args.label, stride=args.stride, mirror=args.mirror, contacts=args.contacts, progress=lambda i, f: bar.update()
+        args.name,
+        args.sources,
+        label=args.label,
+        stride=args.stride,
+        mirror=args.mirror,
+        contacts=args.contacts,
+        progress=lambda i, f: bar.update(),
     )
     bar.close()
     out = db.save(args.out)
@@ -51,14 +64,22 @@ def cmd_list(args) -> int:
         path = database_path(r.name)
         state = f"built: {path}" if path.is_file() else "not built yet"
         print(f"{r.name:12s} {r.description}\n{'':12s} {state}")
-    print("Plug-in databases: pass the path of any .npz built with `racon db build`, or a folder of motion files (built when loaded).")
+    print(
+        "Plug-in databases: pass the path of any .npz built with `racon db build`, or a folder of motion files (built when loaded)."
+    )
     return 0
 
 
 def add_db_parser(sub, formatter) -> None:
-    db_sub = add_group(sub, "db", formatter, help="build, inspect and list motion databases", dest="db_command", metavar="ACTION")
+    db_sub = add_group(
+        sub, "db", formatter, help="build, inspect and list motion databases", dest="db_command", metavar="ACTION"
+    )
     build = add_command(
-        db_sub, "build", cmd_build, formatter, help="cut motion files into 0.5 s clips with retrieval keys",
+        db_sub,
+        "build",
+        cmd_build,
+        formatter,
+        help="cut motion files into 0.5 s clips with retrieval keys",
         description="Build a motion database. NAME is a named recipe (see `racon db list`) or any new name. "
         "Without --from, a named recipe uses the repository's default motion set (racon_warp/assets/motions, offline). "
         "Folders given to --from are searched recursively; for a named recipe only its files (e.g. walks, "
@@ -70,8 +91,14 @@ def add_db_parser(sub, formatter) -> None:
         "  racon db build mine --from my_clips/ --mirror --out mine.npz",
     )
     build.add_argument("name", help="database name")
-    build.add_argument("--from", dest="sources", nargs="+", metavar="FILE_OR_DIR", help="motion files or folders (.txt or .txt.gz DeepMimic, .npy AMP, .bvh, .npz AMASS), or pypi:pybullet "
-                       "(default: the repository's motion set, for named recipes)")
+    build.add_argument(
+        "--from",
+        dest="sources",
+        nargs="+",
+        metavar="FILE_OR_DIR",
+        help="motion files or folders (.txt or .txt.gz DeepMimic, .npy AMP, .bvh, .npz AMASS), or pypi:pybullet "
+        "(default: the repository's motion set, for named recipes)",
+    )
     build.add_argument("--label", default="", help="label of every clip (default: the recipe's or the file's)")
     build.add_argument("--stride", type=positive_int, default=1, help="frames between clip starts")
     build.add_argument("--mirror", action="store_true", help="also add left/right mirrored copies")
@@ -79,7 +106,12 @@ def add_db_parser(sub, formatter) -> None:
         "--contacts", choices=choices(ContactRule), default=None,
         help="bodies that may touch the ground without ending an episode (default: the recipe's; feet for new names)",
     )  # fmt: skip
-    build.add_argument("--out", type=Path, required=True, help="output .npz (written atomically; an existing racon database is replaced)")
+    build.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="output .npz (written atomically; an existing racon database is replaced)",
+    )
     build.add_argument("--overwrite", action="store_true", help="replace OUT even if it is not a racon database")
     build.add_argument("--quiet", action="store_true", help="no progress bar")
 

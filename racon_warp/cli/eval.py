@@ -68,8 +68,16 @@ def evaluate_with_progress(args, what: str, show: bool) -> dict:
 
     config = EvalConfig(suite=args.suite, seconds=args.seconds, seed=args.seed)
     policies, dbset = checked_inputs(args)
-    bar = LazyBar(len(policies) * config.steps, f"{what} {config.suite}", "step", enabled=show, notice=CompileNotice(enabled=show).start())
-    report = evaluate(policies, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1))
+    bar = LazyBar(
+        len(policies) * config.steps,
+        f"{what} {config.suite}",
+        "step",
+        enabled=show,
+        notice=CompileNotice(enabled=show).start(),
+    )
+    report = evaluate(
+        policies, dbset, num_envs=args.num_envs, device=args.device, config=config, progress=lambda i, t: bar.update(1)
+    )
     bar.close()
     return report
 
@@ -78,12 +86,24 @@ def add_evaluation_arguments(p, suite: str) -> None:
     """The arguments of ``racon eval`` and ``racon results`` that say what is evaluated and how
     (checkpoints, databases, the suite, default ``suite``, N, device, horizon, seed, --quiet)."""
     p.set_defaults(precheck=check_evaluated)
-    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="model_*.pt files from racon train, or run folders (each its newest)")
-    p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to evaluate on (default: the first checkpoint's training databases)")
+    p.add_argument(
+        "checkpoints",
+        nargs="+",
+        metavar="CKPT",
+        help="model_*.pt files from racon train, or run folders (each its newest)",
+    )
+    p.add_argument(
+        "--db",
+        nargs="+",
+        metavar="NAME_OR_NPZ",
+        help="databases to evaluate on (default: the first checkpoint's training databases)",
+    )
     p.add_argument("--suite", choices=SUITE_NAMES, default=suite, help="command suite")
     p.add_argument("--num-envs", type=positive_int, default=64, help="characters N per checkpoint")
     p.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device of the evaluation")
-    p.add_argument("--seconds", type=_positive_float, default=10.0, help="horizon [s] (at most each checkpoint's episode length)")
+    p.add_argument(
+        "--seconds", type=_positive_float, default=10.0, help="horizon [s] (at most each checkpoint's episode length)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the suite and the environments")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -95,8 +115,13 @@ def cmd_eval(args) -> int:
 
     # Everything checkable is checked before any simulation starts.
     if args.out is not None:
-        for name in ("eval.json", "eval.md"):  # an earlier racon eval's reports are replaced, other files only when asked
-            check_output_file(args.out / name, "report", overwrite=args.overwrite, ours=written_by_racon, make_folder=True)
+        for name in (
+            "eval.json",
+            "eval.md",
+        ):  # an earlier racon eval's reports are replaced, other files only when asked
+            check_output_file(
+                args.out / name, "report", overwrite=args.overwrite, ours=written_by_racon, make_folder=True
+            )
     report = evaluate_with_progress(args, "eval", show=not (args.quiet or args.json))
     report["tables"] = paper_tables(report)
     report["units"] = UNITS
@@ -111,7 +136,11 @@ def cmd_eval(args) -> int:
 
 def add_eval_parser(sub, formatter) -> None:
     p = add_command(
-        sub, "eval", cmd_eval, formatter, help="score checkpoints: MVE, TRate, Len, FID, MModality per database",
+        sub,
+        "eval",
+        cmd_eval,
+        formatter,
+        help="score checkpoints: MVE, TRate, Len, FID, MModality per database",
         description="Run each checkpoint with N characters (split evenly over the databases) on a seeded command "
         "suite for --seconds, one episode per character, deterministic actions, and print the paper's Table 1/2 "
         "layout per database and overall (with the Real Motion reference row), then every metric. "
@@ -124,4 +153,8 @@ def add_eval_parser(sub, formatter) -> None:
     add_evaluation_arguments(p, suite="in-range")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--out", type=Path, help="folder for eval.json and eval.md (written atomically)")
-    p.add_argument("--overwrite", action="store_true", help="replace eval.json and eval.md in --out even if racon did not write them")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace eval.json and eval.md in --out even if racon did not write them",
+    )

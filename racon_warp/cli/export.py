@@ -23,7 +23,9 @@ def cmd_export(args) -> int:
     if out.exists() and not out.is_dir():
         raise RaconError(f"--out {out} exists and is not a folder")
     policy = load_policy(args.checkpoint)
-    for name in policy_files(policy, onnx=not args.no_onnx):  # before anything is written: none of them replaced unasked
+    for name in policy_files(
+        policy, onnx=not args.no_onnx
+    ):  # before anything is written: none of them replaced unasked
         check_output_file(out / name, "policy", overwrite=args.overwrite, make_folder=True)
     for path in export_policies(policy, args.out, onnx=not args.no_onnx):
         print(path)
@@ -46,7 +48,9 @@ def cmd_export_checkpoint(args) -> int:
         raise RaconError(f"--out {out} is the checkpoint being compacted: write the compact form to another file")
     ckpt = load_checkpoint(source)
     path = save_checkpoint(compact_checkpoint(ckpt), out, keep_last=None)
-    print(f"{path} ({path.stat().st_size / 1e6:.1f} MB, iteration {ckpt['iteration']}, config {ckpt['config']['name']!r})")
+    print(
+        f"{path} ({path.stat().st_size / 1e6:.1f} MB, iteration {ckpt['iteration']}, config {ckpt['config']['name']!r})"
+    )
     return 0
 
 
@@ -74,7 +78,9 @@ def cmd_export_video(args) -> int:
     )
 
     check_video_path(args.out, overwrite=args.overwrite)
-    config = VideoConfig(width=args.width, height=args.height, shadows=not args.no_shadows, max_stick_speed=args.max_speed)
+    config = VideoConfig(
+        width=args.width, height=args.height, shadows=not args.no_shadows, max_stick_speed=args.max_speed
+    )
     script = _load_script(args.script)
     session, stepped_s = _play_rollout(args, script, args.frames, "simulate")
     t1 = time.perf_counter()
@@ -84,12 +90,21 @@ def cmd_export_video(args) -> int:
     bar.close()
     out = write_video(frames, args.out, trajectory.fps)
     t2 = time.perf_counter()
-    print(f"{out}: {len(frames)} frames ({len(frames) / trajectory.fps:.1f} s) at {args.width}x{args.height}; {session.step_count} steps simulated in {stepped_s:.1f} s, rendered and written in {t2 - t1:.1f} s")
+    print(
+        f"{out}: {len(frames)} frames ({len(frames) / trajectory.fps:.1f} s) at {args.width}x{args.height}; {session.step_count} steps simulated in {stepped_s:.1f} s, rendered and written in {t2 - t1:.1f} s"
+    )
     return 0
 
 
 def add_export_parser(sub, formatter) -> None:
-    export_sub = add_group(sub, "export", formatter, help="export trained policies, checkpoints, USD stages and videos", dest="export_what", metavar="WHAT")
+    export_sub = add_group(
+        sub,
+        "export",
+        formatter,
+        help="export trained policies, checkpoints, USD stages and videos",
+        dest="export_what",
+        metavar="WHAT",
+    )
     policy = export_sub.add_parser(
         "policy", help="TorchScript and ONNX of the controller and retriever (ase: the steering policy, steering.*)", formatter_class=formatter,
     )  # fmt: skip
@@ -120,7 +135,12 @@ def add_export_parser(sub, formatter) -> None:
         "and database per frame as custom attributes (racon:clipId, racon:database).",
         example="export usd runs/racon/model_last.pt --script examples/demo.json --frames 300 --out demo.usda",
     )  # fmt: skip
-    usd.add_argument("--spacing", type=float, default=0.0, help="shift character e by e * SPACING m along y for viewing (0: the simulation's coordinates, where all share the origin)")
+    usd.add_argument(
+        "--spacing",
+        type=float,
+        default=0.0,
+        help="shift character e by e * SPACING m along y for viewing (0: the simulation's coordinates, where all share the origin)",
+    )
 
     video = _add_play_command(
         export_sub, "video", cmd_export_video, formatter, frames="frames to film", out=".gif or .mp4",
@@ -133,4 +153,3 @@ def add_export_parser(sub, formatter) -> None:
     video.add_argument("--width", type=positive_int, default=320, help="image width [px], even")
     video.add_argument("--height", type=positive_int, default=240, help="image height [px], even")
     video.add_argument("--no-shadows", action="store_true", help="skip ray-traced shadows (faster)")
-

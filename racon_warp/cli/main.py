@@ -13,8 +13,8 @@ import os
 import re
 import sys
 
-from ..limits import file_being_read, shorten
 from ..errors import RaconError
+from ..limits import file_being_read, shorten
 from .console import (
     Formatter,
     compiler_output_hidden,
@@ -78,7 +78,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    for add_parser in (add_bench_parser, add_db_parser, add_train_parser, add_export_parser, add_play_parser, add_eval_parser, add_results_parser, add_plot_parser):
+    for add_parser in (
+        add_bench_parser,
+        add_db_parser,
+        add_train_parser,
+        add_export_parser,
+        add_play_parser,
+        add_eval_parser,
+        add_results_parser,
+        add_plot_parser,
+    ):
         add_parser(sub, Formatter)
     return parser
 
@@ -153,7 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     stderr, ``racon: error: <what>, <which file/argument>``), 130 on Ctrl-C. Warp starts only
     after the command line parsed (quiet unless ``RACON_DEBUG``; see :func:`console.start_warp`)."""
     library = logging.getLogger("racon_warp")
-    if not any(isinstance(h, _StderrHandler) for h in library.handlers):  # once, though main() may run many times in one process
+    if not any(
+        isinstance(h, _StderrHandler) for h in library.handlers
+    ):  # once, though main() may run many times in one process
         handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("racon: %(message)s"))
         library.addHandler(handler)
@@ -187,7 +198,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except MemoryError as e:  # a value that passed every limit still asked for more than the machine had
         where = file_being_read(e)
-        print(f"racon: error: {where + ': ' if where else ''}out of memory (the machine could not allocate what {'this file asks for' if where else 'this command needs'})", file=sys.stderr)
+        print(
+            f"racon: error: {where + ': ' if where else ''}out of memory (the machine could not allocate what {'this file asks for' if where else 'this command needs'})",
+            file=sys.stderr,
+        )
         if os.environ.get("RACON_DEBUG"):
             raise
         return 2
@@ -196,4 +210,3 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     finally:
         stop_compile_notices()
-

@@ -28,13 +28,13 @@ def _progress(total: int, desc: str, enabled: bool):
 def _open_session(args, script, record: bool = True, on_retrieval=None):
     """Checkpoint, databases and runner for a play-like command; raises before building
     anything when the checkpoint or a database is bad."""
+    from ..learning.policy import load_policy
+    from ..motion.registry import DatabaseRef
     from ..rollout.play import (
         PlaySession,
         load_play_databases,
         script_database_requests,
     )
-    from ..learning.policy import load_policy
-    from ..motion.registry import DatabaseRef
     from ..sim.world import resolve_device
 
     resolve_device(args.device)
@@ -76,7 +76,9 @@ def cmd_play(args) -> int:
     from ..rollout.play import retrieval_summary, run_script
 
     if args.log is not None:
-        check_output_file(args.log, "retrieval log", suffixes=(".jsonl",), overwrite=args.overwrite, ours=written_by_racon)
+        check_output_file(
+            args.log, "retrieval log", suffixes=(".jsonl",), overwrite=args.overwrite, ours=written_by_racon
+        )
     if args.headless and args.script is None:
         raise RaconError("--headless needs --script FILE (there is nobody to steer)")
     if args.headless and args.web:
@@ -100,7 +102,9 @@ def cmd_play(args) -> int:
             from ..export.web import run_web_viewer
 
             try:
-                run_web_viewer(session, script, max_speed=args.max_speed, host=args.host, port=args.port, num_steps=args.frames)
+                run_web_viewer(
+                    session, script, max_speed=args.max_speed, host=args.host, port=args.port, num_steps=args.frames
+                )
             except KeyboardInterrupt:  # how a served play ends: the log and summary are still written
                 pass
         else:
@@ -123,35 +127,68 @@ def cmd_play(args) -> int:
     else:
         per_db = ", ".join(f"{k} {v}" for k, v in summary["retrievals"].items()) or "none"
         characters = "1 character" if session.num_envs == 1 else f"{session.num_envs} characters"
-        print(f"played {summary['steps']} steps ({summary['seconds']:.1f} s) x {characters} in {stepped_s:.1f} s; retrievals: {per_db}" + (f"; log {args.log}" if args.log else ""))
+        print(
+            f"played {summary['steps']} steps ({summary['seconds']:.1f} s) x {characters} in {stepped_s:.1f} s; retrievals: {per_db}"
+            + (f"; log {args.log}" if args.log else "")
+        )
     return 0
 
 
 SCRIPT_HELP = (
-    "Script format (JSON): {\"commands\": [{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}, {\"t\": 3.0, \"db\": \"zombie.npz\"},\n"
-    "  {\"t\": 4.0, \"direction_deg\": 90, \"speed\": 1.2}], \"duration_s\": 6.0}\n"
+    'Script format (JSON): {"commands": [{"t": 0.0, "direction_deg": 0, "speed": 1.0}, {"t": 3.0, "db": "zombie.npz"},\n'
+    '  {"t": 4.0, "direction_deg": 90, "speed": 1.2}], "duration_s": 6.0}\n'
     "t [s], direction_deg world frame (0 = +x), speed [m/s], db a database name or .npz path; values carry over."
 )
 
 
-def _add_play_command(sub, name: str, func, formatter, *, help: str, what: str, example: str, frames: str, out: str | None = None, need_script: bool = True):
+def _add_play_command(
+    sub,
+    name: str,
+    func,
+    formatter,
+    *,
+    help: str,
+    what: str,
+    example: str,
+    frames: str,
+    out: str | None = None,
+    need_script: bool = True,
+):
     """Register a play-like command: its description is ``what``, the script format and
     ``racon EXAMPLE``; its arguments those every play-like command takes, ``--frames`` (counting
     ``frames``) and, for a kind of output file ``out``, ``--out``. Returns its parser."""
-    p = add_command(sub, name, func, formatter, help=help, description=f"{what}\n\n{SCRIPT_HELP}\n\nExample: racon {example}")
+    p = add_command(
+        sub, name, func, formatter, help=help, description=f"{what}\n\n{SCRIPT_HELP}\n\nExample: racon {example}"
+    )
     p.set_defaults(precheck=check_played)
     p.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
-    p.add_argument("--script", required=need_script, type=Path, help="play script (JSON, or YAML with PyYAML): timed commands and database switches")
-    p.add_argument("--db", nargs="+", metavar="NAME_OR_NPZ", help="databases to load (default: the checkpoint's); characters start in the first")
+    p.add_argument(
+        "--script",
+        required=need_script,
+        type=Path,
+        help="play script (JSON, or YAML with PyYAML): timed commands and database switches",
+    )
+    p.add_argument(
+        "--db",
+        nargs="+",
+        metavar="NAME_OR_NPZ",
+        help="databases to load (default: the checkpoint's); characters start in the first",
+    )
     p.add_argument("--num-envs", type=positive_int, default=1, help="characters played side by side")
     p.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device")
-    p.add_argument("--seed", type=int, default=0, help="seed of the environments (the characters' start poses and clips)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the environments (the characters' start poses and clips)"
+    )
     p.add_argument("--max-speed", type=float, default=4.0, help="speed of a full stick deflection [m/s]")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--frames", type=positive_int, help=f"{frames} (default: the script's duration)")
     if out is not None:
         p.add_argument("--out", type=Path, required=True, help=f"output {out} (written atomically)")
-        p.add_argument("--overwrite", action="store_true", help="replace OUT even if racon did not write it (racon's own earlier output is replaced anyway)")
+        p.add_argument(
+            "--overwrite",
+            action="store_true",
+            help="replace OUT even if racon did not write it (racon's own earlier output is replaced anyway)",
+        )
     return p
 
 
@@ -168,8 +205,16 @@ def add_play_parser(sub, formatter) -> None:
         example="play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl",
     )  # fmt: skip
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")
-    play.add_argument("--web", action="store_true", help="serve the play as a web page instead of a window (pip install -e '.[web]'): drag the command, pick the database, steer with the keys")
-    play.add_argument("--host", default="127.0.0.1", help="--web: address to serve on (0.0.0.0: every interface; or keep it local and forward the port with ssh -L)")
+    play.add_argument(
+        "--web",
+        action="store_true",
+        help="serve the play as a web page instead of a window (pip install -e '.[web]'): drag the command, pick the database, steer with the keys",
+    )
+    play.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="--web: address to serve on (0.0.0.0: every interface; or keep it local and forward the port with ssh -L)",
+    )
     play.add_argument("--port", type=positive_int, default=8080, help="--web: port to serve on")
     play.add_argument("--log", type=Path, help="write every retrieval as JSON lines (step, t, env, clip, database)")
     play.add_argument("--overwrite", action="store_true", help="replace the --log file even if racon did not write it")

@@ -16,7 +16,14 @@ DEFAULT_OUT = Path("docs/results.md")
 def _commit() -> str:
     """The short commit of the checkout racon_warp runs from, or ``unknown`` (an installed copy)."""
     try:
-        found = subprocess.run(["git", "rev-parse", "--short", "HEAD"], check=False, cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10)
+        found = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            check=False,
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return found.stdout.strip() if found.returncode == 0 and found.stdout.strip() else "unknown"
@@ -34,20 +41,29 @@ def cmd_results(args) -> int:
     from ..fileio.files import atomic_write, check_output_file
 
     # Everything checkable is checked before any simulation starts.
-    check_output_file(args.out, "results page", suffixes=(".md",), overwrite=args.overwrite, ours=_written_by_racon, make_folder=True)
+    check_output_file(
+        args.out, "results page", suffixes=(".md",), overwrite=args.overwrite, ours=_written_by_racon, make_folder=True
+    )
     report = evaluate_with_progress(args, "results", show=not args.quiet)
     records = [training_record(e["checkpoint"], e["iteration"]) for e in report["checkpoints"]]
     date = datetime.now(UTC).strftime("%Y-%m-%d")
     page = results_markdown(report, records, date=date, commit=_commit())
     atomic_write(args.out, lambda f: f.write(page.encode()))
     if not args.quiet:
-        print(f"racon: wrote {args.out} ({len(report['checkpoints'])} checkpoints, suite {report['suite']}, seed {report['seed']})", file=sys.stderr)
+        print(
+            f"racon: wrote {args.out} ({len(report['checkpoints'])} checkpoints, suite {report['suite']}, seed {report['seed']})",
+            file=sys.stderr,
+        )
     return 0
 
 
 def add_results_parser(sub, formatter) -> None:
     p = add_command(
-        sub, "results", cmd_results, formatter, help="evaluate checkpoints together and write docs/results.md (the paper's tables)",
+        sub,
+        "results",
+        cmd_results,
+        formatter,
+        help="evaluate checkpoints together and write docs/results.md (the paper's tables)",
         description="Evaluate every checkpoint in one run of `racon eval` (the same suite, seed, databases and N "
         "for every row) and write a markdown page in the layout of the paper's Tables 1 and 2: per database and "
         "overall, the Real Motion row, then one row per checkpoint (and its s_retr row); then each checkpoint's "

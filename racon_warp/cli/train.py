@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from ..constants import SEED_STRIDE_PER_RANK
+from ..errors import RaconError
 from ..options import Metric, Solver, choices
 from .console import (
     CompileNotice,
@@ -19,7 +20,6 @@ from .console import (
     non_negative_float,
     positive_int,
 )
-from ..errors import RaconError
 from .inputs import check_checkpoint_path, check_databases
 
 log = logging.getLogger(__name__)
@@ -110,7 +110,9 @@ def _claim_run_folder(out: Path, resume: str | None, overwrite: bool) -> list[Pa
             )  # fmt: skip
     if not overwrite:
         names = ", ".join(p.name for p in previous[:4]) + (", ..." if len(previous) > 4 else "")
-        raise RaconError(f"--out {out} holds another run ({names}); pass --resume {out} to continue it, or --overwrite to replace it")
+        raise RaconError(
+            f"--out {out} holds another run ({names}); pass --resume {out} to continue it, or --overwrite to replace it"
+        )
     events = out / "tensorboard"
     return previous + (sorted(events.glob("events.out.tfevents.*")) if events.is_dir() else [])
 
@@ -137,7 +139,12 @@ def _config_name(text: str) -> str:
 def _starts_a_run(resume: str | None, out: str | None) -> bool:
     """``--resume OUT`` where OUT holds no checkpoint yet: the run starts there (so that one
     command, run again, continues its run; any other --resume must name a checkpoint)."""
-    return resume is not None and out is not None and Path(resume).resolve() == Path(out).resolve() and not any(Path(out).glob("model_*.pt"))
+    return (
+        resume is not None
+        and out is not None
+        and Path(resume).resolve() == Path(out).resolve()
+        and not any(Path(out).glob("model_*.pt"))
+    )
 
 
 def _check_train_inputs(args) -> None:
@@ -163,7 +170,9 @@ def cmd_train(args) -> int:
         raise RaconError("the following arguments are required: --out (the folder of logs and checkpoints)")
     if not config.learn_controller and not (args.init_from or args.resume):
         source = "an ase-llc run (racon train --config ase-llc)" if config.skills is not None else "another run"
-        raise RaconError(f"config {config.name!r} keeps its controller frozen: pass --init-from the checkpoint of {source} whose controller it drives")
+        raise RaconError(
+            f"config {config.name!r} keeps its controller frozen: pass --init-from the checkpoint of {source} whose controller it drives"
+        )
     if _starts_a_run(args.resume, args.out):
         log.info("--resume %s: no run there yet, starting one", args.out)
         args.resume = None
@@ -183,7 +192,9 @@ def cmd_train(args) -> int:
     from ..sim.world import resolve_device
 
     if args.resume and args.init_from:
-        raise RaconError("--resume continues a run, --init-from starts one from another run's networks: give one of them")
+        raise RaconError(
+            "--resume continues a run, --init-from starts one from another run's networks: give one of them"
+        )
     # the checkpoint is read once (a run folder: its newest), and everything below takes what was read
     source = None
     if args.init_from:
@@ -198,7 +209,15 @@ def cmd_train(args) -> int:
     t_imports = time.perf_counter()
     databases = resolve_databases(config.env.databases.names)
     t_databases = time.perf_counter()
-    env, learners = open_run(config, args.num_envs, device, databases=databases, key_stats=key_stats, capture_step=args.capture_step, rank=rank)
+    env, learners = open_run(
+        config,
+        args.num_envs,
+        device,
+        databases=databases,
+        key_stats=key_stats,
+        capture_step=args.capture_step,
+        rank=rank,
+    )
     t_env = time.perf_counter()
     runner = Trainer(learners, env, args.out, device=str(env.torch_device), time_env=args.time_env)
     if args.resume:
@@ -257,7 +276,9 @@ def add_train_parser(sub, formatter) -> None:
     train = sub.add_parser(
         "train",
         help="train the retriever, controller and discriminator (or a baseline)",
-        description="Train with rsl-rl PPO. Configurations: " + ", ".join(CONFIG_NAMES) + ". Logs go to OUT/tensorboard, "
+        description="Train with rsl-rl PPO. Configurations: "
+        + ", ".join(CONFIG_NAMES)
+        + ". Logs go to OUT/tensorboard, "
         "checkpoints to OUT/model_*.pt. Under torchrun each process runs its own environments.\n\n"
         "The run's configuration is the named one, then the flags below, then each --set in order.\n"
         "--show-config prints the result (every key --set can reach) and exits.\n\n"
@@ -269,7 +290,9 @@ def add_train_parser(sub, formatter) -> None:
         "  racon train --config ase-llc --out runs/ase-llc, then racon train --config ase --init-from runs/ase-llc --out runs/ase",
         formatter_class=formatter,
     )
-    train.add_argument("--config", type=_config_name, default="racon", metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES))
+    train.add_argument(
+        "--config", type=_config_name, default="racon", metavar="NAME", help="configuration: " + ", ".join(CONFIG_NAMES)
+    )
     train.add_argument("--num-envs", type=positive_int, default=16, help="environments per process")
     train.add_argument("--device", type=device_name, default="cpu", help="Warp/torch device")
     train.add_argument("--iterations", type=positive_int, default=10, help="learning iterations to run")
@@ -280,30 +303,77 @@ def add_train_parser(sub, formatter) -> None:
         "the controller, the discriminator and the retriever where both configurations have them, with their normalisers, and its "
         "retrieval statistics; new optimisers, environments and iteration count",
     )  # fmt: skip
-    train.add_argument("--overwrite", action="store_true", help="start anew in an --out folder that holds another run (its checkpoints, metrics.jsonl and TensorBoard events are deleted); without it such a folder is refused unless --resume continues that run")
-    train.add_argument("--resume", help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads; --resume OUT continues the run in OUT, or starts it there if OUT holds none")
-    train.add_argument("--databases", nargs="+", metavar="NAME_OR_NPZ", help="training databases (a name, a .npz file or a folder of motion files), env.databases.names (default: the config's)")
-    train.add_argument("--steps-per-iteration", type=positive_int, help="rollout length in control steps, a multiple of 14 (default: the config's)")
+    train.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start anew in an --out folder that holds another run (its checkpoints, metrics.jsonl and TensorBoard events are deleted); without it such a folder is refused unless --resume continues that run",
+    )
+    train.add_argument(
+        "--resume",
+        help="checkpoint to continue from (its iteration count continues), or a run folder: its newest checkpoint that loads; --resume OUT continues the run in OUT, or starts it there if OUT holds none",
+    )
+    train.add_argument(
+        "--databases",
+        nargs="+",
+        metavar="NAME_OR_NPZ",
+        help="training databases (a name, a .npz file or a folder of motion files), env.databases.names (default: the config's)",
+    )
+    train.add_argument(
+        "--steps-per-iteration",
+        type=positive_int,
+        help="rollout length in control steps, a multiple of 14 (default: the config's)",
+    )
     train.add_argument("--checkpoint-every", type=positive_int, default=50, help="iterations between checkpoints")
-    train.add_argument("--time-limit-min", type=non_negative_float, default=0, help="stop (and save) after this many minutes of training; 0 (the default): no limit")
-    train.add_argument("--database-weights", type=non_negative_float, nargs="+", metavar="W", help="probability weights of the training databases, env.databases.weights (default: the config's, equal)")
-    train.add_argument("--substeps", type=positive_int, help="physics steps per 30 Hz control step, env.world.substeps (default: the config's, 4)")
-    train.add_argument("--solver", choices=choices(Solver), help="Newton solver, env.world.solver (default: the config's, mujoco-warp)")
-    train.add_argument("--retrieval-metric", choices=choices(Metric), help="env.retrieval.metric: literal compares w*q with the keys (the paper's), weighted sums w(q-k)^2 (default: the config's, literal)")
+    train.add_argument(
+        "--time-limit-min",
+        type=non_negative_float,
+        default=0,
+        help="stop (and save) after this many minutes of training; 0 (the default): no limit",
+    )
+    train.add_argument(
+        "--database-weights",
+        type=non_negative_float,
+        nargs="+",
+        metavar="W",
+        help="probability weights of the training databases, env.databases.weights (default: the config's, equal)",
+    )
+    train.add_argument(
+        "--substeps",
+        type=positive_int,
+        help="physics steps per 30 Hz control step, env.world.substeps (default: the config's, 4)",
+    )
+    train.add_argument(
+        "--solver", choices=choices(Solver), help="Newton solver, env.world.solver (default: the config's, mujoco-warp)"
+    )
+    train.add_argument(
+        "--retrieval-metric",
+        choices=choices(Metric),
+        help="env.retrieval.metric: literal compares w*q with the keys (the paper's), weighted sums w(q-k)^2 (default: the config's, literal)",
+    )
     train.add_argument(
         "--set", action="append", metavar="KEY=VALUE",
         help="set any configuration key by its dotted path; VALUE is JSON or a plain string (e.g. controller.learning_rate=1e-4, "
         "env.world.pd_gain_scale=0.8, discriminator.loss=bce); repeatable, applied after the other flags",
     )  # fmt: skip
     train.add_argument("--show-config", action="store_true", help="print the resulting configuration as JSON and exit")
-    train.add_argument("--seed", type=int, default=0, help=f"seed of the environments and networks (rank r adds {SEED_STRIDE_PER_RANK} r)")
+    train.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help=f"seed of the environments and networks (rank r adds {SEED_STRIDE_PER_RANK} r)",
+    )
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.add_argument(
         "--capture-step", action=argparse.BooleanOptionalAction, default=True,
         help="replay the whole environment step (physics, rewards, resets, observations) as one CUDA graph; CUDA only, "
         "checked equal to eager stepping on an H100",
     )  # fmt: skip
-    train.add_argument("--time-env", action="store_true", help="synchronise around environment steps to time them apart from learning (benchmarks)")
-    train.add_argument("--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration")
+    train.add_argument(
+        "--time-env",
+        action="store_true",
+        help="synchronise around environment steps to time them apart from learning (benchmarks)",
+    )
+    train.add_argument(
+        "--log-checksums", action="store_true", help="print each rank's controller parameter checksum per iteration"
+    )
     train.set_defaults(func=cmd_train, precheck=_check_train_inputs)
-

@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+
 from ..errors import RaconError
 
 
@@ -56,7 +57,9 @@ class Standardiser:
     """Reference standard deviation, floored, float64 (D,)."""
 
     @classmethod
-    def fit(cls, x: torch.Tensor, weights: torch.Tensor | None = None, std_floor: float = DistanceConfig.std_floor) -> Standardiser:
+    def fit(
+        cls, x: torch.Tensor, weights: torch.Tensor | None = None, std_floor: float = DistanceConfig.std_floor
+    ) -> Standardiser:
         """From reference samples x (n, D), optionally weighted (n,) (weights need not sum to 1)."""
         mean, cov = gaussian_stats(x, weights)
         return cls(mean=mean, std=torch.diagonal(cov).clamp_min(0).sqrt().clamp_min(std_floor))
@@ -80,7 +83,9 @@ def gaussian_stats(x: torch.Tensor, weights: torch.Tensor | None = None) -> tupl
     return mean, (centred * w[:, None]).T @ centred
 
 
-def frechet_distance(mean_a: torch.Tensor, cov_a: torch.Tensor, mean_b: torch.Tensor, cov_b: torch.Tensor) -> torch.Tensor:
+def frechet_distance(
+    mean_a: torch.Tensor, cov_a: torch.Tensor, mean_b: torch.Tensor, cov_b: torch.Tensor
+) -> torch.Tensor:
     """Fréchet distance between N(mean_a, cov_a) and N(mean_b, cov_b); means (..., D), covariances
     (..., D, D) symmetric PSD (rank-deficient ones are fine), leading dimensions broadcast (a batch
     of b against one a). Float64 of the broadcast leading shape (0-d for single Gaussians)."""
@@ -140,7 +145,9 @@ def fid_floor(
     base = torch.ones(m, dtype=torch.float64) if weights is None else weights.detach().to("cpu", torch.float64)
     strata = torch.zeros(m, dtype=torch.long) if strata is None else strata.detach().to("cpu", torch.long)
     if tuple(base.shape) != (m,) or tuple(strata.shape) != (m,):
-        raise RaconError(f"weights and strata must have shape ({m},), got {tuple(base.shape)} and {tuple(strata.shape)}")
+        raise RaconError(
+            f"weights and strata must have shape ({m},), got {tuple(base.shape)} and {tuple(strata.shape)}"
+        )
     if m < 2:
         return torch.full((config.floor_draws,), float("nan"), dtype=torch.float64, device=real.device)
     z = Standardiser.fit(real, base.to(real.device), config.std_floor)(real)
@@ -159,14 +166,23 @@ def fid_floor(
     return frechet_distance(mean_r, cov_r, mean, second - mean[:, :, None] * mean[:, None, :])
 
 
-def multimodality(embedding: torch.Tensor, speed: torch.Tensor, standardiser: Standardiser, *, seed: int = 0, config: DistanceConfig = DistanceConfig()) -> torch.Tensor:
+def multimodality(
+    embedding: torch.Tensor,
+    speed: torch.Tensor,
+    standardiser: Standardiser,
+    *,
+    seed: int = 0,
+    config: DistanceConfig = DistanceConfig(),
+) -> torch.Tensor:
     """Mean distance between two standardised windows of the same speed bin.
 
     embedding (n, D); speed (n,) [m/s] mean horizontal root speed of each window. NaN when no bin
     holds two windows. 0-d float64.
     """
     if embedding.shape[0] != speed.shape[0]:
-        raise RaconError(f"embedding ({embedding.shape[0]}) and speed ({speed.shape[0]}) must have one entry per window")
+        raise RaconError(
+            f"embedding ({embedding.shape[0]}) and speed ({speed.shape[0]}) must have one entry per window"
+        )
     z = standardiser(embedding)
     bins = torch.floor(speed.to(torch.float64) / config.speed_bin).long()
     generator = torch.Generator().manual_seed(seed)  # CPU: the same draws on every device
@@ -176,7 +192,9 @@ def multimodality(embedding: torch.Tensor, speed: torch.Tensor, standardiser: St
         if len(members) < 2:
             continue
         if len(members) > config.max_per_bin:
-            members = members[torch.randperm(len(members), generator=generator)[: config.max_per_bin].to(members.device)]
+            members = members[
+                torch.randperm(len(members), generator=generator)[: config.max_per_bin].to(members.device)
+            ]
         d = torch.cdist(z[members], z[members])
         k = len(members)
         pair_mean = d.sum() / (k * (k - 1))

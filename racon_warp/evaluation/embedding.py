@@ -29,10 +29,10 @@ import torch
 
 from ..character import KEY_BODIES, load_skeleton
 from ..constants import CONTROL_HZ
+from ..errors import RaconError
 from ..motion.database import MotionDatabase
 from ..quat_torch import rotate_xy, yaw
 from ..rollout.trajectory import Trajectory, first_episode_length
-from ..errors import RaconError
 
 _DYNAMIC = ("root_vel_fwd", "root_vel_lat", "root_vel_up", "yaw_rate")
 _POSE = ("root_height",) + tuple(f"{b}_{c}" for b in KEY_BODIES for c in "xyz")
@@ -67,12 +67,16 @@ class WindowConfig:
         if self.window_frames < 3:
             raise RaconError(f"WindowConfig.window_frames must be >= 3, got {self.window_frames}")
         if self.stride_frames < 1 or self.real_stride_frames < 1:
-            raise RaconError(f"WindowConfig strides must be >= 1, got {self.stride_frames} and {self.real_stride_frames}")
+            raise RaconError(
+                f"WindowConfig strides must be >= 1, got {self.stride_frames} and {self.real_stride_frames}"
+            )
         if not self.split_block_s > 0:
             raise RaconError(f"WindowConfig.split_block_s must be > 0, got {self.split_block_s}")
 
 
-def window_embedding(root_pos: torch.Tensor, root_rot: torch.Tensor, key_body_pos: torch.Tensor, fps: float = CONTROL_HZ) -> tuple[torch.Tensor, torch.Tensor]:
+def window_embedding(
+    root_pos: torch.Tensor, root_rot: torch.Tensor, key_body_pos: torch.Tensor, fps: float = CONTROL_HZ
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Embeddings of B windows of W frames.
 
     root_pos (B, W, 3) [m] world; root_rot (B, W, 4) xyzw; key_body_pos (B, W, 5, 3) [m] world;
@@ -83,7 +87,9 @@ def window_embedding(root_pos: torch.Tensor, root_rot: torch.Tensor, key_body_po
         raise RaconError(f"root_pos must have shape (B, W >= 2, 3), got {tuple(root_pos.shape)}")
     b, w = root_pos.shape[:2]
     if tuple(root_rot.shape) != (b, w, 4) or tuple(key_body_pos.shape) != (b, w, len(KEY_BODIES), 3):
-        raise RaconError(f"root_rot must be {(b, w, 4)} and key_body_pos {(b, w, len(KEY_BODIES), 3)}, got {tuple(root_rot.shape)} and {tuple(key_body_pos.shape)}")
+        raise RaconError(
+            f"root_rot must be {(b, w, 4)} and key_body_pos {(b, w, len(KEY_BODIES), 3)}, got {tuple(root_rot.shape)} and {tuple(key_body_pos.shape)}"
+        )
     root_pos, key_body_pos = root_pos.float(), key_body_pos.float()
     heading = yaw(root_rot.float())  # (B, W) [rad]
 
@@ -98,7 +104,8 @@ def window_embedding(root_pos: torch.Tensor, root_rot: torch.Tensor, key_body_po
     dynamic = torch.cat([vel, yaw_rate[..., None]], dim=-1)
     pose = torch.cat([root_pos[..., 2:3], rel.reshape(b, w, -1)], dim=-1)
     embedding = torch.cat(
-        [dynamic.mean(1), pose.mean(1), dynamic.std(1, correction=0), pose.std(1, correction=0), rel_speed.mean(1)], dim=-1
+        [dynamic.mean(1), pose.mean(1), dynamic.std(1, correction=0), pose.std(1, correction=0), rel_speed.mean(1)],
+        dim=-1,
     )
     speed = torch.linalg.vector_norm(vel[..., :2], dim=-1).mean(1)
     return embedding, speed
@@ -139,7 +146,9 @@ def trajectory_windows(traj: Trajectory, config: WindowConfig = WindowConfig()) 
     for lo in range(0, len(k), WINDOW_CHUNK):  # bounded memory for thousands of characters
         frames = starts[k[lo : lo + WINDOW_CHUNK]][:, None] + torch.arange(w, device=device)  # (B, W)
         cols = env[lo : lo + WINDOW_CHUNK, None]
-        e, v = window_embedding(traj.root_pos[frames, cols], traj.root_rot[frames, cols], traj.key_body_pos[frames, cols], traj.fps)
+        e, v = window_embedding(
+            traj.root_pos[frames, cols], traj.root_rot[frames, cols], traj.key_body_pos[frames, cols], traj.fps
+        )
         embeddings.append(e), speeds.append(v)
     if not embeddings:
         return _empty(device)
@@ -179,7 +188,9 @@ def motion_windows(
     frames = start[:, None] + np.arange(w)
     t = lambda x: torch.as_tensor(np.ascontiguousarray(x[frames]), dtype=torch.float32, device=device)  # noqa: E731
     embedding, speed = window_embedding(t(root_pos), t(root_rot), t(key_body_pos), fps)
-    return Windows(embedding=embedding, speed=speed, group=torch.as_tensor(np.concatenate(halves), dtype=torch.long, device=device))
+    return Windows(
+        embedding=embedding, speed=speed, group=torch.as_tensor(np.concatenate(halves), dtype=torch.long, device=device)
+    )
 
 
 def motion_segments(frame_motion: np.ndarray) -> np.ndarray:
@@ -193,10 +204,14 @@ def motion_segments(frame_motion: np.ndarray) -> np.ndarray:
     return np.stack([first, end], axis=1)
 
 
-def database_windows(db: MotionDatabase, config: WindowConfig = WindowConfig(), device: str | torch.device = "cpu") -> Windows:
+def database_windows(
+    db: MotionDatabase, config: WindowConfig = WindowConfig(), device: str | torch.device = "cpu"
+) -> Windows:
     """Every window of a motion database (its Real Motion reference)."""
     key_ids = load_skeleton().key_body_ids
-    return motion_windows(db.root_pos, db.root_rot, db.body_pos[:, key_ids], motion_segments(db.frame_motion), config, db.fps, device)
+    return motion_windows(
+        db.root_pos, db.root_rot, db.body_pos[:, key_ids], motion_segments(db.frame_motion), config, db.fps, device
+    )
 
 
 def _empty(device) -> Windows:

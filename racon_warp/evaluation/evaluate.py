@@ -26,6 +26,7 @@ from ..errors import RaconError, UnknownNameError
 from ..learning.policy import TrainedPolicy, load_policy
 from ..motion.database import MotionDatabase
 from ..motion.registry import DatabaseRef
+from ..rollout.trajectory import EVAL_FIELDS, Trajectory, TrajectoryRecorder
 from .distances import (
     FLOOR_PERCENTILES,
     DistanceConfig,
@@ -37,7 +38,6 @@ from .distances import (
 from .embedding import WindowConfig, Windows, database_windows, trajectory_windows
 from .metrics import trajectory_metrics
 from .suites import SUITES, CommandSchedule, SuiteConfig, clip_speeds, make_schedule
-from ..rollout.trajectory import EVAL_FIELDS, Trajectory, TrajectoryRecorder
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +86,9 @@ class DatabaseSet:
 
     def __post_init__(self):
         if not self.sources or len(self.sources) != len(self.databases):
-            raise RaconError(f"DatabaseSet needs one database per source, got {len(self.sources)} sources and {len(self.databases)} databases")
+            raise RaconError(
+                f"DatabaseSet needs one database per source, got {len(self.sources)} sources and {len(self.databases)} databases"
+            )
         names = self.names
         if len(set(names)) != len(names):
             raise RaconError(f"database names must be distinct, got {', '.join(names)}")
@@ -111,14 +113,18 @@ class RealReference:
     generated windows against them. Overall figures mix the databases in the proportions of the
     characters (``fractions``)."""
 
-    def __init__(self, dbset: DatabaseSet, fractions: np.ndarray, config: EvalConfig, device: str | torch.device = "cpu"):
+    def __init__(
+        self, dbset: DatabaseSet, fractions: np.ndarray, config: EvalConfig, device: str | torch.device = "cpu"
+    ):
         self.names = dbset.names
         self.config = config
         self.fractions = np.asarray(fractions, dtype=np.float64)
         self.windows = [database_windows(db, config.windows, device) for db in dbset.databases]
         for name, w in zip(self.names, self.windows):
             if w.count < 2:
-                raise RaconError(f"database {name!r} has {w.count} windows of {config.windows.window_frames} frames; FID needs at least 2 (its motions are too short)")
+                raise RaconError(
+                    f"database {name!r} has {w.count} windows of {config.windows.window_frames} frames; FID needs at least 2 (its motions are too short)"
+                )
         self.standardisers = [Standardiser.fit(w.embedding, std_floor=config.distances.std_floor) for w in self.windows]
         """Each database's standardised space: every FID and MModality of that database is
         measured in it, the Real Motion row's included."""
@@ -132,7 +138,12 @@ class RealReference:
 
     def _mixture_weights(self, windows: Sequence[Windows]) -> torch.Tensor:
         """Per-window weights so that database d weighs fractions[d] in total."""
-        return torch.cat([torch.full((w.count,), f / max(w.count, 1), dtype=torch.float64, device=w.embedding.device) for w, f in zip(windows, self.fractions)])
+        return torch.cat(
+            [
+                torch.full((w.count,), f / max(w.count, 1), dtype=torch.float64, device=w.embedding.device)
+                for w, f in zip(windows, self.fractions)
+            ]
+        )
 
     def _mixture_fid(self, a: Sequence[Windows], b: Sequence[Windows]) -> float:
         """FID of the mixture of sets ``a`` against the mixture of sets ``b`` (one set per
@@ -169,7 +180,11 @@ class RealReference:
             }  # fmt: skip
         database = torch.cat([torch.full((w.count,), d, dtype=torch.long) for d, w in enumerate(self.windows)])
         out[OVERALL] = {
-            **_floor(fid_floor(self.real_embedding, weights=self.real_weights, strata=database, seed=self.config.seed, config=cfg)),
+            **_floor(
+                fid_floor(
+                    self.real_embedding, weights=self.real_weights, strata=database, seed=self.config.seed, config=cfg
+                )
+            ),
             "fid_held_out": self._mixture_fid(halves_a, halves_b),
             "mmodality": self._overall(out, "mmodality"),
             "windows": int(sum(w.count for w in self.windows)),
@@ -183,7 +198,10 @@ class RealReference:
         database); overall, both mixed in the characters' shares."""
         cfg = self.config.distances
         out = {}
-        windows = [Windows(embedding=g.embedding.to(self.device), speed=g.speed.to(self.device), group=g.group.to(self.device)) for g in windows]
+        windows = [
+            Windows(embedding=g.embedding.to(self.device), speed=g.speed.to(self.device), group=g.group.to(self.device))
+            for g in windows
+        ]
         for name, gen, real, z in zip(self.names, windows, self.windows, self.standardisers):
             out[name] = {
                 "fid": float(fid(gen.embedding, real.embedding, config=cfg)),
@@ -229,7 +247,9 @@ def rollout(
     if env.num_envs != n:
         raise RaconError(f"the schedule is for {n} characters, the environment has {env.num_envs}")
     if schedule.interval != env.interval:
-        raise RaconError(f"the schedule changes commands every {schedule.interval} steps, the retriever acts every {env.interval}")
+        raise RaconError(
+            f"the schedule changes commands every {schedule.interval} steps, the retriever acts every {env.interval}"
+        )
     env.assign_databases(env_database)
     env.reset(torch.ones(n, dtype=torch.bool, device=env.torch_device))  # start every character on its own database
     direction, speed = schedule.commands(env.heading().to(device))
@@ -260,7 +280,9 @@ def _env_indices(env, dbset: DatabaseSet) -> list[int]:
                 indices.append(names.index(key))
                 break
         else:
-            raise UnknownNameError(f"database {name!r} is not loaded in the checkpoint's environment ({', '.join(names)})")
+            raise UnknownNameError(
+                f"database {name!r} is not loaded in the checkpoint's environment ({', '.join(names)})"
+            )
     return indices
 
 
@@ -271,7 +293,9 @@ def _floats(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
     return dict(zip(metrics, values))
 
 
-def score(traj: Trajectory, env_database: torch.Tensor, env_index: torch.Tensor, reference: RealReference, config: EvalConfig) -> dict[str, dict]:
+def score(
+    traj: Trajectory, env_database: torch.Tensor, env_index: torch.Tensor, reference: RealReference, config: EvalConfig
+) -> dict[str, dict]:
     """Every metric of a recorded trajectory, per database and overall.
 
     env_database (N,) long: each character's index into the evaluated databases (reference
@@ -283,15 +307,28 @@ def score(traj: Trajectory, env_database: torch.Tensor, env_index: torch.Tensor,
     for d, name in enumerate(reference.names):
         rows = env_database == d
         part = traj.select(rows)
-        out[name] = _floats(trajectory_metrics(part, min_speed=config.min_speed, settle_steps=settle, assigned_database=env_index[rows]))
+        out[name] = _floats(
+            trajectory_metrics(part, min_speed=config.min_speed, settle_steps=settle, assigned_database=env_index[rows])
+        )
         windows.append(trajectory_windows(part, config.windows))
-    out[OVERALL] = _floats(trajectory_metrics(traj, min_speed=config.min_speed, settle_steps=settle, assigned_database=env_index))
+    out[OVERALL] = _floats(
+        trajectory_metrics(traj, min_speed=config.min_speed, settle_steps=settle, assigned_database=env_index)
+    )
     for name, values in reference.generated(windows).items():
         out[name].update(values)
     return out
 
 
-def evaluate_checkpoint(policy: TrainedPolicy, dbset: DatabaseSet, reference: RealReference, *, num_envs: int, device: str, config: EvalConfig, progress: Callable[[int], None] | None = None) -> dict:
+def evaluate_checkpoint(
+    policy: TrainedPolicy,
+    dbset: DatabaseSet,
+    reference: RealReference,
+    *,
+    num_envs: int,
+    device: str,
+    config: EvalConfig,
+    progress: Callable[[int], None] | None = None,
+) -> dict:
     """Roll out one trained policy (:func:`~racon_warp.learning.policy.load_policy`) on the
     suite and score it (a report entry)."""
     path = policy.path
@@ -301,10 +338,14 @@ def evaluate_checkpoint(policy: TrainedPolicy, dbset: DatabaseSet, reference: Re
     build_s = time.perf_counter() - t0
     steps = min(config.steps, int(env.max_episode_length))
     if steps < config.steps:
-        log.warning("%s: horizon capped at the checkpoint's episode length, %d steps (%.1f s)", path, steps, steps / CONTROL_HZ)
+        log.warning(
+            "%s: horizon capped at the checkpoint's episode length, %d steps (%.1f s)", path, steps, steps / CONTROL_HZ
+        )
     local = dbset.env_database(num_envs)
     tdev = torch.device(env.torch_device)
-    env_index = torch.as_tensor(_env_indices(env, dbset), dtype=torch.long, device=tdev)[torch.as_tensor(local, device=tdev)]
+    env_index = torch.as_tensor(_env_indices(env, dbset), dtype=torch.long, device=tdev)[
+        torch.as_tensor(local, device=tdev)
+    ]
     schedule = make_schedule(
         config.suite, num_steps=steps, speed_pools=[clip_speeds(db) for db in dbset.databases], env_database=local,
         interval=env.interval, seed=config.seed, config=config.suites,
@@ -326,7 +367,13 @@ def evaluate_checkpoint(policy: TrainedPolicy, dbset: DatabaseSet, reference: Re
     stopped = None
     if ran < steps:
         stopped = "every character's first episode had ended"
-        log.info("%s: stopped after %d of %d steps: %s (a fall or a time-out), and no metric reads a later step", path, ran, steps, stopped)
+        log.info(
+            "%s: stopped after %d of %d steps: %s (a fall or a time-out), and no metric reads a later step",
+            path,
+            ran,
+            steps,
+            stopped,
+        )
     metrics = score(traj, torch.as_tensor(local, device=tdev), env_index, reference, config)
     return {
         "checkpoint": str(path),
@@ -337,7 +384,11 @@ def evaluate_checkpoint(policy: TrainedPolicy, dbset: DatabaseSet, reference: Re
         "steps_run": ran,
         "stopped_early": stopped,
         "metrics": metrics,
-        "timing": {"build_s": build_s, "rollout_s": rollout_s, "env_steps_per_s": ran * num_envs / max(rollout_s, 1e-9)},
+        "timing": {
+            "build_s": build_s,
+            "rollout_s": rollout_s,
+            "env_steps_per_s": ran * num_envs / max(rollout_s, 1e-9),
+        },
     }
 
 
@@ -366,13 +417,19 @@ def evaluate(
     """
     if not checkpoints:
         raise RaconError("give at least one checkpoint")
-    policies = [c if isinstance(c, TrainedPolicy) else load_policy(c) for c in checkpoints]  # every one checked before any rollout
+    policies = [
+        c if isinstance(c, TrainedPolicy) else load_policy(c) for c in checkpoints
+    ]  # every one checked before any rollout
     fractions = dbset.fractions(num_envs)
     reference = RealReference(dbset, fractions, config, "cpu")
     entries = []
     for i, policy in enumerate(policies):
         tick = (lambda t, i=i: progress(i, t)) if progress is not None else None
-        entries.append(evaluate_checkpoint(policy, dbset, reference, num_envs=num_envs, device=device, config=config, progress=tick))
+        entries.append(
+            evaluate_checkpoint(
+                policy, dbset, reference, num_envs=num_envs, device=device, config=config, progress=tick
+            )
+        )
     for entry, label in zip(entries, unique_labels(entries)):
         entry["label"] = label
     return {

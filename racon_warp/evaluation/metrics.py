@@ -48,10 +48,21 @@ def velocity_errors(
     cross = d[..., 0] * v[..., 1] - d[..., 1] * v[..., 0]
     angle = torch.rad2deg(torch.atan2(cross, along).abs())
     moving = mask & (command_speed >= min_speed) & (torch.linalg.vector_norm(v, dim=-1) >= min_speed)
-    return {"mve": _masked_mean(error, mask), "speed_along": _masked_mean(along, mask), "heading_error_deg": _masked_mean(angle, moving)}
+    return {
+        "mve": _masked_mean(error, mask),
+        "speed_along": _masked_mean(along, mask),
+        "heading_error_deg": _masked_mean(angle, moving),
+    }
 
 
-def facing_error_deg(command_direction: torch.Tensor, command_speed: torch.Tensor, root_rot: torch.Tensor, mask: torch.Tensor, *, min_speed: float = 0.1) -> torch.Tensor:
+def facing_error_deg(
+    command_direction: torch.Tensor,
+    command_speed: torch.Tensor,
+    root_rot: torch.Tensor,
+    mask: torch.Tensor,
+    *,
+    min_speed: float = 0.1,
+) -> torch.Tensor:
     """Mean absolute angle [deg] between the command direction and the pelvis heading, over the
     masked samples whose commanded speed is at least ``min_speed`` [m/s].
 
@@ -115,11 +126,15 @@ def trajectory_metrics(
     out = velocity_errors(traj.command_direction, traj.command_speed, traj.root_lin_vel, mask, min_speed=min_speed)
     settled = mask & (steps_since_command_change(traj.command_direction, traj.command_speed) >= settle_steps)
     out["mve_settled"] = velocity_errors(traj.command_direction, traj.command_speed, traj.root_lin_vel, settled)["mve"]
-    out["facing_error_deg"] = facing_error_deg(traj.command_direction, traj.command_speed, traj.root_rot, mask, min_speed=min_speed)
+    out["facing_error_deg"] = facing_error_deg(
+        traj.command_direction, traj.command_speed, traj.root_rot, mask, min_speed=min_speed
+    )
     out["command_speed"] = _masked_mean(traj.command_speed, mask)
     out.update(episode_metrics(traj.dones, traj.terminated, fps=traj.fps))
     if traj.ref_root_lin_vel is not None:
-        retr = velocity_errors(traj.command_direction, traj.command_speed, traj.ref_root_lin_vel, mask, min_speed=min_speed)
+        retr = velocity_errors(
+            traj.command_direction, traj.command_speed, traj.ref_root_lin_vel, mask, min_speed=min_speed
+        )
         out.update({f"retr_{k}": v for k, v in retr.items()})
     if assigned_database is not None and traj.database is not None:
         out["assigned_db_fraction"] = 100.0 * _masked_mean(traj.database == assigned_database[None, :], mask)

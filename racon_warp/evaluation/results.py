@@ -17,9 +17,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..errors import RaconError
 from ..learning.checkpoint import RUN_LOG
 from .table import markdown_table, paper_sections
-from ..errors import RaconError
 
 log = logging.getLogger(__name__)
 
@@ -51,14 +51,20 @@ def training_record(checkpoint: str | Path, iteration: int) -> TrainingRecord:
     checkpoint), the last line counts. Unreadable lines are skipped (and said)."""
     path = Path(checkpoint).parent / RUN_LOG
     if not path.is_file():
-        return TrainingRecord(iteration=iteration, env_steps=None, wall_s=None, note=f"no {RUN_LOG} beside the checkpoint")
+        return TrainingRecord(
+            iteration=iteration, env_steps=None, wall_s=None, note=f"no {RUN_LOG} beside the checkpoint"
+        )
     lines: dict[int, tuple[float, float, str]] = {}
     bad = 0
     for text in path.read_text(errors="replace").splitlines():
         try:
             row = json.loads(text)
             device = row.get("device", "")
-            lines[int(row["iteration"])] = (float(row["perf/env_steps_per_s"]) * float(row["perf/iteration_s"]), float(row["perf/iteration_s"]), device if isinstance(device, str) else "")
+            lines[int(row["iteration"])] = (
+                float(row["perf/env_steps_per_s"]) * float(row["perf/iteration_s"]),
+                float(row["perf/iteration_s"]),
+                device if isinstance(device, str) else "",
+            )
         except (ValueError, KeyError, TypeError, AttributeError):
             bad += 1
     if bad:
@@ -85,7 +91,9 @@ def results_markdown(report: dict, records: Sequence[TrainingRecord], *, date: s
     row per checkpoint with its training record. ``records`` in the report's checkpoint order."""
     entries = report["checkpoints"]
     if len(records) != len(entries):
-        raise RaconError(f"results_markdown needs one training record per checkpoint, got {len(records)} for {len(entries)}")
+        raise RaconError(
+            f"results_markdown needs one training record per checkpoint, got {len(records)} for {len(entries)}"
+        )
     out = [
         RESULTS_MARKER,
         "# Results",
@@ -109,7 +117,12 @@ def results_markdown(report: dict, records: Sequence[TrainingRecord], *, date: s
             entry["label"], f"`{entry['config']}`", f"`{entry['checkpoint']}`", str(record.iteration), steps, _duration(record.wall_s),
             ", ".join(record.cards) or "not recorded", record.note or "-",
         ])  # fmt: skip
-    out += [markdown_table(["Method", "config", "checkpoint", "iteration", "env-steps", "training wall time", "card", "note"], body), ""]
+    out += [
+        markdown_table(
+            ["Method", "config", "checkpoint", "iteration", "env-steps", "training wall time", "card", "note"], body
+        ),
+        "",
+    ]
     out += [
         (
             "Env-steps and wall time: the sum over the checkpoint's training iterations in its run folder's "

@@ -32,9 +32,9 @@ import numpy as np
 import torch
 
 from ..constants import CONTROL_HZ
+from ..errors import RaconError
 from ..motion.database import MotionDatabase
 from ..options import Suite, choices
-from ..errors import RaconError
 
 SUITES = choices(Suite)
 
@@ -77,7 +77,9 @@ class SuiteConfig:
                 raise RaconError(f"SuiteConfig.{name} must satisfy 0 <= low <= high <= 1, got {(a, b)}")
         a, b = self.paper_speed_range
         if not 0 <= a <= b:
-            raise RaconError(f"SuiteConfig.paper_speed_range must satisfy 0 <= low <= high, got {self.paper_speed_range}")
+            raise RaconError(
+                f"SuiteConfig.paper_speed_range must satisfy 0 <= low <= high, got {self.paper_speed_range}"
+            )
         if not self.paper_switch or min(self.paper_switch) < 0:
             raise RaconError(f"SuiteConfig.paper_switch must be non-empty speeds >= 0, got {self.paper_switch}")
 
@@ -144,7 +146,9 @@ def make_schedule(
     if env_database.ndim != 1 or len(env_database) == 0:
         raise RaconError(f"env_database must have shape (N >= 1,), got {env_database.shape}")
     if env_database.min() < 0 or env_database.max() >= len(speed_pools):
-        raise RaconError(f"env_database indexes {len(speed_pools)} speed pools, got indices {env_database.min()}..{env_database.max()}")
+        raise RaconError(
+            f"env_database indexes {len(speed_pools)} speed pools, got indices {env_database.min()}..{env_database.max()}"
+        )
     for i, pool in enumerate(speed_pools):
         if len(pool) == 0:
             raise RaconError(f"speed pool {i} is empty (a database without clips)")

@@ -93,12 +93,23 @@ def paper_tables(report: dict) -> dict[str, list[dict]]:
     keys = [k for k, _, _ in PAPER_COLUMNS]
     for db in [*report["databases"], OVERALL]:
         real = report["real_motion"][db]
-        rows = [{"method": "Real Motion", **{k: real.get(k) if k in ("fid", "mmodality") else None for k in keys}, "fid_interval": real.get("fid_interval")}]
+        rows = [
+            {
+                "method": "Real Motion",
+                **{k: real.get(k) if k in ("fid", "mmodality") else None for k in keys},
+                "fid_interval": real.get("fid_interval"),
+            }
+        ]
         for entry in report["checkpoints"]:
             m = entry["metrics"][db]
             rows.append({"method": entry["label"], **{k: m.get(k) for k in keys}})
             if entry["uses_retrieval"]:
-                rows.append({"method": f"{entry['label']} (s_retr)", **{k: m.get("retr_mve") if k == "mve" else None for k in keys}})
+                rows.append(
+                    {
+                        "method": f"{entry['label']} (s_retr)",
+                        **{k: m.get("retr_mve") if k == "mve" else None for k in keys},
+                    }
+                )
         tables[db] = rows
     return tables
 
@@ -145,8 +156,17 @@ def markdown(report: dict) -> str:
             body.append([entry["label"], db] + [_cell(m.get(k), d) for k, _, d in ALL_COLUMNS])
     for db in [*report["databases"], OVERALL]:
         real = report["real_motion"][db]
-        body.append(["Real Motion", db] + [_cell(real.get(k), d) if k in ("fid", "fid_held_out", "mmodality", "windows") else "-" for k, _, d in ALL_COLUMNS])
+        body.append(
+            ["Real Motion", db]
+            + [
+                _cell(real.get(k), d) if k in ("fid", "fid_held_out", "mmodality", "windows") else "-"
+                for k, _, d in ALL_COLUMNS
+            ]
+        )
     out += [markdown_table(["Method", "Database"] + [h for _, h, _ in ALL_COLUMNS], body), ""]
-    timing = [f"- {e['label']}: {_steps_run(e)}, rollout {e['timing']['rollout_s']:.1f} s ({e['timing']['env_steps_per_s']:.0f} env-steps/s), build {e['timing']['build_s']:.1f} s" for e in report["checkpoints"]]
+    timing = [
+        f"- {e['label']}: {_steps_run(e)}, rollout {e['timing']['rollout_s']:.1f} s ({e['timing']['env_steps_per_s']:.0f} env-steps/s), build {e['timing']['build_s']:.1f} s"
+        for e in report["checkpoints"]
+    ]
     out += ["Timing:", *timing, "", "Definitions: docs/metrics.md."]
     return "\n".join(out) + "\n"

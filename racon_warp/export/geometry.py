@@ -53,7 +53,9 @@ def character_shapes(asset: str | Path = ASSET_PATH) -> tuple[BodyShape, ...]:
             continue
         kind = kinds.get(builder.shape_type[s])
         if kind is None:
-            raise ValueError(f"{asset}: shape {builder.shape_label[s]!r} has type {builder.shape_type[s]}, not one of {', '.join(KINDS)}")
+            raise ValueError(
+                f"{asset}: shape {builder.shape_label[s]!r} has type {builder.shape_type[s]}, not one of {', '.join(KINDS)}"
+            )
         tf = builder.shape_transform[s]
         scale = tuple(float(x) for x in builder.shape_scale[s])
         shapes.append(

@@ -122,7 +122,11 @@ def panel_tags(series: Series) -> list[tuple[Panel, list[str]]]:
     """The panels that have data, each with its tags (sorted), in :data:`PANELS` order."""
     panels, taken = [], set()
     for panel in PANELS:
-        tags = sorted(t for t in series if t not in taken and np.isfinite(series[t][1]).any() and any(fnmatch.fnmatchcase(t, p) for p in panel.tags))
+        tags = sorted(
+            t
+            for t in series
+            if t not in taken and np.isfinite(series[t][1]).any() and any(fnmatch.fnmatchcase(t, p) for p in panel.tags)
+        )
         taken.update(tags)
         if tags:
             panels.append((panel, tags))
@@ -154,19 +158,29 @@ def draw_run(series: Series, title: str):
             ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False)  # beside the curves
+        ax.legend(
+            fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False
+        )  # beside the curves
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
     fig.suptitle(title)
     return fig
 
 
-def plot_run(run_dir: str | Path, out: str | Path | None = None, title: str | None = None, overwrite: bool = True) -> Path:
+def plot_run(
+    run_dir: str | Path, out: str | Path | None = None, title: str | None = None, overwrite: bool = True
+) -> Path:
     """Draw the run's curves into one PNG (default ``RUN_DIR/curves.png``), written atomically;
     an existing file is replaced only with ``overwrite`` or when racon wrote it."""
     run_dir = Path(run_dir)
     series = load_run_scalars(run_dir)
-    out = check_output_file(run_dir / "curves.png" if out is None else out, "plot", suffixes=(".png",), overwrite=overwrite, ours=written_by_racon)
+    out = check_output_file(
+        run_dir / "curves.png" if out is None else out,
+        "plot",
+        suffixes=(".png",),
+        overwrite=overwrite,
+        ours=written_by_racon,
+    )
     try:
         fig = draw_run(series, title or str(run_dir))
     except RaconError as e:

@@ -91,7 +91,9 @@ def _change_points(values: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate([[0, len(values) - 1], change, change + 1]))
 
 
-def build_stage(trajectory: Trajectory, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0):
+def build_stage(
+    trajectory: Trajectory, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0
+):
     """An in-memory ``Usd.Stage`` of the trajectory's characters ``env_ids`` (default: all).
 
     ``spacing`` [m] shifts character e (and its ghost) by ``e * spacing`` along y with a
@@ -118,7 +120,10 @@ def build_stage(trajectory: Trajectory, env_ids=None, shapes: tuple[BodyShape, .
     stage.SetEndTimeCode(max(frames - 1, 0))
     world = UsdGeom.Xform.Define(stage, "/World")
     stage.SetDefaultPrim(world.GetPrim())
-    stage.GetRootLayer().customLayerData = {"racon:fps": float(traj.fps), "racon:databases": Vt.StringArray(list(traj.database_names))}
+    stage.GetRootLayer().customLayerData = {
+        "racon:fps": float(traj.fps),
+        "racon:databases": Vt.StringArray(list(traj.database_names)),
+    }
     ground = UsdGeom.Mesh.Define(stage, "/World/Ground")
     ground.CreatePointsAttr([Gf.Vec3f(-20, -20, 0), Gf.Vec3f(20, -20, 0), Gf.Vec3f(20, 20, 0), Gf.Vec3f(-20, 20, 0)])
     ground.CreateFaceVertexCountsAttr([4])
@@ -141,7 +146,12 @@ def build_stage(trajectory: Trajectory, env_ids=None, shapes: tuple[BodyShape, .
             pos = pos.astype(np.float64)
             for b in range(num_bodies):
                 samples.append((translate[b].GetPath(), [Gf.Vec3d(*p) for p in pos[:, b]]))
-                samples.append((orient[b].GetPath(), [Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])) for q in rot[:, b]]))
+                samples.append(
+                    (
+                        orient[b].GetPath(),
+                        [Gf.Quatf(float(q[3]), float(q[0]), float(q[1]), float(q[2])) for q in rot[:, b]],
+                    )
+                )
             keep = _change_points(traj.database[:, e])
             frame_colors = {int(k): palette[int(traj.database[k, e])] for k in keep}
             samples.extend((c.GetPath(), frame_colors) for c in colors)
@@ -152,7 +162,11 @@ def build_stage(trajectory: Trajectory, env_ids=None, shapes: tuple[BodyShape, .
             ("racon:database", Sdf.ValueTypeNames.String, [traj.database_names[int(d)] for d in traj.database[:, e]]),
             ("racon:retrieved", Sdf.ValueTypeNames.Bool, [bool(r) for r in traj.retrieved[:, e]]),
             ("racon:done", Sdf.ValueTypeNames.Bool, [bool(r) for r in traj.dones[:, e]]),
-            ("racon:commandDirection", Sdf.ValueTypeNames.Float2, [Gf.Vec2f(*map(float, d)) for d in traj.command_direction[:, e]]),
+            (
+                "racon:commandDirection",
+                Sdf.ValueTypeNames.Float2,
+                [Gf.Vec2f(*map(float, d)) for d in traj.command_direction[:, e]],
+            ),
             ("racon:commandSpeed", Sdf.ValueTypeNames.Float, [float(s) for s in traj.command_speed[:, e]]),
         )
         for name, type_name, values in custom:
@@ -166,7 +180,13 @@ def build_stage(trajectory: Trajectory, env_ids=None, shapes: tuple[BodyShape, .
     return stage
 
 
-def write_usd(trajectory: Trajectory, path: str | Path, env_ids=None, shapes: tuple[BodyShape, ...] | None = None, spacing: float = 0.0) -> Path:
+def write_usd(
+    trajectory: Trajectory,
+    path: str | Path,
+    env_ids=None,
+    shapes: tuple[BodyShape, ...] | None = None,
+    spacing: float = 0.0,
+) -> Path:
     """Write the trajectory as a time-sampled stage (``.usda`` text, ``.usd``/``.usdc`` binary),
     atomically: the file appears complete or not at all. See :func:`build_stage`."""
     path = check_output_file(path, "USD", suffixes=SUFFIXES)

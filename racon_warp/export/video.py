@@ -102,7 +102,9 @@ def look_at_quat(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return quat.from_matrix(np.stack([right, up, -forward], axis=1))
 
 
-def stick_position(direction: np.ndarray, speed: float, eye: np.ndarray, target: np.ndarray, max_speed: float) -> tuple[float, float]:
+def stick_position(
+    direction: np.ndarray, speed: float, eye: np.ndarray, target: np.ndarray, max_speed: float
+) -> tuple[float, float]:
     """Command stick deflection (x right, y up, each in [-1, 1]) as seen from the camera: the
     world-frame ``direction`` (2,) scaled by ``speed / max_speed`` (clipped to 1), expressed in
     the camera's ground frame (up = the camera's forward projected on the ground)."""
@@ -127,7 +129,9 @@ def _font(size: int):
         return ImageFont.load_default()
 
 
-def draw_overlay(image: np.ndarray, *, database: str, speed: float, stick: tuple[float, float], time_s: float, clip: int) -> np.ndarray:
+def draw_overlay(
+    image: np.ndarray, *, database: str, speed: float, stick: tuple[float, float], time_s: float, clip: int
+) -> np.ndarray:
     """The image (H, W, 3) uint8 with the overlay: the active database (name on a swatch of its
     colour), the commanded speed, time and clip at the top left; the command stick (a circle,
     a dot at the deflection ``stick``) at the bottom right."""
@@ -142,10 +146,17 @@ def draw_overlay(image: np.ndarray, *, database: str, speed: float, stick: tuple
     sw = int(12 * scale)
     draw.rectangle([pad, pad, pad + sw, pad + sw], fill=_rgb255(database_color(database)), outline=(20, 20, 20))
     draw.text((2 * pad + sw, pad - 1), f"db: {database}", fill=(15, 15, 15), font=font)
-    draw.text((pad, 2 * pad + sw), f"cmd {speed:.2f} m/s   t {time_s:5.2f} s   clip {clip}", fill=(15, 15, 15), font=font)
+    draw.text(
+        (pad, 2 * pad + sw), f"cmd {speed:.2f} m/s   t {time_s:5.2f} s   clip {clip}", fill=(15, 15, 15), font=font
+    )
     radius = int(26 * scale)
     cx, cy = w - pad - radius, h - pad - radius
-    draw.ellipse([cx - radius, cy - radius, cx + radius, cy + radius], outline=(30, 30, 30), width=max(1, int(2 * scale)), fill=(235, 235, 235))
+    draw.ellipse(
+        [cx - radius, cy - radius, cx + radius, cy + radius],
+        outline=(30, 30, 30),
+        width=max(1, int(2 * scale)),
+        fill=(235, 235, 235),
+    )
     sx, sy = cx + stick[0] * radius, cy - stick[1] * radius
     draw.line([cx, cy, sx, sy], fill=(30, 30, 30), width=max(1, int(2 * scale)))
     dot = max(2, int(5 * scale))
@@ -171,7 +182,9 @@ class TrajectoryRenderer:
         r, g, b, a = SKY_RGBA
         self.camera.default_clear_data = SensorCamera.ClearData(clear_color=r | g << 8 | b << 16 | a << 24)
         w, h = config.width, config.height
-        self._rays = SensorCamera.compute_camera_rays_pinhole(w, h, camera_fov=math.radians(config.fov_deg), device=self.device)
+        self._rays = SensorCamera.compute_camera_rays_pinhole(
+            w, h, camera_fov=math.radians(config.fov_deg), device=self.device
+        )
         self._color = self.camera.allocate_image_color(2, w, h)
         self._depth = self.camera.allocate_image_depth(2, w, h)
         self._shape = self.camera.allocate_image_shape_index(2, w, h)
@@ -200,21 +213,38 @@ class TrajectoryRenderer:
         return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
-def render_trajectory(trajectory: Trajectory, config: VideoConfig = VideoConfig(), progress=None, renderer: TrajectoryRenderer | None = None) -> list[np.ndarray]:
+def render_trajectory(
+    trajectory: Trajectory,
+    config: VideoConfig = VideoConfig(),
+    progress=None,
+    renderer: TrajectoryRenderer | None = None,
+) -> list[np.ndarray]:
     """Every frame of character ``config.env`` with overlay, each (height, width, 3) uint8."""
     e = config.env
     if not 0 <= e < trajectory.num_envs:
         raise RaconError(f"VideoConfig.env {e} outside the trajectory's {trajectory.num_envs} characters")
-    traj = trajectory.require(*EXPORT_FIELDS, "database_names").select([e]).numpy()  # only the filmed character to the host
+    traj = (
+        trajectory.require(*EXPORT_FIELDS, "database_names").select([e]).numpy()
+    )  # only the filmed character to the host
     renderer = renderer or TrajectoryRenderer(config)
     eye, target = follow_camera(traj.body_pos[:, 0, 0], traj.fps, config)
     frames = []
     for k in range(traj.num_steps):
         name = traj.database_name(k)
-        image = renderer.render(traj.body_pos[k, 0], traj.body_rot[k, 0], traj.ref_body_pos[k, 0], traj.ref_body_rot[k, 0], name, eye[k], target[k])
+        image = renderer.render(
+            traj.body_pos[k, 0],
+            traj.body_rot[k, 0],
+            traj.ref_body_pos[k, 0],
+            traj.ref_body_rot[k, 0],
+            name,
+            eye[k],
+            target[k],
+        )
         speed = float(traj.command_speed[k, 0])
         stick = stick_position(traj.command_direction[k, 0], speed, eye[k], target[k], config.max_stick_speed)
-        frames.append(draw_overlay(image, database=name, speed=speed, stick=stick, time_s=k / traj.fps, clip=int(traj.clip[k, 0])))
+        frames.append(
+            draw_overlay(image, database=name, speed=speed, stick=stick, time_s=k / traj.fps, clip=int(traj.clip[k, 0]))
+        )
         if progress is not None:
             progress(k)
     return frames
@@ -235,7 +265,9 @@ def check_video_path(path: str | Path, overwrite: bool = True) -> Path:
     existing file only with ``overwrite`` or when racon wrote it)."""
     path = check_output_file(path, "video", suffixes=SUFFIXES, overwrite=overwrite, ours=written_by_racon)
     if path.suffix.lower() == ".mp4" and ffmpeg_executable() is None:
-        raise RaconError(f"writing {path} needs ffmpeg: pip install imageio-ffmpeg, or put ffmpeg on PATH; .gif works without it")
+        raise RaconError(
+            f"writing {path} needs ffmpeg: pip install imageio-ffmpeg, or put ffmpeg on PATH; .gif works without it"
+        )
     return path
 
 
@@ -254,16 +286,33 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: float) -> Path:
     if path.suffix.lower() == ".gif":
         from PIL import Image
 
-        images = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE) for f in frames]
+        images = [
+            Image.fromarray(f).quantize(colors=255, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+            for f in frames
+        ]
         durations = gif_durations_ms(len(frames), fps)
-        return atomic_write(path, lambda f: images[0].save(f, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0, disposal=1, comment=MARK))
+        return atomic_write(
+            path,
+            lambda f: images[0].save(
+                f,
+                format="GIF",
+                save_all=True,
+                append_images=images[1:],
+                duration=durations,
+                loop=0,
+                disposal=1,
+                comment=MARK,
+            ),
+        )
     h, w = frames[0].shape[:2]
     with atomic_output(path) as tmp:  # ffmpeg writes to a path
         cmd = [
             ffmpeg_executable(), "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}",
             "-r", f"{fps}", "-i", "-", "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-metadata", f"comment={MARK}", "-f", "mp4", str(tmp),
         ]  # fmt: skip
-        proc = subprocess.run(cmd, input=b"".join(np.ascontiguousarray(f).tobytes() for f in frames), capture_output=True)
+        proc = subprocess.run(
+            cmd, input=b"".join(np.ascontiguousarray(f).tobytes() for f in frames), capture_output=True
+        )
         if proc.returncode != 0:
             raise RaconError(f"ffmpeg could not write {path}: {proc.stderr.decode(errors='replace').strip()[-300:]}")
     return path

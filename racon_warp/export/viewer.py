@@ -70,7 +70,9 @@ def database_for_key(key: str, names: Sequence[str]) -> str | None:
     return None
 
 
-def command_from_stick(x: float, y: float, camera_yaw: float, max_speed: float, dead_zone: float = 0.15) -> tuple[float, float] | None:
+def command_from_stick(
+    x: float, y: float, camera_yaw: float, max_speed: float, dead_zone: float = 0.15
+) -> tuple[float, float] | None:
     """(direction [deg] world, speed [m/s]) from a gamepad stick (x right, y forward, each in
     [-1, 1]): camera-relative direction, speed proportional to the deflection beyond the dead
     zone, up to ``max_speed``. None inside the dead zone."""
@@ -89,7 +91,9 @@ def check_viewer_available() -> None:
     try:
         import pyglet  # noqa: F401  (Newton's ViewerGL draws through pyglet)
     except ImportError:
-        raise RaconError("the interactive viewer needs pyglet: pip install -e '.[viewer]'; or use --headless --script FILE") from None
+        raise RaconError(
+            "the interactive viewer needs pyglet: pip install -e '.[viewer]'; or use --headless --script FILE"
+        ) from None
     if os.name == "posix" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise RaconError("no display for the interactive viewer (DISPLAY is not set); use --headless --script FILE")
 
@@ -139,7 +143,9 @@ class ViewerControls:
         if name is not None:
             self.requested_database = name
 
-    def update(self, held: Iterable[str], camera_yaw: float, stick: tuple[float, float] | None = None) -> tuple[float, float]:
+    def update(
+        self, held: Iterable[str], camera_yaw: float, stick: tuple[float, float] | None = None
+    ) -> tuple[float, float]:
         """(direction [deg], speed [m/s]) for this frame from the held keys or a stick (x, y)."""
         if not self.scripted:
             from_stick = command_from_stick(*stick, camera_yaw, self.max_speed) if stick is not None else None
@@ -161,7 +167,13 @@ def _first(extras: dict, key: str) -> np.ndarray:
     return extras[key][0].detach().cpu().numpy()
 
 
-def run_viewer(session: PlaySession, script: PlayScript | None = None, max_speed: float = 4.0, camera_distance: float = 4.0, viewer=None) -> None:
+def run_viewer(
+    session: PlaySession,
+    script: PlayScript | None = None,
+    max_speed: float = 4.0,
+    camera_distance: float = 4.0,
+    viewer=None,
+) -> None:
     """Newton's GL viewer (or ``viewer``, any object with ViewerGL's methods used here) steered
     by keyboard or gamepad through :class:`ViewerControls`; with a script, the script drives the
     commands. Shows the first character and its ghost, coloured by database, the camera
@@ -181,7 +193,10 @@ def run_viewer(session: PlaySession, script: PlayScript | None = None, max_speed
     track = script.track(10**7) if script is not None else None
     pad = _first_gamepad() if track is None else None
     viewer.renderer.register_key_press(lambda symbol, modifiers: controls.on_key(_key_name(symbol)))
-    log.info("keys: arrows steer (relative to the camera), +/- speed, 0 stop, %s", ", ".join(f"{i + 1} {n}" for i, n in enumerate(names[:9])))
+    log.info(
+        "keys: arrows steer (relative to the camera), +/- speed, 0 stop, %s",
+        ", ".join(f"{i + 1} {n}" for i, n in enumerate(names[:9])),
+    )
     target = np.zeros(3)
     while viewer.is_running():
         camera_yaw = math.radians(viewer.camera.yaw)

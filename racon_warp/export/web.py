@@ -187,7 +187,9 @@ class CommandPage:
         names = controls.database_names
         gui = server.gui
         with gui.add_folder("Command", order=-1.0):
-            self.direction = gui.add_slider("direction [deg]", min=0.0, max=359.0, step=1.0, initial_value=0.0, hint="world frame, 0 = +x, 90 = +y")
+            self.direction = gui.add_slider(
+                "direction [deg]", min=0.0, max=359.0, step=1.0, initial_value=0.0, hint="world frame, 0 = +x, 90 = +y"
+            )
             self.speed = gui.add_slider("speed [m/s]", min=0.0, max=float(max_speed), step=0.05, initial_value=0.0)
             self.database = gui.add_dropdown("database", options=list(names), initial_value=names[0])
             self.status = gui.add_markdown("")
@@ -202,13 +204,23 @@ class CommandPage:
         self.database.on_update(lambda e: e.client is None or controls.on_database(self.database.value))
         for key in (*KEYS, *SPEED_KEYS, *(str(i + 1) for i in range(min(len(names), 9)))):
             command = gui.add_command(f"key {key}", hotkey=key)
-            command.on_trigger(lambda e, key=key: controls.on_page_key(key, _camera_yaw(e.client)) if e.client is not None else None)
+            command.on_trigger(
+                lambda e, key=key: controls.on_page_key(key, _camera_yaw(e.client)) if e.client is not None else None
+            )
         scene = server.scene
         self.frame = scene.add_frame("/racon_command", show_axes=False)
         ring = np.linspace(0.0, 2.0 * math.pi, 65)
-        points = np.stack([np.cos(ring), np.sin(ring), np.full_like(ring, 0.01)], axis=1) * [STICK_RADIUS_M, STICK_RADIUS_M, 1.0]
-        scene.add_line_segments("/racon_command/ring", np.stack([points[:-1], points[1:]], axis=1), colors=(60, 60, 60), thickness=0.01)
-        self.arrow = scene.add_line_segments("/racon_command/arrow", np.zeros((1, 2, 3)), colors=(200, 40, 40), thickness=0.03)
+        points = np.stack([np.cos(ring), np.sin(ring), np.full_like(ring, 0.01)], axis=1) * [
+            STICK_RADIUS_M,
+            STICK_RADIUS_M,
+            1.0,
+        ]
+        scene.add_line_segments(
+            "/racon_command/ring", np.stack([points[:-1], points[1:]], axis=1), colors=(60, 60, 60), thickness=0.01
+        )
+        self.arrow = scene.add_line_segments(
+            "/racon_command/arrow", np.zeros((1, 2, 3)), colors=(200, 40, 40), thickness=0.03
+        )
         self.handle = scene.add_transform_controls(
             "/racon_command/stick", scale=0.35, active_axes=(True, True, False), disable_rotations=True, disable_sliders=True,
             translation_limits=((-STICK_RADIUS_M, STICK_RADIUS_M), (-STICK_RADIUS_M, STICK_RADIUS_M), (0.0, 0.0)),
@@ -245,7 +257,9 @@ class CommandPage:
             if self.database.value != selected:
                 self.database.value = selected
             if step % 8 == 0:
-                self.status.content = f"**{database}** · {direction:.0f}° at {speed:.2f} m/s · clip {clip} · t {step / CONTROL_HZ:.1f} s"
+                self.status.content = (
+                    f"**{database}** · {direction:.0f}° at {speed:.2f} m/s · clip {clip} · t {step / CONTROL_HZ:.1f} s"
+                )
         target = np.array([float(root[0]), float(root[1]), CAMERA_TARGET_HEIGHT_M])
         clients = self.server.get_clients()
         if self._target is None or set(clients) - self._placed:
@@ -262,7 +276,9 @@ class CommandPage:
             # the offset would shrink with every move)
             for client in clients.values():
                 look_at = np.asarray(client.camera.look_at, np.float64)
-                orbit = self._orbit if self._orbit is not None else np.asarray(client.camera.position, np.float64) - look_at
+                orbit = (
+                    self._orbit if self._orbit is not None else np.asarray(client.camera.position, np.float64) - look_at
+                )
                 if self._orbit is not None or np.linalg.norm(target - look_at) > CAMERA_RECENTER_M:
                     with client.atomic():  # position first: viser moves look_at along with it
                         client.camera.position = target + orbit
@@ -292,7 +308,9 @@ def run_web_viewer(
         check_web_available()
         from newton.viewer import ViewerViser
 
-        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner on stdout (which --json keeps for its line)
+        with contextlib.redirect_stdout(
+            io.StringIO()
+        ):  # viser prints a banner on stdout (which --json keeps for its line)
             viewer = ViewerViser(host=host, port=port, label="racon play", verbose=False)
     shown = min(session.num_envs, MAX_SHOWN)
     if shown < session.num_envs:
@@ -304,7 +322,12 @@ def run_web_viewer(
     viewer.set_world_offsets((0.0, 0.0, 0.0))  # the ghost where the character is, not beside it
     names = session.database_names
     controls = WebControls(names, max_speed, scripted=script is not None)
-    page = CommandPage(viewer.server, controls, max_speed, place_camera=lambda position, pitch, yaw: viewer.set_camera(wp.vec3(*position), pitch, yaw))
+    page = CommandPage(
+        viewer.server,
+        controls,
+        max_speed,
+        place_camera=lambda position, pitch, yaw: viewer.set_camera(wp.vec3(*position), pitch, yaw),
+    )
     track = script.track(num_steps or 10**7) if script is not None else None
     command_log = CommandLog()
     log.info("play in a browser: %s (on a remote machine: ssh -L %d:localhost:%d HOST, then http://localhost:%d); Ctrl-C ends",
@@ -327,12 +350,18 @@ def run_web_viewer(
                 if chosen is not None:
                     session.switch_database(chosen)
                 extras = session.step()
-                seen = {key: extras[key][:shown].detach().cpu().numpy() for key in _SHOWN}  # the characters shown, to the host
-                scene.set_pose(seen["body_pos"] + spacing, seen["body_rot"], seen["ref_body_pos"] + spacing, seen["ref_body_rot"])
+                seen = {
+                    key: extras[key][:shown].detach().cpu().numpy() for key in _SHOWN
+                }  # the characters shown, to the host
+                scene.set_pose(
+                    seen["body_pos"] + spacing, seen["body_rot"], seen["ref_body_pos"] + spacing, seen["ref_body_rot"]
+                )
                 for character, index in enumerate(seen["database"]):
                     scene.set_database(names[int(index)], character)
                 database = names[int(seen["database"][0])]
-                page.show(seen["body_pos"][0, 0], database, session.active_database or database, k, int(seen["clip"][0]))
+                page.show(
+                    seen["body_pos"][0, 0], database, session.active_database or database, k, int(seen["clip"][0])
+                )
             viewer.begin_frame(session.step_count / CONTROL_HZ)
             viewer.log_state(scene.state)
             viewer.end_frame()

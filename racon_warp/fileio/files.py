@@ -88,7 +88,12 @@ def _remove_stale_temps(path: Path) -> None:
     for old in path.parent.glob(f".{glob.escape(path.name)}{TEMP_MARK}*.tmp"):
         try:
             st = old.lstat()
-            if ours.fullmatch(old.name) and stat.S_ISREG(st.st_mode) and st.st_uid == os.getuid() and now - st.st_mtime > STALE_TEMP_S:
+            if (
+                ours.fullmatch(old.name)
+                and stat.S_ISREG(st.st_mode)
+                and st.st_uid == os.getuid()
+                and now - st.st_mtime > STALE_TEMP_S
+            ):
                 old.unlink()
         except OSError:
             pass
@@ -147,7 +152,9 @@ def _npy_header(f: BinaryIO, where: str) -> tuple[tuple[int, ...], bool, np.dtyp
         if version in ((2, 0), (3, 0)):
             return np.lib.format.read_array_header_2_0(f)
     except Exception as e:  # numpy parses the header with ast.literal_eval (no code runs), which raises many types
-        raise RaconError(f"{where}: not a numpy array file (bad .npy header: {type(e).__name__}: {str(e)[:200]})") from None
+        raise RaconError(
+            f"{where}: not a numpy array file (bad .npy header: {type(e).__name__}: {str(e)[:200]})"
+        ) from None
     raise RaconError(f"{where}: unsupported .npy format version {version}")
 
 
@@ -210,10 +217,14 @@ def read_npz(
         with zipfile.ZipFile(path) as z:
             members = z.infolist()
             if len(members) > MAX_NPZ_MEMBERS:
-                raise RaconError(f"{path}: {len(members)} archive members, more than the {MAX_NPZ_MEMBERS} of a {what} (MAX_NPZ_MEMBERS)")
+                raise RaconError(
+                    f"{path}: {len(members)} archive members, more than the {MAX_NPZ_MEMBERS} of a {what} (MAX_NPZ_MEMBERS)"
+                )
             total = sum(info.file_size for info in members)
             if total > max_bytes:
-                raise RaconError(f"{path}: declares {total} bytes of arrays, more than the {max_bytes} accepted for a {what} ({limit_name})")
+                raise RaconError(
+                    f"{path}: declares {total} bytes of arrays, more than the {max_bytes} accepted for a {what} ({limit_name})"
+                )
             check_memory(total, str(path), f"its {len(members)} arrays")
             arrays = {}
             for info in sorted(members, key=lambda i: i.file_size):
@@ -232,7 +243,16 @@ def read_npz(
         raise
     except FileNotFoundError:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, OSError, EOFError, ValueError, NotImplementedError, RuntimeError) as e:
+    except (
+        zipfile.BadZipFile,
+        zipfile.LargeZipFile,
+        zlib.error,
+        OSError,
+        EOFError,
+        ValueError,
+        NotImplementedError,
+        RuntimeError,
+    ) as e:
         raise RaconError(f"{path}: not a readable {what} (.npz archive; truncated?): {e}") from None
 
 
@@ -254,7 +274,11 @@ def check_output_file(
     while make_folder and not folder.exists() and folder != folder.parent:
         folder = folder.parent
     if not folder.is_dir():
-        raise RaconError(f"cannot write {path}: folder {folder} does not exist" if not folder.exists() else f"cannot write {path}: {folder} is not a folder")
+        raise RaconError(
+            f"cannot write {path}: folder {folder} does not exist"
+            if not folder.exists()
+            else f"cannot write {path}: {folder} is not a folder"
+        )
     if not os.access(folder, os.W_OK | os.X_OK):
         raise RaconError(f"cannot write {path}: folder {folder} is not writable")
     if path.is_dir():
@@ -268,4 +292,14 @@ def check_output_file(
     return path
 
 
-__all__ = ["MAX_ARRAY_FILE_BYTES", "atomic_write", "check_output_file", "current_umask", "make_temp_dir", "parse_json", "read_json", "read_npy", "read_npz"]
+__all__ = [
+    "MAX_ARRAY_FILE_BYTES",
+    "atomic_write",
+    "check_output_file",
+    "current_umask",
+    "make_temp_dir",
+    "parse_json",
+    "read_json",
+    "read_npy",
+    "read_npz",
+]

@@ -39,7 +39,15 @@ class _Brief(reprlib.Repr):
 
     def __init__(self):
         super().__init__()  # Python 3.11's takes no limits
-        self.maxlevel, self.maxtuple, self.maxlist, self.maxdict, self.maxstring, self.maxother, self.maxlong = 4, 8, 8, 6, 60, 60, 40
+        self.maxlevel, self.maxtuple, self.maxlist, self.maxdict, self.maxstring, self.maxother, self.maxlong = (
+            4,
+            8,
+            8,
+            6,
+            60,
+            60,
+            40,
+        )
 
     def repr_bytes(self, x: bytes, level: int) -> str:  # reprlib would repr the whole of it
         return repr(x[: self.maxstring]) + ("..." if len(x) > self.maxstring else "")
@@ -53,7 +61,11 @@ def same(value, expected) -> bool:
     """``value == expected`` for plain values and tuples of them, types included, without asking
     an array or pseudo-object to compare itself."""
     if isinstance(expected, tuple):
-        return isinstance(value, tuple) and len(value) == len(expected) and all(same(v, e) for v, e in zip(value, expected, strict=True))
+        return (
+            isinstance(value, tuple)
+            and len(value) == len(expected)
+            and all(same(v, e) for v, e in zip(value, expected, strict=True))
+        )
     return type(value) is type(expected) and value == expected
 
 
@@ -165,7 +177,9 @@ class PickleReader:
                     self.insert(container, content)
                 elif name in ("EMPTY_TUPLE", "TUPLE", "TUPLE1", "TUPLE2", "TUPLE3"):
                     n = _TUPLE_SIZES.get(name)
-                    self.stack.append(self.tuple(self.pop_mark() if n is None else [self.pop() for _ in range(n)][::-1]))
+                    self.stack.append(
+                        self.tuple(self.pop_mark() if n is None else [self.pop() for _ in range(n)][::-1])
+                    )
                 elif name in ("APPEND", "SETITEM"):
                     content = [self.pop() for _ in range(1 if name == "APPEND" else 2)][::-1]
                     self.insert(self.top(), content)
@@ -227,7 +241,9 @@ class PickleReader:
         value = self.memo[key]
         weight = self.weight(value)
         if weight is None:
-            raise self.refuse(f"a {self.describe(value)} referenced twice (our writers write each list, dict and array once)")
+            raise self.refuse(
+                f"a {self.describe(value)} referenced twice (our writers write each list, dict and array once)"
+            )
         self.charge(weight)
         return value
 
@@ -245,7 +261,9 @@ class PickleReader:
 
     def depth_checked(self, depth: int) -> int:
         if depth > self.max_depth[0]:
-            raise self.refuse(f"nests containers deeper than the {self.max_depth[0]} levels accepted ({self.max_depth[1]})")
+            raise self.refuse(
+                f"nests containers deeper than the {self.max_depth[0]} levels accepted ({self.max_depth[1]})"
+            )
         return depth
 
     # -- values and containers ----------------------------------------------------------------

@@ -28,11 +28,11 @@ import numpy as np
 import torch
 
 from ..character import load_skeleton, skeleton_fingerprint
-from ..limits import MAX_ACTION_DIM, MAX_ITERATION, MAX_OBS_DIM, reading
 from ..errors import RaconError
 from ..fileio.files import atomic_write
-from ..motion.database import CONTACT_RULES
 from ..fileio.pickle_data import Name, PickleReader, Pseudo, brief, same
+from ..limits import MAX_ACTION_DIM, MAX_ITERATION, MAX_OBS_DIM, reading
+from ..motion.database import CONTACT_RULES
 from ..retrieval.knn import METRICS
 
 log = logging.getLogger(__name__)
@@ -85,7 +85,16 @@ else is ignored."""
 POLICY_KEYS = ("actor_state_dict", "critic_state_dict")
 """Required keys of a PPO learner's entry (rsl-rl ``PPO.save``); ``optimizer_state_dict`` is
 optional (the compact resume checkpoint has none)."""
-_CHECKED_FINITE = ("controller", "retriever", "discriminator", "disc_optimizer", "retrieval", "env", "replay", "latents")
+_CHECKED_FINITE = (
+    "controller",
+    "retriever",
+    "discriminator",
+    "disc_optimizer",
+    "retrieval",
+    "env",
+    "replay",
+    "latents",
+)
 _PERIODIC = re.compile(r"model_(\d+)\.pt")
 
 
@@ -180,7 +189,11 @@ def run_files(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         return []
-    return sorted(p for p in folder.iterdir() if p.is_file() and (_PERIODIC.fullmatch(p.name) or p.name in ("model_last.pt", RUN_LOG)))
+    return sorted(
+        p
+        for p in folder.iterdir()
+        if p.is_file() and (_PERIODIC.fullmatch(p.name) or p.name in ("model_last.pt", RUN_LOG))
+    )
 
 
 def checkpoint_iteration(path: str | Path) -> int:
@@ -234,7 +247,14 @@ class _Storage(Pseudo):
 def _module_metadata(value) -> bool:
     """Whether ``value`` is what ``state_dict()`` puts in a state dict's ``_metadata``: the
     version of each module's entries, ``{module prefix: {'version': int}}``."""
-    return type(value) is OrderedDict and not vars(value) and all(isinstance(k, str) and type(v) is dict and all(isinstance(a, str) and type(b) is int for a, b in v.items()) for k, v in value.items())
+    return (
+        type(value) is OrderedDict
+        and not vars(value)
+        and all(
+            isinstance(k, str) and type(v) is dict and all(isinstance(a, str) and type(b) is int for a, b in v.items())
+            for k, v in value.items()
+        )
+    )
 
 
 class _CheckpointReader(PickleReader):
@@ -250,10 +270,16 @@ class _CheckpointReader(PickleReader):
     repeat their storage (stride 0) are counted by what a copy takes in :func:`_check_tensor_bytes`.
     """
 
-    admitted = {("collections", "OrderedDict"): "OrderedDict", ("torch._utils", "_rebuild_tensor_v2"): "rebuild_tensor"} | {("torch", name): name for name in _STORAGE_DTYPES}
+    admitted = {
+        ("collections", "OrderedDict"): "OrderedDict",
+        ("torch._utils", "_rebuild_tensor_v2"): "rebuild_tensor",
+    } | {("torch", name): name for name in _STORAGE_DTYPES}
 
     def __init__(self, path: Path, archive: zipfile.ZipFile, prefix: str):
-        super().__init__(max_depth=(MAX_CHECKPOINT_DEPTH, "MAX_CHECKPOINT_DEPTH"), max_items=(MAX_CHECKPOINT_VALUES, "MAX_CHECKPOINT_VALUES"))
+        super().__init__(
+            max_depth=(MAX_CHECKPOINT_DEPTH, "MAX_CHECKPOINT_DEPTH"),
+            max_items=(MAX_CHECKPOINT_VALUES, "MAX_CHECKPOINT_VALUES"),
+        )
         self.path, self.archive, self.prefix = path, archive, prefix
         self.storages: dict[str, _Storage] = {}
 
@@ -273,15 +299,37 @@ class _CheckpointReader(PickleReader):
     def build(self, obj, state):
         """BUILD: only the one ``torch.save`` writes, a state dict's ``_metadata`` (which
         ``load_state_dict`` hands to the modules), set once."""
-        if type(obj) is OrderedDict and not vars(obj) and isinstance(state, dict) and list(state) == ["_metadata"] and _module_metadata(state["_metadata"]):
+        if (
+            type(obj) is OrderedDict
+            and not vars(obj)
+            and isinstance(state, dict)
+            and list(state) == ["_metadata"]
+            and _module_metadata(state["_metadata"])
+        ):
             obj._metadata = state["_metadata"]
             return obj
         raise self.refuse(f"BUILD of a {self.describe(obj)} with state {brief(state)}")
 
     def persistent(self, pid) -> _Storage:
-        ok = isinstance(pid, tuple) and len(pid) == 5 and same(pid[0], "storage") and isinstance(pid[1], Name) and pid[1].name in _STORAGE_DTYPES
-        if not (ok and isinstance(pid[2], str) and _RECORD_KEY.fullmatch(pid[2]) and isinstance(pid[3], str) and _LOCATION.fullmatch(pid[3]) and type(pid[4]) is int and pid[4] >= 0):
-            raise self.refuse(f"persistent reference {brief(pid)} (a storage is ('storage', <one of {', '.join(_STORAGE_DTYPES)}>, key, device, size))")
+        ok = (
+            isinstance(pid, tuple)
+            and len(pid) == 5
+            and same(pid[0], "storage")
+            and isinstance(pid[1], Name)
+            and pid[1].name in _STORAGE_DTYPES
+        )
+        if not (
+            ok
+            and isinstance(pid[2], str)
+            and _RECORD_KEY.fullmatch(pid[2])
+            and isinstance(pid[3], str)
+            and _LOCATION.fullmatch(pid[3])
+            and type(pid[4]) is int
+            and pid[4] >= 0
+        ):
+            raise self.refuse(
+                f"persistent reference {brief(pid)} (a storage is ('storage', <one of {', '.join(_STORAGE_DTYPES)}>, key, device, size))"
+            )
         _, kind, key, _, numel = pid
         dtype = _STORAGE_DTYPES[kind.name]
         known = self.storages.get(key)
@@ -338,7 +386,9 @@ class _CheckpointReader(PickleReader):
             raise self.refuse(f"a tensor of size {size}: {numel} elements, more than torch can count in bytes")
         end = offset + sum((n - 1) * s for n, s in zip(size, stride, strict=True)) + 1 if numel else offset
         if end > storage.numel:
-            raise self.refuse(f"a tensor of size {size}, stride {stride} at offset {offset} reaches element {end} of storage {storage.key}, which holds {storage.numel}")
+            raise self.refuse(
+                f"a tensor of size {size}, stride {stride} at offset {offset} reaches element {end} of storage {storage.key}, which holds {storage.numel}"
+            )
         t = torch.empty(0, dtype=storage.dtype).set_(storage.storage, offset, size, stride)
         t.requires_grad = requires_grad
         return t
@@ -357,7 +407,11 @@ def read_archive(path: Path):
     except _ZIP_ERRORS + (ValueError,) as e:
         with open(path, "rb") as f:
             legacy = f.read(len(_LEGACY_MAGIC)) == _LEGACY_MAGIC
-        what = "a legacy (non-zip) torch file: load it with torch and save it again" if legacy else f"not a torch zip archive: {e}"
+        what = (
+            "a legacy (non-zip) torch file: load it with torch and save it again"
+            if legacy
+            else f"not a torch zip archive: {e}"
+        )
         raise CheckpointError(f"{path}: not a racon checkpoint ({what})") from None
     with archive:
         infos = archive.infolist()
@@ -368,7 +422,9 @@ def read_archive(path: Path):
         declared = sum(i.file_size for i in infos)
         if declared > size or any(i.compress_type != zipfile.ZIP_STORED for i in infos):
             # torch writes stored (uncompressed) records: their sizes must fit in the file itself
-            raise CheckpointError(f"{path}: not a racon checkpoint (compressed records, or {declared} bytes of records in a {size}-byte file)")
+            raise CheckpointError(
+                f"{path}: not a racon checkpoint (compressed records, or {declared} bytes of records in a {size}-byte file)"
+            )
         if len(set(names)) != len(names):
             raise CheckpointError(f"{path}: not a racon checkpoint (a zip entry appears twice)")
         if len(pickles) != 1:
@@ -380,7 +436,9 @@ def read_archive(path: Path):
         except _ZIP_ERRORS as e:
             raise CheckpointError(f"{path}: not a readable racon checkpoint (damaged zip archive: {e})") from None
         if byteorder != b"little":
-            raise CheckpointError(f"{path}: checkpoint refused: storages of byte order {brief(byteorder)} (racon reads little-endian checkpoints)")
+            raise CheckpointError(
+                f"{path}: checkpoint refused: storages of byte order {brief(byteorder)} (racon reads little-endian checkpoints)"
+            )
         return _CheckpointReader(path, archive, prefix).read(body)
 
 
@@ -390,7 +448,9 @@ def validate_checkpoint(ckpt, where: str) -> None:
         raise CheckpointError(f"{where}: not a racon checkpoint (holds a {type(ckpt).__name__}, not a dict)")
     version = ckpt.get("version")
     if type(version) is not int or version != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{where}: checkpoint version {version!r:.40}, this racon_warp reads version {CHECKPOINT_VERSION}")
+        raise CheckpointError(
+            f"{where}: checkpoint version {version!r:.40}, this racon_warp reads version {CHECKPOINT_VERSION}"
+        )
     for key, types in SCHEMA.items():
         if key not in ckpt:
             raise CheckpointError(f"{where}: key {key!r} is missing")
@@ -410,7 +470,9 @@ def validate_checkpoint(ckpt, where: str) -> None:
             dim = ckpt[sizes].get(name)
             if not isinstance(dim, int):
                 raise CheckpointError(f"{where}: key '{sizes}.{name}' must be an int > 0, got {brief(dim)}")
-            (MAX_OBS_DIM if sizes == "obs_dims" else MAX_ACTION_DIM).check(dim, where, f"key '{sizes}.{name}'", CheckpointError, low=1)
+            (MAX_OBS_DIM if sizes == "obs_dims" else MAX_ACTION_DIM).check(
+                dim, where, f"key '{sizes}.{name}'", CheckpointError, low=1
+            )
         learner = ckpt[name]
         if learner is not None:
             for key in POLICY_KEYS:
@@ -427,7 +489,9 @@ def validate_checkpoint(ckpt, where: str) -> None:
     if "replay" in ckpt:
         _check_replay(ckpt["replay"], where)
     if not isinstance(ckpt.get("commands_advanced", False), bool):
-        raise CheckpointError(f"{where}: key 'commands_advanced' must be True or False, got {type(ckpt['commands_advanced']).__name__}")
+        raise CheckpointError(
+            f"{where}: key 'commands_advanced' must be True or False, got {type(ckpt['commands_advanced']).__name__}"
+        )
     _check_tensor_bytes(ckpt, where)
     for key in _CHECKED_FINITE:
         _check_finite(ckpt.get(key), key, where)
@@ -441,23 +505,38 @@ def _check_databases(dbs, where: str) -> None:
             raise CheckpointError(f"{where}: key 'databases' must list database names (strings)")
         return
     for name, entry in dbs.items():
-        if not isinstance(name, str) or not isinstance(entry, dict) or not isinstance(entry.get("contacts"), str) or entry["contacts"] not in CONTACT_RULES:
-            raise CheckpointError(f"{where}: key 'databases.{name!s:.40}' must be {{'contacts': 'feet' or 'hands'}}, got {entry!r:.80}")
+        if (
+            not isinstance(name, str)
+            or not isinstance(entry, dict)
+            or not isinstance(entry.get("contacts"), str)
+            or entry["contacts"] not in CONTACT_RULES
+        ):
+            raise CheckpointError(
+                f"{where}: key 'databases.{name!s:.40}' must be {{'contacts': 'feet' or 'hands'}}, got {entry!r:.80}"
+            )
 
 
 def _check_retrieval(r, where: str) -> None:
     if not isinstance(r, dict) or not isinstance(r.get("metric"), str):
         raise CheckpointError(f"{where}: key 'retrieval' must be a dict with a string 'metric'")
     if r["metric"] not in METRICS:
-        raise CheckpointError(f"{where}: key 'retrieval.metric' must be one of {', '.join(METRICS)}, got {r['metric']!r:.40}")
+        raise CheckpointError(
+            f"{where}: key 'retrieval.metric' must be one of {', '.join(METRICS)}, got {r['metric']!r:.40}"
+        )
     lists = {}
     for key in ("key_mean", "key_std"):
         v = r.get(key)
-        if not isinstance(v, list | tuple) or not v or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
+        if (
+            not isinstance(v, list | tuple)
+            or not v
+            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+        ):
             raise CheckpointError(f"{where}: key 'retrieval.{key}' must be a non-empty list of numbers")
         lists[key] = v
     if len(lists["key_mean"]) != len(lists["key_std"]):
-        raise CheckpointError(f"{where}: keys 'retrieval.key_mean' and 'retrieval.key_std' differ in length ({len(lists['key_mean'])}, {len(lists['key_std'])})")
+        raise CheckpointError(
+            f"{where}: keys 'retrieval.key_mean' and 'retrieval.key_std' differ in length ({len(lists['key_mean'])}, {len(lists['key_std'])})"
+        )
     bad = [i for i, s in enumerate(lists["key_std"]) if not s > 0]
     if bad:
         raise CheckpointError(f"{where}: key 'retrieval.key_std[{bad[0]}]' must be > 0, got {lists['key_std'][bad[0]]}")
@@ -467,12 +546,16 @@ def _check_replay(r, where: str) -> None:
     """The replay's ring-buffer counters index its rows: they must lie within them."""
     data = r.get("data") if isinstance(r, dict) else None
     if not (isinstance(data, torch.Tensor) and data.is_floating_point() and data.dim() == 2):
-        raise CheckpointError(f"{where}: key 'replay' must be {{'data': (rows, dim) float tensor, 'size': int, 'head': int}}")
+        raise CheckpointError(
+            f"{where}: key 'replay' must be {{'data': (rows, dim) float tensor, 'size': int, 'head': int}}"
+        )
     rows = data.shape[0]
     for key, hi in (("size", rows), ("head", max(rows - 1, 0))):
         v = r.get(key)
         if type(v) is not int or not 0 <= v <= hi:
-            raise CheckpointError(f"{where}: key 'replay.{key}' must be an int in [0, {hi}] for {rows} rows, got {v!r:.40}")
+            raise CheckpointError(
+                f"{where}: key 'replay.{key}' must be an int in [0, {hi}] for {rows} rows, got {v!r:.40}"
+            )
 
 
 def rng_state(generators: dict[str, torch.Generator]) -> dict:
@@ -497,11 +580,15 @@ def check_rng_state(state, generators: dict[str, torch.Generator], where: str) -
     devices = {"rng.torch": "cpu"} | {f"rng.generators.{name}": g.device for name, g in generators.items()}
     for key, (saved, ours) in sizes.items():  # torch's own check raises a RuntimeError
         if saved.numel() != ours.numel():
-            raise CheckpointError(f"{where}: key {key!r} holds {saved.numel()} bytes, a generator state of this torch has {ours.numel()}")
+            raise CheckpointError(
+                f"{where}: key {key!r} holds {saved.numel()} bytes, a generator state of this torch has {ours.numel()}"
+            )
         try:  # a state of the right size may still be no state (an mt19937 state holds an index < 624): try it on a scratch generator
             torch.Generator(device=devices[key]).set_state(saved.clone())
         except RuntimeError as e:
-            raise CheckpointError(f"{where}: key {key!r} is not a generator state of this torch ({str(e).splitlines()[0][:120]})") from None
+            raise CheckpointError(
+                f"{where}: key {key!r} is not a generator state of this torch ({str(e).splitlines()[0][:120]})"
+            ) from None
 
 
 def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where: str) -> None:
@@ -511,7 +598,13 @@ def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where
     if state["cuda"] and torch.cuda.is_available():
         count = torch.cuda.device_count()
         if len(state["cuda"]) != count:  # a run moved to a host of another size: it continues, not bit for bit
-            log.warning("%s: the checkpoint holds the random state of %d CUDA devices, this machine has %d: the first %d are restored, so the continuation is not exact", where, len(state["cuda"]), count, min(count, len(state["cuda"])))
+            log.warning(
+                "%s: the checkpoint holds the random state of %d CUDA devices, this machine has %d: the first %d are restored, so the continuation is not exact",
+                where,
+                len(state["cuda"]),
+                count,
+                min(count, len(state["cuda"])),
+            )
         for device, cuda_state in enumerate(state["cuda"][:count]):
             torch.cuda.set_rng_state(cuda_state, device)
     for name, g in generators.items():
@@ -522,9 +615,20 @@ def _check_rng(r, where: str) -> None:
     def byte_tensor(t) -> bool:
         return isinstance(t, torch.Tensor) and t.dtype == torch.uint8 and t.dim() == 1
 
-    ok = isinstance(r, dict) and byte_tensor(r.get("torch")) and isinstance(r.get("cuda"), list) and isinstance(r.get("generators"), dict)
-    if not ok or not all(byte_tensor(t) for t in r["cuda"]) or not all(isinstance(k, str) and byte_tensor(t) for k, t in r["generators"].items()):
-        raise CheckpointError(f"{where}: key 'rng' must be {{'torch': bytes, 'cuda': [bytes], 'generators': {{name: bytes}}}} of uint8 tensors")
+    ok = (
+        isinstance(r, dict)
+        and byte_tensor(r.get("torch"))
+        and isinstance(r.get("cuda"), list)
+        and isinstance(r.get("generators"), dict)
+    )
+    if (
+        not ok
+        or not all(byte_tensor(t) for t in r["cuda"])
+        or not all(isinstance(k, str) and byte_tensor(t) for k, t in r["generators"].items())
+    ):
+        raise CheckpointError(
+            f"{where}: key 'rng' must be {{'torch': bytes, 'cuda': [bytes], 'generators': {{name: bytes}}}} of uint8 tensors"
+        )
 
 
 def _walk(tree, root: str, where: str):
@@ -538,10 +642,14 @@ def _walk(tree, root: str, where: str):
         name, v = stack.pop()
         seen += 1
         if seen > 1_000_000:
-            raise CheckpointError(f"{where}: {f'key {root!r}' if root else 'the checkpoint'} holds more than a million entries")
+            raise CheckpointError(
+                f"{where}: {f'key {root!r}' if root else 'the checkpoint'} holds more than a million entries"
+            )
         if isinstance(v, dict | list):
             if id(v) in containers:
-                raise CheckpointError(f"{where}: keys {containers[id(v)]!r} and {name!r} hold the same {type(v).__name__} (a checkpoint holds each dict and list once)")
+                raise CheckpointError(
+                    f"{where}: keys {containers[id(v)]!r} and {name!r} hold the same {type(v).__name__} (a checkpoint holds each dict and list once)"
+                )
             containers[id(v)] = name
         yield name, v
         if isinstance(v, dict):
@@ -581,7 +689,9 @@ def _check_normalizers(learner, root: str, where: str) -> None:
         if isinstance(v, torch.Tensor) and leaf in ("_std", "_var") and "normalizer" in name and v.is_floating_point():
             bad = v < 0
             if bool(bad.any()):
-                raise CheckpointError(f"{where}: key {name!r} must be >= 0 everywhere (a spread), got {float(v[bad].flatten()[0])}")
+                raise CheckpointError(
+                    f"{where}: key {name!r} must be >= 0 everywhere (a spread), got {float(v[bad].flatten()[0])}"
+                )
 
 
 NETWORK_SIZE_SLACK = 1 << 20
@@ -602,7 +712,11 @@ def check_network_sizes(ckpt: dict, config, where: str) -> None:
             continue
         widths = [ckpt["obs_dims"][name], *getattr(config, name).hidden_dims, ckpt["action_dims"][name]]
         declared = sum(a * b + b for a, b in zip(widths, widths[1:]))
-        stored = sum(v.numel() for _, v in _walk(learner["actor_state_dict"], "", where) if isinstance(v, torch.Tensor) and v.is_floating_point())
+        stored = sum(
+            v.numel()
+            for _, v in _walk(learner["actor_state_dict"], "", where)
+            if isinstance(v, torch.Tensor) and v.is_floating_point()
+        )
         if declared > 2 * stored + NETWORK_SIZE_SLACK:
             raise CheckpointError(
                 f"{where}: key 'config.{name}.hidden_dims' {brief(list(getattr(config, name).hidden_dims))} with {ckpt['obs_dims'][name]} inputs "

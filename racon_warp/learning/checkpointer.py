@@ -24,7 +24,14 @@ from tensordict import TensorDict
 
 from ..character import load_skeleton, skeleton_fingerprint
 from ..task.env import RaconEnv
-from .checkpoint import CHECKPOINT_VERSION, CheckpointError, check_rng_state, restore_rng_state, rng_state, save_checkpoint
+from .checkpoint import (
+    CHECKPOINT_VERSION,
+    CheckpointError,
+    check_rng_state,
+    restore_rng_state,
+    rng_state,
+    save_checkpoint,
+)
 from .configs import TrainConfig
 from .discriminator import Discriminator, DiscriminatorTrainer
 from .learners import Learners, load_networks, load_strictly
@@ -63,7 +70,9 @@ class TrainingRun(Protocol):
 def _load_ppo(algo, state: dict, where: str, what: str, optimizer: bool) -> None:
     """A PPO learner's actor and critic (and optimiser, when ``optimizer``) from its checkpoint
     entry (rsl-rl ``PPO.save``), strictly (:func:`load_strictly`)."""
-    load_strictly(lambda: algo.load(state, {"actor": True, "critic": True, "optimizer": optimizer}, strict=True), where, what)
+    load_strictly(
+        lambda: algo.load(state, {"actor": True, "critic": True, "optimizer": optimizer}, strict=True), where, what
+    )
 
 
 def _set_learning_rate(algo: PPO, lr: float) -> None:
@@ -106,14 +115,26 @@ class Checkpointer:
             "config": run.config.to_dict(),
             "skeleton": skeleton_fingerprint(load_skeleton()),
             "state_dim": env.state_dim,
-            "obs_dims": {"controller": run.controller_obs()["policy"].shape[1], "retriever": env.retriever_obs().shape[1]},
-            "action_dims": {"controller": env.num_actions, "retriever": env.num_retriever_actions if run.latents is None else run.latents.z.shape[1]},
+            "obs_dims": {
+                "controller": run.controller_obs()["policy"].shape[1],
+                "retriever": env.retriever_obs().shape[1],
+            },
+            "action_dims": {
+                "controller": env.num_actions,
+                "retriever": env.num_retriever_actions if run.latents is None else run.latents.z.shape[1],
+            },
             "databases": {name: {"contacts": db.contacts} for name, db in env.databases.items()},
-            "retrieval": {"key_mean": env.key_stats[0].tolist(), "key_std": env.key_stats[1].tolist(), "metric": run.config.env.retrieval.metric},
+            "retrieval": {
+                "key_mean": env.key_stats[0].tolist(),
+                "key_std": env.key_stats[1].tolist(),
+                "metric": run.config.env.retrieval.metric,
+            },
             "controller": ppo(run.controller),
             "retriever": ppo(run.retriever),
             "discriminator": run.discriminator.state_dict() if run.discriminator is not None else None,
-            "disc_optimizer": float_learning_rates(run.disc_trainer.optimizer.state_dict()) if (run.disc_trainer is not None and optimizers) else None,
+            "disc_optimizer": float_learning_rates(run.disc_trainer.optimizer.state_dict())
+            if (run.disc_trainer is not None and optimizers)
+            else None,
             **(self._resume_state() if optimizers else {}),
         }
 
@@ -132,7 +153,11 @@ class Checkpointer:
         (when it is small enough to store; a run resumed without it refills it, the one
         documented difference)."""
         run = self.runner
-        out = {"env": run.env.state_dict(), "rng": rng_state(self._generators()), "commands_advanced": run.env.commands_advanced}
+        out = {
+            "env": run.env.state_dict(),
+            "rng": rng_state(self._generators()),
+            "commands_advanced": run.env.commands_advanced,
+        }
         if run.latents is not None:
             out["latents"] = run.latents.state_dict()
         if run.disc_trainer is not None:
@@ -156,7 +181,9 @@ class Checkpointer:
             except ValueError as e:
                 raise CheckpointError(f"{where}: {e}") from None
             if "rng" not in ckpt:
-                raise CheckpointError(f"{where}: key 'rng' is missing (a checkpoint with an environment state holds its generators)")
+                raise CheckpointError(
+                    f"{where}: key 'rng' is missing (a checkpoint with an environment state holds its generators)"
+                )
             check_rng_state(ckpt["rng"], self._generators(), where)
             if run.latents is not None:
                 try:
@@ -182,7 +209,11 @@ class Checkpointer:
             if run.latents is not None:
                 run.latents.load_state_dict(ckpt["latents"])
             replay = ckpt.get("replay")
-            if replay is not None and run.disc_trainer is not None and replay["data"].shape == run.disc_trainer.replay.data.shape:
+            if (
+                replay is not None
+                and run.disc_trainer is not None
+                and replay["data"].shape == run.disc_trainer.replay.data.shape
+            ):
                 r = run.disc_trainer.replay
                 r.data.copy_(replay["data"])
                 r.size, r.head = int(replay["size"]), int(replay["head"])
@@ -220,11 +251,15 @@ class Checkpointer:
         dim = config.skills.latent_dim
         if source.skills is None or source.skills.latent_dim != dim:
             has = "no skill latents" if source.skills is None else f"{source.skills.latent_dim}-d skill latents"
-            raise CheckpointError(f"{where}: config {source.name!r} has {has}; {config.name!r} needs a controller of {dim}-d latents (an ase-llc checkpoint)")
+            raise CheckpointError(
+                f"{where}: config {source.name!r} has {has}; {config.name!r} needs a controller of {dim}-d latents (an ase-llc checkpoint)"
+            )
         for key in SKILL_ENV_KEYS:
             theirs, ours = getattr(source.env, key), getattr(config.env, key)
             if theirs != ours:
-                raise CheckpointError(f"{where}: its controller was trained with env.{key} = {theirs!r}, this run has {ours!r}")
+                raise CheckpointError(
+                    f"{where}: its controller was trained with env.{key} = {theirs!r}, this run has {ours!r}"
+                )
 
     # -- rollback -------------------------------------------------------------------------------
     def rollback_point(self) -> dict:
@@ -241,7 +276,9 @@ class Checkpointer:
         run = self.runner
         learners = [a for a in (run.controller, run.retriever) if a is not None]
         rates = [algo.learning_rate for algo in learners]
-        disc_rates = [] if run.disc_trainer is None else [float(g["lr"]) for g in run.disc_trainer.optimizer.param_groups]
+        disc_rates = (
+            [] if run.disc_trainer is None else [float(g["lr"]) for g in run.disc_trainer.optimizer.param_groups]
+        )
         self.load_state(copy.deepcopy(good), optimizers=True)
         for algo, lr in zip(learners, rates):
             _set_learning_rate(algo, lr * LR_BACKOFF)

@@ -47,8 +47,8 @@ from dataclasses import dataclass, field
 
 from ..errors import RaconError, RaconTypeError, UnknownNameError
 from ..limits import MAX_STEPS_PER_ITERATION, brief_value, check_network
-from ..options import Activation, Schedule, check_choice
 from ..motion.database import CLIP_FRAMES
+from ..options import Activation, Schedule, check_choice
 from ..task.config import DatabaseConfig, EnvConfig, RetrievalConfig
 from ..task.rewards import RewardConfig
 from .discriminator import DiscriminatorConfig
@@ -98,7 +98,14 @@ class PPOConfig:
         check_network(self.hidden_dims, "PPOConfig.hidden_dims")
         if not 0 < self.gamma <= 1 or not 0 <= self.lam <= 1:
             raise RaconError(f"PPOConfig.gamma must be in (0, 1] and lam in [0, 1], got {self.gamma}, {self.lam}")
-        for name in ("learning_rate", "init_std", "num_learning_epochs", "num_mini_batches", "clip_param", "desired_kl"):
+        for name in (
+            "learning_rate",
+            "init_std",
+            "num_learning_epochs",
+            "num_mini_batches",
+            "clip_param",
+            "desired_kl",
+        ):
             if not getattr(self, name) > 0:
                 raise RaconError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
         check_choice(self.schedule, Schedule, "PPOConfig.schedule")
@@ -139,11 +146,17 @@ class TrainConfig:
 
     def __post_init__(self):
         if not MAX_STEPS_PER_ITERATION.ok(self.steps_per_iteration, 1):
-            raise RaconError(f"TrainConfig.steps_per_iteration must be {MAX_STEPS_PER_ITERATION.span(1)}, got {brief_value(self.steps_per_iteration)}")
+            raise RaconError(
+                f"TrainConfig.steps_per_iteration must be {MAX_STEPS_PER_ITERATION.span(1)}, got {brief_value(self.steps_per_iteration)}"
+            )
         if self.steps_per_iteration % RETRIEVAL_INTERVAL:
-            raise RaconError(f"TrainConfig.steps_per_iteration must be a multiple of the retrieval interval {RETRIEVAL_INTERVAL}, got {self.steps_per_iteration}")
+            raise RaconError(
+                f"TrainConfig.steps_per_iteration must be a multiple of the retrieval interval {RETRIEVAL_INTERVAL}, got {self.steps_per_iteration}"
+            )
         if self.discriminator is not None and self.discriminator.history == 3 and not self.env.use_retrieval:
-            raise RaconError("discriminator.history 3 needs the retrieved reference (env.use_retrieval): use history 2 without retrieval")
+            raise RaconError(
+                "discriminator.history 3 needs the retrieved reference (env.use_retrieval): use history 2 without retrieval"
+            )
         if not self.learn_controller and not self.learn_retriever:
             raise RaconError("TrainConfig.learn_controller and learn_retriever are both false: nothing would learn")
         if self.skills is not None:
@@ -191,7 +204,9 @@ def _build(tp, value, path: str):
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is typing.Literal:  # an option (racon_warp.options): one of its values
         if value not in args:
-            raise RaconError(f"configuration key {path!r} must be one of {', '.join(map(str, args))}, got {value!r:.60}")
+            raise RaconError(
+                f"configuration key {path!r} must be one of {', '.join(map(str, args))}, got {value!r:.60}"
+            )
         return value
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
@@ -202,12 +217,16 @@ def _build(tp, value, path: str):
         return _build(arms[0], value, path)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
-            raise RaconTypeError(f"configuration key {path or tp.__name__!r} must be a mapping of {tp.__name__} fields, got {value!r:.60}")
+            raise RaconTypeError(
+                f"configuration key {path or tp.__name__!r} must be a mapping of {tp.__name__} fields, got {value!r:.60}"
+            )
         hints = typing.get_type_hints(tp)
         names = [f.name for f in dataclasses.fields(tp) if f.init]
         unknown = [_join(path, k) for k in value if k not in names]
         if unknown:
-            raise RaconError(f"unknown configuration key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; {tp.__name__} has {', '.join(names)}")
+            raise RaconError(
+                f"unknown configuration key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}; {tp.__name__} has {', '.join(names)}"
+            )
         return tp(**{k: _build(hints[k], v, _join(path, k)) for k, v in value.items()})
     if origin is tuple:
         if not isinstance(value, list | tuple):
@@ -226,7 +245,9 @@ def _build(tp, value, path: str):
     if accepted is None:
         raise RaconTypeError(f"configuration key {path!r}: unsupported field type {tp}")
     if not isinstance(value, accepted) or (tp is not bool and isinstance(value, bool)):
-        raise RaconTypeError(f"configuration key {path!r} must be {tp.__name__}, got {value!r:.60} ({type(value).__name__})")
+        raise RaconTypeError(
+            f"configuration key {path!r} must be {tp.__name__}, got {value!r:.60} ({type(value).__name__})"
+        )
     return float(value) if tp is float else value
 
 
@@ -250,7 +271,11 @@ def apply_overrides(config: TrainConfig, overrides: Iterable[str]) -> TrainConfi
         for i, part in enumerate(parents):
             child = node.get(part)
             if not isinstance(child, dict):
-                what = f"is None in configuration {config.name!r}" if part in node and child is None else "is not a configuration group"
+                what = (
+                    f"is None in configuration {config.name!r}"
+                    if part in node and child is None
+                    else "is not a configuration group"
+                )
                 raise RaconError(f"override {key!r}: {'.'.join(parents[: i + 1])!r} {what}")
             node = child
         node[leaf] = value
@@ -267,7 +292,9 @@ DRECON_WEIGHTS: dict[str, float] = {
     **{f"{body}_{axis}": w for body, w in (("right_hand", 0.5), ("left_hand", 0.5), ("right_foot", 1.5), ("left_foot", 1.5), ("head", 0.5)) for axis in "xyz"},
     "root_height": 1.0,
 }  # fmt: skip
-ASE_ENV = EnvConfig(databases=DatabaseConfig(names=("locomotion",)), use_retrieval=False, residual_actions=False, controller_goal=False)
+ASE_ENV = EnvConfig(
+    databases=DatabaseConfig(names=("locomotion",)), use_retrieval=False, residual_actions=False, controller_goal=False
+)
 """The environment of both ASE stages (the steering stage acts through the controller as it was
 pre-trained): no retrieval, absolute PD targets, a controller that sees its state and latent."""
 CONFIGS: dict[str, TrainConfig] = {
@@ -296,7 +323,6 @@ CONFIGS: dict[str, TrainConfig] = {
         retriever=PPOConfig(init_std=0.1), env=ASE_ENV.replace(rewards=RewardConfig(w_g=0.9, w_ref=0.0, w_prior=0.1)),
     ),
 }  # fmt: skip
-
 
 
 def get_config(name: str) -> TrainConfig:

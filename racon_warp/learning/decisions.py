@@ -32,7 +32,14 @@ class DecisionAccumulator:
         self.ended.zero_()
         self._alive.fill_(1.0)
 
-    def add(self, k: int, reward: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor, terminal_values: torch.Tensor | None = None) -> None:
+    def add(
+        self,
+        k: int,
+        reward: torch.Tensor,
+        dones: torch.Tensor,
+        time_outs: torch.Tensor,
+        terminal_values: torch.Tensor | None = None,
+    ) -> None:
         """Step k (0-based) of the interval: ``reward`` (N,) r_retr, ``dones`` (N,) bool episode
         ends after this step, ``time_outs`` (N,) float/bool of those ends that are time-outs,
         ``terminal_values`` (N,) V of the pre-reset state (used where a time-out happened)."""

@@ -26,15 +26,14 @@ import warp as wp
 from rsl_rl.modules import MLP
 from torch import nn
 
+from ..errors import RaconError
+from ..limits import Limit, brief_value, check_network
 from ..options import Activation, DiscriminatorLoss, check_choice
 from ..retrieval.table import FrameTable
 from ..task.features import StateFeatures
 from .graphs import CapturedStep, optimizer_inputs
 from .skills import unit_latents
-from ..limits import Limit, brief_value, check_network
 from .speed import DeviceCountNormalization, SpeedConfig, make_adam
-from ..errors import RaconError
-
 
 MAX_DISC_BATCH = Limit("MAX_DISC_BATCH", 1 << 20, "samples")
 """Largest discriminator batch (the default is 4,096; a million samples of a few hundred values
@@ -83,9 +82,16 @@ class DiscriminatorConfig:
             raise RaconError(f"DiscriminatorConfig.w_gp and w_logit must be >= 0, got {self.w_gp}, {self.w_logit}")
         if self.batch_size <= 0 or self.epochs <= 0 or self.max_updates <= 0 or self.replay_iterations <= 0:
             raise RaconError("DiscriminatorConfig.batch_size, epochs, max_updates and replay_iterations must be > 0")
-        for name, limit in (("batch_size", MAX_DISC_BATCH), ("replay_iterations", MAX_REPLAY_ITERATIONS), ("max_updates", MAX_DISC_UPDATES), ("epochs", MAX_DISC_EPOCHS)):
+        for name, limit in (
+            ("batch_size", MAX_DISC_BATCH),
+            ("replay_iterations", MAX_REPLAY_ITERATIONS),
+            ("max_updates", MAX_DISC_UPDATES),
+            ("epochs", MAX_DISC_EPOCHS),
+        ):
             if not limit.ok(getattr(self, name), 0):
-                raise RaconError(f"DiscriminatorConfig.{name} must be {limit.span(0)}, got {brief_value(getattr(self, name))}")
+                raise RaconError(
+                    f"DiscriminatorConfig.{name} must be {limit.span(0)}, got {brief_value(getattr(self, name))}"
+                )
 
     def update_steps(self, new_samples: int) -> int:
         """Optimiser steps for an iteration that produced ``new_samples`` policy samples."""
@@ -117,7 +123,9 @@ class Discriminator(nn.Module):
 
     def _check(self, x: torch.Tensor) -> None:
         if x.shape[-1] != self.input_dim:
-            raise RaconError(f"discriminator input must have {self.input_dim} features ({self.config.history} x {self.state_dim}), got {x.shape[-1]}")
+            raise RaconError(
+                f"discriminator input must have {self.input_dim} features ({self.config.history} x {self.state_dim}), got {x.shape[-1]}"
+            )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         self._check(x)
@@ -181,7 +189,9 @@ class DemoSampler:
         num_db = len(table.db_clip_count)
         w = torch.ones(num_db) if database_weights is None else torch.as_tensor(database_weights, dtype=torch.float32)
         if w.shape != (num_db,) or not bool(torch.all(w >= 0)) or float(w.sum()) <= 0:
-            raise RaconError(f"database_weights must be {num_db} non-negative numbers with a positive sum, got {database_weights}")
+            raise RaconError(
+                f"database_weights must be {num_db} non-negative numbers with a positive sum, got {database_weights}"
+            )
         self.database_probs = (w / w.sum()).to(dev)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
         self._features: dict[int, StateFeatures] = {}
@@ -201,7 +211,9 @@ class DemoSampler:
         feats = self._features.get(n * h)
         if feats is None:
             feats = self._features[n * h] = StateFeatures(n * h, wp.device_from_torch(self.device))
-        window = (frames[:, None] + torch.arange(h, device=frames.device)).reshape(-1)  # (n h,) row-major: sample, then frame
+        window = (frames[:, None] + torch.arange(h, device=frames.device)).reshape(
+            -1
+        )  # (n h,) row-major: sample, then frame
         return feats.from_frames(self.table.at(window)).clone().view(n, h * feats.layout.dim)
 
     def sample(self, n: int) -> torch.Tensor:
@@ -227,8 +239,15 @@ class DiscriminatorTrainer:
     are drawn outside the graph, on their own random streams."""
 
     def __init__(
-        self, disc: Discriminator, demo: DemoSampler, samples_per_iteration: int, device="cpu", seed: int = 0, reduce_grads=None,
-        speed: SpeedConfig = SpeedConfig(), encoder_weight: float | None = None,
+        self,
+        disc: Discriminator,
+        demo: DemoSampler,
+        samples_per_iteration: int,
+        device="cpu",
+        seed: int = 0,
+        reduce_grads=None,
+        speed: SpeedConfig = SpeedConfig(),
+        encoder_weight: float | None = None,
     ):
         if disc.latent_dim and encoder_weight is None:
             raise RaconError("a discriminator with an encoder needs the encoder loss's weight (encoder_weight)")
@@ -240,18 +259,30 @@ class DiscriminatorTrainer:
         self.config = disc.config
         self.device = torch.device(device)
         # one process only: the all-reduced gradients and normaliser statistics cannot be captured
-        graphed = speed.graph_discriminator and self.device.type == "cuda" and reduce_grads is None and not torch.distributed.is_initialized()
+        graphed = (
+            speed.graph_discriminator
+            and self.device.type == "cuda"
+            and reduce_grads is None
+            and not torch.distributed.is_initialized()
+        )
         # a captured step reads the step size from device memory, so that a rollback's smaller one applies
         lr = torch.tensor(self.config.learning_rate, device=self.device) if graphed else self.config.learning_rate
         self.optimizer = make_adam(disc.parameters(), lr, device, speed, capturable=graphed)
-        self.replay = ReplayBuffer(self.config.replay_iterations * samples_per_iteration, disc.input_dim + disc.latent_dim, device)
+        self.replay = ReplayBuffer(
+            self.config.replay_iterations * samples_per_iteration, disc.input_dim + disc.latent_dim, device
+        )
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self._graph: CapturedStep | None = None
         if graphed:
             b = self.config.batch_size
             self._demo_x = torch.zeros(b, disc.input_dim, device=self.device)
             self._policy_x = torch.zeros(b, self.replay.data.shape[1], device=self.device)
-            self._graph = CapturedStep(self.device, lambda: self.eager_step(self._demo_x, self._policy_x), self._graph_inputs, "the discriminator step")
+            self._graph = CapturedStep(
+                self.device,
+                lambda: self.eager_step(self._demo_x, self._policy_x),
+                self._graph_inputs,
+                "the discriminator step",
+            )
 
     def _graph_inputs(self) -> list:
         """What the captured step reads or bakes in besides the optimiser's (normaliser buffers,
@@ -294,7 +325,13 @@ class DiscriminatorTrainer:
         gp = gradient_penalty(disc, demo_n) if self.config.w_gp > 0 else torch.zeros((), device=demo_x.device)
         logit_reg = disc.mlp[-1].weight.square().sum()
         total = loss + 0.5 * self.config.w_gp * gp + self.config.w_logit * logit_reg
-        terms = {"disc_loss": loss, "grad_penalty": gp, "logit_reg": logit_reg, "logit_demo": d_demo, "logit_policy": d_policy}
+        terms = {
+            "disc_loss": loss,
+            "grad_penalty": gp,
+            "logit_reg": logit_reg,
+            "logit_demo": d_demo,
+            "logit_policy": d_policy,
+        }
         if disc.latent_dim:
             total = total + self.encoder_weight * encoder_loss
             terms["encoder_loss"] = encoder_loss
@@ -313,12 +350,31 @@ class DiscriminatorTrainer:
             self._graph.check()
         step = self.eager_step if self._graph is None else self._graphed_step
         for _ in range(steps):
-            terms = step(self.demo.sample(self.config.batch_size), self.replay.sample(self.config.batch_size, self.generator))
+            terms = step(
+                self.demo.sample(self.config.batch_size), self.replay.sample(self.config.batch_size, self.generator)
+            )
         with torch.no_grad():
             ld, lp = terms["logit_demo"], terms["logit_policy"]
-            health = [terms["disc_loss"], terms["grad_penalty"], terms["logit_reg"], (ld > 0).float().mean(), (lp < 0).float().mean(), ld.mean(), lp.mean()]
+            health = [
+                terms["disc_loss"],
+                terms["grad_penalty"],
+                terms["logit_reg"],
+                (ld > 0).float().mean(),
+                (lp < 0).float().mean(),
+                ld.mean(),
+                lp.mean(),
+            ]
             health = torch.stack(health + ([terms["encoder_loss"]] if "encoder_loss" in terms else []))
-        names = ("loss", "grad_penalty", "logit_reg", "accuracy_demo", "accuracy_policy", "mean_logit_demo", "mean_logit_policy", "encoder_loss")
+        names = (
+            "loss",
+            "grad_penalty",
+            "logit_reg",
+            "accuracy_demo",
+            "accuracy_policy",
+            "mean_logit_demo",
+            "mean_logit_policy",
+            "encoder_loss",
+        )
         stats = {f"disc/{k}": v for k, v in zip(names, health.tolist())}
         stats["disc/updates"] = float(steps)
         return stats

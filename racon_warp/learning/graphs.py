@@ -48,7 +48,9 @@ class CapturedStep(Generic[Outputs]):
 
     WARMUP_STEPS = 3
 
-    def __init__(self, device: torch.device, step: Callable[[], Outputs], inputs_now: Callable[[], list], name: str = "a step"):
+    def __init__(
+        self, device: torch.device, step: Callable[[], Outputs], inputs_now: Callable[[], list], name: str = "a step"
+    ):
         self.device = torch.device(device)
         self._step = step
         self._inputs_now = inputs_now
@@ -116,12 +118,17 @@ class CapturedStep(Generic[Outputs]):
         graph = torch.cuda.CUDAGraph()
         try:
             # thread-local: CUDA work of another thread (none of ours) cannot invalidate it
-            with torch.cuda.device(self.device), torch.cuda.graph(graph, stream=side, capture_error_mode="thread_local"):
+            with (
+                torch.cuda.device(self.device),
+                torch.cuda.graph(graph, stream=side, capture_error_mode="thread_local"),
+            ):
                 outputs = self._step()
         except RuntimeError as e:
             # something in the step cannot be captured (a host read, say): nothing recorded ran,
             # so the step runs eagerly, now and from here on
-            log.warning("CUDA graph capture of %s failed, running it eagerly: %s", self.name, str(e).splitlines()[0][:300])
+            log.warning(
+                "CUDA graph capture of %s failed, running it eagerly: %s", self.name, str(e).splitlines()[0][:300]
+            )
             self.failed = True
             current.wait_stream(side)
             return self._step()
@@ -137,6 +144,11 @@ def optimizer_inputs(optimizer: torch.optim.Optimizer) -> list:
     the hyperparameters fixed at capture (for :class:`CapturedStep`'s ``inputs_now``)."""
     inputs = [p for g in optimizer.param_groups for p in g["params"]] + [g["lr"] for g in optimizer.param_groups]
     inputs += [v for state in optimizer.state.values() for v in state.values() if isinstance(v, torch.Tensor)]
-    inputs += [tuple(tuple(g.get(k) for k in ("betas", "eps", "weight_decay", "amsgrad", "maximize")) for g in optimizer.param_groups)]
+    inputs += [
+        tuple(
+            tuple(g.get(k) for k in ("betas", "eps", "weight_decay", "amsgrad", "maximize"))
+            for g in optimizer.param_groups
+        )
+    ]
     inputs += [torch.get_float32_matmul_precision()]
     return inputs

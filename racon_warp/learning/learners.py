@@ -19,13 +19,13 @@ from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
 from ..constants import SEED_OFFSET_LATENTS, SEED_STRIDE_PER_RANK
+from ..errors import RaconError
 from ..task.env import RaconEnv
 from .checkpoint import CheckpointError
 from .configs import PPOConfig, TrainConfig
 from .discriminator import Discriminator
 from .ppo import SyncFreeGaussian
 from .skills import SkillLatents
-from ..errors import RaconError
 
 OBS_GROUPS = {"actor": ["policy"], "critic": ["policy"]}
 """rsl-rl observation groups: both networks read the flat ``policy`` observation."""
@@ -40,8 +40,21 @@ def make_actor(obs: TensorDict, num_actions: int, cfg: PPOConfig, sync_free: boo
     """The Gaussian policy network of a :class:`~racon_warp.learning.configs.PPOConfig` (one
     definition for training, play and export); ``sync_free`` samples actions without a host read
     (:class:`~.ppo.SyncFreeGaussian`, same samples)."""
-    dist = {"class_name": SyncFreeGaussian if sync_free else "GaussianDistribution", "init_std": cfg.init_std, "std_type": "log"}
-    return MLPModel(obs, OBS_GROUPS, "actor", num_actions, list(cfg.hidden_dims), cfg.activation, obs_normalization=True, distribution_cfg=dist)
+    dist = {
+        "class_name": SyncFreeGaussian if sync_free else "GaussianDistribution",
+        "init_std": cfg.init_std,
+        "std_type": "log",
+    }
+    return MLPModel(
+        obs,
+        OBS_GROUPS,
+        "actor",
+        num_actions,
+        list(cfg.hidden_dims),
+        cfg.activation,
+        obs_normalization=True,
+        distribution_cfg=dist,
+    )
 
 
 def make_critic(obs: TensorDict, cfg: PPOConfig) -> MLPModel:
@@ -98,12 +111,18 @@ class Learners:
         return env.retrieve(None)
 
 
-def build_learners(config: TrainConfig, env: RaconEnv, device: str, *, sync_free: bool = True, rank: int = 0) -> Learners:
+def build_learners(
+    config: TrainConfig, env: RaconEnv, device: str, *, sync_free: bool = True, rank: int = 0
+) -> Learners:
     """The networks of ``config`` for ``env``'s observation and action sizes on ``device``, drawn
     from torch's global generator in a fixed order (module docstring); the skill latents from
     their own generator, seeded by ``config.seed`` and ``rank``."""
     skills = config.skills
-    latents = None if skills is None else SkillLatents(env.num_envs, skills, device, seed=config.seed + SEED_OFFSET_LATENTS + rank)
+    latents = (
+        None
+        if skills is None
+        else SkillLatents(env.num_envs, skills, device, seed=config.seed + SEED_OFFSET_LATENTS + rank)
+    )
     learners = Learners(config, None, None, None, None, None, latents)  # type: ignore[arg-type]  (filled below)
     obs = learners.controller_obs(env)
     learners.controller_actor = make_actor(obs, env.num_actions, config.controller, sync_free=sync_free)
@@ -115,8 +134,12 @@ def build_learners(config: TrainConfig, env: RaconEnv, device: str, *, sync_free
         learners.retriever_critic = make_critic(robs, config.retriever)
     if config.discriminator is not None:
         if config.discriminator.history > env.disc_history:
-            raise RaconError(f"the discriminator's history {config.discriminator.history} needs more than the environment's samples of {env.disc_history} states")
-        learners.discriminator = Discriminator(env.state_dim, config.discriminator, latent_dim=0 if skills is None else skills.latent_dim).to(device)
+            raise RaconError(
+                f"the discriminator's history {config.discriminator.history} needs more than the environment's samples of {env.disc_history} states"
+            )
+        learners.discriminator = Discriminator(
+            env.state_dim, config.discriminator, latent_dim=0 if skills is None else skills.latent_dim
+        ).to(device)
     return learners
 
 
@@ -127,7 +150,9 @@ def load_strictly(load, where: str, what: str) -> None:
         load()
     except (RuntimeError, KeyError, ValueError) as e:
         first = " ".join(str(e).strip().splitlines()[:3])[:300]
-        raise CheckpointError(f"{where}: the {what} in it does not match this configuration's networks ({first})") from None
+        raise CheckpointError(
+            f"{where}: the {what} in it does not match this configuration's networks ({first})"
+        ) from None
 
 
 def load_networks(learners: Learners, ckpt: dict, where: str) -> list[str]:

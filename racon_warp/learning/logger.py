@@ -41,11 +41,17 @@ def check_run_entries(folder: Path) -> None:
     if not folder.is_dir():
         return
     for entry in folder.iterdir():
-        if entry.is_symlink() and (entry.name in RUN_ENTRIES or (entry.name.startswith("model_") and entry.name.endswith(".pt"))):
-            raise RaconError(f"{entry} is a symbolic link: racon writes its own files inside a run folder, never through a link (remove it, or choose another --out)")
+        if entry.is_symlink() and (
+            entry.name in RUN_ENTRIES or (entry.name.startswith("model_") and entry.name.endswith(".pt"))
+        ):
+            raise RaconError(
+                f"{entry} is a symbolic link: racon writes its own files inside a run folder, never through a link (remove it, or choose another --out)"
+            )
     log_file = folder / RUN_LOG
     if log_file.is_file() and log_file.stat().st_nlink > 1:
-        raise RaconError(f"{log_file} has other hard links: appending to it would change them too (copy it, or choose another --out)")
+        raise RaconError(
+            f"{log_file} has other hard links: appending to it would change them too (copy it, or choose another --out)"
+        )
 
 
 def open_log(path: Path):
@@ -56,7 +62,9 @@ def open_log(path: Path):
         fd = os.open(path, flags, 0o666)
     except OSError:
         if path.is_symlink():
-            raise RaconError(f"{path} is a symbolic link: racon writes its own files inside a run folder, never through a link") from None
+            raise RaconError(
+                f"{path} is a symbolic link: racon writes its own files inside a run folder, never through a link"
+            ) from None
         raise
     return os.fdopen(fd, "a")
 

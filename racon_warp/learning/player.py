@@ -63,4 +63,6 @@ class Player:
         an evaluation, play or export must stop rather than record a character driven by NaN.
         :meth:`play_step` calls it once per decision interval; a caller calls it after the last step."""
         if not bool(self._actions_finite):
-            raise CheckpointError(f"{self.source}: the controller's actions are not finite (NaN or inf) before play step {self.step_count}; the policy is refused")
+            raise CheckpointError(
+                f"{self.source}: the controller's actions are not finite (NaN or inf) before play step {self.step_count}; the policy is refused"
+            )

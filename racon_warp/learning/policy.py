@@ -64,7 +64,13 @@ class TrainedPolicy:
         stems = {"controller": "controller", "retriever": "steering" if self.config.skills is not None else "retriever"}
         return {name: stems[name] for name in POLICY_NETWORKS if self.checkpoint.get(name) is not None}
 
-    def open(self, num_envs: int, device: str = "cpu", databases: Sequence[str | Path | DatabaseRef] | None = None, seed: int = 0):
+    def open(
+        self,
+        num_envs: int,
+        device: str = "cpu",
+        databases: Sequence[str | Path | DatabaseRef] | None = None,
+        seed: int = 0,
+    ):
         """A :class:`~.player.Player` ready to step deterministically (``play_step``) with ``num_envs`` characters on ``device``: the checkpoint's configuration, retrieval
         statistics and weights; episodes start at zero, without random offsets or early
         termination on the reference (falls and time-outs only). ``databases``: what to load
@@ -75,7 +81,9 @@ class TrainedPolicy:
 
         refs = list(databases) if databases else self.training_databases()
         dbs = resolve_databases(refs)
-        config = self.config.with_env(randomize_episode_start=False, reference_termination_m=0.0, databases=DatabaseConfig(names=tuple(dbs))).replace(seed=seed)
+        config = self.config.with_env(
+            randomize_episode_start=False, reference_termination_m=0.0, databases=DatabaseConfig(names=tuple(dbs))
+        ).replace(seed=seed)
         env, learners = open_run(config, num_envs, device, databases=dbs, key_stats=retrieval_stats(self.checkpoint))
         load_networks(learners, self.checkpoint, str(self.path))
         return Player(learners, env, iteration=self.iteration, source=str(self.path))
@@ -100,7 +108,9 @@ def load_policy(path: str | Path) -> TrainedPolicy:
     actors are then tried (:func:`check_actions_finite`): a policy that acts NaN is refused here,
     naming the file, before any world is built."""
     policy = open_checkpoint(path)
-    with torch.random.fork_rng(devices=[]):  # the probe's networks draw their initial weights: the caller's generator stays as it was
+    with torch.random.fork_rng(
+        devices=[]
+    ):  # the probe's networks draw their initial weights: the caller's generator stays as it was
         check_actions_finite(policy_actors(policy), policy.checkpoint, str(policy.path))
     return policy
 
@@ -125,7 +135,9 @@ def check_actions_finite(actors: dict, ckpt: dict, where: str) -> None:
         with torch.inference_mode():
             actions = actor.as_jit()(obs)
         if not bool(torch.isfinite(actions).all()):
-            raise CheckpointError(f"{where}: the {name}'s actions are not finite (NaN or inf) on observations near its normaliser's mean; the policy is refused")
+            raise CheckpointError(
+                f"{where}: the {name}'s actions are not finite (NaN or inf) on observations near its normaliser's mean; the policy is refused"
+            )
 
 
 def policy_actors(policy: TrainedPolicy) -> dict:
@@ -169,7 +181,9 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
             # torch 2.13 marks torch.jit.script deprecated, but TorchScript is still what libtorch
             # (C++) loads and what rsl-rl's as_jit() model is written for; torch.export has no
             # drop-in file format for it yet.
-            warnings.filterwarnings("ignore", message=r"`torch\.jit\.script` is deprecated", category=DeprecationWarning)
+            warnings.filterwarnings(
+                "ignore", message=r"`torch\.jit\.script` is deprecated", category=DeprecationWarning
+            )
             torch.jit.script(actor.as_jit()).save(str(path))
         written.append(path)
         if onnx:
@@ -188,7 +202,9 @@ def _export_onnx(actor, path: Path) -> Path:
     onnx_log.setLevel(logging.ERROR)
     with warnings.catch_warnings():
         # Raised inside torch's own exporter (its pytree use), not by our call.
-        warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated", category=FutureWarning)
+        warnings.filterwarnings(
+            "ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated", category=FutureWarning
+        )
         try:
             torch.onnx.export(
                 model, model.get_dummy_inputs(), str(path), input_names=model.input_names, output_names=model.output_names,

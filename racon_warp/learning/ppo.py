@@ -37,7 +37,12 @@ class SyncFreeGaussian(GaussianDistribution):
     def sample(self) -> torch.Tensor:
         normal = self._distribution
         with torch.no_grad():
-            return torch.empty(normal.batch_shape, dtype=normal.loc.dtype, device=normal.loc.device).normal_().mul_(normal.scale).add_(normal.loc)
+            return (
+                torch.empty(normal.batch_shape, dtype=normal.loc.dtype, device=normal.loc.device)
+                .normal_()
+                .mul_(normal.scale)
+                .add_(normal.loc)
+            )
 
 
 class AuxiliaryLoss(Protocol):
@@ -66,7 +71,9 @@ class SyncFreePPO(PPO):
     mini-batch (ASE's diversity objective); :meth:`update` reports its mean under its name.
     """
 
-    def __init__(self, *args, speed: SpeedConfig = SpeedConfig(), auxiliary_loss: AuxiliaryLoss | None = None, **kwargs):
+    def __init__(
+        self, *args, speed: SpeedConfig = SpeedConfig(), auxiliary_loss: AuxiliaryLoss | None = None, **kwargs
+    ):
         super().__init__(*args, **kwargs)
         if self.rnd is not None or self.symmetry is not None or self.actor.is_recurrent or self.critic.is_recurrent:
             raise ValueError("SyncFreePPO supports feed-forward actor and critic without RND or symmetry extensions")
@@ -79,7 +86,13 @@ class SyncFreePPO(PPO):
         # one process only: the all-reduced gradients cannot be captured
         self._graphed = speed.graph_ppo and cuda and not self.is_multi_gpu
         # same parameters in the same order as rsl-rl's optimiser, stepped with the device step size
-        self.optimizer = make_adam([p for g in self.optimizer.param_groups for p in g["params"]], self._adam_lr, self.device, speed, capturable=self._graphed)
+        self.optimizer = make_adam(
+            [p for g in self.optimizer.param_groups for p in g["params"]],
+            self._adam_lr,
+            self.device,
+            speed,
+            capturable=self._graphed,
+        )
         self._graph: CapturedStep | None = None
         self._batch: RolloutStorage.Batch | None = None
         """The captured mini-batch step's static input buffers (built from the first mini-batch)."""
@@ -137,7 +150,12 @@ class SyncFreePPO(PPO):
                 continue
             if self._graph is None or self._batch.actions.shape != batch.actions.shape:
                 self._batch = _clone_batch(batch)
-                self._graph = CapturedStep(self.device, lambda: self._mini_batch_step(self._batch), self._graph_inputs, "the PPO mini-batch step")
+                self._graph = CapturedStep(
+                    self.device,
+                    lambda: self._mini_batch_step(self._batch),
+                    self._graph_inputs,
+                    "the PPO mini-batch step",
+                )
             _copy_batch(self._batch, batch)
             self._graph()
         obs = self.storage.observations.flatten(0, 1)
@@ -156,9 +174,13 @@ class SyncFreePPO(PPO):
         if self.normalize_advantage_per_mini_batch:
             with torch.no_grad():
                 advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision, dtype=torch.bfloat16):
+        with torch.amp.autocast(
+            device_type=torch.device(self.device).type, enabled=self.use_mixed_precision, dtype=torch.bfloat16
+        ):
             actor = self.actor
-            actor.distribution.update(actor.mlp(actor.get_latent(batch.observations, batch.masks, batch.hidden_states[0])))
+            actor.distribution.update(
+                actor.mlp(actor.get_latent(batch.observations, batch.masks, batch.hidden_states[0]))
+            )
             # rsl-rl samples (and discards) actions here; the same draw keeps the random
             # stream, and so the training, identical (SyncFreeGaussian: no device read)
             actor.distribution.sample()
@@ -200,7 +222,14 @@ class SyncFreePPO(PPO):
             self.desired_kl, self.schedule, self.clip_param, self.value_loss_coef, self.entropy_coef, self.max_grad_norm,
             self.use_clipped_value_loss, self.normalize_advantage_per_mini_batch, self.use_mixed_precision, self.auxiliary_loss,
         )  # fmt: skip
-        return optimizer_inputs(self.optimizer) + [self.lr_tensor, *self.actor.buffers(), *self.critic.buffers(), self.actor.training, self.critic.training, settings]
+        return optimizer_inputs(self.optimizer) + [
+            self.lr_tensor,
+            *self.actor.buffers(),
+            *self.critic.buffers(),
+            self.actor.training,
+            self.critic.training,
+            settings,
+        ]
 
     def save(self) -> dict:
         """As rsl-rl's, with the step size written as a float (loadable by rsl-rl's PPO)."""

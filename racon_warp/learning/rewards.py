@@ -90,7 +90,9 @@ def mutual_information_reward(mean_direction: torch.Tensor, latent: torch.Tensor
     """r_mi (N,) = kappa max(0, mu . z) from the encoder's unit mean directions mu (N, D) and
     the unit latents z (N, D) the step was taken under."""
     if mean_direction.shape != latent.shape or latent.dim() != 2:
-        raise ValueError(f"mean_direction and latent must both be (num_envs, D), got {tuple(mean_direction.shape)} and {tuple(latent.shape)}")
+        raise ValueError(
+            f"mean_direction and latent must both be (num_envs, D), got {tuple(mean_direction.shape)} and {tuple(latent.shape)}"
+        )
     f = wp.from_torch
     out = torch.empty(latent.shape[0], dtype=torch.float32, device=latent.device)
     wp.launch(
@@ -111,7 +113,9 @@ class StepRewards:
     """(N,) r_retr = w~_g r~_g + w_prior r_prior."""
 
 
-def policy_rewards(task: Mapping[str, torch.Tensor], learned: Mapping[str, torch.Tensor], config: RewardConfig, faulted: torch.Tensor) -> StepRewards:
+def policy_rewards(
+    task: Mapping[str, torch.Tensor], learned: Mapping[str, torch.Tensor], config: RewardConfig, faulted: torch.Tensor
+) -> StepRewards:
     """Both policies' rewards of a step from its task terms (the environment's, {name: (N,)}),
     its learned terms ({``r_prior``, ``r_mi``: (N,)}) and the weights of ``config``; zero where
     ``faulted`` (N,) bool. The sums run in this order (task part first) so that a change of where

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
-from ..errors import RaconError
 
+from ..errors import RaconError
 from ..limits import MAX_ACTION_DIM, brief_value
 
 
@@ -51,7 +51,9 @@ class SkillConfig:
 
     def __post_init__(self):
         if not MAX_ACTION_DIM.ok(self.latent_dim, 2):  # the steering policy's actions are the latent
-            raise RaconError(f"SkillConfig.latent_dim must be {MAX_ACTION_DIM.span(2)}, got {brief_value(self.latent_dim)}")
+            raise RaconError(
+                f"SkillConfig.latent_dim must be {MAX_ACTION_DIM.span(2)}, got {brief_value(self.latent_dim)}"
+            )
         if not 1 <= self.resample_min_steps <= self.resample_max_steps:
             raise RaconError(
                 f"SkillConfig.resample_min_steps and resample_max_steps must satisfy 1 <= min <= max, got {self.resample_min_steps}, {self.resample_max_steps}"
@@ -60,7 +62,9 @@ class SkillConfig:
             if not getattr(self, name) > 0:
                 raise RaconError(f"SkillConfig.{name} must be > 0, got {getattr(self, name)}")
         if not self.diversity_weight >= 0 or not self.diversity_target > 0:
-            raise RaconError(f"SkillConfig.diversity_weight must be >= 0 and diversity_target > 0, got {self.diversity_weight}, {self.diversity_target}")
+            raise RaconError(
+                f"SkillConfig.diversity_weight must be >= 0 and diversity_target > 0, got {self.diversity_weight}, {self.diversity_target}"
+            )
 
 
 UNIT_EPS = 1e-6
@@ -103,7 +107,9 @@ class SkillLatents:
         """New latents and hold times where ``mask`` (N,) bool is set."""
         n, c = len(mask), self.config
         fresh = sample_unit_latents(n, c.latent_dim, self.z.device, self.generator)
-        hold = torch.randint(c.resample_min_steps, c.resample_max_steps + 1, (n,), device=self.z.device, generator=self.generator)
+        hold = torch.randint(
+            c.resample_min_steps, c.resample_max_steps + 1, (n,), device=self.z.device, generator=self.generator
+        )
         self.z.copy_(torch.where(mask[:, None], fresh, self.z))
         self.steps_left.copy_(torch.where(mask, hold, self.steps_left))
 
@@ -127,8 +133,14 @@ class SkillLatents:
         for key, ours in want.items():
             theirs = state[key]
             if not isinstance(theirs, torch.Tensor) or theirs.shape != ours.shape or theirs.dtype != ours.dtype:
-                got = f"{tuple(theirs.shape)} {theirs.dtype}" if isinstance(theirs, torch.Tensor) else type(theirs).__name__
-                raise RaconError(f"key 'latents.{key}' must be {tuple(ours.shape)} {ours.dtype} for this run, got {got}")
+                got = (
+                    f"{tuple(theirs.shape)} {theirs.dtype}"
+                    if isinstance(theirs, torch.Tensor)
+                    else type(theirs).__name__
+                )
+                raise RaconError(
+                    f"key 'latents.{key}' must be {tuple(ours.shape)} {ours.dtype} for this run, got {got}"
+                )
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         self.check_state_dict(state)
@@ -160,7 +172,11 @@ class DiversityLoss:
         self.target = target
 
     def __eq__(self, other) -> bool:  # a captured PPO step compares its settings with ==
-        return isinstance(other, DiversityLoss) and (self.latent_dim, self.weight, self.target) == (other.latent_dim, other.weight, other.target)
+        return isinstance(other, DiversityLoss) and (self.latent_dim, self.weight, self.target) == (
+            other.latent_dim,
+            other.weight,
+            other.target,
+        )
 
     __hash__ = None
 

@@ -56,7 +56,11 @@ class SpeedConfig:
 
 
 def make_adam(
-    params, lr: float | torch.Tensor, device: str | torch.device, speed: SpeedConfig, capturable: bool = False,
+    params,
+    lr: float | torch.Tensor,
+    device: str | torch.device,
+    speed: SpeedConfig,
+    capturable: bool = False,
 ) -> torch.optim.Adam:
     """Adam over ``params`` as the speed switches ask for on ``device``.
 
@@ -101,7 +105,14 @@ def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
     """``optimizer.load_state_dict(state)`` that keeps the optimiser's own implementation flags
     (``fused``, ``foreach``, ``capturable``) and tensor step sizes: a checkpoint written by a
     differently configured run loads into this one and the updates go on as configured."""
-    keep = [{k: g[k] for k in ("fused", "foreach", "capturable", "lr") if k in g and (k != "lr" or isinstance(g[k], torch.Tensor))} for g in optimizer.param_groups]
+    keep = [
+        {
+            k: g[k]
+            for k in ("fused", "foreach", "capturable", "lr")
+            if k in g and (k != "lr" or isinstance(g[k], torch.Tensor))
+        }
+        for g in optimizer.param_groups
+    ]
     optimizer.load_state_dict(state)
     for group, own in zip(optimizer.param_groups, keep):
         saved_lr = float(group["lr"])

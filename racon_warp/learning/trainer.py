@@ -39,6 +39,7 @@ from rsl_rl.utils import reduce_gradients_in_buckets
 from tensordict import TensorDict
 
 from ..constants import CONTROL_HZ, SEED_OFFSET_DEMO, SEED_OFFSET_REPLAY
+from ..errors import RaconError, TrainingDivergedError
 from ..limits import MEMORY_SHARE, check_memory, format_bytes
 from ..task.env import RaconEnv
 from ..task.rewards import term_means
@@ -51,16 +52,21 @@ from .ppo import AuxiliaryLoss, SyncFreePPO
 from .rewards import LEARNED_TERMS, StepRewards, mutual_information_reward, policy_rewards, prior_reward
 from .skills import DiversityLoss
 from .speed import SpeedConfig, make_adam, update_precision
-from ..errors import RaconError, TrainingDivergedError
 
 log = logging.getLogger(__name__)
 
 MAX_ROLLBACKS = 3
 """Consecutive non-finite iterations rolled back before training gives up."""
+
+
 def _distributed() -> tuple[int, int, dict | None]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
-        return rank, world, {"global_rank": rank, "local_rank": int(os.environ.get("LOCAL_RANK", 0)), "world_size": world}
+        return (
+            rank,
+            world,
+            {"global_rank": rank, "local_rank": int(os.environ.get("LOCAL_RANK", 0)), "world_size": world},
+        )
     return 0, 1, None
 
 
@@ -75,7 +81,9 @@ def check_rollout_memory(obs, num_actions: int, num_steps: int, num_envs: int, d
     if str(device).startswith("cuda") and torch.cuda.is_available():
         free = torch.cuda.mem_get_info(torch.device(device))[0]
         if need > MEMORY_SHARE * free:
-            raise RaconError(f"{where}: the rollout storage would take {format_bytes(need)}, more than the {format_bytes(MEMORY_SHARE * free)} {device} can give it")
+            raise RaconError(
+                f"{where}: the rollout storage would take {format_bytes(need)}, more than the {format_bytes(MEMORY_SHARE * free)} {device} can give it"
+            )
     else:
         check_memory(need, where, "the rollout storage")
 
@@ -126,7 +134,12 @@ class Trainer:
     """
 
     def __init__(
-        self, learners: Learners, env: RaconEnv, out_dir: str | Path | None = None, device: str = "cpu", time_env: bool = False,
+        self,
+        learners: Learners,
+        env: RaconEnv,
+        out_dir: str | Path | None = None,
+        device: str = "cpu",
+        time_env: bool = False,
         speed: SpeedConfig | None = None,
     ):
         config = self.config = learners.config
@@ -164,7 +177,13 @@ class Trainer:
         self.disc_trainer = None
         if self.discriminator is not None and config.learn_controller:  # a frozen controller keeps its prior frozen too
             dcfg = config.discriminator
-            demo = DemoSampler(env.table, dcfg.history, env.clip_frames, env.database_probs, seed=config.seed + SEED_OFFSET_DEMO + self.rank)
+            demo = DemoSampler(
+                env.table,
+                dcfg.history,
+                env.clip_frames,
+                env.database_probs,
+                seed=config.seed + SEED_OFFSET_DEMO + self.rank,
+            )
             reduce = self._reduce_discriminator_grads if self.world_size > 1 else None
             self.disc_trainer = DiscriminatorTrainer(
                 self.discriminator, demo, n * t, device=device, seed=config.seed + SEED_OFFSET_REPLAY + self.rank, reduce_grads=reduce, speed=self.speed,
@@ -172,7 +191,11 @@ class Trainer:
             )  # fmt: skip
         if self.world_size > 1:
             self._broadcast()
-        self.logger = RunLogger(self.out_dir, self.rank, device=device_description(env.torch_device, self.world_size) if self.out_dir else "")
+        self.logger = RunLogger(
+            self.out_dir,
+            self.rank,
+            device=device_description(env.torch_device, self.world_size) if self.out_dir else "",
+        )
         """TensorBoard and ``metrics.jsonl`` (:mod:`.logger`)."""
         self.checkpoints = Checkpointer(self)
         """Checkpoint state, files and the rollback point (:mod:`.checkpointer`)."""
@@ -227,9 +250,15 @@ class Trainer:
         loss, reward_config = self.config.discriminator.loss, self.config.env.rewards
         with torch.no_grad():
             if self.latents is None:
-                return {"r_prior": prior_reward(self.discriminator(sample), loss, reward_config), "r_mi": self._no_learned_terms["r_mi"]}
+                return {
+                    "r_prior": prior_reward(self.discriminator(sample), loss, reward_config),
+                    "r_mi": self._no_learned_terms["r_mi"],
+                }
             logits, mean_direction = self.discriminator.logits_and_latents(sample)
-            return {"r_prior": prior_reward(logits, loss, reward_config), "r_mi": mutual_information_reward(mean_direction, self.latents.z, self.config.skills.kappa)}
+            return {
+                "r_prior": prior_reward(logits, loss, reward_config),
+                "r_mi": mutual_information_reward(mean_direction, self.latents.z, self.config.skills.kappa),
+            }
 
     def _replay_rows(self, obs: TensorDict) -> torch.Tensor:
         """The step's rows for the discriminator's replay: samples, with skills followed by their latents."""
@@ -246,9 +275,19 @@ class Trainer:
         clip_counts = torch.zeros(env.num_clips, dtype=torch.long, device=self.device)
         ones = torch.ones(env.num_envs, dtype=torch.long, device=self.device)
         zero = lambda: torch.zeros((), device=self.device)  # noqa: E731
-        r = {"terminations": zero(), "falls": zero(), "reference_far": zero(), "finished": zero(), "finished_length": zero(), "faults": zero(), "env_s": 0.0}
+        r = {
+            "terminations": zero(),
+            "falls": zero(),
+            "reference_far": zero(),
+            "finished": zero(),
+            "finished_length": zero(),
+            "faults": zero(),
+            "env_s": 0.0,
+        }
         invalid = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
-        sync = torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
+        sync = (
+            torch.cuda.synchronize if (self.time_env and torch.device(self.device).type == "cuda") else (lambda: None)
+        )
 
         def act_finite(robs: TensorDict) -> torch.Tensor:
             robs, bad = self._finite(robs)
@@ -288,7 +327,9 @@ class Trainer:
                 rewards = policy_rewards(task, learned, cfg.env.rewards, faulted)
                 r["faults"] += faulted.sum()
                 if cfg.learn_controller:
-                    ctrl.process_env_step(policy_obs(obs["controller"]), rewards.controller, dones, {"time_outs": extras["time_outs"]})
+                    ctrl.process_env_step(
+                        policy_obs(obs["controller"]), rewards.controller, dones, {"time_outs": extras["time_outs"]}
+                    )
                 if retr is not None:
                     tobs, _ = self._finite(policy_obs(obs["retriever"]))
                     values = torch.where(faulted, 0.0, retr.critic(tobs).squeeze(-1))
@@ -330,7 +371,9 @@ class Trainer:
     def update_controller(self) -> dict[str, float]:
         """The controller's PPO update on its filled storage (mean losses, one host read when
         sync-free); none for a frozen controller (``learn_controller`` off)."""
-        return {f"controller/{k}": v for k, v in self.controller.update().items()} if self.config.learn_controller else {}
+        return (
+            {f"controller/{k}": v for k, v in self.controller.update().items()} if self.config.learn_controller else {}
+        )
 
     def update_retriever(self) -> dict[str, float]:
         """The retriever's PPO update on its filled storage (none without a learned retriever)."""
@@ -382,7 +425,9 @@ class Trainer:
                 raise FloatingPointError(f"iteration {self.iteration}: {k} is not finite ({v})")
         return stats
 
-    def learn(self, iterations: int, progress=None, checkpoint_every: int = 50, time_limit_s: float | None = None) -> None:
+    def learn(
+        self, iterations: int, progress=None, checkpoint_every: int = 50, time_limit_s: float | None = None
+    ) -> None:
         """Run ``iterations`` iterations (fewer if ``time_limit_s`` [s] of wall time runs out
         first), checkpointing every ``checkpoint_every`` and at the end."""
         t0 = time.perf_counter()
@@ -395,7 +440,9 @@ class Trainer:
                 stats = self.run_iteration()
             except FloatingPointError as e:
                 if rollbacks >= MAX_ROLLBACKS:
-                    raise TrainingDivergedError(f"{e}; still not finite after {rollbacks} rollbacks with lowered learning rates") from None
+                    raise TrainingDivergedError(
+                        f"{e}; still not finite after {rollbacks} rollbacks with lowered learning rates"
+                    ) from None
                 rollbacks += 1
                 self.checkpoints.roll_back(good, str(e))
                 continue

@@ -3,4 +3,6 @@
 from .._lazy import lazy_exports
 
 __all__ = ["Motion", "MotionError", "check_motion", "load_motion"]
-__getattr__ = lazy_exports(__name__, {"Motion": "motion", "MotionError": "motion", "check_motion": "motion", "load_motion": "formats"})
+__getattr__ = lazy_exports(
+    __name__, {"Motion": "motion", "MotionError": "motion", "check_motion": "motion", "load_motion": "formats"}
+)

@@ -91,14 +91,20 @@ def _check_values(name: str, v: np.ndarray, where: str) -> None:
     """The values of array field ``name`` (of :data:`_ARRAYS`): finite and of sane magnitude,
     rotations unit quaternions. Checked on every build and load, on a file as each field is
     read (before its larger fields are inflated), and again by :meth:`MotionDatabase.validate`."""
-    if name not in _ARRAYS or v.dtype.kind != "f" or v.ndim == 0:  # a scalar where an array belongs: the shape checks name it
+    if (
+        name not in _ARRAYS or v.dtype.kind != "f" or v.ndim == 0
+    ):  # a scalar where an array belongs: the shape checks name it
         return
-    with np.errstate(over="ignore"):  # a float16 field (refused by dtype later) cannot hold the bound, and never exceeds it
+    with np.errstate(
+        over="ignore"
+    ):  # a float16 field (refused by dtype later) cannot hold the bound, and never exceeds it
         bad = ~(np.abs(v) <= MAX_ABS_VALUE)  # NaN and inf count as bad
     if bad.any():
         index = tuple(int(i) for i in np.argwhere(bad)[0])
         what = {"F": "frame", "M": "clip", "N": "motion"}[_ARRAYS[name][1]]
-        raise MotionError(f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}")
+        raise MotionError(
+            f"{where}: field {name!r}, {what} {index[0]}: value {v[index]} is not finite or beyond {MAX_ABS_VALUE:g}"
+        )
     if name in ("root_rot", "body_rot") and v.ndim >= 1 and v.shape[-1] == 4:
         check_unit_quaternions(v, where, repr(name))
 
@@ -212,27 +218,37 @@ class MotionDatabase:
             if not isinstance(v, np.ndarray) or v.shape != shape or v.dtype.type is not dtype:
                 got = f"{v.dtype} {v.shape}" if isinstance(v, np.ndarray) else type(v).__name__
                 want = f"{np.dtype(dtype).name} ({', '.join(map(str, (lead, *rest)))})"
-                raise MotionError(f"{where}: field {name!r} must be {want} with F={counts['F']}, M={counts['M']}, N={counts['N']}; got {got}")
+                raise MotionError(
+                    f"{where}: field {name!r} must be {want} with F={counts['F']}, M={counts['M']}, N={counts['N']}; got {got}"
+                )
             _check_values(name, v, where)
         if self.contacts not in CONTACT_RULES:
-            raise MotionError(f"{where}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {self.contacts!r}")
+            raise MotionError(
+                f"{where}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {self.contacts!r}"
+            )
         if counts["M"] == 0 or counts["N"] == 0:
             raise MotionError(f"{where}: holds no clips (field 'keys' is empty)")
         if self.fps != DATABASE_FPS:
             raise MotionError(f"{where}: field 'fps' must be {DATABASE_FPS:g}, got {self.fps}")
         if not 1 <= self.clip_frames < self.num_frames:
-            raise MotionError(f"{where}: field 'clip_frames' must be in [1, {self.num_frames - 1}], got {self.clip_frames}")
+            raise MotionError(
+                f"{where}: field 'clip_frames' must be in [1, {self.num_frames - 1}], got {self.clip_frames}"
+            )
         if not ((self.frame_motion >= 0) & (self.frame_motion < counts["N"])).all():
             raise MotionError(f"{where}: field 'frame_motion' holds motion indices outside [0, {counts['N']})")
         last = self.clip_start.astype(np.int64) + self.clip_frames
         out = (self.clip_start < 0) | (last >= self.num_frames)
         if out.any():
             k = int(np.argmax(out))
-            raise MotionError(f"{where}: field 'clip_start', clip {k}: frames {self.clip_start[k]}..{last[k]} are outside the {self.num_frames} frames")
+            raise MotionError(
+                f"{where}: field 'clip_start', clip {k}: frames {self.clip_start[k]}..{last[k]} are outside the {self.num_frames} frames"
+            )
         split = self.frame_motion[self.clip_start] != self.frame_motion[last]
         if split.any():
             k = int(np.argmax(split))
-            raise MotionError(f"{where}: field 'clip_start', clip {k}: frames {self.clip_start[k]}..{last[k]} span two motions")
+            raise MotionError(
+                f"{where}: field 'clip_start', clip {k}: frames {self.clip_start[k]}..{last[k]} span two motions"
+            )
 
     def summary(self) -> dict:
         speed = np.linalg.norm(self.clip_velocity, axis=1)
@@ -255,7 +271,15 @@ class MotionDatabase:
 
     # -- building -------------------------------------------------------------------------
     @classmethod
-    def build(cls, name: str, motions: list[Motion], *, stride: int = 1, clip_frames: int = CLIP_FRAMES, contacts: str = "feet") -> MotionDatabase:
+    def build(
+        cls,
+        name: str,
+        motions: list[Motion],
+        *,
+        stride: int = 1,
+        clip_frames: int = CLIP_FRAMES,
+        contacts: str = "feet",
+    ) -> MotionDatabase:
         """Cut ``motions`` (any fps; resampled to 30) into clips every ``stride`` frames;
         ``contacts`` is the database's ground-contact rule (:data:`CONTACT_RULES`)."""
         if stride <= 0:
@@ -264,7 +288,20 @@ class MotionDatabase:
             raise RaconError(f"database {name!r}: no motions given")
         skel = load_skeleton()
         key_ids = skel.body_indices(KEY_BODIES)
-        parts: dict[str, list] = {k: [] for k in ("root_pos", "root_rot", "dofs", "root_lin_vel", "root_ang_vel", "dof_vel", "body_pos", "body_rot", "frame_motion")}
+        parts: dict[str, list] = {
+            k: []
+            for k in (
+                "root_pos",
+                "root_rot",
+                "dofs",
+                "root_lin_vel",
+                "root_ang_vel",
+                "dof_vel",
+                "body_pos",
+                "body_rot",
+                "frame_motion",
+            )
+        }
         clip_start, keys = [], []
         offset = 0
         for i, m in enumerate(motions):
@@ -277,7 +314,9 @@ class MotionDatabase:
                 )  # fmt: skip
             starts = np.arange(0, n - clip_frames, stride)  # the last frame is look-ahead only
             if len(starts) == 0:
-                raise MotionError(f"{m.source}: {n} frames at 30 fps is shorter than one clip ({clip_frames + 1} frames)")
+                raise MotionError(
+                    f"{m.source}: {n} frames at 30 fps is shorter than one clip ({clip_frames + 1} frames)"
+                )
             arrays = dict(
                 root_pos=m.root_pos, root_rot=m.root_rot, dofs=m.dofs, root_lin_vel=m.root_lin_vel,
                 root_ang_vel=m.root_ang_vel, dof_vel=m.dof_vel, body_pos=m.body_pos, body_rot=m.body_rot,
@@ -338,19 +377,27 @@ class MotionDatabase:
                 raise MotionError(f"{path}: field {name!r} is missing (not a racon motion database?)")
             v = z[name]
             if v.dtype.kind not in kind or (scalar and v.shape != ()):
-                raise MotionError(f"{path}: field {name!r} must be {'a scalar' if scalar else 'an array'} of kind {kind!r}, got {v.dtype} {v.shape}")
+                raise MotionError(
+                    f"{path}: field {name!r} must be {'a scalar' if scalar else 'an array'} of kind {kind!r}, got {v.dtype} {v.shape}"
+                )
             return v
 
         version = int(field("schema_version", "iu", scalar=True))
         if version != SCHEMA_VERSION:
-            raise MotionError(f"{path}: database schema version {version}, this racon_warp reads {SCHEMA_VERSION}; rebuild it with `racon db build`")
+            raise MotionError(
+                f"{path}: database schema version {version}, this racon_warp reads {SCHEMA_VERSION}; rebuild it with `racon db build`"
+            )
         skel = skeleton_fingerprint(load_skeleton())
         theirs = str(field("skeleton", "U", scalar=True))
         if theirs != skel:
-            raise MotionError(f"{path}: built for another skeleton ({theirs:.40}), ours is {skel}; rebuild it with `racon db build`")
+            raise MotionError(
+                f"{path}: built for another skeleton ({theirs:.40}), ours is {skel}; rebuild it with `racon db build`"
+            )
         names = tuple(str(n) for n in field("feature_names", "U").reshape(-1))
         if names != FEATURE_NAMES:
-            raise MotionError(f"{path}: feature layout {list(names)} differs from this version's {list(FEATURE_NAMES)}; rebuild it")
+            raise MotionError(
+                f"{path}: feature layout {list(names)} differs from this version's {list(FEATURE_NAMES)}; rebuild it"
+            )
         kwargs = {
             "name": str(field("name", "U", scalar=True)),
             "fps": float(field("fps", "fiu", scalar=True)),
@@ -361,11 +408,17 @@ class MotionDatabase:
             "contacts": str(field("contacts", "U", scalar=True)) if "contacts" in z else "feet",
         }
         if kwargs["contacts"] not in CONTACT_RULES:
-            raise MotionError(f"{path}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {kwargs['contacts']!r:.40}")
+            raise MotionError(
+                f"{path}: field 'contacts' must be one of {', '.join(CONTACT_RULES)}, got {kwargs['contacts']!r:.40}"
+            )
         for name, (dtype, _, _) in _ARRAYS.items():
             kinds = "U" if dtype is np.str_ else "iu" if dtype is np.int32 else "f"
             v = field(name, kinds)
-            if kinds == "iu" and v.size and not (np.iinfo(np.int32).min <= v.min() and v.max() <= np.iinfo(np.int32).max):
+            if (
+                kinds == "iu"
+                and v.size
+                and not (np.iinfo(np.int32).min <= v.min() and v.max() <= np.iinfo(np.int32).max)
+            ):
                 raise MotionError(f"{path}: field {name!r} holds values outside the int32 range")
             kwargs[name] = v if kinds == "U" else v.astype(dtype, copy=False)  # no second copy of a database in memory
         db = cls(**kwargs)

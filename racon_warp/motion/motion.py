@@ -14,11 +14,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .. import quat
-from ..constants import CONTROL_HZ
-from ..errors import RaconError
 from ..character import FOOT_BODIES, Skeleton, load_skeleton
 from ..character.kinematics import ForwardKinematics, dofs_to_local_rotations, local_rotations_to_dofs
-
+from ..constants import CONTROL_HZ
+from ..errors import RaconError
 
 MIN_FPS, MAX_FPS = 1.0, 10_000.0
 """Frame rates a motion may have [1/s]; others are a corrupt header, not motion capture."""
@@ -31,7 +30,9 @@ a few kB on the way to a database), so a file cannot ask for more memory than th
 def check_frame_count(num_frames: int, source: str) -> None:
     """Raise :class:`MotionError` naming ``source`` if ``num_frames`` exceeds :data:`MAX_MOTION_FRAMES`."""
     if num_frames > MAX_MOTION_FRAMES:
-        raise MotionError(f"{source}: {num_frames} frames is more than the {MAX_MOTION_FRAMES} accepted for one motion (MAX_MOTION_FRAMES)")
+        raise MotionError(
+            f"{source}: {num_frames} frames is more than the {MAX_MOTION_FRAMES} accepted for one motion (MAX_MOTION_FRAMES)"
+        )
 
 
 class MotionError(RaconError):
@@ -142,7 +143,9 @@ class Motion:
         return replace(self, _cache={}, **changes)
 
     def slice(self, start: int, stop: int) -> Motion:
-        return self.with_(root_pos=self.root_pos[start:stop], root_rot=self.root_rot[start:stop], dofs=self.dofs[start:stop])
+        return self.with_(
+            root_pos=self.root_pos[start:stop], root_rot=self.root_rot[start:stop], dofs=self.dofs[start:stop]
+        )
 
     def resampled(self, fps: float = CONTROL_HZ) -> Motion:
         """The motion at ``fps``: positions linearly, rotations (root and every joint) by slerp."""
@@ -239,7 +242,9 @@ def check_unit_quaternions(q: np.ndarray, source: str, field: str, tol: float = 
     bad = ~(np.abs(norm - 1.0) <= tol)  # NaN counts as bad
     if bad.any():
         frame, col = (int(v) for v in np.argwhere(bad)[0])
-        raise MotionError(f"{source}: frame {frame}: field {field} is not a unit quaternion (norm {norm[frame, col]:.3f})")
+        raise MotionError(
+            f"{source}: frame {frame}: field {field} is not a unit quaternion (norm {norm[frame, col]:.3f})"
+        )
 
 
 def check_motion(motion: Motion, *, limit_margin: float = 1.0, max_root_speed: float = 12.0) -> None:

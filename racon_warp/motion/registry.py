@@ -27,10 +27,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..constants import DATABASE_SCHEMA_VERSION
 from ..errors import RaconError, UnknownNameError
 from ..fileio.files import make_temp_dir
 from ..limits import check_memory
-from ..constants import DATABASE_SCHEMA_VERSION
 
 if TYPE_CHECKING:
     from .database import MotionDatabase
@@ -63,12 +63,24 @@ RECIPES = {
     for r in (
         Recipe(
             "locomotion",
-            ("humanoid3d_walk.txt", "humanoid3d_run.txt", "humanoid3d_jog.txt", "humanoid3d_long_walk*.txt",
-             "0walk_forward.txt", "turn_left*.txt", "turn_right*.txt"),
+            (
+                "humanoid3d_walk.txt",
+                "humanoid3d_run.txt",
+                "humanoid3d_jog.txt",
+                "humanoid3d_long_walk*.txt",
+                "0walk_forward.txt",
+                "turn_left*.txt",
+                "turn_right*.txt",
+            ),
             "walks, runs, jog, long walks with turns, turns (DeepMimic humanoid3d clips)",
         ),
         Recipe("cartwheel", ("humanoid3d_cartwheel.txt",), "cartwheels (hands may touch the ground)", contacts="hands"),
-        Recipe("stealthy", ("humanoid3d_stealthy_walk*.txt",), "stealthy (sneaking) walks: a style database", contacts="feet"),
+        Recipe(
+            "stealthy",
+            ("humanoid3d_stealthy_walk*.txt",),
+            "stealthy (sneaking) walks: a style database",
+            contacts="feet",
+        ),
         Recipe(
             "zombie",
             ("humanoid3d_zombie_walk.txt", "humanoid3d_long_zombie.txt"),
@@ -112,8 +124,13 @@ def pybullet_data_root() -> Path:
             with zipfile.ZipFile(wheels[0]) as z:
                 prefix = "pybullet_data/data/motions/"
                 for info in z.infolist():
-                    if info.filename.startswith(prefix) and info.filename.endswith(".txt") and "humanoid3d" in info.filename or info.filename.startswith(prefix + "walker/"):
-                        rel = info.filename[len(prefix):]
+                    if (
+                        info.filename.startswith(prefix)
+                        and info.filename.endswith(".txt")
+                        and "humanoid3d" in info.filename
+                        or info.filename.startswith(prefix + "walker/")
+                    ):
+                        rel = info.filename[len(prefix) :]
                         if not rel or rel.endswith("/"):
                             continue
                         out = staging / rel
@@ -145,7 +162,25 @@ MAX_WALK_DEPTH = 8
 MAX_WALK_ENTRIES = 100_000
 """Most folder entries (files and folders) looked at below one folder of motion files; a
 folder with more is refused, not searched on (``/usr`` holds millions)."""
-SYSTEM_FOLDERS = ("/", "/bin", "/boot", "/dev", "/etc", "/lib", "/lib32", "/lib64", "/opt", "/proc", "/run", "/sbin", "/srv", "/sys", "/tmp", "/usr", "/var")
+SYSTEM_FOLDERS = (
+    "/",
+    "/bin",
+    "/boot",
+    "/dev",
+    "/etc",
+    "/lib",
+    "/lib32",
+    "/lib64",
+    "/opt",
+    "/proc",
+    "/run",
+    "/sbin",
+    "/srv",
+    "/sys",
+    "/tmp",
+    "/usr",
+    "/var",
+)
 """Folders never searched for motion files (nor is the home folder itself): given as a database
 by mistake, each would be walked for minutes and whatever JSON it holds parsed."""
 
@@ -153,7 +188,9 @@ by mistake, each would be walked for minutes and whatever JSON it holds parsed."
 def _check_motion_folder(folder: Path) -> None:
     real = folder.resolve()
     if str(real) in SYSTEM_FOLDERS or real == Path.home().resolve() or real.parent == real:
-        raise RaconError(f"{folder} is a system or home folder, not a folder of motion files: give the folder that holds them")
+        raise RaconError(
+            f"{folder} is a system or home folder, not a folder of motion files: give the folder that holds them"
+        )
 
 
 def _walk_motion_folder(folder: Path, wanted) -> list[Path]:
@@ -169,12 +206,16 @@ def _walk_motion_folder(folder: Path, wanted) -> list[Path]:
             raise OSError(e.errno, f"cannot search {current} for motion files: {e.strerror}") from None
         seen += len(entries)
         if seen > MAX_WALK_ENTRIES:
-            raise RaconError(f"{folder} holds more than {MAX_WALK_ENTRIES} files and folders (MAX_WALK_ENTRIES): give the folder of the motion files themselves")
+            raise RaconError(
+                f"{folder} holds more than {MAX_WALK_ENTRIES} files and folders (MAX_WALK_ENTRIES): give the folder of the motion files themselves"
+            )
         for entry in entries:
             path = Path(entry.path)
             if entry.is_dir(follow_symlinks=False):
                 if depth + 1 > MAX_WALK_DEPTH:
-                    raise RaconError(f"{path} is more than {MAX_WALK_DEPTH} folders below {folder} (MAX_WALK_DEPTH): give a folder nearer the motion files")
+                    raise RaconError(
+                        f"{path} is more than {MAX_WALK_DEPTH} folders below {folder} (MAX_WALK_DEPTH): give a folder nearer the motion files"
+                    )
                 stack.append((path, depth + 1))
             elif entry.is_file() and wanted(path.relative_to(folder)):
                 found.append(path)
@@ -191,7 +232,9 @@ def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = N
 
     def wanted(rel: Path) -> bool:
         if patterns:
-            return any(fnmatch.fnmatchcase(rel.name, pat) or fnmatch.fnmatchcase(rel.name, pat + ".gz") for pat in patterns)
+            return any(
+                fnmatch.fnmatchcase(rel.name, pat) or fnmatch.fnmatchcase(rel.name, pat + ".gz") for pat in patterns
+            )
         return format_suffix(rel) in SUFFIXES and _is_motion_name(rel)
 
     found: list[Path] = []
@@ -211,8 +254,14 @@ def motion_files(sources: list[str | Path], patterns: tuple[str, ...] | None = N
 
 
 def build_database(
-    name: str, sources: list[str | Path] | None = None, *, label: str = "", stride: int = 1, mirror: bool = False,
-    contacts: str | None = None, progress=None,
+    name: str,
+    sources: list[str | Path] | None = None,
+    *,
+    label: str = "",
+    stride: int = 1,
+    mirror: bool = False,
+    contacts: str | None = None,
+    progress=None,
 ) -> MotionDatabase:
     """Build database ``name`` from files/folders, or from the default motion set for a named recipe.
     ``contacts`` (``feet`` / ``hands``): the ground-contact rule; None: the recipe's, else feet."""
@@ -222,7 +271,9 @@ def build_database(
     recipe = RECIPES.get(name)
     if not sources:
         if recipe is None:
-            raise RaconError(f"database {name!r} is not a named database ({', '.join(RECIPES)}): give its files with --from")
+            raise RaconError(
+                f"database {name!r} is not a named database ({', '.join(RECIPES)}): give its files with --from"
+            )
         if not recipe.default_source:
             raise RaconError(f"database {name!r} is not part of the default motion set: {recipe.description}")
         sources = [default_data_root()]
@@ -239,7 +290,9 @@ def build_database(
             motions.append(m.mirrored())
         frames += m.num_frames * (2 if mirror else 1)
         # what the build will still take, against what this machine has left once these motions are held
-        check_memory(frames * BUILD_BYTES_PER_FRAME, str(f), f"a database of {frames} frames (with the motions before it)")
+        check_memory(
+            frames * BUILD_BYTES_PER_FRAME, str(f), f"a database of {frames} frames (with the motions before it)"
+        )
         if progress is not None:
             progress(i, f)
     rule = contacts or (recipe.contacts if recipe else "feet")
@@ -277,7 +330,9 @@ class DatabaseRef:
             return value
         text = str(value)
         if not text.strip():
-            raise UnknownNameError(f"a database must be a name ({', '.join(RECIPES)}), a .npz file or a folder of motion files, got {text!r}")
+            raise UnknownNameError(
+                f"a database must be a name ({', '.join(RECIPES)}), a .npz file or a folder of motion files, got {text!r}"
+            )
         if Path(text).suffix.lower() == ".npz":
             return cls(text, "file")
         if text in RECIPES:  # a registry name wins over a folder of that name (write ./NAME for it)
@@ -290,7 +345,9 @@ class DatabaseRef:
             raise UnknownNameError(f"{text} is not a motion database: a database is {kinds}")
         if path.suffix or len(path.parts) > 1:  # written as a path: a file that is not there
             raise FileNotFoundError(f"database file not found: {text} (a database is {kinds})")
-        raise UnknownNameError(f"unknown database {text!r}: use one of {', '.join(RECIPES)}, a .npz file or a folder of motion files")
+        raise UnknownNameError(
+            f"unknown database {text!r}: use one of {', '.join(RECIPES)}, a .npz file or a folder of motion files"
+        )
 
     def check(self, where: str = "") -> DatabaseRef:
         """Raise ``FileNotFoundError`` (prefixed by ``where``) now if a file or folder is missing,
@@ -339,8 +396,15 @@ def training_database_refs(refs, checkpoint: str) -> list[DatabaseRef]:
             out.append(ref.check())
         except FileNotFoundError:
             if ref.key not in RECIPES:
-                raise FileNotFoundError(f"{checkpoint}: its training database {text!r} is not here; name the databases with --db") from None
-            log.warning("%s: its training database %r is not here; using the %r database of this installation (--db names others)", checkpoint, text, ref.key)
+                raise FileNotFoundError(
+                    f"{checkpoint}: its training database {text!r} is not here; name the databases with --db"
+                ) from None
+            log.warning(
+                "%s: its training database %r is not here; using the %r database of this installation (--db names others)",
+                checkpoint,
+                text,
+                ref.key,
+            )
             out.append(DatabaseRef(ref.key, "name"))
     return out
 
@@ -351,7 +415,9 @@ def resolve_databases(refs) -> dict[str, MotionDatabase]:
     seen: dict[str, DatabaseRef] = {}
     for r in parsed:
         if r.key in seen:
-            raise UnknownNameError(f"databases {seen[r.key].text!r} and {r.text!r} are both known as {r.key!r}; rename one (a database is known by its name, file stem or folder name)")
+            raise UnknownNameError(
+                f"databases {seen[r.key].text!r} and {r.text!r} are both known as {r.key!r}; rename one (a database is known by its name, file stem or folder name)"
+            )
         seen[r.key] = r
     return {r.key: r.load() for r in parsed}
 

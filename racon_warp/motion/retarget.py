@@ -85,7 +85,10 @@ def transfer(
         if name in source_rest_dirs:
             a = align(ours_dirs[b], quat.rotate(convention, np.asarray(source_rest_dirs[name], dtype=np.float64)))
         g = source_global[:, body_to_joint[name]]
-        glob[:, b] = quat.mul(quat.mul(quat.mul(np.broadcast_to(world, g.shape), g), np.broadcast_to(c_inv, g.shape)), np.broadcast_to(a, g.shape))
+        glob[:, b] = quat.mul(
+            quat.mul(quat.mul(np.broadcast_to(world, g.shape), g), np.broadcast_to(c_inv, g.shape)),
+            np.broadcast_to(a, g.shape),
+        )
     local = np.zeros_like(glob)
     local[:, 0] = glob[:, 0]
     for b in range(1, skeleton.num_bodies):

@@ -23,9 +23,9 @@ import numpy as np
 import torch
 import warp as wp
 
+from ..errors import RaconError
 from . import kernels
 from .knn import NearestClip, nearest_clip_numpy
-from ..errors import RaconError
 
 # Nominal dense FP32 (non-tensor-core) peaks [TFLOP/s], for the roofline column; first match wins.
 FP32_PEAK_TFLOPS = {"H100 PCIe": 51.2, "H100 NVL": 60.0, "H100": 66.9, "H200": 66.9}
@@ -131,7 +131,14 @@ def random_search(rng: np.random.Generator, num_queries: int, num_keys: int, dim
     w = rng.uniform(0.1, 2.0, size=(num_queries, dim)).astype(np.float32)
     k = rng.normal(size=(num_keys, dim)).astype(np.float32)
     arr = lambda x, t=float: wp.array(x, dtype=t, device=device)  # noqa: E731
-    args = (arr(q), arr(w), arr(k), arr(np.zeros(num_queries, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([num_keys], np.int32), wp.int32))
+    args = (
+        arr(q),
+        arr(w),
+        arr(k),
+        arr(np.zeros(num_queries, np.int32), wp.int32),
+        arr(np.zeros(1, np.int32), wp.int32),
+        arr(np.array([num_keys], np.int32), wp.int32),
+    )
     return q, w, k, args
 
 
@@ -168,7 +175,13 @@ def bench_knn(
             if best is None or ms < best[0]:
                 best = (ms, shape_name(tile, threads), nn.best.numpy(), nn)
         warp_ms, shape, ours, fastest = best
-        result.update(backend="tiled", tile=shape, splits=fastest._prepared["splits"], tiles_ms=tiles_ms, kernels_ms=_kernel_times(fastest, args))
+        result.update(
+            backend="tiled",
+            tile=shape,
+            splits=fastest._prepared["splits"],
+            tiles_ms=tiles_ms,
+            kernels_ms=_kernel_times(fastest, args),
+        )
     else:
         nn = NearestClip(num_queries, dim, dev, metric)
         warp_ms = _timed_search(nn, args, dev, repeats)
@@ -176,10 +189,14 @@ def bench_knn(
         result.update(backend=nn.backend, torch_threads=torch.get_num_threads())
 
     flops = 2.0 * num_queries * num_keys * dim * (2 if metric == "weighted" else 1)  # the expansion's FMAs
-    result.update(warp_ms=warp_ms, queries_per_s=num_queries / warp_ms * 1e3, warp_gflops=flops / warp_ms * 1e-6, flops=flops)
+    result.update(
+        warp_ms=warp_ms, queries_per_s=num_queries / warp_ms * 1e3, warp_gflops=flops / warp_ms * 1e-6, flops=flops
+    )
     peak = _peak(dev.name) if dev.is_cuda else None
     result["fp32_peak_tflops"] = peak
-    result["fraction_of_fp32_peak"] = result["fraction_of_fp32_roofline"] = (result["warp_gflops"] / (peak * 1e3)) if peak else None
+    result["fraction_of_fp32_peak"] = result["fraction_of_fp32_roofline"] = (
+        (result["warp_gflops"] / (peak * 1e3)) if peak else None
+    )
 
     # torch baseline (paper-literal metric only: Q = w * q against the keys)
     tdev = "cuda" if dev.is_cuda else "cpu"

@@ -60,7 +60,9 @@ class ReferenceClips:
         first = next(iter(databases.values()))
         for name, db in databases.items():
             if db.feature_names != first.feature_names or db.clip_frames != first.clip_frames:
-                raise RaconError(f"database {name!r} has feature layout {db.feature_names} / {db.clip_frames}-frame clips, unlike {first.name!r}")
+                raise RaconError(
+                    f"database {name!r} has feature layout {db.feature_names} / {db.clip_frames}-frame clips, unlike {first.name!r}"
+                )
         self.clip_frames = first.clip_frames
         self.feat_dim = first.key_dim
         # Normalisation is fixed at construction so that weights learned on these databases keep
@@ -69,8 +71,14 @@ class ReferenceClips:
             all_keys = np.concatenate([db.keys for db in databases.values()])
             key_stats = (all_keys.mean(axis=0), all_keys.std(axis=0))
         mean, std = (np.asarray(x, dtype=np.float32) for x in key_stats)
-        if mean.shape != (self.feat_dim,) or std.shape != (self.feat_dim,) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
-            raise RaconError(f"retrieval statistics must be finite vectors of {self.feat_dim} features, got shapes {mean.shape}, {std.shape}")
+        if (
+            mean.shape != (self.feat_dim,)
+            or std.shape != (self.feat_dim,)
+            or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)))
+        ):
+            raise RaconError(
+                f"retrieval statistics must be finite vectors of {self.feat_dim} features, got shapes {mean.shape}, {std.shape}"
+            )
         self.key_mean = mean
         self.key_std = np.maximum(std, KEY_STD_FLOOR)
         self._databases: dict[str, MotionDatabase] = dict(databases)
@@ -149,7 +157,9 @@ class ReferenceClips:
             clip_speed=clip_speed, clip_angle=clip_angle,
         )  # fmt: skip
         """Zero-copy torch views of the motion table (rebuilt when a database is added)."""
-        self.database_hands = torch.as_tensor([db.contacts == "hands" for db in dbs], dtype=torch.int32, device=wp.device_to_torch(dev))
+        self.database_hands = torch.as_tensor(
+            [db.contacts == "hands" for db in dbs], dtype=torch.int32, device=wp.device_to_torch(dev)
+        )
         """(num_databases,) int32, 1 where the database's contact rule lets hands touch the ground."""
 
     def add_database(self, name: str, db: MotionDatabase) -> None:
@@ -173,7 +183,9 @@ class ReferenceClips:
         try:
             ref = DatabaseRef.parse(name_or_path)
         except UnknownNameError:
-            raise UnknownNameError(f"database {str(name_or_path)!r} is not loaded ({', '.join(self.database_names)}) and is not a name, .npz file or folder") from None
+            raise UnknownNameError(
+                f"database {str(name_or_path)!r} is not loaded ({', '.join(self.database_names)}) and is not a name, .npz file or folder"
+            ) from None
         if ref.key not in self._databases:
             self.add_database(ref.key, ref.load())
         return self.database_names.index(ref.key)
@@ -188,9 +200,21 @@ class ReferenceClips:
     def _wp(self, x: torch.Tensor, dtype, name: str, shape: tuple):
         if tuple(x.shape) != shape:
             raise ValueError(f"{name} must have shape {shape}, got {tuple(x.shape)}")
-        return wp.from_torch(x.to(device=wp.device_to_torch(self.device), dtype=torch.float32 if dtype is not wp.int32 else torch.int32).contiguous(), dtype=dtype)
+        return wp.from_torch(
+            x.to(
+                device=wp.device_to_torch(self.device), dtype=torch.float32 if dtype is not wp.int32 else torch.int32
+            ).contiguous(),
+            dtype=dtype,
+        )
 
-    def retrieve(self, query: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor, root_pos: torch.Tensor, root_rot: torch.Tensor) -> None:
+    def retrieve(
+        self,
+        query: torch.Tensor,
+        weights: torch.Tensor,
+        mask: torch.Tensor,
+        root_pos: torch.Tensor,
+        root_rot: torch.Tensor,
+    ) -> None:
         """Retrieve and stitch where ``mask`` (N,) is set.
 
         query (N, D) raw features of the characters (same layout as the keys); weights (N, D)
@@ -202,9 +226,28 @@ class ReferenceClips:
         w = self._wp(weights, wp.float32, "weights", (n, d))
         wp.copy(self._active, self._wp(mask, wp.int32, "mask", (n,)))
         dev = self.device
-        wp.launch(clip_kernels.apply_pending_database_kernel, dim=n, inputs=[self._active, self._pending_db, self._env_db], device=dev)
-        wp.launch(kernels.normalize_query_kernel, dim=(n, d), inputs=[q, w, self._mean, self._inv_std, self.metric], outputs=[self._query_n, self._weights_c], device=dev)
-        self._nearest.search_weighted(self._query_n, self._weights_c, self._keys, self._env_db, self._db_key_start, self._db_key_count, self._active)
+        wp.launch(
+            clip_kernels.apply_pending_database_kernel,
+            dim=n,
+            inputs=[self._active, self._pending_db, self._env_db],
+            device=dev,
+        )
+        wp.launch(
+            kernels.normalize_query_kernel,
+            dim=(n, d),
+            inputs=[q, w, self._mean, self._inv_std, self.metric],
+            outputs=[self._query_n, self._weights_c],
+            device=dev,
+        )
+        self._nearest.search_weighted(
+            self._query_n,
+            self._weights_c,
+            self._keys,
+            self._env_db,
+            self._db_key_start,
+            self._db_key_count,
+            self._active,
+        )
         self._stitch(root_pos, root_rot)
         self._reference_frames()
 
@@ -212,9 +255,21 @@ class ReferenceClips:
         """Start clip ``_best`` where ``_active``, aligned to the characters."""
         n = self.num_envs
         pos, rot = self._wp(root_pos, wp.vec3, "root_pos", (n, 3)), self._wp(root_rot, wp.quat, "root_rot", (n, 4))
-        wp.launch(clip_kernels.stitch_kernel, dim=n, inputs=[self._active, self._best, pos, rot, self._frames, self._align], device=self.device)
+        wp.launch(
+            clip_kernels.stitch_kernel,
+            dim=n,
+            inputs=[self._active, self._best, pos, rot, self._frames, self._align],
+            device=self.device,
+        )
 
-    def start_clips(self, mask: torch.Tensor, database: torch.Tensor, clip: torch.Tensor, root_pos: torch.Tensor, root_rot: torch.Tensor) -> None:
+    def start_clips(
+        self,
+        mask: torch.Tensor,
+        database: torch.Tensor,
+        clip: torch.Tensor,
+        root_pos: torch.Tensor,
+        root_rot: torch.Tensor,
+    ) -> None:
         """Start given clips (no search) where ``mask`` is set, e.g. at a reference-state reset.
 
         database (N,) database index and clip (N,) clip index within it; the clip is stitched to
@@ -228,7 +283,9 @@ class ReferenceClips:
         env_db.copy_(torch.where(on, db, env_db))
         pending.copy_(torch.where(on, db, pending))
         start = wp.to_torch(self._db_key_start)[db.long()]
-        wp.to_torch(self._best).copy_(torch.where(on, start + clip.to(device=dev, dtype=torch.int32), wp.to_torch(self._best)))
+        wp.to_torch(self._best).copy_(
+            torch.where(on, start + clip.to(device=dev, dtype=torch.int32), wp.to_torch(self._best))
+        )
         wp.copy(self._active, wp.from_torch(on.to(torch.int32)))
         self._stitch(root_pos, root_rot)
         self._reference_frames()
@@ -238,12 +295,22 @@ class ReferenceClips:
         schedules retrievals, every ``clip_frames - 1`` steps in training) and refresh the
         reference views (``refresh=False``: leave that to a :meth:`start_clips` or
         :meth:`retrieve` that follows in the same step, which refresh them for everyone)."""
-        wp.launch(clip_kernels.advance_kernel, dim=self.num_envs, inputs=[self.clip_frames - 2, self._align.phase], device=self.device)
+        wp.launch(
+            clip_kernels.advance_kernel,
+            dim=self.num_envs,
+            inputs=[self.clip_frames - 2, self._align.phase],
+            device=self.device,
+        )
         if refresh:
             self._reference_frames()
 
     def _reference_frames(self) -> None:
-        wp.launch(clip_kernels.reference_frames_kernel, dim=(3, self.num_envs), inputs=[self._frames, self._align, self._ref], device=self.device)
+        wp.launch(
+            clip_kernels.reference_frames_kernel,
+            dim=(3, self.num_envs),
+            inputs=[self._frames, self._align, self._ref],
+            device=self.device,
+        )
 
     def check_faults(self) -> None:
         """Raise :class:`~racon_warp.retrieval.knn.RetrievalFault` if a search since the last
@@ -270,7 +337,9 @@ class ReferenceClips:
         for key in ("env_db", "pending_db"):
             i = first_out_of_range(state[key], 0, len(names))
             if i is not None:
-                raise RaconError(f"key '{what}.{key}': environment {i} holds database {int(state[key][i])}; this run has {len(names)} ({', '.join(names)})")
+                raise RaconError(
+                    f"key '{what}.{key}': environment {i} holds database {int(state[key][i])}; this run has {len(names)} ({', '.join(names)})"
+                )
         db = state["env_db"].long().cpu()
         start, count = self.table.db_clip_offset.cpu()[db], self.table.db_clip_count.cpu()[db]
         i = first_out_of_range(state["env_clip"], start, start + count)
@@ -282,7 +351,9 @@ class ReferenceClips:
             )
         i = first_out_of_range(state["env_phase"], 0, self.clip_frames - 1)
         if i is not None:
-            raise RaconError(f"key '{what}.env_phase': environment {i} holds frame {int(state['env_phase'][i])}, outside its clip's 0 to {self.clip_frames - 2}")
+            raise RaconError(
+                f"key '{what}.env_phase': environment {i} holds frame {int(state['env_phase'][i])}, outside its clip's 0 to {self.clip_frames - 2}"
+            )
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         self.check_state_dict(state)

@@ -20,7 +20,6 @@ from typing import Any
 
 import warp as wp
 
-
 wp.set_module_options({"enable_backward": False})  # never differentiated: no adjoint code to compile
 
 METRIC_LITERAL = wp.constant(0)
@@ -98,7 +97,15 @@ def product_rounded(a: float, b: float) -> float:  # noqa: F811 (a Warp overload
 
 
 @wp.func
-def squared_distance(query: wp.array2d[float], weights: wp.array2d[float], keys: wp.array2d[float], i: int, j: int, metric: int, zero: Any):
+def squared_distance(
+    query: wp.array2d[float],
+    weights: wp.array2d[float],
+    keys: wp.array2d[float],
+    i: int,
+    j: int,
+    metric: int,
+    zero: Any,
+):
     """Distance of query i to key j: float32 differences, squared and summed in order in the
     precision of ``zero`` (float64: exact, see the module docstring; float32: the fast scan)."""
     acc = zero
@@ -393,7 +400,9 @@ large for two blocks of 256 on one multiprocessor (65,536 registers) still share
 others (the register counts per shape: docs/benchmarks.md, "Registers and spills")."""
 
 
-def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8, threads: tuple[int, int] = (16, 16), resident: bool = False):
+def nearest_clip_tiled_kernel(
+    rows_per_thread: int = 8, keys_per_thread: int = 8, threads: tuple[int, int] = (16, 16), resident: bool = False
+):
     """The tiled scan with a register block of ``rows_per_thread`` queries x ``keys_per_thread``
     keys per thread, each 1, 2, 4 or 8, on a block of ``threads`` (one of THREAD_GRIDS).
 
@@ -571,7 +580,24 @@ def nearest_clip_tiled_kernel(rows_per_thread: int = 8, keys_per_thread: int = 8
                             a = acc_l[i, j]
                             if a >= athr_l[i]:
                                 kj = tile_item(k0, tk, j, VK, TKT)
-                                tr = consider_key(query, weights, keys, metric, query_db, db_start, db_count, r, kj, a, c_up, tau, thresh, slot_dist, slot_key, slot)
+                                tr = consider_key(
+                                    query,
+                                    weights,
+                                    keys,
+                                    metric,
+                                    query_db,
+                                    db_start,
+                                    db_count,
+                                    r,
+                                    kj,
+                                    a,
+                                    c_up,
+                                    tau,
+                                    thresh,
+                                    slot_dist,
+                                    slot_key,
+                                    slot,
+                                )
                                 athr_l[i] = wp.max(athr_l[i], -0.5 * tr)
                 athr = vec_q(athr_l)
 

@@ -11,10 +11,9 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ..options import Metric, choices
-
-from . import kernels
 from ..errors import RaconError
+from ..options import Metric, choices
+from . import kernels
 
 METRICS = {name: code for code, name in enumerate(choices(Metric))}
 
@@ -27,7 +26,9 @@ def validate(queries, weights, keys, query_db, db_start, db_count) -> None:
     """Host-side checks before any launch; messages name the expected shapes."""
     n, d = queries.shape
     if keys.ndim != 2 or keys.shape[1] != d:
-        raise ValueError(f"keys must have shape (num_keys, {d}) to match queries (num_queries, {d}), got {tuple(keys.shape)}")
+        raise ValueError(
+            f"keys must have shape (num_keys, {d}) to match queries (num_queries, {d}), got {tuple(keys.shape)}"
+        )
     if weights.shape != (n, d):
         raise ValueError(f"weights must have shape ({n}, {d}), got {tuple(weights.shape)}")
     if query_db.shape != (n,):
@@ -111,23 +112,43 @@ class NearestClip:
     keep each block's query tile in shared memory for the whole scan.
     """
 
-    def __init__(self, num_queries: int, feat_dim: int, device=None, metric: str = "literal", backend: str = "auto", tile: tuple[int, int] = (8, 8), threads: tuple[int, int] = (16, 16), num_splits: int | None = None):
+    def __init__(
+        self,
+        num_queries: int,
+        feat_dim: int,
+        device=None,
+        metric: str = "literal",
+        backend: str = "auto",
+        tile: tuple[int, int] = (8, 8),
+        threads: tuple[int, int] = (16, 16),
+        num_splits: int | None = None,
+    ):
         if metric not in METRICS:
             raise RaconError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
         if backend not in BACKENDS:
             raise RaconError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         if not 1 <= feat_dim <= kernels.MAX_FEAT_DIM:
-            raise RaconError(f"feat_dim must be in 1..{kernels.MAX_FEAT_DIM} (the rounding bound's range), got {feat_dim}")
+            raise RaconError(
+                f"feat_dim must be in 1..{kernels.MAX_FEAT_DIM} (the rounding bound's range), got {feat_dim}"
+            )
         if tile[0] not in (1, 2, 4, 8) or tile[1] not in (1, 2, 4, 8):
             raise RaconError(f"tile must be (rows, keys) per thread from 1, 2, 4, 8, got {tile}")
         if tuple(threads) not in kernels.THREAD_GRIDS:
-            raise RaconError(f"threads must be (queries, keys) threads per block from {kernels.THREAD_GRIDS}, got {threads}")
+            raise RaconError(
+                f"threads must be (queries, keys) threads per block from {kernels.THREAD_GRIDS}, got {threads}"
+            )
         self.metric = METRICS[metric]
         self.device = wp.get_device(device)
         self.backend = ("tiled" if self.device.is_cuda else "torch") if backend == "auto" else backend
         if num_splits is not None and num_splits < 1:
             raise RaconError(f"num_splits must be >= 1 or None (automatic), got {num_splits}")
-        self.num_queries, self.feat_dim, self.tile, self.threads, self.num_splits = num_queries, feat_dim, tile, tuple(threads), num_splits
+        self.num_queries, self.feat_dim, self.tile, self.threads, self.num_splits = (
+            num_queries,
+            feat_dim,
+            tile,
+            tuple(threads),
+            num_splits,
+        )
         self.weighted_query = wp.empty((num_queries, feat_dim), dtype=float, device=self.device)
         self.best = wp.empty(num_queries, dtype=wp.int32, device=self.device)
         """Global key index of each query's nearest key, int32 (num_queries,); -1 if none."""
@@ -138,7 +159,9 @@ class NearestClip:
         self._prepared = None
         if self.backend == "tiled":
             width = feat_dim * (2 if self.metric == METRICS["weighted"] else 1)
-            self._kernel = kernels.nearest_clip_tiled_kernel(*tile, threads=self.threads, resident=width <= kernels.CHUNK)
+            self._kernel = kernels.nearest_clip_tiled_kernel(
+                *tile, threads=self.threads, resident=width <= kernels.CHUNK
+            )
             self._block_queries = tile[0] * self.threads[0]
             self._num_qblocks = (num_queries + self._block_queries - 1) // self._block_queries
             # query-side features, transposed and packed (see kernels.py): written as floats
@@ -161,17 +184,28 @@ class NearestClip:
         if self.backend == "tiled":
             m, dev = keys.shape[0], self.device
             vk = kernels.pack_width(self.tile[1])
-            y = wp.zeros((self._kernel_width(), (m + vk - 1) // vk, vk), dtype=float, device=dev)  # zeros past the last key
+            y = wp.zeros(
+                (self._kernel_width(), (m + vk - 1) // vk, vk), dtype=float, device=dev
+            )  # zeros past the last key
             g = wp.empty(m, dtype=float, device=dev)
             rho = kernels.rho_lo(self.feat_dim)
-            wp.launch(kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y, g], device=dev)
+            wp.launch(
+                kernels.tile_key_features_kernel, dim=m, inputs=[keys, self.metric, rho], outputs=[y, g], device=dev
+            )
             block_keys = self.tile[1] * self.threads[1]
             splits = 1
             if self.num_splits is not None:
                 splits = self.num_splits
             elif dev.is_cuda:
                 # about four blocks per multiprocessor, no more splits than key tiles
-                splits = max(1, min((4 * dev.sm_count + self._num_qblocks - 1) // self._num_qblocks, (m + block_keys - 1) // block_keys, 256))
+                splits = max(
+                    1,
+                    min(
+                        (4 * dev.sm_count + self._num_qblocks - 1) // self._num_qblocks,
+                        (m + block_keys - 1) // block_keys,
+                        256,
+                    ),
+                )
             slots = splits * self.threads[1]
             self._prepared = {
                 "keys": keys, "ptr": keys.ptr, "shape": keys.shape, "y": y, "y_packed": _packed(y), "g": g, "splits": splits,
@@ -194,7 +228,9 @@ class NearestClip:
     def _check_batch(self, queries) -> None:
         """The buffers are sized for one batch: a search of another shape would read past them."""
         if tuple(queries.shape) != (self.num_queries, self.feat_dim):
-            raise ValueError(f"queries must have shape ({self.num_queries}, {self.feat_dim}) (this NearestClip's batch), got {tuple(queries.shape)}")
+            raise ValueError(
+                f"queries must have shape ({self.num_queries}, {self.feat_dim}) (this NearestClip's batch), got {tuple(queries.shape)}"
+            )
 
     def search(self, queries, weights, keys, query_db, db_start, db_count, active=None) -> wp.array:
         """Nearest key per query, int32 (num_queries,); only where ``active`` (int32) is non-zero.
@@ -203,7 +239,13 @@ class NearestClip:
         self._check_batch(queries)
         query = queries
         if self.metric == METRICS["literal"]:
-            wp.launch(kernels.weight_query_kernel, dim=queries.shape, inputs=[queries, weights], outputs=[self.weighted_query], device=self.device)
+            wp.launch(
+                kernels.weight_query_kernel,
+                dim=queries.shape,
+                inputs=[queries, weights],
+                outputs=[self.weighted_query],
+                device=self.device,
+            )
             query = self.weighted_query
         return self.search_weighted(query, weights, keys, query_db, db_start, db_count, active)
 
@@ -231,15 +273,41 @@ class NearestClip:
     def _search_tiled(self, query, weights, keys, query_db, db_start, db_count, active, p) -> None:
         dev, n = self.device, query.shape[0]
         rho = kernels.rho_lo(self.feat_dim)
-        wp.launch(kernels.tile_query_features_kernel, dim=n, inputs=[query, weights, self.metric, rho], outputs=[self._x, self._h, self._thresh], device=dev)
-        wp.launch(kernels.query_block_range_kernel, dim=self._num_qblocks, inputs=[query_db, db_start, db_count, active, self._block_queries], outputs=[self._block_lo, self._block_hi], device=dev)
+        wp.launch(
+            kernels.tile_query_features_kernel,
+            dim=n,
+            inputs=[query, weights, self.metric, rho],
+            outputs=[self._x, self._h, self._thresh],
+            device=dev,
+        )
+        wp.launch(
+            kernels.query_block_range_kernel,
+            dim=self._num_qblocks,
+            inputs=[query_db, db_start, db_count, active, self._block_queries],
+            outputs=[self._block_lo, self._block_hi],
+            device=dev,
+        )
         splits = p["splits"]
         wp.launch(
             self._kernel,
             dim=(self._num_qblocks * splits, self.threads[0] * self.threads[1]),
             inputs=[
-                self._x_packed, self._h, p["y_packed"], p["g"], query, weights, keys, self.metric, query_db, db_start, db_count, active,
-                self._block_lo, self._block_hi, splits, kernels.c_upper(self.feat_dim),
+                self._x_packed,
+                self._h,
+                p["y_packed"],
+                p["g"],
+                query,
+                weights,
+                keys,
+                self.metric,
+                query_db,
+                db_start,
+                db_count,
+                active,
+                self._block_lo,
+                self._block_hi,
+                splits,
+                kernels.c_upper(self.feat_dim),
             ],  # fmt: skip
             outputs=[self._thresh, p["slot_dist"], p["slot_key"]],
             block_dim=self.threads[0] * self.threads[1],
@@ -269,7 +337,9 @@ class NearestClip:
         q, w, k = t(query), t(weights), t(keys)
         qdb, start, count = t(query_db).long(), t(db_start).long(), t(db_count).long()
         best, best_dist = t(self.best), t(self.best_dist)
-        rows_all = torch.arange(q.shape[0], device=q.device) if active.shape[0] == 0 else torch.nonzero(t(active)).flatten()
+        rows_all = (
+            torch.arange(q.shape[0], device=q.device) if active.shape[0] == 0 else torch.nonzero(t(active)).flatten()
+        )
         if len(rows_all) == 0:
             return
         empty = count[qdb[rows_all]] <= 0
@@ -402,13 +472,24 @@ def _host_inputs(queries, weights, keys, query_db, db_start, db_count):
     return queries, weights, keys, query_db, db_start, db_count
 
 
-def nearest_clip(queries, weights, keys, query_db=None, db_start=None, db_count=None, metric="literal", device=None, backend="auto") -> np.ndarray:
+def nearest_clip(
+    queries, weights, keys, query_db=None, db_start=None, db_count=None, metric="literal", device=None, backend="auto"
+) -> np.ndarray:
     """One-shot convenience on numpy inputs; returns global key indices (num_queries,)."""
-    queries, weights, keys, query_db, db_start, db_count = _host_inputs(queries, weights, keys, query_db, db_start, db_count)
+    queries, weights, keys, query_db, db_start, db_count = _host_inputs(
+        queries, weights, keys, query_db, db_start, db_count
+    )
     dev = wp.get_device(device)
     arr = lambda x, t: wp.array(x, dtype=t, device=dev)  # noqa: E731
     nn = NearestClip(len(queries), queries.shape[1], dev, metric, backend)
-    out = nn.search(arr(queries, float), arr(weights, float), arr(keys, float), arr(query_db, wp.int32), arr(db_start, wp.int32), arr(db_count, wp.int32))
+    out = nn.search(
+        arr(queries, float),
+        arr(weights, float),
+        arr(keys, float),
+        arr(query_db, wp.int32),
+        arr(db_start, wp.int32),
+        arr(db_count, wp.int32),
+    )
     return out.numpy()
 
 

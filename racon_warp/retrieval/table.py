@@ -21,7 +21,9 @@ FRAME_FIELDS = ("root_pos", "root_rot", "root_lin_vel", "root_ang_vel", "dofs", 
 def database_frames(db, device) -> dict[str, torch.Tensor]:
     """A motion database's frame arrays as float32 torch tensors on ``device``."""
     dev = wp.device_to_torch(wp.get_device(device))
-    return {n: torch.as_tensor(np.ascontiguousarray(getattr(db, n)), dtype=torch.float32, device=dev) for n in FRAME_FIELDS}
+    return {
+        n: torch.as_tensor(np.ascontiguousarray(getattr(db, n)), dtype=torch.float32, device=dev) for n in FRAME_FIELDS
+    }
 
 
 def table_layout(databases) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -69,7 +69,15 @@ class RetrievalEvent:
     database: str
 
     def to_json(self) -> str:
-        return json.dumps({"step": self.step, "t": round(self.step / CONTROL_HZ, 4), "env": self.env, "clip": self.clip, "database": self.database})
+        return json.dumps(
+            {
+                "step": self.step,
+                "t": round(self.step / CONTROL_HZ, 4),
+                "env": self.env,
+                "clip": self.clip,
+                "database": self.database,
+            }
+        )
 
 
 _LOGGED = ("clip", "database", "retrieved")
@@ -86,7 +94,13 @@ class PlaySession:
     as plug-ins before the first step.
     """
 
-    def __init__(self, runner, extra_databases: dict[str, object] | None = None, record: bool = True, on_retrieval: Callable[[RetrievalEvent], None] | None = None):
+    def __init__(
+        self,
+        runner,
+        extra_databases: dict[str, object] | None = None,
+        record: bool = True,
+        on_retrieval: Callable[[RetrievalEvent], None] | None = None,
+    ):
         self.runner = runner
         self.env = runner.env
         self.num_envs = int(self.env.num_envs)
@@ -141,7 +155,9 @@ class PlaySession:
         if key not in names:
             raise UnknownNameError(f"database {name_or_path!r} is not loaded ({', '.join(names)})")
         self.active_database = key
-        self.env.assign_databases(torch.full((self.num_envs,), names.index(key), dtype=torch.long, device=self.env.torch_device))
+        self.env.assign_databases(
+            torch.full((self.num_envs,), names.index(key), dtype=torch.long, device=self.env.torch_device)
+        )
         if announce:
             log.info("step %d: switching to database %r", self.step_count, key)
 
@@ -175,12 +191,19 @@ class PlaySession:
         return self.recorder.trajectory(database_names=self.database_names, body_names=load_skeleton().body_names)
 
 
-def run_script(session: PlaySession, script: PlayScript, num_steps: int | None = None, progress: Callable[[int], None] | None = None) -> PlaySession:
+def run_script(
+    session: PlaySession,
+    script: PlayScript,
+    num_steps: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> PlaySession:
     """Play ``script`` for ``num_steps`` control steps (default: its duration): at each step
     whose time an entry reaches, apply its command and database switch, then step."""
     track = script.track(num_steps)
     for k in range(track.num_steps):
-        if k == 0 or not (np.array_equal(track.direction[k], track.direction[k - 1]) and track.speed[k] == track.speed[k - 1]):
+        if k == 0 or not (
+            np.array_equal(track.direction[k], track.direction[k - 1]) and track.speed[k] == track.speed[k - 1]
+        ):
             session.set_commands(track.direction[k], float(track.speed[k]))
         if k in track.switches:
             session.switch_database(track.switches[k])

@@ -146,7 +146,9 @@ def _resolve_db(value, folder: Path | None) -> str:
     files) found beside the script first: a script and its databases move together, wherever it
     is run from. Names are checked when the databases load (they may be loaded ones)."""
     if not isinstance(value, str) or not value.strip():
-        raise RaconError(f"'db' must be a database name, a .npz file or a folder of motion files, got {brief_value(value)}")
+        raise RaconError(
+            f"'db' must be a database name, a .npz file or a folder of motion files, got {brief_value(value)}"
+        )
     path = Path(value).expanduser()
     candidates = [path] if path.is_absolute() or folder is None else [folder / path, path]
     for c in candidates:
@@ -157,24 +159,33 @@ def _resolve_db(value, folder: Path | None) -> str:
             return value
     except UnknownNameError:
         return value  # maybe a loaded database's name: checked when the databases load
-    raise RaconError(f"database file not found: {value}" + (f" (looked in {folder} and the working directory)" if folder is not None and not path.is_absolute() else ""))
+    raise RaconError(
+        f"database file not found: {value}"
+        + (f" (looked in {folder} and the working directory)" if folder is not None and not path.is_absolute() else "")
+    )
 
 
 def parse_script(data, source: str = "<script>", folder: Path | None = None) -> PlayScript:
     """Validate a script already decoded from JSON/YAML. Raises :class:`ScriptError`."""
     if not isinstance(data, dict):
-        raise ScriptError(f"{source}: a play script must be an object with a 'commands' list, got {type(data).__name__}")
+        raise ScriptError(
+            f"{source}: a play script must be an object with a 'commands' list, got {type(data).__name__}"
+        )
     if len(data) > len(_TOP_KEYS) * 4:
         raise ScriptError(f"{source}: {len(data)} top-level keys; allowed: {', '.join(_TOP_KEYS)}")
     unknown = sorted(set(data) - set(_TOP_KEYS))
     if unknown:
-        raise ScriptError(f"{source}: unknown top-level key(s) {cut(', '.join(map(repr, unknown)))}; allowed: {', '.join(_TOP_KEYS)}")
+        raise ScriptError(
+            f"{source}: unknown top-level key(s) {cut(', '.join(map(repr, unknown)))}; allowed: {', '.join(_TOP_KEYS)}"
+        )
     commands = data.get("commands")
     if not isinstance(commands, list) or not commands:
         raise ScriptError(f"{source}: 'commands' must be a non-empty list, got {brief_value(commands)}")
     most = int(MAX_SCRIPT_S.value * CONTROL_HZ) + 1  # one entry per control step at most
     if len(commands) > most:
-        raise ScriptError(f"{source}: 'commands' holds {len(commands)} entries, more than one per control step of {MAX_SCRIPT_S.value} s ({most}, {MAX_SCRIPT_S.name})")
+        raise ScriptError(
+            f"{source}: 'commands' holds {len(commands)} entries, more than one per control step of {MAX_SCRIPT_S.value} s ({most}, {MAX_SCRIPT_S.name})"
+        )
     entries: list[ScriptEntry] = []
     for k, raw in enumerate(commands):
         try:
@@ -196,7 +207,9 @@ def parse_script(data, source: str = "<script>", folder: Path | None = None) -> 
 
 def _parse_entry(raw, previous: ScriptEntry | None, folder: Path | None) -> ScriptEntry:
     if not isinstance(raw, dict):
-        raise RaconError(f"must be an object like {{\"t\": 0.0, \"direction_deg\": 0, \"speed\": 1.0}}, got {brief_value(raw)}")
+        raise RaconError(
+            f'must be an object like {{"t": 0.0, "direction_deg": 0, "speed": 1.0}}, got {brief_value(raw)}'
+        )
     unknown = sorted(set(raw) - set(_ENTRY_KEYS))
     if unknown:
         raise RaconError(f"unknown key(s) {cut(', '.join(map(repr, unknown)))}; allowed: {', '.join(_ENTRY_KEYS)}")
@@ -207,10 +220,16 @@ def _parse_entry(raw, previous: ScriptEntry | None, folder: Path | None) -> Scri
         if t <= previous.t:
             raise RaconError(f"'t' must increase: {t} s is not after the previous entry's {previous.t} s")
         if entry_step(t) == entry_step(previous.t):
-            raise RaconError(f"'t' = {t} s falls on the same control step (1/{CONTROL_HZ:.0f} s) as the previous entry's {previous.t} s")
+            raise RaconError(
+                f"'t' = {t} s falls on the same control step (1/{CONTROL_HZ:.0f} s) as the previous entry's {previous.t} s"
+            )
     if not any(k in raw for k in ("direction_deg", "speed", "db")):
         raise RaconError("sets nothing: give at least one of 'direction_deg', 'speed', 'db'")
-    direction = _number(raw["direction_deg"], "'direction_deg'", MAX_DIRECTION_DEG, -MAX_DIRECTION_DEG.value) if "direction_deg" in raw else None
+    direction = (
+        _number(raw["direction_deg"], "'direction_deg'", MAX_DIRECTION_DEG, -MAX_DIRECTION_DEG.value)
+        if "direction_deg" in raw
+        else None
+    )
     speed = _number(raw["speed"], "'speed'", _MAX_SPEED, 0) if "speed" in raw else None
     db = _resolve_db(raw["db"], folder) if "db" in raw else None
     return ScriptEntry(t=t, direction_deg=direction, speed=speed, db=db)

@@ -27,9 +27,28 @@ import torch
 from ..constants import CONTROL_HZ
 from ..errors import RaconError, RaconTypeError
 
-EVAL_FIELDS = ("root_pos", "root_rot", "root_lin_vel", "key_body_pos", "dones", "terminated", "ref_root_lin_vel", "database")
+EVAL_FIELDS = (
+    "root_pos",
+    "root_rot",
+    "root_lin_vel",
+    "key_body_pos",
+    "dones",
+    "terminated",
+    "ref_root_lin_vel",
+    "database",
+)
 """What the metrics read (:func:`~.metrics.trajectory_metrics`, :func:`~.embedding.trajectory_windows`)."""
-EXPORT_FIELDS = ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot", "clip", "database", "retrieved", "dones", "terminated")
+EXPORT_FIELDS = (
+    "body_pos",
+    "body_rot",
+    "ref_body_pos",
+    "ref_body_rot",
+    "clip",
+    "database",
+    "retrieved",
+    "dones",
+    "terminated",
+)
 """What ``racon play``'s recording and the exporters (USD, video) read."""
 
 
@@ -80,7 +99,9 @@ class Trajectory:
 
     def __post_init__(self):
         if self.command_direction.ndim != 3 or self.command_direction.shape[-1] != 2:
-            raise RaconError(f"Trajectory.command_direction must have shape (T, N, 2), got {tuple(self.command_direction.shape)}")
+            raise RaconError(
+                f"Trajectory.command_direction must have shape (T, N, 2), got {tuple(self.command_direction.shape)}"
+            )
         t, n = self.command_direction.shape[:2]
         b = self.body_pos.shape[2] if self.body_pos is not None else None
         expected = {
@@ -103,7 +124,9 @@ class Trajectory:
         if self.database_names and isinstance(self.database, np.ndarray) and t and n:
             lo, hi = self.database.min(), self.database.max()
             if lo < 0 or hi >= len(self.database_names):
-                raise RaconError(f"Trajectory.database indices must lie in [0, {len(self.database_names)}), got {lo}..{hi}")
+                raise RaconError(
+                    f"Trajectory.database indices must lie in [0, {len(self.database_names)}), got {lo}..{hi}"
+                )
         if self.fps <= 0:
             raise RaconError(f"Trajectory.fps must be > 0, got {self.fps}")
 
@@ -131,7 +154,11 @@ class Trajectory:
         return self.database_names[int(self.database[step, env])]
 
     def _arrays(self):
-        return ((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), (torch.Tensor, np.ndarray)))
+        return (
+            (f.name, getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), (torch.Tensor, np.ndarray))
+        )
 
     def select(self, envs) -> Trajectory:
         """The trajectory of a subset of characters; ``envs`` is an integer index or bool mask (N,)."""
@@ -140,10 +167,19 @@ class Trajectory:
     def numpy(self) -> Trajectory:
         """The same trajectory with numpy arrays on the host (one copy per field; a numpy
         trajectory is returned as it is)."""
-        return replace(self, **{name: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v for name, v in self._arrays()})
+        return replace(
+            self, **{name: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v for name, v in self._arrays()}
+        )
 
     @classmethod
-    def from_database(cls, db, frames: int, start: int = 0, ghost_offset=(0.0, 1.0, 0.0), database_names: tuple[str, ...] | None = None) -> Trajectory:
+    def from_database(
+        cls,
+        db,
+        frames: int,
+        start: int = 0,
+        ghost_offset=(0.0, 1.0, 0.0),
+        database_names: tuple[str, ...] | None = None,
+    ) -> Trajectory:
         """A one-character numpy trajectory replaying frames ``start .. start + frames`` of a
         :class:`~racon_warp.motion.database.MotionDatabase`, with the same frames shifted by
         ``ghost_offset`` [m] as the reference. For exporter tests and previews of a database."""
@@ -180,7 +216,11 @@ class Trajectory:
         )
 
 
-_PER_STEP = tuple(f.name for f in dataclasses.fields(Trajectory) if f.name not in ("command_direction", "command_speed", "fps", "database_names", "body_names"))
+_PER_STEP = tuple(
+    f.name
+    for f in dataclasses.fields(Trajectory)
+    if f.name not in ("command_direction", "command_speed", "fps", "database_names", "body_names")
+)
 """Fields a recorder may take from the extras (the commands it records always)."""
 
 
@@ -194,7 +234,9 @@ class TrajectoryRecorder:
     when full, so a recording of unknown length (the viewer) costs no host synchronisation.
     """
 
-    def __init__(self, num_envs: int, device, fields: tuple[str, ...] = EVAL_FIELDS, capacity: int = 64, fps: float = CONTROL_HZ):
+    def __init__(
+        self, num_envs: int, device, fields: tuple[str, ...] = EVAL_FIELDS, capacity: int = 64, fps: float = CONTROL_HZ
+    ):
         unknown = set(fields) - set(_PER_STEP)
         if unknown:
             raise RaconError(f"TrajectoryRecorder.fields has names that are not recorded per step: {sorted(unknown)}")
@@ -211,14 +253,22 @@ class TrajectoryRecorder:
 
             self._key_ids = torch.as_tensor(load_skeleton().key_body_ids, dtype=torch.long, device=self.device)
 
-    def record(self, extras: dict[str, torch.Tensor], command_direction: torch.Tensor, command_speed: torch.Tensor) -> None:
+    def record(
+        self, extras: dict[str, torch.Tensor], command_direction: torch.Tensor, command_speed: torch.Tensor
+    ) -> None:
         """Append one step: ``extras`` of that step (each (N, ...)), the command it ran with,
         direction (N, 2) unit world frame and speed (N,) [m/s]. Copies on the device."""
-        values = {name: extras["body_pos"][:, self._key_ids] if name == "key_body_pos" else extras[name] for name in self.fields}
+        values = {
+            name: extras["body_pos"][:, self._key_ids] if name == "key_body_pos" else extras[name]
+            for name in self.fields
+        }
         values["command_direction"], values["command_speed"] = command_direction, command_speed
         if not self._buffers:
             with torch.inference_mode(False):  # plain tensors, writable in and out of inference mode
-                self._buffers = {k: torch.zeros((self._capacity, *v.shape), dtype=v.dtype, device=self.device) for k, v in values.items()}
+                self._buffers = {
+                    k: torch.zeros((self._capacity, *v.shape), dtype=v.dtype, device=self.device)
+                    for k, v in values.items()
+                }
         self._reserve(self.num_steps + 1)
         for name, value in values.items():
             self._buffers[name][self.num_steps].copy_(value)
@@ -234,7 +284,9 @@ class TrajectoryRecorder:
                 new[: len(old)] = old
                 self._buffers[name] = new
 
-    def trajectory(self, num_steps: int | None = None, database_names: tuple[str, ...] = (), body_names: tuple[str, ...] = ()) -> Trajectory:
+    def trajectory(
+        self, num_steps: int | None = None, database_names: tuple[str, ...] = (), body_names: tuple[str, ...] = ()
+    ) -> Trajectory:
         """The recording so far, on the device (views of the buffers, not copies). With
         ``num_steps``, exactly that many rows: the steps not recorded are zero (a horizon longer
         than the recording, as the evaluation's early stop leaves it)."""

@@ -8,8 +8,8 @@ import torch
 import warp as wp
 
 from ..constants import CONTROL_HZ
-from .world import CharacterWorld, WorldConfig
 from ..errors import RaconError
+from .world import CharacterWorld, WorldConfig
 
 
 class RandomTargets:

@@ -39,11 +39,11 @@ import warp as wp
 from ..character import FOOT_BODIES, HAND_BODIES
 from ..character.skeleton import ASSET_PATH, load_skeleton
 from ..constants import CONTROL_HZ
+from ..errors import RaconError, RaconTypeError
 from ..options import Solver, check_choice
 from ..snapshot import arrays_state, check_arrays_state, load_arrays_state
 from ..warp_preload import preload_step_modules, preload_world_modules
 from . import kernels
-from ..errors import RaconError, RaconTypeError
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,9 @@ class WorldConfig:
         # checked in type and range before anything is allocated.
         for name in ("hands_may_touch", "capture_graph"):
             if type(getattr(self, name)) is not bool:
-                raise RaconTypeError(f"WorldConfig.{name} must be True or False, got {getattr(self, name)!r:.40} ({type(getattr(self, name)).__name__})")
+                raise RaconTypeError(
+                    f"WorldConfig.{name} must be True or False, got {getattr(self, name)!r:.40} ({type(getattr(self, name)).__name__})"
+                )
         if self.asset is not None and not isinstance(self.asset, str):
             raise RaconTypeError(f"WorldConfig.asset must be a path (str) or None, got {type(self.asset).__name__}")
         for name, high, limit in (
@@ -110,7 +112,9 @@ class WorldConfig:
         ):
             value = getattr(self, name)
             if type(value) is not int:
-                raise RaconTypeError(f"WorldConfig.{name} must be a whole number, got {value!r:.40} ({type(value).__name__})")
+                raise RaconTypeError(
+                    f"WorldConfig.{name} must be a whole number, got {value!r:.40} ({type(value).__name__})"
+                )
             if value <= 0:
                 raise RaconError(f"WorldConfig.{name} must be > 0, got {value}")
             if value > high:
@@ -118,7 +122,9 @@ class WorldConfig:
         check_choice(self.solver, Solver, "WorldConfig.solver")
         for name, low in (("pd_gain_scale", 0.0), ("ground_tolerance", 0.0), ("min_root_height", -math.inf)):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value >= low):
+            if not (
+                isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value >= low
+            ):
                 bound = "finite" if low == -math.inf else f"finite and >= {low:g}"
                 raise RaconError(f"WorldConfig.{name} must be {bound}, got {value!r:.40}")
 
@@ -321,7 +327,9 @@ class CharacterWorld:
         kind = self.config.solver
         if kind == "mujoco-warp":
             c = self.config
-            return newton.solvers.SolverMuJoCo(self.model, use_mujoco_cpu=False, njmax=c.max_constraints, nconmax=c.max_contacts)
+            return newton.solvers.SolverMuJoCo(
+                self.model, use_mujoco_cpu=False, njmax=c.max_constraints, nconmax=c.max_contacts
+            )
         if kind == "featherstone":
             return newton.solvers.SolverFeatherstone(self.model)
         return newton.solvers.SolverXPBD(self.model)
@@ -374,7 +382,13 @@ class CharacterWorld:
             self.solver.step(state_in, state_out, self.control, self.contacts, dt)
             if self._solver_overflow is not None:
                 # MuJoCo-Warp clears its overflow flags at the start of every substep
-                wp.launch(kernels.collect_overflow_kernel, dim=self.num_envs, inputs=[self._solver_overflow], outputs=[self._overflow], device=self.device)
+                wp.launch(
+                    kernels.collect_overflow_kernel,
+                    dim=self.num_envs,
+                    inputs=[self._solver_overflow],
+                    outputs=[self._overflow],
+                    device=self.device,
+                )
         if self._substeps[-1][1] is not self.state_0:
             self.state_0.assign(self.state_1)
         self._observe()
@@ -385,7 +399,15 @@ class CharacterWorld:
         wp.launch(
             kernels.observe_kernel,
             dim=self.num_envs,
-            inputs=[self._body_q, self._body_qd, self._body_com, self._points, self._hands_allowed, c.ground_tolerance, c.min_root_height],
+            inputs=[
+                self._body_q,
+                self._body_qd,
+                self._body_com,
+                self._points,
+                self._hands_allowed,
+                c.ground_tolerance,
+                c.min_root_height,
+            ],
             outputs=[self._terminated, self._touch_mask, self._body_lin_vel],
             device=self.device,
         )

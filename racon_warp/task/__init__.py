@@ -5,7 +5,16 @@ The names load on first use."""
 
 from .._lazy import lazy_exports
 
-__all__ = ["DatabaseConfig", "EnvConfig", "FeatureLayout", "RaconEnv", "RetrievalConfig", "RewardConfig", "Rewards", "StateFeatures"]
+__all__ = [
+    "DatabaseConfig",
+    "EnvConfig",
+    "FeatureLayout",
+    "RaconEnv",
+    "RetrievalConfig",
+    "RewardConfig",
+    "Rewards",
+    "StateFeatures",
+]
 __getattr__ = lazy_exports(
     __name__,
     {

@@ -21,9 +21,9 @@ import torch
 import warp as wp
 
 from ..constants import CONTROL_HZ
+from ..errors import RaconError
 from ..snapshot import check_tensors_state, first_out_of_range
 from . import kernels as env_kernels
-from ..errors import RaconError
 
 if TYPE_CHECKING:
     from ..retrieval.table import FrameTable
@@ -53,8 +53,14 @@ class CommandConfig:
         a, b = self.hold_decisions
         if not 1 <= a <= b:
             raise RaconError(f"CommandConfig.hold_decisions must satisfy 1 <= low <= high, got {self.hold_decisions}")
-        if not (0 <= self.out_of_range_share <= 1 and 0 <= self.turn_share <= 1 and self.out_of_range_share + self.turn_share <= 1):
-            raise RaconError(f"CommandConfig: out_of_range_share and turn_share must be in [0, 1] with a sum <= 1, got {self.out_of_range_share}, {self.turn_share}")
+        if not (
+            0 <= self.out_of_range_share <= 1
+            and 0 <= self.turn_share <= 1
+            and self.out_of_range_share + self.turn_share <= 1
+        ):
+            raise RaconError(
+                f"CommandConfig: out_of_range_share and turn_share must be in [0, 1] with a sum <= 1, got {self.out_of_range_share}, {self.turn_share}"
+            )
 
 
 class Commands:
@@ -95,7 +101,11 @@ class Commands:
         if use_clips:
             t, db = self.table, database.long()
             clip = t.db_clip_offset[db] + t.random_clips(db, u[:, 2])
-            clip_speed, clip_angle, heading = t.clip_speed[clip], t.clip_angle[clip], heading.to(torch.float32).contiguous()
+            clip_speed, clip_angle, heading = (
+                t.clip_speed[clip],
+                t.clip_angle[clip],
+                heading.to(torch.float32).contiguous(),
+            )
         else:
             clip_speed = clip_angle = heading = self.speed  # not read
         f = wp.from_torch
@@ -104,11 +114,27 @@ class Commands:
             env_kernels.draw_commands_kernel,
             dim=n,
             inputs=[
-                f(mask.contiguous(), dtype=wp.bool), f(u.contiguous()), int(use_clips), f(clip_speed), f(clip_angle), f(heading),
-                float(lo), float(hi), float(c.speed_jitter), math.radians(c.direction_jitter_deg), math.radians(c.max_turn_deg),
-                float(c.out_of_range_share), float(c.turn_share), *c.hold_decisions,
+                f(mask.contiguous(), dtype=wp.bool),
+                f(u.contiguous()),
+                int(use_clips),
+                f(clip_speed),
+                f(clip_angle),
+                f(heading),
+                float(lo),
+                float(hi),
+                float(c.speed_jitter),
+                math.radians(c.direction_jitter_deg),
+                math.radians(c.max_turn_deg),
+                float(c.out_of_range_share),
+                float(c.turn_share),
+                *c.hold_decisions,
             ],  # fmt: skip
-            outputs=[f(self.direction, dtype=wp.vec2), f(self.speed), f(self.countdown, dtype=wp.int64), f(self.steps_since_change, dtype=wp.int64)],
+            outputs=[
+                f(self.direction, dtype=wp.vec2),
+                f(self.speed),
+                f(self.countdown, dtype=wp.int64),
+                f(self.steps_since_change, dtype=wp.int64),
+            ],
             device=wp.device_from_torch(dev),
         )
 
@@ -149,7 +175,9 @@ class Commands:
         for name in ("countdown", "steps_since_change"):
             i = first_out_of_range(state[name], 0, None)
             if i is not None:
-                raise RaconError(f"key '{what}.{name}': environment {i} holds {int(state[name][i])}, a count of steps must be >= 0")
+                raise RaconError(
+                    f"key '{what}.{name}': environment {i} holds {int(state[name][i])}, a count of steps must be >= 0"
+                )
         if not isinstance(state.get("held"), bool):
             raise RaconError(f"key '{what}.held' must be True or False, got {state.get('held')!r:.40}")
 

@@ -12,13 +12,13 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from ..errors import RaconError, RaconTypeError
 from ..limits import MAX_EPISODE_S, brief_value
 from ..motion.features import FEATURE_NAMES
 from ..options import Metric, check_choice
+from ..sim.world import WorldConfig
 from .commands import CommandConfig
 from .rewards import RewardConfig
-from ..sim.world import WorldConfig
-from ..errors import RaconError, RaconTypeError
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -37,8 +37,14 @@ class RetrievalConfig:
         check_choice(self.metric, Metric, "RetrievalConfig.metric")
         unknown = [name for name in self.fixed_weights if name not in FEATURE_NAMES]
         if unknown:
-            raise RaconError(f"RetrievalConfig.fixed_weights names unknown features {unknown}; the features are {', '.join(FEATURE_NAMES)}")
-        bad = {name: w for name, w in self.fixed_weights.items() if not (isinstance(w, int | float) and math.isfinite(w) and w > 0)}
+            raise RaconError(
+                f"RetrievalConfig.fixed_weights names unknown features {unknown}; the features are {', '.join(FEATURE_NAMES)}"
+            )
+        bad = {
+            name: w
+            for name, w in self.fixed_weights.items()
+            if not (isinstance(w, int | float) and math.isfinite(w) and w > 0)
+        }
         if bad:
             raise RaconError(f"RetrievalConfig.fixed_weights must be finite numbers > 0, got {bad}")
 
@@ -59,8 +65,12 @@ class DatabaseConfig:
     def __post_init__(self):
         if not self.names:
             raise RaconError("DatabaseConfig.names must name at least one database")
-        if self.weights is not None and (len(self.weights) != len(self.names) or min(self.weights) < 0 or sum(self.weights) <= 0):
-            raise RaconError(f"DatabaseConfig.weights needs one weight >= 0 per database ({len(self.names)}) with a positive sum, got {self.weights}")
+        if self.weights is not None and (
+            len(self.weights) != len(self.names) or min(self.weights) < 0 or sum(self.weights) <= 0
+        ):
+            raise RaconError(
+                f"DatabaseConfig.weights needs one weight >= 0 per database ({len(self.names)}) with a positive sum, got {self.weights}"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -98,13 +108,19 @@ class EnvConfig:
     def __post_init__(self):
         for name in ("use_retrieval", "residual_actions", "randomize_episode_start"):
             if type(getattr(self, name)) is not bool:
-                raise RaconTypeError(f"EnvConfig.{name} must be True or False, got {getattr(self, name)!r:.40} ({type(getattr(self, name)).__name__})")
+                raise RaconTypeError(
+                    f"EnvConfig.{name} must be True or False, got {getattr(self, name)!r:.40} ({type(getattr(self, name)).__name__})"
+                )
         if not (MAX_EPISODE_S.ok(self.episode_s) and self.episode_s > 0):  # the episode length in steps is made from it
-            raise RaconError(f"EnvConfig.episode_s must be in (0, {MAX_EPISODE_S.value}] s ({MAX_EPISODE_S.name}), got {brief_value(self.episode_s)}")
+            raise RaconError(
+                f"EnvConfig.episode_s must be in (0, {MAX_EPISODE_S.value}] s ({MAX_EPISODE_S.name}), got {brief_value(self.episode_s)}"
+            )
         if not math.isfinite(self.action_scale):
             raise RaconError(f"EnvConfig.action_scale must be finite, got {self.action_scale}")
         if not (math.isfinite(self.reference_termination_m) and self.reference_termination_m >= 0):
-            raise RaconError(f"EnvConfig.reference_termination_m must be finite and >= 0 (0: off), got {self.reference_termination_m}")
+            raise RaconError(
+                f"EnvConfig.reference_termination_m must be finite and >= 0 (0: off), got {self.reference_termination_m}"
+            )
 
     def replace(self, **changes) -> EnvConfig:
         return dataclasses.replace(self, **changes)

@@ -41,17 +41,17 @@ from tensordict import TensorDict
 
 from .. import quat_torch
 from ..constants import CONTROL_HZ, SEED_OFFSET_COMMANDS
+from ..errors import RaconError
 from ..motion.database import MotionDatabase
 from ..motion.features import FEATURE_DIM, retrieval_features
 from ..retrieval import ReferenceClips
+from ..sim.world import CharacterWorld
 from ..snapshot import check_tensors_state, first_out_of_range
 from . import kernels as env_kernels
 from .commands import Commands
 from .config import EnvConfig
 from .features import FeatureLayout, StateFeatures
 from .rewards import Rewards, term_means
-from ..sim.world import CharacterWorld
-from ..errors import RaconError
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,9 @@ class RaconEnv:
         for name, db in databases.items():
             layout.check_compatible(FeatureLayout(layout.names, db.skeleton), f"database {name!r}")
         self.world = CharacterWorld(config.world, num_envs, str(self.device))
-        self.retrieval = ReferenceClips(databases, num_envs, str(self.device), metric=config.retrieval.metric, key_stats=key_stats)
+        self.retrieval = ReferenceClips(
+            databases, num_envs, str(self.device), metric=config.retrieval.metric, key_stats=key_stats
+        )
         self.interval = self.retrieval.clip_frames - 1
         self.max_episode_length = int(round(config.episode_s * CONTROL_HZ))
         # s_t (the observed state) and s_t+1 (after the physics, before resets) in buffers of
@@ -113,7 +115,11 @@ class RaconEnv:
         self._query: torch.Tensor | None = None
         self.state_dim = layout.dim
         self.rewards = Rewards(num_envs, config.rewards, self.device)
-        weights = torch.ones(len(databases)) if config.databases.weights is None else torch.tensor(config.databases.weights, dtype=torch.float32)
+        weights = (
+            torch.ones(len(databases))
+            if config.databases.weights is None
+            else torch.tensor(config.databases.weights, dtype=torch.float32)
+        )
         self.database_probs = (weights / weights.sum()).to(dev)
         """(num_train_databases,) probability of each training database at reset (and in the demonstrations)."""
         self._database_cdf = torch.cumsum(self.database_probs, 0)
@@ -143,14 +149,18 @@ class RaconEnv:
         self.disc_history = 3 if config.use_retrieval else 2
         """States per discriminator sample (the observation group ``discriminator``): (s_t, s_t+1,
         s~_t+2), or (s_t, s_t+1) without a reference; a discriminator of history 2 reads the first two."""
-        self.fixed_weights = torch.tensor(config.retrieval.weight_vector(), device=dev).expand(num_envs, FEATURE_DIM).contiguous()
+        self.fixed_weights = (
+            torch.tensor(config.retrieval.weight_vector(), device=dev).expand(num_envs, FEATURE_DIM).contiguous()
+        )
         self.last_weights = self.fixed_weights.clone()
         self.assigned_databases: torch.Tensor | None = None
         """(N,) fixed database index per environment (evaluation, play), or None: random at reset."""
         everyone = torch.ones(num_envs, dtype=torch.bool, device=dev)
         self.reset(everyone)
         if config.randomize_episode_start:
-            self.episode_length.copy_(torch.randint(0, self.max_episode_length, (num_envs,), device=dev, generator=self.generator))
+            self.episode_length.copy_(
+                torch.randint(0, self.max_episode_length, (num_envs,), device=dev, generator=self.generator)
+            )
 
     @property
     def table(self):
@@ -206,7 +216,11 @@ class RaconEnv:
         horizontal position, with a new command. ``uniform`` (N, RESET_UNIFORMS) in [0, 1) are the
         draws (None: drawn from :attr:`generator`). Every state tensor is updated in place."""
         n, t = self.num_envs, self.retrieval.table
-        u = torch.rand((n, RESET_UNIFORMS), generator=self.generator, device=self.torch_device) if uniform is None else uniform
+        u = (
+            torch.rand((n, RESET_UNIFORMS), generator=self.generator, device=self.torch_device)
+            if uniform is None
+            else uniform
+        )
         if self.assigned_databases is None:
             db = torch.searchsorted(self._database_cdf, u[:, 0].contiguous(), right=True).clamp_max(self._last_database)
         else:
@@ -290,7 +304,9 @@ class RaconEnv:
         check_tensors_state({"episode_length": self.episode_length, "last_weights": self.last_weights}, state, "env")
         i = first_out_of_range(lengths, 0, None)
         if i is not None:
-            raise RaconError(f"key 'env.episode_length': environment {i} holds {int(lengths[i])}, a count of steps must be >= 0")
+            raise RaconError(
+                f"key 'env.episode_length': environment {i} holds {int(lengths[i])}, a count of steps must be >= 0"
+            )
 
     def load_state_dict(self, state: dict) -> None:
         """Put back :meth:`state_dict` (of a checkpoint) after :meth:`check_state_dict`."""
@@ -313,7 +329,9 @@ class RaconEnv:
         if self._query is None:
             w = self.world
             mean_vel = self.commands.direction * self.commands.speed[:, None]
-            self._query = retrieval_features(w.root_pos, w.root_rot, w.root_lin_vel, w.root_ang_vel, w.body_pos[:, self.key_ids], mean_vel)
+            self._query = retrieval_features(
+                w.root_pos, w.root_rot, w.root_lin_vel, w.root_ang_vel, w.body_pos[:, self.key_ids], mean_vel
+            )
         return self._query
 
     def goal_and_reference(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -327,8 +345,14 @@ class RaconEnv:
             env_kernels.goal_reference_obs_kernel,
             dim=self.num_envs,
             inputs=[
-                f(w.root_pos, dtype=wp.vec3), f(w.root_rot, dtype=wp.quat), f(c.direction, dtype=wp.vec2), f(c.speed),
-                f(r.ref_root_pos[1], dtype=wp.vec3), f(r.ref_root_rot[1], dtype=wp.quat), f(r.phase), float(self.interval),
+                f(w.root_pos, dtype=wp.vec3),
+                f(w.root_rot, dtype=wp.quat),
+                f(c.direction, dtype=wp.vec2),
+                f(c.speed),
+                f(r.ref_root_pos[1], dtype=wp.vec3),
+                f(r.ref_root_rot[1], dtype=wp.quat),
+                f(r.phase),
+                float(self.interval),
             ],  # fmt: skip
             outputs=[self._goal, self._reference],
             device=self.device,
@@ -397,7 +421,9 @@ class RaconEnv:
         base = self.retrieval.ref_dofs[1] if (cfg.residual_actions and cfg.use_retrieval) else torch.zeros_like(actions)
         return torch.clamp(base + cfg.action_scale * actions, self.dof_lower, self.dof_upper)
 
-    def step(self, actions: torch.Tensor, invalid: torch.Tensor | None = None) -> tuple[TensorDict, dict[str, torch.Tensor], torch.Tensor, dict]:
+    def step(
+        self, actions: torch.Tensor, invalid: torch.Tensor | None = None
+    ) -> tuple[TensorDict, dict[str, torch.Tensor], torch.Tensor, dict]:
         """One control step of (N, 28) controller actions. Returns (obs, task rewards, dones, extras):
 
         - obs, a TensorDict of the groups :data:`OBS_GROUPS`: ``controller`` (N, 177) after the
@@ -424,7 +450,9 @@ class RaconEnv:
         extras["log"] = term_means(task, extras["faulted"])
         return obs, task, dones, extras
 
-    def _physics_step(self, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, dict, torch.Tensor, dict]:
+    def _physics_step(
+        self, actions: torch.Tensor, invalid: torch.Tensor | None
+    ) -> tuple[TensorDict, dict, torch.Tensor, dict]:
         """:meth:`_step`, eager or replayed from the step graph."""
         if not self.capture_step:
             return self._step(actions, invalid)
@@ -457,12 +485,25 @@ class RaconEnv:
         rw.goal(self.world.root_lin_vel.contiguous(), cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g")
         rw.goal(r.ref_root_lin_vel[1], cmd.direction.contiguous(), cmd.speed.contiguous(), "r_g_retr")
         if self.config.use_retrieval:
-            rw.reference(w.root_pos, w.root_rot, w.root_ang_vel, w.body_pos, w.dof_pos, r.ref_root_pos[1], r.ref_root_rot[1], r.ref_root_ang_vel[1], r.ref_body_pos[1], r.ref_dofs[1])
+            rw.reference(
+                w.root_pos,
+                w.root_rot,
+                w.root_ang_vel,
+                w.body_pos,
+                w.dof_pos,
+                r.ref_root_pos[1],
+                r.ref_root_rot[1],
+                r.ref_root_ang_vel[1],
+                r.ref_body_pos[1],
+                r.ref_dofs[1],
+            )
         s_next = self._state_features = self.features_next.from_world(w)
         sample = torch.cat([s_t, s_next] + ([s_ref2] if s_ref2 is not None else []), dim=1)
         # fault flags, on the device: a non-finite action, state or reward ends the episode (no
         # bootstrap), the environment is reset, and the runner zeroes its rewards and counts it
-        faulted = ~(torch.isfinite(actions).all(1) & torch.isfinite(s_next).all(1) & torch.isfinite(rw.controller_task()))
+        faulted = ~(
+            torch.isfinite(actions).all(1) & torch.isfinite(s_next).all(1) & torch.isfinite(rw.controller_task())
+        )
         if invalid is not None:
             faulted |= invalid
         self.episode_length += 1
@@ -479,7 +520,10 @@ class RaconEnv:
         r.step(refresh=False)  # the reset below refreshes the reference views once for everyone
         self.reset(dones, self._reset_uniform)
         extras["dones"] = dones
-        obs = TensorDict({"controller": self.controller_obs(), "retriever": terminal_retriever_obs, "discriminator": sample}, batch_size=[self.num_envs])
+        obs = TensorDict(
+            {"controller": self.controller_obs(), "retriever": terminal_retriever_obs, "discriminator": sample},
+            batch_size=[self.num_envs],
+        )
         return obs, dict(self.rewards.terms), dones, extras
 
     def reference_distance(self) -> torch.Tensor:
@@ -487,7 +531,9 @@ class RaconEnv:
         reference s_retr(t+1), both in the world frame (the reference is stitched to the character
         at each retrieval, so this grows as the character drifts from it)."""
         ids = self.key_ids
-        return torch.linalg.vector_norm(self.world.body_pos[:, ids] - self.retrieval.ref_body_pos[1][:, ids], dim=-1).mean(1)
+        return torch.linalg.vector_norm(
+            self.world.body_pos[:, ids] - self.retrieval.ref_body_pos[1][:, ids], dim=-1
+        ).mean(1)
 
     def reference_far(self) -> torch.Tensor:
         """(N,) bool: the character is farther from its reference than ``reference_termination_m``
@@ -565,7 +611,9 @@ class _StepGraph:
         torch.cuda.current_stream(dev).wait_stream(stream)
         self.graph = graph
 
-    def replay(self, env: RaconEnv, actions: torch.Tensor, invalid: torch.Tensor | None) -> tuple[TensorDict, dict, torch.Tensor, dict]:
+    def replay(
+        self, env: RaconEnv, actions: torch.Tensor, invalid: torch.Tensor | None
+    ) -> tuple[TensorDict, dict, torch.Tensor, dict]:
         env.state_features()  # the graph reads s_t from features_now
         self.actions.copy_(actions)
         if invalid is None:

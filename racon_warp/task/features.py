@@ -29,8 +29,8 @@ import torch
 import warp as wp
 
 from ..character import KEY_BODIES, load_skeleton
-from . import kernels
 from ..errors import RaconError
+from . import kernels
 
 
 @dataclass(frozen=True)
@@ -82,8 +82,14 @@ class StateFeatures:
             kernels.state_features_kernel,
             dim=self.out.shape[0],
             inputs=[
-                f(root_pos, wp.vec3), f(root_rot, wp.quat), f(root_lin_vel, wp.vec3), f(root_ang_vel, wp.vec3),
-                f(dofs, wp.float32), f(dof_vel, wp.float32), f(body_pos, wp.vec3), self.key_bodies,
+                f(root_pos, wp.vec3),
+                f(root_rot, wp.quat),
+                f(root_lin_vel, wp.vec3),
+                f(root_ang_vel, wp.vec3),
+                f(dofs, wp.float32),
+                f(dof_vel, wp.float32),
+                f(body_pos, wp.vec3),
+                self.key_bodies,
             ],  # fmt: skip
             outputs=[self.out],
             device=self.device,

@@ -15,8 +15,6 @@ wp.set_module_options({"enable_backward": False})  # never differentiated: no ad
 NUM_KEY_BODIES = wp.constant(5)
 
 
-
-
 @wp.kernel
 def state_features_kernel(
     # in
@@ -101,11 +99,15 @@ def draw_commands_kernel(
     clip_speed: wp.array[float],  # (N,) [m/s] of the clip each environment drew
     clip_angle: wp.array[float],  # (N,) [rad] its direction of travel relative to its heading
     heading: wp.array[float],  # (N,) [rad] the character's yaw
-    speed_lo: float, speed_hi: float,  # out-of-range speeds [m/s]
+    speed_lo: float,
+    speed_hi: float,  # out-of-range speeds [m/s]
     speed_jitter: float,  # relative
-    direction_jitter: float, max_turn: float,  # [rad]
-    out_of_range_share: float, turn_share: float,
-    hold_lo: int, hold_hi: int,  # decisions a command holds, inclusive
+    direction_jitter: float,
+    max_turn: float,  # [rad]
+    out_of_range_share: float,
+    turn_share: float,
+    hold_lo: int,
+    hold_hi: int,  # decisions a command holds, inclusive
     # in/out, where mask
     direction: wp.array[wp.vec2],  # (N,) unit, world
     speed: wp.array[float],  # (N,) [m/s]
@@ -212,7 +214,9 @@ def reference_reward_kernel(
     loc = float(0.0)
     for k in range(NUM_KEY_BODIES):
         b_id = key_bodies[k]
-        e = wp.quat_rotate_inv(q, body_pos[i, b_id] - root_pos[i]) - wp.quat_rotate_inv(qr, ref_body_pos[i, b_id] - ref_root_pos[i])
+        e = wp.quat_rotate_inv(q, body_pos[i, b_id] - root_pos[i]) - wp.quat_rotate_inv(
+            qr, ref_body_pos[i, b_id] - ref_root_pos[i]
+        )
         loc += wp.dot(e, e)
     pose = float(0.0)
     for d in range(dofs.shape[1]):

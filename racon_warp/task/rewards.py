@@ -21,8 +21,8 @@ import torch
 import warp as wp
 
 from ..character import load_skeleton
-from . import kernels
 from ..errors import RaconError
+from . import kernels
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,28 +94,57 @@ class Rewards:
         self._params = self.config.reference_params()
         self._key_bodies = wp.array(load_skeleton().key_body_ids, dtype=wp.int32, device=self.device)
 
-    def goal(self, velocity: torch.Tensor, command_dir: torch.Tensor, command_speed: torch.Tensor, term: str = "r_g") -> torch.Tensor:
+    def goal(
+        self, velocity: torch.Tensor, command_dir: torch.Tensor, command_speed: torch.Tensor, term: str = "r_g"
+    ) -> torch.Tensor:
         """velocity (N, 3) [m/s] world; command_dir (N, 2) unit world; command_speed (N,) [m/s]."""
         c = self.config
         wp.launch(
             kernels.goal_reward_kernel,
             dim=len(command_speed),
-            inputs=[wp.from_torch(velocity, dtype=wp.vec3), wp.from_torch(command_dir, dtype=wp.vec2), wp.from_torch(command_speed), c.goal_w_cos, c.goal_w_norm],
+            inputs=[
+                wp.from_torch(velocity, dtype=wp.vec3),
+                wp.from_torch(command_dir, dtype=wp.vec2),
+                wp.from_torch(command_speed),
+                c.goal_w_cos,
+                c.goal_w_norm,
+            ],
             outputs=[self._terms[term]],
             device=self.device,
         )
         return self.terms[term]
 
-    def reference(self, root_pos, root_rot, root_ang_vel, body_pos, dofs, ref_root_pos, ref_root_rot, ref_root_ang_vel, ref_body_pos, ref_dofs) -> torch.Tensor:
+    def reference(
+        self,
+        root_pos,
+        root_rot,
+        root_ang_vel,
+        body_pos,
+        dofs,
+        ref_root_pos,
+        ref_root_rot,
+        ref_root_ang_vel,
+        ref_body_pos,
+        ref_dofs,
+    ) -> torch.Tensor:
         """r_ref of the character against the reference s_retr(t+1) (shapes as the world views)."""
         f = wp.from_torch
         wp.launch(
             kernels.reference_reward_kernel,
             dim=root_pos.shape[0],
             inputs=[
-                f(root_pos, dtype=wp.vec3), f(root_rot, dtype=wp.quat), f(root_ang_vel, dtype=wp.vec3), f(body_pos, dtype=wp.vec3), f(dofs, dtype=wp.float32),
-                f(ref_root_pos, dtype=wp.vec3), f(ref_root_rot, dtype=wp.quat), f(ref_root_ang_vel, dtype=wp.vec3), f(ref_body_pos, dtype=wp.vec3), f(ref_dofs, dtype=wp.float32),
-                self._key_bodies, self._params,
+                f(root_pos, dtype=wp.vec3),
+                f(root_rot, dtype=wp.quat),
+                f(root_ang_vel, dtype=wp.vec3),
+                f(body_pos, dtype=wp.vec3),
+                f(dofs, dtype=wp.float32),
+                f(ref_root_pos, dtype=wp.vec3),
+                f(ref_root_rot, dtype=wp.quat),
+                f(ref_root_ang_vel, dtype=wp.vec3),
+                f(ref_body_pos, dtype=wp.vec3),
+                f(ref_dofs, dtype=wp.float32),
+                self._key_bodies,
+                self._params,
             ],  # fmt: skip
             outputs=[self._terms[t] for t in ("r_h", "r_rrot", "r_ravel", "r_loc", "r_pose", "r_ref")],
             device=self.device,

@@ -17,7 +17,24 @@ CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion" 
 @pytest.mark.slow
 @pytest.mark.skipif(not CHECKPOINT.exists(), reason="no campaign checkpoint committed yet")
 def test_committed_checkpoint_walks_where_it_is_told(capsys):
-    code = main(["eval", str(CHECKPOINT), "--db", "locomotion", "--suite", "in-range", "--num-envs", "8", "--seconds", "4", "--device", "cpu", "--quiet", "--json"])
+    code = main(
+        [
+            "eval",
+            str(CHECKPOINT),
+            "--db",
+            "locomotion",
+            "--suite",
+            "in-range",
+            "--num-envs",
+            "8",
+            "--seconds",
+            "4",
+            "--device",
+            "cpu",
+            "--quiet",
+            "--json",
+        ]
+    )
     captured = capsys.readouterr()
     assert code == 0, captured.err
     report = json.loads(captured.out)

@@ -36,7 +36,9 @@ def real(tmp_path_factory):
     from racon_warp.task.env import RaconEnv
 
     out = tmp_path_factory.mktemp("bounded")
-    db = MotionDatabase.build("locomotion", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()])
+    db = MotionDatabase.build(
+        "locomotion", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()]
+    )
     db.save(out / "locomotion.npz")
     cfg = get_config("racon")
     trainer_of(cfg, RaconEnv(cfg.env, {"locomotion": db}, 2)).checkpoints.save(out / "ckpt.pt")
@@ -90,7 +92,9 @@ def test_absurd_values_are_one_line_naming_file_field_and_limit(real, tmp_path, 
     each before a layer is made: no module is constructed from the bad value."""
     path = edited(real, tmp_path, edit)
     built = []
-    monkeypatch.setattr(torch.nn.Linear, "__init__", lambda *a, **k: built.append(a) or pytest.fail("a layer was built"))
+    monkeypatch.setattr(
+        torch.nn.Linear, "__init__", lambda *a, **k: built.append(a) or pytest.fail("a layer was built")
+    )
     code, err = run(capsys, "export", "policy", path, "--out", tmp_path / "exported")
     assert_one_error(code, err, limit)
     assert str(path) in err[-1] and len(err[-1]) <= 420, err
@@ -127,9 +131,14 @@ def test_a_negative_normaliser_std_is_refused(real, tmp_path, capsys):
     with pytest.raises(CheckpointError, match=r"obs_normalizer._std' must be >= 0 everywhere \(a spread\), got -0.5"):
         save_checkpoint(state, tmp_path / "evil.pt")
     torch.save(state, tmp_path / "evil.pt")  # as another program could write it
-    for command in (["export", "policy", tmp_path / "evil.pt", "--out", tmp_path / "x"], ["play", tmp_path / "evil.pt", "--headless", "--script", real["script"], "--frames", "2", "--db", real["db"]]):
+    for command in (
+        ["export", "policy", tmp_path / "evil.pt", "--out", tmp_path / "x"],
+        ["play", tmp_path / "evil.pt", "--headless", "--script", real["script"], "--frames", "2", "--db", real["db"]],
+    ):
         code, err = run(capsys, *command)
-        assert_one_error(code, err, f"{tmp_path / 'evil.pt'}: key 'controller.actor_state_dict.obs_normalizer._std' must be >= 0")
+        assert_one_error(
+            code, err, f"{tmp_path / 'evil.pt'}: key 'controller.actor_state_dict.obs_normalizer._std' must be >= 0"
+        )
 
 
 def _huge_weight(state):
@@ -169,7 +178,20 @@ def test_non_finite_actions_during_play_stop_the_command(real, tmp_path, capsys)
     assert code == 0, err
     log = tmp_path / "retrievals.jsonl"
     for command in (
-        ["play", path, "--headless", "--script", real["script"], "--frames", "20", "--db", real["db"], "--log", log, "--quiet"],
+        [
+            "play",
+            path,
+            "--headless",
+            "--script",
+            real["script"],
+            "--frames",
+            "20",
+            "--db",
+            real["db"],
+            "--log",
+            log,
+            "--quiet",
+        ],
         ["eval", path, "--num-envs", "2", "--seconds", "0.5", "--db", real["db"], "--quiet"],
     ):
         code, err = run(capsys, *command)
@@ -195,9 +217,16 @@ def test_eval_and_play_refuse_an_absurd_checkpoint_before_building_a_world(real,
 
     path = edited(real, tmp_path, _config("controller.hidden_dims", [200000, 200000]))
     monkeypatch.setattr(world_module.CharacterWorld, "__init__", lambda *a, **k: pytest.fail("a world was built"))
-    for command in (["eval", path, "--num-envs", "2", "--seconds", "0.5", "--db", real["db"], "--quiet"], ["play", path, "--headless", "--script", real["script"], "--db", real["db"]]):
+    for command in (
+        ["eval", path, "--num-envs", "2", "--seconds", "0.5", "--db", real["db"], "--quiet"],
+        ["play", path, "--headless", "--script", real["script"], "--db", real["db"]],
+    ):
         code, err = run(capsys, *command)
-        assert_one_error(code, err, f"{path}: key 'config': setting 'hidden_dims'[0] must be a size in [1, 8192] units (MAX_NETWORK_WIDTH), got 200000")
+        assert_one_error(
+            code,
+            err,
+            f"{path}: key 'config': setting 'hidden_dims'[0] must be a size in [1, 8192] units (MAX_NETWORK_WIDTH), got 200000",
+        )
 
 
 def test_a_rollout_that_would_not_fit_is_refused_before_its_storage_is_made(real, monkeypatch):
@@ -214,5 +243,8 @@ def test_a_rollout_that_would_not_fit_is_refused_before_its_storage_is_made(real
     env = RaconEnv(cfg.env, {"locomotion": MotionDatabase.load(real["db"])}, 2)
     monkeypatch.setattr(limits, "available_memory", lambda: 8 << 20)  # 8 MiB left
     monkeypatch.setattr(trainer_module, "RolloutStorage", lambda *a, **k: pytest.fail("the storage was made"))
-    with pytest.raises(RaconError, match=r"TrainConfig.steps_per_iteration 3584 x 2 environments: the rollout storage would take \d+ MiB, more than the 4 MiB this machine can give it"):
+    with pytest.raises(
+        RaconError,
+        match=r"TrainConfig.steps_per_iteration 3584 x 2 environments: the rollout storage would take \d+ MiB, more than the 4 MiB this machine can give it",
+    ):
         trainer_of(cfg, env)

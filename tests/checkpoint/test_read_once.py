@@ -22,7 +22,9 @@ pytestmark = pytest.mark.slow
 
 
 def test_eval_of_a_run_folder_reads_its_newest_checkpoint_once(tmp_path, monkeypatch, capsys):
-    db = MotionDatabase.build("locomotion", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()])
+    db = MotionDatabase.build(
+        "locomotion", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()]
+    )
     db.save(tmp_path / "locomotion.npz")
     cfg = get_config("amp").with_env(databases=DatabaseConfig(names=(str(tmp_path / "locomotion.npz"),)))
     trainer = trainer_of(cfg, RaconEnv(cfg.env, {"locomotion": db}, 2), None)

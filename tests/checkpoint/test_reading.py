@@ -18,10 +18,16 @@ import pytest
 import torch
 
 from racon_warp.learning import checkpoint as ckpt_module
-from racon_warp.learning.checkpoint import CheckpointError, compact_checkpoint, load_checkpoint, read_archive, save_checkpoint
+from racon_warp.learning.checkpoint import (
+    CheckpointError,
+    compact_checkpoint,
+    load_checkpoint,
+    read_archive,
+    save_checkpoint,
+)
 
-from ..conftest import motion_file, trainer_of, tree_leaves
 from ..cli.test_user_errors import fake_checkpoint
+from ..conftest import motion_file, trainer_of, tree_leaves
 
 
 class Storage:
@@ -69,7 +75,13 @@ def assert_same(ours, ref, path="") -> None:
     tensor's dtype, shape, strides, offset, storage size, requires_grad and bytes."""
     assert type(ours) is type(ref), (path, type(ours), type(ref))
     if isinstance(ref, torch.Tensor):
-        assert (ours.dtype, ours.shape, ours.stride(), ours.storage_offset(), ours.requires_grad) == (ref.dtype, ref.shape, ref.stride(), ref.storage_offset(), ref.requires_grad), path
+        assert (ours.dtype, ours.shape, ours.stride(), ours.storage_offset(), ours.requires_grad) == (
+            ref.dtype,
+            ref.shape,
+            ref.stride(),
+            ref.storage_offset(),
+            ref.requires_grad,
+        ), path
         assert ours.untyped_storage().nbytes() == ref.untyped_storage().nbytes(), path
         assert torch.equal(_storage_bytes(ours), _storage_bytes(ref)), path
     elif isinstance(ref, dict):
@@ -121,7 +133,11 @@ def real_checkpoints(tmp_path_factory):
 
     tmp = tmp_path_factory.mktemp("real")
     files = ("deepmimic/humanoid3d_walk.txt", "deepmimic/humanoid3d_run.txt")
-    dbs = {"locomotion": MotionDatabase.build("locomotion", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files])}
+    dbs = {
+        "locomotion": MotionDatabase.build(
+            "locomotion", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files]
+        )
+    }
     cfg = get_config("racon").replace(steps_per_iteration=14)
     runner = trainer_of(cfg, RaconEnv(cfg.env, dbs, 4, seed=0), None)
     runner.run_iteration()
@@ -173,33 +189,97 @@ def test_every_admitted_dtype_and_view_reads_as_torch_load_reads_it(tmp_path):
 # -- hostile archives: refused by the reader before torch makes anything -----------------------
 def _cases():
     good = Storage()
-    yield "offset past the end", {"w": Rebuild(good, 1)}, r"a tensor of size \(4,\), stride \(1,\) at offset 1 reaches element 5 of storage 0, which holds 4"
+    yield (
+        "offset past the end",
+        {"w": Rebuild(good, 1)},
+        r"a tensor of size \(4,\), stride \(1,\) at offset 1 reaches element 5 of storage 0, which holds 4",
+    )
     yield "stride past the end", {"w": Rebuild(good, 0, (2,), (4,))}, "reaches element 5 of storage 0"
     yield "2-D view past the end", {"w": Rebuild(good, 0, (2, 2), (2, 2))}, "reaches element 5"
-    yield "negative stride", {"w": Rebuild(good, 3, (4,), (-1,))}, r"a tensor of size \(4,\), stride \(-1,\) at offset 3 \(whole numbers >= 0"
+    yield (
+        "negative stride",
+        {"w": Rebuild(good, 3, (4,), (-1,))},
+        r"a tensor of size \(4,\), stride \(-1,\) at offset 3 \(whole numbers >= 0",
+    )
     yield "negative size", {"w": Rebuild(good, 0, (-1,), (1,))}, "whole numbers >= 0"
     yield "negative offset", {"w": Rebuild(good, -1)}, "whole numbers >= 0"
     yield "float size", {"w": Rebuild(good, 0, (2.0,), (1,))}, "whole numbers >= 0"
     yield "fewer strides than sizes", {"w": Rebuild(good, 0, (2, 2), (1,))}, "a stride per size"
-    yield "2^62 elements at stride 0", {"w": Rebuild(good, 0, (1 << 31, 1 << 31), (0, 0))}, r"a tensor of size \(2147483648, 2147483648\): 4611686018427387904 elements, more than torch can count in bytes"
+    yield (
+        "2^62 elements at stride 0",
+        {"w": Rebuild(good, 0, (1 << 31, 1 << 31), (0, 0))},
+        r"a tensor of size \(2147483648, 2147483648\): 4611686018427387904 elements, more than torch can count in bytes",
+    )
     # each beyond torch's int64 (its set_ raised a TypeError), refused by MAX_TENSOR_EXTENT first
-    for what, size, stride in [("stride 2^63", (1,), (1 << 63,)), ("stride 2^64-1", (1,), ((1 << 64) - 1,)), ("size (0, 2^63)", (0, 1 << 63), (1, 1))]:
+    for what, size, stride in [
+        ("stride 2^63", (1,), (1 << 63,)),
+        ("stride 2^64-1", (1,), ((1 << 64) - 1,)),
+        ("size (0, 2^63)", (0, 1 << 63), (1, 1)),
+    ]:
         yield what, {"w": Rebuild(good, 0, size, stride)}, r"at most MAX_TENSOR_EXTENT = 4294967296"
-    yield "storage larger than its record", {"w": Rebuild(Storage(numel=1 << 33))}, "storage 0 declares 34359738368 bytes, its record holds 16"
-    yield "storage smaller than its record", {"w": Rebuild(Storage(numel=2), 0, (2,))}, "storage 0 declares 8 bytes, its record holds 16"
+    yield (
+        "storage larger than its record",
+        {"w": Rebuild(Storage(numel=1 << 33))},
+        "storage 0 declares 34359738368 bytes, its record holds 16",
+    )
+    yield (
+        "storage smaller than its record",
+        {"w": Rebuild(Storage(numel=2), 0, (2,))},
+        "storage 0 declares 8 bytes, its record holds 16",
+    )
     yield "missing record", {"w": Rebuild(Storage(key="7"))}, "storage record archive/data/7 is missing"
-    yield "record key with a path", {"w": Rebuild(Storage(key="../0"))}, r"persistent reference \('storage', <FloatStorage>, '../0'"
+    yield (
+        "record key with a path",
+        {"w": Rebuild(Storage(key="../0"))},
+        r"persistent reference \('storage', <FloatStorage>, '../0'",
+    )
     yield "unknown device", {"w": Rebuild(Storage(device="evil"))}, "persistent reference"
-    yield "float16 storage", {"w": Rebuild(Storage(kind=torch.HalfStorage, numel=8))}, "pickled object of type torch.HalfStorage"
-    yield "complex storage", {"w": Rebuild(Storage(kind=torch.ComplexFloatStorage, numel=2))}, "pickled object of type torch.ComplexFloatStorage"
-    yield "one record as two dtypes", {"a": Rebuild(good), "b": Rebuild(Storage(kind=torch.LongStorage, numel=2), 0, (2,))}, r"storage 0 referenced as 4 torch.float32 and as 2 torch.int64"
-    yield "bool bytes other than 0 and 1", {"w": Rebuild(Storage(kind=torch.BoolStorage, numel=16), 0, (16,))}, "bool storage 0 holds bytes other than 0 and 1"
-    yield "requires_grad on integers", {"w": Rebuild(Storage(kind=torch.IntStorage), 0, (4,), (1,), True)}, "a torch.int32 tensor with requires_grad True"
-    yield "backward hooks", {"w": Rebuild(good, 0, (4,), (1,), False, OrderedDict(hook=1))}, "a tensor with backward hooks"
-    yield "tensor metadata", {"w": Rebuild(good, 0, (4,), (1,), False, None, {"conj": True})}, r"rebuild_tensor called with"
+    yield (
+        "float16 storage",
+        {"w": Rebuild(Storage(kind=torch.HalfStorage, numel=8))},
+        "pickled object of type torch.HalfStorage",
+    )
+    yield (
+        "complex storage",
+        {"w": Rebuild(Storage(kind=torch.ComplexFloatStorage, numel=2))},
+        "pickled object of type torch.ComplexFloatStorage",
+    )
+    yield (
+        "one record as two dtypes",
+        {"a": Rebuild(good), "b": Rebuild(Storage(kind=torch.LongStorage, numel=2), 0, (2,))},
+        r"storage 0 referenced as 4 torch.float32 and as 2 torch.int64",
+    )
+    yield (
+        "bool bytes other than 0 and 1",
+        {"w": Rebuild(Storage(kind=torch.BoolStorage, numel=16), 0, (16,))},
+        "bool storage 0 holds bytes other than 0 and 1",
+    )
+    yield (
+        "requires_grad on integers",
+        {"w": Rebuild(Storage(kind=torch.IntStorage), 0, (4,), (1,), True)},
+        "a torch.int32 tensor with requires_grad True",
+    )
+    yield (
+        "backward hooks",
+        {"w": Rebuild(good, 0, (4,), (1,), False, OrderedDict(hook=1))},
+        "a tensor with backward hooks",
+    )
+    yield (
+        "tensor metadata",
+        {"w": Rebuild(good, 0, (4,), (1,), False, None, {"conj": True})},
+        r"rebuild_tensor called with",
+    )
     yield "storage outside a tensor", {"w": good}, "a torch storage inside a dict"
-    yield "another persistent kind", {"w": Rebuild(Storage(pid=("module", "x")))}, r"persistent reference \('module', 'x'\)"
-    yield "parameter", {"w": torch.nn.Parameter(torch.ones(2))}, "pickled object of type torch._utils._rebuild_parameter"
+    yield (
+        "another persistent kind",
+        {"w": Rebuild(Storage(pid=("module", "x")))},
+        r"persistent reference \('module', 'x'\)",
+    )
+    yield (
+        "parameter",
+        {"w": torch.nn.Parameter(torch.ones(2))},
+        "pickled object of type torch._utils._rebuild_parameter",
+    )
 
 
 @pytest.mark.parametrize("name, value, needle", list(_cases()), ids=[c[0] for c in _cases()])
@@ -224,11 +304,19 @@ def test_what_torch_load_accepted_and_the_reader_refuses(tmp_path):
     """torch.load(weights_only=True) read these without complaint: a bool tensor holding 7, a
     stride-0 tensor whose byte count wraps to 0, and a storage read under another dtype than
     the one its reference names (the second tensor silently became float32)."""
-    bools = archive(tmp_path / "bools.pt", {"w": Rebuild(Storage(kind=torch.BoolStorage, numel=3), 0, (3,))}, {"0": bytes([0, 1, 7])})
+    bools = archive(
+        tmp_path / "bools.pt",
+        {"w": Rebuild(Storage(kind=torch.BoolStorage, numel=3), 0, (3,))},
+        {"0": bytes([0, 1, 7])},
+    )
     assert torch.load(bools, weights_only=True)["w"].view(torch.uint8).tolist() == [0, 1, 7]
     wraps = archive(tmp_path / "wraps.pt", {"w": Rebuild(Storage(), 0, (1 << 31, 1 << 31), (0, 0))}, {"0": FOUR_FLOATS})
     assert torch.load(wraps, weights_only=True)["w"].nbytes == 0
-    retyped = archive(tmp_path / "retyped.pt", {"a": Rebuild(Storage()), "b": Rebuild(Storage(kind=torch.LongStorage, numel=2), 0, (2,))}, {"0": FOUR_FLOATS})
+    retyped = archive(
+        tmp_path / "retyped.pt",
+        {"a": Rebuild(Storage()), "b": Rebuild(Storage(kind=torch.LongStorage, numel=2), 0, (2,))},
+        {"0": FOUR_FLOATS},
+    )
     assert torch.load(retyped, weights_only=True)["b"].dtype == torch.float32
     for path, needle in [
         (bools, "bool storage 0 holds bytes other than 0 and 1"),
@@ -276,12 +364,18 @@ def test_budgets_of_the_pickle_name_their_limit(tmp_path, monkeypatch):
     for _ in range(ckpt_module.MAX_CHECKPOINT_DEPTH):
         deep = [deep]
     torch.save(fake_checkpoint(config={"name": "racon", "deep": deep}), tmp_path / "deep.pt")
-    with pytest.raises(CheckpointError, match=r"deep.pt: checkpoint refused: nests containers deeper than the 32 levels accepted \(MAX_CHECKPOINT_DEPTH\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"deep.pt: checkpoint refused: nests containers deeper than the 32 levels accepted \(MAX_CHECKPOINT_DEPTH\)",
+    ):
         load_checkpoint(tmp_path / "deep.pt")
     torch.save(fake_checkpoint(), tmp_path / "good.pt")
     load_checkpoint(tmp_path / "good.pt")
     monkeypatch.setattr(ckpt_module, "MAX_CHECKPOINT_VALUES", 100)
-    with pytest.raises(CheckpointError, match=r"good.pt: checkpoint refused: builds more than the 100 values accepted \(MAX_CHECKPOINT_VALUES\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"good.pt: checkpoint refused: builds more than the 100 values accepted \(MAX_CHECKPOINT_VALUES\)",
+    ):
         load_checkpoint(tmp_path / "good.pt")
 
 
@@ -290,7 +384,10 @@ def test_a_state_sharing_a_dict_is_not_written(tmp_path):
     (nothing a run writes fails to load)."""
     shared = {"lr": 1e-3}
     state = fake_checkpoint(disc_optimizer={"state": {}, "param_groups": [shared, shared]})
-    with pytest.raises(CheckpointError, match=r"keys 'disc_optimizer.param_groups\[\d\]' and 'disc_optimizer.param_groups\[\d\]' hold the same dict"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"keys 'disc_optimizer.param_groups\[\d\]' and 'disc_optimizer.param_groups\[\d\]' hold the same dict",
+    ):
         save_checkpoint(state, tmp_path / "model_1.pt")
     torch.save(state, tmp_path / "shared.pt")
     with pytest.raises(CheckpointError, match="shared.pt: checkpoint refused: a dict referenced twice"):
@@ -320,23 +417,37 @@ def test_a_checkpoint_s_world_settings_are_checked_before_anything_is_built(tmp_
 
 def test_set_values_out_of_range_are_one_line_before_any_world_is_built(capsys, tmp_path, monkeypatch):
     from racon_warp.sim import world as world_module
-    from racon_warp.task.config import EnvConfig
     from racon_warp.sim.world import WorldConfig
+    from racon_warp.task.config import EnvConfig
 
     from ..cli.test_user_errors import assert_one_error, run
 
     monkeypatch.setattr(world_module.CharacterWorld, "__init__", lambda *a, **k: pytest.fail("a world was built"))
     for setting, needle in [
-        ("env.world.substeps=1000000", "override 'env.world.substeps=1000000': --substeps must be <= 64 (MAX_SUBSTEPS), got 1000000"),
-        ("env.world.max_contacts=-1", "override 'env.world.max_contacts=-1': setting 'max_contacts' must be > 0, got -1"),
+        (
+            "env.world.substeps=1000000",
+            "override 'env.world.substeps=1000000': --substeps must be <= 64 (MAX_SUBSTEPS), got 1000000",
+        ),
+        (
+            "env.world.max_contacts=-1",
+            "override 'env.world.max_contacts=-1': setting 'max_contacts' must be > 0, got -1",
+        ),
         ("env.world.pd_gain_scale=NaN", "setting 'pd_gain_scale' must be finite and >= 0, got nan"),
         ("env.episode_s=Infinity", "setting 'episode_s' must be in (0, 3600.0] s (MAX_EPISODE_S), got inf"),
         ("env.episode_s=1e300", "setting 'episode_s' must be in (0, 3600.0] s (MAX_EPISODE_S), got 1e+300"),
-        ("controller.hidden_dims=[200000,200000]", "setting 'hidden_dims'[0] must be a size in [1, 8192] units (MAX_NETWORK_WIDTH), got 200000"),
-        ("steps_per_iteration=14000000000", "--steps-per-iteration must be in [1, 3584] control steps (MAX_STEPS_PER_ITERATION), got 14000000000"),
+        (
+            "controller.hidden_dims=[200000,200000]",
+            "setting 'hidden_dims'[0] must be a size in [1, 8192] units (MAX_NETWORK_WIDTH), got 200000",
+        ),
+        (
+            "steps_per_iteration=14000000000",
+            "--steps-per-iteration must be in [1, 3584] control steps (MAX_STEPS_PER_ITERATION), got 14000000000",
+        ),
         ("env.world.capture_graph=1", "configuration key 'env.world.capture_graph' must be bool, got 1 (int)"),
     ]:
-        code, err = run(capsys, "train", "--set", setting, "--num-envs", "2", "--iterations", "1", "--out", tmp_path / "run")
+        code, err = run(
+            capsys, "train", "--set", setting, "--num-envs", "2", "--iterations", "1", "--out", tmp_path / "run"
+        )
         assert_one_error(code, err, needle)
     assert not (tmp_path / "run").exists()
     # the dataclasses themselves, as Python code builds them

@@ -7,10 +7,16 @@ import re
 import pytest
 import torch
 
-from racon_warp.learning.checkpoint import CheckpointError, load_checkpoint, restore_rng_state, rng_state, save_checkpoint
+from racon_warp.learning.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    restore_rng_state,
+    rng_state,
+    save_checkpoint,
+)
 
-from ..conftest import motion_file, resume_from, trainer_of
 from ..cli.test_user_errors import fake_checkpoint
+from ..conftest import motion_file, resume_from, trainer_of
 
 pytestmark = pytest.mark.slow  # builds worlds and trains, plays or evaluates through them
 
@@ -36,12 +42,16 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
     """Two iterations in one run and 1 + resume + 1 give bit-identical networks on CPU: the full
     checkpoint holds the environment's state, every generator and the discriminator's replay."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.task.env import RaconEnv
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
+    from racon_warp.task.env import RaconEnv
 
     files = ("deepmimic/humanoid3d_walk.txt", "deepmimic/humanoid3d_run.txt")
-    dbs = {"loco": MotionDatabase.build("loco", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files])}
+    dbs = {
+        "loco": MotionDatabase.build(
+            "loco", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files]
+        )
+    }
     cfg = get_config("racon").replace(steps_per_iteration=14)
 
     def runner(out, seed=0):
@@ -49,7 +59,11 @@ def test_split_run_with_resume_equals_one_run(tmp_path):
         return trainer_of(cfg, RaconEnv(cfg.env, dbs, 4, seed=0), tmp_path / out)
 
     def parameters(r):
-        return [p.detach() for m in (r.controller.get_policy(), r.retriever.get_policy(), r.discriminator) for p in m.parameters()]
+        return [
+            p.detach()
+            for m in (r.controller.get_policy(), r.retriever.get_policy(), r.discriminator)
+            for p in m.parameters()
+        ]
 
     whole = runner("whole")
     whole.run_iteration(), whole.run_iteration()
@@ -70,10 +84,10 @@ def resumable(tmp_path_factory):
     """A runner of 4 environments on one walk database, and its full checkpoint at iteration 0
     (no training: the state at construction is what any full checkpoint holds)."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.task.config import DatabaseConfig
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
     from racon_warp.motion.registry import resolve_databases
+    from racon_warp.task.config import DatabaseConfig
     from racon_warp.task.env import RaconEnv
 
     tmp = tmp_path_factory.mktemp("resume")
@@ -107,23 +121,55 @@ def set_entry(*keys_and_value):
 
 def state_copy(runner):
     env = runner.env.state_dict()
-    return [t.clone() for part in ("world", "retrieval", "commands") for t in env[part].values() if isinstance(t, torch.Tensor)]
+    return [
+        t.clone()
+        for part in ("world", "retrieval", "commands")
+        for t in env[part].values()
+        if isinstance(t, torch.Tensor)
+    ]
 
 
 @pytest.mark.parametrize(
     "edit, needle",
     [
-        (set_entry("env", "retrieval", "env_clip", 2, 10**6), r"key 'env.retrieval.env_clip': environment 2 holds clip 1000000, outside its database 0 \(walk: clips 0 to \d+\)"),
-        (set_entry("env", "retrieval", "env_db", 1, 1), r"key 'env.retrieval.env_db': environment 1 holds database 1; this run has 1 \(walk\)"),
-        (set_entry("env", "retrieval", "pending_db", 0, -1), r"key 'env.retrieval.pending_db': environment 0 holds database -1"),
-        (set_entry("env", "retrieval", "env_phase", 3, 29), r"key 'env.retrieval.env_phase': environment 3 holds frame 29, outside its clip's 0 to \d+"),
-        (set_entry("env", "commands", "steps_since_change", 0, -5), r"key 'env.commands.steps_since_change': environment 0 holds -5, a count of steps must be >= 0"),
+        (
+            set_entry("env", "retrieval", "env_clip", 2, 10**6),
+            r"key 'env.retrieval.env_clip': environment 2 holds clip 1000000, outside its database 0 \(walk: clips 0 to \d+\)",
+        ),
+        (
+            set_entry("env", "retrieval", "env_db", 1, 1),
+            r"key 'env.retrieval.env_db': environment 1 holds database 1; this run has 1 \(walk\)",
+        ),
+        (
+            set_entry("env", "retrieval", "pending_db", 0, -1),
+            r"key 'env.retrieval.pending_db': environment 0 holds database -1",
+        ),
+        (
+            set_entry("env", "retrieval", "env_phase", 3, 29),
+            r"key 'env.retrieval.env_phase': environment 3 holds frame 29, outside its clip's 0 to \d+",
+        ),
+        (
+            set_entry("env", "commands", "steps_since_change", 0, -5),
+            r"key 'env.commands.steps_since_change': environment 0 holds -5, a count of steps must be >= 0",
+        ),
         (set_entry("env", "episode_length", 1, -1), r"key 'env.episode_length': environment 1 holds -1"),
-        (set_entry("env", "retrieval", "env_clip", torch.zeros(4)), r"key 'env.retrieval.env_clip' is torch.float32 of shape \(4,\); this run's is torch.int32 of shape \(4,\)"),
-        (set_entry("env", "world", "body_q", torch.zeros(3, 7)), r"key 'env.world.body_q' is torch.float32 of shape \(3, 7\); this run's is torch.float32 of shape \(60, 7\)"),
+        (
+            set_entry("env", "retrieval", "env_clip", torch.zeros(4)),
+            r"key 'env.retrieval.env_clip' is torch.float32 of shape \(4,\); this run's is torch.int32 of shape \(4,\)",
+        ),
+        (
+            set_entry("env", "world", "body_q", torch.zeros(3, 7)),
+            r"key 'env.world.body_q' is torch.float32 of shape \(3, 7\); this run's is torch.float32 of shape \(60, 7\)",
+        ),
         (set_entry("env", "commands", "held", torch.tensor(1)), r"key 'env.commands.held' must be True or False"),
-        (set_entry("env", "episode_length", torch.zeros(8, dtype=torch.long)), r"key 'env' holds the state of 8 environments, this run has 4: resume with --num-envs 8, or from the compact checkpoint"),
-        (set_entry("rng", "generators", "env", torch.zeros(3, dtype=torch.uint8)), r"key 'rng.generators.env' holds 3 bytes, a generator state of this torch has \d+"),
+        (
+            set_entry("env", "episode_length", torch.zeros(8, dtype=torch.long)),
+            r"key 'env' holds the state of 8 environments, this run has 4: resume with --num-envs 8, or from the compact checkpoint",
+        ),
+        (
+            set_entry("rng", "generators", "env", torch.zeros(3, dtype=torch.uint8)),
+            r"key 'rng.generators.env' holds 3 bytes, a generator state of this torch has \d+",
+        ),
     ],
 )
 def test_environment_state_is_checked_against_the_run_before_anything_loads(resumable, tmp_path, edit, needle):
@@ -140,7 +186,10 @@ def test_replay_must_be_finite_and_its_counters_inside_it(resumable, tmp_path):
     _, path, _ = resumable
     for edit, needle in [
         (set_entry("replay", "data", (5, 7), float("nan")), "key 'replay.data' holds non-finite values"),
-        (set_entry("replay", "size", 10**6), r"key 'replay.size' must be an int in \[0, 896\] for 896 rows, got 1000000"),
+        (
+            set_entry("replay", "size", 10**6),
+            r"key 'replay.size' must be an int in \[0, 896\] for 896 rows, got 1000000",
+        ),
         (set_entry("replay", "head", -1), r"key 'replay.head' must be an int in \[0, 895\]"),
         (set_entry("replay", "data", torch.zeros(3, 2, 2)), "key 'replay' must be"),
         (set_entry("commands_advanced", "yes"), "key 'commands_advanced' must be True or False, got str"),
@@ -166,11 +215,28 @@ def test_resume_with_an_out_of_range_clip_is_one_error_line_not_a_crash(resumabl
     bad = edited(path, tmp_path, set_entry("env", "retrieval", "env_clip", 0, 10**6))
     root = str(Path(__file__).resolve().parents[2])
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, *sys.path]))
-    argv = ["train", "--resume", bad, "--databases", db, "--num-envs", "4", "--iterations", "1", "--out", tmp_path / "run", "--quiet"]
-    done = subprocess.run([sys.executable, "-m", "racon_warp.cli", *map(str, argv)], capture_output=True, text=True, env=env, timeout=600)
+    argv = [
+        "train",
+        "--resume",
+        bad,
+        "--databases",
+        db,
+        "--num-envs",
+        "4",
+        "--iterations",
+        "1",
+        "--out",
+        tmp_path / "run",
+        "--quiet",
+    ]
+    done = subprocess.run(
+        [sys.executable, "-m", "racon_warp.cli", *map(str, argv)], capture_output=True, text=True, env=env, timeout=600
+    )
     errors = [line for line in done.stderr.splitlines() if line.startswith("racon: error:")]
     assert done.returncode == 2 and len(errors) == 1, (done.returncode, done.stderr[-3000:])
-    assert errors[0].startswith(f"racon: error: {bad}: key 'env.retrieval.env_clip': environment 0 holds clip 1000000"), errors
+    assert errors[0].startswith(
+        f"racon: error: {bad}: key 'env.retrieval.env_clip': environment 0 holds clip 1000000"
+    ), errors
     assert "Traceback" not in done.stderr
 
 
@@ -197,7 +263,11 @@ def test_any_index_in_the_environment_state_is_refused_or_safe(resumable):
     actions = torch.zeros(runner.env.num_envs, runner.env.num_actions)
 
     @settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
-    @given(which=st.integers(0, len(entries) - 1), flat=st.integers(0, 1 << 20), value=st.integers(-(1 << 31), (1 << 31) - 1))
+    @given(
+        which=st.integers(0, len(entries) - 1),
+        flat=st.integers(0, 1 << 20),
+        value=st.integers(-(1 << 31), (1 << 31) - 1),
+    )
     def check(which, flat, value):
         keys, tensor = entries[which]
         state = {k: v for k, v in base.items()}

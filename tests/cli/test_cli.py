@@ -66,7 +66,10 @@ def test_help_states_each_default_once():
     for path, parser in parsers:
         for action in parser._actions:
             text = parser.formatter_class(prog="racon")._expand_help(action) if action.help else ""
-            assert text.count("default") <= 1 and "(default: )" not in text and "(default: None)" not in text, (path, text)
+            assert text.count("default") <= 1 and "(default: )" not in text and "(default: None)" not in text, (
+                path,
+                text,
+            )
 
 
 def test_help_is_quick_and_imports_nothing_heavy():
@@ -144,7 +147,9 @@ def test_outputs_never_clobber_what_racon_did_not_write(capsys, tmp_path):
     notes.write_text("my notes")
     build = ("db", "build", "mine", "--from", str(src), "--quiet", "--out")
     code, _, err = run(capsys, *build, str(notes))
-    assert code == 2 and "is not a motion database written by racon; pass --overwrite" in err and err.count("\n") == 1, err
+    assert (
+        code == 2 and "is not a motion database written by racon; pass --overwrite" in err and err.count("\n") == 1
+    ), err
     assert notes.read_text() == "my notes"
     code, _, err = run(capsys, *build, str(tmp_path))
     assert code == 2 and "must end in .npz" in err, err
@@ -173,7 +178,9 @@ def test_deeply_nested_json_is_one_error_line(capsys, tmp_path):
     deep = "[" * 100_000 + "]" * 100_000
     script = tmp_path / "deep.json"
     script.write_text(deep)
-    code, _, err = run(capsys, "export", "usd", str(tmp_path / "none.pt"), "--script", str(script), "--out", str(tmp_path / "x.usda"))
+    code, _, err = run(
+        capsys, "export", "usd", str(tmp_path / "none.pt"), "--script", str(script), "--out", str(tmp_path / "x.usda")
+    )
     assert code == 2 and "deep.json: not valid play script JSON: RecursionError" in err and err.count("\n") == 1, err
     run_dir = tmp_path / "run"
     run_dir.mkdir()

@@ -78,6 +78,10 @@ def test_a_file_given_as_a_database_says_what_it_is(capsys, tmp_path):
     """A missing path is 'not found', an existing file of another kind is 'not a motion
     database', a plain word is an unknown name."""
     (tmp_path / "clip.txt").write_text("x")
-    for value, needle in ((str(tmp_path / "zombie.npx"), "database file not found"), (str(tmp_path / "clip.txt"), "is not a motion database"), ("zombi", "unknown database 'zombi'")):
+    for value, needle in (
+        (str(tmp_path / "zombie.npx"), "database file not found"),
+        (str(tmp_path / "clip.txt"), "is not a motion database"),
+        ("zombi", "unknown database 'zombi'"),
+    ):
         assert main(["db", "info", value]) == 2
         assert needle in capsys.readouterr().err

@@ -44,7 +44,7 @@ def test_compiler_warnings_never_reach_the_user(tmp_path):
 
     import racon_warp
 
-    code = r'''
+    code = r"""
 import os, sys
 from racon_warp.cli.console import compiler_output_hidden
 with compiler_output_hidden():
@@ -55,11 +55,15 @@ with compiler_output_hidden():
     os.write(2, b"2 warnings generated.\n")
     os.write(2, b"native library: something else\n")
 print("racon: done", file=sys.stderr)
-'''
+"""
     env = {**os.environ, "PYTHONPATH": str(Path(racon_warp.__file__).parents[1])}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stderr.splitlines() == ["racon: compiling Warp kernels ...", "native library: something else", "racon: done"], r.stderr
+    assert r.stderr.splitlines() == [
+        "racon: compiling Warp kernels ...",
+        "native library: something else",
+        "racon: done",
+    ], r.stderr
 
 
 def test_log_lines_start_a_line_of_their_own_after_a_compile_notice(tmp_path, monkeypatch):
@@ -121,4 +125,6 @@ def test_bench_says_what_its_first_step_and_its_falls_mean(capsys):
     out = capsys.readouterr().out
     first = next(line for line in out.splitlines() if "first step" in line)
     assert "kernel modules compiled" in first or "warm-up; kernels from Warp's cache" in first, first
-    assert "(expected: random joint targets, no policy)" in next(line for line in out.splitlines() if "fallen" in line), out
+    assert "(expected: random joint targets, no policy)" in next(
+        line for line in out.splitlines() if "fallen" in line
+    ), out

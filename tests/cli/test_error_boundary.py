@@ -18,7 +18,11 @@ def _command_raising(monkeypatch, error: BaseException) -> None:
 
 @pytest.mark.parametrize(
     "error",
-    [RaconError("--num-envs must be > 0, got 0"), FileNotFoundError(2, "No such file or directory", "runs/x"), TrainingDivergedError("iteration 3: loss is not finite")],
+    [
+        RaconError("--num-envs must be > 0, got 0"),
+        FileNotFoundError(2, "No such file or directory", "runs/x"),
+        TrainingDivergedError("iteration 3: loss is not finite"),
+    ],
     ids=["validation", "file", "diverged"],
 )
 def test_a_user_error_is_one_line_and_exit_2(error, monkeypatch, capsys):
@@ -28,7 +32,9 @@ def test_a_user_error_is_one_line_and_exit_2(error, monkeypatch, capsys):
     assert len(err) == 1 and err[0].startswith("racon: error: ") and "Traceback" not in err[0]
 
 
-@pytest.mark.parametrize("error", [ValueError("an internal invariant broke"), TypeError("a caller passed a list"), FloatingPointError("0/0")])
+@pytest.mark.parametrize(
+    "error", [ValueError("an internal invariant broke"), TypeError("a caller passed a list"), FloatingPointError("0/0")]
+)
 def test_a_bug_keeps_its_traceback(error, monkeypatch, capsys):
     _command_raising(monkeypatch, error)
     with pytest.raises(type(error), match=str(error)):
@@ -43,7 +49,9 @@ def test_validation_raises_the_project_s_error_type():
 
     with pytest.raises(RaconError, match=r"PPOConfig.gamma must be in \(0, 1\]"):
         PPOConfig(gamma=2.0)
-    with pytest.raises(RaconError, match=r"PPOConfig.hidden_dims\[0\] must be a size in \[1, 8192\] units \(MAX_NETWORK_WIDTH\)"):
+    with pytest.raises(
+        RaconError, match=r"PPOConfig.hidden_dims\[0\] must be a size in \[1, 8192\] units \(MAX_NETWORK_WIDTH\)"
+    ):
         PPOConfig(hidden_dims=(200_000,))  # the limits of issue 34 are validation too
     with pytest.raises(RaconError, match="override 'controller.lr=1'"):
         apply_overrides(get_config("racon"), ["controller.lr=1"])

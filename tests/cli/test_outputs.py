@@ -31,11 +31,23 @@ def test_a_user_npz_with_database_member_names_is_not_replaced(tmp_path, capsys)
     np.savez(user, schema_version=np.array(3), feature_names=np.array(["a"]), keys=np.zeros((2, 2)))
     before = user.read_bytes()
     src = motion_file("deepmimic/humanoid3d_walk.txt")
-    refused(capsys, f"{user} exists and is not a motion database written by racon; pass --overwrite to replace it", "db", "build", "walk", "--from", src, "--out", user)
+    refused(
+        capsys,
+        f"{user} exists and is not a motion database written by racon; pass --overwrite to replace it",
+        "db",
+        "build",
+        "walk",
+        "--from",
+        src,
+        "--out",
+        user,
+    )
     assert user.read_bytes() == before
     ours = tmp_path / "ours.npz"
     assert main(["db", "build", "walk", "--from", str(src), "--out", str(ours), "--quiet"]) == 0
-    assert main(["db", "build", "walk", "--from", str(src), "--out", str(ours), "--quiet"]) == 0  # racon's own is rebuilt in place
+    assert (
+        main(["db", "build", "walk", "--from", str(src), "--out", str(ours), "--quiet"]) == 0
+    )  # racon's own is rebuilt in place
 
 
 def test_a_user_file_that_looks_like_a_temporary_is_kept(tmp_path):

@@ -40,7 +40,9 @@ def test_package_data_names_every_asset():
     assert not missing, f"not matched by [tool.setuptools.package-data] in pyproject.toml: {missing}"
 
 
-@pytest.mark.skipif(importlib.util.find_spec("setuptools") is None, reason="setuptools is not installed (the wheel build needs it)")
+@pytest.mark.skipif(
+    importlib.util.find_spec("setuptools") is None, reason="setuptools is not installed (the wheel build needs it)"
+)
 def test_the_wheel_holds_every_asset(tmp_path):
     from setuptools import build_meta
 

@@ -19,7 +19,13 @@ import torch
 from racon_warp.cli import main, user_message
 from racon_warp.errors import RaconError
 from racon_warp.fileio.files import atomic_write, make_temp_dir
-from racon_warp.learning.checkpoint import CHECKPOINT_VERSION, CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
+from racon_warp.learning.checkpoint import (
+    CHECKPOINT_VERSION,
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from racon_warp.motion import MotionError, load_motion
 from racon_warp.motion.database import MotionDatabase
 
@@ -81,15 +87,23 @@ def test_amp_npy_payload_is_refused_as_a_file_and_in_a_folder(capsys, tmp_path, 
     with pytest.raises(MotionError, match="evil.npy: AMP motion file refused: pickled object of type posix.system"):
         load_motion(evil)
     for source in (evil, evil.parent):
-        code, err = run(capsys, "db", "build", "test", "--from", source, "--out", tmp_path / "out" / "db.npz", "--quiet")
+        code, err = run(
+            capsys, "db", "build", "test", "--from", source, "--out", tmp_path / "out" / "db.npz", "--quiet"
+        )
         assert_one_error(code, err, "evil.npy: AMP motion file refused: pickled object of type posix.system")
         assert not (tmp_path / "out").exists() or not listing(tmp_path / "out")
 
 
-@pytest.mark.filterwarnings("ignore:the matrix subclass:PendingDeprecationWarning")  # the crafted fixture is an np.matrix on purpose
+@pytest.mark.filterwarnings(
+    "ignore:the matrix subclass:PendingDeprecationWarning"
+)  # the crafted fixture is an np.matrix on purpose
 def test_amp_npy_payload_inside_an_array_is_refused(tmp_path, marker):
     # the payload as an element of a nested object array, and as an ndarray subclass
-    np.save(tmp_path / "nested.npy", np.array({"x": np.array([Payload(marker)], dtype=object)}, dtype=object), allow_pickle=True)
+    np.save(
+        tmp_path / "nested.npy",
+        np.array({"x": np.array([Payload(marker)], dtype=object)}, dtype=object),
+        allow_pickle=True,
+    )
     with pytest.raises(MotionError, match="refused: pickled object of type posix.system"):
         load_motion(tmp_path / "nested.npy")
     np.save(tmp_path / "matrix.npy", np.array({"rotation": np.matrix([[1.0]])}, dtype=object), allow_pickle=True)
@@ -130,7 +144,12 @@ def test_npz_with_a_pickled_object_is_refused(capsys, db_path, tmp_path, marker)
     z = dict(np.load(db_path))
     z["keys"] = np.array([Payload(marker)], dtype=object)
     np.savez(tmp_path / "evil_db.npz", **z)
-    np.savez(tmp_path / "evil_amass.npz", poses=np.array([Payload(marker)], dtype=object), trans=np.zeros((1, 3)), mocap_framerate=np.array(30.0))
+    np.savez(
+        tmp_path / "evil_amass.npz",
+        poses=np.array([Payload(marker)], dtype=object),
+        trans=np.zeros((1, 3)),
+        mocap_framerate=np.array(30.0),
+    )
     with pytest.raises(RaconError, match="evil_db.npz: field 'keys': holds Python objects"):
         MotionDatabase.load(tmp_path / "evil_db.npz")
     with pytest.raises(RaconError, match="evil_amass.npz: field 'poses': holds Python objects"):
@@ -146,7 +165,9 @@ def test_database_with_nan_keys_is_refused_before_training(capsys, db_path, tmp_
     np.savez(tmp_path / "nan.npz", **z)
     code, err = run(capsys, "db", "info", tmp_path / "nan.npz")
     assert_one_error(code, err, "nan.npz: field 'keys', clip 0: value nan is not finite")
-    code, err = run(capsys, "train", "--databases", tmp_path / "nan.npz", "--out", tmp_path / "run", "--iterations", "1", "--quiet")
+    code, err = run(
+        capsys, "train", "--databases", tmp_path / "nan.npz", "--out", tmp_path / "run", "--iterations", "1", "--quiet"
+    )
     assert_one_error(code, err, "nan.npz: field 'keys', clip 0")
     assert not (tmp_path / "run").exists()
 
@@ -192,14 +213,20 @@ def test_constant_features_normalise_to_finite_values(walk):
 
 def fake_checkpoint(**changes) -> dict:
     """A checkpoint that meets the schema, with tiny networks (no environment needed)."""
-    from racon_warp.character import load_skeleton
-    from racon_warp.character import skeleton_fingerprint
+    from racon_warp.character import load_skeleton, skeleton_fingerprint
 
     def learner():
         return {
-            "actor_state_dict": {"mlp.0.weight": torch.ones(2, 3), "obs_normalizer._mean": torch.zeros(3), "obs_normalizer._std": torch.ones(3)},
+            "actor_state_dict": {
+                "mlp.0.weight": torch.ones(2, 3),
+                "obs_normalizer._mean": torch.zeros(3),
+                "obs_normalizer._std": torch.ones(3),
+            },
             "critic_state_dict": {"mlp.0.weight": torch.ones(1, 3)},
-            "optimizer_state_dict": {"state": {0: {"exp_avg": torch.zeros(2, 3), "step": torch.tensor(3.0)}}, "param_groups": [{"lr": 1e-3, "params": [0]}]},
+            "optimizer_state_dict": {
+                "state": {0: {"exp_avg": torch.zeros(2, 3), "step": torch.tensor(3.0)}},
+                "param_groups": [{"lr": 1e-3, "params": [0]}],
+            },
         }
 
     state = {
@@ -225,9 +252,18 @@ def test_checkpoint_schema_and_finite_weights(capsys, tmp_path):
         (nan_weights, "key 'controller.actor_state_dict.mlp.0.weight' holds non-finite values"),
         (nan_norm, "key 'retriever.actor_state_dict.obs_normalizer._std' holds non-finite values"),
         (no_skeleton, "key 'skeleton' is missing"),
-        (fake_checkpoint(retrieval={"key_mean": [0.0], "key_std": [float("nan")], "metric": "literal"}), "key 'retrieval.key_std[0]' must be > 0"),
-        (fake_checkpoint(retrieval={"key_mean": [0.0], "key_std": [1.0], "metric": "cosine"}), "key 'retrieval.metric' must be one of literal, weighted, got 'cosine'"),
-        (fake_checkpoint(databases={"loco": {"contacts": "tail"}}), "key 'databases.loco' must be {'contacts': 'feet' or 'hands'}"),
+        (
+            fake_checkpoint(retrieval={"key_mean": [0.0], "key_std": [float("nan")], "metric": "literal"}),
+            "key 'retrieval.key_std[0]' must be > 0",
+        ),
+        (
+            fake_checkpoint(retrieval={"key_mean": [0.0], "key_std": [1.0], "metric": "cosine"}),
+            "key 'retrieval.metric' must be one of literal, weighted, got 'cosine'",
+        ),
+        (
+            fake_checkpoint(databases={"loco": {"contacts": "tail"}}),
+            "key 'databases.loco' must be {'contacts': 'feet' or 'hands'}",
+        ),
         (fake_checkpoint(iteration="4"), "key 'iteration' must be int, got str"),
         (fake_checkpoint(version=0), "checkpoint version 0"),
     ]
@@ -235,7 +271,10 @@ def test_checkpoint_schema_and_finite_weights(capsys, tmp_path):
         path = tmp_path / f"bad{i}.pt"
         with open(path, "wb") as f:  # written around save_checkpoint, which refuses these
             torch.save(state, f)
-        with pytest.raises(CheckpointError, match="^" + str(path).replace(".", r"\.") + ": .*" + needle.replace("[", r"\[").replace(".", r"\.")):
+        with pytest.raises(
+            CheckpointError,
+            match="^" + str(path).replace(".", r"\.") + ": .*" + needle.replace("[", r"\[").replace(".", r"\."),
+        ):
             load_checkpoint(path)
         with pytest.raises(CheckpointError):
             save_checkpoint(state, tmp_path / f"refused{i}.pt")
@@ -273,7 +312,12 @@ def test_garbled_and_truncated_files_are_one_line(capsys, tmp_path, db_path, amp
 
 @pytest.mark.parametrize(
     "text, needle",
-    [(b"[" * 100_000, "RecursionError"), (b"1" * 5000, "digits"), (b'{"Frames": [\xff]}', "not a text file"), (b'{"Frames": [[0.03', "truncated")],
+    [
+        (b"[" * 100_000, "RecursionError"),
+        (b"1" * 5000, "digits"),
+        (b'{"Frames": [\xff]}', "not a text file"),
+        (b'{"Frames": [[0.03', "truncated"),
+    ],
 )
 def test_json_beyond_the_parser_s_limits_is_our_error(tmp_path, text, needle):
     (tmp_path / "m.txt").write_bytes(text)
@@ -284,11 +328,23 @@ def test_json_beyond_the_parser_s_limits_is_our_error(tmp_path, text, needle):
 def test_bad_flags_are_one_line_without_usage(capsys, tmp_path):
     for argv, needle in [
         (("train", "--iterations", "0", "--out", tmp_path / "run"), "must be > 0, got 0, argument --iterations"),
-        (("train", "--num-envs", "many", "--out", tmp_path / "run"), "expected a whole number, got 'many', argument --num-envs"),
+        (
+            ("train", "--num-envs", "many", "--out", tmp_path / "run"),
+            "expected a whole number, got 'many', argument --num-envs",
+        ),
         (("train", "--checkpoint-every", "-1", "--out", tmp_path / "run"), "argument --checkpoint-every"),
-        (("train", "--time-limit-min", "nan", "--out", tmp_path / "run"), "must be a finite number >= 0, got nan, argument --time-limit-min"),
-        (("train", "--database-weights", "1", "-1", "--out", tmp_path / "run"), "must be a finite number >= 0, got -1, argument --database-weights"),
-        (("train", "--database-weights", "1", "2", "3", "4", "5", "--out", tmp_path / "run"), "racon: error: --database-weights needs one weight"),
+        (
+            ("train", "--time-limit-min", "nan", "--out", tmp_path / "run"),
+            "must be a finite number >= 0, got nan, argument --time-limit-min",
+        ),
+        (
+            ("train", "--database-weights", "1", "-1", "--out", tmp_path / "run"),
+            "must be a finite number >= 0, got -1, argument --database-weights",
+        ),
+        (
+            ("train", "--database-weights", "1", "2", "3", "4", "5", "--out", tmp_path / "run"),
+            "racon: error: --database-weights needs one weight",
+        ),
         (("bench", "sim", "--solver", "magic"), "invalid choice: 'magic'"),
         (("db", "frobnicate"), "invalid choice: 'frobnicate'"),
         (("train", "--config", "nope", "--out", tmp_path / "run"), "unknown config 'nope'"),
@@ -305,7 +361,10 @@ def test_bad_flags_are_one_line_without_usage(capsys, tmp_path):
 def test_user_messages_use_flags_not_class_names():
     flags = {"--num-envs"}
     assert user_message(ValueError("WorldConfig.num_envs must be > 0, got 0"), flags) == "--num-envs must be > 0, got 0"
-    assert user_message(ValueError("RewardConfig.w_pose must be >= 0, got -1"), flags) == "setting 'w_pose' must be >= 0, got -1"
+    assert (
+        user_message(ValueError("RewardConfig.w_pose must be >= 0, got -1"), flags)
+        == "setting 'w_pose' must be >= 0, got -1"
+    )
     assert user_message(PermissionError(13, "Permission denied", "/root/x.npz")) == "permission denied, /root/x.npz"
 
 
@@ -353,7 +412,11 @@ def test_temporaries_of_killed_writers_are_removed_by_the_next_write(tmp_path):
     """Only names atomic_write makes (``.racon-tmp-`` and 8 random characters) are ever
     removed: a user's old file that merely looks like a temporary stays byte for byte."""
     stale, live = tmp_path / ".db.npz.racon-tmp-abc123xy.tmp", tmp_path / ".db.npz.racon-tmp-def456xy.tmp"
-    users = [tmp_path / ".db.npz.abc123.tmp", tmp_path / ".db.npz.racon-tmp-mine.tmp", tmp_path / ".db.npz.racon-tmp-ABCDEFGH.tmp"]
+    users = [
+        tmp_path / ".db.npz.abc123.tmp",
+        tmp_path / ".db.npz.racon-tmp-mine.tmp",
+        tmp_path / ".db.npz.racon-tmp-ABCDEFGH.tmp",
+    ]
     for p in (stale, live, *users):
         p.write_bytes(b"partial")
     for p in (stale, *users):
@@ -455,7 +518,11 @@ def test_a_mistyped_configuration_is_one_error_line(capsys, tmp_path):
     refused when it is read, for every command, naming the file and the key."""
     bad = tmp_path / "bad.pt"
     save_checkpoint(fake_checkpoint(config={"name": "racon", "env": {"databases": {"names": "locomotion"}}}), bad)
-    for argv in (["eval", str(bad), "--num-envs", "2"], ["eval", str(bad), "--db", "locomotion", "--num-envs", "2"], ["export", "policy", str(bad), "--out", str(tmp_path / "p")]):
+    for argv in (
+        ["eval", str(bad), "--num-envs", "2"],
+        ["eval", str(bad), "--db", "locomotion", "--num-envs", "2"],
+        ["export", "policy", str(bad), "--out", str(tmp_path / "p")],
+    ):
         code, err = run(capsys, *argv)
         assert_one_error(code, err, f"{bad}: key 'config': configuration key 'env.databases.names' must be a list")
     assert not (tmp_path / "p").exists()

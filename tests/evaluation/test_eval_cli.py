@@ -9,18 +9,37 @@ import pytest
 from racon_warp.cli import main
 from racon_warp.evaluation.table import ALL_COLUMNS, PAPER_COLUMNS
 from racon_warp.learning.configs import get_config
-from racon_warp.task.config import DatabaseConfig
-from racon_warp.task.env import RaconEnv
 from racon_warp.learning.policy import load_policy
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
+from racon_warp.task.config import DatabaseConfig
+from racon_warp.task.env import RaconEnv
 
 from ..conftest import motion_file, trainer_of
 
 pytestmark = pytest.mark.slow  # builds worlds and trains, plays or evaluates through them
 
-TASK_METRICS = ("mve", "speed_along", "command_speed", "trate", "len", "falls_per_minute", "retr_mve", "assigned_db_fraction")
-EVERY_METRIC = TASK_METRICS + ("mve_settled", "heading_error_deg", "facing_error_deg", "retr_heading_error_deg", "fid", "mmodality", "windows", "episodes", "falls")
+TASK_METRICS = (
+    "mve",
+    "speed_along",
+    "command_speed",
+    "trate",
+    "len",
+    "falls_per_minute",
+    "retr_mve",
+    "assigned_db_fraction",
+)
+EVERY_METRIC = TASK_METRICS + (
+    "mve_settled",
+    "heading_error_deg",
+    "facing_error_deg",
+    "retr_heading_error_deg",
+    "fid",
+    "mmodality",
+    "windows",
+    "episodes",
+    "falls",
+)
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +47,10 @@ def untrained(tmp_path_factory):
     """Two databases and the checkpoint of an untrained RACon policy."""
     out = tmp_path_factory.mktemp("eval")
     dbs = {}
-    for name, files in (("locomotion", ("deepmimic/humanoid3d_walk.txt", "deepmimic/long/humanoid3d_long_walk1.txt")), ("cartwheel", ("deepmimic/humanoid3d_cartwheel.txt",))):
+    for name, files in (
+        ("locomotion", ("deepmimic/humanoid3d_walk.txt", "deepmimic/long/humanoid3d_long_walk1.txt")),
+        ("cartwheel", ("deepmimic/humanoid3d_cartwheel.txt",)),
+    ):
         db = MotionDatabase.build(name, [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files])
         db.save(out / f"{name}.npz")
         dbs[name] = db
@@ -47,7 +69,9 @@ def run(capsys, *args):
 def test_untrained_checkpoint_on_cpu_prints_every_metric(untrained, capsys, tmp_path):
     ckpt, dbs = untrained
     out = tmp_path / "results"
-    code, stdout, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--device", "cpu", "--out", str(out))
+    code, stdout, stderr = run(
+        capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--device", "cpu", "--out", str(out)
+    )
     assert code == 0, stderr
     assert sorted(p.name for p in out.iterdir()) == ["eval.json", "eval.md"]
     assert stdout == (out / "eval.md").read_text()  # the tables printed are the tables written
@@ -58,7 +82,9 @@ def test_untrained_checkpoint_on_cpu_prints_every_metric(untrained, capsys, tmp_
     code, _, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "8", "--seconds", "2", "--out", str(out))
     assert code == 2 and "eval.json exists and is not a report written by racon; pass --overwrite" in stderr, stderr
     (out / "eval.json").write_text(first)
-    report = json.loads((out / "eval.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} is not JSON"))  # undefined metrics are null
+    report = json.loads(
+        (out / "eval.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} is not JSON")
+    )  # undefined metrics are null
     assert report["databases"] == ["locomotion", "cartwheel"] and report["num_envs"] == 8
     (entry,) = report["checkpoints"]
     assert entry["steps"] == 60 and entry["config"] == "racon"
@@ -111,9 +137,26 @@ def test_bad_input_is_one_error_line_exit_2_and_no_output(untrained, capsys, tmp
     first = next(k for k in layer if k.endswith("weight"))
     layer[first] = layer[first][:, :-3]
     torch.save(state, tmp_path / "other.pt")
-    code, stdout, stderr = run(capsys, str(tmp_path / "other.pt"), "--db", dbs[0], "--num-envs", "2", "--seconds", "1", "--quiet", "--out", str(out))
+    code, stdout, stderr = run(
+        capsys,
+        str(tmp_path / "other.pt"),
+        "--db",
+        dbs[0],
+        "--num-envs",
+        "2",
+        "--seconds",
+        "1",
+        "--quiet",
+        "--out",
+        str(out),
+    )
     errors = [line for line in stderr.splitlines() if line.startswith("racon: error:")]
-    assert code == 2 and len(errors) == 1 and "does not match this configuration's networks" in errors[0] and "size mismatch" in errors[0], stderr
+    assert (
+        code == 2
+        and len(errors) == 1
+        and "does not match this configuration's networks" in errors[0]
+        and "size mismatch" in errors[0]
+    ), stderr
     assert "Traceback" not in stderr and stdout == "" and not out.exists()
     code, _, stderr = run(capsys, ckpt, "--db", *dbs, "--num-envs", "1", "--seconds", "1", "--quiet")
     assert code == 2 and "--num-envs (1) must be at least the number of databases (2)" in stderr
@@ -126,14 +169,18 @@ def count_reads(monkeypatch) -> list[str]:
     from racon_warp.learning import checkpoint
 
     reads, read = [], checkpoint.read_archive
-    monkeypatch.setattr(checkpoint, "read_archive", lambda path, *a, **k: reads.append(str(path)) or read(path, *a, **k))
+    monkeypatch.setattr(
+        checkpoint, "read_archive", lambda path, *a, **k: reads.append(str(path)) or read(path, *a, **k)
+    )
     return reads
 
 
 def test_two_checkpoints_side_by_side_in_one_table_and_repeatable(untrained, capsys, monkeypatch):
     ckpt, dbs = untrained
     reads = count_reads(monkeypatch)
-    code, stdout, stderr = run(capsys, ckpt, ckpt, "--db", dbs[0], "--num-envs", "4", "--seconds", "1", "--suite", "turns", "--json", "--quiet")
+    code, stdout, stderr = run(
+        capsys, ckpt, ckpt, "--db", dbs[0], "--num-envs", "4", "--seconds", "1", "--suite", "turns", "--json", "--quiet"
+    )
     assert code == 0, stderr
     assert reads == [ckpt, ckpt]  # each checkpoint given is read once: checked, then evaluated from what was read
     report = json.loads(stdout)
@@ -141,7 +188,13 @@ def test_two_checkpoints_side_by_side_in_one_table_and_repeatable(untrained, cap
     assert first["label"] != second["label"] and ckpt in first["label"]  # same config name: told apart by path
     assert first["metrics"] == second["metrics"]  # same seed, same suite: the same numbers
     methods = [r["method"] for r in report["tables"]["locomotion"]]
-    assert methods == ["Real Motion", first["label"], f"{first['label']} (s_retr)", second["label"], f"{second['label']} (s_retr)"]
+    assert methods == [
+        "Real Motion",
+        first["label"],
+        f"{first['label']} (s_retr)",
+        second["label"],
+        f"{second['label']} (s_retr)",
+    ]
 
 
 def test_reports_are_written_together_or_not_at_all(tmp_path, monkeypatch):
@@ -188,7 +241,14 @@ def test_rollout_drives_the_environment_with_the_suite(untrained):
     env = runner.env
     assigned = torch.tensor([1, 0, 1, 0])
     pools = [clip_speeds(db) for db in env.databases.values()]
-    schedule = make_schedule("turns", num_steps=2 * env.interval, speed_pools=pools, env_database=assigned.numpy(), interval=env.interval, seed=3)
+    schedule = make_schedule(
+        "turns",
+        num_steps=2 * env.interval,
+        speed_pools=pools,
+        env_database=assigned.numpy(),
+        interval=env.interval,
+        seed=3,
+    )
     traj = rollout(runner, assigned, schedule)
     assert traj.num_steps == 2 * env.interval and traj.num_envs == 4
     # the environment holds the suite's last command; the recording is the command it held
@@ -241,7 +301,13 @@ def test_the_report_says_how_many_steps_ran_and_measures_the_rate(untrained):
     ckpt, dbs = untrained
     n, calls = 4, []
     dbset = DatabaseSet(sources=tuple(dbs), databases=tuple(resolve_database(s) for s in dbs))
-    report = evaluate([ckpt], dbset, num_envs=n, config=EvalConfig(seconds=10.0), progress=lambda i, t: calls.append((t, time.perf_counter())))
+    report = evaluate(
+        [ckpt],
+        dbset,
+        num_envs=n,
+        config=EvalConfig(seconds=10.0),
+        progress=lambda i, t: calls.append((t, time.perf_counter())),
+    )
     (entry,) = report["checkpoints"]
     assert entry["steps"] == 300 and entry["steps_run"] == len(calls) < 300, (entry["steps_run"], len(calls))
     assert "first episode had ended" in entry["stopped_early"]
@@ -249,4 +315,6 @@ def test_the_report_says_how_many_steps_ran_and_measures_the_rate(untrained):
     assert timing["env_steps_per_s"] == pytest.approx(entry["steps_run"] * n / timing["rollout_s"])
     stepping_s = calls[-1][1] - calls[0][1]  # wall time from the first step's end to the last's
     assert stepping_s <= timing["rollout_s"] <= 1.1 * stepping_s * len(calls) / (len(calls) - 1) + 0.05
-    assert f"{entry['steps_run']} of 300 steps (stopped early: every character's first episode had ended" in markdown(report)
+    assert f"{entry['steps_run']} of 300 steps (stopped early: every character's first episode had ended" in markdown(
+        report
+    )

@@ -15,6 +15,7 @@ from racon_warp.evaluation import (
     RealReference,
     Standardiser,
     WindowConfig,
+    embedding,
     fid,
     fid_floor,
     frechet_distance,
@@ -23,7 +24,6 @@ from racon_warp.evaluation import (
     trajectory_windows,
     window_embedding,
 )
-from racon_warp.evaluation import embedding
 from racon_warp.evaluation.embedding import database_windows, motion_segments
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
@@ -40,7 +40,9 @@ LOCOMOTION_FILES = (
 
 @pytest.fixture(scope="module")
 def locomotion():
-    return MotionDatabase.build("locomotion", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in LOCOMOTION_FILES])
+    return MotionDatabase.build(
+        "locomotion", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in LOCOMOTION_FILES]
+    )
 
 
 def feature(name):
@@ -81,7 +83,9 @@ def test_embedding_ignores_where_the_motion_is_and_which_way_it_faces(locomotion
     base = motion_windows(db.root_pos, db.root_rot, db.body_pos[:, ids], seg)
     turn = from_yaw(np.array(2.1))
     moved = lambda p: rotate(turn, p) + np.array([5.0, -3.0, 0.0])  # noqa: E731
-    other = motion_windows(moved(db.root_pos), mul(np.broadcast_to(turn, db.root_rot.shape), db.root_rot), moved(db.body_pos[:, ids]), seg)
+    other = motion_windows(
+        moved(db.root_pos), mul(np.broadcast_to(turn, db.root_rot.shape), db.root_rot), moved(db.body_pos[:, ids]), seg
+    )
     np.testing.assert_allclose(other.embedding.numpy(), base.embedding.numpy(), atol=2e-3)
 
 
@@ -132,7 +136,14 @@ def test_fid_floor_is_the_fid_of_stratified_bootstrap_resamples():
     config = DistanceConfig(floor_draws=6)
     got = fid_floor(torch.as_tensor(x), strata=torch.as_tensor(strata), seed=7, config=config).numpy()
     generator = torch.Generator().manual_seed(7)  # the documented draws: one torch.randint per stratum, in order
-    picks = [np.flatnonzero(strata == s)[torch.randint(int((strata == s).sum()), (config.floor_draws, int((strata == s).sum())), generator=generator).numpy()] for s in (0, 1)]
+    picks = [
+        np.flatnonzero(strata == s)[
+            torch.randint(
+                int((strata == s).sum()), (config.floor_draws, int((strata == s).sum())), generator=generator
+            ).numpy()
+        ]
+        for s in (0, 1)
+    ]
     z = (x - x.mean(0)) / x.std(0)
     expected = [numpy_frechet(z[np.concatenate([p[k] for p in picks])], z) for k in range(config.floor_draws)]
     np.testing.assert_allclose(got, expected, rtol=1e-9)
@@ -146,7 +157,9 @@ def test_fid_of_real_halves_is_at_least_10x_below_fid_of_time_shuffled_frames(lo
     real_split = reference.real_motion_row()["locomotion"]["fid_held_out"]
     rng = np.random.default_rng(0)
     seg = motion_segments(db.frame_motion)
-    perm = np.concatenate([first + rng.permutation(end - first) for first, end in seg])  # frames shuffled within each motion
+    perm = np.concatenate(
+        [first + rng.permutation(end - first) for first, end in seg]
+    )  # frames shuffled within each motion
     ids = load_skeleton().key_body_ids
     shuffled = motion_windows(db.root_pos[perm], db.root_rot[perm], db.body_pos[perm][:, ids], seg)
     real = database_windows(db)

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from racon_warp.evaluation import episode_metrics, steps_since_command_change, trajectory_metrics, velocity_errors
-from racon_warp.rollout import Trajectory, first_episode_length
 from racon_warp.quat import from_yaw
+from racon_warp.rollout import Trajectory, first_episode_length
 
 from ..conftest import DEVICES
 
@@ -68,12 +68,24 @@ def test_moving_exactly_at_the_command_gives_zero_error(device):
 def test_sideways_and_backwards_errors_are_exact():
     angle, speed = turning_commands()
     v = at_command(angle + math.pi / 2, speed)  # the commanded speed, 90 deg to the left
-    m = velocity_errors(torch.tensor(np.stack([np.cos(angle), np.sin(angle)], -1)), torch.tensor(speed), torch.tensor(v), torch.ones(angle.shape, dtype=torch.bool))
+    m = velocity_errors(
+        torch.tensor(np.stack([np.cos(angle), np.sin(angle)], -1)),
+        torch.tensor(speed),
+        torch.tensor(v),
+        torch.ones(angle.shape, dtype=torch.bool),
+    )
     assert float(m["mve"]) == pytest.approx(math.sqrt(2) * 1.0, rel=1e-9)  # mean of sqrt(2) * speed
     assert float(m["speed_along"]) == pytest.approx(0.0, abs=1e-9)
     assert float(m["heading_error_deg"]) == pytest.approx(90.0, rel=1e-9)
-    back = velocity_errors(torch.tensor(np.stack([np.cos(angle), np.sin(angle)], -1)), torch.tensor(speed), torch.tensor(-at_command(angle, speed)), torch.ones(angle.shape, dtype=torch.bool))
-    assert float(back["mve"]) == pytest.approx(2.0, rel=1e-9) and float(back["speed_along"]) == pytest.approx(-1.0, rel=1e-9)
+    back = velocity_errors(
+        torch.tensor(np.stack([np.cos(angle), np.sin(angle)], -1)),
+        torch.tensor(speed),
+        torch.tensor(-at_command(angle, speed)),
+        torch.ones(angle.shape, dtype=torch.bool),
+    )
+    assert float(back["mve"]) == pytest.approx(2.0, rel=1e-9) and float(back["speed_along"]) == pytest.approx(
+        -1.0, rel=1e-9
+    )
     assert float(back["heading_error_deg"]) == pytest.approx(180.0, rel=1e-9)
 
 
@@ -141,7 +153,9 @@ def test_settled_mve_leaves_out_the_response_to_a_command_change():
     since = steps_since_command_change(traj.command_direction, traj.command_speed)
     assert since[[0, 39, 40, 45, 99], 0].tolist() == [0, 39, 0, 5, 59]
     m = trajectory_metrics(traj, settle_steps=30)
-    assert float(m["mve"]) == pytest.approx(10 / 100 * math.sqrt(2) * 1.0, rel=1e-5)  # 10 of 100 steps at sqrt(2) x speed
+    assert float(m["mve"]) == pytest.approx(
+        10 / 100 * math.sqrt(2) * 1.0, rel=1e-5
+    )  # 10 of 100 steps at sqrt(2) x speed
     assert float(m["mve_settled"]) == pytest.approx(0.0, abs=1e-6)
 
 
@@ -180,7 +194,11 @@ def test_recorder_keeps_every_step_past_its_capacity():
     assert traj.dones.dtype == torch.bool and traj.database.tolist()[:3] == [[0] * n, [1] * n, [0] * n]
     # a horizon longer than the recording (the evaluation's early stop): zero rows after it
     padded = rec.trajectory(num_steps=20)
-    assert padded.num_steps == 20 and not padded.dones[steps:].any() and torch.equal(padded.root_pos[:steps], traj.root_pos)
+    assert (
+        padded.num_steps == 20
+        and not padded.dones[steps:].any()
+        and torch.equal(padded.root_pos[:steps], traj.root_pos)
+    )
 
 
 def test_recorded_fields_are_checked():
@@ -197,6 +215,10 @@ def test_recorded_fields_are_checked():
     full = TrajectoryRecorder(2, "cpu", EXPORT_FIELDS)
     full.record(fake_extras(0, 2), torch.tensor([[0.0, 1.0]]).expand(2, 2), torch.ones(2))
     host = full.trajectory(database_names=("a", "b")).numpy()
-    assert isinstance(host.body_pos, np.ndarray) and host.body_pos.shape == (1, 2, 15, 3) and host.database_name(0, 1) == "a"
+    assert (
+        isinstance(host.body_pos, np.ndarray)
+        and host.body_pos.shape == (1, 2, 15, 3)
+        and host.database_name(0, 1) == "a"
+    )
     with pytest.raises(ValueError, match="Trajectory.body_names"):
         host.require("body_names")

@@ -21,7 +21,9 @@ def pools():
 
 
 def schedule(suite, seed=0, n=40, **kw):
-    return make_schedule(suite, num_steps=STEPS, speed_pools=pools(), env_database=np.arange(n) % 2, interval=INTERVAL, seed=seed, **kw)
+    return make_schedule(
+        suite, num_steps=STEPS, speed_pools=pools(), env_database=np.arange(n) % 2, interval=INTERVAL, seed=seed, **kw
+    )
 
 
 def turns(s):
@@ -113,7 +115,9 @@ def test_clip_speeds_of_a_real_walk():
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
 
-    db = MotionDatabase.build("walk", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()])
+    db = MotionDatabase.build(
+        "walk", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()]
+    )
     v = clip_speeds(db)
     assert v.shape == (db.num_clips,)
     assert 0.8 < np.median(v) < 1.8  # DeepMimic's walk moves at about 1.3 m/s
@@ -123,11 +127,17 @@ def test_evaluation_configs_name_the_bad_field_and_value():
     from racon_warp.evaluation import DatabaseSet, DistanceConfig, EvalConfig, WindowConfig
 
     for make, message in [
-        (lambda: EvalConfig(suite="zigzag"), "EvalConfig.suite must be one of in-range, turns, speed-changes, paper, got 'zigzag'"),
+        (
+            lambda: EvalConfig(suite="zigzag"),
+            "EvalConfig.suite must be one of in-range, turns, speed-changes, paper, got 'zigzag'",
+        ),
         (lambda: EvalConfig(seconds=0.0), r"EvalConfig.seconds must be > 0, got 0.0"),
         (lambda: WindowConfig(window_frames=2), "WindowConfig.window_frames must be >= 3, got 2"),
         (lambda: DistanceConfig(speed_bin=-1.0), r"DistanceConfig.speed_bin must be > 0, got -1.0"),
-        (lambda: DatabaseSet(sources=("a.npz", "b/a.npz"), databases=(None, None)), "database names must be distinct, got a, a"),
+        (
+            lambda: DatabaseSet(sources=("a.npz", "b/a.npz"), databases=(None, None)),
+            "database names must be distinct, got a, a",
+        ),
     ]:
         with pytest.raises(ValueError, match=message):
             make()

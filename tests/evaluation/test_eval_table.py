@@ -19,7 +19,14 @@ def report():
         "label": label, "config": label, "checkpoint": f"{label}.pt", "uses_retrieval": retr, "steps": 300,
         "metrics": {"locomotion": m, "overall": m}, "timing": {"rollout_s": 1.0, "build_s": 1.0, "env_steps_per_s": 2400.0},
     }  # fmt: skip
-    real = {"fid": 0.064, "fid_interval": [0.051, 0.084], "fid_held_out": 7.08, "mmodality": 7.8, "windows": 4389, "split_windows": [1164, 1116]}
+    real = {
+        "fid": 0.064,
+        "fid_interval": [0.051, 0.084],
+        "fid_held_out": 7.08,
+        "mmodality": 7.8,
+        "windows": 4389,
+        "split_windows": [1164, 1116],
+    }
     return {
         "suite": "in-range", "seconds": 10.0, "seed": 0, "num_envs": 8, "device": "cpu", "databases": ["locomotion"],
         "env_fractions": {"locomotion": 1.0}, "real_motion": {"locomotion": real, "overall": real},
@@ -31,7 +38,13 @@ def test_rows_follow_the_papers_tables():
     rows = paper_tables(report())["locomotion"]
     assert [r["method"] for r in rows] == ["Real Motion", "racon", "racon (s_retr)", "amp"]  # AMP retrieves nothing
     real, racon, retr, amp = rows
-    assert real["mve"] is None and real["trate"] is None and real["fid"] == 0.064 and real["fid_interval"] == [0.051, 0.084] and real["mmodality"] == 7.8
+    assert (
+        real["mve"] is None
+        and real["trate"] is None
+        and real["fid"] == 0.064
+        and real["fid_interval"] == [0.051, 0.084]
+        and real["mmodality"] == 7.8
+    )
     assert racon["mve"] == 0.5 and racon["len"] == 97.5 and racon["fid"] == 3.25
     assert retr["mve"] == 0.75 and retr["trate"] is None and retr["fid"] is None
     assert math.isnan(amp["fid"])

@@ -70,7 +70,9 @@ class Browser:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             try:
-                if self.evaluate("document.readyState") == "complete" and self.evaluate("location.href").startswith(url.rstrip("/")):
+                if self.evaluate("document.readyState") == "complete" and self.evaluate("location.href").startswith(
+                    url.rstrip("/")
+                ):
                     return
             except RuntimeError:  # between documents
                 pass
@@ -86,7 +88,14 @@ class Browser:
         code = KEY_CODES.get(key, ord(key) if len(key) == 1 else 0)
         name = f"Digit{key}" if key.isdigit() else key
         for kind in ("keyDown", "keyUp"):
-            self.call("Input.dispatchKeyEvent", type=kind, key=key, code=name, windowsVirtualKeyCode=code, nativeVirtualKeyCode=code)
+            self.call(
+                "Input.dispatchKeyEvent",
+                type=kind,
+                key=key,
+                code=name,
+                windowsVirtualKeyCode=code,
+                nativeVirtualKeyCode=code,
+            )
 
     def screenshot(self) -> bytes:
         """The page as PNG bytes."""

@@ -9,8 +9,8 @@ import pytest
 
 from racon_warp import quat
 from racon_warp.character.skeleton import ASSET_PATH
-from racon_warp.rollout.trajectory import Trajectory
 from racon_warp.export.style import database_color, ghost_color
+from racon_warp.rollout.trajectory import Trajectory
 
 from ..conftest import motion_file
 
@@ -22,7 +22,10 @@ def walk_db():
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
 
-    return MotionDatabase.build("locomotion", [load_motion(motion_file("deepmimic/long/humanoid3d_long_walk1.txt")).resampled(30).ground_aligned()])
+    return MotionDatabase.build(
+        "locomotion",
+        [load_motion(motion_file("deepmimic/long/humanoid3d_long_walk1.txt")).resampled(30).ground_aligned()],
+    )
 
 
 def two_database_rollout(db, frames=60):
@@ -49,7 +52,10 @@ def test_usd_round_trip(walk_db, tmp_path):
     assert clip.GetNumTimeSamples() == 60
     assert [clip.Get(t) for t in (0, 13, 14, 59)] == [int(r.clip[t, 0]) for t in (0, 13, 14, 59)]
     assert r.clip[13, 0] != r.clip[14, 0]  # a new clip every 14 frames
-    assert char.GetAttribute("racon:database").Get(29) == "locomotion" and char.GetAttribute("racon:database").Get(30) == "cartwheel"
+    assert (
+        char.GetAttribute("racon:database").Get(29) == "locomotion"
+        and char.GetAttribute("racon:database").Get(30) == "cartwheel"
+    )
     for root, pos in (("Character_0", r.body_pos), ("Ghost_0", r.ref_body_pos)):
         for b, name in enumerate(r.body_names):
             prim = stage.GetPrimAtPath(f"/World/{root}/{name}")
@@ -86,7 +92,9 @@ def test_usd_colour_samples_and_spacing(walk_db):
         assert tuple(color.Get(t)[0]) == pytest.approx(database_color(name), abs=1e-6)
     for e in (0, 1):
         cache = UsdGeom.XformCache(Usd.TimeCode(5))
-        got = np.array(cache.GetLocalToWorldTransform(stage.GetPrimAtPath(f"/World/Ghost_{e}/head")).ExtractTranslation())
+        got = np.array(
+            cache.GetLocalToWorldTransform(stage.GetPrimAtPath(f"/World/Ghost_{e}/head")).ExtractTranslation()
+        )
         np.testing.assert_allclose(got, one.ref_body_pos[5, 0, 2] + [0.0, 2.0 * e, 0.0], atol=POS_TOL)
 
 
@@ -107,8 +115,11 @@ def test_usd_geometry_matches_the_mjcf(walk_db, tmp_path):
         geom_xml = body.find("geom")
         prim = stage.GetPrimAtPath(f"/World/Character_0/{body.get('name')}/{geom_xml.get('name')}_geom")
         m = np.array(cache.GetLocalToWorldTransform(prim)).T  # USD matrices are row-vector
+
         def to_world(p, b=b):
-            return quat.rotate(r.body_rot[frame, 0, b].astype(np.float64), np.asarray(p, float)) + r.body_pos[frame, 0, b]
+            return (
+                quat.rotate(r.body_rot[frame, 0, b].astype(np.float64), np.asarray(p, float)) + r.body_pos[frame, 0, b]
+            )
 
         kind = geom_xml.get("type")
         if kind == "capsule":
@@ -121,7 +132,11 @@ def test_usd_geometry_matches_the_mjcf(walk_db, tmp_path):
             np.testing.assert_allclose(ends, want, atol=POS_TOL)
         elif kind == "sphere":
             assert UsdGeom.Sphere(prim).GetRadiusAttr().Get() == pytest.approx(float(geom_xml.get("size")))
-            np.testing.assert_allclose((m @ [0, 0, 0, 1])[:3], to_world(np.array((geom_xml.get("pos") or "0 0 0").split(), float)), atol=POS_TOL)
+            np.testing.assert_allclose(
+                (m @ [0, 0, 0, 1])[:3],
+                to_world(np.array((geom_xml.get("pos") or "0 0 0").split(), float)),
+                atol=POS_TOL,
+            )
         else:
             half = np.array(geom_xml.get("size").split(), float)
             centre = np.array(geom_xml.get("pos").split(), float)
@@ -163,8 +178,12 @@ def test_camera_and_stick_geometry():
     forward = quat.rotate(q, np.array([0.0, 0.0, -1.0]))  # the sensor camera looks along -z
     np.testing.assert_allclose(forward, (target - eye) / np.linalg.norm(target - eye), atol=1e-9)
     np.testing.assert_allclose(quat.rotate(q, np.array([1.0, 0.0, 0.0])), [1, 0, 0], atol=1e-9)  # +x is screen right
-    assert stick_position(np.array([0.0, 1.0]), 2.0, eye, target, 4.0) == pytest.approx((0.0, 0.5))  # away from the camera: up
-    assert stick_position(np.array([1.0, 0.0]), 8.0, eye, target, 4.0) == pytest.approx((1.0, 0.0))  # clipped at full deflection
+    assert stick_position(np.array([0.0, 1.0]), 2.0, eye, target, 4.0) == pytest.approx(
+        (0.0, 0.5)
+    )  # away from the camera: up
+    assert stick_position(np.array([1.0, 0.0]), 8.0, eye, target, 4.0) == pytest.approx(
+        (1.0, 0.0)
+    )  # clipped at full deflection
     roots = np.zeros((60, 3))
     roots[30:, 0] = 2.0
     cfg = VideoConfig(smoothing_s=0.5)
@@ -216,7 +235,9 @@ def test_overlay_and_video_files(tmp_path, walk_db):
     b = draw_overlay(blank, database="zombie", speed=1.0, stick=(1.0, 0.0), time_s=0.0, clip=3)
     c = draw_overlay(blank, database="cartwheel", speed=1.0, stick=(0.0, 1.0), time_s=0.0, clip=3)
     assert np.any(a != blank) and np.any(a[60:] != b[60:]) and np.any(a[:30] != c[:30])  # stick moves; swatch recolours
-    np.testing.assert_array_equal(a[6, 6], np.round(255 * np.array(database_color("zombie"))))  # the swatch (pad 3, size 6 at this scale)
+    np.testing.assert_array_equal(
+        a[6, 6], np.round(255 * np.array(database_color("zombie")))
+    )  # the swatch (pad 3, size 6 at this scale)
     frames = [np.full((64, 80, 3), k * 20, np.uint8) for k in range(10)]
     gif = write_video(frames, tmp_path / "v.gif", 30.0)
     with Image.open(gif) as im:
@@ -246,12 +267,22 @@ def test_plot_from_jsonl_and_tensorboard(tmp_path):
     writer.close()
     with open(run / "metrics.jsonl", "w") as f:
         for it in range(1, 6):
-            f.write(json.dumps({"iteration": it, "reward/r_g": 1.0 * it, "perf/env_steps_per_s": 1000.0, "note": "text is skipped"}) + "\n")
+            f.write(
+                json.dumps(
+                    {"iteration": it, "reward/r_g": 1.0 * it, "perf/env_steps_per_s": 1000.0, "note": "text is skipped"}
+                )
+                + "\n"
+            )
     series = load_run_scalars(run)
     np.testing.assert_allclose(series["reward/r_g"][1], [1, 2, 3, 4, 5])  # JSONL wins over TensorBoard
     np.testing.assert_allclose(series["episode/mean_length_s"][1], [3, 4, 5, 6, 7], rtol=1e-6)
     titles = [p.title for p, _ in panel_tags(series)]
-    assert titles == ["Rewards (mean per step)", "Episode length [s]", "Discriminator accuracy", "Throughput [env-steps/s]"]
+    assert titles == [
+        "Rewards (mean per step)",
+        "Episode length [s]",
+        "Discriminator accuracy",
+        "Throughput [env-steps/s]",
+    ]
     out = plot_run(run)
     with Image.open(out) as im:
         assert out == run / "curves.png" and im.size[0] > 600

@@ -23,7 +23,9 @@ def test_a_plot_is_replaced_by_the_next_plot_but_a_foreign_png_is_not(tmp_path):
 
     run = tmp_path / "run"
     run.mkdir()
-    (run / "metrics.jsonl").write_text("".join(json.dumps({"iteration": it, "reward/r_g": 0.1 * it}) + "\n" for it in range(1, 4)))
+    (run / "metrics.jsonl").write_text(
+        "".join(json.dumps({"iteration": it, "reward/r_g": 0.1 * it}) + "\n" for it in range(1, 4))
+    )
     out = plot_run(run, overwrite=False)
     assert written_by_racon(out) and plot_run(run, overwrite=False) == out  # racon plot, twice
     Image.new("RGB", (8, 8)).save(out, pnginfo=None)  # somebody's picture under the same name
@@ -50,7 +52,9 @@ def test_videos_carry_the_mark(tmp_path):
 
 def test_retrieval_logs_and_eval_reports_are_recognised_by_their_format(tmp_path):
     log = tmp_path / "retrievals.jsonl"
-    log.write_text('{"step": 0, "t": 0.0, "env": 0, "clip": 12, "database": "loco"}\n{"step": 14, "t": 0.4667, "env": 0, "clip": 3, "database": "zombie"}\n')
+    log.write_text(
+        '{"step": 0, "t": 0.0, "env": 0, "clip": 12, "database": "loco"}\n{"step": 14, "t": 0.4667, "env": 0, "clip": 3, "database": "zombie"}\n'
+    )
     assert written_by_racon(log)
     for text in ("", "my notes\n", '{"step": 0}\n', "[1, 2]\n"):
         log.write_text(text)

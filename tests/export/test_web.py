@@ -20,8 +20,8 @@ import racon_warp
 from racon_warp.cli import main
 from racon_warp.export.web import STICK_RADIUS_M, CommandLog, WebControls
 
-from .browser import Browser, chromium_executable
 from ..conftest import motion_file, trainer_of
+from .browser import Browser, chromium_executable
 
 pytestmark = pytest.mark.slow  # a play server in a child process, driven from a browser
 
@@ -43,7 +43,9 @@ def test_the_stick_sets_direction_and_speed():
     assert c.command() == pytest.approx((225.0, 0.0))
     c.on_sliders(direction_deg=-30.0, speed=9.0)
     assert c.command() == pytest.approx((330.0, 4.0))  # the speed clamped to --max-speed
-    assert c.stick_offset() == pytest.approx((STICK_RADIUS_M * math.cos(math.radians(330)), STICK_RADIUS_M * math.sin(math.radians(330))))
+    assert c.stick_offset() == pytest.approx(
+        (STICK_RADIUS_M * math.cos(math.radians(330)), STICK_RADIUS_M * math.sin(math.radians(330)))
+    )
 
 
 def test_the_page_keys_mean_what_the_local_viewers_keys_mean():
@@ -86,7 +88,11 @@ def test_command_log_throttles_a_drag_and_logs_where_it_settles(caplog):
         assert not log_command(33, 20.0, 1.0)  # dragged on: not yet
         now[0] = 1.6
         assert log_command(45, 25.0, 1.0)  # where it settled
-    assert [r.getMessage() for r in caplog.records] == ["step 0: command 0 deg at 0.00 m/s", "step 30: command 10 deg at 1.00 m/s", "step 45: command 25 deg at 1.00 m/s"]
+    assert [r.getMessage() for r in caplog.records] == [
+        "step 0: command 0 deg at 0.00 m/s",
+        "step 30: command 10 deg at 1.00 m/s",
+        "step 45: command 25 deg at 1.00 m/s",
+    ]
 
 
 def test_missing_extra_is_one_line(capsys, monkeypatch):
@@ -95,7 +101,9 @@ def test_missing_extra_is_one_line(capsys, monkeypatch):
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "viser" else real(name, *a))
     assert main(["play", "ckpt.pt", "--web"]) == 2
-    assert capsys.readouterr().err == "racon: error: racon play --web needs the viser package: pip install -e '.[web]'\n"
+    assert (
+        capsys.readouterr().err == "racon: error: racon play --web needs the viser package: pip install -e '.[web]'\n"
+    )
 
 
 def test_the_display_scene_holds_every_character_and_its_ghost():
@@ -119,12 +127,25 @@ def test_the_display_scene_holds_every_character_and_its_ghost():
     np.testing.assert_allclose(colors[3 * ns], ghost_color("cartwheel"), atol=1e-6)  # its ghost's
     np.testing.assert_allclose(colors[4 * ns], database_color("zombie"), atol=1e-6)  # character 2 kept zombie
     ghost = scene.is_ghost_shape(np.array([-1, 0, ns, 2 * ns, 3 * ns + 1, 5 * ns, 6 * ns]))
-    assert ghost.tolist() == [False, False, True, False, True, True, False]  # no shape, char 0, ghost 0, char 1, ghost 1, ghost 2, ground
+    assert ghost.tolist() == [
+        False,
+        False,
+        True,
+        False,
+        True,
+        True,
+        False,
+    ]  # no shape, char 0, ghost 0, char 1, ghost 1, ghost 2, ground
 
 
 # -- the page in a real browser --------------------------------------------------------------------
-CHROMIUM = pytest.mark.skipif(chromium_executable() is None, reason="no chromium (apt-get install -y chromium; .ci/run installs it)")
-VISER = pytest.mark.skipif(__import__("importlib").util.find_spec("viser") is None, reason="the web extra is not installed (pip install -e '.[web]')")
+CHROMIUM = pytest.mark.skipif(
+    chromium_executable() is None, reason="no chromium (apt-get install -y chromium; .ci/run installs it)"
+)
+VISER = pytest.mark.skipif(
+    __import__("importlib").util.find_spec("viser") is None,
+    reason="the web extra is not installed (pip install -e '.[web]')",
+)
 PAGE_TIMEOUT_S = 120.0
 """Longest wait [s] for the page to show the character (software WebGL on a busy CPU)."""
 STEP_TIMEOUT_S = 60.0
@@ -168,8 +189,13 @@ def checkpoint(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("web")
     dbs = {}
-    for name, file, contacts in (("locomotion", "humanoid3d_walk.txt", "feet"), ("cartwheel", "humanoid3d_cartwheel.txt", "hands")):
-        dbs[name] = MotionDatabase.build(name, [load_motion(motion_file(f"deepmimic/{file}")).resampled(30).ground_aligned()], contacts=contacts)
+    for name, file, contacts in (
+        ("locomotion", "humanoid3d_walk.txt", "feet"),
+        ("cartwheel", "humanoid3d_cartwheel.txt", "hands"),
+    ):
+        dbs[name] = MotionDatabase.build(
+            name, [load_motion(motion_file(f"deepmimic/{file}")).resampled(30).ground_aligned()], contacts=contacts
+        )
         dbs[name].save(out / f"{name}.npz")
     cfg = get_config("racon")
     trainer_of(cfg, RaconEnv(cfg.env, dbs, 1), None).checkpoints.save(out / "ckpt.pt")
@@ -199,22 +225,48 @@ def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
         play = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True, env=env, cwd=tmp_path)
     try:
         log = lambda: err_path.read_text()  # noqa: E731
-        url = wait_for(lambda: (m := re.search(r"play in a browser: (http://\S+)", log())) and m[1], PAGE_TIMEOUT_S, "the play's URL in its log")
+        url = wait_for(
+            lambda: (m := re.search(r"play in a browser: (http://\S+)", log())) and m[1],
+            PAGE_TIMEOUT_S,
+            "the play's URL in its log",
+        )
         with Browser() as page:
             page.open(url)
-            blue = wait_for(lambda: colour_pixels(page.screenshot(), database_color("locomotion")) > MIN_CHARACTER_PIXELS, PAGE_TIMEOUT_S, "the character on the page", log=log)
+            blue = wait_for(
+                lambda: colour_pixels(page.screenshot(), database_color("locomotion")) > MIN_CHARACTER_PIXELS,
+                PAGE_TIMEOUT_S,
+                "the character on the page",
+                log=log,
+            )
             assert blue
-            page.evaluate("document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")  # software-WebGL notice
+            page.evaluate(
+                "document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())"
+            )  # software-WebGL notice
             if os.environ.get("RACON_WEB_SCREENSHOT"):  # how docs/play_web.png is made
                 Path(os.environ["RACON_WEB_SCREENSHOT"]).write_bytes(page.screenshot())
             assert re.findall(r"command (\d+) deg", log()) == ["0"]
             page.press("ArrowLeft")
-            turned = wait_for(lambda: re.findall(r"step \d+: command (\d+) deg at 0.00 m/s", log())[1:], STEP_TIMEOUT_S, "the new direction in the play log", log=log)
+            turned = wait_for(
+                lambda: re.findall(r"step \d+: command (\d+) deg at 0.00 m/s", log())[1:],
+                STEP_TIMEOUT_S,
+                "the new direction in the play log",
+                log=log,
+            )
             # the camera's left, -x; viser's own arrow-key camera control turns the view a little with the press
             assert abs(int(turned[0]) - 180) <= LEFT_TOL_DEG, turned
             page.press("2")
-            wait_for(lambda: "switching to database 'cartwheel'" in log(), STEP_TIMEOUT_S, "the database switch in the play log", log=log)
-            wait_for(lambda: colour_pixels(page.screenshot(), database_color("cartwheel")) > MIN_CHARACTER_PIXELS, STEP_TIMEOUT_S, "the character in the second database's colour", log=log)
+            wait_for(
+                lambda: "switching to database 'cartwheel'" in log(),
+                STEP_TIMEOUT_S,
+                "the database switch in the play log",
+                log=log,
+            )
+            wait_for(
+                lambda: colour_pixels(page.screenshot(), database_color("cartwheel")) > MIN_CHARACTER_PIXELS,
+                STEP_TIMEOUT_S,
+                "the character in the second database's colour",
+                log=log,
+            )
         play.send_signal(signal.SIGINT)
         out, _ = play.communicate(timeout=60)
     finally:
@@ -222,5 +274,7 @@ def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
             play.kill()
             play.wait()
     assert play.returncode == 0, log()
-    assert out.startswith("played ") and "x 2 characters" in out and "retrievals: locomotion" in out and "cartwheel" in out, out
+    assert (
+        out.startswith("played ") and "x 2 characters" in out and "retrievals: locomotion" in out and "cartwheel" in out
+    ), out
     assert "Traceback" not in log() and "viser" not in out  # viser's banner kept off stdout

@@ -17,12 +17,12 @@ from racon_warp.learning.configs import (
     get_config,
 )
 from racon_warp.motion.features import FEATURE_NAMES
-from racon_warp.task.config import DatabaseConfig, RetrievalConfig
 from racon_warp.sim.world import WorldConfig
-
-from ..conftest import trainer_of
+from racon_warp.task.config import DatabaseConfig, RetrievalConfig
 
 from ..cli.test_user_errors import fake_checkpoint
+from ..conftest import trainer_of
+
 
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_every_named_config_round_trips(name):
@@ -31,27 +31,47 @@ def test_every_named_config_round_trips(name):
     config = CONFIGS[name]
     assert TrainConfig.from_dict(config.to_dict()) == config
     again = TrainConfig.from_dict(json.loads(json.dumps(config.to_dict())))
-    assert again == config and isinstance(again.controller.hidden_dims, tuple) and isinstance(again.env.commands.speed_range, tuple)
+    assert (
+        again == config
+        and isinstance(again.controller.hidden_dims, tuple)
+        and isinstance(again.env.commands.speed_range, tuple)
+    )
     assert config.to_dict()["env"]["world"]["asset"] is None
 
 
 def test_from_dict_fills_defaults_and_keeps_optional_parts_off():
     config = TrainConfig.from_dict({"name": "x", "discriminator": None, "env": {"world": {"substeps": 8}}})
-    assert config.discriminator is None and config.env.world == WorldConfig(substeps=8) and config.controller == PPOConfig()
+    assert (
+        config.discriminator is None
+        and config.env.world == WorldConfig(substeps=8)
+        and config.controller == PPOConfig()
+    )
     assert TrainConfig.from_dict({"discriminator": {"history": 2}}).discriminator.history == 2
 
 
 @pytest.mark.parametrize(
     "data, error, match",
     [
-        ({"controller": {"lr": 1e-4}}, ValueError, r"unknown configuration key 'controller\.lr'; PPOConfig has hidden_dims, "),
+        (
+            {"controller": {"lr": 1e-4}},
+            ValueError,
+            r"unknown configuration key 'controller\.lr'; PPOConfig has hidden_dims, ",
+        ),
         ({"env": {"world": {"substeps": 4, "num_envs": 8}}}, ValueError, r"'env\.world\.num_envs'"),
         ({"batch": 1, "epochs": 2}, ValueError, r"unknown configuration keys 'batch', 'epochs'"),
         ({"env": {"world": {"substeps": "4"}}}, TypeError, r"'env\.world\.substeps' must be int, got '4' \(str\)"),
         ({"env": {"world": {"substeps": True}}}, TypeError, r"'env\.world\.substeps' must be int, got True"),
         ({"retriever": {"hidden_dims": [512, "x"]}}, TypeError, r"'retriever\.hidden_dims\[1\]' must be int"),
-        ({"env": {"commands": {"speed_range": [0.0, 1.0, 2.0]}}}, TypeError, r"'env\.commands\.speed_range' must have 2 entries, got 3"),
-        ({"env": {"retrieval": {"fixed_weights": {"head_z": "2"}}}}, TypeError, r"'env\.retrieval\.fixed_weights\.head_z' must be float"),
+        (
+            {"env": {"commands": {"speed_range": [0.0, 1.0, 2.0]}}},
+            TypeError,
+            r"'env\.commands\.speed_range' must have 2 entries, got 3",
+        ),
+        (
+            {"env": {"retrieval": {"fixed_weights": {"head_z": "2"}}}},
+            TypeError,
+            r"'env\.retrieval\.fixed_weights\.head_z' must be float",
+        ),
         ({"env": {"rewards": 3}}, TypeError, r"'env\.rewards' must be a mapping of RewardConfig fields"),
     ],
 )
@@ -65,7 +85,9 @@ def test_fixed_weights_by_feature_name():
     hand-set weights are the ones its motion matching has always used."""
     w = RetrievalConfig(fixed_weights={"head_z": 2.0, "root_vel_x": 0.5}).weight_vector()
     assert len(w) == len(FEATURE_NAMES) == 21
-    assert w[FEATURE_NAMES.index("head_z")] == 2.0 and w[FEATURE_NAMES.index("root_vel_x")] == 0.5 and sum(w) == 19 + 2.5
+    assert (
+        w[FEATURE_NAMES.index("head_z")] == 2.0 and w[FEATURE_NAMES.index("root_vel_x")] == 0.5 and sum(w) == 19 + 2.5
+    )
     assert RetrievalConfig().weight_vector() == (1.0,) * 21
     drecon = (2.0, 2.0, 1.0, 3.0, 3.0) + (0.5,) * 6 + (1.5,) * 6 + (0.5,) * 3 + (1.0,)
     assert get_config("drecon").env.retrieval.weight_vector() == drecon
@@ -74,7 +96,10 @@ def test_fixed_weights_by_feature_name():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(fixed_weights={"head_w": 2.0, "head_z": 1.0}), r"unknown features \['head_w'\]; the features are root_vel_x, "),
+        (
+            dict(fixed_weights={"head_w": 2.0, "head_z": 1.0}),
+            r"unknown features \['head_w'\]; the features are root_vel_x, ",
+        ),
         (dict(fixed_weights={"head_z": 0.0}), r"fixed_weights must be finite numbers > 0, got \{'head_z': 0.0\}"),
         (dict(fixed_weights={"head_z": float("nan")}), r"finite numbers > 0"),
         (dict(metric="cosine"), r"RetrievalConfig\.metric must be one of literal, weighted, got 'cosine'"),
@@ -87,7 +112,11 @@ def test_retrieval_config_rejects_bad_values(kwargs, match):
 
 @pytest.mark.parametrize(
     "kwargs, match",
-    [(dict(names=()), "at least one database"), (dict(weights=(1.0,)), r"one weight >= 0 per database \(2\)"), (dict(weights=(0.0, 0.0)), "positive sum")],
+    [
+        (dict(names=()), "at least one database"),
+        (dict(weights=(1.0,)), r"one weight >= 0 per database \(2\)"),
+        (dict(weights=(0.0, 0.0)), "positive sum"),
+    ],
 )
 def test_database_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -101,13 +130,19 @@ def test_overrides_apply_in_order_and_name_the_culprit():
          "env.retrieval.fixed_weights.head_z=2", "env.world.substeps=8", "env.world.substeps=6", "discriminator=null"],
     )  # fmt: skip
     assert config.controller.learning_rate == 1e-4 and config.controller.hidden_dims == (512, 256)
-    assert config.retriever == PPOConfig() and config.env.retrieval == RetrievalConfig(metric="weighted", fixed_weights={"head_z": 2.0})
+    assert config.retriever == PPOConfig() and config.env.retrieval == RetrievalConfig(
+        metric="weighted", fixed_weights={"head_z": 2.0}
+    )
     assert config.env.world.substeps == 6 and config.discriminator is None
     with pytest.raises(ValueError, match=r"override 'controller\.lr=1': unknown configuration key 'controller\.lr'"):
         apply_overrides(config, ["env.world.substeps=4", "controller.lr=1"])
-    with pytest.raises(ValueError, match=r"override 'discriminator\.history': 'discriminator' is None in configuration 'drecon'"):
+    with pytest.raises(
+        ValueError, match=r"override 'discriminator\.history': 'discriminator' is None in configuration 'drecon'"
+    ):
         apply_overrides(get_config("drecon"), ["discriminator.history=2"])
-    with pytest.raises(ValueError, match=r"override 'env\.world\.substeps=0': WorldConfig\.substeps must be > 0, got 0"):
+    with pytest.raises(
+        ValueError, match=r"override 'env\.world\.substeps=0': WorldConfig\.substeps must be > 0, got 0"
+    ):
         apply_overrides(config, ["env.world.substeps=0"])
     with pytest.raises(ValueError, match=r"override 'substeps' must be KEY=VALUE"):
         apply_overrides(config, ["substeps"])
@@ -120,7 +155,10 @@ def test_a_checkpoint_of_another_version_is_refused_in_one_line(version, tmp_pat
     """Only the current layout is read (the converters of versions 2 and 3 are gone with the last
     files of those versions); any other version is one error naming the file and both versions."""
     torch.save(fake_checkpoint(version=version), tmp_path / "old.pt")
-    with pytest.raises(CheckpointError, match=rf"old\.pt: checkpoint version {version}, this racon_warp reads version {CHECKPOINT_VERSION}$"):
+    with pytest.raises(
+        CheckpointError,
+        match=rf"old\.pt: checkpoint version {version}, this racon_warp reads version {CHECKPOINT_VERSION}$",
+    ):
         load_checkpoint(tmp_path / "old.pt")
 
 
@@ -139,7 +177,9 @@ def test_train_flags_parse_into_the_tree():
     )  # fmt: skip
     config = config_from_args(args)
     assert config.env.world == WorldConfig(substeps=6, solver="xpbd")  # --set comes last
-    assert config.env.retrieval == RetrievalConfig(metric="weighted", fixed_weights=get_config("drecon").env.retrieval.fixed_weights)
+    assert config.env.retrieval == RetrievalConfig(
+        metric="weighted", fixed_weights=get_config("drecon").env.retrieval.fixed_weights
+    )
     assert config.env.databases == DatabaseConfig(names=("a.npz", "b.npz"), weights=(1.0, 3.0))
     assert config.steps_per_iteration == 28 and config.seed == 5 and config.name == "drecon"
     assert config_from_args(train_args("--config", "amp")) == get_config("amp")
@@ -153,7 +193,10 @@ def test_options_are_checked_by_their_type():
     from racon_warp.retrieval import METRICS
 
     assert tuple(METRICS) == choices(Metric)
-    with pytest.raises(ValueError, match=r"configuration key 'env\.world\.solver' must be one of mujoco-warp, featherstone, xpbd, got 'physx'"):
+    with pytest.raises(
+        ValueError,
+        match=r"configuration key 'env\.world\.solver' must be one of mujoco-warp, featherstone, xpbd, got 'physx'",
+    ):
         TrainConfig.from_dict({"env": {"world": {"solver": "physx"}}})
     with pytest.raises(ValueError, match=r"configuration key 'controller\.schedule' must be one of adaptive, fixed"):
         TrainConfig.from_dict({"controller": {"schedule": "cosine"}})
@@ -177,7 +220,10 @@ def test_train_errors_name_the_flag(capsys):
     assert main(["train", "--database-weights", "1", "--show-config"]) == 2
     assert "racon: error: --database-weights needs one weight >= 0 per database (2)" in capsys.readouterr().err
     assert main(["train", "--set", "env.retrieval.metric=cosine", "--show-config"]) == 2
-    assert "override 'env.retrieval.metric=cosine': configuration key 'env.retrieval.metric' must be one of literal, weighted" in capsys.readouterr().err
+    assert (
+        "override 'env.retrieval.metric=cosine': configuration key 'env.retrieval.metric' must be one of literal, weighted"
+        in capsys.readouterr().err
+    )
     assert main(["train", "--iterations", "1"]) == 2
     assert "required: --out" in capsys.readouterr().err
     assert main(["train", "--config", "amp", "--show-config"]) == 0
@@ -195,8 +241,12 @@ def test_weighted_metric_reaches_the_retrieval_in_training(tmp_path):
 
     from ..conftest import motion_file
 
-    config = config_from_args(train_args("--config", "racon-fixed-retriever", "--retrieval-metric", "weighted", "--steps-per-iteration", "14"))
-    walk = MotionDatabase.build("walk", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()])
+    config = config_from_args(
+        train_args("--config", "racon-fixed-retriever", "--retrieval-metric", "weighted", "--steps-per-iteration", "14")
+    )
+    walk = MotionDatabase.build(
+        "walk", [load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()]
+    )
     env = RaconEnv(config.env, {"walk": walk}, 2)
     assert env.retrieval.metric == METRICS["weighted"] != METRICS["literal"]
     runner = trainer_of(config, env, None)

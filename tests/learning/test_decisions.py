@@ -9,7 +9,9 @@ def run_interval(rewards, dones, time_outs, values, gamma=0.5):
     acc = DecisionAccumulator(len(rewards[0]), gamma, "cpu")
     acc.begin()
     for k in range(len(rewards)):
-        acc.add(k, torch.tensor(rewards[k]), torch.tensor(dones[k]), torch.tensor(time_outs[k]), torch.tensor(values[k]))
+        acc.add(
+            k, torch.tensor(rewards[k]), torch.tensor(dones[k]), torch.tensor(time_outs[k]), torch.tensor(values[k])
+        )
     return acc
 
 
@@ -20,7 +22,12 @@ def test_interval_reward_discount_end_and_time_out_bootstrap():
     #   env 2 times out after step 2, V = 10:    1 + 0.5*2 + 0.25*3 + 0.5**3 * 10      = 4.0
     #   env 3 falls after step 0, then resets; what its new episode earns is not this decision's: 1.0
     r = [[1.0] * 4, [2.0] * 4, [3.0] * 4, [4.0] * 4]
-    d = [[False, False, False, True], [False, True, False, False], [False, False, True, False], [False, False, False, False]]
+    d = [
+        [False, False, False, True],
+        [False, True, False, False],
+        [False, False, True, False],
+        [False, False, False, False],
+    ]
     to = [[0.0] * 4, [0.0] * 4, [0.0, 0.0, 1.0, 0.0], [0.0] * 4]
     v = [[7.0] * 4, [7.0] * 4, [7.0, 7.0, 10.0, 7.0], [7.0] * 4]
     acc = run_interval(r, d, to, v)

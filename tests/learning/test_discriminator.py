@@ -10,17 +10,27 @@ from racon_warp.learning.discriminator import (
     gradient_penalty,
     shuffled_triples,
 )
-from racon_warp.task.features import FeatureLayout
-from racon_warp.retrieval.table import FrameTable
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
+from racon_warp.retrieval.table import FrameTable
+from racon_warp.task.features import FeatureLayout
 
 from ..conftest import motion_file
 
 
 @pytest.fixture(scope="module")
 def walk_db():
-    return MotionDatabase.build("walk", [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in ("deepmimic/humanoid3d_walk.txt", "pybullet_walker/turn_left0.txt", "pybullet_walker/turn_right0.txt")])
+    return MotionDatabase.build(
+        "walk",
+        [
+            load_motion(motion_file(f)).resampled(30).ground_aligned()
+            for f in (
+                "deepmimic/humanoid3d_walk.txt",
+                "pybullet_walker/turn_left0.txt",
+                "pybullet_walker/turn_right0.txt",
+            )
+        ],
+    )
 
 
 def sampler(dbs, history, weights=None, seed=0):
@@ -90,7 +100,9 @@ def test_lsq_loss_trains(walk_db):
 def test_demonstrations_follow_the_database_weights(walk_db):
     """Demo samples cover the databases with the environments' assignment probabilities, not in
     proportion to their clip counts (a small database would otherwise be almost never shown)."""
-    small = MotionDatabase.build("small", [load_motion(motion_file("deepmimic/humanoid3d_run.txt")).resampled(30).ground_aligned()])
+    small = MotionDatabase.build(
+        "small", [load_motion(motion_file("deepmimic/humanoid3d_run.txt")).resampled(30).ground_aligned()]
+    )
     assert small.num_clips * 5 < walk_db.num_clips
     demo = sampler([walk_db, small], 2, weights=[1.0, 1.0], seed=4)
     frames = demo.frame_indices(20000)
@@ -126,7 +138,9 @@ def test_graphed_steps_equal_eager_steps_on_cuda(walk_db):
         torch.manual_seed(0)
         disc = Discriminator(dim, config).cuda()
         demo = DemoSampler(table, 3, walk_db.clip_frames, seed=1)
-        return DiscriminatorTrainer(disc, demo, 256, device="cuda", seed=2, speed=SpeedConfig(tf32=False, graph_discriminator=graph))
+        return DiscriminatorTrainer(
+            disc, demo, 256, device="cuda", seed=2, speed=SpeedConfig(tf32=False, graph_discriminator=graph)
+        )
 
     eager, graphed = trainer(False), trainer(True)
     assert eager._graph is None and graphed._graph is not None

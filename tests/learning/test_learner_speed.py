@@ -6,12 +6,12 @@ import logging
 
 import pytest
 import torch
+from rsl_rl.modules import EmpiricalNormalization
 
-from racon_warp.learning.trainer import Trainer
 from racon_warp.learning.configs import get_config
 from racon_warp.learning.speed import DeviceCountNormalization, HostSyncCounter, SpeedConfig
+from racon_warp.learning.trainer import Trainer
 from racon_warp.task.env import RaconEnv
-from rsl_rl.modules import EmpiricalNormalization
 
 from ..conftest import CUDA, DEVICES, resume_from, trainer_of
 from ..learning.test_training import STEPS, databases, db_files  # noqa: F401  (db_files is a fixture)
@@ -56,7 +56,11 @@ def test_ppo_update_reads_the_host_once(db_files):  # noqa: F811
     runner = _runner(db_files, SpeedConfig())
     rollout = runner.rollout()
     counts = {}
-    for name, fn in (("controller", runner.update_controller), ("retriever", runner.update_retriever), ("disc", lambda: runner.update_discriminator(rollout["samples"]))):
+    for name, fn in (
+        ("controller", runner.update_controller),
+        ("retriever", runner.update_retriever),
+        ("disc", lambda: runner.update_discriminator(rollout["samples"])),
+    ):
         with HostSyncCounter() as c:
             fn()
         counts[name] = c.by_name
@@ -103,7 +107,9 @@ def test_rollback_point_survives_training_and_back_offs_compound(db_files):  # n
     runner.run_iteration()
     for key, state in good["disc_optimizer"]["state"].items():
         for field, value in state.items():
-            assert torch.equal(value, before["disc_optimizer"]["state"][key][field]), f"training changed the rollback point's {field}"
+            assert torch.equal(value, before["disc_optimizer"]["state"][key][field]), (
+                f"training changed the rollback point's {field}"
+            )
     exp_avg = good["controller"]["optimizer_state_dict"]["state"][0]["exp_avg"]
     assert torch.equal(exp_avg, before["controller"]["optimizer_state_dict"]["state"][0]["exp_avg"])
     in_force = runner.controller.learning_rate
@@ -144,7 +150,11 @@ def test_optimised_updates_make_no_syncs_on_cuda(db_files, caplog):  # noqa: F81
     with caplog.at_level(logging.INFO, logger="racon_warp.learning.graphs"):
         runner.update(runner.rollout())
         rollout = runner.rollout()
-        bounds = ((runner.update_controller, 1), (runner.update_retriever, 1), (lambda: runner.update_discriminator(rollout["samples"]), 1))
+        bounds = (
+            (runner.update_controller, 1),
+            (runner.update_retriever, 1),
+            (lambda: runner.update_discriminator(rollout["samples"]), 1),
+        )
         for fn, bound in bounds:
             # the precision the graphs were captured with (a different one would recapture them)
             with update_precision(runner.device, runner.speed), count_syncs(runner.device) as syncs:
@@ -194,7 +204,10 @@ def test_sync_free_gaussian_samples_what_rsl_rl_samples(device):
 
     from racon_warp.learning.ppo import SyncFreeGaussian
 
-    ours, theirs = SyncFreeGaussian(6, init_std=0.7, std_type="log").to(device), GaussianDistribution(6, init_std=0.7, std_type="log").to(device)
+    ours, theirs = (
+        SyncFreeGaussian(6, init_std=0.7, std_type="log").to(device),
+        GaussianDistribution(6, init_std=0.7, std_type="log").to(device),
+    )
     with torch.no_grad():
         for d in (ours, theirs):
             d.log_std_param.copy_(torch.linspace(-1.0, 0.5, 6))
@@ -226,7 +239,9 @@ def _filled_ppo(speed: SpeedConfig, device: str, obs_seed: int, ppo=None):
 
     n, steps, dim = 256, 16, 12
     g = torch.Generator().manual_seed(obs_seed)
-    obs = [TensorDict({"policy": torch.randn(n, dim, generator=g).to(device)}, batch_size=[n]) for _ in range(steps + 1)]
+    obs = [
+        TensorDict({"policy": torch.randn(n, dim, generator=g).to(device)}, batch_size=[n]) for _ in range(steps + 1)
+    ]
     if ppo is None:
         torch.manual_seed(0)
         cfg = get_config("racon").controller
@@ -237,7 +252,12 @@ def _filled_ppo(speed: SpeedConfig, device: str, obs_seed: int, ppo=None):
         for t in range(steps):
             ppo.act(obs[t])
             done = (torch.rand(n, generator=g) < 0.05).to(device)
-            ppo.process_env_step(obs[t + 1], torch.randn(n, generator=g).to(device), done, {"time_outs": done & (torch.rand(n, generator=g) < 0.5).to(device)})
+            ppo.process_env_step(
+                obs[t + 1],
+                torch.randn(n, generator=g).to(device),
+                done,
+                {"time_outs": done & (torch.rand(n, generator=g) < 0.5).to(device)},
+            )
         ppo.compute_returns(obs[steps])
     return ppo
 
@@ -301,7 +321,9 @@ def test_graphed_ppo_updates_equal_eager_updates_on_cuda():
         for part in ("actor", "critic"):
             eager, graphed = getattr(ppo["eager"], part).state_dict(), getattr(ppo["graphed"], part).state_dict()
             for name, a in eager.items():
-                torch.testing.assert_close(graphed[name], a, rtol=1e-4, atol=1e-6, msg=lambda m, part=part, name=name: f"{part} {name}: {m}")
+                torch.testing.assert_close(
+                    graphed[name], a, rtol=1e-4, atol=1e-6, msg=lambda m, part=part, name=name: f"{part} {name}: {m}"
+                )
         assert ppo["graphed"].learning_rate == pytest.approx(ppo["eager"].learning_rate, rel=1e-6)
 
     update(10)
@@ -379,7 +401,9 @@ def test_captured_step_runs_every_call_once(monkeypatch):
     weight[0] = torch.ones(())  # a new tensor in its place, as a loaded optimiser state is
     captured.check()
     assert captured.graph is None
-    assert captured.drops == ["input 0: another tensor (() at capture, () now)"], "the drop does not name the input that changed"
+    assert captured.drops == ["input 0: another tensor (() at capture, () now)"], (
+        "the drop does not name the input that changed"
+    )
     recorder["fail"] = True
     for _ in range(5):
         captured()

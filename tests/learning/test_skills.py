@@ -11,10 +11,10 @@ import torch
 from tensordict import TensorDict
 
 from racon_warp.learning.checkpoint import CheckpointError, load_checkpoint
-from racon_warp.learning.trainer import Trainer
 from racon_warp.learning.configs import PPOConfig, TrainConfig, get_config
 from racon_warp.learning.discriminator import DiscriminatorConfig, encoder_loss_of
 from racon_warp.learning.policy import export_policies, load_policy
+from racon_warp.learning.rewards import mutual_information_reward
 from racon_warp.learning.skills import (
     DiversityLoss,
     SkillConfig,
@@ -22,11 +22,11 @@ from racon_warp.learning.skills import (
     sample_unit_latents,
     unit_latents,
 )
+from racon_warp.learning.trainer import Trainer
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.task.config import DatabaseConfig
 from racon_warp.task.env import RaconEnv
-from racon_warp.learning.rewards import mutual_information_reward
 
 from ..conftest import DEVICES, init_from, motion_file, resume_from, trainer_of
 
@@ -39,7 +39,9 @@ SMALL_DISC = DiscriminatorConfig(history=2, hidden_dims=(64, 64), batch_size=256
 def small(name: str, **changes) -> TrainConfig:
     cfg = get_config(name)
     retriever = PPOConfig(hidden_dims=SMALL.hidden_dims, init_std=cfg.retriever.init_std)
-    return cfg.replace(steps_per_iteration=STEPS, controller=SMALL, retriever=retriever, discriminator=SMALL_DISC, **changes)
+    return cfg.replace(
+        steps_per_iteration=STEPS, controller=SMALL, retriever=retriever, discriminator=SMALL_DISC, **changes
+    )
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +61,9 @@ def runner_of(cfg: TrainConfig, dbs, num_envs: int = 8, seed: int = 0, out=None)
 # -- the mechanisms, by hand ----------------------------------------------------------------------
 def test_latents_are_scaled_onto_the_unit_sphere():
     got = unit_latents(torch.tensor([[3.0, 4.0], [0.0, -2.0], [0.0, 0.0]]))
-    torch.testing.assert_close(got, torch.tensor([[0.6, 0.8], [0.0, -1.0], [0.0, 0.0]]))  # a zero vector stays zero, not NaN
+    torch.testing.assert_close(
+        got, torch.tensor([[0.6, 0.8], [0.0, -1.0], [0.0, 0.0]])
+    )  # a zero vector stays zero, not NaN
     z = sample_unit_latents(20000, 3, "cpu", torch.Generator().manual_seed(0))
     torch.testing.assert_close(z.norm(dim=1), torch.ones(20000))
     # uniform on the sphere: every coordinate has mean 0 and variance 1/3
@@ -105,8 +109,12 @@ def test_mutual_information_reward_matches_the_formula(device):
     torch.testing.assert_close(mutual_information_reward(mu, z, kappa=2.0).cpu(), torch.tensor([1.2, 1.6, 0.0, 2.0]))
     gen = torch.Generator().manual_seed(0)
     mu, z = (unit_latents(torch.randn(4, 64, generator=gen)) for _ in range(2))
-    torch.testing.assert_close(mutual_information_reward(mu.to(device), z.to(device), 0.5).cpu(), 0.5 * (mu * z).sum(1).clamp_min(0))
-    with pytest.raises(ValueError, match=r"mean_direction and latent must both be \(num_envs, D\), got \(3, 64\) and \(4, 64\)"):
+    torch.testing.assert_close(
+        mutual_information_reward(mu.to(device), z.to(device), 0.5).cpu(), 0.5 * (mu * z).sum(1).clamp_min(0)
+    )
+    with pytest.raises(
+        ValueError, match=r"mean_direction and latent must both be \(num_envs, D\), got \(3, 64\) and \(4, 64\)"
+    ):
         mutual_information_reward(mu[:3], z, 1.0)
 
 
@@ -114,11 +122,14 @@ def test_controller_reward_adds_the_weighted_mutual_information():
     from racon_warp.learning.rewards import policy_rewards
     from racon_warp.task.rewards import RewardConfig
 
-    r_mi = mutual_information_reward(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), kappa=1.0)
+    r_mi = mutual_information_reward(
+        torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[1.0, 0.0], [1.0, 0.0]]), kappa=1.0
+    )
     zero = torch.zeros(2)
     paid = policy_rewards({"r_g": zero, "r_ref": zero, "r_g_retr": zero}, {"r_prior": torch.tensor([1.0, 0.4]), "r_mi": r_mi},
                           RewardConfig(w_g=0.0, w_ref=0.0, w_prior=0.5, w_mi=0.25), torch.zeros(2, dtype=torch.bool))  # fmt: skip
     torch.testing.assert_close(paid.controller, torch.tensor([0.5 + 0.25, 0.2]))
+
 
 def test_diversity_ratio_and_loss_by_hand():
     """Opposite unit actions for orthogonal latents: action change mean((1, -1)^2) = 1 over a
@@ -158,7 +169,9 @@ def test_encoder_loss_is_the_negative_mean_cosine():
 
 
 def test_config_validation_names_the_field():
-    with pytest.raises(ValueError, match=r"SkillConfig.latent_dim must be in \[2, 1024\] values \(MAX_ACTION_DIM\), got 1"):
+    with pytest.raises(
+        ValueError, match=r"SkillConfig.latent_dim must be in \[2, 1024\] values \(MAX_ACTION_DIM\), got 1"
+    ):
         SkillConfig(latent_dim=1)
     with pytest.raises(ValueError, match="1 <= min <= max, got 5, 2"):
         SkillConfig(resample_min_steps=5, resample_max_steps=2)
@@ -228,7 +241,14 @@ def llc_checkpoint(walk_db, tmp_path_factory):
 def test_pretraining_trains_two_iterations_with_finite_losses(llc_checkpoint):
     runner, stats, _ = llc_checkpoint
     assert all(math.isfinite(v) for v in stats.values())
-    for key in ("controller/surrogate", "controller/diversity", "disc/loss", "disc/encoder_loss", "reward/r_mi", "reward/r_prior"):
+    for key in (
+        "controller/surrogate",
+        "controller/diversity",
+        "disc/loss",
+        "disc/encoder_loss",
+        "reward/r_mi",
+        "reward/r_prior",
+    ):
         assert key in stats, key
     assert stats["controller/diversity"] > 0
     assert runner.retriever is None and runner.discriminator.latent_dim == 64
@@ -244,7 +264,9 @@ def test_steering_trains_two_iterations_over_the_frozen_controller(walk_db, llc_
     cfg = small("ase")
     runner = runner_of(cfg, dbs, seed=2)
     assert init_from(runner, path) == ["controller", "discriminator"]
-    frozen = [p.clone() for m in (runner.controller.get_policy(), runner.discriminator) for p in m.state_dict().values()]
+    frozen = [
+        p.clone() for m in (runner.controller.get_policy(), runner.discriminator) for p in m.state_dict().values()
+    ]
     for _ in range(2):
         stats = runner.run_iteration()
     assert all(math.isfinite(v) for v in stats.values())
@@ -290,13 +312,19 @@ def test_steering_latents_reach_the_controller_normalised(walk_db):
 @pytest.mark.slow
 def test_a_steering_run_refuses_a_controller_without_latents(walk_db, tmp_path):
     dbs, _ = walk_db
-    amp = trainer_of(get_config("amp"), RaconEnv(get_config("amp").env, dbs, 2), None).checkpoints.save(tmp_path / "amp.pt", optimizers=False)
+    amp = trainer_of(get_config("amp"), RaconEnv(get_config("amp").env, dbs, 2), None).checkpoints.save(
+        tmp_path / "amp.pt", optimizers=False
+    )
     runner = runner_of(small("ase"), dbs, num_envs=2)
-    with pytest.raises(CheckpointError, match="config 'amp' has no skill latents; 'ase' needs a controller of 64-d latents"):
+    with pytest.raises(
+        CheckpointError, match="config 'amp' has no skill latents; 'ase' needs a controller of 64-d latents"
+    ):
         init_from(runner, amp)
     other = small("ase-llc").with_env(action_scale=0.3)
     llc = runner_of(other, dbs, num_envs=2).checkpoints.save(tmp_path / "llc.pt", optimizers=False)
-    with pytest.raises(CheckpointError, match=r"its controller was trained with env.action_scale = 0.3, this run has 0.5"):
+    with pytest.raises(
+        CheckpointError, match=r"its controller was trained with env.action_scale = 0.3, this run has 0.5"
+    ):
         init_from(runner, llc)
 
 
@@ -316,7 +344,9 @@ def test_split_run_with_resume_equals_one_run(name, walk_db, llc_checkpoint, tmp
         return r
 
     def parameters(r):
-        nets = [r.controller.get_policy(), r.discriminator] + ([r.retriever.get_policy()] if r.retriever is not None else [])
+        nets = [r.controller.get_policy(), r.discriminator] + (
+            [r.retriever.get_policy()] if r.retriever is not None else []
+        )
         return [p.detach() for m in nets for p in m.parameters()]
 
     whole = runner()
@@ -343,7 +373,9 @@ def test_a_resume_checks_the_latents_before_loading(walk_db, tmp_path):
     state = runner.checkpoints.state()
     state["latents"]["z"] = torch.zeros(3, 64)
     path = save_checkpoint(state, tmp_path / "model_0.pt")
-    with pytest.raises(CheckpointError, match=r"key 'latents.z' must be \(4, 64\) torch.float32 for this run, got \(3, 64\)"):
+    with pytest.raises(
+        CheckpointError, match=r"key 'latents.z' must be \(4, 64\) torch.float32 for this run, got \(3, 64\)"
+    ):
         resume_from(runner_of(small("ase-llc"), dbs, num_envs=4), path)
 
 
@@ -355,25 +387,64 @@ def test_both_stages_on_the_command_line(walk_db, tmp_path, capsys):
     from racon_warp.cli import main
 
     _, db = walk_db
-    small_nets = ["--set", "controller.hidden_dims=[64,64]", "--set", "retriever.hidden_dims=[64,64]", "--set", "discriminator.hidden_dims=[64,64]"]
-    common = ["--num-envs", "4", "--iterations", "1", "--databases", db, "--steps-per-iteration", "14", "--quiet", *small_nets]
+    small_nets = [
+        "--set",
+        "controller.hidden_dims=[64,64]",
+        "--set",
+        "retriever.hidden_dims=[64,64]",
+        "--set",
+        "discriminator.hidden_dims=[64,64]",
+    ]
+    common = [
+        "--num-envs",
+        "4",
+        "--iterations",
+        "1",
+        "--databases",
+        db,
+        "--steps-per-iteration",
+        "14",
+        "--quiet",
+        *small_nets,
+    ]
     assert main(["train", "--config", "ase-llc", "--out", str(tmp_path / "llc"), *common]) == 0
     assert main(["train", "--config", "ase", "--out", str(tmp_path / "ase"), *common]) == 2
-    assert "racon: error: config 'ase' keeps its controller frozen: pass --init-from the checkpoint of an ase-llc run" in capsys.readouterr().err
-    assert main(["train", "--config", "ase", "--init-from", str(tmp_path / "llc"), "--out", str(tmp_path / "ase"), *common]) == 0
+    assert (
+        "racon: error: config 'ase' keeps its controller frozen: pass --init-from the checkpoint of an ase-llc run"
+        in capsys.readouterr().err
+    )
+    assert (
+        main(
+            ["train", "--config", "ase", "--init-from", str(tmp_path / "llc"), "--out", str(tmp_path / "ase"), *common]
+        )
+        == 0
+    )
     ckpt = str(tmp_path / "ase" / "model_last.pt")
     stored = load_checkpoint(ckpt)
-    assert stored["config"]["name"] == "ase" and stored["obs_dims"]["controller"] == 84 + 64 and stored["action_dims"]["retriever"] == 64
+    assert (
+        stored["config"]["name"] == "ase"
+        and stored["obs_dims"]["controller"] == 84 + 64
+        and stored["action_dims"]["retriever"] == 64
+    )
     capsys.readouterr()
     # the steering checkpoint alone evaluates, plays and exports: the controller travels inside it
     assert main(["eval", ckpt, "--db", db, "--num-envs", "2", "--seconds", "1", "--json", "--quiet"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["checkpoints"][0]["config"] == "ase" and math.isfinite(report["checkpoints"][0]["metrics"]["overall"]["mve"])
+    assert report["checkpoints"][0]["config"] == "ase" and math.isfinite(
+        report["checkpoints"][0]["metrics"]["overall"]["mve"]
+    )
     script = tmp_path / "script.json"
     script.write_text(json.dumps({"commands": [{"t": 0.0, "direction_deg": 90, "speed": 1.0}], "duration_s": 1.0}))
     assert main(["play", ckpt, "--headless", "--script", str(script), "--db", db, "--quiet"]) == 0
-    assert main(["export", "usd", ckpt, "--script", str(script), "--db", db, "--out", str(tmp_path / "ase.usda"), "--quiet"]) == 0
+    assert (
+        main(
+            ["export", "usd", ckpt, "--script", str(script), "--db", db, "--out", str(tmp_path / "ase.usda"), "--quiet"]
+        )
+        == 0
+    )
     written = export_policies(load_policy(ckpt), tmp_path / "policies")
     assert sorted(p.name for p in written) == ["controller.onnx", "controller.pt", "steering.onnx", "steering.pt"]
     controller, steering = (torch.jit.load(str(tmp_path / "policies" / f"{n}.pt")) for n in ("controller", "steering"))
-    assert controller(torch.zeros(3, 84 + 64)).shape == (3, 28) and steering(torch.zeros(3, stored["obs_dims"]["retriever"])).shape == (3, 64)
+    assert controller(torch.zeros(3, 84 + 64)).shape == (3, 28) and steering(
+        torch.zeros(3, stored["obs_dims"]["retriever"])
+    ).shape == (3, 64)

@@ -10,14 +10,14 @@ import sys
 import pytest
 import torch
 
-from racon_warp.learning.configs import CONFIGS, get_config
-from racon_warp.task.config import DatabaseConfig
-from racon_warp.task.env import RaconEnv
-from racon_warp.learning.policy import export_policies, load_policy
 from racon_warp.learning.checkpoint import load_checkpoint
+from racon_warp.learning.configs import CONFIGS, get_config
 from racon_warp.learning.learners import policy_obs
+from racon_warp.learning.policy import export_policies, load_policy
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
+from racon_warp.task.config import DatabaseConfig
+from racon_warp.task.env import RaconEnv
 
 from .. import reference as ref
 from ..conftest import CUDA, init_from, motion_file, resume_from, trainer_of
@@ -31,9 +31,14 @@ STEPS = 28  # two retriever decisions per iteration keeps the CPU test short
 def db_files(tmp_path_factory):
     out = tmp_path_factory.mktemp("dbs")
     paths = []
-    for name, files in (("locomotion", ("deepmimic/humanoid3d_walk.txt", "deepmimic/humanoid3d_run.txt")), ("cartwheel", ("deepmimic/humanoid3d_cartwheel.txt",))):
+    for name, files in (
+        ("locomotion", ("deepmimic/humanoid3d_walk.txt", "deepmimic/humanoid3d_run.txt")),
+        ("cartwheel", ("deepmimic/humanoid3d_cartwheel.txt",)),
+    ):
         contacts = "hands" if name == "cartwheel" else "feet"
-        db = MotionDatabase.build(name, [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files], contacts=contacts)
+        db = MotionDatabase.build(
+            name, [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files], contacts=contacts
+        )
         paths.append(str(db.save(out / f"{name}.npz")))
     return paths
 
@@ -105,7 +110,9 @@ def test_policies_act_on_what_they_are_scored_on(racon_runner):
         torch.testing.assert_close(seen["ctrl"], now, msg="the controller acted on a stale observation")
         if "retr" in seen:
             direction, speed = seen.pop("retr_goal")
-            assert torch.equal(direction, env.commands.direction) and torch.equal(speed, env.commands.speed), "scored on another goal"
+            assert torch.equal(direction, env.commands.direction) and torch.equal(speed, env.commands.speed), (
+                "scored on another goal"
+            )
             goal = seen.pop("retr")[:, env.state_dim : env.state_dim + 3]
             torch.testing.assert_close(goal, env.goal_and_reference()[0], msg="the retriever saw another goal")
             checked["decisions"] += 1
@@ -194,7 +201,9 @@ def test_logged_and_paid_prior_are_this_step_s(racon_runner):
         rollout = runner.rollout()
     finally:
         env.step, runner.controller.process_env_step = step, process
-    assert len(checked) == STEPS and max(checked) > 0  # the prior differs between environments: a lagged one would not match
+    assert (
+        len(checked) == STEPS and max(checked) > 0
+    )  # the prior differs between environments: a lagged one would not match
     torch.testing.assert_close(rollout["sums"]["r_prior"], logged, rtol=1e-5, atol=1e-5)
 
 
@@ -251,14 +260,24 @@ def test_checkpoint_carries_what_play_needs(db_files, tmp_path):
     ckpt = load_checkpoint(path)
     assert ckpt["databases"] == {"locomotion": {"contacts": "feet"}, "cartwheel": {"contacts": "hands"}}
     assert "optimizer_state_dict" not in ckpt["controller"]
-    plug = MotionDatabase.build("zombie", [load_motion(motion_file("deepmimic/humanoid3d_zombie_walk.txt")).resampled(30).ground_aligned()])
+    plug = MotionDatabase.build(
+        "zombie", [load_motion(motion_file("deepmimic/humanoid3d_zombie_walk.txt")).resampled(30).ground_aligned()]
+    )
     plug_path = plug.save(tmp_path / "zombie.npz")
-    assert not torch.allclose(torch.as_tensor(plug.key_mean).float(), torch.as_tensor(runner.env.retrieval.key_mean).float(), atol=1e-2)
+    assert not torch.allclose(
+        torch.as_tensor(plug.key_mean).float(), torch.as_tensor(runner.env.retrieval.key_mean).float(), atol=1e-2
+    )
     played = load_policy(path).open(4, databases=[str(plug_path)])
     assert played.env.database_names == ("zombie",)
-    assert runner.env.config.reference_termination_m > 0 and played.env.config.reference_termination_m == 0  # TRate counts falls only
-    torch.testing.assert_close(torch.as_tensor(played.env.retrieval.key_mean), torch.as_tensor(runner.env.retrieval.key_mean))
-    torch.testing.assert_close(torch.as_tensor(played.env.retrieval.key_std), torch.as_tensor(runner.env.retrieval.key_std))
+    assert (
+        runner.env.config.reference_termination_m > 0 and played.env.config.reference_termination_m == 0
+    )  # TRate counts falls only
+    torch.testing.assert_close(
+        torch.as_tensor(played.env.retrieval.key_mean), torch.as_tensor(runner.env.retrieval.key_mean)
+    )
+    torch.testing.assert_close(
+        torch.as_tensor(played.env.retrieval.key_std), torch.as_tensor(runner.env.retrieval.key_std)
+    )
     played.env.set_commands(torch.tensor([[1.0, 0.0]]).expand(4, 2), torch.full((4,), 1.0))
     for t in range(16):
         extras = played.play_step()
@@ -275,7 +294,9 @@ def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     again = trainer_of(cfg, RaconEnv(cfg.env, databases(db_files), 8, seed=5), tmp_path / "run2")
     resume_from(again, path)
     assert again.iteration == 1
-    for a, b in zip(runner.controller.get_policy().state_dict().values(), again.controller.get_policy().state_dict().values()):
+    for a, b in zip(
+        runner.controller.get_policy().state_dict().values(), again.controller.get_policy().state_dict().values()
+    ):
         assert torch.equal(a, b)
     again.run_iteration()
     assert again.iteration == 2
@@ -288,7 +309,9 @@ def test_checkpoint_save_load_resume_export(db_files, tmp_path):
     assert main(["export", "policy", str(path), "--out", str(tmp_path / "exported"), "--overwrite", "--no-onnx"]) == 0
     files = export_policies(load_policy(path), tmp_path / "exported")
     assert {f.name for f in files} == {"controller.pt", "controller.onnx", "retriever.pt", "retriever.onnx"}
-    assert sorted(p.name for p in (tmp_path / "exported").iterdir()) == sorted(f.name for f in files)  # no .onnx.data beside
+    assert sorted(p.name for p in (tmp_path / "exported").iterdir()) == sorted(
+        f.name for f in files
+    )  # no .onnx.data beside
     policy = torch.jit.load(str(tmp_path / "exported" / "controller.pt"))
     obs = runner.env.controller_obs()
     expected = runner.controller.get_policy()(runner.controller_obs())
@@ -333,11 +356,30 @@ def run_cli(*args, env=None, timeout=900):
 
 def test_cli_train_resume_and_bad_input(db_files, tmp_path):
     out = tmp_path / "run"
-    base = ("racon_warp.cli", "train", "--config", "racon-fixed-retriever", "--num-envs", "4", "--out", str(out), "--databases", *db_files, "--steps-per-iteration", str(STEPS), "--quiet")
-    r = run_cli(*base, "--iterations", "1", "--resume", str(out))  # --resume OUT with no run in OUT yet: it starts (the README tour, run twice)
+    base = (
+        "racon_warp.cli",
+        "train",
+        "--config",
+        "racon-fixed-retriever",
+        "--num-envs",
+        "4",
+        "--out",
+        str(out),
+        "--databases",
+        *db_files,
+        "--steps-per-iteration",
+        str(STEPS),
+        "--quiet",
+    )
+    r = run_cli(
+        *base, "--iterations", "1", "--resume", str(out)
+    )  # --resume OUT with no run in OUT yet: it starts (the README tour, run twice)
     assert r.returncode == 0 and f"--resume {out}: no run there yet, starting one" in r.stderr, r.stderr
     # where the start-up time went, in parts that add up to the whole
-    setup = re.search(r"set up in ([\d.]+) s: imports and devices ([\d.]+) s, databases ([\d.]+) s, environment ([\d.]+) s .*learners ([\d.]+) s", r.stderr)
+    setup = re.search(
+        r"set up in ([\d.]+) s: imports and devices ([\d.]+) s, databases ([\d.]+) s, environment ([\d.]+) s .*learners ([\d.]+) s",
+        r.stderr,
+    )
     assert setup, r.stderr
     total, *parts = map(float, setup.groups())
     assert sum(parts) == pytest.approx(total, abs=0.25)
@@ -353,10 +395,24 @@ def test_cli_train_resume_and_bad_input(db_files, tmp_path):
     assert load_checkpoint(out / "model_last.pt")["iteration"] == 2
     for args, needle in [
         (("--config", "nope"), "unknown config 'nope'"),
-        (("--resume", str(out / "model_last.pt"), "--config", "amp"), "checkpoint of config 'racon-fixed-retriever', not 'amp'"),
+        (
+            ("--resume", str(out / "model_last.pt"), "--config", "amp"),
+            "checkpoint of config 'racon-fixed-retriever', not 'amp'",
+        ),
         (("--databases", str(tmp_path / "missing.npz")), "--databases: database file not found"),
     ]:
-        cmd = ["racon_warp.cli", "train", "--num-envs", "2", "--iterations", "1", "--out", str(tmp_path / "bad"), "--quiet", *args]
+        cmd = [
+            "racon_warp.cli",
+            "train",
+            "--num-envs",
+            "2",
+            "--iterations",
+            "1",
+            "--out",
+            str(tmp_path / "bad"),
+            "--quiet",
+            *args,
+        ]
         r = run_cli(*cmd)
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
 
@@ -364,8 +420,8 @@ def test_cli_train_resume_and_bad_input(db_files, tmp_path):
 def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
     """Another run's checkpoints are never pruned or replaced: --out into their folder is refused
     unless --resume continues that run; --overwrite deletes exactly the run's files."""
-    from racon_warp.learning.checkpoint import checkpoint_file, run_files
     from racon_warp.cli.train import _claim_run_folder, _clear_run_folder
+    from racon_warp.learning.checkpoint import checkpoint_file, run_files
 
     out = tmp_path / "run"
     out.mkdir()
@@ -378,7 +434,10 @@ def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
     events.parent.mkdir()
     events.write_bytes(b"e")
     assert run_files(out) == sorted(theirs)
-    with pytest.raises(ValueError, match=r"holds another run \(metrics.jsonl, model_100.pt, model_200.pt, model_300.pt, ...\); pass --resume"):
+    with pytest.raises(
+        ValueError,
+        match=r"holds another run \(metrics.jsonl, model_100.pt, model_200.pt, model_300.pt, ...\); pass --resume",
+    ):
         _claim_run_folder(out, None, False)
     with pytest.raises(ValueError, match="holds another run"):
         _claim_run_folder(out, str(tmp_path / "elsewhere.pt"), False)
@@ -406,6 +465,7 @@ def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
 
 def test_same_seed_same_run_in_another_process(db_files, tmp_path):
     """--seed fixes everything random, the networks' initial weights and the action noise too."""
+
     def metrics(out, seed):
         r = run_cli("racon_warp.cli", "train", "--config", "racon", "--num-envs", "4", "--out", str(out), "--databases", *db_files,
                     "--steps-per-iteration", str(STEPS), "--iterations", "1", "--quiet", "--seed", str(seed))  # fmt: skip
@@ -505,7 +565,15 @@ def test_a_character_far_from_its_reference_terminates(db_files):
         pos = w.root_pos.clone()
         pos[0, 0] += 1.0
         pos[1, 1] += 0.05
-        w.reset(everyone, pos, w.root_rot.clone(), w.dof_pos.clone(), w.root_lin_vel.clone(), w.root_ang_vel.clone(), w.dof_vel.clone())
+        w.reset(
+            everyone,
+            pos,
+            w.root_rot.clone(),
+            w.dof_pos.clone(),
+            w.root_lin_vel.clone(),
+            w.root_ang_vel.clone(),
+            w.dof_vel.clone(),
+        )
         env._state_changed()
         distance = env.reference_distance()
         assert 0.95 < float(distance[0]) < 1.05 and float(distance[1]) < 0.1
@@ -514,7 +582,6 @@ def test_a_character_far_from_its_reference_terminates(db_files):
         assert extras["reference_far"].tolist() == want
         assert extras["terminated"].tolist() == want and dones.tolist() == want
         assert not extras["fell"].any()  # a lost reference is not counted as a fall
-
 
 
 def test_a_run_starts_from_another_configuration_s_networks(db_files, tmp_path):
@@ -532,7 +599,9 @@ def test_a_run_starts_from_another_configuration_s_networks(db_files, tmp_path):
     second = trainer_of(cfg, RaconEnv(cfg.env, dbs, 4, seed=3), None)
     retriever_before = {k: v.clone() for k, v in second.retriever.get_policy().state_dict().items()}
     assert init_from(second, path) == ["controller", "discriminator"] and second.iteration == 0
-    for a, b in zip(first.controller.get_policy().state_dict().values(), second.controller.get_policy().state_dict().values()):
+    for a, b in zip(
+        first.controller.get_policy().state_dict().values(), second.controller.get_policy().state_dict().values()
+    ):
         assert torch.equal(a, b)
     for a, b in zip(first.discriminator.state_dict().values(), second.discriminator.state_dict().values()):
         assert torch.equal(a, b)

@@ -8,7 +8,16 @@ from racon_warp import cli
 from racon_warp.motion import MotionError, load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.motion.features import FEATURE_DIM, retrieval_features
-from racon_warp.motion.registry import DEFAULT_MOTIONS, EXAMPLES, PYPI_SOURCE, RECIPES, build_database, database_path, motion_files, resolve_database
+from racon_warp.motion.registry import (
+    DEFAULT_MOTIONS,
+    EXAMPLES,
+    PYPI_SOURCE,
+    RECIPES,
+    build_database,
+    database_path,
+    motion_files,
+    resolve_database,
+)
 
 from ..conftest import motion_file
 
@@ -40,7 +49,14 @@ def test_keys_equal_the_runtime_feature_function():
     s = db.clip_start[k]
     key_ids = walk.skeleton.key_body_ids
     t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))[None]  # noqa: E731
-    q = retrieval_features(t(walk.root_pos[s]), t(walk.root_rot[s]), t(walk.root_lin_vel[s]), t(walk.root_ang_vel[s]), t(walk.body_pos[s][key_ids]), t(walk.root_lin_vel[s : s + 15].mean(0)))
+    q = retrieval_features(
+        t(walk.root_pos[s]),
+        t(walk.root_rot[s]),
+        t(walk.root_lin_vel[s]),
+        t(walk.root_ang_vel[s]),
+        t(walk.body_pos[s][key_ids]),
+        t(walk.root_lin_vel[s : s + 15].mean(0)),
+    )
     np.testing.assert_allclose(db.keys[k], q[0].numpy(), atol=1e-5)
     assert db.num_clips == len(range(0, walk.num_frames - 15, 2))
 
@@ -127,11 +143,18 @@ def test_database_refs_are_told_apart_once(tmp_path, monkeypatch):
 
     folder = tmp_path / "zombie_clips"
     folder.mkdir()
-    (folder / "humanoid3d_zombie_walk.txt.gz").write_bytes(motion_file("deepmimic/humanoid3d_zombie_walk.txt").read_bytes())
+    (folder / "humanoid3d_zombie_walk.txt.gz").write_bytes(
+        motion_file("deepmimic/humanoid3d_zombie_walk.txt").read_bytes()
+    )
     monkeypatch.chdir(tmp_path)
     (tmp_path / "locomotion").mkdir()  # a folder named like a recipe: the name still wins
     refs = [DatabaseRef.parse(t) for t in ("locomotion", "runs/mine.npz", str(folder), "./locomotion")]
-    assert [(r.kind, r.key) for r in refs] == [("name", "locomotion"), ("file", "mine"), ("folder", "zombie_clips"), ("folder", "locomotion")]
+    assert [(r.kind, r.key) for r in refs] == [
+        ("name", "locomotion"),
+        ("file", "mine"),
+        ("folder", "zombie_clips"),
+        ("folder", "locomotion"),
+    ]
     with pytest.raises(UnknownNameError, match="unknown database 'nosuch': use one of locomotion"):
         DatabaseRef.parse("nosuch")
     with pytest.raises(FileNotFoundError, match="--db: database file not found: runs/mine.npz"):
@@ -140,5 +163,8 @@ def test_database_refs_are_told_apart_once(tmp_path, monkeypatch):
     assert list(dbs) == ["zombie_clips"] and dbs["zombie_clips"].num_clips > 0
     here = training_database_refs(["/elsewhere/locomotion.npz", str(folder)], "ckpt.pt")
     assert [(r.kind, r.key) for r in here] == [("name", "locomotion"), ("folder", "zombie_clips")]
-    with pytest.raises(FileNotFoundError, match="ckpt.pt: its training database '/elsewhere/loco.npz' is not here; name the databases with --db"):
+    with pytest.raises(
+        FileNotFoundError,
+        match="ckpt.pt: its training database '/elsewhere/loco.npz' is not here; name the databases with --db",
+    ):
         training_database_refs(["/elsewhere/loco.npz"], "ckpt.pt")

@@ -54,7 +54,12 @@ def test_bvh_bone_directions_follow_the_source(bvh_file):
         pos[:, j] = root if p < 0 else pos[:, p] + quat.rotate(glob[:, p], np.broadcast_to(src.offsets[j], (t, 3)))
     c = np.broadcast_to(Z_UP_FROM_Y_UP_FACING_Z, (t, 4))
     skel = m.skeleton
-    for body, a, b in [("right_upper_arm", "RightArm", "RightForeArm"), ("left_upper_arm", "LeftArm", "LeftForeArm"), ("right_thigh", "RightUpLeg", "RightLeg"), ("left_thigh", "LeftUpLeg", "LeftLeg")]:
+    for body, a, b in [
+        ("right_upper_arm", "RightArm", "RightForeArm"),
+        ("left_upper_arm", "LeftArm", "LeftForeArm"),
+        ("right_thigh", "RightUpLeg", "RightLeg"),
+        ("left_thigh", "LeftUpLeg", "LeftLeg"),
+    ]:
         want = quat.rotate(c, pos[:, src.index(b)] - pos[:, src.index(a)])
         child = int(np.flatnonzero(skel.parents == skel.body_index(body))[0])
         got = m.body_pos[:, child] - m.body_pos[:, skel.body_index(body)]
@@ -87,7 +92,16 @@ def test_amass_babel_segments(walk, tmp_path):
     path = tmp_path / "take.npz"
     write_amass_like(walk, path, 30.0)
     labels = tmp_path / "babel.json"
-    labels.write_text(json.dumps({"take": [{"start_t": 0.0, "end_t": 0.6, "act_cat": ["walk"]}, {"start_t": 0.6, "end_t": 1.2, "act_cat": ["wave"]}]}))
+    labels.write_text(
+        json.dumps(
+            {
+                "take": [
+                    {"start_t": 0.0, "end_t": 0.6, "act_cat": ["walk"]},
+                    {"start_t": 0.6, "end_t": 1.2, "act_cat": ["wave"]},
+                ]
+            }
+        )
+    )
     segs = amass.load_amass_segments(path, labels, {"walk", "run"})
     assert len(segs) == 1 and segs[0].label == "walk" and segs[0].num_frames == 19
 

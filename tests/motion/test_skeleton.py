@@ -9,7 +9,6 @@ from racon_warp.character.kinematics import (
     forward_kinematics_numpy,
     local_rotations_to_dofs,
 )
-
 from racon_warp.motion.formats import read_text
 
 from ..conftest import DEVICES, motion_file
@@ -26,7 +25,16 @@ def test_skeleton_matches_deepmimic_figures():
     # Bone lengths equal DeepMimic's humanoid3d joint offsets (y up there, z up here).
     dm = json.loads(read_text(motion_file("deepmimic/_characters/humanoid3d.txt")))["Skeleton"]["Joints"]
     dm_len = {j["Name"]: np.linalg.norm([j["AttachX"], j["AttachY"], j["AttachZ"]]) for j in dm}
-    pairs = {"torso": "chest", "head": "neck", "right_thigh": "right_hip", "right_shin": "right_knee", "right_foot": "right_ankle", "right_upper_arm": "right_shoulder", "right_lower_arm": "right_elbow", "right_hand": "right_wrist"}
+    pairs = {
+        "torso": "chest",
+        "head": "neck",
+        "right_thigh": "right_hip",
+        "right_shin": "right_knee",
+        "right_foot": "right_ankle",
+        "right_upper_arm": "right_shoulder",
+        "right_lower_arm": "right_elbow",
+        "right_hand": "right_wrist",
+    }
     for ours, theirs in pairs.items():
         assert np.linalg.norm(skel.offsets[skel.body_index(ours)]) == pytest.approx(dm_len[theirs], abs=1e-6)
     assert skel.body_mass.sum() == pytest.approx(45.0)
@@ -80,7 +88,9 @@ def test_fk_matches_newton():
         body_q = state.body_q.numpy()
         ref_pos, ref_rot = forward_kinematics_numpy(skel, root_pos[None], root_rot[None], dofs[None])
         np.testing.assert_allclose(body_q[:, :3], ref_pos[0], atol=FK_TOL)
-        np.testing.assert_allclose(quat.canonical(body_q[:, 3:].astype(np.float64)), quat.canonical(ref_rot[0]), atol=1e-5)
+        np.testing.assert_allclose(
+            quat.canonical(body_q[:, 3:].astype(np.float64)), quat.canonical(ref_rot[0]), atol=1e-5
+        )
 
 
 def test_dof_rotation_round_trip():

@@ -63,28 +63,64 @@ class Ops:
     def get(i: int) -> bytes:
         return b"h" + bytes([i])
 
-    MEMOIZE, MARK, TUPLE, TUPLE1, TUPLE3, REDUCE, BUILD, SETITEM, APPEND, POP, STOP = b"\x94", b"(", b"t", b"\x85", b"\x87", b"R", b"b", b"s", b"a", b"0", b"."
+    MEMOIZE, MARK, TUPLE, TUPLE1, TUPLE3, REDUCE, BUILD, SETITEM, APPEND, POP, STOP = (
+        b"\x94",
+        b"(",
+        b"t",
+        b"\x85",
+        b"\x87",
+        b"R",
+        b"b",
+        b"s",
+        b"a",
+        b"0",
+        b".",
+    )
     NONE, FALSE, TRUE, EMPTY_DICT, EMPTY_LIST, EMPTY_TUPLE = b"N", b"\x89", b"\x88", b"}", b"]", b")"
 
     def dtype_state(self, order: str, elsize: int, alignment: int, flags: int) -> Ops:
         o = self
-        return o(o.MARK, o.int(3), o.str(order), o.NONE, o.NONE, o.NONE, o.int(elsize), o.int(alignment), o.int(flags), o.TUPLE)
+        return o(
+            o.MARK,
+            o.int(3),
+            o.str(order),
+            o.NONE,
+            o.NONE,
+            o.NONE,
+            o.int(elsize),
+            o.int(alignment),
+            o.int(flags),
+            o.TUPLE,
+        )
 
 
-def dtype_attack(name: str = "S8", *, order: str = "|", elsize: int = 8, alignment: int = 1, rewritten_elsize: int = 0x7FFFFFFF) -> bytes:
+def dtype_attack(
+    name: str = "S8", *, order: str = "|", elsize: int = 8, alignment: int = 1, rewritten_elsize: int = 0x7FFFFFFF
+) -> bytes:
     """The issue's crash (381 bytes): one array built with dtype ``name`` (state ``order, elsize,
     alignment``), then a second BUILD on that dtype, shared through the memo, rewrites its item
     size; SETITEMs hand the array on, and the loader's error message reads its items far beyond
     its 8 bytes (SIGSEGV before the opcode reader)."""
     o = Ops()
-    o(o.name("numpy._core.multiarray", "_reconstruct"), o.MEMOIZE, o.name("numpy", "ndarray"), o.MEMOIZE, o.name("numpy", "dtype"), o.MEMOIZE)  # memo 0-2
+    o(
+        o.name("numpy._core.multiarray", "_reconstruct"),
+        o.MEMOIZE,
+        o.name("numpy", "ndarray"),
+        o.MEMOIZE,
+        o.name("numpy", "dtype"),
+        o.MEMOIZE,
+    )  # memo 0-2
     # the outer object array of shape ()
     o(o.get(0), o.get(1), b"K\x00", o.TUPLE1, o.bytes(b"b"), o.TUPLE3, o.REDUCE)
-    o(o.MARK, b"K\x01", o.EMPTY_TUPLE, o.get(2), o.str("O8"), o.FALSE, o.TRUE, o.TUPLE3, o.REDUCE).dtype_state("|", -1, -1, 63)(o.BUILD, o.FALSE, o.EMPTY_LIST)
+    o(o.MARK, b"K\x01", o.EMPTY_TUPLE, o.get(2), o.str("O8"), o.FALSE, o.TRUE, o.TUPLE3, o.REDUCE).dtype_state(
+        "|", -1, -1, 63
+    )(o.BUILD, o.FALSE, o.EMPTY_LIST)
     o(o.EMPTY_DICT, o.str("skeleton_tree"), o.EMPTY_DICT, o.str("node_names"))
     # one element of the dtype (memo 3), 8 bytes of data
     o(o.get(0), o.get(1), b"K\x00", o.TUPLE1, o.bytes(b"b"), o.TUPLE3, o.REDUCE)
-    o(o.MARK, b"K\x01", b"K\x01", o.TUPLE1, o.get(2), o.str(name), o.FALSE, o.TRUE, o.TUPLE3, o.REDUCE, o.MEMOIZE).dtype_state(order, elsize, alignment, 0)(o.BUILD)
+    o(
+        o.MARK, b"K\x01", b"K\x01", o.TUPLE1, o.get(2), o.str(name), o.FALSE, o.TRUE, o.TUPLE3, o.REDUCE, o.MEMOIZE
+    ).dtype_state(order, elsize, alignment, 0)(o.BUILD)
     o(o.FALSE, o.bytes(b"A" * 8), o.TUPLE, o.BUILD)
     # the dtype's state rewritten after the array holds it
     o(o.get(3)).dtype_state(order, rewritten_elsize, 1, 0)(o.BUILD, o.POP)
@@ -95,7 +131,9 @@ def dtype_attack(name: str = "S8", *, order: str = "|", elsize: int = 8, alignme
 def run_racon(*argv) -> subprocess.CompletedProcess:
     """``racon ARGV`` in a child process, so that a crash shows as a signal, not a lost test run."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), *sys.path]))
-    return subprocess.run([sys.executable, "-m", "racon_warp.cli", *map(str, argv)], capture_output=True, text=True, env=env, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "racon_warp.cli", *map(str, argv)], capture_output=True, text=True, env=env, timeout=300
+    )
 
 
 def test_flexible_dtype_rewritten_by_build_is_refused_not_a_crash(tmp_path):
@@ -104,15 +142,23 @@ def test_flexible_dtype_rewritten_by_build_is_refused_not_a_crash(tmp_path):
     done = run_racon("db", "build", "x", "--from", evil, "--out", tmp_path / "out" / "db.npz", "--quiet")
     assert done.returncode == 2, (done.returncode, done.stderr[-2000:])  # -11 (SIGSEGV) before the opcode reader
     lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"racon: error: {evil}: AMP motion file refused: numpy dtype called with ('S8'"), lines
+    assert len(lines) == 1 and lines[0].startswith(
+        f"racon: error: {evil}: AMP motion file refused: numpy dtype called with ('S8'"
+    ), lines
     assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize(
     "attack, needle",
     [
-        (dtype_attack("f8", order="<", elsize=-1, alignment=-1), "BUILD of a numpy dtype whose state is already set"),  # admitted dtype, state set twice
-        (dtype_attack("f8", order="<", elsize=1 << 20, alignment=-1), r"numpy dtype f8 with state \(3, '<', None, None, None, 1048576"),
+        (
+            dtype_attack("f8", order="<", elsize=-1, alignment=-1),
+            "BUILD of a numpy dtype whose state is already set",
+        ),  # admitted dtype, state set twice
+        (
+            dtype_attack("f8", order="<", elsize=1 << 20, alignment=-1),
+            r"numpy dtype f8 with state \(3, '<', None, None, None, 1048576",
+        ),
         (dtype_attack("V8"), r"numpy dtype called with \('V8'"),
         (dtype_attack("U2"), r"numpy dtype called with \('U2'"),
         (dtype_attack("f2", order="<", elsize=-1, alignment=-1), r"numpy dtype called with \('f2'"),
@@ -140,14 +186,27 @@ def pickled(fields, protocol: int = 4) -> bytes:
     return pickle.dumps(np.array(fields, dtype=object), protocol=protocol)
 
 
-@pytest.mark.parametrize("layout", ["protocol 2", "protocol 2, numpy 1 names", "protocol 3", "protocol 3, numpy 1 names", "protocol 4", "protocol 5", "big-endian, Fortran order, float32"])
+@pytest.mark.parametrize(
+    "layout",
+    [
+        "protocol 2",
+        "protocol 2, numpy 1 names",
+        "protocol 3",
+        "protocol 3, numpy 1 names",
+        "protocol 4",
+        "protocol 5",
+        "big-endian, Fortran order, float32",
+    ],
+)
 def test_every_numpy_layout_of_a_poselib_file_reads_the_same(walk, walk_fields, tmp_path, layout):
     fields = {**walk_fields, "skeleton_tree": dict(walk_fields["skeleton_tree"])}
     if layout.startswith("big-endian"):
         rot = fields["rotation"]["arr"]
         fields["rotation"] = {"arr": np.asfortranarray(rot.astype(">f4")), "context": {"dtype": "float32"}}
         fields["root_translation"] = {"arr": fields["root_translation"]["arr"].astype(">f8")}
-        fields["skeleton_tree"]["parent_indices"] = {"arr": fields["skeleton_tree"]["parent_indices"]["arr"].astype(">i4")}
+        fields["skeleton_tree"]["parent_indices"] = {
+            "arr": fields["skeleton_tree"]["parent_indices"]["arr"].astype(">i4")
+        }
         fields["fps"] = np.float64(fields["fps"])  # a numpy scalar
     body = pickled(fields, protocol=int(layout.split()[1].rstrip(",")) if layout.startswith("protocol") else 4)
     if layout.startswith("protocol 2"):  # bytes as _codecs.encode(text, 'latin1'): plain data, read (issue 34)
@@ -175,20 +234,34 @@ def test_protocol_2_bytes_are_only_latin1_text_encoded(tmp_path):
 
             return _codecs.encode, self.args
 
-    for args, needle in [(("abc", "utf-8"), r"numpy encode called with \('abc', 'utf-8'\)"), (("\u0394", "latin1"), "beyond latin-1")]:
+    for args, needle in [
+        (("abc", "utf-8"), r"numpy encode called with \('abc', 'utf-8'\)"),
+        (("\u0394", "latin1"), "beyond latin-1"),
+    ]:
         path = npy_file(tmp_path / "x.npy", pickle.dumps(np.array({"x": Encode(*args)}, dtype=object), protocol=2))
         with pytest.raises(MotionError, match=needle):
             amp_npy._read_pickled_dict(path)
 
 
 def test_arrays_are_new_writable_and_of_the_file_s_bytes(tmp_path):
-    fields = {"x": {"arr": np.arange(6, dtype=">i8").reshape(2, 3)}, "flags": np.array([True, False]), "n": [1, 2.5, None, "s", (1, 2)]}
+    fields = {
+        "x": {"arr": np.arange(6, dtype=">i8").reshape(2, 3)},
+        "flags": np.array([True, False]),
+        "n": [1, 2.5, None, "s", (1, 2)],
+    }
     data = amp_npy._read_pickled_dict(npy_file(tmp_path / "x.npy", pickled(fields)))
     x = data["x"]["arr"]
-    assert type(x) is np.ndarray and x.dtype == np.dtype(">i8") and x.flags.writeable and x.tolist() == [[0, 1, 2], [3, 4, 5]]
+    assert (
+        type(x) is np.ndarray
+        and x.dtype == np.dtype(">i8")
+        and x.flags.writeable
+        and x.tolist() == [[0, 1, 2], [3, 4, 5]]
+    )
     assert data["flags"].tolist() == [True, False] and data["n"] == [1, 2.5, None, "s", (1, 2)]
     bad_bool = pickled({"flags": np.array([True, False])}).replace(b"C\x02\x01\x00", b"C\x02\x07\x00")
-    with pytest.raises(MotionError, match="x.npy: AMP motion file refused: a numpy bool array holding bytes other than 0 and 1"):
+    with pytest.raises(
+        MotionError, match="x.npy: AMP motion file refused: a numpy bool array holding bytes other than 0 and 1"
+    ):
         amp_npy._read_pickled_dict(npy_file(tmp_path / "x.npy", bad_bool))
 
 
@@ -217,5 +290,8 @@ def test_budgets_name_their_limit_and_the_file(walk_fields, tmp_path, monkeypatc
     path = npy_file(tmp_path / "walk.npy", pickled(walk_fields))
     load_motion(path)  # within the defaults
     monkeypatch.setattr(amp_npy, "MAX_PICKLE_ARRAY_BYTES", 1000)
-    with pytest.raises(MotionError, match=r"walk.npy: AMP motion file refused: holds more than the 1000 bytes of arrays accepted \(MAX_PICKLE_ARRAY_BYTES\)"):
+    with pytest.raises(
+        MotionError,
+        match=r"walk.npy: AMP motion file refused: holds more than the 1000 bytes of arrays accepted \(MAX_PICKLE_ARRAY_BYTES\)",
+    ):
         load_motion(path)

@@ -15,9 +15,9 @@ from racon_warp.motion import MotionError, load_motion
 from racon_warp.motion import motion as motion_module
 from racon_warp.motion.formats import MAX_TEXT_MOTION_BYTES, read_text
 
+from ..cli.test_user_errors import fake_checkpoint
 from ..conftest import motion_file
 from ..motion_writers import write_amass_like, write_amp_npy, write_cmu_bvh
-from ..cli.test_user_errors import fake_checkpoint
 
 
 def test_gzip_text_is_refused_at_its_decompressed_budget(tmp_path):
@@ -33,7 +33,10 @@ def test_gzip_text_is_refused_at_its_decompressed_budget(tmp_path):
             f.write(chunk)
         f.write(row[:-2] + b"]}")
     assert path.stat().st_size < MAX_TEXT_MOTION_BYTES // 20
-    with pytest.raises(MotionError, match=rf"long.txt.gz: decompresses to more than the {MAX_TEXT_MOTION_BYTES} bytes accepted for a text motion file \(MAX_TEXT_MOTION_BYTES\)"):
+    with pytest.raises(
+        MotionError,
+        match=rf"long.txt.gz: decompresses to more than the {MAX_TEXT_MOTION_BYTES} bytes accepted for a text motion file \(MAX_TEXT_MOTION_BYTES\)",
+    ):
         load_motion(path)
 
 
@@ -41,7 +44,10 @@ def test_plain_text_beyond_the_budget_is_refused_before_reading(tmp_path):
     path = tmp_path / "big.bvh"
     with open(path, "wb") as f:
         f.truncate(MAX_TEXT_MOTION_BYTES + 1)  # sparse: nothing is written, and nothing read
-    with pytest.raises(MotionError, match=rf"big.bvh: {MAX_TEXT_MOTION_BYTES + 1} bytes is more than the {MAX_TEXT_MOTION_BYTES} accepted for a text motion file \(MAX_TEXT_MOTION_BYTES\)"):
+    with pytest.raises(
+        MotionError,
+        match=rf"big.bvh: {MAX_TEXT_MOTION_BYTES + 1} bytes is more than the {MAX_TEXT_MOTION_BYTES} accepted for a text motion file \(MAX_TEXT_MOTION_BYTES\)",
+    ):
         load_motion(path)
 
 
@@ -61,7 +67,10 @@ def test_every_loader_checks_the_frame_count_it_is_given(walk, tmp_path, monkeyp
     limit = walk.num_frames - 1
     monkeypatch.setattr(motion_module, "MAX_MOTION_FRAMES", limit)
     for name in ("walk.txt", "walk.bvh", "walk.npy", "walk.npz"):
-        with pytest.raises(MotionError, match=rf"{name}: \d+ frames is more than the {limit} accepted for one motion \(MAX_MOTION_FRAMES\)"):
+        with pytest.raises(
+            MotionError,
+            match=rf"{name}: \d+ frames is more than the {limit} accepted for one motion \(MAX_MOTION_FRAMES\)",
+        ):
             load_motion(tmp_path / name)
     monkeypatch.setattr(motion_module, "MAX_MOTION_FRAMES", 2 * walk.num_frames)
     with pytest.raises(MotionError, match=rf"at 120 fps: \d+ frames is more than the {2 * walk.num_frames} accepted"):
@@ -91,7 +100,9 @@ def test_a_stride_0_checkpoint_tensor_counts_what_a_copy_takes(tmp_path):
     try:
         ckpt_module._check_tensor_bytes(big, "big")  # 4 KiB stored and copied, over a 1 KiB limit
         with pytest.raises(CheckpointError, match="more than the 1024 bytes"):
-            ckpt_module._check_tensor_bytes(fake_checkpoint(discriminator={"net.0.weight": torch.zeros(1).expand(1 << 10)}), "views")
+            ckpt_module._check_tensor_bytes(
+                fake_checkpoint(discriminator={"net.0.weight": torch.zeros(1).expand(1 << 10)}), "views"
+            )
     finally:
         ckpt_module.MAX_CHECKPOINT_TENSOR_BYTES = saved
 
@@ -104,9 +115,9 @@ def test_npz_budgets_are_on_the_expanded_size_checked_before_inflating(tmp_path,
 
     import numpy as np
 
-    from racon_warp.fileio import files as io_module
     from racon_warp import limits
     from racon_warp.errors import RaconError
+    from racon_warp.fileio import files as io_module
     from racon_warp.fileio.files import read_npz
 
     zeros = tmp_path / "zeros.npz"
@@ -121,10 +132,16 @@ def test_npz_budgets_are_on_the_expanded_size_checked_before_inflating(tmp_path,
     inflated = []
     with monkeypatch.context() as m:
         m.setattr(io_module, "read_npy", lambda *a: inflated.append(a) or pytest.fail("a member was inflated"))
-        with pytest.raises(RaconError, match=r"zeros.npz: declares 268435584 bytes of arrays, more than the 134217728 accepted for a AMASS motion \(MAX_AMASS_BYTES\)"):
+        with pytest.raises(
+            RaconError,
+            match=r"zeros.npz: declares 268435584 bytes of arrays, more than the 134217728 accepted for a AMASS motion \(MAX_AMASS_BYTES\)",
+        ):
             read_npz(zeros, "AMASS motion", 128 << 20, "MAX_AMASS_BYTES")
         m.setattr(limits, "available_memory", lambda: 256 << 20)
-        with pytest.raises(RaconError, match=r"zeros.npz: its 1 arrays would take 256 MiB, more than the 128 MiB this machine can give it"):
+        with pytest.raises(
+            RaconError,
+            match=r"zeros.npz: its 1 arrays would take 256 MiB, more than the 128 MiB this machine can give it",
+        ):
             read_npz(zeros, "motion database")
     assert read_npz(zeros, "motion database")["keys"].shape == (64 << 20,)
 
@@ -137,5 +154,8 @@ def test_a_database_over_its_frame_budget_is_refused_naming_the_motion(monkeypat
     walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30)
     monkeypatch.setattr(database_module, "MAX_DATABASE_FRAMES", int(2.5 * walk.num_frames))
     MotionDatabase.build("two", [walk, walk])
-    with pytest.raises(MotionError, match=r"database 'three': .*humanoid3d_walk.* brings it to \d+ frames at 30 fps, more than the \d+ accepted \(MAX_DATABASE_FRAMES\)"):
+    with pytest.raises(
+        MotionError,
+        match=r"database 'three': .*humanoid3d_walk.* brings it to \d+ frames at 30 fps, more than the \d+ accepted \(MAX_DATABASE_FRAMES\)",
+    ):
         MotionDatabase.build("three", [walk, walk, walk])

@@ -35,16 +35,16 @@ from hypothesis.extra import numpy as hnp
 
 from racon_warp.cli import main
 from racon_warp.cli.main import user_message
-from racon_warp.limits import MAX_MESSAGE_CHARS
 from racon_warp.errors import RaconError
 from racon_warp.learning.checkpoint import CHECKPOINT_VERSION, load_checkpoint
+from racon_warp.limits import MAX_MESSAGE_CHARS
 from racon_warp.motion import Motion, load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.motion.formats import read_text
 
+from ..cli.test_user_errors import fake_checkpoint
 from ..conftest import motion_file, tree_leaves
 from ..motion_writers import write_amp_npy, write_cmu_bvh
-from ..cli.test_user_errors import fake_checkpoint
 
 SCALE = int(os.environ.get("RACON_FUZZ_SCALE", "1"))
 HANG_S = 20
@@ -65,7 +65,9 @@ def fuzz(examples: int):
 def report():
     yield
     if os.environ.get("RACON_FUZZ_REPORT"):
-        print("\nfuzz inputs tried:", dict(TRIED), "total", sum(v for k, v in TRIED.items() if not k.endswith("accepted")))
+        print(
+            "\nfuzz inputs tried:", dict(TRIED), "total", sum(v for k, v in TRIED.items() if not k.endswith("accepted"))
+        )
         for (kind, message), n in sorted(REFUSALS.items()):
             print(f"  {kind:10s} {n:6d}  {message}")
 
@@ -157,7 +159,9 @@ def token_mutations(seed: bytes, vocabulary: tuple[str, ...], max_ops: int = 4):
     """Text edits of ``seed`` at the token level: a token replaced by a number (NaN, huge, negative,
     a float where an int belongs), by a keyword of the format, or removed."""
     tokens = seed.decode().split(" ")
-    number = st.one_of(FLOATS.map(repr), st.integers(-(10**20), 10**20).map(str), st.sampled_from(["nan", "-inf", "1e999", "0", "-1"]))
+    number = st.one_of(
+        FLOATS.map(repr), st.integers(-(10**20), 10**20).map(str), st.sampled_from(["nan", "-inf", "1e999", "0", "-1"])
+    )
     replacement = st.one_of(number, st.sampled_from(vocabulary), st.just(""))
     edit = st.tuples(st.integers(0, len(tokens) - 1), replacement)
 
@@ -178,12 +182,16 @@ def inputs(seed: bytes, structured=None):
     return st.one_of(*parts)
 
 
-FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, 1.0, -1.0, 1e300, 1e-300, 0.0333]))
+FLOATS = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, 1.0, -1.0, 1e300, 1e-300, 0.0333])
+)
 
 
 def arrays():
     """Random numeric/str numpy arrays of small random shapes, including NaN and extremes."""
-    dtypes = st.one_of(hnp.floating_dtypes(), hnp.integer_dtypes(), hnp.boolean_dtypes(), hnp.unicode_string_dtypes(max_len=4))
+    dtypes = st.one_of(
+        hnp.floating_dtypes(), hnp.integer_dtypes(), hnp.boolean_dtypes(), hnp.unicode_string_dtypes(max_len=4)
+    )
     return hnp.arrays(dtypes, hnp.array_shapes(min_dims=0, max_dims=3, min_side=0, max_side=5))
 
 
@@ -195,17 +203,30 @@ def seeds(tmp_path_factory):
     out["deepmimic"] = json.dumps({"Loop": "wrap", "Frames": walk["Frames"][:20]}, separators=(", ", ": ")).encode()
     # no third-party BVH or AMP files are in the repository: written from its own clips
     written = tmp_path_factory.mktemp("written")
-    write_cmu_bvh(load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned().slice(0, 20), written / "walk.bvh")
+    write_cmu_bvh(
+        load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned().slice(0, 20),
+        written / "walk.bvh",
+    )
     out["bvh"] = (written / "walk.bvh").read_bytes()
-    write_amp_npy(load_motion(motion_file("deepmimic/humanoid3d_run.txt")).resampled(30).ground_aligned(), written / "run.npy")
+    write_amp_npy(
+        load_motion(motion_file("deepmimic/humanoid3d_run.txt")).resampled(30).ground_aligned(), written / "run.npy"
+    )
     out["amp_npy"] = (written / "run.npy").read_bytes()
     buf = io.BytesIO()
     rng = np.random.default_rng(0)
-    np.savez(buf, poses=rng.normal(0, 0.2, (20, 156)), trans=np.zeros((20, 3)) + [0, 0, 0.9], mocap_framerate=np.array(30.0), gender=np.array("neutral"))
+    np.savez(
+        buf,
+        poses=rng.normal(0, 0.2, (20, 156)),
+        trans=np.zeros((20, 3)) + [0, 0, 0.9],
+        mocap_framerate=np.array(30.0),
+        gender=np.array("neutral"),
+    )
     out["amass"] = buf.getvalue()
     motion = load_motion(motion_file("deepmimic/humanoid3d_walk.txt")).resampled(30).ground_aligned()
     db = MotionDatabase.build("walk", [motion.slice(0, 20)])
-    out["db_fields"] = {f: np.asarray(v) for f, v in np.load(db.save(tmp_path_factory.mktemp("seed") / "db.npz")).items()}
+    out["db_fields"] = {
+        f: np.asarray(v) for f, v in np.load(db.save(tmp_path_factory.mktemp("seed") / "db.npz")).items()
+    }
     buf = io.BytesIO()
     np.savez(buf, **out["db_fields"])
     out["db"] = buf.getvalue()
@@ -214,7 +235,14 @@ def seeds(tmp_path_factory):
     out["checkpoint"] = buf.getvalue()
     # each reader once, before any input is traced: what its first call imports is not the input's memory
     warm = tmp_path_factory.mktemp("warm")
-    for kind, suffix, read in (("deepmimic", ".txt", load_motion), ("bvh", ".bvh", load_motion), ("amp_npy", ".npy", load_motion), ("amass", ".npz", load_motion), ("db", ".npz", MotionDatabase.load), ("checkpoint", ".pt", load_checkpoint)):
+    for kind, suffix, read in (
+        ("deepmimic", ".txt", load_motion),
+        ("bvh", ".bvh", load_motion),
+        ("amp_npy", ".npy", load_motion),
+        ("amass", ".npz", load_motion),
+        ("db", ".npz", MotionDatabase.load),
+        ("checkpoint", ".pt", load_checkpoint),
+    ):
         (warm / f"{kind}{suffix}").write_bytes(out[kind])
         try:
             read(warm / f"{kind}{suffix}")
@@ -239,10 +267,29 @@ def deepmimic_structured(seed: bytes):
     return st.one_of(random_frames, token_mutations(seed, ("[", "]", ",", "[[", "{}", "null", "true", '"x"')))
 
 
-BVH_WORDS = ("ROOT", "JOINT", "End", "Site", "{", "}", "OFFSET", "CHANNELS", "MOTION", "Frames:", "Frame", "Time:", "Xrotation", "Zposition", "Hips", "LeftUpLeg")
+BVH_WORDS = (
+    "ROOT",
+    "JOINT",
+    "End",
+    "Site",
+    "{",
+    "}",
+    "OFFSET",
+    "CHANNELS",
+    "MOTION",
+    "Frames:",
+    "Frame",
+    "Time:",
+    "Xrotation",
+    "Zposition",
+    "Hips",
+    "LeftUpLeg",
+)
 
 
-@pytest.mark.parametrize("kind, suffix", [("deepmimic", ".txt"), ("bvh", ".bvh"), ("amp_npy", ".npy"), ("amass", ".npz")])
+@pytest.mark.parametrize(
+    "kind, suffix", [("deepmimic", ".txt"), ("bvh", ".bvh"), ("amp_npy", ".npy"), ("amass", ".npz")]
+)
 def test_motion_loaders_refuse_cleanly(seeds, tmp_path, kind, suffix):
     structured = {
         "deepmimic": deepmimic_structured(seeds["deepmimic"]), "bvh": token_mutations(seeds["bvh"], BVH_WORDS),
@@ -292,13 +339,27 @@ def amp_structured():
         "left_foot",
     )
     leaf = st.one_of(st.none(), st.booleans(), st.integers(), FLOATS, st.text(max_size=8), arrays())
-    value = st.recursive(leaf, lambda c: st.one_of(st.lists(c, max_size=3), st.dictionaries(st.sampled_from(["arr", "x", "node_names"]), c, max_size=3)), max_leaves=8)
-    rot = hnp.arrays(np.float32, st.tuples(st.integers(0, 4), st.sampled_from([15, 14]), st.sampled_from([4, 3])), elements=st.floats(-2, 2, width=32))
+    value = st.recursive(
+        leaf,
+        lambda c: st.one_of(
+            st.lists(c, max_size=3), st.dictionaries(st.sampled_from(["arr", "x", "node_names"]), c, max_size=3)
+        ),
+        max_leaves=8,
+    )
+    rot = hnp.arrays(
+        np.float32,
+        st.tuples(st.integers(0, 4), st.sampled_from([15, 14]), st.sampled_from([4, 3])),
+        elements=st.floats(-2, 2, width=32),
+    )
     motion_dict = st.fixed_dictionaries(
         {
             "rotation": st.one_of(rot.map(lambda a: {"arr": a}), value),
-            "root_translation": st.one_of(hnp.arrays(np.float64, st.tuples(st.integers(0, 4), st.just(3))).map(lambda a: {"arr": a}), value),
-            "skeleton_tree": st.one_of(st.just({"node_names": list(names), "local_translation": {"arr": np.zeros((15, 3))}}), value),
+            "root_translation": st.one_of(
+                hnp.arrays(np.float64, st.tuples(st.integers(0, 4), st.just(3))).map(lambda a: {"arr": a}), value
+            ),
+            "skeleton_tree": st.one_of(
+                st.just({"node_names": list(names), "local_translation": {"arr": np.zeros((15, 3))}}), value
+            ),
             "is_local": st.one_of(st.booleans(), value),
             "fps": st.one_of(st.integers(-5, 100), FLOATS, value),
         }
@@ -312,7 +373,9 @@ def amass_structured():
         np.savez(buf, **fields)
         return buf.getvalue()
 
-    return st.dictionaries(st.sampled_from(["poses", "trans", "mocap_framerate", "betas"]), arrays(), max_size=4).map(npz)
+    return st.dictionaries(st.sampled_from(["poses", "trans", "mocap_framerate", "betas"]), arrays(), max_size=4).map(
+        npz
+    )
 
 
 # -- motion database ---------------------------------------------------------------------------
@@ -331,7 +394,9 @@ def db_structured(fields):
         np.savez(buf, **z)
         return buf.getvalue()
 
-    edit = st.tuples(st.sampled_from(names), st.one_of(st.none(), arrays(), st.sampled_from(names).map(lambda n: fields[n])))
+    edit = st.tuples(
+        st.sampled_from(names), st.one_of(st.none(), arrays(), st.sampled_from(names).map(lambda n: fields[n]))
+    )
     return st.lists(edit, min_size=1, max_size=3).map(rebuild)
 
 
@@ -361,7 +426,9 @@ def test_compression_bomb_is_refused_before_it_is_inflated(tmp_path):
             for _ in range(1):  # 16 MB of zeros, compressed to 16 KB; the header claims 16 GiB
                 f.write(zeros)
     # refused by the 16 GiB its header declares against the 16 MB its member holds, before the data is read
-    with pytest.raises(RaconError, match=r"declares an array of shape \(4294967296,\) \(17179869184 bytes\) but holds 16777216 bytes"):
+    with pytest.raises(
+        RaconError, match=r"declares an array of shape \(4294967296,\) \(17179869184 bytes\) but holds 16777216 bytes"
+    ):
         MotionDatabase.load(path)
 
 
@@ -455,14 +522,27 @@ def test_a_configuration_is_refused_or_within_every_limit():
         except (ValueError, TypeError) as e:
             assert len(str(e)) <= MAX_MESSAGE_CHARS, str(e)[:300]
             return
-        widths = [*cfg.controller.hidden_dims, *cfg.retriever.hidden_dims, *(cfg.discriminator.hidden_dims if cfg.discriminator else ())]
+        widths = [
+            *cfg.controller.hidden_dims,
+            *cfg.retriever.hidden_dims,
+            *(cfg.discriminator.hidden_dims if cfg.discriminator else ()),
+        ]
         assert max(widths) <= MAX_NETWORK_WIDTH.value and cfg.steps_per_iteration <= MAX_STEPS_PER_ITERATION.value
         assert 0 < cfg.env.episode_s <= MAX_EPISODE_S.value
 
     check()
 
 
-SCRIPT_SEED = json.dumps({"commands": [{"t": 0.0, "direction_deg": 0, "speed": 1.0}, {"t": 3.0, "db": "locomotion"}, {"t": 4.0, "direction_deg": 90, "speed": 1.2}], "duration_s": 6.0}).encode()
+SCRIPT_SEED = json.dumps(
+    {
+        "commands": [
+            {"t": 0.0, "direction_deg": 0, "speed": 1.0},
+            {"t": 3.0, "db": "locomotion"},
+            {"t": 4.0, "direction_deg": 90, "speed": 1.2},
+        ],
+        "duration_s": 6.0,
+    }
+).encode()
 
 
 def script_structured():
@@ -477,11 +557,16 @@ def script_structured():
 def test_play_scripts_refuse_cleanly(tmp_path):
     """Any script: refused with one line, or one whose samples are at most an hour of steps and
     whose commands are finite (what the environment is then given)."""
-    from racon_warp.rollout.script import load_script
     from racon_warp.limits import MAX_SCRIPT_S
+    from racon_warp.rollout.script import load_script
 
     @fuzz(150)
-    @given(data=st.one_of(inputs(SCRIPT_SEED, token_mutations(SCRIPT_SEED, ("[", "]", "{}", "null", "true", '"x"', "1" + "0" * 400))), script_structured()))
+    @given(
+        data=st.one_of(
+            inputs(SCRIPT_SEED, token_mutations(SCRIPT_SEED, ("[", "]", "{}", "null", "true", '"x"', "1" + "0" * 400))),
+            script_structured(),
+        )
+    )
     def check(data):
         path = tmp_path / "script.json"
         path.write_bytes(data)
@@ -489,7 +574,11 @@ def test_play_scripts_refuse_cleanly(tmp_path):
         if script is not None:
             assert script.duration_s <= MAX_SCRIPT_S.value
             track = script.track()
-            assert track.num_steps <= MAX_SCRIPT_S.value * 30 + 1 and np.isfinite(track.direction).all() and np.isfinite(track.speed).all()
+            assert (
+                track.num_steps <= MAX_SCRIPT_S.value * 30 + 1
+                and np.isfinite(track.direction).all()
+                and np.isfinite(track.speed).all()
+            )
 
     check()
 
@@ -525,7 +614,26 @@ def test_db_build_leaves_a_database_or_nothing(seeds, tmp_path, capsys):
 # dtype names, storage keys, devices, dict keys; names of globals; the opcodes themselves) and the
 # checkpoint archive's records, then write a well-formed file around them, so that the readers'
 # own checks are what the inputs meet.
-INTS = (-1, 0, 1, 2, 3, 7, 15, 255, 256, 65535, (1 << 31) - 1, 1 << 31, 1 << 32, 1 << 40, 1 << 62, 1 << 63, 1 << 64, -(1 << 63) - 1)
+INTS = (
+    -1,
+    0,
+    1,
+    2,
+    3,
+    7,
+    15,
+    255,
+    256,
+    65535,
+    (1 << 31) - 1,
+    1 << 31,
+    1 << 32,
+    1 << 40,
+    1 << 62,
+    1 << 63,
+    1 << 64,
+    -(1 << 63) - 1,
+)
 STRINGS = (
     "", "0", "1", "99", "../0", "storage", "cpu", "cuda:0", "evil", "f4", "f8", "<f4", "i8", "b1", "O8", "S8", "U2", "V8", "<", ">", "|",
     "_metadata", "version", "arr", "rotation", "fps", "numpy", "dtype", "ndarray", "posix", "system", "torch", "FloatStorage",
@@ -534,7 +642,30 @@ GLOBALS = (
     "collections OrderedDict", "torch._utils _rebuild_tensor_v2", "torch._utils _rebuild_parameter", "torch FloatStorage", "torch HalfStorage",
     "torch LongStorage", "torch BoolStorage", "torch ByteStorage", "numpy dtype", "numpy._core.multiarray _reconstruct", "posix system", "builtins eval",
 )  # fmt: skip
-BARE_OPS = (b"0", b"2", b"(", b"t", b"R", b"b", b"s", b"u", b"a", b"e", b"}", b"]", b")", b"N", b"\x88", b"\x89", b"Q", b"\x94", b"\x85", b"\x86", b"\x87", b".")
+BARE_OPS = (
+    b"0",
+    b"2",
+    b"(",
+    b"t",
+    b"R",
+    b"b",
+    b"s",
+    b"u",
+    b"a",
+    b"e",
+    b"}",
+    b"]",
+    b")",
+    b"N",
+    b"\x88",
+    b"\x89",
+    b"Q",
+    b"\x94",
+    b"\x85",
+    b"\x86",
+    b"\x87",
+    b".",
+)
 """Opcodes without an argument (POP, DUP, MARK, TUPLE, REDUCE, BUILD, SETITEM(S), APPEND(S), ...)."""
 _INT_OPS = ("INT", "BININT", "BININT1", "BININT2", "LONG", "LONG1", "LONG4")
 
@@ -563,7 +694,9 @@ def pickle_ops(body: bytes) -> list[tuple[str, object, bytes]]:
 def apply_edits(ops: list[tuple[str, object, bytes]], edits) -> bytes:
     """The pickle of ``ops`` (:func:`pickle_ops`) with ``edits`` made (see :func:`opcode_mutations`)."""
     pieces = [raw for _, _, raw in ops]
-    for kind, i, arg in sorted(edits, key=lambda e: e[0] in ("drop", "repeat", "insert")):  # arguments first, on the original positions
+    for kind, i, arg in sorted(
+        edits, key=lambda e: e[0] in ("drop", "repeat", "insert")
+    ):  # arguments first, on the original positions
         if i is None:
             continue
         name, value, _ = ops[i] if kind not in ("drop", "repeat", "insert") else (None, None, None)
@@ -689,7 +822,11 @@ def checkpoint_mutations(seed: bytes, *, records: bool):
     record = st.one_of(
         st.tuples(st.sampled_from(["drop", "duplicate"]), st.integers(0, 1000), st.none()),
         st.tuples(st.sampled_from(["cut", "grow"]), st.integers(0, 1000), st.integers(0, 10_000)),
-        st.tuples(st.just("rename"), st.integers(0, 1000), st.sampled_from(["archive/data/99", "archive/data.pkl", "archive/byteorder", "x/data/0", "archive/data/0"])),
+        st.tuples(
+            st.just("rename"),
+            st.integers(0, 1000),
+            st.sampled_from(["archive/data/99", "archive/data.pkl", "archive/byteorder", "x/data/0", "archive/data/0"]),
+        ),
     )
 
     def build(parts):
@@ -716,7 +853,9 @@ def test_checkpoint_opcode_and_record_mutations_are_data_or_our_error(full_check
         assert peak < MEMORY_BASE + MEMORY_PER_INPUT_BYTE * len(data), peak
         if ckpt is not None:
             tensors = [v for v in tree_leaves(ckpt) if isinstance(v, torch.Tensor)]
-            assert sum({t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}.values()) <= len(data)
+            assert sum({t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in tensors}.values()) <= len(
+                data
+            )
             assert all(bool(torch.isfinite(t).all()) for t in tensors if t.is_floating_point())
 
     fuzz(100)(given(data=checkpoint_mutations(full_checkpoint, records=False))(check))()
@@ -741,7 +880,12 @@ def test_mutated_files_on_the_command_line_are_one_error_line(seeds, full_checkp
     persid = next(i for i, (name, _, _) in enumerate(ckpt) if name == "BINPERSID")
     numel = max(i for i, (name, _, _) in enumerate(ckpt[:persid]) if name in _INT_OPS)
     cases = [
-        ("db", "dtype.npy", header + apply_edits(amp, [("str", f8, "S8")]), "AMP motion file refused: numpy dtype called with ('S8'"),
+        (
+            "db",
+            "dtype.npy",
+            header + apply_edits(amp, [("str", f8, "S8")]),
+            "AMP motion file refused: numpy dtype called with ('S8'",
+        ),
         ("db", "shape.npy", header + apply_edits(amp, [("int", fifteen, 1 << 62)]), "does not match its"),
         ("eval", "numel.pt", rezip(full_checkpoint, apply_edits(ckpt, [("int", numel, 1 << 33)])), "declares"),
         ("eval", "cut.pt", rezip(full_checkpoint, record_edits=[("cut", 0, 3)]), "declares"),
@@ -750,14 +894,18 @@ def test_mutated_files_on_the_command_line_are_one_error_line(seeds, full_checkp
     for command, name, data, needle in cases:
         path = _write(tmp_path / name, data)
         if command == "db":
-            done, peaks[name] = _racon_with_peak(tmp_path, "db", "build", "x", "--from", path, "--out", tmp_path / "out" / "db.npz", "--quiet")
+            done, peaks[name] = _racon_with_peak(
+                tmp_path, "db", "build", "x", "--from", path, "--out", tmp_path / "out" / "db.npz", "--quiet"
+            )
         else:
             done, peaks[name] = _racon_with_peak(tmp_path, "eval", path, "--num-envs", "2")
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1, (name, done.returncode, done.stderr[-2000:])
         assert lines[0].startswith(f"racon: error: {path}: ") and needle in lines[0], lines
     assert not (tmp_path / "out").exists()
-    assert all(0 < peak < 2 << 30 for peak in peaks.values()), {name: f"{peak >> 20} MiB" for name, peak in peaks.items()}
+    assert all(0 < peak < 2 << 30 for peak in peaks.values()), {
+        name: f"{peak >> 20} MiB" for name, peak in peaks.items()
+    }
 
 
 _PEAK_LAUNCHER = (
@@ -774,6 +922,12 @@ ever waited for, other tests' training runs included) cannot give."""
 def _racon_with_peak(tmp_path, *argv) -> tuple[subprocess.CompletedProcess, int]:
     """``racon ARGV`` in a child process; its outcome and its peak resident memory [bytes]."""
     peak_file = tmp_path / "peak.txt"
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2]), *sys.path]), RACON_TEST_PEAK=str(peak_file))
-    done = subprocess.run([sys.executable, "-c", _PEAK_LAUNCHER, *map(str, argv)], capture_output=True, text=True, env=env, timeout=300)
+    env = dict(
+        os.environ,
+        PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2]), *sys.path]),
+        RACON_TEST_PEAK=str(peak_file),
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", _PEAK_LAUNCHER, *map(str, argv)], capture_output=True, text=True, env=env, timeout=300
+    )
     return done, int(peak_file.read_text()) << 10  # KiB on Linux

@@ -70,14 +70,34 @@ def test_a_gzip_of_empty_deepmimic_frames_is_refused_before_parsing(tmp_path, ca
     path = tmp_path / "empty.txt.gz"
     path.write_bytes(gzip.compress(b'{"Loop": "none", "Frames": [' + b"[]," * 10_000_000 + b"[]]}", 9))
     assert path.stat().st_size < 300_000
-    refused(capsys, f"{path}: 10000001 frames is more than the 500000 accepted for one motion (MAX_MOTION_FRAMES)", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+    refused(
+        capsys,
+        f"{path}: 10000001 frames is more than the 500000 accepted for one motion (MAX_MOTION_FRAMES)",
+        "db",
+        "build",
+        "x",
+        "--from",
+        path,
+        "--out",
+        tmp_path / "x.npz",
+    )
 
 
 def test_deepmimic_rows_of_few_characters_are_refused_before_parsing(tmp_path, capsys):
     """Values beyond what the frame budget can hold (the issue's 80 MB of ``[0,0,...]`` rows)."""
     path = tmp_path / "zeros.txt"
     path.write_text('{"Frames": [[' + "0," * 30_000_000 + "0]]}")
-    refused(capsys, f"{path}: 30000000 values or more, beyond 500000 frames of 44 numbers (MAX_MOTION_FRAMES)", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+    refused(
+        capsys,
+        f"{path}: 30000000 values or more, beyond 500000 frames of 44 numbers (MAX_MOTION_FRAMES)",
+        "db",
+        "build",
+        "x",
+        "--from",
+        path,
+        "--out",
+        tmp_path / "x.npz",
+    )
 
 
 @pytest.mark.parametrize("value, shown", [(True, "True"), ("1", "'1'"), (None, "None")])
@@ -89,7 +109,17 @@ def test_deepmimic_values_are_numbers(tmp_path, capsys, value, shown):
     frames["Frames"][3][7] = value
     path = tmp_path / "walk.txt"
     path.write_text(json.dumps(frames))
-    refused(capsys, f"{path}: frame 3: value 7 must be a number, got {shown}", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+    refused(
+        capsys,
+        f"{path}: frame 3: value 7 must be a number, got {shown}",
+        "db",
+        "build",
+        "x",
+        "--from",
+        path,
+        "--out",
+        tmp_path / "x.npz",
+    )
 
 
 def _bvh_hierarchy() -> str:
@@ -101,10 +131,30 @@ def test_a_bvh_is_parsed_without_a_python_object_per_value(tmp_path, capsys):
     and the text, not 3 M Python strings (a 224 MB file took 6.8 GB as words)."""
     path = tmp_path / "short.bvh"
     path.write_text(_bvh_hierarchy() + "MOTION\nFrames: 500000\nFrame Time: 0.01\n" + "0 0 0 0 0 0\n" * 499_000)
-    peak = refused(capsys, f"{path}: frame 499000: file ends early (500000 frames of 6 channels announced)", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+    peak = refused(
+        capsys,
+        f"{path}: frame 499000: file ends early (500000 frames of 6 channels announced)",
+        "db",
+        "build",
+        "x",
+        "--from",
+        path,
+        "--out",
+        tmp_path / "x.npz",
+    )
     assert peak < 120 << 20, peak
     path.write_text(_bvh_hierarchy() + "MOTION\nFrames: 100000000\nFrame Time: 0.01\n0 0 0 0 0 0\n")
-    refused(capsys, f"{path}: 100000000 frames is more than the 500000 accepted", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+    refused(
+        capsys,
+        f"{path}: 100000000 frames is more than the 500000 accepted",
+        "db",
+        "build",
+        "x",
+        "--from",
+        path,
+        "--out",
+        tmp_path / "x.npz",
+    )
 
 
 def test_a_compressed_amass_file_of_zeros_loads(tmp_path):
@@ -113,7 +163,13 @@ def test_a_compressed_amass_file_of_zeros_loads(tmp_path):
     from racon_warp.motion import load_motion
 
     path = tmp_path / "still.npz"
-    np.savez_compressed(path, poses=np.zeros((20_000, 156)), trans=np.zeros((20_000, 3)), mocap_framerate=np.array(60.0), betas=np.zeros(16))
+    np.savez_compressed(
+        path,
+        poses=np.zeros((20_000, 156)),
+        trans=np.zeros((20_000, 3)),
+        mocap_framerate=np.array(60.0),
+        betas=np.zeros(16),
+    )
     assert path.stat().st_size * 100 < 20_000 * 159 * 8
     m = load_motion(path)
     assert m.num_frames == 20_000 and m.fps == 60.0
@@ -130,7 +186,13 @@ def test_a_small_npz_declaring_gigabytes_is_refused_before_inflating(tmp_path, c
     assert path.stat().st_size < 1 << 20
     monkeypatch.setattr(io_module, "MAX_ARRAY_FILE_BYTES", 128 << 20)  # 8 GiB in the product: the case at 1/64 scale
     monkeypatch.setattr(io_module, "read_npy", lambda *a: pytest.fail("a member was inflated"))
-    refused(capsys, f"{path}: declares 150995072 bytes of arrays, more than the 134217728 accepted for a motion database (MAX_ARRAY_FILE_BYTES)", "db", "info", path)
+    refused(
+        capsys,
+        f"{path}: declares 150995072 bytes of arrays, more than the 134217728 accepted for a motion database (MAX_ARRAY_FILE_BYTES)",
+        "db",
+        "info",
+        path,
+    )
 
 
 def _zero_database(path: Path, frames: int, clips: int) -> Path:
@@ -143,8 +205,18 @@ def _zero_database(path: Path, frames: int, clips: int) -> Path:
     skel = load_skeleton()
     dims = {"dofs": skel.num_dofs, "bodies": skel.num_bodies}
     counts = {"F": frames, "M": clips, "N": 1}
-    arrays = {name: np.zeros((counts[lead], *(dims.get(d, d) for d in rest)), dtype) for name, (dtype, lead, rest) in _ARRAYS.items() if dtype is not np.str_}
-    scalars = dict(name=np.array("zeros"), fps=np.array(30.0), clip_frames=np.array(15), skeleton=np.array(skeleton_fingerprint(skel)), contacts=np.array("feet"))
+    arrays = {
+        name: np.zeros((counts[lead], *(dims.get(d, d) for d in rest)), dtype)
+        for name, (dtype, lead, rest) in _ARRAYS.items()
+        if dtype is not np.str_
+    }
+    scalars = dict(
+        name=np.array("zeros"),
+        fps=np.array(30.0),
+        clip_frames=np.array(15),
+        skeleton=np.array(skeleton_fingerprint(skel)),
+        contacts=np.array("feet"),
+    )
     np.savez_compressed(
         path, **arrays, **scalars, motion_sources=np.array(["z"]), motion_labels=np.array(["z"]), feature_names=np.array(FEATURE_NAMES),
         schema_version=np.array(SCHEMA_VERSION), racon_warp_database=np.array(DATABASE_MARK),
@@ -160,7 +232,11 @@ def test_a_database_is_refused_by_its_small_fields_before_its_bulk_is_inflated(t
 
     path = _zero_database(tmp_path / "zeros.npz", 200_000, 1000)
     read, inflated = io_module.read_npy, []
-    monkeypatch.setattr(io_module, "read_npy", lambda f, size, where, **k: inflated.append(where.rsplit("'", 2)[1]) or read(f, size, where, **k))
+    monkeypatch.setattr(
+        io_module,
+        "read_npy",
+        lambda f, size, where, **k: inflated.append(where.rsplit("'", 2)[1]) or read(f, size, where, **k),
+    )
     refused(capsys, f"{path}: frame 0: field 'root_rot' is not a unit quaternion (norm 0.000)", "db", "info", path)
     assert "root_rot" in inflated and not {"body_pos", "body_rot", "dofs", "dof_vel"} & set(inflated), inflated
 
@@ -201,7 +277,9 @@ def test_a_database_build_is_checked_against_memory_as_its_motions_load(tmp_path
 def test_system_folders_are_refused_before_any_walk(capsys, folder):
     """A database of ``/`` walked the filesystem for 39 s, parsing whatever JSON it met."""
     start = time.perf_counter()
-    refused(capsys, "is a system or home folder, not a folder of motion files", "db", "info", os.path.expanduser(folder))
+    refused(
+        capsys, "is a system or home folder, not a folder of motion files", "db", "info", os.path.expanduser(folder)
+    )
     assert time.perf_counter() - start < 5.0
 
 
@@ -228,14 +306,26 @@ def test_a_memory_error_while_reading_is_one_line_naming_the_file(tmp_path, caps
 
     monkeypatch.setattr(deepmimic, "local_rotations_to_dofs", exhausted)
     path = motion_file("deepmimic/humanoid3d_walk.txt")
-    refused(capsys, f"{path}: out of memory (the machine could not allocate what this file asks for)", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+    refused(
+        capsys,
+        f"{path}: out of memory (the machine could not allocate what this file asks for)",
+        "db",
+        "build",
+        "x",
+        "--from",
+        path,
+        "--out",
+        tmp_path / "x.npz",
+    )
 
 
 def test_long_messages_are_cut_keeping_the_file_and_the_end():
     from racon_warp.cli.main import user_message
 
     line = user_message(ValueError("/data/a.npz: field " + "x" * 100_000 + " must be finite"))
-    assert len(line) <= MAX_MESSAGE_CHARS and line.startswith("/data/a.npz: field xxx") and line.endswith("must be finite")
+    assert (
+        len(line) <= MAX_MESSAGE_CHARS and line.startswith("/data/a.npz: field xxx") and line.endswith("must be finite")
+    )
 
 
 # -- the issue's sizes, each in its own process ---------------------------------------------------
@@ -244,9 +334,18 @@ def _peak_rss(tmp_path, code: str) -> tuple[int, str, int]:
     [bytes], read by the child itself (``VmHWM``) as it exits: the ``ru_maxrss`` that ``wait4``
     reports starts from the parent's resident size at the fork."""
     report = tmp_path / "vmhwm"
-    probe = f"import atexit; atexit.register(lambda: open({str(report)!r}, 'w').write(open('/proc/self/status').read())); "
+    probe = (
+        f"import atexit; atexit.register(lambda: open({str(report)!r}, 'w').write(open('/proc/self/status').read())); "
+    )
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.run([sys.executable, "-c", probe + code], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env, cwd=tmp_path, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", probe + code],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        env=env,
+        cwd=tmp_path,
+        text=True,
+    )
     hwm = next(int(line.split()[1]) for line in report.read_text().splitlines() if line.startswith("VmHWM:"))
     return proc.returncode, proc.stderr, hwm * 1024
 
@@ -266,7 +365,9 @@ def test_the_issue_s_full_size_files_stay_under_3_gb(tmp_path):
     from ..motion_writers import write_amp_npy
 
     walk = load_motion(motion_file("deepmimic/humanoid3d_walk.txt"))
-    still = [np.repeat(a[:1], 500_000, axis=0) for a in (walk.root_pos, walk.root_rot, walk.dofs)]  # its first pose held: no seam to teleport over
+    still = [
+        np.repeat(a[:1], 500_000, axis=0) for a in (walk.root_pos, walk.root_rot, walk.dofs)
+    ]  # its first pose held: no seam to teleport over
     tiled = Motion(fps=walk.fps, root_pos=still[0], root_rot=still[1], dofs=still[2])
     links = tmp_path / "amp"
     links.mkdir()
@@ -275,7 +376,9 @@ def test_the_issue_s_full_size_files_stay_under_3_gb(tmp_path):
     for i in range(5):
         (links / f"link{i}.npy").symlink_to(links / "long.npy")
     small_gzip = tmp_path / "empty.txt.gz"
-    small_gzip.write_bytes(gzip.compress(b'{"Frames": [' + b"[]," * 85_000_000 + b"[]]}", 9))  # the issue's 233 KB gzip: 255 MB of empty frames
+    small_gzip.write_bytes(
+        gzip.compress(b'{"Frames": [' + b"[]," * 85_000_000 + b"[]]}", 9)
+    )  # the issue's 233 KB gzip: 255 MB of empty frames
     zeros = _zero_database(tmp_path / "zeros.npz", 6_000_000, 10_000)  # about 4.2 GB of zeros in a small file
     peaks = {}
     cases = [

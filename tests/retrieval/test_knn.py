@@ -24,7 +24,9 @@ def float32_scan(q, w, keys, metric="literal"):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("metric", ["literal", "weighted"])
-@pytest.mark.parametrize("n,m,d", [(1, 1, 1), (37, 500, 21), (256, 3000, 32), (64, 200, 128), (300, 2100, 32), (64, 200, 70)])
+@pytest.mark.parametrize(
+    "n,m,d", [(1, 1, 1), (37, 500, 21), (256, 3000, 32), (64, 200, 128), (300, 2100, 32), (64, 200, 70)]
+)
 def test_nearest_equals_numpy(device, backend, metric, n, m, d):
     rng = np.random.default_rng(n * 1000 + m + d)
     q = rng.normal(size=(n, d)).astype(np.float32)
@@ -35,7 +37,9 @@ def test_nearest_equals_numpy(device, backend, metric, n, m, d):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("tile,threads", [((1, 1), (16, 16)), ((2, 8), (8, 16)), ((4, 4), (16, 8)), ((8, 2), (16, 16)), ((8, 8), (8, 16))])
+@pytest.mark.parametrize(
+    "tile,threads", [((1, 1), (16, 16)), ((2, 8), (8, 16)), ((4, 4), (16, 8)), ((8, 2), (16, 16)), ((8, 8), (8, 16))]
+)
 def test_every_tile_shape_is_exact(device, tile, threads):
     # register blocks packed by 1, 2 and 4 items, on each block of threads the benchmark may
     # pick; the literal metric's 24 features keep the query tile resident, the weighted metric's
@@ -49,7 +53,11 @@ def test_every_tile_shape_is_exact(device, tile, threads):
     q = rng.normal(size=(n, d)).astype(np.float32)
     w = rng.uniform(0.5, 2.0, size=(n, d)).astype(np.float32)
     k = rng.normal(size=(m, d)).astype(np.float32)
-    db, starts, counts = (np.arange(n) >= 20).astype(np.int32), np.array([0, 301], np.int32), np.array([301, m - 301], np.int32)
+    db, starts, counts = (
+        (np.arange(n) >= 20).astype(np.int32),
+        np.array([0, 301], np.int32),
+        np.array([301, m - 301], np.int32),
+    )
     dev = wp.get_device(device)
     for metric in ("literal", "weighted"):
         nn = NearestClip(n, d, dev, metric, backend="tiled", tile=tile, threads=threads, num_splits=3)
@@ -94,7 +102,9 @@ def test_masked_queries_keep_their_result(device, backend):
     arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
     nn = NearestClip(n, d, dev, backend=backend)
     nn.best.fill_(-7)
-    nn.search(arr(q), arr(w), arr(k), arr(db, wp.int32), arr(starts, wp.int32), arr(counts, wp.int32), arr(active, wp.int32))
+    nn.search(
+        arr(q), arr(w), arr(k), arr(db, wp.int32), arr(starts, wp.int32), arr(counts, wp.int32), arr(active, wp.int32)
+    )
     ref, _ = nearest_clip_numpy(q, w, k, db, starts, counts)
     got = nn.best.numpy()
     np.testing.assert_array_equal(got[active == 1], ref[active == 1])
@@ -141,7 +151,14 @@ def test_key_splits_merge_exactly(device, splits):
     arr = lambda x, t=float: wp.array(x, dtype=t, device=dev)  # noqa: E731
     for metric in ("literal", "weighted"):
         nn = NearestClip(n, d, dev, metric, backend="tiled", tile=(4, 4), num_splits=splits)
-        nn.search(arr(q), arr(w), arr(k), arr(np.zeros(n, np.int32), wp.int32), arr(np.zeros(1, np.int32), wp.int32), arr(np.array([len(k)], np.int32), wp.int32))
+        nn.search(
+            arr(q),
+            arr(w),
+            arr(k),
+            arr(np.zeros(n, np.int32), wp.int32),
+            arr(np.zeros(1, np.int32), wp.int32),
+            arr(np.array([len(k)], np.int32), wp.int32),
+        )
         ref, _ = nearest_clip_numpy(q, w, k, metric=metric)
         np.testing.assert_array_equal(nn.best.numpy(), ref)
 
@@ -158,18 +175,36 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="> 0"):
         nearest_clip(q, np.zeros((4, 8), np.float32), np.zeros((3, 8), np.float32))
     with pytest.raises(ValueError, match="database 1 is empty"):
-        nearest_clip(q, w, np.zeros((3, 8), np.float32), np.zeros(4, np.int32), np.array([0, 3], np.int32), np.array([3, 0], np.int32))
+        nearest_clip(
+            q,
+            w,
+            np.zeros((3, 8), np.float32),
+            np.zeros(4, np.int32),
+            np.array([0, 3], np.int32),
+            np.array([3, 0], np.int32),
+        )
     with pytest.raises(ValueError, match="backend must be one of auto, tiled, torch, scan, got 'gpu'"):
         NearestClip(4, 8, "cpu", backend="gpu")
     with pytest.raises(ValueError, match="feat_dim must be in 1..1024"):
         NearestClip(4, 2000, "cpu")
     nn = NearestClip(4, 8, "cpu")
-    with pytest.raises(ValueError, match=r"queries must have shape \(4, 8\) \(this NearestClip's batch\), got \(5, 8\)"):
+    with pytest.raises(
+        ValueError, match=r"queries must have shape \(4, 8\) \(this NearestClip's batch\), got \(5, 8\)"
+    ):
         five = wp.zeros((5, 8), dtype=float)
-        nn.search(five, five, wp.zeros((3, 8), dtype=float), wp.zeros(5, dtype=wp.int32), wp.zeros(1, dtype=wp.int32), wp.full(1, 3, dtype=wp.int32))
+        nn.search(
+            five,
+            five,
+            wp.zeros((3, 8), dtype=float),
+            wp.zeros(5, dtype=wp.int32),
+            wp.zeros(1, dtype=wp.int32),
+            wp.full(1, 3, dtype=wp.int32),
+        )
     with pytest.raises(ValueError, match=r"tile must be \(rows, keys\) per thread from 1, 2, 4, 8, got \(3, 8\)"):
         NearestClip(4, 8, "cpu", tile=(3, 8))
-    with pytest.raises(ValueError, match=r"threads must be \(queries, keys\) threads per block from .*\(16, 16\).*, got \(32, 8\)"):
+    with pytest.raises(
+        ValueError, match=r"threads must be \(queries, keys\) threads per block from .*\(16, 16\).*, got \(32, 8\)"
+    ):
         NearestClip(4, 8, "cpu", threads=(32, 8))
 
 
@@ -281,7 +316,10 @@ def test_kernel_names_lose_warp_hash_and_suffix():
     from racon_warp.retrieval.bench import kernel_name
 
     assert kernel_name("merge_slots_kernel_1a2b3c4d_cuda_kernel_forward") == "merge_slots_kernel"
-    assert kernel_name("nearest_clip_tiled_kernel__locals__nearest_clip_tiled_543fa75_cuda_kernel_forward") == "nearest_clip_tiled_kernel__locals__nearest_clip_tiled"
+    assert (
+        kernel_name("nearest_clip_tiled_kernel__locals__nearest_clip_tiled_543fa75_cuda_kernel_forward")
+        == "nearest_clip_tiled_kernel__locals__nearest_clip_tiled"
+    )
     assert kernel_name("tile_query_features_kernel") == "tile_query_features_kernel"
 
 

@@ -13,10 +13,15 @@ from ..conftest import DEVICES, motion_file
 @pytest.fixture(scope="module")
 def databases():
     def db(name, files):
-        return MotionDatabase.build(name, [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files], stride=2)
+        return MotionDatabase.build(
+            name, [load_motion(motion_file(f)).resampled(30).ground_aligned() for f in files], stride=2
+        )
 
     return {
-        "locomotion": db("locomotion", ["deepmimic/humanoid3d_walk.txt", "deepmimic/humanoid3d_run.txt", "pybullet_walker/turn_left0.txt"]),
+        "locomotion": db(
+            "locomotion",
+            ["deepmimic/humanoid3d_walk.txt", "deepmimic/humanoid3d_run.txt", "pybullet_walker/turn_left0.txt"],
+        ),
         "cartwheel": db("cartwheel", ["deepmimic/humanoid3d_cartwheel.txt"]),
     }
 
@@ -35,7 +40,9 @@ def test_retrieval_matches_reference_and_stitches(databases, device):
     n = 32
     env = ReferenceClips(databases, n, device)
     db = databases["locomotion"]
-    query = torch.tensor(db.keys[rng.integers(0, db.num_clips, n)] + rng.normal(0, 0.1, (n, db.key_dim)), dtype=torch.float32)
+    query = torch.tensor(
+        db.keys[rng.integers(0, db.num_clips, n)] + rng.normal(0, 0.1, (n, db.key_dim)), dtype=torch.float32
+    )
     weights = torch.tensor(rng.uniform(0.2, 2.0, (n, db.key_dim)), dtype=torch.float32)
     pos, rot = random_characters(n, rng)
     env.retrieve(query, weights, torch.ones(n, dtype=torch.int32), pos, rot)
@@ -48,7 +55,9 @@ def test_retrieval_matches_reference_and_stitches(databases, device):
     r0 = env.ref_root_pos[0].cpu().numpy()
     np.testing.assert_allclose(r0[:, :2], pos[:, :2].numpy(), atol=1e-5)
     yaw_ref = quat.yaw(env.ref_root_rot[0].cpu().numpy().astype(np.float64))
-    np.testing.assert_allclose(np.angle(np.exp(1j * (yaw_ref - quat.yaw(rot.numpy().astype(np.float64))))), 0, atol=1e-5)
+    np.testing.assert_allclose(
+        np.angle(np.exp(1j * (yaw_ref - quat.yaw(rot.numpy().astype(np.float64))))), 0, atol=1e-5
+    )
     # the clip's height is kept
     starts = db.clip_start[ref]
     np.testing.assert_allclose(r0[:, 2], db.root_pos[starts, 2], atol=1e-6)
@@ -76,6 +85,7 @@ def test_stepping_reproduces_the_clip_relative_motion(databases, device):
     for e in range(n):
         f = db.clip_start[clips[e]]
         src = db.body_pos[f : f + db.clip_frames - 1]
+
         # compare motion relative to the clip's first-frame root, in each one's heading frame
         def rel(frames, root0, yaw0):
             d = frames - np.array([root0[0], root0[1], 0.0])
@@ -88,7 +98,9 @@ def test_stepping_reproduces_the_clip_relative_motion(databases, device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_switching_to_a_plugin_database(databases, tmp_path, device):
-    zombie = MotionDatabase.build("zombie", [load_motion(motion_file("deepmimic/humanoid3d_zombie_walk.txt")).resampled(30).ground_aligned()])
+    zombie = MotionDatabase.build(
+        "zombie", [load_motion(motion_file("deepmimic/humanoid3d_zombie_walk.txt")).resampled(30).ground_aligned()]
+    )
     path = zombie.save(tmp_path / "zombie.npz")
     n = 16
     env = ReferenceClips(databases, n, device)
@@ -105,7 +117,13 @@ def test_switching_to_a_plugin_database(databases, tmp_path, device):
     # before the next retrieval nothing changes
     assert not (env.database.cpu() == zombie_index).any()
     for _ in range(3):
-        env.retrieve(torch.tensor(loco.keys[rng.integers(0, loco.num_clips, n)]), weights, torch.ones(n, dtype=torch.int32), pos, rot)
+        env.retrieve(
+            torch.tensor(loco.keys[rng.integers(0, loco.num_clips, n)]),
+            weights,
+            torch.ones(n, dtype=torch.int32),
+            pos,
+            rot,
+        )
         labels = env.clip_labels[env.clip.cpu().numpy()]
         dbs = env.clip_database[env.clip.cpu().numpy()]
         assert set(labels[::2]) == {"zombie_walk"} and (dbs[::2] == zombie_index).all()

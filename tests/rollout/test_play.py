@@ -2,8 +2,8 @@
 USD and video export of the rollout, and bad input. CLI calls run in-process."""
 
 import json
-import re
 import logging
+import re
 import time
 
 import numpy as np
@@ -17,7 +17,6 @@ from racon_warp.export.viewer import (
     direction_from_keys,
     speed_after_key,
 )
-
 from racon_warp.fileio.marks import MARK, written_by_racon
 
 from ..conftest import motion_file, trainer_of
@@ -41,19 +40,40 @@ def setup(tmp_path_factory):
     """Training databases, an untrained checkpoint on them, and the zombie plug-in built with
     ``racon db build`` from the real DeepMimic zombie walk."""
     from racon_warp.learning.configs import get_config
-    from racon_warp.task.env import RaconEnv
     from racon_warp.motion import load_motion
     from racon_warp.motion.database import MotionDatabase
+    from racon_warp.task.env import RaconEnv
 
     out = tmp_path_factory.mktemp("play")
     dbs = {}
-    for name, files, contacts in (("locomotion", ("humanoid3d_walk.txt", "humanoid3d_run.txt"), "feet"), ("cartwheel", ("humanoid3d_cartwheel.txt",), "hands")):
-        db = MotionDatabase.build(name, [load_motion(motion_file(f"deepmimic/{f}")).resampled(30).ground_aligned() for f in files], contacts=contacts)
+    for name, files, contacts in (
+        ("locomotion", ("humanoid3d_walk.txt", "humanoid3d_run.txt"), "feet"),
+        ("cartwheel", ("humanoid3d_cartwheel.txt",), "hands"),
+    ):
+        db = MotionDatabase.build(
+            name,
+            [load_motion(motion_file(f"deepmimic/{f}")).resampled(30).ground_aligned() for f in files],
+            contacts=contacts,
+        )
         db.save(out / f"{name}.npz")
         dbs[name] = db
     zombie = out / "plugins" / "zombie.npz"
     zombie.parent.mkdir()
-    assert main(["db", "build", "zombie", "--from", str(motion_file("deepmimic/humanoid3d_zombie_walk.txt")), "--out", str(zombie), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "db",
+                "build",
+                "zombie",
+                "--from",
+                str(motion_file("deepmimic/humanoid3d_zombie_walk.txt")),
+                "--out",
+                str(zombie),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     cfg = get_config("racon")
     trainer_of(cfg, RaconEnv(cfg.env, dbs, 2), None).checkpoints.save(out / "ckpt.pt")
     return {
@@ -72,7 +92,11 @@ def script(folder, commands, name="script.json", **top):
     return str(path)
 
 
-ISSUE_SCRIPT = [{"t": 0.0, "direction_deg": 0, "speed": 1.0}, {"t": 3.0, "db": "zombie"}, {"t": 4.0, "direction_deg": 90, "speed": 1.2}]
+ISSUE_SCRIPT = [
+    {"t": 0.0, "direction_deg": 0, "speed": 1.0},
+    {"t": 3.0, "db": "zombie"},
+    {"t": 4.0, "direction_deg": 90, "speed": 1.2},
+]
 
 
 def test_headless_play_switches_to_the_zombie_plugin(setup, tmp_path, capsys, monkeypatch):
@@ -81,8 +105,25 @@ def test_headless_play_switches_to_the_zombie_plugin(setup, tmp_path, capsys, mo
     from racon_warp.learning import checkpoint
 
     reads, read = [], checkpoint.read_archive
-    monkeypatch.setattr(checkpoint, "read_archive", lambda path, *a, **k: reads.append(str(path)) or read(path, *a, **k))
-    rc = main(["play", setup["ckpt"], "--headless", "--script", path, "--db", *setup["dbs"], setup["zombie"], "--log", str(log), "--quiet", "--json"])
+    monkeypatch.setattr(
+        checkpoint, "read_archive", lambda path, *a, **k: reads.append(str(path)) or read(path, *a, **k)
+    )
+    rc = main(
+        [
+            "play",
+            setup["ckpt"],
+            "--headless",
+            "--script",
+            path,
+            "--db",
+            *setup["dbs"],
+            setup["zombie"],
+            "--log",
+            str(log),
+            "--quiet",
+            "--json",
+        ]
+    )
     out = capsys.readouterr()
     assert rc == 0, out.err
     assert reads.count(str(setup["ckpt"])) == 1  # the checkpoint is read once: checked, then played from what was read
@@ -110,16 +151,20 @@ def test_usd_export_matches_the_simulation(setup, tmp_path, capsys):
     simulation state read after every step."""
     from pxr import Usd, UsdGeom
 
-    from racon_warp.rollout.play import PlaySession, load_play_databases, run_script, script_database_requests
-    from racon_warp.rollout.script import load_script
     from racon_warp.export.usd import write_usd
     from racon_warp.learning.policy import load_policy
+    from racon_warp.rollout.play import PlaySession, load_play_databases, run_script, script_database_requests
+    from racon_warp.rollout.script import load_script
 
     (tmp_path / "plugins").mkdir()
     (tmp_path / "plugins" / "zombie.npz").write_bytes(open(setup["zombie"], "rb").read())
-    s = load_script(script(tmp_path, [{"t": 0.0, "direction_deg": 45, "speed": 1.5}, {"t": 1.0, "db": "plugins/zombie.npz"}]))
+    s = load_script(
+        script(tmp_path, [{"t": 0.0, "direction_deg": 45, "speed": 1.5}, {"t": 1.0, "db": "plugins/zombie.npz"}])
+    )
     runner = load_policy(setup["ckpt"]).open(2, databases=setup["dbs"])
-    session = PlaySession(runner, extra_databases=load_play_databases(script_database_requests(s), runner.env.database_names))
+    session = PlaySession(
+        runner, extra_databases=load_play_databases(script_database_requests(s), runner.env.database_names)
+    )
     live = []
     run_script(session, s, 60, progress=lambda k: live.append(runner.env.world.body_pos.clone().numpy()))
     rollout = session.trajectory().numpy()
@@ -146,7 +191,9 @@ def test_usd_export_matches_the_simulation(setup, tmp_path, capsys):
                 continue  # the live state after a reset is the next episode's
             cache = UsdGeom.XformCache(Usd.TimeCode(k))
             for b, name in enumerate(rollout.body_names):
-                got = cache.GetLocalToWorldTransform(stage.GetPrimAtPath(f"/World/Character_{e}/{name}")).ExtractTranslation()
+                got = cache.GetLocalToWorldTransform(
+                    stage.GetPrimAtPath(f"/World/Character_{e}/{name}")
+                ).ExtractTranslation()
                 np.testing.assert_allclose(np.array(got), live[k][e, b], atol=POS_TOL)
                 compared += 1
     assert compared >= 15 * 60  # most frames were compared
@@ -158,7 +205,26 @@ def test_cli_exports_usd_and_a_3_s_gif_quickly(setup, tmp_path, capsys):
 
     path = script(tmp_path, ISSUE_SCRIPT)
     usd = tmp_path / "demo.usd"
-    assert main(["export", "usd", setup["ckpt"], "--script", path, "--frames", "60", "--out", str(usd), "--db", *setup["dbs"], setup["zombie"], "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "export",
+                "usd",
+                setup["ckpt"],
+                "--script",
+                path,
+                "--frames",
+                "60",
+                "--out",
+                str(usd),
+                "--db",
+                *setup["dbs"],
+                setup["zombie"],
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     stage = Usd.Stage.Open(str(usd))
     assert stage.GetPrimAtPath("/World/Character_0").GetAttribute("racon:clipId").GetNumTimeSamples() == 60
     assert stage.GetRootLayer().comment == MARK  # racon's mark: exported again without --overwrite
@@ -166,7 +232,23 @@ def test_cli_exports_usd_and_a_3_s_gif_quickly(setup, tmp_path, capsys):
 
     gif = tmp_path / "demo.gif"
     t0 = time.perf_counter()
-    rc = main(["export", "video", setup["ckpt"], "--script", path, "--frames", "90", "--out", str(gif), "--db", *setup["dbs"], setup["zombie"], "--quiet"])
+    rc = main(
+        [
+            "export",
+            "video",
+            setup["ckpt"],
+            "--script",
+            path,
+            "--frames",
+            "90",
+            "--out",
+            str(gif),
+            "--db",
+            *setup["dbs"],
+            setup["zombie"],
+            "--quiet",
+        ]
+    )
     seconds = time.perf_counter() - t0
     assert rc == 0, capsys.readouterr().err
     print(f"3 s GIF on CPU in {seconds:.1f} s")
@@ -194,36 +276,102 @@ def test_bad_input_is_one_line_and_no_file(setup, tmp_path, capsys):
     wrong = torch.load(setup["ckpt"], weights_only=False)
     actor = wrong["controller"]["actor_state_dict"]
     first = next(k for k in actor if k.endswith("weight"))
-    actor[first] = torch.zeros(actor[first].shape[0], actor[first].shape[1] + 3)  # a policy for another observation layout
+    actor[first] = torch.zeros(
+        actor[first].shape[0], actor[first].shape[1] + 3
+    )  # a policy for another observation layout
     wrong_ckpt = tmp_path / "other_observations.pt"
     torch.save(wrong, wrong_ckpt)
     out = tmp_path / "out"
     out.mkdir()
     dbs = ["--db", *setup["dbs"]]
     cases = [
-        (["export", "usd", setup["ckpt"], "--script", bad_db, "--out", str(out / "a.usda"), *dbs], f"{bad_db}: entry 1: unknown database 'dancing'"),
-        (["export", "usd", setup["ckpt"], "--script", bad_entry, "--out", str(out / "a.usda"), *dbs], f"{bad_entry}: entry 1: unknown key(s) 'direction'"),
-        (["play", setup["ckpt"], "--headless", "--script", missing_plugin, *dbs], f"{missing_plugin}: entry 0: database file not found: gone.npz"),
-        (["export", "usd", str(not_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs], f"{not_ckpt}: checkpoint version None"),
-        (["export", "video", str(other_ckpt), "--script", good, "--out", str(out / "a.gif"), *dbs], "trained on another skeleton"),
-        (["export", "usd", str(wrong_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs], "does not match this configuration's networks"),
-        (["export", "usd", setup["ckpt"], "--script", good, "--out", str(tmp_path / "no" / "a.usda"), *dbs], "folder " + str(tmp_path / "no") + " does not exist"),
-        (["export", "video", setup["ckpt"], "--script", good, "--out", str(out / "a.webm"), *dbs], "must end in .gif or .mp4"),
-        (["export", "usd", setup["ckpt"], "--script", good, "--out", str(out / "a.usda"), "--db", str(tmp_path / "none.npz")], "--db: database file not found"),
+        (
+            ["export", "usd", setup["ckpt"], "--script", bad_db, "--out", str(out / "a.usda"), *dbs],
+            f"{bad_db}: entry 1: unknown database 'dancing'",
+        ),
+        (
+            ["export", "usd", setup["ckpt"], "--script", bad_entry, "--out", str(out / "a.usda"), *dbs],
+            f"{bad_entry}: entry 1: unknown key(s) 'direction'",
+        ),
+        (
+            ["play", setup["ckpt"], "--headless", "--script", missing_plugin, *dbs],
+            f"{missing_plugin}: entry 0: database file not found: gone.npz",
+        ),
+        (
+            ["export", "usd", str(not_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs],
+            f"{not_ckpt}: checkpoint version None",
+        ),
+        (
+            ["export", "video", str(other_ckpt), "--script", good, "--out", str(out / "a.gif"), *dbs],
+            "trained on another skeleton",
+        ),
+        (
+            ["export", "usd", str(wrong_ckpt), "--script", good, "--out", str(out / "a.usda"), *dbs],
+            "does not match this configuration's networks",
+        ),
+        (
+            ["export", "usd", setup["ckpt"], "--script", good, "--out", str(tmp_path / "no" / "a.usda"), *dbs],
+            "folder " + str(tmp_path / "no") + " does not exist",
+        ),
+        (
+            ["export", "video", setup["ckpt"], "--script", good, "--out", str(out / "a.webm"), *dbs],
+            "must end in .gif or .mp4",
+        ),
+        (
+            [
+                "export",
+                "usd",
+                setup["ckpt"],
+                "--script",
+                good,
+                "--out",
+                str(out / "a.usda"),
+                "--db",
+                str(tmp_path / "none.npz"),
+            ],
+            "--db: database file not found",
+        ),
         (["play", setup["ckpt"], "--headless", *dbs], "--headless needs --script FILE"),
-        (["export", "policy", str(wrong_ckpt), "--out", str(out / "policy")], "the controller in it does not match this configuration's networks"),
-        (["train", "--resume", str(wrong_ckpt), "--num-envs", "2", "--iterations", "1", "--out", str(tmp_path / "resumed"), *(["--databases", *setup["dbs"]])], "the controller in it does not match this configuration's networks"),
+        (
+            ["export", "policy", str(wrong_ckpt), "--out", str(out / "policy")],
+            "the controller in it does not match this configuration's networks",
+        ),
+        (
+            [
+                "train",
+                "--resume",
+                str(wrong_ckpt),
+                "--num-envs",
+                "2",
+                "--iterations",
+                "1",
+                "--out",
+                str(tmp_path / "resumed"),
+                *(["--databases", *setup["dbs"]]),
+            ],
+            "the controller in it does not match this configuration's networks",
+        ),
         (["plot", str(tmp_path / "no_run")], "run folder not found"),
     ]
     if "DISPLAY" not in __import__("os").environ:
-        cases.append((["play", setup["ckpt"], *dbs], "the interactive viewer needs pyglet" if _no_pyglet() else "no display for the interactive viewer"))
+        cases.append(
+            (
+                ["play", setup["ckpt"], *dbs],
+                "the interactive viewer needs pyglet" if _no_pyglet() else "no display for the interactive viewer",
+            )
+        )
     for argv, needle in cases:
         rc = main(argv)
         err = capsys.readouterr().err
         errors = [line for line in err.splitlines() if line.startswith("racon: error: ")]
         assert rc == 2, (argv, err)
         # one error line, last; before it at most progress logs of what was built (never a traceback)
-        assert len(errors) == 1 and needle in errors[0] and err.strip().splitlines()[-1] == errors[0] and "Traceback" not in err, (needle, err)
+        assert (
+            len(errors) == 1
+            and needle in errors[0]
+            and err.strip().splitlines()[-1] == errors[0]
+            and "Traceback" not in err
+        ), (needle, err)
     assert list(out.iterdir()) == []
 
 
@@ -248,12 +396,18 @@ def test_steering_keys_and_stick():
     assert speed_after_key(2.0, "_0") == 0.0 and speed_after_key(2.0, "a") == 2.0
     names = ("locomotion", "cartwheel", "zombie")
     assert database_for_key("_1", names) == "locomotion" and database_for_key("num_3", names) == "zombie"
-    assert database_for_key("_4", names) is None and database_for_key("_0", names) is None and database_for_key("up", names) is None
+    assert (
+        database_for_key("_4", names) is None
+        and database_for_key("_0", names) is None
+        and database_for_key("up", names) is None
+    )
     assert command_from_stick(0.05, 0.05, yaw, 4.0) is None  # dead zone
     d, s = command_from_stick(0.0, 1.0, yaw, 4.0)
     assert d == pytest.approx(90.0) and s == pytest.approx(4.0)
     d, s = command_from_stick(-0.575, 0.0, 0.0, 4.0)
-    assert d == pytest.approx(90.0) and s == pytest.approx(2.0)  # camera along +x: left is +y; half deflection past the dead zone
+    assert d == pytest.approx(90.0) and s == pytest.approx(
+        2.0
+    )  # camera along +x: left is +y; half deflection past the dead zone
 
 
 class FakeViewer:
@@ -304,10 +458,10 @@ class FakeViewer:
 
 def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
     from racon_warp.export import viewer as viewer_module
-    from racon_warp.export.viewer import run_viewer
-    from racon_warp.rollout.play import PlaySession
     from racon_warp.export.style import database_color
+    from racon_warp.export.viewer import run_viewer
     from racon_warp.learning.policy import load_policy
+    from racon_warp.rollout.play import PlaySession
 
     monkeypatch.setattr(viewer_module, "_key_name", lambda symbol: symbol)  # the fake viewer sends names
     runner = load_policy(setup["ckpt"]).open(1, databases=[*setup["dbs"], setup["zombie"]])
@@ -321,7 +475,9 @@ def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
     assert [(e.step, e.database) for e in session.retrievals if e.step >= 20] == [(28, "zombie")]
     rollout = session.trajectory().numpy()
     np.testing.assert_allclose(viewer.logged[-1][:15, :3], rollout.body_pos[-1, 0], atol=1e-6)  # the character ...
-    np.testing.assert_allclose(viewer.logged[-1][15:30, :3], rollout.ref_body_pos[-1, 0], atol=1e-6)  # ... and its ghost
+    np.testing.assert_allclose(
+        viewer.logged[-1][15:30, :3], rollout.ref_body_pos[-1, 0], atol=1e-6
+    )  # ... and its ghost
     np.testing.assert_allclose(viewer.colors[-1], database_color("zombie"), atol=1e-6)
     np.testing.assert_allclose(viewer.camera_pos[:2], rollout.body_pos[-1, 0, 0, :2] - [0.0, 4.0], atol=1e-5)  # follows
 
@@ -335,7 +491,9 @@ def test_a_played_policy_builds_no_training_machinery(setup):
     from racon_warp.learning.policy import load_policy
 
     player = load_policy(setup["ckpt"]).open(2, databases=setup["dbs"])
-    assert type(player) is Player and not any(hasattr(player, name) for name in ("controller", "disc_trainer", "run_iteration"))
+    assert type(player) is Player and not any(
+        hasattr(player, name) for name in ("controller", "disc_trainer", "run_iteration")
+    )
     saved = load_checkpoint(setup["ckpt"])["controller"]["actor_state_dict"]
     ours = player.learners.controller_actor.state_dict()
     assert saved.keys() == ours.keys() and all(torch.equal(saved[k], ours[k]) for k in saved)
@@ -359,7 +517,9 @@ def test_every_play_like_command_watches_for_kernel_compiles(setup, tmp_path, ca
     """play, export usd/video (each phase: simulate, render) and eval start a compile notice
     before the work that may compile kernels, so a first run says it is compiling (the first
     video export compiled Newton's render kernel for 15 s without a word)."""
-    from racon_warp.cli import console, eval as eval_cli, play as play_cli
+    from racon_warp.cli import console
+    from racon_warp.cli import eval as eval_cli
+    from racon_warp.cli import play as play_cli
 
     started = []
 

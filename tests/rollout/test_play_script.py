@@ -55,7 +55,10 @@ def test_values_carry_over_and_start_standing(tmp_path):
         ({"commands": [{"t": 0, "speed": 1, "sped": 2}]}, "entry 0: unknown key(s) 'sped'"),
         ({"commands": [{"t": 0, "speed": 1}, {"t": 0, "speed": 2}]}, "entry 1: 't' must increase"),
         ({"commands": [{"t": 1, "speed": 1}, {"t": 0.5, "speed": 2}]}, "entry 1: 't' must increase"),
-        ({"commands": [{"t": 0.01, "speed": 1}, {"t": 0.02, "speed": 2}]}, "entry 1: 't' = 0.02 s falls on the same control step"),
+        (
+            {"commands": [{"t": 0.01, "speed": 1}, {"t": 0.02, "speed": 2}]},
+            "entry 1: 't' = 0.02 s falls on the same control step",
+        ),
         ({"commands": [{"t": -1, "speed": 1}]}, "entry 0: 't' must be in [0, 3600.0] s (MAX_SCRIPT_S), got -1"),
         ({"commands": [{"speed": 1}]}, "entry 0: missing 't'"),
         ({"commands": [{"t": 0, "speed": -0.5}]}, "entry 0: 'speed' must be in [0, 20.0] m/s"),

@@ -36,7 +36,14 @@ def test_commands_follow_each_environment_s_database():
 
 def test_shares_of_turns_and_out_of_range_commands():
     t = table([1.0], [0.0], [1])
-    cfg = CommandConfig(out_of_range_share=0.2, turn_share=0.3, max_turn_deg=90.0, speed_range=(2.0, 3.0), speed_jitter=0.0, direction_jitter_deg=0.0)
+    cfg = CommandConfig(
+        out_of_range_share=0.2,
+        turn_share=0.3,
+        max_turn_deg=90.0,
+        speed_range=(2.0, 3.0),
+        speed_jitter=0.0,
+        direction_jitter_deg=0.0,
+    )
     n = 20000
     c = Commands(n, cfg, "cpu", seed=3, table=t)
     c.resample(torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.long), torch.zeros(n))
@@ -116,7 +123,9 @@ def test_commands_imitate_the_clips_of_a_built_motion_table():
 
     from ..conftest import motion_file
 
-    db = MotionDatabase.build("walk", [load_motion(motion_file("deepmimic/long/humanoid3d_long_walk1.txt")).resampled(30).ground_aligned()])
+    db = MotionDatabase.build(
+        "walk", [load_motion(motion_file("deepmimic/long/humanoid3d_long_walk1.txt")).resampled(30).ground_aligned()]
+    )
     t = FrameTable.build([db], "cpu")
     cfg = CommandConfig(out_of_range_share=0.0, turn_share=0.0, speed_jitter=0.0, direction_jitter_deg=0.0)
     n = 256
@@ -143,7 +152,9 @@ def test_draw_kernel_equals_torch_reference(device, with_table):
     host_table = table(speeds.tolist(), angles.tolist(), [4, 3])
     c = Commands(n, cfg, device)
     if with_table:
-        c.table = FrameTable(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in vars(host_table).items()})
+        c.table = FrameTable(
+            **{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in vars(host_table).items()}
+        )
     c.direction.copy_(torch.nn.functional.normalize(torch.randn(n, 2, generator=g), dim=1))
     c.speed.copy_(torch.rand(n, generator=g))
     c.countdown.copy_(torch.randint(0, 9, (n,), generator=g))
@@ -156,7 +167,9 @@ def test_draw_kernel_equals_torch_reference(device, with_table):
     c.resample(mask.to(device), db.to(device), heading.to(device), u.to(device))
     # the clip draw is the motion table's own (FrameTable.random_clips); the kernel does the rest
     clip = host_table.db_clip_offset[db] + host_table.random_clips(db, u[:, 2]) if with_table else None
-    want = draw_commands(*before, mask, u, cfg, speeds[clip] if with_table else None, angles[clip] if with_table else None, heading)
+    want = draw_commands(
+        *before, mask, u, cfg, speeds[clip] if with_table else None, angles[clip] if with_table else None, heading
+    )
     got = (c.direction.cpu(), c.speed.cpu(), c.countdown.cpu(), c.steps_since_change.cpu())
     for name, x, y in zip(("direction", "speed", "countdown", "steps_since_change"), got, want):
         torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5, msg=name)

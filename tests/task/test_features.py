@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from racon_warp.task.features import StateFeatures
-from racon_warp.retrieval.table import database_frames
 from racon_warp.motion import load_motion
 from racon_warp.motion.database import MotionDatabase
 from racon_warp.retrieval import ReferenceClips
+from racon_warp.retrieval.table import database_frames
 from racon_warp.sim import CharacterWorld, WorldConfig
+from racon_warp.task.features import StateFeatures
 
 from ..conftest import DEVICES, motion_file
 from ..reference import goal_reference_obs
@@ -22,7 +22,15 @@ def test_sim_path_equals_clip_path():
     frames = np.linspace(0, db.num_frames - 1, n).astype(int)
     demo = {k: v[frames] for k, v in database_frames(db, "cpu").items()}
     world = CharacterWorld(WorldConfig(), num_envs=n)
-    world.reset(torch.arange(n), demo["root_pos"], demo["root_rot"], demo["dofs"], demo["root_lin_vel"], demo["root_ang_vel"], demo["dof_vel"])
+    world.reset(
+        torch.arange(n),
+        demo["root_pos"],
+        demo["root_rot"],
+        demo["dofs"],
+        demo["root_lin_vel"],
+        demo["root_ang_vel"],
+        demo["dof_vel"],
+    )
     sim = StateFeatures(n).from_world(world).clone()
     direct = StateFeatures(n).from_frames(demo).clone()
     torch.testing.assert_close(sim, direct, atol=1e-4, rtol=0)
@@ -38,7 +46,9 @@ def test_reference_path_equals_clip_path():
     start = db.clip_start[clips]
     root_pos = torch.tensor(db.root_pos[start])
     root_rot = torch.tensor(db.root_rot[start])
-    env.retrieve(torch.tensor(db.keys[clips]), torch.ones(n, db.key_dim), torch.ones(n, dtype=torch.int32), root_pos, root_rot)
+    env.retrieve(
+        torch.tensor(db.keys[clips]), torch.ones(n, db.key_dim), torch.ones(n, dtype=torch.int32), root_pos, root_rot
+    )
     assert np.array_equal(env.clip.numpy(), clips)
     feats = StateFeatures(n)
     for offset in (1, 2):

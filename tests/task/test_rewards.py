@@ -6,11 +6,11 @@ import torch
 
 from racon_warp import quat
 from racon_warp.character import load_skeleton
-from .. import reference as ref
-from racon_warp.task.features import FeatureLayout, StateFeatures
 from racon_warp.learning.rewards import prior_reward
+from racon_warp.task.features import FeatureLayout, StateFeatures
 from racon_warp.task.rewards import RewardConfig, Rewards
 
+from .. import reference as ref
 from ..conftest import DEVICES
 
 REL = 1e-5
@@ -53,7 +53,18 @@ def test_reward_kernels_match_torch(device):
     a, b = random_state(n, rng, device), random_state(n, rng, device)
     r = Rewards(n, device=device)
     key = torch.as_tensor(load_skeleton().key_body_ids, dtype=torch.long)
-    args = [a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["dofs"], b["root_pos"], b["root_rot"], b["root_ang_vel"], b["body_pos"], b["dofs"]]
+    args = [
+        a["root_pos"],
+        a["root_rot"],
+        a["root_ang_vel"],
+        a["body_pos"],
+        a["dofs"],
+        b["root_pos"],
+        b["root_rot"],
+        b["root_ang_vel"],
+        b["body_pos"],
+        b["dofs"],
+    ]
     cfg = RewardConfig(w_loc=0.3, w_pose=0.2, k_pose=0.01)
     r = Rewards(n, cfg, device=device)
     r.reference(*args)
@@ -63,12 +74,18 @@ def test_reward_kernels_match_torch(device):
     direction = torch.nn.functional.normalize(torch.randn(n, 2, device=device), dim=1)
     speed = torch.rand(n, device=device) * 3
     speed[:5] = 0.0
-    close(r.goal(a["root_lin_vel"], direction, speed), ref.goal_reward(a["root_lin_vel"].cpu().double(), direction.cpu().double(), speed.cpu().double()).float())
+    close(
+        r.goal(a["root_lin_vel"], direction, speed),
+        ref.goal_reward(a["root_lin_vel"].cpu().double(), direction.cpu().double(), speed.cpu().double()).float(),
+    )
     logits = torch.randn(n, device=device) * 4
     for loss in ("bce", "lsq"):
         close(prior_reward(logits, loss, r.config), ref.prior_reward(logits.cpu().double(), loss=loss).float())
     # the least-squares prior is bounded: 1 at d = 1 (looks real), 0 from d <= -1 on (looks fake)
-    close(prior_reward(torch.tensor([1.0, -1.0, -5.0, 3.0], device=device), "lsq", RewardConfig()), torch.tensor([1.0, 0.0, 0.0, 0.0], device=device))
+    close(
+        prior_reward(torch.tensor([1.0, -1.0, -5.0, 3.0], device=device), "lsq", RewardConfig()),
+        torch.tensor([1.0, 0.0, 0.0, 0.0], device=device),
+    )
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -77,11 +94,37 @@ def test_perfect_tracking_gives_one(device):
     n = 16
     a = random_state(n, rng, device)
     r = Rewards(n, RewardConfig(w_loc=0.3, w_pose=0.2), device=device)
-    r.reference(a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["dofs"], a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["dofs"])
+    r.reference(
+        a["root_pos"],
+        a["root_rot"],
+        a["root_ang_vel"],
+        a["body_pos"],
+        a["dofs"],
+        a["root_pos"],
+        a["root_rot"],
+        a["root_ang_vel"],
+        a["body_pos"],
+        a["dofs"],
+    )
     close(r.terms["r_ref"], torch.ones(n))
     # the same tilt under another heading is still perfect: r_rrot is yaw-independent
-    turned = torch.tensor(quat.mul(quat.from_yaw(np.full(n, 1.3)), a["root_rot"].cpu().numpy().astype(np.float64)), dtype=torch.float32, device=device)
-    r.reference(a["root_pos"], a["root_rot"], a["root_ang_vel"], a["body_pos"], a["dofs"], a["root_pos"], turned, a["root_ang_vel"], a["body_pos"], a["dofs"])
+    turned = torch.tensor(
+        quat.mul(quat.from_yaw(np.full(n, 1.3)), a["root_rot"].cpu().numpy().astype(np.float64)),
+        dtype=torch.float32,
+        device=device,
+    )
+    r.reference(
+        a["root_pos"],
+        a["root_rot"],
+        a["root_ang_vel"],
+        a["body_pos"],
+        a["dofs"],
+        a["root_pos"],
+        turned,
+        a["root_ang_vel"],
+        a["body_pos"],
+        a["dofs"],
+    )
     close(r.terms["r_rrot"], torch.ones(n))
     v = torch.zeros(n, 3, device=device)
     direction = torch.nn.functional.normalize(torch.randn(n, 2, device=device), dim=1)
@@ -108,8 +151,14 @@ def test_policies_are_paid_the_weighted_task_and_learned_terms_and_nothing_on_a_
     r_prior, retriever w~_g r~_g + w_prior r_prior; a faulted step pays neither policy."""
     from racon_warp.learning.rewards import policy_rewards
 
-    task = {"r_g": torch.tensor([1.0, 0.0, 1.0]), "r_ref": torch.tensor([0.5, 0.5, 0.5]), "r_g_retr": torch.tensor([0.25, 0.5, 1.0])}
+    task = {
+        "r_g": torch.tensor([1.0, 0.0, 1.0]),
+        "r_ref": torch.tensor([0.5, 0.5, 0.5]),
+        "r_g_retr": torch.tensor([0.25, 0.5, 1.0]),
+    }
     learned = {"r_prior": torch.tensor([1.0, 0.0, 0.5]), "r_mi": torch.tensor([9.0, 9.0, 9.0])}  # r_mi weighs 0 here
-    paid = policy_rewards(task, learned, RewardConfig(w_g=0.5, w_ref=0.5, w_prior=0.5, w_g_retr=1.0), torch.tensor([False, False, True]))
+    paid = policy_rewards(
+        task, learned, RewardConfig(w_g=0.5, w_ref=0.5, w_prior=0.5, w_g_retr=1.0), torch.tensor([False, False, True])
+    )
     assert paid.controller.tolist() == [1.25, 0.25, 0.0]
     assert paid.retriever.tolist() == [0.75, 0.5, 0.0]

@@ -93,7 +93,9 @@ def test_graph_step_equals_eager_step_on_cuda():
     assert graphed._graph is not None and graphed._graph.graph is not None, "the step was not captured"
     assert resets > 0, "no reset happened: the test would not cover the reset path"
     # a changed command mode invalidates the capture: the graph is captured again
-    graphed.set_commands(torch.tensor([[0.0, 1.0]], device="cuda:0").expand(64, 2), torch.full((64,), 1.0, device="cuda:0"))
+    graphed.set_commands(
+        torch.tensor([[0.0, 1.0]], device="cuda:0").expand(64, 2), torch.full((64,), 1.0, device="cuda:0")
+    )
     for t in range(2):
         _step(graphed, t, ga)
     assert graphed._graph.graph is not None and graphed._graph.valid_for(graphed)

@@ -27,6 +27,7 @@ def _fill_kernel(value: float, out: wp.array[float]):
 def _empty_kernel(value: float, out: wp.array[float]):
     out[wp.tid()] = value
 
+
 # Build an environment and step it through two retrieval decisions and a forced reset of every
 # character (the paths a training iteration takes), with the preload off and Warp logging each
 # module it loads. What resolving the databases loads first (building them on a cold cache runs

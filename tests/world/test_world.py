@@ -109,14 +109,18 @@ def test_cuda_graph_matches_eager():
             w.step()
         for name in ("body_pos", "body_lin_vel", "terminated"):
             a, b = getattr(graphed, name), getattr(eager, name)
-            torch.testing.assert_close(a.float(), b.float(), atol=1e-4, rtol=1e-4, msg=lambda m, t=t, name=name: f"step {t}, {name}: {m}")
+            torch.testing.assert_close(
+                a.float(), b.float(), atol=1e-4, rtol=1e-4, msg=lambda m, t=t, name=name: f"step {t}, {name}: {m}"
+            )
 
 
 def test_masked_reset_equals_indexed_reset(world4):
     w = world4
     skel = w.skeleton
     rng = np.random.default_rng(5)
-    dofs = torch.tensor(rng.uniform(0.3 * skel.dof_lower, 0.3 * skel.dof_upper, size=(4, skel.num_dofs)), dtype=torch.float32)
+    dofs = torch.tensor(
+        rng.uniform(0.3 * skel.dof_lower, 0.3 * skel.dof_upper, size=(4, skel.num_dofs)), dtype=torch.float32
+    )
     pos = torch.tensor([[0.0, 0.0, 1.0], [1.0, 1.0, 1.1], [2.0, 0.0, 1.0], [0.5, -1.0, 0.95]])
     rot = torch.tensor(quat.normalize(rng.normal(size=(4, 4))), dtype=torch.float32)
     w.reset(torch.arange(4), *w.rest_pose(4))
@@ -151,7 +155,9 @@ def test_hands_may_touch_per_world():
     w.hands_allowed.copy_(torch.tensor([1, 0], dtype=torch.int32))
     w.reset(torch.arange(2), root, pose(m.root_rot), pose(m.dofs))
     w._observe()
-    assert all(int(w.touch_mask[i]) & sum(1 << h for h in hands) for i in range(2)), "a hand should touch in both worlds"
+    assert all(int(w.touch_mask[i]) & sum(1 << h for h in hands) for i in range(2)), (
+        "a hand should touch in both worlds"
+    )
     assert w.terminated.tolist() == [0, 1]
 
 
@@ -275,7 +281,11 @@ def test_preloads_load_exactly_what_the_build_and_first_step_use(device, monkeyp
 
     monkeypatch.delenv("RACON_PRELOAD", raising=False)
     monkeypatch.setattr(warp_preload, "_preloaded", set())  # this process's first world, again
-    real_world_preload, real_step_preload, real_load = world_module.preload_world_modules, world_module.preload_step_modules, Module.load
+    real_world_preload, real_step_preload, real_load = (
+        world_module.preload_world_modules,
+        world_module.preload_step_modules,
+        Module.load,
+    )
     phase = {"now": "before"}
     used = {"before": set(), "preload": set(), "build": set(), "step preload": set(), "first step": set()}
 
@@ -300,7 +310,9 @@ def test_preloads_load_exactly_what_the_build_and_first_step_use(device, monkeyp
     preloaded, step_preloaded = used["preload"], used["step preload"]
     assert world.times.preload_modules == len(preloaded) > 40  # MuJoCo-Warp's closures, Newton's and ours
     assert used["build"] - preloaded == set(), "compiled alone in the build"
-    assert len(step_preloaded - preloaded) <= 2, "the throwaway world named too few of the step's modules: " + str(sorted(step_preloaded - preloaded))
+    assert len(step_preloaded - preloaded) <= 2, "the throwaway world named too few of the step's modules: " + str(
+        sorted(step_preloaded - preloaded)
+    )
     assert used["first step"] - preloaded - step_preloaded == set(), "compiled alone in the warm-up step or the capture"
     # the throwaway world's variants of the kernels that depend on the number of worlds are the
     # only ones allowed to go unused (a per-model module is named <factory>_<hash>)

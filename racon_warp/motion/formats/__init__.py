@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ...limits import reading
 from ..motion import Motion, MotionError
+
 # the text helpers the loaders share live in .text, so that no loader imports this package back
 from .text import MAX_TEXT_MOTION_BYTES, motion_stem, read_text
 
@@ -41,7 +42,9 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
     if size > MAX_MOTION_FILE_BYTES:
         raise MotionError(f"{path}: {size} bytes is more than the {MAX_MOTION_FILE_BYTES} accepted for a motion file")
     if kind in TEXT_KINDS and size > MAX_TEXT_MOTION_BYTES:  # a .gz is bounded as it decompresses (read_text)
-        raise MotionError(f"{path}: {size} bytes is more than the {MAX_TEXT_MOTION_BYTES} accepted for a text motion file (MAX_TEXT_MOTION_BYTES)")
+        raise MotionError(
+            f"{path}: {size} bytes is more than the {MAX_TEXT_MOTION_BYTES} accepted for a text motion file (MAX_TEXT_MOTION_BYTES)"
+        )
     if kind == "deepmimic":
         from .deepmimic import load_deepmimic as loader
     elif kind == "amp_npy":
@@ -54,4 +57,12 @@ def load_motion(path: str | Path, *, label: str = "") -> Motion:
         return loader(path, label=label)
 
 
-__all__ = ["MAX_MOTION_FILE_BYTES", "MAX_TEXT_MOTION_BYTES", "SUFFIXES", "format_suffix", "load_motion", "motion_stem", "read_text"]
+__all__ = [
+    "MAX_MOTION_FILE_BYTES",
+    "MAX_TEXT_MOTION_BYTES",
+    "SUFFIXES",
+    "format_suffix",
+    "load_motion",
+    "motion_stem",
+    "read_text",
+]

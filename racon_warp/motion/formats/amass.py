@@ -69,7 +69,9 @@ def _numeric(data: dict, key: str, path: Path, ndim: int) -> np.ndarray:
         raise MotionError(f"{path}: field {key!r} is missing (not an AMASS SMPL-H file?)")
     value = data[key]
     if value.dtype.kind not in "fiu" or value.ndim != ndim:
-        raise MotionError(f"{path}: field {key!r} must be a numeric array of {ndim} dimensions, got {value.dtype} {value.shape}")
+        raise MotionError(
+            f"{path}: field {key!r} must be a numeric array of {ndim} dimensions, got {value.dtype} {value.shape}"
+        )
     return value.astype(np.float64)
 
 
@@ -135,7 +137,9 @@ def load_amass_segments(path: str | Path, labels_json: str | Path, categories: s
     fps = _framerate(_read(path), path)
     segments = labels.get(path.stem, []) if isinstance(labels, dict) else None
     if not isinstance(segments, list):
-        raise MotionError(f"{labels_json}: expected {{\"<take>\": [segments]}}, got {type(labels if segments is None else segments).__name__}")
+        raise MotionError(
+            f'{labels_json}: expected {{"<take>": [segments]}}, got {type(labels if segments is None else segments).__name__}'
+        )
     out = []
     for i, seg in enumerate(segments):
         try:

@@ -38,12 +38,20 @@ frame, so about 8 h of motion at 60 fps)."""
 
 _DTYPES = {"f4": np.float32, "f8": np.float64, "i4": np.int32, "i8": np.int64, "b1": np.bool_, "O8": np.object_}
 """Dtypes an AMP array may have, by the name numpy pickles (``O8`` only for the outer container)."""
-_ADMITTED = {("collections", "OrderedDict"): "OrderedDict", ("numpy", "ndarray"): "ndarray", ("numpy", "dtype"): "dtype"}
+_ADMITTED = {
+    ("collections", "OrderedDict"): "OrderedDict",
+    ("numpy", "ndarray"): "ndarray",
+    ("numpy", "dtype"): "dtype",
+}
 # Pickle protocol 2 has no bytes opcode: it writes bytes as _codecs.encode(text, 'latin1'), and
 # b'' as bytes(); both are interpreted here (text to bytes), never called.
 _ADMITTED |= {("_codecs", "encode"): "encode", ("builtins", "bytes"): "bytes", ("__builtin__", "bytes"): "bytes"}
 for _core in ("numpy.core", "numpy._core"):  # numpy 1 and 2 names
-    _ADMITTED |= {(f"{_core}.multiarray", "_reconstruct"): "reconstruct", (f"{_core}.multiarray", "scalar"): "scalar", (f"{_core}.numeric", "_frombuffer"): "frombuffer"}
+    _ADMITTED |= {
+        (f"{_core}.multiarray", "_reconstruct"): "reconstruct",
+        (f"{_core}.multiarray", "scalar"): "scalar",
+        (f"{_core}.numeric", "_frombuffer"): "frombuffer",
+    }
 
 
 class _Dtype(Pseudo):
@@ -85,7 +93,9 @@ class _PickleReader(PickleReader):
     unshared = (np.ndarray, _Array, _ObjectArray)
 
     def __init__(self, path: Path):
-        super().__init__(max_depth=(MAX_PICKLE_DEPTH, "MAX_PICKLE_DEPTH"), max_items=(MAX_PICKLE_ITEMS, "MAX_PICKLE_ITEMS"))
+        super().__init__(
+            max_depth=(MAX_PICKLE_DEPTH, "MAX_PICKLE_DEPTH"), max_items=(MAX_PICKLE_ITEMS, "MAX_PICKLE_ITEMS")
+        )
         self.path = path
         self.array_bytes = 0
 
@@ -108,20 +118,41 @@ class _PickleReader(PickleReader):
             return self.new({})
         if func.name == "encode" and len(args) == 2 and isinstance(args[0], str) and same(args[1], "latin1"):
             if self.array_bytes + len(args[0]) > MAX_PICKLE_ARRAY_BYTES:
-                raise self.refuse(f"holds more than the {MAX_PICKLE_ARRAY_BYTES} bytes of arrays accepted (MAX_PICKLE_ARRAY_BYTES)")
+                raise self.refuse(
+                    f"holds more than the {MAX_PICKLE_ARRAY_BYTES} bytes of arrays accepted (MAX_PICKLE_ARRAY_BYTES)"
+                )
             try:
                 return args[0].encode("latin1")
             except UnicodeEncodeError:
                 raise self.refuse("protocol-2 bytes holding characters beyond latin-1") from None
         if func.name == "bytes" and same(args, ()):
             return b""
-        if func.name == "reconstruct" and len(args) == 3 and isinstance(args[0], Name) and args[0].name == "ndarray" and same(args[1:], ((0,), b"b")):
+        if (
+            func.name == "reconstruct"
+            and len(args) == 3
+            and isinstance(args[0], Name)
+            and args[0].name == "ndarray"
+            and same(args[1:], ((0,), b"b"))
+        ):
             return _Array()
-        if func.name == "dtype" and len(args) == 3 and isinstance(args[0], str) and args[0] in _DTYPES and flag(args[1]) and flag(args[2]):
+        if (
+            func.name == "dtype"
+            and len(args) == 3
+            and isinstance(args[0], str)
+            and args[0] in _DTYPES
+            and flag(args[1])
+            and flag(args[2])
+        ):
             return _Dtype(args[0])
         if func.name == "scalar" and len(args) == 2 and isinstance(args[1], bytes):
             return self.array(args[1], args[0], ())[()]
-        if func.name == "frombuffer" and len(args) == 4 and isinstance(args[0], bytes) and isinstance(args[3], str) and args[3] in ("C", "F"):
+        if (
+            func.name == "frombuffer"
+            and len(args) == 4
+            and isinstance(args[0], bytes)
+            and isinstance(args[3], str)
+            and args[3] in ("C", "F")
+        ):
             return self.array(args[0], args[1], args[2], fortran=args[3] == "F")
         raise self.refuse(f"numpy {func.name} called with {brief(args)}")
 
@@ -131,7 +162,13 @@ class _PickleReader(PickleReader):
         if isinstance(obj, _Dtype) and obj.dtype is None:
             base = np.dtype(_DTYPES[obj.name])
             orders = ("|",) if base.itemsize == 1 or base.hasobject else ("<", ">", "=")
-            if not (isinstance(state, tuple) and len(state) == 8 and isinstance(state[1], str) and state[1] in orders and same(state[:1] + state[2:], (3, None, None, None, -1, -1, base.flags))):
+            if not (
+                isinstance(state, tuple)
+                and len(state) == 8
+                and isinstance(state[1], str)
+                and state[1] in orders
+                and same(state[:1] + state[2:], (3, None, None, None, -1, -1, base.flags))
+            ):
                 raise self.refuse(f"numpy dtype {obj.name} with state {brief(state)}")
             obj.dtype = base.newbyteorder(state[1])
             return obj
@@ -141,7 +178,9 @@ class _PickleReader(PickleReader):
             _, shape, dtype, fortran, raw = state
             if isinstance(dtype, _Dtype) and dtype.name == "O8":
                 if not same(shape, ()) or not isinstance(raw, list) or len(raw) != 1:
-                    raise self.refuse(f"numpy object array of shape {brief(shape)} (only the outer container holds objects)")
+                    raise self.refuse(
+                        f"numpy object array of shape {brief(shape)} (only the outer container holds objects)"
+                    )
                 return _ObjectArray(raw[0])
             if not isinstance(raw, bytes):
                 raise self.refuse(f"numpy array data of type {type(raw).__name__}")
@@ -152,15 +191,21 @@ class _PickleReader(PickleReader):
     def array(self, raw: bytes, dtype, shape, *, fortran: bool = False) -> np.ndarray:
         """A new array of ``shape`` from ``raw``, whose size must be the shape's."""
         if not isinstance(dtype, _Dtype) or dtype.dtype is None or dtype.name == "O8":
-            raise self.refuse(f"numpy data with a dtype of type {getattr(dtype, 'name', type(dtype).__name__)!r:.50} (one of {', '.join(list(_DTYPES)[:-1])} is read)")
+            raise self.refuse(
+                f"numpy data with a dtype of type {getattr(dtype, 'name', type(dtype).__name__)!r:.50} (one of {', '.join(list(_DTYPES)[:-1])} is read)"
+            )
         if not (isinstance(shape, tuple) and len(shape) <= 32 and all(type(n) is int and n >= 0 for n in shape)):
             raise self.refuse(f"numpy array of shape {brief(shape)}")
         need = declared_bytes(shape, dtype.dtype)
         if need != len(raw):
-            raise MotionError(f"{self.path}: pickled numpy array of shape {shape} does not match its {len(raw)} data bytes")
+            raise MotionError(
+                f"{self.path}: pickled numpy array of shape {shape} does not match its {len(raw)} data bytes"
+            )
         self.array_bytes += need
         if self.array_bytes > MAX_PICKLE_ARRAY_BYTES:
-            raise self.refuse(f"holds more than the {MAX_PICKLE_ARRAY_BYTES} bytes of arrays accepted (MAX_PICKLE_ARRAY_BYTES)")
+            raise self.refuse(
+                f"holds more than the {MAX_PICKLE_ARRAY_BYTES} bytes of arrays accepted (MAX_PICKLE_ARRAY_BYTES)"
+            )
         if dtype.dtype.kind == "b" and raw and max(raw) > 1:
             raise self.refuse("a numpy bool array holding bytes other than 0 and 1")
         return np.frombuffer(bytearray(raw), dtype=dtype.dtype).reshape(shape, order="F" if fortran else "C")
@@ -172,10 +217,14 @@ def _read_pickled_dict(path: Path) -> dict:
     with open(path, "rb") as f:
         result = read_npy(f, size, str(path), allow_object=True)
         if not isinstance(result, tuple):
-            raise MotionError(f"{path}: expected a pickled dict (poselib SkeletonMotion), got an array of shape {result.shape}")
+            raise MotionError(
+                f"{path}: expected a pickled dict (poselib SkeletonMotion), got an array of shape {result.shape}"
+            )
         (shape, _, _), _ = result
         if shape != ():
-            raise MotionError(f"{path}: expected a pickled dict (poselib SkeletonMotion), got an object array of shape {shape}")
+            raise MotionError(
+                f"{path}: expected a pickled dict (poselib SkeletonMotion), got an object array of shape {shape}"
+            )
         body = f.read()
     data = _PickleReader(path).read(body)
     if not isinstance(data, dict):
@@ -221,7 +270,11 @@ def load_amp_npy(path: str | Path, *, label: str = "") -> Motion:
     if not isinstance(tree, dict):
         raise MotionError(f"{path}: field 'skeleton_tree' is missing or not a dict")
     names = tree.get("node_names")
-    if not isinstance(names, list | tuple) or not all(isinstance(n, str) for n in names) or tuple(names) != skel.body_names:
+    if (
+        not isinstance(names, list | tuple)
+        or not all(isinstance(n, str) for n in names)
+        or tuple(names) != skel.body_names
+    ):
         raise MotionError(f"{path}: wrong skeleton: bodies {brief(names)} differ from ours {skel.body_names}")
     offsets = _arr(tree, "local_translation", path, (skel.num_bodies, 3))
     err = np.abs(offsets[1:] - skel.offsets[1:]).max()
@@ -231,7 +284,9 @@ def load_amp_npy(path: str | Path, *, label: str = "") -> Motion:
     pos = _arr(data, "root_translation", path, (None, 3))
     t = len(rot)
     if t == 0 or len(pos) != t:
-        raise MotionError(f"{path}: field rotation has {t} frames and root_translation {len(pos)}; need the same number, at least 1")
+        raise MotionError(
+            f"{path}: field rotation has {t} frames and root_translation {len(pos)}; need the same number, at least 1"
+        )
     check_unit_quaternions(rot, str(path), "rotation")
     rot = quat.normalize(rot)
     is_local = data.get("is_local", True)

@@ -86,7 +86,9 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
     text = path.read_text(errors="replace")
     motion = _MOTION.search(text, 0, MAX_HIERARCHY_CHARS + 1)
     if motion is None and len(text) > MAX_HIERARCHY_CHARS:
-        raise MotionError(f"{path}: no MOTION section in the first {MAX_HIERARCHY_CHARS} characters (MAX_HIERARCHY_CHARS; not a BVH file?)")
+        raise MotionError(
+            f"{path}: no MOTION section in the first {MAX_HIERARCHY_CHARS} characters (MAX_HIERARCHY_CHARS; not a BVH file?)"
+        )
     tokens = text[: motion.start()].split() + ["MOTION"] if motion else text.split()
     skel = BvhSkeleton()
     stack: list[int] = []
@@ -167,7 +169,9 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
     width = sum(len(c) for c in skel.channels)
     frames = text[header.end() :]
     del text  # the frames' text is all that is parsed from here on
-    check_memory(8 * (len(frames) // 2 + 1), str(path), "its MOTION values as float64", MotionError)  # at most one value per 2 characters
+    check_memory(
+        8 * (len(frames) // 2 + 1), str(path), "its MOTION values as float64", MotionError
+    )  # at most one value per 2 characters
     try:
         values = np.fromstring(frames, dtype=np.float64, sep=" ")
     except ValueError:

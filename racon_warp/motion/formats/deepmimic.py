@@ -15,8 +15,8 @@ import numpy as np
 
 from ... import quat
 from ...character import load_skeleton
-from ...fileio.files import read_json
 from ...character.kinematics import local_rotations_to_dofs
+from ...fileio.files import read_json
 from ...limits import brief_value, check_memory
 from ..motion import MAX_MOTION_FRAMES, Motion, MotionError, check_frame_count, check_motion, check_unit_quaternions
 from ..retarget import Z_UP_FROM_Y_UP
@@ -48,9 +48,13 @@ def _counted_text(path: Path) -> str:
     text = read_text(path)
     lists, commas = text.count("["), text.count(",")
     check_frame_count(lists - 1, str(path))  # the outer 'Frames' list holds them
-    most = (MAX_MOTION_FRAMES + 1) * (FRAME_SIZE + 1) + 64  # the commas of that many full frames, and of the top-level object
+    most = (MAX_MOTION_FRAMES + 1) * (
+        FRAME_SIZE + 1
+    ) + 64  # the commas of that many full frames, and of the top-level object
     if commas > most:
-        raise MotionError(f"{path}: {commas} values or more, beyond {MAX_MOTION_FRAMES} frames of {FRAME_SIZE} numbers (MAX_MOTION_FRAMES)")
+        raise MotionError(
+            f"{path}: {commas} values or more, beyond {MAX_MOTION_FRAMES} frames of {FRAME_SIZE} numbers (MAX_MOTION_FRAMES)"
+        )
     check_memory(JSON_BYTES_PER_VALUE * (commas + lists), str(path), "parsing its JSON", MotionError)
     return text
 

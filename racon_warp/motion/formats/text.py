@@ -35,5 +35,7 @@ def read_text(path: str | Path) -> str:
     except (gzip.BadGzipFile, EOFError, zlib.error) as e:
         raise MotionError(f"{path}: not a valid gzip file (truncated?): {e}") from None
     if len(data) > MAX_TEXT_MOTION_BYTES:
-        raise MotionError(f"{path}: decompresses to more than the {MAX_TEXT_MOTION_BYTES} bytes accepted for a text motion file (MAX_TEXT_MOTION_BYTES)")
+        raise MotionError(
+            f"{path}: decompresses to more than the {MAX_TEXT_MOTION_BYTES} bytes accepted for a text motion file (MAX_TEXT_MOTION_BYTES)"
+        )
     return data.decode()
