@@ -248,7 +248,12 @@ def _build(tp, value, path: str):
         raise RaconTypeError(
             f"configuration key {path!r} must be {tp.__name__}, got {value!r:.60} ({type(value).__name__})"
         )
-    return float(value) if tp is float else value
+    if tp is float:
+        try:
+            return float(value)
+        except OverflowError:  # an integer beyond float's range (JSON admits any number of digits)
+            raise RaconError(f"configuration key {path!r} must be a float, got {brief_value(value)}") from None
+    return value
 
 
 def apply_overrides(config: TrainConfig, overrides: Iterable[str]) -> TrainConfig:

@@ -40,6 +40,7 @@ from ..character import FOOT_BODIES, HAND_BODIES
 from ..character.skeleton import ASSET_PATH, load_skeleton
 from ..constants import CONTROL_HZ
 from ..errors import RaconError, RaconTypeError
+from ..limits import brief_value
 from ..options import Solver, check_choice
 from ..snapshot import arrays_state, check_arrays_state, load_arrays_state
 from ..warp_preload import preload_step_modules, preload_world_modules
@@ -116,9 +117,9 @@ class WorldConfig:
                     f"WorldConfig.{name} must be a whole number, got {value!r:.40} ({type(value).__name__})"
                 )
             if value <= 0:
-                raise RaconError(f"WorldConfig.{name} must be > 0, got {value}")
+                raise RaconError(f"WorldConfig.{name} must be > 0, got {brief_value(value)}")
             if value > high:
-                raise RaconError(f"WorldConfig.{name} must be <= {high} ({limit}), got {value}")
+                raise RaconError(f"WorldConfig.{name} must be <= {high} ({limit}), got {brief_value(value)}")
         check_choice(self.solver, Solver, "WorldConfig.solver")
         for name, low in (("pd_gain_scale", 0.0), ("ground_tolerance", 0.0), ("min_root_height", -math.inf)):
             value = getattr(self, name)

@@ -73,6 +73,12 @@ def test_from_dict_fills_defaults_and_keeps_optional_parts_off():
             r"'env\.retrieval\.fixed_weights\.head_z' must be float",
         ),
         ({"env": {"rewards": 3}}, TypeError, r"'env\.rewards' must be a mapping of RewardConfig fields"),
+        # JSON admits an integer of any length: one beyond float's range is refused, briefly
+        (
+            {"env": {"world": {"min_root_height": 10**400}}},
+            ValueError,
+            r"'env\.world\.min_root_height' must be a float, got a 401-digit integer$",
+        ),
     ],
 )
 def test_from_dict_errors_name_the_full_key_path(data, error, match):

@@ -909,14 +909,20 @@ def test_mutated_files_on_the_command_line_are_one_error_line(seeds, full_checkp
 
 
 _PEAK_LAUNCHER = (
-    "import atexit, os, resource, sys\n"
-    "atexit.register(lambda: open(os.environ['RACON_TEST_PEAK'], 'w').write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)))\n"
+    "import atexit, os, sys\n"
+    "def peak():\n"
+    "    hwm = next(line for line in open('/proc/self/status') if line.startswith('VmHWM:'))\n"
+    "    open(os.environ['RACON_TEST_PEAK'], 'w').write(hwm.split()[1])\n"
+    "atexit.register(peak)\n"
     "from racon_warp.cli import main\n"
     "sys.exit(main(sys.argv[1:]))"
 )
 """``racon`` that writes its own peak resident memory [KiB] to the file RACON_TEST_PEAK names at
-exit: the peak of that one child, which RUSAGE_CHILDREN (the largest child this test process
-ever waited for, other tests' training runs included) cannot give."""
+exit: VmHWM, the high-water mark of this process's own memory since its exec. Neither
+RUSAGE_CHILDREN (the largest child this test process ever waited for, other tests' training runs
+included) nor the child's RUSAGE_SELF can give it: Linux carries the parent's resident size at
+the fork into the child's ``ru_maxrss`` across the exec (at the end of the whole suite, 2.4 GiB
+for every child)."""
 
 
 def _racon_with_peak(tmp_path, *argv) -> tuple[subprocess.CompletedProcess, int]:
