@@ -9,7 +9,8 @@
 # the tree that `pip install --target` would make (none of these wheels has a .data folder or
 # needs an entry point for training), drops what training never imports (Warp's and Newton's
 # examples and tests, MuJoCo's studio: 60 MB), and packs the rest as one xz stream: 434 MB of
-# files in 111 MB, two parts that fit beside the checkout. USD and the test packages are not in
+# files in 111 MB, in as many parts as fit beside the checkout (two beside 7 MB, three beside the
+# 25 MB that the campaign's checkpoint makes it). USD and the test packages are not in
 # it: pxr is imported by Newton only inside a try (training uses MJCF), and the CUDA test suite
 # takes `.devsite/t` (plain wheels, 2 MB) in a later call.
 #
@@ -34,8 +35,9 @@ plat+=(--platform manylinux2014_x86_64 --platform manylinux1_x86_64)
 grep -qxF "/$out/" .git/info/exclude 2>/dev/null || echo "/$out/" >> .git/info/exclude
 work=$(mktemp -d); trap 'rm -rf "$work"' EXIT
 rm -rf "$out"; mkdir -p "$out/t" "$work/dl" "$work/site"
-python3 -m pip download -q "${plat[@]}" -d "$work/dl" "${train[@]}"
-python3 -m pip download -q "${plat[@]}" -d "$out/t" "${tests[@]}"
+# (a sandbox's pip configuration may name index folders that do not exist: those warnings go)
+python3 -m pip download -q "${plat[@]}" -d "$work/dl" "${train[@]}" 2> >(grep -v '^WARNING: Location' >&2)
+python3 -m pip download -q "${plat[@]}" -d "$out/t" "${tests[@]}" 2> >(grep -v '^WARNING: Location' >&2)
 for w in "$work"/dl/*.whl; do unzip -q -o "$w" -d "$work/site"; done
 # Training imports none of these (checked by tracing the imports of a CPU training run).
 rm -rf "$work"/site/{warp/examples,warp/tests,newton/tests,newton/examples/assets,mujoco/experimental}
@@ -55,5 +57,5 @@ echo "staged $(( total / 1000000 )) MB in $parts part(s) beside a $(( checkout /
 for k in $(seq 1 $((parts - 1))); do
   echo "  $k. carry [\"$out/p$k\"]  mkdir -p /tmp/ds && cp $out/p$k/part.* /tmp/ds/"
 done
-echo "  $parts. carry [\"$out/p$parts\"]  mkdir -p /tmp/ds && cp $out/p$parts/part.* /tmp/ds/ && bash kernels/gpu_train.sh install && cd /tmp/racon && bash kernels/gpu_train.sh start loco MINUTES && bash kernels/gpu_train.sh poll 150"
+echo "  $parts. carry [\"$out/p$parts\"]  mkdir -p /tmp/ds && cp $out/p$parts/part.* /tmp/ds/ && bash kernels/gpu_train.sh install && cd /tmp/racon && RESUME=\$OLDPWD/checkpoints/locomotion/model.pt bash kernels/gpu_train.sh start loco MINUTES && bash kernels/gpu_train.sh poll 150"
 echo "later calls: cd /tmp/racon && bash kernels/gpu_train.sh poll 220"
