@@ -65,6 +65,19 @@ def positive_int(text: str) -> int:
     return _whole_number(text, 1)
 
 
+def positive_int_up_to(maximum: int, limit: str):
+    """argparse type: a whole number in 1..``maximum``, the bound named ``limit`` in its refusal
+    (a count that sizes an allocation, such as the frames a play records)."""
+
+    def parse(text: str) -> int:
+        value = _whole_number(text, 1)
+        if value > maximum:
+            raise argparse.ArgumentTypeError(f"must be at most {maximum:,} ({limit}), got {text[:40]}")
+        return value
+
+    return parse
+
+
 def non_negative_float(text: str) -> float:
     """argparse type: a finite number >= 0 (``nan``, ``inf`` and negatives are refused)."""
     try:

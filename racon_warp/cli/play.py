@@ -14,8 +14,13 @@ from pathlib import Path
 
 from ..constants import CONTROL_HZ
 from ..errors import RaconError
-from .console import CompileNotice, LazyBar, add_command, device_name, positive_int
+from ..limits import MAX_SCRIPT_S
+from .console import CompileNotice, LazyBar, add_command, device_name, positive_int, positive_int_up_to
 from .inputs import check_played
+
+MAX_FRAMES = int(MAX_SCRIPT_S.value * CONTROL_HZ)
+"""Most control steps a play-like command records (``--frames``): an hour at 30 Hz, the longest
+script (the recording keeps every step of every character)."""
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -181,7 +186,11 @@ def _add_play_command(
     )
     p.add_argument("--max-speed", type=float, default=4.0, help="speed of a full stick deflection [m/s]")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--frames", type=positive_int, help=f"{frames} (default: the script's duration)")
+    p.add_argument(
+        "--frames",
+        type=positive_int_up_to(MAX_FRAMES, "an hour of control, MAX_SCRIPT_S"),
+        help=f"{frames}, at most {MAX_FRAMES:,} (default: the script's duration)",
+    )
     if out is not None:
         p.add_argument("--out", type=Path, required=True, help=f"output {out} (written atomically)")
         p.add_argument(

@@ -349,6 +349,15 @@ def test_bad_flags_are_one_line_without_usage(capsys, tmp_path):
         (("db", "frobnicate"), "invalid choice: 'frobnicate'"),
         (("train", "--config", "nope", "--out", tmp_path / "run"), "unknown config 'nope'"),
         (("db", "info", "dragons"), "unknown database 'dragons'"),
+        # the frames a play records size its recording: an hour of control at most, refused by name
+        (
+            ("play", "ckpt.pt", "--headless", "--frames", "1000000000000"),
+            "must be at most 108,000 (an hour of control, MAX_SCRIPT_S), got 1000000000000, argument --frames",
+        ),
+        (
+            ("export", "video", "ckpt.pt", "--script", "s.json", "--frames", "108001", "--out", tmp_path / "a.gif"),
+            "must be at most 108,000 (an hour of control, MAX_SCRIPT_S), got 108001, argument --frames",
+        ),
     ]:
         code, err = run(capsys, *argv)
         assert_one_error(code, err, needle)
