@@ -302,13 +302,27 @@ def test_preloads_load_exactly_what_the_build_and_first_step_use(device, monkeyp
 
         return run
 
+    listed, real_parallel = set(), warp_preload._load_in_parallel  # the world preload's list
+
+    def parallel_spy(modules):  # what the preload names, to tell a stray load from a listed one
+        modules = list(modules)
+        if phase["now"] == "preload":
+            listed.update((m.name, b if b is not None else m.options["block_dim"]) for m, _, b in modules)
+        return real_parallel(modules)
+
     monkeypatch.setattr(Module, "load", load_spy)
+    monkeypatch.setattr(warp_preload, "_load_in_parallel", parallel_spy)
     monkeypatch.setattr(world_module, "preload_world_modules", in_phase("preload", "build", real_world_preload))
     monkeypatch.setattr(world_module, "preload_step_modules", in_phase("step preload", "first step", real_step_preload))
     world = CharacterWorld(WorldConfig(), num_envs=4, device=device)
     monkeypatch.setattr(Module, "load", real_load)
     preloaded, step_preloaded = used["preload"], used["step preload"]
-    assert world.times.preload_modules == len(preloaded) > 40  # MuJoCo-Warp's closures, Newton's and ours
+    assert world.times.preload_modules == len(listed) > 40  # MuJoCo-Warp's closures, Newton's and ours
+    # a module the throwaway world loads itself, outside the list, compiles alone (on CUDA at
+    # 61cbc89 one did: 59 listed, 60 loaded; this names it)
+    assert preloaded == listed, (
+        f"loaded in the preload, not listed: {sorted(preloaded - listed)}; listed, not loaded: {sorted(listed - preloaded)}"
+    )
     assert used["build"] - preloaded == set(), "compiled alone in the build"
     assert len(step_preloaded - preloaded) <= 2, "the throwaway world named too few of the step's modules: " + str(
         sorted(step_preloaded - preloaded)
