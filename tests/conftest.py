@@ -4,6 +4,7 @@ the checkout. Only the CUDA variants skip on a machine without a GPU."""
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -24,6 +25,16 @@ present (``$RACON_TEST_MOTIONS``, by default ``shared/data/motions`` beside the 
 
 CUDA = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")
 DEVICES = [pytest.param("cpu"), pytest.param("cuda:0", marks=CUDA)]
+
+
+@pytest.fixture
+def fresh_log_handlers():
+    """main() adds a stderr handler per call; drop them so captured streams don't leak (modules
+    that call main() many times use it: ``pytestmark = [pytest.mark.usefixtures("fresh_log_handlers")]``)."""
+    logger = logging.getLogger("racon_warp")
+    before = list(logger.handlers)
+    yield
+    logger.handlers[:] = before
 
 
 def motion_file(rel: str) -> Path:

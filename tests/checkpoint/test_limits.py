@@ -5,8 +5,6 @@ line naming the file, with exit status 2, before anything is built from the bad 
 
 from __future__ import annotations
 
-import logging
-
 import pytest
 import torch
 
@@ -15,15 +13,10 @@ from racon_warp.learning.checkpoint import CheckpointError, check_rng_state, loa
 from ..cli.test_user_errors import assert_one_error, run
 from ..conftest import motion_file, trainer_of
 
-pytestmark = pytest.mark.slow  # builds worlds and plays or evaluates through them
-
-
-@pytest.fixture(autouse=True)
-def _fresh_log_handlers():
-    logger = logging.getLogger("racon_warp")
-    before = list(logger.handlers)
-    yield
-    logger.handlers[:] = before
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.usefixtures("fresh_log_handlers"),
+]  # builds worlds and plays or evaluates through them
 
 
 @pytest.fixture(scope="module")

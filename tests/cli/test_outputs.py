@@ -3,7 +3,6 @@ the user's files stay byte for byte."""
 
 from __future__ import annotations
 
-import logging
 import os
 import time
 
@@ -15,13 +14,7 @@ from racon_warp.cli import main
 from ..conftest import motion_file
 from ..readers.test_hostile_files import refused
 
-
-@pytest.fixture(autouse=True)
-def _fresh_log_handlers():
-    logger = logging.getLogger("racon_warp")
-    before = list(logger.handlers)
-    yield
-    logger.handlers[:] = before
+pytestmark = pytest.mark.usefixtures("fresh_log_handlers")
 
 
 def test_a_user_npz_with_database_member_names_is_not_replaced(tmp_path, capsys):

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import gzip
 import json
-import logging
 import os
 import subprocess
 import sys
@@ -31,17 +30,11 @@ from racon_warp.limits import MAX_MESSAGE_CHARS
 from ..cli.test_user_errors import assert_one_error
 from ..conftest import ROOT, motion_file
 
+pytestmark = pytest.mark.usefixtures("fresh_log_handlers")
+
 PEAK_BYTES = 512 << 20
 """Most memory [bytes] any fast hostile case may trace (Python objects and numpy arrays)."""
 SLOW = pytest.mark.skipif(not os.environ.get("RACON_SLOW"), reason="the issue's full-size files: set RACON_SLOW=1")
-
-
-@pytest.fixture(autouse=True)
-def _fresh_log_handlers():
-    logger = logging.getLogger("racon_warp")
-    before = list(logger.handlers)
-    yield
-    logger.handlers[:] = before
 
 
 def refused(capsys, needle: str, *argv) -> int:

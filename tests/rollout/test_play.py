@@ -2,7 +2,6 @@
 USD and video export of the rollout, and bad input. CLI calls run in-process."""
 
 import json
-import logging
 import re
 import time
 
@@ -21,18 +20,12 @@ from racon_warp.fileio.marks import MARK, written_by_racon
 
 from ..conftest import motion_file, trainer_of
 
-pytestmark = pytest.mark.slow  # builds worlds and trains, plays or evaluates through them
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.usefixtures("fresh_log_handlers"),
+]  # builds worlds and trains, plays or evaluates through them
 
 POS_TOL = 1e-4  # [m]
-
-
-@pytest.fixture(autouse=True)
-def _fresh_log_handlers():
-    """main() adds a stderr handler per call; drop them so captured streams don't leak."""
-    logger = logging.getLogger("racon_warp")
-    before = list(logger.handlers)
-    yield
-    logger.handlers[:] = before
 
 
 @pytest.fixture(scope="module")
