@@ -56,6 +56,11 @@ def refused(capsys, needle: str, *argv) -> int:
     return peak
 
 
+def refused_build(capsys, tmp_path, path, needle: str) -> int:
+    """``racon db build x --from PATH --out TMP/x.npz`` refused as :func:`refused` asserts."""
+    return refused(capsys, needle, "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+
+
 # -- motion files -------------------------------------------------------------------------------
 def test_a_gzip_of_empty_deepmimic_frames_is_refused_before_parsing(tmp_path, capsys):
     """The issue's 233 KB gzip parsed into millions of empty lists (6.25 GB); the brackets are
@@ -63,16 +68,11 @@ def test_a_gzip_of_empty_deepmimic_frames_is_refused_before_parsing(tmp_path, ca
     path = tmp_path / "empty.txt.gz"
     path.write_bytes(gzip.compress(b'{"Loop": "none", "Frames": [' + b"[]," * 10_000_000 + b"[]]}", 9))
     assert path.stat().st_size < 300_000
-    refused(
+    refused_build(
         capsys,
-        f"{path}: 10000001 frames is more than the 500000 accepted for one motion (MAX_MOTION_FRAMES)",
-        "db",
-        "build",
-        "x",
-        "--from",
+        tmp_path,
         path,
-        "--out",
-        tmp_path / "x.npz",
+        f"{path}: 10000001 frames is more than the 500000 accepted for one motion (MAX_MOTION_FRAMES)",
     )
 
 
@@ -80,16 +80,11 @@ def test_deepmimic_rows_of_few_characters_are_refused_before_parsing(tmp_path, c
     """Values beyond what the frame budget can hold (the issue's 80 MB of ``[0,0,...]`` rows)."""
     path = tmp_path / "zeros.txt"
     path.write_text('{"Frames": [[' + "0," * 30_000_000 + "0]]}")
-    refused(
+    refused_build(
         capsys,
-        f"{path}: 30000000 values or more, beyond 500000 frames of 44 numbers (MAX_MOTION_FRAMES)",
-        "db",
-        "build",
-        "x",
-        "--from",
+        tmp_path,
         path,
-        "--out",
-        tmp_path / "x.npz",
+        f"{path}: 30000000 values or more, beyond 500000 frames of 44 numbers (MAX_MOTION_FRAMES)",
     )
 
 
@@ -102,17 +97,7 @@ def test_deepmimic_values_are_numbers(tmp_path, capsys, value, shown):
     frames["Frames"][3][7] = value
     path = tmp_path / "walk.txt"
     path.write_text(json.dumps(frames))
-    refused(
-        capsys,
-        f"{path}: frame 3: value 7 must be a number, got {shown}",
-        "db",
-        "build",
-        "x",
-        "--from",
-        path,
-        "--out",
-        tmp_path / "x.npz",
-    )
+    refused_build(capsys, tmp_path, path, f"{path}: frame 3: value 7 must be a number, got {shown}")
 
 
 def _bvh_hierarchy() -> str:
@@ -124,30 +109,12 @@ def test_a_bvh_is_parsed_without_a_python_object_per_value(tmp_path, capsys):
     and the text, not 3 M Python strings (a 224 MB file took 6.8 GB as words)."""
     path = tmp_path / "short.bvh"
     path.write_text(_bvh_hierarchy() + "MOTION\nFrames: 500000\nFrame Time: 0.01\n" + "0 0 0 0 0 0\n" * 499_000)
-    peak = refused(
-        capsys,
-        f"{path}: frame 499000: file ends early (500000 frames of 6 channels announced)",
-        "db",
-        "build",
-        "x",
-        "--from",
-        path,
-        "--out",
-        tmp_path / "x.npz",
+    peak = refused_build(
+        capsys, tmp_path, path, f"{path}: frame 499000: file ends early (500000 frames of 6 channels announced)"
     )
     assert peak < 120 << 20, peak
     path.write_text(_bvh_hierarchy() + "MOTION\nFrames: 100000000\nFrame Time: 0.01\n0 0 0 0 0 0\n")
-    refused(
-        capsys,
-        f"{path}: 100000000 frames is more than the 500000 accepted",
-        "db",
-        "build",
-        "x",
-        "--from",
-        path,
-        "--out",
-        tmp_path / "x.npz",
-    )
+    refused_build(capsys, tmp_path, path, f"{path}: 100000000 frames is more than the 500000 accepted")
 
 
 def test_a_compressed_amass_file_of_zeros_loads(tmp_path):
@@ -263,7 +230,7 @@ def test_a_database_build_is_checked_against_memory_as_its_motions_load(tmp_path
     monkeypatch.setattr(database, "BUILD_BYTES_PER_FRAME", 1 << 40)  # a machine far too small for this database
     monkeypatch.setattr(MotionDatabase, "build", lambda *a, **k: pytest.fail("the database was built"))
     path = motion_file("deepmimic/humanoid3d_run.txt")
-    refused(capsys, f"{path}: a database of", "db", "build", "x", "--from", path, "--out", tmp_path / "x.npz")
+    refused_build(capsys, tmp_path, path, f"{path}: a database of")
 
 
 @pytest.mark.parametrize("folder", ["/", "/usr", "/etc", "~"])
@@ -299,16 +266,8 @@ def test_a_memory_error_while_reading_is_one_line_naming_the_file(tmp_path, caps
 
     monkeypatch.setattr(deepmimic, "local_rotations_to_dofs", exhausted)
     path = motion_file("deepmimic/humanoid3d_walk.txt")
-    refused(
-        capsys,
-        f"{path}: out of memory (the machine could not allocate what this file asks for)",
-        "db",
-        "build",
-        "x",
-        "--from",
-        path,
-        "--out",
-        tmp_path / "x.npz",
+    refused_build(
+        capsys, tmp_path, path, f"{path}: out of memory (the machine could not allocate what this file asks for)"
     )
 
 
