@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -35,6 +36,24 @@ def fresh_log_handlers():
     before = list(logger.handlers)
     yield
     logger.handlers[:] = before
+
+
+def _default_sigterm(signum, frame):
+    raise AssertionError("SIGTERM reached the default handler (it would have killed the process)")
+
+
+@pytest.fixture
+def signals_as_at_a_terminal():
+    """SIGINT raising KeyboardInterrupt, as in a process started at a terminal, whatever the suite
+    was started with (a job started with '&' from a script has SIGINT ignored, and so would the
+    code under test); SIGTERM failing the test where it would have killed the process. Both are
+    put back afterwards."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _default_sigterm)
+    yield {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: _default_sigterm}
+    for s, handler in saved.items():
+        signal.signal(s, handler)
 
 
 def motion_file(rel: str) -> Path:

@@ -9,6 +9,7 @@ output file.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -17,6 +18,9 @@ from ..errors import RaconError
 from ..limits import MAX_SCRIPT_S
 from .console import CompileNotice, LazyBar, add_command, device_name, positive_int, positive_int_up_to
 from .inputs import check_played
+from .signals import StopRequest
+
+log = logging.getLogger(__name__)
 
 MAX_FRAMES = int(MAX_SCRIPT_S.value * CONTROL_HZ)
 """Most control steps a play-like command records (``--frames``): an hour at 30 Hz, the longest
@@ -103,18 +107,25 @@ def cmd_play(args) -> int:
         with CompileNotice(enabled=not args.quiet):
             session = _open_session(args, script, record=False)
         t0 = time.perf_counter()
-        if args.web:
-            from ..export.web import run_web_viewer
-
+        # Ctrl-C or kill ends a play as closing the window does: the log and summary are still written
+        with StopRequest() as stop:
             try:
-                run_web_viewer(
-                    session, script, max_speed=args.max_speed, host=args.host, port=args.port, num_steps=args.frames
-                )
-            except KeyboardInterrupt:  # how a served play ends: the log and summary are still written
-                pass
-        else:
-            run_viewer(session, script, max_speed=args.max_speed)
+                if args.web:
+                    from ..export.web import run_web_viewer
+
+                    run_web_viewer(
+                        session, script, max_speed=args.max_speed, host=args.host, port=args.port,
+                        num_steps=args.frames, should_stop=lambda: stop.requested is not None,
+                    )  # fmt: skip
+                else:
+                    run_viewer(
+                        session, script, max_speed=args.max_speed, should_stop=lambda: stop.requested is not None
+                    )
+            except KeyboardInterrupt:  # a second Ctrl-C: the frame in progress is abandoned, the rest still written
+                stop.requested = stop.requested or "SIGINT"
         stepped_s = time.perf_counter() - t0
+        if stop.requested is not None:
+            log.info("%s: the play ends after %d steps", stop.requested, session.step_count)
     if args.log is not None:
         text = "".join(e.to_json() + "\n" for e in session.retrievals).encode()
         atomic_write(args.log, lambda f: f.write(text))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -173,11 +173,13 @@ def run_viewer(
     max_speed: float = 4.0,
     camera_distance: float = 4.0,
     viewer=None,
+    should_stop: Callable[[], bool] = lambda: False,
 ) -> None:
     """Newton's GL viewer (or ``viewer``, any object with ViewerGL's methods used here) steered
     by keyboard or gamepad through :class:`ViewerControls`; with a script, the script drives the
     commands. Shows the first character and its ghost, coloured by database, the camera
-    following it. Returns when the window closes."""
+    following it. Returns when the window closes or ``should_stop()`` says so (read once a
+    frame: ``racon play`` answers Ctrl-C and SIGTERM with it)."""
     import warp as wp
 
     from .scene import DisplayScene
@@ -198,7 +200,7 @@ def run_viewer(
         ", ".join(f"{i + 1} {n}" for i, n in enumerate(names[:9])),
     )
     target = np.zeros(3)
-    while viewer.is_running():
+    while viewer.is_running() and not should_stop():
         camera_yaw = math.radians(viewer.camera.yaw)
         if not viewer.is_paused():
             k = session.step_count

@@ -32,7 +32,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -294,12 +294,14 @@ _SHOWN = ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot", "database", "c
 
 def run_web_viewer(
     session: PlaySession, script=None, max_speed: float = 4.0, host: str = "127.0.0.1", port: int = 8080, num_steps: int | None = None, viewer=None,
+    should_stop: Callable[[], bool] = lambda: False,
 ) -> None:  # fmt: skip
     """Serve the play session on ``host:port`` (or drive ``viewer``, a ``ViewerViser``) until
-    ``num_steps`` control steps ran (None: until Ctrl-C, which ends it cleanly), paced to real
-    time. With ``script``, the script drives the commands. Shows the first
-    :data:`MAX_SHOWN` characters, character k shifted by k x :data:`CHARACTER_SPACING_M` along
-    y (they share the simulation's origin); the camera and the stick follow the first."""
+    ``num_steps`` control steps ran (None: no limit) or ``should_stop()`` says so (read once a
+    frame: ``racon play`` answers Ctrl-C and SIGTERM with it), paced to real time. With
+    ``script``, the script drives the commands. Shows the first :data:`MAX_SHOWN` characters,
+    character k shifted by k x :data:`CHARACTER_SPACING_M` along y (they share the simulation's
+    origin); the camera and the stick follow the first."""
     import warp as wp
 
     from .scene import DisplayScene
@@ -334,7 +336,7 @@ def run_web_viewer(
              viewer.url, viewer.server.get_port(), viewer.server.get_port(), viewer.server.get_port())  # fmt: skip
     next_s = time.perf_counter()
     try:
-        while viewer.is_running() and (num_steps is None or session.step_count < num_steps):
+        while viewer.is_running() and (num_steps is None or session.step_count < num_steps) and not should_stop():
             if viewer.should_step():
                 k = session.step_count
                 if track is not None:

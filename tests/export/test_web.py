@@ -208,6 +208,49 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _sigint_as_at_a_terminal() -> None:
+    """In the child before exec: SIGINT delivered, as when racon is started at a terminal (a
+    suite started with '&' from a script has it ignored, and the child would inherit that)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def serve(checkpoint, tmp_path, *extra):
+    """``racon play --web`` of the untrained checkpoint on both databases in a child process,
+    its stderr in ``tmp_path/play.err``; returns the process and a reader of that log. The child
+    dumps every thread's stack on SIGABRT (faulthandler), which :func:`ended` sends to a play that
+    does not end."""
+    err_path = tmp_path / "play.err"
+    env = {**os.environ, "PYTHONPATH": str(Path(racon_warp.__file__).parents[1]), "PYTHONFAULTHANDLER": "1"}
+    argv = [sys.executable, "-m", "racon_warp.cli", "play", str(checkpoint / "ckpt.pt"), "--web", "--port", str(free_port()),
+            "--db", str(checkpoint / "locomotion.npz"), str(checkpoint / "cartwheel.npz"), "--log", str(tmp_path / "retrievals.jsonl"), "--num-envs", "2", *extra]  # fmt: skip
+    with open(err_path, "w") as err:
+        play = subprocess.Popen(
+            argv,
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+            env=env,
+            cwd=tmp_path,
+            preexec_fn=_sigint_as_at_a_terminal,
+        )
+    return play, lambda: err_path.read_text()
+
+
+def ended(play, log, sent: signal.Signals, timeout_s: float = 60.0) -> str:
+    """Send ``sent`` to the play and return its stdout once it exited; a play still running
+    after ``timeout_s`` fails the test with its threads' stacks."""
+    play.send_signal(sent)
+    try:
+        out, _ = play.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        play.send_signal(signal.SIGABRT)
+        play.communicate(timeout=30)
+        raise AssertionError(
+            f"the play ran on {timeout_s:.0f} s after {sent.name}; its log and stacks:\n{log()[-6000:]}"
+        ) from None
+    return out
+
+
 @CHROMIUM
 @VISER
 def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
@@ -217,14 +260,8 @@ def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
     the second database, and the character turns its colour. Ctrl-C ends the play, exit 0."""
     from racon_warp.export.style import database_color
 
-    err_path = tmp_path / "play.err"
-    env = {**os.environ, "PYTHONPATH": str(Path(racon_warp.__file__).parents[1])}
-    argv = [sys.executable, "-m", "racon_warp.cli", "play", str(checkpoint / "ckpt.pt"), "--web", "--port", str(free_port()),
-            "--db", str(checkpoint / "locomotion.npz"), str(checkpoint / "cartwheel.npz"), "--log", str(tmp_path / "retrievals.jsonl"), "--num-envs", "2"]  # fmt: skip
-    with open(err_path, "w") as err:
-        play = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True, env=env, cwd=tmp_path)
+    play, log = serve(checkpoint, tmp_path)
     try:
-        log = lambda: err_path.read_text()  # noqa: E731
         url = wait_for(
             lambda: (m := re.search(r"play in a browser: (http://\S+)", log())) and m[1],
             PAGE_TIMEOUT_S,
@@ -267,8 +304,7 @@ def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
                 "the character in the second database's colour",
                 log=log,
             )
-        play.send_signal(signal.SIGINT)
-        out, _ = play.communicate(timeout=60)
+        out = ended(play, log, signal.SIGINT)  # Ctrl-C
     finally:
         if play.poll() is None:
             play.kill()
@@ -278,3 +314,22 @@ def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
         out.startswith("played ") and "x 2 characters" in out and "retrievals: locomotion" in out and "cartwheel" in out
     ), out
     assert "Traceback" not in log() and "viser" not in out  # viser's banner kept off stdout
+
+
+@VISER
+def test_kill_ends_a_served_play_like_ctrl_c(checkpoint, tmp_path):
+    """SIGTERM (``kill PID``: a play served in the background, a container's stop) ends a served
+    play as Ctrl-C does, with no browser connected: exit 0, the summary, the log written, and a
+    line naming the signal."""
+    play, log = serve(checkpoint, tmp_path)
+    try:
+        wait_for(lambda: "step 0: command 0 deg" in log(), PAGE_TIMEOUT_S, "the first step in the play log")
+        out = ended(play, log, signal.SIGTERM)
+    finally:
+        if play.poll() is None:
+            play.kill()
+            play.wait()
+    assert play.returncode == 0, log()
+    assert out.startswith("played ") and "x 2 characters" in out and "retrievals: locomotion" in out, out
+    assert re.search(r"SIGTERM: the play ends after \d+ steps", log()) and "Traceback" not in log(), log()
+    assert (tmp_path / "retrievals.jsonl").read_text().count("\n") >= 2  # each character's first retrieval

@@ -534,3 +534,36 @@ def test_every_play_like_command_watches_for_kernel_compiles(setup, tmp_path, ca
         assert main(argv) == 0, capsys.readouterr().err
         assert len(started) == phases and all(n.enabled for n in started), argv
         capsys.readouterr()
+
+
+@pytest.mark.parametrize("sent", ["SIGINT", "SIGTERM"])
+def test_ctrl_c_or_kill_ends_a_viewed_play_like_closing_its_window(
+    setup, tmp_path, capsys, monkeypatch, signals_as_at_a_terminal, sent
+):
+    """A signal in the middle of a frame (here: while the frame is drawn) ends ``racon play``
+    after that frame: exit 0, the summary, the --log written, the viewer closed, and a line that
+    says which signal ended it. A KeyboardInterrupt raised where the signal landed would have
+    been lost inside a __del__ now and then (a served play that ran on after its Ctrl-C)."""
+    import signal
+
+    from racon_warp.export import viewer as viewer_module
+
+    monkeypatch.setattr(viewer_module, "check_viewer_available", lambda: None)
+    viewer = FakeViewer(10**6, presses={}, held=lambda k: set())
+    end_frame = viewer.end_frame
+
+    def end_frame_signalled():
+        end_frame()
+        if viewer.frame == 12:
+            signal.raise_signal(getattr(signal, sent))
+
+    viewer.end_frame = end_frame_signalled
+    real = viewer_module.run_viewer
+    monkeypatch.setattr(viewer_module, "run_viewer", lambda *a, **k: real(*a, viewer=viewer, **k))
+    log = tmp_path / "retrievals.jsonl"
+    assert main(["play", setup["ckpt"], "--db", *setup["dbs"], "--log", str(log), "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    assert viewer.closed and viewer.frame == 12
+    assert out.startswith("played 12 steps (0.4 s) x 1 character") and f"; log {log}" in out, out
+    assert f"{sent}: the play ends after 12 steps" in err, err
+    assert log.read_text().count("\n") >= 1  # the retrieval at step 0

@@ -1,0 +1,55 @@
+"""Ctrl-C and ``kill`` as a request to end an open-ended command (a play in a viewer or a
+browser) cleanly: the command finishes its frame, then writes its log and summary.
+
+Python's own Ctrl-C raises ``KeyboardInterrupt`` wherever the main thread happens to be, and one
+raised inside a ``__del__`` or a weakref callback (Warp frees arrays that way on every step) is
+printed as "Exception ignored" and lost, so a single Ctrl-C could leave a play running. Here the
+signal only sets a flag that the loop reads once a frame; a second signal raises
+``KeyboardInterrupt`` at once, for a loop that no longer comes round.
+"""
+
+from __future__ import annotations
+
+import signal
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""Ctrl-C at the terminal, and ``kill PID`` (a served play in the background, a container's stop)."""
+
+
+class StopRequest:
+    """``with StopRequest() as stop: while not stop.requested: ...``; ``stop.requested`` names the
+    first signal (``"SIGINT"``, ``"SIGTERM"``), else ``None``.
+
+    A signal that was ignored when the block began stays ignored: a job started with ``&`` from a
+    script has SIGINT ignored by its shell, and Ctrl-C meant for the script must not end it.
+    Handlers are installed in the main thread only (elsewhere the block changes nothing)."""
+
+    def __init__(self, signals: tuple[signal.Signals, ...] = STOP_SIGNALS):
+        self.signals = signals
+        self.requested: str | None = None
+        self._previous: dict[signal.Signals, object] = {}
+
+    def _handle(self, signum: int, frame) -> None:
+        if self.requested is not None:  # the second: the loop did not come round to the first
+            raise KeyboardInterrupt
+        self.requested = signal.Signals(signum).name
+
+    def __enter__(self) -> StopRequest:
+        for sig in self.signals:
+            try:
+                previous = signal.getsignal(sig)
+                if previous is signal.SIG_IGN:
+                    continue
+                signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: signals stay as they are
+                return self
+            self._previous[sig] = previous
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous if previous is not None else signal.SIG_DFL)
+        self._previous.clear()
+
+
+__all__ = ["STOP_SIGNALS", "StopRequest"]
