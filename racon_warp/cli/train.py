@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -21,6 +22,7 @@ from .console import (
     positive_int,
 )
 from .inputs import check_checkpoint_path, check_databases
+from .signals import StopRequest
 
 log = logging.getLogger(__name__)
 
@@ -257,18 +259,35 @@ def cmd_train(args) -> int:
             sys.stdout.flush()
 
     limit = args.time_limit_min * 60 if args.time_limit_min else None
-    runner.learn(args.iterations, progress=progress, checkpoint_every=args.checkpoint_every, time_limit_s=limit)
+    # Ctrl-C or SIGTERM (a scheduler's notice, a preempted machine): the iteration in progress ends,
+    # model_last.pt is saved, and the run can be resumed from it; a second one stops at once, unsaved
+    with StopRequest() as stop:
+        stopped = runner.learn(
+            args.iterations, progress=progress, checkpoint_every=args.checkpoint_every, time_limit_s=limit,
+            should_stop=lambda: stop.requested is not None,
+        )  # fmt: skip
     bar.close()
     notice.stop()
+    last = Path(args.out) / "model_last.pt"
     if rank == 0:
         s = runner.stats
-        print(
-            f"{config.name}: iterations {start + 1}-{runner.iteration} on {world} process(es), N={args.num_envs} per process; "
-            f"{s['perf/env_steps_per_s']:.0f} env-steps/s end to end, {s['perf/env_only_steps_per_s']:.0f} with learning excluded; "
-            f"checkpoint {Path(args.out) / 'model_last.pt'}"
-        )
+        ran = (
+            f"iterations {start + 1}-{runner.iteration} on {world} process(es), N={args.num_envs} per process; "
+            f"{s['perf/env_steps_per_s']:.0f} env-steps/s end to end, {s['perf/env_only_steps_per_s']:.0f} with learning excluded"
+            if runner.iteration > start else f"no iteration ran (stopped before iteration {start + 1})"
+        )  # fmt: skip
+        print(f"{config.name}: {ran}; checkpoint {last}")
+        if stopped == "stop requested":
+            log.info(
+                "%s: stopped after iteration %d; continue with --resume %s",
+                stop.requested or "another rank's signal",
+                runner.iteration,
+                last,
+            )
     if world > 1:
         torch.distributed.destroy_process_group()
+    if stopped == "stop requested":
+        return 128 + int(getattr(signal, stop.requested or "SIGTERM"))  # as a shell reports a signal: 130, 143
     return 0
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -426,15 +427,29 @@ class Trainer:
         return stats
 
     def learn(
-        self, iterations: int, progress=None, checkpoint_every: int = 50, time_limit_s: float | None = None
-    ) -> None:
-        """Run ``iterations`` iterations (fewer if ``time_limit_s`` [s] of wall time runs out
-        first), checkpointing every ``checkpoint_every`` and at the end."""
+        self,
+        iterations: int,
+        progress=None,
+        checkpoint_every: int = 50,
+        time_limit_s: float | None = None,
+        should_stop: Callable[[], bool] = lambda: False,
+    ) -> str | None:
+        """Run ``iterations`` iterations, checkpointing every ``checkpoint_every`` and at the end
+        (``model_last.pt``, a complete state to resume from). Fewer when ``time_limit_s`` [s] of
+        wall time runs out or ``should_stop()`` says so (``racon train``: Ctrl-C, SIGTERM), both
+        read between iterations; returns why it stopped early (``"time limit"``, ``"stop
+        requested"``) or None. Under torchrun the ranks decide together, so all stop after the
+        same iteration (one rank stopping alone would leave the others waiting in a collective)."""
         t0 = time.perf_counter()
         good, rollbacks = self.checkpoints.rollback_point(), 0
+        stopped = None
         for _ in range(iterations):
-            if time_limit_s is not None and time.perf_counter() - t0 > time_limit_s:
+            stopped = self._stop_reason(
+                time_limit_s is not None and time.perf_counter() - t0 > time_limit_s, should_stop()
+            )
+            if stopped == "time limit":
                 log.info("time limit of %.0f s reached after iteration %d", time_limit_s, self.iteration)
+            if stopped is not None:
                 break
             try:
                 stats = self.run_iteration()
@@ -456,6 +471,15 @@ class Trainer:
         if self.out_dir is not None and self.rank == 0:
             self.checkpoints.save(self.out_dir / "model_last.pt")
         self.logger.flush()
+        return stopped
+
+    def _stop_reason(self, time_up: bool, requested: bool) -> str | None:
+        """Why to stop before the next iteration, agreed by every rank (the largest vote wins)."""
+        if self.world_size > 1:
+            votes = torch.tensor([float(time_up), float(requested)], device=self.device)
+            torch.distributed.all_reduce(votes, op=torch.distributed.ReduceOp.MAX)
+            time_up, requested = bool(votes[0]), bool(votes[1])
+        return "stop requested" if requested else "time limit" if time_up else None
 
 
 def parameter_checksum(module: torch.nn.Module) -> float:

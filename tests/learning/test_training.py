@@ -417,6 +417,49 @@ def test_cli_train_resume_and_bad_input(db_files, tmp_path):
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
+def test_learning_stops_between_iterations_when_asked_or_out_of_time(racon_runner):
+    """``learn`` reads the time limit and the stop request before each iteration, never inside
+    one, and says which ended it (None: all iterations ran)."""
+    start = racon_runner.iteration
+    assert racon_runner.learn(3, time_limit_s=0.0) == "time limit" and racon_runner.iteration == start
+    stopped = racon_runner.learn(3, should_stop=lambda: racon_runner.iteration > start)
+    assert stopped == "stop requested" and racon_runner.iteration == start + 1
+    assert racon_runner.learn(1, should_stop=lambda: racon_runner.iteration > start + 1) is None  # asked after the last
+    assert racon_runner.iteration == start + 2
+
+
+def test_sigterm_stops_training_after_its_iteration_and_saves_a_run_to_resume(
+    db_files, tmp_path, monkeypatch, capsys, signals_as_at_a_terminal
+):
+    """SIGTERM (a scheduler's notice, a preempted machine) or Ctrl-C during an iteration: that
+    iteration ends, model_last.pt holds it, the line says how to go on, and the exit status is
+    the shell's for the signal (143); the run then resumes from there."""
+    import signal
+
+    from racon_warp.cli import main
+    from racon_warp.learning.trainer import Trainer
+
+    real = Trainer.run_iteration
+
+    def run_iteration(self):
+        if self.iteration == 1:
+            signal.raise_signal(signal.SIGTERM)  # in the middle of the second iteration
+        return real(self)
+
+    monkeypatch.setattr(Trainer, "run_iteration", run_iteration)
+    out = tmp_path / "run"
+    base = ["train", "--config", "racon-fixed-retriever", "--num-envs", "4", "--out", str(out), "--databases", *db_files,
+            "--steps-per-iteration", str(STEPS), "--quiet"]  # fmt: skip
+    assert main([*base, "--iterations", "5"]) == 128 + signal.SIGTERM
+    err = capsys.readouterr().err
+    assert f"SIGTERM: stopped after iteration 2; continue with --resume {out / 'model_last.pt'}" in err, err
+    assert load_checkpoint(out / "model_last.pt")["iteration"] == 2
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 2
+    monkeypatch.setattr(Trainer, "run_iteration", real)
+    assert main([*base, "--iterations", "1", "--resume", str(out / "model_last.pt")]) == 0
+    assert load_checkpoint(out / "model_last.pt")["iteration"] == 3
+
+
 def test_a_run_folder_is_claimed_only_by_its_own_run(tmp_path):
     """Another run's checkpoints are never pruned or replaced: --out into their folder is refused
     unless --resume continues that run; --overwrite deletes exactly the run's files."""
