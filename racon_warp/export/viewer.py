@@ -190,6 +190,7 @@ def run_viewer(
         viewer = ViewerGL()
     scene = DisplayScene(device=str(session.env.device))
     viewer.set_model(scene.model)
+    viewer.set_world_offsets((0.0, 0.0, 0.0))  # the ghost where the character is: Newton spreads worlds apart
     names = session.database_names
     controls = ViewerControls(names, max_speed, scripted=script is not None)
     track = script.track(10**7) if script is not None else None

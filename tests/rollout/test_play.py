@@ -421,6 +421,9 @@ class FakeViewer:
     def set_model(self, model):
         self.model = model
 
+    def set_world_offsets(self, spacing):
+        self.world_spacing = tuple(spacing)
+
     def is_running(self):
         for key in self.presses.get(self.frame, ()):
             self.callback(key, 0)
@@ -462,6 +465,7 @@ def test_viewer_loop_steers_switches_and_draws(setup, monkeypatch):
     viewer = FakeViewer(40, presses={0: ["plus"] * 4, 20: ["_3"]}, held=lambda k: {"up"} if k < 10 else {"up", "right"})
     run_viewer(session, viewer=viewer, max_speed=4.0)
     assert viewer.closed and len(viewer.logged) == 40 and session.step_count == 40
+    assert viewer.world_spacing == (0.0, 0.0, 0.0)  # the ghost drawn where it is (Newton's default spreads worlds)
     assert float(runner.env.commands.speed[0]) == pytest.approx(1.0)  # four presses of + (0.25 m/s each)
     # camera looking along +y: up + right walks diagonally between +y and +x
     np.testing.assert_allclose(runner.env.commands.direction[0].numpy(), [np.sqrt(0.5), np.sqrt(0.5)], atol=1e-6)
