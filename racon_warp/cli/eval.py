@@ -111,7 +111,7 @@ def add_evaluation_arguments(p, suite: str) -> None:
 def cmd_eval(args) -> int:
     from ..evaluation.table import UNITS, json_ready, markdown, paper_tables
     from ..fileio.files import check_output_file
-    from ..fileio.marks import MARK, written_by_racon
+    from ..fileio.marks import MARK, MARK_KEY, written_by_racon
 
     # Everything checkable is checked before any simulation starts.
     if args.out is not None:
@@ -125,7 +125,7 @@ def cmd_eval(args) -> int:
     report = evaluate_with_progress(args, "eval", show=not (args.quiet or args.json))
     report["tables"] = paper_tables(report)
     report["units"] = UNITS
-    report["written_by"] = MARK
+    report[MARK_KEY] = MARK
     text = json.dumps(json_ready(report), indent=1, allow_nan=False)  # undefined metrics are null
     table = markdown(report)
     if args.out is not None:

@@ -17,6 +17,7 @@ from .play import _add_play_command, _load_script, _play_rollout, _progress
 def cmd_export(args) -> int:
     from ..errors import RaconError
     from ..fileio.files import check_output_file
+    from ..fileio.marks import written_by_racon
     from ..learning.policy import export_policies, load_policy, policy_files
 
     out = Path(args.out)
@@ -26,7 +27,7 @@ def cmd_export(args) -> int:
     for name in policy_files(
         policy, onnx=not args.no_onnx
     ):  # before anything is written: none of them replaced unasked
-        check_output_file(out / name, "policy", overwrite=args.overwrite, make_folder=True)
+        check_output_file(out / name, "policy", overwrite=args.overwrite, make_folder=True, ours=written_by_racon)
     for path in export_policies(policy, args.out, onnx=not args.no_onnx):
         print(path)
     return 0
@@ -35,6 +36,7 @@ def cmd_export(args) -> int:
 def cmd_export_checkpoint(args) -> int:
     from ..errors import RaconError
     from ..fileio.files import check_output_file
+    from ..fileio.marks import MARK, MARK_KEY, written_by_racon
     from ..learning.checkpoint import (
         checkpoint_file,
         compact_checkpoint,
@@ -42,12 +44,14 @@ def cmd_export_checkpoint(args) -> int:
         save_checkpoint,
     )
 
-    out = check_output_file(args.out, "checkpoint", suffixes=(".pt",), overwrite=args.overwrite)
+    out = check_output_file(
+        args.out, "checkpoint", suffixes=(".pt",), overwrite=args.overwrite, ours=written_by_racon
+    )  # an earlier compact export is replaced; a training checkpoint (no mark) only with --overwrite
     source = checkpoint_file(args.checkpoint)
     if out.resolve() == source.resolve():
         raise RaconError(f"--out {out} is the checkpoint being compacted: write the compact form to another file")
     ckpt = load_checkpoint(source)
-    path = save_checkpoint(compact_checkpoint(ckpt), out, keep_last=None)
+    path = save_checkpoint({**compact_checkpoint(ckpt), MARK_KEY: MARK}, out, keep_last=None)
     print(
         f"{path} ({path.stat().st_size / 1e6:.1f} MB, iteration {ckpt['iteration']}, config {ckpt['config']['name']!r})"
     )
@@ -111,7 +115,11 @@ def add_export_parser(sub, formatter) -> None:
     policy.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     policy.add_argument("--out", required=True, help="output folder")
     policy.add_argument("--no-onnx", action="store_true", help="TorchScript only")
-    policy.add_argument("--overwrite", action="store_true", help="replace policy files already in OUT")
+    policy.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace policy files in OUT that racon did not write (its own are replaced anyway)",
+    )
     policy.set_defaults(func=cmd_export, precheck=check_exported)
     compact = export_sub.add_parser(
         "checkpoint", help="the compact checkpoint: weights and normalisers only (play, eval, export, resume)",
@@ -124,7 +132,11 @@ def add_export_parser(sub, formatter) -> None:
     )  # fmt: skip
     compact.add_argument("checkpoint", help="a model_*.pt from racon train, or its run folder (the newest)")
     compact.add_argument("--out", required=True, help="the compact checkpoint file to write")
-    compact.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    compact.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace OUT if racon did not write it (a compact checkpoint it wrote is replaced anyway)",
+    )
     compact.set_defaults(func=cmd_export_checkpoint, precheck=check_exported)
 
     usd = _add_play_command(

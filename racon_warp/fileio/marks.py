@@ -12,16 +12,25 @@ Where each kind of file carries it:
 - a retrieval log (``racon play --log``, ``.jsonl``): every line is a retrieval event as racon
   writes it (the mark is the format itself, so that each line stays one plain event);
 - ``eval.json``: the top-level key ``"written_by": MARK``; ``eval.md``: its first line, the
-  heading ``# racon eval: ...``.
+  heading ``# racon eval: ...``;
+- ``.pt`` (``racon export policy``, TorchScript): the archive's extra file ``extra/written_by`` =
+  :data:`MARK`; (``racon export checkpoint``, a compact checkpoint): the top-level key
+  ``"written_by": MARK``, found in the archive's ``data.pkl`` without unpickling it. A training
+  checkpoint carries no mark: its run folder is claimed by the run (``racon train``), and a
+  compact export never replaces one unasked;
+- ``.onnx`` (``racon export policy``): the model's metadata ``written_by`` = :data:`MARK`.
 """
 
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 MARK = "written by racon_warp"
 """The text of the mark."""
+MARK_KEY = "written_by"
+"""The name the mark goes under where a format names its entries (JSON, checkpoints, metadata)."""
 _MARK_BYTES = MARK.encode()
 RETRIEVAL_LOG_KEYS = frozenset(("step", "t", "env", "clip", "database"))
 """The keys of one line of a retrieval log."""
@@ -75,7 +84,7 @@ def _eval_json(path: Path) -> bool:
         value = json.loads(path.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError):
         return False
-    return isinstance(value, dict) and value.get("written_by") == MARK
+    return isinstance(value, dict) and value.get(MARK_KEY) == MARK
 
 
 def _eval_md(path: Path) -> bool:
@@ -83,9 +92,29 @@ def _eval_md(path: Path) -> bool:
         return f.readline().startswith(EVAL_MD_HEADING)
 
 
+def _torch_archive_marked(path: Path) -> bool:
+    """Whether the torch zip archive holds the mark: TorchScript's ``<archive>/extra/written_by``
+    of :data:`MARK`, or a pickle (``<archive>/data.pkl``, no larger than :data:`_MAX_PICKLE`)
+    holding its text. Nothing is unpickled."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                if info.filename.endswith(f"/extra/{MARK_KEY}") and info.file_size == len(_MARK_BYTES):
+                    return archive.read(info) == _MARK_BYTES
+                if info.filename.endswith("/data.pkl") and info.file_size <= _MAX_PICKLE:
+                    if _MARK_BYTES in archive.read(info):
+                        return True
+    except (zipfile.BadZipFile, EOFError, ValueError, NotImplementedError):  # not a zip, or one zipfile can't read
+        return False
+    return False
+
+
+_MAX_PICKLE = 64 << 20
+"""Largest ``data.pkl`` [bytes] read to look for the mark (a checkpoint's is a few MB)."""
 _BY_SUFFIX = {
     ".png": _png_marked, ".gif": _contains_mark, ".mp4": _contains_mark, ".usd": _contains_mark, ".usda": _contains_mark,
-    ".usdc": _contains_mark, ".jsonl": _retrieval_log, ".json": _eval_json, ".md": _eval_md,
+    ".usdc": _contains_mark, ".jsonl": _retrieval_log, ".json": _eval_json, ".md": _eval_md, ".pt": _torch_archive_marked,
+    ".onnx": _contains_mark,
 }  # fmt: skip
 
 
@@ -100,4 +129,4 @@ def written_by_racon(path: str | Path) -> bool:
         return False
 
 
-__all__ = ["EVAL_MD_HEADING", "MARK", "RETRIEVAL_LOG_KEYS", "written_by_racon"]
+__all__ = ["EVAL_MD_HEADING", "MARK", "MARK_KEY", "RETRIEVAL_LOG_KEYS", "written_by_racon"]

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import torch
 
+from ..fileio.files import atomic_write
+from ..fileio.marks import MARK, MARK_KEY
 from ..motion.registry import DatabaseRef, resolve_databases, training_database_refs
 from ..task.config import DatabaseConfig
 from .checkpoint import CheckpointError, check_network_sizes, checkpoint_file, load_checkpoint, retrieval_stats
@@ -182,9 +184,11 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
             # (C++) loads and what rsl-rl's as_jit() model is written for; torch.export has no
             # drop-in file format for it yet.
             warnings.filterwarnings(
-                "ignore", message=r"`torch\.jit\.script` is deprecated", category=DeprecationWarning
+                "ignore", message=r"`torch\.jit\.(script|save)` is deprecated", category=DeprecationWarning
             )
-            torch.jit.script(actor.as_jit()).save(str(path))
+            scripted = torch.jit.script(actor.as_jit())
+            # the mark as an extra file of the archive (``extra/written_by``), read by no loader
+            atomic_write(path, lambda f, scripted=scripted: torch.jit.save(scripted, f, _extra_files={MARK_KEY: MARK}))
         written.append(path)
         if onnx:
             written.append(_export_onnx(actor, out_dir / f"{stems[name]}.onnx"))
@@ -192,7 +196,8 @@ def export_policies(policy: TrainedPolicy, out_dir: str | Path, onnx: bool = Tru
 
 
 def _export_onnx(actor, path: Path) -> Path:
-    """One self-contained ONNX file (no ``.onnx.data`` beside it) with a free batch size."""
+    """One self-contained ONNX file (no ``.onnx.data`` beside it) with a free batch size and
+    racon's mark in its metadata (``written_by``), written atomically."""
     model = actor.as_onnx(verbose=False)
     model.eval()
     onnx_log = logging.getLogger("torch.onnx")
@@ -206,10 +211,12 @@ def _export_onnx(actor, path: Path) -> Path:
             "ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated", category=FutureWarning
         )
         try:
-            torch.onnx.export(
-                model, model.get_dummy_inputs(), str(path), input_names=model.input_names, output_names=model.output_names,
-                dynamo=True, external_data=False, dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False,
+            program = torch.onnx.export(
+                model, model.get_dummy_inputs(), input_names=model.input_names, output_names=model.output_names,
+                dynamo=True, dynamic_shapes=({0: torch.export.Dim("batch")},), verbose=False,
             )  # fmt: skip
         finally:
             onnx_log.setLevel(level)
-    return path
+    proto = program.model_proto  # the weights inline: one file
+    proto.metadata_props.add(key=MARK_KEY, value=MARK)
+    return atomic_write(path, lambda f: f.write(proto.SerializeToString()))

@@ -2,6 +2,7 @@
 racon's own earlier file without --overwrite, while a file racon did not write still needs it."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -80,3 +81,43 @@ def test_a_mark_across_a_read_boundary_is_found(tmp_path, monkeypatch):
     assert written_by_racon(path)
     path.write_bytes(b"PXR-USDC" + bytes(60))
     assert not written_by_racon(path)
+
+
+CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "locomotion" / "model.pt"
+
+
+@pytest.mark.slow  # two ONNX exports
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")  # somebody's file, made here
+@pytest.mark.skipif(not CHECKPOINT.exists(), reason="no campaign checkpoint committed yet")
+def test_exported_policies_and_compact_checkpoints_are_replaced_by_the_next_export_only(tmp_path, capsys):
+    """``racon export policy`` (TorchScript and ONNX) and ``export checkpoint`` run twice into the
+    same place without --overwrite; somebody's TorchScript file, or a training checkpoint (which
+    carries no mark), under an output's name is refused, and left as it was."""
+    import torch
+
+    from racon_warp.cli import main
+
+    out = tmp_path / "policy"
+    for _ in range(2):
+        assert main(["export", "policy", str(CHECKPOINT), "--out", str(out)]) == 0
+    written = sorted(p.name for p in out.iterdir())
+    assert written == ["controller.onnx", "controller.pt", "retriever.onnx", "retriever.pt"]
+    assert all(written_by_racon(out / name) for name in written)
+    theirs = torch.jit.script(torch.nn.Linear(2, 2))
+    theirs.save(str(out / "retriever.pt"))
+    before = (out / "retriever.pt").read_bytes()
+    capsys.readouterr()
+    assert main(["export", "policy", str(CHECKPOINT), "--out", str(out)]) == 2
+    assert "retriever.pt exists and is not a policy written by racon; pass --overwrite" in capsys.readouterr().err
+    assert (out / "retriever.pt").read_bytes() == before
+
+    compact = tmp_path / "model.pt"
+    for _ in range(2):
+        assert main(["export", "checkpoint", str(CHECKPOINT), "--out", str(compact)]) == 0
+    assert written_by_racon(compact) and not written_by_racon(CHECKPOINT)  # the campaign's predates the mark
+    training = tmp_path / "training.pt"
+    training.write_bytes(CHECKPOINT.read_bytes())
+    capsys.readouterr()
+    assert main(["export", "checkpoint", str(compact), "--out", str(training)]) == 2
+    assert "is not a checkpoint written by racon; pass --overwrite" in capsys.readouterr().err
+    assert training.read_bytes() == CHECKPOINT.read_bytes()
