@@ -298,7 +298,9 @@ def add_train_parser(sub, formatter) -> None:
         description="Train with rsl-rl PPO. Configurations: "
         + ", ".join(CONFIG_NAMES)
         + ". Logs go to OUT/tensorboard, "
-        "checkpoints to OUT/model_*.pt. Under torchrun each process runs its own environments.\n\n"
+        "checkpoints to OUT/model_*.pt. Under torchrun each process runs its own environments.\n"
+        "Ctrl-C or SIGTERM ends the iteration in progress and saves OUT/model_last.pt to --resume from "
+        "(exit status 130 or 143); a second one stops at once.\n\n"
         "The run's configuration is the named one, then the flags below, then each --set in order.\n"
         "--show-config prints the result (every key --set can reach) and exits.\n\n"
         "Examples:\n"
