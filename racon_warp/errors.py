@@ -20,6 +20,10 @@ class RaconTypeError(RaconError, TypeError):
     """A user-given value of the wrong type (a configuration key, a file's field); also a ``TypeError``."""
 
 
+class CheckpointError(RaconError):
+    """A checkpoint file that is not one of ours, is damaged, or does not fit this run."""
+
+
 class TrainingDivergedError(RaconError, FloatingPointError):
     """Training stayed non-finite after its rollbacks with lowered learning rates."""
 
@@ -31,4 +35,4 @@ class UnknownNameError(RaconError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
-__all__ = ["RaconError", "RaconTypeError", "TrainingDivergedError", "UnknownNameError"]
+__all__ = ["CheckpointError", "RaconError", "RaconTypeError", "TrainingDivergedError", "UnknownNameError"]

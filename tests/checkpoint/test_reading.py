@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from racon_warp.learning import checkpoint as ckpt_module
+from racon_warp.fileio import torch_archive
 from racon_warp.learning.checkpoint import (
     CheckpointError,
     compact_checkpoint,
@@ -361,7 +361,7 @@ def test_archives_that_are_not_torch_save_files_are_one_line(tmp_path, capsys):
 
 def test_budgets_of_the_pickle_name_their_limit(tmp_path, monkeypatch):
     deep: list = []
-    for _ in range(ckpt_module.MAX_CHECKPOINT_DEPTH):
+    for _ in range(torch_archive.MAX_CHECKPOINT_DEPTH):
         deep = [deep]
     torch.save(fake_checkpoint(config={"name": "racon", "deep": deep}), tmp_path / "deep.pt")
     with pytest.raises(
@@ -371,7 +371,7 @@ def test_budgets_of_the_pickle_name_their_limit(tmp_path, monkeypatch):
         load_checkpoint(tmp_path / "deep.pt")
     torch.save(fake_checkpoint(), tmp_path / "good.pt")
     load_checkpoint(tmp_path / "good.pt")
-    monkeypatch.setattr(ckpt_module, "MAX_CHECKPOINT_VALUES", 100)
+    monkeypatch.setattr(torch_archive, "MAX_CHECKPOINT_VALUES", 100)
     with pytest.raises(
         CheckpointError,
         match=r"good.pt: checkpoint refused: builds more than the 100 values accepted \(MAX_CHECKPOINT_VALUES\)",
