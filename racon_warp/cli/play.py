@@ -222,7 +222,8 @@ def add_play_parser(sub, formatter) -> None:
         "script drives the same loop and every retrieval is logged. With --web the same play is a web page (for a machine "
         "without a display: forward the port with ssh -L): drag the handle on the ground or the sliders to command, "
         "pick the database, arrows steer, PageUp/PageDown change the speed, 0 stops, 1-9 switch the database. "
-        "Closing the window, Ctrl-C or kill PID ends a play after its frame; the summary and --log are written.",
+        "In the viewer or the page, closing the window, Ctrl-C or kill PID ends the play after its frame; the summary "
+        "and --log are written (a --headless play stopped by Ctrl-C writes neither).",
         example="play runs/racon/model_last.pt --headless --script examples/demo.json --log retrievals.jsonl",
     )  # fmt: skip
     play.add_argument("--headless", action="store_true", help="no window: the script drives the characters")

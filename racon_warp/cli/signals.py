@@ -6,14 +6,21 @@ raised inside a ``__del__`` or a weakref callback (Warp frees arrays that way on
 printed as "Exception ignored" and lost, so a single Ctrl-C could leave a play running. Here the
 signal only sets a flag that the loop reads once a frame; a second signal raises
 ``KeyboardInterrupt`` at once, for a loop that no longer comes round.
+
+A supervisor that signals every process of a job (systemd's control group, SLURM's cancel) can
+reach a torchrun worker twice within milliseconds, directly and through torchrun: a repeat within
+:data:`REPEAT_S` is the same request, not the second one.
 """
 
 from __future__ import annotations
 
 import signal
+import time
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """Ctrl-C at the terminal, and ``kill PID`` (a served play in the background, a container's stop)."""
+REPEAT_S = 1.0
+"""Seconds [s] after the first signal within which another one is the same request."""
 
 
 class StopRequest:
@@ -21,24 +28,29 @@ class StopRequest:
     first signal (``"SIGINT"``, ``"SIGTERM"``), else ``None``.
 
     A signal that was ignored when the block began stays ignored: a job started with ``&`` from a
-    script has SIGINT ignored by its shell, and Ctrl-C meant for the script must not end it.
-    Handlers are installed in the main thread only (elsewhere the block changes nothing)."""
+    script has SIGINT ignored by its shell, and Ctrl-C meant for the script must not end it. So
+    does one whose handler Python did not install (it could not be put back). Handlers are
+    installed in the main thread only (elsewhere the block changes nothing)."""
 
-    def __init__(self, signals: tuple[signal.Signals, ...] = STOP_SIGNALS):
+    def __init__(self, signals: tuple[signal.Signals, ...] = STOP_SIGNALS, clock=time.monotonic):
         self.signals = signals
         self.requested: str | None = None
+        self._clock = clock
+        self._first_s = 0.0
         self._previous: dict[signal.Signals, object] = {}
 
     def _handle(self, signum: int, frame) -> None:
-        if self.requested is not None:  # the second: the loop did not come round to the first
+        now = self._clock()
+        if self.requested is None:
+            self.requested, self._first_s = signal.Signals(signum).name, now
+        elif now - self._first_s > REPEAT_S:  # the second: the loop did not come round to the first
             raise KeyboardInterrupt
-        self.requested = signal.Signals(signum).name
 
     def __enter__(self) -> StopRequest:
         for sig in self.signals:
             try:
                 previous = signal.getsignal(sig)
-                if previous is signal.SIG_IGN:
+                if previous is signal.SIG_IGN or previous is None:
                     continue
                 signal.signal(sig, self._handle)
             except ValueError:  # not the main thread: signals stay as they are
@@ -48,8 +60,8 @@ class StopRequest:
 
     def __exit__(self, *exc) -> None:
         for sig, previous in self._previous.items():
-            signal.signal(sig, previous if previous is not None else signal.SIG_DFL)
+            signal.signal(sig, previous)
         self._previous.clear()
 
 
-__all__ = ["STOP_SIGNALS", "StopRequest"]
+__all__ = ["REPEAT_S", "STOP_SIGNALS", "StopRequest"]

@@ -260,7 +260,9 @@ def cmd_train(args) -> int:
 
     limit = args.time_limit_min * 60 if args.time_limit_min else None
     # Ctrl-C or SIGTERM (a scheduler's notice, a preempted machine): the iteration in progress ends,
-    # model_last.pt is saved, and the run can be resumed from it; a second one stops at once, unsaved
+    # model_last.pt is saved, and the run can be resumed from it; a second one (cli/signals.py) stops
+    # at once, unsaved. torchrun kills its workers TORCH_ELASTIC_SHUTDOWN_TIMEOUT s (30) after it
+    # forwards a signal: an iteration and a save must fit in that, or raise it
     with StopRequest() as stop:
         stopped = runner.learn(
             args.iterations, progress=progress, checkpoint_every=args.checkpoint_every, time_limit_s=limit,
@@ -300,7 +302,7 @@ def add_train_parser(sub, formatter) -> None:
         + ". Logs go to OUT/tensorboard, "
         "checkpoints to OUT/model_*.pt. Under torchrun each process runs its own environments.\n"
         "Ctrl-C or SIGTERM ends the iteration in progress and saves OUT/model_last.pt to --resume from "
-        "(exit status 130 or 143); a second one stops at once.\n\n"
+        "(exit status 130 or 143); another one more than a second later stops at once, unsaved (130).\n\n"
         "The run's configuration is the named one, then the flags below, then each --set in order.\n"
         "--show-config prints the result (every key --set can reach) and exits.\n\n"
         "Examples:\n"

@@ -201,31 +201,33 @@ def run_viewer(
         ", ".join(f"{i + 1} {n}" for i, n in enumerate(names[:9])),
     )
     target = np.zeros(3)
-    while viewer.is_running() and not should_stop():
-        camera_yaw = math.radians(viewer.camera.yaw)
-        if not viewer.is_paused():
-            k = session.step_count
-            if track is not None:
-                if k in track.switches:
-                    session.switch_database(track.switches[k])
-                session.set_commands(track.direction[k], float(track.speed[k]))
-            else:
-                stick = (pad.leftx, pad.lefty) if pad is not None else None
-                direction, speed = controls.update({a for a in ARROWS if viewer.is_key_down(a)}, camera_yaw, stick)
-                a = math.radians(direction)
-                session.set_commands((math.cos(a), math.sin(a)), speed)
-            chosen = controls.take_database()
-            if chosen is not None:
-                session.switch_database(chosen)
-            extras = session.step()
-            pose = [_first(extras, key) for key in ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot")]
-            scene.set_pose(*pose)
-            scene.set_database(names[int(_first(extras, "database"))])
-            target = pose[0][0].astype(np.float64)
-        # the camera follows the character, keeping the user's orbit (yaw, pitch)
-        front = np.asarray(viewer.camera.get_front(), np.float64)
-        viewer.set_camera(wp.vec3(*(target - camera_distance * front)), viewer.camera.pitch, viewer.camera.yaw)
-        viewer.begin_frame(session.step_count / CONTROL_HZ)
-        viewer.log_state(scene.state)
-        viewer.end_frame()
-    viewer.close()
+    try:
+        while viewer.is_running() and not should_stop():
+            camera_yaw = math.radians(viewer.camera.yaw)
+            if not viewer.is_paused():
+                k = session.step_count
+                if track is not None:
+                    if k in track.switches:
+                        session.switch_database(track.switches[k])
+                    session.set_commands(track.direction[k], float(track.speed[k]))
+                else:
+                    stick = (pad.leftx, pad.lefty) if pad is not None else None
+                    direction, speed = controls.update({a for a in ARROWS if viewer.is_key_down(a)}, camera_yaw, stick)
+                    a = math.radians(direction)
+                    session.set_commands((math.cos(a), math.sin(a)), speed)
+                chosen = controls.take_database()
+                if chosen is not None:
+                    session.switch_database(chosen)
+                extras = session.step()
+                pose = [_first(extras, key) for key in ("body_pos", "body_rot", "ref_body_pos", "ref_body_rot")]
+                scene.set_pose(*pose)
+                scene.set_database(names[int(_first(extras, "database"))])
+                target = pose[0][0].astype(np.float64)
+            # the camera follows the character, keeping the user's orbit (yaw, pitch)
+            front = np.asarray(viewer.camera.get_front(), np.float64)
+            viewer.set_camera(wp.vec3(*(target - camera_distance * front)), viewer.camera.pitch, viewer.camera.yaw)
+            viewer.begin_frame(session.step_count / CONTROL_HZ)
+            viewer.log_state(scene.state)
+            viewer.end_frame()
+    finally:  # also when a second Ctrl-C abandons a frame
+        viewer.close()

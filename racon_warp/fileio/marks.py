@@ -14,8 +14,8 @@ Where each kind of file carries it:
 - ``eval.json``: the top-level key ``"written_by": MARK``; ``eval.md``: its first line, the
   heading ``# racon eval: ...``;
 - ``.pt`` (``racon export policy``, TorchScript): the archive's extra file ``extra/written_by`` =
-  :data:`MARK`; (``racon export checkpoint``, a compact checkpoint): the top-level key
-  ``"written_by": MARK``, found in the archive's ``data.pkl`` without unpickling it. A training
+  :data:`MARK`; (``racon export checkpoint``, a compact checkpoint): the key
+  ``"written_by": MARK``, found in the archive's ``data.pkl`` by walking its opcodes. A training
   checkpoint carries no mark: its run folder is claimed by the run (``racon train``), and a
   compact export never replaces one unasked;
 - ``.onnx`` (``racon export policy``): the model's metadata ``written_by`` = :data:`MARK`.
@@ -24,6 +24,7 @@ Where each kind of file carries it:
 from __future__ import annotations
 
 import json
+import pickletools
 import zipfile
 from pathlib import Path
 
@@ -95,16 +96,38 @@ def _eval_md(path: Path) -> bool:
 def _torch_archive_marked(path: Path) -> bool:
     """Whether the torch zip archive holds the mark: TorchScript's ``<archive>/extra/written_by``
     of :data:`MARK`, or a pickle (``<archive>/data.pkl``, no larger than :data:`_MAX_PICKLE`)
-    holding its text. Nothing is unpickled."""
+    holding the key ``written_by`` with the value :data:`MARK`. Only uncompressed entries are
+    read (torch writes no other); nothing is unpickled."""
     try:
         with zipfile.ZipFile(path) as archive:
             for info in archive.infolist():
+                if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 0x1:  # compressed, encrypted
+                    continue
                 if info.filename.endswith(f"/extra/{MARK_KEY}") and info.file_size == len(_MARK_BYTES):
                     return archive.read(info) == _MARK_BYTES
                 if info.filename.endswith("/data.pkl") and info.file_size <= _MAX_PICKLE:
-                    if _MARK_BYTES in archive.read(info):
-                        return True
-    except (zipfile.BadZipFile, EOFError, ValueError, NotImplementedError):  # not a zip, or one zipfile can't read
+                    return _pickle_holds_mark(archive.read(info))
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, ValueError, RuntimeError, NotImplementedError):
+        return False  # not a zip, or one zipfile cannot read: not racon's
+    return False
+
+
+def _pickle_holds_mark(data: bytes) -> bool:
+    """Whether the pickle ``data`` pushes the string :data:`MARK_KEY` and, as the next string,
+    :data:`MARK` (a dict's key and its value, memo opcodes between them), read opcode by opcode
+    with :mod:`pickletools` (which runs nothing). A text that merely contains the mark is not it."""
+    if _MARK_BYTES not in data:  # most files: no walk
+        return False
+    previous = None
+    try:
+        for opcode, arg, _ in pickletools.genops(data):
+            if isinstance(arg, str) and "UNICODE" in opcode.name:
+                if previous == MARK_KEY and arg == MARK:
+                    return True
+                previous = arg
+            elif opcode.name not in ("BINPUT", "LONG_BINPUT", "MEMOIZE", "PUT"):
+                previous = None
+    except (ValueError, EOFError, UnicodeDecodeError):  # a garbled pickle: not racon's
         return False
     return False
 

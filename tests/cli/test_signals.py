@@ -6,15 +6,21 @@ import signal
 
 import pytest
 
-from racon_warp.cli.signals import StopRequest
+from racon_warp.cli.signals import REPEAT_S, StopRequest
 
 
 @pytest.mark.parametrize("first", [signal.SIGINT, signal.SIGTERM])
 def test_the_first_signal_asks_the_second_insists(signals_as_at_a_terminal, first):
-    with StopRequest() as stop:
+    """A repeat within REPEAT_S (a supervisor reaching a torchrun worker twice) is the same
+    request; one later is the second, and raises."""
+    now = [100.0]
+    with StopRequest(clock=lambda: now[0]) as stop:
         assert stop.requested is None
         signal.raise_signal(first)  # no KeyboardInterrupt: a flag, read once a frame
         assert stop.requested == first.name
+        now[0] += REPEAT_S  # the same request, delivered again
+        signal.raise_signal(signal.SIGTERM)
+        now[0] += 0.01
         with pytest.raises(KeyboardInterrupt):
             signal.raise_signal(signal.SIGINT)  # the loop did not come round: now
         assert stop.requested == first.name  # the first one's name is kept

@@ -121,3 +121,24 @@ def test_exported_policies_and_compact_checkpoints_are_replaced_by_the_next_expo
     assert main(["export", "checkpoint", str(compact), "--out", str(training)]) == 2
     assert "is not a checkpoint written by racon; pass --overwrite" in capsys.readouterr().err
     assert training.read_bytes() == CHECKPOINT.read_bytes()
+
+
+def test_a_torch_file_that_only_mentions_the_mark_or_cannot_be_read_is_not_racons(tmp_path):
+    """The mark of a checkpoint is the key written_by holding it, not its text anywhere; a
+    damaged, compressed or encrypted archive is not racon's (and raises nothing)."""
+    import zipfile
+
+    import torch
+
+    torch.save({"note": f"this file was not {MARK} at all"}, tmp_path / "theirs.pt")
+    torch.save({"iteration": 3, "written_by": MARK}, tmp_path / "ours.pt")
+    assert not written_by_racon(tmp_path / "theirs.pt") and written_by_racon(tmp_path / "ours.pt")
+    with zipfile.ZipFile(tmp_path / "packed.pt", "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("archive/data.pkl", (tmp_path / "ours.pt").read_bytes())
+    damaged = bytearray((tmp_path / "packed.pt").read_bytes())
+    damaged[45:60] = b"\xff" * 15
+    (tmp_path / "packed.pt").write_bytes(bytes(damaged))
+    (tmp_path / "cut.pt").write_bytes((tmp_path / "ours.pt").read_bytes()[:200])
+    for name in ("packed.pt", "cut.pt"):
+        assert not written_by_racon(tmp_path / name)
+        refused_without_overwrite(tmp_path / name)

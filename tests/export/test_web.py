@@ -208,31 +208,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _sigint_as_at_a_terminal() -> None:
-    """In the child before exec: SIGINT delivered, as when racon is started at a terminal (a
-    suite started with '&' from a script has it ignored, and the child would inherit that)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def serve(checkpoint, tmp_path, *extra):
     """``racon play --web`` of the untrained checkpoint on both databases in a child process,
-    its stderr in ``tmp_path/play.err``; returns the process and a reader of that log. The child
-    dumps every thread's stack on SIGABRT (faulthandler), which :func:`ended` sends to a play that
-    does not end."""
+    its stderr in ``tmp_path/play.err``; returns the process and a reader of that log. Used under
+    the ``signals_as_at_a_terminal`` fixture: a child inherits an ignored SIGINT (a suite started
+    with '&' from a script has one), and gets Ctrl-C as at a terminal only from a parent whose
+    SIGINT has a handler. The child dumps every thread's stack on SIGABRT (faulthandler), which
+    :func:`ended` sends to a play that does not end."""
     err_path = tmp_path / "play.err"
     env = {**os.environ, "PYTHONPATH": str(Path(racon_warp.__file__).parents[1]), "PYTHONFAULTHANDLER": "1"}
     argv = [sys.executable, "-m", "racon_warp.cli", "play", str(checkpoint / "ckpt.pt"), "--web", "--port", str(free_port()),
             "--db", str(checkpoint / "locomotion.npz"), str(checkpoint / "cartwheel.npz"), "--log", str(tmp_path / "retrievals.jsonl"), "--num-envs", "2", *extra]  # fmt: skip
     with open(err_path, "w") as err:
-        play = subprocess.Popen(
-            argv,
-            stdout=subprocess.PIPE,
-            stderr=err,
-            text=True,
-            env=env,
-            cwd=tmp_path,
-            preexec_fn=_sigint_as_at_a_terminal,
-        )
+        play = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True, env=env, cwd=tmp_path)
     return play, lambda: err_path.read_text()
 
 
@@ -253,7 +241,7 @@ def ended(play, log, sent: signal.Signals, timeout_s: float = 60.0) -> str:
 
 @CHROMIUM
 @VISER
-def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
+def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path, signals_as_at_a_terminal):
     """``racon play --web`` in a subprocess, its page in headless Chromium: a screenshot shows the
     character in its database's colour; ArrowLeft pressed in the page turns the command to the
     camera's left (the page looks along +y: -x, 180 deg), as the play log says; key 2 switches to
@@ -317,7 +305,7 @@ def test_the_page_shows_the_character_and_steers_it(checkpoint, tmp_path):
 
 
 @VISER
-def test_kill_ends_a_served_play_like_ctrl_c(checkpoint, tmp_path):
+def test_kill_ends_a_served_play_like_ctrl_c(checkpoint, tmp_path, signals_as_at_a_terminal):
     """SIGTERM (``kill PID``: a play served in the background, a container's stop) ends a served
     play as Ctrl-C does, with no browser connected: exit 0, the summary, the log written, and a
     line naming the signal."""

@@ -428,6 +428,41 @@ def test_learning_stops_between_iterations_when_asked_or_out_of_time(racon_runne
     assert racon_runner.iteration == start + 2
 
 
+_VOTE = """
+import sys
+from types import SimpleNamespace
+
+import torch.distributed as dist
+
+from racon_warp.learning.trainer import Trainer
+
+rank = int(sys.argv[1])
+dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{sys.argv[2]}", rank=rank, world_size=2)
+me = SimpleNamespace(world_size=2, device="cpu")
+print([Trainer._stop_reason(me, False, False), Trainer._stop_reason(me, rank == 0, False), Trainer._stop_reason(me, rank == 0, rank == 1)])
+dist.destroy_process_group()
+"""
+
+
+def test_ranks_stop_together_when_only_one_was_asked(tmp_path):
+    """Under torchrun the stop is one vote of every rank (gloo, two processes): a time limit seen
+    by rank 0 alone, or a signal that reached rank 1 alone, stops both after the same iteration
+    (one rank stopping alone would leave the other waiting in a collective)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ranks = [
+        subprocess.Popen([sys.executable, "-c", _VOTE, str(rank), str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for rank in (0, 1)
+    ]  # fmt: skip
+    for rank in ranks:
+        out, err = rank.communicate(timeout=180)
+        assert rank.returncode == 0, err[-2000:]
+        assert out.strip() == "[None, 'time limit', 'stop requested']", out
+
+
 def test_sigterm_stops_training_after_its_iteration_and_saves_a_run_to_resume(
     db_files, tmp_path, monkeypatch, capsys, signals_as_at_a_terminal
 ):
