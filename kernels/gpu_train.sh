@@ -18,7 +18,9 @@
 #       tail, and NAME's newest checkpoint (default: the first run started) in its compact form
 #       (`racon export checkpoint`: weights and normalisers, 14 MB, under the 16 MiB a file may
 #       have) as $OUT/NAME.model.pt.
-#   bash kernels/gpu_train.sh stop NAME      # end a run now (its last periodic checkpoint stays)
+#   bash kernels/gpu_train.sh stop NAME
+#       end a run after its iteration in progress, model_last.pt saved (SIGTERM: a run started
+#       with '&' from this script has SIGINT ignored, so Ctrl-C's signal would not reach it)
 set -uo pipefail
 out=${OUT:-gpu_out}; mkdir -p "$out"
 runs=/tmp/runs; mkdir -p "$runs"
@@ -72,6 +74,6 @@ for l in sys.stdin:
       python -m racon_warp.cli export checkpoint "$newest" --out "$out/$name.model.pt" --overwrite 2>&1 | tail -n 1
     fi ;;
   stop)
-    running "$2" && kill -INT -- -"$(cat "$runs/$2.pid")" && echo "stopping $2" ;;
+    running "$2" && kill -TERM -- -"$(cat "$runs/$2.pid")" && echo "stopping $2 after its iteration in progress" ;;
   *) echo "usage: $0 install | start NAME MINUTES [flags] | poll SECONDS [NAME] | stop NAME" >&2; exit 2 ;;
 esac

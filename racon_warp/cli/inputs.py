@@ -3,7 +3,7 @@ either starts (their import takes seconds; a typo should be answered at once).
 
 Each check refuses only what the full readers would refuse too (a missing checkpoint, a file no
 ``torch.save`` wrote, an unknown database name, a missing or malformed play script); everything
-a cheap look cannot decide is left to them. A command opts in with
+a cheap look cannot settle is left to them. A command opts in with
 ``parser.set_defaults(precheck=...)``: a function of the parsed arguments that raises a
 :class:`~racon_warp.errors.RaconError` (or ``FileNotFoundError``) naming the file or argument.
 """

@@ -438,7 +438,7 @@ class Trainer:
         (``model_last.pt``, a complete state to resume from). Fewer when ``time_limit_s`` [s] of
         wall time runs out or ``should_stop()`` says so (``racon train``: Ctrl-C, SIGTERM), both
         read between iterations; returns why it stopped early (``"time limit"``, ``"stop
-        requested"``) or None. Under torchrun the ranks decide together, so all stop after the
+        requested"``) or None. Under torchrun the ranks vote together, so all stop after the
         same iteration (one rank stopping alone would leave the others waiting in a collective)."""
         t0 = time.perf_counter()
         good, rollbacks = self.checkpoints.rollback_point(), 0
