@@ -75,21 +75,33 @@ def _number(token: str, kind: type, path: Path, what: str):
 MAX_HIERARCHY_CHARS = 1 << 20
 """Longest HIERARCHY section [characters] (1 MiB; a 31-joint CMU hierarchy is about 5 kB): the
 section is split into words, the frames after it never are."""
+_HEADER_SLACK = 1 << 12
+"""Bytes read past :data:`MAX_HIERARCHY_CHARS` for the ``Frames:``/``Frame Time:`` lines [bytes]."""
 _MOTION = re.compile(r"(?<!\S)MOTION(?!\S)")
 _MOTION_HEADER = re.compile(r"\s+Frames:\s+(\S+)\s+Frame\s+Time:\s+(\S+)")
 
 
 def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
-    """The hierarchy (split into words), then the frames parsed by numpy straight from the
-    text: memory is the text plus one float64 per value, never a Python object per value (a
-    224 MB file took 6.8 GB as words)."""
-    text = path.read_text(errors="replace")
+    """The hierarchy (split into words) from the file's head, then the frames parsed by numpy
+    straight from the file: memory is one float64 per value and the head, never the file's text
+    (a 224 MB file took 6.8 GB as words, then 1.25 GiB as one text and its slice)."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(MAX_HIERARCHY_CHARS + _HEADER_SLACK).decode(
+            "latin-1"
+        )  # a character per byte: offsets are the file's
+        return _parse_open(path, f, head, size)
+
+
+def _parse_open(path: Path, f, text: str, size: int) -> tuple[BvhSkeleton, np.ndarray, float]:
+    """:func:`_parse` of the open file ``f`` (``size`` bytes) whose head is ``text``."""
     motion = _MOTION.search(text, 0, MAX_HIERARCHY_CHARS + 1)
-    if motion is None and len(text) > MAX_HIERARCHY_CHARS:
+    if motion is None and size > MAX_HIERARCHY_CHARS:
         raise MotionError(
             f"{path}: no MOTION section in the first {MAX_HIERARCHY_CHARS} characters (MAX_HIERARCHY_CHARS; not a BVH file?)"
         )
-    tokens = text[: motion.start()].split() + ["MOTION"] if motion else text.split()
+    hierarchy = text[: motion.start()] if motion else text
+    tokens = hierarchy.encode("latin-1").decode(errors="replace").split() + (["MOTION"] if motion else [])
     skel = BvhSkeleton()
     stack: list[int] = []
     i = 0
@@ -167,13 +179,12 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
         raise MotionError(f"{path}: Frames must be >= 1, got {num_frames}")
     check_frame_count(num_frames, str(path))
     width = sum(len(c) for c in skel.channels)
-    frames = text[header.end() :]
-    del text  # the frames' text is all that is parsed from here on
-    check_memory(
-        8 * (len(frames) // 2 + 1), str(path), "its MOTION values as float64", MotionError
-    )  # at most one value per 2 characters
+    # the values announced, but no more than the rest of the file can hold (one per 2 bytes)
+    count = min(num_frames * width, (size - header.end()) // 2 + 1)
+    check_memory(8 * count, str(path), "its MOTION values as float64", MotionError)
+    f.seek(header.end())
     try:
-        values = np.fromstring(frames, dtype=np.float64, sep=" ")
+        values = np.fromfile(f, dtype=np.float64, count=count, sep=" ")
     except ValueError:
         raise MotionError(f"{path}: non-numeric channel values in MOTION") from None
     if len(values) < num_frames * width:
