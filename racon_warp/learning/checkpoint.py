@@ -337,12 +337,19 @@ def check_rng_state(state, generators: dict[str, torch.Generator], where: str) -
             raise CheckpointError(
                 f"{where}: key {key!r} holds {saved.numel()} bytes, a generator state of this torch has {ours.numel()}"
             )
-        try:  # a state of the right size may still be no state (an mt19937 state holds an index < 624): try it on a scratch generator
-            torch.Generator(device=devices[key]).set_state(saved.clone())
-        except RuntimeError as e:
-            raise CheckpointError(
-                f"{where}: key {key!r} is not a generator state of this torch ({str(e).splitlines()[0][:120]})"
-            ) from None
+        _try_generator_state(saved, devices[key], key, where)
+
+
+def _try_generator_state(saved: torch.Tensor, device, key: str, where: str) -> None:
+    """:class:`CheckpointError` unless ``saved`` is a state a ``device`` generator takes: one of
+    the right size may still be none (an mt19937 state holds an index < 624), so it is tried on
+    a scratch generator, leaving every generator in use as it was."""
+    try:
+        torch.Generator(device=device).set_state(saved.clone())
+    except RuntimeError as e:
+        raise CheckpointError(
+            f"{where}: key {key!r} is not a generator state of this torch ({str(e).splitlines()[0][:120]})"
+        ) from None
 
 
 def restore_rng_state(state: dict, generators: dict[str, torch.Generator], where: str) -> None:
@@ -383,6 +390,17 @@ def _check_rng(r, where: str) -> None:
         raise CheckpointError(
             f"{where}: key 'rng' must be {{'torch': bytes, 'cuda': [bytes], 'generators': {{name: bytes}}}} of uint8 tensors"
         )
+    # the CPU states are tried as the file is read, before a resume builds its environment (a
+    # minute on a GPU); a CUDA generator's state waits for the run that knows its device
+    cpu_size = torch.get_rng_state().numel()
+    if r["torch"].numel() != cpu_size:
+        raise CheckpointError(
+            f"{where}: key 'rng.torch' holds {r['torch'].numel()} bytes, a generator state of this torch has {cpu_size}"
+        )
+    _try_generator_state(r["torch"], "cpu", "rng.torch", where)
+    for name, state in r["generators"].items():
+        if state.numel() == cpu_size:
+            _try_generator_state(state, "cpu", f"rng.generators.{name}", where)
 
 
 def _walk(tree, root: str, where: str):

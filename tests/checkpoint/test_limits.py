@@ -5,6 +5,8 @@ line naming the file, with exit status 2, before anything is built from the bad 
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 
@@ -114,6 +116,17 @@ def test_garbage_generator_state_is_refused_naming_the_key(real, tmp_path):
         check_rng_state(dict(rng, torch=garbage), {}, "evil.pt")
     assert torch.equal(torch.get_rng_state(), before)
     check_rng_state(rng, {}, "good.pt")  # the real one passes
+    # in the file: refused as it is read, before a resume builds its environment
+    for key, edited_rng in (
+        ("rng.torch", dict(rng, torch=garbage)),
+        ("rng.generators.evil", dict(rng, generators={**rng["generators"], "evil": garbage})),
+    ):
+        save = {**state, "rng": edited_rng}
+        torch.save(save, tmp_path / "evil.pt")
+        with pytest.raises(
+            CheckpointError, match=rf"evil.pt: key '{re.escape(key)}' is not a generator state of this torch"
+        ):
+            load_checkpoint(tmp_path / "evil.pt")
 
 
 def test_a_negative_normaliser_std_is_refused(real, tmp_path, capsys):
