@@ -49,6 +49,7 @@ case ${1:-} in
       if [ -n "${RESUME:-}" ] && [ -e "$RESUME" ]; then resume+=(--resume "$RESUME")
       elif [ -n "${RESUME:-}" ]; then echo "RESUME=$RESUME does not exist: $name starts from scratch"; fi
     fi
+    rm -f "$runs/$name.stopping"
     setsid nohup python -m racon_warp.cli train --config racon --num-envs 4096 --device cuda:0 --iterations 1000000 \
       --databases locomotion --time-limit-min "$minutes" --out "$dir" --checkpoint-every 50 --quiet \
       "${resume[@]}" "$@" > "$runs/$name.log" 2>&1 &
@@ -74,6 +75,9 @@ for l in sys.stdin:
       python -m racon_warp.cli export checkpoint "$newest" --out "$out/$name.model.pt" --overwrite 2>&1 | tail -n 1
     fi ;;
   stop)
-    running "$2" && kill -TERM -- -"$(cat "$runs/$2.pid")" && echo "stopping $2 after its iteration in progress" ;;
+    # once: a second SIGTERM more than a second later would stop the run at once, unsaved
+    if ! running "$2"; then echo "$2 is not running"
+    elif [ -f "$runs/$2.stopping" ]; then echo "$2 is already stopping (since $(cat "$runs/$2.stopping")); kill -TERM -- -$(cat "$runs/$2.pid") stops it unsaved"
+    else kill -TERM -- -"$(cat "$runs/$2.pid")" && date -u +%H:%M:%S > "$runs/$2.stopping" && echo "stopping $2 after its iteration in progress"; fi ;;
   *) echo "usage: $0 install | start NAME MINUTES [flags] | poll SECONDS [NAME] | stop NAME" >&2; exit 2 ;;
 esac

@@ -78,6 +78,30 @@ def test_truncated_bvh(bvh_file, tmp_path):
     (tmp_path / "nohier.bvh").write_text("MOTION\nFrames: 1\n")
     with pytest.raises(MotionError, match="not a BVH file"):
         load_motion(tmp_path / "nohier.bvh")
+    # cut right after the header (a download that stopped there): no values at all
+    header_end = text.index("Frame Time:")
+    header_end = text.index("\n", header_end) + 1
+    for rest in ("", "\n\n", "\r\n"):
+        cut.write_text(text[:header_end] + rest)
+        with pytest.raises(MotionError, match=r"cut.bvh: frame 0: file ends early"):
+            load_motion(cut)
+
+
+def test_bvh_values_must_be_numbers_up_to_the_last_announced_one(bvh_file, tmp_path):
+    """Text stuck to the last announced value is refused like any other (the values after the
+    announced frames are not parsed, but the one right after is tried); a joint name holding a
+    UTF-8 character whose bytes latin-1 calls whitespace (à: C3 A0) is a name, not a break."""
+    text = bvh_file.read_text().rstrip()
+    bad = tmp_path / "stuck.bvh"
+    bad.write_text(text + "x\n")
+    with pytest.raises(MotionError, match=r"stuck.bvh: non-numeric channel values in MOTION"):
+        load_motion(bad)
+    bad.write_text(text + "\n1 2 3\n")  # more values than announced: ignored
+    assert load_motion(bad).num_frames == load_motion(bvh_file).num_frames
+    named = tmp_path / "named.bvh"
+    named.write_bytes(bvh_file.read_bytes().replace(b"JOINT Head", "JOINT HeadàMOTION".encode(), 1))
+    with pytest.raises(MotionError, match=r"CMU joints \['Head'\] are missing"):
+        load_motion(named)  # read to the end of its HIERARCHY: only the renamed joint is missing
 
 
 def test_amass_layout_round_trip(walk, tmp_path):

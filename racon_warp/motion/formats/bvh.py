@@ -8,6 +8,7 @@ take the twist of their source joints; fingers, toes and clavicles have no count
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -73,20 +74,24 @@ def _number(token: str, kind: type, path: Path, what: str):
 
 
 MAX_HIERARCHY_CHARS = 1 << 20
-"""Longest HIERARCHY section [characters] (1 MiB; a 31-joint CMU hierarchy is about 5 kB): the
+"""Longest HIERARCHY section [bytes] (1 MiB; a 31-joint CMU hierarchy is about 5 kB): the
 section is split into words, the frames after it never are."""
 _HEADER_SLACK = 1 << 12
 """Bytes read past :data:`MAX_HIERARCHY_CHARS` for the ``Frames:``/``Frame Time:`` lines [bytes]."""
-_MOTION = re.compile(r"(?<!\S)MOTION(?!\S)")
-_MOTION_HEADER = re.compile(r"\s+Frames:\s+(\S+)\s+Frame\s+Time:\s+(\S+)")
+# ASCII whitespace only: the head is decoded as latin-1, where \s would also match bytes 0x85 and
+# 0xA0, which occur inside UTF-8 characters (a joint named "àMOTION")
+_MOTION = re.compile(r"(?<!\S)MOTION(?!\S)", re.ASCII)
+_MOTION_HEADER = re.compile(r"\s+Frames:\s+(\S+)\s+Frame\s+Time:\s+(\S+)", re.ASCII)
+_SCAN_CHUNK = 1 << 20
+"""Bytes read at a time when looking past a parse error [bytes]."""
 
 
 def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
     """The hierarchy (split into words) from the file's head, then the frames parsed by numpy
     straight from the file: memory is one float64 per value and the head, never the file's text
     (a 224 MB file took 6.8 GB as words, then 1.25 GiB as one text and its slice)."""
-    size = path.stat().st_size
     with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size  # of the file opened, not of whatever the name meant before
         head = f.read(MAX_HIERARCHY_CHARS + _HEADER_SLACK).decode(
             "latin-1"
         )  # a character per byte: offsets are the file's
@@ -98,7 +103,7 @@ def _parse_open(path: Path, f, text: str, size: int) -> tuple[BvhSkeleton, np.nd
     motion = _MOTION.search(text, 0, MAX_HIERARCHY_CHARS + 1)
     if motion is None and size > MAX_HIERARCHY_CHARS:
         raise MotionError(
-            f"{path}: no MOTION section in the first {MAX_HIERARCHY_CHARS} characters (MAX_HIERARCHY_CHARS; not a BVH file?)"
+            f"{path}: no MOTION section in the first {MAX_HIERARCHY_CHARS} bytes (MAX_HIERARCHY_CHARS; not a BVH file?)"
         )
     hierarchy = text[: motion.start()] if motion else text
     tokens = hierarchy.encode("latin-1").decode(errors="replace").split() + (["MOTION"] if motion else [])
@@ -169,7 +174,7 @@ def _parse_open(path: Path, f, text: str, size: int) -> tuple[BvhSkeleton, np.nd
         raise MotionError(f"{path}: no joints in HIERARCHY")
     header = _MOTION_HEADER.match(text, motion.end())
     try:
-        if header is None:
+        if header is None or (header.end() == len(text) < size):  # the head may end inside the header's last value
             raise ValueError
         num_frames = int(header[1])
         frame_time = float(header[2])
@@ -179,14 +184,18 @@ def _parse_open(path: Path, f, text: str, size: int) -> tuple[BvhSkeleton, np.nd
         raise MotionError(f"{path}: Frames must be >= 1, got {num_frames}")
     check_frame_count(num_frames, str(path))
     width = sum(len(c) for c in skel.channels)
-    # the values announced, but no more than the rest of the file can hold (one per 2 bytes)
-    count = min(num_frames * width, (size - header.end()) // 2 + 1)
+    # the values announced and one more (so that text stuck to the last one is read, and refused),
+    # but no more than the rest of the file can hold (one per 2 bytes)
+    count = max(0, min(num_frames * width + 1, (size - header.end()) // 2 + 1))
     check_memory(8 * count, str(path), "its MOTION values as float64", MotionError)
     f.seek(header.end())
     try:
         values = np.fromfile(f, dtype=np.float64, count=count, sep=" ")
     except ValueError:
-        raise MotionError(f"{path}: non-numeric channel values in MOTION") from None
+        f.seek(header.end())
+        if any(chunk.strip() for chunk in iter(lambda: f.read(_SCAN_CHUNK), b"")):
+            raise MotionError(f"{path}: non-numeric channel values in MOTION") from None
+        values = np.zeros(0)  # nothing but whitespace after the header (numpy refuses that too)
     if len(values) < num_frames * width:
         frame = len(values) // max(width, 1)
         raise MotionError(f"{path}: frame {frame}: file ends early ({num_frames} frames of {width} channels announced)")
