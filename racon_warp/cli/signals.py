@@ -14,13 +14,26 @@ reach a torchrun worker twice within milliseconds, directly and through torchrun
 
 from __future__ import annotations
 
+import os
 import signal
+import sys
 import time
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """Ctrl-C at the terminal, and ``kill PID`` (a served play in the background, a container's stop)."""
 REPEAT_S = 1.0
 """Seconds [s] after the first signal within which another one is the same request."""
+
+
+def _stderr_fd() -> int:
+    """The descriptor ``sys.stderr`` writes to: the terminal's copy while ``racon`` hides the
+    compiler's output on descriptor 2 (:func:`~.console.compiler_output_hidden`). A handler writes
+    to it directly: ``sys.stderr.write`` from a handler that interrupted another write to it
+    raises (a reentrant call), and a logging lock could be held by the code interrupted."""
+    try:
+        return sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # a test's capture, no stderr
+        return 2
 
 
 class StopRequest:
@@ -32,8 +45,11 @@ class StopRequest:
     does one whose handler Python did not install (it could not be put back). Handlers are
     installed in the main thread only (elsewhere the block changes nothing)."""
 
-    def __init__(self, signals: tuple[signal.Signals, ...] = STOP_SIGNALS, clock=time.monotonic):
+    def __init__(self, signals: tuple[signal.Signals, ...] = STOP_SIGNALS, clock=time.monotonic, notice: str = ""):
+        """``notice``: what the command does now, said on stderr as the first signal arrives (a
+        training iteration may take a while, and a second Ctrl-C would stop it unsaved)."""
         self.signals = signals
+        self.notice = notice
         self.requested: str | None = None
         self._clock = clock
         self._first_s = 0.0
@@ -43,6 +59,8 @@ class StopRequest:
         now = self._clock()
         if self.requested is None:
             self.requested, self._first_s = signal.Signals(signum).name, now
+            if self.notice:
+                os.write(_stderr_fd(), f"\nracon: {self.requested}: {self.notice}\n".encode())
         elif now - self._first_s > REPEAT_S:  # the second: the loop did not come round to the first
             raise KeyboardInterrupt
 

@@ -263,7 +263,9 @@ def cmd_train(args) -> int:
     # model_last.pt is saved, and the run can be resumed from it; a second one (cli/signals.py) stops
     # at once, unsaved. torchrun kills its workers TORCH_ELASTIC_SHUTDOWN_TIMEOUT s (30) after it
     # forwards a signal: an iteration and a save must fit in that, or raise it
-    with StopRequest() as stop:
+    with StopRequest(
+        notice="the iteration in progress ends, then model_last.pt is saved (again, a second later or more: stop now, unsaved)"
+    ) as stop:
         stopped = runner.learn(
             args.iterations, progress=progress, checkpoint_every=args.checkpoint_every, time_limit_s=limit,
             should_stop=lambda: stop.requested is not None,

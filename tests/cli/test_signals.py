@@ -36,3 +36,13 @@ def test_a_signal_ignored_at_the_start_stays_ignored(signals_as_at_a_terminal):
         signal.raise_signal(signal.SIGTERM)  # kill still stops it
         assert stop.requested == "SIGTERM"
     assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+
+
+def test_the_first_signal_says_what_happens_now(signals_as_at_a_terminal, capfd):
+    """A training iteration may take a while: the first signal is answered at once on stderr, so
+    that nobody presses Ctrl-C again (which would stop the run unsaved); later repeats say nothing."""
+    with StopRequest(notice="the iteration in progress ends") as stop:
+        signal.raise_signal(signal.SIGTERM)
+        signal.raise_signal(signal.SIGTERM)  # within REPEAT_S: the same request
+    assert stop.requested == "SIGTERM"
+    assert capfd.readouterr().err == "\nracon: SIGTERM: the iteration in progress ends\n"

@@ -488,6 +488,7 @@ def test_sigterm_stops_training_after_its_iteration_and_saves_a_run_to_resume(
     assert main([*base, "--iterations", "5"]) == 128 + signal.SIGTERM
     err = capsys.readouterr().err
     assert f"SIGTERM: stopped after iteration 2; continue with --resume {out / 'model_last.pt'}" in err, err
+    assert "racon: SIGTERM: the iteration in progress ends, then model_last.pt is saved" in err, err  # said at once
     assert load_checkpoint(out / "model_last.pt")["iteration"] == 2
     assert len((out / "metrics.jsonl").read_text().splitlines()) == 2
     monkeypatch.setattr(Trainer, "run_iteration", real)
