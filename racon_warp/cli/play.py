@@ -115,12 +115,10 @@ def cmd_play(args) -> int:
 
                     run_web_viewer(
                         session, script, max_speed=args.max_speed, host=args.host, port=args.port,
-                        num_steps=args.frames, should_stop=lambda: stop.requested is not None,
+                        num_steps=args.frames, should_stop=stop.is_set,
                     )  # fmt: skip
                 else:
-                    run_viewer(
-                        session, script, max_speed=args.max_speed, should_stop=lambda: stop.requested is not None
-                    )
+                    run_viewer(session, script, max_speed=args.max_speed, should_stop=stop.is_set)
             except KeyboardInterrupt:  # a second Ctrl-C: the frame in progress is abandoned, the rest still written
                 stop.requested = stop.requested or "SIGINT"
         stepped_s = time.perf_counter() - t0

@@ -55,6 +55,10 @@ class StopRequest:
         self._first_s = 0.0
         self._previous: dict[signal.Signals, object] = {}
 
+    def is_set(self) -> bool:
+        """Whether a stop was asked (what a loop reads once a frame or iteration)."""
+        return self.requested is not None
+
     def _handle(self, signum: int, frame) -> None:
         now = self._clock()
         if self.requested is None:

@@ -268,7 +268,7 @@ def cmd_train(args) -> int:
     ) as stop:
         stopped = runner.learn(
             args.iterations, progress=progress, checkpoint_every=args.checkpoint_every, time_limit_s=limit,
-            should_stop=lambda: stop.requested is not None,
+            should_stop=stop.is_set,
         )  # fmt: skip
     bar.close()
     notice.stop()

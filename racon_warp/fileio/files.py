@@ -197,6 +197,13 @@ MAX_NPZ_MEMBERS = 4096
 """Most members of a ``.npz`` read (a database has 18, an AMASS file about 8)."""
 
 
+ZIP_ERRORS = (
+    zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, OSError, EOFError, ValueError, NotImplementedError, RuntimeError,
+)  # fmt: skip
+"""What :mod:`zipfile` raises reading a damaged archive (RuntimeError: an encrypted entry;
+zlib.error: a damaged deflated one)."""
+
+
 def read_npz(
     path: str | Path, what: str, max_bytes: int | None = None, limit_name: str = "MAX_ARRAY_FILE_BYTES",
     check: Callable[[str, np.ndarray], None] | None = None,
@@ -243,16 +250,7 @@ def read_npz(
         raise
     except FileNotFoundError:
         raise
-    except (
-        zipfile.BadZipFile,
-        zipfile.LargeZipFile,
-        zlib.error,
-        OSError,
-        EOFError,
-        ValueError,
-        NotImplementedError,
-        RuntimeError,
-    ) as e:
+    except ZIP_ERRORS as e:
         raise RaconError(f"{path}: not a readable {what} (.npz archive; truncated?): {e}") from None
 
 
@@ -294,6 +292,7 @@ def check_output_file(
 
 __all__ = [
     "MAX_ARRAY_FILE_BYTES",
+    "ZIP_ERRORS",
     "atomic_write",
     "check_output_file",
     "current_umask",

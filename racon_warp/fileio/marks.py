@@ -28,6 +28,8 @@ import pickletools
 import zipfile
 from pathlib import Path
 
+from .files import ZIP_ERRORS
+
 MARK = "written by racon_warp"
 """The text of the mark."""
 MARK_KEY = "written_by"
@@ -107,7 +109,7 @@ def _torch_archive_marked(path: Path) -> bool:
                     return archive.read(info) == _MARK_BYTES
                 if info.filename.endswith("/data.pkl") and info.file_size <= _MAX_PICKLE:
                     return _pickle_holds_mark(archive.read(info))
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, ValueError, RuntimeError, NotImplementedError):
+    except ZIP_ERRORS:
         return False  # not a zip, or one zipfile cannot read: not racon's
     return False
 

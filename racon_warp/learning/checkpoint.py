@@ -329,9 +329,9 @@ def check_rng_state(state, generators: dict[str, torch.Generator], where: str) -
     missing = sorted(set(generators) - set(state["generators"]))
     if missing:
         raise CheckpointError(f"{where}: key 'rng.generators' lacks {', '.join(missing)}")
-    sizes = {"rng.torch": (state["torch"], torch.get_rng_state())}
-    sizes |= {f"rng.generators.{name}": (state["generators"][name], g.get_state()) for name, g in generators.items()}
-    devices = {"rng.torch": "cpu"} | {f"rng.generators.{name}": g.device for name, g in generators.items()}
+    # rng.torch was checked by _check_rng; the named generators against those of this run
+    sizes = {f"rng.generators.{name}": (state["generators"][name], g.get_state()) for name, g in generators.items()}
+    devices = {f"rng.generators.{name}": g.device for name, g in generators.items()}
     for key, (saved, ours) in sizes.items():  # torch's own check raises a RuntimeError
         if saved.numel() != ours.numel():
             raise CheckpointError(

@@ -92,9 +92,8 @@ def _parse(path: Path) -> tuple[BvhSkeleton, np.ndarray, float]:
     (a 224 MB file took 6.8 GB as words, then 1.25 GiB as one text and its slice)."""
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size  # of the file opened, not of whatever the name meant before
-        head = f.read(MAX_HIERARCHY_CHARS + _HEADER_SLACK).decode(
-            "latin-1"
-        )  # a character per byte: offsets are the file's
+        # latin-1: a character per byte, so positions in the head are the file's offsets
+        head = f.read(MAX_HIERARCHY_CHARS + _HEADER_SLACK).decode("latin-1")
         return _parse_open(path, f, head, size)
 
 
